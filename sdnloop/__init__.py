@@ -1,0 +1,10 @@
+"""sdnloop: networked control loops over multi-path networks, on Zenoh.
+
+The packages beside this one hold the three parts of the loop the paper describes
+(Tan, Wong, Zhang, "Integrated Stabilization Policy over a Software Defined Network"):
+``controller`` (design and the decision-maker), ``pathsim`` (the flows and their delays) and
+``actuator`` (the application-time deadline). This package holds what they share: the scenario
+model, the wire packets, the MCAP log contract, the plant, the command line and the offline tools.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,134 @@
+"""The ``sdnloop`` command line.
+
+Each command lives in the module that owns its subject and exposes two functions,
+``configure_<name>(parser)`` and ``run_<name>(args) -> Result``; this module only dispatches,
+adds ``--json`` everywhere and turns user errors into one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from dataclasses import dataclass, field
+from typing import Any
+
+from sdnloop.errors import InputError, LogError, SdnloopError
+
+# name -> (module, one-line help). Modules are imported only when their command runs.
+COMMANDS: dict[str, tuple[str, str]] = {
+    # design core (controller/)
+    "design": ("controller.design_cli", "design the predictor-feedback controller and test stability"),
+    "pmax": ("controller.design_cli", "maximum tolerable dropout rate for a plant, h and d"),
+    "bounds": ("controller.sampling_cli", "sampling-period bounds, scalar plant, exponential delays"),
+    "hset": ("controller.sampling_cli", "exact set of stabilizable sampling periods, any plant"),
+    "robust": ("controller.design_cli", "certify a gain for every dropout rate in [0, p_hat]"),
+    "paper": ("controller.paper", "recompute every number of the paper's example and tables"),
+    # live loop services
+    "plant": ("sdnloop.services", "run the plant and its sensor"),
+    "controller": ("sdnloop.services", "run the decision-maker: replicate u_k over m flows"),
+    "pathsim": ("sdnloop.services", "run the per-flow delay shapers"),
+    "actuator": ("sdnloop.services", "run the actuator: apply the first copy by the deadline"),
+    "record": ("sdnloop.services", "record every packet and state of a run to MCAP"),
+    "router": ("sdnloop.services", "run a Zenoh router for multi-host setups"),
+    "demo": ("sdnloop.demo", "start every service over Zenoh on loopback, run, summarise"),
+    # offline
+    "check": ("sdnloop.offline.check", "prove from a log that the loop kept the paper's rules"),
+    "info": ("sdnloop.offline.info", "topics, counts, duration and scenario of a log"),
+    "plot": ("sdnloop.offline.plot", "PNG figures of a log"),
+    "recover": ("sdnloop.log.recover", "rescue the completed chunks of a broken log"),
+    "replay": ("sdnloop.offline.replay", "republish a log's records on their Zenoh keys"),
+    "resim": ("sdnloop.offline.resim", "re-run a logged loop in virtual time with another d or K"),
+    "simulate": ("sdnloop.offline.simulate", "Monte Carlo of the loop under a virtual clock"),
+    "sweep": ("sdnloop.offline.sweep", "sweep h, d, m or delay parameters; CSV and stability map"),
+}
+
+
+@dataclass
+class Result:
+    """What a command returns: a JSON payload, the human text, and the exit code."""
+
+    payload: dict[str, Any] = field(default_factory=dict)
+    text: str = ""
+    code: int = 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump) and exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``selected``'s module is imported to add its options (fast start-up)."""
+    parser = _Parser(
+        prog="sdnloop",
+        description="Run, record and check networked control loops over multi-path networks.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
+        p.set_defaults(_module=module)
+        if name == selected:
+            configure = _function(module, f"configure_{name}", optional=True)
+            if configure is not None:
+                configure(p)
+    return parser
+
+
+def _function(module: str, name: str, optional: bool = False):
+    mod = importlib.import_module(module)
+    fn = getattr(mod, name, None)
+    if fn is None and not optional:
+        raise AttributeError(f"{module} has no {name}")
+    return fn
+
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    selected = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(selected if selected in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    run = _function(args._module, f"run_{args.command}")
+    try:
+        result: Result = run(args)
+    except KeyboardInterrupt:
+        print(f"sdnloop {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (InputError, LogError) as exc:
+        print(f"sdnloop {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except SdnloopError as exc:
+        print(f"sdnloop {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    if args.json:
+        sys.stdout.write(json.dumps(result.payload, allow_nan=False, default=_json_default) + "\n")
+    elif result.text:
+        sys.stdout.write(result.text.rstrip("\n") + "\n")
+    sys.stdout.flush()
+    return result.code
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""The scenario: one typed model of a loop (plant, sampling, flows, weights, run timing).
+
+Loaded from TOML (see ``examples/`` and the README), overridden by CLI flags. Every validation
+error becomes one line naming the field and the expected form::
+
+    A = [[0.25]]            # a bare number is accepted for a 1x1 matrix
+    B = [[1.0]]
+    h = 1.0                 # sampling period, model seconds
+    d = 2                   # application time d*h, an integer number of periods
+    x0 = [2.0]
+    Q = [[1.0]]             # optional, default identity; likewise R
+    [[flows]]
+    delay = "exp:rate=0.5"  # see pathsim.distributions for the spec language
+    [run]                   # optional defaults for live runs
+    steps = 200
+    time_scale = 0.01       # wall seconds per model second
+    seed = 1
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sdnloop.errors import InputError
+from sdnloop.matrices import check_positive_definite, check_shape, parse_matrix, parse_vector
+
+Matrix = list[list[float]]
+
+
+class Flow(BaseModel):
+    """One network flow carrying a copy of every command; ``delay`` is a spec string."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    delay: str
+
+    @field_validator("delay")
+    @classmethod
+    def _canonical(cls, v: str) -> str:
+        from pathsim.distributions import parse_delay
+
+        return parse_delay(v).spec
+
+    @cached_property
+    def distribution(self):  # -> pathsim.distributions.DelayDistribution
+        from pathsim.distributions import parse_delay
+
+        return parse_delay(self.delay)
+
+
+class RunSettings(BaseModel):
+    """Defaults for live runs and simulations; CLI flags override them."""
+
+    model_config = ConfigDict(extra="forbid")
+    steps: int = Field(200, ge=1)
+    time_scale: float = Field(0.01, gt=0, description="wall seconds per model second")
+    seed: int = 1
+    loop: str = Field("loop1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    process_noise: float = Field(0.0, ge=0, description="std of the plant's process noise per sample")
+    start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")
+
+
+class Scenario(BaseModel):
+    """A plant ``dx/dt = A x + B u`` sampled every ``h``, ``m`` flows, application time ``d h``."""
+
+    model_config = ConfigDict(extra="forbid")
+    A: Matrix
+    B: Matrix
+    h: float = Field(gt=0)
+    d: int = Field(ge=1)
+    x0: list[float] | None = None
+    Q: Matrix | None = None
+    R: Matrix | None = None
+    flows: list[Flow] = Field(min_length=1)
+    run: RunSettings = Field(default_factory=RunSettings)
+
+    @field_validator("A", "B", "Q", "R", mode="before")
+    @classmethod
+    def _matrix(cls, v: Any, info) -> Matrix | None:
+        if v is None:
+            return None
+        return parse_matrix(v, info.field_name).tolist()
+
+    @field_validator("x0", mode="before")
+    @classmethod
+    def _vector(cls, v: Any) -> list[float] | None:
+        if v is None:
+            return None
+        return parse_vector(v, "x0").tolist()
+
+    @field_validator("h")
+    @classmethod
+    def _finite_h(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("expected a finite number > 0")
+        return v
+
+    @model_validator(mode="after")
+    def _dimensions(self) -> Scenario:
+        a = np.array(self.A)
+        check_shape(a, "A", square=True)
+        n = a.shape[0]
+        check_shape(np.array(self.B), "B", rows=n)
+        q = np.array(self.B).shape[1]
+        if self.x0 is None:
+            self.x0 = [0.0] * n
+        parse_vector(self.x0, "x0", length=n)
+        if self.Q is None:
+            self.Q = np.eye(n).tolist()
+        if self.R is None:
+            self.R = np.eye(q).tolist()
+        check_shape(np.array(self.Q), "Q", rows=n, cols=n)
+        check_positive_definite(np.array(self.Q), "Q")
+        check_shape(np.array(self.R), "R", rows=q, cols=q)
+        check_positive_definite(np.array(self.R), "R")
+        return self
+
+    # numpy views, for the numerics
+    @property
+    def n(self) -> int:
+        return len(self.A)
+
+    @property
+    def q(self) -> int:
+        return len(self.B[0])
+
+    @property
+    def m(self) -> int:
+        return len(self.flows)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.array(getattr(self, k), dtype=float) for k in ("A", "B", "Q", "R", "x0")}
+
+    def distributions(self) -> list:
+        return [f.distribution for f in self.flows]
+
+
+def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Read a TOML scenario file, apply ``overrides`` (dotted keys like ``run.steps``), validate."""
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"scenario: no such file {str(p)!r}") from None
+    except IsADirectoryError:
+        raise InputError(f"scenario: {str(p)!r} is a directory, expected a TOML file") from None
+    except UnicodeDecodeError:
+        raise InputError(f"scenario: {str(p)!r} is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"scenario: {str(p)!r} is not valid TOML ({exc})") from None
+    return scenario_from_dict(raw, overrides)
+
+
+def scenario_from_dict(raw: dict[str, Any], overrides: dict[str, Any] | None = None) -> Scenario:
+    """Validate a mapping as a :class:`Scenario`; errors become one :class:`InputError` line."""
+    data = dict(raw)
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        target = data
+        *parents, last = key.split(".")
+        for part in parents:
+            target = target.setdefault(part, {})
+            if not isinstance(target, dict):
+                raise InputError(f"scenario: {part}: expected a table")
+        target[last] = value
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(format_validation_error(exc, "scenario")) from None
+    except InputError as exc:  # raised inside a validator with its own message
+        raise InputError(f"scenario: {exc}") from None
+
+
+def format_validation_error(exc: ValidationError, what: str) -> str:
+    """One line: ``what: field.path: message; other.field: message``."""
+    parts = []
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = err["msg"]
+        for prefix in ("Value error, ", "Assertion failed, "):
+            msg = msg.removeprefix(prefix)
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field"
+        elif err["type"] == "missing":
+            msg = "required field is missing"
+        parts.append(f"{loc}: {msg}" if loc else msg)
+    return f"{what}: " + "; ".join(parts)
