@@ -1,0 +1,88 @@
+"""Model time for the loop: ``t_model = (t_wall - t0_wall) / time_scale``.
+
+The paper's sampling instants ``kh`` and application times ``kh + dh`` (Section III-A) are model
+seconds. A live run maps them to the wall clock with ``time_scale`` (wall seconds per model second),
+so the example with ``h = 1`` s can run at 10 ms a step; the simulator uses a virtual clock instead.
+Both expose one interface, ``now()`` and ``sleep_until(t)``, so the same sans-IO cores run under
+either (the SimPy idiom of a swappable environment).
+
+``WallClock.sleep_until`` keeps deadlines precisely: it sleeps until ``spin_s`` wall seconds before
+the target (the OS wakes a sleeper late by tens to hundreds of microseconds), then spins on
+``time.perf_counter`` for the rest.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    """What the cores and services need from time: the model time now, and waiting for a time."""
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t_model: float) -> float: ...
+
+
+class WallClock:
+    """Model time anchored at the wall instant ``t0_wall`` (Unix seconds), scaled by ``time_scale``.
+
+    Internally it reads ``time.perf_counter`` (monotonic, high resolution) and keeps the offset to
+    Unix time measured once at construction, so several processes given the same ``t0_wall`` agree on
+    model time to within their system clocks' agreement (same host: the same clock).
+    """
+
+    def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = 300e-6) -> None:
+        if not time_scale > 0:
+            raise ValueError(f"time_scale: expected a number > 0, got {time_scale!r}")
+        if spin_s < 0:
+            raise ValueError(f"spin_s: expected a number >= 0, got {spin_s!r}")
+        self.t0_wall = float(t0_wall)
+        self.time_scale = float(time_scale)
+        self.spin_s = float(spin_s)
+        # perf_counter value that corresponds to t0_wall: one reading of both clocks, back to back.
+        self._perf_at_t0 = time.perf_counter() - (time.time() - self.t0_wall)
+
+    def now(self) -> float:
+        """Model seconds since t0 (negative before the run starts)."""
+        return (time.perf_counter() - self._perf_at_t0) / self.time_scale
+
+    def wall_of(self, t_model: float) -> float:
+        """The Unix wall time of model instant ``t_model``."""
+        return self.t0_wall + t_model * self.time_scale
+
+    def wall_ns(self) -> int:
+        """Unix wall clock now, integer nanoseconds (MCAP log times)."""
+        return time.time_ns()
+
+    def sleep_until(self, t_model: float) -> float:
+        """Block until model time ``t_model``; return the model time at wake-up (>= t_model)."""
+        target = self._perf_at_t0 + t_model * self.time_scale
+        remaining = target - time.perf_counter()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while time.perf_counter() < target:
+            pass
+        return self.now()
+
+
+class VirtualClock:
+    """A clock that only moves when told to: ``sleep_until`` jumps straight to the target."""
+
+    def __init__(self, t: float = 0.0) -> None:
+        self._t = float(t)
+
+    def now(self) -> float:
+        return self._t
+
+    def advance(self, dt: float) -> float:
+        if dt < 0:
+            raise ValueError(f"dt: expected a number >= 0, got {dt!r}")
+        self._t += dt
+        return self._t
+
+    def sleep_until(self, t_model: float) -> float:
+        """Jump to ``t_model`` (never backwards: time does not run back)."""
+        self._t = max(self._t, float(t_model))
+        return self._t
