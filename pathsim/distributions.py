@@ -292,7 +292,8 @@ class Pareto(DelayDistribution):
     def _draw(self, rng, size):
         # inverse CDF: t = scale * U^{-1/shape}, U in (0, 1]
         u = 1.0 - rng.random(size)
-        return self.scale * u ** (-1.0 / self.shape)
+        with np.errstate(over="ignore"):  # a tiny shape overflows to inf; sample() clamps it
+            return self.scale * u ** (-1.0 / self.shape)
 
     def mean(self):
         return self.shape * self.scale / (self.shape - 1) if self.shape > 1 else math.inf
