@@ -1,0 +1,83 @@
+"""The per-flow shaper: copy i of u_k sent at t leaves the flow at t + d_k^i, d_k^i ~ F_i (Section II).
+
+Theory of operation. ``admit`` draws the copy's delay from the flow's distribution (one draw per
+copy, so delays are i.i.d. as the paper assumes) and, unless the copy is lost, files its release
+time in a heap keyed by (t_out, counter); the counter breaks ties in admission order, as SimPy's
+event queue does. ``pop_due(now)`` hands back every copy whose release time has come, earliest
+first. There is no queue of its own: a copy never waits for another, so a later one may overtake.
+No I/O and no clock here: the Zenoh adapter or the simulator supplies ``t_in`` and ``now``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pathsim.distributions import DelayDistribution
+
+
+@dataclass(frozen=True)
+class ShapeDecision:
+    """What the shaper did with copy ``flow`` of command ``k``: held for ``delay``, or lost (None)."""
+
+    k: int
+    flow: int
+    t_in: float
+    delay: float | None
+    t_out: float | None
+
+    def __post_init__(self) -> None:
+        if (self.delay is None) != (self.t_out is None):
+            raise ValueError("delay and t_out are both set or both None (a lost copy)")
+        if self.delay is not None and not (math.isfinite(self.delay) and self.delay >= 0):
+            raise ValueError(f"delay: expected a finite number >= 0, got {self.delay}")
+
+    @property
+    def lost(self) -> bool:
+        return self.delay is None
+
+
+class Shaper:
+    """Delays every copy admitted on one flow by an independent draw from ``dist``."""
+
+    def __init__(self, flow: int, dist: DelayDistribution, rng: np.random.Generator) -> None:
+        if flow < 1:
+            raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
+        self.flow = flow
+        self.dist = dist
+        self._rng = rng
+        self._pending: list[tuple[float, int, ShapeDecision]] = []
+        self._counter = itertools.count()
+        self.admitted = 0
+        self.lost = 0
+        self.released = 0
+
+    def admit(self, k: int, t_in: float) -> ShapeDecision:
+        """Draw copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost."""
+        delay = float(self.dist.sample(self._rng, 1)[0])
+        self.admitted += 1
+        if math.isinf(delay):
+            self.lost += 1
+            return ShapeDecision(k, self.flow, t_in, None, None)
+        decision = ShapeDecision(k, self.flow, t_in, delay, t_in + delay)
+        heapq.heappush(self._pending, (decision.t_out, next(self._counter), decision))
+        return decision
+
+    def pop_due(self, now: float) -> list[ShapeDecision]:
+        """Every held copy with ``t_out <= now``, in release order (ties: admission order)."""
+        due = []
+        while self._pending and self._pending[0][0] <= now:
+            due.append(heapq.heappop(self._pending)[2])
+        self.released += len(due)
+        return due
+
+    def next_release(self) -> float | None:
+        """The earliest pending ``t_out``, or None when nothing is held."""
+        return self._pending[0][0] if self._pending else None
+
+    def __len__(self) -> int:
+        return len(self._pending)
