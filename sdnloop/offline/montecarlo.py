@@ -1,0 +1,118 @@
+"""Vectorised Monte Carlo of the integrated system ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}``.
+
+Section III-A of the paper: command ``u_k`` goes out as ``m`` copies, copy ``i`` delayed by
+``d_k^i ~ F_i``; the actuator applies it at ``kh + dh`` when some copy arrived by then
+(``gamma_k = 1``), otherwise applies zero (``gamma_k = 0``, a dropout, probability
+``p = prod_i (1 - F_i(dh))``). The decision-maker uses Lemma 1's predictor policy
+``u_k = K (A_h^d x_k + (1-p) sum_{i<d} A_h^i B_h u_{k-i-1})``.
+
+Many runs are propagated at once: the delays of every copy of every command of a block of runs are
+drawn in one call per flow, the dropout indicators follow from ``min_i d_k^i <= dh``, and the loop over
+``k`` updates all runs of the block with a few array operations. The result is the Monte Carlo mean of
+``|x_k|^2`` with a normal-approximation band (the runs are independent, so the CLT applies per ``k``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+# Values drawn per block (runs x steps x flows); bounds the memory of one block to ~32 MB.
+_BLOCK_VALUES = 4_000_000
+
+
+@dataclass(frozen=True)
+class MonteCarloResult:
+    """Per-step statistics of ``|x_k|^2`` over ``runs`` independent runs, k = 0..steps."""
+
+    runs: int
+    steps: int
+    ms: np.ndarray  # mean of |x_k|^2
+    ms_lo: np.ndarray  # lower end of the band
+    ms_hi: np.ndarray
+    confidence: float
+    decisions: int  # commands whose deadline fell inside the horizon, over all runs
+    dropouts: int
+
+    @property
+    def dropout_rate(self) -> float | None:
+        return self.dropouts / self.decisions if self.decisions else None
+
+
+def mean_band(sum_: np.ndarray, sum_sq: np.ndarray, runs: int, confidence: float):
+    """Mean and the two-sided normal band at ``confidence`` from running sums."""
+    mean = sum_ / runs
+    if runs < 2:
+        return mean, np.full_like(mean, -np.inf), np.full_like(mean, np.inf)
+    var = np.maximum(sum_sq / runs - mean**2, 0.0) * runs / (runs - 1)
+    z = stats.norm.ppf(0.5 + confidence / 2)
+    half = z * np.sqrt(var / runs)
+    return mean, np.maximum(mean - half, 0.0), mean + half
+
+
+def dropout_indicators(dists: Sequence, deadline: float, shape: tuple[int, ...],
+                       rng: np.random.Generator) -> np.ndarray:
+    """``True`` where no copy of a command arrived by ``deadline`` (lost copies never arrive)."""
+    drop = np.ones(shape, dtype=bool)
+    size = math.prod(shape)
+    for dist in dists:
+        delays = np.asarray(dist.sample(rng, size), dtype=float).reshape(shape)
+        drop &= ~(delays <= deadline)
+    return drop
+
+
+def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
+                   runs: int, rng: np.random.Generator, noise_std: float = 0.0,
+                   confidence: float = 0.99) -> MonteCarloResult:
+    """Monte Carlo of ``runs`` closed loops for ``steps`` periods (see the module docstring)."""
+    if steps < 1 or runs < 1:
+        raise ValueError("steps and runs: expected integers >= 1")
+    A = np.atleast_2d(np.asarray(A_h, dtype=float))
+    B = np.atleast_2d(np.asarray(B_h, dtype=float))
+    n, q = B.shape
+    Kg = np.atleast_2d(np.asarray(K, dtype=float)).reshape(q, n)
+    x0v = np.asarray(x0, dtype=float).reshape(n)
+    Ad_T = np.linalg.matrix_power(A, d).T
+    # (1-p) A^i B for i = 0..d-1, transposed for row-vector runs: u_{k-i-1} @ this
+    pred_T = [((1.0 - p_model) * np.linalg.matrix_power(A, i) @ B).T for i in range(d)]
+    A_T, B_T, K_T = A.T, B.T, Kg.T
+    sum_ = np.zeros(steps + 1)
+    sum_sq = np.zeros(steps + 1)
+    decisions = dropouts = 0
+    n_commands = max(steps - d, 0)  # commands u_0..u_{steps-d-1} are applied inside the horizon
+    block = max(1, min(runs, _BLOCK_VALUES // max(1, n_commands * len(dists))))
+    done = 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        while done < runs:
+            r = min(block, runs - done)
+            drop = dropout_indicators(dists, d * h, (n_commands, r), rng)
+            decisions += drop.size
+            dropouts += int(drop.sum())
+            x = np.broadcast_to(x0v, (r, n)).copy()
+            u_hist = [np.zeros((r, q)) for _ in range(d)]  # u_{k-d}, ..., u_{k-1}
+            sq = np.einsum("ij,ij->i", x, x)
+            sum_[0] += sq.sum()
+            sum_sq[0] += (sq * sq).sum()
+            for k in range(steps):
+                xhat = x @ Ad_T
+                for i in range(d):
+                    xhat += u_hist[d - 1 - i] @ pred_T[i]
+                u = xhat @ K_T
+                u_old = u_hist.pop(0)  # u_{k-d}
+                x = x @ A_T
+                if k >= d:  # u_{k-d} with k-d >= 0 is a real command with its own gamma
+                    x += (~drop[k - d])[:, None] * (u_old @ B_T)
+                if noise_std > 0:
+                    x += rng.normal(0.0, noise_std, size=(r, n))
+                u_hist.append(u)
+                sq = np.einsum("ij,ij->i", x, x)
+                sum_[k + 1] += sq.sum()
+                sum_sq[k + 1] += (sq * sq).sum()
+            done += r
+    ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
+    return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
+                            decisions=decisions, dropouts=dropouts)
