@@ -1,0 +1,66 @@
+"""examples/: every scenario loads and validates; the delay claims in their comments hold."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from pathsim.distributions import dropout_probability
+from sdnloop.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
+
+
+@pytest.fixture(autouse=True)
+def _at_project_root(monkeypatch):
+    monkeypatch.chdir(ROOT)  # empirical sample paths are relative to the project root
+
+
+def _p(name: str) -> float:
+    s = load_scenario(ROOT / "examples" / name)
+    return dropout_probability(s.distributions(), s.d * s.h)
+
+
+def _scalar_p_max(a: float, h: float, d: int) -> float:
+    """Theorem 1 (from [tan2015]): p_max = 1 / (e^{2Ah(d+1)} - e^{2Ahd} + 1)."""
+    return 1.0 / (math.exp(2 * a * h * (d + 1)) - math.exp(2 * a * h * d) + 1.0)
+
+
+def test_there_are_examples():
+    names = {p.name for p in EXAMPLES}
+    assert {"paper-stable.toml", "paper-unstable.toml"} <= names and len(names) >= 5
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+def test_example_loads_and_its_flows_are_canonical(path):
+    s = load_scenario(path)
+    assert s.m >= 1 and len(s.x0) == s.n
+    for flow in s.flows:
+        assert flow.distribution.spec == flow.delay
+        assert 0 <= dropout_probability([flow.distribution], s.d * s.h) <= 1
+
+
+def test_paper_examples_are_the_papers_settings():
+    for name, rate in (("paper-stable.toml", 0.5), ("paper-unstable.toml", 0.2)):
+        s = load_scenario(ROOT / "examples" / name)
+        assert (s.A, s.B, s.h, s.d, s.x0) == ([[0.25]], [[1.0]], 1.0, 2, [2.0])
+        assert [f.delay for f in s.flows] == [f"exp:rate={rate}"] * 2
+        assert (s.run.steps, s.run.time_scale, s.run.seed) == (200, 0.01, 1)
+
+
+@pytest.mark.parametrize(
+    ("name", "p", "stable"),
+    [("paper-stable.toml", math.exp(-2.0), True), ("paper-unstable.toml", math.exp(-0.8), False),
+     ("lab-pareto-loss.toml", 4.4e-3, True), ("empirical-wifi.toml", 1.9e-3, True)],
+)
+def test_scalar_examples_dropout_rate_and_verdict(name, p, stable):
+    s = load_scenario(ROOT / "examples" / name)
+    assert _p(name) == pytest.approx(p, rel=0.02)
+    assert (_p(name) < _scalar_p_max(s.A[0][0], s.h, s.d)) is stable
+
+
+def test_vector_example_dropout_rate():
+    assert _p("vector-mixed.toml") == pytest.approx(1.3e-3, rel=0.05)
