@@ -1,0 +1,212 @@
+"""The actuator's event-driven strategy eta (Section III-A, Fig. 2; model eq. (3)).
+
+Theory of operation. Command ``u_k`` is sent at ``kh`` as ``m`` copies, one per flow. Its
+application time is the deadline ``t_d(k) = t0 + (k + d) h``::
+
+    if some copy i has d_k^i <= d h:   apply the FIRST copy to arrive, at t_d(k), held for one period
+    otherwise:                          dropout, apply zero:  x_{k+d+1} = A_h x_{k+d} + gamma_k B_h u_k
+
+so ``gamma_k = 0`` with probability ``p = prod_i (1 - F_i(dh))``. A copy exactly at the deadline
+(``t_arrive == t_d(k)``) counts as on time (the paper's ``d_k^i <= dh``).
+
+This module is sans-IO (h11-style): :meth:`Actuator.on_copy` is fed a payload and the time it
+arrived and returns what became of it (an :class:`Arrival`); :meth:`Actuator.decide` is called at the
+deadline and returns :class:`Apply` or :class:`Dropout`. No sockets, no clock of its own.
+
+What becomes of a copy (``Arrival.status``):
+
+============  ========================================================  ===========
+status        condition                                                 rejection?
+============  ========================================================  ===========
+``first``     first copy of ``k`` by its deadline: held, applied          no
+``later``     on time, but another flow's copy of ``k`` came first       no
+``late``      after the deadline (first from its flow): discarded       no
+``duplicate`` same ``(k, flow)`` seen before                            yes
+``decided``   ``k`` decided more than ``late_window`` periods ago       yes (replay)
+``future``    ``k`` not sent yet (``kh`` more than one period ahead)     yes (forgery)
+``wrong_loop`` another loop's id                                        yes
+``bad_flow``  flow outside ``1..m``                                     yes
+``malformed`` not a command packet, or ``u`` of the wrong length         yes
+``unsigned`` / ``bad_mac``  no or a wrong HMAC when a key is set        yes
+============  ========================================================  ===========
+
+Watchdog (hardening): after ``watchdog_after`` consecutive dropouts the dropout carries
+``alarm=True`` once; if ``safe_input`` is set, every further dropout applies it instead of zero
+until a copy is applied again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ACCEPTED = frozenset({"first", "later", "late"})
+REJECTED = frozenset({"duplicate", "decided", "future", "wrong_loop", "bad_flow", "malformed",
+                      "unsigned", "bad_mac"})
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """What became of one received copy. ``k``/``flow`` are None when the payload was unreadable."""
+
+    k: int | None
+    flow: int | None
+    t_arrive: float
+    on_time: bool
+    status: str
+    reason: str = ""
+    seq: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in ACCEPTED | REJECTED:
+            raise ValueError(f"status: unknown {self.status!r}")
+
+    @property
+    def rejected(self) -> bool:
+        return self.status in REJECTED
+
+
+@dataclass(frozen=True)
+class Apply:
+    """Sample ``k``'s command applied at its deadline, from the first copy (flow ``flow``)."""
+
+    k: int
+    t_deadline: float
+    flow: int
+    u: tuple[float, ...]
+    t_applied: float
+    recovered: bool = False  # True if this ends a watchdog alarm
+    applied: bool = field(default=True, init=False)
+
+
+@dataclass(frozen=True)
+class Dropout:
+    """No copy of ``k`` by its deadline: apply zero (or the safe input once the watchdog fired)."""
+
+    k: int
+    t_deadline: float
+    t_applied: float
+    u: tuple[float, ...]
+    consecutive: int
+    alarm: bool = False  # True exactly when the consecutive count reaches watchdog_after
+    safe: bool = False  # True if u is the configured safe input rather than zero
+    applied: bool = field(default=False, init=False)
+    flow: None = field(default=None, init=False)
+
+
+class Actuator:
+    """The deadline rule for one loop with ``m`` flows, input size ``q``, application time ``d h``."""
+
+    def __init__(self, loop: str, m: int, q: int, d: int, h: float, t0: float = 0.0, *,
+                 late_window: int = 1000, watchdog_after: int | None = None,
+                 safe_input=None, key: bytes | None = None) -> None:
+        if m < 1 or q < 1 or d < 1:
+            raise ValueError(f"m, q, d: expected integers >= 1, got m={m}, q={q}, d={d}")
+        if not h > 0:
+            raise ValueError(f"h: expected a number > 0, got {h!r}")
+        if watchdog_after is not None and watchdog_after < 1:
+            raise ValueError(f"watchdog_after: expected an integer >= 1, got {watchdog_after!r}")
+        self.loop, self.m, self.q, self.d, self.h, self.t0 = loop, m, q, d, float(h), float(t0)
+        self.late_window = int(late_window)
+        self.watchdog_after = watchdog_after
+        self.safe_input: tuple[float, ...] | None = None
+        if safe_input is not None:
+            s = np.asarray(safe_input, dtype=float).ravel()
+            if s.shape != (q,) or not np.all(np.isfinite(s)):
+                raise ValueError(f"safe_input: expected {q} finite numbers, got {safe_input!r}")
+            self.safe_input = tuple(s.tolist())
+        self.key = key
+        self.next_k = 0  # the next k to decide
+        self._held: dict[int, tuple[int, tuple[float, ...], float]] = {}  # k -> (flow, u, t_arrive)
+        self._seen: dict[int, set[int]] = {}  # k -> flows seen (for duplicates and late copies)
+        self.consecutive_dropouts = 0
+        self.alarmed = False
+        self.counts: dict[str, int] = dict.fromkeys(sorted(ACCEPTED | REJECTED), 0)
+
+    def deadline(self, k: int) -> float:
+        """Application time of sample ``k``: ``t0 + (k + d) h`` (model seconds)."""
+        return self.t0 + (k + self.d) * self.h
+
+    # -- events in ---------------------------------------------------------------------------
+    def on_copy(self, packet, now: float) -> Arrival:
+        """Classify one received copy (bytes or a decoded ``CommandCopy``) arriving at ``now``."""
+        from sdnloop.wire import CommandCopy, WireError, decode_command
+
+        if not isinstance(packet, CommandCopy):
+            try:
+                packet = decode_command(bytes(packet))
+            except WireError as exc:
+                return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
+            except (TypeError, ValueError) as exc:
+                return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
+        k, flow, seq = packet.k, packet.flow, packet.seq
+        if packet.loop != self.loop:
+            reason = f"loop {packet.loop!r}, expected {self.loop!r}"
+            return self._reject(k, flow, now, "wrong_loop", reason, seq)
+        if not 1 <= flow <= self.m:
+            return self._reject(k, flow, now, "bad_flow", f"flow {flow}, expected 1..{self.m}", seq)
+        u = tuple(float(v) for v in packet.u)
+        if len(u) != self.q or not all(np.isfinite(u)):
+            return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
+        if self.key is not None:
+            if packet.mac is None:
+                return self._reject(k, flow, now, "unsigned", "no mac and a key is configured", seq)
+            from sdnloop.wire import verify
+
+            if not verify(packet, self.key):
+                return self._reject(k, flow, now, "bad_mac", "mac does not match", seq)
+        if k < 0 or self.t0 + k * self.h > now + self.h:
+            return self._reject(k, flow, now, "future", f"k={k} is not sent yet at t={now:.6f}", seq)
+        on_time = now <= self.deadline(k)
+        if k < self.next_k - self.late_window:
+            return self._reject(k, flow, now, "decided", f"k={k} decided more than {self.late_window} "
+                                "periods ago (replay)", seq)
+        seen = self._seen.setdefault(k, set())
+        if flow in seen:
+            return self._reject(k, flow, now, "duplicate", f"copy (k={k}, flow={flow}) seen before", seq)
+        seen.add(flow)
+        if not on_time or k < self.next_k:
+            # after the deadline (or k already decided, which only happens after it): discard
+            return self._count(Arrival(k, flow, now, False, "late", seq=seq))
+        if k in self._held:
+            return self._count(Arrival(k, flow, now, True, "later", seq=seq))
+        self._held[k] = (flow, u, now)
+        return self._count(Arrival(k, flow, now, True, "first", seq=seq))
+
+    def decide(self, k: int, now: float) -> Apply | Dropout:
+        """At the deadline of ``k``: the held first copy, or a dropout. ``k`` must come in order."""
+        if k != self.next_k:
+            raise ValueError(f"k: expected to decide k={self.next_k} next, got {k}")
+        t_d = self.deadline(k)
+        if now < t_d:
+            raise ValueError(f"now: deciding k={k} at t={now!r} before its deadline {t_d!r}")
+        self.next_k = k + 1
+        for old in [j for j in self._seen if j < self.next_k - self.late_window]:
+            del self._seen[old]
+        held = self._held.pop(k, None)
+        if held is not None:
+            flow, u, _ = held
+            recovered = self.alarmed
+            self.consecutive_dropouts = 0
+            self.alarmed = False
+            return Apply(k, t_d, flow, u, now, recovered=recovered)
+        self.consecutive_dropouts += 1
+        alarm = self.watchdog_after is not None and self.consecutive_dropouts == self.watchdog_after
+        self.alarmed = self.alarmed or alarm
+        safe = self.alarmed and self.safe_input is not None
+        u = self.safe_input if safe else (0.0,) * self.q
+        return Dropout(k, t_d, now, u, self.consecutive_dropouts, alarm=alarm, safe=safe)
+
+    # -- bookkeeping -------------------------------------------------------------------------
+    def _reject(self, k, flow, now, status, reason, seq) -> Arrival:
+        return self._count(Arrival(k, flow, now, now <= self.deadline(k) if isinstance(k, int) else False,
+                                   status, reason, seq))
+
+    def _count(self, arrival: Arrival) -> Arrival:
+        self.counts[arrival.status] += 1
+        return arrival
+
+    @property
+    def rejections(self) -> int:
+        return sum(self.counts[s] for s in REJECTED)

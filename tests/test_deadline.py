@@ -1,0 +1,156 @@
+"""actuator.deadline: the application-time rule, the first-arrival rule, every rejection."""
+
+import json
+
+import pytest
+
+from actuator.deadline import Actuator, Apply, Dropout
+from sdnloop.wire import CommandCopy, encode, sign
+
+H, D = 1.0, 2
+
+
+def copy(k, flow, u=(0.5,), loop="loop1", t_send=None, **kw) -> bytes:
+    t = float(k * H if t_send is None else t_send)
+    return encode(CommandCopy(loop=loop, k=k, flow=flow, seq=k, t_send=t, u=list(u), **kw))
+
+
+def make(**kw) -> Actuator:
+    args = dict(loop="loop1", m=3, q=1, d=D, h=H, t0=0.0)
+    args.update(kw)
+    return Actuator(**args)
+
+
+def test_deadline_is_t0_plus_k_plus_d_periods():
+    a = make(t0=10.0, h=0.5, d=3)
+    assert a.deadline(0) == 11.5
+    assert a.deadline(4) == pytest.approx(13.5)
+
+
+def test_first_on_time_copy_is_applied_at_the_deadline():
+    a = make()
+    assert a.on_copy(copy(0, 2, u=[2.0]), 0.7).status == "first"
+    assert a.on_copy(copy(0, 1, u=[1.0]), 1.2).status == "later"
+    dec = a.decide(0, 2.0)
+    assert isinstance(dec, Apply)
+    assert (dec.k, dec.flow, dec.u, dec.t_deadline, dec.t_applied) == (0, 2, (2.0,), 2.0, 2.0)
+
+
+def test_copy_exactly_at_the_deadline_is_on_time():
+    a = make()
+    arr = a.on_copy(copy(0, 1), 2.0)
+    assert arr.on_time and arr.status == "first"
+    assert isinstance(a.decide(0, 2.0), Apply)
+
+
+def test_copy_just_after_the_deadline_is_late_and_a_dropout_follows():
+    a = make()
+    arr = a.on_copy(copy(0, 1), 2.0 + 1e-9)
+    assert (arr.status, arr.on_time, arr.rejected) == ("late", False, False)
+    dec = a.decide(0, 2.0 + 2e-9)
+    assert isinstance(dec, Dropout) and dec.u == (0.0,) and dec.flow is None and not dec.applied
+
+
+def test_late_copy_after_the_decision_is_recorded_and_discarded():
+    a = make()
+    a.on_copy(copy(0, 1, u=[3.0]), 1.0)
+    assert isinstance(a.decide(0, 2.0), Apply)
+    late = a.on_copy(copy(0, 3), 5.0)
+    assert (late.status, late.on_time) == ("late", False)
+    # a copy arriving at the very instant of the (already made) decision cannot be applied any more
+    b = make()
+    b.decide(0, 2.0)
+    assert b.on_copy(copy(0, 1), 2.0).status == "late"
+
+
+def test_overtaking_later_k_first_does_not_disturb_earlier_k():
+    a = make()
+    assert a.on_copy(copy(1, 1, u=[1.1]), 1.5).status == "first"  # u_1 overtook u_0
+    assert a.on_copy(copy(0, 2, u=[0.9]), 1.8).status == "first"
+    d0, d1 = a.decide(0, 2.0), a.decide(1, 3.0)
+    assert (d0.k, d0.u, d1.k, d1.u) == (0, (0.9,), 1, (1.1,))
+
+
+def test_duplicates_are_rejected_even_after_the_decision():
+    a = make()
+    a.on_copy(copy(0, 1), 0.5)
+    dup = a.on_copy(copy(0, 1, u=[9.0]), 0.6)
+    assert dup.rejected and dup.status == "duplicate"
+    dec = a.decide(0, 2.0)
+    assert dec.u == (0.5,)  # the duplicate did not replace the first copy
+    assert a.on_copy(copy(0, 1), 2.5).status == "duplicate"
+    assert a.counts["duplicate"] == 2 and a.rejections == 2
+
+
+def test_wrong_loop_bad_flow_malformed_are_rejected_and_never_raise():
+    a = make()
+    assert a.on_copy(copy(0, 1, loop="other"), 0.5).status == "wrong_loop"
+    assert a.on_copy(copy(0, 4), 0.5).status == "bad_flow"
+    assert a.on_copy(copy(0, 1, u=[1.0, 2.0]), 0.5).status == "malformed"
+    for junk in [b"", b"\xff\xfe", b"[1,2]", b'{"k": 0}', json.dumps({"loop": "loop1"}).encode(),
+                 b'{"loop":"loop1","k":0,"flow":1,"seq":0,"t_send":NaN,"u":[1]}', b"x" * 100000]:
+        arr = a.on_copy(junk, 0.5)
+        assert arr.status == "malformed" and arr.k is None and arr.reason
+    assert a.counts["malformed"] == 8
+    # none of it reached the decision
+    assert isinstance(a.decide(0, 2.0), Dropout)
+
+
+def test_replay_of_a_long_decided_k_and_a_future_k_are_rejected():
+    a = make(late_window=3)
+    for k in range(6):
+        a.decide(k, a.deadline(k))
+    assert a.on_copy(copy(3, 1), 8.0).status == "late"  # decided, still inside the late window
+    old = a.on_copy(copy(2, 1), 8.0)  # next_k = 6: k < 6 - 3 is out of the window
+    assert old.status == "decided" and old.rejected
+    fut = a.on_copy(copy(20, 1, t_send=20.0), 8.0)
+    assert fut.status == "future" and fut.rejected
+
+
+def test_decide_must_go_in_order_and_not_before_the_deadline():
+    a = make()
+    with pytest.raises(ValueError, match="before its deadline"):
+        a.decide(0, 1.999)
+    with pytest.raises(ValueError, match="k=0"):
+        a.decide(1, 3.0)
+    a.decide(0, 2.0)
+    with pytest.raises(ValueError):
+        a.decide(0, 2.0)
+
+
+def test_watchdog_alarms_once_and_switches_to_the_safe_input_until_recovery():
+    a = make(watchdog_after=3, safe_input=[-0.25])
+    decs = [a.decide(k, a.deadline(k)) for k in range(5)]
+    assert [d.alarm for d in decs] == [False, False, True, False, False]
+    assert [d.u for d in decs] == [(0.0,), (0.0,), (-0.25,), (-0.25,), (-0.25,)]
+    assert [d.consecutive for d in decs] == [1, 2, 3, 4, 5]
+    a.on_copy(copy(5, 1, u=[0.7]), 5.5)
+    ok = a.decide(5, a.deadline(5))
+    assert isinstance(ok, Apply) and ok.recovered and ok.u == (0.7,)
+    again = [a.decide(k, a.deadline(k)) for k in range(6, 9)]
+    assert again[-1].alarm and again[0].u == (0.0,)
+
+
+def test_watchdog_without_safe_input_keeps_zero():
+    a = make(watchdog_after=1)
+    dec = a.decide(0, 2.0)
+    assert dec.alarm and not dec.safe and dec.u == (0.0,)
+
+
+def test_hmac_rejects_unsigned_and_wrongly_signed_copies():
+    key = b"k" * 32
+    a = make(key=key)
+    plain = CommandCopy(loop="loop1", k=0, flow=1, seq=0, t_send=0.0, u=[0.5])
+    assert a.on_copy(encode(plain), 0.1).status == "unsigned"
+    assert a.on_copy(encode(sign(plain, b"other key")), 0.2).status == "bad_mac"
+    forged = sign(plain, key).model_copy(update={"u": [9.0]})
+    assert a.on_copy(encode(forged), 0.3).status == "bad_mac"
+    assert a.on_copy(encode(sign(plain, key)), 0.4).status == "first"
+    assert a.decide(0, 2.0).u == (0.5,)
+
+
+@pytest.mark.parametrize("kw", [dict(m=0), dict(d=0), dict(h=0.0), dict(watchdog_after=0),
+                                dict(safe_input=[1.0, 2.0])])
+def test_bad_configuration_is_refused(kw):
+    with pytest.raises(ValueError):
+        make(**kw)
