@@ -1,0 +1,335 @@
+"""Zenoh-level protection of the control path, with the shipped configs in ``examples/secure/``.
+
+The actuator applies whatever arrives on ``sdnloop/<loop>/flow/<i>/rx`` (issue 5: "nobody but the
+controller may drive it"). These tests run a real Zenoh router with each example router config, a
+subscriber standing in for the actuator (and pathsim: it listens on both ``tx`` and ``rx``), and
+publishers with right and wrong credentials, each in its own process because each has its own
+config. A wrong identity must either be refused the session (no client certificate, a certificate
+from another CA, a wrong password, plain TCP) or have its puts dropped by the router's access-control
+policy (a valid identity putting on a key it may not use); in the same run the right identity's puts
+do reach the subscriber, so a silent subscriber cannot pass the test by accident.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SECURE = REPO / "examples" / "secure"
+LOOP = "secloop"
+TX = f"sdnloop/{LOOP}/flow/1/tx"
+RX = f"sdnloop/{LOOP}/flow/2/rx"
+
+pytestmark = [
+    pytest.mark.skipif(shutil.which("openssl") is None,
+                       reason="openssl is needed to make the test certificates"),
+    pytest.mark.timeout(120),
+]
+
+# One Zenoh session per process: open it with CONFIG (endpoints overridden), then act as ROLE.
+# Relative certificate paths in the configs resolve against the process's working directory.
+PARTY = r"""
+import json, sys, time, zenoh
+role, config, endpoint = sys.argv[1], sys.argv[2], sys.argv[3]
+conf = zenoh.Config.from_file(config)
+conf.insert_json5("listen/endpoints" if role == "router" else "connect/endpoints", json.dumps([endpoint]))
+try:
+    session = zenoh.open(conf)
+except Exception as exc:
+    print(json.dumps({"event": "refused", "reason": " ".join(str(exc).split())}), flush=True)
+    sys.exit(3)
+if role == "router":
+    print(json.dumps({"event": "ready"}), flush=True)
+    sys.stdin.read()  # until the test closes our stdin
+elif role == "subscriber":
+    def on_sample(sample):
+        print(json.dumps({"event": "sample", "key": str(sample.key_expr),
+                          "tag": sample.payload.to_bytes().decode()}), flush=True)
+    sub = session.declare_subscriber(f"sdnloop/{sys.argv[4]}/flow/*/*", on_sample)
+    print(json.dumps({"event": "ready"}), flush=True)
+    sys.stdin.read()
+else:  # publisher: KEY TAG COUNT
+    key, tag, count = sys.argv[4], sys.argv[5], int(sys.argv[6])
+    time.sleep(0.2)  # let the router's declarations reach us
+    for _ in range(count):
+        session.put(key, tag, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.02)
+    time.sleep(0.2)  # let the last put leave before closing
+    print(json.dumps({"event": "sent", "count": count}), flush=True)
+session.close()
+"""
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Party:
+    """A Zenoh session in a child process; its JSON event lines are read by a thread."""
+
+    def __init__(self, work: Path, role: str, config: Path, endpoint: str, *extra: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", PARTY, role, str(config), endpoint, *extra],
+            cwd=work, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        self.events: queue.Queue[dict] = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                self.events.put(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+
+    def wait_event(self, names: set[str], timeout: float) -> dict:
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                event = self.events.get(timeout=left)
+            except queue.Empty:
+                break
+            if event["event"] in names:
+                return event
+            if event["event"] == "refused":
+                raise AssertionError(f"session refused: {event['reason']}")
+        raise AssertionError(f"no {sorted(names)} event within {timeout} s (exit code {self.proc.poll()})")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                assert self.proc.stdin is not None
+                self.proc.stdin.close()
+                self.proc.wait(timeout=5)
+            except (subprocess.TimeoutExpired, BrokenPipeError):
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+
+
+class Subscriber(Party):
+    """The stand-in actuator: collects every sample's tag."""
+
+    def __init__(self, *args: str | Path):
+        super().__init__(*args)  # type: ignore[arg-type]
+        self._seen: set[str] = set()
+
+    def tags(self, settle: float = 0.0) -> set[str]:
+        time.sleep(settle)
+        while True:
+            try:
+                event = self.events.get_nowait()
+            except queue.Empty:
+                return set(self._seen)
+            if event["event"] == "sample":
+                self._seen.add(event["tag"])
+
+    def wait_tag(self, tag: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if tag in self.tags():
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"the allowed put {tag!r} never reached the subscriber (control failed)")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    """A working directory laid out like the repository root, with freshly made certificates."""
+    root = tmp_path_factory.mktemp("secure")
+    certs = root / "examples" / "secure" / "certs"
+    names = ["router", "controller", "pathsim", "actuator", "plant", "recorder", "intruder"]
+    subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(certs), *names], check=True,
+                   capture_output=True, timeout=60)
+    # A second, unrelated CA: its certificates carry the right names but no authority here.
+    subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(root / "foreign"), "controller"],
+                   check=True, capture_output=True, timeout=60)
+    shutil.copy(SECURE / "usrpwd-users.txt", root / "examples" / "secure" / "usrpwd-users.txt")
+    return root
+
+
+def variant(work: Path, base: str, replace: dict[str, str]) -> Path:
+    """A copy of an example config with some strings replaced (a wrong password, another cert)."""
+    text = (SECURE / base).read_text()
+    for old, new in replace.items():
+        assert old in text, f"{base} has no {old!r}"
+        text = text.replace(old, new)
+    path = work / f"{uuid.uuid4().hex[:8]}-{base}"
+    path.write_text(text)
+    return path
+
+
+@dataclass
+class Network:
+    work: Path
+    port: int
+    subscriber: Subscriber
+
+    def publish(self, config: Path, key: str, scheme: str = "tls",
+                host: str = "localhost") -> tuple[str, dict]:
+        tag = uuid.uuid4().hex
+        pub = Party(self.work, "publisher", config, f"{scheme}/{host}:{self.port}", key, tag, "10")
+        try:
+            outcome = pub.wait_event({"sent", "refused"}, timeout=20)
+            pub.proc.wait(timeout=10)
+        finally:
+            pub.stop()
+        return tag, outcome
+
+
+@pytest.fixture(scope="module")
+def network(request, work) -> Iterator[Network]:
+    """A router with examples/secure/<kind>-router.json5 and a subscriber allowed to receive.
+
+    ``kind`` comes from each test's ``@only(kind)``; tests of one kind share one router.
+    """
+    kind = request.param
+    port = free_port()
+    router = Party(work, "router", SECURE / f"{kind}-router.json5", f"tls/127.0.0.1:{port}")
+    sub_config = SECURE / {"mtls": "mtls-actuator.json5", "usrpwd": "usrpwd-actuator.json5",
+                           "tls": "tls-client.json5"}[kind]
+    subscriber = None
+    try:
+        router.wait_event({"ready"}, timeout=20)
+        subscriber = Subscriber(work, "subscriber", sub_config, f"tls/localhost:{port}", LOOP)
+        subscriber.wait_event({"ready"}, timeout=20)
+        yield Network(work, port, subscriber)
+    finally:
+        if subscriber is not None:
+            subscriber.stop()
+        router.stop()
+
+
+def assert_blocked(net: Network, config: Path, key: str, expect: str, allowed: tuple[Path, str],
+                   **link: str) -> None:
+    """``config`` putting on ``key`` never reaches the subscriber; ``allowed`` does, in the same run."""
+    bad_tag, outcome = net.publish(config, key, **link)
+    assert outcome["event"] == expect, outcome
+    good_tag, good = net.publish(*allowed)
+    assert good["event"] == "sent", good
+    net.subscriber.wait_tag(good_tag, timeout=10)
+    assert bad_tag not in net.subscriber.tags(settle=0.3), f"{config.name} reached the actuator on {key}"
+
+
+def only(kind: str):
+    return pytest.mark.parametrize("network", [kind], indirect=True)
+
+
+# --- mTLS + access control by certificate common name ---------------------------------------------
+
+@only("mtls")
+def test_mtls_controller_reaches_tx_and_pathsim_reaches_rx(network):
+    for config, key in ((SECURE / "mtls-controller.json5", TX), (SECURE / "mtls-pathsim.json5", RX)):
+        tag, outcome = network.publish(config, key)
+        assert outcome["event"] == "sent", outcome
+        network.subscriber.wait_tag(tag, timeout=10)
+
+
+@only("mtls")
+def test_mtls_refuses_a_client_without_certificate(network):
+    assert_blocked(network, SECURE / "tls-client.json5", TX, "refused",
+                   (SECURE / "mtls-controller.json5", TX))
+
+
+@only("mtls")
+def test_mtls_refuses_a_certificate_from_another_ca(network):
+    foreign = variant(network.work, "mtls-controller.json5", {
+        "examples/secure/certs/controller.pem": "foreign/controller.pem",
+        "examples/secure/certs/controller.key": "foreign/controller.key",
+    })
+    assert_blocked(network, foreign, TX, "refused", (SECURE / "mtls-controller.json5", TX))
+
+
+@only("mtls")
+def test_mtls_refuses_plain_tcp(network):
+    plain = network.work / "plain-tcp.json5"
+    plain.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')
+    assert_blocked(network, plain, TX, "refused", (SECURE / "mtls-controller.json5", TX),
+                   scheme="tcp", host="127.0.0.1")
+
+
+@pytest.mark.parametrize(("who", "key"), [
+    ("intruder", TX),      # a valid certificate of the CA whose name the policy does not know
+    ("intruder", RX),
+    ("actuator", TX),      # known services putting on a key that is not theirs
+    ("plant", RX),
+    ("pathsim", TX),
+    ("controller", RX),    # the controller may not bypass the flows
+])
+@only("mtls")
+def test_mtls_acl_drops_puts_of_subjects_not_allowed_on_the_key(network, who, key):
+    config = SECURE / f"mtls-{who}.json5"
+    if who == "intruder":
+        config = variant(network.work, "mtls-controller.json5", {"certs/controller.": "certs/intruder."})
+    allowed = (SECURE / "mtls-controller.json5", TX) if key == TX else (SECURE / "mtls-pathsim.json5", RX)
+    assert_blocked(network, config, key, "sent", allowed)
+
+
+# --- user/password authentication + access control by user name ----------------------------------
+
+@only("usrpwd")
+def test_usrpwd_controller_reaches_tx_and_pathsim_reaches_rx(network):
+    for config, key in ((SECURE / "usrpwd-controller.json5", TX), (SECURE / "usrpwd-pathsim.json5", RX)):
+        tag, outcome = network.publish(config, key)
+        assert outcome["event"] == "sent", outcome
+        network.subscriber.wait_tag(tag, timeout=10)
+
+
+@only("usrpwd")
+def test_usrpwd_refuses_a_wrong_password(network):
+    wrong = variant(network.work, "usrpwd-controller.json5",
+                    {"example-controller-password-change-me": "not-the-password"})
+    assert_blocked(network, wrong, TX, "refused", (SECURE / "usrpwd-controller.json5", TX))
+
+
+@only("usrpwd")
+def test_usrpwd_refuses_a_client_without_credentials(network):
+    assert_blocked(network, SECURE / "tls-client.json5", TX, "refused",
+                   (SECURE / "usrpwd-controller.json5", TX))
+
+
+@only("usrpwd")
+def test_usrpwd_refuses_an_unknown_user(network):
+    stranger = variant(network.work, "usrpwd-controller.json5", {"sdnloop-controller": "intruder"})
+    assert_blocked(network, stranger, TX, "refused", (SECURE / "usrpwd-controller.json5", TX))
+
+
+@pytest.mark.parametrize(("who", "key"), [("plant", TX), ("recorder", RX), ("controller", RX)])
+@only("usrpwd")
+def test_usrpwd_acl_drops_puts_of_users_not_allowed_on_the_key(network, who, key):
+    allowed = (SECURE / "usrpwd-controller.json5", TX) if key == TX else (SECURE / "usrpwd-pathsim.json5", RX)
+    assert_blocked(network, SECURE / f"usrpwd-{who}.json5", key, "sent", allowed)
+
+
+# --- TLS transport (server authentication, encryption) --------------------------------------------
+
+@only("tls")
+def test_tls_refuses_plain_tcp(network):
+    plain = network.work / "plain-tcp-2.json5"
+    plain.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')
+    assert_blocked(network, plain, TX, "refused", (SECURE / "tls-client.json5", TX),
+                   scheme="tcp", host="127.0.0.1")
+
+
+@only("tls")
+def test_tls_client_refuses_a_router_it_cannot_verify(network):
+    # The client trusts only the foreign CA, so the genuine router looks like an impostor to it:
+    # the same check stops a client from handing commands to a fake router.
+    distrustful = variant(network.work, "tls-client.json5",
+                          {"examples/secure/certs/ca.pem": "foreign/ca.pem"})
+    assert_blocked(network, distrustful, TX, "refused", (SECURE / "tls-client.json5", TX))
