@@ -1,0 +1,162 @@
+"""``sdnloop simulate``: Monte Carlo of ``E|x_k|^2`` for ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}``.
+
+Two engines for the paper's integrated system (Section III-A, eq. (3)) under Lemma 1's policy:
+
+- ``--vectorized`` (default): :mod:`sdnloop.offline.montecarlo`, all runs at once in numpy;
+- ``--cores``: :mod:`sdnloop.offline.virtual_loop`, the live loop's own sans-IO cores under a
+  virtual clock, one run after another; ``--out LOG.mcap`` records run 1 in the live log contract.
+
+Beside the Monte Carlo mean and its band, the exact ``E|x_k|^2`` from the second-moment recursion on
+the augmented state (:mod:`controller.second_moment`) - the curve of the paper's Fig. 3.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.second_moment import mean_square, mean_square_radius
+from sdnloop.cli import Result
+from sdnloop.errors import InputError
+from sdnloop.offline.loop_setup import LoopSetup, loop_setup
+from sdnloop.offline.montecarlo import MonteCarloResult, mean_band, simulate_batch
+from sdnloop.scenario import load_scenario
+
+
+def configure_simulate(parser) -> None:
+    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
+    parser.add_argument("--steps", type=int, default=None, help="periods per run (default: the scenario's)")
+    parser.add_argument("--runs", type=int, default=1000, help="independent runs (default 1000)")
+    parser.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
+    engine = parser.add_mutually_exclusive_group()
+    engine.add_argument("--vectorized", dest="engine", action="store_const", const="vectorized",
+                        help="all runs at once in numpy (default)")
+    engine.add_argument("--cores", dest="engine", action="store_const", const="cores",
+                        help="the live loop's sans-IO cores under a virtual clock")
+    parser.set_defaults(engine="vectorized")
+    parser.add_argument("--out", metavar="LOG.mcap", help="with --cores: write run 1 as an MCAP run log")
+    parser.add_argument("--d", type=int, default=None, help="application time in periods (default: scenario)")
+    parser.add_argument("--K", default=None, metavar="GAIN", help="gain on the predicted state, e.g. -0.7")
+    parser.add_argument("--design-p", type=float, default=None, metavar="P",
+                        help="design the gain and predictor for this dropout rate instead of the network's")
+    parser.add_argument("--confidence", type=float, default=0.99, help="band confidence (default 0.99)")
+
+
+def run_simulate(args) -> Result:
+    if args.runs < 1:
+        raise InputError(f"--runs: expected a whole number >= 1, got {args.runs}")
+    if not 0 < args.confidence < 1:
+        raise InputError(f"--confidence: expected a number in (0, 1), got {args.confidence}")
+    if args.out and args.engine != "cores":
+        raise InputError("--out: a run log is written by the cores engine; add --cores")
+    scenario = load_scenario(args.scenario)
+    steps = scenario.run.steps if args.steps is None else args.steps
+    if steps < 1:
+        raise InputError(f"--steps: expected a whole number >= 1, got {steps}")
+    seed = scenario.run.seed if args.seed is None else args.seed
+    setup = loop_setup(scenario, d=args.d, K=args.K, design_p=args.design_p)
+    K = setup.require_gain()
+    if args.engine == "vectorized":
+        res = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists,
+                             setup.x0, steps, args.runs, np.random.default_rng(seed), setup.noise_std,
+                             args.confidence)
+    else:
+        res = simulate_cores(setup, steps, args.runs, seed, args.confidence, out=args.out)
+    payload = summary_payload(setup, res, seed, args.engine)
+    if args.out:
+        payload["log"] = str(args.out)
+    return Result(payload=payload, text=summary_text(payload))
+
+
+def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidence: float,
+                   out: str | None = None) -> MonteCarloResult:
+    """``runs`` virtual runs with seeds ``seed, seed+1, ...``; run 1 goes to ``out`` when given."""
+    from sdnloop.offline.virtual_loop import run_virtual_loop
+
+    sum_ = np.zeros(steps + 1)
+    sum_sq = np.zeros(steps + 1)
+    decisions = dropouts = 0
+    for i in range(runs):
+        kwargs = dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model,
+                      d=setup.d, h=setup.h, dists=setup.dists, x0=setup.x0, steps=steps, seed=seed + i,
+                      loop=setup.scenario.run.loop, noise_std=setup.noise_std)
+        run = write_virtual_log(out, setup, **kwargs) if i == 0 and out else run_virtual_loop(**kwargs)
+        with np.errstate(over="ignore", invalid="ignore"):
+            sq = np.einsum("ij,ij->i", run.x, run.x)
+            sum_ += sq
+            sum_sq += sq * sq
+        decisions += run.applied.size
+        dropouts += int((~run.applied).sum())
+    ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
+    return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
+                            decisions=decisions, dropouts=dropouts)
+
+
+def write_virtual_log(path: str | Path, setup: LoopSetup, *, options: dict[str, Any] | None = None,
+                      **loop_kwargs):
+    """One virtual run written as an MCAP run log (``/run/meta`` first, then every record)."""
+    from sdnloop.log.contract import TOPIC_META, make_meta
+    from sdnloop.log.writer import RunLogWriter
+    from sdnloop.offline.virtual_loop import run_virtual_loop
+
+    steps, seed = loop_kwargs["steps"], loop_kwargs["seed"]
+    scenario = setup.scenario.model_copy(deep=True)
+    scenario.run.steps = steps
+    scenario.run.seed = seed
+    opts = {"engine": "virtual", "gain": np.atleast_2d(setup.require_gain()).tolist(),
+            "gain_source": setup.gain_source, "design_p": setup.p_model, **(options or {})}
+    meta = make_meta(scenario, loop=scenario.run.loop, seed=seed, t0=0.0, time_scale=1.0, options=opts)
+    with RunLogWriter(path, flush_interval_s=None) as writer:
+        writer.write(TOPIC_META, meta, 0, source="simulate")
+
+        def sink(topic, record, log_time_ns, source):
+            writer.write(topic, record, log_time_ns, source=source)
+
+        return run_virtual_loop(sink=sink, **loop_kwargs)
+
+
+def _finite_list(a: np.ndarray) -> list[float | None]:
+    """JSON has no inf/NaN: a diverged value (overflow) becomes null."""
+    return [float(v) if math.isfinite(v) else None for v in np.asarray(a, dtype=float)]
+
+
+def summary_payload(setup: LoopSetup, res: MonteCarloResult, seed: int, engine: str) -> dict[str, Any]:
+    K = setup.require_gain()
+    exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, res.steps,
+                        setup.noise_std, p_model=setup.p_model)
+    radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=setup.p_model)
+    return {
+        "engine": engine, "runs": res.runs, "steps": res.steps, "seed": seed,
+        "confidence": res.confidence,
+        "dropout_rate": res.dropout_rate, "p": setup.p, "p_max": setup.p_max,
+        "stabilizable": setup.stabilizable, "design_p": setup.p_model, "gain_source": setup.gain_source,
+        "K": np.atleast_2d(K).tolist(), "ms_radius": radius, "mean_square_stable": radius < 1.0,
+        "ms": _finite_list(res.ms), "ms_lo": _finite_list(res.ms_lo), "ms_hi": _finite_list(res.ms_hi),
+        "ms_exact": _finite_list(exact),
+    }
+
+
+def summary_text(p: dict[str, Any]) -> str:
+    rate = "n/a" if p["dropout_rate"] is None else f"{p['dropout_rate']:.4f}"
+    lines = [
+        f"{p['engine']} Monte Carlo: {p['runs']} runs x {p['steps']} steps, seed {p['seed']}",
+        f"dropout rate {rate} (theory p = {p['p']:.4f}, p_max = {p['p_max']:.4f}: "
+        f"{'stabilizable' if p['stabilizable'] else 'NOT stabilizable'})",
+        f"gain K = {p['K']} ({p['gain_source']}), mean-square radius {p['ms_radius']:.4f} -> "
+        f"{'converges' if p['mean_square_stable'] else 'diverges'}",
+        "",
+        f"{'k':>6} {'E|x_k|^2 exact':>16} {'Monte Carlo':>14} {round(p['confidence'] * 100)}% band",
+    ]
+    n = p["steps"]
+    ks = sorted(set(np.linspace(0, n, min(n + 1, 11)).round().astype(int).tolist()))
+
+    def fmt(v):
+        return "inf" if v is None else f"{v:.6g}"
+
+    for k in ks:
+        lines.append(f"{k:>6} {fmt(p['ms_exact'][k]):>16} {fmt(p['ms'][k]):>14}  "
+                     f"[{fmt(p['ms_lo'][k])}, {fmt(p['ms_hi'][k])}]")
+    return "\n".join(lines)

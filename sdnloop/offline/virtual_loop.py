@@ -1,0 +1,150 @@
+"""The live loop's sans-IO cores driven by a virtual clock: ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}``.
+
+The same objects the Zenoh services wrap (Section III-A's loop, one object per box of the paper's
+Fig. 2): ``Plant`` samples ``x_k`` at ``kh``; ``PredictorPolicy`` computes ``u_k`` (Lemma 1) and the
+command goes out as ``m`` copies; each flow's ``Shaper`` draws its delay ``d_k^i ~ F_i``; the
+``Actuator`` classifies each arrival and, at the deadline ``(k+d)h``, applies the first on-time copy
+or a dropout, which the plant then holds for one period. Nothing but time is simulated: a
+``VirtualClock`` jumps from event to event, so a run is deterministic by its seed and takes no
+wall time. Every record a live run writes is produced here too (same topics, same per-source
+``seq``), so ``sdnloop check`` reads a simulated log like a live one.
+
+Events at one instant happen in this order: copies due by then reach the actuator (a copy exactly
+at its deadline is on time), the deadline's decision is taken, the plant is sampled and the
+controller sends the new command, then the plant integrates the decided input over the period.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel
+
+from actuator.deadline import Actuator, Apply
+from controller.policy import PredictorPolicy
+from pathsim.shaper import Shaper
+from sdnloop.clock import VirtualClock
+from sdnloop.log.contract import (
+    TOPIC_APPLY,
+    TOPIC_ARRIVAL,
+    TOPIC_COMMAND,
+    TOPIC_STATE,
+    Sequencer,
+    flow_topic,
+)
+from sdnloop.plant import Plant
+from sdnloop.wire import CommandCopy
+
+# Record sink: (topic, record, log_time_ns, source)
+Sink = Callable[[str, BaseModel, int, str], None]
+
+SOURCES = {"plant": "plant", "controller": "controller", "pathsim": "pathsim", "actuator": "actuator"}
+
+
+@dataclass
+class VirtualRun:
+    """What a virtual run produced, as arrays (the records went to the sink)."""
+
+    x: np.ndarray  # (steps+1, n): x_0..x_steps
+    applied: np.ndarray  # (decided,) bool, gamma_k for k = 0..decided-1
+    delays: np.ndarray  # (steps, m): drawn delay of each copy, inf if lost
+    counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def dropout_rate(self) -> float | None:
+        return float(1.0 - self.applied.mean()) if self.applied.size else None
+
+
+class ReplayedDelays:
+    """A delay "distribution" that hands out recorded delays in order (``inf`` for a lost copy).
+
+    Lets ``resim`` drive the unmodified ``Shaper`` with the realisations of a logged run.
+    """
+
+    def __init__(self, delays: Sequence[float]) -> None:
+        self._delays = [float(v) for v in delays]
+        self._next = 0
+
+    def sample(self, rng: np.random.Generator, size: int = 1) -> np.ndarray:
+        if self._next + size > len(self._delays):
+            raise IndexError("no more recorded delays to replay")
+        out = np.array(self._delays[self._next:self._next + size])
+        self._next += size
+        return out
+
+
+def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
+                     seed: int, loop: str = "loop1", noise_std: float = 0.0, sink: Sink | None = None,
+                     time_scale: float = 1.0, t0_wall: float = 0.0) -> VirtualRun:
+    """Run ``steps`` periods (samples ``x_0..x_steps``) and return the trace; records go to ``sink``.
+
+    ``dists`` holds one delay distribution per flow (or :class:`ReplayedDelays`). ``seed`` seeds one
+    independent stream per flow and one for the plant's noise (``SeedSequence.spawn``).
+    Log times are ``t0_wall + t * time_scale`` in Unix nanoseconds, as a live run at that scale.
+    """
+    A_h = np.atleast_2d(np.asarray(A_h, dtype=float))
+    B_h = np.atleast_2d(np.asarray(B_h, dtype=float))
+    n, q = B_h.shape
+    m = len(dists)
+    streams = np.random.SeedSequence(seed).spawn(m + 1)
+    clock = VirtualClock(0.0)
+    plant = Plant(A_h, B_h, x0, noise_std, np.random.default_rng(streams[m]))
+    policy = PredictorPolicy(A_h, B_h, K, p_model, d)
+    shapers = [Shaper(i + 1, dists[i], np.random.default_rng(streams[i])) for i in range(m)]
+    # a late_window beyond the horizon: every late copy is classified late, none as a replay
+    actuator = Actuator(loop, m, q, d, h, t0=0.0, late_window=steps + d + 1)
+    seqs = {name: Sequencer() for name in SOURCES}
+    copy_seq = 0
+
+    def emit(source: str, topic: str, t_event: float, **fields) -> None:
+        record = seqs[source].make(topic, **fields)
+        if sink is not None:
+            sink(topic, record, round((t0_wall + t_event * time_scale) * 1e9), SOURCES[source])
+
+    xs = np.empty((steps + 1, n))
+    delays = np.full((steps, m), np.inf)
+    applied: list[bool] = []
+    sent: dict[tuple[int, int], CommandCopy] = {}
+
+    def deliver_until(t: float) -> None:
+        """Every copy released by ``t``, in release order (ties: flow order), to the actuator."""
+        due = sorted((dec for s in shapers for dec in s.pop_due(t)), key=lambda dec: (dec.t_out, dec.flow))
+        for dec in due:
+            clock.sleep_until(dec.t_out)
+            arrival = actuator.on_copy(sent.pop((dec.k, dec.flow)), clock.now())
+            emit("actuator", TOPIC_ARRIVAL, clock.now(), k=dec.k, flow=dec.flow, t_arrive=clock.now(),
+                 on_time=arrival.on_time)
+
+    xs[0] = plant.x
+    for j in range(steps + 1):
+        t = j * h
+        deliver_until(t)
+        clock.sleep_until(t)
+        v = None
+        if j >= d:
+            decision = actuator.decide(j - d, clock.now())
+            ok = isinstance(decision, Apply)
+            applied.append(ok)
+            emit("actuator", TOPIC_APPLY, t, k=decision.k, t_deadline=decision.t_deadline,
+                 t_applied=decision.t_applied, applied=ok, flow=decision.flow, u=list(decision.u))
+            v = np.array(decision.u) if ok else None
+        emit("plant", TOPIC_STATE, t, k=j, t=t, x=plant.x.tolist())
+        if j == steps:
+            break
+        u, x_hat = policy.on_state(j, plant.x)
+        emit("controller", TOPIC_COMMAND, t, k=j, t_send=t, u=u.tolist(), x_hat=x_hat.tolist())
+        for shaper in shapers:
+            dec = shaper.admit(j, t)
+            if dec.delay is not None:
+                delays[j, shaper.flow - 1] = dec.delay
+                sent[(j, shaper.flow)] = CommandCopy(loop=loop, k=j, flow=shaper.flow, seq=copy_seq,
+                                                     t_send=t, u=u.tolist())
+            copy_seq += 1
+            emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
+                 t_out=dec.t_out)
+        xs[j + 1] = plant.step(v)
+    counts = {"states": steps + 1, "commands": steps, "decided": len(applied),
+              "dropouts": int(len(applied) - sum(applied))}
+    return VirtualRun(x=xs, applied=np.array(applied, dtype=bool), delays=delays, counts=counts)
