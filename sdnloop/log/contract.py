@@ -1,0 +1,285 @@
+"""The MCAP log contract: every topic of a run, its record model, its JSON schema.
+
+A run log records the paper's loop (Section III-A, Fig. 2) as it happened: the samples ``x_k``,
+the commands ``u_k`` with the predicted state ``xhat_{k+d|k-1}`` (Section III-B), each copy's delay
+``d_k^i`` drawn on flow ``i``, each arrival at the actuator, and the application at the deadline
+``kh + dh`` of the first on-time copy or a dropout (``gamma_k = 0``, zero input, model eq. (3)).
+
+This module is the one place that names topics and fields; the writer, the reader, the recorder,
+``check`` and ``docs/log-format.md`` all follow it. Conventions:
+
+- times inside records are model seconds; vectors are JSON lists; flows count from 1 to m;
+- every record has ``seq``: the source that produced it numbers its records per topic from 0, so a
+  gap (a lost record) is visible; a finished run has none. The source is the MCAP channel's
+  ``source`` metadata (one channel per topic and source);
+- an MCAP message's ``log_time`` (and ``publish_time``) is the wall clock, Unix nanoseconds, of the
+  record's event in the process where it happened;
+- messages are JSON (``message_encoding = "json"``) with ``jsonschema`` schemas generated from the
+  models below, so Foxglove opens a log as is.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import re
+from collections import defaultdict
+from functools import cache
+from importlib import metadata
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from sdnloop.errors import LogError
+
+CONTRACT_VERSION = "sdnloop-log/1"
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+TOPIC_META = "/run/meta"
+TOPIC_STATE = "/plant/state"
+TOPIC_COMMAND = "/controller/command"
+TOPIC_ARRIVAL = "/actuator/arrival"
+TOPIC_APPLY = "/actuator/apply"
+TOPIC_REJECT = "/actuator/reject"
+TOPIC_EVENT = "/run/event"
+_FLOW_TOPIC = re.compile(r"^/flow/([1-9][0-9]{0,4})/shaped$")
+
+_RECORD_CONFIG = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
+_Seq = Field(ge=0, le=2**53, description="number of this record among its source's records on this topic")
+_Flow = Field(ge=1, le=65535, description="flow number, 1..m")
+
+
+def flow_topic(flow: int) -> str:
+    """``/flow/<i>/shaped`` for flow ``i`` (1..m)."""
+    if isinstance(flow, bool) or not isinstance(flow, int) or not 1 <= flow <= 65535:
+        raise ValueError(f"flow: expected an integer 1..65535, got {flow!r}")
+    return f"/flow/{flow}/shaped"
+
+
+def flow_of_topic(topic: str) -> int | None:
+    """The flow number of a ``/flow/<i>/shaped`` topic, else None."""
+    match = _FLOW_TOPIC.match(topic)
+    return int(match.group(1)) if match else None
+
+
+class RunMeta(BaseModel):
+    """``/run/meta``: what the run was; written once, first, by whoever starts the run."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    loop: str = Field(description="loop id, as in the Zenoh keys sdnloop/<loop>/...")
+    scenario: dict[str, Any] = Field(description="the full validated scenario (sdnloop.scenario.Scenario)")
+    seed: int
+    t0: float = Field(description="wall clock of model time 0, Unix seconds")
+    time_scale: float = Field(gt=0, description="wall seconds per model second")
+    versions: dict[str, str] = Field(description="software versions, package -> version")
+    options: dict[str, Any] = Field(default_factory=dict, description="run options beyond the scenario")
+
+
+class PlantState(BaseModel):
+    """``/plant/state``: sample ``x_k`` taken at model time ``t``."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    k: int = Field(ge=0)
+    t: float
+    x: list[float]
+
+
+class ControllerCommand(BaseModel):
+    """``/controller/command``: ``u_k = K xhat_{k+d|k-1}`` sent at ``t_send``."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    k: int = Field(ge=0)
+    t_send: float
+    u: list[float]
+    x_hat: list[float] = Field(description="predicted state xhat_{k+d|k-1} the command was computed from")
+
+
+class FlowShaped(BaseModel):
+    """``/flow/<i>/shaped``: copy ``flow`` of ``u_k`` entered at ``t_in``, delayed, left at ``t_out``."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    k: int = Field(ge=0)
+    flow: int = _Flow
+    t_in: float
+    delay: float | None = Field(ge=0, description="drawn delay d_k^i, model seconds; null if lost")
+    t_out: float | None = Field(description="scheduled release t_in + delay; null if lost")
+
+
+class ActuatorArrival(BaseModel):
+    """``/actuator/arrival``: copy ``flow`` of ``u_k`` reached the actuator at ``t_arrive``."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    k: int = Field(ge=0)
+    flow: int = _Flow
+    t_arrive: float
+    on_time: bool = Field(description="t_arrive <= t0 + (k + d) h")
+
+
+class ActuatorApply(BaseModel):
+    """``/actuator/apply``: at the deadline of ``k``, the first on-time copy, or a dropout."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    k: int = Field(ge=0)
+    t_deadline: float = Field(description="t0 + (k + d) h")
+    t_applied: float = Field(description="when the input was actually applied")
+    applied: bool = Field(description="false on a dropout (gamma = 0)")
+    flow: int | None = Field(ge=1, le=65535, description="flow of the applied copy; null on a dropout")
+    u: list[float] = Field(description="input applied; zeros (or the safe input) on a dropout")
+
+
+class ActuatorReject(BaseModel):
+    """``/actuator/reject``: a payload the actuator refused (malformed, foreign, duplicate, replay, MAC)."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    reason: str
+    k: int | None = None
+    flow: int | None = None
+    t: float
+    detail: str = ""
+
+
+class RunEvent(BaseModel):
+    """``/run/event``: start, stop, faults, alarms (e.g. the dropout watchdog)."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    kind: str
+    detail: str = ""
+    t: float
+
+
+#: Fixed topic -> record model; flow topics are matched by :func:`model_for_topic`.
+TOPIC_MODELS: dict[str, type[BaseModel]] = {
+    TOPIC_META: RunMeta,
+    TOPIC_STATE: PlantState,
+    TOPIC_COMMAND: ControllerCommand,
+    TOPIC_ARRIVAL: ActuatorArrival,
+    TOPIC_APPLY: ActuatorApply,
+    TOPIC_REJECT: ActuatorReject,
+    TOPIC_EVENT: RunEvent,
+}
+RECORD_MODELS: tuple[type[BaseModel], ...] = (*TOPIC_MODELS.values(), FlowShaped)
+
+
+def model_for_topic(topic: str) -> type[BaseModel] | None:
+    """The record model of ``topic``, or None if the topic is not in the contract."""
+    model = TOPIC_MODELS.get(topic)
+    if model is None and flow_of_topic(topic) is not None:
+        return FlowShaped
+    return model
+
+
+def schema_name(model: type[BaseModel]) -> str:
+    """MCAP schema name of a record model, e.g. ``sdnloop.PlantState``."""
+    return f"sdnloop.{model.__name__}"
+
+
+@cache
+def schema_bytes(model: type[BaseModel]) -> bytes:
+    """The model's JSON schema (draft 2020-12), as registered in the MCAP file."""
+    schema = {"$schema": "https://json-schema.org/draft/2020-12/schema", **model.model_json_schema()}
+    return json.dumps(schema, sort_keys=True).encode("utf-8")
+
+
+def parse_record(topic: str, data: dict[str, Any] | bytes | BaseModel) -> BaseModel:
+    """Validate ``data`` (a dict, JSON bytes or a model) as ``topic``'s record; LogError naming the field."""
+    model = model_for_topic(topic)
+    if model is None:
+        raise LogError(f"topic {topic!r} is not in the sdnloop log contract")
+    if isinstance(data, BaseModel):
+        if type(data) is not model:
+            raise LogError(f"{topic}: expected a {model.__name__} record, got {type(data).__name__}")
+        return data
+    try:
+        if isinstance(data, bytes | bytearray | memoryview):
+            return model.model_validate_json(data)
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise LogError(f"{topic}: {describe_validation_error(exc)}") from None
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    """One line: ``field: message; field: message`` (at most three)."""
+    parts = []
+    for err in exc.errors(include_url=False)[:3]:
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"]
+        parts.append(f"{loc}: {msg}" if loc else msg)
+    return "; ".join(parts)
+
+
+class Sequencer:
+    """Numbers one source's records per topic (0, 1, 2, ...) as it builds them.
+
+    ``seq.make(TOPIC_STATE, k=0, t=0.0, x=[2.0])`` returns a ``PlantState`` with the next ``seq`` of
+    that topic; the number is used up only when the record is valid.
+    """
+
+    def __init__(self) -> None:
+        self._next: dict[str, int] = defaultdict(int)
+
+    def make(self, topic: str, **fields: Any) -> BaseModel:
+        record = parse_record(topic, {"seq": self._next[topic], **fields})
+        self._next[topic] += 1
+        return record
+
+    def count(self, topic: str) -> int:
+        """How many records of ``topic`` this source has numbered."""
+        return self._next.get(topic, 0)
+
+
+class LogEnvelope(BaseModel):
+    """A record on its way to the recorder over ``sdnloop/<loop>/log/<source>`` (JSON)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    topic: str
+    log_time_ns: int = Field(ge=0)
+    publish_time_ns: int = Field(ge=0)
+    record: dict[str, Any]
+
+
+def encode_envelope(topic: str, record: BaseModel, log_time_ns: int,
+                    publish_time_ns: int | None = None) -> bytes:
+    """The bytes a service puts on its log key for one record."""
+    record = parse_record(topic, record)
+    env = LogEnvelope(topic=topic, log_time_ns=log_time_ns,
+                      publish_time_ns=log_time_ns if publish_time_ns is None else publish_time_ns,
+                      record=record.model_dump(mode="json"))
+    return env.model_dump_json().encode("utf-8")
+
+
+def decode_envelope(payload: bytes) -> tuple[str, BaseModel, int, int]:
+    """``(topic, record, log_time_ns, publish_time_ns)`` from log-key bytes; LogError if invalid."""
+    try:
+        env = LogEnvelope.model_validate_json(payload)
+    except ValidationError as exc:
+        raise LogError(f"log envelope: {describe_validation_error(exc)}") from None
+    return env.topic, parse_record(env.topic, env.record), env.log_time_ns, env.publish_time_ns
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of Python and the packages a run depends on (``absent`` if not installed)."""
+    versions = {"python": platform.python_version()}
+    for dist in ("sdnloop", "numpy", "scipy", "pydantic", "mcap", "eclipse-zenoh"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = "absent"
+    return versions
+
+
+def make_meta(scenario: Any, *, loop: str, seed: int, t0: float, time_scale: float,
+              options: dict[str, Any] | None = None, seq: int = 0) -> RunMeta:
+    """The ``/run/meta`` record; ``scenario`` is a :class:`sdnloop.scenario.Scenario` or its dict."""
+    if isinstance(scenario, BaseModel):
+        scenario = scenario.model_dump(mode="json")
+    return RunMeta(seq=seq, loop=loop, scenario=dict(scenario), seed=seed, t0=float(t0),
+                   time_scale=float(time_scale), versions=software_versions(), options=dict(options or {}))

@@ -1,0 +1,233 @@
+"""Read a run log back: the meta record and every topic's records as contract models.
+
+The log records the paper's loop (Section III-A) per :mod:`sdnloop.log.contract`. :func:`read_run`
+scans the file linearly (:mod:`sdnloop.log.scan`; no seeking, no summary needed), validates every
+message against its topic's model and sorts each topic by log time. Anything that is not a finished
+sdnloop run log (missing, not MCAP, written by another program, corrupt, unfinished) is one
+:class:`~sdnloop.errors.LogError` line; ``allow_incomplete=True`` reads what a killed writer left.
+
+For speed (``sdnloop check`` reads >= 100k records/s) each topic also offers its raw JSON
+(:meth:`TopicLog.dicts`) and numpy columns (:meth:`TopicLog.column`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ValidationError
+
+from sdnloop.errors import InputError, LogError
+from sdnloop.log.contract import (
+    MESSAGE_ENCODING,
+    TOPIC_META,
+    FlowShaped,
+    RunMeta,
+    describe_validation_error,
+    flow_of_topic,
+    model_for_topic,
+)
+from sdnloop.log.scan import ScanResult, scan_file
+
+LIBRARY_PREFIX = "sdnloop/"
+
+
+@dataclass
+class TopicLog:
+    """One topic's records, sorted by log time (ties in file order), with parallel arrays."""
+
+    topic: str
+    model: type[BaseModel] | None
+    records: list[Any]
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    sources: list[str]
+    payloads: list[bytes] = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __iter__(self):
+        return iter(self.records)
+
+    def dicts(self) -> list[dict[str, Any]]:
+        """The records as plain dicts, straight from their JSON."""
+        return self._dicts
+
+    @cached_property
+    def _dicts(self) -> list[dict[str, Any]]:
+        return [json.loads(p) for p in self.payloads]
+
+    def column(self, name: str, dtype: Any = None) -> np.ndarray:
+        """Field ``name`` of every record as an array (vectors give a 2-D array; null -> NaN for floats)."""
+        if self.model:
+            values = [getattr(r, name) for r in self.records]
+        else:
+            values = [d.get(name) for d in self.dicts()]
+        if dtype is None and values and any(v is None for v in values):
+            return np.array([np.nan if v is None else v for v in values], dtype=float)
+        return np.array(values, dtype=dtype)
+
+
+@dataclass
+class RunLog:
+    """A run: ``meta`` (the ``/run/meta`` record), ``topics`` (name -> :class:`TopicLog`)."""
+
+    path: str
+    meta: RunMeta | None
+    topics: dict[str, TopicLog]
+    complete: bool
+    library: str
+    seq_by_source: dict[tuple[str, str], np.ndarray]
+    unknown_topics: dict[str, int]
+    scan: ScanResult = field(repr=False)
+
+    def topic(self, name: str) -> TopicLog:
+        """The records of ``name`` (empty if the log has none)."""
+        found = self.topics.get(name)
+        if found is None:
+            empty = np.zeros(0, np.int64)
+            return TopicLog(name, model_for_topic(name), [], empty, empty.copy(), [], [])
+        return found
+
+    def records(self, name: str) -> list[Any]:
+        return self.topic(name).records
+
+    def flows(self) -> dict[int, TopicLog]:
+        """Flow number -> its ``/flow/<i>/shaped`` records, in flow order."""
+        found = {flow_of_topic(t): tl for t, tl in self.topics.items() if flow_of_topic(t) is not None}
+        return dict(sorted(found.items()))  # type: ignore[arg-type]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {t: len(tl) for t, tl in sorted(self.topics.items())}
+
+    @property
+    def start_ns(self) -> int | None:
+        firsts = [int(tl.log_time_ns[0]) for tl in self.topics.values() if len(tl)]
+        return min(firsts) if firsts else None
+
+    @property
+    def end_ns(self) -> int | None:
+        lasts = [int(tl.log_time_ns[-1]) for tl in self.topics.values() if len(tl)]
+        return max(lasts) if lasts else None
+
+    @property
+    def duration_s(self) -> float:
+        """Wall seconds from the first record's log time to the last's."""
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) / 1e9
+
+    def scenario(self):
+        """The run's :class:`sdnloop.scenario.Scenario`, from ``/run/meta``."""
+        from sdnloop.scenario import scenario_from_dict
+
+        if self.meta is None:
+            raise LogError(f"{self.path}: no /run/meta record, so no scenario")
+        try:
+            return scenario_from_dict(self.meta.scenario)
+        except InputError as exc:
+            raise LogError(f"{self.path}: /run/meta holds an invalid {exc}") from None
+
+    def seq_gaps(self) -> dict[str, dict[str, Any]]:
+        """Per ``topic@source``: records, missing ``seq`` numbers (first 20) and duplicates.
+
+        Each source numbers its records per topic 0, 1, 2, ...; a finished run has none missing.
+        """
+        out: dict[str, dict[str, Any]] = {}
+        for (topic, source), seqs in sorted(self.seq_by_source.items()):
+            uniq = np.unique(seqs)
+            top = int(uniq[-1]) + 1 if len(uniq) else 0
+            missing_count = top - len(uniq)
+            missing: list[int] = []
+            if missing_count:
+                missing = np.setdiff1d(np.arange(min(top, 10_000_000)), uniq)[:20].tolist()
+            out[f"{topic}@{source}"] = {"topic": topic, "source": source, "records": len(seqs),
+                                        "missing": missing_count, "first_missing": missing,
+                                        "duplicates": len(seqs) - len(uniq)}
+        return out
+
+
+def read_run(path: str | os.PathLike[str], *, allow_incomplete: bool = False,
+             require_meta: bool = True) -> RunLog:
+    """Read the run log at ``path``; :class:`LogError` (one line) if it is not a readable sdnloop log.
+
+    ``allow_incomplete``: accept a file whose writer was killed (no footer) and read the completed
+    chunks. ``require_meta``: insist on a ``/run/meta`` record.
+    """
+    name = os.fspath(path)
+    scan = scan_file(name, strict=not allow_incomplete)
+    if scan.library is None or not scan.library.startswith(LIBRARY_PREFIX):
+        writer = scan.library or "an unknown program"
+        raise LogError(f"{name}: not an sdnloop run log (MCAP written by {writer!r})")
+    grouped: dict[str, list[tuple[int, str]]] = {}  # topic -> [(channel id, source)]
+    for cid, ch in sorted(scan.channels.items()):
+        if ch.message_encoding != MESSAGE_ENCODING:
+            raise LogError(f"{name}: topic {ch.topic} has message encoding {ch.message_encoding!r}, "
+                           "expected json")
+        grouped.setdefault(ch.topic, []).append((cid, ch.metadata.get("source", "")))
+    topics: dict[str, TopicLog] = {}
+    seq_by_source: dict[tuple[str, str], np.ndarray] = {}
+    unknown: dict[str, int] = {}
+    for topic, channels in grouped.items():
+        model = model_for_topic(topic)
+        if model is None:
+            unknown[topic] = sum(len(scan.messages[c].data) for c, _ in channels)
+            continue
+        topics[topic] = _topic_log(name, topic, model, channels, scan, seq_by_source)
+    meta_records = topics.get(TOPIC_META)
+    meta = None
+    if meta_records is not None and len(meta_records):
+        meta = min(meta_records.records, key=lambda r: r.seq)
+    elif require_meta:
+        raise LogError(f"{name}: no /run/meta record (not a complete sdnloop run log)")
+    for topic, tl in topics.items():
+        flow = flow_of_topic(topic)
+        if flow is not None and tl.model is FlowShaped:
+            bad = next((r for r in tl.records if r.flow != flow), None)
+            if bad is not None:
+                raise LogError(f"{name}: {topic} seq {bad.seq}: flow {bad.flow} on the topic of flow {flow}")
+    return RunLog(name, meta, dict(sorted(topics.items())), scan.complete, scan.library, seq_by_source,
+                  unknown, scan)
+
+
+def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tuple[int, str]],
+               scan: ScanResult, seq_by_source: dict[tuple[str, str], np.ndarray]) -> TopicLog:
+    validate = model.model_validate_json
+    records: list[Any] = []
+    log_times: list[int] = []
+    publish_times: list[int] = []
+    sources: list[str] = []
+    payloads: list[bytes] = []
+    for cid, source in channels:
+        msgs = scan.messages[cid]
+        start = len(records)
+        for i, data in enumerate(msgs.data):
+            try:
+                records.append(validate(data))
+            except ValidationError as exc:
+                raise LogError(f"{name}: {topic} message {i} of source {source!r}: "
+                               f"{describe_validation_error(exc)}") from None
+        seqs = np.fromiter((r.seq for r in records[start:]), dtype=np.int64, count=len(records) - start)
+        key = (topic, source)
+        seq_by_source[key] = np.concatenate([seq_by_source[key], seqs]) if key in seq_by_source else seqs
+        if msgs.log_time and max(max(msgs.log_time), max(msgs.publish_time)) >= 2**63:
+            raise LogError(f"{name}: {topic}: a log time is beyond the year 2262 (corrupt)")
+        log_times += msgs.log_time
+        publish_times += msgs.publish_time
+        sources += [source] * len(msgs.data)
+        payloads += msgs.data
+    lt = np.array(log_times, dtype=np.int64)
+    pt = np.array(publish_times, dtype=np.int64)
+    if len(lt) > 1 and np.any(np.diff(lt) < 0):
+        order = np.argsort(lt, kind="stable")
+        records = [records[i] for i in order]
+        sources = [sources[i] for i in order]
+        payloads = [payloads[i] for i in order]
+        lt, pt = lt[order], pt[order]
+    return TopicLog(topic, model, records, lt, pt, sources, payloads)

@@ -1,0 +1,139 @@
+"""``sdnloop recover BROKEN.mcap FIXED.mcap``: rescue the log of a writer that died.
+
+The records are the paper's loop (Section III-A) per :mod:`sdnloop.log.contract`. A writer killed
+mid-run (``SIGKILL``, power loss, a full disk) leaves an MCAP file without its summary and footer,
+which a seeking reader refuses. :class:`~sdnloop.log.writer.RunLogWriter` completes a chunk at least
+every flush interval, so everything older than that is in complete chunks. This command scans the
+file linearly (:mod:`sdnloop.log.scan`, non-strict), keeps every complete chunk (and the readable
+prefix of a chunk cut by the end of the file), drops what fails its CRC or the contract, and writes
+a new, valid MCAP file with the same channels, schemas, log times and sequence numbers.
+The JSON summary says what was rescued per topic and what was lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+from sdnloop.errors import InputError, LogError
+from sdnloop.log.contract import model_for_topic
+from sdnloop.log.reader import LIBRARY_PREFIX
+from sdnloop.log.scan import scan_file
+from sdnloop.log.writer import LIBRARY
+
+
+def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
+            overwrite: bool = False) -> dict[str, Any]:
+    """Rewrite what is readable in ``broken`` as a valid MCAP file ``fixed``; return a summary dict."""
+    src, dst = Path(broken), Path(fixed)
+    if dst.exists() and src.exists() and dst.resolve() == src.resolve():
+        raise InputError(f"fixed: {str(dst)!r} is the broken file itself; give another path")
+    if dst.exists() and not overwrite:
+        raise InputError(f"fixed: {str(dst)!r} exists (use --force to overwrite)")
+    scan = scan_file(str(src), strict=False)
+    if scan.library is None or not scan.library.startswith(LIBRARY_PREFIX):
+        writer = scan.library or "an unknown program"
+        raise LogError(f"{src}: not an sdnloop run log (MCAP written by {writer!r})")
+
+    rows: list[tuple[int, int, int, int, int, bytes]] = []  # (log time, order, channel, publish, seq, data)
+    invalid: dict[str, int] = {}
+    order = 0
+    for cid, msgs in scan.messages.items():
+        topic = scan.channels[cid].topic
+        model = model_for_topic(topic)
+        for log_time, publish_time, seq, data in zip(msgs.log_time, msgs.publish_time, msgs.sequence,
+                                                     msgs.data, strict=True):
+            if model is not None and not _valid(model, data):
+                invalid[topic] = invalid.get(topic, 0) + 1
+                continue
+            rows.append((log_time, order, cid, publish_time, seq, data))
+            order += 1
+    rows.sort()
+
+    tmp = dst.with_name(dst.name + ".partial")
+    counts: dict[str, int] = {}
+    try:
+        with open(tmp, "wb") as fh:
+            writer = Writer(fh, compression=CompressionType.ZSTD, enable_data_crcs=True)
+            writer.start(profile=scan.profile or "", library=LIBRARY)
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            for cid, ch in sorted(scan.channels.items()):
+                sid = 0
+                if ch.schema_id in scan.schemas:
+                    if ch.schema_id not in schema_ids:
+                        s = scan.schemas[ch.schema_id]
+                        schema_ids[ch.schema_id] = writer.register_schema(s.name, s.encoding, s.data)
+                    sid = schema_ids[ch.schema_id]
+                channel_ids[cid] = writer.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
+            for log_time, _, cid, publish_time, seq, data in rows:
+                topic = scan.channels[cid].topic
+                counts[topic] = counts.get(topic, 0) + 1
+                writer.add_message(channel_ids[cid], log_time, data, publish_time, sequence=seq)
+            writer.finish()
+        os.replace(tmp, dst)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise LogError(f"{dst}: cannot write the recovered log ({exc.strerror})") from None
+
+    last = rows[-1][0] if rows else None
+    first = min(r[0] for r in rows) if rows else None
+    return {
+        "broken": str(src),
+        "fixed": str(dst),
+        "input_complete": scan.complete,
+        "records": len(rows),
+        "topics": dict(sorted(counts.items())),
+        "first_log_time_ns": first,
+        "last_log_time_ns": last,
+        "span_s": (last - first) / 1e9 if rows else 0.0,
+        "lost": {
+            "truncated_bytes": scan.size - scan.good_until,
+            "stopped": scan.stopped,
+            "skipped_chunks": scan.chunks_skipped,
+            "invalid_records": dict(sorted(invalid.items())),
+            "orphan_messages": scan.orphans,
+            "tail": None if scan.complete else
+            "records the writer had not yet flushed (at most its flush interval before it died)",
+        },
+        "salvaged_from_cut_chunk": scan.salvaged_messages,
+        "chunks_read": scan.chunks,
+    }
+
+
+def _valid(model, data: bytes) -> bool:
+    try:
+        model.model_validate_json(data)
+    except ValueError:  # pydantic's ValidationError is a ValueError
+        return False
+    return True
+
+
+def configure_recover(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("broken", help="the MCAP log whose writer died")
+    parser.add_argument("fixed", help="where to write the recovered, valid MCAP log")
+    parser.add_argument("--force", action="store_true", help="overwrite FIXED if it exists")
+
+
+def run_recover(args: argparse.Namespace):
+    from sdnloop.cli import Result
+
+    summary = recover(args.broken, args.fixed, overwrite=args.force)
+    lost = summary["lost"]
+    lines = [f"recovered {summary['records']} records from {summary['broken']} into {summary['fixed']}",
+             "input was " + ("complete (copied)" if summary["input_complete"] else
+                             f"incomplete: {lost['truncated_bytes']} trailing bytes dropped")]
+    lines += [f"  {topic:28s} {n:>9d}" for topic, n in summary["topics"].items()]
+    if lost["skipped_chunks"]:
+        lines.append(f"skipped {len(lost['skipped_chunks'])} corrupt chunk(s)")
+    if lost["invalid_records"]:
+        lines.append(f"dropped invalid records: {lost['invalid_records']}")
+    if summary["salvaged_from_cut_chunk"]:
+        lines.append(f"salvaged {summary['salvaged_from_cut_chunk']} records from a chunk cut at the end")
+    if lost["tail"]:
+        lines.append(f"lost: {lost['tail']}")
+    return Result(payload=summary, text="\n".join(lines))
