@@ -54,7 +54,7 @@ def test_paper_examples_are_the_papers_settings():
 @pytest.mark.parametrize(
     ("name", "p", "stable"),
     [("paper-stable.toml", math.exp(-2.0), True), ("paper-unstable.toml", math.exp(-0.8), False),
-     ("lab-pareto-loss.toml", 4.4e-3, True), ("empirical-wifi.toml", 1.9e-3, True)],
+     ("lab-pareto-loss.toml", 1.18e-3, True), ("empirical-wifi.toml", 1.9e-3, True)],
 )
 def test_scalar_examples_dropout_rate_and_verdict(name, p, stable):
     s = load_scenario(ROOT / "examples" / name)
@@ -64,3 +64,15 @@ def test_scalar_examples_dropout_rate_and_verdict(name, p, stable):
 
 def test_vector_example_dropout_rate():
     assert _p("vector-mixed.toml") == pytest.approx(1.3e-3, rel=0.05)
+
+
+def test_lab_example_is_expressible_by_netem_with_the_same_dropout_rate():
+    from pathsim.netem import NetemUnavailable, netem_plan
+
+    s = load_scenario(ROOT / "examples" / "lab-pareto-loss.toml")
+    try:
+        plans = [netem_plan(d) for d in s.distributions()]
+    except NetemUnavailable as exc:  # no tc distribution tables installed
+        pytest.skip(str(exc))
+    p_netem = math.prod(1 - float(p.cdf(s.d * s.h)) for p in plans)
+    assert p_netem == pytest.approx(_p("lab-pareto-loss.toml"), rel=0.01)
