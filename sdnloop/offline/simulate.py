@@ -71,6 +71,13 @@ def run_simulate(args) -> Result:
     return Result(payload=payload, text=summary_text(payload))
 
 
+def loop_kwargs(setup: LoopSetup, steps: int, seed: int, dists=None) -> dict[str, Any]:
+    """The arguments of :func:`run_virtual_loop` for ``setup`` (``dists`` replaces the flows' laws)."""
+    return dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model, d=setup.d,
+                h=setup.h, dists=setup.dists if dists is None else dists, x0=setup.x0, steps=steps, seed=seed,
+                loop=setup.scenario.run.loop, noise_std=setup.noise_std)
+
+
 def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidence: float,
                    out: str | None = None) -> MonteCarloResult:
     """``runs`` virtual runs with seeds ``seed, seed+1, ...``; run 1 goes to ``out`` when given."""
@@ -80,10 +87,10 @@ def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidenc
     sum_sq = np.zeros(steps + 1)
     decisions = dropouts = 0
     for i in range(runs):
-        kwargs = dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model,
-                      d=setup.d, h=setup.h, dists=setup.dists, x0=setup.x0, steps=steps, seed=seed + i,
-                      loop=setup.scenario.run.loop, noise_std=setup.noise_std)
-        run = write_virtual_log(out, setup, **kwargs) if i == 0 and out else run_virtual_loop(**kwargs)
+        if i == 0 and out:
+            run = write_virtual_log(out, setup, steps, seed)
+        else:
+            run = run_virtual_loop(**loop_kwargs(setup, steps, seed + i))
         with np.errstate(over="ignore", invalid="ignore"):
             sq = np.einsum("ij,ij->i", run.x, run.x)
             sum_ += sq
@@ -95,14 +102,17 @@ def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidenc
                             decisions=decisions, dropouts=dropouts)
 
 
-def write_virtual_log(path: str | Path, setup: LoopSetup, *, options: dict[str, Any] | None = None,
-                      **loop_kwargs):
-    """One virtual run written as an MCAP run log (``/run/meta`` first, then every record)."""
+def write_virtual_log(path: str | Path, setup: LoopSetup, steps: int, seed: int, *, dists=None,
+                      options: dict[str, Any] | None = None):
+    """One virtual run written as an MCAP run log (``/run/meta`` first, then every record).
+
+    ``/run/meta`` holds the scenario with ``steps``/``seed`` and, in ``options``, the gain and the
+    dropout rate it was designed for, so ``check`` can judge a run made with a non-default gain.
+    """
     from sdnloop.log.contract import TOPIC_META, make_meta
     from sdnloop.log.writer import RunLogWriter
     from sdnloop.offline.virtual_loop import run_virtual_loop
 
-    steps, seed = loop_kwargs["steps"], loop_kwargs["seed"]
     scenario = setup.scenario.model_copy(deep=True)
     scenario.run.steps = steps
     scenario.run.seed = seed
@@ -115,7 +125,7 @@ def write_virtual_log(path: str | Path, setup: LoopSetup, *, options: dict[str, 
         def sink(topic, record, log_time_ns, source):
             writer.write(topic, record, log_time_ns, source=source)
 
-        return run_virtual_loop(sink=sink, **loop_kwargs)
+        return run_virtual_loop(sink=sink, **loop_kwargs(setup, steps, seed, dists))
 
 
 def _finite_list(a: np.ndarray) -> list[float | None]:

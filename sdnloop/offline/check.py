@@ -1,0 +1,472 @@
+"""``sdnloop check LOG``: prove from a run log alone that the loop kept the paper's rules.
+
+The rules are those of Section III-A (the event-driven strategy eta, Fig. 2) and model eq. (3):
+
+- deadline rule: command ``u_k`` is applied at ``kh + dh`` from the FIRST copy that arrived by then,
+  else a dropout (zero input); so no applied copy arrived late, every ``k`` with an on-time copy was
+  applied, the applied copy is the earliest on-time one and carries ``u_k``, and a dropout happens
+  exactly when no copy was on time;
+- model: ``x_{k+1} = A_h x_k + B_h v_k`` with ``v_k`` the input applied at ``kh`` (eq. (3));
+- delays: copy delays on flow ``i`` follow ``F_i`` (Section II), tested per flow by Kolmogorov-Smirnov
+  on the delivered copies and a binomial test on the lost ones;
+- dropout: the rate is ``p = prod_i (1 - F_i(dh))`` (proof of Theorem 1), tested with a Clopper-Pearson
+  interval;
+- stability: Lemma 2 / Theorem 1's verdict ``p < p_max`` against the observed trend of ``|x_k|^2``;
+- timing and completeness: how precisely the deadlines were kept, and no record missing.
+
+The scenario comes from ``/run/meta``. Every failing check names the offending records as
+``topic k=.. seq=..``. The statistical checks use fixed levels (stated in their details) so that a
+correct loop passes with probability >= 99.9 % per check.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from sdnloop.cli import Result
+from sdnloop.errors import LogError
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_EVENT, TOPIC_STATE
+
+ALPHA = 1e-3  # level of every statistical check (per check; split over flows by Bonferroni)
+MAX_NAMED = 20  # offending records listed per check
+MIN_TREND_STATES = 30  # fewer states than this: the stability trend is "inconclusive"
+
+
+@dataclass
+class Check:
+    name: str
+    ok: bool
+    detail: str
+    records: list[dict[str, Any]] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {"name": self.name, "ok": bool(self.ok), "detail": self.detail, **self.extra}
+        if self.records:
+            out["records"] = self.records[:MAX_NAMED]
+            out["offending"] = len(self.records)
+        return out
+
+
+def _name(topic: str, rec, why: str) -> dict[str, Any]:
+    return {"topic": topic, "k": getattr(rec, "k", None), "seq": rec.seq, "why": why}
+
+
+def _fmt_record(r: dict[str, Any]) -> str:
+    return f"{r['topic']} k={r['k']} seq={r['seq']}: {r['why']}"
+
+
+@dataclass
+class LogView:
+    """The run's records arranged for the checks (first record per key; duplicates counted)."""
+
+    states: dict[int, Any]
+    commands: dict[int, Any]
+    shaped: dict[int, dict[int, Any]]  # flow -> k -> record
+    arrivals: dict[int, list[Any]]  # k -> arrival records (first per flow), by t_arrive
+    applies: dict[int, Any]
+    duplicates: list[dict[str, Any]]
+    events: list[Any]
+
+
+def _first_by_k(topic: str, records, dup: list) -> dict[int, Any]:
+    out: dict[int, Any] = {}
+    for r in records:
+        if r.k in out:
+            dup.append(_name(topic, r, f"a second record for k={r.k}"))
+        else:
+            out[r.k] = r
+    return out
+
+
+def arrange(run) -> LogView:
+    dup: list[dict[str, Any]] = []
+    states = _first_by_k(TOPIC_STATE, run.records(TOPIC_STATE), dup)
+    commands = _first_by_k(TOPIC_COMMAND, run.records(TOPIC_COMMAND), dup)
+    shaped = {flow: _first_by_k(tl.topic, tl.records, dup) for flow, tl in run.flows().items()}
+    applies = _first_by_k(TOPIC_APPLY, run.records(TOPIC_APPLY), dup)
+    arrivals: dict[int, list[Any]] = defaultdict(list)
+    seen: set[tuple[int, int]] = set()
+    for r in run.records(TOPIC_ARRIVAL):
+        if (r.k, r.flow) in seen:
+            dup.append(_name(TOPIC_ARRIVAL, r, f"a second arrival of (k={r.k}, flow={r.flow})"))
+            continue
+        seen.add((r.k, r.flow))
+        arrivals[r.k].append(r)
+    for lst in arrivals.values():
+        lst.sort(key=lambda r: (r.t_arrive, r.flow))
+    return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
+
+
+# --------------------------------------------------------------------------- the checks
+
+
+def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Check:
+    bad: list[dict[str, Any]] = []
+    tol = 1e-9 * max(1.0, h)
+    for k, arr in v.arrivals.items():
+        deadline = (k + d) * h
+        for r in arr:
+            if r.on_time != (r.t_arrive <= deadline + tol):
+                bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r.on_time} but t_arrive={r.t_arrive:.9g} and "
+                                                   f"the deadline is {deadline:.9g}"))
+    zeros = [0.0] * q
+    allowed_dropout_u = [zeros] + ([list(safe_input)] if safe_input is not None else [])
+    for k, a in sorted(v.applies.items()):
+        deadline = (k + d) * h
+        if abs(a.t_deadline - deadline) > tol:
+            bad.append(_name(TOPIC_APPLY, a,
+                             f"t_deadline={a.t_deadline:.9g}, expected (k+d)h = {deadline:.9g}"))
+        on_time = [r for r in v.arrivals.get(k, []) if r.t_arrive <= deadline + tol]
+        if a.applied:
+            mine = [r for r in v.arrivals.get(k, []) if r.flow == a.flow]
+            if not mine:
+                bad.append(_name(TOPIC_APPLY, a, f"applied a copy from flow {a.flow} that never arrived"))
+            elif mine[0].t_arrive > deadline + tol:
+                bad.append(_name(TOPIC_APPLY, a,
+                                 f"applied the copy from flow {a.flow} that arrived at "
+                                 f"{mine[0].t_arrive:.9g}, after its deadline {deadline:.9g}"))
+            elif on_time and mine[0].t_arrive > on_time[0].t_arrive + tol:
+                bad.append(_name(TOPIC_APPLY, a,
+                                 f"applied flow {a.flow} (t={mine[0].t_arrive:.9g}), but flow "
+                                 f"{on_time[0].flow} arrived first (t={on_time[0].t_arrive:.9g})"))
+            cmd = v.commands.get(k)
+            if cmd is None:
+                bad.append(_name(TOPIC_APPLY, a, "applied a command that was never sent"))
+            elif not np.allclose(a.u, cmd.u, rtol=1e-12, atol=1e-12):
+                bad.append(_name(TOPIC_APPLY, a, f"applied u={a.u}, but the command of k={k} is u={cmd.u}"))
+        else:
+            if on_time:
+                bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0].flow} arrived on time "
+                                                 f"(t={on_time[0].t_arrive:.9g} <= {deadline:.9g})"))
+            if not any(np.allclose(a.u, w, rtol=0, atol=1e-12) for w in allowed_dropout_u):
+                bad.append(_name(TOPIC_APPLY, a, f"dropout applied u={a.u}, expected zeros"))
+    n = len(v.applies)
+    dropouts = sum(1 for a in v.applies.values() if not a.applied)
+    if bad:
+        detail = f"{len(bad)} violation(s); first: {_fmt_record(bad[0])}"
+    else:
+        detail = (f"{n} decisions ({n - dropouts} applied, {dropouts} dropouts): every applied copy was the "
+                  "first on-time arrival and carried its u_k; every dropout had no on-time copy")
+    return Check("deadline_rule", not bad, detail, bad)
+
+
+def applied_inputs(v: LogView, d: int, q: int) -> dict[int, np.ndarray]:
+    """Input held over [kh, (k+1)h): the decision of command k - d (zero before the first)."""
+    out = {}
+    for k in v.states:
+        a = v.applies.get(k - d)
+        out[k] = np.zeros(q) if k < d or a is None else np.asarray(a.u, dtype=float)
+    return out
+
+
+def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Check:
+    n_states = len(v.states)
+    q = B_h.shape[1]
+    inputs = applied_inputs(v, d, q)
+    bad: list[dict[str, Any]] = []
+    pairs = [k for k in sorted(v.states) if k + 1 in v.states]
+    # Noise-free: the record's JSON floats are exact, so only rounding remains. With noise
+    # w_k ~ N(0, s^2 I): |w| per component stays below z s for all components at family level ALPHA.
+    z = stats.norm.isf(ALPHA / (2 * max(1, len(pairs) * A_h.shape[0]))) if noise_std > 0 else 0.0
+    worst = 0.0
+    for k in pairs:
+        if k >= d and (k - d) not in v.applies and k - d >= 0:
+            continue  # the decision record is missing: completeness reports it
+        x, x_next = np.asarray(v.states[k].x), np.asarray(v.states[k + 1].x)
+        pred = A_h @ x + B_h @ inputs[k]
+        # rounding in A_h x + B_h v is relative to the size of its terms (JSON floats are exact)
+        scale = float((np.abs(A_h) @ np.abs(x) + np.abs(B_h) @ np.abs(inputs[k])).max()) + 1e-300
+        # an input switched delta after kh (live plant integrating the switch time) moves x_{k+1} by at
+        # most ||e^{A h}|| ||B_h/h|| delta ||v_k - v_{k-1}||: allow for it when the log says it happened
+        a = v.applies.get(k - d)
+        delta = max(0.0, (a.t_applied - a.t_deadline)) if a is not None else 0.0
+        prev = inputs.get(k - 1, np.zeros(q))
+        switch = float(np.linalg.norm(A_h, 2) * np.linalg.norm(B_h, 2) / h * delta
+                       * np.linalg.norm(inputs[k] - prev)) * 1.5
+        tol = 1e-9 * scale + z * noise_std + switch
+        err = float(np.abs(x_next - pred).max())
+        worst = max(worst, err / tol if tol > 0 else math.inf)
+        if err > tol:
+            bad.append(_name(TOPIC_STATE, v.states[k + 1],
+                             f"x_{k + 1}={v.states[k + 1].x} but A_h x_{k} + B_h v_{k} = {pred.tolist()} "
+                             f"(error {err:.3g} > tolerance {tol:.3g}; "
+                             f"v_{k} from /actuator/apply k={k - d})"))
+    how = (f"noise std {noise_std:g}: tolerance {z:.2f} sigma per component (family level {ALPHA:g})"
+           if noise_std > 0 else "no process noise: tolerance 1e-9 relative to |A_h||x_k| + |B_h||v_k|")
+    if bad:
+        detail = (f"{len(bad)} of {len(pairs)} steps break x_(k+1) = A_h x_k + B_h v_k; "
+                  f"first: {_fmt_record(bad[0])}")
+    else:
+        detail = f"{len(pairs)} of {n_states - 1} steps obey x_(k+1) = A_h x_k + B_h v_k ({how})"
+    return Check("model_consistency", not bad, detail, bad, {"worst_error_over_tolerance": worst})
+
+
+def check_delays(v: LogView, dists, alpha: float = ALPHA) -> Check:
+    m = len(dists)
+    level = alpha / max(1, 2 * m)  # KS and loss test per flow, Bonferroni
+    parts, bad, per_flow = [], [], []
+    ok = True
+    for i, dist in enumerate(dists, start=1):
+        recs = list(v.shaped.get(i, {}).values())
+        delivered = np.array([r.delay for r in recs if r.delay is not None], dtype=float)
+        lost = sum(1 for r in recs if r.delay is None)
+        info: dict[str, Any] = {"flow": i, "spec": dist.spec, "copies": len(recs), "lost": lost}
+        for r in recs:
+            if r.delay is not None and r.t_out is not None and abs(r.t_in + r.delay - r.t_out) > 1e-9 * (
+                    1 + abs(r.t_out)):
+                bad.append(_name(f"/flow/{i}/shaped", r, f"t_out={r.t_out} != t_in + delay"))
+        if len(recs) == 0:
+            info["verdict"] = "no copies recorded"
+            ok = False
+            per_flow.append(info)
+            parts.append(f"flow {i}: no copies")
+            continue
+        # lost copies: binomial test against the configured loss probability
+        p_loss = stats.binomtest(lost, len(recs), dist.loss).pvalue if len(recs) else 1.0
+        info["loss_pvalue"] = p_loss
+        flow_ok = p_loss >= level
+        if delivered.size >= 5:
+            if dist.pdf(np.array([dist.mean()])) is None or dist.spec.startswith(("const:", "empirical:")):
+                # an atom or a step ECDF: KS does not apply; check the support instead
+                support_ok = bool(np.all(dist.delivered_cdf(delivered) > 0))
+                info["test"] = "support (distribution with atoms)"
+                flow_ok &= support_ok
+                info["ks_pvalue"] = None
+            else:
+                ks = stats.kstest(delivered, lambda t, dist=dist: dist.delivered_cdf(t))
+                info["test"] = "kolmogorov-smirnov"
+                info["ks_statistic"], info["ks_pvalue"] = float(ks.statistic), float(ks.pvalue)
+                flow_ok &= ks.pvalue >= level
+            ks_p = info.get("ks_pvalue")
+            ks_txt = "n/a" if ks_p is None else f"{ks_p:.3g}"
+            parts.append(f"flow {i} ({dist.spec}): {delivered.size} delays, KS p={ks_txt}, "
+                         f"{lost} lost (loss test p={p_loss:.3g})")
+        else:
+            info["test"] = "too few delivered copies (< 5): inconclusive"
+            parts.append(f"flow {i}: {delivered.size} delays, inconclusive")
+        info["ok"] = bool(flow_ok)
+        ok &= flow_ok
+        per_flow.append(info)
+    ok &= not bad
+    detail = "; ".join(parts) + f" (each test at level {level:.2g}: {alpha:g} split over 2 tests x {m} flows)"
+    return Check("delays", bool(ok), detail, bad, {"flows": per_flow})
+
+
+def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
+    a = 1.0 - confidence
+    lo = 0.0 if k == 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
+
+
+def check_dropout(v: LogView, p: float, confidence: float = 1 - ALPHA) -> Check:
+    n = len(v.applies)
+    k = sum(1 for a in v.applies.values() if not a.applied)
+    if n == 0:
+        return Check("dropout_rate", True, "no decisions recorded: inconclusive", extra={"decisions": 0})
+    lo, hi = clopper_pearson(k, n, confidence)
+    ok = lo <= p <= hi
+    detail = (f"{k} dropouts in {n} decisions = {k / n:.4f}; theory p = prod(1 - F_i(dh)) = {p:.4f} "
+              f"{'inside' if ok else 'OUTSIDE'} the {confidence:.1%} Clopper-Pearson interval "
+              f"[{lo:.4f}, {hi:.4f}]")
+    return Check("dropout_rate", ok, detail,
+                 extra={"decisions": n, "dropouts": k, "rate": k / n, "p": p, "ci": [lo, hi]})
+
+
+def check_timing(v: LogView, d: int, h: float, time_scale: float, max_software_late: float) -> Check:
+    errs = np.array([a.t_applied - a.t_deadline for a in v.applies.values()], dtype=float)
+    bad: list[dict[str, Any]] = []
+    late_sw, on_time_by_shaper = [], 0
+    arrived = {(r.k, r.flow): r for lst in v.arrivals.values() for r in lst}
+    for flow, recs in v.shaped.items():
+        for k, s in recs.items():
+            if s.t_out is None or k not in v.applies:
+                continue
+            deadline = (k + d) * h
+            if s.t_out <= deadline:
+                on_time_by_shaper += 1
+                r = arrived.get((k, flow))
+                if r is not None and r.t_arrive > deadline:
+                    late_sw.append(_name(TOPIC_ARRIVAL, r, f"released on time ({s.t_out:.9g}) but arrived "
+                                                           f"after the deadline {deadline:.9g}"))
+    for a in v.applies.values():
+        if a.t_applied < a.t_deadline - 1e-9 * max(1.0, h):
+            bad.append(_name(TOPIC_APPLY, a,
+                             f"applied at {a.t_applied:.9g}, before its deadline {a.t_deadline:.9g}"))
+        elif a.t_applied - a.t_deadline > 0.5 * h:
+            bad.append(_name(TOPIC_APPLY, a, f"applied {a.t_applied - a.t_deadline:.3g} s after its deadline "
+                                             "(more than half a period)"))
+    frac = len(late_sw) / on_time_by_shaper if on_time_by_shaper else 0.0
+    wall_us = np.abs(errs) * time_scale * 1e6
+    stats_ = {}
+    if errs.size:
+        stats_ = {"apply_error_wall_us_median": float(np.median(wall_us)),
+                  "apply_error_wall_us_p99": float(np.percentile(wall_us, 99)),
+                  "apply_error_wall_us_max": float(wall_us.max())}
+    ok = not bad and frac <= max_software_late
+    med, p99 = stats_.get("apply_error_wall_us_median", 0.0), stats_.get("apply_error_wall_us_p99", 0.0)
+    detail = (f"apply-time error |t_applied - t_deadline| median {med:.1f} us, "
+              f"p99 {p99:.1f} us wall; {len(late_sw)} of {on_time_by_shaper} "
+              f"copies released on time arrived late through software alone ({frac:.2%}, limit "
+              f"{max_software_late:.2%})")
+    return Check("timing", ok, detail, bad + (late_sw if frac > max_software_late else []),
+                 {**stats_, "software_late": len(late_sw), "software_late_fraction": frac})
+
+
+def stability_trend(sq: np.ndarray) -> dict[str, Any]:
+    """Theil-Sen slope of log |x_k|^2 against k with its 99 % interval (robust to outliers)."""
+    k = np.arange(sq.size, dtype=float)
+    finite = np.isfinite(sq) & (sq > 0)
+    if finite.sum() < MIN_TREND_STATES:
+        return {"verdict": "inconclusive", "why": f"only {int(finite.sum())} usable states "
+                f"(< {MIN_TREND_STATES})"}
+    y = np.log(sq[finite])
+    slope, _, lo, hi = stats.theilslopes(y, k[finite], alpha=0.99)
+    verdict = "decaying" if hi < 0 else "growing" if lo > 0 else "inconclusive"
+    return {"verdict": verdict, "slope_per_step": float(slope), "slope_ci": [float(lo), float(hi)],
+            "growth_factor_per_step": float(math.exp(slope))}
+
+
+def check_stability(v: LogView, p: float, p_max: float, radius: float | None) -> Check:
+    ks = sorted(v.states)
+    sq = np.array([float(np.dot(v.states[k].x, v.states[k].x)) for k in ks])
+    trend = stability_trend(sq)
+    theory = "stabilizable" if p < p_max else "not stabilizable"
+    ok = True
+    verdict = trend["verdict"]
+    note = ""
+    if radius is not None and radius < 1 and verdict == "growing":
+        ok = False
+        note = "the loop is mean-square stable with the logged gain, yet |x_k|^2 grows"
+    elif radius is not None and radius >= 1 and verdict == "decaying":
+        note = ("one sample path may decay although E|x_k|^2 diverges (mean-square instability does not "
+                "force every path to grow)")
+    elif verdict == "inconclusive":
+        note = trend.get("why", "no clear trend either way")
+    gain_txt = "" if radius is None else f", logged gain's mean-square radius {radius:.4f}"
+    detail = (f"theory: p = {p:.4f} vs p_max = {p_max:.4f} -> {theory}{gain_txt}; observed |x_k|^2 over "
+              f"{sq.size} states: {verdict}"
+              + (f" (x{trend['growth_factor_per_step']:.3f} per step)"
+                 if "growth_factor_per_step" in trend else "")
+              + (f"; {note}" if note else ""))
+    return Check("stability", ok, detail, extra={"theory": theory, "observed": verdict, "trend": trend,
+                                                 "ms_radius": radius})
+
+
+def check_completeness(run, v: LogView) -> Check:
+    problems: list[str] = []
+    gaps = run.seq_gaps()
+    for key, g in gaps.items():
+        if g["missing"] or g["duplicates"]:
+            problems.append(f"{key}: {g['missing']} missing seq (first {g['first_missing'][:5]}), "
+                            f"{g['duplicates']} duplicated")
+    if not run.complete:
+        problems.append("the file is unfinished (no footer): recovered from a killed writer")
+
+    def missing_k(keys, upto: int) -> list[int]:
+        return sorted(set(range(upto)) - set(keys))
+
+    n_states = max(v.states) + 1 if v.states else 0
+    for what, keys, upto in (("/plant/state", v.states, n_states), ("/controller/command", v.commands,
+                             max(v.commands) + 1 if v.commands else 0),
+                             ("/actuator/apply", v.applies, max(v.applies) + 1 if v.applies else 0)):
+        miss = missing_k(keys, upto)
+        if miss:
+            problems.append(f"{what}: k missing {miss[:5]}{'...' if len(miss) > 5 else ''}")
+    for flow, recs in v.shaped.items():
+        miss = missing_k(recs, len(v.commands))
+        if miss:
+            problems.append(f"/flow/{flow}/shaped: k missing {miss[:5]}")
+    if v.duplicates:
+        problems.append(f"{len(v.duplicates)} duplicate records, first {_fmt_record(v.duplicates[0])}")
+    ok = not problems
+    total = sum(g["records"] for g in gaps.values())
+    detail = (f"{total} records from {len(gaps)} sources, no sequence gaps" if ok else "; ".join(problems))
+    return Check("completeness", ok, detail, list(v.duplicates), {"sources": gaps})
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def check_run(run, max_software_late: float = 0.02) -> list[Check]:
+    """Every check on a read :class:`sdnloop.log.RunLog`."""
+    from controller.second_moment import mean_square_radius
+    from sdnloop.offline.loop_setup import loop_setup
+
+    scenario = run.scenario()
+    setup = loop_setup(scenario)
+    opts = run.meta.options if run.meta is not None else {}
+    gain = opts.get("gain")
+    design_p = opts.get("design_p", setup.p)
+    radius = None
+    try:
+        K = np.asarray(gain, dtype=float) if gain is not None else setup.K
+        if K is not None:
+            radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=design_p)
+    except (ValueError, TypeError):
+        radius = None
+    v = arrange(run)
+    time_scale = run.meta.time_scale if run.meta is not None else 1.0
+    return [
+        check_deadline_rule(v, setup.d, setup.h, scenario.q, opts.get("safe_input")),
+        check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
+        check_delays(v, setup.dists),
+        check_dropout(v, setup.p),
+        check_timing(v, setup.d, setup.h, time_scale, max_software_late),
+        check_stability(v, setup.p, setup.p_max, radius),
+        check_completeness(run, v),
+    ]
+
+
+def configure_check(parser) -> None:
+    parser.add_argument("log", metavar="LOG.mcap", help="a run log")
+    parser.add_argument("--max-software-late", type=float, default=0.02, metavar="FRACTION",
+                        help="largest tolerated fraction of on-time copies made late by software (0.02)")
+    parser.add_argument("--recovered", action="store_true",
+                        help="accept a log whose writer was killed (read its completed chunks)")
+
+
+def run_check(args) -> Result:
+    from sdnloop.log.reader import read_run
+
+    if not 0 <= args.max_software_late <= 1:
+        raise LogError(f"--max-software-late: expected a fraction in [0, 1], got {args.max_software_late}")
+    run = read_run(args.log, allow_incomplete=args.recovered)
+    checks = check_run(run, args.max_software_late)
+    ok = all(c.ok for c in checks)
+    payload = {"ok": ok, "log": str(args.log), "checks": [c.as_dict() for c in checks]}
+    return Result(payload=_json_safe(payload), text=table(checks, ok), code=0 if ok else 1)
+
+
+def table(checks: list[Check], ok: bool) -> str:
+    width = max(len(c.name) for c in checks)
+    lines = [f"{'check':<{width}}  result  detail", f"{'-' * width}  ------  {'-' * 60}"]
+    for c in checks:
+        lines.append(f"{c.name:<{width}}  {'pass' if c.ok else 'FAIL':<6}  {c.detail}")
+        if not c.ok:
+            for r in c.records[:5]:
+                lines.append(f"{'':<{width}}          - {_fmt_record(r)}")
+    lines.append("")
+    lines.append("all checks pass" if ok else f"{sum(not c.ok for c in checks)} check(s) FAILED")
+    return "\n".join(lines)
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj

@@ -1,0 +1,204 @@
+"""``sdnloop check`` on real MCAP logs written by the cores-under-a-virtual-clock simulator.
+
+A valid log passes every check; altering one record (a late copy marked applied, an applied u
+changed, a record deleted, a state nudged) makes a check fail and name that record.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_META, TOPIC_STATE
+from sdnloop.log.reader import read_run
+from sdnloop.log.writer import RunLogWriter
+from sdnloop.offline.check import check_run
+from sdnloop.offline.loop_setup import loop_setup
+from sdnloop.offline.simulate import write_virtual_log
+from sdnloop.scenario import scenario_from_dict
+
+PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
+         "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
+
+
+def simulated_log(path: Path, raw: dict, steps: int, seed: int) -> Path:
+    setup = loop_setup(scenario_from_dict(raw))
+    write_virtual_log(path, setup, steps, seed)
+    return path
+
+
+@pytest.fixture(scope="module")
+def good_log(tmp_path_factory) -> Path:
+    return simulated_log(tmp_path_factory.mktemp("check") / "good.mcap", PAPER, 600, 5)
+
+
+def rewrite(src: Path, dst: Path, edit) -> None:
+    """Copy a log record by record; ``edit(topic, dict) -> dict | None`` may alter or drop one."""
+    run = read_run(src)
+    rows = []
+    for topic, tl in run.topics.items():
+        for rec, t_ns, source in zip(tl.dicts(), tl.log_time_ns, tl.sources, strict=True):
+            rows.append((int(t_ns), topic, source, rec))
+    rows.sort(key=lambda r: (r[0], r[1] != TOPIC_META))
+    with RunLogWriter(dst, flush_interval_s=None) as w:
+        for t_ns, topic, source, rec in rows:
+            new = edit(topic, dict(rec))
+            if new is not None:
+                w.write(topic, new, t_ns, source=source)
+
+
+def failing(path: Path) -> dict[str, dict]:
+    return {c.name: c.as_dict() for c in check_run(read_run(path)) if not c.ok}
+
+
+def test_valid_log_passes_every_check(good_log):
+    checks = check_run(read_run(good_log))
+    assert [c.name for c in checks] == ["deadline_rule", "model_consistency", "delays", "dropout_rate",
+                                        "timing", "stability", "completeness"]
+    assert all(c.ok for c in checks), [c.detail for c in checks if not c.ok]
+
+
+def test_cli_exit_codes_and_json(good_log, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(good_log), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    payload = json.loads(out.stdout)
+    assert payload["ok"] is True and {c["name"] for c in payload["checks"]} >= {"deadline_rule", "delays"}
+    text = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(good_log)],
+                          capture_output=True, text=True, timeout=120)
+    assert text.returncode == 0 and "all checks pass" in text.stdout
+    missing = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(tmp_path / "nope.mcap")],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1
+
+
+def _late_dropout(path: Path):
+    """A k that was dropped although a copy arrived late, with that copy's flow and the command's u."""
+    run = read_run(path)
+    arrivals = [a for a in run.records(TOPIC_ARRIVAL) if not a.on_time]
+    applies = {a.k: a for a in run.records(TOPIC_APPLY)}
+    commands = {c.k: c for c in run.records(TOPIC_COMMAND)}
+    for a in arrivals:
+        if a.k in applies and not applies[a.k].applied:
+            return applies[a.k], a, commands[a.k]
+    raise AssertionError("the log has no dropout with a late copy")
+
+
+def test_late_copy_marked_applied_is_named(good_log, tmp_path):
+    apply, late, cmd = _late_dropout(good_log)
+
+    def edit(topic, rec):
+        if topic == TOPIC_APPLY and rec["k"] == apply.k:
+            rec.update(applied=True, flow=late.flow, u=list(cmd.u))
+        return rec
+
+    bad = tmp_path / "late-applied.mcap"
+    rewrite(good_log, bad, edit)
+    fails = failing(bad)
+    assert "deadline_rule" in fails
+    named = fails["deadline_rule"]["records"]
+    assert {"topic": TOPIC_APPLY, "k": apply.k, "seq": apply.seq} == {key: named[0][key] for key in
+                                                                     ("topic", "k", "seq")}
+    assert "after its deadline" in named[0]["why"]
+    # the forged input also breaks the plant trace right after its application time
+    assert fails["model_consistency"]["records"][0]["k"] == apply.k + 2 + 1
+
+
+def test_late_copy_relabelled_on_time_is_named(good_log, tmp_path):
+    apply, late, cmd = _late_dropout(good_log)
+
+    def edit(topic, rec):
+        if topic == TOPIC_APPLY and rec["k"] == apply.k:
+            rec.update(applied=True, flow=late.flow, u=list(cmd.u))
+        if topic == TOPIC_ARRIVAL and rec["k"] == late.k and rec["flow"] == late.flow:
+            rec.update(on_time=True)
+        return rec
+
+    bad = tmp_path / "relabelled.mcap"
+    rewrite(good_log, bad, edit)
+    named = failing(bad)["deadline_rule"]["records"]
+    assert any(r["topic"] == TOPIC_ARRIVAL and r["k"] == late.k and r["seq"] == late.seq for r in named)
+
+
+def test_changed_applied_u_is_named(good_log, tmp_path):
+    run = read_run(good_log)
+    target = next(a for a in run.records(TOPIC_APPLY) if a.applied and a.k > 10)
+
+    def edit(topic, rec):
+        if topic == TOPIC_APPLY and rec["k"] == target.k:
+            rec["u"] = [rec["u"][0] + 0.25]
+        return rec
+
+    bad = tmp_path / "u-changed.mcap"
+    rewrite(good_log, bad, edit)
+    fails = failing(bad)
+    first = fails["deadline_rule"]["records"][0]
+    assert (first["topic"], first["k"], first["seq"]) == (TOPIC_APPLY, target.k, target.seq)
+    assert fails["deadline_rule"]["offending"] == 1
+    # the plant did not see that input: x_{k+d+1} disagrees (and only that step)
+    assert [r["k"] for r in fails["model_consistency"]["records"]] == [target.k + 3]
+
+
+def test_nudged_state_and_deleted_record_are_named(good_log, tmp_path):
+    def nudge(topic, rec):
+        if topic == TOPIC_STATE and rec["k"] == 8:
+            rec["x"] = [rec["x"][0] * (1 + 1e-6)]
+        return rec
+
+    bad = tmp_path / "nudged.mcap"
+    rewrite(good_log, bad, nudge)
+    named = failing(bad)["model_consistency"]["records"]
+    assert [(r["topic"], r["k"]) for r in named] == [(TOPIC_STATE, 8), (TOPIC_STATE, 9)]
+
+    def drop(topic, rec):
+        return None if topic == TOPIC_COMMAND and rec["k"] == 77 else rec
+
+    gone = tmp_path / "deleted.mcap"
+    rewrite(good_log, gone, drop)
+    detail = failing(gone)["completeness"]["detail"]
+    assert "/controller/command" in detail and "77" in detail
+
+
+def test_wrong_configured_delays_fail_ks_and_dropout(tmp_path):
+    log = simulated_log(tmp_path / "fast.mcap", {**PAPER, "flows": [{"delay": "exp:rate=0.8"}] * 2}, 600, 3)
+
+    def relabel(topic, rec):
+        if topic == TOPIC_META:
+            rec["scenario"]["flows"] = [{"delay": "exp:rate=0.5"}] * 2
+        return rec
+
+    lie = tmp_path / "relabelled-meta.mcap"
+    rewrite(log, lie, relabel)
+    fails = failing(lie)
+    assert {"delays", "dropout_rate"} <= set(fails)
+
+
+def test_noisy_loop_passes_and_loss_is_accounted(tmp_path):
+    raw = {**PAPER, "flows": [{"delay": "exp:rate=0.5,loss=0.1"}, {"delay": "gamma:shape=2,rate=1"}],
+           "run": {"process_noise": 0.05}}
+    log = simulated_log(tmp_path / "noisy.mcap", raw, 800, 9)
+    checks = {c.name: c for c in check_run(read_run(log))}
+    assert all(c.ok for c in checks.values()), {n: c.detail for n, c in checks.items() if not c.ok}
+    assert checks["delays"].extra["flows"][0]["lost"] > 40
+
+
+def test_short_run_trend_is_inconclusive(tmp_path):
+    log = simulated_log(tmp_path / "short.mcap", PAPER, 12, 1)
+    stab = next(c for c in check_run(read_run(log)) if c.name == "stability")
+    assert stab.ok and stab.extra["observed"] == "inconclusive"
+
+
+def test_truncated_log_needs_recovered_and_reports_unfinished(good_log, tmp_path):
+    cut = tmp_path / "cut.mcap"
+    shutil.copy(good_log, cut)
+    data = cut.read_bytes()
+    cut.write_bytes(data[: len(data) - 200])
+    out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(cut)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
