@@ -389,3 +389,33 @@ def test_exponential_flows_and_delay_lists():
         parse_delay_list("exp:rate=1;")
     with pytest.raises(InputError, match="delay 'exp:rate=-1'"):
         parse_delay_list("exp:rate=1;exp:rate=-1")
+
+
+# --- the paper's dropout formula by Monte Carlo (docs/paper-notes.md, "Delay models") ----------
+
+PAPER_MC_CASES = [
+    # (rates, d*h): the worked example (r1 = r2 = 0.5, d h = 2), and unequal rates
+    ((0.5, 0.5), 2.0),
+    ((0.3, 0.9), 1.0),
+    ((0.2, 0.5, 1.1), 1.5),
+]
+
+
+def paper_dropout_monte_carlo(rates, dh, n=200_000, seed=2026):
+    """Fraction of samples in which every flow's copy is later than d h, and its 99.9 % interval."""
+    rng = np.random.default_rng(seed)
+    first = np.min(np.stack([d.sample(rng, n) for d in exponential_flows(rates)]), axis=0)
+    drops = int((first > dh).sum())
+    ci = stats.binomtest(drops, n).proportion_ci(confidence_level=0.999)
+    return drops / n, ci.low, ci.high
+
+
+@pytest.mark.parametrize(("rates", "dh"), PAPER_MC_CASES)
+def test_paper_dropout_formula_by_monte_carlo(rates, dh):
+    """Appendix: p = prod (1 - F_i(dh)) = e^{-rbar dh}; the example's e^{-r1 m d h} only if rates are equal."""
+    rate, lo, hi = paper_dropout_monte_carlo(rates, dh)
+    p_product = dropout_probability(exponential_flows(rates), dh)
+    assert p_product == pytest.approx(math.exp(-sum(rates) * dh), rel=1e-12)
+    assert lo <= p_product <= hi
+    example_form = math.exp(-rates[0] * len(rates) * dh)
+    assert (lo <= example_form <= hi) == (len(set(rates)) == 1)
