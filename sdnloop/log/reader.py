@@ -180,18 +180,18 @@ def read_run(path: str | os.PathLike[str], *, allow_incomplete: bool = False,
             unknown[topic] = sum(len(scan.messages[c].data) for c, _ in channels)
             continue
         topics[topic] = _topic_log(name, topic, model, channels, scan, seq_by_source)
-    meta_records = topics.get(TOPIC_META)
-    meta = None
-    if meta_records is not None and len(meta_records):
-        meta = min(meta_records.records, key=lambda r: r.seq)
-    elif require_meta:
-        raise LogError(f"{name}: no /run/meta record (not a complete sdnloop run log)")
     for topic, tl in topics.items():
         flow = flow_of_topic(topic)
         if flow is not None and tl.model is FlowShaped:
             bad = next((r for r in tl.records if r.flow != flow), None)
             if bad is not None:
                 raise LogError(f"{name}: {topic} seq {bad.seq}: flow {bad.flow} on the topic of flow {flow}")
+    meta_records = topics.get(TOPIC_META)
+    meta = None
+    if meta_records is not None and len(meta_records):
+        meta = min(meta_records.records, key=lambda r: r.seq)
+    elif require_meta:
+        raise LogError(f"{name}: no /run/meta record (not a complete sdnloop run log)")
     return RunLog(name, meta, dict(sorted(topics.items())), scan.complete, scan.library, seq_by_source,
                   unknown, scan)
 

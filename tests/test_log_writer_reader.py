@@ -1,0 +1,303 @@
+"""RunLogWriter and read_run on real MCAP files, cross-checked with the plain ``mcap`` library."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from sdnloop.errors import LogError
+from sdnloop.log import (
+    TOPIC_APPLY,
+    TOPIC_EVENT,
+    TOPIC_META,
+    TOPIC_STATE,
+    RunLogWriter,
+    Sequencer,
+    flow_topic,
+    make_meta,
+    read_run,
+)
+from sdnloop.log.scan import scan_file
+from sdnloop.scenario import scenario_from_dict
+
+PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
+T0 = 1_800_000_000_000_000_000
+
+
+def meta():
+    return make_meta(scenario_from_dict(PAPER), loop="loop1", seed=1, t0=T0 / 1e9, time_scale=0.01)
+
+
+def write_small_run(path, steps=50, **kw):
+    seq = Sequencer()
+    with RunLogWriter(path, **kw) as w:
+        w.write(TOPIC_META, meta(), T0)
+        for k in range(steps):
+            tk = T0 + k * 10_000_000
+            w.write(TOPIC_STATE, seq.make(TOPIC_STATE, k=k, t=float(k), x=[2.0 * 0.5**k]), tk)
+            for flow in (1, 2):
+                lost = (k + flow) % 5 == 0
+                w.write(flow_topic(flow), seq.make(flow_topic(flow), k=k, flow=flow, t_in=float(k),
+                                                   delay=None if lost else 0.25 * flow,
+                                                   t_out=None if lost else k + 0.25 * flow), tk + 1000)
+            w.write(TOPIC_APPLY, seq.make(TOPIC_APPLY, k=k, t_deadline=k + 2.0, t_applied=k + 2.0,
+                                          applied=True, flow=1, u=[-0.7 * k]), tk + 20_000_000)
+    return path
+
+
+def test_round_trip(tmp_path):
+    log = read_run(write_small_run(tmp_path / "run.mcap"))
+    assert log.complete
+    assert log.counts == {TOPIC_META: 1, TOPIC_STATE: 50, TOPIC_APPLY: 50, "/flow/1/shaped": 50,
+                          "/flow/2/shaped": 50}
+    assert log.meta == meta()
+    assert log.scenario() == scenario_from_dict(PAPER)
+    states = log.records(TOPIC_STATE)
+    assert [s.k for s in states] == list(range(50))
+    assert states[3].x == [2.0 * 0.5**3]
+    assert log.topic(TOPIC_STATE).log_time_ns[3] == T0 + 3 * 10_000_000
+    assert log.topic(TOPIC_STATE).publish_time_ns[3] == T0 + 3 * 10_000_000
+    assert list(log.flows()) == [1, 2]
+    delays = log.flows()[1].column("delay")
+    assert np.isnan(delays[4]) and delays[0] == 0.25
+    assert log.topic(TOPIC_STATE).column("x").shape == (50, 1)
+    assert log.topic(TOPIC_APPLY).dicts()[2] == {"seq": 2, "k": 2, "t_deadline": 4.0, "t_applied": 4.0,
+                                                 "applied": True, "flow": 1, "u": [-1.4]}
+    assert all(g["missing"] == 0 and g["duplicates"] == 0 for g in log.seq_gaps().values())
+    assert log.duration_s == pytest.approx(49 * 0.01 + 0.02)
+    assert len(log.topic("/never/written")) == 0
+
+
+def test_plain_mcap_library_reads_it_as_json_with_jsonschema(tmp_path):
+    path = write_small_run(tmp_path / "run.mcap", steps=20)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == 1 + 20 * 4
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "json"
+            assert summary.schemas[ch.schema_id].encoding == "jsonschema"
+            assert ch.metadata["source"] == "main"
+        n = 0
+        for schema, _channel, message in reader.iter_messages():
+            body = json.loads(message.data)
+            props = json.loads(schema.data)["properties"]
+            assert set(body) <= set(props) and "seq" in body
+            assert message.sequence == body["seq"]
+            n += 1
+        assert n == 81
+
+
+def test_sources_get_their_own_channels_and_merge_by_log_time(tmp_path):
+    path = tmp_path / "merged.mcap"
+    with RunLogWriter(path, source="recorder") as w:
+        w.write(TOPIC_META, meta(), T0)
+        w.write(TOPIC_EVENT, {"seq": 0, "kind": "start", "t": 0.0}, T0 + 30, source="actuator")
+        w.write(TOPIC_EVENT, {"seq": 0, "kind": "start", "t": 0.0}, T0 + 10, source="controller")
+        w.write(TOPIC_EVENT, {"seq": 1, "kind": "stop", "t": 5.0}, T0 + 50, source="controller")
+        w.write(TOPIC_EVENT, {"seq": 1, "kind": "alarm", "t": 4.0}, T0 + 40, source="actuator")
+    log = read_run(path)
+    events = log.topic(TOPIC_EVENT)
+    assert list(events.log_time_ns - T0) == [10, 30, 40, 50]
+    assert events.sources == ["controller", "actuator", "actuator", "controller"]
+    assert [e.kind for e in events] == ["start", "start", "alarm", "stop"]
+    assert log.topic(TOPIC_META).sources == ["recorder"]
+    assert all(g["missing"] == 0 for g in log.seq_gaps().values())
+
+
+def test_sequence_gaps_and_duplicates_are_reported(tmp_path):
+    path = tmp_path / "gaps.mcap"
+    with RunLogWriter(path) as w:
+        w.write(TOPIC_META, meta(), T0)
+        for s in (0, 1, 3, 4, 4, 7):
+            w.write(TOPIC_STATE, {"seq": s, "k": s, "t": float(s), "x": [0.0]}, T0 + s)
+    gaps = read_run(path).seq_gaps()[f"{TOPIC_STATE}@main"]
+    assert gaps["missing"] == 3 and gaps["first_missing"] == [2, 5, 6] and gaps["duplicates"] == 1
+
+
+def test_timed_flush_puts_records_on_disk_without_further_writes(tmp_path):
+    path = tmp_path / "flushing.mcap"
+    w = RunLogWriter(path, flush_interval_s=0.1)
+    try:
+        w.write(TOPIC_META, meta(), T0)
+        w.write(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, T0)
+        deadline = time.monotonic() + 5.0
+        found = 0
+        while time.monotonic() < deadline and found < 2:
+            time.sleep(0.05)
+            found = scan_file(str(path), strict=False).message_count
+        assert found == 2, "the background flusher did not write the chunk"
+    finally:
+        w.close()
+
+
+def test_without_timed_flush_records_wait_in_memory(tmp_path):
+    path = tmp_path / "buffered.mcap"
+    w = RunLogWriter(path, flush_interval_s=None)
+    try:
+        w.write(TOPIC_META, meta(), T0)
+        time.sleep(0.3)
+        assert scan_file(str(path), strict=False).message_count == 0
+        w.flush()
+        assert scan_file(str(path), strict=False).message_count == 1
+    finally:
+        w.close()
+    assert read_run(path).counts == {TOPIC_META: 1}
+
+
+def test_close_is_idempotent_and_write_after_close_fails(tmp_path):
+    path = tmp_path / "closed.mcap"
+    w = RunLogWriter(path)
+    w.write(TOPIC_META, meta(), T0)
+    w.close()
+    w.close()
+    assert w.closed
+    with pytest.raises(LogError, match="write after close"):
+        w.write(TOPIC_EVENT, {"seq": 0, "kind": "x", "t": 0.0})
+    assert read_run(path).counts == {TOPIC_META: 1}
+
+
+def test_context_manager_finalises_on_an_exception(tmp_path):
+    path = tmp_path / "raised.mcap"
+    with pytest.raises(KeyboardInterrupt), RunLogWriter(path) as w:
+        w.write(TOPIC_META, meta(), T0)
+        raise KeyboardInterrupt
+    assert read_run(path).complete
+
+
+def test_close_from_a_signal_handler_during_writes_leaves_a_valid_file(tmp_path):
+    path = tmp_path / "signalled.mcap"
+    w = RunLogWriter(path, flush_interval_s=0.05)
+    previous = signal.signal(signal.SIGALRM, lambda *_: w.close())
+    written = 0
+    try:
+        w.write(TOPIC_META, meta(), T0)
+        signal.setitimer(signal.ITIMER_REAL, 0.2)
+        for k in range(2_000_000):  # bounded; the alarm closes the writer long before
+            try:
+                w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]}, T0 + k)
+            except LogError:
+                break
+            written += 1
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+        w.close()
+    assert w.closed and 0 < written < 2_000_000
+    log = read_run(path)
+    assert len(log.topic(TOPIC_STATE)) == written  # every accepted write is in the file
+
+
+def test_concurrent_writers_threads(tmp_path):
+    path = tmp_path / "threads.mcap"
+    with RunLogWriter(path, flush_interval_s=0.01) as w:
+        w.write(TOPIC_META, meta(), T0)
+
+        def work(source):
+            for s in range(500):
+                w.write(TOPIC_EVENT, {"seq": s, "kind": "tick", "t": float(s)}, T0 + s, source=source)
+
+        threads = [threading.Thread(target=work, args=(f"s{i}",)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=30)
+    log = read_run(path)
+    assert len(log.topic(TOPIC_EVENT)) == 2000
+    assert all(g["missing"] == 0 and g["duplicates"] == 0 for g in log.seq_gaps().values())
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_compressions(tmp_path, compression):
+    log = read_run(write_small_run(tmp_path / f"{compression}.mcap", steps=5, compression=compression))
+    assert log.counts[TOPIC_STATE] == 5
+
+
+def test_writer_argument_errors(tmp_path):
+    with pytest.raises(LogError, match="flush_interval_s"):
+        RunLogWriter(tmp_path / "x.mcap", flush_interval_s=0)
+    with pytest.raises(LogError, match="compression"):
+        RunLogWriter(tmp_path / "x.mcap", compression="gzip")
+    with pytest.raises(LogError, match="cannot create"):
+        RunLogWriter(tmp_path / "no" / "such" / "dir.mcap")
+    with RunLogWriter(tmp_path / "y.mcap") as w, pytest.raises(LogError, match="/plant/state: k"):
+        w.write(TOPIC_STATE, {"seq": 0, "k": "0", "t": 0.0, "x": [1.0]})
+
+
+# -- reader errors ---------------------------------------------------------------------------------
+
+def _foreign(path, library="someone-else/1.0", topic="/plant/state", encoding="json",
+             data=b'{"seq":0,"k":0,"t":0.0,"x":[1.0]}'):
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library=library)
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        cid = w.register_channel(topic, encoding, sid)
+        w.add_message(cid, T0, data, T0)
+        w.finish()
+    return path
+
+
+def test_reader_errors_are_one_line_log_errors(tmp_path):
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "text.mcap").write_text("hello")
+    cases = {
+        tmp_path / "missing.mcap": "no such file",
+        tmp_path: "is a directory",
+        tmp_path / "empty.mcap": "not an MCAP file",
+        tmp_path / "text.mcap": "not an MCAP file",
+        _foreign(tmp_path / "foreign.mcap"): "not an sdnloop run log",
+        _foreign(tmp_path / "cbor.mcap", library="sdnloop/0", encoding="cbor"): "message encoding 'cbor'",
+        _foreign(tmp_path / "bad.mcap", library="sdnloop/0", data=b'{"seq":0,"k":"x","t":0,"x":[]}'):
+            "/plant/state message 0",
+        _foreign(tmp_path / "nometa.mcap", library="sdnloop/0"): "no /run/meta",
+        _foreign(tmp_path / "wrongflow.mcap", library="sdnloop/0", topic="/flow/2/shaped",
+                 data=b'{"seq":0,"k":0,"flow":1,"t_in":0,"delay":null,"t_out":null}'):
+            "flow 1 on the topic of flow 2",
+    }
+    for path, message in cases.items():
+        with pytest.raises(LogError) as info:
+            read_run(path)
+        assert message in str(info.value), (path, str(info.value))
+        assert "\n" not in str(info.value)
+
+
+def test_unknown_topics_are_kept_aside(tmp_path):
+    path = _foreign(tmp_path / "extra.mcap", library="sdnloop/0", topic="/recorder/stats", data=b'{"a": 1}')
+    log = read_run(path, require_meta=False)
+    assert log.unknown_topics == {"/recorder/stats": 1} and log.topics == {}
+
+
+def test_an_unfinished_file_needs_recover_or_allow_incomplete(tmp_path):
+    full = write_small_run(tmp_path / "run.mcap", steps=200, flush_interval_s=None, chunk_size=2000)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(LogError, match="recover"):
+        read_run(cut)
+    partial = read_run(cut, allow_incomplete=True)
+    assert not partial.complete
+    states = partial.topic(TOPIC_STATE)
+    assert 0 < len(states) < 200
+    assert [s.k for s in states] == list(range(len(states)))  # a prefix, in order
+
+
+def test_every_single_byte_corruption_is_detected(tmp_path):
+    """DataEnd's data CRC, the summary CRC and chunk CRCs cover every byte of the file."""
+    data = write_small_run(tmp_path / "run.mcap", steps=3).read_bytes()
+    bad = tmp_path / "bad.mcap"
+    rng = np.random.default_rng(5)
+    positions = sorted(set(rng.integers(0, len(data), 300).tolist()) | {0, 8, len(data) - 1, len(data) - 20})
+    for pos in positions:
+        mutated = bytearray(data)
+        mutated[pos] ^= 0x5A
+        bad.write_bytes(bytes(mutated))
+        with pytest.raises(LogError):
+            read_run(bad)

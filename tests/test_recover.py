@@ -1,0 +1,167 @@
+"""sdnloop recover: a real writer process is SIGKILLed mid-run; its log is rescued."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from sdnloop.errors import InputError, LogError
+from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, make_meta, read_run
+from sdnloop.log.recover import recover
+from sdnloop.scenario import scenario_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
+FLUSH_S = 0.2
+# A writer that logs one state per millisecond (log time = wall clock) for at most 60 s.
+CHILD = """
+import sys, time
+from sdnloop.log import RunLogWriter, make_meta, TOPIC_META, TOPIC_STATE
+from sdnloop.scenario import scenario_from_dict
+sc = scenario_from_dict({"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}]})
+w = RunLogWriter(sys.argv[1], flush_interval_s=float(sys.argv[2]), source="child")
+w.write(TOPIC_META, make_meta(sc, loop="loop1", seed=1, t0=time.time(), time_scale=0.001))
+start = time.monotonic()
+k = 0
+while time.monotonic() - start < 60:
+    w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [float(k)]}, time.time_ns())
+    if k == 100:
+        print("ready", flush=True)
+    k += 1
+    time.sleep(0.001)
+"""
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def _kill_a_writer(path: Path, run_s: float = 1.0) -> int:
+    """Start the writer, let it run ``run_s`` after it is ready, SIGKILL it; return the kill time (ns)."""
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path), str(FLUSH_S)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        line = child.stdout.readline()  # type: ignore[union-attr]
+        assert line.strip() == "ready", child.stderr.read()  # type: ignore[union-attr]
+        time.sleep(run_s)
+        killed_at = time.time_ns()
+        child.send_signal(signal.SIGKILL)
+        assert child.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=10)
+    return killed_at
+
+
+def test_a_sigkilled_writer_loses_at_most_the_flush_interval(tmp_path):
+    broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
+    killed_at = _kill_a_writer(broken)
+
+    # the seeking reader of the plain mcap library cannot open it, nor can read_run
+    with open(broken, "rb") as fh, pytest.raises((McapError, struct.error, ValueError)):
+        list(make_reader(fh).iter_messages())
+    with pytest.raises(LogError, match="recover"):
+        read_run(broken)
+
+    summary = recover(broken, fixed)
+    assert not summary["input_complete"]
+    log = read_run(fixed)
+    assert log.complete and log.meta is not None
+    states = log.topic(TOPIC_STATE)
+    assert summary["topics"] == {TOPIC_META: 1, TOPIC_STATE: len(states)}
+    # what survived is a gap-free prefix of what the child wrote ...
+    assert [s.seq for s in states] == list(range(len(states)))
+    assert log.seq_gaps()[f"{TOPIC_STATE}@child"]["missing"] == 0
+    # ... that ends no more than the flush interval (plus scheduling slack) before the kill
+    lost_s = (killed_at - int(states.log_time_ns[-1])) / 1e9
+    assert 0 <= lost_s <= FLUSH_S + 0.25, f"lost the last {lost_s:.3f} s of records"
+    assert len(states) > 500  # it really ran for about a second at 1 kHz
+    # the recovered file is a normal MCAP file for the plain library too
+    with open(fixed, "rb") as fh:
+        assert sum(1 for _ in make_reader(fh).iter_messages()) == len(states) + 1
+
+
+def test_recover_command_line_json(tmp_path):
+    broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
+    _kill_a_writer(broken, run_s=0.5)
+    cmd = [sys.executable, "-m", "sdnloop.cli", "recover", str(broken), str(fixed), "--json"]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["records"] == sum(summary["topics"].values()) > 100
+    assert summary["lost"]["tail"] and summary["fixed"] == str(fixed)
+    again = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
+    assert again.returncode == 2 and "exists" in again.stderr and "Traceback" not in again.stderr
+
+
+def _paced_run(path: Path, steps: int = 300) -> Path:
+    sc = scenario_from_dict(PAPER)
+    with RunLogWriter(path, flush_interval_s=None, chunk_size=1500) as w:  # many small chunks
+        w.write(TOPIC_META, make_meta(sc, loop="l", seed=1, t0=0.0, time_scale=1.0), 1)
+        for k in range(steps):
+            w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [0.5]}, 10 + k)
+    return path
+
+
+def test_recover_of_a_complete_log_copies_it(tmp_path):
+    full = _paced_run(tmp_path / "full.mcap")
+    summary = recover(full, tmp_path / "copy.mcap")
+    assert summary["input_complete"] and summary["lost"]["truncated_bytes"] == 0
+    a, b = read_run(full), read_run(tmp_path / "copy.mcap")
+    assert a.records(TOPIC_STATE) == b.records(TOPIC_STATE) and a.meta == b.meta
+    assert list(a.topic(TOPIC_STATE).log_time_ns) == list(b.topic(TOPIC_STATE).log_time_ns)
+
+
+def test_a_corrupt_middle_chunk_is_skipped_and_reported(tmp_path):
+    data = bytearray(_paced_run(tmp_path / "full.mcap").read_bytes())
+    cut = data[: len(data) * 2 // 3]  # no footer
+    cut[len(cut) // 2] ^= 0xFF  # and one chunk damaged
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(bytes(cut))
+    summary = recover(broken, tmp_path / "fixed.mcap")
+    assert len(summary["lost"]["skipped_chunks"]) == 1
+    gaps = read_run(tmp_path / "fixed.mcap").seq_gaps()[f"{TOPIC_STATE}@main"]
+    assert gaps["missing"] > 0  # the hole is visible in the sequence numbers
+
+
+def test_a_chunk_cut_by_the_end_of_file_is_salvaged_uncompressed(tmp_path):
+    path = tmp_path / "plain.mcap"
+    sc = scenario_from_dict(PAPER)
+    with RunLogWriter(path, flush_interval_s=None, compression="none") as w:  # one big chunk
+        w.write(TOPIC_META, make_meta(sc, loop="l", seed=1, t0=0.0, time_scale=1.0), 1)
+        for k in range(100):
+            w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [0.5]}, 10 + k)
+    data = path.read_bytes()
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(data[: len(data) // 2])
+    summary = recover(broken, tmp_path / "fixed.mcap")
+    assert summary["salvaged_from_cut_chunk"] > 10
+    states = read_run(tmp_path / "fixed.mcap").records(TOPIC_STATE)
+    assert [s.k for s in states] == list(range(len(states)))
+
+
+def test_recover_errors(tmp_path):
+    full = _paced_run(tmp_path / "full.mcap", steps=3)
+    with pytest.raises(InputError, match="broken file itself"):
+        recover(full, full, overwrite=True)
+    (tmp_path / "taken.mcap").write_bytes(b"x")
+    with pytest.raises(InputError, match="--force"):
+        recover(full, tmp_path / "taken.mcap")
+    recover(full, tmp_path / "taken.mcap", overwrite=True)
+    (tmp_path / "text.mcap").write_text("not a log")
+    with pytest.raises(LogError, match="not an MCAP file"):
+        recover(tmp_path / "text.mcap", tmp_path / "out.mcap")
+    with pytest.raises(LogError, match="no such file"):
+        recover(tmp_path / "nope.mcap", tmp_path / "out2.mcap")
+    assert not (tmp_path / "out.mcap").exists()
