@@ -1,11 +1,11 @@
 """The per-flow shaper: copy i of u_k sent at t leaves the flow at t + d_k^i, d_k^i ~ F_i (Section II).
 
-Theory of operation. ``admit`` draws the copy's delay from the flow's distribution (one draw per
-copy, so delays are i.i.d. as the paper assumes) and, unless the copy is lost, files its release
-time in a heap keyed by (t_out, counter); the counter breaks ties in admission order, as SimPy's
-event queue does. ``pop_due(now)`` hands back every copy whose release time has come, earliest
-first. There is no queue of its own: a copy never waits for another, so a later one may overtake.
-No I/O and no clock here: the Zenoh adapter or the simulator supplies ``t_in`` and ``now``.
+Theory of operation (5 lines):
+1. ``admit(k, t_in)`` takes one independent draw from the flow's law (drawn ahead in blocks): i.i.d. delays.
+2. A lost copy (draw = inf) is reported and dropped; it is never held, so it is never released.
+3. A kept copy is filed in a heap keyed by (t_out, counter); the counter orders ties by admission (SimPy).
+4. ``pop_due(now)`` returns every copy with t_out <= now, earliest first; ``next_release()`` peeks.
+5. No queue of its own and no I/O or clock: copies overtake freely; the caller supplies t_in and now.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pathsim.distributions import DelayDistribution
+
+DRAW_BLOCK = 256
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,7 @@ class Shaper:
         self.flow = flow
         self.dist = dist
         self._rng = rng
+        self._draws: list[float] = []  # delays drawn ahead in blocks: one numpy call per block, not per copy
         self._pending: list[tuple[float, int, ShapeDecision]] = []
         self._counter = itertools.count()
         self.admitted = 0
@@ -58,7 +61,9 @@ class Shaper:
 
     def admit(self, k: int, t_in: float) -> ShapeDecision:
         """Draw copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost."""
-        delay = float(self.dist.sample(self._rng, 1)[0])
+        if not self._draws:
+            self._draws = self.dist.sample(self._rng, DRAW_BLOCK)[::-1].tolist()
+        delay = self._draws.pop()
         self.admitted += 1
         if math.isinf(delay):
             self.lost += 1
