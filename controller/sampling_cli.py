@@ -1,0 +1,197 @@
+"""``sdnloop bounds`` (Theorem 2 and Proposition 1, scalar plant, exponential delays, plus the exact
+stabilizable set) and ``sdnloop hset`` (the stabilizable h of any plant under any delays).
+
+JSON: matrices are nested lists; an unbounded interval end or supremum is ``null`` with
+``"unbounded": true`` (JSON has no infinity); keys that do not apply are ``null``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from controller import sampling_bounds as sb
+from sdnloop.cli import Result
+from sdnloop.errors import InputError
+from sdnloop.matrices import check_shape, parse_matrix
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    return None if x is None or math.isinf(x) else float(x)
+
+
+def _float_arg(value: str | None, name: str) -> float | None:
+    if value is None:
+        return None
+    try:
+        x = float(value)
+    except ValueError:
+        raise InputError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise InputError(f"{name}: expected a finite number, got {value!r}")
+    return x
+
+
+# ---------------------------------------------------------------------------------------- bounds
+
+def configure_bounds(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--A", required=True, help="the scalar plant's A (a number or [[a]])")
+    rate = parser.add_mutually_exclusive_group(required=True)
+    rate.add_argument("--rbar", help="total service rate: the sum of the flows' exponential rates")
+    rate.add_argument("--rates", help="the flows' exponential rates r1,r2,... (rbar is their sum)")
+    parser.add_argument("--h", help="also report the best application time d at this sampling period")
+
+
+def _scalar_A(text: str) -> float:
+    a = parse_matrix(text, "A")
+    if a.shape != (1, 1):
+        raise InputError(f"A: expected a scalar (1 x 1) for bounds, got {a.shape[0]} x {a.shape[1]}; "
+                         "use 'sdnloop hset' for vector plants")
+    return float(a[0, 0])
+
+
+def _rbar(args: argparse.Namespace) -> float:
+    if args.rbar is not None:
+        r = _float_arg(args.rbar, "rbar")
+        if r is None or r <= 0:
+            raise InputError(f"rbar: expected a finite rate sum > 0, got {args.rbar!r}")
+        return r
+    from pathsim.distributions import exponential_flows
+
+    return float(sum(f.rate for f in exponential_flows(args.rates)))
+
+
+def run_bounds(args: argparse.Namespace) -> Result:
+    A = _scalar_A(args.A)
+    rbar = _rbar(args)
+    h = _float_arg(args.h, "h")
+    if h is not None and h <= 0:
+        raise InputError(f"h: expected a sampling period > 0, got {args.h!r}")
+    payload = bounds_payload(A, rbar, h)
+    return Result(payload=payload, text=_bounds_text(payload))
+
+
+def bounds_payload(A: float, rbar: float, h: float | None = None) -> dict:
+    """The ``bounds`` JSON object (also used by ``sdnloop paper``)."""
+    b = sb.theorem2(A, rbar)
+    s = sb.stabilizable_set(A, rbar)
+    payload: dict = {
+        "A": A, "rbar": rbar, "case": b.case,
+        "h_u": b.h_u, "h_l": b.h_l, "h_l1": b.h_l1, "h_l2": b.h_l2, "h_bar": b.h_bar, "t_bar": b.t_bar,
+        "h_star": _finite_or_none(s.h_star),
+        "stabilizable_h": [[lo, _finite_or_none(hi)] for lo, hi in s.intervals],
+        "unbounded": math.isinf(s.h_star),
+        "by_d": [{"d": d, "lo": lo, "hi": _finite_or_none(hi)} for d, lo, hi in s.by_d],
+        "note": b.note if s.note == b.note else "; ".join(x for x in (b.note, s.note) if x),
+    }
+    if h is not None:
+        best = sb.best_d(A, rbar, h)
+        payload.update({"h": h, "stabilizable_at_h": best.stabilizable, "best_d": best.d,
+                        "margin": best.margin, "p": best.p, "p_max": best.p_max})
+        if best.note:
+            payload["best_d_note"] = best.note
+        if b.case == "bounded":
+            prop = sb.proposition1(A, rbar, h)
+            payload["proposition1"] = {"d1": prop.d1, "d2": prop.d2, "f_star": prop.f_star,
+                                       "holds": prop.holds, "in_paper_range": b.h_l < h <= b.h_u}
+    return payload
+
+
+def _fmt(x) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.6g}"
+    return str(x)
+
+
+def _bounds_text(p: dict) -> str:
+    lines = [f"scalar plant A = {p['A']:g}, total rate rbar = {p['rbar']:g}: case {p['case']!r}"]
+    for key in ("t_bar", "h_u", "h_l1", "h_l2", "h_l", "h_bar"):
+        if p[key] is not None:
+            lines.append(f"  {key:<6} = {p[key]:.6f}")
+    sets = ", ".join(f"({lo:.6g}, {'inf' if hi is None else f'{hi:.6g}'})" for lo, hi in p["stabilizable_h"])
+    star = "inf" if p["h_star"] is None else _fmt(p["h_star"])
+    lines.append(f"  exact stabilizable h: {sets}   h_star = {star}")
+    if p["by_d"]:
+        lines.append("  per d: " + ", ".join(f"d={x['d']}: (0, {_fmt(x['hi'])})" for x in p["by_d"]))
+    if "h" in p:
+        lines.append(f"  at h = {p['h']:g}: stabilizable = {p['stabilizable_at_h']}, "
+                     f"best d = {_fmt(p['best_d'])}, margin = {_fmt(p['margin'])}")
+        if "proposition1" in p:
+            q = p["proposition1"]
+            lines.append(f"  Proposition 1: d1 = {q['d1']}, d2 = {q['d2']}, f* = {q['f_star']:.6g}, "
+                         f"holds = {q['holds']}")
+    if p["note"]:
+        lines.append(f"  note: {p['note']}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------ hset
+
+def configure_hset(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--A", required=True, help="plant matrix A (n x n)")
+    parser.add_argument("--B", required=True, help="input matrix B (n x q)")
+    flows = parser.add_mutually_exclusive_group(required=True)
+    flows.add_argument("--rates", help="exponential rates r1,r2,... one per flow")
+    flows.add_argument("--delays", help="delay specs SPEC;SPEC;... one per flow, e.g. 'exp:rate=0.5'")
+    parser.add_argument("--d-max", default="10", help="largest application time d to try (default 10)")
+    parser.add_argument("--h-max", default="2.0", help="largest sampling period to scan (default 2)")
+    parser.add_argument("--grid", default="48", help="h grid points per d before refinement (default 48)")
+
+
+def _int_arg(value: str, name: str, minimum: int) -> int:
+    try:
+        x = int(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected an integer >= {minimum}, got {value!r}") from None
+    if x < minimum:
+        raise InputError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return x
+
+
+def run_hset(args: argparse.Namespace) -> Result:
+    from controller.hset import stabilizable_h_set
+    from pathsim.distributions import exponential_flows, parse_delay_list
+
+    A = parse_matrix(args.A, "A")
+    check_shape(A, "A", square=True)
+    B = parse_matrix(args.B, "B")
+    check_shape(B, "B", rows=A.shape[0])
+    dists = exponential_flows(args.rates) if args.rates is not None else parse_delay_list(args.delays)
+    d_max = _int_arg(args.d_max, "d-max", 1)
+    grid = _int_arg(args.grid, "grid", 4)
+    h_max = _float_arg(args.h_max, "h-max")
+    if h_max is None or h_max <= 0:
+        raise InputError(f"h-max: expected a finite number > 0, got {args.h_max!r}")
+    res = stabilizable_h_set(A, B, dists, d_max=d_max, h_max=h_max, grid=grid)
+    payload = {
+        "intervals": [[iv.lo, iv.hi] for iv in res.intervals],
+        "d": [iv.d for iv in res.intervals],
+        "from_zero": [iv.from_zero for iv in res.intervals],
+        "truncated": [iv.truncated for iv in res.intervals],
+        "h_star": res.h_star,
+        "by_d": [{"d": d, "intervals": [[lo, hi] for lo, hi in ivs]} for d, ivs in res.by_d.items()],
+        "h_max": res.h_max, "d_max": res.d_max, "grid": grid,
+        "flows": [f.spec for f in dists],
+        "methods": res.methods, "evaluations": res.evaluations, "note": res.note,
+        "undecided": [{"d": d, "h": h} for d, h in res.undecided],
+    }
+    return Result(payload=payload, text=_hset_text(payload))
+
+
+def _hset_text(p: dict) -> str:
+    lines = [f"stabilizable sampling periods, d in 1..{p['d_max']}, h in (0, {p['h_max']:g}] "
+             f"({p['evaluations']} evaluations, {', '.join(p['methods'])}):"]
+    if not p["intervals"]:
+        lines.append("  none")
+    for (lo, hi), ds, trunc in zip(p["intervals"], p["d"], p["truncated"], strict=True):
+        end = f"{hi:.6g}" + (" (= h_max, truncated)" if trunc else "")
+        lines.append(f"  ({lo:.6g}, {end})  with d in {ds}")
+    lines.append(f"  h_star = {_fmt(p['h_star'])}")
+    for entry in p["by_d"]:
+        ivs = ", ".join(f"({lo:.6g}, {hi:.6g})" for lo, hi in entry["intervals"]) or "-"
+        lines.append(f"  d = {entry['d']}: {ivs}")
+    if p["note"]:
+        lines.append(f"  note: {p['note']}")
+    return "\n".join(lines)
