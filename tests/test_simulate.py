@@ -75,3 +75,90 @@ def test_seed_makes_runs_identical_and_noise_matches_exact():
     exact = mean_square(A_h, B_h, K, p_design, 2, [2.0], STEPS, noise_std=0.3)
     assert _contains(res.ms_lo, exact, res.ms_hi).all()
     json.dumps(res.ms.tolist())
+
+
+def test_cores_engine_agrees_with_vectorised_engine():
+    """Same scenario, both engines: per-k Welch z on the mean of |x_k|^2, and the dropout rates."""
+    from sdnloop.offline.loop_setup import loop_setup
+    from sdnloop.offline.simulate import simulate_cores
+    from sdnloop.scenario import scenario_from_dict
+
+    raw = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
+           "flows": [{"delay": "exp:rate=0.35"}, {"delay": "gamma:shape=2,rate=1.5"}]}
+    setup = loop_setup(scenario_from_dict(raw))
+    K = setup.require_gain()
+    cores = simulate_cores(setup, STEPS, 3000, 100, confidence=0.99)
+    vec = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists, setup.x0,
+                         STEPS, 100_000, np.random.default_rng(5), confidence=0.99)
+    # standard errors back from the 99 % half widths
+    z99 = stats.norm.ppf(0.995)
+    se_c = (cores.ms_hi - cores.ms) / z99
+    se_v = (vec.ms_hi - vec.ms) / z99
+    se = np.sqrt(se_c**2 + se_v**2)
+    det = se == 0  # k <= d: both deterministic, must agree exactly
+    np.testing.assert_allclose(cores.ms[det], vec.ms[det], rtol=1e-12)
+    z = np.abs(cores.ms[~det] - vec.ms[~det]) / se[~det]
+    assert z.max() < stats.norm.ppf(1 - (1 - FAMILY) / 2 / z.size), z.round(2).tolist()
+    # dropouts: two-proportion z test at 99.9 %
+    p1, n1 = cores.dropout_rate, cores.decisions
+    p2, n2 = vec.dropout_rate, vec.decisions
+    pool = (cores.dropouts + vec.dropouts) / (n1 + n2)
+    zd = abs(p1 - p2) / math.sqrt(pool * (1 - pool) * (1 / n1 + 1 / n2))
+    assert zd < stats.norm.ppf(0.9995)
+    assert abs(p2 - setup.p) < 4 * math.sqrt(setup.p * (1 - setup.p) / n2)
+
+
+def _cli(*args: str, timeout: float = 120):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+SCENARIO = """A = 0.25
+B = 1.0
+h = 1.0
+d = 2
+x0 = [2.0]
+[[flows]]
+delay = "exp:rate=0.5"
+[[flows]]
+delay = "exp:rate=0.5"
+"""
+
+
+def test_cli_json_keys_and_cores_log_passes_check(tmp_path):
+    scen = tmp_path / "paper.toml"
+    scen.write_text(SCENARIO)
+    args = ("simulate", "--scenario", str(scen), "--steps", "20", "--runs", "2000", "--seed", "3", "--json")
+    out = _cli(*args)
+    assert out.returncode == 0, out.stderr
+    payload = json.loads(out.stdout)
+    assert payload["runs"] == 2000 and payload["steps"] == 20
+    for key in ("ms", "ms_lo", "ms_hi", "ms_exact"):
+        assert len(payload[key]) == 21
+    assert payload["ms_exact"][0] == pytest.approx(4.0) and 0.05 < payload["dropout_rate"] < 0.25
+    again = _cli(*args)
+    assert json.loads(again.stdout)["ms"] == payload["ms"]  # deterministic by seed
+    log = tmp_path / "run.mcap"
+    cores = _cli("simulate", "--scenario", str(scen), "--steps", "300", "--runs", "1", "--cores",
+                 "--out", str(log))
+    assert cores.returncode == 0, cores.stderr
+    assert "cores Monte Carlo" in cores.stdout
+    check = _cli("check", str(log))
+    assert check.returncode == 0, check.stdout
+
+
+def test_cli_unstabilizable_needs_a_gain_and_fig3_gain_diverges(tmp_path):
+    scen = tmp_path / "slow.toml"
+    scen.write_text(SCENARIO.replace("rate=0.5", "rate=0.2"))
+    out = _cli("simulate", "--scenario", str(scen), "--steps", "10", "--runs", "10")
+    assert out.returncode == 2 and "--design-p" in out.stderr and "Traceback" not in out.stderr
+    fig3 = _cli("simulate", "--scenario", str(scen), "--steps", "40", "--runs", "1000",
+                "--design-p", repr(math.exp(-2.0)), "--json")
+    payload = json.loads(fig3.stdout)
+    assert payload["stabilizable"] is False and payload["mean_square_stable"] is False
+    assert payload["ms_exact"][-1] > 100 * payload["ms_exact"][0]
+    bad = _cli("simulate", "--scenario", str(scen), "--runs", "0")
+    assert bad.returncode == 2

@@ -99,9 +99,10 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     copy_seq = 0
 
     def emit(source: str, topic: str, t_event: float, **fields) -> None:
+        if sink is None:  # nobody records: skip building (and validating) the record
+            return
         record = seqs[source].make(topic, **fields)
-        if sink is not None:
-            sink(topic, record, round((t0_wall + t_event * time_scale) * 1e9), SOURCES[source])
+        sink(topic, record, round((t0_wall + t_event * time_scale) * 1e9), SOURCES[source])
 
     xs = np.empty((steps + 1, n))
     delays = np.full((steps, m), np.inf)
