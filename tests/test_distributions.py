@@ -412,8 +412,8 @@ def paper_dropout_monte_carlo(rates, dh, n=200_000, seed=2026):
 
 @pytest.mark.parametrize(("rates", "dh"), PAPER_MC_CASES)
 def test_paper_dropout_formula_by_monte_carlo(rates, dh):
-    """Appendix: p = prod (1 - F_i(dh)) = e^{-rbar dh}; the example's e^{-r1 m d h} only if rates are equal."""
-    rate, lo, hi = paper_dropout_monte_carlo(rates, dh)
+    """Appendix: p = prod (1 - F_i(dh)) = e^{-rbar dh}; the example's e^{-r1 m d h} only for equal rates."""
+    _, lo, hi = paper_dropout_monte_carlo(rates, dh)
     p_product = dropout_probability(exponential_flows(rates), dh)
     assert p_product == pytest.approx(math.exp(-sum(rates) * dh), rel=1e-12)
     assert lo <= p_product <= hi
