@@ -1,0 +1,101 @@
+"""The actuator as a Zenoh service: at ``t0 + (k+d)h`` apply the first copy of ``u_k`` that arrived.
+
+The rule itself (Section III-A) lives in :mod:`actuator.deadline`; this adapter only moves bytes and
+time. Copies come in on ``sdnloop/<loop>/flow/*/rx`` and are classified at once
+(:meth:`Actuator.on_copy`, stamped with the model time of arrival); the main thread sleeps-and-spins
+to each deadline (:meth:`sdnloop.clock.WallClock.sleep_until`), calls :meth:`Actuator.decide`, and
+drives the plant by putting the applied input on ``sdnloop/<loop>/apply``. Every arrival,
+rejection, application and watchdog alarm is recorded.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from actuator.deadline import Actuator, Arrival, Dropout
+from sdnloop.clock import WallClock
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_EVENT, TOPIC_REJECT, ActuatorApply
+from sdnloop.runtime import (
+    APPLY_KEY,
+    LiveConfig,
+    ServiceLog,
+    StopFlag,
+    StopRequested,
+    Usage,
+    check_not_started,
+    fetch_t0,
+    wait_until,
+)
+from sdnloop.session import control_publisher
+from sdnloop.wire import flow_rx_all_key
+
+SOURCE = "actuator"
+
+
+def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+    """Decide ``k = 0..steps-1`` at their deadlines; return a summary."""
+    usage = Usage()
+    sc = cfg.scenario
+    core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
+                    watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
+                    key=cfg.key)
+    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
+    clock = WallClock(t0, cfg.time_scale)
+    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    lock = threading.Lock()
+    apply_pub = control_publisher(session, APPLY_KEY.format(loop=cfg.loop))
+    apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
+
+    def record(a: Arrival) -> None:
+        if a.rejected:
+            log.emit(TOPIC_REJECT, reason=a.status, k=a.k, flow=a.flow, t=a.t_arrive, detail=a.reason)
+        else:
+            log.emit(TOPIC_ARRIVAL, k=a.k, flow=a.flow, t_arrive=a.t_arrive, on_time=a.on_time)
+
+    def on_copy(sample: zenoh.Sample) -> None:
+        now = clock.now()
+        with lock:
+            arrival = core.on_copy(sample.payload.to_bytes(), now)
+        record(arrival)
+
+    sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
+    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
+    check_not_started(clock, SOURCE)
+    log.event("started", {"m": sc.m, "d": sc.d, "h": sc.h, "authenticated": cfg.key is not None,
+                          "watchdog": cfg.options.get("watchdog")}, t=clock.now())
+    stopped_early = False
+    try:
+        for k in range(cfg.steps):
+            wait_until(clock, core.deadline(k), stop)
+            with lock:
+                dec = core.decide(k, clock.now())
+            rec = ActuatorApply(seq=0, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
+                                applied=dec.applied, flow=dec.flow, u=list(dec.u))
+            apply_pub.put(rec.model_dump_json())  # drives the plant (sdnloop.plant_service)
+            apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
+            log.emit(TOPIC_APPLY, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
+                     applied=dec.applied, flow=dec.flow, u=list(dec.u))
+            if isinstance(dec, Dropout) and dec.alarm:
+                log.event("watchdog_alarm", {"k": k, "consecutive": dec.consecutive, "safe": dec.safe},
+                          t=dec.t_applied)
+            elif getattr(dec, "recovered", False):
+                log.event("watchdog_recovered", {"k": k}, t=dec.t_applied)
+        # late copies of the last commands are still recorded until the end of the run
+        wait_until(clock, cfg.end_time, stop)
+    except StopRequested:
+        stopped_early = True
+    sub.undeclare()
+    err = np.abs(np.array(apply_err)) if apply_err else np.zeros(1)
+    with lock:
+        summary = {"decided": core.next_k, "counts": dict(core.counts), "rejections": core.rejections,
+                   "apply_error_median_us": float(np.median(err) * 1e6),
+                   "apply_error_p99_us": float(np.percentile(err, 99) * 1e6),
+                   "apply_error_max_us": float(err.max() * 1e6),
+                   "stopped_early": stopped_early, **usage.report()}
+    topics = [TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT, TOPIC_EVENT]
+    log.event("stopped", {**summary, "records": log.counts(topics)})
+    return summary

@@ -1,0 +1,97 @@
+"""The decision-maker as a Zenoh service: ``u_k = K xhat_{k+d|k-1}``, replicated over ``m`` flows.
+
+Section II: "at the beginning of each time slot kh, the designed control signal with a time stamp
+is replicated and simultaneously transmitted to the actuator via distinct routing paths". On each
+sample ``x_k`` (``sdnloop/<loop>/state``) the service runs :class:`controller.policy.PredictorPolicy`
+(Lemma 1, eqs. (8)-(9)), stamps one send time ``t_send`` and puts copy ``i`` on
+``sdnloop/<loop>/flow/<i>/tx``, each signed with HMAC-SHA256 when a key is configured
+(:func:`sdnloop.wire.sign`). The gain comes from the design core at the dropout rate of the
+scenario's flows, or is given (``--K``), or designed for another rate (``--design-p``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+
+from controller.policy import PredictorPolicy
+from sdnloop.clock import WallClock
+from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
+from sdnloop.offline.loop_setup import loop_setup
+from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0
+from sdnloop.session import control_publisher
+from sdnloop.wire import CommandCopy, WireError, decode_state, encode, flow_tx_key, sign, state_key
+
+SOURCE = "controller"
+
+
+def gain_for(cfg: LiveConfig):
+    """``(setup, K)``: the loop's matrices and the gain this run uses (InputError if none)."""
+    setup = loop_setup(cfg.scenario, K=cfg.options.get("K"), design_p=cfg.options.get("design_p"))
+    return setup, setup.require_gain()
+
+
+def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+    """Answer every sample ``k < steps`` with ``m`` copies of ``u_k``; return a summary."""
+    usage = Usage()
+    setup, K = gain_for(cfg)
+    sc = cfg.scenario
+    policy = PredictorPolicy(setup.A_h, setup.B_h, K, setup.p_model, setup.d)
+    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
+    clock = WallClock(t0, cfg.time_scale)
+    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
+    lock = threading.Lock()
+    done = threading.Event()
+    stats = {"commands": 0, "copies": 0, "bad_state": 0, "out_of_order": 0}
+    seq = [0]
+
+    def on_state(sample: zenoh.Sample) -> None:
+        try:
+            s = decode_state(sample.payload.to_bytes(), n=sc.n)
+        except WireError as exc:
+            stats["bad_state"] += 1
+            log.event("bad_state", str(exc))
+            return
+        if s.loop != cfg.loop or s.k >= cfg.steps:
+            if s.k >= cfg.steps:
+                done.set()
+            return
+        with lock:
+            try:
+                u, xhat = policy.on_state(s.k, s.x)
+            except ValueError as exc:  # a sample older than one already answered
+                stats["out_of_order"] += 1
+                log.event("out_of_order", str(exc))
+                return
+            t_send = clock.now()
+            u_list = [float(v) for v in u]
+            for i, pub in enumerate(pubs, start=1):
+                copy = CommandCopy(loop=cfg.loop, k=s.k, flow=i, seq=seq[0], t_send=t_send, u=u_list)
+                if cfg.key is not None:
+                    copy = sign(copy, cfg.key)
+                pub.put(encode(copy))
+                seq[0] += 1
+            stats["commands"] += 1
+            stats["copies"] += len(pubs)
+        log.emit(TOPIC_COMMAND, k=s.k, t_send=t_send, u=u_list, x_hat=[float(v) for v in xhat])
+        if s.k == cfg.steps - 1:
+            done.set()
+
+    sub = session.declare_subscriber(state_key(cfg.loop), on_state)
+    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
+    check_not_started(clock, SOURCE)
+    log.event("started", {"K": K.tolist(), "p_model": setup.p_model, "gain": setup.gain_source},
+              t=clock.now())
+    # wait for the last sample (or the end of the run if samples stop coming), stoppable
+    end_wall = clock.wall_of(cfg.end_time)
+    while not done.is_set() and not stop.is_set() and time.time() < end_wall:
+        stop.wait(0.05)
+    sub.undeclare()
+    with lock:
+        summary = {**stats, "K": K.tolist(), "p_model": setup.p_model, "stopped_early": not done.is_set(),
+                   **usage.report()}
+    log.event("stopped", {**summary, "records": log.counts([TOPIC_COMMAND, TOPIC_EVENT])})
+    return summary

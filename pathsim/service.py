@@ -1,0 +1,120 @@
+"""The SDN flows as a Zenoh service: copy ``i`` of ``u_k`` leaves flow ``i`` at ``t + d_k^i``.
+
+Section II: copy ``i`` suffers a random delay ``d_k^i ~ F_i``, independent across packets and
+flows. One :class:`pathsim.shaper.Shaper` per flow draws it (seeded per flow from the run's seed);
+the service takes each copy off ``sdnloop/<loop>/flow/<i>/tx`` and puts the same bytes on
+``.../flow/<i>/rx`` at ``t_in + delay``; a lost copy is never forwarded. ``t_in`` is the copy's own
+send stamp ``t_send`` (the paper measures ``d_k^i`` from the sending instant ``kh``), clamped to
+the receive time if the stamp is in the future or more than one period old. Every admission is
+recorded on ``/flow/<i>/shaped``.
+
+Releases are kept precisely: one scheduler thread waits on a condition until the earliest pending
+release is close, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`). A copy
+whose release time has already come (a zero delay) is forwarded from the receiving callback at once.
+A payload that is not a command copy is still forwarded, at once (a network does not parse what it
+carries: the actuator rejects it), and counted.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from pathsim.shaper import ShapeDecision, Shaper
+from sdnloop.clock import WallClock
+from sdnloop.log.contract import TOPIC_EVENT, flow_topic
+from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0
+from sdnloop.session import control_publisher
+from sdnloop.wire import WireError, decode_command, flow_of_key, flow_rx_key
+
+SOURCE = "pathsim"
+SPIN_MARGIN_S = 0.002  # wall seconds before a release at which the scheduler stops waiting and spins
+
+
+def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+    """Shape every flow of the scenario until the end of the run; return a summary."""
+    usage = Usage()
+    sc = cfg.scenario
+    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
+    clock = WallClock(t0, cfg.time_scale)
+    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
+    flows = [i for i in range(1, sc.m + 1) if not only or i in only]
+    shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]))
+               for i in flows}
+    pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
+    cond = threading.Condition()
+    payloads: dict[int, bytes] = {}  # id(ShapeDecision) -> the bytes to forward
+    release_err: list[float] = []  # wall seconds, actual release - scheduled release
+    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0}
+    shaped_topics = [flow_topic(i) for i in flows]
+
+    def release(d: ShapeDecision, data: bytes) -> None:
+        pubs[d.flow].put(data)
+        release_err.append((clock.now() - d.t_out) * cfg.time_scale)
+        stats["released"] += 1
+
+    def on_copy(sample: zenoh.Sample) -> None:
+        now = clock.now()
+        flow = flow_of_key(str(sample.key_expr))
+        data = sample.payload.to_bytes()
+        if flow not in shapers:
+            return  # a flow this instance does not serve
+        try:
+            copy = decode_command(data)
+        except WireError as exc:
+            pubs[flow].put(data)
+            with cond:
+                stats["forwarded_unparsed"] += 1
+            log.event("forwarded_unparsed", {"flow": flow, "reason": str(exc)}, t=now)
+            return
+        t_in = copy.t_send if now - sc.h <= copy.t_send <= now else now
+        with cond:
+            d = shapers[flow].admit(copy.k, t_in)
+            stats["admitted"] += 1
+            if d.lost:
+                stats["lost"] += 1
+            else:
+                payloads[id(d)] = data
+                if d.t_out <= now:  # due already (a zero delay): forward from here, at once
+                    for due in shapers[flow].pop_due(now):
+                        release(due, payloads.pop(id(due)))
+                else:
+                    cond.notify()
+        log.emit(flow_topic(flow), k=d.k, flow=flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out)
+
+    sub = session.declare_subscriber(f"sdnloop/{cfg.loop}/flow/*/tx", on_copy)
+    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
+    check_not_started(clock, SOURCE)
+    log.event("started", {"flows": flows, "delays": [sc.flows[i - 1].delay for i in flows]}, t=clock.now())
+    end = cfg.end_time
+    with cond:
+        while not stop.is_set() and clock.now() < end:
+            nexts = [t for t in (s.next_release() for s in shapers.values()) if t is not None]
+            t_next = min(nexts) if nexts else None
+            if t_next is None or (t_next - clock.now()) * cfg.time_scale > SPIN_MARGIN_S:
+                wait = 0.05 if t_next is None else (t_next - clock.now()) * cfg.time_scale - SPIN_MARGIN_S
+                cond.wait(min(max(wait, 0.0), 0.05))
+                continue
+            cond.release()  # spin without the lock, so the receiving callback is not held up
+            try:
+                clock.sleep_until(t_next)
+            finally:
+                cond.acquire()
+            now = clock.now()
+            for s in shapers.values():
+                for d in s.pop_due(now):
+                    release(d, payloads.pop(id(d)))
+        stats["unreleased_at_stop"] = sum(len(s) for s in shapers.values())
+    sub.undeclare()
+    err = np.abs(np.array(release_err)) if release_err else np.zeros(1)
+    summary = {**stats, "flows": flows,
+               "release_error_median_us": float(np.median(err) * 1e6),
+               "release_error_p99_us": float(np.percentile(err, 99) * 1e6),
+               "release_error_max_us": float(err.max() * 1e6),
+               "stopped_early": stop.is_set(), **usage.report()}
+    log.event("stopped", {**summary, "records": log.counts([*shaped_topics, TOPIC_EVENT])})
+    return summary

@@ -1,0 +1,106 @@
+"""The plant and its sensor as a Zenoh service: ``x_{j+1} = A_h x_j + B_h v_j`` (eq. (3)).
+
+Theory of operation. The sensor is clock driven (Section II): at ``t0 + j h`` it samples ``x_j`` and
+publishes it on ``sdnloop/<loop>/state`` (the paper's ideal sensor channel) for ``j = 0..steps+d``.
+The actuator applies ``v_j = gamma_{j-d} u_{j-d}`` at the same instant ``t0 + jh`` (the deadline of
+``k = j - d``, an integer number of periods) and tells the plant on ``sdnloop/<loop>/apply``; the
+plant integrates it exactly (zero-order hold, :class:`sdnloop.plant.Plant`) when it takes the next
+sample, one period later. So an apply has a whole period to reach the plant; one that has not
+arrived by then is a fault (recorded as an ``apply_missing`` event) and the plant sees zero input,
+as a real plant would with a silent actuator. Before ``j = d`` no command can have arrived:
+``u_{-d} = ... = u_{-1} = 0``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from sdnloop.clock import WallClock
+from sdnloop.errors import LogError
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_EVENT, TOPIC_STATE, parse_record
+from sdnloop.plant import Plant
+from sdnloop.runtime import (
+    APPLY_KEY,
+    LiveConfig,
+    ServiceLog,
+    StopFlag,
+    StopRequested,
+    Usage,
+    check_not_started,
+    serve_t0,
+    wait_until,
+)
+from sdnloop.session import control_publisher
+from sdnloop.wire import StateSample, encode, state_key
+
+SOURCE = "plant"
+
+
+def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+    """Sample, publish and integrate until ``x_{steps+d}``; return a summary."""
+    from controller.discretize import discretize
+
+    usage = Usage()
+    sc = cfg.scenario
+    arr = sc.arrays()
+    A_h, B_h = discretize(arr["A"], arr["B"], sc.h)
+    rng = np.random.default_rng([cfg.seed, 0])
+    plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
+    start_delay = cfg.options.get("start_delay", sc.run.start_delay)
+    t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
+    clock = WallClock(t0, cfg.time_scale)
+    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    queryable = serve_t0(session, cfg.loop, t0)  # for services started without --t0
+    applies: dict[int, tuple[float, ...]] = {}
+    lock = threading.Lock()
+    faults = {"bad_apply": 0, "apply_missing": 0, "apply_late": 0}
+    last_j = [0]
+
+    def on_apply(sample: zenoh.Sample) -> None:
+        try:
+            rec = parse_record(TOPIC_APPLY, sample.payload.to_bytes())
+        except LogError as exc:
+            faults["bad_apply"] += 1
+            log.event("bad_apply", str(exc))
+            return
+        j = rec.k + sc.d  # the interval [jh, (j+1)h) this input is held over
+        with lock:
+            if j < last_j[0]:  # the plant already integrated past it
+                faults["apply_late"] += 1
+                log.event("apply_late", {"k": rec.k, "t_applied": rec.t_applied})
+                return
+            applies[j] = tuple(rec.u)
+
+    pub = control_publisher(session, state_key(cfg.loop))
+    sub = session.declare_subscriber(APPLY_KEY.format(loop=cfg.loop), on_apply)
+    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
+    check_not_started(clock, SOURCE)
+    log.event("started", {"t0": t0, "steps": cfg.steps}, t=clock.now())
+    last = cfg.steps + sc.d
+    stopped_early = False
+    try:
+        for j in range(last + 1):
+            wait_until(clock, j * sc.h, stop)
+            if j > 0:
+                with lock:
+                    v = applies.pop(j - 1, None)
+                    last_j[0] = j
+                if v is None and j - 1 - sc.d >= 0:
+                    faults["apply_missing"] += 1
+                    log.event("apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
+                plant.step(v)
+            x = [float(c) for c in plant.x]
+            pub.put(encode(StateSample(loop=cfg.loop, k=j, t=j * sc.h, x=x, seq=j)))
+            log.emit(TOPIC_STATE, k=j, t=j * sc.h, x=x)
+    except StopRequested:
+        stopped_early = True
+    summary = {"samples": plant.k + 1, "x_final": plant.x.tolist(), **faults,
+               "stopped_early": stopped_early, "t0": t0, **usage.report()}
+    log.event("stopped", {**summary, "records": log.counts([TOPIC_STATE, TOPIC_EVENT])})
+    sub.undeclare()
+    queryable.undeclare()
+    return summary

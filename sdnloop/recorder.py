@@ -1,0 +1,108 @@
+"""The record service: every service's log stream into the run's one MCAP file.
+
+The run log is the evidence that the loop kept the paper's rules (Section III-A): each sample,
+command, shaped copy, arrival and application. Services publish their records, numbered per topic,
+on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK`` (a full queue blocks the
+sender instead of dropping); the recorder subscribes to ``sdnloop/<loop>/log/*``, queues what
+arrives (the Zenoh callback only enqueues) and writes it from one thread through
+:class:`sdnloop.log.writer.RunLogWriter`, which completes a chunk at least every
+``flush_interval_s``, so a killed recorder loses at most that much (``sdnloop recover``).
+
+Stopping (SIGINT/SIGTERM, or ``--sources`` all reported ``stopped``): the recorder drains what is
+still in flight, until every source that started has sent its ``stopped`` event or nothing has
+come for ``quiet_s`` (bounded by ``drain_s``), then finalises the file and checks the sequence
+numbers of every (source, topic) for gaps.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import zenoh
+
+from sdnloop.errors import LogError
+from sdnloop.log.contract import TOPIC_EVENT, TOPIC_META, decode_envelope, make_meta
+from sdnloop.log.writer import RunLogWriter
+from sdnloop.runtime import LiveConfig, StopFlag, Usage, fetch_t0
+from sdnloop.wire import log_all_key
+
+SOURCE = "recorder"
+
+
+def default_log_path(loop: str) -> Path:
+    return Path("logs") / f"{loop}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Path | None = None, *,
+               expect_sources: set[str] | None = None, flush_interval_s: float = 1.0,
+               quiet_s: float = 0.5, drain_s: float = 5.0, ready: threading.Event | None = None) -> dict:
+    """Record until stopped (or until every source in ``expect_sources`` has stopped)."""
+    usage = Usage()
+    path = Path(out) if out is not None else default_log_path(cfg.loop)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_log(sample: zenoh.Sample) -> None:
+        inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)
+    writer = RunLogWriter(path, flush_interval_s=flush_interval_s, source=SOURCE)
+    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
+    options = {k: v for k, v in cfg.options.items() if isinstance(v, int | float | str | bool | list)}
+    options["steps"] = cfg.steps
+    writer.write(TOPIC_META, make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0,
+                                       time_scale=cfg.time_scale, options=options))
+    if ready is not None:
+        ready.set()
+    started_sources: set[str] = set()
+    stopped_sources: set[str] = set()
+    last_seq: dict[tuple[str, str], int] = {}
+    gaps: dict[str, int] = defaultdict(int)
+    bad = 0
+    written = 0
+    last_rx = time.monotonic()
+    drain_deadline: float | None = None
+    try:
+        while True:
+            if drain_deadline is None and (stop.is_set() or (
+                    expect_sources and expect_sources <= stopped_sources)):
+                drain_deadline = time.monotonic() + drain_s
+            if drain_deadline is not None:
+                everyone_done = started_sources <= stopped_sources
+                quiet = time.monotonic() - last_rx >= quiet_s
+                if (everyone_done and inbox.empty()) or (quiet and inbox.empty()) \
+                        or time.monotonic() > drain_deadline:
+                    break
+            try:
+                key, payload = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            last_rx = time.monotonic()
+            source = key.rsplit("/", 1)[-1]
+            try:
+                topic, record, log_ns, pub_ns = decode_envelope(payload)
+            except LogError:
+                bad += 1
+                continue
+            prev = last_seq.get((source, topic), -1)  # every source numbers from 0
+            if record.seq != prev + 1:
+                gaps[f"{source}:{topic}"] += max(record.seq - prev - 1, 0)
+            last_seq[(source, topic)] = max(record.seq, prev)
+            writer.write(topic, record, log_ns, publish_time_ns=pub_ns, source=source)
+            written += 1
+            if topic == TOPIC_EVENT:
+                kind = record.kind
+                if kind == "started":
+                    started_sources.add(source)
+                elif kind == "stopped":
+                    stopped_sources.add(source)
+    finally:
+        sub.undeclare()
+        writer.close()
+    return {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
+            "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
+            "missing_stopped": sorted(started_sources - stopped_sources), **usage.report()}

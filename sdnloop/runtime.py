@@ -1,0 +1,203 @@
+"""What every live service of the loop shares: its log stream, the run's ``t0``, stopping.
+
+The paper's timing (Section III-A) is a common time base: samples at ``kh``, deadlines at
+``kh + dh``. Every service therefore maps model time through the same ``t0`` (the wall instant of
+model time 0, Unix seconds; see :mod:`sdnloop.clock`). The launcher passes ``--t0`` to each process;
+a service started by hand without it asks the plant (the clock-driven sensor, which chooses ``t0``)
+on the start key ``sdnloop/<loop>/start``.
+
+Logging: a service never writes files. :class:`ServiceLog` numbers its records per topic
+(:class:`sdnloop.log.contract.Sequencer`) and puts each, in its envelope, on
+``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the recorder writes them into the
+run's one MCAP file. A service ends with a ``stopped`` event carrying its record counts, so the
+recorder knows when it has everything.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from sdnloop.clock import WallClock
+from sdnloop.errors import InputError, SdnloopError
+from sdnloop.log.contract import TOPIC_EVENT, Sequencer, encode_envelope
+from sdnloop.scenario import Scenario
+from sdnloop.wire import log_key
+
+START_KEY = "sdnloop/{loop}/start"
+APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at each deadline
+
+
+@dataclass
+class LiveConfig:
+    """One service's view of the run: scenario, loop id, length, time base, seed, options."""
+
+    scenario: Scenario
+    loop: str
+    steps: int
+    time_scale: float
+    seed: int
+    t0: float | None = None  # wall instant of model time 0; None: agree on the start key
+    key: bytes | None = None  # HMAC key for the control path; None: authentication off
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def end_time(self) -> float:
+        """Model time after which no service has anything left to do: one period after the last
+        sample ``x_{steps+d}`` (the effect of the last command ``u_{steps-1}``)."""
+        return (self.steps + self.scenario.d + 1) * self.scenario.h
+
+
+class StopRequested(SdnloopError):
+    """SIGINT or SIGTERM arrived while a service was waiting."""
+
+
+class ServiceLog:
+    """One service's log records, numbered and published to the recorder (thread-safe)."""
+
+    def __init__(self, session: zenoh.Session, loop: str, source: str,
+                 clock: WallClock | None = None) -> None:
+        self.source = source
+        self.clock = clock
+        self._seq = Sequencer()
+        self._lock = threading.Lock()
+        self._pub = session.declare_publisher(log_key(loop, source),
+                                              congestion_control=zenoh.CongestionControl.BLOCK,
+                                              reliability=zenoh.Reliability.RELIABLE,
+                                              priority=zenoh.Priority.DATA)
+
+    def emit(self, topic: str, log_time_ns: int | None = None, **fields: Any) -> None:
+        """Build the record for ``topic`` (next ``seq``), and publish it with its log time."""
+        t_ns = time.time_ns() if log_time_ns is None else log_time_ns
+        with self._lock:
+            record = self._seq.make(topic, **fields)
+            self._pub.put(encode_envelope(topic, record, t_ns))
+
+    def event(self, kind: str, detail: str | dict = "", t: float | None = None) -> None:
+        if isinstance(detail, dict):
+            detail = json.dumps(detail, sort_keys=True, allow_nan=False, default=float)
+        if t is None:
+            t = self.clock.now() if self.clock is not None else 0.0
+        self.emit(TOPIC_EVENT, kind=kind, detail=f"{self.source}: {detail}" if detail else self.source, t=t)
+
+    def counts(self, topics: list[str]) -> dict[str, int]:
+        return {t: self._seq.count(t) for t in topics}
+
+    def wait_for_recorder(self, timeout_s: float) -> bool:
+        """Wait until a recorder subscribes to this stream (so early records are not lost)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self._pub.matching_status.matching:
+                return True
+            time.sleep(0.01)
+        return False
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; the services check it between steps and in every wait."""
+
+    def __init__(self, install: bool = True) -> None:
+        self._event = threading.Event()
+        self.signal: int | None = None
+        if install:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._handler)
+
+    def _handler(self, signum, _frame) -> None:
+        self.signal = signum
+        self._event.set()
+
+    def set(self) -> None:
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+
+def wait_until(clock: WallClock, t_model: float, stop: StopFlag, spin_margin_s: float = 0.002) -> float:
+    """Wait for model time ``t_model``; raise :class:`StopRequested` if stopped meanwhile.
+
+    The coarse part waits on the stop flag (so a signal ends it at once); the last ``spin_margin_s``
+    wall seconds go to :meth:`WallClock.sleep_until` (sleep, then spin).
+    """
+    while True:
+        if stop.is_set():
+            raise StopRequested("stop requested")
+        remaining = (t_model - clock.now()) * clock.time_scale
+        if remaining <= spin_margin_s:
+            return clock.sleep_until(t_model)
+        stop.wait(min(remaining - spin_margin_s, 0.1))
+
+
+def serve_t0(session: zenoh.Session, loop: str, t0: float) -> zenoh.Queryable:
+    """Answer queries on the start key with ``{"t0": ...}`` (the plant does this)."""
+    payload = json.dumps({"t0": t0})
+
+    def reply(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, payload)
+
+    return session.declare_queryable(START_KEY.format(loop=loop), reply)
+
+
+def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, timeout_s: float = 60.0) -> float:
+    """Ask the start key for the run's ``t0`` until someone answers (bounded by ``timeout_s``)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not stop.is_set():
+        for reply in session.get(START_KEY.format(loop=loop), timeout=1.0):
+            if reply.ok is not None:
+                try:
+                    return float(json.loads(reply.ok.payload.to_string())["t0"])
+                except (ValueError, KeyError, TypeError):
+                    continue
+        stop.wait(0.1)
+    if stop.is_set():
+        raise StopRequested("stop requested")
+    raise InputError(f"--t0: not given and no plant answered on {START_KEY.format(loop=loop)} "
+                     f"within {timeout_s:g} s")
+
+
+def check_not_started(clock: WallClock, service: str, slack_s: float = 0.0) -> None:
+    """Refuse to join a run whose ``t0`` has passed: its first deadlines are already missed."""
+    late_s = clock.now() * clock.time_scale
+    if late_s > slack_s:
+        raise SdnloopError(f"{service}: the run started {late_s:.3f} s ago (t0={clock.t0_wall:.3f}); "
+                           "start the services before t0 (a later --t0, or a larger run.start_delay)")
+
+
+class Usage:
+    """CPU and memory of this process since construction (getrusage and /proc)."""
+
+    def __init__(self) -> None:
+        self.t_wall = time.monotonic()
+        self.cpu0 = self._cpu()
+
+    @staticmethod
+    def _cpu() -> float:
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        return ru.ru_utime + ru.ru_stime
+
+    def report(self) -> dict[str, float]:
+        cpu = self._cpu() - self.cpu0
+        elapsed = max(time.monotonic() - self.t_wall, 1e-9)
+        rss_kib = 0.0
+        try:
+            with open(f"/proc/{os.getpid()}/status", encoding="ascii") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        rss_kib = float(line.split()[1])
+        except OSError:
+            pass
+        maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return {"cpu_s": round(cpu, 4), "cpu_share": round(cpu / elapsed, 4),
+                "rss_mib": round(rss_kib / 1024.0, 2), "max_rss_mib": round(maxrss / 1024.0, 2)}

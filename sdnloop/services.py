@@ -1,0 +1,225 @@
+"""The live-loop commands: ``sdnloop plant|controller|pathsim|actuator|record|router``.
+
+Each runs one service of the paper's loop (Fig. 1-2; Section III-A) as its own process over Zenoh:
+the plant with its clock-driven sensor, the decision-maker, the SDN flows, the event-driven
+actuator, the recorder; ``router`` is a plain Zenoh router for multi-host setups. All services of
+a run must agree on the scenario, the loop id, ``--steps``, ``--time-scale`` and ``t0`` (give the same
+``--t0 UNIX_SECONDS`` to each, or start the plant first and let the others ask it). SIGINT and
+SIGTERM end a service cleanly: it reports a summary and its log records are complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from sdnloop.cli import Result
+from sdnloop.errors import InputError
+from sdnloop.matrices import parse_vector
+from sdnloop.runtime import LiveConfig, StopFlag
+from sdnloop.scenario import load_scenario
+from sdnloop.session import SessionOptions, add_session_arguments, open_session
+
+SERVICES = ("plant", "controller", "pathsim", "actuator", "record")
+
+
+# -- arguments ----------------------------------------------------------------------------------
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """What every service of a run shares: scenario, loop id, length, time base, seed, t0."""
+    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
+    parser.add_argument("--loop", metavar="ID", help="loop id in the Zenoh keys (default: the scenario's)")
+    parser.add_argument("--steps", type=int, metavar="N", help="commands u_0..u_{N-1} (default: scenario)")
+    parser.add_argument("--time-scale", type=float, metavar="S", help="wall seconds per model second")
+    parser.add_argument("--seed", type=int, help="seed of the plant noise and of every flow's delays")
+    parser.add_argument("--t0", type=float, metavar="UNIX_SECONDS",
+                        help="wall time of model time 0 (default: the plant picks it, others ask it)")
+    add_session_arguments(parser)
+
+
+def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("authentication of the control path")
+    g.add_argument("--key", metavar="SOURCE",
+                   help="HMAC-SHA256 key: a file, or env:NAME (default: $SDNLOOP_HMAC_KEY)")
+    g.add_argument("--no-auth", action="store_true", help="send/accept unsigned commands")
+
+
+def configure_plant(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--start-delay", type=float, metavar="S",
+                        help="without --t0: wall seconds from now to t0 (default: run.start_delay)")
+
+
+def configure_controller(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    _add_auth_arguments(parser)
+    parser.add_argument("--K", metavar="GAIN", help="gain on the predicted state (default: the design)")
+    parser.add_argument("--design-p", type=float, metavar="P",
+                        help="design the gain for dropout rate P instead of the flows' own")
+
+
+def configure_pathsim(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--flows", metavar="LIST", help="serve only these flows, e.g. 1,3 (default: all)")
+
+
+def configure_actuator(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    _add_auth_arguments(parser)
+    parser.add_argument("--watchdog", type=int, metavar="N", help="alarm after N consecutive dropouts")
+    parser.add_argument("--safe-input", metavar="VEC", help="input to apply once the watchdog fired")
+
+
+def configure_record(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--out", metavar="PATH", help="the MCAP file (default: logs/<loop>-<time>.mcap)")
+    parser.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
+                        help="most wall seconds of records a killed recorder loses (default 1)")
+    parser.add_argument("--sources", metavar="LIST",
+                        help="stop by itself once these sources reported 'stopped', e.g. plant,actuator")
+
+
+def configure_router(parser: argparse.ArgumentParser) -> None:
+    add_session_arguments(parser)
+
+
+# -- building a service's configuration ---------------------------------------------------------------
+def live_config(args: argparse.Namespace) -> LiveConfig:
+    """Scenario plus flags, validated before any session opens (one-line errors)."""
+    overrides = {"run.steps": args.steps, "run.time_scale": args.time_scale, "run.seed": args.seed,
+                 "run.loop": args.loop}
+    sc = load_scenario(args.scenario, overrides)
+    if args.t0 is not None and not (args.t0 > 0 and args.t0 < 1e11):
+        raise InputError(f"--t0: expected Unix seconds, got {args.t0!r}")
+    return LiveConfig(scenario=sc, loop=sc.run.loop, steps=sc.run.steps, time_scale=sc.run.time_scale,
+                      seed=sc.run.seed, t0=args.t0)
+
+
+def resolve_key(args: argparse.Namespace) -> bytes | None:
+    """The control path's HMAC key; authentication is off only when asked (``--no-auth``)."""
+    from sdnloop.wire import KEY_ENV_VAR, load_key
+
+    if args.no_auth:
+        if args.key:
+            raise InputError("--no-auth: cannot be combined with --key")
+        return None
+    if args.key:
+        return load_key(args.key)
+    import os
+
+    if os.environ.get(KEY_ENV_VAR):
+        return load_key(None)
+    raise InputError(f"key: no HMAC key for the control path; give --key FILE|env:NAME, set {KEY_ENV_VAR}, "
+                     "or turn authentication off with --no-auth")
+
+
+def _parse_flows(text: str | None, m: int) -> list[int] | None:
+    if not text:
+        return None
+    try:
+        flows = sorted({int(t) for t in text.split(",") if t.strip()})
+    except ValueError:
+        raise InputError(f"--flows: expected flow numbers like 1,3, got {text!r}") from None
+    if not flows or flows[0] < 1 or flows[-1] > m:
+        raise InputError(f"--flows: expected flow numbers in 1..{m}, got {text!r}")
+    return flows
+
+
+def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result:
+    """Open the session, run ``body(cfg, session, stop)``, close; the summary is the result."""
+    sys.setswitchinterval(2e-4)  # hand the GIL over fast: Zenoh callbacks must not wait 5 ms
+    stop = StopFlag()
+    session = open_session(SessionOptions.from_args(args))
+    try:
+        summary = body(cfg, session, stop)
+        time.sleep(0.05)  # let the last BLOCK puts leave before the session goes
+    finally:
+        session.close()
+    summary = {"service": name, "loop": cfg.loop, **summary}
+    if stop.signal is not None:
+        summary["signal"] = stop.signal
+    return Result(payload=summary, text=_text(summary))
+
+
+def _text(summary: dict) -> str:
+    return " ".join(f"{k}={json.dumps(v, default=str)}" for k, v in summary.items())
+
+
+# -- commands --------------------------------------------------------------------------------------
+def run_plant(args: argparse.Namespace) -> Result:
+    from sdnloop.plant_service import run_plant as body
+
+    cfg = live_config(args)
+    if args.start_delay is not None:
+        if not args.start_delay >= 0:
+            raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay!r}")
+        cfg.options["start_delay"] = args.start_delay
+    return _serve("plant", args, cfg, body)
+
+
+def run_controller(args: argparse.Namespace) -> Result:
+    from controller.service import gain_for
+    from controller.service import run_controller as body
+
+    cfg = live_config(args)
+    cfg.key = resolve_key(args)
+    cfg.options.update(K=args.K, design_p=args.design_p)
+    gain_for(cfg)  # a scenario without a gain fails here, before any session opens
+    return _serve("controller", args, cfg, body)
+
+
+def run_pathsim(args: argparse.Namespace) -> Result:
+    from pathsim.service import run_pathsim as body
+
+    cfg = live_config(args)
+    cfg.options["flows"] = _parse_flows(args.flows, cfg.scenario.m)
+    return _serve("pathsim", args, cfg, body)
+
+
+def run_actuator(args: argparse.Namespace) -> Result:
+    from actuator.service import run_actuator as body
+
+    cfg = live_config(args)
+    cfg.key = resolve_key(args)
+    if args.watchdog is not None and args.watchdog < 1:
+        raise InputError(f"--watchdog: expected an integer >= 1, got {args.watchdog}")
+    safe = None
+    if args.safe_input is not None:
+        safe = parse_vector(args.safe_input, "--safe-input", length=cfg.scenario.q).tolist()
+        if args.watchdog is None:
+            raise InputError("--safe-input: needs --watchdog N (when to switch to it)")
+    cfg.options.update(watchdog=args.watchdog, safe_input=safe)
+    return _serve("actuator", args, cfg, body)
+
+
+def run_record(args: argparse.Namespace) -> Result:
+    from sdnloop.recorder import run_record as record
+
+    cfg = live_config(args)
+    if not args.flush_interval > 0:
+        raise InputError(f"--flush-interval: expected seconds > 0, got {args.flush_interval!r}")
+    sources = set(args.sources.split(",")) if args.sources else None
+    if sources and not sources <= set(SERVICES):
+        raise InputError(f"--sources: expected names among {', '.join(SERVICES)}, got {args.sources!r}")
+
+    def body(cfg, session, stop):
+        return record(cfg, session, stop, args.out, expect_sources=sources,
+                      flush_interval_s=args.flush_interval)
+
+    return _serve("record", args, cfg, body)
+
+
+def run_router(args: argparse.Namespace) -> Result:
+    """A Zenoh router: services on other hosts connect to it (``--connect tcp/HOST:PORT``)."""
+    stop = StopFlag()
+    opts = SessionOptions.from_args(args, mode="router")
+    session = open_session(opts)
+    try:
+        print(f"sdnloop router: listening on {opts.listen or 'the default endpoints'}", file=sys.stderr,
+              flush=True)
+        while not stop.wait(0.2):
+            pass
+    finally:
+        session.close()
+    return Result(payload={"service": "router", "listen": opts.listen}, text="router stopped")
