@@ -9,21 +9,14 @@ obeys ``s+ = [(a + (1-p) b k)^2 + p(1-p) a^{2d} b^2 k^2] s``; minimising the bra
 ``p a^{2d+2} / (1 - p + p a^{2d})``, which is < 1 iff ``p < p_max``.
 
 Vector plants (the paper leaves them to Lemma 2's existence statement): with ``v = (1-p) u`` the
-predictor system is ``y+ = A y + B v + w A^d B v``, ``var w = s2 = p/(1-p)``, so the stabilizable ``p``
-form an interval ``[0, p_max)``. Mean-square stabilizability at ``s2`` is decided by the Bellman map
-of the second moment (the Riccati map with ``Q = R = 0``), which is monotone and homogeneous:
-
-    T(X) = min_K L_K(X) = A'XA - A'XB (B'XB + s2 B_d'X B_d)^+ B'XA,   B_d = A^d B,
-    L_K(X) = (A + BK)'X(A + BK) + s2 (B_d K)'X(B_d K).
-
-Certificates (Collatz-Wielandt bounds for positive maps), from a normalised power iteration on T:
-if ``T(X) <= lam X`` with ``X > 0`` and ``lam < 1``, the minimising gain ``K`` has ``L_K(X) <= lam X``,
-so its mean-square radius is ``<= lam < 1`` (stabilizable); if ``T(X) >= lam X`` with ``X >= 0``,
-``X != 0`` and ``lam > 1``, then every ``L_K(X) >= T(X) >= lam X``, so no gain has radius < 1 (not
-stabilizable). Bisection on ``p`` with these two certificates gives a bracket ``[lower, upper]`` whose
-ends are both certified; ``accuracy`` is its width. The scalar case of ``T(x) = x`` is the closed form
-above, which the tests check. Lemma 1's Riccati (``controller.riccati.solve_dare``) converging below
-``p_max`` and failing above it is checked independently in the tests.
+predictor system is ``y+ = A y + B v + w A^d B v``, ``var w = p/(1-p)``, increasing in ``p``, so the
+stabilizable ``p`` form an interval ``[0, p_max)`` and bisection applies. "Stabilizable at p" means:
+Lemma 1's Riccati (Q = I, R = I) converges with its checks passed (residual, P > 0) AND its gain has
+mean-square radius < 1 (dense eigenvalues of the second-moment operator). So the lower end of the
+final bracket is certified by an explicit gain; the upper end is where the Riccati recursion was
+unbounded or did not settle within its budget (near ``p_max`` the recursion slows down, so the upper
+end is not a proof). ``accuracy`` is the bracket width. The tests check the method against the
+scalar closed form and Theorem 4 (decoupled plants), and against a Collatz-Wielandt lower bound.
 
 Only the unstable modes matter: in a real Schur basis with the stable eigenvalues first,
 ``A = Z [[T_s, T_su], [0, T_u]] Z'``, the unstable block ``y_u+ = T_u y_u + B_u v + w T_u^d B_u v``
@@ -40,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import eigh, schur
 
-from controller.riccati import _check
+from controller.riccati import NotStabilizable, _check, solve_dare
 
 # eigenvalues with modulus below this count as stable (asymptotic mean-square stability)
 _STABLE = 1.0 - 1e-10
@@ -65,6 +58,7 @@ class PmaxResult:
     unstable_modes: int
     steps: int = 0
     certificate_radius: float | None = None
+    upper_certified: bool = False
     note: str = ""
 
 
@@ -100,75 +94,26 @@ def unstable_part(A_h, B_h) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t[n_stable:, n_stable:], (z.T @ b)[n_stable:], z
 
 
-def _compress_inputs(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(B_r, V)`` with ``B = B_r V'`` and ``B_r`` of full column rank: same input directions."""
-    if not np.any(b):
-        return np.zeros((b.shape[0], 0)), np.zeros((b.shape[1], 0))
-    u, s, vt = np.linalg.svd(b, full_matrices=False)
-    r = int(np.sum(s > s[0] * 1e-12))
-    return u[:, :r] * s[:r], vt[:r].T
-
-
-@dataclass(frozen=True)
-class Verdict:
-    """Mean-square stabilizability at one dropout rate, with its certificate.
-
-    ``stabilizable``: True, False, or None (undecided within the iteration budget: ``p`` lies within
-    rounding of ``p_max``); ``bound``: the certified radius bound (upper bound < 1 when True, lower
-    bound > 1 when False); ``K``: for True, a gain on the predicted state with radius <= bound.
-    """
-
-    stabilizable: bool | None
-    bound: float
-    iterations: int
-    K: np.ndarray | None = None
-
-
-def bellman_verdict(A_h, B_h, p: float, d: int, max_iter: int = 5000) -> Verdict:
-    """Decide mean-square stabilizability at dropout rate ``p`` by the certificates described above."""
+def stabilizable(A_h, B_h, p: float, d: int, warm_start=None, max_iter: int = 4000):
+    """``(yes, radius, K, P)``: Lemma 1's Riccati (Q = I, R = I) at ``p`` and the gain's mean-square
+    radius; when not, ``(False, certified, None, None)`` with ``certified`` True if a Collatz-Wielandt
+    bound proved it. ``warm_start``: the solution at a smaller ``p`` (a lower bound, so the recursion stays
+    monotone)."""
     a = np.asarray(A_h, dtype=float)
-    b_full = np.asarray(B_h, dtype=float)
-    n = a.shape[0]
-    moduli = np.abs(np.linalg.eigvals(a)) if n else np.zeros(0)
-    if n == 0 or np.all(moduli < _STABLE):
-        return Verdict(True, float(np.max(moduli, initial=0.0)) ** 2, 0, np.zeros((b_full.shape[1], n)))
-    if p >= 1.0:
-        return Verdict(False, float(np.max(moduli)) ** 2, 0)
-    b, v = _compress_inputs(b_full)
-    if b.shape[1] == 0:
-        return Verdict(False, float(np.max(moduli)) ** 2, 0)
-    s2 = p / (1.0 - p)
-    bd = np.linalg.matrix_power(a, d) @ b
-    x = np.eye(n)
-    eye = np.eye(n)
-    for it in range(1, max_iter + 1):
-        phi = b.T @ x @ b + s2 * (bd.T @ x @ bd)
-        ell = b.T @ x @ a
-        k = -np.linalg.lstsq(phi, ell, rcond=None)[0]
-        acl = a + b @ k
-        noise = bd @ k
-        # T(X) = L_K(X) at the minimising K (written as L_K for symmetry and positivity)
-        y = acl.T @ x @ acl + s2 * (noise.T @ x @ noise)
-        y = 0.5 * (y + y.T)
-        ratios = eigh(y, x, eigvals_only=True)
-        lam_lo, lam_hi = float(ratios[0]), float(ratios[-1])
-        if lam_hi < 1.0 - 1e-12:
-            return Verdict(True, lam_hi, it, (1.0 - p) ** -1 * (v @ k) if p < 1 else None)
-        if lam_lo > 1.0 + 1e-12:
-            return Verdict(False, lam_lo, it)
-        if lam_hi - lam_lo < 1e-13:
-            return Verdict(None, 0.5 * (lam_lo + lam_hi), it)
-        # normalised power step; the small multiple of I keeps X positive definite
-        x = y / np.trace(y) + 1e-12 * eye
-    return Verdict(None, 0.5 * (lam_lo + lam_hi), max_iter)
+    b = np.asarray(B_h, dtype=float)
+    try:
+        sol = solve_dare(a, b, np.eye(a.shape[0]), np.eye(b.shape[1]), p, d, warm_start=warm_start,
+                         max_iter=max_iter)
+    except NotStabilizable as exc:
+        return False, exc.certified, None, None
+    return sol.ms_radius < 1.0, sol.ms_radius, sol.K, sol.P
 
 
-def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-9) -> PmaxResult:
+def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-7) -> PmaxResult:
     """The maximum tolerable dropout rate for ``(A_h, B_h)`` and application time ``d h``.
 
     ``method``: ``"auto"`` (closed form for scalar plants, bisection otherwise), ``"closed-form"``
-    (scalar only), ``"bisection"`` (any plant, certified bracket). ``tol``: bracket width at which
-    bisection stops.
+    (scalar only), ``"bisection"`` (any plant). ``tol``: the bracket width at which bisection stops.
     """
     a, b, _, d, _, _ = _check(A_h, B_h, 0.0, d)
     n = a.shape[0]
@@ -195,28 +140,40 @@ def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-9) -> PmaxR
 
 def _bisect(a, b, d, unstable, tol) -> PmaxResult:
     t_u, b_u, _ = unstable_part(a, b)
-    first = bellman_verdict(t_u, b_u, 0.0, d)
-    if first.stabilizable is not True:
+    ok, rad_lo, _, warm = stabilizable(t_u, b_u, 0.0, d)
+    if not ok:
         return PmaxResult(0.0, "bisection", 0.0, 0.0, 0.0, unstable, steps=1,
                           note="not stabilizable even without dropouts (an unstable mode is uncontrollable)")
-    lo, hi, steps = 0.0, 1.0, 1
-    rad_lo, rad_hi = first.bound, None
-    undecided = False
-    while hi - lo > tol and steps < 200:
+    if float(np.max(np.abs(np.linalg.eigvals(t_u)))) <= 1.0 + 1e-12:
+        return PmaxResult(1.0, "bisection", 0.0, 1.0, 1.0, unstable,
+                          note="marginal modes only (|lambda| = 1): every p < 1 is tolerated, p = 1 is not")
+    lo, hi, steps, hi_certified = 0.0, 1.0, 1, True  # p = 1: no input ever arrives
+    while hi - lo > tol and steps < 100:
         mid = 0.5 * (lo + hi)
-        verdict = bellman_verdict(t_u, b_u, mid, d)
+        ok, rad, _, sol_p = stabilizable(t_u, b_u, mid, d, warm_start=warm)
         steps += 1
-        if verdict.stabilizable is True:
-            lo, rad_lo = mid, verdict.bound
-        elif verdict.stabilizable is False:
-            hi, rad_hi = mid, verdict.bound
+        if ok:
+            lo, rad_lo, warm = mid, rad, sol_p
         else:
-            undecided = True  # mid is within rounding of p_max: the bracket is as tight as it gets
-            break
-    hi_txt = "p = 1 (no input ever arrives)" if rad_hi is None else f"radius >= {rad_hi:.12f} for every gain"
-    note = (f"bisection on the {unstable}-dimensional unstable part with certified ends: lower p has a gain "
-            f"with mean-square radius <= {rad_lo:.12f}, upper p: {hi_txt}")
-    if undecided:
-        note += "; stopped where the certificates meet rounding"
+            hi, hi_certified = mid, bool(rad)
+    upper = ("every gain has mean-square radius > 1 (Collatz-Wielandt bound)" if hi_certified
+             else "the Riccati recursion did not settle within its budget (not a proof)")
+    note = (f"bisection on the {unstable}-dimensional unstable part: at the lower end Lemma 1's gain has "
+            f"mean-square radius {rad_lo:.9f} < 1; at the upper end {upper}")
     return PmaxResult(0.5 * (lo + hi), "bisection", hi - lo, lo, hi, unstable, steps=steps,
-                      certificate_radius=rad_lo, note=note)
+                      certificate_radius=rad_lo, upper_certified=hi_certified, note=note)
+
+
+def collatz_wielandt_lower_bound(A_h, B_h, p: float, d: int, X) -> float:
+    """A lower bound on the mean-square radius of EVERY gain at ``p``: the largest ``lam`` with
+    ``T(X) >= lam X`` for the PSD ``X > 0`` given, ``T(X) = min_K L_K(X)`` (the Riccati map with
+    ``Q = R = 0``). If it exceeds 1, no gain stabilizes (``L_K^j(X) >= lam^j X`` for all K)."""
+    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    x = np.asarray(X, dtype=float)
+    bd = np.linalg.matrix_power(a, d) @ b
+    c = p * (1.0 - p)
+    phi = (1 - p) ** 2 * (b.T @ x @ b) + c * (bd.T @ x @ bd)
+    k = -np.linalg.lstsq(phi, (1 - p) * (b.T @ x @ a), rcond=None)[0]
+    acl, noise = a + (1 - p) * b @ k, bd @ k
+    y = acl.T @ x @ acl + c * (noise.T @ x @ noise)
+    return float(eigh(0.5 * (y + y.T), x, eigvals_only=True)[0])

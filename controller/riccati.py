@@ -32,13 +32,21 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, eigvals, get_lapack_funcs, schur
+from scipy.linalg import LinAlgError, eigh, eigvals, get_lapack_funcs, schur
 
 from sdnloop.errors import InputError, SdnloopError
 
 
 class NotStabilizable(SdnloopError):
-    """The DARE has no stabilizing solution (the loop cannot be stabilized in the mean square)."""
+    """The DARE has no stabilizing solution (the loop cannot be stabilized in the mean square).
+
+    ``certified`` is True when the message carries a proof (a Collatz-Wielandt bound > 1), False
+    when the Riccati recursion merely failed to settle within its budget.
+    """
+
+    def __init__(self, message: str, certified: bool = False):
+        super().__init__(message)
+        self.certified = certified
 
 
 @dataclass(frozen=True)
@@ -302,6 +310,20 @@ class _Dare:
         phi, ell = self.phi_l(x)
         return _sym(self.a.T @ x @ self.a + self.q - ell.T @ np.linalg.solve(phi, ell))
 
+    def homogeneous_lower_bound(self, x):
+        """Largest ``lam`` with ``T(X) >= lam X``, ``T(X) = min_K [Acl'X Acl + c (A^dBK)'X(A^dBK)]``
+        (X > 0). Since ``L_K(X) >= T(X)`` for every K and positive maps keep the order,
+        ``L_K^j(X) >= lam^j X``: every gain has mean-square radius >= lam."""
+        b, bd, p = self.b, self.bd, self.p
+        phi = (1 - p) ** 2 * (b.T @ x @ b) + self.c * (bd.T @ x @ bd)
+        k = -np.linalg.lstsq(phi, (1 - p) * (b.T @ x @ self.a), rcond=None)[0]
+        acl, noise = _closed_loop(self.a, b, k, p, self.d)
+        y = _sym(acl.T @ x @ acl + self.c * (noise.T @ x @ noise))
+        try:
+            return float(eigh(y, x, eigvals_only=True)[0])
+        except LinAlgError:
+            return -np.inf
+
     def evaluate(self, k):
         """Cost matrix of gain k: ``X = Q + K'Rbar K + Acl'X Acl + c (A^dBK)'X(A^dBK)``."""
         acl, noise = _closed_loop(self.a, self.b, k, self.p, self.d)
@@ -324,11 +346,15 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
     x = np.zeros_like(a) if warm_start is None else np.array(warm_start, dtype=float)
     scale = 1.0 + np.linalg.norm(qm) + np.linalg.norm(rm)
     next_try, iters, newton = 8, 0, 0
-    solution = None
-    if warm_start is None:
+    solution, method = None, "value-iteration+newton-kleinman"
+    if warm_start is not None:
+        try:  # the gain of a nearby solution often still stabilizes: Newton from it directly
+            solution, newton = _newton(dare, dare.gain(x), tol)
+            method = "warm-start+newton-kleinman"
+        except (LinAlgError, ValueError):
+            solution = None
+    if solution is None:
         solution, newton, method = _from_standard_dare(dare, tol)
-    else:
-        method = "value-iteration+newton-kleinman"
     while solution is None and iters < max_iter:
         x_new = dare.riccati(x)
         iters += 1
@@ -339,6 +365,13 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
                 f"no gain stabilizes the loop at p={p:.6g}, d={d}")
         settled = np.linalg.norm(x_new - x) <= 1e-9 * max(1.0, nrm)
         x = x_new
+        if iters % 16 == 0:
+            # Collatz-Wielandt: T(X) >= lam X with lam > 1 proves that no gain stabilizes
+            lam = dare.homogeneous_lower_bound(x)
+            if lam > 1.0 + 1e-9:
+                raise NotStabilizable(
+                    f"no gain stabilizes the loop at p={p:.6g}, d={d}: every gain has mean-square radius "
+                    f">= {lam:.9f} (Collatz-Wielandt bound on the Riccati iterate)", certified=True)
         if iters >= next_try or settled:
             next_try = 2 * iters
             try:
