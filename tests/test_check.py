@@ -18,17 +18,14 @@ from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPI
 from sdnloop.log.reader import read_run
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.offline.check import check_run
-from sdnloop.offline.loop_setup import loop_setup
-from sdnloop.offline.simulate import write_virtual_log
-from sdnloop.scenario import scenario_from_dict
+from sdnloop.offline.simulate import simulate_log
 
 PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
          "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
 
 
 def simulated_log(path: Path, raw: dict, steps: int, seed: int) -> Path:
-    setup = loop_setup(scenario_from_dict(raw))
-    write_virtual_log(path, setup, steps, seed)
+    simulate_log(path, raw, steps, seed)
     return path
 
 

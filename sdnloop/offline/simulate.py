@@ -13,6 +13,7 @@ the augmented state (:mod:`controller.second_moment`) - the curve of the paper's
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -103,7 +104,7 @@ def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidenc
 
 
 def write_virtual_log(path: str | Path, setup: LoopSetup, steps: int, seed: int, *, dists=None,
-                      options: dict[str, Any] | None = None):
+                      options: dict[str, Any] | None = None, noise_rng=None):
     """One virtual run written as an MCAP run log (``/run/meta`` first, then every record).
 
     ``/run/meta`` holds the scenario with ``steps``/``seed`` and, in ``options``, the gain and the
@@ -119,13 +120,21 @@ def write_virtual_log(path: str | Path, setup: LoopSetup, steps: int, seed: int,
     opts = {"engine": "virtual", "gain": np.atleast_2d(setup.require_gain()).tolist(),
             "gain_source": setup.gain_source, "design_p": setup.p_model, **(options or {})}
     meta = make_meta(scenario, loop=scenario.run.loop, seed=seed, t0=0.0, time_scale=1.0, options=opts)
-    with RunLogWriter(path, flush_interval_s=None) as writer:
-        writer.write(TOPIC_META, meta, 0, source="simulate")
+    # written beside the target and renamed at the end: a run that fails leaves no plausible half log
+    final = Path(path)
+    partial = final.with_name(final.name + ".partial")
+    try:
+        with RunLogWriter(partial, flush_interval_s=None) as writer:
+            writer.write(TOPIC_META, meta, 0, source="simulate")
 
-        def sink(topic, record, log_time_ns, source):
-            writer.write(topic, record, log_time_ns, source=source)
+            def sink(topic, record, log_time_ns, source):
+                writer.write(topic, record, log_time_ns, source=source)
 
-        return run_virtual_loop(sink=sink, **loop_kwargs(setup, steps, seed, dists))
+            run = run_virtual_loop(sink=sink, noise_rng=noise_rng, **loop_kwargs(setup, steps, seed, dists))
+        os.replace(partial, final)
+    finally:
+        partial.unlink(missing_ok=True)
+    return run
 
 
 def _finite_list(a: np.ndarray) -> list[float | None]:
@@ -170,3 +179,11 @@ def summary_text(p: dict[str, Any]) -> str:
         lines.append(f"{k:>6} {fmt(p['ms_exact'][k]):>16} {fmt(p['ms'][k]):>14}  "
                      f"[{fmt(p['ms_lo'][k])}, {fmt(p['ms_hi'][k])}]")
     return "\n".join(lines)
+
+
+def simulate_log(path: str | Path, scenario, steps: int, seed: int):
+    """Write one virtual run of ``scenario`` (a Scenario or its dict) with its designed gain to ``path``."""
+    from sdnloop.scenario import Scenario, scenario_from_dict
+
+    sc = scenario if isinstance(scenario, Scenario) else scenario_from_dict(scenario)
+    return write_virtual_log(path, loop_setup(sc), steps, seed)

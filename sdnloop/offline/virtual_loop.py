@@ -57,32 +57,47 @@ class VirtualRun:
         return float(1.0 - self.applied.mean()) if self.applied.size else None
 
 
+class ReplayedNoise:
+    """Stands in for the plant's generator: ``normal()`` returns recorded noise vectors in order."""
+
+    def __init__(self, noise: np.ndarray) -> None:
+        self._noise = np.asarray(noise, dtype=float)
+        self._next = 0
+
+    def normal(self, loc=0.0, scale=1.0, size=None) -> np.ndarray:
+        out = self._noise[self._next]
+        self._next += 1
+        return out
+
+
 class ReplayedDelays:
     """A delay "distribution" that hands out recorded delays in order (``inf`` for a lost copy).
 
-    Lets ``resim`` drive the unmodified ``Shaper`` with the realisations of a logged run.
+    Lets ``resim`` drive the unmodified ``Shaper`` with the realisations of a logged run. The shaper
+    may draw ahead in blocks; draws past the recording are lost copies (commands the run never sent).
     """
 
     def __init__(self, delays: Sequence[float]) -> None:
-        self._delays = [float(v) for v in delays]
+        self._delays = np.asarray(delays, dtype=float)
         self._next = 0
 
     def sample(self, rng: np.random.Generator, size: int = 1) -> np.ndarray:
-        if self._next + size > len(self._delays):
-            raise IndexError("no more recorded delays to replay")
-        out = np.array(self._delays[self._next:self._next + size])
-        self._next += size
+        out = np.full(int(size), np.inf)
+        chunk = self._delays[self._next:self._next + int(size)]
+        out[: chunk.size] = chunk
+        self._next += int(size)
         return out
 
 
 def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
                      seed: int, loop: str = "loop1", noise_std: float = 0.0, sink: Sink | None = None,
-                     time_scale: float = 1.0, t0_wall: float = 0.0) -> VirtualRun:
+                     time_scale: float = 1.0, t0_wall: float = 0.0, noise_rng=None) -> VirtualRun:
     """Run ``steps`` periods (samples ``x_0..x_steps``) and return the trace; records go to ``sink``.
 
     ``dists`` holds one delay distribution per flow (or :class:`ReplayedDelays`). ``seed`` seeds one
     independent stream per flow and one for the plant's noise (``SeedSequence.spawn``).
     Log times are ``t0_wall + t * time_scale`` in Unix nanoseconds, as a live run at that scale.
+    ``noise_rng`` replaces the plant's noise generator (``resim`` replays a log's noise with it).
     """
     A_h = np.atleast_2d(np.asarray(A_h, dtype=float))
     B_h = np.atleast_2d(np.asarray(B_h, dtype=float))
@@ -90,7 +105,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     m = len(dists)
     streams = np.random.SeedSequence(seed).spawn(m + 1)
     clock = VirtualClock(0.0)
-    plant = Plant(A_h, B_h, x0, noise_std, np.random.default_rng(streams[m]))
+    plant = Plant(A_h, B_h, x0, noise_std, noise_rng or np.random.default_rng(streams[m]))
     policy = PredictorPolicy(A_h, B_h, K, p_model, d)
     shapers = [Shaper(i + 1, dists[i], np.random.default_rng(streams[i])) for i in range(m)]
     # a late_window beyond the horizon: every late copy is classified late, none as a replay

@@ -1,0 +1,82 @@
+"""``sdnloop resim``: the recorded delay draws drive a new virtual run; the new log passes check."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
+from sdnloop.log.reader import read_run
+from sdnloop.offline.check import check_run
+from sdnloop.offline.simulate import simulate_log
+
+PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
+         "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
+
+
+def _cli(*args: str):
+    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+                          timeout=180)
+
+
+def _delays(run) -> np.ndarray:
+    return np.array([[np.inf if r.delay is None else r.delay for r in tl.records]
+                     for _, tl in sorted(run.flows().items())]).T
+
+
+@pytest.fixture(scope="module")
+def source_log(tmp_path_factory):
+    raw = {**PAPER, "flows": [{"delay": "exp:rate=0.5,loss=0.05"}, {"delay": "exp:rate=0.5"}],
+           "run": {"process_noise": 0.02}}
+    path = tmp_path_factory.mktemp("resim") / "src.mcap"
+    simulate_log(path, raw, 500, 21)
+    return path
+
+
+def test_same_d_and_gain_reproduce_the_run_exactly(source_log, tmp_path):
+    out = tmp_path / "same.mcap"
+    res = _cli("resim", str(source_log), "--out", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    old, new = read_run(source_log), read_run(out)
+    x_old = np.array([r.x for r in old.records(TOPIC_STATE)])
+    x_new = np.array([r.x for r in new.records(TOPIC_STATE)])
+    np.testing.assert_allclose(x_new, x_old, rtol=1e-12, atol=1e-15)  # noise replayed too
+    assert [r.applied for r in new.records(TOPIC_APPLY)] == [r.applied for r in old.records(TOPIC_APPLY)]
+
+
+@pytest.mark.parametrize("d", [1, 3])
+def test_other_d_reuses_the_draws_and_passes_check(source_log, tmp_path, d):
+    out = tmp_path / f"d{d}.mcap"
+    res = _cli("resim", str(source_log), "--d", str(d), "--out", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    payload = json.loads(res.stdout)
+    old, new = read_run(source_log), read_run(out)
+    np.testing.assert_array_equal(_delays(new), _delays(old))
+    # gamma_k = 1 iff some copy's recorded delay is <= d h (h = 1)
+    expect = (_delays(old).min(axis=1) <= d)[: len(new.records(TOPIC_APPLY))]
+    assert [r.applied for r in new.records(TOPIC_APPLY)] == expect.tolist()
+    assert payload["d"] == d and new.scenario().d == d
+    failed = [c.detail for c in check_run(new) if not c.ok]
+    assert not failed, failed
+
+
+def test_given_gain_changes_commands_not_draws(source_log, tmp_path):
+    out = tmp_path / "k.mcap"
+    assert _cli("resim", str(source_log), "--K", "-0.4", "--out", str(out)).returncode == 0
+    new = read_run(out)
+    assert new.meta.options["gain"] == [[-0.4]]
+    cmds = new.records("/controller/command")
+    assert all(abs(c.u[0] - (-0.4) * c.x_hat[0]) < 1e-12 for c in cmds)
+    assert all(c.ok for c in check_run(new))
+
+
+def test_bad_arguments_are_one_line_errors(source_log, tmp_path):
+    same = _cli("resim", str(source_log), "--out", str(source_log))
+    assert same.returncode == 2 and "Traceback" not in same.stderr
+    bad_d = _cli("resim", str(source_log), "--d", "0", "--out", str(tmp_path / "x.mcap"))
+    assert bad_d.returncode == 2 and "--d" in bad_d.stderr
+    assert not (tmp_path / "x.mcap").exists()
