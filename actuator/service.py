@@ -63,8 +63,8 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
         record(arrival)
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
-    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
-    check_not_started(clock, SOURCE)
+    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"m": sc.m, "d": sc.d, "h": sc.h, "authenticated": cfg.key is not None,
                           "watchdog": cfg.options.get("watchdog")}, t=clock.now())
     stopped_early = False

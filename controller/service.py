@@ -81,8 +81,8 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
             done.set()
 
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)
-    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
-    check_not_started(clock, SOURCE)
+    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"K": K.tolist(), "p_model": setup.p_model, "gain": setup.gain_source},
               t=clock.now())
     # wait for the last sample (or the end of the run if samples stop coming), stoppable

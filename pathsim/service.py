@@ -87,8 +87,8 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
         log.emit(flow_topic(flow), k=d.k, flow=flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out)
 
     sub = session.declare_subscriber(f"sdnloop/{cfg.loop}/flow/*/tx", on_copy)
-    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
-    check_not_started(clock, SOURCE)
+    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"flows": flows, "delays": [sc.flows[i - 1].delay for i in flows]}, t=clock.now())
     end = cfg.end_time
     with cond:

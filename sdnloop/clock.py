@@ -8,13 +8,34 @@ either (the SimPy idiom of a swappable environment).
 
 ``WallClock.sleep_until`` keeps deadlines precisely: it sleeps until ``spin_s`` wall seconds before
 the target (the OS wakes a sleeper late by tens to hundreds of microseconds), then spins on
-``time.perf_counter`` for the rest.
+``time.perf_counter`` for the rest. While more than ``yield_s`` remains, the spin takes micro-naps
+that release the GIL, so the process's Zenoh callbacks (a copy arriving just before its deadline)
+are not held up by the spinning thread; only the last ``yield_s`` is a pure busy wait. On Linux the
+sleeping thread's timer slack is set to 1 ns (``prctl(PR_SET_TIMERSLACK)``), which makes those naps
+and the coarse sleep wake within tens of microseconds instead of the default 50 us slack.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import sys
+import threading
 import time
 from typing import Protocol
+
+_PR_SET_TIMERSLACK = 29
+_slack_set = threading.local()
+
+
+def precise_timer_slack() -> None:
+    """Ask Linux for 1 ns timer slack on the calling thread (once per thread; a no-op elsewhere)."""
+    if getattr(_slack_set, "done", False):
+        return
+    _slack_set.done = True
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
 
 
 class Clock(Protocol):
@@ -33,14 +54,16 @@ class WallClock:
     model time to within their system clocks' agreement (same host: the same clock).
     """
 
-    def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = 300e-6) -> None:
+    def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = 300e-6,
+                 yield_s: float = 80e-6) -> None:
         if not time_scale > 0:
             raise ValueError(f"time_scale: expected a number > 0, got {time_scale!r}")
-        if spin_s < 0:
-            raise ValueError(f"spin_s: expected a number >= 0, got {spin_s!r}")
+        if spin_s < 0 or yield_s < 0:
+            raise ValueError(f"spin_s, yield_s: expected numbers >= 0, got {spin_s!r}, {yield_s!r}")
         self.t0_wall = float(t0_wall)
         self.time_scale = float(time_scale)
         self.spin_s = float(spin_s)
+        self.yield_s = float(yield_s)
         # perf_counter value that corresponds to t0_wall: one reading of both clocks, back to back.
         self._perf_at_t0 = time.perf_counter() - (time.time() - self.t0_wall)
 
@@ -58,12 +81,17 @@ class WallClock:
 
     def sleep_until(self, t_model: float) -> float:
         """Block until model time ``t_model``; return the model time at wake-up (>= t_model)."""
+        precise_timer_slack()
         target = self._perf_at_t0 + t_model * self.time_scale
         remaining = target - time.perf_counter()
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)
-        while time.perf_counter() < target:
-            pass
+        while True:
+            remaining = target - time.perf_counter()
+            if remaining <= 0:
+                break
+            if remaining > self.yield_s:
+                time.sleep(10e-6)  # a micro-nap: lets other threads have the GIL
         return self.now()
 
 

@@ -77,8 +77,8 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
 
     pub = control_publisher(session, state_key(cfg.loop))
     sub = session.declare_subscriber(APPLY_KEY.format(loop=cfg.loop), on_apply)
-    log.wait_for_recorder(timeout_s=max(0.0, t0 - time.time()))
-    check_not_started(clock, SOURCE)
+    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"t0": t0, "steps": cfg.steps}, t=clock.now())
     last = cfg.steps + sc.d
     stopped_early = False

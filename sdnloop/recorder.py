@@ -49,9 +49,13 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
     def on_log(sample: zenoh.Sample) -> None:
         inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
-    sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)
+    sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)  # early records wait in the inbox
+    try:
+        t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
+    except BaseException:
+        sub.undeclare()
+        raise
     writer = RunLogWriter(path, flush_interval_s=flush_interval_s, source=SOURCE)
-    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
     options = {k: v for k, v in cfg.options.items() if isinstance(v, int | float | str | bool | list)}
     options["steps"] = cfg.steps
     writer.write(TOPIC_META, make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0,

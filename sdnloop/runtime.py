@@ -91,13 +91,13 @@ class ServiceLog:
     def counts(self, topics: list[str]) -> dict[str, int]:
         return {t: self._seq.count(t) for t in topics}
 
-    def wait_for_recorder(self, timeout_s: float) -> bool:
+    def wait_for_recorder(self, timeout_s: float, stop: StopFlag) -> bool:
         """Wait until a recorder subscribes to this stream (so early records are not lost)."""
         end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
+        while time.monotonic() < end and not stop.is_set():
             if self._pub.matching_status.matching:
                 return True
-            time.sleep(0.01)
+            stop.wait(0.01)
         return False
 
 

@@ -18,7 +18,7 @@ import time
 from sdnloop.cli import Result
 from sdnloop.errors import InputError
 from sdnloop.matrices import parse_vector
-from sdnloop.runtime import LiveConfig, StopFlag
+from sdnloop.runtime import LiveConfig, StopFlag, StopRequested
 from sdnloop.scenario import load_scenario
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
 
@@ -134,6 +134,8 @@ def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result
     try:
         summary = body(cfg, session, stop)
         time.sleep(0.05)  # let the last BLOCK puts leave before the session goes
+    except StopRequested:  # stopped while waiting for t0: nothing ran, nothing to report
+        summary = {"stopped_early": True, "before_start": True}
     finally:
         session.close()
     summary = {"service": name, "loop": cfg.loop, **summary}

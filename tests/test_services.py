@@ -1,0 +1,173 @@
+"""The live-loop services as real processes: start, answer SIGINT cleanly, refuse bad input.
+
+zenoh-python's examples_check style: each service runs in its own process and Zenoh session on
+127.0.0.1, gets SIGINT, and must exit 0 with its JSON summary. The actuator is also fed junk over a
+real Zenoh session and must record every rejection and keep deciding.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from sdnloop.log.reader import read_run
+from sdnloop.session import SessionOptions, open_session
+from sdnloop.wire import CommandCopy, encode, flow_rx_key, sign
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "examples" / "paper-stable.toml"
+KEY = "ab" * 32
+ENV = {**os.environ, "SDNLOOP_HMAC_KEY": KEY, "RUST_LOG": "error"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(service: str, *args: str, port: int | None = None) -> tuple[subprocess.Popen, int]:
+    port = port or free_port()
+    cmd = [sys.executable, "-m", "sdnloop.cli", service, "--json", *args, "--listen", f"tcp/127.0.0.1:{port}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=ROOT)
+    return proc, port
+
+
+def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float = 30.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail(f"no listener on {port} after {timeout_s} s")
+
+
+def finish(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, dict, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"did not exit within {timeout_s} s: {err.decode()[-500:]}")
+    lines = out.decode().strip().splitlines()
+    return proc.returncode, (json.loads(lines[-1]) if lines else {}), err.decode()
+
+
+RUN = ["--scenario", str(SCENARIO), "--steps", "100000", "--time-scale", "0.01"]
+
+
+@pytest.mark.parametrize("service,extra", [
+    ("plant", []),                      # chooses t0 itself and runs: SIGINT mid-run
+    ("controller", ["--t0", "FUTURE"]),  # waits for samples
+    ("pathsim", []),                    # waits for t0 on the start key: SIGINT before the run
+    ("actuator", ["--t0", "NOW"]),      # deciding (every k a dropout)
+    ("record", ["--t0", "NOW", "--out", "OUT"]),
+    ("router", []),
+])
+def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
+    now = time.time()
+    extra = [{"FUTURE": repr(now + 600), "NOW": repr(now + 2.0), "OUT": str(tmp_path / "r.mcap")}.get(a, a)
+             for a in extra]
+    args = extra if service == "router" else [*RUN, *extra]
+    proc, port = start(service, *args)
+    wait_listening(proc, port)
+    time.sleep(2.5 if service in ("plant", "actuator", "record") else 0.5)
+    proc.send_signal(signal.SIGINT)
+    code, summary, err = finish(proc)
+    assert code == 0, err
+    assert summary["service"] == service
+    if service != "router":
+        assert summary["signal"] == signal.SIGINT
+        assert service == "record" or summary["stopped_early"] is True
+    if service == "plant":
+        assert 0 < summary["samples"] < 100000
+    if service == "actuator":
+        assert summary["decided"] > 0 and summary["counts"]["first"] == 0
+    if service == "record":
+        run = read_run(tmp_path / "r.mcap")  # finalised on SIGINT: a complete file with its meta
+        assert run.complete and run.meta is not None and run.meta.loop == "loop1"
+
+
+def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('A = [[1, 2]]\nB = [[1]]\nh = 1\nd = 2\n[[flows]]\ndelay = "exp:rate=0.5"\n')
+    env = {k: v for k, v in ENV.items() if k != "SDNLOOP_HMAC_KEY"}
+    cases = [
+        (["plant", "--scenario", str(bad)], ENV, "A: expected a square matrix"),
+        (["actuator", "--scenario", str(SCENARIO)], env, "no HMAC key"),
+        (["controller", "--scenario", str(SCENARIO), "--no-auth", "--key", "x"], ENV, "--no-auth"),
+        (["pathsim", "--scenario", str(SCENARIO), "--flows", "3"], ENV, "--flows"),
+        (["plant", "--scenario", str(SCENARIO), "--connect", "nonsense"], ENV, "endpoint"),
+    ]
+    for argv, e, needle in cases:
+        r = subprocess.run([sys.executable, "-m", "sdnloop.cli", *argv], capture_output=True, env=e,
+                           cwd=ROOT, timeout=60)
+        assert r.returncode == 2, (argv, r.stderr)
+        err = r.stderr.decode().strip()
+        assert len(err.splitlines()) == 1 and needle in err, (argv, err)
+
+
+def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
+    """Malformed, foreign, unsigned, wrongly signed, duplicate and replayed copies over real Zenoh."""
+    t0 = time.time() + 4.0
+    ts = 0.02  # 20 ms per model second (h = 1)
+    out = tmp_path / "act.mcap"
+    common = ["--scenario", str(SCENARIO), "--steps", "60", "--time-scale", repr(ts), "--t0", repr(t0)]
+    rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator")
+    wait_listening(rec, rport)
+    act, aport = start("actuator", *common, "--connect", f"tcp/127.0.0.1:{rport}")
+    wait_listening(act, aport)
+    session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{aport}"]))
+    try:
+        pub = session.declare_publisher(flow_rx_key("loop1", 1),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(max(0.0, t0 - time.time()) + 0.5)  # model time ~ 25: k = 0..22 decided
+
+        def signed(k, flow=1, loop="loop1", u=0.1):
+            c = CommandCopy(loop=loop, k=k, flow=flow, seq=k, t_send=float(k), u=[u])
+            return encode(sign(c, KEY.encode()))
+
+        model_now = (time.time() - t0) / ts
+        k_next = int(model_now) + 1  # sent "now": its deadline k+2 is ahead
+        junk = [b"not json", b'{"loop": "loop1"}', b"\xff" * 10,
+                encode(CommandCopy(loop="loop1", k=k_next, flow=1, seq=0, t_send=float(k_next), u=[0.1])),
+                signed(k_next, loop="other"), signed(k_next, u=0.2)[:-5] + b'"}',
+                signed(1)]  # k = 1 was decided long ago: a late copy (inside the window)
+        for payload in junk:
+            pub.put(payload)
+        pub.put(signed(k_next))  # the one good copy
+        pub.put(signed(k_next))  # its duplicate
+        code, summary, err = finish(act, timeout_s=30)
+        assert code == 0, err
+        counts = summary["counts"]
+        assert counts["malformed"] >= 3 and counts["unsigned"] == 1 and counts["wrong_loop"] == 1
+        assert counts["duplicate"] == 1 and counts["first"] == 1 and counts["late"] == 1
+        assert summary["decided"] == 60
+        code, _, err = finish(rec, timeout_s=30)
+        assert code == 0, err
+    finally:
+        session.close()
+        for p in (act, rec):
+            if p.poll() is None:
+                p.kill()
+    run = read_run(out)
+    rejects = run.records("/actuator/reject")
+    reasons = sorted(r.reason for r in rejects)
+    assert reasons.count("malformed") >= 3 and "unsigned" in reasons and "duplicate" in reasons
+    assert all(r.detail for r in rejects)
+    applies = {a.k: a for a in run.records("/actuator/apply")}
+    assert sorted(applies) == list(range(60))
+    assert applies[k_next].applied and applies[k_next].u == [0.1] and applies[k_next].flow == 1
+    assert sum(a.applied for a in applies.values()) == 1  # nothing else drove the plant
