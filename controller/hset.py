@@ -14,7 +14,7 @@ How each point is decided (all through the design core, never re-derived here):
 * A_h Schur stable: stabilizable for every p (``p_max`` says "trivial-stable");
 * scalar plant: ``p_max`` closed form (Theorem 1);
 * decoupled plant (diagonal A and B): Theorem 4, the minimum of the scalar closed forms;
-* otherwise: the certified test ``controller.dropout_limit.bellman_verdict`` on the unstable part at
+* otherwise: the design core's certified test (``controller.dropout_limit``) on the unstable part at
   ``p = p(dh)`` (a gain with mean-square radius < 1, or a proof that no gain has one). Because the
   stabilizable dropout rates form an interval ``[0, p_max)``, this is exactly the sign of
   ``p_max - p``, at one test instead of a whole bisection on p; an undecided test (p within rounding
@@ -33,8 +33,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+import controller.dropout_limit as dropout_limit
 from controller.discretize import discretize
-from controller.dropout_limit import bellman_verdict, p_max, p_max_decoupled, unstable_part
+from controller.dropout_limit import p_max, p_max_decoupled, unstable_part
 from pathsim.distributions import DelayDistribution, dropout_probability
 from sdnloop.errors import InputError
 from sdnloop.matrices import check_shape, parse_matrix
@@ -119,8 +120,22 @@ class MarginEvaluator:
         if t_u.shape[0] == 0:
             return Verdict(True, 1.0 - p, p, "trivial-stable")
         # None = undecided: p is within rounding of p_max, so "p < p_max" is not established
-        v = bellman_verdict(t_u, b_u, p, d)
-        return Verdict(v.stabilizable is True, None, p, "certified Bellman test", v.stabilizable is None)
+        yes = certified_stabilizable(t_u, b_u, p, d)
+        return Verdict(yes is True, None, p, "certified test", yes is None)
+
+
+def certified_stabilizable(a_h: np.ndarray, b_h: np.ndarray, p: float, d: int) -> bool | None:
+    """The design core's certified verdict at one p: True, False, or None (undecided).
+
+    Uses ``dropout_limit.bellman_verdict`` when present (certificates both ways), otherwise
+    ``dropout_limit.stabilizable`` (a gain with radius < 1, or a certified "no").
+    """
+    if hasattr(dropout_limit, "bellman_verdict"):
+        return dropout_limit.bellman_verdict(a_h, b_h, p, d).stabilizable
+    ok, info, *_ = dropout_limit.stabilizable(a_h, b_h, p, d)
+    if ok:
+        return True
+    return False if info is True else None
 
 
 def _is_diagonal(m: np.ndarray) -> bool:
