@@ -159,6 +159,9 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
 
 def scenario_from_dict(raw: dict[str, Any], overrides: dict[str, Any] | None = None) -> Scenario:
     """Validate a mapping as a :class:`Scenario`; errors become one :class:`InputError` line."""
+    if not isinstance(raw, dict):
+        raise InputError(f"scenario: expected a table of fields (A, B, h, d, flows, ...), "
+                         f"got {type(raw).__name__}")
     data = dict(raw)
     for key, value in (overrides or {}).items():
         if value is None:
@@ -182,7 +185,7 @@ def format_validation_error(exc: ValidationError, what: str) -> str:
     """One line: ``what: field.path: message; other.field: message``."""
     parts = []
     for err in exc.errors(include_url=False):
-        loc = ".".join(str(x) for x in err["loc"])
+        loc = ".".join(str(x) if str(x).isprintable() else repr(x) for x in err["loc"])  # keys may be odd
         msg = err["msg"]
         for prefix in ("Value error, ", "Assertion failed, "):
             msg = msg.removeprefix(prefix)

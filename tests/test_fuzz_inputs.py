@@ -1,0 +1,290 @@
+"""Property-based fuzzing: packet decoding, log reading, scenario parsing.
+
+Thousands of random and mutated inputs; each must be accepted or rejected with the module's own
+error (WireError with a known reason, LogError, InputError naming the field), never another
+exception. Seeds are fixed (``derandomize``) so a failure reproduces.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mcap.writer import CompressionType, Writer
+
+from sdnloop.errors import InputError, LogError
+from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta, read_run
+from sdnloop.log.contract import TOPIC_MODELS
+from sdnloop.log.recover import recover
+from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
+from sdnloop.wire import REASONS, CommandCopy, StateSample, WireError, decode_command, decode_state, encode
+
+FUZZ = settings(max_examples=1500, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ_FILES = settings(FUZZ, max_examples=600)
+
+json_scalars = st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=20)
+json_values = st.recursive(json_scalars, lambda kids: st.lists(kids, max_size=4)
+                           | st.dictionaries(st.text(max_size=8), kids, max_size=4), max_leaves=12)
+
+VALID_COMMAND = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]))
+VALID_STATE = encode(StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
+
+
+@st.composite
+def mutated(draw, base: bytes):
+    """``base`` after a few byte-level edits: flip, insert, delete, truncate, duplicate a slice."""
+    data = bytearray(base)
+    for _ in range(draw(st.integers(1, 4))):
+        op = draw(st.sampled_from(["flip", "insert", "delete", "truncate", "dup"]))
+        pos = draw(st.integers(0, max(len(data) - 1, 0)))
+        if op == "flip" and data:
+            data[pos] ^= draw(st.integers(1, 255))
+        elif op == "insert":
+            data[pos:pos] = draw(st.binary(min_size=1, max_size=8))
+        elif op == "delete" and data:
+            del data[pos:pos + draw(st.integers(1, 16))]
+        elif op == "truncate":
+            del data[pos:]
+        elif op == "dup" and data:
+            data[pos:pos] = data[pos:pos + draw(st.integers(1, 32))]
+    return bytes(data)
+
+
+# -- packets ----------------------------------------------------------------------------------------
+
+def _decode_or_reason(decoder, payload):
+    try:
+        return decoder(payload)
+    except WireError as exc:
+        assert exc.reason in REASONS
+        assert "\n" not in str(exc) and str(exc).startswith(exc.reason)
+        return None
+
+
+@FUZZ
+@given(st.binary(max_size=300))
+def test_random_bytes_as_packets(payload):
+    _decode_or_reason(decode_command, payload)
+    _decode_or_reason(decode_state, payload)
+
+
+@FUZZ
+@given(mutated(VALID_COMMAND) | mutated(VALID_STATE))
+def test_mutated_packets(payload):
+    for decoder in (decode_command, decode_state):
+        packet = _decode_or_reason(decoder, payload)
+        if packet is not None:  # whatever is accepted is a valid packet that re-encodes to itself
+            assert decoder(encode(packet)) == packet
+            assert all(math.isfinite(v) for v in getattr(packet, "u", getattr(packet, "x", [])))
+
+
+@FUZZ
+@given(st.sampled_from(["loop", "k", "flow", "seq", "t_send", "u", "mac", "other"]), json_values)
+def test_packets_with_one_field_replaced(field, value):
+    d = json.loads(VALID_COMMAND)
+    d[field] = value
+    payload = json.dumps(d, allow_nan=True).encode()
+    packet = _decode_or_reason(decode_command, payload)
+    if packet is None:
+        with pytest.raises(WireError) as info:
+            decode_command(payload)
+        assert field in str(info.value) or info.value.reason == "non_finite"
+
+
+@FUZZ
+@given(json_values)
+def test_any_json_document_as_a_packet(value):
+    _decode_or_reason(decode_command, json.dumps(value).encode())
+
+
+# -- log files --------------------------------------------------------------------------------------
+
+def _valid_log() -> bytes:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.mcap"
+        sc = scenario_from_dict({"A": 0.25, "B": 1, "h": 1, "d": 2, "flows": [{"delay": "exp:rate=0.5"}]})
+        with RunLogWriter(path, flush_interval_s=None, chunk_size=400) as w:
+            w.write(TOPIC_META, make_meta(sc, loop="l", seed=1, t0=0.0, time_scale=1.0), 1)
+            for k in range(6):
+                w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [0.5]}, 10 + k)
+                w.write(flow_topic(1), {"seq": k, "k": k, "flow": 1, "t_in": float(k), "delay": None,
+                                        "t_out": None}, 10 + k)
+        return path.read_bytes()
+
+
+def _unchecked_log() -> bytes:
+    """No CRCs, no compression: byte mutations reach the chunk parser and the contract."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.mcap"
+        with open(path, "wb") as fh:
+            w = Writer(fh, compression=CompressionType.NONE, enable_crcs=False, chunk_size=300)
+            w.start(library="sdnloop/fuzz")
+            sid = w.register_schema("s", "jsonschema", b"{}")
+            cid = w.register_channel(TOPIC_STATE, "json", sid, {"source": "x"})
+            for k in range(8):
+                body = json.dumps({"seq": k, "k": k, "t": k, "x": [0.5]}).encode()
+                w.add_message(cid, 10 + k, body, 10 + k)
+            w.finish()
+        return path.read_bytes()
+
+
+VALID_LOG = _valid_log()
+UNCHECKED_LOG = _unchecked_log()
+MAGIC = VALID_LOG[:8]
+
+
+def _read_everything(data: bytes) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "fuzz.mcap"
+        path.write_bytes(data)
+        for kwargs in ({}, {"allow_incomplete": True, "require_meta": False}):
+            try:
+                log = read_run(path, **kwargs)
+            except LogError as exc:
+                assert "\n" not in str(exc)
+            else:
+                for name, tl in log.topics.items():  # what is accepted is well-formed
+                    assert len(tl) == len(tl.log_time_ns) == len(tl.sources)
+                    tl.dicts()
+                    if name in TOPIC_MODELS or name.startswith("/flow/"):
+                        assert all(r.seq >= 0 for r in tl)
+                log.seq_gaps()
+        try:
+            recover(path, Path(tmp) / "fixed.mcap")
+        except LogError as exc:
+            assert "\n" not in str(exc)
+        else:
+            read_run(Path(tmp) / "fixed.mcap", allow_incomplete=False, require_meta=False)
+
+
+@FUZZ_FILES
+@given(st.binary(max_size=400) | st.binary(max_size=400).map(lambda b: MAGIC + b))
+def test_random_bytes_as_logs(data):
+    _read_everything(data)
+
+
+@FUZZ_FILES
+@given(mutated(VALID_LOG))
+def test_mutated_valid_logs(data):
+    _read_everything(data)
+
+
+@FUZZ_FILES
+@given(mutated(UNCHECKED_LOG))
+def test_mutated_logs_without_crcs(data):
+    _read_everything(data)
+
+
+@FUZZ_FILES
+@given(st.sampled_from([*TOPIC_MODELS, "/flow/1/shaped", "/flow/9/shaped", "/x"]),
+       st.lists(json_values, min_size=1, max_size=4), st.text(max_size=10))
+def test_logs_with_arbitrary_json_records(topic, bodies, library):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "arb.mcap"
+        with open(path, "wb") as fh:
+            w = Writer(fh)
+            w.start(library=f"sdnloop/{library}")
+            cid = w.register_channel(topic, "json", w.register_schema("s", "jsonschema", b"{}"))
+            for i, body in enumerate(bodies):
+                w.add_message(cid, i, json.dumps(body, allow_nan=True).encode(), i)
+            w.finish()
+        _read_everything(path.read_bytes())
+
+
+def test_the_unmutated_logs_read():
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "ok.mcap"
+        path.write_bytes(VALID_LOG)
+        assert read_run(path).counts == {TOPIC_META: 1, TOPIC_STATE: 6, "/flow/1/shaped": 6}
+        path.write_bytes(UNCHECKED_LOG)
+        assert len(read_run(path, require_meta=False).topic(TOPIC_STATE)) == 8
+
+
+# -- scenarios --------------------------------------------------------------------------------------
+
+VALID_SCENARIO = {"A": [[0.25]], "B": [[1.0]], "h": 1.0, "d": 2, "x0": [2.0], "Q": [[1.0]], "R": [[1.0]],
+                  "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}],
+                  "run": {"steps": 10, "time_scale": 0.01, "seed": 1, "loop": "l"}}
+FIELDS = ["A", "B", "h", "d", "x0", "Q", "R", "flows", "run"]
+
+
+
+def _parse_or_input_error(raw) -> Scenario | None:
+    try:
+        return scenario_from_dict(raw)
+    except InputError as exc:
+        msg = str(exc)
+        assert msg.startswith("scenario: ") and "\n" not in msg
+        return None
+
+
+@FUZZ
+@given(json_values)
+def test_any_json_value_as_a_scenario(raw):
+    _parse_or_input_error(raw)
+
+
+@FUZZ
+@given(st.dictionaries(st.sampled_from([*FIELDS, "zzz"]), json_values, max_size=10))
+def test_random_scenario_tables(raw):
+    _parse_or_input_error(raw)
+
+
+@FUZZ
+@given(st.sampled_from(FIELDS), json_values)
+def test_one_field_replaced_is_named(field, value):
+    raw = json.loads(json.dumps(VALID_SCENARIO))
+    raw[field] = value
+    try:
+        scenario_from_dict(raw)
+    except InputError as exc:
+        assert str(exc).startswith("scenario: ") and "\n" not in str(exc)
+        # a new A or B changes n or q, so the mismatch may be reported on a field sized by them
+        named = {"A": ("A", "B", "x0", "Q"), "B": ("B", "R")}.get(field, (field,))
+        assert any(f"{name}" in str(exc) for name in named), str(exc)
+
+
+@FUZZ
+@given(st.sampled_from(["A", "B", "h", "d", "flows"]))
+def test_a_missing_required_field_is_named(field):
+    raw = dict(VALID_SCENARIO)
+    del raw[field]
+    with pytest.raises(InputError, match=f"{field}: required field is missing"):
+        scenario_from_dict(raw)
+
+
+@FUZZ
+@given(st.integers(1, 4), st.integers(1, 4), st.integers(1, 4), st.integers(1, 4), st.integers(1, 4))
+def test_inconsistent_dimensions_are_named(n, bq, x0n, qn, rn):
+    raw = {**VALID_SCENARIO, "A": [[0.5 if i == j else 0.0 for j in range(n)] for i in range(n)],
+           "B": [[1.0] * bq for _ in range(n)], "x0": [1.0] * x0n,
+           "Q": [[1.0 if i == j else 0.0 for j in range(qn)] for i in range(qn)],
+           "R": [[1.0 if i == j else 0.0 for j in range(rn)] for i in range(rn)]}
+    bad = [name for name, ok in (("x0", x0n == n), ("Q", qn == n), ("R", rn == bq)) if not ok]
+    if not bad:
+        assert scenario_from_dict(raw).n == n
+        return
+    with pytest.raises(InputError) as info:
+        scenario_from_dict(raw)
+    assert bad[0] in str(info.value)
+
+
+@FUZZ_FILES
+@given(st.text(max_size=200) | st.sampled_from([
+    'A = 0.25\nB = 1\nh = 1\nd = 2\n[[flows]]\ndelay = "exp:rate=0.5"\n',
+    'A = "1 0; 0 1"\nB = [[1],[0]]\nh = 0.1\nd = 1\nx0=[1,2]\n[[flows]]\ndelay = "const:value=0.01"\n',
+]).flatmap(lambda t: mutated(t.encode()).map(lambda b: b.decode("utf-8", "replace"))))
+def test_toml_text_as_a_scenario_file(text):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "s.toml"
+        path.write_text(text, encoding="utf-8")
+        try:
+            load_scenario(path)
+        except InputError as exc:
+            assert str(exc).startswith("scenario: ") and "\n" not in str(exc)
