@@ -218,7 +218,7 @@ class Launcher:
             _wait(self.procs[name], 10.0)
         rec = self.procs.get("record")
         if rec is not None and rec.poll() is None:
-            _wait(rec, 8.0)  # it stops by itself once every source said 'stopped'
+            _wait(rec, 3.0)  # it stops by itself once every source said "stopped"
             if rec.poll() is None:
                 rec.send_signal(signal.SIGTERM)
                 _wait(rec, 10.0)

@@ -1,0 +1,212 @@
+"""End to end: ``sdnloop demo`` over real Zenoh processes, judged from its MCAP log alone.
+
+The log must show the paper's rules (Section III-A): the dropout rate inside a 99.9 % binomial
+interval of ``p = prod_i (1 - F_i(dh))``, the deadline rule and the first-arrival rule for every
+``k``, and the plant trace ``x_{k+1} = A_h x_k + gamma B_h u``. Every check here is recomputed from
+the raw records, independently of the demo's own summary and of ``sdnloop check``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.stats import binom
+
+from pathsim.distributions import dropout_probability
+from sdnloop.log.reader import read_run
+from sdnloop.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "examples" / "paper-stable.toml"
+ENV = {**os.environ, "RUST_LOG": "error"}
+
+
+def demo(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", *args],
+                          capture_output=True, cwd=ROOT, env=ENV, timeout=timeout)
+
+
+def binomial_interval(n: int, p: float, confidence: float) -> tuple[int, int]:
+    """Acceptance region for the dropout count: central ``confidence`` mass of Binomial(n, p)."""
+    a = (1 - confidence) / 2
+    return int(binom.ppf(a, n, p)), int(binom.ppf(1 - a, n, p))
+
+
+@pytest.fixture(scope="module")
+def stable_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run.mcap"
+    t = time.monotonic()
+    r = demo("--scenario", str(SCENARIO), "--steps", "400", "--time-scale", "0.01", "--seed", "7",
+             "--out", str(out))
+    assert r.returncode == 0, r.stderr.decode()
+    summary = json.loads(r.stdout)
+    return out, summary, time.monotonic() - t
+
+
+def test_demo_run_is_complete_and_quick(stable_run):
+    out, summary, elapsed = stable_run
+    assert elapsed < 60
+    run = read_run(out)
+    assert run.complete
+    assert not any(v["missing"] or v["duplicates"] for v in run.seq_gaps().values())
+    assert len(run.records("/actuator/apply")) == 400
+    assert len(run.records("/plant/state")) == 400 + 2 + 1
+    assert Path(summary["png"]).stat().st_size > 10_000
+    events = [e.kind for e in run.records("/run/event")]
+    assert events.count("started") == 4 and events.count("stopped") == 4
+    assert summary["ms_stable"] and summary["stabilizable"]
+
+
+def test_dropout_rate_matches_theory(stable_run):
+    out, summary, _ = stable_run
+    run = read_run(out)
+    sc = load_scenario(SCENARIO)
+    p = dropout_probability(sc.distributions(), sc.d * sc.h)
+    assert p == pytest.approx(np.exp(-2.0))  # two exp(0.5) flows, dh = 2: e^{-(r1+r2) d h}
+    applies = run.records("/actuator/apply")
+    drops = sum(not a.applied for a in applies)
+    lo, hi = binomial_interval(len(applies), p, 0.999)
+    assert lo <= drops <= hi, (drops, lo, hi)
+    assert summary["dropouts"] == drops
+
+
+def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
+    out, _, _ = stable_run
+    run = read_run(out)
+    sc = load_scenario(SCENARIO)
+    d, h = sc.d, sc.h
+    commands = {c.k: c for c in run.records("/controller/command")}
+    arrivals: dict[int, list] = {}
+    for a in run.records("/actuator/arrival"):
+        arrivals.setdefault(a.k, []).append(a)
+    shaped = {(s.k, s.flow): s for tl in run.flows().values() for s in tl.records}
+    assert len(shaped) == 2 * 400
+    for a in run.records("/actuator/arrival"):
+        s = shaped[(a.k, a.flow)]
+        assert s.t_out is not None, "a lost copy was forwarded"
+        assert a.t_arrive >= s.t_out, "a copy arrived before the shaper released it"
+        assert a.on_time == (a.t_arrive <= (a.k + d) * h)
+    lost = {key for key, s in shaped.items() if s.t_out is None}
+    assert not lost & {(a.k, a.flow) for a in run.records("/actuator/arrival")}
+    software_late = on_time_by_shaper = 0
+    for ap in run.records("/actuator/apply"):
+        k = ap.k
+        assert ap.t_deadline == pytest.approx((k + d) * h, abs=1e-9)
+        assert ap.t_applied >= ap.t_deadline
+        on_time = sorted((a for a in arrivals.get(k, []) if a.t_arrive <= ap.t_deadline),
+                         key=lambda a: a.t_arrive)
+        if on_time:
+            assert ap.applied and ap.flow == on_time[0].flow
+            assert ap.u == commands[k].u
+        else:
+            assert not ap.applied and ap.flow is None and ap.u == [0.0]
+        for f in (1, 2):
+            s = shaped[(k, f)]
+            if s.t_out is not None and s.t_out <= ap.t_deadline:
+                on_time_by_shaper += 1
+                if not any(a.flow == f and a.t_arrive <= ap.t_deadline for a in arrivals.get(k, [])):
+                    software_late += 1
+    # copies the shaper released in time but software (Zenoh hop, GIL) made late: a few at most
+    assert software_late <= max(3, 0.03 * on_time_by_shaper), (software_late, on_time_by_shaper)
+
+
+def test_plant_trace_obeys_the_sampled_model(stable_run):
+    out, _, _ = stable_run
+    run = read_run(out)
+    sc = load_scenario(SCENARIO)
+    a, b, h, d = sc.A[0][0], sc.B[0][0], sc.h, sc.d
+    # ZOH by the matrix exponential of [[A, B], [0, 0]] (independent of controller.discretize)
+    E = expm(np.array([[a, b], [0.0, 0.0]]) * h)
+    A_h, B_h = E[0, 0], E[0, 1]
+    x = {s.k: s.x[0] for s in run.records("/plant/state")}
+    v = {ap.k + d: ap.u[0] for ap in run.records("/actuator/apply")}
+    assert x[0] == 2.0
+    for j in range(max(x)):
+        expected = A_h * x[j] + B_h * v.get(j, 0.0)
+        assert x[j + 1] == pytest.approx(expected, rel=1e-9, abs=1e-12), j
+    assert abs(x[max(x)]) < 1e-3  # stable loop, 400 steps: the state has gone to zero
+
+
+def test_bad_scenario_stops_before_anything_starts(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SCENARIO.read_text().replace('delay = "exp:rate=0.5"', 'delay = "exp:rate=-1"', 1))
+    t = time.monotonic()
+    r = demo("--scenario", str(bad), "--out", str(tmp_path / "x.mcap"), timeout=60)
+    assert r.returncode == 2
+    err = r.stderr.decode().strip()
+    assert len(err.splitlines()) == 1 and "flows.0.delay" in err and "rate" in err
+    assert not (tmp_path / "x.mcap").exists()
+    assert time.monotonic() - t < 30
+
+
+def _children(pid: int) -> dict[str, int]:
+    """The demo's child processes, by service name (from /proc)."""
+    found = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            try:
+                argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"sdnloop.cli" in argv:
+                found[argv[argv.index(b"sdnloop.cli") + 1].decode()] = int(child)
+    return found
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (and was reaped, or is a zombie)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def _start_long_demo(out: Path) -> tuple[subprocess.Popen, dict[str, int]]:
+    proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--steps", "100000",
+                             "--time-scale", "0.01", "--out", str(out), "--no-plot"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+    end = time.monotonic() + 60
+    kids: dict[str, int] = {}
+    while time.monotonic() < end and len(kids) < 5:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        kids = _children(proc.pid)
+        time.sleep(0.2)
+    assert len(kids) == 5, kids
+    time.sleep(4.0)  # past t0 (2 s after the plant starts): the loop is running
+    return proc, kids
+
+
+def test_ctrl_c_stops_every_child_and_finalises_the_log(tmp_path):
+    out = tmp_path / "int.mcap"
+    proc, kids = _start_long_demo(out)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr.decode()
+    for name, pid in kids.items():
+        assert _gone(pid), name
+    summary = json.loads(stdout)
+    assert summary["interrupted"] and summary["steps"] > 10
+    run = read_run(out)  # complete: footer and summary written
+    assert run.complete
+    assert not any(v["missing"] for v in run.seq_gaps().values())
+
+
+def test_a_child_that_dies_fails_the_demo_naming_it(tmp_path):
+    out = tmp_path / "die.mcap"
+    proc, kids = _start_long_demo(out)
+    os.kill(kids["pathsim"], signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    err = stderr.decode().strip()
+    assert "pathsim" in err and len(err.splitlines()) == 1
+    for name, pid in kids.items():
+        assert _gone(pid), name
