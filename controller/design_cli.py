@@ -1,0 +1,216 @@
+"""``sdnloop design``, ``sdnloop pmax``, ``sdnloop robust``: the design core on the command line.
+
+Matrices accept ``0.25``, ``[[1,0],[0,2]]`` or ``"1 0; 0 2"``; in JSON output they are always nested
+lists (``[[0.72]]``). ``--rates r1,r2`` means exponential flows (the paper's H5); ``--delays`` takes
+``SPEC;SPEC`` in the delay spec language of :mod:`pathsim.distributions`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+import numpy as np
+
+from sdnloop.cli import Result
+from sdnloop.errors import InputError
+from sdnloop.matrices import as_lists, check_shape, parse_matrix
+
+
+def _plant_flags(parser: argparse.ArgumentParser, required: bool) -> None:
+    parser.add_argument("--A", metavar="M", help="plant matrix A (n x n)", required=required)
+    parser.add_argument("--B", metavar="M", help="input matrix B (n x q)", required=required)
+    parser.add_argument("--h", metavar="H", help="sampling period h > 0 (model seconds)", required=required)
+    parser.add_argument("--d", metavar="D", help="application time d*h: integer d >= 1", required=required)
+
+
+def _number(text: str | None, name: str) -> float:
+    try:
+        value = float(text)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise InputError(f"{name}: expected a finite number, got {text!r}")
+    return value
+
+
+def _period(text: str | None) -> float:
+    h = _number(text, "--h")
+    if h <= 0:
+        raise InputError(f"--h: expected a sampling period > 0, got {text}")
+    return h
+
+
+def _delay_steps(text: str | None) -> int:
+    try:
+        d = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"--d: expected an integer >= 1, got {text!r}") from None
+    if d < 1:
+        raise InputError(f"--d: expected an integer >= 1, got {text}")
+    return d
+
+
+def _plant(args) -> tuple[np.ndarray, np.ndarray, float, int]:
+    a = parse_matrix(args.A, "--A")
+    check_shape(a, "--A", square=True)
+    b = parse_matrix(args.B, "--B")
+    check_shape(b, "--B", rows=a.shape[0])
+    return a, b, _period(args.h), _delay_steps(args.d)
+
+
+# --------------------------------------------------------------------------- design
+
+
+def configure_design(parser: argparse.ArgumentParser) -> None:
+    _plant_flags(parser, required=False)
+    flows = parser.add_mutually_exclusive_group()
+    flows.add_argument("--rates", metavar="R1,R2", help="exponential flows with these rates (> 0)")
+    flows.add_argument("--delays", metavar="SPEC;SPEC", help="one delay spec per flow, e.g. 'exp:rate=0.5'")
+    parser.add_argument("--Q", metavar="M", help="state weight Q > 0 (default identity)")
+    parser.add_argument("--R", metavar="M", help="input weight R > 0 (default identity)")
+    parser.add_argument("--scenario", metavar="FILE", help="scenario TOML; the flags above override it")
+
+
+def _design_scenario(args):
+    from pathsim.distributions import exponential_flows, parse_delay_list
+    from sdnloop.scenario import load_scenario, scenario_from_dict
+
+    overrides: dict[str, Any] = {}
+    for key in ("A", "B", "Q", "R"):
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = parse_matrix(value, f"--{key}").tolist()
+    if args.h is not None:
+        overrides["h"] = _period(args.h)
+    if args.d is not None:
+        overrides["d"] = _delay_steps(args.d)
+    if args.rates is not None:
+        overrides["flows"] = [{"delay": dist.spec} for dist in exponential_flows(args.rates)]
+    elif args.delays is not None:
+        overrides["flows"] = [{"delay": dist.spec} for dist in parse_delay_list(args.delays)]
+    if args.scenario is not None:
+        return load_scenario(args.scenario, overrides)
+    missing = [f"--{k}" for k in ("A", "B", "h", "d") if k not in overrides]
+    if "flows" not in overrides:
+        missing.append("--rates or --delays")
+    if missing:
+        raise InputError(f"design: missing {', '.join(missing)} (or give --scenario FILE)")
+    return scenario_from_dict(overrides)
+
+
+def run_design(args) -> Result:
+    from controller.design import design_scenario
+
+    scenario = _design_scenario(args)
+    dz = design_scenario(scenario)
+    payload = {
+        "A_h": as_lists(dz.A_h),
+        "B_h": as_lists(dz.B_h),
+        "p": dz.p,
+        "p_max": dz.p_max,
+        "stabilizable": dz.stabilizable,
+        "margin": dz.margin,
+        "P": None if dz.P is None else as_lists(dz.P),
+        "K": None if dz.K is None else as_lists(dz.K),
+        "h": dz.h,
+        "d": dz.d,
+        "m": scenario.m,
+        "flows": [f.delay for f in scenario.flows],
+        "p_max_method": dz.pmax_result.method,
+        "p_max_accuracy": dz.pmax_result.accuracy,
+        "ms_radius": dz.ms_radius,
+        "note": dz.note,
+    }
+    lines = [
+        f"A_h = {_fmt(dz.A_h)}",
+        f"B_h = {_fmt(dz.B_h)}",
+        f"p = {dz.p:.6g}   (m = {scenario.m} flows, deadline d*h = {dz.d * dz.h:g})",
+        f"p_max = {dz.p_max:.6g}   ({dz.pmax_result.method})",
+        f"margin = p_max - p = {dz.margin:.6g}",
+    ]
+    if dz.stabilizable:
+        lines += [f"stabilizable: yes (mean-square radius {dz.ms_radius:.6f})",
+                  f"P = {_fmt(dz.P)}", f"K = {_fmt(dz.K)}   (u_k = K xhat_(k+d|k-1))"]
+    else:
+        lines += ["stabilizable: no", f"reason: {dz.note}"]
+    return Result(payload=payload, text="\n".join(lines))
+
+
+def _fmt(m) -> str:
+    arr = np.atleast_2d(np.asarray(m, dtype=float))
+    if arr.size == 1:
+        return f"{arr[0, 0]:.6g}"
+    return "[" + "; ".join(" ".join(f"{v:.6g}" for v in row) for row in arr) + "]"
+
+
+# --------------------------------------------------------------------------- pmax
+
+
+def configure_pmax(parser: argparse.ArgumentParser) -> None:
+    _plant_flags(parser, required=True)
+    parser.add_argument("--method", choices=("auto", "closed-form", "bisection"), default="auto",
+                        help="closed form (scalar plants) or certified bisection (any plant)")
+
+
+def run_pmax(args) -> Result:
+    from controller.discretize import discretize
+    from controller.dropout_limit import p_max
+
+    a, b, h, d = _plant(args)
+    if args.method == "closed-form" and a.shape[0] != 1:
+        raise InputError(f"--method: closed-form needs a scalar plant (n = 1), got n = {a.shape[0]}")
+    a_h, b_h = discretize(a, b, h)
+    res = p_max(a_h, b_h, d, method=args.method)
+    payload = {"p_max": res.p_max, "method": res.method, "accuracy": res.accuracy, "lower": res.lower,
+               "upper": res.upper, "unstable_modes": res.unstable_modes, "note": res.note}
+    text = f"p_max = {res.p_max:.9g}   ({res.method}, accuracy {res.accuracy:.1e})\n{res.note}"
+    return Result(payload=payload, text=text)
+
+
+# --------------------------------------------------------------------------- robust
+
+
+def configure_robust(parser: argparse.ArgumentParser) -> None:
+    _plant_flags(parser, required=True)
+    parser.add_argument("--K", metavar="M", required=True, help="gain on the predicted state (q x n)")
+    parser.add_argument("--p-hat", metavar="P", required=True, dest="p_hat",
+                        help="certify every dropout rate in [0, P]")
+    parser.add_argument("--no-sos", action="store_true", help="skip the SDP certificate (sweep only)")
+
+
+def run_robust(args) -> Result:
+    from controller.discretize import discretize
+    from controller.robust import robust_check
+
+    a, b, h, d = _plant(args)
+    k = parse_matrix(args.K, "--K")
+    check_shape(k, "--K", rows=b.shape[1], cols=a.shape[0])
+    p_hat = _number(args.p_hat, "--p-hat")
+    if not 0.0 <= p_hat <= 1.0:
+        raise InputError(f"--p-hat: expected a dropout rate in [0, 1], got {args.p_hat}")
+    a_h, b_h = discretize(a, b, h)
+    res = robust_check(a_h, b_h, k, p_hat, d, use_sos=not args.no_sos)
+    payload = {"certified": res.certified, "p_fail": res.p_fail, "p_hat": res.p_hat,
+               "methods": _jsonable(res.methods)}
+    sos = res.methods.get("sos", {}).get("verdict", "skipped")
+    fail = "none (stable for every p in [0, 1])" if res.p_fail is None else f"{res.p_fail:.9g}"
+    text = (f"certified for every p in [0, {p_hat:g}]: {'yes' if res.certified else 'no'}\n"
+            f"p_fail = {fail}\n"
+            f"sweep: {res.methods['sweep']['verdict']}; sos: {sos}")
+    return Result(payload=payload, text=text)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
