@@ -28,7 +28,7 @@ from functools import cache
 from importlib import metadata
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from sdnloop.errors import LogError
 
@@ -187,6 +187,12 @@ def schema_bytes(model: type[BaseModel]) -> bytes:
     """The model's JSON schema (draft 2020-12), as registered in the MCAP file."""
     schema = {"$schema": "https://json-schema.org/draft/2020-12/schema", **model.model_json_schema()}
     return json.dumps(schema, sort_keys=True).encode("utf-8")
+
+
+@cache
+def record_list_adapter(model: type[BaseModel]) -> TypeAdapter:
+    """Validates a JSON array of ``model`` records in one call (the fast path of the reader)."""
+    return TypeAdapter(list[model])  # type: ignore[valid-type]
 
 
 def parse_record(topic: str, data: dict[str, Any] | bytes | BaseModel) -> BaseModel:

@@ -30,6 +30,7 @@ from sdnloop.log.contract import (
     describe_validation_error,
     flow_of_topic,
     model_for_topic,
+    record_list_adapter,
 )
 from sdnloop.log.scan import ScanResult, scan_file
 
@@ -196,9 +197,33 @@ def read_run(path: str | os.PathLike[str], *, allow_incomplete: bool = False,
                   unknown, scan)
 
 
+def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], payloads: list[bytes]) -> list:
+    """Every payload as a ``model``; one pydantic call over a JSON array (twice as fast as one per record).
+
+    Each payload must be one JSON object: the array must have exactly one element per payload. (A
+    forged file could still split and join objects across payloads with the same count; that gains
+    a forger nothing he could not write directly.) On any error, the slow path names the message.
+    """
+    if not payloads:
+        return []
+    if all(p[:1] == b"{" and p[-1:] == b"}" for p in payloads):
+        try:
+            records = record_list_adapter(model).validate_json(b"[" + b",".join(payloads) + b"]")
+        except ValidationError:
+            records = None
+        if records is not None and len(records) == len(payloads):
+            return records
+    for i, data in enumerate(payloads):
+        try:
+            model.model_validate_json(data)
+        except ValidationError as exc:
+            raise LogError(f"{name}: {topic} message {i} of source {source!r}: "
+                           f"{describe_validation_error(exc)}") from None
+    raise LogError(f"{name}: {topic} messages of source {source!r} are not one JSON object each")
+
+
 def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tuple[int, str]],
                scan: ScanResult, seq_by_source: dict[tuple[str, str], np.ndarray]) -> TopicLog:
-    validate = model.model_validate_json
     records: list[Any] = []
     log_times: list[int] = []
     publish_times: list[int] = []
@@ -207,12 +232,7 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
     for cid, source in channels:
         msgs = scan.messages[cid]
         start = len(records)
-        for i, data in enumerate(msgs.data):
-            try:
-                records.append(validate(data))
-            except ValidationError as exc:
-                raise LogError(f"{name}: {topic} message {i} of source {source!r}: "
-                               f"{describe_validation_error(exc)}") from None
+        records += _validate_all(name, topic, source, model, msgs.data)
         seqs = np.fromiter((r.seq for r in records[start:]), dtype=np.int64, count=len(records) - start)
         key = (topic, source)
         seq_by_source[key] = np.concatenate([seq_by_source[key], seqs]) if key in seq_by_source else seqs

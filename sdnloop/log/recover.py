@@ -20,7 +20,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from sdnloop.errors import InputError, LogError
-from sdnloop.log.contract import model_for_topic
+from sdnloop.log.contract import model_for_topic, record_list_adapter
 from sdnloop.log.reader import LIBRARY_PREFIX
 from sdnloop.log.scan import scan_file
 from sdnloop.log.writer import LIBRARY
@@ -45,9 +45,10 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
     for cid, msgs in scan.messages.items():
         topic = scan.channels[cid].topic
         model = model_for_topic(topic)
+        all_valid = model is None or _all_valid(model, msgs.data)
         for log_time, publish_time, seq, data in zip(msgs.log_time, msgs.publish_time, msgs.sequence,
                                                      msgs.data, strict=True):
-            if model is not None and not _valid(model, data):
+            if not all_valid and not _valid(model, data):
                 invalid[topic] = invalid.get(topic, 0) + 1
                 continue
             rows.append((log_time, order, cid, publish_time, seq, data))
@@ -103,6 +104,17 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
         "salvaged_from_cut_chunk": scan.salvaged_messages,
         "chunks_read": scan.chunks,
     }
+
+
+def _all_valid(model, payloads: list[bytes]) -> bool:
+    """True if every payload is a valid record (one batch call; False means: check one by one)."""
+    if not all(p[:1] == b"{" and p[-1:] == b"}" for p in payloads):
+        return False
+    try:
+        records = record_list_adapter(model).validate_json(b"[" + b",".join(payloads) + b"]")
+    except ValueError:
+        return False
+    return len(records) == len(payloads)
 
 
 def _valid(model, data: bytes) -> bool:
