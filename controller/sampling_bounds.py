@@ -15,7 +15,8 @@ Beyond the paper this module computes the *exact* stabilizable set. For fixed d 
 ``psi_d(h) = e^{rbar d h} + e^{2Adh} - e^{2A(d+1)h} - 1 > 0``, an exponential sum; by Laguerre's
 rule of signs (real zeros <= sign changes of the coefficients ordered by exponent) each d's set has
 one of three shapes, and every edge is found by ``brentq`` inside a bracket whose ends have proven
-signs:
+signs (a bracketed Illinois / bisection root finder, kept here so that the command does not pay
+for importing scipy.optimize):
 
 * ``rbar d <= 2A``: empty (psi_d < 0 just right of 0 and cannot come back);
 * ``(rbar - 2A) d < 2A`` and ``rbar d > 2A``: ``(0, hi_d)`` with one positive root;
@@ -34,7 +35,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import brentq
 
 from sdnloop.errors import InputError
 
@@ -186,7 +186,36 @@ def proposition1(A: float, rbar: float, h: float) -> Proposition1:
 # --------------------------------------------------------------------------------------------------
 
 def _root(fun, lo: float, hi: float) -> float:
-    return float(brentq(fun, lo, hi, xtol=_XTOL, rtol=_RTOL, maxiter=500))
+    """A root of ``fun`` in [lo, hi], where ``fun(lo)`` and ``fun(hi)`` have opposite signs.
+
+    Illinois regula falsi, with a bisection step whenever a step fails to halve the bracket, so
+    the bracket shrinks at least geometrically and the result is within _XTOL + _RTOL |x|.
+    """
+    a, b = float(lo), float(hi)
+    fa, fb = fun(a), fun(b)
+    if fa == 0:
+        return a
+    if fb == 0:
+        return b
+    if (fa > 0) == (fb > 0):
+        raise ArithmeticError(f"no sign change in [{lo}, {hi}]")
+    width = abs(b - a)
+    for _ in range(1000):
+        c = b - fb * (b - a) / (fb - fa)
+        if not (min(a, b) < c < max(a, b)) or abs(b - a) > 0.5 * width:
+            c = 0.5 * (a + b)  # safeguard: bisect
+        width = abs(b - a)
+        fc = fun(c)
+        if fc == 0:
+            return c
+        if (fc > 0) != (fb > 0):
+            a, fa = b, fb
+        else:
+            fa *= 0.5  # Illinois: halve the stale end's value
+        b, fb = c, fc
+        if abs(b - a) <= _XTOL + _RTOL * abs(b):
+            break
+    return b
 
 
 def _positive_point_near_zero(fun, start: float) -> float:
