@@ -137,3 +137,14 @@ def test_meta_holds_the_full_scenario_and_versions():
     assert {"python", "sdnloop", "numpy", "pydantic", "mcap", "eclipse-zenoh"} <= set(meta.versions)
     assert meta.options == {"hmac": False}
     assert c.parse_record(c.TOPIC_META, meta.model_dump_json().encode()) == meta
+
+
+def test_the_format_document_names_every_topic_and_field():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "log-format.md").read_text(encoding="utf-8")
+    for topic, model in [*c.TOPIC_MODELS.items(), ("/flow/<i>/shaped", c.FlowShaped)]:
+        assert f"### `{topic}` (`{c.schema_name(model)}`)" in doc
+        for name in model.model_fields:
+            assert f"`{name}`" in doc, (topic, name)
+    assert c.CONTRACT_VERSION in doc and "sdnloop-command-v1" in doc
