@@ -20,6 +20,7 @@ error becomes one line naming the field and the expected form::
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from functools import cached_property
 from pathlib import Path
@@ -154,7 +155,25 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
         raise InputError(f"scenario: {str(p)!r} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"scenario: {str(p)!r} is not valid TOML ({exc})") from None
+    _resolve_sample_files(raw, p.parent)
     return scenario_from_dict(raw, overrides)
+
+
+def _resolve_sample_files(raw: dict[str, Any], base: Path) -> None:
+    """Make ``empirical:file=`` paths relative to the scenario file, not the working directory."""
+    flows = raw.get("flows")
+    if not isinstance(flows, list):
+        return
+    for flow in flows:
+        spec = flow.get("delay") if isinstance(flow, dict) else None
+        if not isinstance(spec, str) or not spec.strip().lower().startswith("empirical"):
+            continue
+
+        def absolute(match: re.Match[str]) -> str:
+            path = Path(match.group(2).strip())
+            return match.group(1) + str(path if path.is_absolute() else (base / path).resolve())
+
+        flow["delay"] = re.sub(r"(file\s*=\s*)([^,]+)", absolute, spec)
 
 
 def scenario_from_dict(raw: dict[str, Any], overrides: dict[str, Any] | None = None) -> Scenario:
