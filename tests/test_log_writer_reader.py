@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
 import threading
 import time
 
@@ -301,3 +302,15 @@ def test_every_single_byte_corruption_is_detected(tmp_path):
         bad.write_bytes(bytes(mutated))
         with pytest.raises(LogError):
             read_run(bad)
+
+
+def test_reading_from_a_pipe_needs_no_seeking(tmp_path):
+    path = write_small_run(tmp_path / "run.mcap", steps=10)
+    reader = subprocess.Popen(["cat", str(path)], stdout=subprocess.PIPE)
+    try:
+        assert not reader.stdout.seekable()  # type: ignore[union-attr]
+        log = read_run(reader.stdout)  # type: ignore[arg-type]
+    finally:
+        reader.stdout.close()  # type: ignore[union-attr]
+        reader.wait(timeout=10)
+    assert log.counts[TOPIC_STATE] == 10 and log.complete

@@ -16,7 +16,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -154,15 +154,21 @@ class RunLog:
         return out
 
 
-def read_run(path: str | os.PathLike[str], *, allow_incomplete: bool = False,
+def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool = False,
              require_meta: bool = True) -> RunLog:
     """Read the run log at ``path``; :class:`LogError` (one line) if it is not a readable sdnloop log.
+
+    ``path`` may also be a binary stream (a pipe works: the scan never seeks).
 
     ``allow_incomplete``: accept a file whose writer was killed (no footer) and read the completed
     chunks. ``require_meta``: insist on a ``/run/meta`` record.
     """
-    name = os.fspath(path)
-    scan = scan_file(name, strict=not allow_incomplete)
+    if hasattr(path, "read"):
+        name = str(getattr(path, "name", "<stream>"))
+        scan = scan_file(path, strict=not allow_incomplete)  # type: ignore[arg-type]
+    else:
+        name = os.fspath(path)  # type: ignore[arg-type]
+        scan = scan_file(name, strict=not allow_incomplete)
     if scan.library is None or not scan.library.startswith(LIBRARY_PREFIX):
         writer = scan.library or "an unknown program"
         raise LogError(f"{name}: not an sdnloop run log (MCAP written by {writer!r})")

@@ -23,6 +23,7 @@ import contextlib
 import struct
 import zlib
 from dataclasses import dataclass, field
+from typing import BinaryIO
 
 import lz4.frame
 import zstandard
@@ -95,8 +96,20 @@ class ScanResult:
         return sum(len(m.data) for m in self.messages.values())
 
 
-def scan_file(path: str, *, strict: bool) -> ScanResult:
-    """Scan the MCAP file at ``path``; :class:`LogError` if missing, not MCAP, or (strict) broken."""
+def scan_file(path: str | BinaryIO, *, strict: bool) -> ScanResult:
+    """Scan the MCAP file at ``path`` (or a binary stream, seekable or not, e.g. a pipe).
+
+    :class:`LogError` if missing, not MCAP, or (strict) broken.
+    """
+    if hasattr(path, "read"):
+        name = getattr(path, "name", "<stream>")
+        try:
+            data = path.read()  # type: ignore[union-attr]
+        except OSError as exc:
+            raise LogError(f"{name}: cannot read ({exc.strerror})") from None
+        if not isinstance(data, bytes):
+            raise LogError(f"{name}: expected a binary stream")
+        return scan_bytes(data, strict=strict, name=str(name))
     try:
         with open(path, "rb") as fh:
             data = fh.read()
