@@ -168,7 +168,7 @@ def _reject_constant(name: str) -> float:
 def _loads(payload: Any) -> dict[str, Any]:
     if isinstance(payload, memoryview | bytearray):
         payload = bytes(payload)
-    elif hasattr(payload, "to_bytes") and not isinstance(payload, bytes | str):  # zenoh.ZBytes
+    elif hasattr(payload, "to_bytes") and not isinstance(payload, bytes | str | int):  # zenoh.ZBytes
         payload = payload.to_bytes()
     if isinstance(payload, str):
         payload = payload.encode("utf-8", "surrogatepass")

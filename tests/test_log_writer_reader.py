@@ -314,3 +314,13 @@ def test_reading_from_a_pipe_needs_no_seeking(tmp_path):
         reader.stdout.close()  # type: ignore[union-attr]
         reader.wait(timeout=10)
     assert log.counts[TOPIC_STATE] == 10 and log.complete
+
+
+def test_columns_of_ragged_vectors_do_not_raise(tmp_path):
+    path = tmp_path / "ragged.mcap"
+    with RunLogWriter(path) as w:
+        w.write(TOPIC_META, meta(), T0)
+        w.write(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, T0)
+        w.write(TOPIC_STATE, {"seq": 1, "k": 1, "t": 1.0, "x": [1.0, 2.0]}, T0 + 1)
+    x = read_run(path).topic(TOPIC_STATE).column("x")
+    assert x.dtype == object and x[1] == [1.0, 2.0]

@@ -64,14 +64,24 @@ class TopicLog:
         return [json.loads(p) for p in self.payloads]
 
     def column(self, name: str, dtype: Any = None) -> np.ndarray:
-        """Field ``name`` of every record as an array (vectors give a 2-D array; null -> NaN for floats)."""
+        """Field ``name`` of every record as an array.
+
+        Vectors give a 2-D array (an object array if their lengths differ); numbers with nulls give
+        floats with NaN for null.
+        """
         if self.model:
             values = [getattr(r, name) for r in self.records]
         else:
             values = [d.get(name) for d in self.dicts()]
-        if dtype is None and values and any(v is None for v in values):
+        scalars = not any(isinstance(v, list) for v in values)
+        if dtype is None and scalars and any(v is None for v in values):
             return np.array([np.nan if v is None else v for v in values], dtype=float)
-        return np.array(values, dtype=dtype)
+        try:
+            return np.array(values, dtype=dtype)
+        except (ValueError, TypeError):  # ragged vectors (a corrupt log): one object per record
+            out = np.empty(len(values), dtype=object)
+            out[:] = values
+            return out
 
 
 @dataclass
