@@ -200,3 +200,16 @@ def test_bad_inputs_raise_input_error(A, rbar, h):
 def test_d_must_be_positive():
     with pytest.raises(InputError, match="d:"):
         sb.d_intervals(0.5, 0.9, 0)
+
+
+def test_random_bounded_cases_h_l_below_h_star_below_h_u():
+    rng = np.random.default_rng(2026)
+    for _ in range(150):
+        A = float(rng.uniform(0.05, 3.0))
+        rbar = float(2 * A * rng.uniform(0.05, 0.98))
+        b, s = sb.theorem2(A, rbar), sb.stabilizable_set(A, rbar)
+        assert b.h_l <= s.h_star < b.h_u, (A, rbar)
+        d_best = max(s.by_d, key=lambda piece: piece[2])[0]
+        assert sb.stabilizing(A, rbar, s.h_star * (1 - 1e-7), d_best)
+        over = np.array([s.h_star * (1 + 1e-7)])
+        assert not brute_stabilizable(A, rbar, over, d_max=3000)[0], (A, rbar)
