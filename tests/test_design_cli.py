@@ -1,0 +1,132 @@
+"""The ``design``, ``pmax`` and ``robust`` commands, run as real subprocesses."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.discretize import discretize
+from controller.dropout_limit import p_max_scalar
+from controller.riccati import solve_dare
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = Path(sys.executable).parent / "sdnloop"
+
+
+def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    cmd = [str(SCRIPT)] if SCRIPT.exists() else [sys.executable, "-m", "sdnloop.cli"]
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def _json(*args: str) -> dict:
+    proc = _run(*args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 1
+    return json.loads(lines[0])
+
+
+def test_design_paper_example():
+    out = _json("design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5")
+    for key in ("A_h", "B_h", "p", "p_max", "stabilizable", "margin", "P", "K"):
+        assert key in out
+    a_h, b_h = discretize(0.25, 1.0, 1.0)
+    sol = solve_dare(a_h, b_h, np.eye(1), np.eye(1), np.exp(-2.0), 2)
+    assert out["A_h"] == [[pytest.approx(a_h[0, 0])]]
+    assert out["B_h"] == [[pytest.approx(b_h[0, 0])]]
+    assert out["p"] == pytest.approx(np.exp(-2.0), rel=1e-12)
+    assert out["p_max"] == pytest.approx(p_max_scalar(a_h[0, 0], b_h[0, 0], 2), rel=1e-12)
+    assert out["stabilizable"] is True
+    assert out["margin"] == pytest.approx(out["p_max"] - out["p"])
+    assert out["P"] == [[pytest.approx(sol.P[0, 0], rel=1e-10)]]
+    assert out["K"] == [[pytest.approx(sol.K[0, 0], rel=1e-10)]]
+
+
+def test_design_delays_equal_rates():
+    by_rates = _json("design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5")
+    by_specs = _json("design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2",
+                     "--delays", "exp:rate=0.5;exp:rate=0.5")
+    assert by_specs["p"] == pytest.approx(by_rates["p"], rel=1e-14)
+    assert by_specs["K"] == by_rates["K"]
+
+
+def test_design_scenario_and_override():
+    unstable = _json("design", "--scenario", "examples/paper-unstable.toml")
+    assert unstable["stabilizable"] is False
+    assert unstable["K"] is None and unstable["P"] is None
+    assert unstable["margin"] < 0
+    fixed = _json("design", "--scenario", "examples/paper-unstable.toml", "--rates", "0.5,0.5")
+    assert fixed["stabilizable"] is True
+    assert fixed["p"] == pytest.approx(np.exp(-2.0), rel=1e-12)
+
+
+def test_design_vector_plant_matrices_nested():
+    out = _json("design", "--A", "0 1; 0.2 0", "--B", "[[0],[1]]", "--h", "0.5", "--d", "2",
+                "--rates", "1,1", "--Q", "1 0; 0 2", "--R", "0.5")
+    assert np.array(out["K"]).shape == (1, 2)
+    assert np.array(out["P"]).shape == (2, 2)
+    assert out["stabilizable"] is True
+
+
+def test_design_text_output():
+    proc = _run("design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5")
+    assert proc.returncode == 0
+    assert "p_max" in proc.stdout and "K =" in proc.stdout
+
+
+def test_pmax_scalar_and_vector():
+    out = _json("pmax", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2")
+    a_h, b_h = discretize(0.25, 1.0, 1.0)
+    assert out["method"] == "closed-form"
+    assert out["p_max"] == pytest.approx(p_max_scalar(a_h[0, 0], b_h[0, 0], 2), rel=1e-12)
+    vec = _json("pmax", "--A", "0.5 0; 0 0.2", "--B", "1 0; 0 2", "--h", "0.7", "--d", "3")
+    assert vec["method"] == "bisection"
+    a_h, b_h = discretize(np.diag([0.5, 0.2]), np.diag([1.0, 2.0]), 0.7)
+    expected = min(p_max_scalar(a_h[i, i], b_h[i, i], 3) for i in range(2))
+    assert abs(vec["p_max"] - expected) < 1e-4
+
+
+def test_robust_both_ways():
+    base = ["robust", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--K", "-0.7231"]
+    yes = _json(*base, "--p-hat", "0.3")
+    assert yes["certified"] is True
+    assert yes["p_fail"] == pytest.approx(0.3613, abs=1e-3)
+    assert yes["methods"]["sos"]["verdict"] == "certified"
+    no = _json(*base, "--p-hat", "0.4")
+    assert no["certified"] is False
+    assert no["methods"]["sweep"]["verdict"] == "not certified"
+    assert no["methods"]["sos"]["verdict"] == "not certified"
+
+
+@pytest.mark.parametrize("args,word", [
+    (["design", "--A", "1 2", "--B", "1", "--h", "1", "--d", "2", "--rates", "1"], "square"),
+    (["design", "--A", "1", "--B", "1;1", "--h", "1", "--d", "2", "--rates", "1"], "B"),
+    (["design", "--A", "1", "--B", "1", "--h", "0", "--d", "2", "--rates", "1"], "h"),
+    (["design", "--A", "1", "--B", "1", "--h", "-1", "--d", "2", "--rates", "1"], "h"),
+    (["design", "--A", "1", "--B", "1", "--h", "1", "--d", "0", "--rates", "1"], "d"),
+    (["design", "--A", "1", "--B", "1", "--h", "1", "--d", "2", "--rates", "0"], "rate"),
+    (["design", "--A", "1", "--B", "1", "--h", "1", "--d", "2", "--rates", "-1,1"], "rate"),
+    (["design", "--A", "nan", "--B", "1", "--h", "1", "--d", "2", "--rates", "1"], "finite"),
+    (["design", "--A", "1", "--B", "inf", "--h", "1", "--d", "2", "--rates", "1"], "finite"),
+    (["design", "--A", "1", "--B", "1", "--h", "1", "--d", "2", "--delays", "weibull:k=1"], "weibull"),
+    (["design", "--A", "1", "--B", "1", "--h", "1", "--d", "2", "--delays", "exp:speed=1"], "speed"),
+    (["design", "--A", "1", "--B", "1", "--h", "1", "--d", "2"], "rates"),
+    (["design", "--scenario", "no-such-file.toml"], "no such file"),
+    (["pmax", "--A", "1 0; 0 1", "--B", "1", "--h", "1", "--d", "2"], "B"),
+    (["pmax", "--A", "1", "--B", "1", "--h", "nan", "--d", "2"], "h"),
+    (["robust", "--A", "1", "--B", "1", "--h", "1", "--d", "2", "--K", "1 2", "--p-hat", "0.1"], "K"),
+    (["robust", "--A", "1", "--B", "1", "--h", "1", "--d", "2", "--K", "1", "--p-hat", "2"], "p-hat"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, word):
+    proc = _run(*args, "--json")
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert word.lower() in lines[0].lower()
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,115 @@
+"""p_max: the scalar closed form, the vector method, Theorem 4, and the edge cases."""
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq, minimize_scalar
+
+from controller.discretize import discretize
+from controller.dropout_limit import p_max, p_max_decoupled, p_max_scalar
+from controller.riccati import NotStabilizable, solve_dare
+
+SCALAR = [(0.25, 1.0, 1.0, 2), (0.1, 1.0, 0.5, 1), (0.5, 2.0, 0.5, 3), (1.0, 1.0, 0.5, 1),
+          (2.0, -1.0, 0.2, 4)]
+
+
+def _best_radius(a, b, p, d):
+    """min over the gain of the scalar mean-square radius, by a 1-D numerical minimisation."""
+    def rho(g):
+        return (a + (1 - p) * b * g) ** 2 + p * (1 - p) * a ** (2 * d) * b * b * g * g
+    res = minimize_scalar(rho, bracket=(-10 / abs(b), 0.0), tol=1e-14)
+    return res.fun
+
+
+@pytest.mark.parametrize("A,B,h,d", SCALAR)
+def test_closed_form_is_the_minimised_scalar_dle(A, B, h, d):
+    a_h, b_h = discretize(A, B, h)
+    a, b = a_h[0, 0], b_h[0, 0]
+    root = brentq(lambda p: _best_radius(a, b, p, d) - 1.0, 1e-12, 1 - 1e-12, xtol=1e-14)
+    assert p_max_scalar(a, b, d) == pytest.approx(root, abs=1e-7)
+    # and the paper's e^{2Ah} form
+    assert p_max_scalar(a, b, d) == pytest.approx(
+        1 / (np.exp(2 * A * h * (d + 1)) - np.exp(2 * A * h * d) + 1), rel=1e-12)
+
+
+@pytest.mark.parametrize("A,B,h,d", SCALAR)
+def test_vector_method_on_scalar_plants(A, B, h, d):
+    a_h, b_h = discretize(A, B, h)
+    closed = p_max(a_h, b_h, d)
+    bis = p_max(a_h, b_h, d, method="bisection")
+    assert closed.method == "closed-form"
+    assert bis.method == "bisection"
+    assert bis.lower <= closed.p_max <= bis.upper + 1e-12
+    assert abs(bis.p_max - closed.p_max) < 1e-6
+    assert bis.certificate_radius < 1
+
+
+def _decoupled(rates_a, rates_b, h, d):
+    return discretize(np.diag(rates_a), np.diag(rates_b), h)
+
+
+@pytest.mark.parametrize("A,B,h,d", [
+    ([0.5, 0.2, -1.0], [1.0, 2.0, 1.0], 0.7, 3),
+    ([0.3, 0.3001], [1.0, -1.0], 1.0, 2),
+    ([1.0, 0.1, 0.0, -0.5], [0.5, 1.0, 1.0, 3.0], 0.3, 2),
+])
+def test_theorem_4_decoupled_plants(A, B, h, d):
+    a_h, b_h = _decoupled(A, B, h, d)
+    expected = p_max_decoupled(np.diag(a_h), np.diag(b_h), d)
+    got = p_max(a_h, b_h, d)
+    assert got.method == "bisection"
+    assert abs(got.p_max - expected) < 1e-4
+    assert got.lower <= expected + 1e-9
+
+
+def test_similarity_transform_does_not_change_p_max():
+    rng = np.random.default_rng(3)
+    a_h, b_h = _decoupled([0.4, 0.2], [1.0, 1.0], 0.5, 2)
+    t = rng.standard_normal((2, 2)) + 2 * np.eye(2)
+    a2, b2 = t @ a_h @ np.linalg.inv(t), t @ b_h
+    assert abs(p_max(a2, b2, 2).p_max - p_max_decoupled(np.diag(a_h), np.diag(b_h), 2)) < 1e-4
+
+
+@pytest.mark.parametrize("A,B", [
+    ([[0.3, 1.0], [0.0, 0.1]], [[0.0], [1.0]]),              # H1 holds, one input
+    ([[0.2, 1.0], [-1.0, 0.2]], [[0.0], [1.0]]),             # complex eigenvalues: H1 fails
+    ([[0.3, 0.0], [0.0, 0.3]], [[1.0, 0.0], [0.0, 1.0]]),    # repeated eigenvalue: H1 fails
+])
+def test_riccati_agrees_on_either_side_of_p_max(A, B):
+    a_h, b_h = discretize(A, B, 0.5)
+    res = p_max(a_h, b_h, 2)
+    assert 0 < res.p_max < 1
+    sol = solve_dare(a_h, b_h, None, None, res.p_max - 1e-4, 2)
+    assert sol.ms_radius < 1
+    with pytest.raises(NotStabilizable):
+        solve_dare(a_h, b_h, None, None, res.p_max + 1e-4, 2)
+
+
+def test_stable_plant_tolerates_everything():
+    a_h, b_h = discretize([[-1.0, 0.5], [0.0, -0.2]], [[1.0], [0.0]], 0.5)
+    res = p_max(a_h, b_h, 3)
+    assert res.p_max == 1.0 and res.method == "trivial-stable"
+    # at p = 1 (no input at all) the loop is still stable
+    assert solve_dare(a_h, b_h, None, None, 1.0, 3).ms_radius < 1
+
+
+def test_marginal_scalar_mode():
+    a_h, b_h = discretize(0.0, 1.0, 1.0)
+    res = p_max(a_h, b_h, 2)
+    assert res.p_max == 1.0
+    assert solve_dare(a_h, b_h, None, None, 0.99, 2).ms_radius < 1
+
+
+def test_double_integrator_is_marginal():
+    """Eigenvalues on the unit circle only (a Jordan block at 1): every p < 1 is tolerated."""
+    a_h, b_h = discretize([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], 0.5)
+    assert p_max(a_h, b_h, 2).p_max == 1.0
+    for p in (0.5, 0.9, 0.97):
+        assert solve_dare(a_h, b_h, None, None, p, 2).ms_radius < 1
+
+
+def test_uncontrollable_unstable_mode_gives_zero():
+    a_h, b_h = discretize(np.diag([0.5, -1.0]), [[0.0], [1.0]], 0.5)
+    res = p_max(a_h, b_h, 2)
+    assert res.p_max == 0.0
+    assert "uncontrollable" in res.note
+    assert p_max_scalar(1.5, 0.0, 2) == 0.0
