@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controller.dropout_limit import p_max_scalar
 from sdnloop.errors import InputError
 
 # Relative tolerance of every root: edges are good to ~1e-14 relative, far below the 4 printed digits.
@@ -67,15 +68,13 @@ def dropout_exp(rbar: float, d: int, h: float) -> float:
     return math.exp(-rbar * d * h)
 
 
-def p_max_closed_form(A: float, h: float, d: int) -> float:
-    """Theorem 1 / [tan2015]: ``p_max = 1 / (e^{2Ah(d+1)} - e^{2Ahd} + 1)`` (> 1 when A < 0).
-
-    Written ``1 / (e^{2Ahd} expm1(2Ah) + 1)`` so that small ``Ah`` keeps its digits.
-    """
-    x = 2.0 * A * h * d
-    if x > _MAX_EXP:
+def p_max_exp(A: float, h: float, d: int) -> float:
+    """Theorem 1's scalar ``p_max`` for ``A_h = e^{Ah}`` (B != 0), from the design core's closed form
+    (capped at 1: for A <= 0 every p < 1 is tolerated)."""
+    x = A * h
+    if x * (2 * d + 2) > _MAX_EXP:
         return 0.0
-    return 1.0 / (math.exp(x) * math.expm1(2.0 * A * h) + 1.0)
+    return p_max_scalar(math.exp(x), 1.0, d)
 
 
 def stabilizing(A: float, rbar: float, h: float, d: int) -> bool:
@@ -334,7 +333,7 @@ class BestD:
 
 def margin(A: float, rbar: float, h: float, d: int) -> float:
     """``p_max(h, d) - p(dh)`` with the scalar closed forms."""
-    return p_max_closed_form(A, h, d) - dropout_exp(rbar, d, h)
+    return p_max_exp(A, h, d) - dropout_exp(rbar, d, h)
 
 
 def best_d(A: float, rbar: float, h: float) -> BestD:
@@ -367,7 +366,7 @@ def best_d(A: float, rbar: float, h: float) -> BestD:
     d_first = next(k for k in range(max(1, d // 2), d + 1) if stabilizing(A, rbar, h, k))
     # p_max(d) strictly decreases in d (A > 0) and bounds the margin: stop once it drops below the best.
     best, best_m, k = d_first, margin(A, rbar, h, d_first), d_first + 1
-    while p_max_closed_form(A, h, k) > best_m and k - d_first < _MAX_D_SCAN:
+    while p_max_exp(A, h, k) > best_m and k - d_first < _MAX_D_SCAN:
         m = margin(A, rbar, h, k)
         if m > best_m:
             best, best_m = k, m
@@ -379,5 +378,5 @@ def _pick(A: float, rbar: float, h: float, cands: list[int], d_range: tuple[int,
     margins = [margin(A, rbar, h, d) for d in cands]
     i = int(np.argmax(margins))
     d = cands[i]
-    return BestD(h, True, d, margins[i], p=dropout_exp(rbar, d, h), p_max=p_max_closed_form(A, h, d),
+    return BestD(h, True, d, margins[i], p=dropout_exp(rbar, d, h), p_max=p_max_exp(A, h, d),
                  d_range=d_range)

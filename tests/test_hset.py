@@ -77,7 +77,8 @@ def test_constant_delay_with_loss_gives_disjoint_intervals():
     res = stabilizable_h_set(A, 1.0, flows, d_max=d_max, h_max=1.5, grid=150)
 
     def upper(d):  # loss < p_max(h, d) <=> h < H_d, p_max decreasing in h
-        return brentq(lambda h: sb.p_max_closed_form(A, h, d) - loss, 1e-9, 10.0, xtol=1e-14)
+        return brentq(lambda h: 1 / (math.exp(2 * A * h * (d + 1)) - math.exp(2 * A * h * d) + 1) - loss,
+                      1e-9, 10.0, xtol=1e-14)
 
     exact = [(c / d, upper(d)) for d in range(1, d_max + 1)]
     for d in range(1, d_max + 1):

@@ -180,10 +180,10 @@ def test_appendix_step_claim_is_false_but_the_equivalence_holds():
 
 
 def test_closed_form_p_max_limits():
-    assert sb.p_max_closed_form(0.25, 1.0, 0) == pytest.approx(math.exp(-0.5))  # d = 0: 1/a^2
-    assert sb.p_max_closed_form(0.0, 1.0, 3) == 1.0
-    assert sb.p_max_closed_form(-0.5, 1.0, 3) > 1.0
-    assert sb.p_max_closed_form(1.0, 100.0, 10) == 0.0  # underflow side, no OverflowError
+    assert sb.p_max_exp(0.25, 1.0, 2) == pytest.approx(1 / (math.exp(1.5) - math.exp(1.0) + 1), rel=1e-14)
+    assert sb.p_max_exp(0.0, 1.0, 3) == 1.0
+    assert sb.p_max_exp(-0.5, 1.0, 3) == 1.0  # capped: every p < 1 is tolerated
+    assert sb.p_max_exp(1.0, 100.0, 10) == 0.0  # underflow side, no OverflowError
 
 
 @pytest.mark.parametrize(("A", "rbar", "h"), [
