@@ -68,7 +68,7 @@ def design(A, B, h: float, d: int, dists: Sequence, Q=None, R=None) -> Design:
     from pathsim.distributions import dropout_probability
 
     p = float(dropout_probability(dists, d * float(h)))
-    limit = p_max(a_h, b_h, d)
+    limit = p_max(a_h, b_h, d, tol=1e-5)  # the margin needs no more; the Riccati at p decides
     try:
         sol = solve_dare(a_h, b_h, qm, rm, p, d)
     except NotStabilizable as exc:

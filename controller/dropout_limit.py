@@ -109,7 +109,7 @@ def stabilizable(A_h, B_h, p: float, d: int, warm_start=None, max_iter: int = 40
     return sol.ms_radius < 1.0, sol.ms_radius, sol.K, sol.P
 
 
-def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-7) -> PmaxResult:
+def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-6) -> PmaxResult:
     """The maximum tolerable dropout rate for ``(A_h, B_h)`` and application time ``d h``.
 
     ``method``: ``"auto"`` (closed form for scalar plants, bisection otherwise), ``"closed-form"``

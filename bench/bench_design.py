@@ -1,0 +1,66 @@
+"""Design for a 50-state plant with d = 10: exact sampling, Lemma 1's DARE (corrected Q-sum, checked
+residual and mean-square radius), and the certified p_max bisection. Target: the DARE under 1 s.
+
+    python -m bench.bench_design [--repeats N]
+
+The plant (fixed seed): A = U diag(lambda) U' with U random orthogonal and lambda uniform in
+[-2, 0.5] (a few unstable modes), B 50 x 5 Gaussian, h = 0.1, d = 10, p = 0.2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+TARGET_S = 1.0
+
+
+def plant(n: int = 50, q: int = 5, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    u, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    return u @ np.diag(rng.uniform(-2.0, 0.5, n)) @ u.T, rng.standard_normal((n, q))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_design")
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args(argv)
+    from controller.discretize import discretize
+    from controller.dropout_limit import p_max
+    from controller.riccati import solve_dare
+
+    a, b = plant()
+    h, d, p = 0.1, 10, 0.2
+    dare_t, pmax_t, total_t = [], [], []
+    sol = res = None
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        a_h, b_h = discretize(a, b, h)
+        t1 = time.perf_counter()
+        sol = solve_dare(a_h, b_h, None, None, p, d)
+        t2 = time.perf_counter()
+        res = p_max(a_h, b_h, d)
+        t3 = time.perf_counter()
+        dare_t.append(t2 - t1)
+        pmax_t.append(t3 - t2)
+        total_t.append(t3 - t0)
+    figures = {
+        "n": 50, "q": 5, "d": d, "p": p, "repeats": args.repeats,
+        "dare_s_median": statistics.median(dare_t), "dare_s_max": max(dare_t),
+        "pmax_s_median": statistics.median(pmax_t),
+        "design_total_s_median": statistics.median(total_t),
+        "dare_residual": sol.residual, "ms_radius": sol.ms_radius, "dare_method": sol.method,
+        "newton_steps": sol.newton_steps, "p_max": res.p_max, "p_max_accuracy": res.accuracy,
+        "unstable_modes": res.unstable_modes,
+        "target_s": TARGET_S, "meets_target": statistics.median(dare_t) < TARGET_S,
+    }
+    print(json.dumps(figures, indent=2))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
