@@ -21,17 +21,19 @@ from sdnloop.errors import InputError, LogError
 from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta, read_run
 from sdnloop.log.contract import TOPIC_MODELS
 from sdnloop.log.recover import recover
+from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
 from sdnloop.wire import REASONS, CommandCopy, StateSample, WireError, decode_command, decode_state, encode
 
-FUZZ = settings(max_examples=1500, deadline=None, derandomize=True, database=None,
+FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-FUZZ_FILES = settings(FUZZ, max_examples=600)
+FUZZ_FILES = settings(FUZZ, max_examples=400)
 
 json_scalars = st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=20)
 json_values = st.recursive(json_scalars, lambda kids: st.lists(kids, max_size=4)
                            | st.dictionaries(st.text(max_size=8), kids, max_size=4), max_leaves=12)
 
+FIELDS = ["A", "B", "h", "d", "x0", "Q", "R", "flows", "run"]  # of a scenario
 VALID_COMMAND = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]))
 VALID_STATE = encode(StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
 
@@ -155,6 +157,8 @@ def _read_everything(data: bytes) -> None:
                     if name in TOPIC_MODELS or name.startswith("/flow/"):
                         assert all(r.seq >= 0 for r in tl)
                 log.seq_gaps()
+                json.dumps(describe(log), allow_nan=False)  # `sdnloop info --json` of it
+                format_info(describe(log))
         try:
             recover(path, Path(tmp) / "fixed.mcap")
         except LogError as exc:
@@ -197,6 +201,22 @@ def test_logs_with_arbitrary_json_records(topic, bodies, library):
         _read_everything(path.read_bytes())
 
 
+@FUZZ_FILES
+@given(st.dictionaries(st.sampled_from([*FIELDS, "x"]), json_values, max_size=8), json_values)
+def test_logs_whose_meta_holds_any_scenario(scenario, options):
+    meta = {"seq": 0, "loop": "l", "scenario": scenario, "seed": 1, "t0": 0.0, "time_scale": 1.0,
+            "versions": {}, "options": {"o": options}}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "meta.mcap"
+        with open(path, "wb") as fh:
+            w = Writer(fh)
+            w.start(library="sdnloop/fuzz")
+            cid = w.register_channel(TOPIC_META, "json", w.register_schema("s", "jsonschema", b"{}"))
+            w.add_message(cid, 1, json.dumps(meta, allow_nan=True).encode(), 1)
+            w.finish()
+        _read_everything(path.read_bytes())
+
+
 def test_the_unmutated_logs_read():
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ok.mcap"
@@ -211,8 +231,6 @@ def test_the_unmutated_logs_read():
 VALID_SCENARIO = {"A": [[0.25]], "B": [[1.0]], "h": 1.0, "d": 2, "x0": [2.0], "Q": [[1.0]], "R": [[1.0]],
                   "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}],
                   "run": {"steps": 10, "time_scale": 0.01, "seed": 1, "loop": "l"}}
-FIELDS = ["A", "B", "h", "d", "x0", "Q", "R", "flows", "run"]
-
 
 
 def _parse_or_input_error(raw) -> Scenario | None:

@@ -21,14 +21,15 @@ This module is the one place that names topics and fields; the writer, the reade
 from __future__ import annotations
 
 import json
+import math
 import platform
 import re
 from collections import defaultdict
 from functools import cache
 from importlib import metadata
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from sdnloop.errors import LogError
 
@@ -50,6 +51,24 @@ _Seq = Field(ge=0, le=2**53, description="number of this record among its source
 _Flow = Field(ge=1, le=65535, description="flow number, 1..m")
 
 
+def _finite_tree(value: Any) -> Any:
+    """Reject NaN and infinity anywhere inside a free-form JSON object (they are not JSON)."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError("numbers must be finite (no NaN or infinity)")
+        if isinstance(v, dict):
+            stack.extend(v.values())
+        elif isinstance(v, list):
+            stack.extend(v)
+    return value
+
+
+#: A free-form JSON object whose numbers are all finite (scenario, versions, options).
+JsonObject = Annotated[dict[str, Any], AfterValidator(_finite_tree)]
+
+
 def flow_topic(flow: int) -> str:
     """``/flow/<i>/shaped`` for flow ``i`` (1..m)."""
     if isinstance(flow, bool) or not isinstance(flow, int) or not 1 <= flow <= 65535:
@@ -69,12 +88,12 @@ class RunMeta(BaseModel):
     model_config = _RECORD_CONFIG
     seq: int = _Seq
     loop: str = Field(description="loop id, as in the Zenoh keys sdnloop/<loop>/...")
-    scenario: dict[str, Any] = Field(description="the full validated scenario (sdnloop.scenario.Scenario)")
+    scenario: JsonObject = Field(description="the full validated scenario (sdnloop.scenario.Scenario)")
     seed: int
     t0: float = Field(description="wall clock of model time 0, Unix seconds")
     time_scale: float = Field(gt=0, description="wall seconds per model second")
     versions: dict[str, str] = Field(description="software versions, package -> version")
-    options: dict[str, Any] = Field(default_factory=dict, description="run options beyond the scenario")
+    options: JsonObject = Field(default_factory=dict, description="run options beyond the scenario")
 
 
 class PlantState(BaseModel):
@@ -249,7 +268,7 @@ class LogEnvelope(BaseModel):
     topic: str
     log_time_ns: int = Field(ge=0)
     publish_time_ns: int = Field(ge=0)
-    record: dict[str, Any]
+    record: JsonObject
 
 
 def encode_envelope(topic: str, record: BaseModel, log_time_ns: int,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from sdnloop.errors import LogError
 from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.log.reader import RunLog, read_run
 
@@ -49,17 +50,19 @@ def describe(log: RunLog) -> dict[str, Any]:
         meta = log.meta
         out["meta"] = {"loop": meta.loop, "seed": meta.seed, "t0": meta.t0, "time_scale": meta.time_scale,
                        "versions": meta.versions, "options": meta.options}
-        sc = meta.scenario
-        out["scenario"] = {
-            "n": len(sc.get("A") or []), "q": len((sc.get("B") or [[]])[0]), "h": sc.get("h"),
-            "d": sc.get("d"), "m": len(sc.get("flows") or []),
-            "flows": [f.get("delay") for f in sc.get("flows") or [] if isinstance(f, dict)],
-            "A": sc.get("A"), "B": sc.get("B"), "x0": sc.get("x0"), "run": sc.get("run"),
-        }
+        try:
+            sc = log.scenario()
+        except LogError as exc:  # describe the log anyway; `check` will refuse it
+            out["scenario"] = {"invalid": str(exc)}
+        else:
+            out["scenario"] = {"n": sc.n, "q": sc.q, "h": sc.h, "d": sc.d, "m": sc.m,
+                               "flows": [f.delay for f in sc.flows], "A": sc.A, "B": sc.B, "x0": sc.x0,
+                               "run": sc.run.model_dump(mode="json")}
     return out
 
 
-def _text(info: dict[str, Any]) -> str:
+def format_info(info: dict[str, Any]) -> str:
+    """The human text of ``sdnloop info`` from :func:`describe`'s payload."""
     unfinished = "no (the writer did not finish; run sdnloop recover)"
     lines = [f"log       {info['path']}",
              f"complete  {'yes' if info['complete'] else unfinished}",
@@ -72,7 +75,9 @@ def _text(info: dict[str, Any]) -> str:
         m = info["meta"]
         lines.append(f"loop      {m['loop']}  seed {m['seed']}  "
                      f"time_scale {m['time_scale']:g} wall s/model s")
-    if info["scenario"]:
+    if info["scenario"] and "invalid" in info["scenario"]:
+        lines.append(f"scenario  invalid: {info['scenario']['invalid']}")
+    elif info["scenario"]:
         sc = info["scenario"]
         lines.append(f"scenario  n={sc['n']} q={sc['q']} h={sc['h']} d={sc['d']} m={sc['m']}  A={sc['A']} "
                      f"B={sc['B']} x0={sc['x0']}")
@@ -100,4 +105,4 @@ def run_info(args: argparse.Namespace):
 
     log = read_run(args.log, allow_incomplete=True, require_meta=False)
     info = describe(log)
-    return Result(payload=info, text=_text(info))
+    return Result(payload=info, text=format_info(info))
