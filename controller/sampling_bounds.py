@@ -39,8 +39,8 @@ import numpy as np
 from controller.dropout_limit import p_max_scalar
 from sdnloop.errors import InputError
 
-# Relative tolerance of every root: edges are good to ~1e-14 relative, far below the 4 printed digits.
-_XTOL = 1e-15
+# Tolerance of every root: a few ulps relative, far below the 4 printed digits.
+_XTOL = 1e-300  # absolute floor only: edges can be ~1e-13 (A ~ 1e6), so the tolerance is relative
 _RTOL = 4 * np.finfo(float).eps
 _MAX_EXP = 700.0  # beyond this exp() overflows; compare in the log domain instead
 _MAX_D_SCAN = 10_000_000  # the d ranges below are finite; refuse absurd ones (h ~ 1e-9) loudly
@@ -302,11 +302,14 @@ def bounded_d_range(A: float, rbar: float) -> range:
 
 
 def f_level_roots(A: float, rbar: float, level: float) -> tuple[float, float]:
-    """Bounded case: the t1 < t_bar < t2 with f(t) = level, for 0 < level < f(t_bar)."""
+    """Bounded case: the t1 <= t_bar <= t2 with f(t) = level, for 0 < level; a level at or above
+    f(t_bar) (possible by rounding at h ~ h_u) gives t1 = t2 = t_bar."""
     tb = t_bar(A, rbar)
     fun = lambda t: f_delay(A, rbar, t) - level  # noqa: E731
-    if not (0 < level < f_delay(A, rbar, tb)):
-        raise ValueError("level must lie in (0, f(t_bar))")
+    if not level > 0:
+        raise ValueError("level must be > 0")
+    if fun(tb) <= 0:
+        return tb, tb
     t_hi = tb * 2.0
     while fun(t_hi) > 0:  # f(t) <= e^{-(2A-rbar)t} -> 0, so this ends
         t_hi *= 2.0
@@ -337,7 +340,14 @@ def margin(A: float, rbar: float, h: float, d: int) -> float:
 
 
 def best_d(A: float, rbar: float, h: float) -> BestD:
-    """The integer d >= 1 that maximises the margin at this h, searched over a proven-finite set."""
+    """The integer d >= 1 that maximises the margin at this h.
+
+    The stabilizing d form one integer range (``dh`` in (t1, t2), or a half-line when rbar >= 2A),
+    and on it the margin m(u) = 1/(c e^{2Au} + 1) - e^{-rbar u}, u = dh, c = e^{2Ah} - 1, is unimodal:
+    m'(u) = 0 iff R(u) = rbar (c e^{2Au} + 1)^2 e^{-(rbar+2A)u} / (2Ac) = 1, and log R is convex in
+    e^{2Au} with at most one turn, so m has at most a maximum followed by a minimum, and the minimum
+    lies where m < 0. An integer ternary search over that range therefore finds the argmax.
+    """
     check_inputs(A, rbar, h)
     if A <= 0:
         return BestD(h, True, None, None, note=(
@@ -349,29 +359,43 @@ def best_d(A: float, rbar: float, h: float) -> BestD:
             return BestD(h, False, None, None, note="h >= h_u: no d stabilizes")
         t1, t2 = f_level_roots(A, rbar, level)
         d_lo, d_hi = max(1, math.floor(t1 / h)), math.ceil(t2 / h)
-        if d_hi - d_lo > _MAX_D_SCAN:
-            raise InputError(f"h: too small to search every d ({d_hi - d_lo} candidates), got {h}")
-        cands = [d for d in range(d_lo, d_hi + 1) if stabilizing(A, rbar, h, d)]
-        if not cands:
+        while d_lo <= d_hi and not stabilizing(A, rbar, h, d_lo):  # rounding at the ends: a step or two
+            d_lo += 1
+        while d_hi >= d_lo and not stabilizing(A, rbar, h, d_hi):
+            d_hi -= 1
+        if d_lo > d_hi:
             return BestD(h, False, None, None, note="h >= h_star: no integer d stabilizes")
-        return _pick(A, rbar, h, cands, (cands[0], cands[-1]))
+        return _pick(A, rbar, h, _argmax_unimodal(lambda d: margin(A, rbar, h, d), d_lo, d_hi),
+                     (d_lo, d_hi))
     # rbar >= 2A: f increases, so the stabilizing d are those above t1/h (critical: none if g >= 1).
     if rbar == 2 * A and level >= 1.0:
         return BestD(h, False, None, None, note="rbar = 2A and h >= ln2/(2A): no d stabilizes")
-    d = 1
-    while not stabilizing(A, rbar, h, d):
-        d = d * 2
-        if d > _MAX_D_SCAN:
-            raise InputError(f"h: needs d > {_MAX_D_SCAN}, too large to search, got {h}")
-    d_first = next(k for k in range(max(1, d // 2), d + 1) if stabilizing(A, rbar, h, k))
-    # p_max(d) strictly decreases in d (A > 0) and bounds the margin: stop once it drops below the best.
-    best, best_m, k = d_first, margin(A, rbar, h, d_first), d_first + 1
-    while p_max_exp(A, h, k) > best_m and k - d_first < _MAX_D_SCAN:
-        m = margin(A, rbar, h, k)
-        if m > best_m:
-            best, best_m = k, m
-        k += 1
-    return _pick(A, rbar, h, [best], (d_first, None))
+    hi = 1
+    while not stabilizing(A, rbar, h, hi):  # stabilizing is monotone in d here: double, then bisect
+        hi *= 2
+    lo = hi // 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if stabilizing(A, rbar, h, mid) else (mid, hi)
+    d_first = hi
+    # p_max(d) decreases in d and bounds the margin: no d with p_max(d) < margin(d_first) can win.
+    m_first, top = margin(A, rbar, h, d_first), d_first
+    while p_max_exp(A, h, top) >= m_first:
+        top = 2 * top
+    return _pick(A, rbar, h, _argmax_unimodal(lambda d: margin(A, rbar, h, d), d_first, top), (d_first, None))
+
+
+def _argmax_unimodal(fun, lo: int, hi: int) -> list[int]:
+    """Integer ternary search for the maximum of a unimodal ``fun`` on [lo, hi]; returns the last
+    few candidates (checked exhaustively by the caller)."""
+    while hi - lo > 8:
+        m1 = lo + (hi - lo) // 3
+        m2 = hi - (hi - lo) // 3
+        if fun(m1) < fun(m2):
+            lo = m1 + 1
+        else:
+            hi = m2
+    return list(range(lo, hi + 1))
 
 
 def _pick(A: float, rbar: float, h: float, cands: list[int], d_range: tuple[int, int | None]) -> BestD:

@@ -109,7 +109,7 @@ def _bounds_text(p: dict) -> str:
     lines = [f"scalar plant A = {p['A']:g}, total rate rbar = {p['rbar']:g}: case {p['case']!r}"]
     for key in ("t_bar", "h_u", "h_l1", "h_l2", "h_l", "h_bar"):
         if p[key] is not None:
-            lines.append(f"  {key:<6} = {p[key]:.6f}")
+            lines.append(f"  {key:<6} = {p[key]:.6g}")
     sets = ", ".join(f"({lo:.6g}, {'inf' if hi is None else f'{hi:.6g}'})" for lo, hi in p["stabilizable_h"])
     star = "inf" if p["h_star"] is None else _fmt(p["h_star"])
     lines.append(f"  exact stabilizable h: {sets}   h_star = {star}")

@@ -213,3 +213,35 @@ def test_random_bounded_cases_h_l_below_h_star_below_h_u():
         assert sb.stabilizing(A, rbar, s.h_star * (1 - 1e-7), d_best)
         over = np.array([s.h_star * (1 + 1e-7)])
         assert not brute_stabilizable(A, rbar, over, d_max=3000)[0], (A, rbar)
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-4, 1.0, 1e3, 1e6])
+def test_extreme_scales(scale):
+    """A and rbar scaled together scale every h by 1/scale (h_u, h_l, h_star); the d do not change.
+    At h_star(1 + 1e-7) Proposition 1 (exact, see above) must fail."""
+    A, rbar = 0.25 * scale, 0.4 * scale
+    b, s = sb.theorem2(A, rbar), sb.stabilizable_set(A, rbar)
+    ref = sb.stabilizable_set(0.25, 0.4)
+    assert s.h_star * scale == pytest.approx(ref.h_star, rel=1e-9)
+    assert b.h_u * scale == pytest.approx(sb.theorem2(0.25, 0.4).h_u, rel=1e-9)
+    assert b.h_l <= s.h_star < b.h_u
+    def best(x):
+        return max(x.by_d, key=lambda piece: piece[2])[0]
+
+    assert best(s) == best(ref) == 5
+    assert not sb.proposition1(A, rbar, s.h_star * (1 + 1e-7)).holds
+    assert sb.proposition1(A, rbar, s.h_star * (1 - 1e-7)).holds
+
+
+def test_best_d_for_tiny_h_uses_the_unimodal_search():
+    # h = 1e-7 leaves ~10^8 stabilizing d; the answer must beat its neighbours and sit near the
+    # continuous optimum of m(u) = p_max - p over u = d h.
+    for A, rbar in ((0.25, 0.4), (0.25, 1.0)):
+        h = 1e-7
+        res = sb.best_d(A, rbar, h)
+        assert res.stabilizable and res.d > 1000
+        for k in (res.d - 5, res.d - 1, res.d + 1, res.d + 5):
+            assert sb.margin(A, rbar, h, k) <= res.margin
+        u = np.linspace(0.01, 60, 200001)
+        m = 1 / (np.expm1(2 * A * h) * np.exp(2 * A * u) + 1) - np.exp(-rbar * u)
+        assert res.d * h == pytest.approx(u[np.argmax(m)], abs=1e-3)
