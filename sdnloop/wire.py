@@ -12,8 +12,8 @@ wire that is two packets, each one JSON object (UTF-8, no NaN or infinity):
 
 Decoding never trusts the sender: :func:`decode_state` and :func:`decode_command` return a validated
 packet or raise :class:`WireError` whose ``reason`` is one short code (``oversized``, ``not_utf8``,
-``not_json``, ``not_object``, ``missing_field``, ``unknown_field``, ``wrong_type``, ``non_finite``,
-``out_of_range``, ``wrong_length``) and whose message says which field.
+``not_json``, ``not_object``, ``duplicate_field``, ``missing_field``, ``unknown_field``, ``wrong_type``,
+``non_finite``, ``out_of_range``, ``wrong_length``) and whose message says which field.
 
 Authentication (hardening): :func:`sign` puts an HMAC-SHA256 in ``mac`` (lowercase hex) over the
 canonical bytes of :func:`mac_message`::
@@ -57,8 +57,8 @@ LOOP_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 KEY_ENV_VAR = "SDNLOOP_HMAC_KEY"
 MAC_DOMAIN = b"sdnloop-command-v1\0"
 
-REASONS = frozenset({"oversized", "not_utf8", "not_json", "not_object", "missing_field", "unknown_field",
-                     "wrong_type", "non_finite", "out_of_range", "wrong_length"})
+REASONS = frozenset({"oversized", "not_utf8", "not_json", "not_object", "duplicate_field", "missing_field",
+                     "unknown_field", "wrong_type", "non_finite", "out_of_range", "wrong_length"})
 
 
 class WireError(SdnloopError, ValueError):
@@ -165,6 +165,15 @@ def _reject_constant(name: str) -> float:
     raise WireError("non_finite", f"{name} is not a finite number")
 
 
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj = dict(pairs)
+    if len(obj) != len(pairs):  # {"k": 1, "k": 2}: which one did the signer mean?
+        seen: set[str] = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+        raise WireError("duplicate_field", f"{dup[:40]!r} appears twice")
+    return obj
+
+
 def _loads(payload: Any) -> dict[str, Any]:
     if isinstance(payload, memoryview | bytearray):
         payload = bytes(payload)
@@ -181,7 +190,7 @@ def _loads(payload: Any) -> dict[str, Any]:
     except UnicodeDecodeError as exc:
         raise WireError("not_utf8", f"byte {exc.start} is not UTF-8") from None
     try:
-        data = json.loads(text, parse_constant=_reject_constant)
+        data = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         raise WireError("not_json", f"{exc.msg} at char {exc.pos}") from None
     except RecursionError:

@@ -97,6 +97,7 @@ def test_json_integers_are_accepted_for_float_fields():
     (b'{"loop": ', "not_json", ""),
     (b"", "not_json", ""),
     (b"[1, 2]", "not_object", ""),
+    (b'{"loop":"l","k":7,"k":8,"flow":2,"seq":1,"t_send":1,"u":[1]}', "duplicate_field", "'k'"),
     (b'"text"', "not_object", ""),
     (raw({k: v for k, v in command_dict().items() if k != "k"}), "missing_field", "k"),
     (raw(command_dict(extra=1)), "unknown_field", "extra"),
