@@ -344,9 +344,10 @@ def best_d(A: float, rbar: float, h: float) -> BestD:
 
     The stabilizing d form one integer range (``dh`` in (t1, t2), or a half-line when rbar >= 2A),
     and on it the margin m(u) = 1/(c e^{2Au} + 1) - e^{-rbar u}, u = dh, c = e^{2Ah} - 1, is unimodal:
-    m'(u) = 0 iff R(u) = rbar (c e^{2Au} + 1)^2 e^{-(rbar+2A)u} / (2Ac) = 1, and log R is convex in
-    e^{2Au} with at most one turn, so m has at most a maximum followed by a minimum, and the minimum
-    lies where m < 0. An integer ternary search over that range therefore finds the argmax.
+    m'(u) > 0 iff R(u) = rbar (c e^{2Au} + 1)^2 e^{-(rbar+2A)u} / (2Ac) > 1, and log R is convex in u
+    (its slope 2A(2c e^{2Au}/(c e^{2Au} + 1) - 1 - rbar/2A) increases), so m has at most a maximum
+    followed by a minimum (rbar < 2A; the minimum lies where m < 0) or just a maximum (rbar >= 2A).
+    An integer ternary search over that range therefore finds the argmax.
     """
     check_inputs(A, rbar, h)
     if A <= 0:
