@@ -221,6 +221,12 @@ def test_compressions(tmp_path, compression):
     assert log.counts[TOPIC_STATE] == 5
 
 
+def test_fsync_mode_writes_the_same_log(tmp_path):
+    a = read_run(write_small_run(tmp_path / "a.mcap", steps=5, fsync=True, flush_interval_s=0.01))
+    b = read_run(write_small_run(tmp_path / "b.mcap", steps=5))
+    assert a.records(TOPIC_APPLY) == b.records(TOPIC_APPLY) and a.meta == b.meta
+
+
 def test_writer_argument_errors(tmp_path):
     with pytest.raises(LogError, match="flush_interval_s"):
         RunLogWriter(tmp_path / "x.mcap", flush_interval_s=0)

@@ -17,6 +17,7 @@ from sdnloop.log.contract import (
     ActuatorReject,
     ControllerCommand,
     FlowShaped,
+    LogEnvelope,
     PlantState,
     RunEvent,
     RunMeta,
@@ -31,6 +32,7 @@ from sdnloop.log.contract import (
     software_versions,
 )
 from sdnloop.log.reader import RunLog, TopicLog, read_run
+from sdnloop.log.recover import recover
 from sdnloop.log.writer import RunLogWriter, wall_ns
 
 __all__ = [
@@ -46,6 +48,7 @@ __all__ = [
     "ActuatorReject",
     "ControllerCommand",
     "FlowShaped",
+    "LogEnvelope",
     "PlantState",
     "RunEvent",
     "RunLog",
@@ -61,6 +64,7 @@ __all__ = [
     "model_for_topic",
     "parse_record",
     "read_run",
+    "recover",
     "software_versions",
     "wall_ns",
 ]
