@@ -155,13 +155,23 @@ class RunLog:
             uniq = np.unique(seqs)
             top = int(uniq[-1]) + 1 if len(uniq) else 0
             missing_count = top - len(uniq)
-            missing: list[int] = []
-            if missing_count:
-                missing = np.setdiff1d(np.arange(min(top, 10_000_000)), uniq)[:20].tolist()
+            missing = _first_missing(uniq, 20) if missing_count else []
             out[f"{topic}@{source}"] = {"topic": topic, "source": source, "records": len(seqs),
                                         "missing": missing_count, "first_missing": missing,
                                         "duplicates": len(seqs) - len(uniq)}
         return out
+
+
+def _first_missing(sorted_unique: np.ndarray, limit: int) -> list[int]:
+    """The first ``limit`` integers >= 0 absent from ``sorted_unique`` (below its maximum)."""
+    bounds = np.concatenate([[-1], sorted_unique])
+    out: list[int] = []
+    for i in np.nonzero(np.diff(bounds) > 1)[0]:
+        start, stop = int(bounds[i]) + 1, int(bounds[i + 1])
+        out.extend(range(start, min(stop, start + limit - len(out))))
+        if len(out) >= limit:
+            break
+    return out
 
 
 def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool = False,
