@@ -135,18 +135,20 @@ def test_a_corrupt_middle_chunk_is_skipped_and_reported(tmp_path):
     assert gaps["missing"] > 0  # the hole is visible in the sequence numbers
 
 
-def test_a_chunk_cut_by_the_end_of_file_is_salvaged_uncompressed(tmp_path):
+@pytest.mark.parametrize(("compression", "steps"), [("none", 100), ("zstd", 12_000)])
+def test_a_chunk_cut_by_the_end_of_file_is_salvaged(tmp_path, compression, steps):
     path = tmp_path / "plain.mcap"
     sc = scenario_from_dict(PAPER)
-    with RunLogWriter(path, flush_interval_s=None, compression="none") as w:  # one big chunk
+    with RunLogWriter(path, flush_interval_s=None, compression=compression, chunk_size=1 << 24) as w:
         w.write(TOPIC_META, make_meta(sc, loop="l", seed=1, t0=0.0, time_scale=1.0), 1)
-        for k in range(100):
-            w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [0.5]}, 10 + k)
-    data = path.read_bytes()
+        for k in range(steps):  # one big chunk (a zstd frame of several 128 kB blocks)
+            w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [0.5 + k]}, 10 + k)
+    with open(path, "rb") as fh:
+        (chunk,) = make_reader(fh).get_summary().chunk_indexes  # type: ignore[union-attr]
     broken = tmp_path / "broken.mcap"
-    broken.write_bytes(data[: len(data) // 2])
+    broken.write_bytes(path.read_bytes()[: chunk.chunk_start_offset + chunk.chunk_length * 3 // 4])
     summary = recover(broken, tmp_path / "fixed.mcap")
-    assert summary["salvaged_from_cut_chunk"] > 10
+    assert summary["salvaged_from_cut_chunk"] > steps // 2
     states = read_run(tmp_path / "fixed.mcap").records(TOPIC_STATE)
     assert [s.k for s in states] == list(range(len(states)))
 

@@ -20,6 +20,7 @@ Struct layouts are little-endian as the MCAP specification states. Hand-rolled (
 from __future__ import annotations
 
 import contextlib
+import io
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -371,6 +372,21 @@ def _merge(staged: ScanResult, result: ScanResult) -> None:
     result.orphans += staged.orphans
 
 
+def _zstd_prefix(data: bytes, limit: int) -> bytes:
+    """What a cut zstd frame decompresses to, never more than ``limit`` bytes (no zip bombs)."""
+    reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
+    out = bytearray()
+    try:
+        while len(out) < limit:
+            block = reader.read(min(1 << 16, limit - len(out)))
+            if not block:
+                break
+            out += block
+    except zstandard.ZstdError:
+        pass  # the cut: keep what came before it
+    return bytes(out)
+
+
 def _salvage_chunk(rec: memoryview, result: ScanResult) -> None:
     """Keep the complete records in the readable prefix of a chunk cut by the end of the file."""
     try:
@@ -378,7 +394,7 @@ def _salvage_chunk(rec: memoryview, result: ScanResult) -> None:
         if usize > MAX_CHUNK_BYTES:
             return
         if compression == "zstd":
-            raw = zstandard.ZstdDecompressor().decompressobj().decompress(bytes(payload))
+            raw = _zstd_prefix(bytes(payload), usize)
         elif compression == "lz4":
             raw = lz4.frame.LZ4FrameDecompressor().decompress(bytes(payload))
         elif compression == "":
