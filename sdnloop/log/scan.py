@@ -297,8 +297,8 @@ def _decompress(compression: str, data: memoryview, usize: int) -> bytes:
         if declared > usize:  # -1 if the frame does not say; never allocate more than the chunk claims
             raise _Malformed(f"zstd frame claims {declared} bytes, chunk {usize}")
         return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=max(usize, 1))
-    if compression == "lz4":
-        return lz4.frame.decompress(bytes(data))
+    if compression == "lz4":  # bounded: never more than the chunk claims (plus one byte to notice)
+        return lz4.frame.LZ4FrameDecompressor().decompress(bytes(data), max_length=usize + 1)
     raise _Malformed(f"unsupported chunk compression {compression!r}")
 
 
@@ -396,7 +396,7 @@ def _salvage_chunk(rec: memoryview, result: ScanResult) -> None:
         if compression == "zstd":
             raw = _zstd_prefix(bytes(payload), usize)
         elif compression == "lz4":
-            raw = lz4.frame.LZ4FrameDecompressor().decompress(bytes(payload))
+            raw = lz4.frame.LZ4FrameDecompressor().decompress(bytes(payload), max_length=usize)
         elif compression == "":
             raw = bytes(payload)
         else:
