@@ -234,8 +234,12 @@ def test_writer_argument_errors(tmp_path):
         RunLogWriter(tmp_path / "x.mcap", compression="gzip")
     with pytest.raises(LogError, match="cannot create"):
         RunLogWriter(tmp_path / "no" / "such" / "dir.mcap")
-    with RunLogWriter(tmp_path / "y.mcap") as w, pytest.raises(LogError, match="/plant/state: k"):
-        w.write(TOPIC_STATE, {"seq": 0, "k": "0", "t": 0.0, "x": [1.0]})
+    with RunLogWriter(tmp_path / "y.mcap") as w:
+        with pytest.raises(LogError, match="/plant/state: k"):
+            w.write(TOPIC_STATE, {"seq": 0, "k": "0", "t": 0.0, "x": [1.0]})
+        for bad in (-1, 2**63):
+            with pytest.raises(LogError, match="log and publish times"):
+                w.write(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, bad)
 
 
 # -- reader errors ---------------------------------------------------------------------------------

@@ -98,8 +98,9 @@ class RunLogWriter:
         record = parse_record(topic, record)
         log_time = wall_ns() if log_time_ns is None else int(log_time_ns)
         publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
-        if log_time < 0 or publish_time < 0:
-            raise LogError(f"{topic}: log and publish times must be >= 0 ns, got {log_time}, {publish_time}")
+        if not (0 <= log_time < 2**63 and 0 <= publish_time < 2**63):
+            raise LogError(f"{topic}: log and publish times must be Unix ns in [0, 2^63), "
+                           f"got {log_time}, {publish_time}")
         data = record.model_dump_json().encode("utf-8")
         with self._lock:
             if self._closed:
