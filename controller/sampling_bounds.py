@@ -14,9 +14,9 @@ Proposition 1 tests h in (h_l, h_u] with d1 = ceil(t_bar/h), d2 = floor(t_bar/h)
 Beyond the paper this module computes the *exact* stabilizable set. For fixed d the condition is
 ``psi_d(h) = e^{rbar d h} + e^{2Adh} - e^{2A(d+1)h} - 1 > 0``, an exponential sum; by Laguerre's
 rule of signs (real zeros <= sign changes of the coefficients ordered by exponent) each d's set has
-one of three shapes, and every edge is found by ``brentq`` inside a bracket whose ends have proven
-signs (a bracketed Illinois / bisection root finder, kept here so that the command does not pay
-for importing scipy.optimize):
+one of three shapes, and every edge is found inside a bracket whose ends have proven signs (an
+Illinois / bisection root finder, kept here so that the commands do not pay for importing
+scipy.optimize):
 
 * ``rbar d <= 2A``: empty (psi_d < 0 just right of 0 and cannot come back);
 * ``(rbar - 2A) d < 2A`` and ``rbar d > 2A``: ``(0, hi_d)`` with one positive root;
@@ -43,7 +43,7 @@ from sdnloop.errors import InputError
 _XTOL = 1e-300  # absolute floor only: edges can be ~1e-13 (A ~ 1e6), so the tolerance is relative
 _RTOL = 4 * np.finfo(float).eps
 _MAX_EXP = 700.0  # beyond this exp() overflows; compare in the log domain instead
-_MAX_D_SCAN = 10_000_000  # the d ranges below are finite; refuse absurd ones (h ~ 1e-9) loudly
+_MAX_D_SCAN = 10_000_000  # h_star's d range is finite; refuse an absurd one loudly
 
 
 # --------------------------------------------------------------------------------------------------
@@ -132,7 +132,7 @@ def theorem2(A: float, rbar: float) -> Theorem2Bounds:
     if A < 0:
         return Theorem2Bounds(A, rbar, "any", note=(
             "A < 0: the plant is open-loop stable, so u = 0 already makes it mean-square stable; "
-            "every h > 0 and every d >= 1 work (p_max > 1), no sampling bound is needed"))
+            "every h > 0 and every d >= 1 work (any p <= 1 is tolerated), no sampling bound is needed"))
     if A == 0:
         return Theorem2Bounds(A, rbar, "any", note=(
             "A = 0: A_h = 1 so p_max = 1 > p = exp(-rbar d h) for every h and d; "
@@ -296,6 +296,7 @@ def bounded_d_range(A: float, rbar: float) -> range:
     L = max(d_intervals(A, rbar, d)[0][1] for d in guesses)
     t1, t2 = f_level_roots(A, rbar, g_sampling(A, L))
     lo, hi = max(d_min, math.floor(t1 / h_u)), math.ceil(t2 / L)
+    lo, hi = min(lo, *guesses), max(hi, *guesses)  # the guesses belong to the range; keep them in by rounding
     if hi - lo > _MAX_D_SCAN:
         raise InputError(f"rbar: the d range to search ({hi - lo} values) is too large for A={A}")
     return range(lo, hi + 1)
