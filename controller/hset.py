@@ -119,7 +119,8 @@ class MarginEvaluator:
         t_u, b_u, _ = unstable_part(a_h, b_h)
         if t_u.shape[0] == 0:
             return Verdict(True, 1.0 - p, p, "trivial-stable")
-        # None = undecided: p is within rounding of p_max, so "p < p_max" is not established
+        # None = undecided (p within rounding of p_max, or the iteration budget ran out near h = 0):
+        # "p < p_max" is not established, so the point counts as not stabilizable
         yes = certified_stabilizable(t_u, b_u, p, d)
         return Verdict(yes is True, None, p, "certified test", yes is None)
 
