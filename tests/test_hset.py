@@ -123,3 +123,31 @@ def test_bad_plant_shapes():
         stabilizable_h_set(np.eye(2), [[1.0]], exponential_flows("0.2"))
     with pytest.raises(InputError, match="flows"):
         stabilizable_h_set(0.25, 1.0, [])
+
+
+def test_coupled_plant_edge_checked_on_the_exact_augmented_second_moment():
+    """A coupled plant (one input, two unstable modes): just inside the scanned edge of d = 2 the
+    design core's gain has exact augmented-state mean-square radius < 1; just outside it no gain on a
+    41 x 41 grid that does reach radius < 1 inside gets below 1 (independent of the certified test)."""
+    from controller.discretize import discretize
+    from controller.riccati import solve_dare
+    from controller.second_moment import mean_square_radius
+    from pathsim.distributions import dropout_probability
+
+    A, B = np.array([[0.3, 1.0], [0.0, 0.2]]), np.array([[0.0], [1.0]])
+    flows = exponential_flows("0.5,0.5")
+    res = stabilizable_h_set(A, B, flows, d_max=2, h_max=1.0, grid=6)
+    assert res.by_d[1] == []
+    (lo, edge), = res.by_d[2]
+    assert lo == 0.0 and 0.3 < edge < 0.7
+    gains = [np.array([[k1, k2]]) for k1 in np.linspace(-3, 1, 41) for k2 in np.linspace(-3, 1, 41)]
+    radii = {}
+    for h in (0.9 * edge, 1.1 * edge):
+        a_h, b_h = discretize(A, B, h)
+        p = float(dropout_probability(flows, 2 * h))
+        radii[h] = min(mean_square_radius(a_h, b_h, k, p, 2) for k in gains)
+        if h < edge:
+            sol = solve_dare(a_h, b_h, np.eye(2), np.eye(1), p, 2)
+            assert mean_square_radius(a_h, b_h, sol.K, p, 2) < 1.0
+    inside, outside = radii[0.9 * edge], radii[1.1 * edge]
+    assert inside < 1.0 < outside
