@@ -10,13 +10,23 @@ obeys ``s+ = [(a + (1-p) b k)^2 + p(1-p) a^{2d} b^2 k^2] s``; minimising the bra
 
 Vector plants (the paper leaves them to Lemma 2's existence statement): with ``v = (1-p) u`` the
 predictor system is ``y+ = A y + B v + w A^d B v``, ``var w = p/(1-p)``, increasing in ``p``, so the
-stabilizable ``p`` form an interval ``[0, p_max)`` and bisection applies. "Stabilizable at p" means:
-Lemma 1's Riccati (Q = I, R = I) converges with its checks passed (residual, P > 0) AND its gain has
-mean-square radius < 1 (dense eigenvalues of the second-moment operator). So the lower end of the
-final bracket is certified by an explicit gain; the upper end is where the Riccati recursion was
-unbounded or did not settle within its budget (near ``p_max`` the recursion slows down, so the upper
-end is not a proof). ``accuracy`` is the bracket width. The tests check the method against the
-scalar closed form and Theorem 4 (decoupled plants), and against a Collatz-Wielandt lower bound.
+stabilizable ``p`` form an interval ``[0, p_max)``. Two routes, both ending in a bracket:
+
+1. Fast path. ``p_max`` is where ``T_p(X) = min_K L_K^p(X)`` (Lemma 1's Riccati map with Q = R = 0,
+   ``L_K^p(X) = Acl'X Acl + p(1-p) (A^dBK)'X(A^dBK)``) has the eigenvalue 1 with a PSD eigenvector.
+   Power iteration (with ``p`` re-tuned) gives a start, Newton's method on ``T_p(X) = X, tr X = 1``
+   (derivatives at the minimising gain, by the envelope theorem) converges quadratically. Then the
+   bracket ``[p - delta, p + delta]`` is certified at both ends: the lower end by an explicit gain
+   with mean-square radius < 1; the upper end by a Collatz-Wielandt bound ``T(X) >= lam X``,
+   ``X >= 0`` (singular allowed), ``lam > 1``, which gives ``L_K^j(X) >= lam^j X`` for every gain, so
+   no gain has radius < 1 (the range condition for a singular X is checked to rounding).
+2. Fallback (when Newton fails or the eigenvector is too ill-conditioned): bisection on ``p`` where
+   "yes" means Lemma 1's Riccati (Q = I, R = I) converges with its checks and its gain has radius < 1
+   (lower end certified by that gain), and "no" is either a Collatz-Wielandt bound on the Riccati
+   iterate (``upper_certified``) or a recursion that did not settle within its budget (not a proof).
+
+``accuracy`` is the bracket width. The tests check both routes against the scalar closed form,
+Theorem 4 (decoupled plants), each other, and the Riccati on either side of ``p_max``.
 
 Only the unstable modes matter: in a real Schur basis with the stable eigenvalues first,
 ``A = Z [[T_s, T_su], [0, T_u]] Z'``, the unstable block ``y_u+ = T_u y_u + B_u v + w T_u^d B_u v``
@@ -32,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import eigh, schur
+from scipy.optimize import brentq
 
 from controller.riccati import NotStabilizable, _check, solve_dare
 
@@ -138,7 +149,7 @@ def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-6) -> PmaxR
     return _bisect(a, b, d, unstable, tol)
 
 
-def _bisect(a, b, d, unstable, tol) -> PmaxResult:
+def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
     t_u, b_u, _ = unstable_part(a, b)
     ok, rad_lo, _, warm = stabilizable(t_u, b_u, 0.0, d)
     if not ok:
@@ -147,6 +158,15 @@ def _bisect(a, b, d, unstable, tol) -> PmaxResult:
     if float(np.max(np.abs(np.linalg.eigvals(t_u)))) <= 1.0 + 1e-12:
         return PmaxResult(1.0, "bisection", 0.0, 1.0, 1.0, unstable,
                           note="marginal modes only (|lambda| = 1): every p < 1 is tolerated, p = 1 is not")
+    fast = _boundary_by_newton(t_u, b_u, d, tol, warm) if newton else None
+    if fast is not None:
+        lo, hi, rad_lo, bound_hi, steps = fast
+        note = (f"Newton on the boundary eigenproblem T_p(X) = X of the {unstable}-dimensional unstable "
+                f"part, then both ends certified: at the lower end a gain has mean-square radius "
+                f"{rad_lo:.12f} < 1; at the upper end every gain has radius >= {bound_hi:.12f} > 1 "
+                f"(Collatz-Wielandt)")
+        return PmaxResult(0.5 * (lo + hi), "bisection", hi - lo, lo, hi, unstable, steps=steps,
+                          certificate_radius=rad_lo, upper_certified=True, note=note)
     lo, hi, steps, hi_certified = 0.0, 1.0, 1, True  # p = 1: no input ever arrives
     while hi - lo > tol and steps < 100:
         mid = 0.5 * (lo + hi)
@@ -162,6 +182,158 @@ def _bisect(a, b, d, unstable, tol) -> PmaxResult:
             f"mean-square radius {rad_lo:.9f} < 1; at the upper end {upper}")
     return PmaxResult(0.5 * (lo + hi), "bisection", hi - lo, lo, hi, unstable, steps=steps,
                       certificate_radius=rad_lo, upper_certified=hi_certified, note=note)
+
+
+def _compress_inputs(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(B_r, V)`` with ``B = B_r V'`` and ``B_r`` of full column rank: the same input directions."""
+    if not np.any(b):
+        return np.zeros((b.shape[0], 0)), np.zeros((b.shape[1], 0))
+    u, s, vt = np.linalg.svd(b, full_matrices=False)
+    r = int(np.sum(s > s[0] * 1e-12))
+    return u[:, :r] * s[:r], vt[:r].T
+
+
+class _Homogeneous:
+    """``T_p(X) = min_K L_K^p(X)``, ``L_K^p(X) = Acl'X Acl + p(1-p) N'X N``, ``Acl = A + (1-p)BK``,
+    ``N = A^dBK``: Lemma 1's Riccati map with Q = R = 0. ``p_max`` is the ``p`` at which ``T_p`` has
+    the eigenvalue 1 with a PSD eigenvector."""
+
+    def __init__(self, a, b, d):
+        self.a, self.b, self.bd, self.n = a, b, np.linalg.matrix_power(a, d) @ b, a.shape[0]
+
+    def gain(self, x, p):
+        phi = (1 - p) ** 2 * (self.b.T @ x @ self.b) + p * (1 - p) * (self.bd.T @ x @ self.bd)
+        return -np.linalg.solve(phi, (1 - p) * (self.b.T @ x @ self.a))
+
+    def parts(self, k, p):
+        return self.a + (1 - p) * self.b @ k, self.bd @ k
+
+    def apply(self, k, p, x):
+        acl, nm = self.parts(k, p)
+        y = acl.T @ x @ acl + p * (1 - p) * (nm.T @ x @ nm)
+        return 0.5 * (y + y.T)
+
+    def radius(self, k, p) -> float:
+        acl, nm = self.parts(k, p)
+        op = np.kron(acl.T, acl.T) + p * (1 - p) * np.kron(nm.T, nm.T)
+        return float(np.max(np.abs(np.linalg.eigvals(op))))
+
+    def lower_bound(self, x, p) -> float:
+        """Largest ``lam`` with ``T_p(X') >= lam X'``, ``X'`` = the PSD ``X`` with its rounding-level
+        eigenvalues set to zero. A singular ``X'`` is allowed (Collatz-Wielandt needs only X' >= 0,
+        X' != 0): with ``X' = U_r W U_r'`` and ``Y = T_p(X')`` in the basis ``[U_r, U_0]``, the
+        condition is ``Y_11 - Y_12 Y_22^+ Y_21 >= lam W`` plus ``Y_12`` in the range of ``Y_22``
+        (checked to rounding, 1e-12 relative). Every gain then has radius >= lam."""
+        w, u = np.linalg.eigh(0.5 * (x + x.T))
+        keep = w > 1e-10 * w.max()
+        ur, wr, u0 = u[:, keep], w[keep], u[:, ~keep]
+        xc = (ur * wr) @ ur.T
+        phi = (1 - p) ** 2 * (self.b.T @ xc @ self.b) + p * (1 - p) * (self.bd.T @ xc @ self.bd)
+        k = -np.linalg.lstsq(phi, (1 - p) * (self.b.T @ xc @ self.a), rcond=None)[0]
+        y = self.apply(k, p, xc)
+        y11 = ur.T @ y @ ur
+        if u0.shape[1]:
+            y12, y22 = ur.T @ y @ u0, u0.T @ y @ u0
+            scale = max(np.linalg.norm(y), 1e-300)
+            y22_pinv = np.linalg.pinv(y22, rcond=1e-10, hermitian=True)
+            if np.linalg.norm(y12 - y12 @ y22 @ y22_pinv) > 1e-12 * scale:
+                return -np.inf
+            y11 = y11 - y12 @ y22_pinv @ y12.T
+        return float(eigh(0.5 * (y11 + y11.T), np.diag(wr), eigvals_only=True)[0])
+
+    def stabilizing_gain(self, x, p) -> tuple[float, np.ndarray]:
+        """The best of the minimising gains at ``X + eps I`` (eps from 0 to 1e-3 tr X) at rate ``p``:
+        ``(radius, K)``. Regularising weights the directions a singular X ignores."""
+        best = (np.inf, None)
+        n = self.n
+        for eps in (0.0, 1e-12, 1e-10, 1e-8, 1e-6, 1e-4, 1e-3):
+            try:
+                k = self.gain(x + eps * np.trace(x) * np.eye(n) / n, p)
+            except np.linalg.LinAlgError:
+                continue
+            rad = self.radius(k, p)
+            if rad < best[0]:
+                best = (rad, k)
+        return best
+
+
+def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
+    """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method (the envelope theorem gives the
+    derivatives at the minimising gain), starting from the Riccati solution at p = 0 pushed towards the
+    boundary; then certify ``[p - delta, p + delta]``. Returns None when any step fails, so the caller
+    falls back to bisection."""
+    b, _ = _compress_inputs(b_u)
+    n = t_u.shape[0]
+    if n > 20 or b.shape[1] == 0:
+        return None
+    hom = _Homogeneous(t_u, b, d)
+    # starting point: power iteration on T_p, with p re-tuned every few steps so that T_p keeps the
+    # trace (tr T_p(X) is increasing in p); it approaches the boundary eigenpair linearly
+    x = np.asarray(p_solution, dtype=float)
+    x = x / np.trace(x)
+    p = 0.5
+    try:
+        for _ in range(12):
+            def gap(q, x=x):
+                return np.trace(hom.apply(hom.gain(x, q), q, x)) - 1.0
+
+            if gap(1e-12) >= 0 or gap(1 - 1e-9) <= 0:
+                return None
+            p = brentq(gap, 1e-12, 1 - 1e-9, xtol=1e-13)
+            for _ in range(25):
+                y = hom.apply(hom.gain(x, p), p, x)
+                x = y / np.trace(y)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    lo = hi = p
+    p = 0.5 * (lo + hi)
+    eye_n = np.eye(n)
+    steps = 0
+    try:
+        for steps in range(1, max_steps + 1):  # noqa: B007 - steps is reported
+            k = hom.gain(x, p)
+            acl, nm = hom.parts(k, p)
+            c = p * (1 - p)
+            resid = hom.apply(k, p, x) - x
+            jac_x = np.kron(acl.T, acl.T) + c * np.kron(nm.T, nm.T) - np.eye(n * n)
+            bk = b @ k
+            dp = -(bk.T @ x @ acl + acl.T @ x @ bk) + (1 - 2 * p) * (nm.T @ x @ nm)
+            jac = np.zeros((n * n + 1, n * n + 1))
+            jac[:n * n, :n * n] = jac_x
+            jac[:n * n, -1] = dp.ravel()
+            jac[-1, :n * n] = eye_n.ravel()
+            rhs = -np.concatenate([resid.ravel(), [np.trace(x) - 1.0]])
+            step = np.linalg.lstsq(jac, rhs, rcond=None)[0]
+            x = x + step[:-1].reshape(n, n)
+            x = 0.5 * (x + x.T)
+            p = p + step[-1]
+            if not 0.0 < p < 1.0:
+                return None
+            if np.linalg.norm(step) < 1e-14:
+                break
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    w = np.linalg.eigvalsh(x)
+    kept = w[w > 1e-10 * w.max()]
+    if w.max() <= 0 or kept.max() / kept.min() > 1e8:
+        return None  # the eigenvector is too ill-conditioned on its range for a trustworthy bound
+    half = max(tol / 2, 1e-12)
+    for _ in range(20):
+        p_lo, p_hi = p - half, p + half
+        if p_lo <= 0.0 or p_hi >= 1.0:
+            return None
+        bound_hi = hom.lower_bound(x, p_hi)
+        if bound_hi > 1.0:
+            rad_lo, _ = hom.stabilizing_gain(x, p_lo)
+            if not rad_lo < 1.0:  # fall back on Lemma 1's own gain at p_lo
+                ok, rad, _, _ = stabilizable(t_u, b_u, p_lo, d)
+                rad_lo = rad if ok else np.inf
+            if rad_lo < 1.0:
+                return p_lo, p_hi, rad_lo, bound_hi, steps
+        half *= 2
+        if half > 1e-2:
+            return None
+    return None
 
 
 def collatz_wielandt_lower_bound(A_h, B_h, p: float, d: int, X) -> float:

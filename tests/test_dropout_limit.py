@@ -84,6 +84,24 @@ def test_riccati_agrees_on_either_side_of_p_max(A, B):
         solve_dare(a_h, b_h, None, None, res.p_max + 1e-4, 2)
 
 
+@pytest.mark.parametrize("A,B,h,d", [
+    ([[0.2, 1.0], [-1.0, 0.2]], [[0.0], [1.0]], 0.5, 2),
+    ([[0.3, 1.0], [0.0, 0.1]], [[0.0], [1.0]], 0.5, 2),
+    (np.diag([0.5, 0.2, -1.0]), np.diag([1.0, 2.0, 1.0]), 0.7, 3),
+])
+def test_newton_boundary_and_plain_bisection_agree(A, B, h, d):
+    """The fast path (Newton on T_p(X) = X, both ends certified) against Riccati bisection."""
+    from controller import dropout_limit
+
+    a_h, b_h = discretize(A, B, h)
+    fast = p_max(a_h, b_h, d)
+    assert fast.note.startswith("Newton") and fast.upper_certified
+    assert fast.certificate_radius < 1
+    slow = dropout_limit._bisect(a_h, b_h, d, fast.unstable_modes, 1e-6, newton=False)
+    assert abs(fast.p_max - slow.p_max) < 2e-6
+    assert slow.lower <= fast.upper and fast.lower <= slow.upper
+
+
 def test_stable_plant_tolerates_everything():
     a_h, b_h = discretize([[-1.0, 0.5], [0.0, -0.2]], [[1.0], [0.0]], 0.5)
     res = p_max(a_h, b_h, 3)
