@@ -164,7 +164,8 @@ class _Stein:
         return _sym(self.u @ (y * scale) @ self.u.T)
 
 
-def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: np.ndarray) -> np.ndarray:
+def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: np.ndarray,
+                         factors: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Solve ``X = acl' X acl + weight * noise' X noise + c`` exactly.
 
     ``noise`` (n x n) has low rank r (it is A^d B K): with ``noise = F G`` (F n x r), the equation is
@@ -178,10 +179,14 @@ def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: n
     x0 = stein(c)
     if weight == 0.0 or not np.any(noise):
         return x0
-    u, s, vt = np.linalg.svd(noise)
-    r = int(np.sum(s > s[0] * 1e-13))
-    f = u[:, :r]
-    g = s[:r, None] * vt[:r]
+    if factors is not None:  # noise = F G given (A^d B and K): no decomposition needed
+        f, g = factors
+        r = f.shape[1]
+    else:
+        u, s, vt = np.linalg.svd(noise, full_matrices=False)
+        r = int(np.sum(s > s[0] * 1e-13))
+        f = u[:, :r]
+        g = s[:r, None] * vt[:r]
     pairs = [(i, j) for i in range(r) for j in range(i, r)]
     basis_solutions = []
     t = np.zeros((len(pairs), len(pairs)))
@@ -218,7 +223,8 @@ def solve_dle(A_h, B_h, K, p: float, d: int, Q=None) -> np.ndarray:
         raise InputError(f"K: expected a {b.shape[1]} x {a.shape[0]} matrix, got shape {k.shape}")
     acl, noise = _closed_loop(a, b, k, p, d)
     try:
-        x = generalized_lyapunov(acl, noise, p * (1.0 - p), qm)
+        x = generalized_lyapunov(acl, noise, p * (1.0 - p), qm,
+                                 factors=(_delayed_input_matrix(a, b, d), k))
     except LinAlgError as exc:
         raise NotStabilizable(f"the DLE has no positive solution for this K ({exc})") from None
     if not np.all(np.isfinite(x)) or np.linalg.eigvalsh(x).min() <= 0:
@@ -327,7 +333,7 @@ class _Dare:
     def evaluate(self, k):
         """Cost matrix of gain k: ``X = Q + K'Rbar K + Acl'X Acl + c (A^dBK)'X(A^dBK)``."""
         acl, noise = _closed_loop(self.a, self.b, k, self.p, self.d)
-        x = generalized_lyapunov(acl, noise, self.c, self.q + k.T @ self.rbar @ k)
+        x = generalized_lyapunov(acl, noise, self.c, self.q + k.T @ self.rbar @ k, factors=(self.bd, k))
         if not np.all(np.isfinite(x)) or np.linalg.eigvalsh(x).min() <= 0:
             raise LinAlgError("gain does not stabilize in the mean square")
         return x
@@ -353,9 +359,14 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
             method = "warm-start+newton-kleinman"
         except (LinAlgError, ValueError):
             solution = None
-    if solution is None:
-        solution, newton, method = _from_standard_dare(dare, tol)
+    tried_standard = False
     while solution is None and iters < max_iter:
+        if iters == 256 and not tried_standard:
+            # slow start: a standard DARE's gain (noise weight frozen) often stabilizes at once
+            tried_standard = True
+            solution, newton, method = _from_standard_dare(dare, tol)
+            if solution is not None:
+                break
         x_new = dare.riccati(x)
         iters += 1
         nrm = np.linalg.norm(x_new)
