@@ -1,0 +1,277 @@
+"""Load: ten loops at once on one machine, ``m = 4`` flows each, ``h = 20 ms`` of wall time.
+
+Each loop is the paper's deadline rule (Section III-A: apply at ``kh + dh`` the first copy of
+``u_k`` that arrived, else zero) run by its own five services (recorder, controller, pathsim,
+actuator, plant), all of them Zenoh clients of ONE shared ``sdnloop router`` (``--topology router``,
+the default), so nothing but the loop id in the keys ``sdnloop/<loop>/...`` keeps the loops apart;
+``--topology mesh`` gives every loop its own peer mesh instead (as ``sdnloop demo`` does). The
+shapers add no delay (``const:value=0`` unless ``--delay``), so a copy that misses its deadline
+``d h`` after sending misses it through software alone.
+
+Per loop, from its MCAP log and its services' summaries:
+
+- cross-talk: the log's loop id, every applied input equal to this loop's own command for that
+  ``k`` (the loops start from different ``x0``, so their inputs differ), no ``wrong_loop`` rejection;
+- lost records: sequence gaps and duplicates per (source, topic), and the record counts against
+  what ``steps`` implies;
+- software-late copies: released on time by the shaper but not arrived by the deadline;
+- apply-time error ``|t_applied - t_deadline|`` (wall) median and p99; CPU share and memory per service.
+
+    python -m bench.bench_load [--loops 10] [--m 4] [--h-ms 20] [--duration 60] [--topology router]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVICES = ("record", "controller", "pathsim", "actuator", "plant")
+
+SCENARIO = """\
+A = [[0.25]]
+B = [[1.0]]
+h = 1.0
+d = {d}
+x0 = [{x0}]
+{flows}
+[run]
+steps = {steps}
+time_scale = {time_scale}
+seed = {seed}
+loop = "{loop}"
+"""
+
+CLIENT_CONFIG = '{ mode: "client", scouting: { multicast: { enabled: false } } }\n'
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"process exited with {proc.returncode} before listening on {port}")
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"nothing listened on {port} within {timeout_s} s")
+
+
+class Fleet:
+    """Every process of the benchmark; stdout and stderr go to files (no pipe can fill up)."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.env = {**os.environ, "RUST_LOG": "error", "SDNLOOP_HMAC_KEY": os.urandom(32).hex()}
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        out = (self.tmp / f"{name}.out").open("wb")
+        err = (self.tmp / f"{name}.err").open("wb")
+        proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", *args], stdout=out, stderr=err,
+                                env=self.env, cwd=ROOT)
+        self.procs[name] = proc
+        return proc
+
+    def summary(self, name: str) -> dict:
+        try:
+            lines = (self.tmp / f"{name}.out").read_text().strip().splitlines()
+            return json.loads(lines[-1]) if lines else {}
+        except (OSError, ValueError):
+            return {}
+
+    def last_words(self, name: str) -> str:
+        try:
+            lines = (self.tmp / f"{name}.err").read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+    def wait(self, names: list[str], timeout_s: float) -> None:
+        end = time.monotonic() + timeout_s
+        for name in names:
+            try:
+                self.procs[name].wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.procs[name].send_signal(signal.SIGINT)
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def loop_figures(log: Path, loop: str, steps: int, m: int, d: int, time_scale: float,
+                 summaries: dict[str, dict]) -> dict[str, Any]:
+    """What one loop's log and services say about cross-talk, lost records and timing."""
+    from sdnloop.log.reader import read_run
+
+    try:
+        run = read_run(log)
+    except Exception as exc:  # a loop whose log cannot be read is a finding, not a crash
+        return {"ok": False, "error": f"log unreadable: {exc}"}
+    applies = run.records("/actuator/apply")
+    commands = {}
+    duplicate_commands = 0
+    for c in run.records("/controller/command"):
+        duplicate_commands += c.k in commands
+        commands[c.k] = c.u
+    foreign_inputs = sum(1 for a in applies if a.applied and commands.get(a.k) != a.u)
+    rejects = run.records("/actuator/reject")
+    wrong_loop = sum(1 for r in rejects if r.reason == "wrong_loop")
+    gaps = {name: {"missing": g["missing"], "duplicates": g["duplicates"]}
+            for name, g in run.seq_gaps().items() if g["missing"] or g["duplicates"]}
+    expected = {"/plant/state": steps + d + 1, "/controller/command": steps, "/actuator/apply": steps,
+                **{f"/flow/{i}/shaped": steps for i in range(1, m + 1)}}
+    counts = run.counts
+    short = {t: {"expected": n, "got": counts.get(t, 0)} for t, n in expected.items()
+             if counts.get(t, 0) != n}
+    deadline = {a.k: a.t_deadline for a in applies}
+    released_on_time = {(s.k, s.flow) for tl in run.flows().values() for s in tl.records
+                        if s.t_out is not None and s.t_out <= deadline.get(s.k, -np.inf)}
+    arrived_on_time = {(a.k, a.flow) for a in run.records("/actuator/arrival") if a.on_time}
+    late = len(released_on_time - arrived_on_time)
+    err = np.abs(np.array([a.t_applied - a.t_deadline for a in applies])) * time_scale
+    figures: dict[str, Any] = {
+        "log_loop_id": run.meta.loop if run.meta else None,
+        "steps_decided": len(applies),
+        "dropouts": sum(1 for a in applies if not a.applied),
+        "cross_talk": {"foreign_applied_inputs": foreign_inputs, "wrong_loop_rejections": wrong_loop,
+                       "duplicate_commands": duplicate_commands},
+        "lost_records": {"seq_gaps": gaps, "short_topics": short},
+        "copies_released_on_time": len(released_on_time),
+        "copies_late_by_software": late,
+        "late_fraction": late / len(released_on_time) if released_on_time else None,
+        "apply_error_median_us": float(np.median(err) * 1e6) if err.size else None,
+        "apply_error_p99_us": float(np.percentile(err, 99) * 1e6) if err.size else None,
+        "apply_error_max_us": float(err.max() * 1e6) if err.size else None,
+        "services": {n: {k: s.get(k) for k in ("cpu_share", "rss_mib", "max_rss_mib")}
+                     for n, s in summaries.items()},
+    }
+    figures["ok"] = bool(run.complete and figures["log_loop_id"] == loop and not foreign_inputs
+                         and not wrong_loop and not duplicate_commands and not gaps and not short)
+    return figures
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(prog="bench_load", description=__doc__.splitlines()[0])
+    ap.add_argument("--loops", type=int, default=10, help="loops run at once (default 10)")
+    ap.add_argument("--m", type=int, default=4, help="flows per loop (default 4)")
+    ap.add_argument("--h-ms", type=float, default=20.0, help="sampling period, wall ms (default 20)")
+    ap.add_argument("--duration", type=float, default=60.0, help="wall seconds each loop runs (default 60)")
+    ap.add_argument("--d", type=int, default=1, help="application time d, in periods (default 1)")
+    ap.add_argument("--delay", default="const:value=0", help="every flow's delay spec (default: none)")
+    ap.add_argument("--topology", choices=("router", "mesh"), default="router",
+                    help="one shared Zenoh router for all loops, or one peer mesh per loop")
+    ap.add_argument("--startup-s", type=float, default=None,
+                    help="wall seconds from launch to t0 (default 5 + 0.8 s per process)")
+    args = ap.parse_args(argv)
+    if args.loops < 1 or args.m < 1 or not args.h_ms > 0 or not args.duration > 0 or args.d < 1:
+        ap.error("--loops, --m, --d: integers >= 1; --h-ms, --duration: > 0")
+    time_scale = args.h_ms / 1e3  # model h = 1 s
+    steps = max(1, round(args.duration / time_scale))
+    n_procs = args.loops * len(SERVICES) + (args.topology == "router")
+    startup = args.startup_s if args.startup_s is not None else 5.0 + 0.8 * n_procs
+    loops = [f"load{i:02d}" for i in range(args.loops)]
+    t_bench = time.monotonic()
+    figures: dict[str, Any] = {
+        "config": {"loops": args.loops, "m": args.m, "h_wall_ms": args.h_ms, "d": args.d,
+                   "steps": steps, "duration_s": steps * time_scale, "delay": args.delay,
+                   "topology": args.topology, "processes": n_procs, "startup_s": startup},
+    }
+    with tempfile.TemporaryDirectory(prefix="bench-load-") as tmpdir:
+        tmp = Path(tmpdir)
+        fleet = Fleet(tmp)
+        try:
+            base: list[str] = []
+            if args.topology == "router":
+                rport = free_port()
+                router = fleet.start("router", ["router", "--listen", f"tcp/127.0.0.1:{rport}"])
+                wait_listening(router, rport, timeout_s=30)
+                client = tmp / "client.json5"
+                client.write_text(CLIENT_CONFIG)
+                base = ["--zenoh-config", str(client), "--connect", f"tcp/127.0.0.1:{rport}"]
+            t0 = time.time() + startup
+            flows = "".join(f'[[flows]]\ndelay = "{args.delay}"\n' for _ in range(args.m))
+            for i, loop in enumerate(loops):
+                sc = tmp / f"{loop}.toml"
+                # a different x0 per loop: different inputs, so a crossed-over copy would show
+                sc.write_text(SCENARIO.format(d=args.d, x0=float(i + 1), flows=flows, steps=steps,
+                                              time_scale=time_scale, seed=100 + i, loop=loop))
+                ports: list[int] = []
+                for service in SERVICES:
+                    cmd = [service, "--json", "--scenario", str(sc), "--t0", repr(t0), *base]
+                    if service == "record":
+                        cmd += ["--out", str(tmp / f"{loop}.mcap"),
+                                "--sources", "plant,controller,pathsim,actuator"]
+                    if args.topology == "mesh":
+                        port = free_port()
+                        cmd += ["--listen", f"tcp/127.0.0.1:{port}"]
+                        cmd += [a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+                    proc = fleet.start(f"{loop}-{service}", cmd)
+                    if args.topology == "mesh":
+                        wait_listening(proc, port, timeout_s=max(5.0, t0 - time.time()))
+                        ports.append(port)
+            figures["launch_s"] = round(time.monotonic() - t_bench, 1)
+            if time.time() > t0:
+                figures["warning"] = "the launch took longer than --startup-s: some services refused to join"
+            names = [f"{loop}-{s}" for loop in loops for s in SERVICES]
+            fleet.wait(names, timeout_s=(t0 - time.time()) + steps * time_scale * 1.5 + 60)
+        finally:
+            fleet.close()
+        per_loop = {}
+        for loop in loops:
+            summaries = {s: fleet.summary(f"{loop}-{s}") for s in SERVICES}
+            codes = {s: fleet.procs[f"{loop}-{s}"].returncode for s in SERVICES}
+            failed = {s: {"exit": c, "stderr": fleet.last_words(f"{loop}-{s}")}
+                      for s, c in codes.items() if c not in (0, None)}
+            entry = loop_figures(tmp / f"{loop}.mcap", loop, steps, args.m, args.d, time_scale, summaries)
+            if failed:
+                entry["failed_services"] = failed
+                entry["ok"] = False
+            per_loop[loop] = entry
+    figures["loops"] = per_loop
+    ok = [e for e in per_loop.values() if e.get("ok")]
+    late = [e["late_fraction"] for e in per_loop.values() if e.get("late_fraction") is not None]
+    med = [e.get("apply_error_median_us") for e in per_loop.values()]
+    med = [v for v in med if v is not None]
+    p99 = [e.get("apply_error_p99_us") for e in per_loop.values()]
+    p99 = [v for v in p99 if v is not None]
+    figures["all_loops_ok"] = len(ok) == len(loops)
+    figures["no_cross_talk"] = all(not any(e.get("cross_talk", {"x": 1}).values()) for e in per_loop.values())
+    figures["no_lost_records"] = all(e.get("lost_records") == {"seq_gaps": {}, "short_topics": {}}
+                                     for e in per_loop.values())
+    figures["worst_late_fraction"] = max(late) if late else None
+    figures["worst_apply_error_median_us"] = max(med) if med else None
+    figures["worst_apply_error_p99_us"] = max(p99) if p99 else None
+    figures["bench_wall_s"] = round(time.monotonic() - t_bench, 1)
+    print(json.dumps(figures, indent=2))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
