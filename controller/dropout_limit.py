@@ -159,8 +159,25 @@ def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
         return PmaxResult(1.0, "bisection", 0.0, 1.0, 1.0, unstable,
                           note="marginal modes only (|lambda| = 1): every p < 1 is tolerated, p = 1 is not")
     fast = _boundary_by_newton(t_u, b_u, d, tol, warm) if newton else None
+    if fast is not None and fast[0] == "estimate":
+        # Newton found the boundary but its eigenvector gives no trustworthy bound: test Lemma 1's
+        # Riccati just either side of it instead of bisecting from scratch
+        _, p_star, steps = fast
+        half = max(tol / 2, 1e-12)
+        ok_lo, rad_lo, _, _ = stabilizable(t_u, b_u, p_star - half, d)
+        ok_hi, certified_hi, _, _ = stabilizable(t_u, b_u, p_star + half, d)
+        if ok_lo and not ok_hi:
+            upper = ("every gain has mean-square radius > 1 (Collatz-Wielandt bound)" if certified_hi
+                     else "the Riccati recursion did not settle within its budget (not a proof)")
+            note = (f"Newton on the boundary eigenproblem T_p(X) = X of the {unstable}-dimensional unstable "
+                    f"part, then Lemma 1's Riccati either side: at the lower end its gain has mean-square "
+                    f"radius {rad_lo:.9f} < 1; at the upper end {upper}")
+            return PmaxResult(p_star, "bisection", 2 * half, p_star - half, p_star + half, unstable,
+                              steps=steps + 2, certificate_radius=rad_lo,
+                              upper_certified=bool(certified_hi), note=note)
+        fast = None
     if fast is not None:
-        lo, hi, rad_lo, bound_hi, steps = fast
+        _, lo, hi, rad_lo, bound_hi, steps = fast
         note = (f"Newton on the boundary eigenproblem T_p(X) = X of the {unstable}-dimensional unstable "
                 f"part, then both ends certified: at the lower end a gain has mean-square radius "
                 f"{rad_lo:.12f} < 1; at the upper end every gain has radius >= {bound_hi:.12f} > 1 "
@@ -235,7 +252,10 @@ class _Homogeneous:
         if u0.shape[1]:
             y12, y22 = ur.T @ y @ u0, u0.T @ y @ u0
             scale = max(np.linalg.norm(y), 1e-300)
-            y22_pinv = np.linalg.pinv(y22, rcond=1e-10, hermitian=True)
+            # pseudo-inverse with the cut relative to ||Y||: rounding-level blocks count as zero
+            ev, evec = np.linalg.eigh(0.5 * (y22 + y22.T))
+            big = ev > 1e-12 * scale
+            y22_pinv = (evec[:, big] / ev[big]) @ evec[:, big].T
             if np.linalg.norm(y12 - y12 @ y22 @ y22_pinv) > 1e-12 * scale:
                 return -np.inf
             y11 = y11 - y12 @ y22_pinv @ y12.T
@@ -315,13 +335,16 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
         return None
     w = np.linalg.eigvalsh(x)
     kept = w[w > 1e-10 * w.max()]
-    if w.max() <= 0 or kept.max() / kept.min() > 1e8:
-        return None  # the eigenvector is too ill-conditioned on its range for a trustworthy bound
+    if w.max() <= 0:
+        return None
+    estimate = ("estimate", p, steps)
+    if kept.max() / kept.min() > 1e8:
+        return estimate  # the eigenvector is too ill-conditioned on its range for a trustworthy bound
     half = max(tol / 2, 1e-12)
     for _ in range(20):
         p_lo, p_hi = p - half, p + half
         if p_lo <= 0.0 or p_hi >= 1.0:
-            return None
+            return estimate
         bound_hi = hom.lower_bound(x, p_hi)
         if bound_hi > 1.0:
             rad_lo, _ = hom.stabilizing_gain(x, p_lo)
@@ -329,10 +352,11 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
                 ok, rad, _, _ = stabilizable(t_u, b_u, p_lo, d)
                 rad_lo = rad if ok else np.inf
             if rad_lo < 1.0:
-                return p_lo, p_hi, rad_lo, bound_hi, steps
+                return "certified", p_lo, p_hi, rad_lo, bound_hi, steps
         half *= 2
         if half > 1e-2:
-            return None
+            return estimate
+    return estimate
     return None
 
 
