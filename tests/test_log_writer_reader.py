@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -334,3 +337,120 @@ def test_columns_of_ragged_vectors_do_not_raise(tmp_path):
         w.write(TOPIC_STATE, {"seq": 1, "k": 1, "t": 1.0, "x": [1.0, 2.0]}, T0 + 1)
     x = read_run(path).topic(TOPIC_STATE).column("x")
     assert x.dtype == object and x[1] == [1.0, 2.0]
+
+
+SIGTERM_CHILD = """
+import signal, sys, time
+from sdnloop.log import RunLogWriter, TOPIC_STATE
+w = RunLogWriter(sys.argv[1], flush_interval_s=60.0)  # nothing would reach the disk without close()
+def stop(*_):
+    w.close()
+    sys.exit(0)
+signal.signal(signal.SIGTERM, stop)
+k = 0
+while k < 10_000_000:
+    w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
+    if k == 200:
+        print("ready", flush=True)
+    k += 1
+"""
+
+
+def test_sigterm_handler_that_closes_finalises_a_real_process_log(tmp_path):
+    path = tmp_path / "term.mcap"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    child = subprocess.Popen([sys.executable, "-c", SIGTERM_CHILD, str(path)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert child.stdout.readline().strip() == "ready", child.stderr.read()  # type: ignore[union-attr]
+        time.sleep(0.3)
+        child.send_signal(signal.SIGTERM)
+        assert child.wait(timeout=30) == 0, child.stderr.read()  # type: ignore[union-attr]
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=10)
+    states = read_run(path, require_meta=False).topic(TOPIC_STATE)
+    assert len(states) > 200
+    assert [s.seq for s in states] == list(range(len(states)))
+
+
+def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    child = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        if signal_after_ready is not None:
+            assert child.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
+            time.sleep(0.2)
+            child.send_signal(signal_after_ready)
+        out, err = child.communicate(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=10)
+    return subprocess.CompletedProcess(child.args, child.returncode, out, err)
+
+
+UNCLOSED_CHILD = """
+import sys
+from sdnloop.log import RunLogWriter, TOPIC_STATE
+w = RunLogWriter(sys.argv[1], flush_interval_s=60.0)
+for k in range(10_000_000):
+    w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
+    if k == 200:
+        print("ready", flush=True)
+    if k == 1000 and sys.argv[2] == "exit":
+        sys.exit(0)  # never closes the writer
+"""
+
+
+@pytest.mark.parametrize("how", ["exit", "ctrl-c"])
+def test_a_writer_never_closed_still_ends_valid(tmp_path, how):
+    """Normal exit without close(), or an unhandled KeyboardInterrupt mid-write: the writer thread
+    finishes the file at interpreter exit, with every record write() accepted."""
+    path = tmp_path / f"{how}.mcap"
+    out = _run_child(UNCLOSED_CHILD, str(path), how,
+                     signal_after_ready=signal.SIGINT if how == "ctrl-c" else None)
+    if how == "exit":
+        assert out.returncode == 0, out.stderr
+    else:
+        assert "KeyboardInterrupt" in out.stderr
+    states = read_run(path, require_meta=False).topic(TOPIC_STATE)
+    assert len(states) > 200 and [s.seq for s in states] == list(range(len(states)))
+    if how == "exit":
+        assert len(states) == 1001
+
+
+FULL_DISK_CHILD = """
+import resource, signal, sys
+from sdnloop.errors import LogError
+from sdnloop.log import RunLogWriter, TOPIC_STATE
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG instead
+resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+w = RunLogWriter(sys.argv[1], flush_interval_s=0.01, compression="none")
+try:
+    for k in range(1_000_000):
+        w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
+        if k % 100 == 0:
+            w.flush()
+except LogError as exc:
+    print("LogError", k, exc)
+try:
+    w.close()
+except LogError as exc:
+    print("close LogError", exc)
+"""
+
+
+def test_a_full_disk_is_a_log_error_not_a_hang(tmp_path):
+    path = tmp_path / "full.mcap"
+    out = _run_child(FULL_DISK_CHILD, str(path))
+    assert out.returncode == 0, out.stderr
+    assert "LogError" in out.stdout and "writing the log failed" in out.stdout, out.stdout
+    assert path.stat().st_size <= 20_000
+    fixed = tmp_path / "fixed.mcap"
+    from sdnloop.log.recover import recover
+
+    assert recover(path, fixed)["records"] > 0
+    assert len(read_run(fixed, require_meta=False).topic(TOPIC_STATE)) > 0

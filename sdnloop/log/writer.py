@@ -5,20 +5,33 @@ An MCAP writer buffers messages in a chunk in memory and writes the chunk when i
 process killed before that loses the whole chunk, and a file without its footer cannot be opened by
 a seeking reader. So this writer completes the chunk in progress (``mcap.writer.Writer.flush()``:
 finalise the chunk with its message index, write, flush the stream) whenever its oldest buffered
-record is ``flush_interval_s`` old: on the next :meth:`RunLogWriter.write` or, if none comes, from a
-background thread. A ``SIGKILL`` then loses only records younger than the interval (and the footer,
-which ``sdnloop recover`` rebuilds by a linear scan of the completed chunks).
+record is ``flush_interval_s`` old. A ``SIGKILL`` then loses only records younger than the interval
+(and the footer, which ``sdnloop recover`` rebuilds by a linear scan of the completed chunks).
 
-Thread-safe. :meth:`RunLogWriter.close` is idempotent and may be called from a signal handler: if
-the handler interrupted a ``write`` on the same thread, the close happens as soon as that write ends.
+Theory of operation. :meth:`RunLogWriter.write` validates and encodes the record in the caller's
+thread (errors are the caller's), then hands it to one writer thread through a
+:class:`queue.SimpleQueue`; only that thread touches the ``mcap`` writer and the file (add, flush
+on time, finish). So:
+
+- the caller never waits for compression or disk I/O (what a deadline-keeping service wants);
+- signal handlers (which Python runs in the main thread, between any two bytecodes) never interrupt
+  the MCAP writer half-way through a record: Ctrl-C, ``sys.exit`` from a SIGTERM handler, or
+  :meth:`RunLogWriter.close` called from a handler all leave a valid file. ``SimpleQueue.put`` is
+  reentrant, so a handler may close the writer while the interrupted code was inside ``write``;
+- :meth:`close` is idempotent: it queues the close, and waits for the thread to write the last
+  chunk, the summary and the footer. A writer never closed is closed at interpreter exit.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import math
 import os
+import queue
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +51,10 @@ from sdnloop.log.contract import (
 
 LIBRARY = f"sdnloop/{__version__}"
 DEFAULT_SOURCE = "main"
+#: Records queued but not yet written beyond which ``write`` waits for the writer thread.
+MAX_BACKLOG = 200_000
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_OPEN_WRITERS: weakref.WeakSet[RunLogWriter] = weakref.WeakSet()
 
 
 def wall_ns() -> int:
@@ -69,29 +85,30 @@ class RunLogWriter:
         self.source = source
         self._fsync = fsync
         try:
-            self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+            self._file = open(self.path, "wb")  # noqa: SIM115 (closed by the writer thread)
         except OSError as exc:
             raise LogError(f"{self.path}: cannot create the log ({exc.strerror})") from None
         # data CRCs: the DataEnd record then covers every byte before it, so any corruption is detected
         self._mcap = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression],
                             enable_data_crcs=True)
-        self._mcap.start(profile="", library=LIBRARY)
-        self._file.flush()
+        try:
+            self._mcap.start(profile="", library=LIBRARY)
+            self._file.flush()
+        except OSError as exc:
+            self._file.close()
+            raise LogError(f"{self.path}: cannot write the log ({exc.strerror})") from None
         self._schemas: dict[type[BaseModel], int] = {}
         self._channels: dict[tuple[str, str], int] = {}
-        self.counts: dict[str, int] = {}
-        self._lock = threading.RLock()
-        self._wake = threading.Condition(self._lock)
-        self._pending_since: float | None = None  # monotonic time of the oldest unflushed record
-        self._depth = 0  # > 0 while a write is in progress (re-entry only from a signal handler)
-        self._close_requested = False
-        self._closed = False
-        self._flusher: threading.Thread | None = None
-        if flush_interval_s is not None:
-            self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flusher", daemon=True)
-            self._flusher.start()
+        self.counts: dict[str, int] = {}  # records handed to the MCAP writer, per topic
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._closed = False  # no more writes accepted
+        self._done = threading.Event()  # the writer thread has finished (file final or failed)
+        self._error: str | None = None
+        self._thread = threading.Thread(target=self._run, name=f"mcap-writer {self.path.name}", daemon=True)
+        self._thread.start()
+        _OPEN_WRITERS.add(self)
 
-    # -- writing ---------------------------------------------------------------------------------
+    # -- the caller's side -------------------------------------------------------------------------
     def write(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int | None = None, *,
               publish_time_ns: int | None = None, source: str | None = None) -> None:
         """Append ``record`` (a contract model or its dict) on ``topic``; log time defaults to now."""
@@ -102,101 +119,34 @@ class RunLogWriter:
             raise LogError(f"{topic}: log and publish times must be Unix ns in [0, 2^63), "
                            f"got {log_time}, {publish_time}")
         data = record.model_dump_json().encode("utf-8")
-        with self._lock:
-            if self._closed:
-                raise LogError(f"{self.path}: write after close")
-            self._depth += 1
-            try:
-                channel = self._channel(topic, type(record), source or self.source)
-                self._mcap.add_message(channel_id=channel, log_time=log_time, data=data,
-                                       publish_time=publish_time, sequence=record.seq & 0xFFFFFFFF)
-                self.counts[topic] = self.counts.get(topic, 0) + 1
-                now = time.monotonic()
-                if self._pending_since is None:
-                    self._pending_since = now
-                    self._wake.notify()
-                elif self.flush_interval_s is not None and now - self._pending_since >= self.flush_interval_s:
-                    self._flush_locked()
-            finally:
-                self._depth -= 1
-            if self._close_requested and self._depth == 0:
-                self._close_locked()
-
-    def _channel(self, topic: str, model: type[BaseModel], source: str) -> int:
-        key = (topic, source)
-        channel = self._channels.get(key)
-        if channel is None:
-            schema = self._schemas.get(model)
-            if schema is None:
-                schema = self._mcap.register_schema(schema_name(model), SCHEMA_ENCODING, schema_bytes(model))
-                self._schemas[model] = schema
-            channel = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema,
-                                                  {"source": source, "contract": CONTRACT_VERSION})
-            self._channels[key] = channel
-        return channel
-
-    # -- flushing --------------------------------------------------------------------------------
-    def flush(self) -> None:
-        """Write the chunk in progress now (a killed writer keeps everything written before)."""
-        with self._lock:
-            if not self._closed:
-                self._flush_locked()
-
-    def _flush_locked(self) -> None:
-        self._mcap.flush()  # finalises the chunk (if it holds messages) and flushes the stream
-        if self._fsync:
-            os.fsync(self._file.fileno())
-        self._pending_since = None
-
-    def _flush_loop(self) -> None:
-        interval = self.flush_interval_s
-        assert interval is not None
-        with self._wake:
-            while not self._closed:
-                if self._pending_since is None:
-                    self._wake.wait()
-                    continue
-                wait = self._pending_since + interval - time.monotonic()
-                if wait > 0:
-                    self._wake.wait(wait)
-                    continue
-                if self._depth > 0:  # cannot happen while we hold the lock; never spin
-                    self._wake.wait(interval / 10)
-                    continue
-                try:
-                    self._flush_locked()
-                except (OSError, ValueError):  # disk full, file closed under us: stop flushing
-                    return
-
-    # -- closing ---------------------------------------------------------------------------------
-    def close(self) -> None:
-        """Finalise the file (summary, indexes, footer). Safe to call twice or from a signal handler."""
-        flusher = None
-        with self._lock:
-            if self._closed:
-                return
-            if self._depth > 0:  # interrupted our own write: finish it first
-                self._close_requested = True
-                return
-            flusher = self._close_locked()
-        if flusher is not None and flusher is not threading.current_thread():
-            flusher.join(timeout=5.0)
-
-    def _close_locked(self) -> threading.Thread | None:
         if self._closed:
-            return None
-        self._closed = True
-        self._wake.notify_all()
-        try:
-            self._mcap.finish()
-            self._file.flush()
-            if self._fsync:
-                os.fsync(self._file.fileno())
-        except OSError as exc:
-            raise LogError(f"{self.path}: cannot finalise the log ({exc.strerror})") from None
-        finally:
-            self._file.close()
-        return self._flusher
+            raise LogError(f"{self.path}: write after close")
+        self._raise_if_failed()
+        self._queue.put(("record", topic, type(record), source or self.source, log_time, publish_time,
+                         record.seq & 0xFFFFFFFF, data))
+        if self._done.is_set():  # closed between the check and the put (a signal handler did it)
+            raise LogError(f"{self.path}: write after close (not written)")
+        if self._queue.qsize() > MAX_BACKLOG:
+            self._wait_for_backlog()
+
+    def flush(self, timeout: float | None = 30.0) -> None:
+        """Write the chunk in progress now and wait until it is written (a killed writer keeps it)."""
+        if self._closed:
+            return
+        written = threading.Event()
+        self._queue.put(("flush", written))
+        self._wait(written, timeout)
+        self._raise_if_failed()
+
+    def close(self, timeout: float | None = 60.0) -> None:
+        """Finalise the file (last chunk, summary, footer) and wait for it. Safe to call twice,
+        from several threads, or from a signal handler."""
+        if not self._closed:
+            self._closed = True
+            self._queue.put(("close", None))
+        if threading.current_thread() is not self._thread:
+            self._wait(self._done, timeout)
+        self._raise_if_failed()
 
     @property
     def closed(self) -> bool:
@@ -208,9 +158,111 @@ class RunLogWriter:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    def __del__(self) -> None:  # a writer dropped without close() still leaves a valid file
+    def _wait(self, event: threading.Event, timeout: float | None) -> None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not event.wait(0.05):  # short waits: the thread may have died; Ctrl-C stays responsive
+            if self._done.is_set() and not event.is_set():
+                return
+            if deadline is not None and time.monotonic() > deadline:
+                raise LogError(f"{self.path}: the log writer did not finish within {timeout} s")
+
+    def _wait_for_backlog(self) -> None:
+        while self._queue.qsize() > MAX_BACKLOG // 2 and not self._done.is_set():
+            time.sleep(0.001)
+
+    def _raise_if_failed(self) -> None:
+        if self._error is not None:
+            raise LogError(f"{self.path}: {self._error}")
+
+    # -- the writer thread ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        interval = self.flush_interval_s
+        pending_since: float | None = None  # monotonic time of the oldest record not yet flushed
         try:
-            if not self._closed:
-                self.close()
-        except Exception:
-            pass
+            while True:
+                timeout = None if pending_since is None or interval is None else \
+                    max(0.0, pending_since + interval - time.monotonic())
+                try:
+                    item = self._queue.get(timeout=timeout)
+                except queue.Empty:
+                    self._flush_chunk()
+                    pending_since = None
+                    continue
+                kind = item[0]
+                if kind == "record":
+                    self._add(item)
+                    now = time.monotonic()
+                    if pending_since is None:
+                        pending_since = now
+                    elif interval is not None and now - pending_since >= interval:
+                        self._flush_chunk()
+                        pending_since = None
+                elif kind == "flush":
+                    self._flush_chunk()
+                    pending_since = None
+                    item[1].set()
+                elif kind == "close":
+                    self._drain_records()
+                    self._mcap.finish()
+                    self._file.flush()
+                    if self._fsync:
+                        os.fsync(self._file.fileno())
+                    return
+        except Exception as exc:  # disk full, I/O error: the callers see it on their next call
+            self._error = f"writing the log failed ({type(exc).__name__}: {exc})"
+        finally:
+            try:
+                self._file.close()
+            except OSError as exc:
+                self._error = self._error or f"closing the log failed ({exc.strerror})"
+            self._done.set()
+            self._release_waiters()
+
+    def _add(self, item: tuple) -> None:
+        _, topic, model, source, log_time, publish_time, sequence, data = item
+        channel = self._channels.get((topic, source))
+        if channel is None:
+            schema = self._schemas.get(model)
+            if schema is None:
+                schema = self._mcap.register_schema(schema_name(model), SCHEMA_ENCODING, schema_bytes(model))
+                self._schemas[model] = schema
+            channel = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema,
+                                                  {"source": source, "contract": CONTRACT_VERSION})
+            self._channels[(topic, source)] = channel
+        self._mcap.add_message(channel_id=channel, log_time=log_time, data=data, publish_time=publish_time,
+                               sequence=sequence)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def _flush_chunk(self) -> None:
+        self._mcap.flush()  # finalises the chunk (if it holds messages) and flushes the stream
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def _drain_records(self) -> None:
+        """At close: write what was queued before (or while) the close was asked for."""
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item[0] == "record":
+                self._add(item)
+            elif item[0] == "flush":
+                item[1].set()
+
+    def _release_waiters(self) -> None:
+        while True:  # anyone still waiting for a flush must not wait forever
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item[0] == "flush":
+                item[1].set()
+
+
+@atexit.register
+def _close_open_writers() -> None:
+    """A writer its owner forgot to close still ends with a valid file."""
+    for writer in list(_OPEN_WRITERS):
+        with contextlib.suppress(LogError):  # exiting anyway; the file says what happened
+            writer.close(timeout=10.0)
