@@ -100,8 +100,9 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
     summary = json.loads(r.stdout)
     run = read_run(out)
     deadline = {a.k: a.t_deadline for a in run.records("/actuator/apply")}
-    copies = sum(1 for tl in run.flows().values() for s in tl.records if s.t_out is not None
-                 and s.t_out <= deadline.get(s.k, -1))
+    shaped = [s for tl in run.flows().values() for s in tl.records if s.k in deadline]
+    copies = len(shaped)  # zero delay, no loss: every copy should make its deadline
+    late_in = sum(1 for s in shaped if s.t_out is None or s.t_out > deadline[s.k])
     on_time = sum(1 for a in run.records("/actuator/arrival") if a.on_time)
     err = np.array([a.t_applied - a.t_deadline for a in run.records("/actuator/apply")]) * period_s
     services = {n: {k: s.get(k) for k in ("cpu_share", "rss_mib", "max_rss_mib")}
@@ -109,7 +110,8 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
     ps = summary["services"].get("pathsim", {})
     return {
         "period_ms": period_s * 1e3, "m": m, "d": d, "steps": len(deadline),
-        "copies_released_on_time": copies, "copies_late_by_software": copies - on_time,
+        "copies": copies, "copies_late_by_software": copies - on_time,
+        "late_before_the_shaper": late_in,  # the sample or the command itself came too late
         "late_fraction": (copies - on_time) / copies if copies else None,
         "apply_error_median_us": float(np.median(np.abs(err)) * 1e6),
         "apply_error_p99_us": float(np.percentile(np.abs(err), 99) * 1e6),
