@@ -32,6 +32,7 @@ from scipy import stats
 from sdnloop.cli import Result
 from sdnloop.errors import LogError
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_EVENT, TOPIC_STATE
+from sdnloop.offline.jsonable import jsonable
 
 ALPHA = 1e-3  # level of every statistical check (per check; split over flows by Bonferroni)
 MAX_NAMED = 20  # offending records listed per check
@@ -442,7 +443,7 @@ def run_check(args) -> Result:
     checks = check_run(run, args.max_software_late)
     ok = all(c.ok for c in checks)
     payload = {"ok": ok, "log": str(args.log), "checks": [c.as_dict() for c in checks]}
-    return Result(payload=_json_safe(payload), text=table(checks, ok), code=0 if ok else 1)
+    return Result(payload=jsonable(payload), text=table(checks, ok), code=0 if ok else 1)
 
 
 def table(checks: list[Check], ok: bool) -> str:
@@ -456,17 +457,3 @@ def table(checks: list[Check], ok: bool) -> str:
     lines.append("")
     lines.append("all checks pass" if ok else f"{sum(not c.ok for c in checks)} check(s) FAILED")
     return "\n".join(lines)
-
-
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj

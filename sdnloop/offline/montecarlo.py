@@ -15,6 +15,7 @@ drawn in one call per flow, the dropout indicators follow from ``min_i d_k^i <= 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -76,9 +77,8 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
     n, q = B.shape
     Kg = np.atleast_2d(np.asarray(K, dtype=float)).reshape(q, n)
     x0v = np.asarray(x0, dtype=float).reshape(n)
-    Ad_T = np.linalg.matrix_power(A, d).T
-    # (1-p) A^i B for i = 0..d-1, transposed for row-vector runs: u_{k-i-1} @ this
-    pred_T = [((1.0 - p_model) * np.linalg.matrix_power(A, i) @ B).T for i in range(d)]
+    Ad = np.linalg.matrix_power(A, d)
+    Ad_T, AdB_T = Ad.T, (Ad @ B).T
     A_T, B_T, K_T = A.T, B.T, Kg.T
     sum_ = np.zeros(steps + 1)
     sum_sq = np.zeros(steps + 1)
@@ -93,16 +93,17 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
             decisions += drop.size
             dropouts += int(drop.sum())
             x = np.broadcast_to(x0v, (r, n)).copy()
-            u_hist = [np.zeros((r, q)) for _ in range(d)]  # u_{k-d}, ..., u_{k-1}
+            u_hist = deque(np.zeros((r, q)) for _ in range(d))  # u_{k-d}, ..., u_{k-1}
+            # S_k = sum_{i<d} A^i B u_{k-i-1}, kept by S_{k+1} = A S_k + B u_k - A^d B u_{k-d}: O(1) in d
+            S = np.zeros((r, n))
             sq = np.einsum("ij,ij->i", x, x)
             sum_[0] += sq.sum()
             sum_sq[0] += (sq * sq).sum()
             for k in range(steps):
-                xhat = x @ Ad_T
-                for i in range(d):
-                    xhat += u_hist[d - 1 - i] @ pred_T[i]
+                xhat = x @ Ad_T + (1.0 - p_model) * S
                 u = xhat @ K_T
-                u_old = u_hist.pop(0)  # u_{k-d}
+                u_old = u_hist.popleft()  # u_{k-d}
+                S = S @ A_T + u @ B_T - u_old @ AdB_T
                 x = x @ A_T
                 if k >= d:  # u_{k-d} with k-d >= 0 is a real command with its own gamma
                     x += (~drop[k - d])[:, None] * (u_old @ B_T)

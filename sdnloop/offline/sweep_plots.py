@@ -1,0 +1,129 @@
+"""Figures of a sweep: the stability map (Theorem 2, Table I) and the ``E|x_k|^2`` curves (Fig. 3).
+
+Stability map, scalar plant with exponential flows: ``h`` (vertical) against ``rbar`` or ``A``, with
+Theorem 2's upper bound ``h_u`` (no ``h >= h_u`` is stabilizable) and lower bound ``h_l`` (every
+``h <= h_l`` is), the exact edge ``h_star`` of the stabilizable set (``controller.sampling_bounds``),
+and each point's measured verdict. The curves figure draws, per point, the Monte Carlo mean of
+``|x_k|^2`` with its band and the exact second moment, on a log scale, as the paper's Fig. 3 does.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+MARKERS = {"stable": ("o", "#2a9d3f"), "unstable": ("x", "#d62728"), "inconclusive": ("s", "#999999")}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def theory_curves(A: float, rbars: np.ndarray) -> dict[str, np.ndarray]:
+    """``h_u``, ``h_l``, ``h_star`` at each rbar (NaN where Theorem 2 gives no bound)."""
+    from controller.sampling_bounds import stabilizable_set, theorem2
+
+    out = {"h_u": [], "h_l": [], "h_star": []}
+    for rbar in rbars:
+        b = theorem2(A, float(rbar))
+        out["h_u"].append(b.h_u if b.h_u is not None else math.nan)
+        out["h_l"].append(b.h_l if b.h_l is not None else math.nan)
+        hs = stabilizable_set(A, float(rbar)).h_star
+        out["h_star"].append(hs if math.isfinite(hs) else math.nan)
+    return {k: np.array(v, dtype=float) for k, v in out.items()}
+
+
+def stability_map(rows: list[dict], names: list[str], base, path: Path) -> Path | None:
+    """Draw the map when ``h`` and one of ``rbar``/``A`` were swept on a scalar exponential loop."""
+    xname = "rbar" if "rbar" in names else "A" if "A" in names else None
+    if "h" not in names or xname is None or base.n != 1:
+        return None
+    good = [r for r in rows if r.get("rbar") is not None and r.get("A") is not None and "error" not in r]
+    if not good:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    xs = np.array(sorted({r[xname] for r in good}))
+    fine = np.linspace(xs.min(), xs.max(), 200) if xs.size > 1 else xs
+    if xname == "rbar":
+        A = good[0]["A"]
+        curves = theory_curves(A, fine)
+        title = f"stability map, A = {A:g}, m = {good[0]['m']}"
+    else:
+        rbar = good[0]["rbar"]
+        from controller.sampling_bounds import stabilizable_set, theorem2
+
+        curves = {"h_u": [], "h_l": [], "h_star": []}
+        for a in fine:
+            b = theorem2(float(a), rbar)
+            curves["h_u"].append(b.h_u if b.h_u is not None else math.nan)
+            curves["h_l"].append(b.h_l if b.h_l is not None else math.nan)
+            hs = stabilizable_set(float(a), rbar).h_star
+            curves["h_star"].append(hs if math.isfinite(hs) else math.nan)
+        curves = {k: np.array(v, dtype=float) for k, v in curves.items()}
+        title = f"stability map, rbar = {rbar:g}, m = {good[0]['m']}"
+    ax.plot(fine, curves["h_u"], "-", color="#1f77b4", lw=1.8, label="$h_u$ (Theorem 2: none above)")
+    ax.plot(fine, curves["h_l"], "--", color="#ff7f0e", lw=1.8, label="$h_l$ (Theorem 2: all below)")
+    ax.plot(fine, curves["h_star"], ":", color="black", lw=1.5, label="$h^*$ exact edge (some d works)")
+    for verdict, (marker, color) in MARKERS.items():
+        pts = [(r[xname], r["h"]) for r in good if r.get("measured") == verdict]
+        if pts:
+            arr = np.array(pts)
+            ax.scatter(arr[:, 0], arr[:, 1], marker=marker, color=color, s=22, label=f"measured: {verdict}",
+                       zorder=3)
+    theory_no = [(r[xname], r["h"]) for r in good if r["theory"] == "not stabilizable"]
+    if theory_no:
+        arr = np.array(theory_no)
+        ax.scatter(arr[:, 0], arr[:, 1], marker="o", facecolors="none", edgecolors="#d62728", s=60, lw=0.6,
+                   label="theory: not stabilizable")
+    ax.set_xlabel(r"$\bar r$ (total service rate)" if xname == "rbar" else "A")
+    ax.set_ylabel("sampling period h")
+    hs = [r["h"] for r in good]
+    ax.set_ylim(0, max(hs) * 1.05)
+    ax.set_title(title + " (d: best per point)" if any("d_choice" in r for r in good) else title)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _label(row: dict, names: list[str]) -> str:
+    parts = [f"{n}={row.get('param_' + n)}" for n in names]
+    return ", ".join(parts) + f" (p={row['p']:.3f}, p_max={row['p_max']:.3f})"
+
+
+def mean_square_curves(rows: list[dict], names: list[str], path: Path) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    curves = [r for r in rows if "_curves" in r]
+    values = np.concatenate([np.concatenate([r["_curves"][0], r["_curves"][3]]) for r in curves])
+    values = values[np.isfinite(values) & (values > 0)]
+    floor = values.min() / 10 if values.size else 1e-12  # a band clipped at 0 must not set the scale
+    for i, row in enumerate(curves):
+        ms, lo, hi, exact = row["_curves"]
+        k = np.arange(ms.size)
+        c = colors[i % len(colors)]
+        ax.semilogy(k, exact, "-", color=c, lw=2, label="exact " + _label(row, names))
+        ax.semilogy(k, np.where(ms > 0, ms, np.nan), ".", color=c, ms=4, label="Monte Carlo mean, 99% band")
+        ax.fill_between(k, np.maximum(lo, floor), np.maximum(hi, floor), color=c, alpha=0.15, lw=0)
+    if values.size:
+        ax.set_ylim(floor, values.max() * 10)
+    ax.set_xlabel("k")
+    ax.set_ylabel(r"$E\,|x_k|^2$")
+    ax.set_title("mean-square response (paper Fig. 3): exact and Monte Carlo")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
