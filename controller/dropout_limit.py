@@ -277,6 +277,21 @@ class _Homogeneous:
         return best
 
 
+def _riccati_towards(t_u, b_u, d, p_target: float, p_star: float) -> float:
+    """Mean-square radius of Lemma 1's gain at ``p_target`` (just below the boundary ``p_star``), reached
+    by continuation: p_star - 1e-2, 1e-3, ... each warm-started from the last solution, so Newton starts
+    from a gain that already nearly stabilizes. ``inf`` if a step fails."""
+    warm = None
+    steps = [p_star - g for g in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6) if 0 < p_star - g < p_target]
+    rad = np.inf
+    for p in [*steps, p_target]:
+        ok, rad, _, sol_p = stabilizable(t_u, b_u, p, d, warm_start=warm)
+        if not ok:
+            return np.inf
+        warm = sol_p
+    return float(rad)
+
+
 def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
     """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method (the envelope theorem gives the
     derivatives at the minimising gain), starting from the Riccati solution at p = 0 pushed towards the
@@ -349,8 +364,7 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
         if bound_hi > 1.0:
             rad_lo, _ = hom.stabilizing_gain(x, p_lo)
             if not rad_lo < 1.0:  # fall back on Lemma 1's own gain at p_lo
-                ok, rad, _, _ = stabilizable(t_u, b_u, p_lo, d)
-                rad_lo = rad if ok else np.inf
+                rad_lo = _riccati_towards(t_u, b_u, d, p_lo, p)
             if rad_lo < 1.0:
                 return "certified", p_lo, p_hi, rad_lo, bound_hi, steps
         half *= 2
