@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 
+import numpy as np
 import zenoh
 
+from controller.design import design_scenario
 from controller.policy import PredictorPolicy
 from sdnloop.clock import WallClock
+from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0
@@ -27,18 +31,39 @@ from sdnloop.wire import CommandCopy, WireError, decode_state, encode, flow_tx_k
 SOURCE = "controller"
 
 
-def gain_for(cfg: LiveConfig):
-    """``(setup, K)``: the loop's matrices and the gain this run uses (InputError if none)."""
-    setup = loop_setup(cfg.scenario, K=cfg.options.get("K"), design_p=cfg.options.get("design_p"))
-    return setup, setup.require_gain()
+@dataclass(frozen=True)
+class ControlLaw:
+    """What the decision-maker needs: the sampled plant, the gain, the p the predictor assumes."""
+
+    A_h: np.ndarray
+    B_h: np.ndarray
+    K: np.ndarray
+    p_model: float
+    d: int
+    gain_source: str
+
+
+def gain_for(cfg: LiveConfig) -> ControlLaw:
+    """The design core's gain (``controller.design.design_scenario``), or the ``--K`` / ``--design-p``
+    override; :class:`InputError` when the scenario is not stabilizable and nothing overrides."""
+    K, design_p = cfg.options.get("K"), cfg.options.get("design_p")
+    if K is None and design_p is None:
+        des = design_scenario(cfg.scenario)
+        if des.K is None:
+            raise InputError(f"K: the scenario is not stabilizable (p={des.p:.6g} >= p_max={des.p_max:.6g}); "
+                             "give --K GAIN or --design-p P (a dropout rate < p_max to design for)")
+        return ControlLaw(des.A_h, des.B_h, np.asarray(des.K), des.p, des.d, "design")
+    setup = loop_setup(cfg.scenario, K=K, design_p=design_p)
+    return ControlLaw(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.gain_source)
 
 
 def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     """Answer every sample ``k < steps`` with ``m`` copies of ``u_k``; return a summary."""
     usage = Usage()
-    setup, K = gain_for(cfg)
+    law = gain_for(cfg)
+    K = law.K
     sc = cfg.scenario
-    policy = PredictorPolicy(setup.A_h, setup.B_h, K, setup.p_model, setup.d)
+    policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
     clock = WallClock(t0, cfg.time_scale)
     log = ServiceLog(session, cfg.loop, SOURCE, clock)
@@ -83,7 +108,7 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)
     log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
     check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"K": K.tolist(), "p_model": setup.p_model, "gain": setup.gain_source},
+    log.event("started", {"K": K.tolist(), "p_model": law.p_model, "gain": law.gain_source},
               t=clock.now())
     # wait for the last sample (or the end of the run if samples stop coming), stoppable
     end_wall = clock.wall_of(cfg.end_time)
@@ -91,7 +116,7 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
         stop.wait(0.05)
     sub.undeclare()
     with lock:
-        summary = {**stats, "K": K.tolist(), "p_model": setup.p_model, "stopped_early": not done.is_set(),
+        summary = {**stats, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set(),
                    **usage.report()}
     log.event("stopped", {**summary, "records": log.counts([TOPIC_COMMAND, TOPIC_EVENT])})
     return summary

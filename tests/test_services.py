@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -171,3 +172,23 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
     assert sorted(applies) == list(range(60))
     assert applies[k_next].applied and applies[k_next].u == [0.1] and applies[k_next].flow == 1
     assert sum(a.applied for a in applies.values()) == 1  # nothing else drove the plant
+
+
+def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scenario():
+    """No processes: the gain the controller service would run, against the design core's."""
+    from controller.design import design_scenario
+    from controller.service import gain_for
+    from sdnloop.errors import InputError
+    from sdnloop.runtime import LiveConfig
+    from sdnloop.scenario import load_scenario
+
+    sc = load_scenario(SCENARIO)
+    law = gain_for(LiveConfig(scenario=sc, loop="loop1", steps=10, time_scale=0.01, seed=1))
+    assert law.K.tolist() == design_scenario(sc).K.tolist() and law.gain_source == "design"
+    assert law.K[0, 0] == pytest.approx(-0.72312, abs=5e-5)  # the lead's verified value (i = 0..d-1)
+    unstable = load_scenario(ROOT / "examples" / "paper-unstable.toml")
+    with pytest.raises(InputError, match="not stabilizable"):
+        gain_for(LiveConfig(scenario=unstable, loop="loop1", steps=10, time_scale=0.01, seed=1))
+    fig3 = gain_for(LiveConfig(scenario=unstable, loop="loop1", steps=10, time_scale=0.01, seed=1,
+                               options={"design_p": float(np.exp(-2.0))}))
+    assert fig3.K.tolist() == law.K.tolist() and fig3.p_model == pytest.approx(np.exp(-2.0))
