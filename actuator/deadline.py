@@ -100,7 +100,7 @@ class Actuator:
 
     def __init__(self, loop: str, m: int, q: int, d: int, h: float, t0: float = 0.0, *,
                  late_window: int = 1000, watchdog_after: int | None = None,
-                 safe_input=None, key: bytes | None = None) -> None:
+                 safe_input=None, key: bytes | None = None, start_k: int = 0) -> None:
         if m < 1 or q < 1 or d < 1:
             raise ValueError(f"m, q, d: expected integers >= 1, got m={m}, q={q}, d={d}")
         if not h > 0:
@@ -117,7 +117,9 @@ class Actuator:
                 raise ValueError(f"safe_input: expected {q} finite numbers, got {safe_input!r}")
             self.safe_input = tuple(s.tolist())
         self.key = key
-        self.next_k = 0  # the next k to decide
+        if start_k < 0:
+            raise ValueError(f"start_k: expected an integer >= 0, got {start_k!r}")
+        self.next_k = int(start_k)  # the next k to decide (> 0: joined a run in progress)
         self._held: dict[int, tuple[int, tuple[float, ...], float]] = {}  # k -> (flow, u, t_arrive)
         self._seen: dict[int, set[int]] = {}  # k -> flows seen (for duplicates and late copies)
         self.consecutive_dropouts = 0

@@ -10,6 +10,7 @@ rejection, application and watchdog alarm is recorded.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -28,6 +29,7 @@ from sdnloop.runtime import (
     Usage,
     check_not_started,
     fetch_t0,
+    log_source,
     wait_until,
 )
 from sdnloop.session import control_publisher
@@ -40,12 +42,15 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
     """Decide ``k = 0..steps-1`` at their deadlines; return a summary."""
     usage = Usage()
     sc = cfg.scenario
-    core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
-                    watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
-                    key=cfg.key)
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
     clock = WallClock(t0, cfg.time_scale)
-    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    start_k = 0
+    if cfg.options.get("join"):  # a run in progress: begin with the first deadline still ahead
+        start_k = max(0, math.floor(clock.now() / sc.h + 0.5) - sc.d + 1)
+    core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
+                    watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
+                    key=cfg.key, start_k=start_k)
+    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock)
     lock = threading.Lock()
     apply_pub = control_publisher(session, APPLY_KEY.format(loop=cfg.loop))
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
@@ -64,12 +69,13 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
     log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
-    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
+    if not cfg.options.get("join"):
+        check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"m": sc.m, "d": sc.d, "h": sc.h, "authenticated": cfg.key is not None,
                           "watchdog": cfg.options.get("watchdog")}, t=clock.now())
     stopped_early = False
     try:
-        for k in range(cfg.steps):
+        for k in range(start_k, cfg.steps):
             wait_until(clock, core.deadline(k), stop)
             with lock:
                 dec = core.decide(k, clock.now())

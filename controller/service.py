@@ -24,7 +24,7 @@ from sdnloop.clock import WallClock
 from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
 from sdnloop.offline.loop_setup import loop_setup
-from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0
+from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0, log_source
 from sdnloop.session import control_publisher
 from sdnloop.wire import CommandCopy, WireError, decode_state, encode, flow_tx_key, sign, state_key
 
@@ -66,7 +66,7 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
     clock = WallClock(t0, cfg.time_scale)
-    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock)
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
     lock = threading.Lock()
     done = threading.Event()
@@ -107,7 +107,8 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
 
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)
     log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
-    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
+    if not cfg.options.get("join"):
+        check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"K": K.tolist(), "p_model": law.p_model, "gain": law.gain_source},
               t=clock.now())
     # wait for the last sample (or the end of the run if samples stop coming), stoppable

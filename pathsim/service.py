@@ -26,7 +26,7 @@ import zenoh
 from pathsim.shaper import ShapeDecision, Shaper
 from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT, flow_topic
-from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0
+from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0, log_source
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, decode_command, flow_of_key, flow_rx_key
 
@@ -40,7 +40,7 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     sc = cfg.scenario
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
     clock = WallClock(t0, cfg.time_scale)
-    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock)
     only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
     shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]))
@@ -88,7 +88,8 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
 
     sub = session.declare_subscriber(f"sdnloop/{cfg.loop}/flow/*/tx", on_copy)
     log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
-    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
+    if not cfg.options.get("join"):
+        check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"flows": flows, "delays": [sc.flows[i - 1].delay for i in flows]}, t=clock.now())
     end = cfg.end_time
     with cond:

@@ -101,6 +101,12 @@ class ServiceLog:
         return False
 
 
+def log_source(name: str, cfg: LiveConfig) -> str:
+    """The name a service's records carry. A service joining a run in progress (a restart) gets its
+    own, ``name-<pid>``, so its records, numbered from 0 again, do not collide with its predecessor's."""
+    return f"{name}-{os.getpid()}" if cfg.options.get("join") else name
+
+
 class StopFlag:
     """Set by SIGINT/SIGTERM; the services check it between steps and in every wait."""
 

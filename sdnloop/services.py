@@ -45,6 +45,11 @@ def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-auth", action="store_true", help="send/accept unsigned commands")
 
 
+def _add_join_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--join", action="store_true",
+                        help="join a run already in progress (e.g. a restarted service)")
+
+
 def configure_plant(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     parser.add_argument("--start-delay", type=float, metavar="S",
@@ -53,6 +58,7 @@ def configure_plant(parser: argparse.ArgumentParser) -> None:
 
 def configure_controller(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_join_argument(parser)
     _add_auth_arguments(parser)
     parser.add_argument("--K", metavar="GAIN", help="gain on the predicted state (default: the design)")
     parser.add_argument("--design-p", type=float, metavar="P",
@@ -61,11 +67,13 @@ def configure_controller(parser: argparse.ArgumentParser) -> None:
 
 def configure_pathsim(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_join_argument(parser)
     parser.add_argument("--flows", metavar="LIST", help="serve only these flows, e.g. 1,3 (default: all)")
 
 
 def configure_actuator(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_join_argument(parser)
     _add_auth_arguments(parser)
     parser.add_argument("--watchdog", type=int, metavar="N", help="alarm after N consecutive dropouts")
     parser.add_argument("--safe-input", metavar="VEC", help="input to apply once the watchdog fired")
@@ -166,7 +174,7 @@ def run_controller(args: argparse.Namespace) -> Result:
 
     cfg = live_config(args)
     cfg.key = resolve_key(args)
-    cfg.options.update(K=args.K, design_p=args.design_p)
+    cfg.options.update(K=args.K, design_p=args.design_p, join=args.join)
     gain_for(cfg)  # a scenario without a gain fails here, before any session opens
     return _serve("controller", args, cfg, body)
 
@@ -175,7 +183,7 @@ def run_pathsim(args: argparse.Namespace) -> Result:
     from pathsim.service import run_pathsim as body
 
     cfg = live_config(args)
-    cfg.options["flows"] = _parse_flows(args.flows, cfg.scenario.m)
+    cfg.options.update(flows=_parse_flows(args.flows, cfg.scenario.m), join=args.join)
     return _serve("pathsim", args, cfg, body)
 
 
@@ -191,7 +199,7 @@ def run_actuator(args: argparse.Namespace) -> Result:
         safe = parse_vector(args.safe_input, "--safe-input", length=cfg.scenario.q).tolist()
         if args.watchdog is None:
             raise InputError("--safe-input: needs --watchdog N (when to switch to it)")
-    cfg.options.update(watchdog=args.watchdog, safe_input=safe)
+    cfg.options.update(watchdog=args.watchdog, safe_input=safe, join=args.join)
     return _serve("actuator", args, cfg, body)
 
 

@@ -192,3 +192,47 @@ def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scen
     fig3 = gain_for(LiveConfig(scenario=unstable, loop="loop1", steps=10, time_scale=0.01, seed=1,
                                options={"design_p": float(np.exp(-2.0))}))
     assert fig3.K.tolist() == law.K.tolist() and fig3.p_model == pytest.approx(np.exp(-2.0))
+
+
+def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_path):
+    """SIGKILL the decision-maker mid-run: the actuator applies zero at every deadline meanwhile;
+    a controller restarted with --join (t0 from the plant's start key) brings the loop back."""
+    from sdnloop.demo import Launcher
+
+    out = tmp_path / "rejoin.mcap"
+    steps, ts = 700, 0.01
+    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--seed", "2"]
+    extra = {"record": ["--out", str(out), "--sources", "plant,pathsim,actuator"],
+             "controller": ["--no-auth"], "actuator": ["--no-auth"], "pathsim": [],
+             "plant": ["--start-delay", "2"]}
+    launcher = Launcher(common, extra)
+    try:
+        launcher.start_all()
+        time.sleep(2.0 + 1.5)  # ~ k = 150
+        launcher.procs["controller"].kill()
+        launcher.procs["controller"].wait()
+        time.sleep(0.5)
+        ports = [f"tcp/127.0.0.1:{p}" for n, p in launcher.ports.items() if n != "controller"]
+        cmd = [sys.executable, "-m", "sdnloop.cli", "controller", "--json", *common, "--no-auth", "--join",
+               *[a for ep in ports for a in ("--connect", ep)]]
+        launcher.procs["controller"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                                        env=launcher.env, cwd=ROOT)
+        for name in ("plant", "pathsim", "actuator", "controller"):
+            assert launcher.procs[name].wait(timeout=60) == 0, name
+    finally:
+        launcher.shutdown()
+    run = read_run(out)
+    applies = sorted(run.records("/actuator/apply"), key=lambda a: a.k)
+    assert [a.k for a in applies] == list(range(steps))
+    commands = run.topic("/controller/command")
+    sources = sorted(set(commands.sources))
+    assert sources[0] == "controller" and sources[1].startswith("controller-")  # two instances
+    ks = {src: sorted(c.k for c, s in zip(commands.records, commands.sources, strict=True) if s == src)
+          for src in sources}
+    gap = range(ks["controller"][-1] + 1, ks[sources[1]][0])
+    assert len(gap) >= 10  # the controller was away for a while
+    # every k without a command was a dropout with zero input: the deadline rule held throughout
+    assert all(not applies[k].applied and applies[k].u == [0.0] for k in gap)
+    after = [a for a in applies if a.k >= ks[sources[1]][0] + 2]
+    assert after and sum(a.applied for a in after) > 0.6 * len(after)  # the loop is back
+    assert not any(v["missing"] or v["duplicates"] for v in run.seq_gaps().values())
