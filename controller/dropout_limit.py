@@ -56,6 +56,7 @@ class PmaxResult:
 
     ``p_max``: the supremum of the dropout rates at which the loop is stabilizable; ``method``:
     ``"trivial-stable"`` (A_h Schur stable, p_max = 1), ``"closed-form"`` (scalar formula),
+    ``"boundary-newton"`` (Newton on the boundary eigenproblem, checked either side) or
     ``"bisection"``; ``accuracy``: bracket width (0 for closed forms); ``lower``/``upper``: the
     bracket (``lower`` certified by a gain with mean-square radius ``certificate_radius`` < 1);
     ``unstable_modes``: how many eigenvalues of A_h have modulus >= 1; ``note``: why, in words.
@@ -172,7 +173,7 @@ def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
             note = (f"Newton on the boundary eigenproblem T_p(X) = X of the {unstable}-dimensional unstable "
                     f"part, then Lemma 1's Riccati either side: at the lower end its gain has mean-square "
                     f"radius {rad_lo:.9f} < 1; at the upper end {upper}")
-            return PmaxResult(p_star, "bisection", 2 * half, p_star - half, p_star + half, unstable,
+            return PmaxResult(p_star, "boundary-newton", 2 * half, p_star - half, p_star + half, unstable,
                               steps=steps + 2, certificate_radius=rad_lo,
                               upper_certified=bool(certified_hi), note=note)
         fast = None
@@ -182,7 +183,7 @@ def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
                 f"part, then both ends certified: at the lower end a gain has mean-square radius "
                 f"{rad_lo:.12f} < 1; at the upper end every gain has radius >= {bound_hi:.12f} > 1 "
                 f"(Collatz-Wielandt)")
-        return PmaxResult(0.5 * (lo + hi), "bisection", hi - lo, lo, hi, unstable, steps=steps,
+        return PmaxResult(0.5 * (lo + hi), "boundary-newton", hi - lo, lo, hi, unstable, steps=steps,
                           certificate_radius=rad_lo, upper_certified=True, note=note)
     lo, hi, steps, hi_certified = 0.0, 1.0, 1, True  # p = 1: no input ever arrives
     while hi - lo > tol and steps < 100:

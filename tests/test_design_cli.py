@@ -85,7 +85,7 @@ def test_pmax_scalar_and_vector():
     assert out["method"] == "closed-form"
     assert out["p_max"] == pytest.approx(p_max_scalar(a_h[0, 0], b_h[0, 0], 2), rel=1e-12)
     vec = _json("pmax", "--A", "0.5 0; 0 0.2", "--B", "1 0; 0 2", "--h", "0.7", "--d", "3")
-    assert vec["method"] == "bisection"
+    assert vec["method"] in ("boundary-newton", "bisection")
     a_h, b_h = discretize(np.diag([0.5, 0.2]), np.diag([1.0, 2.0]), 0.7)
     expected = min(p_max_scalar(a_h[i, i], b_h[i, i], 3) for i in range(2))
     assert abs(vec["p_max"] - expected) < 1e-4

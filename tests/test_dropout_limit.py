@@ -37,7 +37,7 @@ def test_vector_method_on_scalar_plants(A, B, h, d):
     closed = p_max(a_h, b_h, d)
     bis = p_max(a_h, b_h, d, method="bisection")
     assert closed.method == "closed-form"
-    assert bis.method == "bisection"
+    assert bis.method in ("boundary-newton", "bisection")
     assert bis.lower <= closed.p_max <= bis.upper + 1e-12
     assert abs(bis.p_max - closed.p_max) < 1e-6
     assert bis.certificate_radius < 1
@@ -56,7 +56,7 @@ def test_theorem_4_decoupled_plants(A, B, h, d):
     a_h, b_h = _decoupled(A, B, h, d)
     expected = p_max_decoupled(np.diag(a_h), np.diag(b_h), d)
     got = p_max(a_h, b_h, d)
-    assert got.method == "bisection"
+    assert got.method in ("boundary-newton", "bisection")
     assert abs(got.p_max - expected) < 1e-4
     assert got.lower <= expected + 1e-9
 
@@ -95,7 +95,7 @@ def test_newton_boundary_and_plain_bisection_agree(A, B, h, d):
 
     a_h, b_h = discretize(A, B, h)
     fast = p_max(a_h, b_h, d)
-    assert fast.note.startswith("Newton") and fast.upper_certified
+    assert fast.method == "boundary-newton" and fast.upper_certified
     assert fast.certificate_radius < 1
     slow = dropout_limit._bisect(a_h, b_h, d, fast.unstable_modes, 1e-6, newton=False)
     assert abs(fast.p_max - slow.p_max) < 2e-6
