@@ -19,7 +19,7 @@ from mcap.writer import CompressionType, Writer
 
 from sdnloop.errors import InputError, LogError
 from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta, read_run
-from sdnloop.log.contract import TOPIC_MODELS
+from sdnloop.log.contract import TOPIC_MODELS, decode_envelope, encode_envelope, parse_record
 from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
@@ -103,6 +103,22 @@ def test_packets_with_one_field_replaced(field, value):
 @given(json_values)
 def test_any_json_document_as_a_packet(value):
     _decode_or_reason(decode_command, json.dumps(value).encode())
+
+
+A_STATE = parse_record(TOPIC_STATE, {"seq": 3, "k": 3, "t": 3.0, "x": [1.0]})
+VALID_ENVELOPE = encode_envelope(TOPIC_STATE, A_STATE, 1_700_000_000_000_000_000)
+
+
+@FUZZ
+@given(st.binary(max_size=200) | mutated(VALID_ENVELOPE) | json_values.map(lambda v: json.dumps(v).encode()))
+def test_recorder_envelopes(payload):
+    try:
+        topic, record, log_ns, pub_ns = decode_envelope(payload)
+    except LogError as exc:
+        assert "\n" not in str(exc)
+    else:
+        again = decode_envelope(encode_envelope(topic, record, log_ns, pub_ns))
+        assert again == (topic, record, log_ns, pub_ns)
 
 
 # -- log files --------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ from importlib import metadata
 from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic_core import from_json
 
 from sdnloop.errors import LogError
 
@@ -271,23 +272,38 @@ class LogEnvelope(BaseModel):
     record: JsonObject
 
 
+_ENVELOPE_KEYS = frozenset(LogEnvelope.model_fields)
+
+
 def encode_envelope(topic: str, record: BaseModel, log_time_ns: int,
                     publish_time_ns: int | None = None) -> bytes:
     """The bytes a service puts on its log key for one record."""
     record = parse_record(topic, record)
-    env = LogEnvelope(topic=topic, log_time_ns=log_time_ns,
-                      publish_time_ns=log_time_ns if publish_time_ns is None else publish_time_ns,
-                      record=record.model_dump(mode="json"))
-    return env.model_dump_json().encode("utf-8")
+    publish = log_time_ns if publish_time_ns is None else publish_time_ns
+    for name, value in (("log_time_ns", log_time_ns), ("publish_time_ns", publish)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise LogError(f"log envelope: {name}: expected an integer >= 0, got {value!r}")
+    # assembled by hand (the services' hot path): the record's own JSON, validated when it was built
+    return (f'{{"topic":{json.dumps(topic)},"log_time_ns":{log_time_ns},"publish_time_ns":{publish},'
+            f'"record":').encode() + record.model_dump_json().encode("utf-8") + b"}"
 
 
 def decode_envelope(payload: bytes) -> tuple[str, BaseModel, int, int]:
     """``(topic, record, log_time_ns, publish_time_ns)`` from log-key bytes; LogError if invalid."""
+    # checked by hand, then the record by its model (the recorder's hot path; same rules as LogEnvelope)
     try:
-        env = LogEnvelope.model_validate_json(payload)
-    except ValidationError as exc:
-        raise LogError(f"log envelope: {describe_validation_error(exc)}") from None
-    return env.topic, parse_record(env.topic, env.record), env.log_time_ns, env.publish_time_ns
+        env = from_json(payload, allow_inf_nan=False)
+    except (ValueError, TypeError, RecursionError):
+        raise LogError("log envelope: not a JSON document (or NaN/infinity in it)") from None
+    if not isinstance(env, dict) or set(env) != _ENVELOPE_KEYS:
+        raise LogError(f"log envelope: expected an object with exactly {sorted(_ENVELOPE_KEYS)}")
+    topic, record = env["topic"], env["record"]
+    times = env["log_time_ns"], env["publish_time_ns"]
+    if not isinstance(topic, str) or not isinstance(record, dict):
+        raise LogError("log envelope: topic must be a string and record an object")
+    if any(isinstance(t, bool) or not isinstance(t, int) or not 0 <= t < 2**63 for t in times):
+        raise LogError(f"log envelope: times must be integers in [0, 2^63) ns, got {times}")
+    return topic, parse_record(topic, record), times[0], times[1]
 
 
 def software_versions() -> dict[str, str]:

@@ -12,7 +12,6 @@ For speed (``sdnloop check`` reads >= 100k records/s) each topic also offers its
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -20,6 +19,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
+from pydantic_core import from_json
 
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import (
@@ -61,7 +61,7 @@ class TopicLog:
 
     @cached_property
     def _dicts(self) -> list[dict[str, Any]]:
-        return [json.loads(p) for p in self.payloads]
+        return [from_json(p) for p in self.payloads]
 
     def column(self, name: str, dtype: Any = None) -> np.ndarray:
         """Field ``name`` of every record as an array.
