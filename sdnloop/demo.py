@@ -220,8 +220,8 @@ class Launcher:
         if rec is not None and rec.poll() is None:
             _wait(rec, 3.0)  # it stops by itself once every source said "stopped"
             if rec.poll() is None:
-                rec.send_signal(signal.SIGTERM)
-                _wait(rec, 10.0)
+                rec.send_signal(signal.SIGTERM)  # it writes out its backlog, then finalises
+                _wait(rec, 60.0)
         for name, proc in self.procs.items():
             if proc.poll() is None:
                 proc.kill()

@@ -8,10 +8,10 @@ arrives (the Zenoh callback only enqueues) and writes it from one thread through
 :class:`sdnloop.log.writer.RunLogWriter`, which completes a chunk at least every
 ``flush_interval_s``, so a killed recorder loses at most that much (``sdnloop recover``).
 
-Stopping (SIGINT/SIGTERM, or ``--sources`` all reported ``stopped``): the recorder drains what is
-still in flight, until every source that started has sent its ``stopped`` event or nothing has
-come for ``quiet_s`` (bounded by ``drain_s``), then finalises the file and checks the sequence
-numbers of every (source, topic) for gaps.
+Stopping (SIGINT/SIGTERM, or ``--sources`` all reported ``stopped``): the recorder writes out its
+whole backlog, then keeps waiting for records still in flight until every source that started has
+sent its ``stopped`` event or nothing has come for ``quiet_s`` (at most ``drain_s``), then finalises
+the file. It counts gaps in every (source, topic)'s sequence numbers as it goes.
 """
 
 from __future__ import annotations
@@ -75,11 +75,10 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
             if drain_deadline is None and (stop.is_set() or (
                     expect_sources and expect_sources <= stopped_sources)):
                 drain_deadline = time.monotonic() + drain_s
-            if drain_deadline is not None:
+            if drain_deadline is not None and inbox.empty():  # a backlog is always written out first
                 everyone_done = started_sources <= stopped_sources
                 quiet = time.monotonic() - last_rx >= quiet_s
-                if (everyone_done and inbox.empty()) or (quiet and inbox.empty()) \
-                        or time.monotonic() > drain_deadline:
+                if everyone_done or quiet or time.monotonic() > drain_deadline:
                     break
             try:
                 key, payload = inbox.get(timeout=0.05)
