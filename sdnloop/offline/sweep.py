@@ -350,7 +350,7 @@ def run_sweep(args) -> Result:
     map_png = sweep_plots.stability_map(rows, names, base, out / "stability-map.png")
     if map_png:
         figures["stability_map"] = str(map_png)
-    if len(rows) <= CURVE_POINTS and not args.live:
+    if len(rows) <= CURVE_POINTS and any("_curves" in r for r in rows):
         figures["mean_square"] = str(sweep_plots.mean_square_curves(rows, names, out / "mean-square.png"))
     judged = [r for r in rows if r.get("agree") is not None]
     agree = sum(1 for r in judged if r["agree"])

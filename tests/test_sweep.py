@@ -1,0 +1,136 @@
+"""``sdnloop sweep``: the grammar, a simulated grid with its CSV and figures, Fig. 3, and --live."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from sdnloop.errors import InputError
+from sdnloop.offline.sweep_grid import apply_point, grid, parse_param
+from sdnloop.scenario import scenario_from_dict
+
+PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
+         "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
+TOML = """A = 0.25
+B = 1.0
+h = 1.0
+d = 2
+x0 = [2.0]
+[[flows]]
+delay = "exp:rate=0.5"
+[[flows]]
+delay = "exp:rate=0.5"
+"""
+
+
+def _cli(*args: str, timeout: float = 300):
+    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_grammar_ranges_lists_and_logs():
+    assert parse_param("h=0.1:1.0:10").values[0] == pytest.approx(0.1)
+    assert len(parse_param("h=0.1:1.0:10").values) == 10
+    assert parse_param("rbar=0.2,0.5").values == (0.2, 0.5)
+    assert parse_param("h=0.01:1:3:log").values == pytest.approx((0.01, 0.1, 1.0))
+    assert parse_param("d=1:3:3").values == (1, 2, 3)
+    assert parse_param("d=auto").values == ("auto",)
+    assert parse_param("flow2.rate=3").name == "flow2.rate"
+    assert len(grid([parse_param("h=1,2"), parse_param("m=1:3:3")])) == 6
+
+
+@pytest.mark.parametrize("bad", ["h", "h=", "h=a:b:3", "h=1:2:0", "d=1.5", "h=-1,1", "h=1:2:3:lin",
+                                 "Q=1", "h=0:1:2:log", "rbar=nan"])
+def test_grammar_rejects_with_one_line(bad):
+    with pytest.raises(InputError) as exc:
+        parse_param(bad)
+    assert "\n" not in str(exc.value) and "--param" in str(exc.value)
+
+
+def test_points_edit_the_scenario():
+    base = scenario_from_dict(PAPER)
+    sc = apply_point(base, {"m": 3, "rbar": 0.9, "h": 0.5, "A": 0.4})
+    assert sc.m == 3 and [f.delay for f in sc.flows] == ["exp:rate=0.3"] * 3
+    assert sc.h == 0.5 and sc.A == [[0.4]]
+    sc2 = apply_point(base, {"flow2.rate": 2.0, "loss": 0.1})
+    assert [f.delay for f in sc2.flows] == ["exp:rate=0.5,loss=0.1", "exp:rate=2,loss=0.1"]
+    with pytest.raises(InputError, match="no parameter 'shape'"):
+        apply_point(base, {"shape": 2.0})
+    with pytest.raises(InputError, match="flow 5"):
+        apply_point(base, {"flow5.rate": 1.0})
+
+
+def test_fig3_reproduced_by_two_point_sweep(tmp_path):
+    """Paper Fig. 3: with the r = 0.5 gain, E x_k^2 -> 0 for r = 0.5 and diverges for r = 0.2."""
+    scen = tmp_path / "paper.toml"
+    scen.write_text(TOML)
+    out = _cli("sweep", "--scenario", str(scen), "--param", "rate=0.5,0.2", "--gain", "base", "--steps", "50",
+               "--runs", "20000", "--out", str(tmp_path / "fig3"), "--json")
+    assert out.returncode == 0, out.stderr
+    payload = json.loads(out.stdout)
+    stable, unstable = payload["rows"]
+    assert (stable["theory"], stable["exact"], stable["measured"]) == ("stabilizable", "stable", "stable")
+    assert (unstable["theory"], unstable["exact"], unstable["measured"]) == ("not stabilizable", "unstable",
+                                                                             "unstable")
+    assert stable["ms_exact_final"] < 1e-4 < 1e3 < unstable["ms_exact_final"]
+    png = tmp_path / "fig3" / "mean-square.png"
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_stability_map_grid_csv_and_progress(tmp_path):
+    scen = tmp_path / "paper.toml"
+    scen.write_text(TOML)
+    out = _cli("sweep", "--scenario", str(scen), "--param", "A=0.4", "--param", "rbar=0.2,0.6",
+               "--param", "h=0.05,0.3,0.7", "--param", "d=auto", "--steps", "80", "--runs", "2000",
+               "--out", str(tmp_path / "map"))
+    assert out.returncode == 0, out.stderr
+    assert "sweep [" in out.stderr and "6/6 points" in out.stderr
+    rows = list(csv.DictReader((tmp_path / "map" / "sweep.csv").open()))
+    assert len(rows) == 6
+    by = {(float(r["rbar"]), float(r["h"])): r for r in rows}
+    # Table I: A = 0.4, rbar = 0.2 has h_u = 0.1253; rbar = 0.6 has h_u = 0.4837
+    assert by[(0.2, 0.05)]["theory"] == "stabilizable" and by[(0.2, 0.3)]["theory"] == "not stabilizable"
+    assert by[(0.6, 0.3)]["theory"] == "stabilizable" and by[(0.6, 0.7)]["theory"] == "not stabilizable"
+    # the exact verdict follows theory; away from the edge (radius < 0.96 or > 1.2) the Monte Carlo agrees
+    for key in [(0.2, 0.3), (0.2, 0.7), (0.6, 0.05), (0.6, 0.3)]:
+        r = by[key]
+        assert r["exact"] == ("stable" if r["theory"] == "stabilizable" else "unstable")
+        assert r["measured"] == r["exact"], r
+    assert (tmp_path / "map" / "stability-map.png").stat().st_size > 10_000
+
+
+def test_bad_sweep_input_is_exit_2(tmp_path):
+    scen = tmp_path / "paper.toml"
+    scen.write_text(TOML)
+    assert _cli("sweep", "--scenario", str(scen)).returncode == 2
+    bad = _cli("sweep", "--scenario", str(scen), "--param", "flow9.rate=1", "--out", str(tmp_path / "o"))
+    assert bad.returncode == 0 and "failed" in bad.stdout  # a bad point is reported, the sweep goes on
+
+
+def _demo_available() -> str | None:
+    if shutil.which("true") is None:
+        return "no shell tools"
+    probe = _cli("demo", "--help", timeout=60)
+    if probe.returncode != 0 or "--out" not in probe.stdout:
+        return "sdnloop demo is not available in this tree"
+    return None
+
+
+@pytest.mark.slow
+def test_live_sweep_on_a_tiny_grid(tmp_path):
+    reason = _demo_available()
+    if reason:
+        pytest.skip(reason)
+    scen = tmp_path / "paper.toml"
+    scen.write_text(TOML)
+    out = _cli("sweep", "--scenario", str(scen), "--param", "rate=0.5", "--live", "--steps", "60",
+               "--time-scale", "0.01", "--out", str(tmp_path / "live"), "--json", timeout=240)
+    assert out.returncode == 0, out.stderr
+    row = json.loads(out.stdout)["rows"][0]
+    assert row.get("check_ok") is True, row
+    assert 0.0 < row["dropout_rate"] < 0.4
