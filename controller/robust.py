@@ -16,6 +16,10 @@ with ``W_i >= 0``: an SDP (cvxpy with Clarabel, else SCS) for ``F_1 = X(p) - I``
 ``F_2 = L_K(p, X(p)) - I`` (the paper's ``theta``, fixed to 1 by homogeneity), for degrees of ``X``
 up to a bound. A feasible answer is re-checked on a fine grid of ``p`` before it counts.
 
+A third method, exact for small plants: where the radius first reaches 1, ``I - L(p)`` is singular,
+and ``L(p)`` is quadratic in ``p``, so ``p_fail`` is the smallest real root in [0, 1] of a quadratic
+eigenvalue problem (:func:`exact_p_fail`).
+
 The second method is independent: the mean-square radius ``rho(p)`` of ``X -> L'(X)`` (the
 operator whose Lyapunov equation ``L_K = Q`` is) on ``[0, 1]``, scanned on a grid refined where
 ``rho`` comes near 1, and bisected at the first crossing: ``p_fail`` is the smallest ``p`` in
@@ -33,7 +37,7 @@ from controller.riccati import _check, ms_radius
 
 @dataclass(frozen=True)
 class RobustResult:
-    """``certified``: both methods' joint verdict (the sweep decides when the SDP is unavailable);
+    """``certified``: True iff every method that ran certifies (sweep, exact, SOS when available);
     ``p_fail``: smallest p in [0, 1] where K stops stabilizing (None if it never does);
     ``methods``: each method's own verdict and details."""
 
@@ -109,6 +113,47 @@ def sweep_p_fail(A_h, B_h, K, d: int, grid: int = 201, tol: float = 1e-10) -> tu
         info["evaluations"] += 1
     info["bracket"] = [lo, hi]
     return hi, info
+
+
+# --------------------------------------------------------------------------- exact crossings
+
+
+def exact_p_fail(A_h, B_h, K, d: int, max_n: int = 12) -> tuple[float | None, dict]:
+    """``p_fail`` from the quadratic eigenvalue problem ``det(I - L(p)) = 0``.
+
+    The operator is a matrix polynomial in ``p``: with ``A_0 = A + BK``, ``A_1 = BK``, ``N = A^dBK``,
+    ``L(p) = L_0 + p L_1 + p^2 L_2``, ``L_0 = A_0'(x)A_0'``, ``L_1 = N'(x)N' - A_0'(x)A_1' - A_1'(x)A_0'``,
+    ``L_2 = A_1'(x)A_1' - N'(x)N'`` (Kronecker products). The radius is a real eigenvalue of ``L(p)``
+    (positive map), so where it first reaches 1 the matrix ``I - L(p)`` is singular: if the radius at
+    p = 0 is < 1, ``p_fail`` is the smallest real root in [0, 1]. Solved by a companion linearisation
+    (generalized eigenvalues of size 2 n^2); ``n <= max_n`` only."""
+    a, b, _, d, _, _ = _check(A_h, B_h, 0.0, d)
+    k = np.atleast_2d(np.asarray(K, dtype=float))
+    n = a.shape[0]
+    if n > max_n:
+        return None, {"verdict": "unavailable", "reason": f"n = {n} > {max_n} (size 2 n^2 eigenproblem)"}
+    from scipy.linalg import eigvals
+
+    a0, a1 = a + b @ k, b @ k
+    nm = np.linalg.matrix_power(a, d) @ b @ k
+    kr = np.kron
+    l0 = kr(a0.T, a0.T)
+    l1 = kr(nm.T, nm.T) - kr(a0.T, a1.T) - kr(a1.T, a0.T)
+    l2 = kr(a1.T, a1.T) - kr(nm.T, nm.T)
+    m = n * n
+    eye = np.eye(m)
+    c0, c1, c2 = eye - l0, -l1, -l2
+    big_a = np.block([[np.zeros((m, m)), eye], [-c0, -c1]])
+    big_b = np.block([[eye, np.zeros((m, m))], [np.zeros((m, m)), c2]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        roots = eigvals(big_a, big_b)
+    real = sorted(float(r.real) for r in roots
+                  if np.isfinite(r) and abs(r.imag) <= 1e-9 * (1 + abs(r)) and -1e-12 <= r.real <= 1 + 1e-12)
+    rho0 = float(np.max(np.abs(np.linalg.eigvals(l0))))
+    info = {"rho_at_0": rho0, "real_roots_in_0_1": real}
+    if rho0 >= 1.0:
+        return 0.0, info
+    return (min(max(real[0], 0.0), 1.0) if real else None), info
 
 
 # --------------------------------------------------------------------------- SOS / LMI
@@ -238,9 +283,17 @@ def robust_check(A_h, B_h, K, p_hat: float, d: int, use_sos: bool = True) -> Rob
     p_fail, info = sweep_p_fail(A_h, B_h, K, d)
     sweep_ok = p_fail is None or p_fail > p_hat
     methods = {"sweep": {"verdict": "certified" if sweep_ok else "not certified", "p_fail": p_fail, **info}}
+    exact, exact_info = exact_p_fail(A_h, B_h, K, d)
+    if exact_info.get("verdict") == "unavailable":
+        methods["exact"] = exact_info
+    else:
+        exact_ok = exact is None or exact > p_hat
+        methods["exact"] = {"verdict": "certified" if exact_ok else "not certified", "p_fail": exact,
+                            **exact_info}
     if use_sos:
         methods["sos"] = sos_certificate(A_h, B_h, K, p_hat, d)
-    sos_verdict = methods.get("sos", {}).get("verdict", "unavailable")
-    certified = sweep_ok if sos_verdict == "unavailable" else (sweep_ok and sos_verdict == "certified")
-    methods["agree"] = sos_verdict == "unavailable" or (sos_verdict == "certified") == sweep_ok
+    # every method that ran must say "certified"; "agree" records whether they all said the same
+    verdicts = [m["verdict"] for m in methods.values() if m.get("verdict") in ("certified", "not certified")]
+    certified = all(v == "certified" for v in verdicts)
+    methods["agree"] = len(set(verdicts)) == 1
     return RobustResult(certified=bool(certified), p_fail=p_fail, p_hat=float(p_hat), methods=methods)

@@ -85,3 +85,26 @@ def test_appendix_rewriting_of_the_operator():
         for p in (0.0, 0.3, 0.9):
             np.testing.assert_allclose(lyapunov_operator_rewritten(a, b, k, p, d, x),
                                        lyapunov_operator(a, b, k, p, d, x), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("n,q,d,seed", [(1, 1, 2, 0), (3, 2, 2, 1), (5, 2, 3, 2), (6, 1, 1, 3)])
+def test_exact_quadratic_eigenproblem_matches_the_sweep(n, q, d, seed):
+    from controller.robust import exact_p_fail
+
+    rng = np.random.default_rng(seed)
+    a_h, b_h = discretize(rng.standard_normal((n, n)) * 0.4, rng.standard_normal((n, q)), 0.3)
+    k = solve_dare(a_h, b_h, None, None, 0.05, d).K
+    exact, _info = exact_p_fail(a_h, b_h, k, d)
+    swept, _ = sweep_p_fail(a_h, b_h, k, d)
+    if exact is None:
+        assert swept is None
+    else:
+        assert swept == pytest.approx(exact, abs=1e-8)
+        assert ms_radius(a_h, b_h, k, max(exact - 1e-6, 0), d) < 1 <= ms_radius(a_h, b_h, k, exact + 1e-6, d)
+
+
+def test_robust_check_reports_all_three_methods():
+    a_h, b_h, k = _two_state()
+    res = robust_check(a_h, b_h, k, 0.5, 2)
+    assert set(res.methods) >= {"sweep", "sos", "exact", "agree"}
+    assert res.methods["exact"]["p_fail"] == pytest.approx(res.p_fail, abs=1e-8)
