@@ -1,0 +1,166 @@
+"""``sdnloop plot LOG``: PNG figures of one run log (matplotlib, Agg backend).
+
+- ``state.png``: ``|x_k|^2`` of the run against the exact mean-square curve ``E|x_k|^2`` of the
+  closed loop (the second-moment recursion of :mod:`controller.second_moment`, the paper's Fig. 3);
+- ``delays.png``: per flow, the histogram of the recorded delays ``d_k^i`` against the configured
+  density of ``F_i`` (Section II), with the application time ``dh`` marked;
+- ``dropouts.png``: which flow's copy was applied at each deadline, the dropouts
+  (``gamma_k = 0``, Section III-A), and the running dropout rate against ``p = prod_i (1 - F_i(dh))``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from sdnloop.cli import Result
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
+
+
+def configure_plot(parser) -> None:
+    parser.add_argument("log", metavar="LOG.mcap", help="a run log")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="directory for the PNGs (default: next to the log, <log>-plots/)")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _gain(run, setup):
+    opts = run.meta.options if run.meta is not None else {}
+    if opts.get("gain") is not None:
+        return np.asarray(opts["gain"], dtype=float), float(opts.get("design_p", setup.p))
+    return setup.K, setup.p_model
+
+
+def plot_state(run, setup, path: Path) -> Path:
+    from controller.second_moment import mean_square
+
+    plt = _pyplot()
+    states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
+    k = np.array([r.k for r in states])
+    sq = np.array([float(np.dot(r.x, r.x)) for r in states])
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    ax.semilogy(k, np.where(sq > 0, sq, np.nan), "-", color="#1f77b4", lw=1.2, label=r"$|x_k|^2$ (this run)")
+    K, p_model = _gain(run, setup)
+    if K is not None and k.size:
+        exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, int(k.max()),
+                            setup.noise_std, p_model=p_model)
+        ax.semilogy(np.arange(exact.size), exact, "--", color="black", lw=1.6,
+                    label=r"exact $E|x_k|^2$ (second-moment recursion)")
+    drops = [a.k + setup.d for a in run.records(TOPIC_APPLY) if not a.applied]
+    sq_by_k = dict(zip(k.tolist(), sq.tolist(), strict=True))
+    pts = [(j, sq_by_k[j]) for j in drops if sq_by_k.get(j, 0) > 0]
+    if pts:
+        arr = np.array(pts)
+        ax.scatter(arr[:, 0], arr[:, 1], marker="v", color="#d62728", s=12, zorder=3,
+                   label="dropout applied here (zero input)")
+    verdict = "stabilizable" if setup.stabilizable else "NOT stabilizable"
+    ax.set_title(f"state response: p = {setup.p:.3f}, p_max = {setup.p_max:.3f} ({verdict})")
+    ax.set_xlabel("k")
+    ax.set_ylabel(r"$|x_k|^2$")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_delays(run, setup, path: Path) -> Path:
+    plt = _pyplot()
+    flows = run.flows()
+    dists = setup.dists
+    m = len(dists)
+    fig, axes = plt.subplots(m, 1, figsize=(7.5, 2.6 * m), dpi=110, squeeze=False)
+    deadline = setup.d * setup.h
+    for i, ax in enumerate(axes[:, 0], start=1):
+        dist = dists[i - 1]
+        recs = flows[i].records if i in flows else []
+        delays = np.array([r.delay for r in recs if r.delay is not None], dtype=float)
+        lost = sum(1 for r in recs if r.delay is None)
+        hi = max(float(np.quantile(delays, 0.99)) if delays.size else 1.0, deadline) * 1.15
+        bins = np.linspace(0.0, hi, 50)
+        if delays.size:
+            ax.hist(np.clip(delays, 0, hi), bins=bins, density=True, color="#9ecae1", edgecolor="white",
+                    label=f"recorded ({delays.size} delivered, {lost} lost)")
+        t = np.linspace(0.0, hi, 400)
+        dens = dist.pdf(t)
+        if dens is not None and dist.loss < 1:
+            ax.plot(t, np.asarray(dens) / (1.0 - dist.loss), color="black", lw=1.5,
+                    label=f"configured density {dist.spec}")
+        ax.axvline(deadline, color="#d62728", ls="--", lw=1.2, label=f"application time dh = {deadline:g}")
+        ax.set_xlim(0, hi)
+        ax.set_ylabel(f"flow {i}\ndensity")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("delay (model seconds)")
+    fig.suptitle("per-flow delays against the configured distribution", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_dropouts(run, setup, path: Path) -> Path:
+    from scipy import stats
+
+    plt = _pyplot()
+    applies = sorted(run.records(TOPIC_APPLY), key=lambda r: r.k)
+    k = np.array([a.k for a in applies])
+    applied = np.array([a.applied for a in applies], dtype=bool)
+    flow = np.array([a.flow if a.applied else 0 for a in applies])
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7.5, 4.6), dpi=110, sharex=True,
+                                      gridspec_kw={"height_ratios": [1, 1.3]})
+    if k.size:
+        top.scatter(k[applied], flow[applied], s=6, color="#2a9d3f", label="applied (flow of the first copy)")
+        top.scatter(k[~applied], np.zeros((~applied).sum()), s=10, marker="x", color="#d62728",
+                    label="dropout")
+        n = np.arange(1, k.size + 1)
+        rate = np.cumsum(~applied) / n
+        z = stats.norm.ppf(0.995)
+        band = z * math.sqrt(setup.p * (1 - setup.p)) / np.sqrt(n)
+        bottom.plot(k, rate, color="#1f77b4", lw=1.3, label="running dropout rate")
+        bottom.axhline(setup.p, color="black", ls="--", lw=1.2,
+                       label=f"p = prod(1 - F_i(dh)) = {setup.p:.3f}")
+        bottom.fill_between(k, np.clip(setup.p - band, 0, 1), np.clip(setup.p + band, 0, 1), color="grey",
+                            alpha=0.2, lw=0, label="99% band around p")
+    top.set_yticks(range(0, setup.scenario.m + 1))
+    top.set_yticklabels(["drop"] + [str(i) for i in range(1, setup.scenario.m + 1)])
+    top.set_ylabel("flow")
+    top.legend(fontsize=7, loc="upper right")
+    bottom.set_ylim(0, min(1.0, max(0.05, 2.5 * setup.p)))
+    bottom.set_xlabel("k (command)")
+    bottom.set_ylabel("dropout rate")
+    bottom.legend(fontsize=7, loc="upper right")
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
+    fig.suptitle("dropout timeline", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run_plot(args) -> Result:
+    from sdnloop.log.reader import read_run
+    from sdnloop.offline.loop_setup import loop_setup
+
+    run = read_run(args.log)
+    setup = loop_setup(run.scenario())
+    log = Path(args.log)
+    out = Path(args.out) if args.out else log.with_name(log.stem + "-plots")
+    out.mkdir(parents=True, exist_ok=True)
+    files = {"state": plot_state(run, setup, out / "state.png"),
+             "delays": plot_delays(run, setup, out / "delays.png"),
+             "dropouts": plot_dropouts(run, setup, out / "dropouts.png")}
+    payload = {name: str(p) for name, p in files.items()}
+    return Result(payload=payload, text="\n".join(f"{name}: {p}" for name, p in payload.items()))
