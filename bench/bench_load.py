@@ -105,6 +105,33 @@ class Fleet:
             return ""
         return lines[-1] if lines else ""
 
+    def wait_idle(self, timeout_s: float, busy_share: float = 0.15, window_s: float = 1.0) -> float:
+        """Wait until all processes together used less than ``busy_share`` of the machine's cores
+        in the last ``window_s`` (they are done importing, designing and connecting)."""
+        t_start = time.monotonic()
+
+        def cpu() -> float:
+            total = 0.0
+            for proc in self.procs.values():
+                try:
+                    fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+                except (OSError, IndexError, ValueError):
+                    continue
+            return total
+
+        if not Path("/proc/self/stat").exists():  # no /proc: just give them the time
+            time.sleep(max(0.0, timeout_s))
+            return round(time.monotonic() - t_start, 1)
+        before = cpu()
+        while time.monotonic() - t_start < timeout_s:
+            time.sleep(window_s)
+            now = cpu()
+            if now - before < busy_share * (os.cpu_count() or 1) * window_s:
+                break
+            before = now
+        return round(time.monotonic() - t_start, 1)
+
     def wait(self, names: list[str], timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
         for name in names:
@@ -187,21 +214,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--delay", default="const:value=0", help="every flow's delay spec (default: none)")
     ap.add_argument("--topology", choices=("router", "mesh"), default="router",
                     help="one shared Zenoh router for all loops, or one peer mesh per loop")
-    ap.add_argument("--startup-s", type=float, default=None,
-                    help="wall seconds from launch to t0 (default 5 + 0.8 s per process)")
+    ap.add_argument("--start-delay", type=float, default=None,
+                    help="wall seconds from starting the plants to t0 (default 5 + 0.6 s per loop)")
     args = ap.parse_args(argv)
     if args.loops < 1 or args.m < 1 or not args.h_ms > 0 or not args.duration > 0 or args.d < 1:
         ap.error("--loops, --m, --d: integers >= 1; --h-ms, --duration: > 0")
     time_scale = args.h_ms / 1e3  # model h = 1 s
     steps = max(1, round(args.duration / time_scale))
     n_procs = args.loops * len(SERVICES) + (args.topology == "router")
-    startup = args.startup_s if args.startup_s is not None else 5.0 + 0.8 * n_procs
     loops = [f"load{i:02d}" for i in range(args.loops)]
     t_bench = time.monotonic()
     figures: dict[str, Any] = {
         "config": {"loops": args.loops, "m": args.m, "h_wall_ms": args.h_ms, "d": args.d,
                    "steps": steps, "duration_s": steps * time_scale, "delay": args.delay,
-                   "topology": args.topology, "processes": n_procs, "startup_s": startup},
+                   "topology": args.topology, "processes": n_procs},
     }
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmpdir:
         tmp = Path(tmpdir)
@@ -215,30 +241,40 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 client = tmp / "client.json5"
                 client.write_text(CLIENT_CONFIG)
                 base = ["--zenoh-config", str(client), "--connect", f"tcp/127.0.0.1:{rport}"]
-            t0 = time.time() + startup
             flows = "".join(f'[[flows]]\ndelay = "{args.delay}"\n' for _ in range(args.m))
+            cmds: dict[str, dict[str, list[str]]] = {}
             for i, loop in enumerate(loops):
                 sc = tmp / f"{loop}.toml"
                 # a different x0 per loop: different inputs, so a crossed-over copy would show
                 sc.write_text(SCENARIO.format(d=args.d, x0=float(i + 1), flows=flows, steps=steps,
                                               time_scale=time_scale, seed=100 + i, loop=loop))
-                ports: list[int] = []
-                for service in SERVICES:
-                    cmd = [service, "--json", "--scenario", str(sc), "--t0", repr(t0), *base]
-                    if service == "record":
-                        cmd += ["--out", str(tmp / f"{loop}.mcap"),
-                                "--sources", "plant,controller,pathsim,actuator"]
-                    if args.topology == "mesh":
+                cmds[loop] = {s: [s, "--json", "--scenario", str(sc), *base] for s in SERVICES}
+                cmds[loop]["record"] += ["--out", str(tmp / f"{loop}.mcap"),
+                                         "--sources", "plant,controller,pathsim,actuator"]
+            # Start-up: every service but the plants first, all at once; they wait for t0 on the start
+            # key. Once they are idle (done importing, designing, connecting), the plants start with
+            # one common t0, so all loops run at the same time.
+            t_launch = time.monotonic()
+            if args.topology == "router":
+                for loop in loops:
+                    for service in SERVICES[:-1]:
+                        fleet.start(f"{loop}-{service}", cmds[loop][service])
+            else:
+                for loop in loops:
+                    ports: list[int] = []
+                    for service in SERVICES[:-1]:
                         port = free_port()
-                        cmd += ["--listen", f"tcp/127.0.0.1:{port}"]
-                        cmd += [a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]
-                    proc = fleet.start(f"{loop}-{service}", cmd)
-                    if args.topology == "mesh":
-                        wait_listening(proc, port, timeout_s=max(5.0, t0 - time.time()))
+                        cmd = [*cmds[loop][service], "--listen", f"tcp/127.0.0.1:{port}",
+                               *[a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]]
+                        wait_listening(fleet.start(f"{loop}-{service}", cmd), port, timeout_s=60)
                         ports.append(port)
+                    cmds[loop]["plant"] += ["--listen", f"tcp/127.0.0.1:{free_port()}",
+                                            *[a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]]
+            figures["settle_s"] = fleet.wait_idle(timeout_s=40.0 - (time.monotonic() - t_launch))
+            t0 = time.time() + (args.start_delay if args.start_delay is not None else 5.0 + 0.6 * args.loops)
+            for loop in loops:
+                fleet.start(f"{loop}-plant", [*cmds[loop]["plant"], "--t0", repr(t0)])
             figures["launch_s"] = round(time.monotonic() - t_bench, 1)
-            if time.time() > t0:
-                figures["warning"] = "the launch took longer than --startup-s: some services refused to join"
             names = [f"{loop}-{s}" for loop in loops for s in SERVICES]
             fleet.wait(names, timeout_s=(t0 - time.time()) + steps * time_scale * 1.5 + 60)
         finally:
