@@ -104,4 +104,5 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
                    "stopped_early": stopped_early, **usage.report()}
     topics = [TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT, TOPIC_EVENT]
     log.event("stopped", {**summary, "records": log.counts(topics)})
+    log.close()
     return summary

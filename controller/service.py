@@ -120,4 +120,5 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
         summary = {**stats, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set(),
                    **usage.report()}
     log.event("stopped", {**summary, "records": log.counts([TOPIC_COMMAND, TOPIC_EVENT])})
+    log.close()
     return summary

@@ -118,4 +118,5 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
                "release_error_max_us": float(err.max() * 1e6),
                "stopped_early": stop.is_set(), **usage.report()}
     log.event("stopped", {**summary, "records": log.counts([*shaped_topics, TOPIC_EVENT])})
+    log.close()
     return summary

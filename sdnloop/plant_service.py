@@ -101,6 +101,7 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     summary = {"samples": plant.k + 1, "x_final": plant.x.tolist(), **faults,
                "stopped_early": stopped_early, "t0": t0, **usage.report()}
     log.event("stopped", {**summary, "records": log.counts([TOPIC_STATE, TOPIC_EVENT])})
+    log.close()
     sub.undeclare()
     queryable.undeclare()
     return summary

@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import resource
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -61,25 +63,55 @@ class StopRequested(SdnloopError):
 
 
 class ServiceLog:
-    """One service's log records, numbered and published to the recorder (thread-safe)."""
+    """One service's log records, numbered and published to the recorder (thread-safe).
+
+    :meth:`emit` only stamps the record's log time and queues it; one worker thread validates,
+    numbers and publishes. So the control path never waits on logging: a slow recorder makes the
+    BLOCK publisher wait in the worker, not in a deadline loop or a Zenoh callback. :meth:`close`
+    drains the queue.
+    """
 
     def __init__(self, session: zenoh.Session, loop: str, source: str,
                  clock: WallClock | None = None) -> None:
         self.source = source
         self.clock = clock
         self._seq = Sequencer()
+        self._emitted: dict[str, int] = {}
+        self.invalid = 0
         self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._pub = session.declare_publisher(log_key(loop, source),
                                               congestion_control=zenoh.CongestionControl.BLOCK,
                                               reliability=zenoh.Reliability.RELIABLE,
                                               priority=zenoh.Priority.DATA)
+        self._worker = threading.Thread(target=self._run, name=f"log-{source}", daemon=True)
+        self._worker.start()
 
     def emit(self, topic: str, log_time_ns: int | None = None, **fields: Any) -> None:
-        """Build the record for ``topic`` (next ``seq``), and publish it with its log time."""
+        """Queue the record for ``topic`` with its log time (now unless given)."""
         t_ns = time.time_ns() if log_time_ns is None else log_time_ns
         with self._lock:
-            record = self._seq.make(topic, **fields)
-            self._pub.put(encode_envelope(topic, record, t_ns))
+            self._emitted[topic] = self._emitted.get(topic, 0) + 1
+            self._queue.put((topic, t_ns, fields))
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            topic, t_ns, fields = item
+            try:
+                record = self._seq.make(topic, **fields)
+                self._pub.put(encode_envelope(topic, record, t_ns))
+            except Exception as exc:  # a bug, not an input error: say so, keep the service alive
+                self.invalid += 1
+                print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
+
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Publish everything queued (at most ``timeout_s``); True if the queue was drained."""
+        self._queue.put(None)
+        self._worker.join(timeout_s)
+        return not self._worker.is_alive()
 
     def event(self, kind: str, detail: str | dict = "", t: float | None = None) -> None:
         if isinstance(detail, dict):
@@ -89,7 +121,9 @@ class ServiceLog:
         self.emit(TOPIC_EVENT, kind=kind, detail=f"{self.source}: {detail}" if detail else self.source, t=t)
 
     def counts(self, topics: list[str]) -> dict[str, int]:
-        return {t: self._seq.count(t) for t in topics}
+        """Records emitted so far per topic (what the recorder should end up with)."""
+        with self._lock:
+            return {t: self._emitted.get(t, 0) for t in topics}
 
     def wait_for_recorder(self, timeout_s: float, stop: StopFlag) -> bool:
         """Wait until a recorder subscribes to this stream (so early records are not lost)."""
