@@ -116,8 +116,11 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
         "apply_error_median_us": float(np.median(np.abs(err)) * 1e6),
         "apply_error_p99_us": float(np.percentile(np.abs(err), 99) * 1e6),
         "apply_error_max_us": float(np.max(np.abs(err)) * 1e6),
-        "release_error_median_us": ps.get("release_error_median_us"),
+        "release_error_median_us": ps.get("release_error_median_us"),  # copies held by the shaper
         "release_error_p99_us": ps.get("release_error_p99_us"),
+        "release_error_count": ps.get("release_error_count"),
+        "due_on_arrival_median_us": ps.get("due_on_arrival_error_median_us"),  # trip to pathsim
+        "due_on_arrival_p99_us": ps.get("due_on_arrival_error_p99_us"),
         "services": services,
     }
 

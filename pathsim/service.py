@@ -48,13 +48,16 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     cond = threading.Condition()
     payloads: dict[int, bytes] = {}  # id(ShapeDecision) -> the bytes to forward
-    release_err: list[float] = []  # wall seconds, actual release - scheduled release
+    # wall seconds, actual release - scheduled release: for copies held by the scheduler, and for
+    # copies already due when they came in (zero or tiny delays: their error is the trip to pathsim)
+    release_err: list[float] = []
+    due_on_arrival_err: list[float] = []
     stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0}
     shaped_topics = [flow_topic(i) for i in flows]
 
-    def release(d: ShapeDecision, data: bytes) -> None:
+    def release(d: ShapeDecision, data: bytes, errors: list[float]) -> None:
         pubs[d.flow].put(data)
-        release_err.append((clock.now() - d.t_out) * cfg.time_scale)
+        errors.append((clock.now() - d.t_out) * cfg.time_scale)
         stats["released"] += 1
 
     def on_copy(sample: zenoh.Sample) -> None:
@@ -81,7 +84,7 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
                 payloads[id(d)] = data
                 if d.t_out <= now:  # due already (a zero delay): forward from here, at once
                     for due in shapers[flow].pop_due(now):
-                        release(due, payloads.pop(id(due)))
+                        release(due, payloads.pop(id(due)), due_on_arrival_err)
                 else:
                     cond.notify()
         log.emit(flow_topic(flow), k=d.k, flow=flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out)
@@ -108,15 +111,21 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
             now = clock.now()
             for s in shapers.values():
                 for d in s.pop_due(now):
-                    release(d, payloads.pop(id(d)))
+                    release(d, payloads.pop(id(d)), release_err)
         stats["unreleased_at_stop"] = sum(len(s) for s in shapers.values())
     sub.undeclare()
-    err = np.abs(np.array(release_err)) if release_err else np.zeros(1)
-    summary = {**stats, "flows": flows,
-               "release_error_median_us": float(np.median(err) * 1e6),
-               "release_error_p99_us": float(np.percentile(err, 99) * 1e6),
-               "release_error_max_us": float(err.max() * 1e6),
+    summary = {**stats, "flows": flows, **_error_stats("release_error", release_err),
+               **_error_stats("due_on_arrival_error", due_on_arrival_err),
                "stopped_early": stop.is_set(), **usage.report()}
     log.event("stopped", {**summary, "records": log.counts([*shaped_topics, TOPIC_EVENT])})
     log.close()
     return summary
+
+
+def _error_stats(name: str, errors: list[float]) -> dict[str, float | int | None]:
+    """Count, median, p99 and max of ``|errors|`` in microseconds (None when there are none)."""
+    if not errors:
+        return {f"{name}_count": 0, f"{name}_median_us": None, f"{name}_p99_us": None, f"{name}_max_us": None}
+    err = np.abs(np.array(errors)) * 1e6
+    return {f"{name}_count": int(err.size), f"{name}_median_us": float(np.median(err)),
+            f"{name}_p99_us": float(np.percentile(err, 99)), f"{name}_max_us": float(err.max())}
