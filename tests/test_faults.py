@@ -1,0 +1,481 @@
+"""Faults the live loop survives, each with real service processes over Zenoh on 127.0.0.1.
+
+The deadline rule (Section III-A, model eq. (3)) is what keeps the loop safe when parts fail: at
+``t0 + (k + d) h`` the actuator applies the first copy of ``u_k`` that arrived, or zero. So
+
+- a dead controller means a dropout (zero input) at every deadline, recorded, and a restarted
+  controller's commands are applied again;
+- a dead flow leaves the other ``m - 1``: the dropout rate becomes ``prod_{i != dead} (1 - F_i(dh))``;
+- a killed recorder leaves a log that ``sdnloop recover`` rescues up to the flush interval;
+- SIGTERM / SIGINT end every service with its part of the log complete (no sequence gaps);
+- after ``N`` consecutive dropouts the watchdog records an alarm and applies the safe input;
+- unsigned, wrongly signed and replayed copies are rejected, recorded, and change nothing.
+
+Every run is bounded (steps, wall-clock timeouts); rates are judged with a 99.9 % Clopper-Pearson
+interval at fixed seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from sdnloop.demo import clopper_pearson
+from sdnloop.errors import LogError
+from sdnloop.log.reader import read_run
+from sdnloop.session import SessionOptions, open_session
+from sdnloop.wire import CommandCopy, decode_command, encode, flow_rx_key, sign, verify
+
+ROOT = Path(__file__).resolve().parents[1]
+KEY = "5a" * 32
+CONFIDENCE = 0.999
+TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
+
+# The paper's example (Section V) with a loop id of its own per test.
+SCENARIO = """\
+A = [[0.25]]
+B = [[1.0]]
+h = 1.0
+d = 2
+x0 = [2.0]
+[[flows]]
+delay = "exp:rate=0.5"
+[[flows]]
+delay = "exp:rate=0.5"
+[run]
+steps = {steps}
+time_scale = {time_scale}
+seed = {seed}
+loop = "{loop}"
+start_delay = {start_delay}
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveLoop:
+    """The five services of one run as processes: started in order, each killable and restartable.
+
+    Each listens on its own port and connects to every service started before it (a full mesh on
+    loopback, as ``sdnloop demo`` does); the plant, started last, fixes ``t0`` and the others ask it.
+    """
+
+    def __init__(self, tmp: Path, loop: str, *, steps: int, seed: int = 1, start_delay: float = 2.0,
+                 flush_interval: float = 1.0, extra: dict[str, list[str]] | None = None) -> None:
+        self.tmp = tmp
+        self.loop = loop
+        self.steps = steps
+        self.scenario = tmp / f"{loop}.toml"
+        self.scenario.write_text(SCENARIO.format(steps=steps, time_scale=TIME_SCALE, seed=seed, loop=loop,
+                                                 start_delay=start_delay))
+        self.out = tmp / f"{loop}.mcap"
+        self.extra = extra or {}
+        self.flush_interval = flush_interval
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.ports: dict[str, int] = {}
+        self.env = {**os.environ, "SDNLOOP_HMAC_KEY": KEY, "RUST_LOG": "error"}
+        self.t0: float | None = None
+
+    # -- processes ------------------------------------------------------------------------------
+    def start(self, name: str, service: str | None = None, *args: str, connect_all: bool = True) -> None:
+        service = service or name
+        port = free_port()
+        cmd = [sys.executable, "-m", "sdnloop.cli", service, "--json", "--scenario", str(self.scenario),
+               *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}"]
+        if service == "record":
+            cmd += ["--out", str(self.out), "--flush-interval", repr(self.flush_interval)]
+        if connect_all:
+            for other, p in self.ports.items():
+                if self.procs[other].poll() is None:
+                    cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+        err = (self.tmp / f"{self.loop}-{name}.err").open("wb")
+        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, env=self.env, cwd=ROOT)
+        self.ports[name] = port
+        self._wait_listening(name, port)
+
+    def start_all(self, names=("record", "controller", "pathsim", "actuator", "plant")) -> None:
+        for name in names:
+            self.start(name, *self._sources(name))
+        self.t0 = self._fetch_t0()
+
+    def _sources(self, name: str) -> list[str]:
+        return [name] if name != "record" else ["record", "--sources", "plant,actuator"]
+
+    def _wait_listening(self, name: str, port: int, timeout_s: float = 60.0) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.procs[name].poll() is not None:
+                code = self.procs[name].returncode
+                pytest.fail(f"{name} exited with {code} while starting: {self.stderr(name)}")
+            with socket.socket() as s:
+                s.settimeout(0.2)
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    return
+            time.sleep(0.05)
+        pytest.fail(f"{name} did not listen on {port} within {timeout_s} s")
+
+    def _fetch_t0(self) -> float:
+        with self.session() as s:
+            end = time.monotonic() + 20
+            while time.monotonic() < end:
+                for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0):
+                    if reply.ok is not None:
+                        return float(json.loads(reply.ok.payload.to_string())["t0"])
+                time.sleep(0.1)
+        pytest.fail("the plant did not answer with t0")
+
+    def session(self) -> zenoh.Session:
+        """A raw Zenoh session of the test, connected to every running service."""
+        eps = [f"tcp/127.0.0.1:{p}" for n, p in self.ports.items() if self.procs[n].poll() is None]
+        return open_session(SessionOptions(connect=eps))
+
+    def model_now(self) -> float:
+        assert self.t0 is not None
+        return (time.time() - self.t0) / TIME_SCALE
+
+    def sleep_until_model(self, t: float) -> None:
+        assert self.t0 is not None
+        time.sleep(max(0.0, self.t0 + t * TIME_SCALE - time.time()))
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
+        """Send ``sig``; return the wall time (ns) it was sent."""
+        t = time.time_ns()
+        self.procs[name].send_signal(sig)
+        if sig == signal.SIGKILL:
+            self.procs[name].wait(timeout=10)
+        return t
+
+    def finish(self, name: str, timeout_s: float) -> tuple[int, dict]:
+        proc = self.procs[name]
+        try:
+            out, _ = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+            pytest.fail(f"{name} did not exit within {timeout_s} s: {self.stderr(name)}")
+        lines = out.decode().strip().splitlines()
+        try:
+            summary = json.loads(lines[-1]) if lines else {}
+        except ValueError:
+            summary = {}
+        return proc.returncode, summary
+
+    def run_wall_s(self) -> float:
+        return (self.steps + 4) * TIME_SCALE
+
+    def finish_all(self, names=("plant", "actuator", "pathsim", "controller", "record")) -> dict[str, dict]:
+        out = {}
+        for name in names:
+            if name in self.procs:
+                code, summary = self.finish(name, timeout_s=min(self.run_wall_s(), 60.0) + 30)
+                assert code == 0, f"{name} exited {code}: {self.stderr(name)}"
+                out[name] = summary
+        return out
+
+    def stderr(self, name: str) -> str:
+        try:
+            return (self.tmp / f"{self.loop}-{name}.err").read_text(errors="replace")[-800:]
+        except OSError:
+            return ""
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+
+
+@pytest.fixture
+def live(tmp_path, request):
+    loops: list[LiveLoop] = []
+
+    def make(**kw) -> LiveLoop:
+        name = request.node.name.split("[")[0].removeprefix("test_")[:40].replace("_", "-")
+        loop = LiveLoop(tmp_path, f"{name}-{len(loops)}", **kw)
+        loops.append(loop)
+        return loop
+
+    yield make
+    for loop in loops:
+        loop.close()
+
+
+def p_exp(rate: float, t: float) -> float:
+    """``1 - F(t)`` for an exponential delay: a copy misses a deadline ``t`` after sending."""
+    return float(np.exp(-rate * t))
+
+
+def assert_rate(drops: int, n: int, p: float, what: str) -> None:
+    lo, hi = clopper_pearson(drops, n, CONFIDENCE)
+    assert lo <= p <= hi, f"{what}: {drops}/{n} dropouts, {CONFIDENCE:.1%} interval [{lo:.4f}, {hi:.4f}] " \
+                          f"excludes p = {p:.4f}"
+
+
+# -- the controller dies ---------------------------------------------------------------------------
+
+def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dropout(live):
+    loop = live(steps=300, extra={"actuator": ["--watchdog", "10"]})
+    loop.start_all()
+    loop.sleep_until_model(120)
+    t_kill = loop.kill("controller")
+    summaries = loop.finish_all(("plant", "actuator", "pathsim", "record"))
+    assert summaries["actuator"]["decided"] == loop.steps
+
+    run = read_run(loop.out)
+    applies = {a.k: a for a in run.records("/actuator/apply")}
+    assert sorted(applies) == list(range(loop.steps)), "the actuator decided every k, controller or not"
+    commands = run.topic("/controller/command")
+    assert int(commands.log_time_ns.max()) < t_kill
+    k_dead = max(c.k for c in commands.records) + 1
+    assert 100 < k_dead <= 125
+    # With no controller, every deadline is a dropout with zero input, recorded as one.
+    for k in range(k_dead, loop.steps):
+        assert not applies[k].applied and applies[k].flow is None and applies[k].u == [0.0], applies[k]
+    before = range(0, k_dead - 5)
+    assert_rate(sum(not applies[k].applied for k in before), len(before), p_exp(1.0, 2.0), "before the kill")
+    # The watchdog (10 consecutive dropouts) raised its alarm during the outage.
+    alarms = [json.loads(e.detail.split(": ", 1)[1]) for e in run.records("/run/event")
+              if e.kind == "watchdog_alarm"]
+    assert any(a["k"] >= k_dead + 9 and a["consecutive"] == 10 and not a["safe"] for a in alarms), alarms
+    _assert_plant_follows_applies(run)  # the plant got exactly those zeros
+
+
+def _controller_can_rejoin() -> bool:
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "controller", "--help"], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    return "--rejoin" in r.stdout
+
+
+def test_restarted_controller_rejoins_and_the_loop_resumes(live):
+    if not _controller_can_rejoin():
+        pytest.skip("sdnloop controller has no --rejoin flag: a controller started after t0 refuses to "
+                    "join (runtime.check_not_started), so a restart cannot be tested yet")
+    loop = live(steps=400, extra={"actuator": ["--watchdog", "10"]})
+    loop.start_all()
+    loop.sleep_until_model(120)
+    t_kill = loop.kill("controller")
+    loop.sleep_until_model(220)
+    t_restart = time.time_ns()
+    loop.start("controller2", "controller", "--rejoin")
+    summaries = loop.finish_all(("plant", "actuator", "controller2", "pathsim", "record"))
+    assert summaries["actuator"]["decided"] == loop.steps
+
+    run = read_run(loop.out)
+    applies = {a.k: a for a in run.records("/actuator/apply")}
+    assert sorted(applies) == list(range(loop.steps))
+    commands = run.topic("/controller/command")
+    timed = list(zip(commands.records, commands.log_time_ns.tolist(), strict=True))
+    before = [c.k for c, t in timed if t < t_kill]
+    after = [c.k for c, t in timed if t > t_restart]
+    assert before and after, "both controller incarnations sent commands"
+    k_dead_from, k_dead_to = max(before) + 1, min(after) - 1
+    assert k_dead_to - k_dead_from > 50
+    for k in range(k_dead_from, k_dead_to + 1):
+        assert not applies[k].applied and applies[k].u == [0.0], applies[k]
+    # The restarted controller answers every later sample, and its commands drive the plant again
+    # at the paper's dropout rate; the watchdog's alarm of the outage ends.
+    assert sorted(after) == list(range(min(after), loop.steps))
+    resumed = range(min(after), loop.steps)
+    drops = sum(not applies[k].applied for k in resumed)
+    assert_rate(drops, len(resumed), p_exp(1.0, 2.0), "after the restart")
+    assert any(e.kind == "watchdog_recovered" for e in run.records("/run/event"))
+    _assert_plant_follows_applies(run)
+
+
+def _assert_plant_follows_applies(run) -> None:
+    sc = run.scenario()
+    from controller.discretize import discretize
+
+    A_h, B_h = discretize(np.array(sc.A), np.array(sc.B), sc.h)
+    states = {s.k: np.array(s.x) for s in run.records("/plant/state")}
+    v = {a.k + sc.d: np.array(a.u) for a in run.records("/actuator/apply")}
+    for j in sorted(states):
+        if j + 1 in states:
+            expected = A_h @ states[j] + B_h @ v.get(j, np.zeros(sc.q))
+            np.testing.assert_allclose(states[j + 1], expected, rtol=1e-9, atol=1e-12,
+                                       err_msg=f"plant step j={j}")
+
+
+# -- one flow dies ---------------------------------------------------------------------------------
+
+def test_one_pathsim_flow_dies_the_other_keeps_delivering_and_dropout_moves_to_m_minus_1(live):
+    loop = live(steps=500, seed=3)
+    for name in ("record", "controller"):
+        loop.start(name, *loop._sources(name))
+    loop.start("pathsim1", "pathsim", "--flows", "1")
+    loop.start("pathsim2", "pathsim", "--flows", "2")
+    for name in ("actuator", "plant"):
+        loop.start(name, name)
+    loop.t0 = loop._fetch_t0()
+    loop.sleep_until_model(150)
+    loop.kill("pathsim1")
+    summaries = loop.finish_all(("plant", "actuator", "pathsim2", "controller", "record"))
+    assert summaries["actuator"]["decided"] == loop.steps
+
+    run = read_run(loop.out)
+    flows = run.flows()
+    k_last_1 = max(r.k for r in flows[1].records)  # flow 1's last admitted copy before it died
+    assert 100 < k_last_1 < 200
+    arrivals = run.records("/actuator/arrival")
+    applies = {a.k: a for a in run.records("/actuator/apply")}
+    after = [k for k in range(k_last_1 + 1, loop.steps)]
+    assert not [a for a in arrivals if a.flow == 1 and a.k > k_last_1], "a dead flow delivered"
+    assert {a.k for a in arrivals if a.flow == 2 and a.k > k_last_1}, "flow 2 stopped delivering"
+    assert all(applies[k].flow in (None, 2) for k in after)
+    # m = 2 -> 1: p goes from (1 - F(dh))^2 = e^-2 to 1 - F(dh) = e^-1 (d h = 2, rate 0.5).
+    drops_after = sum(not applies[k].applied for k in after)
+    assert_rate(drops_after, len(after), p_exp(0.5, 2.0), "with flow 1 dead (m - 1 = 1 flow)")
+    lo, hi = clopper_pearson(drops_after, len(after), CONFIDENCE)
+    assert not lo <= p_exp(1.0, 2.0) <= hi, "the dropout rate did not move away from the m = 2 theory"
+    before = [k for k in range(0, k_last_1 - 5)]
+    assert_rate(sum(not applies[k].applied for k in before), len(before), p_exp(1.0, 2.0),
+                "with both flows")
+
+
+# -- the recorder is killed ------------------------------------------------------------------------
+
+def test_killed_recorder_log_is_recovered_losing_at_most_the_flush_interval(live, tmp_path):
+    flush = 0.5
+    loop = live(steps=400, flush_interval=flush)
+    loop.start_all()
+    loop.sleep_until_model(250)
+    t_kill = loop.kill("record")
+    summaries = loop.finish_all(("plant", "actuator", "pathsim", "controller"))
+    assert summaries["actuator"]["decided"] == loop.steps  # the loop did not need its recorder
+
+    with pytest.raises(LogError):  # the strict reader refuses a file without its footer
+        read_run(loop.out)
+    fixed = tmp_path / "fixed.mcap"
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "recover", "--json", str(loop.out), str(fixed)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    run = read_run(fixed)  # the seeking, strict reader accepts the rescued file
+    assert run.meta is not None and run.meta.loop == loop.loop
+    for topic in ("/plant/state", "/actuator/apply", "/controller/command"):
+        tl = run.topic(topic)
+        assert len(tl), topic
+        lost_s = (t_kill - int(tl.log_time_ns.max())) / 1e9
+        assert lost_s <= flush + 0.25, f"{topic}: the rescued log ends {lost_s:.3f} s before the kill"
+    for name, gap in run.seq_gaps().items():
+        assert gap["missing"] == 0 and gap["duplicates"] == 0, (name, gap)
+
+
+# -- SIGTERM / Ctrl-C ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_mid_run_every_service_finalises_its_part_of_the_log(live, sig):
+    loop = live(steps=100_000)  # far longer than the test: only the signal ends it
+    loop.start_all()
+    loop.sleep_until_model(150)
+    for name in ("plant", "actuator", "pathsim", "controller"):
+        loop.kill(name, sig)
+    summaries = loop.finish_all(("plant", "actuator", "pathsim", "controller"))
+    for name, s in summaries.items():
+        assert s.get("signal") == sig and s.get("stopped_early"), (name, s)
+    loop.kill("record", sig)
+    summaries |= loop.finish_all(("record",))
+    assert not summaries["record"]["missing_stopped"] and not summaries["record"]["gaps"]
+
+    run = read_run(loop.out)  # strict: a finalised file with its footer
+    assert run.complete
+    stopped = {e.detail.split(":", 1)[0] for e in run.records("/run/event") if e.kind == "stopped"}
+    assert stopped == {"plant", "actuator", "pathsim", "controller"}
+    gaps = run.seq_gaps()
+    assert {g["source"] for g in gaps.values()} >= {"plant", "actuator", "pathsim", "controller"}
+    for name, gap in gaps.items():
+        assert gap["missing"] == 0 and gap["duplicates"] == 0, (name, gap)
+    decided = len(run.records("/actuator/apply"))
+    assert 100 < decided < 1000  # it ran, and the signal, not the step count, ended it
+
+
+# -- the watchdog ----------------------------------------------------------------------------------
+
+def test_watchdog_alarms_after_n_dropouts_and_applies_the_safe_input(live):
+    n, safe = 5, -0.5
+    loop = live(steps=60, extra={"actuator": ["--watchdog", str(n), "--safe-input", repr(safe)]})
+    loop.start_all(("record", "actuator", "plant"))  # no controller: every deadline is a dropout
+    summaries = loop.finish_all(("plant", "actuator", "record"))
+    assert summaries["actuator"]["decided"] == loop.steps
+
+    run = read_run(loop.out)
+    applies = sorted(run.records("/actuator/apply"), key=lambda a: a.k)
+    assert [a.k for a in applies] == list(range(loop.steps)) and not any(a.applied for a in applies)
+    assert all(a.u == [0.0] for a in applies[: n - 1]), "zero input until the watchdog fires"
+    assert all(a.u == [safe] for a in applies[n - 1:]), "the safe input from the N-th dropout on"
+    alarms = [e for e in run.records("/run/event") if e.kind == "watchdog_alarm"]
+    assert len(alarms) == 1
+    detail = json.loads(alarms[0].detail.split(": ", 1)[1])
+    assert detail == {"k": n - 1, "consecutive": n, "safe": True}
+    _assert_plant_follows_applies(run)  # the plant really got the safe input
+
+
+# -- HMAC: forged and replayed copies over Zenoh ---------------------------------------------------
+
+def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_running(live):
+    loop = live(steps=300, seed=2)
+    loop.start_all()
+    captured: list[bytes] = []
+    injected: dict[str, list[int]] = {"unsigned": [], "bad_mac": [], "duplicate": []}  # the k of each
+    with loop.session() as s:
+        def capture(sample: zenoh.Sample) -> None:  # genuine copies only (not our own forgeries)
+            data = sample.payload.to_bytes()
+            if verify(decode_command(data), KEY.encode()):
+                captured.append(data)
+
+        sub = s.declare_subscriber(f"sdnloop/{loop.loop}/flow/*/rx", capture)
+        block = zenoh.CongestionControl.BLOCK
+        pubs = {i: s.declare_publisher(flow_rx_key(loop.loop, i), congestion_control=block) for i in (1, 2)}
+        loop.sleep_until_model(50)
+        end = time.monotonic() + 30
+        while loop.model_now() < 200 and time.monotonic() < end:
+            k = int(loop.model_now()) + 1  # a command "sent now": its deadline is ahead
+            forged = CommandCopy(loop=loop.loop, k=k, flow=1, seq=0, t_send=float(k), u=[99.0])
+            pubs[1].put(encode(forged))
+            injected["unsigned"].append(k)
+            pubs[2].put(encode(sign(forged.model_copy(update={"flow": 2}), b"not-the-key")))
+            injected["bad_mac"].append(k)
+            if captured:  # replay a genuine, correctly signed copy the network carried earlier
+                replay = captured[len(captured) // 2]
+                pubs[decode_command(replay).flow].put(replay)
+                injected["duplicate"].append(decode_command(replay).k)
+            time.sleep(5 * TIME_SCALE)
+        sub.undeclare()
+    summaries = loop.finish_all()
+    act = summaries["actuator"]
+    assert act["decided"] == loop.steps
+    assert act["counts"]["unsigned"] == len(injected["unsigned"]) > 10
+    assert act["counts"]["bad_mac"] == len(injected["bad_mac"]) > 10
+    assert act["counts"]["duplicate"] == len(injected["duplicate"]) >= 10
+
+    run = read_run(loop.out)
+    rejects = run.records("/actuator/reject")
+    by_reason: dict[str, list[int]] = {}
+    for r in rejects:
+        by_reason.setdefault(r.reason, []).append(r.k)
+        assert r.detail
+    assert sorted(by_reason["unsigned"]) == sorted(injected["unsigned"])
+    assert sorted(by_reason["bad_mac"]) == sorted(injected["bad_mac"])
+    assert sorted(by_reason["duplicate"]) == sorted(injected["duplicate"])
+    # Nothing forged was applied: every applied input is the controller's own command.
+    commands = {c.k: c.u for c in run.records("/controller/command")}
+    applies = run.records("/actuator/apply")
+    assert all(a.u == commands[a.k] for a in applies if a.applied)
+    assert not any(a.u == [99.0] for a in applies)
+    drops = sum(not a.applied for a in applies)
+    assert_rate(drops, len(applies), p_exp(1.0, 2.0), "under attack")
