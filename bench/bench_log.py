@@ -3,7 +3,9 @@
 The log is a synthetic run of the paper's loop (Section III-A) with m = 2 flows: per step one
 ``/plant/state``, one ``/controller/command``, two ``/flow/<i>/shaped``, two ``/actuator/arrival``
 and one ``/actuator/apply`` record (7 per step), the mix ``sdnloop check`` reads (goal: >= 100k
-records/s). Also times the raw linear scan alone, and ``recover`` of the same file.
+records/s). Also times the raw linear scan alone, ``recover`` of the same file, and the per-packet
+costs on the live path: decoding a command copy (with HMAC verification) and a recorder envelope
+round trip.
 
     python -m bench.bench_log [--records 200000] [--repeat 3]
 """
@@ -28,9 +30,11 @@ from sdnloop.log import (
     make_meta,
     read_run,
 )
+from sdnloop.log.contract import decode_envelope, encode_envelope, parse_record
 from sdnloop.log.recover import recover
 from sdnloop.log.scan import scan_file
 from sdnloop.scenario import scenario_from_dict
+from sdnloop.wire import CommandCopy, decode_command, encode, sign, verify
 
 PER_STEP = 7
 PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
@@ -60,6 +64,26 @@ def write_log(path: Path, records: int, flush_interval_s: float = 1.0) -> int:
     return 1 + steps * PER_STEP
 
 
+def _rate(fn, n: int = 20_000) -> float:
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return n / (time.perf_counter() - start)
+
+
+def _packet_rates() -> dict[str, float]:
+    key = b"k" * 32
+    copy = sign(CommandCopy(loop="bench", k=7, flow=2, seq=30, t_send=7.0, u=[-0.72, 0.1]), key)
+    payload = encode(copy)
+    state = parse_record(TOPIC_STATE, {"seq": 7, "k": 7, "t": 7.0, "x": [1.5]})
+    env = encode_envelope(TOPIC_STATE, state, time.time_ns())
+    return {
+        "command_decode_verify_per_s": _rate(lambda: verify(decode_command(payload, q=2), key)),
+        "envelope_encode_per_s": _rate(lambda: encode_envelope(TOPIC_STATE, state, 1)),
+        "envelope_decode_per_s": _rate(lambda: decode_envelope(env)),
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--records", type=int, default=200_000)
@@ -82,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         start = time.perf_counter()
         recover(path, Path(tmp) / "fixed.mcap")
         recover_s = time.perf_counter() - start
-        figures = {
+        figures = {**_packet_rates(),
             "records": n,
             "file_bytes": path.stat().st_size,
             "bytes_per_record": path.stat().st_size / n,

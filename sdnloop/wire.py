@@ -33,15 +33,16 @@ file or an environment variable (:func:`load_key`), never from the log.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import json
 import os
+import re
 import struct
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic_core import from_json
 
 from sdnloop.errors import InputError, SdnloopError
 
@@ -174,7 +175,7 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return obj
 
 
-def _loads(payload: Any) -> dict[str, Any]:
+def _as_bytes(payload: Any) -> bytes:
     if isinstance(payload, memoryview | bytearray):
         payload = bytes(payload)
     elif hasattr(payload, "to_bytes") and not isinstance(payload, bytes | str | int):  # zenoh.ZBytes
@@ -185,6 +186,11 @@ def _loads(payload: Any) -> dict[str, Any]:
         raise WireError("wrong_type", f"expected bytes, got {type(payload).__name__}")
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise WireError("oversized", f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    return payload
+
+
+def _loads(payload: bytes) -> dict[str, Any]:
+    """The slow, exact parse: says precisely why a payload is not a JSON object of unique keys."""
     try:
         text = payload.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -227,16 +233,36 @@ def _check_length(name: str, vector: list[float], expected: int | None) -> None:
         raise WireError("wrong_length", f"{name}: expected {expected} numbers, got {len(vector)}")
 
 
+_KEY_COLON = re.compile(rb'"\s*:')
+
+
+def _decode(cls: type[BaseModel], payload: Any) -> Any:
+    """Fast path for good packets (Rust JSON parser, one validation); anything odd takes the slow
+    path, which gives the exact reason. A valid packet's strings (loop id, hex mac) hold no quote, so
+    counting ``"<spaces>:`` counts its keys, duplicates included (the fast parser keeps the last)."""
+    raw = _as_bytes(payload)
+    try:
+        data = from_json(raw, allow_inf_nan=False)
+    except ValueError:
+        data = None
+    if isinstance(data, dict) and len(_KEY_COLON.findall(raw)) == len(data):
+        try:
+            return cls.model_validate(data)
+        except ValidationError:
+            pass
+    return _validate(cls, _loads(raw))
+
+
 def decode_state(payload: bytes, n: int | None = None) -> StateSample:
     """A :class:`StateSample` from bytes; ``n``, if given, is the required length of ``x``."""
-    sample = _validate(StateSample, _loads(payload))
+    sample = _decode(StateSample, payload)
     _check_length("x", sample.x, n)
     return sample
 
 
 def decode_command(payload: bytes, q: int | None = None) -> CommandCopy:
     """A :class:`CommandCopy` from bytes; ``q``, if given, is the required length of ``u``."""
-    copy = _validate(CommandCopy, _loads(payload))
+    copy = _decode(CommandCopy, payload)
     _check_length("u", copy.u, q)
     return copy
 
@@ -252,7 +278,7 @@ def mac_message(copy: CommandCopy) -> bytes:
 
 def compute_mac(copy: CommandCopy, key: bytes) -> str:
     """HMAC-SHA256 of :func:`mac_message` under ``key``, lowercase hex."""
-    return hmac.new(_check_key(key), mac_message(copy), hashlib.sha256).hexdigest()
+    return hmac.digest(_check_key(key), mac_message(copy), "sha256").hex()  # one-shot: the fast C path
 
 
 def sign(copy: CommandCopy, key: bytes) -> CommandCopy:

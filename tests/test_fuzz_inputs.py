@@ -99,6 +99,29 @@ def test_packets_with_one_field_replaced(field, value):
         assert field in str(info.value) or info.value.reason == "non_finite"
 
 
+def _slow_reference(cls, payload):
+    from sdnloop.wire import _as_bytes, _loads, _validate
+
+    try:
+        return _validate(cls, _loads(_as_bytes(payload)))
+    except WireError as exc:
+        return exc.reason
+
+
+@FUZZ
+@given(mutated(VALID_COMMAND) | mutated(VALID_STATE) | st.binary(max_size=120)
+       | st.sampled_from([b'{"loop":"l","k":1,"k":2,"flow":1,"seq":0,"t_send":1,"u":[1]}',
+                          b'{ "loop" : "l" , "k" : 1 , "flow" : 1 , "seq" : 0 , "t_send" : 1 , "u" : [ 1 ] }',
+                          b'{"loop":"l","k":1,"flow":1,"seq":0,"t_send":1,"u":[1],"u" :[2]}']))
+def test_the_fast_decoder_agrees_with_the_exact_one(payload):
+    for cls, decoder in ((CommandCopy, decode_command), (StateSample, decode_state)):
+        try:
+            fast = decoder(payload)
+        except WireError as exc:
+            fast = exc.reason
+        assert fast == _slow_reference(cls, payload)
+
+
 @FUZZ
 @given(json_values)
 def test_any_json_document_as_a_packet(value):
