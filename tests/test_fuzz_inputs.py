@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import tempfile
 from pathlib import Path
 
@@ -23,7 +24,17 @@ from sdnloop.log.contract import TOPIC_MODELS, decode_envelope, encode_envelope,
 from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
-from sdnloop.wire import REASONS, CommandCopy, StateSample, WireError, decode_command, decode_state, encode
+from sdnloop.wire import (
+    REASONS,
+    CommandCopy,
+    StateSample,
+    WireError,
+    decode_command,
+    decode_state,
+    encode,
+    sign,
+    verify,
+)
 
 FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -120,6 +131,21 @@ def test_the_fast_decoder_agrees_with_the_exact_one(payload):
         except WireError as exc:
             fast = exc.reason
         assert fast == _slow_reference(cls, payload)
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@FUZZ
+@given(finite, st.lists(finite, min_size=1, max_size=6), st.integers(0, 2**53), st.integers(1, 65535),
+       st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
+def test_a_signed_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow, loop):
+    """Every double survives JSON exactly, so the receiver recomputes the signer's MAC bytes."""
+    key = b"fuzz-key"
+    copy = sign(CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u), key)
+    back = decode_command(encode(copy))
+    assert back == copy and verify(back, key)
+    assert [struct.pack(">d", v) for v in back.u] == [struct.pack(">d", v) for v in u]
 
 
 @FUZZ
