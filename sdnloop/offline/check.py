@@ -105,6 +105,29 @@ def arrange(run) -> LogView:
     return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
 
 
+def event_detail(event) -> tuple[str, dict[str, Any]]:
+    """A ``/run/event`` detail ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON)."""
+    import json
+
+    source, _, rest = event.detail.partition(": ")
+    try:
+        data = json.loads(rest)
+    except ValueError:
+        return source, {}
+    return source, data if isinstance(data, dict) else {}
+
+
+def missing_applies(v: LogView) -> dict[int, Any]:
+    """Commands whose application reached the plant too late: it held zero input instead."""
+    out = {}
+    for e in v.events:
+        if e.kind == "apply_missing":
+            k = event_detail(e)[1].get("k")
+            if isinstance(k, int):
+                out[k] = e
+    return out
+
+
 # --------------------------------------------------------------------------- the checks
 
 
@@ -159,11 +182,19 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Che
 
 
 def applied_inputs(v: LogView, d: int, q: int) -> dict[int, np.ndarray]:
-    """Input held over [kh, (k+1)h): the decision of command k - d (zero before the first)."""
+    """Input held over [kh, (k+1)h): the decision of command k - d (zero before the first).
+
+    A live plant that got the decision too late (an ``apply_missing`` event) held zero instead;
+    the timing check reports that, the model check uses what the plant actually integrated.
+    """
+    late = missing_applies(v)
     out = {}
     for k in v.states:
         a = v.applies.get(k - d)
-        out[k] = np.zeros(q) if k < d or a is None else np.asarray(a.u, dtype=float)
+        if k < d or a is None or (k - d) in late:
+            out[k] = np.zeros(q)
+        else:
+            out[k] = np.asarray(a.u, dtype=float)
     return out
 
 
@@ -267,18 +298,25 @@ def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
     return lo, hi
 
 
-def check_dropout(v: LogView, p: float, confidence: float = 1 - ALPHA) -> Check:
+def check_dropout(v: LogView, p: float, d: int, h: float, confidence: float = 1 - ALPHA) -> Check:
     n = len(v.applies)
     k = sum(1 for a in v.applies.values() if not a.applied)
     if n == 0:
         return Check("dropout_rate", True, "no decisions recorded: inconclusive", extra={"decisions": 0})
+    # dropouts the network alone explains: no copy released by its shaper before the deadline
+    released_in_time = {kk for recs in v.shaped.values() for kk, r in recs.items()
+                        if r.t_out is not None and r.t_out <= (kk + d) * h}
+    by_software = sum(1 for kk, a in v.applies.items() if not a.applied and kk in released_in_time)
     lo, hi = clopper_pearson(k, n, confidence)
     ok = lo <= p <= hi
     detail = (f"{k} dropouts in {n} decisions = {k / n:.4f}; theory p = prod(1 - F_i(dh)) = {p:.4f} "
               f"{'inside' if ok else 'OUTSIDE'} the {confidence:.1%} Clopper-Pearson interval "
               f"[{lo:.4f}, {hi:.4f}]")
+    if by_software:
+        detail += f"; {by_software} of the dropouts had a copy released in time (late through software)"
     return Check("dropout_rate", ok, detail,
-                 extra={"decisions": n, "dropouts": k, "rate": k / n, "p": p, "ci": [lo, hi]})
+                 extra={"decisions": n, "dropouts": k, "rate": k / n, "p": p, "ci": [lo, hi],
+                        "dropouts_late_through_software": by_software})
 
 
 def check_timing(v: LogView, d: int, h: float, time_scale: float, max_software_late: float) -> Check:
@@ -304,6 +342,9 @@ def check_timing(v: LogView, d: int, h: float, time_scale: float, max_software_l
         elif a.t_applied - a.t_deadline > 0.5 * h:
             bad.append(_name(TOPIC_APPLY, a, f"applied {a.t_applied - a.t_deadline:.3g} s after its deadline "
                                              "(more than half a period)"))
+    for k, e in sorted(missing_applies(v).items()):
+        bad.append({"topic": TOPIC_EVENT, "k": k, "seq": e.seq,
+                    "why": f"the decision of k={k} reached the plant after the next sample: it held zero"})
     frac = len(late_sw) / on_time_by_shaper if on_time_by_shaper else 0.0
     wall_us = np.abs(errs) * time_scale * 1e6
     stats_ = {}
@@ -404,8 +445,12 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     scenario = run.scenario()
     setup = loop_setup(scenario)
     opts = run.meta.options if run.meta is not None else {}
-    gain = opts.get("gain")
+    gain = opts.get("gain") if isinstance(opts.get("gain"), list) else None
     design_p = opts.get("design_p", setup.p)
+    for e in run.records(TOPIC_EVENT):  # a live controller announces its gain when it starts
+        source, data = event_detail(e)
+        if gain is None and e.kind == "started" and source == "controller" and "K" in data:
+            gain, design_p = data["K"], data.get("p_model", setup.p)
     radius = None
     try:
         K = np.asarray(gain, dtype=float) if gain is not None else setup.K
@@ -419,7 +464,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
         check_deadline_rule(v, setup.d, setup.h, scenario.q, opts.get("safe_input")),
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
         check_delays(v, setup.dists),
-        check_dropout(v, setup.p),
+        check_dropout(v, setup.p, setup.d, setup.h),
         check_timing(v, setup.d, setup.h, time_scale, max_software_late),
         check_stability(v, setup.p, setup.p_max, radius),
         check_completeness(run, v),
