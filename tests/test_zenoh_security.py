@@ -13,8 +13,10 @@ do reach the subscriber, so a silent subscriber cannot pass the test by accident
 from __future__ import annotations
 
 import json
+import os
 import queue
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -333,3 +335,90 @@ def test_tls_client_refuses_a_router_it_cannot_verify(network):
     distrustful = variant(network.work, "tls-client.json5",
                           {"examples/secure/certs/ca.pem": "foreign/ca.pem"})
     assert_blocked(network, distrustful, TX, "refused", (SECURE / "tls-client.json5", TX))
+
+
+# --- the real actuator behind the mTLS router ------------------------------------------------------
+
+# Put COUNT command copies for "now" (k from t0 and the time scale) on KEY; print the k's sent.
+COMMANDER = r"""
+import json, sys, time, zenoh
+from sdnloop.wire import CommandCopy, encode
+config, endpoint, loop, flow, t0, scale, count = sys.argv[1:8]
+conf = zenoh.Config.from_file(config)
+conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+try:
+    session = zenoh.open(conf)
+except Exception as exc:
+    print(json.dumps({"event": "refused", "reason": " ".join(str(exc).split())}), flush=True)
+    sys.exit(3)
+time.sleep(0.2)
+sent = []
+for _ in range(int(count)):
+    k = int((time.time() - float(t0)) / float(scale)) + 1  # sent "now": its deadline is ahead
+    copy = CommandCopy(loop=loop, k=k, flow=int(flow), seq=k, t_send=float(k), u=[0.125])
+    session.put(f"sdnloop/{loop}/flow/{flow}/rx", encode(copy),
+                congestion_control=zenoh.CongestionControl.BLOCK)
+    sent.append(k)
+    time.sleep(0.1)
+time.sleep(0.2)
+print(json.dumps({"event": "sent", "ks": sent}), flush=True)
+session.close()
+"""
+
+
+def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
+    """``sdnloop router`` and ``sdnloop actuator`` with the shipped mTLS configs, HMAC OFF: only the
+    transport stands between the plant and a forger. The pathsim identity's copies are applied;
+    the same copies from an unknown certificate or from the controller's never reach the actuator."""
+    port = free_port()
+    env = {**os.environ, "RUST_LOG": "error"}
+    router = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "router", "--zenoh-config",
+                               str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
+                              cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    scale, steps = 0.02, 400
+    t0 = time.time() + 6.0
+    actuator = None
+    try:
+        end = time.monotonic() + 20
+        while time.monotonic() < end:  # the router is up once its TLS port accepts
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert router.poll() is None, router.stderr.read().decode()
+            time.sleep(0.05)
+        actuator = subprocess.Popen(
+            [sys.executable, "-m", "sdnloop.cli", "actuator", "--json", "--scenario",
+             str(REPO / "examples" / "paper-stable.toml"), "--loop", LOOP, "--steps", str(steps),
+             "--time-scale", repr(scale), "--t0", repr(t0), "--no-auth",
+             "--zenoh-config", str(SECURE / "mtls-actuator.json5"), "--connect", f"tls/localhost:{port}"],
+            cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        time.sleep(max(0.0, t0 - time.time()) + 0.2)
+        intruder = variant(work, "mtls-controller.json5", {"certs/controller.": "certs/intruder."})
+        sent = {}
+        parties = (("intruder", intruder, 1), ("controller", SECURE / "mtls-controller.json5", 1),
+                   ("pathsim", SECURE / "mtls-pathsim.json5", 2))
+        for who, config, flow in parties:
+            r = subprocess.run([sys.executable, "-c", COMMANDER, str(config), f"tls/localhost:{port}", LOOP,
+                                str(flow), repr(t0), repr(scale), "5"],
+                               cwd=work, env=env, capture_output=True, text=True, timeout=30)
+            outcome = json.loads(r.stdout.strip().splitlines()[-1])
+            assert outcome["event"] == "sent", (who, outcome, r.stderr[-300:])
+            sent[who] = outcome["ks"]
+        assert (time.time() - t0) / scale < steps - 10, "the run ended before the copies were sent"
+        out, err = actuator.communicate(timeout=steps * scale + 30)
+        assert actuator.returncode == 0, err.decode()[-500:]
+    finally:
+        for proc in (actuator, router):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    counts = summary["counts"]
+    assert summary["decided"] == steps
+    assert counts["first"] == len(set(sent["pathsim"])) == 5, counts  # pathsim's copies were applied
+    # ...and nothing else reached the actuator at all: no arrival, no rejection of any kind.
+    assert sum(counts.values()) == counts["first"], counts
