@@ -346,18 +346,28 @@ def check_timing(v: LogView, d: int, h: float, time_scale: float, max_software_l
         bad.append({"topic": TOPIC_EVENT, "k": k, "seq": e.seq,
                     "why": f"the decision of k={k} reached the plant after the next sample: it held zero"})
     frac = len(late_sw) / on_time_by_shaper if on_time_by_shaper else 0.0
+    # software before the network: a copy enters its flow t_in - kh after the sample it answers
+    lag = np.array([r.t_in - k * h for recs in v.shaped.values() for k, r in recs.items()], dtype=float)
     wall_us = np.abs(errs) * time_scale * 1e6
     stats_ = {}
     if errs.size:
         stats_ = {"apply_error_wall_us_median": float(np.median(wall_us)),
                   "apply_error_wall_us_p99": float(np.percentile(wall_us, 99)),
                   "apply_error_wall_us_max": float(wall_us.max())}
+    if lag.size:
+        lag_us = lag * time_scale * 1e6
+        stats_.update(send_lag_wall_us_median=float(np.median(lag_us)),
+                      send_lag_wall_us_p99=float(np.percentile(lag_us, 99)),
+                      send_lag_wall_us_max=float(lag_us.max()))
     ok = not bad and frac <= max_software_late
     med, p99 = stats_.get("apply_error_wall_us_median", 0.0), stats_.get("apply_error_wall_us_p99", 0.0)
     detail = (f"apply-time error |t_applied - t_deadline| median {med:.1f} us, "
               f"p99 {p99:.1f} us wall; {len(late_sw)} of {on_time_by_shaper} "
               f"copies released on time arrived late through software alone ({frac:.2%}, limit "
-              f"{max_software_late:.2%})")
+              f"{max_software_late:.2%})"
+              + (f"; copies entered their flow {stats_['send_lag_wall_us_median']:.0f} us (median), "
+                 f"{stats_['send_lag_wall_us_max']:.0f} us (max) wall after their sample"
+                 if "send_lag_wall_us_max" in stats_ else ""))
     return Check("timing", ok, detail, bad + (late_sw if frac > max_software_late else []),
                  {**stats_, "software_late": len(late_sw), "software_late_fraction": frac})
 

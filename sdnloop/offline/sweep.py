@@ -213,7 +213,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
                exact="n/a" if radius is None else "stable" if radius < 1 else "unstable",
                ms_exact_final=None if exact is None else float(exact[-1]))
     if args.live:
-        row.update(_live_point(sc, steps, args, index))
+        row.update(_live_point(sc, steps, args, index, K))
     else:
         res = simulate_batch(setup.A_h, setup.B_h, K, p_model, setup.d, setup.h, setup.dists, setup.x0,
                              steps, args.runs, np.random.default_rng(args.seed + index), setup.noise_std)
@@ -261,8 +261,10 @@ def scenario_toml(sc: Scenario) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _live_point(sc: Scenario, steps: int, args, index: int) -> dict[str, Any]:
-    """One ``sdnloop demo`` child on this point's scenario; the verdicts come from its log."""
+def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]:
+    """One ``sdnloop demo`` child on this point's scenario and gain; the verdicts come from its log."""
+    import json
+
     from sdnloop.log.reader import read_run
     from sdnloop.offline.check import check_run
 
@@ -272,7 +274,8 @@ def _live_point(sc: Scenario, steps: int, args, index: int) -> dict[str, Any]:
         scen.write_text(scenario_toml(sc), encoding="utf-8")
         log = out_dir / f"point-{index:04d}.mcap"
         cmd = [sys.executable, "-m", "sdnloop.cli", "demo", "--scenario", str(scen), "--steps", str(steps),
-               "--time-scale", repr(args.time_scale), "--seed", str(args.seed + index), "--out", str(log)]
+               "--time-scale", repr(args.time_scale), "--seed", str(args.seed + index), "--out", str(log),
+               "--K", json.dumps(np.atleast_2d(K).tolist()), "--no-plot"]
         budget = 60.0 + 3 * steps * sc.h * args.time_scale
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=budget)
