@@ -48,22 +48,23 @@ def test_live_loop_matches_simulator(tmp_path):
     scen = tmp_path / "noisy.toml"
     scen.write_text(SCENARIO)
     log = tmp_path / "live.mcap"
-    proc = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--scenario", str(scen), "--steps",
-                           str(STEPS), "--time-scale", "0.02", "--seed", "11", "--out", str(log), "--no-plot"],
-                          capture_output=True, text=True, timeout=240)
+    cmd = [sys.executable, "-m", "sdnloop.cli", "demo", "--scenario", str(scen), "--steps", str(STEPS),
+           "--time-scale", "0.02", "--seed", "11", "--out", str(log), "--no-plot"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert log.exists(), proc.stderr[-2000:]
     run = read_run(log)
     checks = {c.name: c for c in check_run(run)}
     timing = checks["timing"]
     if not timing.ok:
-        pytest.skip(f"the live loop missed deadlines through software on this (loaded) machine: {timing.detail}")
+        pytest.skip("the live loop missed deadlines through software on this (loaded) machine: "
+                    + timing.detail)
     for name in ("deadline_rule", "model_consistency", "delays", "completeness"):
         assert checks[name].ok, checks[name].detail
 
     setup = loop_setup(run.scenario())
     K = setup.require_gain()
-    sim = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists, setup.x0,
-                         120, 4000, np.random.default_rng(2), noise_std=setup.noise_std)
+    sim = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists,
+                         setup.x0, 120, 4000, np.random.default_rng(2), noise_std=setup.noise_std)
 
     # dropout: live against simulator
     drop = checks["dropout_rate"].extra
