@@ -3,8 +3,9 @@
 The run log is the evidence that the loop kept the paper's rules (Section III-A): each sample,
 command, shaped copy, arrival and application. Services publish their records, numbered per topic,
 on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK`` (a full queue blocks the
-sender instead of dropping); the recorder subscribes to ``sdnloop/<loop>/log/*``, queues what
-arrives (the Zenoh callback only enqueues) and writes it from one thread through
+sender instead of dropping), several records per message as JSON Lines when they queue up; the
+recorder subscribes to ``sdnloop/<loop>/log/*``, queues what arrives (the Zenoh callback only
+enqueues) and writes it from one thread through
 :class:`sdnloop.log.writer.RunLogWriter`, which completes a chunk at least every
 ``flush_interval_s``, so a killed recorder loses at most that much (``sdnloop recover``).
 
@@ -86,23 +87,23 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
                 continue
             last_rx = time.monotonic()
             source = key.rsplit("/", 1)[-1]
-            try:
-                topic, record, log_ns, pub_ns = decode_envelope(payload)
-            except LogError:
-                bad += 1
-                continue
-            prev = last_seq.get((source, topic), -1)  # every source numbers from 0
-            if record.seq != prev + 1:
-                gaps[f"{source}:{topic}"] += max(record.seq - prev - 1, 0)
-            last_seq[(source, topic)] = max(record.seq, prev)
-            writer.write(topic, record, log_ns, publish_time_ns=pub_ns, source=source)
-            written += 1
-            if topic == TOPIC_EVENT:
-                kind = record.kind
-                if kind == "started":
-                    started_sources.add(source)
-                elif kind == "stopped":
-                    stopped_sources.add(source)
+            for line in payload.split(b"\n"):  # JSON Lines: one envelope per line
+                try:
+                    topic, record, log_ns, pub_ns = decode_envelope(line)
+                except LogError:
+                    bad += 1
+                    continue
+                prev = last_seq.get((source, topic), -1)  # every source numbers from 0
+                if record.seq != prev + 1:
+                    gaps[f"{source}:{topic}"] += max(record.seq - prev - 1, 0)
+                last_seq[(source, topic)] = max(record.seq, prev)
+                writer.write(topic, record, log_ns, publish_time_ns=pub_ns, source=source)
+                written += 1
+                if topic == TOPIC_EVENT:
+                    if record.kind == "started":
+                        started_sources.add(source)
+                    elif record.kind == "stopped":
+                        stopped_sources.add(source)
     finally:
         sub.undeclare()
         writer.close()

@@ -7,9 +7,9 @@ a service started by hand without it asks the plant (the clock-driven sensor, wh
 on the start key ``sdnloop/<loop>/start``.
 
 Logging: a service never writes files. :class:`ServiceLog` numbers its records per topic
-(:class:`sdnloop.log.contract.Sequencer`) and puts each, in its envelope, on
-``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the recorder writes them into the
-run's one MCAP file. A service ends with a ``stopped`` event carrying its record counts, so the
+(:class:`sdnloop.log.contract.Sequencer`) and puts them, each in its envelope, one envelope per line,
+on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the recorder writes them into
+the run's one MCAP file. A service ends with a ``stopped`` event carrying its record counts, so the
 recorder knows when it has everything.
 """
 
@@ -36,6 +36,9 @@ from sdnloop.wire import log_key
 
 START_KEY = "sdnloop/{loop}/start"
 APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at each deadline
+#: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
+#: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
+MAX_BATCH = 256
 
 
 @dataclass
@@ -95,17 +98,27 @@ class ServiceLog:
             self._queue.put((topic, t_ns, fields))
 
     def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            topic, t_ns, fields = item
-            try:
-                record = self._seq.make(topic, **fields)
-                self._pub.put(encode_envelope(topic, record, t_ns))
-            except Exception as exc:  # a bug, not an input error: say so, keep the service alive
-                self.invalid += 1
-                print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
+        done = False
+        while not done:
+            batch = [self._queue.get()]
+            while len(batch) < MAX_BATCH:  # whatever else is queued goes in the same message
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            lines = []
+            for item in batch:
+                if item is None:
+                    done = True
+                    continue
+                topic, t_ns, fields = item
+                try:
+                    lines.append(encode_envelope(topic, self._seq.make(topic, **fields), t_ns))
+                except Exception as exc:  # a bug, not an input error: say so, keep the service alive
+                    self.invalid += 1
+                    print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
+            if lines:
+                self._pub.put(b"\n".join(lines))
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Publish everything queued (at most ``timeout_s``); True if the queue was drained."""
