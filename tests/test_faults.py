@@ -256,23 +256,14 @@ def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dr
     _assert_plant_follows_applies(run)  # the plant got exactly those zeros
 
 
-def _controller_can_rejoin() -> bool:
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "controller", "--help"], capture_output=True,
-                       text=True, timeout=60, cwd=ROOT)
-    return "--rejoin" in r.stdout
-
-
 def test_restarted_controller_rejoins_and_the_loop_resumes(live):
-    if not _controller_can_rejoin():
-        pytest.skip("sdnloop controller has no --rejoin flag: a controller started after t0 refuses to "
-                    "join (runtime.check_not_started), so a restart cannot be tested yet")
     loop = live(steps=400, extra={"actuator": ["--watchdog", "10"]})
     loop.start_all()
     loop.sleep_until_model(120)
     t_kill = loop.kill("controller")
     loop.sleep_until_model(220)
     t_restart = time.time_ns()
-    loop.start("controller2", "controller", "--rejoin")
+    loop.start("controller2", "controller", "--join")
     summaries = loop.finish_all(("plant", "actuator", "controller2", "pathsim", "record"))
     assert summaries["actuator"]["decided"] == loop.steps
 
