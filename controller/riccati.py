@@ -164,17 +164,31 @@ class _Stein:
         return _sym(self.u @ (y * scale) @ self.u.T)
 
 
+# up to this n the n^2 x n^2 Kronecker solve is cheaper than r(r+1)/2 + 1 Stein solves
+DENSE_LYAPUNOV_MAX_N = 12
+
+
 def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: np.ndarray,
-                         factors: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                         factors: tuple[np.ndarray, np.ndarray] | None = None,
+                         method: str = "auto") -> np.ndarray:
     """Solve ``X = acl' X acl + weight * noise' X noise + c`` exactly.
 
-    ``noise`` (n x n) has low rank r (it is A^d B K): with ``noise = F G`` (F n x r), the equation is
-    ``X = S(c) + weight * S(G' W G)``, ``W = F' X F``, a linear system in the r(r+1)/2 entries of W,
-    after r(r+1)/2 + 1 Stein solves; no n^2 x n^2 Kronecker matrix is formed.
+    ``method="stein"``: ``noise`` (n x n) has low rank r (it is A^d B K): with ``noise = F G``
+    (F n x r), the equation is ``X = S(c) + weight * S(G' W G)``, ``W = F' X F``, a linear system in
+    the r(r+1)/2 entries of W, after r(r+1)/2 + 1 Stein solves; no n^2 x n^2 Kronecker matrix is
+    formed. ``method="dense"``: one LU solve of the n^2 x n^2 Kronecker system (cheaper for small n).
+    ``"auto"`` picks dense for n <= ``DENSE_LYAPUNOV_MAX_N``.
     Raises :class:`LinAlgError` when the mean closed loop ``acl`` has spectral radius >= 1.
     """
+    if method not in ("auto", "stein", "dense"):
+        raise ValueError(f"method: expected 'auto', 'stein' or 'dense', got {method!r}")
     if np.max(np.abs(eigvals(acl))) >= 1.0:
         raise LinAlgError("mean closed loop is not Schur stable")
+    n = acl.shape[0]
+    if method == "dense" or (method == "auto" and n <= DENSE_LYAPUNOV_MAX_N):
+        # vec(A' X A) = kron(A', A') vec(X) for row-major vec
+        op = np.eye(n * n) - np.kron(acl.T, acl.T) - weight * np.kron(noise.T, noise.T)
+        return _sym(np.linalg.solve(op, np.asarray(c, dtype=float).ravel()).reshape(n, n))
     stein = _Stein(acl)
     x0 = stein(c)
     if weight == 0.0 or not np.any(noise):
@@ -431,12 +445,21 @@ def _from_standard_dare(dare: _Dare, tol: float):
 
 
 def _newton(dare: _Dare, k: np.ndarray, tol: float, max_steps: int = 60) -> tuple[np.ndarray, int]:
-    """Newton-Kleinman from a mean-square stabilizing gain; raises LinAlgError if k is not one."""
+    """Newton-Kleinman from a mean-square stabilizing gain; raises LinAlgError if k is not one.
+
+    Stops when the step is below ``tol`` (relative), or one step after the Riccati residual is: near
+    the boundary P is ill-conditioned (||P|| ~ 1/(p_max - p)) and the step stalls at a rounding floor
+    far above ``tol`` while the residual is already at machine precision, so the step alone would
+    run to ``max_steps``."""
     x = dare.evaluate(k)
     for step in range(1, max_steps + 1):
         k = dare.gain(x)
         x_new = dare.evaluate(k)
-        if np.linalg.norm(x_new - x) <= tol * max(1.0, np.linalg.norm(x_new)):
+        scale = max(1.0, np.linalg.norm(x_new))
+        if np.linalg.norm(x_new - x) <= tol * scale:
             return x_new, step
+        if np.linalg.norm(x_new - dare.riccati(x_new)) <= tol * scale:
+            # quadratic convergence: one more step takes the error from ~sqrt(tol) to rounding
+            return dare.evaluate(dare.gain(x_new)), step + 1
         x = x_new
     return x, max_steps

@@ -80,17 +80,20 @@ def test_dle_rejects_a_destabilizing_gain():
         solve_dle(a_h, b_h, [[0.0]], P_EXAMPLE, 2)
 
 
-def test_generalized_lyapunov_against_kronecker():
+@pytest.mark.parametrize("method", ["stein", "dense"])
+def test_generalized_lyapunov_against_kronecker(method):
     rng = np.random.default_rng(11)
     n = 6
     acl = rng.standard_normal((n, n)) * 0.25
     noise = rng.standard_normal((n, 2)) @ rng.standard_normal((2, n)) * 0.3
     c = rng.standard_normal((n, n))
     c = c @ c.T + np.eye(n)
-    x = generalized_lyapunov(acl, noise, 0.2, c)
+    x = generalized_lyapunov(acl, noise, 0.2, c, method=method)
     op = np.eye(n * n) - np.kron(acl.T, acl.T) - 0.2 * np.kron(noise.T, noise.T)
     x_kron = np.linalg.solve(op, c.ravel()).reshape(n, n)
     np.testing.assert_allclose(x, x_kron, rtol=1e-9, atol=1e-10)
+    # the fixed-point equation itself, independently of how the solution was found
+    np.testing.assert_allclose(x, acl.T @ x @ acl + 0.2 * noise.T @ x @ noise + c, rtol=1e-9, atol=1e-10)
 
 
 def test_ms_radius_dense_and_arpack_agree_and_match_moment_growth():
