@@ -167,3 +167,27 @@ def test_recover_errors(tmp_path):
     with pytest.raises(LogError, match="no such file"):
         recover(tmp_path / "nope.mcap", tmp_path / "out2.mcap")
     assert not (tmp_path / "out.mcap").exists()
+
+
+def test_recover_drops_what_read_run_would_refuse(tmp_path):
+    """A non-JSON channel and a record on the wrong flow topic are dropped, so the result reads."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "odd.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(library="sdnloop/test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        good = w.register_channel(TOPIC_STATE, "json", sid)
+        cbor = w.register_channel("/plant/state", "cbor", sid)
+        flow2 = w.register_channel("/flow/2/shaped", "json", sid)
+        w.add_message(good, 1, b'{"seq":0,"k":0,"t":0.0,"x":[1.0]}', 1)
+        w.add_message(cbor, 2, b"\xa1ak\x00", 2)
+        w.add_message(flow2, 3, b'{"seq":0,"k":0,"flow":1,"t_in":0,"delay":null,"t_out":null}', 3)
+        w.add_message(flow2, 4, b'{"seq":1,"k":1,"flow":2,"t_in":1,"delay":null,"t_out":null}', 4)
+        w.finish()
+    summary = recover(path, tmp_path / "fixed.mcap")
+    assert summary["lost"]["non_json_records"] == {TOPIC_STATE: 1}
+    assert summary["lost"]["invalid_records"] == {"/flow/2/shaped": 1}
+    log = read_run(tmp_path / "fixed.mcap", require_meta=False)
+    assert log.counts == {TOPIC_STATE: 1, "/flow/2/shaped": 1}

@@ -20,7 +20,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from sdnloop.errors import InputError, LogError
-from sdnloop.log.contract import model_for_topic, record_list_adapter
+from sdnloop.log.contract import MESSAGE_ENCODING, flow_of_topic, model_for_topic, record_list_adapter
 from sdnloop.log.reader import LIBRARY_PREFIX
 from sdnloop.log.scan import scan_file
 from sdnloop.log.writer import LIBRARY
@@ -42,13 +42,18 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
     rows: list[tuple[int, int, int, int, int, bytes]] = []  # (log time, order, channel, publish, seq, data)
     invalid: dict[str, int] = {}
     order = 0
+    foreign: dict[str, int] = {}
     for cid, msgs in scan.messages.items():
         topic = scan.channels[cid].topic
+        if scan.channels[cid].message_encoding != MESSAGE_ENCODING:  # read_run would refuse the file
+            foreign[topic] = foreign.get(topic, 0) + len(msgs.data)
+            continue
         model = model_for_topic(topic)
-        all_valid = model is None or _all_valid(model, msgs.data)
+        flow = flow_of_topic(topic)
+        all_valid = model is None or _all_valid(model, msgs.data, flow)
         for log_time, publish_time, seq, data in zip(msgs.log_time, msgs.publish_time, msgs.sequence,
                                                      msgs.data, strict=True):
-            if not all_valid and not _valid(model, data):
+            if (not all_valid and not _valid(model, data, flow)) or max(log_time, publish_time) >= 2**63:
                 invalid[topic] = invalid.get(topic, 0) + 1
                 continue
             rows.append((log_time, order, cid, publish_time, seq, data))
@@ -64,6 +69,8 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
             for cid, ch in sorted(scan.channels.items()):
+                if ch.message_encoding != MESSAGE_ENCODING:
+                    continue
                 sid = 0
                 if ch.schema_id in scan.schemas:
                     if ch.schema_id not in schema_ids:
@@ -97,6 +104,7 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
             "stopped": scan.stopped,
             "skipped_chunks": scan.chunks_skipped,
             "invalid_records": dict(sorted(invalid.items())),
+            "non_json_records": dict(sorted(foreign.items())),
             "orphan_messages": scan.orphans,
             "tail": None if scan.complete else
             "records the writer had not yet flushed (at most its flush interval before it died)",
@@ -106,7 +114,7 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
     }
 
 
-def _all_valid(model, payloads: list[bytes]) -> bool:
+def _all_valid(model, payloads: list[bytes], flow: int | None) -> bool:
     """True if every payload is a valid record (one batch call; False means: check one by one)."""
     if not all(p[:1] == b"{" and p[-1:] == b"}" for p in payloads):
         return False
@@ -114,15 +122,16 @@ def _all_valid(model, payloads: list[bytes]) -> bool:
         records = record_list_adapter(model).validate_json(b"[" + b",".join(payloads) + b"]")
     except ValueError:
         return False
-    return len(records) == len(payloads)
+    return len(records) == len(payloads) and (flow is None or all(r.flow == flow for r in records))
 
 
-def _valid(model, data: bytes) -> bool:
+def _valid(model, data: bytes, flow: int | None) -> bool:
+    """The checks ``read_run`` makes of one record: the contract, and the flow of a flow topic."""
     try:
-        model.model_validate_json(data)
+        record = model.model_validate_json(data)
     except ValueError:  # pydantic's ValidationError is a ValueError
         return False
-    return True
+    return flow is None or record.flow == flow
 
 
 def configure_recover(parser: argparse.ArgumentParser) -> None:
