@@ -37,6 +37,7 @@ from sdnloop.offline.jsonable import jsonable
 ALPHA = 1e-3  # level of every statistical check (per check; split over flows by Bonferroni)
 MAX_NAMED = 20  # offending records listed per check
 MIN_TREND_STATES = 30  # fewer states than this: the stability trend is "inconclusive"
+TREND_POINTS = 500  # states used by the trend estimate (evenly spaced) on long runs
 
 
 @dataclass
@@ -131,6 +132,11 @@ def missing_applies(v: LogView) -> dict[int, Any]:
 # --------------------------------------------------------------------------- the checks
 
 
+def _same_vector(a, b, tol: float = 1e-12) -> bool:
+    """Equal up to rounding (the copy carries the command's u through JSON, which is exact)."""
+    return len(a) == len(b) and all(abs(x - y) <= tol * (1.0 + abs(y)) for x, y in zip(a, b, strict=True))
+
+
 def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Check:
     bad: list[dict[str, Any]] = []
     tol = 1e-9 * max(1.0, h)
@@ -163,13 +169,13 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Che
             cmd = v.commands.get(k)
             if cmd is None:
                 bad.append(_name(TOPIC_APPLY, a, "applied a command that was never sent"))
-            elif not np.allclose(a.u, cmd.u, rtol=1e-12, atol=1e-12):
+            elif not _same_vector(a.u, cmd.u):
                 bad.append(_name(TOPIC_APPLY, a, f"applied u={a.u}, but the command of k={k} is u={cmd.u}"))
         else:
             if on_time:
                 bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0].flow} arrived on time "
                                                  f"(t={on_time[0].t_arrive:.9g} <= {deadline:.9g})"))
-            if not any(np.allclose(a.u, w, rtol=0, atol=1e-12) for w in allowed_dropout_u):
+            if not any(_same_vector(a.u, w) for w in allowed_dropout_u):
                 bad.append(_name(TOPIC_APPLY, a, f"dropout applied u={a.u}, expected zeros"))
     n = len(v.applies)
     dropouts = sum(1 for a in v.applies.values() if not a.applied)
@@ -202,33 +208,39 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
     n_states = len(v.states)
     q = B_h.shape[1]
     inputs = applied_inputs(v, d, q)
-    bad: list[dict[str, Any]] = []
-    pairs = [k for k in sorted(v.states) if k + 1 in v.states]
+    # steps whose decision record exists (a missing one is for completeness to report)
+    pairs = [k for k in sorted(v.states) if k + 1 in v.states and (k < d or (k - d) in v.applies)]
     # Noise-free: the record's JSON floats are exact, so only rounding remains. With noise
     # w_k ~ N(0, s^2 I): |w| per component stays below z s for all components at family level ALPHA.
     z = stats.norm.isf(ALPHA / (2 * max(1, len(pairs) * A_h.shape[0]))) if noise_std > 0 else 0.0
+    bad: list[dict[str, Any]] = []
     worst = 0.0
-    for k in pairs:
-        if k >= d and (k - d) not in v.applies and k - d >= 0:
-            continue  # the decision record is missing: completeness reports it
-        x, x_next = np.asarray(v.states[k].x), np.asarray(v.states[k + 1].x)
-        pred = A_h @ x + B_h @ inputs[k]
-        # rounding in A_h x + B_h v is relative to the size of its terms (JSON floats are exact)
-        scale = float((np.abs(A_h) @ np.abs(x) + np.abs(B_h) @ np.abs(inputs[k])).max()) + 1e-300
-        # an input switched delta after kh (live plant integrating the switch time) moves x_{k+1} by at
-        # most ||e^{A h}|| ||B_h/h|| delta ||v_k - v_{k-1}||: allow for it when the log says it happened
-        a = v.applies.get(k - d)
-        delta = max(0.0, (a.t_applied - a.t_deadline)) if a is not None else 0.0
-        prev = inputs.get(k - 1, np.zeros(q))
-        switch = float(np.linalg.norm(A_h, 2) * np.linalg.norm(B_h, 2) / h * delta
-                       * np.linalg.norm(inputs[k] - prev)) * 1.5
+    if pairs:
+        ks = np.array(pairs)
+        X = np.array([v.states[k].x for k in pairs], dtype=float)
+        X1 = np.array([v.states[k + 1].x for k in pairs], dtype=float)
+        V = np.array([inputs[k] for k in pairs], dtype=float)
+        V_prev = np.array([inputs.get(k - 1, np.zeros(q)) for k in pairs], dtype=float)
+        pred = X @ A_h.T + V @ B_h.T
+        # rounding in A_h x + B_h v is relative to the size of its terms
+        scale = (np.abs(X) @ np.abs(A_h).T + np.abs(V) @ np.abs(B_h).T).max(axis=1) + 1e-300
+        # an input switched delta after kh (a plant integrating the switch time) moves x_{k+1} by at
+        # most ||e^{A h}|| ||B_h / h|| delta ||v_k - v_{k-1}||: allow for it when the log shows a delta
+        delta = np.array([max(0.0, v.applies[k - d].t_applied - v.applies[k - d].t_deadline)
+                          if k >= d else 0.0 for k in pairs])
+        gain = np.linalg.norm(A_h, 2) * np.linalg.norm(B_h, 2) / h
+        switch = 1.5 * gain * delta * np.linalg.norm(V - V_prev, axis=1)
         tol = 1e-9 * scale + z * noise_std + switch
-        err = float(np.abs(x_next - pred).max())
-        worst = max(worst, err / tol if tol > 0 else math.inf)
-        if err > tol:
+        err = np.abs(X1 - pred).max(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(tol > 0, err / tol, np.inf)
+        worst = float(np.nanmax(ratio)) if ratio.size else 0.0
+        for idx in np.nonzero(err > tol)[0]:
+            k = int(ks[idx])
             bad.append(_name(TOPIC_STATE, v.states[k + 1],
-                             f"x_{k + 1}={v.states[k + 1].x} but A_h x_{k} + B_h v_{k} = {pred.tolist()} "
-                             f"(error {err:.3g} > tolerance {tol:.3g}; "
+                             f"x_{k + 1}={v.states[k + 1].x} but A_h x_{k} + B_h v_{k} = "
+                             f"{pred[idx].tolist()} "
+                             f"(error {err[idx]:.3g} > tolerance {tol[idx]:.3g}; "
                              f"v_{k} from /actuator/apply k={k - d})"))
     how = (f"noise std {noise_std:g}: tolerance {z:.2f} sigma per component (family level {ALPHA:g})"
            if noise_std > 0 else "no process noise: tolerance 1e-9 relative to |A_h||x_k| + |B_h||v_k|")
@@ -379,8 +391,11 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
     if finite.sum() < MIN_TREND_STATES:
         return {"verdict": "inconclusive", "why": f"only {int(finite.sum())} usable states "
                 f"(< {MIN_TREND_STATES})"}
-    y = np.log(sq[finite])
-    slope, _, lo, hi = stats.theilslopes(y, k[finite], alpha=0.99)
+    y, kk = np.log(sq[finite]), k[finite]
+    if y.size > TREND_POINTS:  # Theil-Sen is O(n^2) in pairs: an even subsample keeps the trend
+        pick = np.linspace(0, y.size - 1, TREND_POINTS).round().astype(int)
+        y, kk = y[pick], kk[pick]
+    slope, _, lo, hi = stats.theilslopes(y, kk, alpha=0.99)
     verdict = "decaying" if hi < 0 else "growing" if lo > 0 else "inconclusive"
     return {"verdict": verdict, "slope_per_step": float(slope), "slope_ci": [float(lo), float(hi)],
             "growth_factor_per_step": float(math.exp(slope))}
