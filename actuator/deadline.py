@@ -37,6 +37,7 @@ until a copy is applied again.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -149,7 +150,7 @@ class Actuator:
         if not 1 <= flow <= self.m:
             return self._reject(k, flow, now, "bad_flow", f"flow {flow}, expected 1..{self.m}", seq)
         u = tuple(float(v) for v in packet.u)
-        if len(u) != self.q or not all(np.isfinite(u)):
+        if len(u) != self.q or not all(math.isfinite(v) for v in u):
             return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
         if self.key is not None:
             if packet.mac is None:

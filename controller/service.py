@@ -5,12 +5,13 @@ is replicated and simultaneously transmitted to the actuator via distinct routin
 sample ``x_k`` (``sdnloop/<loop>/state``) the service runs :class:`controller.policy.PredictorPolicy`
 (Lemma 1, eqs. (8)-(9)), stamps one send time ``t_send`` and puts copy ``i`` on
 ``sdnloop/<loop>/flow/<i>/tx``, each signed with HMAC-SHA256 when a key is configured
-(:func:`sdnloop.wire.sign`). The gain comes from the design core at the dropout rate of the
+(the MAC of :func:`sdnloop.wire.compute_mac`). The gain comes from the design core at the dropout rate of the
 scenario's flows, or is given (``--K``), or designed for another rate (``--design-p``).
 """
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0, log_source
 from sdnloop.session import control_publisher
-from sdnloop.wire import CommandCopy, WireError, decode_state, encode, flow_tx_key, sign, state_key
+from sdnloop.wire import WireError, compute_mac, decode_state, flow_tx_key, state_key
 
 SOURCE = "controller"
 
@@ -55,6 +56,30 @@ def gain_for(cfg: LiveConfig) -> ControlLaw:
         return ControlLaw(des.A_h, des.B_h, np.asarray(des.K), des.p, des.d, "design")
     setup = loop_setup(cfg.scenario, K=K, design_p=design_p)
     return ControlLaw(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.gain_source)
+
+
+@dataclass(frozen=True)
+class _MacFields:
+    """The fields the MAC covers, for :func:`sdnloop.wire.compute_mac` without a pydantic model."""
+
+    loop: str
+    k: int
+    flow: int
+    t_send: float
+    u: list[float]
+
+
+def copy_bytes(loop: str, k: int, flow: int, seq: int, t_send: float, u: list[float],
+               key: bytes | None) -> bytes:
+    """One :class:`sdnloop.wire.CommandCopy` on the wire, signed when ``key`` is set.
+
+    The hot path of the decision-maker (m copies per sample), so it writes the JSON directly;
+    ``tests/test_services.py`` checks it decodes to the same packet as the pydantic route and that
+    its MAC verifies. ``ValueError`` if ``u`` or ``t_send`` is not finite.
+    """
+    mac = compute_mac(_MacFields(loop, k, flow, t_send, u), key) if key is not None else None
+    return json.dumps({"loop": loop, "k": k, "flow": flow, "seq": seq, "t_send": t_send, "u": u, "mac": mac},
+                      separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
 def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
@@ -93,12 +118,15 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
                 return
             t_send = clock.now()
             u_list = [float(v) for v in u]
-            for i, pub in enumerate(pubs, start=1):
-                copy = CommandCopy(loop=cfg.loop, k=s.k, flow=i, seq=seq[0], t_send=t_send, u=u_list)
-                if cfg.key is not None:
-                    copy = sign(copy, cfg.key)
-                pub.put(encode(copy))
-                seq[0] += 1
+            try:
+                payloads = [copy_bytes(cfg.loop, s.k, i, seq[0] + i - 1, t_send, u_list, cfg.key)
+                            for i in range(1, len(pubs) + 1)]
+            except ValueError as exc:  # u is not finite: the loop has diverged beyond floats
+                log.event("non_finite_command", {"k": s.k, "error": str(exc)})
+                return
+            for pub, payload in zip(pubs, payloads, strict=True):
+                pub.put(payload)
+            seq[0] += len(pubs)
             stats["commands"] += 1
             stats["copies"] += len(pubs)
         log.emit(TOPIC_COMMAND, k=s.k, t_send=t_send, u=u_list, x_hat=[float(v) for v in xhat])
