@@ -44,7 +44,15 @@ import numpy as np
 from scipy.linalg import eigh, schur
 from scipy.optimize import brentq
 
-from controller.riccati import NotStabilizable, _check, solve_dare
+from controller.riccati import (
+    NotStabilizable,
+    _check,
+    _closed_loop,
+    _Dare,
+    _newton,
+    _operator_radius,
+    solve_dare,
+)
 
 # eigenvalues with modulus below this count as stable (asymptotic mean-square stability)
 _STABLE = 1.0 - 1e-10
@@ -165,9 +173,11 @@ def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
         # Riccati just either side of it instead of bisecting from scratch
         _, p_star, steps = fast
         half = max(tol / 2, 1e-12)
-        ok_lo, rad_lo, _, _ = stabilizable(t_u, b_u, p_star - half, d)
+        lower = _riccati_chain(t_u, b_u, d, p_star - half, p_star, warm)
+        ok_lo = lower is not None and lower[0] < 1.0
         ok_hi, certified_hi, _, _ = stabilizable(t_u, b_u, p_star + half, d)
         if ok_lo and not ok_hi:
+            rad_lo = lower[0]
             upper = ("every gain has mean-square radius > 1 (Collatz-Wielandt bound)" if certified_hi
                      else "the Riccati recursion did not settle within its budget (not a proof)")
             note = (f"Newton on the boundary eigenproblem T_p(X) = X of the {unstable}-dimensional unstable "
@@ -220,8 +230,11 @@ class _Homogeneous:
         self.a, self.b, self.bd, self.n = a, b, np.linalg.matrix_power(a, d) @ b, a.shape[0]
 
     def gain(self, x, p):
+        """A minimiser of ``L_K^p(X)`` over K. The boundary eigenvector is often singular (rank one when
+        one real mode decides p_max), and so is ``phi`` then; every minimiser gives the same ``T_p(X)``,
+        and the least-norm one keeps rounding in ``phi``'s null space from being amplified."""
         phi = (1 - p) ** 2 * (self.b.T @ x @ self.b) + p * (1 - p) * (self.bd.T @ x @ self.bd)
-        return -np.linalg.solve(phi, (1 - p) * (self.b.T @ x @ self.a))
+        return -np.linalg.lstsq(phi, (1 - p) * (self.b.T @ x @ self.a), rcond=1e-13)[0]
 
     def parts(self, k, p):
         return self.a + (1 - p) * self.b @ k, self.bd @ k
@@ -278,34 +291,91 @@ class _Homogeneous:
         return best
 
 
-def _riccati_towards(t_u, b_u, d, p_target: float, p_star: float) -> float:
-    """Mean-square radius of Lemma 1's gain at ``p_target`` (just below the boundary ``p_star``), reached
-    by continuation: p_star - 1e-2, 1e-3, ... each warm-started from the last solution, so Newton starts
-    from a gain that already nearly stabilizes. ``inf`` if a step fails."""
-    warm = None
-    steps = [p_star - g for g in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6) if 0 < p_star - g < p_target]
-    rad = np.inf
-    for p in [*steps, p_target]:
-        ok, rad, _, sol_p = stabilizable(t_u, b_u, p, d, warm_start=warm)
-        if not ok:
-            return np.inf
-        warm = sol_p
-    return float(rad)
+def _riccati_chain(t_u, b_u, d, p_target: float, p_ref: float, start, max_steps: int = 48):
+    """Lemma 1's gain (Q = I, R = I) at ``p_target``, reached from its solution ``start`` at p = 0 by
+    continuation: each step closes the gap ``p_ref - p`` (``p_ref`` >= p_target, the boundary estimate)
+    by ``ratio`` and runs Newton-Kleinman from the last solution's gain; a step whose starting gain does
+    not stabilize is retried with a smaller ratio. Every Newton-Kleinman iterate is an exact policy
+    evaluation, so each accepted step holds a gain that stabilizes at its p. Returns
+    ``(radius, K, P)`` with the mean-square radius of the final gain at ``p_target``, or None."""
+    n, q = t_u.shape[0], b_u.shape[1]
+    eye_n, eye_q = np.eye(n), np.eye(q)
+    p_now, x_now, k_now = 0.0, np.asarray(start, dtype=float), None
+    ratio, dare = 10.0, None
+    for _ in range(max_steps):
+        p_next = min(p_target, p_ref - (p_ref - p_now) / ratio) if p_ref > p_target else p_target
+        dare_next = _Dare(t_u, b_u, eye_n, eye_q, p_next, d, False)
+        starts = [dare_next.gain(x_now)]
+        if k_now is not None:  # the same gain on v = (1-p)u: its loop gets no worse as p falls
+            starts.append(k_now * (1.0 - p_now) / (1.0 - p_next))
+        x_next = None
+        for k0 in starts:
+            try:
+                x_next, _ = _newton(dare_next, k0, 1e-10, max_steps=20)
+                break
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+        if x_next is None or not np.all(np.isfinite(x_next)):
+            ratio = ratio ** 0.5
+            if ratio < 1.01 or p_ref <= p_target:
+                return None
+            continue
+        p_now, x_now, dare = p_next, x_next, dare_next
+        k_now = dare.gain(x_now)
+        if p_now >= p_target:
+            acl, noise = _closed_loop(t_u, b_u, k_now, p_now, d)
+            return _operator_radius(acl, noise, p_now * (1.0 - p_now)), k_now, x_now
+        ratio = min(10.0, ratio * ratio)
+    return None
 
 
-def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
-    """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method (the envelope theorem gives the
-    derivatives at the minimising gain), starting from the Riccati solution at p = 0 pushed towards the
-    boundary; then certify ``[p - delta, p + delta]``. Returns None when any step fails, so the caller
-    falls back to bisection."""
-    b, _ = _compress_inputs(b_u)
-    n = t_u.shape[0]
-    if n > 20 or b.shape[1] == 0:
+def _newton_on_boundary(hom: _Homogeneous, x, p: float, max_steps: int = 40):
+    """Newton's method on ``T_p(X) = X, tr X = 1`` for ``(X, p)`` (derivatives at the minimising gain,
+    envelope theorem). Returns ``(X, p, steps)`` once the residual is at rounding level with X PSD to
+    rounding and 0 < p < 1, else None."""
+    n = hom.n
+    eye_n = np.eye(n)
+    x = 0.5 * (x + x.T) / np.trace(x)
+    for steps in range(1, max_steps + 1):
+        k = hom.gain(x, p)
+        acl, nm = hom.parts(k, p)
+        c = p * (1 - p)
+        resid = hom.apply(k, p, x) - x
+        if np.linalg.norm(resid) <= 1e-14 and steps > 1:
+            break
+        jac_x = np.kron(acl.T, acl.T) + c * np.kron(nm.T, nm.T) - np.eye(n * n)
+        bk = hom.b @ k
+        dp = -(bk.T @ x @ acl + acl.T @ x @ bk) + (1 - 2 * p) * (nm.T @ x @ nm)
+        jac = np.zeros((n * n + 1, n * n + 1))
+        jac[:n * n, :n * n] = jac_x
+        jac[:n * n, -1] = dp.ravel()
+        jac[-1, :n * n] = eye_n.ravel()
+        rhs = -np.concatenate([resid.ravel(), [np.trace(x) - 1.0]])
+        step = np.linalg.lstsq(jac, rhs, rcond=None)[0]
+        x = x + step[:-1].reshape(n, n)
+        x = 0.5 * (x + x.T)
+        p = p + step[-1]
+        if not (0.0 < p < 1.0 and np.all(np.isfinite(x))):
+            return None
+        if np.linalg.norm(step) < 1e-13:
+            break
+    resid = hom.apply(hom.gain(x, p), p, x) - x
+    w = np.linalg.eigvalsh(x)
+    if not (np.linalg.norm(resid) <= 1e-9 and w.max() > 0 and w.min() >= -1e-9 * w.max()):
         return None
-    hom = _Homogeneous(t_u, b, d)
-    # starting point: power iteration on T_p, with p re-tuned every few steps so that T_p keeps the
-    # trace (tr T_p(X) is increasing in p); it approaches the boundary eigenpair linearly
-    x = np.asarray(p_solution, dtype=float)
+    return x, p, steps
+
+
+def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None):
+    """``(X, p, steps)`` on the boundary ``T_p(X) = X``, or None. With ``hint_p`` (a boundary found
+    for a nearby plant, ``x_start`` its eigenvector) Newton starts there at once; otherwise from power
+    iteration on T_p with p re-tuned every few steps so that T_p keeps the trace (tr T_p(X) is
+    increasing in p), which approaches the boundary eigenpair linearly."""
+    if hint_p is not None and 0.0 < hint_p < 1.0:
+        found = _newton_on_boundary(hom, x_start, hint_p)
+        if found is not None:
+            return found
+    x = np.asarray(x_start, dtype=float)
     x = x / np.trace(x)
     p = 0.5
     try:
@@ -319,40 +389,29 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
             for _ in range(25):
                 y = hom.apply(hom.gain(x, p), p, x)
                 x = y / np.trace(y)
+        return _newton_on_boundary(hom, x, p)
     except (np.linalg.LinAlgError, ValueError):
         return None
-    lo = hi = p
-    p = 0.5 * (lo + hi)
-    eye_n = np.eye(n)
-    steps = 0
-    try:
-        for steps in range(1, max_steps + 1):  # noqa: B007 - steps is reported
-            k = hom.gain(x, p)
-            acl, nm = hom.parts(k, p)
-            c = p * (1 - p)
-            resid = hom.apply(k, p, x) - x
-            jac_x = np.kron(acl.T, acl.T) + c * np.kron(nm.T, nm.T) - np.eye(n * n)
-            bk = b @ k
-            dp = -(bk.T @ x @ acl + acl.T @ x @ bk) + (1 - 2 * p) * (nm.T @ x @ nm)
-            jac = np.zeros((n * n + 1, n * n + 1))
-            jac[:n * n, :n * n] = jac_x
-            jac[:n * n, -1] = dp.ravel()
-            jac[-1, :n * n] = eye_n.ravel()
-            rhs = -np.concatenate([resid.ravel(), [np.trace(x) - 1.0]])
-            step = np.linalg.lstsq(jac, rhs, rcond=None)[0]
-            x = x + step[:-1].reshape(n, n)
-            x = 0.5 * (x + x.T)
-            p = p + step[-1]
-            if not 0.0 < p < 1.0:
-                return None
-            if np.linalg.norm(step) < 1e-14:
-                break
-    except (np.linalg.LinAlgError, ValueError):
+
+
+def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
+    """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method, starting from the Riccati
+    solution at p = 0 pushed towards the boundary; then certify ``[p - delta, p + delta]``: the upper
+    end by a Collatz-Wielandt bound at X, the lower end by a gain with radius < 1 (a minimiser at X,
+    or Lemma 1's gain reached by :func:`_riccati_chain`). Returns None when any step fails, so the
+    caller falls back to bisection; ``("estimate", p, steps)`` when X is too ill-conditioned for a
+    bound."""
+    b, _ = _compress_inputs(b_u)
+    n = t_u.shape[0]
+    if n > 20 or b.shape[1] == 0:
         return None
+    hom = _Homogeneous(t_u, b, d)
+    found = _boundary(hom, p_solution)
+    if found is None:
+        return None
+    x, p, steps = found
     w = np.linalg.eigvalsh(x)
     kept = w[w > 1e-10 * w.max()]
-    if w.max() <= 0:
-        return None
     estimate = ("estimate", p, steps)
     if kept.max() / kept.min() > 1e8:
         return estimate  # the eigenvector is too ill-conditioned on its range for a trustworthy bound
@@ -363,16 +422,18 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
             return estimate
         bound_hi = hom.lower_bound(x, p_hi)
         if bound_hi > 1.0:
-            rad_lo, _ = hom.stabilizing_gain(x, p_lo)
-            if not rad_lo < 1.0:  # fall back on Lemma 1's own gain at p_lo
-                rad_lo = _riccati_towards(t_u, b_u, d, p_lo, p)
+            rad_lo = np.inf
+            if kept.size == n:  # X > 0: its own minimiser often stabilizes already
+                rad_lo, _ = hom.stabilizing_gain(x, p_lo)
+            if not rad_lo < 1.0:  # Lemma 1's own gain at p_lo, by continuation from p = 0
+                lower = _riccati_chain(t_u, b_u, d, p_lo, p, p_solution)
+                rad_lo = np.inf if lower is None else lower[0]
             if rad_lo < 1.0:
                 return "certified", p_lo, p_hi, rad_lo, bound_hi, steps
         half *= 2
         if half > 1e-2:
             return estimate
     return estimate
-    return None
 
 
 def collatz_wielandt_lower_bound(A_h, B_h, p: float, d: int, X) -> float:
