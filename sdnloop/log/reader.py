@@ -195,7 +195,7 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
     grouped: dict[str, list[tuple[int, str]]] = {}  # topic -> [(channel id, source)]
     for cid, ch in sorted(scan.channels.items()):
         if ch.message_encoding != MESSAGE_ENCODING:
-            raise LogError(f"{name}: topic {ch.topic} has message encoding {ch.message_encoding!r}, "
+            raise LogError(f"{name}: topic {ch.topic!r} has message encoding {ch.message_encoding!r}, "
                            "expected json")
         grouped.setdefault(ch.topic, []).append((cid, ch.metadata.get("source", "")))
     topics: dict[str, TopicLog] = {}
