@@ -92,3 +92,24 @@ def test_best_gain_radius_crosses_one_at_paper_pmax(a, h, d):
 
     assert best(0.97 * p_max) < 1.0
     assert best(1.03 * p_max) > 1.0
+
+
+def test_augmented_verdict_matches_the_predictor_operator_of_lemma1():
+    """Two different operators, one verdict: the augmented-state radius is < 1 exactly when the
+    delay-free predictor-state operator of controller.riccati (Lemma 1's DLE) has radius < 1."""
+    from controller.riccati import ms_radius
+
+    rng = np.random.default_rng(8)
+    agree = 0
+    for _ in range(60):
+        n, q, d = int(rng.integers(1, 3)), 1, int(rng.integers(1, 4))
+        A = np.eye(n) * rng.uniform(0.9, 1.4) + 0.1 * rng.normal(size=(n, n))
+        B = rng.normal(size=(n, q))
+        K = rng.normal(scale=0.6, size=(q, n))
+        p = float(rng.uniform(0.0, 0.6))
+        mine = mean_square_radius(A, B, K, p, d)
+        theirs = ms_radius(A, B, K, p, d)
+        if abs(mine - 1) > 1e-6 and abs(theirs - 1) > 1e-6:
+            assert (mine < 1) == (theirs < 1), (A, B, K, p, d, mine, theirs)
+            agree += 1
+    assert agree >= 50
