@@ -403,7 +403,8 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
 
 def check_stability(v: LogView, p: float, p_max: float, radius: float | None) -> Check:
     ks = sorted(v.states)
-    sq = np.array([float(np.dot(v.states[k].x, v.states[k].x)) for k in ks])
+    xs = np.array([v.states[k].x for k in ks], dtype=float).reshape(len(ks), -1)
+    sq = np.einsum("ij,ij->i", xs, xs)
     trend = stability_trend(sq)
     theory = "stabilizable" if p < p_max else "not stabilizable"
     ok = True
