@@ -199,3 +199,25 @@ def test_truncated_log_needs_recovered_and_reports_unfinished(good_log, tmp_path
     out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(cut)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "Traceback" not in out.stderr
+
+
+def test_recovered_log_is_checked(good_log, tmp_path):
+    """A log cut short (writer killed): --recovered reads it and flags it unfinished; after
+    ``sdnloop recover`` the rescued records pass the paper's rules."""
+    cut = tmp_path / "cut.mcap"
+    data = good_log.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.97)])
+    raw = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(cut), "--recovered", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert raw.returncode in (0, 1), raw.stderr
+    checks = {c["name"]: c for c in json.loads(raw.stdout)["checks"]}
+    assert not checks["completeness"]["ok"] and "unfinished" in checks["completeness"]["detail"]
+    fixed = tmp_path / "fixed.mcap"
+    rec = subprocess.run([sys.executable, "-m", "sdnloop.cli", "recover", str(cut), str(fixed)],
+                         capture_output=True, text=True, timeout=120)
+    assert rec.returncode == 0, rec.stderr
+    out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(fixed), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    checks = {c["name"]: c for c in json.loads(out.stdout)["checks"]}
+    for name in ("deadline_rule", "model_consistency", "delays", "dropout_rate"):
+        assert checks[name]["ok"], checks[name]["detail"]
