@@ -39,6 +39,7 @@ APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at ea
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
 MAX_BATCH = 256
+LOG_BATCH_PERIOD_S = 0.005
 
 
 @dataclass
@@ -119,6 +120,10 @@ class ServiceLog:
                     print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
             if lines:
                 self._pub.put(b"\n".join(lines))
+            if not done:
+                # Let records gather: one wake-up per LOG_BATCH_PERIOD_S instead of one per record,
+                # so this thread rarely competes for the GIL with the Zenoh callbacks and deadlines.
+                time.sleep(LOG_BATCH_PERIOD_S)
 
     def _envelope(self, topic: str, t_ns: int, fields: dict[str, Any]) -> bytes:
         """The record's :class:`~sdnloop.log.contract.LogEnvelope` as JSON, numbered.
