@@ -15,6 +15,8 @@ error becomes one line naming the field and the expected form::
     steps = 200
     time_scale = 0.01       # wall seconds per model second
     seed = 1
+    [security]              # optional: the control path's HMAC key
+    key = "env:SDNLOOP_HMAC_KEY"  # or a key file path; auth = false turns signing off
 """
 
 from __future__ import annotations
@@ -67,6 +69,14 @@ class RunSettings(BaseModel):
     start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")
 
 
+class SecuritySettings(BaseModel):
+    """Who may drive the actuator: the HMAC key of the control path (never stored in the log)."""
+
+    model_config = ConfigDict(extra="forbid")
+    key: str | None = Field(None, description="'env:NAME' or a path to a key file (relative to the scenario)")
+    auth: bool = Field(True, description="sign and verify control packets; false turns it off explicitly")
+
+
 class Scenario(BaseModel):
     """A plant ``dx/dt = A x + B u`` sampled every ``h``, ``m`` flows, application time ``d h``."""
 
@@ -80,6 +90,7 @@ class Scenario(BaseModel):
     R: Matrix | None = None
     flows: list[Flow] = Field(min_length=1)
     run: RunSettings = Field(default_factory=RunSettings)
+    security: SecuritySettings = Field(default_factory=SecuritySettings)
 
     @field_validator("A", "B", "Q", "R", mode="before")
     @classmethod
@@ -156,6 +167,7 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"scenario: {str(p)!r} is not valid TOML ({exc})") from None
     _resolve_sample_files(raw, p.parent)
+    _resolve_key_file(raw, p.parent)
     return scenario_from_dict(raw, overrides)
 
 
@@ -174,6 +186,15 @@ def _resolve_sample_files(raw: dict[str, Any], base: Path) -> None:
             return match.group(1) + str(path if path.is_absolute() else (base / path).resolve())
 
         flow["delay"] = re.sub(r"(file\s*=\s*)([^,]+)", absolute, spec)
+
+
+def _resolve_key_file(raw: dict[str, Any], base: Path) -> None:
+    """A key file named in the scenario is relative to the scenario file."""
+    sec = raw.get("security")
+    key = sec.get("key") if isinstance(sec, dict) else None
+    if isinstance(key, str) and key and not key.startswith("env:"):
+        path = Path(key.removeprefix("file:"))
+        sec["key"] = str(path if path.is_absolute() else (base / path).resolve())
 
 
 def scenario_from_dict(raw: dict[str, Any], overrides: dict[str, Any] | None = None) -> Scenario:
