@@ -17,7 +17,7 @@ import numpy as np
 
 from sdnloop.cli import Result
 from sdnloop.errors import InputError, LogError
-from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
+from sdnloop.log.contract import TOPIC_APPLY
 
 
 def configure_resim(parser) -> None:
@@ -48,17 +48,22 @@ def recorded_delays(run, m: int) -> tuple[np.ndarray, int]:
 
 
 def recorded_noise(run, setup) -> np.ndarray:
-    """``w_k = x_{k+1} - A_h x_k - B_h v_k`` from the log (v_k from /actuator/apply k - d)."""
-    states = {r.k: np.asarray(r.x, dtype=float) for r in run.records(TOPIC_STATE)}
-    applies = {r.k: np.asarray(r.u, dtype=float) for r in run.records(TOPIC_APPLY)}
-    d, q = setup.d, setup.B_h.shape[1]
+    """``w_k = x_{k+1} - A_h x_k - B_h v_k`` from the log, ``v_k`` the input the plant integrated.
+
+    ``v_k`` comes from ``/actuator/apply`` of ``k - d``, or zero where the live plant got that
+    decision too late (an ``apply_missing`` event), as :func:`sdnloop.offline.check.applied_inputs`.
+    """
+    from sdnloop.offline.check import applied_inputs, arrange
+
+    view = arrange(run)
+    inputs = applied_inputs(view, setup.d, setup.B_h.shape[1])
     out = []
-    for k in range(max(states)):
-        if k not in states or k + 1 not in states:
-            raise LogError(f"{run.path}: /plant/state k={k if k not in states else k + 1} is missing; "
+    for k in range(max(view.states)):
+        if k not in view.states or k + 1 not in view.states:
+            raise LogError(f"{run.path}: /plant/state k={k if k not in view.states else k + 1} is missing; "
                            "cannot recover the process noise")
-        v = applies.get(k - d, np.zeros(q)) if k >= d else np.zeros(q)
-        out.append(states[k + 1] - setup.A_h @ states[k] - setup.B_h @ v)
+        x, x_next = np.asarray(view.states[k].x), np.asarray(view.states[k + 1].x)
+        out.append(x_next - setup.A_h @ x - setup.B_h @ inputs[k])
     return np.array(out)
 
 
