@@ -473,10 +473,13 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     opts = run.meta.options if run.meta is not None else {}
     gain = opts.get("gain") if isinstance(opts.get("gain"), list) else None
     design_p = opts.get("design_p", setup.p)
-    for e in run.records(TOPIC_EVENT):  # a live controller announces its gain when it starts
+    safe_input = opts.get("safe_input")
+    for e in run.records(TOPIC_EVENT):  # live services announce their settings when they start
         source, data = event_detail(e)
         if gain is None and e.kind == "started" and source == "controller" and "K" in data:
             gain, design_p = data["K"], data.get("p_model", setup.p)
+        if safe_input is None and e.kind == "started" and source == "actuator":
+            safe_input = data.get("safe_input")
     radius = None
     try:
         K = np.asarray(gain, dtype=float) if gain is not None else setup.K
@@ -487,7 +490,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     v = arrange(run)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
     return [
-        check_deadline_rule(v, setup.d, setup.h, scenario.q, opts.get("safe_input")),
+        check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
         check_delays(v, setup.dists),
         check_dropout(v, setup.p, setup.d, setup.h),
