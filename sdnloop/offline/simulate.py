@@ -178,6 +178,9 @@ def summary_text(p: dict[str, Any]) -> str:
     for k in ks:
         lines.append(f"{k:>6} {fmt(p['ms_exact'][k]):>16} {fmt(p['ms'][k]):>14}  "
                      f"[{fmt(p['ms_lo'][k])}, {fmt(p['ms_hi'][k])}]")
+    lines.append("")
+    lines.append("note: |x_k|^2 is heavy tailed, so the normal band of its mean widens and the mean tends to "
+                 "fall short of E|x_k|^2 at late k; the exact column is the reference")
     return "\n".join(lines)
 
 
