@@ -51,6 +51,7 @@ from controller.riccati import (
     _Dare,
     _newton,
     _operator_radius,
+    kron_self,
     solve_dare,
 )
 
@@ -246,7 +247,7 @@ class _Homogeneous:
 
     def radius(self, k, p) -> float:
         acl, nm = self.parts(k, p)
-        op = np.kron(acl.T, acl.T) + p * (1 - p) * np.kron(nm.T, nm.T)
+        op = kron_self(acl.T) + p * (1 - p) * kron_self(nm.T)
         return float(np.max(np.abs(np.linalg.eigvals(op))))
 
     def lower_bound(self, x, p) -> float:
@@ -291,40 +292,53 @@ class _Homogeneous:
         return best
 
 
+def _gain_at(t_u, b_u, d, p: float, start, k_start=None, tol: float = 1e-10):
+    """Lemma 1's solution (Q = I, R = I) at ``p`` by Newton-Kleinman from the gain of ``start`` (a
+    solution at a nearby p, or for a nearby plant), else from ``k_start``: ``(P, K)`` with K the gain
+    of P, or None if neither starting gain stabilizes. Every iterate is an exact policy evaluation whose
+    positive definite cost proves that its gain stabilizes."""
+    n, q = t_u.shape[0], b_u.shape[1]
+    dare = _Dare(t_u, b_u, np.eye(n), np.eye(q), p, d, False)
+    starts = [dare.gain(np.asarray(start, dtype=float))]
+    if k_start is not None:
+        starts.append(k_start)
+    for k0 in starts:
+        try:
+            x, _ = _newton(dare, k0, tol, max_steps=20)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        if np.all(np.isfinite(x)):
+            return x, dare.gain(x)
+    return None
+
+
+def _radius_of(t_u, b_u, d, p: float, k) -> float:
+    acl, noise = _closed_loop(t_u, b_u, k, p, d)
+    return _operator_radius(acl, noise, p * (1.0 - p))
+
+
 def _riccati_chain(t_u, b_u, d, p_target: float, p_ref: float, start, max_steps: int = 48):
     """Lemma 1's gain (Q = I, R = I) at ``p_target``, reached from its solution ``start`` at p = 0 by
     continuation: each step closes the gap ``p_ref - p`` (``p_ref`` >= p_target, the boundary estimate)
-    by ``ratio`` and runs Newton-Kleinman from the last solution's gain; a step whose starting gain does
-    not stabilize is retried with a smaller ratio. Every Newton-Kleinman iterate is an exact policy
-    evaluation, so each accepted step holds a gain that stabilizes at its p. Returns
-    ``(radius, K, P)`` with the mean-square radius of the final gain at ``p_target``, or None."""
-    n, q = t_u.shape[0], b_u.shape[1]
-    eye_n, eye_q = np.eye(n), np.eye(q)
+    by ``ratio`` and runs Newton-Kleinman (:func:`_gain_at`) from the last solution; a step whose
+    starting gain does not stabilize is retried with a smaller ratio. Returns ``(radius, K, P)`` with
+    the mean-square radius of the final gain at ``p_target``, or None."""
     p_now, x_now, k_now = 0.0, np.asarray(start, dtype=float), None
-    ratio, dare = 10.0, None
+    ratio = 10.0
     for _ in range(max_steps):
         p_next = min(p_target, p_ref - (p_ref - p_now) / ratio) if p_ref > p_target else p_target
-        dare_next = _Dare(t_u, b_u, eye_n, eye_q, p_next, d, False)
-        starts = [dare_next.gain(x_now)]
-        if k_now is not None:  # the same gain on v = (1-p)u: its loop gets no worse as p falls
-            starts.append(k_now * (1.0 - p_now) / (1.0 - p_next))
-        x_next = None
-        for k0 in starts:
-            try:
-                x_next, _ = _newton(dare_next, k0, 1e-10, max_steps=20)
-                break
-            except (np.linalg.LinAlgError, ValueError):
-                continue
-        if x_next is None or not np.all(np.isfinite(x_next)):
+        # the same gain on v = (1-p)u as a second start: its loop gets no worse as p falls
+        k_v = None if k_now is None else k_now * (1.0 - p_now) / (1.0 - p_next)
+        # intermediate steps only carry a gain forward: a loose tolerance is enough
+        found = _gain_at(t_u, b_u, d, p_next, x_now, k_v, 1e-10 if p_next >= p_target else 1e-6)
+        if found is None:
             ratio = ratio ** 0.5
             if ratio < 1.01 or p_ref <= p_target:
                 return None
             continue
-        p_now, x_now, dare = p_next, x_next, dare_next
-        k_now = dare.gain(x_now)
+        p_now, (x_now, k_now) = p_next, found
         if p_now >= p_target:
-            acl, noise = _closed_loop(t_u, b_u, k_now, p_now, d)
-            return _operator_radius(acl, noise, p_now * (1.0 - p_now)), k_now, x_now
+            return _radius_of(t_u, b_u, d, p_now, k_now), k_now, x_now
         ratio = min(10.0, ratio * ratio)
     return None
 
@@ -343,7 +357,7 @@ def _newton_on_boundary(hom: _Homogeneous, x, p: float, max_steps: int = 40):
         resid = hom.apply(k, p, x) - x
         if np.linalg.norm(resid) <= 1e-14 and steps > 1:
             break
-        jac_x = np.kron(acl.T, acl.T) + c * np.kron(nm.T, nm.T) - np.eye(n * n)
+        jac_x = kron_self(acl.T) + c * kron_self(nm.T) - np.eye(n * n)
         bk = hom.b @ k
         dp = -(bk.T @ x @ acl + acl.T @ x @ bk) + (1 - 2 * p) * (nm.T @ x @ nm)
         jac = np.zeros((n * n + 1, n * n + 1))
@@ -366,12 +380,64 @@ def _newton_on_boundary(hom: _Homogeneous, x, p: float, max_steps: int = 40):
     return x, p, steps
 
 
-def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None):
-    """``(X, p, steps)`` on the boundary ``T_p(X) = X``, or None. With ``hint_p`` (a boundary found
-    for a nearby plant, ``x_start`` its eigenvector) Newton starts there at once; otherwise from power
+def _eigen_at(hom: _Homogeneous, x, p: float, max_steps: int = 40):
+    """Newton's method on ``T_p(X) = mu X, tr X = 1`` for ``(X, mu)`` at a fixed ``p``, from ``x`` (the
+    boundary eigenvector): above the boundary mu > 1 and this X gives a Collatz-Wielandt bound near mu.
+    (The boundary eigenvector itself gives only ``T_p(X) >= X`` when q < n: raising p adds a term of
+    rank <= q.) Returns the PSD ``X`` or None."""
+    n = hom.n
+    eye_n = np.eye(n)
+    c = p * (1 - p)
+    x = 0.5 * (x + x.T) / np.trace(x)
+    mu = float(np.trace(hom.apply(hom.gain(x, p), p, x)))
+    try:
+        for steps in range(1, max_steps + 1):
+            k = hom.gain(x, p)
+            acl, nm = hom.parts(k, p)
+            resid = hom.apply(k, p, x) - mu * x
+            if np.linalg.norm(resid) <= 1e-14 * max(1.0, mu) and steps > 1:
+                break
+            jac = np.zeros((n * n + 1, n * n + 1))
+            jac[:n * n, :n * n] = kron_self(acl.T) + c * kron_self(nm.T) - mu * np.eye(n * n)
+            jac[:n * n, -1] = -x.ravel()
+            jac[-1, :n * n] = eye_n.ravel()
+            rhs = -np.concatenate([resid.ravel(), [np.trace(x) - 1.0]])
+            step = np.linalg.lstsq(jac, rhs, rcond=None)[0]
+            x = x + step[:-1].reshape(n, n)
+            x = 0.5 * (x + x.T)
+            mu = mu + step[-1]
+            if not np.all(np.isfinite(x)):
+                return None
+            if np.linalg.norm(step) < 1e-13:
+                break
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    w = np.linalg.eigvalsh(x)
+    if not (w.max() > 0 and w.min() >= -1e-9 * w.max()):
+        return None
+    return x
+
+
+def _upper_bound_at(hom: _Homogeneous, x, p: float) -> float:
+    """A Collatz-Wielandt bound at ``p`` (every gain has mean-square radius >= it): from the boundary
+    eigenvector ``x``, else from the eigenvector of ``T_p`` Newton finds near it."""
+    bound = hom.lower_bound(x, p)
+    if bound > 1.0:
+        return bound
+    x_p = _eigen_at(hom, x, p)
+    return bound if x_p is None else max(bound, hom.lower_bound(x_p, p))
+
+
+def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None, thorough: bool = False):
+    """``(X, p, steps)`` on the boundary ``T_p(X) = X``, or None.
+
+    Any PSD solution is an upper bound on p_max (if ``T_p(X) = X`` then ``L_K(X) >= X`` for every
+    gain, so none has radius < 1), but only the dominant one is p_max itself. Starts: with ``hint_p``
+    (a boundary found for a nearby plant, ``x_start`` its eigenvector) Newton starts there; otherwise
+    at ``x_start`` with p matched to it by one root-find (quick), or, with ``thorough``, after power
     iteration on T_p with p re-tuned every few steps so that T_p keeps the trace (tr T_p(X) is
-    increasing in p), which approaches the boundary eigenpair linearly."""
-    if hint_p is not None and 0.0 < hint_p < 1.0:
+    increasing in p), which approaches the dominant boundary eigenpair linearly."""
+    if hint_p is not None and 0.0 < hint_p < 1.0 and not thorough:
         found = _newton_on_boundary(hom, x_start, hint_p)
         if found is not None:
             return found
@@ -379,14 +445,14 @@ def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None):
     x = x / np.trace(x)
     p = 0.5
     try:
-        for _ in range(12):
+        for _ in range(12 if thorough else 1):
             def gap(q, x=x):
                 return np.trace(hom.apply(hom.gain(x, q), q, x)) - 1.0
 
             if gap(1e-12) >= 0 or gap(1 - 1e-9) <= 0:
                 return None
             p = brentq(gap, 1e-12, 1 - 1e-9, xtol=1e-13)
-            for _ in range(25):
+            for _ in range(25 if thorough else 0):
                 y = hom.apply(hom.gain(x, p), p, x)
                 x = y / np.trace(y)
         return _newton_on_boundary(hom, x, p)
@@ -394,22 +460,34 @@ def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None):
         return None
 
 
-def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
+def _boundary_by_newton(t_u, b_u, d, tol, p_solution):
     """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method, starting from the Riccati
-    solution at p = 0 pushed towards the boundary; then certify ``[p - delta, p + delta]``: the upper
-    end by a Collatz-Wielandt bound at X, the lower end by a gain with radius < 1 (a minimiser at X,
-    or Lemma 1's gain reached by :func:`_riccati_chain`). Returns None when any step fails, so the
-    caller falls back to bisection; ``("estimate", p, steps)`` when X is too ill-conditioned for a
-    bound."""
+    solution at p = 0 (quick start, then the thorough one if the quick boundary cannot be certified);
+    then certify ``[p - delta, p + delta]``: the upper end by a Collatz-Wielandt bound, the lower end
+    by a gain with radius < 1 (a minimiser at X, or Lemma 1's gain reached by :func:`_riccati_chain`).
+    Returns None when no start works, so the caller falls back to bisection;
+    ``("estimate", p, steps)`` when X is too ill-conditioned for a bound."""
     b, _ = _compress_inputs(b_u)
     n = t_u.shape[0]
     if n > 20 or b.shape[1] == 0:
         return None
     hom = _Homogeneous(t_u, b, d)
-    found = _boundary(hom, p_solution)
-    if found is None:
-        return None
-    x, p, steps = found
+    estimate = None
+    for thorough in (False, True):
+        found = _boundary(hom, p_solution, thorough=thorough)
+        if found is None:
+            continue
+        out = _certify_bracket(hom, t_u, b_u, d, tol, p_solution, *found)
+        if out[0] == "certified":
+            return out
+        estimate = estimate or out
+    return estimate
+
+
+def _certify_bracket(hom, t_u, b_u, d, tol, p_solution, x, p, steps):
+    """``("certified", p_lo, p_hi, radius_lo, bound_hi, steps)`` for the boundary estimate ``(x, p)``,
+    the half-width doubled from ``tol / 2`` until both ends hold; else ``("estimate", p, steps)``."""
+    n = hom.n
     w = np.linalg.eigvalsh(x)
     kept = w[w > 1e-10 * w.max()]
     estimate = ("estimate", p, steps)
@@ -420,20 +498,167 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution, max_steps: int = 60):
         p_lo, p_hi = p - half, p + half
         if p_lo <= 0.0 or p_hi >= 1.0:
             return estimate
-        bound_hi = hom.lower_bound(x, p_hi)
+        bound_hi = _upper_bound_at(hom, x, p_hi)
         if bound_hi > 1.0:
             rad_lo = np.inf
             if kept.size == n:  # X > 0: its own minimiser often stabilizes already
                 rad_lo, _ = hom.stabilizing_gain(x, p_lo)
             if not rad_lo < 1.0:  # Lemma 1's own gain at p_lo, by continuation from p = 0
                 lower = _riccati_chain(t_u, b_u, d, p_lo, p, p_solution)
-                rad_lo = np.inf if lower is None else lower[0]
+                if lower is None:
+                    return estimate  # p is not the dominant boundary, or too close to call
+                rad_lo = lower[0]
             if rad_lo < 1.0:
                 return "certified", p_lo, p_hi, rad_lo, bound_hi, steps
         half *= 2
         if half > 1e-2:
             return estimate
     return estimate
+
+
+@dataclass(frozen=True)
+class TestHint:
+    """What one :func:`certified_test` leaves for the next one on a nearby plant, in the plant's own
+    coordinates (so a change of Schur basis between plants does not matter): the boundary eigenvector
+    ``x`` and its ``p_star``, and Lemma 1's solution ``riccati`` at the last p tested (either may be
+    None). Only starting points: every verdict is certified afresh."""
+
+    x: np.ndarray | None = None
+    p_star: float | None = None
+    riccati: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class StabilityTest:
+    """Is the loop stabilizable at this one ``p``, with the evidence.
+
+    ``stabilizable``: True (a gain with mean-square radius ``radius`` < 1), False (``bound``: every
+    gain has mean-square radius >= bound, a Collatz-Wielandt bound > 1, or no input reaches an
+    unstable mode), None (undecided: p within rounding of p_max, or budgets exhausted). ``boundary``:
+    the estimate of p_max used (None if none was computed); ``hint``: starting points for the test of
+    a nearby plant (:class:`TestHint`).
+    """
+
+    stabilizable: bool | None
+    p: float
+    method: str
+    radius: float | None = None
+    bound: float | None = None
+    boundary: float | None = None
+    hint: TestHint | None = None
+
+
+def _p0_solution(t_u, b_u, d):
+    """Lemma 1's Riccati (Q = I, R = I) at p = 0, i.e. the standard DARE: the start of every route."""
+    from scipy.linalg import solve_discrete_are
+
+    n, q = t_u.shape[0], b_u.shape[1]
+    try:
+        x = solve_discrete_are(t_u, b_u, np.eye(n), np.eye(q))
+        if np.all(np.isfinite(x)) and np.linalg.eigvalsh(0.5 * (x + x.T)).min() > 0:
+            return 0.5 * (x + x.T)
+    except (np.linalg.LinAlgError, ValueError):
+        pass
+    ok, _, _, x = stabilizable(t_u, b_u, 0.0, d)
+    return x if ok else None
+
+
+def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) -> StabilityTest:
+    """Decide ``p < p_max(A_h, B_h, d)`` with a certificate either way, without computing p_max.
+
+    On the unstable part (``unstable_part``), certificates are looked for in this order:
+    1. from ``hint`` (a nearby plant's test): Newton-Kleinman at p from its Riccati solution (a gain
+       with mean-square radius < 1), and the eigenvector of T_p near its boundary eigenvector (a
+       Collatz-Wielandt bound > 1);
+    2. the boundary ``T_p*(X) = X`` by Newton (from the hint, else a quick start from the p = 0
+       solution, else the thorough power-iteration start). Any PSD boundary eigenvector has
+       p* >= p_max, so for p > p* a Collatz-Wielandt bound at p is looked for; for p < p*, Lemma 1's
+       gain at p by continuation from p = 0 (if that fails, p* may be a non-dominant boundary, and the
+       thorough start is tried);
+    3. the plain Riccati test ``stabilizable`` at p (a gain, a Collatz-Wielandt bound on its iterate,
+       or undecided).
+    The estimate p* only chooses which certificate to look for; the verdict rests on the certificate.
+    """
+    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    t_u, b_u, z = unstable_part(a, b)
+    n_u = t_u.shape[0]
+    if n_u == 0:
+        rho = float(np.max(np.abs(np.linalg.eigvals(a)))) if a.size else 0.0
+        return StabilityTest(True, p, "trivial-stable", radius=rho * rho)
+    rho_u = float(np.max(np.abs(np.linalg.eigvals(t_u))))
+    b_r, _ = _compress_inputs(b_u)
+    if p >= 1.0 or b_r.shape[1] == 0:  # no input ever reaches the unstable modes: radius rho_u^2 >= 1
+        return StabilityTest(False, p, "no input", bound=rho_u * rho_u)
+    if n_u > 20:
+        return _riccati_test(t_u, b_u, p, d, "Riccati test")
+    z_u = z[:, a.shape[0] - n_u:]
+    hom = _Homogeneous(t_u, b_r, d)
+    hint = hint or TestHint()
+
+    def into(m):  # plant coordinates -> this unstable part's Schur coordinates
+        return None if m is None else z_u.T @ np.asarray(m, dtype=float) @ z_u
+
+    def out(m):
+        return z_u @ m @ z_u.T
+
+    def yes(radius, riccati, method, p_star=hint.p_star, x=hint.x):
+        return StabilityTest(True, p, method, radius=radius, boundary=p_star,
+                             hint=TestHint(x, p_star, out(riccati)))
+
+    def no(bound, method, p_star=hint.p_star, x=hint.x):
+        return StabilityTest(False, p, method, bound=bound, boundary=p_star,
+                             hint=TestHint(x, p_star, hint.riccati))
+
+    ric_hint, x_hint = into(hint.riccati), into(hint.x)
+    if x_hint is not None and not np.trace(x_hint) > 1e-9 * max(np.trace(hint.x), 1e-300):
+        x_hint = None  # the hint's eigenvector lies (almost) in this plant's stable part
+    if ric_hint is not None:
+        found = _gain_at(t_u, b_u, d, p, ric_hint)
+        if found is not None:
+            radius = _radius_of(t_u, b_u, d, p, found[1])
+            if radius < 1.0:
+                return yes(radius, found[0], "Newton-Kleinman from a nearby solution")
+    if x_hint is not None and hint.p_star is not None and p > hint.p_star:
+        x_p = _eigen_at(hom, x_hint, p)
+        bound = -np.inf if x_p is None else hom.lower_bound(x_p, p)
+        if bound > 1.0:
+            return no(bound, "Collatz-Wielandt near a nearby boundary eigenvector")
+    p0 = _p0_solution(t_u, b_u, d)
+    if p0 is None:
+        return _riccati_test(t_u, b_u, p, d, "Riccati test")
+    if rho_u <= 1.0 + 1e-12:  # marginal modes only: p_max = 1
+        chain = _riccati_chain(t_u, b_u, d, p, 1.0, p0)
+        if chain is not None and chain[0] < 1.0:
+            return yes(chain[0], chain[2], "Riccati continuation", 1.0, None)
+        return _riccati_test(t_u, b_u, p, d, "Riccati test")
+    fallback = "Riccati test"
+    for thorough in (False, True):
+        found = _boundary(hom, p0 if thorough or x_hint is None else x_hint,
+                          None if thorough or x_hint is None else hint.p_star, thorough=thorough)
+        if found is None:
+            continue
+        x, p_star, _ = found
+        x_out = out(x)
+        if p > p_star:  # p_star >= p_max for any PSD boundary eigenvector: look for a "no"
+            bound = _upper_bound_at(hom, x, p)
+            if bound > 1.0:
+                return no(bound, "Collatz-Wielandt at the boundary eigenvector", p_star, x_out)
+            fallback = f"Riccati test (boundary estimate {p_star:.12g} gave no certificate)"
+            break
+        if p < p_star:
+            chain = _riccati_chain(t_u, b_u, d, p, p_star, p0)
+            if chain is not None and chain[0] < 1.0:
+                return yes(chain[0], chain[2], "Riccati continuation", p_star, x_out)
+        # no gain found below p_star: it may be a non-dominant boundary; the thorough start next
+        fallback = f"Riccati test (boundary estimate {p_star:.12g} gave no certificate)"
+    return _riccati_test(t_u, b_u, p, d, fallback)
+
+
+def _riccati_test(t_u, b_u, p: float, d: int, method: str) -> StabilityTest:
+    ok, info, _, _ = stabilizable(t_u, b_u, p, d)
+    if ok:
+        return StabilityTest(True, p, method, radius=float(info))
+    return StabilityTest(False if info is True else None, p, method)
 
 
 def collatz_wielandt_lower_bound(A_h, B_h, p: float, d: int, X) -> float:

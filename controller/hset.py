@@ -35,7 +35,7 @@ import numpy as np
 
 import controller.dropout_limit as dropout_limit
 from controller.discretize import discretize
-from controller.dropout_limit import p_max, p_max_decoupled, unstable_part
+from controller.dropout_limit import p_max, p_max_decoupled
 from pathsim.distributions import DelayDistribution, dropout_probability
 from sdnloop.errors import InputError
 from sdnloop.matrices import check_shape, parse_matrix
@@ -94,6 +94,7 @@ class MarginEvaluator:
         self.evaluations = 0
         self.methods: set[str] = set()
         self.undecided: list[tuple[int, float]] = []  # (d, h) the certified test could not decide
+        self._hints: dict[int, dropout_limit.TestHint] = {}  # d -> what the last test at this d found
 
     def verdict(self, h: float, d: int) -> Verdict:
         self.evaluations += 1
@@ -116,27 +117,15 @@ class MarginEvaluator:
             if np.all(np.abs(np.diag(a_h)) < 1.0):
                 return Verdict(True, pm - p, p, "trivial-stable")
             return Verdict(p < pm, pm - p, p, "decoupled (Theorem 4)")
-        t_u, b_u, _ = unstable_part(a_h, b_h)
-        if t_u.shape[0] == 0:
+        # None = undecided (p within rounding of p_max, or budgets exhausted): "p < p_max" is not
+        # established, so the point counts as not stabilizable. The boundary found at the last h for this
+        # d starts the next test's Newton (neighbouring h have nearby boundary eigenvectors).
+        test = dropout_limit.certified_test(a_h, b_h, p, d, hint=self._hints.get(d))
+        if test.hint is not None:
+            self._hints[d] = test.hint
+        if test.method == "trivial-stable":
             return Verdict(True, 1.0 - p, p, "trivial-stable")
-        # None = undecided (p within rounding of p_max, or the iteration budget ran out near h = 0):
-        # "p < p_max" is not established, so the point counts as not stabilizable
-        yes = certified_stabilizable(t_u, b_u, p, d)
-        return Verdict(yes is True, None, p, "certified test", yes is None)
-
-
-def certified_stabilizable(a_h: np.ndarray, b_h: np.ndarray, p: float, d: int) -> bool | None:
-    """The design core's certified verdict at one p: True, False, or None (undecided).
-
-    Uses ``dropout_limit.bellman_verdict`` when present (certificates both ways), otherwise
-    ``dropout_limit.stabilizable`` (a gain with radius < 1, or a certified "no").
-    """
-    if hasattr(dropout_limit, "bellman_verdict"):
-        return dropout_limit.bellman_verdict(a_h, b_h, p, d).stabilizable
-    ok, info, *_ = dropout_limit.stabilizable(a_h, b_h, p, d)
-    if ok:
-        return True
-    return False if info is True else None
+        return Verdict(test.stabilizable is True, None, p, "certified test", test.stabilizable is None)
 
 
 def _is_diagonal(m: np.ndarray) -> bool:

@@ -138,6 +138,13 @@ def _sym(x: np.ndarray) -> np.ndarray:
     return 0.5 * (x + x.T)
 
 
+def kron_self(m: np.ndarray) -> np.ndarray:
+    """``np.kron(m, m)`` (so ``vec(M' X M) = kron_self(M') vec(X)`` for row-major vec), without
+    numpy's generic kron overhead, which dominates for the small n of the unstable parts."""
+    r, c = m.shape
+    return (m[:, None, :, None] * m[None, :, None, :]).reshape(r * r, c * c)
+
+
 class _Stein:
     """Solves ``X = acl' X acl + c`` for many right-hand sides with one Schur decomposition.
 
@@ -182,12 +189,13 @@ def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: n
     """
     if method not in ("auto", "stein", "dense"):
         raise ValueError(f"method: expected 'auto', 'stein' or 'dense', got {method!r}")
-    if np.max(np.abs(eigvals(acl))) >= 1.0:
-        raise LinAlgError("mean closed loop is not Schur stable")
     n = acl.shape[0]
-    if method == "dense" or (method == "auto" and n <= DENSE_LYAPUNOV_MAX_N):
-        # vec(A' X A) = kron(A', A') vec(X) for row-major vec
-        op = np.eye(n * n) - np.kron(acl.T, acl.T) - weight * np.kron(noise.T, noise.T)
+    dense = method == "dense" or (method == "auto" and n <= DENSE_LYAPUNOV_MAX_N)
+    # numpy's eigvals: scipy's wrapper costs more than the whole dense solve for small n
+    if np.max(np.abs(np.linalg.eigvals(acl) if dense else eigvals(acl))) >= 1.0:
+        raise LinAlgError("mean closed loop is not Schur stable")
+    if dense:
+        op = np.eye(n * n) - kron_self(acl.T) - weight * kron_self(noise.T)
         return _sym(np.linalg.solve(op, np.asarray(c, dtype=float).ravel()).reshape(n, n))
     stein = _Stein(acl)
     x0 = stein(c)
@@ -270,7 +278,7 @@ def _operator_radius(acl: np.ndarray, noise: np.ndarray, c: float) -> float:
     n = acl.shape[0]
     if n <= 20:
         # vec(A' X A) = kron(A', A') vec(X) for row-major vec
-        op = np.kron(acl.T, acl.T) + c * np.kron(noise.T, noise.T)
+        op = kron_self(acl.T) + c * kron_self(noise.T)
         return float(np.max(np.abs(np.linalg.eigvals(op))))
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
 
