@@ -38,6 +38,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("record", "controller", "pathsim", "actuator", "plant")
+SUMMARY_FIELDS = ("cpu_s", "cpu_share", "rss_mib", "max_rss_mib", "stopped_early")
 
 SCENARIO = """\
 A = [[0.25]]
@@ -196,9 +197,12 @@ def loop_figures(log: Path, loop: str, steps: int, m: int, d: int, time_scale: f
         "apply_error_median_us": float(np.median(err) * 1e6) if err.size else None,
         "apply_error_p99_us": float(np.percentile(err, 99) * 1e6) if err.size else None,
         "apply_error_max_us": float(err.max() * 1e6) if err.size else None,
-        "services": {n: {k: s.get(k) for k in ("cpu_share", "rss_mib", "max_rss_mib")}
-                     for n, s in summaries.items()},
+        "services": {n: {k: s.get(k) for k in SUMMARY_FIELDS} for n, s in summaries.items()},
+        "actuator_counts": summaries.get("actuator", {}).get("counts"),
     }
+    cpu = [s.get("cpu_s") for s in summaries.values()]
+    # CPU the loop's services spent per period: times 1/h, what the loop asks of the machine
+    figures["cpu_ms_per_step"] = sum(cpu) * 1e3 / steps if all(c is not None for c in cpu) else None
     figures["ok"] = bool(run.complete and figures["log_loop_id"] == loop and not foreign_inputs
                          and not wrong_loop and not duplicate_commands and not gaps and not short)
     return figures
@@ -302,6 +306,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     figures["no_lost_records"] = all(e.get("lost_records") == {"seq_gaps": {}, "short_topics": {}}
                                      for e in per_loop.values())
     figures["worst_late_fraction"] = max(late) if late else None
+    per_step = [e.get("cpu_ms_per_step") for e in per_loop.values()]
+    if per_step and all(v is not None for v in per_step):
+        # cores the loops need at this h; above the machine's cores, deadlines cannot be kept
+        figures["cpu_cores_demanded"] = round(sum(per_step) / args.h_ms, 3)
+        figures["cpu_cores_available"] = os.cpu_count()
     figures["worst_apply_error_median_us"] = max(med) if med else None
     figures["worst_apply_error_p99_us"] = max(p99) if p99 else None
     figures["bench_wall_s"] = round(time.monotonic() - t_bench, 1)
