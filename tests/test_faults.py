@@ -419,10 +419,10 @@ def test_watchdog_alarms_after_n_dropouts_and_applies_the_safe_input(live):
 # -- HMAC: forged and replayed copies over Zenoh ---------------------------------------------------
 
 def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_running(live):
-    loop = live(steps=300, seed=2)
+    loop = live(steps=1150, seed=2)  # long enough to replay a copy from beyond the 1000-period window
     loop.start_all()
     captured: list[bytes] = []
-    injected: dict[str, list[int]] = {"unsigned": [], "bad_mac": [], "duplicate": []}  # the k of each
+    injected: dict[str, list[int]] = {"unsigned": [], "bad_mac": [], "duplicate": [], "decided": []}
     with loop.session() as s:
         def capture(sample: zenoh.Sample) -> None:  # genuine copies only (not our own forgeries)
             data = sample.payload.to_bytes()
@@ -447,12 +447,19 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
                 injected["duplicate"].append(decode_command(replay).k)
             time.sleep(5 * TIME_SCALE)
         sub.undeclare()
+        # a genuine copy replayed once its k lies outside the actuator's window: "decided"
+        oldest = captured[0]
+        k_old = decode_command(oldest).k
+        loop.sleep_until_model(k_old + 1000 + 20)
+        pubs[decode_command(oldest).flow].put(oldest)
+        injected["decided"].append(k_old)
     summaries = loop.finish_all()
     act = summaries["actuator"]
     assert act["decided"] == loop.steps
     assert act["counts"]["unsigned"] == len(injected["unsigned"]) > 10
     assert act["counts"]["bad_mac"] == len(injected["bad_mac"]) > 10
     assert act["counts"]["duplicate"] == len(injected["duplicate"]) >= 10
+    assert act["counts"]["decided"] == 1
 
     run = read_run(loop.out)
     rejects = run.records("/actuator/reject")
@@ -463,6 +470,7 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
     assert sorted(by_reason["unsigned"]) == sorted(injected["unsigned"])
     assert sorted(by_reason["bad_mac"]) == sorted(injected["bad_mac"])
     assert sorted(by_reason["duplicate"]) == sorted(injected["duplicate"])
+    assert by_reason["decided"] == injected["decided"]
     # Nothing forged was applied: every applied input is the controller's own command.
     commands = {c.k: c.u for c in run.records("/controller/command")}
     applies = run.records("/actuator/apply")
