@@ -134,3 +134,14 @@ def test_live_sweep_on_a_tiny_grid(tmp_path):
     row = json.loads(out.stdout)["rows"][0]
     assert row.get("check_ok") is True, row
     assert 0.0 < row["dropout_rate"] < 0.4
+
+
+def test_point_scenario_round_trips_through_toml():
+    """--live hands each point to `sdnloop demo` as a TOML file: it must read back as the same scenario."""
+    import tomllib
+
+    from sdnloop.offline.sweep import scenario_toml
+
+    sc = apply_point(scenario_from_dict({**PAPER, "run": {"process_noise": 0.1, "loop": "a-b"}}),
+                     {"rbar": 0.7, "h": 0.3, "flow1.rate": 0.2})
+    assert scenario_from_dict(tomllib.loads(scenario_toml(sc))) == sc

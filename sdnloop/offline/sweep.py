@@ -253,11 +253,21 @@ def scenario_toml(sc: Scenario) -> str:
         raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
     raw = sc.model_dump(mode="json")
-    lines = [f"{k} = {val(v)}" for k, v in raw.items() if k not in ("flows", "run") and v is not None]
-    lines.append("[run]")
-    lines += [f"{k} = {val(v)}" for k, v in raw["run"].items() if v is not None]
-    for flow in raw["flows"]:
-        lines += ["[[flows]]", f"delay = {val(flow['delay'])}"]
+
+    def is_tables(v) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    # plain keys first (TOML puts every key after a [table] header into that table)
+    lines = [f"{k} = {val(v)}" for k, v in raw.items()
+             if v is not None and not isinstance(v, dict) and not is_tables(v)]
+    for k, v in raw.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items() if vv is not None]
+        elif is_tables(v):
+            for item in v:
+                lines.append(f"[[{k}]]")
+                lines += [f"{kk} = {val(vv)}" for kk, vv in item.items() if vv is not None]
     return "\n".join(lines) + "\n"
 
 
