@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import numpy as np
 import zenoh
@@ -30,6 +29,7 @@ from sdnloop.runtime import (
     check_not_started,
     fetch_t0,
     log_source,
+    startup_budget,
     wait_until,
 )
 from sdnloop.session import control_publisher
@@ -68,7 +68,7 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
         record(arrival)
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
-    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[apply_pub])
     if not cfg.options.get("join"):
         check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"m": sc.m, "d": sc.d, "h": sc.h, "authenticated": cfg.key is not None,

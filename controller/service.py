@@ -25,7 +25,16 @@ from sdnloop.clock import WallClock
 from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
 from sdnloop.offline.loop_setup import loop_setup
-from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0, log_source
+from sdnloop.runtime import (
+    LiveConfig,
+    ServiceLog,
+    StopFlag,
+    Usage,
+    check_not_started,
+    fetch_t0,
+    log_source,
+    startup_budget,
+)
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, compute_mac, decode_state, flow_tx_key, state_key
 
@@ -134,7 +143,7 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
             done.set()
 
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)
-    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=pubs)
     if not cfg.options.get("join"):
         check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"K": K.tolist(), "p_model": law.p_model, "gain": law.gain_source},

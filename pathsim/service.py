@@ -18,7 +18,6 @@ carries: the actuator rejects it), and counted.
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import zenoh
@@ -26,7 +25,16 @@ import zenoh
 from pathsim.shaper import ShapeDecision, Shaper
 from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT, flow_topic
-from sdnloop.runtime import LiveConfig, ServiceLog, StopFlag, Usage, check_not_started, fetch_t0, log_source
+from sdnloop.runtime import (
+    LiveConfig,
+    ServiceLog,
+    StopFlag,
+    Usage,
+    check_not_started,
+    fetch_t0,
+    log_source,
+    startup_budget,
+)
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, decode_command, flow_of_key, flow_rx_key
 
@@ -90,7 +98,7 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
         log.emit(flow_topic(flow), k=d.k, flow=flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out)
 
     sub = session.declare_subscriber(f"sdnloop/{cfg.loop}/flow/*/tx", on_copy)
-    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=list(pubs.values()))
     if not cfg.options.get("join"):
         check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"flows": flows, "delays": [sc.flows[i - 1].delay for i in flows]}, t=clock.now())

@@ -332,14 +332,16 @@ def summary_text(s: dict) -> str:
     lines = [
         f"sdnloop demo: {s['steps']} steps of {s['scenario']}",
         f"  dropouts      {s['dropouts']}/{s['steps']} = {s['dropout_rate']:.4f}; "
+        if s["steps"] else "  dropouts      none decided; "
         f"theory p = {s['p_theory']:.4f}, "
         f"{s['confidence']:.1%} interval [{lo:.4f}, {hi:.4f}] "
         f"({'consistent' if s['dropouts_consistent'] else 'INCONSISTENT'})",
         f"  theory        p_max = {s['p_max']:.4f}: {verdict}; gain {s['gain']} ({s['gain_source']}): "
         f"{ms}, radius {s['ms_radius']:.4f}",
         f"  final state   x_{s['samples'] - 1} = {s['x_final']}",
-        f"  apply error   median {s['apply_error_wall_us']['median']:.0f} us, "
-        f"p99 {s['apply_error_wall_us']['p99']:.0f} us (wall)",
+        "  apply error   " + (f"median {s['apply_error_wall_us']['median']:.0f} us, "
+                               f"p99 {s['apply_error_wall_us']['p99']:.0f} us (wall)"
+                               if s["steps"] else "no deadline reached"),
         f"  rejections    {s['rejections']}; log {s['log']}"
         + ("" if s["log_complete"] else " (incomplete)")
         + (f"; sequence gaps {s['seq_gaps']}" if s["seq_gaps"] else ""),

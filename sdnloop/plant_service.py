@@ -32,6 +32,7 @@ from sdnloop.runtime import (
     Usage,
     check_not_started,
     serve_t0,
+    startup_budget,
     wait_until,
 )
 from sdnloop.session import control_publisher
@@ -77,7 +78,7 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
 
     pub = control_publisher(session, state_key(cfg.loop))
     sub = session.declare_subscriber(APPLY_KEY.format(loop=cfg.loop), on_apply)
-    log.wait_for_recorder(t0 - time.time() - 0.2, stop)  # leave time to start before t0
+    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[pub])
     check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"t0": t0, "steps": cfg.steps}, t=clock.now())
     last = cfg.steps + sc.d

@@ -157,14 +157,26 @@ class ServiceLog:
         with self._lock:
             return {t: self._emitted.get(t, 0) for t in topics}
 
-    def wait_for_recorder(self, timeout_s: float, stop: StopFlag) -> bool:
-        """Wait until a recorder subscribes to this stream (so early records are not lost)."""
+    def wait_for_recorder(self, timeout_s: float, stop: StopFlag, others: list | None = None) -> bool:
+        """Wait until a recorder subscribes to this stream (so early records are not lost) and every
+        publisher in ``others`` has a subscriber (the next service of the loop is there); False if
+        ``timeout_s`` passed first, which is recorded as a ``not_connected`` event."""
+        pubs = [self._pub, *(others or [])]
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not stop.is_set():
-            if self._pub.matching_status.matching:
+            if all(p.matching_status.matching for p in pubs):
                 return True
             stop.wait(0.01)
-        return False
+        missing = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
+        if missing and not stop.is_set():
+            self.event("not_connected", {"no_subscriber_yet": missing})
+        return not missing
+
+
+def startup_budget(t0: float, cfg: LiveConfig) -> float:
+    """Wall seconds a service may spend connecting before it must be ready: until shortly before
+    ``t0``, or (joining a run in progress) two seconds."""
+    return 2.0 if cfg.options.get("join") else t0 - time.time() - 0.2
 
 
 def log_source(name: str, cfg: LiveConfig) -> str:
