@@ -299,6 +299,7 @@ def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]
     return {"measured": {"decaying": "stable", "growing": "unstable"}.get(observed, "inconclusive"),
             "dropout_rate": checks["dropout_rate"].extra.get("rate"),
             "check_ok": all(c.ok for c in checks.values()),
+            "checks_failed": " ".join(n for n, c in checks.items() if not c.ok),
             "log": str(log)}
 
 
