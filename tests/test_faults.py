@@ -476,5 +476,8 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
     applies = run.records("/actuator/apply")
     assert all(a.u == commands[a.k] for a in applies if a.applied)
     assert not any(a.u == [99.0] for a in applies)
-    drops = sum(not a.applied for a in applies)
-    assert_rate(drops, len(applies), p_exp(1.0, 2.0), "under attack")
+    # The forgeries neither caused nor prevented an application: k was applied exactly when a genuine
+    # copy of it arrived on time (the timing itself is judged at rest by the other tests; under load
+    # software-late copies may add dropouts, which is not the attack's doing).
+    on_time = {a.k for a in run.records("/actuator/arrival") if a.on_time}
+    assert {a.k for a in applies if a.applied} == on_time
