@@ -366,12 +366,18 @@ def _newton_on_boundary(hom: _Homogeneous, x, p: float, max_steps: int = 40):
         jac[-1, :n * n] = eye_n.ravel()
         rhs = -np.concatenate([resid.ravel(), [np.trace(x) - 1.0]])
         step = np.linalg.lstsq(jac, rhs, rcond=None)[0]
-        x = x + step[:-1].reshape(n, n)
+        # damped when the step would leave 0 < p < 1 (p is close to 1 for small h, to 0 for large h)
+        scale = 1.0
+        while not 0.0 < p + scale * step[-1] < 1.0:
+            scale *= 0.5
+            if scale < 1e-12:
+                return None
+        x = x + scale * step[:-1].reshape(n, n)
         x = 0.5 * (x + x.T)
-        p = p + step[-1]
-        if not (0.0 < p < 1.0 and np.all(np.isfinite(x))):
+        p = p + scale * step[-1]
+        if not np.all(np.isfinite(x)):
             return None
-        if np.linalg.norm(step) < 1e-13:
+        if scale * np.linalg.norm(step) < 1e-13:
             break
     resid = hom.apply(hom.gain(x, p), p, x) - x
     w = np.linalg.eigvalsh(x)
@@ -428,6 +434,24 @@ def _upper_bound_at(hom: _Homogeneous, x, p: float) -> float:
     return bound if x_p is None else max(bound, hom.lower_bound(x_p, p))
 
 
+def _mode_starts(t_u: np.ndarray, count: int = 4) -> list[np.ndarray]:
+    """PSD starting points ``Re(w w^H)`` from the left eigenvectors ``w`` of the unstable block, largest
+    modulus first: when one mode decides p_max, the boundary eigenvector is close to its own."""
+    vals, vecs = np.linalg.eig(t_u.T)
+    order = np.argsort(-np.abs(vals))
+    starts, seen = [], []
+    for i in order:
+        if any(abs(vals[i] - np.conj(v)) < 1e-12 * max(1.0, abs(v)) for v in seen):
+            continue  # the conjugate of a mode already taken gives the same start
+        seen.append(vals[i])
+        w = vecs[:, i]
+        x = np.outer(w.real, w.real) + np.outer(w.imag, w.imag)
+        starts.append(x / np.trace(x))
+        if len(starts) == count:
+            break
+    return starts
+
+
 def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None, thorough: bool = False):
     """``(X, p, steps)`` on the boundary ``T_p(X) = X``, or None.
 
@@ -449,9 +473,10 @@ def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None, thorough:
             def gap(q, x=x):
                 return np.trace(hom.apply(hom.gain(x, q), q, x)) - 1.0
 
-            if gap(1e-12) >= 0 or gap(1 - 1e-9) <= 0:
+            # p_max can be far below 1e-10 for large h (and within 1e-6 of 1 for small h)
+            if gap(1e-300) >= 0 or gap(1 - 1e-12) <= 0:
                 return None
-            p = brentq(gap, 1e-12, 1 - 1e-9, xtol=1e-13)
+            p = brentq(gap, 1e-300, 1 - 1e-12, xtol=1e-300)
             for _ in range(25 if thorough else 0):
                 y = hom.apply(hom.gain(x, p), p, x)
                 x = y / np.trace(y)
@@ -460,9 +485,20 @@ def _boundary(hom: _Homogeneous, x_start, hint_p: float | None = None, thorough:
         return None
 
 
+def _boundaries(hom: _Homogeneous, p0, x_hint=None, p_hint: float | None = None):
+    """Boundary estimates ``(X, p*, steps)`` (or None), cheapest first: from a hint; the smallest p*
+    over the quick starts (the p = 0 solution and the dominant modes' own eigenvectors; every PSD
+    boundary has p* >= p_max, so the smallest is the best); the thorough start."""
+    if x_hint is not None and p_hint is not None:
+        yield _boundary(hom, x_hint, p_hint)
+    quick = [f for f in (_boundary(hom, start) for start in [p0, *_mode_starts(hom.a)]) if f is not None]
+    yield min(quick, key=lambda f: f[1]) if quick else None
+    yield _boundary(hom, p0, thorough=True)
+
+
 def _boundary_by_newton(t_u, b_u, d, tol, p_solution):
-    """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method, starting from the Riccati
-    solution at p = 0 (quick start, then the thorough one if the quick boundary cannot be certified);
+    """Solve ``T_p(X) = X, tr X = 1`` for ``(X, p)`` by Newton's method from the starts of
+    :func:`_boundaries` (the next one when a boundary cannot be certified);
     then certify ``[p - delta, p + delta]``: the upper end by a Collatz-Wielandt bound, the lower end
     by a gain with radius < 1 (a minimiser at X, or Lemma 1's gain reached by :func:`_riccati_chain`).
     Returns None when no start works, so the caller falls back to bisection;
@@ -472,11 +508,11 @@ def _boundary_by_newton(t_u, b_u, d, tol, p_solution):
     if n > 20 or b.shape[1] == 0:
         return None
     hom = _Homogeneous(t_u, b, d)
-    estimate = None
-    for thorough in (False, True):
-        found = _boundary(hom, p_solution, thorough=thorough)
-        if found is None:
+    estimate, tried = None, []
+    for found in _boundaries(hom, p_solution):
+        if found is None or any(abs(found[1] - q) <= 1e-13 for q in tried):
             continue
+        tried.append(found[1])
         out = _certify_bracket(hom, t_u, b_u, d, tol, p_solution, *found)
         if out[0] == "certified":
             return out
@@ -535,8 +571,9 @@ class StabilityTest:
     ``stabilizable``: True (a gain with mean-square radius ``radius`` < 1), False (``bound``: every
     gain has mean-square radius >= bound, a Collatz-Wielandt bound > 1, or no input reaches an
     unstable mode), None (undecided: p within rounding of p_max, or budgets exhausted). ``boundary``:
-    the estimate of p_max used (None if none was computed); ``hint``: starting points for the test of
-    a nearby plant (:class:`TestHint`).
+    the estimate of p_max used (None if none was computed); ``gain``: with True, the certifying gain
+    (q x n, on the predicted state of the whole plant, zero on the stable modes); ``hint``: starting
+    points for the test of a nearby plant (:class:`TestHint`).
     """
 
     stabilizable: bool | None
@@ -545,6 +582,7 @@ class StabilityTest:
     radius: float | None = None
     bound: float | None = None
     boundary: float | None = None
+    gain: np.ndarray | None = None
     hint: TestHint | None = None
 
 
@@ -589,9 +627,9 @@ def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) 
     b_r, _ = _compress_inputs(b_u)
     if p >= 1.0 or b_r.shape[1] == 0:  # no input ever reaches the unstable modes: radius rho_u^2 >= 1
         return StabilityTest(False, p, "no input", bound=rho_u * rho_u)
-    if n_u > 20:
-        return _riccati_test(t_u, b_u, p, d, "Riccati test")
     z_u = z[:, a.shape[0] - n_u:]
+    if n_u > 20:
+        return _riccati_test(t_u, b_u, z_u, p, d, "Riccati test")
     hom = _Homogeneous(t_u, b_r, d)
     hint = hint or TestHint()
 
@@ -601,8 +639,9 @@ def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) 
     def out(m):
         return z_u @ m @ z_u.T
 
-    def yes(radius, riccati, method, p_star=hint.p_star, x=hint.x):
-        return StabilityTest(True, p, method, radius=radius, boundary=p_star,
+    def yes(radius, riccati, k_u, method, p_star=hint.p_star, x=hint.x):
+        # the lifted gain [0, K_u] Z' gives the whole loop the radius max(radius, rho(T_s)^2)
+        return StabilityTest(True, p, method, radius=radius, boundary=p_star, gain=k_u @ z_u.T,
                              hint=TestHint(x, p_star, out(riccati)))
 
     def no(bound, method, p_star=hint.p_star, x=hint.x):
@@ -617,7 +656,7 @@ def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) 
         if found is not None:
             radius = _radius_of(t_u, b_u, d, p, found[1])
             if radius < 1.0:
-                return yes(radius, found[0], "Newton-Kleinman from a nearby solution")
+                return yes(radius, found[0], found[1], "Newton-Kleinman from a nearby solution")
     if x_hint is not None and hint.p_star is not None and p > hint.p_star:
         x_p = _eigen_at(hom, x_hint, p)
         bound = -np.inf if x_p is None else hom.lower_bound(x_p, p)
@@ -625,39 +664,43 @@ def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) 
             return no(bound, "Collatz-Wielandt near a nearby boundary eigenvector")
     p0 = _p0_solution(t_u, b_u, d)
     if p0 is None:
-        return _riccati_test(t_u, b_u, p, d, "Riccati test")
+        return _riccati_test(t_u, b_u, z_u, p, d, "Riccati test")
     if rho_u <= 1.0 + 1e-12:  # marginal modes only: p_max = 1
         chain = _riccati_chain(t_u, b_u, d, p, 1.0, p0)
         if chain is not None and chain[0] < 1.0:
-            return yes(chain[0], chain[2], "Riccati continuation", 1.0, None)
-        return _riccati_test(t_u, b_u, p, d, "Riccati test")
-    fallback = "Riccati test"
-    for thorough in (False, True):
-        found = _boundary(hom, p0 if thorough or x_hint is None else x_hint,
-                          None if thorough or x_hint is None else hint.p_star, thorough=thorough)
-        if found is None:
+            return yes(chain[0], chain[2], chain[1], "Riccati continuation", 1.0, None)
+        return _riccati_test(t_u, b_u, z_u, p, d, "Riccati test")
+    fallback, tried = "Riccati test", []
+    for found in _boundaries(hom, p0, x_hint, hint.p_star):
+        if found is None or any(abs(found[1] - q) <= 1e-13 for q in tried):
             continue
         x, p_star, _ = found
+        tried.append(p_star)
         x_out = out(x)
         if p > p_star:  # p_star >= p_max for any PSD boundary eigenvector: look for a "no"
             bound = _upper_bound_at(hom, x, p)
             if bound > 1.0:
                 return no(bound, "Collatz-Wielandt at the boundary eigenvector", p_star, x_out)
-            fallback = f"Riccati test (boundary estimate {p_star:.12g} gave no certificate)"
-            break
-        if p < p_star:
+        elif p < p_star:
             chain = _riccati_chain(t_u, b_u, d, p, p_star, p0)
             if chain is not None and chain[0] < 1.0:
-                return yes(chain[0], chain[2], "Riccati continuation", p_star, x_out)
-        # no gain found below p_star: it may be a non-dominant boundary; the thorough start next
-        fallback = f"Riccati test (boundary estimate {p_star:.12g} gave no certificate)"
-    return _riccati_test(t_u, b_u, p, d, fallback)
+                return yes(chain[0], chain[2], chain[1], "Riccati continuation", p_star, x_out)
+        # no certificate: p within rounding of p_star, or p_star is a non-dominant boundary
+        estimates = ", ".join(f"{q:.12g}" for q in tried)
+        fallback = f"Riccati test (boundary estimates {estimates} gave no certificate)"
+    if not tried:  # no boundary found: the eigenvector of T_p itself, from the same quick starts
+        for start in [p0 / np.trace(p0), *_mode_starts(t_u)]:
+            x_p = _eigen_at(hom, start, p)
+            bound = -np.inf if x_p is None else hom.lower_bound(x_p, p)
+            if bound > 1.0:
+                return no(bound, "Collatz-Wielandt at the eigenvector of T_p")
+    return _riccati_test(t_u, b_u, z_u, p, d, fallback)
 
 
-def _riccati_test(t_u, b_u, p: float, d: int, method: str) -> StabilityTest:
-    ok, info, _, _ = stabilizable(t_u, b_u, p, d)
+def _riccati_test(t_u, b_u, z_u, p: float, d: int, method: str) -> StabilityTest:
+    ok, info, k_u, _ = stabilizable(t_u, b_u, p, d)
     if ok:
-        return StabilityTest(True, p, method, radius=float(info))
+        return StabilityTest(True, p, method, radius=float(info), gain=k_u @ z_u.T)
     return StabilityTest(False if info is True else None, p, method)
 
 

@@ -131,3 +131,84 @@ def test_uncontrollable_unstable_mode_gives_zero():
     assert res.p_max == 0.0
     assert "uncontrollable" in res.note
     assert p_max_scalar(1.5, 0.0, 2) == 0.0
+
+
+# --------------------------------------------------------------------------- the per-p certified test
+
+
+def _similar_decoupled(modes, h, t=((1.0, 0.5), (0.3, 1.0))):
+    """A = T diag(modes) T^-1, B = T: decoupled in modal coordinates, coupled in these (Theorem 4)."""
+    t = np.array(t)
+    return discretize(t @ np.diag(modes) @ np.linalg.inv(t), t, h)
+
+
+def _assert_certificate(test, a_h, b_h, p, d, near_gains=()):
+    """True: the returned gain, checked on the exact augmented-state second moment (independent of the
+    design core); False: a Collatz-Wielandt bound > 1, and no gain of a small family (random ones and
+    ``near_gains``, e.g. a certified gain from just below the boundary) gets below 1."""
+    from controller.second_moment import mean_square_radius
+
+    for k in near_gains:
+        assert mean_square_radius(a_h, b_h, k, p, d) > 1.0
+    assert test.stabilizable is not None, test.method
+    if test.stabilizable:
+        assert test.radius < 1.0
+        assert mean_square_radius(a_h, b_h, test.gain, p, d) < 1.0
+    else:
+        assert test.bound > 1.0
+        rng = np.random.default_rng(0)
+        for k in rng.standard_normal((20, *b_h.T.shape)):
+            assert mean_square_radius(a_h, b_h, k, p, d) > 1.0
+
+
+@pytest.mark.parametrize("A,B,h,d", [
+    ([[0.3, 1.0], [0.0, 0.2]], [[0.0], [1.0]], 0.5, 2),       # coupled, one input
+    ([[0.2, 1.0], [-1.0, 0.2]], [[0.0], [1.0]], 0.5, 2),      # complex pair
+    ([[0.2, 1.0, 0.0], [0.0, 0.1, 1.0], [0.3, 0.0, -0.4]], [[0.0], [0.0], [1.0]], 0.3, 3),
+])
+def test_certified_test_agrees_with_p_max_either_side(A, B, h, d):
+    from controller.dropout_limit import certified_test
+
+    a_h, b_h = discretize(A, B, h)
+    res = p_max(a_h, b_h, d)
+    below = certified_test(a_h, b_h, res.lower - 1e-4, d)
+    assert below.stabilizable is True, below.method
+    _assert_certificate(below, a_h, b_h, res.lower - 1e-4, d)
+    above = certified_test(a_h, b_h, res.upper + 1e-4, d)
+    assert above.stabilizable is False, above.method
+    # the gain that works just below the boundary fails just above it
+    _assert_certificate(above, a_h, b_h, res.upper + 1e-4, d, near_gains=[below.gain])
+
+
+@pytest.mark.parametrize("h,d", [(2e-6, 1), (2e-6, 2), (1e-3, 1), (1e-3, 2), (0.5, 3), (1.9, 8)])
+def test_certified_test_small_and_large_h_against_theorem_4(h, d):
+    """Small h (A_h close to I, p and p_max within 1e-6 of 1) and large h (p_max far below 1e-10):
+    the verdict at the dropout rate of two exp(0.2) flows matches Theorem 4 for the modes 0.25, 0.1."""
+    from controller.dropout_limit import certified_test
+
+    a_h, b_h = _similar_decoupled([0.25, 0.1], h)
+    p = float(np.exp(-0.4 * d * h))
+    expected = p < min(p_max_scalar(np.exp(m * h), 1.0, d) for m in (0.25, 0.1))
+    test = certified_test(a_h, b_h, p, d)
+    assert test.stabilizable is expected, test.method
+    _assert_certificate(test, a_h, b_h, p, d)
+
+
+def test_certified_test_hint_from_a_nearby_plant():
+    """A hint only starts the search: from the neighbour's hint the verdict and its certificate stand,
+    also when the neighbour was on the other side of the boundary."""
+    from controller.dropout_limit import certified_test
+
+    A, B, d = [[0.3, 1.0], [0.0, 0.2]], [[0.0], [1.0]], 2
+    flows_p = lambda h: float(np.exp(-1.0 * d * h))  # noqa: E731 - two exp(0.5) flows
+    prev = None
+    verdicts = []
+    for h in (0.40, 0.45, 0.49, 0.51, 0.55, 0.49, 0.40):
+        a_h, b_h = discretize(A, B, h)
+        test = certified_test(a_h, b_h, flows_p(h), d, hint=prev)
+        cold = certified_test(a_h, b_h, flows_p(h), d)
+        assert test.stabilizable == cold.stabilizable
+        _assert_certificate(test, a_h, b_h, flows_p(h), d)
+        verdicts.append(test.stabilizable)
+        prev = test.hint
+    assert verdicts == [True, True, True, False, False, True, True]  # the d = 2 edge is h = 0.49874

@@ -137,6 +137,7 @@ def test_coupled_plant_edge_checked_on_the_exact_augmented_second_moment():
     A, B = np.array([[0.3, 1.0], [0.0, 0.2]]), np.array([[0.0], [1.0]])
     flows = exponential_flows("0.5,0.5")
     res = stabilizable_h_set(A, B, flows, d_max=2, h_max=1.0, grid=6)
+    assert res.undecided == []
     assert res.by_d[1] == []
     (lo, edge), = res.by_d[2]
     assert lo == 0.0 and 0.3 < edge < 0.7
@@ -151,3 +152,19 @@ def test_coupled_plant_edge_checked_on_the_exact_augmented_second_moment():
             assert mean_square_radius(a_h, b_h, sol.K, p, 2) < 1.0
     inside, outside = radii[0.9 * edge], radii[1.1 * edge]
     assert inside < 1.0 < outside
+
+
+def test_two_unstable_modes_default_grid_every_point_decided():
+    """Both modes unstable (A = T diag(0.25, 0.1) T^-1, B = T): on the default grid, down to
+    h = 1e-6 h_max (A_h within 1e-6 of I), every point gets a certificate, and each d's set is
+    (0, edge) with the edge of the dominant mode's scalar answer (Theorem 4)."""
+    T = np.array([[1.0, 0.5], [0.3, 1.0]])
+    A, B = T @ np.diag([0.25, 0.1]) @ np.linalg.inv(T), T
+    res = stabilizable_h_set(A, B, exponential_flows("0.2,0.2"), d_max=6, h_max=1.0)
+    assert res.undecided == [] and res.methods == ["certified test"]
+    for d in range(1, 7):
+        exact = sb.d_intervals(0.25, 0.4, d)
+        assert len(res.by_d[d]) == len(exact), d
+        for (lo, hi), (elo, ehi) in zip(res.by_d[d], exact, strict=True):
+            assert lo == elo == 0.0
+            assert hi == pytest.approx(min(ehi, 1.0), abs=2e-5), d
