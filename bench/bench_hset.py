@@ -1,6 +1,7 @@
 """The exact stabilizable-h set of a scalar plant with exponential delays (``sampling_bounds``: root
-finding per d over a proven d range), the numerical scan of ``hset`` on the same case, and Table I
-and II's exact h_star all at once.
+finding per d over a proven d range), the numerical scan of ``hset`` on the same case, Table I
+and II's exact h_star all at once, and ``hset`` on vector plants (every point a certified test of
+the design core) over the default grid, with the number of points left undecided.
 
     python -m bench.bench_hset [--repeats N]
 """
@@ -11,6 +12,8 @@ import argparse
 import json
 import time
 
+import numpy as np
+
 from controller import sampling_bounds as sb
 from controller.hset import stabilizable_h_set
 from controller.paper import TABLE1, TABLE2
@@ -18,6 +21,13 @@ from pathsim.distributions import exponential_flows
 
 CASE = (0.25, 0.4)  # the worked example with r1 = r2 = 0.2
 HARD_CASE = (0.4, 0.1)  # Table I: the largest d range (best d = 22)
+_T = np.array([[1.0, 0.5], [0.3, 1.0]])
+VECTOR_CASES = {  # name: (A, B, exponential rates); default grid, d <= 10, h <= 2
+    "coupled_2state": ([[0.3, 1.0], [0.0, 0.2]], [[0.0], [1.0]], "0.5,0.5"),
+    "two_unstable_modes": (_T @ np.diag([0.25, 0.1]) @ np.linalg.inv(_T), _T, "0.2,0.2"),
+    "coupled_3state": ([[0.2, 1.0, 0.0], [0.0, 0.1, 1.0], [0.3, 0.0, -0.4]], [[0.0], [0.0], [1.0]],
+                       "0.6,0.6"),
+}
 
 
 def _best_of(fn, repeats: int) -> tuple[float, object]:
@@ -42,6 +52,13 @@ def main(argv: list[str] | None = None) -> dict:
     flows = exponential_flows("0.2,0.2")
     t_scan, scan = _best_of(lambda: stabilizable_h_set(CASE[0], 1.0, flows, d_max=10, h_max=2.0),
                             max(1, r // 2))
+    vector = {}
+    for name, (a, b, rates) in VECTOR_CASES.items():
+        t_vec, res = _best_of(lambda a=a, b=b, rates=rates: stabilizable_h_set(
+            a, b, exponential_flows(rates), d_max=10, h_max=2.0), 1)
+        vector[name] = {"s": t_vec, "evaluations": res.evaluations,
+                        "ms_per_point": 1e3 * t_vec / res.evaluations,
+                        "undecided": len(res.undecided), "h_star": res.h_star}
     figures = {
         "case": {"A": CASE[0], "rbar": CASE[1]},
         "exact_set_ms": 1e3 * t_exact, "h_star": exact.h_star, "d_pieces": len(exact.by_d),
@@ -51,6 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
         "best_d_ms": 1e3 * t_best,
         "hset_scan_scalar_s": t_scan, "hset_scan_evaluations": scan.evaluations,
         "hset_minus_exact_h_star": abs(scan.h_star - exact.h_star),
+        "hset_vector_default_grid": vector,
     }
     print(json.dumps(figures, indent=2))
     return figures
