@@ -212,3 +212,26 @@ def test_certified_test_hint_from_a_nearby_plant():
         verdicts.append(test.stabilizable)
         prev = test.hint
     assert verdicts == [True, True, True, False, False, True, True]  # the d = 2 edge is h = 0.49874
+
+
+def test_p_max_below_every_real_mode_closed_form_and_attained_on_the_bench_plant():
+    """Each real unstable mode w'y is a scalar loop driven by w'Bv, so p_max <= its closed form
+    (necessary for every plant). On the bench plant (A symmetric, 5 inputs) the largest mode's closed
+    form lies inside the certified bracket."""
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        a = rng.standard_normal((4, 4)) * 0.4
+        a_h, b_h = discretize(a, rng.standard_normal((4, 2)), 0.5)
+        lam = np.linalg.eigvals(a_h)
+        real_unstable = [v.real for v in lam if abs(v.imag) < 1e-12 and abs(v) >= 1]
+        res = p_max(a_h, b_h, 2)
+        for v in real_unstable:
+            assert res.lower <= p_max_scalar(v, 1.0, 2) + 1e-12
+    rng = np.random.default_rng(0)  # the plant of bench/bench_design.py
+    u, _ = np.linalg.qr(rng.standard_normal((50, 50)))
+    a, b = u @ np.diag(rng.uniform(-2.0, 0.5, 50)) @ u.T, rng.standard_normal((50, 5))
+    a_h, b_h = discretize(a, b, 0.1)
+    res = p_max(a_h, b_h, 10)
+    assert res.method == "boundary-newton" and res.upper_certified and res.certificate_radius < 1
+    lam = float(np.max(np.abs(np.linalg.eigvals(a_h))))
+    assert res.lower <= p_max_scalar(lam, 1.0, 10) <= res.upper
