@@ -14,12 +14,15 @@ stabilizable ``p`` form an interval ``[0, p_max)``. Two routes, both ending in a
 
 1. Fast path. ``p_max`` is where ``T_p(X) = min_K L_K^p(X)`` (Lemma 1's Riccati map with Q = R = 0,
    ``L_K^p(X) = Acl'X Acl + p(1-p) (A^dBK)'X(A^dBK)``) has the eigenvalue 1 with a PSD eigenvector.
-   Power iteration (with ``p`` re-tuned) gives a start, Newton's method on ``T_p(X) = X, tr X = 1``
-   (derivatives at the minimising gain, by the envelope theorem) converges quadratically. Then the
-   bracket ``[p - delta, p + delta]`` is certified at both ends: the lower end by an explicit gain
-   with mean-square radius < 1; the upper end by a Collatz-Wielandt bound ``T(X) >= lam X``,
-   ``X >= 0`` (singular allowed), ``lam > 1``, which gives ``L_K^j(X) >= lam^j X`` for every gain, so
-   no gain has radius < 1 (the range condition for a singular X is checked to rounding).
+   Newton's method on ``T_p(X) = X, tr X = 1`` (derivatives at the minimising gain, by the envelope
+   theorem) converges quadratically; every PSD solution has ``p >= p_max``, so several starts are
+   tried (the p = 0 solution, the dominant modes' eigenvectors, power iteration with ``p`` re-tuned)
+   and the smallest kept. Then the bracket ``[p - delta, p + delta]`` is certified at both ends: the
+   lower end by an explicit gain with mean-square radius < 1 (Lemma 1's gain, by continuation from
+   p = 0); the upper end by a Collatz-Wielandt bound ``T(X) >= lam X``, ``X >= 0`` (singular
+   allowed), ``lam > 1``, which gives ``L_K^j(X) >= lam^j X`` for every gain, so no gain has radius
+   < 1 (the range condition for a singular X is checked to rounding; X is the eigenvector of T_p at
+   ``p + delta``).
 2. Fallback (when Newton fails or the eigenvector is too ill-conditioned): bisection on ``p`` where
    "yes" means Lemma 1's Riccati (Q = I, R = I) converges with its checks and its gain has radius < 1
    (lower end certified by that gain), and "no" is either a Collatz-Wielandt bound on the Riccati
@@ -27,6 +30,10 @@ stabilizable ``p`` form an interval ``[0, p_max)``. Two routes, both ending in a
 
 ``accuracy`` is the bracket width. The tests check both routes against the scalar closed form,
 Theorem 4 (decoupled plants), each other, and the Riccati on either side of ``p_max``.
+
+One p instead of p_max (``certified_test``, used by ``controller.hset``): the same pieces decide
+``p < p_max`` with a certificate either way (Lemma 1's gain at p, or a Collatz-Wielandt bound at the
+eigenvector of T_p), a boundary estimate only choosing which to look for.
 
 Only the unstable modes matter: in a real Schur basis with the stable eigenvalues first,
 ``A = Z [[T_s, T_su], [0, T_u]] Z'``, the unstable block ``y_u+ = T_u y_u + B_u v + w T_u^d B_u v``

@@ -14,11 +14,13 @@ How each point is decided (all through the design core, never re-derived here):
 * A_h Schur stable: stabilizable for every p (``p_max`` says "trivial-stable");
 * scalar plant: ``p_max`` closed form (Theorem 1);
 * decoupled plant (diagonal A and B): Theorem 4, the minimum of the scalar closed forms;
-* otherwise: the design core's certified test (``controller.dropout_limit``) on the unstable part at
-  ``p = p(dh)`` (a gain with mean-square radius < 1, or a proof that no gain has one). Because the
-  stabilizable dropout rates form an interval ``[0, p_max)``, this is exactly the sign of
-  ``p_max - p``, at one test instead of a whole bisection on p; an undecided test (p within rounding
-  of p_max) counts as not stabilizable.
+* otherwise: the design core's certified test (``controller.dropout_limit.certified_test``) on the
+  unstable part at ``p = p(dh)`` (a gain with mean-square radius < 1, or a Collatz-Wielandt proof
+  that no gain has one). Because the stabilizable dropout rates form an interval ``[0, p_max)``,
+  this is exactly the sign of ``p_max - p``, at one test instead of a whole bisection on p. What one
+  test found (boundary eigenvector, Riccati solution) starts the next test at the same d: the scan
+  and the edge bisections move in small steps of h. An undecided test (p within rounding of p_max)
+  counts as not stabilizable and is listed.
 
 Resolution: an interval narrower than the grid spacing can fall between two grid points and be
 missed; edges are refined to ``edge_tol``. A set that reaches h_max is reported as truncated there,
