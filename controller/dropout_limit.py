@@ -168,8 +168,8 @@ def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-6) -> PmaxR
 
 def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
     t_u, b_u, _ = unstable_part(a, b)
-    ok, rad_lo, _, warm = stabilizable(t_u, b_u, 0.0, d)
-    if not ok:
+    warm = _p0_solution(t_u, b_u, d)  # Lemma 1 at p = 0, the start of every route below
+    if warm is None:
         return PmaxResult(0.0, "bisection", 0.0, 0.0, 0.0, unstable, steps=1,
                           note="not stabilizable even without dropouts (an unstable mode is uncontrollable)")
     if float(np.max(np.abs(np.linalg.eigvals(t_u)))) <= 1.0 + 1e-12:
@@ -204,6 +204,8 @@ def _bisect(a, b, d, unstable, tol, newton: bool = True) -> PmaxResult:
         return PmaxResult(0.5 * (lo + hi), "boundary-newton", hi - lo, lo, hi, unstable, steps=steps,
                           certificate_radius=rad_lo, upper_certified=True, note=note)
     lo, hi, steps, hi_certified = 0.0, 1.0, 1, True  # p = 1: no input ever arrives
+    eye_n, eye_q = np.eye(t_u.shape[0]), np.eye(b_u.shape[1])
+    rad_lo = _radius_of(t_u, b_u, d, 0.0, _Dare(t_u, b_u, eye_n, eye_q, 0.0, d, False).gain(warm))
     while hi - lo > tol and steps < 100:
         mid = 0.5 * (lo + hi)
         ok, rad, _, sol_p = stabilizable(t_u, b_u, mid, d, warm_start=warm)

@@ -383,8 +383,9 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
             solution = None
     tried_standard = False
     while solution is None and iters < max_iter:
-        if iters == 256 and not tried_standard:
-            # slow start: a standard DARE's gain (noise weight frozen) often stabilizes at once
+        if not tried_standard and (iters == 256 or (iters == 0 and a.shape[0] > DENSE_LYAPUNOV_MAX_N)):
+            # slow start (or a large plant, where every value-iteration step costs O(n^3)): a standard
+            # DARE's gain (noise weight frozen) often stabilizes at once
             tried_standard = True
             solution, newton, method = _from_standard_dare(dare, tol)
             if solution is not None:
