@@ -31,6 +31,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from pydantic_core import from_json
+from typing_extensions import TypedDict
 
 from sdnloop.errors import LogError
 
@@ -213,6 +214,24 @@ def schema_bytes(model: type[BaseModel]) -> bytes:
 def record_list_adapter(model: type[BaseModel]) -> TypeAdapter:
     """Validates a JSON array of ``model`` records in one call (the fast path of the reader)."""
     return TypeAdapter(list[model])  # type: ignore[valid-type]
+
+
+@cache
+def row_list_adapter(model: type[BaseModel]) -> TypeAdapter | None:
+    """Validates a JSON array of ``model`` records into plain dicts, by the model's own rules.
+
+    The same fields with the same constraints (``FieldInfo`` carried over), strict, no extra field,
+    no NaN/infinity, as a ``TypedDict``: pydantic builds a dict per record about twice as fast as a
+    model instance, so the reader validates this way and builds models only when asked
+    (``model_construct`` of a validated row equals ``model_validate`` of its JSON). None for models
+    with defaults (a TypedDict would not fill them in); those go through :func:`record_list_adapter`.
+    """
+    fields = model.model_fields
+    if not all(f.is_required() for f in fields.values()):
+        return None
+    row = TypedDict(f"{model.__name__}Row", {n: Annotated[f.annotation, f] for n, f in fields.items()})  # type: ignore[misc]
+    row.__pydantic_config__ = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)  # type: ignore[attr-defined]
+    return TypeAdapter(list[row])  # type: ignore[valid-type]
 
 
 def parse_record(topic: str, data: dict[str, Any] | bytes | BaseModel) -> BaseModel:

@@ -31,6 +31,7 @@ from sdnloop.log.contract import (
     flow_of_topic,
     model_for_topic,
     record_list_adapter,
+    row_list_adapter,
 )
 from sdnloop.log.scan import ScanResult, scan_file
 
@@ -39,21 +40,34 @@ LIBRARY_PREFIX = "sdnloop/"
 
 @dataclass
 class TopicLog:
-    """One topic's records, sorted by log time (ties in file order), with parallel arrays."""
+    """One topic's records, sorted by log time (ties in file order), with parallel arrays.
+
+    ``rows`` are the validated records as they were read: plain dicts for the record models without
+    defaults (see :func:`sdnloop.log.contract.row_list_adapter`), else models. ``records`` (the
+    models) are built from them on first use: ``sdnloop check`` works on columns and never needs them.
+    """
 
     topic: str
     model: type[BaseModel] | None
-    records: list[Any]
+    rows: list[Any] = field(repr=False)
     log_time_ns: np.ndarray
     publish_time_ns: np.ndarray
     sources: list[str]
     payloads: list[bytes] = field(repr=False)
 
     def __len__(self) -> int:
-        return len(self.records)
+        return len(self.rows)
 
     def __iter__(self):
         return iter(self.records)
+
+    @cached_property
+    def records(self) -> list[Any]:
+        """The records as contract models (already validated: built without validating twice)."""
+        if self.model is None or not self.rows or not isinstance(self.rows[0], dict):
+            return list(self.rows)
+        construct = self.model.model_construct
+        return [construct(**r) for r in self.rows]
 
     def dicts(self) -> list[dict[str, Any]]:
         """The records as plain dicts, straight from their JSON."""
@@ -69,10 +83,12 @@ class TopicLog:
         Vectors give a 2-D array (an object array if their lengths differ); numbers with nulls give
         floats with NaN for null.
         """
-        if self.model:
-            values = [getattr(r, name) for r in self.records]
-        else:
+        if self.model is None:
             values = [d.get(name) for d in self.dicts()]
+        elif self.rows and isinstance(self.rows[0], dict):
+            values = [r[name] for r in self.rows]
+        else:
+            values = [getattr(r, name) for r in self.rows]
         scalars = not any(isinstance(v, list) for v in values)
         if dtype is None and scalars and any(v is None for v in values):
             return np.array([np.nan if v is None else v for v in values], dtype=float)
@@ -209,10 +225,13 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
         topics[topic] = _topic_log(name, topic, model, channels, scan, seq_by_source)
     for topic, tl in topics.items():
         flow = flow_of_topic(topic)
-        if flow is not None and tl.model is FlowShaped:
-            bad = next((r for r in tl.records if r.flow != flow), None)
-            if bad is not None:
-                raise LogError(f"{name}: {topic} seq {bad.seq}: flow {bad.flow} on the topic of flow {flow}")
+        if flow is not None and tl.model is FlowShaped and len(tl):
+            flows = tl.column("flow", np.int64)
+            wrong = np.nonzero(flows != flow)[0]
+            if wrong.size:
+                bad = tl.rows[int(wrong[0])]
+                raise LogError(f"{name}: {topic} seq {bad['seq']}: flow {bad['flow']} "
+                               f"on the topic of flow {flow}")
     meta_records = topics.get(TOPIC_META)
     meta = None
     if meta_records is not None and len(meta_records):
@@ -224,7 +243,10 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
 
 
 def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], payloads: list[bytes]) -> list:
-    """Every payload as a ``model``; one pydantic call over a JSON array (twice as fast as one per record).
+    """Every payload validated as a ``model`` record, in one pydantic call over a JSON array.
+
+    The result holds plain dicts (:func:`row_list_adapter`, the model's rules) where the model has
+    no defaults, else models (:func:`record_list_adapter`).
 
     Each payload must be one JSON object: the array must have exactly one element per payload. (A
     forged file could still split and join objects across payloads with the same count; that gains
@@ -234,7 +256,8 @@ def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], pa
         return []
     if all(p[:1] == b"{" and p[-1:] == b"}" for p in payloads):
         try:
-            records = record_list_adapter(model).validate_json(b"[" + b",".join(payloads) + b"]")
+            adapter = row_list_adapter(model) or record_list_adapter(model)
+            records = adapter.validate_json(b"[" + b",".join(payloads) + b"]")
         except ValidationError:
             records = None
         if records is not None and len(records) == len(payloads):
@@ -259,7 +282,9 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
         msgs = scan.messages[cid]
         start = len(records)
         records += _validate_all(name, topic, source, model, msgs.data)
-        seqs = np.fromiter((r.seq for r in records[start:]), dtype=np.int64, count=len(records) - start)
+        added = records[start:]
+        seqs = np.fromiter((r["seq"] for r in added) if added and isinstance(added[0], dict)
+                           else (r.seq for r in added), dtype=np.int64, count=len(added))
         key = (topic, source)
         seq_by_source[key] = np.concatenate([seq_by_source[key], seqs]) if key in seq_by_source else seqs
         if msgs.log_time and max(max(msgs.log_time), max(msgs.publish_time)) >= 2**63:

@@ -57,6 +57,8 @@ class Check:
 
 
 def _name(topic: str, rec, why: str) -> dict[str, Any]:
+    if isinstance(rec, dict):
+        return {"topic": topic, "k": rec.get("k"), "seq": rec["seq"], "why": why}
     return {"topic": topic, "k": getattr(rec, "k", None), "seq": rec.seq, "why": why}
 
 
@@ -80,29 +82,42 @@ class LogView:
 def _first_by_k(topic: str, records, dup: list) -> dict[int, Any]:
     out: dict[int, Any] = {}
     for r in records:
-        if r.k in out:
-            dup.append(_name(topic, r, f"a second record for k={r.k}"))
+        k = r["k"] if isinstance(r, dict) else r.k
+        if k in out:
+            dup.append(_name(topic, r, f"a second record for k={k}"))
         else:
-            out[r.k] = r
+            out[k] = r
     return out
 
 
-def arrange(run) -> LogView:
+def _rows(tl, rows: bool) -> list[Any]:
+    """A topic's records as validated dicts (``rows``; no model built) or as contract models."""
+    if not rows:
+        return tl.records
+    if tl.rows and not isinstance(tl.rows[0], dict):
+        return [r.model_dump() for r in tl.rows]
+    return tl.rows
+
+
+def arrange(run, rows: bool = False) -> LogView:
+    """The run's records by key: models, or with ``rows=True`` the reader's validated dicts (faster:
+    ``check`` reads them with ``r["k"]``; no model is built)."""
     dup: list[dict[str, Any]] = []
-    states = _first_by_k(TOPIC_STATE, run.records(TOPIC_STATE), dup)
-    commands = _first_by_k(TOPIC_COMMAND, run.records(TOPIC_COMMAND), dup)
-    shaped = {flow: _first_by_k(tl.topic, tl.records, dup) for flow, tl in run.flows().items()}
-    applies = _first_by_k(TOPIC_APPLY, run.records(TOPIC_APPLY), dup)
+    states = _first_by_k(TOPIC_STATE, _rows(run.topic(TOPIC_STATE), rows), dup)
+    commands = _first_by_k(TOPIC_COMMAND, _rows(run.topic(TOPIC_COMMAND), rows), dup)
+    shaped = {flow: _first_by_k(tl.topic, _rows(tl, rows), dup) for flow, tl in run.flows().items()}
+    applies = _first_by_k(TOPIC_APPLY, _rows(run.topic(TOPIC_APPLY), rows), dup)
     arrivals: dict[int, list[Any]] = defaultdict(list)
     seen: set[tuple[int, int]] = set()
-    for r in run.records(TOPIC_ARRIVAL):
-        if (r.k, r.flow) in seen:
-            dup.append(_name(TOPIC_ARRIVAL, r, f"a second arrival of (k={r.k}, flow={r.flow})"))
+    for r in _rows(run.topic(TOPIC_ARRIVAL), rows):
+        key = (r['k'], r['flow']) if rows else (r.k, r.flow)
+        if key in seen:
+            dup.append(_name(TOPIC_ARRIVAL, r, f"a second arrival of (k={key[0]}, flow={key[1]})"))
             continue
-        seen.add((r.k, r.flow))
-        arrivals[r.k].append(r)
+        seen.add(key)
+        arrivals[key[0]].append(r)
     for lst in arrivals.values():
-        lst.sort(key=lambda r: (r.t_arrive, r.flow))
+        lst.sort(key=(lambda r: (r['t_arrive'], r['flow'])) if rows else (lambda r: (r.t_arrive, r.flow)))
     return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
 
 
@@ -143,42 +158,43 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Che
     for k, arr in v.arrivals.items():
         deadline = (k + d) * h
         for r in arr:
-            if r.on_time != (r.t_arrive <= deadline + tol):
-                bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r.on_time} but t_arrive={r.t_arrive:.9g} and "
-                                                   f"the deadline is {deadline:.9g}"))
+            if r['on_time'] != (r['t_arrive'] <= deadline + tol):
+                bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r['on_time']} but t_arrive={r['t_arrive']:.9g} "
+                                                   f"and the deadline is {deadline:.9g}"))
     zeros = [0.0] * q
     allowed_dropout_u = [zeros] + ([list(safe_input)] if safe_input is not None else [])
     for k, a in sorted(v.applies.items()):
         deadline = (k + d) * h
-        if abs(a.t_deadline - deadline) > tol:
+        if abs(a['t_deadline'] - deadline) > tol:
             bad.append(_name(TOPIC_APPLY, a,
-                             f"t_deadline={a.t_deadline:.9g}, expected (k+d)h = {deadline:.9g}"))
-        on_time = [r for r in v.arrivals.get(k, []) if r.t_arrive <= deadline + tol]
-        if a.applied:
-            mine = [r for r in v.arrivals.get(k, []) if r.flow == a.flow]
+                             f"t_deadline={a['t_deadline']:.9g}, expected (k+d)h = {deadline:.9g}"))
+        on_time = [r for r in v.arrivals.get(k, []) if r['t_arrive'] <= deadline + tol]
+        if a['applied']:
+            mine = [r for r in v.arrivals.get(k, []) if r['flow'] == a['flow']]
             if not mine:
-                bad.append(_name(TOPIC_APPLY, a, f"applied a copy from flow {a.flow} that never arrived"))
-            elif mine[0].t_arrive > deadline + tol:
+                bad.append(_name(TOPIC_APPLY, a, f"applied a copy from flow {a['flow']} that never arrived"))
+            elif mine[0]['t_arrive'] > deadline + tol:
                 bad.append(_name(TOPIC_APPLY, a,
-                                 f"applied the copy from flow {a.flow} that arrived at "
-                                 f"{mine[0].t_arrive:.9g}, after its deadline {deadline:.9g}"))
-            elif on_time and mine[0].t_arrive > on_time[0].t_arrive + tol:
+                                 f"applied the copy from flow {a['flow']} that arrived at "
+                                 f"{mine[0]['t_arrive']:.9g}, after its deadline {deadline:.9g}"))
+            elif on_time and mine[0]['t_arrive'] > on_time[0]['t_arrive'] + tol:
                 bad.append(_name(TOPIC_APPLY, a,
-                                 f"applied flow {a.flow} (t={mine[0].t_arrive:.9g}), but flow "
-                                 f"{on_time[0].flow} arrived first (t={on_time[0].t_arrive:.9g})"))
+                                 f"applied flow {a['flow']} (t={mine[0]['t_arrive']:.9g}), but flow "
+                                 f"{on_time[0]['flow']} arrived first (t={on_time[0]['t_arrive']:.9g})"))
             cmd = v.commands.get(k)
             if cmd is None:
                 bad.append(_name(TOPIC_APPLY, a, "applied a command that was never sent"))
-            elif not _same_vector(a.u, cmd.u):
-                bad.append(_name(TOPIC_APPLY, a, f"applied u={a.u}, but the command of k={k} is u={cmd.u}"))
+            elif not _same_vector(a['u'], cmd['u']):
+                bad.append(_name(TOPIC_APPLY, a,
+                                 f"applied u={a['u']}, but the command of k={k} is u={cmd['u']}"))
         else:
             if on_time:
-                bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0].flow} arrived on time "
-                                                 f"(t={on_time[0].t_arrive:.9g} <= {deadline:.9g})"))
-            if not any(_same_vector(a.u, w) for w in allowed_dropout_u):
-                bad.append(_name(TOPIC_APPLY, a, f"dropout applied u={a.u}, expected zeros"))
+                bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0]['flow']} arrived on time "
+                                                 f"(t={on_time[0]['t_arrive']:.9g} <= {deadline:.9g})"))
+            if not any(_same_vector(a['u'], w) for w in allowed_dropout_u):
+                bad.append(_name(TOPIC_APPLY, a, f"dropout applied u={a['u']}, expected zeros"))
     n = len(v.applies)
-    dropouts = sum(1 for a in v.applies.values() if not a.applied)
+    dropouts = sum(1 for a in v.applies.values() if not a['applied'])
     if bad:
         detail = f"{len(bad)} violation(s); first: {_fmt_record(bad[0])}"
     else:
@@ -200,7 +216,7 @@ def applied_inputs(v: LogView, d: int, q: int) -> dict[int, np.ndarray]:
         if k < d or a is None or (k - d) in late:
             out[k] = np.zeros(q)
         else:
-            out[k] = np.asarray(a.u, dtype=float)
+            out[k] = np.asarray(a["u"] if isinstance(a, dict) else a.u, dtype=float)
     return out
 
 
@@ -217,8 +233,8 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
     worst = 0.0
     if pairs:
         ks = np.array(pairs)
-        X = np.array([v.states[k].x for k in pairs], dtype=float)
-        X1 = np.array([v.states[k + 1].x for k in pairs], dtype=float)
+        X = np.array([v.states[k]['x'] for k in pairs], dtype=float)
+        X1 = np.array([v.states[k + 1]['x'] for k in pairs], dtype=float)
         V = np.array([inputs[k] for k in pairs], dtype=float)
         V_prev = np.array([inputs.get(k - 1, np.zeros(q)) for k in pairs], dtype=float)
         pred = X @ A_h.T + V @ B_h.T
@@ -226,7 +242,7 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
         scale = (np.abs(X) @ np.abs(A_h).T + np.abs(V) @ np.abs(B_h).T).max(axis=1) + 1e-300
         # an input switched delta after kh (a plant integrating the switch time) moves x_{k+1} by at
         # most ||e^{A h}|| ||B_h / h|| delta ||v_k - v_{k-1}||: allow for it when the log shows a delta
-        delta = np.array([max(0.0, v.applies[k - d].t_applied - v.applies[k - d].t_deadline)
+        delta = np.array([max(0.0, v.applies[k - d]['t_applied'] - v.applies[k - d]['t_deadline'])
                           if k >= d else 0.0 for k in pairs])
         gain = np.linalg.norm(A_h, 2) * np.linalg.norm(B_h, 2) / h
         switch = 1.5 * gain * delta * np.linalg.norm(V - V_prev, axis=1)
@@ -238,7 +254,7 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
         for idx in np.nonzero(err > tol)[0]:
             k = int(ks[idx])
             bad.append(_name(TOPIC_STATE, v.states[k + 1],
-                             f"x_{k + 1}={v.states[k + 1].x} but A_h x_{k} + B_h v_{k} = "
+                             f"x_{k + 1}={v.states[k + 1]['x']} but A_h x_{k} + B_h v_{k} = "
                              f"{pred[idx].tolist()} "
                              f"(error {err[idx]:.3g} > tolerance {tol[idx]:.3g}; "
                              f"v_{k} from /actuator/apply k={k - d})"))
@@ -259,13 +275,14 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA) -> Check:
     ok = True
     for i, dist in enumerate(dists, start=1):
         recs = list(v.shaped.get(i, {}).values())
-        delivered = np.array([r.delay for r in recs if r.delay is not None], dtype=float)
-        lost = sum(1 for r in recs if r.delay is None)
+        delivered = np.array([r['delay'] for r in recs if r['delay'] is not None], dtype=float)
+        lost = sum(1 for r in recs if r['delay'] is None)
         info: dict[str, Any] = {"flow": i, "spec": dist.spec, "copies": len(recs), "lost": lost}
         for r in recs:
-            if r.delay is not None and r.t_out is not None and abs(r.t_in + r.delay - r.t_out) > 1e-9 * (
-                    1 + abs(r.t_out)):
-                bad.append(_name(f"/flow/{i}/shaped", r, f"t_out={r.t_out} != t_in + delay"))
+            delay, t_out = r["delay"], r["t_out"]
+            if delay is not None and t_out is not None and abs(r["t_in"] + delay - t_out) > 1e-9 * (
+                    1 + abs(t_out)):
+                bad.append(_name(f"/flow/{i}/shaped", r, f"t_out={r['t_out']} != t_in + delay"))
         if len(recs) == 0:
             info["verdict"] = "no copies recorded"
             ok = False
@@ -312,13 +329,13 @@ def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
 
 def check_dropout(v: LogView, p: float, d: int, h: float, confidence: float = 1 - ALPHA) -> Check:
     n = len(v.applies)
-    k = sum(1 for a in v.applies.values() if not a.applied)
+    k = sum(1 for a in v.applies.values() if not a['applied'])
     if n == 0:
         return Check("dropout_rate", True, "no decisions recorded: inconclusive", extra={"decisions": 0})
     # dropouts the network alone explains: no copy released by its shaper before the deadline
     released_in_time = {kk for recs in v.shaped.values() for kk, r in recs.items()
-                        if r.t_out is not None and r.t_out <= (kk + d) * h}
-    by_software = sum(1 for kk, a in v.applies.items() if not a.applied and kk in released_in_time)
+                        if r['t_out'] is not None and r['t_out'] <= (kk + d) * h}
+    by_software = sum(1 for kk, a in v.applies.items() if not a['applied'] and kk in released_in_time)
     lo, hi = clopper_pearson(k, n, confidence)
     ok = lo <= p <= hi
     detail = (f"{k} dropouts in {n} decisions = {k / n:.4f}; theory p = prod(1 - F_i(dh)) = {p:.4f} "
@@ -332,34 +349,34 @@ def check_dropout(v: LogView, p: float, d: int, h: float, confidence: float = 1 
 
 
 def check_timing(v: LogView, d: int, h: float, time_scale: float, max_software_late: float) -> Check:
-    errs = np.array([a.t_applied - a.t_deadline for a in v.applies.values()], dtype=float)
+    errs = np.array([a['t_applied'] - a['t_deadline'] for a in v.applies.values()], dtype=float)
     bad: list[dict[str, Any]] = []
     late_sw, on_time_by_shaper = [], 0
-    arrived = {(r.k, r.flow): r for lst in v.arrivals.values() for r in lst}
+    arrived = {(r['k'], r['flow']): r for lst in v.arrivals.values() for r in lst}
     for flow, recs in v.shaped.items():
         for k, s in recs.items():
-            if s.t_out is None or k not in v.applies:
+            if s['t_out'] is None or k not in v.applies:
                 continue
             deadline = (k + d) * h
-            if s.t_out <= deadline:
+            if s['t_out'] <= deadline:
                 on_time_by_shaper += 1
                 r = arrived.get((k, flow))
-                if r is not None and r.t_arrive > deadline:
-                    late_sw.append(_name(TOPIC_ARRIVAL, r, f"released on time ({s.t_out:.9g}) but arrived "
+                if r is not None and r['t_arrive'] > deadline:
+                    late_sw.append(_name(TOPIC_ARRIVAL, r, f"released on time ({s['t_out']:.9g}) but arrived "
                                                            f"after the deadline {deadline:.9g}"))
     for a in v.applies.values():
-        if a.t_applied < a.t_deadline - 1e-9 * max(1.0, h):
+        if a['t_applied'] < a['t_deadline'] - 1e-9 * max(1.0, h):
             bad.append(_name(TOPIC_APPLY, a,
-                             f"applied at {a.t_applied:.9g}, before its deadline {a.t_deadline:.9g}"))
-        elif a.t_applied - a.t_deadline > 0.5 * h:
-            bad.append(_name(TOPIC_APPLY, a, f"applied {a.t_applied - a.t_deadline:.3g} s after its deadline "
-                                             "(more than half a period)"))
+                             f"applied at {a['t_applied']:.9g}, before its deadline {a['t_deadline']:.9g}"))
+        elif a['t_applied'] - a['t_deadline'] > 0.5 * h:
+            bad.append(_name(TOPIC_APPLY, a, f"applied {a['t_applied'] - a['t_deadline']:.3g} s after its "
+                                             "deadline (more than half a period)"))
     for k, e in sorted(missing_applies(v).items()):
         bad.append({"topic": TOPIC_EVENT, "k": k, "seq": e.seq,
                     "why": f"the decision of k={k} reached the plant after the next sample: it held zero"})
     frac = len(late_sw) / on_time_by_shaper if on_time_by_shaper else 0.0
     # software before the network: a copy enters its flow t_in - kh after the sample it answers
-    lag = np.array([r.t_in - k * h for recs in v.shaped.values() for k, r in recs.items()], dtype=float)
+    lag = np.array([r['t_in'] - k * h for recs in v.shaped.values() for k, r in recs.items()], dtype=float)
     wall_us = np.abs(errs) * time_scale * 1e6
     stats_ = {}
     if errs.size:
@@ -403,7 +420,7 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
 
 def check_stability(v: LogView, p: float, p_max: float, radius: float | None) -> Check:
     ks = sorted(v.states)
-    xs = np.array([v.states[k].x for k in ks], dtype=float).reshape(len(ks), -1)
+    xs = np.array([v.states[k]['x'] for k in ks], dtype=float).reshape(len(ks), -1)
     sq = np.einsum("ij,ij->i", xs, xs)
     trend = stability_trend(sq)
     theory = "stabilizable" if p < p_max else "not stabilizable"
@@ -487,7 +504,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
             radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=design_p)
     except (ValueError, TypeError):
         radius = None
-    v = arrange(run)
+    v = arrange(run, rows=True)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
     return [
         check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
