@@ -331,9 +331,9 @@ def summary_text(s: dict) -> str:
     ms = "mean-square stable" if s["ms_stable"] else "mean-square UNSTABLE"
     lines = [
         f"sdnloop demo: {s['steps']} steps of {s['scenario']}",
-        f"  dropouts      {s['dropouts']}/{s['steps']} = {s['dropout_rate']:.4f}; "
-        if s["steps"] else "  dropouts      none decided; "
-        f"theory p = {s['p_theory']:.4f}, "
+        (f"  dropouts      {s['dropouts']}/{s['steps']} = {s['dropout_rate']:.4f}; "
+         if s["steps"] else "  dropouts      none decided; ")
+        + f"theory p = {s['p_theory']:.4f}, "
         f"{s['confidence']:.1%} interval [{lo:.4f}, {hi:.4f}] "
         f"({'consistent' if s['dropouts_consistent'] else 'INCONSISTENT'})",
         f"  theory        p_max = {s['p_max']:.4f}: {verdict}; gain {s['gain']} ({s['gain_source']}): "

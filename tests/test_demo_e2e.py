@@ -219,3 +219,13 @@ def test_a_child_that_dies_fails_the_demo_naming_it(tmp_path):
     assert "pathsim" in err and len(err.splitlines()) == 1
     for name, pid in kids.items():
         assert _gone(pid), name
+
+
+def test_summary_text_of_the_stable_run_names_every_figure(stable_run):
+    from sdnloop.demo import summary_text
+
+    _, summary, _ = stable_run
+    text = summary_text(summary)
+    for needle in ("dropouts", "theory p = 0.1353", "99.9% interval", "p_max = 0.3619", "stabilizable",
+                   "mean-square stable", "final state   x_402", "apply error   median"):
+        assert needle in text, (needle, text)
