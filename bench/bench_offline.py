@@ -1,18 +1,25 @@
 """Offline tools: ``check`` throughput, vectorised simulator speed, Table I grid sweep wall time.
 
-- ``check_records_per_s``: records of a large simulated run log read and checked per second
-  (read + every check), and the check alone on the read log;
+- ``check_records_per_s``: records per second of ``sdnloop check LOG --json`` (the CLI path in this
+  process: read, validate, every check, the report) on a large simulated run log, median of
+  ``--repeat`` runs; beside it a fresh process (imports included), the read alone, the checks alone;
 - ``simulate_plant_steps_per_s``: plant steps per second of the vectorised Monte Carlo (paper's
   example, runs x steps);
 - ``table1_sweep_s``: wall time of a simulated sweep over Table I's grid: A = 0.6..1.2 at rbar = 1,
   and rbar = 0.1..0.7 at A = 0.4, each against 20 sampling periods, best d per point.
 
-    python -m bench.bench_offline [--steps 20000] [--runs 20000]
+    python -m bench.bench_offline [--steps 20000] [--runs 20000] [--repeat 3] [--only check]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import json
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +40,24 @@ delay = "exp:rate=0.5"
 """
 
 
-def bench_check(steps: int, workdir: Path) -> dict:
+def _cli_check(log: Path) -> tuple[int, dict]:
+    """``sdnloop check LOG --json`` in this process, through the CLI dispatcher: (exit code, report)."""
+    from sdnloop.cli import main as cli_main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli_main(["check", str(log), "--json"])
+    return code, json.loads(out.getvalue())
+
+
+def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
+    """``sdnloop check`` throughput on a large simulated run log (medians of ``repeat`` timings).
+
+    ``check_records_per_s`` is the command end to end as a user runs it, minus interpreter start:
+    argument parsing, reading and validating every record, every check, the JSON report
+    (``sdnloop.cli.main``). ``check_process_records_per_s`` is a fresh ``sdnloop check`` process
+    (imports included). The read alone and the checks alone are timed beside it.
+    """
     from sdnloop.log.reader import read_run
     from sdnloop.offline.check import check_run
     from sdnloop.offline.simulate import simulate_log
@@ -43,16 +67,32 @@ def bench_check(steps: int, workdir: Path) -> dict:
     # seed 2: seed 1's second flow stream happens to fail KS at 20000 draws (p = 9e-5, raw numpy alike)
     simulate_log(log, PAPER, steps, 2)
     write_s = time.perf_counter() - t
-    t = time.perf_counter()
-    run = read_run(log)
-    read_s = time.perf_counter() - t
+    read_s, only_s, cli_s, proc_s = [], [], [], []
+    for _ in range(max(1, repeat)):
+        t = time.perf_counter()
+        run = read_run(log)
+        read_s.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        checks = check_run(run)
+        only_s.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        code, report = _cli_check(log)
+        cli_s.append(time.perf_counter() - t)
     records = sum(len(tl) for tl in run.topics.values())
     t = time.perf_counter()
-    checks = check_run(run)
-    check_s = time.perf_counter() - t
-    return {"check_log_records": records, "check_log_write_s": write_s, "check_read_s": read_s,
-            "check_only_s": check_s, "check_records_per_s": records / (read_s + check_s),
-            "check_only_records_per_s": records / check_s, "check_all_pass": all(c.ok for c in checks)}
+    proc = subprocess.run([sys.executable, "-c", "import sys; from sdnloop.cli import main; "
+                           "sys.exit(main(sys.argv[1:]))", "check", str(log), "--json"],
+                          capture_output=True, check=False)
+    proc_s.append(time.perf_counter() - t)
+    med = statistics.median
+    return {"check_log_records": records, "check_log_write_s": write_s, "check_repeat": repeat,
+            "check_s": med(cli_s), "check_records_per_s": records / med(cli_s),
+            "check_exit_code": code, "check_all_pass": bool(report["ok"]) and all(c.ok for c in checks),
+            "check_process_s": proc_s[0], "check_process_records_per_s": records / proc_s[0],
+            "check_process_exit_code": proc.returncode,
+            "check_read_s": med(read_s), "check_read_records_per_s": records / med(read_s),
+            "check_only_s": med(only_s), "check_only_records_per_s": records / med(only_s),
+            "check_goal_records_per_s": 100_000}
 
 
 def bench_simulate(runs: int, steps: int) -> dict:
@@ -103,10 +143,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="bench_offline")
     parser.add_argument("--steps", type=int, default=20000, help="steps of the large log for check")
     parser.add_argument("--runs", type=int, default=20000, help="runs of the simulator benchmark")
+    parser.add_argument("--repeat", type=int, default=3, help="timings of check (the median is reported)")
+    parser.add_argument("--only", choices=["check", "simulate", "sweep"], help="run one benchmark")
     args = parser.parse_args(argv or [])
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        figures = {**bench_check(args.steps, work), **bench_simulate(args.runs, 200), **bench_sweep(work)}
+        figures: dict = {}
+        if args.only in (None, "check"):
+            figures.update(bench_check(args.steps, work, args.repeat))
+        if args.only in (None, "simulate"):
+            figures.update(bench_simulate(args.runs, 200))
+        if args.only in (None, "sweep"):
+            figures.update(bench_sweep(work))
     print(figures)
     return figures
 

@@ -20,7 +20,14 @@ from mcap.writer import CompressionType, Writer
 
 from sdnloop.errors import InputError, LogError
 from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta, read_run
-from sdnloop.log.contract import TOPIC_MODELS, decode_envelope, encode_envelope, parse_record
+from sdnloop.log.contract import (
+    RECORD_MODELS,
+    TOPIC_MODELS,
+    decode_envelope,
+    encode_envelope,
+    parse_record,
+    row_list_adapter,
+)
 from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
@@ -280,6 +287,51 @@ def test_logs_whose_meta_holds_any_scenario(scenario, options):
             w.add_message(cid, 1, json.dumps(meta, allow_nan=True).encode(), 1)
             w.finish()
         _read_everything(path.read_bytes())
+
+
+VALID_RECORDS = {
+    "PlantState": {"seq": 3, "k": 3, "t": 3.0, "x": [0.5, -1]},
+    "ControllerCommand": {"seq": 3, "k": 3, "t_send": 3.0, "u": [-0.7], "x_hat": [0.5]},
+    "FlowShaped": {"seq": 3, "k": 3, "flow": 2, "t_in": 3.0, "delay": 0.25, "t_out": 3.25},
+    "ActuatorArrival": {"seq": 3, "k": 3, "flow": 2, "t_arrive": 3.25, "on_time": True},
+    "ActuatorApply": {"seq": 3, "k": 3, "t_deadline": 5.0, "t_applied": 5.0, "applied": True, "flow": 2,
+                      "u": [-0.7]},
+}
+ROW_MODELS = {m.__name__: m for m in RECORD_MODELS if m.__name__ in VALID_RECORDS}
+
+
+@st.composite
+def near_records(draw):
+    """A valid record of a random model with one field replaced, removed or added (or a raw value)."""
+    name = draw(st.sampled_from(sorted(VALID_RECORDS)))
+    rec = dict(VALID_RECORDS[name])
+    op = draw(st.sampled_from(["replace", "remove", "add", "raw", "none"]))
+    if op == "replace":
+        rec[draw(st.sampled_from(sorted(rec)))] = draw(json_values | st.integers(-2**60, 2**60))
+    elif op == "remove":
+        del rec[draw(st.sampled_from(sorted(rec)))]
+    elif op == "add":
+        rec[draw(st.text(max_size=6))] = draw(json_values)
+    body = draw(json_values) if op == "raw" else rec
+    return ROW_MODELS[name], json.dumps(body, allow_nan=True).encode()
+
+
+@FUZZ
+@given(near_records())
+def test_the_row_validator_agrees_with_the_model(case):
+    """The reader validates into dicts (row_list_adapter): exactly what the model accepts, same values."""
+    model, payload = case
+    try:
+        expected = model.model_validate_json(payload)
+    except ValueError:
+        expected = None
+    try:
+        rows = row_list_adapter(model).validate_json(b"[" + payload + b"]")
+    except ValueError:
+        rows = None
+    assert (rows is None) == (expected is None)
+    if rows is not None:
+        assert len(rows) == 1 and model.model_construct(**rows[0]) == expected
 
 
 def test_the_unmutated_logs_read():
