@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import BinaryIO
 
 import lz4.frame
+import numpy as np
 import zstandard
 
 from sdnloop.errors import LogError
@@ -41,6 +42,9 @@ _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # message start/end time, uncompressed size, uncompressed crc
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+#: The fixed head of a message record (as _MESSAGE_HEAD), for reading all of a chunk's at once.
+_MESSAGE_FIELDS = np.dtype([("cid", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"),
+                            ("publish_time", "<u8")])
 
 
 class _Malformed(Exception):
@@ -323,38 +327,80 @@ def _read_chunk(rec: memoryview, pos: int, result: ScanResult, strict: bool, nam
 
 
 def _read_inner(raw: bytes, result: ScanResult) -> None:
-    """The records inside a decompressed chunk (schemas, channels, messages). The hot loop."""
+    """The records inside a decompressed chunk (schemas, channels, messages). The hot loop.
+
+    The Python loop only walks the record lengths; the message headers are then read for all
+    messages at once with numpy. On a malformed record, everything before it is kept (the salvage
+    of a cut chunk relies on that) and :class:`_Malformed` is raised.
+    """
     size = len(raw)
+    starts: list[int] = []
+    append = starts.append
+    unpack_length = _U64.unpack_from
     p = 0
-    unpack_head = _RECORD_HEAD.unpack_from
-    unpack_message = _MESSAGE_HEAD.unpack_from
-    messages = result.messages
-    while p < size:
-        if p + 9 > size:
-            raise _Malformed("record header cut at the end of the chunk")
-        opcode, length = unpack_head(raw, p)
-        body = p + 9
-        end = body + length
-        if end > size:
-            raise _Malformed("record runs past the end of the chunk")
-        if opcode == OP_MESSAGE:
-            if length < 22:
-                raise _Malformed("message record too short")
-            cid, seq, log_time, publish_time = unpack_message(raw, body)
-            msgs = messages.get(cid)
-            if msgs is None:
-                result.orphans += 1
+    problem = None
+    try:
+        while p < size:
+            append(p)
+            p += 9 + unpack_length(raw, p + 1)[0]
+    except struct.error:
+        problem = "record header cut at the end of the chunk"
+    if problem is None and p > size:
+        problem = "record runs past the end of the chunk"
+    bounds = starts if problem else [*starts, size]
+    if len(bounds) < 2:
+        if problem:
+            raise _Malformed(problem)
+        return
+    edges = np.array(bounds, dtype=np.int64)
+    begin, end = edges[:-1], edges[1:]
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    ops = buf[begin]
+    limit = len(begin)  # records [0, limit) are well-formed
+    is_msg = ops == OP_MESSAGE
+    short = np.nonzero(is_msg & (end - begin - 9 < 22))[0]
+    if short.size:
+        limit, problem = int(short[0]), "message record too short"
+    known = set(result.channels)
+    declared: dict[int, int] = {}  # channel declared in this chunk -> index of its record
+    view = memoryview(raw)
+    for i in np.nonzero(~is_msg[:limit] & ((ops[:limit] == OP_SCHEMA) | (ops[:limit] == OP_CHANNEL)))[0]:
+        i = int(i)
+        body, stop = int(begin[i]) + 9, int(end[i])
+        try:
+            if ops[i] == OP_SCHEMA:
+                _add_schema(view[body:stop], result)
             else:
-                msgs.log_time.append(log_time)
-                msgs.publish_time.append(publish_time)
-                msgs.sequence.append(seq)
-                msgs.data.append(raw[body + 22:end])
-        elif opcode == OP_SCHEMA:
-            _add_schema(memoryview(raw)[body:end], result)
-        elif opcode == OP_CHANNEL:
-            _add_channel(memoryview(raw)[body:end], result)
-            messages = result.messages
-        p = end
+                _add_channel(view[body:stop], result)
+                cid = _U16.unpack_from(raw, body)[0]
+                if cid not in known and cid not in declared:
+                    declared[cid] = i
+        except _Malformed as exc:
+            limit, problem = i, str(exc)
+            break
+    idx = np.nonzero(is_msg[:limit])[0]
+    if idx.size:
+        body = begin[idx] + 9
+        heads = buf[body[:, None] + np.arange(22)].view(_MESSAGE_FIELDS).reshape(-1)
+        cids = heads["cid"]
+        data_begin, data_end = (body + 22).tolist(), end[idx].tolist()
+        for cid in np.unique(cids).tolist():
+            sel = np.nonzero(cids == cid)[0]
+            if cid not in known:  # a message before its channel's declaration is an orphan
+                first = declared.get(cid)
+                keep = sel[idx[sel] > first] if first is not None else sel[:0]
+                result.orphans += len(sel) - len(keep)
+                sel = keep
+            if not len(sel):
+                continue
+            msgs = result.messages[cid]
+            picked = heads[sel]
+            msgs.log_time += picked["log_time"].tolist()
+            msgs.publish_time += picked["publish_time"].tolist()
+            msgs.sequence += picked["sequence"].tolist()
+            msgs.data += [raw[data_begin[j]:data_end[j]] for j in sel.tolist()]
+    if problem:
+        raise _Malformed(problem)
 
 
 def _merge(staged: ScanResult, result: ScanResult) -> None:
