@@ -18,6 +18,7 @@ from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPI
 from sdnloop.log.reader import read_run
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.offline.check import check_run
+from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.offline.simulate import simulate_log
 
 PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
@@ -221,3 +222,38 @@ def test_recovered_log_is_checked(good_log, tmp_path):
     checks = {c["name"]: c for c in json.loads(out.stdout)["checks"]}
     for name in ("deadline_rule", "model_consistency", "delays", "dropout_rate"):
         assert checks[name]["ok"], checks[name]["detail"]
+
+
+def test_the_deadline_screen_names_exactly_what_the_full_rule_names(good_log):
+    """The vectorised screen of the deadline rule skips only records every clause clears: on a log
+    with many kinds of tampering, the check names the same records with and without it."""
+    import random
+
+    from sdnloop.offline.check import arrange, check_deadline_rule
+
+    run = read_run(good_log)
+    setup = loop_setup(run.scenario())
+    view = arrange(run, rows=True)
+    rng = random.Random(3)
+    for k in rng.sample(sorted(view.applies), 60):
+        a = dict(view.applies[k])
+        how = rng.choice(["flip", "flow", "u", "deadline", "safe"])
+        if how == "flip":
+            a["applied"] = not a["applied"]
+        elif how == "flow":
+            a["flow"] = rng.choice([None, 1, 2, 3])
+        elif how == "u":
+            a["u"] = [a["u"][0] + rng.choice([1e-13, 1e-6, 1.0])]
+        elif how == "deadline":
+            a["t_deadline"] += rng.choice([1e-12, 1e-6])
+        else:
+            a["u"] = [0.5]
+        view.applies[k] = a
+    for k in rng.sample(sorted(view.arrivals), 40):
+        view.arrivals[k] = [dict(r, on_time=not r["on_time"]) if rng.random() < 0.5
+                            else dict(r, t_arrive=r["t_arrive"] + 3.0) for r in view.arrivals[k]]
+    for safe in (None, [0.5]):
+        fast = check_deadline_rule(view, setup.d, setup.h, 1, safe)
+        full = check_deadline_rule(view, setup.d, setup.h, 1, safe, screen=False)
+        assert not fast.ok and len(fast.records) > 50
+        assert fast.records == full.records and fast.detail == full.detail

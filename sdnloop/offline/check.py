@@ -152,18 +152,92 @@ def _same_vector(a, b, tol: float = 1e-12) -> bool:
     return len(a) == len(b) and all(abs(x - y) <= tol * (1.0 + abs(y)) for x, y in zip(a, b, strict=True))
 
 
-def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Check:
+def _matrix(rows: list, width: int) -> np.ndarray | None:
+    """Equal-length vectors as an (n, width) float array; None if they are not (the slow path decides)."""
+    try:
+        out = np.array(rows, dtype=float)
+    except (ValueError, TypeError):
+        return None
+    return out if out.shape == (len(rows), width) else None
+
+
+def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+    """Rows of ``a`` equal to ``b`` as :func:`_same_vector` has it."""
+    return np.all(np.abs(a - b) <= tol * (1.0 + np.abs(b)), axis=1)
+
+
+def _deadline_suspects(v: LogView, d: int, h: float, q: int, safe_input, tol: float) -> tuple[list, list]:
+    """The arrivals and decisions that may break the deadline rule, in the order the rule visits them.
+
+    A vectorised screen: whatever it passes keeps every clause of :func:`check_deadline_rule`
+    (the same float operations on the same numbers), the rest goes through the clauses one by one.
+    """
+    arrivals = [r for lst in v.arrivals.values() for r in lst]
+    applies = sorted(v.applies.items())
+    ks = [k for k, _ in applies]
+    if max(ks + [r["k"] for r in arrivals], default=0) >= 2**52:  # beyond exact float k: no shortcut
+        return arrivals, applies
+    ak = np.array([r["k"] for r in arrivals], dtype=float)
+    at = np.array([r["t_arrive"] for r in arrivals], dtype=float)
+    on_time = np.array([r["on_time"] for r in arrivals], dtype=bool)
+    late_flag = on_time != (at <= (ak + d) * h + tol)
+    sus_arrivals = [arrivals[i] for i in np.nonzero(late_flag)[0]]
+    if not applies:
+        return sus_arrivals, []
+    recs = [a for _, a in applies]
+    pk = np.array(ks, dtype=float)
+    deadline = (pk + d) * h
+    ok = np.abs(np.array([a["t_deadline"] for a in recs], dtype=float) - deadline) <= tol
+    applied = np.array([a["applied"] for a in recs], dtype=bool)
+    flow = np.array([a["flow"] if a["flow"] is not None else -1 for a in recs], dtype=float)
+    # per decision: its earliest on-time arrival, and the arrival from the flow it applied
+    pos = np.searchsorted(pk, ak)
+    hit = (pos < len(pk)) & (pk[np.minimum(pos, len(pk) - 1)] == ak) if len(ak) else np.zeros(0, bool)
+    pos_hit, at_hit, fl_hit = pos[hit], at[hit], np.array([r["flow"] for r in arrivals], dtype=float)[hit]
+    earliest = np.full(len(pk), np.inf)
+    ontime_hit = at_hit <= deadline[pos_hit] + tol
+    np.minimum.at(earliest, pos_hit[ontime_hit], at_hit[ontime_hit])
+    mine = np.full(len(pk), np.nan)
+    own = fl_hit == flow[pos_hit]
+    mine[pos_hit[own]] = at_hit[own]
+    U = _matrix([a["u"] for a in recs], q)
+    if U is None:
+        return sus_arrivals, applies
+    cmds = [v.commands.get(k) for k in ks]
+    has_cmd = np.array([c is not None for c in cmds], dtype=bool)
+    C = _matrix([c["u"] if c is not None else [0.0] * q for c in cmds], q)
+    if C is None:
+        return sus_arrivals, applies
+    good_applied = (~np.isnan(mine) & (mine <= deadline + tol) & ~(mine > earliest + tol)
+                    & has_cmd & _close(U, C))
+    dropout_u = _close(U, np.zeros(q))
+    if safe_input is not None:
+        safe = _matrix([safe_input], q)
+        if safe is not None:
+            dropout_u |= _close(U, safe)
+    good_dropout = np.isinf(earliest) & dropout_u
+    ok &= np.where(applied, good_applied, good_dropout)
+    return sus_arrivals, [applies[i] for i in np.nonzero(~ok)[0]]
+
+
+def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input, screen: bool = True) -> Check:
+    """The deadline rule, clause by clause, on the records a vectorised screen does not clear
+    (``screen=False``: on every record; the result is the same)."""
     bad: list[dict[str, Any]] = []
     tol = 1e-9 * max(1.0, h)
-    for k, arr in v.arrivals.items():
-        deadline = (k + d) * h
-        for r in arr:
-            if r['on_time'] != (r['t_arrive'] <= deadline + tol):
-                bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r['on_time']} but t_arrive={r['t_arrive']:.9g} "
-                                                   f"and the deadline is {deadline:.9g}"))
+    if screen:
+        sus_arrivals, sus_applies = _deadline_suspects(v, d, h, q, safe_input, tol)
+    else:
+        sus_arrivals = [r for lst in v.arrivals.values() for r in lst]
+        sus_applies = sorted(v.applies.items())
+    for r in sus_arrivals:
+        deadline = (r["k"] + d) * h
+        if r['on_time'] != (r['t_arrive'] <= deadline + tol):
+            bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r['on_time']} but t_arrive={r['t_arrive']:.9g} "
+                                               f"and the deadline is {deadline:.9g}"))
     zeros = [0.0] * q
     allowed_dropout_u = [zeros] + ([list(safe_input)] if safe_input is not None else [])
-    for k, a in sorted(v.applies.items()):
+    for k, a in sus_applies:
         deadline = (k + d) * h
         if abs(a['t_deadline'] - deadline) > tol:
             bad.append(_name(TOPIC_APPLY, a,
