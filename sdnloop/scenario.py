@@ -233,5 +233,7 @@ def format_validation_error(exc: ValidationError, what: str) -> str:
             msg = "unknown field"
         elif err["type"] == "missing":
             msg = "required field is missing"
+        if loc and msg.startswith(f"{loc}: "):  # our validators already name the field
+            msg = msg[len(loc) + 2:]
         parts.append(f"{loc}: {msg}" if loc else msg)
     return f"{what}: " + "; ".join(parts)
