@@ -297,7 +297,11 @@ def applied_inputs(v: LogView, d: int, q: int) -> dict[int, np.ndarray]:
 def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Check:
     n_states = len(v.states)
     q = B_h.shape[1]
-    inputs = applied_inputs(v, d, q)
+    late, zeros = missing_applies(v), [0.0] * q
+
+    def held(k: int) -> list[float]:  # as applied_inputs, without an array per step
+        a = v.applies.get(k - d)
+        return zeros if k < d or a is None or (k - d) in late else a["u"]
     # steps whose decision record exists (a missing one is for completeness to report)
     pairs = [k for k in sorted(v.states) if k + 1 in v.states and (k < d or (k - d) in v.applies)]
     # Noise-free: the record's JSON floats are exact, so only rounding remains. With noise
@@ -309,8 +313,8 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
         ks = np.array(pairs)
         X = np.array([v.states[k]['x'] for k in pairs], dtype=float)
         X1 = np.array([v.states[k + 1]['x'] for k in pairs], dtype=float)
-        V = np.array([inputs[k] for k in pairs], dtype=float)
-        V_prev = np.array([inputs.get(k - 1, np.zeros(q)) for k in pairs], dtype=float)
+        V = np.array([held(k) for k in pairs], dtype=float)
+        V_prev = np.array([held(k - 1) if k - 1 in v.states else zeros for k in pairs], dtype=float)
         pred = X @ A_h.T + V @ B_h.T
         # rounding in A_h x + B_h v is relative to the size of its terms
         scale = (np.abs(X) @ np.abs(A_h).T + np.abs(V) @ np.abs(B_h).T).max(axis=1) + 1e-300
