@@ -242,6 +242,19 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
                   unknown, scan)
 
 
+def _each_braced(blob: bytes, payloads: list[bytes]) -> bool:
+    """Whether every payload starts with ``{`` and ends with ``}``, read off ``blob`` (``[p0,p1,...]``)."""
+    lengths = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
+    if lengths.min() < 2:
+        return False
+    starts = np.empty_like(lengths)
+    starts[0] = 1
+    np.cumsum(lengths[:-1] + 1, out=starts[1:])
+    starts[1:] += 1
+    raw = np.frombuffer(blob, dtype=np.uint8)
+    return bool(np.all(raw[starts] == ord("{")) and np.all(raw[starts + lengths - 1] == ord("}")))
+
+
 def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], payloads: list[bytes]) -> list:
     """Every payload validated as a ``model`` record, in one pydantic call over a JSON array.
 
@@ -254,10 +267,11 @@ def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], pa
     """
     if not payloads:
         return []
-    if all(p[:1] == b"{" and p[-1:] == b"}" for p in payloads):
+    blob = b"[" + b",".join(payloads) + b"]"
+    if _each_braced(blob, payloads):
         try:
             adapter = row_list_adapter(model) or record_list_adapter(model)
-            records = adapter.validate_json(b"[" + b",".join(payloads) + b"]")
+            records = adapter.validate_json(blob)
         except ValidationError:
             records = None
         if records is not None and len(records) == len(payloads):
