@@ -523,6 +523,20 @@ def check_stability(v: LogView, p: float, p_max: float, radius: float | None) ->
                                                  "ms_radius": radius})
 
 
+def _first_missing_k(keys, upto: int, limit: int) -> list[int]:
+    """The first ``limit`` integers in ``[0, upto)`` absent from ``keys`` (a forged k of 10^15 is cheap)."""
+    out: list[int] = []
+    expect = 0
+    for k in sorted(k for k in keys if 0 <= k < upto):
+        if k > expect:
+            out.extend(range(expect, min(k, expect + limit - len(out))))
+            if len(out) >= limit:
+                return out
+        expect = k + 1
+    out.extend(range(expect, min(upto, expect + limit - len(out))))
+    return out
+
+
 def check_completeness(run, v: LogView) -> Check:
     problems: list[str] = []
     gaps = run.seq_gaps()
@@ -533,8 +547,8 @@ def check_completeness(run, v: LogView) -> Check:
     if not run.complete:
         problems.append("the file is unfinished (no footer): recovered from a killed writer")
 
-    def missing_k(keys, upto: int) -> list[int]:
-        return sorted(set(range(upto)) - set(keys))
+    def missing_k(keys, upto: int) -> list[int]:  # the first 6 only, without a set of range(upto)
+        return _first_missing_k(keys, upto, 6)
 
     n_states = max(v.states) + 1 if v.states else 0
     for what, keys, upto in (("/plant/state", v.states, n_states), ("/controller/command", v.commands,
