@@ -257,3 +257,12 @@ def test_the_deadline_screen_names_exactly_what_the_full_rule_names(good_log):
         full = check_deadline_rule(view, setup.d, setup.h, 1, safe, screen=False)
         assert not fast.ok and len(fast.records) > 50
         assert fast.records == full.records and fast.detail == full.detail
+
+
+@pytest.mark.timeout(60)
+def test_a_forged_huge_k_is_reported_not_a_hang(good_log, tmp_path):
+    bad = tmp_path / "huge_k.mcap"
+    rewrite(good_log, bad, lambda topic, r: {**r, "k": 10**15} if topic == TOPIC_STATE and r["k"] == 300
+            else r)
+    fails = failing(bad)
+    assert "/plant/state: k missing [300, 601, 602, 603, 604]..." in fails["completeness"]["detail"]
