@@ -105,6 +105,7 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
     late_in = sum(1 for s in shaped if s.t_out is None or s.t_out > deadline[s.k])
     on_time = sum(1 for a in run.records("/actuator/arrival") if a.on_time)
     err = np.array([a.t_applied - a.t_deadline for a in run.records("/actuator/apply")]) * period_s
+    hops = hop_latencies(run, period_s)
     services = {n: {k: s.get(k) for k in ("cpu_share", "rss_mib", "max_rss_mib")}
                 for n, s in summary["services"].items()}
     ps = summary["services"].get("pathsim", {})
@@ -113,16 +114,72 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
         "copies": copies, "copies_late_by_software": copies - on_time,
         "late_before_the_shaper": late_in,  # the sample or the command itself came too late
         "late_fraction": (copies - on_time) / copies if copies else None,
-        "apply_error_median_us": float(np.median(np.abs(err)) * 1e6),
-        "apply_error_p99_us": float(np.percentile(np.abs(err), 99) * 1e6),
-        "apply_error_max_us": float(np.max(np.abs(err)) * 1e6),
+        "apply_error_median_us": float(np.median(np.abs(err)) * 1e6) if err.size else None,
+        "apply_error_p99_us": float(np.percentile(np.abs(err), 99) * 1e6) if err.size else None,
+        "apply_error_max_us": float(np.max(np.abs(err)) * 1e6) if err.size else None,
         "release_error_median_us": ps.get("release_error_median_us"),  # copies held by the shaper
         "release_error_p99_us": ps.get("release_error_p99_us"),
         "release_error_count": ps.get("release_error_count"),
         "due_on_arrival_median_us": ps.get("due_on_arrival_error_median_us"),  # trip to pathsim
         "due_on_arrival_p99_us": ps.get("due_on_arrival_error_p99_us"),
+        "hops_us": hops,
         "services": services,
     }
+
+
+def hop_latencies(run, period_s: float) -> dict:
+    """Median and p99 (us) of each hop of a copy, from the log's own time stamps.
+
+    Each record's log time is the wall clock of its event in its own process (the plant logs a
+    sample once it is published, the controller a command once its m copies are put, pathsim a
+    copy of zero delay once it is forwarded), and ``t_send`` / ``t_arrive`` are stamped on receipt,
+    so the difference of consecutive stamps is one hop: where the time of a late copy went.
+    """
+    t0 = run.meta.t0
+
+    def wall(t):
+        return t0 + np.asarray(t, dtype=float) * period_s
+
+    def stats(x) -> dict:
+        x = np.asarray(x, dtype=float)
+        if x.size == 0:
+            return {"median": None, "p99": None}
+        return {"median": round(float(np.median(x)) * 1e6, 1),
+                "p99": round(float(np.percentile(x, 99)) * 1e6, 1)}
+
+    st, cmd, arr = run.topic("/plant/state"), run.topic("/controller/command"), run.topic("/actuator/arrival")
+    if not len(st) or not len(cmd):
+        return {}
+    plant_put = dict(zip(st.column("k").tolist(), (st.log_time_ns / 1e9).tolist(), strict=True))
+    t_send = dict(zip(cmd.column("k").tolist(), wall(cmd.column("t_send")).tolist(), strict=True))
+    hops = {"sample_to_published": stats(st.log_time_ns / 1e9 - wall(st.column("t"))),
+            "published_to_controller": stats([t_send[k] - plant_put[k] for k in t_send if k in plant_put]),
+            "controller_send_to_all_put": stats(cmd.log_time_ns / 1e9 - wall(cmd.column("t_send")))}
+    released: dict[tuple[int, int], float] = {}
+    for flow, tl in sorted(run.flows().items()):
+        ks, lt = tl.column("k").tolist(), (tl.log_time_ns / 1e9).tolist()
+        hops[f"send_to_pathsim_out_flow{flow}"] = stats([t - t_send[k] for k, t in zip(ks, lt, strict=True)
+                                                         if k in t_send])
+        released.update({(k, flow): t for k, t in zip(ks, lt, strict=True)})
+    if len(arr):
+        t_arr = wall(arr.column("t_arrive")).tolist()
+        keys = list(zip(arr.column("k").tolist(), arr.column("flow").tolist(), strict=True))
+        hops["pathsim_out_to_actuator"] = stats([t - released[kf] for kf, t in zip(keys, t_arr, strict=True)
+                                                 if kf in released])
+        hops["send_to_actuator"] = stats([t - t_send[k] for (k, _), t in zip(keys, t_arr, strict=True)
+                                          if k in t_send])
+    return hops
+
+
+def finite_or_none(obj):
+    """``obj`` with every NaN or infinity replaced by None, so the figures are valid JSON."""
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_none(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
 
 
 def zenoh_one_way(n: int = 500) -> dict:
@@ -182,7 +239,9 @@ def main(argv: list[str] | None = None) -> dict:
         figures["shaper_release"] = run_loop(tmp, "uniform-10ms", m=args.m, period_s=0.01, steps=500,
                                              delay="uniform:low=0,high=2", d=2)
     figures["bench_wall_s"] = round(time.monotonic() - t_start, 1)
-    print(json.dumps(figures, indent=2))
+    figures["load_average"] = list(os.getloadavg())  # 1, 5, 15 min: the bench needs a quiet machine
+    figures = finite_or_none(figures)
+    print(json.dumps(figures, indent=2, allow_nan=False))
     return figures
 
 
