@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -19,7 +20,7 @@ from sdnloop.cli import Result
 from sdnloop.errors import InputError
 from sdnloop.matrices import parse_vector
 from sdnloop.runtime import LiveConfig, StopFlag, StopRequested
-from sdnloop.scenario import load_scenario
+from sdnloop.scenario import Scenario, load_scenario
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
 
 SERVICES = ("plant", "controller", "pathsim", "actuator", "record")
@@ -104,8 +105,11 @@ def live_config(args: argparse.Namespace) -> LiveConfig:
                       seed=sc.run.seed, t0=args.t0)
 
 
-def resolve_key(args: argparse.Namespace) -> bytes | None:
-    """The control path's HMAC key; authentication is off only when asked (``--no-auth``)."""
+def resolve_key(args: argparse.Namespace, scenario: Scenario | None = None) -> bytes | None:
+    """The control path's HMAC key (issue 5: "loaded from a file named in the scenario or an
+    environment variable"), first match wins: ``--no-auth`` / ``--key``; the scenario's
+    ``[security]`` (``auth = false`` turns authentication off explicitly, ``key`` names the key);
+    ``$SDNLOOP_HMAC_KEY``. Nothing found is a one-line :class:`InputError`."""
     from sdnloop.wire import KEY_ENV_VAR, load_key
 
     if args.no_auth:
@@ -114,12 +118,16 @@ def resolve_key(args: argparse.Namespace) -> bytes | None:
         return None
     if args.key:
         return load_key(args.key)
-    import os
-
+    security = scenario.security if scenario is not None else None
+    if security is not None and not security.auth:
+        return None
+    if security is not None and security.key:
+        return load_key(security.key)
     if os.environ.get(KEY_ENV_VAR):
         return load_key(None)
-    raise InputError(f"key: no HMAC key for the control path; give --key FILE|env:NAME, set {KEY_ENV_VAR}, "
-                     "or turn authentication off with --no-auth")
+    raise InputError(f"key: no HMAC key for the control path; give --key FILE|env:NAME, a [security] key "
+                     f"in the scenario, or set {KEY_ENV_VAR}; or turn authentication off with --no-auth "
+                     "or [security] auth = false")
 
 
 def _parse_flows(text: str | None, m: int) -> list[int] | None:
@@ -173,7 +181,7 @@ def run_controller(args: argparse.Namespace) -> Result:
     from controller.service import run_controller as body
 
     cfg = live_config(args)
-    cfg.key = resolve_key(args)
+    cfg.key = resolve_key(args, cfg.scenario)
     cfg.options.update(K=args.K, design_p=args.design_p, join=args.join)
     gain_for(cfg)  # a scenario without a gain fails here, before any session opens
     return _serve("controller", args, cfg, body)
@@ -191,7 +199,7 @@ def run_actuator(args: argparse.Namespace) -> Result:
     from actuator.service import run_actuator as body
 
     cfg = live_config(args)
-    cfg.key = resolve_key(args)
+    cfg.key = resolve_key(args, cfg.scenario)
     if args.watchdog is not None and args.watchdog < 1:
         raise InputError(f"--watchdog: expected an integer >= 1, got {args.watchdog}")
     safe = None

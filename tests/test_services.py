@@ -120,6 +120,68 @@ def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
         assert len(err.splitlines()) == 1 and needle in err, (argv, err)
 
 
+def _with_security(tmp_path: Path, security: str) -> Path:
+    path = tmp_path / "secured.toml"
+    path.write_text(SCENARIO.read_text() + "\n[security]\n" + security + "\n")
+    return path
+
+
+def _key_args(*argv: str):
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--key")
+    ap.add_argument("--no-auth", action="store_true")
+    return ap.parse_args(list(argv))
+
+
+def test_the_key_comes_from_the_flags_then_the_scenario_then_the_environment(tmp_path, monkeypatch):
+    from sdnloop.errors import InputError
+    from sdnloop.scenario import load_scenario
+    from sdnloop.services import resolve_key
+
+    (tmp_path / "loop.key").write_text("from-the-scenario-file\n")
+    (tmp_path / "flag.key").write_text("from-the-flag")
+    with_file = load_scenario(_with_security(tmp_path, 'key = "loop.key"'))  # relative to the scenario
+    monkeypatch.setenv("SDNLOOP_HMAC_KEY", "from-the-env")
+    assert resolve_key(_key_args(), with_file) == b"from-the-scenario-file"
+    assert resolve_key(_key_args("--key", str(tmp_path / "flag.key")), with_file) == b"from-the-flag"
+    assert resolve_key(_key_args("--no-auth"), with_file) is None
+    monkeypatch.setenv("LOOP_KEY", "from-a-named-variable")
+    named = load_scenario(_with_security(tmp_path, 'key = "env:LOOP_KEY"'))
+    assert resolve_key(_key_args(), named) == b"from-a-named-variable"
+    off = load_scenario(_with_security(tmp_path, "auth = false"))
+    assert resolve_key(_key_args(), off) is None  # explicitly off, although the env var is set
+    assert resolve_key(_key_args("--key", str(tmp_path / "flag.key")), off) == b"from-the-flag"
+    plain = load_scenario(SCENARIO)
+    assert resolve_key(_key_args(), plain) == b"from-the-env"
+    monkeypatch.delenv("SDNLOOP_HMAC_KEY")
+    with pytest.raises(InputError, match="no HMAC key"):
+        resolve_key(_key_args(), plain)
+
+
+def test_a_scenario_key_file_or_auth_off_is_used_by_the_services_and_a_missing_one_is_one_line(tmp_path):
+    env = {k: v for k, v in ENV.items() if k != "SDNLOOP_HMAC_KEY"}
+    missing = _with_security(tmp_path, 'key = "nowhere.key"')
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "actuator", "--scenario", str(missing)],
+                       capture_output=True, env=env, cwd=ROOT, timeout=60)
+    err = r.stderr.decode().strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "nowhere.key" in err, err
+    # with the key file (or auth = false) and no environment variable, the actuator starts
+    for security in ('key = "loop.key"', "auth = false"):
+        (tmp_path / "loop.key").write_text(KEY)
+        scenario = _with_security(tmp_path, security)
+        port = free_port()
+        cmd = [sys.executable, "-m", "sdnloop.cli", "actuator", "--json", "--scenario", str(scenario),
+               "--t0", repr(time.time() + 600), "--listen", f"tcp/127.0.0.1:{port}"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+        wait_listening(proc, port)
+        proc.send_signal(signal.SIGINT)
+        code, summary, err = finish(proc)
+        assert code == 0, err
+        assert summary["service"] == "actuator" and summary["stopped_early"], summary
+
+
 def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
     """Malformed, foreign, unsigned, wrongly signed, duplicate and replayed copies over real Zenoh."""
     t0 = time.time() + 4.0
