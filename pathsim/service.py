@@ -42,15 +42,22 @@ SOURCE = "pathsim"
 SPIN_MARGIN_S = 0.002  # wall seconds before a release at which the scheduler stops waiting and spins
 
 
+def source_name(flows: list[int] | None) -> str:
+    """The name this instance's records carry: ``pathsim`` for all flows, ``pathsim-1-3`` for
+    ``--flows 1,3``, so that several instances, each serving its own flows, number their records
+    (``/run/event`` too) in separate sequences."""
+    return SOURCE if not flows else "-".join([SOURCE, *(str(i) for i in sorted(flows))])
+
+
 def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     """Shape every flow of the scenario until the end of the run; return a summary."""
     usage = Usage()
     sc = cfg.scenario
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
     clock = WallClock(t0, cfg.time_scale)
-    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock)
     only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
+    log = ServiceLog(session, cfg.loop, log_source(source_name(only), cfg), clock)
     shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]))
                for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}

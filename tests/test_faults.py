@@ -337,6 +337,15 @@ def test_one_pathsim_flow_dies_the_other_keeps_delivering_and_dropout_moves_to_m
     before = [k for k in range(0, k_last_1 - 5)]
     assert_rate(sum(not applies[k].applied for k in before), len(before), p_exp(1.0, 2.0),
                 "with both flows")
+    # each pathsim numbers its own records: no gap and no duplicate in any source's sequence
+    # (the killed one's sequence just ends), and each flow's records come from its own instance
+    gaps = run.seq_gaps()
+    assert {g["source"] for g in gaps.values()} >= {"pathsim-1", "pathsim-2", "plant", "actuator"}
+    for name, gap in gaps.items():
+        assert gap["missing"] == 0 and gap["duplicates"] == 0, (name, gap)
+    assert set(flows[1].sources) == {"pathsim-1"} and set(flows[2].sources) == {"pathsim-2"}
+    stopped = {e.detail.split(":", 1)[0] for e in run.records("/run/event") if e.kind == "stopped"}
+    assert "pathsim-2" in stopped and "pathsim-1" not in stopped  # killed: it never said stopped
 
 
 # -- the recorder is killed ------------------------------------------------------------------------
