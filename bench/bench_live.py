@@ -211,6 +211,24 @@ def zenoh_one_way(n: int = 500) -> dict:
             "p99_us": float(np.percentile(one_way, 99)), "lost": n - int(one_way.size)}
 
 
+def bare_sleep_until(n: int = 1000, period_s: float = 0.002) -> dict:
+    """Wake-up error of :meth:`sdnloop.clock.WallClock.sleep_until` alone, ``n`` periods in a row:
+    the precision the apply-time error is compared with (never early is a unit test; this is the
+    figure)."""
+    from sdnloop.clock import WallClock
+
+    clock = WallClock(time.time(), time_scale=1.0)
+    start = clock.now() + 0.01
+    err = []
+    for i in range(n):
+        target = start + i * period_s
+        clock.sleep_until(target)
+        err.append(clock.now() - target)
+    e = np.array(err) * 1e6
+    return {"samples": n, "period_ms": period_s * 1e3, "early": int((e < 0).sum()),
+            "median_us": float(np.median(e)), "p99_us": float(np.percentile(e, 99)), "max_us": float(e.max())}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="bench_live", description=__doc__.splitlines()[0])
     ap.add_argument("--periods-ms", default="5,2,1,0.5", help="wall periods h to try, largest first")
@@ -223,6 +241,7 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmpdir:
         tmp = Path(tmpdir)
         figures["zenoh_one_way_us"] = zenoh_one_way()
+        figures["bare_sleep_until_error"] = bare_sleep_until()
         sweep = []
         for h in periods:
             sweep.append(run_loop(tmp, f"zero-{h * 1e3:g}ms", m=args.m, period_s=h, steps=args.steps,
