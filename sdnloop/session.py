@@ -9,7 +9,7 @@ leak onto the LAN. Across hosts, services connect to each other or to a router
 else (TLS, authentication, access control), and the explicit flags are applied on top of it.
 
 Control data is published reliably with ``CongestionControl.BLOCK`` (never dropped by a full queue)
-and ``express=True`` (sent at once, not batched), see :func:`control_publisher`.
+at ``Priority.REAL_TIME``, see :func:`control_publisher`.
 """
 
 from __future__ import annotations
@@ -93,9 +93,16 @@ def open_session(opts: SessionOptions) -> zenoh.Session:
 
 
 def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for data that must not be dropped: reliable, BLOCK, express."""
+    """A publisher for data that must not be dropped: reliable, BLOCK, real-time priority.
+
+    Not ``express``: an express put writes to the socket on the calling Python thread (on loopback
+    that includes the receiver's TCP processing), ~100 us per copy in a busy service, and the m
+    copies of a command queue behind each other. A plain put only enqueues (~5 us) and Zenoh's
+    transmit thread sends at once when nothing is queued (batching waits only under back-pressure),
+    several copies to one peer in one write (bench_live: per-hop figures).
+    """
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE, express=True,
+                                     reliability=zenoh.Reliability.RELIABLE, express=False,
                                      priority=zenoh.Priority.REAL_TIME)
 
 
