@@ -185,8 +185,10 @@ class Actuator:
         if now < t_d:
             raise ValueError(f"now: deciding k={k} at t={now!r} before its deadline {t_d!r}")
         self.next_k = k + 1
-        for old in [j for j in self._seen if j < self.next_k - self.late_window]:
-            del self._seen[old]
+        # forget the one k that just left the late window: a copy older than the window is rejected
+        # before it is remembered and next_k moves by one, so no older k is ever in _seen (and the
+        # deadline path does not scan the whole window each period)
+        self._seen.pop(self.next_k - 1 - self.late_window, None)
         held = self._held.pop(k, None)
         if held is not None:
             flow, u, _ = held

@@ -107,6 +107,19 @@ def test_replay_of_a_long_decided_k_and_a_future_k_are_rejected():
     assert fut.status == "future" and fut.rejected
 
 
+def test_duplicates_are_caught_across_the_whole_late_window_and_memory_stays_bounded():
+    w = 5
+    a = make(late_window=w)
+    for k in range(40):  # every k gets a copy on time, then is decided
+        assert a.on_copy(copy(k, 1), k * H + 0.1).status == "first"
+        a.decide(k, a.deadline(k))
+        assert len(a._seen) <= w + 1  # only the window is remembered
+    now = a.deadline(39) + 0.1
+    for k in range(40 - w, 40):  # inside the window: the same copy again is a duplicate
+        assert a.on_copy(copy(k, 1), now).status == "duplicate", k
+    assert a.on_copy(copy(40 - w - 1, 1), now).status == "decided"  # just outside: a replay
+
+
 def test_decide_must_go_in_order_and_not_before_the_deadline():
     a = make()
     with pytest.raises(ValueError, match="before its deadline"):
