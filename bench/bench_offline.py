@@ -56,7 +56,7 @@ def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
     ``check_records_per_s`` is the command end to end as a user runs it, minus interpreter start:
     argument parsing, reading and validating every record, every check, the JSON report
     (``sdnloop.cli.main``). ``check_process_records_per_s`` is a fresh ``sdnloop check`` process
-    (imports included). The read alone and the checks alone are timed beside it.
+    (imports included; median of up to 3). The read alone and the checks alone are timed beside it.
     """
     from sdnloop.log.reader import read_run
     from sdnloop.offline.check import check_run
@@ -79,16 +79,17 @@ def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
         code, report = _cli_check(log)
         cli_s.append(time.perf_counter() - t)
     records = sum(len(tl) for tl in run.topics.values())
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", "import sys; from sdnloop.cli import main; "
-                           "sys.exit(main(sys.argv[1:]))", "check", str(log), "--json"],
-                          capture_output=True, check=False)
-    proc_s.append(time.perf_counter() - t)
+    for _ in range(max(1, min(repeat, 3))):  # a process costs ~1 s of imports (scipy.stats) on top
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", "import sys; from sdnloop.cli import main; "
+                               "sys.exit(main(sys.argv[1:]))", "check", str(log), "--json"],
+                              capture_output=True, check=False)
+        proc_s.append(time.perf_counter() - t)
     med = statistics.median
     return {"check_log_records": records, "check_log_write_s": write_s, "check_repeat": repeat,
             "check_s": med(cli_s), "check_records_per_s": records / med(cli_s),
             "check_exit_code": code, "check_all_pass": bool(report["ok"]) and all(c.ok for c in checks),
-            "check_process_s": proc_s[0], "check_process_records_per_s": records / proc_s[0],
+            "check_process_s": med(proc_s), "check_process_records_per_s": records / med(proc_s),
             "check_process_exit_code": proc.returncode,
             "check_read_s": med(read_s), "check_read_records_per_s": records / med(read_s),
             "check_only_s": med(only_s), "check_only_records_per_s": records / med(only_s),
