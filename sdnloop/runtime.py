@@ -15,6 +15,7 @@ recorder knows when it has everything.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -40,6 +41,7 @@ APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at ea
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
 MAX_BATCH = 256
 LOG_BATCH_PERIOD_S = 0.005
+LOG_NICE = 10  # nice value of the log threads and the recorder (0 = the loop's own)
 
 
 @dataclass
@@ -99,6 +101,7 @@ class ServiceLog:
             self._queue.put((topic, t_ns, fields))
 
     def _run(self) -> None:
+        lower_priority(LOG_NICE)  # off the control path: under CPU contention the loop's threads go first
         done = False
         while not done:
             batch = [self._queue.get()]
@@ -171,6 +174,15 @@ class ServiceLog:
         if missing and not stop.is_set():
             self.event("not_connected", {"no_subscriber_yet": missing})
         return not missing
+
+
+def lower_priority(nice: int) -> None:
+    """Make the calling thread yield the CPU to the control path: a higher nice value (Linux keeps
+    it per thread, and threads started later inherit it). Work that is not on the control path (log
+    encoding, the recorder's writing) then takes only the CPU the loop leaves, on a machine with
+    fewer cores than busy threads. A no-op where not supported or not permitted."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
 
 
 def startup_budget(t0: float, cfg: LiveConfig) -> float:
