@@ -214,6 +214,13 @@ class StopFlag:
     def set(self) -> None:
         self._event.set()
 
+    def ignore_from_now_on(self) -> None:
+        """The work is done: a SIGINT/SIGTERM arriving now has nothing left to stop. Ignore them, since
+        interpreter shutdown would put back the default action (a late signal would then kill the
+        finished process: exit -15 instead of 0)."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+
     def is_set(self) -> bool:
         return self._event.is_set()
 

@@ -154,6 +154,7 @@ def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result
         summary = {"stopped_early": True, "before_start": True}
     finally:
         session.close()
+        stop.ignore_from_now_on()
     summary = {"service": name, "loop": cfg.loop, **summary}
     if stop.signal is not None:
         summary["signal"] = stop.signal
