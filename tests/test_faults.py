@@ -43,7 +43,7 @@ TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
-# The paper's example (Section V) with a loop id of its own per test.
+# The paper's example (Section IV) with a loop id of its own per test.
 SCENARIO = """\
 A = [[0.25]]
 B = [[1.0]]
