@@ -1,4 +1,4 @@
-"""``sdnloop demo``: the paper's example (Section V, Fig. 3) as a live loop of five processes.
+"""``sdnloop demo``: the paper's example (Section IV, Fig. 3) as a live loop of five processes.
 
 It starts the recorder, the decision-maker, the flows, the actuator and the plant, each its own OS
 process with its own Zenoh peer session on loopback (no router, no multicast), runs ``--steps``
@@ -35,9 +35,9 @@ from sdnloop.cli import Result
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.scenario import load_scenario
 
-#: The paper's example (Section V): A = 0.25, B = 1, h = 1, d = 2, m = 2 flows exp(r = 0.5), x0 = 2.
+#: The paper's example (Section IV): A = 0.25, B = 1, h = 1, d = 2, m = 2 flows exp(r = 0.5), x0 = 2.
 DEFAULT_SCENARIO = """\
-# The paper's worked example (Section V): dx/dt = 0.25 x + u, h = 1, d = 2, m = 2 flows with
+# The paper's worked example (Section IV): dx/dt = 0.25 x + u, h = 1, d = 2, m = 2 flows with
 # exponential delays of rate 0.5 each; p = e^{-2} < p_max, so the loop is mean-square stabilizable.
 A = [[0.25]]
 B = [[1.0]]
