@@ -33,6 +33,15 @@ PACKAGES = ("sdnloop", "eclipse-zenoh", "numpy", "scipy", "pydantic", "mcap", "m
             "clarabel")
 
 
+def without_local_paths(text: str) -> str:
+    """Error texts quote tracebacks; the results file is shared, so it names no local folders."""
+    for folder, name in ((str(BENCH_DIR.parent), "<project>"), (sys.base_prefix, "<python>"),
+                         (sys.prefix, "<venv>"), (os.path.expanduser("~"), "<home>")):
+        if len(folder) > 1:
+            text = text.replace(json.dumps(folder)[1:-1], name)
+    return text
+
+
 def discover() -> list[str]:
     """Module names of every ``bench/bench_*.py``, sorted."""
     return sorted(f"bench.{p.stem}" for p in BENCH_DIR.glob("bench_*.py"))
@@ -151,7 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results["benchmarks"][module.removeprefix("bench.")] = entry
     # write-then-rename: an interrupted run never leaves a half-written results file
     tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(jsonable(results), indent=2, allow_nan=False) + "\n")
+    tmp.write_text(without_local_paths(json.dumps(jsonable(results), indent=2, allow_nan=False)) + "\n")
     tmp.replace(args.out)
     print(f"[bench] wrote {args.out}", file=sys.stderr)
     return results
