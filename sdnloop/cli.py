@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sdnloop {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 1
     if args.json:
-        sys.stdout.write(json.dumps(result.payload, allow_nan=False, default=_json_default) + "\n")
+        sys.stdout.write(json.dumps(_finite(result.payload), allow_nan=False, default=_json_default) + "\n")
     elif result.text:
         sys.stdout.write(result.text.rstrip("\n") + "\n")
     sys.stdout.flush()
@@ -118,6 +118,19 @@ def main(argv: list[str] | None = None) -> int:
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no NaN or infinity: a figure that does not exist (a median of nothing) is null."""
+    import math
+
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def _json_default(obj: Any) -> Any:
