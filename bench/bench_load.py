@@ -104,7 +104,7 @@ class Fleet:
             lines = (self.tmp / f"{name}.err").read_text(errors="replace").strip().splitlines()
         except OSError:
             return ""
-        return lines[-1] if lines else ""
+        return "\n".join(lines[-25:])  # the whole end of a traceback, not just its last line
 
     def wait_idle(self, timeout_s: float, busy_share: float = 0.15, window_s: float = 1.0) -> float:
         """Wait until all processes together used less than ``busy_share`` of the machine's cores
