@@ -106,8 +106,8 @@ def live_config(args: argparse.Namespace) -> LiveConfig:
 
 
 def resolve_key(args: argparse.Namespace, scenario: Scenario | None = None) -> bytes | None:
-    """The control path's HMAC key (issue 5: "loaded from a file named in the scenario or an
-    environment variable"), first match wins: ``--no-auth`` / ``--key``; the scenario's
+    """The control path's HMAC key (loaded from a file named in the scenario or
+    from an environment variable), first match wins: ``--no-auth`` / ``--key``; the scenario's
     ``[security]`` (``auth = false`` turns authentication off explicitly, ``key`` names the key);
     ``$SDNLOOP_HMAC_KEY``. Nothing found is a one-line :class:`InputError`."""
     from sdnloop.wire import KEY_ENV_VAR, load_key

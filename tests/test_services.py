@@ -247,7 +247,7 @@ def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scen
     sc = load_scenario(SCENARIO)
     law = gain_for(LiveConfig(scenario=sc, loop="loop1", steps=10, time_scale=0.01, seed=1))
     assert law.K.tolist() == design_scenario(sc).K.tolist() and law.gain_source == "design"
-    assert law.K[0, 0] == pytest.approx(-0.72312, abs=5e-5)  # the lead's verified value (i = 0..d-1)
+    assert law.K[0, 0] == pytest.approx(-0.72312, abs=5e-5)  # corrected DARE (i < d)
     unstable = load_scenario(ROOT / "examples" / "paper-unstable.toml")
     with pytest.raises(InputError, match="not stabilizable"):
         gain_for(LiveConfig(scenario=unstable, loop="loop1", steps=10, time_scale=0.01, seed=1))

@@ -1,7 +1,7 @@
 """Zenoh-level protection of the control path, with the shipped configs in ``examples/secure/``.
 
-The actuator applies whatever arrives on ``sdnloop/<loop>/flow/<i>/rx`` (issue 5: "nobody but the
-controller may drive it"). These tests run a real Zenoh router with each example router config, a
+The actuator applies whatever arrives on ``sdnloop/<loop>/flow/<i>/rx`` (nobody but the
+controller may drive it). These tests run a real Zenoh router with each example router config, a
 subscriber standing in for the actuator (and pathsim: it listens on both ``tx`` and ``rx``), and
 publishers with right and wrong credentials, each in its own process because each has its own
 config. A wrong identity must either be refused the session (no client certificate, a certificate
