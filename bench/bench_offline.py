@@ -28,16 +28,8 @@ import numpy as np
 
 PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
          "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}], "run": {"process_noise": 0.1}}
-PAPER_TOML = """A = 0.25
-B = 1.0
-h = 1.0
-d = 2
-x0 = [2.0]
-[[flows]]
-delay = "exp:rate=0.5"
-[[flows]]
-delay = "exp:rate=0.5"
-"""
+# The paper's example (Section IV), from the one file that holds it.
+PAPER_TOML = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.toml").read_text()
 
 
 def _cli_check(log: Path) -> tuple[int, dict]:

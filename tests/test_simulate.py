@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -116,16 +117,8 @@ def _cli(*args: str, timeout: float = 120):
                           timeout=timeout)
 
 
-SCENARIO = """A = 0.25
-B = 1.0
-h = 1.0
-d = 2
-x0 = [2.0]
-[[flows]]
-delay = "exp:rate=0.5"
-[[flows]]
-delay = "exp:rate=0.5"
-"""
+# The paper's example (Section IV), from the one file that holds it.
+SCENARIO = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.toml").read_text()
 
 
 def test_cli_json_keys_and_cores_log_passes_check(tmp_path):

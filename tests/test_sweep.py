@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -17,16 +18,8 @@ from sdnloop.scenario import scenario_from_dict
 
 PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
          "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
-TOML = """A = 0.25
-B = 1.0
-h = 1.0
-d = 2
-x0 = [2.0]
-[[flows]]
-delay = "exp:rate=0.5"
-[[flows]]
-delay = "exp:rate=0.5"
-"""
+# The paper's example (Section IV), from the one file that holds it.
+TOML = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.toml").read_text()
 
 
 def _cli(*args: str, timeout: float = 300):
