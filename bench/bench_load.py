@@ -23,6 +23,7 @@ Per loop, from its MCAP log and its services' summaries:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -84,11 +85,16 @@ class Fleet:
         self.procs: dict[str, subprocess.Popen] = {}
         self.env = {**os.environ, "RUST_LOG": "error", "SDNLOOP_HMAC_KEY": os.urandom(32).hex()}
 
-    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+    def start(self, name: str, args: list[str], nice: int = 0) -> subprocess.Popen:
         out = (self.tmp / f"{name}.out").open("wb")
         err = (self.tmp / f"{name}.err").open("wb")
+
+        def set_nice() -> None:  # a negative nice needs privileges; without them, just the default
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
+
         proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", *args], stdout=out, stderr=err,
-                                env=self.env, cwd=ROOT)
+                                env=self.env, cwd=ROOT, preexec_fn=set_nice if nice else None)
         self.procs[name] = proc
         return proc
 
@@ -112,14 +118,7 @@ class Fleet:
         t_start = time.monotonic()
 
         def cpu() -> float:
-            total = 0.0
-            for proc in self.procs.values():
-                try:
-                    fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-                    total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-                except (OSError, IndexError, ValueError):
-                    continue
-            return total
+            return sum(c for c in map(self.cpu_s, self.procs) if c is not None)
 
         if not Path("/proc/self/stat").exists():  # no /proc: just give them the time
             time.sleep(max(0.0, timeout_s))
@@ -132,6 +131,14 @@ class Fleet:
                 break
             before = now
         return round(time.monotonic() - t_start, 1)
+
+    def cpu_s(self, name: str) -> float | None:
+        """CPU seconds process ``name`` used so far (None once it is gone, or without /proc)."""
+        try:
+            fields = Path(f"/proc/{self.procs[name].pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError, KeyError):
+            return None
 
     def wait(self, names: list[str], timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
@@ -218,6 +225,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--delay", default="const:value=0", help="every flow's delay spec (default: none)")
     ap.add_argument("--topology", choices=("router", "mesh"), default="router",
                     help="one shared Zenoh router for all loops, or one peer mesh per loop")
+    ap.add_argument("--router-nice", type=int, default=-5,
+                    help="nice value of the shared router (default -5; needs privileges, else 0)")
+    ap.add_argument("--phase", choices=("spread", "same"), default="spread",
+                    help="loop i starts i/loops of a period after loop 0 (independent loops, as in a lab), "
+                         "or all at the same instant (every loop's burst of work at once: the worst case)")
     ap.add_argument("--start-delay", type=float, default=None,
                     help="wall seconds from starting the plants to t0 (default 5 + 0.6 s per loop)")
     args = ap.parse_args(argv)
@@ -231,7 +243,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     figures: dict[str, Any] = {
         "config": {"loops": args.loops, "m": args.m, "h_wall_ms": args.h_ms, "d": args.d,
                    "steps": steps, "duration_s": steps * time_scale, "delay": args.delay,
-                   "topology": args.topology, "processes": n_procs},
+                   "topology": args.topology, "phase": args.phase, "processes": n_procs},
     }
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmpdir:
         tmp = Path(tmpdir)
@@ -240,8 +252,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             base: list[str] = []
             if args.topology == "router":
                 rport = free_port()
-                router = fleet.start("router", ["router", "--listen", f"tcp/127.0.0.1:{rport}"])
+                # The router carries every loop's traffic: at the same priority as the 50 services it
+                # would get a 51st of a saturated machine and hold up every loop (nice -5 if permitted).
+                router = fleet.start("router", ["router", "--listen", f"tcp/127.0.0.1:{rport}"],
+                                     nice=args.router_nice)
                 wait_listening(router, rport, timeout_s=30)
+                with contextlib.suppress(OSError, IndexError, ValueError):  # what it got, not what we asked
+                    stat = Path(f"/proc/{router.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    figures["config"]["router_nice"] = int(stat[16])
                 client = tmp / "client.json5"
                 client.write_text(CLIENT_CONFIG)
                 base = ["--zenoh-config", str(client), "--connect", f"tcp/127.0.0.1:{rport}"]
@@ -256,8 +274,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 cmds[loop]["record"] += ["--out", str(tmp / f"{loop}.mcap"),
                                          "--sources", "plant,controller,pathsim,actuator"]
             # Start-up: every service but the plants first, all at once; they wait for t0 on the start
-            # key. Once they are idle (done importing, designing, connecting), the plants start with
-            # one common t0, so all loops run at the same time.
+            # key. Once they are idle (done importing, designing, connecting), the plants start, loop i
+            # with t0 + i/loops of a period (--phase spread) or all with one t0 (--phase same).
             t_launch = time.monotonic()
             if args.topology == "router":
                 for loop in loops:
@@ -276,11 +294,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                             *[a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]]
             figures["settle_s"] = fleet.wait_idle(timeout_s=40.0 - (time.monotonic() - t_launch))
             t0 = time.time() + (args.start_delay if args.start_delay is not None else 5.0 + 0.6 * args.loops)
-            for loop in loops:
-                fleet.start(f"{loop}-plant", [*cmds[loop]["plant"], "--t0", repr(t0)])
+            for i, loop in enumerate(loops):
+                phase = i / len(loops) * time_scale if args.phase == "spread" else 0.0
+                fleet.start(f"{loop}-plant", [*cmds[loop]["plant"], "--t0", repr(t0 + phase)])
             figures["launch_s"] = round(time.monotonic() - t_bench, 1)
             names = [f"{loop}-{s}" for loop in loops for s in SERVICES]
+            router_cpu_at_t0 = fleet.cpu_s("router")
             fleet.wait(names, timeout_s=(t0 - time.time()) + steps * time_scale * 1.5 + 60)
+            if args.topology == "router" and router_cpu_at_t0 is not None:
+                router_cpu = fleet.cpu_s("router")
+                if router_cpu is not None:  # what forwarding every loop's traffic cost the router
+                    used_ms = (router_cpu - router_cpu_at_t0) * 1e3
+                    figures["router_cpu_ms_per_step"] = round(used_ms / steps, 3)
         finally:
             fleet.close()
         per_loop = {}
@@ -309,7 +334,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     per_step = [e.get("cpu_ms_per_step") for e in per_loop.values()]
     if per_step and all(v is not None for v in per_step):
         # cores the loops need at this h; above the machine's cores, deadlines cannot be kept
-        figures["cpu_cores_demanded"] = round(sum(per_step) / args.h_ms, 3)
+        router = figures.get("router_cpu_ms_per_step", 0.0)
+        figures["cpu_cores_demanded"] = round((sum(per_step) + router) / args.h_ms, 3)
         figures["cpu_cores_available"] = os.cpu_count()
     figures["worst_apply_error_median_us"] = max(med) if med else None
     figures["worst_apply_error_p99_us"] = max(p99) if p99 else None

@@ -67,6 +67,9 @@ def gain_for(cfg: LiveConfig) -> ControlLaw:
     return ControlLaw(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.gain_source)
 
 
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode  # compact; NaN raises
+
+
 @dataclass(frozen=True)
 class _MacFields:
     """The fields the MAC covers, for :func:`sdnloop.wire.compute_mac` without a pydantic model."""
@@ -87,8 +90,8 @@ def copy_bytes(loop: str, k: int, flow: int, seq: int, t_send: float, u: list[fl
     its MAC verifies. ``ValueError`` if ``u`` or ``t_send`` is not finite.
     """
     mac = compute_mac(_MacFields(loop, k, flow, t_send, u), key) if key is not None else None
-    return json.dumps({"loop": loop, "k": k, "flow": flow, "seq": seq, "t_send": t_send, "u": u, "mac": mac},
-                      separators=(",", ":"), allow_nan=False).encode("utf-8")
+    return _ENCODE({"loop": loop, "k": k, "flow": flow, "seq": seq, "t_send": t_send, "u": u,
+                    "mac": mac}).encode("utf-8")
 
 
 def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
@@ -99,8 +102,9 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
     sc = cfg.scenario
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = WallClock(t0, cfg.time_scale)
-    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock)
+    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
+    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock,
+                     batch_s=cfg.scenario.run.log_batch)
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
     lock = threading.Lock()
     done = threading.Event()

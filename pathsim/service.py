@@ -11,8 +11,9 @@ recorded on ``/flow/<i>/shaped``.
 Releases are kept precisely: one scheduler thread waits on a condition until the earliest pending
 release is close, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`). A copy
 whose release time has already come (a zero delay) is forwarded from the receiving callback at once.
-A payload that is not a command copy is still forwarded, at once (a network does not parse what it
-carries: the actuator rejects it), and counted.
+The shaper reads only ``k`` and ``t_send`` of a copy (:func:`sdnloop.wire.peek_command`): a network
+schedules what it carries, the actuator judges it. A payload without them is still forwarded, at
+once (the actuator rejects it), and counted.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, decode_command, flow_of_key, flow_rx_key
+from sdnloop.wire import WireError, flow_of_key, flow_rx_key, peek_command
 
 SOURCE = "pathsim"
 SPIN_MARGIN_S = 0.002  # wall seconds before a release at which the scheduler stops waiting and spins
@@ -54,10 +55,11 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     usage = Usage()
     sc = cfg.scenario
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = WallClock(t0, cfg.time_scale)
+    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
     only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
-    log = ServiceLog(session, cfg.loop, log_source(source_name(only), cfg), clock)
+    log = ServiceLog(session, cfg.loop, log_source(source_name(only), cfg), clock,
+                     batch_s=cfg.scenario.run.log_batch)
     shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]))
                for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
@@ -82,16 +84,16 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
         if flow not in shapers:
             return  # a flow this instance does not serve
         try:
-            copy = decode_command(data)
+            k, t_send = peek_command(data)
         except WireError as exc:
             pubs[flow].put(data)
             with cond:
                 stats["forwarded_unparsed"] += 1
             log.event("forwarded_unparsed", {"flow": flow, "reason": str(exc)}, t=now)
             return
-        t_in = copy.t_send if now - sc.h <= copy.t_send <= now else now
+        t_in = t_send if now - sc.h <= t_send <= now else now
         with cond:
-            d = shapers[flow].admit(copy.k, t_in)
+            d = shapers[flow].admit(k, t_in)
             stats["admitted"] += 1
             if d.lost:
                 stats["lost"] += 1

@@ -53,8 +53,8 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
-    clock = WallClock(t0, cfg.time_scale)
-    log = ServiceLog(session, cfg.loop, SOURCE, clock)
+    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
+    log = ServiceLog(session, cfg.loop, SOURCE, clock, batch_s=cfg.scenario.run.log_batch)
     queryable = serve_t0(session, cfg.loop, t0)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}
     lock = threading.Lock()

@@ -39,8 +39,13 @@ START_KEY = "sdnloop/{loop}/start"
 APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at each deadline
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
-MAX_BATCH = 256
-LOG_BATCH_PERIOD_S = 0.005
+MAX_BATCH = 1024
+#: Default wall seconds a service gathers log records before it sends them (``run.log_batch``).
+#: Every message costs each process on its way a wake-up, which on a busy machine costs far more
+#: than the records in it; a service killed by SIGKILL loses at most this much of its records.
+LOG_BATCH_S = 0.25
+#: One compact encoder for every envelope (json.dumps with options builds a new one per call).
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 LOG_NICE = 10  # nice value of the log threads and the recorder (0 = the loop's own)
 
 
@@ -78,9 +83,11 @@ class ServiceLog:
     """
 
     def __init__(self, session: zenoh.Session, loop: str, source: str,
-                 clock: WallClock | None = None) -> None:
+                 clock: WallClock | None = None, batch_s: float = LOG_BATCH_S) -> None:
         self.source = source
         self.clock = clock
+        self.batch_s = batch_s
+        self._closing = threading.Event()
         self._next_seq: dict[str, int] = {}
         self._emitted: dict[str, int] = {}
         self.invalid = 0
@@ -123,28 +130,29 @@ class ServiceLog:
                     print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
             if lines:
                 self._pub.put(b"\n".join(lines))
-            if not done:
-                # Let records gather: one wake-up per LOG_BATCH_PERIOD_S instead of one per record,
-                # so this thread rarely competes for the GIL with the Zenoh callbacks and deadlines.
-                time.sleep(LOG_BATCH_PERIOD_S)
+            if not done and len(batch) < MAX_BATCH:
+                # Let records gather: one message per batch_s instead of one per record, so this
+                # thread, the recorder and the router wake up rarely; close() cuts the wait short.
+                self._closing.wait(self.batch_s)
 
     def _envelope(self, topic: str, t_ns: int, fields: dict[str, Any]) -> bytes:
         """The record's :class:`~sdnloop.log.contract.LogEnvelope` as JSON, numbered.
 
-        Built with :func:`json.dumps` rather than the pydantic models (four times faster, and it
+        Built with the stdlib JSON encoder rather than the pydantic models (four times faster, and it
         runs for every record of the run); the recorder validates each envelope against the
         contract (:func:`~sdnloop.log.contract.decode_envelope`), so a malformed one cannot reach
         the log. NaN or infinity raises here.
         """
         seq = self._next_seq.get(topic, 0)
-        text = json.dumps({"topic": topic, "log_time_ns": t_ns, "publish_time_ns": t_ns,
-                           "record": {"seq": seq, **fields}}, separators=(",", ":"), allow_nan=False)
+        text = _ENCODE({"topic": topic, "log_time_ns": t_ns, "publish_time_ns": t_ns,
+                        "record": {"seq": seq, **fields}})
         self._next_seq[topic] = seq + 1  # used up only by a record that could be encoded
         return text.encode("utf-8")
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Publish everything queued (at most ``timeout_s``); True if the queue was drained."""
         self._queue.put(None)
+        self._closing.set()
         self._worker.join(timeout_s)
         return not self._worker.is_alive()
 

@@ -34,6 +34,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, metavar="N", help="commands u_0..u_{N-1} (default: scenario)")
     parser.add_argument("--time-scale", type=float, metavar="S", help="wall seconds per model second")
     parser.add_argument("--seed", type=int, help="seed of the plant noise and of every flow's delays")
+    parser.add_argument("--spin", type=float, metavar="S",
+                        help="wall seconds of busy-wait before each deadline, 0 for none (default: run.spin)")
+    parser.add_argument("--log-batch", type=float, metavar="S",
+                        help="wall seconds of log records per message, at most 1 (default: run.log_batch)")
     parser.add_argument("--t0", type=float, metavar="UNIX_SECONDS",
                         help="wall time of model time 0 (default: the plant picks it, others ask it)")
     add_session_arguments(parser)
@@ -97,7 +101,8 @@ def configure_router(parser: argparse.ArgumentParser) -> None:
 def live_config(args: argparse.Namespace) -> LiveConfig:
     """Scenario plus flags, validated before any session opens (one-line errors)."""
     overrides = {"run.steps": args.steps, "run.time_scale": args.time_scale, "run.seed": args.seed,
-                 "run.loop": args.loop}
+                 "run.loop": args.loop, "run.log_batch": args.log_batch,
+                 "run.spin": args.spin}
     sc = load_scenario(args.scenario, overrides)
     if args.t0 is not None and not (args.t0 > 0 and args.t0 < 1e11):
         raise InputError(f"--t0: expected Unix seconds, got {args.t0!r}")

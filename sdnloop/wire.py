@@ -267,6 +267,26 @@ def decode_command(payload: bytes, q: int | None = None) -> CommandCopy:
     return copy
 
 
+def peek_command(payload: Any) -> tuple[int, float]:
+    """``(k, t_send)`` of what looks like a command copy, without validating the rest.
+
+    For the delay shaper: a network element schedules the packets it carries, it does not judge
+    them (the actuator does, in full, MAC included); reading two fields costs a fraction of
+    :func:`decode_command`. :class:`WireError` if they are not there.
+    """
+    raw = _as_bytes(payload)
+    try:
+        data = from_json(raw, allow_inf_nan=False)
+    except ValueError:
+        raise WireError("not_json", "not a JSON document (or NaN/infinity in it)") from None
+    if not isinstance(data, dict):
+        raise WireError("not_object", f"expected a JSON object, got {type(data).__name__}")
+    k, t_send = data.get("k"), data.get("t_send")
+    if type(k) is not int or k < 0 or type(t_send) not in (int, float):
+        raise WireError("wrong_type", "k: expected an integer >= 0, t_send: expected a number")
+    return k, float(t_send)
+
+
 # -- authentication -----------------------------------------------------------------------------------
 
 def mac_message(copy: CommandCopy) -> bytes:

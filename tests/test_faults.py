@@ -18,6 +18,7 @@ interval at fixed seeds.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -229,6 +230,13 @@ def assert_rate(drops: int, n: int, p: float, what: str) -> None:
 
 # -- the controller dies ---------------------------------------------------------------------------
 
+def _first_k_surely_unsent(loop: LiveLoop, t_kill_ns: int) -> int:
+    """The first ``k`` whose command a controller killed at ``t_kill_ns`` cannot have sent: sample
+    ``k`` is taken at model time ``k`` (h = 1), and the one being answered at the kill may have gone."""
+    assert loop.t0 is not None
+    return math.floor((t_kill_ns / 1e9 - loop.t0) / TIME_SCALE) + 2
+
+
 def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dropout(live):
     loop = live(steps=300, extra={"actuator": ["--watchdog", "10"]})
     loop.start_all()
@@ -242,8 +250,10 @@ def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dr
     assert sorted(applies) == list(range(loop.steps)), "the actuator decided every k, controller or not"
     commands = run.topic("/controller/command")
     assert int(commands.log_time_ns.max()) < t_kill
-    k_dead = max(c.k for c in commands.records) + 1
+    k_dead = _first_k_surely_unsent(loop, t_kill)
     assert 100 < k_dead <= 125
+    # SIGKILL loses at most the last run.log_batch (0.25 s by default) of the controller's records
+    assert k_dead - 2 - 0.25 / TIME_SCALE - 2 <= max(c.k for c in commands.records) < k_dead
     # With no controller, every deadline is a dropout with zero input, recorded as one.
     for k in range(k_dead, loop.steps):
         assert not applies[k].applied and applies[k].flow is None and applies[k].u == [0.0], applies[k]
@@ -252,7 +262,12 @@ def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dr
     # The watchdog (10 consecutive dropouts) raised its alarm during the outage.
     alarms = [json.loads(e.detail.split(": ", 1)[1]) for e in run.records("/run/event")
               if e.kind == "watchdog_alarm"]
-    assert any(a["k"] >= k_dead + 9 and a["consecutive"] == 10 and not a["safe"] for a in alarms), alarms
+    # at the latest 10 deadlines into the outage (earlier if natural dropouts led into it), and
+    # every alarm after 10 dropouts in a row
+    assert any(k_dead - 10 <= a["k"] <= k_dead + 9 and a["consecutive"] == 10 and not a["safe"]
+               for a in alarms), alarms
+    for a in alarms:
+        assert not any(applies[j].applied for j in range(a["k"] - a["consecutive"] + 1, a["k"] + 1)), a
     _assert_plant_follows_applies(run)  # the plant got exactly those zeros
 
 
@@ -275,7 +290,7 @@ def test_restarted_controller_rejoins_and_the_loop_resumes(live):
     before = [c.k for c, t in timed if t < t_kill]
     after = [c.k for c, t in timed if t > t_restart]
     assert before and after, "both controller incarnations sent commands"
-    k_dead_from, k_dead_to = max(before) + 1, min(after) - 1
+    k_dead_from, k_dead_to = _first_k_surely_unsent(loop, t_kill), min(after) - 1
     assert k_dead_to - k_dead_from > 50
     for k in range(k_dead_from, k_dead_to + 1):
         assert not applies[k].applied and applies[k].u == [0.0], applies[k]
@@ -315,26 +330,29 @@ def test_one_pathsim_flow_dies_the_other_keeps_delivering_and_dropout_moves_to_m
         loop.start(name, name)
     loop.t0 = loop._fetch_t0()
     loop.sleep_until_model(150)
-    loop.kill("pathsim1")
+    t_kill = (loop.kill("pathsim1") / 1e9 - loop.t0) / TIME_SCALE  # model time (h = 1)
+    k_kill = math.floor(t_kill)  # the last command sent before flow 1 died
     summaries = loop.finish_all(("plant", "actuator", "pathsim2", "controller", "record"))
     assert summaries["actuator"]["decided"] == loop.steps
 
     run = read_run(loop.out)
     flows = run.flows()
-    k_last_1 = max(r.k for r in flows[1].records)  # flow 1's last admitted copy before it died
-    assert 100 < k_last_1 < 200
+    k_last_1 = max(r.k for r in flows[1].records)  # flow 1's last recorded admission
+    # SIGKILL loses at most the last run.log_batch (0.25 s by default) of the service's records
+    assert k_kill - 0.25 / TIME_SCALE - 2 <= k_last_1 <= k_kill
     arrivals = run.records("/actuator/arrival")
     applies = {a.k: a for a in run.records("/actuator/apply")}
-    after = [k for k in range(k_last_1 + 1, loop.steps)]
-    assert not [a for a in arrivals if a.flow == 1 and a.k > k_last_1], "a dead flow delivered"
-    assert {a.k for a in arrivals if a.flow == 2 and a.k > k_last_1}, "flow 2 stopped delivering"
+    after = [k for k in range(k_kill + 1, loop.steps)]
+    late_1 = [a for a in arrivals if a.flow == 1 and (a.k > k_kill or a.t_arrive > t_kill + 0.5)]
+    assert not late_1, "a dead flow delivered"
+    assert {a.k for a in arrivals if a.flow == 2 and a.k > k_kill}, "flow 2 stopped delivering"
     assert all(applies[k].flow in (None, 2) for k in after)
     # m = 2 -> 1: p goes from (1 - F(dh))^2 = e^-2 to 1 - F(dh) = e^-1 (d h = 2, rate 0.5).
     drops_after = sum(not applies[k].applied for k in after)
     assert_rate(drops_after, len(after), p_exp(0.5, 2.0), "with flow 1 dead (m - 1 = 1 flow)")
     lo, hi = clopper_pearson(drops_after, len(after), CONFIDENCE)
     assert not lo <= p_exp(1.0, 2.0) <= hi, "the dropout rate did not move away from the m = 2 theory"
-    before = [k for k in range(0, k_last_1 - 5)]
+    before = [k for k in range(0, k_kill - 5)]
     assert_rate(sum(not applies[k].applied for k in before), len(before), p_exp(1.0, 2.0),
                 "with both flows")
     # each pathsim numbers its own records: no gap and no duplicate in any source's sequence
