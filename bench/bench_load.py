@@ -160,6 +160,34 @@ class Fleet:
                 proc.wait()
 
 
+def machine_busy() -> tuple[float, float] | None:
+    """(busy, total) jiffies of all CPUs since boot, from /proc/stat (None without it)."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
+def measure_run_cpu(fleet: Fleet, t_from: float, t_to: float) -> dict[str, Any] | None:
+    """CPU seconds each process used between the Unix instants ``t_from`` and ``t_to`` (inside the
+    run, so start-up and connecting are left out), and the machine's busy share meanwhile."""
+    if t_to - t_from < 1.0:
+        return None
+    time.sleep(max(0.0, t_from - time.time()))
+    before = {n: fleet.cpu_s(n) for n in fleet.procs}
+    busy0, t_wall0 = machine_busy(), time.monotonic()
+    time.sleep(max(0.0, t_to - time.time()))
+    after = {n: fleet.cpu_s(n) for n in fleet.procs}
+    busy1, wall = machine_busy(), time.monotonic() - t_wall0
+    used = {n: after[n] - before[n] for n in fleet.procs if before[n] is not None and after[n] is not None}
+    share = None
+    if busy0 and busy1 and busy1[1] > busy0[1]:
+        share = (busy1[0] - busy0[0]) / (busy1[1] - busy0[1])
+    return {"wall_s": wall, "used_s": used, "machine_busy_share": share}
+
+
 def loop_figures(log: Path, loop: str, steps: int, m: int, d: int, time_scale: float,
                  summaries: dict[str, dict]) -> dict[str, Any]:
     """What one loop's log and services say about cross-talk, lost records and timing."""
@@ -207,9 +235,6 @@ def loop_figures(log: Path, loop: str, steps: int, m: int, d: int, time_scale: f
         "services": {n: {k: s.get(k) for k in SUMMARY_FIELDS} for n, s in summaries.items()},
         "actuator_counts": summaries.get("actuator", {}).get("counts"),
     }
-    cpu = [s.get("cpu_s") for s in summaries.values()]
-    # CPU the loop's services spent per period: times 1/h, what the loop asks of the machine
-    figures["cpu_ms_per_step"] = sum(cpu) * 1e3 / steps if all(c is not None for c in cpu) else None
     figures["ok"] = bool(run.complete and figures["log_loop_id"] == loop and not foreign_inputs
                          and not wrong_loop and not duplicate_commands and not gaps and not short)
     return figures
@@ -299,13 +324,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 fleet.start(f"{loop}-plant", [*cmds[loop]["plant"], "--t0", repr(t0 + phase)])
             figures["launch_s"] = round(time.monotonic() - t_bench, 1)
             names = [f"{loop}-{s}" for loop in loops for s in SERVICES]
-            router_cpu_at_t0 = fleet.cpu_s("router")
+            run_cpu = measure_run_cpu(fleet, t0 + time_scale + 1.0, t0 + steps * time_scale - 1.0)
             fleet.wait(names, timeout_s=(t0 - time.time()) + steps * time_scale * 1.5 + 60)
-            if args.topology == "router" and router_cpu_at_t0 is not None:
-                router_cpu = fleet.cpu_s("router")
-                if router_cpu is not None:  # what forwarding every loop's traffic cost the router
-                    used_ms = (router_cpu - router_cpu_at_t0) * 1e3
-                    figures["router_cpu_ms_per_step"] = round(used_ms / steps, 3)
         finally:
             fleet.close()
         per_loop = {}
@@ -315,6 +335,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             failed = {s: {"exit": c, "stderr": fleet.last_words(f"{loop}-{s}")}
                       for s, c in codes.items() if c not in (0, None)}
             entry = loop_figures(tmp / f"{loop}.mcap", loop, steps, args.m, args.d, time_scale, summaries)
+            if run_cpu:  # CPU the loop's services used per period while running (start-up excluded)
+                used = [run_cpu["used_s"].get(f"{loop}-{s}") for s in SERVICES]
+                entry["cpu_ms_per_step"] = (round(sum(used) * 1e3 / (run_cpu["wall_s"] / time_scale), 4)
+                                            if None not in used else None)
             if failed:
                 entry["failed_services"] = failed
                 entry["ok"] = False
@@ -331,12 +355,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     figures["no_lost_records"] = all(e.get("lost_records") == {"seq_gaps": {}, "short_topics": {}}
                                      for e in per_loop.values())
     figures["worst_late_fraction"] = max(late) if late else None
-    per_step = [e.get("cpu_ms_per_step") for e in per_loop.values()]
-    if per_step and all(v is not None for v in per_step):
-        # cores the loops need at this h; above the machine's cores, deadlines cannot be kept
-        router = figures.get("router_cpu_ms_per_step", 0.0)
-        figures["cpu_cores_demanded"] = round((sum(per_step) + router) / args.h_ms, 3)
+    if run_cpu:
+        # cores the loops used while running; at the machine's cores it is saturated, and then the
+        # figure is what it could give, not what the loops would have needed
+        figures["cpu_window_s"] = round(run_cpu["wall_s"], 2)
+        figures["cpu_cores_used"] = round(sum(run_cpu["used_s"].values()) / run_cpu["wall_s"], 3)
         figures["cpu_cores_available"] = os.cpu_count()
+        if "router" in run_cpu["used_s"]:  # what forwarding every loop's traffic cost the router
+            figures["router_cores_used"] = round(run_cpu["used_s"]["router"] / run_cpu["wall_s"], 3)
+        if run_cpu.get("machine_busy_share") is not None:
+            figures["machine_busy_share"] = round(run_cpu["machine_busy_share"], 3)
     figures["worst_apply_error_median_us"] = max(med) if med else None
     figures["worst_apply_error_p99_us"] = max(p99) if p99 else None
     figures["bench_wall_s"] = round(time.monotonic() - t_bench, 1)

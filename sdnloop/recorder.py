@@ -26,7 +26,14 @@ from pathlib import Path
 import zenoh
 
 from sdnloop.errors import LogError
-from sdnloop.log.contract import TOPIC_EVENT, TOPIC_META, decode_envelope, make_meta
+from sdnloop.log.contract import (
+    RECORD_MODELS,
+    TOPIC_EVENT,
+    TOPIC_META,
+    decode_envelope,
+    make_meta,
+    schema_bytes,
+)
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.runtime import LOG_NICE, LiveConfig, StopFlag, Usage, fetch_t0, lower_priority
 from sdnloop.wire import log_all_key
@@ -57,6 +64,8 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
     except BaseException:
         sub.undeclare()
         raise
+    for model in RECORD_MODELS:  # build the schemas now, not in the first busy second of the run
+        schema_bytes(model)
     writer = RunLogWriter(path, flush_interval_s=flush_interval_s, source=SOURCE)
     options = {k: v for k, v in cfg.options.items() if isinstance(v, int | float | str | bool | list)}
     options["steps"] = cfg.steps
