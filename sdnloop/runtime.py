@@ -44,6 +44,9 @@ MAX_BATCH = 1024
 #: Every message costs each process on its way a wake-up, which on a busy machine costs far more
 #: than the records in it; a service killed by SIGKILL loses at most this much of its records.
 LOG_BATCH_S = 0.25
+#: Records the log thread encodes between two offers of the GIL: a batch of a fast loop holds
+#: hundreds, and encoding them in one go would keep the control path's threads waiting.
+YIELD_EVERY = 16
 #: One compact encoder for every envelope (json.dumps with options builds a new one per call).
 _ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 LOG_NICE = 10  # nice value of the log threads and the recorder (0 = the loop's own)
@@ -118,7 +121,9 @@ class ServiceLog:
                 except queue.Empty:
                     break
             lines = []
-            for item in batch:
+            for i, item in enumerate(batch):
+                if i % YIELD_EVERY == YIELD_EVERY - 1:
+                    time.sleep(0)  # let a waiting callback or deadline thread have the GIL
                 if item is None:
                     done = True
                     continue
