@@ -15,7 +15,12 @@ Per loop, from its MCAP log and its services' summaries:
 - lost records: sequence gaps and duplicates per (source, topic), and the record counts against
   what ``steps`` implies;
 - software-late copies: released on time by the shaper but not arrived by the deadline;
-- apply-time error ``|t_applied - t_deadline|`` (wall) median and p99; CPU share and memory per service.
+- apply-time error ``|t_applied - t_deadline|`` (wall) median and p99; CPU share and memory per service;
+- CPU per loop per period and cores used, measured inside the run (start-up left out), the shared
+  router's share, and the machine's busy share: at 1.0 the machine is saturated.
+
+Loop i starts i/loops of a period after loop 0 (``--phase spread``; independent loops in a lab have
+unrelated phases), or all at once (``--phase same``). The router runs at nice -5 when permitted.
 
     python -m bench.bench_load [--loops 10] [--m 4] [--h-ms 20] [--duration 60] [--topology router]
 """
