@@ -76,3 +76,25 @@ def test_lab_example_is_expressible_by_netem_with_the_same_dropout_rate():
         pytest.skip(str(exc))
     p_netem = math.prod(1 - float(p.cdf(s.d * s.h)) for p in plans)
     assert p_netem == pytest.approx(_p("lab-pareto-loss.toml"), rel=0.01)
+
+
+@pytest.mark.parametrize(("line", "field"), [
+    ("log_batch = 2.0", "run.log_batch"), ("log_batch = 0", "run.log_batch"),
+    ("spin = -1e-4", "run.spin"), ("spin = 0.5", "run.spin"),
+])
+def test_run_timing_settings_out_of_range_name_the_field(tmp_path, line, field):
+    from sdnloop.errors import InputError
+
+    text = (ROOT / "examples" / "paper-stable.toml").read_text()
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace("[run]\n", f"[run]\n{line}\n", 1))
+    with pytest.raises(InputError, match=field.replace(".", r"\.")):
+        load_scenario(path)
+
+
+def test_run_timing_settings_default_and_flags_override_them():
+    path = ROOT / "examples" / "paper-stable.toml"
+    s = load_scenario(path)
+    assert (s.run.log_batch, s.run.spin) == (0.25, 300e-6)
+    s = load_scenario(path, {"run.log_batch": 0.005, "run.spin": 0.0})
+    assert (s.run.log_batch, s.run.spin) == (0.005, 0.0)
