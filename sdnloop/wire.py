@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import hmac
 import json
+import math
 import os
 import re
 import struct
@@ -284,7 +285,13 @@ def peek_command(payload: Any) -> tuple[int, float]:
     k, t_send = data.get("k"), data.get("t_send")
     if type(k) is not int or k < 0 or type(t_send) not in (int, float):
         raise WireError("wrong_type", "k: expected an integer >= 0, t_send: expected a number")
-    return k, float(t_send)
+    try:
+        t = float(t_send)
+    except OverflowError:  # an integer beyond the doubles
+        t = math.inf
+    if not math.isfinite(t):
+        raise WireError("non_finite", "t_send is not a finite number")
+    return k, t
 
 
 # -- authentication -----------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from sdnloop.wire import (
     decode_command,
     decode_state,
     encode,
+    peek_command,
     sign,
     verify,
 )
@@ -102,6 +103,20 @@ def test_mutated_packets(payload):
         if packet is not None:  # whatever is accepted is a valid packet that re-encodes to itself
             assert decoder(encode(packet)) == packet
             assert all(math.isfinite(v) for v in getattr(packet, "u", getattr(packet, "x", [])))
+
+
+@FUZZ
+@given(st.binary(max_size=300) | mutated(VALID_COMMAND) | st.builds(
+    lambda field, value: json.dumps({**json.loads(VALID_COMMAND), field: value}, allow_nan=True).encode(),
+    st.sampled_from(["k", "t_send", "u", "other"]), json_values))
+def test_the_shapers_peek_reads_k_and_t_send_or_gives_a_reason(payload):
+    peeked = _decode_or_reason(peek_command, payload)
+    if peeked is not None:
+        k, t_send = peeked
+        assert type(k) is int and k >= 0 and math.isfinite(t_send)
+    packet = _decode_or_reason(decode_command, payload)
+    if packet is not None:  # a valid copy is peeked as it decodes
+        assert peeked == (packet.k, packet.t_send)
 
 
 @FUZZ

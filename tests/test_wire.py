@@ -249,3 +249,19 @@ def test_key_builders_reject_bad_flows():
     for flow in (0, -1, True, 1.0):
         with pytest.raises(InputError):
             flow_tx_key("loop1", flow)  # type: ignore[arg-type]
+
+
+def test_the_shapers_peek_reads_k_and_t_send_and_names_what_is_wrong():
+    from sdnloop.wire import peek_command
+
+    good = encode(CommandCopy(loop="loop1", k=7, flow=1, seq=0, t_send=7.25, u=[0.5]))
+    assert peek_command(good) == (7, 7.25)
+    assert peek_command(b'{"k":3,"t_send":3}') == (3, 3.0)  # the rest is the actuator's to judge
+    for payload, reason in [(b"garbage", "not_json"), (b"[1, 2]", "not_object"),
+                            (b'{"t_send":1.0}', "wrong_type"), (b'{"k":true,"t_send":1.0}', "wrong_type"),
+                            (b'{"k":-1,"t_send":1.0}', "wrong_type"), (b'{"k":1,"t_send":"1"}', "wrong_type"),
+                            (b'{"k":1,"t_send":' + b"9" * 400 + b"}", "non_finite"),
+                            (b'{"k":1,"t_send":1e400}', "non_finite")]:
+        with pytest.raises(WireError) as info:
+            peek_command(payload)
+        assert info.value.reason == reason, payload
