@@ -137,13 +137,24 @@ class Fleet:
             before = now
         return round(time.monotonic() - t_start, 1)
 
-    def cpu_s(self, name: str) -> float | None:
-        """CPU seconds process ``name`` used so far (None once it is gone, or without /proc)."""
+    def _stat(self, name: str, *fields: int) -> list[int] | None:
+        """Fields of process ``name``'s /proc/<pid>/stat, counted after the command name (None once
+        it is gone, or without /proc)."""
         try:
-            fields = Path(f"/proc/{self.procs[name].pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            stat = Path(f"/proc/{self.procs[name].pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return [int(stat[i]) for i in fields]
         except (OSError, IndexError, ValueError, KeyError):
             return None
+
+    def cpu_s(self, name: str) -> float | None:
+        """CPU seconds process ``name`` used so far (user + system)."""
+        ticks = self._stat(name, 11, 12)
+        return None if ticks is None else sum(ticks) / os.sysconf("SC_CLK_TCK")
+
+    def nice(self, name: str) -> int | None:
+        """The nice value process ``name`` runs at (what it got, not what it asked for)."""
+        value = self._stat(name, 16)
+        return None if value is None else value[0]
 
     def wait(self, names: list[str], timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
@@ -287,9 +298,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 router = fleet.start("router", ["router", "--listen", f"tcp/127.0.0.1:{rport}"],
                                      nice=args.router_nice)
                 wait_listening(router, rport, timeout_s=30)
-                with contextlib.suppress(OSError, IndexError, ValueError):  # what it got, not what we asked
-                    stat = Path(f"/proc/{router.pid}/stat").read_text().rsplit(")", 1)[1].split()
-                    figures["config"]["router_nice"] = int(stat[16])
+                figures["config"]["router_nice"] = fleet.nice("router")
                 client = tmp / "client.json5"
                 client.write_text(CLIENT_CONFIG)
                 base = ["--zenoh-config", str(client), "--connect", f"tcp/127.0.0.1:{rport}"]
