@@ -17,12 +17,10 @@ import numpy as np
 import zenoh
 
 from actuator.deadline import Actuator, Arrival, Dropout
-from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_EVENT, TOPIC_REJECT, ActuatorApply
 from sdnloop.runtime import (
     APPLY_KEY,
     LiveConfig,
-    ServiceLog,
     StopFlag,
     StopRequested,
     Usage,
@@ -43,15 +41,14 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
     usage = Usage()
     sc = cfg.scenario
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
+    clock = cfg.clock(t0)
     start_k = 0
     if cfg.options.get("join"):  # a run in progress: begin with the first deadline still ahead
         start_k = max(0, math.floor(clock.now() / sc.h + 0.5) - sc.d + 1)
     core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
                     watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
                     key=cfg.key, start_k=start_k)
-    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock,
-                     batch_s=cfg.scenario.run.log_batch)
+    log = cfg.service_log(session, log_source(SOURCE, cfg), clock)
     lock = threading.Lock()
     apply_pub = control_publisher(session, APPLY_KEY.format(loop=cfg.loop))
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline

@@ -21,13 +21,11 @@ import zenoh
 
 from controller.design import design_scenario
 from controller.policy import PredictorPolicy
-from sdnloop.clock import WallClock
 from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import (
     LiveConfig,
-    ServiceLog,
     StopFlag,
     Usage,
     check_not_started,
@@ -102,9 +100,8 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
     sc = cfg.scenario
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
-    log = ServiceLog(session, cfg.loop, log_source(SOURCE, cfg), clock,
-                     batch_s=cfg.scenario.run.log_batch)
+    clock = cfg.clock(t0)
+    log = cfg.service_log(session, log_source(SOURCE, cfg), clock)
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
     lock = threading.Lock()
     done = threading.Event()

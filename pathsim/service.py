@@ -24,11 +24,9 @@ import numpy as np
 import zenoh
 
 from pathsim.shaper import ShapeDecision, Shaper
-from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT, flow_topic
 from sdnloop.runtime import (
     LiveConfig,
-    ServiceLog,
     StopFlag,
     Usage,
     check_not_started,
@@ -55,11 +53,10 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     usage = Usage()
     sc = cfg.scenario
     t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
+    clock = cfg.clock(t0)
     only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
-    log = ServiceLog(session, cfg.loop, log_source(source_name(only), cfg), clock,
-                     batch_s=cfg.scenario.run.log_batch)
+    log = cfg.service_log(session, log_source(source_name(only), cfg), clock)
     shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]))
                for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}

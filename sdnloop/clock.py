@@ -46,6 +46,9 @@ class Clock(Protocol):
     def sleep_until(self, t_model: float) -> float: ...
 
 
+SPIN_S = 300e-6  # default busy-wait before a deadline, wall seconds (run.spin)
+
+
 class WallClock:
     """Model time anchored at the wall instant ``t0_wall`` (Unix seconds), scaled by ``time_scale``.
 
@@ -54,7 +57,7 @@ class WallClock:
     model time to within their system clocks' agreement (same host: the same clock).
     """
 
-    def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = 300e-6,
+    def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = SPIN_S,
                  yield_s: float = 80e-6) -> None:
         if not time_scale > 0:
             raise ValueError(f"time_scale: expected a number > 0, got {time_scale!r}")

@@ -19,14 +19,12 @@ import time
 import numpy as np
 import zenoh
 
-from sdnloop.clock import WallClock
 from sdnloop.errors import LogError
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_EVENT, TOPIC_STATE, parse_record
 from sdnloop.plant import Plant
 from sdnloop.runtime import (
     APPLY_KEY,
     LiveConfig,
-    ServiceLog,
     StopFlag,
     StopRequested,
     Usage,
@@ -53,8 +51,8 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
-    clock = WallClock(t0, cfg.time_scale, spin_s=cfg.scenario.run.spin)
-    log = ServiceLog(session, cfg.loop, SOURCE, clock, batch_s=cfg.scenario.run.log_batch)
+    clock = cfg.clock(t0)
+    log = cfg.service_log(session, SOURCE, clock)
     queryable = serve_t0(session, cfg.loop, t0)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}
     lock = threading.Lock()

@@ -40,10 +40,6 @@ APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at ea
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
 MAX_BATCH = 1024
-#: Default wall seconds a service gathers log records before it sends them (``run.log_batch``).
-#: Every message costs each process on its way a wake-up, which on a busy machine costs far more
-#: than the records in it; a service killed by SIGKILL loses at most this much of its records.
-LOG_BATCH_S = 0.25
 #: Records the log thread encodes between two offers of the GIL: a batch of a fast loop holds
 #: hundreds, and encoding them in one go would keep the control path's threads waiting.
 YIELD_EVERY = 16
@@ -65,6 +61,14 @@ class LiveConfig:
     key: bytes | None = None  # HMAC key for the control path; None: authentication off
     options: dict[str, Any] = field(default_factory=dict)
 
+    def clock(self, t0: float) -> WallClock:
+        """The run's time base from ``t0``, busy-waiting ``run.spin`` before each deadline."""
+        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin)
+
+    def service_log(self, session: zenoh.Session, source: str, clock: WallClock) -> ServiceLog:
+        """The log stream of service ``source``, sent in batches of ``run.log_batch``."""
+        return ServiceLog(session, self.loop, source, clock, batch_s=self.scenario.run.log_batch)
+
     @property
     def end_time(self) -> float:
         """Model time after which no service has anything left to do: one period after the last
@@ -80,13 +84,15 @@ class ServiceLog:
     """One service's log records, numbered and published to the recorder (thread-safe).
 
     :meth:`emit` only stamps the record's log time and queues it; one worker thread validates,
-    numbers and publishes. So the control path never waits on logging: a slow recorder makes the
-    BLOCK publisher wait in the worker, not in a deadline loop or a Zenoh callback. :meth:`close`
-    drains the queue.
+    numbers and publishes, one message per ``batch_s`` (``run.log_batch``): every message costs each
+    process on its way a wake-up, which on a busy machine costs far more than the records in it, and
+    a service killed by SIGKILL loses at most its last ``batch_s`` of records. So the control path
+    never waits on logging: a slow recorder makes the BLOCK publisher wait in the worker, not in a
+    deadline loop or a Zenoh callback. :meth:`close` drains the queue.
     """
 
     def __init__(self, session: zenoh.Session, loop: str, source: str,
-                 clock: WallClock | None = None, batch_s: float = LOG_BATCH_S) -> None:
+                 clock: WallClock | None = None, *, batch_s: float) -> None:
         self.source = source
         self.clock = clock
         self.batch_s = batch_s

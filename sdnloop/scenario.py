@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from sdnloop.clock import SPIN_S
 from sdnloop.errors import InputError
 from sdnloop.matrices import check_positive_definite, check_shape, parse_matrix, parse_vector
 
@@ -67,7 +68,7 @@ class RunSettings(BaseModel):
     loop: str = Field("loop1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     process_noise: float = Field(0.0, ge=0, description="std of the plant's process noise per sample")
     start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")
-    spin: float = Field(300e-6, ge=0, le=0.01, description=(
+    spin: float = Field(SPIN_S, ge=0, le=0.01, description=(
         "wall seconds a service busy-waits before each deadline: precise timing, at a CPU cost"))
     log_batch: float = Field(0.25, gt=0, le=1.0, description=(
         "wall seconds a service gathers log records per message; a killed service loses at most this"))

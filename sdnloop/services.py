@@ -34,13 +34,17 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, metavar="N", help="commands u_0..u_{N-1} (default: scenario)")
     parser.add_argument("--time-scale", type=float, metavar="S", help="wall seconds per model second")
     parser.add_argument("--seed", type=int, help="seed of the plant noise and of every flow's delays")
+    parser.add_argument("--t0", type=float, metavar="UNIX_SECONDS",
+                        help="wall time of model time 0 (default: the plant picks it, others ask it)")
+    add_session_arguments(parser)
+
+
+def _add_loop_service_arguments(parser: argparse.ArgumentParser) -> None:
+    """What the four services of the loop itself (not the recorder) share: timing and log batching."""
     parser.add_argument("--spin", type=float, metavar="S",
                         help="wall seconds of busy-wait before each deadline, 0 for none (default: run.spin)")
     parser.add_argument("--log-batch", type=float, metavar="S",
                         help="wall seconds of log records per message, at most 1 (default: run.log_batch)")
-    parser.add_argument("--t0", type=float, metavar="UNIX_SECONDS",
-                        help="wall time of model time 0 (default: the plant picks it, others ask it)")
-    add_session_arguments(parser)
 
 
 def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,12 +61,14 @@ def _add_join_argument(parser: argparse.ArgumentParser) -> None:
 
 def configure_plant(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_loop_service_arguments(parser)
     parser.add_argument("--start-delay", type=float, metavar="S",
                         help="without --t0: wall seconds from now to t0 (default: run.start_delay)")
 
 
 def configure_controller(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_loop_service_arguments(parser)
     _add_join_argument(parser)
     _add_auth_arguments(parser)
     parser.add_argument("--K", metavar="GAIN", help="gain on the predicted state (default: the design)")
@@ -72,12 +78,14 @@ def configure_controller(parser: argparse.ArgumentParser) -> None:
 
 def configure_pathsim(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_loop_service_arguments(parser)
     _add_join_argument(parser)
     parser.add_argument("--flows", metavar="LIST", help="serve only these flows, e.g. 1,3 (default: all)")
 
 
 def configure_actuator(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_loop_service_arguments(parser)
     _add_join_argument(parser)
     _add_auth_arguments(parser)
     parser.add_argument("--watchdog", type=int, metavar="N", help="alarm after N consecutive dropouts")
@@ -101,8 +109,8 @@ def configure_router(parser: argparse.ArgumentParser) -> None:
 def live_config(args: argparse.Namespace) -> LiveConfig:
     """Scenario plus flags, validated before any session opens (one-line errors)."""
     overrides = {"run.steps": args.steps, "run.time_scale": args.time_scale, "run.seed": args.seed,
-                 "run.loop": args.loop, "run.log_batch": args.log_batch,
-                 "run.spin": args.spin}
+                 "run.loop": args.loop, "run.log_batch": getattr(args, "log_batch", None),
+                 "run.spin": getattr(args, "spin", None)}
     sc = load_scenario(args.scenario, overrides)
     if args.t0 is not None and not (args.t0 > 0 and args.t0 < 1e11):
         raise InputError(f"--t0: expected Unix seconds, got {args.t0!r}")

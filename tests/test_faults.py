@@ -34,6 +34,7 @@ import zenoh
 from sdnloop.demo import clopper_pearson
 from sdnloop.errors import LogError
 from sdnloop.log.reader import read_run
+from sdnloop.scenario import RunSettings
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import CommandCopy, decode_command, encode, flow_rx_key, sign, verify
 
@@ -41,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 KEY = "5a" * 32
 CONFIDENCE = 0.999
 TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
+LOG_BATCH_S = RunSettings().log_batch  # the scenarios below keep the default
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -252,8 +254,8 @@ def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dr
     assert int(commands.log_time_ns.max()) < t_kill
     k_dead = _first_k_surely_unsent(loop, t_kill)
     assert 100 < k_dead <= 125
-    # SIGKILL loses at most the last run.log_batch (0.25 s by default) of the controller's records
-    assert k_dead - 2 - 0.25 / TIME_SCALE - 2 <= max(c.k for c in commands.records) < k_dead
+    # SIGKILL loses at most the last run.log_batch (LOG_BATCH_S) of the controller's records
+    assert k_dead - 2 - LOG_BATCH_S / TIME_SCALE - 2 <= max(c.k for c in commands.records) < k_dead
     # With no controller, every deadline is a dropout with zero input, recorded as one.
     for k in range(k_dead, loop.steps):
         assert not applies[k].applied and applies[k].flow is None and applies[k].u == [0.0], applies[k]
@@ -338,8 +340,8 @@ def test_one_pathsim_flow_dies_the_other_keeps_delivering_and_dropout_moves_to_m
     run = read_run(loop.out)
     flows = run.flows()
     k_last_1 = max(r.k for r in flows[1].records)  # flow 1's last recorded admission
-    # SIGKILL loses at most the last run.log_batch (0.25 s by default) of the service's records
-    assert k_kill - 0.25 / TIME_SCALE - 2 <= k_last_1 <= k_kill
+    # SIGKILL loses at most the last run.log_batch (LOG_BATCH_S) of the service's records
+    assert k_kill - LOG_BATCH_S / TIME_SCALE - 2 <= k_last_1 <= k_kill
     arrivals = run.records("/actuator/arrival")
     applies = {a.k: a for a in run.records("/actuator/apply")}
     after = [k for k in range(k_kill + 1, loop.steps)]

@@ -21,6 +21,7 @@ import pytest
 import zenoh
 
 from sdnloop.log.reader import read_run
+from sdnloop.scenario import RunSettings
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import CommandCopy, encode, flow_rx_key, sign
 
@@ -292,10 +293,10 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     ks = {src: sorted(c.k for c, s in zip(commands.records, commands.sources, strict=True) if s == src)
           for src in sources}
     # the outage: from the last copy of the first instance to reach the actuator (its own last
-    # records may be lost: SIGKILL loses at most the last run.log_batch, 0.25 s, of them)
+    # records may be lost: SIGKILL loses at most the last run.log_batch of them)
     restart_k = ks[sources[1]][0]
     gap = range(max(a.k for a in run.records("/actuator/arrival") if a.k < restart_k) + 1, restart_k)
-    assert gap.start - 1 - 0.25 / ts - 2 <= ks["controller"][-1] < gap.start
+    assert gap.start - 1 - RunSettings().log_batch / ts - 2 <= ks["controller"][-1] < gap.start
     assert len(gap) >= 10  # the controller was away for a while
     # every k without a command was a dropout with zero input: the deadline rule held throughout
     assert all(not applies[k].applied and applies[k].u == [0.0] for k in gap)
