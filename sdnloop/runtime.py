@@ -20,6 +20,7 @@ import json
 import os
 import queue
 import resource
+import select
 import signal
 import sys
 import threading
@@ -217,10 +218,19 @@ def log_source(name: str, cfg: LiveConfig) -> str:
 
 
 class StopFlag:
-    """Set by SIGINT/SIGTERM; the services check it between steps and in every wait."""
+    """Set by SIGINT/SIGTERM; the services check it between steps and in every wait.
+
+    Safe to set from a signal handler, which :class:`threading.Event` is not: Python runs a handler
+    on the main thread between two bytecodes, and ``Event.set`` takes the lock that an interrupted
+    ``Event.wait`` or ``is_set`` on that thread may hold, so the process waits for itself forever
+    (python/cpython#126434 shows the same for multiprocessing.Event). Here the handler only stores a
+    flag and writes a byte to a pipe; waiters ``select`` on the pipe, which stays readable once set.
+    """
 
     def __init__(self, install: bool = True) -> None:
-        self._event = threading.Event()
+        self._set = False
+        self._read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)
         self.signal: int | None = None
         if install:
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -228,10 +238,13 @@ class StopFlag:
 
     def _handler(self, signum, _frame) -> None:
         self.signal = signum
-        self._event.set()
+        self.set()
 
     def set(self) -> None:
-        self._event.set()
+        if not self._set:
+            self._set = True
+            with contextlib.suppress(BlockingIOError):  # the pipe is full: it is readable already
+                os.write(self._write_fd, b"\0")
 
     def ignore_from_now_on(self) -> None:
         """The work is done: a SIGINT/SIGTERM arriving now has nothing left to stop. Ignore them, since
@@ -241,10 +254,13 @@ class StopFlag:
             signal.signal(sig, signal.SIG_IGN)
 
     def is_set(self) -> bool:
-        return self._event.is_set()
+        return self._set
 
     def wait(self, timeout: float) -> bool:
-        return self._event.wait(timeout)
+        """Wait at most ``timeout`` seconds for the flag; True if it is set."""
+        if not self._set:
+            select.select([self._read_fd], [], [], max(timeout, 0.0))  # a signal retries it (PEP 475)
+        return self._set
 
 
 def wait_until(clock: WallClock, t_model: float, stop: StopFlag, spin_margin_s: float = 0.002) -> float:
