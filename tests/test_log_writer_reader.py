@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -373,6 +374,54 @@ def test_sigterm_handler_that_closes_finalises_a_real_process_log(tmp_path):
     states = read_run(path, require_meta=False).topic(TOPIC_STATE)
     assert len(states) > 200
     assert [s.seq for s in states] == list(range(len(states)))
+
+
+CLOSE_RACE_CHILD = """
+import signal, sys, time
+from sdnloop.log import RunLogWriter, TOPIC_STATE
+w = RunLogWriter(sys.argv[1], flush_interval_s=60.0)
+def stop(*_):
+    w.close()  # often while the main thread below is itself waiting in close()
+    sys.exit(0)
+signal.signal(signal.SIGTERM, stop)
+for k in range(30_000):
+    w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
+w.close()  # writes the backlog (about 0.1 s here)
+print("closing", flush=True)
+end = time.monotonic() + 30
+while time.monotonic() < end:  # bounded; the SIGTERM ends it
+    w.close()  # returns at once: nearly all the time goes to its wait on the closed writer
+"""
+
+
+def test_close_from_a_signal_handler_while_the_main_thread_is_in_close(tmp_path):
+    """A handler's close() lands at a random instant of the main thread's own close(): neither may
+    wait for the other (a lock held by the interrupted wait would hang the process)."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    rng = random.Random(7)
+    paths = [tmp_path / f"race{i}.mcap" for i in range(8)]
+    children = [subprocess.Popen([sys.executable, "-c", CLOSE_RACE_CHILD, str(p)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=env) for p in paths]
+    try:
+        for child in children:
+            assert child.stdout.readline().strip() == "closing", child.stderr.read()  # type: ignore[union-attr]
+            time.sleep(rng.uniform(0.0, 0.2))
+            child.send_signal(signal.SIGTERM)
+        end = time.monotonic() + 30
+        for i, child in enumerate(children):
+            try:
+                code = child.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"child {i} hung after SIGTERM during close()")
+            assert code == 0, child.stderr.read()  # type: ignore[union-attr]
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.kill()
+                child.wait(timeout=10)
+    for p in paths:
+        states = read_run(p, require_meta=False).topic(TOPIC_STATE)
+        assert [s.seq for s in states] == list(range(30_000))
 
 
 def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> subprocess.CompletedProcess:

@@ -159,12 +159,16 @@ class RunLogWriter:
         self.close()
 
     def _wait(self, event: threading.Event, timeout: float | None) -> None:
+        # Polls is_set (no lock) instead of Event.wait: close() may run in a signal handler that
+        # interrupted this very wait, and Event.wait's lock, held by the interrupted frame, would
+        # then never be released. Short sleeps also notice a dead thread and keep Ctrl-C responsive.
         deadline = None if timeout is None else time.monotonic() + timeout
-        while not event.wait(0.05):  # short waits: the thread may have died; Ctrl-C stays responsive
-            if self._done.is_set() and not event.is_set():
+        while not event.is_set():
+            if self._done.is_set():
                 return
             if deadline is not None and time.monotonic() > deadline:
                 raise LogError(f"{self.path}: the log writer did not finish within {timeout} s")
+            time.sleep(0.002)
 
     def _wait_for_backlog(self) -> None:
         while self._queue.qsize() > MAX_BACKLOG // 2 and not self._done.is_set():
