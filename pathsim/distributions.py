@@ -140,10 +140,12 @@ class Exponential(DelayDistribution):
     params: ClassVar[tuple[str, ...]] = ("rate",)
 
     def _g(self, t):
-        return np.where(t >= 0, -np.expm1(-self.rate * np.maximum(t, 0.0)), 0.0)
+        with np.errstate(over="ignore"):  # rate * t beyond the doubles is inf: G = 1, as it should be
+            return np.where(t >= 0, -np.expm1(-self.rate * np.maximum(t, 0.0)), 0.0)
 
     def _density(self, t):
-        return np.where(t >= 0, self.rate * np.exp(-self.rate * np.maximum(t, 0.0)), 0.0)
+        with np.errstate(over="ignore"):
+            return np.where(t >= 0, self.rate * np.exp(-self.rate * np.maximum(t, 0.0)), 0.0)
 
     def _draw(self, rng, size):
         return rng.exponential(1.0 / self.rate, size)

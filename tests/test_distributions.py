@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -419,3 +420,11 @@ def test_paper_dropout_formula_by_monte_carlo(rates, dh):
     assert lo <= p_product <= hi
     example_form = math.exp(-rates[0] * len(rates) * dh)
     assert (lo <= example_form <= hi) == (len(set(rates)) == 1)
+
+
+def test_a_rate_times_delay_beyond_the_doubles_is_a_certain_arrival_without_a_warning():
+    d = parse_delay("exp:rate=1e300")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's overflow RuntimeWarning would raise here
+        assert d.cdf(np.array([1e10, 0.5, -1.0])).tolist() == [1.0, 1.0, 0.0]
+        assert d.pdf(np.array([1e10]))[0] == 0.0
