@@ -16,6 +16,7 @@ recorder knows when it has everything.
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import json
 import os
 import queue
@@ -218,7 +219,8 @@ def log_source(name: str, cfg: LiveConfig) -> str:
 
 
 class StopFlag:
-    """Set by SIGINT/SIGTERM; the services check it between steps and in every wait.
+    """Set by SIGINT/SIGTERM; the services check it between steps and in every wait. (It also
+    makes SIGUSR1 print the stacks of a service that seems stuck.)
 
     Safe to set from a signal handler, which :class:`threading.Event` is not: Python runs a handler
     on the main thread between two bytecodes, and ``Event.set`` takes the lock that an interrupted
@@ -235,6 +237,8 @@ class StopFlag:
         if install:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._handler)
+            # `kill -USR1 <pid>`: every thread's Python stack to stderr, and the service goes on
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     def _handler(self, signum, _frame) -> None:
         self.signal = signum

@@ -5,7 +5,8 @@ the plant with its clock-driven sensor, the decision-maker, the SDN flows, the e
 actuator, the recorder; ``router`` is a plain Zenoh router for multi-host setups. All services of
 a run must agree on the scenario, the loop id, ``--steps``, ``--time-scale`` and ``t0`` (give the same
 ``--t0 UNIX_SECONDS`` to each, or start the plant first and let the others ask it). SIGINT and
-SIGTERM end a service cleanly: it reports a summary and its log records are complete.
+SIGTERM end a service cleanly: it reports a summary and its log records are complete. SIGUSR1
+prints every thread's Python stack to stderr and the service goes on (for a service that hangs).
 """
 
 from __future__ import annotations

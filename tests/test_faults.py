@@ -169,9 +169,11 @@ class LiveLoop:
         try:
             out, _ = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # the service prints its threads' stacks to stderr
+            time.sleep(1.0)
             proc.kill()
             out, _ = proc.communicate()
-            pytest.fail(f"{name} did not exit within {timeout_s} s: {self.stderr(name)}")
+            pytest.fail(f"{name} did not exit within {timeout_s} s: {self.stderr(name, 6000)}")
         lines = out.decode().strip().splitlines()
         try:
             summary = json.loads(lines[-1]) if lines else {}
@@ -191,9 +193,9 @@ class LiveLoop:
                 out[name] = summary
         return out
 
-    def stderr(self, name: str) -> str:
+    def stderr(self, name: str, tail: int = 800) -> str:
         try:
-            return (self.tmp / f"{self.loop}-{name}.err").read_text(errors="replace")[-800:]
+            return (self.tmp / f"{self.loop}-{name}.err").read_text(errors="replace")[-tail:]
         except OSError:
             return ""
 

@@ -102,6 +102,20 @@ def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
         assert run.complete and run.meta is not None and run.meta.loop == "loop1"
 
 
+def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on():
+    proc, port = start("plant", *RUN)
+    wait_listening(proc, port)
+    time.sleep(2.5)  # running: sampling every 10 ms
+    proc.send_signal(signal.SIGUSR1)
+    time.sleep(0.5)
+    assert proc.poll() is None, "SIGUSR1 must not end the service"
+    proc.send_signal(signal.SIGINT)
+    code, summary, err = finish(proc)
+    assert code == 0 and summary["signal"] == signal.SIGINT and summary["samples"] > 0, err
+    assert "Current thread" in err and "plant_service.py" in err, err[-2000:]  # the main loop's frame
+    assert 'Thread 0x' in err and "runtime.py" in err  # the log worker's, waiting for records
+
+
 def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('A = [[1, 2]]\nB = [[1]]\nh = 1\nd = 2\n[[flows]]\ndelay = "exp:rate=0.5"\n')
