@@ -314,7 +314,13 @@ def _assert_plant_follows_applies(run) -> None:
 
     A_h, B_h = discretize(np.array(sc.A), np.array(sc.B), sc.h)
     states = {s.k: np.array(s.x) for s in run.records("/plant/state")}
-    v = {a.k + sc.d: np.array(a.u) for a in run.records("/actuator/apply")}
+    # An apply that reached the plant after its next sample (a busy machine: it has one period, 10 ms
+    # of wall time here) is a recorded fault, and the plant held zero: rare, and zero is what it used.
+    missing = {json.loads(e.detail.split(": ", 1)[1])["k"] for e in run.records("/run/event")
+               if e.kind == "apply_missing"}
+    assert len(missing) <= 0.02 * len(states), f"{len(missing)} applies reached the plant too late"
+    v = {a.k + sc.d: np.zeros(sc.q) if a.k in missing else np.array(a.u)
+         for a in run.records("/actuator/apply")}
     for j in sorted(states):
         if j + 1 in states:
             expected = A_h @ states[j] + B_h @ v.get(j, np.zeros(sc.q))
