@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
+from overstay import FAULTHANDLER_ENV, communicate_or_dump
 
 from sdnloop.errors import LogError
 from sdnloop.log import (
@@ -425,7 +426,7 @@ def test_close_from_a_signal_handler_while_the_main_thread_is_in_close(tmp_path)
 
 
 def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**FAULTHANDLER_ENV, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     child = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -433,7 +434,7 @@ def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> 
             assert child.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
             time.sleep(0.2)
             child.send_signal(signal_after_ready)
-        out, err = child.communicate(timeout=60)
+        out, err = communicate_or_dump(child, 60, "the child")
     finally:
         if child.poll() is None:
             child.kill()

@@ -12,6 +12,7 @@ import time
 
 import pytest
 import zenoh
+from overstay import FAULTHANDLER_ENV, communicate_or_dump
 
 from sdnloop.log.contract import decode_envelope
 from sdnloop.log.reader import read_run
@@ -121,18 +122,20 @@ def test_loop_repeats_until_interrupted(log, listener):
     n_states = len(run.records("/plant/state"))
     proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "replay", str(log), "--connect",
                              _endpoint(listener), "--rate", "10", "--topics", "/plant/state", "--loop"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=FAULTHANDLER_ENV)
     try:
         got = listener.wait_for(3 * n_states, 20)
         assert len(got) >= 3 * n_states  # at least three passes
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(timeout=10)
+            _, err = communicate_or_dump(proc, 10, "replay, after SIGINT,")
         finally:
             if proc.poll() is None:
                 proc.kill()
-    assert proc.returncode == 130 and "Traceback" not in proc.stderr.read()
+                proc.communicate()
+    assert proc.returncode == 130 and "Traceback" not in err, err
 
 
 def test_bad_options(log, listener):
