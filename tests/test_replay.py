@@ -117,10 +117,11 @@ def test_topic_filter_and_wire_packets(log, listener):
     assert all(k in ("sdnloop/loop1/state", "sdnloop/loop1/log/plant") for k, _, _ in got)
 
 
-def test_loop_repeats_until_interrupted(log, listener):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_loop_repeats_until_a_signal_ends_it_cleanly(log, listener, sig):
     run = read_run(log)
     n_states = len(run.records("/plant/state"))
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "replay", str(log), "--connect",
+    proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "replay", str(log), "--json", "--connect",
                              _endpoint(listener), "--rate", "10", "--topics", "/plant/state", "--loop"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=FAULTHANDLER_ENV)
@@ -128,14 +129,17 @@ def test_loop_repeats_until_interrupted(log, listener):
         got = listener.wait_for(3 * n_states, 20)
         assert len(got) >= 3 * n_states  # at least three passes
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         try:
-            _, err = communicate_or_dump(proc, 10, "replay, after SIGINT,")
+            out, err = communicate_or_dump(proc, 10, f"replay, after {sig.name},")
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
-    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["signal"] == sig and summary["passes"] >= 2  # the pass in progress is not counted
+    assert summary["published"]["sdnloop/loop1/log/plant"] >= len(got)
 
 
 def test_bad_options(log, listener):

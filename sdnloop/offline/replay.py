@@ -7,6 +7,9 @@ inside a log envelope on ``sdnloop/<loop>/log/<source>`` (so ``sdnloop record`` 
 and any subscriber sees the run unfold). ``--wire`` also sends the packets themselves: each sample
 as a ``StateSample`` on ``sdnloop/<loop>/state`` and each delivered copy as a ``CommandCopy`` on
 ``sdnloop/<loop>/flow/<i>/rx`` at its release time, as the plant and the shapers did.
+
+SIGINT (Ctrl-C) or SIGTERM ends a replay between two records, like a service: the summary (with the
+signal) is printed and the exit code is 0. It is how ``--loop`` is meant to end.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ def configure_replay(parser) -> None:
     parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; default 1)")
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="only these topics (shell patterns allowed, e.g. '/flow/*/shaped')")
-    parser.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
+    parser.add_argument("--loop", action="store_true",
+                        help="start again at the end, until SIGINT (Ctrl-C) or SIGTERM")
     parser.add_argument("--passes", type=int, default=None, metavar="N",
                         help="play the log N times (default 1; with --loop, forever)")
     parser.add_argument("--wire", action="store_true",
@@ -76,6 +80,7 @@ def run_replay(args) -> Result:
     import zenoh
 
     from sdnloop.log.reader import read_run
+    from sdnloop.runtime import StopFlag
     from sdnloop.session import SessionOptions, control_publisher, open_session
     from sdnloop.wire import log_key
 
@@ -94,6 +99,9 @@ def run_replay(args) -> Result:
     published: dict[str, int] = {}
     done_passes = 0
     t_begin = time.monotonic()
+    # Its own handlers, not KeyboardInterrupt: they stop it between two puts, and also when started
+    # in the background (which leaves SIGINT ignored) or told to stop by SIGTERM.
+    stop = StopFlag()
     with open_session(SessionOptions.from_args(args)) as session:
         publishers: dict[str, zenoh.Publisher] = {}
 
@@ -104,25 +112,29 @@ def run_replay(args) -> Result:
             pub.put(payload)
             published[key] = published.get(key, 0) + 1
 
-        time.sleep(args.start_delay)
+        stop.wait(args.start_delay)
         t0_log = rows[0][0]
-        while passes is None or done_passes < passes:
+        while (passes is None or done_passes < passes) and not stop.is_set():
             start = time.perf_counter()
             for t_ns, name, source, rec in rows:
                 target = start + (t_ns - t0_log) / 1e9 / args.rate
                 remaining = target - time.perf_counter()
-                if remaining > 0:
-                    time.sleep(remaining)
+                if (remaining > 0 and stop.wait(remaining)) or stop.is_set():
+                    break
                 put(log_key(loop, source or "replay"), encode_envelope(name, rec, t_ns, time.time_ns()))
                 if args.wire:
                     for key, payload in wire_packets(run, loop, name, rec):
                         put(key, payload)
-            done_passes += 1
+            else:
+                done_passes += 1
         time.sleep(0.2)  # let the last puts leave before the session closes
+    stop.ignore_from_now_on()
     seconds = time.monotonic() - t_begin
     payload = {"log": str(args.log), "records": len(rows), "passes": done_passes, "rate": args.rate,
                "seconds": seconds, "published": dict(sorted(published.items()))}
+    if stop.signal is not None:
+        payload["signal"] = stop.signal
     head = (f"replayed {len(rows)} records x {done_passes} pass(es) of {args.log} at rate {args.rate:g} "
-            f"in {seconds:.2f} s")
+            f"in {seconds:.2f} s" + (f", stopped by signal {stop.signal}" if stop.signal is not None else ""))
     text = "\n".join([head] + [f"  {k}: {n}" for k, n in sorted(published.items())])
     return Result(payload=payload, text=text)
