@@ -443,8 +443,10 @@ def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> 
 
 
 UNCLOSED_CHILD = """
-import sys
+import signal, sys
 from sdnloop.log import RunLogWriter, TOPIC_STATE
+# Ctrl-C as in a terminal, even if this test runs in the background (which inherits SIGINT ignored)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 w = RunLogWriter(sys.argv[1], flush_interval_s=60.0)
 for k in range(10_000_000):
     w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
