@@ -179,26 +179,30 @@ def test_context_manager_finalises_on_an_exception(tmp_path):
 
 
 def test_close_from_a_signal_handler_during_writes_leaves_a_valid_file(tmp_path):
-    path = tmp_path / "signalled.mcap"
-    w = RunLogWriter(path, flush_interval_s=0.05)
-    previous = signal.signal(signal.SIGALRM, lambda *_: w.close())
-    written = 0
-    try:
-        w.write(TOPIC_META, meta(), T0)
-        signal.setitimer(signal.ITIMER_REAL, 0.2)
-        for k in range(2_000_000):  # bounded; the alarm closes the writer long before
-            try:
-                w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]}, T0 + k)
-            except LogError:
-                break
-            written += 1
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
-        w.close()
-    assert w.closed and 0 < written < 2_000_000
-    log = read_run(path)
-    assert len(log.topic(TOPIC_STATE)) == written  # every accepted write is in the file
+    """The handler lands at a random point of a write: a write that returned is in the file, and one
+    that raised is not (the handler may fall between the write's own check and its hand-over)."""
+    rng = random.Random(11)
+    for trial in range(100):  # with the check before the hand-over alone, about 1 in 20 miscounted
+        path = tmp_path / f"signalled{trial % 3}.mcap"
+        w = RunLogWriter(path, flush_interval_s=0.05)
+        previous = signal.signal(signal.SIGALRM, lambda *_, w=w: w.close())
+        written = 0
+        try:
+            w.write(TOPIC_META, meta(), T0)
+            signal.setitimer(signal.ITIMER_REAL, rng.uniform(0.005, 0.03))
+            for k in range(2_000_000):  # bounded; the alarm closes the writer long before
+                try:
+                    w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]}, T0 + k)
+                except LogError:
+                    break
+                written += 1
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, previous)
+            w.close()
+        assert w.closed and 0 < written < 2_000_000
+        log = read_run(path)
+        assert len(log.topic(TOPIC_STATE)) == written, f"trial {trial}"  # every accepted write, no other
 
 
 def test_concurrent_writers_threads(tmp_path):

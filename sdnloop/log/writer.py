@@ -122,9 +122,12 @@ class RunLogWriter:
         if self._closed:
             raise LogError(f"{self.path}: write after close")
         self._raise_if_failed()
+        written = [False]  # set by the writer thread once the record is in the file
         self._queue.put(("record", topic, type(record), source or self.source, log_time, publish_time,
-                         record.seq & 0xFFFFFFFF, data))
-        if self._done.is_set():  # closed between the check and the put (a signal handler did it)
+                         record.seq & 0xFFFFFFFF, data, written))
+        # A signal handler may have closed the writer since the check above, before or after the
+        # put; once the thread is done, `written` says which (the queue order decided it).
+        if self._done.is_set() and not written[0]:
             raise LogError(f"{self.path}: write after close (not written)")
         if self._queue.qsize() > MAX_BACKLOG:
             self._wait_for_backlog()
@@ -223,7 +226,7 @@ class RunLogWriter:
             self._release_waiters()
 
     def _add(self, item: tuple) -> None:
-        _, topic, model, source, log_time, publish_time, sequence, data = item
+        _, topic, model, source, log_time, publish_time, sequence, data, written = item
         channel = self._channels.get((topic, source))
         if channel is None:
             schema = self._schemas.get(model)
@@ -235,6 +238,7 @@ class RunLogWriter:
             self._channels[(topic, source)] = channel
         self._mcap.add_message(channel_id=channel, log_time=log_time, data=data, publish_time=publish_time,
                                sequence=sequence)
+        written[0] = True
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def _flush_chunk(self) -> None:
