@@ -119,7 +119,9 @@ def run_replay(args) -> Result:
             for t_ns, name, source, rec in rows:
                 target = start + (t_ns - t0_log) / 1e9 / args.rate
                 remaining = target - time.perf_counter()
-                if (remaining > 0 and stop.wait(remaining)) or stop.is_set():
+                if remaining > 0:
+                    stop.wait(remaining)
+                if stop.is_set():
                     break
                 put(log_key(loop, source or "replay"), encode_envelope(name, rec, t_ns, time.time_ns()))
                 if args.wire:
