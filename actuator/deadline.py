@@ -131,6 +131,17 @@ class Actuator:
         """Application time of sample ``k``: ``t0 + (k + d) h`` (model seconds)."""
         return self.t0 + (k + self.d) * self.h
 
+    @staticmethod
+    def first_k_ahead(now: float, d: int, h: float, t0: float = 0.0) -> int:
+        """The smallest ``k >= 0`` whose deadline ``t0 + (k + d) h`` is still ahead of ``now``
+        (where an actuator joining a run in progress begins)."""
+        k = math.floor((now - t0) / h) - d + 1
+        while k > 0 and t0 + (k - 1 + d) * h > now:  # floor of a rounded quotient: one step back
+            k -= 1
+        while t0 + (k + d) * h <= now:
+            k += 1
+        return max(0, k)
+
     # -- events in ---------------------------------------------------------------------------
     def on_copy(self, packet, now: float) -> Arrival:
         """Classify one received copy (bytes or a decoded ``CommandCopy``) arriving at ``now``."""

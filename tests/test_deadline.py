@@ -167,3 +167,15 @@ def test_hmac_rejects_unsigned_and_wrongly_signed_copies():
 def test_bad_configuration_is_refused(kw):
     with pytest.raises(ValueError):
         make(**kw)
+
+
+@pytest.mark.parametrize("frac", [0.0, 0.2, 0.5, 0.6, 0.99])
+def test_a_joining_actuator_begins_with_the_first_deadline_still_ahead(frac):
+    """At now = (j + frac) h the deadlines (k + d) h ahead are k >= j - d + 1: none ahead is skipped
+    (rounding now / h to the nearest integer skipped one when frac >= 0.5)."""
+    h, d = 0.01, 2
+    for j in range(0, 300, 7):
+        now = (j + frac) * h
+        k = Actuator.first_k_ahead(now, d, h)
+        assert (k + d) * h > now
+        assert k == 0 or (k - 1 + d) * h <= now
