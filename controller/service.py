@@ -147,7 +147,8 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
     log.wait_for_recorder(startup_budget(t0, cfg), stop, others=pubs)
     if not cfg.options.get("join"):
         check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"K": K.tolist(), "p_model": law.p_model, "gain": law.gain_source},
+    log.event("started", {"realtime": cfg.options.get("realtime"), "K": K.tolist(), "p_model": law.p_model,
+                          "gain": law.gain_source},
               t=clock.now())
     # wait for the last sample (or the end of the run if samples stop coming), stoppable
     end_wall = clock.wall_of(cfg.end_time)

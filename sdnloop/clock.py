@@ -13,15 +13,24 @@ that release the GIL, so the process's Zenoh callbacks (a copy arriving just bef
 are not held up by the spinning thread; only the last ``yield_s`` is a pure busy wait. On Linux the
 sleeping thread's timer slack is set to 1 ns (``prctl(PR_SET_TIMERSLACK)``), which makes those naps
 and the coarse sleep wake within tens of microseconds instead of the default 50 us slack.
+
+Under ``SCHED_FIFO`` (:mod:`sdnloop.realtime`) the spin is different (``spin_yields``): it calls
+``sched_yield`` in a loop, which releases the GIL and hands the core to any runnable thread of the
+same priority (a Zenoh thread with a copy that just arrived) and returns at once otherwise. A pure
+spin would hold the GIL through the last ``yield_s``, so a copy arriving then waited for the
+deadline to pass; a nap would let the core idle, and an idle core of this kind of VM wakes about
+100 us late. (Under the normal scheduler a yield can cost a whole time slice, hence the naps.)
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 _PR_SET_TIMERSLACK = 29
@@ -58,7 +67,7 @@ class WallClock:
     """
 
     def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = SPIN_S,
-                 yield_s: float = 80e-6) -> None:
+                 yield_s: float = 80e-6, spin_yields: bool = False) -> None:
         if not time_scale > 0:
             raise ValueError(f"time_scale: expected a number > 0, got {time_scale!r}")
         if spin_s < 0 or yield_s < 0:
@@ -67,6 +76,7 @@ class WallClock:
         self.time_scale = float(time_scale)
         self.spin_s = float(spin_s)
         self.yield_s = float(yield_s)
+        self.spin_yields = bool(spin_yields)
         # perf_counter value that corresponds to t0_wall: one reading of both clocks, back to back.
         self._perf_at_t0 = time.perf_counter() - (time.time() - self.t0_wall)
 
@@ -82,8 +92,12 @@ class WallClock:
         """Unix wall clock now, integer nanoseconds (MCAP log times)."""
         return time.time_ns()
 
-    def sleep_until(self, t_model: float) -> float:
-        """Block until model time ``t_model``; return the model time at wake-up (>= t_model)."""
+    def sleep_until(self, t_model: float, abort: Callable[[], bool] | None = None) -> float:
+        """Block until model time ``t_model``; return the model time at wake-up (>= t_model).
+
+        ``abort``, if given, is asked during the spin; once it returns True the wait ends early
+        (the caller has something due sooner), and the time returned may be before ``t_model``.
+        """
         precise_timer_slack()
         target = self._perf_at_t0 + t_model * self.time_scale
         remaining = target - time.perf_counter()
@@ -91,9 +105,11 @@ class WallClock:
             time.sleep(remaining - self.spin_s)
         while True:
             remaining = target - time.perf_counter()
-            if remaining <= 0:
+            if remaining <= 0 or (abort is not None and abort()):
                 break
-            if remaining > self.yield_s:
+            if self.spin_yields:
+                os.sched_yield()  # without the GIL: a waiting callback runs, then we are back at once
+            elif remaining > self.yield_s:
                 time.sleep(10e-6)  # a micro-nap: lets other threads have the GIL
         return self.now()
 

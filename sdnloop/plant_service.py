@@ -78,7 +78,8 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     sub = session.declare_subscriber(APPLY_KEY.format(loop=cfg.loop), on_apply)
     log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[pub])
     check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"t0": t0, "steps": cfg.steps}, t=clock.now())
+    log.event("started", {"realtime": cfg.options.get("realtime"), "t0": t0, "steps": cfg.steps},
+              t=clock.now())
     last = cfg.steps + sc.d
     stopped_early = False
     try:

@@ -35,7 +35,8 @@ from sdnloop.log.contract import (
     schema_bytes,
 )
 from sdnloop.log.writer import RunLogWriter
-from sdnloop.runtime import LOG_NICE, LiveConfig, StopFlag, Usage, fetch_t0, lower_priority
+from sdnloop.realtime import background_priority
+from sdnloop.runtime import LOG_NICE, LiveConfig, StopFlag, Usage, fetch_t0
 from sdnloop.wire import log_all_key
 
 SOURCE = "recorder"
@@ -50,7 +51,7 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
                quiet_s: float = 0.5, drain_s: float = 5.0, ready: threading.Event | None = None) -> dict:
     """Record until stopped (or until every source in ``expect_sources`` has stopped)."""
     usage = Usage()
-    lower_priority(LOG_NICE)  # the writing thread is not on the control path: the loop goes first
+    background_priority(LOG_NICE)  # the writing thread is not on the control path: the loop goes first
     path = Path(out) if out is not None else default_log_path(cfg.loop)
     path.parent.mkdir(parents=True, exist_ok=True)
     inbox: queue.SimpleQueue = queue.SimpleQueue()

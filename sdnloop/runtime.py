@@ -34,6 +34,7 @@ import zenoh
 from sdnloop.clock import WallClock
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.log.contract import TOPIC_EVENT
+from sdnloop.realtime import background_priority
 from sdnloop.scenario import Scenario
 from sdnloop.wire import log_key
 
@@ -65,7 +66,8 @@ class LiveConfig:
 
     def clock(self, t0: float) -> WallClock:
         """The run's time base from ``t0``, busy-waiting ``run.spin`` before each deadline."""
-        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin)
+        realtime = (self.options.get("realtime") or {}).get("policy") == "fifo"
+        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin, spin_yields=realtime)
 
     def service_log(self, session: zenoh.Session, source: str, clock: WallClock) -> ServiceLog:
         """The log stream of service ``source``, sent in batches of ``run.log_batch``."""
@@ -119,7 +121,7 @@ class ServiceLog:
             self._queue.put((topic, t_ns, fields))
 
     def _run(self) -> None:
-        lower_priority(LOG_NICE)  # off the control path: under CPU contention the loop's threads go first
+        background_priority(LOG_NICE)  # off the control path: the loop's threads go first
         done = False
         while not done:
             batch = [self._queue.get()]
@@ -195,15 +197,6 @@ class ServiceLog:
         if missing and not stop.is_set():
             self.event("not_connected", {"no_subscriber_yet": missing})
         return not missing
-
-
-def lower_priority(nice: int) -> None:
-    """Make the calling thread yield the CPU to the control path: a higher nice value (Linux keeps
-    it per thread, and threads started later inherit it). Work that is not on the control path (log
-    encoding, the recorder's writing) then takes only the CPU the loop leaves, on a machine with
-    fewer cores than busy threads. A no-op where not supported or not permitted."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
 
 
 def startup_budget(t0: float, cfg: LiveConfig) -> float:

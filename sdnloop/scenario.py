@@ -34,6 +34,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from sdnloop.clock import SPIN_S
 from sdnloop.errors import InputError
 from sdnloop.matrices import check_positive_definite, check_shape, parse_matrix, parse_vector
+from sdnloop.realtime import DEFAULT_PRIORITY as DEFAULT_RT_PRIORITY
+from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
+
+#: Default run.hop_allowance: about the median latency of one Python Zenoh hop on loopback under
+#: SCHED_FIFO measured here (61 / 113 / 179 us at p1 / p50 / p90 under three busy loops).
+HOP_ALLOWANCE_S = 100e-6
 
 Matrix = list[list[float]]
 
@@ -72,6 +78,17 @@ class RunSettings(BaseModel):
         "wall seconds a service busy-waits before each deadline: precise timing, at a CPU cost"))
     log_batch: float = Field(0.25, gt=0, le=1.0, description=(
         "wall seconds a service gathers log records per message; a killed service loses at most this"))
+    hop_allowance: float = Field(HOP_ALLOWANCE_S, ge=0, le=0.01, description=(
+        "wall seconds a shaper releases a copy early: the latency of the hop to the actuator"))
+    rt_priority: int = Field(DEFAULT_RT_PRIORITY, ge=0, le=MAX_RT_PRIORITY, description=(
+        "SCHED_FIFO priority (2..49) of the loop's services where the OS permits it; 0 = normal scheduling"))
+
+    @field_validator("rt_priority")
+    @classmethod
+    def _rt_priority_not_background(cls, v: int) -> int:
+        if v == 1:
+            raise ValueError("expected 0 (off) or 2..49: priority 1 is the log threads' own")
+        return v
 
 
 class SecuritySettings(BaseModel):

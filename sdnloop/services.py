@@ -20,6 +20,8 @@ import time
 from sdnloop.cli import Result
 from sdnloop.errors import InputError
 from sdnloop.matrices import parse_vector
+from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
+from sdnloop.realtime import enter_realtime
 from sdnloop.runtime import LiveConfig, StopFlag, StopRequested
 from sdnloop.scenario import Scenario, load_scenario
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
@@ -46,6 +48,9 @@ def _add_loop_service_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wall seconds of busy-wait before each deadline, 0 for none (default: run.spin)")
     parser.add_argument("--log-batch", type=float, metavar="S",
                         help="wall seconds of log records per message, at most 1 (default: run.log_batch)")
+    parser.add_argument("--rt-priority", type=int, metavar="N",
+                        help=f"SCHED_FIFO priority 2..{MAX_RT_PRIORITY} where permitted, 0 for normal "
+                             "scheduling (default: run.rt_priority)")
 
 
 def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
@@ -111,7 +116,8 @@ def live_config(args: argparse.Namespace) -> LiveConfig:
     """Scenario plus flags, validated before any session opens (one-line errors)."""
     overrides = {"run.steps": args.steps, "run.time_scale": args.time_scale, "run.seed": args.seed,
                  "run.loop": args.loop, "run.log_batch": getattr(args, "log_batch", None),
-                 "run.spin": getattr(args, "spin", None)}
+                 "run.spin": getattr(args, "spin", None),
+                 "run.rt_priority": getattr(args, "rt_priority", None)}
     sc = load_scenario(args.scenario, overrides)
     if args.t0 is not None and not (args.t0 > 0 and args.t0 < 1e11):
         raise InputError(f"--t0: expected Unix seconds, got {args.t0!r}")
@@ -157,9 +163,19 @@ def _parse_flows(text: str | None, m: int) -> list[int] | None:
 
 
 def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result:
-    """Open the session, run ``body(cfg, session, stop)``, close; the summary is the result."""
+    """Open the session, run ``body(cfg, session, stop)``, close; the summary is the result.
+
+    A service of the loop itself enters real-time scheduling first (``run.rt_priority``), so the
+    Zenoh threads the session starts, which run its callbacks, inherit it; the recorder does not.
+    """
     sys.setswitchinterval(2e-4)  # hand the GIL over fast: Zenoh callbacks must not wait 5 ms
     stop = StopFlag()
+    if name != "record":
+        rt = enter_realtime(cfg.scenario.run.rt_priority)
+        cfg.options["realtime"] = rt.as_dict()
+        notice = rt.notice(name)
+        if notice:
+            print(notice, file=sys.stderr, flush=True)
     session = open_session(SessionOptions.from_args(args))
     try:
         summary = body(cfg, session, stop)
@@ -170,6 +186,8 @@ def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result
         session.close()
         stop.ignore_from_now_on()
     summary = {"service": name, "loop": cfg.loop, **summary}
+    if "realtime" in cfg.options:
+        summary["realtime"] = cfg.options["realtime"]
     if stop.signal is not None:
         summary["signal"] = stop.signal
     return Result(payload=summary, text=_text(summary))

@@ -1,0 +1,135 @@
+"""sdnloop.realtime: the loop's services under SCHED_FIFO where the OS permits it, and say so once where not.
+
+Real processes: a plant service whose threads are read from /proc while it waits for its run, and a
+service denied the capability (``setpriv`` drops CAP_SYS_NICE) that must run all the same.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sdnloop.realtime import (
+    BACKGROUND_PRIORITY,
+    DEFAULT_PRIORITY,
+    RealTimeStatus,
+    enter_realtime,
+    thread_policies,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "examples" / "paper-stable.toml"
+ENV = {**os.environ, "RUST_LOG": "error"}
+CAN_RT = os.geteuid() == 0
+needs_root = pytest.mark.skipif(not CAN_RT, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_priority_zero_asks_for_nothing():
+    assert enter_realtime(0) == RealTimeStatus("other", 0, False)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+@pytest.mark.parametrize("bad", [1, 50, 99, -1])
+def test_priorities_outside_the_range_are_refused(bad):
+    with pytest.raises(ValueError, match="priority"):
+        enter_realtime(bad)
+
+
+def test_a_status_that_is_not_real_time_says_why_in_one_line():
+    st = RealTimeStatus("other", 0, False, "not permitted: needs root or CAP_SYS_NICE")
+    line = st.notice("actuator")
+    assert line is not None and "\n" not in line
+    assert "actuator" in line and "not permitted" in line and "--rt-priority 0" in line
+    assert RealTimeStatus("fifo", 20, True, rt_throttle="95%").notice("plant") is None
+    assert "throttling off" in RealTimeStatus("fifo", 20, True, rt_throttle="off").notice("plant")
+
+
+def _wait_for_threads(pid: int, timeout_s: float = 30.0) -> dict[str, tuple[str, int]]:
+    """The threads of ``pid`` once its Zenoh runtime and its log thread are up (the same set of
+    threads, at least four, for half a second)."""
+    end = time.monotonic() + timeout_s
+    threads: dict[str, tuple[str, int]] = {}
+    since = time.monotonic()
+    while time.monotonic() < end:
+        now = thread_policies(pid)
+        if set(now) != set(threads):
+            threads, since = now, time.monotonic()
+        elif len(threads) >= 4 and time.monotonic() - since >= 0.5:
+            return threads
+        time.sleep(0.05)
+    return threads
+
+
+def _plant(*extra: str, prefix: list[str] | None = None) -> subprocess.Popen:
+    """A plant waiting for its recorder (it never comes): it sits in its start-up with its threads up."""
+    cmd = [*(prefix or []), sys.executable, "-m", "sdnloop.cli", "plant", "--json",
+           "--scenario", str(SCENARIO), "--start-delay", "20",
+           "--listen", f"tcp/127.0.0.1:{free_port()}", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+
+
+def _stop(proc: subprocess.Popen) -> tuple[str, str]:
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    return out.decode(), err.decode()
+
+
+@needs_root
+def test_a_loop_service_and_its_zenoh_threads_run_fifo_and_its_log_thread_below():
+    proc = _plant()
+    try:
+        threads = _wait_for_threads(proc.pid)
+    finally:
+        out, err = _stop(proc)
+    main = [v for k, v in threads.items() if k.endswith(f":{proc.pid}")]
+    assert main == [("fifo", DEFAULT_PRIORITY)], threads
+    zenoh_threads = {k: v for k, v in threads.items()
+                     if k.split(":")[0].split("-")[0] in ("net", "acc", "app", "rx", "tx")}
+    assert zenoh_threads and all(v == ("fifo", DEFAULT_PRIORITY) for v in zenoh_threads.values()), threads
+    # one thread (the log worker) sits below every thread of the loop, still real-time (GIL inversion)
+    assert sorted(v for v in threads.values() if v != ("fifo", DEFAULT_PRIORITY)) == \
+        [("fifo", BACKGROUND_PRIORITY)], threads
+    assert "real-time" not in err  # nothing to say when it worked
+    assert json.loads(out.strip().splitlines()[-1])["realtime"]["policy"] == "fifo"
+
+
+def test_rt_priority_zero_runs_every_thread_normally():
+    proc = _plant("--rt-priority", "0")
+    try:
+        threads = _wait_for_threads(proc.pid)
+    finally:
+        out, err = _stop(proc)
+    assert threads and all(policy == "other" for policy, _ in threads.values()), threads
+    assert "real-time" not in err
+    assert json.loads(out.strip().splitlines()[-1])["realtime"] == {"policy": "other", "priority": 0,
+                                                                   "memory_locked": False}
+
+
+@pytest.mark.skipif(shutil.which("setpriv") is None or not CAN_RT,
+                    reason="needs root and setpriv (util-linux) to drop CAP_SYS_NICE")
+def test_a_service_denied_real_time_says_so_once_and_runs_normally():
+    proc = _plant(prefix=["setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice"])
+    try:
+        threads = _wait_for_threads(proc.pid)
+    finally:
+        out, err = _stop(proc)
+    assert threads and all(policy == "other" for policy, _ in threads.values()), threads
+    lines = [ln for ln in err.splitlines() if "real-time" in ln]
+    assert len(lines) == 1 and "not permitted" in lines[0] and "Traceback" not in err, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["realtime"]["policy"] == "other" and "not permitted" in summary["realtime"]["why_not"]
