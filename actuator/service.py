@@ -10,7 +10,6 @@ rejection, application and watchdog alarm is recorded.
 
 from __future__ import annotations
 
-import math
 import threading
 
 import numpy as np
@@ -44,7 +43,7 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
     clock = cfg.clock(t0)
     start_k = 0
     if cfg.options.get("join"):  # a run in progress: begin with the first deadline still ahead
-        start_k = max(0, math.floor(clock.now() / sc.h + 0.5) - sc.d + 1)
+        start_k = Actuator.first_k_ahead(clock.now(), sc.d, sc.h)
     core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
                     watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
                     key=cfg.key, start_k=start_k)
@@ -69,7 +68,8 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
     log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[apply_pub])
     if not cfg.options.get("join"):
         check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"m": sc.m, "d": sc.d, "h": sc.h, "authenticated": cfg.key is not None,
+    log.event("started", {"realtime": cfg.options.get("realtime"), "m": sc.m, "d": sc.d, "h": sc.h,
+                          "authenticated": cfg.key is not None,
                           "watchdog": cfg.options.get("watchdog")}, t=clock.now())
     stopped_early = False
     try:

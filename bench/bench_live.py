@@ -81,7 +81,8 @@ PING = textwrap.dedent("""\
     s.close(); os._exit(0)
 """)
 
-def _flows(spec: str, m: int) -> str:
+def flows_toml(spec: str, m: int) -> str:
+    """``m`` ``[[flows]]`` tables of delay ``spec`` for a scenario file."""
     return "".join(f'[[flows]]\ndelay = "{spec}"\n' for _ in range(m))
 
 
@@ -90,7 +91,7 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
     from sdnloop.log.reader import read_run
 
     sc = tmp / f"{name}.toml"
-    sc.write_text(SCENARIO.format(d=d, flows=_flows(delay, m), steps=steps, scale=period_s))
+    sc.write_text(SCENARIO.format(d=d, flows=flows_toml(delay, m), steps=steps, scale=period_s))
     out = tmp / f"{name}.mcap"
     env = {**os.environ, "RUST_LOG": "error"}
     r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--scenario",

@@ -1,16 +1,23 @@
-"""The SDN flows as a Zenoh service: copy ``i`` of ``u_k`` leaves flow ``i`` at ``t + d_k^i``.
+"""The SDN flows as a Zenoh service: copy ``i`` of ``u_k`` leaves flow ``i`` at ``kh + d_k^i``.
 
 Section II: copy ``i`` suffers a random delay ``d_k^i ~ F_i``, independent across packets and
-flows. One :class:`pathsim.shaper.Shaper` per flow draws it (seeded per flow from the run's seed);
-the service takes each copy off ``sdnloop/<loop>/flow/<i>/tx`` and puts the same bytes on
-``.../flow/<i>/rx`` at ``t_in + delay``; a lost copy is never forwarded. ``t_in`` is the copy's own
-send stamp ``t_send`` (the paper measures ``d_k^i`` from the sending instant ``kh``), clamped to
-the receive time if the stamp is in the future or more than one period old. Every admission is
-recorded on ``/flow/<i>/shaped``.
+flows, counted from the sending instant ``kh``. One :class:`pathsim.shaper.Shaper` per flow draws
+it (seeded per flow from the run's seed); the service takes each copy off
+``sdnloop/<loop>/flow/<i>/tx`` and puts the same bytes on ``.../flow/<i>/rx`` at
+``t_in + d_k^i`` with ``t_in = kh``, so the time the sample and the command took to get here
+(the controller's lag) is not added to the emulated delay: a copy whose draw puts it on time is
+due at the instant the paper says, and one that reaches the shaper after that instant is forwarded
+at once (late through software, which ``check`` attributes). A copy stamped more than one period
+in the future is not trusted with its ``k``: its delay counts from its arrival. A lost copy is
+never forwarded. Every copy is recorded on ``/flow/<i>/shaped`` with when it really came
+(``t_recv``) and left (``t_release``).
 
 Releases are kept precisely: one scheduler thread waits on a condition until the earliest pending
-release is close, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`). A copy
-whose release time has already come (a zero delay) is forwarded from the receiving callback at once.
+release is ``run.spin`` away, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`)
+without the lock; a copy admitted meanwhile with an earlier release cuts the spin short. A copy
+whose release time has already come is forwarded from the receiving callback at once. Each copy is
+released ``run.hop_allowance`` wall seconds before ``t_out`` (the shaper's ``lead``), the typical
+latency of the hop to the actuator, so that it *arrives* when its draw says.
 The shaper reads only ``k`` and ``t_send`` of a copy (:func:`sdnloop.wire.peek_command`): a network
 schedules what it carries, the actuator judges it. A payload without them is still forwarded, at
 once (the actuator rejects it), and counted.
@@ -18,6 +25,7 @@ once (the actuator rejects it), and counted.
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
@@ -35,10 +43,9 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_of_key, flow_rx_key, peek_command
+from sdnloop.wire import WireError, flow_of_key, flow_rx_key, flow_tx_all_key, peek_command
 
 SOURCE = "pathsim"
-SPIN_MARGIN_S = 0.002  # wall seconds before a release at which the scheduler stops waiting and spins
 
 
 def source_name(flows: list[int] | None) -> str:
@@ -57,76 +64,101 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
     log = cfg.service_log(session, log_source(source_name(only), cfg), clock)
-    shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]))
-               for i in flows}
+    lead = sc.run.hop_allowance / cfg.time_scale  # model seconds: the hop to the actuator
+    shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]),
+                         lead=lead) for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     cond = threading.Condition()
-    payloads: dict[int, bytes] = {}  # id(ShapeDecision) -> the bytes to forward
+    held: dict[int, tuple[bytes, float]] = {}  # id(ShapeDecision) -> (the bytes to forward, t_recv)
+    # the release the scheduler spins to now; a copy admitted with an earlier one cuts the spin short
+    spinning_to = [math.inf]
+    cut_short = [False]
     # wall seconds, actual release - scheduled release: for copies held by the scheduler, and for
-    # copies already due when they came in (zero or tiny delays: their error is the trip to pathsim)
+    # copies already due when they came in (zero or tiny delays, or late: their error is the trip here)
     release_err: list[float] = []
     due_on_arrival_err: list[float] = []
-    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0}
+    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0,
+             "received_after_release_time": 0}
     shaped_topics = [flow_topic(i) for i in flows]
 
-    def release(d: ShapeDecision, data: bytes, errors: list[float]) -> None:
+    def record(d: ShapeDecision, t_recv: float, t_release: float | None) -> None:
+        log.emit(flow_topic(d.flow), k=d.k, flow=d.flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out,
+                 t_recv=t_recv, t_release=t_release)
+
+    def release(d: ShapeDecision, errors: list[float]) -> None:
+        data, t_recv = held.pop(id(d))
+        now = clock.now()  # stamped before the put: the copy cannot arrive before its release time
         pubs[d.flow].put(data)
-        errors.append((clock.now() - d.t_out) * cfg.time_scale)
+        errors.append((now - (d.t_out - lead)) * cfg.time_scale)
         stats["released"] += 1
+        record(d, t_recv, now)
 
     def on_copy(sample: zenoh.Sample) -> None:
         now = clock.now()
         flow = flow_of_key(str(sample.key_expr))
-        data = sample.payload.to_bytes()
         if flow not in shapers:
             return  # a flow this instance does not serve
+        data = sample.payload.to_bytes()
         try:
-            k, t_send = peek_command(data)
+            k, _ = peek_command(data)
         except WireError as exc:
             pubs[flow].put(data)
             with cond:
                 stats["forwarded_unparsed"] += 1
             log.event("forwarded_unparsed", {"flow": flow, "reason": str(exc)}, t=now)
             return
-        t_in = t_send if now - sc.h <= t_send <= now else now
+        t_kh = k * sc.h  # the paper's sending instant; a k from the future is not believed
+        t_in = t_kh if t_kh <= now + sc.h else now
         with cond:
             d = shapers[flow].admit(k, t_in)
             stats["admitted"] += 1
             if d.lost:
                 stats["lost"] += 1
+                record(d, now, None)
+                return
+            held[id(d)] = (data, now)
+            if d.t_out - lead <= now:  # due already (a zero delay, or it came late): forward at once
+                stats["received_after_release_time"] += d.t_out - lead < now - 1e-12 * max(1.0, sc.h)
+                for due in shapers[flow].pop_due(now):
+                    release(due, due_on_arrival_err)
+            elif d.t_out - lead < spinning_to[0]:
+                cut_short[0] = True  # the scheduler spins to a later release: come back for this one
+                cond.notify()
             else:
-                payloads[id(d)] = data
-                if d.t_out <= now:  # due already (a zero delay): forward from here, at once
-                    for due in shapers[flow].pop_due(now):
-                        release(due, payloads.pop(id(due)), due_on_arrival_err)
-                else:
-                    cond.notify()
-        log.emit(flow_topic(flow), k=d.k, flow=flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out)
+                cond.notify()
 
-    sub = session.declare_subscriber(f"sdnloop/{cfg.loop}/flow/*/tx", on_copy)
+    sub = session.declare_subscriber(flow_tx_all_key(cfg.loop), on_copy)
     log.wait_for_recorder(startup_budget(t0, cfg), stop, others=list(pubs.values()))
     if not cfg.options.get("join"):
         check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"flows": flows, "delays": [sc.flows[i - 1].delay for i in flows]}, t=clock.now())
+    log.event("started", {"realtime": cfg.options.get("realtime"), "flows": flows,
+                          "delays": [sc.flows[i - 1].delay for i in flows],
+                          "delay_from": "kh", "hop_allowance_s": sc.run.hop_allowance}, t=clock.now())
     end = cfg.end_time
+    margin_s = max(clock.spin_s, 50e-6)  # wall seconds before a release at which the lock is let go
     with cond:
         while not stop.is_set() and clock.now() < end:
             nexts = [t for t in (s.next_release() for s in shapers.values()) if t is not None]
             t_next = min(nexts) if nexts else None
-            if t_next is None or (t_next - clock.now()) * cfg.time_scale > SPIN_MARGIN_S:
-                wait = 0.05 if t_next is None else (t_next - clock.now()) * cfg.time_scale - SPIN_MARGIN_S
-                cond.wait(min(max(wait, 0.0), 0.05))
+            if t_next is None or (t_next - clock.now()) * cfg.time_scale > margin_s:
+                wait = 0.05 if t_next is None else (t_next - clock.now()) * cfg.time_scale - margin_s
+                cond.wait(min(max(wait, 0.0), 0.05))  # an admitted copy notifies: an earlier release
                 continue
+            spinning_to[0], cut_short[0] = t_next, False
             cond.release()  # spin without the lock, so the receiving callback is not held up
             try:
-                clock.sleep_until(t_next)
+                clock.sleep_until(t_next, abort=lambda: cut_short[0])
             finally:
                 cond.acquire()
+                spinning_to[0] = math.inf
             now = clock.now()
             for s in shapers.values():
                 for d in s.pop_due(now):
-                    release(d, payloads.pop(id(d)), release_err)
+                    release(d, release_err)
         stats["unreleased_at_stop"] = sum(len(s) for s in shapers.values())
+        for s in shapers.values():  # still held at the end: recorded as never released
+            for d in s.pop_due(math.inf):
+                record(d, held.pop(id(d))[1], None)
     sub.undeclare()
     summary = {**stats, "flows": flows, **_error_stats("release_error", release_err),
                **_error_stats("due_on_arrival_error", due_on_arrival_err),

@@ -4,7 +4,9 @@ Theory of operation (5 lines):
 1. ``admit(k, t_in)`` takes one independent draw from the flow's law (drawn ahead in blocks): i.i.d. delays.
 2. A lost copy (draw = inf) is reported and dropped; it is never held, so it is never released.
 3. A kept copy is filed in a heap keyed by (t_out, counter); the counter orders ties by admission (SimPy).
-4. ``pop_due(now)`` returns every copy with t_out <= now, earliest first; ``next_release()`` peeks.
+4. ``pop_due(now)`` returns every copy with t_out - lead <= now, earliest first; ``next_release()`` peeks.
+   ``lead`` (0 by default) is the next hop's own latency: released that much early, a copy reaches
+   the actuator at t_out, the instant its draw says, not t_out plus the hop.
 5. No queue of its own and no I/O or clock: copies overtake freely; the caller supplies t_in and now.
 """
 
@@ -46,9 +48,13 @@ class ShapeDecision:
 class Shaper:
     """Delays every copy admitted on one flow by an independent draw from ``dist``."""
 
-    def __init__(self, flow: int, dist: DelayDistribution, rng: np.random.Generator) -> None:
+    def __init__(self, flow: int, dist: DelayDistribution, rng: np.random.Generator,
+                 lead: float = 0.0) -> None:
         if flow < 1:
             raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
+        if not (math.isfinite(lead) and lead >= 0):
+            raise ValueError(f"lead: expected a finite number >= 0, got {lead!r}")
+        self.lead = float(lead)
         self.flow = flow
         self.dist = dist
         self._rng = rng
@@ -69,11 +75,11 @@ class Shaper:
             self.lost += 1
             return ShapeDecision(k, self.flow, t_in, None, None)
         decision = ShapeDecision(k, self.flow, t_in, delay, t_in + delay)
-        heapq.heappush(self._pending, (decision.t_out, next(self._counter), decision))
+        heapq.heappush(self._pending, (decision.t_out - self.lead, next(self._counter), decision))
         return decision
 
     def pop_due(self, now: float) -> list[ShapeDecision]:
-        """Every held copy with ``t_out <= now``, in release order (ties: admission order)."""
+        """Every held copy with ``t_out - lead <= now``, in release order (ties: admission order)."""
         due = []
         while self._pending and self._pending[0][0] <= now:
             due.append(heapq.heappop(self._pending)[2])
@@ -81,7 +87,7 @@ class Shaper:
         return due
 
     def next_release(self) -> float | None:
-        """The earliest pending ``t_out``, or None when nothing is held."""
+        """The earliest pending release ``t_out - lead``, or None when nothing is held."""
         return self._pending[0][0] if self._pending else None
 
     def __len__(self) -> int:

@@ -284,32 +284,33 @@ def _gain(sc, args: argparse.Namespace):
 
 
 # -- the summary ----------------------------------------------------------------------------------
-def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
-    """Exact binomial interval for ``k`` successes in ``n`` trials."""
-    from scipy.stats import beta
-
-    a = 1.0 - confidence
-    lo = 0.0 if k == 0 else float(beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(beta.ppf(1 - a / 2, k + 1, n - k))
-    return lo, hi
-
-
 def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
-    """Dropouts vs theory, the stability verdict, the final state, from a run log."""
+    """Dropouts vs theory (the network's apart from software's), the stability verdict, the final
+    state, from a run log. The dropout rate is judged as ``check`` judges it
+    (:func:`sdnloop.offline.check.attribute`)."""
     from controller.second_moment import mean_square_radius
     from sdnloop.log.contract import TOPIC_APPLY, TOPIC_REJECT, TOPIC_STATE
+    from sdnloop.offline.check import arrange, attribute, clopper_pearson
 
     applies = run.records(TOPIC_APPLY)
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
+    att = attribute(arrange(run, rows=True), setup.d, setup.h, len(setup.dists))
     n = len(applies)
     drops = sum(1 for a in applies if not a.applied)
-    lo, hi = clopper_pearson(drops, n, confidence) if n else (0.0, 1.0)
+    n_net = att.attributed_decisions
+    lo, hi = clopper_pearson(att.network_dropouts, n_net, confidence) if n_net else (0.0, 1.0)
     radius = mean_square_radius(setup.A_h, setup.B_h, setup.K, setup.p, setup.d, p_model=setup.p_model)
     scale = run.meta.time_scale if run.meta else 1.0
     err = np.array([abs(a.t_applied - a.t_deadline) for a in applies]) * scale
     sq = np.array([float(np.dot(s.x, s.x)) for s in states])
     return {
         "steps": n, "dropouts": drops, "dropout_rate": drops / n if n else float("nan"),
+        "network_dropouts": att.network_dropouts, "software_dropouts": len(att.software_dropouts),
+        "software_saves": len(att.software_saves), "software_early": att.software_early,
+        "unattributed_decisions": att.unattributed,
+        "network_dropout_rate": att.network_dropouts / n_net if n_net else float("nan"),
+        "software_late": len(att.software_late), "due_by_draw": att.due,
+        "software_late_by_stage": dict(att.stages),
         "p_theory": setup.p, "p_interval": [lo, hi], "confidence": confidence,
         "dropouts_consistent": bool(lo <= setup.p <= hi),
         "p_max": setup.p_max, "stabilizable": bool(setup.p < setup.p_max),
@@ -331,11 +332,18 @@ def summary_text(s: dict) -> str:
     ms = "mean-square stable" if s["ms_stable"] else "mean-square UNSTABLE"
     lines = [
         f"sdnloop demo: {s['steps']} steps of {s['scenario']}",
-        (f"  dropouts      {s['dropouts']}/{s['steps']} = {s['dropout_rate']:.4f}; "
-         if s["steps"] else "  dropouts      none decided; ")
+        (f"  dropouts      {s['dropouts']}/{s['steps']}: {s['network_dropouts']} by the network "
+         f"= {s['network_dropout_rate']:.4f}; " if s["steps"] else "  dropouts      none decided; ")
         + f"theory p = {s['p_theory']:.4f}, "
         f"{s['confidence']:.1%} interval [{lo:.4f}, {hi:.4f}] "
         f"({'consistent' if s['dropouts_consistent'] else 'INCONSISTENT'})",
+        f"  software      {s['software_dropouts']} dropouts; {s['software_late']} of {s['due_by_draw']} "
+        "copies due by their draw arrived late"
+        + (" (" + ", ".join(f"{n} {st}" for st, n in s["software_late_by_stage"].items()) + ")"
+           if s["software_late_by_stage"] else "")
+        + (f"; {s['software_early']} not due arrived early, {s['software_saves']} network dropouts applied"
+           if s["software_early"] else "")
+        + (f"; {s['unattributed_decisions']} decisions unattributed" if s["unattributed_decisions"] else ""),
         f"  theory        p_max = {s['p_max']:.4f}: {verdict}; gain {s['gain']} ({s['gain_source']}): "
         f"{ms}, radius {s['ms_radius']:.4f}",
         f"  final state   x_{s['samples'] - 1} = {s['x_final']}",

@@ -130,6 +130,11 @@ def flow_rx_key(loop: str, flow: int) -> str:
     return f"sdnloop/{_check_loop(loop)}/flow/{_check_flow(flow)}/rx"
 
 
+def flow_tx_all_key(loop: str) -> str:
+    """``sdnloop/<loop>/flow/*/tx``: what the delay shaper subscribes to."""
+    return f"sdnloop/{_check_loop(loop)}/flow/*/tx"
+
+
 def flow_rx_all_key(loop: str) -> str:
     """``sdnloop/<loop>/flow/*/rx``: what the actuator subscribes to."""
     return f"sdnloop/{_check_loop(loop)}/flow/*/rx"

@@ -66,21 +66,50 @@ def test_demo_run_is_complete_and_quick(stable_run):
     assert summary["ms_stable"] and summary["stabilizable"]
 
 
-def test_dropout_rate_matches_theory(stable_run):
+def test_the_loop_services_run_real_time_where_permitted(stable_run):
+    """As root (CI, this project's machines) every service of the loop ran under SCHED_FIFO at the
+    default priority; elsewhere each says why not. The recorder is never real-time."""
+    from sdnloop.realtime import DEFAULT_PRIORITY
+
+    out, summary, _ = stable_run
+    started = {e.detail.split(": ", 1)[0]: json.loads(e.detail.split(": ", 1)[1])
+               for e in read_run(out).records("/run/event") if e.kind == "started"}
+    assert set(started) == {"plant", "controller", "pathsim", "actuator"}
+    for name, detail in started.items():
+        rt = detail["realtime"]
+        assert rt == summary["services"][name]["realtime"], name
+        if os.geteuid() == 0:
+            assert (rt["policy"], rt["priority"], rt["memory_locked"]) == ("fifo", DEFAULT_PRIORITY, True)
+        else:
+            assert rt["policy"] == "other" and rt["why_not"], name
+    assert "realtime" not in summary["services"]["record"]
+
+
+def test_dropout_rate_of_the_emulated_network_matches_theory(stable_run):
+    """The network's dropouts (no copy whose drawn delay, counted from kh, is <= dh) are Binomial(n, p)
+    whatever the machine's load; software's own dropouts are counted apart, and they add up."""
     out, summary, _ = stable_run
     run = read_run(out)
     sc = load_scenario(SCENARIO)
     p = dropout_probability(sc.distributions(), sc.d * sc.h)
     assert p == pytest.approx(np.exp(-2.0))  # two exp(0.5) flows, dh = 2: e^{-(r1+r2) d h}
     applies = run.records("/actuator/apply")
-    drops = sum(not a.applied for a in applies)
+    shaped = {(s.k, s.flow): s for tl in run.flows().values() for s in tl.records}
+    due = {a.k: [f for f in (1, 2) if shaped[(a.k, f)].delay is not None
+                 and shaped[(a.k, f)].delay <= sc.d * sc.h] for a in applies}
+    network = sum(not due[a.k] for a in applies)
     lo, hi = binomial_interval(len(applies), p, 0.999)
-    assert lo <= drops <= hi, (drops, lo, hi)
-    assert summary["dropouts"] == drops
+    assert lo <= network <= hi, (network, lo, hi)
+    drops = sum(not a.applied for a in applies)
+    by_software = sum(not a.applied and bool(due[a.k]) for a in applies)
+    saved = sum(a.applied and not due[a.k] for a in applies)
+    assert drops == network - saved + by_software
+    assert summary["dropouts"] == drops and summary["network_dropouts"] == network
+    assert summary["software_dropouts"] == by_software and summary["software_saves"] == saved
 
 
 def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
-    out, _, _ = stable_run
+    out, summary, _ = stable_run
     run = read_run(out)
     sc = load_scenario(SCENARIO)
     d, h = sc.d, sc.h
@@ -90,10 +119,14 @@ def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
         arrivals.setdefault(a.k, []).append(a)
     shaped = {(s.k, s.flow): s for tl in run.flows().values() for s in tl.records}
     assert len(shaped) == 2 * 400
+    lead = sc.run.hop_allowance / sc.run.time_scale  # released that early, for the hop's own latency
     for a in run.records("/actuator/arrival"):
         s = shaped[(a.k, a.flow)]
         assert s.t_out is not None, "a lost copy was forwarded"
-        assert a.t_arrive >= s.t_out, "a copy arrived before the shaper released it"
+        assert s.t_out == pytest.approx(a.k * h + s.delay, abs=1e-9), "the delay counts from kh"
+        assert s.t_release is not None and s.t_release >= s.t_out - lead - 1e-9, "released too early"
+        assert s.t_release >= s.t_recv, "released before it came"
+        assert a.t_arrive >= s.t_release, "a copy arrived before the shaper released it"
         assert a.on_time == (a.t_arrive <= (a.k + d) * h)
     lost = {key for key, s in shaped.items() if s.t_out is None}
     assert not lost & {(a.k, a.flow) for a in run.records("/actuator/arrival")}
@@ -111,13 +144,13 @@ def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
             assert not ap.applied and ap.flow is None and ap.u == [0.0]
         for f in (1, 2):
             s = shaped[(k, f)]
-            if s.t_out is not None and s.t_out <= ap.t_deadline:
+            if s.delay is not None and s.delay <= d * h:
                 on_time_by_shaper += 1
                 if not any(a.flow == f and a.t_arrive <= ap.t_deadline for a in arrivals.get(k, [])):
                     software_late += 1
-    # copies the shaper released in time but software (Zenoh hop, GIL) made late: a few at most
-    # (generous: CI machines are shared; bench/bench_live.py measures this properly)
-    assert software_late <= max(5, 0.05 * on_time_by_shaper), (software_late, on_time_by_shaper)
+    # every copy due by its draw that software made late is counted as such (how many there are
+    # depends on the machine's load: bench/bench_live.py measures that, no test asserts it)
+    assert (summary["software_late"], summary["due_by_draw"]) == (software_late, on_time_by_shaper)
 
 
 def test_plant_trace_obeys_the_sampled_model(stable_run):

@@ -27,7 +27,7 @@ import re
 from collections import defaultdict
 from functools import cache
 from importlib import metadata
-from typing import Annotated, Any
+from typing import Annotated, Any, NotRequired
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from pydantic_core import from_json
@@ -120,15 +120,21 @@ class ControllerCommand(BaseModel):
 
 
 class FlowShaped(BaseModel):
-    """``/flow/<i>/shaped``: copy ``flow`` of ``u_k`` entered at ``t_in``, delayed, left at ``t_out``."""
+    """``/flow/<i>/shaped``: copy ``flow`` of ``u_k``, delayed by ``d_k^i`` from ``t_in`` (= ``kh``).
+
+    ``t_recv`` and ``t_release`` say when the copy really reached the shaper and really left it, so
+    a copy that was due by its draw but late anyway is traced to the stage that made it late.
+    """
 
     model_config = _RECORD_CONFIG
     seq: int = _Seq
     k: int = Field(ge=0)
     flow: int = _Flow
-    t_in: float
+    t_in: float = Field(description="the instant the delay is counted from: the sending instant kh")
     delay: float | None = Field(ge=0, description="drawn delay d_k^i, model seconds; null if lost")
     t_out: float | None = Field(description="scheduled release t_in + delay; null if lost")
+    t_recv: float | None = Field(default=None, description="when the copy reached the shaper")
+    t_release: float | None = Field(default=None, description="when it was forwarded; null if never")
 
 
 class ActuatorArrival(BaseModel):
@@ -223,15 +229,37 @@ def row_list_adapter(model: type[BaseModel]) -> TypeAdapter | None:
     The same fields with the same constraints (``FieldInfo`` carried over), strict, no extra field,
     no NaN/infinity, as a ``TypedDict``: pydantic builds a dict per record about twice as fast as a
     model instance, so the reader validates this way and builds models only when asked
-    (``model_construct`` of a validated row equals ``model_validate`` of its JSON). None for models
-    with defaults (a TypedDict would not fill them in); those go through :func:`record_list_adapter`.
+    (``model_construct`` of a validated row equals ``model_validate`` of its JSON). A field with a
+    default (``None`` or a plain constant) may be absent and is filled in, as the model would; None
+    for models whose defaults are built by a factory: those go through :func:`record_list_adapter`.
     """
     fields = model.model_fields
-    if not all(f.is_required() for f in fields.values()):
+    if any(f.default_factory is not None for f in fields.values()):
         return None
-    row = TypedDict(f"{model.__name__}Row", {n: Annotated[f.annotation, f] for n, f in fields.items()})  # type: ignore[misc]
+    defaults = {n: f.default for n, f in fields.items() if not f.is_required()}
+    if any(v is not None and not isinstance(v, str | int | float | bool) for v in defaults.values()):
+        return None
+    typed = {n: Annotated[f.annotation, f] for n, f in fields.items()}
+    row = TypedDict(f"{model.__name__}Row",  # type: ignore[misc]
+                    {n: t if fields[n].is_required() else NotRequired[t] for n, t in typed.items()})
     row.__pydantic_config__ = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)  # type: ignore[attr-defined]
-    return TypeAdapter(list[row])  # type: ignore[valid-type]
+    return _RowListAdapter(TypeAdapter(list[row]), defaults)  # type: ignore[valid-type]
+
+
+class _RowListAdapter:
+    """A list-of-rows validator that fills in the absent optional fields (as the model would)."""
+
+    def __init__(self, adapter: TypeAdapter, defaults: dict[str, Any]) -> None:
+        self._adapter = adapter
+        self._defaults = defaults
+
+    def validate_json(self, data: bytes) -> list[dict[str, Any]]:
+        rows = self._adapter.validate_json(data)
+        if self._defaults:
+            for r in rows:
+                for name, value in self._defaults.items():
+                    r.setdefault(name, value)
+        return rows
 
 
 def parse_record(topic: str, data: dict[str, Any] | bytes | BaseModel) -> BaseModel:

@@ -10,7 +10,9 @@ The rules are those of Section III-A (the event-driven strategy eta, Fig. 2) and
 - delays: copy delays on flow ``i`` follow ``F_i`` (Section II), tested per flow by Kolmogorov-Smirnov
   on the delivered copies and a binomial test on the lost ones;
 - dropout: the rate is ``p = prod_i (1 - F_i(dh))`` (proof of Theorem 1), tested with a Clopper-Pearson
-  interval;
+  interval on the dropouts the emulated network made (no copy due by its drawn delay, counted from
+  ``kh``); the dropouts software made (a copy was due, none arrived in time) are counted apart, and
+  every copy late through software is named with the hop that made it late (:class:`Attribution`);
 - stability: Lemma 2 / Theorem 1's verdict ``p < p_max`` against the observed trend of ``|x_k|^2``;
 - timing and completeness: how precisely the deadlines were kept, and no record missing.
 
@@ -405,78 +407,182 @@ def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
     return lo, hi
 
 
-def check_dropout(v: LogView, p: float, d: int, h: float, confidence: float = 1 - ALPHA) -> Check:
-    n = len(v.applies)
-    k = sum(1 for a in v.applies.values() if not a['applied'])
+@dataclass
+class Attribution:
+    """Every copy and every decision split into what the emulated network did and what software did.
+
+    A copy's delay ``d_k^i`` is drawn by its shaper and counted from the sending instant ``kh``; by
+    its draw it is due by the deadline ``(k + d) h`` exactly when ``d_k^i <= dh`` (Section III-A).
+    Then:
+
+    - a copy due by its draw that did not arrive by the deadline is **late through software**,
+      whatever the cause; ``stage`` names the hop that crossed the deadline (``controller``: sent
+      after it; ``to_shaper``: reached the shaper after it; ``shaper``: released after it or never;
+      ``to_actuator``: released in time, arrived after it or not at all);
+    - a decision with no copy due by its draw is a **network dropout**: an event of probability
+      ``p = prod_i (1 - F_i(dh))`` whatever software does, so the dropout rate is judged on these;
+    - a dropout with a copy due by its draw is a **software dropout**;
+    - a copy not due by its draw that arrived by the deadline anyway is **early through software**
+      (its shaper released it ``run.hop_allowance`` ahead and the hop was faster than that), and a
+      network dropout that was applied all the same is a **software save**;
+    - a decision missing a flow's shaping record (and no known copy due) is **unattributed**.
+
+    So the dropouts observed are ``network - saves + software`` dropouts (unattributed apart).
+    """
+
+    due: int = 0  # copies due by their draw (decided k only)
+    software_late: list[dict[str, Any]] = field(default_factory=list)
+    stages: dict[str, int] = field(default_factory=dict)
+    network_dropouts: int = 0
+    software_dropouts: list[int] = field(default_factory=list)
+    unattributed: int = 0
+    decisions: int = 0
+    dropouts: int = 0
+    software_early: int = 0
+    software_saves: list[int] = field(default_factory=list)
+
+    @property
+    def attributed_decisions(self) -> int:
+        return self.decisions - self.unattributed
+
+
+def attribute(v: LogView, d: int, h: float, m: int) -> Attribution:
+    """Split the run's copies and decisions as :class:`Attribution` says (one pass over the log)."""
+    tol = 1e-9 * max(1.0, h)
+    budget = d * h + tol
+    out = Attribution()
+    arrived = {(r['k'], r['flow']): r for lst in v.arrivals.values() for r in lst}
+    for k, a in v.applies.items():
+        out.decisions += 1
+        out.dropouts += not a['applied']
+        deadline = (k + d) * h
+        any_due, known = False, 0
+        for flow in range(1, m + 1):
+            s = v.shaped.get(flow, {}).get(k)
+            if s is None:
+                continue
+            known += 1
+            r = arrived.get((k, flow))
+            if s['delay'] is None or s['delay'] > budget:
+                out.software_early += r is not None and r['t_arrive'] <= deadline + tol
+                continue
+            any_due = True
+            out.due += 1
+            if r is not None and r['t_arrive'] <= deadline + tol:
+                continue
+            stage = _late_stage(v.commands.get(k), s, deadline + tol)
+            out.stages[stage] = out.stages.get(stage, 0) + 1
+            where = "never arrived" if r is None else f"arrived at {r['t_arrive']:.9g}"
+            rec = r if r is not None else {**s, "seq": s['seq']}
+            out.software_late.append(_name(TOPIC_ARRIVAL if r is not None else f"/flow/{flow}/shaped", rec,
+                                           f"due by its draw ({s['delay']:.6g} <= dh = {d * h:g}) but "
+                                           f"{where}, after the deadline {deadline:.9g} ({stage})"))
+        if any_due:
+            if not a['applied']:
+                out.software_dropouts.append(k)
+        elif known < m:
+            out.unattributed += 1
+        else:
+            out.network_dropouts += 1
+            if a['applied']:
+                out.software_saves.append(k)
+    return out
+
+
+def _late_stage(cmd, s, deadline: float) -> str:
+    """The first hop of a copy that is past ``deadline`` (see :class:`Attribution`)."""
+    if cmd is not None and cmd['t_send'] > deadline:
+        return "controller"
+    t_recv, t_release = s.get('t_recv'), s.get('t_release')
+    if t_recv is None:  # a log from before the shaper recorded its own times
+        return "shaper_or_transport"
+    if t_recv > deadline:
+        return "to_shaper"
+    if t_release is None or t_release > deadline:
+        return "shaper"
+    return "to_actuator"
+
+
+def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA) -> Check:
+    """The dropout rate of the emulated network against ``p``; software's own dropouts apart."""
+    n, k = att.attributed_decisions, att.network_dropouts
+    extra = {"decisions": att.decisions, "dropouts": att.dropouts, "network_dropouts": k,
+             "dropouts_late_through_software": len(att.software_dropouts),
+             "network_dropouts_applied_through_software": len(att.software_saves),
+             "unattributed_decisions": att.unattributed, "p": p}
     if n == 0:
-        return Check("dropout_rate", True, "no decisions recorded: inconclusive", extra={"decisions": 0})
-    # dropouts the network alone explains: no copy released by its shaper before the deadline
-    released_in_time = {kk for recs in v.shaped.values() for kk, r in recs.items()
-                        if r['t_out'] is not None and r['t_out'] <= (kk + d) * h}
-    by_software = sum(1 for kk, a in v.applies.items() if not a['applied'] and kk in released_in_time)
+        return Check("dropout_rate", True, "no attributable decisions recorded: inconclusive",
+                     extra={**extra, "rate": None, "ci": None})
     lo, hi = clopper_pearson(k, n, confidence)
     ok = lo <= p <= hi
-    detail = (f"{k} dropouts in {n} decisions = {k / n:.4f}; theory p = prod(1 - F_i(dh)) = {p:.4f} "
+    detail = (f"{att.dropouts} dropouts in {att.decisions} decisions: {k} by the network (no copy due by "
+              f"its draw) = {k / n:.4f} of {n}; theory p = prod(1 - F_i(dh)) = {p:.4f} "
               f"{'inside' if ok else 'OUTSIDE'} the {confidence:.1%} Clopper-Pearson interval "
               f"[{lo:.4f}, {hi:.4f}]")
-    if by_software:
-        detail += f"; {by_software} of the dropouts had a copy released in time (late through software)"
+    if att.software_dropouts:
+        detail += (f"; {len(att.software_dropouts)} by software (a copy was due by its draw, none arrived "
+                   f"in time; first k={att.software_dropouts[0]})")
+    if att.software_saves:
+        detail += (f"; {len(att.software_saves)} applied though no copy was due by its draw (a copy "
+                   f"arrived early through software; first k={att.software_saves[0]})")
+    if att.unattributed:
+        detail += f"; {att.unattributed} decisions unattributed (a flow's shaping record is missing)"
     return Check("dropout_rate", ok, detail,
-                 extra={"decisions": n, "dropouts": k, "rate": k / n, "p": p, "ci": [lo, hi],
-                        "dropouts_late_through_software": by_software})
+                 extra={**extra, "rate": k / n, "observed_rate": att.dropouts / att.decisions,
+                        "ci": [lo, hi]})
 
 
-def check_timing(v: LogView, d: int, h: float, time_scale: float, max_software_late: float) -> Check:
+def check_timing(v: LogView, att: Attribution, d: int, h: float, time_scale: float,
+                 max_software_late: float) -> Check:
     errs = np.array([a['t_applied'] - a['t_deadline'] for a in v.applies.values()], dtype=float)
     bad: list[dict[str, Any]] = []
-    late_sw, on_time_by_shaper = [], 0
-    arrived = {(r['k'], r['flow']): r for lst in v.arrivals.values() for r in lst}
-    for flow, recs in v.shaped.items():
-        for k, s in recs.items():
-            if s['t_out'] is None or k not in v.applies:
-                continue
-            deadline = (k + d) * h
-            if s['t_out'] <= deadline:
-                on_time_by_shaper += 1
-                r = arrived.get((k, flow))
-                if r is not None and r['t_arrive'] > deadline:
-                    late_sw.append(_name(TOPIC_ARRIVAL, r, f"released on time ({s['t_out']:.9g}) but arrived "
-                                                           f"after the deadline {deadline:.9g}"))
     for a in v.applies.values():
         if a['t_applied'] < a['t_deadline'] - 1e-9 * max(1.0, h):
             bad.append(_name(TOPIC_APPLY, a,
                              f"applied at {a['t_applied']:.9g}, before its deadline {a['t_deadline']:.9g}"))
         elif a['t_applied'] - a['t_deadline'] > 0.5 * h:
-            bad.append(_name(TOPIC_APPLY, a, f"applied {a['t_applied'] - a['t_deadline']:.3g} s after its "
-                                             "deadline (more than half a period)"))
+            late = a['t_applied'] - a['t_deadline']
+            bad.append(_name(TOPIC_APPLY, a, f"applied {late * time_scale:.3g} s wall ({late:.3g} model s) "
+                                             "after its deadline (more than half a period)"))
     for k, e in sorted(missing_applies(v).items()):
         bad.append({"topic": TOPIC_EVENT, "k": k, "seq": e.seq,
                     "why": f"the decision of k={k} reached the plant after the next sample: it held zero"})
-    frac = len(late_sw) / on_time_by_shaper if on_time_by_shaper else 0.0
-    # software before the network: a copy enters its flow t_in - kh after the sample it answers
-    lag = np.array([r['t_in'] - k * h for recs in v.shaped.values() for k, r in recs.items()], dtype=float)
-    wall_us = np.abs(errs) * time_scale * 1e6
+    late_sw = att.software_late
+    frac = len(late_sw) / att.due if att.due else 0.0
     stats_ = {}
+    wall_us = np.abs(errs) * time_scale * 1e6
     if errs.size:
         stats_ = {"apply_error_wall_us_median": float(np.median(wall_us)),
                   "apply_error_wall_us_p99": float(np.percentile(wall_us, 99)),
                   "apply_error_wall_us_max": float(wall_us.max())}
+    # software before the network: the command leaves t_send - kh after the sample it answers
+    lag = np.array([c['t_send'] - k * h for k, c in v.commands.items()], dtype=float)
     if lag.size:
         lag_us = lag * time_scale * 1e6
         stats_.update(send_lag_wall_us_median=float(np.median(lag_us)),
                       send_lag_wall_us_p99=float(np.percentile(lag_us, 99)),
                       send_lag_wall_us_max=float(lag_us.max()))
+    rel = np.array([r['t_release'] - max(r['t_out'], r['t_recv']) for recs in v.shaped.values()
+                    for r in recs.values() if r.get('t_release') is not None and r.get('t_recv') is not None],
+                   dtype=float)
+    if rel.size:
+        rel_us = np.abs(rel) * time_scale * 1e6
+        stats_.update(release_error_wall_us_median=float(np.median(rel_us)),
+                      release_error_wall_us_p99=float(np.percentile(rel_us, 99)))
     ok = not bad and frac <= max_software_late
     med, p99 = stats_.get("apply_error_wall_us_median", 0.0), stats_.get("apply_error_wall_us_p99", 0.0)
+    stages = ", ".join(f"{n} {s}" for s, n in sorted(att.stages.items(), key=lambda kv: -kv[1]))
     detail = (f"apply-time error |t_applied - t_deadline| median {med:.1f} us, "
-              f"p99 {p99:.1f} us wall; {len(late_sw)} of {on_time_by_shaper} "
-              f"copies released on time arrived late through software alone ({frac:.2%}, limit "
-              f"{max_software_late:.2%})"
-              + (f"; copies entered their flow {stats_['send_lag_wall_us_median']:.0f} us (median), "
+              f"p99 {p99:.1f} us wall; {len(late_sw)} of {att.due} copies due by their draw "
+              f"arrived late through software ({frac:.2%}, limit {max_software_late:.2%})"
+              + (f" [{stages}]" if stages else "")
+              + (f"; commands left {stats_['send_lag_wall_us_median']:.0f} us (median), "
                  f"{stats_['send_lag_wall_us_max']:.0f} us (max) wall after their sample"
                  if "send_lag_wall_us_max" in stats_ else ""))
     return Check("timing", ok, detail, bad + (late_sw if frac > max_software_late else []),
-                 {**stats_, "software_late": len(late_sw), "software_late_fraction": frac})
+                 {**stats_, "software_late": len(late_sw), "software_late_fraction": frac,
+                  "due_by_draw": att.due, "software_late_by_stage": dict(att.stages),
+                  "software_early": att.software_early})
 
 
 def stability_trend(sq: np.ndarray) -> dict[str, Any]:
@@ -597,13 +703,14 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     except (ValueError, TypeError):
         radius = None
     v = arrange(run, rows=True)
+    att = attribute(v, setup.d, setup.h, scenario.m)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
     return [
         check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
         check_delays(v, setup.dists),
-        check_dropout(v, setup.p, setup.d, setup.h),
-        check_timing(v, setup.d, setup.h, time_scale, max_software_late),
+        check_dropout(att, setup.p),
+        check_timing(v, att, setup.d, setup.h, time_scale, max_software_late),
         check_stability(v, setup.p, setup.p_max, radius),
         check_completeness(run, v),
     ]

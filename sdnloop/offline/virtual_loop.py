@@ -159,7 +159,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
                                                      t_send=t, u=u.tolist())
             copy_seq += 1
             emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
-                 t_out=dec.t_out)
+                 t_out=dec.t_out, t_recv=t, t_release=dec.t_out)
         xs[j + 1] = plant.step(v)
     counts = {"states": steps + 1, "commands": steps, "decided": len(applied),
               "dropouts": int(len(applied) - sum(applied))}

@@ -1,0 +1,262 @@
+"""The real-time live loop against its targets, each read against what the machine itself does.
+
+Section III-A's deadline rule is only as good as the software that carries the copies: a copy whose
+drawn delay ``d_k^i`` (counted from ``kh``) is at most ``dh`` must reach the actuator by
+``kh + dh``; one that does not is *late through software* (``sdnloop check`` attributes each to the
+hop that made it late). This benchmark measures, in one sitting:
+
+- ``floor``: a bare ``SCHED_FIFO`` thread's wake-up lateness from ``time.sleep`` at each period
+  used below, on a quiet machine and with the busy loops running: what the host itself does;
+- ``relay``: the CPU a bare Python Zenoh relay spends per message, bursts of ``m = 4`` every
+  5 ms in peer mode on loopback (publisher -> relay -> sink, three processes), by differences
+  (a long run minus a short one, so start-up cancels); the baseline of
+- ``cpu_per_copy``: the CPU of the whole loop (every service, the recorder and the launcher) per
+  copy, by the same differences, ``m = 4`` zero-delay flows at ``h = 5 ms``; the target is at most
+  5x the relay's;
+- ``fast``: ``m = 8`` zero-delay flows, ``d = 1``, ``h = 3 ms`` wall, 6000 samples on the quiet
+  machine (targets: at most 0.5 % of copies late through software, apply error p99 <= 500 us);
+- ``demo_under_load``: the paper's example at 10 ms per step, 600 samples, with three busy loops
+  competing for the two cores (targets: at most 0.5 % of the copies due by their draw late through
+  software, at most 3 software dropouts, apply error p99 <= 300 us and median <= 50 us, shaper
+  release error p99 <= 500 us), ``--repeat`` times.
+
+    python -m bench.bench_realtime [--repeat 3] [--only floor,relay,cpu_per_copy,fast,demo_under_load]
+
+Every figure comes from the run's MCAP log through ``sdnloop check --json`` (the same attribution the
+product reports), except CPU, which is the operating system's account of the finished processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.bench_live import SCENARIO, flows_toml
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "RUST_LOG": "error"}
+BUSY_LOOPS = 3
+
+FLOOR = textwrap.dedent("""\
+    import ctypes, json, os, sys, time
+    period, n = float(sys.argv[1]), int(sys.argv[2])
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20)); rt = True
+    except PermissionError:
+        rt = False
+    ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)  # 1 ns timer slack, as the services have
+    late, start = [], time.perf_counter() + 0.05
+    for i in range(n):
+        target = start + i * period
+        time.sleep(max(0.0, target - time.perf_counter()))
+        late.append(time.perf_counter() - target)
+    print(json.dumps({"rt": rt, "late": late}))
+""")
+
+RELAY = textwrap.dedent("""\
+    import json, os, resource, sys, threading, time, zenoh
+    role, port, bursts, m = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+    except PermissionError:
+        pass
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
+    if role == "relay":
+        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    else:
+        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    s = zenoh.open(c)
+    kw = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME)
+    done = threading.Event(); count = [0]
+    if role == "relay":
+        pubs = [s.declare_publisher(f"bench/rx/{i}", **kw) for i in range(m)]
+        def relay(smp):
+            pubs[int(str(smp.key_expr).rsplit("/", 1)[1])].put(smp.payload.to_bytes())
+            count[0] += 1
+        sub = s.declare_subscriber("bench/tx/*", relay)
+        print("ready", flush=True); sys.stdin.read()
+    elif role == "sink":
+        def sink(smp):
+            count[0] += 1
+            if count[0] >= bursts * m: done.set()
+        sub = s.declare_subscriber("bench/rx/*", sink)
+        print("ready", flush=True); done.wait(120)
+    else:
+        pubs = [s.declare_publisher(f"bench/tx/{i}", **kw) for i in range(m)]
+        end = time.monotonic() + 10
+        while not all(p.matching_status.matching for p in pubs) and time.monotonic() < end:
+            time.sleep(0.01)
+        time.sleep(0.5)
+        payload = b"x" * 130  # about a command copy
+        t = time.perf_counter()
+        for b in range(bursts):
+            t += 0.005
+            time.sleep(max(0.0, t - time.perf_counter()))
+            for p in pubs:
+                p.put(payload)
+        time.sleep(0.3)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"role": role, "cpu_s": ru.ru_utime + ru.ru_stime, "messages": count[0]}), flush=True)
+    s.close(); os._exit(0)
+""")
+
+
+@contextlib.contextmanager
+def busy_loops(n: int, bound_s: float):
+    """``n`` shell busy loops competing for the CPU, each ended by ``timeout`` at the latest."""
+    procs = [subprocess.Popen(["timeout", str(int(bound_s)), "sh", "-c", "while :; do :; done"])
+             for _ in range(n)]
+    try:
+        time.sleep(0.3)
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def _stats(x, unit: float = 1e6) -> dict:
+    a = np.abs(np.asarray(x, dtype=float)) * unit
+    if a.size == 0:
+        return {"n": 0}
+    return {"n": int(a.size), "median": round(float(np.median(a)), 1),
+            "p99": round(float(np.percentile(a, 99)), 1), "p99_9": round(float(np.percentile(a, 99.9)), 1),
+            "max": round(float(a.max()), 1)}
+
+
+def floor(period_s: float, n: int) -> dict:
+    r = subprocess.run([sys.executable, "-c", FLOOR, repr(period_s), str(n)], capture_output=True, text=True,
+                       timeout=60 + n * period_s)
+    out = json.loads(r.stdout)
+    return {"period_ms": period_s * 1e3, "fifo": out["rt"], "wakeup_late_us": _stats(out["late"])}
+
+
+def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
+    """One publisher -> relay -> sink run: each process's CPU seconds and the relay's message count."""
+    procs = {}
+    try:
+        for role in ("relay", "sink"):
+            cmd = [sys.executable, "-c", RELAY, role, str(port), str(bursts), str(m)]
+            procs[role] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            procs[role].stdout.readline()
+        pub = subprocess.run([sys.executable, "-c", RELAY, "pub", str(port), str(bursts), str(m)],
+                             capture_output=True, text=True, timeout=120)
+        sink_out = procs["sink"].stdout.readline()
+        procs["relay"].stdin.close()
+        relay_out = procs["relay"].stdout.readline()
+    finally:
+        for p in procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=10)
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    relay = json.loads(relay_out)
+    return {"relay_cpu_s": relay["cpu_s"], "relayed": relay["messages"],
+            "sink_received": json.loads(sink_out)["messages"], "pub": json.loads(pub.stdout.splitlines()[-1])}
+
+
+def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: str, d: int,
+             scenario: Path | None = None) -> dict:
+    """One ``sdnloop demo``; its summary, ``sdnloop check``'s timing and dropout figures, and the CPU
+    seconds of the demo and all its children (the whole loop)."""
+    if scenario is None:
+        scenario = tmp / f"{name}.toml"
+        scenario.write_text(SCENARIO.format(d=d, flows=flows_toml(delay, m), steps=steps, scale=scale))
+    out = tmp / f"{name}.mcap"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--scenario",
+                        str(scenario), "--steps", str(steps), "--time-scale", repr(scale), "--out", str(out)],
+                       capture_output=True, cwd=ROOT, env=ENV, timeout=120 + 3 * steps * scale * (d + 1))
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    if r.returncode != 0:
+        return {"error": r.stderr.decode().strip()[-300:]}
+    summary = json.loads(r.stdout)
+    chk = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(out)],
+                         capture_output=True, cwd=ROOT, env=ENV, timeout=300)
+    checks = {c["name"]: c for c in json.loads(chk.stdout)["checks"]}
+    timing, drop = checks["timing"], checks["dropout_rate"]
+    copies = summary["steps"] * m
+    return {
+        "wall_period_ms": scale * 1e3, "m": m, "d": d, "steps": summary["steps"], "copies": copies,
+        "cpu_s": round(cpu, 3),
+        "due_by_draw": timing["due_by_draw"], "software_late": timing["software_late"],
+        "software_late_fraction": timing["software_late_fraction"],
+        "software_late_by_stage": timing["software_late_by_stage"],
+        "software_early": timing["software_early"],
+        "dropouts": drop["dropouts"], "network_dropouts": drop["network_dropouts"],
+        "software_dropouts": drop["dropouts_late_through_software"],
+        "network_dropout_rate_consistent_with_p": drop["ok"], "p": drop["p"],
+        "apply_error_median_us": timing.get("apply_error_wall_us_median"),
+        "apply_error_p99_us": timing.get("apply_error_wall_us_p99"),
+        "release_error_median_us": timing.get("release_error_wall_us_median"),
+        "release_error_p99_us": timing.get("release_error_wall_us_p99"),
+        "send_lag_median_us": timing.get("send_lag_wall_us_median"),
+        "send_lag_p99_us": timing.get("send_lag_wall_us_p99"),
+        "realtime": {n: s.get("realtime", {}).get("policy") for n, s in summary["services"].items()},
+        "timing_check": timing["ok"],
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from sdnloop.demo import free_port
+
+    ap = argparse.ArgumentParser(prog="bench_realtime", description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3, help="runs of the demo under load (default 3)")
+    ap.add_argument("--only", default="floor,relay,cpu_per_copy,fast,demo_under_load")
+    args = ap.parse_args(argv)
+    only = set(args.only.split(","))
+    figures: dict = {"load_average_at_start": list(os.getloadavg()), "busy_loops": BUSY_LOOPS}
+    t_start = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="bench-rt-") as tmpdir:
+        tmp = Path(tmpdir)
+        if "floor" in only:
+            figures["floor"] = {"quiet": [floor(0.01, 1000), floor(0.003, 2000)]}
+            with busy_loops(BUSY_LOOPS, 60):
+                figures["floor"]["busy"] = [floor(0.01, 1000), floor(0.003, 2000)]
+        if "relay" in only or "cpu_per_copy" in only:
+            short, long_ = relay_cpu(free_port(), 200), relay_cpu(free_port(), 2200)
+            msgs = max(1, long_["relayed"] - short["relayed"])
+            per_msg = (long_["relay_cpu_s"] - short["relay_cpu_s"]) / msgs
+            figures["relay"] = {"short": short, "long": long_, "cpu_us_per_message": round(per_msg * 1e6, 1)}
+        if "cpu_per_copy" in only:
+            short = run_demo(tmp, "cpu-short", m=4, scale=0.005, steps=400, delay="const:value=0", d=1)
+            long_ = run_demo(tmp, "cpu-long", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1)
+            per_copy = (long_["cpu_s"] - short["cpu_s"]) / max(1, long_["copies"] - short["copies"])
+            relay_us = figures["relay"]["cpu_us_per_message"]
+            figures["cpu_per_copy"] = {"short": short, "long": long_,
+                                       "cpu_us_per_copy": round(per_copy * 1e6, 1),
+                                       "ratio_to_relay": round(per_copy * 1e6 / relay_us, 2),
+                                       "target_ratio": 5.0}
+        if "fast" in only:
+            figures["fast"] = run_demo(tmp, "fast", m=8, scale=0.003, steps=6000, delay="const:value=0", d=1)
+            figures["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
+        if "demo_under_load" in only:
+            runs = []
+            for i in range(args.repeat):
+                with busy_loops(BUSY_LOOPS, 120):
+                    runs.append(run_demo(tmp, f"load-{i}", m=2, scale=0.01, steps=600, delay="", d=2,
+                                         scenario=ROOT / "examples" / "paper-stable.toml"))
+            figures["demo_under_load"] = {"runs": runs, "targets": {
+                "software_late_fraction": 0.005, "software_dropouts": 3, "apply_error_p99_us": 300,
+                "apply_error_median_us": 50, "release_error_p99_us": 500}}
+    figures["bench_wall_s"] = round(time.monotonic() - t_start, 1)
+    print(json.dumps(figures, indent=2))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
