@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sdnloop.wire import CommandCopy, WireError, mac_message, unpack_command, verify_bytes
+
 ACCEPTED = frozenset({"first", "later", "late"})
 REJECTED = frozenset({"duplicate", "decided", "future", "wrong_loop", "bad_flow", "malformed",
                       "unsigned", "bad_mac"})
@@ -144,33 +146,27 @@ class Actuator:
 
     # -- events in ---------------------------------------------------------------------------
     def on_copy(self, packet, now: float) -> Arrival:
-        """Classify one received copy (bytes or a decoded ``CommandCopy``) arriving at ``now``."""
-        from sdnloop.wire import CommandCopy, WireError, decode_command
-
-        if not isinstance(packet, CommandCopy):
+        """Classify one received copy (its wire bytes, or a ``CommandCopy``) arriving at ``now``."""
+        if isinstance(packet, CommandCopy):
+            loop, k, flow, seq, u = packet.loop, packet.k, packet.flow, packet.seq, tuple(packet.u)
+            signed, mac = (mac_message(packet), bytes.fromhex(packet.mac)) if packet.mac else (b"", None)
+        else:
             try:
-                packet = decode_command(bytes(packet))
+                loop, k, flow, seq, _, u, mac, signed = unpack_command(packet)
             except WireError as exc:
                 return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
-            except (TypeError, ValueError) as exc:
-                return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
-        k, flow, seq = packet.k, packet.flow, packet.seq
-        if packet.loop != self.loop:
-            reason = f"loop {packet.loop!r}, expected {self.loop!r}"
-            return self._reject(k, flow, now, "wrong_loop", reason, seq)
+        if loop != self.loop:
+            return self._reject(k, flow, now, "wrong_loop", f"loop {loop!r}, expected {self.loop!r}", seq)
         if not 1 <= flow <= self.m:
             return self._reject(k, flow, now, "bad_flow", f"flow {flow}, expected 1..{self.m}", seq)
-        u = tuple(float(v) for v in packet.u)
-        if len(u) != self.q or not all(math.isfinite(v) for v in u):
+        if len(u) != self.q or not all(map(math.isfinite, u)):
             return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
         if self.key is not None:
-            if packet.mac is None:
+            if mac is None:
                 return self._reject(k, flow, now, "unsigned", "no mac and a key is configured", seq)
-            from sdnloop.wire import verify
-
-            if not verify(packet, self.key):
+            if not verify_bytes(signed, mac, self.key):
                 return self._reject(k, flow, now, "bad_mac", "mac does not match", seq)
-        if k < 0 or self.t0 + k * self.h > now + self.h:
+        if self.t0 + k * self.h > now + self.h:
             return self._reject(k, flow, now, "future", f"k={k} is not sent yet at t={now:.6f}", seq)
         on_time = now <= self.deadline(k)
         if k < self.next_k - self.late_window:

@@ -16,9 +16,8 @@ import numpy as np
 import zenoh
 
 from actuator.deadline import Actuator, Arrival, Dropout
-from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_EVENT, TOPIC_REJECT, ActuatorApply
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_EVENT, TOPIC_REJECT
 from sdnloop.runtime import (
-    APPLY_KEY,
     LiveConfig,
     StopFlag,
     StopRequested,
@@ -30,7 +29,7 @@ from sdnloop.runtime import (
     wait_until,
 )
 from sdnloop.session import control_publisher
-from sdnloop.wire import flow_rx_all_key
+from sdnloop.wire import apply_key, flow_rx_all_key, pack_apply
 
 SOURCE = "actuator"
 
@@ -49,7 +48,7 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
                     key=cfg.key, start_k=start_k)
     log = cfg.service_log(session, log_source(SOURCE, cfg), clock)
     lock = threading.Lock()
-    apply_pub = control_publisher(session, APPLY_KEY.format(loop=cfg.loop))
+    apply_pub = control_publisher(session, apply_key(cfg.loop))
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
 
     def record(a: Arrival) -> None:
@@ -77,9 +76,8 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
             wait_until(clock, core.deadline(k), stop)
             with lock:
                 dec = core.decide(k, clock.now())
-            rec = ActuatorApply(seq=0, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
-                                applied=dec.applied, flow=dec.flow, u=list(dec.u))
-            apply_pub.put(rec.model_dump_json())  # drives the plant (sdnloop.plant_service)
+            apply_pub.put(pack_apply(cfg.loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow,
+                                     dec.u))  # drives the plant (sdnloop.plant_service)
             apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
             log.emit(TOPIC_APPLY, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
                      applied=dec.applied, flow=dec.flow, u=list(dec.u))

@@ -37,6 +37,8 @@ class PredictorPolicy:
         self.p = float(p)
         self.d = int(d)
         self.A_pow = [np.linalg.matrix_power(self.A_h, i) for i in range(self.d + 1)]
+        # (1 - p) A_h^i B_h, once: the per-sample work is d + 1 small products (the control path)
+        self._G = [(1.0 - self.p) * (self.A_pow[i] @ self.B_h) for i in range(self.d)]
         # past[i] = u_{k-i-1}: the newest first.
         self.past: deque[np.ndarray] = deque([np.zeros(q)] * self.d, maxlen=self.d)
         self.next_k = 0
@@ -45,8 +47,8 @@ class PredictorPolicy:
         """``xhat_{k+d|k-1}`` from ``x_k`` and the commands issued before ``k``."""
         x = np.asarray(x, dtype=float).ravel()
         xhat = self.A_pow[self.d] @ x
-        for i, u in enumerate(self.past):
-            xhat = xhat + (1.0 - self.p) * (self.A_pow[i] @ self.B_h @ u)
+        for G, u in zip(self._G, self.past, strict=True):
+            xhat += G @ u
         return xhat
 
     def on_state(self, k: int, x) -> tuple[np.ndarray, np.ndarray]:

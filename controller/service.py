@@ -4,14 +4,14 @@ Section II: "at the beginning of each time slot kh, the designed control signal 
 is replicated and simultaneously transmitted to the actuator via distinct routing paths". On each
 sample ``x_k`` (``sdnloop/<loop>/state``) the service runs :class:`controller.policy.PredictorPolicy`
 (Lemma 1, eqs. (8)-(9)), stamps one send time ``t_send`` and puts copy ``i`` on
-``sdnloop/<loop>/flow/<i>/tx``, each signed with HMAC-SHA256 when a key is configured
-(the MAC of :func:`sdnloop.wire.compute_mac`). The gain comes from the design core at the dropout rate of the
-scenario's flows, or is given (``--K``), or designed for another rate (``--design-p``).
+``sdnloop/<loop>/flow/<i>/tx``: one binary packet each (:func:`sdnloop.wire.pack_command`), signed
+with HMAC-SHA256 in the same call when a key is configured. The gain comes from the design core at
+the dropout rate of the scenario's flows, or is given (``--K``), or designed for another rate
+(``--design-p``).
 """
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from dataclasses import dataclass
@@ -34,7 +34,7 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, compute_mac, decode_state, flow_tx_key, state_key
+from sdnloop.wire import WireError, flow_tx_key, pack_command, state_key, unpack_state
 
 SOURCE = "controller"
 
@@ -65,33 +65,6 @@ def gain_for(cfg: LiveConfig) -> ControlLaw:
     return ControlLaw(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.gain_source)
 
 
-_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode  # compact; NaN raises
-
-
-@dataclass(frozen=True)
-class _MacFields:
-    """The fields the MAC covers, for :func:`sdnloop.wire.compute_mac` without a pydantic model."""
-
-    loop: str
-    k: int
-    flow: int
-    t_send: float
-    u: list[float]
-
-
-def copy_bytes(loop: str, k: int, flow: int, seq: int, t_send: float, u: list[float],
-               key: bytes | None) -> bytes:
-    """One :class:`sdnloop.wire.CommandCopy` on the wire, signed when ``key`` is set.
-
-    The hot path of the decision-maker (m copies per sample), so it writes the JSON directly;
-    ``tests/test_services.py`` checks it decodes to the same packet as the pydantic route and that
-    its MAC verifies. ``ValueError`` if ``u`` or ``t_send`` is not finite.
-    """
-    mac = compute_mac(_MacFields(loop, k, flow, t_send, u), key) if key is not None else None
-    return _ENCODE({"loop": loop, "k": k, "flow": flow, "seq": seq, "t_send": t_send, "u": u,
-                    "mac": mac}).encode("utf-8")
-
-
 def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     """Answer every sample ``k < steps`` with ``m`` copies of ``u_k``; return a summary."""
     usage = Usage()
@@ -110,37 +83,39 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
 
     def on_state(sample: zenoh.Sample) -> None:
         try:
-            s = decode_state(sample.payload.to_bytes(), n=sc.n)
+            loop, k, _, _, x, _ = unpack_state(sample.payload.to_bytes())
+            if len(x) != sc.n:
+                raise WireError("wrong_length", f"x: expected {sc.n} numbers, got {len(x)}")
         except WireError as exc:
             stats["bad_state"] += 1
             log.event("bad_state", str(exc))
             return
-        if s.loop != cfg.loop or s.k >= cfg.steps:
-            if s.k >= cfg.steps:
+        if loop != cfg.loop or k >= cfg.steps:
+            if k >= cfg.steps:
                 done.set()
             return
         with lock:
             try:
-                u, xhat = policy.on_state(s.k, s.x)
+                u, xhat = policy.on_state(k, x)
             except ValueError as exc:  # a sample older than one already answered
                 stats["out_of_order"] += 1
                 log.event("out_of_order", str(exc))
                 return
             t_send = clock.now()
-            u_list = [float(v) for v in u]
+            u_list = u.tolist()
             try:
-                payloads = [copy_bytes(cfg.loop, s.k, i, seq[0] + i - 1, t_send, u_list, cfg.key)
+                payloads = [pack_command(cfg.loop, k, i, seq[0] + i - 1, t_send, u_list, cfg.key)
                             for i in range(1, len(pubs) + 1)]
-            except ValueError as exc:  # u is not finite: the loop has diverged beyond floats
-                log.event("non_finite_command", {"k": s.k, "error": str(exc)})
+            except WireError as exc:  # u is not finite: the loop has diverged beyond floats
+                log.event("non_finite_command", {"k": k, "error": str(exc)})
                 return
             for pub, payload in zip(pubs, payloads, strict=True):
                 pub.put(payload)
             seq[0] += len(pubs)
             stats["commands"] += 1
             stats["copies"] += len(pubs)
-        log.emit(TOPIC_COMMAND, k=s.k, t_send=t_send, u=u_list, x_hat=[float(v) for v in xhat])
-        if s.k == cfg.steps - 1:
+        log.emit(TOPIC_COMMAND, k=k, t_send=t_send, u=u_list, x_hat=xhat.tolist())
+        if k == cfg.steps - 1:
             done.set()
 
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)

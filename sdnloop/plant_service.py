@@ -19,11 +19,9 @@ import time
 import numpy as np
 import zenoh
 
-from sdnloop.errors import LogError
-from sdnloop.log.contract import TOPIC_APPLY, TOPIC_EVENT, TOPIC_STATE, parse_record
+from sdnloop.log.contract import TOPIC_EVENT, TOPIC_STATE
 from sdnloop.plant import Plant
 from sdnloop.runtime import (
-    APPLY_KEY,
     LiveConfig,
     StopFlag,
     StopRequested,
@@ -34,7 +32,7 @@ from sdnloop.runtime import (
     wait_until,
 )
 from sdnloop.session import control_publisher
-from sdnloop.wire import StateSample, encode, state_key
+from sdnloop.wire import WireError, apply_key, pack_state, state_key, unpack_apply
 
 SOURCE = "plant"
 
@@ -61,21 +59,24 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
 
     def on_apply(sample: zenoh.Sample) -> None:
         try:
-            rec = parse_record(TOPIC_APPLY, sample.payload.to_bytes())
-        except LogError as exc:
+            loop, k, _, _, t_applied, _, _, u, _ = unpack_apply(sample.payload.to_bytes())
+            if loop != cfg.loop or len(u) != sc.q:
+                raise WireError("wrong_length" if loop == cfg.loop else "bad_loop",
+                                f"loop {loop!r} with {len(u)} inputs, expected {cfg.loop!r} with {sc.q}")
+        except WireError as exc:
             faults["bad_apply"] += 1
             log.event("bad_apply", str(exc))
             return
-        j = rec.k + sc.d  # the interval [jh, (j+1)h) this input is held over
+        j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
         with lock:
             if j < last_j[0]:  # the plant already integrated past it
                 faults["apply_late"] += 1
-                log.event("apply_late", {"k": rec.k, "t_applied": rec.t_applied})
+                log.event("apply_late", {"k": k, "t_applied": t_applied})
                 return
-            applies[j] = tuple(rec.u)
+            applies[j] = u
 
     pub = control_publisher(session, state_key(cfg.loop))
-    sub = session.declare_subscriber(APPLY_KEY.format(loop=cfg.loop), on_apply)
+    sub = session.declare_subscriber(apply_key(cfg.loop), on_apply)
     log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[pub])
     check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
     log.event("started", {"realtime": cfg.options.get("realtime"), "t0": t0, "steps": cfg.steps},
@@ -94,7 +95,7 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
                     log.event("apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
                 plant.step(v)
             x = [float(c) for c in plant.x]
-            pub.put(encode(StateSample(loop=cfg.loop, k=j, t=j * sc.h, x=x, seq=j)))
+            pub.put(pack_state(cfg.loop, j, j, j * sc.h, x))
             log.emit(TOPIC_STATE, k=j, t=j * sc.h, x=x)
     except StopRequested:
         stopped_early = True

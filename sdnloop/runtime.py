@@ -36,10 +36,8 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import background_priority
 from sdnloop.scenario import Scenario
-from sdnloop.wire import log_key
+from sdnloop.wire import log_key, start_key
 
-START_KEY = "sdnloop/{loop}/start"
-APPLY_KEY = "sdnloop/{loop}/apply"  # actuator -> plant: the input applied at each deadline
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
 MAX_BATCH = 1024
@@ -67,7 +65,8 @@ class LiveConfig:
     def clock(self, t0: float) -> WallClock:
         """The run's time base from ``t0``, busy-waiting ``run.spin`` before each deadline."""
         realtime = (self.options.get("realtime") or {}).get("policy") == "fifo"
-        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin, spin_yields=realtime)
+        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin, spin_yields=realtime,
+                         adaptive_spin=realtime)
 
     def service_log(self, session: zenoh.Session, source: str, clock: WallClock) -> ServiceLog:
         """The log stream of service ``source``, sent in batches of ``run.log_batch``."""
@@ -282,14 +281,14 @@ def serve_t0(session: zenoh.Session, loop: str, t0: float) -> zenoh.Queryable:
     def reply(query: zenoh.Query) -> None:
         query.reply(query.key_expr, payload)
 
-    return session.declare_queryable(START_KEY.format(loop=loop), reply)
+    return session.declare_queryable(start_key(loop), reply)
 
 
 def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, timeout_s: float = 60.0) -> float:
     """Ask the start key for the run's ``t0`` until someone answers (bounded by ``timeout_s``)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and not stop.is_set():
-        for reply in session.get(START_KEY.format(loop=loop), timeout=1.0):
+        for reply in session.get(start_key(loop), timeout=1.0):
             if reply.ok is not None:
                 try:
                     return float(json.loads(reply.ok.payload.to_string())["t0"])
@@ -298,7 +297,7 @@ def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, timeout_s: float
         stop.wait(0.1)
     if stop.is_set():
         raise StopRequested("stop requested")
-    raise InputError(f"--t0: not given and no plant answered on {START_KEY.format(loop=loop)} "
+    raise InputError(f"--t0: not given and no plant answered on {start_key(loop)} "
                      f"within {timeout_s:g} s")
 
 

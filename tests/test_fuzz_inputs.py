@@ -33,9 +33,11 @@ from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
 from sdnloop.wire import (
     REASONS,
+    ApplyPacket,
     CommandCopy,
     StateSample,
     WireError,
+    decode_apply,
     decode_command,
     decode_state,
     encode,
@@ -55,6 +57,11 @@ json_values = st.recursive(json_scalars, lambda kids: st.lists(kids, max_size=4)
 FIELDS = ["A", "B", "h", "d", "x0", "Q", "R", "flows", "run"]  # of a scenario
 VALID_COMMAND = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]))
 VALID_STATE = encode(StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
+VALID_APPLY = encode(ApplyPacket(loop="loop1", k=4, seq=4, t_deadline=6.0, t_applied=6.0, applied=True,
+                                 flow=1, u=[-0.7, 0.25]))
+SIGNING_KEY = b"fuzz-signing-key"
+VALID_SIGNED = encode(sign(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]),
+                           SIGNING_KEY))
 
 
 @st.composite
@@ -91,68 +98,61 @@ def _decode_or_reason(decoder, payload):
 @FUZZ
 @given(st.binary(max_size=300))
 def test_random_bytes_as_packets(payload):
-    _decode_or_reason(decode_command, payload)
-    _decode_or_reason(decode_state, payload)
+    for decoder in (decode_command, decode_state, decode_apply):
+        _decode_or_reason(decoder, payload)
+
+
+def _accepted_is_valid(packet) -> None:
+    """What a decoder accepts is exactly what the packet's model accepts, and re-encodes to itself."""
+    assert type(packet).model_validate(packet.model_dump()) == packet
+    assert all(math.isfinite(v) for v in getattr(packet, "u", getattr(packet, "x", [])))
 
 
 @FUZZ
-@given(mutated(VALID_COMMAND) | mutated(VALID_STATE))
+@given(mutated(VALID_COMMAND) | mutated(VALID_STATE) | mutated(VALID_APPLY) | mutated(VALID_SIGNED))
 def test_mutated_packets(payload):
-    for decoder in (decode_command, decode_state):
+    for decoder in (decode_command, decode_state, decode_apply):
         packet = _decode_or_reason(decoder, payload)
-        if packet is not None:  # whatever is accepted is a valid packet that re-encodes to itself
-            assert decoder(encode(packet)) == packet
-            assert all(math.isfinite(v) for v in getattr(packet, "u", getattr(packet, "x", [])))
+        if packet is not None:
+            _accepted_is_valid(packet)
+            if decoder is not decode_command or packet.mac is None:
+                assert decoder(encode(packet)) == packet
+
+
+# every field of VALID_COMMAND by its offset and size: the header, the loop id, then the fixed fields
+COMMAND_FIELDS = [(0, 2), (2, 1), (3, 1), (4, 1), (5, 1), (6, 5), (11, 8), (19, 2), (21, 8), (29, 8), (37, 2),
+                  (39, 8), (47, 8)]
 
 
 @FUZZ
-@given(st.binary(max_size=300) | mutated(VALID_COMMAND) | st.builds(
-    lambda field, value: json.dumps({**json.loads(VALID_COMMAND), field: value}, allow_nan=True).encode(),
-    st.sampled_from(["k", "t_send", "u", "other"]), json_values))
+@given(st.sampled_from(COMMAND_FIELDS), st.data())
+def test_packets_with_one_field_replaced(field, data):
+    offset, size = field
+    value = data.draw(st.binary(min_size=size, max_size=size))
+    payload = VALID_COMMAND[:offset] + value + VALID_COMMAND[offset + size:]
+    packet = _decode_or_reason(decode_command, payload)
+    if packet is not None:
+        _accepted_is_valid(packet)
+
+
+@FUZZ
+@given(st.binary(max_size=300) | mutated(VALID_COMMAND) | mutated(VALID_SIGNED))
 def test_the_shapers_peek_reads_k_and_t_send_or_gives_a_reason(payload):
     peeked = _decode_or_reason(peek_command, payload)
     if peeked is not None:
         k, t_send = peeked
-        assert type(k) is int and k >= 0 and math.isfinite(t_send)
+        assert type(k) is int and 0 <= k <= 2**53 and math.isfinite(t_send)
     packet = _decode_or_reason(decode_command, payload)
     if packet is not None:  # a valid copy is peeked as it decodes
         assert peeked == (packet.k, packet.t_send)
 
 
 @FUZZ
-@given(st.sampled_from(["loop", "k", "flow", "seq", "t_send", "u", "mac", "other"]), json_values)
-def test_packets_with_one_field_replaced(field, value):
-    d = json.loads(VALID_COMMAND)
-    d[field] = value
-    payload = json.dumps(d, allow_nan=True).encode()
+@given(mutated(VALID_SIGNED))
+def test_a_mutated_signed_copy_never_verifies(payload):
     packet = _decode_or_reason(decode_command, payload)
-    if packet is None:
-        with pytest.raises(WireError) as info:
-            decode_command(payload)
-        assert field in str(info.value) or info.value.reason == "non_finite"
-
-
-def _slow_reference(cls, payload):
-    from sdnloop.wire import _as_bytes, _loads, _validate
-
-    try:
-        return _validate(cls, _loads(_as_bytes(payload)))
-    except WireError as exc:
-        return exc.reason
-
-
-@FUZZ
-@given(mutated(VALID_COMMAND) | mutated(VALID_STATE) | st.binary(max_size=120)
-       | st.sampled_from([b'{"loop":"l","k":1,"k":2,"flow":1,"seq":0,"t_send":1,"u":[1]}',
-                          b'{ "loop" : "l" , "k" : 1 , "flow" : 1 , "seq" : 0 , "t_send" : 1 , "u" : [ 1 ] }',
-                          b'{"loop":"l","k":1,"flow":1,"seq":0,"t_send":1,"u":[1],"u" :[2]}']))
-def test_the_fast_decoder_agrees_with_the_exact_one(payload):
-    for cls, decoder in ((CommandCopy, decode_command), (StateSample, decode_state)):
-        try:
-            fast = decoder(payload)
-        except WireError as exc:
-            fast = exc.reason
-        assert fast == _slow_reference(cls, payload)
+    if packet is not None and payload != VALID_SIGNED:
+        assert not verify(packet, SIGNING_KEY)
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
@@ -162,7 +162,7 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 @given(finite, st.lists(finite, min_size=1, max_size=6), st.integers(0, 2**53), st.integers(1, 65535),
        st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
 def test_a_signed_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow, loop):
-    """Every double survives JSON exactly, so the receiver recomputes the signer's MAC bytes."""
+    """Every double travels as its 8 bytes, so the receiver checks the signer's MAC on the same bytes."""
     key = b"fuzz-key"
     copy = sign(CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u), key)
     back = decode_command(encode(copy))

@@ -17,7 +17,7 @@ from overstay import FAULTHANDLER_ENV, communicate_or_dump
 from sdnloop.log.contract import decode_envelope
 from sdnloop.log.reader import read_run
 from sdnloop.offline.simulate import simulate_log
-from sdnloop.wire import StateSample
+from sdnloop.wire import decode_state
 
 # h = 10 ms of model time (a virtual log's log times are model seconds), so 100 steps last 1 s
 FAST = {"A": 0.25, "B": 1.0, "h": 0.01, "d": 2, "x0": [2.0],
@@ -112,7 +112,7 @@ def test_topic_filter_and_wire_packets(log, listener):
     out = _replay(log, listener, "--rate", "5", "--topics", "/plant/state", "--wire")
     assert out.returncode == 0, out.stderr
     got = listener.wait_for(2 * n_states, 10)
-    wire = [StateSample.model_validate_json(p) for k, p, _ in got if k == "sdnloop/loop1/state"]
+    wire = [decode_state(p) for k, p, _ in got if k == "sdnloop/loop1/state"]
     assert [s.k for s in wire] == list(range(n_states))
     assert all(k in ("sdnloop/loop1/state", "sdnloop/loop1/log/plant") for k, _, _ in got)
 

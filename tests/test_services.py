@@ -319,16 +319,15 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     assert not any(v["missing"] or v["duplicates"] for v in run.seq_gaps().values())
 
 
-def test_the_controllers_fast_copy_encoding_is_a_valid_signed_packet():
-    from controller.service import copy_bytes
-    from sdnloop.wire import decode_command, verify
+def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model():
+    from sdnloop.wire import WireError, decode_command, pack_command, verify
 
     key = b"some key"
     for u in ([0.5], [-1e-300, 3.25e17], [0.1, 0.2, 0.30000000000000004]):
-        raw = copy_bytes("loop-7", 12, 3, 99, 12.000123456789, u, key)
+        raw = pack_command("loop-7", 12, 3, 99, 12.000123456789, u, key)
         got = decode_command(raw)
         ref = sign(CommandCopy(loop="loop-7", k=12, flow=3, seq=99, t_send=12.000123456789, u=u), key)
-        assert got == ref and verify(got, key)
-        assert decode_command(copy_bytes("loop-7", 12, 3, 99, 1.0, u, None)).mac is None
-    with pytest.raises(ValueError):
-        copy_bytes("loop1", 0, 1, 0, 0.0, [float("inf")], key)
+        assert got == ref and verify(got, key) and raw == encode(ref)
+        assert decode_command(pack_command("loop-7", 12, 3, 99, 1.0, u, None)).mac is None
+    with pytest.raises(WireError):
+        pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], key)

@@ -1,10 +1,10 @@
-"""Wire packets: round trips, every rejection reason, HMAC sign/verify/tamper, keys, key expressions."""
+"""Wire packets: the documented binary layout, round trips, every rejection reason, HMAC over the
+packet's own bytes (sign, verify, tamper), keys, key expressions."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import json
 import struct
 
 import pytest
@@ -13,9 +13,11 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.wire import (
     MAX_PAYLOAD_BYTES,
     REASONS,
+    ApplyPacket,
     CommandCopy,
     StateSample,
     WireError,
+    decode_apply,
     decode_command,
     decode_state,
     encode,
@@ -27,6 +29,8 @@ from sdnloop.wire import (
     log_all_key,
     log_key,
     mac_message,
+    pack_command,
+    pack_state,
     sign,
     state_key,
     verify,
@@ -41,14 +45,16 @@ def command(**kw) -> CommandCopy:
     return CommandCopy(**fields)
 
 
-def command_dict(**kw) -> dict:
-    d = json.loads(encode(command()))
-    d.update(kw)
-    return d
+def body(c: CommandCopy, key_id: int = 0) -> bytes:
+    """The documented layout, written out independently of the codec."""
+    loop = c.loop.encode()
+    fixed = struct.pack(">QHQdH", c.k, c.flow, c.seq, c.t_send, len(c.u))
+    return b"SL" + bytes([1, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
 
 
-def raw(d: dict) -> bytes:
-    return json.dumps(d).encode()
+def state_bytes(loop=b"loop1", k=3, seq=3, t=3.0, x=(2.0, -1.0), key_id=0, n=None) -> bytes:
+    return (b"SL" + bytes([1, 1, key_id, len(loop)]) + loop
+            + struct.pack(">QQdH", k, seq, t, len(x) if n is None else n) + struct.pack(f">{len(x)}d", *x))
 
 
 # -- round trips --------------------------------------------------------------------------------
@@ -66,11 +72,28 @@ def test_state_round_trip():
     assert decode_state(encode(s)) == s
 
 
-def test_encode_is_compact_json_with_every_field():
-    d = json.loads(encode(command()))
-    assert set(d) == {"loop", "k", "flow", "seq", "t_send", "u", "mac"}
-    assert d["mac"] is None
-    assert b" " not in encode(command())
+def test_apply_round_trip_and_a_dropout_names_no_flow():
+    a = ApplyPacket(loop="loop1", k=9, seq=9, t_deadline=11.0, t_applied=11.000002, applied=True, flow=2,
+                    u=[-0.5])
+    assert decode_apply(encode(a)) == a
+    drop = a.model_copy(update={"applied": False, "flow": None, "u": [0.0]})
+    assert decode_apply(encode(drop)) == drop
+    raw = bytearray(encode(drop))
+    raw[-8 - 2 - 2 - 1] = 1  # applied = 1 but flow 0
+    with pytest.raises(WireError) as info:
+        decode_apply(bytes(raw))
+    assert info.value.reason == "out_of_range" and "applied" in str(info.value)
+
+
+def test_the_layout_is_the_documented_one_and_compact():
+    c = command()
+    assert encode(c) == body(c)
+    assert len(encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
+    signed = sign(c, KEY)
+    wire = encode(signed)
+    assert wire == body(c, key_id=1) + hmac.new(KEY, body(c, key_id=1), hashlib.sha256).digest()
+    assert pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], KEY) == wire  # the services' path
+    assert pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
 
 
 def test_decoders_accept_zenoh_like_buffers():
@@ -85,36 +108,36 @@ def test_packets_are_frozen():
         c.k = 8  # type: ignore[misc]
 
 
-def test_json_integers_are_accepted_for_float_fields():
-    assert decode_command(raw(command_dict(t_send=7, u=[1, 2]))).u == [1.0, 2.0]
-
-
 # -- each rejection reason ----------------------------------------------------------------------
 
+def _patched(offset: int, value: bytes) -> bytes:
+    b = bytearray(body(command()))
+    b[offset:offset + len(value)] = value
+    return bytes(b)
+
+
+_FIXED = 6 + 5  # header + "loop1": k starts here
 @pytest.mark.parametrize(("payload", "reason", "names"), [
     (b"x" * (MAX_PAYLOAD_BYTES + 1), "oversized", ""),
-    (b"\xff\xfe{}", "not_utf8", ""),
-    (b'{"loop": ', "not_json", ""),
-    (b"", "not_json", ""),
-    (b"[1, 2]", "not_object", ""),
-    (b'{"loop":"l","k":7,"k":8,"flow":2,"seq":1,"t_send":1,"u":[1]}', "duplicate_field", "'k'"),
-    (b'"text"', "not_object", ""),
-    (raw({k: v for k, v in command_dict().items() if k != "k"}), "missing_field", "k"),
-    (raw(command_dict(extra=1)), "unknown_field", "extra"),
-    (raw(command_dict(k="7")), "wrong_type", "k"),
-    (raw(command_dict(k=7.0)), "wrong_type", "k"),
-    (raw(command_dict(k=True)), "wrong_type", "k"),
-    (raw(command_dict(u="1 2")), "wrong_type", "u"),
-    (raw(command_dict(u=[1, None])), "wrong_type", "u.1"),
-    (raw(command_dict(loop="a/b")), "wrong_type", "loop"),
-    (raw(command_dict(mac="zz")), "wrong_type", "mac"),
-    (raw(command_dict(k=-1)), "out_of_range", "k"),
-    (raw(command_dict(flow=0)), "out_of_range", "flow"),
-    (raw(command_dict(seq=2**60)), "out_of_range", "seq"),
-    (raw(command_dict(u=[])), "wrong_length", "u"),
-    (b'{"loop":"loop1","k":7,"flow":2,"seq":15,"t_send":NaN,"u":[1]}', "non_finite", "NaN"),
-    (b'{"loop":"loop1","k":7,"flow":2,"seq":15,"t_send":1,"u":[-Infinity]}', "non_finite", "Infinity"),
-    (b'{"loop":"loop1","k":7,"flow":2,"seq":15,"t_send":1e999,"u":[1]}', "non_finite", "t_send"),
+    (b"", "truncated", ""),
+    (b"SL\x01", "truncated", ""),
+    (b'{"loop":"loop1","k":7}', "bad_magic", "expected"),
+    (_patched(2, b"\x02"), "bad_version", "version 2"),
+    (state_bytes(), "wrong_kind", "a state packet, expected a command"),
+    (_patched(4, b"\x07"), "unknown_key", "key_id 7"),
+    (_patched(5, b"\x00"), "bad_loop", "loop id"),
+    (_patched(6, b"a/b*!"), "bad_loop", "loop id"),
+    (_patched(6, b"\xff"), "bad_loop", "loop id"),
+    (body(command())[:_FIXED + 10], "truncated", "shorter than a command"),
+    (body(command())[:-1], "truncated", "the packet says"),
+    (body(command()) + b"\0", "trailing_bytes", "1 bytes after"),
+    (_patched(_FIXED, struct.pack(">Q", 2**53 + 1)), "out_of_range", "k="),
+    (_patched(_FIXED + 10, struct.pack(">Q", 2**60)), "out_of_range", "seq="),
+    (_patched(_FIXED + 8, b"\0\0"), "out_of_range", "flow=0"),
+    (_patched(_FIXED + 26, b"\0\0"), "wrong_length", "u: 0 numbers"),
+    (_patched(_FIXED + 26, b"\x04\x01"), "wrong_length", "u: 1025"),
+    (_patched(_FIXED + 18, struct.pack(">d", float("nan"))), "non_finite", "t_send"),
+    (_patched(_FIXED + 28, struct.pack(">d", float("-inf"))), "non_finite", "u holds"),
 ])
 def test_command_rejections(payload, reason, names):
     with pytest.raises(WireError) as info:
@@ -124,6 +147,12 @@ def test_command_rejections(payload, reason, names):
     assert names in str(info.value)
     assert "\n" not in str(info.value)
     assert isinstance(info.value, SdnloopError)
+
+
+def test_a_non_bytes_payload_is_the_wrong_type():
+    with pytest.raises(WireError) as info:
+        decode_command("text")  # type: ignore[arg-type]
+    assert info.value.reason == "wrong_type"
 
 
 def test_wrong_vector_length_given_the_expected_size():
@@ -140,14 +169,18 @@ def test_a_state_is_not_a_command_and_vice_versa():
     state = encode(StateSample(loop="l", k=0, t=0.0, x=[1.0], seq=0))
     with pytest.raises(WireError) as info:
         decode_command(state)
-    assert info.value.reason in {"missing_field", "unknown_field"}
-    with pytest.raises(WireError):
+    assert info.value.reason == "wrong_kind"
+    with pytest.raises(WireError) as info:
         decode_state(encode(command()))
-
-
-def test_deep_nesting_is_rejected_not_a_crash():
+    assert info.value.reason == "wrong_kind"
     with pytest.raises(WireError):
-        decode_command(b"[" * 100_000 + b"]" * 100_000)
+        decode_apply(state)
+
+
+def test_a_signed_packet_without_its_mac_is_truncated():
+    with pytest.raises(WireError) as info:
+        decode_command(encode(sign(command(), KEY))[:-32])
+    assert info.value.reason == "truncated"
 
 
 # -- HMAC ---------------------------------------------------------------------------------------
@@ -159,27 +192,33 @@ def test_sign_then_verify():
     assert verify(decode_command(encode(signed)), KEY)  # survives the wire
 
 
-def test_mac_is_hmac_sha256_of_the_documented_canonical_bytes():
+def test_mac_is_hmac_sha256_of_the_signed_packet_without_its_mac():
     c = command(loop="ab", k=3, flow=1, t_send=0.5, u=[1.0])
-    expected = (b"sdnloop-command-v1\0" + struct.pack(">H", 2) + b"ab" + struct.pack(">Q", 3)
-                + struct.pack(">I", 1) + struct.pack(">d", 0.5)
-                + struct.pack(">I", 1) + struct.pack(">d", 1.0))
+    expected = b"SL\x01\x02\x01\x02ab" + struct.pack(">QHQdH", 3, 1, 15, 0.5, 1) + struct.pack(">d", 1.0)
     assert mac_message(c) == expected
     assert sign(c, KEY).mac == hmac.new(KEY, expected, hashlib.sha256).hexdigest()
 
 
 @pytest.mark.parametrize("change", [
     {"loop": "loop2"}, {"k": 8}, {"flow": 1}, {"t_send": 7.000000001}, {"u": [-0.723, 1.6e-3]},
-    {"u": [-0.723]},
+    {"u": [-0.723]}, {"seq": 99},
 ])
-def test_tampering_with_a_covered_field_breaks_the_mac(change):
+def test_tampering_with_any_field_breaks_the_mac(change):
     signed = sign(command(), KEY)
     assert not verify(signed.model_copy(update=change), KEY)
 
 
-def test_seq_is_not_covered():
-    signed = sign(command(), KEY)
-    assert verify(signed.model_copy(update={"seq": 99}), KEY)
+def test_a_flipped_bit_anywhere_in_a_signed_packet_is_caught():
+    wire = encode(sign(command(), KEY))
+    for i in range(len(wire)):
+        for bit in (0x01, 0x80):
+            b = bytearray(wire)
+            b[i] ^= bit
+            try:
+                c = decode_command(bytes(b))
+            except WireError:
+                continue  # no longer a command packet at all
+            assert not verify(c, KEY), (i, bit)
 
 
 def test_wrong_key_unsigned_and_forged_mac_fail():
@@ -256,12 +295,11 @@ def test_the_shapers_peek_reads_k_and_t_send_and_names_what_is_wrong():
 
     good = encode(CommandCopy(loop="loop1", k=7, flow=1, seq=0, t_send=7.25, u=[0.5]))
     assert peek_command(good) == (7, 7.25)
-    assert peek_command(b'{"k":3,"t_send":3}') == (3, 3.0)  # the rest is the actuator's to judge
-    for payload, reason in [(b"garbage", "not_json"), (b"[1, 2]", "not_object"),
-                            (b'{"t_send":1.0}', "wrong_type"), (b'{"k":true,"t_send":1.0}', "wrong_type"),
-                            (b'{"k":-1,"t_send":1.0}', "wrong_type"), (b'{"k":1,"t_send":"1"}', "wrong_type"),
-                            (b'{"k":1,"t_send":' + b"9" * 400 + b"}", "non_finite"),
-                            (b'{"k":1,"t_send":1e400}', "non_finite")]:
+    assert peek_command(good[:-8]) == (7, 7.25)  # the rest (u cut short here) is the actuator's to judge
+    for payload, reason in [(b"garbage", "bad_magic"), (b"", "truncated"), (good[:14], "truncated"),
+                            (state_bytes(), "wrong_kind"),
+                            (_patched(_FIXED, struct.pack(">Q", 2**63)), "out_of_range"),
+                            (_patched(_FIXED + 18, struct.pack(">d", float("inf"))), "non_finite")]:
         with pytest.raises(WireError) as info:
             peek_command(payload)
         assert info.value.reason == reason, payload

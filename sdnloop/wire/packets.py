@@ -1,0 +1,349 @@
+"""The loop's packets on the wire: one compact binary codec per packet.
+
+The paper's loop (Section III-A, Fig. 2): the sensor sends ``x_k`` to the decision-maker at ``kh``,
+the decision-maker sends ``m`` copies of ``u_k``, copy ``i`` over flow ``i``, and the actuator
+applies the first copy that arrived by ``kh + dh`` (or zero) and tells the plant. Three packets:
+
+- :class:`StateSample` ``(loop, k, seq, t, x)``: plant -> controller;
+- :class:`CommandCopy` ``(loop, k, flow, seq, t_send, u)``: controller -> shaper -> actuator (the
+  shaper forwards the same bytes);
+- :class:`ApplyPacket` ``(loop, k, seq, t_deadline, t_applied, applied, flow, u)``: actuator -> plant.
+
+Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-endian::
+
+    header   "SL" | u8 version = 1 | u8 kind | u8 key_id | u8 len(loop) | loop (ASCII)
+    state    kind 1:  u64 k | u64 seq | f64 t | u16 n | f64 x[n]
+    command  kind 2:  u64 k | u16 flow | u64 seq | f64 t_send | u16 q | f64 u[q]
+    apply    kind 3:  u64 k | u64 seq | f64 t_deadline | f64 t_applied | u8 applied | u16 flow (0: none)
+                      | u16 q | f64 u[q]
+    mac      32 bytes, HMAC-SHA256 under the key ``key_id`` of everything before it; present
+             exactly when key_id != 0 (0: unsigned)
+
+so a packet is authenticated in one HMAC call over its own bytes, the MAC covers every field a
+consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
+loop. Decoding never trusts the sender: a packet that is not exactly one of these raises
+:class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
+The pydantic models are the packets' typed form for tools, tests and the log; the services use the
+``pack_*`` / ``unpack_*`` functions, which build no model and copy ``u`` once.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import struct
+from functools import cache
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from sdnloop.errors import SdnloopError
+from sdnloop.wire.keys import LOOP_ID_PATTERN, check_loop
+
+MAGIC = b"SL"
+VERSION = 1
+KIND_STATE, KIND_COMMAND, KIND_APPLY = 1, 2, 3
+KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply"}
+#: key_id of a packet signed with the control path's one key (0: unsigned).
+CONTROL_KEY_ID = 1
+MAC_BYTES = 32
+#: Largest payload a decoder accepts; a command with q = 1024 inputs is about 8 kB.
+MAX_PAYLOAD_BYTES = 64 * 1024
+#: Largest vector (``x`` or ``u``) a packet may carry.
+MAX_VECTOR_LENGTH = 1024
+#: Largest ``k`` or ``seq`` (exact in a double, and in every JSON library's integers, for the log).
+MAX_COUNTER = 2**53
+
+REASONS = frozenset({"wrong_type", "oversized", "truncated", "bad_magic", "bad_version", "wrong_kind",
+                     "bad_loop", "unknown_key", "out_of_range", "non_finite", "wrong_length",
+                     "trailing_bytes"})
+
+_HEAD = struct.Struct(">2sBBBB")
+_STATE = struct.Struct(">QQdH")
+_COMMAND = struct.Struct(">QHQdH")
+_APPLY = struct.Struct(">QQddBHH")
+
+
+class WireError(SdnloopError, ValueError):
+    """A payload that is not a valid packet; ``reason`` is a short code, the message says why."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+_PACKET_CONFIG = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
+_Vector = list[float]
+_Counter = Field(ge=0, le=MAX_COUNTER)
+
+
+class StateSample(BaseModel):
+    """Sample ``x_k`` of loop ``loop`` taken at model time ``t`` (= ``kh`` for an exact sampler)."""
+
+    model_config = _PACKET_CONFIG
+    loop: str = Field(pattern=LOOP_ID_PATTERN)
+    k: int = _Counter
+    t: float
+    x: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
+    seq: int = _Counter
+
+
+class CommandCopy(BaseModel):
+    """Copy ``flow`` (1..m) of command ``u_k``, sent at model time ``t_send``; ``mac`` is hex or None."""
+
+    model_config = _PACKET_CONFIG
+    loop: str = Field(pattern=LOOP_ID_PATTERN)
+    k: int = _Counter
+    flow: int = Field(ge=1, le=65535)
+    seq: int = _Counter
+    t_send: float
+    u: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
+    mac: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")
+
+
+class ApplyPacket(BaseModel):
+    """The input the actuator applied at the deadline of ``k`` (zeros, or the safe input, on a dropout)."""
+
+    model_config = _PACKET_CONFIG
+    loop: str = Field(pattern=LOOP_ID_PATTERN)
+    k: int = _Counter
+    seq: int = _Counter
+    t_deadline: float
+    t_applied: float
+    applied: bool
+    flow: int | None = Field(ge=1, le=65535)
+    u: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
+
+
+# -- packing (the services' hot path: no model, one bytes object) ---------------------------------
+
+@cache
+def _vector(n: int) -> struct.Struct:
+    return struct.Struct(f">{n}d")
+
+
+@cache
+def _loop_head(loop: str, kind: int, key_id: int) -> bytes:
+    raw = check_loop(loop).encode("ascii")
+    return _HEAD.pack(MAGIC, VERSION, kind, key_id, len(raw)) + raw
+
+
+def _finish(body: bytes, key: bytes | None) -> bytes:
+    return body + hmac.digest(key, body, "sha256") if key is not None else body
+
+
+def _check_vector(name: str, v) -> None:
+    if not 1 <= len(v) <= MAX_VECTOR_LENGTH:
+        raise WireError("wrong_length", f"{name}: expected 1..{MAX_VECTOR_LENGTH} numbers, got {len(v)}")
+
+
+def pack_state(loop: str, k: int, seq: int, t: float, x, key: bytes | None = None) -> bytes:
+    """A :class:`StateSample` on the wire, signed when ``key`` is set. ``ValueError`` if not finite."""
+    _check_vector("x", x)
+    body = (_loop_head(loop, KIND_STATE, CONTROL_KEY_ID if key is not None else 0)
+            + _STATE.pack(k, seq, t, len(x)) + _vector(len(x)).pack(*x))
+    if not (math.isfinite(t) and all(map(math.isfinite, x))):
+        raise WireError("non_finite", "t and x must be finite")
+    return _finish(body, key)
+
+
+def pack_command(loop: str, k: int, flow: int, seq: int, t_send: float, u, key: bytes | None = None) -> bytes:
+    """A :class:`CommandCopy` on the wire, signed when ``key`` is set. ``ValueError`` if not finite."""
+    _check_vector("u", u)
+    if not (math.isfinite(t_send) and all(map(math.isfinite, u))):
+        raise WireError("non_finite", "t_send and u must be finite")
+    body = (_loop_head(loop, KIND_COMMAND, CONTROL_KEY_ID if key is not None else 0)
+            + _COMMAND.pack(k, flow, seq, t_send, len(u)) + _vector(len(u)).pack(*u))
+    return _finish(body, key)
+
+
+def pack_apply(loop: str, k: int, seq: int, t_deadline: float, t_applied: float, applied: bool,
+               flow: int | None, u, key: bytes | None = None) -> bytes:
+    """An :class:`ApplyPacket` on the wire, signed when ``key`` is set."""
+    _check_vector("u", u)
+    if not (math.isfinite(t_deadline) and math.isfinite(t_applied) and all(map(math.isfinite, u))):
+        raise WireError("non_finite", "times and u must be finite")
+    body = (_loop_head(loop, KIND_APPLY, CONTROL_KEY_ID if key is not None else 0)
+            + _APPLY.pack(k, seq, t_deadline, t_applied, int(bool(applied)), flow or 0, len(u))
+            + _vector(len(u)).pack(*u))
+    return _finish(body, key)
+
+
+# -- unpacking ---------------------------------------------------------------------------------------
+
+def as_bytes(payload: Any) -> bytes:
+    """``payload`` (bytes, bytearray, memoryview or a Zenoh ``ZBytes``) as bytes, at most
+    :data:`MAX_PAYLOAD_BYTES`."""
+    if isinstance(payload, memoryview | bytearray):
+        payload = bytes(payload)
+    elif hasattr(payload, "to_bytes") and not isinstance(payload, bytes | str | int):  # zenoh.ZBytes
+        payload = payload.to_bytes()
+    if not isinstance(payload, bytes):
+        raise WireError("wrong_type", f"expected bytes, got {type(payload).__name__}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError("oversized", f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    return payload
+
+
+def _head(raw: bytes, kind: int) -> tuple[str, int, int]:
+    """``(loop, key_id, offset of the body)`` of a packet of ``kind``."""
+    if len(raw) < _HEAD.size + 1:
+        raise WireError("truncated", f"{len(raw)} bytes: shorter than a packet header")
+    magic, version, got, key_id, n = _HEAD.unpack_from(raw)
+    if magic != MAGIC:
+        raise WireError("bad_magic", f"starts with {magic!r}, expected {MAGIC!r}")
+    if version != VERSION:
+        raise WireError("bad_version", f"version {version}, expected {VERSION}")
+    if got != kind:
+        raise WireError("wrong_kind", f"a {KINDS.get(got, f'kind-{got}')} packet, expected a {KINDS[kind]}")
+    if key_id not in (0, CONTROL_KEY_ID):
+        raise WireError("unknown_key", f"key_id {key_id}")
+    end = _HEAD.size + n
+    loop_raw = raw[_HEAD.size:end]
+    if len(loop_raw) < n:
+        raise WireError("truncated", "the loop id is cut short")
+    try:
+        loop = loop_raw.decode("ascii")
+        check_loop(loop)
+    except (UnicodeDecodeError, ValueError):
+        raise WireError("bad_loop", f"loop id {loop_raw[:64]!r} is not 1-64 letters, digits, '_' or '-'") \
+            from None
+    return loop, key_id, end
+
+
+def _vector_at(raw: bytes, off: int, n: int, name: str,
+               key_id: int) -> tuple[tuple[float, ...], bytes | None]:
+    """The ``n`` floats at ``off`` and the MAC after them; the packet must end exactly there."""
+    if not 1 <= n <= MAX_VECTOR_LENGTH:
+        raise WireError("wrong_length", f"{name}: {n} numbers, expected 1..{MAX_VECTOR_LENGTH}")
+    end = off + 8 * n
+    total = end + (MAC_BYTES if key_id else 0)
+    if len(raw) < total:
+        raise WireError("truncated", f"{len(raw)} bytes, the packet says {total}")
+    if len(raw) > total:
+        raise WireError("trailing_bytes", f"{len(raw) - total} bytes after the packet")
+    v = _vector(n).unpack_from(raw, off)
+    if not all(map(math.isfinite, v)):
+        raise WireError("non_finite", f"{name} holds NaN or infinity")
+    return v, (raw[end:] if key_id else None)
+
+
+def _counter(name: str, value: int) -> None:
+    if value > MAX_COUNTER:
+        raise WireError("out_of_range", f"{name}={value} exceeds {MAX_COUNTER}")
+
+
+def _time(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise WireError("non_finite", f"{name} is not a finite number")
+
+
+def unpack_state(payload: Any):
+    """``(loop, k, seq, t, x, mac)`` of a state packet (``mac`` None if unsigned)."""
+    raw = as_bytes(payload)
+    loop, key_id, off = _head(raw, KIND_STATE)
+    if len(raw) < off + _STATE.size:
+        raise WireError("truncated", "shorter than a state packet")
+    k, seq, t, n = _STATE.unpack_from(raw, off)
+    _counter("k", k), _counter("seq", seq), _time("t", t)
+    x, mac = _vector_at(raw, off + _STATE.size, n, "x", key_id)
+    return loop, k, seq, t, x, mac
+
+
+def unpack_command(payload: Any):
+    """``(loop, k, flow, seq, t_send, u, mac, signed)`` of a command packet: ``mac`` the 32 bytes (None
+    if unsigned) and ``signed`` the bytes it covers."""
+    raw = as_bytes(payload)
+    loop, key_id, off = _head(raw, KIND_COMMAND)
+    if len(raw) < off + _COMMAND.size:
+        raise WireError("truncated", "shorter than a command packet")
+    k, flow, seq, t_send, n = _COMMAND.unpack_from(raw, off)
+    _counter("k", k), _counter("seq", seq), _time("t_send", t_send)
+    if flow < 1:
+        raise WireError("out_of_range", "flow=0, expected 1..65535")
+    u, mac = _vector_at(raw, off + _COMMAND.size, n, "u", key_id)
+    return loop, k, flow, seq, t_send, u, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
+
+
+def unpack_apply(payload: Any):
+    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, mac)`` of an apply packet."""
+    raw = as_bytes(payload)
+    loop, key_id, off = _head(raw, KIND_APPLY)
+    if len(raw) < off + _APPLY.size:
+        raise WireError("truncated", "shorter than an apply packet")
+    k, seq, t_deadline, t_applied, applied, flow, n = _APPLY.unpack_from(raw, off)
+    _counter("k", k), _counter("seq", seq), _time("t_deadline", t_deadline), _time("t_applied", t_applied)
+    if applied > 1:
+        raise WireError("out_of_range", f"applied={applied}, expected 0 or 1")
+    if bool(applied) != (flow != 0):
+        raise WireError("out_of_range", f"applied={applied} with flow={flow}: an applied input names "
+                                        "its flow, a dropout none")
+    u, mac = _vector_at(raw, off + _APPLY.size, n, "u", key_id)
+    return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, mac
+
+
+def _check_length(name: str, vector, expected: int | None) -> None:
+    if expected is not None and len(vector) != expected:
+        raise WireError("wrong_length", f"{name}: expected {expected} numbers, got {len(vector)}")
+
+
+def peek_command(payload: Any) -> tuple[int, float]:
+    """``(k, t_send)`` of what looks like a command copy, reading only its header and two fields.
+
+    For the delay shaper: a network element schedules the packets it carries, it does not judge
+    them (the actuator does, in full, MAC included). :class:`WireError` if they are not there.
+    """
+    raw = as_bytes(payload)
+    _, _, off = _head(raw, KIND_COMMAND)
+    if len(raw) < off + _COMMAND.size:
+        raise WireError("truncated", "shorter than a command packet")
+    k, _, _, t_send, _ = _COMMAND.unpack_from(raw, off)
+    _counter("k", k), _time("t_send", t_send)
+    return k, t_send
+
+
+# -- the typed forms -----------------------------------------------------------------------------------
+
+def encode(packet: BaseModel) -> bytes:
+    """A packet model on the wire (a :class:`CommandCopy` with a ``mac`` keeps it as it is)."""
+    if isinstance(packet, StateSample):
+        return pack_state(packet.loop, packet.k, packet.seq, packet.t, packet.x)
+    if isinstance(packet, CommandCopy):
+        if packet.mac is None:
+            return pack_command(packet.loop, packet.k, packet.flow, packet.seq, packet.t_send, packet.u)
+        return mac_message(packet) + bytes.fromhex(packet.mac)
+    if isinstance(packet, ApplyPacket):
+        return pack_apply(packet.loop, packet.k, packet.seq, packet.t_deadline, packet.t_applied,
+                          packet.applied, packet.flow, packet.u)
+    raise TypeError(f"not a packet: {type(packet).__name__}")
+
+
+def decode_state(payload: Any, n: int | None = None) -> StateSample:
+    """A :class:`StateSample` from bytes; ``n``, if given, is the required length of ``x``."""
+    loop, k, seq, t, x, _ = unpack_state(payload)
+    _check_length("x", x, n)
+    return StateSample.model_construct(loop=loop, k=k, t=t, x=list(x), seq=seq)
+
+
+def decode_command(payload: Any, q: int | None = None) -> CommandCopy:
+    """A :class:`CommandCopy` from bytes; ``q``, if given, is the required length of ``u``."""
+    loop, k, flow, seq, t_send, u, mac, _ = unpack_command(payload)
+    _check_length("u", u, q)
+    return CommandCopy.model_construct(loop=loop, k=k, flow=flow, seq=seq, t_send=t_send, u=list(u),
+                                       mac=mac.hex() if mac is not None else None)
+
+
+def decode_apply(payload: Any, q: int | None = None) -> ApplyPacket:
+    """An :class:`ApplyPacket` from bytes; ``q``, if given, is the required length of ``u``."""
+    loop, k, seq, t_deadline, t_applied, applied, flow, u, _ = unpack_apply(payload)
+    _check_length("u", u, q)
+    return ApplyPacket.model_construct(loop=loop, k=k, seq=seq, t_deadline=t_deadline, t_applied=t_applied,
+                                       applied=applied, flow=flow, u=list(u))
+
+
+def mac_message(copy: CommandCopy) -> bytes:
+    """The bytes the MAC of ``copy`` covers: the signed packet without its MAC."""
+    return (_loop_head(copy.loop, KIND_COMMAND, CONTROL_KEY_ID)
+            + _COMMAND.pack(copy.k, copy.flow, copy.seq, copy.t_send, len(copy.u))
+            + _vector(len(copy.u)).pack(*copy.u))
