@@ -139,7 +139,7 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
         while not stop.is_set() and clock.now() < end:
             nexts = [t for t in (s.next_release() for s in shapers.values()) if t is not None]
             t_next = min(nexts) if nexts else None
-            margin_s = max(clock.spin_margin(), 50e-6)  # wall s before a release: let the lock go, spin
+            margin_s = max(clock.spin_s, 50e-6)  # wall s before a release: let the lock go, spin
             if t_next is None or (t_next - clock.now()) * cfg.time_scale > margin_s:
                 wait = 0.05 if t_next is None else (t_next - clock.now()) * cfg.time_scale - margin_s
                 cond.wait(min(max(wait, 0.0), 0.05))  # an admitted copy notifies: an earlier release

@@ -20,9 +20,12 @@ same priority (a Zenoh thread with a copy that just arrived) and returns at once
 spin would hold the GIL through the last ``yield_s``, so a copy arriving then waited for the
 deadline to pass; a nap would let the core idle, and an idle core of this kind of VM wakes about
 100 us late. (Under the normal scheduler a yield can cost a whole time slice, hence the naps.)
-With ``adaptive_spin`` the spin shrinks to what the coarse sleep's recent wake-ups need
-(:meth:`WallClock.spin_margin`): on a busy machine a real-time thread wakes within tens of
-microseconds, so it need not burn ``run.spin`` at every deadline.
+The spin is as long as it must be, no longer: a bare ``SCHED_FIFO`` thread on this kind of machine
+wakes from a sleep 121 / 173 / 298 us late (median / p99 / max of 1000 periods of 10 ms) with the
+cores idle, 20 / 67 / 82 us with them busy (``bench/bench_realtime.py``'s floor), so the default
+300 us covers the idle case. (A spin shrunk to the recent wake-ups' needs did not pay: three runs
+of the demo under load each way, apply error p99 149 / 166 / 81 us against 36 / 83 / 76 us with the
+fixed spin, CPU within the runs' noise.)
 """
 
 from __future__ import annotations
@@ -33,7 +36,6 @@ import os
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import Protocol
 
@@ -60,13 +62,6 @@ class Clock(Protocol):
 
 
 SPIN_S = 300e-6  # default busy-wait before a deadline, wall seconds (run.spin)
-#: Adaptive spin: the worst wake-up lateness of the last ADAPT_WINDOW sleeps, times ADAPT_FACTOR,
-#: plus ADAPT_MARGIN_S, at least MIN_SPIN_S. A bare SCHED_FIFO thread here woke 24 / 55 / 60 us late
-#: (median / p99 / max) with the cores busy and 99 / 147 / 179 us with them idle (bench_realtime's floor).
-ADAPT_WINDOW = 32
-ADAPT_FACTOR = 1.25
-ADAPT_MARGIN_S = 20e-6
-MIN_SPIN_S = 40e-6
 
 
 class WallClock:
@@ -78,7 +73,7 @@ class WallClock:
     """
 
     def __init__(self, t0_wall: float, time_scale: float = 1.0, spin_s: float = SPIN_S,
-                 yield_s: float = 80e-6, spin_yields: bool = False, adaptive_spin: bool = False) -> None:
+                 yield_s: float = 80e-6, spin_yields: bool = False) -> None:
         if not time_scale > 0:
             raise ValueError(f"time_scale: expected a number > 0, got {time_scale!r}")
         if spin_s < 0 or yield_s < 0:
@@ -88,22 +83,12 @@ class WallClock:
         self.spin_s = float(spin_s)
         self.yield_s = float(yield_s)
         self.spin_yields = bool(spin_yields)
-        # how late the last coarse sleeps woke (wall s): an adaptive spin covers them and no more
-        self._woke_late: deque[float] | None = deque(maxlen=ADAPT_WINDOW) if adaptive_spin else None
         # perf_counter value that corresponds to t0_wall: one reading of both clocks, back to back.
         self._perf_at_t0 = time.perf_counter() - (time.time() - self.t0_wall)
 
     def now(self) -> float:
         """Model seconds since t0 (negative before the run starts)."""
         return (time.perf_counter() - self._perf_at_t0) / self.time_scale
-
-    def spin_margin(self) -> float:
-        """Wall seconds of spin before a target: ``spin_s``, or with ``adaptive_spin`` the latest
-        wake-up lateness of the coarse sleep (the worst of the last :data:`ADAPT_WINDOW`, with a
-        margin), never more than ``spin_s``: a real-time thread busy-waits no longer than it must."""
-        if not self._woke_late:
-            return self.spin_s
-        return min(self.spin_s, max(MIN_SPIN_S, ADAPT_FACTOR * max(self._woke_late) + ADAPT_MARGIN_S))
 
     def wall_of(self, t_model: float) -> float:
         """The Unix wall time of model instant ``t_model``."""
@@ -122,11 +107,8 @@ class WallClock:
         precise_timer_slack()
         target = self._perf_at_t0 + t_model * self.time_scale
         remaining = target - time.perf_counter()
-        spin = self.spin_margin()
-        if remaining > spin:
-            time.sleep(remaining - spin)
-            if self._woke_late is not None:
-                self._woke_late.append(time.perf_counter() - (target - spin))
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
         while True:
             remaining = target - time.perf_counter()
             if remaining <= 0 or (abort is not None and abort()):

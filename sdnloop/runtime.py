@@ -65,8 +65,7 @@ class LiveConfig:
     def clock(self, t0: float) -> WallClock:
         """The run's time base from ``t0``, busy-waiting ``run.spin`` before each deadline."""
         realtime = (self.options.get("realtime") or {}).get("policy") == "fifo"
-        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin, spin_yields=realtime,
-                         adaptive_spin=realtime)
+        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin, spin_yields=realtime)
 
     def service_log(self, session: zenoh.Session, source: str, clock: WallClock) -> ServiceLog:
         """The log stream of service ``source``, sent in batches of ``run.log_batch``."""
