@@ -33,6 +33,7 @@ import contextlib
 import json
 import os
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -116,14 +117,16 @@ RELAY = textwrap.dedent("""\
 @contextlib.contextmanager
 def busy_loops(n: int, bound_s: float):
     """``n`` shell busy loops competing for the CPU, each ended by ``timeout`` at the latest."""
-    procs = [subprocess.Popen(["timeout", str(int(bound_s)), "sh", "-c", "while :; do :; done"])
-             for _ in range(n)]
+    # each in its own process group, so the loop itself dies with the timeout that bounds it
+    procs = [subprocess.Popen(["timeout", str(int(bound_s)), "sh", "-c", "while :; do :; done"],
+                              start_new_session=True) for _ in range(n)]
     try:
         time.sleep(0.3)
         yield
     finally:
         for p in procs:
-            p.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
             p.wait()
 
 
