@@ -23,9 +23,9 @@ deadline to pass; a nap would let the core idle, and an idle core of this kind o
 The spin is as long as it must be, no longer: a bare ``SCHED_FIFO`` thread on this kind of machine
 wakes from a sleep 121 / 173 / 298 us late (median / p99 / max of 1000 periods of 10 ms) with the
 cores idle, 20 / 67 / 82 us with them busy (``bench/bench_realtime.py``'s floor), so the default
-300 us covers the idle case. (A spin shrunk to the recent wake-ups' needs did not pay: three runs
-of the demo under load each way, apply error p99 149 / 166 / 81 us against 36 / 83 / 76 us with the
-fixed spin, CPU within the runs' noise.)
+300 us covers the idle case. (A spin shrunk to what the recent wake-ups needed was tried and not
+kept: in a few demo runs under load it gave no CPU gain that stood out of the noise, and a worse
+apply error p99.)
 """
 
 from __future__ import annotations

@@ -147,4 +147,4 @@ def test_the_format_document_names_every_topic_and_field():
         assert f"### `{topic}` (`{c.schema_name(model)}`)" in doc
         for name in model.model_fields:
             assert f"`{name}`" in doc, (topic, name)
-    assert c.CONTRACT_VERSION in doc and "sdnloop-command-v1" in doc
+    assert c.CONTRACT_VERSION in doc and '"SL" | u8 version = 1 | u8 kind' in doc  # the wire packets' layout
