@@ -533,7 +533,8 @@ def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA) -> 
 
 
 def check_timing(v: LogView, att: Attribution, d: int, h: float, time_scale: float,
-                 max_software_late: float) -> Check:
+                 max_software_late: float, hop_allowance_s: float = 0.0) -> Check:
+    lead = hop_allowance_s / time_scale  # model seconds the shaper released each copy early
     errs = np.array([a['t_applied'] - a['t_deadline'] for a in v.applies.values()], dtype=float)
     bad: list[dict[str, Any]] = []
     for a in v.applies.values():
@@ -562,7 +563,9 @@ def check_timing(v: LogView, att: Attribution, d: int, h: float, time_scale: flo
         stats_.update(send_lag_wall_us_median=float(np.median(lag_us)),
                       send_lag_wall_us_p99=float(np.percentile(lag_us, 99)),
                       send_lag_wall_us_max=float(lag_us.max()))
-    rel = np.array([r['t_release'] - max(r['t_out'], r['t_recv']) for recs in v.shaped.values()
+    # the shaper's own error: its release against its schedule (t_out less the hop allowance, or the
+    # copy's arrival if that came later)
+    rel = np.array([r['t_release'] - max(r['t_out'] - lead, r['t_recv']) for recs in v.shaped.values()
                     for r in recs.values() if r.get('t_release') is not None and r.get('t_recv') is not None],
                    dtype=float)
     if rel.size:
@@ -689,12 +692,15 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     gain = opts.get("gain") if isinstance(opts.get("gain"), list) else None
     design_p = opts.get("design_p", setup.p)
     safe_input = opts.get("safe_input")
+    hop_allowance = 0.0
     for e in run.records(TOPIC_EVENT):  # live services announce their settings when they start
         source, data = event_detail(e)
         if gain is None and e.kind == "started" and source == "controller" and "K" in data:
             gain, design_p = data["K"], data.get("p_model", setup.p)
         if safe_input is None and e.kind == "started" and source == "actuator":
             safe_input = data.get("safe_input")
+        if e.kind == "started" and source.startswith("pathsim"):  # logs before it was recorded: none
+            hop_allowance = float(data.get("hop_allowance_s", 0.0))
     radius = None
     try:
         K = np.asarray(gain, dtype=float) if gain is not None else setup.K
@@ -710,7 +716,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
         check_delays(v, setup.dists),
         check_dropout(att, setup.p),
-        check_timing(v, att, setup.d, setup.h, time_scale, max_software_late),
+        check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
         check_stability(v, setup.p, setup.p_max, radius),
         check_completeness(run, v),
     ]
