@@ -155,6 +155,17 @@ def background_priority(nice: int) -> str:
     return "other"
 
 
+def foreground_priority() -> None:
+    """Every thread of this process back to nice 0, where permitted (lowering a nice value needs
+    root or CAP_SYS_NICE): the recorder runs at nice 10 while the loop runs, but once the loop has
+    stopped, its draining and closing is what everyone waits for, and a nice-10 process on a busy
+    machine gets about a tenth of a normal one's CPU."""
+    with contextlib.suppress(OSError):
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError, ValueError):
+                os.setpriority(os.PRIO_PROCESS, int(tid), 0)
+
+
 def thread_policies(pid: int | str = "self") -> dict[str, tuple[str, int]]:
     """``{thread name: (policy, rt priority)}`` of every thread of a process, from ``/proc`` (for
     tests and benchmarks; names repeat, the last one wins). Empty where ``/proc`` is unreadable."""

@@ -35,7 +35,7 @@ from sdnloop.log.contract import (
     schema_bytes,
 )
 from sdnloop.log.writer import RunLogWriter
-from sdnloop.realtime import background_priority
+from sdnloop.realtime import background_priority, foreground_priority
 from sdnloop.runtime import LOG_NICE, LiveConfig, StopFlag, Usage, fetch_t0
 from sdnloop.wire import log_all_key
 
@@ -87,6 +87,7 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
             if drain_deadline is None and (stop.is_set() or (
                     expect_sources and expect_sources <= stopped_sources)):
                 drain_deadline = time.monotonic() + drain_s
+                foreground_priority()  # the loop is over: finishing the file is what is waited for
             if drain_deadline is not None and inbox.empty():  # a backlog is always written out first
                 everyone_done = started_sources <= stopped_sources
                 quiet = time.monotonic() - last_rx >= quiet_s

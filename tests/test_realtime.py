@@ -133,3 +133,21 @@ def test_a_service_denied_real_time_says_so_once_and_runs_normally():
     assert len(lines) == 1 and "not permitted" in lines[0] and "Traceback" not in err, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["realtime"]["policy"] == "other" and "not permitted" in summary["realtime"]["why_not"]
+
+
+def test_foreground_priority_puts_every_thread_back_to_nice_zero():
+    """The recorder's threads run at nice 10 during the loop and at 0 once it drains (as root)."""
+    code = ("import os, threading, time\n"
+            "from sdnloop.realtime import background_priority, foreground_priority\n"
+            "def nices():\n"
+            "    tids = os.listdir('/proc/self/task')\n"
+            "    return sorted({os.getpriority(os.PRIO_PROCESS, int(x)) for x in tids})\n"
+            "background_priority(10)\n"
+            "t = threading.Thread(target=time.sleep, args=(1,)); t.start()\n"
+            "before = nices()\n"
+            "foreground_priority()\n"
+            "print(before, nices())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=30)
+    before, after = out.stdout.strip().split("] [")
+    assert before == "[10"
+    assert after == ("0]" if CAN_RT else "10]"), out.stdout
