@@ -132,7 +132,8 @@ class FlowShaped(BaseModel):
     flow: int = _Flow
     t_in: float = Field(description="the instant the delay is counted from: the sending instant kh")
     delay: float | None = Field(ge=0, description="drawn delay d_k^i, model seconds; null if lost")
-    t_out: float | None = Field(description="scheduled release t_in + delay; null if lost")
+    t_out: float | None = Field(description="t_in + delay: when the draw says the copy reaches the actuator "
+                                "(released run.hop_allowance before); null if lost")
     t_recv: float | None = Field(default=None, description="when the copy reached the shaper")
     t_release: float | None = Field(default=None, description="when it was forwarded; null if never")
 
