@@ -90,11 +90,15 @@ def configure_demo(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-delay", type=float, default=2.0, metavar="S",
                         help="wall seconds between the last child's start and t0 (default 2)")
     parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    parser.add_argument("--rt-priority", type=int, metavar="N",
+                        help="SCHED_FIFO priority of the four loop services, 0 for normal scheduling "
+                             "(default: the scenario's run.rt_priority, 20)")
 
 
 def run_demo(args: argparse.Namespace) -> Result:
     scenario_path, scenario_note = _scenario_file(args)
-    overrides = {"run.steps": args.steps, "run.time_scale": args.time_scale, "run.seed": args.seed}
+    overrides = {"run.steps": args.steps, "run.time_scale": args.time_scale, "run.seed": args.seed,
+                 "run.rt_priority": args.rt_priority}
     sc = load_scenario(scenario_path, overrides)  # a bad scenario stops here, before anything starts
     if not args.start_delay > 0:
         raise InputError(f"--start-delay: expected seconds > 0, got {args.start_delay!r}")
@@ -103,11 +107,12 @@ def run_demo(args: argparse.Namespace) -> Result:
     out.parent.mkdir(parents=True, exist_ok=True)
     common = ["--scenario", str(scenario_path), "--steps", str(sc.run.steps),
               "--time-scale", repr(sc.run.time_scale), "--seed", str(sc.run.seed)]
+    rt = ["--rt-priority", str(sc.run.rt_priority)]
     extra = {
         "record": ["--out", str(out), "--sources", "plant,controller,pathsim,actuator"],
-        "controller": gain_args,
-        "plant": ["--start-delay", repr(args.start_delay)],
-        "pathsim": [], "actuator": [],
+        "controller": [*gain_args, *rt],
+        "plant": ["--start-delay", repr(args.start_delay), *rt],
+        "pathsim": rt, "actuator": rt,
     }
     launcher = Launcher(common, extra)
     interrupted = False

@@ -151,3 +151,17 @@ def test_foreground_priority_puts_every_thread_back_to_nice_zero():
     before, after = out.stdout.strip().split("] [")
     assert before == "[10"
     assert after == ("0]" if CAN_RT else "10]"), out.stdout
+
+
+def test_the_demo_passes_its_rt_priority_to_the_loop_services(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--steps", "20",
+                        "--rt-priority", "0", "--out", str(tmp_path / "d.mcap")],
+                       capture_output=True, cwd=ROOT, env=ENV, timeout=120)
+    assert r.returncode == 0, r.stderr.decode()
+    services = json.loads(r.stdout)["services"]
+    assert {n: s["realtime"]["policy"] for n, s in services.items() if n != "record"} == \
+        dict.fromkeys(("controller", "pathsim", "actuator", "plant"), "other")
+    bad = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--rt-priority", "1"],
+                         capture_output=True, cwd=ROOT, env=ENV, timeout=60)
+    err = bad.stderr.decode().strip()
+    assert bad.returncode == 2 and len(err.splitlines()) == 1 and "rt_priority" in err, err
