@@ -290,7 +290,9 @@ def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dr
 
 
 def test_restarted_controller_rejoins_and_the_loop_resumes(live):
-    loop = live(steps=400, extra={"actuator": ["--watchdog", "10"]})
+    # the restart comes 480 periods (4.8 s) before the end: a new process started under load needs seconds
+    # to import and design its gain before it can ask for t0
+    loop = live(steps=700, extra={"actuator": ["--watchdog", "10"]})
     loop.start_all()
     loop.sleep_until_model(120)
     t_kill = loop.kill("controller")
