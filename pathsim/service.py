@@ -77,8 +77,7 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     # copies already due when they came in (zero or tiny delays, or late: their error is the trip here)
     release_err: list[float] = []
     due_on_arrival_err: list[float] = []
-    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0,
-             "received_after_release_time": 0}
+    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0}
     shaped_topics = [flow_topic(i) for i in flows]
 
     def record(d: ShapeDecision, t_recv: float, t_release: float | None) -> None:
@@ -117,15 +116,14 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
                 record(d, now, None)
                 return
             held[id(d)] = (data, now)
-            if d.t_out - lead <= now:  # due already (a zero delay, or it came late): forward at once
-                stats["received_after_release_time"] += d.t_out - lead < now - 1e-12 * max(1.0, sc.h)
+            t_release = d.t_out - lead
+            if t_release <= now:  # due already (a zero delay, or it came late): forward at once
                 for due in shapers[flow].pop_due(now):
                     release(due, due_on_arrival_err)
-            elif d.t_out - lead < spinning_to[0]:
-                cut_short[0] = True  # the scheduler spins to a later release: come back for this one
-                cond.notify()
-            else:
-                cond.notify()
+                return
+            # the scheduler may be spinning to a later release: it comes back for this one
+            cut_short[0] = cut_short[0] or t_release < spinning_to[0]
+            cond.notify()
 
     sub = session.declare_subscriber(flow_tx_all_key(cfg.loop), on_copy)
     log.wait_for_recorder(startup_budget(t0, cfg), stop, others=list(pubs.values()))

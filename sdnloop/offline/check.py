@@ -473,8 +473,8 @@ def attribute(v: LogView, d: int, h: float, m: int) -> Attribution:
             stage = _late_stage(v.commands.get(k), s, deadline + tol)
             out.stages[stage] = out.stages.get(stage, 0) + 1
             where = "never arrived" if r is None else f"arrived at {r['t_arrive']:.9g}"
-            rec = r if r is not None else {**s, "seq": s['seq']}
-            out.software_late.append(_name(TOPIC_ARRIVAL if r is not None else f"/flow/{flow}/shaped", rec,
+            out.software_late.append(_name(TOPIC_ARRIVAL if r is not None else f"/flow/{flow}/shaped",
+                                           r if r is not None else s,
                                            f"due by its draw ({s['delay']:.6g} <= dh = {d * h:g}) but "
                                            f"{where}, after the deadline {deadline:.9g} ({stage})"))
         if any_due:
