@@ -83,9 +83,7 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
 
     def on_state(sample: zenoh.Sample) -> None:
         try:
-            loop, k, _, _, x, _ = unpack_state(sample.payload.to_bytes())
-            if len(x) != sc.n:
-                raise WireError("wrong_length", f"x: expected {sc.n} numbers, got {len(x)}")
+            loop, k, _, _, x, _ = unpack_state(sample.payload.to_bytes(), sc.n)
         except WireError as exc:
             stats["bad_state"] += 1
             log.event("bad_state", str(exc))

@@ -59,13 +59,14 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
 
     def on_apply(sample: zenoh.Sample) -> None:
         try:
-            loop, k, _, _, t_applied, _, _, u, _ = unpack_apply(sample.payload.to_bytes())
-            if loop != cfg.loop or len(u) != sc.q:
-                raise WireError("wrong_length" if loop == cfg.loop else "bad_loop",
-                                f"loop {loop!r} with {len(u)} inputs, expected {cfg.loop!r} with {sc.q}")
+            loop, k, _, _, t_applied, _, _, u, _ = unpack_apply(sample.payload.to_bytes(), sc.q)
         except WireError as exc:
             faults["bad_apply"] += 1
             log.event("bad_apply", str(exc))
+            return
+        if loop != cfg.loop:
+            faults["bad_apply"] += 1
+            log.event("bad_apply", f"loop {loop!r}, expected {cfg.loop!r}")
             return
         j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
         with lock:

@@ -141,10 +141,10 @@ def _check_vector(name: str, v) -> None:
 def pack_state(loop: str, k: int, seq: int, t: float, x, key: bytes | None = None) -> bytes:
     """A :class:`StateSample` on the wire, signed when ``key`` is set. ``ValueError`` if not finite."""
     _check_vector("x", x)
-    body = (_loop_head(loop, KIND_STATE, CONTROL_KEY_ID if key is not None else 0)
-            + _STATE.pack(k, seq, t, len(x)) + _vector(len(x)).pack(*x))
     if not (math.isfinite(t) and all(map(math.isfinite, x))):
         raise WireError("non_finite", "t and x must be finite")
+    body = (_loop_head(loop, KIND_STATE, CONTROL_KEY_ID if key is not None else 0)
+            + _STATE.pack(k, seq, t, len(x)) + _vector(len(x)).pack(*x))
     return _finish(body, key)
 
 
@@ -212,9 +212,10 @@ def _head(raw: bytes, kind: int) -> tuple[str, int, int]:
     return loop, key_id, end
 
 
-def _vector_at(raw: bytes, off: int, n: int, name: str,
-               key_id: int) -> tuple[tuple[float, ...], bytes | None]:
-    """The ``n`` floats at ``off`` and the MAC after them; the packet must end exactly there."""
+def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
+               expected: int | None) -> tuple[tuple[float, ...], bytes | None]:
+    """The ``n`` floats at ``off`` and the MAC after them; the packet must end exactly there, and
+    ``n`` must be ``expected`` when that is given (the consumer's own n or q)."""
     if not 1 <= n <= MAX_VECTOR_LENGTH:
         raise WireError("wrong_length", f"{name}: {n} numbers, expected 1..{MAX_VECTOR_LENGTH}")
     end = off + 8 * n
@@ -223,6 +224,8 @@ def _vector_at(raw: bytes, off: int, n: int, name: str,
         raise WireError("truncated", f"{len(raw)} bytes, the packet says {total}")
     if len(raw) > total:
         raise WireError("trailing_bytes", f"{len(raw) - total} bytes after the packet")
+    if expected is not None and n != expected:
+        raise WireError("wrong_length", f"{name}: expected {expected} numbers, got {n}")
     v = _vector(n).unpack_from(raw, off)
     if not all(map(math.isfinite, v)):
         raise WireError("non_finite", f"{name} holds NaN or infinity")
@@ -239,53 +242,50 @@ def _time(name: str, value: float) -> None:
         raise WireError("non_finite", f"{name} is not a finite number")
 
 
-def unpack_state(payload: Any):
-    """``(loop, k, seq, t, x, mac)`` of a state packet (``mac`` None if unsigned)."""
+def unpack_state(payload: Any, n: int | None = None):
+    """``(loop, k, seq, t, x, mac)`` of a state packet (``mac`` None if unsigned); ``n``, if given,
+    is the required length of ``x``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_STATE)
     if len(raw) < off + _STATE.size:
         raise WireError("truncated", "shorter than a state packet")
-    k, seq, t, n = _STATE.unpack_from(raw, off)
+    k, seq, t, size = _STATE.unpack_from(raw, off)
     _counter("k", k), _counter("seq", seq), _time("t", t)
-    x, mac = _vector_at(raw, off + _STATE.size, n, "x", key_id)
+    x, mac = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
     return loop, k, seq, t, x, mac
 
 
-def unpack_command(payload: Any):
+def unpack_command(payload: Any, q: int | None = None):
     """``(loop, k, flow, seq, t_send, u, mac, signed)`` of a command packet: ``mac`` the 32 bytes (None
-    if unsigned) and ``signed`` the bytes it covers."""
+    if unsigned) and ``signed`` the bytes it covers; ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_COMMAND)
     if len(raw) < off + _COMMAND.size:
         raise WireError("truncated", "shorter than a command packet")
-    k, flow, seq, t_send, n = _COMMAND.unpack_from(raw, off)
+    k, flow, seq, t_send, size = _COMMAND.unpack_from(raw, off)
     _counter("k", k), _counter("seq", seq), _time("t_send", t_send)
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
-    u, mac = _vector_at(raw, off + _COMMAND.size, n, "u", key_id)
+    u, mac = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
     return loop, k, flow, seq, t_send, u, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
 
 
-def unpack_apply(payload: Any):
-    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, mac)`` of an apply packet."""
+def unpack_apply(payload: Any, q: int | None = None):
+    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, mac)`` of an apply packet; ``q``, if
+    given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_APPLY)
     if len(raw) < off + _APPLY.size:
         raise WireError("truncated", "shorter than an apply packet")
-    k, seq, t_deadline, t_applied, applied, flow, n = _APPLY.unpack_from(raw, off)
+    k, seq, t_deadline, t_applied, applied, flow, size = _APPLY.unpack_from(raw, off)
     _counter("k", k), _counter("seq", seq), _time("t_deadline", t_deadline), _time("t_applied", t_applied)
     if applied > 1:
         raise WireError("out_of_range", f"applied={applied}, expected 0 or 1")
     if bool(applied) != (flow != 0):
         raise WireError("out_of_range", f"applied={applied} with flow={flow}: an applied input names "
                                         "its flow, a dropout none")
-    u, mac = _vector_at(raw, off + _APPLY.size, n, "u", key_id)
+    u, mac = _vector_at(raw, off + _APPLY.size, size, "u", key_id, q)
     return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, mac
-
-
-def _check_length(name: str, vector, expected: int | None) -> None:
-    if expected is not None and len(vector) != expected:
-        raise WireError("wrong_length", f"{name}: expected {expected} numbers, got {len(vector)}")
 
 
 def peek_command(payload: Any) -> tuple[int, float]:
@@ -321,23 +321,20 @@ def encode(packet: BaseModel) -> bytes:
 
 def decode_state(payload: Any, n: int | None = None) -> StateSample:
     """A :class:`StateSample` from bytes; ``n``, if given, is the required length of ``x``."""
-    loop, k, seq, t, x, _ = unpack_state(payload)
-    _check_length("x", x, n)
+    loop, k, seq, t, x, _ = unpack_state(payload, n)
     return StateSample.model_construct(loop=loop, k=k, t=t, x=list(x), seq=seq)
 
 
 def decode_command(payload: Any, q: int | None = None) -> CommandCopy:
     """A :class:`CommandCopy` from bytes; ``q``, if given, is the required length of ``u``."""
-    loop, k, flow, seq, t_send, u, mac, _ = unpack_command(payload)
-    _check_length("u", u, q)
+    loop, k, flow, seq, t_send, u, mac, _ = unpack_command(payload, q)
     return CommandCopy.model_construct(loop=loop, k=k, flow=flow, seq=seq, t_send=t_send, u=list(u),
                                        mac=mac.hex() if mac is not None else None)
 
 
 def decode_apply(payload: Any, q: int | None = None) -> ApplyPacket:
     """An :class:`ApplyPacket` from bytes; ``q``, if given, is the required length of ``u``."""
-    loop, k, seq, t_deadline, t_applied, applied, flow, u, _ = unpack_apply(payload)
-    _check_length("u", u, q)
+    loop, k, seq, t_deadline, t_applied, applied, flow, u, _ = unpack_apply(payload, q)
     return ApplyPacket.model_construct(loop=loop, k=k, seq=seq, t_deadline=t_deadline, t_applied=t_applied,
                                        applied=applied, flow=flow, u=list(u))
 
