@@ -22,9 +22,12 @@ deadline to pass; a nap would let the core idle, and an idle core of this kind o
 100 us late. (Under the normal scheduler a yield can cost a whole time slice, hence the naps.)
 The spin is as long as it must be, no longer: a bare ``SCHED_FIFO`` thread on this kind of machine
 wakes from a sleep 121 / 173 / 298 us late (median / p99 / max of 1000 periods of 10 ms) with the
-cores idle, 20 / 67 / 82 us with them busy (``bench/bench_realtime.py``'s floor), so the default
-300 us covers the idle case. (A spin shrunk to what the recent wake-ups needed was tried and not
-kept: in a few demo runs under load it gave no CPU gain that stood out of the noise, and a worse
+cores idle, 20 / 67 / 82 us with them busy (``bench/bench_realtime.py``'s floor). The default of
+100 us covers the typical wake-up, not the idle tail: in the paper's demo (10 ms per step, 600
+steps, one run each) it gave an apply error of 7 / 120 us (median / p99) on the quiet machine and
+5 / 113 us under three busy loops, against 7 / 93 and 6 / 103 us with 300 us, for about 0.6 ms less
+CPU per step (two services spin: the actuator and the shaper). (A spin shrunk to what the recent
+wake-ups needed was tried and not kept: no CPU gain that stood out of the noise, and a worse
 apply error p99.)
 """
 
@@ -61,7 +64,7 @@ class Clock(Protocol):
     def sleep_until(self, t_model: float) -> float: ...
 
 
-SPIN_S = 300e-6  # default busy-wait before a deadline, wall seconds (run.spin)
+SPIN_S = 100e-6  # default busy-wait before a deadline, wall seconds (run.spin)
 
 
 class WallClock:

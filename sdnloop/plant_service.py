@@ -9,6 +9,13 @@ sample, one period later. So an apply has a whole period to reach the plant; one
 arrived by then is a fault (recorded as an ``apply_missing`` event) and the plant sees zero input,
 as a real plant would with a silent actuator. Before ``j = d`` no command can have arrived:
 ``u_{-d} = ... = u_{-1} = 0``.
+
+The sensor sleeps to ``t0 + jh`` without the busy-wait the actuator and the shaper use
+(``run.spin``): the sample it publishes is ``x(jh)`` whenever it wakes, and the shaper counts each
+copy's delay from ``kh``, not from when the copy reached it, so the sensor's wake-up lateness
+(tens of microseconds) only matters once it nears ``dh``, where ``check`` attributes it
+(``controller`` stage). A spin here would cost a busy-wait of ``run.spin`` per sample, more
+CPU than everything else the plant does.
 """
 
 from __future__ import annotations
@@ -49,7 +56,7 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
-    clock = cfg.clock(t0)
+    clock = cfg.clock(t0, spin=False)  # no busy-wait: see the module's docstring
     log = cfg.service_log(session, SOURCE, clock)
     queryable = serve_t0(session, cfg.loop, t0)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}

@@ -62,10 +62,12 @@ class LiveConfig:
     key: bytes | None = None  # HMAC key for the control path; None: authentication off
     options: dict[str, Any] = field(default_factory=dict)
 
-    def clock(self, t0: float) -> WallClock:
-        """The run's time base from ``t0``, busy-waiting ``run.spin`` before each deadline."""
+    def clock(self, t0: float, *, spin: bool = True) -> WallClock:
+        """The run's time base from ``t0``, busy-waiting ``run.spin`` before each deadline (none
+        with ``spin=False``: a service whose wake-up lateness moves nothing the rules judge)."""
         realtime = (self.options.get("realtime") or {}).get("policy") == "fifo"
-        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin, spin_yields=realtime)
+        return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin if spin else 0.0,
+                         spin_yields=realtime)
 
     def service_log(self, session: zenoh.Session, source: str, clock: WallClock) -> ServiceLog:
         """The log stream of service ``source``, sent in batches of ``run.log_batch``."""

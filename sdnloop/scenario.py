@@ -75,7 +75,8 @@ class RunSettings(BaseModel):
     process_noise: float = Field(0.0, ge=0, description="std of the plant's process noise per sample")
     start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")
     spin: float = Field(SPIN_S, ge=0, le=0.01, description=(
-        "wall seconds a service busy-waits before each deadline: precise timing, at a CPU cost"))
+        "wall seconds the actuator and the shapers busy-wait before each deadline: precise timing, "
+        "at a CPU cost"))
     log_batch: float = Field(0.25, gt=0, le=1.0, description=(
         "wall seconds a service gathers log records per message; a killed service loses at most this"))
     hop_allowance: float = Field(HOP_ALLOWANCE_S, ge=0, le=0.01, description=(

@@ -42,10 +42,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     add_session_arguments(parser)
 
 
-def _add_loop_service_arguments(parser: argparse.ArgumentParser) -> None:
-    """What the four services of the loop itself (not the recorder) share: timing and log batching."""
-    parser.add_argument("--spin", type=float, metavar="S",
-                        help="wall seconds of busy-wait before each deadline, 0 for none (default: run.spin)")
+def _add_loop_service_arguments(parser: argparse.ArgumentParser, *, spin: bool = True) -> None:
+    """What the four services of the loop itself (not the recorder) share: timing and log batching
+    (``spin``: the service keeps deadlines by a busy-wait; the plant's sensor does not)."""
+    if spin:
+        parser.add_argument("--spin", type=float, metavar="S",
+                            help="wall seconds of busy-wait before each deadline, 0 for none "
+                                 "(default: run.spin)")
     parser.add_argument("--log-batch", type=float, metavar="S",
                         help="wall seconds of log records per message, at most 1 (default: run.log_batch)")
     parser.add_argument("--rt-priority", type=int, metavar="N",
@@ -67,7 +70,7 @@ def _add_join_argument(parser: argparse.ArgumentParser) -> None:
 
 def configure_plant(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
-    _add_loop_service_arguments(parser)
+    _add_loop_service_arguments(parser, spin=False)
     parser.add_argument("--start-delay", type=float, metavar="S",
                         help="without --t0: wall seconds from now to t0 (default: run.start_delay)")
 

@@ -95,6 +95,6 @@ def test_run_timing_settings_out_of_range_name_the_field(tmp_path, line, field):
 def test_run_timing_settings_default_and_flags_override_them():
     path = ROOT / "examples" / "paper-stable.toml"
     s = load_scenario(path)
-    assert (s.run.log_batch, s.run.spin) == (0.25, 300e-6)
+    assert (s.run.log_batch, s.run.spin) == (0.25, 100e-6)
     s = load_scenario(path, {"run.log_batch": 0.005, "run.spin": 0.0})
     assert (s.run.log_batch, s.run.spin) == (0.005, 0.0)
