@@ -25,7 +25,7 @@ import math
 import platform
 import re
 from collections import defaultdict
-from functools import cache
+from functools import cache, lru_cache
 from importlib import metadata
 from typing import Annotated, Any, NotRequired
 
@@ -197,6 +197,7 @@ TOPIC_MODELS: dict[str, type[BaseModel]] = {
 RECORD_MODELS: tuple[type[BaseModel], ...] = (*TOPIC_MODELS.values(), FlowShaped)
 
 
+@lru_cache(maxsize=1024)  # the recorder asks for every record; topics are few (bounded: any bytes can arrive)
 def model_for_topic(topic: str) -> type[BaseModel] | None:
     """The record model of ``topic``, or None if the topic is not in the contract."""
     model = TOPIC_MODELS.get(topic)
@@ -346,12 +347,20 @@ def decode_envelope(payload: bytes) -> tuple[str, BaseModel, int, int]:
     if not isinstance(env, dict) or set(env) != _ENVELOPE_KEYS:
         raise LogError(f"log envelope: expected an object with exactly {sorted(_ENVELOPE_KEYS)}")
     topic, record = env["topic"], env["record"]
-    times = env["log_time_ns"], env["publish_time_ns"]
+    times = log_ns, pub_ns = env["log_time_ns"], env["publish_time_ns"]
     if not isinstance(topic, str) or not isinstance(record, dict):
         raise LogError("log envelope: topic must be a string and record an object")
-    if any(isinstance(t, bool) or not isinstance(t, int) or not 0 <= t < 2**63 for t in times):
+    # `type(...) is int`: JSON gives int or bool, and a bool is not a time
+    if type(log_ns) is not int or type(pub_ns) is not int \
+            or not (0 <= log_ns < 2**63 and 0 <= pub_ns < 2**63):
         raise LogError(f"log envelope: times must be integers in [0, 2^63) ns, got {times}")
-    return topic, parse_record(topic, record), times[0], times[1]
+    model = model_for_topic(topic)
+    if model is None:
+        raise LogError(f"topic {topic!r} is not in the sdnloop log contract")
+    try:  # the model's own validator, without model_validate's wrapper (same rules)
+        return topic, model.__pydantic_validator__.validate_python(record), log_ns, pub_ns
+    except ValidationError as exc:
+        raise LogError(f"{topic}: {describe_validation_error(exc)}") from None
 
 
 def software_versions() -> dict[str, str]:

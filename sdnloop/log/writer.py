@@ -44,6 +44,7 @@ from sdnloop.log.contract import (
     CONTRACT_VERSION,
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
+    model_for_topic,
     parse_record,
     schema_bytes,
     schema_name,
@@ -112,13 +113,14 @@ class RunLogWriter:
     def write(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int | None = None, *,
               publish_time_ns: int | None = None, source: str | None = None) -> None:
         """Append ``record`` (a contract model or its dict) on ``topic``; log time defaults to now."""
-        record = parse_record(topic, record)
+        if type(record) is not model_for_topic(topic):  # a decoded record is its model already
+            record = parse_record(topic, record)
         log_time = wall_ns() if log_time_ns is None else int(log_time_ns)
         publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
         if not (0 <= log_time < 2**63 and 0 <= publish_time < 2**63):
             raise LogError(f"{topic}: log and publish times must be Unix ns in [0, 2^63), "
                            f"got {log_time}, {publish_time}")
-        data = record.model_dump_json().encode("utf-8")
+        data = record.__pydantic_serializer__.to_json(record)  # model_dump_json's bytes, undecoded
         if self._closed:
             raise LogError(f"{self.path}: write after close")
         self._raise_if_failed()
