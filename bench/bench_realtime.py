@@ -12,7 +12,10 @@ hop that made it late). This benchmark measures, in one sitting:
   (a long run minus a short one, so start-up cancels); the baseline of
 - ``cpu_per_copy``: the CPU of the whole loop (every service, the recorder and the launcher) per
   copy, by the same differences, ``m = 4`` zero-delay flows at ``h = 5 ms``; the target is at most
-  5x the relay's;
+  5x the relay's. Beside it, the floor of this architecture (:mod:`bench.chain_floor`): the same
+  five processes and the same traffic with the rules taken out, with and without the log records,
+  so the loop's figure splits into what the process layout costs and what the rules add. Each
+  of the three is measured ``--pairs`` times, interleaved, and the medians are reported;
 - ``fast``: ``m = 8`` zero-delay flows, ``d = 1``, ``h = 3 ms`` wall, 6000 samples on the quiet
   machine (targets: at most 0.5 % of copies late through software, apply error p99 <= 500 us);
 - ``demo_under_load``: the paper's example at 10 ms per step, 600 samples, with three busy loops
@@ -20,7 +23,8 @@ hop that made it late). This benchmark measures, in one sitting:
   software, at most 3 software dropouts, apply error p99 <= 300 us and median <= 50 us, shaper
   release error p99 <= 500 us), ``--repeat`` times.
 
-    python -m bench.bench_realtime [--repeat 3] [--only floor,relay,cpu_per_copy,fast,demo_under_load]
+    python -m bench.bench_realtime [--repeat 3] [--pairs 3]
+        [--only floor,relay,cpu_per_copy,fast,demo_under_load]
 
 Every figure comes from the run's MCAP log through ``sdnloop check --json`` (the same attribution the
 product reports), except CPU, which is the operating system's account of the finished processes.
@@ -171,6 +175,35 @@ def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
             "sink_received": json.loads(sink_out)["messages"], "pub": json.loads(pub.stdout.splitlines()[-1])}
 
 
+def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: bool = True) -> dict:
+    """One run of :mod:`bench.chain_floor` (the loop's five processes and traffic, no rules; with or
+    without the log records): the CPU seconds of all five and the copies the actuator received."""
+    from sdnloop.demo import free_port
+
+    t0 = time.time() + 3.0  # time for the five to start and connect
+    ports: list[int] = []
+    procs: dict[str, subprocess.Popen] = {}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    try:
+        for role in ("record", "controller", "pathsim", "actuator", "plant"):
+            port = free_port()
+            cmd = [sys.executable, "-m", "bench.chain_floor", role, str(port), repr(t0), str(steps), str(m),
+                   repr(period_s), str(tmp / "chain.mcap"), "1" if log else "0", *(str(p) for p in ports)]
+            procs[role] = subprocess.Popen(cmd, stdout=subprocess.PIPE, cwd=ROOT, env=ENV, text=True)
+            ports.append(port)
+        timeout = 60 + 3 * steps * period_s
+        outs = {role: json.loads(p.communicate(timeout=timeout)[0]) for role, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {"cpu_s": round((after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime), 3),
+            "service_cpu_s": {r: round(o["cpu_s"], 3) for r, o in outs.items()},
+            "copies": outs["actuator"]["in"], "records": outs["record"]["in"]}
+
+
 def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: str, d: int,
              scenario: Path | None = None) -> dict:
     """One ``sdnloop demo``; its summary, ``sdnloop check``'s timing and dropout figures, and the CPU
@@ -196,6 +229,7 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
     return {
         "wall_period_ms": scale * 1e3, "m": m, "d": d, "steps": summary["steps"], "copies": copies,
         "cpu_s": round(cpu, 3),
+        "service_cpu_s": {n: v.get("cpu_s") for n, v in summary["services"].items()},
         "due_by_draw": timing["due_by_draw"], "software_late": timing["software_late"],
         "software_late_fraction": timing["software_late_fraction"],
         "software_late_by_stage": timing["software_late_by_stage"],
@@ -214,11 +248,58 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
     }
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _per_unit(short: dict, long_: dict, units: str) -> float:
+    """Microseconds of CPU per unit (message, copy) by differences: start-up and shutdown cancel."""
+    return round((long_["cpu_s"] - short["cpu_s"]) / max(1, long_[units] - short[units]) * 1e6, 1)
+
+
+def _by_process(short: dict, long_: dict) -> dict[str, float]:
+    """Each process's CPU per copy by the same differences (the launcher is the rest of the total)."""
+    copies = max(1, long_["copies"] - short["copies"])
+    return {n: round((long_["service_cpu_s"][n] - short["service_cpu_s"][n]) / copies * 1e6, 1)
+            for n in long_["service_cpu_s"]}
+
+
+def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
+    """``pairs`` rounds, each: the bare relay, the architecture's floor (:mod:`bench.chain_floor`) and
+    the whole loop, each as a long run minus a short one; per round the ratios, then their medians.
+    One pair alone moves by a factor of two on this VM, hence rounds and medians; interleaving
+    keeps a slow spell of the host from landing on one of the three only."""
     from sdnloop.demo import free_port
 
+    rounds = []
+    for _ in range(pairs):
+        r: dict = {}
+        short, long_ = relay_cpu(free_port(), 200), relay_cpu(free_port(), 2200)
+        r["relay_us_per_message"] = round((long_["relay_cpu_s"] - short["relay_cpu_s"])
+                                          / max(1, long_["relayed"] - short["relayed"]) * 1e6, 1)
+        if loop:
+            short, long_ = chain_cpu(tmp, 400), chain_cpu(tmp, 2400)
+            r["floor_us_per_copy"] = _per_unit(short, long_, "copies")
+            r["floor_by_process_us_per_copy"] = _by_process(short, long_)
+            short, long_ = chain_cpu(tmp, 400, log=False), chain_cpu(tmp, 2400, log=False)
+            r["floor_without_log_us_per_copy"] = _per_unit(short, long_, "copies")
+            short = run_demo(tmp, "cpu-short", m=4, scale=0.005, steps=400, delay="const:value=0", d=1)
+            long_ = run_demo(tmp, "cpu-long", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1)
+            r["loop_us_per_copy"] = _per_unit(short, long_, "copies")
+            r["loop_by_service_us_per_copy"] = _by_process(short, long_)
+            r["ratio_loop_to_relay"] = round(r["loop_us_per_copy"] / r["relay_us_per_message"], 2)
+            r["ratio_floor_to_relay"] = round(r["floor_us_per_copy"] / r["relay_us_per_message"], 2)
+            r["ratio_floor_without_log_to_relay"] = round(r["floor_without_log_us_per_copy"]
+                                                          / r["relay_us_per_message"], 2)
+            r["ratio_loop_to_floor"] = round(r["loop_us_per_copy"] / r["floor_us_per_copy"], 2)
+        rounds.append(r)
+    scalars = [k for k, v in rounds[0].items() if not isinstance(v, dict)]
+    medians = {k: float(np.median([r[k] for r in rounds])) for k in scalars}
+    return {"rounds": rounds, "median": medians, "target_ratio_loop_to_relay": 5.0,
+            "shape": "m = 4 zero-delay flows, h = 5 ms; 2400 minus 400 samples (8000 copies)"}
+
+
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="bench_realtime", description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs of the demo under load (default 3)")
+    ap.add_argument("--pairs", type=int, default=3,
+                    help="long-minus-short pairs of each CPU measurement, interleaved (default 3)")
     ap.add_argument("--only", default="floor,relay,cpu_per_copy,fast,demo_under_load")
     args = ap.parse_args(argv)
     only = set(args.only.split(","))
@@ -231,19 +312,7 @@ def main(argv: list[str] | None = None) -> dict:
             with busy_loops(BUSY_LOOPS, 60):
                 figures["floor"]["busy"] = [floor(0.01, 1000), floor(0.003, 2000)]
         if "relay" in only or "cpu_per_copy" in only:
-            short, long_ = relay_cpu(free_port(), 200), relay_cpu(free_port(), 2200)
-            msgs = max(1, long_["relayed"] - short["relayed"])
-            per_msg = (long_["relay_cpu_s"] - short["relay_cpu_s"]) / msgs
-            figures["relay"] = {"short": short, "long": long_, "cpu_us_per_message": round(per_msg * 1e6, 1)}
-        if "cpu_per_copy" in only:
-            short = run_demo(tmp, "cpu-short", m=4, scale=0.005, steps=400, delay="const:value=0", d=1)
-            long_ = run_demo(tmp, "cpu-long", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1)
-            per_copy = (long_["cpu_s"] - short["cpu_s"]) / max(1, long_["copies"] - short["copies"])
-            relay_us = figures["relay"]["cpu_us_per_message"]
-            figures["cpu_per_copy"] = {"short": short, "long": long_,
-                                       "cpu_us_per_copy": round(per_copy * 1e6, 1),
-                                       "ratio_to_relay": round(per_copy * 1e6 / relay_us, 2),
-                                       "target_ratio": 5.0}
+            figures["cpu_per_copy"] = cpu_per_copy(tmp, args.pairs, loop="cpu_per_copy" in only)
         if "fast" in only:
             figures["fast"] = run_demo(tmp, "fast", m=8, scale=0.003, steps=6000, delay="const:value=0", d=1)
             figures["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
