@@ -16,37 +16,23 @@ import numpy as np
 import zenoh
 
 from actuator.deadline import Actuator, Arrival, Dropout
-from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_EVENT, TOPIC_REJECT
-from sdnloop.runtime import (
-    LiveConfig,
-    StopFlag,
-    StopRequested,
-    Usage,
-    check_not_started,
-    fetch_t0,
-    log_source,
-    startup_budget,
-    wait_until,
-)
+from sdnloop.lifecycle import Lifecycle
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT
+from sdnloop.runtime import StopRequested, wait_until
 from sdnloop.session import control_publisher
 from sdnloop.wire import apply_key, flow_rx_all_key, pack_apply
 
-SOURCE = "actuator"
 
-
-def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+def run_actuator(life: Lifecycle) -> dict:
     """Decide ``k = 0..steps-1`` at their deadlines; return a summary."""
-    usage = Usage()
-    sc = cfg.scenario
-    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = cfg.clock(t0)
+    cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
+    clock, log = life.begin()
     start_k = 0
     if cfg.options.get("join"):  # a run in progress: begin with the first deadline still ahead
         start_k = Actuator.first_k_ahead(clock.now(), sc.d, sc.h)
     core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
                     watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
                     key=cfg.key, start_k=start_k)
-    log = cfg.service_log(session, log_source(SOURCE, cfg), clock)
     lock = threading.Lock()
     apply_pub = control_publisher(session, apply_key(cfg.loop))
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
@@ -64,12 +50,8 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
         record(arrival)
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
-    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[apply_pub])
-    if not cfg.options.get("join"):
-        check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"realtime": cfg.options.get("realtime"), "m": sc.m, "d": sc.d, "h": sc.h,
-                          "authenticated": cfg.key is not None,
-                          "watchdog": cfg.options.get("watchdog")}, t=clock.now())
+    life.started([apply_pub], m=sc.m, d=sc.d, h=sc.h, authenticated=cfg.key is not None,
+                 watchdog=cfg.options.get("watchdog"))
     stopped_early = False
     try:
         for k in range(start_k, cfg.steps):
@@ -97,8 +79,5 @@ def run_actuator(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dic
                    "apply_error_median_us": float(np.median(err) * 1e6),
                    "apply_error_p99_us": float(np.percentile(err, 99) * 1e6),
                    "apply_error_max_us": float(err.max() * 1e6),
-                   "stopped_early": stopped_early, **usage.report()}
-    topics = [TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT, TOPIC_EVENT]
-    log.event("stopped", {**summary, "records": log.counts(topics)})
-    log.close()
-    return summary
+                   "stopped_early": stopped_early}
+    return life.stopped(summary, [TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT])

@@ -22,21 +22,12 @@ import zenoh
 from controller.design import design_scenario
 from controller.policy import PredictorPolicy
 from sdnloop.errors import InputError
-from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_EVENT
+from sdnloop.lifecycle import Lifecycle
+from sdnloop.log.contract import TOPIC_COMMAND
 from sdnloop.offline.loop_setup import loop_setup
-from sdnloop.runtime import (
-    LiveConfig,
-    StopFlag,
-    Usage,
-    check_not_started,
-    fetch_t0,
-    log_source,
-    startup_budget,
-)
+from sdnloop.runtime import LiveConfig
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, flow_tx_key, pack_command, state_key, unpack_state
-
-SOURCE = "controller"
 
 
 @dataclass(frozen=True)
@@ -65,16 +56,13 @@ def gain_for(cfg: LiveConfig) -> ControlLaw:
     return ControlLaw(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.gain_source)
 
 
-def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+def run_controller(life: Lifecycle) -> dict:
     """Answer every sample ``k < steps`` with ``m`` copies of ``u_k``; return a summary."""
-    usage = Usage()
+    cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     law = gain_for(cfg)
     K = law.K
-    sc = cfg.scenario
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
-    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = cfg.clock(t0)
-    log = cfg.service_log(session, log_source(SOURCE, cfg), clock)
+    clock, log = life.begin()
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
     lock = threading.Lock()
     done = threading.Event()
@@ -117,20 +105,12 @@ def run_controller(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> d
             done.set()
 
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)
-    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=pubs)
-    if not cfg.options.get("join"):
-        check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"realtime": cfg.options.get("realtime"), "K": K.tolist(), "p_model": law.p_model,
-                          "gain": law.gain_source},
-              t=clock.now())
+    life.started(pubs, K=K.tolist(), p_model=law.p_model, gain=law.gain_source)
     # wait for the last sample (or the end of the run if samples stop coming), stoppable
     end_wall = clock.wall_of(cfg.end_time)
     while not done.is_set() and not stop.is_set() and time.time() < end_wall:
         stop.wait(0.05)
     sub.undeclare()
     with lock:
-        summary = {**stats, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set(),
-                   **usage.report()}
-    log.event("stopped", {**summary, "records": log.counts([TOPIC_COMMAND, TOPIC_EVENT])})
-    log.close()
-    return summary
+        summary = {**stats, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set()}
+    return life.stopped(summary, [TOPIC_COMMAND])

@@ -32,16 +32,8 @@ import numpy as np
 import zenoh
 
 from pathsim.shaper import ShapeDecision, Shaper
-from sdnloop.log.contract import TOPIC_EVENT, flow_topic
-from sdnloop.runtime import (
-    LiveConfig,
-    StopFlag,
-    Usage,
-    check_not_started,
-    fetch_t0,
-    log_source,
-    startup_budget,
-)
+from sdnloop.lifecycle import Lifecycle
+from sdnloop.log.contract import flow_topic
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, flow_of_key, flow_rx_key, flow_tx_all_key, peek_command
 
@@ -55,15 +47,12 @@ def source_name(flows: list[int] | None) -> str:
     return SOURCE if not flows else "-".join([SOURCE, *(str(i) for i in sorted(flows))])
 
 
-def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+def run_pathsim(life: Lifecycle) -> dict:
     """Shape every flow of the scenario until the end of the run; return a summary."""
-    usage = Usage()
-    sc = cfg.scenario
-    t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
-    clock = cfg.clock(t0)
+    cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
-    log = cfg.service_log(session, log_source(source_name(only), cfg), clock)
+    clock, log = life.begin(source=source_name(only))
     lead = sc.run.hop_allowance / cfg.time_scale  # model seconds: the hop to the actuator
     shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]),
                          lead=lead) for i in flows}
@@ -126,12 +115,8 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
             cond.notify()
 
     sub = session.declare_subscriber(flow_tx_all_key(cfg.loop), on_copy)
-    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=list(pubs.values()))
-    if not cfg.options.get("join"):
-        check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"realtime": cfg.options.get("realtime"), "flows": flows,
-                          "delays": [sc.flows[i - 1].delay for i in flows],
-                          "delay_from": "kh", "hop_allowance_s": sc.run.hop_allowance}, t=clock.now())
+    life.started(list(pubs.values()), flows=flows, delays=[sc.flows[i - 1].delay for i in flows],
+                 delay_from="kh", hop_allowance_s=sc.run.hop_allowance)
     end = cfg.end_time
     with cond:
         while not stop.is_set() and clock.now() < end:
@@ -160,10 +145,8 @@ def run_pathsim(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict
     sub.undeclare()
     summary = {**stats, "flows": flows, **_error_stats("release_error", release_err),
                **_error_stats("due_on_arrival_error", due_on_arrival_err),
-               "stopped_early": stop.is_set(), **usage.report()}
-    log.event("stopped", {**summary, "records": log.counts([*shaped_topics, TOPIC_EVENT])})
-    log.close()
-    return summary
+               "stopped_early": stop.is_set()}
+    return life.stopped(summary, shaped_topics)
 
 
 def _error_stats(name: str, errors: list[float]) -> dict[str, float | int | None]:

@@ -26,38 +26,26 @@ import time
 import numpy as np
 import zenoh
 
-from sdnloop.log.contract import TOPIC_EVENT, TOPIC_STATE
+from sdnloop.lifecycle import Lifecycle
+from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant
-from sdnloop.runtime import (
-    LiveConfig,
-    StopFlag,
-    StopRequested,
-    Usage,
-    check_not_started,
-    serve_t0,
-    startup_budget,
-    wait_until,
-)
+from sdnloop.runtime import StopRequested, serve_t0, wait_until
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, apply_key, pack_state, state_key, unpack_apply
 
-SOURCE = "plant"
 
-
-def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
+def run_plant(life: Lifecycle) -> dict:
     """Sample, publish and integrate until ``x_{steps+d}``; return a summary."""
     from controller.discretize import discretize
 
-    usage = Usage()
-    sc = cfg.scenario
+    cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     arr = sc.arrays()
     A_h, B_h = discretize(arr["A"], arr["B"], sc.h)
     rng = np.random.default_rng([cfg.seed, 0])
     plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
-    clock = cfg.clock(t0, spin=False)  # no busy-wait: see the module's docstring
-    log = cfg.service_log(session, SOURCE, clock)
+    clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
     queryable = serve_t0(session, cfg.loop, t0)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}
     lock = threading.Lock()
@@ -85,10 +73,7 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
 
     pub = control_publisher(session, state_key(cfg.loop))
     sub = session.declare_subscriber(apply_key(cfg.loop), on_apply)
-    log.wait_for_recorder(startup_budget(t0, cfg), stop, others=[pub])
-    check_not_started(clock, SOURCE, slack_s=sc.h * cfg.time_scale)
-    log.event("started", {"realtime": cfg.options.get("realtime"), "t0": t0, "steps": cfg.steps},
-              t=clock.now())
+    life.started([pub], t0=t0, steps=cfg.steps)
     last = cfg.steps + sc.d
     stopped_early = False
     try:
@@ -108,9 +93,8 @@ def run_plant(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> dict:
     except StopRequested:
         stopped_early = True
     summary = {"samples": plant.k + 1, "x_final": plant.x.tolist(), **faults,
-               "stopped_early": stopped_early, "t0": t0, **usage.report()}
-    log.event("stopped", {**summary, "records": log.counts([TOPIC_STATE, TOPIC_EVENT])})
-    log.close()
+               "stopped_early": stopped_early, "t0": t0}
     sub.undeclare()
+    summary = life.stopped(summary, [TOPIC_STATE])
     queryable.undeclare()
     return summary

@@ -26,6 +26,7 @@ from pathlib import Path
 import zenoh
 
 from sdnloop.errors import LogError
+from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import (
     RECORD_MODELS,
     TOPIC_EVENT,
@@ -36,7 +37,7 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.realtime import background_priority, foreground_priority
-from sdnloop.runtime import LOG_NICE, LiveConfig, StopFlag, Usage, fetch_t0
+from sdnloop.runtime import LOG_NICE
 from sdnloop.wire import log_all_key
 
 SOURCE = "recorder"
@@ -46,11 +47,11 @@ def default_log_path(loop: str) -> Path:
     return Path("logs") / f"{loop}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
 
-def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Path | None = None, *,
+def run_record(life: Lifecycle, out: Path | None = None, *,
                expect_sources: set[str] | None = None, flush_interval_s: float = 1.0,
                quiet_s: float = 0.5, drain_s: float = 5.0, ready: threading.Event | None = None) -> dict:
     """Record until stopped (or until every source in ``expect_sources`` has stopped)."""
-    usage = Usage()
+    cfg, session, stop = life.cfg, life.session, life.stop
     background_priority(LOG_NICE)  # the writing thread is not on the control path: the loop goes first
     path = Path(out) if out is not None else default_log_path(cfg.loop)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -61,7 +62,7 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
 
     sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)  # early records wait in the inbox
     try:
-        t0 = cfg.t0 if cfg.t0 is not None else fetch_t0(session, cfg.loop, stop)
+        t0 = life.agree_t0()
     except BaseException:
         sub.undeclare()
         raise
@@ -121,4 +122,4 @@ def run_record(cfg: LiveConfig, session: zenoh.Session, stop: StopFlag, out: Pat
         writer.close()
     return {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
             "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
-            "missing_stopped": sorted(started_sources - stopped_sources), **usage.report()}
+            "missing_stopped": sorted(started_sources - stopped_sources), **life.usage.report()}

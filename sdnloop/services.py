@@ -15,14 +15,13 @@ import argparse
 import json
 import os
 import sys
-import time
 
 from sdnloop.cli import Result
 from sdnloop.errors import InputError
+from sdnloop.lifecycle import serve
 from sdnloop.matrices import parse_vector
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
-from sdnloop.realtime import enter_realtime
-from sdnloop.runtime import LiveConfig, StopFlag, StopRequested
+from sdnloop.runtime import LiveConfig, StopFlag
 from sdnloop.scenario import Scenario, load_scenario
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
 
@@ -166,33 +165,8 @@ def _parse_flows(text: str | None, m: int) -> list[int] | None:
 
 
 def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result:
-    """Open the session, run ``body(cfg, session, stop)``, close; the summary is the result.
-
-    A service of the loop itself enters real-time scheduling first (``run.rt_priority``), so the
-    Zenoh threads the session starts, which run its callbacks, inherit it; the recorder does not.
-    """
-    sys.setswitchinterval(2e-4)  # hand the GIL over fast: Zenoh callbacks must not wait 5 ms
-    stop = StopFlag()
-    if name != "record":
-        rt = enter_realtime(cfg.scenario.run.rt_priority)
-        cfg.options["realtime"] = rt.as_dict()
-        notice = rt.notice(name)
-        if notice:
-            print(notice, file=sys.stderr, flush=True)
-    session = open_session(SessionOptions.from_args(args))
-    try:
-        summary = body(cfg, session, stop)
-        time.sleep(0.05)  # let the last BLOCK puts leave before the session goes
-    except StopRequested:  # stopped while waiting for t0: nothing ran, nothing to report
-        summary = {"stopped_early": True, "before_start": True}
-    finally:
-        session.close()
-        stop.ignore_from_now_on()
-    summary = {"service": name, "loop": cfg.loop, **summary}
-    if "realtime" in cfg.options:
-        summary["realtime"] = cfg.options["realtime"]
-    if stop.signal is not None:
-        summary["signal"] = stop.signal
+    """Run ``body(life)`` as service ``name`` (:func:`sdnloop.lifecycle.serve`); its summary is the result."""
+    summary = serve(name, SessionOptions.from_args(args), cfg, body)
     return Result(payload=summary, text=_text(summary))
 
 
@@ -257,9 +231,8 @@ def run_record(args: argparse.Namespace) -> Result:
     if sources and not sources <= set(SERVICES):
         raise InputError(f"--sources: expected names among {', '.join(SERVICES)}, got {args.sources!r}")
 
-    def body(cfg, session, stop):
-        return record(cfg, session, stop, args.out, expect_sources=sources,
-                      flush_interval_s=args.flush_interval)
+    def body(life):
+        return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval)
 
     return _serve("record", args, cfg, body)
 

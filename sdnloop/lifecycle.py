@@ -1,0 +1,123 @@
+"""One lifecycle for every live service of the loop, so each service is only its rule.
+
+Every service of the paper's loop (Fig. 1-2: the plant and its sensor, the decision-maker, the SDN
+flows, the actuator) and the recorder lives the same life:
+
+    serve(name, session_options, cfg, body)   # real-time scheduling, the session, the stop flag
+      body(life):
+        clock, log = life.begin()              # agree on t0 (Section III-A's common time base),
+                                               #   the run's clock, the service's log stream
+        ...declare publishers, subscribers...
+        life.started(others=[...], **detail)   # the recorder and the next service are there, the
+                                               #   run has not begun without us: the 'started' event
+        ...the service's own rule...
+        return life.stopped(summary, topics)   # CPU and memory, the 'stopped' event with the record
+                                               #   counts the recorder checks, the log drained
+
+A service joining a run in progress (``--join``) gets its own log source name and may start after
+``t0``; the recorder uses only :meth:`Lifecycle.agree_t0` and the usage, since it is the log.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from sdnloop.clock import WallClock
+from sdnloop.log.contract import TOPIC_EVENT
+from sdnloop.realtime import enter_realtime
+from sdnloop.runtime import (
+    LiveConfig,
+    ServiceLog,
+    StopFlag,
+    StopRequested,
+    Usage,
+    check_not_started,
+    fetch_t0,
+    log_source,
+    startup_budget,
+)
+from sdnloop.session import SessionOptions, open_session
+
+#: The service that writes the log rather than feeding it: not real-time, no started/stopped events.
+RECORDER = "record"
+
+
+class Lifecycle:
+    """One running service: its configuration, session, stop flag, usage, t0, clock and log stream."""
+
+    def __init__(self, name: str, cfg: LiveConfig, session: zenoh.Session, stop: StopFlag) -> None:
+        self.name = name
+        self.cfg = cfg
+        self.session = session
+        self.stop = stop
+        self.usage = Usage()
+        self.t0: float | None = None
+        self.clock: WallClock | None = None
+        self.log: ServiceLog | None = None
+
+    def agree_t0(self) -> float:
+        """The run's ``t0``: given (``--t0``), or asked of the plant on the start key."""
+        if self.cfg.t0 is not None:
+            return self.cfg.t0
+        return fetch_t0(self.session, self.cfg.loop, self.stop)
+
+    def begin(self, *, t0: float | None = None, source: str | None = None,
+              spin: bool = True) -> tuple[WallClock, ServiceLog]:
+        """Agree on ``t0`` (unless the service chose it: the plant), then build the clock (``spin``:
+        busy-wait before deadlines) and the log stream of ``source`` (default: the service's name)."""
+        self.t0 = self.agree_t0() if t0 is None else t0
+        self.clock = self.cfg.clock(self.t0, spin=spin)
+        self.log = self.cfg.service_log(self.session, log_source(source or self.name, self.cfg), self.clock)
+        return self.clock, self.log
+
+    def started(self, others: list[zenoh.Publisher], **detail) -> None:
+        """Wait (bounded) for the recorder and for a subscriber on each of ``others``; refuse a run
+        that began without us unless joining; record the ``started`` event with ``detail``."""
+        cfg = self.cfg
+        self.log.wait_for_recorder(startup_budget(self.t0, cfg), self.stop, others=others)
+        if not cfg.options.get("join"):
+            check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
+        self.log.event("started", {"realtime": cfg.options.get("realtime"), **detail}, t=self.clock.now())
+
+    def stopped(self, summary: dict, topics: list[str]) -> dict:
+        """The summary with this process's usage; recorded as the ``stopped`` event with the number
+        of records emitted on each of ``topics`` (and events), then the log is drained."""
+        summary = {**summary, **self.usage.report()}
+        self.log.event("stopped", {**summary, "records": self.log.counts([*topics, TOPIC_EVENT])})
+        self.log.close()
+        return summary
+
+
+def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[Lifecycle], dict]) -> dict:
+    """Run ``body`` as service ``name``: its summary, with the loop id and how it ended.
+
+    A service of the loop itself enters real-time scheduling first (``run.rt_priority``), so the
+    Zenoh threads the session starts, which run its callbacks, inherit it; the recorder does not.
+    """
+    sys.setswitchinterval(2e-4)  # hand the GIL over fast: Zenoh callbacks must not wait 5 ms
+    stop = StopFlag()
+    if name != RECORDER:
+        rt = enter_realtime(cfg.scenario.run.rt_priority)
+        cfg.options["realtime"] = rt.as_dict()
+        notice = rt.notice(name)
+        if notice:
+            print(notice, file=sys.stderr, flush=True)
+    session = open_session(options)
+    try:
+        summary = body(Lifecycle(name, cfg, session, stop))
+        time.sleep(0.05)  # let the last BLOCK puts leave before the session goes
+    except StopRequested:  # stopped while waiting for t0: nothing ran, nothing to report
+        summary = {"stopped_early": True, "before_start": True}
+    finally:
+        session.close()
+        stop.ignore_from_now_on()
+    summary = {"service": name, "loop": cfg.loop, **summary}
+    if "realtime" in cfg.options:
+        summary["realtime"] = cfg.options["realtime"]
+    if stop.signal is not None:
+        summary["signal"] = stop.signal
+    return summary
