@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from pathsim.distributions import dropout_probability, parse_delay
+from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper
 
 SPECS = ["exp:rate=0.5", "gamma:shape=2,rate=3", "lognormal:mu=-3,sigma=0.5",
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> dict:
         lambda: [dropout_probability(dists, 0.1) for _ in range(n_eval)]) / n_eval
 
     def shape_all() -> None:
-        s = Shaper(1, parse_delay("exp:rate=100,loss=0.01"), np.random.default_rng(1))
+        s = Shaper(1, KeyedDelays(parse_delay("exp:rate=100,loss=0.01"), 1, 1))
         for k in range(args.copies):
             s.admit(k, k * 0.001)
             s.pop_due(k * 0.001)

@@ -1,8 +1,10 @@
 """The SDN flows as a Zenoh service: copy ``i`` of ``u_k`` leaves flow ``i`` at ``kh + d_k^i``.
 
 Section II: copy ``i`` suffers a random delay ``d_k^i ~ F_i``, independent across packets and
-flows, counted from the sending instant ``kh``. One :class:`pathsim.shaper.Shaper` per flow draws
-it (seeded per flow from the run's seed); the service takes each copy off
+flows, counted from the sending instant ``kh``. One :class:`pathsim.shaper.Shaper` per flow holds
+each copy for it; the delay is a function of the run's seed, the flow and ``k`` alone
+(:class:`pathsim.draws.KeyedDelays`), so junk, duplicates or a restart never shift a genuine copy's
+delay, and ``simulate`` with the same seed draws the same delays. The service takes each copy off
 ``sdnloop/<loop>/flow/<i>/tx`` and puts the same bytes on ``.../flow/<i>/rx`` at
 ``t_in + d_k^i`` with ``t_in = kh``, so the time the sample and the command took to get here
 (the controller's lag) is not added to the emulated delay: a copy whose draw puts it on time is
@@ -31,6 +33,7 @@ import threading
 import numpy as np
 import zenoh
 
+from pathsim.draws import KeyedDelays
 from pathsim.shaper import ShapeDecision, Shaper
 from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import flow_topic
@@ -54,8 +57,8 @@ def run_pathsim(life: Lifecycle) -> dict:
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
     clock, log = life.begin(source=source_name(only))
     lead = sc.run.hop_allowance / cfg.time_scale  # model seconds: the hop to the actuator
-    shapers = {i: Shaper(i, sc.flows[i - 1].distribution, np.random.default_rng([cfg.seed, 1000 + i]),
-                         lead=lead) for i in flows}
+    shapers = {i: Shaper(i, KeyedDelays(sc.flows[i - 1].distribution, cfg.seed, i), lead=lead)
+               for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     cond = threading.Condition()
     held: dict[int, tuple[bytes, float]] = {}  # id(ShapeDecision) -> (the bytes to forward, t_recv)

@@ -1,7 +1,8 @@
 """The per-flow shaper: copy i of u_k sent at t leaves the flow at t + d_k^i, d_k^i ~ F_i (Section II).
 
 Theory of operation (5 lines):
-1. ``admit(k, t_in)`` takes one independent draw from the flow's law (drawn ahead in blocks): i.i.d. delays.
+1. ``admit(k, t_in)`` takes copy ``k``'s delay ``delays(k)``, a function of ``(seed, flow, k)`` alone
+   (:class:`pathsim.draws.KeyedDelays`): i.i.d. across ``k`` and flows, and no other traffic moves it.
 2. A lost copy (draw = inf) is reported and dropped; it is never held, so it is never released.
 3. A kept copy is filed in a heap keyed by (t_out, counter); the counter orders ties by admission (SimPy).
 4. ``pop_due(now)`` returns every copy with t_out - lead <= now, earliest first; ``next_release()`` peeks.
@@ -15,13 +16,8 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-
-import numpy as np
-
-from pathsim.distributions import DelayDistribution
-
-DRAW_BLOCK = 256
 
 
 @dataclass(frozen=True)
@@ -46,19 +42,16 @@ class ShapeDecision:
 
 
 class Shaper:
-    """Delays every copy admitted on one flow by an independent draw from ``dist``."""
+    """Delays every copy admitted on one flow by its own draw ``delays(k)`` (``inf``: lost)."""
 
-    def __init__(self, flow: int, dist: DelayDistribution, rng: np.random.Generator,
-                 lead: float = 0.0) -> None:
+    def __init__(self, flow: int, delays: Callable[[int], float], lead: float = 0.0) -> None:
         if flow < 1:
             raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
         if not (math.isfinite(lead) and lead >= 0):
             raise ValueError(f"lead: expected a finite number >= 0, got {lead!r}")
         self.lead = float(lead)
         self.flow = flow
-        self.dist = dist
-        self._rng = rng
-        self._draws: list[float] = []  # delays drawn ahead in blocks: one numpy call per block, not per copy
+        self.delays = delays
         self._pending: list[tuple[float, int, ShapeDecision]] = []
         self._counter = itertools.count()
         self.admitted = 0
@@ -66,10 +59,8 @@ class Shaper:
         self.released = 0
 
     def admit(self, k: int, t_in: float) -> ShapeDecision:
-        """Draw copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost."""
-        if not self._draws:
-            self._draws = self.dist.sample(self._rng, DRAW_BLOCK)[::-1].tolist()
-        delay = self._draws.pop()
+        """Copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost."""
+        delay = self.delays(k)
         self.admitted += 1
         if math.isinf(delay):
             self.lost += 1

@@ -70,7 +70,7 @@ class RunSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
     steps: int = Field(200, ge=1)
     time_scale: float = Field(0.01, gt=0, description="wall seconds per model second")
-    seed: int = 1
+    seed: int = Field(1, ge=0, description="seeds the delay draws and the plant noise")
     loop: str = Field("loop1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     process_noise: float = Field(0.0, ge=0, description="std of the plant's process noise per sample")
     start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")

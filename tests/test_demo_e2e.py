@@ -108,6 +108,27 @@ def test_dropout_rate_of_the_emulated_network_matches_theory(stable_run):
     assert summary["software_dropouts"] == by_software and summary["software_saves"] == saved
 
 
+def test_every_shaped_delay_is_the_keyed_draw_of_its_seed_flow_and_k(stable_run):
+    """The live shaper's delay for copy (k, i) is D(seed, i, k), what `simulate` draws with the same
+    seed: nothing else that reached the shaper took a draw from it."""
+    from pathsim.draws import KeyedDelays
+
+    out, _, _ = stable_run
+    run = read_run(out)
+    sc = load_scenario(SCENARIO)
+    assert run.meta.seed == 7
+    checked = 0
+    for flow, tl in run.flows().items():
+        draws = KeyedDelays(sc.flows[flow - 1].distribution, 7, flow)
+        for s in tl.records:
+            expected = draws(s.k)
+            assert (s.delay is None) == np.isinf(expected), (flow, s.k)
+            if s.delay is not None:
+                assert s.delay == expected, (flow, s.k)
+            checked += 1
+    assert checked == 2 * 400
+
+
 def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
     out, summary, _ = stable_run
     run = read_run(out)

@@ -68,10 +68,11 @@ def recorded_noise(run, setup) -> np.ndarray:
 
 
 def run_resim(args) -> Result:
+    from pathsim.draws import ReplayedDelays
     from sdnloop.log.reader import read_run
     from sdnloop.offline.loop_setup import loop_setup
     from sdnloop.offline.simulate import write_virtual_log
-    from sdnloop.offline.virtual_loop import ReplayedDelays, ReplayedNoise
+    from sdnloop.offline.virtual_loop import ReplayedNoise
 
     if Path(args.out).resolve() == Path(args.log).resolve():
         raise InputError("--out: must differ from the input log")

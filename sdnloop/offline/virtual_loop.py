@@ -24,6 +24,8 @@ from pydantic import BaseModel
 
 from actuator.deadline import Actuator, Apply
 from controller.policy import PredictorPolicy
+from pathsim.distributions import DelayDistribution
+from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper
 from sdnloop.clock import VirtualClock
 from sdnloop.log.contract import (
@@ -70,32 +72,14 @@ class ReplayedNoise:
         return out
 
 
-class ReplayedDelays:
-    """A delay "distribution" that hands out recorded delays in order (``inf`` for a lost copy).
-
-    Lets ``resim`` drive the unmodified ``Shaper`` with the realisations of a logged run. The shaper
-    may draw ahead in blocks; draws past the recording are lost copies (commands the run never sent).
-    """
-
-    def __init__(self, delays: Sequence[float]) -> None:
-        self._delays = np.asarray(delays, dtype=float)
-        self._next = 0
-
-    def sample(self, rng: np.random.Generator, size: int = 1) -> np.ndarray:
-        out = np.full(int(size), np.inf)
-        chunk = self._delays[self._next:self._next + int(size)]
-        out[: chunk.size] = chunk
-        self._next += int(size)
-        return out
-
-
 def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
                      seed: int, loop: str = "loop1", noise_std: float = 0.0, sink: Sink | None = None,
                      time_scale: float = 1.0, t0_wall: float = 0.0, noise_rng=None) -> VirtualRun:
     """Run ``steps`` periods (samples ``x_0..x_steps``) and return the trace; records go to ``sink``.
 
-    ``dists`` holds one delay distribution per flow (or :class:`ReplayedDelays`). ``seed`` seeds one
-    independent stream per flow and one for the plant's noise (``SeedSequence.spawn``).
+    ``dists`` holds one delay distribution per flow, drawn as the live shaper draws them
+    (:class:`pathsim.draws.KeyedDelays` of ``seed``), or a ``k -> delay`` function per flow
+    (:class:`pathsim.draws.ReplayedDelays`). ``seed`` also seeds the plant's noise.
     Log times are ``t0_wall + t * time_scale`` in Unix nanoseconds, as a live run at that scale.
     ``noise_rng`` replaces the plant's noise generator (``resim`` replays a log's noise with it).
     """
@@ -107,7 +91,8 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     clock = VirtualClock(0.0)
     plant = Plant(A_h, B_h, x0, noise_std, noise_rng or np.random.default_rng(streams[m]))
     policy = PredictorPolicy(A_h, B_h, K, p_model, d)
-    shapers = [Shaper(i + 1, dists[i], np.random.default_rng(streams[i])) for i in range(m)]
+    shapers = [Shaper(i + 1, KeyedDelays(dists[i], seed, i + 1) if isinstance(dists[i], DelayDistribution)
+                      else dists[i]) for i in range(m)]
     # a late_window beyond the horizon: every late copy is classified late, none as a replay
     actuator = Actuator(loop, m, q, d, h, t0=0.0, late_window=steps + d + 1)
     seqs = {name: Sequencer() for name in SOURCES}

@@ -1,0 +1,68 @@
+"""Each copy's delay as a function of the run's seed, its flow and its k: ``d_k^i = D(seed, i, k)``.
+
+Section II: the delays ``d_k^i ~ F_i`` are independent across packets and flows. Drawn in the order
+copies arrive (one stream per flow), any traffic that reaches a shaper (junk, a duplicate, a
+replayed copy) would use up draws and shift the delay of every later genuine copy, and a restarted
+shaper would repeat the run's delays from its first copy on. Instead the delays of flow ``i`` come
+in blocks of ``BLOCK`` consecutive ``k``: block ``b`` is drawn from its own generator, seeded with
+``(seed, STREAM + i, b)`` (numpy's ``SeedSequence``: distinct entropy gives independent streams),
+and ``d_k^i`` is entry ``k mod BLOCK`` of block ``k // BLOCK``. A copy's delay thus depends on
+``(seed, i, k)`` only: drawn once, the same whoever asks, in whatever order, in the live shaper and
+in ``simulate`` alike.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+
+import numpy as np
+
+from pathsim.distributions import DelayDistribution
+from sdnloop.wire import MAX_COUNTER as MAX_K  # the largest k a packet can carry
+
+BLOCK = 256  # delays per generator: one numpy call per BLOCK copies of a flow
+STREAM = 1000  # entropy offset of the flows' streams (the plant's noise uses others)
+CACHED_BLOCKS = 4  # blocks kept per flow: copies of a few hundred consecutive k are in flight at most
+
+
+class KeyedDelays:
+    """The delays of one flow, ``delays(k)``: a pure function of ``(seed, flow, k)``."""
+
+    def __init__(self, dist: DelayDistribution, seed: int, flow: int) -> None:
+        if flow < 1:
+            raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
+        if seed < 0:
+            raise ValueError(f"seed: expected an integer >= 0, got {seed}")
+        self.dist = dist
+        self.seed = int(seed)
+        self.flow = int(flow)
+        self._blocks: OrderedDict[int, list[float]] = OrderedDict()
+
+    def __call__(self, k: int) -> float:
+        """``d_k`` of this flow (``inf``: the copy is lost)."""
+        if not 0 <= k <= MAX_K:
+            raise ValueError(f"k: expected an integer in 0..{MAX_K}, got {k}")
+        b, i = divmod(k, BLOCK)
+        block = self._blocks.get(b)
+        if block is None:
+            rng = np.random.default_rng([self.seed, STREAM + self.flow, b])
+            block = self._blocks[b] = self.dist.sample(rng, BLOCK).tolist()
+            if len(self._blocks) > CACHED_BLOCKS:
+                self._blocks.popitem(last=False)
+        return block[i]
+
+    def first(self, n: int) -> np.ndarray:
+        """``d_0 .. d_{n-1}`` (what a run of ``n`` commands draws on this flow)."""
+        return np.array([self(k) for k in range(n)], dtype=float)
+
+
+class ReplayedDelays:
+    """The delays a logged run drew, ``delays[k]`` (``inf`` past the recording or where it holds none):
+    lets ``resim`` drive the unmodified shaper with a run's realisations."""
+
+    def __init__(self, delays: Sequence[float]) -> None:
+        self._delays = np.asarray(delays, dtype=float)
+
+    def __call__(self, k: int) -> float:
+        return float(self._delays[k]) if 0 <= k < self._delays.size else float("inf")
