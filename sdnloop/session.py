@@ -3,10 +3,12 @@
 The paper's loop (Fig. 1-2) has three parties joined by networks: the sensor/decision-maker, the
 SDN flows and the actuator. Here each is a process with its own Zenoh session. By default a session
 is a *peer* with multicast scouting off: it reaches exactly the endpoints it is given
-(``--listen tcp/127.0.0.1:7447``, ``--connect tcp/127.0.0.1:7448``), so runs on one machine never
-leak onto the LAN. Across hosts, services connect to each other or to a router
-(``sdnloop router --listen tcp/0.0.0.0:7447``); ``--zenoh-config FILE.json5`` supplies anything
-else (TLS, authentication, access control), and the explicit flags are applied on top of it.
+(``--listen tcp/127.0.0.1:7447``, ``--connect tcp/127.0.0.1:7448``), and without ``--listen``, when
+it connects to this host only, it listens on loopback alone (a port the OS picks), so runs on one
+machine never leak onto the LAN.
+Across hosts, services connect to each other or to a router (``sdnloop router --listen
+tcp/0.0.0.0:7447``); ``--zenoh-config FILE.json5`` supplies anything else (TLS, authentication,
+access control), and the explicit flags are applied on top of it.
 
 Control data is published reliably with ``CongestionControl.BLOCK`` (never dropped by a full queue)
 at ``Priority.REAL_TIME``, see :func:`control_publisher`.
@@ -24,6 +26,8 @@ import zenoh
 from sdnloop.errors import InputError
 
 MODES = ("peer", "router", "client")
+#: Where a peer listens when no --listen is given: loopback, a port the OS picks.
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 
 
 @dataclass
@@ -75,6 +79,11 @@ def zenoh_config(opts: SessionOptions) -> zenoh.Config:
             conf.insert_json5("mode", json.dumps(opts.mode))
         if opts.listen:
             conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
+        elif not opts.config_file and opts.mode == "peer" and all(map(_is_loopback, opts.connect)):
+            # Zenoh's own default for a peer is every interface (tcp/[::]:0); a service that only
+            # connects to this host stays reachable from this host alone (gossip then advertises
+            # that). One that connects elsewhere keeps the default: peers there must reach it.
+            conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
         if opts.connect:
             conf.insert_json5("connect/endpoints", json.dumps(opts.connect))
     except Exception as exc:
@@ -104,6 +113,12 @@ def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                      reliability=zenoh.Reliability.RELIABLE, express=False,
                                      priority=zenoh.Priority.REAL_TIME)
+
+
+def _is_loopback(ep: str) -> bool:
+    """``tcp/127.0.0.1:7447``, ``tcp/localhost:7447``, ``tcp/[::1]:7447`` and the like."""
+    host = str(ep).partition("/")[2].rpartition(":")[0].strip("[]")
+    return host.startswith("127.") or host in ("localhost", "::1")
 
 
 def _check_endpoint(ep: str) -> None:

@@ -26,6 +26,48 @@ def test_default_config_is_a_peer_without_multicast_and_with_the_given_endpoints
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7002"]
 
 
+def _listening_addresses(pid: int) -> set[str]:
+    """The local addresses the process ``pid`` has TCP sockets listening on (from /proc)."""
+    import os
+
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        target = os.readlink(f"/proc/{pid}/fd/{fd}") if os.path.islink(f"/proc/{pid}/fd/{fd}") else ""
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = set()
+    for table in ("tcp", "tcp6"):
+        with open(f"/proc/{pid}/net/{table}") as fh:
+            for line in list(fh)[1:]:
+                cols = line.split()
+                if cols[3] == "0A" and cols[9] in inodes:  # state LISTEN, one of ours
+                    found.add(cols[1].split(":")[0])  # hex: 0100007F is 127.0.0.1
+    return found
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/net/tcp"), reason="reads /proc (Linux)")
+def test_a_peer_given_only_connect_listens_on_loopback_alone():
+    """Zenoh's own default would be every interface: a service started with only --connect to this
+    host must not be reachable from the LAN (its gossip then advertises loopback only)."""
+    import os
+
+    for local in (["tcp/127.0.0.1:7002"], ["tcp/localhost:7002", "tcp/[::1]:7003"], []):
+        conf = zenoh_config(SessionOptions(connect=local))
+        assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"], local
+    # connecting to another host (or namespace): peers there must reach it, Zenoh's default stays
+    remote = zenoh_config(SessionOptions(connect=["tcp/10.1.2.3:7447"])).get_json("listen/endpoints")
+    assert json.loads(remote) != ["tcp/127.0.0.1:0"]
+    assert json.loads(zenoh_config(SessionOptions(mode="router")).get_json("listen/endpoints")) != \
+        ["tcp/127.0.0.1:0"]  # a router is for other hosts: it keeps Zenoh's default or its --listen
+    before = _listening_addresses(os.getpid())
+    s = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{free_port()}"]))
+    try:
+        new = _listening_addresses(os.getpid()) - before
+        assert new == {"0100007F"}, new  # 127.0.0.1, little-endian hex, and nothing else
+    finally:
+        s.close()
+
+
 def test_a_config_file_keeps_its_settings_and_the_flags_go_on_top(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text('{ mode: "client", scouting: { multicast: { enabled: false } }, '
