@@ -27,7 +27,7 @@ from sdnloop.log.contract import TOPIC_COMMAND
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import LiveConfig
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_tx_key, pack_command, state_key, unpack_state
+from sdnloop.wire import WireError, flow_tx_key, pack_command, state_key, unpack_state, verify_bytes
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,7 @@ def run_controller(life: Lifecycle) -> dict:
     K = law.K
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     clock, log = life.begin()
+    key = life.run_key
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
     lock = threading.Lock()
     done = threading.Event()
@@ -71,14 +72,19 @@ def run_controller(life: Lifecycle) -> dict:
 
     def on_state(sample: zenoh.Sample) -> None:
         try:
-            loop, k, _, _, x, _ = unpack_state(sample.payload.to_bytes(), sc.n)
+            loop, k, _, _, x, mac, signed = unpack_state(sample.payload.to_bytes(), sc.n)
         except WireError as exc:
             stats["bad_state"] += 1
             log.event("bad_state", str(exc))
             return
+        if key is not None and not verify_bytes(signed, mac, key):  # only the plant's samples count
+            stats["bad_state"] += 1
+            log.event("bad_state", {"k": k, "reason": "unsigned" if mac is None else "bad_mac"})
+            return
         if loop != cfg.loop or k >= cfg.steps:
-            if k >= cfg.steps:
-                done.set()
+            # not answered: x_steps .. x_{steps+d} are the plant's last samples, for the record. Nor
+            # does it end the run here: a forged sample with a huge k would stop the controller; the
+            # answer to k = steps - 1, or the end of the run by the clock, ends it.
             return
         with lock:
             try:
@@ -90,7 +96,7 @@ def run_controller(life: Lifecycle) -> dict:
             t_send = clock.now()
             u_list = u.tolist()
             try:
-                payloads = [pack_command(cfg.loop, k, i, seq[0] + i - 1, t_send, u_list, cfg.key)
+                payloads = [pack_command(cfg.loop, k, i, seq[0] + i - 1, t_send, u_list, key)
                             for i in range(1, len(pubs) + 1)]
             except WireError as exc:  # u is not finite: the loop has diverged beyond floats
                 log.event("non_finite_command", {"k": k, "error": str(exc)})

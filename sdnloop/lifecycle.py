@@ -6,7 +6,7 @@ flows, the actuator) and the recorder lives the same life:
     serve(name, session_options, cfg, body)   # real-time scheduling, the session, the stop flag
       body(life):
         clock, log = life.begin()              # agree on t0 (Section III-A's common time base),
-                                               #   the run's clock, the service's log stream
+                                               #   the run's packet key, clock and log stream
         ...declare publishers, subscribers...
         life.started(others=[...], **detail)   # the recorder and the next service are there, the
                                                #   run has not begun without us: the 'started' event
@@ -41,6 +41,7 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import SessionOptions, open_session
+from sdnloop.wire import run_key
 
 #: The service that writes the log rather than feeding it: not real-time, no started/stopped events.
 RECORDER = "record"
@@ -56,6 +57,7 @@ class Lifecycle:
         self.stop = stop
         self.usage = Usage()
         self.t0: float | None = None
+        self.run_key: bytes | None = None  # what this run's packets are signed with (None: no auth)
         self.clock: WallClock | None = None
         self.log: ServiceLog | None = None
 
@@ -63,13 +65,16 @@ class Lifecycle:
         """The run's ``t0``: given (``--t0``), or asked of the plant on the start key."""
         if self.cfg.t0 is not None:
             return self.cfg.t0
-        return fetch_t0(self.session, self.cfg.loop, self.stop)
+        return fetch_t0(self.session, self.cfg.loop, self.stop, self.cfg.key)
 
     def begin(self, *, t0: float | None = None, source: str | None = None,
               spin: bool = True) -> tuple[WallClock, ServiceLog]:
-        """Agree on ``t0`` (unless the service chose it: the plant), then build the clock (``spin``:
-        busy-wait before deadlines) and the log stream of ``source`` (default: the service's name)."""
+        """Agree on ``t0`` (unless the service chose it: the plant), derive the run's packet key from
+        it, then build the clock (``spin``: busy-wait before deadlines) and the log stream of
+        ``source`` (default: the service's name)."""
         self.t0 = self.agree_t0() if t0 is None else t0
+        if self.cfg.key is not None:
+            self.run_key = run_key(self.cfg.key, self.cfg.loop, self.t0)
         self.clock = self.cfg.clock(self.t0, spin=spin)
         self.log = self.cfg.service_log(self.session, log_source(source or self.name, self.cfg), self.clock)
         return self.clock, self.log

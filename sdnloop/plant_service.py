@@ -31,7 +31,7 @@ from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant
 from sdnloop.runtime import StopRequested, serve_t0, wait_until
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, apply_key, pack_state, state_key, unpack_apply
+from sdnloop.wire import WireError, apply_key, pack_state, state_key, unpack_apply, verify_bytes
 
 
 def run_plant(life: Lifecycle) -> dict:
@@ -46,15 +46,17 @@ def run_plant(life: Lifecycle) -> dict:
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
-    queryable = serve_t0(session, cfg.loop, t0)  # for services started without --t0
+    queryable = serve_t0(session, cfg.loop, t0, cfg.key)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}
     lock = threading.Lock()
     faults = {"bad_apply": 0, "apply_missing": 0, "apply_late": 0}
     last_j = [0]
 
+    key = life.run_key
+
     def on_apply(sample: zenoh.Sample) -> None:
         try:
-            loop, k, _, _, t_applied, _, _, u, _ = unpack_apply(sample.payload.to_bytes(), sc.q)
+            loop, k, _, _, t_applied, _, _, u, mac, signed = unpack_apply(sample.payload.to_bytes(), sc.q)
         except WireError as exc:
             faults["bad_apply"] += 1
             log.event("bad_apply", str(exc))
@@ -62,6 +64,10 @@ def run_plant(life: Lifecycle) -> dict:
         if loop != cfg.loop:
             faults["bad_apply"] += 1
             log.event("bad_apply", f"loop {loop!r}, expected {cfg.loop!r}")
+            return
+        if key is not None and not verify_bytes(signed, mac, key):  # only the actuator moves the plant
+            faults["bad_apply"] += 1
+            log.event("bad_apply", {"k": k, "reason": "unsigned" if mac is None else "bad_mac"})
             return
         j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
         with lock:
@@ -88,7 +94,7 @@ def run_plant(life: Lifecycle) -> dict:
                     log.event("apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
                 plant.step(v)
             x = [float(c) for c in plant.x]
-            pub.put(pack_state(cfg.loop, j, j, j * sc.h, x))
+            pub.put(pack_state(cfg.loop, j, j, j * sc.h, x, key))
             log.emit(TOPIC_STATE, k=j, t=j * sc.h, x=x)
     except StopRequested:
         stopped_early = True

@@ -36,7 +36,7 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import background_priority
 from sdnloop.scenario import Scenario
-from sdnloop.wire import log_key, start_key
+from sdnloop.wire import WireError, log_key, pack_start, start_key, unpack_start, verify_bytes
 
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
@@ -275,9 +275,10 @@ def wait_until(clock: WallClock, t_model: float, stop: StopFlag, spin_margin_s: 
         stop.wait(min(remaining - spin_margin_s, 0.1))
 
 
-def serve_t0(session: zenoh.Session, loop: str, t0: float) -> zenoh.Queryable:
-    """Answer queries on the start key with ``{"t0": ...}`` (the plant does this)."""
-    payload = json.dumps({"t0": t0})
+def serve_t0(session: zenoh.Session, loop: str, t0: float, key: bytes | None = None) -> zenoh.Queryable:
+    """Answer queries on the start key with the run's ``t0``, signed with the control ``key``
+    (:func:`sdnloop.wire.pack_start`; the plant does this)."""
+    payload = pack_start(loop, t0, key)
 
     def reply(query: zenoh.Query) -> None:
         query.reply(query.key_expr, payload)
@@ -285,21 +286,35 @@ def serve_t0(session: zenoh.Session, loop: str, t0: float) -> zenoh.Queryable:
     return session.declare_queryable(start_key(loop), reply)
 
 
-def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, timeout_s: float = 60.0) -> float:
-    """Ask the start key for the run's ``t0`` until someone answers (bounded by ``timeout_s``)."""
+def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, key: bytes | None = None,
+             timeout_s: float = 60.0) -> float:
+    """Ask the start key for the run's ``t0`` until an answer for ``loop`` verifies under ``key``
+    (any answer for ``loop`` when ``key`` is None), bounded by ``timeout_s``. An answer that does not
+    verify is ignored: anyone who reaches the bus can answer a query."""
     end = time.monotonic() + timeout_s
+    refused = 0
     while time.monotonic() < end and not stop.is_set():
-        for reply in session.get(start_key(loop), timeout=1.0):
-            if reply.ok is not None:
-                try:
-                    return float(json.loads(reply.ok.payload.to_string())["t0"])
-                except (ValueError, KeyError, TypeError):
-                    continue
+        # every queryable on the key, every reply: with Zenoh's defaults one nearest queryable answers
+        # and replies on one key are consolidated, so an impostor's answer could hide the plant's
+        for reply in session.get(start_key(loop), timeout=1.0, target=zenoh.QueryTarget.ALL,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None:
+                continue
+            try:
+                got_loop, t0, mac, signed = unpack_start(reply.ok.payload.to_bytes())
+            except WireError:
+                refused += 1
+                continue
+            if got_loop != loop or (key is not None and not verify_bytes(signed, mac, key)):
+                refused += 1
+                continue
+            return t0
         stop.wait(0.1)
     if stop.is_set():
         raise StopRequested("stop requested")
+    why = f" ({refused} answers were not a signed start answer for this loop)" if refused else ""
     raise InputError(f"--t0: not given and no plant answered on {start_key(loop)} "
-                     f"within {timeout_s:g} s")
+                     f"within {timeout_s:g} s{why}")
 
 
 def check_not_started(clock: WallClock, service: str, slack_s: float = 0.0) -> None:

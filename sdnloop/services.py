@@ -59,7 +59,7 @@ def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("authentication of the control path")
     g.add_argument("--key", metavar="SOURCE",
                    help="HMAC-SHA256 key: a file, or env:NAME (default: $SDNLOOP_HMAC_KEY)")
-    g.add_argument("--no-auth", action="store_true", help="send/accept unsigned commands")
+    g.add_argument("--no-auth", action="store_true", help="send and accept unsigned packets")
 
 
 def _add_join_argument(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +70,7 @@ def _add_join_argument(parser: argparse.ArgumentParser) -> None:
 def configure_plant(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     _add_loop_service_arguments(parser, spin=False)
+    _add_auth_arguments(parser)
     parser.add_argument("--start-delay", type=float, metavar="S",
                         help="without --t0: wall seconds from now to t0 (default: run.start_delay)")
 
@@ -179,6 +180,7 @@ def run_plant(args: argparse.Namespace) -> Result:
     from sdnloop.plant_service import run_plant as body
 
     cfg = live_config(args)
+    cfg.key = resolve_key(args, cfg.scenario)
     if args.start_delay is not None:
         if not args.start_delay >= 0:
             raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay!r}")

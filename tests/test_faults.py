@@ -36,7 +36,16 @@ from sdnloop.log.reader import read_run
 from sdnloop.offline.check import clopper_pearson
 from sdnloop.scenario import RunSettings
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import CommandCopy, decode_command, encode, flow_rx_key, sign, verify
+from sdnloop.wire import (
+    CommandCopy,
+    decode_command,
+    encode,
+    flow_rx_key,
+    run_key,
+    sign,
+    unpack_start,
+    verify,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "5a" * 32
@@ -139,7 +148,7 @@ class LiveLoop:
             while time.monotonic() < end:
                 for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0):
                     if reply.ok is not None:
-                        return float(json.loads(reply.ok.payload.to_string())["t0"])
+                        return unpack_start(reply.ok.payload.to_bytes())[1]
                 time.sleep(0.1)
         pytest.fail("the plant did not answer with t0")
 
@@ -475,10 +484,11 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
     loop.start_all()
     captured: list[bytes] = []
     injected: dict[str, list[int]] = {"unsigned": [], "bad_mac": [], "duplicate": [], "decided": []}
+    genuine_key = run_key(KEY.encode(), loop.loop, loop.t0)  # what this run's packets are signed with
     with loop.session() as s:
         def capture(sample: zenoh.Sample) -> None:  # genuine copies only (not our own forgeries)
             data = sample.payload.to_bytes()
-            if verify(decode_command(data), KEY.encode()):
+            if verify(decode_command(data), genuine_key):
                 captured.append(data)
 
         sub = s.declare_subscriber(f"sdnloop/{loop.loop}/flow/*/rx", capture)

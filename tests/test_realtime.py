@@ -78,7 +78,7 @@ def _wait_for_threads(pid: int, timeout_s: float = 30.0) -> dict[str, tuple[str,
 def _plant(*extra: str, prefix: list[str] | None = None) -> subprocess.Popen:
     """A plant waiting for its recorder (it never comes): it sits in its start-up with its threads up."""
     cmd = [*(prefix or []), sys.executable, "-m", "sdnloop.cli", "plant", "--json",
-           "--scenario", str(SCENARIO), "--start-delay", "20",
+           "--scenario", str(SCENARIO), "--start-delay", "20", "--no-auth",
            "--listen", f"tcp/127.0.0.1:{free_port()}", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
 

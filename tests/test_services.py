@@ -23,7 +23,21 @@ import zenoh
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import RunSettings
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import CommandCopy, encode, flow_rx_key, sign
+from sdnloop.wire import (
+    CommandCopy,
+    apply_key,
+    encode,
+    flow_rx_key,
+    flow_tx_key,
+    pack_apply,
+    pack_start,
+    pack_state,
+    peek_command,
+    run_key,
+    sign,
+    start_key,
+    state_key,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "examples" / "paper-stable.toml"
@@ -213,16 +227,19 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(max(0.0, t0 - time.time()) + 0.5)  # model time ~ 25: k = 0..22 decided
 
-        def signed(k, flow=1, loop="loop1", u=0.1):
+        this_run = run_key(KEY.encode(), "loop1", t0)  # the key this run's packets are signed with
+
+        def signed(k, flow=1, loop="loop1", u=0.1, key=this_run):
             c = CommandCopy(loop=loop, k=k, flow=flow, seq=k, t_send=float(k), u=[u])
-            return encode(sign(c, KEY.encode()))
+            return encode(sign(c, key))
 
         model_now = (time.time() - t0) / ts
         k_next = int(model_now) + 1  # sent "now": its deadline k+2 is ahead
         junk = [b"not json", b'{"loop": "loop1"}', b"\xff" * 10,
                 encode(CommandCopy(loop="loop1", k=k_next, flow=1, seq=0, t_send=float(k_next), u=[0.1])),
                 signed(k_next, loop="other"), signed(k_next, u=0.2)[:-5] + b'"}',
-                signed(1)]  # k = 1 was decided long ago: a late copy (inside the window)
+                signed(1),  # k = 1 was decided long ago: a late copy (inside the window)
+                signed(k_next, key=KEY.encode())]  # signed, but not with this run's key: another run's
         for payload in junk:
             pub.put(payload)
         pub.put(signed(k_next))  # the one good copy
@@ -232,6 +249,7 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
         counts = summary["counts"]
         assert counts["malformed"] >= 3 and counts["unsigned"] == 1 and counts["wrong_loop"] == 1
         assert counts["duplicate"] == 1 and counts["first"] == 1 and counts["late"] == 1
+        assert counts["bad_mac"] == 1
         assert summary["decided"] == 60
         code, _, err = finish(rec, timeout_s=30)
         assert code == 0, err
@@ -249,6 +267,97 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
     assert sorted(applies) == list(range(60))
     assert applies[k_next].applied and applies[k_next].u == [0.1] and applies[k_next].flow == 1
     assert sum(a.applied for a in applies.values()) == 1  # nothing else drove the plant
+
+
+def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path):
+    """A sample stamped past the last command (here from a compromised sensor, signed) is not
+    answered, and it does not end the controller: every genuine sample after it is still answered."""
+    steps, ts = 20, 0.02
+    t0 = time.time() + 4.0
+    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--t0", repr(t0)]
+    rec, rport = start("record", *common, "--out", str(tmp_path / "c.mcap"), "--sources", "controller")
+    wait_listening(rec, rport)
+    ctl, cport = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}")
+    wait_listening(ctl, cport)
+    session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{cport}"]))
+    answered: list[int] = []
+    try:
+        sub = session.declare_subscriber(flow_tx_key("loop1", 1),
+                                         lambda s: answered.append(peek_command(s.payload.to_bytes())[0]))
+        pub = session.declare_publisher(state_key("loop1"), congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(max(0.0, t0 - time.time()) + 0.2)
+        key = run_key(KEY.encode(), "loop1", t0)  # the test is the plant: it holds the run's key
+        for k in (2**53, steps, 10**6):  # beyond the run: what a forger (or the plant's last) sends
+            pub.put(pack_state("loop1", k, k, float(k), [1.0], key))
+        for k in range(steps):
+            pub.put(pack_state("loop1", k, k, float(k), [1.0], key))
+            time.sleep(0.005)
+        code, summary, err = finish(ctl, timeout_s=30)
+        assert code == 0, err
+        assert summary["commands"] == steps and not summary["stopped_early"]
+        assert sorted(answered) == list(range(steps))
+        sub.undeclare()
+    finally:
+        session.close()
+        for p in (ctl, rec):
+            if p.poll() is None:
+                p.kill()
+        finish(rec, timeout_s=30)
+
+
+def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
+    """An outsider on the bus without the run's key: its samples are not answered, its applies do not
+    move the plant, its start answers (unsigned, or signed with another key, and in the past) do not
+    set anyone's t0. Every forgery is counted; the plant follows only what it was really given."""
+    steps, ts = 30, 0.02
+    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts)]
+    rec, rport = start("record", *common, "--out", str(tmp_path / "f.mcap"), "--sources", "plant,controller")
+    wait_listening(rec, rport)
+    outsider = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"]))
+    procs = [rec]
+    try:
+        def fake_start(query: zenoh.Query) -> None:  # answers first, with a t0 long gone
+            query.reply(query.key_expr, pack_start("loop1", time.time() - 100.0))
+            query.reply(query.key_expr, pack_start("loop1", time.time() - 50.0, b"another key"))
+
+        fakes = outsider.declare_queryable(start_key("loop1"), fake_start)
+        plant, pport = start("plant", *common, "--start-delay", "4", "--connect", f"tcp/127.0.0.1:{rport}")
+        procs.append(plant)
+        wait_listening(plant, pport)
+        ctl, cport = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}",
+                           "--connect", f"tcp/127.0.0.1:{pport}")  # t0 from the start key
+        procs.append(ctl)
+        wait_listening(ctl, cport)
+        block = zenoh.CongestionControl.BLOCK
+        states = outsider.declare_publisher(state_key("loop1"), congestion_control=block)
+        applies = outsider.declare_publisher(apply_key("loop1"), congestion_control=block)
+        time.sleep(2.0)
+        forged = 0
+        for k in range(steps):
+            for key in (None, KEY.encode()):  # unsigned, and signed with the key but not this run's
+                states.put(pack_state("loop1", k, k, float(k), [50.0], key))
+                applies.put(pack_apply("loop1", k, k, float(k + 2), float(k + 2), True, 1, [7.0], key))
+                forged += 1
+        code, plant_summary, err = finish(plant, timeout_s=40)
+        assert code == 0, err
+        code, ctl_summary, err = finish(ctl, timeout_s=40)
+        assert code == 0, err
+        assert ctl_summary["commands"] == steps and ctl_summary["bad_state"] == forged
+        assert plant_summary["bad_apply"] == forged
+        fakes.undeclare()
+    finally:
+        outsider.close()
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        finish(rec, timeout_s=30)
+    run = read_run(tmp_path / "f.mcap")
+    # no actuator ran: every input the plant integrated was zero, so x_k = A_h^k x_0 exactly
+    a_h = float(np.exp(0.25))
+    xs = {r.k: r.x[0] for r in run.records("/plant/state")}
+    assert all(xs[k] == pytest.approx(2.0 * a_h**k, rel=1e-9) for k in range(steps))
+    # and the controller answered the plant's own samples only
+    assert sorted(c.k for c in run.records("/controller/command")) == list(range(steps))
 
 
 def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scenario():
@@ -281,7 +390,7 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--seed", "2"]
     extra = {"record": ["--out", str(out), "--sources", "plant,pathsim,actuator"],
              "controller": ["--no-auth"], "actuator": ["--no-auth"], "pathsim": [],
-             "plant": ["--start-delay", "2"]}
+             "plant": ["--no-auth", "--start-delay", "2"]}
     launcher = Launcher(common, extra)
     try:
         launcher.start_all()

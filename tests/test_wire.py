@@ -29,11 +29,18 @@ from sdnloop.wire import (
     log_all_key,
     log_key,
     mac_message,
+    pack_apply,
     pack_command,
+    pack_start,
     pack_state,
+    run_key,
     sign,
     state_key,
+    unpack_apply,
+    unpack_start,
+    unpack_state,
     verify,
+    verify_bytes,
 )
 
 KEY = b"0123456789abcdef0123456789abcdef"
@@ -303,3 +310,43 @@ def test_the_shapers_peek_reads_k_and_t_send_and_names_what_is_wrong():
         with pytest.raises(WireError) as info:
             peek_command(payload)
         assert info.value.reason == reason, payload
+
+
+def test_state_and_apply_packets_are_signed_and_verified_over_their_own_bytes():
+    key = run_key(KEY, "loop1", 1.7e9)
+    for raw, unpack in ((pack_state("loop1", 3, 3, 3.0, [1.5], key), unpack_state),
+                        (pack_apply("loop1", 3, 3, 5.0, 5.0001, True, 2, [-0.5], key), unpack_apply)):
+        *_, mac, signed = unpack(raw)
+        assert signed == raw[:-32] and verify_bytes(signed, mac, key)
+        assert not verify_bytes(signed, mac, KEY)  # the control key itself is not the run's key
+        flipped = bytearray(raw)
+        flipped[-40] ^= 1  # a bit of the vector
+        *_, mac2, signed2 = unpack(bytes(flipped))
+        assert not verify_bytes(signed2, mac2, key)
+
+
+def test_the_run_key_binds_packets_to_their_run_and_loop():
+    """A packet signed in one run (t0) or for one loop does not verify in another."""
+    base = run_key(KEY, "loop1", 1_700_000_000.0)
+    assert len(base) == 32
+    assert base != run_key(KEY, "loop1", 1_700_000_000.001) != run_key(KEY, "loop2", 1_700_000_000.0)
+    assert base == run_key(KEY, "loop1", 1_700_000_000.0)
+    raw = pack_state("loop1", 0, 0, 0.0, [2.0], base)
+    *_, mac, signed = unpack_state(raw)
+    assert verify_bytes(signed, mac, base)
+    assert not verify_bytes(signed, mac, run_key(KEY, "loop1", 1_700_000_001.0))
+
+
+def test_start_answer_round_trip_signed_and_unsigned():
+    raw = pack_start("loop1", 1_700_000_000.25, KEY)
+    loop, t0, mac, signed = unpack_start(raw)
+    assert (loop, t0) == ("loop1", 1_700_000_000.25) and verify_bytes(signed, mac, KEY)
+    assert unpack_start(pack_start("loop1", 5.0))[2] is None
+    for bad, reason in ((raw[:-1], "truncated"), (raw + b"x", "trailing_bytes"),
+                        (pack_state("loop1", 0, 0, 0.0, [1.0]), "wrong_kind")):
+        with pytest.raises(WireError) as exc:
+            unpack_start(bad)
+        assert exc.value.reason == reason
+    for t0 in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(WireError):
+            pack_start("loop1", t0)

@@ -2,7 +2,16 @@
 (:mod:`.packets`), and how packets are authenticated (:mod:`.auth`). Log records are not wire
 packets: their contract is :mod:`sdnloop.log.contract`."""
 
-from sdnloop.wire.auth import KEY_ENV_VAR, check_key, compute_mac, load_key, sign, verify, verify_bytes
+from sdnloop.wire.auth import (
+    KEY_ENV_VAR,
+    check_key,
+    compute_mac,
+    load_key,
+    run_key,
+    sign,
+    verify,
+    verify_bytes,
+)
 from sdnloop.wire.keys import (
     LOOP_ID_PATTERN,
     apply_key,
@@ -35,10 +44,12 @@ from sdnloop.wire.packets import (
     mac_message,
     pack_apply,
     pack_command,
+    pack_start,
     pack_state,
     peek_command,
     unpack_apply,
     unpack_command,
+    unpack_start,
     unpack_state,
 )
 
@@ -47,7 +58,7 @@ __all__ = [
     "MAX_VECTOR_LENGTH", "REASONS", "ApplyPacket", "CommandCopy", "StateSample", "WireError", "apply_key",
     "check_key", "check_loop", "compute_mac", "decode_apply", "decode_command", "decode_state", "encode",
     "flow_of_key", "flow_rx_all_key", "flow_rx_key", "flow_tx_all_key", "flow_tx_key", "load_key",
-    "log_all_key", "log_key", "mac_message", "pack_apply", "pack_command", "pack_state", "peek_command",
-    "sign", "start_key", "state_key", "unpack_apply", "unpack_command", "unpack_state", "verify",
-    "verify_bytes",
+    "log_all_key", "log_key", "mac_message", "pack_apply", "pack_command", "pack_start", "pack_state",
+    "peek_command", "run_key", "sign", "start_key", "state_key", "unpack_apply", "unpack_command",
+    "unpack_start", "unpack_state", "verify", "verify_bytes",
 ]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hmac
 import os
+import struct
 from pathlib import Path
 
 from sdnloop.errors import InputError
@@ -45,6 +46,15 @@ def verify(copy: CommandCopy, key: bytes) -> bool:
 def verify_bytes(signed: bytes, mac: bytes | None, key: bytes) -> bool:
     """True iff ``mac`` is the HMAC of ``signed`` under ``key`` (the services' path: no model)."""
     return mac is not None and hmac.compare_digest(hmac.digest(key, signed, "sha256"), mac)
+
+
+def run_key(key: bytes, loop: str, t0: float) -> bytes:
+    """The key one run's state, command and apply packets are signed with:
+    ``HMAC-SHA256(key, "sdnloop run" | loop | t0)``. Binding every packet to its run this way costs
+    nothing per packet, and a packet recorded in another run (another ``t0``) or for another loop
+    does not verify in this one, however well it was signed there."""
+    context = b"sdnloop run\0" + loop.encode("ascii") + b"\0" + struct.pack(">d", t0)
+    return hmac.digest(check_key(key), context, "sha256")
 
 
 def load_key(source: str | os.PathLike[str] | None = None) -> bytes:

@@ -7,7 +7,8 @@ applies the first copy that arrived by ``kh + dh`` (or zero) and tells the plant
 - :class:`StateSample` ``(loop, k, seq, t, x)``: plant -> controller;
 - :class:`CommandCopy` ``(loop, k, flow, seq, t_send, u)``: controller -> shaper -> actuator (the
   shaper forwards the same bytes);
-- :class:`ApplyPacket` ``(loop, k, seq, t_deadline, t_applied, applied, flow, u)``: actuator -> plant.
+- :class:`ApplyPacket` ``(loop, k, seq, t_deadline, t_applied, applied, flow, u)``: actuator -> plant;
+- the start answer ``(loop, t0)``: plant -> a service asking for the run's ``t0``.
 
 Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-endian::
 
@@ -16,8 +17,13 @@ Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-end
     command  kind 2:  u64 k | u16 flow | u64 seq | f64 t_send | u16 q | f64 u[q]
     apply    kind 3:  u64 k | u64 seq | f64 t_deadline | f64 t_applied | u8 applied | u16 flow (0: none)
                       | u16 q | f64 u[q]
+    start    kind 4:  f64 t0
     mac      32 bytes, HMAC-SHA256 under the key ``key_id`` of everything before it; present
              exactly when key_id != 0 (0: unsigned)
+
+State, command and apply packets are signed with the run's key (:func:`sdnloop.wire.auth.run_key`,
+derived from the control key and the run's ``t0``), so a packet of another run does not verify;
+the start answer, which a service needs before it knows ``t0``, with the control key itself.
 
 so a packet is authenticated in one HMAC call over its own bytes, the MAC covers every field a
 consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
@@ -42,8 +48,8 @@ from sdnloop.wire.keys import LOOP_ID_PATTERN, check_loop
 
 MAGIC = b"SL"
 VERSION = 1
-KIND_STATE, KIND_COMMAND, KIND_APPLY = 1, 2, 3
-KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply"}
+KIND_STATE, KIND_COMMAND, KIND_APPLY, KIND_START = 1, 2, 3, 4
+KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply", KIND_START: "start"}
 #: key_id of a packet signed with the control path's one key (0: unsigned).
 CONTROL_KEY_ID = 1
 MAC_BYTES = 32
@@ -62,6 +68,7 @@ _HEAD = struct.Struct(">2sBBBB")
 _STATE = struct.Struct(">QQdH")
 _COMMAND = struct.Struct(">QHQdH")
 _APPLY = struct.Struct(">QQddBHH")
+_START = struct.Struct(">d")
 
 
 class WireError(SdnloopError, ValueError):
@@ -170,6 +177,14 @@ def pack_apply(loop: str, k: int, seq: int, t_deadline: float, t_applied: float,
     return _finish(body, key)
 
 
+def pack_start(loop: str, t0: float, key: bytes | None = None) -> bytes:
+    """The answer on the start key: the run's ``t0`` (Unix seconds), signed when ``key`` is set."""
+    if not (math.isfinite(t0) and t0 > 0):
+        raise WireError("non_finite", f"t0: expected Unix seconds > 0, got {t0!r}")
+    head = _loop_head(loop, KIND_START, CONTROL_KEY_ID if key is not None else 0)
+    return _finish(head + _START.pack(t0), key)
+
+
 # -- unpacking ---------------------------------------------------------------------------------------
 
 def as_bytes(payload: Any) -> bytes:
@@ -243,8 +258,8 @@ def _time(name: str, value: float) -> None:
 
 
 def unpack_state(payload: Any, n: int | None = None):
-    """``(loop, k, seq, t, x, mac)`` of a state packet (``mac`` None if unsigned); ``n``, if given,
-    is the required length of ``x``."""
+    """``(loop, k, seq, t, x, mac, signed)`` of a state packet (``mac`` None if unsigned, ``signed``
+    the bytes it covers); ``n``, if given, is the required length of ``x``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_STATE)
     if len(raw) < off + _STATE.size:
@@ -252,7 +267,7 @@ def unpack_state(payload: Any, n: int | None = None):
     k, seq, t, size = _STATE.unpack_from(raw, off)
     _counter("k", k), _counter("seq", seq), _time("t", t)
     x, mac = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
-    return loop, k, seq, t, x, mac
+    return loop, k, seq, t, x, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
 
 
 def unpack_command(payload: Any, q: int | None = None):
@@ -271,8 +286,8 @@ def unpack_command(payload: Any, q: int | None = None):
 
 
 def unpack_apply(payload: Any, q: int | None = None):
-    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, mac)`` of an apply packet; ``q``, if
-    given, is the required length of ``u``."""
+    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, mac, signed)`` of an apply packet;
+    ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_APPLY)
     if len(raw) < off + _APPLY.size:
@@ -285,7 +300,23 @@ def unpack_apply(payload: Any, q: int | None = None):
         raise WireError("out_of_range", f"applied={applied} with flow={flow}: an applied input names "
                                         "its flow, a dropout none")
     u, mac = _vector_at(raw, off + _APPLY.size, size, "u", key_id, q)
-    return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, mac
+    return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, mac, \
+        (raw[:-MAC_BYTES] if mac is not None else raw)
+
+
+def unpack_start(payload: Any) -> tuple[str, float, bytes | None, bytes]:
+    """``(loop, t0, mac, signed)`` of a start answer."""
+    raw = as_bytes(payload)
+    loop, key_id, off = _head(raw, KIND_START)
+    total = off + _START.size + (MAC_BYTES if key_id else 0)
+    if len(raw) != total:
+        raise WireError("truncated" if len(raw) < total else "trailing_bytes",
+                        f"{len(raw)} bytes, a start answer has {total}")
+    (t0,) = _START.unpack_from(raw, off)
+    if not (math.isfinite(t0) and t0 > 0):
+        raise WireError("non_finite", "t0 is not a positive finite number")
+    mac = raw[-MAC_BYTES:] if key_id else None
+    return loop, t0, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
 
 
 def peek_command(payload: Any) -> tuple[int, float]:
@@ -321,7 +352,7 @@ def encode(packet: BaseModel) -> bytes:
 
 def decode_state(payload: Any, n: int | None = None) -> StateSample:
     """A :class:`StateSample` from bytes; ``n``, if given, is the required length of ``x``."""
-    loop, k, seq, t, x, _ = unpack_state(payload, n)
+    loop, k, seq, t, x, _, _ = unpack_state(payload, n)
     return StateSample.model_construct(loop=loop, k=k, t=t, x=list(x), seq=seq)
 
 
@@ -334,7 +365,7 @@ def decode_command(payload: Any, q: int | None = None) -> CommandCopy:
 
 def decode_apply(payload: Any, q: int | None = None) -> ApplyPacket:
     """An :class:`ApplyPacket` from bytes; ``q``, if given, is the required length of ``u``."""
-    loop, k, seq, t_deadline, t_applied, applied, flow, u, _ = unpack_apply(payload, q)
+    loop, k, seq, t_deadline, t_applied, applied, flow, u, _, _ = unpack_apply(payload, q)
     return ApplyPacket.model_construct(loop=loop, k=k, seq=seq, t_deadline=t_deadline, t_applied=t_applied,
                                        applied=applied, flow=flow, u=list(u))
 
