@@ -41,7 +41,7 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import run_key
+from sdnloop.wire import alive_all_key, alive_key, run_key
 
 #: The service that writes the log rather than feeding it: not real-time, no started/stopped events.
 RECORDER = "record"
@@ -60,6 +60,8 @@ class Lifecycle:
         self.run_key: bytes | None = None  # what this run's packets are signed with (None: no auth)
         self.clock: WallClock | None = None
         self.log: ServiceLog | None = None
+        self.source: str | None = None  # the name its records and its liveliness token carry
+        self._liveliness: list = []  # its token and its watch on the others' (kept while it runs)
 
     def agree_t0(self) -> float:
         """The run's ``t0``: given (``--t0``), or asked of the plant on the start key."""
@@ -76,7 +78,8 @@ class Lifecycle:
         if self.cfg.key is not None:
             self.run_key = run_key(self.cfg.key, self.cfg.loop, self.t0)
         self.clock = self.cfg.clock(self.t0, spin=spin)
-        self.log = self.cfg.service_log(self.session, log_source(source or self.name, self.cfg), self.clock)
+        self.source = log_source(source or self.name, self.cfg)
+        self.log = self.cfg.service_log(self.session, self.source, self.clock)
         return self.clock, self.log
 
     def started(self, others: list[zenoh.Publisher], **detail) -> None:
@@ -87,11 +90,35 @@ class Lifecycle:
         if not cfg.options.get("join"):
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
         self.log.event("started", {"realtime": cfg.options.get("realtime"), **detail}, t=self.clock.now())
+        self._watch_peers()
+
+    def _watch_peers(self) -> None:
+        """Declare this service's liveliness token and record every other service's coming and going
+        (``peer_up`` / ``peer_lost`` events): Zenoh drops a token when its session ends or its link
+        breaks, so a killed or cut-off peer is seen within the link's lease, not only when its
+        packets stop. A token says only that a session holding it is up, not who holds it (anyone on
+        the bus can declare one): it is a signal for the log and the operator, nothing acts on it."""
+        liveliness = self.session.liveliness()
+        self._liveliness.append(liveliness.declare_token(alive_key(self.cfg.loop, self.source)))
+        mine = alive_key(self.cfg.loop, self.source)
+
+        def on_change(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            if key == mine:
+                return
+            kind = "peer_up" if sample.kind == zenoh.SampleKind.PUT else "peer_lost"
+            self.log.event(kind, {"peer": key.rsplit("/", 1)[-1]})
+
+        self._liveliness.append(liveliness.declare_subscriber(alive_all_key(self.cfg.loop), on_change,
+                                                              history=True))
 
     def stopped(self, summary: dict, topics: list[str]) -> dict:
         """The summary with this process's usage; recorded as the ``stopped`` event with the number
         of records emitted on each of ``topics`` (and events), then the log is drained."""
         summary = {**summary, **self.usage.report()}
+        for declared in reversed(self._liveliness):  # no peer_lost of the others once we are done
+            declared.undeclare()
+        self._liveliness.clear()
         self.log.event("stopped", {**summary, "records": self.log.counts([*topics, TOPIC_EVENT])})
         self.log.close()
         return summary

@@ -81,6 +81,11 @@ class RunSettings(BaseModel):
         "wall seconds a service gathers log records per message; a killed service loses at most this"))
     hop_allowance: float = Field(HOP_ALLOWANCE_S, ge=0, le=0.01, description=(
         "wall seconds a shaper releases a copy early: the latency of the hop to the actuator"))
+    watchdog: int = Field(10, ge=0, description=(
+        "consecutive dropouts after which the actuator raises its alarm and applies safe_input "
+        "(0 = no watchdog)"))
+    safe_input: list[float] | None = Field(None, description=(
+        "what the actuator applies once the watchdog fired, one number per input (default: zero)"))
     rt_priority: int = Field(DEFAULT_RT_PRIORITY, ge=0, le=MAX_RT_PRIORITY, description=(
         "SCHED_FIFO priority (2..49) of the loop's services where the OS permits it; 0 = normal scheduling"))
 

@@ -97,8 +97,10 @@ def configure_actuator(parser: argparse.ArgumentParser) -> None:
     _add_loop_service_arguments(parser)
     _add_join_argument(parser)
     _add_auth_arguments(parser)
-    parser.add_argument("--watchdog", type=int, metavar="N", help="alarm after N consecutive dropouts")
-    parser.add_argument("--safe-input", metavar="VEC", help="input to apply once the watchdog fired")
+    parser.add_argument("--watchdog", type=int, metavar="N",
+                        help="alarm after N consecutive dropouts, 0 for none (default: run.watchdog, 10)")
+    parser.add_argument("--safe-input", metavar="VEC",
+                        help="input to apply once the watchdog fired (default: run.safe_input, zero)")
 
 
 def configure_record(parser: argparse.ArgumentParser) -> None:
@@ -212,14 +214,18 @@ def run_actuator(args: argparse.Namespace) -> Result:
 
     cfg = live_config(args)
     cfg.key = resolve_key(args, cfg.scenario)
-    if args.watchdog is not None and args.watchdog < 1:
-        raise InputError(f"--watchdog: expected an integer >= 1, got {args.watchdog}")
-    safe = None
+    run = cfg.scenario.run
+    if args.watchdog is not None and args.watchdog < 0:
+        raise InputError(f"--watchdog: expected an integer >= 0 (0: none), got {args.watchdog}")
+    watchdog = run.watchdog if args.watchdog is None else args.watchdog
+    safe = run.safe_input
     if args.safe_input is not None:
         safe = parse_vector(args.safe_input, "--safe-input", length=cfg.scenario.q).tolist()
-        if args.watchdog is None:
-            raise InputError("--safe-input: needs --watchdog N (when to switch to it)")
-    cfg.options.update(watchdog=args.watchdog, safe_input=safe, join=args.join)
+    elif safe is not None:
+        safe = parse_vector(safe, "run.safe_input", length=cfg.scenario.q).tolist()
+    if safe is not None and not watchdog:
+        raise InputError("--safe-input: needs a watchdog (--watchdog N or run.watchdog >= 1)")
+    cfg.options.update(watchdog=watchdog or None, safe_input=safe, join=args.join)
     return _serve("actuator", args, cfg, body)
 
 

@@ -83,6 +83,8 @@ def test_the_loop_services_run_real_time_where_permitted(stable_run):
         else:
             assert rt["policy"] == "other" and rt["why_not"], name
     assert "realtime" not in summary["services"]["record"]
+    # the actuator's watchdog is on by default (run.watchdog), with zero as its safe input
+    assert started["actuator"]["watchdog"] == 10
 
 
 def test_dropout_rate_of_the_emulated_network_matches_theory(stable_run):

@@ -134,12 +134,20 @@ def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('A = [[1, 2]]\nB = [[1]]\nh = 1\nd = 2\n[[flows]]\ndelay = "exp:rate=0.5"\n')
     env = {k: v for k, v in ENV.items() if k != "SDNLOOP_HMAC_KEY"}
+    safe2 = tmp_path / "safe2.toml"  # a safe input of the wrong length for the scalar plant
+    safe2.write_text(SCENARIO.read_text().replace("[run]", "[run]\nsafe_input = [1.0, 2.0]"))
     cases = [
         (["plant", "--scenario", str(bad)], ENV, "A: expected a square matrix"),
         (["actuator", "--scenario", str(SCENARIO)], env, "no HMAC key"),
         (["controller", "--scenario", str(SCENARIO), "--no-auth", "--key", "x"], ENV, "--no-auth"),
         (["pathsim", "--scenario", str(SCENARIO), "--flows", "3"], ENV, "--flows"),
         (["plant", "--scenario", str(SCENARIO), "--connect", "nonsense"], ENV, "endpoint"),
+        (["plant", "--scenario", str(SCENARIO)], env, "no HMAC key"),  # the plant signs its samples
+        (["actuator", "--scenario", str(SCENARIO), "--watchdog", "-1"], ENV, "--watchdog"),
+        (["actuator", "--scenario", str(SCENARIO), "--safe-input", "1,2"], ENV, "--safe-input"),
+        (["actuator", "--scenario", str(SCENARIO), "--watchdog", "0", "--safe-input", "1"], ENV,
+         "needs a watchdog"),
+        (["actuator", "--scenario", str(safe2)], ENV, "run.safe_input"),
     ]
     for argv, e, needle in cases:
         r = subprocess.run([sys.executable, "-m", "sdnloop.cli", *argv], capture_output=True, env=e,
@@ -426,6 +434,16 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     after = [a for a in applies if a.k >= ks[sources[1]][0] + 2]
     assert after and sum(a.applied for a in after) > 0.6 * len(after)  # the loop is back
     assert not any(v["missing"] or v["duplicates"] for v in run.seq_gaps().values())
+    # every other service saw the first controller's session go (its liveliness token), before the
+    # run ended, and the second one come; the actuator saw it first, then the new one
+    events = run.topic("/run/event")
+    seen = [(src, e.kind, json.loads(e.detail.split(": ", 1)[1])["peer"])
+            for e, src in zip(events.records, events.sources, strict=True) if e.kind.startswith("peer_")]
+    for watcher in ("plant", "pathsim", "actuator"):
+        mine = [(kind, peer) for src, kind, peer in seen if src == watcher]
+        assert ("peer_up", "controller") in mine and ("peer_lost", "controller") in mine, (watcher, mine)
+        assert ("peer_up", sources[1]) in mine, (watcher, mine)
+        assert mine.index(("peer_lost", "controller")) < mine.index(("peer_up", sources[1]))
 
 
 def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model():

@@ -14,6 +14,8 @@ from sdnloop.wire.auth import (
 )
 from sdnloop.wire.keys import (
     LOOP_ID_PATTERN,
+    alive_all_key,
+    alive_key,
     apply_key,
     check_loop,
     flow_of_key,
@@ -55,7 +57,8 @@ from sdnloop.wire.packets import (
 
 __all__ = [
     "CONTROL_KEY_ID", "KEY_ENV_VAR", "LOOP_ID_PATTERN", "MAC_BYTES", "MAX_COUNTER", "MAX_PAYLOAD_BYTES",
-    "MAX_VECTOR_LENGTH", "REASONS", "ApplyPacket", "CommandCopy", "StateSample", "WireError", "apply_key",
+    "MAX_VECTOR_LENGTH", "REASONS", "ApplyPacket", "CommandCopy", "StateSample", "WireError", "alive_all_key",
+    "alive_key", "apply_key",
     "check_key", "check_loop", "compute_mac", "decode_apply", "decode_command", "decode_state", "encode",
     "flow_of_key", "flow_rx_all_key", "flow_rx_key", "flow_tx_all_key", "flow_tx_key", "load_key",
     "log_all_key", "log_key", "mac_message", "pack_apply", "pack_command", "pack_start", "pack_state",

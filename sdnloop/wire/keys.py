@@ -82,6 +82,16 @@ def log_all_key(loop: str) -> str:
     return f"sdnloop/{check_loop(loop)}/log/*"
 
 
+def alive_key(loop: str, source: str) -> str:
+    """``sdnloop/<loop>/alive/<source>``: a service's liveliness token, there while its session is."""
+    return f"sdnloop/{check_loop(loop)}/alive/{check_loop(source, 'source')}"
+
+
+def alive_all_key(loop: str) -> str:
+    """``sdnloop/<loop>/alive/*``: every service's liveliness token."""
+    return f"sdnloop/{check_loop(loop)}/alive/*"
+
+
 def flow_of_key(key: str) -> int | None:
     """The flow number in a ``.../flow/<i>/tx|rx`` key, or None if the key is not one."""
     parts = str(key).split("/")
