@@ -30,6 +30,12 @@ status        condition                                                 rejectio
 ``unsigned`` / ``bad_mac``  no or a wrong HMAC when a key is set        yes
 ============  ========================================================  ===========
 
+Decided too late (an actuator that was frozen or starved): the plant integrates the input of
+``k`` over ``[t_d(k), t_d(k) + h)`` and takes its next sample at ``t_d(k) + h``, so a decision made
+after that instant cannot take effect; the plant has held zero. Such a decision is a
+:class:`Dropout` with ``expired=True`` whatever copy was held, so the record says what the plant
+got, not what it would have got.
+
 Watchdog (hardening): after ``watchdog_after`` consecutive dropouts the dropout carries
 ``alarm=True`` once; if ``safe_input`` is set, every further dropout applies it instead of zero
 until a copy is applied again.
@@ -94,6 +100,7 @@ class Dropout:
     consecutive: int
     alarm: bool = False  # True exactly when the consecutive count reaches watchdog_after
     safe: bool = False  # True if u is the configured safe input rather than zero
+    expired: bool = False  # decided after t_deadline + h: a held copy could no longer take effect
     applied: bool = field(default=False, init=False)
     flow: None = field(default=None, init=False)
 
@@ -197,7 +204,8 @@ class Actuator:
         # deadline path does not scan the whole window each period)
         self._seen.pop(self.next_k - 1 - self.late_window, None)
         held = self._held.pop(k, None)
-        if held is not None:
+        expired = now > t_d + self.h  # the plant has integrated [t_d, t_d + h) already, with zero
+        if held is not None and not expired:
             flow, u, _ = held
             recovered = self.alarmed
             self.consecutive_dropouts = 0
@@ -208,7 +216,7 @@ class Actuator:
         self.alarmed = self.alarmed or alarm
         safe = self.alarmed and self.safe_input is not None
         u = self.safe_input if safe else (0.0,) * self.q
-        return Dropout(k, t_d, now, u, self.consecutive_dropouts, alarm=alarm, safe=safe)
+        return Dropout(k, t_d, now, u, self.consecutive_dropouts, alarm=alarm, safe=safe, expired=expired)
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _reject(self, k, flow, now, status, reason, seq) -> Arrival:

@@ -63,6 +63,9 @@ def run_actuator(life: Lifecycle) -> dict:
             apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
             log.emit(TOPIC_APPLY, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
                      applied=dec.applied, flow=dec.flow, u=list(dec.u))
+            if isinstance(dec, Dropout) and dec.expired:  # frozen or starved past the plant's next sample
+                late_s = (dec.t_applied - dec.t_deadline) * cfg.time_scale
+                log.event("decided_late", {"k": k, "late_by_s": late_s}, t=dec.t_applied)
             if isinstance(dec, Dropout) and dec.alarm:
                 log.event("watchdog_alarm", {"k": k, "consecutive": dec.consecutive, "safe": dec.safe},
                           t=dec.t_applied)

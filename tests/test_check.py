@@ -266,3 +266,27 @@ def test_a_forged_huge_k_is_reported_not_a_hang(good_log, tmp_path):
             else r)
     fails = failing(bad)
     assert "/plant/state: k missing [300, 601, 602, 603, 604]..." in fails["completeness"]["detail"]
+
+
+def test_a_dropout_despite_an_on_time_copy_passes_only_if_decided_after_the_next_sample(good_log, tmp_path):
+    """The actuator's expired decision (frozen past t_d + h): a dropout although a copy came on time is
+    the rule only when the decision came after the plant's next sample; a moment earlier it is named."""
+    run = read_run(good_log)
+    sc = run.scenario()
+    applies = {a.k: a for a in run.records(TOPIC_APPLY)}
+    k = next(a.k for a in run.records(TOPIC_ARRIVAL) if a.on_time and applies[a.k].applied)
+    deadline = (k + sc.d) * sc.h
+
+    def dropped_at(t_applied):
+        def edit(topic, rec):
+            if topic == TOPIC_APPLY and rec["k"] == k:
+                rec.update(applied=False, flow=None, u=[0.0] * sc.q, t_applied=t_applied)
+            return rec
+        return edit
+
+    expired, early = tmp_path / "expired.mcap", tmp_path / "early.mcap"
+    rewrite(good_log, expired, dropped_at(deadline + sc.h * 1.001))
+    rewrite(good_log, early, dropped_at(deadline + sc.h * 0.999))
+    assert "deadline_rule" not in failing(expired)
+    named = failing(early)["deadline_rule"]["records"]
+    assert named[0]["k"] == k and "arrived on time" in named[0]["why"]

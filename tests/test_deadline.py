@@ -179,3 +179,18 @@ def test_a_joining_actuator_begins_with_the_first_deadline_still_ahead(frac):
         k = Actuator.first_k_ahead(now, d, h)
         assert (k + d) * h > now
         assert k == 0 or (k - 1 + d) * h <= now
+
+
+def test_a_decision_after_the_plants_next_sample_is_a_dropout_whatever_was_held():
+    """An actuator frozen past t_d + h: the plant has integrated [t_d, t_d + h) with zero already,
+    so the record must say dropout (expired), not applied; up to t_d + h it still applies."""
+    a = make(watchdog_after=2)
+    assert a.on_copy(copy(0, 1), 0.5).status == "first"
+    assert a.on_copy(copy(1, 2), 1.5).status == "first"
+    t_d0 = a.deadline(0)
+    just_in_time = a.decide(0, t_d0 + H)  # at the plant's next sample: still in time
+    assert isinstance(just_in_time, Apply) and just_in_time.u == (0.5,)
+    late = a.decide(1, a.deadline(1) + H + 1e-6)
+    assert isinstance(late, Dropout) and late.expired and late.u == (0.0,) and late.consecutive == 1
+    assert a.on_copy(copy(2, 1), 2.5).status == "first"
+    assert not getattr(a.decide(2, a.deadline(2)), "expired", False)  # on time again: applied

@@ -264,7 +264,8 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input, screen
                 bad.append(_name(TOPIC_APPLY, a,
                                  f"applied u={a['u']}, but the command of k={k} is u={cmd['u']}"))
         else:
-            if on_time:
+            expired = a['t_applied'] > deadline + h + tol  # decided after the plant moved on: no input
+            if on_time and not expired:
                 bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0]['flow']} arrived on time "
                                                  f"(t={on_time[0]['t_arrive']:.9g} <= {deadline:.9g})"))
             if not any(_same_vector(a['u'], w) for w in allowed_dropout_u):
@@ -275,7 +276,8 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input, screen
         detail = f"{len(bad)} violation(s); first: {_fmt_record(bad[0])}"
     else:
         detail = (f"{n} decisions ({n - dropouts} applied, {dropouts} dropouts): every applied copy was the "
-                  "first on-time arrival and carried its u_k; every dropout had no on-time copy")
+                  "first on-time arrival and carried its u_k; every dropout had no on-time copy or was "
+                  "decided after the plant's next sample")
     return Check("deadline_rule", not bad, detail, bad)
 
 
