@@ -510,3 +510,17 @@ def test_a_full_disk_is_a_log_error_not_a_hang(tmp_path):
 
     assert recover(path, fixed)["records"] > 0
     assert len(read_run(fixed, require_meta=False).topic(TOPIC_STATE)) > 0
+
+
+def test_a_damaged_data_end_record_is_detected_not_skipped_as_unknown(tmp_path):
+    """DataEnd carries the data section's CRC: were its opcode damaged, a reader that skips unknown
+    records (as the MCAP spec lets it) would never check that CRC. The spec requires DataEnd, so its
+    absence before the footer is corruption."""
+    data = bytearray(write_small_run(tmp_path / "run.mcap", steps=3).read_bytes())
+    summary_start = int.from_bytes(data[-28:-20], "little")  # footer: summary start, offset, crc
+    data_end = summary_start - 13  # DataEnd: opcode, u64 length 4, u32 crc
+    assert data[data_end] == 0x0F
+    data[data_end] ^= 0x5A
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    with pytest.raises(LogError, match="DataEnd"):
+        read_run(tmp_path / "bad.mcap")

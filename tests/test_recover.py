@@ -126,7 +126,14 @@ def test_recover_of_a_complete_log_copies_it(tmp_path):
 def test_a_corrupt_middle_chunk_is_skipped_and_reported(tmp_path):
     data = bytearray(_paced_run(tmp_path / "full.mcap").read_bytes())
     cut = data[: len(data) * 2 // 3]  # no footer
-    cut[len(cut) // 2] ^= 0xFF  # and one chunk damaged
+    chunks, pos = [], 8  # (start, end) of every complete chunk record (opcode 0x06) in what is left
+    while pos + 9 <= len(cut):
+        end = pos + 9 + int.from_bytes(cut[pos + 1:pos + 9], "little")
+        if cut[pos] == 0x06 and end <= len(cut):
+            chunks.append((pos, end))
+        pos = end
+    start, end = chunks[len(chunks) // 2]
+    cut[(start + end) // 2] ^= 0xFF  # and one chunk damaged, in the middle of its data
     broken = tmp_path / "broken.mcap"
     broken.write_bytes(bytes(cut))
     summary = recover(broken, tmp_path / "fixed.mcap")

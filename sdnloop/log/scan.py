@@ -188,6 +188,8 @@ def _scan_records(buf: memoryview, result: ScanResult, strict: bool, name: str) 
                     raise LogError(f"{name}: corrupt MCAP (data section CRC mismatch)")
             in_summary = True
         elif opcode == OP_FOOTER:
+            if strict and not in_summary:  # the spec requires DataEnd; its CRC is what covers the data
+                raise LogError(f"{name}: corrupt MCAP (no DataEnd record before the footer at byte {pos})")
             _check_footer(buf, pos, rec, strict, name)
             if end + len(MAGIC) != size or bytes(buf[end:]) != MAGIC:
                 _fail(strict, result, name, f"corrupt MCAP (footer at byte {pos} is not followed by the "
