@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sdnloop.wire import CommandCopy, WireError, mac_message, unpack_command, verify_bytes
+from sdnloop.wire import CommandCopy, WireError, mac_failure, mac_message, unpack_command
 
 ACCEPTED = frozenset({"first", "later", "late"})
 REJECTED = frozenset({"duplicate", "decided", "future", "wrong_loop", "bad_flow", "malformed",
@@ -168,11 +168,10 @@ class Actuator:
             return self._reject(k, flow, now, "bad_flow", f"flow {flow}, expected 1..{self.m}", seq)
         if len(u) != self.q or not all(map(math.isfinite, u)):
             return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
-        if self.key is not None:
-            if mac is None:
-                return self._reject(k, flow, now, "unsigned", "no mac and a key is configured", seq)
-            if not verify_bytes(signed, mac, self.key):
-                return self._reject(k, flow, now, "bad_mac", "mac does not match", seq)
+        failure = mac_failure(signed, mac, self.key)
+        if failure:
+            why = "no mac and a key is configured" if failure == "unsigned" else "mac does not match"
+            return self._reject(k, flow, now, failure, why, seq)
         if self.t0 + k * self.h > now + self.h:
             return self._reject(k, flow, now, "future", f"k={k} is not sent yet at t={now:.6f}", seq)
         on_time = now <= self.deadline(k)

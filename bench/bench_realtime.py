@@ -151,7 +151,7 @@ def floor(period_s: float, n: int) -> dict:
 
 
 def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
-    """One publisher -> relay -> sink run: each process's CPU seconds and the relay's message count."""
+    """One publisher -> relay -> sink run: the relay's CPU seconds and message count, the others' counts."""
     procs = {}
     try:
         for role in ("relay", "sink"):
@@ -171,7 +171,7 @@ def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
                 p.kill()
                 p.wait()
     relay = json.loads(relay_out)
-    return {"relay_cpu_s": relay["cpu_s"], "relayed": relay["messages"],
+    return {"cpu_s": relay["cpu_s"], "relayed": relay["messages"],
             "sink_received": json.loads(sink_out)["messages"], "pub": json.loads(pub.stdout.splitlines()[-1])}
 
 
@@ -271,8 +271,7 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
     for _ in range(pairs):
         r: dict = {}
         short, long_ = relay_cpu(free_port(), 200), relay_cpu(free_port(), 2200)
-        r["relay_us_per_message"] = round((long_["relay_cpu_s"] - short["relay_cpu_s"])
-                                          / max(1, long_["relayed"] - short["relayed"]) * 1e6, 1)
+        r["relay_us_per_message"] = _per_unit(short, long_, "relayed")
         if loop:
             short, long_ = chain_cpu(tmp, 400), chain_cpu(tmp, 2400)
             r["floor_us_per_copy"] = _per_unit(short, long_, "copies")

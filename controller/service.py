@@ -27,7 +27,7 @@ from sdnloop.log.contract import TOPIC_COMMAND
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import LiveConfig
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_tx_key, pack_command, state_key, unpack_state, verify_bytes
+from sdnloop.wire import WireError, flow_tx_key, mac_failure, pack_command, state_key, unpack_state
 
 
 @dataclass(frozen=True)
@@ -77,9 +77,10 @@ def run_controller(life: Lifecycle) -> dict:
             stats["bad_state"] += 1
             log.event("bad_state", str(exc))
             return
-        if key is not None and not verify_bytes(signed, mac, key):  # only the plant's samples count
+        failure = mac_failure(signed, mac, key)  # only the plant's samples count
+        if failure:
             stats["bad_state"] += 1
-            log.event("bad_state", {"k": k, "reason": "unsigned" if mac is None else "bad_mac"})
+            log.event("bad_state", {"k": k, "reason": failure})
             return
         if loop != cfg.loop or k >= cfg.steps:
             # not answered: x_steps .. x_{steps+d} are the plant's last samples, for the record. Nor

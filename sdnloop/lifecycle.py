@@ -99,8 +99,8 @@ class Lifecycle:
         packets stop. A token says only that a session holding it is up, not who holds it (anyone on
         the bus can declare one): it is a signal for the log and the operator, nothing acts on it."""
         liveliness = self.session.liveliness()
-        self._liveliness.append(liveliness.declare_token(alive_key(self.cfg.loop, self.source)))
         mine = alive_key(self.cfg.loop, self.source)
+        self._liveliness.append(liveliness.declare_token(mine))
 
         def on_change(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)

@@ -31,7 +31,7 @@ from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant
 from sdnloop.runtime import StopRequested, serve_t0, wait_until
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, apply_key, pack_state, state_key, unpack_apply, verify_bytes
+from sdnloop.wire import WireError, apply_key, mac_failure, pack_state, state_key, unpack_apply
 
 
 def run_plant(life: Lifecycle) -> dict:
@@ -46,13 +46,12 @@ def run_plant(life: Lifecycle) -> dict:
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
+    key = life.run_key
     queryable = serve_t0(session, cfg.loop, t0, cfg.key)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}
     lock = threading.Lock()
     faults = {"bad_apply": 0, "apply_missing": 0, "apply_late": 0}
     last_j = [0]
-
-    key = life.run_key
 
     def on_apply(sample: zenoh.Sample) -> None:
         try:
@@ -65,9 +64,10 @@ def run_plant(life: Lifecycle) -> dict:
             faults["bad_apply"] += 1
             log.event("bad_apply", f"loop {loop!r}, expected {cfg.loop!r}")
             return
-        if key is not None and not verify_bytes(signed, mac, key):  # only the actuator moves the plant
+        failure = mac_failure(signed, mac, key)  # only the actuator moves the plant
+        if failure:
             faults["bad_apply"] += 1
-            log.event("bad_apply", {"k": k, "reason": "unsigned" if mac is None else "bad_mac"})
+            log.event("bad_apply", {"k": k, "reason": failure})
             return
         j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
         with lock:

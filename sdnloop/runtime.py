@@ -36,7 +36,7 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import background_priority
 from sdnloop.scenario import Scenario
-from sdnloop.wire import WireError, log_key, pack_start, start_key, unpack_start, verify_bytes
+from sdnloop.wire import WireError, log_key, mac_failure, pack_start, start_key, unpack_start
 
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
@@ -305,7 +305,7 @@ def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, key: bytes | Non
             except WireError:
                 refused += 1
                 continue
-            if got_loop != loop or (key is not None and not verify_bytes(signed, mac, key)):
+            if got_loop != loop or mac_failure(signed, mac, key):
                 refused += 1
                 continue
             return t0

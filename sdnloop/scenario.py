@@ -151,6 +151,8 @@ class Scenario(BaseModel):
         if self.x0 is None:
             self.x0 = [0.0] * n
         parse_vector(self.x0, "x0", length=n)
+        if self.run.safe_input is not None:
+            parse_vector(self.run.safe_input, "run.safe_input", length=q)
         if self.Q is None:
             self.Q = np.eye(n).tolist()
         if self.R is None:

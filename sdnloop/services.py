@@ -218,11 +218,9 @@ def run_actuator(args: argparse.Namespace) -> Result:
     if args.watchdog is not None and args.watchdog < 0:
         raise InputError(f"--watchdog: expected an integer >= 0 (0: none), got {args.watchdog}")
     watchdog = run.watchdog if args.watchdog is None else args.watchdog
-    safe = run.safe_input
+    safe = run.safe_input  # checked with the scenario: q finite numbers
     if args.safe_input is not None:
         safe = parse_vector(args.safe_input, "--safe-input", length=cfg.scenario.q).tolist()
-    elif safe is not None:
-        safe = parse_vector(safe, "run.safe_input", length=cfg.scenario.q).tolist()
     if safe is not None and not watchdog:
         raise InputError("--safe-input: needs a watchdog (--watchdog N or run.watchdog >= 1)")
     cfg.options.update(watchdog=watchdog or None, safe_input=safe, join=args.join)

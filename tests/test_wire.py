@@ -28,6 +28,7 @@ from sdnloop.wire import (
     load_key,
     log_all_key,
     log_key,
+    mac_failure,
     mac_message,
     pack_apply,
     pack_command,
@@ -350,3 +351,13 @@ def test_start_answer_round_trip_signed_and_unsigned():
     for t0 in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(WireError):
             pack_start("loop1", t0)
+
+
+def test_mac_failure_is_the_one_question_every_consumer_asks():
+    raw = pack_state("loop1", 1, 1, 1.0, [0.5], KEY)
+    *_, mac, signed = unpack_state(raw)
+    assert mac_failure(signed, mac, KEY) is None
+    assert mac_failure(signed, mac, b"another key") == "bad_mac"
+    *_, no_mac, plain = unpack_state(pack_state("loop1", 1, 1, 1.0, [0.5]))
+    assert mac_failure(plain, no_mac, KEY) == "unsigned"
+    assert mac_failure(plain, no_mac, None) is None  # authentication off: anything passes

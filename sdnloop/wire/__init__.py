@@ -7,6 +7,7 @@ from sdnloop.wire.auth import (
     check_key,
     compute_mac,
     load_key,
+    mac_failure,
     run_key,
     sign,
     verify,
@@ -61,7 +62,7 @@ __all__ = [
     "alive_key", "apply_key",
     "check_key", "check_loop", "compute_mac", "decode_apply", "decode_command", "decode_state", "encode",
     "flow_of_key", "flow_rx_all_key", "flow_rx_key", "flow_tx_all_key", "flow_tx_key", "load_key",
-    "log_all_key", "log_key", "mac_message", "pack_apply", "pack_command", "pack_start", "pack_state",
-    "peek_command", "run_key", "sign", "start_key", "state_key", "unpack_apply", "unpack_command",
-    "unpack_start", "unpack_state", "verify", "verify_bytes",
+    "log_all_key", "log_key", "mac_failure", "mac_message", "pack_apply", "pack_command", "pack_start",
+    "pack_state", "peek_command", "run_key", "sign", "start_key", "state_key", "unpack_apply",
+    "unpack_command", "unpack_start", "unpack_state", "verify", "verify_bytes",
 ]

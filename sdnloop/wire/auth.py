@@ -48,6 +48,17 @@ def verify_bytes(signed: bytes, mac: bytes | None, key: bytes) -> bool:
     return mac is not None and hmac.compare_digest(hmac.digest(key, signed, "sha256"), mac)
 
 
+def mac_failure(signed: bytes, mac: bytes | None, key: bytes | None) -> str | None:
+    """Why a packet fails its MAC check under ``key``: ``"unsigned"`` (no MAC) or ``"bad_mac"``;
+    None when it passes, or when no key is configured (authentication off). Every consumer of a
+    control packet asks this one question."""
+    if key is None:
+        return None
+    if mac is None:
+        return "unsigned"
+    return None if verify_bytes(signed, mac, key) else "bad_mac"
+
+
 def run_key(key: bytes, loop: str, t0: float) -> bytes:
     """The key one run's state, command and apply packets are signed with:
     ``HMAC-SHA256(key, "sdnloop run" | loop | t0)``. Binding every packet to its run this way costs

@@ -21,16 +21,16 @@ Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-end
     mac      32 bytes, HMAC-SHA256 under the key ``key_id`` of everything before it; present
              exactly when key_id != 0 (0: unsigned)
 
-State, command and apply packets are signed with the run's key (:func:`sdnloop.wire.auth.run_key`,
-derived from the control key and the run's ``t0``), so a packet of another run does not verify;
-the start answer, which a service needs before it knows ``t0``, with the control key itself.
-
 so a packet is authenticated in one HMAC call over its own bytes, the MAC covers every field a
 consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
 loop. Decoding never trusts the sender: a packet that is not exactly one of these raises
 :class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
 The pydantic models are the packets' typed form for tools, tests and the log; the services use the
 ``pack_*`` / ``unpack_*`` functions, which build no model and copy ``u`` once.
+
+State, command and apply packets are signed with the run's key (:func:`sdnloop.wire.auth.run_key`,
+derived from the control key and the run's ``t0``), so a packet of another run does not verify;
+the start answer, which a service needs before it knows ``t0``, with the control key itself.
 """
 
 from __future__ import annotations
