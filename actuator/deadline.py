@@ -27,7 +27,10 @@ status        condition                                                 rejectio
 ``wrong_loop`` another loop's id                                        yes
 ``bad_flow``  flow outside ``1..m``                                     yes
 ``malformed`` not a command packet, or ``u`` of the wrong length         yes
-``unsigned`` / ``bad_mac``  no or a wrong HMAC when a key is set        yes
+``unsigned``  no signature while authentication is on                   yes
+``unknown_key`` a key id not in the keyring                             yes
+``wrong_role`` signed, but not by a controller key (another role's)     yes
+``bad_signature`` the controller's key id, but the signature fails      yes
 ============  ========================================================  ===========
 
 Decided too late (an actuator that was frozen or starved): the plant integrates the input of
@@ -48,11 +51,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sdnloop.wire import CommandCopy, WireError, mac_failure, mac_message, unpack_command
+from sdnloop.wire import (
+    AUTH_REASONS,
+    CommandCopy,
+    Verifier,
+    WireError,
+    encode,
+    signature_failure,
+    unpack_command,
+)
 
 ACCEPTED = frozenset({"first", "later", "late"})
 REJECTED = frozenset({"duplicate", "decided", "future", "wrong_loop", "bad_flow", "malformed",
-                      "unsigned", "bad_mac"})
+                      *AUTH_REASONS})
+_WHY = {"unsigned": "no signature and authentication is on", "unknown_key": "key id not in the keyring",
+        "wrong_role": "signed by a key that is not the controller's",
+        "bad_signature": "signature does not verify under the controller's key"}
 
 
 @dataclass(frozen=True)
@@ -110,7 +124,7 @@ class Actuator:
 
     def __init__(self, loop: str, m: int, q: int, d: int, h: float, t0: float = 0.0, *,
                  late_window: int = 1000, watchdog_after: int | None = None,
-                 safe_input=None, key: bytes | None = None, start_k: int = 0) -> None:
+                 safe_input=None, verifier: Verifier | None = None, start_k: int = 0) -> None:
         if m < 1 or q < 1 or d < 1:
             raise ValueError(f"m, q, d: expected integers >= 1, got m={m}, q={q}, d={d}")
         if not h > 0:
@@ -126,7 +140,7 @@ class Actuator:
             if s.shape != (q,) or not np.all(np.isfinite(s)):
                 raise ValueError(f"safe_input: expected {q} finite numbers, got {safe_input!r}")
             self.safe_input = tuple(s.tolist())
-        self.key = key
+        self.verifier = verifier  # the controller's signature under this run's context; None: off
         if start_k < 0:
             raise ValueError(f"start_k: expected an integer >= 0, got {start_k!r}")
         self.next_k = int(start_k)  # the next k to decide (> 0: joined a run in progress)
@@ -154,24 +168,21 @@ class Actuator:
     # -- events in ---------------------------------------------------------------------------
     def on_copy(self, packet, now: float) -> Arrival:
         """Classify one received copy (its wire bytes, or a ``CommandCopy``) arriving at ``now``."""
-        if isinstance(packet, CommandCopy):
-            loop, k, flow, seq, u = packet.loop, packet.k, packet.flow, packet.seq, tuple(packet.u)
-            signed, mac = (mac_message(packet), bytes.fromhex(packet.mac)) if packet.mac else (b"", None)
-        else:
-            try:
-                loop, k, flow, seq, _, u, mac, signed = unpack_command(packet)
-            except WireError as exc:
-                return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
+        try:
+            if isinstance(packet, CommandCopy):
+                packet = encode(packet)  # an unsigned copy, as a tool or test builds it
+            loop, k, flow, seq, _, u, sig, signed = unpack_command(packet)
+        except WireError as exc:
+            return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
         if loop != self.loop:
             return self._reject(k, flow, now, "wrong_loop", f"loop {loop!r}, expected {self.loop!r}", seq)
         if not 1 <= flow <= self.m:
             return self._reject(k, flow, now, "bad_flow", f"flow {flow}, expected 1..{self.m}", seq)
         if len(u) != self.q or not all(map(math.isfinite, u)):
             return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
-        failure = mac_failure(signed, mac, self.key)
+        failure = signature_failure(signed, sig, self.verifier)
         if failure:
-            why = "no mac and a key is configured" if failure == "unsigned" else "mac does not match"
-            return self._reject(k, flow, now, failure, why, seq)
+            return self._reject(k, flow, now, failure, _WHY[failure], seq)
         if self.t0 + k * self.h > now + self.h:
             return self._reject(k, flow, now, "future", f"k={k} is not sent yet at t={now:.6f}", seq)
         on_time = now <= self.deadline(k)

@@ -32,7 +32,7 @@ def run_actuator(life: Lifecycle) -> dict:
         start_k = Actuator.first_k_ahead(clock.now(), sc.d, sc.h)
     core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
                     watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
-                    key=life.run_key, start_k=start_k)
+                    verifier=life.verifier("controller"), start_k=start_k)
     lock = threading.Lock()
     apply_pub = control_publisher(session, apply_key(cfg.loop))
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
@@ -50,7 +50,7 @@ def run_actuator(life: Lifecycle) -> dict:
         record(arrival)
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
-    life.started([apply_pub], m=sc.m, d=sc.d, h=sc.h, authenticated=cfg.key is not None,
+    life.started([apply_pub], m=sc.m, d=sc.d, h=sc.h, authenticated=cfg.keys is not None,
                  watchdog=cfg.options.get("watchdog"))
     stopped_early = False
     try:
@@ -59,7 +59,7 @@ def run_actuator(life: Lifecycle) -> dict:
             with lock:
                 dec = core.decide(k, clock.now())
             apply_pub.put(pack_apply(cfg.loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow,
-                                     dec.u, life.run_key))  # drives the plant (sdnloop.plant_service)
+                                     dec.u, life.signer))  # drives the plant (sdnloop.plant_service)
             apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
             log.emit(TOPIC_APPLY, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
                      applied=dec.applied, flow=dec.flow, u=list(dec.u))

@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from sdnloop.wire import new_keys
+
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("record", "controller", "pathsim", "actuator", "plant")
 SUMMARY_FIELDS = ("cpu_s", "cpu_share", "rss_mib", "max_rss_mib", "stopped_early")
@@ -88,7 +90,8 @@ class Fleet:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
         self.procs: dict[str, subprocess.Popen] = {}
-        self.env = {**os.environ, "RUST_LOG": "error", "SDNLOOP_HMAC_KEY": os.urandom(32).hex()}
+        new_keys(tmp / "keys")
+        self.env = {**os.environ, "RUST_LOG": "error", "SDNLOOP_KEYS": str(tmp / "keys")}
 
     def start(self, name: str, args: list[str], nice: int = 0) -> subprocess.Popen:
         out = (self.tmp / f"{name}.out").open("wb")

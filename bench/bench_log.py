@@ -4,7 +4,7 @@ The log is a synthetic run of the paper's loop (Section III-A) with m = 2 flows:
 ``/plant/state``, one ``/controller/command``, two ``/flow/<i>/shaped``, two ``/actuator/arrival``
 and one ``/actuator/apply`` record (7 per step), the mix ``sdnloop check`` reads (goal: >= 100k
 records/s). Also times the raw linear scan alone, ``recover`` of the same file, and the per-packet
-costs on the live path: decoding a command copy (with HMAC verification) and a recorder envelope
+costs on the live path: decoding a command copy (with its Ed25519 signature check) and a recorder envelope
 round trip.
 
     python -m bench.bench_log [--records 200000] [--repeat 3]
@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+import nacl.signing
 
 from sdnloop.log import (
     TOPIC_APPLY,
@@ -34,7 +36,15 @@ from sdnloop.log.contract import decode_envelope, encode_envelope, parse_record
 from sdnloop.log.recover import recover
 from sdnloop.log.scan import scan_file
 from sdnloop.scenario import scenario_from_dict
-from sdnloop.wire import CommandCopy, decode_command, encode, sign, verify
+from sdnloop.wire import (
+    CommandCopy,
+    Identity,
+    Keyring,
+    encode,
+    run_context,
+    signature_failure,
+    unpack_command,
+)
 
 PER_STEP = 7
 PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
@@ -72,13 +82,20 @@ def _rate(fn, n: int = 20_000) -> float:
 
 
 def _packet_rates() -> dict[str, float]:
-    key = b"k" * 32
-    copy = sign(CommandCopy(loop="bench", k=7, flow=2, seq=30, t_send=7.0, u=[-0.72, 0.1]), key)
-    payload = encode(copy)
+    key = nacl.signing.SigningKey(b"k" * 32)
+    context = run_context("bench", 1.7e9)
+    signer = Identity("controller", 1, key).signer(context)
+    verifier = Keyring({1: ("controller", key.verify_key)}).verifier("controller", context)
+    payload = encode(CommandCopy(loop="bench", k=7, flow=2, seq=30, t_send=7.0, u=[-0.72, 0.1]), signer)
+
+    def decode_verify():
+        *_, sig, signed = unpack_command(payload, q=2)
+        return signature_failure(signed, sig, verifier)
+
     state = parse_record(TOPIC_STATE, {"seq": 7, "k": 7, "t": 7.0, "x": [1.5]})
     env = encode_envelope(TOPIC_STATE, state, time.time_ns())
     return {
-        "command_decode_verify_per_s": _rate(lambda: verify(decode_command(payload, q=2), key)),
+        "command_decode_verify_per_s": _rate(decode_verify),
         "envelope_encode_per_s": _rate(lambda: encode_envelope(TOPIC_STATE, state, 1)),
         "envelope_decode_per_s": _rate(lambda: decode_envelope(env)),
     }

@@ -5,9 +5,9 @@ is replicated and simultaneously transmitted to the actuator via distinct routin
 sample ``x_k`` (``sdnloop/<loop>/state``) the service runs :class:`controller.policy.PredictorPolicy`
 (Lemma 1, eqs. (8)-(9)), stamps one send time ``t_send`` and puts copy ``i`` on
 ``sdnloop/<loop>/flow/<i>/tx``: one binary packet each (:func:`sdnloop.wire.pack_command`), signed
-with HMAC-SHA256 in the same call when a key is configured. The gain comes from the design core at
-the dropout rate of the scenario's flows, or is given (``--K``), or designed for another rate
-(``--design-p``).
+with the controller's Ed25519 key in the same call when keys are configured. The gain comes from
+the design core at the dropout rate of the scenario's flows, or is given (``--K``), or designed for
+another rate (``--design-p``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from sdnloop.log.contract import TOPIC_COMMAND
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import LiveConfig
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_tx_key, mac_failure, pack_command, state_key, unpack_state
+from sdnloop.wire import WireError, flow_tx_key, pack_command, signature_failure, state_key, unpack_state
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def run_controller(life: Lifecycle) -> dict:
     K = law.K
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     clock, log = life.begin()
-    key = life.run_key
+    signer, verifier = life.signer, life.verifier("plant")  # only the plant's samples count
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
     lock = threading.Lock()
     done = threading.Event()
@@ -72,12 +72,12 @@ def run_controller(life: Lifecycle) -> dict:
 
     def on_state(sample: zenoh.Sample) -> None:
         try:
-            loop, k, _, _, x, mac, signed = unpack_state(sample.payload.to_bytes(), sc.n)
+            loop, k, _, _, x, sig, signed = unpack_state(sample.payload.to_bytes(), sc.n)
         except WireError as exc:
             stats["bad_state"] += 1
             log.event("bad_state", str(exc))
             return
-        failure = mac_failure(signed, mac, key)  # only the plant's samples count
+        failure = signature_failure(signed, sig, verifier)
         if failure:
             stats["bad_state"] += 1
             log.event("bad_state", {"k": k, "reason": failure})
@@ -97,7 +97,7 @@ def run_controller(life: Lifecycle) -> dict:
             t_send = clock.now()
             u_list = u.tolist()
             try:
-                payloads = [pack_command(cfg.loop, k, i, seq[0] + i - 1, t_send, u_list, key)
+                payloads = [pack_command(cfg.loop, k, i, seq[0] + i - 1, t_send, u_list, signer)
                             for i in range(1, len(pubs) + 1)]
             except WireError as exc:  # u is not finite: the loop has diverged beyond floats
                 log.event("non_finite_command", {"k": k, "error": str(exc)})

@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "actuator": ("sdnloop.services", "run the actuator: apply the first copy by the deadline"),
     "record": ("sdnloop.services", "record every packet and state of a run to MCAP"),
     "router": ("sdnloop.services", "run a Zenoh router for multi-host setups"),
+    "keys": ("sdnloop.services", "make, rotate or retire the services' signing keys"),
     "demo": ("sdnloop.demo", "start every service over Zenoh on loopback, run, summarise"),
     # offline
     "check": ("sdnloop.offline.check", "prove from a log that the loop kept the paper's rules"),

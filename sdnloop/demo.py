@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import json
 import os
-import secrets
 import signal
 import socket
 import subprocess
@@ -34,6 +33,7 @@ import numpy as np
 from sdnloop.cli import Result
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.scenario import load_scenario
+from sdnloop.wire import KEYS_ENV_VAR, new_keys
 
 #: The paper's example (Section IV): A = 0.25, B = 1, h = 1, d = 2, m = 2 flows exp(r = 0.5), x0 = 2.
 DEFAULT_SCENARIO = """\
@@ -152,7 +152,9 @@ class Launcher:
         self.summaries: dict[str, dict] = {}
         self._tmp = tempfile.TemporaryDirectory(prefix="sdnloop-demo-")
         self.env = dict(os.environ)
-        self.env["SDNLOOP_HMAC_KEY"] = secrets.token_hex(32)  # a fresh key per run, never logged
+        keys = Path(self._tmp.name) / "keys"  # a fresh key per role and run, never logged
+        new_keys(keys)
+        self.env[KEYS_ENV_VAR] = str(keys)
         self.env.setdefault("RUST_LOG", "error")
 
     def start_all(self) -> None:

@@ -41,7 +41,7 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import alive_all_key, alive_key, run_key
+from sdnloop.wire import Signer, Verifier, alive_all_key, alive_key, run_context
 
 #: The service that writes the log rather than feeding it: not real-time, no started/stopped events.
 RECORDER = "record"
@@ -57,7 +57,7 @@ class Lifecycle:
         self.stop = stop
         self.usage = Usage()
         self.t0: float | None = None
-        self.run_key: bytes | None = None  # what this run's packets are signed with (None: no auth)
+        self.signer: Signer | None = None  # signs this service's packets and log batches (None: no auth)
         self.clock: WallClock | None = None
         self.log: ServiceLog | None = None
         self.source: str | None = None  # the name its records and its liveliness token carry
@@ -67,20 +67,27 @@ class Lifecycle:
         """The run's ``t0``: given (``--t0``), or asked of the plant on the start key."""
         if self.cfg.t0 is not None:
             return self.cfg.t0
-        return fetch_t0(self.session, self.cfg.loop, self.stop, self.cfg.key)
+        return fetch_t0(self.session, self.cfg.loop, self.stop, self.cfg.keys)
 
     def begin(self, *, t0: float | None = None, source: str | None = None,
               spin: bool = True) -> tuple[WallClock, ServiceLog]:
-        """Agree on ``t0`` (unless the service chose it: the plant), derive the run's packet key from
-        it, then build the clock (``spin``: busy-wait before deadlines) and the log stream of
-        ``source`` (default: the service's name)."""
+        """Agree on ``t0`` (unless the service chose it: the plant), bind this service's signer to the
+        run (its loop and ``t0``), then build the clock (``spin``: busy-wait before deadlines) and
+        the log stream of ``source`` (default: the service's name)."""
         self.t0 = self.agree_t0() if t0 is None else t0
-        if self.cfg.key is not None:
-            self.run_key = run_key(self.cfg.key, self.cfg.loop, self.t0)
+        keys = self.cfg.keys
+        if keys is not None and keys.identity is not None:
+            self.signer = keys.identity.signer(run_context(self.cfg.loop, self.t0))
         self.clock = self.cfg.clock(self.t0, spin=spin)
         self.source = log_source(source or self.name, self.cfg)
-        self.log = self.cfg.service_log(self.session, self.source, self.clock)
+        self.log = self.cfg.service_log(self.session, self.source, self.clock, self.signer)
         return self.clock, self.log
+
+    def verifier(self, role: str) -> Verifier | None:
+        """Checks this run's packets that ``role`` must have signed; None when authentication is off."""
+        if self.cfg.keys is None:
+            return None
+        return self.cfg.keys.keyring.verifier(role, run_context(self.cfg.loop, self.t0))
 
     def started(self, others: list[zenoh.Publisher], **detail) -> None:
         """Wait (bounded) for the recorder and for a subscriber on each of ``others``; refuse a run

@@ -31,7 +31,7 @@ from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant
 from sdnloop.runtime import StopRequested, serve_t0, wait_until
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, apply_key, mac_failure, pack_state, state_key, unpack_apply
+from sdnloop.wire import WireError, apply_key, pack_state, signature_failure, state_key, unpack_apply
 
 
 def run_plant(life: Lifecycle) -> dict:
@@ -46,8 +46,8 @@ def run_plant(life: Lifecycle) -> dict:
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
-    key = life.run_key
-    queryable = serve_t0(session, cfg.loop, t0, cfg.key)  # for services started without --t0
+    signer, verifier = life.signer, life.verifier("actuator")  # only the actuator moves the plant
+    queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
     applies: dict[int, tuple[float, ...]] = {}
     lock = threading.Lock()
     faults = {"bad_apply": 0, "apply_missing": 0, "apply_late": 0}
@@ -55,7 +55,7 @@ def run_plant(life: Lifecycle) -> dict:
 
     def on_apply(sample: zenoh.Sample) -> None:
         try:
-            loop, k, _, _, t_applied, _, _, u, mac, signed = unpack_apply(sample.payload.to_bytes(), sc.q)
+            loop, k, _, _, t_applied, _, _, u, sig, signed = unpack_apply(sample.payload.to_bytes(), sc.q)
         except WireError as exc:
             faults["bad_apply"] += 1
             log.event("bad_apply", str(exc))
@@ -64,12 +64,16 @@ def run_plant(life: Lifecycle) -> dict:
             faults["bad_apply"] += 1
             log.event("bad_apply", f"loop {loop!r}, expected {cfg.loop!r}")
             return
-        failure = mac_failure(signed, mac, key)  # only the actuator moves the plant
+        failure = signature_failure(signed, sig, verifier)
         if failure:
             faults["bad_apply"] += 1
             log.event("bad_apply", {"k": k, "reason": failure})
             return
         j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
+        if j > last:  # beyond the run: nothing would ever take it out of `applies`
+            faults["bad_apply"] += 1
+            log.event("bad_apply", {"k": k, "reason": "out_of_range"})
+            return
         with lock:
             if j < last_j[0]:  # the plant already integrated past it
                 faults["apply_late"] += 1
@@ -77,10 +81,10 @@ def run_plant(life: Lifecycle) -> dict:
                 return
             applies[j] = u
 
+    last = cfg.steps + sc.d
     pub = control_publisher(session, state_key(cfg.loop))
     sub = session.declare_subscriber(apply_key(cfg.loop), on_apply)
     life.started([pub], t0=t0, steps=cfg.steps)
-    last = cfg.steps + sc.d
     stopped_early = False
     try:
         for j in range(last + 1):
@@ -94,7 +98,7 @@ def run_plant(life: Lifecycle) -> dict:
                     log.event("apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
                 plant.step(v)
             x = [float(c) for c in plant.x]
-            pub.put(pack_state(cfg.loop, j, j, j * sc.h, x, key))
+            pub.put(pack_state(cfg.loop, j, j, j * sc.h, x, signer))
             log.emit(TOPIC_STATE, k=j, t=j * sc.h, x=x)
     except StopRequested:
         stopped_early = True

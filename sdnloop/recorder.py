@@ -25,11 +25,12 @@ from pathlib import Path
 
 import zenoh
 
-from sdnloop.errors import LogError
+from sdnloop.errors import InputError, LogError
 from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import (
     RECORD_MODELS,
     TOPIC_EVENT,
+    TOPIC_LOG_REJECT,
     TOPIC_META,
     decode_envelope,
     make_meta,
@@ -37,8 +38,8 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.realtime import background_priority, foreground_priority
-from sdnloop.runtime import LOG_NICE
-from sdnloop.wire import log_all_key
+from sdnloop.runtime import LOG_NICE, role_of_source
+from sdnloop.wire import SIGNING_ROLES, WireError, check_loop, log_all_key, signature_failure, unpack_log
 
 SOURCE = "recorder"
 
@@ -62,7 +63,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
 
     sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)  # early records wait in the inbox
     try:
-        t0 = life.agree_t0()
+        t0 = life.t0 = life.agree_t0()  # the run's context: what every batch must be signed under
     except BaseException:
         sub.undeclare()
         raise
@@ -77,6 +78,43 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         ready.set()
     started_sources: set[str] = set()
     stopped_sources: set[str] = set()
+    last_batch: dict[str, int] = {}
+    verifiers: dict = {}
+    rejected: dict[str, int] = defaultdict(int)
+    reject_seq = 0
+
+    def admit(key: str, payload: bytes) -> tuple[str, bytes] | None:
+        """``(source, records)`` of a batch that is what it claims (its source's role signed it for
+        this run, and its number is new), else None with a ``/recorder/reject`` record. A refused
+        batch adds nothing to the log, so no one can forge what a service said, or its end."""
+        nonlocal reject_seq
+        source = key.rsplit("/", 1)[-1]
+        batch, reason, detail = None, None, ""
+        try:
+            check_loop(source, "source")
+            loop, batch, records, sig, signed = unpack_log(payload)
+            if loop != cfg.loop:
+                reason, detail = "wrong_loop", f"loop {loop!r}"
+            elif role_of_source(source) not in SIGNING_ROLES:
+                reason, detail = "unknown_source", f"no service role {role_of_source(source)!r}"
+            else:
+                role = role_of_source(source)
+                if role not in verifiers:
+                    verifiers[role] = life.verifier(role)
+                reason = signature_failure(signed, sig, verifiers[role])
+                if reason is None and batch <= last_batch.get(source, -1):
+                    reason, detail = "replayed", f"batch {batch} after {last_batch[source]}"
+        except (WireError, InputError) as exc:
+            reason, detail = "malformed", str(exc)
+        if reason is None:
+            last_batch[source] = batch
+            return source, records
+        rejected[reason] += 1
+        writer.write(TOPIC_LOG_REJECT, {"seq": reject_seq, "reason": reason, "source": source[:64],
+                                        "batch": batch, "size": len(payload), "detail": detail[:200]},
+                     source=SOURCE)
+        reject_seq += 1
+        return None
     last_seq: dict[tuple[str, str], int] = {}
     gaps: dict[str, int] = defaultdict(int)
     bad = 0
@@ -99,8 +137,11 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
             except queue.Empty:
                 continue
             last_rx = time.monotonic()
-            source = key.rsplit("/", 1)[-1]
-            for line in payload.split(b"\n"):  # JSON Lines: one envelope per line
+            admitted = admit(key, payload)
+            if admitted is None:
+                continue
+            source, records = admitted
+            for line in records.split(b"\n"):  # JSON Lines: one envelope per line
                 try:
                     topic, record, log_ns, pub_ns = decode_envelope(line)
                 except LogError:
@@ -121,5 +162,6 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         sub.undeclare()
         writer.close()
     return {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
+            "rejected_batches": dict(rejected),
             "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
             "missing_stopped": sorted(started_sources - stopped_sources), **life.usage.report()}

@@ -36,11 +36,24 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import background_priority
 from sdnloop.scenario import Scenario
-from sdnloop.wire import WireError, log_key, mac_failure, pack_start, start_key, unpack_start
+from sdnloop.wire import (
+    KeyMaterial,
+    Signer,
+    WireError,
+    log_key,
+    pack_log,
+    pack_start,
+    signature_failure,
+    start_context,
+    start_key,
+    unpack_start,
+)
 
 #: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
 #: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
 MAX_BATCH = 1024
+#: Most bytes of records in one log batch (far below sdnloop.wire.MAX_LOG_BYTES).
+BATCH_BYTES = 1 << 20
 #: Records the log thread encodes between two offers of the GIL: a batch of a fast loop holds
 #: hundreds, and encoding them in one go would keep the control path's threads waiting.
 YIELD_EVERY = 16
@@ -59,7 +72,7 @@ class LiveConfig:
     time_scale: float
     seed: int
     t0: float | None = None  # wall instant of model time 0; None: agree on the start key
-    key: bytes | None = None  # HMAC key for the control path; None: authentication off
+    keys: KeyMaterial | None = None  # this service's identity and the keyring; None: authentication off
     options: dict[str, Any] = field(default_factory=dict)
 
     def clock(self, t0: float, *, spin: bool = True) -> WallClock:
@@ -69,9 +82,12 @@ class LiveConfig:
         return WallClock(t0, self.time_scale, spin_s=self.scenario.run.spin if spin else 0.0,
                          spin_yields=realtime)
 
-    def service_log(self, session: zenoh.Session, source: str, clock: WallClock) -> ServiceLog:
-        """The log stream of service ``source``, sent in batches of ``run.log_batch``."""
-        return ServiceLog(session, self.loop, source, clock, batch_s=self.scenario.run.log_batch)
+    def service_log(self, session: zenoh.Session, source: str, clock: WallClock,
+                    signer: Signer | None = None) -> ServiceLog:
+        """The log stream of service ``source``, sent in batches of ``run.log_batch``, each signed
+        with ``signer`` (the service's identity under the run's context) when given."""
+        return ServiceLog(session, self.loop, source, clock, batch_s=self.scenario.run.log_batch,
+                          signer=signer)
 
     @property
     def end_time(self) -> float:
@@ -96,8 +112,11 @@ class ServiceLog:
     """
 
     def __init__(self, session: zenoh.Session, loop: str, source: str,
-                 clock: WallClock | None = None, *, batch_s: float) -> None:
+                 clock: WallClock | None = None, *, batch_s: float, signer: Signer | None = None) -> None:
+        self.loop = loop
         self.source = source
+        self.signer = signer
+        self.batches = 0  # numbered from 0: the recorder refuses a batch number it has seen
         self.clock = clock
         self.batch_s = batch_s
         self._closing = threading.Event()
@@ -143,12 +162,25 @@ class ServiceLog:
                 except (TypeError, ValueError) as exc:  # a bug, not an input error: say so, keep going
                     self.invalid += 1
                     print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
-            if lines:
-                self._pub.put(b"\n".join(lines))
+            self._publish(lines)
             if not done and len(batch) < MAX_BATCH:
                 # Let records gather: one message per batch_s instead of one per record, so this
                 # thread, the recorder and the router wake up rarely; close() cuts the wait short.
                 self._closing.wait(self.batch_s)
+
+    def _publish(self, lines: list[bytes]) -> None:
+        """One signed batch per at most BATCH_BYTES of records."""
+        chunk: list[bytes] = []
+        size = 0
+        for line in [*lines, None]:
+            if line is None or (chunk and size + len(line) > BATCH_BYTES):
+                if chunk:
+                    self._pub.put(pack_log(self.loop, self.batches, b"\n".join(chunk), self.signer))
+                    self.batches += 1
+                chunk, size = [], 0
+            if line is not None:
+                chunk.append(line)
+                size += len(line) + 1
 
     def _envelope(self, topic: str, t_ns: int, fields: dict[str, Any]) -> bytes:
         """The record's :class:`~sdnloop.log.contract.LogEnvelope` as JSON, numbered.
@@ -209,6 +241,13 @@ def log_source(name: str, cfg: LiveConfig) -> str:
     """The name a service's records carry. A service joining a run in progress (a restart) gets its
     own, ``name-<pid>``, so its records, numbered from 0 again, do not collide with its predecessor's."""
     return f"{name}-{os.getpid()}" if cfg.options.get("join") else name
+
+
+def role_of_source(source: str) -> str:
+    """The service role a log source speaks for: its name without a joining service's ``-<pid>``
+    (:func:`log_source`); the recorder accepts a source's batches only under that role's key."""
+    name, _, pid = source.rpartition("-")
+    return name if name and pid.isdigit() else source
 
 
 class StopFlag:
@@ -275,37 +314,49 @@ def wait_until(clock: WallClock, t_model: float, stop: StopFlag, spin_margin_s: 
         stop.wait(min(remaining - spin_margin_s, 0.1))
 
 
-def serve_t0(session: zenoh.Session, loop: str, t0: float, key: bytes | None = None) -> zenoh.Queryable:
-    """Answer queries on the start key with the run's ``t0``, signed with the control ``key``
-    (:func:`sdnloop.wire.pack_start`; the plant does this)."""
-    payload = pack_start(loop, t0, key)
+def serve_t0(session: zenoh.Session, loop: str, t0: float,
+             keys: KeyMaterial | None = None) -> zenoh.Queryable:
+    """Answer queries on the start key with the run's ``t0``, signed by the plant's identity under
+    the query's nonce (its payload, up to 64 bytes) when ``keys`` are given (the plant does this):
+    an answer recorded earlier does not verify for a new query."""
+    identity = keys.identity if keys is not None else None
+    unsigned = pack_start(loop, t0)
 
     def reply(query: zenoh.Query) -> None:
-        query.reply(query.key_expr, payload)
+        if identity is None:
+            query.reply(query.key_expr, unsigned)
+            return
+        nonce = query.payload.to_bytes() if query.payload is not None else b""
+        if not 16 <= len(nonce) <= 64:
+            return  # not a query of ours: a signed answer needs the asker's fresh nonce
+        query.reply(query.key_expr, pack_start(loop, t0, identity.signer(start_context(loop, nonce))))
 
     return session.declare_queryable(start_key(loop), reply)
 
 
-def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, key: bytes | None = None,
+def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, keys: KeyMaterial | None = None,
              timeout_s: float = 60.0) -> float:
-    """Ask the start key for the run's ``t0`` until an answer for ``loop`` verifies under ``key``
-    (any answer for ``loop`` when ``key`` is None), bounded by ``timeout_s``. An answer that does not
-    verify is ignored: anyone who reaches the bus can answer a query."""
+    """Ask the start key for the run's ``t0`` until an answer for ``loop`` carries the plant's
+    signature over this query's fresh nonce (any answer for ``loop`` when ``keys`` is None), bounded
+    by ``timeout_s``. An answer that does not verify is ignored: anyone who reaches the bus can
+    answer a query, and replay one they saw."""
     end = time.monotonic() + timeout_s
     refused = 0
     while time.monotonic() < end and not stop.is_set():
+        nonce = os.urandom(16)
+        verifier = keys.keyring.verifier("plant", start_context(loop, nonce)) if keys is not None else None
         # every queryable on the key, every reply: with Zenoh's defaults one nearest queryable answers
         # and replies on one key are consolidated, so an impostor's answer could hide the plant's
         for reply in session.get(start_key(loop), timeout=1.0, target=zenoh.QueryTarget.ALL,
-                                 consolidation=zenoh.ConsolidationMode.NONE):
+                                 consolidation=zenoh.ConsolidationMode.NONE, payload=nonce):
             if reply.ok is None:
                 continue
             try:
-                got_loop, t0, mac, signed = unpack_start(reply.ok.payload.to_bytes())
+                got_loop, t0, sig, signed = unpack_start(reply.ok.payload.to_bytes())
             except WireError:
                 refused += 1
                 continue
-            if got_loop != loop or mac_failure(signed, mac, key):
+            if got_loop != loop or signature_failure(signed, sig, verifier):
                 refused += 1
                 continue
             return t0

@@ -15,8 +15,8 @@ error becomes one line naming the field and the expected form::
     steps = 200
     time_scale = 0.01       # wall seconds per model second
     seed = 1
-    [security]              # optional: the control path's HMAC key
-    key = "env:SDNLOOP_HMAC_KEY"  # or a key file path; auth = false turns signing off
+    [security]              # optional: where the signing keys are (sdnloop keys new DIR)
+    keys = "keys"           # a key directory, relative to the scenario; auth = false turns signing off
 """
 
 from __future__ import annotations
@@ -98,10 +98,12 @@ class RunSettings(BaseModel):
 
 
 class SecuritySettings(BaseModel):
-    """Who may drive the actuator: the HMAC key of the control path (never stored in the log)."""
+    """Who may speak on each channel: the key directory (``sdnloop.wire.keyfiles``; the keys
+    themselves are never stored in the log)."""
 
     model_config = ConfigDict(extra="forbid")
-    key: str | None = Field(None, description="'env:NAME' or a path to a key file (relative to the scenario)")
+    keys: str | None = Field(None, description="the key directory (relative to the scenario): this "
+                                               "host's role keys and the keyring")
     auth: bool = Field(True, description="sign and verify control packets; false turns it off explicitly")
 
 
@@ -219,12 +221,12 @@ def _resolve_sample_files(raw: dict[str, Any], base: Path) -> None:
 
 
 def _resolve_key_file(raw: dict[str, Any], base: Path) -> None:
-    """A key file named in the scenario is relative to the scenario file."""
+    """A key directory named in the scenario is relative to the scenario file."""
     sec = raw.get("security")
-    key = sec.get("key") if isinstance(sec, dict) else None
-    if isinstance(key, str) and key and not key.startswith("env:"):
-        path = Path(key.removeprefix("file:"))
-        sec["key"] = str(path if path.is_absolute() else (base / path).resolve())
+    keys = sec.get("keys") if isinstance(sec, dict) else None
+    if isinstance(keys, str) and keys:
+        path = Path(keys)
+        sec["keys"] = str(path if path.is_absolute() else (base / path).resolve())
 
 
 def scenario_from_dict(raw: dict[str, Any], overrides: dict[str, Any] | None = None) -> Scenario:

@@ -24,6 +24,7 @@ from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
 from sdnloop.runtime import LiveConfig, StopFlag
 from sdnloop.scenario import Scenario, load_scenario
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
+from sdnloop.wire import KeyMaterial
 
 SERVICES = ("plant", "controller", "pathsim", "actuator", "record")
 
@@ -56,10 +57,11 @@ def _add_loop_service_arguments(parser: argparse.ArgumentParser, *, spin: bool =
 
 
 def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("authentication of the control path")
-    g.add_argument("--key", metavar="SOURCE",
-                   help="HMAC-SHA256 key: a file, or env:NAME (default: $SDNLOOP_HMAC_KEY)")
-    g.add_argument("--no-auth", action="store_true", help="send and accept unsigned packets")
+    g = parser.add_argument_group("authentication (every packet and log batch signed by its role)")
+    g.add_argument("--keys", metavar="DIR",
+                   help="key directory: this service's <role>.key and keyring.json "
+                        "('sdnloop keys new DIR'; default: $SDNLOOP_KEYS, or the scenario's [security] keys)")
+    g.add_argument("--no-auth", action="store_true", help="send and accept unsigned packets and log batches")
 
 
 def _add_join_argument(parser: argparse.ArgumentParser) -> None:
@@ -89,6 +91,7 @@ def configure_pathsim(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     _add_loop_service_arguments(parser)
     _add_join_argument(parser)
+    _add_auth_arguments(parser)
     parser.add_argument("--flows", metavar="LIST", help="serve only these flows, e.g. 1,3 (default: all)")
 
 
@@ -105,6 +108,7 @@ def configure_actuator(parser: argparse.ArgumentParser) -> None:
 
 def configure_record(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
+    _add_auth_arguments(parser)
     parser.add_argument("--out", metavar="PATH", help="the MCAP file (default: logs/<loop>-<time>.mcap)")
     parser.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
                         help="most wall seconds of records a killed recorder loses (default 1)")
@@ -114,6 +118,15 @@ def configure_record(parser: argparse.ArgumentParser) -> None:
 
 def configure_router(parser: argparse.ArgumentParser) -> None:
     add_session_arguments(parser)
+
+
+def configure_keys(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("action", choices=("new", "rotate", "retire"),
+                        help="new: a key per role and the keyring; rotate ROLE: a new key for one role, "
+                             "the old one still accepted; retire ID: stop accepting key ID")
+    parser.add_argument("dir", metavar="DIR", help="the key directory")
+    parser.add_argument("what", nargs="?", metavar="ROLE|ID", help="rotate: the role; retire: the key id")
+    parser.add_argument("--force", action="store_true", help="new: replace an existing key directory's keys")
 
 
 # -- building a service's configuration ---------------------------------------------------------------
@@ -130,29 +143,35 @@ def live_config(args: argparse.Namespace) -> LiveConfig:
                       seed=sc.run.seed, t0=args.t0)
 
 
-def resolve_key(args: argparse.Namespace, scenario: Scenario | None = None) -> bytes | None:
-    """The control path's HMAC key (loaded from a file named in the scenario or
-    from an environment variable), first match wins: ``--no-auth`` / ``--key``; the scenario's
-    ``[security]`` (``auth = false`` turns authentication off explicitly, ``key`` names the key);
-    ``$SDNLOOP_HMAC_KEY``. Nothing found is a one-line :class:`InputError`."""
-    from sdnloop.wire import KEY_ENV_VAR, load_key
+#: The key each service signs with (the recorder signs nothing: it checks everyone's batches).
+SIGNING_ROLE = {"plant": "plant", "controller": "controller", "pathsim": "pathsim", "actuator": "actuator",
+                "record": None}
 
+
+def resolve_keys(args: argparse.Namespace, scenario: Scenario | None, service: str) -> KeyMaterial | None:
+    """``service``'s key material from its key directory, first match wins: ``--no-auth`` /
+    ``--keys DIR``; the scenario's ``[security]`` (``auth = false`` turns authentication off
+    explicitly, ``keys`` names the directory); ``$SDNLOOP_KEYS``. Nothing found is a one-line
+    :class:`InputError`: a loop never runs unsigned by accident."""
+    from sdnloop.wire import KEYS_ENV_VAR, load_keys
+
+    role = SIGNING_ROLE[service]
     if args.no_auth:
-        if args.key:
-            raise InputError("--no-auth: cannot be combined with --key")
+        if args.keys:
+            raise InputError("--no-auth: cannot be combined with --keys")
         return None
-    if args.key:
-        return load_key(args.key)
+    if args.keys:
+        return load_keys(args.keys, role)
     security = scenario.security if scenario is not None else None
     if security is not None and not security.auth:
         return None
-    if security is not None and security.key:
-        return load_key(security.key)
-    if os.environ.get(KEY_ENV_VAR):
-        return load_key(None)
-    raise InputError(f"key: no HMAC key for the control path; give --key FILE|env:NAME, a [security] key "
-                     f"in the scenario, or set {KEY_ENV_VAR}; or turn authentication off with --no-auth "
-                     "or [security] auth = false")
+    if security is not None and security.keys:
+        return load_keys(security.keys, role)
+    if os.environ.get(KEYS_ENV_VAR):
+        return load_keys(os.environ[KEYS_ENV_VAR], role)
+    raise InputError(f"keys: no key directory; give --keys DIR ('sdnloop keys new DIR' makes one), a "
+                     f"[security] keys in the scenario, or set {KEYS_ENV_VAR}; or turn authentication off "
+                     "with --no-auth or [security] auth = false")
 
 
 def _parse_flows(text: str | None, m: int) -> list[int] | None:
@@ -182,7 +201,7 @@ def run_plant(args: argparse.Namespace) -> Result:
     from sdnloop.plant_service import run_plant as body
 
     cfg = live_config(args)
-    cfg.key = resolve_key(args, cfg.scenario)
+    cfg.keys = resolve_keys(args, cfg.scenario, "plant")
     if args.start_delay is not None:
         if not args.start_delay >= 0:
             raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay!r}")
@@ -195,7 +214,7 @@ def run_controller(args: argparse.Namespace) -> Result:
     from controller.service import run_controller as body
 
     cfg = live_config(args)
-    cfg.key = resolve_key(args, cfg.scenario)
+    cfg.keys = resolve_keys(args, cfg.scenario, "controller")
     cfg.options.update(K=args.K, design_p=args.design_p, join=args.join)
     gain_for(cfg)  # a scenario without a gain fails here, before any session opens
     return _serve("controller", args, cfg, body)
@@ -205,6 +224,7 @@ def run_pathsim(args: argparse.Namespace) -> Result:
     from pathsim.service import run_pathsim as body
 
     cfg = live_config(args)
+    cfg.keys = resolve_keys(args, cfg.scenario, "pathsim")
     cfg.options.update(flows=_parse_flows(args.flows, cfg.scenario.m), join=args.join)
     return _serve("pathsim", args, cfg, body)
 
@@ -213,7 +233,7 @@ def run_actuator(args: argparse.Namespace) -> Result:
     from actuator.service import run_actuator as body
 
     cfg = live_config(args)
-    cfg.key = resolve_key(args, cfg.scenario)
+    cfg.keys = resolve_keys(args, cfg.scenario, "actuator")
     run = cfg.scenario.run
     if args.watchdog is not None and args.watchdog < 0:
         raise InputError(f"--watchdog: expected an integer >= 0 (0: none), got {args.watchdog}")
@@ -231,6 +251,7 @@ def run_record(args: argparse.Namespace) -> Result:
     from sdnloop.recorder import run_record as record
 
     cfg = live_config(args)
+    cfg.keys = resolve_keys(args, cfg.scenario, "record")
     if not args.flush_interval > 0:
         raise InputError(f"--flush-interval: expected seconds > 0, got {args.flush_interval!r}")
     sources = set(args.sources.split(",")) if args.sources else None
@@ -241,6 +262,31 @@ def run_record(args: argparse.Namespace) -> Result:
         return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval)
 
     return _serve("record", args, cfg, body)
+
+
+def run_keys(args: argparse.Namespace) -> Result:
+    from sdnloop.wire import SIGNING_ROLES, new_keys, retire_key, rotate_key
+
+    if args.action == "new":
+        if args.what:
+            raise InputError(f"keys new: takes only DIR, got an extra {args.what!r}")
+        ids = new_keys(args.dir, force=args.force)
+        return Result({"dir": args.dir, "keys": ids},
+                      f"keys in {args.dir}: " + ", ".join(f"{r} (id {i})" for r, i in ids.items())
+                      + "; give each host keyring.json and the <role>.key of the services it runs")
+    if args.action == "rotate":
+        if args.what not in SIGNING_ROLES:
+            roles = ", ".join(SIGNING_ROLES)
+            raise InputError(f"keys rotate: ROLE: expected one of {roles}, got {args.what!r}")
+        new_id = rotate_key(args.dir, args.what)
+        return Result({"dir": args.dir, "role": args.what, "id": new_id},
+                      f"{args.what}: new key id {new_id}; the old id stays accepted until 'keys retire'")
+    try:
+        key_id = int(args.what)
+    except (TypeError, ValueError):
+        raise InputError(f"keys retire: ID: expected a key id 1..255, got {args.what!r}") from None
+    role = retire_key(args.dir, key_id)
+    return Result({"dir": args.dir, "role": role, "retired": key_id}, f"key {key_id} ({role}) retired")
 
 
 def run_router(args: argparse.Namespace) -> Result:

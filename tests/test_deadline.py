@@ -2,10 +2,11 @@
 
 import json
 
+import nacl.signing
 import pytest
 
 from actuator.deadline import Actuator, Apply, Dropout
-from sdnloop.wire import CommandCopy, encode, sign
+from sdnloop.wire import CommandCopy, Identity, Keyring, encode, run_context
 
 H, D = 1.0, 2
 
@@ -150,15 +151,26 @@ def test_watchdog_without_safe_input_keeps_zero():
     assert dec.alarm and not dec.safe and dec.u == (0.0,)
 
 
-def test_hmac_rejects_unsigned_and_wrongly_signed_copies():
-    key = b"k" * 32
-    a = make(key=key)
+def test_only_the_controllers_signature_gets_a_copy_in():
+    ctx = run_context("loop1", 0.0)
+    keys = {role: nacl.signing.SigningKey(bytes([i]) * 32)
+            for i, role in enumerate(("controller", "actuator"), 1)}
+    ring = Keyring({1: ("controller", keys["controller"].verify_key),
+                    2: ("actuator", keys["actuator"].verify_key)})
+    controller = Identity("controller", 1, keys["controller"]).signer(ctx)
+    stranger = Identity("controller", 3, keys["controller"]).signer(ctx)  # id 3: not in the ring
+    a = make(verifier=ring.verifier("controller", ctx))
     plain = CommandCopy(loop="loop1", k=0, flow=1, seq=0, t_send=0.0, u=[0.5])
     assert a.on_copy(encode(plain), 0.1).status == "unsigned"
-    assert a.on_copy(encode(sign(plain, b"other key")), 0.2).status == "bad_mac"
-    forged = sign(plain, key).model_copy(update={"u": [9.0]})
-    assert a.on_copy(encode(forged), 0.3).status == "bad_mac"
-    assert a.on_copy(encode(sign(plain, key)), 0.4).status == "first"
+    assert a.on_copy(encode(plain, Identity("actuator", 2, keys["actuator"]).signer(ctx)), 0.2).status == \
+        "wrong_role"
+    assert a.on_copy(encode(plain, stranger), 0.2).status == "unknown_key"
+    forged = bytearray(encode(plain, controller))
+    forged[-64 - 8:-64] = encode(plain.model_copy(update={"u": [9.0]}))[-8:]  # u changed after signing
+    assert a.on_copy(bytes(forged), 0.3).status == "bad_signature"
+    another_run = Identity("controller", 1, keys["controller"]).signer(run_context("loop1", 1.0))
+    assert a.on_copy(encode(plain, another_run), 0.35).status == "bad_signature"
+    assert a.on_copy(encode(plain, controller), 0.4).status == "first"
     assert a.decide(0, 2.0).u == (0.5,)
 
 

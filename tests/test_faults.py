@@ -17,16 +17,20 @@ interval at fixed seeds.
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import nacl.signing
 import numpy as np
 import pytest
 import zenoh
@@ -38,17 +42,23 @@ from sdnloop.scenario import RunSettings
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import (
     CommandCopy,
+    Identity,
     decode_command,
     encode,
     flow_rx_key,
-    run_key,
-    sign,
+    load_keys,
+    new_keys,
+    run_context,
+    signature_failure,
+    start_context,
+    unpack_command,
     unpack_start,
-    verify,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-KEY = "5a" * 32
+KEYDIR = Path(tempfile.mkdtemp(prefix="sdnloop-test-keys-"))  # one key per role, for these tests only
+new_keys(KEYDIR)
+atexit.register(shutil.rmtree, KEYDIR, True)
 CONFIDENCE = 0.999
 TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
 LOG_BATCH_S = RunSettings().log_batch  # the scenarios below keep the default
@@ -101,7 +111,7 @@ class LiveLoop:
         self.flush_interval = flush_interval
         self.procs: dict[str, subprocess.Popen] = {}
         self.ports: dict[str, int] = {}
-        self.env = {**os.environ, "SDNLOOP_HMAC_KEY": KEY, "RUST_LOG": "error"}
+        self.env = {**os.environ, "SDNLOOP_KEYS": str(KEYDIR), "RUST_LOG": "error"}
         self.t0: float | None = None
 
     # -- processes ------------------------------------------------------------------------------
@@ -143,12 +153,18 @@ class LiveLoop:
         pytest.fail(f"{name} did not listen on {port} within {timeout_s} s")
 
     def _fetch_t0(self) -> float:
+        """Ask as a service does: a fresh nonce, and only the plant's signature over it counts."""
+        ring = load_keys(KEYDIR, None).keyring
         with self.session() as s:
             end = time.monotonic() + 20
             while time.monotonic() < end:
-                for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0):
+                nonce = os.urandom(16)
+                check = ring.verifier("plant", start_context(self.loop, nonce))
+                for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0, payload=nonce):
                     if reply.ok is not None:
-                        return unpack_start(reply.ok.payload.to_bytes())[1]
+                        _, t0, sig, signed = unpack_start(reply.ok.payload.to_bytes())
+                        if signature_failure(signed, sig, check) is None:
+                            return t0
                 time.sleep(0.1)
         pytest.fail("the plant did not answer with t0")
 
@@ -477,18 +493,22 @@ def test_watchdog_alarms_after_n_dropouts_and_applies_the_safe_input(live):
     _assert_plant_follows_applies(run)  # the plant really got the safe input
 
 
-# -- HMAC: forged and replayed copies over Zenoh ---------------------------------------------------
+# -- signatures: forged and replayed copies over Zenoh ----------------------------------------------
 
-def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_running(live):
+def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_keeps_running(live):
     loop = live(steps=1150, seed=2)  # long enough to replay a copy from beyond the 1000-period window
     loop.start_all()
     captured: list[bytes] = []
-    injected: dict[str, list[int]] = {"unsigned": [], "bad_mac": [], "duplicate": [], "decided": []}
-    genuine_key = run_key(KEY.encode(), loop.loop, loop.t0)  # what this run's packets are signed with
+    injected: dict[str, list[int]] = {"unsigned": [], "bad_signature": [], "duplicate": [], "decided": []}
+    context = run_context(loop.loop, loop.t0)
+    genuine = load_keys(KEYDIR, None).keyring.verifier("controller", context)
+    forger = Identity("controller", load_keys(KEYDIR, "controller").identity.key_id,
+                      nacl.signing.SigningKey.generate()).signer(context)  # the controller's id, not its key
     with loop.session() as s:
         def capture(sample: zenoh.Sample) -> None:  # genuine copies only (not our own forgeries)
             data = sample.payload.to_bytes()
-            if verify(decode_command(data), genuine_key):
+            *_, sig, signed = unpack_command(data)
+            if signature_failure(signed, sig, genuine) is None:
                 captured.append(data)
 
         sub = s.declare_subscriber(f"sdnloop/{loop.loop}/flow/*/rx", capture)
@@ -501,8 +521,8 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
             forged = CommandCopy(loop=loop.loop, k=k, flow=1, seq=0, t_send=float(k), u=[99.0])
             pubs[1].put(encode(forged))
             injected["unsigned"].append(k)
-            pubs[2].put(encode(sign(forged.model_copy(update={"flow": 2}), b"not-the-key")))
-            injected["bad_mac"].append(k)
+            pubs[2].put(encode(forged.model_copy(update={"flow": 2}), forger))
+            injected["bad_signature"].append(k)
             if captured:  # replay a genuine, correctly signed copy the network carried earlier
                 replay = captured[len(captured) // 2]
                 pubs[decode_command(replay).flow].put(replay)
@@ -519,7 +539,7 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
     act = summaries["actuator"]
     assert act["decided"] == loop.steps
     assert act["counts"]["unsigned"] == len(injected["unsigned"]) > 10
-    assert act["counts"]["bad_mac"] == len(injected["bad_mac"]) > 10
+    assert act["counts"]["bad_signature"] == len(injected["bad_signature"]) > 10
     assert act["counts"]["duplicate"] == len(injected["duplicate"]) >= 10
     assert act["counts"]["decided"] == 1
 
@@ -530,7 +550,7 @@ def test_hmac_rejects_unsigned_wrongly_signed_and_replayed_copies_and_keeps_runn
         by_reason.setdefault(r.reason, []).append(r.k)
         assert r.detail
     assert sorted(by_reason["unsigned"]) == sorted(injected["unsigned"])
-    assert sorted(by_reason["bad_mac"]) == sorted(injected["bad_mac"])
+    assert sorted(by_reason["bad_signature"]) == sorted(injected["bad_signature"])
     assert sorted(by_reason["duplicate"]) == sorted(injected["duplicate"])
     assert by_reason["decided"] == injected["decided"]
     # Nothing forged was applied: every applied input is the controller's own command.

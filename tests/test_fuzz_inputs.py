@@ -13,6 +13,7 @@ import struct
 import tempfile
 from pathlib import Path
 
+import nacl.signing
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -35,6 +36,8 @@ from sdnloop.wire import (
     REASONS,
     ApplyPacket,
     CommandCopy,
+    Identity,
+    Keyring,
     StateSample,
     WireError,
     decode_apply,
@@ -42,8 +45,9 @@ from sdnloop.wire import (
     decode_state,
     encode,
     peek_command,
-    sign,
-    verify,
+    run_context,
+    signature_failure,
+    unpack_command,
 )
 
 FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
@@ -59,9 +63,15 @@ VALID_COMMAND = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0,
 VALID_STATE = encode(StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
 VALID_APPLY = encode(ApplyPacket(loop="loop1", k=4, seq=4, t_deadline=6.0, t_applied=6.0, applied=True,
                                  flow=1, u=[-0.7, 0.25]))
-SIGNING_KEY = b"fuzz-signing-key"
-VALID_SIGNED = encode(sign(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]),
-                           SIGNING_KEY))
+_KEY = nacl.signing.SigningKey(b"f" * 32)
+SIGNER = Identity("controller", 1, _KEY).signer(run_context("loop1", 1.0))
+VERIFIER = Keyring({1: ("controller", _KEY.verify_key)}).verifier("controller", run_context("loop1", 1.0))
+VALID_SIGNED = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]), SIGNER)
+
+
+def _verifies(payload: bytes) -> bool:
+    *_, sig, signed = unpack_command(payload)
+    return signature_failure(signed, sig, VERIFIER) is None
 
 
 @st.composite
@@ -115,8 +125,7 @@ def test_mutated_packets(payload):
         packet = _decode_or_reason(decoder, payload)
         if packet is not None:
             _accepted_is_valid(packet)
-            if decoder is not decode_command or packet.mac is None:
-                assert decoder(encode(packet)) == packet
+            assert decoder(encode(packet)) == packet
 
 
 # every field of VALID_COMMAND by its offset and size: the header, the loop id, then the fixed fields
@@ -152,7 +161,7 @@ def test_the_shapers_peek_reads_k_and_t_send_or_gives_a_reason(payload):
 def test_a_mutated_signed_copy_never_verifies(payload):
     packet = _decode_or_reason(decode_command, payload)
     if packet is not None and payload != VALID_SIGNED:
-        assert not verify(packet, SIGNING_KEY)
+        assert not _verifies(payload)
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
@@ -162,11 +171,14 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 @given(finite, st.lists(finite, min_size=1, max_size=6), st.integers(0, 2**53), st.integers(1, 65535),
        st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
 def test_a_signed_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow, loop):
-    """Every double travels as its 8 bytes, so the receiver checks the signer's MAC on the same bytes."""
-    key = b"fuzz-key"
-    copy = sign(CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u), key)
-    back = decode_command(encode(copy))
-    assert back == copy and verify(back, key)
+    """Every double travels as its 8 bytes, so the receiver checks the signature on the same bytes."""
+    signer = Identity("controller", 1, _KEY).signer(run_context(loop, 1.0))
+    copy = CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u)
+    wire = encode(copy, signer)
+    back = decode_command(wire)
+    *_, sig, signed = unpack_command(wire)
+    verifier = Keyring({1: ("controller", _KEY.verify_key)}).verifier("controller", run_context(loop, 1.0))
+    assert back == copy and signature_failure(signed, sig, verifier) is None
     assert [struct.pack(">d", v) for v in back.u] == [struct.pack(">d", v) for v in u]
 
 

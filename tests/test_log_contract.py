@@ -20,9 +20,11 @@ EXAMPLES: dict[str, dict] = {
     c.TOPIC_ARRIVAL: {"seq": 0, "k": 0, "flow": 2, "t_arrive": 0.71, "on_time": True},
     c.TOPIC_APPLY: {"seq": 0, "k": 0, "t_deadline": 2.0, "t_applied": 2.00001, "applied": True,
                     "flow": 2, "u": [-1.4]},
-    c.TOPIC_REJECT: {"seq": 0, "reason": "bad_mac", "k": 3, "flow": 1, "t": 3.2,
+    c.TOPIC_REJECT: {"seq": 0, "reason": "bad_signature", "k": 3, "flow": 1, "t": 3.2,
                      "detail": "mac does not match"},
     c.TOPIC_EVENT: {"seq": 0, "kind": "start", "detail": "", "t": 0.0},
+    c.TOPIC_LOG_REJECT: {"seq": 0, "reason": "wrong_role", "source": "actuator", "batch": 4, "size": 210,
+                         "detail": ""},
 }
 
 
@@ -39,7 +41,7 @@ def test_every_topic_has_a_model_with_seq():
 
 def test_topic_names_are_those_of_the_contract():
     assert set(c.TOPIC_MODELS) == {"/run/meta", "/plant/state", "/controller/command", "/actuator/arrival",
-                                   "/actuator/apply", "/actuator/reject", "/run/event"}
+                                   "/actuator/apply", "/actuator/reject", "/run/event", "/recorder/reject"}
     assert c.flow_topic(3) == "/flow/3/shaped"
     assert c.flow_of_topic("/flow/3/shaped") == 3
     with pytest.raises(ValueError):
@@ -147,4 +149,4 @@ def test_the_format_document_names_every_topic_and_field():
         assert f"### `{topic}` (`{c.schema_name(model)}`)" in doc
         for name in model.model_fields:
             assert f"`{name}`" in doc, (topic, name)
-    assert c.CONTRACT_VERSION in doc and '"SL" | u8 version = 1 | u8 kind' in doc  # the wire packets' layout
+    assert c.CONTRACT_VERSION in doc and '"SL" | u8 version = 2 | u8 kind' in doc  # the wire packets' layout

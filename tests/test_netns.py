@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from sdnloop.log.reader import read_run
+from sdnloop.wire import new_keys
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "examples" / "paper-stable.toml"
@@ -72,7 +73,8 @@ def test_loop_runs_across_two_namespaces_through_a_router(two_namespaces, tmp_pa
     ns_a, ns_b = two_namespaces
     router_ep = "tcp/10.77.0.1:17447"
     out = tmp_path / "netns.mcap"
-    env = {**os.environ, "SDNLOOP_HMAC_KEY": secrets.token_hex(32), "RUST_LOG": "error"}
+    new_keys(tmp_path / "keys")  # both namespaces' services read the same directory here
+    env = {**os.environ, "SDNLOOP_KEYS": str(tmp_path / "keys"), "RUST_LOG": "error"}
     common = ["--scenario", str(SCENARIO), "--steps", "150", "--time-scale", "0.01", "--seed", "3",
               "--connect", router_ep]
     procs: dict[str, subprocess.Popen] = {}

@@ -7,15 +7,19 @@ real Zenoh session and must record every rejection and keep deciding.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import nacl.signing
 import numpy as np
 import pytest
 import zenoh
@@ -25,24 +29,40 @@ from sdnloop.scenario import RunSettings
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import (
     CommandCopy,
+    Identity,
     apply_key,
     encode,
     flow_rx_key,
     flow_tx_key,
+    load_keys,
+    new_keys,
     pack_apply,
     pack_start,
     pack_state,
     peek_command,
-    run_key,
-    sign,
+    run_context,
+    start_context,
     start_key,
     state_key,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "examples" / "paper-stable.toml"
-KEY = "ab" * 32
-ENV = {**os.environ, "SDNLOOP_HMAC_KEY": KEY, "RUST_LOG": "error"}
+KEYDIR = Path(tempfile.mkdtemp(prefix="sdnloop-test-keys-"))  # one key per role, for these tests only
+new_keys(KEYDIR)
+atexit.register(shutil.rmtree, KEYDIR, True)
+ENV = {**os.environ, "SDNLOOP_KEYS": str(KEYDIR), "RUST_LOG": "error"}
+
+
+def signer_of(role: str, t0: float, loop: str = "loop1"):
+    """What ``role`` signs a run's packets with (the test plays that role)."""
+    return load_keys(KEYDIR, role).identity.signer(run_context(loop, t0))
+
+
+def stranger(role: str, t0: float, loop: str = "loop1"):
+    """An outsider's key posing as ``role``: the role's key id, but not its key."""
+    key_id = load_keys(KEYDIR, role).identity.key_id
+    return Identity(role, key_id, nacl.signing.SigningKey.generate()).signer(run_context(loop, t0))
 
 
 def free_port() -> int:
@@ -133,16 +153,18 @@ def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on():
 def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('A = [[1, 2]]\nB = [[1]]\nh = 1\nd = 2\n[[flows]]\ndelay = "exp:rate=0.5"\n')
-    env = {k: v for k, v in ENV.items() if k != "SDNLOOP_HMAC_KEY"}
+    env = {k: v for k, v in ENV.items() if k != "SDNLOOP_KEYS"}
     safe2 = tmp_path / "safe2.toml"  # a safe input of the wrong length for the scalar plant
     safe2.write_text(SCENARIO.read_text().replace("[run]", "[run]\nsafe_input = [1.0, 2.0]"))
     cases = [
         (["plant", "--scenario", str(bad)], ENV, "A: expected a square matrix"),
-        (["actuator", "--scenario", str(SCENARIO)], env, "no HMAC key"),
-        (["controller", "--scenario", str(SCENARIO), "--no-auth", "--key", "x"], ENV, "--no-auth"),
+        (["actuator", "--scenario", str(SCENARIO)], env, "no key directory"),
+        (["controller", "--scenario", str(SCENARIO), "--no-auth", "--keys", "x"], ENV, "--no-auth"),
+        (["controller", "--scenario", str(SCENARIO), "--keys", str(tmp_path)], env, "no keyring"),
+        (["record", "--scenario", str(SCENARIO)], env, "no key directory"),  # it checks every batch
         (["pathsim", "--scenario", str(SCENARIO), "--flows", "3"], ENV, "--flows"),
         (["plant", "--scenario", str(SCENARIO), "--connect", "nonsense"], ENV, "endpoint"),
-        (["plant", "--scenario", str(SCENARIO)], env, "no HMAC key"),  # the plant signs its samples
+        (["plant", "--scenario", str(SCENARIO)], env, "no key directory"),  # the plant signs its samples
         (["actuator", "--scenario", str(SCENARIO), "--watchdog", "-1"], ENV, "--watchdog"),
         (["actuator", "--scenario", str(SCENARIO), "--safe-input", "1,2"], ENV, "--safe-input"),
         (["actuator", "--scenario", str(SCENARIO), "--watchdog", "0", "--safe-input", "1"], ENV,
@@ -167,46 +189,50 @@ def _key_args(*argv: str):
     import argparse
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--key")
+    ap.add_argument("--keys")
     ap.add_argument("--no-auth", action="store_true")
     return ap.parse_args(list(argv))
 
 
-def test_the_key_comes_from_the_flags_then_the_scenario_then_the_environment(tmp_path, monkeypatch):
+def test_the_keys_come_from_the_flags_then_the_scenario_then_the_environment(tmp_path, monkeypatch):
     from sdnloop.errors import InputError
     from sdnloop.scenario import load_scenario
-    from sdnloop.services import resolve_key
+    from sdnloop.services import resolve_keys
 
-    (tmp_path / "loop.key").write_text("from-the-scenario-file\n")
-    (tmp_path / "flag.key").write_text("from-the-flag")
-    with_file = load_scenario(_with_security(tmp_path, 'key = "loop.key"'))  # relative to the scenario
-    monkeypatch.setenv("SDNLOOP_HMAC_KEY", "from-the-env")
-    assert resolve_key(_key_args(), with_file) == b"from-the-scenario-file"
-    assert resolve_key(_key_args("--key", str(tmp_path / "flag.key")), with_file) == b"from-the-flag"
-    assert resolve_key(_key_args("--no-auth"), with_file) is None
-    monkeypatch.setenv("LOOP_KEY", "from-a-named-variable")
-    named = load_scenario(_with_security(tmp_path, 'key = "env:LOOP_KEY"'))
-    assert resolve_key(_key_args(), named) == b"from-a-named-variable"
+    dirs = {name: tmp_path / name for name in ("scenario", "flag", "env")}
+    ids = {name: new_keys(d)["actuator"] and load_keys(d, "actuator").identity.key.verify_key
+           for name, d in dirs.items()}
+
+    def which(keys):
+        return next(n for n, v in ids.items() if v == keys.identity.key.verify_key)
+
+    with_dir = load_scenario(_with_security(tmp_path, 'keys = "scenario"'))  # relative to the scenario
+    monkeypatch.setenv("SDNLOOP_KEYS", str(dirs["env"]))
+    assert which(resolve_keys(_key_args(), with_dir, "actuator")) == "scenario"
+    assert which(resolve_keys(_key_args("--keys", str(dirs["flag"])), with_dir, "actuator")) == "flag"
+    assert resolve_keys(_key_args("--no-auth"), with_dir, "actuator") is None
     off = load_scenario(_with_security(tmp_path, "auth = false"))
-    assert resolve_key(_key_args(), off) is None  # explicitly off, although the env var is set
-    assert resolve_key(_key_args("--key", str(tmp_path / "flag.key")), off) == b"from-the-flag"
+    assert resolve_keys(_key_args(), off, "actuator") is None  # explicitly off, although the env var is set
+    assert which(resolve_keys(_key_args("--keys", str(dirs["flag"])), off, "actuator")) == "flag"
     plain = load_scenario(SCENARIO)
-    assert resolve_key(_key_args(), plain) == b"from-the-env"
-    monkeypatch.delenv("SDNLOOP_HMAC_KEY")
-    with pytest.raises(InputError, match="no HMAC key"):
-        resolve_key(_key_args(), plain)
+    assert which(resolve_keys(_key_args(), plain, "actuator")) == "env"
+    recorder = resolve_keys(_key_args(), plain, "record")
+    assert recorder.identity is None and recorder.keyring.ids_of("actuator")  # it signs nothing
+    monkeypatch.delenv("SDNLOOP_KEYS")
+    with pytest.raises(InputError, match="no key directory"):
+        resolve_keys(_key_args(), plain, "actuator")
 
 
-def test_a_scenario_key_file_or_auth_off_is_used_by_the_services_and_a_missing_one_is_one_line(tmp_path):
-    env = {k: v for k, v in ENV.items() if k != "SDNLOOP_HMAC_KEY"}
-    missing = _with_security(tmp_path, 'key = "nowhere.key"')
+def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_one_is_one_line(tmp_path):
+    env = {k: v for k, v in ENV.items() if k != "SDNLOOP_KEYS"}
+    missing = _with_security(tmp_path, 'keys = "nowhere"')
     r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "actuator", "--scenario", str(missing)],
                        capture_output=True, env=env, cwd=ROOT, timeout=60)
     err = r.stderr.decode().strip()
-    assert r.returncode == 2 and len(err.splitlines()) == 1 and "nowhere.key" in err, err
-    # with the key file (or auth = false) and no environment variable, the actuator starts
-    for security in ('key = "loop.key"', "auth = false"):
-        (tmp_path / "loop.key").write_text(KEY)
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "nowhere" in err, err
+    # with the key directory (or auth = false) and no environment variable, the actuator starts
+    shutil.copytree(KEYDIR, tmp_path / "keys")
+    for security in ('keys = "keys"', "auth = false"):
         scenario = _with_security(tmp_path, security)
         port = free_port()
         cmd = [sys.executable, "-m", "sdnloop.cli", "actuator", "--json", "--scenario", str(scenario),
@@ -235,11 +261,11 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(max(0.0, t0 - time.time()) + 0.5)  # model time ~ 25: k = 0..22 decided
 
-        this_run = run_key(KEY.encode(), "loop1", t0)  # the key this run's packets are signed with
+        controller = signer_of("controller", t0)  # the test plays the controller
 
-        def signed(k, flow=1, loop="loop1", u=0.1, key=this_run):
+        def signed(k, flow=1, loop="loop1", u=0.1, signer=controller):
             c = CommandCopy(loop=loop, k=k, flow=flow, seq=k, t_send=float(k), u=[u])
-            return encode(sign(c, key))
+            return encode(c, signer)
 
         model_now = (time.time() - t0) / ts
         k_next = int(model_now) + 1  # sent "now": its deadline k+2 is ahead
@@ -247,7 +273,9 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
                 encode(CommandCopy(loop="loop1", k=k_next, flow=1, seq=0, t_send=float(k_next), u=[0.1])),
                 signed(k_next, loop="other"), signed(k_next, u=0.2)[:-5] + b'"}',
                 signed(1),  # k = 1 was decided long ago: a late copy (inside the window)
-                signed(k_next, key=KEY.encode())]  # signed, but not with this run's key: another run's
+                signed(k_next, signer=signer_of("controller", t0 - 60)),  # another run's copy
+                signed(k_next, signer=signer_of("actuator", t0)),  # a valid key of another role
+                signed(k_next, signer=stranger("controller", t0))]  # the controller's id, another key
         for payload in junk:
             pub.put(payload)
         pub.put(signed(k_next))  # the one good copy
@@ -257,7 +285,7 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
         counts = summary["counts"]
         assert counts["malformed"] >= 3 and counts["unsigned"] == 1 and counts["wrong_loop"] == 1
         assert counts["duplicate"] == 1 and counts["first"] == 1 and counts["late"] == 1
-        assert counts["bad_mac"] == 1
+        assert counts["bad_signature"] == 2 and counts["wrong_role"] == 1
         assert summary["decided"] == 60
         code, _, err = finish(rec, timeout_s=30)
         assert code == 0, err
@@ -294,11 +322,11 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path)
                                          lambda s: answered.append(peek_command(s.payload.to_bytes())[0]))
         pub = session.declare_publisher(state_key("loop1"), congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(max(0.0, t0 - time.time()) + 0.2)
-        key = run_key(KEY.encode(), "loop1", t0)  # the test is the plant: it holds the run's key
+        plant = signer_of("plant", t0)  # the test is the plant: it holds the plant's key
         for k in (2**53, steps, 10**6):  # beyond the run: what a forger (or the plant's last) sends
-            pub.put(pack_state("loop1", k, k, float(k), [1.0], key))
+            pub.put(pack_state("loop1", k, k, float(k), [1.0], plant))
         for k in range(steps):
-            pub.put(pack_state("loop1", k, k, float(k), [1.0], key))
+            pub.put(pack_state("loop1", k, k, float(k), [1.0], plant))
             time.sleep(0.005)
         code, summary, err = finish(ctl, timeout_s=30)
         assert code == 0, err
@@ -314,9 +342,11 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path)
 
 
 def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
-    """An outsider on the bus without the run's key: its samples are not answered, its applies do not
-    move the plant, its start answers (unsigned, or signed with another key, and in the past) do not
-    set anyone's t0. Every forgery is counted; the plant follows only what it was really given."""
+    """An outsider on the bus without the plant's or the actuator's key: its samples are not
+    answered, its applies do not move the plant, its start answers (unsigned, signed with another
+    key, or signed by the plant for another query, and in the past) do not set anyone's t0. Holding
+    another role's key (the controller's) does not help. Every forgery is counted; the plant
+    follows only what it was really given."""
     steps, ts = 30, 0.02
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts)]
     rec, rport = start("record", *common, "--out", str(tmp_path / "f.mcap"), "--sources", "plant,controller")
@@ -324,9 +354,17 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
     outsider = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"]))
     procs = [rec]
     try:
+        plant_id = load_keys(KEYDIR, "plant").identity
+        old_query = start_context("loop1", b"n" * 16)
+        old_answer = pack_start("loop1", time.time() - 30.0, plant_id.signer(old_query))
+        impostor = Identity("plant", plant_id.key_id, nacl.signing.SigningKey.generate())
+
         def fake_start(query: zenoh.Query) -> None:  # answers first, with a t0 long gone
+            nonce = query.payload.to_bytes()
             query.reply(query.key_expr, pack_start("loop1", time.time() - 100.0))
-            query.reply(query.key_expr, pack_start("loop1", time.time() - 50.0, b"another key"))
+            query.reply(query.key_expr, pack_start("loop1", time.time() - 50.0,
+                                                   impostor.signer(start_context("loop1", nonce))))
+            query.reply(query.key_expr, old_answer)  # the plant's own signature, for another query
 
         fakes = outsider.declare_queryable(start_key("loop1"), fake_start)
         plant, pport = start("plant", *common, "--start-delay", "4", "--connect", f"tcp/127.0.0.1:{rport}")
@@ -341,11 +379,14 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
         applies = outsider.declare_publisher(apply_key("loop1"), congestion_control=block)
         time.sleep(2.0)
         forged = 0
+        t0_now = time.time()  # the outsider need not know t0: a wrong role or key fails under any
+        controller = signer_of("controller", t0_now)  # a real key, of a role that may not speak here
         for k in range(steps):
-            for key in (None, KEY.encode()):  # unsigned, and signed with the key but not this run's
-                states.put(pack_state("loop1", k, k, float(k), [50.0], key))
-                applies.put(pack_apply("loop1", k, k, float(k + 2), float(k + 2), True, 1, [7.0], key))
+            for signer in (None, controller, stranger("plant", t0_now)):
+                states.put(pack_state("loop1", k, k, float(k), [50.0], signer))
                 forged += 1
+            for signer in (None, controller, stranger("actuator", t0_now)):
+                applies.put(pack_apply("loop1", k, k, float(k + 2), float(k + 2), True, 1, [7.0], signer))
         code, plant_summary, err = finish(plant, timeout_s=40)
         assert code == 0, err
         code, ctl_summary, err = finish(ctl, timeout_s=40)
@@ -366,6 +407,65 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
     assert all(xs[k] == pytest.approx(2.0 * a_h**k, rel=1e-9) for k in range(steps))
     # and the controller answered the plant's own samples only
     assert sorted(c.k for c in run.records("/controller/command")) == list(range(steps))
+
+
+def _batch(records: list[dict], batch: int, signer, source_loop: str = "loop1") -> bytes:
+    from sdnloop.wire import pack_log
+
+    now = time.time_ns()
+    lines = [json.dumps({"topic": "/run/event", "log_time_ns": now, "publish_time_ns": now, "record": r})
+             for r in records]
+    return pack_log(source_loop, batch, "\n".join(lines).encode(), signer)
+
+
+def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_ends_nothing(tmp_path):
+    """Forged log batches (unsigned, another role's key, a stranger's key, junk, a made-up source,
+    another loop, a replay) are refused with a /recorder/reject record each and add nothing; a
+    forged ``stopped`` from the actuator does not end the recording, the genuine one does."""
+    t0 = time.time() + 2.0
+    out = tmp_path / "rec.mcap"
+    common = ["--scenario", str(SCENARIO), "--steps", "10", "--t0", repr(t0)]
+    rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator")
+    wait_listening(rec, rport)
+    session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"]))
+    try:
+        time.sleep(max(0.0, t0 - time.time()) + 0.3)  # the recorder knows t0: batches are judged now
+        pub = session.declare_publisher("sdnloop/loop1/log/actuator",
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        actuator = signer_of("actuator", t0)  # the test plays the actuator
+
+        def event(kind, seq):
+            return {"seq": seq, "kind": kind, "detail": "actuator", "t": 0.0}
+
+        started = _batch([event("started", 0)], 0, actuator)
+        forged_stop = [event("stopped", 1)]
+        attempts = {"unsigned": _batch(forged_stop, 5, None),
+                    "wrong_role": _batch(forged_stop, 5, signer_of("pathsim", t0)),
+                    "bad_signature": _batch(forged_stop, 5, stranger("actuator", t0)),
+                    "malformed": b"not a batch",
+                    "wrong_loop": _batch(forged_stop, 5, signer_of("actuator", t0, "loop2"), "loop2")}
+        pub.put(started)
+        for payload in attempts.values():
+            pub.put(payload)
+        pub.put(started)  # a replay of a genuine batch
+        session.put("sdnloop/loop1/log/intruder", _batch(forged_stop, 0, signer_of("plant", t0)))
+        time.sleep(1.0)
+        assert rec.poll() is None, "a forged stopped ended the recording"
+        pub.put(_batch([event("stopped", 1)], 1, actuator))  # the genuine end
+        code, summary, err = finish(rec, timeout_s=30)
+        assert code == 0, err
+    finally:
+        session.close()
+        if rec.poll() is None:
+            rec.kill()
+    expected = {**dict.fromkeys(attempts, 1), "replayed": 1, "unknown_source": 1}
+    assert summary["rejected_batches"] == expected
+    run = read_run(out)
+    assert [(e.kind, s) for e, s in zip(run.topic("/run/event").records, run.topic("/run/event").sources,
+                                        strict=True)] == [("started", "actuator"), ("stopped", "actuator")]
+    rejects = run.records("/recorder/reject")
+    assert sorted(r.reason for r in rejects) == sorted(expected)
+    assert {r.source for r in rejects} == {"actuator", "intruder"}
 
 
 def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scenario():
@@ -397,8 +497,8 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     steps, ts = 700, 0.01
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--seed", "2"]
     extra = {"record": ["--out", str(out), "--sources", "plant,pathsim,actuator"],
-             "controller": ["--no-auth"], "actuator": ["--no-auth"], "pathsim": [],
-             "plant": ["--no-auth", "--start-delay", "2"]}
+             "controller": [], "actuator": [], "pathsim": [],
+             "plant": ["--start-delay", "2"]}  # signed: the restarted controller signs with its key
     launcher = Launcher(common, extra)
     try:
         launcher.start_all()
@@ -407,7 +507,7 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
         launcher.procs["controller"].wait()
         time.sleep(0.5)
         ports = [f"tcp/127.0.0.1:{p}" for n, p in launcher.ports.items() if n != "controller"]
-        cmd = [sys.executable, "-m", "sdnloop.cli", "controller", "--json", *common, "--no-auth", "--join",
+        cmd = [sys.executable, "-m", "sdnloop.cli", "controller", "--json", *common, "--join",
                *[a for ep in ports for a in ("--connect", ep)]]
         launcher.procs["controller"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                                         env=launcher.env, cwd=ROOT)
@@ -447,14 +547,13 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
 
 
 def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model():
-    from sdnloop.wire import WireError, decode_command, pack_command, verify
+    from sdnloop.wire import WireError, decode_command, pack_command
 
-    key = b"some key"
+    signer = signer_of("controller", 1.7e9, "loop-7")
     for u in ([0.5], [-1e-300, 3.25e17], [0.1, 0.2, 0.30000000000000004]):
-        raw = pack_command("loop-7", 12, 3, 99, 12.000123456789, u, key)
-        got = decode_command(raw)
-        ref = sign(CommandCopy(loop="loop-7", k=12, flow=3, seq=99, t_send=12.000123456789, u=u), key)
-        assert got == ref and verify(got, key) and raw == encode(ref)
-        assert decode_command(pack_command("loop-7", 12, 3, 99, 1.0, u, None)).mac is None
+        raw = pack_command("loop-7", 12, 3, 99, 12.000123456789, u, signer)
+        ref = CommandCopy(loop="loop-7", k=12, flow=3, seq=99, t_send=12.000123456789, u=u)
+        assert decode_command(raw) == ref and raw == encode(ref, signer)
+        assert pack_command("loop-7", 12, 3, 99, 1.0, u, None)[4] == 0  # unsigned: key id 0
     with pytest.raises(WireError):
-        pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], key)
+        pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], signer)

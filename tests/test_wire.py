@@ -1,12 +1,11 @@
-"""Wire packets: the documented binary layout, round trips, every rejection reason, HMAC over the
-packet's own bytes (sign, verify, tamper), keys, key expressions."""
+"""Wire packets: the documented binary layout, round trips, every rejection reason, key
+expressions. Signatures and key files: test_auth.py."""
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import struct
 
+import nacl.signing
 import pytest
 
 from sdnloop.errors import InputError, SdnloopError
@@ -25,26 +24,17 @@ from sdnloop.wire import (
     flow_rx_all_key,
     flow_rx_key,
     flow_tx_key,
-    load_key,
     log_all_key,
     log_key,
-    mac_failure,
-    mac_message,
-    pack_apply,
     pack_command,
     pack_start,
     pack_state,
-    run_key,
-    sign,
     state_key,
-    unpack_apply,
     unpack_start,
-    unpack_state,
-    verify,
-    verify_bytes,
 )
+from sdnloop.wire.auth import Identity
 
-KEY = b"0123456789abcdef0123456789abcdef"
+SIGNER = Identity("controller", 9, nacl.signing.SigningKey(bytes(range(32)))).signer(b"context")
 
 
 def command(**kw) -> CommandCopy:
@@ -57,11 +47,11 @@ def body(c: CommandCopy, key_id: int = 0) -> bytes:
     """The documented layout, written out independently of the codec."""
     loop = c.loop.encode()
     fixed = struct.pack(">QHQdH", c.k, c.flow, c.seq, c.t_send, len(c.u))
-    return b"SL" + bytes([1, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
+    return b"SL" + bytes([2, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
 
 
 def state_bytes(loop=b"loop1", k=3, seq=3, t=3.0, x=(2.0, -1.0), key_id=0, n=None) -> bytes:
-    return (b"SL" + bytes([1, 1, key_id, len(loop)]) + loop
+    return (b"SL" + bytes([2, 1, key_id, len(loop)]) + loop
             + struct.pack(">QQdH", k, seq, t, len(x) if n is None else n) + struct.pack(f">{len(x)}d", *x))
 
 
@@ -97,10 +87,10 @@ def test_the_layout_is_the_documented_one_and_compact():
     c = command()
     assert encode(c) == body(c)
     assert len(encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
-    signed = sign(c, KEY)
-    wire = encode(signed)
-    assert wire == body(c, key_id=1) + hmac.new(KEY, body(c, key_id=1), hashlib.sha256).digest()
-    assert pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], KEY) == wire  # the services' path
+    wire = encode(c, SIGNER)
+    key = nacl.signing.SigningKey(bytes(range(32)))
+    assert wire == body(c, key_id=9) + key.sign(b"context" + body(c, key_id=9)).signature
+    assert pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER) == wire  # the services' path
     assert pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
 
 
@@ -130,9 +120,9 @@ _FIXED = 6 + 5  # header + "loop1": k starts here
     (b"", "truncated", ""),
     (b"SL\x01", "truncated", ""),
     (b'{"loop":"loop1","k":7}', "bad_magic", "expected"),
-    (_patched(2, b"\x02"), "bad_version", "version 2"),
+    (_patched(2, b"\x01"), "bad_version", "version 1"),
     (state_bytes(), "wrong_kind", "a state packet, expected a command"),
-    (_patched(4, b"\x07"), "unknown_key", "key_id 7"),
+    (_patched(4, b"\x07"), "truncated", "the packet says"),  # key id 7: a signature should follow
     (_patched(5, b"\x00"), "bad_loop", "loop id"),
     (_patched(6, b"a/b*!"), "bad_loop", "loop id"),
     (_patched(6, b"\xff"), "bad_loop", "loop id"),
@@ -185,90 +175,10 @@ def test_a_state_is_not_a_command_and_vice_versa():
         decode_apply(state)
 
 
-def test_a_signed_packet_without_its_mac_is_truncated():
+def test_a_signed_packet_without_its_signature_is_truncated():
     with pytest.raises(WireError) as info:
-        decode_command(encode(sign(command(), KEY))[:-32])
+        decode_command(encode(command(), SIGNER)[:-64])
     assert info.value.reason == "truncated"
-
-
-# -- HMAC ---------------------------------------------------------------------------------------
-
-def test_sign_then_verify():
-    signed = sign(command(), KEY)
-    assert signed.mac is not None and len(signed.mac) == 64
-    assert verify(signed, KEY)
-    assert verify(decode_command(encode(signed)), KEY)  # survives the wire
-
-
-def test_mac_is_hmac_sha256_of_the_signed_packet_without_its_mac():
-    c = command(loop="ab", k=3, flow=1, t_send=0.5, u=[1.0])
-    expected = b"SL\x01\x02\x01\x02ab" + struct.pack(">QHQdH", 3, 1, 15, 0.5, 1) + struct.pack(">d", 1.0)
-    assert mac_message(c) == expected
-    assert sign(c, KEY).mac == hmac.new(KEY, expected, hashlib.sha256).hexdigest()
-
-
-@pytest.mark.parametrize("change", [
-    {"loop": "loop2"}, {"k": 8}, {"flow": 1}, {"t_send": 7.000000001}, {"u": [-0.723, 1.6e-3]},
-    {"u": [-0.723]}, {"seq": 99},
-])
-def test_tampering_with_any_field_breaks_the_mac(change):
-    signed = sign(command(), KEY)
-    assert not verify(signed.model_copy(update=change), KEY)
-
-
-def test_a_flipped_bit_anywhere_in_a_signed_packet_is_caught():
-    wire = encode(sign(command(), KEY))
-    for i in range(len(wire)):
-        for bit in (0x01, 0x80):
-            b = bytearray(wire)
-            b[i] ^= bit
-            try:
-                c = decode_command(bytes(b))
-            except WireError:
-                continue  # no longer a command packet at all
-            assert not verify(c, KEY), (i, bit)
-
-
-def test_wrong_key_unsigned_and_forged_mac_fail():
-    signed = sign(command(), KEY)
-    assert not verify(signed, KEY + b"x")
-    assert not verify(command(), KEY)
-    flipped = signed.mac[:-1] + ("0" if signed.mac[-1] != "0" else "1")
-    assert not verify(signed.model_copy(update={"mac": flipped}), KEY)
-
-
-def test_empty_key_is_an_input_error():
-    with pytest.raises(InputError):
-        sign(command(), b"")
-
-
-# -- keys -----------------------------------------------------------------------------------------
-
-def test_load_key_from_file_strips_whitespace(tmp_path):
-    p = tmp_path / "key"
-    p.write_bytes(b"  s3cret-key\n")
-    assert load_key(p) == b"s3cret-key"
-    assert load_key(f"file:{p}") == b"s3cret-key"
-
-
-def test_load_key_from_env(monkeypatch):
-    monkeypatch.setenv("MY_LOOP_KEY", "abc")
-    assert load_key("env:MY_LOOP_KEY") == b"abc"
-    monkeypatch.setenv("SDNLOOP_HMAC_KEY", "default")
-    assert load_key() == b"default"
-
-
-@pytest.mark.parametrize("case", ["missing_file", "empty_file", "directory", "unset_env", "empty_env"])
-def test_load_key_errors_are_one_line_input_errors(tmp_path, monkeypatch, case):
-    monkeypatch.delenv("NO_SUCH_KEY_VAR", raising=False)
-    monkeypatch.setenv("EMPTY_KEY_VAR", "  ")
-    (tmp_path / "empty").write_bytes(b"\n")
-    source = {"missing_file": str(tmp_path / "nope"), "empty_file": str(tmp_path / "empty"),
-              "directory": str(tmp_path), "unset_env": "env:NO_SUCH_KEY_VAR",
-              "empty_env": "env:EMPTY_KEY_VAR"}
-    with pytest.raises(InputError) as info:
-        load_key(source[case])
-    assert str(info.value).startswith("key: ") and "\n" not in str(info.value)
 
 
 # -- key expressions ------------------------------------------------------------------------------
@@ -313,35 +223,10 @@ def test_the_shapers_peek_reads_k_and_t_send_and_names_what_is_wrong():
         assert info.value.reason == reason, payload
 
 
-def test_state_and_apply_packets_are_signed_and_verified_over_their_own_bytes():
-    key = run_key(KEY, "loop1", 1.7e9)
-    for raw, unpack in ((pack_state("loop1", 3, 3, 3.0, [1.5], key), unpack_state),
-                        (pack_apply("loop1", 3, 3, 5.0, 5.0001, True, 2, [-0.5], key), unpack_apply)):
-        *_, mac, signed = unpack(raw)
-        assert signed == raw[:-32] and verify_bytes(signed, mac, key)
-        assert not verify_bytes(signed, mac, KEY)  # the control key itself is not the run's key
-        flipped = bytearray(raw)
-        flipped[-40] ^= 1  # a bit of the vector
-        *_, mac2, signed2 = unpack(bytes(flipped))
-        assert not verify_bytes(signed2, mac2, key)
-
-
-def test_the_run_key_binds_packets_to_their_run_and_loop():
-    """A packet signed in one run (t0) or for one loop does not verify in another."""
-    base = run_key(KEY, "loop1", 1_700_000_000.0)
-    assert len(base) == 32
-    assert base != run_key(KEY, "loop1", 1_700_000_000.001) != run_key(KEY, "loop2", 1_700_000_000.0)
-    assert base == run_key(KEY, "loop1", 1_700_000_000.0)
-    raw = pack_state("loop1", 0, 0, 0.0, [2.0], base)
-    *_, mac, signed = unpack_state(raw)
-    assert verify_bytes(signed, mac, base)
-    assert not verify_bytes(signed, mac, run_key(KEY, "loop1", 1_700_000_001.0))
-
-
 def test_start_answer_round_trip_signed_and_unsigned():
-    raw = pack_start("loop1", 1_700_000_000.25, KEY)
-    loop, t0, mac, signed = unpack_start(raw)
-    assert (loop, t0) == ("loop1", 1_700_000_000.25) and verify_bytes(signed, mac, KEY)
+    raw = pack_start("loop1", 1_700_000_000.25, SIGNER)
+    loop, t0, sig, signed = unpack_start(raw)
+    assert (loop, t0) == ("loop1", 1_700_000_000.25) and signed + sig == raw and len(sig) == 64
     assert unpack_start(pack_start("loop1", 5.0))[2] is None
     for bad, reason in ((raw[:-1], "truncated"), (raw + b"x", "trailing_bytes"),
                         (pack_state("loop1", 0, 0, 0.0, [1.0]), "wrong_kind")):
@@ -351,13 +236,3 @@ def test_start_answer_round_trip_signed_and_unsigned():
     for t0 in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(WireError):
             pack_start("loop1", t0)
-
-
-def test_mac_failure_is_the_one_question_every_consumer_asks():
-    raw = pack_state("loop1", 1, 1, 1.0, [0.5], KEY)
-    *_, mac, signed = unpack_state(raw)
-    assert mac_failure(signed, mac, KEY) is None
-    assert mac_failure(signed, mac, b"another key") == "bad_mac"
-    *_, no_mac, plain = unpack_state(pack_state("loop1", 1, 1, 1.0, [0.5]))
-    assert mac_failure(plain, no_mac, KEY) == "unsigned"
-    assert mac_failure(plain, no_mac, None) is None  # authentication off: anything passes

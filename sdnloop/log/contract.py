@@ -46,6 +46,7 @@ TOPIC_ARRIVAL = "/actuator/arrival"
 TOPIC_APPLY = "/actuator/apply"
 TOPIC_REJECT = "/actuator/reject"
 TOPIC_EVENT = "/run/event"
+TOPIC_LOG_REJECT = "/recorder/reject"
 _FLOW_TOPIC = re.compile(r"^/flow/([1-9][0-9]{0,4})/shaped$")
 
 _RECORD_CONFIG = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
@@ -163,7 +164,8 @@ class ActuatorApply(BaseModel):
 
 
 class ActuatorReject(BaseModel):
-    """``/actuator/reject``: a payload the actuator refused (malformed, foreign, duplicate, replay, MAC)."""
+    """``/actuator/reject``: a payload the actuator refused (malformed, foreign, duplicate, replay,
+    signature)."""
 
     model_config = _RECORD_CONFIG
     seq: int = _Seq
@@ -171,6 +173,19 @@ class ActuatorReject(BaseModel):
     k: int | None = None
     flow: int | None = None
     t: float
+    detail: str = ""
+
+
+class RecorderReject(BaseModel):
+    """``/recorder/reject``: a log batch the recorder refused; none of its records is in the log."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    reason: str = Field(description="malformed, wrong_loop, unknown_source, replayed, or a signature "
+                                     "reason: unsigned, unknown_key, wrong_role, bad_signature")
+    source: str = Field(description="the source its key expression names (not trusted: it failed)")
+    batch: int | None = Field(default=None, description="the batch number it carried, if readable")
+    size: int = Field(ge=0, description="payload bytes")
     detail: str = ""
 
 
@@ -193,6 +208,7 @@ TOPIC_MODELS: dict[str, type[BaseModel]] = {
     TOPIC_APPLY: ActuatorApply,
     TOPIC_REJECT: ActuatorReject,
     TOPIC_EVENT: RunEvent,
+    TOPIC_LOG_REJECT: RecorderReject,
 }
 RECORD_MODELS: tuple[type[BaseModel], ...] = (*TOPIC_MODELS.values(), FlowShaped)
 

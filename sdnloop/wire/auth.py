@@ -1,100 +1,143 @@
-"""Authenticating the loop's packets: HMAC-SHA256 over a packet's own bytes, keys from a file or
-the environment (never from the log).
+"""Authenticating the loop's messages: an Ed25519 signature per message, one key pair per role.
 
-A signed packet ends with ``HMAC-SHA256(key, everything before it)`` (:mod:`sdnloop.wire.packets`):
-one call over the bytes as sent, covering every field (``seq`` included), the packet's kind,
-version and loop id. :func:`verify` compares with :func:`hmac.compare_digest`.
+    sig = Ed25519-Sign(sk_role, context || message without sig)
+    context = "sdnloop run" 0x00 loop 0x00 f64 t0          state, command, apply, log batch
+              "sdnloop start" 0x00 loop 0x00 nonce           start answer (nonce: the query's)
+
+Each signing role (:data:`SIGNING_ROLES`) holds its own private key; every consumer holds only the
+public keyring, and accepts a message only when it is signed by a key of the role that produces it
+(a state sample by the plant's key, a command by the controller's, an apply by the actuator's, a
+log batch by its source's). So holding the actuator's key lets its holder sign applies and the
+actuator's log records, nothing else: with one shared HMAC key every holder could forge every
+channel, and with per-channel HMAC keys every consumer could forge what it consumes. The key id
+(one byte of the header) names the key, so a role can roll over to a new key while the old one is
+still accepted (:mod:`sdnloop.wire.keyfiles`).
+
+The context is not sent: both ends know the loop and the run's ``t0`` (or the query's nonce), and a
+message signed for another run, another loop or an earlier query does not verify here.
+
+Ed25519 through PyNaCl (libsodium): HMAC is in the standard library, public-key signatures are not,
+and hand-written ones are a classic way to get them wrong. libsodium verifies in about half the time
+of OpenSSL through ``cryptography`` on the development machine (59 against 117 us per signature).
 """
 
 from __future__ import annotations
 
-import hmac
-import os
 import struct
-from pathlib import Path
+from dataclasses import dataclass
+
+import nacl.exceptions
+import nacl.signing
 
 from sdnloop.errors import InputError
-from sdnloop.wire.packets import CommandCopy, mac_message
+from sdnloop.wire.keys import check_loop
 
-#: Environment variable :func:`load_key` reads when given no source.
-KEY_ENV_VAR = "SDNLOOP_HMAC_KEY"
-
-
-def check_key(key: bytes) -> bytes:
-    if not isinstance(key, bytes | bytearray) or not key:
-        raise InputError("key: expected non-empty bytes")
-    return bytes(key)
-
-
-def compute_mac(copy: CommandCopy, key: bytes) -> str:
-    """HMAC-SHA256 of :func:`~sdnloop.wire.packets.mac_message` under ``key``, lowercase hex."""
-    return hmac.digest(check_key(key), mac_message(copy), "sha256").hex()  # one-shot: the fast C path
+#: What each role signs (the recorder signs nothing: it writes the log itself).
+SIGNING_ROLES: dict[str, tuple[str, ...]] = {
+    "plant": ("state", "start", "log"),
+    "controller": ("command", "log"),
+    "pathsim": ("log",),
+    "actuator": ("apply", "log"),
+}
+SIGNATURE_BYTES = 64
+#: Reasons a signed-channel consumer refuses a message that parsed.
+AUTH_REASONS = frozenset({"unsigned", "unknown_key", "wrong_role", "bad_signature"})
 
 
-def sign(copy: CommandCopy, key: bytes) -> CommandCopy:
-    """A copy of ``copy`` with ``mac`` set (any previous mac is replaced)."""
-    return copy.model_copy(update={"mac": compute_mac(copy, key)})
+def run_context(loop: str, t0: float) -> bytes:
+    """What every packet and log batch of one run is signed under, besides its own bytes."""
+    return b"sdnloop run\0" + check_loop(loop).encode("ascii") + b"\0" + struct.pack(">d", t0)
 
 
-def verify(copy: CommandCopy, key: bytes) -> bool:
-    """True iff ``copy.mac`` is the HMAC of the signed packet under ``key``."""
-    if copy.mac is None:
-        return False
-    return hmac.compare_digest(compute_mac(copy, key), copy.mac)
+def start_context(loop: str, nonce: bytes) -> bytes:
+    """What a start answer to a query carrying ``nonce`` is signed under."""
+    return b"sdnloop start\0" + check_loop(loop).encode("ascii") + b"\0" + bytes(nonce)
 
 
-def verify_bytes(signed: bytes, mac: bytes | None, key: bytes) -> bool:
-    """True iff ``mac`` is the HMAC of ``signed`` under ``key`` (the services' path: no model)."""
-    return mac is not None and hmac.compare_digest(hmac.digest(key, signed, "sha256"), mac)
+@dataclass(frozen=True)
+class Identity:
+    """One role's private key and its key id (1..255, the byte on the wire)."""
+
+    role: str
+    key_id: int
+    key: nacl.signing.SigningKey
+
+    def __post_init__(self) -> None:
+        if self.role not in SIGNING_ROLES:
+            raise InputError(f"role: expected one of {', '.join(SIGNING_ROLES)}, got {self.role!r}")
+        if not 1 <= self.key_id <= 255:
+            raise InputError(f"key id: expected 1..255, got {self.key_id}")
+
+    def signer(self, context: bytes) -> Signer:
+        return Signer(self.key_id, self.key, context)
 
 
-def mac_failure(signed: bytes, mac: bytes | None, key: bytes | None) -> str | None:
-    """Why a packet fails its MAC check under ``key``: ``"unsigned"`` (no MAC) or ``"bad_mac"``;
-    None when it passes, or when no key is configured (authentication off). Every consumer of a
-    control packet asks this one question."""
-    if key is None:
+class Signer:
+    """Signs messages of one context (a run, or one start query) with one identity."""
+
+    __slots__ = ("_context", "_sign", "key_id")
+
+    def __init__(self, key_id: int, key: nacl.signing.SigningKey, context: bytes) -> None:
+        self.key_id = key_id
+        self._sign = key.sign
+        self._context = context
+
+    def __call__(self, body: bytes) -> bytes:
+        """The 64-byte signature of ``body`` under this signer's context."""
+        return self._sign(self._context + body).signature
+
+
+class Keyring:
+    """The public keys a service accepts: key id -> (role, key)."""
+
+    def __init__(self, keys: dict[int, tuple[str, nacl.signing.VerifyKey]]) -> None:
+        for key_id, (role, _) in keys.items():
+            if not 1 <= key_id <= 255 or role not in SIGNING_ROLES:
+                raise InputError(f"keyring: key {key_id} of role {role!r} is not a key id 1..255 of a "
+                                 f"signing role ({', '.join(SIGNING_ROLES)})")
+        self.keys = dict(keys)
+
+    def ids_of(self, role: str) -> list[int]:
+        return sorted(i for i, (r, _) in self.keys.items() if r == role)
+
+    def verifier(self, role: str, context: bytes) -> Verifier:
+        """Checks messages of ``context`` that ``role`` must have signed."""
+        return Verifier(self, role, context)
+
+
+class Verifier:
+    """Answers "does this message carry a valid signature of the expected role" for one context."""
+
+    __slots__ = ("_context", "_keys", "role")
+
+    def __init__(self, ring: Keyring, role: str, context: bytes) -> None:
+        if role not in SIGNING_ROLES:
+            raise InputError(f"role: expected one of {', '.join(SIGNING_ROLES)}, got {role!r}")
+        self.role = role
+        self._keys = ring.keys
+        self._context = context
+
+    def failure(self, key_id: int, signed: bytes, sig: bytes | None) -> str | None:
+        """None if ``sig`` is ``role``'s signature of ``signed``, else the reason (:data:`AUTH_REASONS`)."""
+        if sig is None or key_id == 0:
+            return "unsigned"
+        entry = self._keys.get(key_id)
+        if entry is None:
+            return "unknown_key"
+        role, key = entry
+        if role != self.role:
+            return "wrong_role"  # a valid key of another role: it may not speak on this channel
+        try:
+            key.verify(self._context + signed, sig)
+        except (nacl.exceptions.BadSignatureError, ValueError):
+            return "bad_signature"
         return None
-    if mac is None:
-        return "unsigned"
-    return None if verify_bytes(signed, mac, key) else "bad_mac"
 
 
-def run_key(key: bytes, loop: str, t0: float) -> bytes:
-    """The key one run's state, command and apply packets are signed with:
-    ``HMAC-SHA256(key, "sdnloop run" | loop | t0)``. Binding every packet to its run this way costs
-    nothing per packet, and a packet recorded in another run (another ``t0``) or for another loop
-    does not verify in this one, however well it was signed there."""
-    context = b"sdnloop run\0" + loop.encode("ascii") + b"\0" + struct.pack(">d", t0)
-    return hmac.digest(check_key(key), context, "sha256")
-
-
-def load_key(source: str | os.PathLike[str] | None = None) -> bytes:
-    """The HMAC key from ``env:NAME`` (an environment variable), a file path, or (None) $SDNLOOP_HMAC_KEY.
-
-    A file's bytes are the key with surrounding whitespace removed (so ``openssl rand -hex 32 > key``
-    works); an environment variable's value is taken as UTF-8. Missing or empty -> :class:`InputError`.
-    """
-    if source is None:
-        source = f"env:{KEY_ENV_VAR}"
-    text = os.fspath(source)
-    if text.startswith("env:"):
-        name = text[4:]
-        value = os.environ.get(name)
-        if value is None:
-            raise InputError(f"key: environment variable {name} is not set")
-        key = value.strip().encode("utf-8")
-        if not key:
-            raise InputError(f"key: environment variable {name} is empty")
-        return key
-    path = Path(text.removeprefix("file:"))
-    try:
-        key = path.read_bytes().strip()
-    except FileNotFoundError:
-        raise InputError(f"key: no such file {str(path)!r}") from None
-    except IsADirectoryError:
-        raise InputError(f"key: {str(path)!r} is a directory, expected a key file") from None
-    except OSError as exc:
-        raise InputError(f"key: cannot read {str(path)!r} ({exc.strerror})") from None
-    if not key:
-        raise InputError(f"key: file {str(path)!r} is empty")
-    return key
+def signature_failure(signed: bytes, sig: bytes | None, verifier: Verifier | None) -> str | None:
+    """Why a packet fails its signature check: a reason of :data:`AUTH_REASONS`; None when it
+    passes, or when no verifier is configured (authentication off). Every consumer of a signed
+    packet asks this one question; the key id is the packet's fifth byte (its header)."""
+    if verifier is None:
+        return None
+    return verifier.failure(signed[4] if len(signed) > 4 else 0, signed, sig)

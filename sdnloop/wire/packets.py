@@ -8,34 +8,35 @@ applies the first copy that arrived by ``kh + dh`` (or zero) and tells the plant
 - :class:`CommandCopy` ``(loop, k, flow, seq, t_send, u)``: controller -> shaper -> actuator (the
   shaper forwards the same bytes);
 - :class:`ApplyPacket` ``(loop, k, seq, t_deadline, t_applied, applied, flow, u)``: actuator -> plant;
-- the start answer ``(loop, t0)``: plant -> a service asking for the run's ``t0``.
+- the start answer ``(loop, t0)``: plant -> a service asking for the run's ``t0``;
+- a log batch ``(loop, batch, records)``: a service -> the recorder (JSON Lines inside).
 
 Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-endian::
 
-    header   "SL" | u8 version = 1 | u8 kind | u8 key_id | u8 len(loop) | loop (ASCII)
+    header   "SL" | u8 version = 2 | u8 kind | u8 key_id | u8 len(loop) | loop (ASCII)
     state    kind 1:  u64 k | u64 seq | f64 t | u16 n | f64 x[n]
     command  kind 2:  u64 k | u16 flow | u64 seq | f64 t_send | u16 q | f64 u[q]
     apply    kind 3:  u64 k | u64 seq | f64 t_deadline | f64 t_applied | u8 applied | u16 flow (0: none)
                       | u16 q | f64 u[q]
     start    kind 4:  f64 t0
-    mac      32 bytes, HMAC-SHA256 under the key ``key_id`` of everything before it; present
-             exactly when key_id != 0 (0: unsigned)
+    log      kind 5:  u64 batch | u32 len | records (len bytes of JSON Lines)
+    sig      64 bytes, the Ed25519 signature by key ``key_id`` of the context and everything
+             before it (:mod:`sdnloop.wire.auth`); present exactly when key_id != 0 (0: unsigned)
 
-so a packet is authenticated in one HMAC call over its own bytes, the MAC covers every field a
+so a packet is authenticated in one call over its own bytes, the signature covers every field a
 consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
 loop. Decoding never trusts the sender: a packet that is not exactly one of these raises
 :class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
 The pydantic models are the packets' typed form for tools, tests and the log; the services use the
 ``pack_*`` / ``unpack_*`` functions, which build no model and copy ``u`` once.
 
-State, command and apply packets are signed with the run's key (:func:`sdnloop.wire.auth.run_key`,
-derived from the control key and the run's ``t0``), so a packet of another run does not verify;
-the start answer, which a service needs before it knows ``t0``, with the control key itself.
+State, command, apply and log packets are signed under the run's context (loop and ``t0``), so a
+packet of another run does not verify; the start answer, which a service needs before it knows
+``t0``, under the nonce of the query it answers, so an old answer cannot be replayed.
 """
 
 from __future__ import annotations
 
-import hmac
 import math
 import struct
 from functools import cache
@@ -44,24 +45,26 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from sdnloop.errors import SdnloopError
+from sdnloop.wire.auth import SIGNATURE_BYTES, Signer
 from sdnloop.wire.keys import LOOP_ID_PATTERN, check_loop
 
 MAGIC = b"SL"
-VERSION = 1
-KIND_STATE, KIND_COMMAND, KIND_APPLY, KIND_START = 1, 2, 3, 4
-KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply", KIND_START: "start"}
-#: key_id of a packet signed with the control path's one key (0: unsigned).
-CONTROL_KEY_ID = 1
-MAC_BYTES = 32
-#: Largest payload a decoder accepts; a command with q = 1024 inputs is about 8 kB.
+VERSION = 2
+KIND_STATE, KIND_COMMAND, KIND_APPLY, KIND_START, KIND_LOG = 1, 2, 3, 4, 5
+KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply", KIND_START: "start",
+         KIND_LOG: "log"}
+SIG_BYTES = SIGNATURE_BYTES
+#: Largest control packet a decoder accepts; a command with q = 1024 inputs is about 8 kB.
 MAX_PAYLOAD_BYTES = 64 * 1024
+#: Largest log batch (MAX_BATCH records of a few hundred bytes each fit many times over).
+MAX_LOG_BYTES = 16 * 1024 * 1024
 #: Largest vector (``x`` or ``u``) a packet may carry.
 MAX_VECTOR_LENGTH = 1024
 #: Largest ``k`` or ``seq`` (exact in a double, and in every JSON library's integers, for the log).
 MAX_COUNTER = 2**53
 
 REASONS = frozenset({"wrong_type", "oversized", "truncated", "bad_magic", "bad_version", "wrong_kind",
-                     "bad_loop", "unknown_key", "out_of_range", "non_finite", "wrong_length",
+                     "bad_loop", "out_of_range", "non_finite", "wrong_length",
                      "trailing_bytes"})
 
 _HEAD = struct.Struct(">2sBBBB")
@@ -69,6 +72,7 @@ _STATE = struct.Struct(">QQdH")
 _COMMAND = struct.Struct(">QHQdH")
 _APPLY = struct.Struct(">QQddBHH")
 _START = struct.Struct(">d")
+_LOG = struct.Struct(">QI")
 
 
 class WireError(SdnloopError, ValueError):
@@ -97,7 +101,7 @@ class StateSample(BaseModel):
 
 
 class CommandCopy(BaseModel):
-    """Copy ``flow`` (1..m) of command ``u_k``, sent at model time ``t_send``; ``mac`` is hex or None."""
+    """Copy ``flow`` (1..m) of command ``u_k``, sent at model time ``t_send``."""
 
     model_config = _PACKET_CONFIG
     loop: str = Field(pattern=LOOP_ID_PATTERN)
@@ -106,7 +110,6 @@ class CommandCopy(BaseModel):
     seq: int = _Counter
     t_send: float
     u: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
-    mac: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")
 
 
 class ApplyPacket(BaseModel):
@@ -136,8 +139,12 @@ def _loop_head(loop: str, kind: int, key_id: int) -> bytes:
     return _HEAD.pack(MAGIC, VERSION, kind, key_id, len(raw)) + raw
 
 
-def _finish(body: bytes, key: bytes | None) -> bytes:
-    return body + hmac.digest(key, body, "sha256") if key is not None else body
+def _key_id(signer: Signer | None) -> int:
+    return signer.key_id if signer is not None else 0
+
+
+def _finish(body: bytes, signer: Signer | None) -> bytes:
+    return body + signer(body) if signer is not None else body
 
 
 def _check_vector(name: str, v) -> None:
@@ -145,59 +152,59 @@ def _check_vector(name: str, v) -> None:
         raise WireError("wrong_length", f"{name}: expected 1..{MAX_VECTOR_LENGTH} numbers, got {len(v)}")
 
 
-def pack_state(loop: str, k: int, seq: int, t: float, x, key: bytes | None = None) -> bytes:
-    """A :class:`StateSample` on the wire, signed when ``key`` is set. ``ValueError`` if not finite."""
+def pack_state(loop: str, k: int, seq: int, t: float, x, signer: Signer | None = None) -> bytes:
+    """A :class:`StateSample` on the wire, signed when ``signer`` is given. ``ValueError`` if not finite."""
     _check_vector("x", x)
     if not (math.isfinite(t) and all(map(math.isfinite, x))):
         raise WireError("non_finite", "t and x must be finite")
-    body = (_loop_head(loop, KIND_STATE, CONTROL_KEY_ID if key is not None else 0)
+    body = (_loop_head(loop, KIND_STATE, _key_id(signer))
             + _STATE.pack(k, seq, t, len(x)) + _vector(len(x)).pack(*x))
-    return _finish(body, key)
+    return _finish(body, signer)
 
 
-def pack_command(loop: str, k: int, flow: int, seq: int, t_send: float, u, key: bytes | None = None) -> bytes:
-    """A :class:`CommandCopy` on the wire, signed when ``key`` is set. ``ValueError`` if not finite."""
+def pack_command(loop: str, k: int, flow: int, seq: int, t_send: float, u,
+                 signer: Signer | None = None) -> bytes:
+    """A :class:`CommandCopy` on the wire, signed when ``signer`` is given. ``ValueError`` if not finite."""
     _check_vector("u", u)
     if not (math.isfinite(t_send) and all(map(math.isfinite, u))):
         raise WireError("non_finite", "t_send and u must be finite")
-    body = (_loop_head(loop, KIND_COMMAND, CONTROL_KEY_ID if key is not None else 0)
+    body = (_loop_head(loop, KIND_COMMAND, _key_id(signer))
             + _COMMAND.pack(k, flow, seq, t_send, len(u)) + _vector(len(u)).pack(*u))
-    return _finish(body, key)
+    return _finish(body, signer)
 
 
 def pack_apply(loop: str, k: int, seq: int, t_deadline: float, t_applied: float, applied: bool,
-               flow: int | None, u, key: bytes | None = None) -> bytes:
-    """An :class:`ApplyPacket` on the wire, signed when ``key`` is set."""
+               flow: int | None, u, signer: Signer | None = None) -> bytes:
+    """An :class:`ApplyPacket` on the wire, signed when ``signer`` is given."""
     _check_vector("u", u)
     if not (math.isfinite(t_deadline) and math.isfinite(t_applied) and all(map(math.isfinite, u))):
         raise WireError("non_finite", "times and u must be finite")
-    body = (_loop_head(loop, KIND_APPLY, CONTROL_KEY_ID if key is not None else 0)
+    body = (_loop_head(loop, KIND_APPLY, _key_id(signer))
             + _APPLY.pack(k, seq, t_deadline, t_applied, int(bool(applied)), flow or 0, len(u))
             + _vector(len(u)).pack(*u))
-    return _finish(body, key)
+    return _finish(body, signer)
 
 
-def pack_start(loop: str, t0: float, key: bytes | None = None) -> bytes:
-    """The answer on the start key: the run's ``t0`` (Unix seconds), signed when ``key`` is set."""
+def pack_start(loop: str, t0: float, signer: Signer | None = None) -> bytes:
+    """The answer on the start key: the run's ``t0`` (Unix seconds), signed when ``signer`` is given."""
     if not (math.isfinite(t0) and t0 > 0):
         raise WireError("non_finite", f"t0: expected Unix seconds > 0, got {t0!r}")
-    head = _loop_head(loop, KIND_START, CONTROL_KEY_ID if key is not None else 0)
-    return _finish(head + _START.pack(t0), key)
+    head = _loop_head(loop, KIND_START, _key_id(signer))
+    return _finish(head + _START.pack(t0), signer)
 
 
 # -- unpacking ---------------------------------------------------------------------------------------
 
-def as_bytes(payload: Any) -> bytes:
-    """``payload`` (bytes, bytearray, memoryview or a Zenoh ``ZBytes``) as bytes, at most
-    :data:`MAX_PAYLOAD_BYTES`."""
+def as_bytes(payload: Any, limit: int = MAX_PAYLOAD_BYTES) -> bytes:
+    """``payload`` (bytes, bytearray, memoryview or a Zenoh ``ZBytes``) as bytes, at most ``limit``."""
     if isinstance(payload, memoryview | bytearray):
         payload = bytes(payload)
     elif hasattr(payload, "to_bytes") and not isinstance(payload, bytes | str | int):  # zenoh.ZBytes
         payload = payload.to_bytes()
     if not isinstance(payload, bytes):
         raise WireError("wrong_type", f"expected bytes, got {type(payload).__name__}")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise WireError("oversized", f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    if len(payload) > limit:
+        raise WireError("oversized", f"{len(payload)} bytes, at most {limit}")
     return payload
 
 
@@ -212,8 +219,6 @@ def _head(raw: bytes, kind: int) -> tuple[str, int, int]:
         raise WireError("bad_version", f"version {version}, expected {VERSION}")
     if got != kind:
         raise WireError("wrong_kind", f"a {KINDS.get(got, f'kind-{got}')} packet, expected a {KINDS[kind]}")
-    if key_id not in (0, CONTROL_KEY_ID):
-        raise WireError("unknown_key", f"key_id {key_id}")
     end = _HEAD.size + n
     loop_raw = raw[_HEAD.size:end]
     if len(loop_raw) < n:
@@ -234,7 +239,7 @@ def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
     if not 1 <= n <= MAX_VECTOR_LENGTH:
         raise WireError("wrong_length", f"{name}: {n} numbers, expected 1..{MAX_VECTOR_LENGTH}")
     end = off + 8 * n
-    total = end + (MAC_BYTES if key_id else 0)
+    total = end + (SIG_BYTES if key_id else 0)
     if len(raw) < total:
         raise WireError("truncated", f"{len(raw)} bytes, the packet says {total}")
     if len(raw) > total:
@@ -258,7 +263,7 @@ def _time(name: str, value: float) -> None:
 
 
 def unpack_state(payload: Any, n: int | None = None):
-    """``(loop, k, seq, t, x, mac, signed)`` of a state packet (``mac`` None if unsigned, ``signed``
+    """``(loop, k, seq, t, x, sig, signed)`` of a state packet (``sig`` None if unsigned, ``signed``
     the bytes it covers); ``n``, if given, is the required length of ``x``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_STATE)
@@ -266,12 +271,12 @@ def unpack_state(payload: Any, n: int | None = None):
         raise WireError("truncated", "shorter than a state packet")
     k, seq, t, size = _STATE.unpack_from(raw, off)
     _counter("k", k), _counter("seq", seq), _time("t", t)
-    x, mac = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
-    return loop, k, seq, t, x, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
+    x, sig = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
+    return loop, k, seq, t, x, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
 def unpack_command(payload: Any, q: int | None = None):
-    """``(loop, k, flow, seq, t_send, u, mac, signed)`` of a command packet: ``mac`` the 32 bytes (None
+    """``(loop, k, flow, seq, t_send, u, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None
     if unsigned) and ``signed`` the bytes it covers; ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_COMMAND)
@@ -281,12 +286,12 @@ def unpack_command(payload: Any, q: int | None = None):
     _counter("k", k), _counter("seq", seq), _time("t_send", t_send)
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
-    u, mac = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
-    return loop, k, flow, seq, t_send, u, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
+    u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
+    return loop, k, flow, seq, t_send, u, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
 def unpack_apply(payload: Any, q: int | None = None):
-    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, mac, signed)`` of an apply packet;
+    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, sig, signed)`` of an apply packet;
     ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_APPLY)
@@ -299,31 +304,31 @@ def unpack_apply(payload: Any, q: int | None = None):
     if bool(applied) != (flow != 0):
         raise WireError("out_of_range", f"applied={applied} with flow={flow}: an applied input names "
                                         "its flow, a dropout none")
-    u, mac = _vector_at(raw, off + _APPLY.size, size, "u", key_id, q)
-    return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, mac, \
-        (raw[:-MAC_BYTES] if mac is not None else raw)
+    u, sig = _vector_at(raw, off + _APPLY.size, size, "u", key_id, q)
+    return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, sig, \
+        (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
 def unpack_start(payload: Any) -> tuple[str, float, bytes | None, bytes]:
-    """``(loop, t0, mac, signed)`` of a start answer."""
+    """``(loop, t0, sig, signed)`` of a start answer."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_START)
-    total = off + _START.size + (MAC_BYTES if key_id else 0)
+    total = off + _START.size + (SIG_BYTES if key_id else 0)
     if len(raw) != total:
         raise WireError("truncated" if len(raw) < total else "trailing_bytes",
                         f"{len(raw)} bytes, a start answer has {total}")
     (t0,) = _START.unpack_from(raw, off)
     if not (math.isfinite(t0) and t0 > 0):
         raise WireError("non_finite", "t0 is not a positive finite number")
-    mac = raw[-MAC_BYTES:] if key_id else None
-    return loop, t0, mac, (raw[:-MAC_BYTES] if mac is not None else raw)
+    sig = raw[-SIG_BYTES:] if key_id else None
+    return loop, t0, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
 def peek_command(payload: Any) -> tuple[int, float]:
     """``(k, t_send)`` of what looks like a command copy, reading only its header and two fields.
 
     For the delay shaper: a network element schedules the packets it carries, it does not judge
-    them (the actuator does, in full, MAC included). :class:`WireError` if they are not there.
+    them (the actuator does, in full, signature included). :class:`WireError` if they are not there.
     """
     raw = as_bytes(payload)
     _, _, off = _head(raw, KIND_COMMAND)
@@ -334,19 +339,44 @@ def peek_command(payload: Any) -> tuple[int, float]:
     return k, t_send
 
 
+# -- log batches ----------------------------------------------------------------------------------
+
+def pack_log(loop: str, batch: int, records: bytes, signer: Signer | None = None) -> bytes:
+    """A batch of log records (JSON Lines) numbered ``batch``, signed when ``signer`` is given."""
+    if len(records) > MAX_LOG_BYTES - 1024:
+        raise WireError("oversized", f"{len(records)} bytes of records, at most {MAX_LOG_BYTES - 1024}")
+    body = _loop_head(loop, KIND_LOG, _key_id(signer)) + _LOG.pack(batch, len(records)) + records
+    return _finish(body, signer)
+
+
+def unpack_log(payload: Any) -> tuple[str, int, bytes, bytes | None, bytes]:
+    """``(loop, batch, records, sig, signed)`` of a log batch."""
+    raw = as_bytes(payload, MAX_LOG_BYTES)
+    loop, key_id, off = _head(raw, KIND_LOG)
+    if len(raw) < off + _LOG.size:
+        raise WireError("truncated", "shorter than a log batch")
+    batch, size = _LOG.unpack_from(raw, off)
+    _counter("batch", batch)
+    start = off + _LOG.size
+    total = start + size + (SIG_BYTES if key_id else 0)
+    if len(raw) != total:
+        raise WireError("truncated" if len(raw) < total else "trailing_bytes",
+                        f"{len(raw)} bytes, the batch says {total}")
+    sig = raw[-SIG_BYTES:] if key_id else None
+    return loop, batch, raw[start:start + size], sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+
+
 # -- the typed forms -----------------------------------------------------------------------------------
 
-def encode(packet: BaseModel) -> bytes:
-    """A packet model on the wire (a :class:`CommandCopy` with a ``mac`` keeps it as it is)."""
+def encode(packet: BaseModel, signer: Signer | None = None) -> bytes:
+    """A packet model on the wire, signed when ``signer`` is given."""
     if isinstance(packet, StateSample):
-        return pack_state(packet.loop, packet.k, packet.seq, packet.t, packet.x)
+        return pack_state(packet.loop, packet.k, packet.seq, packet.t, packet.x, signer)
     if isinstance(packet, CommandCopy):
-        if packet.mac is None:
-            return pack_command(packet.loop, packet.k, packet.flow, packet.seq, packet.t_send, packet.u)
-        return mac_message(packet) + bytes.fromhex(packet.mac)
+        return pack_command(packet.loop, packet.k, packet.flow, packet.seq, packet.t_send, packet.u, signer)
     if isinstance(packet, ApplyPacket):
         return pack_apply(packet.loop, packet.k, packet.seq, packet.t_deadline, packet.t_applied,
-                          packet.applied, packet.flow, packet.u)
+                          packet.applied, packet.flow, packet.u, signer)
     raise TypeError(f"not a packet: {type(packet).__name__}")
 
 
@@ -358,9 +388,8 @@ def decode_state(payload: Any, n: int | None = None) -> StateSample:
 
 def decode_command(payload: Any, q: int | None = None) -> CommandCopy:
     """A :class:`CommandCopy` from bytes; ``q``, if given, is the required length of ``u``."""
-    loop, k, flow, seq, t_send, u, mac, _ = unpack_command(payload, q)
-    return CommandCopy.model_construct(loop=loop, k=k, flow=flow, seq=seq, t_send=t_send, u=list(u),
-                                       mac=mac.hex() if mac is not None else None)
+    loop, k, flow, seq, t_send, u, _, _ = unpack_command(payload, q)
+    return CommandCopy.model_construct(loop=loop, k=k, flow=flow, seq=seq, t_send=t_send, u=list(u))
 
 
 def decode_apply(payload: Any, q: int | None = None) -> ApplyPacket:
@@ -369,9 +398,3 @@ def decode_apply(payload: Any, q: int | None = None) -> ApplyPacket:
     return ApplyPacket.model_construct(loop=loop, k=k, seq=seq, t_deadline=t_deadline, t_applied=t_applied,
                                        applied=applied, flow=flow, u=list(u))
 
-
-def mac_message(copy: CommandCopy) -> bytes:
-    """The bytes the MAC of ``copy`` covers: the signed packet without its MAC."""
-    return (_loop_head(copy.loop, KIND_COMMAND, CONTROL_KEY_ID)
-            + _COMMAND.pack(copy.k, copy.flow, copy.seq, copy.t_send, len(copy.u))
-            + _vector(len(copy.u)).pack(*copy.u))

@@ -1,0 +1,186 @@
+"""The key directory: one private key file per signing role and one public keyring.
+
+    DIR/keyring.json    {"format": "sdnloop-keyring-1",
+                         "keys": [{"id": 1, "role": "plant", "public": "<64 hex>"}, ...]}
+    DIR/<role>.key      {"format": "sdnloop-key-1", "id": 1, "role": "plant", "seed": "<64 hex>"}
+                        (mode 0600: the Ed25519 private key's 32-byte seed)
+
+A host gets ``keyring.json`` and the key file of each role it runs, nothing more: the actuator's host
+never holds the controller's or the plant's private key. Rotating a role's key
+(:func:`rotate_key`) writes a new key file with a new id and adds its public key to the ring while
+the old one stays accepted; once every service runs with the new file, :func:`retire_key` removes
+the old id. Keys come from a file, never from the log; no file holds more than it must.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import nacl.signing
+
+from sdnloop.errors import InputError
+from sdnloop.wire.auth import SIGNING_ROLES, Identity, Keyring
+
+KEYRING_FILE = "keyring.json"
+KEYRING_FORMAT = "sdnloop-keyring-1"
+KEY_FORMAT = "sdnloop-key-1"
+#: Environment variable naming the key directory when no flag or scenario does.
+KEYS_ENV_VAR = "SDNLOOP_KEYS"
+
+
+@dataclass(frozen=True)
+class KeyMaterial:
+    """What one service holds: its own identity (None for the recorder, which signs nothing) and the
+    ring of public keys it checks others against."""
+
+    identity: Identity | None
+    keyring: Keyring
+
+
+def key_path(directory: Path, role: str) -> Path:
+    return Path(directory) / f"{role}.key"
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"keys: no {what} {str(path)!r} (make one with 'sdnloop keys new DIR')") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"keys: {str(path)!r} is not a readable {what} ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"keys: {str(path)!r} is not a {what}: expected a JSON object")
+    return data
+
+
+def _hex32(value, field: str, path: Path) -> bytes:
+    try:
+        raw = bytes.fromhex(value) if isinstance(value, str) else b""
+    except ValueError:
+        raw = b""
+    if len(raw) != 32:
+        raise InputError(f"keys: {field} in {str(path)!r}: expected 64 hex digits")
+    return raw
+
+
+def load_keyring(directory: str | os.PathLike[str]) -> Keyring:
+    path = Path(directory) / KEYRING_FILE
+    data = _read_json(path, "keyring")
+    if data.get("format") != KEYRING_FORMAT or not isinstance(data.get("keys"), list):
+        raise InputError(f"keys: {str(path)!r}: expected format {KEYRING_FORMAT!r} with a list 'keys'")
+    keys: dict[int, tuple[str, nacl.signing.VerifyKey]] = {}
+    for entry in data["keys"]:
+        key_id, role = (entry.get("id"), entry.get("role")) if isinstance(entry, dict) else (None, None)
+        if not isinstance(key_id, int) or isinstance(key_id, bool) or not 1 <= key_id <= 255:
+            raise InputError(f"keys: a key id in {str(path)!r}: expected an integer 1..255, got {key_id!r}")
+        if role not in SIGNING_ROLES:
+            raise InputError(f"keys: key {key_id} in {str(path)!r}: expected a role among "
+                             f"{', '.join(SIGNING_ROLES)}, got {role!r}")
+        if key_id in keys:
+            raise InputError(f"keys: key id {key_id} appears twice in {str(path)!r}")
+        public = _hex32(entry.get("public"), f"key {key_id} public", path)
+        keys[key_id] = (role, nacl.signing.VerifyKey(public))
+    return Keyring(keys)
+
+
+def load_identity(directory: str | os.PathLike[str], role: str, ring: Keyring | None = None) -> Identity:
+    """``role``'s private key from ``DIR/<role>.key``; it must match its entry in the keyring."""
+    path = key_path(Path(directory), role)
+    data = _read_json(path, f"{role} key file")
+    if data.get("format") != KEY_FORMAT or data.get("role") != role:
+        raise InputError(f"keys: {str(path)!r}: expected format {KEY_FORMAT!r} for role {role!r}")
+    key_id = data.get("id")
+    if not isinstance(key_id, int) or isinstance(key_id, bool) or not 1 <= key_id <= 255:
+        raise InputError(f"keys: id in {str(path)!r}: expected an integer 1..255, got {key_id!r}")
+    identity = Identity(role, key_id, nacl.signing.SigningKey(_hex32(data.get("seed"), "seed", path)))
+    ring = ring if ring is not None else load_keyring(directory)
+    entry = ring.keys.get(key_id)
+    if entry is None or entry[0] != role or bytes(entry[1]) != bytes(identity.key.verify_key):
+        raise InputError(f"keys: {str(path)!r} (id {key_id}) does not match its entry in {KEYRING_FILE}; "
+                         "the consumers would refuse everything it signs")
+    return identity
+
+
+def load_keys(directory: str | os.PathLike[str], role: str | None) -> KeyMaterial:
+    """The keyring of ``directory`` and, unless ``role`` is None, that role's own key."""
+    ring = load_keyring(directory)
+    return KeyMaterial(load_identity(directory, role, ring) if role else None, ring)
+
+
+def _write_private(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def _write_ring(directory: Path, keys: list[dict]) -> None:
+    tmp = directory / (KEYRING_FILE + ".tmp")
+    tmp.write_text(json.dumps({"format": KEYRING_FORMAT, "keys": sorted(keys, key=lambda e: e["id"])},
+                              indent=1) + "\n")
+    os.replace(tmp, directory / KEYRING_FILE)
+
+
+def _new_key(directory: Path, role: str, key_id: int) -> dict:
+    key = nacl.signing.SigningKey.generate()
+    _write_private(key_path(directory, role),
+                   {"format": KEY_FORMAT, "id": key_id, "role": role, "seed": bytes(key).hex()})
+    return {"id": key_id, "role": role, "public": bytes(key.verify_key).hex()}
+
+
+def new_keys(directory: str | os.PathLike[str], *, force: bool = False) -> dict[str, int]:
+    """A fresh key per signing role in ``directory`` and the keyring of their public keys;
+    role -> key id. Refuses to overwrite an existing keyring unless ``force``."""
+    d = Path(directory)
+    if (d / KEYRING_FILE).exists() and not force:
+        raise InputError(f"keys: {str(d / KEYRING_FILE)!r} exists; rotate a role's key instead, "
+                         "or pass --force to replace every key")
+    d.mkdir(parents=True, exist_ok=True)
+    entries = [_new_key(d, role, i) for i, role in enumerate(SIGNING_ROLES, start=1)]
+    _write_ring(d, entries)
+    return {e["role"]: e["id"] for e in entries}
+
+
+def _ring_entries(d: Path) -> list[dict]:
+    load_keyring(d)  # validated first
+    return list(json.loads((d / KEYRING_FILE).read_text())["keys"])
+
+
+def rotate_key(directory: str | os.PathLike[str], role: str) -> int:
+    """A new key for ``role`` under a new id, added to the keyring; the old id stays accepted
+    until :func:`retire_key`. Returns the new id."""
+    if role not in SIGNING_ROLES:
+        raise InputError(f"role: expected one of {', '.join(SIGNING_ROLES)}, got {role!r}")
+    d = Path(directory)
+    entries = _ring_entries(d)
+    used = {e["id"] for e in entries}
+    free = [i for i in range(1, 256) if i not in used]
+    if not free:
+        raise InputError("keys: all 255 key ids are in use; retire old ones first")
+    new_id = max(used, default=0) + 1 if max(used, default=0) < 255 else free[0]
+    entries.append(_new_key(d, role, new_id))
+    _write_ring(d, entries)
+    return new_id
+
+
+def retire_key(directory: str | os.PathLike[str], key_id: int) -> str:
+    """Remove key ``key_id`` from the keyring (nothing it signs verifies any more); its role."""
+    d = Path(directory)
+    entries = _ring_entries(d)
+    gone = [e for e in entries if e["id"] == key_id]
+    if not gone:
+        raise InputError(f"keys: no key id {key_id} in {str(d / KEYRING_FILE)!r}")
+    role = gone[0]["role"]
+    try:
+        current = json.loads(key_path(d, role).read_text()).get("id")
+    except (OSError, ValueError):
+        current = None
+    if current == key_id:
+        raise InputError(f"keys: key {key_id} is {role}'s current key ({role}.key); rotate first")
+    _write_ring(d, [e for e in entries if e["id"] != key_id])
+    return role

@@ -1,0 +1,224 @@
+"""Signatures and identities: every packet kind signed by its role under the run's context, every
+way a check fails (unsigned, unknown key, another role's key, tampering, another run or loop, an old
+start answer), the key directory (new, rotate, retire, permissions, one-line errors) and the
+``sdnloop keys`` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import sys
+
+import nacl.signing
+import pytest
+
+from sdnloop.errors import InputError
+from sdnloop.wire import (
+    SIGNING_ROLES,
+    decode_command,
+    load_keys,
+    new_keys,
+    pack_apply,
+    pack_command,
+    pack_log,
+    pack_start,
+    pack_state,
+    retire_key,
+    rotate_key,
+    run_context,
+    signature_failure,
+    start_context,
+    unpack_apply,
+    unpack_command,
+    unpack_log,
+    unpack_start,
+    unpack_state,
+)
+
+T0 = 1_700_000_000.25
+
+
+@pytest.fixture(scope="module")
+def keydir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("keys")
+    new_keys(d)
+    return d
+
+
+def _run(keydir, role):
+    keys = load_keys(keydir, role)
+    return keys, keys.identity.signer(run_context("loop1", T0))
+
+
+def _packets(keydir):
+    """(role that must sign it, bytes signed by that role, unpack) for each run-bound packet kind."""
+    _, plant = _run(keydir, "plant")
+    _, controller = _run(keydir, "controller")
+    _, actuator = _run(keydir, "actuator")
+    return [
+        ("plant", pack_state("loop1", 3, 3, 3.0, [1.5, -2.0], plant), unpack_state),
+        ("controller", pack_command("loop1", 3, 2, 7, 3.001, [-0.5], controller), unpack_command),
+        ("actuator", pack_apply("loop1", 3, 3, 5.0, 5.0001, True, 2, [-0.5], actuator), unpack_apply),
+        ("plant", pack_log("loop1", 0, b'{"topic":"/run/event"}', plant), unpack_log),
+    ]
+
+
+def test_each_packet_carries_its_roles_ed25519_signature_of_context_and_bytes(keydir):
+    ring = json.loads((keydir / "keyring.json").read_text())["keys"]
+    public = {e["id"]: (e["role"], bytes.fromhex(e["public"])) for e in ring}
+    for role, raw, unpack in _packets(keydir):
+        *_, sig, signed = unpack(raw)
+        assert len(sig) == 64 and signed + sig == raw
+        key_role, pk = public[raw[4]]  # the key id is the header's fifth byte
+        assert key_role == role
+        # checked independently of the project's verifier: libsodium's own, over the documented message
+        nacl.signing.VerifyKey(pk).verify(b"sdnloop run\0loop1\0" + struct.pack(">d", T0) + signed, sig)
+
+
+def test_the_right_role_passes_and_every_other_role_is_refused(keydir):
+    ring = load_keys(keydir, None).keyring
+    for role, raw, unpack in _packets(keydir):
+        *_, sig, signed = unpack(raw)
+        for expected in SIGNING_ROLES:
+            got = signature_failure(signed, sig, ring.verifier(expected, run_context("loop1", T0)))
+            assert got == (None if expected == role else "wrong_role"), (role, expected)
+
+
+def test_another_run_another_loop_unsigned_unknown_key_and_tampering_fail(keydir):
+    ring = load_keys(keydir, None).keyring
+    _, controller = _run(keydir, "controller")
+    raw = pack_command("loop1", 3, 2, 7, 3.001, [-0.5], controller)
+    *_, sig, signed = unpack_command(raw)
+    check = ring.verifier("controller", run_context("loop1", T0))
+    assert signature_failure(signed, sig, check) is None
+    for other in (run_context("loop1", T0 + 1e-6), run_context("loop2", T0)):
+        assert signature_failure(signed, sig, ring.verifier("controller", other)) == "bad_signature"
+    *_, none, plain = unpack_command(pack_command("loop1", 3, 2, 7, 3.001, [-0.5]))
+    assert signature_failure(plain, none, check) == "unsigned"
+    assert signature_failure(plain, none, None) is None  # authentication off: anything passes
+    stranger = nacl.signing.SigningKey.generate()  # a key id the ring does not hold
+    forged = bytearray(signed)
+    forged[4] = 200
+    fsig = stranger.sign(run_context("loop1", T0) + bytes(forged)).signature
+    assert signature_failure(bytes(forged), fsig, check) == "unknown_key"
+    for i in range(len(raw)):  # a flipped bit anywhere: refused, or no longer a packet at all
+        b = bytearray(raw)
+        b[i] ^= 0x10
+        try:
+            *_, s2, signed2 = unpack_command(bytes(b))
+        except ValueError:
+            continue
+        assert signature_failure(signed2, s2, check) is not None, i
+
+
+def test_holding_the_actuators_key_signs_applies_only(keydir):
+    """The property a shared HMAC key lacks: the actuator's key forges no sample or command."""
+    ring = load_keys(keydir, None).keyring
+    _, actuator = _run(keydir, "actuator")
+    for role, raw, unpack in ((  # the actuator's key signing a sample and a command
+            "plant", pack_state("loop1", 3, 3, 3.0, [1.5], actuator), unpack_state),
+            ("controller", pack_command("loop1", 3, 1, 0, 3.0, [9.0], actuator), unpack_command)):
+        *_, sig, signed = unpack(raw)
+        assert signature_failure(signed, sig, ring.verifier(role, run_context("loop1", T0))) == "wrong_role"
+    assert len(decode_command(pack_command("loop1", 3, 1, 0, 3.0, [9.0], actuator)).u) == 1
+
+
+def test_a_start_answer_verifies_only_for_the_query_it_answers(keydir):
+    ring = load_keys(keydir, None).keyring
+    plant = load_keys(keydir, "plant").identity
+    nonce, other = os.urandom(16), os.urandom(16)
+    _, t0, sig, signed = unpack_start(pack_start("loop1", T0, plant.signer(start_context("loop1", nonce))))
+    assert t0 == T0
+    assert signature_failure(signed, sig, ring.verifier("plant", start_context("loop1", nonce))) is None
+    assert signature_failure(signed, sig, ring.verifier("plant", start_context("loop1", other))) == \
+        "bad_signature"  # a recorded answer replayed to a new query
+
+
+def test_key_files_are_private_and_the_keyring_holds_no_secret(keydir):
+    for role in SIGNING_ROLES:
+        assert (keydir / f"{role}.key").stat().st_mode & 0o777 == 0o600
+    ring_text = (keydir / "keyring.json").read_text()
+    for role in SIGNING_ROLES:
+        seed = json.loads((keydir / f"{role}.key").read_text())["seed"]
+        assert seed not in ring_text
+    ids = [e["id"] for e in json.loads(ring_text)["keys"]]
+    assert len(set(ids)) == len(SIGNING_ROLES)
+
+
+def test_a_host_with_only_its_own_key_file_runs_that_role_only(keydir, tmp_path):
+    host = tmp_path / "actuator-host"
+    host.mkdir()
+    for name in ("keyring.json", "actuator.key"):
+        (host / name).write_bytes((keydir / name).read_bytes())
+    assert load_keys(host, "actuator").identity.role == "actuator"
+    assert load_keys(host, None).identity is None  # the recorder needs only the ring
+    with pytest.raises(InputError, match="no controller key file"):
+        load_keys(host, "controller")
+
+
+def test_rotation_keeps_the_old_key_accepted_until_it_is_retired(tmp_path):
+    new_keys(tmp_path)
+    old = load_keys(tmp_path, "controller").identity
+    old_raw = pack_command("loop1", 1, 1, 0, 1.0, [0.1], old.signer(run_context("loop1", T0)))
+    new_id = rotate_key(tmp_path, "controller")
+    new = load_keys(tmp_path, "controller").identity
+    assert new.key_id == new_id != old.key_id
+    ring = load_keys(tmp_path, None).keyring
+    check = ring.verifier("controller", run_context("loop1", T0))
+    new_raw = pack_command("loop1", 1, 1, 0, 1.0, [0.1], new.signer(run_context("loop1", T0)))
+    for raw in (old_raw, new_raw):
+        *_, sig, signed = unpack_command(raw)
+        assert signature_failure(signed, sig, check) is None
+    with pytest.raises(InputError, match="current key"):
+        retire_key(tmp_path, new_id)
+    assert retire_key(tmp_path, old.key_id) == "controller"
+    check = load_keys(tmp_path, None).keyring.verifier("controller", run_context("loop1", T0))
+    *_, sig, signed = unpack_command(old_raw)
+    assert signature_failure(signed, sig, check) == "unknown_key"
+    with pytest.raises(InputError, match="exists"):
+        new_keys(tmp_path)  # never overwritten by accident
+
+
+@pytest.mark.parametrize("case", ["no_dir", "bad_json", "bad_format", "bad_public", "mismatch", "dup_id"])
+def test_bad_key_files_are_one_line_input_errors(tmp_path, case):
+    new_keys(tmp_path)
+    ring_path = tmp_path / "keyring.json"
+    ring = json.loads(ring_path.read_text())
+    if case == "bad_json":
+        ring_path.write_text("{not json")
+    elif case == "bad_format":
+        ring_path.write_text(json.dumps({"format": "x", "keys": []}))
+    elif case == "bad_public":
+        ring["keys"][0]["public"] = "zz"
+        ring_path.write_text(json.dumps(ring))
+    elif case == "mismatch":  # the plant's key file no longer matches the ring's plant entry
+        ring["keys"][0]["public"] = bytes(nacl.signing.SigningKey.generate().verify_key).hex()
+        ring_path.write_text(json.dumps(ring))
+    elif case == "dup_id":
+        ring["keys"][1]["id"] = ring["keys"][0]["id"]
+        ring_path.write_text(json.dumps(ring))
+    where = tmp_path / "nowhere" if case == "no_dir" else tmp_path
+    with pytest.raises(InputError) as info:
+        load_keys(where, "plant")
+    assert str(info.value).startswith("keys: ") and "\n" not in str(info.value)
+
+
+def test_the_keys_command(tmp_path):
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "sdnloop.cli", "keys", *args], capture_output=True,
+                              text=True, timeout=60)
+
+    d = str(tmp_path / "k")
+    made = cli("new", d, "--json")
+    assert made.returncode == 0, made.stderr
+    assert set(json.loads(made.stdout)["keys"]) == set(SIGNING_ROLES)
+    again = cli("new", d)
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "exists" in again.stderr
+    rotated = cli("rotate", d, "actuator", "--json")
+    assert rotated.returncode == 0 and json.loads(rotated.stdout)["id"] == len(SIGNING_ROLES) + 1
+    for args, names in ((("rotate", d, "recorder"), "ROLE"), (("retire", d, "x"), "ID"),
+                        (("retire", d, "77"), "no key id 77")):
+        bad = cli(*args)
+        assert bad.returncode == 2 and names in bad.stderr and "Traceback" not in bad.stderr, args
