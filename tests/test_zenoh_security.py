@@ -60,14 +60,16 @@ elif role == "subscriber":
     def on_sample(sample):
         print(json.dumps({"event": "sample", "key": str(sample.key_expr),
                           "tag": sample.payload.to_bytes().decode()}), flush=True)
-    sub = session.declare_subscriber(f"sdnloop/{sys.argv[4]}/flow/*/*", on_sample)
+    sub = session.declare_subscriber(f"sdnloop/{sys.argv[4]}/**", on_sample)
     print(json.dumps({"event": "ready"}), flush=True)
     sys.stdin.read()
-else:  # publisher: KEY TAG COUNT
-    key, tag, count = sys.argv[4], sys.argv[5], int(sys.argv[6])
+else:  # publisher: KEY[,KEY...] TAG COUNT (the payload: TAG, or "TAG|KEY" for a list of keys)
+    keys, tag, count = sys.argv[4].split(","), sys.argv[5], int(sys.argv[6])
     time.sleep(0.2)  # let the router's declarations reach us
     for _ in range(count):
-        session.put(key, tag, congestion_control=zenoh.CongestionControl.BLOCK)
+        for key in keys:
+            session.put(key, tag if len(keys) == 1 else f"{tag}|{key}",
+                        congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.02)
     time.sleep(0.2)  # let the last put leave before closing
     print(json.dumps({"event": "sent", "count": count}), flush=True)
@@ -282,6 +284,40 @@ def test_mtls_acl_drops_puts_of_subjects_not_allowed_on_the_key(network, who, ke
     assert_blocked(network, config, key, "sent", allowed)
 
 
+# Every key of a loop a service may put on, and who may (a restarted service logs as <role>-<pid>).
+OWN_KEYS = {
+    "plant": [f"sdnloop/{LOOP}/state", f"sdnloop/{LOOP}/log/plant", f"sdnloop/{LOOP}/log/plant-4242"],
+    "controller": [TX, f"sdnloop/{LOOP}/log/controller", f"sdnloop/{LOOP}/log/controller-4242"],
+    "pathsim": [RX, f"sdnloop/{LOOP}/log/pathsim"],
+    "actuator": [f"sdnloop/{LOOP}/apply", f"sdnloop/{LOOP}/log/actuator"],
+    "recorder": [],
+}
+ALL_KEYS = sorted({k for keys in OWN_KEYS.values() for k in keys}
+                  | {f"sdnloop/{LOOP}/start", f"sdnloop/{LOOP}/log/intruder", f"sdnloop/{LOOP}/other"})
+
+
+def assert_each_identity_puts_only_on_its_own_keys(net: Network, config_of) -> None:
+    """Every identity (and a stranger the CA or the password file knows nothing of) puts on every
+    key of the loop; exactly the puts of each identity on its own keys reach the subscriber."""
+    for who in [*OWN_KEYS, "intruder"]:
+        tag, outcome = net.publish(config_of(who), ",".join(ALL_KEYS))
+        assert outcome["event"] in ("sent", "refused"), outcome
+        for key in OWN_KEYS.get(who, []):
+            net.subscriber.wait_tag(f"{tag}|{key}", timeout=10)  # the allowed put got through
+        got = {t for t in net.subscriber.tags(settle=0.3) if t.startswith(tag)}
+        assert got == {f"{tag}|{key}" for key in OWN_KEYS.get(who, [])}, (who, sorted(got))
+
+
+@only("mtls")
+def test_mtls_acl_lets_each_identity_put_only_on_its_own_keys(network):
+    def config_of(who):
+        if who == "intruder":  # a certificate of the CA whose name the policy does not know
+            return variant(network.work, "mtls-controller.json5", {"certs/controller.": "certs/intruder."})
+        return SECURE / f"mtls-{who}.json5"
+
+    assert_each_identity_puts_only_on_its_own_keys(network, config_of)
+
+
 # --- user/password authentication + access control by user name ----------------------------------
 
 @only("usrpwd")
@@ -319,6 +355,16 @@ def test_usrpwd_acl_drops_puts_of_users_not_allowed_on_the_key(network, who, key
 
 
 # --- TLS transport (server authentication, encryption) --------------------------------------------
+
+@only("usrpwd")
+def test_usrpwd_acl_lets_each_identity_put_only_on_its_own_keys(network):
+    def config_of(who):
+        if who == "intruder":  # an unknown user: refused the session
+            return variant(network.work, "usrpwd-controller.json5", {"sdnloop-controller": "intruder"})
+        return SECURE / f"usrpwd-{who}.json5"
+
+    assert_each_identity_puts_only_on_its_own_keys(network, config_of)
+
 
 @only("tls")
 def test_tls_refuses_plain_tcp(network):
@@ -422,3 +468,59 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
     assert counts["first"] == len(set(sent["pathsim"])) == 5, counts  # pathsim's copies were applied
     # ...and nothing else reached the actuator at all: no arrival, no rejection of any kind.
     assert sum(counts.values()) == counts["first"], counts
+
+
+def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
+    """The five services, each with its own certificate and its own signing key, through the mTLS
+    router: the per-identity ACL lets every genuine message of the loop through (samples, copies,
+    applies, the start query and its answer, the log batches, the liveliness tokens), and `check`
+    finds every rule kept in the log."""
+    from sdnloop.wire import new_keys
+
+    port = free_port()
+    keys = work / "loop-keys"
+    if not keys.exists():
+        new_keys(keys)
+    env = {**os.environ, "RUST_LOG": "error", "SDNLOOP_KEYS": str(keys)}
+    out = work / "acl-loop.mcap"
+    steps = 80
+    common = ["--scenario", str(REPO / "examples" / "paper-stable.toml"), "--loop", LOOP,
+              "--steps", str(steps), "--time-scale", "0.02", "--connect", f"tls/localhost:{port}"]
+    procs: dict[str, subprocess.Popen] = {}
+
+    def launch(name: str, config: str, *extra: str) -> None:
+        cmd = [sys.executable, "-m", "sdnloop.cli", name, "--json", *common, *extra,
+               "--zenoh-config", str(SECURE / config)]
+        procs[name] = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    router = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "router", "--zenoh-config",
+                               str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
+                              cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        end = time.monotonic() + 20
+        while time.monotonic() < end:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        launch("record", "mtls-recorder.json5", "--out", str(out),
+               "--sources", "plant,controller,pathsim,actuator")
+        for name in ("controller", "pathsim", "actuator"):
+            launch(name, f"mtls-{name}.json5")  # they ask the plant for t0 through the router
+        time.sleep(2.0)
+        launch("plant", "mtls-plant.json5", "--start-delay", "4")
+        for name in ("plant", "controller", "pathsim", "actuator", "record"):
+            _, err = procs[name].communicate(timeout=120)
+            assert procs[name].returncode == 0, (name, err.decode()[-800:])
+    finally:
+        for proc in [*procs.values(), router]:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    check = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(out), "--json"], cwd=work,
+                           env=env, capture_output=True, text=True, timeout=120)
+    verdict = {c["name"]: c for c in json.loads(check.stdout)["checks"]}
+    for rule in ("deadline_rule", "model_consistency", "completeness"):  # not timing: load can move it
+        assert verdict[rule]["ok"], verdict[rule]
+    assert f"{steps} decisions" in verdict["deadline_rule"]["detail"]
+    assert "from 11 sources" in verdict["completeness"]["detail"]  # every service's topics got through
