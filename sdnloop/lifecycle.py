@@ -128,7 +128,7 @@ class Lifecycle:
         self._liveliness.clear()
         self.log.event("stopped", {**summary, "records": self.log.counts([*topics, TOPIC_EVENT])})
         self.log.close()
-        return summary
+        return {**summary, "log_unsent_batches": self.log.unsent_batches}
 
 
 def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[Lifecycle], dict]) -> dict:

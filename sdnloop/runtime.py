@@ -15,6 +15,7 @@ recorder knows when it has everything.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import faulthandler
 import json
@@ -54,6 +55,9 @@ from sdnloop.wire import (
 MAX_BATCH = 1024
 #: Most bytes of records in one log batch (far below sdnloop.wire.MAX_LOG_BYTES).
 BATCH_BYTES = 1 << 20
+#: Most bytes of log batches a service keeps while no recorder listens (about 300 000 records);
+#: they go out, oldest first, when a recorder comes. What does not fit is counted, not kept.
+HOLD_BYTES = 64 << 20
 #: Records the log thread encodes between two offers of the GIL: a batch of a fast loop holds
 #: hundreds, and encoding them in one go would keep the control path's threads waiting.
 YIELD_EVERY = 16
@@ -125,6 +129,9 @@ class ServiceLog:
         self.invalid = 0
         self._lock = threading.Lock()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._held: collections.deque[bytes] = collections.deque()  # batches no recorder has heard yet
+        self._held_bytes = 0
+        self.dropped_batches = 0  # did not fit in HOLD_BYTES while no recorder listened
         self._pub = session.declare_publisher(log_key(loop, source),
                                               congestion_control=zenoh.CongestionControl.BLOCK,
                                               reliability=zenoh.Reliability.RELIABLE,
@@ -163,6 +170,8 @@ class ServiceLog:
                     self.invalid += 1
                     print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
             self._publish(lines)
+            if self._held:
+                self._send(None)  # a recorder may have come: what waited goes out
             if not done and len(batch) < MAX_BATCH:
                 # Let records gather: one message per batch_s instead of one per record, so this
                 # thread, the recorder and the router wake up rarely; close() cuts the wait short.
@@ -175,12 +184,45 @@ class ServiceLog:
         for line in [*lines, None]:
             if line is None or (chunk and size + len(line) > BATCH_BYTES):
                 if chunk:
-                    self._pub.put(pack_log(self.loop, self.batches, b"\n".join(chunk), self.signer))
+                    self._send(pack_log(self.loop, self.batches, b"\n".join(chunk), self.signer))
                     self.batches += 1
                 chunk, size = [], 0
             if line is not None:
                 chunk.append(line)
                 size += len(line) + 1
+
+    def _send(self, payload: bytes | None) -> None:
+        """Publish ``payload`` if a recorder listens, after everything held for it; else hold it.
+
+        A put with no subscriber is dropped by Zenoh, reliable or not, so a service started before
+        its recorder, or running while the recorder is restarted, keeps its batches (up to
+        HOLD_BYTES) until one listens. Batches keep their numbers, so the recorder sees them in
+        order. What a recorder that is dying but not yet gone (its session still matched) misses
+        is lost: docs/log-format.md states the bound."""
+        if not self.recorder_listening:
+            if payload is not None:
+                if self._held_bytes + len(payload) <= HOLD_BYTES:
+                    self._held.append(payload)
+                    self._held_bytes += len(payload)
+                else:
+                    self.dropped_batches += 1
+            return
+        while self._held:
+            held = self._held.popleft()
+            self._held_bytes -= len(held)
+            self._pub.put(held)
+        if payload is not None:
+            self._pub.put(payload)
+
+    @property
+    def recorder_listening(self) -> bool:
+        """Whether a recorder subscribes to this stream now."""
+        return self._pub.matching_status.matching
+
+    @property
+    def unsent_batches(self) -> int:
+        """Batches no recorder received: still held at the end, or dropped for want of room."""
+        return len(self._held) + self.dropped_batches
 
     def _envelope(self, topic: str, t_ns: int, fields: dict[str, Any]) -> bytes:
         """The record's :class:`~sdnloop.log.contract.LogEnvelope` as JSON, numbered.

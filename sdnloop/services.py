@@ -109,9 +109,13 @@ def configure_actuator(parser: argparse.ArgumentParser) -> None:
 def configure_record(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     _add_auth_arguments(parser)
+    parser.add_argument("--join", action="store_true",
+                        help="record a run already in progress (e.g. after a recorder was lost): the log "
+                             "says so, and check counts each stream from its first record")
     parser.add_argument("--out", metavar="PATH", help="the MCAP file (default: logs/<loop>-<time>.mcap)")
     parser.add_argument("--flush-interval", type=float, default=1.0, metavar="S",
-                        help="most wall seconds of records a killed recorder loses (default 1)")
+                        help="seconds between chunk flushes (default 1): a killed recorder loses the "
+                             "records stamped in the last S + run.log_batch seconds")
     parser.add_argument("--sources", metavar="LIST",
                         help="stop by itself once these sources reported 'stopped', e.g. plant,actuator")
 
@@ -252,6 +256,7 @@ def run_record(args: argparse.Namespace) -> Result:
 
     cfg = live_config(args)
     cfg.keys = resolve_keys(args, cfg.scenario, "record")
+    cfg.options["join"] = bool(args.join)
     if not args.flush_interval > 0:
         raise InputError(f"--flush-interval: expected seconds > 0, got {args.flush_interval!r}")
     sources = set(args.sources.split(",")) if args.sources else None

@@ -121,7 +121,9 @@ class LiveLoop:
         cmd = [sys.executable, "-m", "sdnloop.cli", service, "--json", "--scenario", str(self.scenario),
                *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}"]
         if service == "record":
-            cmd += ["--out", str(self.out), "--flush-interval", repr(self.flush_interval)]
+            cmd += ["--flush-interval", repr(self.flush_interval)]
+            if "--out" not in args:
+                cmd += ["--out", str(self.out)]
         if connect_all:
             for other, p in self.ports.items():
                 if self.procs[other].poll() is None:
@@ -442,6 +444,48 @@ def test_killed_recorder_log_is_recovered_losing_at_most_the_flush_interval(live
         assert lost_s <= flush + 0.25, f"{topic}: the rescued log ends {lost_s:.3f} s before the kill"
     for name, gap in run.seq_gaps().items():
         assert gap["missing"] == 0 and gap["duplicates"] == 0, (name, gap)
+
+
+def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live, tmp_path):
+    """No recorder at the start: the services hold their signed batches and send them when one
+    comes (its log begins at k = 0). That recorder is SIGKILLed mid-run; a second one started with
+    ``--join`` records the rest, and check finds its log complete from each stream's first record.
+    Between the two logs no more is missing than the flush interval plus the batch, plus the time
+    until the services see the dead recorder's session go."""
+    flush = 0.5
+    loop = live(steps=900, flush_interval=flush, start_delay=2.0)
+    loop.start_all(names=("controller", "pathsim", "actuator", "plant"))
+    loop.sleep_until_model(100)
+    loop.start("record", "record", "--join", "--sources", "plant,actuator")
+    loop.sleep_until_model(350)
+    t_kill = loop.kill("record")
+    second = tmp_path / "second.mcap"
+    loop.start("record2", "record", "--join", "--sources", "plant,controller,pathsim,actuator",
+               "--out", str(second))
+    summaries = loop.finish_all(("plant", "actuator", "pathsim", "controller", "record2"))
+    for name in ("plant", "actuator", "pathsim", "controller"):
+        assert summaries[name]["log_unsent_batches"] == 0, (name, summaries[name])
+
+    fixed = tmp_path / "first.mcap"
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "recover", "--json", str(loop.out), str(fixed)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    first, rest = read_run(fixed), read_run(second)
+    states1 = {s.k for s in first.records("/plant/state")}
+    assert min(states1) == 0, "the records sent before any recorder ran were held and delivered"
+    assert rest.meta.options.get("join") is True
+    states2 = {s.k for s in rest.records("/plant/state")}
+    assert max(states2) == loop.steps + 2  # the second log runs to the end
+    lost = set(range(loop.steps + 3)) - states1 - states2
+    lost_s = len(lost) * TIME_SCALE
+    assert lost_s <= flush + LOG_BATCH_S + 0.5, (len(lost), sorted(lost)[:5])
+    assert all(t_kill / 1e9 - loop.t0 - 2.0 <= k * TIME_SCALE for k in lost)  # only around the kill
+    check = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(second)],
+                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+    verdict = {c["name"]: c for c in json.loads(check.stdout)["checks"]}
+    for rule in ("deadline_rule", "model_consistency", "completeness"):
+        assert verdict[rule]["ok"], verdict[rule]
+    assert "joined the run in progress" in verdict["completeness"]["detail"]
 
 
 # -- SIGTERM / Ctrl-C ------------------------------------------------------------------------------

@@ -161,17 +161,20 @@ class RunLog:
         except InputError as exc:
             raise LogError(f"{self.path}: /run/meta holds an invalid {exc}") from None
 
-    def seq_gaps(self) -> dict[str, dict[str, Any]]:
+    def seq_gaps(self, from_first: bool = False) -> dict[str, dict[str, Any]]:
         """Per ``topic@source``: records, missing ``seq`` numbers (first 20) and duplicates.
 
         Each source numbers its records per topic 0, 1, 2, ...; a finished run has none missing.
+        ``from_first``: count from each stream's first record, not from 0 (a log whose recorder
+        joined the run in progress).
         """
         out: dict[str, dict[str, Any]] = {}
         for (topic, source), seqs in sorted(self.seq_by_source.items()):
             uniq = np.unique(seqs)
             top = int(uniq[-1]) + 1 if len(uniq) else 0
-            missing_count = top - len(uniq)
-            missing = _first_missing(uniq, 20) if missing_count else []
+            base = int(uniq[0]) if from_first and len(uniq) else 0
+            missing_count = top - base - len(uniq)
+            missing = [m for m in _first_missing(uniq, 20 + base) if m >= base][:20] if missing_count else []
             out[f"{topic}@{source}"] = {"topic": topic, "source": source, "records": len(seqs),
                                         "missing": missing_count, "first_missing": missing,
                                         "duplicates": len(seqs) - len(uniq)}

@@ -107,7 +107,8 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
             "non_json_records": dict(sorted(foreign.items())),
             "orphan_messages": scan.orphans,
             "tail": None if scan.complete else
-            "records the writer had not yet flushed (at most its flush interval before it died)",
+            "records the writer had not yet flushed: those stamped in the last flush interval plus "
+            "run.log_batch before it died",
         },
         "salvaged_from_cut_chunk": scan.salvaged_messages,
         "chunks_read": scan.chunks,

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -79,6 +79,23 @@ class LogView:
     applies: dict[int, Any]
     duplicates: list[dict[str, Any]]
     events: list[Any]
+
+
+def since_every_stream_began(v: LogView, h: float) -> LogView:
+    """The decisions a log whose recorder joined the run in progress can judge: those of every
+    ``k`` whose sending instant ``kh`` is no earlier than the first record of every stream (each
+    service's stream resumes at its own instant). Everything about such a ``k`` happened after
+    the recorder heard from everyone; an earlier ``k``'s copies may have arrived unheard."""
+    firsts = [min(r["t"] for r in v.states.values()) if v.states else None,
+              min(r["t_send"] for r in v.commands.values()) if v.commands else None,
+              min((r["t_arrive"] for rs in v.arrivals.values() for r in rs), default=None),
+              min((r["t_applied"] for r in v.applies.values()), default=None),
+              *(min((r["t_in"] for r in recs.values()), default=None) for recs in v.shaped.values())]
+    begun = max((t for t in firsts if t is not None), default=0.0)
+    k0 = math.ceil(begun / h - 1e-9)
+    return replace(v, applies={k: a for k, a in v.applies.items() if k >= k0},
+                   arrivals={k: a for k, a in v.arrivals.items() if k >= k0},
+                   shaped={f: {k: r for k, r in recs.items() if k >= k0} for f, recs in v.shaped.items()})
 
 
 def _first_by_k(topic: str, records, dup: list) -> dict[int, Any]:
@@ -634,11 +651,12 @@ def check_stability(v: LogView, p: float, p_max: float, radius: float | None) ->
                                                  "ms_radius": radius})
 
 
-def _first_missing_k(keys, upto: int, limit: int) -> list[int]:
-    """The first ``limit`` integers in ``[0, upto)`` absent from ``keys`` (a forged k of 10^15 is cheap)."""
+def _first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:
+    """The first ``limit`` integers in ``[first, upto)`` absent from ``keys`` (a forged k of 10^15 is
+    cheap)."""
     out: list[int] = []
-    expect = 0
-    for k in sorted(k for k in keys if 0 <= k < upto):
+    expect = first
+    for k in sorted(k for k in keys if first <= k < upto):
         if k > expect:
             out.extend(range(expect, min(k, expect + limit - len(out))))
             if len(out) >= limit:
@@ -648,9 +666,11 @@ def _first_missing_k(keys, upto: int, limit: int) -> list[int]:
     return out
 
 
-def check_completeness(run, v: LogView) -> Check:
+def check_completeness(run, v: LogView, joined: bool = False) -> Check:
+    """No record missing: no gap in any stream's sequence numbers, no ``k`` missing. ``joined``: the
+    recorder joined the run in progress, so each stream counts from its first record."""
     problems: list[str] = []
-    gaps = run.seq_gaps()
+    gaps = run.seq_gaps(from_first=joined)
     for key, g in gaps.items():
         if g["missing"] or g["duplicates"]:
             problems.append(f"{key}: {g['missing']} missing seq (first {g['first_missing'][:5]}), "
@@ -659,7 +679,8 @@ def check_completeness(run, v: LogView) -> Check:
         problems.append("the file is unfinished (no footer): recovered from a killed writer")
 
     def missing_k(keys, upto: int) -> list[int]:  # the first 6 only, without a set of range(upto)
-        return _first_missing_k(keys, upto, 6)
+        first = min(keys, default=0) if joined else 0
+        return _first_missing_k(keys, upto, 6, first)
 
     n_states = max(v.states) + 1 if v.states else 0
     for what, keys, upto in (("/plant/state", v.states, n_states), ("/controller/command", v.commands,
@@ -669,7 +690,7 @@ def check_completeness(run, v: LogView) -> Check:
         if miss:
             problems.append(f"{what}: k missing {miss[:5]}{'...' if len(miss) > 5 else ''}")
     for flow, recs in v.shaped.items():
-        miss = missing_k(recs, len(v.commands))
+        miss = missing_k(recs, max(v.commands) + 1 if v.commands else 0)
         if miss:
             problems.append(f"/flow/{flow}/shaped: k missing {miss[:5]}")
     if v.duplicates:
@@ -677,6 +698,8 @@ def check_completeness(run, v: LogView) -> Check:
     ok = not problems
     total = sum(g["records"] for g in gaps.values())
     detail = (f"{total} records from {len(gaps)} sources, no sequence gaps" if ok else "; ".join(problems))
+    if joined:
+        detail += " (the recorder joined the run in progress: each stream counted from its first record)"
     return Check("completeness", ok, detail, list(v.duplicates), {"sources": gaps})
 
 
@@ -710,7 +733,10 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
             radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=design_p)
     except (ValueError, TypeError):
         radius = None
+    joined = bool(opts.get("join"))
     v = arrange(run, rows=True)
+    if joined:
+        v = since_every_stream_began(v, setup.h)
     att = attribute(v, setup.d, setup.h, scenario.m)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
     return [
@@ -720,7 +746,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
         check_dropout(att, setup.p),
         check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
         check_stability(v, setup.p, setup.p_max, radius),
-        check_completeness(run, v),
+        check_completeness(run, v, joined=joined),
     ]
 
 

@@ -1,0 +1,81 @@
+"""A service's log stream over real Zenoh sessions on loopback: signed, numbered batches, held while
+no recorder listens and delivered in order when one comes; what never found a recorder is counted."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import nacl.signing
+
+from sdnloop.runtime import ServiceLog
+from sdnloop.session import SessionOptions, open_session
+from sdnloop.wire import Identity, Keyring, log_all_key, run_context, signature_failure, unpack_log
+
+T0 = 1_700_000_000.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(cond, timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
+    key = nacl.signing.SigningKey(b"s" * 32)
+    signer = Identity("plant", 1, key).signer(run_context("loop1", T0))
+    verifier = Keyring({1: ("plant", key.verify_key)}).verifier("plant", run_context("loop1", T0))
+    port = free_port()
+    service = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"]))
+    recorder = None
+    try:
+        log = ServiceLog(service, "loop1", "plant", batch_s=0.02, signer=signer)
+        for i in range(50):  # no recorder anywhere yet: Zenoh alone would drop these
+            log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
+            time.sleep(0.002)
+        assert _wait(lambda: log.unsent_batches > 0)  # held, not sent
+        got: list[bytes] = []
+        recorder = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+        sub = recorder.declare_subscriber(log_all_key("loop1"), lambda s: got.append(s.payload.to_bytes()))
+        assert _wait(lambda: log.recorder_listening)
+        for i in range(50, 60):
+            log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
+        assert log.close()
+        assert _wait(lambda: sum(p.count(b"\n") + 1 for p in got) >= 60)
+        sub.undeclare()
+        numbers, details = [], []
+        for payload in got:
+            loop, batch, records, sig, signed = unpack_log(payload)
+            assert loop == "loop1" and signature_failure(signed, sig, verifier) is None
+            numbers.append(batch)
+            details += [json.loads(line)["record"]["detail"] for line in records.split(b"\n")]
+        assert numbers == list(range(len(numbers)))  # every batch, in order, none twice
+        assert details == [str(i) for i in range(60)]
+        assert log.unsent_batches == 0
+    finally:
+        if recorder is not None:
+            recorder.close()
+        service.close()
+
+
+def test_what_never_finds_a_recorder_is_counted():
+    service = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    try:
+        log = ServiceLog(service, "loop1", "plant", batch_s=0.01)
+        for i in range(5):
+            log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
+            time.sleep(0.03)
+        assert log.close()
+        assert log.unsent_batches >= 1 and log.dropped_batches == 0
+    finally:
+        service.close()
