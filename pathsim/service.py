@@ -20,9 +20,13 @@ without the lock; a copy admitted meanwhile with an earlier release cuts the spi
 whose release time has already come is forwarded from the receiving callback at once. Each copy is
 released ``run.hop_allowance`` wall seconds before ``t_out`` (the shaper's ``lead``), the typical
 latency of the hop to the actuator, so that it *arrives* when its draw says.
-The shaper reads only ``k`` and ``t_send`` of a copy (:func:`sdnloop.wire.peek_command`): a network
-schedules what it carries, the actuator judges it. A payload without them is still forwarded, at
-once (the actuator rejects it), and counted.
+With authentication on, the shaper carries only the controller's genuine copies: it checks each
+copy's signature against the controller's public key (it holds no key that could sign one), and a
+copy that fails, or repeats a ``(k, flow)`` it already carried, is refused with a ``refused_copy``
+event and its reason, never shaped or forwarded; so forged traffic neither reaches the actuator
+through the emulated network nor appears in the shaped records. With authentication off it reads
+only ``k`` and ``t_send`` (:func:`sdnloop.wire.peek_command`) and forwards a payload without them at
+once (the actuator rejects it), counted.
 """
 
 from __future__ import annotations
@@ -38,7 +42,15 @@ from pathsim.shaper import ShapeDecision, Shaper
 from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import flow_topic
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_of_key, flow_rx_key, flow_tx_all_key, peek_command
+from sdnloop.wire import (
+    WireError,
+    flow_of_key,
+    flow_rx_key,
+    flow_tx_all_key,
+    peek_command,
+    signature_failure,
+    unpack_command,
+)
 
 SOURCE = "pathsim"
 
@@ -69,7 +81,9 @@ def run_pathsim(life: Lifecycle) -> dict:
     # copies already due when they came in (zero or tiny delays, or late: their error is the trip here)
     release_err: list[float] = []
     due_on_arrival_err: list[float] = []
-    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "unreleased_at_stop": 0}
+    stats = {"admitted": 0, "lost": 0, "released": 0, "forwarded_unparsed": 0, "refused": 0,
+             "unreleased_at_stop": 0}
+    verifier = life.verifier("controller")  # only the controller's copies are carried
     shaped_topics = [flow_topic(i) for i in flows]
 
     def record(d: ShapeDecision, t_recv: float, t_release: float | None) -> None:
@@ -90,6 +104,13 @@ def run_pathsim(life: Lifecycle) -> dict:
         if flow not in shapers:
             return  # a flow this instance does not serve
         data = sample.payload.to_bytes()
+        if verifier is not None:
+            why = _refusal(data, flow, verifier)
+            if why is not None:
+                with cond:
+                    stats["refused"] += 1
+                log.event("refused_copy", {"flow": flow, **why}, t=now)
+                return
         try:
             k, _ = peek_command(data)
         except WireError as exc:
@@ -101,6 +122,10 @@ def run_pathsim(life: Lifecycle) -> dict:
         t_kh = k * sc.h  # the paper's sending instant; a k from the future is not believed
         t_in = t_kh if t_kh <= now + sc.h else now
         with cond:
+            if shapers[flow].repeat(k):
+                stats["refused"] += 1
+                log.event("refused_copy", {"flow": flow, "k": k, "reason": "duplicate"}, t=now)
+                return
             d = shapers[flow].admit(k, t_in)
             stats["admitted"] += 1
             if d.lost:
@@ -150,6 +175,20 @@ def run_pathsim(life: Lifecycle) -> dict:
                **_error_stats("due_on_arrival_error", due_on_arrival_err),
                "stopped_early": stop.is_set()}
     return life.stopped(summary, shaped_topics)
+
+
+def _refusal(data: bytes, flow: int, verifier) -> dict | None:
+    """Why a payload on flow ``flow``'s tx key is not a genuine copy of that flow (None if it is)."""
+    try:
+        _, k, got_flow, _, _, _, sig, signed = unpack_command(data)
+    except WireError as exc:
+        return {"reason": "malformed", "detail": str(exc)[:120]}
+    failure = signature_failure(signed, sig, verifier)
+    if failure:
+        return {"k": k, "reason": failure}
+    if got_flow != flow:
+        return {"k": k, "reason": "bad_flow", "detail": f"copy of flow {got_flow} on flow {flow}'s key"}
+    return None
 
 
 def _error_stats(name: str, errors: list[float]) -> dict[str, float | int | None]:

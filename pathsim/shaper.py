@@ -9,6 +9,8 @@ Theory of operation (5 lines):
    ``lead`` (0 by default) is the next hop's own latency: released that much early, a copy reaches
    the actuator at t_out, the instant its draw says, not t_out plus the hop.
 5. No queue of its own and no I/O or clock: copies overtake freely; the caller supplies t_in and now.
+6. ``repeat(k)`` says whether copy ``k`` was admitted before (or is older than the last ``window``
+   admitted): a network carries a packet once, so a replay is not shaped, recorded or forwarded twice.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ class ShapeDecision:
 class Shaper:
     """Delays every copy admitted on one flow by its own draw ``delays(k)`` (``inf``: lost)."""
 
-    def __init__(self, flow: int, delays: Callable[[int], float], lead: float = 0.0) -> None:
+    def __init__(self, flow: int, delays: Callable[[int], float], lead: float = 0.0,
+                 window: int = 1000) -> None:
         if flow < 1:
             raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
         if not (math.isfinite(lead) and lead >= 0):
@@ -54,14 +57,26 @@ class Shaper:
         self.delays = delays
         self._pending: list[tuple[float, int, ShapeDecision]] = []
         self._counter = itertools.count()
+        self.window = int(window)
+        self._seen: set[int] = set()  # ks admitted, pruned to the last `window` below the newest
+        self._newest = -1
         self.admitted = 0
         self.lost = 0
         self.released = 0
+
+    def repeat(self, k: int) -> bool:
+        """True if copy ``k`` was admitted already, or is too old to tell (``window`` behind the newest)."""
+        return k in self._seen or k < self._newest - self.window
 
     def admit(self, k: int, t_in: float) -> ShapeDecision:
         """Copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost."""
         delay = self.delays(k)
         self.admitted += 1
+        self._seen.add(k)
+        if k > self._newest:
+            self._newest = k
+            if len(self._seen) > 2 * self.window:
+                self._seen = {j for j in self._seen if j >= k - self.window}
         if math.isinf(delay):
             self.lost += 1
             return ShapeDecision(k, self.flow, t_in, None, None)

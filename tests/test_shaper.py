@@ -134,3 +134,15 @@ def test_keyed_delays_refuse_what_the_wire_cannot_carry():
 def test_replayed_delays_hand_back_a_recording_by_k():
     r = ReplayedDelays([0.1, np.inf, 0.3])
     assert [r(0), r(1), r(2), r(3)] == [0.1, np.inf, 0.3, np.inf]
+
+
+def test_a_copy_is_carried_once_and_memory_stays_bounded():
+    s = Shaper(1, ReplayedDelays([0.5] * 5000), window=100)
+    assert not s.repeat(3)
+    s.admit(3, 3.0)
+    assert s.repeat(3) and not s.repeat(4)
+    for k in range(4, 5000):
+        s.admit(k, float(k))
+    assert s.repeat(4999) and s.repeat(10)  # 10 is far behind the newest: too old to carry again
+    assert not s.repeat(5000)
+    assert len(s._seen) <= 2 * s.window + 1
