@@ -350,7 +350,7 @@ def test_restarted_controller_rejoins_and_the_loop_resumes(live):
     _assert_plant_follows_applies(run)
 
 
-def _assert_plant_follows_applies(run) -> None:
+def _assert_plant_follows_applies(run, max_missing_share: float = 0.02) -> None:
     sc = run.scenario()
     from controller.discretize import discretize
 
@@ -360,7 +360,8 @@ def _assert_plant_follows_applies(run) -> None:
     # of wall time here) is a recorded fault, and the plant held zero: rare, and zero is what it used.
     missing = {json.loads(e.detail.split(": ", 1)[1])["k"] for e in run.records("/run/event")
                if e.kind == "apply_missing"}
-    assert len(missing) <= 0.02 * len(states), f"{len(missing)} applies reached the plant too late"
+    assert len(missing) <= max_missing_share * len(states), \
+        f"{len(missing)} applies reached the plant too late"
     v = {a.k + sc.d: np.zeros(sc.q) if a.k in missing else np.array(a.u)
          for a in run.records("/actuator/apply")}
     for j in sorted(states):
@@ -368,6 +369,71 @@ def _assert_plant_follows_applies(run) -> None:
             expected = A_h @ states[j] + B_h @ v.get(j, np.zeros(sc.q))
             np.testing.assert_allclose(states[j + 1], expected, rtol=1e-9, atol=1e-12,
                                        err_msg=f"plant step j={j}")
+
+
+# -- every service frozen, and the rest killed, in turn ---------------------------------------------
+
+def _check(path: Path) -> dict[str, dict]:
+    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(path)],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    return {c["name"]: c for c in json.loads(r.stdout)["checks"]}
+
+
+FREEZE_PERIODS = 40
+
+
+@pytest.mark.parametrize("victim", ["controller", "pathsim", "actuator", "plant", "record"])
+def test_a_frozen_service_breaks_no_rule_and_loses_no_record(live, victim):
+    """SIGSTOP one service for 40 periods, then SIGCONT. Whatever it missed becomes dropouts (or a
+    backlog the recorder catches up on), never a broken rule: the deadline rule holds for every k
+    (a decision taken after the plant's next sample is a dropout), every plant step follows what the
+    log says was applied, and no record is missing."""
+    loop = live(steps=400)
+    loop.start_all()
+    loop.sleep_until_model(150)
+    loop.procs[victim].send_signal(signal.SIGSTOP)
+    time.sleep(FREEZE_PERIODS * TIME_SCALE)
+    loop.procs[victim].send_signal(signal.SIGCONT)
+    summaries = loop.finish_all()
+    assert summaries["actuator"]["decided"] == loop.steps
+    verdict = _check(loop.out)
+    for rule in ("deadline_rule", "model_consistency", "completeness"):
+        assert verdict[rule]["ok"], (victim, verdict[rule]["detail"])
+    run = read_run(loop.out)
+    _assert_plant_follows_applies(run, max_missing_share=(FREEZE_PERIODS + 10) / loop.steps)
+    if victim in ("controller", "pathsim", "actuator"):  # the freeze cost deadlines: dropouts
+        applies = {a.k: a for a in run.records("/actuator/apply")}
+        outage = range(150 + 5, 150 + FREEZE_PERIODS - 5)
+        assert sum(not applies[k].applied for k in outage) >= 0.8 * len(outage), victim
+
+
+@pytest.mark.parametrize("victim", ["actuator", "plant"])
+def test_a_killed_actuator_or_plant_leaves_a_log_that_holds_every_rule_up_to_the_bound(live, victim):
+    """SIGKILL the actuator or the plant mid-run. The others end by the clock, the recorder on
+    SIGTERM; its log keeps the rules for every k it holds, and the dead service's records end no
+    earlier than run.log_batch before the kill (plus 0.15 s for its log thread, which runs at the
+    lowest priority, to be scheduled on a busy machine)."""
+    loop = live(steps=400)
+    loop.start_all()
+    loop.sleep_until_model(200)
+    t_kill = loop.kill(victim)
+    others = [n for n in ("plant", "actuator", "pathsim", "controller") if n != victim]
+    loop.finish_all(others)
+    loop.kill("record", signal.SIGTERM)
+    loop.finish_all(("record",))
+    run = read_run(loop.out)
+    topic = "/actuator/apply" if victim == "actuator" else "/plant/state"
+    last_ns = int(run.topic(topic).log_time_ns.max())
+    assert 0 <= (t_kill - last_ns) / 1e9 <= LOG_BATCH_S + 0.15, (t_kill - last_ns) / 1e9
+    verdict = _check(loop.out)
+    for rule in ("deadline_rule", "model_consistency"):
+        assert verdict[rule]["ok"], (victim, verdict[rule]["detail"])
+    for name, gap in run.seq_gaps().items():
+        assert gap["missing"] == 0 and gap["duplicates"] == 0, (name, gap)
+    if victim == "actuator":  # the plant went on with zero input, and said so for every step
+        missing = [e for e in run.records("/run/event") if e.kind == "apply_missing"]
+        assert len(missing) >= loop.steps - 200 - LOG_BATCH_S / TIME_SCALE - 5
+        _assert_plant_follows_applies(run, max_missing_share=1.0)
 
 
 # -- one flow dies ---------------------------------------------------------------------------------
