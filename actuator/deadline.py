@@ -25,7 +25,7 @@ status        condition                                                 rejectio
 ``decided``   ``k`` decided more than ``late_window`` periods ago       yes (replay)
 ``future``    ``k`` not sent yet (``kh`` more than one period ahead)     yes (forgery)
 ``wrong_loop`` another loop's id                                        yes
-``bad_flow``  flow outside ``1..m``                                     yes
+``bad_flow``  flow outside ``1..m``, or not the flow of the key it came on yes
 ``malformed`` not a command packet, or ``u`` of the wrong length         yes
 ``unsigned``  no signature while authentication is on                   yes
 ``unknown_key`` a key id not in the keyring                             yes
@@ -166,8 +166,10 @@ class Actuator:
         return max(0, k)
 
     # -- events in ---------------------------------------------------------------------------
-    def on_copy(self, packet, now: float) -> Arrival:
-        """Classify one received copy (its wire bytes, or a ``CommandCopy``) arriving at ``now``."""
+    def on_copy(self, packet, now: float, via: int | None = None) -> Arrival:
+        """Classify one received copy (its wire bytes, or a ``CommandCopy``) arriving at ``now``;
+        ``via``: the flow whose key it came on, which must be the flow it names (the copies of a
+        command share one signature, so the key, not the signature, binds a copy to its flow)."""
         try:
             if isinstance(packet, CommandCopy):
                 packet = encode(packet)  # an unsigned copy, as a tool or test builds it
@@ -178,6 +180,8 @@ class Actuator:
             return self._reject(k, flow, now, "wrong_loop", f"loop {loop!r}, expected {self.loop!r}", seq)
         if not 1 <= flow <= self.m:
             return self._reject(k, flow, now, "bad_flow", f"flow {flow}, expected 1..{self.m}", seq)
+        if via is not None and via != flow:
+            return self._reject(k, flow, now, "bad_flow", f"a copy of flow {flow} on flow {via}'s key", seq)
         if len(u) != self.q or not all(map(math.isfinite, u)):
             return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
         failure = signature_failure(signed, sig, self.verifier)

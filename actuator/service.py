@@ -20,7 +20,7 @@ from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT
 from sdnloop.runtime import StopRequested, wait_until
 from sdnloop.session import control_publisher
-from sdnloop.wire import apply_key, flow_rx_all_key, pack_apply
+from sdnloop.wire import apply_key, flow_of_key, flow_rx_all_key, pack_apply
 
 
 def run_actuator(life: Lifecycle) -> dict:
@@ -45,8 +45,9 @@ def run_actuator(life: Lifecycle) -> dict:
 
     def on_copy(sample: zenoh.Sample) -> None:
         now = clock.now()
+        via = flow_of_key(str(sample.key_expr))  # the flow a copy travels on must be the one it names
         with lock:
-            arrival = core.on_copy(sample.payload.to_bytes(), now)
+            arrival = core.on_copy(sample.payload.to_bytes(), now, via=via)
         record(arrival)
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)

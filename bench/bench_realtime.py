@@ -205,12 +205,14 @@ def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: b
 
 
 def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: str, d: int,
-             scenario: Path | None = None) -> dict:
+             scenario: Path | None = None, auth: bool = True) -> dict:
     """One ``sdnloop demo``; its summary, ``sdnloop check``'s timing and dropout figures, and the CPU
-    seconds of the demo and all its children (the whole loop)."""
+    seconds of the demo and all its children (the whole loop). ``auth=False``: the same loop with
+    signing turned off (``[security] auth = false``), to weigh what the signatures cost."""
     if scenario is None:
         scenario = tmp / f"{name}.toml"
-        scenario.write_text(SCENARIO.format(d=d, flows=flows_toml(delay, m), steps=steps, scale=scale))
+        scenario.write_text(SCENARIO.format(d=d, flows=flows_toml(delay, m), steps=steps, scale=scale)
+                            + ("" if auth else "\n[security]\nauth = false\n"))
     out = tmp / f"{name}.mcap"
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--scenario",
@@ -282,11 +284,19 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
             long_ = run_demo(tmp, "cpu-long", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1)
             r["loop_us_per_copy"] = _per_unit(short, long_, "copies")
             r["loop_by_service_us_per_copy"] = _by_process(short, long_)
+            short = run_demo(tmp, "cpu-short-na", m=4, scale=0.005, steps=400, delay="const:value=0", d=1,
+                             auth=False)
+            long_ = run_demo(tmp, "cpu-long-na", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1,
+                             auth=False)
+            r["loop_without_auth_us_per_copy"] = _per_unit(short, long_, "copies")
+            r["loop_without_auth_by_service_us_per_copy"] = _by_process(short, long_)
             r["ratio_loop_to_relay"] = round(r["loop_us_per_copy"] / r["relay_us_per_message"], 2)
             r["ratio_floor_to_relay"] = round(r["floor_us_per_copy"] / r["relay_us_per_message"], 2)
             r["ratio_floor_without_log_to_relay"] = round(r["floor_without_log_us_per_copy"]
                                                           / r["relay_us_per_message"], 2)
             r["ratio_loop_to_floor"] = round(r["loop_us_per_copy"] / r["floor_us_per_copy"], 2)
+            r["ratio_loop_without_auth_to_relay"] = round(r["loop_without_auth_us_per_copy"]
+                                                          / r["relay_us_per_message"], 2)
         rounds.append(r)
     scalars = [k for k, v in rounds[0].items() if not isinstance(v, dict)]
     medians = {k: float(np.median([r[k] for r in rounds])) for k in scalars}
@@ -315,6 +325,8 @@ def main(argv: list[str] | None = None) -> dict:
         if "fast" in only:
             figures["fast"] = run_demo(tmp, "fast", m=8, scale=0.003, steps=6000, delay="const:value=0", d=1)
             figures["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
+            figures["fast_without_auth"] = run_demo(tmp, "fast-na", m=8, scale=0.003, steps=6000,
+                                                    delay="const:value=0", d=1, auth=False)
         if "demo_under_load" in only:
             runs = []
             for i in range(args.repeat):

@@ -27,7 +27,7 @@ from sdnloop.log.contract import TOPIC_COMMAND
 from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.runtime import LiveConfig
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_tx_key, pack_command, signature_failure, state_key, unpack_state
+from sdnloop.wire import WireError, flow_tx_key, pack_copies, signature_failure, state_key, unpack_state
 
 
 @dataclass(frozen=True)
@@ -96,15 +96,14 @@ def run_controller(life: Lifecycle) -> dict:
                 return
             t_send = clock.now()
             u_list = u.tolist()
-            try:
-                payloads = [pack_command(cfg.loop, k, i, seq[0] + i - 1, t_send, u_list, signer)
-                            for i in range(1, len(pubs) + 1)]
+            try:  # the m copies share one signature: one signing per command
+                payloads = pack_copies(cfg.loop, k, range(1, len(pubs) + 1), seq[0], t_send, u_list, signer)
             except WireError as exc:  # u is not finite: the loop has diverged beyond floats
                 log.event("non_finite_command", {"k": k, "error": str(exc)})
                 return
             for pub, payload in zip(pubs, payloads, strict=True):
                 pub.put(payload)
-            seq[0] += len(pubs)
+            seq[0] += 1  # one number per command, carried by each of its copies
             stats["commands"] += 1
             stats["copies"] += len(pubs)
         log.emit(TOPIC_COMMAND, k=k, t_send=t_send, u=u_list, x_hat=xhat.tolist())

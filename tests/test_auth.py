@@ -70,7 +70,10 @@ def test_each_packet_carries_its_roles_ed25519_signature_of_context_and_bytes(ke
     public = {e["id"]: (e["role"], bytes.fromhex(e["public"])) for e in ring}
     for role, raw, unpack in _packets(keydir):
         *_, sig, signed = unpack(raw)
-        assert len(sig) == 64 and signed + sig == raw
+        expected = bytearray(raw[:-64])
+        if unpack is unpack_command:  # a command's copies share one signature: over the flow zeroed
+            expected[6 + 5 + 8:6 + 5 + 10] = b"\0\0"
+        assert len(sig) == 64 and sig == raw[-64:] and signed == bytes(expected)
         key_role, pk = public[raw[4]]  # the key id is the header's fifth byte
         assert key_role == role
         # checked independently of the project's verifier: libsodium's own, over the documented message
@@ -103,14 +106,32 @@ def test_another_run_another_loop_unsigned_unknown_key_and_tampering_fail(keydir
     forged[4] = 200
     fsig = stranger.sign(run_context("loop1", T0) + bytes(forged)).signature
     assert signature_failure(bytes(forged), fsig, check) == "unknown_key"
-    for i in range(len(raw)):  # a flipped bit anywhere: refused, or no longer a packet at all
+    flow_field = range(6 + 5 + 8, 6 + 5 + 10)  # not signed: the copies share one signature
+    for i in range(len(raw)):  # a flipped bit anywhere else: refused, or no longer a packet at all
         b = bytearray(raw)
         b[i] ^= 0x10
         try:
             *_, s2, signed2 = unpack_command(bytes(b))
         except ValueError:
             continue
-        assert signature_failure(signed2, s2, check) is not None, i
+        assert (signature_failure(signed2, s2, check) is None) == (i in flow_field), i
+
+
+def test_a_verified_signature_is_not_verified_again_but_a_changed_byte_is(keydir, monkeypatch):
+    ring = load_keys(keydir, None).keyring
+    _, controller = _run(keydir, "controller")
+    check = ring.verifier("controller", run_context("loop1", T0))
+    raw = pack_command("loop1", 3, 1, 7, 3.0, [0.5], controller)
+    *_, sig, signed = unpack_command(raw)
+    assert signature_failure(signed, sig, check) is None
+    calls = []
+    key = ring.keys[raw[4]][1]
+    monkeypatch.setattr(type(key), "verify", lambda self, *a: calls.append(a))  # count, accept
+    assert signature_failure(signed, sig, check) is None and calls == []  # the second copy: a hit
+    other = bytearray(signed)
+    other[-1] ^= 1
+    signature_failure(bytes(other), sig, check)
+    assert len(calls) == 1  # same signature, other bytes: verified in full
 
 
 def test_holding_the_actuators_key_signs_applies_only(keydir):

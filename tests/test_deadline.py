@@ -151,6 +151,13 @@ def test_watchdog_without_safe_input_keeps_zero():
     assert dec.alarm and not dec.safe and dec.u == (0.0,)
 
 
+def test_a_copy_must_name_the_flow_whose_key_it_came_on():
+    a = make()
+    copy = CommandCopy(loop="loop1", k=0, flow=1, seq=0, t_send=0.0, u=[0.5])
+    assert a.on_copy(encode(copy), 0.1, via=2).status == "bad_flow"  # moved to another flow's key
+    assert a.on_copy(encode(copy), 0.2, via=1).status == "first"
+
+
 def test_only_the_controllers_signature_gets_a_copy_in():
     ctx = run_context("loop1", 0.0)
     keys = {role: nacl.signing.SigningKey(bytes([i]) * 32)

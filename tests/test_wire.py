@@ -89,7 +89,9 @@ def test_the_layout_is_the_documented_one_and_compact():
     assert len(encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
     wire = encode(c, SIGNER)
     key = nacl.signing.SigningKey(bytes(range(32)))
-    assert wire == body(c, key_id=9) + key.sign(b"context" + body(c, key_id=9)).signature
+    signed = bytearray(body(c, key_id=9))
+    signed[6 + 5 + 8:6 + 5 + 10] = b"\0\0"  # the copies of a command share a signature: flow zeroed
+    assert wire == body(c, key_id=9) + key.sign(b"context" + bytes(signed)).signature
     assert pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER) == wire  # the services' path
     assert pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
 
@@ -173,6 +175,16 @@ def test_a_state_is_not_a_command_and_vice_versa():
     assert info.value.reason == "wrong_kind"
     with pytest.raises(WireError):
         decode_apply(state)
+
+
+def test_the_copies_of_a_command_share_one_signature_and_differ_only_in_flow():
+    from sdnloop.wire import pack_copies, unpack_command
+
+    copies = pack_copies("loop1", 7, [1, 2, 3], 15, 7.0, [-0.5], SIGNER)
+    assert len({c[-64:] for c in copies}) == 1  # one signing
+    assert len({unpack_command(c)[-1] for c in copies}) == 1  # the same signed bytes
+    assert [unpack_command(c)[2] for c in copies] == [1, 2, 3]
+    assert copies[1] == pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER)
 
 
 def test_a_signed_packet_without_its_signature_is_truncated():

@@ -40,6 +40,8 @@ SIGNING_ROLES: dict[str, tuple[str, ...]] = {
     "actuator": ("apply", "log"),
 }
 SIGNATURE_BYTES = 64
+#: Valid signatures a verifier remembers (a command's copies share one; a few commands in flight).
+VERIFIED_CACHE = 64
 #: Reasons a signed-channel consumer refuses a message that parsed.
 AUTH_REASONS = frozenset({"unsigned", "unknown_key", "wrong_role", "bad_signature"})
 
@@ -106,9 +108,14 @@ class Keyring:
 
 
 class Verifier:
-    """Answers "does this message carry a valid signature of the expected role" for one context."""
+    """Answers "does this message carry a valid signature of the expected role" for one context.
 
-    __slots__ = ("_context", "_keys", "role")
+    It remembers the last :data:`VERIFIED_CACHE` signatures it found valid, with the bytes they
+    cover: the ``m`` copies of a command share one signature over the same bytes, so only the first
+    costs a verification. A hit needs the very same signature over the very same bytes, which is a
+    valid signature whatever else is true; anything else is verified in full."""
+
+    __slots__ = ("_context", "_keys", "_verified", "role")
 
     def __init__(self, ring: Keyring, role: str, context: bytes) -> None:
         if role not in SIGNING_ROLES:
@@ -116,6 +123,7 @@ class Verifier:
         self.role = role
         self._keys = ring.keys
         self._context = context
+        self._verified: dict[bytes, bytes] = {}  # signature -> the bytes it was verified over
 
     def failure(self, key_id: int, signed: bytes, sig: bytes | None) -> str | None:
         """None if ``sig`` is ``role``'s signature of ``signed``, else the reason (:data:`AUTH_REASONS`)."""
@@ -127,10 +135,15 @@ class Verifier:
         role, key = entry
         if role != self.role:
             return "wrong_role"  # a valid key of another role: it may not speak on this channel
+        if self._verified.get(sig) == signed:
+            return None
         try:
             key.verify(self._context + signed, sig)
         except (nacl.exceptions.BadSignatureError, ValueError):
             return "bad_signature"
+        if len(self._verified) >= VERIFIED_CACHE:
+            del self._verified[next(iter(self._verified))]  # the oldest
+        self._verified[sig] = signed
         return None
 
 

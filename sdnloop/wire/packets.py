@@ -25,7 +25,15 @@ Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-end
 
 so a packet is authenticated in one call over its own bytes, the signature covers every field a
 consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
-loop. Decoding never trusts the sender: a packet that is not exactly one of these raises
+loop. One exception, for the sake of the control path's CPU: the ``m`` copies of a command share
+one signature, made over the copy with its ``flow`` field zeroed (:func:`pack_copies`), so the
+controller signs once per ``k`` and a consumer verifies once per ``k`` (a signature it has verified
+over the same bytes is not verified again: :class:`sdnloop.wire.auth.Verifier`). A copy's flow is
+bound by the key it travels on (``flow/<i>/...``; consumers require the two to agree), and only
+pathsim may put on ``rx`` where the ACL is on; a copy moved to another flow still carries the
+controller's own ``u_k`` for its own ``k``.
+
+Decoding never trusts the sender: a packet that is not exactly one of these raises
 :class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
 The pydantic models are the packets' typed form for tools, tests and the log; the services use the
 ``pack_*`` / ``unpack_*`` functions, which build no model and copy ``u`` once.
@@ -70,6 +78,8 @@ REASONS = frozenset({"wrong_type", "oversized", "truncated", "bad_magic", "bad_v
 _HEAD = struct.Struct(">2sBBBB")
 _STATE = struct.Struct(">QQdH")
 _COMMAND = struct.Struct(">QHQdH")
+_K_FLOW = struct.Struct(">QH")  # the head of a command's body: k and the flow the copy goes on
+_COMMAND_REST = struct.Struct(">QdH")
 _APPLY = struct.Struct(">QQddBHH")
 _START = struct.Struct(">d")
 _LOG = struct.Struct(">QI")
@@ -165,12 +175,20 @@ def pack_state(loop: str, k: int, seq: int, t: float, x, signer: Signer | None =
 def pack_command(loop: str, k: int, flow: int, seq: int, t_send: float, u,
                  signer: Signer | None = None) -> bytes:
     """A :class:`CommandCopy` on the wire, signed when ``signer`` is given. ``ValueError`` if not finite."""
+    return pack_copies(loop, k, [flow], seq, t_send, u, signer)[0]
+
+
+def pack_copies(loop: str, k: int, flows, seq: int, t_send: float, u,
+                signer: Signer | None = None) -> list[bytes]:
+    """One copy of command ``u_k`` per flow in ``flows``, sharing one signature (made over the copy
+    with its flow field zeroed) when ``signer`` is given: one signing per command, not per copy."""
     _check_vector("u", u)
     if not (math.isfinite(t_send) and all(map(math.isfinite, u))):
         raise WireError("non_finite", "t_send and u must be finite")
-    body = (_loop_head(loop, KIND_COMMAND, _key_id(signer))
-            + _COMMAND.pack(k, flow, seq, t_send, len(u)) + _vector(len(u)).pack(*u))
-    return _finish(body, signer)
+    head = _loop_head(loop, KIND_COMMAND, _key_id(signer))
+    rest = _COMMAND_REST.pack(seq, t_send, len(u)) + _vector(len(u)).pack(*u)
+    sig = signer(head + _K_FLOW.pack(k, 0) + rest) if signer is not None else b""
+    return [head + _K_FLOW.pack(k, flow) + rest + sig for flow in flows]
 
 
 def pack_apply(loop: str, k: int, seq: int, t_deadline: float, t_applied: float, applied: bool,
@@ -277,7 +295,8 @@ def unpack_state(payload: Any, n: int | None = None):
 
 def unpack_command(payload: Any, q: int | None = None):
     """``(loop, k, flow, seq, t_send, u, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None
-    if unsigned) and ``signed`` the bytes it covers; ``q``, if given, is the required length of ``u``."""
+    if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow zeroed);
+    ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_COMMAND)
     if len(raw) < off + _COMMAND.size:
@@ -287,7 +306,10 @@ def unpack_command(payload: Any, q: int | None = None):
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
     u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
-    return loop, k, flow, seq, t_send, u, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    if sig is None:
+        return loop, k, flow, seq, t_send, u, None, raw
+    flow_at = off + 8  # what the copies' shared signature covers: the copy with its flow zeroed
+    return loop, k, flow, seq, t_send, u, sig, raw[:flow_at] + b"\0\0" + raw[flow_at + 2:-SIG_BYTES]
 
 
 def unpack_apply(payload: Any, q: int | None = None):
