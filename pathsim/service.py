@@ -126,7 +126,7 @@ def run_pathsim(life: Lifecycle) -> dict:
                 stats["refused"] += 1
                 log.event("refused_copy", {"flow": flow, "k": k, "reason": "duplicate"}, t=now)
                 return
-            d = shapers[flow].admit(k, t_in)
+            d = shapers[flow].admit(k, t_in, remember=t_in == t_kh)  # a future k is not believed
             stats["admitted"] += 1
             if d.lost:
                 stats["lost"] += 1

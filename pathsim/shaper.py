@@ -68,15 +68,18 @@ class Shaper:
         """True if copy ``k`` was admitted already, or is too old to tell (``window`` behind the newest)."""
         return k in self._seen or k < self._newest - self.window
 
-    def admit(self, k: int, t_in: float) -> ShapeDecision:
-        """Copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost."""
+    def admit(self, k: int, t_in: float, remember: bool = True) -> ShapeDecision:
+        """Copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost.
+        ``remember=False``: a ``k`` the caller does not believe (stamped in the future) is shaped
+        but not remembered, so it cannot make :meth:`repeat` refuse every genuine copy after it."""
         delay = self.delays(k)
         self.admitted += 1
-        self._seen.add(k)
-        if k > self._newest:
-            self._newest = k
-            if len(self._seen) > 2 * self.window:
-                self._seen = {j for j in self._seen if j >= k - self.window}
+        if remember:
+            self._seen.add(k)
+            if k > self._newest:
+                self._newest = k
+                if len(self._seen) > 2 * self.window:
+                    self._seen = {j for j in self._seen if j >= k - self.window}
         if math.isinf(delay):
             self.lost += 1
             return ShapeDecision(k, self.flow, t_in, None, None)

@@ -41,7 +41,7 @@ from sdnloop.runtime import (
     startup_budget,
 )
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import Signer, Verifier, alive_all_key, alive_key, run_context
+from sdnloop.wire import Signer, Verifier, alive_all_key, alive_key, log_context, run_context
 
 #: The service that writes the log rather than feeding it: not real-time, no started/stopped events.
 RECORDER = "record"
@@ -80,7 +80,9 @@ class Lifecycle:
             self.signer = keys.identity.signer(run_context(self.cfg.loop, self.t0))
         self.clock = self.cfg.clock(self.t0, spin=spin)
         self.source = log_source(source or self.name, self.cfg)
-        self.log = self.cfg.service_log(self.session, self.source, self.clock, self.signer)
+        log_signer = (keys.identity.signer(log_context(self.cfg.loop, self.t0, self.source))
+                      if keys is not None and keys.identity is not None else None)
+        self.log = self.cfg.service_log(self.session, self.source, self.clock, log_signer)
         return self.clock, self.log
 
     def verifier(self, role: str) -> Verifier | None:
@@ -88,6 +90,14 @@ class Lifecycle:
         if self.cfg.keys is None:
             return None
         return self.cfg.keys.keyring.verifier(role, run_context(self.cfg.loop, self.t0))
+
+    def log_verifier(self, role: str, source: str) -> Verifier | None:
+        """Checks the log batches of ``source``, which ``role`` must have signed (no cache: batches
+        are large and never repeat); None when authentication is off."""
+        if self.cfg.keys is None:
+            return None
+        context = log_context(self.cfg.loop, self.t0, source)
+        return self.cfg.keys.keyring.verifier(role, context, cache=False)
 
     def started(self, others: list[zenoh.Publisher], **detail) -> None:
         """Wait (bounded) for the recorder and for a subscriber on each of ``others``; refuse a run

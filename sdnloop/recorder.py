@@ -39,7 +39,15 @@ from sdnloop.log.contract import (
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.realtime import background_priority, foreground_priority
 from sdnloop.runtime import LOG_NICE, role_of_source
-from sdnloop.wire import SIGNING_ROLES, WireError, check_loop, log_all_key, signature_failure, unpack_log
+from sdnloop.wire import (
+    MAX_LOG_BYTES,
+    SIGNING_ROLES,
+    WireError,
+    check_loop,
+    log_all_key,
+    signature_failure,
+    unpack_log,
+)
 
 SOURCE = "recorder"
 
@@ -58,7 +66,12 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
     path.parent.mkdir(parents=True, exist_ok=True)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
+    oversized = [0]
+
     def on_log(sample: zenoh.Sample) -> None:
+        if len(sample.payload) > MAX_LOG_BYTES:  # not even copied: a flood of these cannot pile up
+            oversized[0] += 1
+            return
         inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)  # early records wait in the inbox
@@ -97,13 +110,13 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 reason, detail = "wrong_loop", f"loop {loop!r}"
             elif role_of_source(source) not in SIGNING_ROLES:
                 reason, detail = "unknown_source", f"no service role {role_of_source(source)!r}"
-            else:
-                role = role_of_source(source)
-                if role not in verifiers:
-                    verifiers[role] = life.verifier(role)
-                reason = signature_failure(signed, sig, verifiers[role])
+            else:  # a verifier per source (the source is signed), kept once a batch of it passed
+                check = verifiers.get(source) or life.log_verifier(role_of_source(source), source)
+                reason = signature_failure(signed, sig, check)
                 if reason is None and batch <= last_batch.get(source, -1):
                     reason, detail = "replayed", f"batch {batch} after {last_batch[source]}"
+                if reason is None:
+                    verifiers[source] = check
         except (WireError, InputError) as exc:
             reason, detail = "malformed", str(exc)
         if reason is None:
@@ -162,6 +175,6 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         sub.undeclare()
         writer.close()
     return {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
-            "rejected_batches": dict(rejected),
+            "rejected_batches": dict(rejected), "oversized_payloads": oversized[0],
             "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
             "missing_stopped": sorted(started_sources - stopped_sources), **life.usage.report()}

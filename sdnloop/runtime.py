@@ -286,10 +286,10 @@ def log_source(name: str, cfg: LiveConfig) -> str:
 
 
 def role_of_source(source: str) -> str:
-    """The service role a log source speaks for: its name without a joining service's ``-<pid>``
-    (:func:`log_source`); the recorder accepts a source's batches only under that role's key."""
-    name, _, pid = source.rpartition("-")
-    return name if name and pid.isdigit() else source
+    """The service role a log source speaks for: its name up to the first ``-`` (a joining
+    service's ``-<pid>``, :func:`log_source`; pathsim's ``-1-3`` for the flows it serves); the
+    recorder accepts a source's batches only under that role's key."""
+    return source.split("-", 1)[0]
 
 
 class StopFlag:

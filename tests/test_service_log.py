@@ -11,7 +11,7 @@ import nacl.signing
 
 from sdnloop.runtime import ServiceLog
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import Identity, Keyring, log_all_key, run_context, signature_failure, unpack_log
+from sdnloop.wire import Identity, Keyring, log_all_key, log_context, signature_failure, unpack_log
 
 T0 = 1_700_000_000.0
 
@@ -33,8 +33,8 @@ def _wait(cond, timeout_s: float = 10.0) -> bool:
 
 def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
     key = nacl.signing.SigningKey(b"s" * 32)
-    signer = Identity("plant", 1, key).signer(run_context("loop1", T0))
-    verifier = Keyring({1: ("plant", key.verify_key)}).verifier("plant", run_context("loop1", T0))
+    signer = Identity("plant", 1, key).signer(log_context("loop1", T0, "plant"))
+    verifier = Keyring({1: ("plant", key.verify_key)}).verifier("plant", log_context("loop1", T0, "plant"))
     port = free_port()
     service = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"]))
     recorder = None

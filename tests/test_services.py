@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import nacl.signing
@@ -35,6 +36,7 @@ from sdnloop.wire import (
     flow_rx_key,
     flow_tx_key,
     load_keys,
+    log_context,
     new_keys,
     pack_apply,
     pack_start,
@@ -57,6 +59,11 @@ ENV = {**os.environ, "SDNLOOP_KEYS": str(KEYDIR), "RUST_LOG": "error"}
 def signer_of(role: str, t0: float, loop: str = "loop1"):
     """What ``role`` signs a run's packets with (the test plays that role)."""
     return load_keys(KEYDIR, role).identity.signer(run_context(loop, t0))
+
+
+def log_signer_of(role: str, t0: float, source: str, loop: str = "loop1"):
+    """What ``role`` signs the log batches of ``source`` with."""
+    return load_keys(KEYDIR, role).identity.signer(log_context(loop, t0, source))
 
 
 def stranger(role: str, t0: float, loop: str = "loop1"):
@@ -432,7 +439,7 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
         time.sleep(max(0.0, t0 - time.time()) + 0.3)  # the recorder knows t0: batches are judged now
         pub = session.declare_publisher("sdnloop/loop1/log/actuator",
                                         congestion_control=zenoh.CongestionControl.BLOCK)
-        actuator = signer_of("actuator", t0)  # the test plays the actuator
+        actuator = log_signer_of("actuator", t0, "actuator")  # the test plays the actuator
 
         def event(kind, seq):
             return {"seq": seq, "kind": kind, "detail": "actuator", "t": 0.0}
@@ -440,7 +447,7 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
         started = _batch([event("started", 0)], 0, actuator)
         forged_stop = [event("stopped", 1)]
         attempts = {"unsigned": _batch(forged_stop, 5, None),
-                    "wrong_role": _batch(forged_stop, 5, signer_of("pathsim", t0)),
+                    "wrong_role": _batch(forged_stop, 5, log_signer_of("pathsim", t0, "actuator")),
                     "bad_signature": _batch(forged_stop, 5, stranger("actuator", t0)),
                     "malformed": b"not a batch",
                     "wrong_loop": _batch(forged_stop, 5, signer_of("actuator", t0, "loop2"), "loop2")}
@@ -449,6 +456,9 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
             pub.put(payload)
         pub.put(started)  # a replay of a genuine batch
         session.put("sdnloop/loop1/log/intruder", _batch(forged_stop, 0, signer_of("plant", t0)))
+        # a genuine batch of the actuator's, re-put as another source of the same role: the source
+        # is signed, so it does not verify there
+        session.put("sdnloop/loop1/log/actuator-4242", _batch(forged_stop, 7, actuator))
         time.sleep(1.0)
         assert rec.poll() is None, "a forged stopped ended the recording"
         pub.put(_batch([event("stopped", 1)], 1, actuator))  # the genuine end
@@ -459,13 +469,14 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
         if rec.poll() is None:
             rec.kill()
     expected = {**dict.fromkeys(attempts, 1), "replayed": 1, "unknown_source": 1}
+    expected["bad_signature"] += 1  # the batch moved to actuator-4242
     assert summary["rejected_batches"] == expected
     run = read_run(out)
     assert [(e.kind, s) for e, s in zip(run.topic("/run/event").records, run.topic("/run/event").sources,
                                         strict=True)] == [("started", "actuator"), ("stopped", "actuator")]
     rejects = run.records("/recorder/reject")
-    assert sorted(r.reason for r in rejects) == sorted(expected)
-    assert {r.source for r in rejects} == {"actuator", "intruder"}
+    assert Counter(r.reason for r in rejects) == expected
+    assert {r.source for r in rejects} == {"actuator", "intruder", "actuator-4242"}
 
 
 def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scenario():

@@ -146,3 +146,10 @@ def test_a_copy_is_carried_once_and_memory_stays_bounded():
     assert s.repeat(4999) and s.repeat(10)  # 10 is far behind the newest: too old to carry again
     assert not s.repeat(5000)
     assert len(s._seen) <= 2 * s.window + 1
+
+
+def test_a_k_from_the_future_is_shaped_but_not_remembered():
+    s = Shaper(1, ReplayedDelays([0.5] * 100), window=10)
+    s.admit(2**53 - 1, 3.0, remember=False)  # a forged k far ahead (authentication off)
+    s.admit(3, 3.0)
+    assert not s.repeat(4)  # the genuine copies that follow are still carried

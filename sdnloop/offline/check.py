@@ -90,7 +90,11 @@ def since_every_stream_began(v: LogView, h: float) -> LogView:
               min(r["t_send"] for r in v.commands.values()) if v.commands else None,
               min((r["t_arrive"] for rs in v.arrivals.values() for r in rs), default=None),
               min((r["t_applied"] for r in v.applies.values()), default=None),
-              *(min((r["t_in"] for r in recs.values()), default=None) for recs in v.shaped.values())]
+              # a shaped record is written when its copy leaves (or is lost on arrival), not at kh
+              *(min((r["t_release"] if r.get("t_release") is not None else r["t_recv"]
+                     for r in recs.values() if (r.get("t_release") if r.get("t_release") is not None
+                                                else r.get("t_recv")) is not None), default=None)
+                for recs in v.shaped.values())]
     begun = max((t for t in firsts if t is not None), default=0.0)
     k0 = math.ceil(begun / h - 1e-9)
     return replace(v, applies={k: a for k, a in v.applies.items() if k >= k0},

@@ -1,8 +1,9 @@
 """Authenticating the loop's messages: an Ed25519 signature per message, one key pair per role.
 
     sig = Ed25519-Sign(sk_role, context || message without sig)
-    context = "sdnloop run" 0x00 loop 0x00 f64 t0          state, command, apply, log batch
-              "sdnloop start" 0x00 loop 0x00 nonce           start answer (nonce: the query's)
+    context = "sdnloop run" 0x00 loop 0x00 f64 t0                        state, command, apply
+              "sdnloop run" 0x00 loop 0x00 f64 t0 "log" 0x00 source       a log batch of source
+              "sdnloop start" 0x00 loop 0x00 nonce                         start answer (nonce: the query's)
 
 Each signing role (:data:`SIGNING_ROLES`) holds its own private key; every consumer holds only the
 public keyring, and accepts a message only when it is signed by a key of the role that produces it
@@ -24,6 +25,7 @@ of OpenSSL through ``cryptography`` on the development machine (59 against 117 u
 from __future__ import annotations
 
 import struct
+import threading
 from dataclasses import dataclass
 
 import nacl.exceptions
@@ -49,6 +51,12 @@ AUTH_REASONS = frozenset({"unsigned", "unknown_key", "wrong_role", "bad_signatur
 def run_context(loop: str, t0: float) -> bytes:
     """What every packet and log batch of one run is signed under, besides its own bytes."""
     return b"sdnloop run\0" + check_loop(loop).encode("ascii") + b"\0" + struct.pack(">d", t0)
+
+
+def log_context(loop: str, t0: float, source: str) -> bytes:
+    """What the log batches of ``source`` in one run are signed under: a batch re-put under another
+    source's key (``log/plant-1`` for ``log/plant``) does not verify there."""
+    return run_context(loop, t0) + b"log\0" + check_loop(source, "source").encode("ascii")
 
 
 def start_context(loop: str, nonce: bytes) -> bytes:
@@ -102,9 +110,9 @@ class Keyring:
     def ids_of(self, role: str) -> list[int]:
         return sorted(i for i, (r, _) in self.keys.items() if r == role)
 
-    def verifier(self, role: str, context: bytes) -> Verifier:
+    def verifier(self, role: str, context: bytes, cache: bool = True) -> Verifier:
         """Checks messages of ``context`` that ``role`` must have signed."""
-        return Verifier(self, role, context)
+        return Verifier(self, role, context, cache)
 
 
 class Verifier:
@@ -115,15 +123,17 @@ class Verifier:
     costs a verification. A hit needs the very same signature over the very same bytes, which is a
     valid signature whatever else is true; anything else is verified in full."""
 
-    __slots__ = ("_context", "_keys", "_verified", "role")
+    __slots__ = ("_cache", "_context", "_keys", "_lock", "_verified", "role")
 
-    def __init__(self, ring: Keyring, role: str, context: bytes) -> None:
+    def __init__(self, ring: Keyring, role: str, context: bytes, cache: bool = True) -> None:
         if role not in SIGNING_ROLES:
             raise InputError(f"role: expected one of {', '.join(SIGNING_ROLES)}, got {role!r}")
         self.role = role
         self._keys = ring.keys
         self._context = context
+        self._cache = cache  # off where messages are large and never repeat (log batches)
         self._verified: dict[bytes, bytes] = {}  # signature -> the bytes it was verified over
+        self._lock = threading.Lock()  # callbacks of several Zenoh threads may share a verifier
 
     def failure(self, key_id: int, signed: bytes, sig: bytes | None) -> str | None:
         """None if ``sig`` is ``role``'s signature of ``signed``, else the reason (:data:`AUTH_REASONS`)."""
@@ -135,15 +145,19 @@ class Verifier:
         role, key = entry
         if role != self.role:
             return "wrong_role"  # a valid key of another role: it may not speak on this channel
-        if self._verified.get(sig) == signed:
-            return None
+        if self._cache:
+            with self._lock:
+                if self._verified.get(sig) == signed:
+                    return None
         try:
             key.verify(self._context + signed, sig)
         except (nacl.exceptions.BadSignatureError, ValueError):
             return "bad_signature"
-        if len(self._verified) >= VERIFIED_CACHE:
-            del self._verified[next(iter(self._verified))]  # the oldest
-        self._verified[sig] = signed
+        if self._cache:
+            with self._lock:
+                if len(self._verified) >= VERIFIED_CACHE:
+                    del self._verified[next(iter(self._verified))]  # the oldest
+                self._verified[sig] = signed
         return None
 
 
