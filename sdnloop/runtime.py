@@ -55,6 +55,8 @@ from sdnloop.wire import (
 MAX_BATCH = 1024
 #: Most bytes of records in one log batch (far below sdnloop.wire.MAX_LOG_BYTES).
 BATCH_BYTES = 1 << 20
+#: Signed start answers the plant gives per second at most (each costs it a signing).
+START_ANSWERS_PER_S = 50
 #: Most bytes of log batches a service keeps while no recorder listens (about 300 000 records);
 #: they go out, oldest first, when a recorder comes. What does not fit is counted, not kept.
 HOLD_BYTES = 64 << 20
@@ -363,6 +365,7 @@ def serve_t0(session: zenoh.Session, loop: str, t0: float,
     an answer recorded earlier does not verify for a new query."""
     identity = keys.identity if keys is not None else None
     unsigned = pack_start(loop, t0)
+    answered: collections.deque[float] = collections.deque()  # when the last signed answers went out
 
     def reply(query: zenoh.Query) -> None:
         if identity is None:
@@ -371,6 +374,14 @@ def serve_t0(session: zenoh.Session, loop: str, t0: float,
         nonce = query.payload.to_bytes() if query.payload is not None else b""
         if not 16 <= len(nonce) <= 64:
             return  # not a query of ours: a signed answer needs the asker's fresh nonce
+        # each signed answer costs the plant's process a signing: a flood of queries is answered at
+        # START_ANSWERS_PER_S at most (a service asks once a second until it has t0)
+        now = time.monotonic()
+        while answered and now - answered[0] > 1.0:
+            answered.popleft()
+        if len(answered) >= START_ANSWERS_PER_S:
+            return
+        answered.append(now)
         query.reply(query.key_expr, pack_start(loop, t0, identity.signer(start_context(loop, nonce))))
 
     return session.declare_queryable(start_key(loop), reply)

@@ -79,3 +79,28 @@ def test_what_never_finds_a_recorder_is_counted():
         assert log.unsent_batches >= 1 and log.dropped_batches == 0
     finally:
         service.close()
+
+
+def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_path):
+    from sdnloop.runtime import START_ANSWERS_PER_S, serve_t0
+    from sdnloop.wire import load_keys, new_keys, start_key
+
+    new_keys(tmp_path)
+    port = free_port()
+    plant = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"]))
+    asker = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        queryable = serve_t0(plant, "loop1", T0, load_keys(tmp_path, "plant"))
+        time.sleep(0.3)
+        answers = 0
+        start = time.monotonic()
+        for _ in range(3 * START_ANSWERS_PER_S):  # well over the limit, within a second or so
+            for reply in asker.get(start_key("loop1"), payload=b"n" * 16, timeout=0.5):
+                answers += reply.ok is not None
+        elapsed = time.monotonic() - start
+        # at most the limit per started second of the burst, and never none
+        assert 1 <= answers <= START_ANSWERS_PER_S * (int(elapsed) + 1), (answers, elapsed)
+        queryable.undeclare()
+    finally:
+        asker.close()
+        plant.close()
