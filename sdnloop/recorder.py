@@ -52,6 +52,28 @@ from sdnloop.wire import (
 SOURCE = "recorder"
 
 
+#: How far behind the newest batch of a source an unseen batch is still taken (IPsec-style window):
+#: two batches can overtake each other when the routes between peers change (a peer leaving).
+BATCH_WINDOW = 64
+
+
+def _replayed(state: tuple[int, set[int]] | None, batch: int) -> bool:
+    """Whether ``batch`` was seen already from its source, or is too old to tell."""
+    if state is None:
+        return False
+    newest, seen = state
+    return batch in seen or batch <= newest - BATCH_WINDOW
+
+
+def _admit_batch(state: tuple[int, set[int]] | None, batch: int) -> tuple[int, set[int]]:
+    newest, seen = state if state is not None else (-1, set())
+    seen.add(batch)
+    if batch > newest:
+        newest = batch
+        seen = {b for b in seen if b > newest - BATCH_WINDOW}
+    return newest, seen
+
+
 def default_log_path(loop: str) -> Path:
     return Path("logs") / f"{loop}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
@@ -91,7 +113,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         ready.set()
     started_sources: set[str] = set()
     stopped_sources: set[str] = set()
-    last_batch: dict[str, int] = {}
+    batches: dict[str, tuple[int, set[int]]] = {}  # source -> (highest batch number, numbers seen near it)
     verifiers: dict = {}
     rejected: dict[str, int] = defaultdict(int)
     reject_seq = 0
@@ -113,14 +135,14 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
             else:  # a verifier per source (the source is signed), kept once a batch of it passed
                 check = verifiers.get(source) or life.log_verifier(role_of_source(source), source)
                 reason = signature_failure(signed, sig, check)
-                if reason is None and batch <= last_batch.get(source, -1):
-                    reason, detail = "replayed", f"batch {batch} after {last_batch[source]}"
+                if reason is None and _replayed(batches.get(source), batch):
+                    reason, detail = "replayed", f"batch {batch} seen, or older than the window"
                 if reason is None:
                     verifiers[source] = check
         except (WireError, InputError) as exc:
             reason, detail = "malformed", str(exc)
         if reason is None:
-            last_batch[source] = batch
+            batches[source] = _admit_batch(batches.get(source), batch)
             return source, records
         rejected[reason] += 1
         writer.write(TOPIC_LOG_REJECT, {"seq": reject_seq, "reason": reason, "source": source[:64],

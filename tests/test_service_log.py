@@ -104,3 +104,16 @@ def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_pa
     finally:
         asker.close()
         plant.close()
+
+
+def test_the_recorders_batch_window_takes_overtaken_batches_once_and_refuses_old_ones():
+    from sdnloop.recorder import BATCH_WINDOW, _admit_batch, _replayed
+
+    state = None
+    for b in (0, 1, 3, 2, 5):  # 2 overtaken by 3: still taken
+        assert not _replayed(state, b)
+        state = _admit_batch(state, b)
+    assert _replayed(state, 2) and _replayed(state, 5)  # each once
+    state = _admit_batch(state, 5 + BATCH_WINDOW)
+    assert _replayed(state, 4) and not _replayed(state, 6 + BATCH_WINDOW)  # too old; new
+    assert len(state[1]) <= BATCH_WINDOW
