@@ -16,9 +16,9 @@ import numpy as np
 import zenoh
 
 from actuator.deadline import Actuator, Arrival, Dropout
-from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT
-from sdnloop.runtime import StopRequested, wait_until
+from sdnloop.service.lifecycle import Lifecycle
+from sdnloop.service.stop import StopRequested, wait_until
 from sdnloop.session import control_publisher
 from sdnloop.wire import apply_key, flow_of_key, flow_rx_all_key, pack_apply
 
@@ -60,7 +60,7 @@ def run_actuator(life: Lifecycle) -> dict:
             with lock:
                 dec = core.decide(k, clock.now())
             apply_pub.put(pack_apply(cfg.loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow,
-                                     dec.u, life.signer))  # drives the plant (sdnloop.plant_service)
+                                     dec.u, life.signer))  # drives the plant (sdnloop.app.plant_service)
             apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
             log.emit(TOPIC_APPLY, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
                      applied=dec.applied, flow=dec.flow, u=list(dec.u))

@@ -1,6 +1,6 @@
 """Design for a 50-state plant with d = 10: exact sampling, Lemma 1's DARE (corrected Q-sum, checked
 residual and mean-square radius), and the certified p_max (both ends of its bracket proven).
-Target: the whole ``controller.design.design`` under 1 s.
+Target: the whole ``controller.design.loop_design.design`` under 1 s.
 
     python -m bench.bench_design [--repeats N]
 
@@ -34,11 +34,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m bench.bench_design")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
-    from controller.design import design
-    from controller.discretize import discretize
-    from controller.dropout_limit import p_max
-    from controller.riccati import solve_dare
-    from pathsim.distributions import parse_delay
+    from controller.design.dropout_limit import p_max
+    from controller.design.loop_design import design
+    from controller.design.riccati import solve_dare
+    from sdnloop.discretize import discretize
+    from sdnloop.distributions import parse_delay
 
     a, b = plant()
     h, d, p = 0.1, 10, 0.2
@@ -65,8 +65,8 @@ def main(argv: list[str] | None = None) -> dict:
         "pmax_s_median": statistics.median(pmax_t),
         "dare_plus_pmax_s_median": statistics.median(total_t),
         "design_s_median": statistics.median(design_t), "design_s_max": max(design_t),
-        "design_p": des.p, "design_p_max": des.p_max, "design_stabilizable": des.stabilizable,
-        "design_pmax_method": des.pmax_result.method, "design_pmax_accuracy": des.pmax_result.accuracy,
+        "design_p": des.p, "design_p_max": des.p_max, "design_stabilizable": des.dare is not None,
+        "design_pmax_method": des.limit.method, "design_pmax_accuracy": des.limit.accuracy,
         "dare_residual": sol.residual, "ms_radius": sol.ms_radius, "dare_method": sol.method,
         "newton_steps": sol.newton_steps, "p_max": res.p_max, "p_max_accuracy": res.accuracy,
         "p_max_method": res.method, "p_max_bracket": [res.lower, res.upper],

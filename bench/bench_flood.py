@@ -31,7 +31,7 @@ LOOP = "flooded"
 
 
 def one_run(tmp: Path, name: str, *, steps: int, scale: float, flood: bool) -> dict[str, Any]:
-    from sdnloop.demo import ORDER, Launcher
+    from sdnloop.app.demo import ORDER, Launcher
 
     out = tmp / f"{name}.mcap"
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(scale),
@@ -57,7 +57,7 @@ def one_run(tmp: Path, name: str, *, steps: int, scale: float, flood: bool) -> d
         launcher.shutdown()
     if launcher.failed():
         return {"error": f"{launcher.failed()}"}
-    chk = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(out)],
+    chk = subprocess.run([sys.executable, "-m", "sdnloop", "check", "--json", str(out)],
                          capture_output=True, cwd=ROOT, timeout=300)
     checks = {c["name"]: c for c in json.loads(chk.stdout)["checks"]}
     timing = checks["timing"]

@@ -14,10 +14,10 @@ import time
 
 import numpy as np
 
-from controller import sampling_bounds as sb
-from controller.hset import stabilizable_h_set
-from controller.paper import TABLE1, TABLE2
-from pathsim.distributions import exponential_flows
+from controller.design import sampling_bounds as sb
+from controller.design.hset import stabilizable_h_set
+from sdnloop.app.paper_command import TABLE1, TABLE2
+from sdnloop.distributions import exponential_flows
 
 CASE = (0.25, 0.4)  # the worked example with r1 = r2 = 0.2
 HARD_CASE = (0.4, 0.1)  # Table I: the largest d range (best d = 22)

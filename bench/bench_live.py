@@ -94,7 +94,7 @@ def run_loop(tmp: Path, name: str, *, m: int, period_s: float, steps: int, delay
     sc.write_text(SCENARIO.format(d=d, flows=flows_toml(delay, m), steps=steps, scale=period_s))
     out = tmp / f"{name}.mcap"
     env = {**os.environ, "RUST_LOG": "error"}
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--scenario",
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", "--no-plot", "--scenario",
                         str(sc), "--out", str(out)], capture_output=True, cwd=ROOT, env=env, timeout=300)
     if r.returncode != 0:
         return {"error": r.stderr.decode().strip()[-300:]}
@@ -185,7 +185,7 @@ def finite_or_none(obj):
 
 def zenoh_one_way(n: int = 500) -> dict:
     """Half the round trip of a put -> echo -> put between two Python processes on loopback."""
-    from sdnloop.demo import free_port
+    from sdnloop.app.demo import free_port
 
     port = free_port()
     echo = subprocess.Popen([sys.executable, "-c", PING, "echo", str(port), "0"], stdin=subprocess.PIPE,

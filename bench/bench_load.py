@@ -101,7 +101,7 @@ class Fleet:
             with contextlib.suppress(OSError):
                 os.setpriority(os.PRIO_PROCESS, 0, nice)
 
-        proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", *args], stdout=out, stderr=err,
+        proc = subprocess.Popen([sys.executable, "-m", "sdnloop", *args], stdout=out, stderr=err,
                                 env=self.env, cwd=ROOT, preexec_fn=set_nice if nice else None)
         self.procs[name] = proc
         return proc

@@ -34,7 +34,7 @@ PAPER_TOML = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.t
 
 def _cli_check(log: Path) -> tuple[int, dict]:
     """``sdnloop check LOG --json`` in this process, through the CLI dispatcher: (exit code, report)."""
-    from sdnloop.cli import main as cli_main
+    from sdnloop.app.cli import main as cli_main
 
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
@@ -47,7 +47,7 @@ def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
 
     ``check_records_per_s`` is the command end to end as a user runs it, minus interpreter start:
     argument parsing, reading and validating every record, every check, the JSON report
-    (``sdnloop.cli.main``). ``check_process_records_per_s`` is a fresh ``sdnloop check`` process
+    (``sdnloop.app.cli.main``). ``check_process_records_per_s`` is a fresh ``sdnloop check`` process
     (imports included; median of up to 3). The read alone and the checks alone are timed beside it.
     """
     from sdnloop.log.reader import read_run
@@ -73,7 +73,7 @@ def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
     records = sum(len(tl) for tl in run.topics.values())
     for _ in range(max(1, min(repeat, 3))):  # a process costs ~1 s of imports (scipy.stats) on top
         t = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-c", "import sys; from sdnloop.cli import main; "
+        proc = subprocess.run([sys.executable, "-c", "import sys; from sdnloop.app.cli import main; "
                                "sys.exit(main(sys.argv[1:]))", "check", str(log), "--json"],
                               capture_output=True, check=False)
         proc_s.append(time.perf_counter() - t)
@@ -89,9 +89,9 @@ def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
 
 
 def bench_simulate(runs: int, steps: int) -> dict:
-    from controller.discretize import discretize
-    from controller.riccati import solve_dare
-    from pathsim.distributions import parse_delay
+    from controller.design.riccati import solve_dare
+    from sdnloop.discretize import discretize
+    from sdnloop.distributions import parse_delay
     from sdnloop.offline.montecarlo import simulate_batch
 
     A_h, B_h = discretize(0.25, 1.0, 1.0)

@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from pathsim.distributions import dropout_probability, parse_delay
 from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper
+from sdnloop.distributions import dropout_probability, parse_delay
 
 SPECS = ["exp:rate=0.5", "gamma:shape=2,rate=3", "lognormal:mu=-3,sigma=0.5",
          "pareto:scale=0.01,shape=2.5,loss=0.01", "normal:mean=0.2,std=0.05"]

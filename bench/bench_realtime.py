@@ -178,7 +178,7 @@ def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
 def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: bool = True) -> dict:
     """One run of :mod:`bench.chain_floor` (the loop's five processes and traffic, no rules; with or
     without the log records): the CPU seconds of all five and the copies the actuator received."""
-    from sdnloop.demo import free_port
+    from sdnloop.app.demo import free_port
 
     t0 = time.time() + 3.0  # time for the five to start and connect
     ports: list[int] = []
@@ -215,7 +215,7 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
                             + ("" if auth else "\n[security]\nauth = false\n"))
     out = tmp / f"{name}.mcap"
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--scenario",
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", "--no-plot", "--scenario",
                         str(scenario), "--steps", str(steps), "--time-scale", repr(scale), "--out", str(out)],
                        capture_output=True, cwd=ROOT, env=ENV, timeout=120 + 3 * steps * scale * (d + 1))
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -223,7 +223,7 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
     if r.returncode != 0:
         return {"error": r.stderr.decode().strip()[-300:]}
     summary = json.loads(r.stdout)
-    chk = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(out)],
+    chk = subprocess.run([sys.executable, "-m", "sdnloop", "check", "--json", str(out)],
                          capture_output=True, cwd=ROOT, env=ENV, timeout=300)
     checks = {c["name"]: c for c in json.loads(chk.stdout)["checks"]}
     timing, drop = checks["timing"], checks["dropout_rate"]
@@ -267,7 +267,7 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
     the whole loop, each as a long run minus a short one; per round the ratios, then their medians.
     One pair alone moves by a factor of two on this VM, hence rounds and medians; interleaving
     keeps a slow spell of the host from landing on one of the three only."""
-    from sdnloop.demo import free_port
+    from sdnloop.app.demo import free_port
 
     rounds = []
     for _ in range(pairs):

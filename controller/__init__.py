@@ -1,9 +1,10 @@
-"""The design core and the decision-maker.
+"""The decision-maker: the design core (:mod:`controller.design`), the policy and its service.
 
-Design numerics (the paper's Section III): exact sampling (:mod:`controller.discretize`), Lemma 1's
-delay-dependent Riccati equation, gain and predictor (:mod:`controller.riccati`), its independent
-check on the augmented state (:mod:`controller.augmented`), the maximum dropout rate of Lemma 2 /
-Theorems 1 and 4 (:mod:`controller.dropout_limit`), Theorem 3's robust test (:mod:`controller.robust`)
-and the whole design step (:mod:`controller.design`, CLI in :mod:`controller.design_cli`).
-Sampling-period bounds and the decision-maker's policy and service live beside them.
+- :mod:`controller.design`: Lemma 1's Riccati equation and gain, the second-moment operator, the
+  dropout limit ``p_max``, Theorem 3's robust test, the sampling-period bounds, and the one
+  :class:`controller.design.loop_design.LoopDesign` every command and service takes its loop from.
+- :mod:`controller.policy`: the sans-IO predictor policy ``u_k = K xhat_{k+d|k-1}`` (eqs. (8)-(9)).
+- :mod:`controller.service`: the policy on Zenoh, replicating ``u_k`` over the ``m`` flows.
+
+Imports only the ground (:mod:`sdnloop` below :mod:`sdnloop.offline` and :mod:`sdnloop.app`).
 """

@@ -5,7 +5,7 @@ still in flight, each of which reaches the plant with probability ``1 - p``::
 
     xhat_{k+d|k-1} = A_h^d x_k + (1-p) sum_{i=0}^{d-1} A_h^i B_h u_{k-i-1},   u_{-1} = ... = u_{-d} = 0.
 
-``K = -Phi^{-1} L`` comes from the design core (``controller.design``). The policy is sans-IO: it
+``K = -Phi^{-1} L`` comes from the design core (``controller.design.loop_design``). The policy is sans-IO: it
 is fed ``(k, x_k)`` and returns ``(u_k, xhat)``; it keeps the last ``d`` commands it issued.
 """
 

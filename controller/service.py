@@ -14,53 +14,32 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
 
-import numpy as np
 import zenoh
 
-from controller.design import design_scenario
+from controller.design.loop_design import LoopDesign, design_loop
 from controller.policy import PredictorPolicy
-from sdnloop.errors import InputError
-from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import TOPIC_COMMAND
-from sdnloop.offline.loop_setup import loop_setup
-from sdnloop.runtime import LiveConfig
+from sdnloop.service.config import LiveConfig
+from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, flow_tx_key, pack_copies, signature_failure, state_key, unpack_state
 
 
-@dataclass(frozen=True)
-class ControlLaw:
-    """What the decision-maker needs: the sampled plant, the gain, the p the predictor assumes."""
-
-    A_h: np.ndarray
-    B_h: np.ndarray
-    K: np.ndarray
-    p_model: float
-    d: int
-    gain_source: str
-
-
-def gain_for(cfg: LiveConfig) -> ControlLaw:
-    """The design core's gain (``controller.design.design_scenario``), or the ``--K`` / ``--design-p``
-    override; :class:`InputError` when the scenario is not stabilizable and nothing overrides."""
-    K, design_p = cfg.options.get("K"), cfg.options.get("design_p")
-    if K is None and design_p is None:
-        des = design_scenario(cfg.scenario)
-        if des.K is None:
-            raise InputError(f"K: the scenario is not stabilizable (p={des.p:.6g} >= p_max={des.p_max:.6g}); "
-                             "give --K GAIN or --design-p P (a dropout rate < p_max to design for)")
-        return ControlLaw(des.A_h, des.B_h, np.asarray(des.K), des.p, des.d, "design")
-    setup = loop_setup(cfg.scenario, K=K, design_p=design_p)
-    return ControlLaw(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.gain_source)
+def gain_for(cfg: LiveConfig) -> LoopDesign:
+    """The loop's design (:func:`controller.design.loop_design.design_loop`) with the ``--K`` /
+    ``--design-p`` override; :class:`InputError` when the scenario is not stabilizable and nothing
+    overrides."""
+    des = design_loop(cfg.scenario, K=cfg.options.get("K"), design_p=cfg.options.get("design_p"))
+    des.require_gain()
+    return des
 
 
 def run_controller(life: Lifecycle) -> dict:
     """Answer every sample ``k < steps`` with ``m`` copies of ``u_k``; return a summary."""
     cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     law = gain_for(cfg)
-    K = law.K
+    K = law.require_gain()
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     clock, log = life.begin()
     signer, verifier = life.signer, life.verifier("plant")  # only the plant's samples count

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from pathsim.distributions import DelayDistribution
+from sdnloop.distributions import DelayDistribution
 from sdnloop.wire import MAX_COUNTER as MAX_K  # the largest k a packet can carry
 
 BLOCK = 256  # delays per generator: one numpy call per BLOCK copies of a flow

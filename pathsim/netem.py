@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pathsim.distributions import Constant, DelayDistribution, Pareto, TruncatedNormal, Uniform
 from pathsim.netns import (
     FlowLinks,
     NetnsError,
@@ -41,6 +40,7 @@ from pathsim.netns import (
     round_trips,
     run,
 )
+from sdnloop.distributions import Constant, DelayDistribution, Pareto, TruncatedNormal, Uniform
 from sdnloop.errors import InputError, SdnloopError
 
 NETEM_DIST_SCALE = 8192

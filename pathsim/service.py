@@ -39,8 +39,8 @@ import zenoh
 
 from pathsim.draws import KeyedDelays
 from pathsim.shaper import ShapeDecision, Shaper
-from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import flow_topic
+from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.session import control_publisher
 from sdnloop.wire import (
     WireError,

@@ -3,8 +3,16 @@
 The packages beside this one hold the three parts of the loop the paper describes
 (Tan, Wong, Zhang, "Integrated Stabilization Policy over a Software Defined Network"):
 ``controller`` (design and the decision-maker), ``pathsim`` (the flows and their delays) and
-``actuator`` (the application-time deadline). This package holds what they share: the scenario
-model, the wire packets, the MCAP log contract, the plant, the command line and the offline tools.
+``actuator`` (the application-time deadline). This package is both the ground they stand on and
+the application on top of them; each layer imports only the layers below (``lint-imports``):
+
+- :mod:`sdnloop.app`: the command line, its commands, the demo, the plant and recorder services;
+- :mod:`sdnloop.offline`: the tools that read and judge logs (check, plot, simulate, sweep, ...);
+- ``controller``, ``pathsim``, ``actuator``: the three roles, independent of each other;
+- the ground: :mod:`sdnloop.service` (the lifecycle every service shares), :mod:`sdnloop.session`,
+  :mod:`sdnloop.log` (the MCAP contract), :mod:`sdnloop.wire` (every key and packet),
+  :mod:`sdnloop.scenario`, and below them the clock, the delay laws, exact sampling, the plant,
+  matrices and the errors.
 """
 
 __version__ = "0.1.0"

@@ -10,7 +10,7 @@ error becomes one line naming the field and the expected form::
     x0 = [2.0]
     Q = [[1.0]]             # optional, default identity; likewise R
     [[flows]]
-    delay = "exp:rate=0.5"  # see pathsim.distributions for the spec language
+    delay = "exp:rate=0.5"  # see sdnloop.distributions for the spec language
     [run]                   # optional defaults for live runs
     steps = 200
     time_scale = 0.01       # wall seconds per model second
@@ -53,13 +53,13 @@ class Flow(BaseModel):
     @field_validator("delay")
     @classmethod
     def _canonical(cls, v: str) -> str:
-        from pathsim.distributions import parse_delay
+        from sdnloop.distributions import parse_delay
 
         return parse_delay(v).spec
 
     @cached_property
-    def distribution(self):  # -> pathsim.distributions.DelayDistribution
-        from pathsim.distributions import parse_delay
+    def distribution(self):  # -> sdnloop.distributions.DelayDistribution
+        from sdnloop.distributions import parse_delay
 
         return parse_delay(self.delay)
 

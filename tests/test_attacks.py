@@ -100,7 +100,7 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path):
     try:
         for name in ("record", "controller", "pathsim", "actuator", "plant"):
             port = free_port()
-            cmd = [sys.executable, "-m", "sdnloop.cli", name, "--json", *RUN,
+            cmd = [sys.executable, "-m", "sdnloop", name, "--json", *RUN,
                    "--keys", str(hosts[name]), "--listen", f"tcp/127.0.0.1:{port}"]
             for p in ports.values():
                 cmd += ["--connect", f"tcp/127.0.0.1:{p}"]

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from controller.augmented import augmented_system, solve_augmented
-from controller.discretize import discretize
-from controller.riccati import NotStabilizable, predictor_map, solve_dare
+from controller.design.augmented import augmented_system, solve_augmented
+from controller.design.riccati import NotStabilizable, predictor_map, solve_dare
+from sdnloop.discretize import discretize
 
 
 def _compare(a_h, b_h, q, r, p, d, printed=False):

@@ -228,7 +228,7 @@ def test_bad_key_files_are_one_line_input_errors(tmp_path, case):
 
 def test_the_keys_command(tmp_path):
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "sdnloop.cli", "keys", *args], capture_output=True,
+        return subprocess.run([sys.executable, "-m", "sdnloop", "keys", *args], capture_output=True,
                               text=True, timeout=60)
 
     d = str(tmp_path / "k")

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
+from controller.design.loop_design import design_loop
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_META, TOPIC_STATE
 from sdnloop.log.reader import read_run
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.offline.check import check_run
-from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.offline.simulate import simulate_log
 
 PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
@@ -62,15 +62,15 @@ def test_valid_log_passes_every_check(good_log):
 
 
 def test_cli_exit_codes_and_json(good_log, tmp_path):
-    out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(good_log), "--json"],
+    out = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(good_log), "--json"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     payload = json.loads(out.stdout)
     assert payload["ok"] is True and {c["name"] for c in payload["checks"]} >= {"deadline_rule", "delays"}
-    text = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(good_log)],
+    text = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(good_log)],
                           capture_output=True, text=True, timeout=120)
     assert text.returncode == 0 and "all checks pass" in text.stdout
-    missing = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(tmp_path / "nope.mcap")],
+    missing = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(tmp_path / "nope.mcap")],
                              capture_output=True, text=True, timeout=120)
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert len(missing.stderr.strip().splitlines()) == 1
@@ -197,7 +197,7 @@ def test_truncated_log_needs_recovered_and_reports_unfinished(good_log, tmp_path
     shutil.copy(good_log, cut)
     data = cut.read_bytes()
     cut.write_bytes(data[: len(data) - 200])
-    out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(cut)],
+    out = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(cut)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "Traceback" not in out.stderr
 
@@ -208,16 +208,16 @@ def test_recovered_log_is_checked(good_log, tmp_path):
     cut = tmp_path / "cut.mcap"
     data = good_log.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.97)])
-    raw = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(cut), "--recovered", "--json"],
+    raw = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(cut), "--recovered", "--json"],
                          capture_output=True, text=True, timeout=120)
     assert raw.returncode in (0, 1), raw.stderr
     checks = {c["name"]: c for c in json.loads(raw.stdout)["checks"]}
     assert not checks["completeness"]["ok"] and "unfinished" in checks["completeness"]["detail"]
     fixed = tmp_path / "fixed.mcap"
-    rec = subprocess.run([sys.executable, "-m", "sdnloop.cli", "recover", str(cut), str(fixed)],
+    rec = subprocess.run([sys.executable, "-m", "sdnloop", "recover", str(cut), str(fixed)],
                          capture_output=True, text=True, timeout=120)
     assert rec.returncode == 0, rec.stderr
-    out = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(fixed), "--json"],
+    out = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(fixed), "--json"],
                          capture_output=True, text=True, timeout=120)
     checks = {c["name"]: c for c in json.loads(out.stdout)["checks"]}
     for name in ("deadline_rule", "model_consistency", "delays", "dropout_rate"):
@@ -232,7 +232,7 @@ def test_the_deadline_screen_names_exactly_what_the_full_rule_names(good_log):
     from sdnloop.offline.check import arrange, check_deadline_rule
 
     run = read_run(good_log)
-    setup = loop_setup(run.scenario())
+    setup = design_loop(run.scenario())
     view = arrange(run, rows=True)
     rng = random.Random(3)
     for k in rng.sample(sorted(view.applies), 60):

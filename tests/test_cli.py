@@ -5,11 +5,12 @@ import math
 import subprocess
 import sys
 
-from sdnloop.cli import COMMANDS, _finite
+from sdnloop.app.cli import COMMANDS
+from sdnloop.result import finite as _finite
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
                           timeout=60)
 
 

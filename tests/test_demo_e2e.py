@@ -21,7 +21,7 @@ import pytest
 from scipy.linalg import expm
 from scipy.stats import binom
 
-from pathsim.distributions import dropout_probability
+from sdnloop.distributions import dropout_probability
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import load_scenario
 
@@ -31,7 +31,7 @@ ENV = {**os.environ, "RUST_LOG": "error"}
 
 
 def demo(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", *args],
+    return subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", *args],
                           capture_output=True, cwd=ROOT, env=ENV, timeout=timeout)
 
 
@@ -181,7 +181,7 @@ def test_plant_trace_obeys_the_sampled_model(stable_run):
     run = read_run(out)
     sc = load_scenario(SCENARIO)
     a, b, h, d = sc.A[0][0], sc.B[0][0], sc.h, sc.d
-    # ZOH by the matrix exponential of [[A, B], [0, 0]] (independent of controller.discretize)
+    # ZOH by the matrix exponential of [[A, B], [0, 0]] (independent of sdnloop.discretize)
     E = expm(np.array([[a, b], [0.0, 0.0]]) * h)
     A_h, B_h = E[0, 0], E[0, 1]
     x = {s.k: s.x[0] for s in run.records("/plant/state")}
@@ -218,8 +218,8 @@ def _children(pid: int) -> dict[str, int]:
                 argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
             except OSError:
                 continue
-            if b"sdnloop.cli" in argv:
-                found[argv[argv.index(b"sdnloop.cli") + 1].decode()] = int(child)
+            if b"sdnloop" in argv:
+                found[argv[argv.index(b"sdnloop") + 1].decode()] = int(child)
     return found
 
 
@@ -232,7 +232,7 @@ def _gone(pid: int) -> bool:
 
 
 def _start_long_demo(out: Path) -> tuple[subprocess.Popen, dict[str, int]]:
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--steps", "100000",
+    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "demo", "--json", "--steps", "100000",
                              "--time-scale", "0.01", "--out", str(out), "--no-plot"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
     end = time.monotonic() + 60
@@ -278,7 +278,7 @@ def test_a_child_that_dies_fails_the_demo_naming_it(tmp_path):
 
 
 def test_summary_text_of_the_stable_run_names_every_figure(stable_run):
-    from sdnloop.demo import summary_text
+    from sdnloop.app.demo import summary_text
 
     _, summary, _ = stable_run
     text = summary_text(summary)

@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import quad_vec
 from scipy.linalg import expm
 
-from controller.discretize import discretize
+from sdnloop.discretize import discretize
 from sdnloop.errors import InputError
 
 

@@ -1,4 +1,4 @@
-"""pathsim.distributions: each law against an independent reference, its sampler, the spec language."""
+"""sdnloop.distributions: each law against an independent reference, its sampler, the spec language."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from pathsim.distributions import (
+from sdnloop.distributions import (
     KNOWN_KINDS,
     Empirical,
     Exponential,

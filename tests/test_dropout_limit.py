@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq, minimize_scalar
 
-from controller.discretize import discretize
-from controller.dropout_limit import p_max, p_max_decoupled, p_max_scalar
-from controller.riccati import NotStabilizable, solve_dare
+from controller.design.dropout_limit import p_max, p_max_decoupled, p_max_scalar
+from controller.design.riccati import NotStabilizable, solve_dare
+from sdnloop.discretize import discretize
 
 SCALAR = [(0.25, 1.0, 1.0, 2), (0.1, 1.0, 0.5, 1), (0.5, 2.0, 0.5, 3), (1.0, 1.0, 0.5, 1),
           (2.0, -1.0, 0.2, 4)]
@@ -91,7 +91,7 @@ def test_riccati_agrees_on_either_side_of_p_max(A, B):
 ])
 def test_newton_boundary_and_plain_bisection_agree(A, B, h, d):
     """The fast path (Newton on T_p(X) = X, both ends certified) against Riccati bisection."""
-    from controller import dropout_limit
+    from controller.design import dropout_limit
 
     a_h, b_h = discretize(A, B, h)
     fast = p_max(a_h, b_h, d)
@@ -146,7 +146,7 @@ def _assert_certificate(test, a_h, b_h, p, d, near_gains=()):
     """True: the returned gain, checked on the exact augmented-state second moment (independent of the
     design core); False: a Collatz-Wielandt bound > 1, and no gain of a small family (random ones and
     ``near_gains``, e.g. a certified gain from just below the boundary) gets below 1."""
-    from controller.second_moment import mean_square_radius
+    from controller.design.second_moment import mean_square_radius
 
     for k in near_gains:
         assert mean_square_radius(a_h, b_h, k, p, d) > 1.0
@@ -167,7 +167,7 @@ def _assert_certificate(test, a_h, b_h, p, d, near_gains=()):
     ([[0.2, 1.0, 0.0], [0.0, 0.1, 1.0], [0.3, 0.0, -0.4]], [[0.0], [0.0], [1.0]], 0.3, 3),
 ])
 def test_certified_test_agrees_with_p_max_either_side(A, B, h, d):
-    from controller.dropout_limit import certified_test
+    from controller.design.dropout_limit import certified_test
 
     a_h, b_h = discretize(A, B, h)
     res = p_max(a_h, b_h, d)
@@ -184,7 +184,7 @@ def test_certified_test_agrees_with_p_max_either_side(A, B, h, d):
 def test_certified_test_small_and_large_h_against_theorem_4(h, d):
     """Small h (A_h close to I, p and p_max within 1e-6 of 1) and large h (p_max far below 1e-10):
     the verdict at the dropout rate of two exp(0.2) flows matches Theorem 4 for the modes 0.25, 0.1."""
-    from controller.dropout_limit import certified_test
+    from controller.design.dropout_limit import certified_test
 
     a_h, b_h = _similar_decoupled([0.25, 0.1], h)
     p = float(np.exp(-0.4 * d * h))
@@ -197,7 +197,7 @@ def test_certified_test_small_and_large_h_against_theorem_4(h, d):
 def test_certified_test_hint_from_a_nearby_plant():
     """A hint only starts the search: from the neighbour's hint the verdict and its certificate stand,
     also when the neighbour was on the other side of the boundary."""
-    from controller.dropout_limit import certified_test
+    from controller.design.dropout_limit import certified_test
 
     A, B, d = [[0.3, 1.0], [0.0, 0.2]], [[0.0], [1.0]], 2
     flows_p = lambda h: float(np.exp(-1.0 * d * h))  # noqa: E731 - two exp(0.5) flows

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from pathsim.distributions import dropout_probability
+from sdnloop.distributions import dropout_probability
 from sdnloop.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent

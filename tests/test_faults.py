@@ -118,7 +118,7 @@ class LiveLoop:
     def start(self, name: str, service: str | None = None, *args: str, connect_all: bool = True) -> None:
         service = service or name
         port = free_port()
-        cmd = [sys.executable, "-m", "sdnloop.cli", service, "--json", "--scenario", str(self.scenario),
+        cmd = [sys.executable, "-m", "sdnloop", service, "--json", "--scenario", str(self.scenario),
                *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}"]
         if service == "record":
             cmd += ["--flush-interval", repr(self.flush_interval)]
@@ -352,7 +352,7 @@ def test_restarted_controller_rejoins_and_the_loop_resumes(live):
 
 def _assert_plant_follows_applies(run, max_missing_share: float = 0.02) -> None:
     sc = run.scenario()
-    from controller.discretize import discretize
+    from sdnloop.discretize import discretize
 
     A_h, B_h = discretize(np.array(sc.A), np.array(sc.B), sc.h)
     states = {s.k: np.array(s.x) for s in run.records("/plant/state")}
@@ -374,7 +374,7 @@ def _assert_plant_follows_applies(run, max_missing_share: float = 0.02) -> None:
 # -- every service frozen, and the rest killed, in turn ---------------------------------------------
 
 def _check(path: Path) -> dict[str, dict]:
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(path)],
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "check", "--json", str(path)],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     return {c["name"]: c for c in json.loads(r.stdout)["checks"]}
 
@@ -498,7 +498,7 @@ def test_killed_recorder_log_is_recovered_losing_at_most_the_flush_interval(live
     with pytest.raises(LogError):  # the strict reader refuses a file without its footer
         read_run(loop.out)
     fixed = tmp_path / "fixed.mcap"
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "recover", "--json", str(loop.out), str(fixed)],
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "recover", "--json", str(loop.out), str(fixed)],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     run = read_run(fixed)  # the seeking, strict reader accepts the rescued file
@@ -533,7 +533,7 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
         assert summaries[name]["log_unsent_batches"] == 0, (name, summaries[name])
 
     fixed = tmp_path / "first.mcap"
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "recover", "--json", str(loop.out), str(fixed)],
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "recover", "--json", str(loop.out), str(fixed)],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     first, rest = read_run(fixed), read_run(second)
@@ -546,7 +546,7 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
     lost_s = len(lost) * TIME_SCALE
     assert lost_s <= flush + LOG_BATCH_S + 0.5, (len(lost), sorted(lost)[:5])
     assert all(t_kill / 1e9 - loop.t0 - 2.0 <= k * TIME_SCALE for k in lost)  # only around the kill
-    check = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", "--json", str(second)],
+    check = subprocess.run([sys.executable, "-m", "sdnloop", "check", "--json", str(second)],
                            capture_output=True, text=True, timeout=120, cwd=ROOT)
     verdict = {c["name"]: c for c in json.loads(check.stdout)["checks"]}
     for rule in ("deadline_rule", "model_consistency", "completeness"):

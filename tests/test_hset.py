@@ -1,6 +1,6 @@
 """The stabilizable-h scan for any plant and delays, against exact answers it does not use.
 
-* scalar plants, exponential delays: the exact per-d intervals of ``controller.sampling_bounds``;
+* scalar plants, exponential delays: the exact per-d intervals of ``controller.design.sampling_bounds``;
 * a similarity-transformed decoupled plant (general certified path) against the same plant in
   diagonal form (Theorem 4 path) and the scalar answer of its unstable mode;
 * a constant delay with loss, whose stabilizable set is a union of disjoint intervals known in
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from controller import sampling_bounds as sb
-from controller.hset import stabilizable_h_set
-from pathsim.distributions import exponential_flows, parse_delay_list
+from controller.design import sampling_bounds as sb
+from controller.design.hset import stabilizable_h_set
+from sdnloop.distributions import exponential_flows, parse_delay_list
 from sdnloop.errors import InputError
 
 
@@ -129,10 +129,10 @@ def test_coupled_plant_edge_checked_on_the_exact_augmented_second_moment():
     """A coupled plant (one input, two unstable modes): just inside the scanned edge of d = 2 the
     design core's gain has exact augmented-state mean-square radius < 1; just outside it no gain on a
     41 x 41 grid that does reach radius < 1 inside gets below 1 (independent of the certified test)."""
-    from controller.discretize import discretize
-    from controller.riccati import solve_dare
-    from controller.second_moment import mean_square_radius
-    from pathsim.distributions import dropout_probability
+    from controller.design.riccati import solve_dare
+    from controller.design.second_moment import mean_square_radius
+    from sdnloop.discretize import discretize
+    from sdnloop.distributions import dropout_probability
 
     A, B = np.array([[0.3, 1.0], [0.0, 0.2]]), np.array([[0.0], [1.0]])
     flows = exponential_flows("0.5,0.5")

@@ -18,7 +18,7 @@ T0 = 1_800_000_000_000_000_000
 
 
 def sdnloop(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
                           env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120, check=False)
 
 

@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from controller.second_moment import mean_square
+from controller.design.loop_design import design_loop
+from controller.design.second_moment import mean_square
 from sdnloop.log.reader import read_run
 from sdnloop.offline.check import check_run
-from sdnloop.offline.loop_setup import loop_setup
 from sdnloop.offline.montecarlo import simulate_batch
 
 SCENARIO = """A = 0.25
@@ -48,7 +48,7 @@ def test_live_loop_matches_simulator(tmp_path):
     scen = tmp_path / "noisy.toml"
     scen.write_text(SCENARIO)
     log = tmp_path / "live.mcap"
-    cmd = [sys.executable, "-m", "sdnloop.cli", "demo", "--scenario", str(scen), "--steps", str(STEPS),
+    cmd = [sys.executable, "-m", "sdnloop", "demo", "--scenario", str(scen), "--steps", str(STEPS),
            "--time-scale", "0.02", "--seed", "11", "--out", str(log), "--no-plot"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert log.exists(), proc.stderr[-2000:]
@@ -61,7 +61,7 @@ def test_live_loop_matches_simulator(tmp_path):
     for name in ("deadline_rule", "model_consistency", "delays", "completeness"):
         assert checks[name].ok, checks[name].detail
 
-    setup = loop_setup(run.scenario())
+    setup = design_loop(run.scenario())
     K = setup.require_gain()
     sim = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists,
                          setup.x0, 120, 4000, np.random.default_rng(2), noise_std=setup.noise_std)

@@ -16,7 +16,6 @@ import pytest
 from scipy import stats
 
 from pathsim import udp_probe
-from pathsim.distributions import parse_delay
 from pathsim.netem import (
     MAX_JITTER_S,
     NETEM_DIST_SCALE,
@@ -35,6 +34,7 @@ from pathsim.netns import (
     netns_unavailable_reason,
     run,
 )
+from sdnloop.distributions import parse_delay
 
 NETNS_REASON = netns_unavailable_reason()
 needs_netns = pytest.mark.skipif(NETNS_REASON is not None, reason=NETNS_REASON or "")

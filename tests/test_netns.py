@@ -80,7 +80,7 @@ def test_loop_runs_across_two_namespaces_through_a_router(two_namespaces, tmp_pa
     procs: dict[str, subprocess.Popen] = {}
 
     def launch(name: str, ns: str, argv: list[str]) -> None:
-        procs[name] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "sdnloop.cli",
+        procs[name] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "sdnloop",
                                         *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                        cwd=ROOT, env=env)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from scipy.optimize import brentq
 
-from controller.paper import EXAMPLE_PRINTED, TABLE1, TABLE2
+from sdnloop.app.paper_command import EXAMPLE_PRINTED, TABLE1, TABLE2
 
 SDNLOOP = Path(sys.executable).with_name("sdnloop")
 

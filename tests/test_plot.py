@@ -15,7 +15,7 @@ RAW = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
 
 
 def _cli(*args: str):
-    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
                           timeout=180)
 
 

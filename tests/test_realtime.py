@@ -77,7 +77,7 @@ def _wait_for_threads(pid: int, timeout_s: float = 30.0) -> dict[str, tuple[str,
 
 def _plant(*extra: str, prefix: list[str] | None = None) -> subprocess.Popen:
     """A plant waiting for its recorder (it never comes): it sits in its start-up with its threads up."""
-    cmd = [*(prefix or []), sys.executable, "-m", "sdnloop.cli", "plant", "--json",
+    cmd = [*(prefix or []), sys.executable, "-m", "sdnloop", "plant", "--json",
            "--scenario", str(SCENARIO), "--start-delay", "20", "--no-auth",
            "--listen", f"tcp/127.0.0.1:{free_port()}", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
@@ -154,14 +154,14 @@ def test_foreground_priority_puts_every_thread_back_to_nice_zero():
 
 
 def test_the_demo_passes_its_rt_priority_to_the_loop_services(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--json", "--no-plot", "--steps", "20",
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", "--no-plot", "--steps", "20",
                         "--rt-priority", "0", "--out", str(tmp_path / "d.mcap")],
                        capture_output=True, cwd=ROOT, env=ENV, timeout=120)
     assert r.returncode == 0, r.stderr.decode()
     services = json.loads(r.stdout)["services"]
     assert {n: s["realtime"]["policy"] for n, s in services.items() if n != "record"} == \
         dict.fromkeys(("controller", "pathsim", "actuator", "plant"), "other")
-    bad = subprocess.run([sys.executable, "-m", "sdnloop.cli", "demo", "--rt-priority", "1"],
+    bad = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--rt-priority", "1"],
                          capture_output=True, cwd=ROOT, env=ENV, timeout=60)
     err = bad.stderr.decode().strip()
     assert bad.returncode == 2 and len(err.splitlines()) == 1 and "rt_priority" in err, err

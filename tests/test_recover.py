@@ -95,7 +95,7 @@ def test_a_sigkilled_writer_loses_at_most_the_flush_interval(tmp_path):
 def test_recover_command_line_json(tmp_path):
     broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
     _kill_a_writer(broken, run_s=0.5)
-    cmd = [sys.executable, "-m", "sdnloop.cli", "recover", str(broken), str(fixed), "--json"]
+    cmd = [sys.executable, "-m", "sdnloop", "recover", str(broken), str(fixed), "--json"]
     out = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)

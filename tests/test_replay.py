@@ -82,7 +82,7 @@ def _endpoint(lst: Listener) -> str:
 
 
 def _replay(log, lst, *extra, timeout=60):
-    cmd = [sys.executable, "-m", "sdnloop.cli", "replay", str(log), "--connect", _endpoint(lst), "--json",
+    cmd = [sys.executable, "-m", "sdnloop", "replay", str(log), "--connect", _endpoint(lst), "--json",
            *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
@@ -121,7 +121,7 @@ def test_topic_filter_and_wire_packets(log, listener):
 def test_loop_repeats_until_a_signal_ends_it_cleanly(log, listener, sig):
     run = read_run(log)
     n_states = len(run.records("/plant/state"))
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "replay", str(log), "--json", "--connect",
+    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
                              _endpoint(listener), "--rate", "10", "--topics", "/plant/state", "--loop"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=FAULTHANDLER_ENV)

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from controller.discretize import discretize
-from controller.riccati import (
+from controller.design.riccati import (
     NotStabilizable,
     generalized_lyapunov,
     innovation_weight,
@@ -17,6 +16,7 @@ from controller.riccati import (
     solve_dare,
     solve_dle,
 )
+from sdnloop.discretize import discretize
 
 P_EXAMPLE = np.exp(-2.0)  # two exp(0.5) flows, d h = 2: p = e^{-rbar d h}
 
@@ -121,7 +121,7 @@ def test_second_moment_of_the_simulated_loop():
     from the augmented state, and the decay rate. E y^2 obeys the delayed positive recursion
     s_{k+1} = acl^2 s_k + c n^2 s_{k-d}, so it decays at the root lam of lam^{d+1} = acl^2 lam^d + c n^2
     (the delay-free radius acl^2 + c n^2 decides stability: lam < 1 iff it is < 1)."""
-    from controller.augmented import augmented_system
+    from controller.design.augmented import augmented_system
 
     a_h, b_h = _example()
     p, d = P_EXAMPLE, 2

@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from controller.discretize import discretize
-from controller.riccati import ms_radius, solve_dare
-from controller.robust import (
+from controller.design.riccati import ms_radius, solve_dare
+from controller.design.robust import (
     lyapunov_operator,
     lyapunov_operator_rewritten,
     robust_check,
     sos_certificate,
     sweep_p_fail,
 )
+from sdnloop.discretize import discretize
 
 
 def _scalar_p_fail(a, b, k, d):
@@ -89,7 +89,7 @@ def test_appendix_rewriting_of_the_operator():
 
 @pytest.mark.parametrize("n,q,d,seed", [(1, 1, 2, 0), (3, 2, 2, 1), (5, 2, 3, 2), (6, 1, 1, 3)])
 def test_exact_quadratic_eigenproblem_matches_the_sweep(n, q, d, seed):
-    from controller.robust import exact_p_fail
+    from controller.design.robust import exact_p_fail
 
     rng = np.random.default_rng(seed)
     a_h, b_h = discretize(rng.standard_normal((n, n)) * 0.4, rng.standard_normal((n, q)), 0.3)

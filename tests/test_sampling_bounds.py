@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller import sampling_bounds as sb
+from controller.design import sampling_bounds as sb
 from sdnloop.errors import InputError
 
 # (A, rbar) with rbar < 2A: the paper's Tables I and II, the r = 0.2 example, and harder ones.

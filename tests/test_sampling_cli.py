@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from controller import sampling_bounds as sb
+from controller.design import sampling_bounds as sb
 
 SDNLOOP = Path(sys.executable).with_name("sdnloop")
 BOUNDS_KEYS = {"case", "h_u", "h_l", "h_bar", "t_bar", "h_star", "stabilizable_h"}

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.second_moment import augmented_loop, mean_square, mean_square_radius
+from controller.design.second_moment import augmented_loop, mean_square, mean_square_radius
 
 
 def _run_sequence(A, B, K, p_model, d, x0, gammas):
@@ -96,8 +96,8 @@ def test_best_gain_radius_crosses_one_at_paper_pmax(a, h, d):
 
 def test_augmented_verdict_matches_the_predictor_operator_of_lemma1():
     """Two different operators, one verdict: the augmented-state radius is < 1 exactly when the
-    delay-free predictor-state operator of controller.riccati (Lemma 1's DLE) has radius < 1."""
-    from controller.riccati import ms_radius
+    delay-free predictor-state operator of controller.design.riccati (Lemma 1's DLE) has radius < 1."""
+    from controller.design.riccati import ms_radius
 
     rng = np.random.default_rng(8)
     agree = 0

@@ -9,7 +9,7 @@ import time
 
 import nacl.signing
 
-from sdnloop.runtime import ServiceLog
+from sdnloop.service.log_stream import ServiceLog
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import Identity, Keyring, log_all_key, log_context, signature_failure, unpack_log
 
@@ -82,7 +82,7 @@ def test_what_never_finds_a_recorder_is_counted():
 
 
 def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_path):
-    from sdnloop.runtime import START_ANSWERS_PER_S, serve_t0
+    from sdnloop.service.start import START_ANSWERS_PER_S, serve_t0
     from sdnloop.wire import load_keys, new_keys, start_key
 
     new_keys(tmp_path)
@@ -107,7 +107,7 @@ def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_pa
 
 
 def test_the_recorders_batch_window_takes_overtaken_batches_once_and_refuses_old_ones():
-    from sdnloop.recorder import BATCH_WINDOW, _admit_batch, _replayed
+    from sdnloop.app.recorder import BATCH_WINDOW, _admit_batch, _replayed
 
     state = None
     for b in (0, 1, 3, 2, 5):  # 2 overtaken by 3: still taken

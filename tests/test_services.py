@@ -80,7 +80,7 @@ def free_port() -> int:
 
 def start(service: str, *args: str, port: int | None = None) -> tuple[subprocess.Popen, int]:
     port = port or free_port()
-    cmd = [sys.executable, "-m", "sdnloop.cli", service, "--json", *args, "--listen", f"tcp/127.0.0.1:{port}"]
+    cmd = [sys.executable, "-m", "sdnloop", service, "--json", *args, "--listen", f"tcp/127.0.0.1:{port}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=ROOT)
     return proc, port
 
@@ -179,7 +179,7 @@ def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
         (["actuator", "--scenario", str(safe2)], ENV, "run.safe_input"),
     ]
     for argv, e, needle in cases:
-        r = subprocess.run([sys.executable, "-m", "sdnloop.cli", *argv], capture_output=True, env=e,
+        r = subprocess.run([sys.executable, "-m", "sdnloop", *argv], capture_output=True, env=e,
                            cwd=ROOT, timeout=60)
         assert r.returncode == 2, (argv, r.stderr)
         err = r.stderr.decode().strip()
@@ -202,9 +202,9 @@ def _key_args(*argv: str):
 
 
 def test_the_keys_come_from_the_flags_then_the_scenario_then_the_environment(tmp_path, monkeypatch):
+    from sdnloop.app.service_commands import resolve_keys
     from sdnloop.errors import InputError
     from sdnloop.scenario import load_scenario
-    from sdnloop.services import resolve_keys
 
     dirs = {name: tmp_path / name for name in ("scenario", "flag", "env")}
     ids = {name: new_keys(d)["actuator"] and load_keys(d, "actuator").identity.key.verify_key
@@ -233,7 +233,7 @@ def test_the_keys_come_from_the_flags_then_the_scenario_then_the_environment(tmp
 def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_one_is_one_line(tmp_path):
     env = {k: v for k, v in ENV.items() if k != "SDNLOOP_KEYS"}
     missing = _with_security(tmp_path, 'keys = "nowhere"')
-    r = subprocess.run([sys.executable, "-m", "sdnloop.cli", "actuator", "--scenario", str(missing)],
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "actuator", "--scenario", str(missing)],
                        capture_output=True, env=env, cwd=ROOT, timeout=60)
     err = r.stderr.decode().strip()
     assert r.returncode == 2 and len(err.splitlines()) == 1 and "nowhere" in err, err
@@ -242,7 +242,7 @@ def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_on
     for security in ('keys = "keys"', "auth = false"):
         scenario = _with_security(tmp_path, security)
         port = free_port()
-        cmd = [sys.executable, "-m", "sdnloop.cli", "actuator", "--json", "--scenario", str(scenario),
+        cmd = [sys.executable, "-m", "sdnloop", "actuator", "--json", "--scenario", str(scenario),
                "--t0", repr(time.time() + 600), "--listen", f"tcp/127.0.0.1:{port}"]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
         wait_listening(proc, port)
@@ -481,15 +481,15 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
 
 def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scenario():
     """No processes: the gain the controller service would run, against the design core's."""
-    from controller.design import design_scenario
+    from controller.design.loop_design import design_loop
     from controller.service import gain_for
     from sdnloop.errors import InputError
-    from sdnloop.runtime import LiveConfig
     from sdnloop.scenario import load_scenario
+    from sdnloop.service.config import LiveConfig
 
     sc = load_scenario(SCENARIO)
     law = gain_for(LiveConfig(scenario=sc, loop="loop1", steps=10, time_scale=0.01, seed=1))
-    assert law.K.tolist() == design_scenario(sc).K.tolist() and law.gain_source == "design"
+    assert law.K.tolist() == design_loop(sc).K.tolist() and law.gain_source == "design"
     assert law.K[0, 0] == pytest.approx(-0.72312, abs=5e-5)  # corrected DARE (i < d)
     unstable = load_scenario(ROOT / "examples" / "paper-unstable.toml")
     with pytest.raises(InputError, match="not stabilizable"):
@@ -502,7 +502,7 @@ def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scen
 def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_path):
     """SIGKILL the decision-maker mid-run: the actuator applies zero at every deadline meanwhile;
     a controller restarted with --join (t0 from the plant's start key) brings the loop back."""
-    from sdnloop.demo import Launcher
+    from sdnloop.app.demo import Launcher
 
     out = tmp_path / "rejoin.mcap"
     steps, ts = 700, 0.01
@@ -518,7 +518,7 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
         launcher.procs["controller"].wait()
         time.sleep(0.5)
         ports = [f"tcp/127.0.0.1:{p}" for n, p in launcher.ports.items() if n != "controller"]
-        cmd = [sys.executable, "-m", "sdnloop.cli", "controller", "--json", *common, "--join",
+        cmd = [sys.executable, "-m", "sdnloop", "controller", "--json", *common, "--join",
                *[a for ep in ports for a in ("--connect", ep)]]
         launcher.procs["controller"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                                         env=launcher.env, cwd=ROOT)

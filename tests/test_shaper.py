@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from pathsim.distributions import parse_delay
 from pathsim.draws import KeyedDelays, ReplayedDelays
 from pathsim.shaper import ShapeDecision, Shaper
+from sdnloop.distributions import parse_delay
 
 
 def test_admit_draws_a_delay_and_holds_the_copy_until_t_out():

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from controller.discretize import discretize
-from controller.riccati import solve_dare
-from controller.second_moment import mean_square
-from pathsim.distributions import parse_delay
+from controller.design.riccati import solve_dare
+from controller.design.second_moment import mean_square
+from sdnloop.discretize import discretize
+from sdnloop.distributions import parse_delay
 from sdnloop.offline.montecarlo import simulate_batch
 
 STEPS = 15
@@ -80,13 +80,13 @@ def test_seed_makes_runs_identical_and_noise_matches_exact():
 
 def test_cores_engine_agrees_with_vectorised_engine():
     """Same scenario, both engines: per-k Welch z on the mean of |x_k|^2, and the dropout rates."""
-    from sdnloop.offline.loop_setup import loop_setup
+    from controller.design.loop_design import design_loop
     from sdnloop.offline.simulate import simulate_cores
     from sdnloop.scenario import scenario_from_dict
 
     raw = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
            "flows": [{"delay": "exp:rate=0.35"}, {"delay": "gamma:shape=2,rate=1.5"}]}
-    setup = loop_setup(scenario_from_dict(raw))
+    setup = design_loop(scenario_from_dict(raw))
     K = setup.require_gain()
     cores = simulate_cores(setup, STEPS, 3000, 100, confidence=0.99)
     vec = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists, setup.x0,
@@ -113,7 +113,7 @@ def _cli(*args: str, timeout: float = 120):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 

@@ -18,11 +18,11 @@ import time
 
 import pytest
 
-from sdnloop.runtime import StopFlag
+from sdnloop.service.stop import StopFlag
 
 CHILD = """
 import sys
-from sdnloop.runtime import StopFlag
+from sdnloop.service.stop import StopFlag
 stop = StopFlag()
 print("ready", flush=True)
 n = 0

@@ -23,7 +23,7 @@ TOML = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.toml").
 
 
 def _cli(*args: str, timeout: float = 300):
-    return subprocess.run([sys.executable, "-m", "sdnloop.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 

@@ -418,7 +418,7 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
     the same copies from an unknown certificate or from the controller's never reach the actuator."""
     port = free_port()
     env = {**os.environ, "RUST_LOG": "error"}
-    router = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "router", "--zenoh-config",
+    router = subprocess.Popen([sys.executable, "-m", "sdnloop", "router", "--zenoh-config",
                                str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     scale, steps = 0.02, 400
@@ -433,7 +433,7 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
             assert router.poll() is None, router.stderr.read().decode()
             time.sleep(0.05)
         actuator = subprocess.Popen(
-            [sys.executable, "-m", "sdnloop.cli", "actuator", "--json", "--scenario",
+            [sys.executable, "-m", "sdnloop", "actuator", "--json", "--scenario",
              str(REPO / "examples" / "paper-stable.toml"), "--loop", LOOP, "--steps", str(steps),
              "--time-scale", repr(scale), "--t0", repr(t0), "--no-auth",
              "--zenoh-config", str(SECURE / "mtls-actuator.json5"), "--connect", f"tls/localhost:{port}"],
@@ -489,11 +489,11 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
     procs: dict[str, subprocess.Popen] = {}
 
     def launch(name: str, config: str, *extra: str) -> None:
-        cmd = [sys.executable, "-m", "sdnloop.cli", name, "--json", *common, *extra,
+        cmd = [sys.executable, "-m", "sdnloop", name, "--json", *common, *extra,
                "--zenoh-config", str(SECURE / config)]
         procs[name] = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
-    router = subprocess.Popen([sys.executable, "-m", "sdnloop.cli", "router", "--zenoh-config",
+    router = subprocess.Popen([sys.executable, "-m", "sdnloop", "router", "--zenoh-config",
                                str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -517,7 +517,7 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    check = subprocess.run([sys.executable, "-m", "sdnloop.cli", "check", str(out), "--json"], cwd=work,
+    check = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(out), "--json"], cwd=work,
                            env=env, capture_output=True, text=True, timeout=120)
     verdict = {c["name"]: c for c in json.loads(check.stdout)["checks"]}
     for rule in ("deadline_rule", "model_consistency", "completeness"):  # not timing: load can move it

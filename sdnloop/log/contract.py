@@ -397,3 +397,13 @@ def make_meta(scenario: Any, *, loop: str, seed: int, t0: float, time_scale: flo
         scenario = scenario.model_dump(mode="json")
     return RunMeta(seq=seq, loop=loop, scenario=dict(scenario), seed=seed, t0=float(t0),
                    time_scale=float(time_scale), versions=software_versions(), options=dict(options or {}))
+
+
+def event_detail(event) -> tuple[str, dict[str, Any]]:
+    """A ``/run/event`` detail ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON)."""
+    source, _, rest = event.detail.partition(": ")
+    try:
+        data = json.loads(rest)
+    except ValueError:
+        return source, {}
+    return source, data if isinstance(data, dict) else {}

@@ -142,7 +142,7 @@ def configure_recover(parser: argparse.ArgumentParser) -> None:
 
 
 def run_recover(args: argparse.Namespace):
-    from sdnloop.cli import Result
+    from sdnloop.result import Result
 
     summary = recover(args.broken, args.fixed, overwrite=args.force)
     lost = summary["lost"]

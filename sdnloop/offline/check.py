@@ -31,10 +31,17 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from sdnloop.cli import Result
 from sdnloop.errors import LogError
-from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_EVENT, TOPIC_STATE
+from sdnloop.log.contract import (
+    TOPIC_APPLY,
+    TOPIC_ARRIVAL,
+    TOPIC_COMMAND,
+    TOPIC_EVENT,
+    TOPIC_STATE,
+    event_detail,
+)
 from sdnloop.offline.jsonable import jsonable
+from sdnloop.result import Result
 
 ALPHA = 1e-3  # level of every statistical check (per check; split over flows by Bonferroni)
 MAX_NAMED = 20  # offending records listed per check
@@ -142,18 +149,6 @@ def arrange(run, rows: bool = False) -> LogView:
     for lst in arrivals.values():
         lst.sort(key=(lambda r: (r['t_arrive'], r['flow'])) if rows else (lambda r: (r.t_arrive, r.flow)))
     return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
-
-
-def event_detail(event) -> tuple[str, dict[str, Any]]:
-    """A ``/run/event`` detail ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON)."""
-    import json
-
-    source, _, rest = event.detail.partition(": ")
-    try:
-        data = json.loads(rest)
-    except ValueError:
-        return source, {}
-    return source, data if isinstance(data, dict) else {}
 
 
 def missing_applies(v: LogView) -> dict[int, Any]:
@@ -712,29 +707,21 @@ def check_completeness(run, v: LogView, joined: bool = False) -> Check:
 
 def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     """Every check on a read :class:`sdnloop.log.RunLog`."""
-    from controller.second_moment import mean_square_radius
-    from sdnloop.offline.loop_setup import loop_setup
+    from controller.design.loop_design import design_of_run
 
     scenario = run.scenario()
-    setup = loop_setup(scenario)
+    setup = design_of_run(run)  # the gain the run used, as its log names it
     opts = run.meta.options if run.meta is not None else {}
-    gain = opts.get("gain") if isinstance(opts.get("gain"), list) else None
-    design_p = opts.get("design_p", setup.p)
     safe_input = opts.get("safe_input")
     hop_allowance = 0.0
     for e in run.records(TOPIC_EVENT):  # live services announce their settings when they start
         source, data = event_detail(e)
-        if gain is None and e.kind == "started" and source == "controller" and "K" in data:
-            gain, design_p = data["K"], data.get("p_model", setup.p)
         if safe_input is None and e.kind == "started" and source == "actuator":
             safe_input = data.get("safe_input")
         if e.kind == "started" and source.startswith("pathsim"):  # logs before it was recorded: none
             hop_allowance = float(data.get("hop_allowance_s", 0.0))
-    radius = None
     try:
-        K = np.asarray(gain, dtype=float) if gain is not None else setup.K
-        if K is not None:
-            radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=design_p)
+        radius = setup.loop_radius() if setup.K is not None else None
     except (ValueError, TypeError):
         radius = None
     joined = bool(opts.get("join"))

@@ -101,7 +101,7 @@ def configure_info(parser: argparse.ArgumentParser) -> None:
 
 
 def run_info(args: argparse.Namespace):
-    from sdnloop.cli import Result
+    from sdnloop.result import Result
 
     log = read_run(args.log, allow_incomplete=True, require_meta=False)
     info = describe(log)

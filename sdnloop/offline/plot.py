@@ -1,7 +1,7 @@
 """``sdnloop plot LOG``: PNG figures of one run log (matplotlib, Agg backend).
 
 - ``state.png``: ``|x_k|^2`` of the run against the exact mean-square curve ``E|x_k|^2`` of the
-  closed loop (the second-moment recursion of :mod:`controller.second_moment`, the paper's Fig. 3);
+  closed loop (the second-moment recursion of :mod:`controller.design.second_moment`, the paper's Fig. 3);
 - ``delays.png``: per flow, the histogram of the recorded delays ``d_k^i`` against the configured
   density of ``F_i`` (Section II), with the application time ``dh`` marked;
 - ``dropouts.png``: which flow's copy was applied at each deadline, the dropouts
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sdnloop.cli import Result
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
+from sdnloop.result import Result
 
 
 def configure_plot(parser) -> None:
@@ -34,15 +34,8 @@ def _pyplot():
     return plt
 
 
-def _gain(run, setup):
-    opts = run.meta.options if run.meta is not None else {}
-    if opts.get("gain") is not None:
-        return np.asarray(opts["gain"], dtype=float), float(opts.get("design_p", setup.p))
-    return setup.K, setup.p_model
-
-
 def plot_state(run, setup, path: Path) -> Path:
-    from controller.second_moment import mean_square
+    from controller.design.second_moment import mean_square
 
     plt = _pyplot()
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
@@ -50,10 +43,9 @@ def plot_state(run, setup, path: Path) -> Path:
     sq = np.array([float(np.dot(r.x, r.x)) for r in states])
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
     ax.semilogy(k, np.where(sq > 0, sq, np.nan), "-", color="#1f77b4", lw=1.2, label=r"$|x_k|^2$ (this run)")
-    K, p_model = _gain(run, setup)
-    if K is not None and k.size:
-        exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, int(k.max()),
-                            setup.noise_std, p_model=p_model)
+    if setup.K is not None and k.size:
+        exact = mean_square(setup.A_h, setup.B_h, setup.K, setup.p, setup.d, setup.x0, int(k.max()),
+                            setup.noise_std, p_model=setup.p_model)
         ax.semilogy(np.arange(exact.size), exact, "--", color="black", lw=1.6,
                     label=r"exact $E|x_k|^2$ (second-moment recursion)")
     drops = [a.k + setup.d for a in run.records(TOPIC_APPLY) if not a.applied]
@@ -151,11 +143,11 @@ def plot_dropouts(run, setup, path: Path) -> Path:
 
 
 def run_plot(args) -> Result:
+    from controller.design.loop_design import design_of_run
     from sdnloop.log.reader import read_run
-    from sdnloop.offline.loop_setup import loop_setup
 
     run = read_run(args.log)
-    setup = loop_setup(run.scenario())
+    setup = design_of_run(run)  # the gain the run used, not the scenario's own
     log = Path(args.log)
     out = Path(args.out) if args.out else log.with_name(log.stem + "-plots")
     out.mkdir(parents=True, exist_ok=True)

@@ -17,9 +17,9 @@ from __future__ import annotations
 import fnmatch
 import time
 
-from sdnloop.cli import Result
 from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
+from sdnloop.result import Result
 
 
 def configure_replay(parser) -> None:
@@ -80,7 +80,7 @@ def run_replay(args) -> Result:
     import zenoh
 
     from sdnloop.log.reader import read_run
-    from sdnloop.runtime import StopFlag
+    from sdnloop.service.stop import StopFlag
     from sdnloop.session import SessionOptions, control_publisher, open_session
     from sdnloop.wire import log_key
 

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sdnloop.cli import Result
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import TOPIC_APPLY
+from sdnloop.result import Result
 
 
 def configure_resim(parser) -> None:
@@ -68,9 +68,9 @@ def recorded_noise(run, setup) -> np.ndarray:
 
 
 def run_resim(args) -> Result:
+    from controller.design.loop_design import design_loop
     from pathsim.draws import ReplayedDelays
     from sdnloop.log.reader import read_run
-    from sdnloop.offline.loop_setup import loop_setup
     from sdnloop.offline.simulate import write_virtual_log
     from sdnloop.offline.virtual_loop import ReplayedNoise
 
@@ -78,7 +78,7 @@ def run_resim(args) -> Result:
         raise InputError("--out: must differ from the input log")
     run = read_run(args.log)
     scenario = run.scenario()
-    original = loop_setup(scenario)
+    original = design_loop(scenario)
     delays, steps = recorded_delays(run, scenario.m)
     noise_rng = None
     if original.noise_std > 0:
@@ -87,7 +87,7 @@ def run_resim(args) -> Result:
         noise_rng = ReplayedNoise(noise)
     if steps < 1:
         raise LogError(f"{run.path}: no complete step to re-run")
-    setup = loop_setup(scenario, d=args.d, K=args.K, design_p=args.design_p)
+    setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     setup.require_gain()
     dists = [ReplayedDelays(delays[:, i]) for i in range(scenario.m)]
     seed = run.meta.seed if run.meta is not None else 0

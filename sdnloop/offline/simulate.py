@@ -7,7 +7,7 @@ Two engines for the paper's integrated system (Section III-A, eq. (3)) under Lem
   virtual clock, one run after another; ``--out LOG.mcap`` records run 1 in the live log contract.
 
 Beside the Monte Carlo mean and its band, the exact ``E|x_k|^2`` from the second-moment recursion on
-the augmented state (:mod:`controller.second_moment`) - the curve of the paper's Fig. 3.
+the augmented state (:mod:`controller.design.second_moment`) - the curve of the paper's Fig. 3.
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from controller.second_moment import mean_square, mean_square_radius
-from sdnloop.cli import Result
+from controller.design.loop_design import LoopDesign, design_loop
+from controller.design.second_moment import mean_square
 from sdnloop.errors import InputError
-from sdnloop.offline.loop_setup import LoopSetup, loop_setup
 from sdnloop.offline.montecarlo import MonteCarloResult, mean_band, simulate_batch
+from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 
 
@@ -58,7 +58,7 @@ def run_simulate(args) -> Result:
     if steps < 1:
         raise InputError(f"--steps: expected a whole number >= 1, got {steps}")
     seed = scenario.run.seed if args.seed is None else args.seed
-    setup = loop_setup(scenario, d=args.d, K=args.K, design_p=args.design_p)
+    setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     K = setup.require_gain()
     if args.engine == "vectorized":
         res = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists,
@@ -72,14 +72,14 @@ def run_simulate(args) -> Result:
     return Result(payload=payload, text=summary_text(payload))
 
 
-def loop_kwargs(setup: LoopSetup, steps: int, seed: int, dists=None) -> dict[str, Any]:
+def loop_kwargs(setup: LoopDesign, steps: int, seed: int, dists=None) -> dict[str, Any]:
     """The arguments of :func:`run_virtual_loop` for ``setup`` (``dists`` replaces the flows' laws)."""
     return dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model, d=setup.d,
                 h=setup.h, dists=setup.dists if dists is None else dists, x0=setup.x0, steps=steps, seed=seed,
                 loop=setup.scenario.run.loop, noise_std=setup.noise_std)
 
 
-def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidence: float,
+def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confidence: float,
                    out: str | None = None) -> MonteCarloResult:
     """``runs`` virtual runs with seeds ``seed, seed+1, ...``; run 1 goes to ``out`` when given."""
     from sdnloop.offline.virtual_loop import run_virtual_loop
@@ -103,7 +103,7 @@ def simulate_cores(setup: LoopSetup, steps: int, runs: int, seed: int, confidenc
                             decisions=decisions, dropouts=dropouts)
 
 
-def write_virtual_log(path: str | Path, setup: LoopSetup, steps: int, seed: int, *, dists=None,
+def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int, *, dists=None,
                       options: dict[str, Any] | None = None, noise_rng=None):
     """One virtual run written as an MCAP run log (``/run/meta`` first, then every record).
 
@@ -142,11 +142,11 @@ def _finite_list(a: np.ndarray) -> list[float | None]:
     return [float(v) if math.isfinite(v) else None for v in np.asarray(a, dtype=float)]
 
 
-def summary_payload(setup: LoopSetup, res: MonteCarloResult, seed: int, engine: str) -> dict[str, Any]:
+def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine: str) -> dict[str, Any]:
     K = setup.require_gain()
     exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, res.steps,
                         setup.noise_std, p_model=setup.p_model)
-    radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=setup.p_model)
+    radius = setup.loop_radius(K)
     return {
         "engine": engine, "runs": res.runs, "steps": res.steps, "seed": seed,
         "confidence": res.confidence,
@@ -189,4 +189,4 @@ def simulate_log(path: str | Path, scenario, steps: int, seed: int):
     from sdnloop.scenario import Scenario, scenario_from_dict
 
     sc = scenario if isinstance(scenario, Scenario) else scenario_from_dict(scenario)
-    return write_virtual_log(path, loop_setup(sc), steps, seed)
+    return write_virtual_log(path, design_loop(sc), steps, seed)

@@ -5,7 +5,7 @@ At every grid point (grammar: :mod:`sdnloop.offline.sweep_grid`) the loop
 
 - theory: Lemma 2 / Theorem 1, stabilizable iff ``p = prod_i (1 - F_i(dh)) < p_max``;
 - exact: the mean-square radius of the closed loop with the gain actually used
-  (:mod:`controller.second_moment`), < 1 iff ``E|x_k|^2 -> 0``;
+  (:mod:`controller.design.second_moment`), < 1 iff ``E|x_k|^2 -> 0``;
 - measured: a Monte Carlo of the loop (default, :mod:`sdnloop.offline.montecarlo`) or the live
   loop over Zenoh (``--live``: one ``sdnloop demo`` child per point, judged from its log).
 
@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from sdnloop.cli import Result
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.sweep_grid import apply_point, grid, parse_param
+from sdnloop.result import Result
 from sdnloop.scenario import Scenario, load_scenario
 
 CURVE_POINTS = 8  # at most this many points get their own E|x_k|^2 curve (the Fig. 3 figure)
@@ -81,17 +81,17 @@ def auto_d(sc: Scenario, d_max: int = 200) -> tuple[int, str]:
     """The application time closest to Theorem 1's "there exists d" at this point.
 
     Stabilizable at some d: the d with the widest margin ``p_max - p`` (scalar exponential loops:
-    ``controller.sampling_bounds.best_d``, a proven-finite search). Otherwise the d with the largest
+    ``controller.design.sampling_bounds.best_d``, a proven-finite search). Otherwise the d with the largest
     ratio ``p_max / p`` (the least unstabilizable), so the measurement is as fair as it can be.
     """
-    from controller.discretize import discretize
-    from controller.dropout_limit import p_max
-    from pathsim.distributions import dropout_probability
+    from controller.design.dropout_limit import p_max
+    from sdnloop.discretize import discretize
+    from sdnloop.distributions import dropout_probability
 
     rbar = _exp_rbar(sc)
     scalar_exp = sc.n == 1 and sc.q == 1 and rbar is not None
     if scalar_exp:
-        from controller.sampling_bounds import best_d
+        from controller.design.sampling_bounds import best_d
 
         best = best_d(float(sc.A[0][0]), rbar, sc.h)
         if best.d is not None:
@@ -129,11 +129,11 @@ def edge_gain(setup, Q, R) -> tuple[np.ndarray | None, float]:
     As ``p -> p_max`` this gain tends to the one with the smallest mean-square radius, so if even it
     diverges at the point's ``p``, no gain of the family would do better.
     """
-    from sdnloop.offline.loop_setup import design_gain
+    from controller.design.loop_design import gain_at
 
     for frac in (0.999, 0.99, 0.9):
         p_edge = frac * setup.p_max
-        K = design_gain(setup.A_h, setup.B_h, Q, R, p_edge, setup.d)
+        K = gain_at(setup.A_h, setup.B_h, Q, R, p_edge, setup.d)
         if K is not None:
             return K, p_edge
     return None, setup.p
@@ -164,8 +164,8 @@ def measured_verdict(ms: np.ndarray) -> str:
 
 def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, args, index: int,
                    want_curve: bool = False) -> dict:
-    from controller.second_moment import mean_square, mean_square_radius
-    from sdnloop.offline.loop_setup import loop_setup
+    from controller.design.loop_design import design_loop
+    from controller.design.second_moment import mean_square
     from sdnloop.offline.montecarlo import simulate_batch
 
     sc = apply_point(base, point)
@@ -173,7 +173,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     if point.get("d") == "auto":
         d, d_note = auto_d(sc)
         sc = sc.model_copy(update={"d": d})
-    setup = loop_setup(sc)
+    setup = design_loop(sc)
     row: dict[str, Any] = {**{f"param_{k}": v for k, v in point.items()}, "h": sc.h, "d": setup.d, "m": sc.m,
                            "A": sc.A[0][0] if sc.n == 1 else None, "rbar": _exp_rbar(sc),
                            "p": setup.p, "p_max": setup.p_max,
@@ -193,12 +193,12 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     steps = max(args.steps, 3 * setup.d + 20)  # several application times: past the open-loop start
     augmented = sc.n + setup.d * sc.q
     if augmented <= MAX_AUGMENTED:
-        radius = mean_square_radius(setup.A_h, setup.B_h, K, setup.p, setup.d, p_model=p_model)
+        radius = setup.loop_radius(K, p_model)
         operator = "augmented state"
     elif p_model == setup.p:
         # matched predictor: the delay-free operator of the predictor state decides (Lemma 1's DLE);
         # its radius differs from the augmented one, its verdict (< 1) does not
-        from controller.riccati import ms_radius
+        from controller.design.riccati import ms_radius
 
         radius = ms_radius(setup.A_h, setup.B_h, K, setup.p, setup.d)
         operator = "predictor state (delay-free)"
@@ -283,7 +283,7 @@ def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]
         scen = Path(tmp) / "point.toml"
         scen.write_text(scenario_toml(sc), encoding="utf-8")
         log = out_dir / f"point-{index:04d}.mcap"
-        cmd = [sys.executable, "-m", "sdnloop.cli", "demo", "--scenario", str(scen), "--steps", str(steps),
+        cmd = [sys.executable, "-m", "sdnloop", "demo", "--scenario", str(scen), "--steps", str(steps),
                "--time-scale", repr(args.time_scale), "--seed", str(args.seed + index), "--out", str(log),
                "--K", json.dumps(np.atleast_2d(K).tolist()), "--no-plot"]
         budget = 60.0 + 3 * steps * sc.h * args.time_scale
@@ -339,9 +339,9 @@ def run_sweep(args) -> Result:
     points = grid(params)
     if len(points) > 100_000:
         raise InputError(f"--param: {len(points)} grid points is too many (at most 100000)")
-    from sdnloop.offline.loop_setup import loop_setup
+    from controller.design.loop_design import design_loop
 
-    base_setup = loop_setup(base)
+    base_setup = design_loop(base)
     base_gain = BaseGain(base_setup.K, base_setup.p_model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 
 Stability map, scalar plant with exponential flows: ``h`` (vertical) against ``rbar`` or ``A``, with
 Theorem 2's upper bound ``h_u`` (no ``h >= h_u`` is stabilizable) and lower bound ``h_l`` (every
-``h <= h_l`` is), the exact edge ``h_star`` of the stabilizable set (``controller.sampling_bounds``),
+``h <= h_l`` is), the exact edge ``h_star`` of the stabilizable set (``controller.design.sampling_bounds``),
 and each point's measured verdict. The curves figure draws, per point, the Monte Carlo mean of
 ``|x_k|^2`` with its band and the exact second moment, on a log scale, as the paper's Fig. 3 does.
 """
@@ -28,7 +28,7 @@ def _pyplot():
 
 def theory_curves(A: float, rbars: np.ndarray) -> dict[str, np.ndarray]:
     """``h_u``, ``h_l``, ``h_star`` at each rbar (NaN where Theorem 2 gives no bound)."""
-    from controller.sampling_bounds import stabilizable_set, theorem2
+    from controller.design.sampling_bounds import stabilizable_set, theorem2
 
     out = {"h_u": [], "h_l": [], "h_star": []}
     for rbar in rbars:
@@ -58,7 +58,7 @@ def stability_map(rows: list[dict], names: list[str], base, path: Path) -> Path 
         title = f"stability map, A = {A:g}, m = {good[0]['m']}"
     else:
         rbar = good[0]["rbar"]
-        from controller.sampling_bounds import stabilizable_set, theorem2
+        from controller.design.sampling_bounds import stabilizable_set, theorem2
 
         curves = {"h_u": [], "h_l": [], "h_star": []}
         for a in fine:

@@ -24,10 +24,10 @@ from pydantic import BaseModel
 
 from actuator.deadline import Actuator, Apply
 from controller.policy import PredictorPolicy
-from pathsim.distributions import DelayDistribution
 from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper
 from sdnloop.clock import VirtualClock
+from sdnloop.distributions import DelayDistribution
 from sdnloop.log.contract import (
     TOPIC_APPLY,
     TOPIC_ARRIVAL,

@@ -64,8 +64,9 @@ KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply", KIND
 SIG_BYTES = SIGNATURE_BYTES
 #: Largest control packet a decoder accepts; a command with q = 1024 inputs is about 8 kB.
 MAX_PAYLOAD_BYTES = 64 * 1024
-#: Largest log batch: a service sends at most 1 MiB of records per batch (sdnloop.runtime.BATCH_BYTES)
-#: and one record is at most a few tens of kB (vectors of 1024 numbers), so 2 MiB is ample.
+#: Largest log batch: a service sends at most 1 MiB of records per batch
+#: (sdnloop.service.log_stream.BATCH_BYTES) and one record is at most a few tens of kB (vectors of
+#: 1024 numbers), so 2 MiB is ample.
 MAX_LOG_BYTES = 2 * 1024 * 1024
 #: Largest vector (``x`` or ``u``) a packet may carry.
 MAX_VECTOR_LENGTH = 1024

@@ -8,7 +8,7 @@ The paper (Lemma 1, eq. (dare01)-(gare02)) states, with ``A = A_h``, ``B = B_h``
     xhat_{k+d|k-1} = A^d x_k + (1-p) sum_{i<d} A^i B u_{k-i-1}.
 
 The paper prints the Q-sum over ``i = 0..d``. The exact LQ problem on the augmented state
-``z_k = [x_k, u_{k-d}, ..., u_{k-1}]`` (see :mod:`controller.augmented`) gives the same gain only
+``z_k = [x_k, u_{k-d}, ..., u_{k-1}]`` (see :mod:`controller.design.augmented`) gives the same gain only
 when the sum runs over ``i = 0..d-1``: ``x_{k+d} - xhat_{k+d|k-1}`` holds the ``d`` dropout
 innovations ``w_{k-i-1} A^i B u_{k-i-1}``, ``i < d``, each costing ``c u'B'(A')^i Q A^i B u``.
 So this module uses ``i = 0..d-1``; ``paper_printed=True`` reproduces the printed form for comparison.

@@ -26,7 +26,6 @@ from pathlib import Path
 import zenoh
 
 from sdnloop.errors import InputError, LogError
-from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import (
     RECORD_MODELS,
     TOPIC_EVENT,
@@ -38,7 +37,8 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.realtime import background_priority, foreground_priority
-from sdnloop.runtime import LOG_NICE, role_of_source
+from sdnloop.service.lifecycle import Lifecycle
+from sdnloop.service.log_stream import LOG_NICE, role_of_source
 from sdnloop.wire import (
     MAX_LOG_BYTES,
     SIGNING_ROLES,

@@ -10,10 +10,10 @@ from __future__ import annotations
 import argparse
 import math
 
-from controller import sampling_bounds as sb
-from sdnloop.cli import Result
+from controller.design import sampling_bounds as sb
 from sdnloop.errors import InputError
 from sdnloop.matrices import check_shape, parse_matrix
+from sdnloop.result import Result
 
 
 def _finite_or_none(x: float | None) -> float | None:
@@ -56,7 +56,7 @@ def _rbar(args: argparse.Namespace) -> float:
         if r is None or r <= 0:
             raise InputError(f"rbar: expected a finite rate sum > 0, got {args.rbar!r}")
         return r
-    from pathsim.distributions import exponential_flows
+    from sdnloop.distributions import exponential_flows
 
     return float(sum(f.rate for f in exponential_flows(args.rates)))
 
@@ -151,8 +151,8 @@ def _int_arg(value: str, name: str, minimum: int) -> int:
 
 
 def run_hset(args: argparse.Namespace) -> Result:
-    from controller.hset import stabilizable_h_set
-    from pathsim.distributions import exponential_flows, parse_delay_list
+    from controller.design.hset import stabilizable_h_set
+    from sdnloop.distributions import exponential_flows, parse_delay_list
 
     A = parse_matrix(args.A, "A")
     check_shape(A, "A", square=True)

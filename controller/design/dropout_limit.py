@@ -31,7 +31,7 @@ stabilizable ``p`` form an interval ``[0, p_max)``. Two routes, both ending in a
 ``accuracy`` is the bracket width. The tests check both routes against the scalar closed form,
 Theorem 4 (decoupled plants), each other, and the Riccati on either side of ``p_max``.
 
-One p instead of p_max (``certified_test``, used by ``controller.hset``): the same pieces decide
+One p instead of p_max (``certified_test``, used by ``controller.design.hset``): the same pieces decide
 ``p < p_max`` with a certificate either way (Lemma 1's gain at p, or a Collatz-Wielandt bound at the
 eigenvector of T_p), a boundary estimate only choosing which to look for.
 
@@ -51,7 +51,7 @@ import numpy as np
 from scipy.linalg import eigh, schur
 from scipy.optimize import brentq
 
-from controller.riccati import (
+from controller.design.riccati import (
     NotStabilizable,
     _check,
     _closed_loop,

@@ -9,31 +9,29 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
-from dataclasses import dataclass, field
-from typing import Any
 
 from sdnloop.errors import InputError, LogError, SdnloopError
+from sdnloop.result import Result, to_json
 
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
     # design core (controller/)
-    "design": ("controller.design_cli", "design the predictor-feedback controller and test stability"),
-    "pmax": ("controller.design_cli", "maximum tolerable dropout rate for a plant, h and d"),
-    "bounds": ("controller.sampling_cli", "sampling-period bounds, scalar plant, exponential delays"),
-    "hset": ("controller.sampling_cli", "exact set of stabilizable sampling periods, any plant"),
-    "robust": ("controller.design_cli", "certify a gain for every dropout rate in [0, p_hat]"),
-    "paper": ("controller.paper", "recompute every number of the paper's example and tables"),
+    "design": ("sdnloop.app.design_command", "design the predictor-feedback controller and test stability"),
+    "pmax": ("sdnloop.app.design_command", "maximum tolerable dropout rate for a plant, h and d"),
+    "bounds": ("sdnloop.app.sampling_command", "sampling-period bounds, scalar plant, exponential delays"),
+    "hset": ("sdnloop.app.sampling_command", "exact set of stabilizable sampling periods, any plant"),
+    "robust": ("sdnloop.app.design_command", "certify a gain for every dropout rate in [0, p_hat]"),
+    "paper": ("sdnloop.app.paper_command", "recompute every number of the paper's example and tables"),
     # live loop services
-    "plant": ("sdnloop.services", "run the plant and its sensor"),
-    "controller": ("sdnloop.services", "run the decision-maker: replicate u_k over m flows"),
-    "pathsim": ("sdnloop.services", "run the per-flow delay shapers"),
-    "actuator": ("sdnloop.services", "run the actuator: apply the first copy by the deadline"),
-    "record": ("sdnloop.services", "record every packet and state of a run to MCAP"),
-    "router": ("sdnloop.services", "run a Zenoh router for multi-host setups"),
-    "keys": ("sdnloop.services", "make, rotate or retire the services' signing keys"),
-    "demo": ("sdnloop.demo", "start every service over Zenoh on loopback, run, summarise"),
+    "plant": ("sdnloop.app.service_commands", "run the plant and its sensor"),
+    "controller": ("sdnloop.app.service_commands", "run the decision-maker: replicate u_k over m flows"),
+    "pathsim": ("sdnloop.app.service_commands", "run the per-flow delay shapers"),
+    "actuator": ("sdnloop.app.service_commands", "run the actuator: apply the first copy by the deadline"),
+    "record": ("sdnloop.app.service_commands", "record every packet and state of a run to MCAP"),
+    "router": ("sdnloop.app.service_commands", "run a Zenoh router for multi-host setups"),
+    "keys": ("sdnloop.app.service_commands", "make, rotate or retire the services' signing keys"),
+    "demo": ("sdnloop.app.demo", "start every service over Zenoh on loopback, run, summarise"),
     # offline
     "check": ("sdnloop.offline.check", "prove from a log that the loop kept the paper's rules"),
     "info": ("sdnloop.offline.info", "topics, counts, duration and scenario of a log"),
@@ -44,15 +42,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("sdnloop.offline.simulate", "Monte Carlo of the loop under a virtual clock"),
     "sweep": ("sdnloop.offline.sweep", "sweep h, d, m or delay parameters; CSV and stability map"),
 }
-
-
-@dataclass
-class Result:
-    """What a command returns: a JSON payload, the human text, and the exit code."""
-
-    payload: dict[str, Any] = field(default_factory=dict)
-    text: str = ""
-    code: int = 0
 
 
 class _Parser(argparse.ArgumentParser):
@@ -110,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sdnloop {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 1
     if args.json:
-        sys.stdout.write(json.dumps(_finite(result.payload), allow_nan=False, default=_json_default) + "\n")
+        sys.stdout.write(to_json(result.payload) + "\n")
     elif result.text:
         sys.stdout.write(result.text.rstrip("\n") + "\n")
     sys.stdout.flush()
@@ -119,29 +108,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN or infinity: a figure that does not exist (a median of nothing) is null."""
-    import math
-
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 if __name__ == "__main__":

@@ -6,11 +6,11 @@ periods at ``--time-scale`` wall seconds per model second, and then reads the ru
 summarise it: the dropouts against ``p = prod_i (1 - F_i(dh))`` (model eq. (3) and the proof of
 Theorem 1) with a 99.9 % Clopper-Pearson interval, the verdict of theory (``p < p_max``, and the
 mean-square radius of the gain used), and the final state. It writes a PNG of ``|x_k|^2`` with the
-exact ``E|x_k|^2`` (:func:`controller.second_moment.mean_square`), the paper's Fig. 3.
+exact ``E|x_k|^2`` (:func:`controller.design.second_moment.mean_square`), the paper's Fig. 3.
 
 Start-up: each child listens on its own loopback port and connects to the ones started before it;
 the plant, started last, picks ``t0 = now + start delay`` and answers the others' requests for it on
-the start key (:mod:`sdnloop.runtime`). Ctrl-C stops every child (the recorder last, so the log is
+the start key (:mod:`sdnloop.service.start`). Ctrl-C stops every child (the recorder last, so the log is
 finalised); a child that fails makes the demo exit non-zero, naming it.
 """
 
@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sdnloop.cli import Result
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 from sdnloop.wire import KEYS_ENV_VAR, new_keys
 
@@ -160,7 +160,7 @@ class Launcher:
     def start_all(self) -> None:
         for name in ORDER:
             port = free_port()
-            cmd = [sys.executable, "-m", "sdnloop.cli", name, "--json", *self.common, *self.extra[name],
+            cmd = [sys.executable, "-m", "sdnloop", name, "--json", *self.common, *self.extra[name],
                    "--listen", f"tcp/127.0.0.1:{port}"]
             for earlier in self.ports.values():
                 cmd += ["--connect", f"tcp/127.0.0.1:{earlier}"]
@@ -275,9 +275,9 @@ def _scenario_file(args: argparse.Namespace) -> tuple[Path, str]:
 
 def _gain(sc, args: argparse.Namespace):
     """The loop setup and the controller flags for the gain, checked before anything starts."""
-    from sdnloop.offline.loop_setup import loop_setup
+    from controller.design.loop_design import design_loop
 
-    setup = loop_setup(sc, K=args.K, design_p=args.design_p)
+    setup = design_loop(sc, K=args.K, design_p=args.design_p)
     flags: list[str] = []
     if args.K is not None:
         flags = ["--K", args.K]
@@ -285,7 +285,7 @@ def _gain(sc, args: argparse.Namespace):
         flags = ["--design-p", repr(args.design_p)]
     elif setup.K is None:  # not stabilizable: run a gain designed for a rate it could handle
         design_p = 0.5 * setup.p_max
-        setup = loop_setup(sc, design_p=design_p)
+        setup = design_loop(sc, design_p=design_p)
         flags = ["--design-p", repr(design_p)]
     return setup, flags
 
@@ -295,7 +295,6 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     """Dropouts vs theory (the network's apart from software's), the stability verdict, the final
     state, from a run log. The dropout rate is judged as ``check`` judges it
     (:func:`sdnloop.offline.check.attribute`)."""
-    from controller.second_moment import mean_square_radius
     from sdnloop.log.contract import TOPIC_APPLY, TOPIC_REJECT, TOPIC_STATE
     from sdnloop.offline.check import arrange, attribute, clopper_pearson
 
@@ -306,7 +305,7 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     drops = sum(1 for a in applies if not a.applied)
     n_net = att.attributed_decisions
     lo, hi = clopper_pearson(att.network_dropouts, n_net, confidence) if n_net else (0.0, 1.0)
-    radius = mean_square_radius(setup.A_h, setup.B_h, setup.K, setup.p, setup.d, p_model=setup.p_model)
+    radius = setup.loop_radius()
     scale = run.meta.time_scale if run.meta else 1.0
     err = np.array([abs(a.t_applied - a.t_deadline) for a in applies]) * scale
     sq = np.array([float(np.dot(s.x, s.x)) for s in states])
@@ -375,7 +374,7 @@ def plot_state_response(run, setup, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from controller.second_moment import mean_square
+    from controller.design.second_moment import mean_square
     from sdnloop.log.contract import TOPIC_STATE
 
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)

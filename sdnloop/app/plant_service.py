@@ -26,17 +26,18 @@ import time
 import numpy as np
 import zenoh
 
-from sdnloop.lifecycle import Lifecycle
 from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant
-from sdnloop.runtime import StopRequested, serve_t0, wait_until
+from sdnloop.service.lifecycle import Lifecycle
+from sdnloop.service.start import serve_t0
+from sdnloop.service.stop import StopRequested, wait_until
 from sdnloop.session import control_publisher
 from sdnloop.wire import WireError, apply_key, pack_state, signature_failure, state_key, unpack_apply
 
 
 def run_plant(life: Lifecycle) -> dict:
     """Sample, publish and integrate until ``x_{steps+d}``; return a summary."""
-    from controller.discretize import discretize
+    from sdnloop.discretize import discretize
 
     cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     arr = sc.arrays()

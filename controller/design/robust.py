@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.riccati import _check, ms_radius
+from controller.design.riccati import _check, ms_radius
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,8 @@ with ``F = [[A, (1-p)B, 0..0], [0, shift]]``, ``G = [0; ..; 0; I]``, ``F_1 = [[0
     P_z = Q_z + F'P_z F + p(1-p) F_1'P_z F_1 - F'P_z G (R + G'P_z G)^{-1} G'P_z F,
     K_z = -(R + G'P_z G)^{-1} G'P_z F.
 
-Lemma 1 is right iff ``K_z = K M`` with ``M`` the predictor map (:func:`controller.riccati.predictor_map`).
+Lemma 1 is right iff ``K_z = K M`` with ``M`` the predictor map
+(:func:`controller.design.riccati.predictor_map`).
 Solved by value iteration from 0, then Newton-Kleinman; residual reported.
 """
 
@@ -24,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import LinAlgError
 
-from controller.riccati import NotStabilizable, _check, _sym, generalized_lyapunov
+from controller.design.riccati import NotStabilizable, _check, _sym, generalized_lyapunov
 
 
 @dataclass(frozen=True)

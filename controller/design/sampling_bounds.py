@@ -26,7 +26,7 @@ scipy.optimize):
 So every d's set is an interval starting at 0 and the union over d is one interval ``(0, h_star)``:
 ``h_star = max_d hi_d`` (bounded case; a finite, proven range of d), ``ln2/(2A)`` (critical; a limit
 as d -> inf), or infinity ("any"). It is a union of several intervals only for other distributions
-or vector plants (see ``controller.hset``).
+or vector plants (see ``controller.design.hset``).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.dropout_limit import p_max_scalar
+from controller.design.dropout_limit import p_max_scalar
 from sdnloop.errors import InputError
 
 # Tolerance of every root: a few ulps relative, far below the 4 printed digits.

@@ -14,7 +14,7 @@ How each point is decided (all through the design core, never re-derived here):
 * A_h Schur stable: stabilizable for every p (``p_max`` says "trivial-stable");
 * scalar plant: ``p_max`` closed form (Theorem 1);
 * decoupled plant (diagonal A and B): Theorem 4, the minimum of the scalar closed forms;
-* otherwise: the design core's certified test (``controller.dropout_limit.certified_test``) on the
+* otherwise: the design core's certified test (``controller.design.dropout_limit.certified_test``) on the
   unstable part at ``p = p(dh)`` (a gain with mean-square radius < 1, or a Collatz-Wielandt proof
   that no gain has one). Because the stabilizable dropout rates form an interval ``[0, p_max)``,
   this is exactly the sign of ``p_max - p``, at one test instead of a whole bisection on p. What one
@@ -35,10 +35,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-import controller.dropout_limit as dropout_limit
-from controller.discretize import discretize
-from controller.dropout_limit import p_max, p_max_decoupled
-from pathsim.distributions import DelayDistribution, dropout_probability
+import controller.design.dropout_limit as dropout_limit
+from controller.design.dropout_limit import p_max, p_max_decoupled
+from sdnloop.discretize import discretize
+from sdnloop.distributions import DelayDistribution, dropout_probability
 from sdnloop.errors import InputError
 from sdnloop.matrices import check_shape, parse_matrix
 

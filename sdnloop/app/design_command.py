@@ -2,7 +2,7 @@
 
 Matrices accept ``0.25``, ``[[1,0],[0,2]]`` or ``"1 0; 0 2"``; in JSON output they are always nested
 lists (``[[0.72]]``). ``--rates r1,r2`` means exponential flows (the paper's H5); ``--delays`` takes
-``SPEC;SPEC`` in the delay spec language of :mod:`pathsim.distributions`.
+``SPEC;SPEC`` in the delay spec language of :mod:`sdnloop.distributions`.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from sdnloop.cli import Result
 from sdnloop.errors import InputError
 from sdnloop.matrices import as_lists, check_shape, parse_matrix
+from sdnloop.result import Result
 
 
 def _plant_flags(parser: argparse.ArgumentParser, required: bool) -> None:
@@ -74,7 +74,7 @@ def configure_design(parser: argparse.ArgumentParser) -> None:
 
 
 def _design_scenario(args):
-    from pathsim.distributions import exponential_flows, parse_delay_list
+    from sdnloop.distributions import exponential_flows, parse_delay_list
     from sdnloop.scenario import load_scenario, scenario_from_dict
 
     overrides: dict[str, Any] = {}
@@ -101,16 +101,16 @@ def _design_scenario(args):
 
 
 def run_design(args) -> Result:
-    from controller.design import design_scenario
+    from controller.design.loop_design import design_loop
 
     scenario = _design_scenario(args)
-    dz = design_scenario(scenario)
+    dz = design_loop(scenario)
     payload = {
         "A_h": as_lists(dz.A_h),
         "B_h": as_lists(dz.B_h),
         "p": dz.p,
         "p_max": dz.p_max,
-        "stabilizable": dz.stabilizable,
+        "stabilizable": dz.dare is not None,  # the Riccati verdict at p
         "margin": dz.margin,
         "P": None if dz.P is None else as_lists(dz.P),
         "K": None if dz.K is None else as_lists(dz.K),
@@ -118,8 +118,8 @@ def run_design(args) -> Result:
         "d": dz.d,
         "m": scenario.m,
         "flows": [f.delay for f in scenario.flows],
-        "p_max_method": dz.pmax_result.method,
-        "p_max_accuracy": dz.pmax_result.accuracy,
+        "p_max_method": dz.limit.method,
+        "p_max_accuracy": dz.limit.accuracy,
         "ms_radius": dz.ms_radius,
         "note": dz.note,
     }
@@ -127,10 +127,10 @@ def run_design(args) -> Result:
         f"A_h = {_fmt(dz.A_h)}",
         f"B_h = {_fmt(dz.B_h)}",
         f"p = {dz.p:.6g}   (m = {scenario.m} flows, deadline d*h = {dz.d * dz.h:g})",
-        f"p_max = {dz.p_max:.6g}   ({dz.pmax_result.method})",
+        f"p_max = {dz.p_max:.6g}   ({dz.limit.method})",
         f"margin = p_max - p = {dz.margin:.6g}",
     ]
-    if dz.stabilizable:
+    if dz.dare is not None:
         lines += [f"stabilizable: yes (mean-square radius {dz.ms_radius:.6f})",
                   f"P = {_fmt(dz.P)}", f"K = {_fmt(dz.K)}   (u_k = K xhat_(k+d|k-1))"]
     else:
@@ -155,8 +155,8 @@ def configure_pmax(parser: argparse.ArgumentParser) -> None:
 
 
 def run_pmax(args) -> Result:
-    from controller.discretize import discretize
-    from controller.dropout_limit import p_max
+    from controller.design.dropout_limit import p_max
+    from sdnloop.discretize import discretize
 
     a, b, h, d = _plant(args)
     if args.method == "closed-form" and a.shape[0] != 1:
@@ -181,8 +181,8 @@ def configure_robust(parser: argparse.ArgumentParser) -> None:
 
 
 def run_robust(args) -> Result:
-    from controller.discretize import discretize
-    from controller.robust import robust_check
+    from controller.design.robust import robust_check
+    from sdnloop.discretize import discretize
 
     a, b, h, d = _plant(args)
     k = parse_matrix(args.K, "--K")

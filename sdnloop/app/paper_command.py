@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from sdnloop.cli import Result
+from sdnloop.result import Result
 
 DIGITS = 4  # every printed number in the example and the tables has 4 decimals
 
@@ -68,11 +68,11 @@ class Item:
 def example_items() -> list[Item]:
     import numpy as np
 
-    from controller import sampling_bounds as sb
-    from controller.discretize import discretize
-    from controller.dropout_limit import p_max
-    from controller.riccati import solve_dare
-    from pathsim.distributions import dropout_probability, exponential_flows
+    from controller.design import sampling_bounds as sb
+    from controller.design.dropout_limit import p_max
+    from controller.design.riccati import solve_dare
+    from sdnloop.discretize import discretize
+    from sdnloop.distributions import dropout_probability, exponential_flows
 
     ex, printed = EXAMPLE, EXAMPLE_PRINTED
     A, B, h, d, m = ex["A"], ex["B"], ex["h"], ex["d"], ex["m"]
@@ -114,7 +114,7 @@ def example_items() -> list[Item]:
 
 
 def table_items() -> list[Item]:
-    from controller import sampling_bounds as sb
+    from controller.design import sampling_bounds as sb
 
     items: list[Item] = []
     for A, rbar, hu_p, hl_p in TABLE1:

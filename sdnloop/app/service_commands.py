@@ -16,13 +16,14 @@ import json
 import os
 import sys
 
-from sdnloop.cli import Result
 from sdnloop.errors import InputError
-from sdnloop.lifecycle import serve
 from sdnloop.matrices import parse_vector
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
-from sdnloop.runtime import LiveConfig, StopFlag
+from sdnloop.result import Result
 from sdnloop.scenario import Scenario, load_scenario
+from sdnloop.service.config import LiveConfig
+from sdnloop.service.lifecycle import serve
+from sdnloop.service.stop import StopFlag
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
 from sdnloop.wire import KeyMaterial
 
@@ -191,7 +192,8 @@ def _parse_flows(text: str | None, m: int) -> list[int] | None:
 
 
 def _serve(name: str, args: argparse.Namespace, cfg: LiveConfig, body) -> Result:
-    """Run ``body(life)`` as service ``name`` (:func:`sdnloop.lifecycle.serve`); its summary is the result."""
+    """Run ``body(life)`` as service ``name`` (:func:`sdnloop.service.lifecycle.serve`); its summary is
+    the result."""
     summary = serve(name, SessionOptions.from_args(args), cfg, body)
     return Result(payload=summary, text=_text(summary))
 
@@ -202,7 +204,7 @@ def _text(summary: dict) -> str:
 
 # -- commands --------------------------------------------------------------------------------------
 def run_plant(args: argparse.Namespace) -> Result:
-    from sdnloop.plant_service import run_plant as body
+    from sdnloop.app.plant_service import run_plant as body
 
     cfg = live_config(args)
     cfg.keys = resolve_keys(args, cfg.scenario, "plant")
@@ -252,7 +254,7 @@ def run_actuator(args: argparse.Namespace) -> Result:
 
 
 def run_record(args: argparse.Namespace) -> Result:
-    from sdnloop.recorder import run_record as record
+    from sdnloop.app.recorder import run_record as record
 
     cfg = live_config(args)
     cfg.keys = resolve_keys(args, cfg.scenario, "record")

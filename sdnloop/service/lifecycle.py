@@ -29,17 +29,11 @@ import zenoh
 from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import enter_realtime
-from sdnloop.runtime import (
-    LiveConfig,
-    ServiceLog,
-    StopFlag,
-    StopRequested,
-    Usage,
-    check_not_started,
-    fetch_t0,
-    log_source,
-    startup_budget,
-)
+from sdnloop.service.config import LiveConfig, log_source, startup_budget
+from sdnloop.service.log_stream import ServiceLog
+from sdnloop.service.start import check_not_started, fetch_t0
+from sdnloop.service.stop import StopFlag, StopRequested
+from sdnloop.service.usage import Usage
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import Signer, Verifier, alive_all_key, alive_key, log_context, run_context
 

@@ -1,0 +1,5 @@
+"""The application: the ``sdnloop`` command line, its commands and the services it launches.
+
+The top layer: it may import everything below (:mod:`sdnloop.offline`, the three role packages
+``controller``, ``pathsim``, ``actuator``, and the ground), and nothing imports it.
+"""

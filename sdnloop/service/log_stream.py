@@ -1,0 +1,221 @@
+"""A service's log stream: records numbered per topic, batched, signed and sent to the recorder.
+
+A service never writes files. :class:`ServiceLog` numbers its records per topic (from 0, as
+:class:`sdnloop.log.contract.Sequencer` does) and puts them, each in its envelope, one envelope per
+line, on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the recorder writes them
+into the run's one MCAP file. A service ends with a ``stopped`` event carrying its record counts, so
+the recorder knows when it has everything.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import queue
+import sys
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from sdnloop.clock import WallClock
+from sdnloop.log.contract import TOPIC_EVENT
+from sdnloop.realtime import background_priority
+from sdnloop.service.stop import StopFlag
+from sdnloop.wire import (
+    Signer,
+    log_key,
+    pack_log,
+)
+
+#: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
+#: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
+MAX_BATCH = 1024
+#: Most bytes of records in one log batch (far below sdnloop.wire.MAX_LOG_BYTES).
+BATCH_BYTES = 1 << 20
+#: Most bytes of log batches a service keeps while no recorder listens (about 300 000 records);
+#: they go out, oldest first, when a recorder comes. What does not fit is counted, not kept.
+HOLD_BYTES = 64 << 20
+#: Records the log thread encodes between two offers of the GIL: a batch of a fast loop holds
+#: hundreds, and encoding them in one go would keep the control path's threads waiting.
+YIELD_EVERY = 16
+#: One compact encoder for every envelope (json.dumps with options builds a new one per call).
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+LOG_NICE = 10  # nice value of the log threads and the recorder (0 = the loop's own)
+
+
+class ServiceLog:
+    """One service's log records, numbered and published to the recorder (thread-safe).
+
+    :meth:`emit` only stamps the record's log time and queues it; one worker thread validates,
+    numbers and publishes, one message per ``batch_s`` (``run.log_batch``): every message costs each
+    process on its way a wake-up, which on a busy machine costs far more than the records in it, and
+    a service killed by SIGKILL loses at most its last ``batch_s`` of records. So the control path
+    never waits on logging: a slow recorder makes the BLOCK publisher wait in the worker, not in a
+    deadline loop or a Zenoh callback. :meth:`close` drains the queue.
+    """
+
+    def __init__(self, session: zenoh.Session, loop: str, source: str,
+                 clock: WallClock | None = None, *, batch_s: float, signer: Signer | None = None) -> None:
+        self.loop = loop
+        self.source = source
+        self.signer = signer
+        self.batches = 0  # numbered from 0: the recorder refuses a batch number it has seen
+        self.clock = clock
+        self.batch_s = batch_s
+        self._closing = threading.Event()
+        self._next_seq: dict[str, int] = {}
+        self._emitted: dict[str, int] = {}
+        self.invalid = 0
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._held: collections.deque[bytes] = collections.deque()  # batches no recorder has heard yet
+        self._held_bytes = 0
+        self.dropped_batches = 0  # did not fit in HOLD_BYTES while no recorder listened
+        self._pub = session.declare_publisher(log_key(loop, source),
+                                              congestion_control=zenoh.CongestionControl.BLOCK,
+                                              reliability=zenoh.Reliability.RELIABLE,
+                                              priority=zenoh.Priority.DATA)
+        self._worker = threading.Thread(target=self._run, name=f"log-{source}", daemon=True)
+        self._worker.start()
+
+    def emit(self, topic: str, log_time_ns: int | None = None, **fields: Any) -> None:
+        """Queue the record for ``topic`` with its log time (now unless given)."""
+        t_ns = time.time_ns() if log_time_ns is None else log_time_ns
+        with self._lock:
+            self._emitted[topic] = self._emitted.get(topic, 0) + 1
+            self._queue.put((topic, t_ns, fields))
+
+    def _run(self) -> None:
+        background_priority(LOG_NICE)  # off the control path: the loop's threads go first
+        done = False
+        while not done:
+            batch = [self._queue.get()]
+            while len(batch) < MAX_BATCH:  # whatever else is queued goes in the same message
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            lines = []
+            for i, item in enumerate(batch):
+                if i % YIELD_EVERY == YIELD_EVERY - 1:
+                    time.sleep(0)  # let a waiting callback or deadline thread have the GIL
+                if item is None:
+                    done = True
+                    continue
+                topic, t_ns, fields = item
+                try:
+                    lines.append(self._envelope(topic, t_ns, fields))
+                except (TypeError, ValueError) as exc:  # a bug, not an input error: say so, keep going
+                    self.invalid += 1
+                    print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
+            self._publish(lines)
+            if self._held:
+                self._send(None)  # a recorder may have come: what waited goes out
+            if not done and len(batch) < MAX_BATCH:
+                # Let records gather: one message per batch_s instead of one per record, so this
+                # thread, the recorder and the router wake up rarely; close() cuts the wait short.
+                self._closing.wait(self.batch_s)
+
+    def _publish(self, lines: list[bytes]) -> None:
+        """One signed batch per at most BATCH_BYTES of records."""
+        chunk: list[bytes] = []
+        size = 0
+        for line in [*lines, None]:
+            if line is None or (chunk and size + len(line) > BATCH_BYTES):
+                if chunk:
+                    self._send(pack_log(self.loop, self.batches, b"\n".join(chunk), self.signer))
+                    self.batches += 1
+                chunk, size = [], 0
+            if line is not None:
+                chunk.append(line)
+                size += len(line) + 1
+
+    def _send(self, payload: bytes | None) -> None:
+        """Publish ``payload`` if a recorder listens, after everything held for it; else hold it.
+
+        A put with no subscriber is dropped by Zenoh, reliable or not, so a service started before
+        its recorder, or running while the recorder is restarted, keeps its batches (up to
+        HOLD_BYTES) until one listens. Batches keep their numbers, so the recorder sees them in
+        order. What a recorder that is dying but not yet gone (its session still matched) misses
+        is lost: docs/log-format.md states the bound."""
+        if not self.recorder_listening:
+            if payload is not None:
+                if self._held_bytes + len(payload) <= HOLD_BYTES:
+                    self._held.append(payload)
+                    self._held_bytes += len(payload)
+                else:
+                    self.dropped_batches += 1
+            return
+        while self._held:
+            held = self._held.popleft()
+            self._held_bytes -= len(held)
+            self._pub.put(held)
+        if payload is not None:
+            self._pub.put(payload)
+
+    @property
+    def recorder_listening(self) -> bool:
+        """Whether a recorder subscribes to this stream now."""
+        return self._pub.matching_status.matching
+
+    @property
+    def unsent_batches(self) -> int:
+        """Batches no recorder received: still held at the end, or dropped for want of room."""
+        return len(self._held) + self.dropped_batches
+
+    def _envelope(self, topic: str, t_ns: int, fields: dict[str, Any]) -> bytes:
+        """The record's :class:`~sdnloop.log.contract.LogEnvelope` as JSON, numbered.
+
+        Built with the stdlib JSON encoder rather than the pydantic models (four times faster, and it
+        runs for every record of the run); the recorder validates each envelope against the
+        contract (:func:`~sdnloop.log.contract.decode_envelope`), so a malformed one cannot reach
+        the log. NaN or infinity raises here.
+        """
+        seq = self._next_seq.get(topic, 0)
+        text = _ENCODE({"topic": topic, "log_time_ns": t_ns, "publish_time_ns": t_ns,
+                        "record": {"seq": seq, **fields}})
+        self._next_seq[topic] = seq + 1  # used up only by a record that could be encoded
+        return text.encode("utf-8")
+
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Publish everything queued (at most ``timeout_s``); True if the queue was drained."""
+        self._queue.put(None)
+        self._closing.set()
+        self._worker.join(timeout_s)
+        return not self._worker.is_alive()
+
+    def event(self, kind: str, detail: str | dict = "", t: float | None = None) -> None:
+        if isinstance(detail, dict):
+            detail = json.dumps(detail, sort_keys=True, allow_nan=False, default=float)
+        if t is None:
+            t = self.clock.now() if self.clock is not None else 0.0
+        self.emit(TOPIC_EVENT, kind=kind, detail=f"{self.source}: {detail}" if detail else self.source, t=t)
+
+    def counts(self, topics: list[str]) -> dict[str, int]:
+        """Records emitted so far per topic (what the recorder should end up with)."""
+        with self._lock:
+            return {t: self._emitted.get(t, 0) for t in topics}
+
+    def wait_for_recorder(self, timeout_s: float, stop: StopFlag, others: list | None = None) -> bool:
+        """Wait until a recorder subscribes to this stream (so early records are not lost) and every
+        publisher in ``others`` has a subscriber (the next service of the loop is there); False if
+        ``timeout_s`` passed first, which is recorded as a ``not_connected`` event."""
+        pubs = [self._pub, *(others or [])]
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not stop.is_set():
+            if all(p.matching_status.matching for p in pubs):
+                return True
+            stop.wait(0.01)
+        missing = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
+        if missing and not stop.is_set():
+            self.event("not_connected", {"no_subscriber_yet": missing})
+        return not missing
+
+
+def role_of_source(source: str) -> str:
+    """The service role a log source speaks for: its name up to the first ``-`` (a joining
+    service's ``-<pid>``, :func:`log_source`; pathsim's ``-1-3`` for the flows it serves); the
+    recorder accepts a source's batches only under that role's key."""
+    return source.split("-", 1)[0]
