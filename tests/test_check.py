@@ -224,16 +224,70 @@ def test_recovered_log_is_checked(good_log, tmp_path):
         assert checks[name]["ok"], checks[name]["detail"]
 
 
+def _deadline_rule_by_hand(v, d: int, h: float, q: int, safe_input) -> list[dict]:
+    """The deadline rule read clause by clause, one record at a time, as Section II states it: an
+    independent reading to hold the column-wise check against."""
+    def same(a, b):
+        return len(a) == len(b) and all(abs(x - y) <= 1e-12 * (1.0 + abs(y))
+                                        for x, y in zip(a, b, strict=True))
+
+    def name(topic, r, why):
+        return {"topic": topic, "k": r["k"], "seq": r["seq"], "why": why}
+
+    bad, tol = [], 1e-9 * max(1.0, h)
+    for r in (r for lst in v.arrivals.values() for r in lst):
+        deadline = (r["k"] + d) * h
+        if r["on_time"] != (r["t_arrive"] <= deadline + tol):
+            bad.append(name(TOPIC_ARRIVAL, r, f"on_time={r['on_time']} but t_arrive={r['t_arrive']:.9g} "
+                                              f"and the deadline is {deadline:.9g}"))
+    allowed = [[0.0] * q] + ([list(safe_input)] if safe_input is not None else [])
+    for k, a in sorted(v.applies.items()):
+        deadline = (k + d) * h
+        if abs(a["t_deadline"] - deadline) > tol:
+            bad.append(name(TOPIC_APPLY, a,
+                            f"t_deadline={a['t_deadline']:.9g}, expected (k+d)h = {deadline:.9g}"))
+        on_time = sorted((r for r in v.arrivals.get(k, []) if r["t_arrive"] <= deadline + tol),
+                         key=lambda r: (r["t_arrive"], r["flow"]))
+        if a["applied"]:
+            mine = [r for r in v.arrivals.get(k, []) if r["flow"] == a["flow"]]
+            if not mine:
+                bad.append(name(TOPIC_APPLY, a,
+                                f"applied a copy from flow {a['flow']} that never arrived"))
+            elif mine[0]["t_arrive"] > deadline + tol:
+                bad.append(name(TOPIC_APPLY, a, f"applied the copy from flow {a['flow']} that arrived at "
+                                                f"{mine[0]['t_arrive']:.9g}, after its deadline "
+                                                f"{deadline:.9g}"))
+            elif on_time and mine[0]["t_arrive"] > on_time[0]["t_arrive"] + tol:
+                bad.append(name(TOPIC_APPLY, a, f"applied flow {a['flow']} "
+                                                f"(t={mine[0]['t_arrive']:.9g}), but "
+                                                f"flow {on_time[0]['flow']} arrived first "
+                                                f"(t={on_time[0]['t_arrive']:.9g})"))
+            cmd = v.commands.get(k)
+            if cmd is None:
+                bad.append(name(TOPIC_APPLY, a, "applied a command that was never sent"))
+            elif not same(a["u"], cmd["u"]):
+                bad.append(name(TOPIC_APPLY, a,
+                                f"applied u={a['u']}, but the command of k={k} is u={cmd['u']}"))
+        else:
+            expired = a["t_applied"] > deadline + h + tol
+            if on_time and not expired:
+                bad.append(name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0]['flow']} arrived on time "
+                                                f"(t={on_time[0]['t_arrive']:.9g} <= {deadline:.9g})"))
+            if not any(same(a["u"], w) for w in allowed):
+                bad.append(name(TOPIC_APPLY, a, f"dropout applied u={a['u']}, expected zeros"))
+    return bad
+
+
 def test_the_deadline_screen_names_exactly_what_the_full_rule_names(good_log):
-    """The vectorised screen of the deadline rule skips only records every clause clears: on a log
-    with many kinds of tampering, the check names the same records with and without it."""
+    """The column-wise deadline rule names exactly the records a clause-by-clause reading names: on
+    a log with many kinds of tampering, with and without a safe input."""
     import random
 
     from sdnloop.offline.check import arrange, check_deadline_rule
 
     run = read_run(good_log)
     setup = design_loop(run.scenario())
-    view = arrange(run, rows=True)
+    view = arrange(run)
     rng = random.Random(3)
     for k in rng.sample(sorted(view.applies), 60):
         a = dict(view.applies[k])
@@ -254,9 +308,12 @@ def test_the_deadline_screen_names_exactly_what_the_full_rule_names(good_log):
                             else dict(r, t_arrive=r["t_arrive"] + 3.0) for r in view.arrivals[k]]
     for safe in (None, [0.5]):
         fast = check_deadline_rule(view, setup.d, setup.h, 1, safe)
-        full = check_deadline_rule(view, setup.d, setup.h, 1, safe, screen=False)
+        full = _deadline_rule_by_hand(view, setup.d, setup.h, 1, safe)
         assert not fast.ok and len(fast.records) > 50
-        assert fast.records == full.records and fast.detail == full.detail
+        first = full[0]
+        assert fast.records == full and fast.detail == (
+            f"{len(full)} violation(s); first: "
+            f"{first['topic']} k={first['k']} seq={first['seq']}: {first['why']}")
 
 
 @pytest.mark.timeout(60)

@@ -160,7 +160,10 @@ def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
         assert ap.t_applied >= ap.t_deadline
         on_time = sorted((a for a in arrivals.get(k, []) if a.t_arrive <= ap.t_deadline),
                          key=lambda a: a.t_arrive)
-        if on_time:
+        # decided after the plant's next sample (an actuator a busy host held up): a dropout
+        # whatever arrived, since the plant has integrated zero already (actuator/deadline.py)
+        expired = ap.t_applied > ap.t_deadline + h
+        if on_time and not expired:
             assert ap.applied and ap.flow == on_time[0].flow
             assert ap.u == commands[k].u
         else:
@@ -278,7 +281,7 @@ def test_a_child_that_dies_fails_the_demo_naming_it(tmp_path):
 
 
 def test_summary_text_of_the_stable_run_names_every_figure(stable_run):
-    from sdnloop.app.demo import summary_text
+    from sdnloop.app.demo_report import summary_text
 
     _, summary, _ = stable_run
     text = summary_text(summary)

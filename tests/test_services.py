@@ -154,7 +154,7 @@ def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on():
     code, summary, err = finish(proc)
     assert code == 0 and summary["signal"] == signal.SIGINT and summary["samples"] > 0, err
     assert "Current thread" in err and "plant_service.py" in err, err[-2000:]  # the main loop's frame
-    assert 'Thread 0x' in err and "runtime.py" in err  # the log worker's, waiting for records
+    assert 'Thread 0x' in err and "log_stream.py" in err  # the log worker's, waiting for records
 
 
 def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
@@ -374,7 +374,8 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
             query.reply(query.key_expr, old_answer)  # the plant's own signature, for another query
 
         fakes = outsider.declare_queryable(start_key("loop1"), fake_start)
-        plant, pport = start("plant", *common, "--start-delay", "4", "--connect", f"tcp/127.0.0.1:{rport}")
+        # t0 8 s after the plant starts: the controller must start, ask for t0 and be ready by then
+        plant, pport = start("plant", *common, "--start-delay", "8", "--connect", f"tcp/127.0.0.1:{rport}")
         procs.append(plant)
         wait_listening(plant, pport)
         ctl, cport = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}",
@@ -502,7 +503,7 @@ def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scen
 def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_path):
     """SIGKILL the decision-maker mid-run: the actuator applies zero at every deadline meanwhile;
     a controller restarted with --join (t0 from the plant's start key) brings the loop back."""
-    from sdnloop.app.demo import Launcher
+    from sdnloop.app.launcher import Launcher
 
     out = tmp_path / "rejoin.mcap"
     steps, ts = 700, 0.01

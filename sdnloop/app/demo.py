@@ -300,7 +300,7 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
 
     applies = run.records(TOPIC_APPLY)
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
-    att = attribute(arrange(run, rows=True), setup.d, setup.h, len(setup.dists))
+    att = attribute(arrange(run), setup.d, setup.h, len(setup.dists))
     n = len(applies)
     drops = sum(1 for a in applies if not a.applied)
     n_net = att.attributed_decisions

@@ -109,10 +109,10 @@ def since_every_stream_began(v: LogView, h: float) -> LogView:
                    shaped={f: {k: r for k, r in recs.items() if k >= k0} for f, recs in v.shaped.items()})
 
 
-def _first_by_k(topic: str, records, dup: list) -> dict[int, Any]:
-    out: dict[int, Any] = {}
+def _first_by_k(topic: str, records: list[dict[str, Any]], dup: list) -> dict[int, dict[str, Any]]:
+    out: dict[int, dict[str, Any]] = {}
     for r in records:
-        k = r["k"] if isinstance(r, dict) else r.k
+        k = r["k"]
         if k in out:
             dup.append(_name(topic, r, f"a second record for k={k}"))
         else:
@@ -120,34 +120,31 @@ def _first_by_k(topic: str, records, dup: list) -> dict[int, Any]:
     return out
 
 
-def _rows(tl, rows: bool) -> list[Any]:
-    """A topic's records as validated dicts (``rows``; no model built) or as contract models."""
-    if not rows:
-        return tl.records
+def _rows(tl) -> list[dict[str, Any]]:
+    """A topic's records as the reader's validated dicts (no model is built: the checks read columns)."""
     if tl.rows and not isinstance(tl.rows[0], dict):
         return [r.model_dump() for r in tl.rows]
     return tl.rows
 
 
-def arrange(run, rows: bool = False) -> LogView:
-    """The run's records by key: models, or with ``rows=True`` the reader's validated dicts (faster:
-    ``check`` reads them with ``r["k"]``; no model is built)."""
+def arrange(run) -> LogView:
+    """The run's records by key, as validated dicts (first record per key; duplicates named)."""
     dup: list[dict[str, Any]] = []
-    states = _first_by_k(TOPIC_STATE, _rows(run.topic(TOPIC_STATE), rows), dup)
-    commands = _first_by_k(TOPIC_COMMAND, _rows(run.topic(TOPIC_COMMAND), rows), dup)
-    shaped = {flow: _first_by_k(tl.topic, _rows(tl, rows), dup) for flow, tl in run.flows().items()}
-    applies = _first_by_k(TOPIC_APPLY, _rows(run.topic(TOPIC_APPLY), rows), dup)
-    arrivals: dict[int, list[Any]] = defaultdict(list)
+    states = _first_by_k(TOPIC_STATE, _rows(run.topic(TOPIC_STATE)), dup)
+    commands = _first_by_k(TOPIC_COMMAND, _rows(run.topic(TOPIC_COMMAND)), dup)
+    shaped = {flow: _first_by_k(tl.topic, _rows(tl), dup) for flow, tl in run.flows().items()}
+    applies = _first_by_k(TOPIC_APPLY, _rows(run.topic(TOPIC_APPLY)), dup)
+    arrivals: dict[int, list[dict[str, Any]]] = defaultdict(list)
     seen: set[tuple[int, int]] = set()
-    for r in _rows(run.topic(TOPIC_ARRIVAL), rows):
-        key = (r['k'], r['flow']) if rows else (r.k, r.flow)
+    for r in _rows(run.topic(TOPIC_ARRIVAL)):
+        key = (r["k"], r["flow"])
         if key in seen:
             dup.append(_name(TOPIC_ARRIVAL, r, f"a second arrival of (k={key[0]}, flow={key[1]})"))
             continue
         seen.add(key)
         arrivals[key[0]].append(r)
     for lst in arrivals.values():
-        lst.sort(key=(lambda r: (r['t_arrive'], r['flow'])) if rows else (lambda r: (r.t_arrive, r.flow)))
+        lst.sort(key=lambda r: (r["t_arrive"], r["flow"]))
     return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
 
 
@@ -170,124 +167,95 @@ def _same_vector(a, b, tol: float = 1e-12) -> bool:
     return len(a) == len(b) and all(abs(x - y) <= tol * (1.0 + abs(y)) for x, y in zip(a, b, strict=True))
 
 
-def _matrix(rows: list, width: int) -> np.ndarray | None:
-    """Equal-length vectors as an (n, width) float array; None if they are not (the slow path decides)."""
+def _rows_equal(a: list, b: list) -> np.ndarray:
+    """Row by row, :func:`_same_vector` of ``a[i]`` and ``b[i]``: as arrays when every vector has
+    one length, one pair at a time otherwise (a forged record may carry any length)."""
     try:
-        out = np.array(rows, dtype=float)
+        x, y = np.array(a, dtype=float), np.array(b, dtype=float)
     except (ValueError, TypeError):
-        return None
-    return out if out.shape == (len(rows), width) else None
+        x = y = None
+    if x is not None and y is not None and x.ndim == 2 and x.shape == y.shape:
+        return np.all(np.abs(x - y) <= 1e-12 * (1.0 + np.abs(y)), axis=1)
+    return np.array([_same_vector(u, w) for u, w in zip(a, b, strict=True)], dtype=bool)
 
 
-def _close(a: np.ndarray, b: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-    """Rows of ``a`` equal to ``b`` as :func:`_same_vector` has it."""
-    return np.all(np.abs(a - b) <= tol * (1.0 + np.abs(b)), axis=1)
+def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Check:
+    """The deadline rule (Section II): the actuator applies at ``(k+d)h`` the first copy of ``u_k``
+    that arrived by then, else zero (or the configured safe input).
 
-
-def _deadline_suspects(v: LogView, d: int, h: float, q: int, safe_input, tol: float) -> tuple[list, list]:
-    """The arrivals and decisions that may break the deadline rule, in the order the rule visits them.
-
-    A vectorised screen: whatever it passes keeps every clause of :func:`check_deadline_rule`
-    (the same float operations on the same numbers), the rest goes through the clauses one by one.
+    Each clause is evaluated once over the columns of the log; a record is explained only when a
+    clause fails for it. ``tol`` absorbs the rounding of ``(k+d)h``.
     """
-    arrivals = [r for lst in v.arrivals.values() for r in lst]
-    applies = sorted(v.applies.items())
-    ks = [k for k, _ in applies]
-    if max(ks + [r["k"] for r in arrivals], default=0) >= 2**52:  # beyond exact float k: no shortcut
-        return arrivals, applies
-    ak = np.array([r["k"] for r in arrivals], dtype=float)
-    at = np.array([r["t_arrive"] for r in arrivals], dtype=float)
-    on_time = np.array([r["on_time"] for r in arrivals], dtype=bool)
-    late_flag = on_time != (at <= (ak + d) * h + tol)
-    sus_arrivals = [arrivals[i] for i in np.nonzero(late_flag)[0]]
-    if not applies:
-        return sus_arrivals, []
-    recs = [a for _, a in applies]
-    pk = np.array(ks, dtype=float)
-    deadline = (pk + d) * h
-    ok = np.abs(np.array([a["t_deadline"] for a in recs], dtype=float) - deadline) <= tol
-    applied = np.array([a["applied"] for a in recs], dtype=bool)
-    flow = np.array([a["flow"] if a["flow"] is not None else -1 for a in recs], dtype=float)
-    # per decision: its earliest on-time arrival, and the arrival from the flow it applied
-    pos = np.searchsorted(pk, ak)
-    hit = (pos < len(pk)) & (pk[np.minimum(pos, len(pk) - 1)] == ak) if len(ak) else np.zeros(0, bool)
-    pos_hit, at_hit, fl_hit = pos[hit], at[hit], np.array([r["flow"] for r in arrivals], dtype=float)[hit]
-    earliest = np.full(len(pk), np.inf)
-    ontime_hit = at_hit <= deadline[pos_hit] + tol
-    np.minimum.at(earliest, pos_hit[ontime_hit], at_hit[ontime_hit])
-    mine = np.full(len(pk), np.nan)
-    own = fl_hit == flow[pos_hit]
-    mine[pos_hit[own]] = at_hit[own]
-    U = _matrix([a["u"] for a in recs], q)
-    if U is None:
-        return sus_arrivals, applies
-    cmds = [v.commands.get(k) for k in ks]
-    has_cmd = np.array([c is not None for c in cmds], dtype=bool)
-    C = _matrix([c["u"] if c is not None else [0.0] * q for c in cmds], q)
-    if C is None:
-        return sus_arrivals, applies
-    good_applied = (~np.isnan(mine) & (mine <= deadline + tol) & ~(mine > earliest + tol)
-                    & has_cmd & _close(U, C))
-    dropout_u = _close(U, np.zeros(q))
-    if safe_input is not None:
-        safe = _matrix([safe_input], q)
-        if safe is not None:
-            dropout_u |= _close(U, safe)
-    good_dropout = np.isinf(earliest) & dropout_u
-    ok &= np.where(applied, good_applied, good_dropout)
-    return sus_arrivals, [applies[i] for i in np.nonzero(~ok)[0]]
-
-
-def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input, screen: bool = True) -> Check:
-    """The deadline rule, clause by clause, on the records a vectorised screen does not clear
-    (``screen=False``: on every record; the result is the same)."""
-    bad: list[dict[str, Any]] = []
     tol = 1e-9 * max(1.0, h)
-    if screen:
-        sus_arrivals, sus_applies = _deadline_suspects(v, d, h, q, safe_input, tol)
-    else:
-        sus_arrivals = [r for lst in v.arrivals.values() for r in lst]
-        sus_applies = sorted(v.applies.items())
-    for r in sus_arrivals:
-        deadline = (r["k"] + d) * h
-        if r['on_time'] != (r['t_arrive'] <= deadline + tol):
-            bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r['on_time']} but t_arrive={r['t_arrive']:.9g} "
-                                               f"and the deadline is {deadline:.9g}"))
-    zeros = [0.0] * q
-    allowed_dropout_u = [zeros] + ([list(safe_input)] if safe_input is not None else [])
-    for k, a in sus_applies:
-        deadline = (k + d) * h
-        if abs(a['t_deadline'] - deadline) > tol:
-            bad.append(_name(TOPIC_APPLY, a,
-                             f"t_deadline={a['t_deadline']:.9g}, expected (k+d)h = {deadline:.9g}"))
-        on_time = [r for r in v.arrivals.get(k, []) if r['t_arrive'] <= deadline + tol]
-        if a['applied']:
-            mine = [r for r in v.arrivals.get(k, []) if r['flow'] == a['flow']]
-            if not mine:
-                bad.append(_name(TOPIC_APPLY, a, f"applied a copy from flow {a['flow']} that never arrived"))
-            elif mine[0]['t_arrive'] > deadline + tol:
-                bad.append(_name(TOPIC_APPLY, a,
-                                 f"applied the copy from flow {a['flow']} that arrived at "
-                                 f"{mine[0]['t_arrive']:.9g}, after its deadline {deadline:.9g}"))
-            elif on_time and mine[0]['t_arrive'] > on_time[0]['t_arrive'] + tol:
-                bad.append(_name(TOPIC_APPLY, a,
-                                 f"applied flow {a['flow']} (t={mine[0]['t_arrive']:.9g}), but flow "
-                                 f"{on_time[0]['flow']} arrived first (t={on_time[0]['t_arrive']:.9g})"))
-            cmd = v.commands.get(k)
-            if cmd is None:
-                bad.append(_name(TOPIC_APPLY, a, "applied a command that was never sent"))
-            elif not _same_vector(a['u'], cmd['u']):
-                bad.append(_name(TOPIC_APPLY, a,
-                                 f"applied u={a['u']}, but the command of k={k} is u={cmd['u']}"))
-        else:
-            expired = a['t_applied'] > deadline + h + tol  # decided after the plant moved on: no input
-            if on_time and not expired:
-                bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {on_time[0]['flow']} arrived on time "
-                                                 f"(t={on_time[0]['t_arrive']:.9g} <= {deadline:.9g})"))
-            if not any(_same_vector(a['u'], w) for w in allowed_dropout_u):
-                bad.append(_name(TOPIC_APPLY, a, f"dropout applied u={a['u']}, expected zeros"))
+    bad: list[dict[str, Any]] = []
+    # -- arrivals: the on_time flag is "arrived by (k+d)h"
+    arrivals = [r for lst in v.arrivals.values() for r in lst]
+    a_deadline = np.array([(r["k"] + d) * h for r in arrivals], dtype=float)
+    a_t = np.array([r["t_arrive"] for r in arrivals], dtype=float)
+    a_flag = np.array([r["on_time"] for r in arrivals], dtype=bool)
+    for i in np.nonzero(a_flag != (a_t <= a_deadline + tol))[0]:
+        r = arrivals[i]
+        bad.append(_name(TOPIC_ARRIVAL, r, f"on_time={r['on_time']} but t_arrive={r['t_arrive']:.9g} "
+                                           f"and the deadline is {a_deadline[i]:.9g}"))
+    # -- decisions, in k order: per decision its earliest on-time arrival and its own flow's copy
+    applies = sorted(v.applies.items())
+    recs = [a for _, a in applies]
+    row_of = {k: i for i, (k, _) in enumerate(applies)}
+    deadline = np.array([(k + d) * h for k, _ in applies], dtype=float)
+    earliest = np.full(len(recs), np.inf)
+    mine = np.full(len(recs), np.nan)
+    for r, t in zip(arrivals, a_t, strict=True):
+        i = row_of.get(r["k"])
+        if i is None:
+            continue
+        if t <= deadline[i] + tol and t < earliest[i]:
+            earliest[i] = t
+        if r["flow"] == recs[i]["flow"] and np.isnan(mine[i]):
+            mine[i] = t
+    applied = np.array([a["applied"] for a in recs], dtype=bool)
+    wrong_deadline = np.abs(np.array([a["t_deadline"] for a in recs], dtype=float) - deadline) > tol
+    cmds = [v.commands.get(k) for k, _ in applies]
+    unsent = np.array([c is None for c in cmds], dtype=bool)
+    u = [a["u"] for a in recs]
+    sent_u = [c["u"] if c is not None else own for c, own in zip(cmds, u, strict=True)]
+    wrong_u = ~unsent & ~_rows_equal(u, sent_u)
+    never_arrived = applied & np.isnan(mine)
+    after_deadline = applied & ~never_arrived & (mine > deadline + tol)
+    not_first = applied & ~never_arrived & ~after_deadline & (mine > earliest + tol)
+    expired = np.array([a["t_applied"] for a in recs], dtype=float) > deadline + h + tol
+    dropped_on_time = ~applied & np.isfinite(earliest) & ~expired
+    allowed = _rows_equal(u, [[0.0] * q] * len(u))
+    if safe_input is not None:
+        allowed |= _rows_equal(u, [list(safe_input)] * len(u))
+    wrong_dropout_u = ~applied & ~allowed
+    failing = (wrong_deadline | never_arrived | after_deadline | not_first | (applied & (unsent | wrong_u))
+               | dropped_on_time | wrong_dropout_u)
+    for i in np.nonzero(failing)[0]:
+        (k, a), dl = applies[i], deadline[i]
+        first = min((r for r in v.arrivals.get(k, []) if r["t_arrive"] <= dl + tol),
+                    key=lambda r: (r["t_arrive"], r["flow"]), default=None)
+        if wrong_deadline[i]:
+            bad.append(_name(TOPIC_APPLY, a, f"t_deadline={a['t_deadline']:.9g}, expected (k+d)h = {dl:.9g}"))
+        if never_arrived[i]:
+            bad.append(_name(TOPIC_APPLY, a, f"applied a copy from flow {a['flow']} that never arrived"))
+        elif after_deadline[i]:
+            bad.append(_name(TOPIC_APPLY, a, f"applied the copy from flow {a['flow']} that arrived at "
+                                             f"{mine[i]:.9g}, after its deadline {dl:.9g}"))
+        elif not_first[i] and first is not None:
+            bad.append(_name(TOPIC_APPLY, a, f"applied flow {a['flow']} (t={mine[i]:.9g}), but flow "
+                                             f"{first['flow']} arrived first (t={first['t_arrive']:.9g})"))
+        if applied[i] and unsent[i]:
+            bad.append(_name(TOPIC_APPLY, a, "applied a command that was never sent"))
+        elif applied[i] and wrong_u[i]:
+            bad.append(_name(TOPIC_APPLY, a, f"applied u={a['u']}, but the command of k={k} is "
+                                             f"u={cmds[i]['u']}"))
+        if dropped_on_time[i] and first is not None:
+            bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {first['flow']} arrived on time "
+                                             f"(t={first['t_arrive']:.9g} <= {dl:.9g})"))
+        if wrong_dropout_u[i]:
+            bad.append(_name(TOPIC_APPLY, a, f"dropout applied u={a['u']}, expected zeros"))
     n = len(v.applies)
-    dropouts = sum(1 for a in v.applies.values() if not a['applied'])
+    dropouts = int((~applied).sum())
     if bad:
         detail = f"{len(bad)} violation(s); first: {_fmt_record(bad[0])}"
     else:
@@ -310,18 +278,15 @@ def applied_inputs(v: LogView, d: int, q: int) -> dict[int, np.ndarray]:
         if k < d or a is None or (k - d) in late:
             out[k] = np.zeros(q)
         else:
-            out[k] = np.asarray(a["u"] if isinstance(a, dict) else a.u, dtype=float)
+            out[k] = np.asarray(a["u"], dtype=float)
     return out
 
 
 def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Check:
     n_states = len(v.states)
     q = B_h.shape[1]
-    late, zeros = missing_applies(v), [0.0] * q
-
-    def held(k: int) -> list[float]:  # as applied_inputs, without an array per step
-        a = v.applies.get(k - d)
-        return zeros if k < d or a is None or (k - d) in late else a["u"]
+    zeros = [0.0] * q
+    held = applied_inputs(v, d, q)
     # steps whose decision record exists (a missing one is for completeness to report)
     pairs = [k for k in sorted(v.states) if k + 1 in v.states and (k < d or (k - d) in v.applies)]
     # Noise-free: the record's JSON floats are exact, so only rounding remains. With noise
@@ -333,8 +298,8 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
         ks = np.array(pairs)
         X = np.array([v.states[k]['x'] for k in pairs], dtype=float)
         X1 = np.array([v.states[k + 1]['x'] for k in pairs], dtype=float)
-        V = np.array([held(k) for k in pairs], dtype=float)
-        V_prev = np.array([held(k - 1) if k - 1 in v.states else zeros for k in pairs], dtype=float)
+        V = np.array([held[k] for k in pairs], dtype=float)
+        V_prev = np.array([held[k - 1] if k - 1 in v.states else zeros for k in pairs], dtype=float)
         pred = X @ A_h.T + V @ B_h.T
         # rounding in A_h x + B_h v is relative to the size of its terms
         scale = (np.abs(X) @ np.abs(A_h).T + np.abs(V) @ np.abs(B_h).T).max(axis=1) + 1e-300
@@ -725,7 +690,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     except (ValueError, TypeError):
         radius = None
     joined = bool(opts.get("join"))
-    v = arrange(run, rows=True)
+    v = arrange(run)
     if joined:
         v = since_every_stream_began(v, setup.h)
     att = attribute(v, setup.d, setup.h, scenario.m)

@@ -62,7 +62,7 @@ def recorded_noise(run, setup) -> np.ndarray:
         if k not in view.states or k + 1 not in view.states:
             raise LogError(f"{run.path}: /plant/state k={k if k not in view.states else k + 1} is missing; "
                            "cannot recover the process noise")
-        x, x_next = np.asarray(view.states[k].x), np.asarray(view.states[k + 1].x)
+        x, x_next = np.asarray(view.states[k]["x"]), np.asarray(view.states[k + 1]["x"])
         out.append(x_next - setup.A_h @ x - setup.B_h @ inputs[k])
     return np.array(out)
 
