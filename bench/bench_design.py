@@ -34,8 +34,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m bench.bench_design")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
-    from controller.design.dropout_limit import p_max
     from controller.design.loop_design import design
+    from controller.design.pmax import p_max
     from controller.design.riccati import solve_dare
     from sdnloop.discretize import discretize
     from sdnloop.distributions import parse_delay

@@ -31,7 +31,7 @@ LOOP = "flooded"
 
 
 def one_run(tmp: Path, name: str, *, steps: int, scale: float, flood: bool) -> dict[str, Any]:
-    from sdnloop.app.demo import ORDER, Launcher
+    from sdnloop.app.launcher import ORDER, Launcher
 
     out = tmp / f"{name}.mcap"
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(scale),

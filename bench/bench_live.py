@@ -185,7 +185,7 @@ def finite_or_none(obj):
 
 def zenoh_one_way(n: int = 500) -> dict:
     """Half the round trip of a put -> echo -> put between two Python processes on loopback."""
-    from sdnloop.app.demo import free_port
+    from sdnloop.session import free_port
 
     port = free_port()
     echo = subprocess.Popen([sys.executable, "-c", PING, "echo", str(port), "0"], stdin=subprocess.PIPE,

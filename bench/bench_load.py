@@ -32,7 +32,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -42,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from sdnloop.session import free_port, is_listening
 from sdnloop.wire import new_keys
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,21 +65,13 @@ loop = "{loop}"
 CLIENT_CONFIG = '{ mode: "client", scouting: { multicast: { enabled: false } } }\n'
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float) -> None:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if proc.poll() is not None:
             raise RuntimeError(f"process exited with {proc.returncode} before listening on {port}")
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
+        if is_listening(port):
+            return
         time.sleep(0.05)
     raise RuntimeError(f"nothing listened on {port} within {timeout_s} s")
 

@@ -178,7 +178,7 @@ def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
 def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: bool = True) -> dict:
     """One run of :mod:`bench.chain_floor` (the loop's five processes and traffic, no rules; with or
     without the log records): the CPU seconds of all five and the copies the actuator received."""
-    from sdnloop.app.demo import free_port
+    from sdnloop.session import free_port
 
     t0 = time.time() + 3.0  # time for the five to start and connect
     ports: list[int] = []
@@ -267,7 +267,7 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
     the whole loop, each as a long run minus a short one; per round the ratios, then their medians.
     One pair alone moves by a factor of two on this VM, hence rounds and medians; interleaving
     keeps a slow spell of the host from landing on one of the three only."""
-    from sdnloop.app.demo import free_port
+    from sdnloop.session import free_port
 
     rounds = []
     for _ in range(pairs):

@@ -41,6 +41,7 @@ import numpy as np
 from scipy import special
 
 from sdnloop.errors import InputError
+from sdnloop.matrices import parse_number
 
 ArrayLike = float | Sequence[float] | np.ndarray
 
@@ -441,12 +442,7 @@ def parse_delay(spec: str, base_dir: str | Path | None = None) -> DelayDistribut
 
     def number(name: str, check: Callable[[float], bool], need: str) -> float:
         text = raw[name]
-        try:
-            value = float(text)
-        except ValueError:
-            raise InputError(f"{where}: {name}: expected a number, got {text[:40]!r}") from None
-        if not math.isfinite(value):
-            raise InputError(f"{where}: {name}: expected a finite number, got {text[:40]!r}")
+        value = parse_number(text, f"{where}: {name}")
         if not check(value):
             raise InputError(f"{where}: {name}: expected {need}, got {text[:40]}")
         return value

@@ -1,4 +1,4 @@
-"""Matrix arguments as users write them, and shape checks with one message form.
+"""Numbers and matrix arguments as users write them, and shape checks with one message form.
 
 Accepted: a bare number ``0.25`` (a 1x1 matrix), JSON nested lists ``[[1,0],[0,2]]`` (a flat list
 is a column when ``vector=True``, otherwise a single row), or rows separated by ``;`` with entries by
@@ -8,11 +8,25 @@ spaces or commas: ``"1 0; 0 2"``.
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
 
 from sdnloop.errors import InputError
+
+
+def parse_number(text: Any, name: str) -> float:
+    """A finite number from user input (a flag's text, a spec's value), or :class:`InputError`
+    naming ``name`` and what was given (its first 40 characters)."""
+    shown = text[:40] if isinstance(text, str) else text
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a number, got {shown!r}") from None
+    if not math.isfinite(value):
+        raise InputError(f"{name}: expected a finite number, got {shown!r}")
+    return value
 
 
 def parse_matrix(value: Any, name: str) -> np.ndarray:

@@ -36,6 +36,7 @@ from sdnloop.errors import InputError
 from sdnloop.matrices import check_positive_definite, check_shape, parse_matrix, parse_vector
 from sdnloop.realtime import DEFAULT_PRIORITY as DEFAULT_RT_PRIORITY
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
+from sdnloop.wire.keys import LOOP_ID_PATTERN
 
 #: Default run.hop_allowance: about the median latency of one Python Zenoh hop on loopback under
 #: SCHED_FIFO measured here (61 / 113 / 179 us at p1 / p50 / p90 under three busy loops).
@@ -71,7 +72,7 @@ class RunSettings(BaseModel):
     steps: int = Field(200, ge=1)
     time_scale: float = Field(0.01, gt=0, description="wall seconds per model second")
     seed: int = Field(1, ge=0, description="seeds the delay draws and the plant noise")
-    loop: str = Field("loop1", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    loop: str = Field("loop1", pattern=LOOP_ID_PATTERN)
     process_noise: float = Field(0.0, ge=0, description="std of the plant's process noise per sample")
     start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")
     spin: float = Field(SPIN_S, ge=0, le=0.01, description=(
@@ -269,3 +270,37 @@ def format_validation_error(exc: ValidationError, what: str) -> str:
             msg = msg[len(loc) + 2:]
         parts.append(f"{loc}: {msg}" if loc else msg)
     return f"{what}: " + "; ".join(parts)
+
+
+def scenario_toml(sc: Scenario) -> str:
+    """A scenario as TOML (numbers, lists, strings; [run] and [[flows]] tables): what
+    :func:`load_scenario` reads back as the same scenario."""
+
+    def val(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(float(v)) if isinstance(v, float) else str(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+    raw = sc.model_dump(mode="json")
+
+    def is_tables(v) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    # plain keys first (TOML puts every key after a [table] header into that table)
+    lines = [f"{k} = {val(v)}" for k, v in raw.items()
+             if v is not None and not isinstance(v, dict) and not is_tables(v)]
+    for k, v in raw.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items() if vv is not None]
+        elif is_tables(v):
+            for item in v:
+                lines.append(f"[[{k}]]")
+                lines += [f"{kk} = {val(vv)}" for kk, vv in item.items() if vv is not None]
+    return "\n".join(lines) + "\n"

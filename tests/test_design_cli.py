@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.design.dropout_limit import p_max_scalar
+from controller.design.pmax import p_max_scalar
 from controller.design.riccati import solve_dare
 from sdnloop.discretize import discretize
 

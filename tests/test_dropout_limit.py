@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq, minimize_scalar
 
-from controller.design.dropout_limit import p_max, p_max_decoupled, p_max_scalar
+from controller.design.pmax import p_max, p_max_decoupled, p_max_scalar
 from controller.design.riccati import NotStabilizable, solve_dare
 from sdnloop.discretize import discretize
 
@@ -91,13 +91,13 @@ def test_riccati_agrees_on_either_side_of_p_max(A, B):
 ])
 def test_newton_boundary_and_plain_bisection_agree(A, B, h, d):
     """The fast path (Newton on T_p(X) = X, both ends certified) against Riccati bisection."""
-    from controller.design import dropout_limit
+    from controller.design.pmax import limit
 
     a_h, b_h = discretize(A, B, h)
     fast = p_max(a_h, b_h, d)
     assert fast.method == "boundary-newton" and fast.upper_certified
     assert fast.certificate_radius < 1
-    slow = dropout_limit._bisect(a_h, b_h, d, fast.unstable_modes, 1e-6, newton=False)
+    slow = limit.bisect(a_h, b_h, d, fast.unstable_modes, 1e-6, newton=False)
     assert abs(fast.p_max - slow.p_max) < 2e-6
     assert slow.lower <= fast.upper and fast.lower <= slow.upper
 
@@ -167,7 +167,7 @@ def _assert_certificate(test, a_h, b_h, p, d, near_gains=()):
     ([[0.2, 1.0, 0.0], [0.0, 0.1, 1.0], [0.3, 0.0, -0.4]], [[0.0], [0.0], [1.0]], 0.3, 3),
 ])
 def test_certified_test_agrees_with_p_max_either_side(A, B, h, d):
-    from controller.design.dropout_limit import certified_test
+    from controller.design.pmax import certified_test
 
     a_h, b_h = discretize(A, B, h)
     res = p_max(a_h, b_h, d)
@@ -184,7 +184,7 @@ def test_certified_test_agrees_with_p_max_either_side(A, B, h, d):
 def test_certified_test_small_and_large_h_against_theorem_4(h, d):
     """Small h (A_h close to I, p and p_max within 1e-6 of 1) and large h (p_max far below 1e-10):
     the verdict at the dropout rate of two exp(0.2) flows matches Theorem 4 for the modes 0.25, 0.1."""
-    from controller.design.dropout_limit import certified_test
+    from controller.design.pmax import certified_test
 
     a_h, b_h = _similar_decoupled([0.25, 0.1], h)
     p = float(np.exp(-0.4 * d * h))
@@ -197,7 +197,7 @@ def test_certified_test_small_and_large_h_against_theorem_4(h, d):
 def test_certified_test_hint_from_a_nearby_plant():
     """A hint only starts the search: from the neighbour's hint the verdict and its certificate stand,
     also when the neighbour was on the other side of the boundary."""
-    from controller.design.dropout_limit import certified_test
+    from controller.design.pmax import certified_test
 
     A, B, d = [[0.3, 1.0], [0.0, 0.2]], [[0.0], [1.0]], 2
     flows_p = lambda h: float(np.exp(-1.0 * d * h))  # noqa: E731 - two exp(0.5) flows

@@ -137,7 +137,7 @@ def test_point_scenario_round_trips_through_toml():
     """--live hands each point to `sdnloop demo` as a TOML file: it must read back as the same scenario."""
     import tomllib
 
-    from sdnloop.offline.sweep import scenario_toml
+    from sdnloop.scenario import scenario_toml
 
     sc = apply_point(scenario_from_dict({**PAPER, "run": {"process_noise": 0.1, "loop": "a-b"}}),
                      {"rbar": 0.7, "h": 0.3, "flow1.rate": 0.2})

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import LinAlgError
 
-from controller.design.riccati import NotStabilizable, _check, _sym, generalized_lyapunov
+from controller.design.riccati import NotStabilizable, check_loop_inputs, generalized_lyapunov, symmetric_part
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ class AugmentedSolution:
 
 def augmented_system(A_h, B_h, p: float, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(F, G, F_1)`` of the augmented state ``z_k = [x_k, u_{k-d}, ..., u_{k-1}]``."""
-    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    a, b, p, d, _, _ = check_loop_inputs(A_h, B_h, p, d)
     n, q = b.shape
     big = n + d * q
     f = np.zeros((big, big))
@@ -58,7 +58,7 @@ def augmented_system(A_h, B_h, p: float, d: int) -> tuple[np.ndarray, np.ndarray
 def solve_augmented(A_h, B_h, Q, R, p: float, d: int, max_iter: int = 200000,
                     tol: float = 1e-13) -> AugmentedSolution:
     """Solve the augmented generalized Riccati equation; raise :class:`NotStabilizable` if it diverges."""
-    a, b, p, d, qm, rm = _check(A_h, B_h, p, d, Q, R)
+    a, b, p, d, qm, rm = check_loop_inputs(A_h, B_h, p, d, Q, R)
     n = a.shape[0]
     f, g, f1 = augmented_system(a, b, p, d)
     c = p * (1.0 - p)
@@ -69,7 +69,7 @@ def solve_augmented(A_h, B_h, Q, R, p: float, d: int, max_iter: int = 200000,
         return -np.linalg.solve(rm + g.T @ x @ g, g.T @ x @ f)
 
     def ricc(x):
-        return _sym(qz + f.T @ x @ f + c * (f1.T @ x @ f1) - f.T @ x @ g @ -gain(x))
+        return symmetric_part(qz + f.T @ x @ f + c * (f1.T @ x @ f1) - f.T @ x @ g @ -gain(x))
 
     x = np.zeros_like(f)
     it = 0

@@ -14,7 +14,7 @@ How each point is decided (all through the design core, never re-derived here):
 * A_h Schur stable: stabilizable for every p (``p_max`` says "trivial-stable");
 * scalar plant: ``p_max`` closed form (Theorem 1);
 * decoupled plant (diagonal A and B): Theorem 4, the minimum of the scalar closed forms;
-* otherwise: the design core's certified test (``controller.design.dropout_limit.certified_test``) on the
+* otherwise: the design core's certified test (``controller.design.pmax.certified_test``) on the
   unstable part at ``p = p(dh)`` (a gain with mean-square radius < 1, or a Collatz-Wielandt proof
   that no gain has one). Because the stabilizable dropout rates form an interval ``[0, p_max)``,
   this is exactly the sign of ``p_max - p``, at one test instead of a whole bisection on p. What one
@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-import controller.design.dropout_limit as dropout_limit
-from controller.design.dropout_limit import p_max, p_max_decoupled
+from controller.design import pmax
+from controller.design.pmax import p_max, p_max_decoupled
 from sdnloop.discretize import discretize
 from sdnloop.distributions import DelayDistribution, dropout_probability
 from sdnloop.errors import InputError
@@ -96,7 +96,7 @@ class MarginEvaluator:
         self.evaluations = 0
         self.methods: set[str] = set()
         self.undecided: list[tuple[int, float]] = []  # (d, h) the certified test could not decide
-        self._hints: dict[int, dropout_limit.TestHint] = {}  # d -> what the last test at this d found
+        self._hints: dict[int, pmax.TestHint] = {}  # d -> what the last test at this d found
 
     def verdict(self, h: float, d: int) -> Verdict:
         self.evaluations += 1
@@ -122,7 +122,7 @@ class MarginEvaluator:
         # None = undecided (p within rounding of p_max, or budgets exhausted): "p < p_max" is not
         # established, so the point counts as not stabilizable. The boundary found at the last h for this
         # d starts the next test's Newton (neighbouring h have nearby boundary eigenvectors).
-        test = dropout_limit.certified_test(a_h, b_h, p, d, hint=self._hints.get(d))
+        test = pmax.certified_test(a_h, b_h, p, d, hint=self._hints.get(d))
         if test.hint is not None:
             self._hints[d] = test.hint
         if test.method == "trivial-stable":

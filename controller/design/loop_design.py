@@ -1,7 +1,7 @@
 """One designed loop: ``A_h, B_h``, ``p``, ``p_max`` and the gain ``K``, for every command and service.
 
 Paper: eq. (3) (exact sampling, :func:`sdnloop.discretize.discretize`), ``p = prod_i (1 - F_i(d h))``
-(Theorem 1's proof), Lemma 2 / Theorems 1 and 4 (``p_max``, :mod:`controller.design.dropout_limit`)
+(Theorem 1's proof), Lemma 2 / Theorems 1 and 4 (``p_max``, :mod:`controller.design.pmax`)
 and Lemma 1 (the DARE and the gain on the predicted state ``xhat_{k+d|k-1}``). The loop is
 stabilizable iff ``p < p_max``. Two overrides make "what if" questions possible: another gain
 ``K``, or the dropout rate ``design_p`` that the gain and the predictor's ``(1 - p)`` are designed
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.design.dropout_limit import PmaxResult, p_max
+from controller.design.pmax import PmaxResult, p_max
 from controller.design.riccati import DareSolution, NotStabilizable, solve_dare
 from controller.design.second_moment import mean_square_radius
 from sdnloop.discretize import discretize

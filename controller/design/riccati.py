@@ -73,7 +73,9 @@ class DareSolution:
 # --------------------------------------------------------------------------- inputs
 
 
-def _check(A_h, B_h, p: float, d: int, Q=None, R=None):
+def check_loop_inputs(A_h, B_h, p: float, d: int, Q=None, R=None):
+    """``(A_h, B_h, p, d, Q, R)`` as float arrays and numbers, or :class:`InputError` naming the bad
+    one (shapes, finiteness, ``p`` in [0, 1], ``d >= 1``); ``Q``, ``R`` default to identities."""
     a = np.asarray(A_h, dtype=float)
     b = np.asarray(B_h, dtype=float)
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
@@ -102,7 +104,7 @@ def predictor_map(A_h, B_h, p: float, d: int) -> np.ndarray:
 
     ``M = [A^d, (1-p) A^{d-1} B, (1-p) A^{d-2} B, ..., (1-p) B]`` (Lemma 1's predictor).
     """
-    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    a, b, p, d, _, _ = check_loop_inputs(A_h, B_h, p, d)
     n, q = b.shape
     m = np.zeros((n, n + d * q))
     m[:, :n] = np.linalg.matrix_power(a, d)
@@ -121,20 +123,21 @@ def _delayed_input_matrix(a: np.ndarray, b: np.ndarray, d: int) -> np.ndarray:
 
 def innovation_weight(A_h, B_h, Q, R, p: float, d: int, paper_printed: bool = False) -> np.ndarray:
     """``R + p(1-p) sum_{i=0}^{d-1} B'(A')^i Q A^i B`` (upper limit ``d`` if ``paper_printed``)."""
-    a, b, p, d, qm, rm = _check(A_h, B_h, p, d, Q, R)
+    a, b, p, d, qm, rm = check_loop_inputs(A_h, B_h, p, d, Q, R)
     terms = d + 1 if paper_printed else d
     acc = np.zeros_like(rm)
     power_b = b.copy()
     for _ in range(terms):
         acc += power_b.T @ qm @ power_b
         power_b = a @ power_b
-    return _sym(rm + p * (1.0 - p) * acc)
+    return symmetric_part(rm + p * (1.0 - p) * acc)
 
 
 # --------------------------------------------------------------------------- Lyapunov pieces
 
 
-def _sym(x: np.ndarray) -> np.ndarray:
+def symmetric_part(x: np.ndarray) -> np.ndarray:
+    """``(X + X') / 2``: keeps iterates symmetric against rounding."""
     return 0.5 * (x + x.T)
 
 
@@ -168,7 +171,7 @@ class _Stein:
         y, scale, info = self.trsyl(self.r, self.r, f, tranb="T")
         if info < 0:
             raise LinAlgError(f"trsyl failed (info={info})")
-        return _sym(self.u @ (y * scale) @ self.u.T)
+        return symmetric_part(self.u @ (y * scale) @ self.u.T)
 
 
 # up to this n the n^2 x n^2 Kronecker solve is cheaper than r(r+1)/2 + 1 Stein solves
@@ -196,7 +199,7 @@ def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: n
         raise LinAlgError("mean closed loop is not Schur stable")
     if dense:
         op = np.eye(n * n) - kron_self(acl.T) - weight * kron_self(noise.T)
-        return _sym(np.linalg.solve(op, np.asarray(c, dtype=float).ravel()).reshape(n, n))
+        return symmetric_part(np.linalg.solve(op, np.asarray(c, dtype=float).ravel()).reshape(n, n))
     stein = _Stein(acl)
     x0 = stein(c)
     if weight == 0.0 or not np.any(noise):
@@ -224,10 +227,11 @@ def generalized_lyapunov(acl: np.ndarray, noise: np.ndarray, weight: float, c: n
     rhs = np.array([w0[a, b] for a, b in pairs])
     coeffs = np.linalg.solve(np.eye(len(pairs)) - weight * t, rhs)
     x = x0 + weight * sum(cf * z for cf, z in zip(coeffs, basis_solutions, strict=True))
-    return _sym(x)
+    return symmetric_part(x)
 
 
-def _closed_loop(a, b, k, p, d):
+def closed_loop(a, b, k, p, d):
+    """The predictor loop's mean and noise matrices for gain ``k``: ``(A + (1-p) B K, A^d B K)``."""
     acl = a + (1.0 - p) * b @ k
     noise = _delayed_input_matrix(a, b, d) @ k
     return acl, noise
@@ -239,11 +243,11 @@ def solve_dle(A_h, B_h, K, p: float, d: int, Q=None) -> np.ndarray:
     Returns ``P``; raises :class:`NotStabilizable` unless the solution is positive definite, i.e.
     unless ``K`` stabilizes the loop in the mean square.
     """
-    a, b, p, d, qm, _ = _check(A_h, B_h, p, d, Q)
+    a, b, p, d, qm, _ = check_loop_inputs(A_h, B_h, p, d, Q)
     k = np.atleast_2d(np.asarray(K, dtype=float))
     if k.shape != (b.shape[1], a.shape[0]):
         raise InputError(f"K: expected a {b.shape[1]} x {a.shape[0]} matrix, got shape {k.shape}")
-    acl, noise = _closed_loop(a, b, k, p, d)
+    acl, noise = closed_loop(a, b, k, p, d)
     try:
         x = generalized_lyapunov(acl, noise, p * (1.0 - p), qm,
                                  factors=(_delayed_input_matrix(a, b, d), k))
@@ -256,11 +260,11 @@ def solve_dle(A_h, B_h, K, p: float, d: int, Q=None) -> np.ndarray:
 
 def ms_operator(A_h, B_h, K, p: float, d: int):
     """The pair ``(Acl, A^d B K)`` of the mean-square operator ``X -> Acl'X Acl + c N'X N``."""
-    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    a, b, p, d, _, _ = check_loop_inputs(A_h, B_h, p, d)
     k = np.atleast_2d(np.asarray(K, dtype=float))
     if k.shape != (b.shape[1], a.shape[0]):
         raise InputError(f"K: expected a {b.shape[1]} x {a.shape[0]} matrix, got shape {k.shape}")
-    return _closed_loop(a, b, k, p, d)
+    return closed_loop(a, b, k, p, d)
 
 
 def ms_radius(A_h, B_h, K, p: float, d: int) -> float:
@@ -271,10 +275,11 @@ def ms_radius(A_h, B_h, K, p: float, d: int) -> float:
     """
     acl, noise = ms_operator(A_h, B_h, K, p, d)
     c = float(p) * (1.0 - float(p))
-    return _operator_radius(acl, noise, c)
+    return operator_radius(acl, noise, c)
 
 
-def _operator_radius(acl: np.ndarray, noise: np.ndarray, c: float) -> float:
+def operator_radius(acl: np.ndarray, noise: np.ndarray, c: float) -> float:
+    """Spectral radius of ``X -> Acl' X Acl + c N' X N`` (dense for n <= 20, Arnoldi above)."""
     n = acl.shape[0]
     if n <= 20:
         # vec(A' X A) = kron(A', A') vec(X) for row-major vec
@@ -315,8 +320,9 @@ def _power_radius(acl, noise, c, iters: int = 20000, tol: float = 1e-13) -> floa
 # --------------------------------------------------------------------------- the DARE
 
 
-class _Dare:
-    """The pieces of Lemma 1's Riccati map for fixed (A_h, B_h, Q, R, p, d)."""
+class RiccatiMap:
+    """The pieces of Lemma 1's Riccati map for fixed (A_h, B_h, Q, R, p, d): ``phi_l``, the gain of a
+    cost matrix, one Riccati step, the cost of a gain. Shared by the DARE solver and ``p_max``."""
 
     def __init__(self, a, b, qm, rm, p, d, paper_printed):
         self.a, self.b, self.q, self.p, self.d = a, b, qm, p, d
@@ -328,7 +334,7 @@ class _Dare:
         b, bd, p = self.b, self.bd, self.p
         phi = (1 - p) ** 2 * (b.T @ x @ b) + self.c * (bd.T @ x @ bd) + self.rbar
         ell = (1 - p) * (b.T @ x @ self.a)
-        return _sym(phi), ell
+        return symmetric_part(phi), ell
 
     def gain(self, x):
         phi, ell = self.phi_l(x)
@@ -336,7 +342,7 @@ class _Dare:
 
     def riccati(self, x):
         phi, ell = self.phi_l(x)
-        return _sym(self.a.T @ x @ self.a + self.q - ell.T @ np.linalg.solve(phi, ell))
+        return symmetric_part(self.a.T @ x @ self.a + self.q - ell.T @ np.linalg.solve(phi, ell))
 
     def homogeneous_lower_bound(self, x):
         """Largest ``lam`` with ``T(X) >= lam X``, ``T(X) = min_K [Acl'X Acl + c (A^dBK)'X(A^dBK)]``
@@ -345,8 +351,8 @@ class _Dare:
         b, bd, p = self.b, self.bd, self.p
         phi = (1 - p) ** 2 * (b.T @ x @ b) + self.c * (bd.T @ x @ bd)
         k = -np.linalg.lstsq(phi, (1 - p) * (b.T @ x @ self.a), rcond=None)[0]
-        acl, noise = _closed_loop(self.a, b, k, p, self.d)
-        y = _sym(acl.T @ x @ acl + self.c * (noise.T @ x @ noise))
+        acl, noise = closed_loop(self.a, b, k, p, self.d)
+        y = symmetric_part(acl.T @ x @ acl + self.c * (noise.T @ x @ noise))
         try:
             return float(eigh(y, x, eigvals_only=True)[0])
         except LinAlgError:
@@ -354,7 +360,7 @@ class _Dare:
 
     def evaluate(self, k):
         """Cost matrix of gain k: ``X = Q + K'Rbar K + Acl'X Acl + c (A^dBK)'X(A^dBK)``."""
-        acl, noise = _closed_loop(self.a, self.b, k, self.p, self.d)
+        acl, noise = closed_loop(self.a, self.b, k, self.p, self.d)
         x = generalized_lyapunov(acl, noise, self.c, self.q + k.T @ self.rbar @ k, factors=(self.bd, k))
         if not np.all(np.isfinite(x)) or np.linalg.eigvalsh(x).min() <= 0:
             raise LinAlgError("gain does not stabilize in the mean square")
@@ -369,15 +375,15 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
     ``max_iter`` steps (the loop cannot be stabilized at this ``p``), or if the final checks fail.
     ``warm_start``: a P known to lie below the solution (e.g. the solution at a smaller ``p``).
     """
-    a, b, p, d, qm, rm = _check(A_h, B_h, p, d, Q, R)
-    dare = _Dare(a, b, qm, rm, p, d, paper_printed)
+    a, b, p, d, qm, rm = check_loop_inputs(A_h, B_h, p, d, Q, R)
+    dare = RiccatiMap(a, b, qm, rm, p, d, paper_printed)
     x = np.zeros_like(a) if warm_start is None else np.array(warm_start, dtype=float)
     scale = 1.0 + np.linalg.norm(qm) + np.linalg.norm(rm)
     next_try, iters, newton = 8, 0, 0
     solution, method = None, "value-iteration+newton-kleinman"
     if warm_start is not None:
         try:  # the gain of a nearby solution often still stabilizes: Newton from it directly
-            solution, newton = _newton(dare, dare.gain(x), tol)
+            solution, newton = newton_kleinman(dare, dare.gain(x), tol)
             method = "warm-start+newton-kleinman"
         except (LinAlgError, ValueError):
             solution = None
@@ -409,7 +415,7 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
         if iters >= next_try or settled:
             next_try = 2 * iters
             try:
-                solution, newton = _newton(dare, dare.gain(x), tol)
+                solution, newton = newton_kleinman(dare, dare.gain(x), tol)
                 break
             except LinAlgError:
                 continue  # this iterate's gain is not yet stabilizing: keep iterating
@@ -421,8 +427,8 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
     k = dare.gain(x)
     phi, ell = dare.phi_l(x)
     residual = float(np.linalg.norm(x - dare.riccati(x)) / max(1.0, np.linalg.norm(x)))
-    acl, noise = _closed_loop(a, b, k, p, d)
-    rho = _operator_radius(acl, noise, dare.c)
+    acl, noise = closed_loop(a, b, k, p, d)
+    rho = operator_radius(acl, noise, dare.c)
     if residual > 1e-8 or np.linalg.eigvalsh(x).min() <= 0 or not rho < 1.0:
         raise NotStabilizable(
             f"Riccati solution failed its checks (residual {residual:.2e}, mean-square radius {rho:.6f})")
@@ -431,7 +437,7 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
                         method=method)
 
 
-def _from_standard_dare(dare: _Dare, tol: float):
+def _from_standard_dare(dare: RiccatiMap, tol: float):
     """Newton-Kleinman started from a standard DARE's gain (noise weight frozen at a P); often
     stabilizing at once. Returns ``(None, 0, method)`` when it is not, so value iteration takes over."""
     from scipy.linalg import solve_discrete_are
@@ -442,18 +448,19 @@ def _from_standard_dare(dare: _Dare, tol: float):
     x = np.zeros_like(dare.a)
     for _ in range(3):
         try:
-            weight = _sym(dare.rbar + dare.c * (dare.bd.T @ x @ dare.bd))
-            x = _sym(solve_discrete_are(dare.a, (1.0 - dare.p) * dare.b, dare.q, weight))
+            weight = symmetric_part(dare.rbar + dare.c * (dare.bd.T @ x @ dare.bd))
+            x = symmetric_part(solve_discrete_are(dare.a, (1.0 - dare.p) * dare.b, dare.q, weight))
             if not np.all(np.isfinite(x)):
                 break
-            solution, steps = _newton(dare, dare.gain(x), tol)
+            solution, steps = newton_kleinman(dare, dare.gain(x), tol)
             return solution, steps, "standard-dare-start+newton-kleinman"
         except (LinAlgError, ValueError):
             continue
     return None, 0, method
 
 
-def _newton(dare: _Dare, k: np.ndarray, tol: float, max_steps: int = 60) -> tuple[np.ndarray, int]:
+def newton_kleinman(dare: RiccatiMap, k: np.ndarray, tol: float,
+                    max_steps: int = 60) -> tuple[np.ndarray, int]:
     """Newton-Kleinman from a mean-square stabilizing gain; raises LinAlgError if k is not one.
 
     Stops when the step is below ``tol`` (relative), or one step after the Riccati residual is: near

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.design.riccati import _check, ms_radius
+from controller.design.riccati import check_loop_inputs, ms_radius
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ class RobustResult:
 
 def lyapunov_operator(A_h, B_h, K, p: float, d: int, X) -> np.ndarray:
     """``L_K(p, X)`` exactly as eq. (op01a)."""
-    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    a, b, p, d, _, _ = check_loop_inputs(A_h, B_h, p, d)
     k = np.atleast_2d(np.asarray(K, dtype=float))
     acl = a + (1 - p) * b @ k
     nmat = np.linalg.matrix_power(a, d) @ b @ k
@@ -58,7 +58,7 @@ def lyapunov_operator(A_h, B_h, K, p: float, d: int, X) -> np.ndarray:
 
 def lyapunov_operator_rewritten(A_h, B_h, K, p: float, d: int, X) -> np.ndarray:
     """The Appendix's rewritten form of ``L_K(p, X)`` (proof of necessity of Theorem 3)."""
-    a, b, p, d, _, _ = _check(A_h, B_h, p, d)
+    a, b, p, d, _, _ = check_loop_inputs(A_h, B_h, p, d)
     k = np.atleast_2d(np.asarray(K, dtype=float))
     a0 = a + b @ k
     nmat = np.linalg.matrix_power(a, d) @ b @ k
@@ -127,7 +127,7 @@ def exact_p_fail(A_h, B_h, K, d: int, max_n: int = 12) -> tuple[float | None, di
     (positive map), so where it first reaches 1 the matrix ``I - L(p)`` is singular: if the radius at
     p = 0 is < 1, ``p_fail`` is the smallest real root in [0, 1]. Solved by a companion linearisation
     (generalized eigenvalues of size 2 n^2); ``n <= max_n`` only."""
-    a, b, _, d, _, _ = _check(A_h, B_h, 0.0, d)
+    a, b, _, d, _, _ = check_loop_inputs(A_h, B_h, 0.0, d)
     k = np.atleast_2d(np.asarray(K, dtype=float))
     n = a.shape[0]
     if n > max_n:
@@ -209,7 +209,7 @@ def sos_certificate(A_h, B_h, K, p_hat: float, d: int, max_degree: int = 4) -> d
         import cvxpy as cp
     except ImportError:
         return {"verdict": "unavailable", "reason": "cvxpy is not installed (pip install 'sdnloop[sos]')"}
-    a, b, _, d, _, _ = _check(A_h, B_h, 0.0, d)
+    a, b, _, d, _, _ = check_loop_inputs(A_h, B_h, 0.0, d)
     k = np.atleast_2d(np.asarray(K, dtype=float))
     n = a.shape[0]
     a0 = a + b @ k
@@ -279,7 +279,7 @@ def _verify(a, b, k, d, coeffs, p_hat, points: int = 2001) -> tuple[bool, float]
 
 def robust_check(A_h, B_h, K, p_hat: float, d: int, use_sos: bool = True) -> RobustResult:
     """Theorem 3's test for a given gain: SOS/LMI certificate and the radius sweep."""
-    _check(A_h, B_h, p_hat, d)
+    check_loop_inputs(A_h, B_h, p_hat, d)
     p_fail, info = sweep_p_fail(A_h, B_h, K, d)
     sweep_ok = p_fail is None or p_fail > p_hat
     methods = {"sweep": {"verdict": "certified" if sweep_ok else "not certified", "p_fail": p_fail, **info}}

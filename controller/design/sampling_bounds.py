@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.design.dropout_limit import p_max_scalar
+from controller.design.pmax import p_max_scalar
 from sdnloop.errors import InputError
 
 # Tolerance of every root: a few ulps relative, far below the 4 printed digits.

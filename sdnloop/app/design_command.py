@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from sdnloop.errors import InputError
-from sdnloop.matrices import as_lists, check_shape, parse_matrix
+from sdnloop.matrices import as_lists, check_shape, parse_matrix, parse_number
 from sdnloop.result import Result
 
 
@@ -25,18 +25,8 @@ def _plant_flags(parser: argparse.ArgumentParser, required: bool) -> None:
     parser.add_argument("--d", metavar="D", help="application time d*h: integer d >= 1", required=required)
 
 
-def _number(text: str | None, name: str) -> float:
-    try:
-        value = float(text)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise InputError(f"{name}: expected a finite number, got {text!r}")
-    return value
-
-
 def _period(text: str | None) -> float:
-    h = _number(text, "--h")
+    h = parse_number(text, "--h")
     if h <= 0:
         raise InputError(f"--h: expected a sampling period > 0, got {text}")
     return h
@@ -155,7 +145,7 @@ def configure_pmax(parser: argparse.ArgumentParser) -> None:
 
 
 def run_pmax(args) -> Result:
-    from controller.design.dropout_limit import p_max
+    from controller.design.pmax import p_max
     from sdnloop.discretize import discretize
 
     a, b, h, d = _plant(args)
@@ -187,7 +177,7 @@ def run_robust(args) -> Result:
     a, b, h, d = _plant(args)
     k = parse_matrix(args.K, "--K")
     check_shape(k, "--K", rows=b.shape[1], cols=a.shape[0])
-    p_hat = _number(args.p_hat, "--p-hat")
+    p_hat = parse_number(args.p_hat, "--p-hat")
     if not 0.0 <= p_hat <= 1.0:
         raise InputError(f"--p-hat: expected a dropout rate in [0, 1], got {args.p_hat}")
     a_h, b_h = discretize(a, b, h)

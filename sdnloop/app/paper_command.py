@@ -69,7 +69,7 @@ def example_items() -> list[Item]:
     import numpy as np
 
     from controller.design import sampling_bounds as sb
-    from controller.design.dropout_limit import p_max
+    from controller.design.pmax import p_max
     from controller.design.riccati import solve_dare
     from sdnloop.discretize import discretize
     from sdnloop.distributions import dropout_probability, exponential_flows

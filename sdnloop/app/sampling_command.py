@@ -12,7 +12,7 @@ import math
 
 from controller.design import sampling_bounds as sb
 from sdnloop.errors import InputError
-from sdnloop.matrices import check_shape, parse_matrix
+from sdnloop.matrices import check_shape, parse_matrix, parse_number
 from sdnloop.result import Result
 
 
@@ -21,15 +21,7 @@ def _finite_or_none(x: float | None) -> float | None:
 
 
 def _float_arg(value: str | None, name: str) -> float | None:
-    if value is None:
-        return None
-    try:
-        x = float(value)
-    except ValueError:
-        raise InputError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise InputError(f"{name}: expected a finite number, got {value!r}")
-    return x
+    return None if value is None else parse_number(value, name)
 
 
 # ---------------------------------------------------------------------------------------- bounds

@@ -17,16 +17,18 @@ expression (no ``/``, ``*``, ``$``, ``?``, ``#``).
 
 from __future__ import annotations
 
+import re
+
 from sdnloop.errors import InputError
 
 #: Loop ids: safe inside a key expression.
 LOOP_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+_LOOP_ID = re.compile(LOOP_ID_PATTERN)
 
 
 def check_loop(loop: str, what: str = "loop") -> str:
     """``loop`` if it is a valid loop id (or source name), else :class:`InputError` naming ``what``."""
-    if not isinstance(loop, str) or not loop or len(loop) > 64 or not all(
-            c.isascii() and (c.isalnum() or c in "_-") for c in loop):
+    if not isinstance(loop, str) or _LOOP_ID.fullmatch(loop) is None:
         raise InputError(f"{what}: expected 1-64 letters, digits, '_' or '-', got {loop!r}")
     return loop
 

@@ -1,0 +1,87 @@
+"""What a demo run shows: its dropouts against ``p`` (apart from software's), the stability verdict,
+the final state, the apply-time error, read from the run's log as ``check`` reads it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: The confidence of the dropout-rate interval the demo reports.
+CONFIDENCE = 0.999
+
+
+def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
+    """Dropouts vs theory (the network's apart from software's), the stability verdict, the final
+    state, from a run log. The dropout rate is judged as ``check`` judges it
+    (:func:`sdnloop.offline.check.attribute`)."""
+    from sdnloop.log.contract import TOPIC_APPLY, TOPIC_REJECT, TOPIC_STATE
+    from sdnloop.offline.check import arrange, attribute, clopper_pearson
+
+    applies = run.records(TOPIC_APPLY)
+    states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
+    att = attribute(arrange(run), setup.d, setup.h, len(setup.dists))
+    n = len(applies)
+    drops = sum(1 for a in applies if not a.applied)
+    n_net = att.attributed_decisions
+    lo, hi = clopper_pearson(att.network_dropouts, n_net, confidence) if n_net else (0.0, 1.0)
+    radius = setup.loop_radius()
+    scale = run.meta.time_scale if run.meta else 1.0
+    err = np.array([abs(a.t_applied - a.t_deadline) for a in applies]) * scale
+    sq = np.array([float(np.dot(s.x, s.x)) for s in states])
+    return {
+        "steps": n, "dropouts": drops, "dropout_rate": drops / n if n else float("nan"),
+        "network_dropouts": att.network_dropouts, "software_dropouts": len(att.software_dropouts),
+        "software_saves": len(att.software_saves), "software_early": att.software_early,
+        "unattributed_decisions": att.unattributed,
+        "network_dropout_rate": att.network_dropouts / n_net if n_net else float("nan"),
+        "software_late": len(att.software_late), "due_by_draw": att.due,
+        "software_late_by_stage": dict(att.stages),
+        "p_theory": setup.p, "p_interval": [lo, hi], "confidence": confidence,
+        "dropouts_consistent": bool(lo <= setup.p <= hi),
+        "p_max": setup.p_max, "stabilizable": bool(setup.p < setup.p_max),
+        "gain": np.asarray(setup.K).tolist(), "gain_source": setup.gain_source, "p_model": setup.p_model,
+        "ms_radius": radius, "ms_stable": bool(radius < 1.0),
+        "samples": len(states), "x_final": list(states[-1].x) if states else None,
+        "x_sq_final": float(sq[-1]) if sq.size else None,
+        "rejections": len(run.records(TOPIC_REJECT)),
+        "apply_error_wall_us": {"median": float(np.median(err) * 1e6) if n else None,
+                                "p99": float(np.percentile(err, 99) * 1e6) if n else None},
+        "log_complete": bool(run.complete),
+        "seq_gaps": {k: v["missing"] for k, v in run.seq_gaps().items() if v["missing"]},
+    }
+
+
+def summary_text(s: dict) -> str:
+    lo, hi = s["p_interval"]
+    verdict = ("stabilizable (p < p_max)" if s["stabilizable"] else "NOT stabilizable (p >= p_max)")
+    ms = "mean-square stable" if s["ms_stable"] else "mean-square UNSTABLE"
+    lines = [
+        f"sdnloop demo: {s['steps']} steps of {s['scenario']}",
+        (f"  dropouts      {s['dropouts']}/{s['steps']}: {s['network_dropouts']} by the network "
+         f"= {s['network_dropout_rate']:.4f}; " if s["steps"] else "  dropouts      none decided; ")
+        + f"theory p = {s['p_theory']:.4f}, "
+        f"{s['confidence']:.1%} interval [{lo:.4f}, {hi:.4f}] "
+        f"({'consistent' if s['dropouts_consistent'] else 'INCONSISTENT'})",
+        f"  software      {s['software_dropouts']} dropouts; {s['software_late']} of {s['due_by_draw']} "
+        "copies due by their draw arrived late"
+        + (" (" + ", ".join(f"{n} {st}" for st, n in s["software_late_by_stage"].items()) + ")"
+           if s["software_late_by_stage"] else "")
+        + (f"; {s['software_early']} not due arrived early, {s['software_saves']} network dropouts applied"
+           if s["software_early"] else "")
+        + (f"; {s['unattributed_decisions']} decisions unattributed" if s["unattributed_decisions"] else ""),
+        f"  theory        p_max = {s['p_max']:.4f}: {verdict}; gain {s['gain']} ({s['gain_source']}): "
+        f"{ms}, radius {s['ms_radius']:.4f}",
+        f"  final state   x_{s['samples'] - 1} = {s['x_final']}",
+        "  apply error   " + (f"median {s['apply_error_wall_us']['median']:.0f} us, "
+                               f"p99 {s['apply_error_wall_us']['p99']:.0f} us (wall)"
+                               if s["steps"] else "no deadline reached"),
+        f"  rejections    {s['rejections']}; log {s['log']}"
+        + ("" if s["log_complete"] else " (incomplete)")
+        + (f"; sequence gaps {s['seq_gaps']}" if s["seq_gaps"] else ""),
+    ]
+    if s.get("png"):
+        lines.append(f"  figure        {s['png']}")
+    if s.get("interrupted"):
+        lines.append("  interrupted   (Ctrl-C): the log holds the run up to the stop")
+    return "\n".join(lines)
+
+

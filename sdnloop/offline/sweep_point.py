@@ -1,0 +1,235 @@
+"""One grid point of ``sdnloop sweep``, judged three ways: theory, the exact radius, a measurement.
+
+- theory: Lemma 2 / Theorem 1, stabilizable iff ``p = prod_i (1 - F_i(dh)) < p_max``;
+- exact: the mean-square radius of the closed loop with the gain actually used
+  (:mod:`controller.design.second_moment`), < 1 iff ``E|x_k|^2 -> 0``;
+- measured: a Monte Carlo of the loop (:mod:`sdnloop.offline.montecarlo`) or the live loop over
+  Zenoh (one ``sdnloop demo`` child per point, judged from its log by ``check``).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sdnloop.offline.sweep_grid import apply_point
+from sdnloop.scenario import Scenario, scenario_toml
+
+MAX_AUGMENTED = 16  # largest augmented state n + d q for the exact radius (an N^2 x N^2 eigenproblem)
+
+
+
+@dataclass
+class BaseGain:
+    K: np.ndarray | None
+    p_model: float
+
+
+# --------------------------------------------------------------------------- one point
+
+
+def _exp_rbar(sc: Scenario) -> float | None:
+    """Total rate when every flow is exponential without loss (H5), else None."""
+    total = 0.0
+    for dist in sc.distributions():
+        if not dist.spec.startswith("exp:") or dist.loss > 0:
+            return None
+        total += float(dist.rate)
+    return total
+
+
+def auto_d(sc: Scenario, d_max: int = 200) -> tuple[int, str]:
+    """The application time closest to Theorem 1's "there exists d" at this point.
+
+    Stabilizable at some d: the d with the widest margin ``p_max - p`` (scalar exponential loops:
+    ``controller.design.sampling_bounds.best_d``, a proven-finite search). Otherwise the d with the largest
+    ratio ``p_max / p`` (the least unstabilizable), so the measurement is as fair as it can be.
+    """
+    from controller.design.pmax import p_max
+    from sdnloop.discretize import discretize
+    from sdnloop.distributions import dropout_probability
+
+    rbar = _exp_rbar(sc)
+    scalar_exp = sc.n == 1 and sc.q == 1 and rbar is not None
+    if scalar_exp:
+        from controller.design.sampling_bounds import best_d
+
+        best = best_d(float(sc.A[0][0]), rbar, sc.h)
+        if best.d is not None:
+            return best.d, "best_d (widest margin)"
+    arr = sc.arrays()
+    A_h, B_h = discretize(arr["A"], arr["B"], sc.h)
+    if scalar_exp and A_h[0, 0] > 1:
+        # log p = -rbar d h exactly (no 1 - F rounding); log p_max = -log(a^{2d} (a^2 - 1) + 1) from
+        # Theorem 1's closed form, in the log domain so that large d cannot overflow
+        a = float(A_h[0, 0])
+        ds = np.arange(1, d_max + 1)
+        log_pmax = -np.logaddexp(0.0, 2 * ds * math.log(a) + math.log(a * a - 1))
+        scores = log_pmax + rbar * ds * sc.h
+        return int(np.argmax(scores)) + 1, "not stabilizable: largest p_max/p"
+    margins, ratios = [], []
+    for d in range(1, d_max + 1):
+        pm = p_max(A_h, B_h, d).p_max
+        p = float(dropout_probability(sc.distributions(), d * sc.h))
+        if p < 1e-12:  # 1 - F(t) has no digits left here: stop before trusting noise
+            break
+        margins.append(pm - p)
+        ratios.append(math.log(pm) - math.log(p))
+        if d > 8 and max(margins) > 0 and margins[-1] < max(margins) - 0.5:
+            break
+    if not margins:
+        return 1, "no d with a measurable dropout rate"
+    if max(margins) > 0:
+        return int(np.argmax(margins)) + 1, f"widest margin over d = 1..{len(margins)}"
+    return int(np.argmax(ratios)) + 1, f"not stabilizable: largest p_max/p over d = 1..{len(ratios)}"
+
+
+def edge_gain(setup, Q, R) -> tuple[np.ndarray | None, float]:
+    """Where no gain exists: Lemma 1's gain just inside the edge, at ``p = 0.999 p_max``.
+
+    As ``p -> p_max`` this gain tends to the one with the smallest mean-square radius, so if even it
+    diverges at the point's ``p``, no gain of the family would do better.
+    """
+    from controller.design.loop_design import gain_at
+
+    for frac in (0.999, 0.99, 0.9):
+        p_edge = frac * setup.p_max
+        K = gain_at(setup.A_h, setup.B_h, Q, R, p_edge, setup.d)
+        if K is not None:
+            return K, p_edge
+    return None, setup.p
+
+
+def measured_verdict(ms: np.ndarray) -> str:
+    """From the Monte Carlo mean of |x_k|^2 over the second half: stable, unstable or inconclusive.
+
+    The Theil-Sen slope of ``log ms_k`` with its 99 % interval: below zero is stable, above unstable.
+    A trend rather than a band comparison because |x_k|^2 is heavy tailed: the normal band of the
+    mean is wide and lopsided at late k (see docs/paper-notes.md), while the trend stays clear.
+    """
+    from scipy import stats
+
+    half = ms[ms.size // 2:]
+    if not np.isfinite(half[-1]):
+        return "unstable"  # overflowed
+    ok = np.isfinite(half) & (half > 0)
+    if ok.sum() < 5:
+        return "inconclusive"
+    _, _, lo, hi = stats.theilslopes(np.log(half[ok]), np.arange(half.size)[ok], alpha=0.99)
+    if hi < 0:
+        return "stable"
+    if lo > 0:
+        return "unstable"
+    return "inconclusive"
+
+
+def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, args, index: int,
+                   want_curve: bool = False) -> dict:
+    from controller.design.loop_design import design_loop
+    from controller.design.second_moment import mean_square
+    from sdnloop.offline.montecarlo import simulate_batch
+
+    sc = apply_point(base, point)
+    d_note = ""
+    if point.get("d") == "auto":
+        d, d_note = auto_d(sc)
+        sc = sc.model_copy(update={"d": d})
+    setup = design_loop(sc)
+    row: dict[str, Any] = {**{f"param_{k}": v for k, v in point.items()}, "h": sc.h, "d": setup.d, "m": sc.m,
+                           "A": sc.A[0][0] if sc.n == 1 else None, "rbar": _exp_rbar(sc),
+                           "p": setup.p, "p_max": setup.p_max,
+                           "theory": "stabilizable" if setup.stabilizable else "not stabilizable"}
+    if args.gain == "base":
+        K, p_model, source = base_gain.K, base_gain.p_model, "base"
+    elif setup.K is None:
+        arr = sc.arrays()
+        K, p_model = edge_gain(setup, arr["Q"], arr["R"])
+        source = f"edge design at p={p_model:.4g}"
+    else:
+        K, p_model, source = setup.K, setup.p_model, "design"
+    row["gain_source"] = source if K is not None else "none"
+    if K is None:
+        row.update(K=None, ms_radius=None, exact="no gain", measured="not run")
+        return row
+    steps = max(args.steps, 3 * setup.d + 20)  # several application times: past the open-loop start
+    augmented = sc.n + setup.d * sc.q
+    if augmented <= MAX_AUGMENTED:
+        radius = setup.loop_radius(K, p_model)
+        operator = "augmented state"
+    elif p_model == setup.p:
+        # matched predictor: the delay-free operator of the predictor state decides (Lemma 1's DLE);
+        # its radius differs from the augmented one, its verdict (< 1) does not
+        from controller.design.riccati import ms_radius
+
+        radius = ms_radius(setup.A_h, setup.B_h, K, setup.p, setup.d)
+        operator = "predictor state (delay-free)"
+    else:
+        radius, operator = None, "too large to compute"
+    exact = None
+    if augmented <= MAX_AUGMENTED or want_curve:
+        exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, steps, setup.noise_std,
+                            p_model=p_model)
+    row.update(K=float(np.atleast_2d(K)[0, 0]) if np.size(K) == 1 else np.atleast_2d(K).tolist(),
+               ms_radius=radius, radius_operator=operator, steps=steps,
+               exact="n/a" if radius is None else "stable" if radius < 1 else "unstable",
+               ms_exact_final=None if exact is None else float(exact[-1]))
+    if args.live:
+        row.update(_live_point(sc, steps, args, index, K))
+    else:
+        res = simulate_batch(setup.A_h, setup.B_h, K, p_model, setup.d, setup.h, setup.dists, setup.x0,
+                             steps, args.runs, np.random.default_rng(args.seed + index), setup.noise_std)
+        row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]),
+                   measured=measured_verdict(res.ms))
+        if exact is not None:
+            row["_curves"] = (res.ms, res.ms_lo, res.ms_hi, exact)
+    row["agree"] = _agree(row)
+    if d_note:
+        row["d_choice"] = d_note
+    return row
+
+
+def _agree(row: dict) -> bool | None:
+    """Does the measurement agree with the exact verdict for the gain used? None if inconclusive."""
+    measured = row.get("measured")
+    if measured not in ("stable", "unstable") or row.get("exact") not in ("stable", "unstable"):
+        return None
+    return measured == row["exact"]
+
+
+def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]:
+    """One ``sdnloop demo`` child on this point's scenario and gain; the verdicts come from its log."""
+    import json
+
+    from sdnloop.log.reader import read_run
+    from sdnloop.offline.check import check_run
+
+    out_dir = Path(args.out)
+    with tempfile.TemporaryDirectory() as tmp:
+        scen = Path(tmp) / "point.toml"
+        scen.write_text(scenario_toml(sc), encoding="utf-8")
+        log = out_dir / f"point-{index:04d}.mcap"
+        cmd = [sys.executable, "-m", "sdnloop", "demo", "--scenario", str(scen), "--steps", str(steps),
+               "--time-scale", repr(args.time_scale), "--seed", str(args.seed + index), "--out", str(log),
+               "--K", json.dumps(np.atleast_2d(K).tolist()), "--no-plot"]
+        budget = 60.0 + 3 * steps * sc.h * args.time_scale
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=budget)
+        except subprocess.TimeoutExpired:
+            return {"measured": "live run timed out", "log": str(log)}
+        if not log.exists():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+            return {"measured": f"live run failed: {tail[0][:200]}", "log": str(log)}
+        checks = {c.name: c for c in check_run(read_run(log))}
+    observed = checks["stability"].extra["observed"]
+    return {"measured": {"decaying": "stable", "growing": "unstable"}.get(observed, "inconclusive"),
+            "dropout_rate": checks["dropout_rate"].extra.get("rate"),
+            "check_ok": all(c.ok for c in checks.values()),
+            "checks_failed": " ".join(n for n, c in checks.items() if not c.ok),
+            "log": str(log)}
