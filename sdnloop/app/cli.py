@@ -3,6 +3,11 @@
 Each command lives in the module that owns its subject and exposes two functions,
 ``configure_<name>(parser)`` and ``run_<name>(args) -> Result``; this module only dispatches,
 adds ``--json`` everywhere and turns user errors into one line and exit code 2.
+
+Start-up: only the chosen command's module is imported, and command modules import the numerics
+(scipy, the design core, the log reader) inside ``run_<name>``, so ``--help`` and the light commands
+start in a few tenths of a second. No import is deferred to dodge a cycle: the layers are acyclic
+(``lint-imports``).
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ import time
 import numpy as np
 import zenoh
 
+from sdnloop.discretize import discretize
 from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant
 from sdnloop.service.lifecycle import Lifecycle
@@ -37,8 +38,6 @@ from sdnloop.wire import WireError, apply_key, pack_state, signature_failure, st
 
 def run_plant(life: Lifecycle) -> dict:
     """Sample, publish and integrate until ``x_{steps+d}``; return a summary."""
-    from sdnloop.discretize import discretize
-
     cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     arr = sc.arrays()
     A_h, B_h = discretize(arr["A"], arr["B"], sc.h)

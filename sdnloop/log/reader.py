@@ -34,6 +34,7 @@ from sdnloop.log.contract import (
     row_list_adapter,
 )
 from sdnloop.log.scan import ScanResult, scan_file
+from sdnloop.scenario import scenario_from_dict
 
 LIBRARY_PREFIX = "sdnloop/"
 
@@ -103,7 +104,6 @@ class TopicLog:
 @dataclass
 class RunLog:
     """A run: ``meta`` (the ``/run/meta`` record), ``topics`` (name -> :class:`TopicLog`)."""
-
     path: str
     meta: RunMeta | None
     topics: dict[str, TopicLog]
@@ -152,8 +152,6 @@ class RunLog:
 
     def scenario(self):
         """The run's :class:`sdnloop.scenario.Scenario`, from ``/run/meta``."""
-        from sdnloop.scenario import scenario_from_dict
-
         if self.meta is None:
             raise LogError(f"{self.path}: no /run/meta record, so no scenario")
         try:

@@ -24,6 +24,7 @@ from sdnloop.log.contract import MESSAGE_ENCODING, flow_of_topic, model_for_topi
 from sdnloop.log.reader import LIBRARY_PREFIX
 from sdnloop.log.scan import scan_file
 from sdnloop.log.writer import LIBRARY
+from sdnloop.result import Result
 
 
 def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
@@ -142,8 +143,6 @@ def configure_recover(parser: argparse.ArgumentParser) -> None:
 
 
 def run_recover(args: argparse.Namespace):
-    from sdnloop.result import Result
-
     summary = recover(args.broken, args.fixed, overwrite=args.force)
     lost = summary["lost"]
     lines = [f"recovered {summary['records']} records from {summary['broken']} into {summary['fixed']}",

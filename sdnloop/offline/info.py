@@ -13,6 +13,7 @@ from typing import Any
 from sdnloop.errors import LogError
 from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.log.reader import RunLog, read_run
+from sdnloop.result import Result
 
 
 def describe(log: RunLog) -> dict[str, Any]:
@@ -101,8 +102,6 @@ def configure_info(parser: argparse.ArgumentParser) -> None:
 
 
 def run_info(args: argparse.Namespace):
-    from sdnloop.result import Result
-
     log = read_run(args.log, allow_incomplete=True, require_meta=False)
     info = describe(log)
     return Result(payload=info, text=format_info(info))
