@@ -6,29 +6,10 @@ so the example with ``h = 1`` s can run at 10 ms a step; the simulator uses a vi
 Both expose one interface, ``now()`` and ``sleep_until(t)``, so the same sans-IO cores run under
 either (the SimPy idiom of a swappable environment).
 
-``WallClock.sleep_until`` keeps deadlines precisely: it sleeps until ``spin_s`` wall seconds before
-the target (the OS wakes a sleeper late by tens to hundreds of microseconds), then spins on
-``time.perf_counter`` for the rest. While more than ``yield_s`` remains, the spin takes micro-naps
-that release the GIL, so the process's Zenoh callbacks (a copy arriving just before its deadline)
-are not held up by the spinning thread; only the last ``yield_s`` is a pure busy wait. On Linux the
-sleeping thread's timer slack is set to 1 ns (``prctl(PR_SET_TIMERSLACK)``), which makes those naps
-and the coarse sleep wake within tens of microseconds instead of the default 50 us slack.
-
-Under ``SCHED_FIFO`` (:mod:`sdnloop.realtime`) the spin is different (``spin_yields``): it calls
-``sched_yield`` in a loop, which releases the GIL and hands the core to any runnable thread of the
-same priority (a Zenoh thread with a copy that just arrived) and returns at once otherwise. A pure
-spin would hold the GIL through the last ``yield_s``, so a copy arriving then waited for the
-deadline to pass; a nap would let the core idle, and an idle core of this kind of VM wakes about
-100 us late. (Under the normal scheduler a yield can cost a whole time slice, hence the naps.)
-The spin is as long as it must be, no longer: a bare ``SCHED_FIFO`` thread on this kind of machine
-wakes from a sleep 121 / 173 / 298 us late (median / p99 / max of 1000 periods of 10 ms) with the
-cores idle, 20 / 67 / 82 us with them busy (``bench/bench_realtime.py``'s floor). The default of
-100 us covers the typical wake-up, not the idle tail: in the paper's demo (10 ms per step, 600
-steps, one run each) it gave an apply error of 7 / 120 us (median / p99) on the quiet machine and
-5 / 113 us under three busy loops, against 7 / 93 and 6 / 103 us with 300 us, for about 0.6 ms less
-CPU per step (two services spin: the actuator and the shaper). (A spin shrunk to what the recent
-wake-ups needed was tried and not kept: no CPU gain that stood out of the noise, and a worse
-apply error p99.)
+``WallClock.sleep_until`` sleeps until ``spin_s`` wall seconds before the target, then spins for the
+rest, releasing the GIL while it spins (micro-naps under the normal scheduler, ``sched_yield`` under
+``SCHED_FIFO``), so a copy arriving just before its deadline is not held up. Why the spin is built
+this way, and the measurements behind its default length: ``docs/timing.md``.
 """
 
 from __future__ import annotations

@@ -14,18 +14,8 @@ policy of the thread that creates them, so Zenoh's runtime threads, which run th
 callbacks, are real-time too. Threads off the control path (log encoding) call
 :func:`background_priority` when they start: below every thread of the loop.
 
-Trade-off, and why it is safe by default:
-
-- a real-time thread that spins starves normal threads on its core; the services spin only for the
-  last ``run.spin`` (300 us by default) before a deadline, and nap in 10 us steps until the last
-  80 us (:meth:`sdnloop.clock.WallClock.sleep_until`), so the busy share stays a few percent;
-- the kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % of each
-  second by default) leaves normal threads at least 5 % even if a service ran away; the status
-  reports the setting, and warns when throttling is off;
-- one Python lock is shared by every thread of a process (the GIL): a real-time thread that needs
-  it waits for whichever thread holds it, so the log thread runs at the lowest real-time priority
-  rather than a normal one (:func:`background_priority` says why) and hands the lock over every few
-  records; the recorder, a process of its own, runs at normal priority.
+The trade-off (a real-time thread that spins starves others; the kernel's throttling; the GIL shared
+with the log thread) and why the defaults are safe: ``docs/timing.md``.
 
 Where it is not permitted (not root, no ``CAP_SYS_NICE``, ``RLIMIT_RTPRIO`` too low, not Linux)
 :func:`enter_realtime` changes nothing and says why; the service says so once and runs as before.

@@ -18,8 +18,8 @@ The context is not sent: both ends know the loop and the run's ``t0`` (or the qu
 message signed for another run, another loop or an earlier query does not verify here.
 
 Ed25519 through PyNaCl (libsodium): HMAC is in the standard library, public-key signatures are not,
-and hand-written ones are a classic way to get them wrong. libsodium verifies in about half the time
-of OpenSSL through ``cryptography`` on the development machine (59 against 117 us per signature).
+and hand-written ones are a classic way to get them wrong (the choice and its cost:
+``docs/security.md``).
 """
 
 from __future__ import annotations
