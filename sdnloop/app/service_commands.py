@@ -70,37 +70,35 @@ def _add_join_argument(parser: argparse.ArgumentParser) -> None:
                         help="join a run already in progress (e.g. a restarted service)")
 
 
-def configure_plant(parser: argparse.ArgumentParser) -> None:
+def _add_service_arguments(parser: argparse.ArgumentParser, *, spin: bool = True, join: bool = True) -> None:
+    """A loop service's flags: the run's, its timing and log batching, ``--join``, authentication."""
     add_run_arguments(parser)
-    _add_loop_service_arguments(parser, spin=False)
+    _add_loop_service_arguments(parser, spin=spin)
+    if join:
+        _add_join_argument(parser)
     _add_auth_arguments(parser)
+
+
+def configure_plant(parser: argparse.ArgumentParser) -> None:
+    _add_service_arguments(parser, spin=False, join=False)
     parser.add_argument("--start-delay", type=float, metavar="S",
                         help="without --t0: wall seconds from now to t0 (default: run.start_delay)")
 
 
 def configure_controller(parser: argparse.ArgumentParser) -> None:
-    add_run_arguments(parser)
-    _add_loop_service_arguments(parser)
-    _add_join_argument(parser)
-    _add_auth_arguments(parser)
+    _add_service_arguments(parser)
     parser.add_argument("--K", metavar="GAIN", help="gain on the predicted state (default: the design)")
     parser.add_argument("--design-p", type=float, metavar="P",
                         help="design the gain for dropout rate P instead of the flows' own")
 
 
 def configure_pathsim(parser: argparse.ArgumentParser) -> None:
-    add_run_arguments(parser)
-    _add_loop_service_arguments(parser)
-    _add_join_argument(parser)
-    _add_auth_arguments(parser)
+    _add_service_arguments(parser)
     parser.add_argument("--flows", metavar="LIST", help="serve only these flows, e.g. 1,3 (default: all)")
 
 
 def configure_actuator(parser: argparse.ArgumentParser) -> None:
-    add_run_arguments(parser)
-    _add_loop_service_arguments(parser)
-    _add_join_argument(parser)
-    _add_auth_arguments(parser)
+    _add_service_arguments(parser)
     parser.add_argument("--watchdog", type=int, metavar="N",
                         help="alarm after N consecutive dropouts, 0 for none (default: run.watchdog, 10)")
     parser.add_argument("--safe-input", metavar="VEC",

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
+from sdnloop.offline.figures import pyplot, save
 from sdnloop.result import Result
 
 
@@ -25,19 +26,10 @@ def configure_plot(parser) -> None:
                         help="directory for the PNGs (default: next to the log, <log>-plots/)")
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_state(run, setup, path: Path) -> Path:
     from controller.design.second_moment import mean_square
 
-    plt = _pyplot()
+    plt = pyplot()
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
     k = np.array([r.k for r in states])
     sq = np.array([float(np.dot(r.x, r.x)) for r in states])
@@ -61,14 +53,11 @@ def plot_state(run, setup, path: Path) -> Path:
     ax.set_ylabel(r"$|x_k|^2$")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_delays(run, setup, path: Path) -> Path:
-    plt = _pyplot()
+    plt = pyplot()
     flows = run.flows()
     dists = setup.dists
     m = len(dists)
@@ -96,16 +85,13 @@ def plot_delays(run, setup, path: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("delay (model seconds)")
     fig.suptitle("per-flow delays against the configured distribution", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_dropouts(run, setup, path: Path) -> Path:
     from scipy import stats
 
-    plt = _pyplot()
+    plt = pyplot()
     applies = sorted(run.records(TOPIC_APPLY), key=lambda r: r.k)
     k = np.array([a.k for a in applies])
     applied = np.array([a.applied for a in applies], dtype=bool)
@@ -136,10 +122,7 @@ def plot_dropouts(run, setup, path: Path) -> Path:
     for ax in (top, bottom):
         ax.grid(alpha=0.3)
     fig.suptitle("dropout timeline", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def run_plot(args) -> Result:

@@ -14,16 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sdnloop.offline.figures import pyplot, save
+
 MARKERS = {"stable": ("o", "#2a9d3f"), "unstable": ("x", "#d62728"), "inconclusive": ("s", "#999999")}
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def theory_curves(A: float, rbars: np.ndarray) -> dict[str, np.ndarray]:
@@ -48,7 +41,7 @@ def stability_map(rows: list[dict], names: list[str], base, path: Path) -> Path 
     good = [r for r in rows if r.get("rbar") is not None and r.get("A") is not None and "error" not in r]
     if not good:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
     xs = np.array(sorted({r[xname] for r in good}))
     fine = np.linspace(xs.min(), xs.max(), 200) if xs.size > 1 else xs
@@ -90,10 +83,7 @@ def stability_map(rows: list[dict], names: list[str], base, path: Path) -> Path 
     ax.set_title(title + " (d: best per point)" if any("d_choice" in r for r in good) else title)
     ax.legend(fontsize=7, loc="upper left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _label(row: dict, names: list[str]) -> str:
@@ -102,7 +92,7 @@ def _label(row: dict, names: list[str]) -> str:
 
 
 def mean_square_curves(rows: list[dict], names: list[str], path: Path) -> Path:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     curves = [r for r in rows if "_curves" in r]
@@ -123,7 +113,4 @@ def mean_square_curves(rows: list[dict], names: list[str], path: Path) -> Path:
     ax.set_title("mean-square response (paper Fig. 3): exact and Monte Carlo")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
