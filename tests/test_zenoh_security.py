@@ -56,11 +56,11 @@ except Exception as exc:
 if role == "router":
     print(json.dumps({"event": "ready"}), flush=True)
     sys.stdin.read()  # until the test closes our stdin
-elif role == "subscriber":
+elif role == "subscriber":  # KEY[,KEY...]: one subscription each (a refused one hears nothing)
     def on_sample(sample):
         print(json.dumps({"event": "sample", "key": str(sample.key_expr),
                           "tag": sample.payload.to_bytes().decode()}), flush=True)
-    sub = session.declare_subscriber(f"sdnloop/{sys.argv[4]}/**", on_sample)
+    subs = [session.declare_subscriber(key, on_sample) for key in sys.argv[4].split(",")]
     print(json.dumps({"event": "ready"}), flush=True)
     sys.stdin.read()
 else:  # publisher: KEY[,KEY...] TAG COUNT (the payload: TAG, or "TAG|KEY" for a list of keys)
@@ -126,8 +126,18 @@ class Party:
                 self.proc.wait(timeout=5)
 
 
+def wait_for_tag(listener, tag: str, timeout: float) -> None:
+    """Until ``listener`` heard ``tag``: the allowed put got through (the control of a test)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if tag in listener.tags():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the allowed put {tag!r} never reached the listener (control failed)")
+
+
 class Subscriber(Party):
-    """The stand-in actuator: collects every sample's tag."""
+    """A listener: collects every sample's tag."""
 
     def __init__(self, *args: str | Path):
         super().__init__(*args)  # type: ignore[arg-type]
@@ -144,12 +154,7 @@ class Subscriber(Party):
                 self._seen.add(event["tag"])
 
     def wait_tag(self, tag: str, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if tag in self.tags():
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"the allowed put {tag!r} never reached the subscriber (control failed)")
+        wait_for_tag(self, tag, timeout)
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +162,7 @@ def work(tmp_path_factory) -> Path:
     """A working directory laid out like the repository root, with freshly made certificates."""
     root = tmp_path_factory.mktemp("secure")
     certs = root / "examples" / "secure" / "certs"
-    names = ["router", "controller", "pathsim", "actuator", "plant", "recorder", "intruder"]
+    names = ["router", "controller", "pathsim", "actuator", "plant", "recorder", "monitor", "intruder"]
     subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(certs), *names], check=True,
                    capture_output=True, timeout=60)
     # A second, unrelated CA: its certificates carry the right names but no authority here.
@@ -178,11 +183,32 @@ def variant(work: Path, base: str, replace: dict[str, str]) -> Path:
     return path
 
 
+#: What a monitor may hear (everything of the loop but the log batches, which go to the recorder
+#: alone) and what each service hears: its own inputs (examples/secure/*-router.json5).
+CONTROL_KEYS = [f"sdnloop/{LOOP}/state", f"sdnloop/{LOOP}/apply", f"sdnloop/{LOOP}/flow/*/tx",
+                f"sdnloop/{LOOP}/flow/*/rx"]
+LOG_KEYS = [f"sdnloop/{LOOP}/log/*"]
+
+
+class Listeners:
+    """Several listeners read as one: the tags any of them heard."""
+
+    def __init__(self, parties: list[Subscriber]) -> None:
+        self.parties = parties
+
+    def tags(self, settle: float = 0.0) -> set[str]:
+        time.sleep(settle)
+        return set().union(*(p.tags() for p in self.parties))
+
+    def wait_tag(self, tag: str, timeout: float) -> None:
+        wait_for_tag(self, tag, timeout)
+
+
 @dataclass
 class Network:
     work: Path
     port: int
-    subscriber: Subscriber
+    subscriber: Listeners
 
     def publish(self, config: Path, key: str, scheme: str = "tls",
                 host: str = "localhost") -> tuple[str, dict]:
@@ -205,17 +231,22 @@ def network(request, work) -> Iterator[Network]:
     kind = request.param
     port = free_port()
     router = Party(work, "router", SECURE / f"{kind}-router.json5", f"tls/127.0.0.1:{port}")
-    sub_config = SECURE / {"mtls": "mtls-actuator.json5", "usrpwd": "usrpwd-actuator.json5",
-                           "tls": "tls-client.json5"}[kind]
-    subscriber = None
+    if kind == "tls":  # no access control: one client hears it all
+        configs = [(SECURE / "tls-client.json5", [f"sdnloop/{LOOP}/**"])]
+    else:
+        configs = [(SECURE / f"{kind}-monitor.json5", CONTROL_KEYS),
+                   (SECURE / f"{kind}-recorder.json5", LOG_KEYS)]
+    listeners: list[Subscriber] = []
     try:
         router.wait_event({"ready"}, timeout=20)
-        subscriber = Subscriber(work, "subscriber", sub_config, f"tls/localhost:{port}", LOOP)
-        subscriber.wait_event({"ready"}, timeout=20)
-        yield Network(work, port, subscriber)
+        for config, keys in configs:
+            listeners.append(Subscriber(work, "subscriber", config, f"tls/localhost:{port}",
+                                        ",".join(keys)))
+            listeners[-1].wait_event({"ready"}, timeout=20)
+        yield Network(work, port, Listeners(listeners))
     finally:
-        if subscriber is not None:
-            subscriber.stop()
+        for listener in listeners:
+            listener.stop()
         router.stop()
 
 
@@ -227,7 +258,7 @@ def assert_blocked(net: Network, config: Path, key: str, expect: str, allowed: t
     good_tag, good = net.publish(*allowed)
     assert good["event"] == "sent", good
     net.subscriber.wait_tag(good_tag, timeout=10)
-    assert bad_tag not in net.subscriber.tags(settle=0.3), f"{config.name} reached the actuator on {key}"
+    assert bad_tag not in net.subscriber.tags(settle=0.3), f"{config.name} reached a listener on {key}"
 
 
 def only(kind: str):
@@ -352,6 +383,49 @@ def test_usrpwd_refuses_an_unknown_user(network):
 def test_usrpwd_acl_drops_puts_of_users_not_allowed_on_the_key(network, who, key):
     allowed = (SECURE / "usrpwd-controller.json5", TX) if key == TX else (SECURE / "usrpwd-pathsim.json5", RX)
     assert_blocked(network, SECURE / f"usrpwd-{who}.json5", key, "sent", allowed)
+
+
+# What each identity may hear: its own inputs. Each listens on every channel of the loop, then each
+# channel's owner puts on it; a subscription outside what the router grants hears nothing.
+HEARS = {"plant": [f"sdnloop/{LOOP}/apply"], "controller": [f"sdnloop/{LOOP}/state"], "pathsim": [TX],
+         "actuator": [RX], "recorder": [f"sdnloop/{LOOP}/log/plant", f"sdnloop/{LOOP}/log/actuator"],
+         "monitor": [f"sdnloop/{LOOP}/state", f"sdnloop/{LOOP}/apply", TX, RX]}
+SAYS = {"plant": [f"sdnloop/{LOOP}/state", f"sdnloop/{LOOP}/log/plant"], "controller": [TX], "pathsim": [RX],
+        "actuator": [f"sdnloop/{LOOP}/apply", f"sdnloop/{LOOP}/log/actuator"]}
+
+
+@pytest.mark.parametrize("kind", ["mtls", "usrpwd"])
+def test_acl_lets_each_identity_hear_only_its_own_inputs(work, kind):
+    port = free_port()
+    router = Party(work, "router", SECURE / f"{kind}-router.json5", f"tls/127.0.0.1:{port}")
+    listeners: dict[str, Subscriber] = {}
+    try:
+        router.wait_event({"ready"}, timeout=20)
+        for who in HEARS:
+            listeners[who] = Subscriber(work, "subscriber", SECURE / f"{kind}-{who}.json5",
+                                        f"tls/localhost:{port}", ",".join(CONTROL_KEYS + LOG_KEYS))
+        for listener in listeners.values():
+            listener.wait_event({"ready"}, timeout=20)
+        tags = {}
+        for who, keys in SAYS.items():
+            tag = uuid.uuid4().hex
+            pub = Party(work, "publisher", SECURE / f"{kind}-{who}.json5", f"tls/localhost:{port}",
+                        ",".join(keys), tag, "10")
+            try:
+                assert pub.wait_event({"sent", "refused"}, timeout=20)["event"] == "sent"
+                pub.proc.wait(timeout=10)
+            finally:
+                pub.stop()
+            tags.update({key: tag if len(keys) == 1 else f"{tag}|{key}" for key in keys})
+        listeners["monitor"].wait_tag(tags[RX], timeout=10)  # the puts went out (control)
+        listeners["recorder"].wait_tag(tags[f"sdnloop/{LOOP}/log/actuator"], timeout=10)
+        for who, listener in listeners.items():
+            heard = listener.tags(settle=0.3 if who == "plant" else 0.0)
+            assert heard == {tags[key] for key in HEARS[who]}, (who, sorted(heard))
+    finally:
+        for listener in listeners.values():
+            listener.stop()
+        router.stop()
 
 
 # --- TLS transport (server authentication, encryption) --------------------------------------------

@@ -5,7 +5,7 @@
 #   examples/secure/make-certs.sh [OUT_DIR] [NAME...]
 #
 # OUT_DIR defaults to examples/secure/certs (git-ignored). NAMEs default to the services
-#   router controller pathsim actuator plant recorder
+#   router controller pathsim actuator plant recorder monitor
 # Each NAME gets NAME.pem (certificate, common name = NAME) and NAME.key (PKCS#8 EC P-256 key),
 # signed by ca.pem / ca.key. Every certificate carries serverAuth and clientAuth and the names
 # localhost / 127.0.0.1, so any service may listen (peer or router) or connect (mTLS).
@@ -16,7 +16,7 @@ set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 out="${1:-$here/certs}"
 shift || true
-if [ "$#" -gt 0 ]; then names=("$@"); else names=(router controller pathsim actuator plant recorder); fi
+if [ "$#" -gt 0 ]; then names=("$@"); else names=(router controller pathsim actuator plant recorder monitor); fi
 days="${SDNLOOP_CERT_DAYS:-30}"
 
 command -v openssl >/dev/null 2>&1 || { echo "make-certs.sh: openssl not found" >&2; exit 1; }
