@@ -228,8 +228,9 @@ class Actuator:
         self.consecutive_dropouts += 1
         alarm = self.watchdog_after is not None and self.consecutive_dropouts == self.watchdog_after
         self.alarmed = self.alarmed or alarm
-        safe = self.alarmed and self.safe_input is not None
-        u = self.safe_input if safe else (0.0,) * self.q
+        safe_input = self.safe_input if self.alarmed else None
+        safe = safe_input is not None
+        u = safe_input if safe_input is not None else (0.0,) * self.q
         return Dropout(k, t_d, now, u, self.consecutive_dropouts, alarm=alarm, safe=safe, expired=expired)
 
     # -- bookkeeping -------------------------------------------------------------------------

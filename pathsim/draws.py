@@ -61,7 +61,7 @@ class ReplayedDelays:
     """The delays a logged run drew, ``delays[k]`` (``inf`` past the recording or where it holds none):
     lets ``resim`` drive the unmodified shaper with a run's realisations."""
 
-    def __init__(self, delays: Sequence[float]) -> None:
+    def __init__(self, delays: Sequence[float] | np.ndarray) -> None:
         self._delays = np.asarray(delays, dtype=float)
 
     def __call__(self, k: int) -> float:

@@ -157,6 +157,7 @@ def round_trips(link: VethLink, count: int = 100, interval_s: float = 0.002, tim
                                   "--max-time", str(budget)]),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
+    assert server.stdout is not None and server.stderr is not None  # both are pipes
     try:
         ready, _, _ = select.select([server.stdout], [], [], COMMAND_TIMEOUT_S)
         line = server.stdout.readline().strip() if ready else ""

@@ -94,6 +94,7 @@ def run_pathsim(life: Lifecycle) -> dict:
         data, t_recv = held.pop(id(d))
         now = clock.now()  # stamped before the put: the copy cannot arrive before its release time
         pubs[d.flow].put(data)
+        assert d.t_out is not None  # a released copy was held, not lost
         errors.append((now - (d.t_out - lead)) * cfg.time_scale)
         stats["released"] += 1
         record(d, t_recv, now)
@@ -133,6 +134,7 @@ def run_pathsim(life: Lifecycle) -> dict:
                 record(d, now, None)
                 return
             held[id(d)] = (data, now)
+            assert d.t_out is not None  # not lost: both delay and t_out are set
             t_release = d.t_out - lead
             if t_release <= now:  # due already (a zero delay, or it came late): forward at once
                 for due in shapers[flow].pop_due(now):

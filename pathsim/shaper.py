@@ -83,8 +83,9 @@ class Shaper:
         if math.isinf(delay):
             self.lost += 1
             return ShapeDecision(k, self.flow, t_in, None, None)
-        decision = ShapeDecision(k, self.flow, t_in, delay, t_in + delay)
-        heapq.heappush(self._pending, (decision.t_out - self.lead, next(self._counter), decision))
+        t_out = t_in + delay
+        decision = ShapeDecision(k, self.flow, t_in, delay, t_out)
+        heapq.heappush(self._pending, (t_out - self.lead, next(self._counter), decision))
         return decision
 
     def pop_due(self, now: float) -> list[ShapeDecision]:

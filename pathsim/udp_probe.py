@@ -54,7 +54,7 @@ def probe(addr: str, port: int, count: int = 100, interval_s: float = 0.002, tim
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.setblocking(False)
         next_send, sent = time.monotonic(), 0
-        deadline = None
+        deadline: float | None = None
         received = 0
         while received < count:
             now = time.monotonic()
@@ -66,7 +66,11 @@ def probe(addr: str, port: int, count: int = 100, interval_s: float = 0.002, tim
                     deadline = time.monotonic() + timeout_s
             if deadline is not None and now >= deadline:
                 break
-            wait = (next_send - now) if sent < count else (deadline - now)
+            if sent < count:
+                wait = next_send - now
+            else:
+                assert deadline is not None  # set when the last datagram went out
+                wait = deadline - now
             ready, _, _ = select.select([sock], [], [], max(0.0, min(wait, 0.05)))
             if ready:
                 data = sock.recv(2048)

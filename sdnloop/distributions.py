@@ -530,7 +530,7 @@ def parse_delay_list(text: str, base_dir: str | Path | None = None) -> list[Dela
     return [parse_delay(s, base_dir) for s in items]
 
 
-def exponential_flows(rates: str | Iterable[float]) -> list[DelayDistribution]:
+def exponential_flows(rates: str | Iterable[float]) -> list[Exponential]:
     """H5 flows from rates (``[0.5, 0.5]`` or the CLI's ``"0.5,0.5"``), each rate finite and > 0."""
     if isinstance(rates, str):
         items: list = [r.strip() for r in rates.split(",")]

@@ -50,6 +50,7 @@ class Plant:
             raise ValueError(f"u: expected a vector of length {self.q}, got shape {v.shape}")
         x_next = self.A_h @ self.x + self.B_h @ v
         if self.noise_std > 0:
+            assert self.rng is not None  # required with noise_std > 0 (__init__)
             x_next = x_next + self.rng.normal(0.0, self.noise_std, size=self.n)
         self.x = x_next
         self.k += 1

@@ -69,25 +69,26 @@ class RunSettings(BaseModel):
     """Defaults for live runs and simulations; CLI flags override them."""
 
     model_config = ConfigDict(extra="forbid")
-    steps: int = Field(200, ge=1)
-    time_scale: float = Field(0.01, gt=0, description="wall seconds per model second")
-    seed: int = Field(1, ge=0, description="seeds the delay draws and the plant noise")
-    loop: str = Field("loop1", pattern=LOOP_ID_PATTERN)
-    process_noise: float = Field(0.0, ge=0, description="std of the plant's process noise per sample")
-    start_delay: float = Field(1.0, ge=0, description="wall seconds from launch to t0")
-    spin: float = Field(SPIN_S, ge=0, le=0.01, description=(
+    steps: int = Field(default=200, ge=1)
+    time_scale: float = Field(default=0.01, gt=0, description="wall seconds per model second")
+    seed: int = Field(default=1, ge=0, description="seeds the delay draws and the plant noise")
+    loop: str = Field(default="loop1", pattern=LOOP_ID_PATTERN)
+    process_noise: float = Field(default=0.0, ge=0,
+                                 description="std of the plant's process noise per sample")
+    start_delay: float = Field(default=1.0, ge=0, description="wall seconds from launch to t0")
+    spin: float = Field(default=SPIN_S, ge=0, le=0.01, description=(
         "wall seconds the actuator and the shapers busy-wait before each deadline: precise timing, "
         "at a CPU cost"))
-    log_batch: float = Field(0.25, gt=0, le=1.0, description=(
+    log_batch: float = Field(default=0.25, gt=0, le=1.0, description=(
         "wall seconds a service gathers log records per message; a killed service loses at most this"))
-    hop_allowance: float = Field(HOP_ALLOWANCE_S, ge=0, le=0.01, description=(
+    hop_allowance: float = Field(default=HOP_ALLOWANCE_S, ge=0, le=0.01, description=(
         "wall seconds a shaper releases a copy early: the latency of the hop to the actuator"))
-    watchdog: int = Field(10, ge=0, description=(
+    watchdog: int = Field(default=10, ge=0, description=(
         "consecutive dropouts after which the actuator raises its alarm and applies safe_input "
         "(0 = no watchdog)"))
-    safe_input: list[float] | None = Field(None, description=(
+    safe_input: list[float] | None = Field(default=None, description=(
         "what the actuator applies once the watchdog fired, one number per input (default: zero)"))
-    rt_priority: int = Field(DEFAULT_RT_PRIORITY, ge=0, le=MAX_RT_PRIORITY, description=(
+    rt_priority: int = Field(default=DEFAULT_RT_PRIORITY, ge=0, le=MAX_RT_PRIORITY, description=(
         "SCHED_FIFO priority (2..49) of the loop's services where the OS permits it; 0 = normal scheduling"))
 
     @field_validator("rt_priority")
@@ -103,9 +104,10 @@ class SecuritySettings(BaseModel):
     themselves are never stored in the log)."""
 
     model_config = ConfigDict(extra="forbid")
-    keys: str | None = Field(None, description="the key directory (relative to the scenario): this "
-                                               "host's role keys and the keyring")
-    auth: bool = Field(True, description="sign and verify control packets; false turns it off explicitly")
+    keys: str | None = Field(default=None, description="the key directory (relative to the scenario): "
+                                                       "this host's role keys and the keyring")
+    auth: bool = Field(default=True,
+                       description="sign and verify control packets; false turns it off explicitly")
 
 
 class Scenario(BaseModel):
@@ -224,7 +226,9 @@ def _resolve_sample_files(raw: dict[str, Any], base: Path) -> None:
 def _resolve_key_file(raw: dict[str, Any], base: Path) -> None:
     """A key directory named in the scenario is relative to the scenario file."""
     sec = raw.get("security")
-    keys = sec.get("keys") if isinstance(sec, dict) else None
+    if not isinstance(sec, dict):
+        return
+    keys = sec.get("keys")
     if isinstance(keys, str) and keys:
         path = Path(keys)
         sec["keys"] = str(path if path.is_absolute() else (base / path).resolve())

@@ -78,7 +78,7 @@ def solve_augmented(A_h, B_h, Q, R, p: float, d: int, max_iter: int = 200000,
         x_new = ricc(x)
         if not np.all(np.isfinite(x_new)) or np.linalg.norm(x_new) > 1e14:
             raise NotStabilizable("augmented Riccati recursion is unbounded")
-        done = np.linalg.norm(x_new - x) <= 1e-10 * max(1.0, np.linalg.norm(x_new))
+        done = np.linalg.norm(x_new - x) <= 1e-10 * max(1.0, float(np.linalg.norm(x_new)))
         x = x_new
         if done:
             break
@@ -91,9 +91,9 @@ def solve_augmented(A_h, B_h, Q, R, p: float, d: int, max_iter: int = 200000,
             break
         step = np.linalg.norm(x_new - x)
         x = x_new
-        if step <= tol * max(1.0, np.linalg.norm(x)):
+        if step <= tol * max(1.0, float(np.linalg.norm(x))):
             break
-    residual = float(np.linalg.norm(x - ricc(x)) / max(1.0, np.linalg.norm(x)))
+    residual = float(np.linalg.norm(x - ricc(x)) / max(1.0, float(np.linalg.norm(x))))
     if residual > 1e-8:
         raise NotStabilizable(f"augmented Riccati did not converge (residual {residual:.2e})")
     return AugmentedSolution(P=x, K=gain(x), residual=residual, iterations=it)

@@ -148,7 +148,10 @@ def stabilizable_h_set(A, B, dists: Sequence[DelayDistribution], *, d_max: int =
     hs = _grid(h_max, grid)
     by_d: dict[int, list[tuple[float, float]]] = {}
     for d in range(1, d_max + 1):
-        pieces = _scan_one_d(lambda h, d=d: ev.verdict(h, d).stabilizable, hs, tol)
+        def stabilizes(h: float, d: int = d) -> bool:
+            return ev.verdict(h, d).stabilizable
+
+        pieces = _scan_one_d(stabilizes, hs, tol)
         by_d[d] = [(lo, hi) for lo, hi, _, _ in pieces]
     intervals = _merge(by_d, hs, h_max)
     reaches = any(iv.truncated for iv in intervals)

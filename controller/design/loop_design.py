@@ -76,17 +76,18 @@ class LoopDesign:
 
     @property
     def dists(self) -> list:
-        return self._scenario().distributions()
+        return self.require_scenario().distributions()
 
     @property
     def x0(self) -> np.ndarray:
-        return np.asarray(self._scenario().x0, dtype=float)
+        return np.asarray(self.require_scenario().x0, dtype=float)
 
     @property
     def noise_std(self) -> float:
-        return float(self._scenario().run.process_noise)
+        return float(self.require_scenario().run.process_noise)
 
-    def _scenario(self) -> Scenario:
+    def require_scenario(self) -> Scenario:
+        """The scenario this design was made from; ValueError for a design made from matrices."""
         if self.scenario is None:
             raise ValueError("this design was made from matrices, not from a scenario")
         return self.scenario

@@ -309,7 +309,7 @@ def _power_radius(acl, noise, c, iters: int = 20000, tol: float = 1e-13) -> floa
         nrm = np.linalg.norm(y)
         if nrm == 0:
             return 0.0
-        new = nrm / np.linalg.norm(x)
+        new = float(nrm / np.linalg.norm(x))
         x = y / nrm
         if abs(new - rho) <= tol * max(1.0, new):
             return float(new)
@@ -403,7 +403,7 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
             raise NotStabilizable(
                 f"the Riccati recursion is unbounded (||P|| > {1e14 * scale:.3g} after {iters} steps): "
                 f"no gain stabilizes the loop at p={p:.6g}, d={d}")
-        settled = np.linalg.norm(x_new - x) <= 1e-9 * max(1.0, nrm)
+        settled = np.linalg.norm(x_new - x) <= 1e-9 * max(1.0, float(nrm))
         x = x_new
         if iters % 16 == 0:
             # Collatz-Wielandt: T(X) >= lam X with lam > 1 proves that no gain stabilizes
@@ -426,7 +426,7 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
     x = solution
     k = dare.gain(x)
     phi, ell = dare.phi_l(x)
-    residual = float(np.linalg.norm(x - dare.riccati(x)) / max(1.0, np.linalg.norm(x)))
+    residual = float(np.linalg.norm(x - dare.riccati(x)) / max(1.0, float(np.linalg.norm(x))))
     acl, noise = closed_loop(a, b, k, p, d)
     rho = operator_radius(acl, noise, dare.c)
     if residual > 1e-8 or np.linalg.eigvalsh(x).min() <= 0 or not rho < 1.0:
@@ -471,7 +471,7 @@ def newton_kleinman(dare: RiccatiMap, k: np.ndarray, tol: float,
     for step in range(1, max_steps + 1):
         k = dare.gain(x)
         x_new = dare.evaluate(k)
-        scale = max(1.0, np.linalg.norm(x_new))
+        scale = max(1.0, float(np.linalg.norm(x_new)))
         if np.linalg.norm(x_new - x) <= tol * scale:
             return x_new, step
         if np.linalg.norm(x_new - dare.riccati(x_new)) <= tol * scale:

@@ -29,6 +29,7 @@ operator whose Lyapunov equation ``L_K = Q`` is) on ``[0, 1]``, scanned on a gri
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -98,7 +99,7 @@ def sweep_p_fail(A_h, B_h, K, d: int, grid: int = 201, tol: float = 1e-10) -> tu
         if not added:
             break
     first = next((i for i, v in enumerate(values) if v >= 1.0), None)
-    info = {"evaluations": evaluations, "rho_at_0": values[0], "max_rho_scanned": max(values)}
+    info: dict[str, Any] = {"evaluations": evaluations, "rho_at_0": values[0], "max_rho_scanned": max(values)}
     if first is None:
         return None, info
     if first == 0:
@@ -219,7 +220,7 @@ def sos_certificate(A_h, B_h, K, p_hat: float, d: int, max_degree: int = 4) -> d
     if not solvers:
         return {"verdict": "unavailable", "reason": "no SDP solver (clarabel or scs) is installed"}
     eye = np.eye(n)
-    tried = []
+    tried: list[dict[str, Any]] = []
     for m in range(max_degree + 1):
         xs = [cp.Variable((n, n), symmetric=True) for _ in range(m + 1)]
 
@@ -230,7 +231,7 @@ def sos_certificate(A_h, B_h, K, p_hat: float, d: int, max_degree: int = 4) -> d
         f2 = []
         for j in range(m + 3):
             xj, xj1, xj2 = coef(xs, j), coef(xs, j - 1), coef(xs, j - 2)
-            term = 0
+            term: int | np.ndarray = 0
             if not isinstance(xj, int):
                 term = term + xj - a0.T @ xj @ a0
             if not isinstance(xj1, int):
@@ -253,7 +254,10 @@ def sos_certificate(A_h, B_h, K, p_hat: float, d: int, max_degree: int = 4) -> d
             break
         tried.append({"degree": m, "status": status})
         if status in ("optimal", "optimal_inaccurate"):
-            coeffs = [x.value for x in xs]
+            coeffs: list[np.ndarray] = []
+            for x in xs:
+                assert x.value is not None  # every variable has a value once the solve is optimal
+                coeffs.append(x.value)
             ok, worst = _verify(a, b, k, d, coeffs, p_hat)
             tried[-1]["grid_min_eig"] = worst
             if ok:
@@ -282,7 +286,8 @@ def robust_check(A_h, B_h, K, p_hat: float, d: int, use_sos: bool = True) -> Rob
     check_loop_inputs(A_h, B_h, p_hat, d)
     p_fail, info = sweep_p_fail(A_h, B_h, K, d)
     sweep_ok = p_fail is None or p_fail > p_hat
-    methods = {"sweep": {"verdict": "certified" if sweep_ok else "not certified", "p_fail": p_fail, **info}}
+    methods: dict[str, Any] = {
+        "sweep": {"verdict": "certified" if sweep_ok else "not certified", "p_fail": p_fail, **info}}
     exact, exact_info = exact_p_fail(A_h, B_h, K, d)
     if exact_info.get("verdict") == "unavailable":
         methods["exact"] = exact_info

@@ -273,7 +273,8 @@ def stabilizable_set(A: float, rbar: float) -> StabilizableSet:
         return StabilizableSet([(0.0, math.inf)], math.inf, note=bounds.note or "")
     if bounds.case == "critical":
         # d = 1 is empty; d >= 2 gives (0, hi_d) with hi_d increasing to ln2/(2A) (y^d (2-y) = 1).
-        return StabilizableSet([(0.0, bounds.h_bar)], bounds.h_bar, note=(  # type: ignore[list-item]
+        assert bounds.h_bar is not None  # set in the critical case
+        return StabilizableSet([(0.0, bounds.h_bar)], bounds.h_bar, note=(
             "rbar = 2A: the union over d of (0, hi_d) is (0, ln2/(2A)); the supremum is a limit "
             "(d -> inf), no single d reaches it"))
     by_d = [(d, lo, hi) for d in bounded_d_range(A, rbar) for lo, hi in d_intervals(A, rbar, d)]

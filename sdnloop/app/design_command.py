@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sdnloop.errors import InputError
 from sdnloop.matrices import as_lists, check_shape, parse_matrix, parse_number
 from sdnloop.result import Result
+
+if TYPE_CHECKING:
+    from sdnloop.scenario import Scenario
 
 
 def _plant_flags(parser: argparse.ArgumentParser, required: bool) -> None:
@@ -63,7 +66,7 @@ def configure_design(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", metavar="FILE", help="scenario TOML; the flags above override it")
 
 
-def _design_scenario(args):
+def _design_scenario(args: argparse.Namespace) -> Scenario:
     from sdnloop.distributions import exponential_flows, parse_delay_list
     from sdnloop.scenario import load_scenario, scenario_from_dict
 

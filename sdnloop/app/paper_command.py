@@ -16,14 +16,27 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 from sdnloop.result import Result
 
 DIGITS = 4  # every printed number in the example and the tables has 4 decimals
 
+
+class _Example(TypedDict):
+    """The worked example's plant, sampling, application time and flows."""
+
+    A: float
+    B: float
+    h: float
+    d: int
+    m: int
+    r_stable: float
+    r_unstable: float
+
+
 # Section IV as printed.
-EXAMPLE = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "m": 2, "r_stable": 0.5, "r_unstable": 0.2}
+EXAMPLE: _Example = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "m": 2, "r_stable": 0.5, "r_unstable": 0.2}
 EXAMPLE_PRINTED = {"A_h": 1.2840, "B_h": 1.1360, "p": 0.1353, "P": 3.7959, "K": -0.7232, "h_u": 0.8571}
 
 # Table I as printed: (A, rbar, h_u, h_l), both column blocks.

@@ -31,6 +31,7 @@ from sdnloop.log.contract import (
     TOPIC_EVENT,
     TOPIC_LOG_REJECT,
     TOPIC_META,
+    RunEvent,
     decode_envelope,
     make_meta,
     schema_bytes,
@@ -142,6 +143,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         except (WireError, InputError) as exc:
             reason, detail = "malformed", str(exc)
         if reason is None:
+            assert batch is not None  # no reason to refuse it: it was unpacked
             batches[source] = _admit_batch(batches.get(source), batch)
             return source, records
         rejected[reason] += 1
@@ -189,6 +191,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 writer.write(topic, record, log_ns, publish_time_ns=pub_ns, source=source)
                 written += 1
                 if topic == TOPIC_EVENT:
+                    assert isinstance(record, RunEvent)  # decoded by its topic's model
                     if record.kind == "started":
                         started_sources.add(source)
                     elif record.kind == "stopped":

@@ -83,6 +83,7 @@ def bounds_payload(A: float, rbar: float, h: float | None = None) -> dict:
         if best.note:
             payload["best_d_note"] = best.note
         if b.case == "bounded":
+            assert b.h_l is not None and b.h_u is not None  # both are set in the bounded case
             prop = sb.proposition1(A, rbar, h)
             payload["proposition1"] = {"d1": prop.d1, "d2": prop.d2, "f_star": prop.f_star,
                                        "holds": prop.holds, "in_paper_range": b.h_l < h <= b.h_u}

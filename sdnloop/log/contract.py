@@ -85,7 +85,14 @@ def flow_of_topic(topic: str) -> int | None:
     return int(match.group(1)) if match else None
 
 
-class RunMeta(BaseModel):
+class Record(BaseModel):
+    """What every record model has: ``seq``, its number among its source's records on its topic."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+
+
+class RunMeta(Record):
     """``/run/meta``: what the run was; written once, first, by whoever starts the run."""
 
     model_config = _RECORD_CONFIG
@@ -99,7 +106,7 @@ class RunMeta(BaseModel):
     options: JsonObject = Field(default_factory=dict, description="run options beyond the scenario")
 
 
-class PlantState(BaseModel):
+class PlantState(Record):
     """``/plant/state``: sample ``x_k`` taken at model time ``t``."""
 
     model_config = _RECORD_CONFIG
@@ -109,7 +116,7 @@ class PlantState(BaseModel):
     x: list[float]
 
 
-class ControllerCommand(BaseModel):
+class ControllerCommand(Record):
     """``/controller/command``: ``u_k = K xhat_{k+d|k-1}`` sent at ``t_send``."""
 
     model_config = _RECORD_CONFIG
@@ -120,7 +127,7 @@ class ControllerCommand(BaseModel):
     x_hat: list[float] = Field(description="predicted state xhat_{k+d|k-1} the command was computed from")
 
 
-class FlowShaped(BaseModel):
+class FlowShaped(Record):
     """``/flow/<i>/shaped``: copy ``flow`` of ``u_k``, delayed by ``d_k^i`` from ``t_in`` (= ``kh``).
 
     ``t_recv`` and ``t_release`` say when the copy really reached the shaper and really left it, so
@@ -139,7 +146,7 @@ class FlowShaped(BaseModel):
     t_release: float | None = Field(default=None, description="when it was forwarded; null if never")
 
 
-class ActuatorArrival(BaseModel):
+class ActuatorArrival(Record):
     """``/actuator/arrival``: copy ``flow`` of ``u_k`` reached the actuator at ``t_arrive``."""
 
     model_config = _RECORD_CONFIG
@@ -150,7 +157,7 @@ class ActuatorArrival(BaseModel):
     on_time: bool = Field(description="t_arrive <= t0 + (k + d) h")
 
 
-class ActuatorApply(BaseModel):
+class ActuatorApply(Record):
     """``/actuator/apply``: at the deadline of ``k``, the first on-time copy, or a dropout."""
 
     model_config = _RECORD_CONFIG
@@ -163,7 +170,7 @@ class ActuatorApply(BaseModel):
     u: list[float] = Field(description="input applied; zeros (or the safe input) on a dropout")
 
 
-class ActuatorReject(BaseModel):
+class ActuatorReject(Record):
     """``/actuator/reject``: a payload the actuator refused (malformed, foreign, duplicate, replay,
     signature)."""
 
@@ -176,7 +183,7 @@ class ActuatorReject(BaseModel):
     detail: str = ""
 
 
-class RecorderReject(BaseModel):
+class RecorderReject(Record):
     """``/recorder/reject``: a log batch the recorder refused; none of its records is in the log."""
 
     model_config = _RECORD_CONFIG
@@ -189,7 +196,7 @@ class RecorderReject(BaseModel):
     detail: str = ""
 
 
-class RunEvent(BaseModel):
+class RunEvent(Record):
     """``/run/event``: start, stop, faults, alarms (e.g. the dropout watchdog)."""
 
     model_config = _RECORD_CONFIG
@@ -200,7 +207,7 @@ class RunEvent(BaseModel):
 
 
 #: Fixed topic -> record model; flow topics are matched by :func:`model_for_topic`.
-TOPIC_MODELS: dict[str, type[BaseModel]] = {
+TOPIC_MODELS: dict[str, type[Record]] = {
     TOPIC_META: RunMeta,
     TOPIC_STATE: PlantState,
     TOPIC_COMMAND: ControllerCommand,
@@ -210,11 +217,11 @@ TOPIC_MODELS: dict[str, type[BaseModel]] = {
     TOPIC_EVENT: RunEvent,
     TOPIC_LOG_REJECT: RecorderReject,
 }
-RECORD_MODELS: tuple[type[BaseModel], ...] = (*TOPIC_MODELS.values(), FlowShaped)
+RECORD_MODELS: tuple[type[Record], ...] = (*TOPIC_MODELS.values(), FlowShaped)
 
 
 @lru_cache(maxsize=1024)  # the recorder asks for every record; topics are few (bounded: any bytes can arrive)
-def model_for_topic(topic: str) -> type[BaseModel] | None:
+def model_for_topic(topic: str) -> type[Record] | None:
     """The record model of ``topic``, or None if the topic is not in the contract."""
     model = TOPIC_MODELS.get(topic)
     if model is None and flow_of_topic(topic) is not None:
@@ -241,7 +248,7 @@ def record_list_adapter(model: type[BaseModel]) -> TypeAdapter:
 
 
 @cache
-def row_list_adapter(model: type[BaseModel]) -> TypeAdapter | None:
+def row_list_adapter(model: type[BaseModel]) -> _RowListAdapter | None:
     """Validates a JSON array of ``model`` records into plain dicts, by the model's own rules.
 
     The same fields with the same constraints (``FieldInfo`` carried over), strict, no extra field,
@@ -280,7 +287,7 @@ class _RowListAdapter:
         return rows
 
 
-def parse_record(topic: str, data: dict[str, Any] | bytes | BaseModel) -> BaseModel:
+def parse_record(topic: str, data: dict[str, Any] | bytes | BaseModel) -> Record:
     """Validate ``data`` (a dict, JSON bytes or a model) as ``topic``'s record; LogError naming the field."""
     model = model_for_topic(topic)
     if model is None:
@@ -317,7 +324,7 @@ class Sequencer:
     def __init__(self) -> None:
         self._next: dict[str, int] = defaultdict(int)
 
-    def make(self, topic: str, **fields: Any) -> BaseModel:
+    def make(self, topic: str, **fields: Any) -> Record:
         record = parse_record(topic, {"seq": self._next[topic], **fields})
         self._next[topic] += 1
         return record
@@ -353,7 +360,7 @@ def encode_envelope(topic: str, record: BaseModel, log_time_ns: int,
             f'"record":').encode() + record.model_dump_json().encode("utf-8") + b"}"
 
 
-def decode_envelope(payload: bytes) -> tuple[str, BaseModel, int, int]:
+def decode_envelope(payload: bytes) -> tuple[str, Record, int, int]:
     """``(topic, record, log_time_ns, publish_time_ns)`` from log-key bytes; LogError if invalid."""
     # checked by hand, then the record by its model (the recorder's hot path; same rules as LogEnvelope)
     try:

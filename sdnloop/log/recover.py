@@ -37,8 +37,8 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
         raise InputError(f"fixed: {str(dst)!r} exists (use --force to overwrite)")
     scan = scan_file(str(src), strict=False)
     if scan.library is None or not scan.library.startswith(LIBRARY_PREFIX):
-        writer = scan.library or "an unknown program"
-        raise LogError(f"{src}: not an sdnloop run log (MCAP written by {writer!r})")
+        written_by = scan.library or "an unknown program"
+        raise LogError(f"{src}: not an sdnloop run log (MCAP written by {written_by!r})")
 
     rows: list[tuple[int, int, int, int, int, bytes]] = []  # (log time, order, channel, publish, seq, data)
     invalid: dict[str, int] = {}
@@ -99,7 +99,7 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
         "topics": dict(sorted(counts.items())),
         "first_log_time_ns": first,
         "last_log_time_ns": last,
-        "span_s": (last - first) / 1e9 if rows else 0.0,
+        "span_s": (last - first) / 1e9 if last is not None and first is not None else 0.0,
         "lost": {
             "truncated_bytes": scan.size - scan.good_until,
             "stopped": scan.stopped,

@@ -366,8 +366,8 @@ def _read_inner(raw: bytes, result: ScanResult) -> None:
     known = set(result.channels)
     declared: dict[int, int] = {}  # channel declared in this chunk -> index of its record
     view = memoryview(raw)
-    for i in np.nonzero(~is_msg[:limit] & ((ops[:limit] == OP_SCHEMA) | (ops[:limit] == OP_CHANNEL)))[0]:
-        i = int(i)
+    for index in np.nonzero(~is_msg[:limit] & ((ops[:limit] == OP_SCHEMA) | (ops[:limit] == OP_CHANNEL)))[0]:
+        i = int(index)
         body, stop = int(begin[i]) + 9, int(end[i])
         try:
             if ops[i] == OP_SCHEMA:
@@ -382,10 +382,10 @@ def _read_inner(raw: bytes, result: ScanResult) -> None:
             break
     idx = np.nonzero(is_msg[:limit])[0]
     if idx.size:
-        body = begin[idx] + 9
-        heads = buf[body[:, None] + np.arange(22)].view(_MESSAGE_FIELDS).reshape(-1)
+        bodies = begin[idx] + 9
+        heads = buf[bodies[:, None] + np.arange(22)].view(_MESSAGE_FIELDS).reshape(-1)
         cids = heads["cid"]
-        data_begin, data_end = (body + 22).tolist(), end[idx].tolist()
+        data_begin, data_end = (bodies + 22).tolist(), end[idx].tolist()
         for cid in np.unique(cids).tolist():
             sel = np.nonzero(cids == cid)[0]
             if cid not in known:  # a message before its channel's declaration is an orphan

@@ -170,6 +170,8 @@ def _same_vector(a, b, tol: float = 1e-12) -> bool:
 def _rows_equal(a: list, b: list) -> np.ndarray:
     """Row by row, :func:`_same_vector` of ``a[i]`` and ``b[i]``: as arrays when every vector has
     one length, one pair at a time otherwise (a forged record may carry any length)."""
+    x: np.ndarray | None
+    y: np.ndarray | None
     try:
         x, y = np.array(a, dtype=float), np.array(b, dtype=float)
     except (ValueError, TypeError):
@@ -205,13 +207,13 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Che
     earliest = np.full(len(recs), np.inf)
     mine = np.full(len(recs), np.nan)
     for r, t in zip(arrivals, a_t, strict=True):
-        i = row_of.get(r["k"])
-        if i is None:
+        row = row_of.get(r["k"])
+        if row is None:
             continue
-        if t <= deadline[i] + tol and t < earliest[i]:
-            earliest[i] = t
-        if r["flow"] == recs[i]["flow"] and np.isnan(mine[i]):
-            mine[i] = t
+        if t <= deadline[row] + tol and t < earliest[row]:
+            earliest[row] = t
+        if r["flow"] == recs[row]["flow"] and np.isnan(mine[row]):
+            mine[row] = t
     applied = np.array([a["applied"] for a in recs], dtype=bool)
     wrong_deadline = np.abs(np.array([a["t_deadline"] for a in recs], dtype=float) - deadline) > tol
     cmds = [v.commands.get(k) for k, _ in applies]
@@ -247,8 +249,10 @@ def check_deadline_rule(v: LogView, d: int, h: float, q: int, safe_input) -> Che
         if applied[i] and unsent[i]:
             bad.append(_name(TOPIC_APPLY, a, "applied a command that was never sent"))
         elif applied[i] and wrong_u[i]:
+            cmd = cmds[i]
+            assert cmd is not None  # wrong_u holds only for a command that was sent
             bad.append(_name(TOPIC_APPLY, a, f"applied u={a['u']}, but the command of k={k} is "
-                                             f"u={cmds[i]['u']}"))
+                                             f"u={cmd['u']}"))
         if dropped_on_time[i] and first is not None:
             bad.append(_name(TOPIC_APPLY, a, f"dropout, but flow {first['flow']} arrived on time "
                                              f"(t={first['t_arrive']:.9g} <= {dl:.9g})"))

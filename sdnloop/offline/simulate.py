@@ -76,7 +76,7 @@ def loop_kwargs(setup: LoopDesign, steps: int, seed: int, dists=None) -> dict[st
     """The arguments of :func:`run_virtual_loop` for ``setup`` (``dists`` replaces the flows' laws)."""
     return dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model, d=setup.d,
                 h=setup.h, dists=setup.dists if dists is None else dists, x0=setup.x0, steps=steps, seed=seed,
-                loop=setup.scenario.run.loop, noise_std=setup.noise_std)
+                loop=setup.require_scenario().run.loop, noise_std=setup.noise_std)
 
 
 def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confidence: float,
@@ -114,7 +114,7 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
     from sdnloop.log.writer import RunLogWriter
     from sdnloop.offline.virtual_loop import run_virtual_loop
 
-    scenario = setup.scenario.model_copy(deep=True)
+    scenario = setup.require_scenario().model_copy(deep=True)
     scenario.run.steps = steps
     scenario.run.seed = seed
     opts = {"engine": "virtual", "gain": np.atleast_2d(setup.require_gain()).tolist(),

@@ -30,7 +30,7 @@ def theory_curves(A: float, rbars: np.ndarray) -> dict[str, np.ndarray]:
     """``h_u``, ``h_l``, ``h_star`` at each rbar (NaN where Theorem 2 gives no bound)."""
     from controller.design.sampling_bounds import stabilizable_set, theorem2
 
-    out = {"h_u": [], "h_l": [], "h_star": []}
+    out: dict[str, list[float]] = {"h_u": [], "h_l": [], "h_star": []}
     for rbar in rbars:
         b = theorem2(A, float(rbar))
         out["h_u"].append(b.h_u if b.h_u is not None else math.nan)
@@ -60,14 +60,14 @@ def stability_map(rows: list[dict], names: list[str], base, path: Path) -> Path 
         rbar = good[0]["rbar"]
         from controller.design.sampling_bounds import stabilizable_set, theorem2
 
-        curves = {"h_u": [], "h_l": [], "h_star": []}
+        values: dict[str, list[float]] = {"h_u": [], "h_l": [], "h_star": []}
         for a in fine:
             b = theorem2(float(a), rbar)
-            curves["h_u"].append(b.h_u if b.h_u is not None else math.nan)
-            curves["h_l"].append(b.h_l if b.h_l is not None else math.nan)
-            hs = stabilizable_set(float(a), rbar).h_star
-            curves["h_star"].append(hs if math.isfinite(hs) else math.nan)
-        curves = {k: np.array(v, dtype=float) for k, v in curves.items()}
+            values["h_u"].append(b.h_u if b.h_u is not None else math.nan)
+            values["h_l"].append(b.h_l if b.h_l is not None else math.nan)
+            h_star = stabilizable_set(float(a), rbar).h_star
+            values["h_star"].append(h_star if math.isfinite(h_star) else math.nan)
+        curves = {k: np.array(v, dtype=float) for k, v in values.items()}
         title = f"stability map, rbar = {rbar:g}, m = {good[0]['m']}"
     ax.plot(fine, curves["h_u"], "-", color="#1f77b4", lw=1.8, label="$h_u$ (Theorem 2: none above)")
     ax.plot(fine, curves["h_l"], "--", color="#ff7f0e", lw=1.8, label="$h_l$ (Theorem 2: all below)")

@@ -57,8 +57,9 @@ def auto_d(sc: Scenario, d_max: int = 200) -> tuple[int, str]:
     from sdnloop.distributions import dropout_probability
 
     rbar = _exp_rbar(sc)
-    scalar_exp = sc.n == 1 and sc.q == 1 and rbar is not None
-    if scalar_exp:
+    if sc.n != 1 or sc.q != 1:
+        rbar = None  # the closed forms below are for a scalar exponential loop
+    if rbar is not None:
         from controller.design.sampling_bounds import best_d
 
         best = best_d(float(sc.A[0][0]), rbar, sc.h)
@@ -66,7 +67,7 @@ def auto_d(sc: Scenario, d_max: int = 200) -> tuple[int, str]:
             return best.d, "best_d (widest margin)"
     arr = sc.arrays()
     A_h, B_h = discretize(arr["A"], arr["B"], sc.h)
-    if scalar_exp and A_h[0, 0] > 1:
+    if rbar is not None and A_h[0, 0] > 1:
         # log p = -rbar d h exactly (no 1 - F rounding); log p_max = -log(a^{2d} (a^2 - 1) + 1) from
         # Theorem 1's closed form, in the log domain so that large d cannot overflow
         a = float(A_h[0, 0])

@@ -113,6 +113,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         """Every copy released by ``t``, in release order (ties: flow order), to the actuator."""
         due = sorted((dec for s in shapers for dec in s.pop_due(t)), key=lambda dec: (dec.t_out, dec.flow))
         for dec in due:
+            assert dec.t_out is not None  # a released copy was held, not lost
             clock.sleep_until(dec.t_out)
             arrival = actuator.on_copy(sent.pop((dec.k, dec.flow)), clock.now())
             emit("actuator", TOPIC_ARRIVAL, clock.now(), k=dec.k, flow=dec.flow, t_arrive=clock.now(),

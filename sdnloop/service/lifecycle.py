@@ -83,6 +83,7 @@ class Lifecycle:
         """Checks this run's packets that ``role`` must have signed; None when authentication is off."""
         if self.cfg.keys is None:
             return None
+        assert self.t0 is not None  # agreed first (begin)
         return self.cfg.keys.keyring.verifier(role, run_context(self.cfg.loop, self.t0))
 
     def log_verifier(self, role: str, source: str) -> Verifier | None:
@@ -90,6 +91,7 @@ class Lifecycle:
         are large and never repeat); None when authentication is off."""
         if self.cfg.keys is None:
             return None
+        assert self.t0 is not None  # agreed first (begin, or agree_t0 for the recorder)
         context = log_context(self.cfg.loop, self.t0, source)
         return self.cfg.keys.keyring.verifier(role, context, cache=False)
 
@@ -97,6 +99,7 @@ class Lifecycle:
         """Wait (bounded) for the recorder and for a subscriber on each of ``others``; refuse a run
         that began without us unless joining; record the ``started`` event with ``detail``."""
         cfg = self.cfg
+        assert self.t0 is not None and self.clock is not None and self.log is not None  # set by begin
         self.log.wait_for_recorder(startup_budget(self.t0, cfg), self.stop, others=others)
         if not cfg.options.get("join"):
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
@@ -109,6 +112,7 @@ class Lifecycle:
         breaks, so a killed or cut-off peer is seen within the link's lease, not only when its
         packets stop. A token says only that a session holding it is up, not who holds it (anyone on
         the bus can declare one): it is a signal for the log and the operator, nothing acts on it."""
+        assert self.source is not None  # set by begin
         liveliness = self.session.liveliness()
         mine = alive_key(self.cfg.loop, self.source)
         self._liveliness.append(liveliness.declare_token(mine))
@@ -118,6 +122,7 @@ class Lifecycle:
             if key == mine:
                 return
             kind = "peer_up" if sample.kind == zenoh.SampleKind.PUT else "peer_lost"
+            assert self.log is not None  # set by begin, before the watch
             self.log.event(kind, {"peer": key.rsplit("/", 1)[-1]})
 
         self._liveliness.append(liveliness.declare_subscriber(alive_all_key(self.cfg.loop), on_change,
@@ -130,6 +135,7 @@ class Lifecycle:
         for declared in reversed(self._liveliness):  # no peer_lost of the others once we are done
             declared.undeclare()
         self._liveliness.clear()
+        assert self.log is not None  # set by begin
         self.log.event("stopped", {**summary, "records": self.log.counts([*topics, TOPIC_EVENT])})
         self.log.close()
         return {**summary, "log_unsent_batches": self.log.unsent_batches}

@@ -158,7 +158,8 @@ class ServiceLog:
     @property
     def recorder_listening(self) -> bool:
         """Whether a recorder subscribes to this stream now."""
-        return self._pub.matching_status.matching
+        # zenoh's stub says matching_status is a bool; it is a MatchingStatus
+        return self._pub.matching_status.matching  # type: ignore[attr-defined]
 
     @property
     def unsent_batches(self) -> int:

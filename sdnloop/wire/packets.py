@@ -290,7 +290,9 @@ def unpack_state(payload: Any, n: int | None = None):
     if len(raw) < off + _STATE.size:
         raise WireError("truncated", "shorter than a state packet")
     k, seq, t, size = _STATE.unpack_from(raw, off)
-    _counter("k", k), _counter("seq", seq), _time("t", t)
+    _counter("k", k)
+    _counter("seq", seq)
+    _time("t", t)
     x, sig = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
     return loop, k, seq, t, x, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
@@ -304,7 +306,9 @@ def unpack_command(payload: Any, q: int | None = None):
     if len(raw) < off + _COMMAND.size:
         raise WireError("truncated", "shorter than a command packet")
     k, flow, seq, t_send, size = _COMMAND.unpack_from(raw, off)
-    _counter("k", k), _counter("seq", seq), _time("t_send", t_send)
+    _counter("k", k)
+    _counter("seq", seq)
+    _time("t_send", t_send)
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
     u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
@@ -322,7 +326,10 @@ def unpack_apply(payload: Any, q: int | None = None):
     if len(raw) < off + _APPLY.size:
         raise WireError("truncated", "shorter than an apply packet")
     k, seq, t_deadline, t_applied, applied, flow, size = _APPLY.unpack_from(raw, off)
-    _counter("k", k), _counter("seq", seq), _time("t_deadline", t_deadline), _time("t_applied", t_applied)
+    _counter("k", k)
+    _counter("seq", seq)
+    _time("t_deadline", t_deadline)
+    _time("t_applied", t_applied)
     if applied > 1:
         raise WireError("out_of_range", f"applied={applied}, expected 0 or 1")
     if bool(applied) != (flow != 0):
@@ -359,7 +366,8 @@ def peek_command(payload: Any) -> tuple[int, float]:
     if len(raw) < off + _COMMAND.size:
         raise WireError("truncated", "shorter than a command packet")
     k, _, _, t_send, _ = _COMMAND.unpack_from(raw, off)
-    _counter("k", k), _time("t_send", t_send)
+    _counter("k", k)
+    _time("t_send", t_send)
     return k, t_send
 
 

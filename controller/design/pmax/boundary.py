@@ -68,7 +68,7 @@ class HomogeneousMap:
         y11 = ur.T @ y @ ur
         if u0.shape[1]:
             y12, y22 = ur.T @ y @ u0, u0.T @ y @ u0
-            scale = max(np.linalg.norm(y), 1e-300)
+            scale = max(float(np.linalg.norm(y)), 1e-300)
             # pseudo-inverse with the cut relative to ||Y||: rounding-level blocks count as zero
             ev, evec = np.linalg.eigh(0.5 * (y22 + y22.T))
             big = ev > 1e-12 * scale
@@ -78,10 +78,11 @@ class HomogeneousMap:
             y11 = y11 - y12 @ y22_pinv @ y12.T
         return float(eigh(0.5 * (y11 + y11.T), np.diag(wr), eigvals_only=True)[0])
 
-    def stabilizing_gain(self, x, p) -> tuple[float, np.ndarray]:
+    def stabilizing_gain(self, x, p) -> tuple[float, np.ndarray | None]:
         """The best of the minimising gains at ``X + eps I`` (eps from 0 to 1e-3 tr X) at rate ``p``:
-        ``(radius, K)``. Regularising weights the directions a singular X ignores."""
-        best = (np.inf, None)
+        ``(radius, K)``, ``(inf, None)`` if none has a finite radius. Regularising weights the
+        directions a singular X ignores."""
+        best: tuple[float, np.ndarray | None] = (np.inf, None)
         n = self.n
         for eps in (0.0, 1e-12, 1e-10, 1e-8, 1e-6, 1e-4, 1e-3):
             try:
@@ -190,7 +191,8 @@ def mode_starts(t_u: np.ndarray, count: int = 4) -> list[np.ndarray]:
     modulus first: when one mode decides p_max, the boundary eigenvector is close to its own."""
     vals, vecs = np.linalg.eig(t_u.T)
     order = np.argsort(-np.abs(vals))
-    starts, seen = [], []
+    starts: list[np.ndarray] = []
+    seen: list[complex] = []
     for i in order:
         if any(abs(vals[i] - np.conj(v)) < 1e-12 * max(1.0, abs(v)) for v in seen):
             continue  # the conjugate of a mode already taken gives the same start

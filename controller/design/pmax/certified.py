@@ -109,7 +109,8 @@ def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) 
                              hint=TestHint(x, p_star, hint.riccati))
 
     ric_hint, x_hint = into(hint.riccati), into(hint.x)
-    if x_hint is not None and not np.trace(x_hint) > 1e-9 * max(np.trace(hint.x), 1e-300):
+    if x_hint is not None and hint.x is not None \
+            and not np.trace(x_hint) > 1e-9 * max(np.trace(hint.x), 1e-300):
         x_hint = None  # the hint's eigenvector lies (almost) in this plant's stable part
     if ric_hint is not None:
         found = gain_at(t_u, b_u, d, p, ric_hint)
@@ -130,7 +131,8 @@ def certified_test(A_h, B_h, p: float, d: int, *, hint: TestHint | None = None) 
         if chain is not None and chain[0] < 1.0:
             return yes(chain[0], chain[2], chain[1], "Riccati continuation", 1.0, None)
         return _riccati_test(t_u, b_u, z_u, p, d, "Riccati test")
-    fallback, tried = "Riccati test", []
+    fallback = "Riccati test"
+    tried: list[float] = []
     for found in boundaries(hom, p0, x_hint, hint.p_star):
         if found is None or any(abs(found[1] - q) <= 1e-13 for q in tried):
             continue
