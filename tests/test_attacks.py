@@ -24,47 +24,28 @@ import json
 import math
 import os
 import shutil
-import socket
 import subprocess
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import PAPER_TOML, ROOT, free_port, wait_listening
 from mcap.reader import make_reader
 
 from sdnloop.wire import new_keys
 
-ROOT = Path(__file__).resolve().parents[1]
 TIME_SCALE = 0.01
 STEPS = 700
 LOOP = "attacked"
-SCENARIO = ROOT / "examples" / "paper-stable.toml"  # the paper's example, run longer below
+SCENARIO = PAPER_TOML  # the paper's example, run longer below
 RUN = ["--scenario", str(SCENARIO), "--steps", str(STEPS), "--time-scale", repr(TIME_SCALE), "--seed", "5",
        "--loop", LOOP]
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 ATTACKER = ROOT / "bench" / "outside_attacker.py"  # imports none of sdnloop
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_listening(proc: subprocess.Popen, port: int) -> None:
-    end = time.monotonic() + 60
-    while time.monotonic() < end:
-        assert proc.poll() is None, f"exited with {proc.returncode}"
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    pytest.fail(f"nothing listened on {port}")
 
 
 def _read_log(path: Path) -> tuple[dict, dict[tuple[str, str], list[dict]]]:
@@ -111,7 +92,7 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path):
             procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
                                            cwd=ROOT)
             ports[name] = port
-            _wait_listening(procs[name], port)
+            wait_listening(procs[name], port, 60, name)
         # the attacker reaches every service's endpoint (it is on the bus); it learns t0 from the plant
         duration = STEPS * TIME_SCALE * 0.7
         endpoints = ",".join(f"tcp/127.0.0.1:{p}" for p in ports.values())

@@ -8,11 +8,10 @@ from __future__ import annotations
 import json
 import os
 import struct
-import subprocess
-import sys
 
 import nacl.signing
 import pytest
+from helpers import sdnloop
 
 from sdnloop.errors import InputError
 from sdnloop.wire import (
@@ -228,8 +227,7 @@ def test_bad_key_files_are_one_line_input_errors(tmp_path, case):
 
 def test_the_keys_command(tmp_path):
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "sdnloop", "keys", *args], capture_output=True,
-                              text=True, timeout=60)
+        return sdnloop("keys", *args, timeout=60)
 
     d = str(tmp_path / "k")
     made = cli("new", d, "--json")

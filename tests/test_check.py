@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import paper_scenario, sdnloop
 
 from controller.design.loop_design import design_loop
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_META, TOPIC_STATE
@@ -21,8 +20,7 @@ from sdnloop.log.writer import RunLogWriter
 from sdnloop.offline.check import check_run
 from sdnloop.offline.simulate import simulate_log
 
-PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
-         "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
+PAPER = paper_scenario()
 
 
 def simulated_log(path: Path, raw: dict, steps: int, seed: int) -> Path:
@@ -62,16 +60,13 @@ def test_valid_log_passes_every_check(good_log):
 
 
 def test_cli_exit_codes_and_json(good_log, tmp_path):
-    out = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(good_log), "--json"],
-                         capture_output=True, text=True, timeout=120)
+    out = sdnloop("check", str(good_log), "--json")
     assert out.returncode == 0, out.stderr
     payload = json.loads(out.stdout)
     assert payload["ok"] is True and {c["name"] for c in payload["checks"]} >= {"deadline_rule", "delays"}
-    text = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(good_log)],
-                          capture_output=True, text=True, timeout=120)
+    text = sdnloop("check", str(good_log))
     assert text.returncode == 0 and "all checks pass" in text.stdout
-    missing = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(tmp_path / "nope.mcap")],
-                             capture_output=True, text=True, timeout=120)
+    missing = sdnloop("check", str(tmp_path / "nope.mcap"))
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert len(missing.stderr.strip().splitlines()) == 1
 
@@ -197,8 +192,7 @@ def test_truncated_log_needs_recovered_and_reports_unfinished(good_log, tmp_path
     shutil.copy(good_log, cut)
     data = cut.read_bytes()
     cut.write_bytes(data[: len(data) - 200])
-    out = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(cut)],
-                         capture_output=True, text=True, timeout=120)
+    out = sdnloop("check", str(cut))
     assert out.returncode == 2 and "Traceback" not in out.stderr
 
 
@@ -208,17 +202,14 @@ def test_recovered_log_is_checked(good_log, tmp_path):
     cut = tmp_path / "cut.mcap"
     data = good_log.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.97)])
-    raw = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(cut), "--recovered", "--json"],
-                         capture_output=True, text=True, timeout=120)
+    raw = sdnloop("check", str(cut), "--recovered", "--json")
     assert raw.returncode in (0, 1), raw.stderr
     checks = {c["name"]: c for c in json.loads(raw.stdout)["checks"]}
     assert not checks["completeness"]["ok"] and "unfinished" in checks["completeness"]["detail"]
     fixed = tmp_path / "fixed.mcap"
-    rec = subprocess.run([sys.executable, "-m", "sdnloop", "recover", str(cut), str(fixed)],
-                         capture_output=True, text=True, timeout=120)
+    rec = sdnloop("recover", str(cut), str(fixed))
     assert rec.returncode == 0, rec.stderr
-    out = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(fixed), "--json"],
-                         capture_output=True, text=True, timeout=120)
+    out = sdnloop("check", str(fixed), "--json")
     checks = {c["name"]: c for c in json.loads(out.stdout)["checks"]}
     for name in ("deadline_rule", "model_consistency", "delays", "dropout_rate"):
         assert checks[name]["ok"], checks[name]["detail"]

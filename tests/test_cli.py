@@ -1,17 +1,15 @@
 """The dispatcher: one-line errors with exit code 2, JSON output that is always valid JSON."""
 
+import functools
 import json
 import math
-import subprocess
-import sys
+
+from helpers import sdnloop
 
 from sdnloop.app.cli import COMMANDS
 from sdnloop.result import finite as _finite
 
-
-def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          timeout=60)
+_run = functools.partial(sdnloop, timeout=60)
 
 
 def test_every_command_module_defines_its_run_function():

@@ -18,21 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, demo
 from scipy.linalg import expm
 from scipy.stats import binom
 
 from sdnloop.distributions import dropout_probability
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import load_scenario
-
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "examples" / "paper-stable.toml"
-ENV = {**os.environ, "RUST_LOG": "error"}
-
-
-def demo(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", *args],
-                          capture_output=True, cwd=ROOT, env=ENV, timeout=timeout)
 
 
 def binomial_interval(n: int, p: float, confidence: float) -> tuple[int, int]:
@@ -41,19 +33,8 @@ def binomial_interval(n: int, p: float, confidence: float) -> tuple[int, int]:
     return int(binom.ppf(a, n, p)), int(binom.ppf(1 - a, n, p))
 
 
-@pytest.fixture(scope="module")
-def stable_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo") / "run.mcap"
-    t = time.monotonic()
-    r = demo("--scenario", str(SCENARIO), "--steps", "400", "--time-scale", "0.01", "--seed", "7",
-             "--out", str(out))
-    assert r.returncode == 0, r.stderr.decode()
-    summary = json.loads(r.stdout)
-    return out, summary, time.monotonic() - t
-
-
-def test_demo_run_is_complete_and_quick(stable_run):
-    out, summary, elapsed = stable_run
+def test_demo_run_is_complete_and_quick(demo_log):
+    out, summary, elapsed = demo_log
     assert elapsed < 60
     run = read_run(out)
     assert run.complete
@@ -66,12 +47,12 @@ def test_demo_run_is_complete_and_quick(stable_run):
     assert summary["ms_stable"] and summary["stabilizable"]
 
 
-def test_the_loop_services_run_real_time_where_permitted(stable_run):
+def test_the_loop_services_run_real_time_where_permitted(demo_log):
     """As root (CI, this project's machines) every service of the loop ran under SCHED_FIFO at the
     default priority; elsewhere each says why not. The recorder is never real-time."""
     from sdnloop.realtime import DEFAULT_PRIORITY
 
-    out, summary, _ = stable_run
+    out, summary, _ = demo_log
     started = {e.detail.split(": ", 1)[0]: json.loads(e.detail.split(": ", 1)[1])
                for e in read_run(out).records("/run/event") if e.kind == "started"}
     assert set(started) == {"plant", "controller", "pathsim", "actuator"}
@@ -87,12 +68,12 @@ def test_the_loop_services_run_real_time_where_permitted(stable_run):
     assert started["actuator"]["watchdog"] == 10
 
 
-def test_dropout_rate_of_the_emulated_network_matches_theory(stable_run):
+def test_dropout_rate_of_the_emulated_network_matches_theory(demo_log):
     """The network's dropouts (no copy whose drawn delay, counted from kh, is <= dh) are Binomial(n, p)
     whatever the machine's load; software's own dropouts are counted apart, and they add up."""
-    out, summary, _ = stable_run
+    out, summary, _ = demo_log
     run = read_run(out)
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(PAPER_TOML)
     p = dropout_probability(sc.distributions(), sc.d * sc.h)
     assert p == pytest.approx(np.exp(-2.0))  # two exp(0.5) flows, dh = 2: e^{-(r1+r2) d h}
     applies = run.records("/actuator/apply")
@@ -110,14 +91,14 @@ def test_dropout_rate_of_the_emulated_network_matches_theory(stable_run):
     assert summary["software_dropouts"] == by_software and summary["software_saves"] == saved
 
 
-def test_every_shaped_delay_is_the_keyed_draw_of_its_seed_flow_and_k(stable_run):
+def test_every_shaped_delay_is_the_keyed_draw_of_its_seed_flow_and_k(demo_log):
     """The live shaper's delay for copy (k, i) is D(seed, i, k), what `simulate` draws with the same
     seed: nothing else that reached the shaper took a draw from it."""
     from pathsim.draws import KeyedDelays
 
-    out, _, _ = stable_run
+    out, _, _ = demo_log
     run = read_run(out)
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(PAPER_TOML)
     assert run.meta.seed == 7
     checked = 0
     for flow, tl in run.flows().items():
@@ -131,10 +112,10 @@ def test_every_shaped_delay_is_the_keyed_draw_of_its_seed_flow_and_k(stable_run)
     assert checked == 2 * 400
 
 
-def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
-    out, summary, _ = stable_run
+def test_deadline_and_first_arrival_rules_hold_for_every_k(demo_log):
+    out, summary, _ = demo_log
     run = read_run(out)
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(PAPER_TOML)
     d, h = sc.d, sc.h
     commands = {c.k: c for c in run.records("/controller/command")}
     arrivals: dict[int, list] = {}
@@ -176,10 +157,10 @@ def test_deadline_and_first_arrival_rules_hold_for_every_k(stable_run):
     assert (summary["software_late"], summary["due_by_draw"]) == (software_late, on_time_by_shaper)
 
 
-def test_plant_trace_obeys_the_sampled_model(stable_run):
-    out, _, _ = stable_run
+def test_plant_trace_obeys_the_sampled_model(demo_log):
+    out, _, _ = demo_log
     run = read_run(out)
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(PAPER_TOML)
     a, b, h, d = sc.A[0][0], sc.B[0][0], sc.h, sc.d
     # ZOH by the matrix exponential of [[A, B], [0, 0]] (independent of sdnloop.discretize)
     E = expm(np.array([[a, b], [0.0, 0.0]]) * h)
@@ -199,7 +180,7 @@ def test_plant_trace_obeys_the_sampled_model(stable_run):
 
 def test_bad_scenario_stops_before_anything_starts(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text(SCENARIO.read_text().replace('delay = "exp:rate=0.5"', 'delay = "exp:rate=-1"', 1))
+    bad.write_text(PAPER_TOML.read_text().replace('delay = "exp:rate=0.5"', 'delay = "exp:rate=-1"', 1))
     t = time.monotonic()
     r = demo("--scenario", str(bad), "--out", str(tmp_path / "x.mcap"), timeout=60)
     assert r.returncode == 2
@@ -234,7 +215,7 @@ def _gone(pid: int) -> bool:
 def _start_long_demo(out: Path) -> tuple[subprocess.Popen, dict[str, int]]:
     proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "demo", "--json", "--steps", "100000",
                              "--time-scale", "0.01", "--out", str(out), "--no-plot"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
     end = time.monotonic() + 60
     kids: dict[str, int] = {}
     while time.monotonic() < end and len(kids) < 5:
@@ -277,10 +258,10 @@ def test_a_child_that_dies_fails_the_demo_naming_it(tmp_path):
         assert _gone(pid), name
 
 
-def test_summary_text_of_the_stable_run_names_every_figure(stable_run):
+def test_summary_text_of_the_stable_run_names_every_figure(demo_log):
     from sdnloop.app.demo import summary_text
 
-    _, summary, _ = stable_run
+    _, summary, _ = demo_log
     text = summary_text(summary)
     for needle in ("dropouts", "theory p = 0.1353", "99.9% interval", "p_max = 0.3619", "stabilizable",
                    "mean-square stable", "final state   x_402", "apply error   median"):

@@ -1,26 +1,25 @@
 """The ``design``, ``pmax`` and ``robust`` commands, run as real subprocesses."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO_ENV, ROOT
 
 from controller.design.dropout_limit import p_max_scalar
 from controller.design.riccati import solve_dare
 from sdnloop.discretize import discretize
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = Path(sys.executable).parent / "sdnloop"
 
 
 def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     cmd = [str(SCRIPT)] if SCRIPT.exists() else [sys.executable, "-m", "sdnloop"]
     return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+                          env=REPO_ENV)
 
 
 def _json(*args: str) -> dict:

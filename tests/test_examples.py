@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pytest
+from helpers import PAPER_TOML, ROOT
 
 from sdnloop.distributions import dropout_probability
 from sdnloop.scenario import load_scenario
 
-ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
 
 
@@ -85,7 +84,7 @@ def test_lab_example_is_expressible_by_netem_with_the_same_dropout_rate():
 def test_run_timing_settings_out_of_range_name_the_field(tmp_path, line, field):
     from sdnloop.errors import InputError
 
-    text = (ROOT / "examples" / "paper-stable.toml").read_text()
+    text = PAPER_TOML.read_text()
     path = tmp_path / "bad.toml"
     path.write_text(text.replace("[run]\n", f"[run]\n{line}\n", 1))
     with pytest.raises(InputError, match=field.replace(".", r"\.")):
@@ -93,7 +92,7 @@ def test_run_timing_settings_out_of_range_name_the_field(tmp_path, line, field):
 
 
 def test_run_timing_settings_default_and_flags_override_them():
-    path = ROOT / "examples" / "paper-stable.toml"
+    path = PAPER_TOML
     s = load_scenario(path)
     assert (s.run.log_batch, s.run.spin) == (0.25, 100e-6)
     s = load_scenario(path, {"run.log_batch": 0.005, "run.spin": 0.0})

@@ -17,16 +17,9 @@ interval at fixed seeds.
 
 from __future__ import annotations
 
-import atexit
 import json
 import math
-import os
-import shutil
 import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -34,12 +27,12 @@ import nacl.signing
 import numpy as np
 import pytest
 import zenoh
+from helpers import ROOT, LiveLoop, sdnloop, shared_keys
 
 from sdnloop.errors import LogError
 from sdnloop.log.reader import read_run
 from sdnloop.offline.check import clopper_pearson
 from sdnloop.scenario import RunSettings
-from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import (
     CommandCopy,
     Identity,
@@ -47,205 +40,20 @@ from sdnloop.wire import (
     encode,
     flow_rx_key,
     load_keys,
-    new_keys,
     run_context,
     signature_failure,
-    start_context,
     unpack_command,
-    unpack_start,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-KEYDIR = Path(tempfile.mkdtemp(prefix="sdnloop-test-keys-"))  # one key per role, for these tests only
-new_keys(KEYDIR)
-atexit.register(shutil.rmtree, KEYDIR, True)
+KEYDIR = shared_keys()  # one key per role, for these tests only
 CONFIDENCE = 0.999
-TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
+TIME_SCALE = LiveLoop.TIME_SCALE  # 10 ms of wall time per model second (h = 1)
 LOG_BATCH_S = RunSettings().log_batch  # the scenarios below keep the default
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
-# The paper's example (Section IV) with a loop id of its own per test.
-SCENARIO = """\
-A = [[0.25]]
-B = [[1.0]]
-h = 1.0
-d = 2
-x0 = [2.0]
-[[flows]]
-delay = "exp:rate=0.5"
-[[flows]]
-delay = "exp:rate=0.5"
-[run]
-steps = {steps}
-time_scale = {time_scale}
-seed = {seed}
-loop = "{loop}"
-start_delay = {start_delay}
-"""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class LiveLoop:
-    """The five services of one run as processes: started in order, each killable and restartable.
-
-    Each listens on its own port and connects to every service started before it (a full mesh on
-    loopback, as ``sdnloop demo`` does); the plant, started last, fixes ``t0`` and the others ask it.
-    """
-
-    def __init__(self, tmp: Path, loop: str, *, steps: int, seed: int = 1, start_delay: float = 2.0,
-                 flush_interval: float = 1.0, extra: dict[str, list[str]] | None = None) -> None:
-        self.tmp = tmp
-        self.loop = loop
-        self.steps = steps
-        self.scenario = tmp / f"{loop}.toml"
-        self.scenario.write_text(SCENARIO.format(steps=steps, time_scale=TIME_SCALE, seed=seed, loop=loop,
-                                                 start_delay=start_delay))
-        self.out = tmp / f"{loop}.mcap"
-        self.extra = extra or {}
-        self.flush_interval = flush_interval
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.ports: dict[str, int] = {}
-        self.env = {**os.environ, "SDNLOOP_KEYS": str(KEYDIR), "RUST_LOG": "error"}
-        self.t0: float | None = None
-
-    # -- processes ------------------------------------------------------------------------------
-    def start(self, name: str, service: str | None = None, *args: str, connect_all: bool = True) -> None:
-        service = service or name
-        port = free_port()
-        cmd = [sys.executable, "-m", "sdnloop", service, "--json", "--scenario", str(self.scenario),
-               *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}"]
-        if service == "record":
-            cmd += ["--flush-interval", repr(self.flush_interval)]
-            if "--out" not in args:
-                cmd += ["--out", str(self.out)]
-        if connect_all:
-            for other, p in self.ports.items():
-                if self.procs[other].poll() is None:
-                    cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
-        err = (self.tmp / f"{self.loop}-{name}.err").open("wb")
-        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, env=self.env, cwd=ROOT)
-        self.ports[name] = port
-        self._wait_listening(name, port)
-
-    def start_all(self, names=("record", "controller", "pathsim", "actuator", "plant")) -> None:
-        for name in names:
-            self.start(name, *self._sources(name))
-        self.t0 = self._fetch_t0()
-
-    def _sources(self, name: str) -> list[str]:
-        return [name] if name != "record" else ["record", "--sources", "plant,actuator"]
-
-    def _wait_listening(self, name: str, port: int, timeout_s: float = 60.0) -> None:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if self.procs[name].poll() is not None:
-                code = self.procs[name].returncode
-                pytest.fail(f"{name} exited with {code} while starting: {self.stderr(name)}")
-            with socket.socket() as s:
-                s.settimeout(0.2)
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    return
-            time.sleep(0.05)
-        pytest.fail(f"{name} did not listen on {port} within {timeout_s} s")
-
-    def _fetch_t0(self) -> float:
-        """Ask as a service does: a fresh nonce, and only the plant's signature over it counts."""
-        ring = load_keys(KEYDIR, None).keyring
-        with self.session() as s:
-            end = time.monotonic() + 20
-            while time.monotonic() < end:
-                nonce = os.urandom(16)
-                check = ring.verifier("plant", start_context(self.loop, nonce))
-                for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0, payload=nonce):
-                    if reply.ok is not None:
-                        _, t0, sig, signed = unpack_start(reply.ok.payload.to_bytes())
-                        if signature_failure(signed, sig, check) is None:
-                            return t0
-                time.sleep(0.1)
-        pytest.fail("the plant did not answer with t0")
-
-    def session(self) -> zenoh.Session:
-        """A raw Zenoh session of the test, connected to every running service."""
-        eps = [f"tcp/127.0.0.1:{p}" for n, p in self.ports.items() if self.procs[n].poll() is None]
-        return open_session(SessionOptions(connect=eps))
-
-    def model_now(self) -> float:
-        assert self.t0 is not None
-        return (time.time() - self.t0) / TIME_SCALE
-
-    def sleep_until_model(self, t: float) -> None:
-        assert self.t0 is not None
-        time.sleep(max(0.0, self.t0 + t * TIME_SCALE - time.time()))
-
-    def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
-        """Send ``sig``; return the wall time (ns) it was sent."""
-        t = time.time_ns()
-        self.procs[name].send_signal(sig)
-        if sig == signal.SIGKILL:
-            self.procs[name].wait(timeout=10)
-        return t
-
-    def finish(self, name: str, timeout_s: float) -> tuple[int, dict]:
-        proc = self.procs[name]
-        try:
-            out, _ = proc.communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGUSR1)  # the service prints its threads' stacks to stderr
-            time.sleep(1.0)
-            proc.kill()
-            out, _ = proc.communicate()
-            pytest.fail(f"{name} did not exit within {timeout_s} s: {self.stderr(name, 6000)}")
-        lines = out.decode().strip().splitlines()
-        try:
-            summary = json.loads(lines[-1]) if lines else {}
-        except ValueError:
-            summary = {}
-        return proc.returncode, summary
-
-    def run_wall_s(self) -> float:
-        return (self.steps + 4) * TIME_SCALE
-
-    def finish_all(self, names=("plant", "actuator", "pathsim", "controller", "record")) -> dict[str, dict]:
-        out = {}
-        for name in names:
-            if name in self.procs:
-                code, summary = self.finish(name, timeout_s=min(self.run_wall_s(), 60.0) + 30)
-                assert code == 0, f"{name} exited {code}: {self.stderr(name)}"
-                out[name] = summary
-        return out
-
-    def stderr(self, name: str, tail: int = 800) -> str:
-        try:
-            return (self.tmp / f"{self.loop}-{name}.err").read_text(errors="replace")[-tail:]
-        except OSError:
-            return ""
-
-    def close(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
-
-
-@pytest.fixture
-def live(tmp_path, request):
-    loops: list[LiveLoop] = []
-
-    def make(**kw) -> LiveLoop:
-        name = request.node.name.split("[")[0].removeprefix("test_")[:40].replace("_", "-")
-        loop = LiveLoop(tmp_path, f"{name}-{len(loops)}", **kw)
-        loops.append(loop)
-        return loop
-
-    yield make
-    for loop in loops:
-        loop.close()
+# Each test runs the paper's example (Section IV) with a loop id of its own: the `live` fixture
+# (tests/conftest.py) makes the runs, helpers.LiveLoop holds their processes.
 
 
 def p_exp(rate: float, t: float) -> float:
@@ -374,8 +182,7 @@ def _assert_plant_follows_applies(run, max_missing_share: float = 0.02) -> None:
 # -- every service frozen, and the rest killed, in turn ---------------------------------------------
 
 def _check(path: Path) -> dict[str, dict]:
-    r = subprocess.run([sys.executable, "-m", "sdnloop", "check", "--json", str(path)],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    r = sdnloop("check", "--json", str(path), cwd=ROOT)
     return {c["name"]: c for c in json.loads(r.stdout)["checks"]}
 
 
@@ -498,8 +305,7 @@ def test_killed_recorder_log_is_recovered_losing_at_most_the_flush_interval(live
     with pytest.raises(LogError):  # the strict reader refuses a file without its footer
         read_run(loop.out)
     fixed = tmp_path / "fixed.mcap"
-    r = subprocess.run([sys.executable, "-m", "sdnloop", "recover", "--json", str(loop.out), str(fixed)],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    r = sdnloop("recover", "--json", str(loop.out), str(fixed), timeout=60, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     run = read_run(fixed)  # the seeking, strict reader accepts the rescued file
     assert run.meta is not None and run.meta.loop == loop.loop
@@ -533,8 +339,7 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
         assert summaries[name]["log_unsent_batches"] == 0, (name, summaries[name])
 
     fixed = tmp_path / "first.mcap"
-    r = subprocess.run([sys.executable, "-m", "sdnloop", "recover", "--json", str(loop.out), str(fixed)],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    r = sdnloop("recover", "--json", str(loop.out), str(fixed), timeout=60, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     first, rest = read_run(fixed), read_run(second)
     states1 = {s.k for s in first.records("/plant/state")}
@@ -546,8 +351,7 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
     lost_s = len(lost) * TIME_SCALE
     assert lost_s <= flush + LOG_BATCH_S + 0.5, (len(lost), sorted(lost)[:5])
     assert all(t_kill / 1e9 - loop.t0 - 2.0 <= k * TIME_SCALE for k in lost)  # only around the kill
-    check = subprocess.run([sys.executable, "-m", "sdnloop", "check", "--json", str(second)],
-                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+    check = sdnloop("check", "--json", str(second), cwd=ROOT)
     verdict = {c["name"]: c for c in json.loads(check.stdout)["checks"]}
     for rule in ("deadline_rule", "model_consistency", "completeness"):
         assert verdict[rule]["ok"], verdict[rule]

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import nacl.signing
 import pytest
+from helpers import paper_scenario
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
@@ -374,9 +375,7 @@ def test_the_unmutated_logs_read():
 
 # -- scenarios --------------------------------------------------------------------------------------
 
-VALID_SCENARIO = {"A": [[0.25]], "B": [[1.0]], "h": 1.0, "d": 2, "x0": [2.0], "Q": [[1.0]], "R": [[1.0]],
-                  "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}],
-                  "run": {"steps": 10, "time_scale": 0.01, "seed": 1, "loop": "l"}}
+VALID_SCENARIO = paper_scenario(run={"steps": 10, "time_scale": 0.01, "seed": 1, "loop": "l"})
 
 
 def _parse_or_input_error(raw) -> Scenario | None:

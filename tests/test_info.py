@@ -3,23 +3,20 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
+
+from helpers import REPO_ENV, paper_scenario
+from helpers import sdnloop as _sdnloop
 
 from sdnloop.log import TOPIC_APPLY, TOPIC_EVENT, TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta
 from sdnloop.scenario import scenario_from_dict
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2,
-         "run": {"steps": 40, "seed": 9}}
+PAPER = paper_scenario(run={"steps": 40, "seed": 9})
 T0 = 1_800_000_000_000_000_000
 
 
-def sdnloop(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120, check=False)
+def sdnloop(*args: str):
+    return _sdnloop(*args, env=REPO_ENV)
 
 
 def write_run(path: Path, steps: int = 40, skip_seq: int | None = None, **kw) -> Path:

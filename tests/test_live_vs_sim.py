@@ -20,6 +20,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import paper_toml
 from scipy import stats
 
 from controller.design.loop_design import design_loop
@@ -28,18 +29,7 @@ from sdnloop.log.reader import read_run
 from sdnloop.offline.check import check_run
 from sdnloop.offline.montecarlo import simulate_batch
 
-SCENARIO = """A = 0.25
-B = 1.0
-h = 1.0
-d = 2
-x0 = [2.0]
-[[flows]]
-delay = "exp:rate=0.5"
-[[flows]]
-delay = "exp:rate=0.5"
-[run]
-process_noise = 0.5
-"""
+SCENARIO = paper_toml(process_noise=0.5)  # the paper's example with process noise
 STEPS, BURN_IN = 400, 40
 
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 
 import pytest
+from helpers import ROOT, paper_scenario
 from pydantic import BaseModel
 
 from sdnloop.errors import LogError
 from sdnloop.log import contract as c
 from sdnloop.scenario import scenario_from_dict
 
-PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
+PAPER = paper_scenario()
 
 EXAMPLES: dict[str, dict] = {
     c.TOPIC_STATE: {"seq": 0, "k": 0, "t": 0.0, "x": [2.0]},
@@ -142,9 +143,7 @@ def test_meta_holds_the_full_scenario_and_versions():
 
 
 def test_the_format_document_names_every_topic_and_field():
-    from pathlib import Path
-
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "log-format.md").read_text(encoding="utf-8")
+    doc = (ROOT / "docs" / "log-format.md").read_text(encoding="utf-8")
     for topic, model in [*c.TOPIC_MODELS.items(), ("/flow/<i>/shaped", c.FlowShaped)]:
         assert f"### `{topic}` (`{c.schema_name(model)}`)" in doc
         for name in model.model_fields:

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
 import random
 import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO_ENV, paper_scenario, wait_for
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from overstay import FAULTHANDLER_ENV, communicate_or_dump
@@ -33,7 +32,7 @@ from sdnloop.log import (
 from sdnloop.log.scan import scan_file
 from sdnloop.scenario import scenario_from_dict
 
-PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
+PAPER = paper_scenario()
 T0 = 1_800_000_000_000_000_000
 
 
@@ -134,11 +133,8 @@ def test_timed_flush_puts_records_on_disk_without_further_writes(tmp_path):
     try:
         w.write(TOPIC_META, meta(), T0)
         w.write(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, T0)
-        deadline = time.monotonic() + 5.0
-        found = 0
-        while time.monotonic() < deadline and found < 2:
-            time.sleep(0.05)
-            found = scan_file(str(path), strict=False).message_count
+        wait_for(lambda: scan_file(str(path), strict=False).message_count >= 2, timeout=5.0)
+        found = scan_file(str(path), strict=False).message_count
         assert found == 2, "the background flusher did not write the chunk"
     finally:
         w.close()
@@ -364,7 +360,7 @@ while k < 10_000_000:
 
 def test_sigterm_handler_that_closes_finalises_a_real_process_log(tmp_path):
     path = tmp_path / "term.mcap"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = REPO_ENV
     child = subprocess.Popen([sys.executable, "-c", SIGTERM_CHILD, str(path)], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -402,7 +398,7 @@ while time.monotonic() < end:  # bounded; the SIGTERM ends it
 def test_close_from_a_signal_handler_while_the_main_thread_is_in_close(tmp_path):
     """A handler's close() lands at a random instant of the main thread's own close(): neither may
     wait for the other (a lock held by the interrupted wait would hang the process)."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = REPO_ENV
     rng = random.Random(7)
     paths = [tmp_path / f"race{i}.mcap" for i in range(8)]
     children = [subprocess.Popen([sys.executable, "-c", CLOSE_RACE_CHILD, str(p)], stdout=subprocess.PIPE,
@@ -430,7 +426,7 @@ def test_close_from_a_signal_handler_while_the_main_thread_is_in_close(tmp_path)
 
 
 def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> subprocess.CompletedProcess:
-    env = {**FAULTHANDLER_ENV, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**FAULTHANDLER_ENV, "PYTHONPATH": REPO_ENV["PYTHONPATH"]}
     child = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, env=env)
     try:

@@ -16,15 +16,14 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
+from helpers import PAPER_TOML, ROOT
 
 from sdnloop.log.reader import read_run
 from sdnloop.wire import new_keys
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "examples" / "paper-stable.toml"
+SCENARIO = PAPER_TOML
 pytestmark = pytest.mark.netns
 
 

@@ -3,20 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
+from helpers import paper_scenario
+from helpers import sdnloop as _cli
 
 from sdnloop.offline.simulate import simulate_log
 
-RAW = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
-       "flows": [{"delay": "exp:rate=0.5,loss=0.05"}, {"delay": "const:value=1.5"}]}
-
-
-def _cli(*args: str):
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          timeout=180)
+# the paper's plant (examples/paper-stable.toml) behind a lossy and a constant flow
+RAW = paper_scenario(flows=[{"delay": "exp:rate=0.5,loss=0.05"}, {"delay": "const:value=1.5"}])
 
 
 def test_plot_writes_three_nonblank_pngs(tmp_path):

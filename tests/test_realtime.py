@@ -10,13 +10,12 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port
 
 from sdnloop.realtime import (
     BACKGROUND_PRIORITY,
@@ -26,17 +25,8 @@ from sdnloop.realtime import (
     thread_policies,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "examples" / "paper-stable.toml"
-ENV = {**os.environ, "RUST_LOG": "error"}
 CAN_RT = os.geteuid() == 0
 needs_root = pytest.mark.skipif(not CAN_RT, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_priority_zero_asks_for_nothing():
@@ -78,9 +68,9 @@ def _wait_for_threads(pid: int, timeout_s: float = 30.0) -> dict[str, tuple[str,
 def _plant(*extra: str, prefix: list[str] | None = None) -> subprocess.Popen:
     """A plant waiting for its recorder (it never comes): it sits in its start-up with its threads up."""
     cmd = [*(prefix or []), sys.executable, "-m", "sdnloop", "plant", "--json",
-           "--scenario", str(SCENARIO), "--start-delay", "20", "--no-auth",
+           "--scenario", str(PAPER_TOML), "--start-delay", "20", "--no-auth",
            "--listen", f"tcp/127.0.0.1:{free_port()}", *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
 
 
 def _stop(proc: subprocess.Popen) -> tuple[str, str]:
@@ -156,12 +146,12 @@ def test_foreground_priority_puts_every_thread_back_to_nice_zero():
 def test_the_demo_passes_its_rt_priority_to_the_loop_services(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", "--no-plot", "--steps", "20",
                         "--rt-priority", "0", "--out", str(tmp_path / "d.mcap")],
-                       capture_output=True, cwd=ROOT, env=ENV, timeout=120)
+                       capture_output=True, cwd=ROOT, env=SERVICE_ENV, timeout=120)
     assert r.returncode == 0, r.stderr.decode()
     services = json.loads(r.stdout)["services"]
     assert {n: s["realtime"]["policy"] for n, s in services.items() if n != "record"} == \
         dict.fromkeys(("controller", "pathsim", "actuator", "plant"), "other")
     bad = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--rt-priority", "1"],
-                         capture_output=True, cwd=ROOT, env=ENV, timeout=60)
+                         capture_output=True, cwd=ROOT, env=SERVICE_ENV, timeout=60)
     err = bad.stderr.decode().strip()
     assert bad.returncode == 2 and len(err.splitlines()) == 1 and "rt_priority" in err, err

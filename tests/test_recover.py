@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import struct
 import subprocess
@@ -12,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import REPO_ENV, paper_scenario
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
@@ -20,8 +20,7 @@ from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, make_meta, read_r
 from sdnloop.log.recover import recover
 from sdnloop.scenario import scenario_from_dict
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:rate=0.5"}] * 2}
+PAPER = paper_scenario()
 FLUSH_S = 0.2
 # A writer that logs one state per millisecond (log time = wall clock) for at most 60 s.
 CHILD = """
@@ -43,7 +42,7 @@ while time.monotonic() - start < 60:
 
 
 def _env():
-    return {**os.environ, "PYTHONPATH": str(ROOT)}
+    return REPO_ENV
 
 
 def _kill_a_writer(path: Path, run_s: float = 1.0) -> int:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -12,6 +11,7 @@ import time
 
 import pytest
 import zenoh
+from helpers import free_port, wait_for
 from overstay import FAULTHANDLER_ENV, communicate_or_dump
 
 from sdnloop.log.contract import decode_envelope
@@ -22,12 +22,6 @@ from sdnloop.wire import decode_state
 # h = 10 ms of model time (a virtual log's log times are model seconds), so 100 steps last 1 s
 FAST = {"A": 0.25, "B": 1.0, "h": 0.01, "d": 2, "x0": [2.0],
         "flows": [{"delay": "exp:rate=100"}, {"delay": "exp:rate=100"}]}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Listener:
@@ -48,13 +42,12 @@ class Listener:
         with self.lock:
             self.got.append((str(sample.key_expr), bytes(sample.payload.to_bytes()), time.monotonic()))
 
+    def _count(self) -> int:
+        with self.lock:
+            return len(self.got)
+
     def wait_for(self, n: int, timeout: float) -> list:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            with self.lock:
-                if len(self.got) >= n:
-                    return list(self.got)
-            time.sleep(0.02)
+        wait_for(lambda: self._count() >= n, timeout, interval=0.02)
         with self.lock:
             return list(self.got)
 
@@ -72,7 +65,7 @@ def log(tmp_path_factory):
 
 @pytest.fixture
 def listener():
-    lst = Listener(_free_port())
+    lst = Listener(free_port())
     yield lst
     lst.close()
 

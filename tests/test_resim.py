@@ -3,24 +3,18 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import paper_scenario
+from helpers import sdnloop as _cli
 
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
 from sdnloop.log.reader import read_run
 from sdnloop.offline.check import check_run
 from sdnloop.offline.simulate import simulate_log
 
-PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
-         "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
-
-
-def _cli(*args: str):
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          timeout=180)
+PAPER = paper_scenario()
 
 
 def _delays(run) -> np.ndarray:

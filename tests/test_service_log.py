@@ -4,31 +4,16 @@ no recorder listens and delivered in order when one comes; what never found a re
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import nacl.signing
+from helpers import free_port, wait_for
 
 from sdnloop.service.log_stream import ServiceLog
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import Identity, Keyring, log_all_key, log_context, signature_failure, unpack_log
 
 T0 = 1_700_000_000.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(cond, timeout_s: float = 10.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
@@ -43,15 +28,15 @@ def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
         for i in range(50):  # no recorder anywhere yet: Zenoh alone would drop these
             log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
             time.sleep(0.002)
-        assert _wait(lambda: log.unsent_batches > 0)  # held, not sent
+        assert wait_for(lambda: log.unsent_batches > 0)  # held, not sent
         got: list[bytes] = []
         recorder = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
         sub = recorder.declare_subscriber(log_all_key("loop1"), lambda s: got.append(s.payload.to_bytes()))
-        assert _wait(lambda: log.recorder_listening)
+        assert wait_for(lambda: log.recorder_listening)
         for i in range(50, 60):
             log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
         assert log.close()
-        assert _wait(lambda: sum(p.count(b"\n") + 1 for p in got) >= 60)
+        assert wait_for(lambda: sum(p.count(b"\n") + 1 for p in got) >= 60)
         sub.undeclare()
         numbers, details = [], []
         for payload in got:

@@ -7,15 +7,11 @@ real Zenoh session and must record every rejection and keep deciding.
 
 from __future__ import annotations
 
-import atexit
 import json
-import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -24,6 +20,7 @@ import nacl.signing
 import numpy as np
 import pytest
 import zenoh
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, shared_keys, wait_listening
 
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import RunSettings
@@ -48,12 +45,9 @@ from sdnloop.wire import (
     state_key,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "examples" / "paper-stable.toml"
-KEYDIR = Path(tempfile.mkdtemp(prefix="sdnloop-test-keys-"))  # one key per role, for these tests only
-new_keys(KEYDIR)
-atexit.register(shutil.rmtree, KEYDIR, True)
-ENV = {**os.environ, "SDNLOOP_KEYS": str(KEYDIR), "RUST_LOG": "error"}
+SCENARIO = PAPER_TOML
+KEYDIR = shared_keys()  # one key per role, for these tests only
+ENV = {**SERVICE_ENV, "SDNLOOP_KEYS": str(KEYDIR)}
 
 
 def signer_of(role: str, t0: float, loop: str = "loop1"):
@@ -72,29 +66,11 @@ def stranger(role: str, t0: float, loop: str = "loop1"):
     return Identity(role, key_id, nacl.signing.SigningKey.generate()).signer(run_context(loop, t0))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start(service: str, *args: str, port: int | None = None) -> tuple[subprocess.Popen, int]:
     port = port or free_port()
     cmd = [sys.executable, "-m", "sdnloop", service, "--json", *args, "--listen", f"tcp/127.0.0.1:{port}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=ROOT)
     return proc, port
-
-
-def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float = 30.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        assert proc.poll() is None, proc.stderr.read().decode()
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    proc.kill()
-    pytest.fail(f"no listener on {port} after {timeout_s} s")
 
 
 def finish(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, dict, str]:

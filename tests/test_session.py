@@ -5,17 +5,10 @@ import threading
 
 import pytest
 import zenoh
+from helpers import free_port
 
 from sdnloop.errors import InputError
 from sdnloop.session import SessionOptions, control_publisher, open_session, zenoh_config
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_default_config_is_a_peer_without_multicast_and_with_the_given_endpoints():

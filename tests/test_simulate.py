@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import PAPER_TOML
+from helpers import sdnloop as _cli
 from scipy import stats
 
 from controller.design.riccati import solve_dare
@@ -109,16 +110,8 @@ def test_cores_engine_agrees_with_vectorised_engine():
     assert abs(p2 - setup.p) < 4 * math.sqrt(setup.p * (1 - setup.p) / n2)
 
 
-def _cli(*args: str, timeout: float = 120):
-    import subprocess
-    import sys
-
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          timeout=timeout)
-
-
 # The paper's example (Section IV), from the one file that holds it.
-SCENARIO = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.toml").read_text()
+SCENARIO = PAPER_TOML.read_text()
 
 
 def test_cli_json_keys_and_cores_log_passes_check(tmp_path):

@@ -5,26 +5,19 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from helpers import PAPER_TOML, paper_scenario
+from helpers import sdnloop as _cli
 
 from sdnloop.errors import InputError
 from sdnloop.log.reader import read_run
 from sdnloop.offline.sweep_grid import apply_point, grid, parse_param
 from sdnloop.scenario import scenario_from_dict
 
-PAPER = {"A": 0.25, "B": 1.0, "h": 1.0, "d": 2, "x0": [2.0],
-         "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}]}
 # The paper's example (Section IV), from the one file that holds it.
-TOML = (Path(__file__).resolve().parents[1] / "examples" / "paper-stable.toml").read_text()
-
-
-def _cli(*args: str, timeout: float = 300):
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          timeout=timeout)
+PAPER = paper_scenario()
+TOML = PAPER_TOML.read_text()
 
 
 def test_grammar_ranges_lists_and_logs():

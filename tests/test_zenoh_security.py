@@ -17,7 +17,6 @@ import os
 import queue
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,9 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from helpers import EXAMPLES, PAPER_TOML, free_port, wait_for, wait_listening
 
-REPO = Path(__file__).resolve().parents[1]
-SECURE = REPO / "examples" / "secure"
+SECURE = EXAMPLES / "secure"
 LOOP = "secloop"
 TX = f"sdnloop/{LOOP}/flow/1/tx"
 RX = f"sdnloop/{LOOP}/flow/2/rx"
@@ -75,12 +74,6 @@ else:  # publisher: KEY[,KEY...] TAG COUNT (the payload: TAG, or "TAG|KEY" for a
     print(json.dumps({"event": "sent", "count": count}), flush=True)
 session.close()
 """
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Party:
@@ -144,11 +137,8 @@ class Subscriber(Party):
                 self._seen.add(event["tag"])
 
     def wait_tag(self, tag: str, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if tag in self.tags():
-                return
-            time.sleep(0.05)
+        if wait_for(lambda: tag in self.tags(), timeout):
+            return
         raise AssertionError(f"the allowed put {tag!r} never reached the subscriber (control failed)")
 
 
@@ -425,16 +415,10 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
     t0 = time.time() + 6.0
     actuator = None
     try:
-        end = time.monotonic() + 20
-        while time.monotonic() < end:  # the router is up once its TLS port accepts
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert router.poll() is None, router.stderr.read().decode()
-            time.sleep(0.05)
+        wait_listening(router, port, 20, "the router")  # the router is up once its TLS port accepts
         actuator = subprocess.Popen(
             [sys.executable, "-m", "sdnloop", "actuator", "--json", "--scenario",
-             str(REPO / "examples" / "paper-stable.toml"), "--loop", LOOP, "--steps", str(steps),
+             str(PAPER_TOML), "--loop", LOOP, "--steps", str(steps),
              "--time-scale", repr(scale), "--t0", repr(t0), "--no-auth",
              "--zenoh-config", str(SECURE / "mtls-actuator.json5"), "--connect", f"tls/localhost:{port}"],
             cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -484,7 +468,7 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
     env = {**os.environ, "RUST_LOG": "error", "SDNLOOP_KEYS": str(keys)}
     out = work / "acl-loop.mcap"
     steps = 80
-    common = ["--scenario", str(REPO / "examples" / "paper-stable.toml"), "--loop", LOOP,
+    common = ["--scenario", str(PAPER_TOML), "--loop", LOOP,
               "--steps", str(steps), "--time-scale", "0.02", "--connect", f"tls/localhost:{port}"]
     procs: dict[str, subprocess.Popen] = {}
 
@@ -497,12 +481,7 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
                                str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        end = time.monotonic() + 20
-        while time.monotonic() < end:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.05)
+        wait_listening(router, port, 20, "the router")
         launch("record", "mtls-recorder.json5", "--out", str(out),
                "--sources", "plant,controller,pathsim,actuator")
         for name in ("controller", "pathsim", "actuator"):

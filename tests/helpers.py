@@ -1,0 +1,294 @@
+"""What the tests share: the repository's paths, the paper's example, free ports, bounded waits on a
+condition, and the CLI and the services run as processes.
+
+Plain functions (imported as ``from helpers import ...``; ``tests/`` is on ``sys.path`` through
+``tests/conftest.py``); the fixtures built on them live in ``tests/conftest.py``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import functools
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]  # the repository's root, wherever a test file sits
+EXAMPLES = ROOT / "examples"
+#: The paper's worked example (Section IV): A = 0.25, B = 1, h = 1, d = 2, two exp(0.5) flows, x0 = 2.
+PAPER_TOML = EXAMPLES / "paper-stable.toml"
+
+#: The environment of a child that imports sdnloop from this checkout.
+REPO_ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+#: The environment of a service process: Zenoh's own logging kept to errors.
+SERVICE_ENV = {**os.environ, "RUST_LOG": "error"}
+
+T = TypeVar("T")
+
+
+# -- the paper's example ---------------------------------------------------------------------------
+
+def paper_scenario(**changes: Any) -> dict:
+    """The paper's example as a fresh scenario dict (``examples/paper-stable.toml`` parsed), with
+    the top-level entries in ``changes`` replaced (``flows=...``, ``run=...``)."""
+    raw = tomllib.loads(PAPER_TOML.read_text(encoding="utf-8"))
+    raw.update(changes)
+    return raw
+
+
+def paper_toml(**run: Any) -> str:
+    """The text of ``examples/paper-stable.toml`` with the entries in ``run`` set in its ``[run]`` table."""
+    text = PAPER_TOML.read_text(encoding="utf-8")
+    head, sep, _ = text.partition("\n[run]\n")
+    assert sep, f"{PAPER_TOML} has no [run] table"
+    table = tomllib.loads(text).get("run", {}) | run
+    return head + "\n[run]\n" + "".join(f"{key} = {json.dumps(value)}\n" for key, value in table.items())
+
+
+# -- ports and waits -------------------------------------------------------------------------------
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate: Callable[[], T], timeout: float = 10.0, interval: float = 0.05) -> T:
+    """Call ``predicate`` until it returns a true value or ``timeout`` seconds have passed; return
+    its last value (false on a timeout: the caller asserts what it needs)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() >= deadline:
+            return value
+        time.sleep(interval)
+
+
+def accepts(port: int, host: str = "127.0.0.1") -> bool:
+    """Something accepts TCP connections on ``host:port``."""
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
+
+
+def _stderr_of(proc: subprocess.Popen) -> str:
+    if proc.stderr is None or proc.poll() is None:
+        return ""
+    err = proc.stderr.read()
+    return err.decode(errors="replace") if isinstance(err, bytes) else err
+
+
+def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float = 60.0, name: str = "the service",
+                   stderr: Callable[[], str] | None = None) -> None:
+    """Wait until ``proc`` accepts connections on 127.0.0.1:``port``; fail the test, with its last
+    words (``stderr()``, or its stderr pipe), if it exits first or does not listen within ``timeout_s``."""
+    def up() -> bool:
+        if proc.poll() is not None:
+            words = stderr() if stderr is not None else _stderr_of(proc)
+            pytest.fail(f"{name} exited with {proc.returncode} while starting: {words[-2000:]}")
+        return accepts(port)
+
+    if not wait_for(up, timeout_s):
+        proc.kill()
+        pytest.fail(f"{name} did not listen on {port} within {timeout_s} s")
+
+
+TCP_STATES = {"established": "01", "listen": "0A"}
+
+
+def tcp_sockets(port: int, state: str, pid: int | str = "self") -> int:
+    """How many TCP sockets with local port ``port`` are in ``state`` ("listen" or "established") in
+    the network namespace of process ``pid`` (from /proc; a server's accepted connections count)."""
+    code, found = TCP_STATES[state], 0
+    for table in ("tcp", "tcp6"):
+        try:
+            with open(f"/proc/{pid}/net/{table}") as fh:
+                rows = list(fh)[1:]
+        except OSError:
+            continue
+        for row in rows:
+            cols = row.split()
+            if cols[3] == code and int(cols[1].rsplit(":", 1)[1], 16) == port:
+                found += 1
+    return found
+
+
+# -- processes -------------------------------------------------------------------------------------
+
+def sdnloop(*args: str, timeout: float = 180, **kwargs: Any) -> subprocess.CompletedProcess:
+    """``python -m sdnloop ARGS`` as a child process, its output captured as text."""
+    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+def demo(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """``sdnloop demo --json ARGS`` from the repository's root, its output captured as bytes."""
+    return subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", *args],
+                          capture_output=True, cwd=ROOT, env=SERVICE_ENV, timeout=timeout)
+
+
+@functools.cache
+def shared_keys() -> Path:
+    """A key directory (``sdnloop keys new``) with one key per role, for the tests of this process only."""
+    from sdnloop.wire import new_keys
+
+    keys = Path(tempfile.mkdtemp(prefix="sdnloop-test-keys-"))
+    new_keys(keys)
+    atexit.register(shutil.rmtree, keys, True)
+    return keys
+
+
+# -- a running loop --------------------------------------------------------------------------------
+
+class LiveLoop:
+    """The five services of one run as processes: started in order, each killable and restartable.
+
+    Each listens on its own port and connects to every service started before it (a full mesh on
+    loopback, as ``sdnloop demo`` does); the plant, started last, fixes ``t0`` and the others ask it.
+    The scenario is the paper's example with a loop id of its own; the keys are :func:`shared_keys`.
+    """
+
+    TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
+
+    def __init__(self, tmp: Path, loop: str, *, steps: int, seed: int = 1, start_delay: float = 2.0,
+                 flush_interval: float = 1.0, extra: dict[str, list[str]] | None = None) -> None:
+        self.tmp = tmp
+        self.loop = loop
+        self.steps = steps
+        self.scenario = tmp / f"{loop}.toml"
+        self.scenario.write_text(paper_toml(steps=steps, time_scale=self.TIME_SCALE, seed=seed, loop=loop,
+                                            start_delay=start_delay))
+        self.out = tmp / f"{loop}.mcap"
+        self.extra = extra or {}
+        self.flush_interval = flush_interval
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.ports: dict[str, int] = {}
+        self.keys = shared_keys()
+        self.env = {**SERVICE_ENV, "SDNLOOP_KEYS": str(self.keys)}
+        self.t0: float | None = None
+
+    # -- processes ------------------------------------------------------------------------------
+    def start(self, name: str, service: str | None = None, *args: str, connect_all: bool = True) -> None:
+        service = service or name
+        port = free_port()
+        cmd = [sys.executable, "-m", "sdnloop", service, "--json", "--scenario", str(self.scenario),
+               *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}"]
+        if service == "record":
+            cmd += ["--flush-interval", repr(self.flush_interval)]
+            if "--out" not in args:
+                cmd += ["--out", str(self.out)]
+        if connect_all:
+            for other, p in self.ports.items():
+                if self.procs[other].poll() is None:
+                    cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+        err = (self.tmp / f"{self.loop}-{name}.err").open("wb")
+        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, env=self.env, cwd=ROOT)
+        self.ports[name] = port
+        wait_listening(self.procs[name], port, 60.0, name, stderr=lambda: self.stderr(name))
+
+    def start_all(self, names=("record", "controller", "pathsim", "actuator", "plant")) -> None:
+        for name in names:
+            self.start(name, *self._sources(name))
+        self.t0 = self._fetch_t0()
+
+    def _sources(self, name: str) -> list[str]:
+        return [name] if name != "record" else ["record", "--sources", "plant,actuator"]
+
+    def _fetch_t0(self) -> float:
+        """Ask as a service does: a fresh nonce, and only the plant's signature over it counts."""
+        from sdnloop.wire import load_keys, signature_failure, start_context, unpack_start
+
+        ring = load_keys(self.keys, None).keyring
+        with self.session() as s:
+            def answer() -> float | None:
+                nonce = os.urandom(16)
+                check = ring.verifier("plant", start_context(self.loop, nonce))
+                for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0, payload=nonce):
+                    if reply.ok is not None:
+                        _, t0, sig, signed = unpack_start(reply.ok.payload.to_bytes())
+                        if signature_failure(signed, sig, check) is None:
+                            return t0
+                return None
+
+            t0 = wait_for(answer, timeout=20, interval=0.1)
+        if t0 is None:
+            pytest.fail("the plant did not answer with t0")
+        return t0
+
+    def session(self):
+        """A raw Zenoh session of the test, connected to every running service."""
+        from sdnloop.session import SessionOptions, open_session
+
+        eps = [f"tcp/127.0.0.1:{p}" for n, p in self.ports.items() if self.procs[n].poll() is None]
+        return open_session(SessionOptions(connect=eps))
+
+    def model_now(self) -> float:
+        assert self.t0 is not None
+        return (time.time() - self.t0) / self.TIME_SCALE
+
+    def sleep_until_model(self, t: float) -> None:
+        """Sleep until model time ``t`` of the run (a point in the run, not a state to wait for)."""
+        assert self.t0 is not None
+        time.sleep(max(0.0, self.t0 + t * self.TIME_SCALE - time.time()))
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
+        """Send ``sig``; return the wall time (ns) it was sent."""
+        t = time.time_ns()
+        self.procs[name].send_signal(sig)
+        if sig == signal.SIGKILL:
+            self.procs[name].wait(timeout=10)
+        return t
+
+    def finish(self, name: str, timeout_s: float) -> tuple[int, dict]:
+        proc = self.procs[name]
+        try:
+            out, _ = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # the service prints its threads' stacks to stderr
+            wait_for(lambda: "most recent call first" in self.stderr(name, 6000), timeout=2.0)
+            proc.kill()
+            out, _ = proc.communicate()
+            pytest.fail(f"{name} did not exit within {timeout_s} s: {self.stderr(name, 6000)}")
+        lines = out.decode().strip().splitlines()
+        try:
+            summary = json.loads(lines[-1]) if lines else {}
+        except ValueError:
+            summary = {}
+        return proc.returncode, summary
+
+    def run_wall_s(self) -> float:
+        return (self.steps + 4) * self.TIME_SCALE
+
+    def finish_all(self, names=("plant", "actuator", "pathsim", "controller", "record")) -> dict[str, dict]:
+        out = {}
+        for name in names:
+            if name in self.procs:
+                code, summary = self.finish(name, timeout_s=min(self.run_wall_s(), 60.0) + 30)
+                assert code == 0, f"{name} exited {code}: {self.stderr(name)}"
+                out[name] = summary
+        return out
+
+    def stderr(self, name: str, tail: int = 800) -> str:
+        try:
+            return (self.tmp / f"{self.loop}-{name}.err").read_text(errors="replace")[-tail:]
+        except OSError:
+            return ""
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
