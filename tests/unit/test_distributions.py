@@ -326,18 +326,21 @@ def _only_input_error(spec: str) -> None:
 FUZZ = settings(max_examples=2500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
+@pytest.mark.slow  # thousands of hypothesis examples
 @FUZZ
 @given(st.text(max_size=60))
 def test_fuzz_random_text_raises_only_input_error(spec):
     _only_input_error(spec)
 
 
+@pytest.mark.slow  # thousands of hypothesis examples
 @FUZZ
 @given(_mutations())
 def test_fuzz_mutated_specs_raise_only_input_error(spec):
     _only_input_error(spec)
 
 
+@pytest.mark.slow  # thousands of hypothesis examples
 @FUZZ
 @given(st.sampled_from(["exp", "pareto", "normal", "uniform", "gamma", "lognormal", "shifted_exp", "erlang"]),
        st.lists(st.tuples(st.sampled_from(["rate", "scale", "shape", "mean", "std", "low", "high", "mu",

@@ -225,6 +225,7 @@ def test_bad_key_files_are_one_line_input_errors(tmp_path, case):
     assert str(info.value).startswith("keys: ") and "\n" not in str(info.value)
 
 
+@pytest.mark.slow  # the CLI as child processes (most of this file's time)
 def test_the_keys_command(tmp_path):
     def cli(*args):
         return sdnloop("keys", *args, timeout=60)

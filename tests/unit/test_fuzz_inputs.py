@@ -51,6 +51,8 @@ from sdnloop.wire import (
     unpack_command,
 )
 
+pytestmark = pytest.mark.slow  # about a minute of hypothesis examples: left out of make test-fast
+
 FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 FUZZ_FILES = settings(FUZZ, max_examples=400)
