@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, demo
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, demo, wait_for
 from scipy.linalg import expm
 from scipy.stats import binom
 
@@ -216,19 +216,32 @@ def _start_long_demo(out: Path) -> tuple[subprocess.Popen, dict[str, int]]:
     proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "demo", "--json", "--steps", "100000",
                              "--time-scale", "0.01", "--out", str(out), "--no-plot"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
-    end = time.monotonic() + 60
     kids: dict[str, int] = {}
-    while time.monotonic() < end and len(kids) < 5:
+
+    def all_started() -> bool:
+        nonlocal kids
         assert proc.poll() is None, proc.stderr.read().decode()
         kids = _children(proc.pid)
-        time.sleep(0.2)
+        return len(kids) >= 5
+
+    wait_for(all_started, timeout=60, interval=0.2)
     assert len(kids) == 5, kids
-    # the loop is running once the recorder has flushed its first chunks (every second)
-    end = time.monotonic() + 60
-    while time.monotonic() < end and (not out.exists() or out.stat().st_size < 4000):
-        time.sleep(0.2)
-    time.sleep(1.0)
+    # the loop is running once the recorder has flushed decisions to the log (it does every second)
+    wait_for(lambda: _logged(out, "/actuator/apply") >= 20, timeout=60, interval=0.2)
     return proc, kids
+
+
+def _logged(path: Path, topic: str) -> int:
+    """How many records of ``topic`` the log being written at ``path`` holds so far."""
+    from sdnloop.errors import LogError
+    from sdnloop.log.scan import scan_file
+
+    try:
+        scan = scan_file(str(path), strict=False)
+    except LogError:  # not there yet, or not a log yet
+        return 0
+    return sum(len(scan.messages[i].data) for i, ch in scan.channels.items()
+               if ch.topic == topic and i in scan.messages)
 
 
 def test_ctrl_c_stops_every_child_and_finalises_the_log(tmp_path):

@@ -145,7 +145,7 @@ def test_without_timed_flush_records_wait_in_memory(tmp_path):
     w = RunLogWriter(path, flush_interval_s=None)
     try:
         w.write(TOPIC_META, meta(), T0)
-        time.sleep(0.3)
+        time.sleep(0.3)  # time for a timed flush, were there one
         assert scan_file(str(path), strict=False).message_count == 0
         w.flush()
         assert scan_file(str(path), strict=False).message_count == 1
@@ -365,7 +365,7 @@ def test_sigterm_handler_that_closes_finalises_a_real_process_log(tmp_path):
                              stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert child.stdout.readline().strip() == "ready", child.stderr.read()  # type: ignore[union-attr]
-        time.sleep(0.3)
+        time.sleep(0.3)  # SIGTERM while it writes, with a backlog in memory
         child.send_signal(signal.SIGTERM)
         assert child.wait(timeout=30) == 0, child.stderr.read()  # type: ignore[union-attr]
     finally:
@@ -432,7 +432,7 @@ def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> 
     try:
         if signal_after_ready is not None:
             assert child.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
-            time.sleep(0.2)
+            time.sleep(0.2)  # the signal lands while it writes
             child.send_signal(signal_after_ready)
         out, err = communicate_or_dump(child, 60, "the child")
     finally:

@@ -15,10 +15,9 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
-from helpers import PAPER_TOML, ROOT
+from helpers import PAPER_TOML, ROOT, tcp_sockets, wait_for
 
 from sdnloop.log.reader import read_run
 from sdnloop.wire import new_keys
@@ -70,7 +69,8 @@ def two_namespaces():
 
 def test_loop_runs_across_two_namespaces_through_a_router(two_namespaces, tmp_path):
     ns_a, ns_b = two_namespaces
-    router_ep = "tcp/10.77.0.1:17447"
+    router_port = 17447
+    router_ep = f"tcp/10.77.0.1:{router_port}"
     out = tmp_path / "netns.mcap"
     new_keys(tmp_path / "keys")  # both namespaces' services read the same directory here
     env = {**os.environ, "SDNLOOP_KEYS": str(tmp_path / "keys"), "RUST_LOG": "error"}
@@ -85,13 +85,15 @@ def test_loop_runs_across_two_namespaces_through_a_router(two_namespaces, tmp_pa
 
     try:
         launch("router", ns_a, ["router", "--listen", router_ep])
-        time.sleep(1.5)
+        # `ip netns exec` execs the router: its pid's /proc shows namespace A's sockets
+        wait_for(lambda: tcp_sockets(router_port, "listen", procs["router"].pid) > 0, timeout=30)
         launch("record", ns_a, ["record", *common, "--out", str(out),
                                 "--sources", "plant,controller,pathsim,actuator"])
         launch("controller", ns_a, ["controller", *common])
         launch("pathsim", ns_b, ["pathsim", *common])
         launch("actuator", ns_b, ["actuator", *common])
-        time.sleep(3.0)  # the others wait on the start key for the plant's t0
+        # the others wait on the start key for the plant's t0: start it once all four are connected
+        wait_for(lambda: tcp_sockets(router_port, "established", procs["router"].pid) >= 4, timeout=60)
         launch("plant", ns_a, ["plant", *common, "--start-delay", "3"])
         for name in ("plant", "controller", "pathsim", "actuator", "record"):
             try:

@@ -15,7 +15,7 @@ import sys
 import time
 
 import pytest
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, wait_for
 
 from sdnloop.realtime import (
     BACKGROUND_PRIORITY,
@@ -52,16 +52,18 @@ def test_a_status_that_is_not_real_time_says_why_in_one_line():
 def _wait_for_threads(pid: int, timeout_s: float = 30.0) -> dict[str, tuple[str, int]]:
     """The threads of ``pid`` once its Zenoh runtime and its log thread are up (the same set of
     threads, at least four, for half a second)."""
-    end = time.monotonic() + timeout_s
     threads: dict[str, tuple[str, int]] = {}
     since = time.monotonic()
-    while time.monotonic() < end:
+
+    def settled() -> bool:
+        nonlocal threads, since
         now = thread_policies(pid)
         if set(now) != set(threads):
             threads, since = now, time.monotonic()
-        elif len(threads) >= 4 and time.monotonic() - since >= 0.5:
-            return threads
-        time.sleep(0.05)
+            return False
+        return len(threads) >= 4 and time.monotonic() - since >= 0.5
+
+    wait_for(settled, timeout_s)
     return threads
 
 

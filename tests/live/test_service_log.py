@@ -76,7 +76,9 @@ def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_pa
     asker = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
         queryable = serve_t0(plant, "loop1", T0, load_keys(tmp_path, "plant"))
-        time.sleep(0.3)
+        querier = asker.declare_querier(start_key("loop1"))  # matched once the queryable reached the asker
+        wait_for(lambda: querier.matching_status.matching)
+        querier.undeclare()
         answers = 0
         start = time.monotonic()
         for _ in range(3 * START_ANSWERS_PER_S):  # well over the limit, within a second or so

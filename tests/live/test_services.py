@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -20,7 +21,7 @@ import nacl.signing
 import numpy as np
 import pytest
 import zenoh
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, shared_keys, wait_listening
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, shared_keys, wait_for, wait_listening
 
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import RunSettings
@@ -87,6 +88,34 @@ def finish(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, dict, 
 RUN = ["--scenario", str(SCENARIO), "--steps", "100000", "--time-scale", "0.01"]
 
 
+def wait_ready(service: str, port: int, timeout_s: float = 30.0) -> bool:
+    """Wait until ``service`` (listening on ``port``) is where the tests signal it, as a session of
+    the test's own sees it: the plant sampling, the actuator deciding, the controller subscribed to
+    the samples, pathsim asking for t0, the router routing that session. The session is closed
+    before this returns (the service meets its signal as it would without it)."""
+    seen = threading.Event()
+    session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        if service in ("plant", "actuator"):  # their samples and applies go out at every period
+            key = state_key("loop1") if service == "plant" else apply_key("loop1")
+            session.declare_subscriber(key, lambda _sample: seen.set())
+            ready = seen.is_set
+        elif service == "controller":  # it subscribes to the samples once it is set to answer them
+            samples = session.declare_publisher(state_key("loop1"))
+
+            def ready() -> bool:
+                return samples.matching_status.matching
+        elif service == "pathsim":  # it asks for t0 on the start key once a second
+            session.declare_queryable(start_key("loop1"), lambda _query: seen.set())
+            ready = seen.is_set
+        else:  # the router
+            def ready() -> bool:
+                return any(True for _ in session.info.routers_zid())
+        return bool(wait_for(ready, timeout_s))
+    finally:
+        session.close()
+
+
 @pytest.mark.parametrize("service,extra", [
     ("plant", []),                      # chooses t0 itself and runs: SIGINT mid-run
     ("controller", ["--t0", "FUTURE"]),  # waits for samples
@@ -102,7 +131,10 @@ def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
     args = extra if service == "router" else [*RUN, *extra]
     proc, port = start(service, *args)
     wait_listening(proc, port)
-    time.sleep(2.5 if service in ("plant", "actuator", "record") else 0.5)
+    if service == "record":  # its t0 is given: signal it in its run, half a second after t0
+        time.sleep(max(0.0, now + 2.5 - time.time()))
+    else:
+        wait_ready(service, port)
     proc.send_signal(signal.SIGINT)
     code, summary, err = finish(proc)
     assert code == 0, err
@@ -122,9 +154,9 @@ def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
 def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on():
     proc, port = start("plant", *RUN)
     wait_listening(proc, port)
-    time.sleep(2.5)  # running: sampling every 10 ms
+    wait_ready("plant", port)  # running: sampling every 10 ms
     proc.send_signal(signal.SIGUSR1)
-    time.sleep(0.5)
+    time.sleep(0.5)  # a while in which a SIGUSR1 that ended it would show
     assert proc.poll() is None, "SIGUSR1 must not end the service"
     proc.send_signal(signal.SIGINT)
     code, summary, err = finish(proc)
@@ -360,7 +392,9 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
         block = zenoh.CongestionControl.BLOCK
         states = outsider.declare_publisher(state_key("loop1"), congestion_control=block)
         applies = outsider.declare_publisher(apply_key("loop1"), congestion_control=block)
-        time.sleep(2.0)
+        # every forgery must reach its target: the controller's subscriber to the samples and the
+        # plant's to the applies, each declared once that service has its t0
+        wait_for(lambda: states.matching_status.matching and applies.matching_status.matching, timeout=30)
         forged = 0
         t0_now = time.time()  # the outsider need not know t0: a wrong role or key fails under any
         controller = signer_of("controller", t0_now)  # a real key, of a role that may not speak here
@@ -435,7 +469,7 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
         # a genuine batch of the actuator's, re-put as another source of the same role: the source
         # is signed, so it does not verify there
         session.put("sdnloop/loop1/log/actuator-4242", _batch(forged_stop, 7, actuator))
-        time.sleep(1.0)
+        time.sleep(1.0)  # a while in which a forged stopped that ended it would show
         assert rec.poll() is None, "a forged stopped ended the recording"
         pub.put(_batch([event("stopped", 1)], 1, actuator))  # the genuine end
         code, summary, err = finish(rec, timeout_s=30)
@@ -492,7 +526,7 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
         time.sleep(2.0 + 1.5)  # ~ k = 150
         launcher.procs["controller"].kill()
         launcher.procs["controller"].wait()
-        time.sleep(0.5)
+        time.sleep(0.5)  # the outage: a while with no controller
         ports = [f"tcp/127.0.0.1:{p}" for n, p in launcher.ports.items() if n != "controller"]
         cmd = [sys.executable, "-m", "sdnloop", "controller", "--json", *common, "--join",
                *[a for ep in ports for a in ("--connect", ep)]]

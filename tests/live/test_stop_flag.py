@@ -82,7 +82,7 @@ def test_set_from_another_thread_wakes_every_waiter():
     waiters = [threading.Thread(target=lambda: woke.append(stop.wait(30.0))) for _ in range(4)]
     for w in waiters:
         w.start()
-    time.sleep(0.05)
+    time.sleep(0.05)  # let them block in wait(): nothing outside a thread shows that it does
     stop.set()
     for w in waiters:
         w.join(5.0)

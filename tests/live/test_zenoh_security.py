@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from helpers import EXAMPLES, PAPER_TOML, free_port, wait_for, wait_listening
+from helpers import EXAMPLES, PAPER_TOML, free_port, tcp_sockets, wait_for, wait_listening
 
 SECURE = EXAMPLES / "secure"
 LOOP = "secloop"
@@ -486,7 +486,8 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
                "--sources", "plant,controller,pathsim,actuator")
         for name in ("controller", "pathsim", "actuator"):
             launch(name, f"mtls-{name}.json5")  # they ask the plant for t0 through the router
-        time.sleep(2.0)
+        # the plant fixes t0 once the four others are connected to the router and asking for it
+        wait_for(lambda: tcp_sockets(port, "established") >= 4, timeout=60)
         launch("plant", "mtls-plant.json5", "--start-delay", "4")
         for name in ("plant", "controller", "pathsim", "actuator", "record"):
             _, err = procs[name].communicate(timeout=120)
