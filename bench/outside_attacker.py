@@ -9,7 +9,7 @@ packets, packets signed by a stranger under the right key id, packets signed wit
 key of another role: pathsim's), packets of another loop, replays and one-bit mutations of genuine
 packets it captured, junk and oversized payloads, forged log batches carrying forged ``stopped``
 events, and forged start answers. It prints one JSON object: the puts it made, per kind. Used by
-tests/test_attacks.py (the rules hold) and bench/bench_flood.py (what a flood costs the loop).
+tests/live/test_attacks.py (the rules hold) and bench/bench_flood.py (what a flood costs the loop).
 """
 
 import json

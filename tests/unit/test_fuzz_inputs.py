@@ -15,6 +15,7 @@ from pathlib import Path
 
 import nacl.signing
 import pytest
+from helpers import paper_scenario
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
@@ -49,6 +50,8 @@ from sdnloop.wire import (
     signature_failure,
     unpack_command,
 )
+
+pytestmark = pytest.mark.slow  # about a minute of hypothesis examples: left out of make test-fast
 
 FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -374,9 +377,7 @@ def test_the_unmutated_logs_read():
 
 # -- scenarios --------------------------------------------------------------------------------------
 
-VALID_SCENARIO = {"A": [[0.25]], "B": [[1.0]], "h": 1.0, "d": 2, "x0": [2.0], "Q": [[1.0]], "R": [[1.0]],
-                  "flows": [{"delay": "exp:rate=0.5"}, {"delay": "exp:rate=0.5"}],
-                  "run": {"steps": 10, "time_scale": 0.01, "seed": 1, "loop": "l"}}
+VALID_SCENARIO = paper_scenario(run={"steps": 10, "time_scale": 0.01, "seed": 1, "loop": "l"})
 
 
 def _parse_or_input_error(raw) -> Scenario | None:
