@@ -158,7 +158,10 @@ def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[L
     session = open_session(options)
     try:
         summary = body(Lifecycle(name, cfg, session, stop))
-        time.sleep(0.05)  # let the last BLOCK puts leave before the session goes
+        # Zenoh has no flush: a session closed right after its last put can lose it on the way (through
+        # the mTLS router, the final log batches of the services ending last were lost in about 1 run
+        # of 4 with a 50 ms pause, in none of 6 with 500 ms); so the last puts get time to leave
+        time.sleep(0.5)
     except StopRequested:  # stopped while waiting for t0: nothing ran, nothing to report
         summary = {"stopped_early": True, "before_start": True}
     finally:
