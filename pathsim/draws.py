@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from sdnloop.distributions import DelayDistribution
+from sdnloop.impairments import FlowProcess
 from sdnloop.wire import MAX_COUNTER as MAX_K  # the largest k a packet can carry
 
 BLOCK = 256  # delays per generator: one numpy call per BLOCK copies of a flow
@@ -29,7 +30,7 @@ CACHED_BLOCKS = 4  # blocks kept per flow: copies of a few hundred consecutive k
 class KeyedDelays:
     """The delays of one flow, ``delays(k)``: a pure function of ``(seed, flow, k)``."""
 
-    def __init__(self, dist: DelayDistribution, seed: int, flow: int) -> None:
+    def __init__(self, dist: DelayDistribution | FlowProcess, seed: int, flow: int) -> None:
         if flow < 1:
             raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
         if seed < 0:

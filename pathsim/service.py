@@ -69,7 +69,7 @@ def run_pathsim(life: Lifecycle) -> dict:
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
     clock, log = life.begin(source=source_name(only))
     lead = sc.run.hop_allowance / cfg.time_scale  # model seconds: the hop to the actuator
-    shapers = {i: Shaper(i, KeyedDelays(sc.flows[i - 1].distribution, cfg.seed, i), lead=lead)
+    shapers = {i: Shaper(i, KeyedDelays(sc.flows[i - 1].process, cfg.seed, i), lead=lead)
                for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     cond = threading.Condition()

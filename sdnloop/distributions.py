@@ -117,6 +117,25 @@ class DelayDistribution(ABC):
             return None
         return _like_input(t, (1.0 - self.loss) * dens)
 
+    def delivered_quantile(self, u: ArrayLike) -> np.ndarray:
+        """``G^{-1}(u) = inf {t : G(t) >= u}`` for ``u`` in (0, 1), by bisection on ``G`` (monotone):
+        what a copula turns correlated uniforms into delays of this law."""
+        uu = np.clip(np.asarray(u, dtype=float), 1e-300, 1.0 - 1e-16)
+        lo = np.zeros_like(uu)
+        hi = np.full_like(uu, max(1.0, self.mean() if math.isfinite(self.mean()) else 1.0))
+        for _ in range(2000):  # grow the bracket until G(hi) >= u everywhere
+            short = self._g(hi) < uu
+            if not short.any():
+                break
+            hi = np.where(short, hi * 2.0, hi)
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            below = self._g(mid) < uu
+            lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+            if np.all(hi - lo <= 1e-15 * np.maximum(hi, 1e-300)):
+                break
+        return hi
+
     def sample(self, rng: np.random.Generator, size: int | tuple[int, ...] = 1) -> np.ndarray:
         """``size`` copies' delays; ``np.inf`` marks a lost copy. Deterministic for a seeded rng."""
         # clamp overflowed draws (tiny rates, heavy tails) so that inf only ever means "lost"

@@ -46,23 +46,38 @@ Matrix = list[list[float]]
 
 
 class Flow(BaseModel):
-    """One network flow carrying a copy of every command; ``delay`` is a spec string."""
+    """One network flow carrying a copy of every command; ``delay`` is a spec string, and
+    ``correlation`` / ``loss_model`` make it bursty (:mod:`sdnloop.impairments`)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     delay: str
+    correlation: float = Field(0.0, ge=0, lt=1, description="copula correlation of consecutive delays")
+    loss_model: str | None = Field(None, description="gemodel:p=..,r=.. or state:p13=..,p31=..")
 
     @field_validator("delay")
     @classmethod
     def _canonical(cls, v: str) -> str:
-        from sdnloop.distributions import parse_delay
+        from sdnloop.distributions import parse_delay  # scipy only once a flow is read
 
         return parse_delay(v).spec
 
-    @cached_property
-    def distribution(self):  # -> sdnloop.distributions.DelayDistribution
-        from sdnloop.distributions import parse_delay
+    @model_validator(mode="after")
+    def _one_loss(self) -> Flow:
+        self.process  # noqa: B018  (validates the loss model and its fit with the delay spec)
+        return self
 
-        return parse_delay(self.delay)
+    @cached_property
+    def process(self):  # -> sdnloop.impairments.FlowProcess
+        """The flow's delays over consecutive copies (i.i.d. unless correlated or bursty)."""
+        from sdnloop.distributions import parse_delay
+        from sdnloop.impairments import flow_process
+
+        return flow_process(parse_delay(self.delay), self.correlation, self.loss_model, "flow")
+
+    @property
+    def distribution(self):  # -> sdnloop.distributions.DelayDistribution
+        """One copy's law F_i (with a loss model: its stationary loss), what the design uses."""
+        return self.process.marginal
 
 
 class RunSettings(BaseModel):
@@ -186,6 +201,10 @@ class Scenario(BaseModel):
 
     def distributions(self) -> list:
         return [f.distribution for f in self.flows]
+
+    def processes(self) -> list:
+        """Each flow's delays over consecutive copies (:class:`sdnloop.impairments.FlowProcess`)."""
+        return [f.process for f in self.flows]
 
 
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:

@@ -79,6 +79,12 @@ class LoopDesign:
         return self.require_scenario().distributions()
 
     @property
+    def processes(self) -> list:
+        """Each flow's delays over consecutive copies: what simulations draw (``dists`` are the
+        marginal laws the theory uses; the two differ only for correlated or bursty flows)."""
+        return self.require_scenario().processes()
+
+    @property
     def x0(self) -> np.ndarray:
         return np.asarray(self.require_scenario().x0, dtype=float)
 

@@ -13,8 +13,9 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     """Dropouts vs theory (the network's apart from software's), the stability verdict, the final
     state, from a run log. The dropout rate is judged as ``check`` judges it
     (:func:`sdnloop.offline.check.attribute`)."""
+    from sdnloop.impairments import dependence_time
     from sdnloop.log.contract import TOPIC_APPLY, TOPIC_REJECT, TOPIC_STATE
-    from sdnloop.offline.check import arrange, attribute, clopper_pearson
+    from sdnloop.offline.check import arrange, attribute, dropout_interval
 
     applies = run.records(TOPIC_APPLY)
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
@@ -22,7 +23,9 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     n = len(applies)
     drops = sum(1 for a in applies if not a.applied)
     n_net = att.attributed_decisions
-    lo, hi = clopper_pearson(att.network_dropouts, n_net, confidence) if n_net else (0.0, 1.0)
+    tau = dependence_time(setup.processes, setup.d * setup.h)
+    interval = dropout_interval(att.network_dropouts, n_net, confidence, tau) if n_net else None
+    lo, hi, method = interval if interval is not None else (0.0, 1.0, "none")
     radius = setup.loop_radius()
     scale = run.meta.time_scale if run.meta else 1.0
     err = np.array([abs(a.t_applied - a.t_deadline) for a in applies]) * scale
@@ -35,8 +38,8 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
         "network_dropout_rate": att.network_dropouts / n_net if n_net else float("nan"),
         "software_late": len(att.software_late), "due_by_draw": att.due,
         "software_late_by_stage": dict(att.stages),
-        "p_theory": setup.p, "p_interval": [lo, hi], "confidence": confidence,
-        "dropouts_consistent": bool(lo <= setup.p <= hi),
+        "p_theory": setup.p, "p_interval": [lo, hi], "confidence": confidence, "p_interval_method": method,
+        "dependence_time": tau, "dropouts_consistent": bool(lo <= setup.p <= hi),
         "p_max": setup.p_max, "stabilizable": bool(setup.p < setup.p_max),
         "gain": np.asarray(setup.K).tolist(), "gain_source": setup.gain_source, "p_model": setup.p_model,
         "ms_radius": radius, "ms_stable": bool(radius < 1.0),
@@ -60,7 +63,9 @@ def summary_text(s: dict) -> str:
          f"= {s['network_dropout_rate']:.4f}; " if s["steps"] else "  dropouts      none decided; ")
         + f"theory p = {s['p_theory']:.4f}, "
         f"{s['confidence']:.1%} interval [{lo:.4f}, {hi:.4f}] "
-        f"({'consistent' if s['dropouts_consistent'] else 'INCONSISTENT'})",
+        + ("(cannot judge: the flows are too bursty for the run's length)"
+           if s.get("p_interval_method") == "none" and s["steps"] else
+           f"({'consistent' if s['dropouts_consistent'] else 'INCONSISTENT'})"),
         f"  software      {s['software_dropouts']} dropouts; {s['software_late']} of {s['due_by_draw']} "
         "copies due by their draw arrived late"
         + (" (" + ", ".join(f"{n} {st}" for st, n in s["software_late_by_stage"].items()) + ")"

@@ -95,9 +95,11 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
 
 def run_design(args) -> Result:
     from controller.design.loop_design import design_loop
+    from sdnloop.offline.check import NOT_IID_NOTE
 
     scenario = _design_scenario(args)
     dz = design_loop(scenario)
+    iid = all(pr.iid for pr in scenario.processes())
     payload = {
         "A_h": as_lists(dz.A_h),
         "B_h": as_lists(dz.B_h),
@@ -115,6 +117,8 @@ def run_design(args) -> Result:
         "p_max_accuracy": dz.limit.accuracy,
         "ms_radius": dz.ms_radius,
         "note": dz.note,
+        "iid_dropouts": iid,
+        "dependence_note": None if iid else NOT_IID_NOTE,
     }
     lines = [
         f"A_h = {_fmt(dz.A_h)}",
@@ -128,6 +132,8 @@ def run_design(args) -> Result:
                   f"P = {_fmt(dz.P)}", f"K = {_fmt(dz.K)}   (u_k = K xhat_(k+d|k-1))"]
     else:
         lines += ["stabilizable: no", f"reason: {dz.note}"]
+    if not iid:
+        lines.append(f"note: {NOT_IID_NOTE}")
     return Result(payload=payload, text="\n".join(lines))
 
 

@@ -32,6 +32,7 @@ import numpy as np
 from scipy import stats
 
 from sdnloop.errors import LogError
+from sdnloop.impairments import dependence_time
 from sdnloop.log.contract import (
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
@@ -335,17 +336,25 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
     return Check("model_consistency", not bad, detail, bad, {"worst_error_over_tolerance": worst})
 
 
-def check_delays(v: LogView, dists, alpha: float = ALPHA) -> Check:
+def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None = None) -> Check:
+    """Each flow's recorded delays against its law G_i (Kolmogorov-Smirnov) and its losses against
+    its loss rate (binomial). For a correlated or bursty flow the tests use every ``lag``-th copy
+    only (:meth:`sdnloop.impairments.FlowProcess.lag`), so that the copies they see are as good as
+    independent, as both tests assume."""
     m = len(dists)
     level = alpha / max(1, 2 * m)  # KS and loss test per flow, Bonferroni
     parts, bad, per_flow = [], [], []
     ok = True
     for i, dist in enumerate(dists, start=1):
-        recs = list(v.shaped.get(i, {}).values())
+        all_recs = list(v.shaped.get(i, {}).values())
+        lag = processes[i - 1].lag() if processes is not None and hasattr(processes[i - 1], "lag") else 1
+        recs = [r for r in all_recs if r["k"] % lag == 0]
         delivered = np.array([r['delay'] for r in recs if r['delay'] is not None], dtype=float)
         lost = sum(1 for r in recs if r['delay'] is None)
         info: dict[str, Any] = {"flow": i, "spec": dist.spec, "copies": len(recs), "lost": lost}
-        for r in recs:
+        if lag > 1:
+            info["every_nth_copy"] = lag
+        for r in all_recs:
             delay, t_out = r["delay"], r["t_out"]
             if delay is not None and t_out is not None and abs(r["t_in"] + delay - t_out) > 1e-9 * (
                     1 + abs(t_out)):
@@ -374,7 +383,8 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA) -> Check:
                 flow_ok &= ks.pvalue >= level
             ks_p = info.get("ks_pvalue")
             ks_txt = "n/a" if ks_p is None else f"{ks_p:.3g}"
-            parts.append(f"flow {i} ({dist.spec}): {delivered.size} delays, KS p={ks_txt}, "
+            thinned = f" (every {lag}th copy: the flow is correlated)" if lag > 1 else ""
+            parts.append(f"flow {i} ({dist.spec}): {delivered.size} delays{thinned}, KS p={ks_txt}, "
                          f"{lost} lost (loss test p={p_loss:.3g})")
         else:
             info["test"] = "too few delivered copies (< 5): inconclusive"
@@ -387,11 +397,37 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA) -> Check:
     return Check("delays", bool(ok), detail, bad, {"flows": per_flow})
 
 
-def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
+def clopper_pearson(k: float, n: float, confidence: float) -> tuple[float, float]:
+    """The exact binomial interval of ``k`` successes in ``n`` trials (real ``k``, ``n`` allowed: an
+    effective count, see :func:`dropout_interval`)."""
     a = 1.0 - confidence
-    lo = 0.0 if k == 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k >= n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
     return lo, hi
+
+
+#: Fewest effective decisions (n / tau) for a dropout-rate verdict on correlated flows.
+MIN_EFFECTIVE_DECISIONS = 30
+
+
+def dropout_interval(k: int, n: int, confidence: float,
+                     tau: float = 1.0) -> tuple[float, float, str] | None:
+    """An interval for the dropout rate from ``k`` dropouts in ``n`` decisions, and its method.
+
+    i.i.d. flows (``tau = 1``, the paper's model): Clopper-Pearson. Correlated or bursty flows make
+    the decisions dependent: the variance of the rate is ``tau`` times the Bernoulli one (``tau`` the
+    dropout indicator's integrated autocorrelation time, from the flows' own model:
+    :func:`sdnloop.impairments.dependence_time`), so the interval is Clopper-Pearson on the
+    effective counts ``k / tau`` of ``n / tau``; None (no verdict) when ``n / tau`` is below
+    :data:`MIN_EFFECTIVE_DECISIONS`. A Bernoulli interval on such data would be too narrow.
+    """
+    if tau <= 1.0:
+        lo, hi = clopper_pearson(k, n, confidence)
+        return lo, hi, "clopper-pearson"
+    if n / tau < MIN_EFFECTIVE_DECISIONS:
+        return None
+    lo, hi = clopper_pearson(k / tau, n / tau, confidence)
+    return lo, hi, f"clopper-pearson on effective counts (tau = {tau:.3g} from the flows' model)"
 
 
 @dataclass
@@ -490,21 +526,31 @@ def _late_stage(cmd, s, deadline: float) -> str:
     return "to_actuator"
 
 
-def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA) -> Check:
-    """The dropout rate of the emulated network against ``p``; software's own dropouts apart."""
+def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA, tau: float = 1.0) -> Check:
+    """The dropout rate of the emulated network against ``p``; software's own dropouts apart.
+    ``tau`` > 1: the flows are correlated or bursty (:func:`dropout_interval`)."""
     n, k = att.attributed_decisions, att.network_dropouts
     extra = {"decisions": att.decisions, "dropouts": att.dropouts, "network_dropouts": k,
              "dropouts_late_through_software": len(att.software_dropouts),
              "network_dropouts_applied_through_software": len(att.software_saves),
-             "unattributed_decisions": att.unattributed, "p": p}
+             "unattributed_decisions": att.unattributed, "p": p, "dependence_time": tau}
     if n == 0:
         return Check("dropout_rate", True, "no attributable decisions recorded: inconclusive",
-                     extra={**extra, "rate": None, "ci": None})
-    lo, hi = clopper_pearson(k, n, confidence)
+                     extra={**extra, "rate": None, "ci": None, "method": None})
+    interval = dropout_interval(k, n, confidence, tau)
+    if interval is None:
+        return Check("dropout_rate", True,
+                     f"{k} network dropouts in {n} decisions = {k / n:.4f}, theory p = {p:.4f}: cannot "
+                     "judge, "
+                     f"the flows are bursty (tau = {tau:.3g}) and {n} decisions are only {n / tau:.1f} "
+                     f"independent ones (at least {MIN_EFFECTIVE_DECISIONS} needed)",
+                     extra={**extra, "rate": k / n, "ci": None,
+                            "method": "none: too few effective decisions"})
+    lo, hi, method = interval
     ok = lo <= p <= hi
     detail = (f"{att.dropouts} dropouts in {att.decisions} decisions: {k} by the network (no copy due by "
               f"its draw) = {k / n:.4f} of {n}; theory p = prod(1 - F_i(dh)) = {p:.4f} "
-              f"{'inside' if ok else 'OUTSIDE'} the {confidence:.1%} Clopper-Pearson interval "
+              f"{'inside' if ok else 'OUTSIDE'} the {confidence:.1%} {method} interval "
               f"[{lo:.4f}, {hi:.4f}]")
     if att.software_dropouts:
         detail += (f"; {len(att.software_dropouts)} by software (a copy was due by its draw, none arrived "
@@ -516,7 +562,7 @@ def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA) -> 
         detail += f"; {att.unattributed} decisions unattributed (a flow's shaping record is missing)"
     return Check("dropout_rate", ok, detail,
                  extra={**extra, "rate": k / n, "observed_rate": att.dropouts / att.decisions,
-                        "ci": [lo, hi]})
+                        "ci": [lo, hi], "method": method})
 
 
 def check_timing(v: LogView, att: Attribution, d: int, h: float, time_scale: float,
@@ -592,7 +638,13 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
             "growth_factor_per_step": float(math.exp(slope))}
 
 
-def check_stability(v: LogView, p: float, p_max: float, radius: float | None) -> Check:
+#: What the theory's verdict means when the dropouts are not i.i.d.
+NOT_IID_NOTE = ("the flows are correlated or bursty: p is the marginal dropout rate, while p_max and "
+                "the mean-square radius assume i.i.d. dropouts (Theorem 1), so they do not decide "
+                "stability here")
+
+
+def check_stability(v: LogView, p: float, p_max: float, radius: float | None, iid: bool = True) -> Check:
     ks = sorted(v.states)
     xs = np.array([v.states[k]['x'] for k in ks], dtype=float).reshape(len(ks), -1)
     sq = np.einsum("ij,ij->i", xs, xs)
@@ -601,7 +653,9 @@ def check_stability(v: LogView, p: float, p_max: float, radius: float | None) ->
     ok = True
     verdict = trend["verdict"]
     note = ""
-    if radius is not None and radius < 1 and verdict == "growing":
+    if not iid:
+        note = NOT_IID_NOTE
+    elif radius is not None and radius < 1 and verdict == "growing":
         ok = False
         note = "the loop is mean-square stable with the logged gain, yet |x_k|^2 grows"
     elif radius is not None and radius >= 1 and verdict == "decaying":
@@ -616,7 +670,7 @@ def check_stability(v: LogView, p: float, p_max: float, radius: float | None) ->
                  if "growth_factor_per_step" in trend else "")
               + (f"; {note}" if note else ""))
     return Check("stability", ok, detail, extra={"theory": theory, "observed": verdict, "trend": trend,
-                                                 "ms_radius": radius})
+                                                 "ms_radius": radius, "iid_dropouts": iid})
 
 
 def _first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:
@@ -702,10 +756,11 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     return [
         check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
-        check_delays(v, setup.dists),
-        check_dropout(att, setup.p),
+        check_delays(v, setup.dists, processes=setup.processes),
+        check_dropout(att, setup.p, tau=dependence_time(setup.processes, setup.d * setup.h)),
         check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
-        check_stability(v, setup.p, setup.p_max, radius),
+        check_stability(v, setup.p, setup.p_max, radius,
+                        iid=all(getattr(pr, "iid", True) for pr in setup.processes)),
         check_completeness(run, v, joined=joined),
     ]
 

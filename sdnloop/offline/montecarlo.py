@@ -61,7 +61,10 @@ def dropout_indicators(dists: Sequence, deadline: float, shape: tuple[int, ...],
     drop = np.ones(shape, dtype=bool)
     size = math.prod(shape)
     for dist in dists:
-        delays = np.asarray(dist.sample(rng, size), dtype=float).reshape(shape)
+        if getattr(dist, "iid", True):
+            delays = np.asarray(dist.sample(rng, size), dtype=float).reshape(shape)
+        else:  # a correlated or bursty flow: consecutive commands along axis 0, runs apart
+            delays = dist.sample(rng, shape)
         drop &= ~(delays <= deadline)
     return drop
 

@@ -61,7 +61,7 @@ def run_simulate(args) -> Result:
     setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     K = setup.require_gain()
     if args.engine == "vectorized":
-        res = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists,
+        res = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.processes,
                              setup.x0, steps, args.runs, np.random.default_rng(seed), setup.noise_std,
                              args.confidence)
     else:
@@ -75,7 +75,8 @@ def run_simulate(args) -> Result:
 def loop_kwargs(setup: LoopDesign, steps: int, seed: int, dists=None) -> dict[str, Any]:
     """The arguments of :func:`run_virtual_loop` for ``setup`` (``dists`` replaces the flows' laws)."""
     return dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model, d=setup.d,
-                h=setup.h, dists=setup.dists if dists is None else dists, x0=setup.x0, steps=steps, seed=seed,
+                h=setup.h, dists=setup.processes if dists is None else dists, x0=setup.x0, steps=steps,
+                seed=seed,
                 loop=setup.require_scenario().run.loop, noise_std=setup.noise_std)
 
 

@@ -10,7 +10,9 @@ One ``--param NAME=VALUES`` per swept parameter; the grid is their Cartesian pro
                                       with the widest margin p_max - p), flows, scalar plant
            | rbar                     total exponential rate: m flows 'exp:rate=rbar/m' (H5, Theorem 2)
            | rate | loss | shift ...  that parameter of every flow's delay spec
-           | flow2.rate ...           that parameter of one flow (flows count from 1)
+           | correlation              every flow's delay correlation (sdnloop.impairments)
+           | loss_model.r ...         that parameter of every flow's loss model (gemodel, state)
+           | flow2.rate ...           any of these for one flow (flows count from 1)
 
 ``d`` and ``m`` take whole numbers. ``m`` copies the first flow's spec, before the rates are set.
 """
@@ -29,8 +31,8 @@ from sdnloop.errors import InputError
 from sdnloop.scenario import Scenario, scenario_from_dict
 
 _SCALAR_NAMES = ("h", "d", "m", "A", "B", "rbar")
-_FLOW_PARAM = re.compile(r"^flow(\d+)\.([a-z_]+)$")
-_ANY_PARAM = re.compile(r"^[a-z_]+$")
+_FLOW_PARAM = re.compile(r"^flow(\d+)\.([a-z_]+(?:\.[a-z0-9_]+)?)$")
+_ANY_PARAM = re.compile(r"^[a-z_]+(?:\.[a-z0-9_]+)?$")
 # the order in which swept values are applied to a scenario: flows first, then the rest
 _ORDER = {"m": 0, "rbar": 1}
 
@@ -99,26 +101,38 @@ def grid(params: list[SweepParam]) -> list[dict[str, Any]]:
     return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(p.values for p in params))]
 
 
-def _spec_with(spec: str, param: str, value: float, where: str) -> str:
+def _spec_with(spec: str, param: str, value: float, where: str, optional: tuple[str, ...] = ("loss",)) -> str:
     kind, _, rest = spec.partition(":")
     items = dict(item.split("=", 1) for item in rest.split(",") if item)
-    if param not in items and param != "loss":
-        raise InputError(f"{where}: the flow delay {spec!r} has no parameter {param!r}")
+    if param not in items and param not in optional:
+        raise InputError(f"{where}: the flow's {spec!r} has no parameter {param!r}")
     items[param] = repr(float(value))
     return kind + ":" + ",".join(f"{k}={v}" for k, v in items.items())
+
+
+def _flow_with(flow: dict[str, Any], param: str, value: float, where: str) -> dict[str, Any]:
+    """A flow (its scenario fields) with one swept parameter set."""
+    if param == "correlation":
+        return {**flow, "correlation": float(value)}
+    if param.startswith("loss_model."):
+        if not flow.get("loss_model"):
+            raise InputError(f"{where}: the flow has no loss_model to vary")
+        return {**flow, "loss_model": _spec_with(flow["loss_model"], param.split(".", 1)[1], value, where,
+                                                 optional=("bad", "good", "p32", "p23", "p14"))}
+    return {**flow, "delay": _spec_with(flow["delay"], param, value, where)}
 
 
 def apply_point(base: Scenario, point: dict[str, Any]) -> Scenario:
     """The scenario at one grid point (``d = 'auto'`` is left to the caller: it needs the design)."""
     raw = base.model_dump()
-    flows = [f["delay"] for f in raw["flows"]]
+    flows: list[dict[str, Any]] = list(raw["flows"])
     for name in sorted(point, key=lambda n: _ORDER.get(n, 2)):
         value = point[name]
         where = f"--param {name}"
         if name == "m":
             flows = [flows[0]] * int(value)
         elif name == "rbar":
-            flows = [f"exp:rate={float(value) / len(flows)!r}" for _ in flows]
+            flows = [{**f, "delay": f"exp:rate={float(value) / len(flows)!r}"} for f in flows]
         elif name in ("h",):
             raw["h"] = float(value)
         elif name == "d":
@@ -132,8 +146,8 @@ def apply_point(base: Scenario, point: dict[str, Any]) -> Scenario:
             i = int(m.group(1))
             if not 1 <= i <= len(flows):
                 raise InputError(f"{where}: flow {i} does not exist (the scenario has {len(flows)})")
-            flows[i - 1] = _spec_with(flows[i - 1], m.group(2), value, where)
+            flows[i - 1] = _flow_with(flows[i - 1], m.group(2), value, where)
         else:
-            flows = [_spec_with(f, name, value, where) for f in flows]
-    raw["flows"] = [{"delay": f} for f in flows]
+            flows = [_flow_with(f, name, value, where) for f in flows]
+    raw["flows"] = flows
     return scenario_from_dict(raw)

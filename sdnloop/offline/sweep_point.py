@@ -146,7 +146,9 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     row: dict[str, Any] = {**{f"param_{k}": v for k, v in point.items()}, "h": sc.h, "d": setup.d, "m": sc.m,
                            "A": sc.A[0][0] if sc.n == 1 else None, "rbar": _exp_rbar(sc),
                            "p": setup.p, "p_max": setup.p_max,
-                           "theory": "stabilizable" if setup.stabilizable else "not stabilizable"}
+                           "theory": "stabilizable" if setup.stabilizable else "not stabilizable",
+                           # correlated or bursty flows: p is marginal; theory and exact assume i.i.d.
+                           "iid_dropouts": all(getattr(pr, "iid", True) for pr in setup.processes)}
     if args.gain == "base":
         K, p_model, source = base_gain.K, base_gain.p_model, "base"
     elif setup.K is None:

@@ -28,6 +28,7 @@ from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper
 from sdnloop.clock import VirtualClock
 from sdnloop.distributions import DelayDistribution
+from sdnloop.impairments import FlowProcess
 from sdnloop.log.contract import (
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
@@ -91,7 +92,8 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     clock = VirtualClock(0.0)
     plant = Plant(A_h, B_h, x0, noise_std, noise_rng or np.random.default_rng(streams[m]))
     policy = PredictorPolicy(A_h, B_h, K, p_model, d)
-    shapers = [Shaper(i + 1, KeyedDelays(dists[i], seed, i + 1) if isinstance(dists[i], DelayDistribution)
+    shapers = [Shaper(i + 1, KeyedDelays(dists[i], seed, i + 1)
+                      if isinstance(dists[i], DelayDistribution | FlowProcess)
                       else dists[i]) for i in range(m)]
     # a late_window beyond the horizon: every late copy is classified late, none as a replay
     actuator = Actuator(loop, m, q, d, h, t0=0.0, late_window=steps + d + 1)

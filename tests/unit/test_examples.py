@@ -38,7 +38,7 @@ def test_example_loads_and_its_flows_are_canonical(path):
     s = load_scenario(path)
     assert s.m >= 1 and len(s.x0) == s.n
     for flow in s.flows:
-        assert flow.distribution.spec == flow.delay
+        assert flow.process.base.spec == flow.delay  # the delay law as written (a loss model apart)
         assert 0 <= dropout_probability([flow.distribution], s.d * s.h) <= 1
 
 
