@@ -53,13 +53,11 @@ def run_controller(life: Lifecycle) -> dict:
         try:
             loop, k, _, _, x, sig, signed = unpack_state(sample.payload.to_bytes(), sc.n)
         except WireError as exc:
-            stats["bad_state"] += 1
-            log.event("bad_state", str(exc))
+            log.fault(stats, "bad_state", str(exc))
             return
         failure = signature_failure(signed, sig, verifier)
         if failure:
-            stats["bad_state"] += 1
-            log.event("bad_state", {"k": k, "reason": failure})
+            log.fault(stats, "bad_state", {"k": k, "reason": failure})
             return
         if loop != cfg.loop or k >= cfg.steps:
             # not answered: x_steps .. x_{steps+d} are the plant's last samples, for the record. Nor
@@ -70,8 +68,7 @@ def run_controller(life: Lifecycle) -> dict:
             try:
                 u, xhat = policy.on_state(k, x)
             except ValueError as exc:  # a sample older than one already answered
-                stats["out_of_order"] += 1
-                log.event("out_of_order", str(exc))
+                log.fault(stats, "out_of_order", str(exc))
                 return
             t_send = clock.now()
             u_list = u.tolist()

@@ -117,8 +117,7 @@ def run_pathsim(life: Lifecycle) -> dict:
         except WireError as exc:
             pubs[flow].put(data)
             with cond:
-                stats["forwarded_unparsed"] += 1
-            log.event("forwarded_unparsed", {"flow": flow, "reason": str(exc)}, t=now)
+                log.fault(stats, "forwarded_unparsed", {"flow": flow, "reason": str(exc)}, t=now)
             return
         t_kh = k * sc.h  # the paper's sending instant; a k from the future is not believed
         t_in = t_kh if t_kh <= now + sc.h else now

@@ -57,27 +57,22 @@ def run_plant(life: Lifecycle) -> dict:
         try:
             loop, k, _, _, t_applied, _, _, u, sig, signed = unpack_apply(sample.payload.to_bytes(), sc.q)
         except WireError as exc:
-            faults["bad_apply"] += 1
-            log.event("bad_apply", str(exc))
+            log.fault(faults, "bad_apply", str(exc))
             return
         if loop != cfg.loop:
-            faults["bad_apply"] += 1
-            log.event("bad_apply", f"loop {loop!r}, expected {cfg.loop!r}")
+            log.fault(faults, "bad_apply", f"loop {loop!r}, expected {cfg.loop!r}")
             return
         failure = signature_failure(signed, sig, verifier)
         if failure:
-            faults["bad_apply"] += 1
-            log.event("bad_apply", {"k": k, "reason": failure})
+            log.fault(faults, "bad_apply", {"k": k, "reason": failure})
             return
         j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
         if j > last:  # beyond the run: nothing would ever take it out of `applies`
-            faults["bad_apply"] += 1
-            log.event("bad_apply", {"k": k, "reason": "out_of_range"})
+            log.fault(faults, "bad_apply", {"k": k, "reason": "out_of_range"})
             return
         with lock:
             if j < last_j[0]:  # the plant already integrated past it
-                faults["apply_late"] += 1
-                log.event("apply_late", {"k": k, "t_applied": t_applied})
+                log.fault(faults, "apply_late", {"k": k, "t_applied": t_applied})
                 return
             applies[j] = u
 
@@ -94,8 +89,7 @@ def run_plant(life: Lifecycle) -> dict:
                     v = applies.pop(j - 1, None)
                     last_j[0] = j
                 if v is None and j - 1 - sc.d >= 0:
-                    faults["apply_missing"] += 1
-                    log.event("apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
+                    log.fault(faults, "apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
                 plant.step(v)
             x = [float(c) for c in plant.x]
             pub.put(pack_state(cfg.loop, j, j, j * sc.h, x, signer))

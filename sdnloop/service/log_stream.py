@@ -194,6 +194,12 @@ class ServiceLog:
             t = self.clock.now() if self.clock is not None else 0.0
         self.emit(TOPIC_EVENT, kind=kind, detail=f"{self.source}: {detail}" if detail else self.source, t=t)
 
+    def fault(self, counts: dict[str, int], kind: str, detail: str | dict = "",
+              t: float | None = None) -> None:
+        """Count a refused or faulty message under ``kind`` and record it as a ``kind`` event."""
+        counts[kind] += 1
+        self.event(kind, detail, t=t)
+
     def counts(self, topics: list[str]) -> dict[str, int]:
         """Records emitted so far per topic (what the recorder should end up with)."""
         with self._lock:

@@ -302,13 +302,8 @@ def unpack_command(payload: Any, q: int | None = None):
     if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow zeroed);
     ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
-    loop, key_id, off = _head(raw, KIND_COMMAND)
-    if len(raw) < off + _COMMAND.size:
-        raise WireError("truncated", "shorter than a command packet")
-    k, flow, seq, t_send, size = _COMMAND.unpack_from(raw, off)
-    _counter("k", k)
+    loop, key_id, off, (k, flow, seq, t_send, size) = _command_header(raw)
     _counter("seq", seq)
-    _time("t_send", t_send)
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
     u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
@@ -361,14 +356,20 @@ def peek_command(payload: Any) -> tuple[int, float]:
     For the delay shaper: a network element schedules the packets it carries, it does not judge
     them (the actuator does, in full, signature included). :class:`WireError` if they are not there.
     """
-    raw = as_bytes(payload)
-    _, _, off = _head(raw, KIND_COMMAND)
+    _, _, _, (k, _, _, t_send, _) = _command_header(as_bytes(payload))
+    return k, t_send
+
+
+def _command_header(raw: bytes) -> tuple[str, int, int, tuple[int, int, int, float, int]]:
+    """A command packet's loop, key id, offset of its fields, and ``(k, flow, seq, t_send, size)``
+    with ``k`` and ``t_send`` checked."""
+    loop, key_id, off = _head(raw, KIND_COMMAND)
     if len(raw) < off + _COMMAND.size:
         raise WireError("truncated", "shorter than a command packet")
-    k, _, _, t_send, _ = _COMMAND.unpack_from(raw, off)
-    _counter("k", k)
-    _time("t_send", t_send)
-    return k, t_send
+    fields = _COMMAND.unpack_from(raw, off)
+    _counter("k", fields[0])
+    _time("t_send", fields[3])
+    return loop, key_id, off, fields
 
 
 # -- log batches ----------------------------------------------------------------------------------
