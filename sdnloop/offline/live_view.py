@@ -1,0 +1,474 @@
+"""The live view: a run's records served to Foxglove as they happen, with the series derived from them.
+
+Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
+
+- :class:`LiveSeries` is fed the records of a run (contract models or their dicts) and returns the
+  derived messages an experimenter watches, ``[(topic, dict)]``, with no I/O and no clock:
+
+  - ``/live/dropout_rate`` at every decision: the running rate of dropouts (applies with
+    ``applied = false``, the network's and software's together, as the log counts them) with its
+    Clopper-Pearson interval, against the theory ``p = prod_i (1 - F_i(dh))`` (proof of Theorem 1);
+  - ``/live/delays/<i>`` every ``every`` copies of flow ``i``: the histogram of the delays ``d_k^i``
+    its shaper drew, as a density per copy (lost copies count in the denominator), against the bin
+    averages of the configured density ``F_i'``, which is the histogram's expectation;
+  - ``/live/apply_error`` at every decision: ``|t_applied - t_deadline|`` in wall microseconds.
+
+  It learns the scenario (``F_i``, ``d``, ``h``) and the time scale from ``/run/meta``; a new
+  ``/run/meta`` starts it over (a replay's next pass).
+
+- :class:`LiveView` serves every record offered to it, and those derived series, over Foxglove's
+  WebSocket protocol (``foxglove-sdk``, the optional ``live`` extra: imported only here, only when a
+  view is started). Channels carry the log's schemas (:func:`sdnloop.log.contract.schema_bytes`,
+  the function the MCAP writer registers them with), one channel per topic (Foxglove's WebSocket
+  player refuses two channels of one topic, so the sources the MCAP file keeps apart share a
+  channel live), and every message's log time is its record's, so Foxglove's timeline is the
+  MCAP file's. :meth:`LiveView.offer` only appends to a bounded queue (the oldest record is
+  dropped, and counted, when no one keeps up) and never raises: the caller's own work (the
+  recorder writing the file, a replay publishing) never waits for the view and never fails with it.
+
+The ``/live/*`` series are served live only, never logged: ``sdnloop check`` recomputes them from
+the file.
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import json
+import math
+import re
+import sys
+import threading
+import time
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from sdnloop.distributions import dropout_probability
+from sdnloop.errors import InputError, SdnloopError
+from sdnloop.log.contract import (
+    CONTRACT_VERSION,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    TOPIC_APPLY,
+    TOPIC_META,
+    TOPIC_MODELS,
+    ActuatorApply,
+    FlowShaped,
+    RunMeta,
+    flow_of_topic,
+    flow_topic,
+    model_for_topic,
+    parse_record,
+    schema_bytes,
+    schema_name,
+)
+from sdnloop.offline.check import clopper_pearson
+from sdnloop.offline.live_flag import parse_endpoint, require_live_extra, url_of
+from sdnloop.scenario import scenario_from_dict
+
+#: The confidence of the running dropout interval, unless told otherwise (the demo's, 99.9 %).
+DEFAULT_CONFIDENCE = 0.999
+#: A delay histogram per flow is sent every this many copies of that flow (and once at the end).
+DEFAULT_EVERY = 25
+DEFAULT_BINS = 30
+#: Records waiting for the view beyond which the oldest is dropped (counted in the report).
+DEFAULT_QUEUE = 20_000
+#: Messages Foxglove's server holds per client before it drops that client's oldest (the recorder
+#: receives a service's records in batches of up to a quarter second, so they come in bursts).
+CLIENT_BACKLOG = 8192
+
+TOPIC_LIVE_DROPOUT = "/live/dropout_rate"
+TOPIC_LIVE_APPLY_ERROR = "/live/apply_error"
+_LIVE_DELAYS = re.compile(r"^/live/delays/([1-9][0-9]{0,4})$")
+
+
+def live_delays_topic(flow: int) -> str:
+    """``/live/delays/<i>``: the delay histogram of flow ``i``."""
+    return f"/live/delays/{int(flow)}"
+
+
+_LIVE_CONFIG = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
+
+
+class LiveDropoutRate(BaseModel):
+    """``/live/dropout_rate``: the running dropout rate after the decision of ``k``."""
+
+    model_config = _LIVE_CONFIG
+    k: int = Field(ge=0, description="the decision just made")
+    decisions: int = Field(ge=1, description="decisions so far")
+    dropouts: int = Field(ge=0, description="dropouts so far (applied = false: the network's and software's)")
+    rate: float = Field(ge=0, le=1, description="dropouts / decisions")
+    lo: float = Field(ge=0, le=1, description="Clopper-Pearson interval of the rate, lower end")
+    hi: float = Field(ge=0, le=1, description="Clopper-Pearson interval of the rate, upper end")
+    confidence: float = Field(gt=0, lt=1, description="the interval's confidence")
+    p: float = Field(ge=0, le=1, description="theory: p = prod_i (1 - F_i(d h))")
+
+
+class LiveDelayHistogram(BaseModel):
+    """``/live/delays/<i>``: the delays drawn on flow ``i`` so far, against the configured ``F_i'``."""
+
+    model_config = _LIVE_CONFIG
+    flow: int = Field(ge=1, le=65535)
+    copies: int = Field(ge=0, description="copies of this flow shaped so far")
+    lost: int = Field(ge=0, description="of which lost (no delay)")
+    above: int = Field(ge=0, description="delivered copies whose delay lies beyond the last bin")
+    edges: list[float] = Field(description="bin edges, model seconds (len(centers) + 1)")
+    centers: list[float] = Field(description="bin centres, model seconds")
+    density: list[float] = Field(description="recorded: copies in the bin / (copies * bin width)")
+    model: list[float] = Field(description="configured: (F_i(right) - F_i(left)) / bin width, the "
+                                           "expectation of density")
+    deadline: float = Field(ge=0, description="d h, model seconds")
+    due_rate: float = Field(ge=0, le=1, description="recorded share of copies with delay <= d h")
+    due_model: float = Field(ge=0, le=1, description="configured: F_i(d h)")
+
+
+class LiveApplyError(BaseModel):
+    """``/live/apply_error``: how far from its deadline the decision of ``k`` was applied."""
+
+    model_config = _LIVE_CONFIG
+    k: int = Field(ge=0)
+    error_us: float = Field(ge=0, description="|t_applied - t_deadline|, wall microseconds")
+    applied: bool = Field(description="false on a dropout")
+
+
+def live_model_for_topic(topic: str) -> type[BaseModel] | None:
+    """The model (and so the schema) of a ``/live/*`` topic, else None."""
+    if topic == TOPIC_LIVE_DROPOUT:
+        return LiveDropoutRate
+    if topic == TOPIC_LIVE_APPLY_ERROR:
+        return LiveApplyError
+    if _LIVE_DELAYS.match(topic):
+        return LiveDelayHistogram
+    return None
+
+
+LIVE_MODELS: tuple[type[BaseModel], ...] = (LiveDropoutRate, LiveDelayHistogram, LiveApplyError)
+
+
+# -- the sans-IO core ---------------------------------------------------------------------------------
+
+def _upper_edge(dist, dh: float) -> float:
+    """Where a flow's histogram ends: the 99 % point of its delivered delays, kept between 1.25 dh
+    (the deadline always shows) and 50 dh (a heavy tail does not squash the bins)."""
+    floor, cap = 1.25 * dh, 50.0 * dh
+    target = 0.99 * (1.0 - dist.loss)
+    if float(dist.cdf(floor)) >= target:
+        return floor
+    lo, hi = floor, 2.0 * floor
+    while float(dist.cdf(hi)) < target:
+        if hi >= cap:
+            return cap
+        lo, hi = hi, 2.0 * hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if float(dist.cdf(mid)) < target else (lo, mid)
+    return min(hi, cap)
+
+
+class _FlowHistogram:
+    """The running histogram of one flow's drawn delays (counts per bin, O(1) per copy)."""
+
+    def __init__(self, flow: int, dist, dh: float, bins: int) -> None:
+        self.flow = flow
+        self.dh = dh
+        upper = _upper_edge(dist, dh)
+        self.width = upper / bins
+        self.edges = [j * self.width for j in range(bins)] + [upper]
+        cdf = [float(v) for v in dist.cdf(self.edges)]
+        self.model = [(cdf[j + 1] - cdf[j]) / self.width for j in range(bins)]
+        self.due_model = min(max(float(dist.cdf(dh)), 0.0), 1.0)
+        self.counts = [0] * bins
+        self.copies = self.lost = self.above = self.due = 0
+        self.since_sent = 0
+
+    def add(self, delay: float | None) -> None:
+        self.copies += 1
+        self.since_sent += 1
+        if delay is None:
+            self.lost += 1
+            return
+        if delay <= self.dh:
+            self.due += 1
+        if delay > self.edges[-1]:
+            self.above += 1
+        else:
+            self.counts[min(bisect.bisect_right(self.edges, delay) - 1, len(self.counts) - 1)] += 1
+
+    def message(self) -> dict[str, Any]:
+        self.since_sent = 0
+        n = self.copies
+        return LiveDelayHistogram(
+            flow=self.flow, copies=n, lost=self.lost, above=self.above, edges=list(self.edges),
+            centers=[0.5 * (a + b) for a, b in zip(self.edges, self.edges[1:], strict=False)],
+            density=[c / (n * self.width) if n else 0.0 for c in self.counts], model=list(self.model),
+            deadline=self.dh, due_rate=self.due / n if n else 0.0, due_model=self.due_model,
+        ).model_dump()
+
+
+class LiveSeries:
+    """The derived live series of one run: ``on_record(topic, record) -> [(topic, message)]``.
+
+    ``meta``: the run's ``/run/meta`` (else the first one fed); ``confidence``: of the dropout
+    interval; ``every``: copies of a flow between two of its histograms; ``bins``: per histogram.
+    ``problem`` says why nothing is derived (a meta whose scenario cannot be rebuilt here).
+    """
+
+    def __init__(self, meta: RunMeta | dict | None = None, *, confidence: float = DEFAULT_CONFIDENCE,
+                 every: int = DEFAULT_EVERY, bins: int = DEFAULT_BINS) -> None:
+        if not 0 < confidence < 1:
+            raise InputError(f"confidence: expected a number in (0, 1), got {confidence!r}")
+        if every < 1 or bins < 1:
+            raise InputError(f"every, bins: expected integers >= 1, got {every!r}, {bins!r}")
+        self.confidence = confidence
+        self.every = every
+        self.bins = bins
+        self.problem: str | None = None
+        self.m = 0
+        self._ready = False
+        if meta is not None:
+            self.on_record(TOPIC_META, meta)
+
+    def _start(self, meta: RunMeta) -> None:
+        self._ready = False
+        self.decisions = self.dropouts = 0
+        self.time_scale = meta.time_scale
+        try:
+            sc = scenario_from_dict(meta.scenario)
+            dists = sc.distributions()
+        except SdnloopError as exc:
+            self.problem = f"/run/meta: {exc}"
+            return
+        self.problem = None
+        self.m = len(dists)
+        self.dh = sc.d * sc.h
+        self.p = min(max(float(dropout_probability(dists, self.dh)), 0.0), 1.0)
+        self.flows = {i: _FlowHistogram(i, dist, self.dh, self.bins) for i, dist in enumerate(dists, 1)}
+        self._ready = True
+
+    def on_record(self, topic: str, record: BaseModel | dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+        """The derived messages this record brings (often none)."""
+        if topic == TOPIC_META:
+            meta = parse_record(topic, record)
+            assert isinstance(meta, RunMeta)
+            self._start(meta)
+            return []
+        if not self._ready:
+            return []
+        if topic == TOPIC_APPLY:
+            apply = parse_record(topic, record)
+            assert isinstance(apply, ActuatorApply)
+            return self._on_apply(apply)
+        flow = flow_of_topic(topic)
+        if flow is not None and flow in self.flows:
+            shaped = parse_record(topic, record)
+            assert isinstance(shaped, FlowShaped)
+            hist = self.flows[flow]
+            hist.add(shaped.delay)
+            if hist.since_sent >= self.every:
+                return [(live_delays_topic(flow), hist.message())]
+        return []
+
+    def _on_apply(self, apply: ActuatorApply) -> list[tuple[str, dict[str, Any]]]:
+        self.decisions += 1
+        self.dropouts += not apply.applied
+        lo, hi = clopper_pearson(self.dropouts, self.decisions, self.confidence)
+        rate = LiveDropoutRate(k=apply.k, decisions=self.decisions, dropouts=self.dropouts,
+                               rate=self.dropouts / self.decisions, lo=lo, hi=hi,
+                               confidence=self.confidence, p=self.p)
+        error_us = abs(apply.t_applied - apply.t_deadline) * self.time_scale * 1e6
+        error = LiveApplyError(k=apply.k, error_us=error_us if math.isfinite(error_us) else 0.0,
+                               applied=apply.applied)
+        return [(TOPIC_LIVE_DROPOUT, rate.model_dump()), (TOPIC_LIVE_APPLY_ERROR, error.model_dump())]
+
+    def finish(self) -> list[tuple[str, dict[str, Any]]]:
+        """At the end of the run: the histogram of every flow that has copies not yet sent."""
+        if not self._ready:
+            return []
+        return [(live_delays_topic(i), h.message()) for i, h in self.flows.items() if h.since_sent]
+
+
+# -- the adapter: a Foxglove WebSocket server --------------------------------------------------------
+
+class _Listener:
+    """Counts the clients that subscribed (called by the server's threads; the server calls only the
+    callbacks a listener has)."""
+
+    def __init__(self) -> None:
+        self.clients: set[int] = set()
+        self.subscriptions = 0
+
+    def on_subscribe(self, client, channel) -> None:
+        self.clients.add(client.id)
+        self.subscriptions += 1
+
+    def on_unsubscribe(self, client, channel) -> None:
+        self.subscriptions = max(self.subscriptions - 1, 0)
+
+
+class LiveView:
+    """A Foxglove WebSocket server fed through a bounded queue by :meth:`offer`.
+
+    One thread takes the offered records, logs each on its topic's channel (created for every fixed
+    topic of the contract at once, and for the flows when ``/run/meta`` names them, so a client
+    that connected early sees every channel before the first record), and logs what
+    :class:`LiveSeries` derives. ``close()`` serves what is queued, the last histograms, lets
+    subscribed clients receive them, stops the server and returns the report.
+    """
+
+    def __init__(self, host: str, port: int, *, name: str = "sdnloop", confidence: float = DEFAULT_CONFIDENCE,
+                 every: int = DEFAULT_EVERY, queue_size: int = DEFAULT_QUEUE, linger_s: float = 0.5) -> None:
+        require_live_extra()
+        import foxglove
+
+        self._foxglove = foxglove
+        self.series = LiveSeries(confidence=confidence, every=every)
+        self._listener = _Listener()
+        self._context = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context,
+                                                 server_listener=self._listener,  # type: ignore[arg-type]
+                                                 message_backlog_size=CLIENT_BACKLOG)
+        except RuntimeError as exc:  # the port is taken, the host does not resolve
+            reason = str(exc).removeprefix("FoxgloveError: ")
+            raise InputError(f"--foxglove: cannot serve on {host}:{port} ({reason})") from None
+        self.host, self.port = host, self._server.port
+        self.url = url_of(host, self.port)
+        self.app_url = self._server.app_url()
+        self.linger_s = linger_s
+        self._channels: dict[str, Any] = {}
+        self._queue: collections.deque = collections.deque(maxlen=queue_size)
+        self.offered = self.taken = self.served = self.derived = self.errors = self.offer_errors = 0
+        self.first_error: str | None = None
+        self._last_log_ns = 0
+        self._closed = False
+        self._stop = threading.Event()
+        self._report: dict[str, Any] | None = None
+        for topic in TOPIC_MODELS:
+            self._channel(topic)
+        for topic in (TOPIC_LIVE_DROPOUT, TOPIC_LIVE_APPLY_ERROR):
+            self._channel(topic)
+        self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        self._thread.start()
+
+    # -- the caller's side: never waits, never raises --------------------------------------------------
+    def offer(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int) -> None:
+        """Queue a record for the view (the oldest queued one goes if the queue is full)."""
+        try:
+            if not self._closed:
+                self._queue.append((topic, record, log_time_ns))
+                self.offered += 1
+        except Exception:  # the caller's work goes on whatever happens here
+            self.offer_errors += 1
+
+    def close(self, timeout_s: float = 5.0) -> dict[str, Any]:
+        """Serve what is queued, then stop the server; the report. Idempotent; never raises."""
+        if self._report is not None:
+            return self._report
+        self._closed = True
+        self._stop.set()
+        self._thread.join(timeout_s)
+        drained = not self._thread.is_alive()
+        try:
+            if self._listener.subscriptions and self.linger_s > 0:
+                time.sleep(self.linger_s)  # the server sends each client's queue on its own threads
+            self._server.stop()
+        except Exception as exc:
+            self._note_error(exc)
+        self._report = self.report()
+        if not drained:
+            self._report["not_drained"] = len(self._queue)
+        return self._report
+
+    def report(self) -> dict[str, Any]:
+        """What was served: records, derived messages, records dropped because no one kept up."""
+        report = {"url": self.url, "records": self.served, "derived": self.derived,
+                  "dropped": max(self.offered - self.taken - len(self._queue), 0),
+                  "errors": self.errors + self.offer_errors,
+                  "clients": len(self._listener.clients)}
+        if self.first_error is not None:
+            report["first_error"] = self.first_error
+        if self.series.problem is not None:
+            report["no_derived_series"] = self.series.problem
+        return report
+
+    def announce(self, prog: str) -> None:
+        print(f"{prog}: live view on {self.url} (Foxglove: Open connection, Foxglove WebSocket; "
+              f"or {self.app_url})", file=sys.stderr, flush=True)
+
+    # -- the view's thread -------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            try:
+                topic, record, log_ns = self._queue.popleft()
+            except IndexError:
+                if self._stop.is_set():
+                    break
+                time.sleep(0.005)
+                continue
+            self.taken += 1
+            try:
+                self._serve(topic, record, log_ns)
+            except Exception as exc:  # a bad record costs its message, not the view
+                self._note_error(exc)
+        try:
+            for topic, message in self.series.finish():
+                self._log_derived(topic, message, self._last_log_ns)
+        except Exception as exc:
+            self._note_error(exc)
+
+    def _serve(self, topic: str, record: BaseModel | dict[str, Any], log_ns: int) -> None:
+        rec = parse_record(topic, record)
+        if topic == TOPIC_META:
+            assert isinstance(rec, RunMeta)
+            self._channels_of_flows(rec)
+        channel = self._channel(topic)
+        channel.log(rec.__pydantic_serializer__.to_json(rec), log_time=log_ns)  # the MCAP message's bytes
+        self.served += 1
+        self._last_log_ns = max(self._last_log_ns, log_ns)
+        for derived_topic, message in self.series.on_record(topic, rec):
+            self._log_derived(derived_topic, message, log_ns)
+
+    def _log_derived(self, topic: str, message: dict[str, Any], log_ns: int) -> None:
+        data = json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+        self._channel(topic).log(data, log_time=log_ns)
+        self.derived += 1
+
+    def _channels_of_flows(self, meta: RunMeta) -> None:
+        try:
+            m = len(meta.scenario.get("flows", []))
+        except (AttributeError, TypeError):
+            return
+        for i in range(1, min(m, 65535) + 1):
+            self._channel(flow_topic(i))
+            self._channel(live_delays_topic(i))
+
+    def _channel(self, topic: str):
+        channel = self._channels.get(topic)
+        if channel is None:
+            model: type[BaseModel] | None = model_for_topic(topic)
+            metadata = {"contract": CONTRACT_VERSION}
+            if model is None:
+                model = live_model_for_topic(topic)
+                metadata = {"served": "live only, not logged"}
+            if model is None:
+                raise InputError(f"live view: {topic!r} is in neither the log contract nor the live series")
+            schema = self._foxglove.Schema(name=schema_name(model), encoding=SCHEMA_ENCODING,
+                                           data=schema_bytes(model))
+            channel = self._foxglove.Channel(topic, schema=schema, message_encoding=MESSAGE_ENCODING,
+                                             context=self._context, metadata=metadata)
+            self._channels[topic] = channel
+        return channel
+
+    def _note_error(self, exc: BaseException) -> None:
+        self.errors += 1
+        if self.first_error is None:
+            self.first_error = " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
+
+
+def serve_live(endpoint: str, prog: str, **options: Any) -> LiveView:
+    """Parse ``--foxglove``'s value, start the view and say on stderr where to open it."""
+    host, port = parse_endpoint(endpoint)
+    view = LiveView(host, port, **options)
+    view.announce(prog)
+    return view
