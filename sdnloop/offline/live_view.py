@@ -309,15 +309,16 @@ class _Listener:
 class LiveView:
     """A Foxglove WebSocket server fed through a bounded queue by :meth:`offer`.
 
-    One thread takes the offered records, logs each on its topic's channel (created for every fixed
-    topic of the contract at once, and for the flows when ``/run/meta`` names them, so a client
-    that connected early sees every channel before the first record), and logs what
-    :class:`LiveSeries` derives. ``close()`` serves what is queued, the last histograms, lets
-    subscribed clients receive them, stops the server and returns the report.
+    One thread takes the offered records, logs each on its topic's channel (every channel of the
+    contract and of the live series is made at once, for ``flows`` flows, so a client sees them all
+    when it connects), and logs what :class:`LiveSeries` derives. ``close()`` serves what is
+    queued and the last histograms, lets subscribed clients receive them, stops the server and
+    returns the report.
     """
 
-    def __init__(self, host: str, port: int, *, name: str = "sdnloop", confidence: float = DEFAULT_CONFIDENCE,
-                 every: int = DEFAULT_EVERY, queue_size: int = DEFAULT_QUEUE, linger_s: float = 0.5) -> None:
+    def __init__(self, host: str, port: int, *, flows: int = 0, name: str = "sdnloop",
+                 confidence: float = DEFAULT_CONFIDENCE, every: int = DEFAULT_EVERY,
+                 queue_size: int = DEFAULT_QUEUE, linger_s: float = 0.5) -> None:
         require_live_extra()
         import foxglove
 
@@ -325,6 +326,14 @@ class LiveView:
         self.series = LiveSeries(confidence=confidence, every=every)
         self._listener = _Listener()
         self._context = foxglove.Context()
+        self._channels: dict[str, Any] = {}
+        # Every channel the run will use is made before the server starts, so each client learns of
+        # them all when it connects: a channel made while a client is connected is advertised to it
+        # before foxglove-sdk (0.30) knows it, and a subscription sent at once is refused
+        # ("unknown channel"), that client then never getting the channel's messages.
+        for topic in (*TOPIC_MODELS, TOPIC_LIVE_DROPOUT, TOPIC_LIVE_APPLY_ERROR):
+            self._channel(topic)
+        self._channels_of_flows(flows)
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context,
                                                  server_listener=self._listener,  # type: ignore[arg-type]
@@ -336,7 +345,6 @@ class LiveView:
         self.url = url_of(host, self.port)
         self.app_url = self._server.app_url()
         self.linger_s = linger_s
-        self._channels: dict[str, Any] = {}
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
         self.offered = self.taken = self.served = self.derived = self.errors = self.offer_errors = 0
         self.first_error: str | None = None
@@ -344,10 +352,6 @@ class LiveView:
         self._closed = False
         self._stop = threading.Event()
         self._report: dict[str, Any] | None = None
-        for topic in TOPIC_MODELS:
-            self._channel(topic)
-        for topic in (TOPIC_LIVE_DROPOUT, TOPIC_LIVE_APPLY_ERROR):
-            self._channel(topic)
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
 
@@ -419,9 +423,10 @@ class LiveView:
 
     def _serve(self, topic: str, record: BaseModel | dict[str, Any], log_ns: int) -> None:
         rec = parse_record(topic, record)
-        if topic == TOPIC_META:
+        if topic == TOPIC_META:  # flows beyond those the view was made for (made late: see __init__)
             assert isinstance(rec, RunMeta)
-            self._channels_of_flows(rec)
+            flows = rec.scenario.get("flows")
+            self._channels_of_flows(len(flows) if isinstance(flows, list) else 0)
         channel = self._channel(topic)
         channel.log(rec.__pydantic_serializer__.to_json(rec), log_time=log_ns)  # the MCAP message's bytes
         self.served += 1
@@ -434,11 +439,7 @@ class LiveView:
         self._channel(topic).log(data, log_time=log_ns)
         self.derived += 1
 
-    def _channels_of_flows(self, meta: RunMeta) -> None:
-        try:
-            m = len(meta.scenario.get("flows", []))
-        except (AttributeError, TypeError):
-            return
+    def _channels_of_flows(self, m: int) -> None:
         for i in range(1, min(m, 65535) + 1):
             self._channel(flow_topic(i))
             self._channel(live_delays_topic(i))
