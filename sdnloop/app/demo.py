@@ -15,6 +15,7 @@ a child that fails makes the demo exit non-zero, naming it.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from importlib import resources
@@ -23,6 +24,7 @@ from pathlib import Path
 from sdnloop.app.demo_report import CONFIDENCE, summarize_run, summary_text
 from sdnloop.app.launcher import Launcher
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra, url_of
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 
@@ -61,6 +63,7 @@ def configure_demo(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rt-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority of the four loop services, 0 for normal scheduling "
                              "(default: the scenario's run.rt_priority, 20)")
+    add_live_argument(parser)
 
 
 def run_demo(args: argparse.Namespace) -> Result:
@@ -71,13 +74,18 @@ def run_demo(args: argparse.Namespace) -> Result:
     if not args.start_delay > 0:
         raise InputError(f"--start-delay: expected seconds > 0, got {args.start_delay!r}")
     setup, gain_args = _gain(sc, args)
+    live, live_url = [], None
+    if args.foxglove is not None:  # the recorder serves it; a bad value or no extra stops here
+        live_url = url_of(*parse_endpoint(args.foxglove))
+        require_live_extra()
+        live = ["--foxglove", args.foxglove]
     out = Path(args.out) if args.out else Path("logs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
     common = ["--scenario", str(scenario_path), "--steps", str(sc.run.steps),
               "--time-scale", repr(sc.run.time_scale), "--seed", str(sc.run.seed)]
     rt = ["--rt-priority", str(sc.run.rt_priority)]
     extra = {
-        "record": ["--out", str(out), "--sources", "plant,controller,pathsim,actuator"],
+        "record": ["--out", str(out), "--sources", "plant,controller,pathsim,actuator", *live],
         "controller": [*gain_args, *rt],
         "plant": ["--start-delay", repr(args.start_delay), *rt],
         "pathsim": rt, "actuator": rt,
@@ -86,6 +94,9 @@ def run_demo(args: argparse.Namespace) -> Result:
     interrupted = False
     try:
         launcher.start_all()
+        if live_url:
+            print(f"sdnloop demo: live view on {live_url} (Foxglove: Open connection, Foxglove WebSocket; "
+                  "layout: examples/foxglove-layout.json)", file=sys.stderr, flush=True)
         interrupted = launcher.wait_all(timeout_s=args.start_delay + 30.0
                                         + (sc.run.steps + sc.d + 2) * sc.h * sc.run.time_scale * 1.5)
     finally:

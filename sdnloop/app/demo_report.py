@@ -85,6 +85,11 @@ def summary_text(s: dict) -> str:
     ]
     if s.get("png"):
         lines.append(f"  figure        {s['png']}")
+    live = (s.get("services") or {}).get("record", {}).get("live")
+    if live:
+        lines.append(f"  live view     {live['url']}: {live['records']} records, {live['derived']} derived "
+                     f"messages served to {live['clients']} client(s), {live['dropped']} dropped"
+                     + (f", {live['errors']} errors ({live.get('first_error')})" if live["errors"] else ""))
     if s.get("interrupted"):
         lines.append("  interrupted   (Ctrl-C): the log holds the run up to the stop")
     return "\n".join(lines)

@@ -13,6 +13,11 @@ Stopping (SIGINT/SIGTERM, or ``--sources`` all reported ``stopped``): the record
 whole backlog, then keeps waiting for records still in flight until every source that started has
 sent its ``stopped`` event or nothing has come for ``quiet_s`` (at most ``drain_s``), then finalises
 the file. It counts gaps in every (source, topic)'s sequence numbers as it goes.
+
+With a live view (``--foxglove``, :class:`sdnloop.offline.live_view.LiveView`) every record written
+is also offered to the view, after it went to the writer: an append to the view's bounded queue,
+which never waits and never raises, so the file is written as without it. The summary's ``live``
+says what the view served and dropped.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -36,7 +42,7 @@ from sdnloop.log.contract import (
     make_meta,
     schema_bytes,
 )
-from sdnloop.log.writer import RunLogWriter
+from sdnloop.log.writer import RunLogWriter, wall_ns
 from sdnloop.realtime import background_priority, foreground_priority
 from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.service.log_stream import LOG_NICE, role_of_source
@@ -49,6 +55,9 @@ from sdnloop.wire import (
     signature_failure,
     unpack_log,
 )
+
+if TYPE_CHECKING:
+    from sdnloop.offline.live_view import LiveView
 
 SOURCE = "recorder"
 
@@ -81,8 +90,10 @@ def default_log_path(loop: str) -> Path:
 
 def run_record(life: Lifecycle, out: Path | None = None, *,
                expect_sources: set[str] | None = None, flush_interval_s: float = 1.0,
-               quiet_s: float = 0.5, drain_s: float = 5.0, ready: threading.Event | None = None) -> dict:
-    """Record until stopped (or until every source in ``expect_sources`` has stopped)."""
+               quiet_s: float = 0.5, drain_s: float = 5.0, ready: threading.Event | None = None,
+               live: LiveView | None = None) -> dict:
+    """Record until stopped (or until every source in ``expect_sources`` has stopped); ``live``: a
+    started live view, offered every record written, closed (and reported) at the end."""
     cfg, session, stop = life.cfg, life.session, life.stop
     background_priority(LOG_NICE)  # the writing thread is not on the control path: the loop goes first
     path = Path(out) if out is not None else default_log_path(cfg.loop)
@@ -108,8 +119,12 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
     writer = RunLogWriter(path, flush_interval_s=flush_interval_s, source=SOURCE)
     options = {k: v for k, v in cfg.options.items() if isinstance(v, int | float | str | bool | list)}
     options["steps"] = cfg.steps
-    writer.write(TOPIC_META, make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0,
-                                       time_scale=cfg.time_scale, options=options))
+    meta = make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0, time_scale=cfg.time_scale,
+                     options=options)
+    meta_ns = wall_ns()
+    writer.write(TOPIC_META, meta, meta_ns)
+    if live is not None:
+        live.offer(TOPIC_META, meta, meta_ns)
     if ready is not None:
         ready.set()
     started_sources: set[str] = set()
@@ -147,9 +162,12 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
             batches[source] = _admit_batch(batches.get(source), batch)
             return source, records
         rejected[reason] += 1
-        writer.write(TOPIC_LOG_REJECT, {"seq": reject_seq, "reason": reason, "source": source[:64],
-                                        "batch": batch, "size": len(payload), "detail": detail[:200]},
-                     source=SOURCE)
+        reject = {"seq": reject_seq, "reason": reason, "source": source[:64], "batch": batch,
+                  "size": len(payload), "detail": detail[:200]}
+        reject_ns = wall_ns()
+        writer.write(TOPIC_LOG_REJECT, reject, reject_ns, source=SOURCE)
+        if live is not None:
+            live.offer(TOPIC_LOG_REJECT, reject, reject_ns)
         reject_seq += 1
         return None
     last_seq: dict[tuple[str, str], int] = {}
@@ -190,6 +208,8 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 last_seq[(source, topic)] = max(record.seq, prev)
                 writer.write(topic, record, log_ns, publish_time_ns=pub_ns, source=source)
                 written += 1
+                if live is not None:
+                    live.offer(topic, record, log_ns)
                 if topic == TOPIC_EVENT:
                     assert isinstance(record, RunEvent)  # decoded by its topic's model
                     if record.kind == "started":
@@ -198,8 +218,14 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                         stopped_sources.add(source)
     finally:
         sub.undeclare()
-        writer.close()
-    return {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
-            "rejected_batches": dict(rejected), "oversized_payloads": oversized[0],
-            "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
-            "missing_stopped": sorted(started_sources - stopped_sources), **life.usage.report()}
+        try:
+            writer.close()
+        finally:
+            live_report = live.close() if live is not None else None  # after the file is final
+    summary = {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
+               "rejected_batches": dict(rejected), "oversized_payloads": oversized[0],
+               "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
+               "missing_stopped": sorted(started_sources - stopped_sources), **life.usage.report()}
+    if live_report is not None:
+        summary["live"] = live_report
+    return summary

@@ -18,6 +18,7 @@ import sys
 
 from sdnloop.errors import InputError
 from sdnloop.matrices import parse_vector
+from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
 from sdnloop.result import Result
 from sdnloop.scenario import Scenario, load_scenario
@@ -117,6 +118,7 @@ def configure_record(parser: argparse.ArgumentParser) -> None:
                              "records stamped in the last S + run.log_batch seconds")
     parser.add_argument("--sources", metavar="LIST",
                         help="stop by itself once these sources reported 'stopped', e.g. plant,actuator")
+    add_live_argument(parser)
 
 
 def configure_router(parser: argparse.ArgumentParser) -> None:
@@ -262,11 +264,23 @@ def run_record(args: argparse.Namespace) -> Result:
     sources = set(args.sources.split(",")) if args.sources else None
     if sources and not sources <= set(SERVICES):
         raise InputError(f"--sources: expected names among {', '.join(SERVICES)}, got {args.sources!r}")
+    live = None
+    if args.foxglove is not None:  # checked, and serving, before any session opens
+        parse_endpoint(args.foxglove)
+        require_live_extra()
+        from sdnloop.app.demo_report import CONFIDENCE
+        from sdnloop.offline.live_view import serve_live
+
+        live = serve_live(args.foxglove, "sdnloop record", flows=cfg.scenario.m, confidence=CONFIDENCE)
 
     def body(life):
-        return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval)
+        return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval, live=live)
 
-    return _serve("record", args, cfg, body)
+    try:
+        return _serve("record", args, cfg, body)
+    finally:
+        if live is not None:
+            live.close()  # already closed by the recorder, unless it never started recording
 
 
 def run_keys(args: argparse.Namespace) -> Result:
