@@ -1,4 +1,5 @@
-"""examples/: every scenario loads and validates; the delay claims in their comments hold."""
+"""examples/: every scenario loads and validates; the delay claims in their comments hold; the Foxglove
+layout names what the live view serves."""
 
 from __future__ import annotations
 
@@ -97,3 +98,68 @@ def test_run_timing_settings_default_and_flags_override_them():
     assert (s.run.log_batch, s.run.spin) == (0.25, 100e-6)
     s = load_scenario(path, {"run.log_batch": 0.005, "run.spin": 0.0})
     assert (s.run.log_batch, s.run.spin) == (0.005, 0.0)
+
+
+def _panels(node, config: dict) -> list[str]:
+    """The panel ids of a Foxglove layout tree (a panel id, or a split of two subtrees)."""
+    if isinstance(node, str):
+        return [node]
+    assert node["direction"] in ("row", "column") and 0 < node["splitPercentage"] < 100
+    return _panels(node["first"], config) + _panels(node["second"], config)
+
+
+def _message_paths(config: dict) -> list[str]:
+    paths = [p["value"] for p in config.get("paths", [])]
+    paths += [p["xValuePath"] for p in config.get("paths", []) if "xValuePath" in p]
+    paths += [config["xAxisPath"]["value"]] if "xAxisPath" in config else []
+    paths += [config["topicPath"]] if "topicPath" in config else []
+    return paths
+
+
+def test_the_foxglove_layout_opens_panels_on_the_live_views_topics_and_fields():
+    import json
+    import re
+
+    from sdnloop.log.contract import model_for_topic
+    from sdnloop.offline.live_view import live_model_for_topic
+
+    doc = json.loads((ROOT / "examples" / "foxglove-layout.json").read_text(encoding="utf-8"))
+    config = doc["configById"]
+    panels = _panels(doc["layout"], config)
+    assert sorted(panels) == sorted(config), "every panel placed once, every placed panel configured"
+    assert {p.split("!")[0] for p in panels} == {"Plot", "RawMessages"}
+    topics = set()
+    for panel, cfg in config.items():
+        assert cfg["foxglovePanelTitle"], panel
+        for path in _message_paths(cfg):
+            m = re.fullmatch(r"(/[a-z_/0-9]+?)(\{flow==\d+\})?(?:\.([a-z_]+)(\[(?:0|:)\])?)?", path)
+            assert m, f"{panel}: {path}"
+            topic, field = m.group(1), m.group(3)
+            model = model_for_topic(topic) or live_model_for_topic(topic)
+            assert model is not None, f"{panel}: {topic} is neither logged nor served live"
+            assert field is None or field in model.model_fields, f"{panel}: {path}"
+            topics.add(topic)
+    assert {"/plant/state", "/controller/command", "/live/dropout_rate", "/live/delays/1", "/live/delays/2",
+            "/actuator/arrival", "/run/event"} <= topics
+
+
+def test_the_foxglove_layouts_panel_settings_are_the_ones_foxglove_knows():
+    """Checked against the panel settings foxglove-sdk's layout module describes (same names and values)."""
+    import json
+    import typing
+
+    fl = pytest.importorskip("foxglove.layouts")
+    plot_keys = set(fl.PlotConfig()._to_dict()) | {"foxglovePanelTitle"}
+    series_keys = set(fl.PlotSeries()._to_dict())
+    raw_keys = set(fl.RawMessagesConfig()._to_dict()) | {"foxglovePanelTitle"}
+    literal, _none = typing.get_args(typing.get_type_hints(fl.PlotConfig)["x_axis_val"])  # Literal | None
+    x_axis = typing.get_args(literal)
+    doc = json.loads((ROOT / "examples" / "foxglove-layout.json").read_text(encoding="utf-8"))
+    for panel, cfg in doc["configById"].items():
+        if panel.startswith("Plot!"):
+            assert set(cfg) <= plot_keys, (panel, set(cfg) - plot_keys)
+            assert cfg["xAxisVal"] in x_axis, panel
+            for series in cfg["paths"]:
+                assert set(series) <= series_keys, (panel, set(series) - series_keys)
+        else:
+            assert set(cfg) <= raw_keys, (panel, set(cfg) - raw_keys)
