@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy import special, stats
 
 from sdnloop.errors import LogError
 from sdnloop.impairments import dependence_time
@@ -399,10 +399,15 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
 
 def clopper_pearson(k: float, n: float, confidence: float) -> tuple[float, float]:
     """The exact binomial interval of ``k`` successes in ``n`` trials (real ``k``, ``n`` allowed: an
-    effective count, see :func:`dropout_interval`)."""
+    effective count, see :func:`dropout_interval`).
+
+    Its ends are Beta quantiles; ``special.betaincinv`` is the function ``stats.beta.ppf`` computes
+    them with (the same numbers), without the distribution's argument handling around it: about 5 us
+    instead of 0.5 ms, which the live view, computing one per decision, needs.
+    """
     a = 1.0 - confidence
-    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k >= n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    lo = 0.0 if k <= 0 else float(special.betaincinv(k, n - k + 1, a / 2))
+    hi = 1.0 if k >= n else float(special.betaincinv(k + 1, n - k, 1 - a / 2))
     return lo, hi
 
 
