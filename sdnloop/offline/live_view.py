@@ -25,6 +25,10 @@ Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
   MCAP file's. :meth:`LiveView.offer` only appends to a bounded queue (the oldest record is
   dropped, and counted, when no one keeps up) and never raises: the caller's own work (the
   recorder writing the file, a replay publishing) never waits for the view and never fails with it.
+  The view's thread shares the interpreter (the GIL) with the caller's, so it encodes nothing for a
+  channel no client subscribed to, and while it is behind it takes at most :data:`CPU_SHARE` of a
+  core: a burst it cannot serve (a recorder catching up on held batches) is dropped from the view
+  rather than slowing the file.
 
 The ``/live/*`` series are served live only, never logged: ``sdnloop check`` recomputes them from
 the file.
@@ -34,7 +38,6 @@ from __future__ import annotations
 
 import bisect
 import collections
-import json
 import math
 import re
 import sys
@@ -43,6 +46,7 @@ import time
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic_core import to_json
 
 from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError, SdnloopError
@@ -74,6 +78,10 @@ DEFAULT_EVERY = 25
 DEFAULT_BINS = 30
 #: Records waiting for the view beyond which the oldest is dropped (counted in the report).
 DEFAULT_QUEUE = 20_000
+#: The most of one core the view's thread takes while it has a backlog (it shares the GIL with the
+#: recorder's own thread): past it, the thread sleeps, and a backlog it cannot serve is dropped.
+CPU_SHARE = 0.2
+_SLICE_S = 0.002  # the view's thread checks its share after this much CPU time
 #: Messages Foxglove's server holds per client before it drops that client's oldest (the recorder
 #: receives a service's records in batches of up to a quarter second, so they come in bursts).
 CLIENT_BACKLOG = 8192
@@ -198,16 +206,19 @@ class _FlowHistogram:
     def message(self) -> dict[str, Any]:
         self.since_sent = 0
         n = self.copies
-        return LiveDelayHistogram(
-            flow=self.flow, copies=n, lost=self.lost, above=self.above, edges=list(self.edges),
-            centers=[0.5 * (a + b) for a, b in zip(self.edges, self.edges[1:], strict=False)],
-            density=[c / (n * self.width) if n else 0.0 for c in self.counts], model=list(self.model),
-            deadline=self.dh, due_rate=self.due / n if n else 0.0, due_model=self.due_model,
-        ).model_dump()
+        return {"flow": self.flow, "copies": n, "lost": self.lost, "above": self.above,
+                "edges": list(self.edges),
+                "centers": [0.5 * (a + b) for a, b in zip(self.edges, self.edges[1:], strict=False)],
+                "density": [c / (n * self.width) if n else 0.0 for c in self.counts],
+                "model": list(self.model), "deadline": self.dh, "due_rate": self.due / n if n else 0.0,
+                "due_model": self.due_model}
 
 
 class LiveSeries:
     """The derived live series of one run: ``on_record(topic, record) -> [(topic, message)]``.
+
+    Each message is a plain dict of its topic's model (:func:`live_model_for_topic`), built without
+    validating it again (it is made of validated records and finite numbers; the tests validate).
 
     ``meta``: the run's ``/run/meta`` (else the first one fed); ``confidence``: of the dropout
     interval; ``every``: copies of a flow between two of its histograms; ``bins``: per histogram.
@@ -273,13 +284,13 @@ class LiveSeries:
         self.decisions += 1
         self.dropouts += not apply.applied
         lo, hi = clopper_pearson(self.dropouts, self.decisions, self.confidence)
-        rate = LiveDropoutRate(k=apply.k, decisions=self.decisions, dropouts=self.dropouts,
-                               rate=self.dropouts / self.decisions, lo=lo, hi=hi,
-                               confidence=self.confidence, p=self.p)
+        rate = {"k": apply.k, "decisions": self.decisions, "dropouts": self.dropouts,
+                "rate": self.dropouts / self.decisions, "lo": lo, "hi": hi, "confidence": self.confidence,
+                "p": self.p}
         error_us = abs(apply.t_applied - apply.t_deadline) * self.time_scale * 1e6
-        error = LiveApplyError(k=apply.k, error_us=error_us if math.isfinite(error_us) else 0.0,
-                               applied=apply.applied)
-        return [(TOPIC_LIVE_DROPOUT, rate.model_dump()), (TOPIC_LIVE_APPLY_ERROR, error.model_dump())]
+        error = {"k": apply.k, "error_us": error_us if math.isfinite(error_us) else 0.0,
+                 "applied": apply.applied}
+        return [(TOPIC_LIVE_DROPOUT, rate), (TOPIC_LIVE_APPLY_ERROR, error)]
 
     def finish(self) -> list[tuple[str, dict[str, Any]]]:
         """At the end of the run: the histogram of every flow that has copies not yet sent."""
@@ -402,6 +413,7 @@ class LiveView:
 
     # -- the view's thread -------------------------------------------------------------------------------
     def _run(self) -> None:
+        slice_start = time.thread_time()
         while True:
             try:
                 topic, record, log_ns = self._queue.popleft()
@@ -409,12 +421,19 @@ class LiveView:
                 if self._stop.is_set():
                     break
                 time.sleep(0.005)
+                slice_start = time.thread_time()
                 continue
             self.taken += 1
             try:
                 self._serve(topic, record, log_ns)
             except Exception as exc:  # a bad record costs its message, not the view
                 self._note_error(exc)
+            if self.taken % 16 == 0:
+                used = time.thread_time() - slice_start
+                if used >= _SLICE_S:
+                    if self._queue and not self._stop.is_set():  # behind: the caller's thread goes first
+                        time.sleep(used * (1.0 - CPU_SHARE) / CPU_SHARE)
+                    slice_start = time.thread_time()
         try:
             for topic, message in self.series.finish():
                 self._log_derived(topic, message, self._last_log_ns)
@@ -428,15 +447,17 @@ class LiveView:
             flows = rec.scenario.get("flows")
             self._channels_of_flows(len(flows) if isinstance(flows, list) else 0)
         channel = self._channel(topic)
-        channel.log(rec.__pydantic_serializer__.to_json(rec), log_time=log_ns)  # the MCAP message's bytes
+        if channel.has_sinks():  # a subscribed client: the MCAP message's very bytes
+            channel.log(rec.__pydantic_serializer__.to_json(rec), log_time=log_ns)
         self.served += 1
         self._last_log_ns = max(self._last_log_ns, log_ns)
         for derived_topic, message in self.series.on_record(topic, rec):
             self._log_derived(derived_topic, message, log_ns)
 
     def _log_derived(self, topic: str, message: dict[str, Any], log_ns: int) -> None:
-        data = json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
-        self._channel(topic).log(data, log_time=log_ns)
+        channel = self._channel(topic)
+        if channel.has_sinks():
+            channel.log(to_json(message, inf_nan_mode="null"), log_time=log_ns)
         self.derived += 1
 
     def _channels_of_flows(self, m: int) -> None:
