@@ -30,8 +30,8 @@ Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
   core: a burst it cannot serve (a recorder catching up on held batches) is dropped from the view
   rather than slowing the file.
 
-The ``/live/*`` series are served live only, never logged: ``sdnloop check`` recomputes them from
-the file.
+The ``/live/*`` series are served live only, never logged: what they show comes from the file's
+records, which ``sdnloop check`` and ``sdnloop plot`` judge and draw.
 """
 
 from __future__ import annotations
@@ -149,9 +149,6 @@ def live_model_for_topic(topic: str) -> type[BaseModel] | None:
     if _LIVE_DELAYS.match(topic):
         return LiveDelayHistogram
     return None
-
-
-LIVE_MODELS: tuple[type[BaseModel], ...] = (LiveDropoutRate, LiveDelayHistogram, LiveApplyError)
 
 
 # -- the sans-IO core ---------------------------------------------------------------------------------
@@ -302,8 +299,8 @@ class LiveSeries:
 # -- the adapter: a Foxglove WebSocket server --------------------------------------------------------
 
 class _Listener:
-    """Counts the clients that subscribed (called by the server's threads; the server calls only the
-    callbacks a listener has)."""
+    """Counts the clients that subscribed (foxglove's ServerListener callbacks, called by the
+    server's threads; the view offers no capability that would call the others)."""
 
     def __init__(self) -> None:
         self.clients: set[int] = set()
