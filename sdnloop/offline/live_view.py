@@ -7,7 +7,9 @@ Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
 
   - ``/live/dropout_rate`` at every decision: the running rate of dropouts (applies with
     ``applied = false``, the network's and software's together, as the log counts them) with its
-    Clopper-Pearson interval, against the theory ``p = prod_i (1 - F_i(dh))`` (proof of Theorem 1);
+    interval as ``check`` computes one (:func:`sdnloop.offline.check.dropout_interval`:
+    Clopper-Pearson, on effective counts when the flows are correlated or bursty), against the
+    theory ``p = prod_i (1 - F_i(dh))`` (proof of Theorem 1);
   - ``/live/delays/<i>`` every ``every`` copies of flow ``i``: the histogram of the delays ``d_k^i``
     its shaper drew, as a density per copy (lost copies count in the denominator), against the bin
     averages of the configured density ``F_i'``, which is the histogram's expectation;
@@ -50,6 +52,7 @@ from pydantic_core import to_json
 
 from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.impairments import dependence_time
 from sdnloop.log.contract import (
     CONTRACT_VERSION,
     MESSAGE_ENCODING,
@@ -67,7 +70,7 @@ from sdnloop.log.contract import (
     schema_bytes,
     schema_name,
 )
-from sdnloop.offline.check import clopper_pearson
+from sdnloop.offline.check import dropout_interval
 from sdnloop.offline.live_flag import parse_endpoint, require_live_extra, url_of
 from sdnloop.scenario import scenario_from_dict
 
@@ -107,9 +110,12 @@ class LiveDropoutRate(BaseModel):
     decisions: int = Field(ge=1, description="decisions so far")
     dropouts: int = Field(ge=0, description="dropouts so far (applied = false: the network's and software's)")
     rate: float = Field(ge=0, le=1, description="dropouts / decisions")
-    lo: float = Field(ge=0, le=1, description="Clopper-Pearson interval of the rate, lower end")
-    hi: float = Field(ge=0, le=1, description="Clopper-Pearson interval of the rate, upper end")
+    lo: float | None = Field(ge=0, le=1, description="Clopper-Pearson interval of the rate, lower end; "
+                             "null while too few effective decisions (n / tau < 30)")
+    hi: float | None = Field(ge=0, le=1, description="Clopper-Pearson interval of the rate, upper end")
     confidence: float = Field(gt=0, lt=1, description="the interval's confidence")
+    tau: float = Field(ge=1, description="dependence time of the dropouts under the flows' model "
+                                         "(1: i.i.d.); the interval is on the counts / tau")
     p: float = Field(ge=0, le=1, description="theory: p = prod_i (1 - F_i(d h))")
 
 
@@ -251,6 +257,7 @@ class LiveSeries:
         self.m = len(dists)
         self.dh = sc.d * sc.h
         self.p = min(max(float(dropout_probability(dists, self.dh)), 0.0), 1.0)
+        self.tau = dependence_time(sc.processes(), self.dh)  # 1 at once for i.i.d. flows
         self.flows = {i: _FlowHistogram(i, dist, self.dh, self.bins) for i, dist in enumerate(dists, 1)}
         self._ready = True
 
@@ -280,10 +287,11 @@ class LiveSeries:
     def _on_apply(self, apply: ActuatorApply) -> list[tuple[str, dict[str, Any]]]:
         self.decisions += 1
         self.dropouts += not apply.applied
-        lo, hi = clopper_pearson(self.dropouts, self.decisions, self.confidence)
+        interval = dropout_interval(self.dropouts, self.decisions, self.confidence, self.tau)
+        lo, hi = interval[:2] if interval is not None else (None, None)
         rate = {"k": apply.k, "decisions": self.decisions, "dropouts": self.dropouts,
                 "rate": self.dropouts / self.decisions, "lo": lo, "hi": hi, "confidence": self.confidence,
-                "p": self.p}
+                "tau": self.tau, "p": self.p}
         error_us = abs(apply.t_applied - apply.t_deadline) * self.time_scale * 1e6
         error = {"k": apply.k, "error_us": error_us if math.isfinite(error_us) else 0.0,
                  "applied": apply.applied}

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 from helpers import REPO_ENV, paper_scenario
-from scipy.stats import binomtest
+from scipy.stats import beta, binomtest
 
 from sdnloop.errors import InputError
 from sdnloop.log.contract import (
@@ -70,8 +70,30 @@ def test_the_running_dropout_rate_its_interval_and_p_after_every_decision():
         assert (rate.k, rate.decisions, rate.dropouts) == (k, n, x)
         assert rate.rate == x / n
         assert rate.lo == pytest.approx(ci.low, abs=1e-9) and rate.hi == pytest.approx(ci.high, abs=1e-9)
-        assert rate.confidence == 0.99
+        assert rate.confidence == 0.99 and rate.tau == 1.0  # i.i.d. flows: the plain interval
         assert rate.p == pytest.approx(math.exp(-2.0))  # two exp(0.5) flows, d h = 2: e^{-rbar d h}
+
+
+def test_with_correlated_flows_the_interval_is_on_effective_counts_and_waits_for_enough_of_them():
+    """As ``check`` judges bursty flows: Clopper-Pearson on k / tau of n / tau, none below 30 of them."""
+    from sdnloop.impairments import dependence_time
+
+    m = meta(flows=[{"delay": "exp:rate=0.5", "correlation": 0.9}, {"delay": "exp:rate=0.5"}])
+    tau = dependence_time(scenario_from_dict(m["scenario"]).processes(), 2.0)
+    assert tau > 2
+    series = LiveSeries(m, confidence=0.99)
+    drops = np.random.default_rng(5).random(400) < 0.2
+    for k, dropped in enumerate(drops):
+        rate = dict(series.on_record(TOPIC_APPLY, apply(k, not dropped)))[TOPIC_LIVE_DROPOUT]
+        LiveDropoutRate.model_validate(rate)
+        n, x = k + 1, int(drops[:k + 1].sum())
+        assert rate["tau"] == tau and rate["rate"] == x / n
+        if n / tau < 30:
+            assert rate["lo"] is None and rate["hi"] is None
+        else:
+            ke, ne = x / tau, n / tau
+            assert rate["lo"] == pytest.approx(beta.ppf(0.005, ke, ne - ke + 1) if x else 0.0, abs=1e-9)
+            assert rate["hi"] == pytest.approx(beta.ppf(0.995, ke + 1, ne - ke), abs=1e-9)
 
 
 def test_p_is_the_product_over_the_flows_of_the_scenario():
