@@ -78,7 +78,10 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
     Kg = np.atleast_2d(np.asarray(K, dtype=float)).reshape(q, n)
     x0v = np.asarray(x0, dtype=float).reshape(n)
     Ad = np.linalg.matrix_power(A, d)
-    Ad_T, AdB_T = Ad.T, (Ad @ B).T
+    Ad_T = Ad.T
+    # (1 - p) A^j B for the command j + 1 periods old, j = 0..d-1: the predictor's sum, formed afresh
+    # each period (a running sum with the oldest term subtracted drifts by rounding at |A| per step)
+    G_T = [((1.0 - p_model) * np.linalg.matrix_power(A, j) @ B).T for j in range(d)]
     A_T, B_T, K_T = A.T, B.T, Kg.T
     sum_ = np.zeros(steps + 1)
     sum_sq = np.zeros(steps + 1)
@@ -94,16 +97,15 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
             dropouts += int(drop.sum())
             x = np.broadcast_to(x0v, (r, n)).copy()
             u_hist = deque(np.zeros((r, q)) for _ in range(d))  # u_{k-d}, ..., u_{k-1}
-            # S_k = sum_{i<d} A^i B u_{k-i-1}, kept by S_{k+1} = A S_k + B u_k - A^d B u_{k-d}: O(1) in d
-            S = np.zeros((r, n))
             sq = np.einsum("ij,ij->i", x, x)
             sum_[0] += sq.sum()
             sum_sq[0] += (sq * sq).sum()
             for k in range(steps):
-                xhat = x @ Ad_T + (1.0 - p_model) * S
+                xhat = x @ Ad_T
+                for G, u_past in zip(G_T, reversed(u_hist), strict=True):  # u_{k-1}, ..., u_{k-d}
+                    xhat += u_past @ G
                 u = xhat @ K_T
                 u_old = u_hist.popleft()  # u_{k-d}
-                S = S @ A_T + u @ B_T - u_old @ AdB_T
                 x = x @ A_T
                 if k >= d:  # u_{k-d} with k-d >= 0 is a real command with its own gamma
                     x += (~drop[k - d])[:, None] * (u_old @ B_T)

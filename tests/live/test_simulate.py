@@ -79,6 +79,27 @@ def test_seed_makes_runs_identical_and_noise_matches_exact():
     json.dumps(res.ms.tolist())
 
 
+def test_long_runs_of_an_unstable_plant_follow_the_exact_curve_without_drift():
+    """No dropouts (one flow with a constant delay inside dh): the loop is deterministic, so every
+    run's |x_k|^2 must equal the exact curve to rounding, here over 300 steps of an open-loop
+    unstable 2-state plant while the closed loop decays over a hundred orders of magnitude. (The
+    predictor's sum once ran as S_{k+1} = A S_k + B u_k - A^d B u_{k-d}, whose rounding error grows
+    at |A_h| per step: at k = 200 the paper's example read 4e11 for an exact 8e-27.)"""
+    from controller.design.loop_design import design_loop
+    from sdnloop.scenario import scenario_from_dict
+
+    raw = {"A": [[0.3, 1.0], [0.0, 0.2]], "B": [[0.0], [1.0]], "h": 0.5, "d": 3, "x0": [1.0, -1.0],
+           "flows": [{"delay": "const:value=0.4"}]}
+    setup = design_loop(scenario_from_dict(raw))
+    assert setup.p == 0.0
+    steps = 300
+    res = simulate_batch(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.h,
+                         setup.dists, setup.x0, steps, 3, np.random.default_rng(1))
+    exact = mean_square(setup.A_h, setup.B_h, setup.require_gain(), setup.p, setup.d, setup.x0, steps)
+    assert exact[-1] < 1e-100 * exact[0]
+    np.testing.assert_allclose(res.ms, exact, rtol=1e-6, atol=0)
+
+
 def test_cores_engine_agrees_with_vectorised_engine():
     """Same scenario, both engines: per-k Welch z on the mean of |x_k|^2, and the dropout rates."""
     from controller.design.loop_design import design_loop
