@@ -3,7 +3,8 @@
 Paper: eq. (3) (exact sampling, :func:`sdnloop.discretize.discretize`), ``p = prod_i (1 - F_i(d h))``
 (Theorem 1's proof), Lemma 2 / Theorems 1 and 4 (``p_max``, :mod:`controller.design.pmax`)
 and Lemma 1 (the DARE and the gain on the predicted state ``xhat_{k+d|k-1}``). The loop is
-stabilizable iff ``p < p_max``. Two overrides make "what if" questions possible: another gain
+stabilizable iff ``p < p_max``; its exact quadratic cost (not in the paper) is
+:meth:`LoopDesign.cost`. Two overrides make "what if" questions possible: another gain
 ``K``, or the dropout rate ``design_p`` that the gain and the predictor's ``(1 - p)`` are designed
 for; the paper's Fig. 3 runs the ``r = 0.5`` design on the ``r = 0.2`` network. The gain a recorded
 run used is read from its log by :func:`design_of_run`: ``check``, ``plot``, ``demo``, ``simulate``
@@ -18,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.design.cost import LoopCost, loop_cost
 from controller.design.pmax import PmaxResult, p_max
 from controller.design.riccati import DareSolution, NotStabilizable, solve_dare
 from controller.design.second_moment import mean_square_radius
@@ -106,6 +108,17 @@ class LoopDesign:
         gain = self.require_gain() if K is None else K
         return mean_square_radius(self.A_h, self.B_h, gain, self.p, self.d,
                                   p_model=self.p_model if p_model is None else p_model)
+
+    def cost(self, horizon: int | None = None, K=None, p_model: float | None = None) -> LoopCost:
+        """The exact quadratic cost ``J_N = E sum_{k<N} x_k'Q x_k + v_k'R v_k`` of the real loop
+        (:mod:`controller.design.cost`; ``v_k`` the input the plant receives, zero on a dropout) over
+        ``horizon`` periods (default the scenario's ``run.steps``), with this design's ``Q``, ``R``,
+        ``x0``, process noise, gain and predictor unless ``K`` / ``p_model`` replace the last two."""
+        scenario = self.require_scenario()
+        gain = self.require_gain() if K is None else K
+        return loop_cost(self.A_h, self.B_h, gain, self.p, self.d, self.x0,
+                         scenario.run.steps if horizon is None else horizon, self.Q, self.R,
+                         self.noise_std, p_model=self.p_model if p_model is None else p_model)
 
     def with_gain(self, K, p_model: float, source: str) -> LoopDesign:
         """The same loop run with another gain (and a predictor designed for ``p_model``)."""

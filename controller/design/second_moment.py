@@ -21,6 +21,7 @@ Fig. 3 applies the gain designed for ``r = 0.5`` to the network with ``r = 0.2``
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,22 +90,32 @@ def augmented_loop(A_h, B_h, K, p_model: float, d: int) -> AugmentedLoop:
     return AugmentedLoop(M_drop=M0, M_hit=M1, n=n, q=q, d=d)
 
 
-def second_moment_matrices(loop: AugmentedLoop, p: float, z0: np.ndarray, steps: int,
-                           noise_std: float = 0.0) -> np.ndarray:
-    """``Z_k = E[z_k z_k']`` for k = 0..steps (shape ``(steps+1, N, N)``), exact."""
+def noise_matrix(loop: AugmentedLoop, noise_std: float) -> np.ndarray:
+    """``E[w w']`` on the augmented state: ``noise_std^2 I`` on the ``x`` block, zero elsewhere."""
+    N = loop.M_drop.shape[0]
+    W = np.zeros((N, N))
+    W[: loop.n, : loop.n] = noise_std**2 * np.eye(loop.n)
+    return W
+
+
+def second_moments(loop: AugmentedLoop, p: float, z0: np.ndarray, steps: int,
+                   noise_std: float = 0.0) -> Iterator[np.ndarray]:
+    """``Z_k = E[z_k z_k']`` for k = 0..steps, one at a time (the exact recursion above)."""
     if not 0.0 <= p <= 1.0:
         raise ValueError(f"p: expected a probability in [0, 1], got {p!r}")
     Ma, M0 = loop.M_apply, loop.M_drop
-    N = Ma.shape[0]
-    W = np.zeros((N, N))
-    W[: loop.n, : loop.n] = noise_std**2 * np.eye(loop.n)
-    out = np.empty((steps + 1, N, N))
+    W = noise_matrix(loop, noise_std)
     Z = np.outer(z0, z0)
-    out[0] = Z
-    for k in range(steps):
+    yield Z
+    for _ in range(steps):
         Z = (1.0 - p) * (Ma @ Z @ Ma.T) + p * (M0 @ Z @ M0.T) + W
-        out[k + 1] = Z
-    return out
+        yield Z
+
+
+def second_moment_matrices(loop: AugmentedLoop, p: float, z0: np.ndarray, steps: int,
+                           noise_std: float = 0.0) -> np.ndarray:
+    """``Z_k = E[z_k z_k']`` for k = 0..steps (shape ``(steps+1, N, N)``), exact."""
+    return np.array(list(second_moments(loop, p, z0, steps, noise_std)))
 
 
 def mean_square(A_h, B_h, K, p: float, d: int, x0, steps: int, noise_std: float = 0.0,
@@ -116,9 +127,13 @@ def mean_square(A_h, B_h, K, p: float, d: int, x0, steps: int, noise_std: float 
     return np.trace(Z[:, :n, :n], axis1=1, axis2=2)
 
 
+def mean_square_operator(loop: AugmentedLoop, p: float) -> np.ndarray:
+    """``Z -> (1-p) M_a Z M_a' + p M_0 Z M_0'`` as an ``N^2 x N^2`` matrix on row-major ``vec(Z)``."""
+    Ma, M0 = loop.M_apply, loop.M_drop
+    return (1.0 - p) * np.kron(Ma, Ma) + p * np.kron(M0, M0)
+
+
 def mean_square_radius(A_h, B_h, K, p: float, d: int, p_model: float | None = None) -> float:
     """Spectral radius of ``Z -> (1-p) M_a Z M_a' + p M_0 Z M_0'``: < 1 iff mean-square stable."""
     loop = augmented_loop(A_h, B_h, K, p if p_model is None else p_model, d)
-    Ma, M0 = loop.M_apply, loop.M_drop
-    op = (1.0 - p) * np.kron(Ma, Ma) + p * np.kron(M0, M0)
-    return float(np.max(np.abs(np.linalg.eigvals(op))))
+    return float(np.max(np.abs(np.linalg.eigvals(mean_square_operator(loop, p)))))
