@@ -38,6 +38,7 @@ class MonteCarloResult:
     confidence: float
     decisions: int  # commands whose deadline fell inside the horizon, over all runs
     dropouts: int
+    cost: np.ndarray | None = None  # per run, sum_{k<steps} x_k'Q x_k + v_k'R v_k (when Q, R given)
 
     @property
     def dropout_rate(self) -> float | None:
@@ -68,8 +69,13 @@ def dropout_indicators(dists: Sequence, deadline: float, shape: tuple[int, ...],
 
 def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
                    runs: int, rng: np.random.Generator, noise_std: float = 0.0,
-                   confidence: float = 0.99) -> MonteCarloResult:
-    """Monte Carlo of ``runs`` closed loops for ``steps`` periods (see the module docstring)."""
+                   confidence: float = 0.99, Q=None, R=None) -> MonteCarloResult:
+    """Monte Carlo of ``runs`` closed loops for ``steps`` periods (see the module docstring).
+
+    With the weights ``Q`` and ``R``, also each run's realised quadratic cost over the horizon,
+    ``sum_{k<steps} x_k'Q x_k + v_k'R v_k`` with ``v_k`` the input the plant held (zero on a
+    dropout), as :func:`controller.design.cost.loop_cost` defines it. The draws are the same with or
+    without them."""
     if steps < 1 or runs < 1:
         raise ValueError("steps and runs: expected integers >= 1")
     A = np.atleast_2d(np.asarray(A_h, dtype=float))
@@ -85,6 +91,9 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
     A_T, B_T, K_T = A.T, B.T, Kg.T
     sum_ = np.zeros(steps + 1)
     sum_sq = np.zeros(steps + 1)
+    weights = None if Q is None or R is None else (np.atleast_2d(np.asarray(Q, dtype=float)),
+                                                     np.atleast_2d(np.asarray(R, dtype=float)))
+    costs = None if weights is None else np.zeros(runs)
     decisions = dropouts = 0
     n_commands = max(steps - d, 0)  # commands u_0..u_{steps-d-1} are applied inside the horizon
     block = max(1, min(runs, _BLOCK_VALUES // max(1, n_commands * len(dists))))
@@ -100,22 +109,30 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
             sq = np.einsum("ij,ij->i", x, x)
             sum_[0] += sq.sum()
             sum_sq[0] += (sq * sq).sum()
+            cost = np.zeros(r)
             for k in range(steps):
                 xhat = x @ Ad_T
                 for G, u_past in zip(G_T, reversed(u_hist), strict=True):  # u_{k-1}, ..., u_{k-d}
                     xhat += u_past @ G
                 u = xhat @ K_T
                 u_old = u_hist.popleft()  # u_{k-d}
+                if weights is not None:
+                    cost += np.einsum("ri,ij,rj->r", x, weights[0], x)
                 x = x @ A_T
                 if k >= d:  # u_{k-d} with k-d >= 0 is a real command with its own gamma
-                    x += (~drop[k - d])[:, None] * (u_old @ B_T)
+                    v = (~drop[k - d])[:, None] * u_old  # the input held over [kh, (k+1)h)
+                    x += v @ B_T
+                    if weights is not None:
+                        cost += np.einsum("ri,ij,rj->r", v, weights[1], v)
                 if noise_std > 0:
                     x += rng.normal(0.0, noise_std, size=(r, n))
                 u_hist.append(u)
                 sq = np.einsum("ij,ij->i", x, x)
                 sum_[k + 1] += sq.sum()
                 sum_sq[k + 1] += (sq * sq).sum()
+            if costs is not None:
+                costs[done:done + r] = cost
             done += r
     ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
     return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
-                            decisions=decisions, dropouts=dropouts)
+                            decisions=decisions, dropouts=dropouts, cost=costs)

@@ -8,6 +8,10 @@ Two engines for the paper's integrated system (Section III-A, eq. (3)) under Lem
 
 Beside the Monte Carlo mean and its band, the exact ``E|x_k|^2`` from the second-moment recursion on
 the augmented state (:mod:`controller.design.second_moment`) - the curve of the paper's Fig. 3.
+And the quadratic cost ``J_N = sum_{k<N} x_k'Q x_k + v_k'R v_k`` over the ``N`` steps (``v_k`` the
+input the plant held, zero on a dropout): exact ``E J_N`` (:mod:`controller.design.cost`) beside
+the runs' mean with its interval and whether that interval can be trusted
+(:mod:`sdnloop.offline.cost_interval`).
 """
 
 from __future__ import annotations
@@ -19,9 +23,12 @@ from typing import Any
 
 import numpy as np
 
+from controller.design.cost import path_cost
 from controller.design.loop_design import LoopDesign, design_loop
 from controller.design.second_moment import mean_square
 from sdnloop.errors import InputError
+from sdnloop.offline.cost_interval import cost_interval
+from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.montecarlo import MonteCarloResult, mean_band, simulate_batch
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
@@ -43,7 +50,8 @@ def configure_simulate(parser) -> None:
     parser.add_argument("--K", default=None, metavar="GAIN", help="gain on the predicted state, e.g. -0.7")
     parser.add_argument("--design-p", type=float, default=None, metavar="P",
                         help="design the gain and predictor for this dropout rate instead of the network's")
-    parser.add_argument("--confidence", type=float, default=0.99, help="band confidence (default 0.99)")
+    parser.add_argument("--confidence", type=float, default=0.99,
+                        help="confidence of the band and of the cost's interval (default 0.99)")
 
 
 def run_simulate(args) -> Result:
@@ -63,7 +71,7 @@ def run_simulate(args) -> Result:
     if args.engine == "vectorized":
         res = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.dists,
                              setup.x0, steps, args.runs, np.random.default_rng(seed), setup.noise_std,
-                             args.confidence)
+                             args.confidence, Q=setup.Q, R=setup.R)
     else:
         res = simulate_cores(setup, steps, args.runs, seed, args.confidence, out=args.out)
     payload = summary_payload(setup, res, seed, args.engine)
@@ -86,6 +94,7 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
 
     sum_ = np.zeros(steps + 1)
     sum_sq = np.zeros(steps + 1)
+    costs = np.zeros(runs)
     decisions = dropouts = 0
     for i in range(runs):
         if i == 0 and out:
@@ -96,11 +105,12 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
             sq = np.einsum("ij,ij->i", run.x, run.x)
             sum_ += sq
             sum_sq += sq * sq
+        costs[i] = path_cost(run.x[:-1], run.inputs, setup.Q, setup.R)
         decisions += run.applied.size
         dropouts += int((~run.applied).sum())
     ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
     return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
-                            decisions=decisions, dropouts=dropouts)
+                            decisions=decisions, dropouts=dropouts, cost=costs)
 
 
 def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int, *, dists=None,
@@ -147,6 +157,12 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
     exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, res.steps,
                         setup.noise_std, p_model=setup.p_model)
     radius = setup.loop_radius(K)
+    cost: dict[str, Any] = {"horizon": res.steps, "definition": "sum_{k<N} x_k'Q x_k + v_k'R v_k, v_k the "
+                            "input the plant held (zero on a dropout)"}
+    exact_cost = setup.cost(res.steps)
+    cost["exact"] = exact_cost.as_dict()
+    if res.cost is not None:
+        cost["measured"] = cost_interval(res.cost, res.confidence, seed, exact_cost.sd).as_dict(res.steps)
     return {
         "engine": engine, "runs": res.runs, "steps": res.steps, "seed": seed,
         "confidence": res.confidence,
@@ -154,7 +170,7 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
         "stabilizable": setup.stabilizable, "design_p": setup.p_model, "gain_source": setup.gain_source,
         "K": np.atleast_2d(K).tolist(), "ms_radius": radius, "mean_square_stable": radius < 1.0,
         "ms": _finite_list(res.ms), "ms_lo": _finite_list(res.ms_lo), "ms_hi": _finite_list(res.ms_hi),
-        "ms_exact": _finite_list(exact),
+        "ms_exact": _finite_list(exact), "cost": jsonable(cost),
     }
 
 
@@ -181,7 +197,27 @@ def summary_text(p: dict[str, Any]) -> str:
     lines.append("")
     lines.append("note: |x_k|^2 is heavy tailed, so the normal band of its mean widens and the mean tends to "
                  "fall short of E|x_k|^2 at late k; the exact column is the reference")
+    lines += cost_text(p["cost"])
     return "\n".join(lines)
+
+
+def cost_text(c: dict[str, Any]) -> list[str]:
+    """The cost lines of the summary: exact ``E J_N`` and the runs' mean with its interval."""
+    n, ex = c["horizon"], c["exact"]
+
+    def fmt(v):
+        return "inf" if v is None else f"{v:.6g}"
+
+    sd = "" if ex["J_sd"] is None else f", sd over runs {fmt(ex['J_sd'])}"
+    lines = ["", f"cost J_{n} = sum_(k<{n}) x_k'Q x_k + v_k'R v_k (v_k: the input the plant held)",
+             f"  exact     E J_{n} = {fmt(ex['J'])} ({fmt(ex['J_per_step'])} per step{sd})"]
+    m = c.get("measured")
+    if m is not None:
+        lo, hi = m["ci"]
+        lines.append(f"  measured  {fmt(m['mean'])} over {m['runs']} runs, {round(m['confidence'] * 100)}% "
+                     f"interval [{fmt(lo)}, {fmt(hi)}] ({m['method']})")
+        lines.append(f"  interval  {'trusted' if m['trusted'] else 'NOT TRUSTED'}: {m['why']}")
+    return lines
 
 
 def simulate_log(path: str | Path, scenario, steps: int, seed: int):

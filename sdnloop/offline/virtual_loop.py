@@ -53,6 +53,7 @@ class VirtualRun:
     applied: np.ndarray  # (decided,) bool, gamma_k for k = 0..decided-1
     delays: np.ndarray  # (steps, m): drawn delay of each copy, inf if lost
     counts: dict[str, int] = field(default_factory=dict)
+    inputs: np.ndarray | None = None  # (steps, q): v_j, the input the plant held over [jh, (j+1)h)
 
     @property
     def dropout_rate(self) -> float | None:
@@ -105,6 +106,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         sink(topic, record, round((t0_wall + t_event * time_scale) * 1e9), SOURCES[source])
 
     xs = np.empty((steps + 1, n))
+    held = np.zeros((steps, q))
     delays = np.full((steps, m), np.inf)
     applied: list[bool] = []
     sent: dict[tuple[int, int], CommandCopy] = {}
@@ -146,7 +148,9 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
             copy_seq += 1
             emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
                  t_out=dec.t_out, t_recv=t, t_release=dec.t_out)
+        if v is not None:
+            held[j] = v
         xs[j + 1] = plant.step(v)
     counts = {"states": steps + 1, "commands": steps, "decided": len(applied),
               "dropouts": int(len(applied) - sum(applied))}
-    return VirtualRun(x=xs, applied=np.array(applied, dtype=bool), delays=delays, counts=counts)
+    return VirtualRun(x=xs, applied=np.array(applied, dtype=bool), delays=delays, counts=counts, inputs=held)

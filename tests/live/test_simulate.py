@@ -169,3 +169,47 @@ def test_cli_unstabilizable_needs_a_gain_and_fig3_gain_diverges(tmp_path):
     assert payload["ms_exact"][-1] > 100 * payload["ms_exact"][0]
     bad = _cli("simulate", "--scenario", str(scen), "--runs", "0")
     assert bad.returncode == 2
+
+
+def test_cli_reports_the_exact_cost_beside_the_measured_one_with_its_interval(tmp_path):
+    """simulate --json: the exact E J_N of the scenario's loop over the run's steps and the runs' mean
+    with its 99 % studentized-bootstrap interval (its coverage measured by bench/cost_coverage.py),
+    the method named, the verdict on whether to trust it; fixed by the seed."""
+    from controller.design.loop_design import design_loop
+    from sdnloop.scenario import load_scenario
+
+    scen = tmp_path / "paper.toml"
+    scen.write_text(SCENARIO)
+    args = ("simulate", "--scenario", str(scen), "--steps", "40", "--runs", "1000", "--seed", "1", "--json")
+    out = _cli(*args)
+    assert out.returncode == 0, out.stderr
+    cost = json.loads(out.stdout)["cost"]
+    exact = design_loop(load_scenario(scen)).cost(40)
+    assert cost["horizon"] == 40 and cost["exact"]["J"] == pytest.approx(exact.total, rel=1e-12)
+    assert cost["exact"]["J_per_step"] == pytest.approx(exact.total / 40, rel=1e-12)
+    assert cost["exact"]["J_sd"] == pytest.approx(exact.sd, rel=1e-12)
+    m = cost["measured"]
+    assert m["runs"] == 1000 and m["confidence"] == 0.99 and m["method"].startswith("studentized bootstrap")
+    assert m["trusted"] is True, m["why"]
+    lo, hi = m["ci"]
+    assert lo <= exact.total <= hi
+    assert m["ci_per_step"] == [pytest.approx(lo / 40), pytest.approx(hi / 40)]
+    assert json.loads(_cli(*args).stdout)["cost"] == cost  # the runs and the bootstrap: by the seed
+    text = _cli(*args[:-1])
+    assert "exact     E J_40 = " in text.stdout and "interval  trusted" in text.stdout
+
+
+def test_cli_cost_of_a_diverging_loop_is_reported_and_a_bad_weight_is_one_line(tmp_path):
+    scen = tmp_path / "slow.toml"
+    scen.write_text(SCENARIO.replace("rate=0.5", "rate=0.2"))
+    out = _cli("simulate", "--scenario", str(scen), "--steps", "30", "--runs", "200",
+               "--design-p", repr(math.exp(-2.0)), "--json")
+    cost = json.loads(out.stdout)["cost"]
+    assert cost["exact"]["J_infinite"] is None and cost["exact"]["ms_radius"] > 1  # infinite in JSON: null
+    assert cost["exact"]["J"] > 0 and "trusted" in cost["measured"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SCENARIO.replace("Q = [[1.0]]", "Q = [[1.0, 0.0], [0.0, 1.0]]"))
+    proc = _cli("simulate", "--scenario", str(bad), "--json")
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Q" in proc.stderr
+    assert "Traceback" not in proc.stderr

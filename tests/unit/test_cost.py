@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import PAPER_TOML
 
 from controller.design.augmented import solve_augmented
 from controller.design.cost import cost_weight, loop_cost, path_cost
@@ -25,7 +26,10 @@ from controller.design.riccati import generalized_lyapunov, solve_dare
 from controller.design.second_moment import augmented_loop, noise_matrix
 from sdnloop.discretize import discretize
 from sdnloop.errors import InputError
-from sdnloop.scenario import scenario_from_dict
+from sdnloop.offline.cost_interval import cost_interval
+from sdnloop.offline.simulate import loop_kwargs, simulate_cores
+from sdnloop.offline.virtual_loop import run_virtual_loop
+from sdnloop.scenario import load_scenario, scenario_from_dict
 
 
 def _paper():
@@ -300,3 +304,60 @@ def test_bad_input_names_what_is_wrong(kw, word):
     args.update(kw)
     with pytest.raises(InputError, match=word):
         loop_cost(**args)
+
+
+# --------------------------------------------------------------------------- Monte Carlo
+
+
+def test_the_virtual_loop_measures_the_exact_cost_within_its_interval():
+    """The live loop's own cores under the virtual clock (sdnloop simulate --cores): 1000 runs of the
+    paper's example over 40 steps, seeds 1..1000, each run's J from its states and held inputs.
+    The 99 % studentized-bootstrap interval holds E J_40; the trust rule accepts this sample. That
+    interval's coverage on this very case (paper-40, 1000 runs) was measured by
+    bench/cost_coverage.py across 1000 seeds against the exact value (docs/paper-notes.md)."""
+    setup = design_loop(load_scenario(PAPER_TOML))
+    res = simulate_cores(setup, 40, 1000, 1, confidence=0.99)
+    exact = setup.cost(40)
+    ci = cost_interval(res.cost, 0.99, 1, exact.sd)
+    assert ci.trusted, ci.why
+    assert ci.lo <= exact.total <= ci.hi, (ci, exact.total)
+    assert ci.hi - ci.lo < 0.5 * exact.total  # and it says something
+
+
+def test_each_cores_run_cost_is_its_path_cost():
+    setup = design_loop(load_scenario(PAPER_TOML, {"run.process_noise": 0.2}))
+    res = simulate_cores(setup, 25, 3, 7, confidence=0.99)
+    for i in range(3):
+        run = run_virtual_loop(**loop_kwargs(setup, 25, 7 + i))
+        # the held input is the applied command (d = 2: none before k = 2), zero on a dropout
+        assert np.all(run.inputs[:2] == 0)
+        assert res.cost[i] == path_cost(run.x[:-1], run.inputs, setup.Q, setup.R)
+
+
+def test_the_interval_and_its_verdict():
+    rng = np.random.default_rng(3)
+    x = rng.exponential(2.0, size=300)  # sd = mean = 2
+    ci = cost_interval(x, 0.95, 1, 2.0)
+    assert ci.trusted and ci.lo < x.mean() < ci.hi
+    assert ci.hi - x.mean() > x.mean() - ci.lo  # skewed data: the studentized bootstrap leans right
+    assert cost_interval(x, 0.95, 1, 2.0) == ci  # fixed by its seed
+    # a sample that missed the tail: spread far below the exact one
+    missed = cost_interval(np.r_[np.full(99, 1.0), 1.5], 0.95, 1, 3.0)
+    assert not missed.trusted and "missed" in missed.why
+    assert not cost_interval(x, 0.95, 1, None).trusted  # no exact spread: no verdict
+    point = cost_interval(np.full(10, 4.0), 0.99, 1, 0.0)
+    assert point.trusted and point.lo == point.hi == 4.0
+    assert not cost_interval([1.0], 0.99, 1, 1.0).trusted
+    overflowed = cost_interval([1.0, np.inf], 0.99, 1, 1.0)
+    assert not overflowed.trusted and "overflow" in overflowed.why
+
+
+def test_the_interval_covers_the_mean_of_a_skewed_law_at_its_confidence():
+    """300 samples of 50 exponential draws (seed 4), 90 % intervals: the coverage count must not
+    fall below the binomial(300, 0.9) 0.1 % quantile (253)."""
+    rng = np.random.default_rng(4)
+    hits = 0
+    for i in range(300):
+        ci = cost_interval(rng.exponential(1.0, size=50), 0.9, i, 1.0)
+        hits += ci.lo <= 1.0 <= ci.hi
+    assert hits >= 253, hits
