@@ -1,5 +1,6 @@
 """What a demo run shows: its dropouts against ``p`` (apart from software's), the stability verdict,
-the final state, the apply-time error, read from the run's log as ``check`` reads it."""
+the final state, the run's quadratic cost beside its expectation, the apply-time error, read from
+the run's log as ``check`` reads it."""
 
 from __future__ import annotations
 
@@ -14,11 +15,12 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     state, from a run log. The dropout rate is judged as ``check`` judges it
     (:func:`sdnloop.offline.check.attribute`)."""
     from sdnloop.log.contract import TOPIC_APPLY, TOPIC_REJECT, TOPIC_STATE
-    from sdnloop.offline.check import arrange, attribute, clopper_pearson
+    from sdnloop.offline.check import arrange, attribute, clopper_pearson, realised_cost
 
     applies = run.records(TOPIC_APPLY)
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)
-    att = attribute(arrange(run), setup.d, setup.h, len(setup.dists))
+    view = arrange(run)
+    att = attribute(view, setup.d, setup.h, len(setup.dists))
     n = len(applies)
     drops = sum(1 for a in applies if not a.applied)
     n_net = att.attributed_decisions
@@ -42,6 +44,7 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
         "ms_radius": radius, "ms_stable": bool(radius < 1.0),
         "samples": len(states), "x_final": list(states[-1].x) if states else None,
         "x_sq_final": float(sq[-1]) if sq.size else None,
+        "cost": realised_cost(view, setup, setup.d, setup.B_h.shape[1]),
         "rejections": len(run.records(TOPIC_REJECT)),
         "apply_error_wall_us": {"median": float(np.median(err) * 1e6) if n else None,
                                 "p99": float(np.percentile(err, 99) * 1e6) if n else None},
@@ -71,6 +74,7 @@ def summary_text(s: dict) -> str:
         f"  theory        p_max = {s['p_max']:.4f}: {verdict}; gain {s['gain']} ({s['gain_source']}): "
         f"{ms}, radius {s['ms_radius']:.4f}",
         f"  final state   x_{s['samples'] - 1} = {s['x_final']}",
+        "  cost          " + _cost_text(s["cost"]),
         "  apply error   " + (f"median {s['apply_error_wall_us']['median']:.0f} us, "
                                f"p99 {s['apply_error_wall_us']['p99']:.0f} us (wall)"
                                if s["steps"] else "no deadline reached"),
@@ -85,3 +89,13 @@ def summary_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+
+
+def _cost_text(c: dict) -> str:
+    if c["J"] is None:
+        return f"not computed ({c['note']})"
+    n = c["horizon"]
+    text = f"this run's J_{n} = {c['J']:.6g} (information, not a check)"
+    if c["J_exact"] is not None:
+        text += f"; exact E J_{n} = {c['J_exact']:.6g}"
+    return text

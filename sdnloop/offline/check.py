@@ -671,11 +671,86 @@ def check_completeness(run, v: LogView, joined: bool = False) -> Check:
     return Check("completeness", ok, detail, list(v.duplicates), {"sources": gaps})
 
 
+# --------------------------------------------------------------------------- the cost (information)
+
+
+def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False) -> dict[str, Any]:
+    """The quadratic cost this run incurred, ``J_N = sum_{k<N} x_k'Q x_k + v_k'R v_k`` from
+    ``/plant/state`` and the inputs the plant held (``/actuator/apply``, as :func:`applied_inputs`),
+    set beside the exact expectation ``E J_N`` of the loop the log names
+    (:meth:`controller.design.loop_design.LoopDesign.cost`). ``N`` is the last state's ``k`` (or the
+    first missing one). Information only: one run's ``J`` is one draw of a heavy-tailed quantity, so
+    the only bound stated is Markov's, ``P(J_N >= j) <= E J_N / j`` (``J >= 0``), which holds for any
+    distribution."""
+    from controller.design.cost import path_cost
+
+    out: dict[str, Any] = {"name": "cost", "information": True, "horizon": None, "J": None,
+                           "J_per_step": None, "J_exact": None, "J_exact_per_step": None,
+                           "ms_radius": None, "markov_bound": None, "note": ""}
+    if joined:
+        out["note"] = "the recorder joined the run in progress: the states from k = 0 are not in the log"
+        return out
+    if 0 not in v.states:
+        out["note"] = "no state x_0 in the log"
+        return out
+    last = max(v.states)
+    gap = _first_missing_k(v.states, last + 1, 1)
+    horizon = gap[0] if gap else last
+    if horizon < 1:
+        out["note"] = "fewer than two states: no period to weigh"
+        return out
+    held = applied_inputs(v, d, q)
+    ks = range(horizon)
+    xs = np.array([v.states[k]["x"] for k in ks], dtype=float)
+    vs = np.array([held[k] for k in ks], dtype=float)
+    J = path_cost(xs, vs, setup.Q, setup.R)
+    notes = []
+    if gap:
+        notes.append(f"state k={gap[0]} is missing: the cost runs over k < {horizon}")
+    unknown = [k for k in ks if k >= d and (k - d) not in v.applies]
+    if unknown:
+        notes.append(f"{len(unknown)} period(s) without their apply record (first k={unknown[0]}): "
+                     "counted as zero input")
+    out.update(horizon=horizon, J=J, J_per_step=J / horizon)
+    if setup.K is None:
+        notes.append("no gain: no exact expectation")
+    else:
+        try:
+            exact = setup.cost(horizon)
+        except (ValueError, TypeError) as exc:
+            notes.append(f"no exact expectation ({exc})")
+        else:
+            out.update(J_exact=exact.total, J_exact_per_step=exact.per_step, ms_radius=exact.ms_radius)
+            if math.isfinite(exact.total) and J > 0:
+                out["markov_bound"] = min(1.0, exact.total / J)
+    out["note"] = "; ".join(notes)
+    return out
+
+
+def cost_line(c: dict[str, Any]) -> str:
+    """The text report's line for :func:`realised_cost`."""
+    if c["J"] is None:
+        return f"cost (information, not a check): not computed: {c['note']}"
+    n = c["horizon"]
+    line = (f"cost (information, not a check): this run's J_{n} = {c['J']:.6g} "
+            f"({c['J_per_step']:.6g} per step)")
+    if c["J_exact"] is not None:
+        line += f"; exact E J_{n} = {c['J_exact']:.6g} ({c['J_exact_per_step']:.6g} per step)"
+    if c["markov_bound"] is not None and c["markov_bound"] < 1:
+        line += f"; P(J_{n} >= this run's) <= {c['markov_bound']:.3g} (Markov)"
+    return line + (f" [{c['note']}]" if c["note"] else "")
+
+
 # --------------------------------------------------------------------------- driver
 
 
 def check_run(run, max_software_late: float = 0.02) -> list[Check]:
     """Every check on a read :class:`sdnloop.log.RunLog`."""
+    return judge_run(run, max_software_late)[0]
+
+
+def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[str, Any]]:
+    """Every check on a read :class:`sdnloop.log.RunLog`, and the run's cost (:func:`realised_cost`)."""
     from controller.design.loop_design import design_of_run
 
     scenario = run.scenario()
@@ -699,6 +774,10 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
         v = since_every_stream_began(v, setup.h)
     att = attribute(v, setup.d, setup.h, scenario.m)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
+    cost = realised_cost(v, setup, setup.d, scenario.q, joined=joined)
+    if safe_input is not None and any(x != 0 for x in safe_input):
+        cost["note"] = "; ".join(filter(None, [cost["note"], "the watchdog's safe input is not zero: the "
+                                               "exact expectation assumes zero input on a dropout"]))
     return [
         check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
@@ -707,7 +786,7 @@ def check_run(run, max_software_late: float = 0.02) -> list[Check]:
         check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
         check_stability(v, setup.p, setup.p_max, radius),
         check_completeness(run, v, joined=joined),
-    ]
+    ], cost
 
 
 def configure_check(parser) -> None:
@@ -724,10 +803,11 @@ def run_check(args) -> Result:
     if not 0 <= args.max_software_late <= 1:
         raise LogError(f"--max-software-late: expected a fraction in [0, 1], got {args.max_software_late}")
     run = read_run(args.log, allow_incomplete=args.recovered)
-    checks = check_run(run, args.max_software_late)
+    checks, cost = judge_run(run, args.max_software_late)
     ok = all(c.ok for c in checks)
-    payload = {"ok": ok, "log": str(args.log), "checks": [c.as_dict() for c in checks]}
-    return Result(payload=jsonable(payload), text=table(checks, ok), code=0 if ok else 1)
+    payload = {"ok": ok, "log": str(args.log), "checks": [c.as_dict() for c in checks], "cost": cost}
+    return Result(payload=jsonable(payload), text=table(checks, ok) + "\n" + cost_line(cost),
+                  code=0 if ok else 1)
 
 
 def table(checks: list[Check], ok: bool) -> str:

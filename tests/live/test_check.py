@@ -71,6 +71,41 @@ def test_cli_exit_codes_and_json(good_log, tmp_path):
     assert len(missing.stderr.strip().splitlines()) == 1
 
 
+def test_the_runs_cost_is_information_beside_its_expectation(tmp_path):
+    """check --json has a cost entry: the realised J_N of the run, from /plant/state and the inputs
+    the plant held (/actuator/apply), equal to the virtual run's own, beside the exact E J_N of the
+    loop the log names and Markov's bound P(J_N >= J) <= E J_N / J; it passes or fails nothing."""
+    from controller.design.cost import path_cost
+    from sdnloop.scenario import scenario_from_dict
+
+    log = tmp_path / "run.mcap"
+    raw = {**PAPER, "run": {**PAPER.get("run", {}), "process_noise": 0.3}}
+    run = simulate_log(log, raw, 300, 9)
+    setup = design_loop(scenario_from_dict(raw))
+    out = sdnloop("check", str(log), "--json")
+    assert out.returncode == 0, out.stdout
+    payload = json.loads(out.stdout)
+    cost = payload["cost"]
+    assert cost["information"] is True and "cost" not in {c["name"] for c in payload["checks"]}
+    assert cost["horizon"] == 300
+    assert cost["J"] == pytest.approx(path_cost(run.x[:-1], run.inputs, setup.Q, setup.R), rel=1e-12)
+    assert cost["J_per_step"] == pytest.approx(cost["J"] / 300, rel=1e-12)
+    assert cost["J_exact"] == pytest.approx(setup.cost(300).total, rel=1e-12)
+    assert cost["markov_bound"] == pytest.approx(min(1.0, cost["J_exact"] / cost["J"]))
+    assert cost["note"] == ""
+    text = sdnloop("check", str(log))
+    assert "cost (information, not a check): this run's J_300 = " in text.stdout
+
+    def drop(topic, rec):
+        return None if topic == TOPIC_STATE and rec["k"] == 120 else rec
+
+    gap = tmp_path / "gap.mcap"
+    rewrite(log, gap, drop)
+    short = json.loads(sdnloop("check", str(gap), "--json").stdout)["cost"]
+    assert short["horizon"] == 120 and "k=120 is missing" in short["note"]
+    assert short["J"] == pytest.approx(path_cost(run.x[:120], run.inputs[:120], setup.Q, setup.R), rel=1e-12)
+
+
 def _late_dropout(path: Path):
     """A k that was dropped although a copy arrived late, with that copy's flow and the command's u."""
     run = read_run(path)

@@ -282,3 +282,28 @@ def test_summary_text_of_the_stable_run_names_every_figure(demo_log):
     for needle in ("dropouts", "theory p = 0.1353", "99.9% interval", "p_max = 0.3619", "stabilizable",
                    "mean-square stable", "final state   x_402", "apply error   median"):
         assert needle in text, (needle, text)
+
+
+def test_the_summary_sets_the_runs_cost_beside_its_expectation(demo_log):
+    """The live run's J_N from its log (/plant/state and what the plant held), as check computes it,
+    beside the exact E J_N of the loop; information, not a verdict."""
+    from controller.design.loop_design import design_of_run
+    from sdnloop.app.demo_report import summary_text
+    from sdnloop.log.contract import event_detail
+
+    log, summary, _ = demo_log
+    cost = summary["cost"]
+    run = read_run(log)
+    states = {s.k: np.asarray(s.x, dtype=float) for s in run.records("/plant/state")}
+    applies = {a.k: np.asarray(a.u, dtype=float) for a in run.records("/actuator/apply")}
+    # a decision that reached the plant after its next sample was held as zero (an apply_missing event)
+    late = {event_detail(e)[1].get("k") for e in run.records("/run/event") if e.kind == "apply_missing"}
+    setup = design_of_run(run)
+    n = cost["horizon"]
+    assert n == max(states) and cost["information"] is True
+    by_hand = sum(float(states[k] @ setup.Q @ states[k]) for k in range(n))
+    by_hand += sum(float(applies[k - setup.d] @ setup.R @ applies[k - setup.d]) for k in range(setup.d, n)
+                   if k - setup.d not in late)
+    assert cost["J"] == pytest.approx(by_hand, rel=1e-12)
+    assert cost["J_exact"] == pytest.approx(setup.cost(n).total, rel=1e-12)
+    assert f"this run's J_{n} = " in summary_text(summary)
