@@ -74,7 +74,7 @@ class LoopCost:
     per_k: np.ndarray  # E[x_k'Q x_k + v_k'R v_k], k = 0..horizon-1
     state_part: float  # E sum_{k<N} x_k'Q x_k
     input_part: float  # E sum_{k<N} v_k'R v_k
-    ms_radius: float | None  # of L; None when the augmented state exceeds MAX_LIMIT_STATE
+    loop_radius: float | None  # rho of L (the real loop's); None beyond MAX_LIMIT_STATE
     variance: float | None  # Var J_N over runs; None when the augmented state exceeds MAX_VARIANCE_STATE
     stationary_per_step: float | None  # lim J_N / N; inf when rho >= 1; None when not solved
     infinite_total: float | None  # lim J_N; inf when rho >= 1 or with noise; None when not solved
@@ -102,7 +102,7 @@ class LoopCost:
         return {"horizon": self.horizon, "J": self.total, "J_per_step": self.per_step,
                 "J_state": self.state_part, "J_input": self.input_part, "J_sd": self.sd,
                 "J_stationary_per_step": self.stationary_per_step, "J_infinite": self.infinite_total,
-                "ms_radius": self.ms_radius, "inputs": self.inputs, "note": self.note}
+                "loop_radius": self.loop_radius, "inputs": self.inputs, "note": self.note}
 
 
 def weights(Q, R, n: int, q: int) -> tuple[np.ndarray, np.ndarray]:
@@ -172,7 +172,7 @@ def loop_cost(A_h, B_h, K, p: float, d: int, x0, horizon: int, Q, R, noise_std: 
         fixed, dropped = _split_weight(loop, Qm, Rm, p, inputs)
         variance = _variance(loop, p, z0, horizon, fixed, dropped, noise_std)
     return LoopCost(horizon=int(horizon), per_k=per_k, state_part=state, input_part=total - state,
-                    ms_radius=radius, variance=variance, stationary_per_step=stationary,
+                    loop_radius=radius, variance=variance, stationary_per_step=stationary,
                     infinite_total=infinite, noise_std=float(noise_std), inputs=inputs, note=note)
 
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sdnloop.errors import InputError
-from sdnloop.matrices import as_lists, check_shape, parse_matrix, parse_number
+from sdnloop.matrices import as_lists, check_shape, parse_matrix, parse_number, parse_vector
 from sdnloop.result import Result
 
 if TYPE_CHECKING:
@@ -63,6 +63,10 @@ def configure_design(parser: argparse.ArgumentParser) -> None:
     flows.add_argument("--delays", metavar="SPEC;SPEC", help="one delay spec per flow, e.g. 'exp:rate=0.5'")
     parser.add_argument("--Q", metavar="M", help="state weight Q > 0 (default identity)")
     parser.add_argument("--R", metavar="M", help="input weight R > 0 (default identity)")
+    parser.add_argument("--x0", metavar="VEC",
+                        help="initial state for the cost (default: the scenario's, or 0)")
+    parser.add_argument("--steps", metavar="N", help="horizon N of the cost J_N (default: the scenario's "
+                        "run.steps, 200 unless set)")
     parser.add_argument("--scenario", metavar="FILE", help="scenario TOML; the flags above override it")
 
 
@@ -79,6 +83,10 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
         overrides["h"] = _period(args.h)
     if args.d is not None:
         overrides["d"] = _delay_steps(args.d)
+    if args.x0 is not None:
+        overrides["x0"] = parse_vector(args.x0, "--x0").tolist()
+    if args.steps is not None:
+        overrides["run.steps"] = _horizon(args.steps)
     if args.rates is not None:
         overrides["flows"] = [{"delay": dist.spec} for dist in exponential_flows(args.rates)]
     elif args.delays is not None:
@@ -90,14 +98,26 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
         missing.append("--rates or --delays")
     if missing:
         raise InputError(f"design: missing {', '.join(missing)} (or give --scenario FILE)")
-    return scenario_from_dict(overrides)
+    return scenario_from_dict({}, overrides)  # dotted keys (run.steps) as overrides
+
+
+def _horizon(text: str) -> int:
+    try:
+        n = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"--steps: expected a whole number >= 1, got {text!r}") from None
+    if n < 1:
+        raise InputError(f"--steps: expected a whole number >= 1, got {text}")
+    return n
 
 
 def run_design(args) -> Result:
     from controller.design.loop_design import design_loop
+    from sdnloop.offline.jsonable import jsonable
 
     scenario = _design_scenario(args)
     dz = design_loop(scenario)
+    cost = None if dz.K is None else dz.cost()
     payload = {
         "A_h": as_lists(dz.A_h),
         "B_h": as_lists(dz.B_h),
@@ -115,6 +135,10 @@ def run_design(args) -> Result:
         "p_max_accuracy": dz.limit.accuracy,
         "ms_radius": dz.ms_radius,
         "note": dz.note,
+        "cost": None if cost is None else jsonable({
+            **cost.as_dict(), "x0": dz.x0.tolist(), "noise_std": dz.noise_std,
+            "definition": "E sum_{k<N} x_k'Q x_k + v_k'R v_k, v_k the input the plant receives (zero on "
+                          "a dropout)"}),
     }
     lines = [
         f"A_h = {_fmt(dz.A_h)}",
@@ -128,7 +152,28 @@ def run_design(args) -> Result:
                   f"P = {_fmt(dz.P)}", f"K = {_fmt(dz.K)}   (u_k = K xhat_(k+d|k-1))"]
     else:
         lines += ["stabilizable: no", f"reason: {dz.note}"]
+    lines += _cost_lines(cost, dz)
     return Result(payload=payload, text="\n".join(lines))
+
+
+def _cost_lines(cost, dz) -> list[str]:
+    """The exact cost over the scenario's horizon and its limit (controller.design.cost)."""
+    if cost is None:
+        return ["cost: no gain, no cost"]
+    n = cost.horizon
+    sd = "" if cost.sd is None else f", sd over runs {cost.sd:.6g}"
+    lines = [f"cost J_{n} = E sum_(k<{n}) x_k'Q x_k + v_k'R v_k = {cost.total:.6g} "
+             f"({cost.per_step:.6g} per step{sd})",
+             f"  from x0 = {dz.x0.tolist()}; v_k is the input the plant receives, zero on a dropout"]
+    if cost.stationary_per_step is None:
+        lines.append(f"  limit: {cost.note}")
+    elif not math.isfinite(cost.stationary_per_step):
+        lines.append("  limit: infinite (not mean-square stable)")
+    elif dz.noise_std > 0:
+        lines.append(f"  limit: {cost.stationary_per_step:.6g} per step (process noise std {dz.noise_std:g})")
+    else:
+        lines.append(f"  limit: J_inf = {cost.infinite_total:.6g} (no process noise)")
+    return lines
 
 
 def _fmt(m) -> str:

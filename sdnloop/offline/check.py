@@ -686,7 +686,7 @@ def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False) -> di
 
     out: dict[str, Any] = {"name": "cost", "information": True, "horizon": None, "J": None,
                            "J_per_step": None, "J_exact": None, "J_exact_per_step": None,
-                           "ms_radius": None, "markov_bound": None, "note": ""}
+                           "loop_radius": None, "markov_bound": None, "note": ""}
     if joined:
         out["note"] = "the recorder joined the run in progress: the states from k = 0 are not in the log"
         return out
@@ -720,7 +720,7 @@ def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False) -> di
         except (ValueError, TypeError) as exc:
             notes.append(f"no exact expectation ({exc})")
         else:
-            out.update(J_exact=exact.total, J_exact_per_step=exact.per_step, ms_radius=exact.ms_radius)
+            out.update(J_exact=exact.total, J_exact_per_step=exact.per_step, loop_radius=exact.loop_radius)
             if math.isfinite(exact.total) and J > 0:
                 out["markov_bound"] = min(1.0, exact.total / J)
     out["note"] = "; ".join(notes)

@@ -129,3 +129,41 @@ def test_bad_input_is_one_line_and_exit_2(args, word):
     assert len(lines) == 1
     assert word.lower() in lines[0].lower()
     assert "Traceback" not in proc.stderr
+
+
+def test_design_reports_the_exact_cost_over_the_scenarios_horizon():
+    from controller.design.loop_design import design_loop
+    from sdnloop.scenario import load_scenario
+
+    out = _json("design", "--scenario", "examples/paper-stable.toml")
+    cost = out["cost"]
+    expected = design_loop(load_scenario(ROOT / "examples/paper-stable.toml")).cost()
+    assert cost["horizon"] == 200  # the scenario's run.steps
+    assert cost["J"] == pytest.approx(expected.total, rel=1e-12)
+    assert cost["J_per_step"] == pytest.approx(expected.total / 200, rel=1e-12)
+    assert cost["J_infinite"] == pytest.approx(expected.infinite_total, rel=1e-12)
+    assert cost["x0"] == [2.0] and cost["inputs"] == "applied"
+    # by hand, d = 2: v_0 = v_1 = 0, x_1 = A_h x_0, so J_1 = Q x_0^2 and J_2 = Q x_0^2 (1 + A_h^2)
+    a_h, _ = discretize(0.25, 1.0, 1.0)
+    for steps, by_hand in (("1", 4.0), ("2", 4.0 * (1 + a_h[0, 0] ** 2))):
+        short = _json("design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5",
+                      "--x0", "2", "--steps", steps)["cost"]
+        assert short["J"] == pytest.approx(by_hand, rel=1e-14)
+    zero = _json("design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5")
+    assert zero["cost"]["J"] == 0.0  # x0 = 0 and no noise: nothing to pay
+    assert _json("design", "--scenario", "examples/paper-unstable.toml")["cost"] is None  # no gain
+    text = _run("design", "--scenario", "examples/paper-stable.toml").stdout
+    assert "cost J_200 = E sum_(k<200)" in text and "limit: J_inf = " in text
+
+
+@pytest.mark.parametrize("args,word", [
+    (["--steps", "0"], "steps"),
+    (["--steps", "ten"], "steps"),
+    (["--x0", "1 2"], "x0"),
+    (["--Q", "1 0; 0 1"], "Q"),
+])
+def test_bad_cost_input_is_one_line_and_exit_2(args, word):
+    proc = _run("design", "--scenario", "examples/paper-stable.toml", *args, "--json")
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and word.lower() in lines[0].lower() and "Traceback" not in proc.stderr

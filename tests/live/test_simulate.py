@@ -205,7 +205,7 @@ def test_cli_cost_of_a_diverging_loop_is_reported_and_a_bad_weight_is_one_line(t
     out = _cli("simulate", "--scenario", str(scen), "--steps", "30", "--runs", "200",
                "--design-p", repr(math.exp(-2.0)), "--json")
     cost = json.loads(out.stdout)["cost"]
-    assert cost["exact"]["J_infinite"] is None and cost["exact"]["ms_radius"] > 1  # infinite in JSON: null
+    assert cost["exact"]["J_infinite"] is None and cost["exact"]["loop_radius"] > 1  # infinite in JSON: null
     assert cost["exact"]["J"] > 0 and "trusted" in cost["measured"]
     bad = tmp_path / "bad.toml"
     bad.write_text(SCENARIO.replace("Q = [[1.0]]", "Q = [[1.0, 0.0], [0.0, 1.0]]"))

@@ -263,7 +263,7 @@ def test_an_unstable_loop_has_infinite_limits_and_a_growing_finite_cost():
     p = math.exp(-0.8)  # Fig. 3's blue curve: the r = 0.5 gain on the r = 0.2 network
     short = loop_cost(a_h, b_h, K, p, 2, [2.0], 40, np.eye(1), np.eye(1), p_model=p_design)
     longer = loop_cost(a_h, b_h, K, p, 2, [2.0], 80, np.eye(1), np.eye(1), p_model=p_design)
-    assert short.ms_radius > 1
+    assert short.loop_radius > 1
     assert short.infinite_total == math.inf and short.stationary_per_step == math.inf
     assert math.isfinite(longer.total) and longer.total > 100 * short.total
     assert "not mean-square stable" in short.note
