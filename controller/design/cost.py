@@ -145,9 +145,10 @@ def _trace_product(W: np.ndarray, Z: np.ndarray) -> float:
 
 
 def loop_cost(A_h, B_h, K, p: float, d: int, x0, horizon: int, Q, R, noise_std: float = 0.0,
-              p_model: float | None = None, inputs: str = "applied") -> LoopCost:
+              p_model: float | None = None, inputs: str = "applied", limits: bool = True) -> LoopCost:
     """The exact cost of the predictor-feedback loop with gain ``K`` on a network dropping with
-    ``p``, the predictor designed for ``p_model`` (default ``p``); see the module docstring."""
+    ``p``, the predictor designed for ``p_model`` (default ``p``); see the module docstring.
+    ``limits=False`` skips the limits (and the radius), which cost an ``N^2 x N^2`` eigenproblem."""
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
         raise InputError(f"horizon: expected a whole number >= 1, got {horizon!r}")
     if not 0.0 <= p <= 1.0:
@@ -166,7 +167,10 @@ def loop_cost(A_h, B_h, K, p: float, d: int, x0, horizon: int, Q, R, noise_std: 
             per_k[k] = _trace_product(W, Z)
             state += _trace_product(Qm, Z[:n, :n])
     total = float(per_k.sum())
-    radius, stationary, infinite, note = _limits(loop, p, z0, W, noise_std)
+    radius = stationary = infinite = None
+    note = "limits not asked for"
+    if limits:
+        radius, stationary, infinite, note = _limits(loop, p, z0, W, noise_std)
     variance = None
     if W.shape[0] <= MAX_VARIANCE_STATE:
         fixed, dropped = _split_weight(loop, Qm, Rm, p, inputs)

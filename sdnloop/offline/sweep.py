@@ -12,19 +12,25 @@ At every grid point (grammar: :mod:`sdnloop.offline.sweep_grid`) the loop
 The gain at a point is Lemma 1's for that point's ``p``; where no gain exists (``p >= p_max``), the
 gain designed just inside the edge (``0.999 p_max``). ``--gain base`` uses the base scenario's gain
 everywhere, as the paper's Fig. 3 does (the ``r = 0.5`` gain on the ``r = 0.2`` network).
+Each point also has its quadratic cost ``J_N`` over its steps, exact and measured
+(:mod:`sdnloop.offline.sweep_point`), so a sweep of one parameter shows ``J`` against ``d``, ``m``
+or the delay law as JitterTime users plot cost against delay.
 Writes ``sweep.csv``; for a scalar plant with exponential flows and ``h`` swept against ``rbar`` (or
 ``A``), ``stability-map.png`` with Theorem 2's ``h_u``, ``h_l`` and the exact edge ``h_star``; for at
-most 8 points, ``mean-square.png`` with the Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3).
+most 8 points, ``mean-square.png`` with the Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3); for
+one swept parameter, ``cost.png``: ``J_N / N`` exact and measured against it.
 """
 
 from __future__ import annotations
 
 import csv
+import math
 import sys
 import time
 from pathlib import Path
 
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.offline.cost_interval import METHOD
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.sweep_grid import grid, parse_param
 from sdnloop.offline.sweep_point import BaseGain, evaluate_point
@@ -42,6 +48,8 @@ def configure_sweep(parser) -> None:
     parser.add_argument("--steps", type=int, default=100, help="periods per run (default 100)")
     parser.add_argument("--runs", type=int, default=2000, help="Monte Carlo runs per point (default 2000)")
     parser.add_argument("--seed", type=int, default=1, help="seed (point i uses seed + i)")
+    parser.add_argument("--confidence", type=float, default=0.99,
+                        help="confidence of the measured cost's interval (default 0.99)")
     parser.add_argument("--gain", choices=("design", "base"), default="design",
                         help="design: each point's own Lemma 1 gain (base gain where none exists); "
                              "base: the base scenario's gain everywhere (Fig. 3)")
@@ -82,6 +90,8 @@ def run_sweep(args) -> Result:
         raise InputError("--param: give at least one, e.g. --param h=0.1:1.0:10")
     if args.steps < 2 or args.runs < 2:
         raise InputError("--steps and --runs: expected whole numbers >= 2")
+    if not 0 < args.confidence < 1:
+        raise InputError(f"--confidence: expected a number in (0, 1), got {args.confidence}")
     base = load_scenario(args.scenario)
     params = [parse_param(p) for p in args.param]
     points = grid(params)
@@ -114,19 +124,49 @@ def run_sweep(args) -> Result:
         figures["stability_map"] = str(map_png)
     if len(rows) <= CURVE_POINTS and any("_curves" in r for r in rows):
         figures["mean_square"] = str(sweep_plots.mean_square_curves(rows, names, out / "mean-square.png"))
+    cost_png = sweep_plots.cost_against(rows, names, args.confidence, out / "cost.png")
+    if cost_png:
+        figures["cost"] = str(cost_png)
     judged = [r for r in rows if r.get("agree") is not None]
     agree = sum(1 for r in judged if r["agree"])
     payload = {"points": len(rows), "seconds": elapsed, "csv": str(csv_path), "figures": figures,
-               "agree": agree, "judged": len(judged),
+               "agree": agree, "judged": len(judged), "cost_interval": {"method": METHOD,
+                                                                       "confidence": args.confidence},
                "rows": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]}
     text = [f"swept {len(rows)} points in {elapsed:.1f} s ({'live loop' if args.live else 'simulation'})",
             f"measured verdict agrees with the exact mean-square verdict at {agree} of {len(judged)} "
             "conclusive points", f"CSV: {csv_path}"]
+    text += cost_table(rows, names)
     text += [f"{name}: {path}" for name, path in figures.items()]
     errors = [r for r in rows if "error" in r]
     if errors:
         text.append(f"{len(errors)} point(s) failed, first: {errors[0]['error']}")
     return Result(payload=jsonable(payload), text="\n".join(text))
+
+
+def cost_table(rows: list[dict], names: list[str], limit: int = 40) -> list[str]:
+    """``J_N`` per point (exact; measured with its interval, ``?`` where not trusted), for at most
+    ``limit`` points."""
+    costed = [r for r in rows if r.get("J_exact") is not None]
+    if not costed or len(rows) > limit:
+        return []
+
+    def fmt(v):
+        return "inf" if v is None or not math.isfinite(v) else f"{v:.5g}"
+
+    head = "  ".join(f"{n:>8}" for n in names)
+    lines = ["", f"{head}  {'steps':>5}  {'E J_N exact':>12}  {'J_N/N':>9}  measured J_N [interval]"]
+    for r in costed:
+        vals = "  ".join(f"{r.get('param_' + n)!s:>8}" for n in names)
+        measured = ""
+        if r.get("J_mc") is not None:
+            measured = (f"{fmt(r['J_mc'])} [{fmt(r['J_mc_lo'])}, {fmt(r['J_mc_hi'])}]"
+                        + ("" if r["J_mc_trusted"] else " ? (not trusted)"))
+        elif r.get("J_live") is not None:
+            measured = f"{fmt(r['J_live'])} (one live run, J_{r['J_live_horizon']})"
+        lines.append(f"{vals}  {r['steps']:>5}  {fmt(r['J_exact']):>12}  {fmt(r['J_exact_per_step']):>9}  "
+                     f"{measured}")
+    return lines
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:

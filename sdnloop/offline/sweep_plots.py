@@ -1,4 +1,5 @@
-"""Figures of a sweep: the stability map (Theorem 2, Table I) and the ``E|x_k|^2`` curves (Fig. 3).
+"""Figures of a sweep: the stability map (Theorem 2, Table I), the ``E|x_k|^2`` curves (Fig. 3) and
+the quadratic cost against the swept parameter.
 
 Stability map, scalar plant with exponential flows: ``h`` (vertical) against ``rbar`` or ``A``, with
 Theorem 2's upper bound ``h_u`` (no ``h >= h_u`` is stabilizable) and lower bound ``h_l`` (every
@@ -111,6 +112,51 @@ def mean_square_curves(rows: list[dict], names: list[str], path: Path) -> Path:
     ax.set_xlabel("k")
     ax.set_ylabel(r"$E\,|x_k|^2$")
     ax.set_title("mean-square response (paper Fig. 3): exact and Monte Carlo")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    return save(fig, path)
+
+
+def cost_against(rows: list[dict], names: list[str], confidence: float, path: Path) -> Path | None:
+    """``J_N / N`` against the one swept parameter: exact (line) and measured with its interval
+    (filled: trusted; hollow: not); None unless one numeric parameter was swept over >= 2 points."""
+    if len(names) != 1:
+        return None
+    name = names[0]
+    pts = [r for r in rows
+           if r.get("J_exact") is not None and isinstance(r.get("param_" + name), int | float)]
+    if len(pts) < 2:
+        return None
+    pts.sort(key=lambda r: r["param_" + name])
+    x = np.array([r["param_" + name] for r in pts], dtype=float)
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    exact = np.array([r["J_exact_per_step"] if r["J_exact_per_step"] is not None else math.nan for r in pts])
+    ax.plot(x, exact, "-o", color="#1f77b4", lw=1.8, ms=4, label="exact $E J_N / N$")
+    measured = [(xi, r) for xi, r in zip(x, pts, strict=True) if r.get("J_mc") is not None]
+    for trusted in (True, False):
+        sel = [(xi, r) for xi, r in measured if bool(r["J_mc_trusted"]) == trusted]
+        if not sel:
+            continue
+        xs = np.array([xi for xi, _ in sel])
+        n = np.array([r["steps"] for _, r in sel], dtype=float)
+        mean = np.array([r["J_mc"] for _, r in sel]) / n
+        lo = np.array([r["J_mc_lo"] for _, r in sel]) / n
+        hi = np.array([r["J_mc_hi"] for _, r in sel]) / n
+        hi = np.where(np.isfinite(hi), hi, np.nan)
+        label = (f"Monte Carlo mean, {confidence:.0%} interval" if trusted
+                 else "Monte Carlo, interval not trusted")
+        ax.errorbar(xs, mean, yerr=[mean - lo, hi - mean], fmt="s", ms=5, capsize=3, color="#d62728",
+                    mfc="#d62728" if trusted else "none", label=label)
+    live = [(xi, r) for xi, r in zip(x, pts, strict=True) if r.get("J_live") is not None]
+    if live:
+        ax.plot([xi for xi, _ in live], [r["J_live"] / r["J_live_horizon"] for _, r in live], "^",
+                color="#2a9d3f", label="live run (one)")
+    ax.set_xlabel(name)
+    ax.set_ylabel("cost per step $J_N / N$")
+    if np.all(exact[np.isfinite(exact)] > 0) and np.nanmax(exact) > 20 * np.nanmin(exact):
+        ax.set_yscale("log")
+    ax.set_title(f"quadratic cost against {name} (N = {pts[0]['steps']} steps)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3, which="both")
     return save(fig, path)

@@ -5,6 +5,12 @@
   (:mod:`controller.design.second_moment`), < 1 iff ``E|x_k|^2 -> 0``;
 - measured: a Monte Carlo of the loop (:mod:`sdnloop.offline.montecarlo`) or the live loop over
   Zenoh (one ``sdnloop demo`` child per point, judged from its log by ``check``).
+
+And the point's quadratic cost ``J_N = E sum_{k<N} x_k'Q x_k + v_k'R v_k`` over its steps (``v_k``
+the input the plant held): exact (``J_exact``, ``J_exact_per_step``, ``J_sd_exact``,
+:mod:`controller.design.cost`), measured by the Monte Carlo with its interval and the verdict on
+trusting it (``J_mc``, ``J_mc_lo``, ``J_mc_hi``, ``J_mc_trusted``, :mod:`sdnloop.offline.cost_interval`),
+or the live run's own ``J_live`` (one run: no interval).
 """
 
 from __future__ import annotations
@@ -135,6 +141,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
                    want_curve: bool = False) -> dict:
     from controller.design.loop_design import design_loop
     from controller.design.second_moment import mean_square
+    from sdnloop.offline.cost_interval import cost_interval
     from sdnloop.offline.montecarlo import simulate_batch
 
     sc = apply_point(base, point)
@@ -181,13 +188,20 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
                ms_radius=radius, radius_operator=operator, steps=steps,
                exact="n/a" if radius is None else "stable" if radius < 1 else "unstable",
                ms_exact_final=None if exact is None else float(exact[-1]))
+    cost = setup.cost(steps, K=K, p_model=p_model, limits=False)  # the radius is above
+    row.update(J_exact=cost.total, J_exact_per_step=cost.per_step, J_sd_exact=cost.sd)
     if args.live:
         row.update(_live_point(sc, steps, args, index, K))
     else:
+        arr = sc.arrays()
         res = simulate_batch(setup.A_h, setup.B_h, K, p_model, setup.d, setup.h, setup.dists, setup.x0,
-                             steps, args.runs, np.random.default_rng(args.seed + index), setup.noise_std)
+                             steps, args.runs, np.random.default_rng(args.seed + index), setup.noise_std,
+                             Q=arr["Q"], R=arr["R"])
         row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]),
                    measured=measured_verdict(res.ms))
+        ci = cost_interval(res.cost, args.confidence, args.seed + index, cost.sd)
+        row.update(J_mc=ci.mean, J_mc_per_step=ci.mean / steps, J_mc_lo=ci.lo, J_mc_hi=ci.hi,
+                   J_mc_trusted=ci.trusted)
         if exact is not None:
             row["_curves"] = (res.ms, res.ms_lo, res.ms_hi, exact)
     row["agree"] = _agree(row)
@@ -209,7 +223,7 @@ def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]
     import json
 
     from sdnloop.log.reader import read_run
-    from sdnloop.offline.check import check_run
+    from sdnloop.offline.check import judge_run
 
     out_dir = Path(args.out)
     with tempfile.TemporaryDirectory() as tmp:
@@ -227,10 +241,13 @@ def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]
         if not log.exists():
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
             return {"measured": f"live run failed: {tail[0][:200]}", "log": str(log)}
-        checks = {c.name: c for c in check_run(read_run(log))}
+        judged, cost = judge_run(read_run(log))
+        checks = {c.name: c for c in judged}
     observed = checks["stability"].extra["observed"]
     return {"measured": {"decaying": "stable", "growing": "unstable"}.get(observed, "inconclusive"),
             "dropout_rate": checks["dropout_rate"].extra.get("rate"),
             "check_ok": all(c.ok for c in checks.values()),
             "checks_failed": " ".join(n for n, c in checks.items() if not c.ok),
+            # the live run's J over its own states (the demo adds d periods past the point's steps)
+            "J_live": cost["J"], "J_live_horizon": cost["horizon"], "J_live_exact": cost["J_exact"],
             "log": str(log)}

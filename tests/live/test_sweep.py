@@ -91,6 +91,40 @@ def test_stability_map_grid_csv_and_progress(tmp_path):
     assert (tmp_path / "map" / "stability-map.png").stat().st_size > 10_000
 
 
+def test_cost_against_d_exact_and_measured(tmp_path):
+    """sweep --param d=1:6:6: each point's exact E J_N (its own Lemma 1 gain, over its steps) and the
+    Monte Carlo's mean with its interval; CSV columns, the cost figure, the table in the text."""
+    from controller.design.loop_design import design_loop
+
+    scen = tmp_path / "paper.toml"
+    scen.write_text(TOML)
+    out = _cli("sweep", "--scenario", str(scen), "--param", "d=1:6:6", "--steps", "60", "--runs", "2000",
+               "--out", str(tmp_path / "d"), "--json")
+    assert out.returncode == 0, out.stderr
+    payload = json.loads(out.stdout)
+    assert payload["cost_interval"]["method"].startswith("studentized bootstrap")
+    rows = payload["rows"]
+    assert [r["d"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    for r in rows:
+        setup = design_loop(scenario_from_dict({**PAPER, "d": r["d"]}))
+        exact = setup.cost(r["steps"])
+        assert r["J_exact"] == pytest.approx(exact.total, rel=1e-12)
+        assert r["J_exact_per_step"] == pytest.approx(exact.total / r["steps"], rel=1e-12)
+        assert r["J_sd_exact"] == pytest.approx(exact.sd, rel=1e-12)
+        assert r["J_mc_lo"] <= r["J_mc"] <= r["J_mc_hi"] and isinstance(r["J_mc_trusted"], bool)
+    # the paper's d = 2 has the widest margin p_max - p (sdnloop bounds); it is also the cheapest
+    assert min(rows, key=lambda r: r["J_exact"])["d"] == 2
+    header = next(csv.reader((tmp_path / "d" / "sweep.csv").open()))
+    assert {"J_exact", "J_exact_per_step", "J_mc", "J_mc_lo", "J_mc_hi", "J_mc_trusted"} <= set(header)
+    png = tmp_path / "d" / "cost.png"
+    assert payload["figures"]["cost"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = _cli("sweep", "--scenario", str(scen), "--param", "d=1:6:6", "--steps", "60", "--runs", "2000",
+                "--out", str(tmp_path / "d"), "--quiet")
+    assert "E J_N exact" in text.stdout and "cost: " in text.stdout
+    bad = _cli("sweep", "--scenario", str(scen), "--param", "d=2", "--confidence", "1.5")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "confidence" in bad.stderr
+
+
 def test_bad_sweep_input_is_exit_2(tmp_path):
     scen = tmp_path / "paper.toml"
     scen.write_text(TOML)
@@ -124,6 +158,8 @@ def test_live_sweep_on_a_tiny_grid(tmp_path):
     assert read_run(row["log"]).scenario().flows[0].delay == "exp:rate=0.5"
     assert "deadline_rule" not in row["checks_failed"].split(), row
     assert 0.0 < row["dropout_rate"] < 0.5
+    # and its one run's cost beside the exact expectation over the same states
+    assert row["J_live"] > 0 and row["J_live_exact"] > 0 and row["J_live_horizon"] >= 60
 
 
 def test_point_scenario_round_trips_through_toml():
