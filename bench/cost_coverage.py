@@ -72,6 +72,10 @@ def run_case(name: str, index: int, n: int, reps: int) -> dict[str, Any]:
     t0 = time.monotonic()
     tally = {c: {"normal": 0, "boot": 0, "boot_low": 0, "boot_high": 0, "trusted": 0, "trusted_hits": 0}
              for c in CONFIDENCES}
+    # per sample: the runs' sd over the exact one, and where the bootstrap interval left the exact value
+    # (0 inside, -1 below it, +1 above it), so that any trust threshold can be judged afterwards
+    spread: list[float] = []
+    side: dict[float, list[int]] = {c: [] for c in CONFIDENCES}
     for r in range(reps):
         res = simulate_batch(setup.A_h, setup.B_h, setup.require_gain(), setup.p_model, setup.d, setup.h,
                              setup.dists, setup.x0, horizon, n, np.random.default_rng([SEED, index, n, r]),
@@ -82,6 +86,7 @@ def run_case(name: str, index: int, n: int, reps: int) -> dict[str, Any]:
         se = sd / math.sqrt(n)
         t = studentized_resamples(J, np.random.default_rng([SEED, index, n, r, 1]), RESAMPLES)
         trusted = verdict(sd, exact.sd, mean)[0]
+        spread.append(sd / exact.sd if exact.sd else math.nan)
         for conf in CONFIDENCES:
             z = stats.norm.ppf(0.5 + conf / 2)
             row = tally[conf]
@@ -91,11 +96,14 @@ def run_case(name: str, index: int, n: int, reps: int) -> dict[str, Any]:
             row["boot"] += hit
             row["boot_low"] += exact.total < lo
             row["boot_high"] += exact.total > hi
+            side[conf].append(-1 if exact.total < lo else 1 if exact.total > hi else 0)
             row["trusted"] += trusted
             row["trusted_hits"] += trusted and hit
     out: dict[str, Any] = {"scenario": name, "runs": n, "reps": reps, "horizon": horizon,
-                           "J_exact": exact.total, "J_sd_exact": exact.sd, "ms_radius": exact.ms_radius,
-                           "seconds": round(time.monotonic() - t0, 1), "by_confidence": {}}
+                           "J_exact": exact.total, "J_sd_exact": exact.sd, "loop_radius": exact.loop_radius,
+                           "seconds": round(time.monotonic() - t0, 1), "by_confidence": {},
+                           "sd_over_exact": [round(v, 5) for v in spread],
+                           "exact_outside": {str(c): v for c, v in side.items()}}
     for conf, row in tally.items():
         out["by_confidence"][str(conf)] = {
             "normal_coverage": row["normal"] / reps, "normal_held": held(row["normal"], reps, conf),
