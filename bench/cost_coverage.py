@@ -68,7 +68,7 @@ def held(hits: int, total: int, nominal: float) -> bool | None:
 def run_case(name: str, index: int, n: int, reps: int) -> dict[str, Any]:
     setup = SCENARIOS[name][1]()
     horizon = setup.require_scenario().run.steps
-    exact = setup.cost(horizon)
+    exact = setup.cost(horizon, spread=True)
     t0 = time.monotonic()
     tally = {c: {"normal": 0, "boot": 0, "boot_low": 0, "boot_high": 0, "trusted": 0, "trusted_hits": 0}
              for c in CONFIDENCES}

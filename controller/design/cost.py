@@ -32,8 +32,8 @@ The spread of ``J_N`` over runs, ``Var J_N = E[J_N^2] - J_N^2``, is exact too (n
 Monte Carlo of it, whose heavy tails hide in small samples): with the running sum
 ``s_k = sum_{j<k} c_j``, ``c_k = z_k'A z_k + gamma_{k-d} z_k'B z_k`` (``A = diag(Q, 0)``, ``B`` the
 ``R`` block of ``u_{k-d}``), the moments ``E s_k``, ``E s_k^2``, ``E[s_k z_k z_k']``, ``E[z_k z_k']`` and
-the fourth moments ``E[z_i z_j z_k z_l]`` obey a closed linear recursion (:func:`cost_variance`),
-the noise entering by Isserlis' theorem.
+the fourth moments ``E[z_i z_j z_k z_l]`` obey a closed linear recursion (``spread=True``), the
+noise entering by Isserlis' theorem.
 """
 
 from __future__ import annotations
@@ -58,8 +58,9 @@ from sdnloop.matrices import check_shape, parse_matrix
 #: eigenproblem and solve); beyond it only the finite-horizon ``J_N`` is computed.
 MAX_LIMIT_STATE = 40
 
-#: Largest augmented state for :func:`cost_variance` (a 4-index tensor of N^4 entries per step).
-MAX_VARIANCE_STATE = 16
+#: Largest augmented state for the spread ``Var J_N`` (a 4-index tensor of N^4 entries, updated at
+#: N^5 cost per step: about 1 s over 200 steps at 12 here).
+MAX_VARIANCE_STATE = 12
 
 #: Which input the cost weighs: what the plant receives (``v_k``), or what the controller sends
 #: (``u_k``, the cost Lemma 1's LQ problem weighs; the independent check of the augmented Riccati).
@@ -75,7 +76,7 @@ class LoopCost:
     state_part: float  # E sum_{k<N} x_k'Q x_k
     input_part: float  # E sum_{k<N} v_k'R v_k
     loop_radius: float | None  # rho of L (the real loop's); None beyond MAX_LIMIT_STATE
-    variance: float | None  # Var J_N over runs; None when the augmented state exceeds MAX_VARIANCE_STATE
+    variance: float | None  # Var J_N over runs; None unless asked, or beyond MAX_VARIANCE_STATE
     stationary_per_step: float | None  # lim J_N / N; inf when rho >= 1; None when not solved
     infinite_total: float | None  # lim J_N; inf when rho >= 1 or with noise; None when not solved
     noise_std: float
@@ -145,10 +146,12 @@ def _trace_product(W: np.ndarray, Z: np.ndarray) -> float:
 
 
 def loop_cost(A_h, B_h, K, p: float, d: int, x0, horizon: int, Q, R, noise_std: float = 0.0,
-              p_model: float | None = None, inputs: str = "applied", limits: bool = True) -> LoopCost:
+              p_model: float | None = None, inputs: str = "applied", limits: bool = True,
+              spread: bool = False) -> LoopCost:
     """The exact cost of the predictor-feedback loop with gain ``K`` on a network dropping with
     ``p``, the predictor designed for ``p_model`` (default ``p``); see the module docstring.
-    ``limits=False`` skips the limits (and the radius), which cost an ``N^2 x N^2`` eigenproblem."""
+    ``limits=False`` skips the limits (and the radius), which cost an ``N^2 x N^2`` eigenproblem;
+    ``spread=True`` adds ``Var J_N`` (up to ``MAX_VARIANCE_STATE``)."""
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
         raise InputError(f"horizon: expected a whole number >= 1, got {horizon!r}")
     if not 0.0 <= p <= 1.0:
@@ -172,7 +175,7 @@ def loop_cost(A_h, B_h, K, p: float, d: int, x0, horizon: int, Q, R, noise_std: 
     if limits:
         radius, stationary, infinite, note = _limits(loop, p, z0, W, noise_std)
     variance = None
-    if W.shape[0] <= MAX_VARIANCE_STATE:
+    if spread and W.shape[0] <= MAX_VARIANCE_STATE:
         fixed, dropped = _split_weight(loop, Qm, Rm, p, inputs)
         variance = _variance(loop, p, z0, horizon, fixed, dropped, noise_std)
     return LoopCost(horizon=int(horizon), per_k=per_k, state_part=state, input_part=total - state,
@@ -229,8 +232,8 @@ def _variance(loop: AugmentedLoop, p: float, z0: np.ndarray, horizon: int, A: np
     isserlis = 0.5 * _pairings(S, S)
     with np.errstate(over="ignore", invalid="ignore"):
         for _ in range(horizon):
-            FA = np.einsum("ijkl,ij->kl", F, A)  # E[z'Az zz']
-            FB = np.einsum("ijkl,ij->kl", F, B)
+            FA = np.tensordot(A, F, axes=([0, 1], [0, 1]))  # E[z'Az zz']
+            FB = np.tensordot(B, F, axes=([0, 1], [0, 1]))
             c_mean = float(np.sum(W * Z))
             c_sq = float(np.sum(FA * A) + 2.0 * (1.0 - p) * np.sum(FA * B) + (1.0 - p) * np.sum(FB * B))
             a_next = a + 2.0 * float(np.sum(W * Y)) + c_sq

@@ -110,17 +110,19 @@ class LoopDesign:
                                   p_model=self.p_model if p_model is None else p_model)
 
     def cost(self, horizon: int | None = None, K=None, p_model: float | None = None,
-             limits: bool = True) -> LoopCost:
+             limits: bool = True, spread: bool = False) -> LoopCost:
         """The exact quadratic cost ``J_N = E sum_{k<N} x_k'Q x_k + v_k'R v_k`` of the real loop
         (:mod:`controller.design.cost`; ``v_k`` the input the plant receives, zero on a dropout) over
         ``horizon`` periods (default the scenario's ``run.steps``), with this design's ``Q``, ``R``,
         ``x0``, process noise, gain and predictor unless ``K`` / ``p_model`` replace the last two;
-        ``limits=False`` skips its limits (an ``N^2 x N^2`` eigenproblem on the augmented state)."""
+        ``limits=False`` skips its limits (an ``N^2 x N^2`` eigenproblem on the augmented state),
+        ``spread=True`` adds ``Var J_N`` over runs (a fourth-moment recursion)."""
         scenario = self.require_scenario()
         gain = self.require_gain() if K is None else K
         return loop_cost(self.A_h, self.B_h, gain, self.p, self.d, self.x0,
                          scenario.run.steps if horizon is None else horizon, self.Q, self.R,
-                         self.noise_std, p_model=self.p_model if p_model is None else p_model, limits=limits)
+                         self.noise_std, p_model=self.p_model if p_model is None else p_model, limits=limits,
+                         spread=spread)
 
     def with_gain(self, K, p_model: float, source: str) -> LoopDesign:
         """The same loop run with another gain (and a predictor designed for ``p_model``)."""

@@ -117,7 +117,7 @@ def run_design(args) -> Result:
 
     scenario = _design_scenario(args)
     dz = design_loop(scenario)
-    cost = None if dz.K is None else dz.cost()
+    cost = None if dz.K is None else dz.cost(spread=True)
     payload = {
         "A_h": as_lists(dz.A_h),
         "B_h": as_lists(dz.B_h),

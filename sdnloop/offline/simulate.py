@@ -159,7 +159,7 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
     radius = setup.loop_radius(K)
     cost: dict[str, Any] = {"horizon": res.steps, "definition": "sum_{k<N} x_k'Q x_k + v_k'R v_k, v_k the "
                             "input the plant held (zero on a dropout)"}
-    exact_cost = setup.cost(res.steps)
+    exact_cost = setup.cost(res.steps, spread=True)
     cost["exact"] = exact_cost.as_dict()
     if res.cost is not None:
         cost["measured"] = cost_interval(res.cost, res.confidence, seed, exact_cost.sd).as_dict(res.steps)

@@ -188,7 +188,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
                ms_radius=radius, radius_operator=operator, steps=steps,
                exact="n/a" if radius is None else "stable" if radius < 1 else "unstable",
                ms_exact_final=None if exact is None else float(exact[-1]))
-    cost = setup.cost(steps, K=K, p_model=p_model, limits=False)  # the radius is above
+    cost = setup.cost(steps, K=K, p_model=p_model, limits=False, spread=True)  # the radius is above
     row.update(J_exact=cost.total, J_exact_per_step=cost.per_step, J_sd_exact=cost.sd)
     if args.live:
         row.update(_live_point(sc, steps, args, index, K))

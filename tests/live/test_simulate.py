@@ -184,7 +184,7 @@ def test_cli_reports_the_exact_cost_beside_the_measured_one_with_its_interval(tm
     out = _cli(*args)
     assert out.returncode == 0, out.stderr
     cost = json.loads(out.stdout)["cost"]
-    exact = design_loop(load_scenario(scen)).cost(40)
+    exact = design_loop(load_scenario(scen)).cost(40, spread=True)
     assert cost["horizon"] == 40 and cost["exact"]["J"] == pytest.approx(exact.total, rel=1e-12)
     assert cost["exact"]["J_per_step"] == pytest.approx(exact.total / 40, rel=1e-12)
     assert cost["exact"]["J_sd"] == pytest.approx(exact.sd, rel=1e-12)

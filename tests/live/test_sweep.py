@@ -107,7 +107,7 @@ def test_cost_against_d_exact_and_measured(tmp_path):
     assert [r["d"] for r in rows] == [1, 2, 3, 4, 5, 6]
     for r in rows:
         setup = design_loop(scenario_from_dict({**PAPER, "d": r["d"]}))
-        exact = setup.cost(r["steps"])
+        exact = setup.cost(r["steps"], spread=True)
         assert r["J_exact"] == pytest.approx(exact.total, rel=1e-12)
         assert r["J_exact_per_step"] == pytest.approx(exact.total / r["steps"], rel=1e-12)
         assert r["J_sd_exact"] == pytest.approx(exact.sd, rel=1e-12)

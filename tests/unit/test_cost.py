@@ -176,7 +176,7 @@ def test_the_spread_of_the_cost_equals_enumeration(d, sigma):
     Q = np.array([[2.0, 0.3], [0.3, 1.0]])
     R = np.array([[0.7]])
     N = 8
-    exact = loop_cost(A, B, K, 0.35, d, [1.0, -0.5], N, Q, R, noise_std=sigma, p_model=0.2)
+    exact = loop_cost(A, B, K, 0.35, d, [1.0, -0.5], N, Q, R, noise_std=sigma, p_model=0.2, spread=True)
     mean, var = _moments_by_enumeration(A, B, K, 0.35, 0.2, d, [1.0, -0.5], N, Q, R, sigma)
     assert exact.total == pytest.approx(mean, rel=1e-11)
     assert exact.variance == pytest.approx(var, rel=1e-9)
@@ -185,7 +185,8 @@ def test_the_spread_of_the_cost_equals_enumeration(d, sigma):
 
 def test_no_dropouts_and_no_noise_leave_no_spread():
     a_h, b_h, K, _ = _paper()
-    c = loop_cost(a_h, b_h, K, 0.0, 2, [2.0], 30, np.eye(1), np.eye(1))
+    c = loop_cost(a_h, b_h, K, 0.0, 2, [2.0], 30, np.eye(1), np.eye(1), spread=True)
+    assert loop_cost(a_h, b_h, K, 0.0, 2, [2.0], 30, np.eye(1), np.eye(1)).variance is None  # not asked
     assert c.variance is not None and c.variance <= 1e-10 * c.total**2
 
 
@@ -317,7 +318,7 @@ def test_the_virtual_loop_measures_the_exact_cost_within_its_interval():
     bench/cost_coverage.py across 1000 seeds against the exact value (docs/paper-notes.md)."""
     setup = design_loop(load_scenario(PAPER_TOML))
     res = simulate_cores(setup, 40, 1000, 1, confidence=0.99)
-    exact = setup.cost(40)
+    exact = setup.cost(40, spread=True)
     ci = cost_interval(res.cost, 0.99, 1, exact.sd)
     assert ci.trusted, ci.why
     assert ci.lo <= exact.total <= ci.hi, (ci, exact.total)
