@@ -126,13 +126,14 @@ def wait_ready(service: str, port: int, timeout_s: float = 30.0) -> bool:
 ])
 def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
     now = time.time()
-    extra = [{"FUTURE": repr(now + 600), "NOW": repr(now + 2.0), "OUT": str(tmp_path / "r.mcap")}.get(a, a)
+    # t0 5 s ahead: a service must start before its run does, and starting can take seconds on a busy host
+    extra = [{"FUTURE": repr(now + 600), "NOW": repr(now + 5.0), "OUT": str(tmp_path / "r.mcap")}.get(a, a)
              for a in extra]
     args = extra if service == "router" else [*RUN, *extra]
     proc, port = start(service, *args)
     wait_listening(proc, port)
     if service == "record":  # its t0 is given: signal it in its run, half a second after t0
-        time.sleep(max(0.0, now + 2.5 - time.time()))
+        time.sleep(max(0.0, now + 5.5 - time.time()))
     else:
         wait_ready(service, port)
     proc.send_signal(signal.SIGINT)
@@ -324,7 +325,7 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path)
     """A sample stamped past the last command (here from a compromised sensor, signed) is not
     answered, and it does not end the controller: every genuine sample after it is still answered."""
     steps, ts = 20, 0.02
-    t0 = time.time() + 4.0
+    t0 = time.time() + 8.0  # both processes must be up before t0, on a busy host too
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--t0", repr(t0)]
     rec, rport = start("record", *common, "--out", str(tmp_path / "c.mcap"), "--sources", "controller")
     wait_listening(rec, rport)
