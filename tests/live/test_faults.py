@@ -326,7 +326,8 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
     Between the two logs no more is missing than the flush interval plus the batch, plus the time
     until the services see the dead recorder's session go."""
     flush = 0.5
-    loop = live(steps=900, flush_interval=flush, start_delay=2.0)
+    # 18 s of run: the second recorder must start, and get t0 from the plant, before the run ends
+    loop = live(steps=1800, flush_interval=flush, start_delay=2.0)
     loop.start_all(names=("controller", "pathsim", "actuator", "plant"))
     loop.sleep_until_model(100)
     loop.start("record", "record", "--join", "--sources", "plant,actuator")
