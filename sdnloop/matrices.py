@@ -29,6 +29,17 @@ def parse_number(text: Any, name: str) -> float:
     return value
 
 
+def parse_count(text: Any, name: str, minimum: int) -> int:
+    """A whole number ``>= minimum`` from user input, or :class:`InputError` naming ``name``."""
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"{name}: expected an integer >= {minimum}, got {text!r}") from None
+    if value < minimum:
+        raise InputError(f"{name}: expected an integer >= {minimum}, got {text!r}")
+    return value
+
+
 def parse_matrix(value: Any, name: str) -> np.ndarray:
     """Return ``value`` as a finite 2-D float array, or raise :class:`InputError` naming ``name``."""
     form = "a number, nested lists like [[1,0],[0,2]], or rows like '1 0; 0 2'"

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sdnloop.errors import InputError
-from sdnloop.matrices import as_lists, check_shape, parse_matrix, parse_number, parse_vector
+from sdnloop.matrices import as_lists, check_shape, parse_count, parse_matrix, parse_number, parse_vector
 from sdnloop.result import Result
 
 if TYPE_CHECKING:
@@ -35,22 +35,12 @@ def _period(text: str | None) -> float:
     return h
 
 
-def _delay_steps(text: str | None) -> int:
-    try:
-        d = int(str(text).strip())
-    except ValueError:
-        raise InputError(f"--d: expected an integer >= 1, got {text!r}") from None
-    if d < 1:
-        raise InputError(f"--d: expected an integer >= 1, got {text}")
-    return d
-
-
 def _plant(args) -> tuple[np.ndarray, np.ndarray, float, int]:
     a = parse_matrix(args.A, "--A")
     check_shape(a, "--A", square=True)
     b = parse_matrix(args.B, "--B")
     check_shape(b, "--B", rows=a.shape[0])
-    return a, b, _period(args.h), _delay_steps(args.d)
+    return a, b, _period(args.h), parse_count(args.d, "--d", 1)
 
 
 # --------------------------------------------------------------------------- design
@@ -82,11 +72,11 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
     if args.h is not None:
         overrides["h"] = _period(args.h)
     if args.d is not None:
-        overrides["d"] = _delay_steps(args.d)
+        overrides["d"] = parse_count(args.d, "--d", 1)
     if args.x0 is not None:
         overrides["x0"] = parse_vector(args.x0, "--x0").tolist()
     if args.steps is not None:
-        overrides["run.steps"] = _horizon(args.steps)
+        overrides["run.steps"] = parse_count(args.steps, "--steps", 1)
     if args.rates is not None:
         overrides["flows"] = [{"delay": dist.spec} for dist in exponential_flows(args.rates)]
     elif args.delays is not None:
@@ -99,16 +89,6 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
     if missing:
         raise InputError(f"design: missing {', '.join(missing)} (or give --scenario FILE)")
     return scenario_from_dict({}, overrides)  # dotted keys (run.steps) as overrides
-
-
-def _horizon(text: str) -> int:
-    try:
-        n = int(str(text).strip())
-    except ValueError:
-        raise InputError(f"--steps: expected a whole number >= 1, got {text!r}") from None
-    if n < 1:
-        raise InputError(f"--steps: expected a whole number >= 1, got {text}")
-    return n
 
 
 def run_design(args) -> Result:

@@ -12,7 +12,7 @@ import math
 
 from controller.design import sampling_bounds as sb
 from sdnloop.errors import InputError
-from sdnloop.matrices import check_shape, parse_matrix, parse_number
+from sdnloop.matrices import check_shape, parse_count, parse_matrix, parse_number
 from sdnloop.result import Result
 
 
@@ -133,16 +133,6 @@ def configure_hset(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", default="48", help="h grid points per d before refinement (default 48)")
 
 
-def _int_arg(value: str, name: str, minimum: int) -> int:
-    try:
-        x = int(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected an integer >= {minimum}, got {value!r}") from None
-    if x < minimum:
-        raise InputError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    return x
-
-
 def run_hset(args: argparse.Namespace) -> Result:
     from controller.design.hset import stabilizable_h_set
     from sdnloop.distributions import exponential_flows, parse_delay_list
@@ -152,8 +142,8 @@ def run_hset(args: argparse.Namespace) -> Result:
     B = parse_matrix(args.B, "B")
     check_shape(B, "B", rows=A.shape[0])
     dists = exponential_flows(args.rates) if args.rates is not None else parse_delay_list(args.delays)
-    d_max = _int_arg(args.d_max, "d-max", 1)
-    grid = _int_arg(args.grid, "grid", 4)
+    d_max = parse_count(args.d_max, "d-max", 1)
+    grid = parse_count(args.grid, "grid", 4)
     h_max = _float_arg(args.h_max, "h-max")
     if h_max is None or h_max <= 0:
         raise InputError(f"h-max: expected a finite number > 0, got {args.h_max!r}")

@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
 
+from sdnloop import wire
 from sdnloop.errors import InputError, LogError
 from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta, read_run
 from sdnloop.log.contract import (
@@ -33,23 +34,6 @@ from sdnloop.log.contract import (
 from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
-from sdnloop.wire import (
-    REASONS,
-    ApplyPacket,
-    CommandCopy,
-    Identity,
-    Keyring,
-    StateSample,
-    WireError,
-    decode_apply,
-    decode_command,
-    decode_state,
-    encode,
-    peek_command,
-    run_context,
-    signature_failure,
-    unpack_command,
-)
 
 pytestmark = pytest.mark.slow  # about a minute of hypothesis examples: left out of make test-fast
 
@@ -62,19 +46,21 @@ json_values = st.recursive(json_scalars, lambda kids: st.lists(kids, max_size=4)
                            | st.dictionaries(st.text(max_size=8), kids, max_size=4), max_leaves=12)
 
 FIELDS = ["A", "B", "h", "d", "x0", "Q", "R", "flows", "run"]  # of a scenario
-VALID_COMMAND = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]))
-VALID_STATE = encode(StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
-VALID_APPLY = encode(ApplyPacket(loop="loop1", k=4, seq=4, t_deadline=6.0, t_applied=6.0, applied=True,
-                                 flow=1, u=[-0.7, 0.25]))
+VALID_COMMAND = wire.encode(wire.CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]))
+VALID_STATE = wire.encode(wire.StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
+VALID_APPLY = wire.encode(wire.ApplyPacket(loop="loop1", k=4, seq=4, t_deadline=6.0, t_applied=6.0,
+                                           applied=True, flow=1, u=[-0.7, 0.25]))
 _KEY = nacl.signing.SigningKey(b"f" * 32)
-SIGNER = Identity("controller", 1, _KEY).signer(run_context("loop1", 1.0))
-VERIFIER = Keyring({1: ("controller", _KEY.verify_key)}).verifier("controller", run_context("loop1", 1.0))
-VALID_SIGNED = encode(CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]), SIGNER)
+SIGNER = wire.Identity("controller", 1, _KEY).signer(wire.run_context("loop1", 1.0))
+KEYRING = wire.Keyring({1: ("controller", _KEY.verify_key)})
+VERIFIER = KEYRING.verifier("controller", wire.run_context("loop1", 1.0))
+VALID_SIGNED = wire.encode(wire.CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]),
+                           SIGNER)
 
 
 def _verifies(payload: bytes) -> bool:
-    *_, sig, signed = unpack_command(payload)
-    return signature_failure(signed, sig, VERIFIER) is None
+    *_, sig, signed = wire.unpack_command(payload)
+    return wire.signature_failure(signed, sig, VERIFIER) is None
 
 
 @st.composite
@@ -102,8 +88,8 @@ def mutated(draw, base: bytes):
 def _decode_or_reason(decoder, payload):
     try:
         return decoder(payload)
-    except WireError as exc:
-        assert exc.reason in REASONS
+    except wire.WireError as exc:
+        assert exc.reason in wire.REASONS
         assert "\n" not in str(exc) and str(exc).startswith(exc.reason)
         return None
 
@@ -111,7 +97,7 @@ def _decode_or_reason(decoder, payload):
 @FUZZ
 @given(st.binary(max_size=300))
 def test_random_bytes_as_packets(payload):
-    for decoder in (decode_command, decode_state, decode_apply):
+    for decoder in (wire.decode_command, wire.decode_state, wire.decode_apply):
         _decode_or_reason(decoder, payload)
 
 
@@ -124,11 +110,11 @@ def _accepted_is_valid(packet) -> None:
 @FUZZ
 @given(mutated(VALID_COMMAND) | mutated(VALID_STATE) | mutated(VALID_APPLY) | mutated(VALID_SIGNED))
 def test_mutated_packets(payload):
-    for decoder in (decode_command, decode_state, decode_apply):
+    for decoder in (wire.decode_command, wire.decode_state, wire.decode_apply):
         packet = _decode_or_reason(decoder, payload)
         if packet is not None:
             _accepted_is_valid(packet)
-            assert decoder(encode(packet)) == packet
+            assert decoder(wire.encode(packet)) == packet
 
 
 # every field of VALID_COMMAND by its offset and size: the header, the loop id, then the fixed fields
@@ -142,7 +128,7 @@ def test_packets_with_one_field_replaced(field, data):
     offset, size = field
     value = data.draw(st.binary(min_size=size, max_size=size))
     payload = VALID_COMMAND[:offset] + value + VALID_COMMAND[offset + size:]
-    packet = _decode_or_reason(decode_command, payload)
+    packet = _decode_or_reason(wire.decode_command, payload)
     if packet is not None:
         _accepted_is_valid(packet)
 
@@ -150,11 +136,11 @@ def test_packets_with_one_field_replaced(field, data):
 @FUZZ
 @given(st.binary(max_size=300) | mutated(VALID_COMMAND) | mutated(VALID_SIGNED))
 def test_the_shapers_peek_reads_k_and_t_send_or_gives_a_reason(payload):
-    peeked = _decode_or_reason(peek_command, payload)
+    peeked = _decode_or_reason(wire.peek_command, payload)
     if peeked is not None:
         k, t_send = peeked
         assert type(k) is int and 0 <= k <= 2**53 and math.isfinite(t_send)
-    packet = _decode_or_reason(decode_command, payload)
+    packet = _decode_or_reason(wire.decode_command, payload)
     if packet is not None:  # a valid copy is peeked as it decodes
         assert peeked == (packet.k, packet.t_send)
 
@@ -162,7 +148,7 @@ def test_the_shapers_peek_reads_k_and_t_send_or_gives_a_reason(payload):
 @FUZZ
 @given(mutated(VALID_SIGNED))
 def test_a_mutated_signed_copy_never_verifies(payload):
-    packet = _decode_or_reason(decode_command, payload)
+    packet = _decode_or_reason(wire.decode_command, payload)
     if packet is not None and payload != VALID_SIGNED and _verifies(payload):
         # only the flow field is outside the copies' shared signature (the key binds it)
         assert len(payload) == len(VALID_SIGNED)
@@ -177,20 +163,20 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
        st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
 def test_a_signed_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow, loop):
     """Every double travels as its 8 bytes, so the receiver checks the signature on the same bytes."""
-    signer = Identity("controller", 1, _KEY).signer(run_context(loop, 1.0))
-    copy = CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u)
-    wire = encode(copy, signer)
-    back = decode_command(wire)
-    *_, sig, signed = unpack_command(wire)
-    verifier = Keyring({1: ("controller", _KEY.verify_key)}).verifier("controller", run_context(loop, 1.0))
-    assert back == copy and signature_failure(signed, sig, verifier) is None
+    signer = wire.Identity("controller", 1, _KEY).signer(wire.run_context(loop, 1.0))
+    copy = wire.CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u)
+    packed = wire.encode(copy, signer)
+    back = wire.decode_command(packed)
+    *_, sig, signed = wire.unpack_command(packed)
+    verifier = KEYRING.verifier("controller", wire.run_context(loop, 1.0))
+    assert back == copy and wire.signature_failure(signed, sig, verifier) is None
     assert [struct.pack(">d", v) for v in back.u] == [struct.pack(">d", v) for v in u]
 
 
 @FUZZ
 @given(json_values)
 def test_any_json_document_as_a_packet(value):
-    _decode_or_reason(decode_command, json.dumps(value).encode())
+    _decode_or_reason(wire.decode_command, json.dumps(value).encode())
 
 
 A_STATE = parse_record(TOPIC_STATE, {"seq": 3, "k": 3, "t": 3.0, "x": [1.0]})

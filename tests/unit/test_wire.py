@@ -8,42 +8,20 @@ import struct
 import nacl.signing
 import pytest
 
+from sdnloop import wire
 from sdnloop.errors import InputError, SdnloopError
-from sdnloop.wire import (
-    MAX_PAYLOAD_BYTES,
-    REASONS,
-    ApplyPacket,
-    CommandCopy,
-    StateSample,
-    WireError,
-    decode_apply,
-    decode_command,
-    decode_state,
-    encode,
-    flow_of_key,
-    flow_rx_all_key,
-    flow_rx_key,
-    flow_tx_key,
-    log_all_key,
-    log_key,
-    pack_command,
-    pack_start,
-    pack_state,
-    state_key,
-    unpack_start,
-)
 from sdnloop.wire.auth import Identity
 
 SIGNER = Identity("controller", 9, nacl.signing.SigningKey(bytes(range(32)))).signer(b"context")
 
 
-def command(**kw) -> CommandCopy:
+def command(**kw) -> wire.CommandCopy:
     fields = dict(loop="loop1", k=7, flow=2, seq=15, t_send=7.0, u=[-0.723, 1.5e-3])
     fields.update(kw)
-    return CommandCopy(**fields)
+    return wire.CommandCopy(**fields)
 
 
-def body(c: CommandCopy, key_id: int = 0) -> bytes:
+def body(c: wire.CommandCopy, key_id: int = 0) -> bytes:
     """The documented layout, written out independently of the codec."""
     loop = c.loop.encode()
     fixed = struct.pack(">QHQdH", c.k, c.flow, c.seq, c.t_send, len(c.u))
@@ -59,47 +37,48 @@ def state_bytes(loop=b"loop1", k=3, seq=3, t=3.0, x=(2.0, -1.0), key_id=0, n=Non
 
 def test_command_round_trip_is_exact():
     c = command(u=[0.1, -0.0, 1e-300, 123456789.123456789], t_send=1 / 3)
-    back = decode_command(encode(c))
+    back = wire.decode_command(wire.encode(c))
     assert back == c
     assert back.u[1] == 0.0 and str(back.u[1]) == "-0.0"  # the sign of zero survives
     assert back.t_send == 1 / 3
 
 
 def test_state_round_trip():
-    s = StateSample(loop="a-b_c", k=0, t=0.0, x=[2.0, -1.25], seq=0)
-    assert decode_state(encode(s)) == s
+    s = wire.StateSample(loop="a-b_c", k=0, t=0.0, x=[2.0, -1.25], seq=0)
+    assert wire.decode_state(wire.encode(s)) == s
 
 
 def test_apply_round_trip_and_a_dropout_names_no_flow():
-    a = ApplyPacket(loop="loop1", k=9, seq=9, t_deadline=11.0, t_applied=11.000002, applied=True, flow=2,
+    a = wire.ApplyPacket(loop="loop1", k=9, seq=9, t_deadline=11.0, t_applied=11.000002, applied=True, flow=2,
                     u=[-0.5])
-    assert decode_apply(encode(a)) == a
+    assert wire.decode_apply(wire.encode(a)) == a
     drop = a.model_copy(update={"applied": False, "flow": None, "u": [0.0]})
-    assert decode_apply(encode(drop)) == drop
-    raw = bytearray(encode(drop))
+    assert wire.decode_apply(wire.encode(drop)) == drop
+    raw = bytearray(wire.encode(drop))
     raw[-8 - 2 - 2 - 1] = 1  # applied = 1 but flow 0
-    with pytest.raises(WireError) as info:
-        decode_apply(bytes(raw))
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_apply(bytes(raw))
     assert info.value.reason == "out_of_range" and "applied" in str(info.value)
 
 
 def test_the_layout_is_the_documented_one_and_compact():
     c = command()
-    assert encode(c) == body(c)
-    assert len(encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
-    wire = encode(c, SIGNER)
+    assert wire.encode(c) == body(c)
+    assert len(wire.encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
+    signed_copy = wire.encode(c, SIGNER)
     key = nacl.signing.SigningKey(bytes(range(32)))
     signed = bytearray(body(c, key_id=9))
     signed[6 + 5 + 8:6 + 5 + 10] = b"\0\0"  # the copies of a command share a signature: flow zeroed
-    assert wire == body(c, key_id=9) + key.sign(b"context" + bytes(signed)).signature
-    assert pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER) == wire  # the services' path
-    assert pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
+    assert signed_copy == body(c, key_id=9) + key.sign(b"context" + bytes(signed)).signature
+    # the services' path
+    assert wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER) == signed_copy
+    assert wire.pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
 
 
 def test_decoders_accept_zenoh_like_buffers():
-    b = encode(command())
-    assert decode_command(bytearray(b)) == command()
-    assert decode_command(memoryview(b)) == command()
+    b = wire.encode(command())
+    assert wire.decode_command(bytearray(b)) == command()
+    assert wire.decode_command(memoryview(b)) == command()
 
 
 def test_packets_are_frozen():
@@ -118,7 +97,7 @@ def _patched(offset: int, value: bytes) -> bytes:
 
 _FIXED = 6 + 5  # header + "loop1": k starts here
 @pytest.mark.parametrize(("payload", "reason", "names"), [
-    (b"x" * (MAX_PAYLOAD_BYTES + 1), "oversized", ""),
+    (b"x" * (wire.MAX_PAYLOAD_BYTES + 1), "oversized", ""),
     (b"", "truncated", ""),
     (b"SL\x01", "truncated", ""),
     (b'{"loop":"loop1","k":7}', "bad_magic", "expected"),
@@ -140,111 +119,107 @@ _FIXED = 6 + 5  # header + "loop1": k starts here
     (_patched(_FIXED + 28, struct.pack(">d", float("-inf"))), "non_finite", "u holds"),
 ])
 def test_command_rejections(payload, reason, names):
-    with pytest.raises(WireError) as info:
-        decode_command(payload)
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_command(payload)
     assert info.value.reason == reason
-    assert reason in REASONS
+    assert reason in wire.REASONS
     assert names in str(info.value)
     assert "\n" not in str(info.value)
     assert isinstance(info.value, SdnloopError)
 
 
 def test_a_non_bytes_payload_is_the_wrong_type():
-    with pytest.raises(WireError) as info:
-        decode_command("text")  # type: ignore[arg-type]
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_command("text")  # type: ignore[arg-type]
     assert info.value.reason == "wrong_type"
 
 
 def test_wrong_vector_length_given_the_expected_size():
-    with pytest.raises(WireError) as info:
-        decode_command(encode(command(u=[1.0, 2.0])), q=1)
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_command(wire.encode(command(u=[1.0, 2.0])), q=1)
     assert info.value.reason == "wrong_length" and "u: expected 1" in str(info.value)
-    with pytest.raises(WireError) as info:
-        decode_state(encode(StateSample(loop="l", k=0, t=0.0, x=[1.0], seq=0)), n=2)
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_state(wire.encode(wire.StateSample(loop="l", k=0, t=0.0, x=[1.0], seq=0)), n=2)
     assert info.value.reason == "wrong_length" and "x: expected 2" in str(info.value)
-    assert decode_command(encode(command(u=[1.0, 2.0])), q=2).u == [1.0, 2.0]
+    assert wire.decode_command(wire.encode(command(u=[1.0, 2.0])), q=2).u == [1.0, 2.0]
 
 
 def test_a_state_is_not_a_command_and_vice_versa():
-    state = encode(StateSample(loop="l", k=0, t=0.0, x=[1.0], seq=0))
-    with pytest.raises(WireError) as info:
-        decode_command(state)
+    state = wire.encode(wire.StateSample(loop="l", k=0, t=0.0, x=[1.0], seq=0))
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_command(state)
     assert info.value.reason == "wrong_kind"
-    with pytest.raises(WireError) as info:
-        decode_state(encode(command()))
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_state(wire.encode(command()))
     assert info.value.reason == "wrong_kind"
-    with pytest.raises(WireError):
-        decode_apply(state)
+    with pytest.raises(wire.WireError):
+        wire.decode_apply(state)
 
 
 def test_the_copies_of_a_command_share_one_signature_and_differ_only_in_flow():
-    from sdnloop.wire import pack_copies, unpack_command
-
-    copies = pack_copies("loop1", 7, [1, 2, 3], 15, 7.0, [-0.5], SIGNER)
+    copies = wire.pack_copies("loop1", 7, [1, 2, 3], 15, 7.0, [-0.5], SIGNER)
     assert len({c[-64:] for c in copies}) == 1  # one signing
-    assert len({unpack_command(c)[-1] for c in copies}) == 1  # the same signed bytes
-    assert [unpack_command(c)[2] for c in copies] == [1, 2, 3]
-    assert copies[1] == pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER)
+    assert len({wire.unpack_command(c)[-1] for c in copies}) == 1  # the same signed bytes
+    assert [wire.unpack_command(c)[2] for c in copies] == [1, 2, 3]
+    assert copies[1] == wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER)
 
 
 def test_a_signed_packet_without_its_signature_is_truncated():
-    with pytest.raises(WireError) as info:
-        decode_command(encode(command(), SIGNER)[:-64])
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_command(wire.encode(command(), SIGNER)[:-64])
     assert info.value.reason == "truncated"
 
 
 # -- key expressions ------------------------------------------------------------------------------
 
 def test_key_expressions():
-    assert state_key("loop1") == "sdnloop/loop1/state"
-    assert flow_tx_key("loop1", 3) == "sdnloop/loop1/flow/3/tx"
-    assert flow_rx_key("loop1", 3) == "sdnloop/loop1/flow/3/rx"
-    assert flow_rx_all_key("loop1") == "sdnloop/loop1/flow/*/rx"
-    assert log_key("loop1", "actuator") == "sdnloop/loop1/log/actuator"
-    assert log_all_key("loop1") == "sdnloop/loop1/log/*"
-    assert flow_of_key("sdnloop/loop1/flow/12/rx") == 12
+    assert wire.state_key("loop1") == "sdnloop/loop1/state"
+    assert wire.flow_tx_key("loop1", 3) == "sdnloop/loop1/flow/3/tx"
+    assert wire.flow_rx_key("loop1", 3) == "sdnloop/loop1/flow/3/rx"
+    assert wire.flow_rx_all_key("loop1") == "sdnloop/loop1/flow/*/rx"
+    assert wire.log_key("loop1", "actuator") == "sdnloop/loop1/log/actuator"
+    assert wire.log_all_key("loop1") == "sdnloop/loop1/log/*"
+    assert wire.flow_of_key("sdnloop/loop1/flow/12/rx") == 12
     for bad in ("sdnloop/loop1/flow/0/rx", "sdnloop/loop1/flow/x/rx", "sdnloop/loop1/state",
                 "sdnloop/loop1/flow/1/zz", "sdnloop/loop1/flow/²/rx"):
-        assert flow_of_key(bad) is None
+        assert wire.flow_of_key(bad) is None
 
 
 @pytest.mark.parametrize("loop", ["", "a/b", "a*", "x" * 65, "é"])
 def test_key_builders_reject_loop_ids_unsafe_in_a_key(loop):
     with pytest.raises(InputError):
-        state_key(loop)
+        wire.state_key(loop)
 
 
 def test_key_builders_reject_bad_flows():
     for flow in (0, -1, True, 1.0):
         with pytest.raises(InputError):
-            flow_tx_key("loop1", flow)  # type: ignore[arg-type]
+            wire.flow_tx_key("loop1", flow)  # type: ignore[arg-type]
 
 
 def test_the_shapers_peek_reads_k_and_t_send_and_names_what_is_wrong():
-    from sdnloop.wire import peek_command
-
-    good = encode(CommandCopy(loop="loop1", k=7, flow=1, seq=0, t_send=7.25, u=[0.5]))
-    assert peek_command(good) == (7, 7.25)
-    assert peek_command(good[:-8]) == (7, 7.25)  # the rest (u cut short here) is the actuator's to judge
+    good = wire.encode(wire.CommandCopy(loop="loop1", k=7, flow=1, seq=0, t_send=7.25, u=[0.5]))
+    assert wire.peek_command(good) == (7, 7.25)
+    assert wire.peek_command(good[:-8]) == (7, 7.25)  # the rest (u cut short here) is the actuator's to judge
     for payload, reason in [(b"garbage", "bad_magic"), (b"", "truncated"), (good[:14], "truncated"),
                             (state_bytes(), "wrong_kind"),
                             (_patched(_FIXED, struct.pack(">Q", 2**63)), "out_of_range"),
                             (_patched(_FIXED + 18, struct.pack(">d", float("inf"))), "non_finite")]:
-        with pytest.raises(WireError) as info:
-            peek_command(payload)
+        with pytest.raises(wire.WireError) as info:
+            wire.peek_command(payload)
         assert info.value.reason == reason, payload
 
 
 def test_start_answer_round_trip_signed_and_unsigned():
-    raw = pack_start("loop1", 1_700_000_000.25, SIGNER)
-    loop, t0, sig, signed = unpack_start(raw)
+    raw = wire.pack_start("loop1", 1_700_000_000.25, SIGNER)
+    loop, t0, sig, signed = wire.unpack_start(raw)
     assert (loop, t0) == ("loop1", 1_700_000_000.25) and signed + sig == raw and len(sig) == 64
-    assert unpack_start(pack_start("loop1", 5.0))[2] is None
+    assert wire.unpack_start(wire.pack_start("loop1", 5.0))[2] is None
     for bad, reason in ((raw[:-1], "truncated"), (raw + b"x", "trailing_bytes"),
-                        (pack_state("loop1", 0, 0, 0.0, [1.0]), "wrong_kind")):
-        with pytest.raises(WireError) as exc:
-            unpack_start(bad)
+                        (wire.pack_state("loop1", 0, 0, 0.0, [1.0]), "wrong_kind")):
+        with pytest.raises(wire.WireError) as exc:
+            wire.unpack_start(bad)
         assert exc.value.reason == reason
     for t0 in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(WireError):
-            pack_start("loop1", t0)
+        with pytest.raises(wire.WireError):
+            wire.pack_start("loop1", t0)
