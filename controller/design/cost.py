@@ -208,8 +208,12 @@ def _pairings(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """``sum over the 3 pairings {ij|kl}, {ik|jl}, {il|jk}`` of ``X Y`` and ``Y X``: the fourth-moment
     terms of ``y + e`` with two factors from each (``X = E yy'``, ``Y = E ee'``), and with
     ``X = Y = S`` twice Isserlis' ``E e_i e_j e_k e_l``."""
-    return sum(np.einsum(pairing, U, V) for U, V in ((X, Y), (Y, X))
-               for pairing in ("ij,kl->ijkl", "ik,jl->ijkl", "il,jk->ijkl"))
+    n = X.shape[0]
+    total = np.zeros((n, n, n, n))
+    for U, V in ((X, Y), (Y, X)):
+        for pairing in ("ij,kl->ijkl", "ik,jl->ijkl", "il,jk->ijkl"):
+            total += np.einsum(pairing, U, V)
+    return total
 
 
 def _variance(loop: AugmentedLoop, p: float, z0: np.ndarray, horizon: int, A: np.ndarray, B: np.ndarray,

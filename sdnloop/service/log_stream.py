@@ -158,8 +158,7 @@ class ServiceLog:
     @property
     def recorder_listening(self) -> bool:
         """Whether a recorder subscribes to this stream now."""
-        # zenoh's stub says matching_status is a bool; it is a MatchingStatus
-        return self._pub.matching_status.matching  # type: ignore[attr-defined]
+        return _has_subscriber(self._pub)
 
     @property
     def unsent_batches(self) -> int:
@@ -212,10 +211,10 @@ class ServiceLog:
         pubs = [self._pub, *(others or [])]
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not stop.is_set():
-            if all(p.matching_status.matching for p in pubs):
+            if all(_has_subscriber(p) for p in pubs):
                 return True
             stop.wait(0.01)
-        missing = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
+        missing = [str(p.key_expr) for p in pubs if not _has_subscriber(p)]
         if missing and not stop.is_set():
             self.event("not_connected", {"no_subscriber_yet": missing})
         return not missing
@@ -226,3 +225,8 @@ def role_of_source(source: str) -> str:
     service's ``-<pid>``, :func:`log_source`; pathsim's ``-1-3`` for the flows it serves); the
     recorder accepts a source's batches only under that role's key."""
     return source.split("-", 1)[0]
+
+
+def _has_subscriber(publisher: zenoh.Publisher) -> bool:
+    # zenoh's stub says matching_status is a bool; it is a MatchingStatus
+    return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]
