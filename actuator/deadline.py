@@ -25,7 +25,7 @@ status        condition                                                 rejectio
 ``decided``   ``k`` decided more than ``late_window`` periods ago       yes (replay)
 ``future``    ``k`` not sent yet (``kh`` more than one period ahead)     yes (forgery)
 ``wrong_loop`` another loop's id                                        yes
-``bad_flow``  flow outside ``1..m``, or not the flow of the key it came on yes
+``bad_flow``  flow outside ``1..m``, not its key's, or a nonce not its own  yes
 ``malformed`` not a command packet, or ``u`` of the wrong length         yes
 ``unsigned``  no signature while authentication is on                   yes
 ``unknown_key`` a key id not in the keyring                             yes
@@ -168,14 +168,15 @@ class Actuator:
     # -- events in ---------------------------------------------------------------------------
     def on_copy(self, packet, now: float, via: int | None = None) -> Arrival:
         """Classify one received copy (its wire bytes, or a ``CommandCopy``) arriving at ``now``;
-        ``via``: the flow whose key it came on, which must be the flow it names (the copies of a
-        command share one signature, so the key, not the signature, binds a copy to its flow)."""
+        ``via``: the flow whose key it came on, which must be the flow it names (and, signed, the
+        flow whose commitment its nonce opens: :mod:`sdnloop.wire.packets`)."""
         try:
             if isinstance(packet, CommandCopy):
                 packet = encode(packet)  # an unsigned copy, as a tool or test builds it
             loop, k, flow, seq, _, u, sig, signed = unpack_command(packet)
-        except WireError as exc:
-            return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
+        except WireError as exc:  # bad_flow: a genuine copy presented as another flow's
+            status = "bad_flow" if exc.reason == "bad_flow" else "malformed"
+            return self._count(Arrival(None, None, now, False, status, str(exc)))
         if loop != self.loop:
             return self._reject(k, flow, now, "wrong_loop", f"loop {loop!r}, expected {self.loop!r}", seq)
         if not 1 <= flow <= self.m:

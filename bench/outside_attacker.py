@@ -3,15 +3,17 @@ never sdnloop, and builds every payload from the documented layout (docs/log-for
 
     python bench/outside_attacker.py ENDPOINTS LOOP TIME_SCALE DURATION STOLEN_KEY KEYRING
 
-It connects to every endpoint in ENDPOINTS (comma-separated), learns t0 as any service does (asks the
-plant, checks its signature), then for DURATION wall seconds puts on every key of the loop: unsigned
-packets, packets signed by a stranger under the right key id, packets signed with STOLEN_KEY (a real
-key of another role: pathsim's), packets of another loop, replays and one-bit mutations of genuine
-packets it captured, junk and oversized payloads, forged log batches carrying forged ``stopped``
-events, and forged start answers. It prints one JSON object: the puts it made, per kind. Used by
-tests/live/test_attacks.py (the rules hold) and bench/bench_flood.py (what a flood costs the loop).
+It connects to every endpoint in ENDPOINTS (comma-separated), learns t0 as any service does (asks
+the plant, checks its signature), then for DURATION wall seconds puts on every key of the loop:
+unsigned packets, packets signed by a stranger under the right key id, packets signed with
+STOLEN_KEY (a real key of another role: pathsim's), packets of another loop, replays and one-bit
+mutations of genuine packets it captured, genuine command copies moved to another flow, junk and
+oversized payloads, forged log batches carrying forged ``stopped`` events, and forged start answers.
+It prints one JSON object: the puts it made, per kind. Used by tests/live/test_attacks.py (the rules
+hold) and bench/bench_flood.py (what a flood costs the loop).
 """
 
+import hashlib
 import json
 import os
 import random
@@ -38,7 +40,7 @@ rng = random.Random(7)
 
 def head(kind, key_id, lp=loop):
     raw = lp.encode()
-    return b"SL" + bytes([2, kind, key_id, len(raw)]) + raw
+    return b"SL" + bytes([3, kind, key_id, len(raw)]) + raw
 
 
 def context(lp=loop):
@@ -57,7 +59,18 @@ def state(k, x, key_id, lp=loop):
 
 
 def command(k, flow, u, key_id, lp=loop):
-    return head(2, key_id, lp) + struct.pack(">QHQdH", k, flow, k, float(k), 1) + struct.pack(">d", u)
+    body = head(2, key_id, lp) + struct.pack(">QHQdH", k, flow, k, float(k), 1) + struct.pack(">d", u)
+    if not key_id:
+        return body
+    nonce = os.urandom(16)  # a signed copy: a one-flow table whose commitment this nonce opens
+    commitment = hashlib.blake2b(nonce, digest_size=16, person=b"sdnloop flow").digest()
+    return body + struct.pack(">HH", 1, flow) + commitment + nonce
+
+
+def moved(raw, flow):
+    """A genuine copy presented as flow ``flow``'s: its 2-byte flow field rewritten."""
+    at = 6 + raw[5] + 8  # header, loop id, k
+    return raw[:at] + struct.pack(">H", flow) + raw[at + 2:]
 
 
 def apply(k, u, key_id, lp=loop):
@@ -159,12 +172,15 @@ pubs = {}
 
 def put(key, payload, kind):
     if key not in pubs:
-        pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        # remote only: what it captures (to replay, mutate, move) is the loop's own traffic, not its forgeries
+        pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                              allowed_destination=zenoh.Locality.REMOTE)
     pubs[key].put(payload)
     sent[kind] += 1
 
 
-sent = {k: 0 for k in ("state", "command_rx", "command_tx", "apply", "log", "junk", "replay", "mutated")}
+sent = {k: 0 for k in ("state", "command_rx", "command_tx", "apply", "log", "junk", "replay", "mutated",
+                       "moved")}
 time.sleep(max(0.0, t0 - time.time()) + 0.3)
 end = time.monotonic() + duration
 n = 0
@@ -199,6 +215,13 @@ while time.monotonic() < end:
         b = bytearray(raw)
         b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
         put(key, bytes(b), "mutated")
+    with lock:
+        copies = list(captured["command"])
+    if copies:  # a genuine copy of flow 1 moved to flow 2, ahead of flow 2's own, on both its keys
+        key, raw = copies[rng.randrange(len(copies))]
+        if key.endswith("/flow/1/tx"):
+            put(f"sdnloop/{loop}/flow/2/tx", moved(raw, 2), "moved")
+            put(f"sdnloop/{loop}/flow/2/rx", moved(raw, 2), "moved")
     n += 2
     time.sleep(0.004)
 print(json.dumps(sent), flush=True)

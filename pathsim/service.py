@@ -182,8 +182,8 @@ def _refusal(data: bytes, flow: int, verifier) -> dict | None:
     """Why a payload on flow ``flow``'s tx key is not a genuine copy of that flow (None if it is)."""
     try:
         _, k, got_flow, _, _, _, sig, signed = unpack_command(data)
-    except WireError as exc:
-        return {"reason": "malformed", "detail": str(exc)[:120]}
+    except WireError as exc:  # bad_flow: a genuine copy presented as another flow's
+        return {"reason": "bad_flow" if exc.reason == "bad_flow" else "malformed", "detail": str(exc)[:120]}
     failure = signature_failure(signed, sig, verifier)
     if failure:
         return {"k": k, "reason": failure}

@@ -13,9 +13,10 @@ applies the first copy that arrived by ``kh + dh`` (or zero) and tells the plant
 
 Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-endian::
 
-    header   "SL" | u8 version = 2 | u8 kind | u8 key_id | u8 len(loop) | loop (ASCII)
+    header   "SL" | u8 version = 3 | u8 kind | u8 key_id | u8 len(loop) | loop (ASCII)
     state    kind 1:  u64 k | u64 seq | f64 t | u16 n | f64 x[n]
     command  kind 2:  u64 k | u16 flow | u64 seq | f64 t_send | u16 q | f64 u[q]
+                      signed only: | u16 m | m x (u16 flow_j | 16 bytes c_j) | 16 bytes nonce
     apply    kind 3:  u64 k | u64 seq | f64 t_deadline | f64 t_applied | u8 applied | u16 flow (0: none)
                       | u16 q | f64 u[q]
     start    kind 4:  f64 t0
@@ -25,13 +26,14 @@ Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-end
 
 so a packet is authenticated in one call over its own bytes, the signature covers every field a
 consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
-loop. One exception, for the sake of the control path's CPU: the ``m`` copies of a command share
-one signature, made over the copy with its ``flow`` field zeroed (:func:`pack_copies`), so the
-controller signs once per ``k`` and a consumer verifies once per ``k`` (a signature it has verified
-over the same bytes is not verified again: :class:`sdnloop.wire.auth.Verifier`). A copy's flow is
-bound by the key it travels on (``flow/<i>/...``; consumers require the two to agree), and only
-pathsim may put on ``rx`` where the ACL is on; a copy moved to another flow still carries the
-controller's own ``u_k`` for its own ``k``.
+loop. The ``m`` copies of a command share one signature, so the controller signs once per ``k`` and
+a consumer verifies once per ``k`` (a signature it has verified over the same bytes is not verified
+again: :class:`sdnloop.wire.auth.Verifier`); each copy's flow is bound by a hash commitment under
+that signature (:func:`pack_copies`): the signed table holds, per flow ``j``, ``c_j = BLAKE2b-128(
+nonce_j)`` for a fresh random ``nonce_j``, and copy ``j`` alone reveals ``nonce_j``. The signature
+covers the copy with its ``flow`` and ``nonce`` zeroed; a decoder requires the copy's nonce to open
+its flow's commitment (``bad_flow`` otherwise). A copy moved to another flow therefore fails unless
+it is that flow's own genuine copy: as binding as a signature per copy, at one hash per copy.
 
 Decoding never trusts the sender: a packet that is not exactly one of these raises
 :class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
@@ -45,7 +47,9 @@ packet of another run does not verify; the start answer, which a service needs b
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import struct
 from functools import cache
 from typing import Any
@@ -57,7 +61,7 @@ from sdnloop.wire.auth import SIGNATURE_BYTES, Signer
 from sdnloop.wire.keys import LOOP_ID_PATTERN, check_loop
 
 MAGIC = b"SL"
-VERSION = 2
+VERSION = 3
 KIND_STATE, KIND_COMMAND, KIND_APPLY, KIND_START, KIND_LOG = 1, 2, 3, 4, 5
 KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply", KIND_START: "start",
          KIND_LOG: "log"}
@@ -75,7 +79,10 @@ MAX_COUNTER = 2**53
 
 REASONS = frozenset({"wrong_type", "oversized", "truncated", "bad_magic", "bad_version", "wrong_kind",
                      "bad_loop", "out_of_range", "non_finite", "wrong_length",
-                     "trailing_bytes"})
+                     "trailing_bytes", "bad_flow"})
+#: Most copies a command may be sent as (entries in a signed copy's flow table).
+MAX_FLOWS = 64
+NONCE_BYTES = 16
 
 _HEAD = struct.Struct(">2sBBBB")
 _STATE = struct.Struct(">QQdH")
@@ -85,6 +92,9 @@ _COMMAND_REST = struct.Struct(">QdH")
 _APPLY = struct.Struct(">QQddBHH")
 _START = struct.Struct(">d")
 _LOG = struct.Struct(">QI")
+_FLOW_COUNT = struct.Struct(">H")
+_FLOW_ENTRY = struct.Struct(f">H{NONCE_BYTES}s")
+_ZERO_NONCE = bytes(NONCE_BYTES)
 
 
 class WireError(SdnloopError, ValueError):
@@ -182,15 +192,29 @@ def pack_command(loop: str, k: int, flow: int, seq: int, t_send: float, u,
 
 def pack_copies(loop: str, k: int, flows, seq: int, t_send: float, u,
                 signer: Signer | None = None) -> list[bytes]:
-    """One copy of command ``u_k`` per flow in ``flows``, sharing one signature (made over the copy
-    with its flow field zeroed) when ``signer`` is given: one signing per command, not per copy."""
+    """One copy of command ``u_k`` per flow in ``flows``. Signed (``signer`` given), the copies share
+    one signature over the command and a table of one commitment per flow, and copy ``j`` carries
+    the nonce that opens flow ``j``'s: one signing per command, each copy bound to its flow."""
     _check_vector("u", u)
     if not (math.isfinite(t_send) and all(map(math.isfinite, u))):
         raise WireError("non_finite", "t_send and u must be finite")
     head = _loop_head(loop, KIND_COMMAND, _key_id(signer))
     rest = _COMMAND_REST.pack(seq, t_send, len(u)) + _vector(len(u)).pack(*u)
-    sig = signer(head + _K_FLOW.pack(k, 0) + rest) if signer is not None else b""
-    return [head + _K_FLOW.pack(k, flow) + rest + sig for flow in flows]
+    flows = list(flows)
+    if signer is None:
+        return [head + _K_FLOW.pack(k, flow) + rest for flow in flows]
+    if not 1 <= len(flows) <= MAX_FLOWS or len(set(flows)) != len(flows):
+        raise WireError("out_of_range", f"flows: expected 1..{MAX_FLOWS} distinct flows, got {flows}")
+    nonces = [os.urandom(NONCE_BYTES) for _ in flows]
+    table = _FLOW_COUNT.pack(len(flows)) + b"".join(
+        _FLOW_ENTRY.pack(flow, _commitment(nonce)) for flow, nonce in zip(flows, nonces, strict=True))
+    sig = signer(head + _K_FLOW.pack(k, 0) + rest + table + _ZERO_NONCE)
+    return [head + _K_FLOW.pack(k, flow) + rest + table + nonce + sig
+            for flow, nonce in zip(flows, nonces, strict=True)]
+
+
+def _commitment(nonce: bytes) -> bytes:
+    return hashlib.blake2b(nonce, digest_size=NONCE_BYTES, person=b"sdnloop flow").digest()
 
 
 def pack_apply(loop: str, k: int, seq: int, t_deadline: float, t_applied: float, applied: bool,
@@ -253,12 +277,13 @@ def _head(raw: bytes, kind: int) -> tuple[str, int, int]:
 
 
 def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
-               expected: int | None) -> tuple[tuple[float, ...], bytes | None]:
-    """The ``n`` floats at ``off`` and the MAC after them; the packet must end exactly there, and
-    ``n`` must be ``expected`` when that is given (the consumer's own n or q)."""
+               expected: int | None, trailer: int = 0) -> tuple[tuple[float, ...], bytes | None]:
+    """The ``n`` floats at ``off`` and the signature after them and ``trailer`` more bytes; the
+    packet must end exactly there, and ``n`` must be ``expected`` when that is given (the
+    consumer's own n or q)."""
     if not 1 <= n <= MAX_VECTOR_LENGTH:
         raise WireError("wrong_length", f"{name}: {n} numbers, expected 1..{MAX_VECTOR_LENGTH}")
-    end = off + 8 * n
+    end = off + 8 * n + trailer
     total = end + (SIG_BYTES if key_id else 0)
     if len(raw) < total:
         raise WireError("truncated", f"{len(raw)} bytes, the packet says {total}")
@@ -299,18 +324,34 @@ def unpack_state(payload: Any, n: int | None = None):
 
 def unpack_command(payload: Any, q: int | None = None):
     """``(loop, k, flow, seq, t_send, u, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None
-    if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow zeroed);
+    if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow and nonce zeroed);
     ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off, (k, flow, seq, t_send, size) = _command_header(raw)
     _counter("seq", seq)
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
-    u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
-    if sig is None:
+    if not key_id:
+        u, _ = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
         return loop, k, flow, seq, t_send, u, None, raw
-    flow_at = off + 8  # what the copies' shared signature covers: the copy with its flow zeroed
-    return loop, k, flow, seq, t_send, u, sig, raw[:flow_at] + b"\0\0" + raw[flow_at + 2:-SIG_BYTES]
+    if not 1 <= size <= MAX_VECTOR_LENGTH:
+        raise WireError("wrong_length", f"u: {size} numbers, expected 1..{MAX_VECTOR_LENGTH}")
+    table_at = off + _COMMAND.size + 8 * size
+    if len(raw) < table_at + _FLOW_COUNT.size:
+        raise WireError("truncated", f"{len(raw)} bytes, shorter than a signed command's flow table")
+    (m,) = _FLOW_COUNT.unpack_from(raw, table_at)
+    if not 1 <= m <= MAX_FLOWS:
+        raise WireError("out_of_range", f"flow table of {m} entries, expected 1..{MAX_FLOWS}")
+    nonce_at = table_at + _FLOW_COUNT.size + m * _FLOW_ENTRY.size
+    u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q,
+                        trailer=nonce_at + NONCE_BYTES - table_at)
+    nonce = raw[nonce_at:nonce_at + NONCE_BYTES]
+    entries = dict(_FLOW_ENTRY.iter_unpack(raw[table_at + _FLOW_COUNT.size:nonce_at]))
+    if _commitment(nonce) != entries.get(flow):
+        raise WireError("bad_flow", f"the copy's nonce does not open flow {flow}'s commitment")
+    flow_at = off + 8  # what the copies' shared signature covers: the copy with flow and nonce zeroed
+    return (loop, k, flow, seq, t_send, u, sig,
+            raw[:flow_at] + b"\0\0" + raw[flow_at + 2:nonce_at] + _ZERO_NONCE)
 
 
 def unpack_apply(payload: Any, q: int | None = None):

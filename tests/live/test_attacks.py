@@ -114,7 +114,7 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path):
                 proc.kill()
                 proc.wait()
     assert sum(sent.values()) >= 5000, sent  # thousands of attempts
-    assert sent["replay"] > 100 and sent["mutated"] > 100
+    assert sent["replay"] > 100 and sent["mutated"] > 100 and sent["moved"] > 50
 
     meta, streams = _read_log(out)
     sources = {src for (_topic, src) in streams}
@@ -172,7 +172,10 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path):
     assert counts["first"] + counts["later"] + counts["late"] <= 2 * STEPS  # only genuine copies
     refused = ("unsigned", "unknown_key", "wrong_role", "bad_signature", "wrong_loop")
     assert sum(counts[r] for r in refused) >= sent["command_rx"]
-    assert summaries["pathsim"]["refused"] >= sent["command_tx"]  # the shaper carries genuine copies only
+    # a genuine copy moved to another flow: its nonce does not open that flow's commitment
+    assert counts["bad_flow"] >= sent["moved"] // 2
+    # the shaper carries genuine copies only
+    assert summaries["pathsim"]["refused"] >= sent["command_tx"] + sent["moved"] // 2
     assert summaries["plant"]["bad_apply"] >= sent["apply"]
     assert summaries["controller"]["bad_state"] >= sent["state"]
     assert np.isfinite(states[STEPS + d])

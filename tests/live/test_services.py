@@ -576,7 +576,10 @@ def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model(
     for u in ([0.5], [-1e-300, 3.25e17], [0.1, 0.2, 0.30000000000000004]):
         raw = pack_command("loop-7", 12, 3, 99, 12.000123456789, u, signer)
         ref = CommandCopy(loop="loop-7", k=12, flow=3, seq=99, t_send=12.000123456789, u=u)
-        assert decode_command(raw) == ref and raw == encode(ref, signer)
+        model = encode(ref, signer)
+        fields = len(raw) - 64 - 16 - 2 - 18  # before the one-flow table, the nonce and the signature
+        # each packing draws its own nonce (and so its own table and signature): the rest agrees
+        assert decode_command(raw) == ref and len(raw) == len(model) and raw[:fields] == model[:fields]
         assert pack_command("loop-7", 12, 3, 99, 1.0, u, None)[4] == 0  # unsigned: key id 0
     with pytest.raises(WireError):
         pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], signer)

@@ -5,6 +5,7 @@ start answer), the key directory (new, rotate, retire, permissions, one-line err
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import struct
@@ -16,11 +17,13 @@ from helpers import sdnloop
 from sdnloop.errors import InputError
 from sdnloop.wire import (
     SIGNING_ROLES,
+    WireError,
     decode_command,
     load_keys,
     new_keys,
     pack_apply,
     pack_command,
+    pack_copies,
     pack_log,
     pack_start,
     pack_state,
@@ -70,8 +73,9 @@ def test_each_packet_carries_its_roles_ed25519_signature_of_context_and_bytes(ke
     for role, raw, unpack in _packets(keydir):
         *_, sig, signed = unpack(raw)
         expected = bytearray(raw[:-64])
-        if unpack is unpack_command:  # a command's copies share one signature: over the flow zeroed
+        if unpack is unpack_command:  # a command's copies share one signature: flow and nonce zeroed
             expected[6 + 5 + 8:6 + 5 + 10] = b"\0\0"
+            expected[-16:] = bytes(16)
         assert len(sig) == 64 and sig == raw[-64:] and signed == bytes(expected)
         key_role, pk = public[raw[4]]  # the key id is the header's fifth byte
         assert key_role == role
@@ -242,3 +246,33 @@ def test_the_keys_command(tmp_path):
                         (("retire", d, "77"), "no key id 77")):
         bad = cli(*args)
         assert bad.returncode == 2 and names in bad.stderr and "Traceback" not in bad.stderr, args
+
+
+def test_a_commands_copies_share_a_signature_and_each_is_bound_to_its_flow(keydir):
+    """Per the documented layout, read by hand: after ``u`` a signed copy carries the flow table
+    ``u16 m | m x (u16 flow | BLAKE2b-128 commitment)`` and its own 16-byte nonce, which opens its
+    flow's commitment (hashlib's BLAKE2b, independently of the codec). A copy whose flow field is
+    moved to another flow, or that carries another copy's nonce, is refused as ``bad_flow``."""
+    _, controller = _run(keydir, "controller")
+    copies = pack_copies("loop1", 3, [1, 2, 3], 7, 3.001, [-0.5], controller)
+    assert len({c[-64:] for c in copies}) == 1  # one signing for the m copies
+    table_at = 6 + 5 + 28 + 8  # header, loop id, k flow seq t_send q, one double
+    for flow, raw in zip([1, 2, 3], copies, strict=True):
+        (m,) = struct.unpack_from(">H", raw, table_at)
+        table = dict(struct.unpack_from(">H16s", raw, table_at + 2 + 18 * j) for j in range(m))
+        nonce = raw[-64 - 16:-64]
+        assert m == 3 and sorted(table) == [1, 2, 3]
+        assert hashlib.blake2b(nonce, digest_size=16, person=b"sdnloop flow").digest() == table[flow]
+        assert len(raw) == table_at + 2 + 18 * 3 + 16 + 64
+    moved = bytearray(copies[0])
+    moved[6 + 5 + 8:6 + 5 + 10] = struct.pack(">H", 2)  # copy of flow 1 presented as flow 2's
+    swapped = copies[0][:-80] + copies[1][-80:-64] + copies[0][-64:]  # flow 1 with flow 2's nonce
+    for bad in (bytes(moved), swapped):
+        with pytest.raises(WireError) as info:
+            unpack_command(bad)
+        assert info.value.reason == "bad_flow"
+    ring = load_keys(keydir, None).keyring
+    check = ring.verifier("controller", run_context("loop1", T0))
+    for raw in copies:
+        *_, sig, signed = unpack_command(raw)
+        assert signature_failure(signed, sig, check) is None

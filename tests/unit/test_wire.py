@@ -3,6 +3,7 @@ expressions. Signatures and key files: test_auth.py."""
 
 from __future__ import annotations
 
+import hashlib
 import struct
 
 import nacl.signing
@@ -25,11 +26,11 @@ def body(c: wire.CommandCopy, key_id: int = 0) -> bytes:
     """The documented layout, written out independently of the codec."""
     loop = c.loop.encode()
     fixed = struct.pack(">QHQdH", c.k, c.flow, c.seq, c.t_send, len(c.u))
-    return b"SL" + bytes([2, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
+    return b"SL" + bytes([3, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
 
 
 def state_bytes(loop=b"loop1", k=3, seq=3, t=3.0, x=(2.0, -1.0), key_id=0, n=None) -> bytes:
-    return (b"SL" + bytes([2, 1, key_id, len(loop)]) + loop
+    return (b"SL" + bytes([3, 1, key_id, len(loop)]) + loop
             + struct.pack(">QQdH", k, seq, t, len(x) if n is None else n) + struct.pack(f">{len(x)}d", *x))
 
 
@@ -67,11 +68,16 @@ def test_the_layout_is_the_documented_one_and_compact():
     assert len(wire.encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
     signed_copy = wire.encode(c, SIGNER)
     key = nacl.signing.SigningKey(bytes(range(32)))
-    signed = bytearray(body(c, key_id=9))
+    plain = body(c, key_id=9)
+    nonce = signed_copy[-64 - 16:-64]
+    commitment = hashlib.blake2b(nonce, digest_size=16, person=b"sdnloop flow").digest()
+    table = struct.pack(">HH", 1, 2) + commitment  # one entry: flow 2
+    signed = bytearray(plain + table + bytes(16))
     signed[6 + 5 + 8:6 + 5 + 10] = b"\0\0"  # the copies of a command share a signature: flow zeroed
-    assert signed_copy == body(c, key_id=9) + key.sign(b"context" + bytes(signed)).signature
-    # the services' path
-    assert wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER) == signed_copy
+    assert signed_copy == plain + table + nonce + key.sign(b"context" + bytes(signed)).signature
+    # the services' path: the same fields (each copy draws its own nonce)
+    services = wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER)
+    assert wire.unpack_command(services)[:6] == wire.unpack_command(signed_copy)[:6]
     assert wire.pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
 
 
@@ -103,7 +109,7 @@ _FIXED = 6 + 5  # header + "loop1": k starts here
     (b'{"loop":"loop1","k":7}', "bad_magic", "expected"),
     (_patched(2, b"\x01"), "bad_version", "version 1"),
     (state_bytes(), "wrong_kind", "a state packet, expected a command"),
-    (_patched(4, b"\x07"), "truncated", "the packet says"),  # key id 7: a signature should follow
+    (_patched(4, b"\x07"), "truncated", "flow table"),  # key id 7: a flow table, a signature should follow
     (_patched(5, b"\x00"), "bad_loop", "loop id"),
     (_patched(6, b"a/b*!"), "bad_loop", "loop id"),
     (_patched(6, b"\xff"), "bad_loop", "loop id"),
@@ -161,7 +167,8 @@ def test_the_copies_of_a_command_share_one_signature_and_differ_only_in_flow():
     assert len({c[-64:] for c in copies}) == 1  # one signing
     assert len({wire.unpack_command(c)[-1] for c in copies}) == 1  # the same signed bytes
     assert [wire.unpack_command(c)[2] for c in copies] == [1, 2, 3]
-    assert copies[1] == wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER)
+    assert wire.unpack_command(copies[1])[:6] == wire.unpack_command(
+        wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER))[:6]
 
 
 def test_a_signed_packet_without_its_signature_is_truncated():
