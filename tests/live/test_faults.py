@@ -27,7 +27,7 @@ import nacl.signing
 import numpy as np
 import pytest
 import zenoh
-from helpers import ROOT, LiveLoop, sdnloop, shared_keys
+from helpers import ROOT, LiveLoop, sdnloop, shared_keys, wait_for
 
 from sdnloop.errors import LogError
 from sdnloop.log.reader import read_run
@@ -331,6 +331,8 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
     loop.start_all(names=("controller", "pathsim", "actuator", "plant"))
     loop.sleep_until_model(100)
     loop.start("record", "record", "--join", "--sources", "plant,actuator")
+    # kill it only once it has flushed records (a busy host can take seconds to start a recorder)
+    assert wait_for(lambda: loop.out.exists() and loop.out.stat().st_size > 4096, timeout=60)
     loop.sleep_until_model(350)
     t_kill = loop.kill("record")
     second = tmp_path / "second.mcap"
