@@ -7,7 +7,7 @@ instant it was set (the anchor ``(c_a, p_a)``: start, resume, seek, a rate chang
     p(c) = p_a + rate * (c - c_a)                  (paused: p(c) = p_a)
 
 and record ``i``, logged at ``t_i``, is due once ``t_i - t_first <= p(c)``. Only records in the window
-``[start, end)`` (:class:`sdnloop.log.window.LogWindow`) play; a pass ends when ``p`` reaches the
+``[start, end)`` (:class:`sdnloop.log.selection.LogWindow`) play; a pass ends when ``p`` reaches the
 window's end (with no ``end``: the last record's time), then the next pass starts at ``start``
 (``passes`` of them, ``None``: forever). ``step`` sends the next record and leaves the playback
 paused at its time; ``seek`` moves the playhead (and the next record to send) to a position.
@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 from sdnloop.errors import InputError
-from sdnloop.log.window import LogWindow
+from sdnloop.log.selection import LogWindow
 
 #: A pass lasts at least this many clock seconds, so a looped window of one instant does not spin.
 MIN_PASS_S = 1e-3

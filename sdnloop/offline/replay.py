@@ -12,19 +12,37 @@ as a ``StateSample`` on ``sdnloop/<loop>/state`` and each delivered copy as a ``
 Foxglove (:mod:`sdnloop.offline.live_view`), with the derived ``/live/*`` series; each pass starts
 those series over.
 
-SIGINT (Ctrl-C) or SIGTERM ends a replay between two records, like a service: the summary (with the
-signal) is printed and the exit code is 0. It is how ``--loop`` is meant to end.
+``--start-offset S`` and ``--duration S`` play only the window ``[first + S, first + S + D)`` of
+log time (seconds from the log's first record), ``--exclude`` leaves topics out, ``--start-paused``
+waits for a resume. While it runs it can be paused, stepped (one record at a time), sought and
+sped up or slowed down: from the keys when stdin is a terminal, and by a Zenoh query on
+``sdnloop/<loop>/replay/control`` (:mod:`sdnloop.offline.replay_control`); the pace is the rule of
+:mod:`sdnloop.offline.playback`. A progress line goes to stderr when it is a terminal.
+
+SIGINT (Ctrl-C), SIGTERM or the ``q`` key ends a replay between two records, like a service: the
+summary (with the signal) is printed and the exit code is 0. It is how ``--loop`` is meant to end.
 """
 
 from __future__ import annotations
 
-import fnmatch
+import json
+import queue
+import sys
+import threading
 import time
+from dataclasses import dataclass, field
 
 from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
+from sdnloop.log.selection import LogWindow, TopicFilter
 from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra
+from sdnloop.offline.replay_control import ControlCommand, apply_command, commands_of_keys, parse_command
 from sdnloop.result import Result
+
+#: The longest the replay sleeps before it looks at its commands (and redraws its progress line).
+POLL_S = 0.05
+#: How long a control query waits for the replay to carry out its command.
+REPLY_TIMEOUT_S = 2.0
 
 
 def configure_replay(parser) -> None:
@@ -34,6 +52,14 @@ def configure_replay(parser) -> None:
     parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; default 1)")
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="only these topics (shell patterns allowed, e.g. '/flow/*/shaped')")
+    parser.add_argument("--exclude", nargs="+", default=None, metavar="TOPIC",
+                        help="leave these topics out (shell patterns allowed)")
+    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S",
+                        help="start S seconds of log time after the log's first record (default 0)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="play S seconds of log time from the start offset (default: to the end)")
+    parser.add_argument("--start-paused", action="store_true",
+                        help="start paused: nothing is sent until a resume (space, or the control query)")
     parser.add_argument("--loop", action="store_true",
                         help="start again at the end, until SIGINT (Ctrl-C) or SIGTERM")
     parser.add_argument("--passes", type=int, default=None, metavar="N",
@@ -46,11 +72,11 @@ def configure_replay(parser) -> None:
     add_session_arguments(parser)
 
 
-def playlist(run, topics: list[str] | None):
+def playlist(run, topics: TopicFilter):
     """``[(log_time_ns, topic, source, record)]`` in log-time order (meta first among equals)."""
     rows = []
     for name, tl in run.topics.items():
-        if topics and not any(fnmatch.fnmatchcase(name, pat) for pat in topics):
+        if not topics.keeps(name):
             continue
         for rec, t_ns, source in zip(tl.records, tl.log_time_ns, tl.sources, strict=True):
             rows.append((int(t_ns), name != TOPIC_META, name, source, rec))
@@ -82,6 +108,20 @@ def _commands(run) -> dict:
     return cached
 
 
+def replay_window(run, args) -> LogWindow:
+    """The window ``--start-offset``/``--duration`` choose, from the log's first record (any topic)."""
+    first, last = run.start_ns, run.end_ns
+    if args.duration is not None and not args.duration > 0:
+        raise InputError(f"--duration: expected seconds > 0, got {args.duration}")
+    end = None if args.duration is None else args.start_offset + args.duration
+    window = LogWindow.from_offsets(first, args.start_offset, end, start_flag="--start-offset",
+                                    end_flag="--duration")
+    if window.start_ns > last:
+        raise InputError(f"--start-offset: expected seconds <= {(last - first) / 1e9:.3f} (the log's "
+                         f"length), got {args.start_offset}")
+    return window
+
+
 def run_replay(args) -> Result:
     from sdnloop.log.reader import read_run
     from sdnloop.service.stop import StopFlag
@@ -92,14 +132,24 @@ def run_replay(args) -> Result:
         raise InputError(f"--passes: expected a whole number >= 1, got {args.passes}")
     if args.start_delay < 0:
         raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
+    if not args.start_offset >= 0:
+        raise InputError(f"--start-offset: expected seconds >= 0, got {args.start_offset}")
     if args.foxglove is not None:
         parse_endpoint(args.foxglove)
         require_live_extra()
     run = read_run(args.log)
     loop = run.meta.loop if run.meta is not None else "loop1"
-    rows = playlist(run, args.topics)
+    window = replay_window(run, args)
+    rows = playlist(run, TopicFilter.of(args.topics, args.exclude))
     if not rows:
-        raise InputError(f"--topics: no record of {args.log} matches {args.topics}")
+        flag = "--topics" if args.topics else "--exclude"
+        raise InputError(f"{flag}: no record of {args.log} is left by --topics {args.topics} "
+                         f"--exclude {args.exclude}")
+    lo, hi = window.slice([r[0] for r in rows])
+    if lo == hi:
+        raise InputError(f"--start-offset/--duration: no record of {args.log} (of the topics chosen) "
+                         f"lies in [{args.start_offset:g} s, "
+                         f"{'end' if args.duration is None else f'{args.start_offset + args.duration:g} s'})")
     live = None
     if args.foxglove is not None:
         from sdnloop.offline.live_view import serve_live
@@ -108,73 +158,180 @@ def run_replay(args) -> Result:
         live = serve_live(args.foxglove, "sdnloop replay", flows=len(flows) if isinstance(flows, list) else 0)
     # the live series need the run's meta at every pass, even when --topics leaves it out
     meta_row = [] if run.meta is None or any(r[1] == TOPIC_META for r in rows) else \
-        [(rows[0][0], TOPIC_META, run.meta)]
+        [(rows[lo][0], TOPIC_META, run.meta)]
     passes = args.passes if args.passes is not None else (None if args.loop else 1)
     t_begin = time.monotonic()
     # Its own handlers, not KeyboardInterrupt: they stop it between two puts, and also when started
     # in the background (which leaves SIGINT ignored) or told to stop by SIGTERM.
     stop = StopFlag()
+    player = Player(args, run, loop, rows, window, passes, stop, live, meta_row)
     try:
-        published, done_passes = _play(args, run, loop, rows, passes, stop, live, meta_row)
+        player.play()
     finally:
         live_report = live.close() if live is not None else None
     stop.ignore_from_now_on()
     seconds = time.monotonic() - t_begin
-    payload = {"log": str(args.log), "records": len(rows), "passes": done_passes, "rate": args.rate,
-               "seconds": seconds, "published": dict(sorted(published.items()))}
+    status = player.final_status
+    payload = {"log": str(args.log), "records": hi - lo, "passes": status["passes_done"], "rate": args.rate,
+               "window_s": [status["start_s"], status["end_s"]], "sent": status["sent"],
+               "seconds": seconds, "published": dict(sorted(player.published.items()))}
     if live_report is not None:
         payload["live"] = live_report
     if stop.signal is not None:
         payload["signal"] = stop.signal
-    head = (f"replayed {len(rows)} records x {done_passes} pass(es) of {args.log} at rate {args.rate:g} "
-            f"in {seconds:.2f} s" + (f", stopped by signal {stop.signal}" if stop.signal is not None else ""))
-    lines = [head] + [f"  {k}: {n}" for k, n in sorted(published.items())]
+    if player.quit:
+        payload["quit"] = True
+    ended = (f", stopped by signal {stop.signal}" if stop.signal is not None else
+             ", quit" if player.quit else "")
+    head = (f"replayed {hi - lo} records x {status['passes_done']} pass(es) of {args.log} at rate "
+            f"{args.rate:g} in {seconds:.2f} s ({status['sent']} sent){ended}")
+    lines = [head] + [f"  {k}: {n}" for k, n in sorted(player.published.items())]
     if live_report is not None:
         lines.append(f"  live view {live_report['url']}: {live_report['records']} records, "
                      f"{live_report['derived']} derived, {live_report['dropped']} dropped")
     return Result(payload=payload, text="\n".join(lines))
 
 
-def _play(args, run, loop: str, rows, passes: int | None, stop, live, meta_row) -> tuple[dict[str, int], int]:
-    """Publish ``rows`` ``passes`` times (None: until stopped); ``(puts per key, passes done)``."""
-    import zenoh
+@dataclass
+class PendingCommand:
+    """A command from a control query or a key, waiting for the replay's thread to carry it out."""
 
-    from sdnloop.session import SessionOptions, control_publisher, open_session
-    from sdnloop.wire import log_key
+    command: ControlCommand | None
+    error: str | None = None
+    status: dict | None = None
+    done: threading.Event = field(default_factory=threading.Event)
 
-    published: dict[str, int] = {}
-    done_passes = 0
-    with open_session(SessionOptions.from_args(args)) as session:
-        publishers: dict[str, zenoh.Publisher] = {}
 
-        def put(key: str, payload: bytes) -> None:
-            pub = publishers.get(key)
-            if pub is None:
-                pub = publishers[key] = control_publisher(session, key)
-            pub.put(payload)
-            published[key] = published.get(key, 0) + 1
+class Player:
+    """The replay's I/O around :class:`~sdnloop.offline.playback.Playback`: the clock, the puts,
+    the control query, the keys and the progress line. Commands come from other threads through a
+    queue; only :meth:`play`'s thread touches the playback and the publishers."""
 
-        stop.wait(args.start_delay)
-        t0_log = rows[0][0]
-        while (passes is None or done_passes < passes) and not stop.is_set():
-            start = time.perf_counter()
-            if live is not None:
-                for t_ns, name, rec in meta_row:
-                    live.offer(name, rec, t_ns)
-            for t_ns, name, source, rec in rows:
-                target = start + (t_ns - t0_log) / 1e9 / args.rate
-                remaining = target - time.perf_counter()
-                if remaining > 0:
-                    stop.wait(remaining)
-                if stop.is_set():
+    def __init__(self, args, run, loop: str, rows, window: LogWindow, passes: int | None, stop, live,
+                 meta_row) -> None:
+        self.args, self.run, self.loop, self.rows = args, run, loop, rows
+        self.window, self.passes, self.stop, self.live, self.meta_row = window, passes, stop, live, meta_row
+        self.published: dict[str, int] = {}
+        self.quit = False
+        self.final_status: dict = {}
+        self.commands: queue.SimpleQueue[PendingCommand] = queue.SimpleQueue()
+        self._progress = sys.stderr.isatty()
+        self._first = window.slice([r[0] for r in rows])[0]
+
+    def play(self) -> None:
+        from sdnloop.offline.playback import Playback
+        from sdnloop.offline.terminal_keys import key_presses
+        from sdnloop.session import SessionOptions, open_session
+        from sdnloop.wire import replay_control_key
+
+        with open_session(SessionOptions.from_args(self.args)) as session:
+            self._publishers: dict = {}
+            self.stop.wait(self.args.start_delay)
+            clock = time.monotonic
+            pb = Playback([r[0] for r in self.rows], self.window, rate=self.args.rate, passes=self.passes,
+                          paused=self.args.start_paused, now=clock())
+            control = session.declare_queryable(replay_control_key(self.loop), self._on_query)
+            try:
+                with key_presses(self._on_keys):
+                    self._run(session, pb, clock)
+            finally:
+                control.undeclare()
+                self.final_status = pb.status(clock()).to_dict()
+                if self._progress:
+                    sys.stderr.write("\n")
+                self._answer_rest(pb, clock())
+            time.sleep(0.2)  # let the last puts leave before the session closes
+
+    def _run(self, session, pb, clock) -> None:
+        last_drawn = 0.0
+        while not self.stop.is_set() and not pb.finished and not self.quit:
+            now = clock()
+            while True:
+                try:
+                    pending = self.commands.get_nowait()
+                except queue.Empty:
                     break
-                put(log_key(loop, source or "replay"), encode_envelope(name, rec, t_ns, time.time_ns()))
-                if live is not None:
-                    live.offer(name, rec, t_ns)
-                if args.wire:
-                    for key, payload in wire_packets(run, loop, name, rec):
-                        put(key, payload)
-            else:
-                done_passes += 1
-        time.sleep(0.2)  # let the last puts leave before the session closes
-    return published, done_passes
+                self._carry_out(session, pb, now, pending)
+            for i in pb.due(now):
+                self._send(session, i)
+            if self._progress and (now - last_drawn >= 0.1 or pb.paused):
+                self._draw(pb.status(now))
+                last_drawn = now
+            wake = pb.next_wake(now)
+            timeout = POLL_S if wake is None else min(POLL_S, wake - clock())
+            if timeout > 0:
+                self.stop.wait(timeout)
+
+    def _carry_out(self, session, pb, now: float, pending: PendingCommand) -> None:
+        cmd = pending.command
+        if cmd is not None and cmd.op == "quit":
+            self.quit = True
+        elif cmd is not None:
+            try:
+                for i in apply_command(pb, now, cmd):
+                    self._send(session, i)
+            except InputError as exc:
+                pending.error = str(exc)
+        pending.status = pb.status(now).to_dict()
+        pending.done.set()
+
+    def _answer_rest(self, pb, now: float) -> None:
+        while True:  # a query that came as the replay ended: tell it where the replay stopped
+            try:
+                pending = self.commands.get_nowait()
+            except queue.Empty:
+                return
+            pending.error = pending.error or "the replay has ended"
+            pending.status = pb.status(now).to_dict()
+            pending.done.set()
+
+    def _send(self, session, i: int) -> None:
+        from sdnloop.wire import log_key
+
+        t_ns, name, source, rec = self.rows[i]
+        if self.live is not None and i == self._first:  # a pass (or a seek back to the start) begins
+            for t_meta, meta_name, meta in self.meta_row:
+                self.live.offer(meta_name, meta, t_meta)
+        self._put(session, log_key(self.loop, source or "replay"),
+                  encode_envelope(name, rec, t_ns, time.time_ns()))
+        if self.live is not None:
+            self.live.offer(name, rec, t_ns)
+        if self.args.wire:
+            for key, payload in wire_packets(self.run, self.loop, name, rec):
+                self._put(session, key, payload)
+
+    def _put(self, session, key: str, payload: bytes) -> None:
+        from sdnloop.session import control_publisher
+
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = control_publisher(session, key)
+        pub.put(payload)
+        self.published[key] = self.published.get(key, 0) + 1
+
+    # -- other threads -----------------------------------------------------------------------------
+    def _on_query(self, query) -> None:
+        """A control query (Zenoh's thread): hand the command over, wait for it, answer the status."""
+        payload = query.payload.to_bytes() if query.payload is not None else b'{"op": "status"}'
+        try:
+            pending = PendingCommand(parse_command(payload))
+        except InputError as exc:
+            pending = PendingCommand(None, error=str(exc))
+        self.commands.put(pending)
+        answered = pending.done.wait(REPLY_TIMEOUT_S)
+        reply = dict(pending.status or {})
+        if not answered:
+            reply["error"] = "the replay did not answer in time"
+        elif pending.error is not None:
+            reply["error"] = pending.error
+        query.reply(query.key_expr, json.dumps(reply).encode())
+
+    def _on_keys(self, data: bytes) -> None:
+        for cmd in commands_of_keys(data):
+            self.commands.put(PendingCommand(cmd))
+
+    def _draw(self, status) -> None:
+        state = status.state + (" (space: resume, s: step)" if status.state == "paused" else "")
+        sys.stderr.write(f"\r{status.position_s:9.2f} / {status.end_s:.2f} s  x{status.rate:g}  "
+                         f"{status.sent} sent  {state}\x1b[K")
+        sys.stderr.flush()

@@ -9,6 +9,7 @@ key                                    what travels on it                       
 ``sdnloop/<loop>/apply``               actuator -> plant: the input applied at ``kh``    apply
 ``sdnloop/<loop>/start``               a query; the plant answers with the run's ``t0``  JSON
 ``sdnloop/<loop>/log/<source>``        a service's log records -> the recorder            JSON Lines
+``sdnloop/<loop>/replay/control``      a query; ``sdnloop replay`` obeys, answers status  JSON
 =====================================  ===============================================  ==========
 
 A loop id (and a log source name) is 1-64 ASCII letters, digits, ``_`` or ``-``: safe inside a key
@@ -77,6 +78,11 @@ def start_key(loop: str) -> str:
 def log_key(loop: str, source: str) -> str:
     """``sdnloop/<loop>/log/<source>``: a service's log records on their way to the recorder."""
     return f"sdnloop/{check_loop(loop)}/log/{check_loop(source, 'source')}"
+
+
+def replay_control_key(loop: str) -> str:
+    """``sdnloop/<loop>/replay/control``: queries steer a running ``sdnloop replay`` of the loop's log."""
+    return f"sdnloop/{check_loop(loop)}/replay/control"
 
 
 def log_all_key(loop: str) -> str:

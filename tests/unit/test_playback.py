@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from sdnloop.errors import InputError
-from sdnloop.log.window import LogWindow
+from sdnloop.log.selection import LogWindow
 from sdnloop.offline.playback import MIN_PASS_S, Playback
 
 T0 = 1_700_000_000_000_000_000  # a realistic Unix-ns origin: positions must stay exact near it

@@ -1,13 +1,19 @@
-"""A window of a run log's time: ``[first + start, first + end)``, in log time.
+"""Which records of a run log: a window of its time, and topic patterns.
+
+The window is ``[first + start, first + end)`` in log time.
 
 ``first`` is the log time of the log's first record; ``start`` and ``end`` are seconds of log time
 from it (``sdnloop replay --start-offset/--duration``, ``sdnloop convert --start/--end``). The window
 is half-open, so two windows that meet (``[0, 5)`` and ``[5, end)``) share no record and together
 hold every one. ``end = None``: to the end of the log.
+
+Topics are chosen by shell patterns (``/flow/*/shaped``): a topic is kept if it matches one of
+``topics`` (all when none is given) and none of ``exclude``.
 """
 
 from __future__ import annotations
 
+import fnmatch
 import math
 from bisect import bisect_left
 from collections.abc import Sequence
@@ -42,3 +48,20 @@ class LogWindow:
         lo = bisect_left(sorted_times_ns, self.start_ns)
         hi = len(sorted_times_ns) if self.end_ns is None else bisect_left(sorted_times_ns, self.end_ns)
         return lo, max(lo, hi)
+
+
+@dataclass(frozen=True)
+class TopicFilter:
+    """Keep a topic matching any of ``topics`` (None: every topic) and none of ``exclude``."""
+
+    topics: tuple[str, ...] | None = None
+    exclude: tuple[str, ...] = ()
+
+    @classmethod
+    def of(cls, topics: list[str] | None, exclude: list[str] | None) -> TopicFilter:
+        return cls(tuple(topics) if topics else None, tuple(exclude or ()))
+
+    def keeps(self, topic: str) -> bool:
+        if self.topics is not None and not any(fnmatch.fnmatchcase(topic, p) for p in self.topics):
+            return False
+        return not any(fnmatch.fnmatchcase(topic, p) for p in self.exclude)

@@ -1,0 +1,108 @@
+"""Steering a running ``sdnloop replay``: the commands, from JSON (a Zenoh query) or a key press.
+
+A query on ``sdnloop/<loop>/replay/control`` carries one JSON object::
+
+    {"op": "pause"} | {"op": "resume"} | {"op": "toggle"} | {"op": "step"} | {"op": "status"}
+    {"op": "seek", "t": S}      the playhead to S log seconds from the log's first record
+    {"op": "seek", "by": S}     the playhead S log seconds on (negative: back)
+    {"op": "rate", "rate": R}   R log seconds per wall second, R > 0
+
+and gets the playback status back (:class:`sdnloop.offline.playback.PlaybackStatus` as JSON, plus
+``"error"`` when the command was refused). In a terminal the keys are: space pause/resume, ``s``
+step, right arrow or ``+`` seek 5 s on, left arrow or ``-`` 5 s back, ``q`` quit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+from sdnloop.errors import InputError
+from sdnloop.offline.playback import Playback
+
+#: Seconds of log time one arrow key (or ``+``/``-``) moves the playhead.
+SEEK_STEP_S = 5.0
+OPS = ("pause", "resume", "toggle", "step", "seek", "rate", "status", "quit")
+
+
+@dataclass(frozen=True)
+class ControlCommand:
+    """One command: ``op`` (one of :data:`OPS`); ``t`` for an absolute seek, ``by`` for a relative
+    one, ``rate`` for a rate change."""
+
+    op: str
+    t: float | None = None
+    by: float | None = None
+    rate: float | None = None
+
+
+def parse_command(payload: bytes) -> ControlCommand:
+    """The command a query's JSON payload asks for; :class:`InputError` naming the field if bad."""
+    try:
+        obj = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise InputError('command: expected a JSON object such as {"op": "pause"}') from None
+    if not isinstance(obj, dict) or obj.get("op") not in OPS or obj["op"] == "quit":
+        raise InputError(f"op: expected one of {', '.join(o for o in OPS if o != 'quit')}, got "
+                         f"{obj.get('op') if isinstance(obj, dict) else obj!r}")
+    op = obj["op"]
+    values: dict[str, float | None] = {}
+    for name in ("t", "by", "rate"):
+        v = obj.get(name)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)):
+            raise InputError(f"{name}: expected a number, got {v!r}")
+        values[name] = None if v is None else float(v)
+    if op == "seek" and (values["t"] is None) == (values["by"] is None):
+        raise InputError('seek: expected "t" (seconds from the first record) or "by" (seconds on)')
+    if op == "rate" and values["rate"] is None:
+        raise InputError('rate: expected "rate": a number > 0')
+    return ControlCommand(op, **values)
+
+
+#: Key presses (bytes from a terminal in cbreak mode) and the command each means.
+KEYS: dict[bytes, ControlCommand] = {
+    b" ": ControlCommand("toggle"),
+    b"s": ControlCommand("step"),
+    b"q": ControlCommand("quit"),
+    b"+": ControlCommand("seek", by=SEEK_STEP_S),
+    b"=": ControlCommand("seek", by=SEEK_STEP_S),
+    b"\x1b[C": ControlCommand("seek", by=SEEK_STEP_S),  # right arrow
+    b"-": ControlCommand("seek", by=-SEEK_STEP_S),
+    b"\x1b[D": ControlCommand("seek", by=-SEEK_STEP_S),  # left arrow
+}
+
+
+def commands_of_keys(data: bytes) -> list[ControlCommand]:
+    """The commands in a burst of key bytes (other keys and escape sequences are skipped)."""
+    out: list[ControlCommand] = []
+    i = 0
+    while i < len(data):
+        for key in (data[i:i + 3], data[i:i + 1]):
+            if key in KEYS:
+                out.append(KEYS[key])
+                i += len(key)
+                break
+        else:
+            i += 3 if data[i:i + 2] == b"\x1b[" else 1  # an unknown arrow or function key
+    return out
+
+
+def apply_command(playback: Playback, now: float, cmd: ControlCommand) -> list[int]:
+    """Do ``cmd`` to ``playback`` at clock ``now``; the records it makes due (a step's one)."""
+    if cmd.op == "pause":
+        playback.pause(now)
+    elif cmd.op == "resume":
+        playback.resume(now)
+    elif cmd.op == "toggle":
+        playback.toggle(now)
+    elif cmd.op == "step":
+        return playback.step(now)
+    elif cmd.op == "seek":
+        if cmd.t is not None:
+            playback.seek(now, cmd.t)
+        else:
+            playback.seek_by(now, cmd.by or 0.0)
+    elif cmd.op == "rate":
+        playback.set_rate(now, cmd.rate if cmd.rate is not None else 0.0)
+    return []
