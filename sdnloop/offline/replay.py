@@ -254,7 +254,7 @@ class Player:
                 self._carry_out(session, pb, now, pending)
             for i in pb.due(now):
                 self._send(session, i)
-            if self._progress and (now - last_drawn >= 0.1 or pb.paused):
+            if self._progress and now - last_drawn >= 0.1:
                 self._draw(pb.status(now))
                 last_drawn = now
             wake = pb.next_wake(now)

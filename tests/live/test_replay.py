@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import signal
 import subprocess
@@ -17,7 +18,7 @@ from overstay import FAULTHANDLER_ENV, communicate_or_dump
 from sdnloop.log.contract import decode_envelope
 from sdnloop.log.reader import read_run
 from sdnloop.offline.simulate import simulate_log
-from sdnloop.wire import decode_state
+from sdnloop.wire import decode_state, replay_control_key
 
 # h = 10 ms of model time (a virtual log's log times are model seconds), so 100 steps last 1 s
 FAST = {"A": 0.25, "B": 1.0, "h": 0.01, "d": 2, "x0": [2.0],
@@ -135,7 +136,166 @@ def test_loop_repeats_until_a_signal_ends_it_cleanly(log, listener, sig):
     assert summary["published"]["sdnloop/loop1/log/plant"] >= len(got)
 
 
-def test_bad_options(log, listener):
-    assert _replay(log, listener, "--rate", "0").returncode == 2
-    none = _replay(log, listener, "--topics", "/no/such")
-    assert none.returncode == 2 and "--topics" in none.stderr
+@pytest.mark.parametrize(("flags", "named"), [
+    (("--rate", "0"), "--rate"), (("--topics", "/no/such"), "--topics"),
+    (("--exclude", "/*", "/*/*", "/*/*/*"), "--exclude"), (("--start-offset", "-1"), "--start-offset"),
+    (("--start-offset", "50"), "--start-offset"), (("--duration", "0"), "--duration"),
+    (("--duration", "-2"), "--duration"),
+    (("--start-offset", "0.505", "--duration", "1e-6"), "--start-offset"),  # a window with no record
+])
+def test_bad_options(log, listener, flags, named):
+    out = _replay(log, listener, *flags)
+    assert out.returncode == 2 and named in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+# -- windows, filters and control --------------------------------------------------------------------
+
+def _mcap_rows(path) -> list[tuple[int, str, int]]:
+    """``(log_time_ns, topic, seq)`` of every message, read with the plain ``mcap`` library."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(m.log_time, ch.topic, json.loads(m.data)["seq"])
+                for _, ch, m in make_reader(f).iter_messages()]
+
+
+def _received(got) -> list[tuple[int, str, int]]:
+    """The log records among what a listener got, as ``(log_time_ns, topic, seq)``."""
+    out = []
+    for key, payload, _ in got:
+        if "/log/" in key:
+            topic, rec, t_ns, _ = decode_envelope(payload)
+            out.append((t_ns, topic, rec.seq))
+    return out
+
+
+def _expected(log, start_s: float, end_s: float | None, exclude=()) -> list[tuple[int, str, int]]:
+    rows = _mcap_rows(log)
+    first = min(t for t, _, _ in rows)
+    lo, hi = first + round(start_s * 1e9), None if end_s is None else first + round(end_s * 1e9)
+    return sorted((r for r in rows if r[0] >= lo and (hi is None or r[0] < hi)
+                   and not any(fnmatch.fnmatchcase(r[1], p) for p in exclude)), key=_play_order)
+
+
+def _play_order(row: tuple[int, str, int]):
+    """The replay's order: log time, the run's meta first among equals, then topic name, then seq."""
+    t, topic, seq = row
+    return t, topic != "/run/meta", topic, seq
+
+
+def test_offset_duration_and_exclude_send_exactly_the_window(log, listener):
+    want = _expected(log, 0.3, 0.7, exclude=("/flow/*", "/run/*"))
+    assert 50 < len(want) < 300 and {t for _, t, _ in want} == {"/plant/state", "/controller/command",
+                                                                "/actuator/arrival", "/actuator/apply"}
+    out = _replay(log, listener, "--rate", "4", "--start-offset", "0.3", "--duration", "0.4",
+                  "--exclude", "/flow/*", "/run/*")
+    assert out.returncode == 0, out.stderr
+    got = listener.wait_for(len(want), 10)
+    time.sleep(0.3)  # nothing more comes
+    assert sorted(_received(listener.wait_for(0, 0)), key=_play_order) == want
+    summary = json.loads(out.stdout)
+    assert summary["sent"] == len(want) == summary["records"] and summary["window_s"] == [0.3, 0.7]
+    assert len(got) == len(want)
+
+
+def _control(lst: Listener, log, command: dict, timeout: float = 20.0) -> dict:
+    """Ask the replay's control queryable; retry until one answers (it appears after its start delay)."""
+    key = replay_control_key(read_run(log).meta.loop)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for reply in lst.session.get(key, payload=json.dumps(command).encode(), timeout=3.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        time.sleep(0.1)
+    raise AssertionError(f"no replay answered {command} on {key}")
+
+
+def _records_now(lst: Listener) -> list[tuple[int, str, int]]:
+    return _received(lst.wait_for(0, 0))
+
+
+def test_start_paused_then_step_seek_and_resume_over_the_control_query(log, listener):
+    every = _expected(log, 0.0, None)
+    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
+                             _endpoint(listener), "--start-paused", "--start-delay", "0.2", "--rate", "5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAULTHANDLER_ENV)
+    try:
+        status = _control(listener, log, {"op": "status"})
+        assert status["state"] == "paused" and status["sent"] == 0, status
+        time.sleep(0.5)
+        assert _records_now(listener) == [], "paused from the start: nothing sent"
+        for n in (1, 2):
+            status = _control(listener, log, {"op": "step"})
+            assert status["state"] == "paused" and status["sent"] == n, status
+            assert wait_for(lambda n=n: len(_records_now(listener)) >= n, 10)
+        time.sleep(0.3)
+        assert _records_now(listener) == every[:2], "a step sends exactly the next record"
+        status = _control(listener, log, {"op": "seek", "t": 0.8})
+        assert status["position_s"] == pytest.approx(0.8) and status["sent"] == 2, status
+        _control(listener, log, {"op": "step"})
+        first = every[0][0]
+        after = [r for r in every if r[0] >= first + 800_000_000]
+        assert wait_for(lambda: len(_records_now(listener)) >= 3, 10)
+        assert _records_now(listener)[2] == after[0], "the step after the seek sends its next record"
+        bad = _control(listener, log, {"op": "rate", "rate": -1})
+        assert "rate" in bad["error"] and bad["rate"] == 5.0
+        assert _control(listener, log, {"op": "resume"})["state"] == "playing"
+        out, err = communicate_or_dump(proc, 30, "replay, after resume,")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    got = sorted(_records_now(listener), key=_play_order)
+    assert summary["sent"] == len(got) == 2 + len(after)
+    assert got == every[:2] + after
+
+
+def test_keys_on_a_terminal_step_and_quit_and_the_terminal_is_restored(log, listener):
+    import os
+    import termios
+
+    master, slave = os.openpty()
+    before = termios.tcgetattr(slave)
+    screen = bytearray()
+
+    def read_screen() -> None:
+        while True:
+            try:
+                data = os.read(master, 4096)
+            except OSError:
+                return
+            if not data:
+                return
+            screen.extend(data)
+
+    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
+                             _endpoint(listener), "--start-paused", "--start-delay", "0.2"],
+                            stdin=slave, stdout=subprocess.PIPE, stderr=slave, env=FAULTHANDLER_ENV)
+    reader = threading.Thread(target=read_screen, daemon=True)
+    reader.start()
+    try:
+        # the progress line (stderr is the terminal) says it is paused: the keys are being read
+        assert wait_for(lambda: b"paused" in screen, 20), bytes(screen)
+        os.write(master, b"s")
+        assert wait_for(lambda: len(_records_now(listener)) >= 1, 10)
+        os.write(master, b"s")
+        assert wait_for(lambda: len(_records_now(listener)) >= 2, 10)
+        time.sleep(0.3)
+        assert len(_records_now(listener)) == 2  # still paused after the steps
+        os.write(master, b"q")
+        out, _ = communicate_or_dump(proc, 20, "replay, after q,")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        after = termios.tcgetattr(slave)
+        os.close(slave)
+        os.close(master)
+    assert proc.returncode == 0
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    assert summary["quit"] is True and summary["sent"] == 2 and summary["passes"] == 0
+    assert b" 2 sent" in screen
+    assert after[3] == before[3], "the terminal's local modes (echo, canonical) are put back"
