@@ -89,6 +89,26 @@ class LogView:
     events: list[Any]
 
 
+JOINED = "the recorder joined the run in progress"
+
+
+def begins_mid_run(options: dict[str, Any]) -> str | None:
+    """Why a log begins with its run in progress, or None: its recorder joined (``options.join``),
+    or ``sdnloop convert`` cut it at a start (``options.window.start_ns``)."""
+    if options.get("join"):
+        return JOINED
+    window = options.get("window")
+    if isinstance(window, dict) and window.get("start_ns") is not None:
+        return "the log is a window of the run, cut after its start"
+    return None
+
+
+def cut_before_end(options: dict[str, Any]) -> bool:
+    """Whether ``sdnloop convert`` cut the log before its run's end (``options.window.end_ns``)."""
+    window = options.get("window")
+    return isinstance(window, dict) and window.get("end_ns") is not None
+
+
 def since_every_stream_began(v: LogView, h: float) -> LogView:
     """The decisions a log whose recorder joined the run in progress can judge: those of every
     ``k`` whose sending instant ``kh`` is no earlier than the first record of every stream (each
@@ -693,9 +713,13 @@ def _first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:
     return out
 
 
-def check_completeness(run, v: LogView, joined: bool = False) -> Check:
+def check_completeness(run, v: LogView, joined: bool = False, why: str = JOINED,
+                       cut_end: bool = False) -> Check:
     """No record missing: no gap in any stream's sequence numbers, no ``k`` missing. ``joined``: the
-    recorder joined the run in progress, so each stream counts from its first record."""
+    log begins with the run in progress (``why``), so each stream counts from its first record.
+    ``cut_end``: the log is a window cut before the run's end, where a shaper still held copies;
+    it writes a copy's record when the copy leaves, so only the copies that reached the actuator
+    in the window must have theirs (the sequence numbers show that no earlier record is missing)."""
     problems: list[str] = []
     gaps = run.seq_gaps(from_first=joined)
     for key, g in gaps.items():
@@ -717,7 +741,11 @@ def check_completeness(run, v: LogView, joined: bool = False) -> Check:
         if miss:
             problems.append(f"{what}: k missing {miss[:5]}{'...' if len(miss) > 5 else ''}")
     for flow, recs in v.shaped.items():
-        miss = missing_k(recs, max(v.commands) + 1 if v.commands else 0)
+        if cut_end:
+            arrived = {k for k, arrs in v.arrivals.items() if any(a["flow"] == flow for a in arrs)}
+            miss = sorted(k for k in arrived if k not in recs)[:6]
+        else:
+            miss = missing_k(recs, max(v.commands) + 1 if v.commands else 0)
         if miss:
             problems.append(f"/flow/{flow}/shaped: k missing {miss[:5]}")
     if v.duplicates:
@@ -726,14 +754,18 @@ def check_completeness(run, v: LogView, joined: bool = False) -> Check:
     total = sum(g["records"] for g in gaps.values())
     detail = (f"{total} records from {len(gaps)} sources, no sequence gaps" if ok else "; ".join(problems))
     if joined:
-        detail += " (the recorder joined the run in progress: each stream counted from its first record)"
+        detail += f" ({why}: each stream counted from its first record)"
+    if cut_end:
+        detail += " (the log is a window cut before the run's end: of the last copies, only those that " \
+                  "reached the actuator in it must have their shaping record)"
     return Check("completeness", ok, detail, list(v.duplicates), {"sources": gaps})
 
 
 # --------------------------------------------------------------------------- the cost (information)
 
 
-def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False) -> dict[str, Any]:
+def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False,
+                  why: str = JOINED) -> dict[str, Any]:
     """The quadratic cost this run incurred, ``J_N = sum_{k<N} x_k'Q x_k + v_k'R v_k`` from
     ``/plant/state`` and the inputs the plant held (``/actuator/apply``, as :func:`applied_inputs`),
     set beside the exact expectation ``E J_N`` of the loop the log names
@@ -747,7 +779,7 @@ def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False) -> di
                            "J_per_step": None, "J_exact": None, "J_exact_per_step": None,
                            "loop_radius": None, "markov_bound": None, "note": ""}
     if joined:
-        out["note"] = "the recorder joined the run in progress: the states from k = 0 are not in the log"
+        out["note"] = f"{why}: the states from k = 0 are not in the log"
         return out
     if 0 not in v.states:
         out["note"] = "no state x_0 in the log"
@@ -827,13 +859,14 @@ def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[s
         radius = setup.loop_radius() if setup.K is not None else None
     except (ValueError, TypeError):
         radius = None
-    joined = bool(opts.get("join"))
+    why = begins_mid_run(opts)
+    joined = why is not None
     v = arrange(run)
     if joined:
         v = since_every_stream_began(v, setup.h)
     att = attribute(v, setup.d, setup.h, scenario.m)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
-    cost = realised_cost(v, setup, setup.d, scenario.q, joined=joined)
+    cost = realised_cost(v, setup, setup.d, scenario.q, joined=joined, why=why or JOINED)
     if safe_input is not None and any(x != 0 for x in safe_input):
         cost["note"] = "; ".join(filter(None, [cost["note"], "the watchdog's safe input is not zero: the "
                                                "exact expectation assumes zero input on a dropout"]))
@@ -845,7 +878,7 @@ def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[s
         check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
         check_stability(v, setup.p, setup.p_max, radius,
                         iid=all(getattr(pr, "iid", True) for pr in setup.processes)),
-        check_completeness(run, v, joined=joined),
+        check_completeness(run, v, joined=joined, why=why or JOINED, cut_end=cut_before_end(opts)),
     ], cost
 
 

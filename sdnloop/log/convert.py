@@ -1,0 +1,178 @@
+"""``sdnloop convert IN.mcap... OUT.mcap``: cut a window of log time out of a run log, merge logs of a run.
+
+The records are the paper's loop (Section III-A) per :mod:`sdnloop.log.contract`; the output is
+written by :class:`~sdnloop.log.writer.RunLogWriter`, so ``sdnloop check``, ``info`` and ``replay``
+read it like any log. What is kept:
+
+- every record whose log time lies in the window ``[first + start, first + end)``
+  (:class:`~sdnloop.log.selection.LogWindow`; ``first`` is the first record of all the inputs) and
+  whose topic ``--topics``/``--exclude`` keep, with its channel's source, log and publish times and
+  ``seq``; a record two inputs both hold (same topic, source, ``seq`` and log time: two recorders
+  heard the same batch) once;
+- one ``/run/meta``, always (the contract needs it): the inputs' meta, which must describe one run
+  (the same loop, ``t0``, seed, time scale and scenario; anything else is refused). Its
+  ``options`` are those of the input that begins first (a key only another input has is added),
+  so a merge of a first recorder's log with a ``--join`` log is a join log exactly when the first
+  one was. A cut adds ``options.window = {"start_ns", "end_ns"}``: the log times the window cut
+  at, ``null`` on a side that was not cut (a log that was a window keeps its cuts; merged windows
+  join: a side is cut only if every input was cut there). ``sdnloop check`` then counts each
+  stream from its first record, as for a join. The meta's log time is the earliest input's, moved
+  up to the window's start.
+
+So cutting a log into windows that meet and merging them back gives the log again, record for record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+from sdnloop.errors import InputError
+from sdnloop.log.contract import TOPIC_META, RunMeta
+from sdnloop.log.reader import RunLog, read_run
+from sdnloop.log.selection import LogWindow, TopicFilter
+from sdnloop.log.writer import RunLogWriter
+from sdnloop.result import Result
+
+#: The meta fields that say which run a log is of: logs of one run agree on every one.
+RUN_FIELDS = ("loop", "t0", "seed", "time_scale", "scenario")
+WINDOW_OPTION = "window"
+
+
+def same_run_meta(metas: list[tuple[str, RunMeta]]) -> None:
+    """:class:`InputError` naming the field and the two logs unless every meta is of one run."""
+    name0, meta0 = metas[0]
+    for name, meta in metas[1:]:
+        for f in RUN_FIELDS:
+            if getattr(meta, f) != getattr(meta0, f):
+                shown = "differs" if f == "scenario" else f"{getattr(meta0, f)!r} vs {getattr(meta, f)!r}"
+                raise InputError(f"{name}: /run/meta {f} {shown} from {name0}: convert merges only logs "
+                                 "of one run (a recorder's log and a --join log of the same run)")
+
+
+def merged_options(runs: list[RunLog], cut: tuple[int | None, int | None]) -> dict[str, Any]:
+    """The output's ``options``: the first-beginning input's, with the window it was cut to."""
+    options: dict[str, Any] = {}
+    for run in runs:  # earliest first: its values win
+        for k, v in run.meta.options.items():  # type: ignore[union-attr]
+            options.setdefault(k, v)
+    windows = [run.meta.options.get(WINDOW_OPTION) or {} for run in runs]  # type: ignore[union-attr]
+    starts: list[int | None] = [w.get("start_ns") for w in windows]
+    ends: list[int | None] = [w.get("end_ns") for w in windows]
+    start = None if None in starts else min(s for s in starts if s is not None)
+    end = None if None in ends else max(e for e in ends if e is not None)
+    if cut[0] is not None:
+        start = cut[0] if start is None else max(start, cut[0])
+    if cut[1] is not None:
+        end = cut[1] if end is None else min(end, cut[1])
+    options.pop(WINDOW_OPTION, None)
+    if start is not None or end is not None:
+        options[WINDOW_OPTION] = {"start_ns": start, "end_ns": end}
+    return options
+
+
+def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *, start_s: float = 0.0,
+            end_s: float | None = None, topics: TopicFilter | None = None,
+            overwrite: bool = False) -> dict[str, Any]:
+    """Write the window ``[start_s, end_s)`` of the merged ``inputs`` to ``out``; a summary dict."""
+    topics = topics or TopicFilter()
+    dst = Path(out)
+    for src in map(Path, inputs):
+        if dst.exists() and src.exists() and dst.resolve() == src.resolve():
+            raise InputError(f"OUT: {str(dst)!r} is one of the inputs; give another path")
+    if dst.exists() and not overwrite:
+        raise InputError(f"OUT: {str(dst)!r} exists (use --force to overwrite)")
+    runs = [read_run(p) for p in inputs]
+    runs.sort(key=lambda r: r.start_ns if r.start_ns is not None else 0)
+    same_run_meta([(r.path, r.meta) for r in runs])  # type: ignore[misc]
+    first = min(r.start_ns for r in runs if r.start_ns is not None)
+    last = max(r.end_ns for r in runs if r.end_ns is not None)
+    window = LogWindow.from_offsets(first, start_s, end_s)
+    if window.start_ns > last:
+        raise InputError(f"--start: expected seconds <= {(last - first) / 1e9:.3f} (the logs' length), "
+                         f"got {start_s}")
+    cut = (window.start_ns if window.start_ns > first else None,
+           window.end_ns if window.end_ns is not None and window.end_ns <= last else None)
+
+    rows: list[tuple[int, int, str, str, int, Any]] = []  # (log time, order, topic, source, publish, row)
+    seen: set[tuple[str, str, int, int]] = set()
+    duplicates = 0
+    for n, run in enumerate(runs):
+        here: set[tuple[str, str, int, int]] = set()
+        for topic, tl in run.topics.items():
+            if topic == TOPIC_META or not topics.keeps(topic):
+                continue
+            lo, hi = window.slice(tl.log_time_ns.tolist())
+            for i in range(lo, hi):
+                row = tl.rows[i]
+                t = int(tl.log_time_ns[i])
+                key = (topic, tl.sources[i], row["seq"] if isinstance(row, dict) else row.seq, t)
+                if key in seen:  # another input has it: the same record, heard twice
+                    duplicates += 1
+                    continue
+                here.add(key)
+                rows.append((t, n, topic, tl.sources[i], int(tl.publish_time_ns[i]), row))
+        seen |= here
+    if not rows:
+        raise InputError(f"--start/--end/--topics/--exclude: no record of the input(s) is left in "
+                         f"[{start_s:g} s, {'end' if end_s is None else f'{end_s:g} s'})")
+    rows.sort(key=lambda r: (r[0], r[1]))
+    meta_run = min(runs, key=lambda r: int(r.topic(TOPIC_META).log_time_ns[0]))
+    meta_tl = meta_run.topic(TOPIC_META)
+    meta_ns = max(int(meta_tl.log_time_ns[0]), window.start_ns)
+    meta = runs[0].meta.model_copy(update={"options": merged_options(runs, cut)})  # type: ignore[union-attr]
+
+    tmp = dst.with_name(dst.name + ".partial")
+    counts: dict[str, int] = {}
+    try:
+        writer = RunLogWriter(tmp, flush_interval_s=None)
+        try:
+            writer.write(TOPIC_META, meta, meta_ns, source=meta_tl.sources[0] or None)
+            for t, _, topic, source, publish, row in rows:
+                writer.write(topic, row, t, publish_time_ns=publish, source=source or None)
+                counts[topic] = counts.get(topic, 0) + 1
+        finally:
+            writer.close()
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return {"inputs": [r.path for r in runs], "out": str(dst), "records": len(rows) + 1,
+            "topics": dict(sorted(counts.items())), "window": meta.options.get(WINDOW_OPTION),
+            "join": bool(meta.options.get("join")), "duplicates_dropped": duplicates,
+            "first_log_time_ns": rows[0][0] if rows else None,
+            "last_log_time_ns": rows[-1][0] if rows else None}
+
+
+def configure_convert(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("paths", nargs="+", metavar="IN.mcap... OUT.mcap",
+                        help="one or more run logs of one run, then the log to write")
+    parser.add_argument("--start", type=float, default=0.0, metavar="S",
+                        help="keep records from S seconds after the first record (default 0)")
+    parser.add_argument("--end", type=float, default=None, metavar="S",
+                        help="keep records before S seconds after the first record (default: all)")
+    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
+                        help="only these topics (shell patterns allowed); /run/meta is always kept")
+    parser.add_argument("--exclude", nargs="+", default=None, metavar="TOPIC",
+                        help="leave these topics out (shell patterns allowed)")
+    parser.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+
+
+def run_convert(args: argparse.Namespace) -> Result:
+    if len(args.paths) < 2:
+        raise InputError("paths: expected IN.mcap... OUT.mcap (at least one input and the output)")
+    *inputs, out = args.paths
+    summary = convert(inputs, out, start_s=args.start, end_s=args.end,
+                      topics=TopicFilter.of(args.topics, args.exclude), overwrite=args.force)
+    window = summary["window"]
+    lines = [f"wrote {summary['records']} records of {len(inputs)} log(s) to {summary['out']}"
+             + (" (a join log)" if summary["join"] else "")]
+    if window is not None:
+        start = "its start" if window["start_ns"] is None else f"{window['start_ns']} ns"
+        end = "its end" if window["end_ns"] is None else f"{window['end_ns']} ns"
+        lines.append(f"  a window of the run: log times [{start}, {end})")
+    if summary["duplicates_dropped"]:
+        lines.append(f"  {summary['duplicates_dropped']} records held by two inputs written once")
+    lines += [f"  {topic:28s} {n:>9d}" for topic, n in summary["topics"].items()]
+    return Result(payload=summary, text="\n".join(lines))
