@@ -1,0 +1,120 @@
+"""``sdnloop convert``: cut a window out of a real run's log, merge windows and recorder pairs back,
+and ``sdnloop check`` the result (real MCAP files, real subprocesses, a real loop for the pair)."""
+
+from __future__ import annotations
+
+import json
+
+from helpers import ROOT, sdnloop
+from mcap.reader import make_reader
+
+from sdnloop.log.reader import read_run
+from sdnloop.offline.simulate import simulate_log
+
+# rules a host's load cannot move (timing can: the demo runs on a shared machine)
+RULES = ("deadline_rule", "model_consistency", "completeness")
+
+
+def _verdicts(path) -> dict[str, dict]:
+    r = sdnloop("check", "--json", str(path), cwd=ROOT)
+    assert r.returncode in (0, 1), r.stderr
+    return {c["name"]: c for c in json.loads(r.stdout)["checks"]}
+
+
+def _mcap(path) -> list[tuple[str, str, int, int, bytes]]:
+    """Every message as ``(topic, source, log time, publish time, bytes)``, read with plain ``mcap``."""
+    with open(path, "rb") as f:
+        return [(ch.topic, ch.metadata["source"], m.log_time, m.publish_time, m.data)
+                for _, ch, m in make_reader(f).iter_messages()]
+
+
+def _convert(*args: str):
+    return sdnloop("convert", "--json", *map(str, args), cwd=ROOT)
+
+
+def test_a_cut_window_holds_exactly_its_records_and_check_judges_it(demo_log, tmp_path):
+    log, _, _ = demo_log
+    cut = tmp_path / "cut.mcap"
+    r = _convert(log, cut, "--start", "1", "--end", "3")
+    assert r.returncode == 0, r.stderr
+    rows = _mcap(log)
+    first = min(t for _, _, t, _, _ in rows)
+    want = sorted(x for x in rows if first + 1e9 <= x[2] < first + 3e9 and x[0] != "/run/meta")
+    got = _mcap(cut)
+    assert sorted(x for x in got if x[0] != "/run/meta") == want  # bytes, sources and times kept
+    meta = read_run(cut).meta
+    assert meta.options["window"] == {"start_ns": first + 1_000_000_000, "end_ns": first + 3_000_000_000}
+    assert meta.model_copy(update={"options": {}}) == read_run(log).meta.model_copy(update={"options": {}})
+    verdict = _verdicts(cut)
+    for rule in RULES:
+        assert verdict[rule]["ok"], verdict[rule]
+    assert "window of the run" in verdict["completeness"]["detail"]
+
+
+def test_windows_that_meet_merge_back_into_the_log_record_for_record(demo_log, tmp_path):
+    log, _, _ = demo_log
+    head, tail, merged = tmp_path / "head.mcap", tmp_path / "tail.mcap", tmp_path / "merged.mcap"
+    assert _convert(log, head, "--end", "2").returncode == 0
+    assert _convert(log, tail, "--start", "2").returncode == 0
+    r = _convert(tail, head, merged)  # in any order
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["window"] is None and summary["duplicates_dropped"] == 0
+    assert sorted(_mcap(merged)) == sorted(_mcap(log))
+    original, back = read_run(log), read_run(merged)
+    assert back.meta == original.meta
+    for topic, tl in original.topics.items():
+        assert back.topics[topic].payloads == tl.payloads and back.topics[topic].sources == tl.sources
+    verdict = _verdicts(merged)
+    for rule in RULES:
+        assert verdict[rule]["ok"], verdict[rule]
+    assert "window" not in verdict["completeness"]["detail"]
+
+
+def test_logs_of_other_runs_are_refused_and_bad_windows_name_their_flag(demo_log, tmp_path):
+    log, _, _ = demo_log
+    other = tmp_path / "other.mcap"
+    simulate_log(other, {"A": 0.25, "B": 1.0, "h": 0.01, "d": 2, "flows": [{"delay": "exp:rate=100"}]}, 20, 3)
+    out = tmp_path / "out.mcap"
+    r = _convert(log, other, out)
+    assert r.returncode == 2 and "/run/meta" in r.stderr and "one run" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
+    for flags, named in ((("--start", "-1"), "--start"), (("--start", "1e6"), "--start"),
+                         (("--start", "2", "--end", "1"), "--end"), (("--topics", "/no/such"), "--topics")):
+        r = _convert(log, out, *flags)
+        assert r.returncode == 2 and named in r.stderr, (flags, r.stderr)
+    assert _convert(log, out).returncode == 0
+    exists = _convert(log, out)
+    assert exists.returncode == 2 and "--force" in exists.stderr
+    assert _convert(log, log).returncode == 2
+
+
+def test_a_recorder_handed_over_to_a_join_recorder_merges_into_one_complete_log(live, tmp_path):
+    """The first recorder runs from the start; a second, ``--join``, starts mid-run; the first is
+    then SIGKILLed (losing its last flush interval), the second records to the end. Recovered and
+    merged, the two logs are one log of the whole run, which check finds complete from k = 0."""
+    loop = live(steps=700, flush_interval=0.5)
+    loop.start_all()
+    loop.sleep_until_model(250)
+    second = tmp_path / "second.mcap"
+    loop.start("record2", "record", "--join", "--sources", "plant,controller,pathsim,actuator",
+               "--out", str(second))
+    loop.sleep_until_model(450)
+    loop.kill("record")
+    loop.finish_all(("plant", "actuator", "pathsim", "controller", "record2"))
+    first = tmp_path / "first.mcap"
+    r = sdnloop("recover", "--json", str(loop.out), str(first), timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    merged = tmp_path / "merged.mcap"
+    r = _convert(first, second, merged)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["duplicates_dropped"] > 0  # both recorders heard the handover
+    assert summary["join"] is False  # it begins where the first recorder began: at the run's start
+    run = read_run(merged)
+    assert sorted(s.k for s in run.records("/plant/state")) == list(range(loop.steps + 3))
+    assert read_run(second).meta.options.get("join") is True
+    verdict = _verdicts(merged)
+    for rule in RULES:
+        assert verdict[rule]["ok"], verdict[rule]
+    assert "joined" not in verdict["completeness"]["detail"]
