@@ -4,10 +4,12 @@ and ``sdnloop check`` the result (real MCAP files, real subprocesses, a real loo
 from __future__ import annotations
 
 import json
+import time
 
-from helpers import ROOT, sdnloop
+from helpers import ROOT, sdnloop, wait_for
 from mcap.reader import make_reader
 
+from sdnloop.errors import LogError
 from sdnloop.log.reader import read_run
 from sdnloop.offline.simulate import simulate_log
 
@@ -90,16 +92,27 @@ def test_logs_of_other_runs_are_refused_and_bad_windows_name_their_flag(demo_log
 
 
 def test_a_recorder_handed_over_to_a_join_recorder_merges_into_one_complete_log(live, tmp_path):
-    """The first recorder runs from the start; a second, ``--join``, starts mid-run; the first is
-    then SIGKILLed (losing its last flush interval), the second records to the end. Recovered and
-    merged, the two logs are one log of the whole run, which check finds complete from k = 0."""
-    loop = live(steps=700, flush_interval=0.5)
+    """The first recorder runs from the start; a second, ``--join``, starts mid-run; once the second
+    has written records, the first is SIGKILLed (losing its last flush interval, which the second
+    heard too), and the second records to the end. Recovered and merged, the two logs are one log
+    of the whole run, which check finds complete from k = 0."""
+    loop = live(steps=1200, flush_interval=0.5)
     loop.start_all()
-    loop.sleep_until_model(250)
+    loop.sleep_until_model(200)
     second = tmp_path / "second.mcap"
     loop.start("record2", "record", "--join", "--sources", "plant,controller,pathsim,actuator",
                "--out", str(second))
-    loop.sleep_until_model(450)
+
+    def second_has_records() -> bool:
+        try:
+            return sum(read_run(second, allow_incomplete=True).counts.values()) > 1
+        except LogError:
+            return False
+
+    # an ordering, not a timing figure: the second wrote a chunk, so it heard batches before the
+    # last flush interval and batch of the first (which is all the first can lose)
+    assert wait_for(second_has_records, 60, interval=0.1)
+    time.sleep(1.0)
     loop.kill("record")
     loop.finish_all(("plant", "actuator", "pathsim", "controller", "record2"))
     first = tmp_path / "first.mcap"
@@ -109,7 +122,10 @@ def test_a_recorder_handed_over_to_a_join_recorder_merges_into_one_complete_log(
     r = _convert(first, second, merged)
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
-    assert summary["duplicates_dropped"] > 0  # both recorders heard the handover
+    held = [{(t, src, lt, data) for t, src, lt, _, data in _mcap(p) if t != "/run/meta"}
+            for p in (first, second)]
+    assert summary["duplicates_dropped"] == len(held[0] & held[1])  # records both recorders heard
+    assert summary["records"] == len(held[0] | held[1]) + 1  # and the one meta
     assert summary["join"] is False  # it begins where the first recorder began: at the run's start
     run = read_run(merged)
     assert sorted(s.k for s in run.records("/plant/state")) == list(range(loop.steps + 3))
