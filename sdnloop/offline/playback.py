@@ -49,15 +49,18 @@ class PlaybackStatus:
 
 
 class Playback:
-    """The playhead over ``times_ns`` (log times, sorted), for the records in ``window``."""
+    """The playhead over ``times_ns`` (log times, sorted), for the records in ``window``. Positions
+    count from ``origin_ns``, the log's first record (default: the first of ``times_ns``; a replay
+    of some topics only still counts from the log's first record)."""
 
     def __init__(self, times_ns: Sequence[int], window: LogWindow, *, rate: float = 1.0,
-                 passes: int | None = 1, paused: bool = False, now: float = 0.0) -> None:
+                 passes: int | None = 1, paused: bool = False, now: float = 0.0,
+                 origin_ns: int | None = None) -> None:
         if not times_ns:
             raise InputError("log: no record to play")
         if passes is not None and passes < 1:
             raise InputError(f"passes: expected a whole number >= 1, got {passes}")
-        first = int(times_ns[0])
+        first = int(times_ns[0] if origin_ns is None else origin_ns)
         self._t = [int(t) - first for t in times_ns]  # ns from the first record: exact in a float
         self._lo, self._hi = window.slice(times_ns)
         if self._lo == self._hi:

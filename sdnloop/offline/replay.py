@@ -26,6 +26,7 @@ summary (with the signal) is printed and the exit code is 0. It is how ``--loop`
 from __future__ import annotations
 
 import json
+import math
 import queue
 import sys
 import threading
@@ -126,7 +127,7 @@ def run_replay(args) -> Result:
     from sdnloop.log.reader import read_run
     from sdnloop.service.stop import StopFlag
 
-    if not args.rate > 0:
+    if not (math.isfinite(args.rate) and args.rate > 0):
         raise InputError(f"--rate: expected a number > 0, got {args.rate}")
     if args.passes is not None and args.passes < 1:
         raise InputError(f"--passes: expected a whole number >= 1, got {args.passes}")
@@ -229,7 +230,7 @@ class Player:
             self.stop.wait(self.args.start_delay)
             clock = time.monotonic
             pb = Playback([r[0] for r in self.rows], self.window, rate=self.args.rate, passes=self.passes,
-                          paused=self.args.start_paused, now=clock())
+                          paused=self.args.start_paused, now=clock(), origin_ns=self.run.start_ns)
             control = session.declare_queryable(replay_control_key(self.loop), self._on_query)
             try:
                 with key_presses(self._on_keys):

@@ -189,3 +189,11 @@ def test_windows_that_meet_share_no_record():
     lo_b, hi_b = b.slice(TIMES)
     assert (lo_a, hi_a, lo_b, hi_b) == (0, 4, 4, 10)
     assert a.contains(TIMES[3]) and not a.contains(TIMES[4]) and b.contains(TIMES[4])
+
+
+def test_positions_count_from_the_logs_first_record_when_only_some_topics_play():
+    later = TIMES[3:]  # the topics chosen begin 3 s after the log's first record
+    pb = Playback(later, LogWindow.from_offsets(T0, 4.0), origin_ns=T0, paused=True)
+    assert pb.status(0.0).position_s == pytest.approx(4.0)
+    pb.seek(0.0, 6.0)
+    assert pb.step(0.0) == [3]  # index into `later`: the record at 6 s
