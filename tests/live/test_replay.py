@@ -240,6 +240,7 @@ def test_start_paused_then_step_seek_and_resume_over_the_control_query(log, list
         assert _records_now(listener)[2] == after[0], "the step after the seek sends its next record"
         bad = _control(listener, log, {"op": "rate", "rate": -1})
         assert "rate" in bad["error"] and bad["rate"] == 5.0
+        assert _control(listener, log, {"op": "rate", "rate": 10})["rate"] == 10.0
         assert _control(listener, log, {"op": "resume"})["state"] == "playing"
         out, err = communicate_or_dump(proc, 30, "replay, after resume,")
     finally:
