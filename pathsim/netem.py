@@ -14,6 +14,19 @@ no table, and a negative draw is sent at once (so the law is clipped at 0, not t
   of C X with X capped at 4.5: only shape 3 is expressible, and the top 1.1 % of the tail sits at 4.5C)
 - ``loss=L``                   -> ``loss random L%``                                   exact
 
+A flow's other impairments (:class:`sdnloop.impairments.FlowProcess`, :func:`netem_plan_for`):
+
+- ``duplicate = P``                 -> ``duplicate P%``        (netem gives the clone its own delay and
+  loss draw, as here; a packet both duplicated and lost is sent once in netem, not once w.p. 1-L)
+- ``reorder = P``, ``reorder_delay = "const:value=0"`` -> ``reorder P% gap 1`` (w.p. P sent at once);
+  any other second law is refused: netem has no second delay distribution
+- ``link_rate = R``, ``packet_bytes = B`` -> ``rate 8R/time_scale bit`` (netem's rate is in wall time
+  and times a packet's real length, which ``B`` must be; it serialises after the delay,
+  ``t = max(now + d, t_last) + B/R``, which also keeps the order: the same as here for a constant
+  delay, otherwise not)
+- ``trace``, ``correlation``, ``loss_model``: refused (netem replays no trace; the bursty models'
+  mapping is not done)
+
 For the table cases the plan computes netem's actual law from the installed table and its
 Kolmogorov distance to the spec, and refuses the mapping when that exceeds ``max_ks``. Everything
 else (exponential, gamma, lognormal, shifted exponential, empirical) is refused with a clear
@@ -25,7 +38,7 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -42,6 +55,7 @@ from pathsim.netns import (
 )
 from sdnloop.distributions import Constant, DelayDistribution, Pareto, TruncatedNormal, Uniform
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.impairments import FlowProcess
 
 NETEM_DIST_SCALE = 8192
 MAX_JITTER_S = (2**31 - 1) * 1e-9
@@ -138,6 +152,7 @@ class NetemPlan:
     loss: float
     ks_distance: float  # sup_t |F_netem(t) - F_spec(t)|; 0 for the exact mappings
     _values: np.ndarray | None = field(default=None, compare=False, repr=False)
+    extra: tuple[str, ...] = ()  # duplicate / reorder / rate words (netem_plan_for)
 
     @property
     def args(self) -> list[str]:
@@ -149,7 +164,7 @@ class NetemPlan:
                 out += ["distribution", self.table]
         if self.loss > 0:
             out += ["loss", "random", f"{self.loss * 100:.6g}%"]
-        return [*out, "limit", str(QUEUE_LIMIT)]
+        return [*out, *self.extra, "limit", str(QUEUE_LIMIT)]
 
     def delivered_cdf(self, t) -> np.ndarray:
         """CDF of the delay netem gives a delivered packet (the values its table can produce)."""
@@ -208,6 +223,33 @@ def netem_plan(dist: DelayDistribution, flow: int = 1, max_ks: float = DEFAULT_M
         raise NetemUnsupported(f"{where}: netem's law is {plan.ks_distance:.3f} off in Kolmogorov distance "
                                f"(limit {max_ks:g}; netem clips negative draws at 0 rather than truncating)")
     return plan
+
+
+def netem_plan_for(process: FlowProcess, flow: int = 1, time_scale: float = 1.0,
+                   max_ks: float = DEFAULT_MAX_KS) -> NetemPlan:
+    """:func:`netem_plan` of a flow's base law with its duplication, reordering and rate limit
+    (see the module's docstring), or :class:`NetemUnsupported` naming what netem cannot do."""
+    where = f"flow {flow}: netem cannot express"
+    if process.trace is not None:
+        raise NetemUnsupported(f"{where} a trace flow: netem has no trace replay; use the software shaper")
+    if process.rho or process.loss_model is not None:
+        raise NetemUnsupported(f"{where} correlation or loss_model here (not mapped); "
+                               "use the software shaper")
+    extra: list[str] = []
+    if process.duplicate:
+        extra += ["duplicate", f"{process.duplicate * 100:.6g}%"]
+    if process.reorder:
+        second = process.reorder_law
+        if not isinstance(second, Constant) or second.value != 0:
+            shown = second.spec if second else None
+            raise NetemUnsupported(f"{where} reorder_delay {shown!r}: netem's reorder "
+                                   "sends at once (reorder_delay = 'const:value=0'); use the software shaper")
+        extra += ["reorder", f"{process.reorder * 100:.6g}%", "gap", "1"]
+    if process.transmit:
+        # netem times the packet's real length: packet_bytes must be the copy's size on the wire
+        extra += ["rate", f"{8.0 * process.packet_bytes / (process.transmit * time_scale):.6g}bit"]
+    plan = netem_plan(process.base, flow, max_ks)
+    return replace(plan, extra=tuple(extra))
 
 
 # --- the backend ---------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ import numpy as np
 import zenoh
 
 from pathsim.draws import KeyedDelays
-from pathsim.shaper import ShapeDecision, Shaper
+from pathsim.shaper import ShapeDecision, Shaper, shaped_extra
 from sdnloop.log.contract import flow_topic
 from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.session import control_publisher
@@ -69,8 +69,8 @@ def run_pathsim(life: Lifecycle) -> dict:
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
     clock, log = life.begin(source=source_name(only))
     lead = sc.run.hop_allowance / cfg.time_scale  # model seconds: the hop to the actuator
-    shapers = {i: Shaper(i, KeyedDelays(sc.flows[i - 1].process, cfg.seed, i), lead=lead)
-               for i in flows}
+    shapers = {i: Shaper(i, KeyedDelays(sc.flows[i - 1].process, cfg.seed, i), lead=lead,
+                         transmit=sc.flows[i - 1].process.transmit) for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     cond = threading.Condition()
     held: dict[int, tuple[bytes, float]] = {}  # id(ShapeDecision) -> (the bytes to forward, t_recv)
@@ -88,7 +88,7 @@ def run_pathsim(life: Lifecycle) -> dict:
 
     def record(d: ShapeDecision, t_recv: float, t_release: float | None) -> None:
         log.emit(flow_topic(d.flow), k=d.k, flow=d.flow, t_in=d.t_in, delay=d.delay, t_out=d.t_out,
-                 t_recv=t_recv, t_release=t_release)
+                 t_recv=t_recv, t_release=t_release, **shaped_extra(d))
 
     def release(d: ShapeDecision, errors: list[float]) -> None:
         data, t_recv = held.pop(id(d))
@@ -126,25 +126,28 @@ def run_pathsim(life: Lifecycle) -> dict:
                 stats["refused"] += 1
                 log.event("refused_copy", {"flow": flow, "k": k, "reason": "duplicate"}, t=now)
                 return
-            d = shapers[flow].admit(k, t_in, remember=t_in == t_kh)  # a future k is not believed
+            # a future k is not believed
+            decisions = shapers[flow].admit_copies(k, t_in, remember=t_in == t_kh)
             stats["admitted"] += 1
-            if d.lost:
-                stats["lost"] += 1
-                record(d, now, None)
-                return
-            held[id(d)] = (data, now)
-            assert d.t_out is not None  # not lost: both delay and t_out are set
-            t_release = d.t_out - lead
-            if t_release <= now:  # due already (a zero delay, or it came late): forward at once
+            due_now = False
+            for d in decisions:
+                if d.lost:
+                    stats["lost"] += 1
+                    record(d, now, None)
+                    continue
+                held[id(d)] = (data, now)  # a duplicate forwards the same bytes again
+                assert d.t_out is not None  # not lost: both delay and t_out are set
+                t_release = d.t_out - lead
+                due_now = due_now or t_release <= now
+                # the scheduler may be spinning to a later release: it comes back for this one
+                cut_short[0] = cut_short[0] or t_release < spinning_to[0]
+            if due_now:  # due already (a zero delay, or it came late): forward at once
                 for due in shapers[flow].pop_due(now):
                     release(due, due_on_arrival_err)
-                return
-            # the scheduler may be spinning to a later release: it comes back for this one
-            cut_short[0] = cut_short[0] or t_release < spinning_to[0]
             cond.notify()
 
     sub = session.declare_subscriber(flow_tx_all_key(cfg.loop), on_copy)
-    life.started(list(pubs.values()), flows=flows, delays=[sc.flows[i - 1].delay for i in flows],
+    life.started(list(pubs.values()), flows=flows, delays=[sc.flows[i - 1].label for i in flows],
                  delay_from="kh", hop_allowance_s=sc.run.hop_allowance)
     end = cfg.end_time
     with cond:

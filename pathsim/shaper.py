@@ -11,6 +11,11 @@ Theory of operation (5 lines):
 5. No queue of its own and no I/O or clock: copies overtake freely; the caller supplies t_in and now.
 6. ``repeat(k)`` says whether copy ``k`` was admitted before (or is older than the last ``window``
    admitted): a network carries a packet once, so a replay is not shaped, recorded or forwarded twice.
+7. Duplication: ``delays.duplicate(k)`` (when the draws have one) is the delay of a second copy of
+   ``k`` (``inf``: none); it is held and released like a copy, marked ``duplicate``.
+8. A rate limit: each delivered copy (then its duplicate) is serialised on the link before its
+   delay, ``dep = max(t_in, dep_prev) + transmit`` and ``t_out = dep + d``; ``delay`` reports
+   ``t_out - t_in``, the link included, so a replay of the recorded delays needs no link.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ class ShapeDecision:
     t_in: float
     delay: float | None
     t_out: float | None
+    duplicate: bool = False  # the second copy of (k, flow) that duplication made
 
     def __post_init__(self) -> None:
         if (self.delay is None) != (self.t_out is None):
@@ -43,16 +49,26 @@ class ShapeDecision:
         return self.delay is None
 
 
+def shaped_extra(d: ShapeDecision) -> dict[str, bool]:
+    """The ``/flow/<i>/shaped`` fields a copy has only when it is a duplicate (docs/log-format.md),
+    so a log without duplication reads exactly as before."""
+    return {"duplicate": True} if d.duplicate else {}
+
+
 class Shaper:
     """Delays every copy admitted on one flow by its own draw ``delays(k)`` (``inf``: lost)."""
 
     def __init__(self, flow: int, delays: Callable[[int], float], lead: float = 0.0,
-                 window: int = 1000) -> None:
+                 window: int = 1000, transmit: float = 0.0) -> None:
         if flow < 1:
             raise ValueError(f"flow: expected a flow number >= 1, got {flow}")
         if not (math.isfinite(lead) and lead >= 0):
             raise ValueError(f"lead: expected a finite number >= 0, got {lead!r}")
+        if not (math.isfinite(transmit) and transmit >= 0):
+            raise ValueError(f"transmit: expected a finite number >= 0, got {transmit!r}")
         self.lead = float(lead)
+        self.transmit = float(transmit)
+        self._link_free = -math.inf  # when the link has sent the last copy given to it
         self.flow = flow
         self.delays = delays
         self._pending: list[tuple[float, int, ShapeDecision]] = []
@@ -72,6 +88,10 @@ class Shaper:
         """Copy ``k``'s delay; hold it for release at ``t_in + delay`` unless it is lost.
         ``remember=False``: a ``k`` the caller does not believe (stamped in the future) is shaped
         but not remembered, so it cannot make :meth:`repeat` refuse every genuine copy after it."""
+        return self.admit_copies(k, t_in, remember)[0]
+
+    def admit_copies(self, k: int, t_in: float, remember: bool = True) -> list[ShapeDecision]:
+        """:meth:`admit`, and the duplicate's decision after it when copy ``k`` has a delivered one."""
         delay = self.delays(k)
         self.admitted += 1
         if remember:
@@ -80,13 +100,28 @@ class Shaper:
                 self._newest = k
                 if len(self._seen) > 2 * self.window:
                     self._seen = {j for j in self._seen if j >= k - self.window}
-        if math.isinf(delay):
-            self.lost += 1
-            return ShapeDecision(k, self.flow, t_in, None, None)
-        t_out = t_in + delay
-        decision = ShapeDecision(k, self.flow, t_in, delay, t_out)
-        heapq.heappush(self._pending, (t_out - self.lead, next(self._counter), decision))
-        return decision
+        duplicate = getattr(self.delays, "duplicate", None)
+        draws = [(delay, False)] + ([(duplicate(k), True)] if duplicate is not None else [])
+        out = []
+        for draw, is_dup in draws:
+            if math.isinf(draw):
+                if not is_dup:  # a duplicate that is not there (or lost) leaves no trace
+                    self.lost += 1
+                    out.append(ShapeDecision(k, self.flow, t_in, None, None))
+                continue
+            t_out = self._on_link(t_in) + draw
+            decision = ShapeDecision(k, self.flow, t_in, t_out - t_in if self.transmit else draw, t_out,
+                                     duplicate=is_dup)
+            heapq.heappush(self._pending, (t_out - self.lead, next(self._counter), decision))
+            out.append(decision)
+        return out
+
+    def _on_link(self, t_in: float) -> float:
+        """When a copy handed to the link at ``t_in`` has been sent (``t_in`` with no rate limit)."""
+        if not self.transmit:
+            return t_in
+        self._link_free = max(t_in, self._link_free) + self.transmit
+        return self._link_free
 
     def pop_due(self, now: float) -> list[ShapeDecision]:
         """Every held copy with ``t_out - lead <= now``, in release order (ties: admission order)."""

@@ -14,10 +14,25 @@ The paper's model (Section II) has i.i.d. delays; real paths are bursty. A flow 
   default) and ``good`` = 1-k in Good (0)), or ``state:p13=..,p31=..[,p32=..][,p23=..][,p14=..]``
   (netem ``loss state``: states 1 gap reception, 2 burst reception, 3 burst loss, 4 isolated
   loss; a copy is lost when the chain enters 3 or 4). The delay spec's own ``loss`` must then be 0.
+- ``reorder = P`` with ``reorder_delay = "SPEC"``: a copy takes the second law ``G2`` w.p. ``P``
+  (netem ``reorder P% gap 1`` is the case ``G2 = const:value=0``), so its law is the mixture
+  ``(1 - P) G + P G2``, still i.i.d.; later copies overtake earlier ones.
+- ``duplicate = P``: a copy is delivered twice w.p. ``P`` (netem ``duplicate P%``), the duplicate
+  with its own independent delay of the copy's law ``F`` (its own loss too); the actuator takes
+  the first arrival and refuses the second as a repeat. The flow's first arrival by ``t`` has
+  probability ``1 - (1 - F(t))(1 - P F(t))``.
+- ``link_rate = R`` bytes per model second with ``packet_bytes = B`` (netem ``rate``): a delivered copy
+  is serialised before its delay, ``dep_k = max(t_in, dep_prev) + T``, ``T = B / R``, and arrives at
+  ``dep_k + d_k`` (:class:`pathsim.shaper.Shaper`). With one copy per period the link is idle at
+  every ``t_in = kh`` when ``T <= h`` (``2T <= h`` with duplication, the duplicate sent second), the
+  only case a scenario accepts: then the queue adds exactly ``T`` (``2T`` to a duplicate).
+- ``trace``: the delays replayed from a recording (:mod:`sdnloop.traces`), no law drawn at all.
 
 Every flow stays a law for the design: its marginal ``F_i(t) = (1 - pi_loss) G(t)``, ``pi_loss`` the
-chain's stationary loss, so ``p = prod_i (1 - F_i(dh))`` is the marginal dropout rate; what changes is
-the dependence across ``k``, which ``check`` takes into account (:func:`dependence_time`).
+chain's stationary loss (with the mixture for ``G``, the shift ``T`` and the duplicate's second
+chance as above; a trace's empirical fraction), so ``p = prod_i (1 - F_i(dh))`` is the marginal
+dropout rate; what changes is the dependence across ``k``, which ``check`` takes into account
+(:func:`dependence_time`).
 A flow's draws come in blocks (:mod:`pathsim.draws`); each block starts the chain and the copula from
 their stationary laws, so the dependence is cut at block edges (every 256 copies), never the law.
 """
@@ -26,14 +41,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy import special
 
-from sdnloop.distributions import DelayDistribution
+from sdnloop.distributions import DelayDistribution, parse_delay
 from sdnloop.errors import InputError
 from sdnloop.matrices import parse_number
+from sdnloop.traces import DelayTrace
+
+#: Fewest copies a trace needs for its own autocorrelation to say how dependent its dropouts are.
+MIN_TRACE_FOR_DEPENDENCE = 200
 
 
 @dataclass(frozen=True)
@@ -140,31 +159,148 @@ def parse_loss_model(spec: str, where: str = "loss_model") -> MarkovLoss:
     return model
 
 
+@dataclass(frozen=True, kw_only=True)
+class ReorderMixture(DelayDistribution):
+    """netem's reordering as a second delay: ``G(t) = (1 - weight) G1(t) + weight G2(t)`` of two
+    delivered laws; ``loss`` the copy's own."""
+
+    first: DelayDistribution
+    second: DelayDistribution
+    weight: float
+    kind: ClassVar[str] = "mixture"
+    params: ClassVar[tuple[str, ...]] = ()
+
+    @property
+    def spec(self) -> str:
+        loss = f",loss={_fmt(self.loss)}" if self.loss > 0 else ""
+        return f"{self.first.spec}; reorder={_fmt(self.weight)} to {self.second.spec}{loss}"
+
+    def _g(self, t):
+        return (1 - self.weight) * self.first._g(t) + self.weight * self.second._g(t)
+
+    def _density(self, t):
+        a, b = self.first._density(t), self.second._density(t)
+        return None if a is None or b is None else (1 - self.weight) * a + self.weight * b
+
+    def _draw(self, rng, size):
+        a, b = self.first._draw(rng, size), self.second._draw(rng, size)
+        return np.where(rng.random(size) < self.weight, b, a)
+
+    def mean(self):
+        return (1 - self.weight) * self.first.mean() + self.weight * self.second.mean()
+
+
+@dataclass(frozen=True, kw_only=True)
+class FirstArrival(DelayDistribution):
+    """When the first copy of ``k`` of a flow arrives: the copy ``copy`` (law ``F``) after the link's
+    transmission time ``transmit``, and w.p. ``duplicate`` a second copy of the same law ``2 T`` after
+    ``t_in``, independent: ``P(by t) = 1 - (1 - F(t - T))(1 - P F(t - 2T))`` (exact while the link is
+    idle at every ``t_in``, which the scenario requires)."""
+
+    copy: DelayDistribution
+    duplicate: float = 0.0
+    transmit: float = 0.0
+    kind: ClassVar[str] = "first_arrival"
+    params: ClassVar[tuple[str, ...]] = ()
+
+    @property
+    def spec(self) -> str:
+        extra = ([f"transmit={_fmt(self.transmit)}"] if self.transmit else []) + (
+            [f"duplicate={_fmt(self.duplicate)}"] if self.duplicate else [])
+        return "; ".join([self.copy.spec, *extra])
+
+    def _arrived(self, t: np.ndarray) -> np.ndarray:
+        f1 = np.asarray(self.copy.cdf(t - self.transmit), dtype=float)
+        f2 = np.asarray(self.copy.cdf(t - 2 * self.transmit), dtype=float)
+        return 1.0 - (1.0 - f1) * (1.0 - self.duplicate * f2)
+
+    def _g(self, t):
+        return self._arrived(t) / (1.0 - self.loss)
+
+    def _density(self, t):
+        dens = self.copy.pdf(t - self.transmit)
+        if dens is None:
+            return None
+        f1 = np.asarray(self.copy.cdf(t - self.transmit), dtype=float)
+        f2 = np.asarray(self.copy.cdf(t - 2 * self.transmit), dtype=float)
+        d2 = np.asarray(self.copy.pdf(t - 2 * self.transmit), dtype=float)
+        both = np.asarray(dens) * (1 - self.duplicate * f2) + self.duplicate * d2 * (1 - f1)
+        return both / (1 - self.loss)
+
+    def _draw(self, rng, size):
+        return self.delivered_quantile(rng.random(size))
+
+    def mean(self):
+        base = self.copy.mean() + self.transmit
+        if not self.duplicate or not math.isfinite(base):
+            return base
+        from scipy import integrate  # E T = int_0^inf (1 - G(t)) dt, G the delivered first arrival
+
+        value, _ = integrate.quad(lambda t: 1.0 - float(self._g(np.array([t]))[0]), 0.0, math.inf, limit=200)
+        return float(value)
+
+
 @dataclass(frozen=True)
 class FlowProcess:
     """The delays of one flow over consecutive copies: the delivered law ``base`` (its own ``loss``
-    0 when ``loss_model`` is set), the copula correlation ``rho`` and the loss chain."""
+    0 when ``loss_model`` is set), the copula correlation ``rho``, the loss chain, reordering by a
+    second law ``reorder_law`` w.p. ``reorder``, duplication w.p. ``duplicate``, the link's
+    transmission time ``transmit`` per copy, or a ``trace`` replayed instead of all of them."""
 
     base: DelayDistribution
     rho: float = 0.0
     loss_model: MarkovLoss | None = None
+    reorder: float = 0.0
+    reorder_law: DelayDistribution | None = None
+    duplicate: float = 0.0
+    transmit: float = 0.0
+    trace: DelayTrace | None = None
+    packet_bytes: int = 0  # with a rate limit: a copy's size, transmit = packet_bytes / rate
+
+    @property
+    def law(self) -> DelayDistribution:
+        """One copy's own delay law, before the link: the base law (or its mixture with the second
+        delay) with the copy's loss (the chain's stationary loss with a loss model)."""
+        if self.trace is not None:
+            return self.trace.law
+        law = self.base
+        if self.reorder and self.reorder_law is not None:
+            law = ReorderMixture(first=replace(self.base, loss=0.0), second=self.reorder_law,
+                                 weight=self.reorder, loss=self.base.loss)
+        if self.loss_model is not None:
+            law = replace(law, loss=self.loss_model.loss_rate)
+        return law
+
+    @property
+    def copy_law(self) -> DelayDistribution:
+        """The law of the delay a copy's ``/flow/<i>/shaped`` record shows (``t_out - t_in``,
+        the link's transmission time included): what ``check`` tests recorded delays against."""
+        return self.law if not self.transmit else first_arrival(self.law, 0.0, self.transmit)
 
     @property
     def marginal(self) -> DelayDistribution:
-        """One copy's law: the delivered law with the stationary loss (what the design uses)."""
-        if self.loss_model is None:
-            return self.base
-        return replace(self.base, loss=self.loss_model.loss_rate)
+        """When the flow's first copy of ``k`` arrives (what the design uses): the copy's law,
+        shifted by the link and given the duplicate's second chance (:class:`FirstArrival`)."""
+        if not self.duplicate and not self.transmit:
+            return self.law
+        return first_arrival(self.law, self.duplicate, self.transmit)
 
     @property
     def iid(self) -> bool:
-        return self.rho == 0 and self.loss_model is None
+        """Dropouts independent across ``k``: reordering, duplication and an idle link keep them so."""
+        return self.rho == 0 and self.loss_model is None and self.trace is None
 
     @property
     def spec(self) -> str:
         """The delay law's spec, with the impairments (for reports)."""
+        if self.trace is not None:
+            return f"trace:file={self.trace.source}" + ("" if self.trace.loop else "; trace_loop=false")
         extra = ([f"correlation={_fmt(self.rho)}"] if self.rho else []) + (
-            [f"loss_model={self.loss_model.spec}"] if self.loss_model is not None else [])
+            [f"loss_model={self.loss_model.spec}"] if self.loss_model is not None else []) + (
+            [f"reorder={_fmt(self.reorder)} to {self.reorder_law.spec}"] if self.reorder_law is not None
+            and self.reorder else []) + (
+            [f"duplicate={_fmt(self.duplicate)}"] if self.duplicate else []) + (
+            [f"transmit={_fmt(self.transmit)}"] if self.transmit else [])
         return self.base.spec + ("; " + "; ".join(extra) if extra else "")
 
     def lag(self, threshold: float = 0.01) -> int:
@@ -180,20 +316,22 @@ class FlowProcess:
                 lags.append(math.ceil(math.log(threshold) / math.log(min(float(lam), 1 - 1e-12))))
         return max(lags)
 
-    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...] = 1) -> np.ndarray:
-        """Delays of consecutive copies along axis 0 (``inf``: lost), independent along the others."""
+    def sample_copies(self, rng: np.random.Generator, size: int | tuple[int, ...] = 1) -> np.ndarray:
+        """Each copy's own delay (before the link; ``inf``: lost), consecutive copies along axis 0,
+        independent along the others: what the shaper draws for copy ``k``."""
         if self.iid:
-            return self.base.sample(rng, size)
+            return self.law.sample(rng, size)
         shape = (size,) if isinstance(size, int) else tuple(size)
+        delivered = replace(self.law, loss=0.0)
         if self.rho > 0:
             z = np.empty(shape)
             z[0] = rng.standard_normal(shape[1:])
             s = math.sqrt(1.0 - self.rho * self.rho)
             for k in range(1, shape[0]):
                 z[k] = self.rho * z[k - 1] + s * rng.standard_normal(shape[1:])
-            delays = self.base.delivered_quantile(special.ndtr(z))
+            delays = delivered.delivered_quantile(special.ndtr(z))
         else:
-            delays = replace(self.base, loss=0.0).sample(rng, shape)
+            delays = delivered.sample(rng, shape)
         delays = np.minimum(np.asarray(delays, dtype=float), np.finfo(float).max)
         if self.loss_model is not None:
             delays[self.loss_model.sample_lost(rng, shape)] = np.inf
@@ -201,19 +339,88 @@ class FlowProcess:
             delays[rng.random(shape) < self.base.loss] = np.inf
         return delays
 
+    def sample_duplicates(self, rng: np.random.Generator, size: int | tuple[int, ...] = 1) -> np.ndarray:
+        """Each copy's duplicate's own delay, ``inf`` where there is none (or it is lost): w.p.
+        ``duplicate`` an independent draw of the copy's law."""
+        dup = self.law.sample(rng, size)
+        dup[rng.random(size) >= self.duplicate] = np.inf
+        return dup
 
-def flow_process(dist: DelayDistribution, correlation: float = 0.0, loss_model: str | None = None,
-                 where: str = "flow") -> FlowProcess:
+    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...] = 1) -> np.ndarray:
+        """When each ``k``'s first copy arrives, from ``t_in`` (``inf``: none does), consecutive ``k``
+        along axis 0: the copy after the link, or its duplicate ``T`` later. A trace replays itself
+        from ``k = 0`` along axis 0, the same in every column."""
+        if self.trace is not None:
+            shape = (size,) if isinstance(size, int) else tuple(size)
+            col = self.trace.replay(shape[0])
+            return np.broadcast_to(col.reshape((-1,) + (1,) * (len(shape) - 1)), shape).copy()
+        first = self.sample_copies(rng, size) + self.transmit
+        if self.duplicate:
+            first = np.minimum(first, self.sample_duplicates(rng, size) + 2 * self.transmit)
+        return first
+
+    def check_period(self, h: float, where: str = "flow") -> None:
+        """Refuse a link that would hold a copy back: ``T <= h`` (``2T <= h`` with duplication)."""
+        per_period = self.transmit * (2 if self.duplicate else 1)
+        if per_period > h * (1 + 1e-12):
+            what = "a copy and its duplicate" if self.duplicate else "a copy"
+            raise InputError(f"{where}: link_rate: sending {what} takes {per_period:.6g} s, more than "
+                             f"h = {h:g}; expected packet_bytes / link_rate <= "
+                             f"{'h / 2' if self.duplicate else 'h'}, so the link is idle at every kh")
+
+
+def first_arrival(law: DelayDistribution, duplicate: float, transmit: float) -> FirstArrival:
+    """:class:`FirstArrival` with its ``loss``: no copy at all, ``l (1 - P (1 - l))``."""
+    lost = law.loss * (1.0 - duplicate * (1.0 - law.loss))
+    return FirstArrival(copy=law, duplicate=duplicate, transmit=transmit, loss=lost)
+
+
+def flow_process(dist: DelayDistribution | None, correlation: float = 0.0, loss_model: str | None = None,
+                 where: str = "flow", *, reorder: float = 0.0, reorder_delay: str | None = None,
+                 duplicate: float = 0.0, rate: float | None = None, packet_bytes: int | None = None,
+                 trace: DelayTrace | None = None) -> FlowProcess:
     """The process of a flow from its scenario fields (validated, one line on a bad one)."""
     if not 0.0 <= correlation < 1.0:
         raise InputError(f"{where}: correlation: expected a number in [0, 1), got {correlation!r}")
+    for name, value in (("reorder", reorder), ("duplicate", duplicate)):
+        if not 0.0 <= value < 1.0:
+            raise InputError(f"{where}: {name}: expected a probability in [0, 1), got {value!r}")
+    if trace is not None:
+        others = [n for n, v in (("delay", dist), ("correlation", correlation), ("loss_model", loss_model),
+                                 ("reorder", reorder), ("duplicate", duplicate), ("link_rate", rate)) if v]
+        if others:
+            raise InputError(f"{where}: a trace flow replays its recorded delays; remove {', '.join(others)} "
+                             "(expected trace = FILE [trace_flow, trace_loop] alone)")
+        return FlowProcess(trace.law, trace=trace)
+    if dist is None:
+        raise InputError(f"{where}: delay: required field is missing (expected a spec like 'exp:rate=0.5', "
+                         "or trace = FILE)")
     chain = None
     if loss_model is not None:
         chain = parse_loss_model(loss_model, f"{where}: loss_model")
         if dist.loss > 0:
             raise InputError(f"{where}: give the loss either in the delay spec (loss=...) or as a "
                              "loss_model, not both")
-    return FlowProcess(dist, float(correlation), chain)
+    second = None
+    if (reorder > 0) != (reorder_delay is not None):
+        raise InputError(f"{where}: reorder: expected reorder = P together with reorder_delay = 'SPEC' "
+                         "(the second delay's law)")
+    if reorder_delay is not None:
+        second = parse_delay(reorder_delay)
+        if second.loss > 0:
+            raise InputError(f"{where}: reorder_delay: the second delay has no loss of its own "
+                             f"(the copy's loss applies), got {second.spec!r}")
+    transmit, size = 0.0, 0
+    if (rate is None) != (packet_bytes is None):
+        raise InputError(f"{where}: link_rate: expected link_rate = R (bytes per model second) together "
+                         "with packet_bytes = B")
+    if rate is not None and packet_bytes is not None:
+        if not (math.isfinite(rate) and rate > 0) or packet_bytes < 1:
+            raise InputError(f"{where}: link_rate: expected a rate > 0 bytes per model second and "
+                             f"packet_bytes >= 1, got link_rate={rate!r}, packet_bytes={packet_bytes!r}")
+        transmit, size = packet_bytes / rate, int(packet_bytes)
+    return FlowProcess(dist, float(correlation), chain, float(reorder), second, float(duplicate), transmit,
+                       packet_bytes=size)
 
 
 def dependence_time(processes: list[FlowProcess], deadline: float, seed: int = 0,
@@ -221,9 +428,16 @@ def dependence_time(processes: list[FlowProcess], deadline: float, seed: int = 0
     """``tau = 1 + 2 sum_j corr(I_k, I_{k+j})`` of the dropout indicator ``I_k`` (no copy of ``k``
     delivered by ``deadline``), from ``chains`` runs of ``steps`` copies of the flows' own model
     (fixed seed; Geyer's initial positive sequence ends the sum): the variance of a run's dropout
-    rate is ``tau`` times the Bernoulli one. 1 for i.i.d. flows."""
+    rate is ``tau`` times the Bernoulli one. 1 for i.i.d. flows. A trace replays itself in every
+    run, so its part is the trace's own empirical autocorrelation (over at most ``steps`` of it);
+    ``inf`` (no verdict possible) for a trace shorter than :data:`MIN_TRACE_FOR_DEPENDENCE`."""
     if all(pr.iid for pr in processes):
         return 1.0
+    traces = [len(pr.trace) for pr in processes if pr.trace is not None]
+    if traces and min(traces) < MIN_TRACE_FOR_DEPENDENCE:
+        return math.inf
+    if traces:
+        steps = min(steps, max(traces))
     rng = np.random.default_rng([seed, 4242])
     drop = np.ones((steps, chains), dtype=bool)
     for pr in processes:
@@ -249,11 +463,21 @@ def _fmt(x: float) -> str:
 
 def describe(process: Any) -> str:
     """A flow's impairments in words, for reports."""
-    if not isinstance(process, FlowProcess) or process.iid:
+    if not isinstance(process, FlowProcess):
         return "i.i.d."
+    if process.trace is not None:
+        end = "looped" if process.trace.loop else "lost past its end"
+        return f"trace of {len(process.trace)} copies ({end})"
     parts = []
+    if process.reorder:
+        second = process.reorder_law.spec if process.reorder_law else "?"
+        parts.append(f"reordered w.p. {process.reorder:g} by {second}")
+    if process.duplicate:
+        parts.append(f"duplicated w.p. {process.duplicate:g}")
+    if process.transmit:
+        parts.append(f"link transmission {process.transmit:.4g} s per copy")
     if process.rho:
         parts.append(f"delay correlation {process.rho:g}")
     if process.loss_model is not None:
         parts.append(f"loss {process.loss_model.spec} (stationary {process.loss_model.loss_rate:.4g})")
-    return ", ".join(parts)
+    return ", ".join(parts) or "i.i.d."

@@ -47,37 +47,62 @@ Matrix = list[list[float]]
 
 class Flow(BaseModel):
     """One network flow carrying a copy of every command; ``delay`` is a spec string, and
-    ``correlation`` / ``loss_model`` make it bursty (:mod:`sdnloop.impairments`)."""
+    ``correlation`` / ``loss_model`` make it bursty, ``reorder`` / ``duplicate`` / ``link_rate`` add
+    netem's other impairments, and ``trace`` replays recorded delays instead
+    (:mod:`sdnloop.impairments`, :mod:`sdnloop.traces`)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    delay: str
+    delay: str | None = None
     correlation: float = Field(0.0, ge=0, lt=1, description="copula correlation of consecutive delays")
     loss_model: str | None = Field(None, description="gemodel:p=..,r=.. or state:p13=..,p31=..")
+    reorder: float = Field(0.0, ge=0, lt=1, description="probability a copy takes reorder_delay instead")
+    reorder_delay: str | None = Field(None, description="the second delay's spec "
+                                                         "(netem reorder: const:value=0)")
+    duplicate: float = Field(0.0, ge=0, lt=1, description="probability a copy is delivered twice")
+    link_rate: float | None = Field(None, gt=0, description="the link's rate, bytes per model second")
+    packet_bytes: int | None = Field(None, ge=1, description="bytes of one copy on the link (with rate)")
+    trace: str | None = Field(None, description="a CSV of delays or a run log (.mcap) to replay")
+    trace_flow: int | None = Field(None, ge=1, description="which flow of a run log to replay")
+    trace_loop: bool = Field(True, description="wrap at the trace's end (else later copies are lost)")
 
-    @field_validator("delay")
+    @field_validator("delay", "reorder_delay")
     @classmethod
-    def _canonical(cls, v: str) -> str:
+    def _canonical(cls, v: str | None) -> str | None:
         from sdnloop.distributions import parse_delay  # scipy only once a flow is read
 
-        return parse_delay(v).spec
+        return None if v is None else parse_delay(v).spec
 
     @model_validator(mode="after")
     def _one_loss(self) -> Flow:
-        self.process  # noqa: B018  (validates the loss model and its fit with the delay spec)
+        self.process  # noqa: B018  (validates the impairments and how they fit together)
         return self
 
     @cached_property
     def process(self):  # -> sdnloop.impairments.FlowProcess
-        """The flow's delays over consecutive copies (i.i.d. unless correlated or bursty)."""
+        """The flow's delays over consecutive copies (i.i.d. unless correlated, bursty or a trace)."""
         from sdnloop.distributions import parse_delay
         from sdnloop.impairments import flow_process
+        from sdnloop.traces import load_trace
 
-        return flow_process(parse_delay(self.delay), self.correlation, self.loss_model, "flow")
+        trace = None if self.trace is None else load_trace(self.trace, self.trace_flow, self.trace_loop,
+                                                            "flow: trace")
+        if self.trace is None and self.trace_flow is not None:
+            raise InputError("flow: trace_flow: expected together with trace = 'RUN.mcap'")
+        return flow_process(None if self.delay is None else parse_delay(self.delay), self.correlation,
+                            self.loss_model, "flow", reorder=self.reorder, reorder_delay=self.reorder_delay,
+                            duplicate=self.duplicate, rate=self.link_rate, packet_bytes=self.packet_bytes,
+                            trace=trace)
 
     @property
     def distribution(self):  # -> sdnloop.distributions.DelayDistribution
-        """One copy's law F_i (with a loss model: its stationary loss), what the design uses."""
+        """The law of the flow's first arrival F_i (with a loss model: its stationary loss; with a
+        duplicate: its second chance), what the design uses."""
         return self.process.marginal
+
+    @property
+    def label(self) -> str:
+        """The flow in reports: its delay spec, or its trace."""
+        return self.delay if self.delay is not None else self.process.spec
 
 
 class RunSettings(BaseModel):
@@ -181,6 +206,8 @@ class Scenario(BaseModel):
         check_positive_definite(np.array(self.Q), "Q")
         check_shape(np.array(self.R), "R", rows=q, cols=q)
         check_positive_definite(np.array(self.R), "R")
+        for i, flow in enumerate(self.flows):
+            flow.process.check_period(self.h, f"flows.{i}")
         return self
 
     # numpy views, for the numerics
@@ -226,11 +253,15 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
 
 
 def _resolve_sample_files(raw: dict[str, Any], base: Path) -> None:
-    """Make ``empirical:file=`` paths relative to the scenario file, not the working directory."""
+    """Make ``empirical:file=`` and ``trace`` paths relative to the scenario file, not the working
+    directory."""
     flows = raw.get("flows")
     if not isinstance(flows, list):
         return
     for flow in flows:
+        trace = flow.get("trace") if isinstance(flow, dict) else None
+        if isinstance(trace, str) and trace and not Path(trace).is_absolute():
+            flow["trace"] = str((base / trace).resolve())
         spec = flow.get("delay") if isinstance(flow, dict) else None
         if not isinstance(spec, str) or not spec.strip().lower().startswith("empirical"):
             continue

@@ -132,7 +132,7 @@ def run_design(args) -> Result:
         "h": dz.h,
         "d": dz.d,
         "m": scenario.m,
-        "flows": [f.delay for f in scenario.flows],
+        "flows": [f.label for f in scenario.flows],
         "p_max_method": dz.limit.method,
         "p_max_accuracy": dz.limit.accuracy,
         "ms_radius": dz.ms_radius,

@@ -144,6 +144,8 @@ class FlowShaped(Record):
                                 "(released run.hop_allowance before); null if lost")
     t_recv: float | None = Field(default=None, description="when the copy reached the shaper")
     t_release: float | None = Field(default=None, description="when it was forwarded; null if never")
+    duplicate: bool = Field(default=False, description="the second copy of (k, flow) a duplicating flow "
+                            "delivered, with its own delay; absent (false) for the copy itself")
 
 
 class ActuatorArrival(Record):

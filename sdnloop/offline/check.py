@@ -87,6 +87,8 @@ class LogView:
     applies: dict[int, Any]
     duplicates: list[dict[str, Any]]
     events: list[Any]
+    # flow -> k -> the duplicate's record, for a duplicating flow (the shaper marks it duplicate)
+    second_copies: dict[int, dict[int, Any]] = field(default_factory=dict)
 
 
 def since_every_stream_began(v: LogView, h: float) -> LogView:
@@ -107,7 +109,9 @@ def since_every_stream_began(v: LogView, h: float) -> LogView:
     k0 = math.ceil(begun / h - 1e-9)
     return replace(v, applies={k: a for k, a in v.applies.items() if k >= k0},
                    arrivals={k: a for k, a in v.arrivals.items() if k >= k0},
-                   shaped={f: {k: r for k, r in recs.items() if k >= k0} for f, recs in v.shaped.items()})
+                   shaped={f: {k: r for k, r in recs.items() if k >= k0} for f, recs in v.shaped.items()},
+                   second_copies={f: {k: r for k, r in recs.items() if k >= k0}
+                                  for f, recs in v.second_copies.items()})
 
 
 def _first_by_k(topic: str, records: list[dict[str, Any]], dup: list) -> dict[int, dict[str, Any]]:
@@ -133,7 +137,13 @@ def arrange(run) -> LogView:
     dup: list[dict[str, Any]] = []
     states = _first_by_k(TOPIC_STATE, _rows(run.topic(TOPIC_STATE)), dup)
     commands = _first_by_k(TOPIC_COMMAND, _rows(run.topic(TOPIC_COMMAND)), dup)
-    shaped = {flow: _first_by_k(tl.topic, _rows(tl), dup) for flow, tl in run.flows().items()}
+    shaped, second = {}, {}
+    for flow, tl in run.flows().items():
+        rows = _rows(tl)
+        shaped[flow] = _first_by_k(tl.topic, [r for r in rows if not r.get("duplicate")], dup)
+        copies = [r for r in rows if r.get("duplicate")]
+        if copies:
+            second[flow] = _first_by_k(tl.topic, copies, dup)
     applies = _first_by_k(TOPIC_APPLY, _rows(run.topic(TOPIC_APPLY)), dup)
     arrivals: dict[int, list[dict[str, Any]]] = defaultdict(list)
     seen: set[tuple[int, int]] = set()
@@ -146,7 +156,7 @@ def arrange(run) -> LogView:
         arrivals[key[0]].append(r)
     for lst in arrivals.values():
         lst.sort(key=lambda r: (r["t_arrive"], r["flow"]))
-    return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
+    return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT), second)
 
 
 def missing_applies(v: LogView) -> dict[int, Any]:
@@ -347,7 +357,9 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
     ok = True
     for i, dist in enumerate(dists, start=1):
         all_recs = list(v.shaped.get(i, {}).values())
-        lag = processes[i - 1].lag() if processes is not None and hasattr(processes[i - 1], "lag") else 1
+        process = processes[i - 1] if processes is not None else None
+        lag = process.lag() if process is not None and hasattr(process, "lag") else 1
+        dist = getattr(process, "copy_law", dist)  # a copy's own law (the link's time in), not the flow's
         recs = [r for r in all_recs if r["k"] % lag == 0]
         delivered = np.array([r['delay'] for r in recs if r['delay'] is not None], dtype=float)
         lost = sum(1 for r in recs if r['delay'] is None)
@@ -486,7 +498,7 @@ def attribute(v: LogView, d: int, h: float, m: int) -> Attribution:
         deadline = (k + d) * h
         any_due, known = False, 0
         for flow in range(1, m + 1):
-            s = v.shaped.get(flow, {}).get(k)
+            s = _first_due(v.shaped.get(flow, {}).get(k), v.second_copies.get(flow, {}).get(k))
             if s is None:
                 continue
             known += 1
@@ -515,6 +527,16 @@ def attribute(v: LogView, d: int, h: float, m: int) -> Attribution:
             if a['applied']:
                 out.software_saves.append(k)
     return out
+
+
+def _first_due(copy, second):
+    """Of copy ``k``'s record and its duplicate's (if any), the one with the shorter delivered delay:
+    the copy that, by its draw, reaches the actuator first."""
+    if second is None or second.get("delay") is None:
+        return copy
+    if copy is None or copy.get("delay") is None or second["delay"] < copy["delay"]:
+        return second
+    return copy
 
 
 def _late_stage(cmd, s, deadline: float) -> str:

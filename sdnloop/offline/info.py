@@ -57,7 +57,7 @@ def describe(log: RunLog) -> dict[str, Any]:
             out["scenario"] = {"invalid": str(exc)}
         else:
             out["scenario"] = {"n": sc.n, "q": sc.q, "h": sc.h, "d": sc.d, "m": sc.m,
-                               "flows": [f.delay for f in sc.flows], "A": sc.A, "B": sc.B, "x0": sc.x0,
+                               "flows": [f.label for f in sc.flows], "A": sc.A, "B": sc.B, "x0": sc.x0,
                                "run": sc.run.model_dump(mode="json")}
     return out
 

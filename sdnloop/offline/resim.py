@@ -1,7 +1,8 @@
 """``sdnloop resim LOG --out NEW``: the logged loop again, on its own delay draws, with another d or K.
 
 "What if" for the paper's event-driven strategy (Section III-A): every copy ``i`` of every command
-``k`` keeps the delay ``d_k^i`` it had in the log (``/flow/<i>/shaped``; lost copies stay lost), and
+``k`` keeps the delay ``d_k^i`` it had in the log (``/flow/<i>/shaped``; lost copies stay lost; a
+duplicate keeps its own; a rate-limited link's time is in the recorded delay already), and
 the loop ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}`` is re-run in virtual time with another
 application time ``d`` (so ``gamma_k = 1[min_i d_k^i <= d h]`` changes) or another gain ``K``
 (Lemma 1's policy otherwise, redesigned for the new ``p``). Process noise, when the run had any, is
@@ -31,13 +32,7 @@ def configure_resim(parser) -> None:
 
 def recorded_delays(run, m: int) -> tuple[np.ndarray, int]:
     """``(delays, steps)``: delays[k, i] of copy i+1 of command k (inf = lost), k < steps."""
-    flows = run.flows()
-    if sorted(flows) != list(range(1, m + 1)):
-        raise LogError(f"{run.path}: expected /flow/1..{m}/shaped records, found flows {sorted(flows)}")
-    per_flow = []
-    for i in range(1, m + 1):
-        got = {r.k: (np.inf if r.delay is None else r.delay) for r in flows[i].records}
-        per_flow.append(got)
+    per_flow = _per_flow(run, m, duplicates=False)
     steps = min(len(g) for g in per_flow)
     for i, got in enumerate(per_flow, start=1):
         missing = sorted(set(range(steps)) - set(got))
@@ -45,6 +40,23 @@ def recorded_delays(run, m: int) -> tuple[np.ndarray, int]:
             raise LogError(f"{run.path}: /flow/{i}/shaped has no record for k={missing[0]}; "
                            "resim needs every copy's delay")
     return np.array([[per_flow[i][k] for i in range(m)] for k in range(steps)]), steps
+
+
+def recorded_duplicates(run, m: int, steps: int) -> list[np.ndarray | None]:
+    """Per flow, the delay of each ``k``'s duplicate (inf: none), or None for a flow without any."""
+    out: list[np.ndarray | None] = []
+    for got in _per_flow(run, m, duplicates=True):
+        out.append(np.array([got.get(k, np.inf) for k in range(steps)]) if got else None)
+    return out
+
+
+def _per_flow(run, m: int, duplicates: bool) -> list[dict[int, float]]:
+    """Per flow, ``k -> delay`` of its copies' records (or of their duplicates')."""
+    flows = run.flows()
+    if sorted(flows) != list(range(1, m + 1)):
+        raise LogError(f"{run.path}: expected /flow/1..{m}/shaped records, found flows {sorted(flows)}")
+    return [{r.k: (np.inf if r.delay is None else r.delay) for r in flows[i].records
+             if bool(getattr(r, "duplicate", False)) == duplicates} for i in range(1, m + 1)]
 
 
 def recorded_noise(run, setup) -> np.ndarray:
@@ -89,7 +101,8 @@ def run_resim(args) -> Result:
         raise LogError(f"{run.path}: no complete step to re-run")
     setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     setup.require_gain()
-    dists = [ReplayedDelays(delays[:, i]) for i in range(scenario.m)]
+    dups = recorded_duplicates(run, scenario.m, steps)
+    dists = [ReplayedDelays(delays[:, i], dups[i]) for i in range(scenario.m)]
     seed = run.meta.seed if run.meta is not None else 0
     new = write_virtual_log(args.out, setup, steps, seed, dists=dists, noise_rng=noise_rng,
                             options={"engine": "resim", "source_log": Path(args.log).name})

@@ -11,6 +11,8 @@ One ``--param NAME=VALUES`` per swept parameter; the grid is their Cartesian pro
            | rbar                     total exponential rate: m flows 'exp:rate=rbar/m' (H5, Theorem 2)
            | rate | loss | shift ...  that parameter of every flow's delay spec
            | correlation              every flow's delay correlation (sdnloop.impairments)
+           | duplicate | reorder      every flow's duplication / reordering probability
+           | link_rate                every flow's link rate (bytes per model second)
            | loss_model.r ...         that parameter of every flow's loss model (gemodel, state)
            | flow2.rate ...           any of these for one flow (flows count from 1)
 
@@ -110,10 +112,14 @@ def _spec_with(spec: str, param: str, value: float, where: str, optional: tuple[
     return kind + ":" + ",".join(f"{k}={v}" for k, v in items.items())
 
 
+#: Swept flow fields that are numbers of their own (sdnloop.impairments), not delay-spec parameters.
+_FLOW_FIELDS = ("correlation", "duplicate", "reorder", "link_rate")
+
+
 def _flow_with(flow: dict[str, Any], param: str, value: float, where: str) -> dict[str, Any]:
     """A flow (its scenario fields) with one swept parameter set."""
-    if param == "correlation":
-        return {**flow, "correlation": float(value)}
+    if param in _FLOW_FIELDS:
+        return {**flow, param: float(value)}
     if param.startswith("loss_model."):
         if not flow.get("loss_model"):
             raise InputError(f"{where}: the flow has no loss_model to vary")

@@ -196,7 +196,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
         row.update(_live_point(sc, steps, args, index, K))
     else:
         arr = sc.arrays()
-        res = simulate_batch(setup.A_h, setup.B_h, K, p_model, setup.d, setup.h, setup.dists, setup.x0,
+        res = simulate_batch(setup.A_h, setup.B_h, K, p_model, setup.d, setup.h, setup.processes, setup.x0,
                              steps, args.runs, np.random.default_rng(args.seed + index), setup.noise_std,
                              Q=arr["Q"], R=arr["R"])
         row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]),

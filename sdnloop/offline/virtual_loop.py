@@ -25,7 +25,7 @@ from pydantic import BaseModel
 from actuator.deadline import Actuator, Apply
 from controller.policy import PredictorPolicy
 from pathsim.draws import KeyedDelays
-from pathsim.shaper import Shaper
+from pathsim.shaper import Shaper, shaped_extra
 from sdnloop.clock import VirtualClock
 from sdnloop.distributions import DelayDistribution
 from sdnloop.impairments import FlowProcess
@@ -33,6 +33,7 @@ from sdnloop.log.contract import (
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
     TOPIC_COMMAND,
+    TOPIC_REJECT,
     TOPIC_STATE,
     Sequencer,
     flow_topic,
@@ -94,8 +95,9 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     plant = Plant(A_h, B_h, x0, noise_std, noise_rng or np.random.default_rng(streams[m]))
     policy = PredictorPolicy(A_h, B_h, K, p_model, d)
     shapers = [Shaper(i + 1, KeyedDelays(dists[i], seed, i + 1)
-                      if isinstance(dists[i], DelayDistribution | FlowProcess)
-                      else dists[i]) for i in range(m)]
+                      if isinstance(dists[i], DelayDistribution | FlowProcess) else dists[i],
+                      transmit=dists[i].transmit if isinstance(dists[i], FlowProcess) else 0.0)
+               for i in range(m)]
     # a late_window beyond the horizon: every late copy is classified late, none as a replay
     actuator = Actuator(loop, m, q, d, h, t0=0.0, late_window=steps + d + 1)
     seqs = {name: Sequencer() for name in SOURCES}
@@ -119,9 +121,13 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         for dec in due:
             assert dec.t_out is not None  # a released copy was held, not lost
             clock.sleep_until(dec.t_out)
-            arrival = actuator.on_copy(sent.pop((dec.k, dec.flow)), clock.now())
-            emit("actuator", TOPIC_ARRIVAL, clock.now(), k=dec.k, flow=dec.flow, t_arrive=clock.now(),
-                 on_time=arrival.on_time)
+            arrival = actuator.on_copy(sent[(dec.k, dec.flow)], clock.now())
+            if arrival.rejected:  # the second copy of a duplicated (k, flow), as the live actuator
+                emit("actuator", TOPIC_REJECT, clock.now(), reason=arrival.status, k=arrival.k,
+                     flow=arrival.flow, t=arrival.t_arrive, detail=arrival.reason)
+            else:
+                emit("actuator", TOPIC_ARRIVAL, clock.now(), k=dec.k, flow=dec.flow, t_arrive=clock.now(),
+                     on_time=arrival.on_time)
 
     xs[0] = plant.x
     for j in range(steps + 1):
@@ -142,14 +148,15 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         u, x_hat = policy.on_state(j, plant.x)
         emit("controller", TOPIC_COMMAND, t, k=j, t_send=t, u=u.tolist(), x_hat=x_hat.tolist())
         for shaper in shapers:
-            dec = shaper.admit(j, t)
-            if dec.delay is not None:
-                delays[j, shaper.flow - 1] = dec.delay
-                sent[(j, shaper.flow)] = CommandCopy(loop=loop, k=j, flow=shaper.flow, seq=copy_seq,
-                                                     t_send=t, u=u.tolist())
+            for dec in shaper.admit_copies(j, t):
+                if dec.delay is not None:
+                    if not dec.duplicate:
+                        delays[j, shaper.flow - 1] = dec.delay
+                    sent[(j, shaper.flow)] = CommandCopy(loop=loop, k=j, flow=shaper.flow, seq=copy_seq,
+                                                         t_send=t, u=u.tolist())
+                emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
+                     t_out=dec.t_out, t_recv=t, t_release=dec.t_out, **shaped_extra(dec))
             copy_seq += 1
-            emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
-                 t_out=dec.t_out, t_recv=t, t_release=dec.t_out)
         if v is not None:
             held[j] = v
         xs[j + 1] = plant.step(v)
