@@ -172,8 +172,8 @@ class ReorderMixture(DelayDistribution):
 
     @property
     def spec(self) -> str:
-        loss = f",loss={_fmt(self.loss)}" if self.loss > 0 else ""
-        return f"{self.first.spec}; reorder={_fmt(self.weight)} to {self.second.spec}{loss}"
+        loss = f", loss={_fmt(self.loss)}" if self.loss > 0 else ""  # its own kind first: no base spec's
+        return f"mixture[{self.first.spec}; reorder={_fmt(self.weight)} to {self.second.spec}{loss}]"
 
     def _g(self, t):
         return (1 - self.weight) * self.first._g(t) + self.weight * self.second._g(t)
@@ -207,7 +207,7 @@ class FirstArrival(DelayDistribution):
     def spec(self) -> str:
         extra = ([f"transmit={_fmt(self.transmit)}"] if self.transmit else []) + (
             [f"duplicate={_fmt(self.duplicate)}"] if self.duplicate else [])
-        return "; ".join([self.copy.spec, *extra])
+        return f"first_arrival[{'; '.join([self.copy.spec, *extra])}]"
 
     def _arrived(self, t: np.ndarray) -> np.ndarray:
         f1 = np.asarray(self.copy.cdf(t - self.transmit), dtype=float)

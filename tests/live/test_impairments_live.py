@@ -5,16 +5,20 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 
 from helpers import demo, sdnloop
 
-BURSTY = """\
+PLANT = """\
 A = [[0.25]]
 B = [[1.0]]
 h = 1.0
 d = 2
 x0 = [2.0]
 
+"""
+
+BURSTY = PLANT + """\
 [[flows]]
 delay = "exp:rate=0.5"
 correlation = 0.6
@@ -58,3 +62,61 @@ def _shaped(path, flow: int) -> list[dict]:
     from sdnloop.log.reader import read_run
 
     return [r.model_dump() for r in read_run(path).flows()[flow].records]
+
+
+DUPLICATING = PLANT + """\
+[[flows]]
+delay = "exp:rate=0.5"
+duplicate = 0.5
+
+[[flows]]
+trace = "trace.csv"
+
+[run]
+steps = 150
+time_scale = 0.01
+seed = 6
+"""
+
+TRACE = "delay\n" + "\n".join(["0.4", "lost", "2.5", "1.2", "0.1", "3.0", "lost", "0.9", "1.9", "5.0"] * 4)
+
+
+def test_a_live_run_with_a_duplicating_and_a_trace_flow_shapes_exactly_the_keyed_draws(tmp_path):
+    """Through the real pathsim service: every copy's delay, every duplicate's and every trace
+    entry is the deterministic draw of (seed, flow, k); the actuator keeps one arrival per
+    (k, flow) and refuses each later one; check judges the run (the trace is too short for a
+    dropout verdict, and says so)."""
+    from pathsim.draws import KeyedDelays
+    from sdnloop.scenario import load_scenario
+
+    scenario = tmp_path / "dup.toml"
+    scenario.write_text(DUPLICATING, encoding="utf-8")
+    (tmp_path / "trace.csv").write_text(TRACE, encoding="utf-8")
+    out = tmp_path / "dup.mcap"
+    run = demo("--scenario", str(scenario), "--out", str(out), "--no-plot", timeout=180)
+    assert run.returncode == 0, run.stderr.decode()[-2000:]
+    sc = load_scenario(scenario)
+    draws = {i: KeyedDelays(sc.flows[i - 1].process, 6, i) for i in (1, 2)}
+    copies = {i: [r for r in _shaped(out, i) if not r["duplicate"]] for i in (1, 2)}
+    dups = [r for r in _shaped(out, 1) if r["duplicate"]]
+    assert len(copies[1]) == len(copies[2]) == 150
+    for i in (1, 2):
+        for r in copies[i]:
+            expected = draws[i](r["k"])
+            assert (r["delay"] is None) == math.isinf(expected) and r["delay"] in (None, expected), (i, r)
+    assert not any(r["duplicate"] for r in _shaped(out, 2))
+    assert [r["delay"] for r in dups] == [draws[1].duplicate(r["k"]) for r in dups]
+    assert {r["k"] for r in dups} == {k for k in range(150) if math.isfinite(draws[1].duplicate(k))}
+    from sdnloop.log.reader import read_run
+
+    log = read_run(out)
+    arrivals = [(a.k, a.flow) for a in log.records("/actuator/arrival")]
+    assert len(arrivals) == len(set(arrivals))  # one arrival per (k, flow): the second is refused
+    rejects = [r for r in log.records("/actuator/reject") if r.flow == 1]
+    assert rejects and {r.reason for r in rejects} <= {"duplicate", "decided"}
+    checked = sdnloop("check", str(out), "--json")
+    verdict = {c["name"]: c for c in json.loads(checked.stdout)["checks"]}
+    for rule in ("deadline_rule", "model_consistency", "completeness", "delays"):
+        assert verdict[rule]["ok"], verdict[rule]
+    dropout = verdict["dropout_rate"]
+    assert dropout["ci"] is None and "cannot judge" in dropout["detail"], dropout

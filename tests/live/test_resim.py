@@ -74,3 +74,30 @@ def test_bad_arguments_are_one_line_errors(source_log, tmp_path):
     bad_d = _cli("resim", str(source_log), "--d", "0", "--out", str(tmp_path / "x.mcap"))
     assert bad_d.returncode == 2 and "--d" in bad_d.stderr
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_duplicates_and_a_rate_limited_link_are_replayed_exactly(tmp_path):
+    """The new models' draws (a duplicate's own delay, the link's time inside a recorded delay)
+    drive the resim as they drove the run: the same decisions and states at the same d."""
+    raw = {**PAPER, "flows": [{"delay": "exp:rate=0.5", "duplicate": 0.4, "reorder": 0.2,
+                               "reorder_delay": "const:value=0"},
+                              {"delay": "exp:rate=0.5,loss=0.1", "link_rate": 100.0, "packet_bytes": 30}]}
+    src, out = tmp_path / "src.mcap", tmp_path / "same.mcap"
+    simulate_log(src, raw, 400, 5)
+    res = _cli("resim", str(src), "--out", str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    old, new = read_run(src), read_run(out)
+    assert [r.applied for r in new.records(TOPIC_APPLY)] == [r.applied for r in old.records(TOPIC_APPLY)]
+    np.testing.assert_array_equal(np.array([r.x for r in new.records(TOPIC_STATE)]),
+                                  np.array([r.x for r in old.records(TOPIC_STATE)]))
+    for flow in (1, 2):
+        def shaped(run, flow=flow):
+            recs = sorted(run.flows()[flow].records, key=lambda r: (r.k, r.duplicate))
+            return [(r.k, r.duplicate) for r in recs], np.array([np.inf if r.delay is None else r.delay
+                                                                 for r in recs])
+        (keys_old, d_old), (keys_new, d_new) = shaped(old), shaped(new)
+        assert keys_new == keys_old
+        np.testing.assert_array_equal(d_new, d_old)  # the link's time is in the replayed delay, not added
+    assert any(r.duplicate for r in new.flows()[1].records)
+    failed = [c.detail for c in check_run(new) if not c.ok]
+    assert not failed, failed

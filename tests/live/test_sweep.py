@@ -171,3 +171,25 @@ def test_point_scenario_round_trips_through_toml():
     sc = apply_point(scenario_from_dict({**PAPER, "run": {"process_noise": 0.1, "loop": "a-b"}}),
                      {"rbar": 0.7, "h": 0.3, "flow1.rate": 0.2})
     assert scenario_from_dict(tomllib.loads(scenario_toml(sc))) == sc
+
+
+def test_sweep_over_duplication_runs_the_model_and_its_exact_p(tmp_path):
+    """--param duplicate=0,0.5: each point's p is 1 - F of the first arrival, (1 - q)^2 (1 - P q)^2
+    for the paper's two exp(0.5) flows (q = 1 - e^{-1}), and its Monte Carlo dropout rate, drawn by
+    the same model, falls in the 99.9 % Clopper-Pearson interval of its counts."""
+    import math
+
+    from sdnloop.offline.check import clopper_pearson
+
+    scen = tmp_path / "paper.toml"
+    scen.write_text(TOML)
+    out = _cli("sweep", "--scenario", str(scen), "--param", "duplicate=0,0.5", "--steps", "60",
+               "--runs", "2000", "--seed", "3", "--json")
+    assert out.returncode == 0, out.stderr
+    q = 1 - math.exp(-1.0)
+    for row, dup in zip(json.loads(out.stdout)["rows"], (0.0, 0.5), strict=True):
+        exact = ((1 - q) * (1 - dup * q)) ** 2
+        assert row["p"] == pytest.approx(exact, rel=1e-9)
+        n = 2000 * (60 - PAPER["d"])
+        lo, hi = clopper_pearson(round(row["dropout_rate"] * n), n, 0.999)
+        assert lo <= exact <= hi, (row["dropout_rate"], exact)
