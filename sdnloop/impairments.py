@@ -481,3 +481,21 @@ def describe(process: Any) -> str:
     if process.loss_model is not None:
         parts.append(f"loss {process.loss_model.spec} (stationary {process.loss_model.loss_rate:.4g})")
     return ", ".join(parts) or "i.i.d."
+
+
+def marginal_basis(process: FlowProcess, deadline: float) -> str | None:
+    """What the design's ``F_i(dh)`` of a flow beyond the paper's plain law rests on (None: plain)."""
+    if process.trace is not None:
+        on = int(np.sum(process.trace.delays <= deadline))
+        end = "" if process.trace.loop else "; copies past its end are lost"
+        n = len(process.trace)
+        return f"the trace's empirical fraction: {on} of its {n} copies on time by {deadline:g}{end}"
+    parts = []
+    if process.loss_model is not None:
+        parts.append("the loss chain's stationary loss")
+    if process.reorder:
+        parts.append(f"the mixture (1 - {process.reorder:g}) G + {process.reorder:g} G2")
+    if process.duplicate or process.transmit:
+        parts.append(f"the first arrival 1 - (1 - F(t - T))(1 - P F(t - 2T)) with P = {process.duplicate:g}, "
+                     f"T = {process.transmit:.4g} (the link idle at every kh)")
+    return "; ".join(parts) or None

@@ -119,6 +119,7 @@ def run_design(args) -> Result:
     scenario = _design_scenario(args)
     dz = design_loop(scenario)
     iid = all(pr.iid for pr in scenario.processes())
+    models = flow_models(scenario, dz.d * dz.h)
     cost = None if dz.K is None else dz.cost(spread=True)
     payload = {
         "A_h": as_lists(dz.A_h),
@@ -133,6 +134,7 @@ def run_design(args) -> Result:
         "d": dz.d,
         "m": scenario.m,
         "flows": [f.label for f in scenario.flows],
+        "flow_models": models,
         "p_max_method": dz.limit.method,
         "p_max_accuracy": dz.limit.accuracy,
         "ms_radius": dz.ms_radius,
@@ -156,10 +158,20 @@ def run_design(args) -> Result:
                   f"P = {_fmt(dz.P)}", f"K = {_fmt(dz.K)}   (u_k = K xhat_(k+d|k-1))"]
     else:
         lines += ["stabilizable: no", f"reason: {dz.note}"]
+    lines += [f"flow {m['flow']}: F(dh) = {m['on_time']:.6g} from {m['basis']}" for m in models
+              if m["basis"] is not None]
     lines += _cost_lines(cost, dz)
     if not iid:
         lines.append(f"note: {NOT_IID_NOTE}")
     return Result(payload=payload, text="\n".join(lines))
+
+
+def flow_models(scenario, deadline: float) -> list[dict]:
+    """Per flow: its model in words, its ``F_i(dh)`` and what that rests on beyond a plain law."""
+    from sdnloop.impairments import describe, marginal_basis
+
+    return [{"flow": i, "model": describe(f.process), "on_time": float(f.distribution.cdf(deadline)),
+             "basis": marginal_basis(f.process, deadline)} for i, f in enumerate(scenario.flows, start=1)]
 
 
 def _cost_lines(cost, dz) -> list[str]:

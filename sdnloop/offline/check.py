@@ -32,7 +32,7 @@ import numpy as np
 from scipy import special, stats
 
 from sdnloop.errors import LogError
-from sdnloop.impairments import dependence_time
+from sdnloop.impairments import MIN_TRACE_FOR_DEPENDENCE, dependence_time
 from sdnloop.log.contract import (
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
@@ -566,11 +566,13 @@ def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA, tau
                      extra={**extra, "rate": None, "ci": None, "method": None})
     interval = dropout_interval(k, n, confidence, tau)
     if interval is None:
+        why = (f"a trace flow is shorter than {MIN_TRACE_FOR_DEPENDENCE} copies, too short for its own "
+               "dependence to be known" if math.isinf(tau) else
+               f"the flows are bursty (tau = {tau:.3g}) and {n} decisions are only {n / tau:.1f} "
+               f"independent ones (at least {MIN_EFFECTIVE_DECISIONS} needed)")
         return Check("dropout_rate", True,
                      f"{k} network dropouts in {n} decisions = {k / n:.4f}, theory p = {p:.4f}: cannot "
-                     "judge, "
-                     f"the flows are bursty (tau = {tau:.3g}) and {n} decisions are only {n / tau:.1f} "
-                     f"independent ones (at least {MIN_EFFECTIVE_DECISIONS} needed)",
+                     f"judge, {why}",
                      extra={**extra, "rate": k / n, "ci": None,
                             "method": "none: too few effective decisions"})
     lo, hi, method = interval
@@ -666,9 +668,9 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
 
 
 #: What the theory's verdict means when the dropouts are not i.i.d.
-NOT_IID_NOTE = ("the flows are correlated or bursty: p is the marginal dropout rate, while p_max, the "
-                "mean-square radius and the exact cost J assume i.i.d. dropouts (Theorem 1), so they do "
-                "not decide stability or cost here")
+NOT_IID_NOTE = ("the flows are correlated, bursty or replayed from a trace: p is the marginal dropout "
+                "rate, while p_max, the mean-square radius and the exact cost J assume i.i.d. dropouts "
+                "(Theorem 1), so they do not decide stability or cost here")
 
 
 def check_stability(v: LogView, p: float, p_max: float, radius: float | None, iid: bool = True) -> Check:

@@ -167,3 +167,48 @@ def test_bad_cost_input_is_one_line_and_exit_2(args, word):
     assert proc.returncode == 2 and proc.stdout == ""
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and word.lower() in lines[0].lower() and "Traceback" not in proc.stderr
+
+
+NEW_MODELS = """\
+A = [[0.25]]
+B = [[1.0]]
+h = 1.0
+d = 2
+[[flows]]
+delay = "exp:rate=0.5"
+duplicate = 0.5
+link_rate = 100.0
+packet_bytes = 30
+[[flows]]
+trace = "t.csv"
+"""
+
+
+def test_design_gives_each_new_models_exact_marginal_and_says_what_it_rests_on(tmp_path):
+    import math
+
+    (tmp_path / "t.csv").write_text("delay\n0.4\nlost\n2.5\n1.2\n")
+    scen = tmp_path / "s.toml"
+    scen.write_text(NEW_MODELS)
+    out = _json("design", "--scenario", str(scen))
+    flow1 = 1 - math.exp(-0.5 * 1.7) * (1 - 0.5 * (1 - math.exp(-0.5 * 1.4)))  # T = 0.3, after T and 2T
+    assert [m["on_time"] for m in out["flow_models"]] == pytest.approx([flow1, 0.5], rel=1e-12)
+    assert out["p"] == pytest.approx((1 - flow1) * 0.5, rel=1e-12)
+    assert "2 of its 4 copies" in out["flow_models"][1]["basis"] and out["iid_dropouts"] is False
+    text = _run("design", "--scenario", str(scen)).stdout
+    assert "flow 2: F(dh) = 0.5 from the trace's empirical fraction" in text
+
+
+@pytest.mark.parametrize(("extra", "needle"), [
+    ("link_rate = 10.0\n", "flows.0: link_rate: sending a copy and its duplicate takes 6 s, more than h = 1"),
+    ("reorder = 0.3\n", "reorder: expected reorder = P together with reorder_delay"),
+    ('trace = "t.csv"\n', "a trace flow replays its recorded delays; remove delay"),
+])
+def test_a_bad_new_field_is_one_line_and_exit_2(tmp_path, extra, needle):
+    (tmp_path / "t.csv").write_text("0.5\n")
+    scen = tmp_path / "bad.toml"
+    scen.write_text(NEW_MODELS.split("[[flows]]\ntrace")[0].replace("link_rate = 100.0\n", "")
+                    .replace("packet_bytes = 30\n", "packet_bytes = 30\n" if "link" in extra else "") + extra)
+    proc = _run("design", "--scenario", str(scen))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and needle in proc.stderr, proc.stderr
