@@ -39,6 +39,9 @@ def test_example_loads_and_its_flows_are_canonical(path):
     s = load_scenario(path)
     assert s.m >= 1 and len(s.x0) == s.n
     for flow in s.flows:
+        if flow.trace is not None:  # a trace flow has no law of its own: it replays the file
+            assert flow.delay is None and len(flow.process.trace) > 0
+            continue
         assert flow.process.base.spec == flow.delay  # the delay law as written (a loss model apart)
         assert 0 <= dropout_probability([flow.distribution], s.d * s.h) <= 1
 
@@ -163,3 +166,11 @@ def test_the_foxglove_layouts_panel_settings_are_the_ones_foxglove_knows():
                 assert set(series) <= series_keys, (panel, set(series) - series_keys)
         else:
             assert set(cfg) <= raw_keys, (panel, set(cfg) - raw_keys)
+
+
+def test_netem_extras_p_is_the_first_arrival_and_the_traces_fraction():
+    # flow 1: a copy on time by dh = 2 w.p. m = 0.8 (1 - e^{-1}) + 0.2 (the second delay, 0), and a
+    # duplicate w.p. 0.3 gives a second chance; flow 2: 376 of the trace's 600 copies are on time
+    m = 0.8 * (1 - math.exp(-1.0)) + 0.2
+    flow1 = 1 - (1 - m) * (1 - 0.3 * m)
+    assert _p("netem-extras.toml") == pytest.approx((1 - flow1) * (1 - 376 / 600), rel=1e-12)
