@@ -258,7 +258,9 @@ class LiveSeries:
         self.dh = sc.d * sc.h
         self.p = min(max(float(dropout_probability(dists, self.dh)), 0.0), 1.0)
         self.tau = dependence_time(sc.processes(), self.dh)  # 1 at once for i.i.d. flows
-        self.flows = {i: _FlowHistogram(i, dist, self.dh, self.bins) for i, dist in enumerate(dists, 1)}
+        # a copy's own law (the link's time in), which its shaped record's delay follows
+        self.flows = {i: _FlowHistogram(i, pr.copy_law, self.dh, self.bins)
+                      for i, pr in enumerate(sc.processes(), 1)}
         self._ready = True
 
     def on_record(self, topic: str, record: BaseModel | dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
@@ -278,6 +280,8 @@ class LiveSeries:
         if flow is not None and flow in self.flows:
             shaped = parse_record(topic, record)
             assert isinstance(shaped, FlowShaped)
+            if shaped.duplicate:  # a duplicate's delay is not one of the flow's copies' draws
+                return []
             hist = self.flows[flow]
             hist.add(shaped.delay)
             if hist.since_sent >= self.every:

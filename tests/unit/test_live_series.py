@@ -224,3 +224,13 @@ def test_nothing_of_foxglove_is_imported_without_the_flag():
                          timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_a_duplicating_flows_histogram_counts_copies_not_duplicates_against_the_copys_own_law():
+    series = LiveSeries(meta(flows=[{"delay": "exp:rate=0.5", "duplicate": 0.5}, {"delay": "exp:rate=0.5"}]),
+                        every=10**6, bins=20)
+    series.on_record("/flow/1/shaped", shaped(1, 0, 1.0))
+    assert series.on_record("/flow/1/shaped", {**shaped(1, 0, 0.5), "duplicate": True}) == []
+    hist = LiveDelayHistogram.model_validate(dict(series.finish())[live_delays_topic(1)])
+    assert hist.copies == 1
+    assert hist.due_model == pytest.approx(1 - math.exp(-1.0))  # the copy's F(dh), not the first arrival's
