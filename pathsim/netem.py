@@ -256,14 +256,18 @@ def netem_plan_for(process: FlowProcess, flow: int = 1, time_scale: float = 1.0,
 
 
 class NetemFlows:
-    """m veth flows between two fresh namespaces, flow i delayed by netem as ``dists[i-1]`` says.
+    """m veth flows between two fresh namespaces, flow i delayed by netem as ``dists[i-1]`` says
+    (a delay law, or a flow's process with its other impairments at ``time_scale``).
 
     All specs are mapped before anything is created, so an inexpressible one fails early; a machine
     without netem gets :class:`NetemUnavailable` with the reason. Use as a context manager.
     """
 
-    def __init__(self, dists: list[DelayDistribution], prefix: str = "sdnl", max_ks: float = DEFAULT_MAX_KS):
-        self.plans = [netem_plan(d, i, max_ks) for i, d in enumerate(dists, start=1)]
+    def __init__(self, dists: list[DelayDistribution | FlowProcess], prefix: str = "sdnl",
+                 max_ks: float = DEFAULT_MAX_KS, time_scale: float = 1.0):
+        # a flow's process brings its duplicate / reorder / rate words; a bare law has none
+        self.plans = [netem_plan_for(d, i, time_scale, max_ks) if isinstance(d, FlowProcess)
+                      else netem_plan(d, i, max_ks) for i, d in enumerate(dists, start=1)]
         self._links = FlowLinks(len(dists), prefix=prefix)
 
     @property

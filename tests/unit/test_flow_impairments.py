@@ -216,6 +216,11 @@ def test_netem_words_for_duplicate_reorder_and_rate_and_none_for_a_trace(tmp_pat
                        "reorder_delay": "const:value=0.05"})
     with pytest.raises(NetemUnsupported, match="netem's reorder sends at once"):
         netem_plan_for(other.processes()[0])
+    from pathsim.netem import NetemFlows
+
+    # the backend plans every flow before it creates anything: the words reach its qdisc
+    planned = NetemFlows(sc.processes(), time_scale=0.01).plans[0].args
+    assert planned == args and planned[-2:] == ["limit", "10000"]
     f = tmp_path / "t.csv"
     f.write_text("0.5\n", encoding="utf-8")
     with pytest.raises(NetemUnsupported, match="no trace replay"):
