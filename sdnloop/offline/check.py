@@ -377,6 +377,18 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
             per_flow.append(info)
             parts.append(f"flow {i}: no copies")
             continue
+        trace = getattr(process, "trace", None)
+        if trace is not None:  # nothing is drawn: each copy must carry the trace's entry for its k
+            wrong = [r for r in all_recs
+                     if (math.inf if r["delay"] is None else r["delay"]) != trace.at(r["k"])]
+            bad += [_name(f"/flow/{i}/shaped", r, f"delay {r['delay']} != the trace's {trace.at(r['k'])}")
+                    for r in wrong[:5]]
+            info.update(test="replay of the trace", mismatches=len(wrong), ok=not wrong)
+            parts.append(f"flow {i} (trace of {len(trace)}): {len(all_recs)} copies, "
+                         f"{len(wrong)} off the trace")
+            ok &= not wrong
+            per_flow.append(info)
+            continue
         # lost copies: binomial test against the configured loss probability
         p_loss = stats.binomtest(lost, len(recs), dist.loss).pvalue if len(recs) else 1.0
         info["loss_pvalue"] = p_loss

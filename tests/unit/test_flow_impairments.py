@@ -225,3 +225,24 @@ def test_netem_words_for_duplicate_reorder_and_rate_and_none_for_a_trace(tmp_pat
     f.write_text("0.5\n", encoding="utf-8")
     with pytest.raises(NetemUnsupported, match="no trace replay"):
         netem_plan_for(_scenario({"trace": str(f)}).processes()[0])
+
+
+def test_check_holds_a_trace_flow_to_its_trace_entry_by_entry(tmp_path):
+    from sdnloop.offline.check import LogView, check_delays
+
+    f = tmp_path / "trace.csv"
+    f.write_text("0.5\nlost\n2.5\n", encoding="utf-8")
+    sc = _scenario({"trace": str(f)})
+    trace = sc.processes()[0].trace
+
+    def view(delays):
+        recs = {k: {"seq": k, "k": k, "flow": 1, "t_in": float(k), "delay": d,
+                    "t_out": None if d is None else k + d}
+                for k, d in enumerate(delays)}
+        return LogView({}, {}, {1: recs}, {}, {}, [], [])
+
+    replayed = [None if math.isinf(trace.at(k)) else trace.at(k) for k in range(7)]
+    assert check_delays(view(replayed), sc.distributions(), processes=sc.processes()).ok
+    tampered = view([*replayed[:4], 0.7, *replayed[5:]])
+    off = check_delays(tampered, sc.distributions(), processes=sc.processes())
+    assert not off.ok and off.extra["flows"][0]["mismatches"] == 1 and [r["k"] for r in off.records] == [4]
