@@ -12,7 +12,9 @@ due at the instant the paper says, and one that reaches the shaper after that in
 at once (late through software, which ``check`` attributes). A copy stamped more than one period
 in the future is not trusted with its ``k``: its delay counts from its arrival. A lost copy is
 never forwarded. Every copy is recorded on ``/flow/<i>/shaped`` with when it really came
-(``t_recv``) and left (``t_release``).
+(``t_recv``) and left (``t_release``). A duplicating flow forwards the same bytes a second time at
+its duplicate's own draw (recorded with ``duplicate``), and a rate-limited flow's shaper runs the
+link (:class:`pathsim.shaper.Shaper`): the rules are the core's, the service only times them.
 
 Releases are kept precisely: one scheduler thread waits on a condition until the earliest pending
 release is ``run.spin`` away, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`)

@@ -1,6 +1,6 @@
 """The per-flow shaper: copy i of u_k sent at t leaves the flow at t + d_k^i, d_k^i ~ F_i (Section II).
 
-Theory of operation (5 lines):
+Theory of operation:
 1. ``admit(k, t_in)`` takes copy ``k``'s delay ``delays(k)``, a function of ``(seed, flow, k)`` alone
    (:class:`pathsim.draws.KeyedDelays`): i.i.d. across ``k`` and flows, and no other traffic moves it.
 2. A lost copy (draw = inf) is reported and dropped; it is never held, so it is never released.
