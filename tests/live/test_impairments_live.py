@@ -120,3 +120,13 @@ def test_a_live_run_with_a_duplicating_and_a_trace_flow_shapes_exactly_the_keyed
         assert verdict[rule]["ok"], verdict[rule]
     dropout = verdict["dropout_rate"]
     assert dropout["ci"] is None and "cannot judge" in dropout["detail"], dropout
+    # its re-simulation runs on exactly the live draws, duplicates included, and decides by them
+    again = tmp_path / "again.mcap"
+    assert sdnloop("resim", str(out), "--out", str(again)).returncode == 0
+    for i in (1, 2):
+        def key(r):
+            return (r["k"], r["duplicate"], r["delay"])
+        assert sorted(map(key, _shaped(again, i))) == sorted(map(key, _shaped(out, i)))
+    due = {r["k"] for i in (1, 2) for r in _shaped(out, i) if r["delay"] is not None and r["delay"] <= 2.0}
+    resim = read_run(again).records("/actuator/apply")
+    assert resim and [a.applied for a in resim] == [a.k in due for a in resim]
