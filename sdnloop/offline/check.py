@@ -32,7 +32,7 @@ import numpy as np
 from scipy import special, stats
 
 from sdnloop.errors import LogError
-from sdnloop.impairments import dependence_time
+from sdnloop.impairments import MIN_TRACE_FOR_DEPENDENCE, dependence_time
 from sdnloop.log.contract import (
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
@@ -87,6 +87,8 @@ class LogView:
     applies: dict[int, Any]
     duplicates: list[dict[str, Any]]
     events: list[Any]
+    # flow -> k -> the duplicate's record, for a duplicating flow (the shaper marks it duplicate)
+    second_copies: dict[int, dict[int, Any]] = field(default_factory=dict)
 
 
 JOINED = "the recorder joined the run in progress"
@@ -127,7 +129,9 @@ def since_every_stream_began(v: LogView, h: float) -> LogView:
     k0 = math.ceil(begun / h - 1e-9)
     return replace(v, applies={k: a for k, a in v.applies.items() if k >= k0},
                    arrivals={k: a for k, a in v.arrivals.items() if k >= k0},
-                   shaped={f: {k: r for k, r in recs.items() if k >= k0} for f, recs in v.shaped.items()})
+                   shaped={f: {k: r for k, r in recs.items() if k >= k0} for f, recs in v.shaped.items()},
+                   second_copies={f: {k: r for k, r in recs.items() if k >= k0}
+                                  for f, recs in v.second_copies.items()})
 
 
 def _first_by_k(topic: str, records: list[dict[str, Any]], dup: list) -> dict[int, dict[str, Any]]:
@@ -153,7 +157,13 @@ def arrange(run) -> LogView:
     dup: list[dict[str, Any]] = []
     states = _first_by_k(TOPIC_STATE, _rows(run.topic(TOPIC_STATE)), dup)
     commands = _first_by_k(TOPIC_COMMAND, _rows(run.topic(TOPIC_COMMAND)), dup)
-    shaped = {flow: _first_by_k(tl.topic, _rows(tl), dup) for flow, tl in run.flows().items()}
+    shaped, second = {}, {}
+    for flow, tl in run.flows().items():
+        rows = _rows(tl)
+        shaped[flow] = _first_by_k(tl.topic, [r for r in rows if not r.get("duplicate")], dup)
+        copies = [r for r in rows if r.get("duplicate")]
+        if copies:
+            second[flow] = _first_by_k(tl.topic, copies, dup)
     applies = _first_by_k(TOPIC_APPLY, _rows(run.topic(TOPIC_APPLY)), dup)
     arrivals: dict[int, list[dict[str, Any]]] = defaultdict(list)
     seen: set[tuple[int, int]] = set()
@@ -166,7 +176,7 @@ def arrange(run) -> LogView:
         arrivals[key[0]].append(r)
     for lst in arrivals.values():
         lst.sort(key=lambda r: (r["t_arrive"], r["flow"]))
-    return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT))
+    return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT), second)
 
 
 def missing_applies(v: LogView) -> dict[int, Any]:
@@ -367,7 +377,9 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
     ok = True
     for i, dist in enumerate(dists, start=1):
         all_recs = list(v.shaped.get(i, {}).values())
-        lag = processes[i - 1].lag() if processes is not None and hasattr(processes[i - 1], "lag") else 1
+        process = processes[i - 1] if processes is not None else None
+        lag = process.lag() if process is not None and hasattr(process, "lag") else 1
+        dist = getattr(process, "copy_law", dist)  # a copy's own law (the link's time in), not the flow's
         recs = [r for r in all_recs if r["k"] % lag == 0]
         delivered = np.array([r['delay'] for r in recs if r['delay'] is not None], dtype=float)
         lost = sum(1 for r in recs if r['delay'] is None)
@@ -384,6 +396,18 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
             ok = False
             per_flow.append(info)
             parts.append(f"flow {i}: no copies")
+            continue
+        trace = getattr(process, "trace", None)
+        if trace is not None:  # nothing is drawn: each copy must carry the trace's entry for its k
+            wrong = [r for r in all_recs
+                     if (math.inf if r["delay"] is None else r["delay"]) != trace.at(r["k"])]
+            bad += [_name(f"/flow/{i}/shaped", r, f"delay {r['delay']} != the trace's {trace.at(r['k'])}")
+                    for r in wrong[:5]]
+            info.update(test="replay of the trace", mismatches=len(wrong), ok=not wrong)
+            parts.append(f"flow {i} (trace of {len(trace)}): {len(all_recs)} copies, "
+                         f"{len(wrong)} off the trace")
+            ok &= not wrong
+            per_flow.append(info)
             continue
         # lost copies: binomial test against the configured loss probability
         p_loss = stats.binomtest(lost, len(recs), dist.loss).pvalue if len(recs) else 1.0
@@ -506,7 +530,7 @@ def attribute(v: LogView, d: int, h: float, m: int) -> Attribution:
         deadline = (k + d) * h
         any_due, known = False, 0
         for flow in range(1, m + 1):
-            s = v.shaped.get(flow, {}).get(k)
+            s = _first_due(v.shaped.get(flow, {}).get(k), v.second_copies.get(flow, {}).get(k))
             if s is None:
                 continue
             known += 1
@@ -537,6 +561,16 @@ def attribute(v: LogView, d: int, h: float, m: int) -> Attribution:
     return out
 
 
+def _first_due(copy, second):
+    """Of copy ``k``'s record and its duplicate's (if any), the one with the shorter delivered delay:
+    the copy that, by its draw, reaches the actuator first."""
+    if second is None or second.get("delay") is None:
+        return copy
+    if copy is None or copy.get("delay") is None or second["delay"] < copy["delay"]:
+        return second
+    return copy
+
+
 def _late_stage(cmd, s, deadline: float) -> str:
     """The first hop of a copy that is past ``deadline`` (see :class:`Attribution`)."""
     if cmd is not None and cmd['t_send'] > deadline:
@@ -564,11 +598,13 @@ def check_dropout(att: Attribution, p: float, confidence: float = 1 - ALPHA, tau
                      extra={**extra, "rate": None, "ci": None, "method": None})
     interval = dropout_interval(k, n, confidence, tau)
     if interval is None:
+        why = (f"a trace flow is shorter than {MIN_TRACE_FOR_DEPENDENCE} copies, too short for its own "
+               "dependence to be known" if math.isinf(tau) else
+               f"the flows are bursty (tau = {tau:.3g}) and {n} decisions are only {n / tau:.1f} "
+               f"independent ones (at least {MIN_EFFECTIVE_DECISIONS} needed)")
         return Check("dropout_rate", True,
                      f"{k} network dropouts in {n} decisions = {k / n:.4f}, theory p = {p:.4f}: cannot "
-                     "judge, "
-                     f"the flows are bursty (tau = {tau:.3g}) and {n} decisions are only {n / tau:.1f} "
-                     f"independent ones (at least {MIN_EFFECTIVE_DECISIONS} needed)",
+                     f"judge, {why}",
                      extra={**extra, "rate": k / n, "ci": None,
                             "method": "none: too few effective decisions"})
     lo, hi, method = interval
@@ -664,9 +700,9 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
 
 
 #: What the theory's verdict means when the dropouts are not i.i.d.
-NOT_IID_NOTE = ("the flows are correlated or bursty: p is the marginal dropout rate, while p_max, the "
-                "mean-square radius and the exact cost J assume i.i.d. dropouts (Theorem 1), so they do "
-                "not decide stability or cost here")
+NOT_IID_NOTE = ("the flows are correlated, bursty or replayed from a trace: p is the marginal dropout "
+                "rate, while p_max, the mean-square radius and the exact cost J assume i.i.d. dropouts "
+                "(Theorem 1), so they do not decide stability or cost here")
 
 
 def check_stability(v: LogView, p: float, p_max: float, radius: float | None, iid: bool = True) -> Check:
