@@ -80,11 +80,6 @@ def log_key(loop: str, source: str) -> str:
     return f"sdnloop/{check_loop(loop)}/log/{check_loop(source, 'source')}"
 
 
-def replay_control_key(loop: str) -> str:
-    """``sdnloop/<loop>/replay/control``: queries steer a running ``sdnloop replay`` of the loop's log."""
-    return f"sdnloop/{check_loop(loop)}/replay/control"
-
-
 def log_all_key(loop: str) -> str:
     """``sdnloop/<loop>/log/*``: what the recorder subscribes to."""
     return f"sdnloop/{check_loop(loop)}/log/*"
@@ -109,3 +104,8 @@ def flow_of_key(key: str) -> int | None:
     if digits.isascii() and digits.isdigit() and digits[0] != "0" and len(digits) <= 5:
         return int(digits)
     return None
+
+
+def replay_control_key(loop: str) -> str:
+    """``sdnloop/<loop>/replay/control``: queries steer a running ``sdnloop replay`` of the loop's log."""
+    return f"sdnloop/{check_loop(loop)}/replay/control"

@@ -23,7 +23,6 @@ from sdnloop.wire import (
     new_keys,
     pack_apply,
     pack_command,
-    pack_copies,
     pack_log,
     pack_start,
     pack_state,
@@ -253,6 +252,8 @@ def test_a_commands_copies_share_a_signature_and_each_is_bound_to_its_flow(keydi
     ``u16 m | m x (u16 flow | BLAKE2b-128 commitment)`` and its own 16-byte nonce, which opens its
     flow's commitment (hashlib's BLAKE2b, independently of the codec). A copy whose flow field is
     moved to another flow, or that carries another copy's nonce, is refused as ``bad_flow``."""
+    from sdnloop.wire.packets import pack_copies
+
     _, controller = _run(keydir, "controller")
     copies = pack_copies("loop1", 3, [1, 2, 3], 7, 3.001, [-0.5], controller)
     assert len({c[-64:] for c in copies}) == 1  # one signing for the m copies
