@@ -24,8 +24,18 @@ A flow's other impairments (:class:`sdnloop.impairments.FlowProcess`, :func:`net
   and times a packet's real length, which ``B`` must be; it serialises after the delay,
   ``t = max(now + d, t_last) + B/R``, which also keeps the order: the same as here for a constant
   delay, otherwise not)
-- ``trace``, ``correlation``, ``loss_model``: refused (netem replays no trace; the bursty models'
-  mapping is not done)
+- ``loss_model = "gemodel:p=P,r=R,bad=B,good=G"`` -> ``loss gemodel P% R% B% G%`` and
+  ``loss_model = "state:p13=..,p31=..,p32=..,p23=..,p14=.."`` -> ``loss state p13% p31% p32% p23% p14%``:
+  the same chains (``bad`` is netem's 1-h, ``good`` its 1-k). netem draws a packet's loss from its
+  state before the step and starts in state 1 (Good); here a copy's loss is drawn from the state
+  after its step and the chain starts from its stationary law. For a stationary chain the two loss
+  sequences have the same law, so only the first few packets after the qdisc is set differ
+  (tests/unit/test_netem_loss_models.py runs netem's state machines, transcribed from
+  ``sch_netem.c``, against the chain's exact loss rate and mean burst length)
+- ``trace``: refused (netem replays no trace)
+- ``correlation``: refused. netem's delay correlation mixes each uniform draw with the last one
+  (``next = (1 - c) U + c last``), which narrows the delay law itself (a correlated uniform is no
+  longer uniform), while ``correlation`` here is a Gaussian copula that keeps ``F_i`` exact
 
 For the table cases the plan computes netem's actual law from the installed table and its
 Kolmogorov distance to the spec, and refuses the mapping when that exceeds ``max_ks``. Everything
@@ -55,7 +65,7 @@ from pathsim.netns import (
 )
 from sdnloop.distributions import Constant, DelayDistribution, Pareto, TruncatedNormal, Uniform
 from sdnloop.errors import InputError, SdnloopError
-from sdnloop.impairments import FlowProcess
+from sdnloop.impairments import FlowProcess, MarkovLoss
 
 NETEM_DIST_SCALE = 8192
 MAX_JITTER_S = (2**31 - 1) * 1e-9
@@ -225,17 +235,34 @@ def netem_plan(dist: DelayDistribution, flow: int = 1, max_ks: float = DEFAULT_M
     return plan
 
 
+def netem_loss_words(chain: MarkovLoss) -> list[str]:
+    """``loss gemodel p r 1-h 1-k`` or ``loss state p13 p31 p32 p23 p14`` for a loss chain built by
+    :func:`sdnloop.impairments.gilbert_elliott` or :func:`sdnloop.impairments.four_state`."""
+    t, lost = chain.transition, chain.lost
+
+    def pct(x: float) -> str:
+        return f"{float(x) * 100:.6g}%"
+
+    if t.shape == (2, 2):  # Good 0, Bad 1: p = P(G -> B), r = P(B -> G), lost = (1-k, 1-h)
+        return ["loss", "gemodel", pct(t[0, 1]), pct(t[1, 0]), pct(lost[1]), pct(lost[0])]
+    # states 1..4 at indices 0..3: gap reception, burst reception, burst loss, isolated loss
+    return ["loss", "state", pct(t[0, 2]), pct(t[2, 0]), pct(t[2, 1]), pct(t[1, 2]), pct(t[0, 3])]
+
+
 def netem_plan_for(process: FlowProcess, flow: int = 1, time_scale: float = 1.0,
                    max_ks: float = DEFAULT_MAX_KS) -> NetemPlan:
-    """:func:`netem_plan` of a flow's base law with its duplication, reordering and rate limit
+    """:func:`netem_plan` of a flow's base law with its loss chain, duplication, reordering and rate limit
     (see the module's docstring), or :class:`NetemUnsupported` naming what netem cannot do."""
     where = f"flow {flow}: netem cannot express"
     if process.trace is not None:
         raise NetemUnsupported(f"{where} a trace flow: netem has no trace replay; use the software shaper")
-    if process.rho or process.loss_model is not None:
-        raise NetemUnsupported(f"{where} correlation or loss_model here (not mapped); "
+    if process.rho:
+        raise NetemUnsupported(f"{where} correlation={process.rho:g}: netem's delay correlation changes "
+                               "the delay law itself (a Gaussian copula here keeps it); "
                                "use the software shaper")
     extra: list[str] = []
+    if process.loss_model is not None:
+        extra += netem_loss_words(process.loss_model)
     if process.duplicate:
         extra += ["duplicate", f"{process.duplicate * 100:.6g}%"]
     if process.reorder:
