@@ -208,8 +208,8 @@ def _pairings(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """``sum over the 3 pairings {ij|kl}, {ik|jl}, {il|jk}`` of ``X Y`` and ``Y X``: the fourth-moment
     terms of ``y + e`` with two factors from each (``X = E yy'``, ``Y = E ee'``), and with
     ``X = Y = S`` twice Isserlis' ``E e_i e_j e_k e_l``."""
-    return sum(np.einsum(pairing, U, V) for U, V in ((X, Y), (Y, X))
-               for pairing in ("ij,kl->ijkl", "ik,jl->ijkl", "il,jk->ijkl"))
+    return np.asarray(sum(np.einsum(pairing, U, V) for U, V in ((X, Y), (Y, X))
+                          for pairing in ("ij,kl->ijkl", "ik,jl->ijkl", "il,jk->ijkl")))
 
 
 def _variance(loop: AugmentedLoop, p: float, z0: np.ndarray, horizon: int, A: np.ndarray, B: np.ndarray,
@@ -277,3 +277,41 @@ def path_cost(xs, vs, Q, R) -> float:
         raise ValueError(f"xs and vs: expected as many inputs as states, got {x.shape[0]} and {v.shape[0]}")
     with np.errstate(over="ignore", invalid="ignore"):
         return float(np.einsum("ki,ij,kj->", x, Q, x) + np.einsum("ki,ij,kj->", v, R, v))
+
+
+def square_norm_spread(A_h, B_h, K, p: float, d: int, x0, steps: int, noise_std: float = 0.0,
+                       p_model: float | None = None) -> np.ndarray | None:
+    """Exact ``sd(|x_k|^2) = sqrt(E|x_k|^4 - (E|x_k|^2)^2)`` for k = 0..steps, or None when the
+    augmented state is larger than ``MAX_VARIANCE_STATE``.
+
+    The fourth moments ``F_k = E[z_i z_j z_k z_l]`` follow the recursion of :func:`_variance`
+    (``F' = (1-p) M_a^{(4)} F + p M_0^{(4)} F`` plus the noise's Isserlis terms), and
+    ``E|x_k|^4 = sum_{i,j<n} F_k[i,i,j,j]``. The Monte Carlo band of ``E|x_k|^2`` is judged by it, as
+    the cost's interval is judged by ``Var J_N``."""
+    loop = augmented_loop(A_h, B_h, K, p if p_model is None else p_model, d)
+    N, n = loop.M_drop.shape[0], loop.n
+    if N > MAX_VARIANCE_STATE:
+        return None
+    Ma, M0 = loop.M_apply, loop.M_drop
+    S = noise_matrix(loop, noise_std)
+    z0 = loop.initial_state(x0)
+    Z = np.outer(z0, z0)
+    F = np.einsum("i,j,k,l->ijkl", z0, z0, z0, z0)
+    isserlis = 0.5 * _pairings(S, S)
+    out = np.empty(steps + 1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(steps + 1):
+            second = float(np.trace(Z[:n, :n]))
+            fourth = float(np.einsum("iijj->", F[:n, :n, :n, :n]))
+            var = fourth - second * second
+            # rounding: a deterministic |x_k|^2 (k <= d, or no dropout) leaves ~1e-16 of its square
+            var = 0.0 if var <= 1e-10 * second * second else var
+            out[k] = math.sqrt(var) if math.isfinite(fourth) else math.inf
+            if k == steps:
+                break
+            Zy = (1.0 - p) * Ma @ Z @ Ma.T + p * M0 @ Z @ M0.T
+            F = (1.0 - p) * _each_index(Ma, F) + p * _each_index(M0, F)
+            if noise_std > 0:
+                F = F + _pairings(Zy, S) + isserlis
+            Z = Zy + S
+    return out

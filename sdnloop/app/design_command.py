@@ -152,7 +152,7 @@ def run_design(args) -> Result:
         f"margin = p_max - p = {dz.margin:.6g}",
     ]
     if dz.dare is not None:
-        lines += [f"stabilizable: yes (mean-square radius {dz.ms_radius:.6f})",
+        lines += [f"stabilizable: yes (Lemma 1's reduced-equation radius ms_radius {dz.ms_radius:.6f})",
                   f"P = {_fmt(dz.P)}", f"K = {_fmt(dz.K)}   (u_k = K xhat_(k+d|k-1))"]
     else:
         lines += ["stabilizable: no", f"reason: {dz.note}"]

@@ -668,14 +668,14 @@ def check_stability(v: LogView, p: float, p_max: float, radius: float | None, ii
                 "force every path to grow)")
     elif verdict == "inconclusive":
         note = trend.get("why", "no clear trend either way")
-    gain_txt = "" if radius is None else f", logged gain's mean-square radius {radius:.4f}"
+    gain_txt = "" if radius is None else f", logged gain's loop radius {radius:.4f}"
     detail = (f"theory: p = {p:.4f} vs p_max = {p_max:.4f} -> {theory}{gain_txt}; observed |x_k|^2 over "
               f"{sq.size} states: {verdict}"
               + (f" (x{trend['growth_factor_per_step']:.3f} per step)"
                  if "growth_factor_per_step" in trend else "")
               + (f"; {note}" if note else ""))
     return Check("stability", ok, detail, extra={"theory": theory, "observed": verdict, "trend": trend,
-                                                 "ms_radius": radius, "iid_dropouts": iid})
+                                                 "loop_radius": radius, "iid_dropouts": iid})
 
 
 def _first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:

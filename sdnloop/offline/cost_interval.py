@@ -82,6 +82,33 @@ def studentized_resamples(samples: np.ndarray, rng: np.random.Generator,
     return t
 
 
+def studentized_columns(samples: np.ndarray, rng: np.random.Generator,
+                        resamples: int = RESAMPLES) -> np.ndarray:
+    """:func:`studentized_resamples` for every column of ``samples`` (runs x columns) at once, each
+    resample taking the same runs in every column (the runs are the independent units): the index
+    draws become counts per run, so a resample's sums are one matrix product. Returns ``t*`` sorted
+    per column, shape ``(resamples, columns)``."""
+    x = np.asarray(samples, dtype=float)
+    n = x.shape[0]
+    mean = x.mean(axis=0)
+    x2 = x * x
+    t = np.empty((resamples, x.shape[1]))
+    chunk = max(1, min(resamples, _CHUNK_DRAWS // n))
+    for start in range(0, resamples, chunk):
+        b = min(chunk, resamples - start)
+        idx = rng.integers(0, n, size=(b, n))
+        counts = np.bincount((idx + n * np.arange(b)[:, None]).ravel(), minlength=b * n).reshape(b, n)
+        counts = counts.astype(float)
+        m = counts @ x / n
+        var = np.maximum((counts @ x2 - n * m * m) / (n - 1), 0.0)
+        s = np.sqrt(var / n)
+        diff = m - mean
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t[start:start + b] = np.where(s > 0, diff / s, np.where(diff == 0, 0.0, np.sign(diff) * np.inf))
+    t.sort(axis=0)
+    return t
+
+
 def bootstrap_t_bounds(t: np.ndarray, mean: float, se: float, confidence: float) -> tuple[float, float]:
     """``[mean - t*_(1-a/2) se, mean - t*_(a/2) se]`` from sorted ``t`` (order statistics), so a bound
     may be infinite: the sample then cannot bound it."""
@@ -126,13 +153,14 @@ def cost_interval(samples, confidence: float, seed: int, exact_sd: float | None,
     return CostInterval(n, mean, sd, lo, hi, confidence, trusted, why, resamples=resamples, seed=seed)
 
 
-def verdict(sd: float, exact_sd: float | None, mean: float) -> tuple[bool, str]:
-    """Whether an interval from runs with sample sd ``sd`` can be trusted, and why (see the module)."""
+def verdict(sd: float, exact_sd: float | None, mean: float, quantity: str = "J") -> tuple[bool, str]:
+    """Whether an interval from runs with sample sd ``sd`` can be trusted, and why (see the module);
+    ``quantity`` names what was sampled in the reason."""
     if exact_sd is None or not math.isfinite(exact_sd):
-        return False, ("the exact spread of J is not known here, so the sample cannot be judged: do not "
-                       "trust the interval")
+        return False, (f"the exact spread of {quantity} is not known here, so the sample cannot be judged: "
+                       "do not trust the interval")
     if exact_sd <= 1e-12 * max(abs(mean), 1e-300):
-        return True, "J has no spread (no dropout or noise reaches the cost): the interval is a point"
+        return True, (f"{quantity} has no spread (no dropout or noise reaches it): the interval is a point")
     if sd * sd >= SPREAD_SHARE * exact_sd * exact_sd:
         return True, (f"the runs' spread (sd {sd:.4g}) is at least {math.sqrt(SPREAD_SHARE):.3g} of the "
                       f"exact sd {exact_sd:.4g}: the sample has met the tail that carries the mean")

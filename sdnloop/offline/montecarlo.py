@@ -39,6 +39,9 @@ class MonteCarloResult:
     decisions: int  # commands whose deadline fell inside the horizon, over all runs
     dropouts: int
     cost: np.ndarray | None = None  # per run, sum_{k<steps} x_k'Q x_k + v_k'R v_k (when Q, R given)
+    sum_: np.ndarray | None = None  # sum over runs of |x_k|^2 and of |x_k|^4: what batches add up
+    sum_sq: np.ndarray | None = None
+    sq: np.ndarray | None = None  # per run |x_k|^2 (runs x steps+1), when asked for (keep_runs)
 
     @property
     def dropout_rate(self) -> float | None:
@@ -72,7 +75,7 @@ def dropout_indicators(dists: Sequence, deadline: float, shape: tuple[int, ...],
 
 def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
                    runs: int, rng: np.random.Generator, noise_std: float = 0.0,
-                   confidence: float = 0.99, Q=None, R=None) -> MonteCarloResult:
+                   confidence: float = 0.99, Q=None, R=None, keep_runs: bool = False) -> MonteCarloResult:
     """Monte Carlo of ``runs`` closed loops for ``steps`` periods (see the module docstring).
 
     With the weights ``Q`` and ``R``, also each run's realised quadratic cost over the horizon,
@@ -97,6 +100,7 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
     weights = None if Q is None or R is None else (np.atleast_2d(np.asarray(Q, dtype=float)),
                                                      np.atleast_2d(np.asarray(R, dtype=float)))
     costs = None if weights is None else np.zeros(runs)
+    kept = np.empty((runs, steps + 1)) if keep_runs else None
     decisions = dropouts = 0
     n_commands = max(steps - d, 0)  # commands u_0..u_{steps-d-1} are applied inside the horizon
     block = max(1, min(runs, _BLOCK_VALUES // max(1, n_commands * len(dists))))
@@ -112,6 +116,8 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
             sq = np.einsum("ij,ij->i", x, x)
             sum_[0] += sq.sum()
             sum_sq[0] += (sq * sq).sum()
+            if kept is not None:
+                kept[done:done + r, 0] = sq
             cost = np.zeros(r)
             for k in range(steps):
                 xhat = x @ Ad_T
@@ -133,9 +139,109 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
                 sq = np.einsum("ij,ij->i", x, x)
                 sum_[k + 1] += sq.sum()
                 sum_sq[k + 1] += (sq * sq).sum()
+                if kept is not None:
+                    kept[done:done + r, k + 1] = sq
             if costs is not None:
                 costs[done:done + r] = cost
             done += r
     ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
     return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
-                            decisions=decisions, dropouts=dropouts, cost=costs)
+                            decisions=decisions, dropouts=dropouts, cost=costs, sum_=sum_, sum_sq=sum_sq,
+                            sq=kept)
+
+
+# --------------------------------------------------------------------------- batches of runs
+#
+# A Monte Carlo of ``runs`` runs is cut into batches of at most ``batch_runs`` runs, a cut fixed by
+# ``runs`` and ``batch_runs`` alone; batch ``j`` of point ``i`` draws from its own stream,
+# ``SeedSequence(seed, spawn_key=(i, j))``, and batches are added up in their order. So a seed's
+# result is the same bit for bit wherever and in whatever order the batches ran.
+
+#: Runs per batch (a task of a distributed run): seconds of work for the paper's example.
+BATCH_RUNS = 4000
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """What a batch of the vectorised Monte Carlo needs: the loop, its flows and its horizon."""
+
+    A_h: np.ndarray
+    B_h: np.ndarray
+    K: np.ndarray
+    p_model: float
+    d: int
+    h: float
+    dists: tuple
+    x0: np.ndarray
+    steps: int
+    noise_std: float = 0.0
+    Q: np.ndarray | None = None
+    R: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class BatchTask:
+    """Batch ``batch`` (``runs`` runs) of point ``point``, seeded by ``seed``."""
+
+    spec: LoopSpec
+    seed: int
+    point: int
+    batch: int
+    runs: int
+    keep_runs: bool = False
+
+
+def batch_sizes(runs: int, batch_runs: int = BATCH_RUNS) -> list[int]:
+    """The cut of ``runs`` into batches: full ones, then the rest."""
+    if runs < 1 or batch_runs < 1:
+        raise ValueError("runs and batch_runs: expected integers >= 1")
+    full, rest = divmod(runs, batch_runs)
+    return [batch_runs] * full + ([rest] if rest else [])
+
+
+def batch_tasks(spec: LoopSpec, runs: int, seed: int, point: int = 0, batch_runs: int = BATCH_RUNS,
+                keep_runs: bool = False) -> list[BatchTask]:
+    return [BatchTask(spec, seed, point, j, r, keep_runs)
+            for j, r in enumerate(batch_sizes(runs, batch_runs))]
+
+
+def batch_stream(seed: int, point: int, batch: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(point, batch)))
+
+
+def run_batch(task: BatchTask) -> MonteCarloResult:
+    """One batch (a distributed run's task: a module-level function, so it pickles by name)."""
+    s = task.spec
+    return simulate_batch(s.A_h, s.B_h, s.K, s.p_model, s.d, s.h, s.dists, s.x0, s.steps, task.runs,
+                          batch_stream(task.seed, task.point, task.batch), s.noise_std, Q=s.Q, R=s.R,
+                          keep_runs=task.keep_runs)
+
+
+def combine(batches: Sequence[MonteCarloResult], confidence: float) -> MonteCarloResult:
+    """The batches of one Monte Carlo, in batch order, as one result (sums added in that order)."""
+    if not batches:
+        raise ValueError("combine: no batches")
+    runs = sum(b.runs for b in batches)
+    sum_ = np.zeros(batches[0].steps + 1)
+    sum_sq = np.zeros_like(sum_)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for b in batches:
+            assert b.sum_ is not None and b.sum_sq is not None
+            sum_ += b.sum_
+            sum_sq += b.sum_sq
+    ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
+    costs = [b.cost for b in batches]
+    kept = [b.sq for b in batches]
+    return MonteCarloResult(
+        runs=runs, steps=batches[0].steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
+        decisions=sum(b.decisions for b in batches), dropouts=sum(b.dropouts for b in batches),
+        cost=None if any(c is None for c in costs) else np.concatenate(costs),  # type: ignore[arg-type]
+        sum_=sum_, sum_sq=sum_sq,
+        sq=None if any(k is None for k in kept) else np.concatenate(kept))  # type: ignore[arg-type]
+
+
+def simulate_runs(spec: LoopSpec, runs: int, seed: int, confidence: float, point: int = 0,
+                  batch_runs: int = BATCH_RUNS, keep_runs: bool = False) -> MonteCarloResult:
+    """All batches of a Monte Carlo, one after another (what one worker does for a sweep point)."""
+    return combine([run_batch(t) for t in batch_tasks(spec, runs, seed, point, batch_runs, keep_runs)],
+                   confidence)

@@ -23,13 +23,23 @@ from typing import Any
 
 import numpy as np
 
-from controller.design.cost import path_cost
+from controller.design.cost import path_cost, square_norm_spread
 from controller.design.loop_design import LoopDesign, design_loop
 from controller.design.second_moment import mean_square
 from sdnloop.errors import InputError
+from sdnloop.offline.backend import add_backend_options, batch_runs_of, open_backend
 from sdnloop.offline.cost_interval import cost_interval
 from sdnloop.offline.jsonable import jsonable
-from sdnloop.offline.montecarlo import MonteCarloResult, mean_band, simulate_batch
+from sdnloop.offline.montecarlo import (
+    LoopSpec,
+    MonteCarloResult,
+    batch_tasks,
+    combine,
+    mean_band,
+    run_batch,
+)
+from sdnloop.offline.ms_band import square_band
+from sdnloop.offline.progress import Progress
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 
@@ -52,6 +62,8 @@ def configure_simulate(parser) -> None:
                         help="design the gain and predictor for this dropout rate instead of the network's")
     parser.add_argument("--confidence", type=float, default=0.99,
                         help="confidence of the band and of the cost's interval (default 0.99)")
+    add_backend_options(parser)
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
 
 
 def run_simulate(args) -> Result:
@@ -68,16 +80,47 @@ def run_simulate(args) -> Result:
     seed = scenario.run.seed if args.seed is None else args.seed
     setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     K = setup.require_gain()
+    batch_runs = batch_runs_of(args)
     if args.engine == "vectorized":
-        res = simulate_batch(setup.A_h, setup.B_h, K, setup.p_model, setup.d, setup.h, setup.processes,
-                             setup.x0, steps, args.runs, np.random.default_rng(seed), setup.noise_std,
-                             args.confidence, Q=setup.Q, R=setup.R)
+        progress = Progress("simulate", 1, args.runs, args.quiet or args.json)
+        with open_backend(args) as backend:
+            res = simulate_vectorized(loop_spec(setup, K, steps), args.runs, seed, args.confidence, backend,
+                                      batch_runs, progress)
+            where = backend.describe()
     else:
+        if args.workers is not None or args.scheduler is not None:
+            raise InputError("--workers/--scheduler: the cores engine runs here; drop them or use "
+                             "--vectorized")
         res = simulate_cores(setup, steps, args.runs, seed, args.confidence, out=args.out)
+        where = {"backend": "serial", "workers": 1}
     payload = summary_payload(setup, res, seed, args.engine)
+    payload["backend"] = where
+    if args.engine == "vectorized":
+        payload["batch_runs"] = batch_runs
     if args.out:
         payload["log"] = str(args.out)
     return Result(payload=payload, text=summary_text(payload))
+
+
+def loop_spec(setup: LoopDesign, K, steps: int, p_model: float | None = None) -> LoopSpec:
+    """The vectorised Monte Carlo's view of ``setup`` with gain ``K`` (predictor for ``p_model``)."""
+    return LoopSpec(A_h=setup.A_h, B_h=setup.B_h, K=np.atleast_2d(K), d=setup.d, h=setup.h,
+                    p_model=setup.p_model if p_model is None else p_model, dists=tuple(setup.processes),
+                    x0=setup.x0, steps=steps, noise_std=setup.noise_std, Q=setup.Q, R=setup.R)
+
+
+def simulate_vectorized(spec: LoopSpec, runs: int, seed: int, confidence: float, backend,
+                        batch_runs: int, progress: Progress | None = None) -> MonteCarloResult:
+    """The Monte Carlo in batches on ``backend`` (each run's ``|x_k|^2`` kept for the band)."""
+    tasks = batch_tasks(spec, runs, seed, 0, batch_runs, keep_runs=True)
+    done: list[MonteCarloResult | None] = [None] * len(tasks)
+    runs_done = 0
+    for i, result in backend.run(run_batch, tasks):
+        done[i] = result
+        runs_done += result.runs
+        if progress is not None:
+            progress.update(int(runs_done == runs), runs_done)
+    return combine([r for r in done if r is not None], confidence)
 
 
 def loop_kwargs(setup: LoopDesign, steps: int, seed: int, dists=None) -> dict[str, Any]:
@@ -96,6 +139,7 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
     sum_ = np.zeros(steps + 1)
     sum_sq = np.zeros(steps + 1)
     costs = np.zeros(runs)
+    kept = np.empty((runs, steps + 1))
     decisions = dropouts = 0
     for i in range(runs):
         if i == 0 and out:
@@ -106,12 +150,14 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
             sq = np.einsum("ij,ij->i", run.x, run.x)
             sum_ += sq
             sum_sq += sq * sq
+        kept[i] = sq
         costs[i] = path_cost(run.x[:-1], run.inputs, setup.Q, setup.R)
         decisions += run.applied.size
         dropouts += int((~run.applied).sum())
     ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
     return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
-                            decisions=decisions, dropouts=dropouts, cost=costs)
+                            decisions=decisions, dropouts=dropouts, cost=costs, sum_=sum_, sum_sq=sum_sq,
+                            sq=kept)
 
 
 def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int, *, dists=None,
@@ -158,6 +204,10 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
     exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, res.steps,
                         setup.noise_std, p_model=setup.p_model)
     radius = setup.loop_radius(K)
+    exact_sd = square_norm_spread(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, res.steps,
+                                  setup.noise_std, p_model=setup.p_model)
+    assert res.sq is not None
+    band = square_band(res.sq, res.confidence, seed, exact_sd)
     cost: dict[str, Any] = {"horizon": res.steps, "definition": "sum_{k<N} x_k'Q x_k + v_k'R v_k, v_k the "
                             "input the plant held (zero on a dropout)"}
     exact_cost = setup.cost(res.steps, spread=True)
@@ -169,9 +219,13 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
         "confidence": res.confidence,
         "dropout_rate": res.dropout_rate, "p": setup.p, "p_max": setup.p_max,
         "stabilizable": setup.stabilizable, "design_p": setup.p_model, "gain_source": setup.gain_source,
-        "K": np.atleast_2d(K).tolist(), "ms_radius": radius, "mean_square_stable": radius < 1.0,
-        "ms": _finite_list(res.ms), "ms_lo": _finite_list(res.ms_lo), "ms_hi": _finite_list(res.ms_hi),
-        "ms_exact": _finite_list(exact), "cost": jsonable(cost),
+        # the real loop's mean-square radius (augmented state), not Lemma 1's reduced equation's
+        # (design's ms_radius): E|x_k|^2 decays like loop_radius^k
+        "K": np.atleast_2d(K).tolist(), "loop_radius": radius, "mean_square_stable": radius < 1.0,
+        "ms": _finite_list(res.ms), "ms_lo": _finite_list(band.lo), "ms_hi": _finite_list(band.hi),
+        "band": band.as_dict(), "band_trusted": band.trusted, "band_why": band.why,
+        "ms_exact": _finite_list(exact), "ms_sd_exact": None if exact_sd is None else _finite_list(exact_sd),
+        "cost": jsonable(cost),
     }
 
 
@@ -181,10 +235,11 @@ def summary_text(p: dict[str, Any]) -> str:
         f"{p['engine']} Monte Carlo: {p['runs']} runs x {p['steps']} steps, seed {p['seed']}",
         f"dropout rate {rate} (theory p = {p['p']:.4f}, p_max = {p['p_max']:.4f}: "
         f"{'stabilizable' if p['stabilizable'] else 'NOT stabilizable'})",
-        f"gain K = {p['K']} ({p['gain_source']}), mean-square radius {p['ms_radius']:.4f} -> "
+        f"gain K = {p['K']} ({p['gain_source']}), loop radius {p['loop_radius']:.4f} -> "
         f"{'converges' if p['mean_square_stable'] else 'diverges'}",
         "",
-        f"{'k':>6} {'E|x_k|^2 exact':>16} {'Monte Carlo':>14} {round(p['confidence'] * 100)}% band",
+        f"{'k':>6} {'E|x_k|^2 exact':>16} {'Monte Carlo':>14} {round(p['confidence'] * 100)}% band "
+        "(studentized bootstrap; ? = not trusted)",
     ]
     n = p["steps"]
     ks = sorted(set(np.linspace(0, n, min(n + 1, 11)).round().astype(int).tolist()))
@@ -193,11 +248,16 @@ def summary_text(p: dict[str, Any]) -> str:
         return "inf" if v is None else f"{v:.6g}"
 
     for k in ks:
+        lo = "-inf" if p['ms_lo'][k] is None else fmt(p['ms_lo'][k])
         lines.append(f"{k:>6} {fmt(p['ms_exact'][k]):>16} {fmt(p['ms'][k]):>14}  "
-                     f"[{fmt(p['ms_lo'][k])}, {fmt(p['ms_hi'][k])}]")
+                     f"[{lo}, {fmt(p['ms_hi'][k])}]{'' if p['band_trusted'][k] else ' ?'}")
+    untrusted = [k for k, ok in enumerate(p["band_trusted"]) if not ok]
     lines.append("")
-    lines.append("note: |x_k|^2 is heavy tailed, so the normal band of its mean widens and the mean tends to "
-                 "fall short of E|x_k|^2 at late k; the exact column is the reference")
+    if untrusted:
+        lines.append(f"band not trusted at {len(untrusted)} of {n + 1} steps (first k = {untrusted[0]}): "
+                     f"{p['band_why'][untrusted[0]]}")
+    lines.append("note: |x_k|^2 is heavy tailed, so its mean tends to fall short of E|x_k|^2 at late k; "
+                 "the exact column is the reference")
     lines += cost_text(p["cost"])
     return "\n".join(lines)
 

@@ -15,25 +15,32 @@ everywhere, as the paper's Fig. 3 does (the ``r = 0.5`` gain on the ``r = 0.2`` 
 Each point also has its quadratic cost ``J_N`` over its steps, exact and measured
 (:mod:`sdnloop.offline.sweep_point`), so a sweep of one parameter shows ``J`` against ``d``, ``m``
 or the delay law as JitterTime users plot cost against delay.
-Writes ``sweep.csv``; for a scalar plant with exponential flows and ``h`` swept against ``rbar`` (or
-``A``), ``stability-map.png`` with Theorem 2's ``h_u``, ``h_l`` and the exact edge ``h_star``; for at
-most 8 points, ``mean-square.png`` with the Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3); for
-one swept parameter, ``cost.png``: ``J_N / N`` exact and measured against it.
+Points run where ``--workers`` / ``--scheduler`` say (:mod:`sdnloop.offline.backend`; live points
+always here); each finished point is saved at once to ``points.jsonl``, so ``--resume`` skips them
+after an interruption. Writes ``sweep.csv`` (with the scenario and seed); for a scalar plant with
+exponential flows and ``h`` swept against ``rbar`` (or ``A``), ``stability-map.png`` with Theorem 2's
+``h_u``, ``h_l`` and the exact edge ``h_star``; for at most 8 points, ``mean-square.png`` with the
+Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3); for one swept parameter, ``cost.png``: ``J_N / N``
+exact and measured against it.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 import math
-import sys
 import time
 from pathlib import Path
+from typing import Any
 
-from sdnloop.errors import InputError, SdnloopError
+from sdnloop.errors import InputError
+from sdnloop.offline.backend import SerialBackend, add_backend_options, batch_runs_of, open_backend
 from sdnloop.offline.cost_interval import METHOD
 from sdnloop.offline.jsonable import jsonable
+from sdnloop.offline.progress import Progress
 from sdnloop.offline.sweep_grid import grid, parse_param
-from sdnloop.offline.sweep_point import BaseGain, evaluate_point
+from sdnloop.offline.sweep_point import BaseGain, PointTask, run_point
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 
@@ -56,33 +63,47 @@ def configure_sweep(parser) -> None:
     parser.add_argument("--live", action="store_true", help="measure with the live loop (sdnloop demo)")
     parser.add_argument("--time-scale", type=float, default=0.01, help="--live: wall s per model s")
     parser.add_argument("--out", default="sweep-out", metavar="DIR", help="output directory (sweep-out)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--resume", action="store_true",
+                        help=f"keep the points OUT/{SAVED} saved by an interrupted run with the same "
+                             "settings")
+    add_backend_options(parser)
 
 
 # --------------------------------------------------------------------------- driver
 
+SAVED = "points.jsonl"  # every finished point, one JSON line each, as it finishes: what --resume reads
 
-class Progress:
-    """A plain-text progress bar on stderr (redrawn in place on a terminal, else every 10 %)."""
 
-    def __init__(self, total: int, quiet: bool) -> None:
-        self.total, self.quiet = total, quiet
-        self.t0 = time.monotonic()
-        self.tty = sys.stderr.isatty()
-        self.last_decile = -1
+def _settings(args, scenario_text: str) -> dict[str, Any]:
+    """What a point's numbers depend on: a saved point is reused only under the same settings."""
+    return {"scenario_sha256": hashlib.sha256(scenario_text.encode()).hexdigest(), "param": list(args.param),
+            "steps": args.steps, "runs": args.runs, "seed": args.seed, "confidence": args.confidence,
+            "gain": args.gain, "live": args.live, "time_scale": args.time_scale,
+            "batch_runs": batch_runs_of(args)}
 
-    def update(self, done: int) -> None:
-        if self.quiet:
-            return
-        frac = done / self.total if self.total else 1.0
-        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
-        msg = f"sweep [{bar}] {done}/{self.total} points, {time.monotonic() - self.t0:.1f} s"
-        if self.tty:
-            sys.stderr.write("\r" + msg + ("\n" if done == self.total else ""))
-        elif int(10 * frac) > self.last_decile:
-            self.last_decile = int(10 * frac)
-            sys.stderr.write(msg + "\n")
-        sys.stderr.flush()
+
+def _saved_rows(path: Path, settings: dict[str, Any]) -> dict[int, dict]:
+    """The rows saved by an earlier run with the same settings (``--resume``)."""
+    if not path.exists():
+        return {}
+    lines = path.read_text(encoding="utf-8").splitlines()
+    try:
+        head = json.loads(lines[0])["settings"] if lines else None
+    except (ValueError, KeyError, TypeError):
+        head = None
+    if head != settings:
+        differ = sorted(k for k in settings if not isinstance(head, dict) or head.get(k) != settings[k])
+        raise InputError(f"--resume: {path} was made with other settings (differ: {', '.join(differ)}); "
+                         "rerun with the same ones, or without --resume")
+    rows: dict[int, dict] = {}
+    for line in lines[1:]:
+        try:
+            item = json.loads(line)
+            rows[int(item["index"])] = item["row"]
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut by the interruption: that point is run again
+    return rows
 
 
 def run_sweep(args) -> Result:
@@ -103,18 +124,34 @@ def run_sweep(args) -> Result:
     base_gain = BaseGain(base_setup.K, base_setup.p_model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    progress = Progress(len(points), args.quiet or args.json)
-    rows = []
+    settings = _settings(args, Path(args.scenario).read_text(encoding="utf-8"))
+    saved_path = out / SAVED
+    rows_by_index = _saved_rows(saved_path, settings) if args.resume else {}
+    rows_by_index = {i: r for i, r in rows_by_index.items() if i < len(points)}
+    todo = [PointTask(base, point, base_gain, args, i, len(points) <= CURVE_POINTS)
+            for i, point in enumerate(points) if i not in rows_by_index]
+    progress = Progress("sweep", len(points), len(points) * args.runs, args.quiet or args.json)
+    # live points need this machine's clock (each is a demo child in real time): they stay here
+    backend = SerialBackend() if args.live else open_backend(args)
     t0 = time.monotonic()
-    for i, point in enumerate(points):
-        try:
-            rows.append(evaluate_point(base, point, base_gain, args, i, len(points) <= CURVE_POINTS))
-        except SdnloopError as exc:
-            rows.append({**{f"param_{k}": v for k, v in point.items()}, "error": " ".join(str(exc).split())})
-        progress.update(i + 1)
+    with backend, saved_path.open("a" if args.resume else "w", encoding="utf-8") as saved:
+        if not args.resume or saved_path.stat().st_size == 0:
+            saved.write(json.dumps({"settings": settings}) + "\n")
+        progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
+        for j, row in backend.run(run_point, todo):
+            index = todo[j].index
+            rows_by_index[index] = row
+            line = {"index": index, "row": {k: v for k, v in row.items() if not k.startswith("_")}}
+            saved.write(json.dumps(jsonable(line)) + "\n")
+            saved.flush()  # an interruption keeps every point finished so far
+            progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
+        where = backend.describe()
+    rows = [rows_by_index[i] for i in range(len(points))]
+    resumed = len(points) - len(todo)
     elapsed = time.monotonic() - t0
     csv_path = out / "sweep.csv"
-    write_csv(csv_path, rows)
+    write_csv(csv_path, [{"scenario": str(args.scenario), "scenario_sha256": settings["scenario_sha256"],
+                          **r} for r in rows])
     figures = {}
     from sdnloop.offline import sweep_plots
 
@@ -130,12 +167,17 @@ def run_sweep(args) -> Result:
     judged = [r for r in rows if r.get("agree") is not None]
     agree = sum(1 for r in judged if r["agree"])
     payload = {"points": len(rows), "seconds": elapsed, "csv": str(csv_path), "figures": figures,
+               "saved": str(saved_path), "resumed": resumed, "backend": where, "scenario": str(args.scenario),
+               "scenario_sha256": settings["scenario_sha256"], "seed": args.seed,
+               "seeds": "point i, batch j of runs: SeedSequence(seed, spawn_key=(i, j))",
                "agree": agree, "judged": len(judged), "cost_interval": {"method": METHOD,
                                                                        "confidence": args.confidence},
                "rows": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]}
     text = [f"swept {len(rows)} points in {elapsed:.1f} s ({'live loop' if args.live else 'simulation'})",
             f"measured verdict agrees with the exact mean-square verdict at {agree} of {len(judged)} "
             "conclusive points", f"CSV: {csv_path}"]
+    if resumed:
+        text.append(f"{resumed} point(s) taken from {saved_path} (--resume)")
     text += cost_table(rows, names)
     text += [f"{name}: {path}" for name, path in figures.items()]
     errors = [r for r in rows if "error" in r]

@@ -141,8 +141,9 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
                    want_curve: bool = False) -> dict:
     from controller.design.loop_design import design_loop
     from controller.design.second_moment import mean_square
+    from sdnloop.offline.backend import batch_runs_of
     from sdnloop.offline.cost_interval import cost_interval
-    from sdnloop.offline.montecarlo import simulate_batch
+    from sdnloop.offline.montecarlo import LoopSpec, simulate_runs
 
     sc = apply_point(base, point)
     d_note = ""
@@ -166,10 +167,11 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
         K, p_model, source = setup.K, setup.p_model, "design"
     row["gain_source"] = source if K is not None else "none"
     if K is None:
-        row.update(K=None, ms_radius=None, exact="no gain", measured="not run")
+        row.update(K=None, loop_radius=None, ms_radius=None, exact="no gain", measured="not run")
         return row
     steps = max(args.steps, 3 * setup.d + 20)  # several application times: past the open-loop start
     augmented = sc.n + setup.d * sc.q
+    reduced = False
     if augmented <= MAX_AUGMENTED:
         radius = setup.loop_radius(K, p_model)
         operator = "augmented state"
@@ -180,6 +182,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
 
         radius = ms_radius(setup.A_h, setup.B_h, K, setup.p, setup.d)
         operator = "predictor state (delay-free)"
+        reduced = True
     else:
         radius, operator = None, "too large to compute"
     exact = None
@@ -187,7 +190,10 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
         exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, steps, setup.noise_std,
                             p_model=p_model)
     row.update(K=float(np.atleast_2d(K)[0, 0]) if np.size(K) == 1 else np.atleast_2d(K).tolist(),
-               ms_radius=radius, radius_operator=operator, steps=steps,
+               # the loop's radius (E|x_k|^2 decays like it) and Lemma 1's reduced equation's (same verdict,
+               # another number): one is computed, the other left empty
+               loop_radius=None if reduced else radius, ms_radius=radius if reduced else None,
+               radius_operator=operator, steps=steps,
                exact="n/a" if radius is None else "stable" if radius < 1 else "unstable",
                ms_exact_final=None if exact is None else float(exact[-1]))
     cost = setup.cost(steps, K=K, p_model=p_model, limits=False, spread=True)  # the radius is above
@@ -196,9 +202,11 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
         row.update(_live_point(sc, steps, args, index, K))
     else:
         arr = sc.arrays()
-        res = simulate_batch(setup.A_h, setup.B_h, K, p_model, setup.d, setup.h, setup.dists, setup.x0,
-                             steps, args.runs, np.random.default_rng(args.seed + index), setup.noise_std,
-                             Q=arr["Q"], R=arr["R"])
+        spec = LoopSpec(A_h=setup.A_h, B_h=setup.B_h, K=np.atleast_2d(K), p_model=p_model, d=setup.d,
+                        h=setup.h, dists=tuple(setup.dists), x0=setup.x0, steps=steps,
+                        noise_std=setup.noise_std, Q=arr["Q"], R=arr["R"])
+        res = simulate_runs(spec, args.runs, args.seed, 0.99, point=index, batch_runs=batch_runs_of(args))
+        row.update(seed=args.seed, seed_point=index)
         row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]),
                    measured=measured_verdict(res.ms))
         ci = cost_interval(res.cost, args.confidence, args.seed + index, cost.sd)
@@ -210,6 +218,28 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     if d_note:
         row["d_choice"] = d_note
     return row
+
+
+@dataclass(frozen=True)
+class PointTask:
+    """One sweep point as a task of a distributed run (everything :func:`evaluate_point` reads)."""
+
+    base: Scenario
+    point: dict[str, Any]
+    base_gain: BaseGain
+    args: Any  # the parsed options (a plain namespace: it pickles)
+    index: int
+    want_curve: bool
+
+
+def run_point(task: PointTask) -> dict:
+    """A point's row, or its error as a row (a module-level function: it pickles by name)."""
+    from sdnloop.errors import SdnloopError
+
+    try:
+        return evaluate_point(task.base, task.point, task.base_gain, task.args, task.index, task.want_curve)
+    except SdnloopError as exc:
+        return {**{f"param_{k}": v for k, v in task.point.items()}, "error": " ".join(str(exc).split())}
 
 
 def _agree(row: dict) -> bool | None:

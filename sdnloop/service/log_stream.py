@@ -212,10 +212,11 @@ class ServiceLog:
         pubs = [self._pub, *(others or [])]
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not stop.is_set():
-            if all(p.matching_status.matching for p in pubs):
+            if all(p.matching_status.matching for p in pubs):  # type: ignore[union-attr]
                 return True
             stop.wait(0.01)
-        missing = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
+        missing = [str(p.key_expr) for p in pubs
+                   if not p.matching_status.matching]  # type: ignore[union-attr]
         if missing and not stop.is_set():
             self.event("not_connected", {"no_subscriber_yet": missing})
         return not missing

@@ -362,3 +362,33 @@ def test_the_interval_covers_the_mean_of_a_skewed_law_at_its_confidence():
         ci = cost_interval(rng.exponential(1.0, size=50), 0.9, i, 1.0)
         hits += ci.lo <= 1.0 <= ci.hi
     assert hits >= 253, hits
+
+
+def test_square_norm_spread_matches_enumerating_every_dropout_pattern():
+    """sd(|x_k|^2) from the fourth-moment recursion against an independent computation: the 2^10
+    dropout patterns of the paper's loop over 10 steps, each run exactly and weighted by its
+    probability."""
+    import itertools
+
+    from controller.design.cost import square_norm_spread
+    from controller.design.loop_design import design_loop
+    from controller.design.second_moment import augmented_loop
+    from sdnloop.scenario import load_scenario
+
+    s = design_loop(load_scenario(PAPER_TOML))
+    K, steps = s.require_gain(), 10
+    sd = square_norm_spread(s.A_h, s.B_h, K, s.p, s.d, s.x0, steps, p_model=s.p_model)
+    loop = augmented_loop(s.A_h, s.B_h, K, s.p_model, s.d)
+    m2, m4 = np.zeros(steps + 1), np.zeros(steps + 1)
+    for pattern in itertools.product((0, 1), repeat=steps):
+        w = math.prod(s.p if g == 0 else 1 - s.p for g in pattern)
+        z = loop.initial_state(s.x0)
+        for k in range(steps + 1):
+            x2 = float(z[:loop.n] @ z[:loop.n])
+            m2[k] += w * x2
+            m4[k] += w * x2 * x2
+            if k < steps:
+                z = (loop.M_apply if pattern[k] else loop.M_drop) @ z
+    brute = np.sqrt(np.maximum(m4 - m2**2, 0.0))
+    assert sd is not None and np.all(sd[:s.d + 1] == 0)  # deterministic before the first decision
+    np.testing.assert_allclose(sd[s.d + 1:], brute[s.d + 1:], rtol=1e-9)

@@ -1,0 +1,110 @@
+"""sweep and simulate on a real Dask cluster: a scheduler and workers started as processes on
+loopback give the same numbers, bit for bit, as the serial run of the same seed (each batch of runs
+draws from its own SeedSequence stream, and batches are added up in their order). And a sweep
+cut short keeps its finished points: ``--resume`` runs only the others and gives the same rows."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import PAPER_TOML, wait_for, wait_listening
+from helpers import sdnloop as _cli
+
+from sdnloop.session import free_port
+
+pytest.importorskip("distributed")
+
+
+def _dask_exe() -> str:
+    exe = Path(sys.executable).with_name("dask")
+    return str(exe) if exe.exists() else shutil.which("dask") or "dask"
+
+
+@pytest.fixture(scope="module")
+def scheduler(tmp_path_factory):
+    """``dask scheduler`` and ``dask worker --nworkers 2 --nthreads 1`` on 127.0.0.1, free ports."""
+    from distributed import Client
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    logs = tmp_path_factory.mktemp("dask")
+    procs: list[subprocess.Popen] = []
+    try:
+        sched_err = (logs / "scheduler.err").open("w")
+        procs.append(subprocess.Popen([_dask_exe(), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                       "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=sched_err))
+        wait_listening(procs[0], port, 60.0, "dask scheduler",
+                       stderr=lambda: (logs / "scheduler.err").read_text())
+        worker_err = (logs / "worker.err").open("w")
+        procs.append(subprocess.Popen([_dask_exe(), "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                       "--host", "127.0.0.1", "--no-dashboard"],
+                                      stdout=subprocess.DEVNULL, stderr=worker_err))
+        with Client(address, timeout=30) as client:
+            up = wait_for(lambda: len(client.scheduler_info()["workers"]) >= 2, timeout=90.0, interval=0.5)
+            if not up:
+                words = (logs / "worker.err").read_text()[-2000:]
+                pytest.fail(f"2 dask workers did not join in 90 s: {words}")
+        yield address
+    finally:
+        for proc in reversed(procs):
+            proc.terminate()
+        for proc in reversed(procs):
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+
+
+def _simulate(*extra: str) -> dict:
+    out = _cli("simulate", "--scenario", str(PAPER_TOML), "--steps", "30", "--runs", "5000", "--seed", "4",
+               "--batch-runs", "700", "--json", *extra)
+    assert out.returncode == 0, out.stderr
+    assert out.stderr == ""  # --json: no progress line either
+    return json.loads(out.stdout)
+
+
+def test_simulate_on_a_dask_cluster_matches_serial_bitwise(scheduler):
+    serial = _simulate()
+    remote = _simulate("--scheduler", scheduler)
+    local4 = _simulate("--workers", "4")
+    assert serial["backend"] == {"backend": "serial", "workers": 1}
+    assert remote["backend"]["workers"] == 2 and local4["backend"]["workers"] == 4
+    for key in ("ms", "ms_lo", "ms_hi", "band_trusted", "dropout_rate", "cost"):
+        assert remote[key] == serial[key], key
+        assert local4[key] == serial[key], key
+
+
+def _sweep(out: Path, *extra: str) -> dict:
+    res = _cli("sweep", "--scenario", str(PAPER_TOML), "--param", "d=1:3:3", "--param", "rate=0.4,0.6",
+               "--steps", "30", "--runs", "1500", "--batch-runs", "600", "--out", str(out), "--json", *extra)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def _numbers(payload: dict) -> list[dict]:
+    return [{k: v for k, v in row.items() if k != "log"} for row in payload["rows"]]
+
+
+def test_sweep_on_a_dask_cluster_matches_serial_and_resume_skips_saved_points(scheduler, tmp_path):
+    serial = _sweep(tmp_path / "serial")
+    remote = _sweep(tmp_path / "remote", "--scheduler", scheduler)
+    assert remote["backend"]["workers"] == 2
+    assert _numbers(remote) == _numbers(serial)
+    assert (tmp_path / "remote" / "sweep.csv").read_text() == (tmp_path / "serial" / "sweep.csv").read_text()
+    # an interrupted run: the saved file holds its settings and the first 4 of 6 points
+    saved = tmp_path / "serial" / "points.jsonl"
+    lines = saved.read_text().splitlines()
+    assert len(lines) == 7
+    saved.write_text("\n".join(lines[:5]) + "\n" + lines[5][: len(lines[5]) // 2])  # cut mid-line
+    again = _sweep(tmp_path / "serial", "--resume", "--scheduler", scheduler)
+    assert again["resumed"] == 4
+    assert _numbers(again) == _numbers(serial)
+    other = _cli("sweep", "--scenario", str(PAPER_TOML), "--param", "d=1:3:3", "--param", "rate=0.4,0.6",
+                 "--steps", "30", "--runs", "1000", "--out", str(tmp_path / "serial"), "--resume")
+    assert other.returncode == 2 and "runs" in other.stderr and "Traceback" not in other.stderr
