@@ -118,7 +118,8 @@ def bench_sweep(workdir: Path) -> dict:
     points = agree = judged = 0
     for name, params in grids.items():
         args = argparse.Namespace(scenario=str(scen), param=params, steps=100, runs=2000, seed=1,
-                                  gain="design", live=False, time_scale=0.01, out=str(workdir / name),
+                                  confidence=0.99, resume=False, gain="design", live=False, time_scale=0.01,
+                                  out=str(workdir / name),
                                   quiet=True, json=True)
         t = time.perf_counter()
         res = run_sweep(args)

@@ -108,3 +108,36 @@ def test_sweep_on_a_dask_cluster_matches_serial_and_resume_skips_saved_points(sc
     other = _cli("sweep", "--scenario", str(PAPER_TOML), "--param", "d=1:3:3", "--param", "rate=0.4,0.6",
                  "--steps", "30", "--runs", "1000", "--out", str(tmp_path / "serial"), "--resume")
     assert other.returncode == 2 and "runs" in other.stderr and "Traceback" not in other.stderr
+
+
+def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path):
+    """SIGINT (Ctrl-C) in the middle of a serial sweep: exit 130, the finished points are saved, and
+    --resume runs only the others, ending with every point."""
+    import signal
+    import time
+
+    from helpers import wait_for
+
+    out = tmp_path / "cut"
+    cmd = [sys.executable, "-m", "sdnloop", "sweep", "--scenario", str(PAPER_TOML), "--param",
+           "rate=0.3:0.9:40", "--steps", "60", "--runs", "3000", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        saved = out / "points.jsonl"
+        started = wait_for(lambda: saved.exists() and len(saved.read_text().splitlines()) >= 4, timeout=120.0)
+        assert started, "no point finished in 120 s"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 130, err
+    done = len(saved.read_text().splitlines()) - 1
+    assert 3 <= done < 40
+    time.sleep(0.1)
+    res = _cli(*cmd[3:], "--resume", "--json")
+    assert res.returncode == 0, res.stderr
+    payload = json.loads(res.stdout)
+    assert payload["resumed"] == done and payload["points"] == 40
+    assert all("error" not in row for row in payload["rows"])

@@ -50,3 +50,15 @@ def test_band_is_a_point_before_the_first_decision_and_says_why_it_is_not_truste
     assert not band.trusted[steps] and "missed the rare runs" in band.why[steps]
     no_exact = square_band(res.sq, 0.99, 1, None)
     assert not any(no_exact.trusted) and "not known" in no_exact.why[5]
+
+
+def test_commands_that_run_serially_do_not_import_dask():
+    """distributed is imported only when a cluster is asked for (it costs about a second)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import sdnloop.offline.sweep, sdnloop.offline.simulate, sdnloop.offline.backend; "
+            "print(any(m == 'dask' or m.startswith(('dask.', 'distributed')) for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
