@@ -51,14 +51,20 @@ def scheduler(tmp_path_factory):
                 pytest.fail(f"2 dask workers did not join in 90 s: {words}")
         yield address
     finally:
-        for proc in reversed(procs):
+        _stop(procs)
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    """Terminate the processes (last started first), killing any that does not end in 20 s."""
+    for proc in reversed(procs):
+        if proc.poll() is None:
             proc.terminate()
-        for proc in reversed(procs):
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+    for proc in reversed(procs):
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
 
 
 def _simulate(*extra: str) -> dict:
@@ -141,3 +147,43 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
     payload = json.loads(res.stdout)
     assert payload["resumed"] == done and payload["points"] == 40
     assert all("error" not in row for row in payload["rows"])
+
+
+def test_a_worker_lost_mid_sweep_costs_no_point_and_no_number(tmp_path):
+    """Two single workers (no nanny, so a kill is final); one is killed once points are coming in:
+    the scheduler reruns its task on the other, and the sweep ends with the serial run's rows."""
+    import signal
+
+    from distributed import Client
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs: list[subprocess.Popen] = []
+    err = (tmp_path / "dask.err").open("w")
+    try:
+        procs.append(subprocess.Popen([_dask_exe(), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                       "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=err))
+        wait_listening(procs[0], port, 60.0, "dask scheduler",
+                       stderr=lambda: (tmp_path / "dask.err").read_text())
+        for _ in range(2):
+            procs.append(subprocess.Popen([_dask_exe(), "worker", address, "--nthreads", "1", "--no-nanny",
+                                           "--host", "127.0.0.1", "--no-dashboard"],
+                                          stdout=subprocess.DEVNULL, stderr=err))
+        with Client(address, timeout=30) as client:
+            assert wait_for(lambda: len(client.scheduler_info()["workers"]) >= 2, timeout=90.0, interval=0.5)
+        args = ["sweep", "--scenario", str(PAPER_TOML), "--param", "rate=0.3:0.9:10", "--steps", "60",
+                "--runs", "12000", "--batch-runs", "4000", "--json"]
+        out = tmp_path / "remote"
+        sweep = subprocess.Popen([sys.executable, "-m", "sdnloop", *args, "--out", str(out), "--scheduler",
+                                  address], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(sweep)  # stopped with the cluster if the test fails before it ends
+        saved = out / "points.jsonl"
+        assert wait_for(lambda: saved.exists() and len(saved.read_text().splitlines()) >= 3, timeout=120.0)
+        procs[2].send_signal(signal.SIGKILL)
+        stdout, stderr = sweep.communicate(timeout=240)
+        assert sweep.returncode == 0, stderr
+        remote = json.loads(stdout)
+        serial = json.loads(_cli(*args, "--out", str(tmp_path / "serial")).stdout)
+        assert remote["points"] == 10 and _numbers(remote) == _numbers(serial)
+    finally:
+        _stop(procs)
