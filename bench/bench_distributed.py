@@ -4,7 +4,8 @@
   paper's example, cut into batches of ``--batch-runs``, serial and on a local cluster of 1 and 2
   worker processes (``--workers 1,2``; one thread each); the cluster's start-up is timed apart;
 - ``sweep``: grid points per second of a simulated sweep (``--points`` flow rates of the paper's
-  example, ``--sweep-runs`` runs each), the same ways;
+  example, ``--sweep-runs`` runs each, a task per point and per batch of runs as ``sweep`` cuts
+  them), the same ways;
 - ``overhead_per_task_ms``: (wall on the cluster - wall serial) / tasks for ``--tiny`` tasks of one
   run of one step each: what a task costs beyond its work (scheduling, pickling, the round trip).
 
@@ -30,8 +31,9 @@ from sdnloop.offline.backend import DaskBackend, SerialBackend
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.montecarlo import batch_tasks, run_batch
 from sdnloop.offline.simulate import loop_spec, simulate_vectorized
+from sdnloop.offline.sweep import run_points
 from sdnloop.offline.sweep_grid import grid, parse_param
-from sdnloop.offline.sweep_point import BaseGain, PointTask, run_point
+from sdnloop.offline.sweep_point import BaseGain, PointTask
 from sdnloop.scenario import load_scenario
 
 from .cost_coverage import EXAMPLES
@@ -52,7 +54,7 @@ def _measure(backend, args, spec, sweep, tiny) -> dict[str, Any]:
     res = simulate_vectorized(spec, args.runs, 1, 0.99, backend, args.batch_runs)
     sim_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rows = [r for _, r in sorted(backend.run(run_point, sweep), key=lambda item: item[0])]
+    rows = [r for _, r in sorted(run_points(backend, sweep, sweep[0].args), key=lambda item: item[0])]
     sweep_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for _ in backend.run(run_batch, tiny):

@@ -32,6 +32,15 @@ class SerialBackend:
         for i, task in enumerate(tasks):
             yield i, fn(task)
 
+    def run_chained(self, first: Callable[[Any], Any], middle: Callable[[Any, int], Any],
+                    last: Callable[[Any, list], Any], tasks: Sequence[Any], fan: int
+                    ) -> Iterator[tuple[int, Any]]:
+        """Per task ``t``: ``a = first(t)``, ``m_j = middle(a, j)`` for ``j < fan``, then
+        ``last(a, [m_0, ...])``; yields ``(index, last's result)``."""
+        for i, task in enumerate(tasks):
+            head = first(task)
+            yield i, last(head, [middle(head, j) for j in range(fan)])
+
     def describe(self) -> dict[str, Any]:
         return {"backend": self.name, "workers": 1}
 
@@ -83,6 +92,11 @@ class DaskBackend:
 
         # pure=False: equal tasks are still separate work (Dask would otherwise hash and merge them)
         futures = self.client.map(fn, list(tasks), pure=False)
+        yield from self._results(futures, as_completed)
+
+    def _results(self, futures: list, as_completed) -> Iterator[tuple[int, Any]]:
+        """``(index, result)`` of each future as it finishes; a lost worker's task rerun by Dask, one
+        that killed workers too often an :class:`SdnloopError`; the rest cancelled on the way out."""
         index = {f.key: i for i, f in enumerate(futures)}
         try:
             for future in as_completed(futures):
@@ -99,6 +113,22 @@ class DaskBackend:
         finally:
             for f in futures:
                 f.cancel()
+
+    def run_chained(self, first: Callable[[Any], Any], middle: Callable[[Any, int], Any],
+                    last: Callable[[Any, list], Any], tasks: Sequence[Any], fan: int
+                    ) -> Iterator[tuple[int, Any]]:
+        """:meth:`SerialBackend.run_chained` as a Dask graph: each task's ``fan`` middles run on any
+        workers once its ``first`` is done (Dask moves ``first``'s result to them), its ``last`` once
+        they all are."""
+        from distributed import as_completed
+
+        submit = self.client.submit
+        lasts = []
+        for task in tasks:
+            head = submit(first, task, pure=False)
+            lasts.append(submit(last, head, [submit(middle, head, j, pure=False) for j in range(fan)],
+                                pure=False))
+        yield from self._results(lasts, as_completed)
 
     def describe(self) -> dict[str, Any]:
         info = self.client.scheduler_info()

@@ -16,12 +16,13 @@ Each point also has its quadratic cost ``J_N`` over its steps, exact and measure
 (:mod:`sdnloop.offline.sweep_point`), so a sweep of one parameter shows ``J`` against ``d``, ``m``
 or the delay law as JitterTime users plot cost against delay.
 Points run where ``--workers`` / ``--scheduler`` say (:mod:`sdnloop.offline.backend`; live points
-always here); each finished point is saved at once to ``points.jsonl``, so ``--resume`` skips them
-after an interruption. Writes ``sweep.csv`` (with the scenario and seed); for a scalar plant with
-exponential flows and ``h`` swept against ``rbar`` (or ``A``), ``stability-map.png`` with Theorem 2's
-``h_u``, ``h_l`` and the exact edge ``h_star``; for at most 8 points, ``mean-square.png`` with the
-Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3); for one swept parameter, ``cost.png``: ``J_N / N``
-exact and measured against it.
+always here), each as its design, its batches of runs and its finish
+(:mod:`sdnloop.offline.sweep_point`); each finished point is saved at once to ``points.jsonl``, so
+``--resume`` skips them after an interruption. Writes ``sweep.csv`` (with the scenario and seed);
+for a scalar plant with exponential flows and ``h`` swept against ``rbar`` (or ``A``),
+``stability-map.png`` with Theorem 2's ``h_u``, ``h_l`` and the exact edge ``h_star``; for at most 8
+points, ``mean-square.png`` with the Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3); for one
+swept parameter, ``cost.png``: ``J_N / N`` exact and measured against it.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import hashlib
 import json
 import math
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +42,14 @@ from sdnloop.offline.cost_interval import METHOD
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.progress import Progress
 from sdnloop.offline.sweep_grid import grid, parse_param
-from sdnloop.offline.sweep_point import BaseGain, PointTask, run_point
+from sdnloop.offline.sweep_point import (
+    BaseGain,
+    PointTask,
+    batch_count,
+    finish_point,
+    point_batch,
+    prepare_point,
+)
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 
@@ -106,6 +115,12 @@ def _saved_rows(path: Path, settings: dict[str, Any]) -> dict[int, dict]:
     return rows
 
 
+def run_points(backend, tasks: list[PointTask], args) -> Iterator[tuple[int, dict]]:
+    """``(i, row of tasks[i])`` as points finish: each point's design, then its batches of runs on
+    any worker, then its finish."""
+    return backend.run_chained(prepare_point, point_batch, finish_point, tasks, batch_count(args))
+
+
 def run_sweep(args) -> Result:
     if not args.param:
         raise InputError("--param: give at least one, e.g. --param h=0.1:1.0:10")
@@ -138,7 +153,7 @@ def run_sweep(args) -> Result:
         if not args.resume or saved_path.stat().st_size == 0:
             saved.write(json.dumps({"settings": settings}) + "\n")
         progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
-        for j, row in backend.run(run_point, todo):
+        for j, row in run_points(backend, todo, args):
             index = todo[j].index
             rows_by_index[index] = row
             line = {"index": index, "row": {k: v for k, v in row.items() if not k.startswith("_")}}

@@ -137,20 +137,122 @@ def measured_verdict(ms: np.ndarray) -> str:
     return "inconclusive"
 
 
+@dataclass(frozen=True)
+class PointTask:
+    """One sweep point as a task of a distributed run (everything :func:`prepare_point` reads)."""
+
+    base: Scenario
+    point: dict[str, Any]
+    base_gain: BaseGain
+    args: Any  # the parsed options (a plain namespace: it pickles)
+    index: int
+    want_curve: bool
+
+
+@dataclass(frozen=True)
+class PreparedPoint:
+    """A point before its runs: the row so far, and the Monte Carlo still to do (``spec``; None when
+    the row is complete: no gain, a live point, an error)."""
+
+    row: dict[str, Any]
+    spec: Any  # LoopSpec | None
+    index: int
+    seed: int
+    runs: int
+    batch_runs: int
+    confidence: float
+    cost_sd: float | None = None
+    exact: np.ndarray | None = None
+    d_note: str = ""
+
+
 def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, args, index: int,
                    want_curve: bool = False) -> dict:
+    """A point's row: :func:`prepare_point`, its batches of runs, :func:`finish_point`."""
+    return run_point(PointTask(base, point, base_gain, args, index, want_curve))
+
+
+def run_point(task: PointTask) -> dict:
+    """A point's row here, its batches one after another (a module-level function: it pickles)."""
+    prepared = prepare_point(task)
+    return finish_point(prepared, [point_batch(prepared, j) for j in range(batch_count(task.args))])
+
+
+def batch_count(args) -> int:
+    """How many batches of runs every point of a sweep has."""
+    from sdnloop.offline.backend import batch_runs_of
+    from sdnloop.offline.montecarlo import batch_sizes
+
+    return len(batch_sizes(args.runs, batch_runs_of(args)))
+
+
+def prepare_point(task: PointTask) -> PreparedPoint:
+    """Theory and the exact verdict and cost of a point, and its Monte Carlo to run; a bad point's
+    error becomes its row."""
+    from sdnloop.errors import SdnloopError
+
+    try:
+        return _prepare(task)
+    except SdnloopError as exc:
+        row = {**{f"param_{k}": v for k, v in task.point.items()}, "error": " ".join(str(exc).split())}
+        return PreparedPoint(row, None, task.index, task.args.seed, task.args.runs, 1, task.args.confidence)
+
+
+def point_batch(prepared: PreparedPoint, batch: int):
+    """Batch ``batch`` of the point's runs (None when the point has no Monte Carlo)."""
+    from sdnloop.offline.montecarlo import BatchTask, batch_sizes, run_batch
+
+    if prepared.spec is None:
+        return None
+    size = batch_sizes(prepared.runs, prepared.batch_runs)[batch]
+    return run_batch(BatchTask(prepared.spec, prepared.seed, prepared.index, batch, size))
+
+
+def finish_point(prepared: PreparedPoint, batches: list) -> dict:
+    """The point's row from its batches (in batch order): the measured verdict and cost."""
+    from sdnloop.offline.cost_interval import cost_interval
+    from sdnloop.offline.montecarlo import combine
+
+    row = dict(prepared.row)
+    if prepared.spec is None:
+        return row
+    res = combine(batches, 0.99)
+    steps, index = prepared.spec.steps, prepared.index
+    row.update(seed=prepared.seed, seed_point=index)
+    row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]), measured=measured_verdict(res.ms))
+    ci = cost_interval(res.cost, prepared.confidence, prepared.seed + index, prepared.cost_sd)
+    row.update(J_mc=ci.mean, J_mc_per_step=ci.mean / steps, J_mc_lo=ci.lo, J_mc_hi=ci.hi,
+               J_mc_trusted=ci.trusted)
+    if prepared.exact is not None:
+        row["_curves"] = (res.ms, res.ms_lo, res.ms_hi, prepared.exact)
+    return _finished(row, prepared.d_note)
+
+
+def _finished(row: dict, d_note: str) -> dict:
+    row["agree"] = _agree(row)
+    if d_note:
+        row["d_choice"] = d_note
+    return row
+
+
+def _prepare(task: PointTask) -> PreparedPoint:
     from controller.design.loop_design import design_loop
     from controller.design.second_moment import mean_square
     from sdnloop.offline.backend import batch_runs_of
-    from sdnloop.offline.cost_interval import cost_interval
-    from sdnloop.offline.montecarlo import LoopSpec, simulate_runs
+    from sdnloop.offline.montecarlo import LoopSpec
 
+    base, point, base_gain, args, index = task.base, task.point, task.base_gain, task.args, task.index
     sc = apply_point(base, point)
     d_note = ""
     if point.get("d") == "auto":
         d, d_note = auto_d(sc)
         sc = sc.model_copy(update={"d": d})
     setup = design_loop(sc)
+
+    def prepared(row: dict[str, Any], spec: LoopSpec | None = None, **extra: Any) -> PreparedPoint:
+        return PreparedPoint(row, spec, index, args.seed, args.runs, batch_runs_of(args), args.confidence,
+                             **extra)
+
     row: dict[str, Any] = {**{f"param_{k}": v for k, v in point.items()}, "h": sc.h, "d": setup.d, "m": sc.m,
                            "A": sc.A[0][0] if sc.n == 1 else None, "rbar": _exp_rbar(sc),
                            "p": setup.p, "p_max": setup.p_max,
@@ -168,7 +270,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     row["gain_source"] = source if K is not None else "none"
     if K is None:
         row.update(K=None, loop_radius=None, ms_radius=None, exact="no gain", measured="not run")
-        return row
+        return prepared(row)
     steps = max(args.steps, 3 * setup.d + 20)  # several application times: past the open-loop start
     augmented = sc.n + setup.d * sc.q
     reduced = False
@@ -186,7 +288,7 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     else:
         radius, operator = None, "too large to compute"
     exact = None
-    if augmented <= MAX_AUGMENTED or want_curve:
+    if augmented <= MAX_AUGMENTED or task.want_curve:
         exact = mean_square(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, steps, setup.noise_std,
                             p_model=p_model)
     row.update(K=float(np.atleast_2d(K)[0, 0]) if np.size(K) == 1 else np.atleast_2d(K).tolist(),
@@ -200,46 +302,12 @@ def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, a
     row.update(J_exact=cost.total, J_exact_per_step=cost.per_step, J_sd_exact=cost.sd)
     if args.live:
         row.update(_live_point(sc, steps, args, index, K))
-    else:
-        arr = sc.arrays()
-        spec = LoopSpec(A_h=setup.A_h, B_h=setup.B_h, K=np.atleast_2d(K), p_model=p_model, d=setup.d,
-                        h=setup.h, dists=tuple(setup.dists), x0=setup.x0, steps=steps,
-                        noise_std=setup.noise_std, Q=arr["Q"], R=arr["R"])
-        res = simulate_runs(spec, args.runs, args.seed, 0.99, point=index, batch_runs=batch_runs_of(args))
-        row.update(seed=args.seed, seed_point=index)
-        row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]),
-                   measured=measured_verdict(res.ms))
-        ci = cost_interval(res.cost, args.confidence, args.seed + index, cost.sd)
-        row.update(J_mc=ci.mean, J_mc_per_step=ci.mean / steps, J_mc_lo=ci.lo, J_mc_hi=ci.hi,
-                   J_mc_trusted=ci.trusted)
-        if exact is not None:
-            row["_curves"] = (res.ms, res.ms_lo, res.ms_hi, exact)
-    row["agree"] = _agree(row)
-    if d_note:
-        row["d_choice"] = d_note
-    return row
-
-
-@dataclass(frozen=True)
-class PointTask:
-    """One sweep point as a task of a distributed run (everything :func:`evaluate_point` reads)."""
-
-    base: Scenario
-    point: dict[str, Any]
-    base_gain: BaseGain
-    args: Any  # the parsed options (a plain namespace: it pickles)
-    index: int
-    want_curve: bool
-
-
-def run_point(task: PointTask) -> dict:
-    """A point's row, or its error as a row (a module-level function: it pickles by name)."""
-    from sdnloop.errors import SdnloopError
-
-    try:
-        return evaluate_point(task.base, task.point, task.base_gain, task.args, task.index, task.want_curve)
-    except SdnloopError as exc:
-        return {**{f"param_{k}": v for k, v in task.point.items()}, "error": " ".join(str(exc).split())}
+        return prepared(_finished(row, d_note))
+    arr = sc.arrays()
+    spec = LoopSpec(A_h=setup.A_h, B_h=setup.B_h, K=np.atleast_2d(K), p_model=p_model, d=setup.d, h=setup.h,
+                    dists=tuple(setup.dists), x0=setup.x0, steps=steps, noise_std=setup.noise_std,
+                    Q=arr["Q"], R=arr["R"])
+    return prepared(row, spec, cost_sd=cost.sd, exact=exact, d_note=d_note)
 
 
 def _agree(row: dict) -> bool | None:
