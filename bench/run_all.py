@@ -30,7 +30,7 @@ from typing import Any
 
 BENCH_DIR = Path(__file__).resolve().parent
 PACKAGES = ("sdnloop", "eclipse-zenoh", "numpy", "scipy", "pydantic", "mcap", "matplotlib", "cvxpy",
-            "clarabel")
+            "clarabel", "distributed")
 
 
 def without_local_paths(text: str) -> str:

@@ -146,6 +146,12 @@ def test_cli_json_keys_and_cores_log_passes_check(tmp_path):
     for key in ("ms", "ms_lo", "ms_hi", "ms_exact"):
         assert len(payload[key]) == 21
     assert payload["ms_exact"][0] == pytest.approx(4.0) and 0.05 < payload["dropout_rate"] < 0.25
+    # the band: its method named, and per k whether it can be trusted and why (the first k are
+    # deterministic: a point band, trusted)
+    assert payload["band"]["method"].startswith("studentized bootstrap")
+    assert len(payload["band_trusted"]) == len(payload["band_why"]) == 21
+    assert payload["band_trusted"][0] and payload["ms_lo"][0] == payload["ms_hi"][0] == pytest.approx(4.0)
+    assert "loop_radius" in payload and "ms_radius" not in payload
     again = _cli(*args)
     assert json.loads(again.stdout)["ms"] == payload["ms"]  # deterministic by seed
     log = tmp_path / "run.mcap"
