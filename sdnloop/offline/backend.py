@@ -159,14 +159,21 @@ def add_backend_options(parser) -> None:
                         help="runs per task (default 4000); a seed's numbers depend on it, not on workers")
 
 
-def open_backend(args) -> SerialBackend | DaskBackend:
-    """The backend the options ask for; a bad value is an :class:`InputError`."""
+def backend_options(args) -> tuple[int | None, str | None]:
+    """``(--workers, --scheduler)``, checked; a bad value is an :class:`InputError`."""
     workers = getattr(args, "workers", None)
     scheduler = getattr(args, "scheduler", None)
     if workers is not None and workers < 1:
         raise InputError(f"--workers: expected a whole number >= 1, got {workers}")
     if scheduler is not None and not _SCHEDULER.match(scheduler):
         raise InputError(f"--scheduler: expected tcp://HOST:PORT, got {scheduler!r}")
+    batch_runs_of(args)
+    return workers, scheduler
+
+
+def open_backend(args) -> SerialBackend | DaskBackend:
+    """The backend the options ask for."""
+    workers, scheduler = backend_options(args)
     if workers is None and scheduler is None:
         return SerialBackend()
     return DaskBackend(workers, scheduler)

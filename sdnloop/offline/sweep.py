@@ -37,7 +37,13 @@ from pathlib import Path
 from typing import Any
 
 from sdnloop.errors import InputError
-from sdnloop.offline.backend import SerialBackend, add_backend_options, batch_runs_of, open_backend
+from sdnloop.offline.backend import (
+    SerialBackend,
+    add_backend_options,
+    backend_options,
+    batch_runs_of,
+    open_backend,
+)
 from sdnloop.offline.cost_interval import METHOD
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.progress import Progress
@@ -128,6 +134,7 @@ def run_sweep(args) -> Result:
         raise InputError("--steps and --runs: expected whole numbers >= 2")
     if not 0 < args.confidence < 1:
         raise InputError(f"--confidence: expected a number in (0, 1), got {args.confidence}")
+    backend_options(args)  # checked before anything is written
     base = load_scenario(args.scenario)
     params = [parse_param(p) for p in args.param]
     points = grid(params)

@@ -62,3 +62,19 @@ def test_commands_that_run_serially_do_not_import_dask():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_bad_backend_options_are_one_line_and_exit_2(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from helpers import sdnloop
+
+    monkeypatch.chdir(tmp_path)
+
+    for args, field in ((("simulate", "--workers", "0"), "--workers"),
+                        (("simulate", "--batch-runs", "0"), "--batch-runs"),
+                        (("sweep", "--param", "d=1,2", "--scheduler", "host:1"), "--scheduler")):
+        out = sdnloop(*args[:1], "--scenario", str(PAPER_TOML), *args[1:], timeout=60)
+        assert out.returncode == 2 and field in out.stderr and "Traceback" not in out.stderr, out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1
+    assert not (Path.cwd() / "sweep-out").exists()  # nothing written for a bad option
