@@ -68,6 +68,8 @@ def square_band(sq: np.ndarray, confidence: float, seed: int, exact_sd: np.ndarr
             lo[k], hi[k] = bootstrap_t_bounds(t[:, j], float(mean[k]), float(sd[k]) / math.sqrt(runs),
                                               confidence)
             lo[k] = max(lo[k], 0.0)  # a mean of squares
+            if sd[k] <= 1e-12 * abs(mean[k]):  # rounding only (the cores engine's k <= d): a point
+                lo[k] = hi[k] = mean[k]
     for k in range(width):
         if not finite[k]:
             why[k] = "some runs overflowed: no band"
