@@ -8,7 +8,10 @@ The results file holds, per benchmark, its figures (or the error that stopped it
 and a description of the machine they were measured on: figures from different machines are not
 comparable, so the README's performance table must quote them together.
 
-    python -m bench.run_all [--only load,zenoh] [--out bench/results.json]
+    python -m bench.run_all [--only load,zenoh] [--out FILE]
+
+With ``--only`` the default file is ``bench/results-<topics>.json`` (``results-flood.json``), so a
+partial run never overwrites the whole record in ``bench/results.json``.
 """
 
 from __future__ import annotations
@@ -141,7 +144,9 @@ def jsonable(obj: Any) -> Any:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m bench.run_all", description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="comma-separated topics (bench_<topic>) to run")
-    parser.add_argument("--out", type=Path, default=BENCH_DIR / "results.json", help="results file")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="results file (default bench/results.json; with --only, "
+                             "bench/results-TOPICS.json, so a partial run never overwrites the whole record)")
     args = parser.parse_args(argv)
     modules = discover()
     if args.only:
@@ -151,6 +156,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if unknown:
             parser.error(f"--only: no such benchmark {sorted(unknown)}; have {modules}")
         modules = [m for m in modules if m in wanted]
+    if args.out is None:
+        args.out = BENCH_DIR / ("results-" + "-".join(topics) + ".json" if args.only else "results.json")
     results: dict[str, Any] = {"machine": machine(), "benchmarks": {}}
     for module in modules:
         print(f"[bench] {module} ...", file=sys.stderr, flush=True)
