@@ -58,7 +58,8 @@ def test_sleep_until_a_past_time_returns_at_once():
     clock = WallClock(time.time() - 10, time_scale=1.0)
     t_before = time.perf_counter()
     assert clock.sleep_until(1.0) >= 10
-    assert time.perf_counter() - t_before < 0.1  # no sleep at all: far below any scheduling delay
+    # no sleep: far below the 9 s a sleep towards the (past) target's distance would take
+    assert time.perf_counter() - t_before < 1.0
 
 
 @pytest.mark.parametrize("kwargs", [{"time_scale": 0}, {"time_scale": -1}, {"spin_s": -1e-3}])

@@ -1,7 +1,6 @@
 """Lemma 1: the DARE, gain, predictor, DLE and the mean-square radius, each against an independent
 computation."""
 
-import time
 
 import numpy as np
 import pytest
@@ -192,15 +191,14 @@ def test_bad_arguments():
         solve_dare(a_h, b_h, None, None, 0.1, 0)
 
 
-def test_large_plant_is_fast_and_converged():
+def test_large_plant_converges():
+    """n = 50, q = 5, d = 10: converged to a tight residual (its speed is bench/bench_design.py's to
+    measure, not a test's: the machine's load would move it)."""
     rng = np.random.default_rng(0)
     n, q = 50, 5
     u, _ = np.linalg.qr(rng.standard_normal((n, n)))
     a = u @ np.diag(rng.uniform(-2.0, 0.1, n)) @ u.T
     b = rng.standard_normal((n, q))
     a_h, b_h = discretize(a, b, 0.1)
-    t0 = time.perf_counter()
     sol = solve_dare(a_h, b_h, None, None, 0.2, 10)
-    elapsed = time.perf_counter() - t0
     assert sol.residual < 1e-10 and sol.ms_radius < 1
-    assert elapsed < 5.0  # generous on a shared machine; bench/bench_design.py measures properly
