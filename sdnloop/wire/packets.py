@@ -205,7 +205,8 @@ def pack_copies(loop: str, k: int, flows, seq: int, t_send: float, u,
         return [head + _K_FLOW.pack(k, flow) + rest for flow in flows]
     if not 1 <= len(flows) <= MAX_FLOWS or len(set(flows)) != len(flows):
         raise WireError("out_of_range", f"flows: expected 1..{MAX_FLOWS} distinct flows, got {flows}")
-    nonces = [os.urandom(NONCE_BYTES) for _ in flows]
+    drawn = os.urandom(NONCE_BYTES * len(flows))  # one system call for the m nonces
+    nonces = [drawn[i:i + NONCE_BYTES] for i in range(0, len(drawn), NONCE_BYTES)]
     table = _FLOW_COUNT.pack(len(flows)) + b"".join(
         _FLOW_ENTRY.pack(flow, _commitment(nonce)) for flow, nonce in zip(flows, nonces, strict=True))
     sig = signer(head + _K_FLOW.pack(k, 0) + rest + table + _ZERO_NONCE)
@@ -281,8 +282,7 @@ def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
     """The ``n`` floats at ``off`` and the signature after them and ``trailer`` more bytes; the
     packet must end exactly there, and ``n`` must be ``expected`` when that is given (the
     consumer's own n or q)."""
-    if not 1 <= n <= MAX_VECTOR_LENGTH:
-        raise WireError("wrong_length", f"{name}: {n} numbers, expected 1..{MAX_VECTOR_LENGTH}")
+    _check_length(name, n)
     end = off + 8 * n + trailer
     total = end + (SIG_BYTES if key_id else 0)
     if len(raw) < total:
@@ -295,6 +295,11 @@ def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
     if not all(map(math.isfinite, v)):
         raise WireError("non_finite", f"{name} holds NaN or infinity")
     return v, (raw[end:] if key_id else None)
+
+
+def _check_length(name: str, n: int) -> None:
+    if not 1 <= n <= MAX_VECTOR_LENGTH:
+        raise WireError("wrong_length", f"{name}: {n} numbers, expected 1..{MAX_VECTOR_LENGTH}")
 
 
 def _counter(name: str, value: int) -> None:
@@ -324,8 +329,8 @@ def unpack_state(payload: Any, n: int | None = None):
 
 def unpack_command(payload: Any, q: int | None = None):
     """``(loop, k, flow, seq, t_send, u, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None
-    if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow and nonce zeroed);
-    ``q``, if given, is the required length of ``u``."""
+    if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow and nonce
+    zeroed); ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off, (k, flow, seq, t_send, size) = _command_header(raw)
     _counter("seq", seq)
@@ -334,8 +339,7 @@ def unpack_command(payload: Any, q: int | None = None):
     if not key_id:
         u, _ = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
         return loop, k, flow, seq, t_send, u, None, raw
-    if not 1 <= size <= MAX_VECTOR_LENGTH:
-        raise WireError("wrong_length", f"u: {size} numbers, expected 1..{MAX_VECTOR_LENGTH}")
+    _check_length("u", size)  # before it places the flow table
     table_at = off + _COMMAND.size + 8 * size
     if len(raw) < table_at + _FLOW_COUNT.size:
         raise WireError("truncated", f"{len(raw)} bytes, shorter than a signed command's flow table")
@@ -346,8 +350,9 @@ def unpack_command(payload: Any, q: int | None = None):
     u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q,
                         trailer=nonce_at + NONCE_BYTES - table_at)
     nonce = raw[nonce_at:nonce_at + NONCE_BYTES]
-    entries = dict(_FLOW_ENTRY.iter_unpack(raw[table_at + _FLOW_COUNT.size:nonce_at]))
-    if _commitment(nonce) != entries.get(flow):
+    committed = next((c for f, c in _FLOW_ENTRY.iter_unpack(raw[table_at + _FLOW_COUNT.size:nonce_at])
+                      if f == flow), None)
+    if _commitment(nonce) != committed:
         raise WireError("bad_flow", f"the copy's nonce does not open flow {flow}'s commitment")
     flow_at = off + 8  # what the copies' shared signature covers: the copy with flow and nonce zeroed
     return (loop, k, flow, seq, t_send, u, sig,
