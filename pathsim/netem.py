@@ -276,6 +276,10 @@ def netem_plan_for(process: FlowProcess, flow: int = 1, time_scale: float = 1.0,
         # netem times the packet's real length: packet_bytes must be the copy's size on the wire
         extra += ["rate", f"{8.0 * process.packet_bytes / (process.transmit * time_scale):.6g}bit"]
     plan = netem_plan(process.base, flow, max_ks)
+    if time_scale != 1.0:  # the law is in model seconds, netem's words in wall ones, as the rate's
+        values = None if plan._values is None else plan._values * time_scale
+        plan = replace(plan, latency_s=plan.latency_s * time_scale, jitter_s=plan.jitter_s * time_scale,
+                       _values=values)
     return replace(plan, extra=tuple(extra))
 
 

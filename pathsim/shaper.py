@@ -13,7 +13,7 @@ Theory of operation:
    admitted): a network carries a packet once, so a replay is not shaped, recorded or forwarded twice.
 7. Duplication: ``delays.duplicate(k)`` (when the draws have one) is the delay of a second copy of
    ``k`` (``inf``: none); it is held and released like a copy, marked ``duplicate``.
-8. A rate limit: each delivered copy (then its duplicate) is serialised on the link before its
+8. A rate limit: each copy (then its delivered duplicate) is serialised on the link before its
    delay, ``dep = max(t_in, dep_prev) + transmit`` and ``t_out = dep + d``; ``delay`` reports
    ``t_out - t_in``, the link included, so a replay of the recorded delays needs no link.
 """
@@ -71,6 +71,8 @@ class Shaper:
         self._link_free = -math.inf  # when the link has sent the last copy given to it
         self.flow = flow
         self.delays = delays
+        # decided once: a flow that never duplicates pays nothing per copy for the possibility
+        self._duplicate = delays.duplicate if getattr(delays, "duplicates", False) else None  # type: ignore[attr-defined]
         self._pending: list[tuple[float, int, ShapeDecision]] = []
         self._counter = itertools.count()
         self.window = int(window)
@@ -100,16 +102,18 @@ class Shaper:
                 self._newest = k
                 if len(self._seen) > 2 * self.window:
                     self._seen = {j for j in self._seen if j >= k - self.window}
-        duplicate = getattr(self.delays, "duplicate", None)
-        draws = [(delay, False)] + ([(duplicate(k), True)] if duplicate is not None else [])
+        draws = [(delay, False)] + ([(self._duplicate(k), True)] if self._duplicate is not None else [])
         out = []
         for draw, is_dup in draws:
+            # the copy takes the link whether or not the path loses it after; so a duplicate is
+            # always sent second, as the design's law of the first arrival has it
+            sent = self._on_link(t_in) if not (is_dup and math.isinf(draw)) else t_in
             if math.isinf(draw):
                 if not is_dup:  # a duplicate that is not there (or lost) leaves no trace
                     self.lost += 1
                     out.append(ShapeDecision(k, self.flow, t_in, None, None))
                 continue
-            t_out = self._on_link(t_in) + draw
+            t_out = sent + draw
             decision = ShapeDecision(k, self.flow, t_in, t_out - t_in if self.transmit else draw, t_out,
                                      duplicate=is_dup)
             heapq.heappush(self._pending, (t_out - self.lead, next(self._counter), decision))

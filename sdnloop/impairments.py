@@ -21,11 +21,12 @@ The paper's model (Section II) has i.i.d. delays; real paths are bursty. A flow 
   with its own independent delay of the copy's law ``F`` (its own loss too); the actuator takes
   the first arrival and refuses the second as a repeat. The flow's first arrival by ``t`` has
   probability ``1 - (1 - F(t))(1 - P F(t))``.
-- ``link_rate = R`` bytes per model second with ``packet_bytes = B`` (netem ``rate``): a delivered copy
-  is serialised before its delay, ``dep_k = max(t_in, dep_prev) + T``, ``T = B / R``, and arrives at
-  ``dep_k + d_k`` (:class:`pathsim.shaper.Shaper`). With one copy per period the link is idle at
-  every ``t_in = kh`` when ``T <= h`` (``2T <= h`` with duplication, the duplicate sent second), the
-  only case a scenario accepts: then the queue adds exactly ``T`` (``2T`` to a duplicate).
+- ``link_rate = R`` bytes per model second with ``packet_bytes = B`` (netem ``rate``): a copy (lost
+  on the path or not) is serialised before its delay, ``dep_k = max(t_in, dep_prev) + T``, ``T = B /
+  R``, and arrives at ``dep_k + d_k`` (:class:`pathsim.shaper.Shaper`). With one copy per period the
+  link is idle at every ``t_in = kh`` when ``T <= h`` (``2T <= h`` with duplication, the duplicate
+  sent second), the only case a scenario accepts: then the queue adds exactly ``T`` (``2T`` to a
+  duplicate).
 - ``trace``: the delays replayed from a recording (:mod:`sdnloop.traces`), no law drawn at all.
 
 Every flow stays a law for the design: its marginal ``F_i(t) = (1 - pi_loss) G(t)``, ``pi_loss`` the
@@ -262,7 +263,7 @@ class FlowProcess:
         """One copy's own delay law, before the link: the base law (or its mixture with the second
         delay) with the copy's loss (the chain's stationary loss with a loss model)."""
         if self.trace is not None:
-            return self.trace.law
+            return self.base  # the trace's law, built once with the process
         law = self.base
         if self.reorder and self.reorder_law is not None:
             law = ReorderMixture(first=replace(self.base, loss=0.0), second=self.reorder_law,
@@ -387,7 +388,9 @@ def flow_process(dist: DelayDistribution | None, correlation: float = 0.0, loss_
             raise InputError(f"{where}: {name}: expected a probability in [0, 1), got {value!r}")
     if trace is not None:
         others = [n for n, v in (("delay", dist), ("correlation", correlation), ("loss_model", loss_model),
-                                 ("reorder", reorder), ("duplicate", duplicate), ("link_rate", rate)) if v]
+                                 ("reorder", reorder), ("reorder_delay", reorder_delay),
+                                 ("duplicate", duplicate), ("link_rate", rate),
+                                 ("packet_bytes", packet_bytes)) if v]
         if others:
             raise InputError(f"{where}: a trace flow replays its recorded delays; remove {', '.join(others)} "
                              "(expected trace = FILE [trace_flow, trace_loop] alone)")

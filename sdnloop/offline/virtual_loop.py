@@ -113,7 +113,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     held = np.zeros((steps, q))
     delays = np.full((steps, m), np.inf)
     applied: list[bool] = []
-    sent: dict[tuple[int, int], CommandCopy] = {}
+    sent: dict[int, CommandCopy] = {}  # by id of the held decision, until it is released
 
     def deliver_until(t: float) -> None:
         """Every copy released by ``t``, in release order (ties: flow order), to the actuator."""
@@ -121,7 +121,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         for dec in due:
             assert dec.t_out is not None  # a released copy was held, not lost
             clock.sleep_until(dec.t_out)
-            arrival = actuator.on_copy(sent[(dec.k, dec.flow)], clock.now())
+            arrival = actuator.on_copy(sent.pop(id(dec)), clock.now())
             if arrival.rejected:  # the second copy of a duplicated (k, flow), as the live actuator
                 emit("actuator", TOPIC_REJECT, clock.now(), reason=arrival.status, k=arrival.k,
                      flow=arrival.flow, t=arrival.t_arrive, detail=arrival.reason)
@@ -148,12 +148,14 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         u, x_hat = policy.on_state(j, plant.x)
         emit("controller", TOPIC_COMMAND, t, k=j, t_send=t, u=u.tolist(), x_hat=x_hat.tolist())
         for shaper in shapers:
+            copy = None  # one copy per (k, flow), its duplicate the same
             for dec in shaper.admit_copies(j, t):
                 if dec.delay is not None:
                     if not dec.duplicate:
                         delays[j, shaper.flow - 1] = dec.delay
-                    sent[(j, shaper.flow)] = CommandCopy(loop=loop, k=j, flow=shaper.flow, seq=copy_seq,
-                                                         t_send=t, u=u.tolist())
+                    copy = copy or CommandCopy(loop=loop, k=j, flow=shaper.flow, seq=copy_seq, t_send=t,
+                                               u=u.tolist())
+                    sent[id(dec)] = copy
                 emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
                      t_out=dec.t_out, t_recv=t, t_release=dec.t_out, **shaped_extra(dec))
             copy_seq += 1

@@ -99,6 +99,19 @@ def test_a_rate_limit_the_period_can_carry_shifts_the_law_by_the_transmission_ti
     assert pr.copy_law.cdf(2.0) == pytest.approx(q1)  # what a copy's shaped record shows
 
 
+def test_a_copy_the_path_loses_still_took_the_link_so_its_duplicate_is_sent_second():
+    """With loss, the duplicate of a lost copy still waits behind it on the link (2T), as the
+    design's first-arrival law has it; were a lost copy to take no link time, its duplicate would
+    arrive T earlier and the shaper would beat the design's p (0.368 against 0.357 here)."""
+    sc = _scenario({"delay": "exp:rate=0.5,loss=0.5", "link_rate": 100.0, "packet_bytes": 40,
+                    "duplicate": 0.5})
+    pr = sc.processes()[0]
+    _within(int(np.sum(_first_arrivals(pr, seed=5) <= 2.0)), N, float(sc.distributions()[0].cdf(2.0)))
+    shaper = Shaper(1, lambda k: [math.inf, 0.0][k], transmit=0.4)
+    assert shaper.admit(0, 0.0).lost  # on the link all the same, until 0.4
+    assert shaper.admit(1, 0.1).t_out == pytest.approx(0.8)  # so the next copy waits behind it
+
+
 def test_a_trace_is_replayed_exactly_looped_or_lost_past_its_end(tmp_path):
     f = tmp_path / "trace.csv"
     f.write_text("delay\n0.5\nlost\n2.5\n1.0\n", encoding="utf-8")
@@ -208,6 +221,8 @@ def test_netem_words_for_duplicate_reorder_and_rate_and_none_for_a_trace(tmp_pat
     sc = _scenario({"delay": "uniform:low=0.1,high=0.3", "duplicate": 0.05, "reorder": 0.1,
                     "reorder_delay": "const:value=0", "link_rate": 1000.0, "packet_bytes": 100})
     args = netem_plan_for(sc.processes()[0], 1, time_scale=0.01).args
+    # 0.1..0.3 model s at 10 ms of wall time per model second: 2 ms +- 1 ms on the wire
+    assert args[:3] == ["delay", "2000.000us", "1000.000us"]
     assert args[args.index("duplicate") + 1] == "5%"
     assert args[args.index("reorder"):args.index("reorder") + 4] == ["reorder", "10%", "gap", "1"]
     # 100 bytes in 0.1 model s = 0.001 wall s: 800 000 bit/s
