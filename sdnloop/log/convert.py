@@ -29,7 +29,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from sdnloop.errors import InputError
+from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import TOPIC_META, RunMeta
 from sdnloop.log.reader import RunLog, read_run
 from sdnloop.log.selection import LogWindow, TopicFilter
@@ -136,6 +136,8 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
         finally:
             writer.close()
         os.replace(tmp, dst)
+    except OSError as exc:
+        raise LogError(f"{dst}: cannot write the converted log ({exc.strerror})") from None
     finally:
         tmp.unlink(missing_ok=True)
     return {"inputs": [r.path for r in runs], "out": str(dst), "records": len(rows) + 1,

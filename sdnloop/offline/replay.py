@@ -158,7 +158,7 @@ def run_replay(args) -> Result:
         flows = run.meta.scenario.get("flows") if run.meta is not None else None
         live = serve_live(args.foxglove, "sdnloop replay", flows=len(flows) if isinstance(flows, list) else 0)
     # the live series need the run's meta at every pass, even when --topics leaves it out
-    meta_row = [] if run.meta is None or any(r[1] == TOPIC_META for r in rows) else \
+    meta_row = [] if run.meta is None or any(r[1] == TOPIC_META for r in rows[lo:hi]) else \
         [(rows[lo][0], TOPIC_META, run.meta)]
     passes = args.passes if args.passes is not None else (None if args.loop else 1)
     t_begin = time.monotonic()
@@ -273,6 +273,10 @@ class Player:
                     self._send(session, i)
             except InputError as exc:
                 pending.error = str(exc)
+            finally:
+                pending.status = pb.status(now).to_dict()
+                pending.done.set()  # whatever happened, the query gets its answer
+            return
         pending.status = pb.status(now).to_dict()
         pending.done.set()
 

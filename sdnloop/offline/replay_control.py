@@ -50,9 +50,16 @@ def parse_command(payload: bytes) -> ControlCommand:
     values: dict[str, float | None] = {}
     for name in ("t", "by", "rate"):
         v = obj.get(name)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)):
-            raise InputError(f"{name}: expected a number, got {v!r}")
-        values[name] = None if v is None else float(v)
+        if v is None:
+            values[name] = None
+            continue
+        try:  # a JSON integer too large for a float is not a number here either
+            x = float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+        except OverflowError:
+            x = math.nan
+        if not math.isfinite(x):
+            raise InputError(f"{name}: expected a number, got {str(v)[:40]}")
+        values[name] = x
     if op == "seek" and (values["t"] is None) == (values["by"] is None):
         raise InputError('seek: expected "t" (seconds from the first record) or "by" (seconds on)')
     if op == "rate" and values["rate"] is None:

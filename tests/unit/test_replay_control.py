@@ -30,6 +30,7 @@ def test_json_commands_parse():
     (b"not json", "command"), (b'{"op": "jump"}', "op"), (b'{"op": "quit"}', "op"),
     (b'{"op": "seek"}', "seek"), (b'{"op": "seek", "t": "x"}', "t"), (b'{"op": "rate"}', "rate"),
     (b'{"op": "seek", "t": true}', "t"), (b"[1]", "op"),
+    (b'{"op": "seek", "t": 1' + b"0" * 400 + b"}", "t"),  # too large for a float: not an OverflowError
 ])
 def test_bad_json_commands_name_the_field(payload, field):
     with pytest.raises(InputError, match=field):
