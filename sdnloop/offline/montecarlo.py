@@ -238,10 +238,3 @@ def combine(batches: Sequence[MonteCarloResult], confidence: float) -> MonteCarl
         cost=None if any(c is None for c in costs) else np.concatenate(costs),  # type: ignore[arg-type]
         sum_=sum_, sum_sq=sum_sq,
         sq=None if any(k is None for k in kept) else np.concatenate(kept))  # type: ignore[arg-type]
-
-
-def simulate_runs(spec: LoopSpec, runs: int, seed: int, confidence: float, point: int = 0,
-                  batch_runs: int = BATCH_RUNS, keep_runs: bool = False) -> MonteCarloResult:
-    """All batches of a Monte Carlo, one after another (what one worker does for a sweep point)."""
-    return combine([run_batch(t) for t in batch_tasks(spec, runs, seed, point, batch_runs, keep_runs)],
-                   confidence)

@@ -69,7 +69,10 @@ def configure_sweep(parser) -> None:
                              "(repeat for a grid)")
     parser.add_argument("--steps", type=int, default=100, help="periods per run (default 100)")
     parser.add_argument("--runs", type=int, default=2000, help="Monte Carlo runs per point (default 2000)")
-    parser.add_argument("--seed", type=int, default=1, help="seed (point i uses seed + i)")
+    parser.add_argument("--seed", type=int, default=1,
+                        help="seed: batch j of point i's runs draws from "
+                             "SeedSequence(seed, spawn_key=(i, j)), "
+                             "its cost bootstrap and a live point from seed + i")
     parser.add_argument("--confidence", type=float, default=0.99,
                         help="confidence of the measured cost's interval (default 0.99)")
     parser.add_argument("--gain", choices=("design", "base"), default="design",
@@ -103,6 +106,8 @@ def _saved_rows(path: Path, settings: dict[str, Any]) -> dict[int, dict]:
     if not path.exists():
         return {}
     lines = path.read_text(encoding="utf-8").splitlines()
+    if not lines:  # killed before it wrote its first line: nothing saved
+        return {}
     try:
         head = json.loads(lines[0])["settings"] if lines else None
     except (ValueError, KeyError, TypeError):
@@ -119,6 +124,19 @@ def _saved_rows(path: Path, settings: dict[str, Any]) -> dict[int, dict]:
         except (ValueError, KeyError, TypeError):
             continue  # a line cut by the interruption: that point is run again
     return rows
+
+
+def _saved_line(index: int, row: dict) -> str:
+    """A point's saved line. Plain JSON (``Infinity`` kept), not :func:`jsonable`: a resumed row must
+    be the row a fresh run gives, an infinite bound included."""
+    kept = {k: v for k, v in row.items() if not k.startswith("_")}
+    return json.dumps({"index": index, "row": kept}, default=_plain) + "\n"
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "tolist"):  # numpy scalars and arrays
+        return value.tolist()
+    raise TypeError(f"not JSON: {type(value).__name__}")
 
 
 def run_points(backend, tasks: list[PointTask], args) -> Iterator[tuple[int, dict]]:
@@ -156,15 +174,17 @@ def run_sweep(args) -> Result:
     # live points need this machine's clock (each is a demo child in real time): they stay here
     backend = SerialBackend() if args.live else open_backend(args)
     t0 = time.monotonic()
-    with backend, saved_path.open("a" if args.resume else "w", encoding="utf-8") as saved:
-        if not args.resume or saved_path.stat().st_size == 0:
-            saved.write(json.dumps({"settings": settings}) + "\n")
+    # written anew, the points kept first: a line cut by an interruption is not appended to
+    with backend, saved_path.open("w", encoding="utf-8") as saved:
+        saved.write(json.dumps({"settings": settings}) + "\n")
+        for index, row in sorted(rows_by_index.items()):
+            saved.write(_saved_line(index, row))
+        saved.flush()
         progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
         for j, row in run_points(backend, todo, args):
             index = todo[j].index
             rows_by_index[index] = row
-            line = {"index": index, "row": {k: v for k, v in row.items() if not k.startswith("_")}}
-            saved.write(json.dumps(jsonable(line)) + "\n")
+            saved.write(_saved_line(index, row))
             saved.flush()  # an interruption keeps every point finished so far
             progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
         where = backend.describe()

@@ -166,18 +166,6 @@ class PreparedPoint:
     d_note: str = ""
 
 
-def evaluate_point(base: Scenario, point: dict[str, Any], base_gain: BaseGain, args, index: int,
-                   want_curve: bool = False) -> dict:
-    """A point's row: :func:`prepare_point`, its batches of runs, :func:`finish_point`."""
-    return run_point(PointTask(base, point, base_gain, args, index, want_curve))
-
-
-def run_point(task: PointTask) -> dict:
-    """A point's row here, its batches one after another (a module-level function: it pickles)."""
-    prepared = prepare_point(task)
-    return finish_point(prepared, [point_batch(prepared, j) for j in range(batch_count(task.args))])
-
-
 def batch_count(args) -> int:
     """How many batches of runs every point of a sweep has."""
     from sdnloop.offline.backend import batch_runs_of
@@ -303,11 +291,9 @@ def _prepare(task: PointTask) -> PreparedPoint:
     if args.live:
         row.update(_live_point(sc, steps, args, index, K))
         return prepared(_finished(row, d_note))
-    arr = sc.arrays()
-    spec = LoopSpec(A_h=setup.A_h, B_h=setup.B_h, K=np.atleast_2d(K), p_model=p_model, d=setup.d, h=setup.h,
-                    dists=tuple(setup.processes), x0=setup.x0, steps=steps, noise_std=setup.noise_std,
-                    Q=arr["Q"], R=arr["R"])
-    return prepared(row, spec, cost_sd=cost.sd, exact=exact, d_note=d_note)
+    from sdnloop.offline.simulate import loop_spec
+
+    return prepared(row, loop_spec(setup, K, steps, p_model), cost_sd=cost.sd, exact=exact, d_note=d_note)
 
 
 def _agree(row: dict) -> bool | None:

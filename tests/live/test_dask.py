@@ -111,6 +111,11 @@ def test_sweep_on_a_dask_cluster_matches_serial_and_resume_skips_saved_points(sc
     again = _sweep(tmp_path / "serial", "--resume", "--scheduler", scheduler)
     assert again["resumed"] == 4
     assert _numbers(again) == _numbers(serial)
+    # the file is written anew: its settings and all 6 points, the cut line gone; the resumed rows
+    # are the rows a fresh run writes
+    assert len(saved.read_text().splitlines()) == 7
+    assert _sweep(tmp_path / "serial", "--resume")["resumed"] == 6
+    assert (tmp_path / "serial" / "sweep.csv").read_text() == (tmp_path / "remote" / "sweep.csv").read_text()
     other = _cli("sweep", "--scenario", str(PAPER_TOML), "--param", "d=1:3:3", "--param", "rate=0.4,0.6",
                  "--steps", "30", "--runs", "1000", "--out", str(tmp_path / "serial"), "--resume")
     assert other.returncode == 2 and "runs" in other.stderr and "Traceback" not in other.stderr

@@ -78,3 +78,15 @@ def test_bad_backend_options_are_one_line_and_exit_2(tmp_path, monkeypatch):
         assert out.returncode == 2 and field in out.stderr and "Traceback" not in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1
     assert not (Path.cwd() / "sweep-out").exists()  # nothing written for a bad option
+
+
+def test_a_saved_points_file_cut_before_its_first_line_holds_nothing_and_inf_survives(tmp_path):
+    from sdnloop.offline.sweep import _saved_line, _saved_rows
+
+    empty = tmp_path / "points.jsonl"
+    empty.write_text("")
+    assert _saved_rows(empty, {"seed": 1}) == {}
+    kept = tmp_path / "kept.jsonl"
+    row = {"J_mc_hi": np.float64(np.inf), "_curves": 1}  # an infinite bound, and what is not saved
+    kept.write_text('{"settings": {"seed": 1}}\n' + _saved_line(3, row))
+    assert _saved_rows(kept, {"seed": 1}) == {3: {"J_mc_hi": float("inf")}}
