@@ -76,6 +76,7 @@ def run_actuator(life: Lifecycle) -> dict:
         wait_until(clock, cfg.end_time, stop)
     except StopRequested:
         stopped_early = True
+    life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
     err = np.abs(np.array(apply_err)) if apply_err else np.zeros(1)
     with lock:

@@ -92,6 +92,7 @@ def run_controller(life: Lifecycle) -> dict:
     end_wall = clock.wall_of(cfg.end_time)
     while not done.is_set() and not stop.is_set() and time.time() < end_wall:
         stop.wait(0.05)
+    life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
     with lock:
         summary = {**stats, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set()}

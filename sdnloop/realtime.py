@@ -39,6 +39,11 @@ MAX_PRIORITY = 49
 BACKGROUND_PRIORITY = 1
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 _RT_RUNTIME = "/proc/sys/kernel/sched_rt_runtime_us"
+#: The names the services give their threads off the control path (:func:`name_thread`): the log
+#: worker and the recorder's file writer, so ``top -H``, ``ps -L`` and the usage split tell them apart.
+LOG_THREAD = "sdnloop-log"
+WRITER_THREAD = "sdnloop-writer"
+_PR_SET_NAME = 15
 
 
 @dataclass(frozen=True)
@@ -143,6 +148,12 @@ def background_priority(nice: int) -> str:
     with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     return "other"
+
+
+def name_thread(name: str) -> None:
+    """Give the calling thread ``name`` in the OS (Linux keeps 15 bytes); a no-op elsewhere."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).prctl(_PR_SET_NAME, name.encode("ascii", "replace")[:15], 0, 0, 0)
 
 
 def foreground_priority() -> None:

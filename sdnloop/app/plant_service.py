@@ -98,6 +98,7 @@ def run_plant(life: Lifecycle) -> dict:
         stopped_early = True
     summary = {"samples": plant.k + 1, "x_final": plant.x.tolist(), **faults,
                "stopped_early": stopped_early, "t0": t0}
+    life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
     summary = life.stopped(summary, [TOPIC_STATE])
     queryable.undeclare()

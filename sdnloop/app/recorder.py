@@ -127,6 +127,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         live.offer(TOPIC_META, meta, meta_ns)
     if ready is not None:
         ready.set()
+    life.usage.mark_run_start()  # its CPU by thread counts the recording, not the start-up
     started_sources: set[str] = set()
     stopped_sources: set[str] = set()
     batches: dict[str, tuple[int, set[int]]] = {}  # source -> (highest batch number, numbers seen near it)
@@ -217,6 +218,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                     elif record.kind == "stopped":
                         stopped_sources.add(source)
     finally:
+        life.usage.mark_run_end()  # before its callback thread ends with the subscriber
         sub.undeclare()
         try:
             writer.close()

@@ -49,6 +49,7 @@ from sdnloop.log.contract import (
     schema_bytes,
     schema_name,
 )
+from sdnloop.realtime import WRITER_THREAD, name_thread
 
 LIBRARY = f"sdnloop/{__version__}"
 DEFAULT_SOURCE = "main"
@@ -185,6 +186,7 @@ class RunLogWriter:
 
     # -- the writer thread ---------------------------------------------------------------------------
     def _run(self) -> None:
+        name_thread(WRITER_THREAD)  # told apart in top -H and in the recorder's usage split
         interval = self.flush_interval_s
         pending_since: float | None = None  # monotonic time of the oldest record not yet flushed
         try:

@@ -105,6 +105,7 @@ class Lifecycle:
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
         self.log.event("started", {"realtime": cfg.options.get("realtime"), **detail}, t=self.clock.now())
         self._watch_peers()
+        self.usage.mark_run_start()  # the summary's CPU by thread counts the run, not the start-up
 
     def _watch_peers(self) -> None:
         """Declare this service's liveliness token and record every other service's coming and going

@@ -21,7 +21,7 @@ import zenoh
 
 from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT
-from sdnloop.realtime import background_priority
+from sdnloop.realtime import LOG_THREAD, background_priority, name_thread
 from sdnloop.service.stop import StopFlag
 from sdnloop.wire import (
     Signer,
@@ -88,6 +88,7 @@ class ServiceLog:
             self._queue.put((topic, t_ns, fields))
 
     def _run(self) -> None:
+        name_thread(LOG_THREAD)  # so that its CPU is told apart (sdnloop.service.usage)
         background_priority(LOG_NICE)  # off the control path: the loop's threads go first
         done = False
         while not done:
