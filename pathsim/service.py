@@ -18,7 +18,8 @@ link (:class:`pathsim.shaper.Shaper`): the rules are the core's, the service onl
 
 Releases are kept precisely: one scheduler thread waits on a condition until the earliest pending
 release is ``run.spin`` away, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`)
-without the lock; a copy admitted meanwhile with an earlier release cuts the spin short. A copy
+without the lock; a copy admitted meanwhile with a release earlier than the one the scheduler will
+next look at ends its wait or cuts its spin short (only such a copy wakes it). A copy
 whose release time has already come is forwarded from the receiving callback at once. Each copy is
 released ``run.hop_allowance`` wall seconds before ``t_out`` (the shaper's ``lead``), the typical
 latency of the hop to the actuator, so that it *arrives* when its draw says.
@@ -76,8 +77,9 @@ def run_pathsim(life: Lifecycle) -> dict:
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     cond = threading.Condition()
     held: dict[int, tuple[bytes, float]] = {}  # id(ShapeDecision) -> (the bytes to forward, t_recv)
-    # the release the scheduler spins to now; a copy admitted with an earlier one cuts the spin short
-    spinning_to = [math.inf]
+    # when the scheduler next looks at the releases (the one it spins to, or the end of its wait): only
+    # a copy held with an earlier release wakes it (a copy forwarded at once needs no scheduler)
+    next_look = [math.inf]
     cut_short = [False]
     # wall seconds, actual release - scheduled release: for copies held by the scheduler, and for
     # copies already due when they came in (zero or tiny delays, or late: their error is the trip here)
@@ -132,6 +134,7 @@ def run_pathsim(life: Lifecycle) -> dict:
             decisions = shapers[flow].admit_copies(k, t_in, remember=t_in == t_kh)
             stats["admitted"] += 1
             due_now = False
+            earliest_held = math.inf
             for d in decisions:
                 if d.lost:
                     stats["lost"] += 1
@@ -140,13 +143,16 @@ def run_pathsim(life: Lifecycle) -> dict:
                 held[id(d)] = (data, now)  # a duplicate forwards the same bytes again
                 assert d.t_out is not None  # not lost: both delay and t_out are set
                 t_release = d.t_out - lead
-                due_now = due_now or t_release <= now
-                # the scheduler may be spinning to a later release: it comes back for this one
-                cut_short[0] = cut_short[0] or t_release < spinning_to[0]
+                if t_release <= now:
+                    due_now = True
+                else:
+                    earliest_held = min(earliest_held, t_release)
             if due_now:  # due already (a zero delay, or it came late): forward at once
                 for due in shapers[flow].pop_due(now):
                     release(due, due_on_arrival_err)
-            cond.notify()
+            if earliest_held < next_look[0]:  # the scheduler would look too late: wake it
+                cut_short[0] = True  # (if it spins to a later release, it comes back for this one)
+                cond.notify()
 
     sub = session.declare_subscriber(flow_tx_all_key(cfg.loop), on_copy)
     life.started(list(pubs.values()), flows=flows, delays=[sc.flows[i - 1].label for i in flows],
@@ -159,15 +165,16 @@ def run_pathsim(life: Lifecycle) -> dict:
             margin_s = max(clock.spin_s, 50e-6)  # wall s before a release: let the lock go, spin
             if t_next is None or (t_next - clock.now()) * cfg.time_scale > margin_s:
                 wait = 0.05 if t_next is None else (t_next - clock.now()) * cfg.time_scale - margin_s
-                cond.wait(min(max(wait, 0.0), 0.05))  # an admitted copy notifies: an earlier release
+                wait = min(max(wait, 0.0), 0.05)
+                next_look[0] = clock.now() + wait / cfg.time_scale
+                cond.wait(wait)  # a copy admitted with an earlier release notifies
                 continue
-            spinning_to[0], cut_short[0] = t_next, False
+            next_look[0], cut_short[0] = t_next, False
             cond.release()  # spin without the lock, so the receiving callback is not held up
             try:
                 clock.sleep_until(t_next, abort=lambda: cut_short[0])
             finally:
                 cond.acquire()
-                spinning_to[0] = math.inf
             now = clock.now()
             for s in shapers.values():
                 for d in s.pop_due(now):
@@ -176,6 +183,7 @@ def run_pathsim(life: Lifecycle) -> dict:
         for s in shapers.values():  # still held at the end: recorded as never released
             for d in s.pop_due(math.inf):
                 record(d, held.pop(id(d))[1], None)
+    life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
     summary = {**stats, "flows": flows, **_error_stats("release_error", release_err),
                **_error_stats("due_on_arrival_error", due_on_arrival_err),

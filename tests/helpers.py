@@ -59,6 +59,12 @@ def paper_toml(**run: Any) -> str:
     return head + "\n[run]\n" + "".join(f"{key} = {json.dumps(value)}\n" for key, value in table.items())
 
 
+def scalar_plant_toml(d: int) -> str:
+    """The head of a scenario with the scalar plant ``x' = 0.25 x + u`` sampled at ``h = 1``, ``x0 = 2``
+    and deadline ``d``: the flows and the ``[run]`` table follow."""
+    return f"A = [[0.25]]\nB = [[1.0]]\nh = 1.0\nd = {d}\nx0 = [2.0]\n"
+
+
 # -- ports and waits -------------------------------------------------------------------------------
 
 

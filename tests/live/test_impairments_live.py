@@ -7,16 +7,9 @@ import itertools
 import json
 import math
 
-from helpers import demo, sdnloop
+from helpers import demo, scalar_plant_toml, sdnloop
 
-PLANT = """\
-A = [[0.25]]
-B = [[1.0]]
-h = 1.0
-d = 2
-x0 = [2.0]
-
-"""
+PLANT = scalar_plant_toml(2) + "\n"
 
 BURSTY = PLANT + """\
 [[flows]]

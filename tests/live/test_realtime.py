@@ -15,11 +15,12 @@ import sys
 import time
 
 import pytest
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, wait_for
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, scalar_plant_toml, wait_for
 
 from sdnloop.realtime import (
     BACKGROUND_PRIORITY,
     DEFAULT_PRIORITY,
+    LOG_THREAD,
     RealTimeStatus,
     enter_realtime,
     thread_policies,
@@ -96,6 +97,8 @@ def test_a_loop_service_and_its_zenoh_threads_run_fifo_and_its_log_thread_below(
     # one thread (the log worker) sits below every thread of the loop, still real-time (GIL inversion)
     assert sorted(v for v in threads.values() if v != ("fifo", DEFAULT_PRIORITY)) == \
         [("fifo", BACKGROUND_PRIORITY)], threads
+    # and it says what it is (top -H, ps -L, and the summary's CPU by thread)
+    assert [k.split(":")[0] for k, v in threads.items() if v == ("fifo", BACKGROUND_PRIORITY)] == [LOG_THREAD]
     assert "real-time" not in err  # nothing to say when it worked
     assert json.loads(out.strip().splitlines()[-1])["realtime"]["policy"] == "fifo"
 
@@ -157,3 +160,43 @@ def test_the_demo_passes_its_rt_priority_to_the_loop_services(tmp_path):
                          capture_output=True, cwd=ROOT, env=SERVICE_ENV, timeout=60)
     err = bad.stderr.decode().strip()
     assert bad.returncode == 2 and len(err.splitlines()) == 1 and "rt_priority" in err, err
+
+
+ZERO_DELAY_LOOP = scalar_plant_toml(1) + """\
+[[flows]]
+delay = "const:value=0"
+[[flows]]
+delay = "const:value=0"
+[[flows]]
+delay = "const:value=0"
+[[flows]]
+delay = "const:value=0"
+[run]
+steps = 200
+time_scale = 0.01
+seed = 3
+"""
+
+
+def test_the_services_report_where_their_cpu_went_and_the_shaper_sleeps_through_copies_it_forwards(tmp_path):
+    scenario = tmp_path / "zero.toml"
+    scenario.write_text(ZERO_DELAY_LOOP)
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", "--no-plot", "--scenario",
+                        str(scenario), "--out", str(tmp_path / "run.mcap")],
+                       capture_output=True, cwd=ROOT, env=SERVICE_ENV, timeout=180)
+    assert r.returncode == 0, r.stderr.decode()[-2000:]
+    services = json.loads(r.stdout)["services"]
+    for name in ("plant", "controller", "pathsim", "actuator"):
+        split = services[name]["run_cpu_by_thread_s"]
+        # the clock thread, the Zenoh callbacks, Zenoh's receiving thread and the log worker
+        assert {"main", "callbacks", "zenoh_rx", "log"} <= set(split), (name, split)
+        assert split["callbacks"] > 0 and split["zenoh_rx"] > 0, (name, split)
+        assert sum(split.values()) <= services[name]["cpu_s"] + 0.05, (name, split)  # a part of the whole
+    assert {"main", "writer"} <= set(services["record"]["run_cpu_by_thread_s"])
+    # Every copy of a zero-delay flow is forwarded by the callback that takes it in, so nothing wakes
+    # the shaper's scheduler but its own 50 ms wait: a handful of wake-ups per second of the run, not
+    # one per copy (800 copies in 2 s).
+    pathsim = services["pathsim"]
+    assert pathsim["admitted"] == pathsim["due_on_arrival_error_count"] == 800, pathsim
+    assert pathsim["release_error_count"] == 0, pathsim  # the scheduler released none
+    assert pathsim["run_wakeups_by_thread"]["main"] <= 2 * pathsim["run_s"] / 0.05 + 20, pathsim
