@@ -12,7 +12,7 @@ import os
 import select
 import signal
 
-from sdnloop.clock import WallClock
+from sdnloop.clock import WallClock, precise_timer_slack
 from sdnloop.errors import SdnloopError
 
 
@@ -69,16 +69,25 @@ class StopFlag:
         return self._set
 
 
-def wait_until(clock: WallClock, t_model: float, stop: StopFlag, spin_margin_s: float = 0.002) -> float:
+#: A wait on the flag shorter than this is not made: the clock's spin covers it.
+_NOT_WORTH_A_WAIT_S = 1e-6
+
+
+def wait_until(clock: WallClock, t_model: float, stop: StopFlag) -> float:
     """Wait for model time ``t_model``; raise :class:`StopRequested` if stopped meanwhile.
 
-    The coarse part waits on the stop flag (so a signal ends it at once); the last ``spin_margin_s``
-    wall seconds go to :meth:`WallClock.sleep_until` (sleep, then spin).
+    One wake-up per wait: the sleep is a wait on the stop flag (so a signal ends it at once) until
+    the clock's ``spin_s`` before ``t_model``, and :meth:`WallClock.sleep_until` spins the rest. A
+    waiting thread's timer slack is 1 ns (:func:`sdnloop.clock.precise_timer_slack`; zero for a
+    real-time thread anyway), so the wait on the flag wakes as precisely as a plain sleep. (Waiting
+    on the flag to within 2 ms and then sleeping cost a second wake-up per step, 20-40 us of CPU
+    each on this kind of VM.)
     """
+    precise_timer_slack()
     while True:
         if stop.is_set():
             raise StopRequested("stop requested")
-        remaining = (t_model - clock.now()) * clock.time_scale
-        if remaining <= spin_margin_s:
+        remaining = (t_model - clock.now()) * clock.time_scale - clock.spin_s
+        if remaining <= _NOT_WORTH_A_WAIT_S:
             return clock.sleep_until(t_model)
-        stop.wait(min(remaining - spin_margin_s, 0.1))
+        stop.wait(min(remaining, 0.1))
