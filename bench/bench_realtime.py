@@ -18,6 +18,11 @@ hop that made it late). This benchmark measures, in one sitting:
   of the three is measured ``--pairs`` times, interleaved, and the medians are reported;
 - ``fast``: ``m = 8`` zero-delay flows, ``d = 1``, ``h = 3 ms`` wall, 6000 samples on the quiet
   machine (targets: at most 0.5 % of copies late through software, apply error p99 <= 500 us);
+  beside it ``fast_floor``, the same traffic through the bare chain, whose late copies are what
+  the architecture itself misses at that period;
+- ``where_the_time_goes``: each process's CPU per copy split by thread (the service's clock thread,
+  its Zenoh callback threads, Zenoh's receive and transmit threads, the log worker), for the loop
+  and for the floor, and their wake-ups per sample (:mod:`sdnloop.service.usage`);
 - ``demo_under_load``: the paper's example at 10 ms per step, 600 samples, with three busy loops
   competing for the two cores (targets: at most 0.5 % of the copies due by their draw late through
   software, at most 3 software dropouts, apply error p99 <= 300 us and median <= 50 us, shaper
@@ -201,7 +206,10 @@ def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: b
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return {"cpu_s": round((after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime), 3),
             "service_cpu_s": {r: round(o["cpu_s"], 3) for r, o in outs.items()},
-            "copies": outs["actuator"]["in"], "records": outs["record"]["in"]}
+            "copies": outs["actuator"]["in"], "records": outs["record"]["in"],
+            "late_copies": outs["actuator"]["late"],
+            "run_cpu_by_thread_s": {r: o.get("run_cpu_by_thread_s") for r, o in outs.items()},
+            "run_wakeups_by_thread": {r: o.get("run_wakeups_by_thread") for r, o in outs.items()}}
 
 
 def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: str, d: int,
@@ -232,6 +240,8 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
         "wall_period_ms": scale * 1e3, "m": m, "d": d, "steps": summary["steps"], "copies": copies,
         "cpu_s": round(cpu, 3),
         "service_cpu_s": {n: v.get("cpu_s") for n, v in summary["services"].items()},
+        "run_cpu_by_thread_s": {n: v.get("run_cpu_by_thread_s") for n, v in summary["services"].items()},
+        "run_wakeups_by_thread": {n: v.get("run_wakeups_by_thread") for n, v in summary["services"].items()},
         "due_by_draw": timing["due_by_draw"], "software_late": timing["software_late"],
         "software_late_fraction": timing["software_late_fraction"],
         "software_late_by_stage": timing["software_late_by_stage"],
@@ -262,6 +272,30 @@ def _by_process(short: dict, long_: dict) -> dict[str, float]:
             for n in long_["service_cpu_s"]}
 
 
+def by_thread_per_copy(run: dict) -> dict[str, dict[str, float]]:
+    """Each process's CPU per copy by thread class over the run alone (the services and the floor
+    report it from ``started`` to their end, so start-up is not in it): where the time goes."""
+    copies = max(1, run["copies"])
+    return {n: {c: round(v / copies * 1e6, 1) for c, v in sorted(threads.items())}
+            for n, threads in run["run_cpu_by_thread_s"].items() if threads}
+
+
+def wakeups_per_step(run: dict, steps: int) -> dict[str, dict[str, float]]:
+    """Each process's voluntary wake-ups per sample by thread class, over the run."""
+    return {n: {c: round(v / steps, 2) for c, v in sorted(threads.items())}
+            for n, threads in run["run_wakeups_by_thread"].items() if threads}
+
+
+def _median_table(tables: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """Entry-wise median of per-process, per-class tables (entries missing from a round are skipped)."""
+    out: dict[str, dict[str, float]] = {}
+    for proc in sorted({p for t in tables for p in t}):
+        classes = sorted({c for t in tables for c in t.get(proc, {})})
+        out[proc] = {c: round(float(np.median([t[proc][c] for t in tables if c in t.get(proc, {})])), 1)
+                     for c in classes}
+    return out
+
+
 def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
     """``pairs`` rounds, each: the bare relay, the architecture's floor (:mod:`bench.chain_floor`) and
     the whole loop, each as a long run minus a short one; per round the ratios, then their medians.
@@ -278,12 +312,16 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
             short, long_ = chain_cpu(tmp, 400), chain_cpu(tmp, 2400)
             r["floor_us_per_copy"] = _per_unit(short, long_, "copies")
             r["floor_by_process_us_per_copy"] = _by_process(short, long_)
+            r["floor_by_thread_us_per_copy"] = by_thread_per_copy(long_)
+            r["floor_wakeups_per_step"] = wakeups_per_step(long_, 2400)
             short, long_ = chain_cpu(tmp, 400, log=False), chain_cpu(tmp, 2400, log=False)
             r["floor_without_log_us_per_copy"] = _per_unit(short, long_, "copies")
             short = run_demo(tmp, "cpu-short", m=4, scale=0.005, steps=400, delay="const:value=0", d=1)
             long_ = run_demo(tmp, "cpu-long", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1)
             r["loop_us_per_copy"] = _per_unit(short, long_, "copies")
             r["loop_by_service_us_per_copy"] = _by_process(short, long_)
+            r["loop_by_thread_us_per_copy"] = by_thread_per_copy(long_)
+            r["loop_wakeups_per_step"] = wakeups_per_step(long_, 2400)
             short = run_demo(tmp, "cpu-short-na", m=4, scale=0.005, steps=400, delay="const:value=0", d=1,
                              auth=False)
             long_ = run_demo(tmp, "cpu-long-na", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1,
@@ -300,7 +338,10 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
         rounds.append(r)
     scalars = [k for k, v in rounds[0].items() if not isinstance(v, dict)]
     medians = {k: float(np.median([r[k] for r in rounds])) for k in scalars}
-    return {"rounds": rounds, "median": medians, "target_ratio_loop_to_relay": 5.0,
+    tables = {k: _median_table([r[k] for r in rounds]) for k in rounds[0]
+              if k.endswith(("_by_thread_us_per_copy", "_wakeups_per_step"))}
+    return {"rounds": rounds, "median": medians, "where_the_time_goes": tables,
+            "target_ratio_loop_to_relay": 5.0,
             "shape": "m = 4 zero-delay flows, h = 5 ms; 2400 minus 400 samples (8000 copies)"}
 
 
@@ -325,6 +366,12 @@ def main(argv: list[str] | None = None) -> dict:
         if "fast" in only:
             figures["fast"] = run_demo(tmp, "fast", m=8, scale=0.003, steps=6000, delay="const:value=0", d=1)
             figures["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
+            figures["fast"]["by_thread_us_per_copy"] = by_thread_per_copy(figures["fast"])
+            # the same traffic through the bare chain: what the architecture itself misses at 3 ms
+            bare = chain_cpu(tmp, 6000, m=8, period_s=0.003)
+            figures["fast_floor"] = {"copies": bare["copies"], "late_copies": bare["late_copies"],
+                                     "late_fraction": round(bare["late_copies"] / max(1, bare["copies"]), 5),
+                                     "by_thread_us_per_copy": by_thread_per_copy(bare)}
             figures["fast_without_auth"] = run_demo(tmp, "fast-na", m=8, scale=0.003, steps=6000,
                                                     delay="const:value=0", d=1, auth=False)
         if "demo_under_load" in only:

@@ -9,7 +9,9 @@ records encoded once and written as they come. Its CPU per copy is the floor of 
 architecture: what any implementation of the loop as these five processes would spend before
 doing the paper's work. The same peer-mode Zenoh settings as the services (loopback endpoints,
 reliable, ``CongestionControl.BLOCK``, real-time priority, ``SCHED_FIFO`` where permitted for
-the four loop processes).
+the four loop processes). Each role also reports its CPU by thread over the run
+(:class:`sdnloop.service.usage.Usage`, as the services do), and the actuator the copies that came
+after their deadline ``(k + 1) * PERIOD`` (``d = 1``): what the bare chain itself misses.
 
     python -m bench.chain_floor ROLE PORT T0 STEPS M PERIOD OUT.mcap LOG [CONNECT_PORT ...]
 
@@ -30,6 +32,9 @@ import threading
 import time
 
 import zenoh
+
+from sdnloop.realtime import LOG_THREAD, name_thread
+from sdnloop.service.usage import Usage
 
 ROLES = ("record", "controller", "pathsim", "actuator", "plant")
 LOG_BATCH_S = 0.25  # as run.log_batch
@@ -74,6 +79,7 @@ class _Log:
                                         "record": {"seq": self._seq, **fields}}).encode())
 
     def _run(self) -> None:
+        name_thread(LOG_THREAD)  # told apart in the CPU by thread, as the services' log thread
         while not self._stop.wait(LOG_BATCH_S):
             self._flush()
 
@@ -100,6 +106,8 @@ def main(argv: list[str]) -> None:
     s = _session(port, connect)
     end = t0 + (steps + 2) * period + 0.5
     counts = {"in": 0, "out": 0}
+    usage = Usage()  # the CPU by thread over the run, as the services report it
+    threading.Timer(max(0.0, t0 - time.time()), usage.mark_run_start).start()
     keep: list = []  # subscribers and publishers live until the end
     if role == "record":
         from mcap.writer import Writer
@@ -124,6 +132,7 @@ def main(argv: list[str]) -> None:
 
         keep.append(s.declare_subscriber("bench/log/*", on_log))
         time.sleep(max(0.0, end + 0.5 - time.time()))
+        usage.mark_run_end()
         with lock:
             writer.finish()
         out.close()
@@ -159,11 +168,14 @@ def main(argv: list[str]) -> None:
         elif role == "actuator":
             apply_pub = _publisher(s, "bench/apply")
             seen: dict[int, int] = {}
+            counts["late"] = 0  # copies that came after their deadline (k + 1) * period, d = 1
 
             def on_copy(sample: zenoh.Sample) -> None:
                 k, i, _ = struct.unpack_from("<IId", sample.payload.to_bytes())
                 counts["in"] += 1
                 now = time.time() - t0
+                if now > (k + 1) * period:
+                    counts["late"] += 1
                 log.emit("/actuator/arrival", k=k, flow=i, t_arrive=now, on_time=True)
                 seen[k] = seen.get(k, 0) + 1
                 if seen[k] == m:
@@ -188,9 +200,11 @@ def main(argv: list[str]) -> None:
                 counts["out"] += 1
                 log.emit("/plant/state", k=k, t=float(k), x=[x])
         time.sleep(max(0.0, end - time.time()))
+        usage.mark_run_end()
         log.close()
     ru = resource.getrusage(resource.RUSAGE_SELF)
-    print(json.dumps({"role": role, "cpu_s": ru.ru_utime + ru.ru_stime, **counts}), flush=True)
+    print(json.dumps({"role": role, "cpu_s": ru.ru_utime + ru.ru_stime, **counts, **usage.by_thread()}),
+          flush=True)
     s.close()
     os._exit(0)
 
