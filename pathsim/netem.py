@@ -296,9 +296,10 @@ class NetemFlows:
 
     def __init__(self, dists: list[DelayDistribution | FlowProcess], prefix: str = "sdnl",
                  max_ks: float = DEFAULT_MAX_KS, time_scale: float = 1.0):
-        # a flow's process brings its duplicate / reorder / rate words; a bare law has none
-        self.plans = [netem_plan_for(d, i, time_scale, max_ks) if isinstance(d, FlowProcess)
-                      else netem_plan(d, i, max_ks) for i, d in enumerate(dists, start=1)]
+        # a flow's process brings its duplicate / reorder / rate words; a bare law is a process with
+        # none, so its delays are scaled to wall time all the same
+        processes = [d if isinstance(d, FlowProcess) else FlowProcess(d) for d in dists]
+        self.plans = [netem_plan_for(p, i, time_scale, max_ks) for i, p in enumerate(processes, start=1)]
         self._links = FlowLinks(len(dists), prefix=prefix)
 
     @property

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from pathsim.draws import KeyedDelays
-from pathsim.netem import NetemUnsupported, netem_plan_for
+from pathsim.netem import NetemFlows, NetemUnsupported, netem_plan_for
 from pathsim.shaper import Shaper
-from sdnloop.distributions import dropout_probability
+from sdnloop.distributions import dropout_probability, parse_delay
 from sdnloop.errors import InputError
-from sdnloop.impairments import MIN_TRACE_FOR_DEPENDENCE, dependence_time
+from sdnloop.impairments import MIN_TRACE_FOR_DEPENDENCE, FlowProcess, dependence_time
 from sdnloop.offline.check import clopper_pearson, dropout_interval
 from sdnloop.scenario import scenario_from_dict
 from sdnloop.traces import load_trace
@@ -231,7 +231,6 @@ def test_netem_words_for_duplicate_reorder_and_rate_and_none_for_a_trace(tmp_pat
                        "reorder_delay": "const:value=0.05"})
     with pytest.raises(NetemUnsupported, match="netem's reorder sends at once"):
         netem_plan_for(other.processes()[0])
-    from pathsim.netem import NetemFlows
 
     # the backend plans every flow before it creates anything: the words reach its qdisc
     planned = NetemFlows(sc.processes(), time_scale=0.01).plans[0].args
@@ -261,3 +260,10 @@ def test_check_holds_a_trace_flow_to_its_trace_entry_by_entry(tmp_path):
     tampered = view([*replayed[:4], 0.7, *replayed[5:]])
     off = check_delays(tampered, sc.distributions(), processes=sc.processes())
     assert not off.ok and off.extra["flows"][0]["mismatches"] == 1 and [r["k"] for r in off.records] == [4]
+
+
+def test_netem_scales_a_bare_law_to_wall_time_as_it_does_a_flow_process():
+    law = parse_delay("const:value=2")
+    bare = NetemFlows([law], time_scale=0.01).plans[0]
+    process = NetemFlows([FlowProcess(law)], time_scale=0.01).plans[0]
+    assert bare.latency_s == process.latency_s == pytest.approx(0.02)
