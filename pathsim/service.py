@@ -163,10 +163,10 @@ def run_pathsim(life: Lifecycle) -> dict:
             nexts = [t for t in (s.next_release() for s in shapers.values()) if t is not None]
             t_next = min(nexts) if nexts else None
             margin_s = max(clock.spin_s, 50e-6)  # wall s before a release: let the lock go, spin
-            if t_next is None or (t_next - clock.now()) * cfg.time_scale > margin_s:
-                wait = 0.05 if t_next is None else (t_next - clock.now()) * cfg.time_scale - margin_s
-                wait = min(max(wait, 0.0), 0.05)
-                next_look[0] = clock.now() + wait / cfg.time_scale
+            now = clock.now()
+            if t_next is None or (t_next - now) * cfg.time_scale > margin_s:
+                wait = 0.05 if t_next is None else min((t_next - now) * cfg.time_scale - margin_s, 0.05)
+                next_look[0] = now + wait / cfg.time_scale
                 cond.wait(wait)  # a copy admitted with an earlier release notifies
                 continue
             next_look[0], cut_short[0] = t_next, False
