@@ -57,6 +57,10 @@ from bench.bench_live import SCENARIO, flows_toml
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "RUST_LOG": "error"}
 BUSY_LOOPS = 3
+#: cpu_per_copy's short and long runs (m = 4, h = 5 ms): their difference is the measured traffic
+SHORT_STEPS, LONG_STEPS = 400, 2400
+#: the fast case, for the loop and for the bare chain alike
+FAST_M, FAST_PERIOD_S, FAST_STEPS = 8, 0.003, 6000
 
 FLOOR = textwrap.dedent("""\
     import ctypes, json, os, sys, time
@@ -260,6 +264,11 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
     }
 
 
+def _zero_delay(tmp: Path, name: str, *, m: int, scale: float, steps: int, auth: bool = True) -> dict:
+    """:func:`run_demo` of ``m`` zero-delay flows at ``d = 1``: the shape of the CPU and fast cases."""
+    return run_demo(tmp, name, m=m, scale=scale, steps=steps, delay="const:value=0", d=1, auth=auth)
+
+
 def _per_unit(short: dict, long_: dict, units: str) -> float:
     """Microseconds of CPU per unit (message, copy) by differences: start-up and shutdown cancel."""
     return round((long_["cpu_s"] - short["cpu_s"]) / max(1, long_[units] - short[units]) * 1e6, 1)
@@ -309,23 +318,21 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
         short, long_ = relay_cpu(free_port(), 200), relay_cpu(free_port(), 2200)
         r["relay_us_per_message"] = _per_unit(short, long_, "relayed")
         if loop:
-            short, long_ = chain_cpu(tmp, 400), chain_cpu(tmp, 2400)
+            short, long_ = chain_cpu(tmp, SHORT_STEPS), chain_cpu(tmp, LONG_STEPS)
             r["floor_us_per_copy"] = _per_unit(short, long_, "copies")
             r["floor_by_process_us_per_copy"] = _by_process(short, long_)
             r["floor_by_thread_us_per_copy"] = by_thread_per_copy(long_)
-            r["floor_wakeups_per_step"] = wakeups_per_step(long_, 2400)
-            short, long_ = chain_cpu(tmp, 400, log=False), chain_cpu(tmp, 2400, log=False)
+            r["floor_wakeups_per_step"] = wakeups_per_step(long_, LONG_STEPS)
+            short, long_ = chain_cpu(tmp, SHORT_STEPS, log=False), chain_cpu(tmp, LONG_STEPS, log=False)
             r["floor_without_log_us_per_copy"] = _per_unit(short, long_, "copies")
-            short = run_demo(tmp, "cpu-short", m=4, scale=0.005, steps=400, delay="const:value=0", d=1)
-            long_ = run_demo(tmp, "cpu-long", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1)
+            short = _zero_delay(tmp, "cpu-short", m=4, scale=0.005, steps=SHORT_STEPS)
+            long_ = _zero_delay(tmp, "cpu-long", m=4, scale=0.005, steps=LONG_STEPS)
             r["loop_us_per_copy"] = _per_unit(short, long_, "copies")
             r["loop_by_service_us_per_copy"] = _by_process(short, long_)
             r["loop_by_thread_us_per_copy"] = by_thread_per_copy(long_)
-            r["loop_wakeups_per_step"] = wakeups_per_step(long_, 2400)
-            short = run_demo(tmp, "cpu-short-na", m=4, scale=0.005, steps=400, delay="const:value=0", d=1,
-                             auth=False)
-            long_ = run_demo(tmp, "cpu-long-na", m=4, scale=0.005, steps=2400, delay="const:value=0", d=1,
-                             auth=False)
+            r["loop_wakeups_per_step"] = wakeups_per_step(long_, LONG_STEPS)
+            short = _zero_delay(tmp, "cpu-short-na", m=4, scale=0.005, steps=SHORT_STEPS, auth=False)
+            long_ = _zero_delay(tmp, "cpu-long-na", m=4, scale=0.005, steps=LONG_STEPS, auth=False)
             r["loop_without_auth_us_per_copy"] = _per_unit(short, long_, "copies")
             r["loop_without_auth_by_service_us_per_copy"] = _by_process(short, long_)
             r["ratio_loop_to_relay"] = round(r["loop_us_per_copy"] / r["relay_us_per_message"], 2)
@@ -364,16 +371,16 @@ def main(argv: list[str] | None = None) -> dict:
         if "relay" in only or "cpu_per_copy" in only:
             figures["cpu_per_copy"] = cpu_per_copy(tmp, args.pairs, loop="cpu_per_copy" in only)
         if "fast" in only:
-            figures["fast"] = run_demo(tmp, "fast", m=8, scale=0.003, steps=6000, delay="const:value=0", d=1)
+            figures["fast"] = _zero_delay(tmp, "fast", m=FAST_M, scale=FAST_PERIOD_S, steps=FAST_STEPS)
             figures["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
             figures["fast"]["by_thread_us_per_copy"] = by_thread_per_copy(figures["fast"])
             # the same traffic through the bare chain: what the architecture itself misses at 3 ms
-            bare = chain_cpu(tmp, 6000, m=8, period_s=0.003)
+            bare = chain_cpu(tmp, FAST_STEPS, m=FAST_M, period_s=FAST_PERIOD_S)
             figures["fast_floor"] = {"copies": bare["copies"], "late_copies": bare["late_copies"],
                                      "late_fraction": round(bare["late_copies"] / max(1, bare["copies"]), 5),
                                      "by_thread_us_per_copy": by_thread_per_copy(bare)}
-            figures["fast_without_auth"] = run_demo(tmp, "fast-na", m=8, scale=0.003, steps=6000,
-                                                    delay="const:value=0", d=1, auth=False)
+            figures["fast_without_auth"] = _zero_delay(tmp, "fast-na", m=FAST_M, scale=FAST_PERIOD_S,
+                                                       steps=FAST_STEPS, auth=False)
         if "demo_under_load" in only:
             runs = []
             for i in range(args.repeat):
