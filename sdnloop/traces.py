@@ -19,13 +19,13 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from sdnloop.distributions import DelayDistribution
+from sdnloop.distributions import Empirical
 from sdnloop.errors import InputError
 
 #: How a CSV row says its copy was lost.
@@ -33,31 +33,15 @@ LOST_WORDS = frozenset({"lost", "inf", ""})
 
 
 @dataclass(frozen=True, kw_only=True)
-class TraceLaw(DelayDistribution):
+class TraceLaw(Empirical):
     """The empirical law of a trace: ``G`` the step ECDF of its delivered delays, ``loss`` the
-    fraction lost, so ``F(t) = (1 - loss) G(t)`` is the fraction of copies delivered by ``t``."""
+    fraction lost, so ``F(t) = (1 - loss) G(t)`` is the fraction of copies delivered by ``t``
+    (:class:`sdnloop.distributions.Empirical` of the delivered delays, under its own kind)."""
 
-    file: str
-    samples: np.ndarray = field(compare=False, repr=False)  # delivered delays, sorted
     kind: ClassVar[str] = "trace"
-    params: ClassVar[tuple[str, ...]] = ("file",)
-
-    def _param_text(self):
-        return [f"file={self.file}"]
-
-    def _g(self, t):
-        if self.samples.size == 0:
-            return np.zeros_like(t)
-        return np.searchsorted(self.samples, t, side="right") / self.samples.size
 
     def _density(self, t):
         return None  # a step ECDF: no density; check tests its support
-
-    def _draw(self, rng, size):
-        return rng.choice(self.samples, size=size, replace=True)
-
-    def mean(self):
-        return float(self.samples.mean()) if self.samples.size else math.inf
 
 
 @dataclass(frozen=True)
