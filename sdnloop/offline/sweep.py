@@ -31,6 +31,7 @@ import csv
 import hashlib
 import json
 import math
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -174,19 +175,26 @@ def run_sweep(args) -> Result:
     # live points need this machine's clock (each is a demo child in real time): they stay here
     backend = SerialBackend() if args.live else open_backend(args)
     t0 = time.monotonic()
-    # written anew, the points kept first: a line cut by an interruption is not appended to
-    with backend, saved_path.open("w", encoding="utf-8") as saved:
-        saved.write(json.dumps({"settings": settings}) + "\n")
-        for index, row in sorted(rows_by_index.items()):
-            saved.write(_saved_line(index, row))
-        saved.flush()
-        progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
-        for j, row in run_points(backend, todo, args):
-            index = todo[j].index
-            rows_by_index[index] = row
-            saved.write(_saved_line(index, row))
-            saved.flush()  # an interruption keeps every point finished so far
+    # written anew, the points kept first (a line cut by an interruption is not appended to), into a
+    # file of its own that replaces the old one only once complete: an interruption during the
+    # rewrite loses no point that was finished before
+    partial = saved_path.with_name(saved_path.name + ".partial")
+    with backend:
+        with partial.open("w", encoding="utf-8") as fresh:
+            fresh.write(json.dumps({"settings": settings}) + "\n")
+            for index, row in sorted(rows_by_index.items()):
+                fresh.write(_saved_line(index, row))
+            fresh.flush()
+            os.fsync(fresh.fileno())
+        os.replace(partial, saved_path)
+        with saved_path.open("a", encoding="utf-8") as saved:
             progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
+            for j, row in run_points(backend, todo, args):
+                index = todo[j].index
+                rows_by_index[index] = row
+                saved.write(_saved_line(index, row))
+                saved.flush()  # an interruption keeps every point finished so far
+                progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
         where = backend.describe()
     rows = [rows_by_index[i] for i in range(len(points))]
     resumed = len(points) - len(todo)
