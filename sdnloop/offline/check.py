@@ -749,14 +749,15 @@ def _first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:
     return out
 
 
-def check_completeness(run, v: LogView, joined: bool = False, why: str = JOINED,
-                       cut_end: bool = False) -> Check:
-    """No record missing: no gap in any stream's sequence numbers, no ``k`` missing. ``joined``: the
-    log begins with the run in progress (``why``), so each stream counts from its first record.
+def check_completeness(run, v: LogView, mid_run: str | None = None, cut_end: bool = False) -> Check:
+    """No record missing: no gap in any stream's sequence numbers, no ``k`` missing. ``mid_run``: why
+    the log begins with the run in progress (:func:`begins_mid_run`), so each stream counts from its
+    first record.
     ``cut_end``: the log is a window cut before the run's end, where a shaper still held copies;
     it writes a copy's record when the copy leaves, so only the copies that reached the actuator
     in the window must have theirs (the sequence numbers show that no earlier record is missing)."""
     problems: list[str] = []
+    joined = mid_run is not None
     gaps = run.seq_gaps(from_first=joined)
     for key, g in gaps.items():
         if g["missing"] or g["duplicates"]:
@@ -790,7 +791,7 @@ def check_completeness(run, v: LogView, joined: bool = False, why: str = JOINED,
     total = sum(g["records"] for g in gaps.values())
     detail = (f"{total} records from {len(gaps)} sources, no sequence gaps" if ok else "; ".join(problems))
     if joined:
-        detail += f" ({why}: each stream counted from its first record)"
+        detail += f" ({mid_run}: each stream counted from its first record)"
     if cut_end:
         detail += " (the log is a window cut before the run's end: of the last copies, only those that " \
                   "reached the actuator in it must have their shaping record)"
@@ -800,22 +801,21 @@ def check_completeness(run, v: LogView, joined: bool = False, why: str = JOINED,
 # --------------------------------------------------------------------------- the cost (information)
 
 
-def realised_cost(v: LogView, setup, d: int, q: int, joined: bool = False,
-                  why: str = JOINED) -> dict[str, Any]:
+def realised_cost(v: LogView, setup, d: int, q: int, mid_run: str | None = None) -> dict[str, Any]:
     """The quadratic cost this run incurred, ``J_N = sum_{k<N} x_k'Q x_k + v_k'R v_k`` from
     ``/plant/state`` and the inputs the plant held (``/actuator/apply``, as :func:`applied_inputs`),
     set beside the exact expectation ``E J_N`` of the loop the log names
     (:meth:`controller.design.loop_design.LoopDesign.cost`). ``N`` is the last state's ``k`` (or the
     first missing one). Information only: one run's ``J`` is one draw of a heavy-tailed quantity, so
     the only bound stated is Markov's, ``P(J_N >= j) <= E J_N / j`` (``J >= 0``), which holds for any
-    distribution."""
+    distribution. ``mid_run``: why the log begins with the run in progress (no cost then)."""
     from controller.design.cost import path_cost
 
     out: dict[str, Any] = {"name": "cost", "information": True, "horizon": None, "J": None,
                            "J_per_step": None, "J_exact": None, "J_exact_per_step": None,
                            "loop_radius": None, "markov_bound": None, "note": ""}
-    if joined:
-        out["note"] = f"{why}: the states from k = 0 are not in the log"
+    if mid_run is not None:
+        out["note"] = f"{mid_run}: the states from k = 0 are not in the log"
         return out
     if 0 not in v.states:
         out["note"] = "no state x_0 in the log"
@@ -896,13 +896,12 @@ def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[s
     except (ValueError, TypeError):
         radius = None
     why = begins_mid_run(opts)
-    joined = why is not None
     v = arrange(run)
-    if joined:
+    if why is not None:
         v = since_every_stream_began(v, setup.h)
     att = attribute(v, setup.d, setup.h, scenario.m)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
-    cost = realised_cost(v, setup, setup.d, scenario.q, joined=joined, why=why or JOINED)
+    cost = realised_cost(v, setup, setup.d, scenario.q, mid_run=why)
     if safe_input is not None and any(x != 0 for x in safe_input):
         cost["note"] = "; ".join(filter(None, [cost["note"], "the watchdog's safe input is not zero: the "
                                                "exact expectation assumes zero input on a dropout"]))
@@ -914,7 +913,7 @@ def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[s
         check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
         check_stability(v, setup.p, setup.p_max, radius,
                         iid=all(getattr(pr, "iid", True) for pr in setup.processes)),
-        check_completeness(run, v, joined=joined, why=why or JOINED, cut_end=cut_before_end(opts)),
+        check_completeness(run, v, mid_run=why, cut_end=cut_before_end(opts)),
     ], cost
 
 

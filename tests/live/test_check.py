@@ -17,7 +17,7 @@ from controller.design.loop_design import design_loop
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_META, TOPIC_STATE
 from sdnloop.log.reader import read_run
 from sdnloop.log.writer import RunLogWriter
-from sdnloop.offline.check import arrange, check_run, realised_cost
+from sdnloop.offline.check import JOINED, arrange, check_run, realised_cost
 from sdnloop.offline.simulate import simulate_log
 
 PAPER = paper_scenario()
@@ -105,7 +105,7 @@ def test_the_runs_cost_is_information_beside_its_expectation(tmp_path):
     assert short["horizon"] == 120 and "k=120 is missing" in short["note"]
     assert short["J"] == pytest.approx(path_cost(run.x[:120], run.inputs[:120], setup.Q, setup.R), rel=1e-12)
     # a recorder that joined late has no x_0: no cost, said so
-    joined = realised_cost(arrange(read_run(log)), setup, setup.d, 1, joined=True)
+    joined = realised_cost(arrange(read_run(log)), setup, setup.d, 1, mid_run=JOINED)
     assert joined["J"] is None and "joined" in joined["note"]
 
 
