@@ -14,12 +14,16 @@ hop that made it late). This benchmark measures, in one sitting:
   copy, by the same differences, ``m = 4`` zero-delay flows at ``h = 5 ms``; the target is at most
   5x the relay's. Beside it, the floor of this architecture (:mod:`bench.chain_floor`): the same
   five processes and the same traffic with the rules taken out, with and without the log records,
-  so the loop's figure splits into what the process layout costs and what the rules add. Each
-  of the three is measured ``--pairs`` times, interleaved, and the medians are reported;
+  and with the loop's signature work alone (``floor_signed``: every channel authenticated as the
+  product's, nothing else of the rules), so the loop's figure splits into what the process layout
+  costs, what authentication adds and what the rules add. Each is measured ``--pairs`` times,
+  interleaved, and the medians are reported;
 - ``fast``: ``m = 8`` zero-delay flows, ``d = 1``, ``h = 3 ms`` wall, 6000 samples on the quiet
   machine (targets: at most 0.5 % of copies late through software, apply error p99 <= 500 us);
   beside it ``fast_floor``, the same traffic through the bare chain, whose late copies are what
-  the architecture itself misses at that period;
+  the architecture itself misses at that period, ``fast_floor_signed``, the bare chain doing the
+  loop's signature work, and the loop with authentication off; each with every copy's latency
+  from ``kh`` to the actuator, ``--fast-rounds`` interleaved rounds, medians reported;
 - ``where_the_time_goes``: each process's CPU per copy split by thread (the service's clock thread,
   its Zenoh callback threads, Zenoh's receive and transmit threads, the log worker), for the loop
   and for the floor, and their wake-ups per sample (:mod:`sdnloop.service.usage`);
@@ -28,7 +32,7 @@ hop that made it late). This benchmark measures, in one sitting:
   software, at most 3 software dropouts, apply error p99 <= 300 us and median <= 50 us, shaper
   release error p99 <= 500 us), ``--repeat`` times.
 
-    python -m bench.bench_realtime [--repeat 3] [--pairs 3]
+    python -m bench.bench_realtime [--repeat 3] [--pairs 3] [--fast-rounds 3]
         [--only floor,relay,cpu_per_copy,fast,demo_under_load]
 
 Every figure comes from the run's MCAP log through ``sdnloop check --json`` (the same attribution the
@@ -53,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_live import SCENARIO, flows_toml
+from bench.chain_floor import latency_stats
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "RUST_LOG": "error"}
@@ -184,9 +189,12 @@ def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
             "sink_received": json.loads(sink_out)["messages"], "pub": json.loads(pub.stdout.splitlines()[-1])}
 
 
-def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: bool = True) -> dict:
+def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: bool = True,
+              auth: bool = False) -> dict:
     """One run of :mod:`bench.chain_floor` (the loop's five processes and traffic, no rules; with or
-    without the log records): the CPU seconds of all five and the copies the actuator received."""
+    without the log records; with ``auth`` the loop's signature work and nothing else of its
+    rules): the CPU seconds of all five, the copies the actuator received, those that came after
+    their deadline and their latency from ``kh``."""
     from sdnloop.session import free_port
 
     t0 = time.time() + 3.0  # time for the five to start and connect
@@ -197,7 +205,8 @@ def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: b
         for role in ("record", "controller", "pathsim", "actuator", "plant"):
             port = free_port()
             cmd = [sys.executable, "-m", "bench.chain_floor", role, str(port), repr(t0), str(steps), str(m),
-                   repr(period_s), str(tmp / "chain.mcap"), "1" if log else "0", *(str(p) for p in ports)]
+                   repr(period_s), str(tmp / "chain.mcap"), "1" if log else "0", "1" if auth else "0",
+                   *(str(p) for p in ports)]
             procs[role] = subprocess.Popen(cmd, stdout=subprocess.PIPE, cwd=ROOT, env=ENV, text=True)
             ports.append(port)
         timeout = 60 + 3 * steps * period_s
@@ -211,7 +220,7 @@ def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: b
     return {"cpu_s": round((after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime), 3),
             "service_cpu_s": {r: round(o["cpu_s"], 3) for r, o in outs.items()},
             "copies": outs["actuator"]["in"], "records": outs["record"]["in"],
-            "late_copies": outs["actuator"]["late"],
+            "late_copies": outs["actuator"]["late"], "latency_us": outs["actuator"].get("latency_us"),
             "run_cpu_by_thread_s": {r: o.get("run_cpu_by_thread_s") for r, o in outs.items()},
             "run_wakeups_by_thread": {r: o.get("run_wakeups_by_thread") for r, o in outs.items()}}
 
@@ -265,8 +274,17 @@ def run_demo(tmp: Path, name: str, *, m: int, scale: float, steps: int, delay: s
 
 
 def _zero_delay(tmp: Path, name: str, *, m: int, scale: float, steps: int, auth: bool = True) -> dict:
-    """:func:`run_demo` of ``m`` zero-delay flows at ``d = 1``: the shape of the CPU and fast cases."""
-    return run_demo(tmp, name, m=m, scale=scale, steps=steps, delay="const:value=0", d=1, auth=auth)
+    """:func:`run_demo` of ``m`` zero-delay flows at ``d = 1``: the shape of the CPU and fast cases,
+    with each copy's latency from ``kh`` to its arrival at the actuator (the whole path, which for
+    a zero delay is software alone), read from the run's log."""
+    run = run_demo(tmp, name, m=m, scale=scale, steps=steps, delay="const:value=0", d=1, auth=auth)
+    if "error" not in run:
+        from sdnloop.log.reader import read_run
+
+        arrivals = read_run(tmp / f"{name}.mcap").topic("/actuator/arrival")
+        us = (arrivals.column("t_arrive") - arrivals.column("k")) * scale * 1e6  # h = 1 model second
+        run["latency_us"] = latency_stats(us)
+    return run
 
 
 def _per_unit(short: dict, long_: dict, units: str) -> float:
@@ -325,6 +343,9 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
             r["floor_wakeups_per_step"] = wakeups_per_step(long_, LONG_STEPS)
             short, long_ = chain_cpu(tmp, SHORT_STEPS, log=False), chain_cpu(tmp, LONG_STEPS, log=False)
             r["floor_without_log_us_per_copy"] = _per_unit(short, long_, "copies")
+            short, long_ = chain_cpu(tmp, SHORT_STEPS, auth=True), chain_cpu(tmp, LONG_STEPS, auth=True)
+            r["floor_signed_us_per_copy"] = _per_unit(short, long_, "copies")
+            r["floor_signed_by_thread_us_per_copy"] = by_thread_per_copy(long_)
             short = _zero_delay(tmp, "cpu-short", m=4, scale=0.005, steps=SHORT_STEPS)
             long_ = _zero_delay(tmp, "cpu-long", m=4, scale=0.005, steps=LONG_STEPS)
             r["loop_us_per_copy"] = _per_unit(short, long_, "copies")
@@ -340,6 +361,9 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
             r["ratio_floor_without_log_to_relay"] = round(r["floor_without_log_us_per_copy"]
                                                           / r["relay_us_per_message"], 2)
             r["ratio_loop_to_floor"] = round(r["loop_us_per_copy"] / r["floor_us_per_copy"], 2)
+            r["ratio_floor_signed_to_relay"] = round(r["floor_signed_us_per_copy"]
+                                                     / r["relay_us_per_message"], 2)
+            r["ratio_loop_to_floor_signed"] = round(r["loop_us_per_copy"] / r["floor_signed_us_per_copy"], 2)
             r["ratio_loop_without_auth_to_relay"] = round(r["loop_without_auth_us_per_copy"]
                                                           / r["relay_us_per_message"], 2)
         rounds.append(r)
@@ -352,11 +376,56 @@ def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
             "shape": "m = 4 zero-delay flows, h = 5 ms; 2400 minus 400 samples (8000 copies)"}
 
 
+def _chain_late(run: dict) -> dict:
+    """A bare chain's run as the fast case reports it: its late copies and their latency from kh."""
+    return {"copies": run["copies"], "late_copies": run["late_copies"],
+            "late_fraction": round(run["late_copies"] / max(1, run["copies"]), 5),
+            "latency_us": run["latency_us"], "by_thread_us_per_copy": by_thread_per_copy(run)}
+
+
+def fast_periods(tmp: Path, rounds: int) -> dict:
+    """The fast case, ``rounds`` times, each round in one go: the loop; the bare chain
+    (``fast_floor``: what the five processes themselves miss at 3 ms); the bare chain doing the
+    loop's signature work and nothing else of its rules (``fast_floor_signed``: what any loop
+    laid out as these five processes, its channels authenticated as the product's, misses); the
+    loop with authentication off. One run of each moves by a factor of two on this VM, hence
+    rounds, interleaved, and medians."""
+    def loop(name: str, auth: bool) -> dict:
+        return _zero_delay(tmp, name, m=FAST_M, scale=FAST_PERIOD_S, steps=FAST_STEPS, auth=auth)
+
+    def chain(auth: bool) -> dict:
+        return _chain_late(chain_cpu(tmp, FAST_STEPS, m=FAST_M, period_s=FAST_PERIOD_S, auth=auth))
+
+    runs: dict[str, list[dict]] = {n: [] for n in ("fast", "fast_floor", "fast_floor_signed",
+                                                   "fast_without_auth")}
+    for i in range(rounds):
+        runs["fast"].append(loop(f"fast-{i}", True))
+        runs["fast_floor"].append(chain(False))
+        runs["fast_floor_signed"].append(chain(True))
+        runs["fast_without_auth"].append(loop(f"fast-na-{i}", False))
+    out: dict = {}
+    for name, rs in runs.items():
+        ok = [r for r in rs if "error" not in r]
+        late = "late_fraction" if name.startswith("fast_floor") else "software_late_fraction"
+        out[name] = {"runs": rs, "median_late_fraction": _median([r[late] for r in ok]),
+                     "median_latency_us": _median_table([{"": r["latency_us"]} for r in ok]).get("")}
+    out["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
+    out["fast"]["median_apply_error_p99_us"] = _median([r["apply_error_p99_us"] for r in runs["fast"]
+                                                        if "error" not in r])
+    return out
+
+
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="bench_realtime", description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs of the demo under load (default 3)")
     ap.add_argument("--pairs", type=int, default=3,
                     help="long-minus-short pairs of each CPU measurement, interleaved (default 3)")
+    ap.add_argument("--fast-rounds", type=int, default=3,
+                    help="interleaved rounds of the fast case and its floors (default 3)")
     ap.add_argument("--only", default="floor,relay,cpu_per_copy,fast,demo_under_load")
     args = ap.parse_args(argv)
     only = set(args.only.split(","))
@@ -371,16 +440,7 @@ def main(argv: list[str] | None = None) -> dict:
         if "relay" in only or "cpu_per_copy" in only:
             figures["cpu_per_copy"] = cpu_per_copy(tmp, args.pairs, loop="cpu_per_copy" in only)
         if "fast" in only:
-            figures["fast"] = _zero_delay(tmp, "fast", m=FAST_M, scale=FAST_PERIOD_S, steps=FAST_STEPS)
-            figures["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
-            figures["fast"]["by_thread_us_per_copy"] = by_thread_per_copy(figures["fast"])
-            # the same traffic through the bare chain: what the architecture itself misses at 3 ms
-            bare = chain_cpu(tmp, FAST_STEPS, m=FAST_M, period_s=FAST_PERIOD_S)
-            figures["fast_floor"] = {"copies": bare["copies"], "late_copies": bare["late_copies"],
-                                     "late_fraction": round(bare["late_copies"] / max(1, bare["copies"]), 5),
-                                     "by_thread_us_per_copy": by_thread_per_copy(bare)}
-            figures["fast_without_auth"] = _zero_delay(tmp, "fast-na", m=FAST_M, scale=FAST_PERIOD_S,
-                                                       steps=FAST_STEPS, auth=False)
+            figures.update(fast_periods(tmp, args.fast_rounds))
         if "demo_under_load" in only:
             runs = []
             for i in range(args.repeat):

@@ -13,16 +13,24 @@ the four loop processes). Each role also reports its CPU by thread over the run
 (:class:`sdnloop.service.usage.Usage`, as the services do), and the actuator the copies that came
 after their deadline ``(k + 1) * PERIOD`` (``d = 1``): what the bare chain itself misses.
 
-    python -m bench.chain_floor ROLE PORT T0 STEPS M PERIOD OUT.mcap LOG [CONNECT_PORT ...]
-
 ``LOG`` is 1 or 0: with 0 nothing is logged, which separates the transport's share of the floor
-from the log's. Each role prints one JSON line (its CPU seconds and message counts) and exits at
-the end of the run.
+from the log's. ``AUTH`` is 1 or 0: with 1 the chain also does the loop's signature work and
+nothing else of its rules, with the loop's own :mod:`sdnloop.wire.auth` (one Ed25519 key per role):
+the plant signs each sample, the controller verifies it and signs once per ``k`` (the copies share
+the signature), the shaper and the actuator verify each copy (a copy whose signature they verified
+already costs a cache hit), the actuator signs its apply and the plant verifies it, and every log
+batch is signed and verified by the recorder. That is the floor of any loop laid out as these five
+processes whose every channel is authenticated as the product's is: what signing adds, measured
+rather than added up. Each role prints one JSON line (its CPU seconds, message counts and,
+at the actuator, each copy's latency from ``k * PERIOD``) and exits at the end of the run.
+
+    python -m bench.chain_floor ROLE PORT T0 STEPS M PERIOD OUT.mcap LOG AUTH [CONNECT_PORT ...]
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import resource
@@ -30,15 +38,58 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
 
+import nacl.signing
+import numpy as np
 import zenoh
 
 from sdnloop.realtime import LOG_THREAD, name_thread
 from sdnloop.service.usage import Usage
+from sdnloop.wire.auth import SIGNING_ROLES, Keyring, Signer, Verifier, run_context
 
 ROLES = ("record", "controller", "pathsim", "actuator", "plant")
 LOG_BATCH_S = 0.25  # as run.log_batch
 _ENCODE = json.JSONEncoder(separators=(",", ":")).encode
+_SIG = 64
+#: The key id of each signing role's key (the loop's services number theirs the same way).
+KEY_IDS = {role: i for i, role in enumerate(SIGNING_ROLES, 1)}
+
+
+def _signing_key(role: str) -> nacl.signing.SigningKey:
+    """Each role's key, the same in every process of the chain: a benchmark measures the work of
+    signing and verifying, not who holds which key."""
+    return nacl.signing.SigningKey(hashlib.blake2b(f"bench chain {role}".encode(), digest_size=32).digest())
+
+
+class _Auth:
+    """One role's signer and the verifiers of the roles it hears, under the run's context."""
+
+    def __init__(self, role: str, t0: float) -> None:
+        context = run_context("bench", t0)
+        ring = Keyring({KEY_IDS[r]: (r, _signing_key(r).verify_key) for r in SIGNING_ROLES})
+        self._signer = Signer(KEY_IDS[role], _signing_key(role), context) if role in SIGNING_ROLES else None
+        self._ring, self._context = ring, context
+
+    def sign(self, body: bytes) -> bytes:
+        assert self._signer is not None, "the recorder signs nothing"
+        return self._signer(body)
+
+    def verifier(self, role: str, cache: bool = True) -> Verifier:
+        return self._ring.verifier(role, self._context, cache)
+
+
+def latency_stats(us: np.ndarray) -> dict[str, float]:
+    """Median, p90, p99, p99.9 and max of latencies in microseconds."""
+    return {q: round(float(np.percentile(us, p)), 1) for q, p in
+            (("median", 50), ("p90", 90), ("p99", 99), ("p999", 99.9), ("max", 100))}
+
+
+def _check(verifier: Verifier | None, role: str, signed: bytes, sig: bytes) -> None:
+    """The loop refuses what fails; the chain never sees a forgery, so a failure is a bug here."""
+    if verifier is not None and verifier.failure(KEY_IDS[role], signed, sig) is not None:
+        raise SystemExit(f"chain_floor: a {role} signature did not verify")
 
 
 def _session(port: int, connect: list[int]) -> zenoh.Session:
@@ -59,8 +110,10 @@ def _publisher(s: zenoh.Session, key: str) -> zenoh.Publisher:
 class _Log:
     """Records as JSON lines, one Zenoh message per ``LOG_BATCH_S``: the services' log stream, bare."""
 
-    def __init__(self, s: zenoh.Session, role: str, enabled: bool) -> None:
+    def __init__(self, s: zenoh.Session, role: str, enabled: bool,
+                 signer: Callable[[bytes], bytes] | None = None) -> None:
         self.enabled = enabled
+        self._signer = signer
         self._pub = s.declare_publisher(f"bench/log/{role}", congestion_control=zenoh.CongestionControl.BLOCK)
         self._lines: list[bytes] = []
         self._lock = threading.Lock()
@@ -87,7 +140,8 @@ class _Log:
         with self._lock:
             lines, self._lines = self._lines, []
         if lines:
-            self._pub.put(b"\n".join(lines))
+            batch = b"\n".join(lines)
+            self._pub.put(batch + self._signer(batch) if self._signer is not None else batch)
 
     def close(self) -> None:
         self._stop.set()
@@ -98,14 +152,15 @@ class _Log:
 def main(argv: list[str]) -> None:
     role, port, t0, steps, m, period, out_path = (argv[0], int(argv[1]), float(argv[2]), int(argv[3]),
                                                   int(argv[4]), float(argv[5]), argv[6])
-    logging_on = argv[7] == "1"
-    connect = [int(p) for p in argv[8:]]
+    logging_on, auth_on = argv[7] == "1", argv[8] == "1"
+    connect = [int(p) for p in argv[9:]]
+    auth = _Auth(role, t0) if auth_on else None
     if role != "record":
         with contextlib.suppress(PermissionError, AttributeError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))  # as run.rt_priority
     s = _session(port, connect)
     end = t0 + (steps + 2) * period + 0.5
-    counts = {"in": 0, "out": 0}
+    counts: dict[str, Any] = {"in": 0, "out": 0}
     usage = Usage()  # the CPU by thread over the run, as the services report it
     threading.Timer(max(0.0, t0 - time.time()), usage.mark_run_start).start()
     keep: list = []  # subscribers and publishers live until the end
@@ -119,13 +174,19 @@ def main(argv: list[str]) -> None:
         channels: dict[str, int] = {}
         lock = threading.Lock()
 
+        verifiers = {r: auth.verifier(r, cache=False) for r in SIGNING_ROLES} if auth else {}
+
         def on_log(sample: zenoh.Sample) -> None:
             src = str(sample.key_expr).rsplit("/", 1)[1]
+            data = sample.payload.to_bytes()
+            if auth is not None:
+                _check(verifiers[src], src, data[:-_SIG], data[-_SIG:])
+                data = data[:-_SIG]
             with lock:
                 ch = channels.get(src)
                 if ch is None:
                     ch = channels[src] = writer.register_channel(src, "json", schema)
-                for line in sample.payload.to_bytes().split(b"\n"):
+                for line in data.split(b"\n"):
                     counts["in"] += 1
                     writer.add_message(channel_id=ch, log_time=time.time_ns(), data=line,
                                        publish_time=time.time_ns(), sequence=counts["in"])
@@ -137,26 +198,35 @@ def main(argv: list[str]) -> None:
             writer.finish()
         out.close()
     else:
-        log = _Log(s, role, logging_on)
+        log = _Log(s, role, logging_on, auth.sign if auth else None)
         if role == "controller":
             pubs = [_publisher(s, f"bench/flow/{i}/tx") for i in range(1, m + 1)]
+            from_plant = auth.verifier("plant") if auth else None
 
             def on_state(sample: zenoh.Sample) -> None:
-                k, x = struct.unpack_from("<Id", sample.payload.to_bytes())
+                data = sample.payload.to_bytes()
+                k, x = struct.unpack_from("<Id", data)
+                if auth is not None:
+                    _check(from_plant, "plant", data[:12], data[12:12 + _SIG])
                 counts["in"] += 1
                 t = time.time() - t0
+                # signed, the copies share one signature over (k, t), as the loop's share one
+                tail = auth.sign(struct.pack("<Id", k, t)) + bytes(50) if auth else bytes(114)
                 for i, pub in enumerate(pubs, 1):
-                    pub.put(struct.pack("<IId", k, i, t) + bytes(114))  # a signed copy's size
+                    pub.put(struct.pack("<IId", k, i, t) + tail)  # a signed copy's size
                     counts["out"] += 1
                 log.emit("/controller/command", k=k, t_send=t, u=[-x], x_hat=[x])
 
             keep += [pubs, s.declare_subscriber("bench/state", on_state)]
         elif role == "pathsim":
             pubs = {i: _publisher(s, f"bench/flow/{i}/rx") for i in range(1, m + 1)}
+            from_controller = auth.verifier("controller") if auth else None
 
             def on_copy(sample: zenoh.Sample) -> None:
                 data = sample.payload.to_bytes()
                 k, i, t = struct.unpack_from("<IId", data)
+                if auth is not None:
+                    _check(from_controller, "controller", data[:4] + data[8:16], data[16:16 + _SIG])
                 counts["in"] += 1
                 pubs[i].put(data)
                 counts["out"] += 1
@@ -169,18 +239,25 @@ def main(argv: list[str]) -> None:
             apply_pub = _publisher(s, "bench/apply")
             seen: dict[int, int] = {}
             counts["late"] = 0  # copies that came after their deadline (k + 1) * period, d = 1
+            latency: list[float] = []  # each copy's arrival after k * period: the chain's whole path
+            from_controller = auth.verifier("controller") if auth else None
 
             def on_copy(sample: zenoh.Sample) -> None:
-                k, i, _ = struct.unpack_from("<IId", sample.payload.to_bytes())
-                counts["in"] += 1
                 now = time.time() - t0
+                data = sample.payload.to_bytes()
+                k, i, _ = struct.unpack_from("<IId", data)
+                if auth is not None:
+                    _check(from_controller, "controller", data[:4] + data[8:16], data[16:16 + _SIG])
+                counts["in"] += 1
+                latency.append(now - k * period)
                 if now > (k + 1) * period:
                     counts["late"] += 1
                 log.emit("/actuator/arrival", k=k, flow=i, t_arrive=now, on_time=True)
                 seen[k] = seen.get(k, 0) + 1
                 if seen[k] == m:
                     del seen[k]
-                    apply_pub.put(struct.pack("<Id", k, 0.0) + bytes(40))
+                    body = struct.pack("<Id", k, 0.0)
+                    apply_pub.put(body + (auth.sign(body) if auth else bytes(40)))
                     counts["out"] += 1
                     log.emit("/actuator/apply", k=k, t_deadline=now, t_applied=now, applied=True, flow=1,
                              u=[0.0])
@@ -189,19 +266,27 @@ def main(argv: list[str]) -> None:
         elif role == "plant":
             state_pub = _publisher(s, "bench/state")
 
+            from_actuator = auth.verifier("actuator") if auth else None
+
             def on_apply(sample: zenoh.Sample) -> None:
+                if auth is not None:
+                    data = sample.payload.to_bytes()
+                    _check(from_actuator, "actuator", data[:12], data[12:12 + _SIG])
                 counts["in"] += 1
 
             keep += [state_pub, s.declare_subscriber("bench/apply", on_apply)]
             x = 2.0
             for k in range(steps):
                 time.sleep(max(0.0, t0 + k * period - time.time()))
-                state_pub.put(struct.pack("<Id", k, x) + bytes(24))
+                body = struct.pack("<Id", k, x)
+                state_pub.put(body + (auth.sign(body) if auth else bytes(24)))
                 counts["out"] += 1
                 log.emit("/plant/state", k=k, t=float(k), x=[x])
         time.sleep(max(0.0, end - time.time()))
         usage.mark_run_end()
         log.close()
+        if role == "actuator" and latency:
+            counts["latency_us"] = latency_stats(np.array(latency) * 1e6)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"role": role, "cpu_s": ru.ru_utime + ru.ru_stime, **counts, **usage.by_thread()}),
           flush=True)
