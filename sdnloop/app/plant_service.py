@@ -4,11 +4,14 @@ Theory of operation. The sensor is clock driven (Section II): at ``t0 + j h`` it
 publishes it on ``sdnloop/<loop>/state`` (the paper's ideal sensor channel) for ``j = 0..steps+d``.
 The actuator applies ``v_j = gamma_{j-d} u_{j-d}`` at the same instant ``t0 + jh`` (the deadline of
 ``k = j - d``, an integer number of periods) and tells the plant on ``sdnloop/<loop>/apply``; the
-plant integrates it exactly (zero-order hold, :class:`sdnloop.plant.Plant`) when it takes the next
-sample, one period later. So an apply has a whole period to reach the plant; one that has not
-arrived by then is a fault (recorded as an ``apply_missing`` event) and the plant sees zero input,
-as a real plant would with a silent actuator. Before ``j = d`` no command can have arrived:
-``u_{-d} = ... = u_{-1} = 0``.
+plant integrates it exactly (zero-order hold, :class:`sdnloop.plant.Plant`) as soon as it is in,
+and packs and signs the next sample ``x_{j+1}`` then, so that at ``t0 + (j+1) h`` only the put is
+left (a signing costs about 100 us in a service that slept between samples, and it would sit on the
+path of every copy of ``u_{j+1}``). An apply has a whole period to reach the plant: one that has
+not arrived by the next sampling instant is a fault (recorded as an ``apply_missing`` event) and the
+plant integrates zero input, as a real plant would with a silent actuator; one that comes after
+that is late (``apply_late``) and changes nothing. Before ``j = d`` no command can have arrived:
+``u_{-d} = ... = u_{-1} = 0``, so those periods are integrated at the start.
 
 The sensor sleeps to ``t0 + jh`` without the busy-wait the actuator and the shaper use
 (``run.spin``): the sample it publishes is ``x(jh)`` whenever it wakes, and the shaper counts each
@@ -48,10 +51,27 @@ def run_plant(life: Lifecycle) -> dict:
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
     signer, verifier = life.signer, life.verifier("actuator")  # only the actuator moves the plant
     queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
-    applies: dict[int, tuple[float, ...]] = {}
+    applies: dict[int, tuple[float, ...]] = {}  # interval j -> the input held over [jh, (j+1)h)
+    ready: dict[int, tuple[bytes, list[float]]] = {}  # j -> (x_j packed and signed, x_j): due at jh
     lock = threading.Lock()
     faults = {"bad_apply": 0, "apply_missing": 0, "apply_late": 0}
-    last_j = [0]
+    next_interval = [0]  # the first period not integrated yet: an apply for an earlier one is late
+    last = cfg.steps + sc.d
+
+    def prepare(j: int, x) -> None:
+        xs = [float(c) for c in x]
+        ready[j] = (pack_state(cfg.loop, j, j, j * sc.h, xs, signer), xs)
+
+    def integrate(v) -> None:
+        """Hold ``v`` over the next period and prepare the sample after it (under ``lock``)."""
+        plant.step(v)
+        next_interval[0] += 1
+        prepare(next_interval[0], plant.x)
+
+    def integrate_known() -> None:
+        """Every period whose input is known, in order (under ``lock``)."""
+        while next_interval[0] < last and (next_interval[0] < sc.d or next_interval[0] in applies):
+            integrate(applies.pop(next_interval[0], None))
 
     def on_apply(sample: zenoh.Sample) -> None:
         try:
@@ -67,16 +87,20 @@ def run_plant(life: Lifecycle) -> dict:
             log.fault(faults, "bad_apply", {"k": k, "reason": failure})
             return
         j = k + sc.d  # the interval [jh, (j+1)h) this input is held over
-        if j > last:  # beyond the run: nothing would ever take it out of `applies`
+        if j >= last:  # beyond the run: no sample after it is taken
             log.fault(faults, "bad_apply", {"k": k, "reason": "out_of_range"})
             return
         with lock:
-            if j < last_j[0]:  # the plant already integrated past it
+            if j < next_interval[0]:  # the plant already integrated past it
                 log.fault(faults, "apply_late", {"k": k, "t_applied": t_applied})
                 return
             applies[j] = u
+            integrate_known()
 
-    last = cfg.steps + sc.d
+    with lock:  # before any apply can come in
+        prepare(0, plant.x)
+        published = (0, ready[0][1])  # (samples published, the last one's x): x_0 until one is
+        integrate_known()  # the periods before any command can have come
     pub = control_publisher(session, state_key(cfg.loop))
     sub = session.declare_subscriber(apply_key(cfg.loop), on_apply)
     life.started([pub], t0=t0, steps=cfg.steps)
@@ -84,19 +108,20 @@ def run_plant(life: Lifecycle) -> dict:
     try:
         for j in range(last + 1):
             wait_until(clock, j * sc.h, stop)
-            if j > 0:
-                with lock:
-                    v = applies.pop(j - 1, None)
-                    last_j[0] = j
-                if v is None and j - 1 - sc.d >= 0:
-                    log.fault(faults, "apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
-                plant.step(v)
-            x = [float(c) for c in plant.x]
-            pub.put(pack_state(cfg.loop, j, j, j * sc.h, x, signer))
+            with lock:
+                missing = j > 0 and next_interval[0] == j - 1  # the input for [(j-1)h, jh) is not in
+                if missing:
+                    integrate(None)
+                    integrate_known()  # an apply for a later period may have come first
+                payload, x = ready.pop(j)
+            pub.put(payload)
+            if missing:
+                log.fault(faults, "apply_missing", {"k": j - 1 - sc.d, "t": clock.now()})
             log.emit(TOPIC_STATE, k=j, t=j * sc.h, x=x)
+            published = (j + 1, x)
     except StopRequested:
         stopped_early = True
-    summary = {"samples": plant.k + 1, "x_final": plant.x.tolist(), **faults,
+    summary = {"samples": published[0], "x_final": published[1], **faults,
                "stopped_early": stopped_early, "t0": t0}
     life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
