@@ -16,13 +16,14 @@ after their deadline ``(k + 1) * PERIOD`` (``d = 1``): what the bare chain itsel
 ``LOG`` is 1 or 0: with 0 nothing is logged, which separates the transport's share of the floor
 from the log's. ``AUTH`` is 1 or 0: with 1 the chain also does the loop's signature work and
 nothing else of its rules, with the loop's own :mod:`sdnloop.wire.auth` (one Ed25519 key per role):
-the plant signs each sample, the controller verifies it and signs once per ``k`` (the copies share
-the signature), the shaper and the actuator verify each copy (a copy whose signature they verified
-already costs a cache hit), the actuator signs its apply and the plant verifies it, and every log
-batch is signed and verified by the recorder. That is the floor of any loop laid out as these five
-processes whose every channel is authenticated as the product's is: what signing adds, measured
-rather than added up. Each role prints one JSON line (its CPU seconds, message counts and,
-at the actuator, each copy's latency from ``k * PERIOD``) and exits at the end of the run.
+the plant signs each sample (before its instant, off the path), the controller verifies it and
+signs once per ``k`` (the copies share the signature), the shaper and the actuator verify each
+copy (a copy whose signature they verified already costs a cache hit), the actuator signs its
+apply and the plant verifies it, and every log batch is signed and verified by the recorder. That
+is the floor of any loop laid out as these five processes whose every channel is authenticated as
+the product's is: what signing adds, measured rather than added up. Each role prints one JSON line
+(its CPU seconds, message counts and, at the actuator, each copy's latency from ``k * PERIOD``)
+and exits at the end of the run.
 
     python -m bench.chain_floor ROLE PORT T0 STEPS M PERIOD OUT.mcap LOG AUTH [CONNECT_PORT ...]
 """
@@ -276,12 +277,22 @@ def main(argv: list[str]) -> None:
 
             keep += [state_pub, s.declare_subscriber("bench/apply", on_apply)]
             x = 2.0
+
+            def sample(k: int) -> bytes:
+                body = struct.pack("<Id", k, x)
+                return body + (auth.sign(body) if auth else bytes(24))
+
+            # each sample packed and signed before its instant, so that only the put is on the
+            # path: the least a loop can leave there (the plant knows x_k once the input held
+            # over the period before it is in, well before kh)
+            ready = sample(0)
             for k in range(steps):
                 time.sleep(max(0.0, t0 + k * period - time.time()))
-                body = struct.pack("<Id", k, x)
-                state_pub.put(body + (auth.sign(body) if auth else bytes(24)))
+                state_pub.put(ready)
                 counts["out"] += 1
                 log.emit("/plant/state", k=k, t=float(k), x=[x])
+                if k + 1 < steps:
+                    ready = sample(k + 1)
         time.sleep(max(0.0, end - time.time()))
         usage.mark_run_end()
         log.close()
