@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_live import SCENARIO, flows_toml
-from bench.chain_floor import latency_stats
+from bench.chain_floor import spread_us
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "RUST_LOG": "error"}
@@ -148,20 +148,11 @@ def busy_loops(n: int, bound_s: float):
             p.wait()
 
 
-def _stats(x, unit: float = 1e6) -> dict:
-    a = np.abs(np.asarray(x, dtype=float)) * unit
-    if a.size == 0:
-        return {"n": 0}
-    return {"n": int(a.size), "median": round(float(np.median(a)), 1),
-            "p99": round(float(np.percentile(a, 99)), 1), "p99_9": round(float(np.percentile(a, 99.9)), 1),
-            "max": round(float(a.max()), 1)}
-
-
 def floor(period_s: float, n: int) -> dict:
     r = subprocess.run([sys.executable, "-c", FLOOR, repr(period_s), str(n)], capture_output=True, text=True,
                        timeout=60 + n * period_s)
     out = json.loads(r.stdout)
-    return {"period_ms": period_s * 1e3, "fifo": out["rt"], "wakeup_late_us": _stats(out["late"])}
+    return {"period_ms": period_s * 1e3, "fifo": out["rt"], "wakeup_late_us": spread_us(out["late"])}
 
 
 def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
@@ -282,8 +273,8 @@ def _zero_delay(tmp: Path, name: str, *, m: int, scale: float, steps: int, auth:
         from sdnloop.log.reader import read_run
 
         arrivals = read_run(tmp / f"{name}.mcap").topic("/actuator/arrival")
-        us = (arrivals.column("t_arrive") - arrivals.column("k")) * scale * 1e6  # h = 1 model second
-        run["latency_us"] = latency_stats(us)
+        wall_s = (arrivals.column("t_arrive") - arrivals.column("k")) * scale  # h = 1 model second
+        run["latency_us"] = spread_us(wall_s)
     return run
 
 
@@ -408,7 +399,8 @@ def fast_periods(tmp: Path, rounds: int) -> dict:
         ok = [r for r in rs if "error" not in r]
         late = "late_fraction" if name.startswith("fast_floor") else "software_late_fraction"
         out[name] = {"runs": rs, "median_late_fraction": _median([r[late] for r in ok]),
-                     "median_latency_us": _median_table([{"": r["latency_us"]} for r in ok]).get("")}
+                     "median_latency_us": {q: _median([r["latency_us"][q] for r in ok])
+                                           for q in ok[0]["latency_us"]} if ok else None}
     out["fast"]["targets"] = {"software_late_fraction": 0.005, "apply_error_p99_us": 500}
     out["fast"]["median_apply_error_p99_us"] = _median([r["apply_error_p99_us"] for r in runs["fast"]
                                                         if "error" not in r])

@@ -81,10 +81,18 @@ class _Auth:
         return self._ring.verifier(role, self._context, cache)
 
 
-def latency_stats(us: np.ndarray) -> dict[str, float]:
-    """Median, p90, p99, p99.9 and max of latencies in microseconds."""
-    return {q: round(float(np.percentile(us, p)), 1) for q, p in
-            (("median", 50), ("p90", 90), ("p99", 99), ("p999", 99.9), ("max", 100))}
+def spread_us(seconds, unit: float = 1e6) -> dict[str, float]:
+    """Count, median, p90, p99, p99.9 and max of ``|seconds|`` in microseconds (``unit`` per second)."""
+    a = np.abs(np.asarray(seconds, dtype=float)) * unit
+    if a.size == 0:
+        return {"n": 0}
+    return {"n": int(a.size), **{q: round(float(np.percentile(a, p)), 1) for q, p in
+                                 (("median", 50), ("p90", 90), ("p99", 99), ("p99_9", 99.9), ("max", 100))}}
+
+
+def _check_copy(verifier: Verifier | None, data: bytes) -> None:
+    """A command copy: its signature covers ``(k, t)``, not the flow, so the copies share it."""
+    _check(verifier, "controller", data[:4] + data[8:16], data[16:16 + _SIG])
 
 
 def _check(verifier: Verifier | None, role: str, signed: bytes, sig: bytes) -> None:
@@ -227,7 +235,7 @@ def main(argv: list[str]) -> None:
                 data = sample.payload.to_bytes()
                 k, i, t = struct.unpack_from("<IId", data)
                 if auth is not None:
-                    _check(from_controller, "controller", data[:4] + data[8:16], data[16:16 + _SIG])
+                    _check_copy(from_controller, data)
                 counts["in"] += 1
                 pubs[i].put(data)
                 counts["out"] += 1
@@ -248,7 +256,7 @@ def main(argv: list[str]) -> None:
                 data = sample.payload.to_bytes()
                 k, i, _ = struct.unpack_from("<IId", data)
                 if auth is not None:
-                    _check(from_controller, "controller", data[:4] + data[8:16], data[16:16 + _SIG])
+                    _check_copy(from_controller, data)
                 counts["in"] += 1
                 latency.append(now - k * period)
                 if now > (k + 1) * period:
@@ -297,7 +305,7 @@ def main(argv: list[str]) -> None:
         usage.mark_run_end()
         log.close()
         if role == "actuator" and latency:
-            counts["latency_us"] = latency_stats(np.array(latency) * 1e6)
+            counts["latency_us"] = spread_us(latency)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"role": role, "cpu_s": ru.ru_utime + ru.ru_stime, **counts, **usage.by_thread()}),
           flush=True)
