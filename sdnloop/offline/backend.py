@@ -75,7 +75,12 @@ class DaskBackend:
                                         # ":0": its HTTP endpoint on a free port, never a fixed one
                                         host="127.0.0.1", dashboard_address=":0",
                                         scheduler_kwargs={"dashboard": False}, worker_dashboard_address=None,
-                                        silence_logs=logging.ERROR)
+                                        # a task's failure, or a lost worker, reaches the caller as
+                                        # the future's exception; what this private cluster's
+                                        # processes log is chatter, such as a worker's heartbeat
+                                        # racing the scheduler's close on a busy machine, and would
+                                        # break --json's clean stderr
+                                        silence_logs=logging.CRITICAL)
             address = self.cluster.scheduler_address
         else:
             address = scheduler
