@@ -132,7 +132,10 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
     out = tmp_path / "cut"
     cmd = [sys.executable, "-m", "sdnloop", "sweep", "--scenario", str(PAPER_TOML), "--param",
            "rate=0.3:0.9:40", "--steps", "60", "--runs", "3000", "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # as a terminal's Ctrl-C finds it: a test run started in the background of a non-interactive
+    # shell has SIGINT ignored, which the sweep would inherit and keep (as it should)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         saved = out / "points.jsonl"
         started = wait_for(lambda: saved.exists() and len(saved.read_text().splitlines()) >= 4, timeout=120.0)
