@@ -157,8 +157,9 @@ def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[L
         if notice:
             print(notice, file=sys.stderr, flush=True)
     session = open_session(options)
+    life = Lifecycle(name, cfg, session, stop)
     try:
-        summary = body(Lifecycle(name, cfg, session, stop))
+        summary = body(life)
         # Zenoh has no flush: a session closed right after its last put can lose it on the way (through
         # the mTLS router, the final log batches of the services ending last were lost in about 1 run
         # of 4 with a 50 ms pause, in none of 6 with 500 ms); so the last puts get time to leave
@@ -166,6 +167,8 @@ def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[L
     except StopRequested:  # stopped while waiting for t0: nothing ran, nothing to report
         summary = {"stopped_early": True, "before_start": True}
     finally:
+        if life.log is not None:  # drained already, unless an error ended the body: no put after close
+            life.log.close(timeout_s=2.0)
         session.close()
         stop.ignore_from_now_on()
     summary = {"service": name, "loop": cfg.loop, **summary}
