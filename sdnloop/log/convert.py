@@ -1,14 +1,15 @@
-"""``sdnloop convert IN.mcap... OUT.mcap``: cut a window of log time out of a run log, merge logs of a run.
+"""``sdnloop convert IN.mcap... OUT.mcap``: cut a window of a run log, merge logs of a run.
 
 The records are the paper's loop (Section III-A) per :mod:`sdnloop.log.contract`; the output is
 written by :class:`~sdnloop.log.writer.RunLogWriter`, so ``sdnloop check``, ``info`` and ``replay``
 read it like any log. What is kept:
 
-- every record whose log time lies in the window ``[first + start, first + end)``
-  (:class:`~sdnloop.log.selection.LogWindow`; ``first`` is the first record of all the inputs) and
-  whose topic ``--topics``/``--exclude`` keep, with its channel's source, log and publish times and
-  ``seq``; a record two inputs both hold (same topic, source, ``seq`` and log time: two recorders
-  heard the same batch) once;
+- every record whose log time lies in the window ``[start, end)`` and whose topic
+  ``--topics``/``--exclude`` keep, with its channel's source, log and publish times and ``seq``;
+  ``start`` and ``end`` are model seconds from the run's ``t0`` (``10``), periods (``10k``) or wall
+  seconds from the first record of all the inputs (``10w``), read by
+  :class:`~sdnloop.log.selection.LogTimebase`; a record two inputs both hold (same topic, source,
+  ``seq`` and log time: two recorders heard the same batch) once;
 - one ``/run/meta``, always (the contract needs it): the inputs' meta, which must describe one run
   (the same loop, ``t0``, seed, time scale and scenario; anything else is refused). Its
   ``options`` are those of the input that begins first (a key only another input has is added),
@@ -32,7 +33,7 @@ from typing import Any
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import TOPIC_META, RunMeta
 from sdnloop.log.reader import RunLog, read_run
-from sdnloop.log.selection import LogWindow, TopicFilter
+from sdnloop.log.selection import LogTimebase, TimeValue, TopicFilter
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.result import Result
 
@@ -73,10 +74,13 @@ def merged_options(runs: list[RunLog], cut: tuple[int | None, int | None]) -> di
     return options
 
 
-def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *, start_s: float = 0.0,
-            end_s: float | None = None, topics: TopicFilter | None = None,
+def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *, start: str | None = None,
+            end: str | None = None, topics: TopicFilter | None = None,
             overwrite: bool = False) -> dict[str, Any]:
-    """Write the window ``[start_s, end_s)`` of the merged ``inputs`` to ``out``; a summary dict."""
+    """Write the window ``[start, end)`` of the merged ``inputs`` to ``out``; a summary dict.
+
+    ``start``/``end`` are time values (:class:`~sdnloop.log.selection.TimeValue`: ``10`` model
+    seconds, ``10k``, ``10w``); None: from the first record, to the last."""
     topics = topics or TopicFilter()
     dst = Path(out)
     for src in map(Path, inputs):
@@ -89,10 +93,8 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
     same_run_meta([(r.path, r.meta) for r in runs])  # type: ignore[misc]
     first = min(r.start_ns for r in runs if r.start_ns is not None)
     last = max(r.end_ns for r in runs if r.end_ns is not None)
-    window = LogWindow.from_offsets(first, start_s, end_s)
-    if window.start_ns > last:
-        raise InputError(f"--start: expected seconds <= {(last - first) / 1e9:.3f} (the logs' length), "
-                         f"got {start_s}")
+    timebase = LogTimebase.of_log(runs[0].meta, first, last)  # type: ignore[arg-type]
+    window = timebase.window(start, end)
     cut = (window.start_ns if window.start_ns > first else None,
            window.end_ns if window.end_ns is not None and window.end_ns <= last else None)
 
@@ -116,8 +118,9 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
                 rows.append((t, n, topic, tl.sources[i], int(tl.publish_time_ns[i]), row))
         seen |= here
     if not rows:
+        shown_end = "the end" if window.end_ns is None else timebase.describe(window.end_ns, _unit(end))
         raise InputError(f"--start/--end/--topics/--exclude: no record of the input(s) is left in "
-                         f"[{start_s:g} s, {'end' if end_s is None else f'{end_s:g} s'})")
+                         f"[{timebase.describe(window.start_ns, _unit(start))}, {shown_end})")
     rows.sort(key=lambda r: (r[0], r[1]))
     meta_run = min(runs, key=lambda r: int(r.topic(TOPIC_META).log_time_ns[0]))
     meta_tl = meta_run.topic(TOPIC_META)
@@ -140,20 +143,39 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
         raise LogError(f"{dst}: cannot write the converted log ({exc.strerror})") from None
     finally:
         tmp.unlink(missing_ok=True)
+    shown = {"start": None if cut[0] is None else timebase.describe(cut[0], _unit(start)),
+             "end": None if cut[1] is None else timebase.describe(cut[1], _unit(end))}
     return {"inputs": [r.path for r in runs], "out": str(dst), "records": len(rows) + 1,
             "topics": dict(sorted(counts.items())), "window": meta.options.get(WINDOW_OPTION),
+            "window_model_s": _model_seconds(timebase, meta.options.get(WINDOW_OPTION)), "cut_at": shown,
             "join": bool(meta.options.get("join")), "duplicates_dropped": duplicates,
             "first_log_time_ns": rows[0][0] if rows else None,
             "last_log_time_ns": rows[-1][0] if rows else None}
 
 
+def _unit(value: str | None) -> str:
+    """The unit a time value was given in (``s`` when none was given), to echo the window in it."""
+    return "s" if value is None else TimeValue.parse(value, "time").unit
+
+
+def _model_seconds(timebase: LogTimebase, window: dict[str, int | None] | None) -> list[float | None] | None:
+    """A window's ``[start, end]`` in model seconds (None on a side not cut)."""
+    if window is None:
+        return None
+    return [None if window[side] is None else timebase.model_s(window[side])  # type: ignore[arg-type]
+            for side in ("start_ns", "end_ns")]
+
+
 def configure_convert(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("paths", nargs="+", metavar="IN.mcap... OUT.mcap",
                         help="one or more run logs of one run, then the log to write")
-    parser.add_argument("--start", type=float, default=0.0, metavar="S",
-                        help="keep records from S seconds after the first record (default 0)")
-    parser.add_argument("--end", type=float, default=None, metavar="S",
-                        help="keep records before S seconds after the first record (default: all)")
+    parser.add_argument("--start", default=None, metavar="T",
+                        help="keep records from T: model seconds from the run's t0 (10 or 10s), a period "
+                             "index (10k) or wall seconds from the first record of the inputs (10w) "
+                             "(default: that first record, the start-up before t0 included)")
+    parser.add_argument("--end", default=None, metavar="T",
+                        help="keep records before T, in the same forms: model seconds (20 or 20s), a period "
+                             "index (20k) or wall seconds (2w) (default: to the last record)")
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="only these topics (shell patterns allowed); /run/meta is always kept")
     parser.add_argument("--exclude", nargs="+", default=None, metavar="TOPIC",
@@ -165,7 +187,7 @@ def run_convert(args: argparse.Namespace) -> Result:
     if len(args.paths) < 2:
         raise InputError("paths: expected IN.mcap... OUT.mcap (at least one input and the output)")
     *inputs, out = args.paths
-    summary = convert(inputs, out, start_s=args.start, end_s=args.end,
+    summary = convert(inputs, out, start=args.start, end=args.end,
                       topics=TopicFilter.of(args.topics, args.exclude), overwrite=args.force)
     window = summary["window"]
     lines = [f"wrote {summary['records']} records of {len(inputs)} log(s) to {summary['out']}"
@@ -173,7 +195,10 @@ def run_convert(args: argparse.Namespace) -> Result:
     if window is not None:
         start = "its start" if window["start_ns"] is None else f"{window['start_ns']} ns"
         end = "its end" if window["end_ns"] is None else f"{window['end_ns']} ns"
-        lines.append(f"  a window of the run: log times [{start}, {end})")
+        model = [None if t is None else f"model second {t:.3f}" for t in summary["window_model_s"]]
+        cut = summary["cut_at"]  # this cut in the unit it was asked in; an input's own cut in model s
+        lines.append(f"  a window of the run: [{cut['start'] or model[0] or 'its start'}, "
+                     f"{cut['end'] or model[1] or 'its end'}) = log times [{start}, {end})")
     if summary["duplicates_dropped"]:
         lines.append(f"  {summary['duplicates_dropped']} records held by two inputs written once")
     lines += [f"  {topic:28s} {n:>9d}" for topic, n in summary["topics"].items()]

@@ -1,12 +1,15 @@
 """Playback of a log's records at a pace, with pause, step, seek and rate: the rule of ``sdnloop replay``.
 
-The playhead is a log position ``p`` (seconds of log time from the log's first record). While
-playing it moves with the clock ``c`` at ``rate`` log seconds per clock second, from the last
-instant it was set (the anchor ``(c_a, p_a)``: start, resume, seek, a rate change, a pass wrap):
+The playhead is a log position ``p`` (log time, as the records were logged). While playing it
+moves with the clock ``c`` at ``rate`` log seconds per clock second (rate 1: the pace they were
+logged at), from the last instant it was set (the anchor ``(c_a, p_a)``: start, resume, seek, a
+rate change, a pass wrap):
 
     p(c) = p_a + rate * (c - c_a)                  (paused: p(c) = p_a)
 
-and record ``i``, logged at ``t_i``, is due once ``t_i - t_first <= p(c)``. Only records in the window
+and record ``i``, logged at ``t_i``, is due once ``t_i <= p(c)``. Positions in and out (status,
+seek) are model seconds of the run, ``(p - t0) / time_scale`` (:class:`LogTimebase`: k = 0 at 0;
+negative before ``t0``, the services' start-up). Only records in the window
 ``[start, end)`` (:class:`sdnloop.log.selection.LogWindow`) play; a pass ends when ``p`` reaches the
 window's end (with no ``end``: the last record's time), then the next pass starts at ``start``
 (``passes`` of them, ``None``: forever). ``step`` sends the next record and leaves the playback
@@ -24,7 +27,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 from sdnloop.errors import InputError
-from sdnloop.log.selection import LogWindow
+from sdnloop.log.selection import LogTimebase, LogWindow
 
 #: A pass lasts at least this many clock seconds, so a looped window of one instant does not spin.
 MIN_PASS_S = 1e-3
@@ -32,8 +35,8 @@ MIN_PASS_S = 1e-3
 
 @dataclass(frozen=True)
 class PlaybackStatus:
-    """Where the playback is: ``state`` (``playing``, ``paused``, ``done``), positions in log
-    seconds from the log's first record, the rate, records sent and passes completed."""
+    """Where the playback is: ``state`` (``playing``, ``paused``, ``done``), positions in model
+    seconds of the run (from its ``t0``), the rate, records sent and passes completed."""
 
     state: str
     position_s: float
@@ -50,18 +53,20 @@ class PlaybackStatus:
 
 class Playback:
     """The playhead over ``times_ns`` (log times, sorted), for the records in ``window``. Positions
-    count from ``origin_ns``, the log's first record (default: the first of ``times_ns``; a replay
-    of some topics only still counts from the log's first record)."""
+    are model seconds of ``timebase`` (default: a run whose model clock is its log clock from the
+    first of ``times_ns``, as in a virtual log with ``t0 = 0`` and ``time_scale = 1``)."""
 
     def __init__(self, times_ns: Sequence[int], window: LogWindow, *, rate: float = 1.0,
                  passes: int | None = 1, paused: bool = False, now: float = 0.0,
-                 origin_ns: int | None = None) -> None:
+                 timebase: LogTimebase | None = None) -> None:
         if not times_ns:
             raise InputError("log: no record to play")
         if passes is not None and passes < 1:
             raise InputError(f"passes: expected a whole number >= 1, got {passes}")
-        first = int(times_ns[0] if origin_ns is None else origin_ns)
-        self._t = [int(t) - first for t in times_ns]  # ns from the first record: exact in a float
+        self.timebase = timebase or LogTimebase(int(times_ns[0]), int(times_ns[-1]), int(times_ns[0]))
+        first = self.timebase.t0_ns
+        self._unit = self.timebase.ns_per_model_s  # log ns per model second
+        self._t = [int(t) - first for t in times_ns]  # ns from t0: exact in a float
         self._lo, self._hi = window.slice(times_ns)
         if self._lo == self._hi:
             raise InputError("window: no record of the log lies in it")
@@ -80,7 +85,7 @@ class Playback:
 
     # -- what the playhead says ------------------------------------------------------------------
     def position_ns(self, now: float) -> float:
-        """``p(now)``, ns from the first record, held at the window's end."""
+        """``p(now)``, ns from ``t0``, held at the window's end."""
         if self.paused or self.finished:
             return self._pos
         return min(self._pos + self.rate * (now - self._anchor) * 1e9, max(self._end, self._pos))
@@ -117,8 +122,8 @@ class Playback:
 
     def status(self, now: float) -> PlaybackStatus:
         state = "done" if self.finished else "paused" if self.paused else "playing"
-        return PlaybackStatus(state, self.position_ns(now) / 1e9, self._start / 1e9, self._end / 1e9,
-                              self.rate, self.sent, self.passes_done, self.passes)
+        return PlaybackStatus(state, self.position_ns(now) / self._unit, self._start / self._unit,
+                              self._end / self._unit, self.rate, self.sent, self.passes_done, self.passes)
 
     # -- commands ----------------------------------------------------------------------------------
     def pause(self, now: float) -> None:
@@ -153,16 +158,17 @@ class Playback:
         return [i]
 
     def seek(self, now: float, position_s: float) -> None:
-        """Move the playhead to ``position_s`` (log seconds from the first record, held in the window)."""
+        """Move the playhead to ``position_s`` (model seconds, held in the window)."""
         if not math.isfinite(position_s):
-            raise InputError(f"seek: expected a position in seconds, got {position_s}")
-        target = min(max(position_s * 1e9, self._start), self._end)
+            raise InputError(f"seek: expected a position in model seconds, got {position_s}")
+        target = min(max(position_s * self._unit, self._start), self._end)
         self._cursor = bisect_left(self._t, target, self._lo, self._hi)
         self._pos = target
         self._anchor = now
 
     def seek_by(self, now: float, seconds: float) -> None:
-        self.seek(now, self.position_ns(now) / 1e9 + seconds)
+        """Move the playhead ``seconds`` model seconds on (negative: back)."""
+        self.seek(now, self.position_ns(now) / self._unit + seconds)
 
     def set_rate(self, now: float, rate: float) -> None:
         rate = _check_rate(rate)

@@ -12,12 +12,17 @@ as a ``StateSample`` on ``sdnloop/<loop>/state`` and each delivered copy as a ``
 Foxglove (:mod:`sdnloop.offline.live_view`), with the derived ``/live/*`` series; each pass starts
 those series over.
 
-``--start-offset S`` and ``--duration S`` play only the window ``[first + S, first + S + D)`` of
-log time (seconds from the log's first record), ``--exclude`` leaves topics out, ``--start-paused``
+``--start-offset T`` and ``--duration D`` play only the window ``[T, T + D)``: model seconds of the
+run from its ``t0`` (``30``), periods (``30k``) or wall seconds from the log's first record (``3w``),
+read by :class:`sdnloop.log.selection.LogTimebase`; ``--exclude`` leaves topics out, ``--start-paused``
 waits for a resume. While it runs it can be paused, stepped (one record at a time), sought and
 sped up or slowed down: from the keys when stdin is a terminal, and by a Zenoh query on
 ``sdnloop/<loop>/replay/control`` (:mod:`sdnloop.offline.replay_control`); the pace is the rule of
 :mod:`sdnloop.offline.playback`. A progress line goes to stderr when it is a terminal.
+
+With ``--connect``, nothing is sent until the session holds a link to a peer or router: a peer's
+session opens even where nothing listens, so the replay waits up to :data:`CONNECT_WAIT_S` for one
+and else exits 2 naming the endpoints, rather than count records sent to no one.
 
 SIGINT (Ctrl-C), SIGTERM or the ``q`` key ends a replay between two records, like a service: the
 summary (with the signal) is printed and the exit code is 0. It is how ``--loop`` is meant to end.
@@ -35,7 +40,7 @@ from dataclasses import dataclass, field
 
 from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
-from sdnloop.log.selection import LogWindow, TopicFilter
+from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
 from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra
 from sdnloop.offline.replay_control import ControlCommand, apply_command, commands_of_keys, parse_command
 from sdnloop.result import Result
@@ -44,6 +49,9 @@ from sdnloop.result import Result
 POLL_S = 0.05
 #: How long a control query waits for the replay to carry out its command.
 REPLY_TIMEOUT_S = 2.0
+#: How long a replay given ``--connect`` waits for a peer or router there before it gives up: a
+#: peer session's open does not fail on an endpoint nothing listens on (it retries in the background).
+CONNECT_WAIT_S = 5.0
 
 
 def configure_replay(parser) -> None:
@@ -55,10 +63,13 @@ def configure_replay(parser) -> None:
                         help="only these topics (shell patterns allowed, e.g. '/flow/*/shaped')")
     parser.add_argument("--exclude", nargs="+", default=None, metavar="TOPIC",
                         help="leave these topics out (shell patterns allowed)")
-    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S",
-                        help="start S seconds of log time after the log's first record (default 0)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="play S seconds of log time from the start offset (default: to the end)")
+    parser.add_argument("--start-offset", default=None, metavar="T",
+                        help="start at T: model seconds from the run's t0 (30 or 30s), a period index "
+                             "(30k) or wall seconds from the log's first record (3w) (default: the log's "
+                             "first record)")
+    parser.add_argument("--duration", default=None, metavar="D",
+                        help="play D from the start offset, in the same forms: model seconds (10 or 10s), "
+                             "periods (10k) or wall seconds (1w) (default: to the end)")
     parser.add_argument("--start-paused", action="store_true",
                         help="start paused: nothing is sent until a resume (space, or the control query)")
     parser.add_argument("--loop", action="store_true",
@@ -109,18 +120,25 @@ def _commands(run) -> dict:
     return cached
 
 
-def replay_window(run, args) -> LogWindow:
-    """The window ``--start-offset``/``--duration`` choose, from the log's first record (any topic)."""
-    first, last = run.start_ns, run.end_ns
-    if args.duration is not None and not args.duration > 0:
-        raise InputError(f"--duration: expected seconds > 0, got {args.duration}")
-    end = None if args.duration is None else args.start_offset + args.duration
-    window = LogWindow.from_offsets(first, args.start_offset, end, start_flag="--start-offset",
-                                    end_flag="--duration")
-    if window.start_ns > last:
-        raise InputError(f"--start-offset: expected seconds <= {(last - first) / 1e9:.3f} (the log's "
-                         f"length), got {args.start_offset}")
-    return window
+def replay_window(timebase: LogTimebase, args) -> LogWindow:
+    """The window ``--start-offset``/``--duration`` choose (no offset: the log's first record, any topic)."""
+    return timebase.window(args.start_offset, duration=args.duration, start_flag="--start-offset",
+                           end_flag="--duration")
+
+
+def wait_for_peer(session, endpoints: list[str], stop, timeout_s: float) -> None:
+    """Return once ``session`` holds a link to a peer or router; :class:`InputError` naming the
+    endpoints if none comes within ``timeout_s`` (else every put would go nowhere and still count as
+    sent). A stop request ends the wait quietly: the replay then sends nothing and reports so."""
+    deadline = time.monotonic() + timeout_s
+    while not (any(True for _ in session.info.peers_zid()) or any(True for _ in session.info.routers_zid())):
+        if stop.is_set():
+            return
+        if time.monotonic() >= deadline:
+            raise InputError(f"--connect: no peer or router reachable at {', '.join(endpoints)} within "
+                             f"{timeout_s:g} s; expected the endpoint of a running Zenoh peer or router (a "
+                             f"service's --listen, or sdnloop router --listen)")
+        stop.wait(0.02)
 
 
 def run_replay(args) -> Result:
@@ -133,14 +151,16 @@ def run_replay(args) -> Result:
         raise InputError(f"--passes: expected a whole number >= 1, got {args.passes}")
     if args.start_delay < 0:
         raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
-    if not args.start_offset >= 0:
-        raise InputError(f"--start-offset: expected seconds >= 0, got {args.start_offset}")
     if args.foxglove is not None:
         parse_endpoint(args.foxglove)
         require_live_extra()
     run = read_run(args.log)
-    loop = run.meta.loop if run.meta is not None else "loop1"
-    window = replay_window(run, args)
+    if run.meta is None or run.start_ns is None or run.end_ns is None:  # read_run insists on a meta
+        raise InputError(f"LOG: expected a run log with its /run/meta, got {args.log}")
+    loop = run.meta.loop
+    # the windows and the seeks are read in the run's model seconds and periods (from its meta)
+    timebase = LogTimebase.of_log(run.meta, run.start_ns, run.end_ns)
+    window = replay_window(timebase, args)
     rows = playlist(run, TopicFilter.of(args.topics, args.exclude))
     if not rows:
         flag = "--topics" if args.topics else "--exclude"
@@ -149,8 +169,8 @@ def run_replay(args) -> Result:
     lo, hi = window.slice([r[0] for r in rows])
     if lo == hi:
         raise InputError(f"--start-offset/--duration: no record of {args.log} (of the topics chosen) "
-                         f"lies in [{args.start_offset:g} s, "
-                         f"{'end' if args.duration is None else f'{args.start_offset + args.duration:g} s'})")
+                         f"lies in [{timebase.describe(window.start_ns)}, "
+                         f"{'the end' if window.end_ns is None else timebase.describe(window.end_ns)})")
     live = None
     if args.foxglove is not None:
         from sdnloop.offline.live_view import serve_live
@@ -165,7 +185,7 @@ def run_replay(args) -> Result:
     # Its own handlers, not KeyboardInterrupt: they stop it between two puts, and also when started
     # in the background (which leaves SIGINT ignored) or told to stop by SIGTERM.
     stop = StopFlag()
-    player = Player(args, run, loop, rows, window, passes, stop, live, meta_row)
+    player = Player(args, run, loop, rows, window, passes, stop, live, meta_row, timebase)
     try:
         player.play()
     finally:
@@ -174,7 +194,7 @@ def run_replay(args) -> Result:
     seconds = time.monotonic() - t_begin
     status = player.final_status
     payload = {"log": str(args.log), "records": hi - lo, "passes": status["passes_done"], "rate": args.rate,
-               "window_s": [status["start_s"], status["end_s"]], "sent": status["sent"],
+               "window_model_s": [status["start_s"], status["end_s"]], "sent": status["sent"],
                "seconds": seconds, "published": dict(sorted(player.published.items()))}
     if live_report is not None:
         payload["live"] = live_report
@@ -186,11 +206,18 @@ def run_replay(args) -> Result:
              ", quit" if player.quit else "")
     head = (f"replayed {hi - lo} records x {status['passes_done']} pass(es) of {args.log} at rate "
             f"{args.rate:g} in {seconds:.2f} s ({status['sent']} sent){ended}")
-    lines = [head] + [f"  {k}: {n}" for k, n in sorted(player.published.items())]
+    end = "the end" if window.end_ns is None else timebase.describe(window.end_ns, _unit(args.duration))
+    lines = [head, f"  window: [{timebase.describe(window.start_ns, _unit(args.start_offset))}, {end})"]
+    lines += [f"  {k}: {n}" for k, n in sorted(player.published.items())]
     if live_report is not None:
         lines.append(f"  live view {live_report['url']}: {live_report['records']} records, "
                      f"{live_report['derived']} derived, {live_report['dropped']} dropped")
     return Result(payload=payload, text="\n".join(lines))
+
+
+def _unit(value: str | None) -> str:
+    """The unit a time value was given in (model seconds when none was given), to echo it in."""
+    return "s" if value is None else TimeValue.parse(value, "time").unit
 
 
 @dataclass
@@ -209,8 +236,8 @@ class Player:
     queue; only :meth:`play`'s thread touches the playback and the publishers."""
 
     def __init__(self, args, run, loop: str, rows, window: LogWindow, passes: int | None, stop, live,
-                 meta_row) -> None:
-        self.args, self.run, self.loop, self.rows = args, run, loop, rows
+                 meta_row, timebase: LogTimebase) -> None:
+        self.args, self.run, self.loop, self.rows, self.timebase = args, run, loop, rows, timebase
         self.window, self.passes, self.stop, self.live, self.meta_row = window, passes, stop, live, meta_row
         self.published: dict[str, int] = {}
         self.quit = False
@@ -227,10 +254,12 @@ class Player:
 
         with open_session(SessionOptions.from_args(self.args)) as session:
             self._publishers: dict = {}
+            if self.args.connect:
+                wait_for_peer(session, self.args.connect, self.stop, CONNECT_WAIT_S)
             self.stop.wait(self.args.start_delay)
             clock = time.monotonic
             pb = Playback([r[0] for r in self.rows], self.window, rate=self.args.rate, passes=self.passes,
-                          paused=self.args.start_paused, now=clock(), origin_ns=self.run.start_ns)
+                          paused=self.args.start_paused, now=clock(), timebase=self.timebase)
             control = session.declare_queryable(replay_control_key(self.loop), self._on_query)
             try:
                 with key_presses(self._on_keys):
@@ -337,6 +366,7 @@ class Player:
 
     def _draw(self, status) -> None:
         state = status.state + (" (space: resume, s: step)" if status.state == "paused" else "")
-        sys.stderr.write(f"\r{status.position_s:9.2f} / {status.end_s:.2f} s  x{status.rate:g}  "
-                         f"{status.sent} sent  {state}\x1b[K")
+        k = self.timebase.k_at(self.timebase.t0_ns + status.position_s * self.timebase.ns_per_model_s)
+        sys.stderr.write(f"\r{status.position_s:9.2f} / {status.end_s:.2f} model s  "
+                         f"k {'-' if k is None else k}  x{status.rate:g}  {status.sent} sent  {state}\x1b[K")
         sys.stderr.flush()

@@ -3,13 +3,15 @@
 A query on ``sdnloop/<loop>/replay/control`` carries one JSON object::
 
     {"op": "pause"} | {"op": "resume"} | {"op": "toggle"} | {"op": "step"} | {"op": "status"}
-    {"op": "seek", "t": S}      the playhead to S log seconds from the log's first record
-    {"op": "seek", "by": S}     the playhead S log seconds on (negative: back)
-    {"op": "rate", "rate": R}   R log seconds per wall second, R > 0
+    {"op": "seek", "t": S}      the playhead to model second S of the run (k = 0 at 0)
+    {"op": "seek", "by": S}     the playhead S model seconds on (negative: back)
+    {"op": "rate", "rate": R}   R log seconds per wall second (1: as logged), R > 0
 
-and gets the playback status back (:class:`sdnloop.offline.playback.PlaybackStatus` as JSON, plus
+``t`` and ``by`` also take a string in the forms of ``--start-offset`` (``"30"``, ``"30k"``: period
+30, ``"2.5w"``: wall seconds; :class:`sdnloop.log.selection.TimeValue`), and get the playback status
+back (:class:`sdnloop.offline.playback.PlaybackStatus` as JSON, positions in model seconds, plus
 ``"error"`` when the command was refused). In a terminal the keys are: space pause/resume, ``s``
-step, right arrow or ``+`` seek 5 s on, left arrow or ``-`` 5 s back, ``q`` quit.
+step, right arrow or ``+`` seek 5 model seconds on, left arrow or ``-`` 5 back, ``q`` quit.
 """
 
 from __future__ import annotations
@@ -19,9 +21,10 @@ import math
 from dataclasses import dataclass
 
 from sdnloop.errors import InputError
+from sdnloop.log.selection import TimeValue
 from sdnloop.offline.playback import Playback
 
-#: Seconds of log time one arrow key (or ``+``/``-``) moves the playhead.
+#: Model seconds one arrow key (or ``+``/``-``) moves the playhead.
 SEEK_STEP_S = 5.0
 OPS = ("pause", "resume", "toggle", "step", "seek", "rate", "status", "quit")
 
@@ -32,8 +35,8 @@ class ControlCommand:
     one, ``rate`` for a rate change."""
 
     op: str
-    t: float | None = None
-    by: float | None = None
+    t: TimeValue | None = None
+    by: TimeValue | None = None
     rate: float | None = None
 
 
@@ -47,24 +50,30 @@ def parse_command(payload: bytes) -> ControlCommand:
         raise InputError(f"op: expected one of {', '.join(o for o in OPS if o != 'quit')}, got "
                          f"{obj.get('op') if isinstance(obj, dict) else obj!r}")
     op = obj["op"]
-    values: dict[str, float | None] = {}
-    for name in ("t", "by", "rate"):
-        v = obj.get(name)
-        if v is None:
-            values[name] = None
-            continue
-        try:  # a JSON integer too large for a float is not a number here either
-            x = float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
-        except OverflowError:
-            x = math.nan
-        if not math.isfinite(x):
-            raise InputError(f"{name}: expected a number, got {str(v)[:40]}")
-        values[name] = x
-    if op == "seek" and (values["t"] is None) == (values["by"] is None):
-        raise InputError('seek: expected "t" (seconds from the first record) or "by" (seconds on)')
-    if op == "rate" and values["rate"] is None:
+    times = {name: None if obj.get(name) is None else TimeValue.parse(_number_or_text(obj[name]), name)
+             for name in ("t", "by")}
+    rate = obj.get("rate")
+    if rate is not None:
+        x = _number_or_text(rate)
+        if not (isinstance(x, float) and math.isfinite(x)):
+            raise InputError(f"rate: expected a number, got {str(rate)[:40]}")
+        rate = x
+    if op == "seek" and (times["t"] is None) == (times["by"] is None):
+        raise InputError('seek: expected "t" (model second to go to, or "30k", "2.5w") or "by" (model '
+                         'seconds on)')
+    if op == "rate" and rate is None:
         raise InputError('rate: expected "rate": a number > 0')
-    return ControlCommand(op, **values)
+    return ControlCommand(op, t=times["t"], by=times["by"], rate=rate)
+
+
+def _number_or_text(v: object) -> str | float:
+    """A JSON number as a float (one too large for a float: NaN, refused), a string as itself."""
+    if isinstance(v, str):
+        return v
+    try:  # a JSON integer too large for a float is not a number here either
+        return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else repr(v)
+    except OverflowError:
+        return math.nan
 
 
 #: Key presses (bytes from a terminal in cbreak mode) and the command each means.
@@ -72,11 +81,11 @@ KEYS: dict[bytes, ControlCommand] = {
     b" ": ControlCommand("toggle"),
     b"s": ControlCommand("step"),
     b"q": ControlCommand("quit"),
-    b"+": ControlCommand("seek", by=SEEK_STEP_S),
-    b"=": ControlCommand("seek", by=SEEK_STEP_S),
-    b"\x1b[C": ControlCommand("seek", by=SEEK_STEP_S),  # right arrow
-    b"-": ControlCommand("seek", by=-SEEK_STEP_S),
-    b"\x1b[D": ControlCommand("seek", by=-SEEK_STEP_S),  # left arrow
+    b"+": ControlCommand("seek", by=TimeValue(SEEK_STEP_S)),
+    b"=": ControlCommand("seek", by=TimeValue(SEEK_STEP_S)),
+    b"\x1b[C": ControlCommand("seek", by=TimeValue(SEEK_STEP_S)),  # right arrow
+    b"-": ControlCommand("seek", by=TimeValue(-SEEK_STEP_S)),
+    b"\x1b[D": ControlCommand("seek", by=TimeValue(-SEEK_STEP_S)),  # left arrow
 }
 
 
@@ -106,10 +115,11 @@ def apply_command(playback: Playback, now: float, cmd: ControlCommand) -> list[i
     elif cmd.op == "step":
         return playback.step(now)
     elif cmd.op == "seek":
+        tb = playback.timebase
         if cmd.t is not None:
-            playback.seek(now, cmd.t)
-        else:
-            playback.seek_by(now, cmd.by or 0.0)
+            playback.seek(now, tb.model_s(tb.position_ns(cmd.t, "t")))
+        elif cmd.by is not None:
+            playback.seek_by(now, tb.length_ns(cmd.by, "by") / tb.ns_per_model_s)
     elif cmd.op == "rate":
         playback.set_rate(now, cmd.rate if cmd.rate is not None else 0.0)
     return []

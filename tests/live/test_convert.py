@@ -34,10 +34,53 @@ def _convert(*args: str):
     return sdnloop("convert", "--json", *map(str, args), cwd=ROOT)
 
 
+def _model_ns(log, model_s: float) -> int:
+    """The log time of model second ``model_s`` of the run: ``t0 + model_s * time_scale``."""
+    meta = read_run(log).meta
+    return round(meta.t0 * 1e9) + round(model_s * meta.time_scale * 1e9)
+
+
+def test_a_demo_log_is_cut_in_model_seconds(demo_log, tmp_path):
+    """The issue's example: the demo's log lasts ~4 wall seconds and 400 model seconds; 10 and 20 are
+    model seconds (k = 10..19 at h = 1), as the steps and the scenario are."""
+    log, _, _ = demo_log
+    cut = tmp_path / "cut.mcap"
+    r = sdnloop("convert", str(log), str(cut), "--start", "10", "--end", "20", cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "a window of the run: [model second 10 (k = 10), model second 20 (k = 20))" in r.stdout, r.stdout
+    lo, hi = _model_ns(log, 10), _model_ns(log, 20)
+    want = sorted(x for x in _mcap(log) if lo <= x[2] < hi and x[0] != "/run/meta")
+    assert sorted(x for x in _mcap(cut) if x[0] != "/run/meta") == want
+    assert read_run(cut).meta.options["window"] == {"start_ns": lo, "end_ns": hi}
+    states = read_run(cut).records("/plant/state")
+    ks = [s.k for s in states]
+    # a sample is logged after it is taken (at t0 + k h time_scale): none past k = 19 is in the cut,
+    # and the sample of k = 10 is in it unless it was logged ten periods late
+    assert max(ks) <= 19 and 10 in ks and ks == list(range(ks[0], ks[-1] + 1)), ks
+    r = _convert(log, tmp_path / "same.mcap", "--start", "10k", "--end", "20s")  # the same window
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["window_model_s"] == [10.0, 20.0]
+    assert sorted(_mcap(tmp_path / "same.mcap")) == sorted(_mcap(cut))
+
+
+def test_a_demo_log_is_cut_from_a_period_on(demo_log, tmp_path):
+    log, _, _ = demo_log
+    cut = tmp_path / "tail.mcap"
+    r = sdnloop("convert", str(log), str(cut), "--start", "100k", cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "[k = 100 (model second 100), its end)" in r.stdout, r.stdout
+    lo = _model_ns(log, 100)
+    want = sorted(x for x in _mcap(log) if lo <= x[2] and x[0] != "/run/meta")
+    assert sorted(x for x in _mcap(cut) if x[0] != "/run/meta") == want
+    ks = [s.k for s in read_run(cut).records("/plant/state")]
+    last_k = max(s.k for s in read_run(log).records("/plant/state"))
+    assert 100 in ks and ks[-1] == last_k and ks == list(range(ks[0], last_k + 1)), ks
+
+
 def test_a_cut_window_holds_exactly_its_records_and_check_judges_it(demo_log, tmp_path):
     log, _, _ = demo_log
     cut = tmp_path / "cut.mcap"
-    r = _convert(log, cut, "--start", "1", "--end", "3")
+    r = _convert(log, cut, "--start", "1w", "--end", "3w")  # wall seconds from the first record
     assert r.returncode == 0, r.stderr
     rows = _mcap(log)
     first = min(t for _, _, t, _, _ in rows)
@@ -56,8 +99,8 @@ def test_a_cut_window_holds_exactly_its_records_and_check_judges_it(demo_log, tm
 def test_windows_that_meet_merge_back_into_the_log_record_for_record(demo_log, tmp_path):
     log, _, _ = demo_log
     head, tail, merged = tmp_path / "head.mcap", tmp_path / "tail.mcap", tmp_path / "merged.mcap"
-    assert _convert(log, head, "--end", "2").returncode == 0
-    assert _convert(log, tail, "--start", "2").returncode == 0
+    assert _convert(log, head, "--end", "200k").returncode == 0  # k = 200 is model second 200 (h = 1)
+    assert _convert(log, tail, "--start", "200").returncode == 0
     r = _convert(tail, head, merged)  # in any order
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
@@ -81,10 +124,17 @@ def test_logs_of_other_runs_are_refused_and_bad_windows_name_their_flag(demo_log
     r = _convert(log, other, out)
     assert r.returncode == 2 and "/run/meta" in r.stderr and "one run" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
-    for flags, named in ((("--start", "-1"), "--start"), (("--start", "1e6"), "--start"),
-                         (("--start", "2", "--end", "1"), "--end"), (("--topics", "/no/such"), "--topics")):
+    for flags, named in ((("--start", "-1"), "--start: expected model seconds in [0, "),
+                         (("--start", "1e6"), "--start: expected model seconds in [0, "),
+                         (("--start", "1e6k"), "--start: expected a period index k in [0, "),
+                         (("--start", "1e6w"), "--start: expected wall seconds from the log's first"),
+                         (("--start", "ten"), "--start: expected model seconds (10 or 10s), a period index"),
+                         (("--start", "1.5k"), "--start: expected a whole period index"),
+                         (("--start", "2", "--end", "1"), "--end: expected model seconds > 2"),
+                         (("--topics", "/no/such"), "--topics")):
         r = _convert(log, out, *flags)
         assert r.returncode == 2 and named in r.stderr, (flags, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
     assert _convert(log, out).returncode == 0
     exists = _convert(log, out)
     assert exists.returncode == 2 and "--force" in exists.stderr

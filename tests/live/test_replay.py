@@ -75,9 +75,9 @@ def _endpoint(lst: Listener) -> str:
     return lst.endpoint
 
 
-def _replay(log, lst, *extra, timeout=60):
-    cmd = [sys.executable, "-m", "sdnloop", "replay", str(log), "--connect", _endpoint(lst), "--json",
-           *extra]
+def _replay(log, lst, *extra, timeout=60, json_out=True):
+    cmd = [sys.executable, "-m", "sdnloop", "replay", str(log), "--connect", _endpoint(lst),
+           *(["--json"] if json_out else []), *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
@@ -195,8 +195,75 @@ def test_offset_duration_and_exclude_send_exactly_the_window(log, listener):
     time.sleep(0.3)  # nothing more comes
     assert sorted(_received(listener.wait_for(0, 0)), key=_play_order) == want
     summary = json.loads(out.stdout)
-    assert summary["sent"] == len(want) == summary["records"] and summary["window_s"] == [0.3, 0.7]
+    # a virtual log's model seconds are its log seconds from its first record (t0 = 0, time scale 1)
+    assert summary["sent"] == len(want) == summary["records"] and summary["window_model_s"] == [0.3, 0.7]
     assert len(got) == len(want)
+
+
+def _in_window(log, lo_ns: int, hi_ns: int | None, topics=("*",)) -> list[tuple[int, str, int]]:
+    rows = _mcap_rows(log)
+    return sorted((r for r in rows if r[0] >= lo_ns and (hi_ns is None or r[0] < hi_ns)
+                   and any(fnmatch.fnmatchcase(r[1], p) for p in topics)), key=_play_order)
+
+
+def _model_ns(log, model_s: float) -> int:
+    """The log time of model second ``model_s`` of the run: ``t0 + model_s * time_scale``."""
+    meta = read_run(log).meta
+    return round(meta.t0 * 1e9) + round(model_s * meta.time_scale * 1e9)
+
+
+def test_a_demo_log_replays_from_a_model_second(demo_log, listener):
+    """The issue's example: the demo's log lasts ~4 wall seconds and 400 model seconds; the offset
+    is a model second (k = 30 at h = 1), as the steps and the scenario are."""
+    log, _, _ = demo_log
+    want = _in_window(log, _model_ns(log, 30), None, topics=("/plant/state", "/actuator/apply"))
+    out = _replay(log, listener, "--start-offset", "30", "--rate", "4", "--topics", "/plant/state",
+                  "/actuator/apply", json_out=False)
+    assert out.returncode == 0, out.stderr
+    assert "window: [model second 30 (k = 30), the end)" in out.stdout, out.stdout
+    listener.wait_for(len(want), 10)
+    time.sleep(0.3)  # nothing more comes
+    got = sorted(_received(listener.wait_for(0, 0)), key=_play_order)
+    assert got == want
+    states = read_run(log).topic("/plant/state")
+    sent = {t for t, topic, _ in got if topic == "/plant/state"}
+    ks = sorted(rec.k for rec, t in zip(states.records, states.log_time_ns, strict=True) if int(t) in sent)
+    # a sample is logged after it is taken (at t0 + k h time_scale): every one from k = 30 is sent,
+    # and none from long before it
+    assert set(range(30, max(ks) + 1)) <= set(ks) and min(ks) >= 20 and max(ks) > 390, ks[:3]
+
+
+def test_a_demo_log_replays_a_window_of_periods(demo_log, listener):
+    log, _, _ = demo_log
+    want = _in_window(log, _model_ns(log, 100), _model_ns(log, 150))
+    out = _replay(log, listener, "--start-offset", "100k", "--duration", "50k")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["window_model_s"] == pytest.approx([100.0, 150.0]) and summary["sent"] == len(want)
+    listener.wait_for(len(want), 10)
+    time.sleep(0.3)
+    assert sorted(_received(listener.wait_for(0, 0)), key=_play_order) == want
+
+
+def test_a_start_offset_past_a_demo_log_names_its_range_in_model_seconds(demo_log, listener):
+    log, _, _ = demo_log
+    out = _replay(log, listener, "--start-offset", "1000")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "--start-offset: expected model seconds in [0, 40" in out.stderr, out.stderr
+    out = _replay(log, listener, "--start-offset", "30w")
+    assert out.returncode == 2, out.stderr
+    assert "--start-offset: expected wall seconds from the log's first record in [0, " in out.stderr, \
+        out.stderr
+
+
+def test_a_connect_where_nothing_listens_fails_naming_the_endpoint(log):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    out = subprocess.run([sys.executable, "-m", "sdnloop", "replay", str(log), "--connect", endpoint,
+                          "--json"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert "--connect" in out.stderr and endpoint in out.stderr, out.stderr
+    assert out.stdout == "", "nothing is reported sent"
 
 
 def _control(lst: Listener, log, command: dict, timeout: float = 20.0) -> dict:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from sdnloop.errors import InputError
-from sdnloop.log.selection import LogWindow
+from sdnloop.log.selection import LogTimebase, LogWindow
 from sdnloop.offline.playback import MIN_PASS_S, Playback
 
 T0 = 1_700_000_000_000_000_000  # a realistic Unix-ns origin: positions must stay exact near it
@@ -191,9 +191,37 @@ def test_windows_that_meet_share_no_record():
     assert a.contains(TIMES[3]) and not a.contains(TIMES[4]) and b.contains(TIMES[4])
 
 
-def test_positions_count_from_the_logs_first_record_when_only_some_topics_play():
-    later = TIMES[3:]  # the topics chosen begin 3 s after the log's first record
-    pb = Playback(later, LogWindow.from_offsets(T0, 4.0), origin_ns=T0, paused=True)
+def test_positions_count_from_the_logs_t0_when_only_some_topics_play():
+    later = TIMES[3:]  # the topics chosen begin 3 s after the log's first record (here its t0)
+    tb = LogTimebase(T0, TIMES[-1], T0)
+    pb = Playback(later, LogWindow.from_offsets(T0, 4.0), timebase=tb, paused=True)
     assert pb.status(0.0).position_s == pytest.approx(4.0)
     pb.seek(0.0, 6.0)
     assert pb.step(0.0) == [3]  # index into `later`: the record at 6 s
+
+
+# -- a real run's clocks: model seconds from t0, at the run's time scale -------------------------------
+
+SCALE = 0.01  # 10 ms of log time per model second, as in a demo
+RUN_T0 = T0 + 2 * S  # model time 0: 2 s of start-up after the log's first record
+RUN = LogTimebase(T0, TIMES[-1], RUN_T0, SCALE, 1.0)  # record i is at model second (i - 2) * 100
+
+
+def test_positions_are_model_seconds_of_the_run():
+    window = RUN.window("300")  # model second 300: record 5
+    pb = Playback(TIMES, window, timebase=RUN, paused=True)
+    status = pb.status(0.0)
+    assert status.position_s == pytest.approx(300.0) and status.end_s == pytest.approx(700.0)
+    assert pb.step(0.0) == [5]
+    pb.seek(0.0, 500.0)  # model second 500: record 7
+    assert pb.step(0.0) == [7] and pb.status(0.0).position_s == pytest.approx(500.0)
+    pb.seek_by(0.0, -150.0)  # back 150 model seconds, to 350: the next record is 6
+    assert pb.status(0.0).position_s == pytest.approx(350.0) and pb.step(0.0) == [6]
+
+
+def test_rate_1_plays_a_scaled_run_at_the_pace_it_was_logged():
+    pb = Playback(TIMES, RUN.window("0"), timebase=RUN)  # from t0: records 2..9, one a log second
+    sent = play(pb, 8.0)
+    assert [i for _, i in sent] == list(range(2, 10))
+    assert sent[1][0] == pytest.approx(1.0, abs=0.011)  # 1 s of log time = 100 model seconds
+    assert pb.status(0.5).position_s == pytest.approx(700.0)  # done: held at the last record
