@@ -15,7 +15,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from sdnloop.errors import InputError
-from sdnloop.matrices import check_shape, parse_matrix
+from sdnloop.matrices import check_shape, parse_matrix, quiet_float_errors
 
 
 def discretize(A, B, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -38,8 +38,15 @@ def discretize(A, B, h: float) -> tuple[np.ndarray, np.ndarray]:
     block = np.zeros((n + q, n + q))
     block[:n, :n] = a * h
     block[:n, n:] = b * h
-    e = expm(block)
+    with quiet_float_errors():  # overflow is checked below; scipy's warnings would come first
+        e = expm(block)
     a_h, b_h = e[:n, :n].copy(), e[:n, n:].copy()
     if not (np.all(np.isfinite(a_h)) and np.all(np.isfinite(b_h))):
-        raise InputError(f"h: e^(A h) overflows for h={h!r}; use a smaller sampling period")
+        raise InputError(overflow_message(a, h))
     return a_h, b_h
+
+
+def overflow_message(a: np.ndarray, h: float, fields: str = "A, h") -> str:
+    """Why a plant cannot be sampled at ``h``, naming the input ``fields`` it came from."""
+    return (f"{fields}: e^(A h) overflows for h = {h:g} (largest |A| entry {float(np.abs(a).max()):.3g}); "
+            "expected a plant whose sampled matrices are finite: slower dynamics in A or a smaller h")

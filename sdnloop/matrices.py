@@ -7,8 +7,11 @@ spaces or commas: ``"1 0; 0 2"``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -101,6 +104,16 @@ def check_positive_definite(arr: np.ndarray, name: str) -> None:
         raise InputError(f"{name}: expected a symmetric positive definite matrix, it is not symmetric")
     if np.linalg.eigvalsh(arr).min() <= 0:
         raise InputError(f"{name}: expected a symmetric positive definite matrix (all eigenvalues > 0)")
+
+
+@contextlib.contextmanager
+def quiet_float_errors() -> Iterator[None]:
+    """Silence numpy's floating-point warnings (overflow, invalid value, ...) and any RuntimeWarning
+    for one computation whose result the caller then checks for finiteness itself: a user's huge
+    matrix must end in one clear error line, not in library warnings printed before it."""
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
 
 
 def as_lists(arr: np.ndarray) -> list[list[float]]:

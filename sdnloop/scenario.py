@@ -33,7 +33,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from sdnloop.clock import SPIN_S
 from sdnloop.errors import InputError
-from sdnloop.matrices import check_positive_definite, check_shape, parse_matrix, parse_vector
+from sdnloop.matrices import (
+    check_positive_definite,
+    check_shape,
+    parse_matrix,
+    parse_vector,
+    quiet_float_errors,
+)
 from sdnloop.realtime import DEFAULT_PRIORITY as DEFAULT_RT_PRIORITY
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
 from sdnloop.wire.keys import LOOP_ID_PATTERN
@@ -192,6 +198,7 @@ class Scenario(BaseModel):
         check_shape(a, "A", square=True)
         n = a.shape[0]
         check_shape(np.array(self.B), "B", rows=n)
+        _check_sampling(a, np.array(self.B), self.h)
         q = np.array(self.B).shape[1]
         if self.x0 is None:
             self.x0 = [0.0] * n
@@ -232,6 +239,23 @@ class Scenario(BaseModel):
     def processes(self) -> list:
         """Each flow's delays over consecutive copies (:class:`sdnloop.impairments.FlowProcess`)."""
         return [f.process for f in self.flows]
+
+
+def _check_sampling(a: np.ndarray, b: np.ndarray, h: float) -> None:
+    """Every command and service samples the plant (``e^(A h)``); a plant and period whose sampled
+    matrices overflow are refused here, once, as one line naming A and h, with the library's
+    overflow warnings silenced (the result is checked for finiteness instead)."""
+    from sdnloop.discretize import discretize, overflow_message  # scipy only once a scenario is validated
+
+    with quiet_float_errors():
+        # ||e^M|| <= e^||M|| for M = [[A, B], [0, 0]] h, whose exponential holds A_h and B_h: below
+        # e^700 (1e304) nothing can overflow, and the exact test (a matrix exponential) is skipped
+        if h * max(np.abs(a).sum(axis=0).max(), np.abs(b).sum(axis=0).max()) <= 700.0:
+            return
+        try:
+            discretize(a, b, h)
+        except InputError:
+            raise InputError(overflow_message(a, h)) from None
 
 
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:

@@ -376,6 +376,13 @@ def solve_dare(A_h, B_h, Q=None, R=None, p: float = 0.0, d: int = 1, *, paper_pr
     ``warm_start``: a P known to lie below the solution (e.g. the solution at a smaller ``p``).
     """
     a, b, p, d, qm, rm = check_loop_inputs(A_h, B_h, p, d, Q, R)
+    # An unstabilizable plant overflows the iterates; every result is checked below (finite, bounded,
+    # its residual), so numpy's warnings would only print before the one line that says why.
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _solve_checked_dare(a, b, qm, rm, p, d, paper_printed, max_iter, tol, warm_start)
+
+
+def _solve_checked_dare(a, b, qm, rm, p, d, paper_printed, max_iter, tol, warm_start) -> DareSolution:
     dare = RiccatiMap(a, b, qm, rm, p, d, paper_printed)
     x = np.zeros_like(a) if warm_start is None else np.array(warm_start, dtype=float)
     scale = 1.0 + np.linalg.norm(qm) + np.linalg.norm(rm)

@@ -14,7 +14,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sdnloop.errors import InputError
-from sdnloop.matrices import as_lists, check_shape, parse_count, parse_matrix, parse_number, parse_vector
+from sdnloop.matrices import (
+    as_lists,
+    check_shape,
+    parse_count,
+    parse_matrix,
+    parse_number,
+    parse_vector,
+)
 from sdnloop.result import Result
 
 if TYPE_CHECKING:
@@ -41,6 +48,17 @@ def _plant(args) -> tuple[np.ndarray, np.ndarray, float, int]:
     b = parse_matrix(args.B, "--B")
     check_shape(b, "--B", rows=a.shape[0])
     return a, b, _period(args.h), parse_count(args.d, "--d", 1)
+
+
+def _sampled(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A_h, B_h)`` of the flags' plant; one line naming --A and --h if ``e^(A h)`` overflows
+    (``discretize`` keeps scipy's overflow warnings quiet and checks the result instead)."""
+    from sdnloop.discretize import discretize, overflow_message
+
+    try:
+        return discretize(a, b, h)
+    except InputError:
+        raise InputError(overflow_message(a, h, "--A, --h")) from None
 
 
 # --------------------------------------------------------------------------- design
@@ -122,7 +140,8 @@ def run_design(args) -> Result:
         "iid_dropouts": iid,
         "dependence_note": None if iid else NOT_IID_NOTE,
         "cost": None if cost is None else jsonable({
-            **cost.as_dict(), "x0": dz.x0.tolist(), "noise_std": dz.noise_std,
+            **cost.as_dict(), "note": _cost_note(cost, dz), "at_rest": _at_rest(dz),
+            "x0": dz.x0.tolist(), "noise_std": dz.noise_std,
             "definition": "E sum_{k<N} x_k'Q x_k + v_k'R v_k, v_k the input the plant receives (zero on "
                           "a dropout)"}),
     }
@@ -154,11 +173,31 @@ def flow_models(scenario, deadline: float) -> list[dict]:
              "basis": marginal_basis(f.process, deadline)} for i, f in enumerate(scenario.flows, start=1)]
 
 
+#: Why the cost of a loop started at rest is 0, and how to ask for one that says something.
+AT_REST_NOTE = ("x0 = 0 and no process noise: the loop stays at rest, so J_N = 0 for every gain; give --x0 "
+                "for the cost of a transient, or run.process_noise in the scenario for the stationary "
+                "cost per step")
+
+
+def _at_rest(dz) -> bool:
+    """The loop starts at the origin and nothing excites it: every cost is 0, whatever the gain."""
+    return dz.noise_std == 0 and not np.any(dz.x0)
+
+
+def _cost_note(cost, dz) -> str:
+    return "; ".join(filter(None, [AT_REST_NOTE if _at_rest(dz) else "", cost.note]))
+
+
 def _cost_lines(cost, dz) -> list[str]:
     """The exact cost over the scenario's horizon and its limit (controller.design.cost)."""
     if cost is None:
         return ["cost: no gain, no cost"]
     n = cost.horizon
+    if _at_rest(dz):
+        # a bare "J = 0" reads as a perfect controller; it only says that nothing moved
+        return [f"cost J_{n} = 0: x0 = 0 and no process noise, so the loop stays at rest (for any gain)",
+                "  give --x0 for the cost of a transient, or run.process_noise in the scenario for the "
+                "stationary cost per step"]
     sd = "" if cost.sd is None else f", sd over runs {cost.sd:.6g}"
     lines = [f"cost J_{n} = E sum_(k<{n}) x_k'Q x_k + v_k'R v_k = {cost.total:.6g} "
              f"({cost.per_step:.6g} per step{sd})",
@@ -192,12 +231,11 @@ def configure_pmax(parser: argparse.ArgumentParser) -> None:
 
 def run_pmax(args) -> Result:
     from controller.design.pmax import p_max
-    from sdnloop.discretize import discretize
 
     a, b, h, d = _plant(args)
     if args.method == "closed-form" and a.shape[0] != 1:
         raise InputError(f"--method: closed-form needs a scalar plant (n = 1), got n = {a.shape[0]}")
-    a_h, b_h = discretize(a, b, h)
+    a_h, b_h = _sampled(a, b, h)
     res = p_max(a_h, b_h, d, method=args.method)
     payload = {"p_max": res.p_max, "method": res.method, "accuracy": res.accuracy, "lower": res.lower,
                "upper": res.upper, "unstable_modes": res.unstable_modes, "note": res.note}
@@ -218,7 +256,6 @@ def configure_robust(parser: argparse.ArgumentParser) -> None:
 
 def run_robust(args) -> Result:
     from controller.design.robust import robust_check
-    from sdnloop.discretize import discretize
 
     a, b, h, d = _plant(args)
     k = parse_matrix(args.K, "--K")
@@ -226,7 +263,7 @@ def run_robust(args) -> Result:
     p_hat = parse_number(args.p_hat, "--p-hat")
     if not 0.0 <= p_hat <= 1.0:
         raise InputError(f"--p-hat: expected a dropout rate in [0, 1], got {args.p_hat}")
-    a_h, b_h = discretize(a, b, h)
+    a_h, b_h = _sampled(a, b, h)
     res = robust_check(a_h, b_h, k, p_hat, d, use_sos=not args.no_sos)
     payload = {"certified": res.certified, "p_fail": res.p_fail, "p_hat": res.p_hat,
                "methods": _jsonable(res.methods)}

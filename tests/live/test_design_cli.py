@@ -212,3 +212,46 @@ def test_a_bad_new_field_is_one_line_and_exit_2(tmp_path, extra, needle):
     proc = _run("design", "--scenario", str(scen))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and needle in proc.stderr, proc.stderr
+
+
+HUGE_A = NEW_MODELS.split("[[flows]]\ntrace")[0].replace("A = [[0.25]]", "A = [[1000.0]]")
+
+
+@pytest.mark.parametrize("args", [
+    ["design", "--A", "1000", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5"],
+    ["design", "--A", "1e10", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5"],
+    ["design", "--A", "1e300", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5"],
+    ["design", "--A", "[[1e10, 0], [0, 1]]", "--B", "[[1], [1]]", "--h", "1", "--d", "2", "--rates", "1"],
+    ["pmax", "--A", "1e10", "--B", "1", "--h", "1", "--d", "2"],
+    ["robust", "--A", "1000", "--B", "1", "--h", "1", "--d", "2", "--K", "-0.7", "--p-hat", "0.1"],
+    ["design", "--scenario", "{huge}"],
+    ["simulate", "--scenario", "{huge}", "--steps", "10"],
+])
+def test_a_huge_a_is_one_line_naming_a_and_h_without_warnings(tmp_path, args):
+    """e^(A h) overflows: scipy's overflow warnings used to come first; now the one line alone."""
+    huge = tmp_path / "huge.toml"
+    huge.write_text(HUGE_A)
+    proc = _run(*[a.replace("{huge}", str(huge)) for a in args])
+    assert proc.returncode == 2 and proc.stdout == "", proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "A, " in lines[0] and "h:" in lines[0] and "overflows" in lines[0], lines[0]
+    assert "Warning" not in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_loop_at_rest_says_why_its_cost_is_zero(tmp_path):
+    """x0 = 0 (the flags' default) and no noise: J_N = 0 for any gain, said so rather than printed as
+    if the loop cost nothing; with process noise the cost from rest is the noise's, reported as before."""
+    flags = ["design", "--A", "0.25", "--B", "1", "--h", "1", "--d", "2", "--rates", "0.5,0.5"]
+    text = _run(*flags).stdout
+    assert "cost J_200 = 0: x0 = 0 and no process noise, so the loop stays at rest" in text, text
+    assert "--x0" in text and "limit: J_inf = 0" not in text
+    cost = _json(*flags)["cost"]
+    assert cost["J"] == 0.0 and cost["at_rest"] is True and "x0 = 0 and no process noise" in cost["note"]
+    moved = _json(*flags, "--x0", "2")["cost"]
+    assert moved["at_rest"] is False and "at rest" not in moved["note"] and moved["J"] > 0
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text(NEW_MODELS.split("[[flows]]\ntrace")[0] + "[run]\nprocess_noise = 0.1\n")
+    text = _run("design", "--scenario", str(noisy)).stdout
+    assert "at rest" not in text and "per step (process noise std 0.1)" in text, text
+    assert _json("design", "--scenario", str(noisy))["cost"]["at_rest"] is False

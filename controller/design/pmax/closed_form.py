@@ -26,7 +26,10 @@ def p_max_scalar(a_h: float, b_h: float, d: int) -> float:
         return 1.0
     if b == 0.0:
         return 0.0
-    a2d = a ** (2 * d)
+    try:
+        a2d = a ** (2 * d)
+    except OverflowError:  # a Python float raises where numpy gives inf: p_max is 0 all the same
+        return 0.0
     if not math.isfinite(a2d):
         return 0.0
     return min(1.0, 1.0 / (a2d * (a * a - 1.0) + 1.0))

@@ -80,12 +80,16 @@ def p_max(A_h, B_h, d: int, *, method: str = "auto", tol: float = 1e-6) -> PmaxR
         if n != 1:
             raise ValueError("the closed form of p_max is for scalar plants (n = 1)")
         # several inputs on one state act as one input of gain ||B_h||
-        value = p_max_scalar(a[0, 0], float(np.linalg.norm(b)), d)
+        top = float(np.max(np.abs(b)))
+        b_norm = top * float(np.linalg.norm(b / top)) if top > 0 else 0.0  # scaled: |b|^2 may overflow
+        value = p_max_scalar(a[0, 0], b_norm, d)
         note = "closed form 1 / (a^(2(d+1)) - a^(2d) + 1)"
         if value >= 1.0:
             note = "marginal mode (|a| = 1): every p < 1 is tolerated, p = 1 is not"
-        elif value == 0.0:
+        elif b_norm == 0.0:
             note = "B_h = 0: the unstable mode cannot be controlled"
+        elif value == 0.0:
+            note = f"closed form below the smallest float: |a| = {abs(a[0, 0]):.3g} tolerates no dropout"
         return PmaxResult(value, "closed-form", 0.0, value, value, unstable, note=note)
     return bisect(a, b, d, unstable, tol)
 
