@@ -5,19 +5,27 @@
 - ``delays.png``: per flow, the histogram of the recorded delays ``d_k^i`` against the configured
   density of ``F_i`` (Section II), with the application time ``dh`` marked;
 - ``dropouts.png``: which flow's copy was applied at each deadline, the dropouts
-  (``gamma_k = 0``, Section III-A), and the running dropout rate against ``p = prod_i (1 - F_i(dh))``.
+  (``gamma_k = 0``, Section III-A), and the running dropout rate against ``p = prod_i (1 - F_i(dh))``
+  inside the interval ``check`` judges the rate with (:func:`sdnloop.offline.check.dropout_interval`,
+  at its level), so the figure and the verdict cannot disagree.
 """
 
 from __future__ import annotations
 
-import math
+import contextlib
+import os
 from pathlib import Path
 
 import numpy as np
 
+from sdnloop.errors import InputError
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
 from sdnloop.offline.figures import pyplot, save
 from sdnloop.result import Result
+
+#: Most points at which the dropout band is computed (evenly spaced, the last decision always one):
+#: the band is smooth, and a long run must not cost one interval per decision.
+BAND_POINTS = 2000
 
 
 def configure_plot(parser) -> None:
@@ -88,8 +96,28 @@ def plot_delays(run, setup, path: Path) -> Path:
     return save(fig, path)
 
 
+def dropout_band(dropouts: np.ndarray, confidence: float,
+                 tau: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, str | None]:
+    """Check's interval of the running dropout rate: ``(index, lo, hi, method)`` at up to
+    :data:`BAND_POINTS` decisions (0-based indices into ``dropouts``, the last one included); NaN
+    where check gives no verdict (too few effective decisions of bursty flows)."""
+    from sdnloop.offline.check import dropout_interval  # scipy.stats: not for `plot --help`
+
+    n = dropouts.size
+    idx = np.unique(np.linspace(0, n - 1, min(n, BAND_POINTS)).round().astype(int)) if n else np.zeros(0, int)
+    counts = np.cumsum(dropouts)
+    lo, hi = np.full(idx.size, np.nan), np.full(idx.size, np.nan)
+    method = None
+    for j, i in enumerate(idx):
+        interval = dropout_interval(int(counts[i]), int(i) + 1, confidence, tau)
+        if interval is not None:
+            lo[j], hi[j], method = interval
+    return idx, lo, hi, method
+
+
 def plot_dropouts(run, setup, path: Path) -> Path:
-    from scipy import stats
+    from sdnloop.impairments import dependence_time
+    from sdnloop.offline.check import ALPHA
 
     plt = pyplot()
     applies = sorted(run.records(TOPIC_APPLY), key=lambda r: r.k)
@@ -102,15 +130,18 @@ def plot_dropouts(run, setup, path: Path) -> Path:
         top.scatter(k[applied], flow[applied], s=6, color="#2a9d3f", label="applied (flow of the first copy)")
         top.scatter(k[~applied], np.zeros((~applied).sum()), s=10, marker="x", color="#d62728",
                     label="dropout")
-        n = np.arange(1, k.size + 1)
-        rate = np.cumsum(~applied) / n
-        z = stats.norm.ppf(0.995)
-        band = z * math.sqrt(setup.p * (1 - setup.p)) / np.sqrt(n)
+        rate = np.cumsum(~applied) / np.arange(1, k.size + 1)
+        # the interval and level ``check`` judges the dropout rate with, so the figure shows its verdict
+        confidence = 1 - ALPHA
+        tau = dependence_time(setup.processes, setup.d * setup.h)
+        idx, lo, hi, method = dropout_band(~applied, confidence, tau)
         bottom.plot(k, rate, color="#1f77b4", lw=1.3, label="running dropout rate")
         bottom.axhline(setup.p, color="black", ls="--", lw=1.2,
                        label=f"p = prod(1 - F_i(dh)) = {setup.p:.3f}")
-        bottom.fill_between(k, np.clip(setup.p - band, 0, 1), np.clip(setup.p + band, 0, 1), color="grey",
-                            alpha=0.2, lw=0, label="99% band around p")
+        if method is not None:
+            bottom.fill_between(k[idx], lo, hi, where=np.isfinite(lo), color="grey", alpha=0.2, lw=0,
+                                label=f"{confidence:.1%} interval of the rate ({method.split(' (')[0]}), "
+                                      "as check")
     top.set_yticks(range(0, setup.scenario.m + 1))
     top.set_yticklabels(["drop"] + [str(i) for i in range(1, setup.scenario.m + 1)])
     top.set_ylabel("flow")
@@ -125,6 +156,21 @@ def plot_dropouts(run, setup, path: Path) -> Path:
     return save(fig, path)
 
 
+def _figures_dir(out: Path) -> bool:
+    """Make ``out`` a writable directory (True if this call created it); an unusable one is an
+    :class:`InputError` naming --out, before any figure is drawn."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} is an existing file, expected a directory (existing or to create)")
+    existed = out.is_dir()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out: cannot create the directory {out} ({exc.strerror or exc})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise InputError(f"--out: the directory {out} is not writable")
+    return not existed
+
+
 def run_plot(args) -> Result:
     from controller.design.loop_design import design_of_run
     from sdnloop.log.reader import read_run
@@ -133,9 +179,18 @@ def run_plot(args) -> Result:
     setup = design_of_run(run)  # the gain the run used, not the scenario's own
     log = Path(args.log)
     out = Path(args.out) if args.out else log.with_name(log.stem + "-plots")
-    out.mkdir(parents=True, exist_ok=True)
-    files = {"state": plot_state(run, setup, out / "state.png"),
-             "delays": plot_delays(run, setup, out / "delays.png"),
-             "dropouts": plot_dropouts(run, setup, out / "dropouts.png")}
+    created = _figures_dir(out)  # after the log is read: a bad log leaves no empty directory behind
+    files: dict[str, Path] = {}
+    try:
+        for name, draw in (("state", plot_state), ("delays", plot_delays), ("dropouts", plot_dropouts)):
+            files[name] = draw(run, setup, out / f"{name}.png")
+    except OSError as exc:
+        # a write that fails half-way (disk full, a name taken by a directory) leaves no partial set
+        for p in files.values():
+            p.unlink(missing_ok=True)
+        if created:
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise InputError(f"--out: cannot write the figures into {out} ({exc.strerror or exc})") from None
     payload = {name: str(p) for name, p in files.items()}
     return Result(payload=payload, text="\n".join(f"{name}: {p}" for name, p in payload.items()))
