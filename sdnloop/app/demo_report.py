@@ -4,10 +4,32 @@ the run's log as ``check`` reads it."""
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 #: The confidence of the dropout-rate interval the demo reports.
 CONFIDENCE = 0.999
+
+#: What each reason the actuator records on ``/actuator/reject`` means (:mod:`actuator.deadline`).
+REJECT_REASONS = {
+    "duplicate": "a second copy of a (k, flow) already received",
+    "decided": "k decided too long ago: a replay",
+    "future": "k not sent yet: a forgery",
+    "wrong_loop": "another loop's id",
+    "bad_flow": "a flow outside 1..m, or not its key's",
+    "malformed": "not a command packet, or u of the wrong length",
+    "unsigned": "no signature while authentication is on",
+    "unknown_key": "a key id not in the keyring",
+    "wrong_role": "signed by a key that is not the controller's",
+    "bad_signature": "the signature does not verify",
+}
+
+
+def _by_reason(records) -> dict[str, int]:
+    """Counts per recorded reason, the most frequent first."""
+    counts = Counter(r.reason for r in records)
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
@@ -15,7 +37,7 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     state, from a run log. The dropout rate is judged as ``check`` judges it
     (:func:`sdnloop.offline.check.attribute`)."""
     from sdnloop.impairments import dependence_time
-    from sdnloop.log.contract import TOPIC_APPLY, TOPIC_REJECT, TOPIC_STATE
+    from sdnloop.log.contract import TOPIC_APPLY, TOPIC_LOG_REJECT, TOPIC_REJECT, TOPIC_STATE
     from sdnloop.offline.check import arrange, attribute, dropout_interval, realised_cost
 
     applies = run.records(TOPIC_APPLY)
@@ -32,6 +54,8 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     scale = run.meta.time_scale if run.meta else 1.0
     err = np.array([abs(a.t_applied - a.t_deadline) for a in applies]) * scale
     sq = np.array([float(np.dot(s.x, s.x)) for s in states])
+    rejects = run.records(TOPIC_REJECT)
+    flows = setup.scenario.flows if setup.scenario is not None else []
     return {
         "steps": n, "dropouts": drops, "dropout_rate": drops / n if n else float("nan"),
         "network_dropouts": att.network_dropouts, "software_dropouts": len(att.software_dropouts),
@@ -48,7 +72,11 @@ def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
         "samples": len(states), "x_final": list(states[-1].x) if states else None,
         "x_sq_final": float(sq[-1]) if sq.size else None,
         "cost": realised_cost(view, setup, setup.d, setup.B_h.shape[1]),
-        "rejections": len(run.records(TOPIC_REJECT)),
+        "rejections": len(rejects),
+        # a bare count reads as an attack; the reasons say whether the scenario itself causes them
+        "rejections_by_reason": _by_reason(rejects),
+        "duplicating_flows": {i: f.duplicate for i, f in enumerate(flows, start=1) if f.duplicate > 0},
+        "log_rejections_by_reason": _by_reason(run.records(TOPIC_LOG_REJECT)),
         "apply_error_wall_us": {"median": float(np.median(err) * 1e6) if n else None,
                                 "p99": float(np.percentile(err, 99) * 1e6) if n else None},
         "log_complete": bool(run.complete),
@@ -83,7 +111,7 @@ def summary_text(s: dict) -> str:
         "  apply error   " + (f"median {s['apply_error_wall_us']['median']:.0f} us, "
                                f"p99 {s['apply_error_wall_us']['p99']:.0f} us (wall)"
                                if s["steps"] else "no deadline reached"),
-        f"  rejections    {s['rejections']}; log {s['log']}"
+        f"  rejections    {rejections_text(s)}; log {s['log']}"
         + ("" if s["log_complete"] else " (incomplete)")
         + (f"; sequence gaps {s['seq_gaps']}" if s["seq_gaps"] else ""),
     ]
@@ -99,6 +127,24 @@ def summary_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+def rejections_text(s: dict) -> str:
+    """The actuator's rejections with their reasons (and the recorder's refused batches, if any)."""
+    by_reason = s.get("rejections_by_reason") or {}
+    dup_flows = s.get("duplicating_flows") or {}
+    parts = []
+    for reason, n in by_reason.items():
+        why = REJECT_REASONS.get(reason, "")
+        if reason == "duplicate" and dup_flows:
+            why += ("; expected: the scenario duplicates "
+                    + ", ".join(f"flow {i}'s copies w.p. {q:g}" for i, q in dup_flows.items()))
+        parts.append(f"{n} {reason}" + (f" ({why})" if why else ""))
+    text = f"{s['rejections']}" + (": " + ", ".join(parts) if parts else "")
+    log_rejects = s.get("log_rejections_by_reason") or {}
+    if log_rejects:
+        total = sum(log_rejects.values())
+        text += (f"; the recorder refused {total} log batch{'es' if total != 1 else ''}: "
+                 + ", ".join(f"{n} {r}" for r, n in log_rejects.items()))
+    return text
 
 
 def _cost_text(c: dict) -> str:
