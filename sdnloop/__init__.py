@@ -13,14 +13,10 @@ the application on top of them; each layer imports only the layers below (``lint
   :mod:`sdnloop.log` (the MCAP contract), :mod:`sdnloop.wire` (every key and packet),
   :mod:`sdnloop.scenario`, and below them the clock, the delay laws, exact sampling, the plant,
   matrices and the errors.
+
+Importing the package changes nothing in the process (no environment variable, no thread setting):
+the command line alone (:func:`sdnloop.app.cli.main`, which every service it starts also runs)
+asks for one BLAS thread.
 """
 
 __version__ = "0.1.0"
-
-import os as _os
-
-# The numerics are small dense matrices, for which a multi-threaded BLAS is ~100x slower (thread
-# wake-ups per call). Importing the package (the CLI and every service do) sets one thread unless
-# the user chose otherwise; it must happen before numpy is first imported.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    _os.environ.setdefault(_var, "1")

@@ -1,4 +1,5 @@
-"""Shared test set-up: one BLAS thread (see sdnloop/__init__.py) before numpy is imported; the layers'
+"""Shared test set-up: one BLAS thread before numpy is imported (what the command line does,
+:func:`sdnloop.app.cli.one_blas_thread`; importing sdnloop sets nothing); the layers'
 markers; the fixtures of a running loop and of a demo's log.
 
 ``tests/unit/`` holds the pure cores and the offline maths; ``tests/live/`` the runs over real Zenoh
@@ -8,6 +9,7 @@ runs them alone). The plain helpers are in ``tests/helpers.py``.
 
 import os
 
+# the tests import the library, which leaves the environment alone: set it here, as the CLI does
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 

@@ -14,10 +14,29 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from typing import TYPE_CHECKING
 
 from sdnloop.errors import InputError, LogError, SdnloopError
-from sdnloop.result import Result, to_json
+
+if TYPE_CHECKING:  # sdnloop.result imports numpy, which must wait for one_blas_thread()
+    from sdnloop.result import Result
+
+#: The BLAS thread variables :func:`one_blas_thread` sets unless the user chose them.
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread for this process and every service it starts, unless the user chose otherwise.
+
+    The numerics are small dense matrices, for which a multi-threaded BLAS is ~100x slower (thread
+    wake-ups per call). BLAS reads these variables once, when numpy is first imported, so this runs
+    first in :func:`main`, before anything imports numpy; children (the services, sweep's demos,
+    local Dask workers) inherit them. A program that imports sdnloop as a library keeps its own.
+    """
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
 
 # name -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -63,6 +82,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         prog="sdnloop",
         description="Run, record and check networked control loops over multi-path networks.",
     )
+    from sdnloop import __version__
+
+    parser.add_argument("--version", action="version", version=f"sdnloop {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -85,6 +107,9 @@ def _function(module: str, name: str, optional: bool = False):
 
 
 def main(argv: list[str] | None = None) -> int:
+    one_blas_thread()  # before any command module imports numpy
+    from sdnloop.result import to_json
+
     argv = sys.argv[1:] if argv is None else argv
     selected = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(selected if selected in COMMANDS else None)
