@@ -14,7 +14,10 @@ The rules are those of Section III-A (the event-driven strategy eta, Fig. 2) and
   ``kh``); the dropouts software made (a copy was due, none arrived in time) are counted apart, and
   every copy late through software is named with the hop that made it late (:class:`Attribution`);
 - stability: Lemma 2 / Theorem 1's verdict ``p < p_max`` against the observed trend of ``|x_k|^2``;
-- timing and completeness: how precisely the deadlines were kept, and no record missing.
+- timing and completeness: how precisely the deadlines were kept, and no record missing. A live
+  log that ends before its run did (cut, or a killed recorder's, recovered: streams without their
+  ``stopped`` event) fails completeness first, naming where it ends; the other rules then judge
+  only the decisions it holds whole (:class:`Cut`).
 
 The scenario comes from ``/run/meta``. Every failing check names the offending records as
 ``topic k=.. seq=..``. The statistical checks use fixed levels (stated in their details) so that a
@@ -109,6 +112,115 @@ def cut_before_end(options: dict[str, Any]) -> bool:
     """Whether ``sdnloop convert`` cut the log before its run's end (``options.window.end_ns``)."""
     window = options.get("window")
     return isinstance(window, dict) and window.get("end_ns") is not None
+
+
+@dataclass
+class Cut:
+    """Where a live run's log ends before its run did (a killed recorder's file, recovered; a file
+    cut with ``head -c``, recovered): the streams that reach the log's end without the ``stopped``
+    event that closes each. ``last``: each such source's last record (``topic, k, seq, log_time_ns``
+    and its model time ``t``); ``end_t``: the earliest of their model times, before which every
+    stream is whole; ``k_last``: the last ``k`` whose decision the log holds everything for; past it
+    the rules cannot judge, since what belongs to a later decision may lie past the cut."""
+
+    end_ns: int
+    end_t: float
+    k_last: int
+    last: dict[str, dict[str, Any]]
+    h: float
+
+    @property
+    def k_end(self) -> int:
+        """The period the cut falls in."""
+        return math.floor(self.end_t / self.h + 1e-9)
+
+    def describe(self) -> str:
+        ends = ", ".join(f"{s} after {r['topic']} k={r['k']} seq={r['seq']} (t = {r['t']:.6g})"
+                         for s, r in self.last.items())
+        return (f"the log ends before its run did, at t = {self.end_t:.6g} (k = {self.k_end}): "
+                f"{len(self.last)} stream(s) end without their stopped record: {ends}; "
+                f"the rules judge k <= {self.k_last} only")
+
+    def note(self) -> str:
+        return (f" [judged up to k = {self.k_last}: the log is cut at t = {self.end_t:.6g}, what came "
+                "after is not in it (see completeness)]")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t": self.end_t, "k": self.k_end, "k_last": self.k_last, "streams": self.last}
+
+
+def _row_field(row, name: str):
+    return row.get(name) if isinstance(row, dict) else getattr(row, name, None)
+
+
+def streams_without_stop(run) -> dict[str, dict[str, Any]]:
+    """Every source that logs events (a live service: a simulated log has none) and has no
+    ``stopped`` event, with its last record: ``{topic, k, seq, log_time_ns}``."""
+    events = run.topic(TOPIC_EVENT)
+    stopped = {s for e, s in zip(events.records, events.sources, strict=True) if e.kind == "stopped"}
+    open_ = set(events.sources) - stopped
+    last: dict[str, dict[str, Any]] = {}
+    for topic, tl in run.topics.items():
+        if not open_ or not len(tl):
+            continue
+        sources = np.asarray(tl.sources)
+        for s in open_:
+            idx = np.nonzero(sources == s)[0]
+            if idx.size and (s not in last or int(tl.log_time_ns[idx[-1]]) > last[s]["log_time_ns"]):
+                row = tl.rows[int(idx[-1])]  # sorted by log time: the stream's newest
+                last[s] = {"topic": topic, "k": _row_field(row, "k"), "seq": _row_field(row, "seq"),
+                           "log_time_ns": int(tl.log_time_ns[idx[-1]])}
+    return last
+
+
+def find_cut(run, h: float, d: int, v: LogView | None = None) -> Cut | None:
+    """The :class:`Cut` of a log whose file ends before its run did, or None. A stream without its
+    ``stopped`` counts as cut when it lasts to within a second plus two log batches of the log's
+    end (each service sends a batch every ``run.log_batch``, so at a cut every running stream
+    ends about then); one that ends well before, while the others go on, is a service that died.
+
+    ``k_last``: the decision of ``k`` is whole once its deadline ``(k + d) h`` is a period before
+    ``end_t`` (a record is logged a moment after its event). With ``v`` it is also before the
+    first copy still in its shaper at the cut: a shaping record is written when its copy leaves,
+    which for a long delay is after ``end_t``."""
+    meta = run.meta
+    if meta is None or cut_before_end(meta.options) or run.end_ns is None:
+        return None  # a convert window: its stopped events lie past its end by design
+    margin_ns = int((1.0 + 2 * run.scenario().run.log_batch) * 1e9)
+    last = {s: r for s, r in streams_without_stop(run).items() if r["log_time_ns"] >= run.end_ns - margin_ns}
+    if not last:
+        return None
+    for r in last.values():
+        r["t"] = (r["log_time_ns"] / 1e9 - meta.t0) / meta.time_scale
+    end_t = min(r["t"] for r in last.values())
+    k_last = math.floor(end_t / h + 1e-9) - d - 1
+    if v is not None:
+        k_last = min(k_last, _first_in_flight(v, k_last, end_t - h) - 1)
+    return Cut(run.end_ns, end_t, k_last, dict(sorted(last.items())), h)
+
+
+def _first_in_flight(v: LogView, upto: int, settled_t: float) -> int:
+    """The first ``k <= upto`` with a command whose shaping record is missing on a flow while its
+    copy had not arrived by ``settled_t``: it may have been in its shaper at the cut. A record
+    missing although its copy arrived is a hole of its own, for completeness to name."""
+    first = min(v.applies, default=0)  # a joined log judges from its first decision on
+    arrived = {(r["k"], r["flow"]) for lst in v.arrivals.values() for r in lst if r["t_arrive"] <= settled_t}
+    for k in sorted(k for k in v.commands if first <= k <= upto):
+        if any(k not in recs and (k, flow) not in arrived for flow, recs in v.shaped.items()):
+            return k
+    return upto + 1
+
+
+def until_the_cut(v: LogView, cut: Cut) -> LogView:
+    """The decisions a cut log can judge: those of ``k <= cut.k_last``. A later decision's
+    command, copies or arrivals may be past the cut of their stream: missing from the log, not from
+    the run, so judging them would blame the loop for the cut."""
+    keep = cut.k_last
+    return replace(v, applies={k: a for k, a in v.applies.items() if k <= keep},
+                   arrivals={k: a for k, a in v.arrivals.items() if k <= keep},
+                   shaped={f: {k: r for k, r in recs.items() if k <= keep} for f, recs in v.shaped.items()},
+                   second_copies={f: {k: r for k, r in recs.items() if k <= keep}
+                                  for f, recs in v.second_copies.items()})
 
 
 def since_every_stream_began(v: LogView, h: float) -> LogView:
@@ -362,15 +474,17 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
         detail = (f"{len(bad)} of {len(pairs)} steps break x_(k+1) = A_h x_k + B_h v_k; "
                   f"first: {_fmt_record(bad[0])}")
     else:
-        detail = f"{len(pairs)} of {n_states - 1} steps obey x_(k+1) = A_h x_k + B_h v_k ({how})"
+        detail = f"{len(pairs)} of {max(n_states - 1, 0)} steps obey x_(k+1) = A_h x_k + B_h v_k ({how})"
     return Check("model_consistency", not bad, detail, bad, {"worst_error_over_tolerance": worst})
 
 
-def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None = None) -> Check:
+def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None = None,
+                 cut: bool = False) -> Check:
     """Each flow's recorded delays against its law G_i (Kolmogorov-Smirnov) and its losses against
     its loss rate (binomial). For a correlated or bursty flow the tests use every ``lag``-th copy
     only (:meth:`sdnloop.impairments.FlowProcess.lag`), so that the copies they see are as good as
-    independent, as both tests assume."""
+    independent, as both tests assume. ``cut``: the log is cut (:class:`Cut`), so a flow without
+    copies before the cut is inconclusive, not a failure."""
     m = len(dists)
     level = alpha / max(1, 2 * m)  # KS and loss test per flow, Bonferroni
     parts, bad, per_flow = [], [], []
@@ -392,10 +506,10 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
                     1 + abs(t_out)):
                 bad.append(_name(f"/flow/{i}/shaped", r, f"t_out={r['t_out']} != t_in + delay"))
         if len(recs) == 0:
-            info["verdict"] = "no copies recorded"
-            ok = False
+            info["verdict"] = "no copies before the cut: inconclusive" if cut else "no copies recorded"
+            ok &= cut
             per_flow.append(info)
-            parts.append(f"flow {i}: no copies")
+            parts.append(f"flow {i}: no copies" + (" before the cut" if cut else ""))
             continue
         trace = getattr(process, "trace", None)
         if trace is not None:  # nothing is drawn: each copy must carry the trace's entry for its k
@@ -707,8 +821,8 @@ NOT_IID_NOTE = ("the flows are correlated, bursty or replayed from a trace: p is
 
 def check_stability(v: LogView, p: float, p_max: float, radius: float | None, iid: bool = True) -> Check:
     ks = sorted(v.states)
-    xs = np.array([v.states[k]['x'] for k in ks], dtype=float).reshape(len(ks), -1)
-    sq = np.einsum("ij,ij->i", xs, xs)
+    xs = np.array([v.states[k]['x'] for k in ks], dtype=float).reshape(len(ks), -1 if ks else 1)
+    sq = np.einsum("ij,ij->i", xs, xs)  # (no states: a log cut before the first, say nothing)
     trend = stability_trend(sq)
     theory = "stabilizable" if p < p_max else "not stabilizable"
     ok = True
@@ -749,14 +863,21 @@ def _first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:
     return out
 
 
-def check_completeness(run, v: LogView, mid_run: str | None = None, cut_end: bool = False) -> Check:
+def check_completeness(run, v: LogView, mid_run: str | None = None, cut_end: bool = False,
+                       cut: Cut | None = None) -> Check:
     """No record missing: no gap in any stream's sequence numbers, no ``k`` missing. ``mid_run``: why
     the log begins with the run in progress (:func:`begins_mid_run`), so each stream counts from its
     first record.
     ``cut_end``: the log is a window cut before the run's end, where a shaper still held copies;
     it writes a copy's record when the copy leaves, so only the copies that reached the actuator
-    in the window must have theirs (the sequence numbers show that no earlier record is missing)."""
-    problems: list[str] = []
+    in the window must have theirs (the sequence numbers show that no earlier record is missing).
+    ``cut``: the log ends before its run did (:func:`find_cut`), which fails this check first, with
+    where; ``v`` is then the part before the cut (:func:`until_the_cut`), judged as usual."""
+    problems: list[str] = [cut.describe()] if cut is not None else []
+    named: list[dict[str, Any]] = [
+        {"topic": r["topic"], "k": r["k"], "seq": r["seq"],
+         "why": f"the last record of {s}: its stream ends here without its stopped record"}
+        for s, r in cut.last.items()] if cut is not None else []
     joined = mid_run is not None
     gaps = run.seq_gaps(from_first=joined)
     for key, g in gaps.items():
@@ -781,8 +902,9 @@ def check_completeness(run, v: LogView, mid_run: str | None = None, cut_end: boo
         if cut_end:
             arrived = {k for k, arrs in v.arrivals.items() if any(a["flow"] == flow for a in arrs)}
             miss = sorted(k for k in arrived if k not in recs)[:6]
-        else:
-            miss = missing_k(recs, max(v.commands) + 1 if v.commands else 0)
+        else:  # a cut log: up to its last whole decision (the copies after it may be in flight)
+            upto = max(v.commands) + 1 if v.commands else 0
+            miss = missing_k(recs, upto if cut is None else min(upto, cut.k_last + 1))
         if miss:
             problems.append(f"/flow/{flow}/shaped: k missing {miss[:5]}")
     if v.duplicates:
@@ -795,7 +917,10 @@ def check_completeness(run, v: LogView, mid_run: str | None = None, cut_end: boo
     if cut_end:
         detail += " (the log is a window cut before the run's end: of the last copies, only those that " \
                   "reached the actuator in it must have their shaping record)"
-    return Check("completeness", ok, detail, list(v.duplicates), {"sources": gaps})
+    extra: dict[str, Any] = {"sources": gaps}
+    if cut is not None:
+        extra["cut"] = cut.as_dict()
+    return Check("completeness", ok, detail, named + list(v.duplicates), extra)
 
 
 # --------------------------------------------------------------------------- the cost (information)
@@ -899,22 +1024,35 @@ def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[s
     v = arrange(run)
     if why is not None:
         v = since_every_stream_began(v, setup.h)
+    cut = find_cut(run, setup.h, setup.d, v)
+    cost_view = v
+    if cut is not None:  # the rules judge what the log holds whole; the cut itself is completeness's
+        v = until_the_cut(v, cut)
+        # the cost over the periods whose input is known: x_k for k <= k_last + d + 1
+        cost_view = replace(v, states={k: x for k, x in v.states.items() if k <= cut.k_last + setup.d + 1})
     att = attribute(v, setup.d, setup.h, scenario.m)
     time_scale = run.meta.time_scale if run.meta is not None else 1.0
-    cost = realised_cost(v, setup, setup.d, scenario.q, mid_run=why)
+    cost = realised_cost(cost_view, setup, setup.d, scenario.q, mid_run=why)
+    if cut is not None:
+        cost["note"] = "; ".join(filter(None, [cost["note"], f"the log is cut at t = {cut.end_t:.6g}"]))
     if safe_input is not None and any(x != 0 for x in safe_input):
         cost["note"] = "; ".join(filter(None, [cost["note"], "the watchdog's safe input is not zero: the "
                                                "exact expectation assumes zero input on a dropout"]))
-    return [
+    rules = [
         check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
         check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
-        check_delays(v, setup.dists, processes=setup.processes),
+        check_delays(v, setup.dists, processes=setup.processes, cut=cut is not None),
         check_dropout(att, setup.p, tau=dependence_time(setup.processes, setup.d * setup.h)),
         check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
         check_stability(v, setup.p, setup.p_max, radius,
                         iid=all(getattr(pr, "iid", True) for pr in setup.processes)),
-        check_completeness(run, v, mid_run=why, cut_end=cut_before_end(opts)),
-    ], cost
+    ]
+    completeness = check_completeness(run, v, mid_run=why, cut_end=cut_before_end(opts), cut=cut)
+    if cut is None:
+        return [*rules, completeness], cost
+    for c in rules:  # each says how far it judged
+        c.detail += cut.note()
+    return [completeness, *rules], cost  # the cut is what is wrong with this log: it comes first
 
 
 def configure_check(parser) -> None:
