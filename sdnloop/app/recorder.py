@@ -9,10 +9,14 @@ enqueues) and writes it from one thread through
 :class:`sdnloop.log.writer.RunLogWriter`, which completes a chunk at least every
 ``flush_interval_s``, so a killed recorder loses at most that much (``sdnloop recover``).
 
-Stopping (SIGINT/SIGTERM, or ``--sources`` all reported ``stopped``): the recorder writes out its
-whole backlog, then keeps waiting for records still in flight until every source that started has
-sent its ``stopped`` event or nothing has come for ``quiet_s`` (at most ``drain_s``), then finalises
-the file. It counts gaps in every (source, topic)'s sequence numbers as it goes.
+Stopping: on SIGINT/SIGTERM; or once the sources named by ``--sources`` all reported ``stopped``;
+or, by default, once the loop it records has ended (:func:`loop_ended`: every source that started
+has sent its ``stopped`` event, and they were a whole loop), so a recorder started by hand ends
+with its run. ``--keep-running`` leaves only the signals, for a recorder that outlives its runs.
+Then the recorder writes out its whole backlog, keeps waiting for records still in flight until
+every source that started has sent its ``stopped`` event or nothing has come for ``quiet_s`` (at
+most ``drain_s``), and finalises the file. It counts gaps in every (source, topic)'s sequence
+numbers as it goes.
 
 With a live view (``--foxglove``, :class:`sdnloop.offline.live_view.LiveView`) every record written
 is also offered to the view, after it went to the writer: an append to the view's bounded queue,
@@ -39,6 +43,7 @@ from sdnloop.log.contract import (
     TOPIC_META,
     RunEvent,
     decode_envelope,
+    event_detail,
     make_meta,
     schema_bytes,
 )
@@ -84,6 +89,24 @@ def _admit_batch(state: tuple[int, set[int]] | None, batch: int) -> tuple[int, s
     return newest, seen
 
 
+#: The roles a loop is made of (Fig. 1): the recorder ends by itself only after each has stopped.
+LOOP_ROLES = frozenset({"plant", "controller", "pathsim", "actuator"})
+
+
+def loop_ended(started: set[str], stopped: set[str], flows_of: dict[str, set[int]], m: int) -> bool:
+    """Whether the sources heard from make a loop that has ended: every source that started has
+    stopped, among them the plant, the controller, the actuator and shapers of all ``m`` flows
+    (``flows_of``: the flows each shaper said it serves). The roles matter because a source's
+    ``started`` can reach the recorder a log batch after it was sent: on a run shorter than that
+    the others may all have stopped before it is heard of, and stopping then would lose it."""
+    if not started or not started <= stopped:
+        return False
+    if not {role_of_source(s) for s in stopped} >= LOOP_ROLES:
+        return False
+    served = set().union(*(flows_of.get(s, set()) for s in stopped if role_of_source(s) == "pathsim"))
+    return served >= set(range(1, m + 1))
+
+
 def default_log_path(loop: str) -> Path:
     return Path("logs") / f"{loop}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
@@ -91,9 +114,10 @@ def default_log_path(loop: str) -> Path:
 def run_record(life: Lifecycle, out: Path | None = None, *,
                expect_sources: set[str] | None = None, flush_interval_s: float = 1.0,
                quiet_s: float = 0.5, drain_s: float = 5.0, ready: threading.Event | None = None,
-               live: LiveView | None = None) -> dict:
-    """Record until stopped (or until every source in ``expect_sources`` has stopped); ``live``: a
-    started live view, offered every record written, closed (and reported) at the end."""
+               live: LiveView | None = None, keep_running: bool = False) -> dict:
+    """Record until stopped: by a signal, once every source in ``expect_sources`` has stopped, or
+    (no ``expect_sources``) once the loop has ended (:func:`loop_ended`), unless ``keep_running``;
+    ``live``: a started live view, offered every record written, closed (and reported) at the end."""
     cfg, session, stop = life.cfg, life.session, life.stop
     background_priority(LOG_NICE)  # the writing thread is not on the control path: the loop goes first
     path = Path(out) if out is not None else default_log_path(cfg.loop)
@@ -130,6 +154,20 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
     life.usage.mark_run_start()  # its CPU by thread counts the recording, not the start-up
     started_sources: set[str] = set()
     stopped_sources: set[str] = set()
+    flows_of: dict[str, set[int]] = {}  # shaper source -> the flows it serves (its started event)
+    all_flows = set(range(1, cfg.scenario.m + 1))
+    ended_by: str | None = None
+
+    def run_over() -> str | None:
+        """Why the recording may end now (None: not yet)."""
+        if stop.is_set():
+            return "signal"
+        if expect_sources:
+            return "sources" if expect_sources <= stopped_sources else None
+        if keep_running:
+            return None
+        ended = loop_ended(started_sources, stopped_sources, flows_of, cfg.scenario.m)
+        return "loop_ended" if ended else None
     batches: dict[str, tuple[int, set[int]]] = {}  # source -> (highest batch number, numbers seen near it)
     verifiers: dict = {}
     rejected: dict[str, int] = defaultdict(int)
@@ -179,8 +217,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
     drain_deadline: float | None = None
     try:
         while True:
-            if drain_deadline is None and (stop.is_set() or (
-                    expect_sources and expect_sources <= stopped_sources)):
+            if drain_deadline is None and (ended_by := run_over()) is not None:
                 drain_deadline = time.monotonic() + drain_s
                 foreground_priority()  # the loop is over: finishing the file is what is waited for
             if drain_deadline is not None and inbox.empty():  # a backlog is always written out first
@@ -215,6 +252,10 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                     assert isinstance(record, RunEvent)  # decoded by its topic's model
                     if record.kind == "started":
                         started_sources.add(source)
+                        if role_of_source(source) == "pathsim":  # a shaper without a list serves all
+                            flows = event_detail(record)[1].get("flows")
+                            flows_of[source] = ({f for f in flows if isinstance(f, int)}
+                                                if isinstance(flows, list) else all_flows)
                     elif record.kind == "stopped":
                         stopped_sources.add(source)
     finally:
@@ -224,7 +265,8 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
             writer.close()
         finally:
             live_report = live.close() if live is not None else None  # after the file is final
-    summary = {"path": str(path), "records": written, "bad_envelopes": bad, "gaps": dict(gaps),
+    summary = {"path": str(path), "ended_by": ended_by, "records": written, "bad_envelopes": bad,
+               "gaps": dict(gaps),
                "rejected_batches": dict(rejected), "oversized_payloads": oversized[0],
                "sources_started": sorted(started_sources), "sources_stopped": sorted(stopped_sources),
                "missing_stopped": sorted(started_sources - stopped_sources), **life.usage.report()}

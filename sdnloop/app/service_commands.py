@@ -117,7 +117,10 @@ def configure_record(parser: argparse.ArgumentParser) -> None:
                         help="seconds between chunk flushes (default 1): a killed recorder loses the "
                              "records stamped in the last S + run.log_batch seconds")
     parser.add_argument("--sources", metavar="LIST",
-                        help="stop by itself once these sources reported 'stopped', e.g. plant,actuator")
+                        help="stop by itself once these sources reported 'stopped', e.g. plant,actuator "
+                             "(default: once every source that started did, and they made a whole loop)")
+    parser.add_argument("--keep-running", action="store_true",
+                        help="do not stop when the run ends: record until SIGINT or SIGTERM")
     add_live_argument(parser)
 
 
@@ -264,6 +267,8 @@ def run_record(args: argparse.Namespace) -> Result:
     sources = set(args.sources.split(",")) if args.sources else None
     if sources and not sources <= set(SERVICES):
         raise InputError(f"--sources: expected names among {', '.join(SERVICES)}, got {args.sources!r}")
+    if sources and args.keep_running:
+        raise InputError("--keep-running: cannot be combined with --sources (which says when to stop)")
     live = None
     if args.foxglove is not None:  # checked, and serving, before any session opens
         parse_endpoint(args.foxglove)
@@ -274,7 +279,8 @@ def run_record(args: argparse.Namespace) -> Result:
         live = serve_live(args.foxglove, "sdnloop record", flows=cfg.scenario.m, confidence=CONFIDENCE)
 
     def body(life):
-        return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval, live=live)
+        return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval, live=live,
+                      keep_running=args.keep_running)
 
     try:
         return _serve("record", args, cfg, body)

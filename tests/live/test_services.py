@@ -583,3 +583,114 @@ def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model(
         assert pack_command("loop-7", 12, 3, 99, 1.0, u, None)[4] == 0  # unsigned: key id 0
     with pytest.raises(WireError):
         pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], signer)
+
+
+# -- the five services started by hand, as the README does -------------------------------------------
+
+#: ``check`` rules that judge the host rather than the loop: other load on the machine can fail them.
+LOAD_MOVES = {"timing"}
+
+
+def _loop_by_hand(out: Path, *record_flags: str) -> tuple[subprocess.Popen, dict[str, subprocess.Popen]]:
+    """The README's by-hand run: the recorder listening, then the controller, pathsim and actuator
+    connecting to it, the plant last (it picks t0, the others ask it), each its own process with
+    the scenario's own length (200 periods of 10 ms). Returns the recorder and the loop services."""
+    scenario = ["--scenario", str(SCENARIO)]
+    rec, rport = start("record", *scenario, "--out", str(out), *record_flags)
+    wait_listening(rec, rport, name="the recorder")
+    hub = ["--connect", f"tcp/127.0.0.1:{rport}"]
+    procs: dict[str, subprocess.Popen] = {}
+    readme = {"actuator": ["--watchdog", "10", "--safe-input", "0"]}  # the defaults, spelled out there
+    for name in ("controller", "pathsim", "actuator", "plant"):
+        procs[name], port = start(name, *scenario, *hub, *readme.get(name, []))
+        wait_listening(procs[name], port, name=name)
+    return rec, procs
+
+
+def _finish_loop(procs: dict[str, subprocess.Popen]) -> None:
+    """Each loop service ends with the run (2 s of it, after at most a minute of start-up)."""
+    for name, proc in procs.items():
+        code, summary, err = finish(proc, timeout_s=90)
+        assert code == 0, (name, err[-2000:])
+        assert not summary.get("stopped_early"), (name, summary)
+
+
+def _kill_left(procs) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def _assert_log_passes_check(out: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(out), "--json"], capture_output=True,
+                       text=True, env=ENV, cwd=ROOT, timeout=120)
+    assert r.returncode in (0, 1) and r.stdout, r.stderr
+    failing = {c["name"]: c["detail"] for c in json.loads(r.stdout)["checks"] if not c["ok"]}
+    assert set(failing) <= LOAD_MOVES, failing
+
+
+def test_a_recorder_started_by_hand_ends_by_itself_once_every_source_has_stopped(tmp_path):
+    """No ``--sources``: the recorder ends, exit 0, once the plant, controller, pathsim and actuator
+    it recorded have each sent their ``stopped``, with a finalised log that passes check."""
+    out = tmp_path / "by-hand.mcap"
+    rec, procs = _loop_by_hand(out)
+    try:
+        _finish_loop(procs)
+        code, summary, err = finish(rec, timeout_s=20)  # the drain takes about a second
+        assert code == 0, err
+    finally:
+        _kill_left((*procs.values(), rec))
+    assert summary["ended_by"] == "loop_ended" and "signal" not in summary, summary
+    assert summary["sources_stopped"] == ["actuator", "controller", "pathsim", "plant"]
+    assert summary["missing_stopped"] == [] and not summary["gaps"]
+    run = read_run(out)  # strict: a finalised file
+    assert run.complete and len(run.records("/actuator/apply")) == 200
+    _assert_log_passes_check(out)
+
+
+def test_a_recorder_started_with_keep_running_outlives_the_run_until_sigint(tmp_path):
+    out = tmp_path / "kept.mcap"
+    rec, procs = _loop_by_hand(out, "--keep-running")
+    try:
+        _finish_loop(procs)
+        # the run is over: a recorder that ends with it would be gone in about a second
+        assert not wait_for(lambda: rec.poll() is not None, timeout=4.0), "--keep-running: it ended by itself"
+        rec.send_signal(signal.SIGINT)
+        code, summary, err = finish(rec, timeout_s=20)
+        assert code == 0, err
+    finally:
+        _kill_left((*procs.values(), rec))
+    assert summary["ended_by"] == "signal" and summary["signal"] == signal.SIGINT, summary
+    assert summary["missing_stopped"] == []
+    _assert_log_passes_check(out)
+
+
+def test_keep_running_and_sources_do_not_go_together():
+    cmd = [sys.executable, "-m", "sdnloop", "record", "--scenario", str(SCENARIO), "--keep-running",
+           "--sources", "plant"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    err = r.stderr.strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "--keep-running" in err, err
+
+
+def test_the_recorder_ends_only_on_a_whole_loop_that_has_stopped():
+    """No process: the rule of :func:`sdnloop.app.recorder.loop_ended` on what the recorder heard."""
+    from sdnloop.app.recorder import loop_ended
+
+    loop = {"plant", "controller", "pathsim", "actuator"}
+    every_flow = {"pathsim": {1, 2}}
+    assert loop_ended(loop, loop, every_flow, 2)
+    assert not loop_ended(set(), set(), {}, 2)  # nothing heard yet
+    assert not loop_ended(loop, loop - {"actuator"}, every_flow, 2)  # one still running
+    # everyone heard of has stopped, but the plant's started has not come yet (a short run)
+    assert not loop_ended(loop - {"plant"}, loop - {"plant"}, every_flow, 2)
+    # two shapers, one per flow: only once both have stopped
+    split = {"plant", "controller", "actuator", "pathsim-1", "pathsim-2"}
+    flows = {"pathsim-1": {1}, "pathsim-2": {2}}
+    assert loop_ended(split, split, flows, 2)
+    assert not loop_ended(split - {"pathsim-2"}, split - {"pathsim-2"}, flows, 2)
+    # a restarted controller (its own source) ends the run: the first one must have stopped too
+    rejoined = loop | {"controller-4242"}
+    assert not loop_ended(rejoined, loop, every_flow, 2)
+    assert loop_ended(rejoined, rejoined, every_flow, 2)
