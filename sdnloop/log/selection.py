@@ -153,7 +153,7 @@ class LogTimebase:
         """The log time a length ``v`` spans."""
         return round(v.value * self._unit_ns(v, flag))
 
-    def in_unit(self, t_ns: int, unit: str) -> float:
+    def in_unit(self, t_ns: float, unit: str) -> float:
         """Log time ``t_ns`` as a number in ``unit`` (for ``k``: the period it falls in, negative
         before ``t0``)."""
         if unit == "k" and self.h is not None:  # k h itself is in period k (despite rounding)
