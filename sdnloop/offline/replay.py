@@ -207,7 +207,10 @@ def run_replay(args) -> Result:
     head = (f"replayed {hi - lo} records x {status['passes_done']} pass(es) of {args.log} at rate "
             f"{args.rate:g} in {seconds:.2f} s ({status['sent']} sent){ended}")
     end = "the end" if window.end_ns is None else timebase.describe(window.end_ns, _unit(args.duration))
-    lines = [head, f"  window: [{timebase.describe(window.start_ns, _unit(args.start_offset))}, {end})"]
+    start = timebase.describe(window.start_ns, _unit(args.start_offset))
+    if args.start_offset is None:  # the start-up before t0 is played too: say why the time is negative
+        start = f"the log's first record, {start}"
+    lines = [head, f"  window: [{start}, {end})"]
     lines += [f"  {k}: {n}" for k, n in sorted(player.published.items())]
     if live_report is not None:
         lines.append(f"  live view {live_report['url']}: {live_report['records']} records, "

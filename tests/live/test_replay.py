@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -231,6 +232,16 @@ def test_a_demo_log_replays_from_a_model_second(demo_log, listener):
     # a sample is logged after it is taken (at t0 + k h time_scale): every one from k = 30 is sent,
     # and none from long before it
     assert set(range(30, max(ks) + 1)) <= set(ks) and min(ks) >= 20 and max(ks) > 390, ks[:3]
+
+
+def test_a_replay_from_the_first_record_says_so_before_its_negative_model_time(demo_log, listener):
+    """Without --start-offset the start-up before t0 is played too; its model time is negative, and
+    the window line says where it comes from rather than print a bare negative second."""
+    log, _, _ = demo_log
+    out = _replay(log, listener, "--rate", "40", "--topics", "/plant/state", json_out=False)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"window: \[the log's first record, model second -\d+(\.\d+)?, the end\)", out.stdout), \
+        out.stdout
 
 
 def test_a_demo_log_replays_a_window_of_periods(demo_log, listener):
