@@ -1,26 +1,38 @@
-"""A progress line on stderr for ``sweep`` and ``simulate``: points and runs done, the rate, the ETA.
+"""A progress line on stderr for ``sweep`` and ``simulate``: points and runs done, the rate, the ETA,
+what is under way, and the stages after the runs.
 
 Redrawn in place on a terminal, else printed every 10 %; silent when asked (``--quiet``, ``--json``):
 a script reading the JSON on stdout gets nothing else on either stream from it.
+
+The runs are counted; what comes after them is not (the bootstrap intervals, the figures), and can
+take longer than the runs did. So each such stage is named when it starts and timed when it ends
+(:meth:`Progress.phase`), on a terminal and off it: the line never sits at 100 % saying nothing.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import TextIO
 
 
 class Progress:
-    def __init__(self, label: str, points: int, runs: int, quiet: bool) -> None:
+    def __init__(self, label: str, points: int, runs: int, quiet: bool, stream: TextIO | None = None) -> None:
         self.label, self.points, self.runs, self.quiet = label, points, runs, quiet
+        self.stream = sys.stderr if stream is None else stream
         self.t0 = time.monotonic()
-        self.tty = sys.stderr.isatty()
+        self.tty = self.stream.isatty()
         self.last_decile = -1
+        self.open = False  # a terminal line drawn without its newline yet
 
-    def update(self, points_done: int, runs_done: int) -> None:
+    def update(self, points_done: int, runs_done: int, doing: str = "") -> None:
+        """The counted work: ``doing`` names what runs now (``point 3: runs``), shown on a terminal
+        at every redraw and elsewhere on the lines printed every 10 %."""
         if self.quiet:
             return
-        frac = runs_done / self.runs if self.runs else points_done / max(self.points, 1)
+        frac = min(runs_done / self.runs if self.runs else points_done / max(self.points, 1), 1.0)
         elapsed = time.monotonic() - self.t0
         bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
         rate = runs_done / elapsed if elapsed > 0 else 0.0
@@ -28,9 +40,40 @@ class Progress:
         msg = (f"{self.label} [{bar}] {points_done}/{self.points} points, {runs_done}/{self.runs} runs, "
                f"{rate:.0f} runs/s, {elapsed:.1f} s {eta}").rstrip()
         done = points_done >= self.points
+        if doing and not done:
+            msg += f" - {doing}"
         if self.tty:
-            sys.stderr.write("\r\x1b[K" + msg + ("\n" if done else ""))
+            self._draw(msg, end=done)
         elif int(10 * frac) > self.last_decile or done:
             self.last_decile = int(10 * frac)
-            sys.stderr.write(msg + "\n")
-        sys.stderr.flush()
+            self._draw(msg, end=True)
+
+    @contextmanager
+    def phase(self, what: str) -> Iterator[None]:
+        """A stage with no count of its own after the runs: ``LABEL: WHAT ...`` before it starts,
+        ``LABEL: WHAT: done in X s`` once it has (on a terminal, the one line redrawn)."""
+        if self.quiet:
+            yield
+            return
+        if self.open:  # keep the runs line: the stage starts on a line of its own
+            self._write("\n")
+            self.open = False
+        start = time.monotonic()
+        self._draw(f"{self.label}: {what} ...", end=not self.tty)
+        try:
+            yield
+        except BaseException:
+            if self.open:  # what the command says next (an error) starts on a fresh line
+                self._write("\n")
+                self.open = False
+            raise
+        self._draw(f"{self.label}: {what}: done in {time.monotonic() - start:.1f} s", end=True)
+
+    def _draw(self, msg: str, end: bool) -> None:
+        prefix = "\r\x1b[K" if self.tty else ""
+        self._write(prefix + msg + ("\n" if end else ""))
+        self.open = self.tty and not end
+
+    def _write(self, text: str) -> None:
+        self.stream.write(text)
+        self.stream.flush()

@@ -18,7 +18,9 @@ or the delay law as JitterTime users plot cost against delay.
 Points run where ``--workers`` / ``--scheduler`` say (:mod:`sdnloop.offline.backend`; live points
 always here), each as its design, its batches of runs and its finish
 (:mod:`sdnloop.offline.sweep_point`); each finished point is saved at once to ``points.jsonl``, so
-``--resume`` skips them after an interruption. Writes ``sweep.csv`` (with the scenario and seed);
+``--resume`` skips them after an interruption. Every ``--param`` name is held against the scenario
+and ``--out`` made (or found writable) before any point runs: bad input writes nothing. A sweep
+whose every point fails exits 1. Writes ``sweep.csv`` (with the scenario and seed);
 for a scalar plant with exponential flows and ``h`` swept against ``rbar`` (or ``A``),
 ``stability-map.png`` with Theorem 2's ``h_u``, ``h_l`` and the exact edge ``h_star``; for at most 8
 points, ``mean-square.png`` with the Monte Carlo and exact ``E|x_k|^2`` curves (Fig. 3); for one
@@ -34,6 +36,7 @@ import math
 import os
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,10 +51,11 @@ from sdnloop.offline.backend import (
 from sdnloop.offline.cost_interval import METHOD
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.progress import Progress
-from sdnloop.offline.sweep_grid import grid, parse_param
+from sdnloop.offline.sweep_grid import check_names, grid, parse_param
 from sdnloop.offline.sweep_point import (
     BaseGain,
     PointTask,
+    PreparedPoint,
     batch_count,
     finish_point,
     point_batch,
@@ -140,10 +144,67 @@ def _plain(value: Any) -> Any:
     raise TypeError(f"not JSON: {type(value).__name__}")
 
 
-def run_points(backend, tasks: list[PointTask], args) -> Iterator[tuple[int, dict]]:
+def run_points(backend, tasks: list[PointTask], args, watch: _Watch | None = None
+               ) -> Iterator[tuple[int, dict]]:
     """``(i, row of tasks[i])`` as points finish: each point's design, then its batches of runs on
-    any worker, then its finish."""
-    return backend.run_chained(prepare_point, point_batch, finish_point, tasks, batch_count(args))
+    any worker, then its finish; ``watch`` (points run here) follows the stages of each."""
+    if watch is None:
+        return backend.run_chained(prepare_point, point_batch, finish_point, tasks, batch_count(args))
+    return backend.run_chained(watch.prepare, watch.batch, watch.finish, tasks, batch_count(args))
+
+
+@dataclass
+class _Watch:
+    """The progress line inside each point, when the points run here one after another: its runs as
+    each batch ends, and its bootstrap named before it starts (it can take seconds, e.g. 5 s for
+    200000 runs), so a long point does not leave the line still."""
+
+    progress: Progress
+    points: int  # finished points
+    runs: int  # their runs, and the runs so far of the point under way
+    fan: int  # batches per point
+
+    def prepare(self, task: PointTask) -> PreparedPoint:
+        # a live point's run happens in this stage (sdnloop.offline.sweep_point._live_point)
+        doing = "design and live run" if task.args.live else "design and exact values"
+        self.progress.update(self.points, self.runs, f"point {task.index + 1}: {doing}")
+        return prepare_point(task)
+
+    def batch(self, prepared: PreparedPoint, batch: int):
+        result = point_batch(prepared, batch)
+        if result is not None:
+            self.runs += result.runs
+            # after the last batch comes the bootstrap: named now, on the line a file gets at 100 %
+            doing = "runs" if batch < self.fan - 1 else "bootstrap interval of its cost"
+            self.progress.update(self.points, self.runs, f"point {prepared.index + 1}: {doing}")
+        return result
+
+    def finish(self, prepared: PreparedPoint, batches: list) -> dict:
+        return finish_point(prepared, batches)
+
+    def finished(self, points: int, runs: int) -> None:
+        self.points, self.runs = points, runs
+        self.progress.update(points, runs)
+
+
+def _out_dir(text: str) -> Path:
+    """``--out`` made, or found a writable directory; else bad input naming why (before any point)."""
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {text}: is a file; expected a directory (new, or an earlier sweep's)")
+    above = out
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if above != out and not above.is_dir():
+        raise InputError(f"--out {text}: below the file {above}; expected a directory path")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {text}: cannot create it in {above} ({exc.strerror or type(exc).__name__}); "
+                         "expected a directory that can be written") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise InputError(f"--out {text}: not writable; expected a directory that can be written")
+    return out
 
 
 def run_sweep(args) -> Result:
@@ -159,12 +220,12 @@ def run_sweep(args) -> Result:
     points = grid(params)
     if len(points) > 100_000:
         raise InputError(f"--param: {len(points)} grid points is too many (at most 100000)")
+    check_names(base, params)  # a misspelt name is bad input, not a failure of every point
     from controller.design.loop_design import design_loop
 
     base_setup = design_loop(base)
     base_gain = BaseGain(base_setup.K, base_setup.p_model)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out)
     settings = _settings(args, Path(args.scenario).read_text(encoding="utf-8"))
     saved_path = out / SAVED
     rows_by_index = _saved_rows(saved_path, settings) if args.resume else {}
@@ -174,6 +235,8 @@ def run_sweep(args) -> Result:
     progress = Progress("sweep", len(points), len(points) * args.runs, args.quiet or args.json)
     # live points need this machine's clock (each is a demo child in real time): they stay here
     backend = SerialBackend() if args.live else open_backend(args)
+    # points run here one after another: the line can follow each one's stages
+    watch = _Watch(progress, 0, 0, batch_count(args)) if isinstance(backend, SerialBackend) else None
     t0 = time.monotonic()
     # written anew, the points kept first (a line cut by an interruption is not appended to), into a
     # file of its own that replaces the old one only once complete: an interruption during the
@@ -189,12 +252,15 @@ def run_sweep(args) -> Result:
         os.replace(partial, saved_path)
         with saved_path.open("a", encoding="utf-8") as saved:
             progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
-            for j, row in run_points(backend, todo, args):
+            for j, row in run_points(backend, todo, args, watch):
                 index = todo[j].index
                 rows_by_index[index] = row
                 saved.write(_saved_line(index, row))
                 saved.flush()  # an interruption keeps every point finished so far
-                progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
+                if watch is not None:
+                    watch.finished(len(rows_by_index), len(rows_by_index) * args.runs)
+                else:
+                    progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
         where = backend.describe()
     rows = [rows_by_index[i] for i in range(len(points))]
     resumed = len(points) - len(todo)
@@ -202,18 +268,9 @@ def run_sweep(args) -> Result:
     csv_path = out / "sweep.csv"
     write_csv(csv_path, [{"scenario": str(args.scenario), "scenario_sha256": settings["scenario_sha256"],
                           **r} for r in rows])
-    figures = {}
-    from sdnloop.offline import sweep_plots
-
     names = [p.name for p in params]
-    map_png = sweep_plots.stability_map(rows, names, base, out / "stability-map.png")
-    if map_png:
-        figures["stability_map"] = str(map_png)
-    if len(rows) <= CURVE_POINTS and any("_curves" in r for r in rows):
-        figures["mean_square"] = str(sweep_plots.mean_square_curves(rows, names, out / "mean-square.png"))
-    cost_png = sweep_plots.cost_against(rows, names, args.confidence, out / "cost.png")
-    if cost_png:
-        figures["cost"] = str(cost_png)
+    with progress.phase("figures"):  # matplotlib and the maps take seconds after the last point
+        figures = _figures(rows, names, base, args, out)
     judged = [r for r in rows if r.get("agree") is not None]
     agree = sum(1 for r in judged if r["agree"])
     payload = {"points": len(rows), "seconds": elapsed, "csv": str(csv_path), "figures": figures,
@@ -231,9 +288,32 @@ def run_sweep(args) -> Result:
     text += cost_table(rows, names)
     text += [f"{name}: {path}" for name, path in figures.items()]
     errors = [r for r in rows if "error" in r]
-    if errors:
+    code = 0
+    if errors and len(errors) == len(rows):
+        # nothing was measured: not a success, though the rows (the reasons) are kept in the CSV
+        text.append(f"every point failed ({len(errors)}), first: {errors[0]['error']}")
+        payload["error"] = f"every point failed, first: {errors[0]['error']}"
+        code = 1
+    elif errors:
         text.append(f"{len(errors)} point(s) failed, first: {errors[0]['error']}")
-    return Result(payload=jsonable(payload), text="\n".join(text))
+    payload["failed"] = len(errors)
+    return Result(payload=jsonable(payload), text="\n".join(text), code=code)
+
+
+def _figures(rows: list[dict], names: list[str], base, args, out: Path) -> dict[str, str]:
+    """The sweep's PNGs that apply to it, by name."""
+    from sdnloop.offline import sweep_plots
+
+    figures = {}
+    map_png = sweep_plots.stability_map(rows, names, base, out / "stability-map.png")
+    if map_png:
+        figures["stability_map"] = str(map_png)
+    if len(rows) <= CURVE_POINTS and any("_curves" in r for r in rows):
+        figures["mean_square"] = str(sweep_plots.mean_square_curves(rows, names, out / "mean-square.png"))
+    cost_png = sweep_plots.cost_against(rows, names, args.confidence, out / "cost.png")
+    if cost_png:
+        figures["cost"] = str(cost_png)
+    return figures
 
 
 def cost_table(rows: list[dict], names: list[str], limit: int = 40) -> list[str]:
@@ -252,8 +332,9 @@ def cost_table(rows: list[dict], names: list[str], limit: int = 40) -> list[str]
         vals = "  ".join(f"{r.get('param_' + n)!s:>8}" for n in names)
         measured = ""
         if r.get("J_mc") is not None:
+            why = r.get("J_mc_untrusted_reason") or "see why"
             measured = (f"{fmt(r['J_mc'])} [{fmt(r['J_mc_lo'])}, {fmt(r['J_mc_hi'])}]"
-                        + ("" if r["J_mc_trusted"] else " ? (not trusted)"))
+                        + ("" if r["J_mc_trusted"] else f" ? (not trusted: {why})"))
         elif r.get("J_live") is not None:
             measured = f"{fmt(r['J_live'])} (one live run, J_{r['J_live_horizon']})"
         lines.append(f"{vals}  {r['steps']:>5}  {fmt(r['J_exact']):>12}  {fmt(r['J_exact_per_step']):>9}  "

@@ -17,6 +17,8 @@ One ``--param NAME=VALUES`` per swept parameter; the grid is their Cartesian pro
            | flow2.rate ...           any of these for one flow (flows count from 1)
 
 ``d`` and ``m`` take whole numbers. ``m`` copies the first flow's spec, before the rates are set.
+:func:`check_names` holds every name against the scenario before any point runs: a flow parameter
+exists where that flow's law or fields have it (a trace flow has none).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from sdnloop.errors import InputError
-from sdnloop.scenario import Scenario, scenario_from_dict
+from sdnloop.scenario import Flow, Scenario, scenario_from_dict
 
 _SCALAR_NAMES = ("h", "d", "m", "A", "B", "rbar")
 _FLOW_PARAM = re.compile(r"^flow(\d+)\.([a-z_]+(?:\.[a-z0-9_]+)?)$")
@@ -103,7 +105,10 @@ def grid(params: list[SweepParam]) -> list[dict[str, Any]]:
     return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(p.values for p in params))]
 
 
-def _spec_with(spec: str, param: str, value: float, where: str, optional: tuple[str, ...] = ("loss",)) -> str:
+def _spec_with(spec: str | None, param: str, value: float, where: str,
+               optional: tuple[str, ...] = ("loss",)) -> str:
+    if spec is None:  # a trace flow: its delays are recorded ones, with no law to vary
+        raise InputError(f"{where}: the flow replays a trace; it has no {param!r} to vary")
     kind, _, rest = spec.partition(":")
     items = dict(item.split("=", 1) for item in rest.split(",") if item)
     if param not in items and param not in optional:
@@ -114,6 +119,8 @@ def _spec_with(spec: str, param: str, value: float, where: str, optional: tuple[
 
 #: Swept flow fields that are numbers of their own (sdnloop.impairments), not delay-spec parameters.
 _FLOW_FIELDS = ("correlation", "duplicate", "reorder", "link_rate")
+#: A loss model's parameters that may be left out of its spec (sdnloop.impairments.parse_loss_model).
+_LOSS_OPTIONAL = {"gemodel": ("bad", "good"), "state": ("p32", "p23", "p14")}
 
 
 def _flow_with(flow: dict[str, Any], param: str, value: float, where: str) -> dict[str, Any]:
@@ -123,8 +130,9 @@ def _flow_with(flow: dict[str, Any], param: str, value: float, where: str) -> di
     if param.startswith("loss_model."):
         if not flow.get("loss_model"):
             raise InputError(f"{where}: the flow has no loss_model to vary")
+        kind = flow["loss_model"].partition(":")[0].strip()
         return {**flow, "loss_model": _spec_with(flow["loss_model"], param.split(".", 1)[1], value, where,
-                                                 optional=("bad", "good", "p32", "p23", "p14"))}
+                                                 optional=_LOSS_OPTIONAL.get(kind, ()))}
     return {**flow, "delay": _spec_with(flow["delay"], param, value, where)}
 
 
@@ -157,3 +165,124 @@ def apply_point(base: Scenario, point: dict[str, Any]) -> Scenario:
             flows = [_flow_with(f, name, value, where) for f in flows]
     raw["flows"] = flows
     return scenario_from_dict(raw)
+
+
+# --------------------------------------------------------------------------- names, before any point
+
+
+def _spec_names(spec: str, optional: tuple[str, ...] = ()) -> list[str]:
+    """The numeric parameters a spec ``KIND:NAME=VALUE,...`` writes, then ``optional`` ones it may add."""
+    items = [item.partition("=")[0].strip() for item in spec.partition(":")[2].split(",") if "=" in item]
+    return list(dict.fromkeys([n for n in items if n not in ("file", "loss")] + list(optional)))
+
+
+def _flow_names(flow: Flow, rbar: bool) -> list[str]:
+    """What ``--param NAME`` (or ``flowN.NAME``) can set on ``flow``: its law's parameters and the
+    fields that take a number there. ``rbar``: swept too, so every flow's law is ``exp:rate=...``."""
+    if flow.trace is not None:
+        return []  # a replayed trace takes no impairment of its own (sdnloop.impairments.flow_process)
+    law = "exp:rate=1" if rbar else flow.delay or ""
+    names = _spec_names(law)
+    if not flow.loss_model:  # with a loss model the losses are its own: a delay-spec loss is refused
+        names.append("loss")
+    names += ["correlation", "duplicate"]
+    if flow.reorder_delay is not None:
+        names.append("reorder")
+    if flow.packet_bytes is not None:
+        names.append("link_rate")
+    if flow.loss_model:
+        names += [f"loss_model.{n}" for n in _loss_names(flow.loss_model)]
+    return names
+
+
+def _loss_names(spec: str) -> list[str]:
+    """A loss model's parameters: those its spec writes and those its kind may add."""
+    return _spec_names(spec, _LOSS_OPTIONAL.get(spec.partition(":")[0].strip(), ()))
+
+
+def _why_not(flow: Flow, name: str, rbar: bool) -> str:
+    """Why ``flow`` has no parameter ``name``: for the message that refuses it."""
+    if flow.trace is not None:
+        return "it replays a trace"
+    if name.startswith("loss_model."):
+        if not flow.loss_model:
+            return "it has no loss_model"
+        kind = flow.loss_model.partition(":")[0].strip()
+        return f"its loss model {kind} has {', '.join(_loss_names(flow.loss_model))}"
+    if name == "reorder":
+        return "it has no reorder_delay"
+    if name == "link_rate":
+        return "it has no packet_bytes"
+    if name == "loss" and flow.loss_model:
+        return "its loss_model sets its losses"
+    law = "exp:rate=RBAR/m" if rbar else flow.delay or ""
+    return f"its law {law} has {', '.join(_spec_names(law)) or 'no number'}"
+
+
+def check_names(base: Scenario, params: list[SweepParam]) -> None:
+    """Every swept name against ``base``, before any point runs or anything is written: a name the
+    scenario does not have is bad input (:class:`InputError`, one line naming it and what there is),
+    not a failure of every point."""
+    swept = {p.name: p for p in params}
+    rbar = "rbar" in swept
+    if "m" in swept:  # every point's flows are copies of the first one
+        count = max(int(v) for v in swept["m"].values)
+        flows = [base.flows[0]] * count
+    else:
+        flows = list(base.flows)
+        count = len(flows)
+    names = [_flow_names(f, rbar) for f in flows]
+    scalars = ["h", "d", "m"]
+    if base.n == 1:
+        scalars.append("A")
+        if base.q == 1:
+            scalars.append("B")
+    traces = [i for i, f in enumerate(flows, 1) if f.trace is not None]
+    if not traces:
+        scalars.append("rbar")
+    for name in swept:
+        where = f"--param {name}"
+        if name in scalars:
+            continue
+        if name in ("A", "B"):
+            raise InputError(f"{where}: only for a scalar plant; this one has n = {base.n}, q = {base.q} "
+                             f"(expected one of {', '.join(scalars)} or a flow parameter)")
+        if name == "rbar":
+            raise InputError(f"{where}: rbar sets every flow's law to exp:rate=RBAR/m, but flow {traces[0]} "
+                             "replays a trace; expected a scenario without trace flows, or flowN.rate")
+        if (match := _FLOW_PARAM.match(name)) is not None:
+            i, sub = int(match.group(1)), match.group(2)
+            if not 1 <= i <= count:
+                raise InputError(f"{where}: the scenario has {count} flow(s); expected flowN.NAME with "
+                                 f"N = 1..{count}")
+            if sub in names[i - 1]:
+                continue
+            others = [f"flow{j}.{sub}" for j, n in enumerate(names, 1) if sub in n]
+            if names[i - 1]:
+                expected = f"one of flow {i}'s: " + ", ".join(f"flow{i}.{n}" for n in names[i - 1])
+            else:  # nothing to vary on this flow: point to where the name exists, if anywhere
+                expected = ", ".join(others) if others else "another flow's, as flowN.NAME"
+            raise InputError(f"{where}: flow {i} has no {sub!r} ({_why_not(flows[i - 1], sub, rbar)}); "
+                             f"expected {expected}")
+        having = [i for i, n in enumerate(names, 1) if name in n]
+        if len(having) == count:
+            continue
+        if having:
+            lacking = "; ".join(f"flow {i}: {_why_not(flows[i - 1], name, rbar)}"
+                                for i in range(1, count + 1) if i not in having)
+            raise InputError(f"{where}: not every flow has it ({lacking}); expected "
+                             f"{', '.join(f'flow{i}.{name}' for i in having)} to vary it where it exists")
+        raise InputError(f"{where}: no such parameter in this scenario; expected "
+                         f"{_known(scalars, names, count)}")
+
+
+def _known(scalars: list[str], names: list[list[str]], count: int) -> str:
+    """What can be swept: the loop's own names, those of every flow, then one flow's as flowN.NAME."""
+    common = [n for n in names[0] if all(n in other for other in names)] if names else []
+    text = ", ".join(scalars)
+    if common:
+        text += "; of every flow: " + ", ".join(common)
+    text += f"; or one flow's, as flowN.NAME, N = 1..{count}"
+    if any(n != names[0] for n in names):  # the flows differ: say what each has
+        text += " (" + "; ".join(f"flow {i}: {', '.join(n) or 'none'}" for i, n in enumerate(names, 1)) + ")"
+    return text

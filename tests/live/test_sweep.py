@@ -129,8 +129,14 @@ def test_bad_sweep_input_is_exit_2(tmp_path):
     scen = tmp_path / "paper.toml"
     scen.write_text(TOML)
     assert _cli("sweep", "--scenario", str(scen)).returncode == 2
+    # a flow the scenario does not have is bad input, refused before any point runs
     bad = _cli("sweep", "--scenario", str(scen), "--param", "flow9.rate=1", "--out", str(tmp_path / "o"))
-    assert bad.returncode == 0 and "failed" in bad.stdout  # a bad point is reported, the sweep goes on
+    assert bad.returncode == 2 and "flow9.rate" in bad.stderr and "N = 1..2" in bad.stderr, bad.stderr
+    assert not (tmp_path / "o").exists()
+    # a point whose values fail is reported, and the sweep goes on with the others
+    some = _cli("sweep", "--scenario", str(scen), "--param", "duplicate=0.5,1.2", "--runs", "100",
+                "--steps", "20", "--out", str(tmp_path / "some"))
+    assert some.returncode == 0 and "1 point(s) failed" in some.stdout, (some.stdout, some.stderr)
 
 
 def _demo_available() -> str | None:
@@ -193,3 +199,68 @@ def test_sweep_over_duplication_runs_the_model_and_its_exact_p(tmp_path):
         n = 2000 * (60 - PAPER["d"])
         lo, hi = clopper_pearson(round(row["dropout_rate"] * n), n, 0.999)
         assert lo <= exact <= hi, (row["dropout_rate"], exact)
+
+
+def _one_line_error(proc) -> str:
+    """The single stderr line of a refused command (exit 2, nothing on stdout, no traceback)."""
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert proc.stdout == "" and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+def test_a_misspelt_param_is_refused_before_any_point_runs_or_any_file_is_written(tmp_path):
+    """--param hh=...: one line naming hh and the parameters this scenario has (the loop's own and
+    the flows'), exit 2; an earlier sweep's output in --out is left as it was."""
+    out = tmp_path / "sweep-out"
+    out.mkdir()
+    (out / "sweep.csv").write_text("an earlier sweep\n")
+    line = _one_line_error(_cli("sweep", "--scenario", str(PAPER_TOML), "--param", "hh=0.1,0.2",
+                                "--runs", "100", "--out", str(out)))
+    assert line.startswith("sdnloop sweep: error: --param hh: ") and "flow's 'exp" not in line, line
+    listed = line.split("expected", 1)[1].replace(";", ",").split(",")
+    listed = {word.strip().split()[-1] for word in listed if word.strip()}
+    assert {"h", "d", "m", "A", "B", "rbar", "rate", "loss", "duplicate", "flowN.NAME"} <= listed, line
+    assert "N = 1..2" in line, line
+    assert sorted(p.name for p in out.iterdir()) == ["sweep.csv"]
+    assert (out / "sweep.csv").read_text() == "an earlier sweep\n"
+    fresh = tmp_path / "fresh"
+    _one_line_error(_cli("sweep", "--scenario", str(PAPER_TOML), "--param", "flow3.rate=1",
+                         "--out", str(fresh)))
+    assert not fresh.exists()
+
+
+def test_a_param_some_flow_lacks_is_refused_naming_the_flows_that_have_it(tmp_path):
+    """examples/netem-extras.toml: flow 2 replays a trace, so it has no delay 'rate' to sweep (this was
+    a traceback); flow1.rate is the form that works, and the message says so."""
+    scen = PAPER_TOML.parent / "netem-extras.toml"
+    out = tmp_path / "extras"
+    line = _one_line_error(_cli("sweep", "--scenario", str(scen), "--param", "rate=0.3", "--out", str(out)))
+    assert "--param rate" in line and "flow1.rate" in line and "flow2.rate" not in line, line
+    assert not out.exists()
+
+
+def test_a_sweep_whose_every_point_fails_does_not_exit_0(tmp_path):
+    """duplicate=1.2,1.5 is a valid name with values no flow takes: every point fails, so the sweep
+    fails, naming why; what it did (the CSV of the failed points) is kept."""
+    out = tmp_path / "bad-values"
+    proc = _cli("sweep", "--scenario", str(PAPER_TOML), "--param", "duplicate=1.2,1.5", "--runs", "100",
+                "--steps", "20", "--out", str(out))
+    assert proc.returncode == 1, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr
+    assert "every point failed" in proc.stdout and "duplicate" in proc.stdout, proc.stdout
+    assert len(list(csv.DictReader((out / "sweep.csv").open()))) == 2
+
+
+@pytest.mark.parametrize("where", ["a-file", "below-a-file", "proc"])
+def test_an_unusable_out_is_one_line_naming_out_and_writes_nothing(tmp_path, where):
+    """--out an existing regular file, a path below one, or under /proc (which not even root can
+    write): exit 2, one line naming --out and why, before any point runs; nothing is written."""
+    afile = tmp_path / "taken"
+    afile.write_text("keep me\n")
+    out = {"a-file": afile, "below-a-file": afile / "sub", "proc": "/proc/sdnloop-sweep-out"}[where]
+    line = _one_line_error(_cli("sweep", "--scenario", str(PAPER_TOML), "--param", "h=0.5,1",
+                                "--runs", "100", "--steps", "20", "--out", str(out)))
+    assert "--out" in line and str(out) in line, line
+    assert afile.read_text() == "keep me\n" and sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
