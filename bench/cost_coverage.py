@@ -26,7 +26,7 @@ import numpy as np
 from scipy import stats
 
 from controller.design.loop_design import LoopDesign, design_loop
-from sdnloop.offline.cost_interval import RESAMPLES, bootstrap_t_bounds, studentized_resamples, verdict
+from sdnloop.offline.cost_interval import RESAMPLES, bootstrap_t_bounds, judge, studentized_resamples
 from sdnloop.offline.montecarlo import simulate_batch
 from sdnloop.scenario import load_scenario
 
@@ -85,13 +85,13 @@ def run_case(name: str, index: int, n: int, reps: int) -> dict[str, Any]:
         mean, sd = float(J.mean()), float(J.std(ddof=1))
         se = sd / math.sqrt(n)
         t = studentized_resamples(J, np.random.default_rng([SEED, index, n, r, 1]), RESAMPLES)
-        trusted = verdict(sd, exact.sd, mean)[0]
         spread.append(sd / exact.sd if exact.sd else math.nan)
         for conf in CONFIDENCES:
             z = stats.norm.ppf(0.5 + conf / 2)
             row = tally[conf]
             row["normal"] += mean - z * se <= exact.total <= mean + z * se
             lo, hi = bootstrap_t_bounds(t, mean, se, conf)
+            trusted = judge(lo, hi, mean, sd, exact.sd).trusted  # the rule simulate and sweep apply
             hit = lo <= exact.total <= hi
             row["boot"] += hit
             row["boot_low"] += exact.total < lo

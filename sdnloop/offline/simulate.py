@@ -28,7 +28,7 @@ from controller.design.loop_design import LoopDesign, design_loop
 from controller.design.second_moment import mean_square
 from sdnloop.errors import InputError
 from sdnloop.offline.backend import add_backend_options, batch_runs_of, open_backend
-from sdnloop.offline.cost_interval import cost_interval
+from sdnloop.offline.cost_interval import NOT_IID, cost_interval
 from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.montecarlo import (
     LoopSpec,
@@ -81,8 +81,8 @@ def run_simulate(args) -> Result:
     setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     K = setup.require_gain()
     batch_runs = batch_runs_of(args)
+    progress = Progress("simulate", 1, args.runs, args.quiet or args.json)
     if args.engine == "vectorized":
-        progress = Progress("simulate", 1, args.runs, args.quiet or args.json)
         with open_backend(args) as backend:
             res = simulate_vectorized(loop_spec(setup, K, steps), args.runs, seed, args.confidence, backend,
                                       batch_runs, progress)
@@ -93,7 +93,10 @@ def run_simulate(args) -> Result:
                              "--vectorized")
         res = simulate_cores(setup, steps, args.runs, seed, args.confidence, out=args.out)
         where = {"backend": "serial", "workers": 1}
-    payload = summary_payload(setup, res, seed, args.engine)
+    # the bootstrap of the band (every step) and of the cost can outlast the runs: named, not silent
+    with progress.phase(f"bootstrap intervals of E|x_k|^2 at {steps + 1} steps and of the cost, "
+                        f"{args.runs} runs"):
+        payload = summary_payload(setup, res, seed, args.engine)
     payload["backend"] = where
     if args.engine == "vectorized":
         payload["batch_runs"] = batch_runs
@@ -207,13 +210,18 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
     exact_sd = square_norm_spread(setup.A_h, setup.B_h, K, setup.p, setup.d, setup.x0, res.steps,
                                   setup.noise_std, p_model=setup.p_model)
     assert res.sq is not None
-    band = square_band(res.sq, res.confidence, seed, exact_sd)
+    # correlated or bursty flows: the recursions are the i.i.d. theory at the same p, no judge of the runs
+    iid = all(getattr(pr, "iid", True) for pr in setup.processes)
+    unknown = None if iid else NOT_IID
+    band = square_band(res.sq, res.confidence, seed, exact_sd if iid else None, estimate=res.ms,
+                       unknown_why=unknown)  # around the printed mean
     cost: dict[str, Any] = {"horizon": res.steps, "definition": "sum_{k<N} x_k'Q x_k + v_k'R v_k, v_k the "
                             "input the plant held (zero on a dropout)"}
     exact_cost = setup.cost(res.steps, spread=True)
     cost["exact"] = exact_cost.as_dict()
     if res.cost is not None:
-        cost["measured"] = cost_interval(res.cost, res.confidence, seed, exact_cost.sd).as_dict(res.steps)
+        cost["measured"] = cost_interval(res.cost, res.confidence, seed, exact_cost.sd if iid else None,
+                                         unknown_why=unknown).as_dict(res.steps)
     return {
         "engine": engine, "runs": res.runs, "steps": res.steps, "seed": seed,
         "confidence": res.confidence,
@@ -224,12 +232,17 @@ def summary_payload(setup: LoopDesign, res: MonteCarloResult, seed: int, engine:
         "K": np.atleast_2d(K).tolist(), "loop_radius": radius, "mean_square_stable": radius < 1.0,
         "ms": _finite_list(res.ms), "ms_lo": _finite_list(band.lo), "ms_hi": _finite_list(band.hi),
         "band": band.as_dict(), "band_trusted": band.trusted, "band_why": band.why,
+        "band_untrusted_reason": band.untrusted_reasons(),
+        "iid_dropouts": iid,
         "ms_exact": _finite_list(exact), "ms_sd_exact": None if exact_sd is None else _finite_list(exact_sd),
         "cost": jsonable(cost),
     }
 
 
 def summary_text(p: dict[str, Any]) -> str:
+    # correlated or bursty flows: the recursion is the i.i.d. theory at the same p, not the answer
+    iid = p.get("iid_dropouts", True)
+    theory = "E|x_k|^2 exact" if iid else "i.i.d. theory"
     rate = "n/a" if p["dropout_rate"] is None else f"{p['dropout_rate']:.4f}"
     lines = [
         f"{p['engine']} Monte Carlo: {p['runs']} runs x {p['steps']} steps, seed {p['seed']}",
@@ -238,7 +251,7 @@ def summary_text(p: dict[str, Any]) -> str:
         f"gain K = {p['K']} ({p['gain_source']}), loop radius {p['loop_radius']:.4f} -> "
         f"{'converges' if p['mean_square_stable'] else 'diverges'}",
         "",
-        f"{'k':>6} {'E|x_k|^2 exact':>16} {'Monte Carlo':>14} {round(p['confidence'] * 100)}% band "
+        f"{'k':>6} {theory:>16} {'Monte Carlo':>14} {round(p['confidence'] * 100)}% band "
         "(studentized bootstrap; ? = not trusted)",
     ]
     n = p["steps"]
@@ -249,17 +262,24 @@ def summary_text(p: dict[str, Any]) -> str:
 
     for k in ks:
         lo = "-inf" if p['ms_lo'][k] is None else fmt(p['ms_lo'][k])
+        reason = (p.get("band_untrusted_reason") or [None] * (n + 1))[k] or "not trusted"
         lines.append(f"{k:>6} {fmt(p['ms_exact'][k]):>16} {fmt(p['ms'][k]):>14}  "
-                     f"[{lo}, {fmt(p['ms_hi'][k])}]{'' if p['band_trusted'][k] else ' ?'}")
+                     f"[{lo}, {fmt(p['ms_hi'][k])}]{'' if p['band_trusted'][k] else ' ? ' + reason}")
     untrusted = [k for k, ok in enumerate(p["band_trusted"]) if not ok]
     lines.append("")
     if untrusted:
-        lines.append(f"band not trusted at {len(untrusted)} of {n + 1} steps (first k = {untrusted[0]}): "
-                     f"{p['band_why'][untrusted[0]]}")
+        lines.append(f"band not trusted at {len(untrusted)} of {n + 1} steps; at the first, "
+                     f"k = {untrusted[0]}, {_because(p['band_why'][untrusted[0]])}")
     lines.append("note: |x_k|^2 is heavy tailed, so its mean tends to fall short of E|x_k|^2 at late k; "
-                 "the exact column is the reference")
+                 + ("the exact column is the reference" if iid else
+                    "the theory column assumes i.i.d. dropouts at the same p, which these flows are not"))
     lines += cost_text(p["cost"])
     return "\n".join(lines)
+
+
+def _because(why: str) -> str:
+    """An untrusted interval's why without its leading "not trusted: " (the line already says so)."""
+    return why.removeprefix("not trusted: ")
 
 
 def cost_text(c: dict[str, Any]) -> list[str]:
@@ -276,8 +296,9 @@ def cost_text(c: dict[str, Any]) -> list[str]:
     if m is not None:
         lo, hi = m["ci"]
         lines.append(f"  measured  {fmt(m['mean'])} over {m['runs']} runs, {round(m['confidence'] * 100)}% "
-                     f"interval [{fmt(lo)}, {fmt(hi)}] ({m['method']})")
-        lines.append(f"  interval  {'trusted' if m['trusted'] else 'NOT TRUSTED'}: {m['why']}")
+                     f"interval [{'-inf' if lo is None else fmt(lo)}, {fmt(hi)}] ({m['method']})")
+        verdict = "trusted" if m["trusted"] else f"NOT TRUSTED ({m.get('untrusted_reason') or 'see why'})"
+        lines.append(f"  interval  {verdict}: {_because(m['why'])}")
     return lines
 
 

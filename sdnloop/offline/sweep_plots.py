@@ -6,6 +6,11 @@ Theorem 2's upper bound ``h_u`` (no ``h >= h_u`` is stabilizable) and lower boun
 ``h <= h_l`` is), the exact edge ``h_star`` of the stabilizable set (``controller.design.sampling_bounds``),
 and each point's measured verdict. The curves figure draws, per point, the Monte Carlo mean of
 ``|x_k|^2`` with its band and the exact second moment, on a log scale, as the paper's Fig. 3 does.
+
+The "exact" second moment and cost assume i.i.d. dropouts at the point's marginal rate ``p``: for
+correlated or bursty flows (Gilbert-Elliott loss, correlated delays, a trace; the row's
+``iid_dropouts`` false) they are the i.i.d. theory at the same ``p``, not the loop's exact value, and
+the figures say so.
 """
 
 from __future__ import annotations
@@ -87,6 +92,12 @@ def stability_map(rows: list[dict], names: list[str], base, path: Path) -> Path 
     return save(fig, path)
 
 
+def theory_label(row: dict) -> str:
+    """What the second-moment recursion's curve is for this point: exact only for i.i.d. dropouts (a
+    bursty flow's dropouts cluster, so its loop is not the recursion's, whose p is only the marginal)."""
+    return "exact" if row.get("iid_dropouts", True) else "i.i.d. theory (same p)"
+
+
 def _label(row: dict, names: list[str]) -> str:
     parts = [f"{n}={row.get('param_' + n)}" for n in names]
     return ", ".join(parts) + f" (p={row['p']:.3f}, p_max={row['p_max']:.3f})"
@@ -104,14 +115,18 @@ def mean_square_curves(rows: list[dict], names: list[str], path: Path) -> Path:
         ms, lo, hi, exact = row["_curves"]
         k = np.arange(ms.size)
         c = colors[i % len(colors)]
-        ax.semilogy(k, exact, "-", color=c, lw=2, label="exact " + _label(row, names))
-        ax.semilogy(k, np.where(ms > 0, ms, np.nan), ".", color=c, ms=4, label="Monte Carlo mean, 99% band")
+        ax.semilogy(k, exact, "-", color=c, lw=2, label=f"{theory_label(row)} {_label(row, names)}")
+        # the sweep's band is the normal one (mean +- z s / sqrt(n)), which undercovers at late k
+        ax.semilogy(k, np.where(ms > 0, ms, np.nan), ".", color=c, ms=4,
+                    label="Monte Carlo mean, normal 99% band")
         ax.fill_between(k, np.maximum(lo, floor), np.maximum(hi, floor), color=c, alpha=0.15, lw=0)
     if values.size:
         ax.set_ylim(floor, values.max() * 10)
     ax.set_xlabel("k")
     ax.set_ylabel(r"$E\,|x_k|^2$")
-    ax.set_title("mean-square response (paper Fig. 3): exact and Monte Carlo")
+    iid = all(row.get("iid_dropouts", True) for row in curves)
+    ax.set_title("mean-square response (paper Fig. 3): "
+                 + ("exact" if iid else "i.i.d. theory") + " and Monte Carlo")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3, which="both")
     return save(fig, path)
@@ -132,7 +147,9 @@ def cost_against(rows: list[dict], names: list[str], confidence: float, path: Pa
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
     exact = np.array([r["J_exact_per_step"] if r["J_exact_per_step"] is not None else math.nan for r in pts])
-    ax.plot(x, exact, "-o", color="#1f77b4", lw=1.8, ms=4, label="exact $E J_N / N$")
+    iid = all(r.get("iid_dropouts", True) for r in pts)
+    ax.plot(x, exact, "-o", color="#1f77b4", lw=1.8, ms=4,
+            label="exact $E J_N / N$" if iid else "i.i.d. theory $E J_N / N$ (same p)")
     measured = [(xi, r) for xi, r in zip(x, pts, strict=True) if r.get("J_mc") is not None]
     for trusted in (True, False):
         sel = [(xi, r) for xi, r in measured if bool(r["J_mc_trusted"]) == trusted]

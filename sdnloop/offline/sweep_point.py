@@ -198,7 +198,7 @@ def point_batch(prepared: PreparedPoint, batch: int):
 
 def finish_point(prepared: PreparedPoint, batches: list) -> dict:
     """The point's row from its batches (in batch order): the measured verdict and cost."""
-    from sdnloop.offline.cost_interval import cost_interval
+    from sdnloop.offline.cost_interval import NOT_IID, cost_interval
     from sdnloop.offline.montecarlo import combine
 
     row = dict(prepared.row)
@@ -208,9 +208,12 @@ def finish_point(prepared: PreparedPoint, batches: list) -> dict:
     steps, index = prepared.spec.steps, prepared.index
     row.update(seed=prepared.seed, seed_point=index)
     row.update(dropout_rate=res.dropout_rate, ms_final=float(res.ms[-1]), measured=measured_verdict(res.ms))
-    ci = cost_interval(res.cost, prepared.confidence, prepared.seed + index, prepared.cost_sd)
+    # correlated or bursty flows: the exact spread is the i.i.d. theory's, no judge of the runs
+    iid = prepared.row.get("iid_dropouts", True)
+    ci = cost_interval(res.cost, prepared.confidence, prepared.seed + index,
+                       prepared.cost_sd if iid else None, unknown_why=None if iid else NOT_IID)
     row.update(J_mc=ci.mean, J_mc_per_step=ci.mean / steps, J_mc_lo=ci.lo, J_mc_hi=ci.hi,
-               J_mc_trusted=ci.trusted)
+               J_mc_trusted=ci.trusted, J_mc_untrusted_reason=ci.reason or None)
     if prepared.exact is not None:
         row["_curves"] = (res.ms, res.ms_lo, res.ms_hi, prepared.exact)
     return _finished(row, prepared.d_note)
