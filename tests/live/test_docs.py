@@ -1,0 +1,57 @@
+"""Every shell block of the documentation runs as written, and states only results it prints.
+
+The blocks and their recipes are read by ``tests/docblocks.py``; each runs here in a fresh folder
+as a user with the project's venv active would run it: a failing example fails the suite.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from docblocks import SETUPS, BlockRun, fresh_folder, read_blocks, user_env
+
+SHELL_BLOCKS = [b for b in read_blocks() if b.shell]
+
+
+def _cut(log: Path, out: Path, share: float) -> None:
+    """``out``: the first ``share`` of ``log``'s bytes, as a writer killed at that point leaves it."""
+    data = log.read_bytes()
+    out.write_bytes(data[: int(len(data) * share)])
+
+
+def _setup(name: str, work: Path, demo_log: Path) -> None:
+    if name == "demo-log":
+        shutil.copy(demo_log, work / "logs" / "RUN.mcap")
+    elif name == "keys":
+        r = subprocess.run([sys.executable, "-m", "sdnloop", "keys", "new", str(work / "keys")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+    elif name == "broken-log":
+        _cut(demo_log, work / "BROKEN.mcap", 0.6)
+    elif name == "handover-logs":
+        # The first recorder died 60 % of the way through its file; a second one had taken over
+        # from model second 100 (k = 100), before that point: the records both hold overlap.
+        _cut(demo_log, work / "logs" / "first.mcap", 0.6)
+        r = subprocess.run([sys.executable, "-m", "sdnloop", "convert", str(demo_log),
+                            str(work / "logs" / "second.mcap"), "--start", "100"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+    else:
+        raise AssertionError(f"unknown setup {name!r}: known are {sorted(SETUPS)}")
+
+
+@pytest.mark.parametrize("block", SHELL_BLOCKS, ids=[b.name for b in SHELL_BLOCKS])
+def test_a_documented_shell_block_runs_as_written(block, tmp_path, demo_log):
+    work = fresh_folder(tmp_path)
+    for name in " ".join(block.recipe.get("setup", [])).split():
+        _setup(name, work, demo_log[0])
+    ran = BlockRun(block, work, user_env(active=block.one("shell") != "fresh")).run()
+    assert ran.statuses, f"{block.name}: no command ran"
+    for pattern in block.recipe.get("expect", []):
+        assert re.search(pattern, ran.output, re.M), \
+            f"{block.name}: the text states a result matching {pattern!r}; the block printed:\n{ran.output}"
