@@ -59,7 +59,7 @@ def run_case(name: str, runs: int, reps: int, confidence: float, steps: int) -> 
         sd = res.sq.std(axis=0, ddof=1)
         half = z * sd / np.sqrt(runs)
         normal += (res.ms - half - tol <= exact) & (exact <= res.ms + half + tol)
-        band = square_band(res.sq, confidence, seed, exact_sd)
+        band = square_band(res.sq, confidence, seed, exact_sd, estimate=res.ms)  # as simulate calls it
         hit = (band.lo - tol <= exact) & (exact <= band.hi + tol)
         ok = np.array(band.trusted)
         boot += hit
