@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sdnloop.clock import sent_by
 from sdnloop.wire import (
     AUTH_REASONS,
     CommandCopy,
@@ -188,7 +189,7 @@ class Actuator:
         failure = signature_failure(signed, sig, self.verifier)
         if failure:
             return self._reject(k, flow, now, failure, _WHY[failure], seq)
-        if self.t0 + k * self.h > now + self.h:
+        if not sent_by(k, self.h, now, self.t0):
             return self._reject(k, flow, now, "future", f"k={k} is not sent yet at t={now:.6f}", seq)
         on_time = now <= self.deadline(k)
         if k < self.next_k - self.late_window:

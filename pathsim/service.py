@@ -42,6 +42,7 @@ import zenoh
 
 from pathsim.draws import KeyedDelays
 from pathsim.shaper import ShapeDecision, Shaper, shaped_extra
+from sdnloop.clock import sent_by
 from sdnloop.log.contract import flow_topic
 from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.session import control_publisher
@@ -123,15 +124,14 @@ def run_pathsim(life: Lifecycle) -> dict:
             with cond:
                 log.fault(stats, "forwarded_unparsed", {"flow": flow, "reason": str(exc)}, t=now)
             return
-        t_kh = k * sc.h  # the paper's sending instant; a k from the future is not believed
-        t_in = t_kh if t_kh <= now + sc.h else now
+        believed = sent_by(k, sc.h, now)  # a k not sent yet: its delay counts from its arrival
+        t_in = k * sc.h if believed else now  # the paper's sending instant kh, when believed
         with cond:
             if shapers[flow].repeat(k):
                 stats["refused"] += 1
                 log.event("refused_copy", {"flow": flow, "k": k, "reason": "duplicate"}, t=now)
                 return
-            # a future k is not believed
-            decisions = shapers[flow].admit_copies(k, t_in, remember=t_in == t_kh)
+            decisions = shapers[flow].admit_copies(k, t_in, remember=believed)
             stats["admitted"] += 1
             due_now = False
             earliest_held = math.inf

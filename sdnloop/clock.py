@@ -48,6 +48,17 @@ class Clock(Protocol):
 SPIN_S = 100e-6  # default busy-wait before a deadline, wall seconds (run.spin)
 
 
+def sent_by(k: int, h: float, now: float, t0: float = 0.0) -> bool:
+    """Whether command ``u_k`` can have been sent by model time ``now``: ``t0 + kh <= now + h``.
+
+    The controller sends ``u_k`` at ``t0 + kh``; one period of slack allows for the clocks of two
+    hosts and the sample's trip. A copy stamped with a later ``k`` is not sent yet (a forgery, or a
+    clock far off), so its ``k`` is not believed: the actuator rejects it (``future``) and the
+    shaper counts its delay from its arrival instead of from ``kh``.
+    """
+    return t0 + k * h <= now + h
+
+
 class WallClock:
     """Model time anchored at the wall instant ``t0_wall`` (Unix seconds), scaled by ``time_scale``.
 

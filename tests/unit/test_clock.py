@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from sdnloop.clock import VirtualClock, WallClock
+from sdnloop.clock import VirtualClock, WallClock, sent_by
 
 
 def test_model_time_is_scaled_wall_time_since_t0():
@@ -76,3 +76,10 @@ def test_virtual_clock_jumps_and_never_goes_back():
     assert c.advance(0.5) == 4.0
     with pytest.raises(ValueError):
         c.advance(-1)
+
+
+def test_a_command_is_sent_by_now_up_to_one_period_ahead_and_not_after():
+    # the actuator's future rule and the shaper's belief in k: u_k is sent at t0 + kh
+    assert sent_by(3, 0.5, now=1.0)  # kh = 1.5 = now + h: on the edge, believed
+    assert not sent_by(4, 0.5, now=1.0)  # kh = 2.0 > now + h
+    assert sent_by(4, 0.5, now=1.0, t0=-0.5) and not sent_by(3, 0.5, now=1.0, t0=0.1)
