@@ -1,11 +1,13 @@
 """The decision-maker as a Zenoh service: ``u_k = K xhat_{k+d|k-1}``, replicated over ``m`` flows.
 
 Section II: "at the beginning of each time slot kh, the designed control signal with a time stamp
-is replicated and simultaneously transmitted to the actuator via distinct routing paths". On each
-sample ``x_k`` (``sdnloop/<loop>/state``) the service runs :class:`controller.policy.PredictorPolicy`
-(Lemma 1, eqs. (8)-(9)), stamps one send time ``t_send`` and puts copy ``i`` on
-``sdnloop/<loop>/flow/<i>/tx``: one binary packet each (:func:`sdnloop.wire.pack_command`), signed
-with the controller's Ed25519 key in the same call when keys are configured. The gain comes from
+is replicated and simultaneously transmitted to the actuator via distinct routing paths". The rules
+(which samples are answered, the command from :class:`controller.policy.PredictorPolicy`, Lemma 1,
+eqs. (8)-(9), its one send time ``t_send`` and its ``m`` copies, one binary packet per flow signed
+with the controller's Ed25519 key in one call when keys are configured) live in
+:mod:`controller.core`; this adapter only moves bytes and time: it feeds the core each sample
+(``sdnloop/<loop>/state``) with its arrival time and carries out the effects it returns (put copy
+``i`` on ``sdnloop/<loop>/flow/<i>/tx``, record the command, record a fault). The gain comes from
 the design core at the dropout rate of the scenario's flows, or is given (``--K``), or designed for
 another rate (``--design-p``).
 """
@@ -17,13 +19,14 @@ import time
 
 import zenoh
 
+from controller.core import ControllerCore, Done, Fault, PublishCopy, RecordCommand
 from controller.design.loop_design import LoopDesign, design_loop
 from controller.policy import PredictorPolicy
 from sdnloop.log.contract import TOPIC_COMMAND
 from sdnloop.service.config import LiveConfig
 from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.session import control_publisher
-from sdnloop.wire import WireError, flow_tx_key, pack_copies, signature_failure, state_key, unpack_state
+from sdnloop.wire import flow_tx_key, state_key
 
 
 def gain_for(cfg: LiveConfig) -> LoopDesign:
@@ -42,49 +45,26 @@ def run_controller(life: Lifecycle) -> dict:
     K = law.require_gain()
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     clock, log = life.begin()
-    signer, verifier = life.signer, life.verifier("plant")  # only the plant's samples count
-    pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in range(1, sc.m + 1)]
-    lock = threading.Lock()
+    core = ControllerCore(cfg.loop, policy, sc.m, cfg.steps, signer=life.signer,
+                          verifier=life.verifier("plant"))
+    pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in core.flows]
+    lock = threading.Lock()  # the core is fed from the subscriber's callbacks
     done = threading.Event()
-    stats = {"commands": 0, "copies": 0, "bad_state": 0, "out_of_order": 0}
-    seq = [0]
 
     def on_state(sample: zenoh.Sample) -> None:
-        try:
-            loop, k, _, _, x, sig, signed = unpack_state(sample.payload.to_bytes(), sc.n)
-        except WireError as exc:
-            log.fault(stats, "bad_state", str(exc))
-            return
-        failure = signature_failure(signed, sig, verifier)
-        if failure:
-            log.fault(stats, "bad_state", {"k": k, "reason": failure})
-            return
-        if loop != cfg.loop or k >= cfg.steps:
-            # not answered: x_steps .. x_{steps+d} are the plant's last samples, for the record. Nor
-            # does it end the run here: a forged sample with a huge k would stop the controller; the
-            # answer to k = steps - 1, or the end of the run by the clock, ends it.
-            return
-        with lock:
-            try:
-                u, xhat = policy.on_state(k, x)
-            except ValueError as exc:  # a sample older than one already answered
-                log.fault(stats, "out_of_order", str(exc))
-                return
-            t_send = clock.now()
-            u_list = u.tolist()
-            try:  # the m copies share one signature: one signing per command
-                payloads = pack_copies(cfg.loop, k, range(1, len(pubs) + 1), seq[0], t_send, u_list, signer)
-            except WireError as exc:  # u is not finite: the loop has diverged beyond floats
-                log.event("non_finite_command", {"k": k, "error": str(exc)})
-                return
-            for pub, payload in zip(pubs, payloads, strict=True):
-                pub.put(payload)
-            seq[0] += 1  # one number per command, carried by each of its copies
-            stats["commands"] += 1
-            stats["copies"] += len(pubs)
-        log.emit(TOPIC_COMMAND, k=k, t_send=t_send, u=u_list, x_hat=xhat.tolist())
-        if k == cfg.steps - 1:
-            done.set()
+        payload = sample.payload.to_bytes()
+        with lock:  # the copies go out under the lock: u_k's before u_{k+1}'s on every flow
+            effects = core.on_sample(payload, clock.now(), stamp=clock.now)
+            for e in effects:
+                if isinstance(e, PublishCopy):
+                    pubs[e.flow - 1].put(e.payload)
+        for e in effects:  # the records after the puts, off the control path
+            if isinstance(e, Fault):
+                log.event(e.kind, e.detail, t=e.t)
+            elif isinstance(e, RecordCommand):
+                log.emit(TOPIC_COMMAND, k=e.k, t_send=e.t_send, u=e.u, x_hat=e.x_hat)
+            elif isinstance(e, Done):
+                done.set()
 
     sub = session.declare_subscriber(state_key(cfg.loop), on_state)
     life.started(pubs, K=K.tolist(), p_model=law.p_model, gain=law.gain_source)
@@ -95,5 +75,5 @@ def run_controller(life: Lifecycle) -> dict:
     life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
     with lock:
-        summary = {**stats, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set()}
+        summary = {**core.counts, "K": K.tolist(), "p_model": law.p_model, "stopped_early": not done.is_set()}
     return life.stopped(summary, [TOPIC_COMMAND])

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from sdnloop.effects import Fault
 from sdnloop.plant import Plant
 from sdnloop.wire import (
     ApplyPacket,
@@ -51,7 +52,7 @@ from sdnloop.wire import (
     unpack_apply,
 )
 
-FAULTS = ("bad_apply", "apply_missing", "apply_late")
+FAULTS = ("bad_apply", "apply_missing", "apply_late")  # the kinds of Fault the plant counts
 
 
 @dataclass(frozen=True)
@@ -69,15 +70,6 @@ class RecordSample:
     j: int
     t: float
     x: list[float]
-
-
-@dataclass(frozen=True)
-class Fault:
-    """Count and record a ``kind`` event (one of :data:`FAULTS`) at model time ``t``."""
-
-    kind: str
-    detail: str | dict
-    t: float
 
 
 @dataclass(frozen=True)

@@ -23,9 +23,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+import nacl.signing
 import pytest
 
 from sdnloop.session import free_port
+from sdnloop.wire import Identity, Keyring, Signer, run_context
 
 ROOT = Path(__file__).resolve().parents[1]  # the repository's root, wherever a test file sits
 EXAMPLES = ROOT / "examples"
@@ -151,6 +153,23 @@ def shared_keys() -> Path:
     new_keys(keys)
     atexit.register(shutil.rmtree, keys, True)
     return keys
+
+
+# -- signing without key files ---------------------------------------------------------------------
+
+# one fixed key per signing role, key ids 1..3, and the keyring that knows them: for the cores' tests
+ROLE_KEYS = {role: nacl.signing.SigningKey(bytes([i]) * 32)
+             for i, role in enumerate(("actuator", "controller", "plant"), 1)}
+ROLE_RING = Keyring({i: (role, key.verify_key) for i, (role, key) in enumerate(ROLE_KEYS.items(), 1)})
+
+
+def role_signer(role: str, loop: str, *, t0: float = 0.0, key_of: str | None = None,
+                key_id: int | None = None) -> Signer:
+    """A signer claiming ``role`` for the run of ``loop`` at ``t0``: with ``key_of``'s key (default:
+    the role's own) and ``key_id`` (default: that key's id in :data:`ROLE_RING`)."""
+    owner = key_of or role
+    kid = key_id if key_id is not None else list(ROLE_KEYS).index(owner) + 1
+    return Identity(role, kid, ROLE_KEYS[owner]).signer(run_context(loop, t0))
 
 
 # -- a running loop --------------------------------------------------------------------------------

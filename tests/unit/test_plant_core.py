@@ -1,20 +1,12 @@
 """sdnloop.plant_core: every rule for an apply and a sample, fed hand-made events (no Zenoh, no sleep)."""
 
-import nacl.signing
 import numpy as np
 import pytest
+from helpers import ROLE_RING, role_signer
 
 from sdnloop.plant import Plant
 from sdnloop.plant_core import Done, Fault, PlantCore, PublishSample, RecordSample, Wake
-from sdnloop.wire import (
-    ApplyPacket,
-    Identity,
-    Keyring,
-    pack_apply,
-    run_context,
-    signature_failure,
-    unpack_state,
-)
+from sdnloop.wire import ApplyPacket, pack_apply, run_context, signature_failure, unpack_state
 
 A_H = np.array([[1.0, 0.1], [0.0, 0.9]])
 B_H = np.array([[0.005], [0.1]])
@@ -174,18 +166,13 @@ def test_another_loops_apply_is_refused():
 
 def test_only_the_actuators_signature_moves_the_plant():
     ctx = run_context(LOOP, 0.0)
-    keys = {role: nacl.signing.SigningKey(bytes([i]) * 32)
-            for i, role in enumerate(("actuator", "controller", "plant"), 1)}
-    ring = Keyring({i: (role, keys[role].verify_key) for i, role in enumerate(keys, 1)})
-    actuator = Identity("actuator", 1, keys["actuator"]).signer(ctx)
-    other_run = Identity("actuator", 1, keys["actuator"]).signer(run_context(LOOP, 1.0))
-    core = make(verifier=ring.verifier("actuator", ctx),
-                signer=Identity("plant", 3, keys["plant"]).signer(ctx))
+    actuator = role_signer("actuator", LOOP)
+    core = make(verifier=ROLE_RING.verifier("actuator", ctx), signer=role_signer("plant", LOOP))
     refused = [
         apply(0),  # unsigned
-        apply(0, signer=Identity("controller", 2, keys["controller"]).signer(ctx)),  # wrong role
-        apply(0, signer=Identity("actuator", 9, keys["actuator"]).signer(ctx)),  # key id not in the ring
-        apply(0, signer=other_run),  # the actuator's key, another run's context
+        apply(0, signer=role_signer("controller", LOOP)),  # wrong role
+        apply(0, signer=role_signer("actuator", LOOP, key_id=9)),  # key id not in the ring
+        apply(0, signer=role_signer("actuator", LOOP, t0=1.0)),  # the actuator's key, another run's context
     ]
     forged = bytearray(apply(0, [1.0], signer=actuator))
     forged[-72:-64] = apply(0, [9.0])[-8:]  # u changed after signing
@@ -198,7 +185,7 @@ def test_only_the_actuators_signature_moves_the_plant():
     # the samples the core prepared carry the plant's signature
     pub = next(e for e in tick(core, 0) if isinstance(e, PublishSample))
     _, _, _, _, _, sig, signed = unpack_state(pub.payload)
-    assert signature_failure(signed, sig, ring.verifier("plant", ctx)) is None
+    assert signature_failure(signed, sig, ROLE_RING.verifier("plant", ctx)) is None
 
 
 def test_an_apply_packet_model_is_taken_as_its_unsigned_bytes():
