@@ -1,13 +1,14 @@
 """The live loop's sans-IO cores driven by a virtual clock: ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}``.
 
 The same objects the Zenoh services wrap (Section III-A's loop, one object per box of the paper's
-Fig. 2): ``Plant`` samples ``x_k`` at ``kh``; ``PredictorPolicy`` computes ``u_k`` (Lemma 1) and the
-command goes out as ``m`` copies; each flow's ``Shaper`` draws its delay ``d_k^i ~ F_i``; the
-``Actuator`` classifies each arrival and, at the deadline ``(k+d)h``, applies the first on-time copy
-or a dropout, which the plant then holds for one period. Nothing but time is simulated: a
-``VirtualClock`` jumps from event to event, so a run is deterministic by its seed and takes no
-wall time. Every record a live run writes is produced here too (same topics, same per-source
-``seq``), so ``sdnloop check`` reads a simulated log like a live one.
+Fig. 2): ``Plant`` samples ``x_k`` at ``kh``; the controller's ``ControllerCore`` answers the sample
+as the live controller does, with ``u_k`` (Lemma 1) in ``m`` copies, one per flow; each flow's
+``Shaper`` draws its delay ``d_k^i ~ F_i``; the ``Actuator`` classifies each arrival and, at the
+deadline ``(k+d)h``, applies the first on-time copy or a dropout, which the plant then holds for one
+period. Nothing but time is simulated: a ``VirtualClock`` jumps from event to event, so a run is
+deterministic by its seed and takes no wall time. Every record a live run writes is produced here
+too (same topics, same per-source ``seq``), so ``sdnloop check`` reads a simulated log like a live
+one.
 
 Events at one instant happen in this order: copies due by then reach the actuator (a copy exactly
 at its deadline is on time), the deadline's decision is taken, the plant is sampled and the
@@ -23,6 +24,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from actuator.deadline import Actuator, Apply
+from controller.core import ControllerCore, Fault, PublishCopy, RecordCommand
 from controller.policy import PredictorPolicy
 from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper, shaped_extra
@@ -39,7 +41,7 @@ from sdnloop.log.contract import (
     flow_topic,
 )
 from sdnloop.plant import Plant
-from sdnloop.wire import CommandCopy
+from sdnloop.wire import pack_state
 
 # Record sink: (topic, record, log_time_ns, source)
 Sink = Callable[[str, BaseModel, int, str], None]
@@ -93,7 +95,8 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     streams = np.random.SeedSequence(seed).spawn(m + 1)
     clock = VirtualClock(0.0)
     plant = Plant(A_h, B_h, x0, noise_std, noise_rng or np.random.default_rng(streams[m]))
-    policy = PredictorPolicy(A_h, B_h, K, p_model, d)
+    # the controller's own core, fed each sample as the plant puts it on the wire (unsigned)
+    controller = ControllerCore(loop, PredictorPolicy(A_h, B_h, K, p_model, d), m, steps)
     shapers = [Shaper(i + 1, KeyedDelays(dists[i], seed, i + 1)
                       if isinstance(dists[i], DelayDistribution | FlowProcess) else dists[i],
                       transmit=dists[i].transmit if isinstance(dists[i], FlowProcess) else 0.0)
@@ -101,7 +104,6 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     # a late_window beyond the horizon: every late copy is classified late, none as a replay
     actuator = Actuator(loop, m, q, d, h, t0=0.0, late_window=steps + d + 1)
     seqs = {name: Sequencer() for name in SOURCES}
-    copy_seq = 0
 
     def emit(source: str, topic: str, t_event: float, **fields) -> None:
         if sink is None:  # nobody records: skip building (and validating) the record
@@ -113,7 +115,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     held = np.zeros((steps, q))
     delays = np.full((steps, m), np.inf)
     applied: list[bool] = []
-    sent: dict[int, CommandCopy] = {}  # by id of the held decision, until it is released
+    sent: dict[int, bytes] = {}  # a copy's packet, by id of the held decision, until it is released
 
     def deliver_until(t: float) -> None:
         """Every copy released by ``t``, in release order (ties: flow order), to the actuator."""
@@ -145,20 +147,22 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         emit("plant", TOPIC_STATE, t, k=j, t=t, x=plant.x.tolist())
         if j == steps:
             break
-        u, x_hat = policy.on_state(j, plant.x)
-        emit("controller", TOPIC_COMMAND, t, k=j, t_send=t, u=u.tolist(), x_hat=x_hat.tolist())
+        copies: dict[int, bytes] = {}  # flow -> its copy of u_j
+        for e in controller.on_sample(pack_state(loop, j, j, t, plant.x.tolist()), t):
+            if isinstance(e, PublishCopy):
+                copies[e.flow] = e.payload
+            elif isinstance(e, RecordCommand):
+                emit("controller", TOPIC_COMMAND, t, k=e.k, t_send=e.t_send, u=e.u, x_hat=e.x_hat)
+            elif isinstance(e, Fault):  # the loop has diverged beyond floats (the plant's samples pass)
+                raise FloatingPointError(f"controller at k={j}: {e.kind} {e.detail}")
         for shaper in shapers:
-            copy = None  # one copy per (k, flow), its duplicate the same
-            for dec in shaper.admit_copies(j, t):
+            for dec in shaper.admit_copies(j, t):  # a duplicate carries the same copy
                 if dec.delay is not None:
                     if not dec.duplicate:
                         delays[j, shaper.flow - 1] = dec.delay
-                    copy = copy or CommandCopy(loop=loop, k=j, flow=shaper.flow, seq=copy_seq, t_send=t,
-                                               u=u.tolist())
-                    sent[id(dec)] = copy
+                    sent[id(dec)] = copies[shaper.flow]
                 emit("pathsim", flow_topic(shaper.flow), t, k=j, flow=shaper.flow, t_in=t, delay=dec.delay,
                      t_out=dec.t_out, t_recv=t, t_release=dec.t_out, **shaped_extra(dec))
-            copy_seq += 1
         if v is not None:
             held[j] = v
         xs[j + 1] = plant.step(v)
