@@ -46,8 +46,7 @@ called under one lock. No sockets, no clock.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from pathsim.shaper import ShapeDecision, Shaper, shaped_extra
 from sdnloop.clock import sent_by
@@ -57,9 +56,11 @@ from sdnloop.wire import Verifier, WireError, peek_command, signature_failure, u
 COUNTS = ("admitted", "lost", "released", "forwarded_unparsed", "refused", "unreleased_at_stop")
 
 
+# Events and effects are named tuples: a few are built for every copy, and a frozen dataclass
+# costs about a microsecond more to build than a tuple.
+
 # -- what the check makes of a copy ---------------------------------------------------------
-@dataclass(frozen=True)
-class Arrival:
+class Arrival(NamedTuple):
     """A copy that passed the check: its bytes, when it came, its ``k`` and the ``t_in`` it is
     shaped from (``kh`` when ``believed``, else ``t_recv``)."""
 
@@ -71,8 +72,7 @@ class Arrival:
     believed: bool
 
 
-@dataclass(frozen=True)
-class Refused:
+class Refused(NamedTuple):
     """A copy the check turned away, never shaped or forwarded: why, as the event's detail."""
 
     flow: int
@@ -80,8 +80,7 @@ class Refused:
     t_recv: float
 
 
-@dataclass(frozen=True)
-class Unparsed:
+class Unparsed(NamedTuple):
     """A payload without ``k`` or ``t_send`` (authentication off): forwarded at once, counted."""
 
     flow: int
@@ -99,16 +98,14 @@ Checked = Arrival | Refused | Unparsed
 
 
 # -- effects --------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Forward:
+class Forward(NamedTuple):
     """Put ``payload`` on flow ``flow``'s rx key now (a payload forwarded unparsed: no record)."""
 
     flow: int
     payload: bytes
 
 
-@dataclass(frozen=True)
-class Shaped:
+class Shaped(NamedTuple):
     """A ``/flow/<i>/shaped`` record: what the shaper did with one copy, when it came
     (``t_recv``) and when it left (``t_release``; None: lost, or still held at the end)."""
 
@@ -126,8 +123,7 @@ class Shaped:
                     t_recv=self.t_recv, t_release=self.t_release, **shaped_extra(d))
 
 
-@dataclass(frozen=True)
-class Release:
+class Release(NamedTuple):
     """Put a held copy's bytes on its flow's rx key now, then record :meth:`shaped` with the
     time stamped just before the put. ``t_due = t_out - lead`` is when it was due to leave;
     ``on_arrival``: it was due already when it came in (its error is the trip here)."""
@@ -146,8 +142,7 @@ class Release:
         return Shaped(self.decision, self.t_recv, t_release)
 
 
-@dataclass(frozen=True)
-class Fault:
+class Fault(NamedTuple):
     """Record a ``kind`` event (``refused_copy``, ``forwarded_unparsed``) at model time ``t``."""
 
     kind: str
@@ -155,8 +150,7 @@ class Fault:
     t: float
 
 
-@dataclass(frozen=True)
-class Wake:
+class Wake(NamedTuple):
     """A copy is held until model time ``t``: call :meth:`ShaperCore.on_tick` then, if the
     driver would not look at the releases by then."""
 
@@ -239,7 +233,12 @@ class ShaperCore:
 
     def on_tick(self, now: float) -> list[Effect]:
         """Model time ``now`` reached: every held copy due by then, flow by flow in release order."""
-        return [r for s in self.shapers.values() for r in self._releases(s, now, on_arrival=False)]
+        out: list[Effect] = []
+        for s in self.shapers.values():
+            t = s.next_release()
+            if t is not None and t <= now:  # most ticks release on one flow: skip the others cheaply
+                out += self._releases(s, now, on_arrival=False)
+        return out
 
     def on_stop(self) -> list[Effect]:
         """The end of the run: each copy still held is recorded as never released."""
