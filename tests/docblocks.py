@@ -29,6 +29,9 @@ fence, invisible on the rendered page::
     timeout: 300                    seconds for the whole block (default 240)
     shell: fresh                    run in a shell that has not activated the venv (the PATH
                                     without it): the block itself must say how to get sdnloop
+    foreign: dask                   lines starting so are another project's programs: their output
+                                    is kept apart, and a traceback they print when stopped by SIGINT
+                                    (Dask's worker does) is theirs, not a failure of the text
     load-moves: timing              ``check`` rules that judge the host rather than the loop (what
                                     other load on the machine moves): a line may exit 1 when the
                                     rules it reports failed are all among these
@@ -64,7 +67,7 @@ DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")),
 SHELL = ("sh", "bash", "shell", "console")
 #: The recipe keys a block may set.
 KEYS = {"setup", "sub", "ports", "listener", "stays", "ready", "together", "expect", "dry-run", "why", "cwd",
-        "timeout", "load-moves", "shell"}
+        "timeout", "load-moves", "shell", "foreign"}
 #: What a ``setup:`` word puts in the folder (made by ``tests/live/test_docs.py``).
 SETUPS = {
     "demo-log": "logs/RUN.mcap: the log of a demo of the paper's example (400 steps)",
@@ -170,6 +173,7 @@ class BlockRun:
         self.block, self.env = block, dict(env)
         self.cwd = ROOT if block.one("cwd") == "root" else work
         self.log = work / "doc-run.log"
+        self.foreign_log = work / "doc-run-foreign.log"  # what other projects' programs print
         self.subs: list[tuple[str, str]] = []
         for sub in block.recipe.get("sub", []):
             for pair in sub.split():
@@ -195,7 +199,7 @@ class BlockRun:
         return any(line.startswith(p) for p in self.block.recipe.get(key, []))
 
     def _spawn(self, line: str) -> subprocess.Popen:
-        out = self.log.open("ab")
+        out = (self.foreign_log if self._starts(line, "foreign") else self.log).open("ab")
         out.write(f"\n$ {line}\n".encode())
         out.flush()
         start = out.tell()  # before the child writes: it shares this file's offset
@@ -288,7 +292,7 @@ class BlockRun:
             if rc not in (0, 130, -signal.SIGINT):
                 raise AssertionError(f"{self.block.name}: the server `{line}` stopped with {rc} on SIGINT"
                                      f"\n{self.output()}")
-        if "Traceback (most recent call last)" in self.output():
+        if "Traceback (most recent call last)" in self._own_output():
             raise AssertionError(f"{self.block.name}: a command printed a traceback\n{self.output()}")
         return Ran(self.output(), self.statuses)
 
@@ -338,8 +342,12 @@ class BlockRun:
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
 
-    def output(self) -> str:
+    def _own_output(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+    def output(self) -> str:
+        foreign = self.foreign_log.read_text(errors="replace") if self.foreign_log.exists() else ""
+        return self._own_output() + (f"\n--- other programs' output ---\n{foreign}" if foreign else "")
 
 
 def fresh_folder(tmp: Path) -> Path:

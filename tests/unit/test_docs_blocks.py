@@ -102,3 +102,12 @@ def test_a_fresh_shell_finds_sdnloop_only_after_the_venv_is_activated(tmp_path):
     BlockRun(_block(". .venv/bin/activate\ncommand -v sdnloop\n", cwd="root"), work, fresh).run()
     with pytest.raises(AssertionError, match="exited with"):
         BlockRun(_block("command -v sdnloop\n", cwd="root"), work, fresh).run()
+
+
+def test_only_another_projects_program_may_print_a_traceback(tmp_path):
+    from docblocks import BlockRun, fresh_folder, user_env
+    text = "printf 'Traceback (most recent call last):\\n'\n"
+    ran = BlockRun(_block(text, foreign="printf"), fresh_folder(tmp_path / "a"), user_env()).run()
+    assert "other programs' output" in ran.output
+    with pytest.raises(AssertionError, match="printed a traceback"):
+        BlockRun(_block(text), fresh_folder(tmp_path / "b"), user_env()).run()
