@@ -50,6 +50,7 @@ from typing import Any, NamedTuple
 
 from pathsim.shaper import ShapeDecision, Shaper, shaped_extra
 from sdnloop.clock import sent_by
+from sdnloop.effects import Fault  # the shaper's refusals are the same event as every role's
 from sdnloop.log.contract import flow_topic
 from sdnloop.wire import Verifier, WireError, peek_command, signature_failure, unpack_command
 
@@ -140,14 +141,6 @@ class Release(NamedTuple):
 
     def shaped(self, t_release: float) -> Shaped:
         return Shaped(self.decision, self.t_recv, t_release)
-
-
-class Fault(NamedTuple):
-    """Record a ``kind`` event (``refused_copy``, ``forwarded_unparsed``) at model time ``t``."""
-
-    kind: str
-    detail: dict[str, Any]
-    t: float
 
 
 class Wake(NamedTuple):

@@ -6,11 +6,10 @@ event of ``kind`` at ``t`` (``sdnloop.service.log_stream``), so that every role 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True)
-class Fault:
+class Fault(NamedTuple):  # a named tuple: the shaper makes one per refused copy, on its hot path
     """Record a ``kind`` event (a refused or faulty message, or a missed input) at model time ``t``."""
 
     kind: str
