@@ -48,10 +48,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from sdnloop.clock import sent_by
+from sdnloop.effects import Fault
+from sdnloop.log.contract import TOPIC_ARRIVAL, TOPIC_REJECT
 from sdnloop.wire import (
     AUTH_REASONS,
     CommandCopy,
@@ -118,6 +121,34 @@ class Dropout:
     expired: bool = False  # decided after t_deadline + h: a held copy could no longer take effect
     applied: bool = field(default=False, init=False)
     flow: None = field(default=None, init=False)
+
+
+def arrival_record(a: Arrival) -> tuple[str, dict[str, Any]]:
+    """The record of one received copy: ``/actuator/reject`` with why, or ``/actuator/arrival``."""
+    if a.rejected:
+        return TOPIC_REJECT, dict(reason=a.status, k=a.k, flow=a.flow, t=a.t_arrive, detail=a.reason)
+    return TOPIC_ARRIVAL, dict(k=a.k, flow=a.flow, t_arrive=a.t_arrive, on_time=a.on_time)
+
+
+def decision_record(dec: Apply | Dropout) -> dict[str, Any]:
+    """The ``/actuator/apply`` record of a decision."""
+    return dict(k=dec.k, t_deadline=dec.t_deadline, t_applied=dec.t_applied, applied=dec.applied,
+                flow=dec.flow, u=list(dec.u))
+
+
+def decision_events(dec: Apply | Dropout, time_scale: float) -> list[Fault]:
+    """The events a decision is noted with: decided past the plant's next sample (``late_by_s`` in
+    wall seconds at ``time_scale``), the watchdog's alarm, its recovery."""
+    out: list[Fault] = []
+    if isinstance(dec, Dropout) and dec.expired:  # frozen or starved past the plant's next sample
+        late_by_s = (dec.t_applied - dec.t_deadline) * time_scale
+        out.append(Fault("decided_late", {"k": dec.k, "late_by_s": late_by_s}, dec.t_applied))
+    if isinstance(dec, Dropout) and dec.alarm:
+        out.append(Fault("watchdog_alarm", {"k": dec.k, "consecutive": dec.consecutive, "safe": dec.safe},
+                         dec.t_applied))
+    elif isinstance(dec, Apply) and dec.recovered:
+        out.append(Fault("watchdog_recovered", {"k": dec.k}, dec.t_applied))
+    return out
 
 
 class Actuator:

@@ -15,7 +15,7 @@ import threading
 import numpy as np
 import zenoh
 
-from actuator.deadline import Actuator, Arrival, Dropout
+from actuator.deadline import Actuator, Arrival, arrival_record, decision_events, decision_record
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT
 from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.service.stop import StopRequested, wait_until
@@ -38,10 +38,8 @@ def run_actuator(life: Lifecycle) -> dict:
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
 
     def record(a: Arrival) -> None:
-        if a.rejected:
-            log.emit(TOPIC_REJECT, reason=a.status, k=a.k, flow=a.flow, t=a.t_arrive, detail=a.reason)
-        else:
-            log.emit(TOPIC_ARRIVAL, k=a.k, flow=a.flow, t_arrive=a.t_arrive, on_time=a.on_time)
+        topic, fields = arrival_record(a)
+        log.emit(topic, **fields)
 
     def on_copy(sample: zenoh.Sample) -> None:
         now = clock.now()
@@ -62,16 +60,9 @@ def run_actuator(life: Lifecycle) -> dict:
             apply_pub.put(pack_apply(cfg.loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow,
                                      dec.u, life.signer))  # drives the plant (sdnloop.app.plant_service)
             apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
-            log.emit(TOPIC_APPLY, k=k, t_deadline=dec.t_deadline, t_applied=dec.t_applied,
-                     applied=dec.applied, flow=dec.flow, u=list(dec.u))
-            if isinstance(dec, Dropout) and dec.expired:  # frozen or starved past the plant's next sample
-                late_s = (dec.t_applied - dec.t_deadline) * cfg.time_scale
-                log.event("decided_late", {"k": k, "late_by_s": late_s}, t=dec.t_applied)
-            if isinstance(dec, Dropout) and dec.alarm:
-                log.event("watchdog_alarm", {"k": k, "consecutive": dec.consecutive, "safe": dec.safe},
-                          t=dec.t_applied)
-            elif getattr(dec, "recovered", False):
-                log.event("watchdog_recovered", {"k": k}, t=dec.t_applied)
+            log.emit(TOPIC_APPLY, **decision_record(dec))
+            for e in decision_events(dec, cfg.time_scale):
+                log.event(e.kind, e.detail, t=e.t)
         # late copies of the last commands are still recorded until the end of the run
         wait_until(clock, cfg.end_time, stop)
     except StopRequested:

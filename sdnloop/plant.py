@@ -12,6 +12,12 @@ from __future__ import annotations
 import numpy as np
 
 
+def noise_generator(seed: int) -> np.random.Generator:
+    """The generator of a run's process noise ``w_k``, from the run's seed: the live plant's and a
+    virtual run's, so the same seed draws the same noise."""
+    return np.random.default_rng([seed, 0])
+
+
 class Plant:
     """Sans-IO plant: holds ``x`` and advances it one sampling period per :meth:`step`."""
 

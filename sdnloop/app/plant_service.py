@@ -22,12 +22,11 @@ from __future__ import annotations
 import threading
 import time
 
-import numpy as np
 import zenoh
 
 from sdnloop.discretize import discretize
 from sdnloop.log.contract import TOPIC_STATE
-from sdnloop.plant import Plant
+from sdnloop.plant import Plant, noise_generator
 from sdnloop.plant_core import Effect, Fault, PlantCore, PublishSample, RecordSample, Wake
 from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.service.start import serve_t0
@@ -41,7 +40,7 @@ def run_plant(life: Lifecycle) -> dict:
     cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     arr = sc.arrays()
     A_h, B_h = discretize(arr["A"], arr["B"], sc.h)
-    rng = np.random.default_rng([cfg.seed, 0])
+    rng = noise_generator(cfg.seed)
     plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
     start_delay = cfg.options.get("start_delay", sc.run.start_delay)
     t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay

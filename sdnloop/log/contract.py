@@ -408,6 +408,14 @@ def make_meta(scenario: Any, *, loop: str, seed: int, t0: float, time_scale: flo
                    time_scale=float(time_scale), versions=software_versions(), options=dict(options or {}))
 
 
+def event_text(source: str, detail: str | dict = "") -> str:
+    """A ``/run/event`` detail as every writer forms it: ``"source: {json}"`` (or ``"source: text"``,
+    or the source alone), the form :func:`event_detail` reads back."""
+    if isinstance(detail, dict):
+        detail = json.dumps(detail, sort_keys=True, allow_nan=False, default=float)
+    return f"{source}: {detail}" if detail else source
+
+
 def event_detail(event) -> tuple[str, dict[str, Any]]:
     """A ``/run/event`` detail ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON)."""
     source, _, rest = event.detail.partition(": ")

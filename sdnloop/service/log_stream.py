@@ -20,7 +20,7 @@ from typing import Any
 import zenoh
 
 from sdnloop.clock import WallClock
-from sdnloop.log.contract import TOPIC_EVENT
+from sdnloop.log.contract import TOPIC_EVENT, event_text
 from sdnloop.realtime import LOG_THREAD, background_priority, name_thread
 from sdnloop.service.stop import StopFlag
 from sdnloop.wire import (
@@ -188,11 +188,9 @@ class ServiceLog:
         return not self._worker.is_alive()
 
     def event(self, kind: str, detail: str | dict = "", t: float | None = None) -> None:
-        if isinstance(detail, dict):
-            detail = json.dumps(detail, sort_keys=True, allow_nan=False, default=float)
         if t is None:
             t = self.clock.now() if self.clock is not None else 0.0
-        self.emit(TOPIC_EVENT, kind=kind, detail=f"{self.source}: {detail}" if detail else self.source, t=t)
+        self.emit(TOPIC_EVENT, kind=kind, detail=event_text(self.source, detail), t=t)
 
     def fault(self, counts: dict[str, int], kind: str, detail: str | dict = "",
               t: float | None = None) -> None:
