@@ -128,10 +128,11 @@ def simulate_vectorized(spec: LoopSpec, runs: int, seed: int, confidence: float,
 
 def loop_kwargs(setup: LoopDesign, steps: int, seed: int, dists=None) -> dict[str, Any]:
     """The arguments of :func:`run_virtual_loop` for ``setup`` (``dists`` replaces the flows' laws)."""
+    run = setup.require_scenario().run
     return dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model, d=setup.d,
                 h=setup.h, dists=setup.processes if dists is None else dists, x0=setup.x0, steps=steps,
-                seed=seed,
-                loop=setup.require_scenario().run.loop, noise_std=setup.noise_std)
+                seed=seed, loop=run.loop, noise_std=setup.noise_std, watchdog=run.watchdog or None,
+                safe_input=run.safe_input)
 
 
 def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confidence: float,
@@ -150,11 +151,13 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
         else:
             run = run_virtual_loop(**loop_kwargs(setup, steps, seed + i))
         with np.errstate(over="ignore", invalid="ignore"):
-            sq = np.einsum("ij,ij->i", run.x, run.x)
+            x = run.x[:steps + 1]  # the samples the theory's E|x_k|^2, k = 0..steps, is about
+            sq = np.einsum("ij,ij->i", x, x)
             sum_ += sq
             sum_sq += sq * sq
         kept[i] = sq
-        costs[i] = path_cost(run.x[:-1], run.inputs, setup.Q, setup.R)
+        assert run.inputs is not None  # a cores run keeps what the plant held
+        costs[i] = path_cost(run.x[:steps], run.inputs[:steps], setup.Q, setup.R)
         decisions += run.applied.size
         dropouts += int((~run.applied).sum())
     ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
@@ -164,7 +167,7 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
 
 
 def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int, *, dists=None,
-                      options: dict[str, Any] | None = None, noise_rng=None):
+                      options: dict[str, Any] | None = None, noise_rng=None, recorded=None):
     """One virtual run written as an MCAP run log (``/run/meta`` first, then every record).
 
     ``/run/meta`` holds the scenario with ``steps``/``seed`` and, in ``options``, the gain and the
@@ -190,7 +193,8 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
             def sink(topic, record, log_time_ns, source):
                 writer.write(topic, record, log_time_ns, source=source)
 
-            run = run_virtual_loop(sink=sink, noise_rng=noise_rng, **loop_kwargs(setup, steps, seed, dists))
+            run = run_virtual_loop(sink=sink, noise_rng=noise_rng, recorded=recorded,
+                                   **loop_kwargs(setup, steps, seed, dists))
         os.replace(partial, final)
     finally:
         partial.unlink(missing_ok=True)

@@ -87,14 +87,15 @@ def test_the_runs_cost_is_information_beside_its_expectation(tmp_path):
     payload = json.loads(out.stdout)
     cost = payload["cost"]
     assert cost["information"] is True and "cost" not in {c["name"] for c in payload["checks"]}
-    assert cost["horizon"] == 300
+    n = 300 + setup.d  # the plant samples x_0..x_{steps+d}, as a live one
+    assert cost["horizon"] == n
     assert cost["J"] == pytest.approx(path_cost(run.x[:-1], run.inputs, setup.Q, setup.R), rel=1e-12)
-    assert cost["J_per_step"] == pytest.approx(cost["J"] / 300, rel=1e-12)
-    assert cost["J_exact"] == pytest.approx(setup.cost(300).total, rel=1e-12)
+    assert cost["J_per_step"] == pytest.approx(cost["J"] / n, rel=1e-12)
+    assert cost["J_exact"] == pytest.approx(setup.cost(n).total, rel=1e-12)
     assert cost["markov_bound"] == pytest.approx(min(1.0, cost["J_exact"] / cost["J"]))
     assert cost["note"] == ""
     text = sdnloop("check", str(log))
-    assert "cost (information, not a check): this run's J_300 = " in text.stdout
+    assert f"cost (information, not a check): this run's J_{n} = " in text.stdout
 
     def drop(topic, rec):
         return None if topic == TOPIC_STATE and rec["k"] == 120 else rec
@@ -351,7 +352,7 @@ def test_a_forged_huge_k_is_reported_not_a_hang(good_log, tmp_path):
     rewrite(good_log, bad, lambda topic, r: {**r, "k": 10**15} if topic == TOPIC_STATE and r["k"] == 300
             else r)
     fails = failing(bad)
-    assert "/plant/state: k missing [300, 601, 602, 603, 604]..." in fails["completeness"]["detail"]
+    assert "/plant/state: k missing [300, 603, 604, 605, 606]..." in fails["completeness"]["detail"]
 
 
 def test_a_dropout_despite_an_on_time_copy_passes_only_if_decided_after_the_next_sample(good_log, tmp_path):

@@ -332,7 +332,8 @@ def test_each_cores_run_cost_is_its_path_cost():
         run = run_virtual_loop(**loop_kwargs(setup, 25, 7 + i))
         # the held input is the applied command (d = 2: none before k = 2), zero on a dropout
         assert np.all(run.inputs[:2] == 0)
-        assert res.cost[i] == path_cost(run.x[:-1], run.inputs, setup.Q, setup.R)
+        assert run.x.shape[0] == 25 + setup.d + 1  # the plant samples on to x_{steps+d}, as live
+        assert res.cost[i] == path_cost(run.x[:25], run.inputs[:25], setup.Q, setup.R)
 
 
 def test_the_interval_and_its_verdict():
