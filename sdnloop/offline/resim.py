@@ -1,24 +1,41 @@
-"""``sdnloop resim LOG --out NEW``: the logged loop again, on its own delay draws, with another d or K.
+"""``sdnloop resim LOG --out NEW``: the logged loop again in virtual time, as it ran or with another d or K.
 
-"What if" for the paper's event-driven strategy (Section III-A): every copy ``i`` of every command
-``k`` keeps the delay ``d_k^i`` it had in the log (``/flow/<i>/shaped``; lost copies stay lost; a
-duplicate keeps its own; a rate-limited link's time is in the recorded delay already), and
-the loop ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}`` is re-run in virtual time with another
-application time ``d`` (so ``gamma_k = 1[min_i d_k^i <= d h]`` changes) or another gain ``K``
-(Lemma 1's policy otherwise, redesigned for the new ``p``). Process noise, when the run had any, is
-replayed too: ``w_k = x_{k+1} - A_h x_k - B_h v_k`` from the log. The new log is a complete run
-log; ``check`` judges it against the scenario with the new ``d`` (the draws still follow ``F_i``).
+Replayed (Section III-A's loop ``x_{k+1} = A_h x_k + gamma_{k-d} B_h u_{k-d}``, re-run by the live
+loop's own cores, :mod:`sdnloop.offline.virtual_loop`):
+
+- ``--arrivals recorded`` (the default): what happened. Each copy reaches the actuator when the log
+  says it did (``/actuator/arrival``; a duplicate's second copy from ``/actuator/reject``), so a copy
+  late through software is late again; each deadline is decided as late after it as the logged
+  actuator decided it; an apply the logged plant got too late (``apply_missing``) is late again.
+  With nothing changed the new run takes the live run's decisions record for record: every command,
+  decision and applied value equal, every state to rounding.
+- ``--arrivals draws``: only the network's draws. Every copy ``i`` of every command ``k`` keeps the
+  delay ``d_k^i`` it had in the log (``/flow/<i>/shaped``; lost copies stay lost; a duplicate keeps
+  its own; a rate-limited link's time is in the recorded delay already) and arrives exactly then:
+  software lateness is not replayed, so ``gamma_k = 1[min_i d_k^i <= d h]``.
+
+Either way another application time ``d`` or another gain ``K`` (Lemma 1's policy otherwise,
+redesigned for the new ``p``) may be tried. Process noise, when the run had any, is replayed too:
+``w_k = x_{k+1} - A_h x_k - B_h v_k`` from the log, or, when they are the same to rounding, the
+live plant's own draws from the run's seed (then the states are equal bit for bit). A new ``d``
+shortens the re-run by as many periods as it adds to the horizon the logged noise covers. The new
+log is a complete run log; ``check``
+judges it against the scenario with the new ``d`` (the draws still follow ``F_i``).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sdnloop.errors import InputError, LogError
-from sdnloop.log.contract import TOPIC_APPLY
+from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_REJECT
 from sdnloop.result import Result
+
+if TYPE_CHECKING:
+    from sdnloop.offline.virtual_loop import Recorded
 
 
 def configure_resim(parser) -> None:
@@ -28,6 +45,33 @@ def configure_resim(parser) -> None:
     parser.add_argument("--design-p", type=float, default=None, metavar="P",
                         help="design the gain for this dropout rate instead of the new p")
     parser.add_argument("--out", required=True, metavar="NEW.mcap", help="where to write the new run log")
+    parser.add_argument("--arrivals", choices=ARRIVALS, default="recorded",
+                        help="recorded (default): copies arrive, and deadlines are decided, when the log "
+                        "says (software lateness included); draws: only the network's delay draws replayed")
+
+
+#: What reaches the actuator in the new run (the module's docstring).
+ARRIVALS = ("recorded", "draws")
+
+#: Rejections of a genuine copy, replayed as they came (a forged copy cannot be: its bytes are not
+#: in the log, and it changed no decision).
+_REPLAYED_REJECTS = frozenset({"duplicate", "decided"})
+
+
+def recorded_arrivals(run) -> Recorded:
+    """What reached the logged actuator and plant, and when: every accepted copy and every genuine
+    copy it rejected, in the order received; each decision's lateness ``t_applied - t_deadline``,
+    kept for a new ``d`` as a delay after the new deadline; the applies the plant got too late."""
+    from sdnloop.offline.check import arrange, missing_applies
+    from sdnloop.offline.virtual_loop import Recorded
+
+    arrivals = [(r.t_arrive, r.k, r.flow) for r in run.records(TOPIC_ARRIVAL)]
+    arrivals += [(r.t, r.k, r.flow) for r in run.records(TOPIC_REJECT)
+                 if r.reason in _REPLAYED_REJECTS and isinstance(r.k, int) and isinstance(r.flow, int)]
+    arrivals.sort(key=lambda a: a[0])  # stable: copies at one instant keep the order they were logged in
+    lateness = {r.k: max(r.t_applied - r.t_deadline, 0.0) for r in run.records(TOPIC_APPLY)}
+    late_at_plant = frozenset(missing_applies(arrange(run)))
+    return Recorded(arrivals, lateness, late_at_plant)
 
 
 def recorded_delays(run, m: int) -> tuple[np.ndarray, int]:
@@ -79,6 +123,20 @@ def recorded_noise(run, setup) -> np.ndarray:
     return np.array(out)
 
 
+def seeded_noise(noise: np.ndarray, std: float, seed: int | None) -> np.ndarray:
+    """The noise to replay: the live plant's own draws from the run's seed
+    (:func:`sdnloop.plant.noise_generator`) when they are the noise the log's states imply, to
+    rounding, since then the new run's states are the live run's bit for bit; else ``noise``."""
+    from sdnloop.plant import noise_generator
+
+    if seed is None or noise.size == 0:
+        return noise
+    rng = noise_generator(seed)
+    drawn = np.array([rng.normal(0.0, std, size=noise.shape[1]) for _ in range(noise.shape[0])])
+    close = np.abs(drawn - noise) <= 1e-9 * (1.0 + np.abs(noise))
+    return drawn if bool(close.all()) else noise
+
+
 def run_resim(args) -> Result:
     from controller.design.loop_design import design_loop
     from pathsim.draws import ReplayedDelays
@@ -91,27 +149,30 @@ def run_resim(args) -> Result:
     run = read_run(args.log)
     scenario = run.scenario()
     original = design_loop(scenario)
+    setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
+    setup.require_gain()
     delays, steps = recorded_delays(run, scenario.m)
     noise_rng = None
     if original.noise_std > 0:
-        noise = recorded_noise(run, original)
-        steps = min(steps, len(noise))
+        noise = seeded_noise(recorded_noise(run, original), original.noise_std,
+                             run.meta.seed if run.meta is not None else None)
+        steps = min(steps, len(noise) - setup.d)  # the plant integrates steps + d intervals
         noise_rng = ReplayedNoise(noise)
     if steps < 1:
         raise LogError(f"{run.path}: no complete step to re-run")
-    setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
-    setup.require_gain()
     dups = recorded_duplicates(run, scenario.m, steps)
     dists = [ReplayedDelays(delays[:, i], dups[i]) for i in range(scenario.m)]
+    recorded = recorded_arrivals(run) if args.arrivals == "recorded" else None
     seed = run.meta.seed if run.meta is not None else 0
-    new = write_virtual_log(args.out, setup, steps, seed, dists=dists, noise_rng=noise_rng,
-                            options={"engine": "resim", "source_log": Path(args.log).name})
+    new = write_virtual_log(args.out, setup, steps, seed, dists=dists, noise_rng=noise_rng, recorded=recorded,
+                            options={"engine": "resim", "source_log": Path(args.log).name,
+                                     "arrivals": args.arrivals})
     old_applied = np.array([r.applied for r in run.records(TOPIC_APPLY)], dtype=bool)
     sq_new = np.einsum("ij,ij->i", new.x, new.x)
     payload = {
         "log": str(args.out), "source": str(args.log), "steps": steps, "d": setup.d,
         "K": np.atleast_2d(setup.require_gain()).tolist(), "gain_source": setup.gain_source,
-        "p": setup.p, "p_max": setup.p_max, "stabilizable": setup.stabilizable,
+        "p": setup.p, "p_max": setup.p_max, "stabilizable": setup.stabilizable, "arrivals": args.arrivals,
         "dropout_rate": new.dropout_rate,
         "original": {"d": original.d,
                      "dropout_rate": float(1 - old_applied.mean()) if old_applied.size else None},
@@ -119,7 +180,10 @@ def run_resim(args) -> Result:
     }
     orig_rate = payload["original"]["dropout_rate"]
     text = "\n".join([
-        f"re-simulated {steps} steps of {args.log} on its recorded delays -> {args.out}",
+        f"re-simulated {steps} steps of {args.log} -> {args.out}",
+        ("arrivals as recorded: each copy when the log says it reached the actuator (software lateness "
+         "included), each deadline decided as late as it was" if recorded is not None else
+         "the network's draws only: each copy after its recorded delay, no software lateness"),
         f"d: {original.d} -> {setup.d};  K = {payload['K']} ({setup.gain_source})",
         f"dropout rate: {'n/a' if orig_rate is None else f'{orig_rate:.4f}'} -> "
         f"{'n/a' if new.dropout_rate is None else f'{new.dropout_rate:.4f}'} (theory p = {setup.p:.4f}, "

@@ -18,8 +18,10 @@ PAPER = paper_scenario()
 
 
 def _delays(run) -> np.ndarray:
-    return np.array([[np.inf if r.delay is None else r.delay for r in tl.records]
-                     for _, tl in sorted(run.flows().items())]).T
+    """delays[k, i]: copy i+1 of command k's delay (records come in release order, not k's)."""
+    per_flow = [{r.k: np.inf if r.delay is None else r.delay for r in tl.records if not r.duplicate}
+                for _, tl in sorted(run.flows().items())]
+    return np.array([[got[k] for got in per_flow] for k in range(len(per_flow[0]))])
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +51,9 @@ def test_other_d_reuses_the_draws_and_passes_check(source_log, tmp_path, d):
     assert res.returncode == 0, res.stderr
     payload = json.loads(res.stdout)
     old, new = read_run(source_log), read_run(out)
-    np.testing.assert_array_equal(_delays(new), _delays(old))
+    # the logged noise covers the 500 + 2 intervals the source's plant integrated: d = 3 re-runs 499
+    assert payload["steps"] == min(500, 502 - d)
+    np.testing.assert_array_equal(_delays(new), _delays(old)[:payload["steps"]])
     # gamma_k = 1 iff some copy's recorded delay is <= d h (h = 1)
     expect = (_delays(old).min(axis=1) <= d)[: len(new.records(TOPIC_APPLY))]
     assert [r.applied for r in new.records(TOPIC_APPLY)] == expect.tolist()
