@@ -50,13 +50,14 @@ from sdnloop.log.contract import (
 from sdnloop.log.writer import RunLogWriter, wall_ns
 from sdnloop.realtime import background_priority, foreground_priority
 from sdnloop.service.lifecycle import Lifecycle
-from sdnloop.service.log_stream import LOG_NICE, role_of_source
+from sdnloop.service.log_stream import LOG_NICE
 from sdnloop.wire import (
     MAX_LOG_BYTES,
     SIGNING_ROLES,
     WireError,
     check_loop,
     log_all_key,
+    role_of_source,
     signature_failure,
     unpack_log,
 )

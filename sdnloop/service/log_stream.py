@@ -219,13 +219,6 @@ class ServiceLog:
         return not missing
 
 
-def role_of_source(source: str) -> str:
-    """The service role a log source speaks for: its name up to the first ``-`` (a joining
-    service's ``-<pid>``, :func:`log_source`; pathsim's ``-1-3`` for the flows it serves); the
-    recorder accepts a source's batches only under that role's key."""
-    return source.split("-", 1)[0]
-
-
 def _has_subscriber(publisher: zenoh.Publisher) -> bool:
     # zenoh's stub says matching_status is a bool; it is a MatchingStatus
     return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]

@@ -30,6 +30,7 @@ from sdnloop.wire.keys import (
     log_all_key,
     log_key,
     replay_control_key,
+    role_of_source,
     start_key,
     state_key,
 )
@@ -69,7 +70,7 @@ __all__ = [
     "alive_key", "apply_key", "check_loop", "decode_apply", "decode_command", "decode_state", "encode",
     "flow_of_key", "flow_rx_all_key", "flow_rx_key", "flow_tx_all_key", "flow_tx_key", "load_keys",
     "log_all_key", "log_context", "log_key", "new_keys", "pack_apply", "pack_command", "pack_copies",
-    "pack_log", "pack_start", "pack_state", "peek_command", "replay_control_key", "retire_key", "rotate_key",
-    "run_context", "signature_failure", "start_context", "start_key", "state_key", "unpack_apply",
-    "unpack_command", "unpack_log", "unpack_start", "unpack_state",
+    "pack_log", "pack_start", "pack_state", "peek_command", "replay_control_key", "retire_key",
+    "role_of_source", "rotate_key", "run_context", "signature_failure", "start_context", "start_key",
+    "state_key", "unpack_apply", "unpack_command", "unpack_log", "unpack_start", "unpack_state",
 ]

@@ -85,6 +85,13 @@ def log_all_key(loop: str) -> str:
     return f"sdnloop/{check_loop(loop)}/log/*"
 
 
+def role_of_source(source: str) -> str:
+    """The service role a log source speaks for: its name up to the first ``-`` (a joining
+    service's ``-<pid>``, :func:`sdnloop.service.config.log_source`; pathsim's ``-1-3`` for the
+    flows it serves); the recorder accepts a source's batches only under that role's key."""
+    return source.split("-", 1)[0]
+
+
 def alive_key(loop: str, source: str) -> str:
     """``sdnloop/<loop>/alive/<source>``: a service's liveliness token, there while its session is."""
     return f"sdnloop/{check_loop(loop)}/alive/{check_loop(source, 'source')}"
