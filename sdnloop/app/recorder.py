@@ -47,6 +47,12 @@ from sdnloop.log.contract import (
     make_meta,
     schema_bytes,
 )
+from sdnloop.log.recorder_core import (  # the rules, also named here as before
+    BATCH_WINDOW,  # noqa: F401
+    _admit_batch,
+    _replayed,
+    loop_ended,
+)
 from sdnloop.log.writer import RunLogWriter, wall_ns
 from sdnloop.realtime import background_priority, foreground_priority
 from sdnloop.service.lifecycle import Lifecycle
@@ -66,46 +72,6 @@ if TYPE_CHECKING:
     from sdnloop.offline.live_view import LiveView
 
 SOURCE = "recorder"
-
-
-#: How far behind the newest batch of a source an unseen batch is still taken (IPsec-style window):
-#: two batches can overtake each other when the routes between peers change (a peer leaving).
-BATCH_WINDOW = 64
-
-
-def _replayed(state: tuple[int, set[int]] | None, batch: int) -> bool:
-    """Whether ``batch`` was seen already from its source, or is too old to tell."""
-    if state is None:
-        return False
-    newest, seen = state
-    return batch in seen or batch <= newest - BATCH_WINDOW
-
-
-def _admit_batch(state: tuple[int, set[int]] | None, batch: int) -> tuple[int, set[int]]:
-    newest, seen = state if state is not None else (-1, set())
-    seen.add(batch)
-    if batch > newest:
-        newest = batch
-        seen = {b for b in seen if b > newest - BATCH_WINDOW}
-    return newest, seen
-
-
-#: The roles a loop is made of (Fig. 1): the recorder ends by itself only after each has stopped.
-LOOP_ROLES = frozenset({"plant", "controller", "pathsim", "actuator"})
-
-
-def loop_ended(started: set[str], stopped: set[str], flows_of: dict[str, set[int]], m: int) -> bool:
-    """Whether the sources heard from make a loop that has ended: every source that started has
-    stopped, among them the plant, the controller, the actuator and shapers of all ``m`` flows
-    (``flows_of``: the flows each shaper said it serves). The roles matter because a source's
-    ``started`` can reach the recorder a log batch after it was sent: on a run shorter than that
-    the others may all have stopped before it is heard of, and stopping then would lose it."""
-    if not started or not started <= stopped:
-        return False
-    if not {role_of_source(s) for s in stopped} >= LOOP_ROLES:
-        return False
-    served = set().union(*(flows_of.get(s, set()) for s in stopped if role_of_source(s) == "pathsim"))
-    return served >= set(range(1, m + 1))
 
 
 def default_log_path(loop: str) -> Path:

@@ -1,0 +1,366 @@
+"""The recorder's rules: which log records reach the run log, and when the recording may end.
+
+Theory of operation. Every service publishes its records on ``sdnloop/<loop>/log/<source>`` in
+batches numbered from 0 per source, one :class:`~sdnloop.log.contract.LogEnvelope` a line (JSON
+Lines), each batch signed by a key of the source's role under the run's context and the source's
+name (:func:`sdnloop.wire.log_context`). What becomes of a batch that arrived (:class:`LogBatch`):
+
+==============  ========================================================  ========================
+rule            condition                                                 effect
+==============  ========================================================  ========================
+malformed       the key names no valid source, or the bytes are not a     reject ``malformed``
+                log batch
+wrong loop      another loop's id                                         reject ``wrong_loop``
+unknown source  the source's role (:func:`~sdnloop.wire.role_of_source`)  reject ``unknown_source``
+                is none of the signing roles
+bad signature   not signed by a key of that role for this run and this    reject: the reason
+                source (authentication on)                                (``unsigned``, ...)
+replayed        its number was seen from this source already, or is       reject ``replayed``
+                :data:`BATCH_WINDOW` or more behind the newest it sent
+admitted        otherwise: its lines, in order                            a :class:`Write` each
+bad envelope    a line of an admitted batch that is not an envelope of    counted, skipped
+                the contract (:func:`~sdnloop.log.contract.decode_envelope`)
+==============  ========================================================  ========================
+
+A refused batch adds nothing to the log but its ``/recorder/reject`` record (a :class:`Write` of the
+recorder's own, numbered from 0), so no one can forge what a service said, or its end. The window is
+IPsec's: two batches of one source can overtake each other when the routes between peers change (a
+peer leaving), so a batch behind the newest is still taken, once, while it is within
+:data:`BATCH_WINDOW` of it. A payload too large to be a batch (:class:`Oversized`; its driver does
+not even copy it) is only counted.
+
+Every source numbers each topic's records from 0: a record whose ``seq`` is not one more than the
+last of its ``(source, topic)`` counts the numbers it skipped as a gap (``gaps``, by
+``source:topic``). The ``started`` and ``stopped`` events (``/run/event``) say who runs; a shaper's
+``started`` lists the flows it serves (no list: all ``m``). A record written in-process
+(:class:`LocalRecord`: a loop with no Zenoh and no signatures, as a simulation under a virtual clock
+runs) is numbered, counted and followed alike, without the admission.
+
+When the recording may end (decided at a :class:`Tick`, which also says how many events its driver
+holds unfed): on a signal (:class:`Stop`); else, with ``expect_sources``, once each of them has
+stopped; else, unless ``keep_running``, once the loop it records has ended (:func:`loop_ended`).
+That starts the drain (:class:`Draining`): the driver's backlog is always written out first, then
+the recorder waits for records still in flight until every source that started has stopped or
+nothing has come for ``quiet_s``, at most ``drain_s`` after the drain began (:class:`Finish`).
+
+This module is sans-IO, like :mod:`sdnloop.plant_core` and :mod:`pathsim.shaper_core`: the core is
+fed events with the clock values they came at (monotonic seconds for the drain, Unix ns for the
+log times of its own records) and returns effects for its driver to carry out in order. A batch's
+signature is checked with the verifier that the injected ``verifier_for(role, source)`` builds
+(computation, not IO). No sockets, no clock, no lock: one driver thread feeds it.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+from typing import Any, NamedTuple
+
+from sdnloop.errors import InputError, LogError
+from sdnloop.log.contract import (
+    TOPIC_EVENT,
+    TOPIC_LOG_REJECT,
+    TOPIC_META,
+    Record,
+    RecorderReject,
+    RunEvent,
+    RunMeta,
+    decode_envelope,
+    event_detail,
+    parse_record,
+)
+from sdnloop.wire import (
+    SIGNING_ROLES,
+    Verifier,
+    WireError,
+    check_loop,
+    role_of_source,
+    signature_failure,
+    unpack_log,
+)
+
+#: The source the recorder's own records (the meta, the rejects) carry.
+SOURCE = "recorder"
+
+#: How far behind the newest batch of a source an unseen batch is still taken (IPsec-style window):
+#: two batches can overtake each other when the routes between peers change (a peer leaving).
+BATCH_WINDOW = 64
+
+#: The roles a loop is made of (Fig. 1): the recorder ends by itself only after each has stopped.
+LOOP_ROLES = frozenset({"plant", "controller", "pathsim", "actuator"})
+
+#: Builds the verifier of a source's batches, which its role must have signed (None: no checks).
+VerifierFor = Callable[[str, str], Verifier | None]
+
+
+def _replayed(state: tuple[int, set[int]] | None, batch: int) -> bool:
+    """Whether ``batch`` was seen already from its source, or is too old to tell."""
+    if state is None:
+        return False
+    newest, seen = state
+    return batch in seen or batch <= newest - BATCH_WINDOW
+
+
+def _admit_batch(state: tuple[int, set[int]] | None, batch: int) -> tuple[int, set[int]]:
+    newest, seen = state if state is not None else (-1, set())
+    seen.add(batch)
+    if batch > newest:
+        newest = batch
+        seen = {b for b in seen if b > newest - BATCH_WINDOW}
+    return newest, seen
+
+
+def loop_ended(started: set[str], stopped: set[str], flows_of: dict[str, set[int]], m: int) -> bool:
+    """Whether the sources heard from make a loop that has ended: every source that started has
+    stopped, among them the plant, the controller, the actuator and shapers of all ``m`` flows
+    (``flows_of``: the flows each shaper said it serves). The roles matter because a source's
+    ``started`` can reach the recorder a log batch after it was sent: on a run shorter than that
+    the others may all have stopped before it is heard of, and stopping then would lose it."""
+    if not started or not started <= stopped:
+        return False
+    if not {role_of_source(s) for s in stopped} >= LOOP_ROLES:
+        return False
+    served = set().union(*(flows_of.get(s, set()) for s in stopped if role_of_source(s) == "pathsim"))
+    return served >= set(range(1, m + 1))
+
+
+# Events and effects are named tuples, as the shaper's: one Write is made for every record of the run.
+
+# -- events ---------------------------------------------------------------------------------
+class Begin(NamedTuple):
+    """The recording begins at monotonic ``now``: the run's ``meta`` goes first, at Unix ``log_ns``."""
+
+    meta: RunMeta
+    log_ns: int
+    now: float
+
+
+class LogBatch(NamedTuple):
+    """A log batch's ``payload`` arrived on ``key``; taken up at monotonic ``now`` and Unix
+    ``log_ns`` (the log time of its reject record, if it is refused)."""
+
+    key: str
+    payload: bytes
+    now: float
+    log_ns: int
+
+
+class Oversized(NamedTuple):
+    """A payload of ``size`` bytes on ``key``, larger than a log batch can be: counted, not read."""
+
+    key: str
+    size: int
+
+
+class LocalRecord(NamedTuple):
+    """A record written in-process by ``source`` (no Zenoh, no signature): a contract model or its
+    dict, on ``topic`` at Unix ``log_ns``."""
+
+    topic: str
+    record: Record | dict[str, Any]
+    log_ns: int
+    source: str
+
+
+class Stop(NamedTuple):
+    """A stop request (SIGINT, SIGTERM): the recording ends, after its drain."""
+
+
+class Tick(NamedTuple):
+    """Monotonic ``now``, with ``backlog`` events the driver holds and has not fed yet: the time
+    the stop and drain rules are looked at."""
+
+    now: float
+    backlog: int = 0
+
+
+Event = Begin | LogBatch | Oversized | LocalRecord | Stop | Tick
+
+
+# -- effects --------------------------------------------------------------------------------
+class Write(NamedTuple):
+    """Write ``record`` on ``topic`` as ``source``'s, at ``log_ns`` (published at ``publish_time_ns``)."""
+
+    topic: str
+    record: Record
+    log_ns: int
+    publish_time_ns: int
+    source: str
+
+
+class Draining(NamedTuple):
+    """The recording is to end (``ended_by``: ``signal``, ``sources`` or ``loop_ended``): what is
+    queued and in flight is written first; finishing the file is now what is waited for."""
+
+    ended_by: str
+
+
+class Finish(NamedTuple):
+    """The recording may end now: nothing is left to write, by the drain's rules."""
+
+    ended_by: str
+
+
+Effect = Write | Draining | Finish
+
+
+class RecorderCore:
+    """One run log's admission, numbering and ending, for loop ``loop`` of ``m`` flows.
+
+    ``verifier_for(role, source)``: the verifier of ``source``'s batches (None, or a factory that
+    returns None: authentication off). ``expect_sources``, ``keep_running``, ``quiet_s`` and
+    ``drain_s``: the stop and drain rules (module docstring).
+    """
+
+    def __init__(self, loop: str, m: int, *, verifier_for: VerifierFor | None = None,
+                 expect_sources: Iterable[str] | None = None, keep_running: bool = False,
+                 quiet_s: float = 0.5, drain_s: float = 5.0) -> None:
+        self.loop, self.m, self.verifier_for = loop, m, verifier_for
+        self.expect_sources = set(expect_sources or ())
+        self.keep_running, self.quiet_s, self.drain_s = keep_running, quiet_s, drain_s
+        # what the summary reports
+        self.records = 0  # the services' records written (not the meta, nor the rejects)
+        self.bad_envelopes = 0
+        self.gaps: dict[str, int] = defaultdict(int)  # "source:topic" -> sequence numbers skipped
+        self.rejected: dict[str, int] = defaultdict(int)  # reason -> batches refused
+        self.oversized = 0
+        self.started: set[str] = set()
+        self.stopped: set[str] = set()
+        self.flows_of: dict[str, set[int]] = {}  # shaper source -> the flows it serves (its started)
+        # the stop and drain
+        self.signalled = False
+        self.ended_by: str | None = None
+        self._drain_until: float | None = None
+        self._last_rx: float | None = None  # monotonic time of the last batch (or the beginning)
+        # admission and numbering
+        self._windows: dict[str, tuple[int, set[int]]] = {}  # source -> (newest batch, numbers seen near it)
+        self._verifiers: dict[str, Verifier] = {}  # a source's, kept once a batch of it passed
+        self._last_seq: dict[tuple[str, str], int] = {}
+        self._reject_seq = 0
+
+    def handle(self, event: Event) -> list[Effect]:
+        """The effects of one event, to carry out in order."""
+        if isinstance(event, LogBatch):
+            return self._on_batch(event)
+        if isinstance(event, Tick):
+            return self._on_tick(event.now, event.backlog)
+        if isinstance(event, LocalRecord):
+            record = parse_record(event.topic, event.record)  # the caller's error if it is no record
+            return [self._written(event.source, event.topic, record, event.log_ns, event.log_ns)]
+        if isinstance(event, Oversized):
+            self.oversized += 1
+            return []
+        if isinstance(event, Stop):
+            self.signalled = True
+            return []
+        if isinstance(event, Begin):
+            self._last_rx = event.now
+            return [Write(TOPIC_META, event.meta, event.log_ns, event.log_ns, SOURCE)]
+        raise TypeError(f"not a recorder event: {type(event).__name__}")
+
+    def summary(self) -> dict[str, Any]:
+        """Why it ended and what it counted: the recorder summary's fields."""
+        return {"ended_by": self.ended_by, "records": self.records, "bad_envelopes": self.bad_envelopes,
+                "gaps": dict(self.gaps), "rejected_batches": dict(self.rejected),
+                "oversized_payloads": self.oversized, "sources_started": sorted(self.started),
+                "sources_stopped": sorted(self.stopped),
+                "missing_stopped": sorted(self.started - self.stopped)}
+
+    # -- a batch ----------------------------------------------------------------------------
+    def _on_batch(self, event: LogBatch) -> list[Effect]:
+        self._last_rx = event.now
+        source = event.key.rsplit("/", 1)[-1]
+        batch: int | None = None
+        try:
+            check_loop(source, "source")
+            loop, batch, records, sig, signed = unpack_log(event.payload)
+            reason, detail = self._refusal(source, loop, batch, sig, signed)
+        except (WireError, InputError) as exc:
+            reason, detail = "malformed", str(exc)
+        if reason is not None:
+            return [self._reject(reason, source, batch, len(event.payload), detail, event.log_ns)]
+        assert batch is not None  # no reason to refuse it: it was unpacked
+        self._windows[source] = _admit_batch(self._windows.get(source), batch)
+        out: list[Effect] = []
+        for line in records.split(b"\n"):  # JSON Lines: one envelope per line
+            try:
+                topic, record, log_ns, pub_ns = decode_envelope(line)
+            except LogError:
+                self.bad_envelopes += 1
+                continue
+            out.append(self._written(source, topic, record, log_ns, pub_ns))
+        return out
+
+    def _refusal(self, source: str, loop: str, batch: int, sig: bytes | None,
+                 signed: bytes) -> tuple[str | None, str]:
+        """Why a batch that unpacked is refused, with a detail (None: it is what it claims)."""
+        role = role_of_source(source)
+        if loop != self.loop:
+            return "wrong_loop", f"loop {loop!r}"
+        if role not in SIGNING_ROLES:
+            return "unknown_source", f"no service role {role!r}"
+        check = self._verifiers.get(source)  # a verifier per source: the source is signed
+        if check is None and self.verifier_for is not None:
+            check = self.verifier_for(role, source)
+        failure = signature_failure(signed, sig, check)
+        if failure is not None:
+            return failure, ""
+        if _replayed(self._windows.get(source), batch):
+            return "replayed", f"batch {batch} seen, or older than the window"
+        if check is not None:
+            self._verifiers[source] = check
+        return None, ""
+
+    def _reject(self, reason: str, source: str, batch: int | None, size: int, detail: str,
+                log_ns: int) -> Write:
+        self.rejected[reason] += 1
+        reject = RecorderReject(seq=self._reject_seq, reason=reason, source=source[:64], batch=batch,
+                                size=size, detail=detail[:200])
+        self._reject_seq += 1
+        return Write(TOPIC_LOG_REJECT, reject, log_ns, log_ns, SOURCE)
+
+    # -- a record ---------------------------------------------------------------------------
+    def _written(self, source: str, topic: str, record: Record, log_ns: int, pub_ns: int) -> Write:
+        """Number, count and follow a record of ``source`` that is to be written."""
+        prev = self._last_seq.get((source, topic), -1)  # every source numbers from 0
+        if record.seq != prev + 1:
+            self.gaps[f"{source}:{topic}"] += max(record.seq - prev - 1, 0)
+        self._last_seq[(source, topic)] = max(record.seq, prev)
+        self.records += 1
+        if topic == TOPIC_EVENT and isinstance(record, RunEvent):
+            if record.kind == "started":
+                self.started.add(source)
+                if role_of_source(source) == "pathsim":  # a shaper without a list serves all
+                    flows = event_detail(record)[1].get("flows")
+                    self.flows_of[source] = ({f for f in flows if isinstance(f, int)}
+                                             if isinstance(flows, list) else set(range(1, self.m + 1)))
+            elif record.kind == "stopped":
+                self.stopped.add(source)
+        return Write(topic, record, log_ns, pub_ns, source)
+
+    # -- the end ----------------------------------------------------------------------------
+    def _why_end(self) -> str | None:
+        """Why the recording may end now (None: not yet)."""
+        if self.signalled:
+            return "signal"
+        if self.expect_sources:
+            return "sources" if self.expect_sources <= self.stopped else None
+        if self.keep_running:
+            return None
+        return "loop_ended" if loop_ended(self.started, self.stopped, self.flows_of, self.m) else None
+
+    def _on_tick(self, now: float, backlog: int) -> list[Effect]:
+        out: list[Effect] = []
+        if self.ended_by is None:
+            why = self._why_end()
+            if why is None:
+                return out
+            self.ended_by, self._drain_until = why, now + self.drain_s
+            out.append(Draining(why))
+        assert self._drain_until is not None  # set with ended_by
+        if backlog == 0:  # a backlog is always written out first
+            everyone_done = self.started <= self.stopped
+            quiet = self._last_rx is None or now - self._last_rx >= self.quiet_s
+            if everyone_done or quiet or now > self._drain_until:
+                out.append(Finish(self.ended_by))
+        return out

@@ -1,0 +1,374 @@
+"""sdnloop.log.recorder_core: which log batches reach the run log and when the recording ends, fed
+hand-made batches and clock values (no Zenoh, no sleep)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from helpers import ROLE_KEYS, ROLE_RING
+
+from sdnloop.errors import LogError
+from sdnloop.log.contract import (
+    TOPIC_EVENT,
+    TOPIC_LOG_REJECT,
+    TOPIC_META,
+    TOPIC_STATE,
+    PlantState,
+    RecorderReject,
+    RunEvent,
+    encode_envelope,
+    make_meta,
+)
+from sdnloop.log.recorder_core import (
+    BATCH_WINDOW,
+    SOURCE,
+    Begin,
+    Draining,
+    Finish,
+    LocalRecord,
+    LogBatch,
+    Oversized,
+    RecorderCore,
+    Stop,
+    Tick,
+    Write,
+    loop_ended,
+)
+from sdnloop.wire import Identity, Signer, log_context, log_key, pack_log
+
+LOOP, T0, M = "loop1", 1000.0, 2
+LOG_NS = 1_700_000_000_000_000_000  # a Unix time in ns: when the recorder took a batch up
+
+
+def log_signer(source: str, role: str | None = None, *, key_of: str | None = None,
+               key_id: int | None = None, loop: str = LOOP, t0: float = T0) -> Signer:
+    """A signer of ``source``'s log batches in the run of ``loop`` at ``t0``, claiming ``role``
+    (default: the source's), with ``key_of``'s key (default: the role's own) under ``key_id``
+    (default: that key's id in the keyring)."""
+    role = role or source.split("-", 1)[0]
+    owner = key_of or role
+    kid = key_id if key_id is not None else list(ROLE_KEYS).index(owner) + 1
+    return Identity(role, kid, ROLE_KEYS[owner]).signer(log_context(loop, t0, source))
+
+
+def verifier_for(role: str, source: str):
+    return ROLE_RING.verifier(role, log_context(LOOP, T0, source), cache=False)
+
+
+def state(seq: int, k: int | None = None) -> PlantState:
+    k = seq if k is None else k
+    return PlantState(seq=seq, k=k, t=0.5 * k, x=[1.0, -0.5])
+
+
+def event(seq: int, kind: str, source: str, detail: dict | None = None) -> RunEvent:
+    text = f"{source}: {json.dumps(detail)}" if detail is not None else source
+    return RunEvent(seq=seq, kind=kind, detail=text, t=0.0)
+
+
+def lines(*records, log_ns: int = 5_000) -> list[bytes]:
+    """The envelopes of ``records`` (a model each; its topic from its type), log times from ``log_ns``."""
+    topic_of = {PlantState: TOPIC_STATE, RunEvent: TOPIC_EVENT}
+    return [encode_envelope(topic_of[type(r)], r, log_ns + i, log_ns + i + 1) for i, r in enumerate(records)]
+
+
+def batch(source: str, number: int, *records, signer: Signer | None = None, loop: str = LOOP,
+          now: float = 1.0, raw: list[bytes] | None = None) -> LogBatch:
+    """A log batch of ``records`` (or of the ``raw`` lines) arrived on ``source``'s key at ``now``."""
+    body = b"\n".join(raw if raw is not None else lines(*records))
+    key = f"sdnloop/{LOOP}/log/{source}"  # not log_key: a test may name a source no service could
+    return LogBatch(key, pack_log(loop, number, body, signer), now, LOG_NS)
+
+
+def signed_core(**kw) -> RecorderCore:
+    return RecorderCore(LOOP, M, verifier_for=verifier_for, **kw)
+
+
+def writes(effects) -> list[Write]:
+    assert all(isinstance(e, Write) for e in effects), effects
+    return effects
+
+
+# -- admission ----------------------------------------------------------------------------------
+
+def test_the_meta_is_written_first_as_the_recorders_own():
+    core = signed_core()
+    meta = make_meta({"m": M}, loop=LOOP, seed=1, t0=T0, time_scale=0.01)
+    assert core.handle(Begin(meta, LOG_NS, 0.0)) == [Write(TOPIC_META, meta, LOG_NS, LOG_NS, SOURCE)]
+    assert core.records == 0  # the services' records only
+
+
+def test_a_good_batch_is_admitted_and_each_envelope_written_in_order_as_its_sources():
+    core = signed_core()
+    records = [event(0, "started", "plant"), state(0), state(1)]
+    effects = writes(core.handle(batch("plant", 0, *records, signer=log_signer("plant"))))
+    assert [(w.topic, w.record, w.log_ns, w.publish_time_ns, w.source) for w in effects] == [
+        (TOPIC_EVENT, records[0], 5_000, 5_001, "plant"),
+        (TOPIC_STATE, records[1], 5_001, 5_002, "plant"),
+        (TOPIC_STATE, records[2], 5_002, 5_003, "plant")]
+    assert core.records == 3 and core.started == {"plant"}
+    assert core.summary()["rejected_batches"] == {} and core.summary()["gaps"] == {}
+
+
+def test_the_verifier_is_built_for_the_sources_role_and_kept_once_a_batch_passed():
+    asked = []
+
+    def spy(role, source):
+        asked.append((role, source))
+        return verifier_for(role, source)
+
+    core = RecorderCore(LOOP, M, verifier_for=spy)
+    signer = log_signer("plant-4242")  # a plant that joined the run: its own source, the plant's role
+    for n in range(3):
+        assert len(core.handle(batch("plant-4242", n, state(n), signer=signer))) == 1
+    assert asked == [("plant", "plant-4242")]
+    assert core.records == 3
+
+
+def _refused(core: RecorderCore, arrival: LogBatch, reason: str) -> RecorderReject:
+    """The one reject record ``arrival`` gets, refused for ``reason``: nothing else is written."""
+    before = core.records, set(core.started), set(core.stopped)
+    effects = core.handle(arrival)
+    assert len(effects) == 1, effects
+    (w,) = writes(effects)
+    assert (w.topic, w.source, w.log_ns, w.publish_time_ns) == (TOPIC_LOG_REJECT, SOURCE, LOG_NS, LOG_NS)
+    assert isinstance(w.record, RecorderReject) and w.record.reason == reason
+    assert (core.records, core.started, core.stopped) == before
+    assert core.rejected[reason] >= 1
+    return w.record
+
+
+FORGED_STOP = event(1, "stopped", "actuator")
+
+
+@pytest.mark.parametrize("reason,arrival", [
+    ("wrong_loop", batch("actuator", 0, FORGED_STOP, signer=log_signer("actuator", loop="loop2"),
+                         loop="loop2")),
+    ("unknown_source", batch("intruder", 0, FORGED_STOP, signer=log_signer("intruder", "plant"))),
+    ("unsigned", batch("actuator", 0, FORGED_STOP)),
+    ("wrong_role", batch("actuator", 0, FORGED_STOP, signer=log_signer("actuator", "controller",
+                                                                         key_of="controller"))),
+    # the actuator's key id, another key
+    ("bad_signature", batch("actuator", 0, FORGED_STOP, signer=log_signer("actuator", key_of="plant",
+                                                                           key_id=1))),
+    # a genuine batch of the actuator's, re-put as another source of its role: the source is signed
+    ("bad_signature", batch("actuator-1", 0, FORGED_STOP, signer=log_signer("actuator"))),
+    ("bad_signature", batch("actuator", 0, FORGED_STOP, signer=log_signer("actuator", t0=T0 + 1))),
+    ("malformed", LogBatch(log_key(LOOP, "actuator"), b"not a batch", 1.0, LOG_NS)),
+    ("malformed", batch("no.such", 0, FORGED_STOP)),  # no source name
+])
+def test_a_batch_that_is_not_what_it_claims_gets_one_reject_and_adds_nothing(reason, arrival):
+    core = signed_core()
+    reject = _refused(core, arrival, reason)
+    assert reject.seq == 0 and reject.size == len(arrival.payload)
+    assert core.summary()["rejected_batches"] == {reason: 1}
+
+
+def test_a_replayed_batch_and_one_older_than_the_window_are_refused_and_rejects_are_numbered():
+    core = signed_core()
+    signer = log_signer("plant")
+    assert len(core.handle(batch("plant", 0, state(0), signer=signer))) == 1
+    first = _refused(core, batch("plant", 0, state(0), signer=signer), "replayed")
+    assert (first.seq, first.source, first.batch) == (0, "plant", 0)
+    assert len(core.handle(batch("plant", BATCH_WINDOW + 1, state(1), signer=signer))) == 1
+    # batch 1 was never seen, but it is a whole window behind the newest: too old to tell
+    old = _refused(core, batch("plant", 1, state(2), signer=signer), "replayed")
+    assert (old.seq, old.batch) == (1, 1)
+    # within the window, an unseen batch (overtaken on the way) is still taken, once
+    assert len(core.handle(batch("plant", 2, state(2), signer=signer))) == 1
+    _refused(core, batch("plant", 2, state(2), signer=signer), "replayed")
+    assert core.summary()["rejected_batches"] == {"replayed": 3} and core.records == 3
+
+
+def test_the_window_is_per_source():
+    core = RecorderCore(LOOP, M)  # authentication off: every source's batch 0 is its own
+    assert len(core.handle(batch("plant", 0, state(0)))) == 1
+    assert len(core.handle(batch("controller", 0, event(0, "started", "controller")))) == 1
+    assert core.rejected == {}
+
+
+def test_an_unsigned_batch_is_taken_when_authentication_is_off():
+    core = RecorderCore(LOOP, M, verifier_for=lambda role, source: None)
+    assert len(core.handle(batch("actuator", 0, FORGED_STOP))) == 1 and core.stopped == {"actuator"}
+
+
+def test_an_oversized_payload_is_only_counted():
+    core = signed_core()
+    assert core.handle(Oversized(log_key(LOOP, "plant"), 3 << 20)) == []
+    assert core.summary()["oversized_payloads"] == 1 and core.records == 0
+
+
+# -- lines and numbers --------------------------------------------------------------------------
+
+def test_a_line_that_is_no_envelope_is_counted_and_the_others_are_written():
+    core = RecorderCore(LOOP, M)
+    good = lines(state(0), state(1))
+    bad = [b"not json", b'{"topic":"/no/such/topic","log_time_ns":1,"publish_time_ns":1,"record":{}}']
+    effects = writes(core.handle(batch("plant", 0, raw=[good[0], *bad, good[1]])))
+    assert [w.record.seq for w in effects] == [0, 1]
+    assert core.summary()["bad_envelopes"] == 2 and core.records == 2
+
+
+def test_a_gap_in_a_sources_numbers_on_a_topic_is_counted_by_source_and_topic():
+    core = RecorderCore(LOOP, M)
+    core.handle(batch("plant", 0, state(0), state(1)))
+    core.handle(batch("plant", 1, state(4)))  # 2 and 3 never came
+    core.handle(batch("controller", 0, state(0)))  # another source numbers from 0 on its own
+    core.handle(batch("plant", 2, event(0, "started", "plant")))  # and so does another topic
+    assert core.summary()["gaps"] == {"plant:/plant/state": 2}
+    core.handle(batch("plant", 3, state(6)))
+    assert core.summary()["gaps"] == {"plant:/plant/state": 3}
+    assert core.records == 6  # a record after a gap is written all the same
+
+
+# -- who ran, and the loop's end ----------------------------------------------------------------
+
+def local(kind: str, source: str, seq: int, detail: dict | None = None) -> LocalRecord:
+    return LocalRecord(TOPIC_EVENT, event(seq, kind, source, detail), LOG_NS + seq, source)
+
+
+def run_whole_loop(core: RecorderCore, shapers: dict[str, list[int] | None], stop: bool = True) -> None:
+    """Every role's ``started`` (a shaper's with the flows it lists), then its ``stopped``."""
+    sources = {"plant": None, "controller": None, "actuator": None, **shapers}
+    for source, flows in sources.items():
+        core.handle(local("started", source, 0, None if flows is None else {"flows": flows}))
+    if stop:
+        for source in sources:
+            core.handle(local("stopped", source, 1))
+
+
+def test_a_local_record_is_validated_numbered_and_followed_without_admission():
+    core = RecorderCore(LOOP, M)
+    (w,) = core.handle(LocalRecord(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, 7, "plant"))
+    assert w == Write(TOPIC_STATE, PlantState(seq=0, k=0, t=0.0, x=[1.0]), 7, 7, "plant")
+    core.handle(LocalRecord(TOPIC_STATE, state(2), 8, "plant"))
+    assert core.records == 2 and core.summary()["gaps"] == {"plant:/plant/state": 1}
+    with pytest.raises(LogError, match="/plant/state"):
+        core.handle(LocalRecord(TOPIC_STATE, {"seq": 3, "k": -1, "t": 0.0, "x": []}, 9, "plant"))
+
+
+def test_the_loop_ends_only_once_every_role_and_shapers_of_every_flow_have_stopped():
+    core = RecorderCore(LOOP, M)
+    core.handle(Begin(make_meta({}, loop=LOOP, seed=1, t0=T0, time_scale=0.01), LOG_NS, 0.0))
+    run_whole_loop(core, {"pathsim-1": [1], "pathsim-2": [2]}, stop=False)
+    for source in ("plant", "controller", "actuator", "pathsim-1"):
+        core.handle(local("stopped", source, 1))
+        assert core.handle(Tick(0.1)) == [], source
+    assert core.flows_of == {"pathsim-1": {1}, "pathsim-2": {2}}
+    core.handle(local("stopped", "pathsim-2", 1))
+    assert core.handle(Tick(0.1)) == [Draining("loop_ended"), Finish("loop_ended")]
+    assert core.summary()["ended_by"] == "loop_ended" and core.summary()["missing_stopped"] == []
+
+
+def test_a_shaper_that_lists_flows_covers_only_those():
+    core = RecorderCore(LOOP, M)
+    run_whole_loop(core, {"pathsim-1": [1]})  # flow 2's shaper was never heard of
+    assert core.handle(Tick(0.1)) == []
+    core.handle(local("started", "pathsim-2", 0, {"flows": [2]}))
+    core.handle(local("stopped", "pathsim-2", 1))
+    assert Finish("loop_ended") in core.handle(Tick(0.2))
+
+
+def test_a_shaper_that_lists_no_flows_serves_every_flow():
+    core = RecorderCore(LOOP, M)
+    run_whole_loop(core, {"pathsim": None})
+    assert core.flows_of == {"pathsim": {1, 2}}
+    assert core.handle(Tick(0.1)) == [Draining("loop_ended"), Finish("loop_ended")]
+
+
+def test_events_in_batches_are_followed_as_local_ones_are():
+    core = signed_core()
+    core.handle(batch("actuator", 0, event(0, "started", "actuator"), signer=log_signer("actuator")))
+    core.handle(batch("actuator", 1, event(1, "stopped", "actuator"), signer=log_signer("actuator")))
+    assert core.summary()["sources_started"] == core.summary()["sources_stopped"] == ["actuator"]
+    assert core.handle(Tick(2.0)) == []  # one role is not a loop
+
+
+def test_loop_ended_wants_every_source_heard_of_stopped():
+    loop = {"plant", "controller", "pathsim", "actuator"}
+    every_flow = {"pathsim": {1, 2}}
+    assert loop_ended(loop, loop, every_flow, 2)
+    assert not loop_ended(set(), set(), {}, 2)
+    assert not loop_ended(loop, loop - {"actuator"}, every_flow, 2)
+    # everyone heard of has stopped, but the plant's started has not come yet (a short run)
+    assert not loop_ended(loop - {"plant"}, loop - {"plant"}, every_flow, 2)
+    assert not loop_ended(loop | {"controller-7"}, loop, every_flow, 2)  # a restarted one still runs
+    assert not loop_ended(loop, loop, {"pathsim": {1}}, 2)
+
+
+# -- the stop and the drain ---------------------------------------------------------------------
+
+def test_after_a_signal_the_backlog_goes_first_then_finish_once_everyone_has_stopped():
+    core = RecorderCore(LOOP, M)
+    core.handle(local("started", "plant", 0))
+    core.handle(local("stopped", "plant", 1))
+    assert core.handle(Tick(1.0)) == []  # the plant alone is no loop
+    assert core.handle(Stop()) == []  # decided at the next tick
+    assert core.handle(Tick(1.0, backlog=3)) == [Draining("signal")]
+    assert core.handle(Tick(1.01, backlog=1)) == []
+    assert core.handle(Tick(1.02, backlog=0)) == [Finish("signal")]
+
+
+def test_after_a_signal_a_source_still_running_is_waited_for_until_quiet():
+    core = RecorderCore(LOOP, M, quiet_s=0.5, drain_s=5.0)
+    core.handle(Begin(make_meta({}, loop=LOOP, seed=1, t0=T0, time_scale=0.01), LOG_NS, 0.0))
+    core.handle(batch("plant", 0, event(0, "started", "plant"), now=1.0))
+    core.handle(Stop())
+    assert core.handle(Tick(1.1)) == [Draining("signal")]
+    assert core.handle(Tick(1.49)) == []
+    core.handle(batch("plant", 1, state(0), now=1.5))  # still coming: quiet counts from here
+    core.handle(Oversized(log_key(LOOP, "plant"), 3 << 20))  # not a batch: the quiet goes on
+    assert core.handle(Tick(1.99)) == []
+    assert core.handle(Tick(2.0, backlog=1)) == []  # quiet, but the backlog goes first
+    assert core.handle(Tick(2.0)) == [Finish("signal")]
+    assert core.summary()["missing_stopped"] == ["plant"]
+
+
+def test_the_drain_ends_at_its_deadline_however_busy_the_sources_are():
+    core = RecorderCore(LOOP, M, quiet_s=0.5, drain_s=2.0)
+    core.handle(batch("plant", 0, event(0, "started", "plant"), now=1.0))
+    core.handle(Stop())
+    assert core.handle(Tick(1.0)) == [Draining("signal")]
+    for n in range(1, 11):  # a batch every 0.2 s up to 3.0: never quiet
+        now = 1.0 + 0.2 * n
+        core.handle(batch("plant", n, state(n - 1), now=now))
+        assert core.handle(Tick(now)) == [], now
+    assert core.handle(Tick(3.05)) == [Finish("signal")]  # 2 s after the drain began
+
+
+def test_with_expected_sources_a_whole_loop_that_ended_does_not_end_it():
+    core = RecorderCore(LOOP, M, expect_sources={"actuator-7", "plant"})
+    run_whole_loop(core, {"pathsim": None})
+    assert core.handle(Tick(1.0)) == []  # a restarted actuator is expected
+    core.handle(local("stopped", "actuator-7", 1))
+    assert core.handle(Tick(1.1)) == [Draining("sources"), Finish("sources")]
+
+
+def test_expected_sources_end_it_before_the_others_stop_once_quiet():
+    core = RecorderCore(LOOP, M, expect_sources={"plant"}, quiet_s=0.5)
+    core.handle(batch("plant", 0, event(0, "started", "plant"), now=1.0))
+    core.handle(batch("controller", 0, event(0, "started", "controller"), now=1.0))
+    core.handle(batch("plant", 1, event(1, "stopped", "plant"), now=1.2))
+    assert core.handle(Tick(1.3)) == [Draining("sources")]  # the controller still runs
+    assert core.handle(Tick(1.6)) == []
+    assert core.handle(Tick(1.8)) == [Finish("sources")]
+
+
+def test_keep_running_leaves_only_the_signal():
+    core = RecorderCore(LOOP, M, keep_running=True)
+    run_whole_loop(core, {"pathsim": None})
+    assert core.handle(Tick(1.0)) == [] and core.handle(Tick(100.0)) == []
+    core.handle(Stop())
+    assert core.handle(Tick(100.1)) == [Draining("signal"), Finish("signal")]
+
+
+def test_the_summary_reports_what_was_counted():
+    core = signed_core()
+    signer = log_signer("plant")
+    core.handle(batch("plant", 0, event(0, "started", "plant"), state(0), state(2), signer=signer))
+    core.handle(batch("plant", 0, state(3), signer=signer))  # replayed
+    core.handle(Oversized(log_key(LOOP, "plant"), 3 << 20))
+    assert core.summary() == {
+        "ended_by": None, "records": 3, "bad_envelopes": 0, "gaps": {"plant:/plant/state": 1},
+        "rejected_batches": {"replayed": 1}, "oversized_payloads": 1, "sources_started": ["plant"],
+        "sources_stopped": [], "missing_stopped": ["plant"]}
