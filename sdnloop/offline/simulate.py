@@ -173,7 +173,8 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
     ``/run/meta`` holds the scenario with ``steps``/``seed`` and, in ``options``, the gain and the
     dropout rate it was designed for, so ``check`` can judge a run made with a non-default gain.
     """
-    from sdnloop.log.contract import TOPIC_META, make_meta
+    from sdnloop.log.contract import make_meta
+    from sdnloop.log.recorder_core import Begin, LocalRecord, RecorderCore, Write
     from sdnloop.log.writer import RunLogWriter
     from sdnloop.offline.virtual_loop import run_virtual_loop
 
@@ -187,14 +188,24 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
     final = Path(path)
     partial = final.with_name(final.name + ".partial")
     try:
+        # the live recorder's core numbers, counts and follows every record: one writer of records
+        recorder = RecorderCore(scenario.run.loop, scenario.m)
         with RunLogWriter(partial, flush_interval_s=None) as writer:
-            writer.write(TOPIC_META, meta, 0, source="simulate")
+            def carry_out(effects) -> None:
+                for e in effects:
+                    if isinstance(e, Write):
+                        writer.write(e.topic, e.record, e.log_ns, publish_time_ns=e.publish_time_ns,
+                                     source=e.source)
+
+            carry_out(recorder.handle(Begin(meta, 0, 0.0)))
 
             def sink(topic, record, log_time_ns, source):
-                writer.write(topic, record, log_time_ns, source=source)
+                carry_out(recorder.handle(LocalRecord(topic, record, log_time_ns, source)))
 
             run = run_virtual_loop(sink=sink, noise_rng=noise_rng, recorded=recorded,
                                    **loop_kwargs(setup, steps, seed, dists))
+            gaps = recorder.summary()["gaps"]
+            assert not gaps, gaps  # the cores number their records as the live services do
         os.replace(partial, final)
     finally:
         partial.unlink(missing_ok=True)
