@@ -28,12 +28,12 @@ import numpy as np
 
 from controller.design.loop_design import design_loop
 from sdnloop.offline.backend import DaskBackend, SerialBackend
-from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.montecarlo import batch_tasks, run_batch
 from sdnloop.offline.simulate import loop_spec, simulate_vectorized
 from sdnloop.offline.sweep import run_points
 from sdnloop.offline.sweep_grid import grid, parse_param
 from sdnloop.offline.sweep_point import BaseGain, PointTask
+from sdnloop.result import jsonable
 from sdnloop.scenario import load_scenario
 
 from .cost_coverage import EXAMPLES

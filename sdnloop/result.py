@@ -34,6 +34,24 @@ def finite(obj: Any) -> Any:
     return obj
 
 
+def jsonable(obj):
+    """``obj`` with numpy scalars as Python numbers and every non-finite float as None (JSON has no
+    NaN or infinity, and the CLI writes with ``allow_nan=False``)."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, bool | np.bool_):
+        return bool(obj)
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()

@@ -22,7 +22,7 @@ from sdnloop.matrices import (
     parse_number,
     parse_vector,
 )
-from sdnloop.result import Result
+from sdnloop.result import Result, jsonable
 
 if TYPE_CHECKING:
     from sdnloop.scenario import Scenario
@@ -112,7 +112,6 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
 def run_design(args) -> Result:
     from controller.design.loop_design import design_loop
     from sdnloop.offline.check import NOT_IID_NOTE
-    from sdnloop.offline.jsonable import jsonable
 
     scenario = _design_scenario(args)
     dz = design_loop(scenario)

@@ -44,8 +44,7 @@ from sdnloop.log.contract import (
     TOPIC_STATE,
     event_detail,
 )
-from sdnloop.offline.jsonable import jsonable
-from sdnloop.result import Result
+from sdnloop.result import Result, jsonable
 
 ALPHA = 1e-3  # level of every statistical check (per check; split over flows by Bonferroni)
 MAX_NAMED = 20  # offending records listed per check

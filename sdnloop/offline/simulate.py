@@ -29,7 +29,6 @@ from controller.design.second_moment import mean_square
 from sdnloop.errors import InputError
 from sdnloop.offline.backend import add_backend_options, batch_runs_of, open_backend
 from sdnloop.offline.cost_interval import NOT_IID, cost_interval
-from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.montecarlo import (
     LoopSpec,
     MonteCarloResult,
@@ -40,7 +39,7 @@ from sdnloop.offline.montecarlo import (
 )
 from sdnloop.offline.ms_band import square_band
 from sdnloop.offline.progress import Progress
-from sdnloop.result import Result
+from sdnloop.result import Result, jsonable
 from sdnloop.scenario import load_scenario
 
 

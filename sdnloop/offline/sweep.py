@@ -49,7 +49,6 @@ from sdnloop.offline.backend import (
     open_backend,
 )
 from sdnloop.offline.cost_interval import METHOD
-from sdnloop.offline.jsonable import jsonable
 from sdnloop.offline.progress import Progress
 from sdnloop.offline.sweep_grid import check_names, grid, parse_param
 from sdnloop.offline.sweep_point import (
@@ -61,7 +60,7 @@ from sdnloop.offline.sweep_point import (
     point_batch,
     prepare_point,
 )
-from sdnloop.result import Result
+from sdnloop.result import Result, jsonable
 from sdnloop.scenario import load_scenario
 
 CURVE_POINTS = 8  # at most this many points get their own E|x_k|^2 curve (the Fig. 3 figure)
