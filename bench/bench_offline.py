@@ -50,8 +50,8 @@ def bench_check(steps: int, workdir: Path, repeat: int = 3) -> dict:
     (``sdnloop.app.cli.main``). ``check_process_records_per_s`` is a fresh ``sdnloop check`` process
     (imports included; median of up to 3). The read alone and the checks alone are timed beside it.
     """
+    from sdnloop.check import check_run
     from sdnloop.log.reader import read_run
-    from sdnloop.offline.check import check_run
     from sdnloop.offline.simulate import simulate_log
 
     log = workdir / "big.mcap"

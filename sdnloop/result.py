@@ -1,6 +1,6 @@
 """What a command returns (a JSON payload, the human text, the exit code) and how it becomes JSON.
 
-Every command of :mod:`sdnloop.app.cli` and of :mod:`sdnloop.offline` returns a :class:`Result`;
+Every command :mod:`sdnloop.app.cli` dispatches returns a :class:`Result`;
 the CLI prints ``payload`` under ``--json`` (through :func:`to_json`) and ``text`` otherwise.
 """
 

@@ -58,7 +58,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sdnloop.app.demo", "start every service over Zenoh on loopback, run, summarise"),
     # offline
     "convert": ("sdnloop.log.convert", "cut a time window out of a log, or merge the logs of one run"),
-    "check": ("sdnloop.offline.check", "prove from a log that the loop kept the paper's rules"),
+    "check": ("sdnloop.check.command", "prove from a log that the loop kept the paper's rules"),
     "info": ("sdnloop.offline.info", "topics, counts, duration and scenario of a log"),
     "plot": ("sdnloop.offline.plot", "PNG figures of a log"),
     "recover": ("sdnloop.log.recover", "rescue the completed chunks of a broken log"),

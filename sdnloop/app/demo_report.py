@@ -35,10 +35,10 @@ def _by_reason(records) -> dict[str, int]:
 def summarize_run(run, setup, confidence: float = CONFIDENCE) -> dict:
     """Dropouts vs theory (the network's apart from software's), the stability verdict, the final
     state, from a run log. The dropout rate is judged as ``check`` judges it
-    (:func:`sdnloop.offline.check.attribute`)."""
+    (:func:`sdnloop.check.attribution.attribute`)."""
+    from sdnloop.check import arrange, attribute, dropout_interval, realised_cost
     from sdnloop.impairments import dependence_time
     from sdnloop.log.contract import TOPIC_APPLY, TOPIC_LOG_REJECT, TOPIC_REJECT, TOPIC_STATE
-    from sdnloop.offline.check import arrange, attribute, dropout_interval, realised_cost
 
     applies = run.records(TOPIC_APPLY)
     states = sorted(run.records(TOPIC_STATE), key=lambda r: r.k)

@@ -7,7 +7,7 @@ Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
 
   - ``/live/dropout_rate`` at every decision: the running rate of dropouts (applies with
     ``applied = false``, the network's and software's together, as the log counts them) with its
-    interval as ``check`` computes one (:func:`sdnloop.offline.check.dropout_interval`:
+    interval as ``check`` computes one (:func:`sdnloop.check.dropout.dropout_interval`:
     Clopper-Pearson, on effective counts when the flows are correlated or bursty), against the
     theory ``p = prod_i (1 - F_i(dh))`` (proof of Theorem 1);
   - ``/live/delays/<i>`` every ``every`` copies of flow ``i``: the histogram of the delays ``d_k^i``
@@ -50,6 +50,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_core import to_json
 
+from sdnloop.check.dropout import dropout_interval
 from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.impairments import dependence_time
@@ -70,7 +71,6 @@ from sdnloop.log.contract import (
     schema_bytes,
     schema_name,
 )
-from sdnloop.offline.check import dropout_interval
 from sdnloop.offline.live_flag import parse_endpoint, require_live_extra, url_of
 from sdnloop.scenario import scenario_from_dict
 

@@ -6,7 +6,7 @@
   density of ``F_i`` (Section II), with the application time ``dh`` marked;
 - ``dropouts.png``: which flow's copy was applied at each deadline, the dropouts
   (``gamma_k = 0``, Section III-A), and the running dropout rate against ``p = prod_i (1 - F_i(dh))``
-  inside the interval ``check`` judges the rate with (:func:`sdnloop.offline.check.dropout_interval`,
+  inside the interval ``check`` judges the rate with (:func:`sdnloop.check.dropout.dropout_interval`,
   at its level), so the figure and the verdict cannot disagree.
 """
 
@@ -101,7 +101,7 @@ def dropout_band(dropouts: np.ndarray, confidence: float,
     """Check's interval of the running dropout rate: ``(index, lo, hi, method)`` at up to
     :data:`BAND_POINTS` decisions (0-based indices into ``dropouts``, the last one included); NaN
     where check gives no verdict (too few effective decisions of bursty flows)."""
-    from sdnloop.offline.check import dropout_interval  # scipy.stats: not for `plot --help`
+    from sdnloop.check.dropout import dropout_interval  # scipy.stats: not for `plot --help`
 
     n = dropouts.size
     idx = np.unique(np.linspace(0, n - 1, min(n, BAND_POINTS)).round().astype(int)) if n else np.zeros(0, int)
@@ -116,8 +116,8 @@ def dropout_band(dropouts: np.ndarray, confidence: float,
 
 
 def plot_dropouts(run, setup, path: Path) -> Path:
+    from sdnloop.check.verdict import ALPHA
     from sdnloop.impairments import dependence_time
-    from sdnloop.offline.check import ALPHA
 
     plt = pyplot()
     applies = sorted(run.records(TOPIC_APPLY), key=lambda r: r.k)

@@ -107,9 +107,10 @@ def recorded_noise(run, setup) -> np.ndarray:
     """``w_k = x_{k+1} - A_h x_k - B_h v_k`` from the log, ``v_k`` the input the plant integrated.
 
     ``v_k`` comes from ``/actuator/apply`` of ``k - d``, or zero where the live plant got that
-    decision too late (an ``apply_missing`` event), as :func:`sdnloop.offline.check.applied_inputs`.
+    decision too late (an ``apply_missing`` event), as
+    :func:`sdnloop.check.deadline_rule.applied_inputs`.
     """
-    from sdnloop.offline.check import applied_inputs, arrange
+    from sdnloop.check import applied_inputs, arrange
 
     view = arrange(run)
     inputs = applied_inputs(view, setup.d, setup.B_h.shape[1])

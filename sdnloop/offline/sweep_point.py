@@ -311,8 +311,8 @@ def _live_point(sc: Scenario, steps: int, args, index: int, K) -> dict[str, Any]
     """One ``sdnloop demo`` child on this point's scenario and gain; the verdicts come from its log."""
     import json
 
+    from sdnloop.check.run import judge_run
     from sdnloop.log.reader import read_run
-    from sdnloop.offline.check import judge_run
 
     out_dir = Path(args.out)
     with tempfile.TemporaryDirectory() as tmp:

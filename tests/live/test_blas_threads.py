@@ -45,7 +45,7 @@ def _child(code: str, **env: str) -> dict:
 def test_importing_sdnloop_leaves_the_environment_alone():
     out = _child(
         "import json, os\n"
-        "import sdnloop, sdnloop.scenario, sdnloop.offline.check, controller.design.loop_design\n"
+        "import sdnloop, sdnloop.scenario, sdnloop.check, controller.design.loop_design\n"
         "import sdnloop.app.cli\n"
         f"print(json.dumps({{v: os.environ.get(v) for v in {VARS!r}}}))\n")
     assert out == dict.fromkeys(VARS)

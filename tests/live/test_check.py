@@ -14,10 +14,10 @@ import pytest
 from helpers import paper_scenario, sdnloop
 
 from controller.design.loop_design import design_loop
+from sdnloop.check import JOINED, arrange, check_run, realised_cost
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_META, TOPIC_STATE
 from sdnloop.log.reader import read_run
 from sdnloop.log.writer import RunLogWriter
-from sdnloop.offline.check import JOINED, arrange, check_run, realised_cost
 from sdnloop.offline.simulate import simulate_log
 
 PAPER = paper_scenario()
@@ -313,7 +313,7 @@ def test_the_deadline_screen_names_exactly_what_the_full_rule_names(good_log):
     a log with many kinds of tampering, with and without a safe input."""
     import random
 
-    from sdnloop.offline.check import arrange, check_deadline_rule
+    from sdnloop.check import arrange, check_deadline_rule
 
     run = read_run(good_log)
     setup = design_loop(run.scenario())

@@ -29,9 +29,9 @@ import pytest
 import zenoh
 from helpers import ROOT, LiveLoop, sdnloop, shared_keys, wait_for
 
+from sdnloop.check import clopper_pearson
 from sdnloop.errors import LogError
 from sdnloop.log.reader import read_run
-from sdnloop.offline.check import clopper_pearson
 from sdnloop.scenario import RunSettings
 from sdnloop.wire import (
     CommandCopy,

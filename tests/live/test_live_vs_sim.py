@@ -25,8 +25,8 @@ from scipy import stats
 
 from controller.design.loop_design import design_loop
 from controller.design.second_moment import mean_square
+from sdnloop.check import check_run
 from sdnloop.log.reader import read_run
-from sdnloop.offline.check import check_run
 from sdnloop.offline.montecarlo import simulate_batch
 
 SCENARIO = paper_toml(process_noise=0.5)  # the paper's example with process noise

@@ -9,9 +9,9 @@ import pytest
 from helpers import paper_scenario
 from helpers import sdnloop as _cli
 
+from sdnloop.check import check_run
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_STATE
 from sdnloop.log.reader import read_run
-from sdnloop.offline.check import check_run
 from sdnloop.offline.simulate import simulate_log
 
 PAPER = paper_scenario()

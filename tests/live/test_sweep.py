@@ -185,7 +185,7 @@ def test_sweep_over_duplication_runs_the_model_and_its_exact_p(tmp_path):
     the same model, falls in the 99.9 % Clopper-Pearson interval of its counts."""
     import math
 
-    from sdnloop.offline.check import clopper_pearson
+    from sdnloop.check import clopper_pearson
 
     scen = tmp_path / "paper.toml"
     scen.write_text(TOML)

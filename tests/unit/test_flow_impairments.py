@@ -11,10 +11,10 @@ import pytest
 from pathsim.draws import KeyedDelays
 from pathsim.netem import NetemFlows, NetemUnsupported, netem_plan_for
 from pathsim.shaper import Shaper
+from sdnloop.check import clopper_pearson, dropout_interval
 from sdnloop.distributions import dropout_probability, parse_delay
 from sdnloop.errors import InputError
 from sdnloop.impairments import MIN_TRACE_FOR_DEPENDENCE, FlowProcess, dependence_time
-from sdnloop.offline.check import clopper_pearson, dropout_interval
 from sdnloop.scenario import scenario_from_dict
 from sdnloop.traces import load_trace
 
@@ -165,9 +165,9 @@ def test_a_trace_from_an_earlier_runs_log_replays_its_flow(tmp_path):
 
 def test_a_simulated_run_with_duplicates_logs_them_and_checks_clean(tmp_path):
     from controller.design.loop_design import design_loop
+    from sdnloop.check import check_run
     from sdnloop.log.contract import TOPIC_REJECT
     from sdnloop.log.reader import read_run
-    from sdnloop.offline.check import check_run
     from sdnloop.offline.simulate import write_virtual_log
 
     sc = _scenario({"delay": "exp:rate=0.5", "duplicate": 0.5, "reorder": 0.2,
@@ -242,7 +242,7 @@ def test_netem_words_for_duplicate_reorder_and_rate_and_none_for_a_trace(tmp_pat
 
 
 def test_check_holds_a_trace_flow_to_its_trace_entry_by_entry(tmp_path):
-    from sdnloop.offline.check import LogView, check_delays
+    from sdnloop.check import LogView, check_delays
 
     f = tmp_path / "trace.csv"
     f.write_text("0.5\nlost\n2.5\n", encoding="utf-8")

@@ -11,10 +11,10 @@ import pytest
 from scipy import stats
 
 from pathsim.draws import KeyedDelays
+from sdnloop.check import clopper_pearson, dropout_interval
 from sdnloop.distributions import dropout_probability, parse_delay
 from sdnloop.errors import InputError
 from sdnloop.impairments import dependence_time, flow_process, parse_loss_model
-from sdnloop.offline.check import clopper_pearson, dropout_interval
 from sdnloop.scenario import scenario_from_dict
 
 EXP = parse_delay("exp:rate=0.5")

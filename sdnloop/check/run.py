@@ -1,0 +1,91 @@
+"""Every check on a read log: the scenario and the gain come from the log (``/run/meta`` and the
+services' ``started`` events), the records are arranged once (:func:`~sdnloop.check.view.arrange`),
+a joined or cut log is narrowed to the decisions it holds whole (:mod:`sdnloop.check.cut`), and each
+rule judges the view; a cut log lists completeness first, since the cut is what is wrong with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+from sdnloop.check.attribution import attribute
+from sdnloop.check.completeness import check_completeness
+from sdnloop.check.cost import realised_cost
+from sdnloop.check.cut import (
+    begins_mid_run,
+    cut_before_end,
+    find_cut,
+    since_every_stream_began,
+    until_the_cut,
+)
+from sdnloop.check.deadline_rule import check_deadline_rule
+from sdnloop.check.delays import check_delays
+from sdnloop.check.dropout import check_dropout
+from sdnloop.check.model import check_model
+from sdnloop.check.stability import check_stability
+from sdnloop.check.timing import check_timing
+from sdnloop.check.verdict import Check
+from sdnloop.check.view import arrange
+from sdnloop.impairments import dependence_time
+from sdnloop.log.contract import TOPIC_EVENT, event_detail
+
+
+def check_run(run, max_software_late: float = 0.02) -> list[Check]:
+    """Every check on a read :class:`sdnloop.log.RunLog`."""
+    return judge_run(run, max_software_late)[0]
+
+
+def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[str, Any]]:
+    """Every check on a read :class:`sdnloop.log.RunLog`, and the run's cost
+    (:func:`~sdnloop.check.cost.realised_cost`)."""
+    from controller.design.loop_design import design_of_run
+
+    scenario = run.scenario()
+    setup = design_of_run(run)  # the gain the run used, as its log names it
+    opts = run.meta.options if run.meta is not None else {}
+    safe_input = opts.get("safe_input")
+    hop_allowance = 0.0
+    for e in run.records(TOPIC_EVENT):  # live services announce their settings when they start
+        source, data = event_detail(e)
+        if safe_input is None and e.kind == "started" and source == "actuator":
+            safe_input = data.get("safe_input")
+        if e.kind == "started" and source.startswith("pathsim"):  # logs before it was recorded: none
+            hop_allowance = float(data.get("hop_allowance_s", 0.0))
+    try:
+        radius = setup.loop_radius() if setup.K is not None else None
+    except (ValueError, TypeError):
+        radius = None
+    why = begins_mid_run(opts)
+    v = arrange(run)
+    if why is not None:
+        v = since_every_stream_began(v, setup.h)
+    cut = find_cut(run, setup.h, setup.d, v)
+    cost_view = v
+    if cut is not None:  # the rules judge what the log holds whole; the cut itself is completeness's
+        v = until_the_cut(v, cut)
+        # the cost over the periods whose input is known: x_k for k <= k_last + d + 1
+        cost_view = replace(v, states={k: x for k, x in v.states.items() if k <= cut.k_last + setup.d + 1})
+    att = attribute(v, setup.d, setup.h, scenario.m)
+    time_scale = run.meta.time_scale if run.meta is not None else 1.0
+    cost = realised_cost(cost_view, setup, setup.d, scenario.q, mid_run=why)
+    if cut is not None:
+        cost["note"] = "; ".join(filter(None, [cost["note"], f"the log is cut at t = {cut.end_t:.6g}"]))
+    if safe_input is not None and any(x != 0 for x in safe_input):
+        cost["note"] = "; ".join(filter(None, [cost["note"], "the watchdog's safe input is not zero: the "
+                                               "exact expectation assumes zero input on a dropout"]))
+    rules = [
+        check_deadline_rule(v, setup.d, setup.h, scenario.q, safe_input),
+        check_model(v, setup.A_h, setup.B_h, setup.d, setup.h, setup.noise_std),
+        check_delays(v, setup.dists, processes=setup.processes, cut=cut is not None),
+        check_dropout(att, setup.p, tau=dependence_time(setup.processes, setup.d * setup.h)),
+        check_timing(v, att, setup.d, setup.h, time_scale, max_software_late, hop_allowance),
+        check_stability(v, setup.p, setup.p_max, radius,
+                        iid=all(getattr(pr, "iid", True) for pr in setup.processes)),
+    ]
+    completeness = check_completeness(run, v, mid_run=why, cut_end=cut_before_end(opts), cut=cut)
+    if cut is None:
+        return [*rules, completeness], cost
+    for c in rules:  # each says how far it judged
+        c.detail += cut.note()
+    return [completeness, *rules], cost  # the cut is what is wrong with this log: it comes first
