@@ -8,5 +8,6 @@
   ``m`` copies, as effects for a driver to carry out.
 - :mod:`controller.service`: the core on Zenoh, replicating ``u_k`` over the ``m`` flows.
 
-Imports only the ground (:mod:`sdnloop` below :mod:`sdnloop.offline` and :mod:`sdnloop.app`).
+Imports only the ground (:mod:`sdnloop` below :mod:`sdnloop.check`, :mod:`sdnloop.offline`,
+:mod:`sdnloop.live` and :mod:`sdnloop.app`).
 """

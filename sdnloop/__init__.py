@@ -7,7 +7,9 @@ The packages beside this one hold the three parts of the loop the paper describe
 the application on top of them; each layer imports only the layers below (``lint-imports``):
 
 - :mod:`sdnloop.app`: the command line, its commands, the demo, the plant and recorder services;
-- :mod:`sdnloop.offline`: the tools that read and judge logs (check, plot, simulate, sweep, ...);
+- :mod:`sdnloop.offline`: the tools that read or make logs (plot, simulate, resim, sweep, info), and
+  beside them :mod:`sdnloop.live` (the live view and ``replay``);
+- :mod:`sdnloop.check`: the checks that judge a log, one module per rule group;
 - ``controller``, ``pathsim``, ``actuator``: the three roles, independent of each other;
 - the ground: :mod:`sdnloop.service` (the lifecycle every service shares), :mod:`sdnloop.session`,
   :mod:`sdnloop.log` (the MCAP contract), :mod:`sdnloop.wire` (every key and packet),

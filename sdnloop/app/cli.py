@@ -62,7 +62,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("sdnloop.offline.info", "topics, counts, duration and scenario of a log"),
     "plot": ("sdnloop.offline.plot", "PNG figures of a log"),
     "recover": ("sdnloop.log.recover", "rescue the completed chunks of a broken log"),
-    "replay": ("sdnloop.offline.replay", "republish a log's records on their Zenoh keys"),
+    "replay": ("sdnloop.live.replay", "republish a log's records on their Zenoh keys"),
     "resim": ("sdnloop.offline.resim", "re-run a logged loop in virtual time with another d or K"),
     "simulate": ("sdnloop.offline.simulate", "Monte Carlo of the loop under a virtual clock"),
     "sweep": ("sdnloop.offline.sweep", "sweep h, d, m or delay parameters; CSV and stability map"),

@@ -24,7 +24,7 @@ from pathlib import Path
 from sdnloop.app.demo_report import CONFIDENCE, summarize_run, summary_text
 from sdnloop.app.launcher import Launcher
 from sdnloop.errors import InputError, SdnloopError
-from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra, url_of
+from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra, url_of
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 

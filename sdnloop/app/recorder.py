@@ -22,7 +22,7 @@ source that started has sent its ``stopped`` event or nothing has come for ``qui
 core each batch with the time it was taken from the queue, and between batches the stop flag, the
 time and the queue's length (a :class:`~sdnloop.log.recorder_core.Tick`).
 
-With a live view (``--foxglove``, :class:`sdnloop.offline.live_view.LiveView`) every record written
+With a live view (``--foxglove``, :class:`sdnloop.live.live_view.LiveView`) every record written
 is also offered to the view, after it went to the writer: an append to the view's bounded queue,
 which never waits and never raises, so the file is written as without it. The summary's ``live``
 says what the view served and dropped.
@@ -64,7 +64,7 @@ from sdnloop.service.log_stream import LOG_NICE
 from sdnloop.wire import MAX_LOG_BYTES, log_all_key
 
 if TYPE_CHECKING:
-    from sdnloop.offline.live_view import LiveView
+    from sdnloop.live.live_view import LiveView
 
 
 def default_log_path(loop: str) -> Path:

@@ -17,8 +17,8 @@ import os
 import sys
 
 from sdnloop.errors import InputError
+from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra
 from sdnloop.matrices import parse_vector
-from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
 from sdnloop.result import Result
 from sdnloop.scenario import Scenario, load_scenario
@@ -274,7 +274,7 @@ def run_record(args: argparse.Namespace) -> Result:
         parse_endpoint(args.foxglove)
         require_live_extra()
         from sdnloop.app.demo_report import CONFIDENCE
-        from sdnloop.offline.live_view import serve_live
+        from sdnloop.live.live_view import serve_live
 
         live = serve_live(args.foxglove, "sdnloop record", flows=cfg.scenario.m, confidence=CONFIDENCE)
 

@@ -25,9 +25,9 @@ import pytest
 from helpers import PAPER_TOML, REPO_ENV, ROOT, SERVICE_ENV, sdnloop, wait_for
 from overstay import communicate_or_dump
 
+from sdnloop.live.live_view import live_model_for_topic
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_COMMAND, TOPIC_STATE, model_for_topic
 from sdnloop.log.reader import read_run
-from sdnloop.offline.live_view import live_model_for_topic
 from sdnloop.session import free_port
 
 websockets = pytest.importorskip("websockets", reason="the live view's tests need websockets (test extra)")
@@ -226,7 +226,7 @@ def test_a_replay_serves_the_log_again_with_its_log_times(demo_run, tmp_path):
 def test_the_view_never_holds_up_or_fails_its_caller_and_counts_what_it_dropped():
     """A stalled view (no one keeping up) drops its oldest records, counted; a record it cannot serve
     costs that message only; offering never waits and never raises."""
-    from sdnloop.offline.live_view import LiveView
+    from sdnloop.live.live_view import LiveView
 
     view = LiveView("127.0.0.1", free_port(), flows=2, queue_size=10)
     gate = threading.Event()

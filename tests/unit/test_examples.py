@@ -123,8 +123,8 @@ def test_the_foxglove_layout_opens_panels_on_the_live_views_topics_and_fields():
     import json
     import re
 
+    from sdnloop.live.live_view import live_model_for_topic
     from sdnloop.log.contract import model_for_topic
-    from sdnloop.offline.live_view import live_model_for_topic
 
     doc = json.loads((ROOT / "examples" / "foxglove-layout.json").read_text(encoding="utf-8"))
     config = doc["configById"]

@@ -17,17 +17,8 @@ from helpers import REPO_ENV, paper_scenario
 from scipy.stats import beta, binomtest
 
 from sdnloop.errors import InputError
-from sdnloop.log.contract import (
-    TOPIC_APPLY,
-    TOPIC_META,
-    TOPIC_STATE,
-    FlowShaped,
-    make_meta,
-    schema_bytes,
-    schema_name,
-)
-from sdnloop.offline.live_flag import DEFAULT_ENDPOINT, parse_endpoint, url_of
-from sdnloop.offline.live_view import (
+from sdnloop.live.live_flag import DEFAULT_ENDPOINT, parse_endpoint, url_of
+from sdnloop.live.live_view import (
     DEFAULT_CONFIDENCE,
     TOPIC_LIVE_APPLY_ERROR,
     TOPIC_LIVE_DROPOUT,
@@ -37,6 +28,15 @@ from sdnloop.offline.live_view import (
     LiveSeries,
     live_delays_topic,
     live_model_for_topic,
+)
+from sdnloop.log.contract import (
+    TOPIC_APPLY,
+    TOPIC_META,
+    TOPIC_STATE,
+    FlowShaped,
+    make_meta,
+    schema_bytes,
+    schema_name,
 )
 from sdnloop.scenario import scenario_from_dict
 
@@ -216,7 +216,7 @@ def test_nothing_of_foxglove_is_imported_without_the_flag():
     code = ("import sys\n"
             "from sdnloop.app.cli import build_parser\n"
             "import sdnloop.app.recorder, sdnloop.app.service_commands, sdnloop.app.demo\n"
-            "import sdnloop.offline.replay, sdnloop.offline.live_view\n"
+            "import sdnloop.live.replay, sdnloop.live.live_view\n"
             "for name in ('record', 'demo', 'replay'):\n"
             "    build_parser(name)\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('foxglove', 'websockets')))\n")

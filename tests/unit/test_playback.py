@@ -1,13 +1,13 @@
 """The playback rule of ``sdnloop replay`` under a virtual clock: pace, pause, step, seek, rate,
-windows and passes (``sdnloop.offline.playback``)."""
+windows and passes (``sdnloop.live.playback``)."""
 
 from __future__ import annotations
 
 import pytest
 
 from sdnloop.errors import InputError
+from sdnloop.live.playback import MIN_PASS_S, Playback
 from sdnloop.log.selection import LogTimebase, LogWindow
-from sdnloop.offline.playback import MIN_PASS_S, Playback
 
 T0 = 1_700_000_000_000_000_000  # a realistic Unix-ns origin: positions must stay exact near it
 S = 1_000_000_000

@@ -1,19 +1,19 @@
-"""The replay's control commands: JSON queries and key presses (``sdnloop.offline.replay_control``)."""
+"""The replay's control commands: JSON queries and key presses (``sdnloop.live.replay_control``)."""
 
 from __future__ import annotations
 
 import pytest
 
 from sdnloop.errors import InputError
-from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
-from sdnloop.offline.playback import Playback
-from sdnloop.offline.replay_control import (
+from sdnloop.live.playback import Playback
+from sdnloop.live.replay_control import (
     SEEK_STEP_S,
     ControlCommand,
     apply_command,
     commands_of_keys,
     parse_command,
 )
+from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
 
 S = 1_000_000_000
 TIMES = [i * S for i in range(20)]

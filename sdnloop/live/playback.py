@@ -16,7 +16,7 @@ window's end (with no ``end``: the last record's time), then the next pass start
 paused at its time; ``seek`` moves the playhead (and the next record to send) to a position.
 
 Sans-IO: fed clock values and commands, it says which records are due and when it next needs to
-wake; :mod:`sdnloop.offline.replay` does the sending, the keys and the Zenoh control.
+wake; :mod:`sdnloop.live.replay` does the sending, the keys and the Zenoh control.
 """
 
 from __future__ import annotations

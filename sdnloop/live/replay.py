@@ -9,7 +9,7 @@ as a ``StateSample`` on ``sdnloop/<loop>/state`` and each delivered copy as a ``
 ``sdnloop/<loop>/flow/<i>/rx`` at its release time, as the plant and the shapers did.
 
 ``--foxglove [HOST:PORT]`` also serves the records, as they go out and with their logged times, to
-Foxglove (:mod:`sdnloop.offline.live_view`), with the derived ``/live/*`` series; each pass starts
+Foxglove (:mod:`sdnloop.live.live_view`), with the derived ``/live/*`` series; each pass starts
 those series over.
 
 ``--start-offset T`` and ``--duration D`` play only the window ``[T, T + D)``: model seconds of the
@@ -17,8 +17,8 @@ run from its ``t0`` (``30``), periods (``30k``) or wall seconds from the log's f
 read by :class:`sdnloop.log.selection.LogTimebase`; ``--exclude`` leaves topics out, ``--start-paused``
 waits for a resume. While it runs it can be paused, stepped (one record at a time), sought and
 sped up or slowed down: from the keys when stdin is a terminal, and by a Zenoh query on
-``sdnloop/<loop>/replay/control`` (:mod:`sdnloop.offline.replay_control`); the pace is the rule of
-:mod:`sdnloop.offline.playback`. A progress line goes to stderr when it is a terminal.
+``sdnloop/<loop>/replay/control`` (:mod:`sdnloop.live.replay_control`); the pace is the rule of
+:mod:`sdnloop.live.playback`. A progress line goes to stderr when it is a terminal.
 
 With ``--connect``, nothing is sent until the session holds a link to a peer or router: a peer's
 session opens even where nothing listens, so the replay waits up to :data:`CONNECT_WAIT_S` for one
@@ -39,10 +39,10 @@ import time
 from dataclasses import dataclass, field
 
 from sdnloop.errors import InputError
+from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra
+from sdnloop.live.replay_control import ControlCommand, apply_command, commands_of_keys, parse_command
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
 from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
-from sdnloop.offline.live_flag import add_live_argument, parse_endpoint, require_live_extra
-from sdnloop.offline.replay_control import ControlCommand, apply_command, commands_of_keys, parse_command
 from sdnloop.result import Result
 
 #: The longest the replay sleeps before it looks at its commands (and redraws its progress line).
@@ -173,7 +173,7 @@ def run_replay(args) -> Result:
                          f"{'the end' if window.end_ns is None else timebase.describe(window.end_ns)})")
     live = None
     if args.foxglove is not None:
-        from sdnloop.offline.live_view import serve_live
+        from sdnloop.live.live_view import serve_live
 
         flows = run.meta.scenario.get("flows") if run.meta is not None else None
         live = serve_live(args.foxglove, "sdnloop replay", flows=len(flows) if isinstance(flows, list) else 0)
@@ -234,7 +234,7 @@ class PendingCommand:
 
 
 class Player:
-    """The replay's I/O around :class:`~sdnloop.offline.playback.Playback`: the clock, the puts,
+    """The replay's I/O around :class:`~sdnloop.live.playback.Playback`: the clock, the puts,
     the control query, the keys and the progress line. Commands come from other threads through a
     queue; only :meth:`play`'s thread touches the playback and the publishers."""
 
@@ -250,8 +250,8 @@ class Player:
         self._first = window.slice([r[0] for r in rows])[0]
 
     def play(self) -> None:
-        from sdnloop.offline.playback import Playback
-        from sdnloop.offline.terminal_keys import key_presses
+        from sdnloop.live.playback import Playback
+        from sdnloop.live.terminal_keys import key_presses
         from sdnloop.session import SessionOptions, open_session
         from sdnloop.wire import replay_control_key
 

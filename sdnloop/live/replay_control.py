@@ -9,7 +9,7 @@ A query on ``sdnloop/<loop>/replay/control`` carries one JSON object::
 
 ``t`` and ``by`` also take a string in the forms of ``--start-offset`` (``"30"``, ``"30k"``: period
 30, ``"2.5w"``: wall seconds; :class:`sdnloop.log.selection.TimeValue`), and get the playback status
-back (:class:`sdnloop.offline.playback.PlaybackStatus` as JSON, positions in model seconds, plus
+back (:class:`sdnloop.live.playback.PlaybackStatus` as JSON, positions in model seconds, plus
 ``"error"`` when the command was refused). In a terminal the keys are: space pause/resume, ``s``
 step, right arrow or ``+`` seek 5 model seconds on, left arrow or ``-`` 5 back, ``q`` quit.
 """
@@ -21,8 +21,8 @@ import math
 from dataclasses import dataclass
 
 from sdnloop.errors import InputError
+from sdnloop.live.playback import Playback
 from sdnloop.log.selection import TimeValue
-from sdnloop.offline.playback import Playback
 
 #: Model seconds one arrow key (or ``+``/``-``) moves the playhead.
 SEEK_STEP_S = 5.0

@@ -54,6 +54,7 @@ from sdnloop.check.dropout import dropout_interval
 from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.impairments import dependence_time
+from sdnloop.live.live_flag import parse_endpoint, require_live_extra, url_of
 from sdnloop.log.contract import (
     CONTRACT_VERSION,
     MESSAGE_ENCODING,
@@ -71,7 +72,6 @@ from sdnloop.log.contract import (
     schema_bytes,
     schema_name,
 )
-from sdnloop.offline.live_flag import parse_endpoint, require_live_extra, url_of
 from sdnloop.scenario import scenario_from_dict
 
 #: The confidence of the running dropout interval, unless told otherwise (the demo's, 99.9 %).

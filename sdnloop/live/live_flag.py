@@ -1,7 +1,7 @@
 """``--foxglove [HOST:PORT]``: the live view's flag, shared by ``record``, ``demo`` and ``replay``.
 
 Light on purpose (argparse and a regular expression): a command adds the flag when its parser is
-built, and only a command given the flag imports the view itself (:mod:`sdnloop.offline.live_view`)
+built, and only a command given the flag imports the view itself (:mod:`sdnloop.live.live_view`)
 and ``foxglove-sdk``, the optional ``live`` extra.
 """
 
