@@ -62,7 +62,7 @@ def recorded_arrivals(run) -> Recorded:
     """What reached the logged actuator and plant, and when: every accepted copy and every genuine
     copy it rejected, in the order received; each decision's lateness ``t_applied - t_deadline``,
     kept for a new ``d`` as a delay after the new deadline; the applies the plant got too late."""
-    from sdnloop.offline.check import arrange, missing_applies
+    from sdnloop.check import arrange, missing_applies
     from sdnloop.offline.virtual_loop import Recorded
 
     arrivals = [(r.t_arrive, r.k, r.flow) for r in run.records(TOPIC_ARRIVAL)]

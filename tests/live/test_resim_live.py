@@ -15,9 +15,9 @@ import pytest
 from helpers import demo
 from helpers import sdnloop as _cli
 
+from sdnloop.check import check_run
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_REJECT, TOPIC_STATE
 from sdnloop.log.reader import read_run
-from sdnloop.offline.check import check_run
 
 #: A 2-state unstable plant (examples/vector-mixed.toml's) over 3 flows: Gilbert-Elliott bursts
 #: with correlated delays, a duplicating flow, a lossy lognormal one; d h near the delays' bulk,
