@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,69 +85,87 @@ def simulate_batch(A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequenc
     if steps < 1 or runs < 1:
         raise ValueError("steps and runs: expected integers >= 1")
     A = np.atleast_2d(np.asarray(A_h, dtype=float))
-    B = np.atleast_2d(np.asarray(B_h, dtype=float))
-    n, q = B.shape
-    Kg = np.atleast_2d(np.asarray(K, dtype=float)).reshape(q, n)
-    x0v = np.asarray(x0, dtype=float).reshape(n)
-    Ad = np.linalg.matrix_power(A, d)
-    Ad_T = Ad.T
-    # (1 - p) A^j B for the command j + 1 periods old, j = 0..d-1: the predictor's sum, formed afresh
-    # each period (a running sum with the oldest term subtracted drifts by rounding at |A| per step)
-    G_T = [((1.0 - p_model) * np.linalg.matrix_power(A, j) @ B).T for j in range(d)]
-    A_T, B_T, K_T = A.T, B.T, Kg.T
+    n = A.shape[0]
     sum_ = np.zeros(steps + 1)
     sum_sq = np.zeros(steps + 1)
-    weights = None if Q is None or R is None else (np.atleast_2d(np.asarray(Q, dtype=float)),
-                                                     np.atleast_2d(np.asarray(R, dtype=float)))
+    weights = None if Q is None or R is None else (Q, R)
     costs = None if weights is None else np.zeros(runs)
     kept = np.empty((runs, steps + 1)) if keep_runs else None
     decisions = dropouts = 0
     n_commands = max(steps - d, 0)  # commands u_0..u_{steps-d-1} are applied inside the horizon
     block = max(1, min(runs, _BLOCK_VALUES // max(1, n_commands * len(dists))))
     done = 0
-    with np.errstate(over="ignore", invalid="ignore"):
-        while done < runs:
-            r = min(block, runs - done)
-            drop = dropout_indicators(dists, d * h, (n_commands, r), rng)
-            decisions += drop.size
-            dropouts += int(drop.sum())
-            x = np.broadcast_to(x0v, (r, n)).copy()
-            u_hist = deque(np.zeros((r, q)) for _ in range(d))  # u_{k-d}, ..., u_{k-1}
+    while done < runs:
+        r = min(block, runs - done)
+        drop = dropout_indicators(dists, d * h, (n_commands, r), rng)
+        decisions += drop.size
+        dropouts += int(drop.sum())
+
+        def noise(k: int, r: int = r) -> np.ndarray | None:
+            return rng.normal(0.0, noise_std, size=(r, n)) if noise_std > 0 else None
+
+        def visit(k: int, x: np.ndarray, done: int = done) -> None:
             sq = np.einsum("ij,ij->i", x, x)
-            sum_[0] += sq.sum()
-            sum_sq[0] += (sq * sq).sum()
+            sum_[k] += sq.sum()
+            sum_sq[k] += (sq * sq).sum()
             if kept is not None:
-                kept[done:done + r, 0] = sq
-            cost = np.zeros(r)
-            for k in range(steps):
-                xhat = x @ Ad_T
-                for G, u_past in zip(G_T, reversed(u_hist), strict=True):  # u_{k-1}, ..., u_{k-d}
-                    xhat += u_past @ G
-                u = xhat @ K_T
-                u_old = u_hist.popleft()  # u_{k-d}
-                if weights is not None:
-                    cost += np.einsum("ri,ij,rj->r", x, weights[0], x)
-                x = x @ A_T
-                if k >= d:  # u_{k-d} with k-d >= 0 is a real command with its own gamma
-                    v = (~drop[k - d])[:, None] * u_old  # the input held over [kh, (k+1)h)
-                    x += v @ B_T
-                    if weights is not None:
-                        cost += np.einsum("ri,ij,rj->r", v, weights[1], v)
-                if noise_std > 0:
-                    x += rng.normal(0.0, noise_std, size=(r, n))
-                u_hist.append(u)
-                sq = np.einsum("ij,ij->i", x, x)
-                sum_[k + 1] += sq.sum()
-                sum_sq[k + 1] += (sq * sq).sum()
-                if kept is not None:
-                    kept[done:done + r, k + 1] = sq
-            if costs is not None:
-                costs[done:done + r] = cost
-            done += r
+                kept[done:done + x.shape[0], k] = sq
+
+        cost = propagate(A_h, B_h, K, p_model, d, x0, steps, drop, noise, visit, weights)
+        if costs is not None:
+            costs[done:done + r] = cost
+        done += r
     ms, lo, hi = mean_band(sum_, sum_sq, runs, confidence)
     return MonteCarloResult(runs=runs, steps=steps, ms=ms, ms_lo=lo, ms_hi=hi, confidence=confidence,
                             decisions=decisions, dropouts=dropouts, cost=costs, sum_=sum_, sum_sq=sum_sq,
                             sq=kept)
+
+
+def propagate(A_h, B_h, K, p_model: float, d: int, x0, steps: int, drop: np.ndarray,
+              noise: Callable[[int], np.ndarray | None], visit: Callable[[int, np.ndarray], None],
+              weights: tuple | None = None) -> np.ndarray:
+    """The loop's arithmetic for ``r`` runs at once, given their draws: ``drop[j, run]`` (no copy of
+    ``u_j`` by its deadline, ``j < steps - d``) and ``noise(k)``, the ``(r, n)`` noise added over
+    ``[kh, (k+1)h)`` (None: none). ``visit(k, x)`` sees the states ``x_k`` of every run,
+    ``k = 0..steps``; returned: each run's cost ``sum_{k<steps} x_k'Q x_k + v_k'R v_k`` (zeros without
+    ``weights = (Q, R)``). The live loop's cores with the same draws take the same states
+    (tests/unit/test_montecarlo_pin.py)."""
+    A = np.atleast_2d(np.asarray(A_h, dtype=float))
+    B = np.atleast_2d(np.asarray(B_h, dtype=float))
+    n, q = B.shape
+    r = drop.shape[1]
+    Kg = np.atleast_2d(np.asarray(K, dtype=float)).reshape(q, n)
+    Ad_T = np.linalg.matrix_power(A, d).T
+    # (1 - p) A^j B for the command j + 1 periods old, j = 0..d-1: the predictor's sum, formed afresh
+    # each period (a running sum with the oldest term subtracted drifts by rounding at |A| per step)
+    G_T = [((1.0 - p_model) * np.linalg.matrix_power(A, j) @ B).T for j in range(d)]
+    A_T, B_T, K_T = A.T, B.T, Kg.T
+    W = None if weights is None else tuple(np.atleast_2d(np.asarray(w, dtype=float)) for w in weights)
+    cost = np.zeros(r)
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = np.broadcast_to(np.asarray(x0, dtype=float).reshape(n), (r, n)).copy()
+        u_hist = deque(np.zeros((r, q)) for _ in range(d))  # u_{k-d}, ..., u_{k-1}
+        visit(0, x)
+        for k in range(steps):
+            xhat = x @ Ad_T
+            for G, u_past in zip(G_T, reversed(u_hist), strict=True):  # u_{k-1}, ..., u_{k-d}
+                xhat += u_past @ G
+            u = xhat @ K_T
+            u_old = u_hist.popleft()  # u_{k-d}
+            if W is not None:
+                cost += np.einsum("ri,ij,rj->r", x, W[0], x)
+            x = x @ A_T
+            if k >= d:  # u_{k-d} with k-d >= 0 is a real command with its own gamma
+                v = (~drop[k - d])[:, None] * u_old  # the input held over [kh, (k+1)h)
+                x += v @ B_T
+                if W is not None:
+                    cost += np.einsum("ri,ij,rj->r", v, W[1], v)
+            w = noise(k)
+            if w is not None:
+                x += w
+            u_hist.append(u)
+            visit(k + 1, x)
+    return cost
 
 
 # --------------------------------------------------------------------------- batches of runs
