@@ -139,7 +139,7 @@ def seeded_noise(noise: np.ndarray, std: float, seed: int | None) -> np.ndarray:
 
 
 def run_resim(args) -> Result:
-    from controller.design.loop_design import design_loop
+    from controller.design.loop_design import design_loop, design_of_run
     from pathsim.draws import ReplayedDelays
     from sdnloop.log.reader import read_run
     from sdnloop.offline.simulate import write_virtual_log
@@ -149,8 +149,12 @@ def run_resim(args) -> Result:
         raise InputError("--out: must differ from the input log")
     run = read_run(args.log)
     scenario = run.scenario()
-    original = design_loop(scenario)
-    setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
+    original = design_of_run(run)  # the gain the run's controller used (a --K of its own, say)
+    same_d = args.d is None or args.d == original.d
+    if args.K is None and args.design_p is None and same_d:
+        setup = original
+    else:  # another gain, or another d: Lemma 1's policy redesigned for it unless K is given
+        setup = design_loop(scenario, d=args.d, K=args.K, design_p=args.design_p)
     setup.require_gain()
     delays, steps = recorded_delays(run, scenario.m)
     noise_rng = None

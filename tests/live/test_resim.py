@@ -70,6 +70,14 @@ def test_given_gain_changes_commands_not_draws(source_log, tmp_path):
     cmds = new.records("/controller/command")
     assert all(abs(c.u[0] - (-0.4) * c.x_hat[0]) < 1e-12 for c in cmds)
     assert all(c.ok for c in check_run(new))
+    # resimulated with nothing changed, that log keeps the gain it names, so its commands and states
+    again = tmp_path / "again.mcap"
+    assert _cli("resim", str(out), "--out", str(again)).returncode == 0
+    rerun = read_run(again)
+    assert rerun.meta.options["gain"] == [[-0.4]]
+    assert [c.u for c in rerun.records("/controller/command")] == [c.u for c in cmds]
+    states = [r.x for r in new.records(TOPIC_STATE)]
+    np.testing.assert_allclose([r.x for r in rerun.records(TOPIC_STATE)], states, rtol=1e-12, atol=1e-15)
 
 
 def test_bad_arguments_are_one_line_errors(source_log, tmp_path):
