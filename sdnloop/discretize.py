@@ -18,11 +18,13 @@ from sdnloop.errors import InputError
 from sdnloop.matrices import check_shape, parse_matrix, quiet_float_errors
 
 
-def discretize(A, B, h: float) -> tuple[np.ndarray, np.ndarray]:
+def discretize(A, B, h: float,
+               names: tuple[str, str, str] = ("A", "B", "h")) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(A_h, B_h)`` for ``dx/dt = A x + B u`` held constant over each period ``h``.
 
     ``A`` (n x n) and ``B`` (n x q) may be anything :func:`sdnloop.matrices.parse_matrix` accepts.
-    Raises :class:`InputError` for bad shapes, non-finite entries or ``h <= 0``.
+    Raises :class:`InputError` for bad shapes, non-finite entries, ``h <= 0``, or sampled matrices
+    that overflow (one line naming the inputs by ``names``).
     """
     a = parse_matrix(A, "A")
     b = parse_matrix(B, "B")
@@ -41,12 +43,21 @@ def discretize(A, B, h: float) -> tuple[np.ndarray, np.ndarray]:
     with quiet_float_errors():  # overflow is checked below; scipy's warnings would come first
         e = expm(block)
     a_h, b_h = e[:n, :n].copy(), e[:n, n:].copy()
-    if not (np.all(np.isfinite(a_h)) and np.all(np.isfinite(b_h))):
-        raise InputError(overflow_message(a, h))
+    if not np.all(np.isfinite(a_h)):
+        raise InputError(overflow_message(a, h, names))
+    if not np.all(np.isfinite(b_h)):
+        raise InputError(overflow_message(a, h, names, b=b))
     return a_h, b_h
 
 
-def overflow_message(a: np.ndarray, h: float, fields: str = "A, h") -> str:
-    """Why a plant cannot be sampled at ``h``, naming the input ``fields`` it came from."""
-    return (f"{fields}: e^(A h) overflows for h = {h:g} (largest |A| entry {float(np.abs(a).max()):.3g}); "
+def overflow_message(a: np.ndarray, h: float, names: tuple[str, str, str] = ("A", "B", "h"),
+                     b: np.ndarray | None = None) -> str:
+    """Why a plant cannot be sampled at ``h``, naming the inputs (``names`` of A, B and h) it came
+    from: ``e^(A h)`` overflows, or (``b`` given: ``A_h`` is finite) ``B_h`` does."""
+    na, nb, nh = names
+    if b is not None:
+        return (f"{nb}, {nh}: B_h = int_0^h e^(A s) B ds overflows for h = {h:g} (largest |B| entry "
+                f"{float(np.abs(b).max()):.3g}); expected a plant whose sampled matrices are finite: "
+                "a smaller B or h")
+    return (f"{na}, {nh}: e^(A h) overflows for h = {h:g} (largest |A| entry {float(np.abs(a).max()):.3g}); "
             "expected a plant whose sampled matrices are finite: slower dynamics in A or a smaller h")

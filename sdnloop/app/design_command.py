@@ -51,14 +51,11 @@ def _plant(args) -> tuple[np.ndarray, np.ndarray, float, int]:
 
 
 def _sampled(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(A_h, B_h)`` of the flags' plant; one line naming --A and --h if ``e^(A h)`` overflows
-    (``discretize`` keeps scipy's overflow warnings quiet and checks the result instead)."""
-    from sdnloop.discretize import discretize, overflow_message
+    """``(A_h, B_h)`` of the flags' plant; one line naming --A (or --B) and --h if a sampled matrix
+    overflows (``discretize`` keeps scipy's overflow warnings quiet and checks the result instead)."""
+    from sdnloop.discretize import discretize
 
-    try:
-        return discretize(a, b, h)
-    except InputError:
-        raise InputError(overflow_message(a, h, "--A, --h")) from None
+    return discretize(a, b, h, ("--A", "--B", "--h"))
 
 
 # --------------------------------------------------------------------------- design

@@ -32,6 +32,19 @@ def test_an_overflowing_plant_is_one_input_error_and_no_warning(A, h):
             scenario_from_dict(_plant(A, h))
 
 
+@pytest.mark.parametrize("B", [[[1.7e308]], [[0.0, 3.113650010366332e+291, 6.907850651752308e+37]]])
+def test_a_finite_e_ah_with_an_overflowing_b_h_names_b_not_a(B):
+    """A slow plant with a huge input matrix: ``A_h`` is finite, ``B_h = int e^(A s) B ds`` is not
+    (or its matrix exponential's scaling and squaring overflows: the second B, found by a fuzz run)."""
+    raw = {**_plant([[0.25]]), "B": B}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match=r"B, h: B_h = int_0\^h e\^\(A s\) B ds overflows for h = 1 ") \
+                as info:
+            scenario_from_dict(raw)
+    assert "\n" not in str(info.value) and "A, h" not in str(info.value)
+
+
 @pytest.mark.parametrize("A", [[[-1000.0]], [[0.0, 1000.0], [-1000.0, 0.0]], [[300.0]]])
 def test_a_large_but_sampleable_plant_is_still_accepted(A):
     """Only an overflow is refused: a fast stable mode (e^(A h) underflows to 0), a fast rotation and
