@@ -205,7 +205,8 @@ class Actuator:
         try:
             if isinstance(packet, CommandCopy):
                 packet = encode(packet)  # an unsigned copy, as a tool or test builds it
-            loop, k, flow, seq, _, u, sig, signed = unpack_command(packet)
+            copy, sig, signed = unpack_command(packet)
+            loop, k, flow, seq, u = copy.loop, copy.k, copy.flow, copy.seq, copy.u
         except WireError as exc:  # bad_flow: a genuine copy presented as another flow's
             status = "bad_flow" if exc.reason == "bad_flow" else "malformed"
             return self._count(Arrival(None, None, now, False, status, str(exc)))

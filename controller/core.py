@@ -115,7 +115,8 @@ class ControllerCore:
         try:
             if isinstance(packet, StateSample):
                 packet = encode(packet)
-            loop, k, _, _, x, sig, signed = unpack_state(packet, self.n)
+            sample, sig, signed = unpack_state(packet, self.n)
+            loop, k, x = sample.loop, sample.k, sample.x
         except WireError as exc:
             return self._fault("bad_state", str(exc), now)
         failure = signature_failure(signed, sig, self.verifier)  # only the plant's samples count

@@ -252,7 +252,8 @@ class ShaperCore:
 def _refusal(data: bytes, flow: int, verifier: Verifier) -> dict[str, Any] | None:
     """Why a payload on flow ``flow``'s tx key is not a genuine copy of that flow (None if it is)."""
     try:
-        _, k, got_flow, _, _, _, sig, signed = unpack_command(data)
+        copy, sig, signed = unpack_command(data)
+        k, got_flow = copy.k, copy.flow
     except WireError as exc:  # bad_flow: a genuine copy presented as another flow's
         return {"reason": "bad_flow" if exc.reason == "bad_flow" else "malformed", "detail": str(exc)[:120]}
     failure = signature_failure(signed, sig, verifier)

@@ -122,7 +122,8 @@ class PlantCore:
         try:
             if isinstance(packet, ApplyPacket):
                 packet = encode(packet)
-            loop, k, _, _, t_applied, _, _, u, sig, signed = unpack_apply(packet, self.plant.q)
+            apply, sig, signed = unpack_apply(packet, self.plant.q)
+            loop, k, t_applied, u = apply.loop, apply.k, apply.t_applied, apply.u
         except WireError as exc:
             return self._fault("bad_apply", str(exc), now)
         if loop != self.loop:

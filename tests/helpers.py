@@ -239,7 +239,7 @@ class LiveLoop:
                 check = ring.verifier("plant", start_context(self.loop, nonce))
                 for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0, payload=nonce):
                     if reply.ok is not None:
-                        _, t0, sig, signed = unpack_start(reply.ok.payload.to_bytes())
+                        (_, t0), sig, signed = unpack_start(reply.ok.payload.to_bytes())
                         if signature_failure(signed, sig, check) is None:
                             return t0
                 return None

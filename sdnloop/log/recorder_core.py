@@ -273,7 +273,7 @@ class RecorderCore:
         batch: int | None = None
         try:
             check_loop(source, "source")
-            loop, batch, records, sig, signed = unpack_log(event.payload)
+            (loop, batch, records), sig, signed = unpack_log(event.payload)
             reason, detail = self._refusal(source, loop, batch, sig, signed)
         except (WireError, InputError) as exc:
             reason, detail = "malformed", str(exc)

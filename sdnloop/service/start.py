@@ -79,7 +79,7 @@ def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, keys: KeyMateria
             if reply.ok is None:
                 continue
             try:
-                got_loop, t0, sig, signed = unpack_start(reply.ok.payload.to_bytes())
+                (got_loop, t0), sig, signed = unpack_start(reply.ok.payload.to_bytes())
             except WireError:
                 refused += 1
                 continue

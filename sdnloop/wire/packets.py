@@ -37,8 +37,9 @@ it is that flow's own genuine copy: as binding as a signature per copy, at one h
 
 Decoding never trusts the sender: a packet that is not exactly one of these raises
 :class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
-The pydantic models are the packets' typed form for tools, tests and the log; the services use the
-``pack_*`` / ``unpack_*`` functions, which build no model and copy ``u`` once.
+Each packet is one typed struct (:class:`StateSample`, :class:`CommandCopy`, :class:`ApplyPacket`,
+:class:`StartAnswer`, :class:`LogBatchPacket`), what ``unpack_*`` return with the signature and the
+bytes it covers; ``pack_*`` take the fields (the services' hot path builds no struct to send).
 
 State, command, apply and log packets are signed under the run's context (loop and ``t0``), so a
 packet of another run does not verify; the start answer, which a service needs before it knows
@@ -52,13 +53,11 @@ import math
 import os
 import struct
 from functools import cache
-from typing import Any
-
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Any, NamedTuple
 
 from sdnloop.errors import SdnloopError
 from sdnloop.wire.auth import SIGNATURE_BYTES, Signer
-from sdnloop.wire.keys import LOOP_ID_PATTERN, check_loop
+from sdnloop.wire.keys import check_loop
 
 MAGIC = b"SL"
 VERSION = 3
@@ -106,46 +105,80 @@ class WireError(SdnloopError, ValueError):
         super().__init__(f"{reason}: {detail}" if detail else reason)
 
 
-_PACKET_CONFIG = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
-_Vector = list[float]
-_Counter = Field(ge=0, le=MAX_COUNTER)
+# One typed struct per packet (a named tuple: a field by name, immutable, a tuple's cost to build,
+# which matters on the hot path where every copy is unpacked). ``unpack_*`` return the packet with
+# its signature and the bytes the signature covers: ``(packet, sig, signed)``. Vectors are tuples;
+# a packet built with a list holds it as a tuple, so a packet built by hand equals its round trip.
+
+class _StateFields(NamedTuple):
+    loop: str
+    k: int
+    seq: int
+    t: float
+    x: tuple[float, ...]
 
 
-class StateSample(BaseModel):
+class StateSample(_StateFields):
     """Sample ``x_k`` of loop ``loop`` taken at model time ``t`` (= ``kh`` for an exact sampler)."""
 
-    model_config = _PACKET_CONFIG
-    loop: str = Field(pattern=LOOP_ID_PATTERN)
-    k: int = _Counter
-    t: float
-    x: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
-    seq: int = _Counter
+    __slots__ = ()
+
+    def __new__(cls, loop: str, k: int, seq: int, t: float, x) -> StateSample:
+        return super().__new__(cls, loop, k, seq, t, tuple(x))
 
 
-class CommandCopy(BaseModel):
+class _CommandFields(NamedTuple):
+    loop: str
+    k: int
+    flow: int
+    seq: int
+    t_send: float
+    u: tuple[float, ...]
+
+
+class CommandCopy(_CommandFields):
     """Copy ``flow`` (1..m) of command ``u_k``, sent at model time ``t_send``."""
 
-    model_config = _PACKET_CONFIG
-    loop: str = Field(pattern=LOOP_ID_PATTERN)
-    k: int = _Counter
-    flow: int = Field(ge=1, le=65535)
-    seq: int = _Counter
-    t_send: float
-    u: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
+    __slots__ = ()
+
+    def __new__(cls, loop: str, k: int, flow: int, seq: int, t_send: float, u) -> CommandCopy:
+        return super().__new__(cls, loop, k, flow, seq, t_send, tuple(u))
 
 
-class ApplyPacket(BaseModel):
-    """The input the actuator applied at the deadline of ``k`` (zeros, or the safe input, on a dropout)."""
-
-    model_config = _PACKET_CONFIG
-    loop: str = Field(pattern=LOOP_ID_PATTERN)
-    k: int = _Counter
-    seq: int = _Counter
+class _ApplyFields(NamedTuple):
+    loop: str
+    k: int
+    seq: int
     t_deadline: float
     t_applied: float
     applied: bool
-    flow: int | None = Field(ge=1, le=65535)
-    u: _Vector = Field(min_length=1, max_length=MAX_VECTOR_LENGTH)
+    flow: int | None
+    u: tuple[float, ...]
+
+
+class ApplyPacket(_ApplyFields):
+    """The input the actuator applied at the deadline of ``k`` (zeros, or the safe input, on a dropout)."""
+
+    __slots__ = ()
+
+    def __new__(cls, loop: str, k: int, seq: int, t_deadline: float, t_applied: float, applied: bool,
+                flow: int | None, u) -> ApplyPacket:
+        return super().__new__(cls, loop, k, seq, t_deadline, t_applied, applied, flow, tuple(u))
+
+
+class StartAnswer(NamedTuple):
+    """The plant's answer on the start key: loop ``loop`` runs from wall instant ``t0`` (Unix s)."""
+
+    loop: str
+    t0: float
+
+
+class LogBatchPacket(NamedTuple):
+    """Batch number ``batch`` of a service's log records, ``records`` (JSON Lines)."""
+
+    loop: str
+    batch: int
+    records: bytes
 
 
 # -- packing (the services' hot path: no model, one bytes object) ---------------------------------
@@ -312,9 +345,9 @@ def _time(name: str, value: float) -> None:
         raise WireError("non_finite", f"{name} is not a finite number")
 
 
-def unpack_state(payload: Any, n: int | None = None):
-    """``(loop, k, seq, t, x, sig, signed)`` of a state packet (``sig`` None if unsigned, ``signed``
-    the bytes it covers); ``n``, if given, is the required length of ``x``."""
+def unpack_state(payload: Any, n: int | None = None) -> tuple[StateSample, bytes | None, bytes]:
+    """``(sample, sig, signed)`` of a state packet (``sig`` None if unsigned, ``signed`` the bytes
+    it covers); ``n``, if given, is the required length of ``x``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_STATE)
     if len(raw) < off + _STATE.size:
@@ -324,13 +357,13 @@ def unpack_state(payload: Any, n: int | None = None):
     _counter("seq", seq)
     _time("t", t)
     x, sig = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
-    return loop, k, seq, t, x, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    return _STATE_MAKE((loop, k, seq, t, x)), sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
-def unpack_command(payload: Any, q: int | None = None):
-    """``(loop, k, flow, seq, t_send, u, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None
-    if unsigned) and ``signed`` the bytes it covers (the copy without its signature, flow and nonce
-    zeroed); ``q``, if given, is the required length of ``u``."""
+def unpack_command(payload: Any, q: int | None = None) -> tuple[CommandCopy, bytes | None, bytes]:
+    """``(copy, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None if unsigned) and
+    ``signed`` the bytes it covers (the copy without its signature, flow and nonce zeroed); ``q``,
+    if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off, (k, flow, seq, t_send, size) = _command_header(raw)
     _counter("seq", seq)
@@ -338,7 +371,7 @@ def unpack_command(payload: Any, q: int | None = None):
         raise WireError("out_of_range", "flow=0, expected 1..65535")
     if not key_id:
         u, _ = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
-        return loop, k, flow, seq, t_send, u, None, raw
+        return _COMMAND_MAKE((loop, k, flow, seq, t_send, u)), None, raw
     _check_length("u", size)  # before it places the flow table
     table_at = off + _COMMAND.size + 8 * size
     if len(raw) < table_at + _FLOW_COUNT.size:
@@ -355,13 +388,12 @@ def unpack_command(payload: Any, q: int | None = None):
     if _commitment(nonce) != committed:
         raise WireError("bad_flow", f"the copy's nonce does not open flow {flow}'s commitment")
     flow_at = off + 8  # what the copies' shared signature covers: the copy with flow and nonce zeroed
-    return (loop, k, flow, seq, t_send, u, sig,
+    return (_COMMAND_MAKE((loop, k, flow, seq, t_send, u)), sig,
             raw[:flow_at] + b"\0\0" + raw[flow_at + 2:nonce_at] + _ZERO_NONCE)
 
 
-def unpack_apply(payload: Any, q: int | None = None):
-    """``(loop, k, seq, t_deadline, t_applied, applied, flow, u, sig, signed)`` of an apply packet;
-    ``q``, if given, is the required length of ``u``."""
+def unpack_apply(payload: Any, q: int | None = None) -> tuple[ApplyPacket, bytes | None, bytes]:
+    """``(apply, sig, signed)`` of an apply packet; ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_APPLY)
     if len(raw) < off + _APPLY.size:
@@ -377,12 +409,12 @@ def unpack_apply(payload: Any, q: int | None = None):
         raise WireError("out_of_range", f"applied={applied} with flow={flow}: an applied input names "
                                         "its flow, a dropout none")
     u, sig = _vector_at(raw, off + _APPLY.size, size, "u", key_id, q)
-    return loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u, sig, \
-        (raw[:-SIG_BYTES] if sig is not None else raw)
+    packet = _APPLY_MAKE((loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u))
+    return packet, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
-def unpack_start(payload: Any) -> tuple[str, float, bytes | None, bytes]:
-    """``(loop, t0, sig, signed)`` of a start answer."""
+def unpack_start(payload: Any) -> tuple[StartAnswer, bytes | None, bytes]:
+    """``(answer, sig, signed)`` of a start answer."""
     raw = as_bytes(payload)
     loop, key_id, off = _head(raw, KIND_START)
     total = off + _START.size + (SIG_BYTES if key_id else 0)
@@ -393,7 +425,7 @@ def unpack_start(payload: Any) -> tuple[str, float, bytes | None, bytes]:
     if not (math.isfinite(t0) and t0 > 0):
         raise WireError("non_finite", "t0 is not a positive finite number")
     sig = raw[-SIG_BYTES:] if key_id else None
-    return loop, t0, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    return StartAnswer(loop, t0), sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
 def peek_command(payload: Any) -> tuple[int, float]:
@@ -428,8 +460,8 @@ def pack_log(loop: str, batch: int, records: bytes, signer: Signer | None = None
     return _finish(body, signer)
 
 
-def unpack_log(payload: Any) -> tuple[str, int, bytes, bytes | None, bytes]:
-    """``(loop, batch, records, sig, signed)`` of a log batch."""
+def unpack_log(payload: Any) -> tuple[LogBatchPacket, bytes | None, bytes]:
+    """``(batch, sig, signed)`` of a log batch."""
     raw = as_bytes(payload, MAX_LOG_BYTES)
     loop, key_id, off = _head(raw, KIND_LOG)
     if len(raw) < off + _LOG.size:
@@ -442,13 +474,20 @@ def unpack_log(payload: Any) -> tuple[str, int, bytes, bytes | None, bytes]:
         raise WireError("truncated" if len(raw) < total else "trailing_bytes",
                         f"{len(raw)} bytes, the batch says {total}")
     sig = raw[-SIG_BYTES:] if key_id else None
-    return loop, batch, raw[start:start + size], sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    packet = LogBatchPacket(loop, batch, raw[start:start + size])
+    return packet, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
 # -- the typed forms -----------------------------------------------------------------------------------
 
-def encode(packet: BaseModel, signer: Signer | None = None) -> bytes:
-    """A packet model on the wire, signed when ``signer`` is given."""
+# decoding builds the struct straight from the fields (its vector is a tuple already)
+_STATE_MAKE = StateSample._make
+_COMMAND_MAKE = CommandCopy._make
+_APPLY_MAKE = ApplyPacket._make
+
+
+def encode(packet: StateSample | CommandCopy | ApplyPacket, signer: Signer | None = None) -> bytes:
+    """A packet on the wire, signed when ``signer`` is given."""
     if isinstance(packet, StateSample):
         return pack_state(packet.loop, packet.k, packet.seq, packet.t, packet.x, signer)
     if isinstance(packet, CommandCopy):
@@ -461,19 +500,14 @@ def encode(packet: BaseModel, signer: Signer | None = None) -> bytes:
 
 def decode_state(payload: Any, n: int | None = None) -> StateSample:
     """A :class:`StateSample` from bytes; ``n``, if given, is the required length of ``x``."""
-    loop, k, seq, t, x, _, _ = unpack_state(payload, n)
-    return StateSample.model_construct(loop=loop, k=k, t=t, x=list(x), seq=seq)
+    return unpack_state(payload, n)[0]
 
 
 def decode_command(payload: Any, q: int | None = None) -> CommandCopy:
     """A :class:`CommandCopy` from bytes; ``q``, if given, is the required length of ``u``."""
-    loop, k, flow, seq, t_send, u, _, _ = unpack_command(payload, q)
-    return CommandCopy.model_construct(loop=loop, k=k, flow=flow, seq=seq, t_send=t_send, u=list(u))
+    return unpack_command(payload, q)[0]
 
 
 def decode_apply(payload: Any, q: int | None = None) -> ApplyPacket:
     """An :class:`ApplyPacket` from bytes; ``q``, if given, is the required length of ``u``."""
-    loop, k, seq, t_deadline, t_applied, applied, flow, u, _, _ = unpack_apply(payload, q)
-    return ApplyPacket.model_construct(loop=loop, k=k, seq=seq, t_deadline=t_deadline, t_applied=t_applied,
-                                       applied=applied, flow=flow, u=list(u))
-
+    return unpack_apply(payload, q)[0]

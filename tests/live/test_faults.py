@@ -439,7 +439,7 @@ def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_k
             forged = CommandCopy(loop=loop.loop, k=k, flow=1, seq=0, t_send=float(k), u=[99.0])
             pubs[1].put(encode(forged))
             injected["unsigned"].append(k)
-            pubs[2].put(encode(forged.model_copy(update={"flow": 2}), forger))
+            pubs[2].put(encode(forged._replace(flow=2), forger))
             injected["bad_signature"].append(k)
             if captured:  # replay a genuine, correctly signed copy the network carried earlier
                 replay = captured[len(captured) // 2]

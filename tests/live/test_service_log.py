@@ -40,7 +40,7 @@ def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
         sub.undeclare()
         numbers, details = [], []
         for payload in got:
-            loop, batch, records, sig, signed = unpack_log(payload)
+            (loop, batch, records), sig, signed = unpack_log(payload)
             assert loop == "loop1" and signature_failure(signed, sig, verifier) is None
             numbers.append(batch)
             details += [json.loads(line)["record"]["detail"] for line in records.split(b"\n")]

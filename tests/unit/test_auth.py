@@ -152,7 +152,7 @@ def test_a_start_answer_verifies_only_for_the_query_it_answers(keydir):
     ring = load_keys(keydir, None).keyring
     plant = load_keys(keydir, "plant").identity
     nonce, other = os.urandom(16), os.urandom(16)
-    _, t0, sig, signed = unpack_start(pack_start("loop1", T0, plant.signer(start_context("loop1", nonce))))
+    (_, t0), sig, signed = unpack_start(pack_start("loop1", T0, plant.signer(start_context("loop1", nonce))))
     assert t0 == T0
     assert signature_failure(signed, sig, ring.verifier("plant", start_context("loop1", nonce))) is None
     assert signature_failure(signed, sig, ring.verifier("plant", start_context("loop1", other))) == \

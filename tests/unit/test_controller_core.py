@@ -42,7 +42,7 @@ def test_a_sample_is_answered_with_m_copies_of_the_policys_command_then_its_reco
     copies = [unpack_command(e.payload, 1) for e in of(effects, PublishCopy)]
     assert [e.flow for e in of(effects, PublishCopy)] == [1, 2, 3]
     # (loop, k, flow, seq, t_send, u): copy i on flow i, one seq and one send time for all m
-    assert [c[:6] for c in copies] == [(LOOP, 0, i, 0, 0.01, tuple(u.tolist())) for i in (1, 2, 3)]
+    assert [c[0] for c in copies] == [(LOOP, 0, i, 0, 0.01, tuple(u.tolist())) for i in (1, 2, 3)]
     assert core.counts == {"commands": 1, "copies": M, "bad_state": 0, "out_of_order": 0}
 
 
@@ -52,7 +52,7 @@ def test_each_command_has_its_own_seq_and_the_send_time_is_stamped_once_computed
     seqs, t_sends = [], []
     for k in range(2):
         effects = core.on_sample(sample(k), k * H + 0.001, stamp=lambda: next(stamps))
-        seqs.append({unpack_command(e.payload)[3] for e in of(effects, PublishCopy)})
+        seqs.append({unpack_command(e.payload)[0].seq for e in of(effects, PublishCopy)})
         t_sends.append(of(effects, RecordCommand)[0].t_send)
     assert seqs == [{0}, {1}] and t_sends == [0.02, 0.53]
 

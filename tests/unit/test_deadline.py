@@ -174,7 +174,7 @@ def test_only_the_controllers_signature_gets_a_copy_in():
     assert a.on_copy(encode(plain, stranger), 0.2).status == "unknown_key"
     forged = bytearray(encode(plain, controller))
     u_at = 6 + 5 + 28  # header, loop id, fixed fields: u, changed after signing
-    forged[u_at:u_at + 8] = encode(plain.model_copy(update={"u": [9.0]}))[-8:]
+    forged[u_at:u_at + 8] = encode(plain._replace(u=(9.0,)))[-8:]
     assert a.on_copy(bytes(forged), 0.3).status == "bad_signature"
     another_run = Identity("controller", 1, keys["controller"]).signer(run_context("loop1", 1.0))
     assert a.on_copy(encode(plain, another_run), 0.35).status == "bad_signature"

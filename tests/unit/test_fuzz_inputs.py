@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 import tempfile
 from pathlib import Path
@@ -102,9 +103,16 @@ def test_random_bytes_as_packets(payload):
 
 
 def _accepted_is_valid(packet) -> None:
-    """What a decoder accepts is exactly what the packet's model accepts, and re-encodes to itself."""
-    assert type(packet).model_validate(packet.model_dump()) == packet
-    assert all(math.isfinite(v) for v in getattr(packet, "u", getattr(packet, "x", [])))
+    """What a decoder accepts holds the documented ranges (written out here, apart from the codec)."""
+    assert re.fullmatch(wire.LOOP_ID_PATTERN, packet.loop)
+    assert all(type(c) is int and 0 <= c <= wire.MAX_COUNTER for c in (packet.k, packet.seq))
+    flow = getattr(packet, "flow", 1)
+    assert flow is None or (type(flow) is int and 1 <= flow <= 65535)
+    vector = getattr(packet, "u", getattr(packet, "x", None))
+    assert type(vector) is tuple and 1 <= len(vector) <= wire.MAX_VECTOR_LENGTH
+    assert all(type(v) is float and math.isfinite(v) for v in vector)
+    for name in ("t", "t_send", "t_deadline", "t_applied"):
+        assert not hasattr(packet, name) or math.isfinite(getattr(packet, name))
 
 
 @FUZZ

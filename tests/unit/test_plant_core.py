@@ -71,7 +71,7 @@ def test_a_tick_publishes_the_prepared_sample_then_records_it_then_wakes_at_the_
     effects = tick(core, 0)
     assert [type(e) for e in effects] == [PublishSample, RecordSample, Wake]
     pub, rec, wake = effects
-    _, k, seq, t, x, _, _ = unpack_state(pub.payload)
+    (_, k, seq, t, x), _, _ = unpack_state(pub.payload)
     assert (k, seq, t, list(x)) == (0, 0, 0.0, X0)
     assert (rec.j, rec.t, rec.x) == (0, 0.0, X0)
     assert wake == Wake(1, H) == core.next_wake
@@ -184,7 +184,7 @@ def test_only_the_actuators_signature_moves_the_plant():
     assert core.integrated == D + 1
     # the samples the core prepared carry the plant's signature
     pub = next(e for e in tick(core, 0) if isinstance(e, PublishSample))
-    _, _, _, _, _, sig, signed = unpack_state(pub.payload)
+    _, sig, signed = unpack_state(pub.payload)
     assert signature_failure(signed, sig, ROLE_RING.verifier("plant", ctx)) is None
 
 

@@ -53,7 +53,7 @@ def test_apply_round_trip_and_a_dropout_names_no_flow():
     a = wire.ApplyPacket(loop="loop1", k=9, seq=9, t_deadline=11.0, t_applied=11.000002, applied=True, flow=2,
                     u=[-0.5])
     assert wire.decode_apply(wire.encode(a)) == a
-    drop = a.model_copy(update={"applied": False, "flow": None, "u": [0.0]})
+    drop = a._replace(applied=False, flow=None, u=(0.0,))
     assert wire.decode_apply(wire.encode(drop)) == drop
     raw = bytearray(wire.encode(drop))
     raw[-8 - 2 - 2 - 1] = 1  # applied = 1 but flow 0
@@ -77,7 +77,7 @@ def test_the_layout_is_the_documented_one_and_compact():
     assert signed_copy == plain + table + nonce + key.sign(b"context" + bytes(signed)).signature
     # the services' path: the same fields (each copy draws its own nonce)
     services = wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER)
-    assert wire.unpack_command(services)[:6] == wire.unpack_command(signed_copy)[:6]
+    assert wire.unpack_command(services)[0] == wire.unpack_command(signed_copy)[0]
     assert wire.pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
 
 
@@ -89,7 +89,7 @@ def test_decoders_accept_zenoh_like_buffers():
 
 def test_packets_are_frozen():
     c = command()
-    with pytest.raises(ValueError):
+    with pytest.raises(AttributeError):
         c.k = 8  # type: ignore[misc]
 
 
@@ -147,7 +147,7 @@ def test_wrong_vector_length_given_the_expected_size():
     with pytest.raises(wire.WireError) as info:
         wire.decode_state(wire.encode(wire.StateSample(loop="l", k=0, t=0.0, x=[1.0], seq=0)), n=2)
     assert info.value.reason == "wrong_length" and "x: expected 2" in str(info.value)
-    assert wire.decode_command(wire.encode(command(u=[1.0, 2.0])), q=2).u == [1.0, 2.0]
+    assert wire.decode_command(wire.encode(command(u=[1.0, 2.0])), q=2).u == (1.0, 2.0)
 
 
 def test_a_state_is_not_a_command_and_vice_versa():
@@ -166,9 +166,9 @@ def test_the_copies_of_a_command_share_one_signature_and_differ_only_in_flow():
     copies = wire.pack_copies("loop1", 7, [1, 2, 3], 15, 7.0, [-0.5], SIGNER)
     assert len({c[-64:] for c in copies}) == 1  # one signing
     assert len({wire.unpack_command(c)[-1] for c in copies}) == 1  # the same signed bytes
-    assert [wire.unpack_command(c)[2] for c in copies] == [1, 2, 3]
-    assert wire.unpack_command(copies[1])[:6] == wire.unpack_command(
-        wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER))[:6]
+    assert [wire.unpack_command(c)[0].flow for c in copies] == [1, 2, 3]
+    assert wire.unpack_command(copies[1])[0] == wire.unpack_command(
+        wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER))[0]
 
 
 def test_a_signed_packet_without_its_signature_is_truncated():
@@ -219,9 +219,9 @@ def test_the_shapers_peek_reads_k_and_t_send_and_names_what_is_wrong():
 
 def test_start_answer_round_trip_signed_and_unsigned():
     raw = wire.pack_start("loop1", 1_700_000_000.25, SIGNER)
-    loop, t0, sig, signed = wire.unpack_start(raw)
+    (loop, t0), sig, signed = wire.unpack_start(raw)
     assert (loop, t0) == ("loop1", 1_700_000_000.25) and signed + sig == raw and len(sig) == 64
-    assert wire.unpack_start(wire.pack_start("loop1", 5.0))[2] is None
+    assert wire.unpack_start(wire.pack_start("loop1", 5.0))[1] is None
     for bad, reason in ((raw[:-1], "truncated"), (raw + b"x", "trailing_bytes"),
                         (wire.pack_state("loop1", 0, 0, 0.0, [1.0]), "wrong_kind")):
         with pytest.raises(wire.WireError) as exc:
