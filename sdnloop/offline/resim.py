@@ -169,7 +169,9 @@ def run_resim(args) -> Result:
     dists = [ReplayedDelays(delays[:, i], dups[i]) for i in range(scenario.m)]
     recorded = recorded_arrivals(run) if args.arrivals == "recorded" else None
     seed = run.meta.seed if run.meta is not None else 0
+    time_scale = run.meta.time_scale if run.meta is not None else 1.0  # its lateness in wall seconds
     new = write_virtual_log(args.out, setup, steps, seed, dists=dists, noise_rng=noise_rng, recorded=recorded,
+                            time_scale=time_scale,
                             options={"engine": "resim", "source_log": Path(args.log).name,
                                      "arrivals": args.arrivals})
     old_applied = np.array([r.applied for r in run.records(TOPIC_APPLY)], dtype=bool)

@@ -125,15 +125,6 @@ def simulate_vectorized(spec: LoopSpec, runs: int, seed: int, confidence: float,
     return combine([r for r in done if r is not None], confidence)
 
 
-def loop_kwargs(setup: LoopDesign, steps: int, seed: int, dists=None) -> dict[str, Any]:
-    """The arguments of :func:`run_virtual_loop` for ``setup`` (``dists`` replaces the flows' laws)."""
-    run = setup.require_scenario().run
-    return dict(A_h=setup.A_h, B_h=setup.B_h, K=setup.require_gain(), p_model=setup.p_model, d=setup.d,
-                h=setup.h, dists=setup.processes if dists is None else dists, x0=setup.x0, steps=steps,
-                seed=seed, loop=run.loop, noise_std=setup.noise_std, watchdog=run.watchdog or None,
-                safe_input=run.safe_input)
-
-
 def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confidence: float,
                    out: str | None = None) -> MonteCarloResult:
     """``runs`` virtual runs with seeds ``seed, seed+1, ...``; run 1 goes to ``out`` when given."""
@@ -148,7 +139,7 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
         if i == 0 and out:
             run = write_virtual_log(out, setup, steps, seed)
         else:
-            run = run_virtual_loop(**loop_kwargs(setup, steps, seed + i))
+            run = run_virtual_loop(setup, steps, seed + i)
         with np.errstate(over="ignore", invalid="ignore"):
             x = run.x[:steps + 1]  # the samples the theory's E|x_k|^2, k = 0..steps, is about
             sq = np.einsum("ij,ij->i", x, x)
@@ -166,11 +157,14 @@ def simulate_cores(setup: LoopDesign, steps: int, runs: int, seed: int, confiden
 
 
 def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int, *, dists=None,
-                      options: dict[str, Any] | None = None, noise_rng=None, recorded=None):
+                      options: dict[str, Any] | None = None, noise_rng=None, recorded=None,
+                      time_scale: float = 1.0):
     """One virtual run written as an MCAP run log (``/run/meta`` first, then every record).
 
     ``/run/meta`` holds the scenario with ``steps``/``seed`` and, in ``options``, the gain and the
     dropout rate it was designed for, so ``check`` can judge a run made with a non-default gain.
+    ``time_scale``: wall seconds per model second the log's times stand for (a live run's, for a
+    run that replays its software lateness: ``check`` reads that lateness in wall seconds).
     """
     from sdnloop.log.contract import make_meta
     from sdnloop.log.recorder_core import Begin, LocalRecord, RecorderCore, Write
@@ -182,7 +176,7 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
     scenario.run.seed = seed
     opts = {"engine": "virtual", "gain": np.atleast_2d(setup.require_gain()).tolist(),
             "gain_source": setup.gain_source, "design_p": setup.p_model, **(options or {})}
-    meta = make_meta(scenario, loop=scenario.run.loop, seed=seed, t0=0.0, time_scale=1.0, options=opts)
+    meta = make_meta(scenario, loop=scenario.run.loop, seed=seed, t0=0.0, time_scale=time_scale, options=opts)
     # written beside the target and renamed at the end: a run that fails leaves no plausible half log
     final = Path(path)
     partial = final.with_name(final.name + ".partial")
@@ -201,8 +195,8 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
             def sink(topic, record, log_time_ns, source):
                 carry_out(recorder.handle(LocalRecord(topic, record, log_time_ns, source)))
 
-            run = run_virtual_loop(sink=sink, noise_rng=noise_rng, recorded=recorded,
-                                   **loop_kwargs(setup, steps, seed, dists))
+            run = run_virtual_loop(setup, steps, seed, dists=dists, sink=sink, noise_rng=noise_rng,
+                                   recorded=recorded, time_scale=time_scale)
             gaps = recorder.summary()["gaps"]
             assert not gaps, gaps  # the cores number their records as the live services do
         os.replace(partial, final)

@@ -38,6 +38,7 @@ from pydantic import BaseModel
 
 from actuator.deadline import Actuator, Apply, arrival_record, decision_events, decision_record
 from controller.core import ControllerCore, PublishCopy, RecordCommand
+from controller.design.loop_design import LoopDesign
 from controller.policy import PredictorPolicy
 from pathsim.draws import KeyedDelays
 from pathsim.shaper import Shaper
@@ -113,32 +114,33 @@ class _Plant(Plant):
         return super().step(u)
 
 
-def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Sequence, x0, steps: int,
-                     seed: int, loop: str = "loop1", noise_std: float = 0.0, sink: Sink | None = None,
-                     time_scale: float = 1.0, t0_wall: float = 0.0, noise_rng=None,
-                     watchdog: int | None = None, safe_input=None,
-                     recorded: Recorded | None = None) -> VirtualRun:
-    """Run ``steps`` commands (samples ``x_0..x_{steps+d}``) and return the trace; records go to ``sink``.
+def run_virtual_loop(loop: LoopDesign, steps: int, seed: int, *, dists: Sequence | None = None,
+                     sink: Sink | None = None, noise_rng=None, recorded: Recorded | None = None,
+                     time_scale: float = 1.0, t0_wall: float = 0.0) -> VirtualRun:
+    """Run ``steps`` commands of ``loop`` (samples ``x_0..x_{steps+d}``); records go to ``sink``.
 
-    ``dists`` holds one delay distribution per flow, drawn as the live shaper draws them
-    (:class:`pathsim.draws.KeyedDelays` of ``seed``), or a ``k -> delay`` function per flow
-    (:class:`pathsim.draws.ReplayedDelays`). ``seed`` also seeds the plant's noise, as the live
-    plant's (:func:`sdnloop.plant.noise_generator`); ``noise_rng`` replaces that generator (``resim``
-    replays a log's noise with it). ``watchdog``/``safe_input``: the actuator's (``run.watchdog``,
-    ``run.safe_input``; None: no watchdog). ``recorded``: arrivals and decision times as a log holds
-    them (the module's docstring). Log times are ``t0_wall + t * time_scale`` in Unix nanoseconds.
+    ``loop`` is the one description of the loop every command takes: its plant, ``h``, ``d``, flows,
+    gain and predictor, and its scenario's run table (loop id, process noise, the actuator's
+    ``run.watchdog`` and ``run.safe_input``). The flows' delays are drawn as the live shaper draws
+    them (:class:`pathsim.draws.KeyedDelays` of ``seed``), unless ``dists`` gives a ``k -> delay``
+    function per flow (:class:`pathsim.draws.ReplayedDelays`). ``seed`` also seeds the plant's
+    noise, as the live plant's (:func:`sdnloop.plant.noise_generator`); ``noise_rng`` replaces that
+    generator (``resim`` replays a log's noise with it). ``recorded``: arrivals and decision times
+    as a log holds them (the module's docstring). Log times are ``t0_wall + t * time_scale`` in Unix
+    nanoseconds.
     """
-    A_h = np.atleast_2d(np.asarray(A_h, dtype=float))
-    B_h = np.atleast_2d(np.asarray(B_h, dtype=float))
-    q = B_h.shape[1]
-    m = len(dists)
-    if noise_rng is None and noise_std > 0:
+    run = loop.require_scenario().run
+    A_h, B_h, d, h = loop.A_h, loop.B_h, loop.d, loop.h
+    laws = list(loop.processes if dists is None else dists)
+    q, m = B_h.shape[1], len(laws)
+    if noise_rng is None and loop.noise_std > 0:
         noise_rng = noise_generator(seed)
-    plant = _Plant(A_h, B_h, x0, noise_std, noise_rng)
-    plant_core = PlantCore(loop, plant, d, h, steps)
-    controller = ControllerCore(loop, PredictorPolicy(A_h, B_h, K, p_model, d), m, steps)
-    shaper = ShaperCore({i + 1: _shaper(i + 1, dists[i], seed) for i in range(m)}, h)
-    actuator = Actuator(loop, m, q, d, h, watchdog_after=watchdog or None, safe_input=safe_input)
+    plant = _Plant(A_h, B_h, loop.x0, loop.noise_std, noise_rng)
+    plant_core = PlantCore(run.loop, plant, d, h, steps)
+    controller = ControllerCore(run.loop, PredictorPolicy(A_h, B_h, loop.require_gain(), loop.p_model, d),
+                                m, steps)
+    shaper = ShaperCore({i + 1: _shaper(i + 1, laws[i], seed) for i in range(m)}, h)
+    actuator = Actuator(run.loop, m, q, d, h, watchdog_after=run.watchdog or None, safe_input=run.safe_input)
     seqs = {name: Sequencer() for name in SOURCES}
     end = (steps + d + 1) * h  # as the live services: one period after the last sample
     delays = np.full((steps, m), np.inf)
@@ -149,9 +151,12 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
     def at(t: float, stage: int, action: Callable[[float], None]) -> None:
         heapq.heappush(heap, (t, stage, next(order), action))
 
+    emitted: dict[str, dict[str, int]] = {name: {} for name in SOURCES}  # source -> topic -> records
+
     def emit(source: str, topic: str, t_log: float, **fields: Any) -> None:
         if sink is None:  # nobody records: skip building (and validating) the record
             return
+        emitted[source][topic] = emitted[source].get(topic, 0) + 1
         record = seqs[source].make(topic, **fields)
         sink(topic, record, round((t0_wall + t_log * time_scale) * 1e9), source)
 
@@ -173,7 +178,7 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
             emit("actuator", TOPIC_APPLY, t, **decision_record(dec))
             for e in decision_events(dec, time_scale):
                 note("actuator", e)
-            packet = pack_apply(loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow, dec.u)
+            packet = pack_apply(run.loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow, dec.u)
             if recorded is not None and k in recorded.plant_late:  # the logged plant had it too late
                 at((k + d + 1) * h, _AFTER_TICK, to_plant(packet))
             else:
@@ -269,6 +274,11 @@ def run_virtual_loop(*, A_h, B_h, K, p_model: float, d: int, h: float, dists: Se
         t, _, _, action = heapq.heappop(heap)
         action(t)
     shaped(shaper.on_stop(), end)
+    # each source's end, as a live service's: its counts and the records it emitted, by topic
+    t_end = max(end, actuator.deadline(steps - 1)) if steps else end
+    for source, counts in (("plant", plant_core.counts), ("controller", controller.counts),
+                           ("pathsim", shaper.counts), ("actuator", actuator.counts)):
+        note(source, Fault("stopped", {**counts, "records": dict(emitted[source])}, t_end))
     xs = np.array(samples, dtype=float).reshape(-1, A_h.shape[0])
     held = np.array(plant.held, dtype=float).reshape(-1, q)
     counts = {"states": plant_core.next_j, "commands": controller.counts["commands"],

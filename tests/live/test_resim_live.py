@@ -80,8 +80,10 @@ def test_the_papers_demo_is_reproduced_record_for_record(demo_log, tmp_path):
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["arrivals"] == "recorded"
     assert_same_decisions(log, out)
-    failed = [c.detail for c in check_run(read_run(out)) if not c.ok]
-    assert not failed, failed
+    # and check judges it as it judges the live run: a decision the live run took too late
+    # through software (a busy machine) is as late in the new log, and fails timing there too
+    verdict = {c.name: c.ok for c in check_run(read_run(out))}
+    assert verdict == {c.name: c.ok for c in check_run(read_run(log))}, verdict
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from controller.design.second_moment import augmented_loop, noise_matrix
 from sdnloop.discretize import discretize
 from sdnloop.errors import InputError
 from sdnloop.offline.cost_interval import cost_interval
-from sdnloop.offline.simulate import loop_kwargs, simulate_cores
+from sdnloop.offline.simulate import simulate_cores
 from sdnloop.offline.virtual_loop import run_virtual_loop
 from sdnloop.scenario import load_scenario, scenario_from_dict
 
@@ -329,7 +329,7 @@ def test_each_cores_run_cost_is_its_path_cost():
     setup = design_loop(load_scenario(PAPER_TOML, {"run.process_noise": 0.2}))
     res = simulate_cores(setup, 25, 3, 7, confidence=0.99)
     for i in range(3):
-        run = run_virtual_loop(**loop_kwargs(setup, 25, 7 + i))
+        run = run_virtual_loop(setup, 25, 7 + i)
         # the held input is the applied command (d = 2: none before k = 2), zero on a dropout
         assert np.all(run.inputs[:2] == 0)
         assert run.x.shape[0] == 25 + setup.d + 1  # the plant samples on to x_{steps+d}, as live

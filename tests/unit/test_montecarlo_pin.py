@@ -16,7 +16,6 @@ from helpers import EXAMPLES, PAPER_TOML
 from controller.design.cost import path_cost
 from controller.design.loop_design import design_loop
 from sdnloop.offline.montecarlo import propagate
-from sdnloop.offline.simulate import loop_kwargs
 from sdnloop.offline.virtual_loop import run_virtual_loop
 from sdnloop.plant import noise_generator
 from sdnloop.scenario import load_scenario
@@ -32,7 +31,7 @@ STEPS = 120
 ])
 def test_the_fast_path_takes_the_cores_states_given_their_draws(scenario, overrides, seed):
     setup = design_loop(load_scenario(scenario, overrides))
-    run = run_virtual_loop(**loop_kwargs(setup, STEPS, seed))
+    run = run_virtual_loop(setup, STEPS, seed)
     d, n = setup.d, setup.A_h.shape[0]
     assert run.applied.size == STEPS and 0 < run.applied.sum() < STEPS  # some dropouts, some applies
     drop = ~run.applied[:STEPS - d, None]  # the commands applied inside the horizon, one run
@@ -54,7 +53,7 @@ def test_the_fast_path_takes_the_cores_states_given_their_draws(scenario, overri
 def test_one_dropout_moved_moves_the_states():
     """The pin can fail: the same draws with one dropout flipped give other states."""
     setup = design_loop(load_scenario(PAPER_TOML))
-    run = run_virtual_loop(**loop_kwargs(setup, STEPS, 2))
+    run = run_virtual_loop(setup, STEPS, 2)
     drop = ~run.applied[:STEPS - setup.d, None]
     drop[10] = ~drop[10]
     states = np.empty((STEPS + 1, 1))
