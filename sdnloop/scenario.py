@@ -121,7 +121,7 @@ class RunSettings(BaseModel):
     loop: str = Field(default="loop1", pattern=LOOP_ID_PATTERN)
     process_noise: float = Field(default=0.0, ge=0,
                                  description="std of the plant's process noise per sample")
-    start_delay: float = Field(default=1.0, ge=0, description="wall seconds from launch to t0")
+    start_delay: float = Field(default=1.0, ge=0, description="wall seconds from the start handshake to t0")
     spin: float = Field(default=SPIN_S, ge=0, le=0.01, description=(
         "wall seconds the actuator and the shapers busy-wait before each deadline: precise timing, "
         "at a CPU cost"))

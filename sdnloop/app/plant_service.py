@@ -1,5 +1,9 @@
 """The plant and its sensor as a Zenoh service: ``x_{j+1} = A_h x_j + B_h v_j`` (eq. (3)).
 
+Without ``--t0`` the plant fixes the run's ``t0``: it waits for the loop's services to be ready
+(:mod:`sdnloop.service.ready`), then picks ``t0 = now + run.start_delay`` and answers the others on
+the start key.
+
 Theory of operation. The sensor is clock driven (Section II): at ``t0 + j h`` it samples ``x_j`` and
 publishes it on ``sdnloop/<loop>/state`` (the paper's ideal sensor channel) for ``j = 0..steps+d``.
 The actuator applies ``v_j = gamma_{j-d} u_{j-d}`` at the same instant ``t0 + jh`` and tells the
@@ -25,14 +29,35 @@ import time
 import zenoh
 
 from sdnloop.discretize import discretize
+from sdnloop.errors import SdnloopError
 from sdnloop.log.contract import TOPIC_STATE
 from sdnloop.plant import Plant, noise_generator
 from sdnloop.plant_core import Effect, Fault, PlantCore, PublishSample, RecordSample, Wake
 from sdnloop.service.lifecycle import Lifecycle
+from sdnloop.service.ready import READY_WAIT_S, WAITED_ROLES, loop_ready_names, wait_ready
 from sdnloop.service.start import serve_t0
 from sdnloop.service.stop import StopRequested, wait_until
 from sdnloop.session import control_publisher
 from sdnloop.wire import apply_key, state_key
+
+
+def _wait_for_loop(life: Lifecycle) -> None:
+    """Wait (``--wait-ready``) for the ready tokens of the roles in ``--wait-for`` (by default the
+    recorder, the controller, the shapers of all flows and the actuator). On a timeout the plant
+    names the missing ones and exits (:class:`SdnloopError`: one line on stderr) rather than run a
+    loop with a hole in it; the services that are up keep asking for ``t0``, so starting the plant
+    again finishes the start."""
+    cfg = life.cfg
+    wait_s = cfg.options.get("wait_ready", READY_WAIT_S)
+    names = loop_ready_names(cfg.options.get("wait_for", WAITED_ROLES), cfg.scenario.m)
+    if not wait_s or not names:
+        return
+    not_ready = wait_ready(life.session, cfg.loop, names, wait_s, life.stop)
+    if life.stop.is_set():
+        raise StopRequested("stop requested")
+    if not_ready:
+        raise SdnloopError(f"not ready within {wait_s:g} s: {', '.join(not_ready)} (start them, then the "
+                           "plant again; --wait-ready S waits longer, --wait-for LIST names fewer)")
 
 
 def run_plant(life: Lifecycle) -> dict:
@@ -42,8 +67,11 @@ def run_plant(life: Lifecycle) -> dict:
     A_h, B_h = discretize(arr["A"], arr["B"], sc.h)
     rng = noise_generator(cfg.seed)
     plant = Plant(A_h, B_h, arr["x0"], noise_std=sc.run.process_noise, rng=rng)
-    start_delay = cfg.options.get("start_delay", sc.run.start_delay)
-    t0 = cfg.t0 if cfg.t0 is not None else time.time() + start_delay
+    if cfg.t0 is not None:
+        t0 = cfg.t0
+    else:  # the loop's services first: a run started by hand works in any order, at any pace
+        _wait_for_loop(life)
+        t0 = time.time() + cfg.options.get("start_delay", sc.run.start_delay)
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
     queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
     # before any apply can come in: the core integrates the periods before d at once

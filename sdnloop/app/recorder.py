@@ -91,6 +91,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)  # early records wait in the inbox
+    life.announce_ready()  # it listens: the plant may fix t0 as far as the recorder goes
     try:
         t0 = life.t0 = life.agree_t0()  # the run's context: what every batch must be signed under
     except BaseException:

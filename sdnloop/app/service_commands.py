@@ -4,7 +4,8 @@ Each runs one service of the paper's loop (Fig. 1-2; Section III-A) as its own p
 the plant with its clock-driven sensor, the decision-maker, the SDN flows, the event-driven
 actuator, the recorder; ``router`` is a plain Zenoh router for multi-host setups. All services of
 a run must agree on the scenario, the loop id, ``--steps``, ``--time-scale`` and ``t0`` (give the same
-``--t0 UNIX_SECONDS`` to each, or start the plant first and let the others ask it). SIGINT and
+``--t0 UNIX_SECONDS`` to each, or let the others ask the plant, which fixes ``t0`` once they are
+ready: see :mod:`sdnloop.service.ready`). SIGINT and
 SIGTERM end a service cleanly: it reports a summary and its log records are complete. SIGUSR1
 prints every thread's Python stack to stderr and the service goes on (for a service that hangs).
 """
@@ -24,6 +25,7 @@ from sdnloop.result import Result
 from sdnloop.scenario import Scenario, load_scenario
 from sdnloop.service.config import LiveConfig
 from sdnloop.service.lifecycle import serve
+from sdnloop.service.ready import READY_WAIT_S, WAITED_ROLES
 from sdnloop.service.stop import StopFlag
 from sdnloop.session import SessionOptions, add_session_arguments, open_session
 from sdnloop.wire import KeyMaterial
@@ -83,7 +85,15 @@ def _add_service_arguments(parser: argparse.ArgumentParser, *, spin: bool = True
 def configure_plant(parser: argparse.ArgumentParser) -> None:
     _add_service_arguments(parser, spin=False, join=False)
     parser.add_argument("--start-delay", type=float, metavar="S",
-                        help="without --t0: wall seconds from now to t0 (default: run.start_delay)")
+                        help="without --t0: wall seconds from the start handshake (the services ready, "
+                             "or --wait-ready over) to t0 (default: run.start_delay)")
+    parser.add_argument("--wait-ready", type=float, metavar="S",
+                        help="without --t0: wait at most S wall seconds for the services of --wait-for to "
+                             "be ready before fixing t0, and exit naming those that were not; 0: start "
+                             f"without waiting (default {READY_WAIT_S:g})")
+    parser.add_argument("--wait-for", metavar="LIST",
+                        help="the services to wait for, e.g. controller,actuator; '' for none (default: "
+                             f"{','.join(WAITED_ROLES)}; pathsim: a shaper of every flow)")
 
 
 def configure_controller(parser: argparse.ArgumentParser) -> None:
@@ -215,6 +225,16 @@ def run_plant(args: argparse.Namespace) -> Result:
         if not args.start_delay >= 0:
             raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay!r}")
         cfg.options["start_delay"] = args.start_delay
+    if args.wait_ready is not None:
+        if not args.wait_ready >= 0:
+            raise InputError(f"--wait-ready: expected seconds >= 0, got {args.wait_ready!r}")
+        cfg.options["wait_ready"] = args.wait_ready
+    if args.wait_for is not None:
+        roles = [r.strip() for r in args.wait_for.split(",") if r.strip()]
+        if not set(roles) <= set(WAITED_ROLES):
+            raise InputError(f"--wait-for: expected names among {', '.join(WAITED_ROLES)}, "
+                             f"got {args.wait_for!r}")
+        cfg.options["wait_for"] = roles
     return _serve("plant", args, cfg, body)
 
 

@@ -5,11 +5,13 @@ flows, the actuator) and the recorder lives the same life:
 
     serve(name, session_options, cfg, body)   # real-time scheduling, the session, the stop flag
       body(life):
-        clock, log = life.begin()              # agree on t0 (Section III-A's common time base),
+        clock, log = life.begin()              # agree on t0 (Section III-A's common time base):
+                                               #   ready (sdnloop.service.ready), then ask the plant;
                                                #   the run's packet key, clock and log stream
         ...declare publishers, subscribers...
-        life.started(others=[...], **detail)   # the recorder and the next service are there, the
-                                               #   run has not begun without us: the 'started' event
+        life.started(others=[...], **detail)   # ready, if not yet; the recorder and the next
+                                               #   service are there, the run has not begun
+                                               #   without us: the 'started' event
         ...the service's own rule...
         return life.stopped(summary, topics)   # CPU and memory, the 'stopped' event with the record
                                                #   counts the recorder checks, the log drained
@@ -31,6 +33,7 @@ from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import enter_realtime
 from sdnloop.service.config import LiveConfig, log_source, startup_budget
 from sdnloop.service.log_stream import ServiceLog
+from sdnloop.service.ready import declare_ready, ready_names
 from sdnloop.service.start import check_not_started, fetch_t0
 from sdnloop.service.stop import StopFlag, StopRequested
 from sdnloop.service.usage import Usage
@@ -56,12 +59,22 @@ class Lifecycle:
         self.log: ServiceLog | None = None
         self.source: str | None = None  # the name its records and its liveliness token carry
         self._liveliness: list = []  # its token and its watch on the others' (kept while it runs)
+        self._ready: list = []  # its ready tokens (sdnloop.service.ready), once it can take part
 
     def agree_t0(self) -> float:
-        """The run's ``t0``: given (``--t0``), or asked of the plant on the start key."""
+        """The run's ``t0``: given (``--t0``), or asked of the plant on the start key, once this
+        service said it is ready (all it can do before ``t0`` is done: the plant may fix it now)."""
         if self.cfg.t0 is not None:
             return self.cfg.t0
+        self.announce_ready()
         return fetch_t0(self.session, self.cfg.loop, self.stop, self.cfg.keys)
+
+    def announce_ready(self) -> None:
+        """Declare this service's ready tokens (once): it can take part in the run
+        (:mod:`sdnloop.service.ready` says when each service does)."""
+        if not self._ready:
+            names = ready_names(self.name, self.cfg.scenario.m, self.cfg.options.get("flows"))
+            self._ready = declare_ready(self.session, self.cfg.loop, names)
 
     def begin(self, *, t0: float | None = None, source: str | None = None,
               spin: bool = True) -> tuple[WallClock, ServiceLog]:
@@ -100,6 +113,7 @@ class Lifecycle:
         that began without us unless joining; record the ``started`` event with ``detail``."""
         cfg = self.cfg
         assert self.t0 is not None and self.clock is not None and self.log is not None  # set by begin
+        self.announce_ready()  # its subscribers are declared (given --t0, it had not said so yet)
         self.log.wait_for_recorder(startup_budget(self.t0, cfg), self.stop, others=others)
         if not cfg.options.get("join"):
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
@@ -133,8 +147,10 @@ class Lifecycle:
         """The summary with this process's usage; recorded as the ``stopped`` event with the number
         of records emitted on each of ``topics`` (and events), then the log is drained."""
         summary = {**summary, **self.usage.report()}
-        for declared in reversed(self._liveliness):  # no peer_lost of the others once we are done
+        # not ready any more; and no peer_lost of the others once we are done
+        for declared in [*self._ready, *reversed(self._liveliness)]:
             declared.undeclare()
+        self._ready.clear()
         self._liveliness.clear()
         assert self.log is not None  # set by begin
         self.log.event("stopped", {**summary, "records": self.log.counts([*topics, TOPIC_EVENT])})

@@ -2,9 +2,10 @@
 
 The paper's timing (Section III-A) is a common time base: samples at ``kh``, deadlines at
 ``kh + dh``. Every service therefore maps model time through the same ``t0`` (the wall instant of
-model time 0, Unix seconds; see :mod:`sdnloop.clock`). The launcher passes ``--t0`` to each process;
-a service started by hand without it asks the plant (the clock-driven sensor, which chooses ``t0``)
-on the start key ``sdnloop/<loop>/start``.
+model time 0, Unix seconds; see :mod:`sdnloop.clock`). It is given (``--t0``), or a service asks the
+plant (the clock-driven sensor, which chooses ``t0`` once the loop's services are ready, see
+:mod:`sdnloop.service.ready`) on the start key ``sdnloop/<loop>/start`` when the plant's ready token
+says it answers there.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import zenoh
 
 from sdnloop.clock import WallClock
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.service.ready import wait_ready
 from sdnloop.service.stop import StopFlag, StopRequested
 from sdnloop.wire import (
     KeyMaterial,
@@ -63,13 +65,16 @@ def serve_t0(session: zenoh.Session, loop: str, t0: float,
 
 def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, keys: KeyMaterial | None = None,
              timeout_s: float = 60.0) -> float:
-    """Ask the start key for the run's ``t0`` until an answer for ``loop`` carries the plant's
-    signature over this query's fresh nonce (any answer for ``loop`` when ``keys`` is None), bounded
-    by ``timeout_s``. An answer that does not verify is ignored: anyone who reaches the bus can
-    answer a query, and replay one they saw."""
+    """Ask the start key for the run's ``t0``, once the plant's ready token is up, until an answer
+    for ``loop`` carries the plant's signature over this query's fresh nonce (any answer for
+    ``loop`` when ``keys`` is None), bounded by ``timeout_s``. An answer that does not verify is
+    ignored: anyone who reaches the bus can answer a query, and replay one they saw."""
     end = time.monotonic() + timeout_s
     refused = 0
     while time.monotonic() < end and not stop.is_set():
+        # the plant declares its token once it answers: wait for that, not in a loop of queries
+        if wait_ready(session, loop, ["plant"], end - time.monotonic(), stop):
+            break  # the time is up, or stopped
         nonce = os.urandom(16)
         verifier = keys.keyring.verifier("plant", start_context(loop, nonce)) if keys is not None else None
         # every queryable on the key, every reply: with Zenoh's defaults one nearest queryable answers
@@ -87,7 +92,7 @@ def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, keys: KeyMateria
                 refused += 1
                 continue
             return t0
-        stop.wait(0.1)
+        stop.wait(0.1)  # a token but no answer that verified (a fake token, or a plant that left)
     if stop.is_set():
         raise StopRequested("stop requested")
     why = f" ({refused} answers were not a signed start answer for this loop)" if refused else ""

@@ -62,6 +62,10 @@ class StopFlag:
     def is_set(self) -> bool:
         return self._set
 
+    def fileno(self) -> int:
+        """A descriptor that is readable once the flag is set (for ``select`` alongside others)."""
+        return self._read_fd
+
     def wait(self, timeout: float) -> bool:
         """Wait at most ``timeout`` seconds for the flag; True if it is set."""
         if not self._set:

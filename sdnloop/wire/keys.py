@@ -9,6 +9,8 @@ key                                    what travels on it                       
 ``sdnloop/<loop>/apply``               actuator -> plant: the input applied at ``kh``    apply
 ``sdnloop/<loop>/start``               a query; the plant answers with the run's ``t0``  JSON
 ``sdnloop/<loop>/log/<source>``        a service's log records -> the recorder            JSON Lines
+``sdnloop/<loop>/alive/<source>``      a liveliness token: the service's session is up   (token)
+``sdnloop/<loop>/ready/<name>``        a liveliness token: the service can take part     (token)
 ``sdnloop/<loop>/replay/control``      a query; ``sdnloop replay`` obeys, answers status  JSON
 =====================================  ===============================================  ==========
 
@@ -100,6 +102,17 @@ def alive_key(loop: str, source: str) -> str:
 def alive_all_key(loop: str) -> str:
     """``sdnloop/<loop>/alive/*``: every service's liveliness token."""
     return f"sdnloop/{check_loop(loop)}/alive/*"
+
+
+def ready_key(loop: str, name: str) -> str:
+    """``sdnloop/<loop>/ready/<name>``: a service's liveliness token saying it can take part in the
+    run (:mod:`sdnloop.service.ready`); ``name`` is its role, ``pathsim-<i>`` for a shaper of flow ``i``."""
+    return f"sdnloop/{check_loop(loop)}/ready/{check_loop(name, 'ready name')}"
+
+
+def ready_all_key(loop: str) -> str:
+    """``sdnloop/<loop>/ready/*``: every service's ready token."""
+    return f"sdnloop/{check_loop(loop)}/ready/*"
 
 
 def flow_of_key(key: str) -> int | None:

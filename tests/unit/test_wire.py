@@ -186,6 +186,8 @@ def test_key_expressions():
     assert wire.flow_rx_all_key("loop1") == "sdnloop/loop1/flow/*/rx"
     assert wire.log_key("loop1", "actuator") == "sdnloop/loop1/log/actuator"
     assert wire.log_all_key("loop1") == "sdnloop/loop1/log/*"
+    assert wire.ready_key("loop1", "pathsim-2") == "sdnloop/loop1/ready/pathsim-2"
+    assert wire.ready_all_key("loop1") == "sdnloop/loop1/ready/*"
     assert wire.flow_of_key("sdnloop/loop1/flow/12/rx") == 12
     for bad in ("sdnloop/loop1/flow/0/rx", "sdnloop/loop1/flow/x/rx", "sdnloop/loop1/state",
                 "sdnloop/loop1/flow/1/zz", "sdnloop/loop1/flow/²/rx"):
