@@ -38,8 +38,7 @@ def one_run(tmp: Path, name: str, *, steps: int, scale: float, flood: bool) -> d
               "--seed", "5", "--loop", LOOP]
     extra = {n: [] for n in ORDER}
     extra["record"] = ["--out", str(out), "--sources", "plant,controller,pathsim,actuator"]
-    extra["plant"] = ["--start-delay", "3"]
-    launcher = Launcher(common, extra)
+    launcher = Launcher(common, extra, loop=LOOP, m=2)  # the paper's example: two flows
     sent: dict[str, int] = {}
     attack_s = steps * scale * 0.8
     try:

@@ -57,8 +57,8 @@ def configure_demo(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--design-p", type=float, metavar="P",
                         help="design the gain for dropout rate P (default: the flows' own p; for a "
                              "scenario that is not stabilizable, p_max / 2)")
-    parser.add_argument("--start-delay", type=float, default=2.0, metavar="S",
-                        help="wall seconds between the last child's start and t0 (default 2)")
+    parser.add_argument("--start-delay", type=float, default=1.0, metavar="S",
+                        help="wall seconds from the start handshake (every child ready) to t0 (default 1)")
     parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     parser.add_argument("--rt-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority of the four loop services, 0 for normal scheduling "
@@ -90,7 +90,7 @@ def run_demo(args: argparse.Namespace) -> Result:
         "plant": ["--start-delay", repr(args.start_delay), *rt],
         "pathsim": rt, "actuator": rt,
     }
-    launcher = Launcher(common, extra)
+    launcher = Launcher(common, extra, loop=sc.run.loop, m=sc.m)
     interrupted = False
     try:
         launcher.start_all()

@@ -1,9 +1,12 @@
 """The demo's children: the five services as OS processes, each with its own Zenoh peer on loopback.
 
-Each child listens on its own loopback port and connects to the ones started before it; the plant,
-started last, picks ``t0 = now + start delay`` and answers the others' requests for it on the start
-key (:mod:`sdnloop.service.start`). Ctrl-C stops every child (the recorder last, so the log is
-finalised); a child that dies is named.
+All five start at once, each listening on its own loopback port and connecting to the ones before
+it in :data:`ORDER` and to the launcher's own session, which sees each child's ready token
+(:mod:`sdnloop.service.ready`): the start is over once every child said it can take part. The
+plant waits for the others' tokens too, then picks ``t0 = now + start delay`` and answers their
+requests for it on the start key (:mod:`sdnloop.service.start`): the order in which the children
+come up does not matter. Ctrl-C stops every child (the recorder last, so the log is finalised); a
+child that dies is named.
 """
 
 from __future__ import annotations
@@ -18,24 +21,34 @@ import tempfile
 import time
 from pathlib import Path
 
+import zenoh
+
 from sdnloop.errors import SdnloopError
-from sdnloop.session import free_port, is_listening
+from sdnloop.service.ready import ready_names, wait_started
+from sdnloop.session import SessionOptions, free_port, open_session
 from sdnloop.wire import KEYS_ENV_VAR, new_keys
 
-#: Start order: the recorder first (nothing is lost), the plant last (it fixes t0).
+#: Start order: the recorder first, the plant last (it fixes t0 once the others are ready).
 ORDER = ("record", "controller", "pathsim", "actuator", "plant")
+#: Wall seconds the children may take to be ready (import, design, session) before the demo gives
+#: up; the plant waits as long for the others.
+READY_TIMEOUT_S = 60.0
 
 
 class Launcher:
-    """Start the five services in :data:`ORDER`, each listening on a fresh loopback port."""
+    """Start the five services of loop ``loop`` (``m`` flows) in :data:`ORDER`, each listening on a
+    fresh loopback port, and wait until each is ready."""
 
-    def __init__(self, common: list[str], extra: dict[str, list[str]]) -> None:
+    def __init__(self, common: list[str], extra: dict[str, list[str]], *, loop: str, m: int) -> None:
         self.common = common
         self.extra = extra
+        self.loop = loop
+        self.m = m
         self.ports: dict[str, int] = {}
         self.procs: dict[str, subprocess.Popen] = {}
         self.errfiles: dict[str, Path] = {}
         self.summaries: dict[str, dict] = {}
+        self._watch: zenoh.Session | None = None  # sees the children's ready tokens
         self._tmp = tempfile.TemporaryDirectory(prefix="sdnloop-demo-")
         self.env = dict(os.environ)
         keys = Path(self._tmp.name) / "keys"  # a fresh key per role and run, never logged
@@ -44,29 +57,36 @@ class Launcher:
         self.env.setdefault("RUST_LOG", "error")
 
     def start_all(self) -> None:
+        watch_port = free_port()
+        self._watch = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{watch_port}"]))
         for name in ORDER:
             port = free_port()
             cmd = [sys.executable, "-m", "sdnloop", name, "--json", *self.common, *self.extra[name],
-                   "--listen", f"tcp/127.0.0.1:{port}"]
+                   "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{watch_port}"]
             for earlier in self.ports.values():
                 cmd += ["--connect", f"tcp/127.0.0.1:{earlier}"]
+            if name == "plant":
+                cmd += ["--wait-ready", repr(READY_TIMEOUT_S)]
             err = Path(self._tmp.name) / f"{name}.err"
             self.errfiles[name] = err
             self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err.open("wb"),
                                                 env=self.env, start_new_session=True)
             self.ports[name] = port
-            self._wait_listening(name, port, timeout_s=60.0)
+        end = time.monotonic() + READY_TIMEOUT_S
+        for name in ORDER:
+            self._wait_ready(name, max(0.0, end - time.monotonic()))
 
-    def _wait_listening(self, name: str, port: int, timeout_s: float) -> None:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if self.procs[name].poll() is not None:
-                raise SdnloopError(f"demo: {name} exited with {self.procs[name].returncode} while starting: "
-                                   f"{self.last_words(name)}")
-            if is_listening(port):
-                return
-            time.sleep(0.05)
-        raise SdnloopError(f"demo: {name} did not listen on port {port} within {timeout_s:g} s")
+    def _wait_ready(self, name: str, timeout_s: float) -> None:
+        """Wait for ``name``'s ready tokens; a child that exits first is named with its last words."""
+        assert self._watch is not None  # opened by start_all
+        proc = self.procs[name]
+        missing = wait_started(self._watch, self.loop, proc, ready_names(name, self.m), timeout_s)
+        if missing and proc.poll() is not None:
+            raise SdnloopError(f"demo: {name} exited with {proc.returncode} while starting: "
+                               f"{self.last_words(name)}")
+        if missing:
+            raise SdnloopError(f"demo: {name} was not ready within {timeout_s:g} s "
+                               f"(no ready token {', '.join(missing)})")
 
     def wait_all(self, timeout_s: float) -> bool:
         """Wait for every child to end by itself; True if Ctrl-C cut the run short."""
@@ -124,6 +144,9 @@ class Launcher:
                 self.summaries[name] = json.loads(out.decode().strip().splitlines()[-1])
             except (ValueError, IndexError):
                 self.summaries[name] = {}
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
 
     def failed(self) -> list[tuple[str, int]]:
         return [(n, p.returncode) for n, p in self.procs.items() if p.returncode not in (0, None)
