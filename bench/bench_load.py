@@ -41,7 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from sdnloop.session import free_port, is_listening
+from sdnloop.service.ready import ready_names, wait_started
+from sdnloop.session import SessionOptions, free_port, open_session
 from sdnloop.wire import new_keys
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,17 +64,10 @@ loop = "{loop}"
 """
 
 CLIENT_CONFIG = '{ mode: "client", scouting: { multicast: { enabled: false } } }\n'
-
-
-def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise RuntimeError(f"process exited with {proc.returncode} before listening on {port}")
-        if is_listening(port):
-            return
-        time.sleep(0.05)
-    raise RuntimeError(f"nothing listened on {port} within {timeout_s} s")
+#: The bench's own client of the router: its session opens once the router accepts it (Zenoh retries
+#: the connection meanwhile), and it sees every loop's ready tokens through the router.
+WATCH_CONFIG = ('{ mode: "client", scouting: { multicast: { enabled: false } }, connect: { timeout_ms: 30000,'
+                ' retry: { period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2 } } }\n')
 
 
 class Fleet:
@@ -97,6 +91,17 @@ class Fleet:
                                 env=self.env, cwd=ROOT, preexec_fn=set_nice if nice else None)
         self.procs[name] = proc
         return proc
+
+    def wait_ready(self, watch: Any, loop: str, name: str, service: str, m: int, timeout_s: float) -> None:
+        """Until process ``name`` (``service`` of ``loop``) is ready, as ``watch`` sees its ready
+        tokens (:func:`sdnloop.service.ready.wait_started`); an error naming it if it exits first."""
+        proc = self.procs[name]
+        missing = wait_started(watch, loop, proc, ready_names(service, m), timeout_s)
+        if missing and proc.poll() is not None:
+            raise RuntimeError(f"{name} exited with {proc.returncode} while starting: "
+                               f"{self.last_words(name)}")
+        if missing:
+            raise RuntimeError(f"{name} was not ready within {timeout_s:g} s (no ready token {missing})")
 
     def summary(self, name: str) -> dict:
         try:
@@ -284,15 +289,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmpdir:
         tmp = Path(tmpdir)
         fleet = Fleet(tmp)
+        watches: dict[str, Any] = {}  # loop -> the session that sees its services' ready tokens
         try:
             base: list[str] = []
             if args.topology == "router":
                 rport = free_port()
                 # The router carries every loop's traffic: at the same priority as the 50 services it
                 # would get a 51st of a saturated machine and hold up every loop (nice -5 if permitted).
-                router = fleet.start("router", ["router", "--listen", f"tcp/127.0.0.1:{rport}"],
-                                     nice=args.router_nice)
-                wait_listening(router, rport, timeout_s=30)
+                fleet.start("router", ["router", "--listen", f"tcp/127.0.0.1:{rport}"], nice=args.router_nice)
+                watch_config = tmp / "watch.json5"
+                watch_config.write_text(WATCH_CONFIG)
+                watch = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"], mode="client",
+                                                    config_file=str(watch_config)))  # once the router is up
+                watches = dict.fromkeys(loops, watch)
                 figures["config"]["router_nice"] = fleet.nice("router")
                 client = tmp / "client.json5"
                 client.write_text(CLIENT_CONFIG)
@@ -308,8 +317,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 cmds[loop]["record"] += ["--out", str(tmp / f"{loop}.mcap"),
                                          "--sources", "plant,controller,pathsim,actuator"]
             # Start-up: every service but the plants first, all at once; they wait for t0 on the start
-            # key. Once they are idle (done importing, designing, connecting), the plants start, loop i
-            # with t0 + i/loops of a period (--phase spread) or all with one t0 (--phase same).
+            # key. Once each is ready and all are idle (done importing, designing, connecting), the
+            # plants start, loop i with t0 + i/loops of a period (--phase spread) or all with one t0
+            # (--phase same). In a mesh, each loop's services also connect to a session of the bench's
+            # own for that loop alone (one shared by all would join the meshes), which sees their tokens.
             t_launch = time.monotonic()
             if args.topology == "router":
                 for loop in loops:
@@ -317,15 +328,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         fleet.start(f"{loop}-{service}", cmds[loop][service])
             else:
                 for loop in loops:
+                    watch_port = free_port()
+                    watches[loop] = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{watch_port}"]))
                     ports: list[int] = []
                     for service in SERVICES[:-1]:
                         port = free_port()
                         cmd = [*cmds[loop][service], "--listen", f"tcp/127.0.0.1:{port}",
+                               "--connect", f"tcp/127.0.0.1:{watch_port}",
                                *[a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]]
-                        wait_listening(fleet.start(f"{loop}-{service}", cmd), port, timeout_s=60)
+                        fleet.start(f"{loop}-{service}", cmd)
                         ports.append(port)
                     cmds[loop]["plant"] += ["--listen", f"tcp/127.0.0.1:{free_port()}",
                                             *[a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]]
+            for loop in loops:
+                for service in SERVICES[:-1]:
+                    fleet.wait_ready(watches[loop], loop, f"{loop}-{service}", service, args.m,
+                                     timeout_s=max(1.0, 60.0 - (time.monotonic() - t_launch)))
             figures["settle_s"] = fleet.wait_idle(timeout_s=40.0 - (time.monotonic() - t_launch))
             t0 = time.time() + (args.start_delay if args.start_delay is not None else 5.0 + 0.6 * args.loops)
             for i, loop in enumerate(loops):
@@ -337,6 +355,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             fleet.wait(names, timeout_s=(t0 - time.time()) + steps * time_scale * 1.5 + 60)
         finally:
             fleet.close()
+            for watch in {id(w): w for w in watches.values()}.values():
+                watch.close()
         per_loop = {}
         for loop in loops:
             summaries = {s: fleet.summary(f"{loop}-{s}") for s in SERVICES}

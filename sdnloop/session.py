@@ -137,10 +137,3 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def is_listening(port: int, host: str = "127.0.0.1") -> bool:
-    """Something accepts TCP connections on ``host:port`` (a service's endpoint is up)."""
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex((host, port)) == 0
