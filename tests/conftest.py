@@ -18,7 +18,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
-from helpers import PAPER_TOML, LiveLoop, demo  # noqa: E402
+from helpers import PAPER_TOML, LiveLoop, Watch, demo  # noqa: E402
 
 LIVE = Path(__file__).resolve().parent / "live"
 
@@ -45,6 +45,15 @@ def live(tmp_path, request):
     yield make
     for loop in loops:
         loop.close()
+
+
+@pytest.fixture
+def watch():
+    """A :class:`helpers.Watch`: the test's own session, which the services it starts connect to
+    (``*watch.args``), to wait for their ready tokens (``watch.wait(proc, loop, service)``)."""
+    w = Watch()
+    yield w
+    w.close()
 
 
 @pytest.fixture(scope="session")

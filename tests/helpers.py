@@ -1,5 +1,6 @@
-"""What the tests share: the repository's paths, the paper's example, free ports, bounded waits on a
-condition, and the CLI and the services run as processes.
+"""What the tests share: the repository's paths, the paper's example, free ports, waits on an event
+(a service's ready token, a line on a pipe) and the one poll for a state that sends none, and the
+CLI and the services run as processes.
 
 Plain functions (imported as ``from helpers import ...``; ``tests/`` is on ``sys.path`` through
 ``tests/conftest.py``); the fixtures built on them live in ``tests/conftest.py``.
@@ -11,12 +12,14 @@ import atexit
 import functools
 import json
 import os
+import select
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 from collections.abc import Callable
@@ -67,12 +70,17 @@ def scalar_plant_toml(d: int) -> str:
     return f"A = [[0.25]]\nB = [[1.0]]\nh = 1.0\nd = {d}\nx0 = [2.0]\n"
 
 
-# -- ports and waits -------------------------------------------------------------------------------
+# -- waits -----------------------------------------------------------------------------------------
 
 
 def wait_for(predicate: Callable[[], T], timeout: float = 10.0, interval: float = 0.05) -> T:
     """Call ``predicate`` until it returns a true value or ``timeout`` seconds have passed; return
-    its last value (false on a timeout: the caller asserts what it needs)."""
+    its last value (false on a timeout: the caller asserts what it needs).
+
+    A poll: only for a state that sends no event to wait on (a file another process writes, a
+    socket table in /proc, a count another program's API only reports when asked). Wait on the
+    event where there is one: a ready token (:class:`Watch`), a line on a pipe (:func:`wait_line`),
+    a process's exit, a ``threading.Event`` or a queue."""
     deadline = time.monotonic() + timeout
     while True:
         value = predicate()
@@ -88,46 +96,112 @@ def accepts(port: int, host: str = "127.0.0.1") -> bool:
         return s.connect_ex((host, port)) == 0
 
 
+def wait_line(proc: subprocess.Popen, needle: str, timeout_s: float = 60.0, name: str = "the process",
+              stream: str = "stderr") -> str:
+    """Read ``proc``'s ``stream`` pipe until a line containing ``needle`` has come (what a server
+    prints once it is up, e.g. ``sdnloop router: listening on``); fail the test if ``proc`` exits or
+    ``timeout_s`` passes first. Returns what was read. Reads the descriptor directly, in ``select``:
+    no poll, and nothing is left in a Python buffer the caller would not see."""
+    pipe = getattr(proc, stream)
+    assert pipe is not None, f"{name}: {stream} is not a pipe"
+    fd = pipe.fileno()
+    seen = b""
+    end = time.monotonic() + timeout_s
+    while needle.encode() not in seen:
+        left = end - time.monotonic()
+        readable, _, _ = select.select([fd], [], [], max(0.0, left)) if left > 0 else ([], [], [])
+        if not readable:
+            proc.kill()
+            pytest.fail(f"{name} did not print {needle!r} within {timeout_s} s: "
+                        f"{seen.decode(errors='replace')[-2000:]}")
+        chunk = os.read(fd, 65536)
+        if not chunk:  # end of file: it exited
+            proc.wait(timeout=10)
+            pytest.fail(f"{name} exited with {proc.returncode} while starting: "
+                        f"{seen.decode(errors='replace')[-2000:]}")
+        seen += chunk
+    return seen.decode(errors="replace")
+
+
+def wait_matching(*publishers: Any, timeout_s: float = 30.0) -> bool:
+    """Until every one of ``publishers`` (Zenoh publishers) has a matching subscriber, as its
+    matching listener reports it; False if ``timeout_s`` passed first."""
+    end = time.monotonic() + timeout_s
+    for pub in publishers:
+        matched = threading.Event()
+        listener = pub.declare_matching_listener(
+            lambda status, m=matched: m.set() if status.matching else None)
+        try:
+            if not (pub.matching_status.matching or matched.wait(max(0.0, end - time.monotonic()))):
+                return False
+        finally:
+            listener.undeclare()
+    return True
+
+
+def wait_sample(session: Any, key: str, predicate: Callable[[bytes], bool] = lambda _payload: True,
+                timeout_s: float = 30.0) -> bytes | None:
+    """The payload of the first sample on ``key`` (from now on) for which ``predicate`` holds, as
+    ``session``'s subscriber receives it; None if none came within ``timeout_s``."""
+    got: list[bytes] = []
+    came = threading.Event()
+
+    def on_sample(sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        if not came.is_set() and predicate(payload):
+            got.append(payload)
+            came.set()
+
+    sub = session.declare_subscriber(key, on_sample)
+    try:
+        return got[0] if came.wait(timeout_s) else None
+    finally:
+        sub.undeclare()
+
+
+class Watch:
+    """A Zenoh session of the test's own that the services it starts connect to (:attr:`args`): it
+    sees their ready tokens and waits for them as ``sdnloop demo``'s launcher does
+    (:func:`sdnloop.service.ready.wait_started`)."""
+
+    def __init__(self) -> None:
+        from sdnloop.session import SessionOptions, open_session
+
+        self.port = free_port()
+        self.session = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{self.port}"]))
+
+    @property
+    def args(self) -> list[str]:
+        """The flags that connect a service to this session."""
+        return ["--connect", f"tcp/127.0.0.1:{self.port}"]
+
+    def wait(self, proc: subprocess.Popen, loop: str, service: str, *, flows: list[int] | None = None,
+             m: int = 2, timeout_s: float = 60.0, name: str | None = None,
+             stderr: Callable[[], str] | None = None) -> None:
+        """Wait until ``proc``, running ``service`` of ``loop`` (a shaper: of ``flows``, default all
+        ``m``), is ready; fail the test, with its last words (``stderr()``, or its stderr pipe), if it
+        exits first or is not ready within ``timeout_s``."""
+        from sdnloop.service.ready import ready_names, wait_started
+
+        name = name or service
+        missing = wait_started(self.session, loop, proc, ready_names(service, m, flows), timeout_s)
+        if not missing:
+            return
+        if proc.poll() is not None:
+            words = stderr() if stderr is not None else _stderr_of(proc)
+            pytest.fail(f"{name} exited with {proc.returncode} while starting: {words[-2000:]}")
+        proc.kill()
+        pytest.fail(f"{name} was not ready within {timeout_s} s (no ready token {', '.join(missing)})")
+
+    def close(self) -> None:
+        self.session.close()
+
+
 def _stderr_of(proc: subprocess.Popen) -> str:
     if proc.stderr is None or proc.poll() is None:
         return ""
     err = proc.stderr.read()
     return err.decode(errors="replace") if isinstance(err, bytes) else err
-
-
-def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float = 60.0, name: str = "the service",
-                   stderr: Callable[[], str] | None = None) -> None:
-    """Wait until ``proc`` accepts connections on 127.0.0.1:``port``; fail the test, with its last
-    words (``stderr()``, or its stderr pipe), if it exits first or does not listen within ``timeout_s``."""
-    def up() -> bool:
-        if proc.poll() is not None:
-            words = stderr() if stderr is not None else _stderr_of(proc)
-            pytest.fail(f"{name} exited with {proc.returncode} while starting: {words[-2000:]}")
-        return accepts(port)
-
-    if not wait_for(up, timeout_s):
-        proc.kill()
-        pytest.fail(f"{name} did not listen on {port} within {timeout_s} s")
-
-
-TCP_STATES = {"established": "01", "listen": "0A"}
-
-
-def tcp_sockets(port: int, state: str, pid: int | str = "self") -> int:
-    """How many TCP sockets with local port ``port`` are in ``state`` ("listen" or "established") in
-    the network namespace of process ``pid`` (from /proc; a server's accepted connections count)."""
-    code, found = TCP_STATES[state], 0
-    for table in ("tcp", "tcp6"):
-        try:
-            with open(f"/proc/{pid}/net/{table}") as fh:
-                rows = list(fh)[1:]
-        except OSError:
-            continue
-        for row in rows:
-            cols = row.split()
-            if cols[3] == code and int(cols[1].rsplit(":", 1)[1], 16) == port:
-                found += 1
-    return found
 
 
 # -- processes -------------------------------------------------------------------------------------
@@ -175,16 +249,17 @@ def role_signer(role: str, loop: str, *, t0: float = 0.0, key_of: str | None = N
 # -- a running loop --------------------------------------------------------------------------------
 
 class LiveLoop:
-    """The five services of one run as processes: started in order, each killable and restartable.
+    """The five services of one run as processes: started together, each killable and restartable.
 
     Each listens on its own port and connects to every service started before it (a full mesh on
-    loopback, as ``sdnloop demo`` does); the plant, started last, fixes ``t0`` and the others ask it.
-    The scenario is the paper's example with a loop id of its own; the keys are :func:`shared_keys`.
+    loopback, as ``sdnloop demo`` does) and to the test's :class:`Watch`, which waits for its ready
+    token; the plant fixes ``t0`` once the others are ready, and they ask it. The scenario is the
+    paper's example with a loop id of its own; the keys are :func:`shared_keys`.
     """
 
     TIME_SCALE = 0.01  # 10 ms of wall time per model second (h = 1)
 
-    def __init__(self, tmp: Path, loop: str, *, steps: int, seed: int = 1, start_delay: float = 2.0,
+    def __init__(self, tmp: Path, loop: str, *, steps: int, seed: int = 1, start_delay: float = 1.0,
                  flush_interval: float = 1.0, extra: dict[str, list[str]] | None = None) -> None:
         self.tmp = tmp
         self.loop = loop
@@ -197,57 +272,66 @@ class LiveLoop:
         self.flush_interval = flush_interval
         self.procs: dict[str, subprocess.Popen] = {}
         self.ports: dict[str, int] = {}
+        self.services: dict[str, tuple[str, list[int] | None]] = {}  # name -> (service, its flows)
         self.keys = shared_keys()
         self.env = {**SERVICE_ENV, "SDNLOOP_KEYS": str(self.keys)}
+        self.watch = Watch()
         self.t0: float | None = None
 
     # -- processes ------------------------------------------------------------------------------
-    def start(self, name: str, service: str | None = None, *args: str, connect_all: bool = True) -> None:
+    def start(self, name: str, service: str | None = None, *args: str, wait: bool = True) -> None:
+        """Start ``service`` (default: ``name``) as ``name``; ``wait``: until it is ready."""
         service = service or name
         port = free_port()
         cmd = [sys.executable, "-m", "sdnloop", service, "--json", "--scenario", str(self.scenario),
-               *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}"]
+               *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}", *self.watch.args]
         if service == "record":
             cmd += ["--flush-interval", repr(self.flush_interval)]
             if "--out" not in args:
                 cmd += ["--out", str(self.out)]
-        if connect_all:
-            for other, p in self.ports.items():
-                if self.procs[other].poll() is None:
-                    cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+        if service == "plant":
+            cmd += ["--wait-ready", "60"]  # the others may start at once and take a while on a busy host
+        for other, p in self.ports.items():
+            if self.procs[other].poll() is None:
+                cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
         err = (self.tmp / f"{self.loop}-{name}.err").open("wb")
         self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, env=self.env, cwd=ROOT)
         self.ports[name] = port
-        wait_listening(self.procs[name], port, 60.0, name, stderr=lambda: self.stderr(name))
+        flows = [int(f) for f in args[args.index("--flows") + 1].split(",")] if "--flows" in args else None
+        self.services[name] = (service, flows)
+        if wait:
+            self.wait_ready(name)
+
+    def wait_ready(self, name: str, timeout_s: float = 60.0) -> None:
+        """Until ``name`` says it can take part (its ready token); fail the test if it dies first."""
+        service, flows = self.services[name]
+        self.watch.wait(self.procs[name], self.loop, service, flows=flows, timeout_s=timeout_s, name=name,
+                        stderr=lambda: self.stderr(name))
 
     def start_all(self, names=("record", "controller", "pathsim", "actuator", "plant")) -> None:
+        """Start ``names`` at once, wait until each is ready, and learn ``t0`` from the plant."""
         for name in names:
-            self.start(name, *self._sources(name))
+            self.start(name, *self._sources(name), wait=False)
+        for name in names:
+            self.wait_ready(name)
         self.t0 = self._fetch_t0()
 
     def _sources(self, name: str) -> list[str]:
         return [name] if name != "record" else ["record", "--sources", "plant,actuator"]
 
     def _fetch_t0(self) -> float:
-        """Ask as a service does: a fresh nonce, and only the plant's signature over it counts."""
-        from sdnloop.wire import load_keys, signature_failure, start_context, unpack_start
+        """Ask as a service does (:func:`sdnloop.service.start.fetch_t0`): once the plant is ready, a
+        fresh nonce, and only the plant's signature over it counts."""
+        from sdnloop.errors import InputError
+        from sdnloop.service.start import fetch_t0
+        from sdnloop.service.stop import StopFlag
+        from sdnloop.wire import load_keys
 
-        ring = load_keys(self.keys, None).keyring
-        with self.session() as s:
-            def answer() -> float | None:
-                nonce = os.urandom(16)
-                check = ring.verifier("plant", start_context(self.loop, nonce))
-                for reply in s.get(f"sdnloop/{self.loop}/start", timeout=1.0, payload=nonce):
-                    if reply.ok is not None:
-                        (_, t0), sig, signed = unpack_start(reply.ok.payload.to_bytes())
-                        if signature_failure(signed, sig, check) is None:
-                            return t0
-                return None
-
-            t0 = wait_for(answer, timeout=20, interval=0.1)
-        if t0 is None:
-            pytest.fail("the plant did not answer with t0")
-        return t0
+        try:
+            return fetch_t0(self.watch.session, self.loop, StopFlag(install=False),
+                            load_keys(self.keys, None), timeout_s=20)
+        except InputError as exc:
+            pytest.fail(f"the plant did not answer with t0: {exc}")
 
     def session(self):
         """A raw Zenoh session of the test, connected to every running service."""
@@ -279,6 +363,7 @@ class LiveLoop:
             out, _ = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGUSR1)  # the service prints its threads' stacks to stderr
+            # its stderr is a file, which sends no event: a poll, on the way to a failure only
             wait_for(lambda: "most recent call first" in self.stderr(name, 6000), timeout=2.0)
             proc.kill()
             out, _ = proc.communicate()
@@ -313,3 +398,4 @@ class LiveLoop:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=10)
+        self.watch.close()

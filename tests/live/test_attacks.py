@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import PAPER_TOML, ROOT, free_port, wait_listening
+from helpers import PAPER_TOML, ROOT, free_port
 from mcap.reader import make_reader
 
 from sdnloop.wire import new_keys
@@ -62,7 +62,7 @@ def _read_log(path: Path) -> tuple[dict, dict[tuple[str, str], list[dict]]]:
     return meta, streams
 
 
-def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path):
+def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
     keys = tmp_path / "keys"
     new_keys(keys)
     hosts = {}
@@ -82,17 +82,17 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path):
         for name in ("record", "controller", "pathsim", "actuator", "plant"):
             port = free_port()
             cmd = [sys.executable, "-m", "sdnloop", name, "--json", *RUN,
-                   "--keys", str(hosts[name]), "--listen", f"tcp/127.0.0.1:{port}"]
+                   "--keys", str(hosts[name]), "--listen", f"tcp/127.0.0.1:{port}", *watch.args]
             for p in ports.values():
                 cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
             if name == "record":
                 cmd += ["--out", str(out), "--sources", "plant,controller,pathsim,actuator"]
             if name == "plant":
-                cmd += ["--start-delay", "3"]
+                cmd += ["--start-delay", "3"]  # t0 3 s after the handshake: time for the attacker to start
             procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
                                            cwd=ROOT)
             ports[name] = port
-            wait_listening(procs[name], port, 60, name)
+            watch.wait(procs[name], LOOP, name)
         # the attacker reaches every service's endpoint (it is on the bus); it learns t0 from the plant
         duration = STEPS * TIME_SCALE * 0.7
         endpoints = ",".join(f"tcp/127.0.0.1:{p}" for p in ports.values())

@@ -4,7 +4,6 @@ and ``sdnloop check`` the result (real MCAP files, real subprocesses, a real loo
 from __future__ import annotations
 
 import json
-import time
 
 from helpers import ROOT, sdnloop, wait_for
 from mcap.reader import make_reader
@@ -153,16 +152,19 @@ def test_a_recorder_handed_over_to_a_join_recorder_merges_into_one_complete_log(
     loop.start("record2", "record", "--join", "--sources", "plant,controller,pathsim,actuator",
                "--out", str(second))
 
-    def second_has_records() -> bool:
+    def handed_over() -> bool:
+        """The first recorder has flushed samples logged 1.25 s after the second's first one (two
+        log batches' lag and more, on a busy host): all the first can still lose, what it has not
+        flushed yet, came after that, and the second heard it."""
         try:
-            return sum(read_run(second, allow_incomplete=True).counts.values()) > 1
+            first, then = (read_run(p, allow_incomplete=True).topic("/plant/state").log_time_ns
+                           for p in (loop.out, second))
         except LogError:
             return False
+        return len(first) > 0 and len(then) > 0 and int(first.max()) > int(then.min()) + 1_250_000_000
 
-    # an ordering, not a timing figure: the second wrote a chunk, so it heard batches before the
-    # last flush interval and batch of the first (which is all the first can lose)
-    assert wait_for(second_has_records, 60, interval=0.1)
-    time.sleep(1.0)
+    # an ordering, not a timing figure; the two files send no event, so this polls them
+    assert wait_for(handed_over, 60, interval=0.1)
     loop.kill("record")
     loop.finish_all(("plant", "actuator", "pathsim", "controller", "record2"))
     first = tmp_path / "first.mcap"

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import PAPER_TOML, wait_for, wait_listening
+from helpers import PAPER_TOML, wait_for
 from helpers import sdnloop as _cli
 
 from sdnloop.session import free_port
@@ -28,7 +28,6 @@ def _dask_exe() -> str:
 @pytest.fixture(scope="module")
 def scheduler(tmp_path_factory):
     """``dask scheduler`` and ``dask worker --nworkers 2 --nthreads 1`` on 127.0.0.1, free ports."""
-    from distributed import Client
 
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -38,20 +37,27 @@ def scheduler(tmp_path_factory):
         sched_err = (logs / "scheduler.err").open("w")
         procs.append(subprocess.Popen([_dask_exe(), "scheduler", "--host", "127.0.0.1", "--port", str(port),
                                        "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=sched_err))
-        wait_listening(procs[0], port, 60.0, "dask scheduler",
-                       stderr=lambda: (logs / "scheduler.err").read_text())
         worker_err = (logs / "worker.err").open("w")
         procs.append(subprocess.Popen([_dask_exe(), "worker", address, "--nworkers", "2", "--nthreads", "1",
                                        "--host", "127.0.0.1", "--no-dashboard"],
                                       stdout=subprocess.DEVNULL, stderr=worker_err))
-        with Client(address, timeout=30) as client:
-            up = wait_for(lambda: len(client.scheduler_info()["workers"]) >= 2, timeout=90.0, interval=0.5)
-            if not up:
-                words = (logs / "worker.err").read_text()[-2000:]
-                pytest.fail(f"2 dask workers did not join in 90 s: {words}")
+        _wait_for_cluster(address, 2, logs / "scheduler.err", logs / "worker.err")
         yield address
     finally:
         _stop(procs)
+
+
+def _wait_for_cluster(address: str, workers: int, *logs: Path) -> None:
+    """Until the scheduler at ``address`` takes a client and has ``workers`` workers: Dask's own
+    waits (its client retries the connection, ``wait_for_workers`` waits for them to join)."""
+    from distributed import Client
+
+    try:
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(workers, timeout=90)
+    except (OSError, TimeoutError) as exc:
+        words = "\n".join(log.read_text()[-1500:] for log in logs)
+        pytest.fail(f"no dask cluster of {workers} workers at {address}: {exc}\n{words}")
 
 
 def _stop(procs: list[subprocess.Popen]) -> None:
@@ -125,9 +131,6 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
     """SIGINT (Ctrl-C) in the middle of a serial sweep: exit 130, the finished points are saved, and
     --resume runs only the others, ending with every point."""
     import signal
-    import time
-
-    from helpers import wait_for
 
     out = tmp_path / "cut"
     cmd = [sys.executable, "-m", "sdnloop", "sweep", "--scenario", str(PAPER_TOML), "--param",
@@ -138,6 +141,7 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         saved = out / "points.jsonl"
+        # the points file another process writes sends no event: a poll
         started = wait_for(lambda: saved.exists() and len(saved.read_text().splitlines()) >= 4, timeout=120.0)
         assert started, "no point finished in 120 s"
         proc.send_signal(signal.SIGINT)
@@ -149,7 +153,6 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
     assert proc.returncode == 130, err
     done = len(saved.read_text().splitlines()) - 1
     assert 3 <= done < 40
-    time.sleep(0.1)
     res = _cli(*cmd[3:], "--resume", "--json")
     assert res.returncode == 0, res.stderr
     payload = json.loads(res.stdout)
@@ -162,8 +165,6 @@ def test_a_worker_lost_mid_sweep_costs_no_point_and_no_number(tmp_path):
     the scheduler reruns its task on the other, and the sweep ends with the serial run's rows."""
     import signal
 
-    from distributed import Client
-
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     procs: list[subprocess.Popen] = []
@@ -171,21 +172,18 @@ def test_a_worker_lost_mid_sweep_costs_no_point_and_no_number(tmp_path):
     try:
         procs.append(subprocess.Popen([_dask_exe(), "scheduler", "--host", "127.0.0.1", "--port", str(port),
                                        "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=err))
-        wait_listening(procs[0], port, 60.0, "dask scheduler",
-                       stderr=lambda: (tmp_path / "dask.err").read_text())
         for _ in range(2):
             procs.append(subprocess.Popen([_dask_exe(), "worker", address, "--nthreads", "1", "--no-nanny",
                                            "--host", "127.0.0.1", "--no-dashboard"],
                                           stdout=subprocess.DEVNULL, stderr=err))
-        with Client(address, timeout=30) as client:
-            assert wait_for(lambda: len(client.scheduler_info()["workers"]) >= 2, timeout=90.0, interval=0.5)
+        _wait_for_cluster(address, 2, tmp_path / "dask.err")
         args = ["sweep", "--scenario", str(PAPER_TOML), "--param", "rate=0.3:0.9:10", "--steps", "60",
                 "--runs", "12000", "--batch-runs", "4000", "--json"]
         out = tmp_path / "remote"
         sweep = subprocess.Popen([sys.executable, "-m", "sdnloop", *args, "--out", str(out), "--scheduler",
                                   address], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(sweep)  # stopped with the cluster if the test fails before it ends
-        saved = out / "points.jsonl"
+        saved = out / "points.jsonl"  # a file another process writes: a poll
         assert wait_for(lambda: saved.exists() and len(saved.read_text().splitlines()) >= 3, timeout=120.0)
         procs[2].send_signal(signal.SIGKILL)
         stdout, stderr = sweep.communicate(timeout=240)

@@ -200,7 +200,7 @@ def test_a_frozen_service_breaks_no_rule_and_loses_no_record(live, victim):
     loop.start_all()
     loop.sleep_until_model(150)
     loop.procs[victim].send_signal(signal.SIGSTOP)
-    time.sleep(FREEZE_PERIODS * TIME_SCALE)
+    time.sleep(FREEZE_PERIODS * TIME_SCALE)  # the freeze itself, the fault under test: not a wait
     loop.procs[victim].send_signal(signal.SIGCONT)
     summaries = loop.finish_all()
     assert summaries["actuator"]["decided"] == loop.steps
@@ -327,11 +327,13 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
     until the services see the dead recorder's session go."""
     flush = 0.5
     # 18 s of run: the second recorder must start, and get t0 from the plant, before the run ends
-    loop = live(steps=1800, flush_interval=flush, start_delay=2.0)
+    loop = live(steps=1800, flush_interval=flush, start_delay=2.0,
+                extra={"plant": ["--wait-for", "controller,pathsim,actuator"]})  # no recorder yet
     loop.start_all(names=("controller", "pathsim", "actuator", "plant"))
     loop.sleep_until_model(100)
     loop.start("record", "record", "--join", "--sources", "plant,actuator")
-    # kill it only once it has flushed records (a busy host can take seconds to start a recorder)
+    # kill it only once it has flushed records (a busy host can take seconds to start a recorder):
+    # a file another process writes sends no event, so this polls
     assert wait_for(lambda: loop.out.exists() and loop.out.stat().st_size > 4096, timeout=60)
     loop.sleep_until_model(350)
     t_kill = loop.kill("record")
@@ -394,7 +396,8 @@ def test_signal_mid_run_every_service_finalises_its_part_of_the_log(live, sig):
 
 def test_watchdog_alarms_after_n_dropouts_and_applies_the_safe_input(live):
     n, safe = 5, -0.5
-    loop = live(steps=60, extra={"actuator": ["--watchdog", str(n), "--safe-input", repr(safe)]})
+    loop = live(steps=60, extra={"actuator": ["--watchdog", str(n), "--safe-input", repr(safe)],
+                                 "plant": ["--wait-for", "record,actuator"]})
     loop.start_all(("record", "actuator", "plant"))  # no controller: every deadline is a dropout
     summaries = loop.finish_all(("plant", "actuator", "record"))
     assert summaries["actuator"]["decided"] == loop.steps
@@ -445,7 +448,7 @@ def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_k
                 replay = captured[len(captured) // 2]
                 pubs[decode_command(replay).flow].put(replay)
                 injected["duplicate"].append(decode_command(replay).k)
-            time.sleep(5 * TIME_SCALE)
+            time.sleep(5 * TIME_SCALE)  # the forger's pace, one forgery per 5 periods: not a wait
         sub.undeclare()
         # a genuine copy replayed once its k lies outside the actuator's window: "decided"
         oldest = captured[0]

@@ -17,7 +17,7 @@ import subprocess
 import sys
 
 import pytest
-from helpers import PAPER_TOML, ROOT, tcp_sockets, wait_for
+from helpers import PAPER_TOML, ROOT, wait_line
 
 from sdnloop.log.reader import read_run
 from sdnloop.wire import new_keys
@@ -85,16 +85,14 @@ def test_loop_runs_across_two_namespaces_through_a_router(two_namespaces, tmp_pa
 
     try:
         launch("router", ns_a, ["router", "--listen", router_ep])
-        # `ip netns exec` execs the router: its pid's /proc shows namespace A's sockets
-        wait_for(lambda: tcp_sockets(router_port, "listen", procs["router"].pid) > 0, timeout=30)
+        wait_line(procs["router"], "listening on", 30, "the router")  # the clients need it up
         launch("record", ns_a, ["record", *common, "--out", str(out),
                                 "--sources", "plant,controller,pathsim,actuator"])
         launch("controller", ns_a, ["controller", *common])
         launch("pathsim", ns_b, ["pathsim", *common])
         launch("actuator", ns_b, ["actuator", *common])
-        # the others wait on the start key for the plant's t0: start it once all four are connected
-        wait_for(lambda: tcp_sockets(router_port, "established", procs["router"].pid) >= 4, timeout=60)
-        launch("plant", ns_a, ["plant", *common, "--start-delay", "3"])
+        # the plant fixes t0 once the four others' ready tokens have come through the router
+        launch("plant", ns_a, ["plant", *common, "--wait-ready", "60"])
         for name in ("plant", "controller", "pathsim", "actuator", "record"):
             try:
                 _, err = procs[name].communicate(timeout=90)

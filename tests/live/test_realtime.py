@@ -64,14 +64,15 @@ def _wait_for_threads(pid: int, timeout_s: float = 30.0) -> dict[str, tuple[str,
             return False
         return len(threads) >= 4 and time.monotonic() - since >= 0.5
 
-    wait_for(settled, timeout_s)
+    wait_for(settled, timeout_s)  # the thread table in /proc sends no event: a poll
     return threads
 
 
 def _plant(*extra: str, prefix: list[str] | None = None) -> subprocess.Popen:
-    """A plant waiting for its recorder (it never comes): it sits in its start-up with its threads up."""
+    """A plant waiting for its recorder (it never comes): it sits in its start-up with its threads up
+    (alone: it waits for no one's ready token before it fixes t0)."""
     cmd = [*(prefix or []), sys.executable, "-m", "sdnloop", "plant", "--json",
-           "--scenario", str(PAPER_TOML), "--start-delay", "20", "--no-auth",
+           "--scenario", str(PAPER_TOML), "--start-delay", "20", "--wait-ready", "0", "--no-auth",
            "--listen", f"tcp/127.0.0.1:{free_port()}", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
 
@@ -138,7 +139,7 @@ def test_foreground_priority_puts_every_thread_back_to_nice_zero():
             "    tids = os.listdir('/proc/self/task')\n"
             "    return sorted({os.getpriority(os.PRIO_PROCESS, int(x)) for x in tids})\n"
             "background_priority(10)\n"
-            "t = threading.Thread(target=time.sleep, args=(1,)); t.start()\n"
+            "t = threading.Thread(target=time.sleep, args=(1,)); t.start()  # a thread to see, not a wait\n"
             "before = nices()\n"
             "foreground_priority()\n"
             "print(before, nices())\n")

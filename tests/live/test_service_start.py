@@ -12,17 +12,17 @@ import subprocess
 import sys
 import time
 
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, wait_listening
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port
 
 
-def test_a_controller_refused_after_t0_prints_one_line_and_no_traceback(tmp_path):
+def test_a_controller_refused_after_t0_prints_one_line_and_no_traceback(tmp_path, watch):
     port = free_port()
     common = ["--scenario", str(PAPER_TOML), "--no-auth"]
-    rec = subprocess.Popen([sys.executable, "-m", "sdnloop", "record", *common,
+    rec = subprocess.Popen([sys.executable, "-m", "sdnloop", "record", *common, *watch.args,
                             "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "r.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=SERVICE_ENV, cwd=ROOT)
     try:
-        wait_listening(rec, port, name="the recorder")
+        watch.wait(rec, "loop1", "record", name="the recorder")
         for _ in range(2):  # the race was lost about every time; twice makes a pass mean something
             t0 = time.time() + 0.5  # passed before the controller is up
             ctl = subprocess.run([sys.executable, "-m", "sdnloop", "controller", *common,

@@ -12,7 +12,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -21,10 +20,21 @@ import nacl.signing
 import numpy as np
 import pytest
 import zenoh
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, shared_keys, wait_for, wait_listening
+from helpers import (
+    PAPER_TOML,
+    ROOT,
+    SERVICE_ENV,
+    free_port,
+    shared_keys,
+    wait_line,
+    wait_matching,
+    wait_sample,
+)
 
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import RunSettings
+from sdnloop.service.ready import declare_ready
+from sdnloop.service.start import serve_t0
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import (
     CommandCopy,
@@ -44,6 +54,7 @@ from sdnloop.wire import (
     start_context,
     start_key,
     state_key,
+    unpack_apply,
 )
 
 SCENARIO = PAPER_TOML
@@ -88,54 +99,28 @@ def finish(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, dict, 
 RUN = ["--scenario", str(SCENARIO), "--steps", "100000", "--time-scale", "0.01"]
 
 
-def wait_ready(service: str, port: int, timeout_s: float = 30.0) -> bool:
-    """Wait until ``service`` (listening on ``port``) is where the tests signal it, as a session of
-    the test's own sees it: the plant sampling, the actuator deciding, the controller subscribed to
-    the samples, pathsim asking for t0, the router routing that session. The session is closed
-    before this returns (the service meets its signal as it would without it)."""
-    seen = threading.Event()
-    session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        if service in ("plant", "actuator"):  # their samples and applies go out at every period
-            key = state_key("loop1") if service == "plant" else apply_key("loop1")
-            session.declare_subscriber(key, lambda _sample: seen.set())
-            ready = seen.is_set
-        elif service == "controller":  # it subscribes to the samples once it is set to answer them
-            samples = session.declare_publisher(state_key("loop1"))
-
-            def ready() -> bool:
-                return samples.matching_status.matching
-        elif service == "pathsim":  # it asks for t0 on the start key once a second
-            session.declare_queryable(start_key("loop1"), lambda _query: seen.set())
-            ready = seen.is_set
-        else:  # the router
-            def ready() -> bool:
-                return any(True for _ in session.info.routers_zid())
-        return bool(wait_for(ready, timeout_s))
-    finally:
-        session.close()
-
-
 @pytest.mark.parametrize("service,extra", [
-    ("plant", []),                      # chooses t0 itself and runs: SIGINT mid-run
-    ("controller", ["--t0", "FUTURE"]),  # waits for samples
-    ("pathsim", []),                    # waits for t0 on the start key: SIGINT before the run
+    ("plant", ["--wait-ready", "0"]),   # alone: fixes t0 at once and runs: SIGINT mid-run
+    ("controller", ["--t0", "FUTURE"]),  # ready once it subscribes to the samples: it waits for them
+    ("pathsim", []),                    # ready, asking for t0 on the start key: SIGINT before the run
     ("actuator", ["--t0", "NOW"]),      # deciding (every k a dropout)
-    ("record", ["--t0", "NOW", "--out", "OUT"]),
+    ("record", ["--t0", "NOW", "--out", "OUT"]),  # ready once it subscribes to the log streams
     ("router", []),
 ])
-def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
+def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path, watch):
     now = time.time()
     # t0 5 s ahead: a service must start before its run does, and starting can take seconds on a busy host
     extra = [{"FUTURE": repr(now + 600), "NOW": repr(now + 5.0), "OUT": str(tmp_path / "r.mcap")}.get(a, a)
              for a in extra]
-    args = extra if service == "router" else [*RUN, *extra]
-    proc, port = start(service, *args)
-    wait_listening(proc, port)
-    if service == "record":  # its t0 is given: signal it in its run, half a second after t0
-        time.sleep(max(0.0, now + 5.5 - time.time()))
+    if service == "router":  # no loop, no ready token: it says on stderr once its session is open
+        proc, _ = start(service, *extra)
+        wait_line(proc, "listening on", name="the router")
     else:
-        wait_ready(service, port)
+        proc, _ = start(service, *RUN, *extra, *watch.args)
+        watch.wait(proc, "loop1", service)
+    if service in ("plant", "actuator"):  # running: their samples and applies go out at every period
+        key = state_key("loop1") if service == "plant" else apply_key("loop1")
+        assert wait_sample(watch.session, key) is not None, f"{service}: nothing sent within 30 s"
     proc.send_signal(signal.SIGINT)
     code, summary, err = finish(proc)
     assert code == 0, err
@@ -152,15 +137,17 @@ def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path):
         assert run.complete and run.meta is not None and run.meta.loop == "loop1"
 
 
-def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on():
-    proc, port = start("plant", *RUN)
-    wait_listening(proc, port)
-    wait_ready("plant", port)  # running: sampling every 10 ms
+def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on(watch):
+    proc, _ = start("plant", *RUN, "--wait-ready", "0", *watch.args)
+    watch.wait(proc, "loop1", "plant")
+    assert wait_sample(watch.session, state_key("loop1")) is not None  # running: sampling every 10 ms
     proc.send_signal(signal.SIGUSR1)
-    time.sleep(0.5)  # a while in which a SIGUSR1 that ended it would show
+    # the stacks come on its stderr; a SIGUSR1 that ended it would end the pipe instead
+    dump = wait_line(proc, "most recent call first", name="the plant")
     assert proc.poll() is None, "SIGUSR1 must not end the service"
     proc.send_signal(signal.SIGINT)
     code, summary, err = finish(proc)
+    err = dump + err
     assert code == 0 and summary["signal"] == signal.SIGINT and summary["samples"] > 0, err
     assert "Current thread" in err and "plant_service.py" in err, err[-2000:]  # the main loop's frame
     assert 'Thread 0x' in err and "log_stream.py" in err  # the log worker's, waiting for records
@@ -239,7 +226,8 @@ def test_the_keys_come_from_the_flags_then_the_scenario_then_the_environment(tmp
         resolve_keys(_key_args(), plain, "actuator")
 
 
-def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_one_is_one_line(tmp_path):
+def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_one_is_one_line(
+        tmp_path, watch):
     env = {k: v for k, v in ENV.items() if k != "SDNLOOP_KEYS"}
     missing = _with_security(tmp_path, 'keys = "nowhere"')
     r = subprocess.run([sys.executable, "-m", "sdnloop", "actuator", "--scenario", str(missing)],
@@ -250,32 +238,34 @@ def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_on
     shutil.copytree(KEYDIR, tmp_path / "keys")
     for security in ('keys = "keys"', "auth = false"):
         scenario = _with_security(tmp_path, security)
-        port = free_port()
         cmd = [sys.executable, "-m", "sdnloop", "actuator", "--json", "--scenario", str(scenario),
-               "--t0", repr(time.time() + 600), "--listen", f"tcp/127.0.0.1:{port}"]
+               "--t0", repr(time.time() + 600), "--listen", f"tcp/127.0.0.1:{free_port()}", *watch.args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
-        wait_listening(proc, port)
+        watch.wait(proc, "loop1", "actuator")
         proc.send_signal(signal.SIGINT)
         code, summary, err = finish(proc)
         assert code == 0, err
         assert summary["service"] == "actuator" and summary["stopped_early"], summary
 
 
-def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
+def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path, watch):
     """Malformed, foreign, unsigned, wrongly signed, duplicate and replayed copies over real Zenoh."""
     t0 = time.time() + 4.0
     ts = 0.02  # 20 ms per model second (h = 1)
     out = tmp_path / "act.mcap"
     common = ["--scenario", str(SCENARIO), "--steps", "60", "--time-scale", repr(ts), "--t0", repr(t0)]
-    rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator")
-    wait_listening(rec, rport)
-    act, aport = start("actuator", *common, "--connect", f"tcp/127.0.0.1:{rport}")
-    wait_listening(act, aport)
+    rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator", *watch.args)
+    watch.wait(rec, "loop1", "record")
+    act, aport = start("actuator", *common, "--connect", f"tcp/127.0.0.1:{rport}", *watch.args)
+    watch.wait(act, "loop1", "actuator")
     session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{aport}"]))
     try:
         pub = session.declare_publisher(flow_rx_key("loop1", 1),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(max(0.0, t0 - time.time()) + 0.5)  # model time ~ 25: k = 0..22 decided
+        assert wait_matching(pub), "the actuator's subscription to the copies did not come"
+        # k = 0..22 decided (model time ~ 25): k = 1 is long decided, the next k still ahead
+        decided = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[1] >= 22)
+        assert decided is not None, "the actuator did not decide k = 22 within 30 s"
 
         controller = signer_of("controller", t0)  # the test plays the controller
 
@@ -321,34 +311,42 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path):
     assert sum(a.applied for a in applies.values()) == 1  # nothing else drove the plant
 
 
-def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path):
+def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path, watch):
     """A sample stamped past the last command (here from a compromised sensor, signed) is not
     answered, and it does not end the controller: every genuine sample after it is still answered."""
     steps, ts = 20, 0.02
-    t0 = time.time() + 8.0  # both processes must be up before t0, on a busy host too
-    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--t0", repr(t0)]
+    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), *watch.args]
     rec, rport = start("record", *common, "--out", str(tmp_path / "c.mcap"), "--sources", "controller")
-    wait_listening(rec, rport)
     ctl, cport = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}")
-    wait_listening(ctl, cport)
+    watch.wait(rec, "loop1", "record")
+    watch.wait(ctl, "loop1", "controller")
     session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{cport}"]))
     answered: list[int] = []
     try:
+        # the test is the plant: it fixes t0 once the others are ready, answers on the start key
+        # and says it does with its ready token, as the plant's service would
+        t0 = time.time() + 1.0
+        start_answers = serve_t0(session, "loop1", t0, load_keys(KEYDIR, "plant"))
+        ready = declare_ready(session, "loop1", ["plant"])
         sub = session.declare_subscriber(flow_tx_key("loop1", 1),
                                          lambda s: answered.append(peek_command(s.payload.to_bytes())[0]))
         pub = session.declare_publisher(state_key("loop1"), congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(max(0.0, t0 - time.time()) + 0.2)
+        assert wait_matching(pub), "the controller's subscription to the samples did not come"
+        # a plant samples in the run, from t0 on: a clock instant to reach, not an event to wait for
+        time.sleep(max(0.0, t0 - time.time()))
         plant = signer_of("plant", t0)  # the test is the plant: it holds the plant's key
         for k in (2**53, steps, 10**6):  # beyond the run: what a forger (or the plant's last) sends
             pub.put(pack_state("loop1", k, k, float(k), [1.0], plant))
         for k in range(steps):
             pub.put(pack_state("loop1", k, k, float(k), [1.0], plant))
-            time.sleep(0.005)
+            time.sleep(0.005)  # the pace of the plant's samples, not a wait
         code, summary, err = finish(ctl, timeout_s=30)
         assert code == 0, err
         assert summary["commands"] == steps and not summary["stopped_early"]
         assert sorted(answered) == list(range(steps))
         sub.undeclare()
+        for declared in (*ready, start_answers):
+            declared.undeclare()
     finally:
         session.close()
         for p in (ctl, rec):
@@ -357,16 +355,16 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path)
         finish(rec, timeout_s=30)
 
 
-def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
+def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch):
     """An outsider on the bus without the plant's or the actuator's key: its samples are not
     answered, its applies do not move the plant, its start answers (unsigned, signed with another
     key, or signed by the plant for another query, and in the past) do not set anyone's t0. Holding
     another role's key (the controller's) does not help. Every forgery is counted; the plant
     follows only what it was really given."""
     steps, ts = 30, 0.02
-    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts)]
+    common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), *watch.args]
     rec, rport = start("record", *common, "--out", str(tmp_path / "f.mcap"), "--sources", "plant,controller")
-    wait_listening(rec, rport)
+    watch.wait(rec, "loop1", "record")
     outsider = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"]))
     procs = [rec]
     try:
@@ -383,20 +381,21 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path):
             query.reply(query.key_expr, old_answer)  # the plant's own signature, for another query
 
         fakes = outsider.declare_queryable(start_key("loop1"), fake_start)
-        # t0 8 s after the plant starts: the controller must start, ask for t0 and be ready by then
-        plant, pport = start("plant", *common, "--start-delay", "8", "--connect", f"tcp/127.0.0.1:{rport}")
+        # the plant fixes t0 once the recorder and the controller are ready (no shaper, no actuator)
+        plant, pport = start("plant", *common, "--wait-for", "record,controller",
+                             "--connect", f"tcp/127.0.0.1:{rport}")
         procs.append(plant)
-        wait_listening(plant, pport)
-        ctl, cport = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}",
-                           "--connect", f"tcp/127.0.0.1:{pport}")  # t0 from the start key
+        ctl, _ = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}",
+                       "--connect", f"tcp/127.0.0.1:{pport}")  # t0 from the start key
         procs.append(ctl)
-        wait_listening(ctl, cport)
+        watch.wait(ctl, "loop1", "controller")
+        watch.wait(plant, "loop1", "plant")
         block = zenoh.CongestionControl.BLOCK
         states = outsider.declare_publisher(state_key("loop1"), congestion_control=block)
         applies = outsider.declare_publisher(apply_key("loop1"), congestion_control=block)
         # every forgery must reach its target: the controller's subscriber to the samples and the
         # plant's to the applies, each declared once that service has its t0
-        wait_for(lambda: states.matching_status.matching and applies.matching_status.matching, timeout=30)
+        assert wait_matching(states, applies), "the controller's or the plant's subscription did not come"
         forged = 0
         t0_now = time.time()  # the outsider need not know t0: a wrong role or key fails under any
         controller = signer_of("controller", t0_now)  # a real key, of a role that may not speak here
@@ -437,20 +436,20 @@ def _batch(records: list[dict], batch: int, signer, source_loop: str = "loop1") 
     return pack_log(source_loop, batch, "\n".join(lines).encode(), signer)
 
 
-def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_ends_nothing(tmp_path):
+def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_ends_nothing(tmp_path, watch):
     """Forged log batches (unsigned, another role's key, a stranger's key, junk, a made-up source,
     another loop, a replay) are refused with a /recorder/reject record each and add nothing; a
     forged ``stopped`` from the actuator does not end the recording, the genuine one does."""
     t0 = time.time() + 2.0
     out = tmp_path / "rec.mcap"
     common = ["--scenario", str(SCENARIO), "--steps", "10", "--t0", repr(t0)]
-    rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator")
-    wait_listening(rec, rport)
+    rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator", *watch.args)
+    watch.wait(rec, "loop1", "record")
     session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"]))
     try:
-        time.sleep(max(0.0, t0 - time.time()) + 0.3)  # the recorder knows t0: batches are judged now
         pub = session.declare_publisher("sdnloop/loop1/log/actuator",
                                         congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait_matching(pub), "the recorder's subscription to the log streams did not come"
         actuator = log_signer_of("actuator", t0, "actuator")  # the test plays the actuator
 
         def event(kind, seq):
@@ -471,8 +470,8 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
         # a genuine batch of the actuator's, re-put as another source of the same role: the source
         # is signed, so it does not verify there
         session.put("sdnloop/loop1/log/actuator-4242", _batch(forged_stop, 7, actuator))
-        time.sleep(1.0)  # a while in which a forged stopped that ended it would show
-        assert rec.poll() is None, "a forged stopped ended the recording"
+        with pytest.raises(subprocess.TimeoutExpired):  # an end a forged stopped caused would come in 1 s
+            rec.wait(timeout=1.0)
         pub.put(_batch([event("stopped", 1)], 1, actuator))  # the genuine end
         code, summary, err = finish(rec, timeout_s=30)
         assert code == 0, err
@@ -520,16 +519,24 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     steps, ts = 700, 0.01
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--seed", "2"]
     extra = {"record": ["--out", str(out), "--sources", "plant,pathsim,actuator"],
-             "controller": [], "actuator": [], "pathsim": [],
-             "plant": ["--start-delay", "2"]}  # signed: the restarted controller signs with its key
-    launcher = Launcher(common, extra)
+             "controller": [], "actuator": [], "pathsim": [], "plant": []}  # signed: the restarted
+    launcher = Launcher(common, extra, loop="loop1", m=2)                # controller signs with its key
+    session = None
     try:
         launcher.start_all()
-        time.sleep(2.0 + 1.5)  # ~ k = 150
+        ports = [f"tcp/127.0.0.1:{p}" for n, p in launcher.ports.items() if n != "controller"]
+        session = open_session(SessionOptions(connect=ports))  # hears the actuator's applies
+
+        def applied(k: int) -> int:
+            """Once the actuator decided ``k`` (or later): the ``k`` it did."""
+            got = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[1] >= k, timeout_s=60)
+            assert got is not None, f"the actuator did not decide k = {k}"
+            return unpack_apply(got)[1]
+
+        k_killed = applied(150)
         launcher.procs["controller"].kill()
         launcher.procs["controller"].wait()
-        time.sleep(0.5)  # the outage: a while with no controller
-        ports = [f"tcp/127.0.0.1:{p}" for n, p in launcher.ports.items() if n != "controller"]
+        applied(k_killed + 20)  # the outage: 20 periods and more with no controller
         cmd = [sys.executable, "-m", "sdnloop", "controller", "--json", *common, "--join",
                *[a for ep in ports for a in ("--connect", ep)]]
         launcher.procs["controller"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -537,6 +544,8 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
         for name in ("plant", "pathsim", "actuator", "controller"):
             assert launcher.procs[name].wait(timeout=60) == 0, name
     finally:
+        if session is not None:
+            session.close()
         launcher.shutdown()
     run = read_run(out)
     applies = sorted(run.records("/actuator/apply"), key=lambda a: a.k)
@@ -591,19 +600,22 @@ def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model(
 LOAD_MOVES = {"timing"}
 
 
-def _loop_by_hand(out: Path, *record_flags: str) -> tuple[subprocess.Popen, dict[str, subprocess.Popen]]:
-    """The README's by-hand run: the recorder listening, then the controller, pathsim and actuator
-    connecting to it, the plant last (it picks t0, the others ask it), each its own process with
-    the scenario's own length (200 periods of 10 ms). Returns the recorder and the loop services."""
-    scenario = ["--scenario", str(SCENARIO)]
+def _loop_by_hand(out: Path, watch, *record_flags: str
+                  ) -> tuple[subprocess.Popen, dict[str, subprocess.Popen]]:
+    """The README's by-hand run: the recorder listening, then the plant, the controller, pathsim and
+    the actuator connecting to it, all at once (the plant fixes t0 once the others are ready, they
+    ask it), each its own process with the scenario's own length (200 periods of 10 ms). Returns the
+    recorder and the loop services, each ready."""
+    scenario = ["--scenario", str(SCENARIO), *watch.args]
     rec, rport = start("record", *scenario, "--out", str(out), *record_flags)
-    wait_listening(rec, rport, name="the recorder")
+    watch.wait(rec, "loop1", "record", name="the recorder")
     hub = ["--connect", f"tcp/127.0.0.1:{rport}"]
-    procs: dict[str, subprocess.Popen] = {}
-    readme = {"actuator": ["--watchdog", "10", "--safe-input", "0"]}  # the defaults, spelled out there
-    for name in ("controller", "pathsim", "actuator", "plant"):
-        procs[name], port = start(name, *scenario, *hub, *readme.get(name, []))
-        wait_listening(procs[name], port, name=name)
+    readme = {"plant": ["--wait-ready", "30"],  # as the README gives them
+              "actuator": ["--watchdog", "10", "--safe-input", "0"]}  # the defaults, spelled out there
+    procs = {name: start(name, *scenario, *hub, *readme.get(name, []))[0]
+             for name in ("plant", "controller", "pathsim", "actuator")}
+    for name, proc in procs.items():
+        watch.wait(proc, "loop1", name)
     return rec, procs
 
 
@@ -630,11 +642,11 @@ def _assert_log_passes_check(out: Path) -> None:
     assert set(failing) <= LOAD_MOVES, failing
 
 
-def test_a_recorder_started_by_hand_ends_by_itself_once_every_source_has_stopped(tmp_path):
+def test_a_recorder_started_by_hand_ends_by_itself_once_every_source_has_stopped(tmp_path, watch):
     """No ``--sources``: the recorder ends, exit 0, once the plant, controller, pathsim and actuator
     it recorded have each sent their ``stopped``, with a finalised log that passes check."""
     out = tmp_path / "by-hand.mcap"
-    rec, procs = _loop_by_hand(out)
+    rec, procs = _loop_by_hand(out, watch)
     try:
         _finish_loop(procs)
         code, summary, err = finish(rec, timeout_s=20)  # the drain takes about a second
@@ -649,13 +661,14 @@ def test_a_recorder_started_by_hand_ends_by_itself_once_every_source_has_stopped
     _assert_log_passes_check(out)
 
 
-def test_a_recorder_started_with_keep_running_outlives_the_run_until_sigint(tmp_path):
+def test_a_recorder_started_with_keep_running_outlives_the_run_until_sigint(tmp_path, watch):
     out = tmp_path / "kept.mcap"
-    rec, procs = _loop_by_hand(out, "--keep-running")
+    rec, procs = _loop_by_hand(out, watch, "--keep-running")
     try:
         _finish_loop(procs)
         # the run is over: a recorder that ends with it would be gone in about a second
-        assert not wait_for(lambda: rec.poll() is not None, timeout=4.0), "--keep-running: it ended by itself"
+        with pytest.raises(subprocess.TimeoutExpired):
+            rec.wait(timeout=4.0)  # --keep-running: it must not end by itself
         rec.send_signal(signal.SIGINT)
         code, summary, err = finish(rec, timeout_s=20)
         assert code == 0, err

@@ -22,12 +22,12 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from helpers import EXAMPLES, PAPER_TOML, free_port, tcp_sockets, wait_for, wait_listening
+from helpers import EXAMPLES, PAPER_TOML, free_port, wait_line
 
 SECURE = EXAMPLES / "secure"
 LOOP = "secloop"
@@ -43,7 +43,7 @@ pytestmark = [
 # One Zenoh session per process: open it with CONFIG (endpoints overridden), then act as ROLE.
 # Relative certificate paths in the configs resolve against the process's working directory.
 PARTY = r"""
-import json, sys, time, zenoh
+import json, sys, threading, time, zenoh
 role, config, endpoint = sys.argv[1], sys.argv[2], sys.argv[3]
 conf = zenoh.Config.from_file(config)
 conf.insert_json5("listen/endpoints" if role == "router" else "connect/endpoints", json.dumps([endpoint]))
@@ -62,15 +62,25 @@ elif role == "subscriber":  # KEY[,KEY...]: one subscription each (a refused one
     subs = [session.declare_subscriber(key, on_sample) for key in sys.argv[4].split(",")]
     print(json.dumps({"event": "ready"}), flush=True)
     sys.stdin.read()
-else:  # publisher: KEY[,KEY...] TAG COUNT (the payload: TAG, or "TAG|KEY" for a list of keys)
+else:  # publisher: KEY[,KEY...] TAG COUNT [HEARD[,HEARD...]] (the payload: TAG, or "TAG|KEY" for a
+    # list of keys; HEARD: the keys a listener subscribes to)
     keys, tag, count = sys.argv[4].split(","), sys.argv[5], int(sys.argv[6])
-    time.sleep(0.2)  # let the router's declarations reach us
-    for _ in range(count):
-        for key in keys:
-            session.put(key, tag if len(keys) == 1 else f"{tag}|{key}",
-                        congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.02)
-    time.sleep(0.2)  # let the last put leave before closing
+    heard = [k for k in sys.argv[7].split(",") if k] if len(sys.argv) > 7 else []
+    pubs = {key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            for key in keys}
+    # a put goes out only to a subscriber this session knows of: wait until the router's declaration
+    # of each listener has come (the publisher's matching listener), at most 5 s
+    end = time.monotonic() + 5.0
+    for key, pub in pubs.items():
+        if any(zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(h)) for h in heard):
+            matched = threading.Event()
+            listener = pub.declare_matching_listener(lambda st, m=matched: m.set() if st.matching else None)
+            pub.matching_status.matching or matched.wait(max(0.0, end - time.monotonic()))
+            listener.undeclare()
+    for _ in range(count):  # ten rounds: any one of them that reaches a listener counts
+        for key, pub in pubs.items():
+            pub.put(tag if len(keys) == 1 else f"{tag}|{key}")
+        time.sleep(0.02)  # the rounds' pace, spread over 0.2 s: not a wait
     print(json.dumps({"event": "sent", "count": count}), flush=True)
 session.close()
 """
@@ -119,31 +129,52 @@ class Party:
                 self.proc.wait(timeout=5)
 
 
-def wait_for_tag(listener, tag: str, timeout: float) -> None:
-    """Until ``listener`` heard ``tag``: the allowed put got through (the control of a test)."""
-    if not wait_for(lambda: tag in listener.tags(), timeout):
-        raise AssertionError(f"the allowed put {tag!r} never reached the listener (control failed)")
+#: Every listener's tags are kept under this one condition, so one wait can watch several listeners.
+HEARD = threading.Condition()
 
 
-class Subscriber(Party):
-    """A listener: collects every sample's tag."""
+class Hearing:
+    """What one or several listeners heard (``seen``), and waits on it."""
 
-    def __init__(self, *args: str | Path):
-        super().__init__(*args)  # type: ignore[arg-type]
-        self._seen: set[str] = set()
+    def seen(self) -> set[str]:
+        raise NotImplementedError
 
-    def tags(self, settle: float = 0.0) -> set[str]:
-        time.sleep(settle)
-        while True:
-            try:
-                event = self.events.get_nowait()
-            except queue.Empty:
-                return set(self._seen)
-            if event["event"] == "sample":
-                self._seen.add(event["tag"])
+    def heard(self, until: Callable[[set[str]], bool] = lambda _tags: False,
+              timeout: float = 0.0) -> set[str]:
+        """The tags heard once ``until(tags)`` holds, or ``timeout`` seconds passed (the window of a
+        negative check: a sample that must not come is waited for that long, and ends the wait)."""
+        with HEARD:
+            HEARD.wait_for(lambda: until(self.seen()), timeout)
+            return self.seen()
 
     def wait_tag(self, tag: str, timeout: float) -> None:
-        wait_for_tag(self, tag, timeout)
+        """Until ``tag`` was heard: the allowed put got through (the control of a test)."""
+        if tag not in self.heard(lambda tags: tag in tags, timeout):
+            raise AssertionError(f"the allowed put {tag!r} never reached the listener (control failed)")
+
+
+class Subscriber(Party, Hearing):
+    """A listener: its reader thread collects every sample's tag as it comes."""
+
+    def __init__(self, *args: str | Path):
+        self._seen: set[str] = set()
+        super().__init__(*args)  # type: ignore[arg-type]
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                event = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if event["event"] == "sample":
+                with HEARD:
+                    self._seen.add(event["tag"])
+                    HEARD.notify_all()
+            self.events.put(event)
+
+    def seen(self) -> set[str]:
+        return set(self._seen)
 
 
 @pytest.fixture(scope="module")
@@ -179,18 +210,14 @@ CONTROL_KEYS = [f"sdnloop/{LOOP}/state", f"sdnloop/{LOOP}/apply", f"sdnloop/{LOO
 LOG_KEYS = [f"sdnloop/{LOOP}/log/*"]
 
 
-class Listeners:
+class Listeners(Hearing):
     """Several listeners read as one: the tags any of them heard."""
 
     def __init__(self, parties: list[Subscriber]) -> None:
         self.parties = parties
 
-    def tags(self, settle: float = 0.0) -> set[str]:
-        time.sleep(settle)
-        return set().union(*(p.tags() for p in self.parties))
-
-    def wait_tag(self, tag: str, timeout: float) -> None:
-        wait_for_tag(self, tag, timeout)
+    def seen(self) -> set[str]:
+        return set().union(*(p.seen() for p in self.parties))
 
 
 @dataclass
@@ -198,11 +225,13 @@ class Network:
     work: Path
     port: int
     subscriber: Listeners
+    heard: list[str]  # the keys the listeners subscribe to
 
     def publish(self, config: Path, key: str, scheme: str = "tls",
                 host: str = "localhost") -> tuple[str, dict]:
         tag = uuid.uuid4().hex
-        pub = Party(self.work, "publisher", config, f"{scheme}/{host}:{self.port}", key, tag, "10")
+        pub = Party(self.work, "publisher", config, f"{scheme}/{host}:{self.port}", key, tag, "10",
+                    ",".join(self.heard))
         try:
             outcome = pub.wait_event({"sent", "refused"}, timeout=20)
             pub.proc.wait(timeout=10)
@@ -232,7 +261,7 @@ def network(request, work) -> Iterator[Network]:
             listeners.append(Subscriber(work, "subscriber", config, f"tls/localhost:{port}",
                                         ",".join(keys)))
             listeners[-1].wait_event({"ready"}, timeout=20)
-        yield Network(work, port, Listeners(listeners))
+        yield Network(work, port, Listeners(listeners), [k for _, keys in configs for k in keys])
     finally:
         for listener in listeners:
             listener.stop()
@@ -247,7 +276,9 @@ def assert_blocked(net: Network, config: Path, key: str, expect: str, allowed: t
     good_tag, good = net.publish(*allowed)
     assert good["event"] == "sent", good
     net.subscriber.wait_tag(good_tag, timeout=10)
-    assert bad_tag not in net.subscriber.tags(settle=0.3), f"{config.name} reached a listener on {key}"
+    # a put that got through would come within 0.3 s of the allowed one (it was sent before it)
+    assert bad_tag not in net.subscriber.heard(lambda tags: bad_tag in tags, 0.3), \
+        f"{config.name} reached a listener on {key}"
 
 
 def only(kind: str):
@@ -324,8 +355,14 @@ def assert_each_identity_puts_only_on_its_own_keys(net: Network, config_of) -> N
         assert outcome["event"] in ("sent", "refused"), outcome
         for key in OWN_KEYS.get(who, []):
             net.subscriber.wait_tag(f"{tag}|{key}", timeout=10)  # the allowed put got through
-        got = {t for t in net.subscriber.tags(settle=0.3) if t.startswith(tag)}
-        assert got == {f"{tag}|{key}" for key in OWN_KEYS.get(who, [])}, (who, sorted(got))
+        own = {f"{tag}|{key}" for key in OWN_KEYS.get(who, [])}
+
+        def stray(tags: set[str], tag: str = tag, own: set[str] = own) -> bool:
+            return any(t.startswith(tag) and t not in own for t in tags)
+
+        # a put on another key that got through would come within 0.3 s (its rounds were over)
+        got = {t for t in net.subscriber.heard(stray, 0.3) if t.startswith(tag)}
+        assert got == own, (who, sorted(got))
 
 
 @only("mtls")
@@ -399,7 +436,7 @@ def test_acl_lets_each_identity_hear_only_its_own_inputs(work, kind):
         for who, keys in SAYS.items():
             tag = uuid.uuid4().hex
             pub = Party(work, "publisher", SECURE / f"{kind}-{who}.json5", f"tls/localhost:{port}",
-                        ",".join(keys), tag, "10")
+                        ",".join(keys), tag, "10", ",".join(CONTROL_KEYS + LOG_KEYS))
             try:
                 assert pub.wait_event({"sent", "refused"}, timeout=20)["event"] == "sent"
                 pub.proc.wait(timeout=10)
@@ -409,8 +446,9 @@ def test_acl_lets_each_identity_hear_only_its_own_inputs(work, kind):
         listeners["monitor"].wait_tag(tags[RX], timeout=10)  # the puts went out (control)
         listeners["recorder"].wait_tag(tags[f"sdnloop/{LOOP}/log/actuator"], timeout=10)
         for who, listener in listeners.items():
-            heard = listener.tags(settle=0.3 if who == "plant" else 0.0)
-            assert heard == {tags[key] for key in HEARS[who]}, (who, sorted(heard))
+            own = {tags[key] for key in HEARS[who]}
+            heard = listener.heard(lambda got, own=own: not got <= own, 0.3 if who == "plant" else 0.0)
+            assert heard == own, (who, sorted(heard))
     finally:
         for listener in listeners.values():
             listener.stop()
@@ -448,9 +486,10 @@ def test_tls_client_refuses_a_router_it_cannot_verify(network):
 
 # --- the real actuator behind the mTLS router ------------------------------------------------------
 
-# Put COUNT command copies for "now" (k from t0 and the time scale) on KEY; print the k's sent.
+# Put COUNT command copies for "now" (k from t0 and the time scale) on KEY; print the k's sent, then
+# keep the session (so every put leaves) until the test closes our stdin.
 COMMANDER = r"""
-import json, sys, time, zenoh
+import json, sys, threading, time, zenoh
 from sdnloop.wire import CommandCopy, encode
 config, endpoint, loop, flow, t0, scale, count = sys.argv[1:8]
 conf = zenoh.Config.from_file(config)
@@ -460,17 +499,21 @@ try:
 except Exception as exc:
     print(json.dumps({"event": "refused", "reason": " ".join(str(exc).split())}), flush=True)
     sys.exit(3)
-time.sleep(0.2)
+pub = session.declare_publisher(f"sdnloop/{loop}/flow/{flow}/rx",
+                                congestion_control=zenoh.CongestionControl.BLOCK)
+# a put goes out only to a subscriber this session knows of: wait (at most 2 s) until the router's
+# declaration of the actuator's has come; one the policy keeps from us never does
+matched = threading.Event()
+listener = pub.declare_matching_listener(lambda st: matched.set() if st.matching else None)
+pub.matching_status.matching or matched.wait(2.0)
 sent = []
 for _ in range(int(count)):
     k = int((time.time() - float(t0)) / float(scale)) + 1  # sent "now": its deadline is ahead
-    copy = CommandCopy(loop=loop, k=k, flow=int(flow), seq=k, t_send=float(k), u=[0.125])
-    session.put(f"sdnloop/{loop}/flow/{flow}/rx", encode(copy),
-                congestion_control=zenoh.CongestionControl.BLOCK)
+    pub.put(encode(CommandCopy(loop=loop, k=k, flow=int(flow), seq=k, t_send=float(k), u=[0.125])))
     sent.append(k)
-    time.sleep(0.1)
-time.sleep(0.2)
+    time.sleep(0.1)  # one copy per 5 periods, each for its own k: the pace, not a wait
 print(json.dumps({"event": "sent", "ks": sent}), flush=True)
+sys.stdin.read()
 session.close()
 """
 
@@ -486,31 +529,41 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     scale, steps = 0.02, 400
     t0 = time.time() + 6.0
-    actuator = None
+    actuator = monitor = None
+    commanders: list[subprocess.Popen] = []
     try:
-        wait_listening(router, port, 20, "the router")  # the router is up once its TLS port accepts
+        wait_line(router, "listening on", 20, "the router")  # its TLS port is up once it says so
+        monitor = Subscriber(work, "subscriber", SECURE / "mtls-monitor.json5", f"tls/localhost:{port}",
+                             f"sdnloop/{LOOP}/apply")  # hears the actuator's applies
+        monitor.wait_event({"ready"}, timeout=20)
         actuator = subprocess.Popen(
             [sys.executable, "-m", "sdnloop", "actuator", "--json", "--scenario",
              str(PAPER_TOML), "--loop", LOOP, "--steps", str(steps),
              "--time-scale", repr(scale), "--t0", repr(t0), "--no-auth",
              "--zenoh-config", str(SECURE / "mtls-actuator.json5"), "--connect", f"tls/localhost:{port}"],
             cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        time.sleep(max(0.0, t0 - time.time()) + 0.2)
+        monitor.wait_event({"sample"}, timeout=60)  # its first apply: it is deciding, in its run
         intruder = variant(work, "mtls-controller.json5", {"certs/controller.": "certs/intruder."})
         sent = {}
         parties = (("intruder", intruder, 1), ("controller", SECURE / "mtls-controller.json5", 1),
                    ("pathsim", SECURE / "mtls-pathsim.json5", 2))
-        for who, config, flow in parties:
-            r = subprocess.run([sys.executable, "-c", COMMANDER, str(config), f"tls/localhost:{port}", LOOP,
-                                str(flow), repr(t0), repr(scale), "5"],
-                               cwd=work, env=env, capture_output=True, text=True, timeout=30)
-            outcome = json.loads(r.stdout.strip().splitlines()[-1])
-            assert outcome["event"] == "sent", (who, outcome, r.stderr[-300:])
+        for _, config, flow in parties:  # all three at once: each has its own session
+            commanders.append(subprocess.Popen(
+                [sys.executable, "-c", COMMANDER, str(config), f"tls/localhost:{port}", LOOP, str(flow),
+                 repr(t0), repr(scale), "5"], cwd=work, env=env, stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        for (who, _, _), commander in zip(parties, commanders, strict=True):
+            outcome = json.loads(wait_line(commander, '"event"', 30, who, stream="stdout"))
+            assert outcome["event"] == "sent", (who, outcome)
             sent[who] = outcome["ks"]
         assert (time.time() - t0) / scale < steps - 10, "the run ended before the copies were sent"
         out, err = actuator.communicate(timeout=steps * scale + 30)
         assert actuator.returncode == 0, err.decode()[-500:]
     finally:
+        for commander in commanders:
+            commander.communicate(timeout=30)  # its stdin closed: it closes its session
+        if monitor is not None:
+            monitor.stop()
         for proc in (actuator, router):
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
@@ -530,7 +583,7 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
 def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
     """The five services, each with its own certificate and its own signing key, through the mTLS
     router: the per-identity ACL lets every genuine message of the loop through (samples, copies,
-    applies, the start query and its answer, the log batches, the liveliness tokens), and `check`
+    applies, the start query and its answer, the log batches, the liveliness and ready tokens), and `check`
     finds every rule kept in the log."""
     from sdnloop.wire import new_keys
 
@@ -554,14 +607,13 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
                                str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        wait_listening(router, port, 20, "the router")
+        wait_line(router, "listening on", 20, "the router")  # a client's session needs it up
         launch("record", "mtls-recorder.json5", "--out", str(out),
                "--sources", "plant,controller,pathsim,actuator")
         for name in ("controller", "pathsim", "actuator"):
             launch(name, f"mtls-{name}.json5")  # they ask the plant for t0 through the router
-        # the plant fixes t0 once the four others are connected to the router and asking for it
-        wait_for(lambda: tcp_sockets(port, "established") >= 4, timeout=60)
-        launch("plant", "mtls-plant.json5", "--start-delay", "4")
+        # the plant fixes t0 once the four others' ready tokens have come through the router
+        launch("plant", "mtls-plant.json5", "--wait-ready", "60")
         for name in ("plant", "controller", "pathsim", "actuator", "record"):
             _, err = procs[name].communicate(timeout=120)
             assert procs[name].returncode == 0, (name, err.decode()[-800:])
