@@ -297,6 +297,9 @@ class BlockRun:
         return Ran(self.output(), self.statuses)
 
     def _await_port(self, line: str, proc: subprocess.Popen, port: int, deadline: float) -> None:
+        """Until the server of ``line`` accepts on ``port``. A poll, as a user's next command would
+        try: the documents' servers (a router, another project's scheduler, a live view) write to
+        the block's log file and hold no ready token, so their port is the only sign they give."""
         def up() -> bool:
             if proc.poll() is not None:
                 raise AssertionError(f"{self.block.name}: the server `{line}` exited with "

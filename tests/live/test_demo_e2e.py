@@ -229,9 +229,10 @@ def _start_long_demo(out: Path) -> tuple[subprocess.Popen, dict[str, int]]:
         kids = _children(proc.pid)
         return len(kids) >= 5
 
-    wait_for(all_started, timeout=60, interval=0.2)
+    wait_for(all_started, timeout=60, interval=0.2)  # the /proc table sends no event: a poll
     assert len(kids) == 5, kids
-    # the loop is running once the recorder has flushed decisions to the log (it does every second)
+    # the loop is running once the recorder has flushed decisions to the log (it does every second):
+    # a file another process writes, which sends no event either
     wait_for(lambda: _logged(out, "/actuator/apply") >= 20, timeout=60, interval=0.2)
     return proc, kids
 

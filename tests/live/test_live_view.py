@@ -66,7 +66,9 @@ async def _watch(port: int, proc: subprocess.Popen, timeout_s: float) -> Watched
     seen = Watched()
     end = time.monotonic() + timeout_s
     ws = None
-    while ws is None:  # the server comes up with the recorder, a moment after the command starts
+    # the server comes up with the recorder, a moment after the command starts; for a demo it runs
+    # in a grandchild, whose accepting is the only sign it gives: a poll
+    while ws is None:
         if proc.poll() is not None or time.monotonic() > end:
             pytest.fail(f"no live view on port {port} (the command exited with {proc.returncode})")
         try:
@@ -239,7 +241,8 @@ def test_the_view_never_holds_up_or_fails_its_caller_and_counts_what_it_dropped(
     view._serve = stalled  # type: ignore[method-assign]
     state = {"seq": 0, "k": 0, "t": 0.0, "x": [2.0]}
     view.offer(TOPIC_STATE, state, 1)
-    assert wait_for(lambda: view.taken == 1, 5)  # the view's thread holds the first, stalled
+    # the view's thread holds the first, stalled (a count it keeps, with no event: a poll)
+    assert wait_for(lambda: view.taken == 1, 5)
     t = time.perf_counter()
     for seq in range(1, 1001):
         view.offer(TOPIC_STATE, {**state, "seq": seq, "k": seq}, 1 + seq)

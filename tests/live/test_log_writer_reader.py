@@ -133,6 +133,7 @@ def test_timed_flush_puts_records_on_disk_without_further_writes(tmp_path):
     try:
         w.write(TOPIC_META, meta(), T0)
         w.write(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, T0)
+        # the file the writer's thread flushes sends no event: a poll
         wait_for(lambda: scan_file(str(path), strict=False).message_count >= 2, timeout=5.0)
         found = scan_file(str(path), strict=False).message_count
         assert found == 2, "the background flusher did not write the chunk"
@@ -145,7 +146,7 @@ def test_without_timed_flush_records_wait_in_memory(tmp_path):
     w = RunLogWriter(path, flush_interval_s=None)
     try:
         w.write(TOPIC_META, meta(), T0)
-        time.sleep(0.3)  # time for a timed flush, were there one
+        time.sleep(0.3)  # not a wait: three timed flushes' time (0.1 s above), in which one would show
         assert scan_file(str(path), strict=False).message_count == 0
         w.flush()
         assert scan_file(str(path), strict=False).message_count == 1
@@ -352,7 +353,7 @@ signal.signal(signal.SIGTERM, stop)
 k = 0
 while k < 10_000_000:
     w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
-    if k == 200:
+    if k == 20_000:  # a backlog in memory, and it goes on writing
         print("ready", flush=True)
     k += 1
 """
@@ -365,15 +366,14 @@ def test_sigterm_handler_that_closes_finalises_a_real_process_log(tmp_path):
                              stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert child.stdout.readline().strip() == "ready", child.stderr.read()  # type: ignore[union-attr]
-        time.sleep(0.3)  # SIGTERM while it writes, with a backlog in memory
-        child.send_signal(signal.SIGTERM)
+        child.send_signal(signal.SIGTERM)  # while it writes, with a backlog in memory
         assert child.wait(timeout=30) == 0, child.stderr.read()  # type: ignore[union-attr]
     finally:
         if child.poll() is None:
             child.kill()
             child.wait(timeout=10)
     states = read_run(path, require_meta=False).topic(TOPIC_STATE)
-    assert len(states) > 200
+    assert len(states) > 20_000
     assert [s.seq for s in states] == list(range(len(states)))
 
 
@@ -406,7 +406,7 @@ def test_close_from_a_signal_handler_while_the_main_thread_is_in_close(tmp_path)
     try:
         for child in children:
             assert child.stdout.readline().strip() == "closing", child.stderr.read()  # type: ignore[union-attr]
-            time.sleep(rng.uniform(0.0, 0.2))
+            time.sleep(rng.uniform(0.0, 0.2))  # not a wait: a random instant of its close() loop
             child.send_signal(signal.SIGTERM)
         end = time.monotonic() + 30
         for i, child in enumerate(children):
@@ -432,8 +432,7 @@ def _run_child(code: str, *args: str, signal_after_ready: int | None = None) -> 
     try:
         if signal_after_ready is not None:
             assert child.stdout.readline().strip() == "ready"  # type: ignore[union-attr]
-            time.sleep(0.2)  # the signal lands while it writes
-            child.send_signal(signal_after_ready)
+            child.send_signal(signal_after_ready)  # it goes on writing after "ready": mid-write
         out, err = communicate_or_dump(child, 60, "the child")
     finally:
         if child.poll() is None:

@@ -37,7 +37,7 @@ while time.monotonic() - start < 60:
     if k == 100:
         print("ready", flush=True)
     k += 1
-    time.sleep(0.001)
+    time.sleep(0.001)  # the writer's pace, one state per millisecond: not a wait
 """
 
 
@@ -52,7 +52,7 @@ def _kill_a_writer(path: Path, run_s: float = 1.0) -> int:
     try:
         line = child.stdout.readline()  # type: ignore[union-attr]
         assert line.strip() == "ready", child.stderr.read()  # type: ignore[union-attr]
-        time.sleep(run_s)
+        time.sleep(run_s)  # not a wait: the writer runs for run_s (several flush intervals), then dies
         killed_at = time.time_ns()
         child.send_signal(signal.SIGKILL)
         assert child.wait(timeout=10) == -signal.SIGKILL

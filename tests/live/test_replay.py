@@ -13,7 +13,7 @@ import time
 
 import pytest
 import zenoh
-from helpers import free_port, wait_for
+from helpers import free_port, wait_matching
 from overstay import FAULTHANDLER_ENV, communicate_or_dump
 
 from sdnloop.log.contract import decode_envelope
@@ -37,21 +37,24 @@ class Listener:
         conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
         self.session = zenoh.open(conf)
         self.got: list[tuple[str, bytes, float]] = []
-        self.lock = threading.Lock()
+        self.came = threading.Condition()  # notified at every sample
         self.sub = self.session.declare_subscriber("sdnloop/**", self._on)
 
     def _on(self, sample) -> None:
-        with self.lock:
+        with self.came:
             self.got.append((str(sample.key_expr), bytes(sample.payload.to_bytes()), time.monotonic()))
-
-    def _count(self) -> int:
-        with self.lock:
-            return len(self.got)
+            self.came.notify_all()
 
     def wait_for(self, n: int, timeout: float) -> list:
-        wait_for(lambda: self._count() >= n, timeout, interval=0.02)
-        with self.lock:
+        """What came, once ``n`` samples have (or ``timeout`` passed)."""
+        with self.came:
+            self.came.wait_for(lambda: len(self.got) >= n, timeout)
             return list(self.got)
+
+    def nothing_beyond(self, n: int, window: float) -> list:
+        """What came, once more than ``n`` samples have or ``window`` seconds passed: the window
+        of a negative check, which a sample that must not come ends at once."""
+        return self.wait_for(n + 1, window)
 
     def close(self) -> None:
         self.sub.undeclare()
@@ -193,8 +196,8 @@ def test_offset_duration_and_exclude_send_exactly_the_window(log, listener):
                   "--exclude", "/flow/*", "/run/*")
     assert out.returncode == 0, out.stderr
     got = listener.wait_for(len(want), 10)
-    time.sleep(0.3)  # nothing more comes
-    assert sorted(_received(listener.wait_for(0, 0)), key=_play_order) == want
+    got = listener.nothing_beyond(len(want), 0.3)  # nothing more comes
+    assert sorted(_received(got), key=_play_order) == want
     summary = json.loads(out.stdout)
     # a virtual log's model seconds are its log seconds from its first record (t0 = 0, time scale 1)
     assert summary["sent"] == len(want) == summary["records"] and summary["window_model_s"] == [0.3, 0.7]
@@ -223,8 +226,7 @@ def test_a_demo_log_replays_from_a_model_second(demo_log, listener):
     assert out.returncode == 0, out.stderr
     assert "window: [model second 30 (k = 30), the end)" in out.stdout, out.stdout
     listener.wait_for(len(want), 10)
-    time.sleep(0.3)  # nothing more comes
-    got = sorted(_received(listener.wait_for(0, 0)), key=_play_order)
+    got = sorted(_received(listener.nothing_beyond(len(want), 0.3)), key=_play_order)  # nothing more comes
     assert got == want
     states = read_run(log).topic("/plant/state")
     sent = {t for t, topic, _ in got if topic == "/plant/state"}
@@ -252,8 +254,7 @@ def test_a_demo_log_replays_a_window_of_periods(demo_log, listener):
     summary = json.loads(out.stdout)
     assert summary["window_model_s"] == pytest.approx([100.0, 150.0]) and summary["sent"] == len(want)
     listener.wait_for(len(want), 10)
-    time.sleep(0.3)
-    assert sorted(_received(listener.wait_for(0, 0)), key=_play_order) == want
+    assert sorted(_received(listener.nothing_beyond(len(want), 0.3)), key=_play_order) == want
 
 
 def test_a_start_offset_past_a_demo_log_names_its_range_in_model_seconds(demo_log, listener):
@@ -278,14 +279,17 @@ def test_a_connect_where_nothing_listens_fails_naming_the_endpoint(log):
 
 
 def _control(lst: Listener, log, command: dict, timeout: float = 20.0) -> dict:
-    """Ask the replay's control queryable; retry until one answers (it appears after its start delay)."""
+    """Ask the replay's control queryable, once it is there (it appears after its start delay: a
+    querier's matching listener says when)."""
     key = replay_control_key(read_run(log).meta.loop)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for reply in lst.session.get(key, payload=json.dumps(command).encode(), timeout=3.0):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-        time.sleep(0.1)
+    querier = lst.session.declare_querier(key)
+    try:
+        assert wait_matching(querier, timeout_s=timeout), f"no replay control queryable on {key}"
+    finally:
+        querier.undeclare()
+    for reply in lst.session.get(key, payload=json.dumps(command).encode(), timeout=3.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
     raise AssertionError(f"no replay answered {command} on {key}")
 
 
@@ -301,20 +305,18 @@ def test_start_paused_then_step_seek_and_resume_over_the_control_query(log, list
     try:
         status = _control(listener, log, {"op": "status"})
         assert status["state"] == "paused" and status["sent"] == 0, status
-        time.sleep(0.5)
-        assert _records_now(listener) == [], "paused from the start: nothing sent"
+        assert _received(listener.nothing_beyond(0, 0.5)) == [], "paused from the start: nothing sent"
         for n in (1, 2):
             status = _control(listener, log, {"op": "step"})
             assert status["state"] == "paused" and status["sent"] == n, status
-            assert wait_for(lambda n=n: len(_records_now(listener)) >= n, 10)
-        time.sleep(0.3)
-        assert _records_now(listener) == every[:2], "a step sends exactly the next record"
+            assert len(listener.wait_for(n, 10)) >= n
+        assert _received(listener.nothing_beyond(2, 0.3)) == every[:2], "a step sends exactly the next record"
         status = _control(listener, log, {"op": "seek", "t": 0.8})
         assert status["position_s"] == pytest.approx(0.8) and status["sent"] == 2, status
         _control(listener, log, {"op": "step"})
         first = every[0][0]
         after = [r for r in every if r[0] >= first + 800_000_000]
-        assert wait_for(lambda: len(_records_now(listener)) >= 3, 10)
+        assert len(listener.wait_for(3, 10)) >= 3
         assert _records_now(listener)[2] == after[0], "the step after the seek sends its next record"
         bad = _control(listener, log, {"op": "rate", "rate": -1})
         assert "rate" in bad["error"] and bad["rate"] == 5.0
@@ -339,6 +341,7 @@ def test_keys_on_a_terminal_step_and_quit_and_the_terminal_is_restored(log, list
     master, slave = os.openpty()
     before = termios.tcgetattr(slave)
     screen = bytearray()
+    paused_shown = threading.Event()
 
     def read_screen() -> None:
         while True:
@@ -349,6 +352,8 @@ def test_keys_on_a_terminal_step_and_quit_and_the_terminal_is_restored(log, list
             if not data:
                 return
             screen.extend(data)
+            if b"paused" in screen:
+                paused_shown.set()
 
     proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
                              _endpoint(listener), "--start-paused", "--start-delay", "0.2"],
@@ -357,13 +362,12 @@ def test_keys_on_a_terminal_step_and_quit_and_the_terminal_is_restored(log, list
     reader.start()
     try:
         # the progress line (stderr is the terminal) says it is paused: the keys are being read
-        assert wait_for(lambda: b"paused" in screen, 20), bytes(screen)
+        assert paused_shown.wait(20), bytes(screen)
         os.write(master, b"s")
-        assert wait_for(lambda: len(_records_now(listener)) >= 1, 10)
+        assert len(listener.wait_for(1, 10)) >= 1
         os.write(master, b"s")
-        assert wait_for(lambda: len(_records_now(listener)) >= 2, 10)
-        time.sleep(0.3)
-        assert len(_records_now(listener)) == 2  # still paused after the steps
+        assert len(listener.wait_for(2, 10)) >= 2
+        assert len(listener.nothing_beyond(2, 0.3)) == 2  # still paused after the steps
         os.write(master, b"q")
         out, _ = communicate_or_dump(proc, 20, "replay, after q,")
     finally:

@@ -4,10 +4,11 @@ no recorder listens and delivered in order when one comes; what never found a re
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import nacl.signing
-from helpers import free_port, wait_for
+from helpers import free_port, wait_for, wait_matching
 
 from sdnloop.service.log_stream import ServiceLog
 from sdnloop.session import SessionOptions, open_session
@@ -27,16 +28,24 @@ def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
         log = ServiceLog(service, "loop1", "plant", batch_s=0.02, signer=signer)
         for i in range(50):  # no recorder anywhere yet: Zenoh alone would drop these
             log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
-            time.sleep(0.002)
-        assert wait_for(lambda: log.unsent_batches > 0)  # held, not sent
+            time.sleep(0.002)  # the records' pace, over several batches: not a wait
+        # held, not sent: a count the log's own thread keeps, which sends no event (a poll)
+        assert wait_for(lambda: log.unsent_batches > 0)
         got: list[bytes] = []
+        all_in = threading.Event()
+
+        def on_batch(sample) -> None:
+            got.append(sample.payload.to_bytes())
+            if sum(p.count(b"\n") + 1 for p in got) >= 60:
+                all_in.set()
+
         recorder = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
-        sub = recorder.declare_subscriber(log_all_key("loop1"), lambda s: got.append(s.payload.to_bytes()))
-        assert wait_for(lambda: log.recorder_listening)
+        sub = recorder.declare_subscriber(log_all_key("loop1"), on_batch)
+        assert wait_matching(log._pub)  # a recorder listens: its publisher's matching listener says so
         for i in range(50, 60):
             log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
         assert log.close()
-        assert wait_for(lambda: sum(p.count(b"\n") + 1 for p in got) >= 60)
+        assert all_in.wait(10)
         sub.undeclare()
         numbers, details = [], []
         for payload in got:
@@ -59,7 +68,7 @@ def test_what_never_finds_a_recorder_is_counted():
         log = ServiceLog(service, "loop1", "plant", batch_s=0.01)
         for i in range(5):
             log.emit("/run/event", kind="tick", detail=str(i), t=float(i))
-            time.sleep(0.03)
+            time.sleep(0.03)  # one record per batch (0.01 s): the pace, not a wait
         assert log.close()
         assert log.unsent_batches >= 1 and log.dropped_batches == 0
     finally:
@@ -77,7 +86,7 @@ def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_pa
     try:
         queryable = serve_t0(plant, "loop1", T0, load_keys(tmp_path, "plant"))
         querier = asker.declare_querier(start_key("loop1"))  # matched once the queryable reached the asker
-        wait_for(lambda: querier.matching_status.matching)
+        assert wait_matching(querier)
         querier.undeclare()
         answers = 0
         start = time.monotonic()

@@ -44,7 +44,7 @@ def test_a_signal_at_a_random_instant_of_a_busy_wait_loop_always_stops_it(sig):
         for proc in procs:
             assert proc.stdout.readline().strip() == "ready"
         for proc in procs:
-            time.sleep(rng.uniform(0.0, 0.01))
+            time.sleep(rng.uniform(0.0, 0.01))  # not a wait: a random instant of its loop
             proc.send_signal(sig)
         hung, end = [], time.monotonic() + 10.0
         for i, proc in enumerate(procs):
@@ -79,10 +79,18 @@ def test_wait_returns_at_the_timeout_when_not_set_and_at_once_when_set():
 def test_set_from_another_thread_wakes_every_waiter():
     stop = StopFlag(install=False)
     woke: list[bool] = []
-    waiters = [threading.Thread(target=lambda: woke.append(stop.wait(30.0))) for _ in range(4)]
+    waiting = threading.Barrier(5)  # the four waiters and this thread
+
+    def waiter() -> None:
+        waiting.wait(10)
+        woke.append(stop.wait(30.0))
+
+    waiters = [threading.Thread(target=waiter) for _ in range(4)]
     for w in waiters:
         w.start()
-    time.sleep(0.05)  # let them block in wait(): nothing outside a thread shows that it does
+    # each is at its wait(); its last step into select cannot be seen from here, and need not be:
+    # the flag's pipe stays readable once set, so a waiter wakes whether it got there first or not
+    waiting.wait(10)
     stop.set()
     for w in waiters:
         w.join(5.0)

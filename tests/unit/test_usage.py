@@ -48,6 +48,7 @@ def test_the_split_counts_the_window_between_the_marks_and_keeps_threads_that_en
     usage = Usage()
     inside = threading.Event()
     go_on = threading.Event()
+    burnt = threading.Event()
     marked = threading.Event()
     used: list[float] = []
 
@@ -57,6 +58,7 @@ def test_the_split_counts_the_window_between_the_marks_and_keeps_threads_that_en
         inside.set()
         go_on.wait(10)
         used.append(_burn(0.15))
+        burnt.set()
         marked.wait(10)  # alive at the end mark
 
     t = threading.Thread(target=worker)
@@ -64,8 +66,7 @@ def test_the_split_counts_the_window_between_the_marks_and_keeps_threads_that_en
     assert inside.wait(10)
     usage.mark_run_start()
     go_on.set()
-    while not used:
-        time.sleep(0.005)
+    assert burnt.wait(10)
     usage.mark_run_end()  # the thread still runs here ...
     marked.set()
     t.join()  # ... and has ended by the report: its share was taken at the end mark
