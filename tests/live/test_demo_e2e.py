@@ -277,6 +277,22 @@ def test_a_child_that_dies_fails_the_demo_naming_it(tmp_path):
         assert _gone(pid), name
 
 
+def test_a_child_that_cannot_start_fails_the_demo_with_its_last_words(tmp_path):
+    """The launcher waits for each child's ready token; one that exits first (here the recorder, whose
+    live view's port is taken) is named with the last line it printed, and the others are stopped."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        r = demo("--steps", "5", "--no-plot", "--out", str(tmp_path / "x.mcap"),
+                 "--foxglove", f"127.0.0.1:{port}")
+    err = r.stderr.decode().strip()
+    assert r.returncode == 1 and len(err.splitlines()) == 1, err
+    assert "record exited with 2 while starting" in err and "--foxglove: cannot serve" in err, err
+
+
 def test_summary_text_of_the_stable_run_names_every_figure(demo_log):
     from sdnloop.app.demo_report import summary_text
 

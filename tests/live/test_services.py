@@ -153,6 +153,22 @@ def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on(watch):
     assert 'Thread 0x' in err and "log_stream.py" in err  # the log worker's, waiting for records
 
 
+def test_a_plant_whose_loop_is_not_ready_names_who_was_not_and_exits():
+    """Without --t0 the plant waits (--wait-ready) for the ready tokens of --wait-for; none comes
+    here: it exits with one line naming each, a shaper per flow, and has run nothing."""
+    t = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "sdnloop", "plant", *RUN, "--wait-ready", "1",
+                        "--wait-for", "controller,pathsim", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                       capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    err = r.stderr.strip()
+    assert r.returncode == 1 and len(err.splitlines()) == 1, err
+    assert "not ready within 1 s: controller, pathsim-1, pathsim-2" in err, err
+    assert r.stdout == "" and time.monotonic() - t < 30
+    bad = subprocess.run([sys.executable, "-m", "sdnloop", "plant", *RUN, "--wait-for", "plant"],
+                         capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    assert bad.returncode == 2 and "--wait-for" in bad.stderr, bad.stderr
+
+
 def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('A = [[1, 2]]\nB = [[1]]\nh = 1\nd = 2\n[[flows]]\ndelay = "exp:rate=0.5"\n')
