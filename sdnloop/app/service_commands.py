@@ -85,8 +85,8 @@ def _add_service_arguments(parser: argparse.ArgumentParser, *, spin: bool = True
 def configure_plant(parser: argparse.ArgumentParser) -> None:
     _add_service_arguments(parser, spin=False, join=False)
     parser.add_argument("--start-delay", type=float, metavar="S",
-                        help="without --t0: wall seconds from the start handshake (the services ready, "
-                             "or --wait-ready over) to t0 (default: run.start_delay)")
+                        help="without --t0: wall seconds from the start handshake (every service of "
+                             "--wait-for ready) to t0 (default: run.start_delay)")
     parser.add_argument("--wait-ready", type=float, metavar="S",
                         help="without --t0: wait at most S wall seconds for the services of --wait-for to "
                              "be ready before fixing t0, and exit naming those that were not; 0: start "
