@@ -28,10 +28,10 @@ def run_actuator(life: Lifecycle) -> dict:
     cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
     clock, log = life.begin()
     start_k = 0
-    if cfg.options.get("join"):  # a run in progress: begin with the first deadline still ahead
+    if cfg.options.join:  # a run in progress: begin with the first deadline still ahead
         start_k = Actuator.first_k_ahead(clock.now(), sc.d, sc.h)
     core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
-                    watchdog_after=cfg.options.get("watchdog"), safe_input=cfg.options.get("safe_input"),
+                    watchdog_after=cfg.options.watchdog, safe_input=cfg.options.safe_input,
                     verifier=life.verifier("controller"), start_k=start_k)
     lock = threading.Lock()
     apply_pub = control_publisher(session, apply_key(cfg.loop))
@@ -50,7 +50,7 @@ def run_actuator(life: Lifecycle) -> dict:
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)
     life.started([apply_pub], m=sc.m, d=sc.d, h=sc.h, authenticated=cfg.keys is not None,
-                 watchdog=cfg.options.get("watchdog"))
+                 watchdog=cfg.options.watchdog)
     stopped_early = False
     try:
         for k in range(start_k, cfg.steps):

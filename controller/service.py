@@ -33,7 +33,7 @@ def gain_for(cfg: LiveConfig) -> LoopDesign:
     """The loop's design (:func:`controller.design.loop_design.design_loop`) with the ``--K`` /
     ``--design-p`` override; :class:`InputError` when the scenario is not stabilizable and nothing
     overrides."""
-    des = design_loop(cfg.scenario, K=cfg.options.get("K"), design_p=cfg.options.get("design_p"))
+    des = design_loop(cfg.scenario, K=cfg.options.K, design_p=cfg.options.design_p)
     des.require_gain()
     return des
 

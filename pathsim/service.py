@@ -54,7 +54,7 @@ def source_name(flows: list[int] | None) -> str:
 def run_pathsim(life: Lifecycle) -> dict:
     """Shape every flow of the scenario until the end of the run; return a summary."""
     cfg, session, stop, sc = life.cfg, life.session, life.stop, life.cfg.scenario
-    only = cfg.options.get("flows")  # serve a subset of the flows (e.g. one pathsim per flow)
+    only = cfg.options.flows  # serve a subset of the flows (e.g. one pathsim per flow)
     flows = [i for i in range(1, sc.m + 1) if not only or i in only]
     clock, log = life.begin(source=source_name(only))
     lead = sc.run.hop_allowance / cfg.time_scale  # model seconds: the hop to the actuator

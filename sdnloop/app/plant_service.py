@@ -48,8 +48,9 @@ def _wait_for_loop(life: Lifecycle) -> None:
     loop with a hole in it; the services that are up keep asking for ``t0``, so starting the plant
     again finishes the start."""
     cfg = life.cfg
-    wait_s = cfg.options.get("wait_ready", READY_WAIT_S)
-    names = loop_ready_names(cfg.options.get("wait_for", WAITED_ROLES), cfg.scenario.m)
+    opts = cfg.options
+    wait_s = opts.wait_ready if opts.wait_ready is not None else READY_WAIT_S
+    names = loop_ready_names(opts.wait_for if opts.wait_for is not None else WAITED_ROLES, cfg.scenario.m)
     if not wait_s or not names:
         return
     not_ready = wait_ready(life.session, cfg.loop, names, wait_s, life.stop)
@@ -71,7 +72,8 @@ def run_plant(life: Lifecycle) -> dict:
         t0 = cfg.t0
     else:  # the loop's services first: a run started by hand works in any order, at any pace
         _wait_for_loop(life)
-        t0 = time.time() + cfg.options.get("start_delay", sc.run.start_delay)
+        delay = cfg.options.start_delay
+        t0 = time.time() + (delay if delay is not None else sc.run.start_delay)
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
     queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
     # before any apply can come in: the core integrates the periods before d at once

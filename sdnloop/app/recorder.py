@@ -118,8 +118,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 return effect
         return None
 
-    options = {k: v for k, v in cfg.options.items() if isinstance(v, int | float | str | bool | list)}
-    options["steps"] = cfg.steps
+    options = {"join": cfg.options.join, "steps": cfg.steps}
     meta = make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0, time_scale=cfg.time_scale,
                      options=options)
     carry_out(core.handle(Begin(meta, wall_ns(), time.monotonic())))

@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import replace
 
 from sdnloop.errors import InputError
 from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra
@@ -224,17 +225,17 @@ def run_plant(args: argparse.Namespace) -> Result:
     if args.start_delay is not None:
         if not args.start_delay >= 0:
             raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay!r}")
-        cfg.options["start_delay"] = args.start_delay
+        cfg.options.start_delay = args.start_delay
     if args.wait_ready is not None:
         if not args.wait_ready >= 0:
             raise InputError(f"--wait-ready: expected seconds >= 0, got {args.wait_ready!r}")
-        cfg.options["wait_ready"] = args.wait_ready
+        cfg.options.wait_ready = args.wait_ready
     if args.wait_for is not None:
         roles = [r.strip() for r in args.wait_for.split(",") if r.strip()]
         if not set(roles) <= set(WAITED_ROLES):
             raise InputError(f"--wait-for: expected names among {', '.join(WAITED_ROLES)}, "
                              f"got {args.wait_for!r}")
-        cfg.options["wait_for"] = roles
+        cfg.options.wait_for = roles
     return _serve("plant", args, cfg, body)
 
 
@@ -244,7 +245,7 @@ def run_controller(args: argparse.Namespace) -> Result:
 
     cfg = live_config(args)
     cfg.keys = resolve_keys(args, cfg.scenario, "controller")
-    cfg.options.update(K=args.K, design_p=args.design_p, join=args.join)
+    cfg.options = replace(cfg.options, K=args.K, design_p=args.design_p, join=bool(args.join))
     gain_for(cfg)  # a scenario without a gain fails here, before any session opens
     return _serve("controller", args, cfg, body)
 
@@ -254,7 +255,7 @@ def run_pathsim(args: argparse.Namespace) -> Result:
 
     cfg = live_config(args)
     cfg.keys = resolve_keys(args, cfg.scenario, "pathsim")
-    cfg.options.update(flows=_parse_flows(args.flows, cfg.scenario.m), join=args.join)
+    cfg.options = replace(cfg.options, flows=_parse_flows(args.flows, cfg.scenario.m), join=bool(args.join))
     return _serve("pathsim", args, cfg, body)
 
 
@@ -272,7 +273,7 @@ def run_actuator(args: argparse.Namespace) -> Result:
         safe = parse_vector(args.safe_input, "--safe-input", length=cfg.scenario.q).tolist()
     if safe is not None and not watchdog:
         raise InputError("--safe-input: needs a watchdog (--watchdog N or run.watchdog >= 1)")
-    cfg.options.update(watchdog=watchdog or None, safe_input=safe, join=args.join)
+    cfg.options = replace(cfg.options, watchdog=watchdog or None, safe_input=safe, join=bool(args.join))
     return _serve("actuator", args, cfg, body)
 
 
@@ -281,7 +282,7 @@ def run_record(args: argparse.Namespace) -> Result:
 
     cfg = live_config(args)
     cfg.keys = resolve_keys(args, cfg.scenario, "record")
-    cfg.options["join"] = bool(args.join)
+    cfg.options.join = bool(args.join)
     if not args.flush_interval > 0:
         raise InputError(f"--flush-interval: expected seconds > 0, got {args.flush_interval!r}")
     sources = set(args.sources.split(",")) if args.sources else None

@@ -73,7 +73,7 @@ class Lifecycle:
         """Declare this service's ready tokens (once): it can take part in the run
         (:mod:`sdnloop.service.ready` says when each service does)."""
         if not self._ready:
-            names = ready_names(self.name, self.cfg.scenario.m, self.cfg.options.get("flows"))
+            names = ready_names(self.name, self.cfg.scenario.m, self.cfg.options.flows)
             self._ready = declare_ready(self.session, self.cfg.loop, names)
 
     def begin(self, *, t0: float | None = None, source: str | None = None,
@@ -115,9 +115,9 @@ class Lifecycle:
         assert self.t0 is not None and self.clock is not None and self.log is not None  # set by begin
         self.announce_ready()  # its subscribers are declared (given --t0, it had not said so yet)
         self.log.wait_for_recorder(startup_budget(self.t0, cfg), self.stop, others=others)
-        if not cfg.options.get("join"):
+        if not cfg.options.join:
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
-        self.log.event("started", {"realtime": cfg.options.get("realtime"), **detail}, t=self.clock.now())
+        self.log.event("started", {"realtime": cfg.options.realtime, **detail}, t=self.clock.now())
         self._watch_peers()
         self.usage.mark_run_start()  # the summary's CPU by thread counts the run, not the start-up
 
@@ -168,7 +168,7 @@ def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[L
     stop = StopFlag()
     if name != RECORDER:
         rt = enter_realtime(cfg.scenario.run.rt_priority)
-        cfg.options["realtime"] = rt.as_dict()
+        cfg.options.realtime = rt.as_dict()
         notice = rt.notice(name)
         if notice:
             print(notice, file=sys.stderr, flush=True)
@@ -188,8 +188,8 @@ def serve(name: str, options: SessionOptions, cfg: LiveConfig, body: Callable[[L
         session.close()
         stop.ignore_from_now_on()
     summary = {"service": name, "loop": cfg.loop, **summary}
-    if "realtime" in cfg.options:
-        summary["realtime"] = cfg.options["realtime"]
+    if cfg.options.realtime is not None:
+        summary["realtime"] = cfg.options.realtime
     if stop.signal is not None:
         summary["signal"] = stop.signal
     return summary

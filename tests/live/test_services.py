@@ -280,7 +280,7 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path, watch):
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_matching(pub), "the actuator's subscription to the copies did not come"
         # k = 0..22 decided (model time ~ 25): k = 1 is long decided, the next k still ahead
-        decided = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[1] >= 22)
+        decided = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[0].k >= 22)
         assert decided is not None, "the actuator did not decide k = 22 within 30 s"
 
         controller = signer_of("controller", t0)  # the test plays the controller
@@ -512,7 +512,7 @@ def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scen
     from controller.service import gain_for
     from sdnloop.errors import InputError
     from sdnloop.scenario import load_scenario
-    from sdnloop.service.config import LiveConfig
+    from sdnloop.service.config import LiveConfig, LiveOptions
 
     sc = load_scenario(SCENARIO)
     law = gain_for(LiveConfig(scenario=sc, loop="loop1", steps=10, time_scale=0.01, seed=1))
@@ -522,7 +522,7 @@ def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scen
     with pytest.raises(InputError, match="not stabilizable"):
         gain_for(LiveConfig(scenario=unstable, loop="loop1", steps=10, time_scale=0.01, seed=1))
     fig3 = gain_for(LiveConfig(scenario=unstable, loop="loop1", steps=10, time_scale=0.01, seed=1,
-                               options={"design_p": float(np.exp(-2.0))}))
+                               options=LiveOptions(design_p=float(np.exp(-2.0)))))
     assert fig3.K.tolist() == law.K.tolist() and fig3.p_model == pytest.approx(np.exp(-2.0))
 
 
@@ -545,9 +545,9 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
 
         def applied(k: int) -> int:
             """Once the actuator decided ``k`` (or later): the ``k`` it did."""
-            got = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[1] >= k, timeout_s=60)
+            got = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[0].k >= k, timeout_s=60)
             assert got is not None, f"the actuator did not decide k = {k}"
-            return unpack_apply(got)[1]
+            return unpack_apply(got)[0].k
 
         k_killed = applied(150)
         launcher.procs["controller"].kill()
