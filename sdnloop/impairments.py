@@ -426,6 +426,13 @@ def flow_process(dist: DelayDistribution | None, correlation: float = 0.0, loss_
                        packet_bytes=size)
 
 
+#: What the theory's verdict means when the dropouts are not i.i.d. (a flow that is not
+#: :attr:`FlowProcess.iid`): ``design`` and ``check``'s stability rule say it.
+NOT_IID_NOTE = ("the flows are correlated, bursty or replayed from a trace: p is the marginal dropout "
+                "rate, while p_max, the mean-square radius and the exact cost J assume i.i.d. dropouts "
+                "(Theorem 1), so they do not decide stability or cost here")
+
+
 def dependence_time(processes: list[FlowProcess], deadline: float, seed: int = 0,
                     steps: int = 4096, chains: int = 64) -> float:
     """``tau = 1 + 2 sum_j corr(I_k, I_{k+j})`` of the dropout indicator ``I_k`` (no copy of ``k``

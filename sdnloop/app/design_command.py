@@ -108,7 +108,7 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
 
 def run_design(args) -> Result:
     from controller.design.loop_design import design_loop
-    from sdnloop.check.stability import NOT_IID_NOTE
+    from sdnloop.impairments import NOT_IID_NOTE
 
     scenario = _design_scenario(args)
     dz = design_loop(scenario)

@@ -14,6 +14,7 @@ from scipy import stats
 
 from sdnloop.check.verdict import Check
 from sdnloop.check.view import LogView
+from sdnloop.impairments import NOT_IID_NOTE
 
 MIN_TREND_STATES = 30  # fewer states than this: the stability trend is "inconclusive"
 TREND_POINTS = 500  # states used by the trend estimate (evenly spaced) on long runs
@@ -34,12 +35,6 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
     verdict = "decaying" if hi < 0 else "growing" if lo > 0 else "inconclusive"
     return {"verdict": verdict, "slope_per_step": float(slope), "slope_ci": [float(lo), float(hi)],
             "growth_factor_per_step": float(math.exp(slope))}
-
-
-#: What the theory's verdict means when the dropouts are not i.i.d.
-NOT_IID_NOTE = ("the flows are correlated, bursty or replayed from a trace: p is the marginal dropout "
-                "rate, while p_max, the mean-square radius and the exact cost J assume i.i.d. dropouts "
-                "(Theorem 1), so they do not decide stability or cost here")
 
 
 def check_stability(v: LogView, p: float, p_max: float, radius: float | None, iid: bool = True) -> Check:
