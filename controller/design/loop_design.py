@@ -26,7 +26,6 @@ from controller.design.second_moment import mean_square_radius
 from sdnloop.discretize import discretize
 from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError
-from sdnloop.log.contract import TOPIC_EVENT, event_detail
 from sdnloop.matrices import check_positive_definite, check_shape, parse_matrix
 from sdnloop.scenario import Scenario
 
@@ -214,6 +213,8 @@ def design_of_run(run: Any) -> LoopDesign:
     """The design a recorded run (a :class:`sdnloop.log.RunLog`) used: its scenario's loop with the
     gain the log names (``gain`` / ``design_p`` in ``/run/meta``'s options, else the controller's
     ``started`` event), or the scenario's own design when the log names none."""
+    from sdnloop.log.contract import TOPIC_EVENT, event_detail  # a log's reader: not for design alone
+
     base = design_loop(run.scenario())
     opts = run.meta.options if run.meta is not None else {}
     gain = opts.get("gain") if isinstance(opts.get("gain"), list) else None

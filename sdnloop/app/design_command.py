@@ -107,10 +107,10 @@ def _design_scenario(args: argparse.Namespace) -> Scenario:
 
 
 def run_design(args) -> Result:
+    scenario = _design_scenario(args)  # bad input fails here, before the design's imports
     from controller.design.loop_design import design_loop
     from sdnloop.impairments import NOT_IID_NOTE
 
-    scenario = _design_scenario(args)
     dz = design_loop(scenario)
     iid = all(pr.iid for pr in scenario.processes())
     models = flow_models(scenario, dz.d * dz.h)
