@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import eigh
-from scipy.optimize import brentq
 
 from controller.design.pmax.riccati_oracle import compress_inputs, riccati_chain
 from controller.design.riccati import (
@@ -218,6 +217,9 @@ def _boundary(hom: HomogeneousMap, x_start, hint_p: float | None = None, thoroug
         found = _newton_on_boundary(hom, x_start, hint_p)
         if found is not None:
             return found
+    from scipy.optimize import brentq  # here: scipy.optimize costs half a second of start-up, and a
+    # scalar plant's p_max (the controller's, a design command's) is closed form and never needs it
+
     x = np.asarray(x_start, dtype=float)
     x = x / np.trace(x)
     p = 0.5
