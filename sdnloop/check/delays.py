@@ -10,7 +10,6 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from sdnloop.check.verdict import ALPHA, Check, named
 from sdnloop.check.view import LogView
@@ -23,6 +22,8 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
     only (:meth:`sdnloop.impairments.FlowProcess.lag`), so that the copies they see are as good as
     independent, as both tests assume. ``cut``: the log is cut (:class:`~sdnloop.check.cut.Cut`), so
     a flow without copies before the cut is inconclusive, not a failure."""
+    from scipy import stats  # here: a second of start-up, for what imports sdnloop.check and runs no test
+
     m = len(dists)
     level = alpha / max(1, 2 * m)  # KS and loss test per flow, Bonferroni
     parts, bad, per_flow = [], [], []

@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from sdnloop.check.deadline_rule import applied_inputs
 from sdnloop.check.verdict import ALPHA, Check, named, show_record
@@ -30,7 +30,8 @@ def check_model(v: LogView, A_h, B_h, d: int, h: float, noise_std: float) -> Che
     pairs = [k for k in sorted(v.states) if k + 1 in v.states and (k < d or (k - d) in v.applies)]
     # Noise-free: the record's JSON floats are exact, so only rounding remains. With noise
     # w_k ~ N(0, s^2 I): |w| per component stays below z s for all components at family level ALPHA.
-    z = stats.norm.isf(ALPHA / (2 * max(1, len(pairs) * A_h.shape[0]))) if noise_std > 0 else 0.0
+    # (-ndtri is stats.norm.isf, without importing scipy.stats for it)
+    z = -special.ndtri(ALPHA / (2 * max(1, len(pairs) * A_h.shape[0]))) if noise_std > 0 else 0.0
     bad: list[dict[str, Any]] = []
     worst = 0.0
     if pairs:

@@ -10,7 +10,6 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from sdnloop.check.verdict import Check
 from sdnloop.check.view import LogView
@@ -22,6 +21,8 @@ TREND_POINTS = 500  # states used by the trend estimate (evenly spaced) on long 
 
 def stability_trend(sq: np.ndarray) -> dict[str, Any]:
     """Theil-Sen slope of log |x_k|^2 against k with its 99 % interval (robust to outliers)."""
+    from scipy import stats  # here: a second of start-up, for what imports sdnloop.check and runs no test
+
     k = np.arange(sq.size, dtype=float)
     finite = np.isfinite(sq) & (sq > 0)
     if finite.sum() < MIN_TREND_STATES:

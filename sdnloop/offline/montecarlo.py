@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 # Values drawn per block (runs x steps x flows); bounds the memory of one block to ~32 MB.
 _BLOCK_VALUES = 4_000_000
@@ -54,7 +54,7 @@ def mean_band(sum_: np.ndarray, sum_sq: np.ndarray, runs: int, confidence: float
     if runs < 2:
         return mean, np.full_like(mean, -np.inf), np.full_like(mean, np.inf)
     var = np.maximum(sum_sq / runs - mean**2, 0.0) * runs / (runs - 1)
-    z = stats.norm.ppf(0.5 + confidence / 2)
+    z = special.ndtri(0.5 + confidence / 2)  # the normal quantile (stats.norm.ppf, without scipy.stats)
     half = z * np.sqrt(var / runs)
     return mean, np.maximum(mean - half, 0.0), mean + half
 
