@@ -245,13 +245,14 @@ def _check_sampling(a: np.ndarray, b: np.ndarray, h: float) -> None:
     """Every command and service samples the plant (``e^(A h)``); a plant and period whose sampled
     matrices overflow are refused here, once, as one line naming A and h, with the library's
     overflow warnings silenced (the result is checked for finiteness instead)."""
-    from sdnloop.discretize import discretize  # scipy only once a scenario is validated
-
     with quiet_float_errors():
         # ||e^M|| <= e^||M|| for M = [[A, B], [0, 0]] h, whose exponential holds A_h and B_h: below
         # e^700 (1e304) nothing can overflow, and the exact test (a matrix exponential) is skipped
         if h * max(np.abs(a).sum(axis=0).max(), np.abs(b).sum(axis=0).max()) <= 700.0:
             return
+        # scipy.linalg only for the exact test: a service that never samples the plant needs none of it
+        from sdnloop.discretize import discretize
+
         discretize(a, b, h)  # one line naming A (or B) and h when a sampled matrix overflows
 
 
