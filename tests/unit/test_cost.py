@@ -310,6 +310,7 @@ def test_bad_input_names_what_is_wrong(kw, word):
 # --------------------------------------------------------------------------- Monte Carlo
 
 
+@pytest.mark.slow  # 1000 runs of the live loop's cores in Python: make test, not make test-fast
 def test_the_virtual_loop_measures_the_exact_cost_within_its_interval():
     """The live loop's own cores under the virtual clock (sdnloop simulate --cores): 1000 runs of the
     paper's example over 40 steps, seeds 1..1000, each run's J from its states and held inputs.

@@ -118,6 +118,7 @@ def test_the_dependence_time_is_one_for_iid_flows_and_grows_with_burstiness():
     assert 1.0 < mild < bursty
 
 
+@pytest.mark.slow  # a coverage experiment of 1000 repetitions: make test, not make test-fast
 def test_the_dropout_interval_holds_its_confidence_on_bursty_flows_where_a_bernoulli_one_does_not():
     """Coverage experiment (seed 7, 1000 runs of 600 decisions each, 95 % intervals): the interval
     on effective counts covers the true marginal p about 95 % of the time; Clopper-Pearson, which

@@ -103,8 +103,13 @@ SHAPE_CASES = [
 ]
 
 
-@pytest.mark.parametrize("name,runs,steps,seeds", SHAPE_CASES,
-                         ids=[f"{c[0]}-{c[1]}runs" for c in SHAPE_CASES])
+#: Seconds of runs and bootstraps each: make test runs them, make test-fast leaves them out.
+SLOW_SHAPES = {("paper", 100_000)}
+
+
+@pytest.mark.parametrize("name,runs,steps,seeds", [
+    pytest.param(*c, id=f"{c[0]}-{c[1]}runs", marks=[pytest.mark.slow] if c[:2] in SLOW_SHAPES else [])
+    for c in SHAPE_CASES])
 def test_a_trusted_interval_is_finite_ordered_and_holds_its_estimate(name, runs, steps, seeds):
     for seed in seeds:
         for what, est, lo, hi, trusted, why, reason, _exact, _point in _intervals(
@@ -231,6 +236,7 @@ COVERAGE_CASES = [
 ]
 
 
+@pytest.mark.slow  # about 800 simulated samples and their bootstraps: make test, not make test-fast
 def test_trusted_intervals_hold_the_exact_value_at_the_stated_confidence():
     """One interval with spread per sample (the band at one k, or the cost, by the seed), against the
     exact value; and every trusted point (a deterministic k) holds its exact value to rounding."""
@@ -257,6 +263,7 @@ def test_trusted_intervals_hold_the_exact_value_at_the_stated_confidence():
     assert p_value >= LEVEL, (hits, trusted, p_value, misses[:10])
 
 
+@pytest.mark.slow  # 6 x about 100 bootstraps of 1000 runs: make test, not make test-fast
 @pytest.mark.parametrize("lam", [1.3, 2.0, 3.0, 4.0, 6.0, 13.0])
 def test_rare_events_trusted_coverage_is_exactly_at_least_the_stated(lam):
     """A two-point law: of n = 1000 runs each differs from the rest with probability lam / n (the
