@@ -40,8 +40,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from sdnloop.log.contract import RECORD_MODELS, make_meta, schema_bytes
-from sdnloop.log.recorder_core import (  # the batch window and loop_ended: still named here too
-    BATCH_WINDOW,  # noqa: F401
+from sdnloop.log.recorder_core import (
     SOURCE,
     Begin,
     Draining,
@@ -53,9 +52,6 @@ from sdnloop.log.recorder_core import (  # the batch window and loop_ended: stil
     Stop,
     Tick,
     Write,
-    _admit_batch,  # noqa: F401
-    _replayed,  # noqa: F401
-    loop_ended,  # noqa: F401
 )
 from sdnloop.log.writer import RunLogWriter, wall_ns
 from sdnloop.realtime import background_priority, foreground_priority

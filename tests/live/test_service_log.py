@@ -103,7 +103,7 @@ def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_pa
 
 
 def test_the_recorders_batch_window_takes_overtaken_batches_once_and_refuses_old_ones():
-    from sdnloop.app.recorder import BATCH_WINDOW, _admit_batch, _replayed
+    from sdnloop.log.recorder_core import BATCH_WINDOW, _admit_batch, _replayed
 
     state = None
     for b in (0, 1, 3, 2, 5):  # 2 overtaken by 3: still taken

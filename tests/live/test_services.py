@@ -705,7 +705,7 @@ def test_keep_running_and_sources_do_not_go_together():
 
 def test_the_recorder_ends_only_on_a_whole_loop_that_has_stopped():
     """No process: the rule of :func:`sdnloop.app.recorder.loop_ended` on what the recorder heard."""
-    from sdnloop.app.recorder import loop_ended
+    from sdnloop.log.recorder_core import loop_ended
 
     loop = {"plant", "controller", "pathsim", "actuator"}
     every_flow = {"pathsim": {1, 2}}
