@@ -270,12 +270,13 @@ def run_virtual_loop(loop: LoopDesign, steps: int, seed: int, *, dists: Sequence
         t_dec = t_d if recorded is None else t_d + recorded.late_decisions.get(k, 0.0)
         at(t_dec, _DECIDE, decide(k))
     at(0.0, _TICK, tick(0))
+    t = 0.0
     while heap:  # a late actuator decides past the end too, as the live one does
         t, _, _, action = heapq.heappop(heap)
         action(t)
     shaped(shaper.on_stop(), end)
     # each source's end, as a live service's: its counts and the records it emitted, by topic
-    t_end = max(end, actuator.deadline(steps - 1)) if steps else end
+    t_end = max(end, t)  # after the last event: a decision replayed as late may come after the end
     for source, counts in (("plant", plant_core.counts), ("controller", controller.counts),
                            ("pathsim", shaper.counts), ("actuator", actuator.counts)):
         note(source, Fault("stopped", {**counts, "records": dict(emitted[source])}, t_end))
