@@ -3,12 +3,14 @@
 The paper's loop (Fig. 1-2) has three parties joined by networks: the sensor/decision-maker, the
 SDN flows and the actuator. Here each is a process with its own Zenoh session. By default a session
 is a *peer* with multicast scouting off: it reaches exactly the endpoints it is given
-(``--listen tcp/127.0.0.1:7447``, ``--connect tcp/127.0.0.1:7448``), and without ``--listen``, when
-it connects to this host only, it listens on loopback alone (a port the OS picks), so runs on one
-machine never leak onto the LAN.
-Across hosts, services connect to each other or to a router (``sdnloop router --listen
-tcp/0.0.0.0:7447``); ``--zenoh-config FILE.json5`` supplies anything else (TLS, authentication,
-access control), and the explicit flags are applied on top of it.
+(``--listen tcp/127.0.0.1:7447``, ``--connect tcp/127.0.0.1:7448``), and when neither ``--listen``
+nor its ``--zenoh-config`` file names a listen endpoint, it listens on loopback alone: a peer that
+connects to this host only on a port the OS picks, a router on ``tcp/127.0.0.1:7447``. So nothing
+is reachable from the LAN unless the user names an interface. Across hosts, services connect to
+each other or to a router given one (``sdnloop router --listen tcp/0.0.0.0:7447``); a peer that
+connects to another host keeps Zenoh's default (every interface), since peers there must reach it.
+``--zenoh-config FILE.json5`` supplies anything else (TLS, authentication, access control), and
+the explicit flags are applied on top of it.
 
 Control data is published reliably with ``CongestionControl.BLOCK`` (never dropped by a full queue)
 at ``Priority.REAL_TIME``, see :func:`control_publisher`.
@@ -29,6 +31,9 @@ from sdnloop.errors import InputError
 MODES = ("peer", "router", "client")
 #: Where a peer listens when no --listen is given: loopback, a port the OS picks.
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+#: Where a router listens when neither --listen nor its config file names an endpoint: loopback,
+#: Zenoh's router port.
+LOOPBACK_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
 
 @dataclass
@@ -51,7 +56,9 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every service shares: ``--listen``, ``--connect``, ``--zenoh-config``."""
     g = parser.add_argument_group("Zenoh session")
     g.add_argument("--listen", action="append", metavar="EP",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: "
+                        "loopback only, unless --zenoh-config names one; every interface: "
+                        "tcp/0.0.0.0:PORT)")
     g.add_argument("--connect", action="append", metavar="EP",
                    help="endpoint of a peer or router to connect to (repeatable)")
     g.add_argument("--zenoh-config", metavar="FILE.json5",
@@ -78,18 +85,52 @@ def zenoh_config(opts: SessionOptions) -> zenoh.Config:
     try:
         if not opts.config_file or opts.mode != "peer":  # a given file keeps its own mode for peers
             conf.insert_json5("mode", json.dumps(opts.mode))
-        if opts.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
-        elif not opts.config_file and opts.mode == "peer" and all(map(_is_loopback, opts.connect)):
-            # Zenoh's own default for a peer is every interface (tcp/[::]:0); a service that only
-            # connects to this host stays reachable from this host alone (gossip then advertises
-            # that). One that connects elsewhere keeps the default: peers there must reach it.
-            conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
         if opts.connect:
             conf.insert_json5("connect/endpoints", json.dumps(opts.connect))
+        if opts.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
+        elif not _names_listen(conf):
+            default = _loopback_listen(_mode(conf), _endpoints(conf, "connect"))
+            if default:
+                conf.insert_json5("listen/endpoints", json.dumps(default))
     except Exception as exc:
         raise InputError(f"zenoh config: {_one_line(exc)}") from None
     return conf
+
+
+def listen_endpoints(conf: zenoh.Config) -> list[str]:
+    """The endpoints a session opened with ``conf`` listens on (those of its mode)."""
+    return _endpoints(conf, "listen")
+
+
+def _mode(conf: zenoh.Config) -> str:
+    return json.loads(conf.get_json("mode")) or "peer"  # unset: Zenoh's default, a peer
+
+
+def _endpoints(conf: zenoh.Config, which: str) -> list[str]:
+    """``listen`` or ``connect`` endpoints: a list, or a per-mode table (Zenoh's defaults) read for
+    the config's mode."""
+    value = json.loads(conf.get_json(f"{which}/endpoints"))
+    return list(value.get(_mode(conf), [])) if isinstance(value, dict) else list(value)
+
+
+def _names_listen(conf: zenoh.Config) -> bool:
+    """Whether a config file set ``listen/endpoints`` (to anything, ``[]`` included): Zenoh leaves
+    its per-mode default table there otherwise."""
+    return conf.get_json("listen/endpoints") != zenoh.Config().get_json("listen/endpoints")
+
+
+def _loopback_listen(mode: str, connect: list[str]) -> list[str]:
+    """Where a session listens when nothing names an endpoint. Zenoh's own default is every
+    interface (``tcp/[::]:0`` for a peer, ``tcp/[::]:7447`` for a router): a router, and a peer
+    that connects to this host only, stay reachable from this host alone (a peer's gossip then
+    advertises that). A peer that connects elsewhere keeps the default: peers there must reach it.
+    A client listens on nothing."""
+    if mode == "router":
+        return [LOOPBACK_ROUTER_LISTEN]
+    if mode == "peer" and all(map(_is_loopback, connect)):
+        return [LOOPBACK_LISTEN]
+    return []
 
 
 def open_session(opts: SessionOptions) -> zenoh.Session:

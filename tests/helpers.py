@@ -96,6 +96,31 @@ def accepts(port: int, host: str = "127.0.0.1") -> bool:
         return s.connect_ex((host, port)) == 0
 
 
+def listening_sockets(pid: int) -> set[tuple[str, int]]:
+    """The ``(address, port)`` of every TCP socket process ``pid`` listens on, from ``/proc`` (Linux):
+    what the kernel really bound, e.g. ``("127.0.0.1", 7447)`` or ``("::", 7447)`` for every interface."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:  # closed since it was listed
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = set()
+    for table, family in (("tcp", socket.AF_INET), ("tcp6", socket.AF_INET6)):
+        with open(f"/proc/{pid}/net/{table}") as fh:
+            for line in list(fh)[1:]:
+                cols = line.split()
+                if cols[3] == "0A" and cols[9] in inodes:  # state LISTEN, one of its sockets
+                    addr, port = cols[1].split(":")
+                    raw = bytes.fromhex(addr)  # 32-bit words in host (little-endian) order
+                    if sys.byteorder == "little":
+                        raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+                    found.add((socket.inet_ntop(family, raw), int(port, 16)))
+    return found
+
+
 def wait_line(proc: subprocess.Popen, needle: str, timeout_s: float = 60.0, name: str = "the process",
               stream: str = "stderr") -> str:
     """Read ``proc``'s ``stream`` pipe until a line containing ``needle`` has come (what a server

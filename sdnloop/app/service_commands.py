@@ -28,7 +28,14 @@ from sdnloop.service.config import LiveConfig
 from sdnloop.service.lifecycle import serve
 from sdnloop.service.ready import READY_WAIT_S, WAITED_ROLES
 from sdnloop.service.stop import StopFlag
-from sdnloop.session import SessionOptions, add_session_arguments, open_session
+from sdnloop.session import (
+    LOOPBACK_ROUTER_LISTEN,
+    SessionOptions,
+    add_session_arguments,
+    listen_endpoints,
+    open_session,
+    zenoh_config,
+)
 from sdnloop.wire import KeyMaterial
 
 SERVICES = ("plant", "controller", "pathsim", "actuator", "record")
@@ -137,6 +144,9 @@ def configure_record(parser: argparse.ArgumentParser) -> None:
 
 def configure_router(parser: argparse.ArgumentParser) -> None:
     add_session_arguments(parser)
+    parser.epilog = (f"Without --listen (or a listen endpoint in --zenoh-config) it listens on "
+                     f"{LOOPBACK_ROUTER_LISTEN}, this host only; for other hosts name an interface, "
+                     f"e.g. --listen tcp/0.0.0.0:7447 for every one.")
 
 
 def configure_keys(parser: argparse.ArgumentParser) -> None:
@@ -339,12 +349,13 @@ def run_router(args: argparse.Namespace) -> Result:
     """A Zenoh router: services on other hosts connect to it (``--connect tcp/HOST:PORT``)."""
     stop = StopFlag()
     opts = SessionOptions.from_args(args, mode="router")
+    listen = listen_endpoints(zenoh_config(opts))
     session = open_session(opts)
     try:
-        print(f"sdnloop router: listening on {opts.listen or 'the default endpoints'}", file=sys.stderr,
+        print(f"sdnloop router: listening on {', '.join(listen) or 'no endpoint'}", file=sys.stderr,
               flush=True)
         while not stop.wait(0.2):
             pass
     finally:
         session.close()
-    return Result(payload={"service": "router", "listen": opts.listen}, text="router stopped")
+    return Result(payload={"service": "router", "listen": listen}, text="router stopped")

@@ -1,14 +1,20 @@
 """sdnloop.session: configs that say what is wrong, and sessions that really talk on loopback."""
 
 import json
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
 import threading
 
 import pytest
 import zenoh
-from helpers import free_port
+from helpers import ROOT, SERVICE_ENV, free_port, listening_sockets, wait_line
 
 from sdnloop.errors import InputError
-from sdnloop.session import SessionOptions, control_publisher, open_session, zenoh_config
+from sdnloop.session import SessionOptions, control_publisher, listen_endpoints, open_session, zenoh_config
 
 
 def test_default_config_is_a_peer_without_multicast_and_with_the_given_endpoints():
@@ -19,46 +25,87 @@ def test_default_config_is_a_peer_without_multicast_and_with_the_given_endpoints
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7002"]
 
 
-def _listening_addresses(pid: int) -> set[str]:
-    """The local addresses the process ``pid`` has TCP sockets listening on (from /proc)."""
-    import os
-
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        target = os.readlink(f"/proc/{pid}/fd/{fd}") if os.path.islink(f"/proc/{pid}/fd/{fd}") else ""
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    found = set()
-    for table in ("tcp", "tcp6"):
-        with open(f"/proc/{pid}/net/{table}") as fh:
-            for line in list(fh)[1:]:
-                cols = line.split()
-                if cols[3] == "0A" and cols[9] in inodes:  # state LISTEN, one of ours
-                    found.add(cols[1].split(":")[0])  # hex: 0100007F is 127.0.0.1
-    return found
+LINUX_PROC = pytest.mark.skipif(not os.path.exists("/proc/self/net/tcp"), reason="reads /proc (Linux)")
 
 
-@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/net/tcp"), reason="reads /proc (Linux)")
+def _new_listeners(opts: SessionOptions) -> set[tuple[str, int]]:
+    """The TCP sockets a session opened with ``opts`` listens on, as the kernel bound them."""
+    before = listening_sockets(os.getpid())
+    s = open_session(opts)
+    try:
+        return listening_sockets(os.getpid()) - before
+    finally:
+        s.close()
+
+
+@LINUX_PROC
 def test_a_peer_given_only_connect_listens_on_loopback_alone():
     """Zenoh's own default would be every interface: a service started with only --connect to this
     host must not be reachable from the LAN (its gossip then advertises loopback only)."""
-    import os
-
     for local in (["tcp/127.0.0.1:7002"], ["tcp/localhost:7002", "tcp/[::1]:7003"], []):
         conf = zenoh_config(SessionOptions(connect=local))
         assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"], local
     # connecting to another host (or namespace): peers there must reach it, Zenoh's default stays
     remote = zenoh_config(SessionOptions(connect=["tcp/10.1.2.3:7447"])).get_json("listen/endpoints")
     assert json.loads(remote) != ["tcp/127.0.0.1:0"]
-    assert json.loads(zenoh_config(SessionOptions(mode="router")).get_json("listen/endpoints")) != \
-        ["tcp/127.0.0.1:0"]  # a router is for other hosts: it keeps Zenoh's default or its --listen
-    before = _listening_addresses(os.getpid())
-    s = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{free_port()}"]))
+    new = _new_listeners(SessionOptions(connect=[f"tcp/127.0.0.1:{free_port()}"]))
+    assert {addr for addr, _ in new} == {"127.0.0.1"}, new  # and nothing else
+
+
+@LINUX_PROC
+def test_a_config_file_without_a_listen_endpoint_listens_on_loopback_alone(tmp_path):
+    """--zenoh-config with TLS, users or ACLs but no listen endpoint: loopback, as without a file.
+    An endpoint the file names (``[]`` too: a client-like peer) or --listen is kept."""
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{ scouting: { multicast: { enabled: false } } }")
+    new = _new_listeners(SessionOptions(config_file=str(bare)))
+    assert {addr for addr, _ in new} == {"127.0.0.1"}, new
+    router = zenoh_config(SessionOptions(config_file=str(bare), mode="router"))
+    assert listen_endpoints(router) == ["tcp/127.0.0.1:7447"]
+    named = tmp_path / "named.json5"
+    named.write_text('{ listen: { endpoints: ["tcp/0.0.0.0:0"] } }')
+    assert {addr for addr, _ in _new_listeners(SessionOptions(config_file=str(named)))} == {"0.0.0.0"}
+    none = tmp_path / "none.json5"
+    none.write_text("{ listen: { endpoints: [] } }")  # examples/secure's services: no listener
+    assert listen_endpoints(zenoh_config(SessionOptions(config_file=str(none)))) == []
+    flag = zenoh_config(SessionOptions(config_file=str(named), listen=["tcp/127.0.0.1:7009"]))
+    assert listen_endpoints(flag) == ["tcp/127.0.0.1:7009"]
+
+
+def _unshared_net() -> str | None:
+    """Why a process cannot be started in a network namespace of its own here, or None."""
+    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "needs Linux, unshare and ip"
+    r = subprocess.run(["unshare", "--net", "ip", "link", "set", "lo", "up"], capture_output=True, text=True,
+                       timeout=10)
+    return None if r.returncode == 0 else f"unshare --net failed: {r.stderr.strip()}"
+
+
+@pytest.mark.parametrize("flags,bound", [
+    ([], {("127.0.0.1", 7447)}),
+    (["--zenoh-config", "CONF"], {("127.0.0.1", 7447)}),
+    (["--listen", "tcp/0.0.0.0:7447"], {("0.0.0.0", 7447)}),  # every interface: only when named
+])
+def test_the_router_listens_on_loopback_unless_an_interface_is_named(flags, bound, tmp_path):
+    """``sdnloop router`` as a process, in a network namespace of its own (so its port 7447 is free
+    whatever else runs here): the socket the kernel bound is loopback's, not every interface's."""
+    reason = _unshared_net()
+    if reason:
+        pytest.skip(reason)
+    conf = tmp_path / "router.json5"
+    conf.write_text("{ scouting: { multicast: { enabled: false } } }")  # a file naming no endpoint
+    flags = [str(conf) if f == "CONF" else f for f in flags]
+    command = " ".join(shlex.quote(a) for a in [sys.executable, "-m", "sdnloop", "router", *flags])
+    proc = subprocess.Popen(["unshare", "--net", "sh", "-c", f"ip link set lo up && exec {command}"],
+                            stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
     try:
-        new = _listening_addresses(os.getpid()) - before
-        assert new == {"0100007F"}, new  # 127.0.0.1, little-endian hex, and nothing else
+        said = wait_line(proc, "listening on", name="the router")
+        assert listening_sockets(proc.pid) == bound, said
+        assert f"{bound.pop()[0]}:7447" in said  # it says where
     finally:
-        s.close()
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
 
 
 def test_a_config_file_keeps_its_settings_and_the_flags_go_on_top(tmp_path):
