@@ -71,7 +71,7 @@ def _add_loop_service_arguments(parser: argparse.ArgumentParser, *, spin: bool =
 def _add_auth_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("authentication (every packet and log batch signed by its role)")
     g.add_argument("--keys", metavar="DIR",
-                   help="key directory: this service's <role>.key and keyring.json "
+                   help="key directory: this service's <role>.key (mode 0600, this user's) and keyring.json "
                         "('sdnloop keys new DIR'; default: $SDNLOOP_KEYS, or the scenario's [security] keys)")
     g.add_argument("--no-auth", action="store_true", help="send and accept unsigned packets and log batches")
 

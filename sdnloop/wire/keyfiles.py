@@ -3,7 +3,8 @@
     DIR/keyring.json    {"format": "sdnloop-keyring-1",
                          "keys": [{"id": 1, "role": "plant", "public": "<64 hex>"}, ...]}
     DIR/<role>.key      {"format": "sdnloop-key-1", "id": 1, "role": "plant", "seed": "<64 hex>"}
-                        (mode 0600: the Ed25519 private key's 32-byte seed)
+                        (mode 0600: the Ed25519 private key's 32-byte seed; a key file
+                        open to group or others, or owned by another user, is refused)
 
 A host gets ``keyring.json`` and the key file of each role it runs, nothing more: the actuator's host
 never holds the controller's or the plant's private key. Rotating a role's key
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,9 +46,25 @@ def key_path(directory: Path, role: str) -> Path:
     return Path(directory) / f"{role}.key"
 
 
-def _read_json(path: Path, what: str) -> dict:
+def _check_private(path: Path, st: os.stat_result) -> None:
+    """Refuse a private key file others could read or change, as ssh does: group or other
+    permission bits, or an owner other than this user (who could read or replace it at will)."""
+    quoted = shlex.quote(str(path))
+    if st.st_uid != os.geteuid():
+        raise InputError(f"keys: {str(path)!r} is owned by uid {st.st_uid}, not by this user (uid "
+                         f"{os.geteuid()}); a private key must be its user's own: chown {os.geteuid()} "
+                         f"{quoted}, or run as its owner")
+    if st.st_mode & 0o077:
+        raise InputError(f"keys: {str(path)!r} is open to group or others (mode {st.st_mode & 0o777:04o}); "
+                         f"a private key must be its owner's alone: chmod 600 {quoted}")
+
+
+def _read_json(path: Path, what: str, *, private: bool = False) -> dict:
     try:
-        data = json.loads(path.read_text())
+        with path.open("rb") as f:
+            if private:  # the opened file's own status: no swap between a check and the read
+                _check_private(path, os.fstat(f.fileno()))
+            data = json.loads(f.read().decode("utf-8"))
     except FileNotFoundError:
         raise InputError(f"keys: no {what} {str(path)!r} (make one with 'sdnloop keys new DIR')") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -89,7 +107,7 @@ def load_keyring(directory: str | os.PathLike[str]) -> Keyring:
 def load_identity(directory: str | os.PathLike[str], role: str, ring: Keyring | None = None) -> Identity:
     """``role``'s private key from ``DIR/<role>.key``; it must match its entry in the keyring."""
     path = key_path(Path(directory), role)
-    data = _read_json(path, f"{role} key file")
+    data = _read_json(path, f"{role} key file", private=True)
     if data.get("format") != KEY_FORMAT or data.get("role") != role:
         raise InputError(f"keys: {str(path)!r}: expected format {KEY_FORMAT!r} for role {role!r}")
     key_id = data.get("id")

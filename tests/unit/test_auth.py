@@ -8,11 +8,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import struct
 
 import nacl.signing
 import pytest
-from helpers import sdnloop
+from helpers import PAPER_TOML, sdnloop
 
 from sdnloop.errors import InputError
 from sdnloop.wire import (
@@ -174,7 +175,7 @@ def test_a_host_with_only_its_own_key_file_runs_that_role_only(keydir, tmp_path)
     host = tmp_path / "actuator-host"
     host.mkdir()
     for name in ("keyring.json", "actuator.key"):
-        (host / name).write_bytes((keydir / name).read_bytes())
+        shutil.copy(keydir / name, host / name)  # with its mode: a key file must stay 0600
     assert load_keys(host, "actuator").identity.role == "actuator"
     assert load_keys(host, None).identity is None  # the recorder needs only the ring
     with pytest.raises(InputError, match="no controller key file"):
@@ -202,6 +203,49 @@ def test_rotation_keeps_the_old_key_accepted_until_it_is_retired(tmp_path):
     assert signature_failure(signed, sig, check) == "unknown_key"
     with pytest.raises(InputError, match="exists"):
         new_keys(tmp_path)  # never overwritten by accident
+
+
+def _refused(keydir, role: str) -> str:
+    """The one-line error loading ``role``'s key gives (the test fails if it loads)."""
+    with pytest.raises(InputError) as info:
+        load_keys(keydir, role)
+    message = str(info.value)
+    assert message.startswith("keys: ") and "\n" not in message, message
+    return message
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o620])
+def test_a_key_file_open_to_group_or_others_is_refused_with_the_chmod_that_fixes_it(tmp_path, mode):
+    new_keys(tmp_path)
+    key = tmp_path / "plant.key"
+    key.chmod(mode)
+    message = _refused(tmp_path, "plant")
+    assert f"mode {mode:04o}" in message and message.endswith(f"chmod 600 {key}"), message
+    key.chmod(0o600)
+    assert load_keys(tmp_path, "plant").identity.role == "plant"
+    assert load_keys(tmp_path, None).identity is None  # the public keyring is no secret: no check
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown to another user needs root")
+def test_a_key_file_owned_by_another_user_is_refused_with_the_chown_that_fixes_it(tmp_path):
+    new_keys(tmp_path)
+    key = tmp_path / "actuator.key"
+    other = 65534  # nobody
+    os.chown(key, other, -1)
+    message = _refused(tmp_path, "actuator")
+    assert f"owned by uid {other}" in message and f"chown {os.geteuid()} {key}" in message, message
+    os.chown(key, os.geteuid(), -1)
+    assert load_keys(tmp_path, "actuator").identity.role == "actuator"
+
+
+@pytest.mark.slow  # a child process
+def test_a_service_given_an_open_key_file_exits_2_with_one_line_saying_how_to_fix_it(tmp_path):
+    new_keys(tmp_path)
+    (tmp_path / "plant.key").chmod(0o644)
+    r = sdnloop("plant", "--scenario", str(PAPER_TOML), "--keys", str(tmp_path), "--wait-ready", "0",
+                timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert f"chmod 600 {tmp_path / 'plant.key'}" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.parametrize("case", ["no_dir", "bad_json", "bad_format", "bad_public", "mismatch", "dup_id"])
