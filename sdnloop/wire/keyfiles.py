@@ -15,9 +15,11 @@ the old id. Keys come from a file, never from the log; no file holds more than i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shlex
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,21 +130,36 @@ def load_keys(directory: str | os.PathLike[str], role: str | None) -> KeyMateria
     return KeyMaterial(load_identity(directory, role, ring) if role else None, ring)
 
 
+def _write_atomic(path: Path, data: dict, mode: int) -> None:
+    """``data`` as JSON in ``path``, whole or not at all, never written through a symlink.
+
+    The text goes to a new file of a random name in the same directory, created by ``mkstemp``
+    (``O_CREAT | O_EXCL``: a file or symlink already there is never opened, unlike one planted at a
+    fixed ``.tmp`` name), and is then renamed over ``path``; a rename replaces a symlink at ``path``
+    itself rather than follow it.
+    """
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            os.fchmod(f.fileno(), mode)
+            json.dump(data, f, indent=1)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())  # the rename never makes a file visible whose text is not on disk
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
 def _write_private(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.unlink(missing_ok=True)  # a file left there (another mode, a symlink) is not written through
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
+    _write_atomic(path, data, 0o600)
 
 
 def _write_ring(directory: Path, keys: list[dict]) -> None:
-    tmp = directory / (KEYRING_FILE + ".tmp")
-    tmp.write_text(json.dumps({"format": KEYRING_FORMAT, "keys": sorted(keys, key=lambda e: e["id"])},
-                              indent=1) + "\n")
-    os.replace(tmp, directory / KEYRING_FILE)
+    _write_atomic(directory / KEYRING_FILE,
+                  {"format": KEYRING_FORMAT, "keys": sorted(keys, key=lambda e: e["id"])}, 0o644)
 
 
 def _new_key(directory: Path, role: str, key_id: int) -> dict:

@@ -205,6 +205,33 @@ def test_rotation_keeps_the_old_key_accepted_until_it_is_retired(tmp_path):
         new_keys(tmp_path)  # never overwritten by accident
 
 
+def test_key_writes_never_follow_a_symlink(tmp_path):
+    """Symlinks planted where the key directory's writes go (the fixed temporary names a writer could
+    use, and the key file and keyring themselves) are never written through: the files they point
+    at keep their bytes, and the key directory ends with regular files of the right modes."""
+    d = tmp_path / "keys"
+    new_keys(d)
+    victims = {name: tmp_path / f"victim-{name}" for name in ("keyring.json", "pathsim.key", "tmp")}
+    for name, victim in victims.items():
+        shutil.copy(d / name if name != "tmp" else d / "keyring.json", victim)
+    before = {name: victim.read_bytes() for name, victim in victims.items()}
+    planted = [d / "keyring.json.tmp", *(d / f"{role}.tmp" for role in SIGNING_ROLES)]
+    for link in planted:
+        link.symlink_to(victims["tmp"])
+    for name in ("keyring.json", "pathsim.key"):
+        (d / name).unlink()
+        (d / name).symlink_to(victims[name])
+    new_id = rotate_key(d, "pathsim")  # writes pathsim.key and keyring.json
+    assert {name: victim.read_bytes() for name, victim in victims.items()} == before
+    for name, mode in (("keyring.json", 0o644), ("pathsim.key", 0o600)):
+        assert not (d / name).is_symlink() and (d / name).stat().st_mode & 0o777 == mode, name
+    assert load_keys(d, "pathsim").identity.key_id == new_id
+    new_keys(d, force=True)
+    assert {name: victim.read_bytes() for name, victim in victims.items()} == before
+    left = {p.name for p in d.iterdir()} - {link.name for link in planted}
+    assert left == {"keyring.json", *(f"{role}.key" for role in SIGNING_ROLES)}  # no temporary left
+
+
 def _refused(keydir, role: str) -> str:
     """The one-line error loading ``role``'s key gives (the test fails if it loads)."""
     with pytest.raises(InputError) as info:
