@@ -13,6 +13,7 @@ import functools
 import json
 import os
 import select
+import shlex
 import shutil
 import signal
 import socket
@@ -119,6 +120,23 @@ def listening_sockets(pid: int) -> set[tuple[str, int]]:
                         raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
                     found.add((socket.inet_ntop(family, raw), int(port, 16)))
     return found
+
+
+def own_netns_unavailable() -> str | None:
+    """Why :func:`in_own_netns` cannot run a command here (needs Linux, root, unshare and ip), or None."""
+    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "needs Linux, unshare and ip"
+    r = subprocess.run(["unshare", "--net", "ip", "link", "set", "lo", "up"], capture_output=True, text=True,
+                       timeout=10)
+    return None if r.returncode == 0 else f"unshare --net failed: {r.stderr.strip()}"
+
+
+def in_own_netns(argv: list[str]) -> list[str]:
+    """``argv`` run in a network namespace of its own with only loopback up: its well-known ports
+    (7447, 8765) are free whatever else runs on this host, and it reaches nothing outside. The
+    command keeps the process id of what is started (``exec``), so ``/proc`` reads it."""
+    command = " ".join(shlex.quote(a) for a in argv)
+    return ["unshare", "--net", "sh", "-c", f"ip link set lo up && exec {command}"]
 
 
 def wait_line(proc: subprocess.Popen, needle: str, timeout_s: float = 60.0, name: str = "the process",

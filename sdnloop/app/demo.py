@@ -24,7 +24,7 @@ from pathlib import Path
 from sdnloop.app.demo_report import CONFIDENCE, summarize_run, summary_text
 from sdnloop.app.launcher import Launcher
 from sdnloop.errors import InputError, SdnloopError
-from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra, url_of
+from sdnloop.live.live_flag import add_live_argument, check_live_flags, parse_endpoint, url_of
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
 
@@ -75,10 +75,10 @@ def run_demo(args: argparse.Namespace) -> Result:
         raise InputError(f"--start-delay: expected seconds > 0, got {args.start_delay!r}")
     setup, gain_args = _gain(sc, args)
     live, live_url = [], None
-    if args.foxglove is not None:  # the recorder serves it; a bad value or no extra stops here
+    check_live_flags(args)  # the recorder serves the view; a bad value or no extra stops here
+    if args.foxglove is not None:
         live_url = url_of(*parse_endpoint(args.foxglove))
-        require_live_extra()
-        live = ["--foxglove", args.foxglove]
+        live = ["--foxglove", args.foxglove, *(f"--foxglove-origin={o}" for o in args.foxglove_origin or ())]
     out = Path(args.out) if args.out else Path("logs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
     common = ["--scenario", str(scenario_path), "--steps", str(sc.run.steps),

@@ -19,7 +19,7 @@ import sys
 from dataclasses import replace
 
 from sdnloop.errors import InputError
-from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra
+from sdnloop.live.live_flag import add_live_argument, check_live_flags
 from sdnloop.matrices import parse_vector
 from sdnloop.realtime import MAX_PRIORITY as MAX_RT_PRIORITY
 from sdnloop.result import Result
@@ -301,13 +301,13 @@ def run_record(args: argparse.Namespace) -> Result:
     if sources and args.keep_running:
         raise InputError("--keep-running: cannot be combined with --sources (which says when to stop)")
     live = None
+    check_live_flags(args)
     if args.foxglove is not None:  # checked, and serving, before any session opens
-        parse_endpoint(args.foxglove)
-        require_live_extra()
         from sdnloop.app.demo_report import CONFIDENCE
         from sdnloop.live.live_view import serve_live
 
-        live = serve_live(args.foxglove, "sdnloop record", flows=cfg.scenario.m, confidence=CONFIDENCE)
+        live = serve_live(args.foxglove, "sdnloop record", flows=cfg.scenario.m, confidence=CONFIDENCE,
+                          origins=args.foxglove_origin or ())
 
     def body(life):
         return record(life, args.out, expect_sources=sources, flush_interval_s=args.flush_interval, live=live,

@@ -11,6 +11,7 @@ import argparse
 import re
 
 from sdnloop.errors import InputError
+from sdnloop.live.origin_gate import parse_origin
 
 #: What a bare ``--foxglove`` serves on: Foxglove's default port, on loopback only.
 DEFAULT_ENDPOINT = "127.0.0.1:8765"
@@ -19,10 +20,27 @@ _ENDPOINT = re.compile(r"\[([0-9A-Fa-f:.]+)\]:([0-9]{1,5})|([A-Za-z0-9_.-]+):([0
 
 
 def add_live_argument(parser: argparse.ArgumentParser) -> None:
-    """``--foxglove [HOST:PORT]`` (bare: :data:`DEFAULT_ENDPOINT`)."""
+    """``--foxglove [HOST:PORT]`` (bare: :data:`DEFAULT_ENDPOINT`) and ``--foxglove-origin ORIGIN``."""
     parser.add_argument("--foxglove", nargs="?", const=DEFAULT_ENDPOINT, default=None, metavar="HOST:PORT",
                         help="serve every record live to Foxglove over its WebSocket protocol, with the "
-                             f"derived /live/* series (bare: {DEFAULT_ENDPOINT}; needs the live extra)")
+                             f"derived /live/* series (bare: {DEFAULT_ENDPOINT}, this host only; every "
+                             "interface: 0.0.0.0:8765; needs the live extra)")
+    parser.add_argument("--foxglove-origin", action="append", metavar="ORIGIN",
+                        help="let a browser whose page comes from ORIGIN connect to --foxglove, e.g. "
+                             "https://viewer.example (repeatable); by default only Foxglove's web app and "
+                             "clients that send no Origin do: other browsers get HTTP 403")
+
+
+def check_live_flags(args: argparse.Namespace) -> None:
+    """``--foxglove`` and ``--foxglove-origin`` checked, and the extra there, before anything starts."""
+    if args.foxglove is None:
+        if args.foxglove_origin:
+            raise InputError("--foxglove-origin: needs --foxglove")
+        return
+    parse_endpoint(args.foxglove)
+    for origin in args.foxglove_origin or ():
+        parse_origin(origin)
+    require_live_extra()
 
 
 def parse_endpoint(text: str, flag: str = "--foxglove") -> tuple[str, int]:

@@ -24,9 +24,11 @@ Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
   the function the MCAP writer registers them with), one channel per topic (Foxglove's WebSocket
   player refuses two channels of one topic, so the sources the MCAP file keeps apart share a
   channel live), and every message's log time is its record's, so Foxglove's timeline is the
-  MCAP file's. :meth:`LiveView.offer` only appends to a bounded queue (the oldest record is
-  dropped, and counted, when no one keeps up) and never raises: the caller's own work (the
-  recorder writing the file, a replay publishing) never waits for the view and never fails with it.
+  MCAP file's. Clients reach the server through :class:`sdnloop.live.origin_gate.OriginGate`,
+  which refuses a browser whose page comes from another site. :meth:`LiveView.offer` only appends
+  to a bounded queue (the oldest record is dropped, and counted, when no one keeps up) and never
+  raises: the caller's own work (the recorder writing the file, a replay publishing) never waits
+  for the view and never fails with it.
   The view's thread shares the interpreter (the GIL) with the caller's, so it encodes nothing for a
   channel no client subscribed to, and while it is behind it takes at most :data:`CPU_SHARE` of a
   core: a burst it cannot serve (a recorder catching up on held batches) is dropped from the view
@@ -45,7 +47,9 @@ import re
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_core import to_json
@@ -55,6 +59,7 @@ from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.impairments import dependence_time
 from sdnloop.live.live_flag import parse_endpoint, require_live_extra, url_of
+from sdnloop.live.origin_gate import BROWSER_BLOCKED_PORTS, OriginGate
 from sdnloop.log.contract import (
     CONTRACT_VERSION,
     MESSAGE_ENCODING,
@@ -338,7 +343,7 @@ class LiveView:
 
     def __init__(self, host: str, port: int, *, flows: int = 0, name: str = "sdnloop",
                  confidence: float = DEFAULT_CONFIDENCE, every: int = DEFAULT_EVERY,
-                 queue_size: int = DEFAULT_QUEUE, linger_s: float = 0.5) -> None:
+                 queue_size: int = DEFAULT_QUEUE, linger_s: float = 0.5, origins: Iterable[str] = ()) -> None:
         require_live_extra()
         import foxglove
 
@@ -354,16 +359,25 @@ class LiveView:
         for topic in (*TOPIC_MODELS, TOPIC_LIVE_DROPOUT, TOPIC_LIVE_APPLY_ERROR):
             self._channel(topic)
         self._channels_of_flows(flows)
-        try:
-            self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context,
-                                                 server_listener=self._listener,  # type: ignore[arg-type]
-                                                 message_backlog_size=CLIENT_BACKLOG)
-        except RuntimeError as exc:  # the port is taken, the host does not resolve
-            reason = str(exc).removeprefix("FoxgloveError: ")
-            raise InputError(f"--foxglove: cannot serve on {host}:{port} ({reason})") from None
-        self.host, self.port = host, self._server.port
+        # Clients reach the server through the gate, which refuses browsers of other sites
+        # (foxglove-sdk does not check a WebSocket's Origin); the server itself listens on a
+        # loopback port browsers never connect to.
+        self._refused_seen: set[str | None] = set()
+        self._prog = name
+        self._server = self._start_server(foxglove, name)
+        app = urlsplit(self._server.app_url() or "")  # foxglove-sdk's, for its server behind the gate
+        app_origin = [f"{app.scheme}://{app.netloc}"] if app.netloc else []
+        try:  # Foxglove's web app is let in: the view announces it
+            self._gate = OriginGate(host, port, self._server.port, [*origins, *app_origin],
+                                    on_refused=self._on_refused)
+        except BaseException:
+            self._server.stop()
+            raise
+        self.host, self.port = host, self._gate.port
         self.url = url_of(host, self.port)
-        self.app_url = self._server.app_url()
+        query = [(k, self.url if k == "ds.url" else v)
+                 for k, v in parse_qsl(app.query, keep_blank_values=True)]
+        self.app_url = urlunsplit(app._replace(query=urlencode(query)))
         self.linger_s = linger_s
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
         self.offered = self.taken = self.served = self.derived = self.errors = self.offer_errors = 0
@@ -374,6 +388,25 @@ class LiveView:
         self._report: dict[str, Any] | None = None
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
+
+    def _start_server(self, foxglove: Any, name: str) -> Any:
+        """foxglove-sdk's server on the first free port of :data:`BROWSER_BLOCKED_PORTS`, on loopback."""
+        for inner in BROWSER_BLOCKED_PORTS:
+            try:
+                return foxglove.start_server(name=name, host="127.0.0.1", port=inner, context=self._context,
+                                             server_listener=self._listener,  # type: ignore[arg-type]
+                                             message_backlog_size=CLIENT_BACKLOG)
+            except RuntimeError:  # taken: the next
+                continue
+        raise InputError(f"--foxglove: no loopback port free for the view's own server among "
+                         f"{', '.join(map(str, BROWSER_BLOCKED_PORTS))} (ports browsers never connect to)")
+
+    def _on_refused(self, origin: str | None) -> None:
+        """The gate's thread: say once per origin that a browser was refused, and how to let it in."""
+        if origin not in self._refused_seen:
+            self._refused_seen.add(origin)
+            print(f"{self._prog}: live view: refused a browser from origin {origin!r} (HTTP 403); to let "
+                  f"it in: --foxglove-origin {origin}", file=sys.stderr, flush=True)
 
     # -- the caller's side: never waits, never raises --------------------------------------------------
     def offer(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int) -> None:
@@ -397,6 +430,7 @@ class LiveView:
             if self._listener.subscriptions and self.linger_s > 0:
                 time.sleep(self.linger_s)  # the server sends each client's queue on its own threads
             self._server.stop()
+            self._gate.close()
         except Exception as exc:
             self._note_error(exc)
         self._report = self.report()
@@ -409,7 +443,7 @@ class LiveView:
         report = {"url": self.url, "records": self.served, "derived": self.derived,
                   "dropped": max(self.offered - self.taken - len(self._queue), 0),
                   "errors": self.errors + self.offer_errors,
-                  "clients": len(self._listener.clients)}
+                  "clients": len(self._listener.clients), "refused": self._gate.refused}
         if self.first_error is not None:
             report["first_error"] = self.first_error
         if self.series.problem is not None:
@@ -417,6 +451,7 @@ class LiveView:
         return report
 
     def announce(self, prog: str) -> None:
+        self._prog = prog
         print(f"{prog}: live view on {self.url} (Foxglove: Open connection, Foxglove WebSocket; "
               f"or {self.app_url})", file=sys.stderr, flush=True)
 

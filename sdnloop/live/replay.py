@@ -39,7 +39,7 @@ import time
 from dataclasses import dataclass, field
 
 from sdnloop.errors import InputError
-from sdnloop.live.live_flag import add_live_argument, parse_endpoint, require_live_extra
+from sdnloop.live.live_flag import add_live_argument, check_live_flags
 from sdnloop.live.replay_control import ControlCommand, apply_command, commands_of_keys, parse_command
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
 from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
@@ -151,9 +151,7 @@ def run_replay(args) -> Result:
         raise InputError(f"--passes: expected a whole number >= 1, got {args.passes}")
     if args.start_delay < 0:
         raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
-    if args.foxglove is not None:
-        parse_endpoint(args.foxglove)
-        require_live_extra()
+    check_live_flags(args)
     run = read_run(args.log)
     if run.meta is None or run.start_ns is None or run.end_ns is None:  # read_run insists on a meta
         raise InputError(f"LOG: expected a run log with its /run/meta, got {args.log}")
@@ -176,7 +174,8 @@ def run_replay(args) -> Result:
         from sdnloop.live.live_view import serve_live
 
         flows = run.meta.scenario.get("flows") if run.meta is not None else None
-        live = serve_live(args.foxglove, "sdnloop replay", flows=len(flows) if isinstance(flows, list) else 0)
+        live = serve_live(args.foxglove, "sdnloop replay", flows=len(flows) if isinstance(flows, list) else 0,
+                          origins=args.foxglove_origin or ())
     # the live series need the run's meta at every pass, even when --topics leaves it out
     meta_row = [] if run.meta is None or any(r[1] == TOPIC_META for r in rows[lo:hi]) else \
         [(rows[lo][0], TOPIC_META, run.meta)]

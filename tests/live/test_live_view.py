@@ -13,6 +13,8 @@ import asyncio
 import collections
 import json
 import math
+import os
+import signal
 import struct
 import subprocess
 import sys
@@ -22,12 +24,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from helpers import PAPER_TOML, REPO_ENV, ROOT, SERVICE_ENV, sdnloop, wait_for
+from helpers import (
+    PAPER_TOML,
+    REPO_ENV,
+    ROOT,
+    SERVICE_ENV,
+    in_own_netns,
+    listening_sockets,
+    own_netns_unavailable,
+    paper_scenario,
+    sdnloop,
+    wait_for,
+    wait_line,
+)
 from overstay import communicate_or_dump
 
 from sdnloop.live.live_view import live_model_for_topic
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_COMMAND, TOPIC_STATE, model_for_topic
 from sdnloop.log.reader import read_run
+from sdnloop.offline.simulate import simulate_log
 from sdnloop.session import free_port
 
 websockets = pytest.importorskip("websockets", reason="the live view's tests need websockets (test extra)")
@@ -258,6 +273,66 @@ def test_the_view_never_holds_up_or_fails_its_caller_and_counts_what_it_dropped(
     assert view.report()["errors"] == 2
 
 
+def _first_message(port: int, origin: str | None) -> str:
+    """The op of the first message a client sending ``origin`` (None: no Origin header) gets; a
+    refused handshake raises ``websockets.InvalidStatus``."""
+    async def go() -> str:
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, origin=origin,
+                                      open_timeout=10) as ws:
+            return json.loads(await asyncio.wait_for(ws.recv(), 10))["op"]
+    return asyncio.run(go())
+
+
+def test_a_browser_from_another_site_is_refused_with_403_and_said_once(capsys):
+    """Any page can open a WebSocket to loopback; only the view's own origin, Foxglove's web app
+    and the origins named get in, and clients that send no Origin (not browsers)."""
+    from sdnloop.live.live_view import LiveView
+    from sdnloop.live.origin_gate import BROWSER_BLOCKED_PORTS
+
+    view = LiveView("127.0.0.1", free_port(), origins=["https://Viewer.example/"])
+    try:
+        refused = ["https://evil.example", "http://127.0.0.1:1", "null", "https://app.foxglove.dev.evil.example",
+                   "https://evil.example"]
+        for origin in refused:
+            with pytest.raises(websockets.InvalidStatus) as info:
+                _first_message(view.port, origin)
+            assert info.value.response.status_code == 403, origin
+        for origin in (None, f"http://127.0.0.1:{view.port}", "https://app.foxglove.dev", "https://viewer.example"):
+            assert _first_message(view.port, origin) == "serverInfo", origin
+        # the server behind the gate: on loopback, on a port browsers never connect to
+        inner = view._server.port
+        assert inner in BROWSER_BLOCKED_PORTS and ("127.0.0.1", inner) in listening_sockets(os.getpid())
+        assert f"ds.url=ws%3A%2F%2F127.0.0.1%3A{view.port}" in view.app_url  # the gate's, not the server's
+    finally:
+        report = view.close()
+    assert report["refused"] == len(refused)
+    said = capsys.readouterr().err.splitlines()
+    assert [line for line in said if "'https://evil.example'" in line] == [
+        "sdnloop: live view: refused a browser from origin 'https://evil.example' (HTTP 403); to let it in: "
+        "--foxglove-origin https://evil.example"]  # once per origin
+
+
+def test_a_bare_foxglove_flag_listens_on_loopback_only(tmp_path):
+    """``--foxglove`` without an address, in a network namespace of its own (so port 8765 is free):
+    every socket the replay listens on, the view's and its Zenoh session's, is loopback's."""
+    reason = own_netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    log = tmp_path / "fast.mcap"
+    simulate_log(log, paper_scenario(run={"steps": 5, "time_scale": 0.01}), 5, 1)
+    command = [sys.executable, "-m", "sdnloop", "replay", str(log), "--start-paused", "--foxglove"]
+    proc = subprocess.Popen(in_own_netns(command), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
+    try:
+        said = wait_line(proc, "live view on", name="the replay")
+        bound = listening_sockets(proc.pid)
+        assert ("127.0.0.1", 8765) in bound and {addr for addr, _ in bound} == {"127.0.0.1"}, (bound, said)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
+
+
 @pytest.mark.parametrize("command", [
     ["demo", "--steps", "5"],
     ["record", "--scenario", str(PAPER_TOML), "--no-auth"],
@@ -268,6 +343,17 @@ def test_a_bad_value_is_one_line_and_exit_2(command):
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--foxglove: expected HOST:PORT" in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("flags,named", [
+    (["--foxglove", "--foxglove-origin", "app.foxglove.dev"], "--foxglove-origin: expected an origin"),
+    (["--foxglove-origin", "https://viewer.example"], "--foxglove-origin: needs --foxglove"),
+])
+def test_a_bad_origin_flag_is_one_line_and_exit_2(flags, named):
+    r = sdnloop("replay", "no-such.mcap", *flags, cwd=ROOT)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and named in lines[0], r.stderr
 
 
 def test_without_the_live_extra_the_flag_is_one_line_naming_it_and_exit_2():

@@ -2,8 +2,6 @@
 
 import json
 import os
-import shlex
-import shutil
 import signal
 import subprocess
 import sys
@@ -11,7 +9,15 @@ import threading
 
 import pytest
 import zenoh
-from helpers import ROOT, SERVICE_ENV, free_port, listening_sockets, wait_line
+from helpers import (
+    ROOT,
+    SERVICE_ENV,
+    free_port,
+    in_own_netns,
+    listening_sockets,
+    own_netns_unavailable,
+    wait_line,
+)
 
 from sdnloop.errors import InputError
 from sdnloop.session import SessionOptions, control_publisher, listen_endpoints, open_session, zenoh_config
@@ -72,15 +78,6 @@ def test_a_config_file_without_a_listen_endpoint_listens_on_loopback_alone(tmp_p
     assert listen_endpoints(flag) == ["tcp/127.0.0.1:7009"]
 
 
-def _unshared_net() -> str | None:
-    """Why a process cannot be started in a network namespace of its own here, or None."""
-    if not sys.platform.startswith("linux") or shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "needs Linux, unshare and ip"
-    r = subprocess.run(["unshare", "--net", "ip", "link", "set", "lo", "up"], capture_output=True, text=True,
-                       timeout=10)
-    return None if r.returncode == 0 else f"unshare --net failed: {r.stderr.strip()}"
-
-
 @pytest.mark.parametrize("flags,bound", [
     ([], {("127.0.0.1", 7447)}),
     (["--zenoh-config", "CONF"], {("127.0.0.1", 7447)}),
@@ -89,14 +86,13 @@ def _unshared_net() -> str | None:
 def test_the_router_listens_on_loopback_unless_an_interface_is_named(flags, bound, tmp_path):
     """``sdnloop router`` as a process, in a network namespace of its own (so its port 7447 is free
     whatever else runs here): the socket the kernel bound is loopback's, not every interface's."""
-    reason = _unshared_net()
+    reason = own_netns_unavailable()
     if reason:
         pytest.skip(reason)
     conf = tmp_path / "router.json5"
     conf.write_text("{ scouting: { multicast: { enabled: false } } }")  # a file naming no endpoint
     flags = [str(conf) if f == "CONF" else f for f in flags]
-    command = " ".join(shlex.quote(a) for a in [sys.executable, "-m", "sdnloop", "router", *flags])
-    proc = subprocess.Popen(["unshare", "--net", "sh", "-c", f"ip link set lo up && exec {command}"],
+    proc = subprocess.Popen(in_own_netns([sys.executable, "-m", "sdnloop", "router", *flags]),
                             stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
     try:
         said = wait_line(proc, "listening on", name="the router")
