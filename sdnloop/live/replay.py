@@ -30,25 +30,19 @@ summary (with the signal) is printed and the exit code is 0. It is how ``--loop`
 
 from __future__ import annotations
 
-import json
 import math
-import queue
 import sys
-import threading
 import time
-from dataclasses import dataclass, field
 
 from sdnloop.errors import InputError
 from sdnloop.live.live_flag import add_live_argument, check_live_flags
-from sdnloop.live.replay_control import ControlCommand, apply_command, commands_of_keys, parse_command
+from sdnloop.live.replay_control import ControlInbox, PendingCommand, apply_command
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
 from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
 from sdnloop.result import Result
 
 #: The longest the replay sleeps before it looks at its commands (and redraws its progress line).
 POLL_S = 0.05
-#: How long a control query waits for the replay to carry out its command.
-REPLY_TIMEOUT_S = 2.0
 #: How long a replay given ``--connect`` waits for a peer or router there before it gives up: a
 #: peer session's open does not fail on an endpoint nothing listens on (it retries in the background).
 CONNECT_WAIT_S = 5.0
@@ -201,6 +195,8 @@ def run_replay(args) -> Result:
         payload["signal"] = stop.signal
     if player.quit:
         payload["quit"] = True
+    if player.commands.refused:  # control queries and keys a full queue turned away
+        payload["control_refused"] = player.commands.refused
     ended = (f", stopped by signal {stop.signal}" if stop.signal is not None else
              ", quit" if player.quit else "")
     head = (f"replayed {hi - lo} records x {status['passes_done']} pass(es) of {args.log} at rate "
@@ -222,20 +218,11 @@ def _unit(value: str | None) -> str:
     return "s" if value is None else TimeValue.parse(value, "time").unit
 
 
-@dataclass
-class PendingCommand:
-    """A command from a control query or a key, waiting for the replay's thread to carry it out."""
-
-    command: ControlCommand | None
-    error: str | None = None
-    status: dict | None = None
-    done: threading.Event = field(default_factory=threading.Event)
-
-
 class Player:
     """The replay's I/O around :class:`~sdnloop.live.playback.Playback`: the clock, the puts,
     the control query, the keys and the progress line. Commands come from other threads through a
-    queue; only :meth:`play`'s thread touches the playback and the publishers."""
+    :class:`~sdnloop.live.replay_control.ControlInbox`; only :meth:`play`'s thread touches the
+    playback and the publishers, and answers the queries."""
 
     def __init__(self, args, run, loop: str, rows, window: LogWindow, passes: int | None, stop, live,
                  meta_row, timebase: LogTimebase) -> None:
@@ -244,7 +231,7 @@ class Player:
         self.published: dict[str, int] = {}
         self.quit = False
         self.final_status: dict = {}
-        self.commands: queue.SimpleQueue[PendingCommand] = queue.SimpleQueue()
+        self.commands = ControlInbox()
         self._progress = sys.stderr.isatty()
         self._first = window.slice([r[0] for r in rows])[0]
 
@@ -262,9 +249,9 @@ class Player:
             clock = time.monotonic
             pb = Playback([r[0] for r in self.rows], self.window, rate=self.args.rate, passes=self.passes,
                           paused=self.args.start_paused, now=clock(), timebase=self.timebase)
-            control = session.declare_queryable(replay_control_key(self.loop), self._on_query)
+            control = session.declare_queryable(replay_control_key(self.loop), self.commands.on_query)
             try:
-                with key_presses(self._on_keys):
+                with key_presses(self.commands.on_keys):
                     self._run(session, pb, clock)
             finally:
                 control.undeclare()
@@ -278,11 +265,7 @@ class Player:
         last_drawn = 0.0
         while not self.stop.is_set() and not pb.finished and not self.quit:
             now = clock()
-            while True:
-                try:
-                    pending = self.commands.get_nowait()
-                except queue.Empty:
-                    break
+            while (pending := self.commands.take()) is not None:
                 self._carry_out(session, pb, now, pending)
             for i in pb.due(now):
                 self._send(session, i)
@@ -296,30 +279,22 @@ class Player:
 
     def _carry_out(self, session, pb, now: float, pending: PendingCommand) -> None:
         cmd = pending.command
-        if cmd is not None and cmd.op == "quit":
-            self.quit = True
-        elif cmd is not None:
-            try:
+        try:
+            if cmd is not None and cmd.op == "quit":
+                self.quit = True
+            elif cmd is not None:
                 for i in apply_command(pb, now, cmd):
                     self._send(session, i)
-            except InputError as exc:
-                pending.error = str(exc)
-            finally:
-                pending.status = pb.status(now).to_dict()
-                pending.done.set()  # whatever happened, the query gets its answer
-            return
-        pending.status = pb.status(now).to_dict()
-        pending.done.set()
+        except InputError as exc:
+            pending.error = str(exc)
+        finally:  # whatever happened, the query gets its answer
+            self.commands.answer(pending, pb.status(now).to_dict())
 
     def _answer_rest(self, pb, now: float) -> None:
-        while True:  # a query that came as the replay ended: tell it where the replay stopped
-            try:
-                pending = self.commands.get_nowait()
-            except queue.Empty:
-                return
+        # a query that came as the replay ended: tell it where the replay stopped
+        while (pending := self.commands.take()) is not None:
             pending.error = pending.error or "the replay has ended"
-            pending.status = pb.status(now).to_dict()
-            pending.done.set()
+            self.commands.answer(pending, pb.status(now).to_dict())
 
     def _send(self, session, i: int) -> None:
         from sdnloop.wire import log_key
@@ -344,27 +319,6 @@ class Player:
             pub = self._publishers[key] = control_publisher(session, key)
         pub.put(payload)
         self.published[key] = self.published.get(key, 0) + 1
-
-    # -- other threads -----------------------------------------------------------------------------
-    def _on_query(self, query) -> None:
-        """A control query (Zenoh's thread): hand the command over, wait for it, answer the status."""
-        payload = query.payload.to_bytes() if query.payload is not None else b'{"op": "status"}'
-        try:
-            pending = PendingCommand(parse_command(payload))
-        except InputError as exc:
-            pending = PendingCommand(None, error=str(exc))
-        self.commands.put(pending)
-        answered = pending.done.wait(REPLY_TIMEOUT_S)
-        reply = dict(pending.status or {})
-        if not answered:
-            reply["error"] = "the replay did not answer in time"
-        elif pending.error is not None:
-            reply["error"] = pending.error
-        query.reply(query.key_expr, json.dumps(reply).encode())
-
-    def _on_keys(self, data: bytes) -> None:
-        for cmd in commands_of_keys(data):
-            self.commands.put(PendingCommand(cmd))
 
     def _draw(self, status) -> None:
         state = status.state + (" (space: resume, s: step)" if status.state == "paused" else "")

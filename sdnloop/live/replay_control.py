@@ -12,13 +12,23 @@ A query on ``sdnloop/<loop>/replay/control`` carries one JSON object::
 back (:class:`sdnloop.live.playback.PlaybackStatus` as JSON, positions in model seconds, plus
 ``"error"`` when the command was refused). In a terminal the keys are: space pause/resume, ``s``
 step, right arrow or ``+`` seek 5 model seconds on, left arrow or ``-`` 5 back, ``q`` quit.
+
+Commands reach the replay's thread through a :class:`ControlInbox`. A query's callback runs on a
+Zenoh thread, which must not wait (it also carries the session's other traffic): it only puts the
+command in a bounded queue, without waiting, and the replay's thread answers the query once it has
+carried the command out. When :data:`CONTROL_QUEUE` commands are already waiting, a new one is
+refused at once, counted: a query gets ``{"error": ...}`` (no status: only the replay's thread reads
+the playback), a key press is dropped.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import queue
+import threading
 from dataclasses import dataclass
+from typing import Any
 
 from sdnloop.errors import InputError
 from sdnloop.live.playback import Playback
@@ -26,6 +36,10 @@ from sdnloop.log.selection import TimeValue
 
 #: Model seconds one arrow key (or ``+``/``-``) moves the playhead.
 SEEK_STEP_S = 5.0
+#: Commands waiting for the replay's thread beyond which a new one is refused.
+CONTROL_QUEUE = 64
+#: The largest query payload read as a command (a command is a few dozen bytes).
+MAX_PAYLOAD = 4096
 OPS = ("pause", "resume", "toggle", "step", "seek", "rate", "status", "quit")
 
 
@@ -123,3 +137,77 @@ def apply_command(playback: Playback, now: float, cmd: ControlCommand) -> list[i
     elif cmd.op == "rate":
         playback.set_rate(now, cmd.rate if cmd.rate is not None else 0.0)
     return []
+
+
+@dataclass
+class PendingCommand:
+    """A command from a control query or a key, waiting for the replay's thread; ``query`` is the
+    Zenoh query to answer (None for a key)."""
+
+    command: ControlCommand | None
+    error: str | None = None
+    query: Any = None
+
+
+class ControlInbox:
+    """Commands from other threads (Zenoh's for a query, the terminal's for a key) to the replay's.
+
+    :meth:`on_query` and :meth:`on_keys` never wait; :meth:`take` and :meth:`answer` are the
+    replay's thread's. ``refused`` counts what a full queue turned away.
+    """
+
+    def __init__(self, size: int = CONTROL_QUEUE) -> None:
+        self._queue: queue.Queue[PendingCommand] = queue.Queue(maxsize=size)
+        self._lock = threading.Lock()  # held for an increment only
+        self.refused = 0
+
+    def on_query(self, query: Any) -> None:
+        """A control query (on a Zenoh thread): queued to be answered later, or refused at once."""
+        payload = query.payload.to_bytes() if query.payload is not None else b'{"op": "status"}'
+        if len(payload) > MAX_PAYLOAD:
+            pending = PendingCommand(None, error=f"command: expected a JSON object of at most {MAX_PAYLOAD} "
+                                                 f"bytes, got {len(payload)}", query=query)
+        else:
+            try:
+                pending = PendingCommand(parse_command(payload), query=query)
+            except InputError as exc:
+                pending = PendingCommand(None, error=str(exc), query=query)
+        if not self._offer(pending):
+            pending.error = (f"the replay is busy: {self._queue.maxsize} commands are waiting; this one was "
+                             "refused, send it again")
+            self.answer(pending, {})
+
+    def on_keys(self, data: bytes) -> None:
+        """Key presses (on the terminal's thread); a key that finds the queue full is dropped."""
+        for cmd in commands_of_keys(data):
+            self._offer(PendingCommand(cmd))
+
+    def _offer(self, pending: PendingCommand) -> bool:
+        try:
+            self._queue.put_nowait(pending)
+            return True
+        except queue.Full:
+            with self._lock:
+                self.refused += 1
+            return False
+
+    def take(self) -> PendingCommand | None:
+        """The next waiting command, or None."""
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    @staticmethod
+    def answer(pending: PendingCommand, status: dict) -> None:
+        """Reply to ``pending``'s query (if it came from one) with ``status`` and its error, if any."""
+        if pending.query is None:
+            return
+        reply = dict(status)
+        if pending.error is not None:
+            reply["error"] = pending.error
+        try:
+            pending.query.reply(pending.query.key_expr, json.dumps(reply).encode())
+            pending.query.drop()  # the querier learns there is no more to come
+        except Exception:  # a querier that gave up, a session closing: the replay goes on
+            pass

@@ -19,6 +19,7 @@ from overstay import FAULTHANDLER_ENV, communicate_or_dump
 from sdnloop.log.contract import decode_envelope
 from sdnloop.log.reader import read_run
 from sdnloop.offline.simulate import simulate_log
+from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import decode_state, replay_control_key
 
 # h = 10 ms of model time (a virtual log's log times are model seconds), so 100 steps last 1 s
@@ -332,6 +333,41 @@ def test_start_paused_then_step_seek_and_resume_over_the_control_query(log, list
     got = sorted(_records_now(listener), key=_play_order)
     assert summary["sent"] == len(got) == 2 + len(after)
     assert got == every[:2] + after
+
+
+def test_a_control_query_never_waits_for_a_busy_replay(listener):
+    """The queryable's callback runs on a Zenoh thread: with the replay's thread not taking commands
+    (busy: blocked in a put, say), every callback still returns at once; the first commands wait
+    in the bounded queue and are answered once taken, the rest are refused at once, counted."""
+    from sdnloop.live.replay_control import ControlInbox
+
+    inbox = ControlInbox(size=3)
+    took: list[float] = []  # each callback's duration
+
+    def on_query(query) -> None:
+        t = time.perf_counter()
+        inbox.on_query(query)
+        took.append(time.perf_counter() - t)
+
+    key = "sdnloop/inbox-test/replay/control"
+    with open_session(SessionOptions(connect=[listener.endpoint])) as replay_side:
+        queryable = replay_side.declare_queryable(key, on_query)
+        querier = listener.session.declare_querier(key, timeout=30.0)
+        assert wait_matching(querier, timeout_s=20), "the queryable never matched"
+        pending = [querier.get(payload=json.dumps({"op": "step"}).encode()) for _ in range(8)]
+        # nothing takes from the inbox: the five beyond its three are answered all the same
+        answered = [json.loads(r.ok.payload.to_bytes()) for h in pending[3:] for r in h]
+        assert len(answered) == 5 and all("busy" in a["error"] for a in answered), answered
+        assert inbox.refused == 5 and len(took) == 8
+        assert max(took) < 0.5, took  # no callback waited for the replay (it used to, up to 2 s)
+        assert all(h.try_recv() is None for h in pending[:3])  # queued, not answered yet
+        while (command := inbox.take()) is not None:  # the replay's thread comes back
+            assert command.command is not None and command.command.op == "step"
+            inbox.answer(command, {"state": "paused", "sent": 1})
+        for h in pending[:3]:
+            assert [json.loads(r.ok.payload.to_bytes()) for r in h] == [{"state": "paused", "sent": 1}]
+        querier.undeclare()
+        queryable.undeclare()
 
 
 def test_keys_on_a_terminal_step_and_quit_and_the_terminal_is_restored(log, listener):
