@@ -36,7 +36,7 @@ import time
 
 from sdnloop.errors import InputError
 from sdnloop.live.live_flag import add_live_argument, check_live_flags
-from sdnloop.live.replay_control import ControlInbox, PendingCommand, apply_command
+from sdnloop.live.replay_control import CONTROL_QUEUE, ControlInbox, PendingCommand, apply_command
 from sdnloop.log.contract import TOPIC_COMMAND, TOPIC_META, TOPIC_STATE, encode_envelope, flow_of_topic
 from sdnloop.log.selection import LogTimebase, LogWindow, TimeValue, TopicFilter
 from sdnloop.result import Result
@@ -265,7 +265,9 @@ class Player:
         last_drawn = 0.0
         while not self.stop.is_set() and not pb.finished and not self.quit:
             now = clock()
-            while (pending := self.commands.take()) is not None:
+            for _ in range(CONTROL_QUEUE):  # a queue's worth a turn: a flood does not stall the playback
+                if (pending := self.commands.take()) is None:
+                    break
                 self._carry_out(session, pb, now, pending)
             for i in pb.due(now):
                 self._send(session, i)
