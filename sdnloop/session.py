@@ -56,9 +56,9 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every service shares: ``--listen``, ``--connect``, ``--zenoh-config``."""
     g = parser.add_argument_group("Zenoh session")
     g.add_argument("--listen", action="append", metavar="EP",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: "
-                        "loopback only, unless --zenoh-config names one; every interface: "
-                        "tcp/0.0.0.0:PORT)")
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable). Default, "
+                        "unless --zenoh-config names one: loopback only (but every interface for a "
+                        "service that connects to another host); every interface: tcp/0.0.0.0:PORT")
     g.add_argument("--connect", action="append", metavar="EP",
                    help="endpoint of a peer or router to connect to (repeatable)")
     g.add_argument("--zenoh-config", metavar="FILE.json5",
