@@ -6,6 +6,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench clean
 
+# pytest-xdist workers. The live layer mostly waits on wall-clock runs (a loop of 10 ms periods, a
+# service starting), so `make test` runs more workers than there are cores; the unit layer computes,
+# so `make test-fast` runs one a core. TEST_WORKERS=0 runs the suite in one process.
+CORES := $(shell nproc 2>/dev/null || echo 2)
+TEST_WORKERS ?= $(shell echo $$(( $(CORES) * 2 > 4 ? $(CORES) * 2 : 4 )))
+FAST_WORKERS ?= $(CORES)
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
@@ -19,12 +26,12 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
 
 # The unit layer (tests/unit, less what is marked slow) in well under a minute; `make test` runs all,
 # `$(BIN)/python -m pytest -m slow` only the live layer and the long fuzz runs.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -n $(FAST_WORKERS) -m "not slow" tests/unit $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

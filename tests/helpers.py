@@ -45,6 +45,12 @@ SERVICE_ENV = {**os.environ, "RUST_LOG": "error"}
 
 T = TypeVar("T")
 
+#: The pytest-xdist group (``make test`` runs ``--dist loadgroup``) of the tests that must not run
+#: beside each other: the real-time scheduling checks, the network namespaces, and what a test judges
+#: against the host's timing (the documentation's blocks whose ``check`` may meet load). They take
+#: one worker, in turn; the other workers go on with the rest.
+ONE_AT_A_TIME = pytest.mark.xdist_group("one-at-a-time")
+
 
 # -- the paper's example ---------------------------------------------------------------------------
 

@@ -19,6 +19,9 @@ from sdnloop.session import free_port
 
 pytest.importorskip("distributed")
 
+#: The tests of the module's cluster (a scheduler and two workers): one worker of the suite starts it once.
+CLUSTER = pytest.mark.xdist_group("dask-cluster")
+
 
 def _dask_exe() -> str:
     exe = Path(sys.executable).with_name("dask")
@@ -81,6 +84,7 @@ def _simulate(*extra: str) -> dict:
     return json.loads(out.stdout)
 
 
+@CLUSTER
 def test_simulate_on_a_dask_cluster_matches_serial_bitwise(scheduler):
     serial = _simulate()
     remote = _simulate("--scheduler", scheduler)
@@ -103,6 +107,7 @@ def _numbers(payload: dict) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "log"} for row in payload["rows"]]
 
 
+@CLUSTER
 def test_sweep_on_a_dask_cluster_matches_serial_and_resume_skips_saved_points(scheduler, tmp_path):
     serial = _sweep(tmp_path / "serial")
     remote = _sweep(tmp_path / "remote", "--scheduler", scheduler)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 from docblocks import SETUPS, BlockRun, fresh_folder, read_blocks, user_env
+from helpers import ONE_AT_A_TIME
 
 SHELL_BLOCKS = [b for b in read_blocks() if b.shell]
 
@@ -45,7 +46,10 @@ def _setup(name: str, work: Path, demo_log: Path) -> None:
         raise AssertionError(f"unknown setup {name!r}: known are {sorted(SETUPS)}")
 
 
-@pytest.mark.parametrize("block", SHELL_BLOCKS, ids=[b.name for b in SHELL_BLOCKS])
+@pytest.mark.parametrize("block", [
+    # a block whose check may meet the host's load (load-moves) takes its turn with the timing tests
+    pytest.param(b, id=b.name, marks=[ONE_AT_A_TIME] if "load-moves" in b.recipe else [])
+    for b in SHELL_BLOCKS])
 def test_a_documented_shell_block_runs_as_written(block, tmp_path, demo_log):
     work = fresh_folder(tmp_path)
     for name in " ".join(block.recipe.get("setup", [])).split():

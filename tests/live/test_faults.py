@@ -90,6 +90,7 @@ def _first_k_surely_unsent(loop: LiveLoop, t_kill_ns: int) -> int:
     return math.floor((t_kill_ns / 1e9 - loop.t0) / TIME_SCALE) + 2
 
 
+@pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
 def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dropout(live):
     loop = live(steps=300, extra={"actuator": ["--watchdog", "10"]})
     loop.start_all()
@@ -125,9 +126,9 @@ def test_controller_killed_actuator_keeps_the_deadline_rule_and_records_every_dr
 
 
 def test_restarted_controller_rejoins_and_the_loop_resumes(live):
-    # the restart comes 480 periods (4.8 s) before the end: a new process started under load needs seconds
-    # to import and design its gain before it can ask for t0
-    loop = live(steps=700, extra={"actuator": ["--watchdog", "10"]})
+    # the restart comes 1280 periods (12.8 s) before the end: a new process started on a busy machine (the
+    # suite's other workers, other work) needs seconds to import and design its gain before it asks for t0
+    loop = live(steps=1500, extra={"actuator": ["--watchdog", "10"]})
     loop.start_all()
     loop.sleep_until_model(120)
     t_kill = loop.kill("controller")
@@ -215,6 +216,7 @@ def test_a_frozen_service_breaks_no_rule_and_loses_no_record(live, victim):
         assert sum(not applies[k].applied for k in outage) >= 0.8 * len(outage), victim
 
 
+@pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
 @pytest.mark.parametrize("victim", ["actuator", "plant"])
 def test_a_killed_actuator_or_plant_leaves_a_log_that_holds_every_rule_up_to_the_bound(live, victim):
     """SIGKILL the actuator or the plant mid-run. The others end by the clock, the recorder on
@@ -246,6 +248,7 @@ def test_a_killed_actuator_or_plant_leaves_a_log_that_holds_every_rule_up_to_the
 
 # -- one flow dies ---------------------------------------------------------------------------------
 
+@pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
 def test_one_pathsim_flow_dies_the_other_keeps_delivering_and_dropout_moves_to_m_minus_1(live):
     loop = live(steps=500, seed=3)
     for name in ("record", "controller"):
@@ -294,6 +297,7 @@ def test_one_pathsim_flow_dies_the_other_keeps_delivering_and_dropout_moves_to_m
 
 # -- the recorder is killed ------------------------------------------------------------------------
 
+@pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
 def test_killed_recorder_log_is_recovered_losing_at_most_the_flush_interval(live, tmp_path):
     flush = 0.5
     loop = live(steps=400, flush_interval=flush)
@@ -319,6 +323,7 @@ def test_killed_recorder_log_is_recovered_losing_at_most_the_flush_interval(live
         assert gap["missing"] == 0 and gap["duplicates"] == 0, (name, gap)
 
 
+@pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
 def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live, tmp_path):
     """No recorder at the start: the services hold their signed batches and send them when one
     comes (its log begins at k = 0). That recorder is SIGKILLed mid-run; a second one started with

@@ -128,6 +128,10 @@ def watch(port: int, proc: subprocess.Popen, timeout_s: float) -> Watched:
     return asyncio.run(_watch(port, proc, timeout_s))
 
 
+#: The tests of the module's watched demo: one worker of the suite runs it once.
+WATCHED_DEMO = pytest.mark.xdist_group("live-view-demo")
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     """A 60-step demo served on a free port, watched from its start: (log, summary, stderr, watched)."""
@@ -153,6 +157,7 @@ def _logged(run, topic: str) -> dict[int, tuple[int, dict]]:
     return {d["seq"]: (int(t), d) for d, t in zip(tl.dicts(), tl.log_time_ns, strict=True)}
 
 
+@WATCHED_DEMO
 def test_every_record_received_live_is_the_logged_one_and_most_of_the_run_arrives(demo_run):
     out, summary, stderr, seen, port = demo_run
     assert f"ws://127.0.0.1:{port}" in stderr  # where to point Foxglove
@@ -172,6 +177,7 @@ def test_every_record_received_live_is_the_logged_one_and_most_of_the_run_arrive
     assert live["dropped"] == 0 and live["errors"] == 0 and live["clients"] >= 1
 
 
+@WATCHED_DEMO
 def test_the_channels_carry_the_schemas_of_the_mcap_file(demo_run):
     out, _, _, seen, _ = demo_run
     run = read_run(out)
@@ -188,6 +194,7 @@ def test_the_channels_carry_the_schemas_of_the_mcap_file(demo_run):
     assert {"/live/dropout_rate", "/live/apply_error", "/live/delays/1", "/live/delays/2"} <= set(advertised)
 
 
+@WATCHED_DEMO
 def test_the_derived_series_agree_with_the_log(demo_run):
     out, _, _, seen, _ = demo_run
     run = read_run(out)
@@ -212,6 +219,7 @@ def test_the_derived_series_agree_with_the_log(demo_run):
         np.testing.assert_allclose(last["density"], counts / (len(tl) * np.diff(edges)))
 
 
+@WATCHED_DEMO
 def test_a_replay_serves_the_log_again_with_its_log_times(demo_run, tmp_path):
     out = demo_run[0]
     port = free_port()

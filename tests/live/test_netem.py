@@ -13,6 +13,7 @@ import threading
 
 import numpy as np
 import pytest
+from helpers import ONE_AT_A_TIME
 from scipy import stats
 
 from pathsim import udp_probe
@@ -35,6 +36,8 @@ from pathsim.netns import (
     run,
 )
 from sdnloop.distributions import parse_delay
+
+pytestmark = ONE_AT_A_TIME  # namespaces, veth links and tc, and a probe's round trips timed
 
 NETNS_REASON = netns_unavailable_reason()
 needs_netns = pytest.mark.skipif(NETNS_REASON is not None, reason=NETNS_REASON or "")

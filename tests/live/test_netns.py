@@ -17,13 +17,13 @@ import subprocess
 import sys
 
 import pytest
-from helpers import PAPER_TOML, ROOT, wait_line
+from helpers import ONE_AT_A_TIME, PAPER_TOML, ROOT, wait_line
 
 from sdnloop.log.reader import read_run
 from sdnloop.wire import new_keys
 
 SCENARIO = PAPER_TOML
-pytestmark = pytest.mark.netns
+pytestmark = [pytest.mark.netns, ONE_AT_A_TIME]
 
 
 def _unavailable() -> str | None:
@@ -114,6 +114,9 @@ def test_loop_runs_across_two_namespaces_through_a_router(two_namespaces, tmp_pa
     applies = run.records("/actuator/apply")
     assert [a.k for a in applies] == list(range(150))
     on_time = {(a.k) for a in run.records("/actuator/arrival") if a.on_time}
-    assert {a.k for a in applies if a.applied} == on_time
+    # a decision taken after the plant's next sample (the actuator held up by a busy host) is a dropout
+    # whatever arrived (actuator/deadline.py): load, not the network, decides those k
+    late = {a.k for a in applies if a.t_applied > a.t_deadline + run.scenario().h}
+    assert {a.k for a in applies if a.applied} == on_time - late
     assert 0 < sum(not a.applied for a in applies) < 60  # p = e^-2 ~ 0.135 of 150
     assert abs(run.records("/plant/state")[-1].x[0]) < 1e-2

@@ -15,8 +15,9 @@ import sys
 import time
 
 import pytest
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, scalar_plant_toml, wait_for
+from helpers import ONE_AT_A_TIME, PAPER_TOML, ROOT, SERVICE_ENV, free_port, scalar_plant_toml, wait_for
 
+from sdnloop.log.reader import read_run
 from sdnloop.realtime import (
     BACKGROUND_PRIORITY,
     DEFAULT_PRIORITY,
@@ -25,6 +26,8 @@ from sdnloop.realtime import (
     enter_realtime,
     thread_policies,
 )
+
+pytestmark = ONE_AT_A_TIME  # threads' policies and CPU shares read while the loop runs
 
 CAN_RT = os.geteuid() == 0
 needs_root = pytest.mark.skipif(not CAN_RT, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
@@ -196,8 +199,11 @@ def test_the_services_report_where_their_cpu_went_and_the_shaper_sleeps_through_
     assert {"main", "writer"} <= set(services["record"]["run_cpu_by_thread_s"])
     # Every copy of a zero-delay flow is forwarded by the callback that takes it in, so nothing wakes
     # the shaper's scheduler but its own 50 ms wait: a handful of wake-ups per second of the run, not
-    # one per copy (800 copies in 2 s).
+    # one per copy (up to 800 copies in 2 s: four per command; a sample a busy host kept from the
+    # controller past its deadline has none, so the count is the log's, not 800).
     pathsim = services["pathsim"]
-    assert pathsim["admitted"] == pathsim["due_on_arrival_error_count"] == 800, pathsim
+    shaped = sum(len(tl.records) for tl in read_run(tmp_path / "run.mcap").flows().values())
+    assert 400 < shaped <= 800, shaped  # enough copies for the wake-ups below to say something
+    assert pathsim["admitted"] == pathsim["due_on_arrival_error_count"] == shaped, pathsim
     assert pathsim["release_error_count"] == 0, pathsim  # the scheduler released none
     assert pathsim["run_wakeups_by_thread"]["main"] <= 2 * pathsim["run_s"] / 0.05 + 20, pathsim

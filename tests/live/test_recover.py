@@ -63,6 +63,7 @@ def _kill_a_writer(path: Path, run_s: float = 1.0) -> int:
     return killed_at
 
 
+@pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
 def test_a_sigkilled_writer_loses_at_most_the_flush_interval(tmp_path):
     broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
     killed_at = _kill_a_writer(broken)

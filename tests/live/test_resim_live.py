@@ -86,6 +86,10 @@ def test_the_papers_demo_is_reproduced_record_for_record(demo_log, tmp_path):
     assert verdict == {c.name: c.ok for c in check_run(read_run(log))}, verdict
 
 
+#: The tests of the module's bursty demo: one worker of the suite runs it once.
+BURSTY_DEMO = pytest.mark.xdist_group("resim-bursty-demo")
+
+
 @pytest.fixture(scope="module")
 def bursty_log(tmp_path_factory):
     where = tmp_path_factory.mktemp("bursty")
@@ -97,6 +101,7 @@ def bursty_log(tmp_path_factory):
     return log
 
 
+@BURSTY_DEMO
 def test_a_vector_plant_over_bursty_duplicating_flows_is_reproduced(bursty_log, tmp_path):
     run = read_run(bursty_log)
     assert any(r.reason == "duplicate" for r in run.records(TOPIC_REJECT))  # the run had duplicates
@@ -107,6 +112,7 @@ def test_a_vector_plant_over_bursty_duplicating_flows_is_reproduced(bursty_log, 
     assert_same_decisions(bursty_log, out)
 
 
+@BURSTY_DEMO
 def test_replaying_only_the_draws_says_so_and_drops_software_lateness(bursty_log, tmp_path):
     out = tmp_path / "draws.mcap"
     res = _cli("resim", str(bursty_log), "--arrivals", "draws", "--out", str(out), "--json")

@@ -532,7 +532,7 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
     from sdnloop.app.launcher import Launcher
 
     out = tmp_path / "rejoin.mcap"
-    steps, ts = 700, 0.01
+    steps, ts = 1500, 0.01  # 11 s after the restart: a process started on a busy machine takes seconds
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), "--seed", "2"]
     extra = {"record": ["--out", str(out), "--sources", "plant,pathsim,actuator"],
              "controller": [], "actuator": [], "pathsim": [], "plant": []}  # signed: the restarted

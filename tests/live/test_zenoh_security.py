@@ -527,7 +527,7 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
     router = subprocess.Popen([sys.executable, "-m", "sdnloop", "router", "--zenoh-config",
                                str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    scale, steps = 0.02, 400
+    scale, steps = 0.02, 800  # 16 s: three clients start, connect over TLS and send on a busy machine
     t0 = time.time() + 6.0
     actuator = monitor = None
     commanders: list[subprocess.Popen] = []
