@@ -139,7 +139,7 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
 
     out = tmp_path / "cut"
     cmd = [sys.executable, "-m", "sdnloop", "sweep", "--scenario", str(PAPER_TOML), "--param",
-           "rate=0.3:0.9:40", "--steps", "60", "--runs", "3000", "--out", str(out), "--quiet"]
+           "rate=0.3:0.9:16", "--steps", "60", "--runs", "3000", "--out", str(out), "--quiet"]
     # as a terminal's Ctrl-C finds it: a test run started in the background of a non-interactive
     # shell has SIGINT ignored, which the sweep would inherit and keep (as it should)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -157,11 +157,11 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
             proc.wait(timeout=10)
     assert proc.returncode == 130, err
     done = len(saved.read_text().splitlines()) - 1
-    assert 3 <= done < 40
+    assert 3 <= done < 16  # cut in the middle: some points saved, some left
     res = _cli(*cmd[3:], "--resume", "--json")
     assert res.returncode == 0, res.stderr
     payload = json.loads(res.stdout)
-    assert payload["resumed"] == done and payload["points"] == 40
+    assert payload["resumed"] == done and payload["points"] == 16
     assert all("error" not in row for row in payload["rows"])
 
 

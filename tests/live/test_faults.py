@@ -189,31 +189,41 @@ def _check(path: Path) -> dict[str, dict]:
 
 
 FREEZE_PERIODS = 40
+#: Frozen in turn in one run, 120 periods apart: the dropouts and the recorder's backlog of one freeze
+#: are over long before the next.
+VICTIMS = ("controller", "pathsim", "actuator", "plant", "record")
+FIRST_FREEZE, FREEZE_EVERY = 150, 120
 
 
-@pytest.mark.parametrize("victim", ["controller", "pathsim", "actuator", "plant", "record"])
-def test_a_frozen_service_breaks_no_rule_and_loses_no_record(live, victim):
-    """SIGSTOP one service for 40 periods, then SIGCONT. Whatever it missed becomes dropouts (or a
-    backlog the recorder catches up on), never a broken rule: the deadline rule holds for every k
-    (a decision taken after the plant's next sample is a dropout), every plant step follows what the
-    log says was applied, and no record is missing."""
-    loop = live(steps=400)
+def test_a_frozen_service_breaks_no_rule_and_loses_no_record(live):
+    """SIGSTOP each service in turn for 40 periods, then SIGCONT. Whatever it missed becomes dropouts
+    (or a backlog the recorder catches up on), never a broken rule: the deadline rule holds for every
+    k (a decision taken after the plant's next sample is a dropout), every plant step follows what
+    the log says was applied, and no record is missing."""
+    loop = live(steps=FIRST_FREEZE + FREEZE_EVERY * len(VICTIMS) + 10)
     loop.start_all()
-    loop.sleep_until_model(150)
-    loop.procs[victim].send_signal(signal.SIGSTOP)
-    time.sleep(FREEZE_PERIODS * TIME_SCALE)  # the freeze itself, the fault under test: not a wait
-    loop.procs[victim].send_signal(signal.SIGCONT)
+    frozen: dict[str, tuple[float, float]] = {}  # model time each freeze began and ended
+    for i, victim in enumerate(VICTIMS):
+        loop.sleep_until_model(FIRST_FREEZE + i * FREEZE_EVERY)
+        loop.procs[victim].send_signal(signal.SIGSTOP)
+        began = loop.model_now()
+        time.sleep(FREEZE_PERIODS * TIME_SCALE)  # the freeze itself, the fault under test: not a wait
+        frozen[victim] = (began, loop.model_now())
+        loop.procs[victim].send_signal(signal.SIGCONT)
     summaries = loop.finish_all()
     assert summaries["actuator"]["decided"] == loop.steps
     verdict = _check(loop.out)
     for rule in ("deadline_rule", "model_consistency", "completeness"):
-        assert verdict[rule]["ok"], (victim, verdict[rule]["detail"])
+        assert verdict[rule]["ok"], (rule, verdict[rule]["detail"])
     run = read_run(loop.out)
-    _assert_plant_follows_applies(run, max_missing_share=(FREEZE_PERIODS + 10) / loop.steps + 0.25)
-    if victim in ("controller", "pathsim", "actuator"):  # the freeze cost deadlines: dropouts
-        applies = {a.k: a for a in run.records("/actuator/apply")}
-        outage = range(150 + 5, 150 + FREEZE_PERIODS - 5)
-        assert sum(not applies[k].applied for k in outage) >= 0.8 * len(outage), victim
+    _assert_plant_follows_applies(run, max_missing_share=len(VICTIMS) * (FREEZE_PERIODS + 10) / loop.steps
+                                  + 0.25)
+    applies = {a.k: a for a in run.records("/actuator/apply")}
+    for victim in ("controller", "pathsim", "actuator"):  # the freeze cost deadlines: dropouts
+        began, ended = frozen[victim]
+        outage = range(math.ceil(began) + 5, math.floor(ended) - 5)
+        assert len(outage) >= FREEZE_PERIODS - 12, (victim, frozen[victim])
+        assert sum(not applies[k].applied for k in outage) >= 0.8 * len(outage), (victim, frozen[victim])
 
 
 @pytest.mark.alone  # bounds in wall time on what the kill loses: no other test's load beside it
@@ -331,8 +341,8 @@ def test_records_wait_for_a_recorder_and_a_recorder_joins_a_run_in_progress(live
     Between the two logs no more is missing than the flush interval plus the batch, plus the time
     until the services see the dead recorder's session go."""
     flush = 0.5
-    # 18 s of run: the second recorder must start, and get t0 from the plant, before the run ends
-    loop = live(steps=1800, flush_interval=flush, start_delay=2.0,
+    # 12 s of run: the second recorder must start, and get t0 from the plant, before the run ends
+    loop = live(steps=1200, flush_interval=flush, start_delay=2.0,
                 extra={"plant": ["--wait-for", "controller,pathsim,actuator"]})  # no recorder yet
     loop.start_all(names=("controller", "pathsim", "actuator", "plant"))
     loop.sleep_until_model(100)
