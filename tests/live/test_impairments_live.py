@@ -120,6 +120,10 @@ def test_a_live_run_with_a_duplicating_and_a_trace_flow_shapes_exactly_the_keyed
         def key(r):
             return (r["k"], r["duplicate"], r["delay"])
         assert sorted(map(key, _shaped(again, i))) == sorted(map(key, _shaped(out, i)))
+    # decided by the draws alone (software lateness, which load moves, left out): applied exactly when
+    # some copy was due by its draw
+    by_draws = tmp_path / "by-draws.mcap"
+    assert sdnloop("resim", str(out), "--arrivals", "draws", "--out", str(by_draws)).returncode == 0
     due = {r["k"] for i in (1, 2) for r in _shaped(out, i) if r["delay"] is not None and r["delay"] <= 2.0}
-    resim = read_run(again).records("/actuator/apply")
+    resim = read_run(by_draws).records("/actuator/apply")
     assert resim and [a.applied for a in resim] == [a.k in due for a in resim]

@@ -109,8 +109,9 @@ RUN = ["--scenario", str(SCENARIO), "--steps", "100000", "--time-scale", "0.01"]
 ])
 def test_service_starts_and_answers_sigint_cleanly(service, extra, tmp_path, watch):
     now = time.time()
-    # t0 5 s ahead: a service must start before its run does, and starting can take seconds on a busy host
-    extra = [{"FUTURE": repr(now + 600), "NOW": repr(now + 5.0), "OUT": str(tmp_path / "r.mcap")}.get(a, a)
+    # t0 10 s ahead: a service must start before its run does, and starting can take several seconds on
+    # a busy host (the suite's other workers, other work)
+    extra = [{"FUTURE": repr(now + 600), "NOW": repr(now + 10.0), "OUT": str(tmp_path / "r.mcap")}.get(a, a)
              for a in extra]
     if service == "router":  # no loop, no ready token: it says on stderr once its session is open
         proc, _ = start(service, *extra)
@@ -266,7 +267,7 @@ def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_on
 
 def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path, watch):
     """Malformed, foreign, unsigned, wrongly signed, duplicate and replayed copies over real Zenoh."""
-    t0 = time.time() + 4.0
+    t0 = time.time() + 10.0  # both processes must be up before t0, on a busy host too
     ts = 0.02  # 20 ms per model second (h = 1)
     out = tmp_path / "act.mcap"
     common = ["--scenario", str(SCENARIO), "--steps", "60", "--time-scale", repr(ts), "--t0", repr(t0)]

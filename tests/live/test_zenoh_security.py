@@ -528,7 +528,7 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
                                str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                               cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     scale, steps = 0.02, 800  # 16 s: three clients start, connect over TLS and send on a busy machine
-    t0 = time.time() + 6.0
+    t0 = time.time() + 12.0  # the actuator must be up before t0, on a busy host too
     actuator = monitor = None
     commanders: list[subprocess.Popen] = []
     try:
