@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint bench clean
+.PHONY: demo test test-fast fuzz lint bench clean
 
 # pytest-xdist workers. The live layer mostly waits on wall-clock runs (a loop of 10 ms periods, a
 # service starting), so `make test` runs more workers than there are cores; the unit layer computes,
@@ -32,6 +32,12 @@ test: $(STAMP)
 # `$(BIN)/python -m pytest -m slow` only the live layer and the long fuzz runs.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(FAST_WORKERS) -m "not slow" tests/unit $(PYTEST_ARGS)
+
+# The fuzz tests under their long profile (tests/fuzzing.py): 100 000 examples a test where `make test`
+# draws 150, for a nightly run; no per-test time limit.
+fuzz: $(STAMP)
+	SDNLOOP_FUZZ=long $(BIN)/python -m pytest -q -n $(FAST_WORKERS) --timeout 0 -k fuzz \
+		tests/unit/test_fuzz_inputs.py tests/unit/test_distributions.py $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -7,7 +7,8 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from fuzzing import FUZZ
+from hypothesis import given
 from hypothesis import strategies as st
 from scipy import stats
 
@@ -323,24 +324,21 @@ def _only_input_error(spec: str) -> None:
     assert np.all((f >= 0) & (f <= 1)) and np.all(np.diff(f) >= 0)
 
 
-FUZZ = settings(max_examples=2500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-@pytest.mark.slow  # thousands of hypothesis examples
+@pytest.mark.slow  # hypothesis examples by the profile of tests/fuzzing.py (SDNLOOP_FUZZ)
 @FUZZ
 @given(st.text(max_size=60))
 def test_fuzz_random_text_raises_only_input_error(spec):
     _only_input_error(spec)
 
 
-@pytest.mark.slow  # thousands of hypothesis examples
+@pytest.mark.slow  # hypothesis examples by the profile of tests/fuzzing.py (SDNLOOP_FUZZ)
 @FUZZ
 @given(_mutations())
 def test_fuzz_mutated_specs_raise_only_input_error(spec):
     _only_input_error(spec)
 
 
-@pytest.mark.slow  # thousands of hypothesis examples
+@pytest.mark.slow  # hypothesis examples by the profile of tests/fuzzing.py (SDNLOOP_FUZZ)
 @FUZZ
 @given(st.sampled_from(["exp", "pareto", "normal", "uniform", "gamma", "lognormal", "shifted_exp", "erlang"]),
        st.lists(st.tuples(st.sampled_from(["rate", "scale", "shape", "mean", "std", "low", "high", "mu",

@@ -1,8 +1,9 @@
 """Property-based fuzzing: packet decoding, log reading, scenario parsing.
 
-Thousands of random and mutated inputs; each must be accepted or rejected with the module's own
-error (WireError with a known reason, LogError, InputError naming the field), never another
-exception. Seeds are fixed (``derandomize``) so a failure reproduces.
+Random and mutated inputs; each must be accepted or rejected with the module's own error (WireError
+with a known reason, LogError, InputError naming the field), never another exception. How many a
+test draws is the profile of ``tests/fuzzing.py`` (``SDNLOOP_FUZZ``: ``short`` in ``make test``,
+``long`` in ``make fuzz``); seeds are fixed (``derandomize``) so a failure reproduces.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from pathlib import Path
 
 import nacl.signing
 import pytest
+from fuzzing import FUZZ, FUZZ_FILES
 from helpers import paper_scenario
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
 
@@ -36,11 +38,7 @@ from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
 
-pytestmark = pytest.mark.slow  # about a minute of hypothesis examples: left out of make test-fast
-
-FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-FUZZ_FILES = settings(FUZZ, max_examples=400)
+pytestmark = pytest.mark.slow  # hypothesis examples by the profile: left out of make test-fast
 
 json_scalars = st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=20)
 json_values = st.recursive(json_scalars, lambda kids: st.lists(kids, max_size=4)
