@@ -6,6 +6,7 @@ cut short keeps its finished points: ``--resume`` runs only the others and gives
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -166,9 +167,12 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_runs_only_the_rest(tmp_path
 
 
 def test_a_worker_lost_mid_sweep_costs_no_point_and_no_number(tmp_path):
-    """Two single workers (no nanny, so a kill is final); one is killed once points are coming in:
-    the scheduler reruns its task on the other, and the sweep ends with the serial run's rows."""
+    """Two single workers (no nanny, so a kill is final); once points are coming in, the one that
+    holds a task of the sweep is killed: the scheduler reruns what it held on the other, and the
+    sweep ends with the serial run's rows."""
     import signal
+
+    from distributed import Client
 
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -182,19 +186,34 @@ def test_a_worker_lost_mid_sweep_costs_no_point_and_no_number(tmp_path):
                                            "--host", "127.0.0.1", "--no-dashboard"],
                                           stdout=subprocess.DEVNULL, stderr=err))
         _wait_for_cluster(address, 2, tmp_path / "dask.err")
-        args = ["sweep", "--scenario", str(PAPER_TOML), "--param", "rate=0.3:0.9:10", "--steps", "60",
-                "--runs", "12000", "--batch-runs", "4000", "--json"]
+        workers = {proc.pid: proc for proc in procs[1:]}
+        args = ["sweep", "--scenario", str(PAPER_TOML), "--param", "rate=0.3:0.9:6", "--steps", "30",
+                "--runs", "1500", "--batch-runs", "500", "--json"]
         out = tmp_path / "remote"
         sweep = subprocess.Popen([sys.executable, "-m", "sdnloop", *args, "--out", str(out), "--scheduler",
                                   address], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(sweep)  # stopped with the cluster if the test fails before it ends
-        saved = out / "points.jsonl"  # a file another process writes: a poll
-        assert wait_for(lambda: saved.exists() and len(saved.read_text().splitlines()) >= 3, timeout=120.0)
-        procs[2].send_signal(signal.SIGKILL)
+        saved = out / "points.jsonl"
+
+        with Client(address, timeout=60) as client:
+            pids = client.run(os.getpid)  # each worker's address and its process
+
+            def busy_worker() -> int | None:
+                """Once a point is saved, the pid of a worker the scheduler has given a task."""
+                if not (saved.exists() and len(saved.read_text().splitlines()) >= 2):
+                    return None
+                return next((pids[a] for a, keys in client.processing().items() if keys), None)
+
+            # a file another process writes, and what the scheduler reports only when asked: a poll
+            victim = wait_for(busy_worker, timeout=120.0)
+            assert victim in workers, "no point saved while a worker held a task"
+            workers[victim].send_signal(signal.SIGKILL)
+            assert len(saved.read_text().splitlines()) - 1 < 6  # mid-sweep: points were left to run
         stdout, stderr = sweep.communicate(timeout=240)
         assert sweep.returncode == 0, stderr
+        assert workers[victim].wait(timeout=10) == -signal.SIGKILL
         remote = json.loads(stdout)
         serial = json.loads(_cli(*args, "--out", str(tmp_path / "serial")).stdout)
-        assert remote["points"] == 10 and _numbers(remote) == _numbers(serial)
+        assert remote["points"] == 6 and _numbers(remote) == _numbers(serial)
     finally:
         _stop(procs)
