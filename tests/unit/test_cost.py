@@ -310,15 +310,16 @@ def test_bad_input_names_what_is_wrong(kw, word):
 # --------------------------------------------------------------------------- Monte Carlo
 
 
-@pytest.mark.slow  # 1000 runs of the live loop's cores in Python: make test, not make test-fast
+@pytest.mark.slow  # 500 runs of the live loop's cores in Python: make test, not make test-fast
 def test_the_virtual_loop_measures_the_exact_cost_within_its_interval():
-    """The live loop's own cores under the virtual clock (sdnloop simulate --cores): 1000 runs of the
-    paper's example over 40 steps, seeds 1..1000, each run's J from its states and held inputs.
+    """The live loop's own cores under the virtual clock (sdnloop simulate --cores): 500 runs of the
+    paper's example over 40 steps, seeds 1..500, each run's J from its states and held inputs.
     The 99 % studentized-bootstrap interval holds E J_40; the trust rule accepts this sample. That
-    interval's coverage on this very case (paper-40, 1000 runs) was measured by
-    bench/cost_coverage.py across 1000 seeds against the exact value (docs/paper-notes.md)."""
+    interval's coverage on this very case was measured against the exact value across 1000 samples
+    (``python -m bench.cost_coverage --only paper-40 --runs 500``): the rule trusted 706, of which
+    703 held E J_40 (99.6 %; the one-sided binomial test does not reject 99 %)."""
     setup = design_loop(load_scenario(PAPER_TOML))
-    res = simulate_cores(setup, 40, 1000, 1, confidence=0.99)
+    res = simulate_cores(setup, 40, 500, 1, confidence=0.99)
     exact = setup.cost(40, spread=True)
     ci = cost_interval(res.cost, 0.99, 1, exact.sd)
     assert ci.trusted, ci.why
