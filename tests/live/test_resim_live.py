@@ -42,7 +42,7 @@ duplicate = 0.3
 delay = "lognormal:mu=-2.5,sigma=0.6,loss=0.05"
 
 [run]
-steps = 300
+steps = 150
 time_scale = 0.05
 seed = 4
 process_noise = 0.01
@@ -101,11 +101,25 @@ def bursty_log(tmp_path_factory):
     return log
 
 
+def _longest_loss_burst(run, flow: int) -> int:
+    """The most consecutive periods in which ``flow`` lost its copy."""
+    lost = sorted((r.k, r.t_out is None) for r in run.flows()[flow].records if not r.duplicate)
+    longest = current = 0
+    for _, gone in lost:
+        current = current + 1 if gone else 0
+        longest = max(longest, current)
+    return longest
+
+
 @BURSTY_DEMO
 def test_a_vector_plant_over_bursty_duplicating_flows_is_reproduced(bursty_log, tmp_path):
     run = read_run(bursty_log)
     assert any(r.reason == "duplicate" for r in run.records(TOPIC_REJECT))  # the run had duplicates
     assert not all(r.applied for r in run.records(TOPIC_APPLY))  # and dropouts
+    assert not all(r.on_time for r in run.records(TOPIC_ARRIVAL))  # and copies past their deadline
+    # and a burst: flow 1 losing 8 periods in a row (a loss of the same rate, 1 in 4, drawn for each
+    # period on its own would do so in 0.16 % of runs of 150 periods)
+    assert _longest_loss_burst(run, 1) >= 8
     out = tmp_path / "again.mcap"
     res = _cli("resim", str(bursty_log), "--out", str(out))
     assert res.returncode == 0, res.stderr
