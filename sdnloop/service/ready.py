@@ -39,7 +39,6 @@ from __future__ import annotations
 import contextlib
 import os
 import select
-import subprocess
 import threading
 import time
 from collections.abc import Iterable
@@ -135,7 +134,13 @@ def wait_ready(session: zenoh.Session, loop: str, names: Iterable[str], timeout_
         os.close(write_fd)
 
 
-def wait_started(session: zenoh.Session, loop: str, proc: subprocess.Popen, names: Iterable[str],
+class _Process(Protocol):
+    """A started process: a ``subprocess.Popen``, or a child of :mod:`sdnloop.app.forkserver`."""
+
+    pid: int
+
+
+def wait_started(session: zenoh.Session, loop: str, proc: _Process, names: Iterable[str],
                  timeout_s: float) -> list[str]:
     """:func:`wait_ready` for the service ``proc`` runs, cut short if it exits first (its pidfd
     turns readable): the names not ready; ``proc.poll()`` then tells whether it died."""
