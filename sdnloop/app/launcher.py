@@ -1,5 +1,8 @@
 """The demo's children: the five services as OS processes, each with its own Zenoh peer on loopback.
 
+Each child is forked from one warm parent (:mod:`sdnloop.app.forkserver`) that imported the
+services' modules once, so five services cost one import, not five (0.6-0.9 CPU-s each on 2 cores).
+
 All five start at once, each listening on its own loopback port and connecting to the ones before
 it in :data:`ORDER` and to the launcher's own session, which sees each child's ready token
 (:mod:`sdnloop.service.ready`): the start is over once every child said it can take part. The
@@ -16,13 +19,13 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import zenoh
 
+from sdnloop.app.forkserver import ForkedProcess, ForkServer
 from sdnloop.errors import SdnloopError
 from sdnloop.service.ready import ready_names, wait_started
 from sdnloop.session import SessionOptions, free_port, open_session
@@ -33,6 +36,10 @@ ORDER = ("record", "controller", "pathsim", "actuator", "plant")
 #: Wall seconds the children may take to be ready (import, design, session) before the demo gives
 #: up; the plant waits as long for the others.
 READY_TIMEOUT_S = 60.0
+#: What the children's warm parent imports: the services and the numerics they use.
+SERVICE_PRELOAD = ("sdnloop.app.service_commands", "sdnloop.app.plant_service", "sdnloop.app.recorder",
+                   "controller.service", "controller.design.loop_design", "actuator.service",
+                   "pathsim.service", "scipy.linalg", "scipy.special")
 
 
 class Launcher:
@@ -45,7 +52,7 @@ class Launcher:
         self.loop = loop
         self.m = m
         self.ports: dict[str, int] = {}
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, ForkedProcess] = {}
         self.errfiles: dict[str, Path] = {}
         self.summaries: dict[str, dict] = {}
         self._watch: zenoh.Session | None = None  # sees the children's ready tokens
@@ -55,13 +62,14 @@ class Launcher:
         new_keys(keys)
         self.env[KEYS_ENV_VAR] = str(keys)
         self.env.setdefault("RUST_LOG", "error")
+        self._forks = ForkServer(SERVICE_PRELOAD, env=self.env)
 
     def start_all(self) -> None:
         watch_port = free_port()
         self._watch = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{watch_port}"]))
         for name in ORDER:
             port = free_port()
-            cmd = [sys.executable, "-m", "sdnloop", name, "--json", *self.common, *self.extra[name],
+            cmd = [name, "--json", *self.common, *self.extra[name],
                    "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{watch_port}"]
             for earlier in self.ports.values():
                 cmd += ["--connect", f"tcp/127.0.0.1:{earlier}"]
@@ -69,8 +77,9 @@ class Launcher:
                 cmd += ["--wait-ready", repr(READY_TIMEOUT_S)]
             err = Path(self._tmp.name) / f"{name}.err"
             self.errfiles[name] = err
-            self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err.open("wb"),
-                                                env=self.env, start_new_session=True)
+            with err.open("wb") as err_file:
+                self.procs[name] = self._forks.spawn(cmd, stdout=subprocess.PIPE, stderr=err_file,
+                                                     env=self.env, start_new_session=True)
             self.ports[name] = port
         end = time.monotonic() + READY_TIMEOUT_S
         for name in ORDER:
@@ -147,6 +156,7 @@ class Launcher:
         if self._watch is not None:
             self._watch.close()
             self._watch = None
+        self._forks.close()
 
     def failed(self) -> list[tuple[str, int]]:
         return [(n, p.returncode) for n, p in self.procs.items() if p.returncode not in (0, None)
@@ -160,7 +170,7 @@ class Launcher:
         return lines[-1] if lines else "(no output)"
 
 
-def _wait(proc: subprocess.Popen, timeout_s: float) -> None:
+def _wait(proc: ForkedProcess, timeout_s: float) -> None:
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=timeout_s)
 

@@ -195,17 +195,28 @@ def test_bad_scenario_stops_before_anything_starts(tmp_path):
     assert time.monotonic() - t < 30
 
 
+SERVICES = ("record", "controller", "pathsim", "actuator", "plant")
+
+
 def _children(pid: int) -> dict[str, int]:
-    """The demo's child processes, by service name (from /proc)."""
+    """The demo's services, by name: the processes under it (from /proc) that carry a service's
+    name (the launcher forks them from a warm parent of its own, which names each)."""
     found = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
+    todo = [pid]
+    while todo:
+        for task in Path(f"/proc/{todo.pop()}/task").iterdir():
             try:
-                argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+                children = (task / "children").read_text().split()
             except OSError:
                 continue
-            if b"sdnloop" in argv:
-                found[argv[argv.index(b"sdnloop") + 1].decode()] = int(child)
+            for child in children:
+                todo.append(int(child))
+                try:
+                    name = Path(f"/proc/{child}/comm").read_text().strip()
+                except OSError:
+                    continue
+                if name in SERVICES:
+                    found[name] = int(child)
     return found
 
 
