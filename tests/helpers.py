@@ -30,6 +30,8 @@ from typing import Any, TypeVar
 import nacl.signing
 import pytest
 
+from sdnloop.app.forkserver import ForkedProcess, ForkServer
+from sdnloop.app.forkserver import run as forkserver_run
 from sdnloop.session import free_port
 from sdnloop.wire import Identity, Keyring, Signer, run_context
 
@@ -255,16 +257,35 @@ def _stderr_of(proc: subprocess.Popen) -> str:
 
 # -- processes -------------------------------------------------------------------------------------
 
+@functools.cache
+def _fork_server() -> ForkServer:
+    """This test process's warm parent of the ``sdnloop`` processes it starts (one per pytest-xdist
+    worker): each is forked from it rather than importing numpy, scipy and Zenoh afresh, 0.6-0.9
+    CPU-s a process on 2 cores (:mod:`sdnloop.app.forkserver`). The documentation's blocks, the
+    demo's own children and the tests of a fresh interpreter's start-up still run ``python -m``."""
+    return ForkServer(env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def spawn(*args: str, **popen: Any) -> ForkedProcess:
+    """``sdnloop ARGS`` as a process (forked from :func:`_fork_server`), with ``subprocess.Popen``'s
+    stream, ``env`` and ``cwd`` arguments; it is used as a ``Popen`` is."""
+    return _fork_server().spawn(args, **popen)
+
+
+def run_sdnloop(*args: str, **run: Any) -> subprocess.CompletedProcess:
+    """``subprocess.run`` of ``sdnloop ARGS`` (:func:`spawn`), with its arguments."""
+    return forkserver_run(_fork_server(), args, **run)
+
+
 def sdnloop(*args: str, timeout: float = 180, **kwargs: Any) -> subprocess.CompletedProcess:
-    """``python -m sdnloop ARGS`` as a child process, its output captured as text."""
-    return subprocess.run([sys.executable, "-m", "sdnloop", *args], capture_output=True, text=True,
-                          timeout=timeout, **kwargs)
+    """``sdnloop ARGS`` as a child process (:func:`spawn`), its output captured as text."""
+    return forkserver_run(_fork_server(), args, capture_output=True, text=True, timeout=timeout, **kwargs)
 
 
 def demo(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
     """``sdnloop demo --json ARGS`` from the repository's root, its output captured as bytes."""
-    return subprocess.run([sys.executable, "-m", "sdnloop", "demo", "--json", *args],
-                          capture_output=True, cwd=ROOT, env=SERVICE_ENV, timeout=timeout)
+    return forkserver_run(_fork_server(), ("demo", "--json", *args), capture_output=True, cwd=ROOT,
+                          env=SERVICE_ENV, timeout=timeout)
 
 
 @functools.cache
@@ -332,7 +353,7 @@ class LiveLoop:
         """Start ``service`` (default: ``name``) as ``name``; ``wait``: until it is ready."""
         service = service or name
         port = free_port()
-        cmd = [sys.executable, "-m", "sdnloop", service, "--json", "--scenario", str(self.scenario),
+        cmd = [service, "--json", "--scenario", str(self.scenario),
                *self.extra.get(name, []), *args, "--listen", f"tcp/127.0.0.1:{port}", *self.watch.args]
         if service == "record":
             cmd += ["--flush-interval", repr(self.flush_interval)]
@@ -344,7 +365,7 @@ class LiveLoop:
             if self.procs[other].poll() is None:
                 cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
         err = (self.tmp / f"{self.loop}-{name}.err").open("wb")
-        self.procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, env=self.env, cwd=ROOT)
+        self.procs[name] = spawn(*cmd, stdout=subprocess.PIPE, stderr=err, env=self.env, cwd=ROOT)
         self.ports[name] = port
         flows = [int(f) for f in args[args.index("--flows") + 1].split(",")] if "--flows" in args else None
         self.services[name] = (service, flows)

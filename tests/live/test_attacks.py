@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import PAPER_TOML, ROOT, free_port
+from helpers import PAPER_TOML, ROOT, free_port, spawn
 from mcap.reader import make_reader
 
 from sdnloop.wire import new_keys
@@ -81,7 +81,7 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
     try:
         for name in ("record", "controller", "pathsim", "actuator", "plant"):
             port = free_port()
-            cmd = [sys.executable, "-m", "sdnloop", name, "--json", *RUN,
+            cmd = [name, "--json", *RUN,
                    "--keys", str(hosts[name]), "--listen", f"tcp/127.0.0.1:{port}", *watch.args]
             for p in ports.values():
                 cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
@@ -89,8 +89,8 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
                 cmd += ["--out", str(out), "--sources", "plant,controller,pathsim,actuator"]
             if name == "plant":
                 cmd += ["--start-delay", "3"]  # t0 3 s after the handshake: time for the attacker to start
-            procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
-                                           cwd=ROOT)
+            procs[name] = spawn(*cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                                cwd=ROOT)
             ports[name] = port
             watch.wait(procs[name], LOOP, name)
         # the attacker reaches every service's endpoint (it is on the bus); it learns t0 from the plant

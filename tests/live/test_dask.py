@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import PAPER_TOML, wait_for
+from helpers import PAPER_TOML, spawn, wait_for
 from helpers import sdnloop as _cli
 
 from sdnloop.session import free_port
@@ -190,8 +190,8 @@ def test_a_worker_lost_mid_sweep_costs_no_point_and_no_number(tmp_path):
         args = ["sweep", "--scenario", str(PAPER_TOML), "--param", "rate=0.3:0.9:6", "--steps", "30",
                 "--runs", "1500", "--batch-runs", "500", "--json"]
         out = tmp_path / "remote"
-        sweep = subprocess.Popen([sys.executable, "-m", "sdnloop", *args, "--out", str(out), "--scheduler",
-                                  address], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        sweep = spawn(*args, "--out", str(out), "--scheduler",
+                      address, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(sweep)  # stopped with the cluster if the test fails before it ends
         saved = out / "points.jsonl"
 

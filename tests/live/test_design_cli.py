@@ -2,24 +2,18 @@
 
 import json
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import REPO_ENV, ROOT
+from helpers import REPO_ENV, ROOT, sdnloop
 
 from controller.design.pmax import p_max_scalar
 from controller.design.riccati import solve_dare
 from sdnloop.discretize import discretize
 
-SCRIPT = Path(sys.executable).parent / "sdnloop"
-
 
 def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    cmd = [str(SCRIPT)] if SCRIPT.exists() else [sys.executable, "-m", "sdnloop"]
-    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
-                          env=REPO_ENV)
+    return sdnloop(*args, timeout=timeout, cwd=ROOT, env=REPO_ENV)
 
 
 def _json(*args: str) -> dict:

@@ -34,6 +34,7 @@ from helpers import (
     own_netns_unavailable,
     paper_scenario,
     sdnloop,
+    spawn,
     wait_for,
     wait_line,
 )
@@ -137,10 +138,10 @@ def demo_run(tmp_path_factory):
     """A 60-step demo served on a free port, watched from its start: (log, summary, stderr, watched)."""
     out = tmp_path_factory.mktemp("live") / "run.mcap"
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "demo", "--json", "--steps", "60",
-                             "--time-scale", "0.01", "--no-plot", "--out", str(out),
-                             "--foxglove", f"127.0.0.1:{port}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
+    proc = spawn("demo", "--json", "--steps", "60",
+                 "--time-scale", "0.01", "--no-plot", "--out", str(out),
+                 "--foxglove", f"127.0.0.1:{port}",
+                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
     try:
         seen = watch(port, proc, timeout_s=90)
         stdout, stderr = communicate_or_dump(proc, 60, "the demo")
@@ -223,10 +224,10 @@ def test_the_derived_series_agree_with_the_log(demo_run):
 def test_a_replay_serves_the_log_again_with_its_log_times(demo_run, tmp_path):
     out = demo_run[0]
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(out), "--json", "--rate", "4",
-                             "--start-delay", "1", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                             "--foxglove", f"127.0.0.1:{port}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
+    proc = spawn("replay", str(out), "--json", "--rate", "4",
+                 "--start-delay", "1", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                 "--foxglove", f"127.0.0.1:{port}",
+                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=SERVICE_ENV)
     try:
         seen = watch(port, proc, timeout_s=60)
         stdout, stderr = communicate_or_dump(proc, 30, "the replay")

@@ -15,12 +15,10 @@ Both comparisons assume the live loop kept its deadlines; on an overloaded machi
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from helpers import paper_toml
+from helpers import paper_toml, run_sdnloop
 from scipy import stats
 
 from controller.design.loop_design import design_loop
@@ -38,9 +36,9 @@ def test_live_loop_matches_simulator(tmp_path):
     scen = tmp_path / "noisy.toml"
     scen.write_text(SCENARIO)
     log = tmp_path / "live.mcap"
-    cmd = [sys.executable, "-m", "sdnloop", "demo", "--scenario", str(scen), "--steps", str(STEPS),
+    cmd = ["demo", "--scenario", str(scen), "--steps", str(STEPS),
            "--time-scale", "0.02", "--seed", "11", "--out", str(log), "--no-plot"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    proc = run_sdnloop(*cmd, capture_output=True, text=True, timeout=240)
     assert log.exists(), proc.stderr[-2000:]
     run = read_run(log)
     checks = {c.name: c for c in check_run(run)}

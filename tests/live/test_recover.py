@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO_ENV, paper_scenario
+from helpers import REPO_ENV, paper_scenario, run_sdnloop
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
@@ -95,13 +95,13 @@ def test_a_sigkilled_writer_loses_at_most_the_flush_interval(tmp_path):
 def test_recover_command_line_json(tmp_path):
     broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
     _kill_a_writer(broken, run_s=0.5)
-    cmd = [sys.executable, "-m", "sdnloop", "recover", str(broken), str(fixed), "--json"]
-    out = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
+    cmd = ["recover", str(broken), str(fixed), "--json"]
+    out = run_sdnloop(*cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["records"] == sum(summary["topics"].values()) > 100
     assert summary["lost"]["tail"] and summary["fixed"] == str(fixed)
-    again = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
+    again = run_sdnloop(*cmd, capture_output=True, text=True, env=_env(), timeout=120, check=False)
     assert again.returncode == 2 and "exists" in again.stderr and "Traceback" not in again.stderr
 
 

@@ -7,13 +7,12 @@ import json
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 
 import pytest
 import zenoh
-from helpers import free_port, wait_matching
+from helpers import free_port, run_sdnloop, spawn, wait_matching
 from overstay import FAULTHANDLER_ENV, communicate_or_dump
 
 from sdnloop.log.contract import decode_envelope
@@ -81,9 +80,9 @@ def _endpoint(lst: Listener) -> str:
 
 
 def _replay(log, lst, *extra, timeout=60, json_out=True):
-    cmd = [sys.executable, "-m", "sdnloop", "replay", str(log), "--connect", _endpoint(lst),
+    cmd = ["replay", str(log), "--connect", _endpoint(lst),
            *(["--json"] if json_out else []), *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    return run_sdnloop(*cmd, capture_output=True, text=True, timeout=timeout)
 
 
 def test_every_record_arrives_in_order_at_the_scaled_pace(log, listener):
@@ -120,10 +119,10 @@ def test_topic_filter_and_wire_packets(log, listener):
 def test_loop_repeats_until_a_signal_ends_it_cleanly(log, listener, sig):
     run = read_run(log)
     n_states = len(run.records("/plant/state"))
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
-                             _endpoint(listener), "--rate", "10", "--topics", "/plant/state", "--loop"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=FAULTHANDLER_ENV)
+    proc = spawn("replay", str(log), "--json", "--connect",
+                 _endpoint(listener), "--rate", "10", "--topics", "/plant/state", "--loop",
+                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                 env=FAULTHANDLER_ENV)
     try:
         got = listener.wait_for(3 * n_states, 20)
         assert len(got) >= 3 * n_states  # at least three passes
@@ -271,8 +270,8 @@ def test_a_start_offset_past_a_demo_log_names_its_range_in_model_seconds(demo_lo
 
 def test_a_connect_where_nothing_listens_fails_naming_the_endpoint(log):
     endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
-    out = subprocess.run([sys.executable, "-m", "sdnloop", "replay", str(log), "--connect", endpoint,
-                          "--json"], capture_output=True, text=True, timeout=60)
+    out = run_sdnloop("replay", str(log), "--connect", endpoint,
+                      "--json", capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, (out.stdout, out.stderr)
     assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr, out.stderr
     assert "--connect" in out.stderr and endpoint in out.stderr, out.stderr
@@ -300,9 +299,9 @@ def _records_now(lst: Listener) -> list[tuple[int, str, int]]:
 
 def test_start_paused_then_step_seek_and_resume_over_the_control_query(log, listener):
     every = _expected(log, 0.0, None)
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
-                             _endpoint(listener), "--start-paused", "--start-delay", "0.2", "--rate", "5"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAULTHANDLER_ENV)
+    proc = spawn("replay", str(log), "--json", "--connect",
+                 _endpoint(listener), "--start-paused", "--start-delay", "0.2", "--rate", "5",
+                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAULTHANDLER_ENV)
     try:
         status = _control(listener, log, {"op": "status"})
         assert status["state"] == "paused" and status["sent"] == 0, status
@@ -391,9 +390,9 @@ def test_keys_on_a_terminal_step_and_quit_and_the_terminal_is_restored(log, list
             if b"paused" in screen:
                 paused_shown.set()
 
-    proc = subprocess.Popen([sys.executable, "-m", "sdnloop", "replay", str(log), "--json", "--connect",
-                             _endpoint(listener), "--start-paused", "--start-delay", "0.2"],
-                            stdin=slave, stdout=subprocess.PIPE, stderr=slave, env=FAULTHANDLER_ENV)
+    proc = spawn("replay", str(log), "--json", "--connect",
+                 _endpoint(listener), "--start-paused", "--start-delay", "0.2",
+                 stdin=slave, stdout=subprocess.PIPE, stderr=slave, env=FAULTHANDLER_ENV)
     reader = threading.Thread(target=read_screen, daemon=True)
     reader.start()
     try:

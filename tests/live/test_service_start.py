@@ -9,25 +9,23 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 
-from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port
+from helpers import PAPER_TOML, ROOT, SERVICE_ENV, free_port, run_sdnloop, spawn
 
 
 def test_a_controller_refused_after_t0_prints_one_line_and_no_traceback(tmp_path, watch):
     port = free_port()
     common = ["--scenario", str(PAPER_TOML), "--no-auth"]
-    rec = subprocess.Popen([sys.executable, "-m", "sdnloop", "record", *common, *watch.args,
-                            "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "r.mcap")],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=SERVICE_ENV, cwd=ROOT)
+    rec = spawn("record", *common, *watch.args, "--listen", f"tcp/127.0.0.1:{port}",
+                "--out", str(tmp_path / "r.mcap"),
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=SERVICE_ENV, cwd=ROOT)
     try:
         watch.wait(rec, "loop1", "record", name="the recorder")
         for _ in range(2):  # the race was lost about every time; twice makes a pass mean something
-            t0 = time.time() + 0.5  # passed before the controller is up
-            ctl = subprocess.run([sys.executable, "-m", "sdnloop", "controller", *common,
-                                  "--connect", f"tcp/127.0.0.1:{port}", "--t0", repr(t0)],
-                                 capture_output=True, text=True, env=SERVICE_ENV, cwd=ROOT, timeout=120)
+            t0 = time.time() - 0.5  # passed already: the controller comes up after it, however fast
+            ctl = run_sdnloop("controller", *common, "--connect", f"tcp/127.0.0.1:{port}", "--t0", repr(t0),
+                              capture_output=True, text=True, env=SERVICE_ENV, cwd=ROOT, timeout=120)
             assert ctl.returncode == 1, ctl.stderr
             lines = ctl.stderr.strip().splitlines()
             assert len(lines) == 1 and "start the services before t0" in lines[0], ctl.stderr

@@ -11,7 +11,6 @@ import json
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -25,7 +24,9 @@ from helpers import (
     ROOT,
     SERVICE_ENV,
     free_port,
+    run_sdnloop,
     shared_keys,
+    spawn,
     wait_line,
     wait_matching,
     wait_sample,
@@ -80,8 +81,8 @@ def stranger(role: str, t0: float, loop: str = "loop1"):
 
 def start(service: str, *args: str, port: int | None = None) -> tuple[subprocess.Popen, int]:
     port = port or free_port()
-    cmd = [sys.executable, "-m", "sdnloop", service, "--json", *args, "--listen", f"tcp/127.0.0.1:{port}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=ROOT)
+    cmd = [service, "--json", *args, "--listen", f"tcp/127.0.0.1:{port}"]
+    proc = spawn(*cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=ROOT)
     return proc, port
 
 
@@ -158,15 +159,15 @@ def test_a_plant_whose_loop_is_not_ready_names_who_was_not_and_exits():
     """Without --t0 the plant waits (--wait-ready) for the ready tokens of --wait-for; none comes
     here: it exits with one line naming each, a shaper per flow, and has run nothing."""
     t = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "sdnloop", "plant", *RUN, "--wait-ready", "1",
-                        "--wait-for", "controller,pathsim", "--listen", f"tcp/127.0.0.1:{free_port()}"],
-                       capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    r = run_sdnloop("plant", *RUN, "--wait-ready", "1",
+                    "--wait-for", "controller,pathsim", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                    capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
     err = r.stderr.strip()
     assert r.returncode == 1 and len(err.splitlines()) == 1, err
     assert "not ready within 1 s: controller, pathsim-1, pathsim-2" in err, err
     assert r.stdout == "" and time.monotonic() - t < 30
-    bad = subprocess.run([sys.executable, "-m", "sdnloop", "plant", *RUN, "--wait-for", "plant"],
-                         capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    bad = run_sdnloop("plant", *RUN, "--wait-for", "plant",
+                      capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
     assert bad.returncode == 2 and "--wait-for" in bad.stderr, bad.stderr
 
 
@@ -192,8 +193,8 @@ def test_bad_scenario_and_missing_key_fail_fast_with_one_line(tmp_path):
         (["actuator", "--scenario", str(safe2)], ENV, "run.safe_input"),
     ]
     for argv, e, needle in cases:
-        r = subprocess.run([sys.executable, "-m", "sdnloop", *argv], capture_output=True, env=e,
-                           cwd=ROOT, timeout=60)
+        r = run_sdnloop(*argv, capture_output=True, env=e,
+                        cwd=ROOT, timeout=60)
         assert r.returncode == 2, (argv, r.stderr)
         err = r.stderr.decode().strip()
         assert len(err.splitlines()) == 1 and needle in err, (argv, err)
@@ -247,17 +248,17 @@ def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_on
         tmp_path, watch):
     env = {k: v for k, v in ENV.items() if k != "SDNLOOP_KEYS"}
     missing = _with_security(tmp_path, 'keys = "nowhere"')
-    r = subprocess.run([sys.executable, "-m", "sdnloop", "actuator", "--scenario", str(missing)],
-                       capture_output=True, env=env, cwd=ROOT, timeout=60)
+    r = run_sdnloop("actuator", "--scenario", str(missing),
+                    capture_output=True, env=env, cwd=ROOT, timeout=60)
     err = r.stderr.decode().strip()
     assert r.returncode == 2 and len(err.splitlines()) == 1 and "nowhere" in err, err
     # with the key directory (or auth = false) and no environment variable, the actuator starts
     shutil.copytree(KEYDIR, tmp_path / "keys")
     for security in ('keys = "keys"', "auth = false"):
         scenario = _with_security(tmp_path, security)
-        cmd = [sys.executable, "-m", "sdnloop", "actuator", "--json", "--scenario", str(scenario),
+        cmd = ["actuator", "--json", "--scenario", str(scenario),
                "--t0", repr(time.time() + 600), "--listen", f"tcp/127.0.0.1:{free_port()}", *watch.args]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+        proc = spawn(*cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
         watch.wait(proc, "loop1", "actuator")
         proc.send_signal(signal.SIGINT)
         code, summary, err = finish(proc)
@@ -554,10 +555,10 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
         launcher.procs["controller"].kill()
         launcher.procs["controller"].wait()
         applied(k_killed + 20)  # the outage: 20 periods and more with no controller
-        cmd = [sys.executable, "-m", "sdnloop", "controller", "--json", *common, "--join",
+        cmd = ["controller", "--json", *common, "--join",
                *[a for ep in ports for a in ("--connect", ep)]]
-        launcher.procs["controller"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                                        env=launcher.env, cwd=ROOT)
+        launcher.procs["controller"] = spawn(*cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                             env=launcher.env, cwd=ROOT)
         for name in ("plant", "pathsim", "actuator", "controller"):
             assert launcher.procs[name].wait(timeout=60) == 0, name
     finally:
@@ -652,8 +653,8 @@ def _kill_left(procs) -> None:
 
 
 def _assert_log_passes_check(out: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(out), "--json"], capture_output=True,
-                       text=True, env=ENV, cwd=ROOT, timeout=120)
+    r = run_sdnloop("check", str(out), "--json", capture_output=True,
+                    text=True, env=ENV, cwd=ROOT, timeout=120)
     assert r.returncode in (0, 1) and r.stdout, r.stderr
     failing = {c["name"]: c["detail"] for c in json.loads(r.stdout)["checks"] if not c["ok"]}
     assert set(failing) <= LOAD_MOVES, failing
@@ -697,9 +698,9 @@ def test_a_recorder_started_with_keep_running_outlives_the_run_until_sigint(tmp_
 
 
 def test_keep_running_and_sources_do_not_go_together():
-    cmd = [sys.executable, "-m", "sdnloop", "record", "--scenario", str(SCENARIO), "--keep-running",
+    cmd = ["record", "--scenario", str(SCENARIO), "--keep-running",
            "--sources", "plant"]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    r = run_sdnloop(*cmd, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
     err = r.stderr.strip()
     assert r.returncode == 2 and len(err.splitlines()) == 1 and "--keep-running" in err, err
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from helpers import EXAMPLES, PAPER_TOML, free_port, wait_line
+from helpers import EXAMPLES, PAPER_TOML, free_port, run_sdnloop, spawn, wait_line
 
 SECURE = EXAMPLES / "secure"
 LOOP = "secloop"
@@ -524,9 +524,9 @@ def test_real_actuator_behind_the_mtls_router_hears_only_pathsim(work):
     the same copies from an unknown certificate or from the controller's never reach the actuator."""
     port = free_port()
     env = {**os.environ, "RUST_LOG": "error"}
-    router = subprocess.Popen([sys.executable, "-m", "sdnloop", "router", "--zenoh-config",
-                               str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
-                              cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    router = spawn("router", "--zenoh-config",
+                   str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}",
+                   cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     scale, steps = 0.02, 800  # 16 s: three clients start, connect over TLS and send on a busy machine
     t0 = time.time() + 12.0  # the actuator must be up before t0, on a busy host too
     actuator = monitor = None
@@ -599,13 +599,13 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
     procs: dict[str, subprocess.Popen] = {}
 
     def launch(name: str, config: str, *extra: str) -> None:
-        cmd = [sys.executable, "-m", "sdnloop", name, "--json", *common, *extra,
+        cmd = [name, "--json", *common, *extra,
                "--zenoh-config", str(SECURE / config)]
-        procs[name] = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        procs[name] = spawn(*cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
-    router = subprocess.Popen([sys.executable, "-m", "sdnloop", "router", "--zenoh-config",
-                               str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
-                              cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    router = spawn("router", "--zenoh-config",
+                   str(SECURE / "mtls-router.json5"), "--listen", f"tls/127.0.0.1:{port}",
+                   cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         wait_line(router, "listening on", 20, "the router")  # a client's session needs it up
         launch("record", "mtls-recorder.json5", "--out", str(out),
@@ -622,8 +622,8 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    check = subprocess.run([sys.executable, "-m", "sdnloop", "check", str(out), "--json"], cwd=work,
-                           env=env, capture_output=True, text=True, timeout=120)
+    check = run_sdnloop("check", str(out), "--json", cwd=work,
+                        env=env, capture_output=True, text=True, timeout=120)
     verdict = {c["name"]: c for c in json.loads(check.stdout)["checks"]}
     for rule in ("deadline_rule", "model_consistency", "completeness"):  # not timing: load can move it
         assert verdict[rule]["ok"], verdict[rule]
