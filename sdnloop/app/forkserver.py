@@ -277,13 +277,17 @@ class ForkServer:
                 os.close(fd)
         return ForkedProcess(list(args), mine, ours, text)
 
-    def close(self) -> None:
+    def close(self, wait_s: float = 0.0) -> None:
         """Start no more children: the server ends once the last child it started has ended (its
-        children run on, as a ``Popen`` caller's do)."""
+        children run on, as a ``Popen`` caller's do). ``wait_s``: wait that long for the server to
+        end, so that its CPU and its children's count in this process's ``RUSAGE_CHILDREN``."""
         with self._lock:
             if self._control is not None:
                 self._control.close()
                 self._control = None
+            if self._server is not None and wait_s > 0:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self._server.wait(timeout=wait_s)
 
 
 class ForkedProcess:

@@ -156,7 +156,7 @@ class Launcher:
         if self._watch is not None:
             self._watch.close()
             self._watch = None
-        self._forks.close()
+        self._forks.close(wait_s=5.0)  # the children have ended: so does their parent (its CPU is the demo's)
 
     def failed(self) -> list[tuple[str, int]]:
         return [(n, p.returncode) for n, p in self.procs.items() if p.returncode not in (0, None)
