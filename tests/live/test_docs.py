@@ -46,10 +46,14 @@ def _setup(name: str, work: Path, demo_log: Path) -> None:
         raise AssertionError(f"unknown setup {name!r}: known are {sorted(SETUPS)}")
 
 
-@pytest.mark.parametrize("block", [
-    # a block whose check may meet the host's load (load-moves) takes its turn with the timing tests
-    pytest.param(b, id=b.name, marks=[ONE_AT_A_TIME] if "load-moves" in b.recipe else [])
-    for b in SHELL_BLOCKS])
+def _alone(block) -> bool:
+    """A block whose check may meet the host's load (load-moves), or whose live view listens on the
+    fixed default port 8765 (a bare ``--foxglove``), takes its turn with the timing tests."""
+    return "load-moves" in block.recipe or re.search(r"--foxglove(?!\S)(?! \S*:)", block.text) is not None
+
+
+@pytest.mark.parametrize("block", [pytest.param(b, id=b.name, marks=[ONE_AT_A_TIME] if _alone(b) else [])
+                                   for b in SHELL_BLOCKS])
 def test_a_documented_shell_block_runs_as_written(block, tmp_path, demo_log):
     work = fresh_folder(tmp_path)
     for name in " ".join(block.recipe.get("setup", [])).split():

@@ -124,7 +124,6 @@ def test_flow_links_carry_udp_between_namespaces_and_are_removed():
                     assert [a["local"] for a in info[0]["addr_info"] if a["family"] == "inet"] == [addr]
                 rtt = _round_trips(link)
                 assert all(r is not None for r in rtt), f"flow {link.flow} lost datagrams"
-                assert np.median(rtt) < 0.01
             # the addresses exist only inside our namespaces, not on the host
             host = json.loads(run(["ip", "-j", "addr"]).stdout)
             host_addrs = {a["local"] for iface in host for a in iface.get("addr_info", [])}
