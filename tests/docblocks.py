@@ -335,6 +335,11 @@ class BlockRun:
             try:
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
+                # an sdnloop server prints every thread's stack on SIGUSR1: where it was stuck, in the log
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGUSR1)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=2)  # (it stays stuck: the stacks are written meanwhile)
                 self._kill(proc)
         self.statuses.append((line, proc.returncode))
         return line, proc.returncode

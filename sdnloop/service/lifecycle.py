@@ -23,6 +23,7 @@ A service joining a run in progress (``--join``) gets its own log source name an
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from collections.abc import Callable
 
@@ -60,6 +61,8 @@ class Lifecycle:
         self.source: str | None = None  # the name its records and its liveliness token carry
         self._liveliness: list = []  # its token and its watch on the others' (kept while it runs)
         self._ready: list = []  # its ready tokens (sdnloop.service.ready), once it can take part
+        self._peers_lock = threading.Lock()
+        self._peers_done = False  # no peer event after the stopped one (the watch's last callbacks)
 
     def agree_t0(self) -> float:
         """The run's ``t0``: given (``--t0``), or asked of the plant on the start key, once this
@@ -138,7 +141,9 @@ class Lifecycle:
                 return
             kind = "peer_up" if sample.kind == zenoh.SampleKind.PUT else "peer_lost"
             assert self.log is not None  # set by begin, before the watch
-            self.log.event(kind, {"peer": key.rsplit("/", 1)[-1]})
+            with self._peers_lock:  # a callback still running when the watch is undeclared: see stopped
+                if not self._peers_done:
+                    self.log.event(kind, {"peer": key.rsplit("/", 1)[-1]})
 
         self._liveliness.append(liveliness.declare_subscriber(alive_all_key(self.cfg.loop), on_change,
                                                               history=True))
@@ -147,7 +152,10 @@ class Lifecycle:
         """The summary with this process's usage; recorded as the ``stopped`` event with the number
         of records emitted on each of ``topics`` (and events), then the log is drained."""
         summary = {**summary, **self.usage.report()}
-        # not ready any more; and no peer_lost of the others once we are done
+        # not ready any more; and no peer_lost of the others once we are done: undeclaring the watch
+        # does not wait for a callback already under way, so the flag, under the callbacks' lock
+        with self._peers_lock:
+            self._peers_done = True
         for declared in [*self._ready, *reversed(self._liveliness)]:
             declared.undeclare()
         self._ready.clear()
