@@ -112,12 +112,17 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else argv
     selected = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(selected if selected in COMMANDS else None)
-    args = parser.parse_args(argv)
-    if not args.command:
-        parser.print_help()
-        return 2
-    run = _function(args._module, f"run_{args.command}")
+    try:  # Ctrl-C while the command's modules are still loading is an interruption too, not a traceback
+        parser = build_parser(selected if selected in COMMANDS else None)
+        args = parser.parse_args(argv)
+        if not args.command:
+            parser.print_help()
+            return 2
+        run = _function(args._module, f"run_{args.command}")
+    except KeyboardInterrupt:
+        print(f"sdnloop {selected}: interrupted while starting" if selected else "sdnloop: interrupted",
+              file=sys.stderr)
+        return 130
     try:
         result: Result = run(args)
     except KeyboardInterrupt:
