@@ -34,7 +34,7 @@ from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import TOPIC_META, RunMeta
 from sdnloop.log.reader import RunLog, read_run
 from sdnloop.log.selection import LogTimebase, TimeValue, TopicFilter
-from sdnloop.log.writer import RunLogWriter
+from sdnloop.log.writer import RunLogWriter, temp_beside
 from sdnloop.result import Result
 
 #: The meta fields that say which run a log is of: logs of one run agree on every one.
@@ -127,7 +127,7 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
     meta_ns = max(int(meta_tl.log_time_ns[0]), window.start_ns)
     meta = runs[0].meta.model_copy(update={"options": merged_options(runs, cut)})  # type: ignore[union-attr]
 
-    tmp = dst.with_name(dst.name + ".partial")
+    tmp = temp_beside(dst)
     counts: dict[str, int] = {}
     try:
         writer = RunLogWriter(tmp, flush_interval_s=None)

@@ -23,7 +23,7 @@ from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import MESSAGE_ENCODING, flow_of_topic, model_for_topic, record_list_adapter
 from sdnloop.log.reader import LIBRARY_PREFIX
 from sdnloop.log.scan import scan_file
-from sdnloop.log.writer import LIBRARY
+from sdnloop.log.writer import LIBRARY, temp_beside
 from sdnloop.result import Result
 
 
@@ -61,7 +61,7 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
             order += 1
     rows.sort()
 
-    tmp = dst.with_name(dst.name + ".partial")
+    tmp = temp_beside(dst)
     counts: dict[str, int] = {}
     try:
         with open(tmp, "wb") as fh:

@@ -29,6 +29,7 @@ import contextlib
 import math
 import os
 import queue
+import tempfile
 import threading
 import time
 import weakref
@@ -57,6 +58,19 @@ DEFAULT_SOURCE = "main"
 MAX_BACKLOG = 200_000
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _OPEN_WRITERS: weakref.WeakSet[RunLogWriter] = weakref.WeakSet()
+
+
+def temp_beside(final: Path) -> Path:
+    """A new, empty file of a random name beside ``final``, for a write that is renamed over it once
+    whole (a failed one leaves no plausible half file). Created exclusively (``mkstemp``: a file or
+    symlink planted at a name known in advance is never opened or followed, as one at
+    ``FINAL.partial`` would be), with the mode a plain ``open`` would give it."""
+    fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.", suffix=".partial")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)
+    os.close(fd)
+    return Path(name)
 
 
 def wall_ns() -> int:

@@ -168,7 +168,7 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
     """
     from sdnloop.log.contract import make_meta
     from sdnloop.log.recorder_core import Begin, LocalRecord, RecorderCore, Write
-    from sdnloop.log.writer import RunLogWriter
+    from sdnloop.log.writer import RunLogWriter, temp_beside
     from sdnloop.offline.virtual_loop import run_virtual_loop
 
     scenario = setup.require_scenario().model_copy(deep=True)
@@ -179,7 +179,7 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
     meta = make_meta(scenario, loop=scenario.run.loop, seed=seed, t0=0.0, time_scale=time_scale, options=opts)
     # written beside the target and renamed at the end: a run that fails leaves no plausible half log
     final = Path(path)
-    partial = final.with_name(final.name + ".partial")
+    partial = temp_beside(final)
     try:
         # the live recorder's core numbers, counts and follows every record: one writer of records
         recorder = RecorderCore(scenario.run.loop, scenario.m)

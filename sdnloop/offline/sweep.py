@@ -240,7 +240,9 @@ def run_sweep(args) -> Result:
     # written anew, the points kept first (a line cut by an interruption is not appended to), into a
     # file of its own that replaces the old one only once complete: an interruption during the
     # rewrite loses no point that was finished before
-    partial = saved_path.with_name(saved_path.name + ".partial")
+    from sdnloop.log.writer import temp_beside  # the log writer's module: not at --help's start-up
+
+    partial = temp_beside(saved_path)
     with backend:
         with partial.open("w", encoding="utf-8") as fresh:
             fresh.write(json.dumps({"settings": settings}) + "\n")
