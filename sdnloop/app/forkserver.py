@@ -250,7 +250,6 @@ class ForkServer:
         descriptor; ``stderr=subprocess.STDOUT`` too)."""
         ours: dict[str, int] = {}
         theirs: list[int] = []
-        close_after: list[int] = []
         for i, (name, spec) in enumerate((("stdin", stdin), ("stdout", stdout), ("stderr", stderr))):
             if spec is None:
                 theirs.append(os.dup(i))
@@ -264,7 +263,6 @@ class ForkServer:
                 theirs.append(os.dup(theirs[1]))
             else:
                 theirs.append(os.dup(spec if isinstance(spec, int) else spec.fileno()))
-        close_after.extend(theirs)
         mine, reply = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         request = {"args": list(args), "env": dict(os.environ if env is None else env),
                    "cwd": str(cwd if cwd is not None else os.getcwd()), "new_session": start_new_session}
@@ -273,7 +271,7 @@ class ForkServer:
                 socket.send_fds(self._started(), [json.dumps(request).encode()], [reply.fileno(), *theirs])
         finally:
             reply.close()
-            for fd in close_after:
+            for fd in theirs:  # the child's copies: the server holds its own now
                 os.close(fd)
         return ForkedProcess(list(args), mine, ours, text)
 
@@ -403,16 +401,6 @@ class ForkedProcess:
             for chunk in iter(lambda: pipe.read(65536), pipe.read(0)):
                 into.append(chunk)
             pipe.close()
-
-    def __enter__(self) -> ForkedProcess:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        for pipe in (self.stdout, self.stderr, self.stdin):
-            if pipe is not None:
-                with contextlib.suppress(OSError):
-                    pipe.close()
-        self.wait()
 
 
 def run(server: ForkServer, args: Sequence[str], *, input: bytes | str | None = None,
