@@ -25,13 +25,18 @@ status        condition                                                 rejectio
 ``decided``   ``k`` decided more than ``late_window`` periods ago       yes (replay)
 ``future``    ``k`` not sent yet (``kh`` more than one period ahead)     yes (forgery)
 ``wrong_loop`` another loop's id                                        yes
-``bad_flow``  flow outside ``1..m``, not its key's, or a nonce not its own  yes
+``bad_flow``  flow outside ``1..m``, or not its key's                    yes
 ``malformed`` not a command packet, or ``u`` of the wrong length         yes
-``unsigned``  no signature while authentication is on                   yes
-``unknown_key`` a key id not in the keyring                             yes
-``wrong_role`` signed, but not by a controller key (another role's)     yes
-``bad_signature`` the controller's key id, but the signature fails      yes
+``unsigned``  no tags while authentication is on                        yes
+``no_key``    no key for the link yet (its peer has not announced)      yes
+``bad_mac``   the controller's tag fails (link ``command``)             yes
+``not_released`` the shaper's tag fails (link ``rx/<flow>``): the copy  yes
+              did not come through its flow's shaper
 ============  ========================================================  ===========
+
+The checks go cheapest first: a copy is read, placed (loop, flow, ``k`` window, replay) and found
+new before its tags are checked, and only a copy whose tags pass is remembered, so a forged copy
+costs no more than two keyed hashes and cannot shadow the genuine one as a ``duplicate``.
 
 Decided too late (an actuator that was frozen or starved): the plant integrates the input of
 ``k`` over ``[t_d(k), t_d(k) + h)`` and takes its next sample at ``t_d(k) + h``, so a decision made
@@ -56,21 +61,30 @@ from sdnloop.clock import sent_by
 from sdnloop.effects import Fault
 from sdnloop.log.contract import TOPIC_ARRIVAL, TOPIC_REJECT
 from sdnloop.wire import (
-    AUTH_REASONS,
+    TAG_BYTES,
     CommandCopy,
-    Verifier,
+    LinkMacs,
     WireError,
     encode,
-    signature_failure,
+    rx_link,
     unpack_command,
 )
 
 ACCEPTED = frozenset({"first", "later", "late"})
-REJECTED = frozenset({"duplicate", "decided", "future", "wrong_loop", "bad_flow", "malformed",
-                      *AUTH_REASONS})
-_WHY = {"unsigned": "no signature and authentication is on", "unknown_key": "key id not in the keyring",
-        "wrong_role": "signed by a key that is not the controller's",
-        "bad_signature": "signature does not verify under the controller's key"}
+#: What each rejection on ``/actuator/reject`` means (the table above).
+REJECTIONS = {
+    "duplicate": "a second copy of a (k, flow) already received",
+    "decided": "k decided too long ago: a replay",
+    "future": "k not sent yet: a forgery",
+    "wrong_loop": "another loop's id",
+    "bad_flow": "a flow outside 1..m, or not its key's",
+    "malformed": "not a command packet, or u of the wrong length",
+    "unsigned": "no tags while authentication is on",
+    "no_key": "no key yet for the link (its peer has not announced)",
+    "bad_mac": "the controller's tag does not verify",
+    "not_released": "the shaper's tag does not verify: not released by its flow's shaper",
+}
+REJECTED = frozenset(REJECTIONS)
 
 
 @dataclass(frozen=True)
@@ -156,7 +170,7 @@ class Actuator:
 
     def __init__(self, loop: str, m: int, q: int, d: int, h: float, t0: float = 0.0, *,
                  late_window: int = 1000, watchdog_after: int | None = None,
-                 safe_input=None, verifier: Verifier | None = None, start_k: int = 0) -> None:
+                 safe_input=None, macs: LinkMacs | None = None, start_k: int = 0) -> None:
         if m < 1 or q < 1 or d < 1:
             raise ValueError(f"m, q, d: expected integers >= 1, got m={m}, q={q}, d={d}")
         if not h > 0:
@@ -172,7 +186,7 @@ class Actuator:
             if s.shape != (q,) or not np.all(np.isfinite(s)):
                 raise ValueError(f"safe_input: expected {q} finite numbers, got {safe_input!r}")
             self.safe_input = tuple(s.tolist())
-        self.verifier = verifier  # the controller's signature under this run's context; None: off
+        self.macs = macs  # the controller's and the shapers' tags under this run's keys; None: off
         if start_k < 0:
             raise ValueError(f"start_k: expected an integer >= 0, got {start_k!r}")
         self.next_k = int(start_k)  # the next k to decide (> 0: joined a run in progress)
@@ -200,16 +214,15 @@ class Actuator:
     # -- events in ---------------------------------------------------------------------------
     def on_copy(self, packet, now: float, via: int | None = None) -> Arrival:
         """Classify one received copy (its wire bytes, or a ``CommandCopy``) arriving at ``now``;
-        ``via``: the flow whose key it came on, which must be the flow it names (and, signed, the
-        flow whose commitment its nonce opens: :mod:`sdnloop.wire.packets`)."""
+        ``via``: the flow whose key it came on, which must be the flow it names (tagged, a copy is
+        bound to its flow by its tags)."""
         try:
             if isinstance(packet, CommandCopy):
-                packet = encode(packet)  # an unsigned copy, as a tool or test builds it
-            copy, sig, signed = unpack_command(packet)
+                packet = encode(packet)  # an untagged copy, as a tool or test builds it
+            copy, tags, body = unpack_command(packet)
             loop, k, flow, seq, u = copy.loop, copy.k, copy.flow, copy.seq, copy.u
-        except WireError as exc:  # bad_flow: a genuine copy presented as another flow's
-            status = "bad_flow" if exc.reason == "bad_flow" else "malformed"
-            return self._count(Arrival(None, None, now, False, status, str(exc)))
+        except WireError as exc:
+            return self._count(Arrival(None, None, now, False, "malformed", str(exc)))
         if loop != self.loop:
             return self._reject(k, flow, now, "wrong_loop", f"loop {loop!r}, expected {self.loop!r}", seq)
         if not 1 <= flow <= self.m:
@@ -218,19 +231,19 @@ class Actuator:
             return self._reject(k, flow, now, "bad_flow", f"a copy of flow {flow} on flow {via}'s key", seq)
         if len(u) != self.q or not all(map(math.isfinite, u)):
             return self._reject(k, flow, now, "malformed", f"u: expected {self.q} finite numbers", seq)
-        failure = signature_failure(signed, sig, self.verifier)
-        if failure:
-            return self._reject(k, flow, now, failure, _WHY[failure], seq)
         if not sent_by(k, self.h, now, self.t0):
             return self._reject(k, flow, now, "future", f"k={k} is not sent yet at t={now:.6f}", seq)
         on_time = now <= self.deadline(k)
         if k < self.next_k - self.late_window:
             return self._reject(k, flow, now, "decided", f"k={k} decided more than {self.late_window} "
                                 "periods ago (replay)", seq)
-        seen = self._seen.setdefault(k, set())
-        if flow in seen:
+        seen = self._seen.get(k)
+        if seen is not None and flow in seen:
             return self._reject(k, flow, now, "duplicate", f"copy (k={k}, flow={flow}) seen before", seq)
-        seen.add(flow)
+        failure = self._tag_failure(flow, body, tags)  # last: the cheap checks first
+        if failure:
+            return self._reject(k, flow, now, failure, REJECTIONS[failure], seq)
+        self._seen.setdefault(k, set()).add(flow)
         if not on_time or k < self.next_k:
             # after the deadline (or k already decided, which only happens after it): discard
             return self._count(Arrival(k, flow, now, False, "late", seq=seq))
@@ -266,6 +279,19 @@ class Actuator:
         safe = safe_input is not None
         u = safe_input if safe_input is not None else (0.0,) * self.q
         return Dropout(k, t_d, now, u, self.consecutive_dropouts, alarm=alarm, safe=safe, expired=expired)
+
+    def _tag_failure(self, flow: int, body: bytes, tags: bytes | None) -> str | None:
+        """Why a copy's tags fail: the controller's (``command``), then the shaper's (``rx/<flow>``)."""
+        macs = self.macs
+        if macs is None:
+            return None
+        if tags is None:
+            return "unsigned"
+        failure = macs.failure("command", body, tags[:TAG_BYTES])
+        if failure:
+            return failure
+        failure = macs.failure(rx_link(flow), body + tags[:TAG_BYTES], tags[TAG_BYTES:])
+        return "not_released" if failure == "bad_mac" else failure
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _reject(self, k, flow, now, status, reason, seq) -> Arrival:

@@ -32,7 +32,7 @@ def run_actuator(life: Lifecycle) -> dict:
         start_k = Actuator.first_k_ahead(clock.now(), sc.d, sc.h)
     core = Actuator(cfg.loop, sc.m, sc.q, sc.d, sc.h, 0.0,
                     watchdog_after=cfg.options.watchdog, safe_input=cfg.options.safe_input,
-                    verifier=life.verifier("controller"), start_k=start_k)
+                    macs=life.macs, start_k=start_k)
     lock = threading.Lock()
     apply_pub = control_publisher(session, apply_key(cfg.loop))
     apply_err: list[float] = []  # wall seconds, t_applied - t_deadline
@@ -58,7 +58,7 @@ def run_actuator(life: Lifecycle) -> dict:
             with lock:
                 dec = core.decide(k, clock.now())
             apply_pub.put(pack_apply(cfg.loop, k, k, dec.t_deadline, dec.t_applied, dec.applied, dec.flow,
-                                     dec.u, life.signer))  # drives the plant (sdnloop.app.plant_service)
+                                     dec.u, life.macs))  # drives the plant (sdnloop.app.plant_service)
             apply_err.append((dec.t_applied - dec.t_deadline) * cfg.time_scale)
             log.emit(TOPIC_APPLY, **decision_record(dec))
             for e in decision_events(dec, cfg.time_scale):

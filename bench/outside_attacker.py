@@ -5,10 +5,12 @@ never sdnloop, and builds every payload from the documented layout (docs/log-for
 
 It connects to every endpoint in ENDPOINTS (comma-separated), learns t0 as any service does (asks
 the plant, checks its signature), then for DURATION wall seconds puts on every key of the loop:
-unsigned packets, packets signed by a stranger under the right key id, packets signed with
-STOLEN_KEY (a real key of another role: pathsim's), packets of another loop, replays and one-bit
-mutations of genuine packets it captured, genuine command copies moved to another flow, junk and
-oversized payloads, forged log batches carrying forged ``stopped`` events, and forged start answers.
+untagged packets, packets tagged under keys of its own, log batches and key announcements signed
+by a stranger under the right key id and with STOLEN_KEY (a real key of another role: pathsim's,
+claiming the controller's and the actuator's names), packets of another loop, replays and one-bit
+mutations of genuine packets it captured, genuine command copies moved to another flow and copied
+from tx straight to rx (past the shaper), junk and oversized payloads, forged log batches carrying
+forged ``stopped`` events, and forged start answers.
 It prints one JSON object: the puts it made, per kind. Used by tests/live/test_attacks.py (the rules
 hold) and bench/bench_flood.py (what a flood costs the loop).
 """
@@ -40,31 +42,46 @@ rng = random.Random(7)
 
 def head(kind, key_id, lp=loop):
     raw = lp.encode()
-    return b"SL" + bytes([3, kind, key_id, len(raw)]) + raw
+    return b"SL" + bytes([4, kind, key_id, len(raw)]) + raw
 
 
 def context(lp=loop):
     return b"sdnloop run\0" + lp.encode() + b"\0" + struct.pack(">d", t0)
 
 
-def finish(body, how, lp=loop):
+def finish(body, how, lp=loop, extra=b""):
+    """A log batch or announcement signed as ``how`` says (``extra``: the context's tail)."""
     if how == "unsigned":
         return body
     key = stolen_key if how == "stolen" else stranger
-    return body + key.sign(context(lp) + body).signature
+    return body + key.sign(context(lp) + extra + body).signature
 
 
-def state(k, x, key_id, lp=loop):
-    return head(1, key_id, lp) + struct.pack(">QQdH", k, k, float(k), 1) + struct.pack(">d", x)
+OWN_KEY = os.urandom(32)  # its own link key: it cannot derive the run's
 
 
-def command(k, flow, u, key_id, lp=loop):
-    body = head(2, key_id, lp) + struct.pack(">QHQdH", k, flow, k, float(k), 1) + struct.pack(">d", u)
-    if not key_id:
+def tagged(body, how, tags=1):
+    """A state, command (two tags) or apply packet, untagged or tagged under its own key."""
+    if how == "unsigned":
         return body
-    nonce = os.urandom(16)  # a signed copy: a one-flow table whose commitment this nonce opens
-    commitment = hashlib.blake2b(nonce, digest_size=16, person=b"sdnloop flow").digest()
-    return body + struct.pack(">HH", 1, flow) + commitment + nonce
+    tag = hashlib.blake2b(body, key=OWN_KEY, digest_size=16).digest()
+    return body + tag * tags
+
+
+def state(k, x, auth, lp=loop):
+    return head(1, auth, lp) + struct.pack(">QQdH", k, k, float(k), 1) + struct.pack(">d", x)
+
+
+def command(k, flow, u, auth, lp=loop):
+    return head(2, auth, lp) + struct.pack(">QHQdH", k, flow, k, float(k), 1) + struct.pack(">d", u)
+
+
+def announcement(name, how):
+    """A key announcement for ``name`` of its own X25519 key (random bytes: it derives nothing)."""
+    raw = name.encode()
+    key_id = ring["pathsim"] if how == "stolen" else ring.get(name, 1)
+    body = head(6, key_id) + struct.pack(">d16sB", t0, os.urandom(16), len(raw)) + raw + os.urandom(32)
+    return finish(body, how, extra=b"keys\0")
 
 
 def moved(raw, flow):
@@ -180,27 +197,29 @@ def put(key, payload, kind):
 
 
 sent = {k: 0 for k in ("state", "command_rx", "command_tx", "apply", "log", "junk", "replay", "mutated",
-                       "moved")}
+                       "moved", "past_shaper", "announcement")}
 time.sleep(max(0.0, t0 - time.time()) + 0.3)
 end = time.monotonic() + duration
 n = 0
 while time.monotonic() < end:
     k = int((time.time() - t0) / scale) + 1  # "now": the deadline of k is ahead
-    for how in ("unsigned", "stranger", "stolen"):
-        sid = {"unsigned": 0, "stranger": ring["plant"], "stolen": ring["pathsim"]}[how]
-        put(f"sdnloop/{loop}/state", finish(state(k, 50.0, sid), how), "state")
-        cid = {"unsigned": 0, "stranger": ring["controller"], "stolen": ring["pathsim"]}[how]
+    for how in ("unsigned", "stranger"):
+        auth = 0 if how == "unsigned" else 1
+        put(f"sdnloop/{loop}/state", tagged(state(k, 50.0, auth), how), "state")
         for flow in (1, 2):
-            put(f"sdnloop/{loop}/flow/{flow}/rx", finish(command(k, flow, 99.0, cid), how), "command_rx")
-        put(f"sdnloop/{loop}/flow/1/tx", finish(command(k, 1, 99.0, cid), how), "command_tx")
-        aid = {"unsigned": 0, "stranger": ring["actuator"], "stolen": ring["pathsim"]}[how]
-        put(f"sdnloop/{loop}/apply", finish(apply(max(k - 2, 0), 99.0, aid), how), "apply")
+            put(f"sdnloop/{loop}/flow/{flow}/rx", tagged(command(k, flow, 99.0, auth), how, 2), "command_rx")
+        put(f"sdnloop/{loop}/flow/1/tx", tagged(command(k, 1, 99.0, auth), how, 2), "command_tx")
+        put(f"sdnloop/{loop}/apply", tagged(apply(max(k - 2, 0), 99.0, auth), how), "apply")
+    for how in ("unsigned", "stranger", "stolen"):
         for role in ("actuator", "controller", "plant"):
             lid = {"unsigned": 0, "stranger": ring[role], "stolen": ring["pathsim"]}[how]
-            put(f"sdnloop/{loop}/log/{role}", finish(log_batch(role, n, lid), how), "log")
-    # the stolen key signing for another loop, and as pathsim on someone else's log
-    other = finish(command(k, 2, 99.0, ring["pathsim"], "other"), "stolen", "other")
-    put(f"sdnloop/{loop}/flow/2/rx", other, "command_rx")
+            batch = finish(log_batch(role, n, lid), how, extra=b"log\0" + role.encode())
+            put(f"sdnloop/{loop}/log/{role}", batch, "log")
+        if n % 20 == 0:  # announcements: the stranger's under each name, pathsim's key claiming others'
+            for name in ("controller", "actuator", "plant"):
+                put(f"sdnloop/{loop}/keys/{name}", announcement(name, how), "announcement")
+    # another loop's copy
+    put(f"sdnloop/{loop}/flow/2/rx", tagged(command(k, 2, 99.0, 1, "other"), "stranger", 2), "command_rx")
     put(f"sdnloop/{loop}/log/plant", finish(log_batch("plant", n + 1, ring["pathsim"]), "stolen"), "log")
     # junk and oversized payloads on every key
     for key in ("state", "flow/1/rx", "flow/2/tx", "apply", "log/actuator", "log/madeup"):
@@ -222,6 +241,9 @@ while time.monotonic() < end:
         if key.endswith("/flow/1/tx"):
             put(f"sdnloop/{loop}/flow/2/tx", moved(raw, 2), "moved")
             put(f"sdnloop/{loop}/flow/2/rx", moved(raw, 2), "moved")
+        # the newest genuine copy, straight from tx to rx: ahead of its shaper's delay
+        key, raw = copies[-1]
+        put(key[:-2] + "rx", raw, "past_shaper")
     n += 2
     time.sleep(0.004)
 print(json.dumps(sent), flush=True)

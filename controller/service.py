@@ -3,8 +3,9 @@
 Section II: "at the beginning of each time slot kh, the designed control signal with a time stamp
 is replicated and simultaneously transmitted to the actuator via distinct routing paths". The rules
 (which samples are answered, the command from :class:`controller.policy.PredictorPolicy`, Lemma 1,
-eqs. (8)-(9), its one send time ``t_send`` and its ``m`` copies, one binary packet per flow signed
-with the controller's Ed25519 key in one call when keys are configured) live in
+eqs. (8)-(9), its one send time ``t_send`` and its ``m`` copies, one binary packet per flow, each
+tagged for the actuator and for its flow's shaper under the run's link keys when keys are
+configured) live in
 :mod:`controller.core`; this adapter only moves bytes and time: it feeds the core each sample
 (``sdnloop/<loop>/state``) with its arrival time and carries out the effects it returns (put copy
 ``i`` on ``sdnloop/<loop>/flow/<i>/tx``, record the command, record a fault). The gain comes from
@@ -45,8 +46,7 @@ def run_controller(life: Lifecycle) -> dict:
     K = law.require_gain()
     policy = PredictorPolicy(law.A_h, law.B_h, K, law.p_model, law.d)
     clock, log = life.begin()
-    core = ControllerCore(cfg.loop, policy, sc.m, cfg.steps, signer=life.signer,
-                          verifier=life.verifier("plant"))
+    core = ControllerCore(cfg.loop, policy, sc.m, cfg.steps, macs=life.macs)
     pubs = [control_publisher(session, flow_tx_key(cfg.loop, i)) for i in core.flows]
     lock = threading.Lock()  # the core is fed from the subscriber's callbacks
     done = threading.Event()

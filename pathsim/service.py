@@ -5,11 +5,11 @@ flows, counted from the sending instant ``kh``. One :class:`pathsim.shaper.Shape
 each copy for it; the delay is a function of the run's seed, the flow and ``k`` alone
 (:class:`pathsim.draws.KeyedDelays`), so junk, duplicates or a restart never shift a genuine copy's
 delay, and ``simulate`` with the same seed draws the same delays. The service takes each copy off
-``sdnloop/<loop>/flow/<i>/tx`` and puts the same bytes on ``.../flow/<i>/rx`` when its draw says.
+``sdnloop/<loop>/flow/<i>/tx`` and puts it on ``.../flow/<i>/rx`` when its draw says.
 The rules for a copy (refused, forwarded unparsed, repeated, a ``k`` not sent yet, lost, due now
 or held, what is recorded on ``/flow/<i>/shaped``) live in :mod:`pathsim.shaper_core`; this adapter
-only moves bytes and time: it checks each copy with the core outside its lock (a signature check
-is slow), feeds it to the core under the lock, and carries out the effects it returns.
+only moves bytes and time: it checks each copy with the core outside its lock, feeds it to the
+core under the lock, and carries out the effects it returns.
 
 Releases are kept precisely: one scheduler thread waits on a condition until the earliest pending
 release is ``run.spin`` away, then sleeps-and-spins to it (:meth:`sdnloop.clock.WallClock.sleep_until`)
@@ -20,9 +20,10 @@ payload forwarded unparsed before the lock is taken. Each copy is released ``run
 wall seconds before ``t_out`` (the shaper's ``lead``), the typical latency of the hop to the
 actuator, so that it *arrives* when its draw says; its release is stamped just before the put.
 With authentication on, the shaper carries only the controller's genuine copies: it checks each
-copy's signature against the controller's public key (it holds no key that could sign one), so
-forged traffic neither reaches the actuator through the emulated network nor appears in the shaped
-records.
+copy's tag for this shaper (the controller's link to it) and replaces it with its own tag for the
+actuator, which proves the copy came through the shaper; it holds no key that could make the
+controller's tag for the actuator, so it cannot forge a command, and forged traffic neither
+reaches the actuator through the emulated network nor appears in the shaped records.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def run_pathsim(life: Lifecycle) -> dict:
                          transmit=sc.flows[i - 1].process.transmit) for i in flows}
     pubs = {i: control_publisher(session, flow_rx_key(cfg.loop, i)) for i in flows}
     # the rules are the core's; this adapter moves the bytes and keeps the releases on time
-    core = ShaperCore(shapers, sc.h, verifier=life.verifier("controller"))  # only the controller's copies
+    core = ShaperCore(shapers, sc.h, macs=life.macs)  # only the controller's copies, retagged as ours
     cond = threading.Condition()
     # when the scheduler next looks at the releases (the one it spins to, or the end of its wait): only
     # a copy held with an earlier release wakes it (a copy forwarded at once needs no scheduler)
@@ -95,7 +96,7 @@ def run_pathsim(life: Lifecycle) -> dict:
                 pubs[e.flow].put(e.payload)
 
     def on_copy(sample: zenoh.Sample) -> None:
-        # outside the lock: the signature check is the slow part of a copy
+        # outside the lock: reading and checking a copy needs no shaper state
         copy = core.check(flow_of_key(str(sample.key_expr)), sample.payload.to_bytes(), clock.now())
         if copy is None:
             return  # a flow this instance does not serve

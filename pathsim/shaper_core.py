@@ -13,8 +13,9 @@ What becomes of a copy that arrived on flow ``i`` at ``t_recv``:
 rule                 condition                                            effect
 ===================  ===================================================  ==========================
 not served           flow ``i`` is not one of this instance's flows        none
-refused              authentication on: unreadable, badly signed, or a     ``refused_copy``
-                     copy of another flow presented as flow ``i``'s
+refused              authentication on: unreadable, a copy of another      ``refused_copy``
+                     flow presented as flow ``i``'s, or its tag for this
+                     shaper (link ``tx/<i>``) fails
 unparsed             authentication off: no ``k`` or ``t_send`` to read    :class:`Forward` at once,
                      (the actuator rejects it)                             ``forwarded_unparsed``
 repeat               a ``(k, i)`` carried before, or older than the        ``refused_copy``
@@ -31,14 +32,18 @@ held                 otherwise; a duplicating flow holds a second copy     :clas
                      of the same bytes at its duplicate's own draw         release time
 ===================  ===================================================  ==========================
 
+Authentication on, an admitted copy's hop tag is replaced by the shaper's own (link ``rx/<i>``,
+:func:`sdnloop.wire.retag_copy`) when it is checked, so the copy it releases proves to the actuator
+that it came through this shaper, and the release path only puts bytes.
+
 At a release time (:meth:`ShaperCore.on_tick`) every held copy that is due leaves, flow by flow in
 release order; at the end of the run (:meth:`ShaperCore.on_stop`) each copy still held is recorded
 as never released. A released copy is recorded (:class:`Shaped`) with the time its driver stamped
 just before the put, so a copy cannot appear to arrive before its release.
 
 This module is sans-IO like :mod:`actuator.deadline` and :mod:`sdnloop.plant_core`. The check
-(:meth:`ShaperCore.check`: served flow, signature, ``k``, ``sent_by``) reads nothing that changes,
-so a driver calls it outside its lock (a signature check is slow); everything else
+(:meth:`ShaperCore.check`: served flow, tags, ``k``, ``sent_by``) reads nothing that changes,
+so a driver calls it outside its lock; everything else
 (:meth:`ShaperCore.on_copy`, ``on_tick``, ``on_stop``) owns the shapers and the held copies and is
 called under one lock. No sockets, no clock.
 """
@@ -52,7 +57,7 @@ from pathsim.shaper import ShapeDecision, Shaper, shaped_extra
 from sdnloop.clock import sent_by
 from sdnloop.effects import Fault  # the shaper's refusals are the same event as every role's
 from sdnloop.log.contract import flow_topic
-from sdnloop.wire import Verifier, WireError, peek_command, signature_failure, unpack_command
+from sdnloop.wire import TAG_BYTES, LinkMacs, WireError, peek_copy, retag_copy, tx_link
 
 COUNTS = ("admitted", "lost", "released", "forwarded_unparsed", "refused", "unreleased_at_stop")
 
@@ -155,13 +160,13 @@ Effect = Forward | Shaped | Release | Fault | Wake
 
 class ShaperCore:
     """One pathsim instance's flows: a :class:`Shaper` for each (flow number -> shaper, in the
-    order releases are taken at a tick), the period ``h``, and the controller's ``verifier``
-    (None: authentication off)."""
+    order releases are taken at a tick), the period ``h``, and the run's link ``macs`` (None:
+    authentication off)."""
 
-    def __init__(self, shapers: dict[int, Shaper], h: float, verifier: Verifier | None = None) -> None:
+    def __init__(self, shapers: dict[int, Shaper], h: float, macs: LinkMacs | None = None) -> None:
         if not h > 0:
             raise ValueError(f"h: expected a number > 0, got {h!r}")
-        self.shapers, self.h, self.verifier = shapers, float(h), verifier
+        self.shapers, self.h, self.macs = shapers, float(h), macs
         self.counts: dict[str, int] = dict.fromkeys(COUNTS, 0)
         self._held: dict[int, tuple[bytes, float]] = {}  # id(ShapeDecision) -> (bytes, t_recv)
 
@@ -171,14 +176,17 @@ class ShaperCore:
         this instance does not serve, or a key that names none)."""
         if flow not in self.shapers:
             return None
-        if self.verifier is not None:
-            why = _refusal(payload, flow, self.verifier)
+        try:
+            k, named, _, tagged = peek_copy(payload)
+        except WireError as exc:
+            if self.macs is not None:  # refused, not forwarded: it carries genuine copies only
+                return Refused(flow, {"reason": "malformed", "detail": str(exc)[:120]}, now)
+            return Unparsed(flow, payload, str(exc), now)
+        if self.macs is not None:
+            why = _refusal(payload, flow, k, named, tagged, self.macs)
             if why is not None:
                 return Refused(flow, why, now)
-        try:
-            k, _ = peek_command(payload)
-        except WireError as exc:
-            return Unparsed(flow, payload, str(exc), now)
+            payload = retag_copy(payload, flow, self.macs)  # released as this shaper's
         believed = sent_by(k, self.h, now)  # a k not sent yet: its delay counts from its arrival
         return Arrival(flow, payload, now, k, k * self.h if believed else now, believed)
 
@@ -249,16 +257,16 @@ class ShaperCore:
         return out
 
 
-def _refusal(data: bytes, flow: int, verifier: Verifier) -> dict[str, Any] | None:
-    """Why a payload on flow ``flow``'s tx key is not a genuine copy of that flow (None if it is)."""
-    try:
-        copy, sig, signed = unpack_command(data)
-        k, got_flow = copy.k, copy.flow
-    except WireError as exc:  # bad_flow: a genuine copy presented as another flow's
-        return {"reason": "bad_flow" if exc.reason == "bad_flow" else "malformed", "detail": str(exc)[:120]}
-    failure = signature_failure(signed, sig, verifier)
+def _refusal(data: bytes, flow: int, k: int, named: int, tagged: bool,
+             macs: LinkMacs) -> dict[str, Any] | None:
+    """Why a copy read on flow ``flow``'s tx key is not a genuine copy of that flow (None if it
+    is): the cheap checks first, then its tag for this shaper, which covers every byte before it
+    (so a copy that passes is the controller's, whole and well formed)."""
+    if named != flow:
+        return {"k": k, "reason": "bad_flow", "detail": f"copy of flow {named} on flow {flow}'s key"}
+    if not tagged or len(data) < 2 * TAG_BYTES:
+        return {"k": k, "reason": "unsigned"}
+    failure = macs.failure(tx_link(flow), data[:-TAG_BYTES], data[-TAG_BYTES:])
     if failure:
         return {"k": k, "reason": failure}
-    if got_flow != flow:
-        return {"k": k, "reason": "bad_flow", "detail": f"copy of flow {got_flow} on flow {flow}'s key"}
     return None

@@ -4,7 +4,7 @@ Theory of operation. The sensor takes ``x_j`` at ``jh`` for ``j = 0..steps+d`` (
 actuator applies ``v_j = gamma_{j-d} u_{j-d}`` at ``jh``, the deadline of ``k = j - d``, and sends it
 as an apply packet; the plant holds it over the interval ``[jh, (j+1)h)`` and integrates it exactly
 (zero-order hold, :class:`sdnloop.plant.Plant`) once every earlier interval is integrated. Then it
-packs and signs the next sample ``x_{j+1}`` at once, so that at ``(j+1)h`` only the put is left.
+packs the next sample ``x_{j+1}`` at once, so that at ``(j+1)h`` only its tag and the put are left.
 
 What becomes of an apply for ``k`` (interval ``j = k + d``):
 
@@ -13,10 +13,12 @@ rule               condition                                             effect
 =================  ====================================================  ===============
 unreadable         not an apply packet, or ``u`` of the wrong length      ``bad_apply``
 wrong loop         another loop's id                                     ``bad_apply``
-bad signature      fails the actuator's signature (authentication on)    ``bad_apply``
 out of range       ``j >= steps + d``: no sample is taken after it       ``bad_apply``
 late               ``j`` already integrated (it came after ``(j+1)h``,     ``apply_late``
                    or repeats one that was integrated): changes nothing
+bad tag            fails the actuator's tag (link ``apply``,             ``bad_apply``
+                   authentication on); checked last, the cheap checks
+                   first
 held               ``j`` ahead of the first interval not integrated yet  none
                    (an earlier apply is still out): kept until it is;
                    a second apply for a held ``j`` replaces the first
@@ -42,13 +44,13 @@ from dataclasses import dataclass
 from sdnloop.effects import Fault
 from sdnloop.plant import Plant
 from sdnloop.wire import (
+    TAG_BYTES,
     ApplyPacket,
-    Signer,
-    Verifier,
+    LinkMacs,
     WireError,
     encode,
+    mac_failure,
     pack_state,
-    signature_failure,
     unpack_apply,
 )
 
@@ -57,7 +59,7 @@ FAULTS = ("bad_apply", "apply_missing", "apply_late")  # the kinds of Fault the 
 
 @dataclass(frozen=True)
 class PublishSample:
-    """Put sample ``x_j`` on the state key: ``payload``, packed and signed when it was prepared."""
+    """Put sample ``x_j`` on the state key: ``payload``, packed when prepared, tagged at its instant."""
 
     j: int
     payload: bytes
@@ -93,24 +95,24 @@ Effect = PublishSample | RecordSample | Fault | Wake | Done
 class PlantCore:
     """The sensor and the input rules of one loop's plant over ``steps + d`` periods of ``h``.
 
-    ``plant`` is integrated in place; ``signer`` signs the samples and ``verifier`` checks the
-    actuator's signature on an apply (None for either: authentication off). Model time 0 is ``t0``.
+    ``plant`` is integrated in place; ``macs`` tags the samples (link ``state``) and checks the
+    actuator's tag on an apply (``apply``; None: authentication off). Model time 0 is ``t0``.
     """
 
     def __init__(self, loop: str, plant: Plant, d: int, h: float, steps: int, *,
-                 signer: Signer | None = None, verifier: Verifier | None = None) -> None:
+                 macs: LinkMacs | None = None) -> None:
         if d < 1 or steps < 0:
             raise ValueError(f"d, steps: expected d >= 1 and steps >= 0, got d={d}, steps={steps}")
         if not h > 0:
             raise ValueError(f"h: expected a number > 0, got {h!r}")
         self.loop, self.plant, self.d, self.h, self.steps = loop, plant, d, float(h), steps
-        self.signer, self.verifier = signer, verifier
+        self.macs = macs
         self.last = steps + d  # the last sample's index: the intervals are 0..last-1
         self.integrated = 0  # the first interval not integrated yet: an apply for an earlier one is late
         self.next_j = 0  # the next sample to publish
         self.counts: dict[str, int] = dict.fromkeys(FAULTS, 0)
         self._applies: dict[int, tuple[float, ...]] = {}  # interval j -> the input held over it
-        self._ready: dict[int, tuple[bytes, list[float]]] = {}  # j -> (x_j packed and signed, x_j)
+        self._ready: dict[int, tuple[bytes, list[float]]] = {}  # j -> (x_j packed, x_j)
         self._prepare(0)
         self.x_published = self._ready[0][1]  # the last published sample's x: x_0 until one is
         self._integrate_known()  # the intervals before any command can have come
@@ -122,20 +124,20 @@ class PlantCore:
         try:
             if isinstance(packet, ApplyPacket):
                 packet = encode(packet)
-            apply, sig, signed = unpack_apply(packet, self.plant.q)
+            apply, tag, tagged = unpack_apply(packet, self.plant.q)
             loop, k, t_applied, u = apply.loop, apply.k, apply.t_applied, apply.u
         except WireError as exc:
             return self._fault("bad_apply", str(exc), now)
         if loop != self.loop:
             return self._fault("bad_apply", f"loop {loop!r}, expected {self.loop!r}", now)
-        failure = signature_failure(signed, sig, self.verifier)  # only the actuator moves the plant
-        if failure:
-            return self._fault("bad_apply", {"k": k, "reason": failure}, now)
         j = k + self.d  # the interval [jh, (j+1)h) this input is held over
         if j >= self.last:  # beyond the run: no sample after it is taken
             return self._fault("bad_apply", {"k": k, "reason": "out_of_range"}, now)
         if j < self.integrated:  # the plant already integrated past it
             return self._fault("apply_late", {"k": k, "t_applied": t_applied}, now)
+        failure = mac_failure(self.macs, "apply", tagged, tag)  # last, the cheap checks first:
+        if failure:  # only the actuator moves the plant
+            return self._fault("bad_apply", {"k": k, "reason": failure}, now)
         self._applies[j] = u
         self._integrate_known()
         return []
@@ -151,6 +153,8 @@ class PlantCore:
             self._integrate(None)
             self._integrate_known()  # an apply for a later interval may have come first
         payload, x = self._ready.pop(j)
+        if self.macs is not None:  # tagged now, under the link's key as it is at the sampling instant
+            payload = payload[:-TAG_BYTES] + self.macs.tag("state", payload[:-TAG_BYTES])
         effects.append(PublishSample(j, payload))  # first: the put is what the controller waits for
         if missing:
             effects += self._fault("apply_missing", {"k": j - 1 - self.d, "t": now}, now)
@@ -167,7 +171,7 @@ class PlantCore:
 
     def _prepare(self, j: int) -> None:
         xs = [float(c) for c in self.plant.x]
-        self._ready[j] = (pack_state(self.loop, j, j, j * self.h, xs, self.signer), xs)
+        self._ready[j] = (pack_state(self.loop, j, j, j * self.h, xs, self.macs), xs)
 
     def _integrate(self, v: tuple[float, ...] | None) -> None:
         """Hold ``v`` (None: zero) over the next interval and prepare the sample after it."""

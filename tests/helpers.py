@@ -33,7 +33,8 @@ import pytest
 from sdnloop.app.forkserver import ForkedProcess, ForkServer
 from sdnloop.app.forkserver import run as forkserver_run
 from sdnloop.session import free_port
-from sdnloop.wire import Identity, Keyring, Signer, run_context
+from sdnloop.wire import Identity, Keyring, LinkMacs, RunKeys, Signer, run_context
+from sdnloop.wire.run_keys import agree
 
 ROOT = Path(__file__).resolve().parents[1]  # the repository's root, wherever a test file sits
 EXAMPLES = ROOT / "examples"
@@ -303,7 +304,7 @@ def shared_keys() -> Path:
 
 # one fixed key per signing role, key ids 1..3, and the keyring that knows them: for the cores' tests
 ROLE_KEYS = {role: nacl.signing.SigningKey(bytes([i]) * 32)
-             for i, role in enumerate(("actuator", "controller", "plant"), 1)}
+             for i, role in enumerate(("actuator", "controller", "plant", "pathsim"), 1)}
 ROLE_RING = Keyring({i: (role, key.verify_key) for i, (role, key) in enumerate(ROLE_KEYS.items(), 1)})
 
 
@@ -314,6 +315,64 @@ def role_signer(role: str, loop: str, *, t0: float = 0.0, key_of: str | None = N
     owner = key_of or role
     kid = key_id if key_id is not None else list(ROLE_KEYS).index(owner) + 1
     return Identity(role, kid, ROLE_KEYS[owner]).signer(run_context(loop, t0))
+
+
+def agreed_run(loop: str, m: int, *, t0: float = 0.0) -> dict[str, RunKeys]:
+    """The key agreement of one run, carried out in memory between a plant, a controller, one
+    pathsim process shaping all ``m`` flows and an actuator (identities :data:`ROLE_KEYS`): each
+    process's :class:`RunKeys` took every other's announcement, the plant's first."""
+    names = {"plant": ["plant"], "controller": ["controller"],
+             "pathsim": [f"pathsim-{i}" for i in range(1, m + 1)], "actuator": ["actuator"]}
+    runs = {role: RunKeys(loop, t0, ns, m, Identity(role, list(ROLE_KEYS).index(role) + 1, ROLE_KEYS[role]),
+                          ROLE_RING) for role, ns in names.items()}
+    agree(runs.values())
+    for run in runs.values():
+        assert run.missing() == [], run.names
+    return runs
+
+
+class PlayedRoles:
+    """The test playing some of a run's processes in the key agreement over Zenoh: one
+    :class:`RunKeys` and key exchange per role in ``names`` (role -> its names, e.g. ``{"plant":
+    ["plant"], "pathsim": ["pathsim-1"]}``), with the identities of ``keydir``. A played plant draws
+    the run id; the others take it from the plant's announcement, played or real."""
+
+    def __init__(self, session: Any, loop: str, t0: float, m: int, keydir: Path,
+                 names: dict[str, list[str]]) -> None:
+        from sdnloop.service.key_exchange import KeyExchange
+        from sdnloop.service.stop import StopFlag
+        from sdnloop.wire import load_keys
+
+        self._never = StopFlag(install=False)
+        self.keys = {role: RunKeys(loop, t0, ns, m, load_keys(keydir, role).identity,
+                                   load_keys(keydir, role).keyring) for role, ns in names.items()}
+        # the plant first: the others' announcements repeat its run id
+        order = sorted(self.keys, key=lambda role: role != "plant")
+        self.exchanges = [KeyExchange(session, self.keys[role]) for role in order]
+
+    def macs(self, role: str) -> LinkMacs:
+        return self.keys[role].macs
+
+    def wait_links(self, links: dict[str, list[str]], timeout_s: float = 30.0) -> None:
+        """Wait (asking again) until each role has a key for each of its ``links``."""
+        end = time.monotonic() + timeout_s
+        while True:
+            missing = {role: [lk for lk in lks if lk not in self.keys[role].macs.keys]
+                       for role, lks in links.items()}
+            if not any(missing.values()):
+                return
+            assert time.monotonic() < end, f"link keys missing after {timeout_s:g} s: {missing}"
+            for ex in self.exchanges:
+                ex.wait(0.2, self._never)
+
+    def close(self) -> None:
+        for ex in self.exchanges:
+            ex.close()
+
+
+def agreed_macs(loop: str, m: int, *, t0: float = 0.0) -> dict[str, LinkMacs]:
+    """Each role's link tags after :func:`agreed_run`."""
+    return {role: run.macs for role, run in agreed_run(loop, m, t0=t0).items()}
 
 
 # -- a running loop --------------------------------------------------------------------------------

@@ -8,22 +8,11 @@ from collections import Counter
 
 import numpy as np
 
+from actuator.deadline import REJECTIONS
+
 #: The confidence of the dropout-rate interval the demo reports.
 CONFIDENCE = 0.999
 
-#: What each reason the actuator records on ``/actuator/reject`` means (:mod:`actuator.deadline`).
-REJECT_REASONS = {
-    "duplicate": "a second copy of a (k, flow) already received",
-    "decided": "k decided too long ago: a replay",
-    "future": "k not sent yet: a forgery",
-    "wrong_loop": "another loop's id",
-    "bad_flow": "a flow outside 1..m, or not its key's",
-    "malformed": "not a command packet, or u of the wrong length",
-    "unsigned": "no signature while authentication is on",
-    "unknown_key": "a key id not in the keyring",
-    "wrong_role": "signed by a key that is not the controller's",
-    "bad_signature": "the signature does not verify",
-}
 
 
 def _by_reason(records) -> dict[str, int]:
@@ -133,7 +122,7 @@ def rejections_text(s: dict) -> str:
     dup_flows = s.get("duplicating_flows") or {}
     parts = []
     for reason, n in by_reason.items():
-        why = REJECT_REASONS.get(reason, "")
+        why = REJECTIONS.get(reason, "")
         if reason == "duplicate" and dup_flows:
             why += ("; expected: the scenario duplicates "
                     + ", ".join(f"flow {i}'s copies w.p. {q:g}" for i, q in dup_flows.items()))

@@ -8,7 +8,7 @@ Theory of operation. The sensor is clock driven (Section II): at ``t0 + j h`` it
 publishes it on ``sdnloop/<loop>/state`` (the paper's ideal sensor channel) for ``j = 0..steps+d``.
 The actuator applies ``v_j = gamma_{j-d} u_{j-d}`` at the same instant ``t0 + jh`` and tells the
 plant on ``sdnloop/<loop>/apply``. The rules (which interval an apply is for, refused, late or
-missing applies, exact integration in order, the next sample packed and signed as soon as its
+missing applies, exact integration in order, the next sample packed as soon as its
 input is in) live in :mod:`sdnloop.plant_core`; this adapter only moves bytes and time: it feeds
 the core each apply with its arrival time and each sampling instant, and carries out the effects
 it returns (put a sample, record it, record a fault, sleep to the next instant).
@@ -77,8 +77,7 @@ def run_plant(life: Lifecycle) -> dict:
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
     queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
     # before any apply can come in: the core integrates the periods before d at once
-    core = PlantCore(cfg.loop, plant, sc.d, sc.h, cfg.steps, signer=life.signer,
-                     verifier=life.verifier("actuator"))
+    core = PlantCore(cfg.loop, plant, sc.d, sc.h, cfg.steps, macs=life.macs)
     lock = threading.Lock()  # the core is fed from the apply callbacks and the sampling loop
     pub = control_publisher(session, state_key(cfg.loop))
 

@@ -7,11 +7,11 @@ flows, the actuator) and the recorder lives the same life:
       body(life):
         clock, log = life.begin()              # agree on t0 (Section III-A's common time base):
                                                #   ready (sdnloop.service.ready), then ask the plant;
-                                               #   the run's packet key, clock and log stream
+                                               #   the run's link keys (life.macs), clock and log
         ...declare publishers, subscribers...
-        life.started(others=[...], **detail)   # ready, if not yet; the recorder and the next
-                                               #   service are there, the run has not begun
-                                               #   without us: the 'started' event
+        life.started(others=[...], **detail)   # ready, if not yet; every peer's link key, the
+                                               #   recorder and the next service are there, the
+                                               #   run has not begun without us: 'started' event
         ...the service's own rule...
         return life.stopped(summary, topics)   # CPU and memory, the 'stopped' event with the record
                                                #   counts the recorder checks, the log drained
@@ -33,13 +33,14 @@ from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT
 from sdnloop.realtime import enter_realtime
 from sdnloop.service.config import LiveConfig, log_source, startup_budget
+from sdnloop.service.key_exchange import KeyExchange
 from sdnloop.service.log_stream import ServiceLog
 from sdnloop.service.ready import declare_ready, ready_names
 from sdnloop.service.start import check_not_started, fetch_t0
 from sdnloop.service.stop import StopFlag, StopRequested
 from sdnloop.service.usage import Usage
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import Signer, Verifier, alive_all_key, alive_key, log_context, run_context
+from sdnloop.wire import LinkMacs, RunKeys, Verifier, alive_all_key, alive_key, log_context
 
 #: The service that writes the log rather than feeding it: not real-time, no started/stopped events.
 RECORDER = "record"
@@ -55,7 +56,9 @@ class Lifecycle:
         self.stop = stop
         self.usage = Usage()
         self.t0: float | None = None
-        self.signer: Signer | None = None  # signs this service's packets and log batches (None: no auth)
+        self.macs: LinkMacs | None = None  # tags and checks this service's packets (None: no auth)
+        self.run_keys: RunKeys | None = None  # its side of the run's key agreement
+        self._exchange: KeyExchange | None = None
         self.clock: WallClock | None = None
         self.log: ServiceLog | None = None
         self.source: str | None = None  # the name its records and its liveliness token carry
@@ -81,13 +84,18 @@ class Lifecycle:
 
     def begin(self, *, t0: float | None = None, source: str | None = None,
               spin: bool = True) -> tuple[WallClock, ServiceLog]:
-        """Agree on ``t0`` (unless the service chose it: the plant), bind this service's signer to the
-        run (its loop and ``t0``), then build the clock (``spin``: busy-wait before deadlines) and
-        the log stream of ``source`` (default: the service's name)."""
+        """Agree on ``t0`` (unless the service chose it: the plant), start the run's key agreement
+        (its link keys fill :attr:`macs` as the peers announce: :meth:`started` waits for them),
+        then build the clock (``spin``: busy-wait before deadlines) and the log stream of
+        ``source`` (default: the service's name)."""
         self.t0 = self.agree_t0() if t0 is None else t0
         keys = self.cfg.keys
         if keys is not None and keys.identity is not None:
-            self.signer = keys.identity.signer(run_context(self.cfg.loop, self.t0))
+            names = ready_names(self.name, self.cfg.scenario.m, self.cfg.options.flows)
+            self.run_keys = RunKeys(self.cfg.loop, self.t0, names, self.cfg.scenario.m, keys.identity,
+                                    keys.keyring)
+            self.macs = self.run_keys.macs
+            self._exchange = KeyExchange(self.session, self.run_keys)
         self.clock = self.cfg.clock(self.t0, spin=spin)
         self.source = log_source(source or self.name, self.cfg)
         log_signer = (keys.identity.signer(log_context(self.cfg.loop, self.t0, self.source))
@@ -95,12 +103,11 @@ class Lifecycle:
         self.log = self.cfg.service_log(self.session, self.source, self.clock, log_signer)
         return self.clock, self.log
 
-    def verifier(self, role: str) -> Verifier | None:
-        """Checks this run's packets that ``role`` must have signed; None when authentication is off."""
-        if self.cfg.keys is None:
-            return None
-        assert self.t0 is not None  # agreed first (begin)
-        return self.cfg.keys.keyring.verifier(role, run_context(self.cfg.loop, self.t0))
+    @property
+    def run_id(self) -> str | None:
+        """The run's id (hex), as the plant drew it; None without authentication (or not known yet)."""
+        rid = self.run_keys.run_id if self.run_keys is not None else None
+        return rid.hex() if rid is not None else None
 
     def log_verifier(self, role: str, source: str) -> Verifier | None:
         """Checks the log batches of ``source``, which ``role`` must have signed (no cache: batches
@@ -117,10 +124,16 @@ class Lifecycle:
         cfg = self.cfg
         assert self.t0 is not None and self.clock is not None and self.log is not None  # set by begin
         self.announce_ready()  # its subscribers are declared (given --t0, it had not said so yet)
+        auth: dict = {"authenticated": self.run_keys is not None}
+        if self._exchange is not None:
+            missing = self._exchange.wait(startup_budget(self.t0, cfg), self.stop)
+            if missing and not self.stop.is_set():
+                self.log.event("keys_missing", {"peers": missing})
+            auth["run_id"] = self.run_id
         self.log.wait_for_recorder(startup_budget(self.t0, cfg), self.stop, others=others)
         if not cfg.options.join:
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
-        self.log.event("started", {"realtime": cfg.options.realtime, **detail}, t=self.clock.now())
+        self.log.event("started", {"realtime": cfg.options.realtime, **auth, **detail}, t=self.clock.now())
         self._watch_peers()
         self.usage.mark_run_start()  # the summary's CPU by thread counts the run, not the start-up
 
@@ -158,6 +171,10 @@ class Lifecycle:
             self._peers_done = True
         for declared in [*self._ready, *reversed(self._liveliness)]:
             declared.undeclare()
+        if self._exchange is not None:
+            self._exchange.close()
+            summary["key_refusals"] = dict(self.run_keys.refused) if self.run_keys else {}
+            summary["untagged"] = self.macs.untagged if self.macs is not None else 0
         self._ready.clear()
         self._liveliness.clear()
         assert self.log is not None  # set by begin

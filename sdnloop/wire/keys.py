@@ -5,9 +5,11 @@ key                                    what travels on it                       
 =====================================  ===============================================  ==========
 ``sdnloop/<loop>/state``               plant (sensor) -> controller: ``x_k`` at ``kh``   state
 ``sdnloop/<loop>/flow/<i>/tx``         controller -> shaper of flow ``i``: copy ``i``    command
-``sdnloop/<loop>/flow/<i>/rx``         shaper of flow ``i`` -> actuator: the same bytes  command
+``sdnloop/<loop>/flow/<i>/rx``         shaper of flow ``i`` -> actuator: the copy,       command
+                                       its hop tag the shaper's
 ``sdnloop/<loop>/apply``               actuator -> plant: the input applied at ``kh``    apply
-``sdnloop/<loop>/start``               a query; the plant answers with the run's ``t0``  JSON
+``sdnloop/<loop>/start``               a query; the plant answers with the run's ``t0``  start
+``sdnloop/<loop>/keys/<name>``         ``name``'s link-key announcement for the run      keys
 ``sdnloop/<loop>/log/<source>``        a service's log records -> the recorder            JSON Lines
 ``sdnloop/<loop>/alive/<source>``      a liveliness token: the service's session is up   (token)
 ``sdnloop/<loop>/ready/<name>``        a liveliness token: the service can take part     (token)
@@ -75,6 +77,17 @@ def apply_key(loop: str) -> str:
 def start_key(loop: str) -> str:
     """``sdnloop/<loop>/start``: the plant answers queries on it with the run's ``t0``."""
     return f"sdnloop/{check_loop(loop)}/start"
+
+
+def keys_key(loop: str, name: str) -> str:
+    """``sdnloop/<loop>/keys/<name>``: ``name``'s signed link-key announcement for the run
+    (:mod:`sdnloop.wire.run_keys`)."""
+    return f"sdnloop/{check_loop(loop)}/keys/{check_loop(name, 'name')}"
+
+
+def keys_all_key(loop: str) -> str:
+    """``sdnloop/<loop>/keys/*``: every announcement of the run."""
+    return f"sdnloop/{check_loop(loop)}/keys/*"
 
 
 def log_key(loop: str, source: str) -> str:

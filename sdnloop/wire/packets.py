@@ -9,31 +9,32 @@ applies the first copy that arrived by ``kh + dh`` (or zero) and tells the plant
   shaper forwards the same bytes);
 - :class:`ApplyPacket` ``(loop, k, seq, t_deadline, t_applied, applied, flow, u)``: actuator -> plant;
 - the start answer ``(loop, t0)``: plant -> a service asking for the run's ``t0``;
-- a log batch ``(loop, batch, records)``: a service -> the recorder (JSON Lines inside).
+- a log batch ``(loop, batch, records)``: a service -> the recorder (JSON Lines inside);
+- a key announcement ``(loop, t0, run_id, name, public)``: a service -> its peers, at the start.
 
 Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-endian::
 
-    header   "SL" | u8 version = 3 | u8 kind | u8 key_id | u8 len(loop) | loop (ASCII)
-    state    kind 1:  u64 k | u64 seq | f64 t | u16 n | f64 x[n]
-    command  kind 2:  u64 k | u16 flow | u64 seq | f64 t_send | u16 q | f64 u[q]
-                      signed only: | u16 m | m x (u16 flow_j | 16 bytes c_j) | 16 bytes nonce
+    header   "SL" | u8 version = 4 | u8 kind | u8 auth | u8 len(loop) | loop (ASCII)
+    state    kind 1:  u64 k | u64 seq | f64 t | u16 n | f64 x[n]                       | tag
+    command  kind 2:  u64 k | u16 flow | u64 seq | f64 t_send | u16 q | f64 u[q]     | tag | hop tag
     apply    kind 3:  u64 k | u64 seq | f64 t_deadline | f64 t_applied | u8 applied | u16 flow (0: none)
-                      | u16 q | f64 u[q]
-    start    kind 4:  f64 t0
-    log      kind 5:  u64 batch | u32 len | records (len bytes of JSON Lines)
-    sig      64 bytes, the Ed25519 signature by key ``key_id`` of the context and everything
-             before it (:mod:`sdnloop.wire.auth`); present exactly when key_id != 0 (0: unsigned)
+                      | u16 q | f64 u[q]                                                 | tag
+    start    kind 4:  f64 t0                                                             | sig
+    log      kind 5:  u64 batch | u32 len | records (len bytes of JSON Lines)            | sig
+    keys     kind 6:  f64 t0 | 16 bytes run_id | u8 len(name) | name | 32 bytes public  | sig
 
-so a packet is authenticated in one call over its own bytes, the signature covers every field a
-consumer acts on (``seq`` included), and the header binds it to its kind, its version and its
-loop. The ``m`` copies of a command share one signature, so the controller signs once per ``k`` and
-a consumer verifies once per ``k`` (a signature it has verified over the same bytes is not verified
-again: :class:`sdnloop.wire.auth.Verifier`); each copy's flow is bound by a hash commitment under
-that signature (:func:`pack_copies`): the signed table holds, per flow ``j``, ``c_j = BLAKE2b-128(
-nonce_j)`` for a fresh random ``nonce_j``, and copy ``j`` alone reveals ``nonce_j``. The signature
-covers the copy with its ``flow`` and ``nonce`` zeroed; a decoder requires the copy's nonce to open
-its flow's commitment (``bad_flow`` otherwise). A copy moved to another flow therefore fails unless
-it is that flow's own genuine copy: as binding as a signature per copy, at one hash per copy.
+- ``tag``: 16 bytes, the keyed BLAKE2b of everything before it under the key of its link
+  (:mod:`sdnloop.wire.run_keys`: ``state``, ``command``, ``apply``), present exactly when
+  ``auth`` = 1 (0: no authentication). A command copy's ``hop tag`` covers the copy and its
+  ``tag``, under ``tx/<flow>`` on its way to the shaper and ``rx/<flow>`` from it (the shaper
+  replaces it: :func:`retag_copy`), so the actuator checks that the controller sent it *and* that
+  the shaper of its flow released it.
+- ``sig``: 64 bytes, the Ed25519 signature by key ``auth`` (the key id, 1..255) of the context and
+  everything before it (:mod:`sdnloop.wire.auth`); present exactly when ``auth`` != 0.
+
+So a packet is authenticated in one call over its own bytes, the tag or signature covers every
+field a consumer acts on (``seq`` and ``flow`` included), and the header binds it to its kind, its
+version and its loop. Each copy has its own tags: a copy moved to another flow fails them.
 
 Decoding never trusts the sender: a packet that is not exactly one of these raises
 :class:`WireError` with one short ``reason`` (see :data:`REASONS`) and a message naming the field.
@@ -41,30 +42,32 @@ Each packet is one typed struct (:class:`StateSample`, :class:`CommandCopy`, :cl
 :class:`StartAnswer`, :class:`LogBatchPacket`), what ``unpack_*`` return with the signature and the
 bytes it covers; ``pack_*`` take the fields (the services' hot path builds no struct to send).
 
-State, command, apply and log packets are signed under the run's context (loop and ``t0``), so a
-packet of another run does not verify; the start answer, which a service needs before it knows
-``t0``, under the nonce of the query it answers, so an old answer cannot be replayed.
+State, command and apply packets are tagged under keys agreed for the run, so a packet of another
+run does not verify; log batches and announcements are signed under the run's context (loop and
+``t0``); the start answer, which a service needs before it knows ``t0``, under the nonce of the
+query it answers, so an old answer cannot be replayed.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
 import struct
 from functools import cache
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 from sdnloop.errors import SdnloopError
 from sdnloop.wire.auth import SIGNATURE_BYTES, Signer
 from sdnloop.wire.keys import check_loop
 
 MAGIC = b"SL"
-VERSION = 3
-KIND_STATE, KIND_COMMAND, KIND_APPLY, KIND_START, KIND_LOG = 1, 2, 3, 4, 5
+VERSION = 4
+KIND_STATE, KIND_COMMAND, KIND_APPLY, KIND_START, KIND_LOG, KIND_KEYS = 1, 2, 3, 4, 5, 6
 KINDS = {KIND_STATE: "state", KIND_COMMAND: "command", KIND_APPLY: "apply", KIND_START: "start",
-         KIND_LOG: "log"}
+         KIND_LOG: "log", KIND_KEYS: "keys"}
 SIG_BYTES = SIGNATURE_BYTES
+TAG_BYTES = 16
+#: The ``auth`` byte of a tagged state, command or apply packet.
+TAGGED = 1
 #: Largest control packet a decoder accepts; a command with q = 1024 inputs is about 8 kB.
 MAX_PAYLOAD_BYTES = 64 * 1024
 #: Largest log batch: a service sends at most 1 MiB of records per batch
@@ -78,22 +81,25 @@ MAX_COUNTER = 2**53
 
 REASONS = frozenset({"wrong_type", "oversized", "truncated", "bad_magic", "bad_version", "wrong_kind",
                      "bad_loop", "out_of_range", "non_finite", "wrong_length",
-                     "trailing_bytes", "bad_flow"})
-#: Most copies a command may be sent as (entries in a signed copy's flow table).
-MAX_FLOWS = 64
-NONCE_BYTES = 16
+                     "trailing_bytes"})
+RUN_ID_BYTES = 16
+PUBLIC_BYTES = 32
 
 _HEAD = struct.Struct(">2sBBBB")
 _STATE = struct.Struct(">QQdH")
 _COMMAND = struct.Struct(">QHQdH")
 _K_FLOW = struct.Struct(">QH")  # the head of a command's body: k and the flow the copy goes on
 _COMMAND_REST = struct.Struct(">QdH")
+_KEYS = struct.Struct(f">d{RUN_ID_BYTES}sB")
 _APPLY = struct.Struct(">QQddBHH")
 _START = struct.Struct(">d")
 _LOG = struct.Struct(">QI")
-_FLOW_COUNT = struct.Struct(">H")
-_FLOW_ENTRY = struct.Struct(f">H{NONCE_BYTES}s")
-_ZERO_NONCE = bytes(NONCE_BYTES)
+
+
+class Tags(Protocol):
+    """What tags a packet: ``tag(link, data)``, 16 bytes (:class:`sdnloop.wire.run_keys.LinkMacs`)."""
+
+    def tag(self, link: str, data: bytes) -> bytes: ...
 
 
 class WireError(SdnloopError, ValueError):
@@ -181,6 +187,16 @@ class LogBatchPacket(NamedTuple):
     records: bytes
 
 
+class Announcement(NamedTuple):
+    """A process's X25519 public key ``public`` as ``name`` in run ``run_id`` of ``loop`` from ``t0``."""
+
+    loop: str
+    t0: float
+    run_id: bytes
+    name: str
+    public: bytes
+
+
 # -- packing (the services' hot path: no model, one bytes object) ---------------------------------
 
 @cache
@@ -202,65 +218,83 @@ def _finish(body: bytes, signer: Signer | None) -> bytes:
     return body + signer(body) if signer is not None else body
 
 
+def _tagged(body: bytes, link: str, tags: Tags | None) -> bytes:
+    return body + tags.tag(link, body) if tags is not None else body
+
+
+@cache
+def tx_link(flow: int) -> str:
+    """The link of copy ``flow``'s hop tag on its way to the shaper: ``tx/<flow>``."""
+    return f"tx/{flow}"
+
+
+@cache
+def rx_link(flow: int) -> str:
+    """The link of copy ``flow``'s hop tag from the shaper to the actuator: ``rx/<flow>``."""
+    return f"rx/{flow}"
+
+
 def _check_vector(name: str, v) -> None:
     if not 1 <= len(v) <= MAX_VECTOR_LENGTH:
         raise WireError("wrong_length", f"{name}: expected 1..{MAX_VECTOR_LENGTH} numbers, got {len(v)}")
 
 
-def pack_state(loop: str, k: int, seq: int, t: float, x, signer: Signer | None = None) -> bytes:
-    """A :class:`StateSample` on the wire, signed when ``signer`` is given. ``ValueError`` if not finite."""
+def _auth(tags: Tags | None) -> int:
+    return TAGGED if tags is not None else 0
+
+
+def pack_state(loop: str, k: int, seq: int, t: float, x, tags: Tags | None = None) -> bytes:
+    """A :class:`StateSample` on the wire, tagged (link ``state``) when ``tags`` is given.
+    ``ValueError`` if not finite."""
     _check_vector("x", x)
     if not (math.isfinite(t) and all(map(math.isfinite, x))):
         raise WireError("non_finite", "t and x must be finite")
-    body = (_loop_head(loop, KIND_STATE, _key_id(signer))
+    body = (_loop_head(loop, KIND_STATE, _auth(tags))
             + _STATE.pack(k, seq, t, len(x)) + _vector(len(x)).pack(*x))
-    return _finish(body, signer)
+    return _tagged(body, "state", tags)
 
 
 def pack_command(loop: str, k: int, flow: int, seq: int, t_send: float, u,
-                 signer: Signer | None = None) -> bytes:
-    """A :class:`CommandCopy` on the wire, signed when ``signer`` is given. ``ValueError`` if not finite."""
-    return pack_copies(loop, k, [flow], seq, t_send, u, signer)[0]
+                 tags: Tags | None = None) -> bytes:
+    """A :class:`CommandCopy` on the wire, tagged when ``tags`` is given. ``ValueError`` if not finite."""
+    return pack_copies(loop, k, [flow], seq, t_send, u, tags)[0]
 
 
 def pack_copies(loop: str, k: int, flows, seq: int, t_send: float, u,
-                signer: Signer | None = None) -> list[bytes]:
-    """One copy of command ``u_k`` per flow in ``flows``. Signed (``signer`` given), the copies share
-    one signature over the command and a table of one commitment per flow, and copy ``j`` carries
-    the nonce that opens flow ``j``'s: one signing per command, each copy bound to its flow."""
+                tags: Tags | None = None) -> list[bytes]:
+    """One copy of command ``u_k`` per flow in ``flows``; tagged (``tags`` given), copy ``j`` carries
+    its tag for the actuator (link ``command``) and its hop tag for the shaper (``tx/<j>``)."""
     _check_vector("u", u)
     if not (math.isfinite(t_send) and all(map(math.isfinite, u))):
         raise WireError("non_finite", "t_send and u must be finite")
-    head = _loop_head(loop, KIND_COMMAND, _key_id(signer))
+    head = _loop_head(loop, KIND_COMMAND, _auth(tags))
     rest = _COMMAND_REST.pack(seq, t_send, len(u)) + _vector(len(u)).pack(*u)
-    flows = list(flows)
-    if signer is None:
+    if tags is None:
         return [head + _K_FLOW.pack(k, flow) + rest for flow in flows]
-    if not 1 <= len(flows) <= MAX_FLOWS or len(set(flows)) != len(flows):
-        raise WireError("out_of_range", f"flows: expected 1..{MAX_FLOWS} distinct flows, got {flows}")
-    drawn = os.urandom(NONCE_BYTES * len(flows))  # one system call for the m nonces
-    nonces = [drawn[i:i + NONCE_BYTES] for i in range(0, len(drawn), NONCE_BYTES)]
-    table = _FLOW_COUNT.pack(len(flows)) + b"".join(
-        _FLOW_ENTRY.pack(flow, _commitment(nonce)) for flow, nonce in zip(flows, nonces, strict=True))
-    sig = signer(head + _K_FLOW.pack(k, 0) + rest + table + _ZERO_NONCE)
-    return [head + _K_FLOW.pack(k, flow) + rest + table + nonce + sig
-            for flow, nonce in zip(flows, nonces, strict=True)]
+    copies = []
+    for flow in flows:
+        copy = _tagged(head + _K_FLOW.pack(k, flow) + rest, "command", tags)
+        copies.append(_tagged(copy, tx_link(flow), tags))
+    return copies
 
 
-def _commitment(nonce: bytes) -> bytes:
-    return hashlib.blake2b(nonce, digest_size=NONCE_BYTES, person=b"sdnloop flow").digest()
+def retag_copy(raw: bytes, flow: int, tags: Tags) -> bytes:
+    """A tagged copy of ``flow`` with its hop tag replaced by the shaper's own (link ``rx/<flow>``),
+    which proves that the shaper released it."""
+    held = raw[:-TAG_BYTES]
+    return held + tags.tag(rx_link(flow), held)
 
 
 def pack_apply(loop: str, k: int, seq: int, t_deadline: float, t_applied: float, applied: bool,
-               flow: int | None, u, signer: Signer | None = None) -> bytes:
-    """An :class:`ApplyPacket` on the wire, signed when ``signer`` is given."""
+               flow: int | None, u, tags: Tags | None = None) -> bytes:
+    """An :class:`ApplyPacket` on the wire, tagged (link ``apply``) when ``tags`` is given."""
     _check_vector("u", u)
     if not (math.isfinite(t_deadline) and math.isfinite(t_applied) and all(map(math.isfinite, u))):
         raise WireError("non_finite", "times and u must be finite")
-    body = (_loop_head(loop, KIND_APPLY, _key_id(signer))
+    body = (_loop_head(loop, KIND_APPLY, _auth(tags))
             + _APPLY.pack(k, seq, t_deadline, t_applied, int(bool(applied)), flow or 0, len(u))
             + _vector(len(u)).pack(*u))
-    return _finish(body, signer)
+    return _tagged(body, "apply", tags)
 
 
 def pack_start(loop: str, t0: float, signer: Signer | None = None) -> bytes:
@@ -310,14 +344,21 @@ def _head(raw: bytes, kind: int) -> tuple[str, int, int]:
     return loop, key_id, end
 
 
-def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
-               expected: int | None, trailer: int = 0) -> tuple[tuple[float, ...], bytes | None]:
-    """The ``n`` floats at ``off`` and the signature after them and ``trailer`` more bytes; the
+def _tag_bytes(auth: int, tags: int = 1) -> int:
+    """How many bytes of tags follow a state, command (``tags`` = 2) or apply packet's fields."""
+    if auth > TAGGED:
+        raise WireError("out_of_range", f"auth={auth}, expected 0 (none) or {TAGGED} (tagged)")
+    return TAG_BYTES * tags if auth else 0
+
+
+def _vector_at(raw: bytes, off: int, n: int, name: str, auth_bytes: int,
+               expected: int | None) -> tuple[tuple[float, ...], bytes | None]:
+    """The ``n`` floats at ``off`` and the ``auth_bytes`` of tags after them (None if none); the
     packet must end exactly there, and ``n`` must be ``expected`` when that is given (the
     consumer's own n or q)."""
     _check_length(name, n)
-    end = off + 8 * n + trailer
-    total = end + (SIG_BYTES if key_id else 0)
+    end = off + 8 * n
+    total = end + auth_bytes
     if len(raw) < total:
         raise WireError("truncated", f"{len(raw)} bytes, the packet says {total}")
     if len(raw) > total:
@@ -327,7 +368,7 @@ def _vector_at(raw: bytes, off: int, n: int, name: str, key_id: int,
     v = _vector(n).unpack_from(raw, off)
     if not all(map(math.isfinite, v)):
         raise WireError("non_finite", f"{name} holds NaN or infinity")
-    return v, (raw[end:] if key_id else None)
+    return v, (raw[end:] if auth_bytes else None)
 
 
 def _check_length(name: str, n: int) -> None:
@@ -346,56 +387,38 @@ def _time(name: str, value: float) -> None:
 
 
 def unpack_state(payload: Any, n: int | None = None) -> tuple[StateSample, bytes | None, bytes]:
-    """``(sample, sig, signed)`` of a state packet (``sig`` None if unsigned, ``signed`` the bytes
+    """``(sample, tag, tagged)`` of a state packet (``tag`` None if untagged, ``tagged`` the bytes
     it covers); ``n``, if given, is the required length of ``x``."""
     raw = as_bytes(payload)
-    loop, key_id, off = _head(raw, KIND_STATE)
+    loop, auth, off = _head(raw, KIND_STATE)
     if len(raw) < off + _STATE.size:
         raise WireError("truncated", "shorter than a state packet")
     k, seq, t, size = _STATE.unpack_from(raw, off)
     _counter("k", k)
     _counter("seq", seq)
     _time("t", t)
-    x, sig = _vector_at(raw, off + _STATE.size, size, "x", key_id, n)
-    return _STATE_MAKE((loop, k, seq, t, x)), sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    x, tag = _vector_at(raw, off + _STATE.size, size, "x", _tag_bytes(auth), n)
+    return _STATE_MAKE((loop, k, seq, t, x)), tag, (raw[:-TAG_BYTES] if tag is not None else raw)
 
 
 def unpack_command(payload: Any, q: int | None = None) -> tuple[CommandCopy, bytes | None, bytes]:
-    """``(copy, sig, signed)`` of a command packet: ``sig`` the 64 bytes (None if unsigned) and
-    ``signed`` the bytes it covers (the copy without its signature, flow and nonce zeroed); ``q``,
-    if given, is the required length of ``u``."""
+    """``(copy, tags, body)`` of a command packet: ``tags`` its 32 bytes of tags (None if untagged:
+    the tag, then the hop tag) and ``body`` the bytes the tag covers (the hop tag covers ``body``
+    and the tag); ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
-    loop, key_id, off, (k, flow, seq, t_send, size) = _command_header(raw)
+    loop, auth, off, (k, flow, seq, t_send, size) = _command_header(raw)
     _counter("seq", seq)
     if flow < 1:
         raise WireError("out_of_range", "flow=0, expected 1..65535")
-    if not key_id:
-        u, _ = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q)
-        return _COMMAND_MAKE((loop, k, flow, seq, t_send, u)), None, raw
-    _check_length("u", size)  # before it places the flow table
-    table_at = off + _COMMAND.size + 8 * size
-    if len(raw) < table_at + _FLOW_COUNT.size:
-        raise WireError("truncated", f"{len(raw)} bytes, shorter than a signed command's flow table")
-    (m,) = _FLOW_COUNT.unpack_from(raw, table_at)
-    if not 1 <= m <= MAX_FLOWS:
-        raise WireError("out_of_range", f"flow table of {m} entries, expected 1..{MAX_FLOWS}")
-    nonce_at = table_at + _FLOW_COUNT.size + m * _FLOW_ENTRY.size
-    u, sig = _vector_at(raw, off + _COMMAND.size, size, "u", key_id, q,
-                        trailer=nonce_at + NONCE_BYTES - table_at)
-    nonce = raw[nonce_at:nonce_at + NONCE_BYTES]
-    committed = next((c for f, c in _FLOW_ENTRY.iter_unpack(raw[table_at + _FLOW_COUNT.size:nonce_at])
-                      if f == flow), None)
-    if _commitment(nonce) != committed:
-        raise WireError("bad_flow", f"the copy's nonce does not open flow {flow}'s commitment")
-    flow_at = off + 8  # what the copies' shared signature covers: the copy with flow and nonce zeroed
-    return (_COMMAND_MAKE((loop, k, flow, seq, t_send, u)), sig,
-            raw[:flow_at] + b"\0\0" + raw[flow_at + 2:nonce_at] + _ZERO_NONCE)
+    u, tags = _vector_at(raw, off + _COMMAND.size, size, "u", _tag_bytes(auth, 2), q)
+    return (_COMMAND_MAKE((loop, k, flow, seq, t_send, u)), tags,
+            (raw[:-2 * TAG_BYTES] if tags is not None else raw))
 
 
 def unpack_apply(payload: Any, q: int | None = None) -> tuple[ApplyPacket, bytes | None, bytes]:
-    """``(apply, sig, signed)`` of an apply packet; ``q``, if given, is the required length of ``u``."""
+    """``(apply, tag, tagged)`` of an apply packet; ``q``, if given, is the required length of ``u``."""
     raw = as_bytes(payload)
-    loop, key_id, off = _head(raw, KIND_APPLY)
+    loop, auth, off = _head(raw, KIND_APPLY)
     if len(raw) < off + _APPLY.size:
         raise WireError("truncated", "shorter than an apply packet")
     k, seq, t_deadline, t_applied, applied, flow, size = _APPLY.unpack_from(raw, off)
@@ -408,9 +431,9 @@ def unpack_apply(payload: Any, q: int | None = None) -> tuple[ApplyPacket, bytes
     if bool(applied) != (flow != 0):
         raise WireError("out_of_range", f"applied={applied} with flow={flow}: an applied input names "
                                         "its flow, a dropout none")
-    u, sig = _vector_at(raw, off + _APPLY.size, size, "u", key_id, q)
+    u, tag = _vector_at(raw, off + _APPLY.size, size, "u", _tag_bytes(auth), q)
     packet = _APPLY_MAKE((loop, k, seq, t_deadline, t_applied, bool(applied), flow or None, u))
-    return packet, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    return packet, tag, (raw[:-TAG_BYTES] if tag is not None else raw)
 
 
 def unpack_start(payload: Any) -> tuple[StartAnswer, bytes | None, bytes]:
@@ -436,6 +459,14 @@ def peek_command(payload: Any) -> tuple[int, float]:
     """
     _, _, _, (k, _, _, t_send, _) = _command_header(as_bytes(payload))
     return k, t_send
+
+
+def peek_copy(payload: Any) -> tuple[int, int, float, bool]:
+    """``(k, flow, t_send, tagged)`` of what looks like a command copy, from its header and fixed
+    fields: all the shaper needs to check a tagged copy (its tag covers every byte, so a copy whose
+    tag passes is the controller's, well formed) and to schedule one."""
+    _, auth, _, (k, flow, _, t_send, _) = _command_header(as_bytes(payload))
+    return k, flow, t_send, auth == TAGGED
 
 
 def _command_header(raw: bytes) -> tuple[str, int, int, tuple[int, int, int, float, int]]:
@@ -478,6 +509,40 @@ def unpack_log(payload: Any) -> tuple[LogBatchPacket, bytes | None, bytes]:
     return packet, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 
+# -- key announcements ---------------------------------------------------------------------------
+
+def pack_announcement(loop: str, t0: float, run_id: bytes, name: str, public: bytes, signer: Signer) -> bytes:
+    """An :class:`Announcement`, signed by ``signer`` (:mod:`sdnloop.wire.run_keys`)."""
+    raw_name = check_loop(name, "name").encode("ascii")
+    if len(run_id) != RUN_ID_BYTES or len(public) != PUBLIC_BYTES:
+        raise WireError("wrong_length", f"run id, public key: expected {RUN_ID_BYTES}, {PUBLIC_BYTES} bytes")
+    body = (_loop_head(loop, KIND_KEYS, signer.key_id) + _KEYS.pack(t0, run_id, len(raw_name))
+            + raw_name + public)
+    return _finish(body, signer)
+
+
+def unpack_announcement(payload: Any) -> tuple[Announcement, bytes | None, bytes]:
+    """``(announcement, sig, signed)`` of a key announcement."""
+    raw = as_bytes(payload)
+    loop, key_id, off = _head(raw, KIND_KEYS)
+    if len(raw) < off + _KEYS.size:
+        raise WireError("truncated", "shorter than a key announcement")
+    t0, run_id, n = _KEYS.unpack_from(raw, off)
+    _time("t0", t0)
+    name_at = off + _KEYS.size
+    total = name_at + n + PUBLIC_BYTES + (SIG_BYTES if key_id else 0)
+    if len(raw) != total:
+        raise WireError("truncated" if len(raw) < total else "trailing_bytes",
+                        f"{len(raw)} bytes, the announcement says {total}")
+    try:
+        name = check_loop(raw[name_at:name_at + n].decode("ascii"), "name")
+    except (UnicodeDecodeError, ValueError):
+        raise WireError("bad_loop", "the name is not 1-64 letters, digits, '_' or '-'") from None
+    public = raw[name_at + n:name_at + n + PUBLIC_BYTES]
+    sig = raw[-SIG_BYTES:] if key_id else None
+    return Announcement(loop, t0, run_id, name, public), sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+
+
 # -- the typed forms -----------------------------------------------------------------------------------
 
 # decoding builds the struct straight from the fields (its vector is a tuple already)
@@ -486,15 +551,15 @@ _COMMAND_MAKE = CommandCopy._make
 _APPLY_MAKE = ApplyPacket._make
 
 
-def encode(packet: StateSample | CommandCopy | ApplyPacket, signer: Signer | None = None) -> bytes:
-    """A packet on the wire, signed when ``signer`` is given."""
+def encode(packet: StateSample | CommandCopy | ApplyPacket, tags: Tags | None = None) -> bytes:
+    """A packet on the wire, tagged when ``tags`` is given."""
     if isinstance(packet, StateSample):
-        return pack_state(packet.loop, packet.k, packet.seq, packet.t, packet.x, signer)
+        return pack_state(packet.loop, packet.k, packet.seq, packet.t, packet.x, tags)
     if isinstance(packet, CommandCopy):
-        return pack_command(packet.loop, packet.k, packet.flow, packet.seq, packet.t_send, packet.u, signer)
+        return pack_command(packet.loop, packet.k, packet.flow, packet.seq, packet.t_send, packet.u, tags)
     if isinstance(packet, ApplyPacket):
         return pack_apply(packet.loop, packet.k, packet.seq, packet.t_deadline, packet.t_applied,
-                          packet.applied, packet.flow, packet.u, signer)
+                          packet.applied, packet.flow, packet.u, tags)
     raise TypeError(f"not a packet: {type(packet).__name__}")
 
 

@@ -3,11 +3,12 @@
 The five services run as processes, each with only its own key file and the public keyring (as on
 separate hosts). An attacker process, importing none of sdnloop (its payloads are built with
 ``struct`` and PyNaCl from the documented layout, docs/log-format.md), connects to one service and,
-for most of the run, puts on every key of the loop: unsigned packets, packets signed by a stranger
-under the right key id, packets signed with pathsim's real key (a compromised shaper host: another
-role's key), replays and mutations of genuine packets it captured, packets of another loop, junk,
-oversized payloads, forged log batches (with forged ``stopped`` events) and forged start answers:
-thousands of attempts.
+for most of the run, puts on every key of the loop: untagged packets, packets tagged under keys of
+its own, log batches and key announcements signed by a stranger under the right key id and with
+pathsim's real key (a compromised shaper host: another role's key) claiming other roles' names,
+replays and mutations of genuine packets it captured, genuine copies moved to another flow or
+copied past the shaper, packets of another loop, junk, oversized payloads, forged log batches (with
+forged ``stopped`` events) and forged start answers: thousands of attempts.
 
 Then the log is read with the ``mcap`` library and ``json`` alone, and must prove:
 - every applied input equals the controller's command for its ``k``;
@@ -172,10 +173,12 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
     # the services counted what they refused: nothing forged got past a consumer
     counts = summaries["actuator"]["counts"]
     assert counts["first"] + counts["later"] + counts["late"] <= 2 * STEPS  # only genuine copies
-    refused = ("unsigned", "unknown_key", "wrong_role", "bad_signature", "wrong_loop")
+    # each forged copy is refused by its place (duplicate, decided, future) or by its tags
+    refused = ("unsigned", "bad_mac", "not_released", "wrong_loop", "duplicate", "decided", "future")
     assert sum(counts[r] for r in refused) >= sent["command_rx"]
-    # a genuine copy moved to another flow: its nonce does not open that flow's commitment
-    assert counts["bad_flow"] >= sent["moved"] // 2
+    # a genuine copy moved to another flow fails its tags; one copied past the shaper, the shaper's
+    assert counts["bad_mac"] >= sent["moved"] // 2
+    assert counts["not_released"] >= 1 and sent["past_shaper"] >= 1
     # the shaper carries genuine copies only
     assert summaries["pathsim"]["refused"] >= sent["command_tx"] + sent["moved"] // 2
     assert summaries["plant"]["bad_apply"] >= sent["apply"]

@@ -31,11 +31,12 @@ def test_netem_extras_rejections_are_named_duplicates(tmp_path):
 
 
 def test_every_reason_and_the_recorders_refusals_are_spelled_out():
-    s = {"rejections": 5, "rejections_by_reason": {"bad_signature": 3, "future": 2}, "duplicating_flows": {},
+    s = {"rejections": 5, "rejections_by_reason": {"not_released": 3, "future": 2}, "duplicating_flows": {},
          "log_rejections_by_reason": {"unsigned": 1}}
     from sdnloop.app.demo_report import rejections_text
 
     text = rejections_text(s)
-    assert text == ("5: 3 bad_signature (the signature does not verify), 2 future (k not sent yet: a "
-                    "forgery); the recorder refused 1 log batch: 1 unsigned")
+    assert text == ("5: 3 not_released (the shaper's tag does not verify: not released by its flow's "
+                    "shaper), 2 future (k not sent yet: a forgery); the recorder refused 1 log batch: "
+                    "1 unsigned")
     assert rejections_text({"rejections": 0, "rejections_by_reason": {}}) == "0"

@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import time
+from collections import Counter
 from pathlib import Path
 
-import nacl.signing
 import numpy as np
 import pytest
 import zenoh
@@ -35,14 +36,11 @@ from sdnloop.log.reader import read_run
 from sdnloop.scenario import RunSettings
 from sdnloop.wire import (
     CommandCopy,
-    Identity,
+    LinkMacs,
     decode_command,
     encode,
     flow_rx_key,
-    load_keys,
-    run_context,
-    signature_failure,
-    unpack_command,
+    retag_copy,
 )
 
 KEYDIR = shared_keys()  # one key per role, for these tests only
@@ -429,22 +427,19 @@ def test_watchdog_alarms_after_n_dropouts_and_applies_the_safe_input(live):
     _assert_plant_follows_applies(run)  # the plant really got the safe input
 
 
-# -- signatures: forged and replayed copies over Zenoh ----------------------------------------------
+# -- tags: forged and replayed copies over Zenoh ----------------------------------------------------
 
-def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_keeps_running(live):
+def test_untagged_wrongly_tagged_and_replayed_copies_are_rejected_and_the_loop_keeps_running(live):
     loop = live(steps=1150, seed=2)  # long enough to replay a copy from beyond the 1000-period window
     loop.start_all()
     captured: list[bytes] = []
-    injected: dict[str, list[int]] = {"unsigned": [], "bad_signature": [], "duplicate": [], "decided": []}
-    context = run_context(loop.loop, loop.t0)
-    genuine = load_keys(KEYDIR, None).keyring.verifier("controller", context)
-    forger = Identity("controller", load_keys(KEYDIR, "controller").identity.key_id,
-                      nacl.signing.SigningKey.generate()).signer(context)  # the controller's id, not its key
+    injected: dict[str, list[int]] = {"unsigned": [], "bad_mac": [], "duplicate": [], "decided": []}
+    # keys of its own for the links: the outsider cannot derive this run's
+    forger = LinkMacs({"command": os.urandom(32), "rx/2": os.urandom(32)})
     with loop.session() as s:
-        def capture(sample: zenoh.Sample) -> None:  # genuine copies only (not our own forgeries)
+        def capture(sample: zenoh.Sample) -> None:  # genuine copies only (not our own forgeries, u = 99)
             data = sample.payload.to_bytes()
-            *_, sig, signed = unpack_command(data)
-            if signature_failure(signed, sig, genuine) is None:
+            if decode_command(data).u != (99.0,):
                 captured.append(data)
 
         sub = s.declare_subscriber(f"sdnloop/{loop.loop}/flow/*/rx", capture)
@@ -457,9 +452,9 @@ def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_k
             forged = CommandCopy(loop=loop.loop, k=k, flow=1, seq=0, t_send=float(k), u=[99.0])
             pubs[1].put(encode(forged))
             injected["unsigned"].append(k)
-            pubs[2].put(encode(forged._replace(flow=2), forger))
-            injected["bad_signature"].append(k)
-            if captured:  # replay a genuine, correctly signed copy the network carried earlier
+            pubs[2].put(retag_copy(encode(forged._replace(flow=2), forger), 2, forger))
+            injected["bad_mac"].append(k)
+            if captured:  # replay a genuine, correctly tagged copy the network carried earlier
                 replay = captured[len(captured) // 2]
                 pubs[decode_command(replay).flow].put(replay)
                 injected["duplicate"].append(decode_command(replay).k)
@@ -474,9 +469,13 @@ def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_k
     summaries = loop.finish_all()
     act = summaries["actuator"]
     assert act["decided"] == loop.steps
-    assert act["counts"]["unsigned"] == len(injected["unsigned"]) > 10
-    assert act["counts"]["bad_signature"] == len(injected["bad_signature"]) > 10
-    assert act["counts"]["duplicate"] == len(injected["duplicate"]) >= 10
+    # a forgery of a (k, flow) whose genuine copy came first is refused as a duplicate before its
+    # tags are read (the cheap checks first): each forgery is the one or the other
+    forged = len(injected["unsigned"]) + len(injected["bad_mac"])
+    forged_as_duplicate = forged - act["counts"]["unsigned"] - act["counts"]["bad_mac"]
+    assert act["counts"]["unsigned"] > 10 and act["counts"]["bad_mac"] > 10 and forged_as_duplicate >= 0
+    assert act["counts"]["duplicate"] == len(injected["duplicate"]) + forged_as_duplicate
+    assert len(injected["duplicate"]) >= 10
     assert act["counts"]["decided"] == 1
 
     run = read_run(loop.out)
@@ -485,9 +484,13 @@ def test_unsigned_wrongly_signed_and_replayed_copies_are_rejected_and_the_loop_k
     for r in rejects:
         by_reason.setdefault(r.reason, []).append(r.k)
         assert r.detail
-    assert sorted(by_reason["unsigned"]) == sorted(injected["unsigned"])
-    assert sorted(by_reason["bad_signature"]) == sorted(injected["bad_signature"])
-    assert sorted(by_reason["duplicate"]) == sorted(injected["duplicate"])
+    duplicates = Counter(by_reason["duplicate"])
+    assert not Counter(injected["duplicate"]) - duplicates
+    # every other refusal is one of the forgeries, and each of them of its own kind or a duplicate
+    assert not Counter(by_reason["unsigned"]) - Counter(injected["unsigned"])
+    assert not Counter(by_reason["bad_mac"]) - Counter(injected["bad_mac"])
+    assert not (duplicates - Counter(injected["duplicate"])) - (
+        Counter(injected["unsigned"]) + Counter(injected["bad_mac"]))
     assert by_reason["decided"] == injected["decided"]
     # Nothing forged was applied: every applied input is the controller's own command.
     commands = {c.k: c.u for c in run.records("/controller/command")}

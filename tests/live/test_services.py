@@ -8,6 +8,7 @@ real Zenoh session and must record every rejection and keep deciding.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -23,6 +24,8 @@ from helpers import (
     PAPER_TOML,
     ROOT,
     SERVICE_ENV,
+    PlayedRoles,
+    agreed_macs,
     free_port,
     run_sdnloop,
     shared_keys,
@@ -40,6 +43,7 @@ from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import (
     CommandCopy,
     Identity,
+    LinkMacs,
     apply_key,
     encode,
     flow_rx_key,
@@ -51,6 +55,7 @@ from sdnloop.wire import (
     pack_start,
     pack_state,
     peek_command,
+    retag_copy,
     run_context,
     start_context,
     start_key,
@@ -267,7 +272,9 @@ def test_a_scenario_key_dir_or_auth_off_is_used_by_the_services_and_a_missing_on
 
 
 def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path, watch):
-    """Malformed, foreign, unsigned, wrongly signed, duplicate and replayed copies over real Zenoh."""
+    """Malformed, foreign, untagged, wrongly tagged, unreleased, duplicate and replayed copies over
+    real Zenoh. The test plays the plant, the controller and the shapers in the key agreement (it
+    holds their identities), so its genuine copies carry the tags the actuator expects."""
     t0 = time.time() + 10.0  # both processes must be up before t0, on a busy host too
     ts = 0.02  # 20 ms per model second (h = 1)
     out = tmp_path / "act.mcap"
@@ -275,45 +282,50 @@ def test_actuator_records_junk_and_replays_and_keeps_deciding(tmp_path, watch):
     rec, rport = start("record", *common, "--out", str(out), "--sources", "actuator", *watch.args)
     watch.wait(rec, "loop1", "record")
     act, aport = start("actuator", *common, "--connect", f"tcp/127.0.0.1:{rport}", *watch.args)
-    watch.wait(act, "loop1", "actuator")
     session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{aport}"]))
+    played = PlayedRoles(session, "loop1", t0, 2, KEYDIR, {"plant": ["plant"], "controller": ["controller"],
+                                                          "pathsim": ["pathsim-1", "pathsim-2"]})
     try:
+        watch.wait(act, "loop1", "actuator")
+        played.wait_links({"controller": ["command"], "pathsim": ["rx/1"]})
         pub = session.declare_publisher(flow_rx_key("loop1", 1),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_matching(pub), "the actuator's subscription to the copies did not come"
         # k = 0..22 decided (model time ~ 25): k = 1 is long decided, the next k still ahead
         decided = wait_sample(session, apply_key("loop1"), lambda p: unpack_apply(p)[0].k >= 22)
         assert decided is not None, "the actuator did not decide k = 22 within 30 s"
+        controller, shaper = played.macs("controller"), played.macs("pathsim")
+        other_run = agreed_macs("loop1", 2, t0=t0)  # the same identities, another run's link keys
 
-        controller = signer_of("controller", t0)  # the test plays the controller
-
-        def signed(k, flow=1, loop="loop1", u=0.1, signer=controller):
+        def released(k, flow=1, loop="loop1", u=0.1, by=controller, via=shaper):
             c = CommandCopy(loop=loop, k=k, flow=flow, seq=k, t_send=float(k), u=[u])
-            return encode(c, signer)
+            return retag_copy(encode(c, by), flow, via)
 
         model_now = (time.time() - t0) / ts
         k_next = int(model_now) + 1  # sent "now": its deadline k+2 is ahead
         junk = [b"not json", b'{"loop": "loop1"}', b"\xff" * 10,
                 encode(CommandCopy(loop="loop1", k=k_next, flow=1, seq=0, t_send=float(k_next), u=[0.1])),
-                signed(k_next, loop="other"), signed(k_next, u=0.2)[:-5] + b'"}',
-                signed(1),  # k = 1 was decided long ago: a late copy (inside the window)
-                signed(k_next, signer=signer_of("controller", t0 - 60)),  # another run's copy
-                signed(k_next, signer=signer_of("actuator", t0)),  # a valid key of another role
-                signed(k_next, signer=stranger("controller", t0))]  # the controller's id, another key
+                released(k_next, loop="other"), released(k_next, u=0.2)[:-5] + b'"}',
+                released(1),  # k = 1 was decided long ago: a late copy (inside the window)
+                released(k_next, by=other_run["controller"]),  # another run's copy
+                released(k_next, via=other_run["pathsim"]),  # released by another run's shaper
+                encode(CommandCopy(loop="loop1", k=k_next, flow=1, seq=k_next, t_send=float(k_next),
+                                   u=[0.1]), controller)]  # the controller's, off tx: never released
         for payload in junk:
             pub.put(payload)
-        pub.put(signed(k_next))  # the one good copy
-        pub.put(signed(k_next))  # its duplicate
+        pub.put(released(k_next))  # the one good copy
+        pub.put(released(k_next))  # its duplicate
         code, summary, err = finish(act, timeout_s=30)
         assert code == 0, err
         counts = summary["counts"]
         assert counts["malformed"] >= 3 and counts["unsigned"] == 1 and counts["wrong_loop"] == 1
         assert counts["duplicate"] == 1 and counts["first"] == 1 and counts["late"] == 1
-        assert counts["bad_signature"] == 2 and counts["wrong_role"] == 1
+        assert counts["bad_mac"] == 1 and counts["not_released"] == 2
         assert summary["decided"] == 60
         code, _, err = finish(rec, timeout_s=30)
         assert code == 0, err
     finally:
+        played.close()
         session.close()
         for p in (act, rec):
             if p.poll() is None:
@@ -345,14 +357,16 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path,
         # and says it does with its ready token, as the plant's service would
         t0 = time.time() + 1.0
         start_answers = serve_t0(session, "loop1", t0, load_keys(KEYDIR, "plant"))
+        played = PlayedRoles(session, "loop1", t0, 2, KEYDIR, {"plant": ["plant"]})
         ready = declare_ready(session, "loop1", ["plant"])
         sub = session.declare_subscriber(flow_tx_key("loop1", 1),
                                          lambda s: answered.append(peek_command(s.payload.to_bytes())[0]))
         pub = session.declare_publisher(state_key("loop1"), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_matching(pub), "the controller's subscription to the samples did not come"
         # a plant samples in the run, from t0 on: a clock instant to reach, not an event to wait for
+        played.wait_links({"plant": ["state"]})
         time.sleep(max(0.0, t0 - time.time()))
-        plant = signer_of("plant", t0)  # the test is the plant: it holds the plant's key
+        plant = played.macs("plant")  # the test is the plant: it holds the plant's key
         for k in (2**53, steps, 10**6):  # beyond the run: what a forger (or the plant's last) sends
             pub.put(pack_state("loop1", k, k, float(k), [1.0], plant))
         for k in range(steps):
@@ -365,6 +379,7 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path,
         sub.undeclare()
         for declared in (*ready, start_answers):
             declared.undeclare()
+        played.close()
     finally:
         session.close()
         for p in (ctl, rec):
@@ -374,11 +389,10 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path,
 
 
 def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch):
-    """An outsider on the bus without the plant's or the actuator's key: its samples are not
-    answered, its applies do not move the plant, its start answers (unsigned, signed with another
-    key, or signed by the plant for another query, and in the past) do not set anyone's t0. Holding
-    another role's key (the controller's) does not help. Every forgery is counted; the plant
-    follows only what it was really given."""
+    """An outsider on the bus without this run's link keys: its samples are not answered, its
+    applies do not move the plant, its start answers (unsigned, signed with another key, or signed
+    by the plant for another query, and in the past) do not set anyone's t0. Every forgery is
+    counted; the plant follows only what it was really given."""
     steps, ts = 30, 0.02
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), *watch.args]
     rec, rport = start("record", *common, "--out", str(tmp_path / "f.mcap"), "--sources", "plant,controller")
@@ -415,14 +429,15 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch
         # plant's to the applies, each declared once that service has its t0
         assert wait_matching(states, applies), "the controller's or the plant's subscription did not come"
         forged = 0
-        t0_now = time.time()  # the outsider need not know t0: a wrong role or key fails under any
-        controller = signer_of("controller", t0_now)  # a real key, of a role that may not speak here
+        # untagged, tagged with another run's link keys, and with keys of its own: without the
+        # plant's or the controller's key pair of this run it cannot derive the state link's key
+        other_run = agreed_macs("loop1", 2)
         for k in range(steps):
-            for signer in (None, controller, stranger("plant", t0_now)):
-                states.put(pack_state("loop1", k, k, float(k), [50.0], signer))
+            for macs in (None, other_run["plant"], LinkMacs({"state": os.urandom(32)})):
+                states.put(pack_state("loop1", k, k, float(k), [50.0], macs))
                 forged += 1
-            for signer in (None, controller, stranger("actuator", t0_now)):
-                applies.put(pack_apply("loop1", k, k, float(k + 2), float(k + 2), True, 1, [7.0], signer))
+            for macs in (None, other_run["actuator"], LinkMacs({"apply": os.urandom(32)})):
+                applies.put(pack_apply("loop1", k, k, float(k + 2), float(k + 2), True, 1, [7.0], macs))
         code, plant_summary, err = finish(plant, timeout_s=40)
         assert code == 0, err
         code, ctl_summary, err = finish(ctl, timeout_s=40)
@@ -596,20 +611,17 @@ def test_a_killed_controller_leaves_dropouts_and_a_restarted_one_rejoins(tmp_pat
         assert mine.index(("peer_lost", "controller")) < mine.index(("peer_up", sources[1]))
 
 
-def test_the_controllers_packing_path_gives_the_same_signed_packet_as_the_model():
+def test_the_controllers_packing_path_gives_the_same_tagged_packet_as_the_model():
     from sdnloop.wire import WireError, decode_command, pack_command
 
-    signer = signer_of("controller", 1.7e9, "loop-7")
+    macs = agreed_macs("loop-7", 3)["controller"]
     for u in ([0.5], [-1e-300, 3.25e17], [0.1, 0.2, 0.30000000000000004]):
-        raw = pack_command("loop-7", 12, 3, 99, 12.000123456789, u, signer)
+        raw = pack_command("loop-7", 12, 3, 99, 12.000123456789, u, macs)
         ref = CommandCopy(loop="loop-7", k=12, flow=3, seq=99, t_send=12.000123456789, u=u)
-        model = encode(ref, signer)
-        fields = len(raw) - 64 - 16 - 2 - 18  # before the one-flow table, the nonce and the signature
-        # each packing draws its own nonce (and so its own table and signature): the rest agrees
-        assert decode_command(raw) == ref and len(raw) == len(model) and raw[:fields] == model[:fields]
-        assert pack_command("loop-7", 12, 3, 99, 1.0, u, None)[4] == 0  # unsigned: key id 0
+        assert decode_command(raw) == ref and raw == encode(ref, macs)
+        assert pack_command("loop-7", 12, 3, 99, 1.0, u, None)[4] == 0  # untagged: auth byte 0
     with pytest.raises(WireError):
-        pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], signer)
+        pack_command("loop1", 0, 1, 0, 0.0, [float("inf")], macs)
 
 
 # -- the five services started by hand, as the README does -------------------------------------------

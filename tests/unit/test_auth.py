@@ -1,11 +1,10 @@
-"""Signatures and identities: every packet kind signed by its role under the run's context, every
-way a check fails (unsigned, unknown key, another role's key, tampering, another run or loop, an old
-start answer), the key directory (new, rotate, retire, permissions, one-line errors) and the
-``sdnloop keys`` command."""
+"""Signatures, identities and tags: every signed packet kind signed by its role under the run's
+context, every way a check fails (unsigned, unknown key, another role's key, tampering, another run
+or loop, an old start answer), which link keys each role holds, a tagged copy's tags, the key
+directory (new, rotate, retire, permissions, one-line errors) and the ``sdnloop keys`` command."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -13,31 +12,28 @@ import struct
 
 import nacl.signing
 import pytest
-from helpers import PAPER_TOML, sdnloop
+from helpers import PAPER_TOML, agreed_macs, sdnloop
 
 from sdnloop.errors import InputError
 from sdnloop.wire import (
     SIGNING_ROLES,
-    WireError,
-    decode_command,
     load_keys,
+    log_context,
     new_keys,
-    pack_apply,
     pack_command,
     pack_log,
     pack_start,
-    pack_state,
     retire_key,
     rotate_key,
     run_context,
     signature_failure,
     start_context,
-    unpack_apply,
     unpack_command,
     unpack_log,
     unpack_start,
-    unpack_state,
 )
+from sdnloop.wire.packets import pack_announcement, unpack_announcement
+from sdnloop.wire.run_keys import keys_context
 
 T0 = 1_700_000_000.25
 
@@ -49,104 +45,98 @@ def keydir(tmp_path_factory):
     return d
 
 
-def _run(keydir, role):
-    keys = load_keys(keydir, role)
-    return keys, keys.identity.signer(run_context("loop1", T0))
-
-
 def _packets(keydir):
-    """(role that must sign it, bytes signed by that role, unpack) for each run-bound packet kind."""
-    _, plant = _run(keydir, "plant")
-    _, controller = _run(keydir, "controller")
-    _, actuator = _run(keydir, "actuator")
+    """(role that must sign it, bytes signed by that role, unpack, context) for each signed kind."""
+    log = load_keys(keydir, "plant").identity.signer(log_context("loop1", T0, "plant"))
+    controller = load_keys(keydir, "controller").identity.signer(keys_context("loop1", T0))
     return [
-        ("plant", pack_state("loop1", 3, 3, 3.0, [1.5, -2.0], plant), unpack_state),
-        ("controller", pack_command("loop1", 3, 2, 7, 3.001, [-0.5], controller), unpack_command),
-        ("actuator", pack_apply("loop1", 3, 3, 5.0, 5.0001, True, 2, [-0.5], actuator), unpack_apply),
-        ("plant", pack_log("loop1", 0, b'{"topic":"/run/event"}', plant), unpack_log),
+        ("plant", pack_log("loop1", 0, b'{"topic":"/run/event"}', log), unpack_log,
+         log_context("loop1", T0, "plant")),
+        ("controller", pack_announcement("loop1", T0, bytes(16), "controller", bytes(range(32)), controller),
+         unpack_announcement, keys_context("loop1", T0)),
     ]
 
 
-def test_each_packet_carries_its_roles_ed25519_signature_of_context_and_bytes(keydir):
+def test_each_signed_packet_carries_its_roles_ed25519_signature_of_context_and_bytes(keydir):
     ring = json.loads((keydir / "keyring.json").read_text())["keys"]
     public = {e["id"]: (e["role"], bytes.fromhex(e["public"])) for e in ring}
-    for role, raw, unpack in _packets(keydir):
+    documented = {unpack_log: b"sdnloop run\0loop1\0" + struct.pack(">d", T0) + b"log\0plant",
+                  unpack_announcement: b"sdnloop run\0loop1\0" + struct.pack(">d", T0) + b"keys\0"}
+    for role, raw, unpack, _ in _packets(keydir):
         *_, sig, signed = unpack(raw)
-        expected = bytearray(raw[:-64])
-        if unpack is unpack_command:  # a command's copies share one signature: flow and nonce zeroed
-            expected[6 + 5 + 8:6 + 5 + 10] = b"\0\0"
-            expected[-16:] = bytes(16)
-        assert len(sig) == 64 and sig == raw[-64:] and signed == bytes(expected)
+        assert len(sig) == 64 and sig == raw[-64:] and signed == raw[:-64]
         key_role, pk = public[raw[4]]  # the key id is the header's fifth byte
         assert key_role == role
         # checked independently of the project's verifier: libsodium's own, over the documented message
-        nacl.signing.VerifyKey(pk).verify(b"sdnloop run\0loop1\0" + struct.pack(">d", T0) + signed, sig)
+        nacl.signing.VerifyKey(pk).verify(documented[unpack] + signed, sig)
 
 
 def test_the_right_role_passes_and_every_other_role_is_refused(keydir):
     ring = load_keys(keydir, None).keyring
-    for role, raw, unpack in _packets(keydir):
+    for role, raw, unpack, context in _packets(keydir):
         *_, sig, signed = unpack(raw)
         for expected in SIGNING_ROLES:
-            got = signature_failure(signed, sig, ring.verifier(expected, run_context("loop1", T0)))
+            got = signature_failure(signed, sig, ring.verifier(expected, context))
             assert got == (None if expected == role else "wrong_role"), (role, expected)
 
 
 def test_another_run_another_loop_unsigned_unknown_key_and_tampering_fail(keydir):
     ring = load_keys(keydir, None).keyring
-    _, controller = _run(keydir, "controller")
-    raw = pack_command("loop1", 3, 2, 7, 3.001, [-0.5], controller)
-    *_, sig, signed = unpack_command(raw)
-    check = ring.verifier("controller", run_context("loop1", T0))
+    signer = load_keys(keydir, "controller").identity.signer(keys_context("loop1", T0))
+    raw = pack_announcement("loop1", T0, bytes(16), "controller", bytes(range(32)), signer)
+    *_, sig, signed = unpack_announcement(raw)
+    check = ring.verifier("controller", keys_context("loop1", T0))
     assert signature_failure(signed, sig, check) is None
-    for other in (run_context("loop1", T0 + 1e-6), run_context("loop2", T0)):
+    for other in (keys_context("loop1", T0 + 1e-6), keys_context("loop2", T0), run_context("loop1", T0)):
         assert signature_failure(signed, sig, ring.verifier("controller", other)) == "bad_signature"
-    *_, none, plain = unpack_command(pack_command("loop1", 3, 2, 7, 3.001, [-0.5]))
-    assert signature_failure(plain, none, check) == "unsigned"
-    assert signature_failure(plain, none, None) is None  # authentication off: anything passes
+    assert signature_failure(signed, None, check) == "unsigned"
+    assert signature_failure(signed, None, None) is None  # authentication off: anything passes
     stranger = nacl.signing.SigningKey.generate()  # a key id the ring does not hold
     forged = bytearray(signed)
     forged[4] = 200
-    fsig = stranger.sign(run_context("loop1", T0) + bytes(forged)).signature
+    fsig = stranger.sign(keys_context("loop1", T0) + bytes(forged)).signature
     assert signature_failure(bytes(forged), fsig, check) == "unknown_key"
-    flow_field = range(6 + 5 + 8, 6 + 5 + 10)  # not signed: the copies share one signature
-    for i in range(len(raw)):  # a flipped bit anywhere else: refused, or no longer a packet at all
+    for i in range(len(raw)):  # a flipped bit anywhere: refused, or no longer a packet at all
         b = bytearray(raw)
         b[i] ^= 0x10
         try:
-            *_, s2, signed2 = unpack_command(bytes(b))
+            *_, s2, signed2 = unpack_announcement(bytes(b))
         except ValueError:
             continue
-        assert (signature_failure(signed2, s2, check) is None) == (i in flow_field), i
+        assert signature_failure(signed2, s2, check) is not None, i
 
 
-def test_a_verified_signature_is_not_verified_again_but_a_changed_byte_is(keydir, monkeypatch):
-    ring = load_keys(keydir, None).keyring
-    _, controller = _run(keydir, "controller")
-    check = ring.verifier("controller", run_context("loop1", T0))
-    raw = pack_command("loop1", 3, 1, 7, 3.0, [0.5], controller)
-    *_, sig, signed = unpack_command(raw)
-    assert signature_failure(signed, sig, check) is None
-    calls = []
-    key = ring.keys[raw[4]][1]
-    monkeypatch.setattr(type(key), "verify", lambda self, *a: calls.append(a))  # count, accept
-    assert signature_failure(signed, sig, check) is None and calls == []  # the second copy: a hit
-    other = bytearray(signed)
-    other[-1] ^= 1
-    signature_failure(bytes(other), sig, check)
-    assert len(calls) == 1  # same signature, other bytes: verified in full
+def test_a_tagged_copy_fails_its_tags_wherever_a_bit_flips():
+    macs = agreed_macs("loop1", 2)
+    raw = pack_command("loop1", 3, 2, 7, 3.001, [-0.5], macs["controller"])
+    pathsim, actuator = macs["pathsim"], macs["actuator"]
+    for i in range(len(raw)):
+        b = bytearray(raw)
+        b[i] ^= 0x10
+        try:
+            copy, tags, body = unpack_command(bytes(b))
+        except ValueError:
+            continue
+        assert tags is not None
+        bad_end = actuator.failure("command", body, tags[:16]) is not None
+        bad_hop = pathsim.failure(f"tx/{copy.flow}", body + tags[:16], tags[16:]) is not None
+        assert bad_hop and (bad_end or i >= len(raw) - 16), i  # the hop tag's bits: only the shaper sees
 
 
-def test_holding_the_actuators_key_signs_applies_only(keydir):
-    """The property a shared HMAC key lacks: the actuator's key forges no sample or command."""
-    ring = load_keys(keydir, None).keyring
-    _, actuator = _run(keydir, "actuator")
-    for role, raw, unpack in ((  # the actuator's key signing a sample and a command
-            "plant", pack_state("loop1", 3, 3, 3.0, [1.5], actuator), unpack_state),
-            ("controller", pack_command("loop1", 3, 1, 0, 3.0, [9.0], actuator), unpack_command)):
-        *_, sig, signed = unpack(raw)
-        assert signature_failure(signed, sig, ring.verifier(role, run_context("loop1", T0))) == "wrong_role"
-    assert len(decode_command(pack_command("loop1", 3, 1, 0, 3.0, [9.0], actuator)).u) == 1
+def test_holding_the_actuators_keys_tags_applies_only():
+    """The property a shared key lacks: the actuator's link keys forge no sample, and no command
+    to the shaper; the shaper's forge no command to the actuator."""
+    macs = agreed_macs("loop1", 2)
+    actuator, pathsim = macs["actuator"], macs["pathsim"]
+    assert set(actuator.keys) == {"command", "apply", "rx/1", "rx/2"}  # no state, no tx key
+    assert set(pathsim.keys) == {"tx/1", "tx/2", "rx/1", "rx/2"}  # no command key
+    assert set(macs["plant"].keys) == {"state", "apply"}
+    assert set(macs["controller"].keys) == {"state", "command", "tx/1", "tx/2"}
+    for link in ("state", "command", "apply", "tx/1", "rx/1"):  # both ends hold the same key
+        holders = {role for role, m in macs.items() if link in m.keys}
+        assert len(holders) == 2 and len({macs[r].keys[link] for r in holders}) == 1, link
+    keys = [k for m in macs.values() for k in m.keys.values()]
+    assert len(set(keys)) == 7  # one key per link: 3 + 2 flows x (tx, rx)
 
 
 def test_a_start_answer_verifies_only_for_the_query_it_answers(keydir):
@@ -184,22 +174,23 @@ def test_a_host_with_only_its_own_key_file_runs_that_role_only(keydir, tmp_path)
 
 def test_rotation_keeps_the_old_key_accepted_until_it_is_retired(tmp_path):
     new_keys(tmp_path)
+    context = keys_context("loop1", T0)
     old = load_keys(tmp_path, "controller").identity
-    old_raw = pack_command("loop1", 1, 1, 0, 1.0, [0.1], old.signer(run_context("loop1", T0)))
+    old_raw = pack_announcement("loop1", T0, bytes(16), "controller", bytes(32), old.signer(context))
     new_id = rotate_key(tmp_path, "controller")
     new = load_keys(tmp_path, "controller").identity
     assert new.key_id == new_id != old.key_id
     ring = load_keys(tmp_path, None).keyring
-    check = ring.verifier("controller", run_context("loop1", T0))
-    new_raw = pack_command("loop1", 1, 1, 0, 1.0, [0.1], new.signer(run_context("loop1", T0)))
+    check = ring.verifier("controller", context)
+    new_raw = pack_announcement("loop1", T0, bytes(16), "controller", bytes(32), new.signer(context))
     for raw in (old_raw, new_raw):
-        *_, sig, signed = unpack_command(raw)
+        *_, sig, signed = unpack_announcement(raw)
         assert signature_failure(signed, sig, check) is None
     with pytest.raises(InputError, match="current key"):
         retire_key(tmp_path, new_id)
     assert retire_key(tmp_path, old.key_id) == "controller"
-    check = load_keys(tmp_path, None).keyring.verifier("controller", run_context("loop1", T0))
-    *_, sig, signed = unpack_command(old_raw)
+    check = load_keys(tmp_path, None).keyring.verifier("controller", context)
+    *_, sig, signed = unpack_announcement(old_raw)
     assert signature_failure(signed, sig, check) == "unknown_key"
     with pytest.raises(InputError, match="exists"):
         new_keys(tmp_path)  # never overwritten by accident
@@ -316,35 +307,3 @@ def test_the_keys_command(tmp_path):
                         (("retire", d, "77"), "no key id 77")):
         bad = cli(*args)
         assert bad.returncode == 2 and names in bad.stderr and "Traceback" not in bad.stderr, args
-
-
-def test_a_commands_copies_share_a_signature_and_each_is_bound_to_its_flow(keydir):
-    """Per the documented layout, read by hand: after ``u`` a signed copy carries the flow table
-    ``u16 m | m x (u16 flow | BLAKE2b-128 commitment)`` and its own 16-byte nonce, which opens its
-    flow's commitment (hashlib's BLAKE2b, independently of the codec). A copy whose flow field is
-    moved to another flow, or that carries another copy's nonce, is refused as ``bad_flow``."""
-    from sdnloop.wire.packets import pack_copies
-
-    _, controller = _run(keydir, "controller")
-    copies = pack_copies("loop1", 3, [1, 2, 3], 7, 3.001, [-0.5], controller)
-    assert len({c[-64:] for c in copies}) == 1  # one signing for the m copies
-    table_at = 6 + 5 + 28 + 8  # header, loop id, k flow seq t_send q, one double
-    for flow, raw in zip([1, 2, 3], copies, strict=True):
-        (m,) = struct.unpack_from(">H", raw, table_at)
-        table = dict(struct.unpack_from(">H16s", raw, table_at + 2 + 18 * j) for j in range(m))
-        nonce = raw[-64 - 16:-64]
-        assert m == 3 and sorted(table) == [1, 2, 3]
-        assert hashlib.blake2b(nonce, digest_size=16, person=b"sdnloop flow").digest() == table[flow]
-        assert len(raw) == table_at + 2 + 18 * 3 + 16 + 64
-    moved = bytearray(copies[0])
-    moved[6 + 5 + 8:6 + 5 + 10] = struct.pack(">H", 2)  # copy of flow 1 presented as flow 2's
-    swapped = copies[0][:-80] + copies[1][-80:-64] + copies[0][-64:]  # flow 1 with flow 2's nonce
-    for bad in (bytes(moved), swapped):
-        with pytest.raises(WireError) as info:
-            unpack_command(bad)
-        assert info.value.reason == "bad_flow"
-    ring = load_keys(keydir, None).keyring
-    check = ring.verifier("controller", run_context("loop1", T0))
-    for raw in copies:
-        *_, sig, signed = unpack_command(raw)
-        assert signature_failure(signed, sig, check) is None

@@ -5,11 +5,11 @@ import math
 
 import numpy as np
 import pytest
-from helpers import ROLE_RING, role_signer
+from helpers import agreed_macs
 
 from controller.core import ControllerCore, Done, Fault, PublishCopy, RecordCommand
 from controller.policy import PredictorPolicy
-from sdnloop.wire import StateSample, pack_state, run_context, signature_failure, unpack_command
+from sdnloop.wire import LinkMacs, StateSample, pack_state, unpack_command
 
 A_H = np.array([[1.0, 0.1], [0.0, 0.9]])
 B_H = np.array([[0.005], [0.1]])
@@ -24,8 +24,8 @@ def make(**kw) -> ControllerCore:
     return ControllerCore(LOOP, PredictorPolicy(A_H, B_H, K, P, D), **args)
 
 
-def sample(k, x=(1.0, -0.5), loop=LOOP, signer=None) -> bytes:
-    return pack_state(loop, k, k, k * H, list(x), signer)
+def sample(k, x=(1.0, -0.5), loop=LOOP, macs=None) -> bytes:
+    return pack_state(loop, k, k, k * H, list(x), macs)
 
 
 def of(effects, kind) -> list:
@@ -127,29 +127,35 @@ def test_a_non_finite_command_sends_nothing_and_is_recorded_not_counted():
         assert [f.kind for f in core.on_sample(sample(1), H)] == ["non_finite_command"]
 
 
-def test_only_the_plants_signature_is_answered_and_the_copies_carry_the_controllers():
-    ctx = run_context(LOOP, 0.0)
-    plant = role_signer("plant", LOOP)
-    core = make(verifier=ROLE_RING.verifier("plant", ctx), signer=role_signer("controller", LOOP))
+def test_only_the_plants_tag_is_answered_and_the_copies_carry_the_controllers():
+    macs = agreed_macs(LOOP, M)
+    other_run = agreed_macs(LOOP, M)  # the same identities, another run: other link keys
+    core = make(macs=macs["controller"])
+    actuators = LinkMacs({"state": macs["actuator"].keys["apply"]})  # a key the actuator holds
     refused = [
-        sample(0),  # unsigned
-        sample(0, signer=role_signer("controller", LOOP)),  # wrong role
-        sample(0, signer=role_signer("plant", LOOP, key_id=9)),  # key id not in the ring
-        sample(0, signer=role_signer("plant", LOOP, t0=1.0)),  # another run's context
+        sample(0),  # untagged
+        sample(0, macs=actuators),  # another link's key
+        sample(0, macs=other_run["plant"]),  # another run's
     ]
-    forged = bytearray(sample(0, signer=plant))
-    forged[-72:-64] = sample(0, x=(1.0, 7.0))[-8:]  # x changed after signing
+    forged = bytearray(sample(0, macs=macs["plant"]))
+    forged[-24:-16] = sample(0, x=(1.0, 7.0))[-8:]  # x changed after tagging
     refused.append(bytes(forged))
     details = [f.detail for p in refused for f in core.on_sample(p, 0.1)]
-    assert details == [{"k": 0, "reason": r}
-                       for r in ("unsigned", "wrong_role", "unknown_key", "bad_signature", "bad_signature")]
-    assert core.counts["bad_state"] == 5 and core.next_k == 0
-    effects = core.on_sample(sample(0, signer=plant), 0.2)
+    assert details == [{"k": 0, "reason": r} for r in ("unsigned", "bad_mac", "bad_mac", "bad_mac")]
+    assert core.counts["bad_state"] == 4 and core.next_k == 0
+    effects = core.on_sample(sample(0, macs=macs["plant"]), 0.2)
     copies = of(effects, PublishCopy)
     assert len(copies) == M
-    for c in copies:
-        *_, sig, signed = unpack_command(c.payload, 1)
-        assert signature_failure(signed, sig, ROLE_RING.verifier("controller", ctx)) is None
+    for c in copies:  # each carries the controller's tag for the actuator and for its flow's shaper
+        _, tags, body = unpack_command(c.payload, 1)
+        assert macs["actuator"].failure("command", body, tags[:16]) is None
+        assert macs["pathsim"].failure(f"tx/{c.flow}", body + tags[:16], tags[16:]) is None
+
+
+def test_a_sample_out_of_place_is_refused_before_its_tag_is_checked():
+    core = make(macs=LinkMacs())  # no key for the state link yet: a tag check would say no_key
+    assert core.on_sample(sample(STEPS + 3), 0.1) == []  # beyond the run: not answered, no fault
+    assert [f.detail["reason"] for f in core.on_sample(sample(0), 0.1)] == ["unsigned"]
 
 
 def test_a_state_sample_model_is_taken_as_its_unsigned_bytes():

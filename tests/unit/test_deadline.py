@@ -2,11 +2,11 @@
 
 import json
 
-import nacl.signing
 import pytest
+from helpers import agreed_macs
 
 from actuator.deadline import Actuator, Apply, Dropout
-from sdnloop.wire import CommandCopy, Identity, Keyring, encode, run_context
+from sdnloop.wire import CommandCopy, LinkMacs, encode, retag_copy
 
 H, D = 1.0, 2
 
@@ -158,28 +158,43 @@ def test_a_copy_must_name_the_flow_whose_key_it_came_on():
     assert a.on_copy(encode(copy), 0.2, via=1).status == "first"
 
 
-def test_only_the_controllers_signature_gets_a_copy_in():
-    ctx = run_context("loop1", 0.0)
-    keys = {role: nacl.signing.SigningKey(bytes([i]) * 32)
-            for i, role in enumerate(("controller", "actuator"), 1)}
-    ring = Keyring({1: ("controller", keys["controller"].verify_key),
-                    2: ("actuator", keys["actuator"].verify_key)})
-    controller = Identity("controller", 1, keys["controller"]).signer(ctx)
-    stranger = Identity("controller", 3, keys["controller"]).signer(ctx)  # id 3: not in the ring
-    a = make(verifier=ring.verifier("controller", ctx))
+def test_only_the_controllers_copy_released_by_its_flows_shaper_gets_in():
+    macs = agreed_macs("loop1", 3)
+    other_run = agreed_macs("loop1", 3)  # the same identities, another run: other link keys
+    a = make(macs=macs["actuator"])
+    shaper = macs["pathsim"]
     plain = CommandCopy(loop="loop1", k=0, flow=1, seq=0, t_send=0.0, u=[0.5])
+    sent = encode(plain, macs["controller"])  # as the controller put it on tx
+    released = retag_copy(sent, 1, shaper)  # as the shaper of flow 1 put it on rx
     assert a.on_copy(encode(plain), 0.1).status == "unsigned"
-    assert a.on_copy(encode(plain, Identity("actuator", 2, keys["actuator"]).signer(ctx)), 0.2).status == \
-        "wrong_role"
-    assert a.on_copy(encode(plain, stranger), 0.2).status == "unknown_key"
-    forged = bytearray(encode(plain, controller))
-    u_at = 6 + 5 + 28  # header, loop id, fixed fields: u, changed after signing
+    # copied from tx straight onto rx: the controller's, but not released by the shaper
+    assert a.on_copy(sent, 0.15).status == "not_released"
+    assert a.on_copy(retag_copy(encode(plain, other_run["controller"]), 1, shaper), 0.2).status == "bad_mac"
+    assert a.on_copy(retag_copy(sent, 1, other_run["pathsim"]), 0.2).status == "not_released"
+    # the shaper cannot make the controller's tag: a command of its own fails it
+    forged = bytearray(released)
+    u_at = 6 + 5 + 28  # header, loop id, fixed fields: u, changed after tagging
     forged[u_at:u_at + 8] = encode(plain._replace(u=(9.0,)))[-8:]
-    assert a.on_copy(bytes(forged), 0.3).status == "bad_signature"
-    another_run = Identity("controller", 1, keys["controller"]).signer(run_context("loop1", 1.0))
-    assert a.on_copy(encode(plain, another_run), 0.35).status == "bad_signature"
-    assert a.on_copy(encode(plain, controller), 0.4).status == "first"
+    assert a.on_copy(retag_copy(bytes(forged)[:-16] + bytes(16), 1, shaper), 0.3).status == "bad_mac"
+    # flow 1's genuine copy relabelled as flow 2's (its flow field, bytes 19-20): fails its tags
+    moved = released[:19] + (2).to_bytes(2, "big") + released[21:]
+    assert a.on_copy(moved, 0.35).status == "bad_mac"
+    # and flow 2's genuine copy with flow 1's release tag was not released by flow 2's shaper
+    assert a.on_copy(encode(plain._replace(flow=2), macs["controller"])[:-16] + released[-16:], 0.35).status \
+        == "not_released"
+    assert a.counts["duplicate"] == 0  # no forgery took the genuine copy's place
+    assert a.on_copy(released, 0.4).status == "first"
     assert a.decide(0, 2.0).u == (0.5,)
+
+
+def test_the_tags_are_checked_after_the_cheap_checks():
+    """A forged copy of a k decided long ago or not sent yet costs no keyed hash: it is refused by
+    its place before its tags are read; and no key for the link refuses it as no_key."""
+    a = make(macs=LinkMacs())  # no link key yet
+    plain = CommandCopy(loop="loop1", k=0, flow=1, seq=0, t_send=0.0, u=[0.5])
+    tagged = encode(plain, LinkMacs({"command": b"c" * 32, "tx/1": b"t" * 32}))
+    assert a.on_copy(tagged, 0.1).status == "no_key"
+    assert a.on_copy(encode(plain._replace(k=50), LinkMacs({"command": b"c" * 32})), 0.1).status == "future"
 
 
 @pytest.mark.parametrize("kw", [dict(m=0), dict(d=0), dict(h=0.0), dict(watchdog_after=0),

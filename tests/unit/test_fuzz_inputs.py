@@ -15,7 +15,6 @@ import struct
 import tempfile
 from pathlib import Path
 
-import nacl.signing
 import pytest
 from fuzzing import FUZZ, FUZZ_FILES
 from helpers import paper_scenario
@@ -49,17 +48,16 @@ VALID_COMMAND = wire.encode(wire.CommandCopy(loop="loop1", k=4, flow=2, seq=9, t
 VALID_STATE = wire.encode(wire.StateSample(loop="loop1", k=4, t=4.0, x=[1.5], seq=4))
 VALID_APPLY = wire.encode(wire.ApplyPacket(loop="loop1", k=4, seq=4, t_deadline=6.0, t_applied=6.0,
                                            applied=True, flow=1, u=[-0.7, 0.25]))
-_KEY = nacl.signing.SigningKey(b"f" * 32)
-SIGNER = wire.Identity("controller", 1, _KEY).signer(wire.run_context("loop1", 1.0))
-KEYRING = wire.Keyring({1: ("controller", _KEY.verify_key)})
-VERIFIER = KEYRING.verifier("controller", wire.run_context("loop1", 1.0))
+MACS = wire.LinkMacs({"command": b"c" * 32, "tx/2": b"t" * 32})
 VALID_SIGNED = wire.encode(wire.CommandCopy(loop="loop1", k=4, flow=2, seq=9, t_send=4.0, u=[-0.7, 0.25]),
-                           SIGNER)
+                           MACS)
 
 
-def _verifies(payload: bytes) -> bool:
-    *_, sig, signed = wire.unpack_command(payload)
-    return wire.signature_failure(signed, sig, VERIFIER) is None
+def _verifies(payload: bytes, flow: int = 2) -> bool:
+    """Whether a copy passes both its tags, as the shaper of ``flow`` and the actuator check them."""
+    _, tags, body = wire.unpack_command(payload)
+    return (tags is not None and MACS.failure("command", body, tags[:16]) is None
+            and MACS.failure(f"tx/{flow}", body + tags[:16], tags[16:]) is None)
 
 
 @st.composite
@@ -153,12 +151,9 @@ def test_the_shapers_peek_reads_k_and_t_send_or_gives_a_reason(payload):
 
 @FUZZ
 @given(mutated(VALID_SIGNED))
-def test_a_mutated_signed_copy_never_verifies(payload):
+def test_a_mutated_tagged_copy_never_verifies(payload):
     packet = _decode_or_reason(wire.decode_command, payload)
-    if packet is not None and payload != VALID_SIGNED and _verifies(payload):
-        # only the flow field is outside the copies' shared signature (the key binds it)
-        assert len(payload) == len(VALID_SIGNED)
-        assert {i for i, (a, b) in enumerate(zip(payload, VALID_SIGNED, strict=True)) if a != b} <= {19, 20}
+    assert packet is None or payload == VALID_SIGNED or not _verifies(payload)
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
@@ -167,15 +162,15 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 @FUZZ
 @given(finite, st.lists(finite, min_size=1, max_size=6), st.integers(0, 2**53), st.integers(1, 65535),
        st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
-def test_a_signed_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow, loop):
-    """Every double travels as its 8 bytes, so the receiver checks the signature on the same bytes."""
-    signer = wire.Identity("controller", 1, _KEY).signer(wire.run_context(loop, 1.0))
+def test_a_tagged_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow, loop):
+    """Every double travels as its 8 bytes, so the receiver checks the tags on the same bytes."""
+    macs = wire.LinkMacs({"command": b"c" * 32, f"tx/{flow}": b"t" * 32})
     copy = wire.CommandCopy(loop=loop, k=k, flow=flow, seq=0, t_send=t_send, u=u)
-    packed = wire.encode(copy, signer)
+    packed = wire.encode(copy, macs)
     back = wire.decode_command(packed)
-    *_, sig, signed = wire.unpack_command(packed)
-    verifier = KEYRING.verifier("controller", wire.run_context(loop, 1.0))
-    assert back == copy and wire.signature_failure(signed, sig, verifier) is None
+    _, tags, body = wire.unpack_command(packed)
+    assert back == copy and tags is not None and macs.failure("command", body, tags[:16]) is None
+    assert macs.failure(f"tx/{flow}", body + tags[:16], tags[16:]) is None
     assert [struct.pack(">d", v) for v in back.u] == [struct.pack(">d", v) for v in u]
 
 

@@ -148,4 +148,4 @@ def test_the_format_document_names_every_topic_and_field():
         assert f"### `{topic}` (`{c.schema_name(model)}`)" in doc
         for name in model.model_fields:
             assert f"`{name}`" in doc, (topic, name)
-    assert c.CONTRACT_VERSION in doc and '"SL" | u8 version = 3 | u8 kind' in doc  # the wire packets' layout
+    assert c.CONTRACT_VERSION in doc and '"SL" | u8 version = 4 | u8 kind' in doc  # the wire packets' layout

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from helpers import ROLE_RING, role_signer
+from helpers import agreed_macs
 
 from sdnloop.plant import Plant
 from sdnloop.plant_core import Done, Fault, PlantCore, PublishSample, RecordSample, Wake
-from sdnloop.wire import ApplyPacket, pack_apply, run_context, signature_failure, unpack_state
+from sdnloop.wire import ApplyPacket, LinkMacs, pack_apply, unpack_state
 
 A_H = np.array([[1.0, 0.1], [0.0, 0.9]])
 B_H = np.array([[0.005], [0.1]])
@@ -21,9 +21,9 @@ def make(**kw) -> PlantCore:
     return PlantCore(LOOP, Plant(A_H, B_H, X0), **args)
 
 
-def apply(k, u=(1.0,), loop=LOOP, signer=None, t_applied=None) -> bytes:
+def apply(k, u=(1.0,), loop=LOOP, macs=None, t_applied=None) -> bytes:
     t_d = (k + D) * H
-    return pack_apply(loop, k, k, t_d, t_d if t_applied is None else t_applied, True, 1, list(u), signer)
+    return pack_apply(loop, k, k, t_d, t_d if t_applied is None else t_applied, True, 1, list(u), macs)
 
 
 def reference(inputs) -> list[list[float]]:
@@ -164,28 +164,39 @@ def test_another_loops_apply_is_refused():
     assert core.integrated == D
 
 
-def test_only_the_actuators_signature_moves_the_plant():
-    ctx = run_context(LOOP, 0.0)
-    actuator = role_signer("actuator", LOOP)
-    core = make(verifier=ROLE_RING.verifier("actuator", ctx), signer=role_signer("plant", LOOP))
+def test_only_the_actuators_tag_moves_the_plant():
+    macs = agreed_macs(LOOP, 2)
+    other_run = agreed_macs(LOOP, 2)
+    core = make(macs=macs["plant"])
+    controllers = LinkMacs({"apply": macs["controller"].keys["command"]})  # a key the controller holds
     refused = [
-        apply(0),  # unsigned
-        apply(0, signer=role_signer("controller", LOOP)),  # wrong role
-        apply(0, signer=role_signer("actuator", LOOP, key_id=9)),  # key id not in the ring
-        apply(0, signer=role_signer("actuator", LOOP, t0=1.0)),  # the actuator's key, another run's context
+        apply(0),  # untagged
+        apply(0, macs=controllers),  # another link's key
+        apply(0, macs=other_run["actuator"]),  # the actuator's, another run's
     ]
-    forged = bytearray(apply(0, [1.0], signer=actuator))
-    forged[-72:-64] = apply(0, [9.0])[-8:]  # u changed after signing
+    forged = bytearray(apply(0, [1.0], macs=macs["actuator"]))
+    forged[-24:-16] = apply(0, [9.0])[-8:]  # u changed after tagging
     refused.append(bytes(forged))
     reasons = [f.detail["reason"] for p in refused for f in core.on_apply(p, 0.1)]
-    assert reasons == ["unsigned", "wrong_role", "unknown_key", "bad_signature", "bad_signature"]
-    assert core.integrated == D and core.counts["bad_apply"] == 5
-    assert core.on_apply(apply(0, [1.0], signer=actuator), 0.2) == []
+    assert reasons == ["unsigned", "bad_mac", "bad_mac", "bad_mac"]
+    assert core.integrated == D and core.counts["bad_apply"] == 4
+    assert core.on_apply(apply(0, [1.0], macs=macs["actuator"]), 0.2) == []
     assert core.integrated == D + 1
-    # the samples the core prepared carry the plant's signature
+    # the samples the core publishes carry the plant's tag for the controller
     pub = next(e for e in tick(core, 0) if isinstance(e, PublishSample))
-    _, sig, signed = unpack_state(pub.payload)
-    assert signature_failure(signed, sig, ROLE_RING.verifier("plant", ctx)) is None
+    _, tag, tagged = unpack_state(pub.payload)
+    assert macs["controller"].failure("state", tagged, tag) is None
+
+
+def test_a_sample_is_tagged_under_the_key_the_link_has_when_it_is_published():
+    """The plant prepares x_j early; a controller's key that came (or changed) since is the one used."""
+    macs = agreed_macs(LOOP, 2)
+    plants = LinkMacs()  # no key yet when x_0 is prepared
+    core = make(macs=plants)
+    plants.keys.update(macs["plant"].keys)
+    pub = next(e for e in tick(core, 0) if isinstance(e, PublishSample))
+    _, tag, tagged = unpack_state(pub.payload)
+    assert macs["controller"].failure("state", tagged, tag) is None
 
 
 def test_an_apply_packet_model_is_taken_as_its_unsigned_bytes():

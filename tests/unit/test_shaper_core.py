@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-import nacl.signing
 import pytest
+from helpers import agreed_macs
 
 from pathsim.shaper import Shaper
 from pathsim.shaper_core import (
@@ -19,7 +19,7 @@ from pathsim.shaper_core import (
     Unparsed,
     Wake,
 )
-from sdnloop.wire import Identity, Keyring, pack_command, pack_copies, run_context
+from sdnloop.wire import LinkMacs, pack_command, pack_copies, unpack_command
 
 H, LEAD, LOOP = 0.5, 0.01, "loop1"
 
@@ -38,13 +38,13 @@ class Draws:
         return (self.dup or {}).get(k, math.inf)
 
 
-def make(draws: dict[int, Draws] | None = None, verifier=None, lead: float = LEAD) -> ShaperCore:
+def make(draws: dict[int, Draws] | None = None, macs=None, lead: float = LEAD) -> ShaperCore:
     draws = draws or {1: Draws(), 2: Draws()}
-    return ShaperCore({i: Shaper(i, d, lead=lead) for i, d in draws.items()}, H, verifier=verifier)
+    return ShaperCore({i: Shaper(i, d, lead=lead) for i, d in draws.items()}, H, macs=macs)
 
 
-def copy(k: int, flow: int = 1, u=(1.0,), signer=None) -> bytes:
-    return pack_command(LOOP, k, flow, k, k * H, list(u), signer)
+def copy(k: int, flow: int = 1, u=(1.0,), macs=None) -> bytes:
+    return pack_command(LOOP, k, flow, k, k * H, list(u), macs)
 
 
 def feed(core: ShaperCore, k: int, now: float, flow: int = 1, payload: bytes | None = None) -> list:
@@ -210,30 +210,33 @@ def test_the_check_changes_nothing():
 
 
 def test_with_authentication_only_the_controllers_genuine_copy_of_this_flow_is_carried():
-    ctx = run_context(LOOP, 0.0)
-    keys = {role: nacl.signing.SigningKey(bytes([i]) * 32)
-            for i, role in enumerate(("controller", "actuator"), 1)}
-    ring = Keyring({i: (role, keys[role].verify_key) for i, role in enumerate(keys, 1)})
-    controller = Identity("controller", 1, keys["controller"]).signer(ctx)
-    core = make(verifier=ring.verifier("controller", ctx))
-    one, two = pack_copies(LOOP, 0, [1, 2], 0, 0.0, [1.0], controller)
-    refused = {
-        "unsigned": copy(0),
-        "wrong_role": copy(0, signer=Identity("actuator", 2, keys["actuator"]).signer(ctx)),
-        "bad_signature": copy(0, signer=Identity("controller", 1, keys["controller"]).signer(
-            run_context(LOOP, 1.0))),
-        "bad_flow": two,  # flow 2's genuine copy presented on flow 1
-        "malformed": b"junk",  # refused, not forwarded: the shaper carries genuine copies only
-    }
-    for reason, payload in refused.items():
+    macs = agreed_macs(LOOP, 2)
+    other_run = agreed_macs(LOOP, 2)  # the same identities, another run: other link keys
+    core = make(macs=macs["pathsim"])
+    one, two = pack_copies(LOOP, 0, [1, 2], 0, 0.0, [1.0], macs["controller"])
+    released = core.check(1, one, 0.05)
+    # the actuator holds the command key and flow 1's rx key, not the controller's key to the shaper
+    actuators = LinkMacs({"command": macs["actuator"].keys["command"], "tx/1": macs["actuator"].keys["rx/1"]})
+    refused = [
+        ("unsigned", copy(0)),
+        ("bad_mac", copy(0, macs=other_run["controller"])),
+        ("bad_mac", copy(0, macs=actuators)),
+        ("bad_flow", two),  # flow 2's genuine copy presented on flow 1
+        ("malformed", b"junk"),  # refused, not forwarded: the shaper carries genuine copies only
+    ]
+    for reason, payload in refused:
         checked = core.check(1, payload, 0.05)
         assert isinstance(checked, Refused) and checked.detail["reason"] == reason, reason
         (fault,) = core.on_copy(checked)
         assert fault.kind == "refused_copy" and fault.detail["flow"] == 1 and fault.t == 0.05
         assert fault.detail["reason"] == reason
     assert core.counts["refused"] == len(refused) and core.counts["admitted"] == 0
-    assert isinstance(core.check(1, one, 0.05), Arrival)
-    assert isinstance(core.check(2, two, 0.05), Arrival)
+    assert isinstance(released, Arrival) and isinstance(core.check(2, two, 0.05), Arrival)
+    # what it releases carries its own tag for the actuator in place of the controller's for it
+    assert released.payload[:-16] == one[:-16] and released.payload[-16:] != one[-16:]
+    _, tags, body = unpack_command(released.payload)
+    assert macs["actuator"].failure("rx/1", body + tags[:16], tags[16:]) is None
+    assert macs["actuator"].failure("command", body, tags[:16]) is None
 
 
 def test_a_bad_period_is_refused():

@@ -14,6 +14,13 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.wire.auth import Identity
 
 SIGNER = Identity("controller", 9, nacl.signing.SigningKey(bytes(range(32)))).signer(b"context")
+KEYS = {"command": b"c" * 32, "tx/2": b"t" * 32, "tx/1": b"1" * 32, "tx/3": b"3" * 32}
+MACS = wire.LinkMacs(KEYS)
+
+
+def blake(key: bytes, data: bytes) -> bytes:
+    """The tag as the docs define it, computed here independently of the codec."""
+    return hashlib.blake2b(data, key=key, digest_size=16).digest()
 
 
 def command(**kw) -> wire.CommandCopy:
@@ -26,11 +33,11 @@ def body(c: wire.CommandCopy, key_id: int = 0) -> bytes:
     """The documented layout, written out independently of the codec."""
     loop = c.loop.encode()
     fixed = struct.pack(">QHQdH", c.k, c.flow, c.seq, c.t_send, len(c.u))
-    return b"SL" + bytes([3, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
+    return b"SL" + bytes([4, 2, key_id, len(loop)]) + loop + fixed + struct.pack(f">{len(c.u)}d", *c.u)
 
 
 def state_bytes(loop=b"loop1", k=3, seq=3, t=3.0, x=(2.0, -1.0), key_id=0, n=None) -> bytes:
-    return (b"SL" + bytes([3, 1, key_id, len(loop)]) + loop
+    return (b"SL" + bytes([4, 1, key_id, len(loop)]) + loop
             + struct.pack(">QQdH", k, seq, t, len(x) if n is None else n) + struct.pack(f">{len(x)}d", *x))
 
 
@@ -66,19 +73,19 @@ def test_the_layout_is_the_documented_one_and_compact():
     c = command()
     assert wire.encode(c) == body(c)
     assert len(wire.encode(c)) == 6 + 5 + 28 + 16  # header, loop id, fixed fields, two doubles
-    signed_copy = wire.encode(c, SIGNER)
-    key = nacl.signing.SigningKey(bytes(range(32)))
-    plain = body(c, key_id=9)
-    nonce = signed_copy[-64 - 16:-64]
-    commitment = hashlib.blake2b(nonce, digest_size=16, person=b"sdnloop flow").digest()
-    table = struct.pack(">HH", 1, 2) + commitment  # one entry: flow 2
-    signed = bytearray(plain + table + bytes(16))
-    signed[6 + 5 + 8:6 + 5 + 10] = b"\0\0"  # the copies of a command share a signature: flow zeroed
-    assert signed_copy == plain + table + nonce + key.sign(b"context" + bytes(signed)).signature
-    # the services' path: the same fields (each copy draws its own nonce)
-    services = wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], SIGNER)
-    assert wire.unpack_command(services)[0] == wire.unpack_command(signed_copy)[0]
+    tagged = wire.encode(c, MACS)
+    plain = body(c, key_id=1)  # auth byte 1: tagged
+    tag = blake(KEYS["command"], plain)
+    assert tagged == plain + tag + blake(KEYS["tx/2"], plain + tag)  # the actuator's tag, then the hop's
+    # the shaper's release: the hop tag replaced by its own for the actuator
+    rx = wire.LinkMacs({"rx/2": b"r" * 32})
+    assert wire.retag_copy(tagged, 2, rx) == plain + tag + blake(b"r" * 32, plain + tag)
+    # the services' path: the same bytes
+    assert wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.723, 1.5e-3], MACS) == tagged
     assert wire.pack_state("loop1", 3, 3, 3.0, [2.0, -1.0]) == state_bytes()
+    state_macs = wire.LinkMacs({"state": b"s" * 32})
+    assert wire.pack_state("loop1", 3, 3, 3.0, [2.0, -1.0], state_macs) == state_bytes(key_id=1) + blake(
+        b"s" * 32, state_bytes(key_id=1))
 
 
 def test_decoders_accept_zenoh_like_buffers():
@@ -109,7 +116,8 @@ _FIXED = 6 + 5  # header + "loop1": k starts here
     (b'{"loop":"loop1","k":7}', "bad_magic", "expected"),
     (_patched(2, b"\x01"), "bad_version", "version 1"),
     (state_bytes(), "wrong_kind", "a state packet, expected a command"),
-    (_patched(4, b"\x07"), "truncated", "flow table"),  # key id 7: a flow table, a signature should follow
+    (_patched(4, b"\x01"), "truncated", "the packet says"),  # auth 1: two tags should follow
+    (_patched(4, b"\x07"), "out_of_range", "auth=7"),
     (_patched(5, b"\x00"), "bad_loop", "loop id"),
     (_patched(6, b"a/b*!"), "bad_loop", "loop id"),
     (_patched(6, b"\xff"), "bad_loop", "loop id"),
@@ -162,19 +170,29 @@ def test_a_state_is_not_a_command_and_vice_versa():
         wire.decode_apply(state)
 
 
-def test_the_copies_of_a_command_share_one_signature_and_differ_only_in_flow():
-    copies = wire.pack_copies("loop1", 7, [1, 2, 3], 15, 7.0, [-0.5], SIGNER)
-    assert len({c[-64:] for c in copies}) == 1  # one signing
-    assert len({wire.unpack_command(c)[-1] for c in copies}) == 1  # the same signed bytes
+def test_each_copy_of_a_command_has_its_own_tags_over_its_own_flow():
+    copies = wire.pack_copies("loop1", 7, [1, 2, 3], 15, 7.0, [-0.5], MACS)
+    assert len({c[-32:-16] for c in copies}) == 3  # the flow is under each tag
     assert [wire.unpack_command(c)[0].flow for c in copies] == [1, 2, 3]
-    assert wire.unpack_command(copies[1])[0] == wire.unpack_command(
-        wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], SIGNER))[0]
+    assert copies[1] == wire.pack_command("loop1", 7, 2, 15, 7.0, [-0.5], MACS)
+    for flow, c in zip((1, 2, 3), copies, strict=True):
+        _, tags, body_ = wire.unpack_command(c)
+        assert MACS.failure("command", body_, tags[:16]) is None
+        assert MACS.failure(f"tx/{flow}", body_ + tags[:16], tags[16:]) is None
+        assert MACS.failure(f"tx/{flow % 3 + 1}", body_ + tags[:16], tags[16:]) == "bad_mac"
 
 
-def test_a_signed_packet_without_its_signature_is_truncated():
+def test_a_tagged_packet_without_its_tags_is_truncated():
     with pytest.raises(wire.WireError) as info:
-        wire.decode_command(wire.encode(command(), SIGNER)[:-64])
+        wire.decode_command(wire.encode(command(), MACS)[:-16])
     assert info.value.reason == "truncated"
+
+
+def test_a_link_without_a_key_tags_with_zeros_and_refuses():
+    macs = wire.LinkMacs()
+    assert macs.tag("state", b"x") == bytes(16) and macs.untagged == 1
+    assert macs.failure("state", b"x", bytes(16)) == "no_key"
+    assert macs.failure("state", b"x", None) == "unsigned"
 
 
 # -- key expressions ------------------------------------------------------------------------------
