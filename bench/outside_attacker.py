@@ -4,13 +4,14 @@ never sdnloop, and builds every payload from the documented layout (docs/log-for
     python bench/outside_attacker.py ENDPOINTS LOOP TIME_SCALE DURATION STOLEN_KEY KEYRING
 
 It connects to every endpoint in ENDPOINTS (comma-separated), learns t0 as any service does (asks
-the plant, checks its signature), then for DURATION wall seconds puts on every key of the loop:
+for the plant's key announcement, checks its signature), then for DURATION wall seconds puts on
+every key of the loop:
 untagged packets, packets tagged under keys of its own, log batches and key announcements signed
 by a stranger under the right key id and with STOLEN_KEY (a real key of another role: pathsim's,
 claiming the controller's and the actuator's names), packets of another loop, replays and one-bit
 mutations of genuine packets it captured, genuine command copies moved to another flow and copied
 from tx straight to rx (past the shaper), junk and oversized payloads, forged log batches carrying
-forged ``stopped`` events, and forged start answers.
+forged ``stopped`` events, and announcements of the plant with a t0 of its own.
 It prints one JSON object: the puts it made, per kind. Used by tests/live/test_attacks.py (the rules
 hold) and bench/bench_flood.py (what a flood costs the loop).
 """
@@ -153,37 +154,38 @@ subs = [
 ]
 
 
-def fake_start(query):
+def fake_plant(query):
+    """Announcements of the plant with a t0 of its own (past), unsigned and signed by others."""
     for how in ("unsigned", "stranger", "stolen"):
-        body = head(4, 0 if how == "unsigned" else ring["plant"]) + struct.pack(">d", time.time() - 30)
+        name = b"plant"
+        body = (head(6, 0 if how == "unsigned" else ring["plant"]) + struct.pack(">d", fake_t0)
+                + os.urandom(16) + bytes([len(name)]) + name + os.urandom(32))
         key = stranger if how == "stranger" else stolen_key
-        nonce = query.payload.to_bytes() if query.payload is not None else b""
-        ctx = b"sdnloop start\0" + loop.encode() + b"\0" + nonce
-        query.reply(query.key_expr, body if how == "unsigned" else body + key.sign(ctx + body).signature)
+        ctx = b"sdnloop run\0" + loop.encode() + b"\0" + struct.pack(">d", fake_t0) + b"keys\0"
+        signed = body if how == "unsigned" else body + key.sign(ctx + body).signature
+        query.reply(f"sdnloop/{loop}/keys/plant", signed)
 
 
-# t0 as any service learns it: ask the plant (its answer is public), check its signature
+# t0 as any service learns it: the plant's key announcement (public), its signature checked
 t0 = None
+at = 6 + len(loop)  # the announcement's fields: f64 t0 | 16 bytes run id | u8 len(name) | name | key
 while t0 is None:
-    nonce = os.urandom(16)
-    for reply in session.get(
-        f"sdnloop/{loop}/start",
-        payload=nonce,
-        timeout=1.0,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-    ):
+    for reply in session.get(f"sdnloop/{loop}/keys/plant", timeout=1.0, target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             continue
         raw = reply.ok.payload.to_bytes()
         body, sig = raw[:-64], raw[-64:]
         try:
-            plant_public.verify(b"sdnloop start\0" + loop.encode() + b"\0" + nonce + body, sig)
+            (announced,) = struct.unpack_from(">d", body, at)
+            plant_public.verify(b"sdnloop run\0" + loop.encode() + b"\0" + struct.pack(">d", announced)
+                                + b"keys\0" + body, sig)
         except Exception:
             continue
-        t0 = struct.unpack(">d", body[-8:])[0]
+        t0 = announced
     time.sleep(0.1)
-queryable = session.declare_queryable(f"sdnloop/{loop}/start", fake_start)
+fake_t0 = time.time() - 30
+queryable = session.declare_queryable(f"sdnloop/{loop}/keys/plant", fake_plant)
 pubs = {}
 
 

@@ -449,18 +449,22 @@ class LiveLoop:
         return [name] if name != "record" else ["record", "--sources", "plant,actuator"]
 
     def _fetch_t0(self) -> float:
-        """Ask as a service does (:func:`sdnloop.service.start.fetch_t0`): once the plant is ready, a
-        fresh nonce, and only the plant's signature over it counts."""
+        """Learn t0 as a service does (:mod:`sdnloop.service.start`): from the plant's key
+        announcement, signed by the plant's identity, taken by a listening side of the agreement."""
         from sdnloop.errors import InputError
-        from sdnloop.service.start import fetch_t0
+        from sdnloop.service.key_exchange import KeyExchange
+        from sdnloop.service.start import t0_from_plant
         from sdnloop.service.stop import StopFlag
         from sdnloop.wire import load_keys
 
+        ring = load_keys(self.keys, None).keyring
+        listener = KeyExchange(self.watch.session, RunKeys(self.loop, None, [], 2, None, ring))
         try:
-            return fetch_t0(self.watch.session, self.loop, StopFlag(install=False),
-                            load_keys(self.keys, None), timeout_s=20)
+            return t0_from_plant(listener, StopFlag(install=False), timeout_s=20)
         except InputError as exc:
-            pytest.fail(f"the plant did not answer with t0: {exc}")
+            pytest.fail(f"the plant did not make t0 known: {exc}")
+        finally:
+            listener.close()
 
     def session(self):
         """A raw Zenoh session of the test, connected to every running service."""

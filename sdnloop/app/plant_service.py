@@ -75,7 +75,8 @@ def run_plant(life: Lifecycle) -> dict:
         delay = cfg.options.start_delay
         t0 = time.time() + (delay if delay is not None else sc.run.start_delay)
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
-    queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
+    # for services started without --t0 (authenticated, they learn it from its key announcement)
+    queryable = serve_t0(session, cfg.loop, t0) if cfg.keys is None else None
     # before any apply can come in: the core integrates the periods before d at once
     core = PlantCore(cfg.loop, plant, sc.d, sc.h, cfg.steps, macs=life.macs)
     lock = threading.Lock()  # the core is fed from the apply callbacks and the sampling loop
@@ -119,5 +120,6 @@ def run_plant(life: Lifecycle) -> dict:
     life.usage.mark_run_end()  # before the callback threads end with their subscribers
     sub.undeclare()
     summary = life.stopped(summary, [TOPIC_STATE])
-    queryable.undeclare()
+    if queryable is not None:
+        queryable.undeclare()
     return summary

@@ -56,6 +56,16 @@ class KeyExchange:
             if reply.ok is not None:
                 self.keys.on_announcement(reply.ok.payload.to_bytes())
 
+    def wait_for_plant(self, timeout_s: float, stop: StopFlag) -> bool:
+        """Ask until the plant's announcement is taken (``t0`` and the run id known), at most
+        ``timeout_s``; whether it was."""
+        end = time.monotonic() + max(timeout_s, 0.0)
+        while self.keys.needs_plant and time.monotonic() < end and not stop.is_set():
+            self._ask()
+            if self.keys.needs_plant:
+                stop.wait(min(ASK_EVERY_S, max(end - time.monotonic(), 0.0)))
+        return not self.keys.needs_plant
+
     def wait(self, timeout_s: float, stop: StopFlag) -> list[str]:
         """Ask until the plant's run id is known (then announce) and every peer's key is taken, at
         most ``timeout_s``; the peers still missing (empty: all taken)."""

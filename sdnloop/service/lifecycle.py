@@ -36,7 +36,7 @@ from sdnloop.service.config import LiveConfig, log_source, startup_budget
 from sdnloop.service.key_exchange import KeyExchange
 from sdnloop.service.log_stream import ServiceLog
 from sdnloop.service.ready import declare_ready, ready_names
-from sdnloop.service.start import check_not_started, fetch_t0
+from sdnloop.service.start import check_not_started, fetch_t0, t0_acceptable, t0_from_plant
 from sdnloop.service.stop import StopFlag, StopRequested
 from sdnloop.service.usage import Usage
 from sdnloop.session import SessionOptions, open_session
@@ -68,12 +68,37 @@ class Lifecycle:
         self._peers_done = False  # no peer event after the stopped one (the watch's last callbacks)
 
     def agree_t0(self) -> float:
-        """The run's ``t0``: given (``--t0``), or asked of the plant on the start key, once this
-        service said it is ready (all it can do before ``t0`` is done: the plant may fix it now)."""
+        """The run's ``t0``: given (``--t0``), or made known by the plant once this service said it
+        is ready (all it can do before ``t0`` is done: the plant may fix it now): in the plant's
+        key announcement when authentication is on (:mod:`sdnloop.service.start`), else on the
+        start key."""
         if self.cfg.t0 is not None:
             return self.cfg.t0
         self.announce_ready()
-        return fetch_t0(self.session, self.cfg.loop, self.stop, self.cfg.keys)
+        if self.cfg.keys is None:
+            return fetch_t0(self.session, self.cfg.loop, self.stop)
+        cfg = self.cfg
+        run_wall_s = cfg.end_time * cfg.time_scale
+
+        def acceptable(t0: float) -> bool:
+            return t0_acceptable(t0, joining=cfg.options.join, run_wall_s=run_wall_s,
+                                 slack_s=cfg.scenario.h * cfg.time_scale)
+
+        self._start_keys(None, acceptable)
+        assert self._exchange is not None
+        return t0_from_plant(self._exchange, self.stop)
+
+    def _start_keys(self, t0: float | None, acceptable=None) -> None:
+        """This service's side of the run's key agreement (once); the recorder only listens."""
+        keys = self.cfg.keys
+        if keys is None or self._exchange is not None:
+            return
+        names = [] if keys.identity is None else ready_names(self.name, self.cfg.scenario.m,
+                                                             self.cfg.options.flows)
+        self.run_keys = RunKeys(self.cfg.loop, t0, names, self.cfg.scenario.m, keys.identity, keys.keyring,
+                                accept_t0=acceptable)
+        self.macs = self.run_keys.macs
+        self._exchange = KeyExchange(self.session, self.run_keys)
 
     def announce_ready(self) -> None:
         """Declare this service's ready tokens (once): it can take part in the run
@@ -91,11 +116,7 @@ class Lifecycle:
         self.t0 = self.agree_t0() if t0 is None else t0
         keys = self.cfg.keys
         if keys is not None and keys.identity is not None:
-            names = ready_names(self.name, self.cfg.scenario.m, self.cfg.options.flows)
-            self.run_keys = RunKeys(self.cfg.loop, self.t0, names, self.cfg.scenario.m, keys.identity,
-                                    keys.keyring)
-            self.macs = self.run_keys.macs
-            self._exchange = KeyExchange(self.session, self.run_keys)
+            self._start_keys(self.t0)
         self.clock = self.cfg.clock(self.t0, spin=spin)
         self.source = log_source(source or self.name, self.cfg)
         log_signer = (keys.identity.signer(log_context(self.cfg.loop, self.t0, self.source))

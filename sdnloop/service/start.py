@@ -1,103 +1,99 @@
-"""Agreeing on the run's ``t0``: the plant answers on the start key, the others ask; late starts refused.
+"""Agreeing on the run's ``t0``: the plant announces it, the others learn it; late starts refused.
 
 The paper's timing (Section III-A) is a common time base: samples at ``kh``, deadlines at
 ``kh + dh``. Every service therefore maps model time through the same ``t0`` (the wall instant of
-model time 0, Unix seconds; see :mod:`sdnloop.clock`). It is given (``--t0``), or a service asks the
-plant (the clock-driven sensor, which chooses ``t0`` once the loop's services are ready, see
-:mod:`sdnloop.service.ready`) on the start key ``sdnloop/<loop>/start`` when the plant's ready token
-says it answers there.
+model time 0, Unix seconds; see :mod:`sdnloop.clock`). It is given (``--t0``), or the plant (the
+clock-driven sensor, which chooses ``t0`` once the loop's services are ready, see
+:mod:`sdnloop.service.ready`) makes it known:
+
+- authenticated, in its key announcement (:mod:`sdnloop.wire.run_keys`), signed once by the plant's
+  identity for that ``t0`` and the run id it drew, and answered to every query without another
+  signing: a flood of queries costs the plant a reply each, not a signature, so nobody's ``t0``
+  waits on a budget. A service takes the first plant announcement whose ``t0`` it may run from
+  (:func:`t0_acceptable`: not begun, or still running when it joins), so one replayed from an
+  earlier run is refused;
+- without authentication, as an unsigned start answer on ``sdnloop/<loop>/start``.
 """
 
 from __future__ import annotations
 
-import collections
-import os
 import time
+from typing import NoReturn
 
 import zenoh
 
 from sdnloop.clock import WallClock
 from sdnloop.errors import InputError, SdnloopError
+from sdnloop.service.key_exchange import KeyExchange
 from sdnloop.service.ready import wait_ready
 from sdnloop.service.stop import StopFlag, StopRequested
-from sdnloop.wire import (
-    KeyMaterial,
-    WireError,
-    pack_start,
-    signature_failure,
-    start_context,
-    start_key,
-    unpack_start,
-)
+from sdnloop.wire import WireError, pack_start, start_key, unpack_start
 
-#: Signed start answers the plant gives per second at most (each costs it a signing).
-START_ANSWERS_PER_S = 50
+#: Wall seconds a service waits for the plant's ``t0`` before it gives up.
+T0_TIMEOUT_S = 60.0
 
 
-def serve_t0(session: zenoh.Session, loop: str, t0: float,
-             keys: KeyMaterial | None = None) -> zenoh.Queryable:
-    """Answer queries on the start key with the run's ``t0``, signed by the plant's identity under
-    the query's nonce (its payload, up to 64 bytes) when ``keys`` are given (the plant does this):
-    an answer recorded earlier does not verify for a new query."""
-    identity = keys.identity if keys is not None else None
-    unsigned = pack_start(loop, t0)
-    answered: collections.deque[float] = collections.deque()  # when the last signed answers went out
+def t0_acceptable(t0: float, *, joining: bool, run_wall_s: float, slack_s: float) -> bool:
+    """Whether a service may run from wall instant ``t0``: not begun more than ``slack_s`` ago, or,
+    joining, a run of ``run_wall_s`` wall seconds that is not over."""
+    now = time.time()
+    return t0 + run_wall_s > now if joining else t0 - now > -slack_s
+
+
+def serve_t0(session: zenoh.Session, loop: str, t0: float) -> zenoh.Queryable:
+    """Answer queries on the start key with the run's ``t0``, unsigned (a run without
+    authentication; with it, the plant's key announcement carries ``t0``)."""
+    answer = pack_start(loop, t0)
 
     def reply(query: zenoh.Query) -> None:
-        if identity is None:
-            query.reply(query.key_expr, unsigned)
-            return
-        nonce = query.payload.to_bytes() if query.payload is not None else b""
-        if not 16 <= len(nonce) <= 64:
-            return  # not a query of ours: a signed answer needs the asker's fresh nonce
-        # each signed answer costs the plant's process a signing: a flood of queries is answered at
-        # START_ANSWERS_PER_S at most (a service asks once a second until it has t0)
-        now = time.monotonic()
-        while answered and now - answered[0] > 1.0:
-            answered.popleft()
-        if len(answered) >= START_ANSWERS_PER_S:
-            return
-        answered.append(now)
-        query.reply(query.key_expr, pack_start(loop, t0, identity.signer(start_context(loop, nonce))))
+        query.reply(query.key_expr, answer)
 
     return session.declare_queryable(start_key(loop), reply)
 
 
-def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, keys: KeyMaterial | None = None,
-             timeout_s: float = 60.0) -> float:
+def fetch_t0(session: zenoh.Session, loop: str, stop: StopFlag, timeout_s: float = T0_TIMEOUT_S) -> float:
     """Ask the start key for the run's ``t0``, once the plant's ready token is up, until an answer
-    for ``loop`` carries the plant's signature over this query's fresh nonce (any answer for
-    ``loop`` when ``keys`` is None), bounded by ``timeout_s``. An answer that does not verify is
-    ignored: anyone who reaches the bus can answer a query, and replay one they saw."""
+    for ``loop`` comes (a run without authentication), bounded by ``timeout_s``."""
     end = time.monotonic() + timeout_s
     refused = 0
     while time.monotonic() < end and not stop.is_set():
         # the plant declares its token once it answers: wait for that, not in a loop of queries
         if wait_ready(session, loop, ["plant"], end - time.monotonic(), stop):
             break  # the time is up, or stopped
-        nonce = os.urandom(16)
-        verifier = keys.keyring.verifier("plant", start_context(loop, nonce)) if keys is not None else None
-        # every queryable on the key, every reply: with Zenoh's defaults one nearest queryable answers
-        # and replies on one key are consolidated, so an impostor's answer could hide the plant's
         for reply in session.get(start_key(loop), timeout=1.0, target=zenoh.QueryTarget.ALL,
-                                 consolidation=zenoh.ConsolidationMode.NONE, payload=nonce):
+                                 consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
             try:
-                (got_loop, t0), sig, signed = unpack_start(reply.ok.payload.to_bytes())
+                (got_loop, t0), _, _ = unpack_start(reply.ok.payload.to_bytes())
             except WireError:
                 refused += 1
                 continue
-            if got_loop != loop or signature_failure(signed, sig, verifier):
-                refused += 1
-                continue
-            return t0
-        stop.wait(0.1)  # a token but no answer that verified (a fake token, or a plant that left)
+            if got_loop == loop:
+                return t0
+            refused += 1
+        stop.wait(0.1)  # a token but no answer (a fake token, or a plant that left)
+    _give_up(loop, stop, timeout_s, f" ({refused} answers were not a start answer for this loop)"
+             if refused else "")
+
+
+def t0_from_plant(exchange: KeyExchange, stop: StopFlag, timeout_s: float = T0_TIMEOUT_S) -> float:
+    """The run's ``t0`` from the plant's key announcement, taken by ``exchange``'s keys (which ask
+    until it comes, at most ``timeout_s``)."""
+    exchange.wait_for_plant(timeout_s, stop)
+    t0 = exchange.keys.t0
+    if t0 is None:
+        refused = sum(exchange.keys.refused.values())
+        _give_up(exchange.keys.loop, stop, timeout_s,
+                 f" ({refused} announcements were refused: {exchange.keys.refused})" if refused else "")
+    return t0
+
+
+def _give_up(loop: str, stop: StopFlag, timeout_s: float, why: str) -> NoReturn:
     if stop.is_set():
         raise StopRequested("stop requested")
-    why = f" ({refused} answers were not a signed start answer for this loop)" if refused else ""
-    raise InputError(f"--t0: not given and no plant answered on {start_key(loop)} "
-                     f"within {timeout_s:g} s{why}")
+    raise InputError(f"--t0: not given and no plant made it known for loop {loop!r} within "
+                     f"{timeout_s:g} s{why}")
 
 
 def check_not_started(clock: WallClock, service: str, slack_s: float = 0.0) -> None:

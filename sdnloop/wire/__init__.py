@@ -13,7 +13,6 @@ from sdnloop.wire.auth import (
     log_context,
     run_context,
     signature_failure,
-    start_context,
 )
 from sdnloop.wire.keyfiles import KEYS_ENV_VAR, KeyMaterial, load_keys, new_keys, retire_key, rotate_key
 from sdnloop.wire.keys import (
@@ -145,7 +144,6 @@ __all__ = [
     "run_context",
     "rx_link",
     "signature_failure",
-    "start_context",
     "start_key",
     "state_key",
     "tx_link",

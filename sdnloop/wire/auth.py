@@ -1,21 +1,20 @@
-"""Authenticating the loop's messages: an Ed25519 signature per message, one key pair per role.
+"""The roles' identities: an Ed25519 key pair per role, and what each signs.
 
     sig = Ed25519-Sign(sk_role, context || message without sig)
-    context = "sdnloop run" 0x00 loop 0x00 f64 t0                        state, command, apply
+    context = "sdnloop run" 0x00 loop 0x00 f64 t0 "keys" 0x00            a key announcement
               "sdnloop run" 0x00 loop 0x00 f64 t0 "log" 0x00 source       a log batch of source
-              "sdnloop start" 0x00 loop 0x00 nonce                         start answer (nonce: the query's)
 
 Each signing role (:data:`SIGNING_ROLES`) holds its own private key; every consumer holds only the
 public keyring, and accepts a message only when it is signed by a key of the role that produces it
-(a state sample by the plant's key, a command by the controller's, an apply by the actuator's, a
-log batch by its source's). So holding the actuator's key lets its holder sign applies and the
-actuator's log records, nothing else: with one shared HMAC key every holder could forge every
-channel, and with per-channel HMAC keys every consumer could forge what it consumes. The key id
+(an announcement by the role of the name it announces, a log batch by its source's). An identity
+signs its process's key announcement once per run (the control packets then carry a MAC under the
+run's link keys: :mod:`sdnloop.wire.run_keys`) and its log batches. So holding the actuator's key
+lets its holder take the actuator's part and sign its log records, nothing else. The key id
 (one byte of the header) names the key, so a role can roll over to a new key while the old one is
 still accepted (:mod:`sdnloop.wire.keyfiles`).
 
-The context is not sent: both ends know the loop and the run's ``t0`` (or the query's nonce), and a
-message signed for another run, another loop or an earlier query does not verify here.
+The context is not sent: both ends know the loop and the run's ``t0``, and a message signed for
+another run or another loop does not verify here.
 
 Ed25519 through PyNaCl (libsodium): HMAC is in the standard library, public-key signatures are not,
 and hand-written ones are a classic way to get them wrong (the choice and its cost:
@@ -35,11 +34,11 @@ from sdnloop.errors import InputError
 from sdnloop.wire.keys import check_loop
 
 #: What each role signs (the recorder signs nothing: it writes the log itself).
-SIGNING_ROLES: dict[str, tuple[str, ...]] = {
-    "plant": ("state", "start", "log"),
-    "controller": ("command", "log"),
-    "pathsim": ("log",),
-    "actuator": ("apply", "log"),
+SIGNING_ROLES: dict[str, tuple[str, ...]] = {  # and the links each tags (sdnloop.wire.run_keys)
+    "plant": ("keys", "log"),
+    "controller": ("keys", "log"),
+    "pathsim": ("keys", "log"),
+    "actuator": ("keys", "log"),
 }
 SIGNATURE_BYTES = 64
 #: Valid signatures a verifier remembers (a command's copies share one; a few commands in flight).
@@ -57,11 +56,6 @@ def log_context(loop: str, t0: float, source: str) -> bytes:
     """What the log batches of ``source`` in one run are signed under: a batch re-put under another
     source's key (``log/plant-1`` for ``log/plant``) does not verify there."""
     return run_context(loop, t0) + b"log\0" + check_loop(source, "source").encode("ascii")
-
-
-def start_context(loop: str, nonce: bytes) -> bytes:
-    """What a start answer to a query carrying ``nonce`` is signed under."""
-    return b"sdnloop start\0" + check_loop(loop).encode("ascii") + b"\0" + bytes(nonce)
 
 
 @dataclass(frozen=True)

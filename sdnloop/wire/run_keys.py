@@ -32,7 +32,7 @@ import hmac
 import os
 import struct
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import nacl.bindings
@@ -47,8 +47,8 @@ RUN_ID_BYTES = 16
 #: Why a receiver refuses a packet's tag (besides the ones in sdnloop.wire.auth.AUTH_REASONS).
 MAC_REASONS = frozenset({"unsigned", "no_key", "bad_mac"})
 #: Why an announcement is refused.
-ANNOUNCEMENT_REASONS = frozenset({"malformed", "wrong_loop", "wrong_run", "not_a_peer", "unsigned",
-                                  "unknown_key", "wrong_role", "bad_signature"})
+ANNOUNCEMENT_REASONS = frozenset({"malformed", "wrong_loop", "wrong_run", "stale_t0", "not_a_peer",
+                                  "unsigned", "unknown_key", "wrong_role", "bad_signature"})
 _ZERO_TAG = bytes(TAG_BYTES)
 
 
@@ -120,21 +120,28 @@ def mac_failure(macs: LinkMacs | None, link: str, data: bytes, tag: bytes | None
 class RunKeys:
     """One process's side of a run's key agreement (sans-IO).
 
-    ``names``: what it announces itself as; ``identity`` signs its announcements; ``keyring`` checks
-    the peers'. The plant passes no ``run_id`` and draws one; every other process passes none either
-    and takes the plant's from its announcement (announcements of others that come first wait for
-    it). :meth:`on_announcement` returns None when a peer's announcement was taken (its links have
-    keys in :attr:`macs`), else the reason it was refused."""
+    ``names``: what it announces itself as (none: it only listens, as the recorder does);
+    ``identity`` signs its announcements; ``keyring`` checks the peers'. The plant draws the run id;
+    every other process takes it from the plant's announcement (announcements of others that come
+    first wait for it). ``t0`` None: the process learns ``t0`` too from the plant's announcement,
+    signed by the plant's identity for that ``t0``, if ``accept_t0(t0)`` (a service refuses a run
+    that is over, or begun when it may not join: an announcement replayed from an earlier run).
+    :meth:`on_announcement` returns None when an announcement was taken (a peer's links have keys
+    in :attr:`macs`), else the reason it was refused."""
 
-    def __init__(self, loop: str, t0: float, names: Iterable[str], m: int, identity: Identity,
-                 keyring: Keyring) -> None:
-        self.loop, self.t0 = check_loop(loop), float(t0)
+    def __init__(self, loop: str, t0: float | None, names: Iterable[str], m: int, identity: Identity | None,
+                 keyring: Keyring, accept_t0: Callable[[float], bool] | None = None) -> None:
+        self.loop = check_loop(loop)
+        self.t0: float | None = None if t0 is None else float(t0)
+        self.accept_t0 = accept_t0
         self.names = list(names)
         self.links = links_of(self.names, m)
         self.peers = sorted({end for ends in self.links.values() for end in ends} - set(self.names))
         self.identity, self.keyring = identity, keyring
         self._private = nacl.public.PrivateKey.generate()
         self.public = self._private.public_key.encode()
+        if "plant" in self.names and self.t0 is None:
+            raise ValueError("the plant fixes t0: it cannot learn it")
         self.run_id: bytes | None = os.urandom(RUN_ID_BYTES) if "plant" in self.names else None
         self.macs = LinkMacs()
         self.announced: dict[str, bytes] = {}  # peer name -> its public key, as taken
@@ -149,7 +156,7 @@ class RunKeys:
 
     def announcement(self, name: str) -> bytes:
         """This process's signed announcement as ``name`` (the run id must be known)."""
-        if name not in self.names or self.run_id is None:
+        if name not in self.names or self.run_id is None or self.t0 is None or self.identity is None:
             raise ValueError(f"cannot announce {name!r}: not one of {self.names}, or the run id is unknown")
         signer = self.identity.signer(keys_context(self.loop, self.t0))
         return pack_announcement(self.loop, self.t0, self.run_id, name, self.public, signer)
@@ -170,17 +177,26 @@ class RunKeys:
             ann, sig, signed = unpack_announcement(payload)
         except WireError:
             return "malformed"
-        if ann.loop != self.loop or ann.t0 != self.t0:
+        if ann.loop != self.loop:
             return "wrong_loop"
         if ann.name in self.names and ann.public == self.public:
             return None  # its own, back from the bus
         if ann.name not in self.peers and not (ann.name == "plant" and self.needs_plant):
             return "not_a_peer"
+        if self.t0 is None and ann.name != "plant":
+            self._pending[ann.name] = payload  # checked once the plant's gave t0 and the run id
+            return None
+        if self.t0 is not None and ann.t0 != self.t0:
+            return "wrong_run"
         role = role_of_source(ann.name)
-        failure = self.keyring.verifier(role, keys_context(self.loop, self.t0), cache=False).failure(
+        failure = self.keyring.verifier(role, keys_context(self.loop, ann.t0), cache=False).failure(
             signed[4] if len(signed) > 4 else 0, signed, sig)
         if failure is not None:
             return failure
+        if self.t0 is None:  # the plant's, signed for the t0 it names
+            if self.accept_t0 is not None and not self.accept_t0(ann.t0):
+                return "stale_t0"
+            self.t0 = ann.t0
         if self.run_id is None:
             if ann.name != "plant":
                 self._pending[ann.name] = payload  # checked again once the run id is known
@@ -199,7 +215,7 @@ class RunKeys:
 
     def _derive(self, peer: str, public: bytes) -> None:
         shared = nacl.bindings.crypto_scalarmult(self._private.encode(), public)
-        assert self.run_id is not None
+        assert self.run_id is not None and self.t0 is not None
         for link, (producer, receiver) in self.links.items():
             if peer not in (producer, receiver):
                 continue

@@ -75,31 +75,53 @@ def test_what_never_finds_a_recorder_is_counted():
         service.close()
 
 
-def test_a_flood_of_start_queries_gets_a_bounded_number_of_signed_answers(tmp_path):
-    from sdnloop.service.start import START_ANSWERS_PER_S, serve_t0
-    from sdnloop.wire import load_keys, new_keys, start_key
+def test_a_flood_of_queries_for_t0_costs_the_plant_no_signing_and_every_service_learns_it(tmp_path):
+    """The plant signs its announcement (t0, the run id, its link key) once; every query is answered
+    with those same bytes, so 2000 queries from an outsider cost it replies, not signatures, and a
+    service asking meanwhile learns t0 (there is no budget for the flood to use up)."""
+    import threading
+
+    from sdnloop.service.key_exchange import KeyExchange
+    from sdnloop.service.start import t0_from_plant
+    from sdnloop.service.stop import StopFlag
+    from sdnloop.wire import RunKeys, keys_all_key, keys_key, load_keys, new_keys
 
     new_keys(tmp_path)
     port = free_port()
     plant = open_session(SessionOptions(listen=[f"tcp/127.0.0.1:{port}"]))
-    asker = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    outsider = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    service = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
+    keys = load_keys(tmp_path, "plant")
+    announcer = KeyExchange(plant, RunKeys("loop1", T0, ["plant"], 2, keys.identity, keys.keyring))
+    querier = outsider.declare_querier(keys_key("loop1", "plant"))  # matched once the queryable reached it
+    assert wait_matching(querier)
+    querier.undeclare()
+    answers: list[bytes] = []
+
+    def flood() -> None:
+        end = time.monotonic() + 20  # bounded in count and time
+        for _ in range(2000):
+            if time.monotonic() > end:
+                break
+            for reply in outsider.get(keys_all_key("loop1"), timeout=0.5):
+                if reply.ok is not None:
+                    answers.append(reply.ok.payload.to_bytes())
+
+    flooder = threading.Thread(target=flood)
     try:
-        queryable = serve_t0(plant, "loop1", T0, load_keys(tmp_path, "plant"))
-        querier = asker.declare_querier(start_key("loop1"))  # matched once the queryable reached the asker
-        assert wait_matching(querier)
-        querier.undeclare()
-        answers = 0
-        start = time.monotonic()
-        for _ in range(3 * START_ANSWERS_PER_S):  # well over the limit, within a second or so
-            for reply in asker.get(start_key("loop1"), payload=b"n" * 16, timeout=0.5):
-                answers += reply.ok is not None
-        elapsed = time.monotonic() - start
-        # at most the limit per started second of the burst, and never none
-        assert 1 <= answers <= START_ANSWERS_PER_S * (int(elapsed) + 1), (answers, elapsed)
-        queryable.undeclare()
+        flooder.start()
+        learner = KeyExchange(service, RunKeys("loop1", None, ["controller"], 2,
+                                               load_keys(tmp_path, "controller").identity, keys.keyring))
+        assert t0_from_plant(learner, StopFlag(install=False), timeout_s=20) == T0
+        assert learner.keys.run_id == announcer.keys.run_id
+        flooder.join(30)
+        assert len(answers) >= 1000 and len(set(answers)) == 1  # one signing, the same bytes for all
+        learner.close()
+        announcer.close()
     finally:
-        asker.close()
-        plant.close()
+        flooder.join(30)
+        for s in (service, outsider, plant):
+            s.close()
 
 
 def test_the_recorders_batch_window_takes_overtaken_batches_once_and_refuses_old_ones():

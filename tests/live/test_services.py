@@ -38,30 +38,30 @@ from helpers import (
 from sdnloop.log.reader import read_run
 from sdnloop.scenario import RunSettings
 from sdnloop.service.ready import declare_ready
-from sdnloop.service.start import serve_t0
 from sdnloop.session import SessionOptions, open_session
 from sdnloop.wire import (
     CommandCopy,
     Identity,
     LinkMacs,
+    RunKeys,
     apply_key,
     encode,
     flow_rx_key,
     flow_tx_key,
+    keys_key,
     load_keys,
     log_context,
     new_keys,
     pack_apply,
-    pack_start,
     pack_state,
     peek_command,
     retag_copy,
     run_context,
-    start_context,
-    start_key,
     state_key,
     unpack_apply,
 )
+from sdnloop.wire.packets import pack_announcement
+from sdnloop.wire.run_keys import keys_context
 
 SCENARIO = PAPER_TOML
 KEYDIR = shared_keys()  # one key per role, for these tests only
@@ -353,10 +353,9 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path,
     session = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{cport}"]))
     answered: list[int] = []
     try:
-        # the test is the plant: it fixes t0 once the others are ready, answers on the start key
-        # and says it does with its ready token, as the plant's service would
+        # the test is the plant: it fixes t0 once the others are ready, announces it with its link
+        # key and says it does with its ready token, as the plant's service would
         t0 = time.time() + 1.0
-        start_answers = serve_t0(session, "loop1", t0, load_keys(KEYDIR, "plant"))
         played = PlayedRoles(session, "loop1", t0, 2, KEYDIR, {"plant": ["plant"]})
         ready = declare_ready(session, "loop1", ["plant"])
         sub = session.declare_subscriber(flow_tx_key("loop1", 1),
@@ -377,7 +376,7 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path,
         assert summary["commands"] == steps and not summary["stopped_early"]
         assert sorted(answered) == list(range(steps))
         sub.undeclare()
-        for declared in (*ready, start_answers):
+        for declared in ready:
             declared.undeclare()
         played.close()
     finally:
@@ -390,9 +389,9 @@ def test_a_sample_with_a_k_beyond_the_run_does_not_stop_the_controller(tmp_path,
 
 def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch):
     """An outsider on the bus without this run's link keys: its samples are not answered, its
-    applies do not move the plant, its start answers (unsigned, signed with another key, or signed
-    by the plant for another query, and in the past) do not set anyone's t0. Every forgery is
-    counted; the plant follows only what it was really given."""
+    applies do not move the plant, its announcements of the plant (unsigned, signed with another
+    key, or the plant's own from an earlier run) do not set anyone's t0. Every forgery is counted;
+    the plant follows only what it was really given."""
     steps, ts = 30, 0.02
     common = ["--scenario", str(SCENARIO), "--steps", str(steps), "--time-scale", repr(ts), *watch.args]
     rec, rport = start("record", *common, "--out", str(tmp_path / "f.mcap"), "--sources", "plant,controller")
@@ -401,24 +400,29 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch
     procs = [rec]
     try:
         plant_id = load_keys(KEYDIR, "plant").identity
-        old_query = start_context("loop1", b"n" * 16)
-        old_answer = pack_start("loop1", time.time() - 30.0, plant_id.signer(old_query))
         impostor = Identity("plant", plant_id.key_id, nacl.signing.SigningKey.generate())
+        # the plant's own announcement of an earlier run (recorded then), one signed by a stranger
+        # under the plant's key id, and one unsigned: each with a t0 of its own
+        old_t0, fake_t0 = time.time() - 30.0, time.time() + 3.0
+        old_run = RunKeys("loop1", old_t0, ["plant"], 2, plant_id, load_keys(KEYDIR, None).keyring)
+        forged = [old_run.announcement("plant"),
+                  pack_announcement("loop1", fake_t0, bytes(16), "plant", bytes(32),
+                                    impostor.signer(keys_context("loop1", fake_t0)))]
+        forged.append(forged[1][:4] + b"\0" + forged[1][5:-64])
 
-        def fake_start(query: zenoh.Query) -> None:  # answers first, with a t0 long gone
-            nonce = query.payload.to_bytes()
-            query.reply(query.key_expr, pack_start("loop1", time.time() - 100.0))
-            query.reply(query.key_expr, pack_start("loop1", time.time() - 50.0,
-                                                   impostor.signer(start_context("loop1", nonce))))
-            query.reply(query.key_expr, old_answer)  # the plant's own signature, for another query
+        def fake_plant(query: zenoh.Query) -> None:  # answers too, under the plant's name
+            for payload in forged:
+                query.reply(keys_key("loop1", "plant"), payload)
 
-        fakes = outsider.declare_queryable(start_key("loop1"), fake_start)
+        fakes = outsider.declare_queryable(keys_key("loop1", "plant"), fake_plant)
+        for payload in forged:
+            outsider.put(keys_key("loop1", "plant"), payload)
         # the plant fixes t0 once the recorder and the controller are ready (no shaper, no actuator)
         plant, pport = start("plant", *common, "--wait-for", "record,controller",
                              "--connect", f"tcp/127.0.0.1:{rport}")
         procs.append(plant)
         ctl, _ = start("controller", *common, "--connect", f"tcp/127.0.0.1:{rport}",
-                       "--connect", f"tcp/127.0.0.1:{pport}")  # t0 from the start key
+                       "--connect", f"tcp/127.0.0.1:{pport}")  # t0 from the plant's announcement
         procs.append(ctl)
         watch.wait(ctl, "loop1", "controller")
         watch.wait(plant, "loop1", "plant")
@@ -428,22 +432,24 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch
         # every forgery must reach its target: the controller's subscriber to the samples and the
         # plant's to the applies, each declared once that service has its t0
         assert wait_matching(states, applies), "the controller's or the plant's subscription did not come"
-        forged = 0
+        forged_states = 0
         # untagged, tagged with another run's link keys, and with keys of its own: without the
         # plant's or the controller's key pair of this run it cannot derive the state link's key
         other_run = agreed_macs("loop1", 2)
         for k in range(steps):
             for macs in (None, other_run["plant"], LinkMacs({"state": os.urandom(32)})):
                 states.put(pack_state("loop1", k, k, float(k), [50.0], macs))
-                forged += 1
+                forged_states += 1
             for macs in (None, other_run["actuator"], LinkMacs({"apply": os.urandom(32)})):
                 applies.put(pack_apply("loop1", k, k, float(k + 2), float(k + 2), True, 1, [7.0], macs))
         code, plant_summary, err = finish(plant, timeout_s=40)
         assert code == 0, err
         code, ctl_summary, err = finish(ctl, timeout_s=40)
         assert code == 0, err
-        assert ctl_summary["commands"] == steps and ctl_summary["bad_state"] == forged
-        assert plant_summary["bad_apply"] == forged
+        assert ctl_summary["commands"] == steps and ctl_summary["bad_state"] == forged_states
+        # each forged announcement refused (stale_t0, bad_signature, unsigned; wrong_run once t0 was known)
+        assert sum(ctl_summary["key_refusals"].values()) >= len(forged), ctl_summary["key_refusals"]
+        assert plant_summary["bad_apply"] == forged_states
         fakes.undeclare()
     finally:
         outsider.close()
@@ -456,6 +462,10 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch
     a_h = float(np.exp(0.25))
     xs = {r.k: r.x[0] for r in run.records("/plant/state")}
     assert all(xs[k] == pytest.approx(2.0 * a_h**k, rel=1e-9) for k in range(steps))
+    # the controller ran the plant's own run: the same run id in both started events
+    started = {e.detail.split(":", 1)[0]: json.loads(e.detail.split(": ", 1)[1])
+               for e in run.records("/run/event") if e.kind == "started"}
+    assert started["controller"]["run_id"] == started["plant"]["run_id"] is not None
     # and the controller answered the plant's own samples only
     assert sorted(c.k for c in run.records("/controller/command")) == list(range(steps))
 

@@ -1,6 +1,6 @@
 """Signatures, identities and tags: every signed packet kind signed by its role under the run's
 context, every way a check fails (unsigned, unknown key, another role's key, tampering, another run
-or loop, an old start answer), which link keys each role holds, a tagged copy's tags, the key
+or loop), which link keys each role holds, a tagged copy's tags, the key
 directory (new, rotate, retire, permissions, one-line errors) and the ``sdnloop keys`` command."""
 
 from __future__ import annotations
@@ -22,15 +22,12 @@ from sdnloop.wire import (
     new_keys,
     pack_command,
     pack_log,
-    pack_start,
     retire_key,
     rotate_key,
     run_context,
     signature_failure,
-    start_context,
     unpack_command,
     unpack_log,
-    unpack_start,
 )
 from sdnloop.wire.packets import pack_announcement, unpack_announcement
 from sdnloop.wire.run_keys import keys_context
@@ -137,17 +134,6 @@ def test_holding_the_actuators_keys_tags_applies_only():
         assert len(holders) == 2 and len({macs[r].keys[link] for r in holders}) == 1, link
     keys = [k for m in macs.values() for k in m.keys.values()]
     assert len(set(keys)) == 7  # one key per link: 3 + 2 flows x (tx, rx)
-
-
-def test_a_start_answer_verifies_only_for_the_query_it_answers(keydir):
-    ring = load_keys(keydir, None).keyring
-    plant = load_keys(keydir, "plant").identity
-    nonce, other = os.urandom(16), os.urandom(16)
-    (_, t0), sig, signed = unpack_start(pack_start("loop1", T0, plant.signer(start_context("loop1", nonce))))
-    assert t0 == T0
-    assert signature_failure(signed, sig, ring.verifier("plant", start_context("loop1", nonce))) is None
-    assert signature_failure(signed, sig, ring.verifier("plant", start_context("loop1", other))) == \
-        "bad_signature"  # a recorded answer replayed to a new query
 
 
 def test_key_files_are_private_and_the_keyring_holds_no_secret(keydir):

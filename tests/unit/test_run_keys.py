@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+from collections import Counter
 
 import nacl.bindings
 import pytest
@@ -63,10 +64,12 @@ def test_an_announcement_is_taken_only_from_its_roles_identity_for_this_run():
     context = keys_context(LOOP, T0)
     refused = {
         "malformed": b"junk",
-        "wrong_loop": pack_announcement(LOOP, T0 + 1, plant.run_id, "actuator", actuator.public,
-                                        identity("actuator").signer(keys_context(LOOP, T0 + 1))),
-        "wrong_run": pack_announcement(LOOP, T0, bytes(16), "actuator", actuator.public,
-                                       identity("actuator").signer(context)),
+        "wrong_loop": pack_announcement("loop2", T0, plant.run_id, "actuator", actuator.public,
+                                        identity("actuator").signer(keys_context("loop2", T0))),
+        "wrong_run": pack_announcement(LOOP, T0 + 1, plant.run_id, "actuator", actuator.public,
+                                       identity("actuator").signer(keys_context(LOOP, T0 + 1))),
+        "wrong_run ": pack_announcement(LOOP, T0, bytes(16), "actuator", actuator.public,
+                                        identity("actuator").signer(context)),  # another run id
         # the pathsim key claiming the actuator's name: a valid key of another role
         "wrong_role": pack_announcement(LOOP, T0, plant.run_id, "actuator", bytes(32),
                                         identity("pathsim").signer(context)),
@@ -76,8 +79,8 @@ def test_an_announcement_is_taken_only_from_its_roles_identity_for_this_run():
         "unsigned": genuine[:4] + b"\0" + genuine[5:-64],
     }
     for reason, payload in refused.items():
-        assert controller.on_announcement(payload) == reason, reason
-    assert controller.refused == dict.fromkeys(refused, 1)
+        assert controller.on_announcement(payload) == reason.strip(), reason
+    assert controller.refused == dict(Counter(r.strip() for r in refused))
     assert controller.missing() == ["actuator", "pathsim-1", "pathsim-2"]
     assert controller.on_announcement(genuine) is None
     assert "command" not in actuator.macs.keys  # the actuator has not taken the controller's yet
@@ -121,3 +124,27 @@ def test_an_announcement_names_one_of_the_processes_names_and_needs_the_run_id()
         controller.announcement("controller")  # no run id yet
     ann, sig, _ = unpack_announcement(run_keys("plant").announcement("plant"))
     assert ann.name == "plant" and len(ann.public) == 32 and len(sig) == 64
+
+
+def test_a_service_learns_t0_from_the_plants_announcement_if_it_may_run_from_it():
+    """Without --t0 a service takes t0 and the run id from the plant's signed announcement; one
+    replayed from an earlier run (t0 long past) is refused, and so is one the plant's key did not
+    sign."""
+    now = 1_800_000_000.0
+    old = RunKeys(LOOP, now - 600, ["plant"], 2, identity("plant"), ROLE_RING)
+    plant = RunKeys(LOOP, now + 1, ["plant"], 2, identity("plant"), ROLE_RING)
+    learner = RunKeys(LOOP, None, ["actuator"], 2, identity("actuator"), ROLE_RING,
+                      accept_t0=lambda t0: t0 > now)
+    context = keys_context(LOOP, now + 1)
+    impostor = pack_announcement(LOOP, now + 1, bytes(16), "plant", bytes(32),
+                                 identity("plant", key_of="pathsim").signer(context))
+    early = RunKeys(LOOP, now + 1, ["controller"], 2, identity("controller"), ROLE_RING)  # a peer's: held
+    early.on_announcement(plant.announcement("plant"))
+    assert learner.on_announcement(early.announcement("controller")) is None and learner.t0 is None
+    assert learner.on_announcement(old.announcement("plant")) == "stale_t0"
+    assert learner.on_announcement(impostor) == "wrong_role"
+    assert learner.t0 is None and learner.needs_plant
+    assert learner.on_announcement(plant.announcement("plant")) is None
+    assert learner.t0 == now + 1 and learner.run_id == plant.run_id
+    with pytest.raises(ValueError):
+        RunKeys(LOOP, None, ["plant"], 2, identity("plant"), ROLE_RING)  # the plant fixes t0
