@@ -1,6 +1,7 @@
 """The plant and its sensor as a Zenoh service: ``x_{j+1} = A_h x_j + B_h v_j`` (eq. (3)).
 
-Without ``--t0`` the plant fixes the run's ``t0``: it waits for the loop's services to be ready
+The plant writes the run's ``/run/meta``, the first record of its signed log stream. Without
+``--t0`` it also fixes the run's ``t0``: it waits for the loop's services to be ready
 (:mod:`sdnloop.service.ready`), then picks ``t0 = now + run.start_delay`` and answers the others on
 the start key.
 
@@ -30,7 +31,7 @@ import zenoh
 
 from sdnloop.discretize import discretize
 from sdnloop.errors import SdnloopError
-from sdnloop.log.contract import TOPIC_STATE
+from sdnloop.log.contract import TOPIC_META, TOPIC_STATE, make_meta
 from sdnloop.plant import Plant, noise_generator
 from sdnloop.plant_core import Effect, Fault, PlantCore, PublishSample, RecordSample, Wake
 from sdnloop.service.lifecycle import Lifecycle
@@ -75,6 +76,10 @@ def run_plant(life: Lifecycle) -> dict:
         delay = cfg.options.start_delay
         t0 = time.time() + (delay if delay is not None else sc.run.start_delay)
     clock, log = life.begin(t0=t0, spin=False)  # no busy-wait: see the module's docstring
+    # the run's meta, first in the plant's signed stream: the plant fixes t0, so it says what the run is
+    meta = make_meta(sc, loop=cfg.loop, seed=cfg.seed, t0=t0, time_scale=cfg.time_scale,
+                     options={"steps": cfg.steps}, authenticated=cfg.keys is not None)
+    log.emit(TOPIC_META, **meta.model_dump(mode="json", exclude={"seq"}))
     queryable = serve_t0(session, cfg.loop, t0, cfg.keys)  # for services started without --t0
     # before any apply can come in: the core integrates the periods before d at once
     core = PlantCore(cfg.loop, plant, sc.d, sc.h, cfg.steps, signer=life.signer,

@@ -3,7 +3,7 @@
 The run log is the evidence that the loop kept the paper's rules (Section III-A): each sample,
 command, shaped copy, arrival and application. Services publish their records, numbered per topic,
 on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK`` (a full queue blocks the
-sender instead of dropping), several records per message as JSON Lines when they queue up; the
+sender instead of dropping), several records per message when they queue up; the
 recorder subscribes to ``sdnloop/<loop>/log/*``, queues what arrives (the Zenoh callback only
 enqueues) and, from one thread, feeds it to :class:`sdnloop.log.recorder_core.RecorderCore` and
 writes what the core admits through :class:`sdnloop.log.writer.RunLogWriter`, which completes a
@@ -11,7 +11,8 @@ chunk at least every ``flush_interval_s``, so a killed recorder loses at most th
 (``sdnloop recover``).
 
 The rules are the core's: which batches are admitted (their source's role signed them for this run,
-their number is new) and which get a ``/recorder/reject`` record instead, the gaps counted in every
+their number is new, their records are on their role's topics) and written whole with their seal,
+and which get a ``/recorder/reject`` record instead, the gaps counted in every
 (source, topic)'s sequence numbers, and when the recording ends. It stops on SIGINT/SIGTERM; or
 once the sources named by ``--sources`` all reported ``stopped``; or, by default, once the loop it
 records has ended (:func:`~sdnloop.log.recorder_core.loop_ended`), so a recorder started by hand
@@ -39,7 +40,14 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from sdnloop.log.contract import RECORD_MODELS, make_meta, schema_bytes
+from sdnloop.log.contract import (
+    RECORD_MODELS,
+    TOPIC_SEAL,
+    RecorderSettings,
+    make_meta,
+    schema_bytes,
+    software_versions,
+)
 from sdnloop.log.recorder_core import (
     SOURCE,
     Begin,
@@ -105,8 +113,9 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
         for effect in effects:
             if isinstance(effect, Write):
                 writer.write(effect.topic, effect.record, effect.log_ns,
-                             publish_time_ns=effect.publish_time_ns, source=effect.source)
-                if live is not None:
+                             publish_time_ns=effect.publish_time_ns, source=effect.source,
+                             data=effect.data, sequence=effect.sequence)
+                if live is not None and effect.topic != TOPIC_SEAL:  # a seal is for the verifier
                     live.offer(effect.topic, effect.record, effect.log_ns)
             elif isinstance(effect, Draining):
                 foreground_priority()  # the loop is over: finishing the file is what is waited for
@@ -114,10 +123,17 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 return effect
         return None
 
-    options = {"join": cfg.options.join, "steps": cfg.steps}
-    meta = make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0, time_scale=cfg.time_scale,
-                     options=options)
-    carry_out(core.handle(Begin(meta, wall_ns(), time.monotonic())))
+    # the run's meta is the plant's, in its stream; a recorder joining a run in progress missed it
+    # (it went to the recorder before), so it writes one of its own, which says that it joined
+    # (a recording that no plant's meta reaches ends with this one, so the log still says what ran)
+    own = make_meta(cfg.scenario, loop=cfg.loop, seed=cfg.seed, t0=t0, time_scale=cfg.time_scale,
+                    options={"join": cfg.options.join, "steps": cfg.steps},
+                    authenticated=cfg.keys is not None)
+    settings = RecorderSettings(seq=0, loop=cfg.loop, verifies=cfg.keys is not None, join=cfg.options.join,
+                                versions=software_versions())
+    begin = Begin(own if cfg.options.join else None, wall_ns(), time.monotonic(), settings,
+                  fallback=None if cfg.options.join else own)
+    carry_out(core.handle(begin))
     if ready is not None:
         ready.set()
     life.usage.mark_run_start()  # its CPU by thread counts the recording, not the start-up

@@ -11,9 +11,14 @@ This module is the one place that names topics and fields; the writer, the reade
 - times inside records are model seconds; vectors are JSON lists; flows count from 1 to m;
 - every record has ``seq``: the source that produced it numbers its records per topic from 0, so a
   gap (a lost record) is visible; a finished run has none. The source is the MCAP channel's
-  ``source`` metadata (one channel per topic and source);
+  ``source`` metadata (one channel per topic and source): the stream that signed the record,
+  never a field inside it;
+- each topic has one writing role (:func:`topic_role`): a record on it comes from a stream of that
+  role (``/run/event`` from any service); each batch of a stream is stored as its records and one
+  ``/log/seal`` (:class:`LogSeal`), from which the batch's signed bytes are rebuilt;
 - an MCAP message's ``log_time`` (and ``publish_time``) is the wall clock, Unix nanoseconds, of the
-  record's event in the process where it happened;
+  record's event in the process where it happened; its ``sequence`` is its number in the file
+  (0, 1, 2, ... in the order written), by which a seal names its batch's records;
 - messages are JSON (``message_encoding = "json"``) with ``jsonschema`` schemas generated from the
   models below, so Foxglove opens a log as is.
 """
@@ -35,7 +40,9 @@ from typing_extensions import TypedDict
 
 from sdnloop.errors import LogError
 
-CONTRACT_VERSION = "sdnloop-log/1"
+CONTRACT_VERSION = "sdnloop-log/2"
+#: The contract of the logs written before each batch was kept with its signature.
+UNSEALED_CONTRACT = "sdnloop-log/1"
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 
@@ -47,6 +54,8 @@ TOPIC_APPLY = "/actuator/apply"
 TOPIC_REJECT = "/actuator/reject"
 TOPIC_EVENT = "/run/event"
 TOPIC_LOG_REJECT = "/recorder/reject"
+TOPIC_RECORDER = "/recorder/settings"
+TOPIC_SEAL = "/log/seal"
 _FLOW_TOPIC = re.compile(r"^/flow/([1-9][0-9]{0,4})/shaped$")
 
 _RECORD_CONFIG = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
@@ -93,7 +102,9 @@ class Record(BaseModel):
 
 
 class RunMeta(Record):
-    """``/run/meta``: what the run was; written once, first, by whoever starts the run."""
+    """``/run/meta``: what the run was; written once, first in its stream, by the plant (which fixes
+    ``t0``), or by the in-process writer of a virtual run (or by a recorder that joined a run in
+    progress, whose meta went to the recorder before it)."""
 
     model_config = _RECORD_CONFIG
     seq: int = _Seq
@@ -104,6 +115,10 @@ class RunMeta(Record):
     time_scale: float = Field(gt=0, description="wall seconds per model second")
     versions: dict[str, str] = Field(description="software versions, package -> version")
     options: JsonObject = Field(default_factory=dict, description="run options beyond the scenario")
+    authenticated: bool = Field(default=False, description="whether every service of the run signs "
+                                "its packets and log batches (a property of the run)")
+    run_id: str | None = Field(default=None, pattern=r"^[0-9a-f]{2,128}$",
+                               description="the run's random id (hex), from the start handshake")
 
 
 class PlantState(Record):
@@ -190,12 +205,40 @@ class RecorderReject(Record):
 
     model_config = _RECORD_CONFIG
     seq: int = _Seq
-    reason: str = Field(description="malformed, wrong_loop, unknown_source, replayed, or a signature "
-                                     "reason: unsigned, unknown_key, wrong_role, bad_signature")
+    reason: str = Field(description="malformed, wrong_loop, unknown_source, replayed, wrong_topic, or a "
+                                     "signature reason: unsigned, unknown_key, wrong_role, bad_signature")
     source: str = Field(description="the source its key expression names (not trusted: it failed)")
     batch: int | None = Field(default=None, description="the batch number it carried, if readable")
     size: int = Field(ge=0, description="payload bytes")
     detail: str = ""
+
+
+class RecorderSettings(Record):
+    """``/recorder/settings``: the recorder's own view of the recording, written once, first."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    loop: str
+    verifies: bool = Field(description="whether it admitted only batches signed by their source's role")
+    join: bool = Field(default=False, description="it joined the run in progress")
+    versions: dict[str, str] = Field(description="software versions, package -> version")
+
+
+class LogSeal(Record):
+    """``/log/seal``: batch ``seq`` of the channel's source, as the recorder received it, less its
+    records' frames (its records are the ``count`` messages numbered ``first``, ``first + 1``, ...).
+
+    The batch's signed bytes are ``head`` followed by the frames of those records
+    (:func:`sdnloop.wire.log_framing`, from each message's topic, log time and bytes), ``sig`` the
+    signature over them (null: unsigned); docs/log-format.md."""
+
+    model_config = _RECORD_CONFIG
+    seq: int = _Seq
+    head: str = Field(pattern=r"^[0-9a-f]+$", description="the batch's bytes before its first record (hex)")
+    sig: str | None = Field(pattern=r"^[0-9a-f]{128}$",
+                            description="its Ed25519 signature (hex); null: unsigned")
+    first: int = Field(ge=0, lt=2**32, description="MCAP sequence of its first record")
+    count: int = Field(ge=0, description="its records")
 
 
 class RunEvent(Record):
@@ -218,7 +261,33 @@ TOPIC_MODELS: dict[str, type[Record]] = {
     TOPIC_REJECT: ActuatorReject,
     TOPIC_EVENT: RunEvent,
     TOPIC_LOG_REJECT: RecorderReject,
+    TOPIC_RECORDER: RecorderSettings,
+    TOPIC_SEAL: LogSeal,
 }
+
+#: The role whose streams write each fixed topic (a flow topic: pathsim's); ``/run/event``: any
+#: service; the recorder's own topics: the recorder's, never in a batch.
+_TOPIC_ROLES: dict[str, str | None] = {
+    TOPIC_META: "plant", TOPIC_STATE: "plant", TOPIC_COMMAND: "controller", TOPIC_ARRIVAL: "actuator",
+    TOPIC_APPLY: "actuator", TOPIC_REJECT: "actuator", TOPIC_EVENT: None, TOPIC_LOG_REJECT: "recorder",
+    TOPIC_RECORDER: "recorder", TOPIC_SEAL: "recorder",
+}
+
+
+def topic_role(topic: str) -> str | None:
+    """The role that may write ``topic`` (``recorder``: the recorder itself, in no batch); None:
+    any service (``/run/event``). LogError for a topic the contract does not have."""
+    if topic in _TOPIC_ROLES:
+        return _TOPIC_ROLES[topic]
+    if flow_of_topic(topic) is not None:
+        return "pathsim"
+    raise LogError(f"topic {topic!r} is not in the sdnloop log contract")
+
+
+def may_write(role: str, topic: str) -> bool:
+    """Whether a stream of ``role`` may carry a record on ``topic`` (a contract topic)."""
+    owner = topic_role(topic)
+    return owner != "recorder" and (owner is None or owner == role)
 RECORD_MODELS: tuple[type[Record], ...] = (*TOPIC_MODELS.values(), FlowShaped)
 
 
@@ -337,7 +406,9 @@ class Sequencer:
 
 
 class LogEnvelope(BaseModel):
-    """A record on its way to the recorder over ``sdnloop/<loop>/log/<source>`` (JSON)."""
+    """A record as ``sdnloop replay`` republishes it on ``sdnloop/<loop>/log/<source>`` (JSON), for
+    the tools that follow a replay; a service's log batch frames its records in binary instead
+    (:func:`sdnloop.wire.pack_log`)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
     topic: str
@@ -351,7 +422,7 @@ _ENVELOPE_KEYS = frozenset(LogEnvelope.model_fields)
 
 def encode_envelope(topic: str, record: BaseModel, log_time_ns: int,
                     publish_time_ns: int | None = None) -> bytes:
-    """The bytes a service puts on its log key for one record."""
+    """The bytes a replay puts on a log key for one record."""
     record = parse_record(topic, record)
     publish = log_time_ns if publish_time_ns is None else publish_time_ns
     for name, value in (("log_time_ns", log_time_ns), ("publish_time_ns", publish)):
@@ -364,7 +435,7 @@ def encode_envelope(topic: str, record: BaseModel, log_time_ns: int,
 
 def decode_envelope(payload: bytes) -> tuple[str, Record, int, int]:
     """``(topic, record, log_time_ns, publish_time_ns)`` from log-key bytes; LogError if invalid."""
-    # checked by hand, then the record by its model (the recorder's hot path; same rules as LogEnvelope)
+    # checked by hand, then the record by its model (same rules as LogEnvelope, faster)
     try:
         env = from_json(payload, allow_inf_nan=False)
     except (ValueError, TypeError, RecursionError):
@@ -400,12 +471,13 @@ def software_versions() -> dict[str, str]:
 
 
 def make_meta(scenario: Any, *, loop: str, seed: int, t0: float, time_scale: float,
-              options: dict[str, Any] | None = None, seq: int = 0) -> RunMeta:
+              options: dict[str, Any] | None = None, seq: int = 0, authenticated: bool = False) -> RunMeta:
     """The ``/run/meta`` record; ``scenario`` is a :class:`sdnloop.scenario.Scenario` or its dict."""
     if isinstance(scenario, BaseModel):
         scenario = scenario.model_dump(mode="json")
     return RunMeta(seq=seq, loop=loop, scenario=dict(scenario), seed=seed, t0=float(t0),
-                   time_scale=float(time_scale), versions=software_versions(), options=dict(options or {}))
+                   time_scale=float(time_scale), versions=software_versions(), options=dict(options or {}),
+                   authenticated=authenticated)
 
 
 def event_text(source: str, detail: str | dict = "") -> str:
@@ -417,8 +489,14 @@ def event_text(source: str, detail: str | dict = "") -> str:
 
 
 def event_detail(event) -> tuple[str, dict[str, Any]]:
-    """A ``/run/event`` detail ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON)."""
-    source, _, rest = event.detail.partition(": ")
+    """A ``/run/event`` detail ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON).
+    The source is what the text says: who said it is the stream it came in (its channel's source)."""
+    return detail_fields(event.detail)
+
+
+def detail_fields(detail: str) -> tuple[str, dict[str, Any]]:
+    """An event's detail text ``"source: {json}"`` as ``(source, dict)`` (empty dict if not JSON)."""
+    source, _, rest = detail.partition(": ")
     try:
         data = json.loads(rest)
     except ValueError:

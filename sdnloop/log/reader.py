@@ -24,6 +24,7 @@ from pydantic_core import from_json
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import (
     MESSAGE_ENCODING,
+    TOPIC_EVENT,
     TOPIC_META,
     FlowShaped,
     RunMeta,
@@ -35,6 +36,7 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.scan import ScanResult, scan_file
 from sdnloop.scenario import scenario_from_dict
+from sdnloop.wire import role_of_source
 
 LIBRARY_PREFIX = "sdnloop/"
 
@@ -123,6 +125,12 @@ class RunLog:
 
     def records(self, name: str) -> list[Any]:
         return self.topic(name).records
+
+    def sourced_events(self) -> list[tuple[str, Any]]:
+        """Every ``/run/event`` with the stream it came in (its channel's source: who said it, which
+        ``check --keyring`` proves; never the source its free-text detail names), by log time."""
+        events = self.topic(TOPIC_EVENT)
+        return list(zip(events.sources, events.records, strict=True))
 
     def flows(self) -> dict[int, TopicLog]:
         """Flow number -> its ``/flow/<i>/shaped`` records, in flow order."""
@@ -236,11 +244,18 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
     meta_records = topics.get(TOPIC_META)
     meta = None
     if meta_records is not None and len(meta_records):
-        meta = min(meta_records.records, key=lambda r: r.seq)
+        meta = _the_meta(meta_records)
     elif require_meta:
         raise LogError(f"{name}: no /run/meta record (not a complete sdnloop run log)")
     return RunLog(name, meta, dict(sorted(topics.items())), scan.complete, scan.library, seq_by_source,
                   unknown, scan)
+
+
+def _the_meta(tl: TopicLog) -> RunMeta:
+    """The run's meta: the plant's (the first its stream holds), else (a virtual run, a recorder
+    that joined) the first. A second meta is not the run's: ``check --keyring`` names it."""
+    by_plant = [i for i, s in enumerate(tl.sources) if role_of_source(s) == "plant"]
+    return tl.records[by_plant[0]] if by_plant else min(tl.records, key=lambda r: r.seq)
 
 
 def _each_braced(blob: bytes, payloads: list[bytes]) -> bool:

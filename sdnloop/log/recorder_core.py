@@ -1,9 +1,10 @@
 """The recorder's rules: which log records reach the run log, and when the recording may end.
 
 Theory of operation. Every service publishes its records on ``sdnloop/<loop>/log/<source>`` in
-batches numbered from 0 per source, one :class:`~sdnloop.log.contract.LogEnvelope` a line (JSON
-Lines), each batch signed by a key of the source's role under the run's context and the source's
-name (:func:`sdnloop.wire.log_context`). What becomes of a batch that arrived (:class:`LogBatch`):
+batches numbered from 0 per source, each record framed as ``(topic, log_ns, bytes)``
+(:func:`sdnloop.wire.pack_log`), each batch a link of the source's hash chain and signed by a key
+of the source's role under the run's context and the source's name
+(:func:`sdnloop.wire.log_context`). What becomes of a batch that arrived (:class:`LogBatch`):
 
 ==============  ========================================================  ========================
 rule            condition                                                 effect
@@ -17,13 +18,21 @@ bad signature   not signed by a key of that role for this run and this    reject
                 source (authentication on)                                (``unsigned``, ...)
 replayed        its number was seen from this source already, or is       reject ``replayed``
                 :data:`BATCH_WINDOW` or more behind the newest it sent
-admitted        otherwise: its lines, in order                            a :class:`Write` each
-bad envelope    a line of an admitted batch that is not an envelope of    counted, skipped
-                the contract (:func:`~sdnloop.log.contract.decode_envelope`)
+wrong topic     a record on a topic the source's role does not write      reject ``wrong_topic``
+                (:func:`~sdnloop.log.contract.may_write`)
+bad record      a record that is not its topic's model                    reject ``malformed``
+admitted        otherwise: its records, in order, then its seal           a :class:`Write` each
 ==============  ========================================================  ========================
 
+An admitted batch is written whole: each record's bytes as the service sent them, then one
+``/log/seal`` (:class:`~sdnloop.log.contract.LogSeal`) with the batch's head, its signature and
+the MCAP sequence of its first record. The core numbers every message it writes (:attr:`Write.
+sequence`, 0, 1, 2, ... in the order written), so the records of a batch are consecutive and the
+seal names them; ``sdnloop check --keyring`` rebuilds each batch's signed bytes from them.
+
 A refused batch adds nothing to the log but its ``/recorder/reject`` record (a :class:`Write` of the
-recorder's own, numbered from 0), so no one can forge what a service said, or its end. The window is
+recorder's own, numbered from 0), so no one can forge what a service said, or its end; a chain
+then shows the batch missing. The window is
 IPsec's: two batches of one source can overtake each other when the routes between peers change (a
 peer leaving), so a batch behind the newest is still taken, once, while it is within
 :data:`BATCH_WINDOW` of it. A payload too large to be a batch (:class:`Oversized`; its driver does
@@ -35,6 +44,11 @@ last of its ``(source, topic)`` counts the numbers it skipped as a gap (``gaps``
 ``started`` lists the flows it serves (no list: all ``m``). A record written in-process
 (:class:`LocalRecord`: a loop with no Zenoh and no signatures, as a simulation under a virtual clock
 runs) is numbered, counted and followed alike, without the admission.
+
+The run's ``/run/meta`` is the plant's, the first record of its stream; the recorder writes its
+own ``/recorder/settings`` at :class:`Begin`, and a meta of its own only where it is given one
+(a recorder that joined a run in progress, a virtual run written in-process), or at the end of a
+recording that no plant's meta reached (its ``fallback``: a recording of some services only).
 
 When the recording may end (decided at a :class:`Tick`, which also says how many events its driver
 holds unfed): on a signal (:class:`Stop`); else, with ``expect_sources``, once each of them has
@@ -61,16 +75,22 @@ from sdnloop.log.contract import (
     TOPIC_EVENT,
     TOPIC_LOG_REJECT,
     TOPIC_META,
+    TOPIC_RECORDER,
+    TOPIC_SEAL,
+    LogSeal,
     Record,
     RecorderReject,
+    RecorderSettings,
     RunEvent,
     RunMeta,
-    decode_envelope,
     event_detail,
+    may_write,
+    model_for_topic,
     parse_record,
 )
 from sdnloop.wire import (
     SIGNING_ROLES,
+    LogBatchPacket,
     Verifier,
     WireError,
     check_loop,
@@ -91,6 +111,14 @@ LOOP_ROLES = frozenset({"plant", "controller", "pathsim", "actuator"})
 
 #: Builds the verifier of a source's batches, which its role must have signed (None: no checks).
 VerifierFor = Callable[[str, str], Verifier | None]
+
+
+class _Refused(LogError):
+    """A batch's record the recorder refuses the batch for: ``reason`` as a reject records it."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        super().__init__(detail)
 
 
 def _replayed(state: tuple[int, set[int]] | None, batch: int) -> bool:
@@ -128,11 +156,16 @@ def loop_ended(started: set[str], stopped: set[str], flows_of: dict[str, set[int
 
 # -- events ---------------------------------------------------------------------------------
 class Begin(NamedTuple):
-    """The recording begins at monotonic ``now``: the run's ``meta`` goes first, at Unix ``log_ns``."""
+    """The recording begins at monotonic ``now``: the recorder's ``settings`` go first, then
+    ``meta`` if it writes the run's meta itself (a virtual run, a recorder that joined), at Unix
+    ``log_ns``; ``fallback``: the meta it writes at the end, stamped ``log_ns``, if no stream
+    brought the run's (a recording without the plant)."""
 
-    meta: RunMeta
+    meta: RunMeta | None
     log_ns: int
     now: float
+    settings: RecorderSettings | None = None
+    fallback: RunMeta | None = None
 
 
 class LogBatch(NamedTuple):
@@ -179,13 +212,17 @@ Event = Begin | LogBatch | Oversized | LocalRecord | Stop | Tick
 
 # -- effects --------------------------------------------------------------------------------
 class Write(NamedTuple):
-    """Write ``record`` on ``topic`` as ``source``'s, at ``log_ns`` (published at ``publish_time_ns``)."""
+    """Write ``record`` on ``topic`` as ``source``'s, at ``log_ns`` (published at ``publish_time_ns``),
+    as MCAP message number ``sequence``; ``data``: the record's bytes as its source sent them
+    (None: the record's own JSON)."""
 
     topic: str
     record: Record
     log_ns: int
     publish_time_ns: int
     source: str
+    sequence: int = 0
+    data: bytes | None = None
 
 
 class Draining(NamedTuple):
@@ -219,8 +256,8 @@ class RecorderCore:
         self.expect_sources = set(expect_sources or ())
         self.keep_running, self.quiet_s, self.drain_s = keep_running, quiet_s, drain_s
         # what the summary reports
-        self.records = 0  # the services' records written (not the meta, nor the rejects)
-        self.bad_envelopes = 0
+        self.records = 0  # the services' records written (not the recorder's own, nor the seals)
+        self.messages = 0  # every message written: the MCAP sequence of the next one
         self.gaps: dict[str, int] = defaultdict(int)  # "source:topic" -> sequence numbers skipped
         self.rejected: dict[str, int] = defaultdict(int)  # reason -> batches refused
         self.oversized = 0
@@ -235,8 +272,11 @@ class RecorderCore:
         # admission and numbering
         self._windows: dict[str, tuple[int, set[int]]] = {}  # source -> (newest batch, numbers seen near it)
         self._verifiers: dict[str, Verifier] = {}  # a source's, kept once a batch of it passed
+        self._pending_verifier: dict[str, Verifier] = {}  # of the batch being admitted
         self._last_seq: dict[tuple[str, str], int] = {}
         self._reject_seq = 0
+        self._fallback: tuple[RunMeta, int] | None = None  # the meta written at the end if none came
+        self.metas = 0  # /run/meta records written
 
     def handle(self, event: Event) -> list[Effect]:
         """The effects of one event, to carry out in order."""
@@ -246,7 +286,7 @@ class RecorderCore:
             return self._on_tick(event.now, event.backlog)
         if isinstance(event, LocalRecord):
             record = parse_record(event.topic, event.record)  # the caller's error if it is no record
-            return [self._written(event.source, event.topic, record, event.log_ns, event.log_ns)]
+            return [self._written(event.source, event.topic, record, event.log_ns)]
         if isinstance(event, Oversized):
             self.oversized += 1
             return []
@@ -255,12 +295,14 @@ class RecorderCore:
             return []
         if isinstance(event, Begin):
             self._last_rx = event.now
-            return [Write(TOPIC_META, event.meta, event.log_ns, event.log_ns, SOURCE)]
+            self._fallback = (event.fallback, event.log_ns) if event.fallback is not None else None
+            own = [(TOPIC_RECORDER, event.settings), (TOPIC_META, event.meta)]
+            return [self._own(topic, record, event.log_ns) for topic, record in own if record is not None]
         raise TypeError(f"not a recorder event: {type(event).__name__}")
 
     def summary(self) -> dict[str, Any]:
         """Why it ended and what it counted: the recorder summary's fields."""
-        return {"ended_by": self.ended_by, "records": self.records, "bad_envelopes": self.bad_envelopes,
+        return {"ended_by": self.ended_by, "records": self.records,
                 "gaps": dict(self.gaps), "rejected_batches": dict(self.rejected),
                 "oversized_payloads": self.oversized, "sources_started": sorted(self.started),
                 "sources_stopped": sorted(self.stopped),
@@ -273,22 +315,44 @@ class RecorderCore:
         batch: int | None = None
         try:
             check_loop(source, "source")
-            (loop, batch, records), sig, signed = unpack_log(event.payload)
-            reason, detail = self._refusal(source, loop, batch, sig, signed)
-        except (WireError, InputError) as exc:
-            reason, detail = "malformed", str(exc)
+            packet, sig, signed = unpack_log(event.payload)
+            batch = packet.batch
+            reason, detail = self._refusal(source, packet.loop, batch, sig, signed)
+            records = self._records(source, packet) if reason is None else []
+        except (WireError, InputError, LogError) as exc:
+            reason, detail = exc.reason if isinstance(exc, _Refused) else "malformed", str(exc)
         if reason is not None:
+            self._pending_verifier.pop(source, None)
             return [self._reject(reason, source, batch, len(event.payload), detail, event.log_ns)]
-        assert batch is not None  # no reason to refuse it: it was unpacked
-        self._windows[source] = _admit_batch(self._windows.get(source), batch)
-        out: list[Effect] = []
-        for line in records.split(b"\n"):  # JSON Lines: one envelope per line
+        self._windows[source] = _admit_batch(self._windows.get(source), packet.batch)
+        check = self._pending_verifier.pop(source, None)
+        if check is not None:
+            self._verifiers[source] = check
+        first = self.messages
+        out: list[Effect] = [self._written(source, topic, record, log_ns, data)
+                             for (topic, log_ns, data), record in zip(packet.records, records, strict=True)]
+        seal = LogSeal(seq=packet.batch, head=signed[:packet.records_at].hex(),
+                       sig=sig.hex() if sig is not None else None, first=first & 0xFFFFFFFF,
+                       count=len(records))
+        out.append(self._numbered(Write(TOPIC_SEAL, seal, event.log_ns, event.log_ns, source)))
+        return out
+
+    def _records(self, source: str, packet: LogBatchPacket) -> list[Record]:
+        """Every record of a batch as its model; LogError (``wrong_topic``, ``malformed``) naming
+        the first that its source's role may not write, or that is not its topic's model."""
+        role = role_of_source(source)
+        out: list[Record] = []
+        for i, (topic, log_ns, data) in enumerate(packet.records):
+            model = model_for_topic(topic)
+            if model is None or not may_write(role, topic):
+                why = "not in the log contract" if model is None else f"not written by the {role}"
+                raise _Refused("wrong_topic", f"record {i}: topic {topic[:64]!r} is {why}")
+            if log_ns >= 2**63:
+                raise _Refused("malformed", f"record {i}: log time {log_ns} ns is beyond 2^63")
             try:
-                topic, record, log_ns, pub_ns = decode_envelope(line)
-            except LogError:
-                self.bad_envelopes += 1
-                continue
-            out.append(self._written(source, topic, record, log_ns, pub_ns))
+                out.append(parse_record(topic, data))
+            except LogError as exc:
+                raise _Refused("malformed", f"record {i}: {exc}") from None
         return out
 
     def _refusal(self, source: str, loop: str, batch: int, sig: bytes | None,
@@ -308,7 +372,7 @@ class RecorderCore:
         if _replayed(self._windows.get(source), batch):
             return "replayed", f"batch {batch} seen, or older than the window"
         if check is not None:
-            self._verifiers[source] = check
+            self._pending_verifier[source] = check  # kept once the batch's records pass too
         return None, ""
 
     def _reject(self, reason: str, source: str, batch: int | None, size: int, detail: str,
@@ -317,11 +381,23 @@ class RecorderCore:
         reject = RecorderReject(seq=self._reject_seq, reason=reason, source=source[:64], batch=batch,
                                 size=size, detail=detail[:200])
         self._reject_seq += 1
-        return Write(TOPIC_LOG_REJECT, reject, log_ns, log_ns, SOURCE)
+        return self._numbered(Write(TOPIC_LOG_REJECT, reject, log_ns, log_ns, SOURCE))
+
+    def _own(self, topic: str, record: Record, log_ns: int) -> Write:
+        """One of the recorder's own records (its settings, a meta it is given)."""
+        return self._numbered(Write(topic, record, log_ns, log_ns, SOURCE))
+
+    def _numbered(self, write: Write) -> Write:
+        """``write`` as the next message of the file."""
+        self.messages += 1
+        self.metas += write.topic == TOPIC_META
+        return write._replace(sequence=(self.messages - 1) & 0xFFFFFFFF)
 
     # -- a record ---------------------------------------------------------------------------
-    def _written(self, source: str, topic: str, record: Record, log_ns: int, pub_ns: int) -> Write:
-        """Number, count and follow a record of ``source`` that is to be written."""
+    def _written(self, source: str, topic: str, record: Record, log_ns: int,
+                 data: bytes | None = None) -> Write:
+        """Number, count and follow a record of ``source`` that is to be written (``data``: its
+        bytes as the source sent them)."""
         prev = self._last_seq.get((source, topic), -1)  # every source numbers from 0
         if record.seq != prev + 1:
             self.gaps[f"{source}:{topic}"] += max(record.seq - prev - 1, 0)
@@ -336,7 +412,7 @@ class RecorderCore:
                                              if isinstance(flows, list) else set(range(1, self.m + 1)))
             elif record.kind == "stopped":
                 self.stopped.add(source)
-        return Write(topic, record, log_ns, pub_ns, source)
+        return self._numbered(Write(topic, record, log_ns, log_ns, source, data=data))
 
     # -- the end ----------------------------------------------------------------------------
     def _why_end(self) -> str | None:
@@ -362,5 +438,7 @@ class RecorderCore:
             everyone_done = self.started <= self.stopped
             quiet = self._last_rx is None or now - self._last_rx >= self.quiet_s
             if everyone_done or quiet or now > self._drain_until:
+                if self.metas == 0 and self._fallback is not None:  # no plant: the log still says what ran
+                    out.append(self._own(TOPIC_META, *self._fallback))
                 out.append(Finish(self.ended_by))
         return out

@@ -116,6 +116,7 @@ class RunLogWriter:
         self._schemas: dict[type[BaseModel], int] = {}
         self._channels: dict[tuple[str, str], int] = {}
         self.counts: dict[str, int] = {}  # records handed to the MCAP writer, per topic
+        self._next_sequence = 0  # the MCAP sequence of the next message written without one
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False  # no more writes accepted
         self._done = threading.Event()  # the writer thread has finished (file final or failed)
@@ -126,8 +127,14 @@ class RunLogWriter:
 
     # -- the caller's side -------------------------------------------------------------------------
     def write(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int | None = None, *,
-              publish_time_ns: int | None = None, source: str | None = None) -> None:
-        """Append ``record`` (a contract model or its dict) on ``topic``; log time defaults to now."""
+              publish_time_ns: int | None = None, source: str | None = None, data: bytes | None = None,
+              sequence: int | None = None) -> None:
+        """Append ``record`` (a contract model or its dict) on ``topic``; log time defaults to now.
+
+        ``data``: the record's JSON bytes as they are to be stored (a service's, verbatim; the caller
+        validated them as ``record``), else the record's own JSON. ``sequence``: the message's MCAP
+        sequence, its number in the file; by default the writer numbers its messages 0, 1, 2, ...
+        (a caller that numbers them passes every one)."""
         if type(record) is not model_for_topic(topic):  # a decoded record is its model already
             record = parse_record(topic, record)
         log_time = wall_ns() if log_time_ns is None else int(log_time_ns)
@@ -135,13 +142,17 @@ class RunLogWriter:
         if not (0 <= log_time < 2**63 and 0 <= publish_time < 2**63):
             raise LogError(f"{topic}: log and publish times must be Unix ns in [0, 2^63), "
                            f"got {log_time}, {publish_time}")
-        data = record.__pydantic_serializer__.to_json(record)  # model_dump_json's bytes, undecoded
+        if data is None:
+            data = record.__pydantic_serializer__.to_json(record)  # model_dump_json's bytes, undecoded
+        if sequence is None:
+            sequence = self._next_sequence
+        self._next_sequence = sequence + 1
         if self._closed:
             raise LogError(f"{self.path}: write after close")
         self._raise_if_failed()
         written = [False]  # set by the writer thread once the record is in the file
         self._queue.put(("record", topic, type(record), source or self.source, log_time, publish_time,
-                         record.seq & 0xFFFFFFFF, data, written))
+                         sequence & 0xFFFFFFFF, data, written))
         # A signal handler may have closed the writer since the check above, before or after the
         # put; once the thread is done, `written` says which (the queue order decided it).
         if self._done.is_set() and not written[0]:

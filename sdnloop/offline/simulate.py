@@ -188,7 +188,7 @@ def write_virtual_log(path: str | Path, setup: LoopDesign, steps: int, seed: int
                 for e in effects:
                     if isinstance(e, Write):
                         writer.write(e.topic, e.record, e.log_ns, publish_time_ns=e.publish_time_ns,
-                                     source=e.source)
+                                     source=e.source, sequence=e.sequence)
 
             carry_out(recorder.handle(Begin(meta, 0, 0.0)))
 

@@ -120,7 +120,9 @@ class Lifecycle:
         self.log.wait_for_recorder(startup_budget(self.t0, cfg), self.stop, others=others)
         if not cfg.options.join:
             check_not_started(self.clock, self.name, slack_s=cfg.scenario.h * cfg.time_scale)
-        self.log.event("started", {"realtime": cfg.options.realtime, **detail}, t=self.clock.now())
+        # whether it signs: an unsigned service in an authenticated run is a finding of check --keyring
+        self.log.event("started", {"realtime": cfg.options.realtime, "authenticated": self.signer is not None,
+                                   **detail}, t=self.clock.now())
         self._watch_peers()
         self.usage.mark_run_start()  # the summary's CPU by thread counts the run, not the start-up
 

@@ -1,10 +1,15 @@
-"""A service's log stream: records numbered per topic, batched, signed and sent to the recorder.
+"""A service's log stream: records numbered per topic, batched, chained, signed, sent to the recorder.
+
+    batch n = (n, final, prev = h_{n-1}, records), h_n = BLAKE2b-256(signed bytes of batch n), h_{-1} = 0
 
 A service never writes files. :class:`ServiceLog` numbers its records per topic (from 0, as
-:class:`sdnloop.log.contract.Sequencer` does) and puts them, each in its envelope, one envelope per
-line, on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the recorder writes them
-into the run's one MCAP file. A service ends with a ``stopped`` event carrying its record counts, so
-the recorder knows when it has everything.
+:class:`sdnloop.log.contract.Sequencer` does) and puts them, each framed as ``(topic, log_ns, JSON
+bytes)``, in batches on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the
+recorder writes each record's bytes as they came into the run's one MCAP file, with the batch's
+seal. The batches form a hash chain (:func:`sdnloop.wire.log_chain_hash`), each signed, so the
+signature of the last covers the whole stream. A service ends with a ``stopped`` event carrying
+its record counts, in or before its last batch, which is flagged ``final``: a stream whose final
+batch is missing was cut.
 """
 
 from __future__ import annotations
@@ -24,13 +29,14 @@ from sdnloop.log.contract import TOPIC_EVENT, event_text
 from sdnloop.realtime import LOG_THREAD, background_priority, name_thread
 from sdnloop.service.stop import StopFlag
 from sdnloop.wire import (
+    LogChain,
+    LogRecordFrame,
     Signer,
     log_key,
-    pack_log,
 )
 
-#: Most log records in one Zenoh message. A log message is JSON Lines: one envelope
-#: (sdnloop.log.contract.LogEnvelope) per line; batching keeps the message rate low under load.
+#: Most log records in one Zenoh message (a batch frames each record: sdnloop.wire.pack_log);
+#: batching keeps the message rate low under load.
 MAX_BATCH = 1024
 #: Most bytes of records in one log batch (far below sdnloop.wire.MAX_LOG_BYTES).
 BATCH_BYTES = 1 << 20
@@ -40,7 +46,9 @@ HOLD_BYTES = 64 << 20
 #: Records the log thread encodes between two offers of the GIL: a batch of a fast loop holds
 #: hundreds, and encoding them in one go would keep the control path's threads waiting.
 YIELD_EVERY = 16
-#: One compact encoder for every envelope (json.dumps with options builds a new one per call).
+#: Bytes a record's frame adds to its body in a batch, at most (topic length, log time, length).
+FRAME_BYTES = 1 + 255 + 12
+#: One compact encoder for every record (json.dumps with options builds a new one per call).
 _ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 LOG_NICE = 10  # nice value of the log threads and the recorder (0 = the loop's own)
 
@@ -61,7 +69,7 @@ class ServiceLog:
         self.loop = loop
         self.source = source
         self.signer = signer
-        self.batches = 0  # numbered from 0: the recorder refuses a batch number it has seen
+        self._chain = LogChain(loop, signer)  # numbers, links and signs its batches
         self.clock = clock
         self.batch_s = batch_s
         self._closing = threading.Event()
@@ -98,7 +106,7 @@ class ServiceLog:
                     batch.append(self._queue.get_nowait())
                 except queue.Empty:
                     break
-            lines = []
+            frames: list[LogRecordFrame] = []
             for i, item in enumerate(batch):
                 if i % YIELD_EVERY == YIELD_EVERY - 1:
                     time.sleep(0)  # let a waiting callback or deadline thread have the GIL
@@ -107,11 +115,11 @@ class ServiceLog:
                     continue
                 topic, t_ns, fields = item
                 try:
-                    lines.append(self._envelope(topic, t_ns, fields))
+                    frames.append((topic, t_ns, self._record(topic, fields)))
                 except (TypeError, ValueError) as exc:  # a bug, not an input error: say so, keep going
                     self.invalid += 1
                     print(f"sdnloop {self.source}: log record on {topic} dropped: {exc}", file=sys.stderr)
-            self._publish(lines)
+            self._publish(frames, final=done)
             if self._held:
                 self._send(None)  # a recorder may have come: what waited goes out
             if not done and len(batch) < MAX_BATCH:
@@ -119,19 +127,20 @@ class ServiceLog:
                 # thread, the recorder and the router wake up rarely; close() cuts the wait short.
                 self._closing.wait(self.batch_s)
 
-    def _publish(self, lines: list[bytes]) -> None:
-        """One signed batch per at most BATCH_BYTES of records."""
-        chunk: list[bytes] = []
+    def _publish(self, frames: list[LogRecordFrame], final: bool = False) -> None:
+        """One signed batch per at most BATCH_BYTES of records; ``final``: the last of them (an
+        empty one if there is nothing left) is the stream's last batch."""
+        chunk: list[LogRecordFrame] = []
         size = 0
-        for line in [*lines, None]:
-            if line is None or (chunk and size + len(line) > BATCH_BYTES):
-                if chunk:
-                    self._send(pack_log(self.loop, self.batches, b"\n".join(chunk), self.signer))
-                    self.batches += 1
+        for frame in [*frames, None]:
+            if frame is None or (chunk and size + len(frame[2]) + FRAME_BYTES > BATCH_BYTES):
+                last = frame is None and final
+                if chunk or last:
+                    self._send(self._chain.pack(chunk, last))
                 chunk, size = [], 0
-            if line is not None:
-                chunk.append(line)
-                size += len(line) + 1
+            if frame is not None:
+                chunk.append(frame)
+                size += len(frame[2]) + FRAME_BYTES
 
     def _send(self, payload: bytes | None) -> None:
         """Publish ``payload`` if a recorder listens, after everything held for it; else hold it.
@@ -166,17 +175,16 @@ class ServiceLog:
         """Batches no recorder received: still held at the end, or dropped for want of room."""
         return len(self._held) + self.dropped_batches
 
-    def _envelope(self, topic: str, t_ns: int, fields: dict[str, Any]) -> bytes:
-        """The record's :class:`~sdnloop.log.contract.LogEnvelope` as JSON, numbered.
+    def _record(self, topic: str, fields: dict[str, Any]) -> bytes:
+        """The record as JSON, numbered.
 
         Built with the stdlib JSON encoder rather than the pydantic models (four times faster, and it
-        runs for every record of the run); the recorder validates each envelope against the
-        contract (:func:`~sdnloop.log.contract.decode_envelope`), so a malformed one cannot reach
-        the log. NaN or infinity raises here.
+        runs for every record of the run); the recorder validates each record against the contract
+        and refuses a batch with one that is not, so a malformed record cannot reach the log. NaN
+        or infinity raises here.
         """
         seq = self._next_seq.get(topic, 0)
-        text = _ENCODE({"topic": topic, "log_time_ns": t_ns, "publish_time_ns": t_ns,
-                        "record": {"seq": seq, **fields}})
+        text = _ENCODE({"seq": seq, **fields})
         self._next_seq[topic] = seq + 1  # used up only by a record that could be encoded
         return text.encode("utf-8")
 

@@ -9,7 +9,8 @@ applies the first copy that arrived by ``kh + dh`` (or zero) and tells the plant
   shaper forwards the same bytes);
 - :class:`ApplyPacket` ``(loop, k, seq, t_deadline, t_applied, applied, flow, u)``: actuator -> plant;
 - the start answer ``(loop, t0)``: plant -> a service asking for the run's ``t0``;
-- a log batch ``(loop, batch, records)``: a service -> the recorder (JSON Lines inside).
+- a log batch ``(loop, batch, final, prev, records)``: a service -> the recorder, one link of the
+  source's hash chain (:func:`log_chain_hash`), each record framed as ``(topic, log_ns, bytes)``.
 
 Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-endian::
 
@@ -20,7 +21,8 @@ Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-end
     apply    kind 3:  u64 k | u64 seq | f64 t_deadline | f64 t_applied | u8 applied | u16 flow (0: none)
                       | u16 q | f64 u[q]
     start    kind 4:  f64 t0
-    log      kind 5:  u64 batch | u32 len | records (len bytes of JSON Lines)
+    log      kind 5:  u64 batch | u8 flags (bit 0: final) | 32 bytes prev | u32 count
+                      | count x (u8 len(topic) | topic (ASCII) | u64 log_ns | u32 len | len bytes)
     sig      64 bytes, the Ed25519 signature by key ``key_id`` of the context and everything
              before it (:mod:`sdnloop.wire.auth`); present exactly when key_id != 0 (0: unsigned)
 
@@ -90,7 +92,8 @@ _K_FLOW = struct.Struct(">QH")  # the head of a command's body: k and the flow t
 _COMMAND_REST = struct.Struct(">QdH")
 _APPLY = struct.Struct(">QQddBHH")
 _START = struct.Struct(">d")
-_LOG = struct.Struct(">QI")
+_LOG = struct.Struct(">QB32sI")  # batch, flags, prev, count
+_LOG_RECORD = struct.Struct(">QI")  # a record's log time and length, after its topic
 _FLOW_COUNT = struct.Struct(">H")
 _FLOW_ENTRY = struct.Struct(f">H{NONCE_BYTES}s")
 _ZERO_NONCE = bytes(NONCE_BYTES)
@@ -173,12 +176,23 @@ class StartAnswer(NamedTuple):
     t0: float
 
 
+#: One log record in a batch: its topic, its log time (Unix ns) and its bytes (the record's body,
+#: which the chain does not read: JSON today).
+LogRecordFrame = tuple[str, int, bytes]
+
+
 class LogBatchPacket(NamedTuple):
-    """Batch number ``batch`` of a service's log records, ``records`` (JSON Lines)."""
+    """Batch number ``batch`` of a service's log records: ``final`` for the source's last one,
+    ``prev`` the chain hash of the batch before it (zeros for batch 0), ``records`` in order, and
+    ``records_at`` the offset of the first record's frame in the signed bytes (the batch's head,
+    everything before it, is what a log stores beside its records: docs/log-format.md)."""
 
     loop: str
     batch: int
-    records: bytes
+    final: bool
+    prev: bytes
+    records: tuple[LogRecordFrame, ...]
+    records_at: int
 
 
 # -- packing (the services' hot path: no model, one bytes object) ---------------------------------
@@ -452,29 +466,119 @@ def _command_header(raw: bytes) -> tuple[str, int, int, tuple[int, int, int, flo
 
 # -- log batches ----------------------------------------------------------------------------------
 
-def pack_log(loop: str, batch: int, records: bytes, signer: Signer | None = None) -> bytes:
-    """A batch of log records (JSON Lines) numbered ``batch``, signed when ``signer`` is given."""
-    if len(records) > MAX_LOG_BYTES - 1024:
-        raise WireError("oversized", f"{len(records)} bytes of records, at most {MAX_LOG_BYTES - 1024}")
-    body = _loop_head(loop, KIND_LOG, _key_id(signer)) + _LOG.pack(batch, len(records)) + records
+#: The flag of a source's last batch (the one with its ``stopped`` event).
+LOG_FINAL = 1
+#: Bytes of a chain hash (BLAKE2b-256).
+CHAIN_HASH_BYTES = 32
+#: The ``prev`` of a source's batch 0.
+CHAIN_START = bytes(CHAIN_HASH_BYTES)
+
+
+def log_chain_hash(signed: bytes) -> bytes:
+    """``h_n = BLAKE2b-256(signed bytes of batch n)`` (everything before its signature): what batch
+    ``n + 1`` carries as ``prev``, so each signature covers the whole chain before it."""
+    return hashlib.blake2b(signed, digest_size=CHAIN_HASH_BYTES, person=b"sdnloop log").digest()
+
+
+def log_framing(records) -> bytes:
+    """The frames of ``records`` (``(topic, log_ns, bytes)`` each) as a batch carries them."""
+    out = []
+    for topic, log_ns, data in records:
+        raw = topic.encode("ascii")
+        if len(raw) > 255:
+            raise WireError("wrong_length", f"topic: expected at most 255 characters, got {len(raw)}")
+        out.append(bytes((len(raw),)) + raw + _LOG_RECORD.pack(log_ns, len(data)) + data)
+    return b"".join(out)
+
+
+def pack_log(loop: str, batch: int, records, signer: Signer | None = None, *,
+             prev: bytes = CHAIN_START, final: bool = False) -> bytes:
+    """Batch ``batch`` of log records (``(topic, log_ns, bytes)`` each), after the batch whose chain
+    hash is ``prev``; ``final`` for the source's last; signed when ``signer`` is given."""
+    records = list(records)
+    if len(prev) != CHAIN_HASH_BYTES:
+        raise WireError("wrong_length", f"prev: expected {CHAIN_HASH_BYTES} bytes, got {len(prev)}")
+    framing = log_framing(records)
+    if len(framing) > MAX_LOG_BYTES - 1024:
+        raise WireError("oversized", f"{len(framing)} bytes of records, at most {MAX_LOG_BYTES - 1024}")
+    body = (_loop_head(loop, KIND_LOG, _key_id(signer))
+            + _LOG.pack(batch, LOG_FINAL if final else 0, prev, len(records)) + framing)
     return _finish(body, signer)
+
+
+class LogBatchHead(NamedTuple):
+    """What a log batch says before its records: its key id (0: unsigned), its fields, how many
+    records follow, and where the first begins."""
+
+    loop: str
+    key_id: int
+    batch: int
+    final: bool
+    prev: bytes
+    record_count: int
+    records_at: int
+
+
+def unpack_log_head(raw: bytes) -> LogBatchHead:
+    """The head of a log batch (its bytes up to its first record, or the whole batch)."""
+    loop, key_id, off = _head(raw, KIND_LOG)
+    if len(raw) < off + _LOG.size:
+        raise WireError("truncated", "shorter than a log batch")
+    batch, flags, prev, count = _LOG.unpack_from(raw, off)
+    _counter("batch", batch)
+    if flags & ~LOG_FINAL:
+        raise WireError("out_of_range", f"flags: expected 0 or {LOG_FINAL}, got {flags}")
+    return LogBatchHead(loop, key_id, batch, bool(flags & LOG_FINAL), prev, count, off + _LOG.size)
+
+
+class LogChain:
+    """One source's batches as a chain: :meth:`pack` numbers each from 0 and links it to the one
+    before (``prev`` = :func:`log_chain_hash` of its signed bytes), signed with ``signer``."""
+
+    def __init__(self, loop: str, signer: Signer | None = None) -> None:
+        self.loop = loop
+        self.signer = signer
+        self.batches = 0  # the number of the next batch (the recorder refuses one it has seen)
+        self.prev = CHAIN_START
+
+    def pack(self, records, final: bool = False) -> bytes:
+        """The next batch, of ``records`` (``(topic, log_ns, bytes)`` each); ``final`` for the last."""
+        payload = pack_log(self.loop, self.batches, records, self.signer, prev=self.prev, final=final)
+        self.prev = log_chain_hash(payload[:-SIG_BYTES] if self.signer is not None else payload)
+        self.batches += 1
+        return payload
 
 
 def unpack_log(payload: Any) -> tuple[LogBatchPacket, bytes | None, bytes]:
     """``(batch, sig, signed)`` of a log batch."""
     raw = as_bytes(payload, MAX_LOG_BYTES)
-    loop, key_id, off = _head(raw, KIND_LOG)
-    if len(raw) < off + _LOG.size:
-        raise WireError("truncated", "shorter than a log batch")
-    batch, size = _LOG.unpack_from(raw, off)
-    _counter("batch", batch)
-    start = off + _LOG.size
-    total = start + size + (SIG_BYTES if key_id else 0)
-    if len(raw) != total:
-        raise WireError("truncated" if len(raw) < total else "trailing_bytes",
-                        f"{len(raw)} bytes, the batch says {total}")
+    loop, key_id, batch, final, prev, count, start = unpack_log_head(raw)
+    end = len(raw) - (SIG_BYTES if key_id else 0)
+    p = start
+    records: list[LogRecordFrame] = []
+    unpack_record = _LOG_RECORD.unpack_from
+    for i in range(count):
+        if p >= end:
+            raise WireError("truncated", f"{count} records announced, the batch ends after {i}")
+        n = raw[p]
+        topic_raw = raw[p + 1:p + 1 + n]
+        p += 1 + n
+        if p + _LOG_RECORD.size > end:
+            raise WireError("truncated", f"record {i}: its frame is cut short")
+        log_ns, size = unpack_record(raw, p)
+        p += _LOG_RECORD.size
+        if p + size > end:
+            raise WireError("truncated", f"record {i}: {size} bytes announced, fewer left")
+        try:
+            topic = topic_raw.decode("ascii")
+        except UnicodeDecodeError:
+            raise WireError("out_of_range", f"record {i}: its topic is not ASCII") from None
+        records.append((topic, log_ns, raw[p:p + size]))
+        p += size
+    if p != end:
+        raise WireError("trailing_bytes", f"{end - p} bytes after the batch's {count} records")
     sig = raw[-SIG_BYTES:] if key_id else None
-    packet = LogBatchPacket(loop, batch, raw[start:start + size])
+    packet = LogBatchPacket(loop, batch, final, prev, tuple(records), start)
     return packet, sig, (raw[:-SIG_BYTES] if sig is not None else raw)
 
 

@@ -12,7 +12,16 @@ from helpers import free_port, wait_for, wait_matching
 
 from sdnloop.service.log_stream import ServiceLog
 from sdnloop.session import SessionOptions, open_session
-from sdnloop.wire import Identity, Keyring, log_all_key, log_context, signature_failure, unpack_log
+from sdnloop.wire import (
+    CHAIN_START,
+    Identity,
+    Keyring,
+    log_all_key,
+    log_chain_hash,
+    log_context,
+    signature_failure,
+    unpack_log,
+)
 
 T0 = 1_700_000_000.0
 
@@ -36,7 +45,7 @@ def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
 
         def on_batch(sample) -> None:
             got.append(sample.payload.to_bytes())
-            if sum(p.count(b"\n") + 1 for p in got) >= 60:
+            if unpack_log(got[-1])[0].final:  # the stream's last batch
                 all_in.set()
 
         recorder = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{port}"]))
@@ -48,12 +57,16 @@ def test_batches_wait_for_a_recorder_and_arrive_in_order_signed():
         assert all_in.wait(10)
         sub.undeclare()
         numbers, details = [], []
+        prev = CHAIN_START
         for payload in got:
-            (loop, batch, records), sig, signed = unpack_log(payload)
-            assert loop == "loop1" and signature_failure(signed, sig, verifier) is None
-            numbers.append(batch)
-            details += [json.loads(line)["record"]["detail"] for line in records.split(b"\n")]
+            packet, sig, signed = unpack_log(payload)
+            assert packet.loop == "loop1" and signature_failure(signed, sig, verifier) is None
+            assert packet.prev == prev  # each batch links to the one before: a chain
+            prev = log_chain_hash(signed)
+            numbers.append(packet.batch)
+            details += [json.loads(data)["detail"] for _, _, data in packet.records]
         assert numbers == list(range(len(numbers)))  # every batch, in order, none twice
+        assert [unpack_log(p)[0].final for p in got] == [False] * (len(got) - 1) + [True]
         assert details == [str(i) for i in range(60)]
         assert log.unsent_batches == 0
     finally:

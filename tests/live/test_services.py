@@ -449,9 +449,8 @@ def _batch(records: list[dict], batch: int, signer, source_loop: str = "loop1") 
     from sdnloop.wire import pack_log
 
     now = time.time_ns()
-    lines = [json.dumps({"topic": "/run/event", "log_time_ns": now, "publish_time_ns": now, "record": r})
-             for r in records]
-    return pack_log(source_loop, batch, "\n".join(lines).encode(), signer)
+    frames = [("/run/event", now, json.dumps(r).encode()) for r in records]
+    return pack_log(source_loop, batch, frames, signer)
 
 
 def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_ends_nothing(tmp_path, watch):

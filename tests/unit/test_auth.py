@@ -63,7 +63,7 @@ def _packets(keydir):
         ("plant", pack_state("loop1", 3, 3, 3.0, [1.5, -2.0], plant), unpack_state),
         ("controller", pack_command("loop1", 3, 2, 7, 3.001, [-0.5], controller), unpack_command),
         ("actuator", pack_apply("loop1", 3, 3, 5.0, 5.0001, True, 2, [-0.5], actuator), unpack_apply),
-        ("plant", pack_log("loop1", 0, b'{"topic":"/run/event"}', plant), unpack_log),
+        ("plant", pack_log("loop1", 0, [("/run/event", 1, b"{}")], plant), unpack_log),
     ]
 
 

@@ -26,6 +26,8 @@ EXAMPLES: dict[str, dict] = {
     c.TOPIC_EVENT: {"seq": 0, "kind": "start", "detail": "", "t": 0.0},
     c.TOPIC_LOG_REJECT: {"seq": 0, "reason": "wrong_role", "source": "actuator", "batch": 4, "size": 210,
                          "detail": ""},
+    c.TOPIC_RECORDER: {"seq": 0, "loop": "loop1", "verifies": True, "join": False, "versions": {}},
+    c.TOPIC_SEAL: {"seq": 3, "head": "534c0305", "sig": "ab" * 64, "first": 17, "count": 5},
 }
 
 
@@ -42,11 +44,23 @@ def test_every_topic_has_a_model_with_seq():
 
 def test_topic_names_are_those_of_the_contract():
     assert set(c.TOPIC_MODELS) == {"/run/meta", "/plant/state", "/controller/command", "/actuator/arrival",
-                                   "/actuator/apply", "/actuator/reject", "/run/event", "/recorder/reject"}
+                                   "/actuator/apply", "/actuator/reject", "/run/event", "/recorder/reject",
+                                   "/recorder/settings", "/log/seal"}
     assert c.flow_topic(3) == "/flow/3/shaped"
     assert c.flow_of_topic("/flow/3/shaped") == 3
     with pytest.raises(ValueError):
         c.flow_topic(0)
+
+
+def test_each_topic_has_one_writing_role_and_the_recorders_are_in_no_batch():
+    assert c.topic_role("/run/meta") == c.topic_role("/plant/state") == "plant"
+    assert c.topic_role("/flow/7/shaped") == "pathsim" and c.topic_role("/run/event") is None
+    assert c.may_write("actuator", "/run/event") and c.may_write("actuator", "/actuator/apply")
+    assert not c.may_write("pathsim", "/actuator/apply") and not c.may_write("pathsim", "/run/meta")
+    assert not any(c.may_write(role, topic) for role in ("plant", "controller", "pathsim", "actuator")
+                   for topic in ("/recorder/reject", "/recorder/settings", "/log/seal"))
+    with pytest.raises(LogError, match="not in the sdnloop log contract"):
+        c.topic_role("/no/such")
 
 
 @pytest.mark.parametrize("topic", list(EXAMPLES))

@@ -10,14 +10,18 @@ from helpers import ROLE_KEYS, ROLE_RING
 
 from sdnloop.errors import LogError
 from sdnloop.log.contract import (
+    TOPIC_APPLY,
     TOPIC_EVENT,
     TOPIC_LOG_REJECT,
     TOPIC_META,
+    TOPIC_RECORDER,
+    TOPIC_SEAL,
     TOPIC_STATE,
+    LogSeal,
     PlantState,
     RecorderReject,
+    RecorderSettings,
     RunEvent,
-    encode_envelope,
     make_meta,
 )
 from sdnloop.log.recorder_core import (
@@ -35,7 +39,7 @@ from sdnloop.log.recorder_core import (
     Write,
     loop_ended,
 )
-from sdnloop.wire import Identity, Signer, log_context, log_key, pack_log
+from sdnloop.wire import Identity, Signer, log_context, log_key, pack_log, unpack_log
 
 LOOP, T0, M = "loop1", 1000.0, 2
 LOG_NS = 1_700_000_000_000_000_000  # a Unix time in ns: when the recorder took a batch up
@@ -66,17 +70,17 @@ def event(seq: int, kind: str, source: str, detail: dict | None = None) -> RunEv
     return RunEvent(seq=seq, kind=kind, detail=text, t=0.0)
 
 
-def lines(*records, log_ns: int = 5_000) -> list[bytes]:
-    """The envelopes of ``records`` (a model each; its topic from its type), log times from ``log_ns``."""
+def frames(*records, log_ns: int = 5_000) -> list[tuple[str, int, bytes]]:
+    """The frames of ``records`` (a model each; its topic from its type), log times from ``log_ns``."""
     topic_of = {PlantState: TOPIC_STATE, RunEvent: TOPIC_EVENT}
-    return [encode_envelope(topic_of[type(r)], r, log_ns + i, log_ns + i + 1) for i, r in enumerate(records)]
+    return [(topic_of[type(r)], log_ns + i, r.model_dump_json().encode()) for i, r in enumerate(records)]
 
 
 def batch(source: str, number: int, *records, signer: Signer | None = None, loop: str = LOOP,
-          now: float = 1.0, raw: list[bytes] | None = None) -> LogBatch:
-    """A log batch of ``records`` (or of the ``raw`` lines) arrived on ``source``'s key at ``now``."""
-    body = b"\n".join(raw if raw is not None else lines(*records))
+          now: float = 1.0, raw: list[tuple[str, int, bytes]] | None = None) -> LogBatch:
+    """A log batch of ``records`` (or of the ``raw`` frames) arrived on ``source``'s key at ``now``."""
     key = f"sdnloop/{LOOP}/log/{source}"  # not log_key: a test may name a source no service could
+    body = raw if raw is not None else frames(*records)
     return LogBatch(key, pack_log(loop, number, body, signer), now, LOG_NS)
 
 
@@ -89,24 +93,47 @@ def writes(effects) -> list[Write]:
     return effects
 
 
+def records_of(effects) -> list[Write]:
+    """The record writes of an admitted batch, its seal (the last write) checked and left out."""
+    *records, seal = writes(effects)
+    assert seal.topic == TOPIC_SEAL and isinstance(seal.record, LogSeal)
+    assert seal.record.count == len(records)
+    assert [w.sequence for w in records] == list(range(seal.record.first, seal.record.first + len(records)))
+    return records
+
+
 # -- admission ----------------------------------------------------------------------------------
 
-def test_the_meta_is_written_first_as_the_recorders_own():
+def test_the_recorders_settings_go_first_and_a_meta_only_when_it_is_given_one():
     core = signed_core()
-    meta = make_meta({"m": M}, loop=LOOP, seed=1, t0=T0, time_scale=0.01)
-    assert core.handle(Begin(meta, LOG_NS, 0.0)) == [Write(TOPIC_META, meta, LOG_NS, LOG_NS, SOURCE)]
+    settings = RecorderSettings(seq=0, loop=LOOP, verifies=True, versions={})
+    assert core.handle(Begin(None, LOG_NS, 0.0, settings)) == [
+        Write(TOPIC_RECORDER, settings, LOG_NS, LOG_NS, SOURCE, 0)]
+    meta = make_meta({"m": M}, loop=LOOP, seed=1, t0=T0, time_scale=0.01)  # a virtual run's, say
+    assert RecorderCore(LOOP, M).handle(Begin(meta, LOG_NS, 0.0)) == [
+        Write(TOPIC_META, meta, LOG_NS, LOG_NS, SOURCE, 0)]
     assert core.records == 0  # the services' records only
 
 
-def test_a_good_batch_is_admitted_and_each_envelope_written_in_order_as_its_sources():
+def test_a_good_batch_is_written_whole_its_records_bytes_as_sent_then_its_seal():
     core = signed_core()
+    core.handle(Begin(None, LOG_NS, 0.0, RecorderSettings(seq=0, loop=LOOP, verifies=True, versions={})))
     records = [event(0, "started", "plant"), state(0), state(1)]
-    effects = writes(core.handle(batch("plant", 0, *records, signer=log_signer("plant"))))
-    assert [(w.topic, w.record, w.log_ns, w.publish_time_ns, w.source) for w in effects] == [
-        (TOPIC_EVENT, records[0], 5_000, 5_001, "plant"),
-        (TOPIC_STATE, records[1], 5_001, 5_002, "plant"),
-        (TOPIC_STATE, records[2], 5_002, 5_003, "plant")]
-    assert core.records == 3 and core.started == {"plant"}
+    arrival = batch("plant", 0, *records, signer=log_signer("plant"))
+    effects = core.handle(arrival)
+    sent = frames(*records)
+    assert [(w.topic, w.record, w.log_ns, w.publish_time_ns, w.source, w.data, w.sequence)
+            for w in records_of(effects)] == [
+        (topic, record, log_ns, log_ns, "plant", data, i + 1)
+        for i, ((topic, log_ns, data), record) in enumerate(zip(sent, records, strict=True))]
+    # the seal: the batch less its records' frames, which the messages numbered 1..3 hold
+    packet, sig, signed = unpack_log(arrival.payload)
+    sealed = LogSeal(seq=0, head=signed[:packet.records_at].hex(), sig=sig.hex(), first=1, count=3)
+    assert effects[-1] == Write(TOPIC_SEAL, sealed, LOG_NS, LOG_NS, "plant", 4)
+    seal = core.handle(batch("plant", 1, state(2), signer=log_signer("plant")))[-1].record
+    assert (seal.seq, seal.first, seal.count) == (1, 5, 1)
+    assert core.handle(batch("plant", 2, signer=log_signer("plant")))[-1].record.count == 0  # an empty one
+    assert core.records == 4 and core.started == {"plant"}
     assert core.summary()["rejected_batches"] == {} and core.summary()["gaps"] == {}
 
 
@@ -120,7 +147,7 @@ def test_the_verifier_is_built_for_the_sources_role_and_kept_once_a_batch_passed
     core = RecorderCore(LOOP, M, verifier_for=spy)
     signer = log_signer("plant-4242")  # a plant that joined the run: its own source, the plant's role
     for n in range(3):
-        assert len(core.handle(batch("plant-4242", n, state(n), signer=signer))) == 1
+        assert len(records_of(core.handle(batch("plant-4242", n, state(n), signer=signer)))) == 1
     assert asked == [("plant", "plant-4242")]
     assert core.records == 3
 
@@ -156,6 +183,14 @@ FORGED_STOP = event(1, "stopped", "actuator")
     ("bad_signature", batch("actuator", 0, FORGED_STOP, signer=log_signer("actuator", t0=T0 + 1))),
     ("malformed", LogBatch(log_key(LOOP, "actuator"), b"not a batch", 1.0, LOG_NS)),
     ("malformed", batch("no.such", 0, FORGED_STOP)),  # no source name
+    # a record on another role's topic, signed by its writer: the actuator does not sample the plant
+    ("wrong_topic", batch("actuator", 0, state(0), signer=log_signer("actuator"))),
+    ("wrong_topic", batch("controller", 0, signer=log_signer("controller"), raw=[(TOPIC_META, 1, b"{}")])),
+    ("wrong_topic", batch("plant", 0, signer=log_signer("plant"), raw=[("/no/such/topic", 1, b"{}")])),
+    # one record that is not its topic's model: the batch is refused whole, so a batch is never cut
+    ("malformed", batch("plant", 0, signer=log_signer("plant"),
+                        raw=[*frames(state(0)), (TOPIC_STATE, 2, b"not json")])),
+    ("malformed", batch("plant", 0, signer=log_signer("plant"), raw=[(TOPIC_STATE, 2**63, b"{}")])),
 ])
 def test_a_batch_that_is_not_what_it_claims_gets_one_reject_and_adds_nothing(reason, arrival):
     core = signed_core()
@@ -167,29 +202,30 @@ def test_a_batch_that_is_not_what_it_claims_gets_one_reject_and_adds_nothing(rea
 def test_a_replayed_batch_and_one_older_than_the_window_are_refused_and_rejects_are_numbered():
     core = signed_core()
     signer = log_signer("plant")
-    assert len(core.handle(batch("plant", 0, state(0), signer=signer))) == 1
+    assert len(records_of(core.handle(batch("plant", 0, state(0), signer=signer)))) == 1
     first = _refused(core, batch("plant", 0, state(0), signer=signer), "replayed")
     assert (first.seq, first.source, first.batch) == (0, "plant", 0)
-    assert len(core.handle(batch("plant", BATCH_WINDOW + 1, state(1), signer=signer))) == 1
+    assert len(records_of(core.handle(batch("plant", BATCH_WINDOW + 1, state(1), signer=signer)))) == 1
     # batch 1 was never seen, but it is a whole window behind the newest: too old to tell
     old = _refused(core, batch("plant", 1, state(2), signer=signer), "replayed")
     assert (old.seq, old.batch) == (1, 1)
     # within the window, an unseen batch (overtaken on the way) is still taken, once
-    assert len(core.handle(batch("plant", 2, state(2), signer=signer))) == 1
+    assert len(records_of(core.handle(batch("plant", 2, state(2), signer=signer)))) == 1
     _refused(core, batch("plant", 2, state(2), signer=signer), "replayed")
     assert core.summary()["rejected_batches"] == {"replayed": 3} and core.records == 3
 
 
 def test_the_window_is_per_source():
     core = RecorderCore(LOOP, M)  # authentication off: every source's batch 0 is its own
-    assert len(core.handle(batch("plant", 0, state(0)))) == 1
-    assert len(core.handle(batch("controller", 0, event(0, "started", "controller")))) == 1
+    assert len(records_of(core.handle(batch("plant", 0, state(0))))) == 1
+    assert len(records_of(core.handle(batch("controller", 0, event(0, "started", "controller"))))) == 1
     assert core.rejected == {}
 
 
 def test_an_unsigned_batch_is_taken_when_authentication_is_off():
     core = RecorderCore(LOOP, M, verifier_for=lambda role, source: None)
-    assert len(core.handle(batch("actuator", 0, FORGED_STOP))) == 1 and core.stopped == {"actuator"}
+    assert len(records_of(core.handle(batch("actuator", 0, FORGED_STOP)))) == 1
+    assert core.stopped == {"actuator"}
 
 
 def test_an_oversized_payload_is_only_counted():
@@ -198,27 +234,20 @@ def test_an_oversized_payload_is_only_counted():
     assert core.summary()["oversized_payloads"] == 1 and core.records == 0
 
 
-# -- lines and numbers --------------------------------------------------------------------------
-
-def test_a_line_that_is_no_envelope_is_counted_and_the_others_are_written():
-    core = RecorderCore(LOOP, M)
-    good = lines(state(0), state(1))
-    bad = [b"not json", b'{"topic":"/no/such/topic","log_time_ns":1,"publish_time_ns":1,"record":{}}']
-    effects = writes(core.handle(batch("plant", 0, raw=[good[0], *bad, good[1]])))
-    assert [w.record.seq for w in effects] == [0, 1]
-    assert core.summary()["bad_envelopes"] == 2 and core.records == 2
-
+# -- numbers ------------------------------------------------------------------------------------
 
 def test_a_gap_in_a_sources_numbers_on_a_topic_is_counted_by_source_and_topic():
     core = RecorderCore(LOOP, M)
     core.handle(batch("plant", 0, state(0), state(1)))
     core.handle(batch("plant", 1, state(4)))  # 2 and 3 never came
-    core.handle(batch("controller", 0, state(0)))  # another source numbers from 0 on its own
+    core.handle(batch("controller", 0, event(0, "started", "controller")))  # another source: from 0
     core.handle(batch("plant", 2, event(0, "started", "plant")))  # and so does another topic
     assert core.summary()["gaps"] == {"plant:/plant/state": 2}
     core.handle(batch("plant", 3, state(6)))
     assert core.summary()["gaps"] == {"plant:/plant/state": 3}
     assert core.records == 6  # a record after a gap is written all the same
+    assert core.handle(batch("plant", 4, signer=None, raw=[(TOPIC_APPLY, 1, b"{}")]))[0].record.reason \
+        == "wrong_topic"
 
 
 # -- who ran, and the loop's end ----------------------------------------------------------------
@@ -240,7 +269,7 @@ def run_whole_loop(core: RecorderCore, shapers: dict[str, list[int] | None], sto
 def test_a_local_record_is_validated_numbered_and_followed_without_admission():
     core = RecorderCore(LOOP, M)
     (w,) = core.handle(LocalRecord(TOPIC_STATE, {"seq": 0, "k": 0, "t": 0.0, "x": [1.0]}, 7, "plant"))
-    assert w == Write(TOPIC_STATE, PlantState(seq=0, k=0, t=0.0, x=[1.0]), 7, 7, "plant")
+    assert w == Write(TOPIC_STATE, PlantState(seq=0, k=0, t=0.0, x=[1.0]), 7, 7, "plant", 0)
     core.handle(LocalRecord(TOPIC_STATE, state(2), 8, "plant"))
     assert core.records == 2 and core.summary()["gaps"] == {"plant:/plant/state": 1}
     with pytest.raises(LogError, match="/plant/state"):
@@ -369,6 +398,22 @@ def test_the_summary_reports_what_was_counted():
     core.handle(batch("plant", 0, state(3), signer=signer))  # replayed
     core.handle(Oversized(log_key(LOOP, "plant"), 3 << 20))
     assert core.summary() == {
-        "ended_by": None, "records": 3, "bad_envelopes": 0, "gaps": {"plant:/plant/state": 1},
+        "ended_by": None, "records": 3, "gaps": {"plant:/plant/state": 1},
         "rejected_batches": {"replayed": 1}, "oversized_payloads": 1, "sources_started": ["plant"],
         "sources_stopped": [], "missing_stopped": ["plant"]}
+
+
+def test_a_recording_that_no_plants_meta_reached_ends_with_the_recorders_own():
+    fallback = make_meta({"m": M}, loop=LOOP, seed=1, t0=T0, time_scale=0.01)
+    core = RecorderCore(LOOP, M, expect_sources={"actuator"})
+    core.handle(Begin(None, LOG_NS, 0.0, fallback=fallback))
+    core.handle(local("stopped", "actuator", 0))
+    draining, meta, finish = core.handle(Tick(1.0))
+    assert (draining, finish) == (Draining("sources"), Finish("sources"))
+    assert (meta.topic, meta.record, meta.log_ns, meta.source) == (TOPIC_META, fallback, LOG_NS, SOURCE)
+    # the plant's meta came: no second one
+    core = RecorderCore(LOOP, M, expect_sources={"plant"})
+    core.handle(Begin(None, LOG_NS, 0.0, fallback=fallback))
+    core.handle(LocalRecord(TOPIC_META, fallback, LOG_NS, "plant"))
+    core.handle(local("stopped", "plant", 0))
+    assert core.handle(Tick(1.0)) == [Draining("sources"), Finish("sources")]
