@@ -213,16 +213,17 @@ def design_of_run(run: Any) -> LoopDesign:
     """The design a recorded run (a :class:`sdnloop.log.RunLog`) used: its scenario's loop with the
     gain the log names (``gain`` / ``design_p`` in ``/run/meta``'s options, else the controller's
     ``started`` event), or the scenario's own design when the log names none."""
-    from sdnloop.log.contract import TOPIC_EVENT, event_detail  # a log's reader: not for design alone
+    from sdnloop.log.contract import event_detail  # a log's reader: not for design alone
+    from sdnloop.wire import role_of_source
 
     base = design_loop(run.scenario())
     opts = run.meta.options if run.meta is not None else {}
     gain = opts.get("gain") if isinstance(opts.get("gain"), list) else None
     design_p = opts.get("design_p", base.p)
     if gain is None:
-        for e in run.records(TOPIC_EVENT):
-            source, data = event_detail(e)
-            if e.kind == "started" and source == "controller" and "K" in data:
+        for source, e in run.sourced_events():  # the controller's: the stream that said it
+            data = event_detail(e)[1]
+            if e.kind == "started" and role_of_source(source) == "controller" and "K" in data:
                 gain, design_p = data["K"], data.get("p_model", base.p)
                 break
     if gain is None:

@@ -18,13 +18,15 @@ import numpy as np
 from sdnloop.check.verdict import Check, named, show_record
 from sdnloop.check.view import LogView
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, event_detail
+from sdnloop.wire import role_of_source
 
 
 def missing_applies(v: LogView) -> dict[int, Any]:
-    """Commands whose application reached the plant too late: it held zero input instead."""
+    """Commands whose application reached the plant too late: it held zero input instead (the
+    plant's ``apply_missing`` events: the stream that said it, not what its text says)."""
     out = {}
-    for e in v.events:
-        if e.kind == "apply_missing":
+    for e, source in zip(v.events, v.event_sources, strict=True):
+        if e.kind == "apply_missing" and role_of_source(source) == "plant":
             k = event_detail(e)[1].get("k")
             if isinstance(k, int):
                 out[k] = e

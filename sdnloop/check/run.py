@@ -28,7 +28,8 @@ from sdnloop.check.timing import check_timing
 from sdnloop.check.verdict import Check
 from sdnloop.check.view import arrange
 from sdnloop.impairments import dependence_time
-from sdnloop.log.contract import TOPIC_EVENT, event_detail
+from sdnloop.log.contract import event_detail
+from sdnloop.wire import role_of_source
 
 
 def check_run(run, max_software_late: float = 0.02) -> list[Check]:
@@ -46,11 +47,13 @@ def judge_run(run, max_software_late: float = 0.02) -> tuple[list[Check], dict[s
     opts = run.meta.options if run.meta is not None else {}
     safe_input = opts.get("safe_input")
     hop_allowance = 0.0
-    for e in run.records(TOPIC_EVENT):  # live services announce their settings when they start
-        source, data = event_detail(e)
-        if safe_input is None and e.kind == "started" and source == "actuator":
+    for source, e in run.sourced_events():  # live services announce their settings when they start
+        if e.kind != "started":
+            continue
+        role, data = role_of_source(source), event_detail(e)[1]  # who said it: the stream, not the text
+        if safe_input is None and role == "actuator":
             safe_input = data.get("safe_input")
-        if e.kind == "started" and source.startswith("pathsim"):  # logs before it was recorded: none
+        if role == "pathsim":  # logs before it was recorded: none
             hop_allowance = float(data.get("hop_allowance_s", 0.0))
     try:
         radius = setup.loop_radius() if setup.K is not None else None

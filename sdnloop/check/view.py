@@ -27,6 +27,8 @@ class LogView:
     events: list[Any]
     # flow -> k -> the duplicate's record, for a duplicating flow (the shaper marks it duplicate)
     second_copies: dict[int, dict[int, Any]] = field(default_factory=dict)
+    # the stream each event came in (its MCAP channel's source), parallel to events: who said it
+    event_sources: list[str] = field(default_factory=list)
 
 
 def _first_by_k(topic: str, records: list[dict[str, Any]], dup: list) -> dict[int, dict[str, Any]]:
@@ -71,7 +73,9 @@ def arrange(run) -> LogView:
         arrivals[key[0]].append(r)
     for lst in arrivals.values():
         lst.sort(key=lambda r: (r["t_arrive"], r["flow"]))
-    return LogView(states, commands, shaped, dict(arrivals), applies, dup, run.records(TOPIC_EVENT), second)
+    events = run.topic(TOPIC_EVENT)
+    return LogView(states, commands, shaped, dict(arrivals), applies, dup, events.records, second,
+                   list(events.sources))
 
 
 def first_missing_k(keys, upto: int, limit: int, first: int = 0) -> list[int]:

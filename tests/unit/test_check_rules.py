@@ -101,7 +101,8 @@ def loop(delays=DELAYS, held_zero=()) -> LogView:
         states[j] = {"seq": j, "k": j, "t": j * H, "x": [xj]}
     events = [RunEvent(seq=i, kind="apply_missing", detail=f'plant: {{"k": {k}}}', t=(k + D) * H)
               for i, k in enumerate(sorted(held_zero))]
-    return LogView(states, commands, shaped, arrivals, applies, [], events)
+    return LogView(states, commands, shaped, arrivals, applies, [], events,
+                   event_sources=["plant"] * len(events))
 
 
 def arrival(v: LogView, k: int, flow: int) -> dict:
@@ -196,7 +197,8 @@ def test_a_state_off_the_model_is_named():
 def test_a_decision_the_plant_got_too_late_counts_as_zero_held():
     v = loop(held_zero={1})  # u_1 applied at 3, but the plant held zero over [3, 4)
     assert check_model(v, A_H, B_H, D, H, 0.0).ok
-    v.events.clear()  # without the event the states do not follow the applied u_1
+    v.events.clear()
+    v.event_sources.clear()  # without the event the states do not follow the applied u_1
     c = check_model(v, A_H, B_H, D, H, 0.0)
     assert not c.ok and [r["k"] for r in c.records] == [4]
 

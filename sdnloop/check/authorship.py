@@ -1,0 +1,295 @@
+"""Authorship: every record of the log is in its source's signed chain of batches, as it was sent.
+
+    signed_n = head_n | frame(r) for each record r of batch n      (a seal's head, its messages)
+    frame(r) = u8 len(topic) | topic | u64 log_ns | u32 len | bytes
+    Ed25519-Verify(key of role(source), log_context(loop, t0, source) | signed_n, sig_n)
+    prev_n = BLAKE2b-256(signed_{n-1}) (zeros for n = 0), batches 0..N of each source, N final
+
+Offline, from the log and a keyring alone (:func:`check_authorship`): each ``/log/seal`` names its
+batch's records by their MCAP sequence; the batch's signed bytes are rebuilt from the seal's head
+and those messages' topics, log times and bytes (:func:`sdnloop.wire.log_framing`). A finding
+names the record or the batch, for each of:
+
+- a batch whose signature fails (an edited record, another role's key, unsigned in an
+  authenticated run), or whose records are missing or on another source's channel;
+- a record on a topic its stream's role does not write (:func:`sdnloop.log.contract.may_write`);
+- a record of a service in no batch (inserted), or in two;
+- a chain that does not start at 0, skips a number (a batch removed), repeats one (inserted) or
+  whose ``prev`` is not the hash of the batch before (reordered, edited, inserted);
+- a chain whose last batch is not final, or that holds no ``stopped`` (its end cut);
+- not exactly one ``/run/meta``, or one that the plant's chain does not hold;
+- a run that was not authenticated (its meta says so), a service whose ``started`` says it ran
+  without authentication in an authenticated run.
+
+The loop and ``t0`` come from the meta; a forged meta cannot help: its own batch is signed under them.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic_core import from_json
+
+from sdnloop.check.verdict import Check
+from sdnloop.errors import LogError, SdnloopError
+from sdnloop.log.contract import (
+    TOPIC_EVENT,
+    TOPIC_META,
+    TOPIC_SEAL,
+    UNSEALED_CONTRACT,
+    detail_fields,
+    may_write,
+    topic_role,
+)
+from sdnloop.wire import (
+    CHAIN_START,
+    Keyring,
+    LogBatchHead,
+    log_chain_hash,
+    log_context,
+    log_framing,
+    role_of_source,
+    unpack_log_head,
+)
+
+RECORDER = "recorder"
+
+
+@dataclass
+class _Stream:
+    """One source's chain as the log holds it: batch number -> (signed bytes, final); ``failed``: the
+    numbers of those whose signature failed (named already; their bytes still link the chain)."""
+
+    batches: dict[int, tuple[bytes, bool]] = field(default_factory=dict)
+    failed: set[int] = field(default_factory=set)
+    unsigned: int = 0
+    stopped: bool = False
+    unauthenticated_start: bool = False
+
+
+def _finding(topic: str, seq: int | None, why: str, k: int | None = None) -> dict[str, Any]:
+    return {"topic": topic, "k": k, "seq": seq, "why": why}
+
+
+def refuse_unsealed(run) -> None:
+    """LogError (one line) for a log written before its batches were kept with their signatures."""
+    contracts = {ch.metadata.get("contract") for ch in run.scan.channels.values()}
+    if UNSEALED_CONTRACT in contracts:
+        raise LogError(f"{run.path}: written before logs kept their batches' signatures (log contract "
+                       f"{UNSEALED_CONTRACT}): its authorship cannot be verified; check it without --keyring")
+
+
+def check_authorship(run, keyring: Keyring) -> Check:
+    """Whether every record of ``run`` (a :class:`sdnloop.log.RunLog`) is its source's, as it was
+    signed, in chains that are whole (module docstring). LogError for a log written before this
+    was kept (:func:`refuse_unsealed`)."""
+    refuse_unsealed(run)
+    scan = run.scan
+    found: list[dict[str, Any]] = []
+    # every message by its MCAP sequence: (channel id, index in the channel)
+    where: dict[int, tuple[int, int]] = {}
+    for cid, msgs in scan.messages.items():
+        for i, seq in enumerate(msgs.sequence):
+            if seq in where:
+                ch = scan.channels[cid]
+                found.append(_finding(ch.topic, None, f"MCAP sequence {seq} appears twice (inserted)"))
+            where[seq] = (cid, i)
+    covered: set[int] = set()
+    streams: dict[str, _Stream] = defaultdict(_Stream)
+    meta = run.meta
+    loop, t0 = (meta.loop, meta.t0) if meta is not None else ("", 0.0)
+    verifiers: dict[str, Any] = {}
+    seals = run.topic(TOPIC_SEAL)
+    for row, source in zip(seals.rows, seals.sources, strict=True):
+        batch_name = f"{source} batch {row['seq']}"
+        try:
+            signed, sig, head = _rebuild(row, source, scan, where, covered, found, batch_name)
+        except _Broken as exc:
+            found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: {exc}"))
+            continue
+        stream = streams[source]
+        if head.batch != row["seq"] or head.record_count != row["count"] or head.loop != loop:
+            found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: its head says batch {head.batch} "
+                                  f"of {head.record_count} records in loop {head.loop!r}"))
+            continue
+        role = role_of_source(source)
+        if sig is None:
+            stream.unsigned += 1
+        else:
+            check = verifiers.get(source)
+            if check is None:
+                try:
+                    check = verifiers[source] = keyring.verifier(role, log_context(loop, t0, source), False)
+                except SdnloopError as exc:
+                    found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: {exc}"))
+                    continue
+            failure = check.failure(head.key_id, signed, sig)
+            if failure is not None:
+                last = row["first"] + row["count"] - 1
+                found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: signature fails ({failure}): "
+                                      f"its records (MCAP sequence {row['first']}..{last}) are not what "
+                                      f"the {role} signed"))
+                stream.failed.add(head.batch)
+        if head.batch in stream.batches:
+            found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name} appears twice (inserted)"))
+            continue
+        stream.batches[head.batch] = (signed, head.final)
+        if head.batch not in stream.failed:
+            _follow(stream, row, scan, where)
+    _check_chains(streams, found)
+    _check_coverage(scan, covered, found)
+    authenticated = _check_meta(run, scan, where, covered, streams, found)
+    if authenticated:
+        for source, stream in sorted(streams.items()):
+            if stream.unsigned:
+                found.append(_finding(TOPIC_SEAL, None, f"{source}: {stream.unsigned} unsigned batches in an "
+                                      "authenticated run"))
+            if stream.unauthenticated_start:
+                found.append(_finding(TOPIC_EVENT, None, f"{source}: its started says it ran without "
+                                      "authentication, in an authenticated run"))
+    ok = not found
+    n_batches = sum(len(s.batches) - len(s.failed) for s in streams.values())
+    more = f" (and {len(found) - 3} more)" if len(found) > 3 else ""
+    detail = (f"{len(covered)} records in {n_batches} signed batches of {len(streams)} sources, every chain "
+              "whole and final, one meta signed by the plant" if ok else
+              "; ".join(f["why"] for f in found[:3]) + more)
+    return Check("authorship", ok, detail, found, {"sources": sorted(streams), "batches": n_batches})
+
+
+class _Broken(Exception):
+    """A seal whose records cannot be put back together (internal; becomes a finding)."""
+
+
+def _rebuild(row, source: str, scan, where, covered: set[int], found: list,
+             batch_name: str) -> tuple[bytes, bytes | None, LogBatchHead]:
+    """``(signed bytes, signature, head)`` of the batch a seal stands for, from its messages."""
+    try:
+        head_bytes = bytes.fromhex(row["head"])
+        head = unpack_log_head(head_bytes)
+    except (ValueError, SdnloopError) as exc:
+        raise _Broken(f"its head is not a log batch's ({exc})") from None
+    if head.records_at != len(head_bytes):
+        raise _Broken("its head is not a log batch's (its length)")
+    role = role_of_source(source)
+    frames = []
+    first, count = row["first"], row["count"]
+    for seq in range(first, first + count):
+        at = where.get(seq & 0xFFFFFFFF)
+        if at is None:
+            raise _Broken(f"its record with MCAP sequence {seq} is missing (removed)")
+        cid, i = at
+        ch = scan.channels[cid]
+        if ch.metadata.get("source") != source:
+            raise _Broken(f"its record with MCAP sequence {seq} is on {ch.metadata.get('source')!r}'s "
+                          f"channel of {ch.topic}")
+        if not _writes(role, ch.topic):
+            found.append(_finding(ch.topic, None, f"{batch_name}: a record on {ch.topic} (MCAP sequence "
+                                  f"{seq}), which the {role} does not write"))
+        if seq in covered:
+            found.append(_finding(ch.topic, None, f"{batch_name}: its record with MCAP sequence {seq} is in "
+                                  "another batch too"))
+        covered.add(seq)
+        msgs = scan.messages[cid]
+        frames.append((ch.topic, msgs.log_time[i], msgs.data[i]))
+    sig = bytes.fromhex(row["sig"]) if row["sig"] is not None else None
+    if (sig is None) != (head.key_id == 0):
+        raise _Broken("its signature and its key id disagree")
+    try:
+        return head_bytes + log_framing(frames), sig, head
+    except SdnloopError as exc:
+        raise _Broken(f"its records cannot be framed ({exc})") from None
+
+
+def _writes(role: str, topic: str) -> bool:
+    """Whether ``role`` may write ``topic`` (False for a topic the contract does not have)."""
+    try:
+        return may_write(role, topic)
+    except LogError:
+        return False
+
+
+def _recorders(topic: str) -> bool:
+    """Whether ``topic`` is one the recorder writes of its own."""
+    try:
+        return topic_role(topic) == RECORDER
+    except LogError:
+        return False
+
+
+def _follow(stream: _Stream, row, scan, where) -> None:
+    """Note what a verified batch says of its stream: a ``stopped``, an unauthenticated ``started``."""
+    for seq in range(row["first"], row["first"] + row["count"]):
+        cid, i = where[seq & 0xFFFFFFFF]
+        if scan.channels[cid].topic != TOPIC_EVENT:
+            continue
+        event = from_json(scan.messages[cid].data[i])
+        kind = event.get("kind")
+        if kind == "stopped":
+            stream.stopped = True
+        elif kind == "started" and detail_fields(event.get("detail", ""))[1].get("authenticated") is False:
+            stream.unauthenticated_start = True
+
+
+def _check_chains(streams: dict[str, _Stream], found: list) -> None:
+    """Each chain: batches 0..N, each ``prev`` the hash of the one before, N final, a ``stopped``."""
+    for source, stream in sorted(streams.items()):
+        numbers = sorted(stream.batches)
+        expected_prev = CHAIN_START
+        last = -1
+        for n in numbers:
+            signed, _ = stream.batches[n]
+            if n != last + 1:
+                gap = f"batch {last + 1}" if n == last + 2 else f"batches {last + 1}..{n - 1}"
+                found.append(_finding(TOPIC_SEAL, n, f"{source}: {gap} missing (removed) before batch {n}"))
+            else:
+                head = unpack_log_head(signed)
+                if head.prev != expected_prev:
+                    found.append(_finding(TOPIC_SEAL, n, f"{source} batch {n} does not follow batch {n - 1} "
+                                          "(reordered, inserted or edited)"))
+            expected_prev = log_chain_hash(signed)
+            last = n
+        final = stream.batches[last][1] if numbers else False
+        if not final or not stream.stopped:
+            why = "without its final batch" if not final else "without its stopped event"
+            found.append(_finding(TOPIC_SEAL, last, f"{source}: its stream ends at batch {last} {why} (cut)"))
+
+
+def _check_coverage(scan, covered: set[int], found: list) -> None:
+    """Every record of a service is in a batch; the recorder writes only its own topics."""
+    for cid, msgs in scan.messages.items():
+        ch = scan.channels[cid]
+        if ch.topic in (TOPIC_SEAL, TOPIC_META):
+            continue  # seals are the batches; the meta has its own rule
+        source = ch.metadata.get("source", "")
+        if source == RECORDER:
+            if not _recorders(ch.topic):
+                found.append(_finding(ch.topic, None, f"{len(msgs.data)} records on {ch.topic} as the "
+                                      "recorder's own (the recorder writes only /recorder/...)"))
+            continue
+        loose = [s for s in msgs.sequence if s not in covered]
+        if loose:
+            found.append(_finding(ch.topic, None, f"{len(loose)} records of {source} on {ch.topic} in no "
+                                  f"signed batch (inserted; first MCAP sequence {loose[0]})"))
+
+
+def _check_meta(run, scan, where, covered: set[int], streams, found: list) -> bool:
+    """Exactly one ``/run/meta``, in the plant's chain; whether it says the run was authenticated."""
+    metas = [(cid, i, s) for cid, msgs in scan.messages.items() if scan.channels[cid].topic == TOPIC_META
+             for i, s in enumerate(msgs.sequence)]
+    if len(metas) != 1:
+        found.append(_finding(TOPIC_META, None, f"{len(metas)} /run/meta records, expected exactly one "
+                              "(the plant's)"))
+    for cid, _, seq in metas:
+        source = scan.channels[cid].metadata.get("source", "")
+        if role_of_source(source) != "plant" or seq not in covered:
+            found.append(_finding(TOPIC_META, None, f"a /run/meta of {source!r} (MCAP sequence {seq}) that "
+                                  "the plant's signed chain does not hold"))
+    meta = run.meta
+    if meta is None:
+        return False
+    if not meta.authenticated:
+        found.append(_finding(TOPIC_META, meta.seq, "the run was not authenticated (its meta says so): no "
+                              "record's authorship can be verified"))
+    return bool(meta.authenticated)

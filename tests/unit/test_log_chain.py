@@ -1,0 +1,430 @@
+"""The log as a signed hash chain: a run's batches fed to the recorder's core, signed with keys made
+here, written to a real MCAP file, tampered with, and verified offline (``check --keyring``'s
+:func:`~sdnloop.check.authorship.check_authorship`). No Zenoh, no sleep."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import nacl.signing
+import pytest
+from helpers import paper_scenario
+from mcap.writer import Writer
+
+from sdnloop.app import cli
+from sdnloop.check.authorship import check_authorship
+from sdnloop.errors import LogError
+from sdnloop.log.contract import (
+    CONTRACT_VERSION,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    TOPIC_APPLY,
+    TOPIC_ARRIVAL,
+    TOPIC_COMMAND,
+    TOPIC_EVENT,
+    TOPIC_META,
+    TOPIC_SEAL,
+    TOPIC_STATE,
+    UNSEALED_CONTRACT,
+    RecorderSettings,
+    event_text,
+    flow_topic,
+    make_meta,
+    model_for_topic,
+    schema_bytes,
+    schema_name,
+)
+from sdnloop.log.reader import read_run
+from sdnloop.log.recorder_core import Begin, LogBatch, RecorderCore, Write
+from sdnloop.log.scan import scan_file
+from sdnloop.log.writer import LIBRARY, RunLogWriter
+from sdnloop.wire import Identity, Keyring, LogChain, log_context, log_framing
+
+LOOP, T0, STEPS, PER_BATCH = "chain1", 1_700_000_000.0, 8, 3
+ROLES = ("plant", "controller", "pathsim", "actuator")
+KEYS = {role: nacl.signing.SigningKey(bytes([40 + i]) * 32) for i, role in enumerate(ROLES)}
+KEY_ID = {role: i + 1 for i, role in enumerate(ROLES)}
+RING = Keyring({KEY_ID[role]: (role, key.verify_key) for role, key in KEYS.items()})
+NS = 1_000_000_000
+
+
+def signer(source: str, role: str | None = None, *, key_of: str | None = None):
+    """``source``'s log signer, claiming ``role`` (default: the source's) with ``key_of``'s key."""
+    role = role or source.split("-")[0]
+    owner = key_of or role
+    return Identity(role, KEY_ID[owner], KEYS[owner]).signer(log_context(LOOP, T0, source))
+
+
+def stream_records(source: str, *, authenticated: bool = True, run_authenticated: bool = True) -> list:
+    """What ``source`` logs in the run, in order: ``(topic, log_ns, record dict)``."""
+    at = int(T0 * NS)
+    out: list = []
+    if source == "plant":
+        meta = make_meta(paper_scenario(), loop=LOOP, seed=1, t0=T0, time_scale=0.01,
+                         options={"steps": STEPS}, authenticated=run_authenticated)
+        out.append((TOPIC_META, at, meta.model_dump(mode="json")))
+    out.append((TOPIC_EVENT, at + 1, {"seq": 0, "kind": "started", "t": 0.0,
+                                      "detail": event_text(source, {"authenticated": authenticated})}))
+    for k in range(STEPS):
+        t, ns = float(k), at + (k + 1) * NS
+        if source == "plant":
+            out.append((TOPIC_STATE, ns, {"seq": k, "k": k, "t": t, "x": [2.0 * 0.5**k]}))
+        elif source == "controller":
+            out.append((TOPIC_COMMAND, ns, {"seq": k, "k": k, "t_send": t, "u": [-0.5], "x_hat": [1.0]}))
+        elif source == "pathsim":
+            out.append((flow_topic(1), ns, {"seq": k, "k": k, "flow": 1, "t_in": t, "delay": 0.5,
+                                            "t_out": t + 0.5}))
+        else:
+            out.append((TOPIC_ARRIVAL, ns, {"seq": k, "k": k, "flow": 1, "t_arrive": t + 0.5,
+                                            "on_time": True}))
+            out.append((TOPIC_APPLY, ns + 1, {"seq": k, "k": k, "t_deadline": t + 2, "t_applied": t + 2,
+                                              "applied": True, "flow": 1, "u": [-0.5]}))
+    out.append((TOPIC_EVENT, at + (STEPS + 2) * NS, {"seq": 1, "kind": "stopped", "t": STEPS + 1.0,
+                                                     "detail": event_text(source, {"records": {}})}))
+    return out
+
+
+def stream_batches(source: str, signed: bool = True, **kw) -> list[bytes]:
+    """``source``'s stream as its batches, :data:`PER_BATCH` records each, the last final."""
+    chain = LogChain(LOOP, signer(source) if signed else None)
+    frames = [(topic, ns, json.dumps(r).encode()) for topic, ns, r in stream_records(source, **kw)]
+    chunks = [frames[i:i + PER_BATCH] for i in range(0, len(frames), PER_BATCH)]
+    return [chain.pack(c, final=i == len(chunks) - 1) for i, c in enumerate(chunks)]
+
+
+def record_log(path: Path, batches: dict[str, list[bytes]], *, verifies: bool = True) -> Path:
+    """The recorder's core fed ``batches`` (per source, taken in turn), its writes carried out."""
+    def verifier_for(role: str, source: str):
+        return RING.verifier(role, log_context(LOOP, T0, source), cache=False)
+
+    core = RecorderCore(LOOP, 1, verifier_for=verifier_for if verifies else None)
+    with RunLogWriter(path, flush_interval_s=None) as writer:
+        def carry_out(effects) -> None:
+            for e in effects:
+                assert isinstance(e, Write) and e.topic != "/recorder/reject", e
+                writer.write(e.topic, e.record, e.log_ns, publish_time_ns=e.publish_time_ns, source=e.source,
+                             data=e.data, sequence=e.sequence)
+
+        settings = RecorderSettings(seq=0, loop=LOOP, verifies=verifies, versions={})
+        carry_out(core.handle(Begin(None, int(T0 * NS), 0.0, settings)))
+        queues = {source: list(b) for source, b in batches.items()}
+        while any(queues.values()):
+            for source, q in queues.items():
+                if q:
+                    key = f"sdnloop/{LOOP}/log/{source}"
+                    carry_out(core.handle(LogBatch(key, q.pop(0), 1.0, int(T0 * NS))))
+    return path
+
+
+def genuine(path: Path, **kw) -> Path:
+    return record_log(path, {source: stream_batches(source, **kw) for source in ROLES})
+
+
+# -- a log as messages, to tamper with ----------------------------------------------------------
+
+@dataclass
+class Msg:
+    topic: str
+    source: str
+    log_time: int
+    sequence: int
+    data: bytes
+
+
+def messages(path: Path) -> list[Msg]:
+    """Every message of the log, in MCAP sequence order."""
+    scan = scan_file(str(path), strict=True)
+    out = [Msg(scan.channels[cid].topic, scan.channels[cid].metadata["source"], t, seq, data)
+           for cid, m in scan.messages.items()
+           for t, seq, data in zip(m.log_time, m.sequence, m.data, strict=True)]
+    return sorted(out, key=lambda m: m.sequence)
+
+
+def rewrite(path: Path, msgs: list[Msg], contract: str = CONTRACT_VERSION) -> Path:
+    """A real MCAP file of ``msgs`` as the recorder's writer lays them out (one channel per topic and
+    source), as someone who can write the file would."""
+    out = path.with_name("tampered.mcap")
+    with open(out, "wb") as fh:
+        w = Writer(fh, enable_data_crcs=True)
+        w.start(profile="", library=LIBRARY)
+        schemas: dict[str, int] = {}
+        channels: dict[tuple[str, str], int] = {}
+        for m in msgs:
+            if (m.topic, m.source) not in channels:
+                model = model_for_topic(m.topic)
+                assert model is not None
+                if model.__name__ not in schemas:
+                    schemas[model.__name__] = w.register_schema(schema_name(model), SCHEMA_ENCODING,
+                                                                schema_bytes(model))
+                metadata = {"source": m.source, "contract": contract}
+                channels[(m.topic, m.source)] = w.register_channel(m.topic, MESSAGE_ENCODING,
+                                                                   schemas[model.__name__], metadata)
+            w.add_message(channels[(m.topic, m.source)], m.log_time, m.data, m.log_time, sequence=m.sequence)
+        w.finish()
+    return out
+
+
+def seals(msgs: list[Msg], source: str) -> list[Msg]:
+    return [m for m in msgs if m.topic == TOPIC_SEAL and m.source == source]
+
+
+def sealed(msgs: list[Msg], seal: Msg) -> list[Msg]:
+    """The records a seal names."""
+    s = json.loads(seal.data)
+    return [m for m in msgs if s["first"] <= m.sequence < s["first"] + s["count"] and m.topic != TOPIC_SEAL]
+
+
+def resign(msgs: list[Msg], seal: Msg, source: str, *, role: str | None = None,
+           key_of: str | None = None) -> None:
+    """Sign the batch of ``seal`` again over its records as they now are, with ``key_of``'s key."""
+    s = json.loads(seal.data)
+    head = bytearray(bytes.fromhex(s["head"]))
+    owner = key_of or role or source.split("-")[0]
+    head[4] = KEY_ID[owner]
+    signed = bytes(head) + log_framing([(m.topic, m.log_time, m.data) for m in sealed(msgs, seal)])
+    s["head"], s["sig"] = bytes(head).hex(), signer(source, role, key_of=owner)(signed).hex()
+    seal.data = json.dumps(s).encode()
+
+
+def verdict(path: Path):
+    return check_authorship(read_run(path), RING)
+
+
+def whys(check) -> str:
+    return " | ".join(r["why"] for r in check.records)
+
+
+# -- a genuine log --------------------------------------------------------------------------------
+
+def test_a_genuine_log_verifies_every_record_in_its_sources_signed_chains(tmp_path):
+    path = genuine(tmp_path / "run.mcap")
+    check = verdict(path)
+    assert check.ok, whys(check)
+    msgs = messages(path)
+    assert check.extra == {"sources": sorted(ROLES), "batches": sum(len(seals(msgs, s)) for s in ROLES)}
+    run = read_run(path)
+    assert run.meta is not None and run.meta.authenticated and run.meta.run_id is None
+    # a seal holds its batch's head and signature, not its records again (a few hundred bytes)
+    assert max(len(m.data) for m in msgs if m.topic == TOPIC_SEAL) < 400
+    assert [m.sequence for m in msgs] == list(range(len(msgs)))
+
+
+def test_the_rebuilt_batch_is_the_one_the_service_sent(tmp_path):
+    sent = stream_batches("controller")
+    msgs = messages(record_log(tmp_path / "run.mcap", {"controller": sent}))
+    for seal, payload in zip(seals(msgs, "controller"), sent, strict=True):
+        s = json.loads(seal.data)
+        frames = [(m.topic, m.log_time, m.data) for m in sealed(msgs, seal)]
+        assert bytes.fromhex(s["head"]) + log_framing(frames) + bytes.fromhex(s["sig"]) == payload
+
+
+# -- the tampers: each caught, the finding naming the batch or the record -------------------------
+
+def test_an_edited_value_re_signed_with_another_roles_key_is_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    state = next(m for m in msgs if m.topic == TOPIC_STATE and json.loads(m.data)["k"] == 4)
+    state.data = state.data.replace(b'"x": [', b'"x": [1')  # another sample
+    seal = next(s for s in seals(msgs, "plant") if state in sealed(msgs, s))
+    resign(msgs, seal, "plant", key_of="pathsim")  # pathsim's valid key, claiming to be the plant
+    check = verdict(rewrite(tmp_path / "run.mcap", msgs))
+    n = json.loads(seal.data)["seq"]
+    assert not check.ok
+    assert whys(check).startswith(f"plant batch {n}: signature fails (wrong_role)")
+    assert f"plant batch {n + 1} does not follow batch {n}" in whys(check)  # and the chain breaks after it
+    assert "missing" not in whys(check)
+    # with the plant's key id but pathsim's key: not the plant's signature
+    resign(msgs, seal, "plant", role="plant", key_of="pathsim")
+    s = json.loads(seal.data)
+    head = bytearray(bytes.fromhex(s["head"]))
+    head[4] = KEY_ID["plant"]
+    s["head"] = bytes(head).hex()
+    seal.data = json.dumps(s).encode()
+    check = verdict(rewrite(tmp_path / "run.mcap", msgs))
+    assert f"plant batch {n}: signature fails (bad_signature)" in whys(check)
+
+
+def test_an_edited_value_alone_is_caught_and_the_batch_named(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    apply = next(m for m in msgs if m.topic == TOPIC_APPLY and json.loads(m.data)["k"] == 2)
+    apply.data = apply.data.replace(b'"applied": true', b'"applied": false')
+    check = verdict(rewrite(tmp_path / "run.mcap", msgs))
+    seal = next(s for s in seals(msgs, "actuator") if apply in sealed(msgs, s))
+    first = json.loads(seal.data)["first"]
+    assert f"actuator batch {json.loads(seal.data)['seq']}: signature fails (bad_signature): its records " \
+           f"(MCAP sequence {first}.." in whys(check)
+    assert apply.sequence in range(first, first + PER_BATCH)
+
+
+def test_a_removed_batch_is_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    seal = seals(msgs, "controller")[1]
+    gone = {id(m) for m in [seal, *sealed(msgs, seal)]}
+    check = verdict(rewrite(tmp_path / "run.mcap", [m for m in msgs if id(m) not in gone]))
+    assert "controller: batch 1 missing (removed) before batch 2" in whys(check)
+    # the records alone removed, the seal kept
+    gone = {id(m) for m in sealed(msgs, seal)}
+    check = verdict(rewrite(tmp_path / "run.mcap", [m for m in msgs if id(m) not in gone]))
+    assert "controller batch 1: its record with MCAP sequence" in whys(check)
+    assert "missing (removed)" in whys(check)
+
+
+def test_reordered_batches_are_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    a, b = seals(msgs, "plant")[1], seals(msgs, "plant")[2]
+    ra, rb = sealed(msgs, a), sealed(msgs, b)
+    # the records of batches 1 and 2 swapped, each seal kept where it was
+    for x, y in zip(ra, rb, strict=False):
+        x.data, y.data, x.topic, y.topic = y.data, x.data, y.topic, x.topic
+        x.log_time, y.log_time = y.log_time, x.log_time
+    check = verdict(rewrite(tmp_path / "run.mcap", msgs))
+    assert "plant batch 1: signature fails (bad_signature)" in whys(check)
+    assert "plant batch 2: signature fails (bad_signature)" in whys(check)
+    # the seals swapped as well: each batch's head still says its own number
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    a, b = seals(msgs, "plant")[1], seals(msgs, "plant")[2]
+    a.data, b.data = b.data, a.data
+    a.log_time, b.log_time = b.log_time, a.log_time
+    assert verdict(rewrite(tmp_path / "run.mcap", msgs)).ok  # the same batches, only stored in another order
+
+
+def test_an_inserted_batch_is_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    seal = seals(msgs, "pathsim")[1]
+    start = len(msgs)
+    copies = [replace(m, sequence=start + i) for i, m in enumerate(sealed(msgs, seal))]
+    s = json.loads(seal.data)
+    s["first"] = start
+    copy = replace(seal, sequence=start + len(copies), data=json.dumps(s).encode())
+    check = verdict(rewrite(tmp_path / "run.mcap", [*msgs, *copies, copy]))
+    assert "pathsim batch 1 appears twice (inserted)" in whys(check)
+    # a record in no batch
+    forged = replace(next(m for m in msgs if m.topic == TOPIC_STATE), sequence=len(msgs))
+    check = verdict(rewrite(tmp_path / "run.mcap", [*msgs, forged]))
+    assert "1 records of plant on /plant/state in no signed batch (inserted; first MCAP sequence " \
+           f"{len(msgs)})" in whys(check)
+
+
+def test_a_cut_end_is_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    last = seals(msgs, "actuator")[-1]
+    gone = {id(m) for m in [last, *sealed(msgs, last)]}
+    check = verdict(rewrite(tmp_path / "run.mcap", [m for m in msgs if id(m) not in gone]))
+    n = json.loads(last.data)["seq"]
+    assert f"actuator: its stream ends at batch {n - 1} without its final batch (cut)" in whys(check)
+
+
+def test_a_second_meta_is_caught_unsigned_or_signed_by_another_role(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    meta = next(m for m in msgs if m.topic == TOPIC_META)
+    forged = json.loads(meta.data)
+    forged["t0"] += 100.0
+    second = Msg(TOPIC_META, "recorder", meta.log_time - 1, len(msgs), json.dumps(forged).encode())
+    check = verdict(rewrite(tmp_path / "run.mcap", [*msgs, second]))
+    assert "2 /run/meta records, expected exactly one (the plant's)" in whys(check)
+    assert f"a /run/meta of 'recorder' (MCAP sequence {len(msgs)}) that the plant's signed chain does " \
+           "not hold" in whys(check)
+    # pathsim signs a meta into its own last batch: its signature is good, its topic is not its own
+    last = seals(msgs, "pathsim")[-1]
+    in_batch = sealed(msgs, last)
+    second = Msg(TOPIC_META, "pathsim", meta.log_time, in_batch[-1].sequence + 1, json.dumps(forged).encode())
+    check = verdict(rewrite(tmp_path / "run.mcap", _append_to(msgs, last, second)))
+    assert "a record on /run/meta" in whys(check) and "which the pathsim does not write" in whys(check)
+    assert "2 /run/meta records" in whys(check) and "signature fails" not in whys(check)
+
+
+def _append_to(msgs: list[Msg], seal: Msg, record: Msg) -> list[Msg]:
+    """``record`` added at the end of the batch of ``seal`` (the messages after it renumbered, the
+    seals naming them too), and the batch signed again by its source's own key."""
+    at = record.sequence
+    out = []
+    for m in msgs:
+        m = replace(m, sequence=m.sequence + 1) if m.sequence >= at else replace(m)
+        if m.topic == TOPIC_SEAL:
+            s = json.loads(m.data)
+            if m.data == seal.data:
+                s["count"] += 1
+                head = bytearray(bytes.fromhex(s["head"]))
+                head[-4:] = s["count"].to_bytes(4, "big")
+                s["head"] = bytes(head).hex()
+                target = m
+            elif s["first"] >= at:
+                s["first"] += 1
+            m.data = json.dumps(s).encode()
+        out.append(m)
+    out = sorted([*out, record], key=lambda m: m.sequence)
+    resign(out, target, target.source)
+    return out
+
+
+def test_a_record_on_another_roles_topic_signed_by_its_writer_is_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    apply = next(m for m in msgs if m.topic == TOPIC_APPLY)
+    last = seals(msgs, "pathsim")[-1]
+    forged = Msg(TOPIC_APPLY, "pathsim", apply.log_time, sealed(msgs, last)[-1].sequence + 1, apply.data)
+    check = verdict(rewrite(tmp_path / "run.mcap", _append_to(msgs, last, forged)))
+    n = json.loads(last.data)["seq"]
+    assert not check.ok
+    assert f"pathsim batch {n}: a record on /actuator/apply (MCAP sequence {forged.sequence}), which the " \
+           "pathsim does not write" in whys(check)
+    assert "signature fails" not in whys(check)  # signed by its writer: the topic is what is wrong
+
+
+def test_a_service_without_authentication_in_an_authenticated_run_is_caught(tmp_path):
+    batches = {source: stream_batches(source) for source in ("plant", "controller", "pathsim")}
+    batches["actuator"] = stream_batches("actuator", signed=False, authenticated=False)
+    check = verdict(record_log(tmp_path / "run.mcap", batches, verifies=False))
+    assert whys(check) == (
+        f"actuator: {len(batches['actuator'])} unsigned batches in an authenticated run | "
+        "actuator: its started says it ran without authentication, in an authenticated run")
+
+
+def test_a_run_that_was_not_authenticated_is_not_verified(tmp_path):
+    batches = {source: stream_batches(source, signed=False, authenticated=False, run_authenticated=False)
+               for source in ROLES}
+    check = verdict(record_log(tmp_path / "run.mcap", batches, verifies=False))
+    assert whys(check) == ("the run was not authenticated (its meta says so): no record's authorship can "
+                           "be verified")
+
+
+def test_a_record_moved_to_another_sources_channel_is_caught(tmp_path):
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    state = next(m for m in msgs if m.topic == TOPIC_STATE)
+    state.source = "controller"
+    check = verdict(rewrite(tmp_path / "run.mcap", msgs))
+    assert "is on 'controller''s channel of /plant/state" in whys(check)
+
+
+# -- check --keyring, and a log written before this ----------------------------------------------
+
+def keyring_dir(tmp_path: Path) -> Path:
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    entries = [{"id": KEY_ID[r], "role": r, "public": bytes(k.verify_key).hex()} for r, k in KEYS.items()]
+    (keys / "keyring.json").write_text(json.dumps({"format": "sdnloop-keyring-1", "keys": entries}))
+    return keys
+
+
+def test_check_keyring_puts_authorship_first_and_without_one_says_it_was_not_verified(tmp_path, capsys):
+    path = genuine(tmp_path / "run.mcap")
+    keys = keyring_dir(tmp_path)
+    cli.main(["check", "--json", "--keyring", str(keys / "keyring.json"), str(path)])
+    out = json.loads(capsys.readouterr().out)
+    assert out["checks"][0]["name"] == "authorship" and out["checks"][0]["ok"] and out["authorship_verified"]
+    cli.main(["check", str(path)])
+    text = capsys.readouterr().out
+    assert "authorship not verified (no --keyring" in text and "authorship  " not in text
+    cli.main(["check", "--keyring", str(keys), str(rewrite(path, messages(path)[:-3]))])
+    text = capsys.readouterr().out
+    assert "authorship" in text and "FAIL" in text and "(cut)" in text
+
+
+def test_a_log_written_before_the_chain_gets_one_line_and_exit_2(tmp_path, capsys):
+    path = genuine(tmp_path / "run.mcap")
+    old = rewrite(path, messages(path), contract=UNSEALED_CONTRACT)
+    with pytest.raises(LogError, match="written before logs kept their batches' signatures"):
+        verdict(old)
+    assert cli.main(["check", "--keyring", str(keyring_dir(tmp_path)), str(old)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and UNSEALED_CONTRACT in err
