@@ -27,6 +27,7 @@ from sdnloop.errors import InputError, SdnloopError
 from sdnloop.live.live_flag import add_live_argument, check_live_flags, parse_endpoint, url_of
 from sdnloop.result import Result
 from sdnloop.scenario import load_scenario
+from sdnloop.wire import load_keys
 
 #: The paper's example (Section IV): A = 0.25, B = 1, h = 1, d = 2, m = 2 flows exp(r = 0.5), x0 = 2;
 #: shipped with the package (``examples/paper-stable.toml`` is the same file).
@@ -60,6 +61,9 @@ def configure_demo(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start-delay", type=float, default=1.0, metavar="S",
                         help="wall seconds from the start handshake (every child ready) to t0 (default 1)")
     parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    parser.add_argument("--keys", metavar="DIR",
+                        help="sign with the keys of DIR ('sdnloop keys new DIR'), so that 'sdnloop check "
+                             "--keyring DIR' can verify the log (default: fresh keys, dropped at the end)")
     parser.add_argument("--rt-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority of the four loop services, 0 for normal scheduling "
                              "(default: the scenario's run.rt_priority, 20)")
@@ -90,7 +94,10 @@ def run_demo(args: argparse.Namespace) -> Result:
         "plant": ["--start-delay", repr(args.start_delay), *rt],
         "pathsim": rt, "actuator": rt,
     }
-    launcher = Launcher(common, extra, loop=sc.run.loop, m=sc.m)
+    keys = Path(args.keys).resolve() if args.keys else None
+    if keys is not None:
+        load_keys(keys, None)  # a missing or broken key directory stops here, before anything starts
+    launcher = Launcher(common, extra, loop=sc.run.loop, m=sc.m, keys=keys)
     interrupted = False
     try:
         launcher.start_all()

@@ -46,7 +46,8 @@ class Launcher:
     """Start the five services of loop ``loop`` (``m`` flows) in :data:`ORDER`, each listening on a
     fresh loopback port, and wait until each is ready."""
 
-    def __init__(self, common: list[str], extra: dict[str, list[str]], *, loop: str, m: int) -> None:
+    def __init__(self, common: list[str], extra: dict[str, list[str]], *, loop: str, m: int,
+                 keys: Path | None = None) -> None:
         self.common = common
         self.extra = extra
         self.loop = loop
@@ -58,8 +59,9 @@ class Launcher:
         self._watch: zenoh.Session | None = None  # sees the children's ready tokens
         self._tmp = tempfile.TemporaryDirectory(prefix="sdnloop-demo-")
         self.env = dict(os.environ)
-        keys = Path(self._tmp.name) / "keys"  # a fresh key per role and run, never logged
-        new_keys(keys)
+        if keys is None:  # a fresh key per role and run, never logged
+            keys = Path(self._tmp.name) / "keys"
+            new_keys(keys)
         self.env[KEYS_ENV_VAR] = str(keys)
         self.env.setdefault("RUST_LOG", "error")
         self._forks = ForkServer(SERVICE_PRELOAD, env=self.env)
