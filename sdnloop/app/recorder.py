@@ -42,7 +42,6 @@ import zenoh
 
 from sdnloop.log.contract import (
     RECORD_MODELS,
-    TOPIC_SEAL,
     RecorderSettings,
     make_meta,
     schema_bytes,
@@ -115,8 +114,8 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 writer.write(effect.topic, effect.record, effect.log_ns,
                              publish_time_ns=effect.publish_time_ns, source=effect.source,
                              data=effect.data, sequence=effect.sequence)
-                if live is not None and effect.topic != TOPIC_SEAL:  # a seal is for the verifier
-                    live.offer(effect.topic, effect.record, effect.log_ns)
+                if live is not None:
+                    live.offer(effect.topic, effect.record, effect.log_ns, effect.data)
             elif isinstance(effect, Draining):
                 foreground_priority()  # the loop is over: finishing the file is what is waited for
             elif isinstance(effect, Finish):

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from sdnloop.check.view import LogView
-from sdnloop.log.contract import TOPIC_EVENT
+from sdnloop.log.contract import TOPIC_EVENT, topic_role
 
 JOINED = "the recorder joined the run in progress"
 
@@ -86,7 +86,7 @@ def streams_without_stop(run) -> dict[str, dict[str, Any]]:
     open_ = set(events.sources) - stopped
     last: dict[str, dict[str, Any]] = {}
     for topic, tl in run.topics.items():
-        if not open_ or not len(tl):
+        if not open_ or not len(tl) or topic_role(topic) == "recorder":  # the services' own records
             continue
         sources = np.asarray(tl.sources)
         for s in open_:

@@ -409,11 +409,13 @@ class LiveView:
                   f"it in: --foxglove-origin {origin}", file=sys.stderr, flush=True)
 
     # -- the caller's side: never waits, never raises --------------------------------------------------
-    def offer(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int) -> None:
-        """Queue a record for the view (the oldest queued one goes if the queue is full)."""
+    def offer(self, topic: str, record: BaseModel | dict[str, Any], log_time_ns: int,
+              data: bytes | None = None) -> None:
+        """Queue a record for the view (the oldest queued one goes if the queue is full); ``data``:
+        its bytes as the log holds them (served as they are), else the record's own JSON."""
         try:
             if not self._closed:
-                self._queue.append((topic, record, log_time_ns))
+                self._queue.append((topic, record, log_time_ns, data))
                 self.offered += 1
         except Exception:  # the caller's work goes on whatever happens here
             self.offer_errors += 1
@@ -460,7 +462,7 @@ class LiveView:
         slice_start = time.thread_time()
         while True:
             try:
-                topic, record, log_ns = self._queue.popleft()
+                topic, record, log_ns, data = self._queue.popleft()
             except IndexError:
                 if self._stop.is_set():
                     break
@@ -469,7 +471,7 @@ class LiveView:
                 continue
             self.taken += 1
             try:
-                self._serve(topic, record, log_ns)
+                self._serve(topic, record, log_ns, data)
             except Exception as exc:  # a bad record costs its message, not the view
                 self._note_error(exc)
             if self.taken % 16 == 0:
@@ -484,7 +486,7 @@ class LiveView:
         except Exception as exc:
             self._note_error(exc)
 
-    def _serve(self, topic: str, record: BaseModel | dict[str, Any], log_ns: int) -> None:
+    def _serve(self, topic: str, record: BaseModel | dict[str, Any], log_ns: int, data: bytes | None) -> None:
         rec = parse_record(topic, record)
         if topic == TOPIC_META:  # flows beyond those the view was made for (made late: see __init__)
             assert isinstance(rec, RunMeta)
@@ -492,7 +494,8 @@ class LiveView:
             self._channels_of_flows(len(flows) if isinstance(flows, list) else 0)
         channel = self._channel(topic)
         if channel.has_sinks():  # a subscribed client: the MCAP message's very bytes
-            channel.log(rec.__pydantic_serializer__.to_json(rec), log_time=log_ns)
+            body = data if data is not None else rec.__pydantic_serializer__.to_json(rec)
+            channel.log(body, log_time=log_ns)
         self.served += 1
         self._last_log_ns = max(self._last_log_ns, log_ns)
         for derived_topic, message in self.series.on_record(topic, rec):

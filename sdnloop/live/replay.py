@@ -79,15 +79,15 @@ def configure_replay(parser) -> None:
 
 
 def playlist(run, topics: TopicFilter):
-    """``[(log_time_ns, topic, source, record)]`` in log-time order (meta first among equals)."""
+    """``[(log_time_ns, topic, source, record, bytes)]`` in log-time order (meta first among equals)."""
     rows = []
     for name, tl in run.topics.items():
         if not topics.keeps(name):
             continue
-        for rec, t_ns, source in zip(tl.records, tl.log_time_ns, tl.sources, strict=True):
-            rows.append((int(t_ns), name != TOPIC_META, name, source, rec))
+        for rec, t_ns, source, data in zip(tl.records, tl.log_time_ns, tl.sources, tl.payloads, strict=True):
+            rows.append((int(t_ns), name != TOPIC_META, name, source, rec, data))
     rows.sort(key=lambda r: (r[0], r[1]))
-    return [(t, name, source, rec) for t, _, name, source, rec in rows]
+    return [(t, name, source, rec, data) for t, _, name, source, rec, data in rows]
 
 
 def wire_packets(run, loop: str, name: str, rec):
@@ -301,14 +301,14 @@ class Player:
     def _send(self, session, i: int) -> None:
         from sdnloop.wire import log_key
 
-        t_ns, name, source, rec = self.rows[i]
+        t_ns, name, source, rec, data = self.rows[i]
         if self.live is not None and i == self._first:  # a pass (or a seek back to the start) begins
             for t_meta, meta_name, meta in self.meta_row:
                 self.live.offer(meta_name, meta, t_meta)
         self._put(session, log_key(self.loop, source or "replay"),
                   encode_envelope(name, rec, t_ns, time.time_ns()))
         if self.live is not None:
-            self.live.offer(name, rec, t_ns)
+            self.live.offer(name, rec, t_ns, data)
         if self.args.wire:
             for key, payload in wire_packets(self.run, self.loop, name, rec):
                 self._put(session, key, payload)

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from sdnloop.errors import InputError, LogError
-from sdnloop.log.contract import TOPIC_META, RunMeta
+from sdnloop.log.contract import TOPIC_META, TOPIC_RECORDER, RunMeta
 from sdnloop.log.reader import RunLog, read_run
 from sdnloop.log.selection import LogTimebase, TimeValue, TopicFilter
 from sdnloop.log.writer import RunLogWriter, temp_beside
@@ -56,8 +56,10 @@ def same_run_meta(metas: list[tuple[str, RunMeta]]) -> None:
 def merged_options(runs: list[RunLog], cut: tuple[int | None, int | None]) -> dict[str, Any]:
     """The output's ``options``: the first-beginning input's, with the window it was cut to."""
     options: dict[str, Any] = {}
+    # a meta that does not say it joined did not (the plant's), once one of them says it did
+    joined = {"join": False} if any("join" in run.meta.options for run in runs) else {}  # type: ignore[union-attr]
     for run in runs:  # earliest first: its values win
-        for k, v in run.meta.options.items():  # type: ignore[union-attr]
+        for k, v in {**joined, **run.meta.options}.items():  # type: ignore[union-attr]
             options.setdefault(k, v)
     windows = [run.meta.options.get(WINDOW_OPTION) or {} for run in runs]  # type: ignore[union-attr]
     starts: list[int | None] = [w.get("start_ns") for w in windows]
@@ -98,14 +100,15 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
     cut = (window.start_ns if window.start_ns > first else None,
            window.end_ns if window.end_ns is not None and window.end_ns <= last else None)
 
-    rows: list[tuple[int, int, str, str, int, Any]] = []  # (log time, order, topic, source, publish, row)
+    # (log time, order, topic, source, publish, row, bytes, MCAP sequence)
+    rows: list[tuple[int, int, str, str, int, Any, bytes, int]] = []
     seen: set[tuple[str, str, int, int]] = set()
     duplicates = 0
     for n, run in enumerate(runs):
         here: set[tuple[str, str, int, int]] = set()
         for topic, tl in run.topics.items():
-            if topic == TOPIC_META or not topics.keeps(topic):
-                continue
+            if topic == TOPIC_META or not topics.keeps(topic) or (topic == TOPIC_RECORDER and n):
+                continue  # the meta is written once, and the first recorder's settings
             lo, hi = window.slice(tl.log_time_ns.tolist())
             for i in range(lo, hi):
                 row = tl.rows[i]
@@ -115,7 +118,8 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
                     duplicates += 1
                     continue
                 here.add(key)
-                rows.append((t, n, topic, tl.sources[i], int(tl.publish_time_ns[i]), row))
+                rows.append((t, n, topic, tl.sources[i], int(tl.publish_time_ns[i]), row, tl.payloads[i],
+                             int(tl.sequences[i])))
         seen |= here
     if not rows:
         shown_end = "the end" if window.end_ns is None else timebase.describe(window.end_ns, _unit(end))
@@ -125,16 +129,21 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
     meta_run = min(runs, key=lambda r: int(r.topic(TOPIC_META).log_time_ns[0]))
     meta_tl = meta_run.topic(TOPIC_META)
     meta_ns = max(int(meta_tl.log_time_ns[0]), window.start_ns)
-    meta = runs[0].meta.model_copy(update={"options": merged_options(runs, cut)})  # type: ignore[union-attr]
+    meta = meta_run.meta.model_copy(update={"options": merged_options(runs, cut)})  # type: ignore[union-attr]
 
     tmp = temp_beside(dst)
     counts: dict[str, int] = {}
     try:
         writer = RunLogWriter(tmp, flush_interval_s=None)
         try:
-            writer.write(TOPIC_META, meta, meta_ns, source=meta_tl.sources[0] or None)
-            for t, _, topic, source, publish, row in rows:
-                writer.write(topic, row, t, publish_time_ns=publish, source=source or None)
+            meta_at = next(i for i, r in enumerate(meta_tl.records) if r is meta_run.meta)
+            same = meta == meta_run.meta  # its bytes then, as signed; else the meta as convert changed it
+            writer.write(TOPIC_META, meta, meta_ns, source=meta_tl.sources[meta_at] or None,
+                         data=meta_tl.payloads[meta_at] if same else None,
+                         sequence=int(meta_tl.sequences[meta_at]))
+            for t, _, topic, source, publish, row, data, sequence in rows:  # each record's bytes and number
+                writer.write(topic, row, t, publish_time_ns=publish, source=source or None, data=data,
+                             sequence=sequence)
                 counts[topic] = counts.get(topic, 0) + 1
         finally:
             writer.close()

@@ -57,6 +57,8 @@ class TopicLog:
     publish_time_ns: np.ndarray
     sources: list[str]
     payloads: list[bytes] = field(repr=False)
+    #: each record's MCAP sequence (its message's number in the file)
+    sequences: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -308,6 +310,7 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
     publish_times: list[int] = []
     sources: list[str] = []
     payloads: list[bytes] = []
+    sequences: list[int] = []
     for cid, source in channels:
         msgs = scan.messages[cid]
         start = len(records)
@@ -323,12 +326,14 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
         publish_times += msgs.publish_time
         sources += [source] * len(msgs.data)
         payloads += msgs.data
+        sequences += msgs.sequence
     lt = np.array(log_times, dtype=np.int64)
     pt = np.array(publish_times, dtype=np.int64)
+    seq = np.array(sequences, dtype=np.int64)
     if len(lt) > 1 and np.any(np.diff(lt) < 0):
         order = np.argsort(lt, kind="stable")
         records = [records[i] for i in order]
         sources = [sources[i] for i in order]
         payloads = [payloads[i] for i in order]
-        lt, pt = lt[order], pt[order]
-    return TopicLog(topic, model, records, lt, pt, sources, payloads)
+        lt, pt, seq = lt[order], pt[order], seq[order]
+    return TopicLog(topic, model, records, lt, pt, sources, payloads, seq)

@@ -334,7 +334,9 @@ class RecorderCore:
         seal = LogSeal(seq=packet.batch, head=signed[:packet.records_at].hex(),
                        sig=sig.hex() if sig is not None else None, first=first & 0xFFFFFFFF,
                        count=len(records))
-        out.append(self._numbered(Write(TOPIC_SEAL, seal, event.log_ns, event.log_ns, source)))
+        # stamped as its last record (so a window of log times holds a batch's seal with it)
+        sealed_ns = packet.records[-1][1] if packet.records else event.log_ns
+        out.append(self._numbered(Write(TOPIC_SEAL, seal, sealed_ns, sealed_ns, source)))
         return out
 
     def _records(self, source: str, packet: LogBatchPacket) -> list[Record]:

@@ -174,10 +174,15 @@ def test_a_recorder_handed_over_to_a_join_recorder_merges_into_one_complete_log(
     r = _convert(first, second, merged)
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
-    held = [{(t, src, lt, data) for t, src, lt, _, data in _mcap(p) if t != "/run/meta"}
+    own = ("/run/meta", "/recorder/settings", "/log/seal")  # written once: the first recorder's
+    held = [{(t, src, lt, data) for t, src, lt, _, data in _mcap(p) if t not in own}
             for p in (first, second)]
-    assert summary["duplicates_dropped"] == len(held[0] & held[1])  # records both recorders heard
-    assert summary["records"] == len(held[0] | held[1]) + 1  # and the one meta
+    # a batch both heard has a seal in each, naming its records by each file's own numbers
+    seals = [{(src, json.loads(data)["seq"]) for t, src, _, _, data in _mcap(p) if t == "/log/seal"}
+             for p in (first, second)]
+    both = len(held[0] & held[1]) + len(seals[0] & seals[1])
+    assert summary["duplicates_dropped"] == both  # records both recorders heard
+    assert summary["records"] == len(held[0] | held[1]) + len(seals[0] | seals[1]) + 2  # the meta, settings
     assert summary["join"] is False  # it begins where the first recorder began: at the run's start
     run = read_run(merged)
     assert sorted(s.k for s in run.records("/plant/state")) == list(range(loop.steps + 3))

@@ -243,7 +243,8 @@ def test_a_replay_serves_the_log_again_with_its_log_times(demo_run, tmp_path):
         received = seen.on(topic)
         assert len(received) == len(tl), (topic, seen.summary())  # connected in the start delay: all
         for log_ns, message in received:
-            assert (log_ns, message) == logged[message["seq"]] or topic == "/run/event", topic
+            # events and seals are numbered per source: several share a seq
+            assert (log_ns, message) == logged[message["seq"]] or topic in ("/run/event", "/log/seal"), topic
     final = max((m for _, m in seen.on("/live/dropout_rate")), key=lambda m: m["decisions"])
     assert final["decisions"] == len(run.topic(TOPIC_APPLY))
     assert json.loads(stdout)["live"]["dropped"] == 0

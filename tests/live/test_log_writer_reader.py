@@ -91,13 +91,14 @@ def test_plain_mcap_library_reads_it_as_json_with_jsonschema(tmp_path):
             assert summary.schemas[ch.schema_id].encoding == "jsonschema"
             assert ch.metadata["source"] == "main"
         n = 0
+        numbers = []
         for schema, _channel, message in reader.iter_messages():
             body = json.loads(message.data)
             props = json.loads(schema.data)["properties"]
             assert set(body) <= set(props) and "seq" in body
-            assert message.sequence == body["seq"]
+            numbers.append(message.sequence)
             n += 1
-        assert n == 81
+        assert n == 81 and sorted(numbers) == list(range(n))  # each its number in the file
 
 
 def test_sources_get_their_own_channels_and_merge_by_log_time(tmp_path):

@@ -628,4 +628,5 @@ def test_the_whole_signed_loop_runs_behind_the_per_identity_acl(work):
     for rule in ("deadline_rule", "model_consistency", "completeness"):  # not timing: load can move it
         assert verdict[rule]["ok"], verdict[rule]
     assert f"{steps} decisions" in verdict["deadline_rule"]["detail"]
-    assert "from 11 sources" in verdict["completeness"]["detail"]  # every service's topics got through
+    # every service's topics got through: 11 of theirs, a seal channel each and the recorder's settings
+    assert "from 16 sources" in verdict["completeness"]["detail"]

@@ -129,7 +129,7 @@ def test_a_good_batch_is_written_whole_its_records_bytes_as_sent_then_its_seal()
     # the seal: the batch less its records' frames, which the messages numbered 1..3 hold
     packet, sig, signed = unpack_log(arrival.payload)
     sealed = LogSeal(seq=0, head=signed[:packet.records_at].hex(), sig=sig.hex(), first=1, count=3)
-    assert effects[-1] == Write(TOPIC_SEAL, sealed, LOG_NS, LOG_NS, "plant", 4)
+    assert effects[-1] == Write(TOPIC_SEAL, sealed, 5_002, 5_002, "plant", 4)  # stamped as its last record
     seal = core.handle(batch("plant", 1, state(2), signer=log_signer("plant")))[-1].record
     assert (seal.seq, seal.first, seal.count) == (1, 5, 1)
     assert core.handle(batch("plant", 2, signer=log_signer("plant")))[-1].record.count == 0  # an empty one
