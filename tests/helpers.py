@@ -9,6 +9,7 @@ Plain functions (imported as ``from helpers import ...``; ``tests/`` is on ``sys
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import functools
 import json
 import os
@@ -314,6 +315,67 @@ def role_signer(role: str, loop: str, *, t0: float = 0.0, key_of: str | None = N
     owner = key_of or role
     kid = key_id if key_id is not None else list(ROLE_KEYS).index(owner) + 1
     return Identity(role, kid, ROLE_KEYS[owner]).signer(run_context(loop, t0))
+
+
+# -- a log as its messages, to tamper with ---------------------------------------------------------
+
+@dataclasses.dataclass
+class LogMessage:
+    """One MCAP message of a run log: its channel's topic and source, its log time, its sequence."""
+
+    topic: str
+    source: str
+    log_time: int
+    sequence: int
+    data: bytes
+
+
+def log_messages(path: Path) -> list[LogMessage]:
+    """Every message of the run log at ``path``, in MCAP sequence order."""
+    from sdnloop.log.scan import scan_file
+
+    scan = scan_file(str(path), strict=True)
+    out = [LogMessage(scan.channels[cid].topic, scan.channels[cid].metadata["source"], t, seq, data)
+           for cid, m in scan.messages.items()
+           for t, seq, data in zip(m.log_time, m.sequence, m.data, strict=True)]
+    return sorted(out, key=lambda m: m.sequence)
+
+
+def rewrite_log(path: Path, msgs: list[LogMessage], contract: str | None = None) -> Path:
+    """A real MCAP file (``tampered.mcap`` beside ``path``) of ``msgs``, laid out as the recorder's
+    writer does (one channel per topic and source, of ``contract``), as anyone who can write the
+    file could."""
+    from mcap.writer import Writer
+
+    from sdnloop.log.contract import (
+        CONTRACT_VERSION,
+        MESSAGE_ENCODING,
+        SCHEMA_ENCODING,
+        model_for_topic,
+        schema_bytes,
+        schema_name,
+    )
+    from sdnloop.log.writer import LIBRARY
+
+    out = path.with_name("tampered.mcap")
+    with open(out, "wb") as fh:
+        w = Writer(fh, enable_data_crcs=True)
+        w.start(profile="", library=LIBRARY)
+        schemas: dict[str, int] = {}
+        channels: dict[tuple[str, str], int] = {}
+        for m in msgs:
+            if (m.topic, m.source) not in channels:
+                model = model_for_topic(m.topic)
+                assert model is not None
+                if model.__name__ not in schemas:
+                    schemas[model.__name__] = w.register_schema(schema_name(model), SCHEMA_ENCODING,
+                                                                schema_bytes(model))
+                metadata = {"source": m.source, "contract": contract or CONTRACT_VERSION}
+                channels[(m.topic, m.source)] = w.register_channel(m.topic, MESSAGE_ENCODING,
+                                                                   schemas[model.__name__], metadata)
+            w.add_message(channels[(m.topic, m.source)], m.log_time, m.data, m.log_time, sequence=m.sequence)
+        w.finish()
+    return out
 
 
 # -- a running loop --------------------------------------------------------------------------------

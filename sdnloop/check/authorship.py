@@ -30,6 +30,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from pydantic_core import from_json
 
 from sdnloop.check.verdict import Check
@@ -49,12 +50,13 @@ from sdnloop.wire import (
     LogBatchHead,
     log_chain_hash,
     log_context,
-    log_framing,
     role_of_source,
     unpack_log_head,
 )
 
 RECORDER = "recorder"
+#: A record's frame after its topic: u64 log_ns | u32 len (sdnloop.wire.log_framing), as a numpy row.
+_FRAME_TAIL = np.dtype([("log_ns", ">u8"), ("size", ">u4")])
 
 
 @dataclass
@@ -67,6 +69,50 @@ class _Stream:
     unsigned: int = 0
     stopped: bool = False
     unauthenticated_start: bool = False
+
+
+class _Messages:
+    """Every message of the log, found by its MCAP sequence, with the frame head of each (its
+    topic's length and name, its log time and length: what :func:`sdnloop.wire.log_framing` puts
+    before its bytes), built for all messages at once; ``covered``: those a seal named."""
+
+    def __init__(self, scan) -> None:
+        cids: list[int] = []
+        sequences: list[int] = []
+        log_times: list[int] = []
+        self.data: list[bytes] = []
+        for cid, msgs in scan.messages.items():
+            cids += [cid] * len(msgs.data)
+            sequences += msgs.sequence
+            log_times += msgs.log_time
+            self.data += msgs.data
+        self.channels = scan.channels
+        self.cid = np.array(cids, dtype=np.int64)
+        self.sequence = np.array(sequences, dtype=np.int64)
+        self.order = np.argsort(self.sequence, kind="stable")
+        self.sorted = self.sequence[self.order]
+        uniq, counts = np.unique(self.sequence, return_counts=True)
+        self.twice = uniq[counts > 1].tolist()
+        tails = np.empty(len(cids), dtype=_FRAME_TAIL)
+        tails["log_ns"] = log_times
+        tails["size"] = np.fromiter(map(len, self.data), dtype=np.int64, count=len(self.data))
+        blob = tails.tobytes()
+        prefix = {c: bytes((len(raw),)) + raw for c, raw in
+                  ((c, ch.topic.encode("ascii", "replace")[:255]) for c, ch in scan.channels.items())}
+        self.frame_head = [prefix[c] + blob[12 * i:12 * i + 12] for i, c in enumerate(cids)]
+        self.covered = np.zeros(len(cids), dtype=bool)
+
+    def named(self, first: int, count: int) -> np.ndarray:
+        """The messages numbered ``first .. first + count - 1``, in order (their indexes);
+        _Broken naming the first missing."""
+        lo = int(np.searchsorted(self.sorted, first))
+        got = self.sorted[lo:lo + count]
+        want = np.arange(first, first + count)
+        if len(got) != count or not np.array_equal(got, want):
+            bad = want[:len(got)][got != want[:len(got)]] if len(got) else want
+            missing = int(bad[0]) if len(bad) else int(want[len(got)])
+            raise _Broken(f"its record with MCAP sequence {missing} is missing (removed)")
+        return self.order[lo:lo + count]
 
 
 def _finding(topic: str, seq: int | None, why: str, k: int | None = None) -> dict[str, Any]:
@@ -86,17 +132,10 @@ def check_authorship(run, keyring: Keyring) -> Check:
     signed, in chains that are whole (module docstring). LogError for a log written before this
     was kept (:func:`refuse_unsealed`)."""
     refuse_unsealed(run)
-    scan = run.scan
     found: list[dict[str, Any]] = []
-    # every message by its MCAP sequence: (channel id, index in the channel)
-    where: dict[int, tuple[int, int]] = {}
-    for cid, msgs in scan.messages.items():
-        for i, seq in enumerate(msgs.sequence):
-            if seq in where:
-                ch = scan.channels[cid]
-                found.append(_finding(ch.topic, None, f"MCAP sequence {seq} appears twice (inserted)"))
-            where[seq] = (cid, i)
-    covered: set[int] = set()
+    index = _Messages(run.scan)
+    for seq in index.twice[:20]:
+        found.append(_finding(TOPIC_SEAL, None, f"MCAP sequence {seq} appears twice (inserted)"))
     streams: dict[str, _Stream] = defaultdict(_Stream)
     meta = run.meta
     loop, t0 = (meta.loop, meta.t0) if meta is not None else ("", 0.0)
@@ -105,7 +144,7 @@ def check_authorship(run, keyring: Keyring) -> Check:
     for row, source in zip(seals.rows, seals.sources, strict=True):
         batch_name = f"{source} batch {row['seq']}"
         try:
-            signed, sig, head = _rebuild(row, source, scan, where, covered, found, batch_name)
+            signed, sig, head, events = _rebuild(row, source, index, found, batch_name)
         except _Broken as exc:
             found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: {exc}"))
             continue
@@ -137,10 +176,10 @@ def check_authorship(run, keyring: Keyring) -> Check:
             continue
         stream.batches[head.batch] = (signed, head.final)
         if head.batch not in stream.failed:
-            _follow(stream, row, scan, where)
+            _follow(stream, events)
     _check_chains(streams, found)
-    _check_coverage(scan, covered, found)
-    authenticated = _check_meta(run, scan, where, covered, streams, found)
+    _check_coverage(index, found)
+    authenticated = _check_meta(run, index, found)
     if authenticated:
         for source, stream in sorted(streams.items()):
             if stream.unsigned:
@@ -152,8 +191,8 @@ def check_authorship(run, keyring: Keyring) -> Check:
     ok = not found
     n_batches = sum(len(s.batches) - len(s.failed) for s in streams.values())
     more = f" (and {len(found) - 3} more)" if len(found) > 3 else ""
-    detail = (f"{len(covered)} records in {n_batches} signed batches of {len(streams)} sources, every chain "
-              "whole and final, one meta signed by the plant" if ok else
+    detail = (f"{int(index.covered.sum())} records in {n_batches} signed batches of {len(streams)} sources, "
+              "every chain whole and final, one meta signed by the plant" if ok else
               "; ".join(f["why"] for f in found[:3]) + more)
     return Check("authorship", ok, detail, found, {"sources": sorted(streams), "batches": n_batches})
 
@@ -162,9 +201,10 @@ class _Broken(Exception):
     """A seal whose records cannot be put back together (internal; becomes a finding)."""
 
 
-def _rebuild(row, source: str, scan, where, covered: set[int], found: list,
-             batch_name: str) -> tuple[bytes, bytes | None, LogBatchHead]:
-    """``(signed bytes, signature, head)`` of the batch a seal stands for, from its messages."""
+def _rebuild(row, source: str, index: _Messages, found: list,
+             batch_name: str) -> tuple[bytes, bytes | None, LogBatchHead, list[bytes]]:
+    """``(signed bytes, signature, head, its events' bytes)`` of the batch a seal stands for, from
+    its messages; findings for its records on a topic its role does not write or in another batch."""
     try:
         head_bytes = bytes.fromhex(row["head"])
         head = unpack_log_head(head_bytes)
@@ -172,34 +212,36 @@ def _rebuild(row, source: str, scan, where, covered: set[int], found: list,
         raise _Broken(f"its head is not a log batch's ({exc})") from None
     if head.records_at != len(head_bytes):
         raise _Broken("its head is not a log batch's (its length)")
+    sig = bytes.fromhex(row["sig"]) if row["sig"] is not None else None
+    if (sig is None) != (head.key_id == 0):
+        raise _Broken("its signature and its key id disagree")
     role = role_of_source(source)
-    frames = []
-    first, count = row["first"], row["count"]
-    for seq in range(first, first + count):
-        at = where.get(seq & 0xFFFFFFFF)
-        if at is None:
-            raise _Broken(f"its record with MCAP sequence {seq} is missing (removed)")
-        cid, i = at
-        ch = scan.channels[cid]
+    flat = index.named(row["first"], row["count"])
+    cids = index.cid[flat]
+    events: list[bytes] = []
+    for cid in np.unique(cids).tolist():  # a batch's records lie on a few channels
+        ch = index.channels[cid]
+        at = flat[cids == cid]
+        seq = int(index.sequence[at[0]])
         if ch.metadata.get("source") != source:
             raise _Broken(f"its record with MCAP sequence {seq} is on {ch.metadata.get('source')!r}'s "
                           f"channel of {ch.topic}")
         if not _writes(role, ch.topic):
             found.append(_finding(ch.topic, None, f"{batch_name}: a record on {ch.topic} (MCAP sequence "
                                   f"{seq}), which the {role} does not write"))
-        if seq in covered:
-            found.append(_finding(ch.topic, None, f"{batch_name}: its record with MCAP sequence {seq} is in "
-                                  "another batch too"))
-        covered.add(seq)
-        msgs = scan.messages[cid]
-        frames.append((ch.topic, msgs.log_time[i], msgs.data[i]))
-    sig = bytes.fromhex(row["sig"]) if row["sig"] is not None else None
-    if (sig is None) != (head.key_id == 0):
-        raise _Broken("its signature and its key id disagree")
-    try:
-        return head_bytes + log_framing(frames), sig, head
-    except SdnloopError as exc:
-        raise _Broken(f"its records cannot be framed ({exc})") from None
+        if ch.topic == TOPIC_EVENT:
+            events += [index.data[i] for i in at.tolist()]
+    twice = flat[index.covered[flat]]
+    if twice.size:
+        found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: its record with MCAP sequence "
+                              f"{int(index.sequence[twice[0]])} is in another batch too"))
+    index.covered[flat] = True
+    parts = [head_bytes]
+    frame_head, data = index.frame_head, index.data
+    for i in flat.tolist():
+        parts.append(frame_head[i])
+        parts.append(data[i])
+    return b"".join(parts), sig, head, events
 
 
 def _writes(role: str, topic: str) -> bool:
@@ -218,13 +260,11 @@ def _recorders(topic: str) -> bool:
         return False
 
 
-def _follow(stream: _Stream, row, scan, where) -> None:
-    """Note what a verified batch says of its stream: a ``stopped``, an unauthenticated ``started``."""
-    for seq in range(row["first"], row["first"] + row["count"]):
-        cid, i = where[seq & 0xFFFFFFFF]
-        if scan.channels[cid].topic != TOPIC_EVENT:
-            continue
-        event = from_json(scan.messages[cid].data[i])
+def _follow(stream: _Stream, events: list[bytes]) -> None:
+    """Note what a verified batch's events say of its stream: a ``stopped``, an unauthenticated
+    ``started``."""
+    for data in events:
+        event = from_json(data)
         kind = event.get("kind")
         if kind == "stopped":
             stream.stopped = True
@@ -256,36 +296,39 @@ def _check_chains(streams: dict[str, _Stream], found: list) -> None:
             found.append(_finding(TOPIC_SEAL, last, f"{source}: its stream ends at batch {last} {why} (cut)"))
 
 
-def _check_coverage(scan, covered: set[int], found: list) -> None:
+def _check_coverage(index: _Messages, found: list) -> None:
     """Every record of a service is in a batch; the recorder writes only its own topics."""
-    for cid, msgs in scan.messages.items():
-        ch = scan.channels[cid]
+    for cid, ch in index.channels.items():
         if ch.topic in (TOPIC_SEAL, TOPIC_META):
             continue  # seals are the batches; the meta has its own rule
+        mine = np.nonzero(index.cid == cid)[0]
+        if not mine.size:
+            continue
         source = ch.metadata.get("source", "")
         if source == RECORDER:
             if not _recorders(ch.topic):
-                found.append(_finding(ch.topic, None, f"{len(msgs.data)} records on {ch.topic} as the "
+                found.append(_finding(ch.topic, None, f"{mine.size} records on {ch.topic} as the "
                                       "recorder's own (the recorder writes only /recorder/...)"))
             continue
-        loose = [s for s in msgs.sequence if s not in covered]
-        if loose:
-            found.append(_finding(ch.topic, None, f"{len(loose)} records of {source} on {ch.topic} in no "
-                                  f"signed batch (inserted; first MCAP sequence {loose[0]})"))
+        loose = mine[~index.covered[mine]]
+        if loose.size:
+            first = int(index.sequence[loose[0]])
+            found.append(_finding(ch.topic, None, f"{loose.size} records of {source} on {ch.topic} in no "
+                                  f"signed batch (inserted; first MCAP sequence {first})"))
 
 
-def _check_meta(run, scan, where, covered: set[int], streams, found: list) -> bool:
+def _check_meta(run, index: _Messages, found: list) -> bool:
     """Exactly one ``/run/meta``, in the plant's chain; whether it says the run was authenticated."""
-    metas = [(cid, i, s) for cid, msgs in scan.messages.items() if scan.channels[cid].topic == TOPIC_META
-             for i, s in enumerate(msgs.sequence)]
+    metas = [i for cid, ch in index.channels.items() if ch.topic == TOPIC_META
+             for i in np.nonzero(index.cid == cid)[0].tolist()]
     if len(metas) != 1:
         found.append(_finding(TOPIC_META, None, f"{len(metas)} /run/meta records, expected exactly one "
                               "(the plant's)"))
-    for cid, _, seq in metas:
-        source = scan.channels[cid].metadata.get("source", "")
-        if role_of_source(source) != "plant" or seq not in covered:
-            found.append(_finding(TOPIC_META, None, f"a /run/meta of {source!r} (MCAP sequence {seq}) that "
-                                  "the plant's signed chain does not hold"))
+    for i in metas:
+        source = index.channels[int(index.cid[i])].metadata.get("source", "")
+        if role_of_source(source) != "plant" or not index.covered[i]:
+            found.append(_finding(TOPIC_META, None, f"a /run/meta of {source!r} (MCAP sequence "
+                                  f"{int(index.sequence[i])}) that the plant's signed chain does not hold"))
     meta = run.meta
     if meta is None:
         return False

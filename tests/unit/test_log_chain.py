@@ -5,21 +5,20 @@ here, written to a real MCAP file, tampered with, and verified offline (``check 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import nacl.signing
 import pytest
+from helpers import LogMessage as Msg
+from helpers import log_messages as messages
 from helpers import paper_scenario
-from mcap.writer import Writer
+from helpers import rewrite_log as rewrite
 
 from sdnloop.app import cli
 from sdnloop.check.authorship import check_authorship
 from sdnloop.errors import LogError
 from sdnloop.log.contract import (
-    CONTRACT_VERSION,
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
     TOPIC_COMMAND,
@@ -32,14 +31,10 @@ from sdnloop.log.contract import (
     event_text,
     flow_topic,
     make_meta,
-    model_for_topic,
-    schema_bytes,
-    schema_name,
 )
 from sdnloop.log.reader import read_run
 from sdnloop.log.recorder_core import Begin, LogBatch, RecorderCore, Write
-from sdnloop.log.scan import scan_file
-from sdnloop.log.writer import LIBRARY, RunLogWriter
+from sdnloop.log.writer import RunLogWriter
 from sdnloop.wire import Identity, Keyring, LogChain, log_context, log_framing
 
 LOOP, T0, STEPS, PER_BATCH = "chain1", 1_700_000_000.0, 8, 3
@@ -123,48 +118,6 @@ def genuine(path: Path, **kw) -> Path:
 
 
 # -- a log as messages, to tamper with ----------------------------------------------------------
-
-@dataclass
-class Msg:
-    topic: str
-    source: str
-    log_time: int
-    sequence: int
-    data: bytes
-
-
-def messages(path: Path) -> list[Msg]:
-    """Every message of the log, in MCAP sequence order."""
-    scan = scan_file(str(path), strict=True)
-    out = [Msg(scan.channels[cid].topic, scan.channels[cid].metadata["source"], t, seq, data)
-           for cid, m in scan.messages.items()
-           for t, seq, data in zip(m.log_time, m.sequence, m.data, strict=True)]
-    return sorted(out, key=lambda m: m.sequence)
-
-
-def rewrite(path: Path, msgs: list[Msg], contract: str = CONTRACT_VERSION) -> Path:
-    """A real MCAP file of ``msgs`` as the recorder's writer lays them out (one channel per topic and
-    source), as someone who can write the file would."""
-    out = path.with_name("tampered.mcap")
-    with open(out, "wb") as fh:
-        w = Writer(fh, enable_data_crcs=True)
-        w.start(profile="", library=LIBRARY)
-        schemas: dict[str, int] = {}
-        channels: dict[tuple[str, str], int] = {}
-        for m in msgs:
-            if (m.topic, m.source) not in channels:
-                model = model_for_topic(m.topic)
-                assert model is not None
-                if model.__name__ not in schemas:
-                    schemas[model.__name__] = w.register_schema(schema_name(model), SCHEMA_ENCODING,
-                                                                schema_bytes(model))
-                metadata = {"source": m.source, "contract": contract}
-                channels[(m.topic, m.source)] = w.register_channel(m.topic, MESSAGE_ENCODING,
-                                                                   schemas[model.__name__], metadata)
-            w.add_message(channels[(m.topic, m.source)], m.log_time, m.data, m.log_time, sequence=m.sequence)
-        w.finish()
-    return out
-
 
 def seals(msgs: list[Msg], source: str) -> list[Msg]:
     return [m for m in msgs if m.topic == TOPIC_SEAL and m.source == source]
