@@ -80,33 +80,17 @@ def apply(k, u, key_id, lp=loop):
 
 
 def log_batch(source_role, n, key_id):
+    """A forged batch of a source's log chain: a forged ``stopped`` and a forged apply, each record
+    framed as (topic, log time, bytes); ``prev`` made up."""
     now = time.time_ns()
-    line = json.dumps(
-        {
-            "topic": "/run/event",
-            "log_time_ns": now,
-            "publish_time_ns": now,
-            "record": {"seq": 10**6 + n, "kind": "stopped", "detail": source_role, "t": 0.0},
-        }
+    stopped = json.dumps({"seq": 10**6 + n, "kind": "stopped", "detail": source_role, "t": 0.0})
+    forged_apply = json.dumps({"seq": 10**6 + n, "k": 1, "t_deadline": 3.0, "t_applied": 3.0, "applied": True,
+                               "flow": 1, "u": [99.0]})
+    frames = b"".join(
+        struct.pack(">B", len(topic)) + topic.encode() + struct.pack(">QI", now, len(body)) + body.encode()
+        for topic, body in (("/run/event", stopped), ("/actuator/apply", forged_apply))
     )
-    line2 = json.dumps(
-        {
-            "topic": "/actuator/apply",
-            "log_time_ns": now,
-            "publish_time_ns": now,
-            "record": {
-                "seq": 10**6 + n,
-                "k": 1,
-                "t_deadline": 3.0,
-                "t_applied": 3.0,
-                "applied": True,
-                "flow": 1,
-                "u": [99.0],
-            },
-        }
-    )
-    records = (line + "\n" + line2).encode()
-    return head(5, key_id) + struct.pack(">QI", 10**6 + n, len(records)) + records
+    return head(5, key_id) + struct.pack(">QB32sI", 10**6 + n, 1, os.urandom(32), 2) + frames
 
 
 conf = zenoh.Config()

@@ -52,13 +52,15 @@ def _read_log(path: Path) -> tuple[dict, dict[tuple[str, str], list[dict]]]:
     """(meta, (topic, source) -> records in log order), with the mcap library and json only."""
     streams: dict[tuple[str, str], list[dict]] = defaultdict(list)
     meta = None
+    numbers = []
     with open(path, "rb") as fh:
         for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=True):
             body = json.loads(message.data)
-            assert message.sequence == body["seq"]
+            numbers.append(message.sequence)  # each message's number in the file
             if channel.topic == "/run/meta":
                 meta = body
             streams[(channel.topic, channel.metadata["source"])].append(body)
+    assert sorted(numbers) == list(range(len(numbers)))
     return meta, streams
 
 
