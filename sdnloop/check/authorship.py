@@ -22,6 +22,11 @@ names the record or the batch, for each of:
   without authentication in an authenticated run.
 
 The loop and ``t0`` come from the meta; a forged meta cannot help: its own batch is signed under them.
+
+Since each batch's signed bytes hold the hash of the one before, one valid signature covers its
+whole unbroken chain: the hashes of every batch are checked, and the signature of the last batch
+of each unbroken run of links (in a genuine log, each stream's final batch). Only where such a
+signature fails is every batch of the run verified, to name the one that was changed.
 """
 
 from __future__ import annotations
@@ -60,21 +65,32 @@ _FRAME_TAIL = np.dtype([("log_ns", ">u8"), ("size", ">u4")])
 
 
 @dataclass
-class _Stream:
-    """One source's chain as the log holds it: batch number -> (signed bytes, final); ``failed``: the
-    numbers of those whose signature failed (named already; their bytes still link the chain)."""
+class _Batch:
+    """One batch as the log holds it: its signed bytes, signature, head, seal and events' bytes."""
 
-    batches: dict[int, tuple[bytes, bool]] = field(default_factory=dict)
+    signed: bytes
+    sig: bytes | None
+    head: LogBatchHead
+    seal: dict[str, Any]
+    events: list[bytes]
+
+
+@dataclass
+class _Stream:
+    """One source's chain as the log holds it (batch number -> batch); ``failed``: the numbers of
+    those whose signature failed (named; their bytes still link the chain)."""
+
+    batches: dict[int, _Batch] = field(default_factory=dict)
     failed: set[int] = field(default_factory=set)
     unsigned: int = 0
-    stopped: bool = False
     unauthenticated_start: bool = False
 
 
 class _Messages:
-    """Every message of the log, found by its MCAP sequence, with the frame head of each (its
-    topic's length and name, its log time and length: what :func:`sdnloop.wire.log_framing` puts
-    before its bytes), built for all messages at once; ``covered``: those a seal named."""
+    """Every message of the log, found by its MCAP sequence, and all of them framed as a batch
+    frames its records (:func:`sdnloop.wire.log_framing`), in sequence order, in one buffer: the
+    frames of a batch's records, which are consecutive messages, are one slice of it. ``covered``:
+    the messages a seal named."""
 
     def __init__(self, scan) -> None:
         cids: list[int] = []
@@ -96,15 +112,21 @@ class _Messages:
         tails = np.empty(len(cids), dtype=_FRAME_TAIL)
         tails["log_ns"] = log_times
         tails["size"] = np.fromiter(map(len, self.data), dtype=np.int64, count=len(self.data))
-        blob = tails.tobytes()
+        tail = tails.tobytes()
         prefix = {c: bytes((len(raw),)) + raw for c, raw in
                   ((c, ch.topic.encode("ascii", "replace")[:255]) for c, ch in scan.channels.items())}
-        self.frame_head = [prefix[c] + blob[12 * i:12 * i + 12] for i, c in enumerate(cids)]
+        channel_ids, of_channel = np.unique(self.cid, return_inverse=True)
+        prefix_size = np.array([len(prefix[c]) for c in channel_ids.tolist()], dtype=np.int64)[of_channel]
+        heads, data = [prefix[c] for c in cids], self.data
+        self.framed = b"".join([piece for i in self.order.tolist()
+                                for piece in (heads[i], tail[12 * i:12 * i + 12], data[i])])
+        sizes = (prefix_size + 12 + tails["size"].astype(np.int64))[self.order]
+        self.frame_at = np.concatenate([[0], np.cumsum(sizes)])  # sorted position -> offset in framed
         self.covered = np.zeros(len(cids), dtype=bool)
 
-    def named(self, first: int, count: int) -> np.ndarray:
-        """The messages numbered ``first .. first + count - 1``, in order (their indexes);
-        _Broken naming the first missing."""
+    def named(self, first: int, count: int) -> tuple[np.ndarray, bytes]:
+        """The messages numbered ``first .. first + count - 1``, in order (their indexes), and
+        their frames; _Broken naming the first missing."""
         lo = int(np.searchsorted(self.sorted, first))
         got = self.sorted[lo:lo + count]
         want = np.arange(first, first + count)
@@ -112,7 +134,8 @@ class _Messages:
             bad = want[:len(got)][got != want[:len(got)]] if len(got) else want
             missing = int(bad[0]) if len(bad) else int(want[len(got)])
             raise _Broken(f"its record with MCAP sequence {missing} is missing (removed)")
-        return self.order[lo:lo + count]
+        frames = self.framed[int(self.frame_at[lo]):int(self.frame_at[lo + count])]
+        return self.order[lo:lo + count], frames
 
 
 def _finding(topic: str, seq: int | None, why: str, k: int | None = None) -> dict[str, Any]:
@@ -139,7 +162,6 @@ def check_authorship(run, keyring: Keyring) -> Check:
     streams: dict[str, _Stream] = defaultdict(_Stream)
     meta = run.meta
     loop, t0 = (meta.loop, meta.t0) if meta is not None else ("", 0.0)
-    verifiers: dict[str, Any] = {}
     seals = run.topic(TOPIC_SEAL)
     for row, source in zip(seals.rows, seals.sources, strict=True):
         batch_name = f"{source} batch {row['seq']}"
@@ -153,31 +175,13 @@ def check_authorship(run, keyring: Keyring) -> Check:
             found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: its head says batch {head.batch} "
                                   f"of {head.record_count} records in loop {head.loop!r}"))
             continue
-        role = role_of_source(source)
-        if sig is None:
-            stream.unsigned += 1
-        else:
-            check = verifiers.get(source)
-            if check is None:
-                try:
-                    check = verifiers[source] = keyring.verifier(role, log_context(loop, t0, source), False)
-                except SdnloopError as exc:
-                    found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: {exc}"))
-                    continue
-            failure = check.failure(head.key_id, signed, sig)
-            if failure is not None:
-                last = row["first"] + row["count"] - 1
-                found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: signature fails ({failure}): "
-                                      f"its records (MCAP sequence {row['first']}..{last}) are not what "
-                                      f"the {role} signed"))
-                stream.failed.add(head.batch)
         if head.batch in stream.batches:
             found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name} appears twice (inserted)"))
             continue
-        stream.batches[head.batch] = (signed, head.final)
-        if head.batch not in stream.failed:
-            _follow(stream, events)
-    _check_chains(streams, found)
+        stream.unsigned += sig is None
+        stream.batches[head.batch] = _Batch(signed, sig, head, row, events)
+    for source, stream in sorted(streams.items()):
+        _verify(source, stream, keyring, log_context(loop, t0, source), found)
     _check_coverage(index, found)
     authenticated = _check_meta(run, index, found)
     if authenticated:
@@ -189,7 +193,7 @@ def check_authorship(run, keyring: Keyring) -> Check:
                 found.append(_finding(TOPIC_EVENT, None, f"{source}: its started says it ran without "
                                       "authentication, in an authenticated run"))
     ok = not found
-    n_batches = sum(len(s.batches) - len(s.failed) for s in streams.values())
+    n_batches = sum(len(st.batches) - len(st.failed) for st in streams.values())
     more = f" (and {len(found) - 3} more)" if len(found) > 3 else ""
     detail = (f"{int(index.covered.sum())} records in {n_batches} signed batches of {len(streams)} sources, "
               "every chain whole and final, one meta signed by the plant" if ok else
@@ -216,7 +220,7 @@ def _rebuild(row, source: str, index: _Messages, found: list,
     if (sig is None) != (head.key_id == 0):
         raise _Broken("its signature and its key id disagree")
     role = role_of_source(source)
-    flat = index.named(row["first"], row["count"])
+    flat, frames = index.named(row["first"], row["count"])
     cids = index.cid[flat]
     events: list[bytes] = []
     for cid in np.unique(cids).tolist():  # a batch's records lie on a few channels
@@ -236,12 +240,7 @@ def _rebuild(row, source: str, index: _Messages, found: list,
         found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: its record with MCAP sequence "
                               f"{int(index.sequence[twice[0]])} is in another batch too"))
     index.covered[flat] = True
-    parts = [head_bytes]
-    frame_head, data = index.frame_head, index.data
-    for i in flat.tolist():
-        parts.append(frame_head[i])
-        parts.append(data[i])
-    return b"".join(parts), sig, head, events
+    return head_bytes + frames, sig, head, events
 
 
 def _writes(role: str, topic: str) -> bool:
@@ -260,40 +259,73 @@ def _recorders(topic: str) -> bool:
         return False
 
 
-def _follow(stream: _Stream, events: list[bytes]) -> None:
-    """Note what a verified batch's events say of its stream: a ``stopped``, an unauthenticated
-    ``started``."""
+def _unauthenticated_start(events: list[bytes]) -> bool:
+    """Whether a batch's events hold a ``started`` that says its service ran without authentication."""
     for data in events:
         event = from_json(data)
-        kind = event.get("kind")
-        if kind == "stopped":
-            stream.stopped = True
-        elif kind == "started" and detail_fields(event.get("detail", ""))[1].get("authenticated") is False:
-            stream.unauthenticated_start = True
+        if event.get("kind") == "started" and \
+                detail_fields(event.get("detail", ""))[1].get("authenticated") is False:
+            return True
+    return False
 
 
-def _check_chains(streams: dict[str, _Stream], found: list) -> None:
-    """Each chain: batches 0..N, each ``prev`` the hash of the one before, N final, a ``stopped``."""
-    for source, stream in sorted(streams.items()):
-        numbers = sorted(stream.batches)
-        expected_prev = CHAIN_START
-        last = -1
-        for n in numbers:
-            signed, _ = stream.batches[n]
-            if n != last + 1:
-                gap = f"batch {last + 1}" if n == last + 2 else f"batches {last + 1}..{n - 1}"
-                found.append(_finding(TOPIC_SEAL, n, f"{source}: {gap} missing (removed) before batch {n}"))
-            else:
-                head = unpack_log_head(signed)
-                if head.prev != expected_prev:
-                    found.append(_finding(TOPIC_SEAL, n, f"{source} batch {n} does not follow batch {n - 1} "
-                                          "(reordered, inserted or edited)"))
-            expected_prev = log_chain_hash(signed)
-            last = n
-        final = stream.batches[last][1] if numbers else False
-        if not final or not stream.stopped:
-            why = "without its final batch" if not final else "without its stopped event"
-            found.append(_finding(TOPIC_SEAL, last, f"{source}: its stream ends at batch {last} {why} (cut)"))
+def _links(stream: _Stream) -> list[list[int]]:
+    """The stream's batch numbers cut where a link breaks: each run follows its ``prev`` hashes."""
+    runs: list[list[int]] = []
+    prev_hash, last = CHAIN_START, -1
+    for n in sorted(stream.batches):
+        batch = stream.batches[n]
+        if not runs or n != last + 1 or batch.head.prev != prev_hash:
+            runs.append([])
+        runs[-1].append(n)
+        prev_hash, last = log_chain_hash(batch.signed), n
+    return runs
+
+
+def _verify(source: str, stream: _Stream, keyring: Keyring, context: bytes, found: list) -> None:
+    """Check the stream's chain (module docstring): its links, its end, and a signature per unbroken
+    run of links, each batch's where that fails; findings for what does not hold."""
+    role = role_of_source(source)
+    try:
+        check = keyring.verifier(role, context, False)
+    except SdnloopError as exc:
+        found.append(_finding(TOPIC_SEAL, None, f"{source}: {exc}"))
+        stream.failed |= set(stream.batches)
+        return
+
+    def failure(n: int) -> str | None:
+        batch = stream.batches[n]
+        if batch.sig is None:
+            return None  # unsigned: counted for the authenticated-run rule
+        return check.failure(batch.head.key_id, batch.signed, batch.sig)
+
+    last = -1
+    for run in _links(stream):
+        first = run[0]
+        if first != last + 1:
+            gap = f"batch {last + 1}" if first == last + 2 else f"batches {last + 1}..{first - 1}"
+            found.append(_finding(TOPIC_SEAL, first, f"{source}: {gap} missing (removed) before batch "
+                                  f"{first}"))
+        elif first > 0:
+            found.append(_finding(TOPIC_SEAL, first, f"{source} batch {first} does not follow batch "
+                                  f"{first - 1} (reordered, inserted or edited)"))
+        # the last batch's signature covers the run; where it fails, each batch is looked at
+        for n in ([run[-1]] if failure(run[-1]) is None else run):
+            why = failure(n)
+            if why is not None:
+                seal = stream.batches[n].seal
+                span = f"{seal['first']}..{seal['first'] + seal['count'] - 1}"
+                found.append(_finding(TOPIC_SEAL, n, f"{source} batch {n}: signature fails ({why}): its "
+                                      f"records (MCAP sequence {span}) are not what the {role} signed"))
+                stream.failed.add(n)
+        last = run[-1]
+    kept = [b for n, b in sorted(stream.batches.items()) if n not in stream.failed]
+    stream.unauthenticated_start = any(_unauthenticated_start(b.events) for b in kept)
+    final = stream.batches[last].head.final if stream.batches else False
+    stopped = any(from_json(e).get("kind") == "stopped" for b in kept for e in b.events)
+    if not final or not stopped:
+        why = "without its final batch" if not final else "without its stopped event"
+        found.append(_finding(TOPIC_SEAL, last, f"{source}: its stream ends at batch {last} {why} (cut)"))
 
 
 def _check_coverage(index: _Messages, found: list) -> None:
