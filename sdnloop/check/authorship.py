@@ -309,8 +309,10 @@ def _verify(source: str, stream: _Stream, keyring: Keyring, context: bytes, foun
         elif first > 0:
             found.append(_finding(TOPIC_SEAL, first, f"{source} batch {first} does not follow batch "
                                   f"{first - 1} (reordered, inserted or edited)"))
-        # the last batch's signature covers the run; where it fails, each batch is looked at
-        for n in ([run[-1]] if failure(run[-1]) is None else run):
+        # the last signed batch's signature covers the run up to it (an unsigned one vouches for
+        # nothing: the authenticated-run rule counts it); where it fails, each batch is looked at
+        signed = [n for n in run if stream.batches[n].sig is not None]
+        for n in (signed[-1:] if signed and failure(signed[-1]) is None else signed):
             why = failure(n)
             if why is not None:
                 seal = stream.batches[n].seal
@@ -322,6 +324,10 @@ def _verify(source: str, stream: _Stream, keyring: Keyring, context: bytes, foun
     kept = [b for n, b in sorted(stream.batches.items()) if n not in stream.failed]
     stream.unauthenticated_start = any(_unauthenticated_start(b.events) for b in kept)
     final = stream.batches[last].head.final if stream.batches else False
+    early = [n for n, b in stream.batches.items() if b.head.final and n != last]
+    if early:
+        found.append(_finding(TOPIC_SEAL, early[0] + 1, f"{source}: batches after its final batch "
+                              f"{early[0]} (inserted)"))
     stopped = any(from_json(e).get("kind") == "stopped" for b in kept for e in b.events)
     if not final or not stopped:
         why = "without its final batch" if not final else "without its stopped event"

@@ -35,7 +35,15 @@ from sdnloop.log.contract import (
 from sdnloop.log.reader import read_run
 from sdnloop.log.recorder_core import Begin, LogBatch, RecorderCore, Write
 from sdnloop.log.writer import RunLogWriter
-from sdnloop.wire import Identity, Keyring, LogChain, log_context, log_framing
+from sdnloop.wire import (
+    Identity,
+    Keyring,
+    LogChain,
+    log_chain_hash,
+    log_context,
+    log_framing,
+    unpack_log_head,
+)
 
 LOOP, T0, STEPS, PER_BATCH = "chain1", 1_700_000_000.0, 8, 3
 ROLES = ("plant", "controller", "pathsim", "actuator")
@@ -381,3 +389,27 @@ def test_a_log_written_before_the_chain_gets_one_line_and_exit_2(tmp_path, capsy
     assert cli.main(["check", "--keyring", str(keyring_dir(tmp_path)), str(old)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and UNSEALED_CONTRACT in err
+
+
+def test_a_batch_appended_after_the_final_one_is_caught_signed_or_not(tmp_path):
+    """Anyone can link a batch to the last one (its hash is in the file); none can sign it."""
+    msgs = messages(genuine(tmp_path / "run.mcap"))
+    last = seals(msgs, "controller")[-1]
+    s = json.loads(last.data)
+    head = bytes.fromhex(s["head"])
+    frames = [(m.topic, m.log_time, m.data) for m in sealed(msgs, last)]
+    chain = LogChain(LOOP, None)
+    chain.batches, chain.prev = s["seq"] + 1, log_chain_hash(head + log_framing(frames))
+    forged_stop = (TOPIC_EVENT, last.log_time + 1, json.dumps({"seq": 9, "kind": "stopped", "t": 99.0,
+                                                               "detail": "controller"}).encode())
+    payload = chain.pack([forged_stop], final=True)
+    at = len(msgs)
+    record = Msg(TOPIC_EVENT, "controller", forged_stop[1], at, forged_stop[2])
+    unpacked = unpack_log_head(payload)
+    seal = {"seq": s["seq"] + 1, "head": payload[:unpacked.records_at].hex(), "sig": None, "first": at,
+            "count": 1}
+    forged_seal = Msg(TOPIC_SEAL, "controller", forged_stop[1], at + 1, json.dumps(seal).encode())
+    appended = [*msgs, record, forged_seal]
+    check = verdict(rewrite(tmp_path / "run.mcap", appended))
+    assert f"controller: batches after its final batch {s['seq']} (inserted)" in whys(check)
+    assert "controller: 1 unsigned batches in an authenticated run" in whys(check)
