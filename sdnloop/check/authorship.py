@@ -16,7 +16,8 @@ names the record or the batch, for each of:
 - a record of a service in no batch (inserted), or in two;
 - a chain that does not start at 0, skips a number (a batch removed), repeats one (inserted) or
   whose ``prev`` is not the hash of the batch before (reordered, edited, inserted);
-- a chain whose last batch is not final, or that holds no ``stopped`` (its end cut);
+- a chain whose last batch is not final, or that holds no ``stopped`` (its end cut), or whose
+  records per topic are not what its ``stopped`` says its service emitted (records lost);
 - not exactly one ``/run/meta``, or one that the plant's chain does not hold;
 - a run that was not authenticated (its meta says so), a service whose ``started`` says it ran
   without authentication in an authenticated run.
@@ -66,13 +67,15 @@ _FRAME_TAIL = np.dtype([("log_ns", ">u8"), ("size", ">u4")])
 
 @dataclass
 class _Batch:
-    """One batch as the log holds it: its signed bytes, signature, head, seal and events' bytes."""
+    """One batch as the log holds it: its signed bytes, signature, head, seal, events' bytes, and
+    its records per topic."""
 
     signed: bytes
     sig: bytes | None
     head: LogBatchHead
     seal: dict[str, Any]
     events: list[bytes]
+    counts: dict[str, int]
 
 
 @dataclass
@@ -166,7 +169,7 @@ def check_authorship(run, keyring: Keyring) -> Check:
     for row, source in zip(seals.rows, seals.sources, strict=True):
         batch_name = f"{source} batch {row['seq']}"
         try:
-            signed, sig, head, events = _rebuild(row, source, index, found, batch_name)
+            signed, sig, head, events, counts = _rebuild(row, source, index, found, batch_name)
         except _Broken as exc:
             found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: {exc}"))
             continue
@@ -179,7 +182,7 @@ def check_authorship(run, keyring: Keyring) -> Check:
             found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name} appears twice (inserted)"))
             continue
         stream.unsigned += sig is None
-        stream.batches[head.batch] = _Batch(signed, sig, head, row, events)
+        stream.batches[head.batch] = _Batch(signed, sig, head, row, events, counts)
     for source, stream in sorted(streams.items()):
         _verify(source, stream, keyring, log_context(loop, t0, source), found)
     _check_coverage(index, found)
@@ -206,9 +209,10 @@ class _Broken(Exception):
 
 
 def _rebuild(row, source: str, index: _Messages, found: list,
-             batch_name: str) -> tuple[bytes, bytes | None, LogBatchHead, list[bytes]]:
-    """``(signed bytes, signature, head, its events' bytes)`` of the batch a seal stands for, from
-    its messages; findings for its records on a topic its role does not write or in another batch."""
+             batch_name: str) -> tuple[bytes, bytes | None, LogBatchHead, list[bytes], dict[str, int]]:
+    """``(signed bytes, signature, head, its events' bytes, its records per topic)`` of the batch a
+    seal stands for, from its messages; findings for its records on a topic its role does not write
+    or in another batch."""
     try:
         head_bytes = bytes.fromhex(row["head"])
         head = unpack_log_head(head_bytes)
@@ -223,9 +227,11 @@ def _rebuild(row, source: str, index: _Messages, found: list,
     flat, frames = index.named(row["first"], row["count"])
     cids = index.cid[flat]
     events: list[bytes] = []
+    counts: dict[str, int] = {}
     for cid in np.unique(cids).tolist():  # a batch's records lie on a few channels
         ch = index.channels[cid]
         at = flat[cids == cid]
+        counts[ch.topic] = int(at.size)
         seq = int(index.sequence[at[0]])
         if ch.metadata.get("source") != source:
             raise _Broken(f"its record with MCAP sequence {seq} is on {ch.metadata.get('source')!r}'s "
@@ -240,7 +246,7 @@ def _rebuild(row, source: str, index: _Messages, found: list,
         found.append(_finding(TOPIC_SEAL, row["seq"], f"{batch_name}: its record with MCAP sequence "
                               f"{int(index.sequence[twice[0]])} is in another batch too"))
     index.covered[flat] = True
-    return head_bytes + frames, sig, head, events
+    return head_bytes + frames, sig, head, events, counts
 
 
 def _writes(role: str, topic: str) -> bool:
@@ -328,10 +334,25 @@ def _verify(source: str, stream: _Stream, keyring: Keyring, context: bytes, foun
     if early:
         found.append(_finding(TOPIC_SEAL, early[0] + 1, f"{source}: batches after its final batch "
                               f"{early[0]} (inserted)"))
-    stopped = any(from_json(e).get("kind") == "stopped" for b in kept for e in b.events)
-    if not final or not stopped:
+    stops = [event for b in kept for e in b.events if (event := from_json(e)).get("kind") == "stopped"]
+    if not final or not stops:
         why = "without its final batch" if not final else "without its stopped event"
         found.append(_finding(TOPIC_SEAL, last, f"{source}: its stream ends at batch {last} {why} (cut)"))
+    else:
+        _check_counts(source, stops[-1], kept, found)
+
+
+def _check_counts(source: str, stopped: dict[str, Any], kept: list[_Batch], found: list) -> None:
+    """The records the ``stopped`` event says its service emitted per topic, against what its chain
+    holds (the event counts itself only once sent: one more event is in the chain)."""
+    told = detail_fields(stopped.get("detail", ""))[1].get("records")
+    if not isinstance(told, dict):
+        return
+    for topic, count in sorted(told.items()):
+        held = sum(b.counts.get(topic, 0) for b in kept)
+        if isinstance(count, int) and held != count + (topic == TOPIC_EVENT):
+            found.append(_finding(topic, None, f"{source}: its stopped says it emitted {count} records on "
+                                  f"{topic}, its signed chain holds {held - (topic == TOPIC_EVENT)}"))
 
 
 def _check_coverage(index: _Messages, found: list) -> None:

@@ -60,8 +60,10 @@ def signer(source: str, role: str | None = None, *, key_of: str | None = None):
     return Identity(role, KEY_ID[owner], KEYS[owner]).signer(log_context(LOOP, T0, source))
 
 
-def stream_records(source: str, *, authenticated: bool = True, run_authenticated: bool = True) -> list:
-    """What ``source`` logs in the run, in order: ``(topic, log_ns, record dict)``."""
+def stream_records(source: str, *, authenticated: bool = True, run_authenticated: bool = True,
+                   told: int = 0) -> list:
+    """What ``source`` logs in the run, in order: ``(topic, log_ns, record dict)``; its stopped says
+    it emitted ``told`` more records on its first topic than it did."""
     at = int(T0 * NS)
     out: list = []
     if source == "plant":
@@ -84,8 +86,14 @@ def stream_records(source: str, *, authenticated: bool = True, run_authenticated
                                             "on_time": True}))
             out.append((TOPIC_APPLY, ns + 1, {"seq": k, "k": k, "t_deadline": t + 2, "t_applied": t + 2,
                                               "applied": True, "flow": 1, "u": [-0.5]}))
+    emitted: dict[str, int] = {}
+    for topic, _, _ in out:  # what a service's stopped counts: all but its meta, itself not yet
+        if topic != TOPIC_META:
+            emitted[topic] = emitted.get(topic, 0) + 1
+    first = out[-1][0]
+    emitted[first] += told
     out.append((TOPIC_EVENT, at + (STEPS + 2) * NS, {"seq": 1, "kind": "stopped", "t": STEPS + 1.0,
-                                                     "detail": event_text(source, {"records": {}})}))
+                                                     "detail": event_text(source, {"records": emitted})}))
     return out
 
 
@@ -413,3 +421,12 @@ def test_a_batch_appended_after_the_final_one_is_caught_signed_or_not(tmp_path):
     check = verdict(rewrite(tmp_path / "run.mcap", appended))
     assert f"controller: batches after its final batch {s['seq']} (inserted)" in whys(check)
     assert "controller: 1 unsigned batches in an authenticated run" in whys(check)
+
+
+def test_a_stream_whose_stopped_counts_more_than_its_chain_holds_is_caught(tmp_path):
+    """A service's records lost on the way (refused, dropped while no recorder listened)."""
+    batches = {source: stream_batches(source) for source in ("plant", "pathsim", "actuator")}
+    batches["controller"] = stream_batches("controller", told=2)
+    check = verdict(record_log(tmp_path / "run.mcap", batches))
+    assert whys(check) == (f"controller: its stopped says it emitted {STEPS + 2} records on "
+                           f"/controller/command, its signed chain holds {STEPS}")
