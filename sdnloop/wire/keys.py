@@ -8,7 +8,7 @@ key                                    what travels on it                       
 ``sdnloop/<loop>/flow/<i>/rx``         shaper of flow ``i`` -> actuator: the same bytes  command
 ``sdnloop/<loop>/apply``               actuator -> plant: the input applied at ``kh``    apply
 ``sdnloop/<loop>/start``               a query; the plant answers with the run's ``t0``  JSON
-``sdnloop/<loop>/log/<source>``        a service's log records -> the recorder            JSON Lines
+``sdnloop/<loop>/log/<source>``        a service's log records -> the recorder            log batch
 ``sdnloop/<loop>/alive/<source>``      a liveliness token: the service's session is up   (token)
 ``sdnloop/<loop>/ready/<name>``        a liveliness token: the service can take part     (token)
 ``sdnloop/<loop>/replay/control``      a query; ``sdnloop replay`` obeys, answers status  JSON
