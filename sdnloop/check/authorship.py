@@ -166,6 +166,11 @@ def check_authorship(run, keyring: Keyring) -> Check:
     meta = run.meta
     loop, t0 = (meta.loop, meta.t0) if meta is not None else ("", 0.0)
     seals = run.topic(TOPIC_SEAL)
+    if not len(seals):  # a virtual run's log, written in-process: no service sent it
+        why = "the log holds no signed batch (a run written in-process, as a simulation's): no record's " \
+              "authorship can be verified"
+        return Check("authorship", False, why, [_finding(TOPIC_SEAL, None, why)],
+                     {"sources": [], "batches": 0})
     for row, source in zip(seals.rows, seals.sources, strict=True):
         batch_name = f"{source} batch {row['seq']}"
         try:

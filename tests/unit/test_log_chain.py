@@ -430,3 +430,12 @@ def test_a_stream_whose_stopped_counts_more_than_its_chain_holds_is_caught(tmp_p
     check = verdict(record_log(tmp_path / "run.mcap", batches))
     assert whys(check) == (f"controller: its stopped says it emitted {STEPS + 2} records on "
                            f"/controller/command, its signed chain holds {STEPS}")
+
+
+def test_a_virtual_runs_log_is_said_to_hold_no_signed_batch(tmp_path):
+    from sdnloop.offline.simulate import simulate_log
+
+    path = tmp_path / "virtual.mcap"
+    simulate_log(path, paper_scenario(), 20, 1)
+    check = verdict(path)
+    assert not check.ok and check.detail.startswith("the log holds no signed batch")
