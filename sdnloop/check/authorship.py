@@ -20,7 +20,9 @@ names the record or the batch, for each of:
   records per topic are not what its ``stopped`` says its service emitted (records lost);
 - not exactly one ``/run/meta``, or one that the plant's chain does not hold;
 - a run that was not authenticated (its meta says so), a service whose ``started`` says it ran
-  without authentication in an authenticated run.
+  without authentication in an authenticated run, a role of the loop with no signed stream (with
+  what the recorder says it refused of it: a service without authentication, whose batches a
+  recorder with keys refuses).
 
 The loop and ``t0`` come from the meta; a forged meta cannot help: its own batch is signed under them.
 
@@ -43,6 +45,7 @@ from sdnloop.check.verdict import Check
 from sdnloop.errors import LogError, SdnloopError
 from sdnloop.log.contract import (
     TOPIC_EVENT,
+    TOPIC_LOG_REJECT,
     TOPIC_META,
     TOPIC_SEAL,
     UNSEALED_CONTRACT,
@@ -50,6 +53,7 @@ from sdnloop.log.contract import (
     may_write,
     topic_role,
 )
+from sdnloop.log.recorder_core import LOOP_ROLES
 from sdnloop.wire import (
     CHAIN_START,
     Keyring,
@@ -190,6 +194,7 @@ def check_authorship(run, keyring: Keyring) -> Check:
         stream.batches[head.batch] = _Batch(signed, sig, head, row, events, counts)
     for source, stream in sorted(streams.items()):
         _verify(source, stream, keyring, log_context(loop, t0, source), found)
+    _check_roles(run, streams, found)
     _check_coverage(index, found)
     authenticated = _check_meta(run, index, found)
     if authenticated:
@@ -358,6 +363,22 @@ def _check_counts(source: str, stopped: dict[str, Any], kept: list[_Batch], foun
         if isinstance(count, int) and held != count + (topic == TOPIC_EVENT):
             found.append(_finding(topic, None, f"{source}: its stopped says it emitted {count} records on "
                                   f"{topic}, its signed chain holds {held - (topic == TOPIC_EVENT)}"))
+
+
+def _check_roles(run, streams: dict[str, _Stream], found: list) -> None:
+    """Every role of the loop has a signed stream; for one that has none, what the recorder says it
+    refused of that role (a service that ran without authentication, say)."""
+    present = {role_of_source(source) for source in streams}
+    rejects = run.topic(TOPIC_LOG_REJECT).rows
+    for role in sorted(LOOP_ROLES - present):
+        reasons: dict[str, int] = defaultdict(int)
+        for r in rejects:
+            reason, source = (r["reason"], r["source"]) if isinstance(r, dict) else (r.reason, r.source)
+            if role_of_source(source) == role:
+                reasons[reason] += 1
+        refused = f" (the recorder refused {sum(reasons.values())} of its batches: " + \
+            ", ".join(f"{n} {why}" for why, n in sorted(reasons.items())) + ")" if reasons else ""
+        found.append(_finding(TOPIC_SEAL, None, f"no signed stream of the {role}{refused}"))
 
 
 def _check_coverage(index: _Messages, found: list) -> None:

@@ -105,8 +105,10 @@ def stream_batches(source: str, signed: bool = True, **kw) -> list[bytes]:
     return [chain.pack(c, final=i == len(chunks) - 1) for i, c in enumerate(chunks)]
 
 
-def record_log(path: Path, batches: dict[str, list[bytes]], *, verifies: bool = True) -> Path:
-    """The recorder's core fed ``batches`` (per source, taken in turn), its writes carried out."""
+def record_log(path: Path, batches: dict[str, list[bytes]], *, verifies: bool = True,
+               refused: int = 0) -> Path:
+    """The recorder's core fed ``batches`` (per source, taken in turn), its writes carried out; it
+    refuses ``refused`` of them."""
     def verifier_for(role: str, source: str):
         return RING.verifier(role, log_context(LOOP, T0, source), cache=False)
 
@@ -114,7 +116,7 @@ def record_log(path: Path, batches: dict[str, list[bytes]], *, verifies: bool = 
     with RunLogWriter(path, flush_interval_s=None) as writer:
         def carry_out(effects) -> None:
             for e in effects:
-                assert isinstance(e, Write) and e.topic != "/recorder/reject", e
+                assert isinstance(e, Write), e
                 writer.write(e.topic, e.record, e.log_ns, publish_time_ns=e.publish_time_ns, source=e.source,
                              data=e.data, sequence=e.sequence)
 
@@ -126,6 +128,7 @@ def record_log(path: Path, batches: dict[str, list[bytes]], *, verifies: bool = 
                 if q:
                     key = f"sdnloop/{LOOP}/log/{source}"
                     carry_out(core.handle(LogBatch(key, q.pop(0), 1.0, int(T0 * NS))))
+    assert sum(core.rejected.values()) == refused, core.rejected
     return path
 
 
@@ -439,3 +442,12 @@ def test_a_virtual_runs_log_is_said_to_hold_no_signed_batch(tmp_path):
     simulate_log(path, paper_scenario(), 20, 1)
     check = verdict(path)
     assert not check.ok and check.detail.startswith("the log holds no signed batch")
+
+
+def test_a_service_without_authentication_whose_batches_a_recorder_refused_is_caught(tmp_path):
+    batches = {source: stream_batches(source) for source in ("plant", "controller", "pathsim")}
+    batches["actuator"] = stream_batches("actuator", signed=False, authenticated=False)
+    n = len(batches["actuator"])
+    check = verdict(record_log(tmp_path / "run.mcap", batches, refused=n))
+    assert whys(check) == f"no signed stream of the actuator (the recorder refused {n} of its batches: " \
+                          f"{n} unsigned)"
