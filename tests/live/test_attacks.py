@@ -15,7 +15,8 @@ Then the log is read with the ``mcap`` library and ``json`` alone, and must prov
 - every command follows the plant's own sample (``u_k = K xhat``, ``xhat`` from ``x_k`` and the
   commands in flight: Lemma 1, eq. (8));
 - the log holds exactly what each service says it recorded (its ``stopped`` event's counts), from
-  the four services and the recorder only, with no gap and no early end.
+  the four services and the recorder only, with no gap and no early end;
+- and ``sdnloop check --keyring`` verifies it offline: every record in its role's signed chain.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import PAPER_TOML, ROOT, free_port, spawn
+from helpers import PAPER_TOML, ROOT, free_port, sdnloop, spawn
 from mcap.reader import make_reader
 
 from sdnloop.wire import new_keys
@@ -183,3 +184,7 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
     assert summaries["plant"]["bad_apply"] >= sent["apply"]
     assert summaries["controller"]["bad_state"] >= sent["state"]
     assert np.isfinite(states[STEPS + d])
+    # and offline, from the file and the public keyring alone: every record is what its role signed
+    r = sdnloop("check", "--json", "--keyring", str(keys / "keyring.json"), str(out))
+    authorship = json.loads(r.stdout)["checks"][0]
+    assert authorship["name"] == "authorship" and authorship["ok"], authorship
