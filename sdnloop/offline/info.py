@@ -50,7 +50,8 @@ def describe(log: RunLog) -> dict[str, Any]:
     if log.meta is not None:
         meta = log.meta
         out["meta"] = {"loop": meta.loop, "seed": meta.seed, "t0": meta.t0, "time_scale": meta.time_scale,
-                       "versions": meta.versions, "options": meta.options}
+                       "versions": meta.versions, "options": meta.options,
+                       "authenticated": meta.authenticated, "run_id": meta.run_id}
         try:
             sc = log.scenario()
         except LogError as exc:  # describe the log anyway; `check` will refuse it
@@ -76,6 +77,9 @@ def format_info(info: dict[str, Any]) -> str:
         m = info["meta"]
         lines.append(f"loop      {m['loop']}  seed {m['seed']}  "
                      f"time_scale {m['time_scale']:g} wall s/model s")
+        signed = "on (signed batches: sdnloop check --keyring KEYS verifies them)" if m["authenticated"] \
+            else "off"
+        lines.append(f"auth      {signed}")
     if info["scenario"] and "invalid" in info["scenario"]:
         lines.append(f"scenario  invalid: {info['scenario']['invalid']}")
     elif info["scenario"]:
