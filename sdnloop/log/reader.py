@@ -24,6 +24,7 @@ from pydantic_core import from_json
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import (
     MESSAGE_ENCODING,
+    TOPIC_EVENT,
     TOPIC_META,
     FlowShaped,
     RunMeta,
@@ -35,6 +36,7 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.scan import ScanResult, scan_file
 from sdnloop.scenario import scenario_from_dict
+from sdnloop.wire import role_of_source
 
 LIBRARY_PREFIX = "sdnloop/"
 
@@ -55,6 +57,8 @@ class TopicLog:
     publish_time_ns: np.ndarray
     sources: list[str]
     payloads: list[bytes] = field(repr=False)
+    #: each record's MCAP sequence (its message's number in the file)
+    sequences: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -123,6 +127,12 @@ class RunLog:
 
     def records(self, name: str) -> list[Any]:
         return self.topic(name).records
+
+    def sourced_events(self) -> list[tuple[str, Any]]:
+        """Every ``/run/event`` with the stream it came in (its channel's source: who said it, which
+        ``check --keyring`` proves; never the source its free-text detail names), by log time."""
+        events = self.topic(TOPIC_EVENT)
+        return list(zip(events.sources, events.records, strict=True))
 
     def flows(self) -> dict[int, TopicLog]:
         """Flow number -> its ``/flow/<i>/shaped`` records, in flow order."""
@@ -236,11 +246,18 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
     meta_records = topics.get(TOPIC_META)
     meta = None
     if meta_records is not None and len(meta_records):
-        meta = min(meta_records.records, key=lambda r: r.seq)
+        meta = _the_meta(meta_records)
     elif require_meta:
         raise LogError(f"{name}: no /run/meta record (not a complete sdnloop run log)")
     return RunLog(name, meta, dict(sorted(topics.items())), scan.complete, scan.library, seq_by_source,
                   unknown, scan)
+
+
+def _the_meta(tl: TopicLog) -> RunMeta:
+    """The run's meta: the plant's (the first its stream holds), else (a virtual run, a recorder
+    that joined) the first. A second meta is not the run's: ``check --keyring`` names it."""
+    by_plant = [i for i, s in enumerate(tl.sources) if role_of_source(s) == "plant"]
+    return tl.records[by_plant[0]] if by_plant else min(tl.records, key=lambda r: r.seq)
 
 
 def _each_braced(blob: bytes, payloads: list[bytes]) -> bool:
@@ -293,6 +310,7 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
     publish_times: list[int] = []
     sources: list[str] = []
     payloads: list[bytes] = []
+    sequences: list[int] = []
     for cid, source in channels:
         msgs = scan.messages[cid]
         start = len(records)
@@ -308,12 +326,14 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
         publish_times += msgs.publish_time
         sources += [source] * len(msgs.data)
         payloads += msgs.data
+        sequences += msgs.sequence
     lt = np.array(log_times, dtype=np.int64)
     pt = np.array(publish_times, dtype=np.int64)
+    seq = np.array(sequences, dtype=np.int64)
     if len(lt) > 1 and np.any(np.diff(lt) < 0):
         order = np.argsort(lt, kind="stable")
         records = [records[i] for i in order]
         sources = [sources[i] for i in order]
         payloads = [payloads[i] for i in order]
-        lt, pt = lt[order], pt[order]
-    return TopicLog(topic, model, records, lt, pt, sources, payloads)
+        lt, pt, seq = lt[order], pt[order], seq[order]
+    return TopicLog(topic, model, records, lt, pt, sources, payloads, seq)

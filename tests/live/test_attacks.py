@@ -16,7 +16,8 @@ Then the log is read with the ``mcap`` library and ``json`` alone, and must prov
 - every command follows the plant's own sample (``u_k = K xhat``, ``xhat`` from ``x_k`` and the
   commands in flight: Lemma 1, eq. (8));
 - the log holds exactly what each service says it recorded (its ``stopped`` event's counts), from
-  the four services and the recorder only, with no gap and no early end.
+  the four services and the recorder only, with no gap and no early end;
+- and ``sdnloop check --keyring`` verifies it offline: every record in its role's signed chain.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import PAPER_TOML, ROOT, free_port, spawn
+from helpers import PAPER_TOML, ROOT, free_port, sdnloop, spawn
 from mcap.reader import make_reader
 
 from sdnloop.wire import new_keys
@@ -53,13 +54,15 @@ def _read_log(path: Path) -> tuple[dict, dict[tuple[str, str], list[dict]]]:
     """(meta, (topic, source) -> records in log order), with the mcap library and json only."""
     streams: dict[tuple[str, str], list[dict]] = defaultdict(list)
     meta = None
+    numbers = []
     with open(path, "rb") as fh:
         for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=True):
             body = json.loads(message.data)
-            assert message.sequence == body["seq"]
+            numbers.append(message.sequence)  # each message's number in the file
             if channel.topic == "/run/meta":
                 meta = body
             streams[(channel.topic, channel.metadata["source"])].append(body)
+    assert sorted(numbers) == list(range(len(numbers)))
     return meta, streams
 
 
@@ -184,3 +187,7 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
     assert summaries["plant"]["bad_apply"] >= sent["apply"]
     assert summaries["controller"]["bad_state"] >= sent["state"]
     assert np.isfinite(states[STEPS + d])
+    # and offline, from the file and the public keyring alone: every record is what its role signed
+    r = sdnloop("check", "--json", "--keyring", str(keys / "keyring.json"), str(out))
+    authorship = json.loads(r.stdout)["checks"][0]
+    assert authorship["name"] == "authorship" and authorship["ok"], authorship

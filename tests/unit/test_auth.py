@@ -47,7 +47,7 @@ def _packets(keydir):
     log = load_keys(keydir, "plant").identity.signer(log_context("loop1", T0, "plant"))
     controller = load_keys(keydir, "controller").identity.signer(keys_context("loop1", T0))
     return [
-        ("plant", pack_log("loop1", 0, b'{"topic":"/run/event"}', log), unpack_log,
+        ("plant", pack_log("loop1", 0, [("/run/event", 1, b"{}")], log), unpack_log,
          log_context("loop1", T0, "plant")),
         ("controller", pack_announcement("loop1", T0, bytes(16), "controller", bytes(range(32)), controller),
          unpack_announcement, keys_context("loop1", T0)),
