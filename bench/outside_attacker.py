@@ -81,7 +81,8 @@ def announcement(name, how):
     """A key announcement for ``name`` of its own X25519 key (random bytes: it derives nothing)."""
     raw = name.encode()
     key_id = ring["pathsim"] if how == "stolen" else ring.get(name, 1)
-    body = head(6, key_id) + struct.pack(">d16sB", t0, os.urandom(16), len(raw)) + raw + os.urandom(32)
+    fields = struct.pack(">d16sQB", t0, os.urandom(16), time.time_ns(), len(raw))
+    body = head(6, key_id) + fields + raw + os.urandom(32)
     return finish(body, how, extra=b"keys\0")
 
 
@@ -142,8 +143,9 @@ def fake_plant(query):
     """Announcements of the plant with a t0 of its own (past), unsigned and signed by others."""
     for how in ("unsigned", "stranger", "stolen"):
         name = b"plant"
-        body = (head(6, 0 if how == "unsigned" else ring["plant"]) + struct.pack(">d", fake_t0)
-                + os.urandom(16) + bytes([len(name)]) + name + os.urandom(32))
+        body = (head(6, 0 if how == "unsigned" else ring["plant"])
+                + struct.pack(">d16sQB", fake_t0, os.urandom(16), time.time_ns(), len(name)) + name
+                + os.urandom(32))
         key = stranger if how == "stranger" else stolen_key
         ctx = b"sdnloop run\0" + loop.encode() + b"\0" + struct.pack(">d", fake_t0) + b"keys\0"
         signed = body if how == "unsigned" else body + key.sign(ctx + body).signature

@@ -23,7 +23,7 @@ Layout, every integer unsigned big-endian, every float IEEE-754 binary64 big-end
     start    kind 4:  f64 t0                                                             | sig
     log      kind 5:  u64 batch | u8 flags (bit 0: final) | 32 bytes prev | u32 count     | sig
                       | count x (u8 len(topic) | topic (ASCII) | u64 log_ns | u32 len | len bytes)
-    keys     kind 6:  f64 t0 | 16 bytes run_id | u8 len(name) | name | 32 bytes public  | sig
+    keys     kind 6:  f64 t0 | 16 bytes run_id | u64 epoch | u8 len(name) | name | 32 bytes public | sig
 
 - ``tag``: 16 bytes, the keyed BLAKE2b of everything before it under the key of its link
   (:mod:`sdnloop.wire.run_keys`: ``state``, ``command``, ``apply``), present exactly when
@@ -93,7 +93,7 @@ _STATE = struct.Struct(">QQdH")
 _COMMAND = struct.Struct(">QHQdH")
 _K_FLOW = struct.Struct(">QH")  # the head of a command's body: k and the flow the copy goes on
 _COMMAND_REST = struct.Struct(">QdH")
-_KEYS = struct.Struct(f">d{RUN_ID_BYTES}sB")
+_KEYS = struct.Struct(f">d{RUN_ID_BYTES}sQB")
 _APPLY = struct.Struct(">QQddBHH")
 _START = struct.Struct(">d")
 _LOG = struct.Struct(">QB32sI")  # batch, flags, prev, count
@@ -203,11 +203,13 @@ class LogBatchPacket(NamedTuple):
 
 
 class Announcement(NamedTuple):
-    """A process's X25519 public key ``public`` as ``name`` in run ``run_id`` of ``loop`` from ``t0``."""
+    """A process's X25519 public key ``public`` as ``name`` in run ``run_id`` of ``loop`` from ``t0``;
+    ``epoch``: when the process made it (Unix ns), so that a newer one replaces an older."""
 
     loop: str
     t0: float
     run_id: bytes
+    epoch: int
     name: str
     public: bytes
 
@@ -616,12 +618,13 @@ def unpack_log(payload: Any) -> tuple[LogBatchPacket, bytes | None, bytes]:
 
 # -- key announcements ---------------------------------------------------------------------------
 
-def pack_announcement(loop: str, t0: float, run_id: bytes, name: str, public: bytes, signer: Signer) -> bytes:
+def pack_announcement(loop: str, t0: float, run_id: bytes, epoch: int, name: str, public: bytes,
+                      signer: Signer) -> bytes:
     """An :class:`Announcement`, signed by ``signer`` (:mod:`sdnloop.wire.run_keys`)."""
     raw_name = check_loop(name, "name").encode("ascii")
     if len(run_id) != RUN_ID_BYTES or len(public) != PUBLIC_BYTES:
         raise WireError("wrong_length", f"run id, public key: expected {RUN_ID_BYTES}, {PUBLIC_BYTES} bytes")
-    body = (_loop_head(loop, KIND_KEYS, signer.key_id) + _KEYS.pack(t0, run_id, len(raw_name))
+    body = (_loop_head(loop, KIND_KEYS, signer.key_id) + _KEYS.pack(t0, run_id, epoch, len(raw_name))
             + raw_name + public)
     return _finish(body, signer)
 
@@ -632,7 +635,7 @@ def unpack_announcement(payload: Any) -> tuple[Announcement, bytes | None, bytes
     loop, key_id, off = _head(raw, KIND_KEYS)
     if len(raw) < off + _KEYS.size:
         raise WireError("truncated", "shorter than a key announcement")
-    t0, run_id, n = _KEYS.unpack_from(raw, off)
+    t0, run_id, epoch, n = _KEYS.unpack_from(raw, off)
     _time("t0", t0)
     name_at = off + _KEYS.size
     total = name_at + n + PUBLIC_BYTES + (SIG_BYTES if key_id else 0)
@@ -645,7 +648,8 @@ def unpack_announcement(payload: Any) -> tuple[Announcement, bytes | None, bytes
         raise WireError("bad_loop", "the name is not 1-64 letters, digits, '_' or '-'") from None
     public = raw[name_at + n:name_at + n + PUBLIC_BYTES]
     sig = raw[-SIG_BYTES:] if key_id else None
-    return Announcement(loop, t0, run_id, name, public), sig, (raw[:-SIG_BYTES] if sig is not None else raw)
+    signed = raw[:-SIG_BYTES] if sig is not None else raw
+    return Announcement(loop, t0, run_id, epoch, name, public), sig, signed
 
 
 # -- the typed forms -----------------------------------------------------------------------------------

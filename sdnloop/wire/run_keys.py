@@ -1,6 +1,6 @@
 """Per-run link keys: identities sign once, at the start; every control packet then carries a MAC.
 
-    announcement(name) = Ed25519-Sign(sk_role, keys_context || loop, t0, run_id, name, pk_name)
+    announcement(name) = Ed25519-Sign(sk_role, keys_context || loop, t0, run_id, epoch, name, pk_name)
     keys_context        = "sdnloop run" 0x00 loop 0x00 f64 t0 "keys" 0x00
     K_link              = BLAKE2b-256(X25519(sk_a, pk_b) || "sdnloop link" || run_id || loop || f64 t0
                                       || link || pk_producer || pk_receiver)
@@ -32,6 +32,7 @@ import hmac
 import os
 import struct
 import threading
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -48,7 +49,7 @@ RUN_ID_BYTES = 16
 MAC_REASONS = frozenset({"unsigned", "no_key", "bad_mac"})
 #: Why an announcement is refused.
 ANNOUNCEMENT_REASONS = frozenset({"malformed", "wrong_loop", "wrong_run", "stale_t0", "not_a_peer",
-                                  "unsigned", "unknown_key", "wrong_role", "bad_signature"})
+                                  "replayed", "unsigned", "unknown_key", "wrong_role", "bad_signature"})
 _ZERO_TAG = bytes(TAG_BYTES)
 
 
@@ -140,6 +141,10 @@ class RunKeys:
         self.identity, self.keyring = identity, keyring
         self._private = nacl.public.PrivateKey.generate()
         self.public = self._private.public_key.encode()
+        # when this key pair was made (Unix ns): a peer takes a name's newest announcement only, so
+        # one replayed from a process that has since restarted does not bring its old key back
+        self.epoch = time.time_ns()
+        self._epochs: dict[str, int] = {}  # peer name -> the epoch of the announcement taken
         if "plant" in self.names and self.t0 is None:
             raise ValueError("the plant fixes t0: it cannot learn it")
         self.run_id: bytes | None = os.urandom(RUN_ID_BYTES) if "plant" in self.names else None
@@ -159,7 +164,7 @@ class RunKeys:
         if name not in self.names or self.run_id is None or self.t0 is None or self.identity is None:
             raise ValueError(f"cannot announce {name!r}: not one of {self.names}, or the run id is unknown")
         signer = self.identity.signer(keys_context(self.loop, self.t0))
-        return pack_announcement(self.loop, self.t0, self.run_id, name, self.public, signer)
+        return pack_announcement(self.loop, self.t0, self.run_id, self.epoch, name, self.public, signer)
 
     def missing(self) -> list[str]:
         """The peers whose announcement has not been taken yet."""
@@ -205,6 +210,11 @@ class RunKeys:
         elif ann.run_id != self.run_id:
             return "wrong_run"
         if ann.name in self.peers:
+            newest = self._epochs.get(ann.name)
+            if newest is not None and ann.epoch <= newest:  # the same one again is no news
+                same = ann.epoch == newest and self.announced.get(ann.name) == ann.public
+                return None if same else "replayed"
+            self._epochs[ann.name] = ann.epoch
             self._derive(ann.name, ann.public)
         pending, self._pending = self._pending, {}
         for held in pending.values():  # those that came before the plant's, now that the run id is known

@@ -406,7 +406,7 @@ def test_forged_samples_applies_and_start_answers_change_nothing(tmp_path, watch
         old_t0, fake_t0 = time.time() - 30.0, time.time() + 3.0
         old_run = RunKeys("loop1", old_t0, ["plant"], 2, plant_id, load_keys(KEYDIR, None).keyring)
         forged = [old_run.announcement("plant"),
-                  pack_announcement("loop1", fake_t0, bytes(16), "plant", bytes(32),
+                  pack_announcement("loop1", fake_t0, bytes(16), 1, "plant", bytes(32),
                                     impostor.signer(keys_context("loop1", fake_t0)))]
         forged.append(forged[1][:4] + b"\0" + forged[1][5:-64])
 

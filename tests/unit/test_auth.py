@@ -49,8 +49,8 @@ def _packets(keydir):
     return [
         ("plant", pack_log("loop1", 0, [("/run/event", 1, b"{}")], log), unpack_log,
          log_context("loop1", T0, "plant")),
-        ("controller", pack_announcement("loop1", T0, bytes(16), "controller", bytes(range(32)), controller),
-         unpack_announcement, keys_context("loop1", T0)),
+        ("controller", pack_announcement("loop1", T0, bytes(16), 1, "controller", bytes(range(32)),
+                                         controller), unpack_announcement, keys_context("loop1", T0)),
     ]
 
 
@@ -80,7 +80,7 @@ def test_the_right_role_passes_and_every_other_role_is_refused(keydir):
 def test_another_run_another_loop_unsigned_unknown_key_and_tampering_fail(keydir):
     ring = load_keys(keydir, None).keyring
     signer = load_keys(keydir, "controller").identity.signer(keys_context("loop1", T0))
-    raw = pack_announcement("loop1", T0, bytes(16), "controller", bytes(range(32)), signer)
+    raw = pack_announcement("loop1", T0, bytes(16), 1, "controller", bytes(range(32)), signer)
     *_, sig, signed = unpack_announcement(raw)
     check = ring.verifier("controller", keys_context("loop1", T0))
     assert signature_failure(signed, sig, check) is None
@@ -162,13 +162,13 @@ def test_rotation_keeps_the_old_key_accepted_until_it_is_retired(tmp_path):
     new_keys(tmp_path)
     context = keys_context("loop1", T0)
     old = load_keys(tmp_path, "controller").identity
-    old_raw = pack_announcement("loop1", T0, bytes(16), "controller", bytes(32), old.signer(context))
+    old_raw = pack_announcement("loop1", T0, bytes(16), 1, "controller", bytes(32), old.signer(context))
     new_id = rotate_key(tmp_path, "controller")
     new = load_keys(tmp_path, "controller").identity
     assert new.key_id == new_id != old.key_id
     ring = load_keys(tmp_path, None).keyring
     check = ring.verifier("controller", context)
-    new_raw = pack_announcement("loop1", T0, bytes(16), "controller", bytes(32), new.signer(context))
+    new_raw = pack_announcement("loop1", T0, bytes(16), 1, "controller", bytes(32), new.signer(context))
     for raw in (old_raw, new_raw):
         *_, sig, signed = unpack_announcement(raw)
         assert signature_failure(signed, sig, check) is None

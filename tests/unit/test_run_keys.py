@@ -64,17 +64,17 @@ def test_an_announcement_is_taken_only_from_its_roles_identity_for_this_run():
     context = keys_context(LOOP, T0)
     refused = {
         "malformed": b"junk",
-        "wrong_loop": pack_announcement("loop2", T0, plant.run_id, "actuator", actuator.public,
+        "wrong_loop": pack_announcement("loop2", T0, plant.run_id, 1, "actuator", actuator.public,
                                         identity("actuator").signer(keys_context("loop2", T0))),
-        "wrong_run": pack_announcement(LOOP, T0 + 1, plant.run_id, "actuator", actuator.public,
+        "wrong_run": pack_announcement(LOOP, T0 + 1, plant.run_id, 1, "actuator", actuator.public,
                                        identity("actuator").signer(keys_context(LOOP, T0 + 1))),
-        "wrong_run ": pack_announcement(LOOP, T0, bytes(16), "actuator", actuator.public,
+        "wrong_run ": pack_announcement(LOOP, T0, bytes(16), 1, "actuator", actuator.public,
                                         identity("actuator").signer(context)),  # another run id
         # the pathsim key claiming the actuator's name: a valid key of another role
-        "wrong_role": pack_announcement(LOOP, T0, plant.run_id, "actuator", bytes(32),
+        "wrong_role": pack_announcement(LOOP, T0, plant.run_id, 1, "actuator", bytes(32),
                                         identity("pathsim").signer(context)),
         "bad_signature": genuine[:-1] + bytes([genuine[-1] ^ 1]),
-        "not_a_peer": pack_announcement(LOOP, T0, plant.run_id, "pathsim-9", bytes(32),
+        "not_a_peer": pack_announcement(LOOP, T0, plant.run_id, 1, "pathsim-9", bytes(32),
                                         identity("pathsim").signer(context)),
         "unsigned": genuine[:4] + b"\0" + genuine[5:-64],
     }
@@ -113,6 +113,22 @@ def test_a_restarted_peer_announcing_again_replaces_the_links_key():
     assert controller.macs.keys["command"] == restarted.macs.keys["command"] != old
 
 
+def test_an_announcement_older_than_the_one_taken_is_refused_as_replayed():
+    """A restarted actuator's new key is taken; its predecessor's announcement, replayed after, does
+    not bring the old key back (the link would fail for good); the same one again changes nothing."""
+    runs = agreed_run(LOOP, 1, t0=T0)
+    controller, first = runs["controller"], runs["actuator"]
+    old = first.announcement("actuator")
+    restarted = RunKeys(LOOP, T0, ["actuator"], 1, identity("actuator"), ROLE_RING)
+    restarted.on_announcement(runs["plant"].announcement("plant"))
+    assert restarted.epoch > first.epoch
+    assert controller.on_announcement(restarted.announcement("actuator")) is None
+    key = controller.macs.keys["command"]
+    assert controller.on_announcement(old) == "replayed"
+    assert controller.on_announcement(restarted.announcement("actuator")) is None  # again: no news
+    assert controller.macs.keys["command"] == key and controller.announced["actuator"] == restarted.public
+
+
 def test_its_own_announcement_back_from_the_bus_is_ignored():
     plant = run_keys("plant")
     assert plant.on_announcement(plant.announcement("plant")) is None and plant.refused == {}
@@ -136,7 +152,7 @@ def test_a_service_learns_t0_from_the_plants_announcement_if_it_may_run_from_it(
     learner = RunKeys(LOOP, None, ["actuator"], 2, identity("actuator"), ROLE_RING,
                       accept_t0=lambda t0: t0 > now)
     context = keys_context(LOOP, now + 1)
-    impostor = pack_announcement(LOOP, now + 1, bytes(16), "plant", bytes(32),
+    impostor = pack_announcement(LOOP, now + 1, bytes(16), 1, "plant", bytes(32),
                                  identity("plant", key_of="pathsim").signer(context))
     early = RunKeys(LOOP, now + 1, ["controller"], 2, identity("controller"), ROLE_RING)  # a peer's: held
     early.on_announcement(plant.announcement("plant"))
