@@ -1,11 +1,12 @@
 """sdnloop.clock: model time mapping, precise waits, the virtual clock."""
 
+import threading
 import time
 
 import numpy as np
 import pytest
 
-from sdnloop.clock import VirtualClock, WallClock, sent_by
+from sdnloop.clock import SPIN_METER, SpinMeter, SpinTotals, VirtualClock, WallClock, sent_by
 
 
 def test_model_time_is_scaled_wall_time_since_t0():
@@ -83,3 +84,45 @@ def test_a_command_is_sent_by_now_up_to_one_period_ahead_and_not_after():
     assert sent_by(3, 0.5, now=1.0)  # kh = 1.5 = now + h: on the edge, believed
     assert not sent_by(4, 0.5, now=1.0)  # kh = 2.0 > now + h
     assert sent_by(4, 0.5, now=1.0, t0=-0.5) and not sent_by(3, 0.5, now=1.0, t0=0.1)
+
+
+def test_each_wait_accounts_its_spin_phase_to_the_calling_thread():
+    """The spin's CPU and wall time go to the clock's meter, per thread; a wait that starts past its
+    target spins for no time and still counts as a wait. (What a spin costs is a benchmark's
+    figure; here only what is accounted where.)"""
+    meter = SpinMeter()
+    clock = WallClock(time.time(), time_scale=1.0, spin_s=1e-3, meter=meter)
+    assert meter.total() == SpinTotals()
+    clock.sleep_until(clock.now() + 0.5e-3)  # within spin_s: the whole wait is the spin phase
+    clock.sleep_until(clock.now() - 1.0)  # past: no spin
+    totals = meter.total()
+    assert totals.waits == 2
+    assert totals.wall_s > 0
+    assert 0 <= totals.cpu_s <= totals.wall_s + 0.01  # CPU time never above the wall's (+ a tick)
+    assert meter.by_thread() == {threading.get_native_id(): totals}
+
+
+def test_the_meter_keeps_each_thread_apart_and_outlives_it():
+    meter = SpinMeter()
+    meter.add(0.25, 1.0)
+    ids: list[int] = []
+
+    def other() -> None:
+        ids.append(threading.get_native_id())
+        meter.add(0.5, 2.0)
+        meter.add(0.125, 0.5)
+
+    t = threading.Thread(target=other)
+    t.start()
+    t.join()  # ended: its totals stay
+    by = meter.by_thread()
+    assert by[threading.get_native_id()] == SpinTotals(0.25, 1.0, 1)
+    assert by[ids[0]] == SpinTotals(0.625, 2.5, 2)
+    assert meter.total() == SpinTotals(0.875, 3.5, 3)
+    assert meter.total() - by[ids[0]] == by[threading.get_native_id()]
+
+
+def test_a_clock_accounts_to_the_process_meter_unless_given_its_own():
+    assert WallClock(time.time()).meter is SPIN_METER
+    own = SpinMeter()
+    assert WallClock(time.time(), meter=own).meter is own
