@@ -181,9 +181,13 @@ class WallClock:
         remaining = target - time.perf_counter()
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)
+        wall0 = time.perf_counter()
+        if wall0 >= target:  # woke at or after the target: no spin (and no CPU clock to read)
+            self.meter.add(0.0, 0.0)
+            return (wall0 - self._perf_at_t0) / self.time_scale
         # the spin phase, accounted apart: its length is the race between the sleep's wake-up and
         # the target (or the abort), not the work of the caller
-        cpu0, wall0 = time.thread_time(), time.perf_counter()
+        cpu0 = time.thread_time()
         while True:
             remaining = target - time.perf_counter()
             if remaining <= 0 or (abort is not None and abort()):
