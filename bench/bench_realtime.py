@@ -8,16 +8,18 @@ hop that made it late). This benchmark measures, in one sitting:
 - ``floor``: a bare ``SCHED_FIFO`` thread's wake-up lateness from ``time.sleep`` at each period
   used below, on a quiet machine and with the busy loops running: what the host itself does;
 - ``relay``: the CPU a bare Python Zenoh relay spends per message, bursts of ``m = 4`` every
-  5 ms in peer mode on loopback (publisher -> relay -> sink, three processes), by differences
-  (a long run minus a short one, so start-up cancels); the baseline of
-- ``cpu_per_copy``: the CPU of the whole loop (every service, the recorder and the launcher) per
-  copy, by the same differences, ``m = 4`` zero-delay flows at ``h = 5 ms``; the target is at most
-  5x the relay's. Beside it, the floor of this architecture (:mod:`bench.chain_floor`): the same
-  five processes and the same traffic with the rules taken out, with and without the log records,
-  and with the loop's signature work alone (``floor_signed``: every channel authenticated as the
+  5 ms in peer mode on loopback (publisher -> relay -> sink, three processes), from its first
+  message to its last (:func:`bench.bench_cpu.relay`); the baseline of
+- ``cpu_per_copy``: the CPU of the whole loop (its five services, each over its run window, from
+  its ``started`` to its end) per copy, split into work and the pre-deadline spin, ``m = 4``
+  zero-delay flows at ``h = 5 ms``; the target is at most 5x the relay's. Beside it, the floor of
+  this architecture (:mod:`bench.chain_floor`, each role over its run window): the same five
+  processes and the same traffic with the rules taken out, with and without the log records, and
+  with the loop's signature work alone (``floor_signed``: every channel authenticated as the
   product's, nothing else of the rules), so the loop's figure splits into what the process layout
   costs, what authentication adds and what the rules add. Each is measured ``--pairs`` times,
-  interleaved, and the medians are reported;
+  interleaved, and the medians are reported; :mod:`bench.bench_cpu` runs the loop and the relay
+  alone in paired rounds, the figure whose rounds agree, hop by hop;
 - ``fast``: ``m = 8`` zero-delay flows, ``d = 1``, ``h = 3 ms`` wall, 6000 samples on the quiet
   machine (targets: at most 0.5 % of copies late through software, apply error p99 <= 500 us);
   beside it ``fast_floor``, the same traffic through the bare chain, whose late copies are what
@@ -56,14 +58,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import bench_cpu
 from bench.bench_live import SCENARIO, flows_toml
 from bench.chain_floor import spread_us
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "RUST_LOG": "error"}
 BUSY_LOOPS = 3
-#: cpu_per_copy's short and long runs (m = 4, h = 5 ms): their difference is the measured traffic
-SHORT_STEPS, LONG_STEPS = 400, 2400
+#: cpu_per_copy's runs (m = 4, h = 5 ms), each counted over its run window
+CPU_STEPS = 3000
 #: the fast case, for the loop and for the bare chain alike
 FAST_M, FAST_PERIOD_S, FAST_STEPS = 8, 0.003, 6000
 
@@ -82,55 +85,6 @@ FLOOR = textwrap.dedent("""\
         late.append(time.perf_counter() - target)
     print(json.dumps({"rt": rt, "late": late}))
 """)
-
-RELAY = textwrap.dedent("""\
-    import json, os, resource, sys, threading, time, zenoh
-    role, port, bursts, m = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
-    except PermissionError:
-        pass
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
-    if role == "relay":
-        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    else:
-        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    s = zenoh.open(c)
-    kw = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME)
-    done = threading.Event(); count = [0]
-    if role == "relay":
-        pubs = [s.declare_publisher(f"bench/rx/{i}", **kw) for i in range(m)]
-        def relay(smp):
-            pubs[int(str(smp.key_expr).rsplit("/", 1)[1])].put(smp.payload.to_bytes())
-            count[0] += 1
-        sub = s.declare_subscriber("bench/tx/*", relay)
-        print("ready", flush=True); sys.stdin.read()
-    elif role == "sink":
-        def sink(smp):
-            count[0] += 1
-            if count[0] >= bursts * m: done.set()
-        sub = s.declare_subscriber("bench/rx/*", sink)
-        print("ready", flush=True); done.wait(120)
-    else:
-        pubs = [s.declare_publisher(f"bench/tx/{i}", **kw) for i in range(m)]
-        end = time.monotonic() + 10
-        while not all(p.matching_status.matching for p in pubs) and time.monotonic() < end:
-            time.sleep(0.01)
-        time.sleep(0.5)
-        payload = b"x" * 130  # about a command copy
-        t = time.perf_counter()
-        for b in range(bursts):
-            t += 0.005
-            time.sleep(max(0.0, t - time.perf_counter()))
-            for p in pubs:
-                p.put(payload)
-        time.sleep(0.3)
-    ru = resource.getrusage(resource.RUSAGE_SELF)
-    print(json.dumps({"role": role, "cpu_s": ru.ru_utime + ru.ru_stime, "messages": count[0]}), flush=True)
-    s.close(); os._exit(0)
-""")
-
 
 @contextlib.contextmanager
 def busy_loops(n: int, bound_s: float):
@@ -153,31 +107,6 @@ def floor(period_s: float, n: int) -> dict:
                        timeout=60 + n * period_s)
     out = json.loads(r.stdout)
     return {"period_ms": period_s * 1e3, "fifo": out["rt"], "wakeup_late_us": spread_us(out["late"])}
-
-
-def relay_cpu(port: int, bursts: int, m: int = 4) -> dict:
-    """One publisher -> relay -> sink run: the relay's CPU seconds and message count, the others' counts."""
-    procs = {}
-    try:
-        for role in ("relay", "sink"):
-            cmd = [sys.executable, "-c", RELAY, role, str(port), str(bursts), str(m)]
-            procs[role] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-            procs[role].stdout.readline()
-        pub = subprocess.run([sys.executable, "-c", RELAY, "pub", str(port), str(bursts), str(m)],
-                             capture_output=True, text=True, timeout=120)
-        sink_out = procs["sink"].stdout.readline()
-        procs["relay"].stdin.close()
-        relay_out = procs["relay"].stdout.readline()
-    finally:
-        for p in procs.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=10)
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    relay = json.loads(relay_out)
-    return {"cpu_s": relay["cpu_s"], "relayed": relay["messages"],
-            "sink_received": json.loads(sink_out)["messages"], "pub": json.loads(pub.stdout.splitlines()[-1])}
 
 
 def chain_cpu(tmp: Path, steps: int, m: int = 4, period_s: float = 0.005, log: bool = True,
@@ -278,16 +207,13 @@ def _zero_delay(tmp: Path, name: str, *, m: int, scale: float, steps: int, auth:
     return run
 
 
-def _per_unit(short: dict, long_: dict, units: str) -> float:
-    """Microseconds of CPU per unit (message, copy) by differences: start-up and shutdown cancel."""
-    return round((long_["cpu_s"] - short["cpu_s"]) / max(1, long_[units] - short[units]) * 1e6, 1)
-
-
-def _by_process(short: dict, long_: dict) -> dict[str, float]:
-    """Each process's CPU per copy by the same differences (the launcher is the rest of the total)."""
-    copies = max(1, long_["copies"] - short["copies"])
-    return {n: round((long_["service_cpu_s"][n] - short["service_cpu_s"][n]) / copies * 1e6, 1)
-            for n in long_["service_cpu_s"]}
+def window_us_per_copy(run: dict) -> dict[str, float]:
+    """A bare chain's CPU per copy over each role's run window (from ``t0`` to its end), by role
+    and in total (``all``): start-up and shutdown are in neither (:mod:`bench.bench_cpu`)."""
+    copies = max(1, run["copies"])
+    out = {n: round(sum(threads.values()) / copies * 1e6, 1)
+           for n, threads in run["run_cpu_by_thread_s"].items() if threads}
+    return {**out, "all": round(sum(out.values()), 1)}
 
 
 def by_thread_per_copy(run: dict) -> dict[str, dict[str, float]]:
@@ -314,57 +240,56 @@ def _median_table(tables: list[dict[str, dict[str, float]]]) -> dict[str, dict[s
     return out
 
 
-def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True) -> dict:
-    """``pairs`` rounds, each: the bare relay, the architecture's floor (:mod:`bench.chain_floor`) and
-    the whole loop, each as a long run minus a short one; per round the ratios, then their medians.
-    One pair alone moves by a factor of two on this VM, hence rounds and medians; interleaving
-    keeps a slow spell of the host from landing on one of the three only."""
-    from sdnloop.session import free_port
-
+def cpu_per_copy(tmp: Path, pairs: int, loop: bool = True, steps: int = CPU_STEPS) -> dict:
+    """``pairs`` rounds, each: the bare relay, the architecture's floors (:mod:`bench.chain_floor`)
+    and the whole loop with and without authentication, one run of each, each counted over its run
+    window and the loop's CPU split into work and the pre-deadline spin (the method of
+    :mod:`bench.bench_cpu`, whose paired rounds are the stability figure); per round the ratios,
+    then their medians. Interleaving keeps a slow spell of the host from landing on one only."""
     rounds = []
-    for _ in range(pairs):
-        r: dict = {}
-        short, long_ = relay_cpu(free_port(), 200), relay_cpu(free_port(), 2200)
-        r["relay_us_per_message"] = _per_unit(short, long_, "relayed")
-        if loop:
-            short, long_ = chain_cpu(tmp, SHORT_STEPS), chain_cpu(tmp, LONG_STEPS)
-            r["floor_us_per_copy"] = _per_unit(short, long_, "copies")
-            r["floor_by_process_us_per_copy"] = _by_process(short, long_)
-            r["floor_by_thread_us_per_copy"] = by_thread_per_copy(long_)
-            r["floor_wakeups_per_step"] = wakeups_per_step(long_, LONG_STEPS)
-            short, long_ = chain_cpu(tmp, SHORT_STEPS, log=False), chain_cpu(tmp, LONG_STEPS, log=False)
-            r["floor_without_log_us_per_copy"] = _per_unit(short, long_, "copies")
-            short, long_ = chain_cpu(tmp, SHORT_STEPS, auth=True), chain_cpu(tmp, LONG_STEPS, auth=True)
-            r["floor_signed_us_per_copy"] = _per_unit(short, long_, "copies")
-            r["floor_signed_by_thread_us_per_copy"] = by_thread_per_copy(long_)
-            short = _zero_delay(tmp, "cpu-short", m=4, scale=0.005, steps=SHORT_STEPS)
-            long_ = _zero_delay(tmp, "cpu-long", m=4, scale=0.005, steps=LONG_STEPS)
-            r["loop_us_per_copy"] = _per_unit(short, long_, "copies")
-            r["loop_by_service_us_per_copy"] = _by_process(short, long_)
-            r["loop_by_thread_us_per_copy"] = by_thread_per_copy(long_)
-            r["loop_wakeups_per_step"] = wakeups_per_step(long_, LONG_STEPS)
-            short = _zero_delay(tmp, "cpu-short-na", m=4, scale=0.005, steps=SHORT_STEPS, auth=False)
-            long_ = _zero_delay(tmp, "cpu-long-na", m=4, scale=0.005, steps=LONG_STEPS, auth=False)
-            r["loop_without_auth_us_per_copy"] = _per_unit(short, long_, "copies")
-            r["loop_without_auth_by_service_us_per_copy"] = _by_process(short, long_)
-            r["ratio_loop_to_relay"] = round(r["loop_us_per_copy"] / r["relay_us_per_message"], 2)
-            r["ratio_floor_to_relay"] = round(r["floor_us_per_copy"] / r["relay_us_per_message"], 2)
-            r["ratio_floor_without_log_to_relay"] = round(r["floor_without_log_us_per_copy"]
-                                                          / r["relay_us_per_message"], 2)
-            r["ratio_loop_to_floor"] = round(r["loop_us_per_copy"] / r["floor_us_per_copy"], 2)
-            r["ratio_floor_signed_to_relay"] = round(r["floor_signed_us_per_copy"]
-                                                     / r["relay_us_per_message"], 2)
-            r["ratio_loop_to_floor_signed"] = round(r["loop_us_per_copy"] / r["floor_signed_us_per_copy"], 2)
-            r["ratio_loop_without_auth_to_relay"] = round(r["loop_without_auth_us_per_copy"]
-                                                          / r["relay_us_per_message"], 2)
-        rounds.append(r)
+    with bench_cpu.niceness(-5), bench_cpu.keep_warm(True):
+        for _ in range(pairs):
+            r: dict = {"relay_us_per_message": bench_cpu.relay(steps)["us_per_message"]}
+            if loop:
+                run = chain_cpu(tmp, steps)
+                by_role = window_us_per_copy(run)
+                r["floor_us_per_copy"] = by_role.pop("all")
+                r["floor_by_process_us_per_copy"] = by_role
+                r["floor_by_thread_us_per_copy"] = by_thread_per_copy(run)
+                r["floor_wakeups_per_step"] = wakeups_per_step(run, steps)
+                bare = chain_cpu(tmp, steps, log=False)
+                r["floor_without_log_us_per_copy"] = window_us_per_copy(bare)["all"]
+                run = chain_cpu(tmp, steps, auth=True)
+                r["floor_signed_us_per_copy"] = window_us_per_copy(run)["all"]
+                r["floor_signed_by_thread_us_per_copy"] = by_thread_per_copy(run)
+                for name, auth in (("loop", True), ("loop_without_auth", False)):
+                    lp = bench_cpu.loop(tmp, steps, auth=auth)
+                    r[f"{name}_us_per_copy"] = lp["total_us"]
+                    r[f"{name}_work_us_per_copy"] = lp["work_us"]
+                    r[f"{name}_spin_us_per_copy"] = lp["spin_us"]
+                    hops = lp["hops"]
+                    r[f"{name}_by_service_us_per_copy"] = {h: v["total_us"] for h, v in hops.items()}
+                    r[f"{name}_spin_by_service_us_per_copy"] = {h: v["spin_us"] for h, v in hops.items()}
+                    if auth:
+                        r["loop_by_thread_us_per_copy"] = {h: v["by_thread_us"] for h, v in hops.items()}
+                        r["loop_wakeups_per_step"] = {h: v["wakeups_by_thread_per_step"]
+                                                      for h, v in hops.items()}
+                rel = r["relay_us_per_message"]
+                for key in ("loop", "loop_work", "floor", "floor_without_log", "floor_signed",
+                            "loop_without_auth", "loop_without_auth_work"):
+                    r[f"ratio_{key}_to_relay"] = round(r[f"{key}_us_per_copy"] / rel, 2)
+                r["ratio_loop_to_floor"] = round(r["loop_us_per_copy"] / r["floor_us_per_copy"], 2)
+                signed = r["floor_signed_us_per_copy"]
+                r["ratio_loop_to_floor_signed"] = round(r["loop_us_per_copy"] / signed, 2)
+            rounds.append(r)
     scalars = [k for k, v in rounds[0].items() if not isinstance(v, dict)]
     medians = {k: float(np.median([r[k] for r in rounds])) for k in scalars}
     tables = {k: _median_table([r[k] for r in rounds]) for k in rounds[0]
               if k.endswith(("_by_thread_us_per_copy", "_wakeups_per_step"))}
     return {"rounds": rounds, "median": medians, "where_the_time_goes": tables,
             "target_ratio_loop_to_relay": 5.0,
-            "shape": "m = 4 zero-delay flows, h = 5 ms; 2400 minus 400 samples (8000 copies)"}
+            "shape": f"m = 4 zero-delay flows, h = 5 ms; {steps} samples ({steps * 4} copies) a run, "
+                     "each counted over its run window; the cores kept warm, niceness -5"}
 
 
 def _chain_late(run: dict) -> dict:
