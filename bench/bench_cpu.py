@@ -39,7 +39,7 @@ Per round: the relay's CPU per message; the loop's per copy in total, as work an
 hop's (plant, controller, pathsim, actuator, recorder) the same and by thread; the ratios
 total / relay and work / relay. Medians over the rounds, and the largest distance of a round's
 ratio from their median as a share of it (``spread``; the target is at most 25 %), and each hop
-against its budget (:data:`BUDGET_RELAYS`).
+against its budget (:data:`WORK_BUDGET_RELAYS`, :func:`spin_budget_us`).
 
     python -m bench.bench_cpu [--rounds 5] [--steps 3000] [--runs 2] [--quick] [--out FILE.json]
 
@@ -69,19 +69,30 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_live import SCENARIO, flows_toml
+from sdnloop.clock import SPIN_S
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "RUST_LOG": "error"}
 HOPS = ("plant", "controller", "pathsim", "actuator", "record")
 M, PERIOD_S = 4, 0.005
 TARGET_SPREAD = 0.25
-#: Each hop's budget of CPU per copy (work, spin), in relays (the bare relay's CPU per message of the
-#: same sitting): together the target of at most 5x the relay, shared out roughly as the bare
-#: chain's floor spends it (:mod:`bench.chain_floor`), with the actuator's spin of ``run.spin``
-#: once per deadline (100 us per 4 copies at most; a quarter of a relay here). A change is judged
-#: hop by hop against it.
-BUDGET_RELAYS = {"plant": (1.1, 0.0), "controller": (0.9, 0.0), "pathsim": (1.2, 0.0),
-                 "actuator": (1.1, 0.3), "record": (0.4, 0.0)}
+ZERO_DELAY = "const:value=0"
+#: Each hop's budget of work per copy, in relays (the bare relay's CPU per message in the same
+#: sitting): with the spin's budget, together the target of at most 5x the relay, shared out
+#: roughly as the bare chain's floor spends it (:mod:`bench.chain_floor`). A change is judged hop
+#: by hop against it.
+WORK_BUDGET_RELAYS = {"plant": 1.0, "controller": 0.9, "pathsim": 1.2, "actuator": 1.0, "record": 0.4}
+
+
+def spin_budget_us(hop: str, delay: str, m: int = M) -> float:
+    """The most a hop's spin may take per copy by design: ``run.spin`` once per deadline at the
+    actuator (one per ``m`` copies), once per held copy at the shaper (none when every copy is
+    forwarded on arrival), none elsewhere."""
+    if hop == "actuator":
+        return SPIN_S * 1e6 / m
+    if hop == "pathsim" and delay != ZERO_DELAY:
+        return SPIN_S * 1e6
+    return 0.0
 
 #: The bare relay: publisher -> relay -> sink, three processes on loopback in peer mode, the same
 #: Zenoh settings as the loop's packets; the relay reports its CPU from its first message to its
@@ -283,9 +294,6 @@ def relay(bursts: int, m: int = M) -> dict:
             "wakeups_per_burst": round(out.get("window_wakeups", 0) / max(1, n - 1) * m, 2)}
 
 
-ZERO_DELAY = "const:value=0"
-
-
 def loop(tmp: Path, steps: int, m: int = M, auth: bool = True, delay: str = ZERO_DELAY) -> dict:
     """One ``sdnloop demo`` of ``m`` flows of delay ``delay`` (default zero: each copy forwarded on
     arrival) at ``d = 1``: each service's CPU over its run window, split into work and spin, per
@@ -390,7 +398,7 @@ def one_round(tmp: Path, steps: int, runs: int, loads: dict[str, list[Load]], au
     return r
 
 
-def summarise(rounds: list[dict]) -> dict:
+def summarise(rounds: list[dict], delay: str = ZERO_DELAY) -> dict:
     """Medians over the rounds: the ratios with their spread, the relay, the loop and each hop."""
     def med(values: list[float]) -> float:
         return round(float(np.median(values)), 2)
@@ -403,14 +411,17 @@ def summarise(rounds: list[dict]) -> dict:
         classes = sorted({c for r in rounds for c in r["loop"]["hops"][name]["by_thread_us"]})
         hops[name]["by_thread_us"] = {
             c: med([r["loop"]["hops"][name]["by_thread_us"].get(c, 0.0) for r in rounds]) for c in classes}
-        work_budget, spin_budget = (b * relay_us for b in BUDGET_RELAYS[name])
-        hops[name]["budget_relays"] = dict(zip(("work", "spin"), BUDGET_RELAYS[name], strict=True))
+        work_budget, spin_budget = WORK_BUDGET_RELAYS[name] * relay_us, spin_budget_us(name, delay)
+        hops[name]["budget_relays"] = {"work": WORK_BUDGET_RELAYS[name],
+                                       "spin": round(spin_budget / relay_us, 2)}
         hops[name]["budget_us"] = {"work": round(work_budget, 1), "spin": round(spin_budget, 1)}
         hops[name]["relays"] = {"work": round(hops[name]["work_us"] / relay_us, 2),
                                 "spin": round(hops[name]["spin_us"] / relay_us, 2)}
         hops[name]["within_budget"] = bool(hops[name]["work_us"] <= work_budget
                                            and hops[name]["spin_us"] <= spin_budget)
+    budget = sum(h["budget_relays"]["work"] + h["budget_relays"]["spin"] for h in hops.values())
     return {
+        "budget_total_relays": round(budget, 2), "target_relays": 5.0,
         "ratio_total": spread([r["ratio_total"] for r in rounds]),
         "ratio_work": spread([r["ratio_work"] for r in rounds]),
         "relay_us_per_message": spread([r["relay"]["us_per_message"] for r in rounds]),
@@ -475,7 +486,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{[x['others_cores'] for x in r['loop_load']]}",
                   file=sys.stderr, flush=True)
     figures["rounds"] = rounds
-    figures["median"] = summarise(rounds)
+    figures["median"] = summarise(rounds, args.delay)
     figures["load"] = {side: {k: [getattr(x, k) for x in v] for k in Load.__dataclass_fields__}
                        for side, v in loads.items()}
     figures["bench_wall_s"] = round(time.monotonic() - t_start, 1)
