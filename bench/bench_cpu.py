@@ -94,6 +94,7 @@ def spin_budget_us(hop: str, delay: str, m: int = M) -> float:
         return SPIN_S * 1e6
     return 0.0
 
+
 #: The bare relay: publisher -> relay -> sink, three processes on loopback in peer mode, the same
 #: Zenoh settings as the loop's packets; the relay reports its CPU from its first message to its
 #: last (``getrusage``, the whole process), and its wall window.
@@ -492,12 +493,9 @@ def main(argv: list[str] | None = None) -> dict:
     figures["bench_wall_s"] = round(time.monotonic() - t_start, 1)
     print(json.dumps(figures, indent=2))
     if args.out:
-        from bench.run_all import jsonable, machine, without_local_paths
+        from bench.run_all import write_one
 
-        entry = {"ok": True, "argv": sys.argv[1:] if argv is None else argv, "figures": figures}
-        results = {"machine": machine(), "benchmarks": {"cpu": entry}}
-        text = json.dumps(jsonable(results), indent=2, allow_nan=False)
-        args.out.write_text(without_local_paths(text) + "\n")
+        write_one(args.out, "cpu", figures, sys.argv[1:] if argv is None else argv)
     return figures
 
 

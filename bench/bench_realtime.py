@@ -35,7 +35,7 @@ hop that made it late). This benchmark measures, in one sitting:
   release error p99 <= 500 us), ``--repeat`` times.
 
     python -m bench.bench_realtime [--repeat 3] [--pairs 3] [--fast-rounds 3]
-        [--only floor,relay,cpu_per_copy,fast,demo_under_load]
+        [--only floor,relay,cpu_per_copy,fast,demo_under_load] [--out FILE.json]
 
 Every figure comes from the run's MCAP log through ``sdnloop check --json`` (the same attribution the
 product reports), except CPU, which is the operating system's account of the finished processes.
@@ -340,10 +340,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="bench_realtime", description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs of the demo under load (default 3)")
     ap.add_argument("--pairs", type=int, default=3,
-                    help="long-minus-short pairs of each CPU measurement, interleaved (default 3)")
+                    help="interleaved rounds of each CPU measurement (default 3)")
     ap.add_argument("--fast-rounds", type=int, default=3,
                     help="interleaved rounds of the fast case and its floors (default 3)")
     ap.add_argument("--only", default="floor,relay,cpu_per_copy,fast,demo_under_load")
+    ap.add_argument("--out", type=Path, help="also write the figures, with the machine, to this JSON file")
     args = ap.parse_args(argv)
     only = set(args.only.split(","))
     figures: dict = {"load_average_at_start": list(os.getloadavg()), "busy_loops": BUSY_LOOPS}
@@ -369,6 +370,10 @@ def main(argv: list[str] | None = None) -> dict:
                 "apply_error_median_us": 50, "release_error_p99_us": 500}}
     figures["bench_wall_s"] = round(time.monotonic() - t_start, 1)
     print(json.dumps(figures, indent=2))
+    if args.out:
+        from bench.run_all import write_one
+
+        write_one(args.out, "realtime", figures, sys.argv[1:] if argv is None else argv)
     return figures
 
 

@@ -141,6 +141,21 @@ def jsonable(obj: Any) -> Any:
     return str(obj)
 
 
+def write_results(path: Path, results: dict[str, Any]) -> None:
+    """``results`` as plain JSON naming no local folders, written whole or not at all (to a temporary
+    name, then renamed: an interrupted run never leaves a half-written results file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(without_local_paths(json.dumps(jsonable(results), indent=2, allow_nan=False)) + "\n")
+    tmp.replace(path)
+
+
+def write_one(path: Path, topic: str, figures: dict[str, Any], argv: list[str]) -> None:
+    """One benchmark's figures run alone with ``argv``, with the machine, in the layout ``main``
+    writes (so ``python -m bench.bench_<topic> ... --out FILE`` keeps its flags on record)."""
+    write_results(path, {"machine": machine(),
+                         "benchmarks": {topic: {"ok": True, "argv": argv, "figures": figures}}})
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m bench.run_all", description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="comma-separated topics (bench_<topic>) to run")
@@ -165,10 +180,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         status = "ok" if entry["ok"] else f"FAILED ({entry['error']})"
         print(f"[bench] {module}: {status} in {entry['wall_s']} s", file=sys.stderr, flush=True)
         results["benchmarks"][module.removeprefix("bench.")] = entry
-    # write-then-rename: an interrupted run never leaves a half-written results file
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(without_local_paths(json.dumps(jsonable(results), indent=2, allow_nan=False)) + "\n")
-    tmp.replace(args.out)
+    write_results(args.out, results)
     print(f"[bench] wrote {args.out}", file=sys.stderr)
     return results
 
