@@ -197,6 +197,12 @@ def test_the_services_report_where_their_cpu_went_and_the_shaper_sleeps_through_
         assert split["callbacks"] > 0 and split["zenoh_rx"] > 0, (name, split)
         assert sum(split.values()) <= services[name]["cpu_s"] + 0.05, (name, split)  # a part of the whole
     assert {"main", "writer"} <= set(services["record"]["run_cpu_by_thread_s"])
+    # the actuator's clock thread waits for each deadline (200 and the run's end), spinning before it:
+    # that spin is a part of the thread's CPU, reported apart
+    actuator = services["actuator"]
+    assert actuator["run_spin_waits"] >= 200, actuator
+    assert set(actuator["run_spin_cpu_by_thread_s"]) <= {"main"}, actuator
+    assert 0 <= actuator["run_spin_cpu_s"] <= actuator["run_cpu_by_thread_s"]["main"] + 0.01, actuator
     # Every copy of a zero-delay flow is forwarded by the callback that takes it in, so nothing wakes
     # the shaper's scheduler but its own 50 ms wait: a handful of wake-ups per second of the run, not
     # one per copy (up to 800 copies in 2 s: four per command; a sample a busy host kept from the
