@@ -240,7 +240,7 @@ class Actuator:
         seen = self._seen.get(k)
         if seen is not None and flow in seen:
             return self._reject(k, flow, now, "duplicate", f"copy (k={k}, flow={flow}) seen before", seq)
-        failure = self._tag_failure(flow, body, tags)  # last: the cheap checks first
+        failure = self._tag_failure(flow, packet, body, tags)  # last: the cheap checks first
         if failure:
             return self._reject(k, flow, now, failure, REJECTIONS[failure], seq)
         self._seen.setdefault(k, set()).add(flow)
@@ -280,7 +280,7 @@ class Actuator:
         u = safe_input if safe_input is not None else (0.0,) * self.q
         return Dropout(k, t_d, now, u, self.consecutive_dropouts, alarm=alarm, safe=safe, expired=expired)
 
-    def _tag_failure(self, flow: int, body: bytes, tags: bytes | None) -> str | None:
+    def _tag_failure(self, flow: int, packet, body: bytes, tags: bytes | None) -> str | None:
         """Why a copy's tags fail: the controller's (``command``), then the shaper's (``rx/<flow>``)."""
         macs = self.macs
         if macs is None:
@@ -290,7 +290,9 @@ class Actuator:
         failure = macs.failure("command", body, tags[:TAG_BYTES])
         if failure:
             return failure
-        failure = macs.failure(rx_link(flow), body + tags[:TAG_BYTES], tags[TAG_BYTES:])
+        # the shaper's covers the copy and the controller's tag: the packet less its last tag
+        held = packet[:-TAG_BYTES] if isinstance(packet, bytes) else body + tags[:TAG_BYTES]
+        failure = macs.failure(rx_link(flow), held, tags[TAG_BYTES:])
         return "not_released" if failure == "bad_mac" else failure
 
     # -- bookkeeping -------------------------------------------------------------------------

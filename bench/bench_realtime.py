@@ -15,7 +15,7 @@ hop that made it late). This benchmark measures, in one sitting:
   zero-delay flows at ``h = 5 ms``; the target is at most 5x the relay's. Beside it, the floor of
   this architecture (:mod:`bench.chain_floor`, each role over its run window): the same five
   processes and the same traffic with the rules taken out, with and without the log records, and
-  with the loop's signature work alone (``floor_signed``: every channel authenticated as the
+  with the loop's authentication work alone (``floor_signed``: every channel authenticated as the
   product's, nothing else of the rules), so the loop's figure splits into what the process layout
   costs, what authentication adds and what the rules add. Each is measured ``--pairs`` times,
   interleaved, and the medians are reported; :mod:`bench.bench_cpu` runs the loop and the relay
@@ -302,7 +302,7 @@ def _chain_late(run: dict) -> dict:
 def fast_periods(tmp: Path, rounds: int) -> dict:
     """The fast case, ``rounds`` times, each round in one go: the loop; the bare chain
     (``fast_floor``: what the five processes themselves miss at 3 ms); the bare chain doing the
-    loop's signature work and nothing else of its rules (``fast_floor_signed``: what any loop
+    loop's authentication work and nothing else of its rules (``fast_floor_signed``: what any loop
     laid out as these five processes, its channels authenticated as the product's, misses); the
     loop with authentication off. One run of each moves by a factor of two on this VM, hence
     rounds, interleaved, and medians."""

@@ -14,14 +14,14 @@ the four loop processes). Each role also reports its CPU by thread over the run
 after their deadline ``(k + 1) * PERIOD`` (``d = 1``): what the bare chain itself misses.
 
 ``LOG`` is 1 or 0: with 0 nothing is logged, which separates the transport's share of the floor
-from the log's. ``AUTH`` is 1 or 0: with 1 the chain also does the loop's signature work and
-nothing else of its rules, with the loop's own :mod:`sdnloop.wire.auth` (one Ed25519 key per role):
-the plant signs each sample (before its instant, off the path), the controller verifies it and
-signs once per ``k`` (the copies share the signature), the shaper and the actuator verify each
-copy (a copy whose signature they verified already costs a cache hit), the actuator signs its
-apply and the plant verifies it, and every log batch is signed and verified by the recorder. That
-is the floor of any loop laid out as these five processes whose every channel is authenticated as
-the product's is: what signing adds, measured rather than added up. Each role prints one JSON line
+from the log's. ``AUTH`` is 1 or 0: with 1 the chain also does the loop's authentication work and
+nothing else of its rules, with the loop's own :class:`sdnloop.wire.LinkMacs` (a key per link) and
+:mod:`sdnloop.wire.auth` (an Ed25519 key per role): the plant tags each sample, the controller
+checks it and tags each copy for the actuator and for its shaper, the shaper checks its tag and
+replaces it with its own, the actuator checks both, tags its apply and the plant checks it, and
+every log batch is signed and verified by the recorder. That is the floor of any loop laid out as
+these five processes whose every channel is authenticated as the product's is: what
+authentication adds, measured rather than added up. Each role prints one JSON line
 (its CPU seconds, message counts and, at the actuator, each copy's latency from ``k * PERIOD``)
 and exits at the end of the run.
 
@@ -48,6 +48,7 @@ import zenoh
 
 from sdnloop.realtime import LOG_THREAD, name_thread
 from sdnloop.service.usage import Usage
+from sdnloop.wire import TAG_BYTES, LinkMacs
 from sdnloop.wire.auth import SIGNING_ROLES, Keyring, Signer, Verifier, run_context
 
 ROLES = ("record", "controller", "pathsim", "actuator", "plant")
@@ -65,13 +66,26 @@ def _signing_key(role: str) -> nacl.signing.SigningKey:
 
 
 class _Auth:
-    """One role's signer and the verifiers of the roles it hears, under the run's context."""
+    """One role's signer and the verifiers of the roles it hears, under the run's context, and the
+    tags of the run's links (every process holds every link's key here: a benchmark measures the
+    work of tagging and checking, not who holds which key)."""
 
-    def __init__(self, role: str, t0: float) -> None:
+    def __init__(self, role: str, t0: float, m: int) -> None:
         context = run_context("bench", t0)
         ring = Keyring({KEY_IDS[r]: (r, _signing_key(r).verify_key) for r in SIGNING_ROLES})
         self._signer = Signer(KEY_IDS[role], _signing_key(role), context) if role in SIGNING_ROLES else None
         self._ring, self._context = ring, context
+        links = ["state", "command", "apply", *(f"{d}/{i}" for i in range(1, m + 1) for d in ("tx", "rx"))]
+        self.macs = LinkMacs({link: hashlib.blake2b(f"bench link {link}".encode(), digest_size=32).digest()
+                              for link in links})
+
+    def tagged(self, link: str, body: bytes) -> bytes:
+        return body + self.macs.tag(link, body)
+
+    def check_tag(self, link: str, data: bytes) -> None:
+        """The loop refuses what fails; the chain never sees a forgery, so a failure is a bug here."""
+        if self.macs.failure(link, data[:-TAG_BYTES], data[-TAG_BYTES:]) is not None:
+            raise SystemExit(f"chain_floor: a {link} tag did not verify")
 
     def sign(self, body: bytes) -> bytes:
         assert self._signer is not None, "the recorder signs nothing"
@@ -88,11 +102,6 @@ def spread_us(seconds, unit: float = 1e6) -> dict[str, float]:
         return {"n": 0}
     return {"n": int(a.size), **{q: round(float(np.percentile(a, p)), 1) for q, p in
                                  (("median", 50), ("p90", 90), ("p99", 99), ("p99_9", 99.9), ("max", 100))}}
-
-
-def _check_copy(verifier: Verifier | None, data: bytes) -> None:
-    """A command copy: its signature covers ``(k, t)``, not the flow, so the copies share it."""
-    _check(verifier, "controller", data[:4] + data[8:16], data[16:16 + _SIG])
 
 
 def _check(verifier: Verifier | None, role: str, signed: bytes, sig: bytes) -> None:
@@ -163,7 +172,7 @@ def main(argv: list[str]) -> None:
                                                   int(argv[4]), float(argv[5]), argv[6])
     logging_on, auth_on = argv[7] == "1", argv[8] == "1"
     connect = [int(p) for p in argv[9:]]
-    auth = _Auth(role, t0) if auth_on else None
+    auth = _Auth(role, t0, m) if auth_on else None
     if role != "record":
         with contextlib.suppress(PermissionError, AttributeError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))  # as run.rt_priority
@@ -210,32 +219,32 @@ def main(argv: list[str]) -> None:
         log = _Log(s, role, logging_on, auth.sign if auth else None)
         if role == "controller":
             pubs = [_publisher(s, f"bench/flow/{i}/tx") for i in range(1, m + 1)]
-            from_plant = auth.verifier("plant") if auth else None
 
             def on_state(sample: zenoh.Sample) -> None:
                 data = sample.payload.to_bytes()
                 k, x = struct.unpack_from("<Id", data)
                 if auth is not None:
-                    _check(from_plant, "plant", data[:12], data[12:12 + _SIG])
+                    auth.check_tag("state", data)
                 counts["in"] += 1
                 t = time.time() - t0
-                # signed, the copies share one signature over (k, t), as the loop's share one
-                tail = auth.sign(struct.pack("<Id", k, t)) + bytes(50) if auth else bytes(114)
                 for i, pub in enumerate(pubs, 1):
-                    pub.put(struct.pack("<IId", k, i, t) + tail)  # a signed copy's size
+                    body = struct.pack("<IId", k, i, t) + bytes(31)  # a copy's size (47 bytes, 79 tagged)
+                    if auth is not None:  # its tag for the actuator, then its hop tag for the shaper
+                        body = auth.tagged(f"tx/{i}", auth.tagged("command", body))
+                    pub.put(body)
                     counts["out"] += 1
                 log.emit("/controller/command", k=k, t_send=t, u=[-x], x_hat=[x])
 
             keep += [pubs, s.declare_subscriber("bench/state", on_state)]
         elif role == "pathsim":
             pubs = {i: _publisher(s, f"bench/flow/{i}/rx") for i in range(1, m + 1)}
-            from_controller = auth.verifier("controller") if auth else None
 
             def on_copy(sample: zenoh.Sample) -> None:
                 data = sample.payload.to_bytes()
                 k, i, t = struct.unpack_from("<IId", data)
-                if auth is not None:
-                    _check_copy(from_controller, data)
+                if auth is not None:  # its hop tag checked, and replaced by the shaper's
+                    auth.check_tag(f"tx/{i}", data)
+                    data = auth.tagged(f"rx/{i}", data[:-TAG_BYTES])
                 counts["in"] += 1
                 pubs[i].put(data)
                 counts["out"] += 1
@@ -249,14 +258,14 @@ def main(argv: list[str]) -> None:
             seen: dict[int, int] = {}
             counts["late"] = 0  # copies that came after their deadline (k + 1) * period, d = 1
             latency: list[float] = []  # each copy's arrival after k * period: the chain's whole path
-            from_controller = auth.verifier("controller") if auth else None
 
             def on_copy(sample: zenoh.Sample) -> None:
                 now = time.time() - t0
                 data = sample.payload.to_bytes()
                 k, i, _ = struct.unpack_from("<IId", data)
-                if auth is not None:
-                    _check_copy(from_controller, data)
+                if auth is not None:  # the shaper's tag, then the controller's
+                    auth.check_tag(f"rx/{i}", data)
+                    auth.check_tag("command", data[:-TAG_BYTES])
                 counts["in"] += 1
                 latency.append(now - k * period)
                 if now > (k + 1) * period:
@@ -265,8 +274,8 @@ def main(argv: list[str]) -> None:
                 seen[k] = seen.get(k, 0) + 1
                 if seen[k] == m:
                     del seen[k]
-                    body = struct.pack("<Id", k, 0.0)
-                    apply_pub.put(body + (auth.sign(body) if auth else bytes(40)))
+                    body = struct.pack("<Id", k, 0.0) + bytes(37)  # an apply's size (49 bytes, 65 tagged)
+                    apply_pub.put(auth.tagged("apply", body) if auth else body)
                     counts["out"] += 1
                     log.emit("/actuator/apply", k=k, t_deadline=now, t_applied=now, applied=True, flow=1,
                              u=[0.0])
@@ -275,28 +284,24 @@ def main(argv: list[str]) -> None:
         elif role == "plant":
             state_pub = _publisher(s, "bench/state")
 
-            from_actuator = auth.verifier("actuator") if auth else None
-
             def on_apply(sample: zenoh.Sample) -> None:
                 if auth is not None:
-                    data = sample.payload.to_bytes()
-                    _check(from_actuator, "actuator", data[:12], data[12:12 + _SIG])
+                    auth.check_tag("apply", sample.payload.to_bytes())
                 counts["in"] += 1
 
             keep += [state_pub, s.declare_subscriber("bench/apply", on_apply)]
             x = 2.0
 
             def sample(k: int) -> bytes:
-                body = struct.pack("<Id", k, x)
-                return body + (auth.sign(body) if auth else bytes(24))
+                return struct.pack("<Id", k, x) + bytes(31)  # a sample's size (43 bytes, 59 tagged)
 
-            # each sample packed and signed before its instant, so that only the put is on the
+            # each sample packed before its instant, so that only its tag and the put are on the
             # path: the least a loop can leave there (the plant knows x_k once the input held
             # over the period before it is in, well before kh)
             ready = sample(0)
             for k in range(steps):
                 time.sleep(max(0.0, t0 + k * period - time.time()))
-                state_pub.put(ready)
+                state_pub.put(auth.tagged("state", ready) if auth else ready)
                 counts["out"] += 1
                 log.emit("/plant/state", k=k, t=float(k), x=[x])
                 if k + 1 < steps:

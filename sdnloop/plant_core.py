@@ -57,6 +57,16 @@ from sdnloop.wire import (
 FAULTS = ("bad_apply", "apply_missing", "apply_late")  # the kinds of Fault the plant counts
 
 
+class _TagLater:
+    """Packs a sample as tagged with a placeholder tag: the real one is made at its instant."""
+
+    def tag(self, link: str, data: bytes) -> bytes:
+        return bytes(TAG_BYTES)
+
+
+_TAGGED_LATER = _TagLater()
+
+
 @dataclass(frozen=True)
 class PublishSample:
     """Put sample ``x_j`` on the state key: ``payload``, packed when prepared, tagged at its instant."""
@@ -171,7 +181,8 @@ class PlantCore:
 
     def _prepare(self, j: int) -> None:
         xs = [float(c) for c in self.plant.x]
-        self._ready[j] = (pack_state(self.loop, j, j, j * self.h, xs, self.macs), xs)
+        self._ready[j] = (pack_state(self.loop, j, j, j * self.h, xs,
+                                   None if self.macs is None else _TAGGED_LATER), xs)
 
     def _integrate(self, v: tuple[float, ...] | None) -> None:
         """Hold ``v`` (None: zero) over the next interval and prepare the sample after it."""

@@ -87,21 +87,22 @@ class LinkMacs:
         self._prepared: dict[str, tuple[bytes, Any]] = {}  # link -> (its key, BLAKE2b keyed with it)
         self.untagged = 0
 
-    def _mac(self, link: str, key: bytes, data: bytes) -> bytes:
-        prepared = self._prepared.get(link)
-        if prepared is None or prepared[0] is not key:  # first use, or the peer announced again
-            prepared = (key, hashlib.blake2b(key=key, digest_size=TAG_BYTES))
-            self._prepared[link] = prepared
-        h = prepared[1].copy()
-        h.update(data)
-        return h.digest()
+    def _hasher(self, link: str, key: bytes) -> Any:
+        """``link``'s hasher keyed with ``key``, prepared on first use or when the key changed."""
+        prepared = (key, hashlib.blake2b(key=key, digest_size=TAG_BYTES))
+        self._prepared[link] = prepared
+        return prepared[1]
 
+    # tag and failure inline the prepared hasher's lookup: they run about six times per copy
     def tag(self, link: str, data: bytes) -> bytes:
         key = self.keys.get(link)
         if key is None:
             self.untagged += 1
             return _ZERO_TAG
-        return self._mac(link, key, data)
+        prepared = self._prepared.get(link)
+        h = (prepared[1] if prepared is not None and prepared[0] is key else self._hasher(link, key)).copy()
+        h.update(data)
+        return h.digest()
 
     def failure(self, link: str, data: bytes, tag: bytes | None) -> str | None:
         """None if ``tag`` is ``link``'s tag of ``data``, else why not (:data:`MAC_REASONS`)."""
@@ -110,7 +111,10 @@ class LinkMacs:
         key = self.keys.get(link)
         if key is None:
             return "no_key"
-        return None if hmac.compare_digest(tag, self._mac(link, key, data)) else "bad_mac"
+        prepared = self._prepared.get(link)
+        h = (prepared[1] if prepared is not None and prepared[0] is key else self._hasher(link, key)).copy()
+        h.update(data)
+        return None if hmac.compare_digest(tag, h.digest()) else "bad_mac"
 
 
 def mac_failure(macs: LinkMacs | None, link: str, data: bytes, tag: bytes | None) -> str | None:
