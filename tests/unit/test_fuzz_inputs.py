@@ -15,14 +15,22 @@ import struct
 import tempfile
 from pathlib import Path
 
+import nacl.signing
+import numpy as np
 import pytest
 from fuzzing import FUZZ, FUZZ_FILES
-from helpers import paper_scenario
+from helpers import agreed_run, paper_scenario
 from hypothesis import given
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
 
+from actuator.deadline import REJECTED, Actuator
+from controller.core import ControllerCore
+from controller.policy import PredictorPolicy
+from pathsim.shaper import Shaper
+from pathsim.shaper_core import Refused, ShaperCore
 from sdnloop import wire
+from sdnloop.effects import Fault
 from sdnloop.errors import InputError, LogError
 from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, flow_topic, make_meta, read_run
 from sdnloop.log.contract import (
@@ -35,7 +43,11 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
+from sdnloop.plant import Plant
+from sdnloop.plant_core import PlantCore
 from sdnloop.scenario import Scenario, load_scenario, scenario_from_dict
+from sdnloop.wire.packets import unpack_announcement
+from sdnloop.wire.run_keys import ANNOUNCEMENT_REASONS, RunKeys
 
 pytestmark = pytest.mark.slow  # hypothesis examples by the profile: left out of make test-fast
 
@@ -172,6 +184,60 @@ def test_a_tagged_copy_verifies_after_the_wire_for_any_values(t_send, u, k, flow
     assert back == copy and tags is not None and macs.failure("command", body, tags[:16]) is None
     assert macs.failure(f"tx/{flow}", body + tags[:16], tags[16:]) is None
     assert [struct.pack(">d", v) for v in back.u] == [struct.pack(">d", v) for v in u]
+
+
+# -- the signed packets and the cores that take packets -----------------------------------------------
+
+_RUN = agreed_run("loop1", 2, t0=1.0)
+VALID_ANNOUNCEMENT = _RUN["controller"].announcement("controller")
+VALID_LOG = wire.pack_log("loop1", 3, [("/run/event", 5, b'{"seq":0}'), ("/plant/state", 6, b"{}")],
+                          wire.Identity("plant", 3, nacl.signing.SigningKey(b"p" * 32)).signer(b"ctx"))
+VALID_START = wire.pack_start("loop1", 1_700_000_000.0)
+GENUINE_STATE = wire.pack_state("loop1", 0, 0, 0.0, [1.0], _RUN["plant"].macs)
+GENUINE_COPY = wire.pack_command("loop1", 0, 1, 0, 0.0, [0.5], _RUN["controller"].macs)
+RELEASED_COPY = wire.retag_copy(GENUINE_COPY, 1, _RUN["pathsim"].macs)
+GENUINE_APPLY = wire.pack_apply("loop1", 0, 0, 1.0, 1.0, True, 1, [0.5], _RUN["actuator"].macs)
+
+
+@FUZZ
+@given(st.binary(max_size=300) | mutated(VALID_ANNOUNCEMENT) | mutated(VALID_LOG) | mutated(VALID_START))
+def test_the_signed_packets_decode_or_give_a_reason(payload):
+    for decoder in (unpack_announcement, wire.unpack_log, wire.unpack_start):
+        _decode_or_reason(decoder, payload)
+
+
+@FUZZ
+@given(st.binary(max_size=300) | mutated(VALID_ANNOUNCEMENT))
+def test_the_key_agreement_takes_no_announcement_but_a_genuine_one(payload):
+    """A mutated or random announcement is refused with a reason, never taken, never a crash."""
+    learner = RunKeys("loop1", 1.0, ["actuator"], 2, _RUN["actuator"].identity, _RUN["actuator"].keyring)
+    learner.on_announcement(_RUN["plant"].announcement("plant"))
+    reason = learner.on_announcement(payload)
+    if payload == VALID_ANNOUNCEMENT:
+        assert reason is None and "command" in learner.macs.keys
+    else:
+        assert reason in ANNOUNCEMENT_REASONS and "command" not in learner.macs.keys
+
+
+@FUZZ
+@given(mutated(GENUINE_STATE) | mutated(RELEASED_COPY) | mutated(GENUINE_APPLY) | st.binary(max_size=200))
+def test_no_core_takes_a_mutated_packet_or_raises(payload):
+    """Each receiving core, authentication on, refuses every mutation of a genuine packet (or takes
+    the genuine bytes themselves), with a recorded reason and no exception."""
+    a_h, b_h = np.array([[0.5]]), np.array([[1.0]])
+    controller = ControllerCore("loop1", PredictorPolicy(a_h, b_h, np.array([[-0.1]]), 0.0, 1), 2, 10,
+                                macs=_RUN["controller"].macs)
+    effects = controller.on_sample(payload, 0.0)
+    assert all(isinstance(e, Fault) for e in effects) or payload == GENUINE_STATE
+    actuator = Actuator("loop1", 2, 1, 1, 1.0, macs=_RUN["actuator"].macs)
+    arrival = actuator.on_copy(payload, 0.5, via=1)
+    assert arrival.status in REJECTED or payload == RELEASED_COPY, arrival
+    shaper = ShaperCore({1: Shaper(1, lambda k: 0.0)}, 1.0, macs=_RUN["pathsim"].macs)
+    checked = shaper.check(1, payload, 0.5)
+    assert isinstance(checked, Refused) or payload == GENUINE_COPY
+    plant = PlantCore("loop1", Plant(a_h, b_h, np.array([1.0])), 1, 1.0, 10, macs=_RUN["plant"].macs)
+    assert all(isinstance(e, Fault) for e in plant.on_apply(payload, 1.0)) or payload == GENUINE_APPLY
+    assert plant.integrated == 1 or payload == GENUINE_APPLY
 
 
 @FUZZ
