@@ -406,14 +406,8 @@ def rewrite_log(path: Path, msgs: list[LogMessage], contract: str | None = None)
     file could."""
     from mcap.writer import Writer
 
-    from sdnloop.log.contract import (
-        CONTRACT_VERSION,
-        MESSAGE_ENCODING,
-        SCHEMA_ENCODING,
-        model_for_topic,
-        schema_bytes,
-        schema_name,
-    )
+    from sdnloop.log.contract import CONTRACT_VERSION, model_for_topic
+    from sdnloop.log.records_cdr import message_encoding_of, schema_of
     from sdnloop.log.writer import LIBRARY
 
     out = path.with_name("tampered.mcap")
@@ -427,10 +421,9 @@ def rewrite_log(path: Path, msgs: list[LogMessage], contract: str | None = None)
                 model = model_for_topic(m.topic)
                 assert model is not None
                 if model.__name__ not in schemas:
-                    schemas[model.__name__] = w.register_schema(schema_name(model), SCHEMA_ENCODING,
-                                                                schema_bytes(model))
+                    schemas[model.__name__] = w.register_schema(*schema_of(model))
                 metadata = {"source": m.source, "contract": contract or CONTRACT_VERSION}
-                channels[(m.topic, m.source)] = w.register_channel(m.topic, MESSAGE_ENCODING,
+                channels[(m.topic, m.source)] = w.register_channel(m.topic, message_encoding_of(model),
                                                                    schemas[model.__name__], metadata)
             w.add_message(channels[(m.topic, m.source)], m.log_time, m.data, m.log_time, sequence=m.sequence)
         w.finish()

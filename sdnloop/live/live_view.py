@@ -20,8 +20,9 @@ Two parts, as everywhere in sdnloop (a sans-IO core, a thin adapter):
 
 - :class:`LiveView` serves every record offered to it, and those derived series, over Foxglove's
   WebSocket protocol (``foxglove-sdk``, the optional ``live`` extra: imported only here, only when a
-  view is started). Channels carry the log's schemas (:func:`sdnloop.log.contract.schema_bytes`,
-  the function the MCAP writer registers them with), one channel per topic (Foxglove's WebSocket
+  view is started). Channels carry the log's schemas and message encodings (ros2msg and CDR for the
+  hot records, JSON for the others: :func:`sdnloop.log.records_cdr.schema_of`, the function the
+  MCAP writer registers them with), one channel per topic (Foxglove's WebSocket
   player refuses two channels of one topic, so the sources the MCAP file keeps apart share a
   channel live), and every message's log time is its record's, so Foxglove's timeline is the
   MCAP file's. Clients reach the server through :class:`sdnloop.live.origin_gate.OriginGate`,
@@ -54,6 +55,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_core import to_json
 
+from sdnloop.cdr import HEADER as CDR_HEADER
 from sdnloop.check.dropout import dropout_interval
 from sdnloop.distributions import dropout_probability
 from sdnloop.errors import InputError, SdnloopError
@@ -62,8 +64,6 @@ from sdnloop.live.live_flag import parse_endpoint, require_live_extra, url_of
 from sdnloop.live.origin_gate import BROWSER_BLOCKED_PORTS, OriginGate
 from sdnloop.log.contract import (
     CONTRACT_VERSION,
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
     TOPIC_APPLY,
     TOPIC_META,
     TOPIC_MODELS,
@@ -74,9 +74,8 @@ from sdnloop.log.contract import (
     flow_topic,
     model_for_topic,
     parse_record,
-    schema_bytes,
-    schema_name,
 )
+from sdnloop.log.records_cdr import CDR_MESSAGE_ENCODING, message_encoding_of, record_bytes, schema_of
 from sdnloop.scenario import scenario_from_dict
 
 #: The confidence of the running dropout interval, unless told otherwise (the demo's, 99.9 %).
@@ -352,6 +351,7 @@ class LiveView:
         self._listener = _Listener()
         self._context = foxglove.Context()
         self._channels: dict[str, Any] = {}
+        self._cdr: dict[str, Any] = {}  # the channels whose messages are CDR
         # Every channel the run will use is made before the server starts, so each client learns of
         # them all when it connects: a channel made while a client is connected is advertised to it
         # before foxglove-sdk (0.30) knows it, and a subscription sent at once is refused
@@ -494,8 +494,9 @@ class LiveView:
             self._channels_of_flows(len(flows) if isinstance(flows, list) else 0)
         channel = self._channel(topic)
         if channel.has_sinks():  # a subscribed client: the MCAP message's very bytes
-            body = data if data is not None else rec.__pydantic_serializer__.to_json(rec)
-            channel.log(body, log_time=log_ns)
+            # (a replayed log of sdnloop-log/2 holds JSON where the channel is CDR: encoded for it)
+            fits = data is not None and (data[:4] == CDR_HEADER) == (channel is self._cdr.get(topic))
+            channel.log(data if fits else record_bytes(rec), log_time=log_ns)
         self.served += 1
         self._last_log_ns = max(self._last_log_ns, log_ns)
         for derived_topic, message in self.series.on_record(topic, rec):
@@ -522,11 +523,14 @@ class LiveView:
                 metadata = {"served": "live only, not logged"}
             if model is None:
                 raise InputError(f"live view: {topic!r} is in neither the log contract nor the live series")
-            schema = self._foxglove.Schema(name=schema_name(model), encoding=SCHEMA_ENCODING,
-                                           data=schema_bytes(model))
-            channel = self._foxglove.Channel(topic, schema=schema, message_encoding=MESSAGE_ENCODING,
+            name, encoding, text = schema_of(model)
+            schema = self._foxglove.Schema(name=name, encoding=encoding, data=text)
+            message_encoding = message_encoding_of(model)
+            channel = self._foxglove.Channel(topic, schema=schema, message_encoding=message_encoding,
                                              context=self._context, metadata=metadata)
             self._channels[topic] = channel
+            if message_encoding == CDR_MESSAGE_ENCODING:
+                self._cdr[topic] = channel
         return channel
 
     def _note_error(self, exc: BaseException) -> None:

@@ -19,8 +19,10 @@ This module is the one place that names topics and fields; the writer, the reade
 - an MCAP message's ``log_time`` (and ``publish_time``) is the wall clock, Unix nanoseconds, of the
   record's event in the process where it happened; its ``sequence`` is its number in the file
   (0, 1, 2, ... in the order written), by which a seal names its batch's records;
-- messages are JSON (``message_encoding = "json"``) with ``jsonschema`` schemas generated from the
-  models below, so Foxglove opens a log as is.
+- the hot records (state, command, shaped copy, arrival, apply) are ROS 2 CDR with ``ros2msg``
+  schemas (:mod:`sdnloop.log.records_cdr`, one layout beside each model); the rare ones are JSON
+  (``message_encoding = "json"``) with ``jsonschema`` schemas generated from the models below, so
+  Foxglove opens a log as is.
 """
 
 from __future__ import annotations
@@ -40,9 +42,12 @@ from typing_extensions import TypedDict
 
 from sdnloop.errors import LogError
 
-CONTRACT_VERSION = "sdnloop-log/2"
+CONTRACT_VERSION = "sdnloop-log/3"
+#: The contract of the logs whose every record was JSON (read still; convert refuses them).
+JSON_CONTRACT = "sdnloop-log/2"
 #: The contract of the logs written before each batch was kept with its signature.
 UNSEALED_CONTRACT = "sdnloop-log/1"
+#: The schema and message encodings of the JSON records (the hot ones are CDR: records_cdr).
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 

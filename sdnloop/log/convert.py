@@ -21,6 +21,8 @@ read it like any log. What is kept:
   up to the window's start.
 
 So cutting a log into windows that meet and merging them back gives the log again, record for record.
+A log of ``sdnloop-log/2`` (its hot records JSON) is refused: writing its bytes would put JSON where
+this contract has CDR, and re-encoding them would break their signatures.
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ from pathlib import Path
 from typing import Any
 
 from sdnloop.errors import InputError, LogError
-from sdnloop.log.contract import TOPIC_META, TOPIC_RECORDER, RunMeta
+from sdnloop.log.contract import CONTRACT_VERSION, JSON_CONTRACT, TOPIC_META, TOPIC_RECORDER, RunMeta
 from sdnloop.log.reader import RunLog, read_run
+from sdnloop.log.records_cdr import codec_of
 from sdnloop.log.selection import LogTimebase, TimeValue, TopicFilter
 from sdnloop.log.writer import RunLogWriter, temp_beside
 from sdnloop.result import Result
@@ -91,6 +94,12 @@ def convert(inputs: list[str | os.PathLike[str]], out: str | os.PathLike[str], *
     if dst.exists() and not overwrite:
         raise InputError(f"OUT: {str(dst)!r} exists (use --force to overwrite)")
     runs = [read_run(p) for p in inputs]
+    for run in runs:
+        json_hot = [t for t, tl in run.topics.items()
+                    if len(tl) and not tl.cdr and tl.model is not None and codec_of(tl.model) is not None]
+        if json_hot:  # its bytes, as signed, are JSON where this contract writes CDR
+            raise InputError(f"{run.path}: a log of {JSON_CONTRACT} ({json_hot[0]} is JSON); convert "
+                             f"writes {CONTRACT_VERSION} and keeps each record's bytes, so it cannot take it")
     runs.sort(key=lambda r: r.start_ns if r.start_ns is not None else 0)
     same_run_meta([(r.path, r.meta) for r in runs])  # type: ignore[misc]
     first = min(r.start_ns for r in runs if r.start_ns is not None)

@@ -2,11 +2,13 @@
 
 The log records the paper's loop (Section III-A) per :mod:`sdnloop.log.contract`. :func:`read_run`
 scans the file linearly (:mod:`sdnloop.log.scan`; no seeking, no summary needed), validates every
-message against its topic's model and sorts each topic by log time. Anything that is not a finished
-sdnloop run log (missing, not MCAP, written by another program, corrupt, unfinished) is one
-:class:`~sdnloop.errors.LogError` line; ``allow_incomplete=True`` reads what a killed writer left.
+message against its topic's model (decoding a CDR record validates it; JSON records, and every
+record of a log of ``sdnloop-log/2``, go through pydantic) and sorts each topic by log time.
+Anything that is not a finished sdnloop run log (missing, not MCAP, written by another program,
+corrupt, unfinished) is one :class:`~sdnloop.errors.LogError` line; ``allow_incomplete=True`` reads
+what a killed writer left.
 
-For speed (``sdnloop check`` reads >= 100k records/s) each topic also offers its raw JSON
+For speed (``sdnloop check`` reads >= 100k records/s) each topic also offers its records as dicts
 (:meth:`TopicLog.dicts`) and numpy columns (:meth:`TopicLog.column`).
 """
 
@@ -21,6 +23,7 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 from pydantic_core import from_json
 
+from sdnloop.cdr import CdrError
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import (
     MESSAGE_ENCODING,
@@ -34,6 +37,7 @@ from sdnloop.log.contract import (
     record_list_adapter,
     row_list_adapter,
 )
+from sdnloop.log.records_cdr import CDR_MESSAGE_ENCODING, RecordCodec, codec_of, message_encoding_of
 from sdnloop.log.scan import ScanResult, scan_file
 from sdnloop.scenario import scenario_from_dict
 from sdnloop.wire import role_of_source
@@ -59,6 +63,8 @@ class TopicLog:
     payloads: list[bytes] = field(repr=False)
     #: each record's MCAP sequence (its message's number in the file)
     sequences: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    #: the payloads are CDR (a hot topic of sdnloop-log/3), else JSON
+    cdr: bool = False
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -75,11 +81,13 @@ class TopicLog:
         return [construct(**r) for r in self.rows]
 
     def dicts(self) -> list[dict[str, Any]]:
-        """The records as plain dicts, straight from their JSON."""
+        """The records as plain dicts, straight from their bytes (JSON, or CDR with every field)."""
         return self._dicts
 
     @cached_property
     def _dicts(self) -> list[dict[str, Any]]:
+        if self.cdr:
+            return [dict(r) for r in self.rows]
         return [from_json(p) for p in self.payloads]
 
     def column(self, name: str, dtype: Any = None) -> np.ndarray:
@@ -221,9 +229,11 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
         raise LogError(f"{name}: not an sdnloop run log (MCAP written by {writer!r})")
     grouped: dict[str, list[tuple[int, str]]] = {}  # topic -> [(channel id, source)]
     for cid, ch in sorted(scan.channels.items()):
-        if ch.message_encoding != MESSAGE_ENCODING:
+        model = model_for_topic(ch.topic)
+        expected = message_encoding_of(model) if model is not None else MESSAGE_ENCODING
+        if ch.message_encoding not in (expected, MESSAGE_ENCODING):  # JSON: a log of sdnloop-log/2
             raise LogError(f"{name}: topic {ch.topic!r} has message encoding {ch.message_encoding!r}, "
-                           "expected json")
+                           f"expected {expected}")
         grouped.setdefault(ch.topic, []).append((cid, ch.metadata.get("source", "")))
     topics: dict[str, TopicLog] = {}
     seq_by_source: dict[tuple[str, str], np.ndarray] = {}
@@ -233,7 +243,12 @@ def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool 
         if model is None:
             unknown[topic] = sum(len(scan.messages[c].data) for c, _ in channels)
             continue
-        topics[topic] = _topic_log(name, topic, model, channels, scan, seq_by_source)
+        encodings = {scan.channels[c].message_encoding for c, _ in channels}
+        if len(encodings) > 1:
+            raise LogError(f"{name}: topic {topic!r} mixes message encodings {sorted(encodings)} "
+                           "(logs of two contracts merged?)")
+        topics[topic] = _topic_log(name, topic, model, channels, scan, seq_by_source,
+                                   cdr=encodings == {CDR_MESSAGE_ENCODING})
     for topic, tl in topics.items():
         flow = flow_of_topic(topic)
         if flow is not None and tl.model is FlowShaped and len(tl):
@@ -303,8 +318,23 @@ def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], pa
     raise LogError(f"{name}: {topic} messages of source {source!r} are not one JSON object each")
 
 
+def _decode_all(name: str, topic: str, source: str, codec: RecordCodec, payloads: list[bytes]) -> list:
+    """Every CDR payload decoded, so validated, as a row (:meth:`RecordCodec.decode`)."""
+    decode = codec.decode
+    try:
+        return [decode(p) for p in payloads]
+    except CdrError:
+        for i, data in enumerate(payloads):
+            try:
+                decode(data)
+            except CdrError as exc:
+                raise LogError(f"{name}: {topic} message {i} of source {source!r}: {exc}") from None
+        raise
+
+
 def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tuple[int, str]],
-               scan: ScanResult, seq_by_source: dict[tuple[str, str], np.ndarray]) -> TopicLog:
+               scan: ScanResult, seq_by_source: dict[tuple[str, str], np.ndarray], *,
+               cdr: bool) -> TopicLog:
     records: list[Any] = []
     log_times: list[int] = []
     publish_times: list[int] = []
@@ -314,7 +344,9 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
     for cid, source in channels:
         msgs = scan.messages[cid]
         start = len(records)
-        records += _validate_all(name, topic, source, model, msgs.data)
+        codec = codec_of(model) if cdr else None
+        records += _decode_all(name, topic, source, codec, msgs.data) if codec is not None \
+            else _validate_all(name, topic, source, model, msgs.data)
         added = records[start:]
         seqs = np.fromiter((r["seq"] for r in added) if added and isinstance(added[0], dict)
                            else (r.seq for r in added), dtype=np.int64, count=len(added))
@@ -336,4 +368,4 @@ def _topic_log(name: str, topic: str, model: type[BaseModel], channels: list[tup
         sources = [sources[i] for i in order]
         payloads = [payloads[i] for i in order]
         lt, pt, seq = lt[order], pt[order], seq[order]
-    return TopicLog(topic, model, records, lt, pt, sources, payloads, seq)
+    return TopicLog(topic, model, records, lt, pt, sources, payloads, seq, cdr=cdr)

@@ -20,7 +20,8 @@ replayed        its number was seen from this source already, or is       reject
                 :data:`BATCH_WINDOW` or more behind the newest it sent
 wrong topic     a record on a topic the source's role does not write      reject ``wrong_topic``
                 (:func:`~sdnloop.log.contract.may_write`)
-bad record      a record that is not its topic's model                    reject ``malformed``
+bad record      a record that is not its topic's model (CDR on a hot      reject ``malformed``
+                topic: :mod:`~sdnloop.log.records_cdr`; else JSON)
 admitted        otherwise: its records, in order, then its seal           a :class:`Write` each
 ==============  ========================================================  ========================
 
@@ -88,6 +89,7 @@ from sdnloop.log.contract import (
     model_for_topic,
     parse_record,
 )
+from sdnloop.log.records_cdr import decode_record
 from sdnloop.wire import (
     SIGNING_ROLES,
     LogBatchPacket,
@@ -352,7 +354,7 @@ class RecorderCore:
             if log_ns >= 2**63:
                 raise _Refused("malformed", f"record {i}: log time {log_ns} ns is beyond 2^63")
             try:
-                out.append(parse_record(topic, data))
+                out.append(decode_record(topic, data))  # decoding a record is validating it
             except LogError as exc:
                 raise _Refused("malformed", f"record {i}: {exc}") from None
         return out

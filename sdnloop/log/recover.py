@@ -19,9 +19,11 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from sdnloop.cdr import CdrError
 from sdnloop.errors import InputError, LogError
 from sdnloop.log.contract import MESSAGE_ENCODING, flow_of_topic, model_for_topic, record_list_adapter
 from sdnloop.log.reader import LIBRARY_PREFIX
+from sdnloop.log.records_cdr import CDR_MESSAGE_ENCODING, codec_of
 from sdnloop.log.scan import scan_file
 from sdnloop.log.writer import LIBRARY, temp_beside
 from sdnloop.result import Result
@@ -44,17 +46,19 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
     invalid: dict[str, int] = {}
     order = 0
     foreign: dict[str, int] = {}
+    readable = {cid for cid, ch in scan.channels.items() if _readable(ch.topic, ch.message_encoding)}
     for cid, msgs in scan.messages.items():
         topic = scan.channels[cid].topic
-        if scan.channels[cid].message_encoding != MESSAGE_ENCODING:  # read_run would refuse the file
+        if cid not in readable:  # read_run would refuse the file
             foreign[topic] = foreign.get(topic, 0) + len(msgs.data)
             continue
         model = model_for_topic(topic)
         flow = flow_of_topic(topic)
-        all_valid = model is None or _all_valid(model, msgs.data, flow)
+        cdr = scan.channels[cid].message_encoding == CDR_MESSAGE_ENCODING
+        all_valid = model is None or (not cdr and _all_valid(model, msgs.data, flow))
         for log_time, publish_time, seq, data in zip(msgs.log_time, msgs.publish_time, msgs.sequence,
                                                      msgs.data, strict=True):
-            if (not all_valid and not _valid(model, data, flow)) or max(log_time, publish_time) >= 2**63:
+            if (not all_valid and not _valid(model, data, flow, cdr)) or max(log_time, publish_time) >= 2**63:
                 invalid[topic] = invalid.get(topic, 0) + 1
                 continue
             rows.append((log_time, order, cid, publish_time, seq, data))
@@ -70,7 +74,7 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
             schema_ids: dict[int, int] = {}
             channel_ids: dict[int, int] = {}
             for cid, ch in sorted(scan.channels.items()):
-                if ch.message_encoding != MESSAGE_ENCODING:
+                if cid not in readable:
                     continue
                 sid = 0
                 if ch.schema_id in scan.schemas:
@@ -105,7 +109,7 @@ def recover(broken: str | os.PathLike[str], fixed: str | os.PathLike[str], *,
             "stopped": scan.stopped,
             "skipped_chunks": scan.chunks_skipped,
             "invalid_records": dict(sorted(invalid.items())),
-            "non_json_records": dict(sorted(foreign.items())),
+            "foreign_encoding_records": dict(sorted(foreign.items())),
             "orphan_messages": scan.orphans,
             "tail": None if scan.complete else
             "records the writer had not yet flushed: those stamped in the last flush interval plus "
@@ -127,13 +131,22 @@ def _all_valid(model, payloads: list[bytes], flow: int | None) -> bool:
     return len(records) == len(payloads) and (flow is None or all(r.flow == flow for r in records))
 
 
-def _valid(model, data: bytes, flow: int | None) -> bool:
+def _readable(topic: str, encoding: str) -> bool:
+    """Whether ``read_run`` reads a channel of ``topic`` in ``encoding``: JSON (any topic, as in a
+    log of sdnloop-log/2), or CDR on a topic whose records have a CDR layout."""
+    model = model_for_topic(topic)
+    return encoding == MESSAGE_ENCODING or (
+        encoding == CDR_MESSAGE_ENCODING and model is not None and codec_of(model) is not None)
+
+
+def _valid(model, data: bytes, flow: int | None, cdr: bool = False) -> bool:
     """The checks ``read_run`` makes of one record: the contract, and the flow of a flow topic."""
+    codec = codec_of(model) if cdr else None
     try:
-        record = model.model_validate_json(data)
-    except ValueError:  # pydantic's ValidationError is a ValueError
+        record = codec.decode(data) if codec is not None else model.model_validate_json(data).__dict__
+    except (ValueError, CdrError):  # pydantic's ValidationError is a ValueError
         return False
-    return flow is None or record.flow == flow
+    return flow is None or record["flow"] == flow
 
 
 def configure_recover(parser: argparse.ArgumentParser) -> None:

@@ -41,15 +41,8 @@ from pydantic import BaseModel
 
 from sdnloop import __version__
 from sdnloop.errors import LogError
-from sdnloop.log.contract import (
-    CONTRACT_VERSION,
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
-    model_for_topic,
-    parse_record,
-    schema_bytes,
-    schema_name,
-)
+from sdnloop.log.contract import CONTRACT_VERSION, model_for_topic, parse_record
+from sdnloop.log.records_cdr import message_encoding_of, record_bytes, schema_of
 from sdnloop.realtime import WRITER_THREAD, name_thread
 
 LIBRARY = f"sdnloop/{__version__}"
@@ -131,10 +124,10 @@ class RunLogWriter:
               sequence: int | None = None) -> None:
         """Append ``record`` (a contract model or its dict) on ``topic``; log time defaults to now.
 
-        ``data``: the record's JSON bytes as they are to be stored (a service's, verbatim; the caller
-        validated them as ``record``), else the record's own JSON. ``sequence``: the message's MCAP
-        sequence, its number in the file; by default the writer numbers its messages 0, 1, 2, ...
-        (a caller that numbers them passes every one)."""
+        ``data``: the record's bytes as they are to be stored (a service's, verbatim; the caller
+        validated them as ``record``), else the record's own (CDR on a hot topic, else JSON).
+        ``sequence``: the message's MCAP sequence, its number in the file; by default the writer
+        numbers its messages 0, 1, 2, ... (a caller that numbers them passes every one)."""
         if type(record) is not model_for_topic(topic):  # a decoded record is its model already
             record = parse_record(topic, record)
         log_time = wall_ns() if log_time_ns is None else int(log_time_ns)
@@ -143,7 +136,7 @@ class RunLogWriter:
             raise LogError(f"{topic}: log and publish times must be Unix ns in [0, 2^63), "
                            f"got {log_time}, {publish_time}")
         if data is None:
-            data = record.__pydantic_serializer__.to_json(record)  # model_dump_json's bytes, undecoded
+            data = record_bytes(record)
         if sequence is None:
             sequence = self._next_sequence
         self._next_sequence = sequence + 1
@@ -260,9 +253,9 @@ class RunLogWriter:
         if channel is None:
             schema = self._schemas.get(model)
             if schema is None:
-                schema = self._mcap.register_schema(schema_name(model), SCHEMA_ENCODING, schema_bytes(model))
+                schema = self._mcap.register_schema(*schema_of(model))
                 self._schemas[model] = schema
-            channel = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema,
+            channel = self._mcap.register_channel(topic, message_encoding_of(model), schema,
                                                   {"source": source, "contract": CONTRACT_VERSION})
             self._channels[(topic, source)] = channel
         self._mcap.add_message(channel_id=channel, log_time=log_time, data=data, publish_time=publish_time,

@@ -3,19 +3,18 @@
     batch n = (n, final, prev = h_{n-1}, records), h_n = BLAKE2b-256(signed bytes of batch n), h_{-1} = 0
 
 A service never writes files. :class:`ServiceLog` numbers its records per topic (from 0, as
-:class:`sdnloop.log.contract.Sequencer` does) and puts them, each framed as ``(topic, log_ns, JSON
-bytes)``, in batches on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the
-recorder writes each record's bytes as they came into the run's one MCAP file, with the batch's
-seal. The batches form a hash chain (:func:`sdnloop.wire.log_chain_hash`), each signed, so the
-signature of the last covers the whole stream. A service ends with a ``stopped`` event carrying
-its record counts, in or before its last batch, which is flagged ``final``: a stream whose final
-batch is missing was cut.
+:class:`sdnloop.log.contract.Sequencer` does) and puts them, each framed as ``(topic, log_ns,
+bytes)`` (CDR on the hot topics, :mod:`sdnloop.log.records_cdr`; JSON on the rare ones), in
+batches on ``sdnloop/<loop>/log/<source>`` with ``CongestionControl.BLOCK``; the recorder writes
+each record's bytes as they came into the run's one MCAP file, with the batch's seal. The batches
+form a hash chain (:func:`sdnloop.wire.log_chain_hash`), each signed, so the signature of the last
+covers the whole stream. A service ends with a ``stopped`` event carrying its record counts, in or
+before its last batch, which is flagged ``final``: a stream whose final batch is missing was cut.
 """
 
 from __future__ import annotations
 
 import collections
-import json
 import queue
 import sys
 import threading
@@ -26,6 +25,7 @@ import zenoh
 
 from sdnloop.clock import WallClock
 from sdnloop.log.contract import TOPIC_EVENT, event_text
+from sdnloop.log.records_cdr import encode_fields
 from sdnloop.realtime import LOG_THREAD, background_priority, name_thread
 from sdnloop.service.stop import StopFlag
 from sdnloop.wire import (
@@ -48,8 +48,6 @@ HOLD_BYTES = 64 << 20
 YIELD_EVERY = 16
 #: Bytes a record's frame adds to its body in a batch, at most (topic length, log time, length).
 FRAME_BYTES = 1 + 255 + 12
-#: One compact encoder for every record (json.dumps with options builds a new one per call).
-_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 LOG_NICE = 10  # nice value of the log threads and the recorder (0 = the loop's own)
 
 
@@ -176,17 +174,17 @@ class ServiceLog:
         return len(self._held) + self.dropped_batches
 
     def _record(self, topic: str, fields: dict[str, Any]) -> bytes:
-        """The record as JSON, numbered.
+        """The record's bytes, numbered: CDR on a hot topic, else JSON.
 
-        Built with the stdlib JSON encoder rather than the pydantic models (four times faster, and it
-        runs for every record of the run); the recorder validates each record against the contract
-        and refuses a batch with one that is not, so a malformed record cannot reach the log. NaN
-        or infinity raises here.
+        Built by the topic's codec or the stdlib JSON encoder rather than the pydantic models (several
+        times faster, and it runs for every record of the run); the recorder decodes, so validates,
+        each record and refuses a batch with one that is not its topic's, so a malformed record
+        cannot reach the log. NaN, infinity or a value out of its field's range raises here.
         """
         seq = self._next_seq.get(topic, 0)
-        text = _ENCODE({"seq": seq, **fields})
+        data = encode_fields(topic, {"seq": seq, **fields})
         self._next_seq[topic] = seq + 1  # used up only by a record that could be encoded
-        return text.encode("utf-8")
+        return data
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Publish everything queued (at most ``timeout_s``); True if the queue was drained."""

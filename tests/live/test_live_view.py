@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import functools
 import json
 import math
 import os
@@ -38,6 +39,7 @@ from helpers import (
     wait_for,
     wait_line,
 )
+from mcap_ros2._dynamic import generate_dynamic
 from overstay import communicate_or_dump
 
 from sdnloop.live.live_view import live_model_for_topic
@@ -116,8 +118,8 @@ async def _watch(port: int, proc: subprocess.Popen, timeout_s: float) -> Watched
                     seen.status.append(msg)
             elif frame[0] == OP_MESSAGE_DATA:
                 sub, log_ns = struct.unpack_from("<IQ", frame, 1)
-                topic = seen.channels[subscription_of[sub]]["topic"]
-                seen.messages.append((topic, log_ns, json.loads(frame[13:])))
+                channel = seen.channels[subscription_of[sub]]
+                seen.messages.append((channel["topic"], log_ns, _decoded(channel, frame[13:])))
     except websockets.ConnectionClosed:
         seen.closed_by_server = True  # the command ended and stopped its server
     finally:
@@ -151,6 +153,23 @@ def demo_run(tmp_path_factory):
             proc.communicate()
     assert proc.returncode == 0, stderr.decode()
     return out, json.loads(stdout), stderr.decode(), seen, port
+
+
+@functools.cache
+def _ros2_decoder(name: str, schema: str):
+    return generate_dynamic(name, schema)[name]
+
+
+def _decoded(channel: dict, data: bytes) -> dict:
+    """A message as a dict: JSON, or CDR by the ros2msg schema the channel advertised, read by an
+    independent ROS 2 decoder (null: NaN and flow 0, as the schema says, read back as None)."""
+    if channel["encoding"] == "json":
+        return json.loads(data)
+    assert (channel["encoding"], channel["schemaEncoding"]) == ("cdr", "ros2msg"), channel
+    message = _ros2_decoder(channel["schemaName"], channel["schema"])(data)
+    fields = {name: getattr(message, name) for name in message.__slots__}
+    return {n: None if (isinstance(v, float) and math.isnan(v)) or (n == "flow" and v == 0) else v
+            for n, v in fields.items()}
 
 
 def _logged(run, topic: str) -> dict[int, tuple[int, dict]]:

@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 
 from sdnloop.errors import InputError, LogError
 from sdnloop.log import TOPIC_META, TOPIC_STATE, RunLogWriter, make_meta, read_run
+from sdnloop.log.records_cdr import encode_fields
 from sdnloop.log.recover import recover
 from sdnloop.scenario import scenario_from_dict
 
@@ -177,7 +178,9 @@ def test_recover_errors(tmp_path):
 
 
 def test_recover_drops_what_read_run_would_refuse(tmp_path):
-    """A non-JSON channel and a record on the wrong flow topic are dropped, so the result reads."""
+    """A channel in an encoding its topic does not have and a record on the wrong flow topic are
+    dropped (CDR and JSON records are kept: a log of this contract, or of sdnloop-log/2), so the
+    result reads."""
     from mcap.writer import Writer
 
     path = tmp_path / "odd.mcap"
@@ -188,13 +191,18 @@ def test_recover_drops_what_read_run_would_refuse(tmp_path):
         good = w.register_channel(TOPIC_STATE, "json", sid)
         cbor = w.register_channel("/plant/state", "cbor", sid)
         flow2 = w.register_channel("/flow/2/shaped", "json", sid)
+        cdr = w.register_channel("/flow/3/shaped", "cdr", sid)
+        ok = {"seq": 0, "k": 0, "flow": 3, "t_in": 0.0, "delay": None, "t_out": None}
+        w.add_message(cdr, 5, encode_fields("/flow/3/shaped", ok), 5)
+        w.add_message(cdr, 6, encode_fields("/flow/3/shaped", {**ok, "seq": 1, "flow": 1}), 6)
+        w.add_message(cdr, 7, b"\x00\x01\x00\x00", 7)
         w.add_message(good, 1, b'{"seq":0,"k":0,"t":0.0,"x":[1.0]}', 1)
         w.add_message(cbor, 2, b"\xa1ak\x00", 2)
         w.add_message(flow2, 3, b'{"seq":0,"k":0,"flow":1,"t_in":0,"delay":null,"t_out":null}', 3)
         w.add_message(flow2, 4, b'{"seq":1,"k":1,"flow":2,"t_in":1,"delay":null,"t_out":null}', 4)
         w.finish()
     summary = recover(path, tmp_path / "fixed.mcap")
-    assert summary["lost"]["non_json_records"] == {TOPIC_STATE: 1}
-    assert summary["lost"]["invalid_records"] == {"/flow/2/shaped": 1}
+    assert summary["lost"]["foreign_encoding_records"] == {TOPIC_STATE: 1}
+    assert summary["lost"]["invalid_records"] == {"/flow/2/shaped": 1, "/flow/3/shaped": 2}
     log = read_run(tmp_path / "fixed.mcap", require_meta=False)
-    assert log.counts == {TOPIC_STATE: 1, "/flow/2/shaped": 1}
+    assert log.counts == {TOPIC_STATE: 1, "/flow/2/shaped": 1, "/flow/3/shaped": 1}

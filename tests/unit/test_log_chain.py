@@ -34,6 +34,7 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.reader import read_run
 from sdnloop.log.recorder_core import Begin, LogBatch, RecorderCore, Write
+from sdnloop.log.records_cdr import decode_record, encode_fields
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.wire import (
     Identity,
@@ -100,7 +101,7 @@ def stream_records(source: str, *, authenticated: bool = True, run_authenticated
 def stream_batches(source: str, signed: bool = True, **kw) -> list[bytes]:
     """``source``'s stream as its batches, :data:`PER_BATCH` records each, the last final."""
     chain = LogChain(LOOP, signer(source) if signed else None)
-    frames = [(topic, ns, json.dumps(r).encode()) for topic, ns, r in stream_records(source, **kw)]
+    frames = [(topic, ns, encode_fields(topic, r)) for topic, ns, r in stream_records(source, **kw)]
     chunks = [frames[i:i + PER_BATCH] for i in range(0, len(frames), PER_BATCH)]
     return [chain.pack(c, final=i == len(chunks) - 1) for i, c in enumerate(chunks)]
 
@@ -196,8 +197,9 @@ def test_the_rebuilt_batch_is_the_one_the_service_sent(tmp_path):
 
 def test_an_edited_value_re_signed_with_another_roles_key_is_caught(tmp_path):
     msgs = messages(genuine(tmp_path / "run.mcap"))
-    state = next(m for m in msgs if m.topic == TOPIC_STATE and json.loads(m.data)["k"] == 4)
-    state.data = state.data.replace(b'"x": [', b'"x": [1')  # another sample
+    state = next(m for m in msgs if m.topic == TOPIC_STATE and decode_record(m.topic, m.data).k == 4)
+    sample = decode_record(state.topic, state.data)
+    state.data = encode_fields(state.topic, {**sample.__dict__, "x": [sample.x[0] + 1.0]})  # another sample
     seal = next(s for s in seals(msgs, "plant") if state in sealed(msgs, s))
     resign(msgs, seal, "plant", key_of="pathsim")  # pathsim's valid key, claiming to be the plant
     check = verdict(rewrite(tmp_path / "run.mcap", msgs))
@@ -219,8 +221,10 @@ def test_an_edited_value_re_signed_with_another_roles_key_is_caught(tmp_path):
 
 def test_an_edited_value_alone_is_caught_and_the_batch_named(tmp_path):
     msgs = messages(genuine(tmp_path / "run.mcap"))
-    apply = next(m for m in msgs if m.topic == TOPIC_APPLY and json.loads(m.data)["k"] == 2)
-    apply.data = apply.data.replace(b'"applied": true', b'"applied": false')
+    apply = next(m for m in msgs if m.topic == TOPIC_APPLY and decode_record(m.topic, m.data).k == 2)
+    decision = decode_record(apply.topic, apply.data)
+    assert decision.applied
+    apply.data = encode_fields(apply.topic, {**decision.__dict__, "applied": False})
     check = verdict(rewrite(tmp_path / "run.mcap", msgs))
     seal = next(s for s in seals(msgs, "actuator") if apply in sealed(msgs, s))
     first = json.loads(seal.data)["first"]

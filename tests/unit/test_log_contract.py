@@ -10,6 +10,7 @@ from pydantic import BaseModel
 
 from sdnloop.errors import LogError
 from sdnloop.log import contract as c
+from sdnloop.log.records_cdr import schema_of
 from sdnloop.scenario import scenario_from_dict
 
 PAPER = paper_scenario()
@@ -159,7 +160,7 @@ def test_meta_holds_the_full_scenario_and_versions():
 def test_the_format_document_names_every_topic_and_field():
     doc = (ROOT / "docs" / "log-format.md").read_text(encoding="utf-8")
     for topic, model in [*c.TOPIC_MODELS.items(), ("/flow/<i>/shaped", c.FlowShaped)]:
-        assert f"### `{topic}` (`{c.schema_name(model)}`)" in doc
+        assert f"### `{topic}` (`{schema_of(model)[0]}`)" in doc
         for name in model.model_fields:
             assert f"`{name}`" in doc, (topic, name)
     assert c.CONTRACT_VERSION in doc and '"SL" | u8 version = 4 | u8 kind' in doc  # the wire packets' layout

@@ -39,6 +39,7 @@ from sdnloop.log.recorder_core import (
     Write,
     loop_ended,
 )
+from sdnloop.log.records_cdr import record_bytes
 from sdnloop.wire import Identity, Signer, log_context, log_key, pack_log, unpack_log
 
 LOOP, T0, M = "loop1", 1000.0, 2
@@ -73,7 +74,7 @@ def event(seq: int, kind: str, source: str, detail: dict | None = None) -> RunEv
 def frames(*records, log_ns: int = 5_000) -> list[tuple[str, int, bytes]]:
     """The frames of ``records`` (a model each; its topic from its type), log times from ``log_ns``."""
     topic_of = {PlantState: TOPIC_STATE, RunEvent: TOPIC_EVENT}
-    return [(topic_of[type(r)], log_ns + i, r.model_dump_json().encode()) for i, r in enumerate(records)]
+    return [(topic_of[type(r)], log_ns + i, record_bytes(r)) for i, r in enumerate(records)]
 
 
 def batch(source: str, number: int, *records, signer: Signer | None = None, loop: str = LOOP,
