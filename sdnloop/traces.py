@@ -25,6 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from sdnloop.cdr import layout_of
 from sdnloop.distributions import Empirical
 from sdnloop.errors import InputError
 
@@ -158,6 +159,16 @@ def _delay_number(text: str, where: str) -> float:
     return value
 
 
+def _record(schema, encoding: str, data: bytes) -> dict:
+    """A log record as a dict: CDR by the ros2msg layout its schema holds (NaN: null), or JSON."""
+    if encoding != "cdr":
+        return json.loads(data)
+    if schema is None or schema.encoding != "ros2msg":
+        raise ValueError("a CDR record without its ros2msg schema")
+    rec = layout_of(schema.data.decode("utf-8")).decode(data)
+    return {n: None if isinstance(v, float) and math.isnan(v) else v for n, v in rec.items()}
+
+
 def _mcap_delays(p: Path, flow: int, where: str) -> dict[int, float]:
     """Flow ``flow``'s copies in a run log: the ``delay`` of each ``/flow/<flow>/shaped`` record."""
     from mcap.exceptions import McapError
@@ -167,13 +178,13 @@ def _mcap_delays(p: Path, flow: int, where: str) -> dict[int, float]:
     out: dict[int, float] = {}
     try:
         with p.open("rb") as f:
-            for _, _, message in make_reader(f).iter_messages(topics=[topic]):
-                rec = json.loads(message.data)
+            for schema, channel, message in make_reader(f).iter_messages(topics=[topic]):
+                rec = _record(schema, channel.message_encoding, message.data)
                 if rec.get("duplicate"):
                     continue
                 d = rec.get("delay")
                 out.setdefault(int(rec["k"]), math.inf if d is None else float(d))
-    except (McapError, ValueError, KeyError, TypeError, OSError) as exc:
+    except (McapError, ValueError, KeyError, TypeError, OSError) as exc:  # CdrError is a ValueError
         raise InputError(f"{where}: {p.name!r} is not a readable run log ({str(exc)[:80]})") from None
     if not out:
         raise InputError(f"{where}: {p.name!r} has no {topic} records (trace_flow = {flow})")

@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 from helpers import PAPER_TOML, ROOT, free_port, sdnloop, spawn
 from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 from sdnloop.wire import new_keys
 
@@ -51,13 +52,19 @@ ATTACKER = ROOT / "bench" / "outside_attacker.py"  # imports none of sdnloop
 
 
 def _read_log(path: Path) -> tuple[dict, dict[tuple[str, str], list[dict]]]:
-    """(meta, (topic, source) -> records in log order), with the mcap library and json only."""
+    """(meta, (topic, source) -> records in log order), with the mcap library, its independent ROS 2
+    decoder (the CDR records, by the ros2msg schemas the file holds) and json only."""
     streams: dict[tuple[str, str], list[dict]] = defaultdict(list)
     meta = None
     numbers = []
+    cdr = DecoderFactory()
     with open(path, "rb") as fh:
-        for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=True):
-            body = json.loads(message.data)
+        for schema, channel, message in make_reader(fh).iter_messages(log_time_order=True):
+            if channel.message_encoding == "cdr":
+                decoded = cdr.decoder_for("cdr", schema)(message.data)
+                body = {name: getattr(decoded, name) for name in decoded.__slots__}
+            else:
+                body = json.loads(message.data)
             numbers.append(message.sequence)  # each message's number in the file
             if channel.topic == "/run/meta":
                 meta = body

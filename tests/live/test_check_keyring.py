@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 from helpers import demo, log_messages, rewrite_log, sdnloop
 
+from sdnloop.log.records_cdr import decode_record, encode_fields
+
 pytestmark = pytest.mark.slow
 
 
@@ -35,10 +37,9 @@ def test_a_signed_demo_log_verifies_offline_and_a_tampered_copy_does_not(tmp_pat
     assert not authorship(other, log)["ok"]
     # one flipped value in a sample: the plant's batch that holds it is named
     msgs = log_messages(log)
-    state = next(m for m in msgs if m.topic == "/plant/state" and json.loads(m.data)["k"] == 50)
-    record = json.loads(state.data)
-    record["x"] = [record["x"][0] + 1.0]
-    state.data = json.dumps(record).encode()
+    state = next(m for m in msgs if m.topic == "/plant/state" and decode_record(m.topic, m.data).k == 50)
+    record = decode_record(state.topic, state.data)
+    state.data = encode_fields(state.topic, {**record.__dict__, "x": [record.x[0] + 1.0]})
     edited = authorship(keys, rewrite_log(log, msgs))
     assert not edited["ok"]
     assert any(f["why"].startswith("plant batch ") and "signature fails (bad_signature)" in f["why"]

@@ -15,6 +15,7 @@ import pytest
 from helpers import REPO_ENV, paper_scenario, wait_for
 from mcap.reader import make_reader
 from mcap.writer import Writer
+from mcap_ros2.decoder import DecoderFactory
 from overstay import FAULTHANDLER_ENV, communicate_or_dump
 
 from sdnloop.errors import LogError
@@ -80,21 +81,29 @@ def test_round_trip(tmp_path):
     assert len(log.topic("/never/written")) == 0
 
 
-def test_plain_mcap_library_reads_it_as_json_with_jsonschema(tmp_path):
+def test_plain_mcap_library_reads_it_cdr_with_ros2msg_and_json_with_jsonschema(tmp_path):
     path = write_small_run(tmp_path / "run.mcap", steps=20)
+    cdr = DecoderFactory()  # an independent ROS 2 decoder, from the schema text the file holds
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count == 1 + 20 * 4
         for ch in summary.channels.values():
-            assert ch.message_encoding == "json"
-            assert summary.schemas[ch.schema_id].encoding == "jsonschema"
+            encodings = (ch.message_encoding, summary.schemas[ch.schema_id].encoding)
+            assert encodings == (("json", "jsonschema") if ch.topic == TOPIC_META else ("cdr", "ros2msg"))
             assert ch.metadata["source"] == "main"
         n = 0
         numbers = []
-        for schema, _channel, message in reader.iter_messages():
-            body = json.loads(message.data)
-            props = json.loads(schema.data)["properties"]
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding == "cdr":
+                decoded = cdr.decoder_for("cdr", schema)(message.data)
+                body = {name: getattr(decoded, name) for name in decoded.__slots__}
+                props = [line.split()[1] for line in schema.data.decode().splitlines()
+                         if line and not line.startswith("#")]
+                assert list(body) == props and schema.name.startswith("sdnloop/")
+            else:
+                body = json.loads(message.data)
+                props = json.loads(schema.data)["properties"]
             assert set(body) <= set(props) and "seq" in body
             numbers.append(message.sequence)
             n += 1

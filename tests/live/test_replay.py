@@ -156,12 +156,20 @@ def test_bad_options(log, listener, flags, named):
 # -- windows, filters and control --------------------------------------------------------------------
 
 def _mcap_rows(path) -> list[tuple[int, str, int]]:
-    """``(log_time_ns, topic, seq)`` of every message, read with the plain ``mcap`` library."""
+    """``(log_time_ns, topic, seq)`` of every message, read with the plain ``mcap`` library (and its
+    ROS 2 decoder for the CDR records)."""
     from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    cdr = DecoderFactory()
+
+    def seq(schema, ch, m) -> int:
+        return cdr.decoder_for("cdr", schema)(m.data).seq if ch.message_encoding == "cdr" \
+            else json.loads(m.data)["seq"]
 
     with open(path, "rb") as f:
-        return [(m.log_time, ch.topic, json.loads(m.data)["seq"])
-                for _, ch, m in make_reader(f).iter_messages()]
+        return [(m.log_time, ch.topic, seq(schema, ch, m))
+                for schema, ch, m in make_reader(f).iter_messages()]
 
 
 def _received(got) -> list[tuple[int, str, int]]:
