@@ -400,13 +400,22 @@ def log_messages(path: Path) -> list[LogMessage]:
     return sorted(out, key=lambda m: m.sequence)
 
 
-def rewrite_log(path: Path, msgs: list[LogMessage], contract: str | None = None) -> Path:
+def rewrite_log(path: Path, msgs: list[LogMessage], contract: str | None = None, *,
+                json_records: bool = False) -> Path:
     """A real MCAP file (``tampered.mcap`` beside ``path``) of ``msgs``, laid out as the recorder's
     writer does (one channel per topic and source, of ``contract``), as anyone who can write the
-    file could."""
+    file could. ``json_records``: every channel JSON with its JSON schema, as in a log of
+    ``sdnloop-log/2`` (the messages' bytes must be JSON then)."""
     from mcap.writer import Writer
 
-    from sdnloop.log.contract import CONTRACT_VERSION, model_for_topic
+    from sdnloop.log.contract import (
+        CONTRACT_VERSION,
+        MESSAGE_ENCODING,
+        SCHEMA_ENCODING,
+        model_for_topic,
+        schema_bytes,
+        schema_name,
+    )
     from sdnloop.log.records_cdr import message_encoding_of, schema_of
     from sdnloop.log.writer import LIBRARY
 
@@ -421,9 +430,12 @@ def rewrite_log(path: Path, msgs: list[LogMessage], contract: str | None = None)
                 model = model_for_topic(m.topic)
                 assert model is not None
                 if model.__name__ not in schemas:
-                    schemas[model.__name__] = w.register_schema(*schema_of(model))
+                    schema = (schema_name(model), SCHEMA_ENCODING, schema_bytes(model)) if json_records \
+                        else schema_of(model)
+                    schemas[model.__name__] = w.register_schema(*schema)
                 metadata = {"source": m.source, "contract": contract or CONTRACT_VERSION}
-                channels[(m.topic, m.source)] = w.register_channel(m.topic, message_encoding_of(model),
+                encoding = MESSAGE_ENCODING if json_records else message_encoding_of(model)
+                channels[(m.topic, m.source)] = w.register_channel(m.topic, encoding,
                                                                    schemas[model.__name__], metadata)
             w.add_message(channels[(m.topic, m.source)], m.log_time, m.data, m.log_time, sequence=m.sequence)
         w.finish()

@@ -19,6 +19,7 @@ from sdnloop.app import cli
 from sdnloop.check.authorship import check_authorship
 from sdnloop.errors import LogError
 from sdnloop.log.contract import (
+    JSON_CONTRACT,
     TOPIC_APPLY,
     TOPIC_ARRIVAL,
     TOPIC_COMMAND,
@@ -34,7 +35,7 @@ from sdnloop.log.contract import (
 )
 from sdnloop.log.reader import read_run
 from sdnloop.log.recorder_core import Begin, LogBatch, RecorderCore, Write
-from sdnloop.log.records_cdr import decode_record, encode_fields
+from sdnloop.log.records_cdr import codec_for_topic, decode_record, encode_fields
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.wire import (
     Identity,
@@ -394,6 +395,41 @@ def test_check_keyring_puts_authorship_first_and_without_one_says_it_was_not_ver
     cli.main(["check", "--keyring", str(keys), str(rewrite(path, messages(path)[:-3]))])
     text = capsys.readouterr().out
     assert "authorship" in text and "FAIL" in text and "(cut)" in text
+
+
+def as_json_contract(msgs: list[Msg]) -> list[Msg]:
+    """``msgs`` as a service of sdnloop-log/2 sent them: every record JSON, each stream's chain
+    linked and signed over those bytes."""
+    for m in msgs:
+        if codec_for_topic(m.topic) is not None:
+            record = decode_record(m.topic, m.data).model_dump()
+            m.data = json.dumps(record, separators=(",", ":")).encode()
+    for source in ROLES:
+        prev = bytes(32)
+        for seal in seals(msgs, source):  # in the order of its batches
+            s = json.loads(seal.data)
+            head = bytearray(bytes.fromhex(s["head"]))
+            head[-36:-4] = prev  # the head ends with prev and the record count
+            signed = bytes(head) + log_framing([(m.topic, m.log_time, m.data) for m in sealed(msgs, seal)])
+            s["head"], s["sig"] = bytes(head).hex(), signer(source)(signed).hex()
+            seal.data = json.dumps(s).encode()
+            prev = log_chain_hash(signed)
+    return msgs
+
+
+def test_a_log_of_the_json_contract_is_read_and_verified_and_convert_refuses_it(tmp_path, capsys):
+    path = genuine(tmp_path / "run.mcap")
+    old = rewrite(path, as_json_contract(messages(path)), contract=JSON_CONTRACT, json_records=True)
+    log, new = read_run(old), read_run(path)
+    assert not log.topic(TOPIC_STATE).cdr and new.topic(TOPIC_STATE).cdr
+    for topic, tl in new.topics.items():  # the same records, whatever their encoding (new seals)
+        assert log.topic(topic).dicts() == tl.dicts() or topic == TOPIC_SEAL, topic
+    check = verdict(old)
+    assert check.ok, whys(check)  # the chain holds whatever the records are
+    assert cli.main(["convert", str(old), str(tmp_path / "cut.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and JSON_CONTRACT in err and "Traceback" not in err
+    assert not (tmp_path / "cut.mcap").exists()
 
 
 def test_a_log_written_before_the_chain_gets_one_line_and_exit_2(tmp_path, capsys):
