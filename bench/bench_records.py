@@ -14,6 +14,16 @@ such a log; the figure of the code before this contract must be measured with th
     python -m bench.bench_records [--records 100000] [--repeat 5] [--baseline OLD.mcap]
 
 (bench_chain's options; ``--repeat`` defaults to 3 there.)
+
+Measured (2026-12-25, 2 cores, load average 1.3; CPU seconds of whole commands, best of 5; the
+baseline log is bench_chain's run written by the code before CDR, checked by that code): the
+``mcap`` iteration 1.24 s, ``check --keyring`` 2.44 s (2.0x: met), ``check`` 2.31 s against 2.30 s
+for the JSON records (1.0x: the 2x is not met). In process ``read_run`` takes 0.40 s either way
+(a dict a record is the cost, whether pydantic validates JSON or the codec decodes CDR), the
+imports before any rule 0.55 s (``check --help``), scipy.stats 0.6 s (the KS, binomial and
+Theil-Sen tests of ``delays`` and ``stability``) and the rules 0.7 s: a 2x needs check's rules
+without scipy.stats and on columns rather than dicts. Encoding a service's record: 1.85 us in
+CDR against 4.13 us in JSON.
 """
 
 from __future__ import annotations
