@@ -37,7 +37,13 @@ from sdnloop.log.contract import (
     record_list_adapter,
     row_list_adapter,
 )
-from sdnloop.log.records_cdr import CDR_MESSAGE_ENCODING, RecordCodec, codec_of, message_encoding_of
+from sdnloop.log.records_cdr import (
+    CDR_MESSAGE_ENCODING,
+    RecordCodec,
+    codec_of,
+    message_encoding_of,
+    model_of_row,
+)
 from sdnloop.log.scan import ScanResult, scan_file
 from sdnloop.scenario import scenario_from_dict
 from sdnloop.wire import role_of_source
@@ -77,8 +83,8 @@ class TopicLog:
         """The records as contract models (already validated: built without validating twice)."""
         if self.model is None or not self.rows or not isinstance(self.rows[0], dict):
             return list(self.rows)
-        construct = self.model.model_construct
-        return [construct(**r) for r in self.rows]
+        model = self.model
+        return [model_of_row(model, dict(r)) for r in self.rows]  # type: ignore[arg-type]
 
     def dicts(self) -> list[dict[str, Any]]:
         """The records as plain dicts, straight from their bytes (JSON, or CDR with every field)."""

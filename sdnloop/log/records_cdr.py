@@ -254,6 +254,22 @@ def decode_record(topic: str, data: bytes | memoryview) -> Record:
     if codec is None:
         return parse_record(topic, bytes(data))
     try:
-        return codec.model.model_construct(**codec.decode(data))  # decoding validated it
+        return model_of_row(codec.model, codec.decode(data))  # decoding validated it
     except CdrError as exc:
         raise LogError(f"{topic}: {exc}") from None
+
+
+_set = object.__setattr__
+
+
+def model_of_row(model: type[Record], row: dict[str, Any]) -> Record:
+    """The model of a validated row that has every field (a decoded record, the reader's rows),
+    not validated again: what ``model.model_construct(**row)`` gives, in a fifth of its time (it
+    looks for defaults and aliases field by field; a whole row has none to look for). The row
+    becomes the model's own dict."""
+    record = model.__new__(model)
+    _set(record, "__dict__", row)
+    _set(record, "__pydantic_fields_set__", set(row))
+    _set(record, "__pydantic_extra__", None)
+    _set(record, "__pydantic_private__", None)
+    return record

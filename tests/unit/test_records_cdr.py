@@ -19,6 +19,7 @@ from sdnloop.log.records_cdr import (
     decode_record,
     encode_fields,
     message_encoding_of,
+    model_of_row,
     record_bytes,
     schema_of,
 )
@@ -81,6 +82,9 @@ def test_the_codec_is_exact_against_an_independent_ros2_decoder(model):
         for name, value in as_ros2(fields).items():
             assert same(getattr(theirs, name), value), name
         assert codec.decode(data) == fields  # and back, null as None
+        record = model_of_row(model, codec.decode(data))
+        assert record == model.model_construct(**fields) == model.model_validate(fields)
+        assert record.model_dump() == fields and record.model_fields_set == set(fields)
         assert codec.decode(bytes(encode_ros2(as_ros2(fields)))) == fields  # and theirs decodes here
         generic, compiled = codec.layout.decode_any(data), codec.layout.decode(data)
         assert list(generic) == list(compiled) and same(list(generic.values()), list(compiled.values()))
