@@ -16,7 +16,7 @@ ros2msg has no null: a null time or delay is NaN (``float64`` fields whose model
 null flow is 0 (flows count from 1). Every other float must be finite, and every field keeps its
 model's bounds (``seq`` at most 2^53, ``flow`` 1..65535, ``delay`` >= 0), so decoding a record is
 validating it: :meth:`RecordCodec.decode` gives the row (a dict of every field, as the JSON reader
-gives) that ``model_construct`` turns into the model without validating again. The byte layout is
+gives) that :func:`model_of_row` turns into the model without validating again. The byte layout is
 :mod:`sdnloop.cdr`'s. The rare records (meta, events, rejects, seals, settings) stay JSON.
 """
 
