@@ -47,6 +47,7 @@ from sdnloop.log.contract import (
     make_meta,
 )
 from sdnloop.log.recorder_core import Begin, LogBatch, RecorderCore
+from sdnloop.log.records_cdr import encode_fields
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.scenario import scenario_from_dict
 from sdnloop.wire import Identity, Keyring, LogChain, log_context
@@ -58,31 +59,33 @@ PAPER = {"A": 0.25, "B": 1, "h": 1, "d": 2, "x0": [2], "flows": [{"delay": "exp:
 ROLES = ("plant", "controller", "pathsim", "actuator")
 
 
-def _dumps(record: dict) -> bytes:
-    return json.dumps(record, separators=(",", ":")).encode()
-
-
 def _steps(source: str, k: int, t0_ns: int) -> list[tuple[str, int, bytes]]:
-    """What ``source`` logs in step ``k``: each copy's delay drawn from exp(0.5) (seeded by ``k``),
-    the first copy due by d h = 2 applied, else a dropout."""
+    """What ``source`` logs in step ``k``, each record framed as a service frames it (CDR on the
+    hot topics: :func:`sdnloop.log.records_cdr.encode_fields`)."""
+    return [(topic, ns, encode_fields(topic, fields)) for topic, ns, fields in step_fields(source, k, t0_ns)]
+
+
+def step_fields(source: str, k: int, t0_ns: int) -> list[tuple[str, int, dict]]:
+    """What ``source`` logs in step ``k`` as ``(topic, log_ns, fields)``: each copy's delay drawn
+    from exp(0.5) (seeded by ``k``), the first copy due by d h = 2 applied, else a dropout."""
     t, ns, x = float(k), t0_ns + k * 10_000_000, 2.0 * 0.9**k
     delays = {f: random.Random(2 * k + f).expovariate(0.5) for f in (1, 2)}
     on_time = sorted((d, f) for f, d in delays.items() if d <= 2.0)
     if source == "plant":
-        return [(TOPIC_STATE, ns, _dumps({"seq": k, "k": k, "t": t, "x": [x]}))]
+        return [(TOPIC_STATE, ns, {"seq": k, "k": k, "t": t, "x": [x]})]
     if source == "controller":
         command = {"seq": k, "k": k, "t_send": t, "u": [-0.72 * x], "x_hat": [x]}
-        return [(TOPIC_COMMAND, ns + 1, _dumps(command))]
+        return [(TOPIC_COMMAND, ns + 1, command)]
     if source == "pathsim":
-        return [(flow_topic(f), ns + 2, _dumps({"seq": k, "k": k, "flow": f, "t_in": t, "delay": delays[f],
-                                                "t_out": t + delays[f]})) for f in (1, 2)]
+        return [(flow_topic(f), ns + 2, {"seq": k, "k": k, "flow": f, "t_in": t, "delay": delays[f],
+                                         "t_out": t + delays[f]}) for f in (1, 2)]
     flow = on_time[0][1] if on_time else None
     apply = {"seq": k, "k": k, "t_deadline": t + 2, "t_applied": t + 2.00001, "applied": flow is not None,
              "flow": flow, "u": [-0.72 * x if flow is not None else 0.0]}
-    return [*((TOPIC_ARRIVAL, ns + 3, _dumps({"seq": 2 * k + f - 1, "k": k, "flow": f,
-                                              "t_arrive": t + delays[f], "on_time": delays[f] <= 2.0}))
+    return [*((TOPIC_ARRIVAL, ns + 3, {"seq": 2 * k + f - 1, "k": k, "flow": f,
+                                       "t_arrive": t + delays[f], "on_time": delays[f] <= 2.0})
               for f in (1, 2)),
-            (TOPIC_APPLY, ns + 4, _dumps(apply))]
+            (TOPIC_APPLY, ns + 4, apply)]
 
 
 def write_signed_log(path: Path, keys_dir: Path, records: int) -> int:
@@ -117,8 +120,8 @@ def write_signed_log(path: Path, keys_dir: Path, records: int) -> int:
         for source in ROLES:
             started = {"seq": 0, "kind": "started", "t": -1.0,
                        "detail": event_text(source, {"authenticated": True})}
-            first = [(TOPIC_META, t0_ns - 2, _dumps(meta))] if source == "plant" else []
-            feed(source, [*first, (TOPIC_EVENT, t0_ns - 1, _dumps(started))])
+            first = [(TOPIC_META, t0_ns - 2, encode_fields(TOPIC_META, meta))] if source == "plant" else []
+            feed(source, [*first, (TOPIC_EVENT, t0_ns - 1, encode_fields(TOPIC_EVENT, started))])
         for k0 in range(0, steps, STEPS_PER_BATCH):
             for source in ROLES:
                 ks = range(k0, min(k0 + STEPS_PER_BATCH, steps))
@@ -126,7 +129,8 @@ def write_signed_log(path: Path, keys_dir: Path, records: int) -> int:
         for source in ROLES:
             stopped = {"seq": 1, "kind": "stopped", "t": steps + 3.0,
                        "detail": event_text(source, {"records": {}})}
-            feed(source, [(TOPIC_EVENT, t0_ns + (steps + 3) * 10_000_000, _dumps(stopped))], final=True)
+            end_ns = t0_ns + (steps + 3) * 10_000_000
+            feed(source, [(TOPIC_EVENT, end_ns, encode_fields(TOPIC_EVENT, stopped))], final=True)
     return written
 
 

@@ -33,7 +33,6 @@ import os
 import sys
 import time
 from typing import Any
-from unittest import mock
 
 from bench import bench_chain
 from bench.bench_chain import ROLES, best_of
@@ -41,18 +40,12 @@ from sdnloop.log.records_cdr import encode_fields
 
 #: The JSON encoder the services used for every record before this contract (the rare ones still).
 _JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
-_json_steps = bench_chain._steps  # a step's records, JSON-encoded as the services did before CDR
 
 
 def step_records(source: str, k: int, t0_ns: int) -> list[tuple[str, int, dict[str, Any]]]:
     """What ``source`` logs in step ``k`` as ``(topic, log_ns, fields)`` (bench_chain's run: each
     copy's delay drawn from exp(0.5), seeded by ``k``; the first copy due by d h = 2 applied)."""
-    return [(topic, ns, json.loads(data)) for topic, ns, data in _json_steps(source, k, t0_ns)]
-
-
-def cdr_steps(source: str, k: int, t0_ns: int) -> list[tuple[str, int, bytes]]:
-    """The same records as a service of this contract frames them (CDR on the hot topics)."""
-    return [(topic, ns, encode_fields(topic, fields)) for topic, ns, fields in step_records(source, k, t0_ns)]
+    return bench_chain.step_fields(source, k, t0_ns)
 
 
 def encode_costs(steps: int = 20_000) -> dict[str, float]:
@@ -78,8 +71,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """bench_chain's measurement of a log of this contract (its records CDR where they are hot),
     then ``check --help`` and the services' encoding cost; the machine's load before and after."""
     load = os.getloadavg()[0]
-    with mock.patch.object(bench_chain, "_steps", cdr_steps):
-        result = bench_chain.main(argv)
+    result = bench_chain.main(argv)
     extra: dict[str, Any] = {
         "check_help_s": best_of([sys.executable, "-m", "sdnloop", "check", "--help"], 5),
         **encode_costs(), "cores": os.cpu_count(),
