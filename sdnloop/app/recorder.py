@@ -19,9 +19,11 @@ records has ended (:func:`~sdnloop.log.recorder_core.loop_ended`), so a recorder
 ends with its run. ``--keep-running`` leaves only the signals, for a recorder that outlives its
 runs. Then it writes out its whole backlog, keeps waiting for records still in flight until every
 source that started has sent its ``stopped`` event or nothing has come for ``quiet_s`` (at most
-``drain_s``), and finalises the file. This module only moves bytes and reads the clock: it feeds the
-core each batch with the time it was taken from the queue, and between batches the stop flag, the
-time and the queue's length (a :class:`~sdnloop.log.recorder_core.Tick`).
+``drain_s``), and finalises the file; after a signal, within ``STOP_WITHIN_S`` under any flood
+(:mod:`sdnloop.log.recorder_core`). Its inbox holds at most :data:`INBOX_BYTES`. This module
+only moves bytes and reads the clock: it feeds the core each batch with the time it was taken from
+the queue, and between batches the stop flag, the time and the queue's length (a
+:class:`~sdnloop.log.recorder_core.Tick`).
 
 With a live view (``--foxglove``, :class:`sdnloop.live.live_view.LiveView`) every record written
 is also offered to the view, after it went to the writer: an append to the view's bounded queue,
@@ -66,6 +68,11 @@ from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.service.log_stream import LOG_NICE
 from sdnloop.wire import MAX_LOG_BYTES, log_all_key
 
+#: Most bytes of log batches the recorder holds unread. A flood that outruns the writer is turned
+#: away beyond it (each batch counted per key in the summary's ``inbox_turned_away``, not copied),
+#: so the recorder's memory stays bounded; what is queued is kept and written.
+INBOX_BYTES = 64 << 20
+
 if TYPE_CHECKING:
     from sdnloop.live.live_view import LiveView
 
@@ -86,10 +93,22 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
     path = Path(out) if out is not None else default_log_path(cfg.loop)
     path.parent.mkdir(parents=True, exist_ok=True)
     inbox: queue.SimpleQueue[tuple[str, bytes] | Oversized] = queue.SimpleQueue()
+    held = [0]  # bytes in the inbox (the callback adds, the writing thread takes away)
+    held_lock = threading.Lock()
+    turned_away: dict[str, int] = {}  # key -> batches not queued: the inbox held INBOX_BYTES already
 
     def on_log(sample: zenoh.Sample) -> None:
-        if len(sample.payload) > MAX_LOG_BYTES:  # not copied, only its size: a flood of these cannot pile up
-            inbox.put(Oversized(str(sample.key_expr), len(sample.payload)))
+        size = len(sample.payload)
+        if size > MAX_LOG_BYTES:  # not copied, only its size: a flood of these cannot pile up
+            inbox.put(Oversized(str(sample.key_expr), size))
+            return
+        with held_lock:
+            full = held[0] + size > INBOX_BYTES
+            if not full:
+                held[0] += size
+        if full:  # a flood outran the writer: what waits is kept, this one is counted, not copied
+            key = str(sample.key_expr)
+            turned_away[key] = turned_away.get(key, 0) + 1
             return
         inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
@@ -150,6 +169,8 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 carry_out(core.handle(item))
             else:
                 key, payload = item
+                with held_lock:
+                    held[0] -= len(payload)
                 carry_out(core.handle(LogBatch(key, payload, time.monotonic(), wall_ns())))
     finally:
         life.usage.mark_run_end()  # before its callback thread ends with the subscriber
@@ -158,7 +179,8 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
             writer.close()
         finally:
             live_report = live.close() if live is not None else None  # after the file is final
-    summary = {"path": str(path), **core.summary(), **life.usage.report()}
+    summary = {"path": str(path), **core.summary(), "inbox_turned_away": dict(turned_away),
+               **life.usage.report()}
     if live_report is not None:
         summary["live"] = live_report
     return summary

@@ -54,9 +54,12 @@ recording that no plant's meta reached (its ``fallback``: a recording of some se
 When the recording may end (decided at a :class:`Tick`, which also says how many events its driver
 holds unfed): on a signal (:class:`Stop`); else, with ``expect_sources``, once each of them has
 stopped; else, unless ``keep_running``, once the loop it records has ended (:func:`loop_ended`).
-That starts the drain (:class:`Draining`): the driver's backlog is always written out first, then
+That starts the drain (:class:`Draining`): the driver's backlog is written out first, then
 the recorder waits for records still in flight until every source that started has stopped or
 nothing has come for ``quiet_s``, at most ``drain_s`` after the drain began (:class:`Finish`).
+After a signal the recording ends within :data:`STOP_WITHIN_S` whatever still comes: under a flood
+the backlog need never empty, so at that deadline the recorder finishes with what it has written,
+and :class:`Finish` says how many events it left unread (``unread``, also in the summary).
 
 This module is sans-IO, like :mod:`sdnloop.plant_core` and :mod:`pathsim.shaper_core`: the core is
 fed events with the clock values they came at (monotonic seconds for the drain, Unix ns for the
@@ -235,9 +238,15 @@ class Draining(NamedTuple):
 
 
 class Finish(NamedTuple):
-    """The recording may end now: nothing is left to write, by the drain's rules."""
+    """The recording may end now: nothing is left to write, by the drain's rules (``unread``: the
+    events the driver still held when a signal's deadline came)."""
 
     ended_by: str
+    unread: int = 0
+
+
+#: Seconds from a stop request (SIGINT, SIGTERM) to the end of the recording, under any flood.
+STOP_WITHIN_S = 1.5
 
 
 Effect = Write | Draining | Finish
@@ -269,6 +278,7 @@ class RecorderCore:
         # the stop and drain
         self.signalled = False
         self.ended_by: str | None = None
+        self.unread = 0  # events left unread when a signal's deadline came
         self._drain_until: float | None = None
         self._last_rx: float | None = None  # monotonic time of the last batch (or the beginning)
         # admission and numbering
@@ -308,7 +318,7 @@ class RecorderCore:
                 "gaps": dict(self.gaps), "rejected_batches": dict(self.rejected),
                 "oversized_payloads": self.oversized, "sources_started": sorted(self.started),
                 "sources_stopped": sorted(self.stopped),
-                "missing_stopped": sorted(self.started - self.stopped)}
+                "missing_stopped": sorted(self.started - self.stopped), "unread_at_stop": self.unread}
 
     # -- a batch ----------------------------------------------------------------------------
     def _on_batch(self, event: LogBatch) -> list[Effect]:
@@ -435,9 +445,16 @@ class RecorderCore:
             why = self._why_end()
             if why is None:
                 return out
-            self.ended_by, self._drain_until = why, now + self.drain_s
+            drain_s = min(self.drain_s, STOP_WITHIN_S) if why == "signal" else self.drain_s
+            self.ended_by, self._drain_until = why, now + drain_s
             out.append(Draining(why))
         assert self._drain_until is not None  # set with ended_by
+        if self.signalled and self._drain_until > now + STOP_WITHIN_S:  # a signal during a drain
+            self._drain_until = now + STOP_WITHIN_S
+        if self.signalled and backlog > 0 and now > self._drain_until:
+            self.unread = backlog  # a flood kept the backlog up: the stop comes first
+            out.append(Finish(self.ended_by, backlog))
+            return out
         if backlog == 0:  # a backlog is always written out first
             everyone_done = self.started <= self.stopped
             quiet = self._last_rx is None or now - self._last_rx >= self.quiet_s

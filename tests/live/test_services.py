@@ -30,6 +30,7 @@ from helpers import (
     run_sdnloop,
     shared_keys,
     spawn,
+    wait_for,
     wait_line,
     wait_matching,
     wait_sample,
@@ -51,6 +52,7 @@ from sdnloop.wire import (
     keys_key,
     load_keys,
     log_context,
+    log_key,
     new_keys,
     pack_apply,
     pack_state,
@@ -530,6 +532,52 @@ def test_the_recorder_keeps_only_batches_its_source_signed_and_a_forged_stopped_
     rejects = run.records("/recorder/reject")
     assert Counter(r.reason for r in rejects) == expected
     assert {r.source for r in rejects} == {"actuator", "intruder", "actuator-4242"}
+
+
+def test_a_recorder_flooded_with_forged_batches_ends_soon_after_sigterm(tmp_path, watch):
+    """An outsider puts 1 MiB forged batches on a log key as fast as it can (bounded in count and
+    time); SIGTERM still ends the recording (STOP_WITHIN_S after the signal: asserted loosely here,
+    the machine's load moves it), the file is whole, and what the inbox could not hold is counted,
+    not kept."""
+    import threading
+
+    from sdnloop.app.recorder import INBOX_BYTES
+
+    t0 = time.time() + 600.0  # no loop runs: only the flood reaches it
+    rec, rport = start("record", "--scenario", str(SCENARIO), "--t0", repr(t0), "--out",
+                       str(tmp_path / "flood.mcap"), "--sources", "plant", *watch.args)
+    watch.wait(rec, "loop1", "record")
+    outsider = open_session(SessionOptions(connect=[f"tcp/127.0.0.1:{rport}"]))
+    pub = outsider.declare_publisher(log_key("loop1", "plant"))
+    assert wait_matching(pub), "the recorder's subscription did not come"
+    junk = b"SL" + bytes(1 << 20)  # a batch's size, no batch: refused once read
+    sent = [0]
+    stop = threading.Event()
+
+    def flood() -> None:
+        end = time.monotonic() + 30
+        while not stop.is_set() and sent[0] < 4000 and time.monotonic() < end:
+            pub.put(junk)
+            sent[0] += 1
+
+    flooder = threading.Thread(target=flood)
+    flooder.start()
+    try:
+        assert wait_for(lambda: sent[0] >= 300, timeout=30), "300 forged batches were not sent"
+        rec.send_signal(signal.SIGTERM)
+        signalled = time.monotonic()
+        code, summary, err = finish(rec, timeout_s=30)
+        took = time.monotonic() - signalled
+    finally:
+        stop.set()
+        flooder.join(30)
+        outsider.close()
+    assert code == 0 and summary["ended_by"] == "signal", err
+    assert took < 15, took  # the design's bound is STOP_WITHIN_S; exiting also closes the file
+    refused = sum(summary["rejected_batches"].values()) + summary["unread_at_stop"]
+    assert refused + sum(summary["inbox_turned_away"].values()) >= 1
+    assert INBOX_BYTES < 100 << 20  # what it may hold unread, by design
+    assert read_run(tmp_path / "flood.mcap", require_meta=False) is not None  # the file is whole
 
 
 def test_controller_uses_the_design_core_gain_and_refuses_an_unstabilizable_scenario():

@@ -27,6 +27,7 @@ from sdnloop.log.contract import (
 from sdnloop.log.recorder_core import (
     BATCH_WINDOW,
     SOURCE,
+    STOP_WITHIN_S,
     Begin,
     Draining,
     Finish,
@@ -355,15 +356,38 @@ def test_after_a_signal_a_source_still_running_is_waited_for_until_quiet():
 
 
 def test_the_drain_ends_at_its_deadline_however_busy_the_sources_are():
-    core = RecorderCore(LOOP, M, quiet_s=0.5, drain_s=2.0)
+    core = RecorderCore(LOOP, M, quiet_s=0.5, drain_s=1.2)
     core.handle(batch("plant", 0, event(0, "started", "plant"), now=1.0))
     core.handle(Stop())
     assert core.handle(Tick(1.0)) == [Draining("signal")]
-    for n in range(1, 11):  # a batch every 0.2 s up to 3.0: never quiet
+    for n in range(1, 6):  # a batch every 0.2 s up to 2.0: never quiet
         now = 1.0 + 0.2 * n
         core.handle(batch("plant", n, state(n - 1), now=now))
         assert core.handle(Tick(now)) == [], now
-    assert core.handle(Tick(3.05)) == [Finish("signal")]  # 2 s after the drain began
+    assert core.handle(Tick(2.25)) == [Finish("signal")]  # drain_s after the drain began
+
+
+def test_a_signal_ends_the_recording_within_its_deadline_under_a_flood():
+    """After SIGTERM a flood keeps the driver's backlog up forever: the recording still ends
+    STOP_WITHIN_S after the signal, saying how many events it left unread."""
+    core = RecorderCore(LOOP, M, quiet_s=0.5, drain_s=5.0)
+    core.handle(batch("plant", 0, event(0, "started", "plant"), now=1.0))
+    core.handle(Stop())
+    assert core.handle(Tick(1.0, backlog=500)) == [Draining("signal")]
+    for n in range(1, 8):  # still 500 queued every 0.2 s: never empty
+        assert core.handle(Tick(1.0 + 0.2 * n, backlog=500)) == [], n
+    assert core.handle(Tick(1.0 + STOP_WITHIN_S + 0.01, backlog=480)) == [Finish("signal", 480)]
+    assert core.summary()["unread_at_stop"] == 480 and STOP_WITHIN_S < 2.0
+
+
+def test_a_signal_during_a_long_drain_brings_its_end_forward():
+    core = RecorderCore(LOOP, M, quiet_s=0.5, drain_s=5.0)
+    core.handle(batch("plant", 0, event(0, "started", "plant"), now=1.0))
+    run_whole_loop(core, {"pathsim": None})
+    assert core.handle(Tick(1.0, backlog=9)) == [Draining("loop_ended")]
+    core.handle(Stop())
+    assert core.handle(Tick(1.2, backlog=9)) == []
+    assert core.handle(Tick(1.2 + STOP_WITHIN_S + 0.01, backlog=9)) == [Finish("loop_ended", 9)]
 
 
 def test_with_expected_sources_a_whole_loop_that_ended_does_not_end_it():
@@ -401,7 +425,7 @@ def test_the_summary_reports_what_was_counted():
     assert core.summary() == {
         "ended_by": None, "records": 3, "gaps": {"plant:/plant/state": 1},
         "rejected_batches": {"replayed": 1}, "oversized_payloads": 1, "sources_started": ["plant"],
-        "sources_stopped": [], "missing_stopped": ["plant"]}
+        "sources_stopped": [], "missing_stopped": ["plant"], "unread_at_stop": 0}
 
 
 def test_a_recording_that_no_plants_meta_reached_ends_with_the_recorders_own():
