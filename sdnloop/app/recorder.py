@@ -55,6 +55,7 @@ from sdnloop.log.recorder_core import (
     Draining,
     Effect,
     Finish,
+    InboxBudget,
     LogBatch,
     Oversized,
     RecorderCore,
@@ -68,10 +69,13 @@ from sdnloop.service.lifecycle import Lifecycle
 from sdnloop.service.log_stream import LOG_NICE
 from sdnloop.wire import MAX_LOG_BYTES, log_all_key
 
-#: Most bytes of log batches the recorder holds unread. A flood that outruns the writer is turned
-#: away beyond it (each batch counted per key in the summary's ``inbox_turned_away``, not copied),
-#: so the recorder's memory stays bounded; what is queued is kept and written.
+#: Most bytes of log batches the recorder holds unread, and of one log key's. A flood that outruns
+#: the writer is turned away beyond them (each batch counted per key in the summary's
+#: ``inbox_turned_away``, not copied), so the recorder's memory stays bounded and one key's flood
+#: leaves room for the others' (:class:`~sdnloop.log.recorder_core.InboxBudget`); what is queued is
+#: kept and written.
 INBOX_BYTES = 64 << 20
+INBOX_BYTES_PER_KEY = 16 << 20
 
 if TYPE_CHECKING:
     from sdnloop.live.live_view import LiveView
@@ -93,24 +97,20 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
     path = Path(out) if out is not None else default_log_path(cfg.loop)
     path.parent.mkdir(parents=True, exist_ok=True)
     inbox: queue.SimpleQueue[tuple[str, bytes] | Oversized] = queue.SimpleQueue()
-    held = [0]  # bytes in the inbox (the callback adds, the writing thread takes away)
-    held_lock = threading.Lock()
-    turned_away: dict[str, int] = {}  # key -> batches not queued: the inbox held INBOX_BYTES already
+    budget = InboxBudget(INBOX_BYTES, INBOX_BYTES_PER_KEY)
+    budget_lock = threading.Lock()  # the callback admits, the writing thread frees
 
     def on_log(sample: zenoh.Sample) -> None:
         size = len(sample.payload)
         if size > MAX_LOG_BYTES:  # not copied, only its size: a flood of these cannot pile up
             inbox.put(Oversized(str(sample.key_expr), size))
             return
-        with held_lock:
-            full = held[0] + size > INBOX_BYTES
-            if not full:
-                held[0] += size
-        if full:  # a flood outran the writer: what waits is kept, this one is counted, not copied
-            key = str(sample.key_expr)
-            turned_away[key] = turned_away.get(key, 0) + 1
+        key = str(sample.key_expr)
+        with budget_lock:
+            admitted = budget.admit(key, size)
+        if not admitted:  # a flood outran the writer: what waits is kept, this one is counted
             return
-        inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+        inbox.put((key, sample.payload.to_bytes()))
 
     sub = session.declare_subscriber(log_all_key(cfg.loop), on_log)  # early records wait in the inbox
     life.announce_ready()  # it listens: the plant may fix t0 as far as the recorder goes
@@ -169,8 +169,8 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
                 carry_out(core.handle(item))
             else:
                 key, payload = item
-                with held_lock:
-                    held[0] -= len(payload)
+                with budget_lock:
+                    budget.taken(key, len(payload))
                 carry_out(core.handle(LogBatch(key, payload, time.monotonic(), wall_ns())))
     finally:
         life.usage.mark_run_end()  # before its callback thread ends with the subscriber
@@ -179,7 +179,7 @@ def run_record(life: Lifecycle, out: Path | None = None, *,
             writer.close()
         finally:
             live_report = live.close() if live is not None else None  # after the file is final
-    summary = {"path": str(path), **core.summary(), "inbox_turned_away": dict(turned_away),
+    summary = {"path": str(path), **core.summary(), "inbox_turned_away": dict(budget.turned_away),
                **life.usage.report()}
     if live_report is not None:
         summary["live"] = live_report

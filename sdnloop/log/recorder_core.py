@@ -249,6 +249,34 @@ class Finish(NamedTuple):
 STOP_WITHIN_S = 1.5
 
 
+class InboxBudget:
+    """The recorder's inbox, bounded in bytes overall and per key (one log key a source): a batch is
+    admitted while it fits both, else turned away and counted for its key, never copied. A flood on
+    one key (a made-up source, or a service's own) fills that key's share only, so the other
+    sources' batches still get in. Sans-IO like the core: its driver admits from the Zenoh
+    callback and frees from the writing thread, under one lock of its own."""
+
+    def __init__(self, total_bytes: int, per_key_bytes: int) -> None:
+        self.total_bytes, self.per_key_bytes = total_bytes, per_key_bytes
+        self.held = 0
+        self._by_key: dict[str, int] = defaultdict(int)
+        self.turned_away: dict[str, int] = defaultdict(int)
+
+    def admit(self, key: str, size: int) -> bool:
+        """Whether a batch of ``size`` bytes on ``key`` may wait in the inbox (counted if not)."""
+        if self.held + size > self.total_bytes or self._by_key[key] + size > self.per_key_bytes:
+            self.turned_away[key] += 1
+            return False
+        self.held += size
+        self._by_key[key] += size
+        return True
+
+    def taken(self, key: str, size: int) -> None:
+        """A batch of ``key`` left the inbox (fed to the core)."""
+        self.held -= size
+        self._by_key[key] -= size
+
+
 Effect = Write | Draining | Finish
 
 

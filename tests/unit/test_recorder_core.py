@@ -31,6 +31,7 @@ from sdnloop.log.recorder_core import (
     Begin,
     Draining,
     Finish,
+    InboxBudget,
     LocalRecord,
     LogBatch,
     Oversized,
@@ -442,3 +443,18 @@ def test_a_recording_that_no_plants_meta_reached_ends_with_the_recorders_own():
     core.handle(LocalRecord(TOPIC_META, fallback, LOG_NS, "plant"))
     core.handle(local("stopped", "plant", 0))
     assert core.handle(Tick(1.0)) == [Draining("sources"), Finish("sources")]
+
+
+def test_one_keys_flood_leaves_the_inbox_room_for_the_other_keys():
+    """A flood on one log key fills that key's share of the inbox only: the other sources' batches
+    are still admitted; what does not fit is counted for its key; freed room is admitted again."""
+    budget = InboxBudget(total_bytes=100, per_key_bytes=40)
+    flood = "sdnloop/loop1/log/madeup"
+    admitted = sum(budget.admit(flood, 10) for _ in range(50))
+    assert admitted == 4 and budget.turned_away[flood] == 46
+    assert all(budget.admit("sdnloop/loop1/log/plant", 10) for _ in range(4))
+    assert budget.admit("sdnloop/loop1/log/actuator", 20)
+    assert not budget.admit("sdnloop/loop1/log/controller", 30)  # the whole inbox is full now
+    assert budget.turned_away["sdnloop/loop1/log/controller"] == 1
+    budget.taken(flood, 10)
+    assert budget.admit("sdnloop/loop1/log/controller", 10) and budget.held == 100
