@@ -41,6 +41,7 @@ from sdnloop.log.contract import (
     parse_record,
     row_list_adapter,
 )
+from sdnloop.log.records_cdr import decode_record, encode_fields
 from sdnloop.log.recover import recover
 from sdnloop.offline.info import describe, format_info
 from sdnloop.plant import Plant
@@ -238,6 +239,33 @@ def test_no_core_takes_a_mutated_packet_or_raises(payload):
     plant = PlantCore("loop1", Plant(a_h, b_h, np.array([1.0])), 1, 1.0, 10, macs=_RUN["plant"].macs)
     assert all(isinstance(e, Fault) for e in plant.on_apply(payload, 1.0)) or payload == GENUINE_APPLY
     assert plant.integrated == 1 or payload == GENUINE_APPLY
+
+
+HOT_RECORDS = {
+    TOPIC_STATE: {"seq": 3, "k": 3, "t": 3.0, "x": [1.5, -2.0]},
+    "/controller/command": {"seq": 3, "k": 3, "t_send": 3.0, "u": [0.5], "x_hat": [1.0, 2.0]},
+    "/actuator/apply": {"seq": 3, "k": 3, "t_deadline": 5.0, "t_applied": 5.0, "applied": True, "flow": 1,
+                        "u": [0.5]},
+    "/actuator/arrival": {"seq": 3, "k": 3, "flow": 2, "t_arrive": 4.5, "on_time": True},
+    flow_topic(1): {"seq": 3, "k": 3, "flow": 1, "t_in": 3.0, "delay": 0.5, "t_out": 3.5},
+}
+VALID_CDR = [(topic, encode_fields(topic, fields)) for topic, fields in HOT_RECORDS.items()]
+
+
+@FUZZ
+@given(st.sampled_from(VALID_CDR).flatmap(lambda tv: st.tuples(st.just(tv[0]), mutated(tv[1])
+                                                                 | st.binary(max_size=120))))
+def test_a_hot_record_decodes_validated_or_names_why(case):
+    """Any bytes on a hot topic (a mutated genuine CDR record, or junk) decode to a record that
+    holds its model's rules, or fail with one line: never a crash, never an invalid record."""
+    topic, data = case
+    try:
+        record = decode_record(topic, data)
+    except LogError as exc:
+        assert "\n" not in str(exc)
+    else:
+        again = type(record).model_validate(record.model_dump())  # the model's own rules hold
+        assert again == record and encode_fields(topic, record.model_dump()) is not None
 
 
 @FUZZ
