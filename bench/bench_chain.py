@@ -103,7 +103,7 @@ def write_signed_log(path: Path, keys_dir: Path, records: int) -> int:
     chains = {r: LogChain(LOOP, Identity(r, i, keys[r]).signer(log_context(LOOP, t0, r)))
               for i, r in enumerate(ROLES, 1)}
     core = RecorderCore(LOOP, 2,
-                        verifier_for=lambda r, s: verify.verifier(r, log_context(LOOP, t0, s), False))
+                        verifier_for=lambda r, s: verify.verifier(r, log_context(LOOP, t0, s)))
     written = 0
     with RunLogWriter(path, flush_interval_s=None) as writer:
         def feed(source: str, frames, final: bool = False) -> None:

@@ -91,8 +91,8 @@ class _Auth:
         assert self._signer is not None, "the recorder signs nothing"
         return self._signer(body)
 
-    def verifier(self, role: str, cache: bool = True) -> Verifier:
-        return self._ring.verifier(role, self._context, cache)
+    def verifier(self, role: str) -> Verifier:
+        return self._ring.verifier(role, self._context)
 
 
 def spread_us(seconds, unit: float = 1e6) -> dict[str, float]:
@@ -192,7 +192,7 @@ def main(argv: list[str]) -> None:
         channels: dict[str, int] = {}
         lock = threading.Lock()
 
-        verifiers = {r: auth.verifier(r, cache=False) for r in SIGNING_ROLES} if auth else {}
+        verifiers = {r: auth.verifier(r) for r in SIGNING_ROLES} if auth else {}
 
         def on_log(sample: zenoh.Sample) -> None:
             src = str(sample.key_expr).rsplit("/", 1)[1]

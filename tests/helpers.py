@@ -345,8 +345,9 @@ class PlayedRoles:
         from sdnloop.wire import load_keys
 
         self._never = StopFlag(install=False)
-        self.keys = {role: RunKeys(loop, t0, ns, m, load_keys(keydir, role).identity,
-                                   load_keys(keydir, role).keyring) for role, ns in names.items()}
+        held = {role: load_keys(keydir, role) for role in names}
+        self.keys = {role: RunKeys(loop, t0, ns, m, held[role].identity, held[role].keyring)
+                     for role, ns in names.items()}
         # the plant first: the others' announcements repeat its run id
         order = sorted(self.keys, key=lambda role: role != "plant")
         self.exchanges = [KeyExchange(session, self.keys[role]) for role in order]

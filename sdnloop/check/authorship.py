@@ -303,7 +303,7 @@ def _verify(source: str, stream: _Stream, keyring: Keyring, context: bytes, foun
     run of links, each batch's where that fails; findings for what does not hold."""
     role = role_of_source(source)
     try:
-        check = keyring.verifier(role, context, False)
+        check = keyring.verifier(role, context)
     except SdnloopError as exc:
         found.append(_finding(TOPIC_SEAL, None, f"{source}: {exc}"))
         stream.failed |= set(stream.batches)

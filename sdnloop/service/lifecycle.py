@@ -88,7 +88,7 @@ class Lifecycle:
         assert self._exchange is not None
         return t0_from_plant(self._exchange, self.stop)
 
-    def _start_keys(self, t0: float | None, acceptable=None) -> None:
+    def _start_keys(self, t0: float | None, acceptable: Callable[[float], bool] | None = None) -> None:
         """This service's side of the run's key agreement (once); the recorder only listens."""
         keys = self.cfg.keys
         if keys is None or self._exchange is not None:
@@ -131,13 +131,13 @@ class Lifecycle:
         return rid.hex() if rid is not None else None
 
     def log_verifier(self, role: str, source: str) -> Verifier | None:
-        """Checks the log batches of ``source``, which ``role`` must have signed (no cache: batches
-        are large and never repeat); None when authentication is off."""
+        """Checks the log batches of ``source``, which ``role`` must have signed; None when
+        authentication is off."""
         if self.cfg.keys is None:
             return None
         assert self.t0 is not None  # agreed first (begin, or agree_t0 for the recorder)
         context = log_context(self.cfg.loop, self.t0, source)
-        return self.cfg.keys.keyring.verifier(role, context, cache=False)
+        return self.cfg.keys.keyring.verifier(role, context)
 
     def started(self, others: list[zenoh.Publisher], **detail) -> None:
         """Wait (bounded) for the recorder and for a subscriber on each of ``others``; refuse a run

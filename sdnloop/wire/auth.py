@@ -24,7 +24,6 @@ and hand-written ones are a classic way to get them wrong (the choice and its co
 from __future__ import annotations
 
 import struct
-import threading
 from dataclasses import dataclass
 
 import nacl.exceptions
@@ -41,8 +40,6 @@ SIGNING_ROLES: dict[str, tuple[str, ...]] = {  # and the links each tags (sdnloo
     "actuator": ("keys", "log"),
 }
 SIGNATURE_BYTES = 64
-#: Valid signatures a verifier remembers (a command's copies share one; a few commands in flight).
-VERIFIED_CACHE = 64
 #: Reasons a signed-channel consumer refuses a message that parsed.
 AUTH_REASONS = frozenset({"unsigned", "unknown_key", "wrong_role", "bad_signature"})
 
@@ -104,30 +101,24 @@ class Keyring:
     def ids_of(self, role: str) -> list[int]:
         return sorted(i for i, (r, _) in self.keys.items() if r == role)
 
-    def verifier(self, role: str, context: bytes, cache: bool = True) -> Verifier:
+    def verifier(self, role: str, context: bytes) -> Verifier:
         """Checks messages of ``context`` that ``role`` must have signed."""
-        return Verifier(self, role, context, cache)
+        return Verifier(self, role, context)
 
 
 class Verifier:
-    """Answers "does this message carry a valid signature of the expected role" for one context.
+    """Answers "does this message carry a valid signature of the expected role" for one context
+    (a log batch or a key announcement: each is signed once and never repeats, so nothing is
+    remembered between checks)."""
 
-    It remembers the last :data:`VERIFIED_CACHE` signatures it found valid, with the bytes they
-    cover: the ``m`` copies of a command share one signature over the same bytes, so only the first
-    costs a verification. A hit needs the very same signature over the very same bytes, which is a
-    valid signature whatever else is true; anything else is verified in full."""
+    __slots__ = ("_context", "_keys", "role")
 
-    __slots__ = ("_cache", "_context", "_keys", "_lock", "_verified", "role")
-
-    def __init__(self, ring: Keyring, role: str, context: bytes, cache: bool = True) -> None:
+    def __init__(self, ring: Keyring, role: str, context: bytes) -> None:
         if role not in SIGNING_ROLES:
             raise InputError(f"role: expected one of {', '.join(SIGNING_ROLES)}, got {role!r}")
         self.role = role
         self._keys = ring.keys
         self._context = context
-        self._cache = cache  # off where messages are large and never repeat (log batches)
-        self._verified: dict[bytes, bytes] = {}  # signature -> the bytes it was verified over
-        self._lock = threading.Lock()  # callbacks of several Zenoh threads may share a verifier
 
     def failure(self, key_id: int, signed: bytes, sig: bytes | None) -> str | None:
         """None if ``sig`` is ``role``'s signature of ``signed``, else the reason (:data:`AUTH_REASONS`)."""
@@ -139,19 +130,10 @@ class Verifier:
         role, key = entry
         if role != self.role:
             return "wrong_role"  # a valid key of another role: it may not speak on this channel
-        if self._cache:
-            with self._lock:
-                if self._verified.get(sig) == signed:
-                    return None
         try:
             key.verify(self._context + signed, sig)
         except (nacl.exceptions.BadSignatureError, ValueError):
             return "bad_signature"
-        if self._cache:
-            with self._lock:
-                if len(self._verified) >= VERIFIED_CACHE:
-                    del self._verified[next(iter(self._verified))]  # the oldest
-                self._verified[sig] = signed
         return None
 
 

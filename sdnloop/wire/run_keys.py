@@ -198,7 +198,7 @@ class RunKeys:
         if self.t0 is not None and ann.t0 != self.t0:
             return "wrong_run"
         role = role_of_source(ann.name)
-        failure = self.keyring.verifier(role, keys_context(self.loop, ann.t0), cache=False).failure(
+        failure = self.keyring.verifier(role, keys_context(self.loop, ann.t0)).failure(
             signed[4] if len(signed) > 4 else 0, signed, sig)
         if failure is not None:
             return failure

@@ -112,7 +112,7 @@ def record_log(path: Path, batches: dict[str, list[bytes]], *, verifies: bool = 
     """The recorder's core fed ``batches`` (per source, taken in turn), its writes carried out; it
     refuses ``refused`` of them."""
     def verifier_for(role: str, source: str):
-        return RING.verifier(role, log_context(LOOP, T0, source), cache=False)
+        return RING.verifier(role, log_context(LOOP, T0, source))
 
     core = RecorderCore(LOOP, 1, verifier_for=verifier_for if verifies else None)
     with RunLogWriter(path, flush_interval_s=None) as writer:

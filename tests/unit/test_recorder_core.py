@@ -60,7 +60,7 @@ def log_signer(source: str, role: str | None = None, *, key_of: str | None = Non
 
 
 def verifier_for(role: str, source: str):
-    return ROLE_RING.verifier(role, log_context(LOOP, T0, source), cache=False)
+    return ROLE_RING.verifier(role, log_context(LOOP, T0, source))
 
 
 def state(seq: int, k: int | None = None) -> PlantState:

@@ -62,25 +62,25 @@ def test_an_announcement_is_taken_only_from_its_roles_identity_for_this_run():
     actuator.on_announcement(plant.announcement("plant"))
     genuine = actuator.announcement("actuator")
     context = keys_context(LOOP, T0)
-    refused = {
-        "malformed": b"junk",
-        "wrong_loop": pack_announcement("loop2", T0, plant.run_id, 1, "actuator", actuator.public,
-                                        identity("actuator").signer(keys_context("loop2", T0))),
-        "wrong_run": pack_announcement(LOOP, T0 + 1, plant.run_id, 1, "actuator", actuator.public,
-                                       identity("actuator").signer(keys_context(LOOP, T0 + 1))),
-        "wrong_run ": pack_announcement(LOOP, T0, bytes(16), 1, "actuator", actuator.public,
-                                        identity("actuator").signer(context)),  # another run id
+    refused = [
+        ("malformed", b"junk"),
+        ("wrong_loop", pack_announcement("loop2", T0, plant.run_id, 1, "actuator", actuator.public,
+                                         identity("actuator").signer(keys_context("loop2", T0)))),
+        ("wrong_run", pack_announcement(LOOP, T0 + 1, plant.run_id, 1, "actuator", actuator.public,
+                                        identity("actuator").signer(keys_context(LOOP, T0 + 1)))),
+        ("wrong_run", pack_announcement(LOOP, T0, bytes(16), 1, "actuator", actuator.public,
+                                        identity("actuator").signer(context))),  # another run id
         # the pathsim key claiming the actuator's name: a valid key of another role
-        "wrong_role": pack_announcement(LOOP, T0, plant.run_id, 1, "actuator", bytes(32),
-                                        identity("pathsim").signer(context)),
-        "bad_signature": genuine[:-1] + bytes([genuine[-1] ^ 1]),
-        "not_a_peer": pack_announcement(LOOP, T0, plant.run_id, 1, "pathsim-9", bytes(32),
-                                        identity("pathsim").signer(context)),
-        "unsigned": genuine[:4] + b"\0" + genuine[5:-64],
-    }
-    for reason, payload in refused.items():
-        assert controller.on_announcement(payload) == reason.strip(), reason
-    assert controller.refused == dict(Counter(r.strip() for r in refused))
+        ("wrong_role", pack_announcement(LOOP, T0, plant.run_id, 1, "actuator", bytes(32),
+                                         identity("pathsim").signer(context))),
+        ("bad_signature", genuine[:-1] + bytes([genuine[-1] ^ 1])),
+        ("not_a_peer", pack_announcement(LOOP, T0, plant.run_id, 1, "pathsim-9", bytes(32),
+                                         identity("pathsim").signer(context))),
+        ("unsigned", genuine[:4] + b"\0" + genuine[5:-64]),
+    ]
+    for reason, payload in refused:
+        assert controller.on_announcement(payload) == reason, reason
+    assert controller.refused == dict(Counter(reason for reason, _ in refused))
     assert controller.missing() == ["actuator", "pathsim-1", "pathsim-2"]
     assert controller.on_announcement(genuine) is None
     assert "command" not in actuator.macs.keys  # the actuator has not taken the controller's yet
