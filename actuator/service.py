@@ -58,10 +58,10 @@ def run_actuator(life: Lifecycle) -> dict:
             log.emit(TOPIC_REJECT, **rec)
 
     def on_copy(sample: zenoh.Sample) -> None:
-        now = clock.now()
         via = flow_of_key(str(sample.key_expr))  # the flow a copy travels on must be the one it names
-        with lock:
-            arrival = core.on_copy(sample.payload.to_bytes(), now, via=via)
+        payload = sample.payload.to_bytes()
+        with lock:  # stamped under the lock: a copy the deadline thread decided without is stamped after it
+            arrival = core.on_copy(payload, clock.now(), via=via)
         record(arrival)
 
     sub = session.declare_subscriber(flow_rx_all_key(cfg.loop), on_copy)

@@ -103,9 +103,9 @@ def run_plant(life: Lifecycle) -> dict:
         return wake
 
     def on_apply(sample: zenoh.Sample) -> None:
-        now = clock.now()
-        with lock:
-            effects = core.on_apply(sample.payload.to_bytes(), now)
+        payload = sample.payload.to_bytes()
+        with lock:  # stamped under the lock: an apply the clock thread integrated without is stamped after it
+            effects = core.on_apply(payload, clock.now())
         carry_out(effects)
 
     sub = session.declare_subscriber(apply_key(cfg.loop), on_apply)
