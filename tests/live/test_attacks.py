@@ -193,7 +193,9 @@ def test_an_outside_attacker_changes_nothing_the_log_can_see(tmp_path, watch):
     assert sent["past_shaper"] >= 1
     # the shaper carries genuine copies only
     assert summaries["pathsim"]["refused"] >= sent["command_tx"] + sent["moved"] // 2
-    assert summaries["plant"]["bad_apply"] >= sent["apply"]
+    # (a forged apply for an interval already integrated when it comes is refused as late, before
+    # its tag is looked at: under load the attacker's "now" lags the plant's)
+    assert summaries["plant"]["bad_apply"] + summaries["plant"]["apply_late"] >= sent["apply"]
     assert summaries["controller"]["bad_state"] >= sent["state"]
     assert np.isfinite(states[STEPS + d])
     # and offline, from the file and the public keyring alone: every record is what its role signed
