@@ -18,26 +18,68 @@
 Every error is an :class:`~sdnloop.errors.SdnloopError`: :class:`~sdnloop.errors.InputError` for
 bad input, :class:`~sdnloop.errors.LogError` for a log that cannot be read,
 :class:`~sdnloop.errors.MissingDependency` for an optional package not installed.
+
+Each name is loaded from its module on first use (PEP 562), so that a command which needs one call
+(``sdnloop bounds``: :func:`bounds`) imports that call's module, not the numerics of every other.
 """
 
-from sdnloop.api.live import run_live
-from sdnloop.api.logs import check_log, read_log
-from sdnloop.api.loop import Design, Exp, Loop
-from sdnloop.api.offline import Simulation, SweepResult, simulate, sweep
-from sdnloop.api.paper_check import PaperCheck, paper
-from sdnloop.api.shared import SharedSimulation, simulate_shared
-from sdnloop.api.theory import Bounds, HSet, PmaxResult, RobustResult, bounds, hset, pmax, robust
-from sdnloop.check.run import Verdict
-from sdnloop.log.convert import Conversion, convert
-from sdnloop.log.reader import RunLog, TopicLog
-from sdnloop.log.recover import Recovery, recover
-from sdnloop.offline.info import LogInfo, TopicInfo, info
-from sdnloop.offline.plot import LogFigures, plot_log
-from sdnloop.offline.resim import Resim, resim
-from sdnloop.wire.keyfiles import new_keys
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sdnloop.api.live import run_live
+    from sdnloop.api.logs import check_log, read_log
+    from sdnloop.api.loop import Design, Exp, Loop
+    from sdnloop.api.offline import Simulation, SweepResult, simulate, sweep
+    from sdnloop.api.paper_check import PaperCheck, paper
+    from sdnloop.api.shared import SharedSimulation, simulate_shared
+    from sdnloop.api.theory import Bounds, HSet, PmaxResult, RobustResult, bounds, hset, pmax, robust
+    from sdnloop.check.run import Verdict
+    from sdnloop.log.convert import Conversion, convert
+    from sdnloop.log.reader import RunLog, TopicLog
+    from sdnloop.log.recover import Recovery, recover
+    from sdnloop.offline.info import LogInfo, TopicInfo, info
+    from sdnloop.offline.plot import LogFigures, plot_log
+    from sdnloop.offline.resim import Resim, resim
+    from sdnloop.wire.keyfiles import new_keys
 
 __all__ = ["Bounds", "Conversion", "Design", "Exp", "HSet", "LogFigures", "LogInfo", "Loop", "PaperCheck",
            "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "SharedSimulation", "Simulation",
            "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds", "check_log", "convert", "hset",
            "info", "new_keys", "paper", "plot_log", "pmax", "read_log", "recover", "resim", "robust",
            "run_live", "simulate", "simulate_shared", "sweep"]
+
+#: Each module and the names of :data:`__all__` it defines.
+_MODULES: dict[str, tuple[str, ...]] = {
+    "sdnloop.api.live": ("run_live",),
+    "sdnloop.api.logs": ("check_log", "read_log"),
+    "sdnloop.api.loop": ("Design", "Exp", "Loop"),
+    "sdnloop.api.offline": ("Simulation", "SweepResult", "simulate", "sweep"),
+    "sdnloop.api.paper_check": ("PaperCheck", "paper"),
+    "sdnloop.api.shared": ("SharedSimulation", "simulate_shared"),
+    "sdnloop.api.theory": ("Bounds", "HSet", "PmaxResult", "RobustResult", "bounds", "hset", "pmax",
+                          "robust"),
+    "sdnloop.check.run": ("Verdict",),
+    "sdnloop.log.convert": ("Conversion", "convert"),
+    "sdnloop.log.reader": ("RunLog", "TopicLog"),
+    "sdnloop.log.recover": ("Recovery", "recover"),
+    "sdnloop.offline.info": ("LogInfo", "TopicInfo", "info"),
+    "sdnloop.offline.plot": ("LogFigures", "plot_log"),
+    "sdnloop.offline.resim": ("Resim", "resim"),
+    "sdnloop.wire.keyfiles": ("new_keys",),
+}
+_HOMES = {name: module for module, names in _MODULES.items() for name in names}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOMES:
+        value = getattr(importlib.import_module(_HOMES[name]), name)
+        globals()[name] = value  # looked up once
+        return value
+    raise AttributeError(f"module 'sdnloop.api' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_HOMES})

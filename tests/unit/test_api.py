@@ -38,6 +38,21 @@ def test_the_package_names_every_api_name_and_imports_no_numerics_until_one_is_u
         sdnloop.Lopo  # noqa: B018
 
 
+def test_a_command_of_one_call_imports_that_calls_module_only():
+    """``sdnloop.api`` loads each name from its module on first use: the theory's calls (``sdnloop
+    bounds``) do not import the live run, the logs or the simulators."""
+    import sdnloop.api
+
+    assert set(sdnloop.api._HOMES) == set(sdnloop.api.__all__)
+    for name in sdnloop.api.__all__:
+        assert getattr(sdnloop.api, name).__name__ == name
+    code = ("import sys; from sdnloop.api.theory import bounds; "
+            "print(*(m in sys.modules for m in ('sdnloop.api.live', 'sdnloop.api.logs', "
+            "'sdnloop.api.shared', 'sdnloop.offline.simulate', 'zenoh', 'mcap')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False"] * 6
+
+
 def test_the_loop_of_a_scenario_file_designs_as_the_commands_do():
     loop = sdnloop.Loop.from_scenario(PAPER)
     design = loop.design(moments=3)
