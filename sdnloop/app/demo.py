@@ -15,9 +15,11 @@ a child that fails makes the demo exit non-zero, naming it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 
@@ -84,7 +86,11 @@ def configure_demo(parser: argparse.ArgumentParser) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> Result:
-    scenario_path, scenario_note = _scenario_file(args)
+    with _scenario_file(args) as (scenario_path, scenario_note):
+        return _run_demo(args, scenario_path, scenario_note)
+
+
+def _run_demo(args: argparse.Namespace, scenario_path: Path, scenario_note: str) -> Result:
     if is_shared_scenario(scenario_path):  # several loops over shared links (its --seed: the cross traffic's)
         from sdnloop.app.shared_demo import run_shared_demo
 
@@ -145,13 +151,18 @@ def run_demo(args: argparse.Namespace) -> Result:
     return Result(payload=summary, text=summary_text(summary), code=130 if interrupted else 0)
 
 
-def _scenario_file(args: argparse.Namespace) -> tuple[Path, str]:
+@contextlib.contextmanager
+def _scenario_file(args: argparse.Namespace) -> Iterator[tuple[Path, str]]:
+    """The scenario the services read: the file named, or the built-in one written to a folder of
+    its own for the run's length (removed after it)."""
     if args.scenario:
-        return Path(args.scenario).resolve(), args.scenario
-    tmp = Path(tempfile.mkdtemp(prefix="sdnloop-demo-scenario-")) / DEFAULT_SCENARIO
-    tmp.write_text(resources.files("sdnloop.app").joinpath(DEFAULT_SCENARIO).read_text(encoding="utf-8"),
-                   encoding="utf-8")
-    return tmp, "the paper's example (built in)"
+        yield Path(args.scenario).resolve(), args.scenario
+        return
+    with tempfile.TemporaryDirectory(prefix="sdnloop-demo-scenario-") as folder:
+        tmp = Path(folder) / DEFAULT_SCENARIO
+        tmp.write_text(resources.files("sdnloop.app").joinpath(DEFAULT_SCENARIO).read_text(encoding="utf-8"),
+                       encoding="utf-8")
+        yield tmp, "the paper's example (built in)"
 
 
 def _gain(sc, args: argparse.Namespace):
