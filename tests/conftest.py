@@ -16,13 +16,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import contextlib  # noqa: E402
 import fcntl  # noqa: E402
 import json  # noqa: E402
+import shutil  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import pytest  # noqa: E402
-from helpers import PAPER_TOML, LiveLoop, Watch, demo  # noqa: E402
+from helpers import PAPER_TOML, LiveLoop, Watch, demo, shared_keys  # noqa: E402
 
 LIVE = Path(__file__).resolve().parent / "live"
 
@@ -40,6 +41,12 @@ def pytest_collection_modifyitems(items):
     # so that the others make way for them once, not once each; stable, so each file stays together
     items.sort(key=lambda item: (item.get_closest_marker("alone") is not None,
                                  Path(item.path).name not in LONGEST_FIRST))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The key folder of :func:`helpers.shared_keys` goes with the process that made it."""
+    if shared_keys.cache_info().currsize:
+        shutil.rmtree(shared_keys(), ignore_errors=True)
 
 
 def _run_folder(tmp_path_factory) -> Path | None:

@@ -8,7 +8,6 @@ Plain functions (imported as ``from helpers import ...``; ``tests/`` is on ``sys
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import functools
 import json
@@ -297,8 +296,7 @@ def shared_keys() -> Path:
     from sdnloop.wire import new_keys
 
     keys = Path(tempfile.mkdtemp(prefix="sdnloop-test-keys-"))
-    new_keys(keys)
-    atexit.register(shutil.rmtree, keys, True)
+    new_keys(keys)  # removed by tests/conftest.py at the session's end (a pytest-xdist worker runs no atexit)
     return keys
 
 

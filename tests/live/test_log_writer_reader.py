@@ -403,6 +403,7 @@ for k in range(30_000):
     w.write(TOPIC_STATE, {"seq": k, "k": k, "t": float(k), "x": [1.0]})
 w.close()  # writes the backlog (about 0.1 s here)
 print("closing", flush=True)
+sys.stdin.readline()  # the test's go: from here until its SIGTERM, this process spins
 end = time.monotonic() + 30
 while time.monotonic() < end:  # bounded; the SIGTERM ends it
     w.close()  # returns at once: nearly all the time goes to its wait on the closed writer
@@ -411,21 +412,24 @@ while time.monotonic() < end:  # bounded; the SIGTERM ends it
 
 def test_close_from_a_signal_handler_while_the_main_thread_is_in_close(tmp_path):
     """A handler's close() lands at a random instant of the main thread's own close(): neither may
-    wait for the other (a lock held by the interrupted wait would hang the process)."""
+    wait for the other (a lock held by the interrupted wait would hang the process). The children
+    start together but spin one at a time (each from the test's go on its stdin until its SIGTERM):
+    eight spinning at once would take the machine from every other test for seconds."""
     env = REPO_ENV
     rng = random.Random(7)
     paths = [tmp_path / f"race{i}.mcap" for i in range(8)]
-    children = [subprocess.Popen([sys.executable, "-c", CLOSE_RACE_CHILD, str(p)], stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True, env=env) for p in paths]
+    children = [subprocess.Popen([sys.executable, "-c", CLOSE_RACE_CHILD, str(p)], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                for p in paths]
     try:
-        for child in children:
+        for i, child in enumerate(children):
             assert child.stdout.readline().strip() == "closing", child.stderr.read()  # type: ignore[union-attr]
+            child.stdin.write("go\n")  # type: ignore[union-attr]
+            child.stdin.flush()  # type: ignore[union-attr]
             time.sleep(rng.uniform(0.0, 0.2))  # not a wait: a random instant of its close() loop
             child.send_signal(signal.SIGTERM)
-        end = time.monotonic() + 30
-        for i, child in enumerate(children):
             try:
-                code = child.wait(timeout=max(0.1, end - time.monotonic()))
+                code = child.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 pytest.fail(f"child {i} hung after SIGTERM during close()")
             assert code == 0, child.stderr.read()  # type: ignore[union-attr]

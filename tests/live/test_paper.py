@@ -8,21 +8,17 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from helpers import sdnloop
 from scipy.optimize import brentq
 
 from sdnloop.api.paper_check import EXAMPLE_PRINTED, TABLE1, TABLE2
 
-SDNLOOP = Path(sys.executable).with_name("sdnloop")
-
 
 @pytest.fixture(scope="module")
 def paper() -> dict:
-    proc = subprocess.run([str(SDNLOOP), "paper", "--json"], capture_output=True, text=True, timeout=60)
+    proc = sdnloop("paper", "--json", timeout=60)  # forked from the tests' warm parent
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     return {it["item"]: it for it in out["items"]} | {"_summary": out["summary"]}
@@ -104,7 +100,7 @@ def test_the_known_disagreements_and_only_those(paper):
 def test_text_output():
     # its run time (target < 2 s on a quiet machine) is bench/bench_paper.py's to measure: the
     # machine's load would move it
-    proc = subprocess.run([str(SDNLOOP), "paper"], capture_output=True, text=True, timeout=60)
+    proc = sdnloop("paper", timeout=60)
     assert proc.returncode == 0
     assert "table1:A=0.4,rbar=0.7:h_l" in proc.stdout and "NO" in proc.stdout
     assert "printed values agree" in proc.stdout

@@ -1,23 +1,23 @@
-"""``sdnloop bounds`` and ``sdnloop hset`` as a user runs them: real subprocesses, JSON parsed."""
+"""``sdnloop bounds`` and ``sdnloop hset`` as a user runs them: real subprocesses (forked from the
+tests' warm parent, :func:`helpers.sdnloop`; ``tests/live/test_forkserver.py`` holds a forked
+command to what a fresh interpreter does), JSON parsed."""
 
 from __future__ import annotations
 
 import json
 import math
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from helpers import sdnloop
 
 from controller.design import sampling_bounds as sb
 
-SDNLOOP = Path(sys.executable).with_name("sdnloop")
 BOUNDS_KEYS = {"case", "h_u", "h_l", "h_bar", "t_bar", "h_star", "stabilizable_h"}
 
 
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([str(SDNLOOP), *args], capture_output=True, text=True, timeout=timeout)
+    return sdnloop(*args, timeout=timeout)
 
 
 def run_json(*args: str) -> dict:
