@@ -25,10 +25,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/sdnloop demo $(ARGS)
 
+# mypy beside a first collection of the suite: the collection writes the test modules' rewritten
+# bytecode (pytest's assertion rewriting, 7 of the 12 CPU-s a collection costs), which every worker
+# then loads instead of rewriting each module again; it is written even where the environment says
+# PYTHONDONTWRITEBYTECODE.
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/mypy
+	$(BIN)/mypy & mypy=$$!; \
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -q --collect-only $(PYTEST_ARGS) >/dev/null; \
+	collected=$$?; wait $$mypy && [ $$collected -eq 0 ]
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
 
 # The unit layer (tests/unit, less what is marked slow) in well under a minute; `make test` runs all,
