@@ -6,7 +6,8 @@
   ``.to_pandas()`` and ``.plot()``;
 - :func:`simulate_shared` (a :class:`SharedSimulation`): several loops whose flows share links;
 - :func:`run_live`: the loop live over Zenoh on loopback, as ``sdnloop demo`` runs it, its log back,
-  signed with the keys of :func:`new_keys` if asked;
+  signed with the keys of :func:`new_keys` if asked (:func:`rotate_key` and :func:`retire_key` roll a
+  role over to a new key);
 - :func:`read_log` (a :class:`~sdnloop.log.RunLog`, ``.to_pandas(topic)``) and :func:`check_log`
   (a :class:`~sdnloop.check.run.Verdict`);
 - the theory: :func:`pmax`, :func:`robust`, :func:`hset` and :func:`bounds` (a :class:`Bounds`), and
@@ -34,10 +35,10 @@ from sdnloop.log.recover import Recovery, recover
 from sdnloop.offline.info import LogInfo, TopicInfo, info
 from sdnloop.offline.plot import LogFigures, plot_log
 from sdnloop.offline.resim import Resim, resim
-from sdnloop.wire.keyfiles import new_keys
+from sdnloop.wire.keyfiles import new_keys, retire_key, rotate_key
 
 __all__ = ["Bounds", "Conversion", "Design", "Exp", "HSet", "LogFigures", "LogInfo", "Loop", "PaperCheck",
-           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "SharedSimulation", "Simulation",
-           "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds", "check_log", "convert", "hset",
-           "info", "new_keys", "paper", "plot_log", "pmax", "read_log", "recover", "resim", "robust",
-           "run_live", "simulate", "simulate_shared", "sweep"]
+           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "SharedSimulation",
+           "Simulation", "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds", "check_log", "convert",
+           "hset", "info", "new_keys", "paper", "plot_log", "pmax", "read_log", "recover", "resim",
+           "retire_key", "robust", "rotate_key", "run_live", "simulate", "simulate_shared", "sweep"]

@@ -208,7 +208,25 @@ def _ring_entries(d: Path) -> list[dict]:
 
 def rotate_key(directory: str | os.PathLike[str], role: str) -> int:
     """A new key for ``role`` under a new id, added to the keyring; the old id stays accepted
-    until :func:`retire_key`. Returns the new id."""
+    until :func:`retire_key`: ``sdnloop keys rotate DIR ROLE``.
+
+    Parameters
+    ----------
+    directory : path
+        A key directory made by :func:`new_keys`.
+    role : str
+        The role whose key is replaced (``plant``, ``controller``, ...: one of the signing roles).
+
+    Returns
+    -------
+    int
+        The new key's id (its ``<role>.key`` now holds it; services started after this sign with it).
+
+    Raises
+    ------
+    InputError
+        Not a signing role, no valid keyring in ``directory``, or every key id in use.
+    """
     if role not in SIGNING_ROLES:
         raise InputError(f"role: expected one of {', '.join(SIGNING_ROLES)}, got {role!r}")
     d = Path(directory)
@@ -224,7 +242,28 @@ def rotate_key(directory: str | os.PathLike[str], role: str) -> int:
 
 
 def retire_key(directory: str | os.PathLike[str], key_id: int) -> str:
-    """Remove key ``key_id`` from the keyring (nothing it signs verifies any more); its role."""
+    """Remove key ``key_id`` from the keyring, so that nothing it signs verifies any more:
+    ``sdnloop keys retire DIR ID``.
+
+    Parameters
+    ----------
+    directory : path
+        A key directory made by :func:`new_keys`.
+    key_id : int
+        The id to retire (1..255), an old one: a role's current key is refused.
+
+    Returns
+    -------
+    str
+        The role the retired key belonged to.
+
+    Raises
+    ------
+    InputError
+        Not a key id, no such id in the keyring, or the role's current key (rotate first).
+    """
+    if isinstance(key_id, bool) or not isinstance(key_id, int) or not 1 <= key_id <= 255:
+        raise InputError(f"key_id: expected a key id 1..255, got {key_id!r}")
     d = Path(directory)
     entries = _ring_entries(d)
     gone = [e for e in entries if e["id"] == key_id]

@@ -511,3 +511,33 @@ def test_a_missing_log_is_a_log_error_never_an_exit(tmp_path, call):
     with pytest.raises(LogError, match=r"missing\.mcap"):
         call(tmp_path / "missing.mcap", tmp_path / "out")
     assert sorted(tmp_path.iterdir()) == []  # and nothing written
+
+
+def test_rotate_and_retire_are_the_keys_commands(tmp_path, capsys):
+    import json
+
+    ids = sdnloop.new_keys(tmp_path / "py")
+    new_id = sdnloop.rotate_key(tmp_path / "py", "controller")
+    assert new_id == max(ids.values()) + 1
+    ring = json.loads((tmp_path / "py" / "keyring.json").read_text())["keys"]
+    assert {e["id"] for e in ring if e["role"] == "controller"} == {ids["controller"], new_id}
+    assert sdnloop.retire_key(tmp_path / "py", ids["controller"]) == "controller"
+    ring = json.loads((tmp_path / "py" / "keyring.json").read_text())["keys"]
+    assert [e["id"] for e in ring if e["role"] == "controller"] == [new_id]
+    # the commands make the same calls: the same ids, the same refusals
+    cli_dir = str(tmp_path / "cli")
+    assert cli_json(capsys, "keys", "new", cli_dir)["keys"] == ids
+    assert cli_json(capsys, "keys", "rotate", cli_dir, "controller") == {
+        "dir": cli_dir, "role": "controller", "id": new_id}
+    assert cli_json(capsys, "keys", "retire", cli_dir, str(ids["controller"])) == {
+        "dir": cli_dir, "role": "controller", "retired": ids["controller"]}
+    with pytest.raises(InputError, match="rotate first"):
+        sdnloop.retire_key(tmp_path / "py", new_id)
+    with pytest.raises(InputError, match="role: expected one of"):
+        sdnloop.rotate_key(tmp_path / "py", "plnat")
+    with pytest.raises(InputError, match=r"key_id: expected a key id 1\.\.255"):
+        sdnloop.retire_key(tmp_path / "py", 0)
+    from sdnloop.app.cli import main
+
+    assert main(["keys", "rotate", cli_dir, "plnat"]) == 2  # the command names its argument
+    assert "ROLE: expected one of" in capsys.readouterr().err
