@@ -21,7 +21,7 @@ bad input, :class:`~sdnloop.errors.LogError` for a log that cannot be read,
 :class:`~sdnloop.errors.MissingDependency` for an optional package not installed.
 """
 
-from sdnloop.api.live import run_live
+from sdnloop.api.live import SharedRun, run_live
 from sdnloop.api.logs import check_log, read_log
 from sdnloop.api.loop import Design, Exp, Loop
 from sdnloop.api.offline import Simulation, SweepResult, simulate, sweep
@@ -38,7 +38,7 @@ from sdnloop.offline.resim import Resim, resim
 from sdnloop.wire.keyfiles import new_keys, retire_key, rotate_key
 
 __all__ = ["Bounds", "Conversion", "Design", "Exp", "HSet", "LogFigures", "LogInfo", "Loop", "PaperCheck",
-           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "SharedSimulation",
+           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "SharedRun", "SharedSimulation",
            "Simulation", "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds", "check_log", "convert",
            "hset", "info", "new_keys", "paper", "plot_log", "pmax", "read_log", "recover", "resim",
            "retire_key", "robust", "rotate_key", "run_live", "simulate", "simulate_shared", "sweep"]
