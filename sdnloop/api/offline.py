@@ -1,11 +1,12 @@
 """Monte Carlo and sweeps from Python: :func:`simulate` and :func:`sweep` run what ``sdnloop simulate``
-and ``sdnloop sweep`` run (:mod:`sdnloop.offline.simulate`, :mod:`sdnloop.offline.sweep_point`), in
-this process, and return typed results with ``.to_pandas()`` and ``.plot()`` (pandas and matplotlib
-are imported only there).
+and ``sdnloop sweep`` run (:mod:`sdnloop.offline.simulate`; :func:`sdnloop.offline.sweep.sweep_grid`,
+the command's own call, with its cluster, its live points and its files), and return typed results
+with ``.to_pandas()`` and ``.plot()`` (pandas and matplotlib are imported only there).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,11 +18,11 @@ import numpy as np
 from controller.design.loop_design import design_loop
 from sdnloop.api.loop import Loop
 from sdnloop.errors import InputError, require
-from sdnloop.offline.backend import SerialBackend
 from sdnloop.offline.progress import Progress
 from sdnloop.offline.simulate import simulate_design, simulate_rare
-from sdnloop.offline.sweep import check_sizes, point_tasks, run_points
+from sdnloop.offline.sweep import sweep_grid
 from sdnloop.offline.sweep_grid import parse_param
+from sdnloop.scenario import scenario_toml
 
 __all__ = ["Simulation", "SweepResult", "simulate", "sweep"]
 
@@ -195,11 +196,22 @@ class SweepResult:
     rows : list of dict
     params : tuple of str
         Every swept name, in the order of the grid (the first is ``param``).
+    csv : Path or None
+        With ``out``: the ``sweep.csv`` written.
+    figures : dict of str to Path
+        With ``out``: the PNGs that apply, by name (``stability_map``, ``mean_square``, ``cost``,
+        ``strategies``).
+    summary : dict
+        Everything ``sdnloop sweep --json`` prints (the points' agreement, the backend, what
+        ``resume`` kept, ``failed``).
     """
 
     param: str
     rows: list[dict[str, Any]] = field(repr=False)
     params: tuple[str, ...] = ()
+    csv: Path | None = None
+    figures: dict[str, Path] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def to_pandas(self):  # -> pandas.DataFrame
         """The rows as a DataFrame (one per point, in the order swept)."""
@@ -236,9 +248,12 @@ class SweepResult:
 
 def sweep(loop: Loop, param: str | Mapping[str, Any], values: Iterable[Any] | str | None = None, *,
           runs: int = 200, steps: int = 100, seed: int = 1, confidence: float = 0.99, gain: str = "design",
+          live: bool = False, time_scale: float = 0.01, workers: int | None = None,
+          scheduler: str | None = None, batch_runs: int | None = None,
+          out: str | os.PathLike[str] | None = None, resume: bool = False,
           progress: bool = False) -> SweepResult:
     """Theory against measurement at each value of one parameter, or at each point of a grid of
-    several (``sdnloop sweep --param ... --param ...``).
+    several: ``sdnloop sweep --param ... --param ...``, the same call.
 
     Parameters
     ----------
@@ -256,6 +271,24 @@ def sweep(loop: Loop, param: str | Mapping[str, Any], values: Iterable[Any] | st
         ``SeedSequence(seed, spawn_key=(i, j))``), the confidence of the cost's interval.
     gain : {"design", "base"}
         Each point's own Lemma 1 gain, or the base loop's everywhere (the paper's Fig. 3).
+    live : bool, default False
+        Measure each point with the live loop instead (``sweep --live``): one ``sdnloop demo`` per
+        point, in real time at ``time_scale``, its log ``out/point-NNNN.mcap``; needs ``out``.
+    time_scale : float, default 0.01
+        With ``live``: wall seconds per model second.
+    workers, scheduler
+        Run the points' batches on a local Dask cluster of ``workers`` processes, or on the cluster
+        of the scheduler at ``"tcp://HOST:PORT"`` (``--workers``, ``--scheduler``; the ``dask``
+        extra); default here, one after another. Live points always run here.
+    batch_runs : int, optional
+        Runs per task (default 4000): a seed's numbers depend on it, not on the workers.
+    out : path, optional
+        A directory (made if need be) for what the command writes: ``sweep.csv``, the figures that
+        apply (:attr:`SweepResult.figures`) and ``points.jsonl``, each point saved as it finishes;
+        default nothing written.
+    resume : bool, default False
+        Keep the points ``out/points.jsonl`` holds from an interrupted sweep of the same settings
+        (``--resume``); needs ``out``.
     progress : bool, default False
         A progress line on stderr, points and runs done, as the command shows.
 
@@ -266,7 +299,10 @@ def sweep(loop: Loop, param: str | Mapping[str, Any], values: Iterable[Any] | st
     Raises
     ------
     InputError
-        A name ``sweep`` does not know, a value it refuses, no values, or a bad size.
+        A name ``sweep`` does not know, a value it refuses, no values, a bad size or cluster
+        option, an ``out`` that cannot be written, or ``resume`` of other settings.
+    MissingDependency
+        ``workers`` or ``scheduler`` without the ``dask`` extra.
     """
     if isinstance(param, Mapping):
         if values is not None:
@@ -276,22 +312,26 @@ def sweep(loop: Loop, param: str | Mapping[str, Any], values: Iterable[Any] | st
         grid = {param: values}
     if not grid:
         raise InputError("param: expected at least one parameter to sweep")
-    params = []
+    specs = []
     for name, vals in grid.items():
         spec = vals if isinstance(vals, str) else ",".join(str(v) for v in (vals if vals is not None else ()))
         if not spec:
             raise InputError(f"values: expected at least one value of {name}")
-        params.append(parse_param(f"{name}={spec}"))
-    check_sizes(steps, runs, confidence)
+        specs.append(f"{name}={spec}")
+    params = [parse_param(spec) for spec in specs]
     if gain not in ("design", "base"):
         raise InputError(f"gain: expected 'design' or 'base', got {gain!r}")
-    options = SimpleNamespace(runs=runs, steps=steps, seed=seed, confidence=confidence, gain=gain, live=False,
-                              batch_runs=None, workers=None, scheduler=None)
-    tasks = point_tasks(loop.scenario, params, options)
-    rows: list[dict[str, Any]] = [{} for _ in tasks]
-    line = Progress("sweep", len(tasks), len(tasks) * runs, not progress, lines=True)
-    with SerialBackend() as backend:
-        for done, (i, row) in enumerate(run_points(backend, tasks, options), start=1):
-            rows[i] = {k: v for k, v in row.items() if not k.startswith("_")}
-            line.update(done, done * runs)
-    return SweepResult(params[0].name, rows, tuple(p.name for p in params))
+    if not time_scale > 0:
+        raise InputError(f"time_scale: expected wall seconds per model second > 0, got {time_scale!r}")
+    options = SimpleNamespace(param=specs, runs=runs, steps=steps, seed=seed, confidence=confidence,
+                              gain=gain, live=live, time_scale=time_scale, batch_runs=batch_runs,
+                              workers=workers, scheduler=scheduler, strategy=None,
+                              out=None if out is None else str(out))
+    done = sweep_grid(loop.scenario, params, options, scenario_toml(loop.scenario), "the loop given",
+                      out=out, resume=resume, quiet=not progress, lines=True)
+    summary = done.result.payload
+    rows = [{k: v for k, v in row.items() if not k.startswith("_")} for row in done.rows]
+    return SweepResult(params[0].name, rows, tuple(p.name for p in params),
+                       csv=None if summary["csv"] is None else Path(summary["csv"]),
+                       figures={name: Path(path) for name, path in summary["figures"].items()},
+                       summary=summary)

@@ -29,6 +29,7 @@ swept parameter, ``cost.png``: ``J_N / N`` exact and measured against it.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
@@ -38,7 +39,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from sdnloop.errors import InputError
 from sdnloop.offline.backend import (
@@ -236,72 +237,96 @@ def point_tasks(base: Scenario, params: list[SweepParam], options) -> list[Point
 def run_sweep(args) -> Result:
     if not args.param:
         raise InputError("--param: give at least one, e.g. --param h=0.1:1.0:10")
-    check_sizes(args.steps, args.runs, args.confidence)
-    backend_options(args)  # checked before anything is written
     base = load_scenario(args.scenario, {"strategy": flag_strategy(args)})
     params = [parse_param(p) for p in args.param]
-    tasks = point_tasks(base, params, args)
+    text = Path(args.scenario).read_text(encoding="utf-8")
+    return sweep_grid(base, params, args, text, str(args.scenario), out=args.out, resume=args.resume,
+                      quiet=args.quiet or args.json, lines=args.progress).result
+
+
+@dataclass(frozen=True)
+class GridSweep:
+    """What :func:`sweep_grid` gives: each point's row (as measured, ``inf`` kept) and the command's
+    result (its JSON and its text)."""
+
+    rows: list[dict[str, Any]]
+    result: Result
+
+
+def sweep_grid(base: Scenario, params: list[SweepParam], options, scenario_text: str, scenario_name: str, *,
+               out: str | os.PathLike[str] | None, resume: bool = False, quiet: bool = True,
+               lines: bool = False) -> GridSweep:
+    """Every point of the grid of ``params`` on ``base``: ``sdnloop sweep`` and :func:`sdnloop.sweep`.
+
+    ``options`` holds the sizes, the gain and where the points run (the parsed flags, or a namespace
+    with their names: ``param``, ``steps``, ``runs``, ``seed``, ``confidence``, ``gain``, ``live``,
+    ``time_scale``, ``batch_runs``, ``workers``, ``scheduler``); the rest is checked here before any
+    point runs. With ``out`` (a directory, made if need be), each finished point is saved to
+    ``points.jsonl`` at once (``resume`` keeps those of an earlier run with the same settings), and
+    the rows go to ``sweep.csv`` beside the figures that apply; without, nothing is written (a live
+    sweep, whose points write their logs, needs ``out``). ``quiet`` and ``lines``: the progress line's
+    (:class:`~sdnloop.offline.progress.Progress`)."""
+    check_sizes(options.steps, options.runs, options.confidence)
+    backend_options(options)  # checked before anything is written
+    if out is None and (options.live or resume):
+        what = "a live sweep writes its points' logs" if options.live else "--resume reads the saved points"
+        raise InputError(f"--out: {what} in a directory; give one")
+    tasks = point_tasks(base, params, options)
     points = [t.point for t in tasks]
-    out = _out_dir(args.out)
-    settings = _settings(args, Path(args.scenario).read_text(encoding="utf-8"))
-    saved_path = out / SAVED
-    rows_by_index = _saved_rows(saved_path, settings) if args.resume else {}
+    out_dir = _out_dir(str(out)) if out is not None else None
+    settings = _settings(options, scenario_text)
+    saved_path = out_dir / SAVED if out_dir is not None else None
+    rows_by_index = _saved_rows(saved_path, settings) if resume and saved_path is not None else {}
     rows_by_index = {i: r for i, r in rows_by_index.items() if i < len(points)}
     todo = [t for t in tasks if t.index not in rows_by_index]
-    progress = Progress("sweep", len(points), len(points) * args.runs, args.quiet or args.json,
-                        lines=args.progress)
+    progress = Progress("sweep", len(points), len(points) * options.runs, quiet, lines=lines)
     # live points need this machine's clock (each is a demo child in real time): they stay here
-    backend = SerialBackend() if args.live else open_backend(args)
+    backend = SerialBackend() if options.live else open_backend(options)
     # points run here one after another: the line can follow each one's stages
-    watch = _Watch(progress, 0, 0, batch_count(args)) if isinstance(backend, SerialBackend) else None
+    watch = _Watch(progress, 0, 0, batch_count(options)) if isinstance(backend, SerialBackend) else None
     t0 = time.monotonic()
-    # written anew, the points kept first (a line cut by an interruption is not appended to), into a
-    # file of its own that replaces the old one only once complete: an interruption during the
-    # rewrite loses no point that was finished before
-    from sdnloop.log.writer import temp_beside  # the log writer's module: not at --help's start-up
-
-    partial = temp_beside(saved_path)
-    with backend:
-        with partial.open("w", encoding="utf-8") as fresh:
-            fresh.write(json.dumps({"settings": settings}) + "\n")
-            for index, row in sorted(rows_by_index.items()):
-                fresh.write(_saved_line(index, row))
-            fresh.flush()
-            os.fsync(fresh.fileno())
-        os.replace(partial, saved_path)
-        with saved_path.open("a", encoding="utf-8") as saved:
-            progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
-            for j, row in run_points(backend, todo, args, watch):
-                index = todo[j].index
-                rows_by_index[index] = row
+    with backend, contextlib.ExitStack() as files:
+        saved = None if saved_path is None else files.enter_context(_saved_file(saved_path, settings,
+                                                                                 rows_by_index))
+        progress.update(len(rows_by_index), len(rows_by_index) * options.runs)
+        for j, row in run_points(backend, todo, options, watch):
+            index = todo[j].index
+            rows_by_index[index] = row
+            if saved is not None:
                 saved.write(_saved_line(index, row))
                 saved.flush()  # an interruption keeps every point finished so far
-                if watch is not None:
-                    watch.finished(len(rows_by_index), len(rows_by_index) * args.runs)
-                else:
-                    progress.update(len(rows_by_index), len(rows_by_index) * args.runs)
+            if watch is not None:
+                watch.finished(len(rows_by_index), len(rows_by_index) * options.runs)
+            else:
+                progress.update(len(rows_by_index), len(rows_by_index) * options.runs)
         where = backend.describe()
     rows = [rows_by_index[i] for i in range(len(points))]
     resumed = len(points) - len(todo)
     elapsed = time.monotonic() - t0
-    csv_path = out / "sweep.csv"
-    write_csv(csv_path, [{"scenario": str(args.scenario), "scenario_sha256": settings["scenario_sha256"],
-                          **r} for r in rows])
     names = [p.name for p in params]
-    with progress.phase("figures"):  # matplotlib and the maps take seconds after the last point
-        figures = _figures(rows, names, base, args, out)
+    csv_path = None
+    figures: dict[str, str] = {}
+    if out_dir is not None:
+        csv_path = out_dir / "sweep.csv"
+        write_csv(csv_path, [{"scenario": scenario_name, "scenario_sha256": settings["scenario_sha256"], **r}
+                             for r in rows])
+        with progress.phase("figures"):  # matplotlib and the maps take seconds after the last point
+            figures = _figures(rows, names, base, options, out_dir)
     judged = [r for r in rows if r.get("agree") is not None]
     agree = sum(1 for r in judged if r["agree"])
-    payload = {"points": len(rows), "seconds": elapsed, "csv": str(csv_path), "figures": figures,
-               "saved": str(saved_path), "resumed": resumed, "backend": where, "scenario": str(args.scenario),
-               "scenario_sha256": settings["scenario_sha256"], "seed": args.seed,
+    payload = {"points": len(rows), "seconds": elapsed, "csv": None if csv_path is None else str(csv_path),
+               "figures": figures, "saved": None if saved_path is None else str(saved_path),
+               "resumed": resumed, "backend": where, "scenario": scenario_name,
+               "scenario_sha256": settings["scenario_sha256"], "seed": options.seed,
                "seeds": "point i, batch j of runs: SeedSequence(seed, spawn_key=(i, j))",
                "agree": agree, "judged": len(judged), "cost_interval": {"method": METHOD,
-                                                                       "confidence": args.confidence},
+                                                                       "confidence": options.confidence},
                "rows": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]}
-    text = [f"swept {len(rows)} points in {elapsed:.1f} s ({'live loop' if args.live else 'simulation'})",
+    text = [f"swept {len(rows)} points in {elapsed:.1f} s ({'live loop' if options.live else 'simulation'})",
             f"measured verdict agrees with the exact mean-square verdict at {agree} of {len(judged)} "
-            "conclusive points", f"CSV: {csv_path}"]
+            "conclusive points"]
+    if csv_path is not None:
+        text.append(f"CSV: {csv_path}")
     if resumed:
         text.append(f"{resumed} point(s) taken from {saved_path} (--resume)")
     text += cost_table(rows, names)
@@ -316,7 +341,28 @@ def run_sweep(args) -> Result:
     elif errors:
         text.append(f"{len(errors)} point(s) failed, first: {errors[0]['error']}")
     payload["failed"] = len(errors)
-    return Result(payload=jsonable(payload), text="\n".join(text), code=code)
+    return GridSweep(rows, Result(payload=jsonable(payload), text="\n".join(text), code=code))
+
+
+@contextlib.contextmanager
+def _saved_file(saved_path: Path, settings: dict[str, Any], kept: dict[int, dict]) -> Iterator[TextIO]:
+    """``points.jsonl`` open to append each finished point, the settings and the ``kept`` points first.
+
+    Written anew (a line cut by an interruption is not appended to), into a file of its own that
+    replaces the old one only once complete: an interruption during the rewrite loses no point that
+    was finished before."""
+    from sdnloop.log.writer import temp_beside  # the log writer's module: not at --help's start-up
+
+    partial = temp_beside(saved_path)
+    with partial.open("w", encoding="utf-8") as fresh:
+        fresh.write(json.dumps({"settings": settings}) + "\n")
+        for index, row in sorted(kept.items()):
+            fresh.write(_saved_line(index, row))
+        fresh.flush()
+        os.fsync(fresh.fileno())
+    os.replace(partial, saved_path)
+    with saved_path.open("a", encoding="utf-8") as saved:
+        yield saved
 
 
 def _figures(rows: list[dict], names: list[str], base, args, out: Path) -> dict[str, str]:

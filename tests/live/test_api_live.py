@@ -155,3 +155,14 @@ def test_a_live_run_publishes_ros2_topics_an_rmw_zenoh_client_receives(router, t
 
     stamped = [{**m, "_time": m["stamp"]["sec"] * 10**9 + m["stamp"]["nanosec"]} for m in got]
     assert sorted(stamped, key=order) == sorted(expected(out)["/actuator/apply"], key=order)
+
+
+def test_a_live_sweep_runs_a_demo_per_point_and_keeps_each_log(tmp_path):
+    swept = sdnloop.sweep(paper_loop(), "d", [2, 3], runs=2, steps=30, live=True, time_scale=0.01,
+                          out=tmp_path / "live")
+    assert swept.summary["failed"] == 0 and swept.csv is not None and swept.csv.is_file()
+    for i, row in enumerate(swept.rows):
+        assert row["log"] == str(tmp_path / "live" / f"point-{i:04d}.mcap")
+        log = sdnloop.read_log(row["log"])
+        assert log.meta is not None and log.meta.loop == "apilive" and log.scenario().d == row["param_d"]
+        assert row["J_live"] is not None and row["measured"] in ("stable", "unstable", "inconclusive")

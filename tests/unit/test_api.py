@@ -541,3 +541,39 @@ def test_rotate_and_retire_are_the_keys_commands(tmp_path, capsys):
 
     assert main(["keys", "rotate", cli_dir, "plnat"]) == 2  # the command names its argument
     assert "ROLE: expected one of" in capsys.readouterr().err
+
+
+def test_a_sweep_with_out_writes_the_commands_files_and_resumes(tmp_path, capsys):
+    import csv
+
+    loop = sdnloop.Loop.from_scenario(PAPER)
+    swept = sdnloop.sweep(loop, "d", [2, 3], runs=20, steps=20, seed=1, batch_runs=10, out=tmp_path / "py")
+    assert swept.csv == tmp_path / "py" / "sweep.csv" and swept.csv.is_file()
+    assert set(swept.figures) == {"mean_square", "cost"} and all(p.is_file() for p in swept.figures.values())
+    assert swept.summary["points"] == 2 and swept.summary["resumed"] == 0 and swept.summary["failed"] == 0
+    payload = cli_json(capsys, "sweep", "--scenario", str(PAPER), "--param", "d=2,3", "--runs", "20",
+                       "--steps", "20", "--seed", "1", "--batch-runs", "10", "--out", str(tmp_path / "cli"))
+
+    def table(path) -> list[dict]:  # the rows, without the columns naming the scenario's source
+        with open(path, newline="", encoding="utf-8") as f:
+            return [{k: v for k, v in r.items() if not k.startswith("scenario")} for r in csv.DictReader(f)]
+
+    assert table(swept.csv) == table(payload["csv"])
+    assert [same_json(r) for r in swept.rows] == payload["rows"]
+    again = sdnloop.sweep(loop, "d", [2, 3], runs=20, steps=20, seed=1, batch_runs=10, out=tmp_path / "py",
+                          resume=True)
+    assert again.summary["resumed"] == 2 and again.rows == swept.rows
+    with pytest.raises(InputError, match="other settings"):
+        sdnloop.sweep(loop, "d", [2, 3], runs=30, steps=20, seed=1, batch_runs=10, out=tmp_path / "py",
+                      resume=True)
+    with pytest.raises(InputError, match="--workers: expected a whole number >= 1"):
+        sdnloop.sweep(loop, "d", [2], workers=0)
+    with pytest.raises(InputError, match="--scheduler: expected tcp://HOST:PORT"):
+        sdnloop.sweep(loop, "d", [2], scheduler="localhost")
+    with pytest.raises(InputError, match="--out: a live sweep writes its points' logs in a directory"):
+        sdnloop.sweep(loop, "d", [2], live=True)
+    with pytest.raises(InputError, match=r"--out .*sweep\.csv: is a file"):
+        sdnloop.sweep(loop, "d", [2], out=swept.csv)
+    with pytest.raises(InputError, match="time_scale: expected"):
+        sdnloop.sweep(loop, "d", [2], live=True, time_scale=0, out=tmp_path / "live")
+    assert not (tmp_path / "live").exists()
