@@ -55,6 +55,7 @@ if TYPE_CHECKING:
         Resim,
         RobustResult,
         RunLog,
+        Service,
         SharedRun,
         SharedSimulation,
         Simulation,
@@ -80,6 +81,7 @@ if TYPE_CHECKING:
         run_live,
         simulate,
         simulate_shared,
+        start_service,
         sweep,
     )
 
@@ -103,6 +105,7 @@ __all__ = [
     "RobustResult",
     "RunLog",
     "SdnloopError",
+    "Service",
     "SharedRun",
     "SharedSimulation",
     "Simulation",
@@ -129,6 +132,7 @@ __all__ = [
     "run_live",
     "simulate",
     "simulate_shared",
+    "start_service",
     "sweep",
 ]
 

@@ -26,6 +26,7 @@ from sdnloop.api.logs import check_log, read_log
 from sdnloop.api.loop import Design, Exp, Loop
 from sdnloop.api.offline import Simulation, SweepResult, simulate, sweep
 from sdnloop.api.paper_check import PaperCheck, paper
+from sdnloop.api.services import Service, start_service
 from sdnloop.api.shared import SharedSimulation, simulate_shared
 from sdnloop.api.theory import Bounds, HSet, PmaxResult, RobustResult, bounds, hset, pmax, robust
 from sdnloop.check.run import Verdict
@@ -38,7 +39,8 @@ from sdnloop.offline.resim import Resim, resim
 from sdnloop.wire.keyfiles import new_keys, retire_key, rotate_key
 
 __all__ = ["Bounds", "Conversion", "Design", "Exp", "HSet", "LogFigures", "LogInfo", "Loop", "PaperCheck",
-           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "SharedRun", "SharedSimulation",
-           "Simulation", "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds", "check_log", "convert",
-           "hset", "info", "new_keys", "paper", "plot_log", "pmax", "read_log", "recover", "resim",
-           "retire_key", "robust", "rotate_key", "run_live", "simulate", "simulate_shared", "sweep"]
+           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "Service", "SharedRun",
+           "SharedSimulation", "Simulation", "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds",
+           "check_log", "convert", "hset", "info", "new_keys", "paper", "plot_log", "pmax", "read_log",
+           "recover", "resim", "retire_key", "robust", "rotate_key", "run_live", "simulate",
+           "simulate_shared", "start_service", "sweep"]
