@@ -2,12 +2,15 @@
 
 - :class:`Loop` (from a scenario file or built in Python, a python-control ``StateSpace`` accepted)
   and :meth:`Loop.design`, a :class:`Design`;
-- :func:`simulate` (a :class:`Simulation`) and :func:`sweep` (a :class:`SweepResult`), each with
-  ``.to_pandas()`` and ``.plot()``;
+- :func:`simulate` (a :class:`Simulation`) and :func:`sweep` (a :class:`SweepResult`: its live
+  points, its cluster and its files too), each with ``.to_pandas()`` and ``.plot()``;
 - :func:`simulate_shared` (a :class:`SharedSimulation`): several loops whose flows share links;
 - :func:`run_live`: the loop live over Zenoh on loopback, as ``sdnloop demo`` runs it, its log back,
   signed with the keys of :func:`new_keys` if asked (:func:`rotate_key` and :func:`retire_key` roll a
-  role over to a new key);
+  role over to a new key), served to Foxglove and published as ROS 2 topics if asked; of a shared
+  scenario, a :class:`SharedRun` of every loop;
+- :func:`start_service` (a :class:`Service`): one service of a run, started by hand;
+- :func:`replay` (a :class:`Replay`): a log played again, driven by the handle's calls;
 - :func:`read_log` (a :class:`~sdnloop.log.RunLog`, ``.to_pandas(topic)``) and :func:`check_log`
   (a :class:`~sdnloop.check.run.Verdict`);
 - the theory: :func:`pmax`, :func:`robust`, :func:`hset` and :func:`bounds` (a :class:`Bounds`), and
@@ -26,6 +29,7 @@ from sdnloop.api.logs import check_log, read_log
 from sdnloop.api.loop import Design, Exp, Loop
 from sdnloop.api.offline import Simulation, SweepResult, simulate, sweep
 from sdnloop.api.paper_check import PaperCheck, paper
+from sdnloop.api.replay import Replay, replay
 from sdnloop.api.services import Service, start_service
 from sdnloop.api.shared import SharedSimulation, simulate_shared
 from sdnloop.api.theory import Bounds, HSet, PmaxResult, RobustResult, bounds, hset, pmax, robust
@@ -39,8 +43,8 @@ from sdnloop.offline.resim import Resim, resim
 from sdnloop.wire.keyfiles import new_keys, retire_key, rotate_key
 
 __all__ = ["Bounds", "Conversion", "Design", "Exp", "HSet", "LogFigures", "LogInfo", "Loop", "PaperCheck",
-           "PmaxResult", "Recovery", "Resim", "RobustResult", "RunLog", "Service", "SharedRun",
+           "PmaxResult", "Recovery", "Replay", "Resim", "RobustResult", "RunLog", "Service", "SharedRun",
            "SharedSimulation", "Simulation", "SweepResult", "TopicInfo", "TopicLog", "Verdict", "bounds",
            "check_log", "convert", "hset", "info", "new_keys", "paper", "plot_log", "pmax", "read_log",
-           "recover", "resim", "retire_key", "robust", "rotate_key", "run_live", "simulate",
+           "recover", "replay", "resim", "retire_key", "robust", "rotate_key", "run_live", "simulate",
            "simulate_shared", "start_service", "sweep"]

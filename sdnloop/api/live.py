@@ -78,7 +78,7 @@ def _flag_values(steps: int | None, time_scale: float | None, seed: int | None) 
     return argv
 
 
-def _foxglove_endpoint(foxglove: int | str) -> str:
+def foxglove_endpoint(foxglove: int | str) -> str:
     """``foxglove=`` as the demo's ``--foxglove HOST:PORT`` (a bare port: on loopback)."""
     if isinstance(foxglove, bool) or not isinstance(foxglove, int | str):
         raise InputError(f"foxglove: expected a port or 'HOST:PORT', got {foxglove!r}")
@@ -185,7 +185,7 @@ def run_live(loop: Loop | str | os.PathLike[str], steps: int | None = None, *,
     if keys is not None:
         argv += ["--keys", str(keys)]
     if foxglove is not None:
-        argv += ["--foxglove", _foxglove_endpoint(foxglove)]
+        argv += ["--foxglove", foxglove_endpoint(foxglove)]
     if ros2 is not False:
         if not isinstance(ros2, bool | str) or ros2 == "":
             raise InputError(f"ros2: expected True or a router endpoint such as tcp/127.0.0.1:7447, "

@@ -30,8 +30,10 @@ summary (with the signal) is printed and the exit code is 0. It is how ``--loop`
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
+import threading
 import time
 
 from sdnloop.errors import InputError
@@ -136,81 +138,113 @@ def wait_for_peer(session, endpoints: list[str], stop, timeout_s: float) -> None
 
 
 def run_replay(args) -> Result:
-    from sdnloop.log.reader import read_run
     from sdnloop.service.stop import StopFlag
 
-    if not (math.isfinite(args.rate) and args.rate > 0):
-        raise InputError(f"--rate: expected a number > 0, got {args.rate}")
-    if args.passes is not None and args.passes < 1:
-        raise InputError(f"--passes: expected a whole number >= 1, got {args.passes}")
-    if args.start_delay < 0:
-        raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
-    check_live_flags(args)
-    run = read_run(args.log)
-    if run.meta is None or run.start_ns is None or run.end_ns is None:  # read_run insists on a meta
-        raise InputError(f"LOG: expected a run log with its /run/meta, got {args.log}")
-    loop = run.meta.loop
-    # the windows and the seeks are read in the run's model seconds and periods (from its meta)
-    timebase = LogTimebase.of_log(run.meta, run.start_ns, run.end_ns)
-    window = replay_window(timebase, args)
-    rows = playlist(run, TopicFilter.of(args.topics, args.exclude))
-    if not rows:
-        flag = "--topics" if args.topics else "--exclude"
-        raise InputError(f"{flag}: no record of {args.log} is left by --topics {args.topics} "
-                         f"--exclude {args.exclude}")
-    lo, hi = window.slice([r[0] for r in rows])
-    if lo == hi:
-        raise InputError(f"--start-offset/--duration: no record of {args.log} (of the topics chosen) "
-                         f"lies in [{timebase.describe(window.start_ns)}, "
-                         f"{'the end' if window.end_ns is None else timebase.describe(window.end_ns)})")
-    live = None
-    if args.foxglove is not None:
-        from sdnloop.live.live_view import serve_live
-
-        flows = run.meta.scenario.get("flows") if run.meta is not None else None
-        live = serve_live(args.foxglove, "sdnloop replay", flows=len(flows) if isinstance(flows, list) else 0,
-                          origins=args.foxglove_origin or ())
-    # the live series need the run's meta at every pass, even when --topics leaves it out
-    meta_row = [] if run.meta is None or any(r[1] == TOPIC_META for r in rows[lo:hi]) else \
-        [(rows[lo][0], TOPIC_META, run.meta)]
-    passes = args.passes if args.passes is not None else (None if args.loop else 1)
-    t_begin = time.monotonic()
     # Its own handlers, not KeyboardInterrupt: they stop it between two puts, and also when started
     # in the background (which leaves SIGINT ignored) or told to stop by SIGTERM.
     stop = StopFlag()
-    player = Player(args, run, loop, rows, window, passes, stop, live, meta_row, timebase)
-    try:
-        player.play()
-    finally:
-        live_report = live.close() if live is not None else None
+    replay = PreparedReplay(args, stop)
+    replay.play(terminal=True)
     stop.ignore_from_now_on()
-    seconds = time.monotonic() - t_begin
-    status = player.final_status
-    payload = {"log": str(args.log), "records": hi - lo, "passes": status["passes_done"], "rate": args.rate,
-               "window_model_s": [status["start_s"], status["end_s"]], "sent": status["sent"],
-               "seconds": seconds, "published": dict(sorted(player.published.items()))}
-    if live_report is not None:
-        payload["live"] = live_report
-    if stop.signal is not None:
-        payload["signal"] = stop.signal
-    if player.quit:
-        payload["quit"] = True
-    if player.commands.refused:  # control queries and keys a full queue turned away
-        payload["control_refused"] = player.commands.refused
-    ended = (f", stopped by signal {stop.signal}" if stop.signal is not None else
-             ", quit" if player.quit else "")
-    head = (f"replayed {hi - lo} records x {status['passes_done']} pass(es) of {args.log} at rate "
-            f"{args.rate:g} in {seconds:.2f} s ({status['sent']} sent){ended}")
-    end = "the end" if window.end_ns is None else timebase.describe(window.end_ns, _unit(args.duration))
-    start = timebase.describe(window.start_ns, _unit(args.start_offset))
-    if args.start_offset is None:  # the start-up before t0 is played too: say why the time is negative
-        start = f"the log's first record, {start}"
-    lines = [head, f"  window: [{start}, {end})"]
-    lines += [f"  {k}: {n}" for k, n in sorted(player.published.items())]
-    if live_report is not None:
-        lines.append(f"  live view {live_report['url']}: {live_report['records']} records, "
-                     f"{live_report['derived']} derived, {live_report['dropped']} dropped")
-    return Result(payload=payload, text="\n".join(lines))
+    return replay.result()
+
+
+class PreparedReplay:
+    """A replay checked and ready (the log read, its window chosen, the live view up), then played:
+    ``sdnloop replay`` plays it in its own thread, driven from the terminal; :func:`sdnloop.replay`
+    in a thread of its own, driven by the handle's calls. Either way its commands go through
+    :attr:`Player.commands`, as the control query's do. Bad input is an :class:`InputError`, raised
+    here before anything is served or sent."""
+
+    def __init__(self, args, stop) -> None:
+        from sdnloop.log.reader import read_run
+
+        if not (math.isfinite(args.rate) and args.rate > 0):
+            raise InputError(f"--rate: expected a number > 0, got {args.rate}")
+        if args.passes is not None and args.passes < 1:
+            raise InputError(f"--passes: expected a whole number >= 1, got {args.passes}")
+        if args.start_delay < 0:
+            raise InputError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
+        check_live_flags(args)
+        run = read_run(args.log)
+        if run.meta is None or run.start_ns is None or run.end_ns is None:  # read_run insists on a meta
+            raise InputError(f"LOG: expected a run log with its /run/meta, got {args.log}")
+        loop = run.meta.loop
+        # the windows and the seeks are read in the run's model seconds and periods (from its meta)
+        timebase = LogTimebase.of_log(run.meta, run.start_ns, run.end_ns)
+        window = replay_window(timebase, args)
+        rows = playlist(run, TopicFilter.of(args.topics, args.exclude))
+        if not rows:
+            flag = "--topics" if args.topics else "--exclude"
+            raise InputError(f"{flag}: no record of {args.log} is left by --topics {args.topics} "
+                             f"--exclude {args.exclude}")
+        lo, hi = window.slice([r[0] for r in rows])
+        if lo == hi:
+            raise InputError(f"--start-offset/--duration: no record of {args.log} (of the topics chosen) "
+                             f"lies in [{timebase.describe(window.start_ns)}, "
+                             f"{'the end' if window.end_ns is None else timebase.describe(window.end_ns)})")
+        self.live = None
+        if args.foxglove is not None:
+            from sdnloop.live.live_view import serve_live
+
+            flows = run.meta.scenario.get("flows") if run.meta is not None else None
+            self.live = serve_live(args.foxglove, "sdnloop replay",
+                                   flows=len(flows) if isinstance(flows, list) else 0,
+                                   origins=args.foxglove_origin or ())
+        # the live series need the run's meta at every pass, even when --topics leaves it out
+        meta_row = [] if run.meta is None or any(r[1] == TOPIC_META for r in rows[lo:hi]) else \
+            [(rows[lo][0], TOPIC_META, run.meta)]
+        passes = args.passes if args.passes is not None else (None if args.loop else 1)
+        self.args, self.stop, self.window, self.timebase, self.records = args, stop, window, timebase, hi - lo
+        self.player = Player(args, run, loop, rows, window, passes, stop, self.live, meta_row, timebase)
+        self.live_report: dict | None = None
+        self.seconds = 0.0
+
+    @property
+    def live_url(self) -> str | None:
+        """Where the live view serves (``--foxglove``), else None."""
+        return None if self.live is None else self.live.url
+
+    def play(self, terminal: bool) -> None:
+        """Play it to its end (or its stop) in this thread; ``terminal``: its keys and progress line."""
+        t_begin = time.monotonic()
+        try:
+            self.player.play(terminal)
+        finally:
+            self.live_report = self.live.close() if self.live is not None else None
+            self.seconds = time.monotonic() - t_begin
+
+    def result(self) -> Result:
+        """What the command prints once it has played."""
+        args, player, stop, window, timebase = self.args, self.player, self.stop, self.window, self.timebase
+        status = player.final_status
+        payload = {"log": str(args.log), "records": self.records, "passes": status["passes_done"],
+                   "rate": args.rate, "window_model_s": [status["start_s"], status["end_s"]],
+                   "sent": status["sent"], "seconds": self.seconds,
+                   "published": dict(sorted(player.published.items()))}
+        live_report = self.live_report
+        if live_report is not None:
+            payload["live"] = live_report
+        if stop.signal is not None:
+            payload["signal"] = stop.signal
+        if player.quit:
+            payload["quit"] = True
+        if player.commands.refused:  # control queries and keys a full queue turned away
+            payload["control_refused"] = player.commands.refused
+        ended = (f", stopped by signal {stop.signal}" if stop.signal is not None else
+                 ", quit" if player.quit else "")
+        head = (f"replayed {self.records} records x {status['passes_done']} pass(es) of {args.log} at rate "
+                f"{args.rate:g} in {self.seconds:.2f} s ({status['sent']} sent){ended}")
+        end = "the end" if window.end_ns is None else timebase.describe(window.end_ns, _unit(args.duration))
+        start = timebase.describe(window.start_ns, _unit(args.start_offset))
+        if args.start_offset is None:  # the start-up before t0 is played too: say why the time is negative
+            start = f"the log's first record, {start}"
+        lines = [head, f"  window: [{start}, {end})"]
+        lines += [f"  {k}: {n}" for k, n in sorted(player.published.items())]
+        if live_report is not None:
+            lines.append(f"  live view {live_report['url']}: {live_report['records']} records, "
+                         f"{live_report['derived']} derived, {live_report['dropped']} dropped")
+        return Result(payload=payload, text="\n".join(lines))
 
 
 def _unit(value: str | None) -> str:
@@ -232,10 +266,13 @@ class Player:
         self.quit = False
         self.final_status: dict = {}
         self.commands = ControlInbox()
-        self._progress = sys.stderr.isatty()
+        self._progress = False
+        self.session_up = threading.Event()  # set once the session is open (and, with --connect, linked)
         self._first = window.slice([r[0] for r in rows])[0]
 
-    def play(self) -> None:
+    def play(self, terminal: bool = True) -> None:
+        """Play in this thread until the end, a stop or a quit; ``terminal``: read the keys of a
+        terminal on stdin and draw the progress line on stderr, if they are terminals."""
         from sdnloop.live.playback import Playback
         from sdnloop.live.terminal_keys import key_presses
         from sdnloop.session import SessionOptions, open_session
@@ -245,13 +282,15 @@ class Player:
             self._publishers: dict = {}
             if self.args.connect:
                 wait_for_peer(session, self.args.connect, self.stop, CONNECT_WAIT_S)
+            self.session_up.set()
             self.stop.wait(self.args.start_delay)
             clock = time.monotonic
             pb = Playback([r[0] for r in self.rows], self.window, rate=self.args.rate, passes=self.passes,
                           paused=self.args.start_paused, now=clock(), timebase=self.timebase)
             control = session.declare_queryable(replay_control_key(self.loop), self.commands.on_query)
+            self._progress = terminal and sys.stderr.isatty()
             try:
-                with key_presses(self.commands.on_keys):
+                with key_presses(self.commands.on_keys) if terminal else contextlib.nullcontext():
                     self._run(session, pb, clock)
             finally:
                 control.undeclare()

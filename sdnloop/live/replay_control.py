@@ -141,12 +141,14 @@ def apply_command(playback: Playback, now: float, cmd: ControlCommand) -> list[i
 
 @dataclass
 class PendingCommand:
-    """A command from a control query or a key, waiting for the replay's thread; ``query`` is the
-    Zenoh query to answer (None for a key)."""
+    """A command from a control query, a key or a call, waiting for the replay's thread; ``query``
+    is the Zenoh query to answer (None for a key or a call); a call waits on ``done`` for ``reply``."""
 
     command: ControlCommand | None
     error: str | None = None
     query: Any = None
+    done: threading.Event | None = None
+    reply: dict | None = None
 
 
 class ControlInbox:
@@ -182,6 +184,16 @@ class ControlInbox:
         for cmd in commands_of_keys(data):
             self._offer(PendingCommand(cmd))
 
+    def submit(self, command: ControlCommand) -> PendingCommand:
+        """A command from a call (any thread): queued, its ``done`` set once the replay has carried
+        it out (``reply``: the status, ``"error"`` if refused); refused at once if the queue is full."""
+        pending = PendingCommand(command, done=threading.Event())
+        if not self._offer(pending):
+            pending.error = (f"the replay is busy: {self._queue.maxsize} commands are waiting; this one was "
+                             "refused, send it again")
+            self.answer(pending, {})
+        return pending
+
     def _offer(self, pending: PendingCommand) -> bool:
         try:
             self._queue.put_nowait(pending)
@@ -200,12 +212,17 @@ class ControlInbox:
 
     @staticmethod
     def answer(pending: PendingCommand, status: dict) -> None:
-        """Reply to ``pending``'s query (if it came from one) with ``status`` and its error, if any."""
-        if pending.query is None:
-            return
+        """Reply to ``pending``'s query or call (if it came from one) with ``status`` and its error,
+        if any."""
         reply = dict(status)
         if pending.error is not None:
             reply["error"] = pending.error
+        if pending.done is not None:
+            pending.reply = reply
+            pending.done.set()
+            return
+        if pending.query is None:
+            return
         try:
             pending.query.reply(pending.query.key_expr, json.dumps(reply).encode())
             pending.query.drop()  # the querier learns there is no more to come

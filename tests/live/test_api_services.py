@@ -64,9 +64,3 @@ def test_what_a_service_refuses_is_an_input_error_naming_its_flag(tmp_path):
     with pytest.raises(InputError, match="--watchdog"):
         service.wait_ready(60)
     assert service.returncode == 2
-    with pytest.raises(InputError, match="name: expected one of record"):
-        sdnloop.start_service("plnat", hand_loop())
-    with pytest.raises(InputError, match="scenario: a router takes none"):
-        sdnloop.start_service("router", hand_loop())
-    with pytest.raises(InputError, match="scenario: expected the loop"):
-        sdnloop.start_service("plant")

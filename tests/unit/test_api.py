@@ -577,3 +577,24 @@ def test_a_sweep_with_out_writes_the_commands_files_and_resumes(tmp_path, capsys
     with pytest.raises(InputError, match="time_scale: expected"):
         sdnloop.sweep(loop, "d", [2], live=True, time_scale=0, out=tmp_path / "live")
     assert not (tmp_path / "live").exists()
+
+
+def test_replay_and_start_service_refuse_bad_input_before_anything_starts(virtual_log, tmp_path):
+    with pytest.raises(InputError, match="--rate: expected a number > 0"):
+        sdnloop.replay(virtual_log, speed=0)
+    with pytest.raises(InputError, match="speed: expected a number"):
+        sdnloop.replay(virtual_log, speed="fast")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match=r"--start-offset: expected model seconds in \[0, 43\]"):
+        sdnloop.replay(virtual_log, start_offset=1e6)
+    with pytest.raises(InputError, match="--passes: expected a whole number >= 1"):
+        sdnloop.replay(virtual_log, passes=0)
+    with pytest.raises(LogError, match=r"missing\.mcap"):
+        sdnloop.replay(tmp_path / "missing.mcap")
+    with pytest.raises(InputError, match="name: expected one of record"):
+        sdnloop.start_service("plnat", paper_loop())
+    with pytest.raises(InputError, match="scenario: a router takes none"):
+        sdnloop.start_service("router", paper_loop())
+    with pytest.raises(InputError, match="scenario: expected the loop"):
+        sdnloop.start_service("plant")
+    with pytest.raises(InputError, match="scenario: the links take a shared scenario file"):
+        sdnloop.start_service("links", paper_loop())
