@@ -328,7 +328,7 @@ def sweep(loop: Loop, param: str | Mapping[str, Any], values: Iterable[Any] | st
                               workers=workers, scheduler=scheduler, strategy=None,
                               out=None if out is None else str(out))
     done = sweep_grid(loop.scenario, params, options, scenario_toml(loop.scenario), "the loop given",
-                      out=out, resume=resume, quiet=not progress, lines=True)
+                      out=out, resume=resume, quiet=not progress, lines=True, stages=False)
     summary = done.result.payload
     rows = [{k: v for k, v in row.items() if not k.startswith("_")} for row in done.rows]
     return SweepResult(params[0].name, rows, tuple(p.name for p in params),

@@ -255,7 +255,7 @@ class GridSweep:
 
 def sweep_grid(base: Scenario, params: list[SweepParam], options, scenario_text: str, scenario_name: str, *,
                out: str | os.PathLike[str] | None, resume: bool = False, quiet: bool = True,
-               lines: bool = False) -> GridSweep:
+               lines: bool = False, stages: bool = True) -> GridSweep:
     """Every point of the grid of ``params`` on ``base``: ``sdnloop sweep`` and :func:`sdnloop.sweep`.
 
     ``options`` holds the sizes, the gain and where the points run (the parsed flags, or a namespace
@@ -265,7 +265,8 @@ def sweep_grid(base: Scenario, params: list[SweepParam], options, scenario_text:
     ``points.jsonl`` at once (``resume`` keeps those of an earlier run with the same settings), and
     the rows go to ``sweep.csv`` beside the figures that apply; without, nothing is written (a live
     sweep, whose points write their logs, needs ``out``). ``quiet`` and ``lines``: the progress line's
-    (:class:`~sdnloop.offline.progress.Progress`)."""
+    (:class:`~sdnloop.offline.progress.Progress`); ``stages``: it also names each point's stages while
+    the points run here (the command's line; a notebook's is redrawn once a point)."""
     check_sizes(options.steps, options.runs, options.confidence)
     backend_options(options)  # checked before anything is written
     if out is None and (options.live or resume):
@@ -283,12 +284,14 @@ def sweep_grid(base: Scenario, params: list[SweepParam], options, scenario_text:
     # live points need this machine's clock (each is a demo child in real time): they stay here
     backend = SerialBackend() if options.live else open_backend(options)
     # points run here one after another: the line can follow each one's stages
-    watch = _Watch(progress, 0, 0, batch_count(options)) if isinstance(backend, SerialBackend) else None
+    serial = stages and isinstance(backend, SerialBackend)
+    watch = _Watch(progress, 0, 0, batch_count(options)) if serial else None
     t0 = time.monotonic()
     with backend, contextlib.ExitStack() as files:
         saved = None if saved_path is None else files.enter_context(_saved_file(saved_path, settings,
                                                                                  rows_by_index))
-        progress.update(len(rows_by_index), len(rows_by_index) * options.runs)
+        if stages or rows_by_index:
+            progress.update(len(rows_by_index), len(rows_by_index) * options.runs)
         for j, row in run_points(backend, todo, options, watch):
             index = todo[j].index
             rows_by_index[index] = row

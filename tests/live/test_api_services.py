@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 
 import pytest
+from helpers import PAPER_TOML
 
 import sdnloop
 from sdnloop.errors import InputError
@@ -18,8 +19,7 @@ STEPS = 40
 
 
 def hand_loop() -> sdnloop.Loop:
-    loop = sdnloop.Loop.from_scenario(sdnloop.__file__.replace("__init__.py", "app/paper-stable.toml"))
-    return loop.replace(run__loop="byhand")
+    return sdnloop.Loop.from_scenario(PAPER_TOML, run__loop="byhand")
 
 
 def test_the_recipes_services_started_from_python_record_a_run_that_checks(tmp_path):

@@ -109,6 +109,17 @@ def _numbers(payload: dict) -> list[dict]:
 
 
 @CLUSTER
+def test_a_sweep_from_python_on_the_cluster_is_the_commands(scheduler, tmp_path):
+    import sdnloop
+
+    loop = sdnloop.Loop.from_scenario(PAPER_TOML)
+    swept = sdnloop.sweep(loop, {"d": "1:3:3", "rate": "0.4,0.6"}, steps=30, runs=1500, batch_runs=600,
+                          scheduler=scheduler, out=tmp_path / "py")
+    assert swept.summary["backend"]["workers"] == 2 and len(swept.rows) == 6
+    assert _numbers(swept.summary) == _numbers(_sweep(tmp_path / "cli"))
+
+
+@CLUSTER
 def test_sweep_on_a_dask_cluster_matches_serial_and_resume_skips_saved_points(scheduler, tmp_path):
     serial = _sweep(tmp_path / "serial")
     remote = _sweep(tmp_path / "remote", "--scheduler", scheduler)
