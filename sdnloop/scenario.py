@@ -368,32 +368,40 @@ def format_validation_error(exc: ValidationError, what: str) -> str:
 def scenario_toml(sc: Scenario) -> str:
     """A scenario as TOML (numbers, lists, strings; [run] and [[flows]] tables): what
     :func:`load_scenario` reads back as the same scenario."""
+    return toml_text(sc.model_dump(mode="json"))
 
-    def val(v) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int | float):
-            return repr(float(v)) if isinstance(v, float) else str(v)
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
-    raw = sc.model_dump(mode="json")
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):  # inside a table: an inline table
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items() if x is not None) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def toml_text(raw: dict[str, Any]) -> str:
+    """A mapping of JSON values as TOML that :mod:`tomllib` reads back as the same mapping (None
+    left out): plain keys first, then each mapping as a ``[table]``, each list of mappings as
+    ``[[tables]]`` (a mapping inside one as an inline table)."""
 
     def is_tables(v) -> bool:
         return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
 
     # plain keys first (TOML puts every key after a [table] header into that table)
-    lines = [f"{k} = {val(v)}" for k, v in raw.items()
+    lines = [f"{k} = {_toml_value(v)}" for k, v in raw.items()
              if v is not None and not isinstance(v, dict) and not is_tables(v)]
     for k, v in raw.items():
         if isinstance(v, dict):
             lines.append(f"[{k}]")
-            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items() if vv is not None]
+            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items() if vv is not None]
         elif is_tables(v):
             for item in v:
                 lines.append(f"[[{k}]]")
-                lines += [f"{kk} = {val(vv)}" for kk, vv in item.items() if vv is not None]
+                lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in item.items() if vv is not None]
     return "\n".join(lines) + "\n"

@@ -36,7 +36,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sdnloop.errors import InputError
-from sdnloop.scenario import Scenario, format_validation_error, load_scenario
+from sdnloop.scenario import Scenario, format_validation_error, load_scenario, toml_text
 from sdnloop.wire.keys import LOOP_ID_PATTERN
 
 
@@ -198,6 +198,16 @@ def shared_scenario_from_dict(raw: dict[str, Any], overrides: dict[str, Any] | N
         raise InputError(format_validation_error(exc, "shared scenario")) from None
     shared.load_loops()
     return shared
+
+
+def shared_scenario_toml(shared: SharedScenario) -> str:
+    """A shared scenario as TOML that :func:`load_shared_scenario` reads back as the same one,
+    wherever the file is written: each loop's scenario path made absolute (from ``base``)."""
+    raw = shared.model_dump(mode="json", exclude={"base"})
+    for entry in raw["loops"]:
+        path = Path(entry["scenario"])
+        entry["scenario"] = str(path if path.is_absolute() else (Path(shared.base) / path).resolve())
+    return toml_text(raw)
 
 
 def is_shared_scenario(path: str | Path) -> bool:

@@ -25,7 +25,7 @@ from sdnloop.api.loop import Loop
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.log.reader import RunLog, read_run
 from sdnloop.scenario import scenario_toml
-from sdnloop.shared_scenario import is_shared_scenario
+from sdnloop.shared_scenario import SharedScenario, is_shared_scenario, shared_scenario_toml
 
 __all__ = ["SharedRun", "run_live"]
 
@@ -106,14 +106,14 @@ def run_live(loop: Loop, steps: int | None = None, *, out: str | os.PathLike[str
 
 
 @overload
-def run_live(loop: str | os.PathLike[str], steps: int | None = None, *,
+def run_live(loop: SharedScenario | str | os.PathLike[str], steps: int | None = None, *,
              out: str | os.PathLike[str] | None = None, time_scale: float | None = None,
              seed: int | None = None, K: Any = None, design_p: float | None = None,
              keys: str | os.PathLike[str] | None = None, foxglove: int | str | None = None,
              ros2: bool | str = False, sim_runs: int = 0) -> SharedRun: ...
 
 
-def run_live(loop: Loop | str | os.PathLike[str], steps: int | None = None, *,
+def run_live(loop: Loop | SharedScenario | str | os.PathLike[str], steps: int | None = None, *,
              out: str | os.PathLike[str] | None = None, time_scale: float | None = None,
              seed: int | None = None, K: Any = None, design_p: float | None = None,
              keys: str | os.PathLike[str] | None = None, foxglove: int | str | None = None,
@@ -123,9 +123,10 @@ def run_live(loop: Loop | str | os.PathLike[str], steps: int | None = None, *,
 
     Parameters
     ----------
-    loop : Loop or path
-        The loop; or the path of a shared scenario (``[[links]]`` and ``[[loops]]``, as
-        ``examples/shared.toml``): every loop of it over the links they share, one log.
+    loop : Loop, path or SharedScenario
+        The loop; or a shared scenario (``[[links]]`` and ``[[loops]]``, as ``examples/shared.toml``),
+        its path or one read already (as :func:`sdnloop.simulate_shared` takes it): every loop of it
+        over the links they share, one log.
     steps : int, optional
         Control periods to run (default the scenario's ``run.steps``).
     out : path, optional
@@ -170,6 +171,10 @@ def run_live(loop: Loop | str | os.PathLike[str], steps: int | None = None, *,
     """
     work = Path(tempfile.mkdtemp(prefix="sdnloop-live-"))
     log = Path(out) if out is not None else work / "run.mcap"
+    if isinstance(loop, SharedScenario):
+        shared = work / "shared.toml"
+        shared.write_text(shared_scenario_toml(loop), encoding="utf-8")
+        loop = shared
     if not isinstance(loop, Loop):
         return _run_shared(Path(loop), log, steps, time_scale, seed, sim_runs,
                            {"K": K, "design_p": design_p, "keys": keys, "foxglove": foxglove,

@@ -47,8 +47,10 @@ def test_a_setting_the_command_refuses_is_an_input_error(tmp_path):
 def test_a_shared_scenario_runs_every_loop_and_gives_one_log(tmp_path):
     from helpers import EXAMPLES
 
-    out = tmp_path / "shared.mcap"
-    run = sdnloop.run_live(EXAMPLES / "shared.toml", steps=40, out=out)
+    from sdnloop.shared_scenario import load_shared_scenario
+
+    out = tmp_path / "shared.mcap"  # read already, as simulate_shared takes it too (a path: the test below)
+    run = sdnloop.run_live(load_shared_scenario(EXAMPLES / "shared.toml"), steps=40, out=out)
     assert isinstance(run, sdnloop.SharedRun) and run.path == out
     assert run.loops == ("loopA", "loopB", "loopC")
     assert set(run.network_rate) == set(run.loops) and run.summary["links"]["core"]["taken"] > 0

@@ -18,6 +18,7 @@ from sdnloop.shared_scenario import (
     is_shared_scenario,
     load_shared_scenario,
     shared_scenario_from_dict,
+    shared_scenario_toml,
 )
 
 EXAMPLE = ROOT / "examples" / "shared.toml"
@@ -42,6 +43,20 @@ def test_the_example_has_three_loops_over_one_link_each_its_own_id_seed_and_x0()
     assert all(entry.routes[0] == ["core"] for entry in sh.loops)
     # the links carry more than the loops alone: the cross traffic is most of the load
     assert 0.3 < sh.links[0].cross_load < 0.7
+
+
+def test_a_shared_scenario_written_anywhere_reads_back_as_itself(tmp_path):
+    shared = load_shared_scenario(EXAMPLE, {"steps": 17, "seed": 5})
+    assert isinstance(shared.links[0].cross, OnOffCross)  # a table inside a table: written inline
+    elsewhere = tmp_path / "far" / "away.toml"
+    elsewhere.parent.mkdir()
+    elsewhere.write_text(shared_scenario_toml(shared), encoding="utf-8")
+    again = load_shared_scenario(elsewhere)
+    assert is_shared_scenario(elsewhere) and again.base != shared.base
+    assert again.model_dump(exclude={"base", "loops"}) == shared.model_dump(exclude={"base", "loops"})
+    assert [sc.model_dump() for sc in again.scenarios] == [sc.model_dump() for sc in shared.scenarios]
+    assert [e.model_dump(exclude={"scenario"}) for e in again.loops] == [
+        e.model_dump(exclude={"scenario"}) for e in shared.loops]
 
 
 def test_overrides_set_every_loops_steps_and_the_cross_seed():
