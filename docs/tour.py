@@ -159,6 +159,23 @@ window = sdnloop.convert(log, "window.mcap", start=10, end=20)
 sdnloop.read_log(window.out).to_pandas("/plant/state")[["k", "t", "x"]].head(3)
 
 # %% [markdown]
+# `sdnloop replay` from here: the log's records go out again on their Zenoh keys, spaced as logged
+# (and to Foxglove too, with `port=`), in a thread of this kernel; the handle pauses, steps, seeks
+# and changes the speed as the replay's keys do in a terminal. From the run's `t0` (the log begins
+# before it, while the services start), paused at first: one record, then from model second 30 at
+# 20 times the logged pace:
+
+# %%
+with sdnloop.replay(log, start_offset=0, paused=True, start_delay=0) as replay:
+    print(replay.step())
+    replay.seek(30)
+    replay.speed = 20
+    replay.play()
+    played = replay.wait(60)
+print(f"{played['sent']} records sent, the window [{played['window_model_s'][0]:g}, "
+      f"{played['window_model_s'][1]:g}] model s")
+
+# %% [markdown]
 # The same loop under a virtual clock: the loop's own cores, run by the simulator, write the same
 # log contract, with no wall time at all (the timing check has nothing to measure, so it passes).
 

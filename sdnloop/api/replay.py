@@ -22,6 +22,7 @@ from sdnloop.api.live import foxglove_endpoint
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.live.replay import CONNECT_WAIT_S, PreparedReplay, configure_replay
 from sdnloop.live.replay_control import parse_command
+from sdnloop.log.reader import RunLog
 from sdnloop.service.stop import StopFlag
 
 __all__ = ["Replay", "replay"]
@@ -186,7 +187,7 @@ class Replay:
         return f"Replay({self._prepared.args.log!r}, {'playing' if self.running else 'ended'})"
 
 
-def replay(log: str | os.PathLike[str], *, port: int | str | None = None, speed: float = 1.0,
+def replay(log: str | os.PathLike[str] | RunLog, *, port: int | str | None = None, speed: float = 1.0,
            loop: bool = False, passes: int | None = None, paused: bool = False,
            start_offset: float | str | None = None, duration: float | str | None = None,
            topics: Iterable[str] | None = None, exclude: Iterable[str] | None = None, wire: bool = False,
@@ -196,8 +197,8 @@ def replay(log: str | os.PathLike[str], *, port: int | str | None = None, speed:
 
     Parameters
     ----------
-    log : path
-        The run log.
+    log : path or RunLog
+        The run log (a read one: its file).
     port : int or str, optional
         Serve every record, as it goes out, to Foxglove over its WebSocket protocol (``--foxglove``):
         a port on loopback, or ``"HOST:PORT"``; the ``live`` extra. :attr:`Replay.url` says where.
@@ -236,7 +237,8 @@ def replay(log: str | os.PathLike[str], *, port: int | str | None = None, speed:
     """
     parser = argparse.ArgumentParser(prog="replay")
     configure_replay(parser)
-    args = parser.parse_args([os.fspath(log)])  # the command's defaults, then the values given here
+    path = log.path if isinstance(log, RunLog) else os.fspath(log)
+    args = parser.parse_args([path])  # the command's defaults, then the values given here
     if isinstance(speed, bool) or not isinstance(speed, int | float):
         raise InputError(f"speed: expected a number > 0, got {speed!r}")
     args.rate, args.loop, args.passes, args.start_paused = float(speed), loop, passes, paused

@@ -262,7 +262,8 @@ def start_service(name: str, scenario: Loop | str | os.PathLike[str] | None = No
         scenario's ``[security] keys``); ``no_auth=True`` runs without.
     **flags
         Any other flag of the command, its name with ``_`` for ``-``: ``wait_ready=30``,
-        ``out="run.mcap"``, ``watchdog=10``, ``t0=...``, ``join=True``, ``loop="loop2"``.
+        ``out="run.mcap"``, ``watchdog=10``, ``t0=...``, ``join=True``, ``loop="loop2"``,
+        ``flows=[1, 3]`` (a shaper of some flows only: it is ready once those are).
 
     Returns
     -------
@@ -297,7 +298,13 @@ def start_service(name: str, scenario: Loop | str | os.PathLike[str] | None = No
         argv += ["--scenario", str(path)]
         loop = str(flags.get("loop") or sc.run.loop)
         flows = flags.get("flows")
-        ready = ready_names(name, sc.m, [int(f) for f in str(flows).split(",")] if flows else None)
+        if isinstance(flows, list | tuple):  # the command's form: 1,3
+            flows = flags["flows"] = ",".join(str(f) for f in flows)
+        try:
+            served = [int(f) for f in str(flows).split(",")] if flows else None
+        except ValueError:
+            raise InputError(f"flows: expected flow numbers like [1, 3] or '1,3', got {flows!r}") from None
+        ready = ready_names(name, sc.m, served)
     for endpoint in [connect] if isinstance(connect, str) else connect:
         argv += ["--connect", endpoint]
     for endpoint in [listen] if isinstance(listen, str) else listen:

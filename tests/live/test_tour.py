@@ -88,6 +88,14 @@ def test_the_tour_finds_the_papers_numbers(tour):
     assert "d: 2 -> 3;" in whatif and "theory p = 0.0498" in whatif and whatif.endswith("check: pass\n")
     window = code_cell(nb, "sdnloop.convert(").outputs[-1].data["text/plain"].splitlines()
     assert [line.split()[1] for line in window[1:]] == ["10", "11", "12"]
+    # the replay driven from the notebook: paused at t0, one step, then from model second 30 to the end
+    import ast
+
+    first, last = stream(code_cell(nb, "sdnloop.replay("), "stdout").splitlines()
+    stepped = ast.literal_eval(first)
+    assert stepped["state"] == "paused" and stepped["sent"] == 1 and stepped["start_s"] == 0.0
+    assert last.endswith(f"records sent, the window [0, {stepped['end_s']:g}] model s")
+    assert int(last.split()[0]) > 1
     # the figures reach the notebook as images
     for text in ("ax = sim.plot()", "ax = sweep.plot()"):
         assert any("image/png" in o.get("data", {}) for o in code_cell(nb, text).outputs)

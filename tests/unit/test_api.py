@@ -598,3 +598,5 @@ def test_replay_and_start_service_refuse_bad_input_before_anything_starts(virtua
         sdnloop.start_service("plant")
     with pytest.raises(InputError, match="scenario: the links take a shared scenario file"):
         sdnloop.start_service("links", paper_loop())
+    with pytest.raises(InputError, match=r"flows: expected flow numbers like \[1, 3\]"):
+        sdnloop.start_service("pathsim", paper_loop(), flows="one")
