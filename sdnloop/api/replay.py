@@ -238,7 +238,7 @@ def replay(log: str | os.PathLike[str] | RunLog, *, port: int | str | None = Non
     parser = argparse.ArgumentParser(prog="replay")
     configure_replay(parser)
     path = log.path if isinstance(log, RunLog) else os.fspath(log)
-    args = parser.parse_args([path])  # the command's defaults, then the values given here
+    args = parser.parse_args(["--", path])  # the command's defaults, then the values given here
     if isinstance(speed, bool) or not isinstance(speed, int | float):
         raise InputError(f"speed: expected a number > 0, got {speed!r}")
     args.rate, args.loop, args.passes, args.start_paused = float(speed), loop, passes, paused

@@ -590,6 +590,8 @@ def test_replay_and_start_service_refuse_bad_input_before_anything_starts(virtua
         sdnloop.replay(virtual_log, passes=0)
     with pytest.raises(LogError, match=r"missing\.mcap"):
         sdnloop.replay(tmp_path / "missing.mcap")
+    with pytest.raises(LogError, match="-v"):  # a name like a flag is a file's, never an exit
+        sdnloop.replay("-v")
     with pytest.raises(InputError, match="name: expected one of record"):
         sdnloop.start_service("plnat", paper_loop())
     with pytest.raises(InputError, match="scenario: a router takes none"):
