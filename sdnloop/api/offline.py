@@ -18,6 +18,7 @@ import numpy as np
 from controller.design.loop_design import design_loop
 from sdnloop.api.loop import Loop
 from sdnloop.errors import InputError, require
+from sdnloop.offline.backend import SerialBackend, backend_options, batch_runs_of, open_backend
 from sdnloop.offline.progress import Progress
 from sdnloop.offline.simulate import simulate_design, simulate_rare
 from sdnloop.offline.sweep import sweep_grid
@@ -116,6 +117,7 @@ class Simulation:
 def simulate(loop: Loop, runs: int = 1000, steps: int | None = None, seed: int | None = None, *,
              engine: str = "vectorized", confidence: float = 0.99, K: Any = None,
              design_p: float | None = None, out: str | Path | None = None, tails: Iterable[float] = (),
+             workers: int | None = None, scheduler: str | None = None, batch_runs: int | None = None,
              progress: bool = False) -> Simulation:
     """A Monte Carlo of the loop: ``runs`` independent runs of ``steps`` periods.
 
@@ -140,6 +142,12 @@ def simulate(loop: Loop, runs: int = 1000, steps: int | None = None, seed: int |
     tails : iterable of float
         With ``engine="importance"``: also ``P(|x_k| > c)`` at every ``k`` for each ``c``
         (:attr:`Simulation.tails`).
+    workers, scheduler
+        Run the batches of runs on a local Dask cluster of ``workers`` processes, or on the cluster
+        of the scheduler at ``"tcp://HOST:PORT"`` (``--workers``, ``--scheduler``; the ``dask``
+        extra); default here. The cores engine runs here only.
+    batch_runs : int, optional
+        Runs per task (default 4000): a seed's numbers depend on it, not on the workers.
     progress : bool, default False
         A progress line on stderr (redrawn on a terminal, else every 10 %), as the command shows.
 
@@ -151,7 +159,9 @@ def simulate(loop: Loop, runs: int = 1000, steps: int | None = None, seed: int |
     ------
     InputError
         A bad size, or a loop with no gain (not stabilizable, and no ``K`` or ``design_p``); for
-        importance sampling, another strategy than zero or correlated flows.
+        importance sampling, another strategy than zero or correlated flows; a bad cluster option.
+    MissingDependency
+        ``workers`` or ``scheduler`` without the ``dask`` extra.
     """
     if out is not None and engine != "cores":
         raise InputError("out: a run log is written by the cores engine; add engine='cores'")
@@ -164,18 +174,26 @@ def simulate(loop: Loop, runs: int = 1000, steps: int | None = None, seed: int |
     steps = sc.run.steps if steps is None else steps
     seed = sc.run.seed if seed is None else seed
     line = Progress("simulate", 1, runs, not progress, lines=True)
-    if engine == "importance":
+    if engine == "importance":  # checked before a cluster starts
         if setup.strategy.name != "zero":
             raise InputError(f"engine: the importance sampler's tilt is built for the zero strategy (the "
                              f"paper's), not {setup.strategy}; use engine='vectorized'")
         if not all(getattr(pr, "iid", True) for pr in setup.processes):
             raise InputError("engine: the flows' dropouts are correlated or bursty; the importance sampler's "
                              "likelihood ratio is that of i.i.d. dropouts (use engine='vectorized')")
-        summary = simulate_rare(setup, runs, steps, seed, confidence=confidence, tails=thresholds,
-                                progress=line)
-    else:
-        summary = simulate_design(setup, runs, steps, seed, confidence=confidence, engine=engine, out=out,
-                                  progress=line)
+    cluster = SimpleNamespace(workers=workers, scheduler=scheduler, batch_runs=batch_runs)
+    backend_options(cluster)  # checked before anything runs
+    if engine == "cores" and (workers is not None or scheduler is not None):
+        raise InputError("workers/scheduler: the cores engine runs here; drop them or use "
+                         "engine='vectorized'")
+    with open_backend(cluster) as backend:
+        if engine == "importance":
+            summary = simulate_rare(setup, runs, steps, seed, confidence=confidence, tails=thresholds,
+                                    backend=backend, batch_runs=batch_runs_of(cluster), progress=line)
+        else:
+            summary = simulate_design(setup, runs, steps, seed, confidence=confidence, engine=engine, out=out,
+                                      backend=backend, batch_runs=batch_runs_of(cluster), progress=line)
+        summary["backend"] = backend.describe() if engine != "cores" else SerialBackend().describe()
     return Simulation(ms=_curve(summary["ms"]), ms_lo=np.array([-np.inf if v is None else v
                                                                for v in summary["ms_lo"]], dtype=float),
                       ms_hi=_curve(summary["ms_hi"]), ms_exact=_curve(summary["ms_exact"]),

@@ -95,6 +95,13 @@ def test_simulate_on_a_dask_cluster_matches_serial_bitwise(scheduler):
     for key in ("ms", "ms_lo", "ms_hi", "band_trusted", "dropout_rate", "cost"):
         assert remote[key] == serial[key], key
         assert local4[key] == serial[key], key
+    import sdnloop
+
+    from_python = sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER_TOML), runs=5000, steps=30, seed=4,
+                                   batch_runs=700, scheduler=scheduler)
+    assert from_python.summary["backend"]["workers"] == 2
+    for key in ("ms", "band_trusted", "dropout_rate"):
+        assert from_python.summary[key] == serial[key], key
 
 
 def _sweep(out: Path, *extra: str) -> dict:

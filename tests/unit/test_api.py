@@ -480,6 +480,13 @@ def test_simulate_and_check_give_what_their_commands_print(virtual_log, capsys):
     cli = cli_json(capsys, "simulate", "--scenario", str(PAPER), "--runs", "200", "--steps", "20",
                    "--seed", "5")
     assert cli["ms"] == sim.summary["ms"] and cli["cost"] == same_json(sim.summary["cost"])
+    assert sim.summary["backend"] == cli["backend"] == {"backend": "serial", "workers": 1}
+    with pytest.raises(InputError, match="--workers: expected a whole number >= 1"):
+        sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER), runs=20, workers=0)
+    with pytest.raises(InputError, match="--batch-runs: expected a whole number >= 1"):
+        sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER), runs=20, batch_runs=0)
+    with pytest.raises(InputError, match="workers/scheduler: the cores engine runs here"):
+        sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER), runs=2, engine="cores", workers=2)
     verdict = sdnloop.check_log(virtual_log)
     checked = cli_json(capsys, "check", str(virtual_log))
     assert checked["ok"] is verdict.ok is True and checked["checks"] == same_json(verdict.as_dict()["checks"])
