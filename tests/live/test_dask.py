@@ -95,6 +95,13 @@ def test_simulate_on_a_dask_cluster_matches_serial_bitwise(scheduler):
     for key in ("ms", "ms_lo", "ms_hi", "band_trusted", "dropout_rate", "cost"):
         assert remote[key] == serial[key], key
         assert local4[key] == serial[key], key
+    import sdnloop
+
+    from_python = sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER_TOML), runs=5000, steps=30, seed=4,
+                                   batch_runs=700, scheduler=scheduler)
+    assert from_python.summary["backend"]["workers"] == 2
+    for key in ("ms", "band_trusted", "dropout_rate"):
+        assert from_python.summary[key] == serial[key], key
 
 
 def _sweep(out: Path, *extra: str) -> dict:
@@ -106,6 +113,17 @@ def _sweep(out: Path, *extra: str) -> dict:
 
 def _numbers(payload: dict) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "log"} for row in payload["rows"]]
+
+
+@CLUSTER
+def test_a_sweep_from_python_on_the_cluster_is_the_commands(scheduler, tmp_path):
+    import sdnloop
+
+    loop = sdnloop.Loop.from_scenario(PAPER_TOML)
+    swept = sdnloop.sweep(loop, {"d": "1:3:3", "rate": "0.4,0.6"}, steps=30, runs=1500, batch_runs=600,
+                          scheduler=scheduler, out=tmp_path / "py")
+    assert swept.summary["backend"]["workers"] == 2 and len(swept.rows) == 6
+    assert _numbers(swept.summary) == _numbers(_sweep(tmp_path / "cli"))
 
 
 @CLUSTER

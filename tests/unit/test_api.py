@@ -44,6 +44,8 @@ def test_a_command_of_one_call_imports_that_calls_module_only():
     import sdnloop.api
 
     assert set(sdnloop.api._HOMES) == set(sdnloop.api.__all__)
+    # no module of the package bears a name of the API: importing it would put it in the name's place
+    assert not set(sdnloop.api.__all__) & {p.stem for p in (ROOT / "sdnloop" / "api").glob("*.py")}
     for name in sdnloop.api.__all__:
         assert getattr(sdnloop.api, name).__name__ == name
     code = ("import sys; from sdnloop.api.theory import bounds; "
@@ -495,6 +497,13 @@ def test_simulate_and_check_give_what_their_commands_print(virtual_log, capsys):
     cli = cli_json(capsys, "simulate", "--scenario", str(PAPER), "--runs", "200", "--steps", "20",
                    "--seed", "5")
     assert cli["ms"] == sim.summary["ms"] and cli["cost"] == same_json(sim.summary["cost"])
+    assert sim.summary["backend"] == cli["backend"] == {"backend": "serial", "workers": 1}
+    with pytest.raises(InputError, match="--workers: expected a whole number >= 1"):
+        sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER), runs=20, workers=0)
+    with pytest.raises(InputError, match="--batch-runs: expected a whole number >= 1"):
+        sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER), runs=20, batch_runs=0)
+    with pytest.raises(InputError, match="workers/scheduler: the cores engine runs here"):
+        sdnloop.simulate(sdnloop.Loop.from_scenario(PAPER), runs=2, engine="cores", workers=2)
     verdict = sdnloop.check_log(virtual_log)
     checked = cli_json(capsys, "check", str(virtual_log))
     assert checked["ok"] is verdict.ok is True and checked["checks"] == same_json(verdict.as_dict()["checks"])
@@ -526,3 +535,94 @@ def test_a_missing_log_is_a_log_error_never_an_exit(tmp_path, call):
     with pytest.raises(LogError, match=r"missing\.mcap"):
         call(tmp_path / "missing.mcap", tmp_path / "out")
     assert sorted(tmp_path.iterdir()) == []  # and nothing written
+
+
+def test_rotate_and_retire_are_the_keys_commands(tmp_path, capsys):
+    import json
+
+    ids = sdnloop.new_keys(tmp_path / "py")
+    new_id = sdnloop.rotate_key(tmp_path / "py", "controller")
+    assert new_id == max(ids.values()) + 1
+    ring = json.loads((tmp_path / "py" / "keyring.json").read_text())["keys"]
+    assert {e["id"] for e in ring if e["role"] == "controller"} == {ids["controller"], new_id}
+    assert sdnloop.retire_key(tmp_path / "py", ids["controller"]) == "controller"
+    ring = json.loads((tmp_path / "py" / "keyring.json").read_text())["keys"]
+    assert [e["id"] for e in ring if e["role"] == "controller"] == [new_id]
+    # the commands make the same calls: the same ids, the same refusals
+    cli_dir = str(tmp_path / "cli")
+    assert cli_json(capsys, "keys", "new", cli_dir)["keys"] == ids
+    assert cli_json(capsys, "keys", "rotate", cli_dir, "controller") == {
+        "dir": cli_dir, "role": "controller", "id": new_id}
+    assert cli_json(capsys, "keys", "retire", cli_dir, str(ids["controller"])) == {
+        "dir": cli_dir, "role": "controller", "retired": ids["controller"]}
+    with pytest.raises(InputError, match="rotate first"):
+        sdnloop.retire_key(tmp_path / "py", new_id)
+    with pytest.raises(InputError, match="role: expected one of"):
+        sdnloop.rotate_key(tmp_path / "py", "plnat")
+    with pytest.raises(InputError, match=r"key_id: expected a key id 1\.\.255"):
+        sdnloop.retire_key(tmp_path / "py", 0)
+    from sdnloop.app.cli import main
+
+    assert main(["keys", "rotate", cli_dir, "plnat"]) == 2  # the command names its argument
+    assert "ROLE: expected one of" in capsys.readouterr().err
+
+
+def test_a_sweep_with_out_writes_the_commands_files_and_resumes(tmp_path, capsys):
+    import csv
+
+    loop = sdnloop.Loop.from_scenario(PAPER)
+    swept = sdnloop.sweep(loop, "d", [2, 3], runs=20, steps=20, seed=1, batch_runs=10, out=tmp_path / "py")
+    assert swept.csv == tmp_path / "py" / "sweep.csv" and swept.csv.is_file()
+    assert set(swept.figures) == {"mean_square", "cost"} and all(p.is_file() for p in swept.figures.values())
+    assert swept.summary["points"] == 2 and swept.summary["resumed"] == 0 and swept.summary["failed"] == 0
+    payload = cli_json(capsys, "sweep", "--scenario", str(PAPER), "--param", "d=2,3", "--runs", "20",
+                       "--steps", "20", "--seed", "1", "--batch-runs", "10", "--out", str(tmp_path / "cli"))
+
+    def table(path) -> list[dict]:  # the rows, without the columns naming the scenario's source
+        with open(path, newline="", encoding="utf-8") as f:
+            return [{k: v for k, v in r.items() if not k.startswith("scenario")} for r in csv.DictReader(f)]
+
+    assert table(swept.csv) == table(payload["csv"])
+    assert [same_json(r) for r in swept.rows] == payload["rows"]
+    again = sdnloop.sweep(loop, "d", [2, 3], runs=20, steps=20, seed=1, batch_runs=10, out=tmp_path / "py",
+                          resume=True)
+    assert again.summary["resumed"] == 2 and again.rows == swept.rows
+    with pytest.raises(InputError, match="other settings"):
+        sdnloop.sweep(loop, "d", [2, 3], runs=30, steps=20, seed=1, batch_runs=10, out=tmp_path / "py",
+                      resume=True)
+    with pytest.raises(InputError, match="--workers: expected a whole number >= 1"):
+        sdnloop.sweep(loop, "d", [2], workers=0)
+    with pytest.raises(InputError, match="--scheduler: expected tcp://HOST:PORT"):
+        sdnloop.sweep(loop, "d", [2], scheduler="localhost")
+    with pytest.raises(InputError, match="--out: a live sweep writes its points' logs in a directory"):
+        sdnloop.sweep(loop, "d", [2], live=True)
+    with pytest.raises(InputError, match=r"--out .*sweep\.csv: is a file"):
+        sdnloop.sweep(loop, "d", [2], out=swept.csv)
+    with pytest.raises(InputError, match="time_scale: expected"):
+        sdnloop.sweep(loop, "d", [2], live=True, time_scale=0, out=tmp_path / "live")
+    assert not (tmp_path / "live").exists()
+
+
+def test_replay_and_start_service_refuse_bad_input_before_anything_starts(virtual_log, tmp_path):
+    with pytest.raises(InputError, match="--rate: expected a number > 0"):
+        sdnloop.replay(virtual_log, speed=0)
+    with pytest.raises(InputError, match="speed: expected a number"):
+        sdnloop.replay(virtual_log, speed="fast")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match=r"--start-offset: expected model seconds in \[0, 43\]"):
+        sdnloop.replay(virtual_log, start_offset=1e6)
+    with pytest.raises(InputError, match="--passes: expected a whole number >= 1"):
+        sdnloop.replay(virtual_log, passes=0)
+    with pytest.raises(LogError, match=r"missing\.mcap"):
+        sdnloop.replay(tmp_path / "missing.mcap")
+    with pytest.raises(LogError, match="-v"):  # a name like a flag is a file's, never an exit
+        sdnloop.replay("-v")
+    with pytest.raises(InputError, match="name: expected one of record"):
+        sdnloop.start_service("plnat", paper_loop())
+    with pytest.raises(InputError, match="scenario: a router takes none"):
+        sdnloop.start_service("router", paper_loop())
+    with pytest.raises(InputError, match="scenario: expected the loop"):
+        sdnloop.start_service("plant")
+    with pytest.raises(InputError, match="scenario: the links take a shared scenario file"):
+        sdnloop.start_service("links", paper_loop())
+    with pytest.raises(InputError, match=r"flows: expected flow numbers like \[1, 3\]"):
+        sdnloop.start_service("pathsim", paper_loop(), flows="one")
