@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -170,7 +171,21 @@ def run_live(loop: Loop | SharedScenario | str | os.PathLike[str], steps: int | 
         A service failed, or the run was interrupted.
     """
     work = Path(tempfile.mkdtemp(prefix="sdnloop-live-"))
-    log = Path(out) if out is not None else work / "run.mcap"
+    try:
+        run = _run_live(loop, work, Path(out) if out is not None else work / "run.mcap", steps,
+                        time_scale, seed, K, design_p, keys, foxglove, ros2, sim_runs)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    if out is not None:  # the folder held the scenario only; without out it holds the log too
+        shutil.rmtree(work, ignore_errors=True)
+    return run
+
+
+def _run_live(loop: Loop | SharedScenario | str | os.PathLike[str], work: Path, log: Path, steps: int | None,
+              time_scale: float | None, seed: int | None, K: Any, design_p: float | None,
+              keys: str | os.PathLike[str] | None, foxglove: int | str | None, ros2: bool | str,
+              sim_runs: int) -> RunLog | SharedRun:
     if isinstance(loop, SharedScenario):
         shared = work / "shared.toml"
         shared.write_text(shared_scenario_toml(loop), encoding="utf-8")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -216,6 +217,7 @@ class Service:
         if self._watch is not None:
             self._watch.close()
             self._watch = None
+        shutil.rmtree(self._work, ignore_errors=True)  # the scenario it was given, read at its start
 
     def __enter__(self) -> Service:
         return self
