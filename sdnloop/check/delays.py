@@ -22,7 +22,7 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
     only (:meth:`sdnloop.impairments.FlowProcess.lag`), so that the copies they see are as good as
     independent, as both tests assume. ``cut``: the log is cut (:class:`~sdnloop.check.cut.Cut`), so
     a flow without copies before the cut is inconclusive, not a failure."""
-    from scipy import stats  # here: a second of start-up, for what imports sdnloop.check and runs no test
+    from sdnloop.check.significance import binom_pvalue, ks_test
 
     m = len(dists)
     level = alpha / max(1, 2 * m)  # KS and loss test per flow, Bonferroni
@@ -63,7 +63,7 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
             per_flow.append(info)
             continue
         # lost copies: binomial test against the configured loss probability
-        p_loss = stats.binomtest(lost, len(recs), dist.loss).pvalue if len(recs) else 1.0
+        p_loss = binom_pvalue(lost, len(recs), dist.loss) if len(recs) else 1.0
         info["loss_pvalue"] = p_loss
         flow_ok = p_loss >= level
         if delivered.size >= 5:
@@ -74,10 +74,10 @@ def check_delays(v: LogView, dists, alpha: float = ALPHA, processes: list | None
                 flow_ok &= support_ok
                 info["ks_pvalue"] = None
             else:
-                ks = stats.kstest(delivered, lambda t, dist=dist: dist.delivered_cdf(t))
+                ks_statistic, ks_pvalue = ks_test(delivered, dist.delivered_cdf)
                 info["test"] = "kolmogorov-smirnov"
-                info["ks_statistic"], info["ks_pvalue"] = float(ks.statistic), float(ks.pvalue)
-                flow_ok &= ks.pvalue >= level
+                info["ks_statistic"], info["ks_pvalue"] = ks_statistic, ks_pvalue
+                flow_ok &= ks_pvalue >= level
             ks_p = info.get("ks_pvalue")
             ks_txt = "n/a" if ks_p is None else f"{ks_p:.3g}"
             thinned = f" (every {lag}th copy: the flow is correlated)" if lag > 1 else ""

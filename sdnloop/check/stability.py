@@ -21,7 +21,7 @@ TREND_POINTS = 500  # states used by the trend estimate (evenly spaced) on long 
 
 def stability_trend(sq: np.ndarray) -> dict[str, Any]:
     """Theil-Sen slope of log |x_k|^2 against k with its 99 % interval (robust to outliers)."""
-    from scipy import stats  # here: a second of start-up, for what imports sdnloop.check and runs no test
+    from sdnloop.check.significance import theil_sen
 
     k = np.arange(sq.size, dtype=float)
     finite = np.isfinite(sq) & (sq > 0)
@@ -32,7 +32,7 @@ def stability_trend(sq: np.ndarray) -> dict[str, Any]:
     if y.size > TREND_POINTS:  # Theil-Sen is O(n^2) in pairs: an even subsample keeps the trend
         pick = np.linspace(0, y.size - 1, TREND_POINTS).round().astype(int)
         y, kk = y[pick], kk[pick]
-    slope, _, lo, hi = stats.theilslopes(y, kk, alpha=0.99)
+    slope, _, lo, hi = theil_sen(y, kk, alpha=0.99)
     verdict = "decaying" if hi < 0 else "growing" if lo > 0 else "inconclusive"
     return {"verdict": verdict, "slope_per_step": float(slope), "slope_ci": [float(lo), float(hi)],
             "growth_factor_per_step": float(math.exp(slope))}

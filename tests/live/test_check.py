@@ -15,10 +15,12 @@ from helpers import paper_scenario, sdnloop
 
 from controller.design.loop_design import design_loop
 from sdnloop.check import JOINED, arrange, check_run, realised_cost
+from sdnloop.check.run import check_log
 from sdnloop.log.contract import TOPIC_APPLY, TOPIC_ARRIVAL, TOPIC_COMMAND, TOPIC_META, TOPIC_STATE
 from sdnloop.log.reader import read_run
 from sdnloop.log.writer import RunLogWriter
 from sdnloop.offline.simulate import simulate_log
+from sdnloop.result import jsonable
 
 PAPER = paper_scenario()
 
@@ -377,3 +379,40 @@ def test_a_dropout_despite_an_on_time_copy_passes_only_if_decided_after_the_next
     assert "deadline_rule" not in failing(expired)
     named = failing(early)["deadline_rule"]["records"]
     assert named[0]["k"] == k and "arrived on time" in named[0]["why"]
+
+
+def _scipy_stats_tests(monkeypatch) -> None:
+    """The checks' KS, binomial and Theil-Sen tests replaced by scipy.stats's own."""
+    from scipy import stats
+
+    from sdnloop.check import significance
+
+    def ks_test(sample, cdf):
+        res = stats.kstest(sample, lambda t: cdf(t))
+        return float(res.statistic), float(res.pvalue)
+
+    def theil_sen(y, x, alpha=0.95):
+        return tuple(float(v) for v in stats.theilslopes(y, x, alpha=alpha))
+
+    monkeypatch.setattr(significance, "ks_test", ks_test)
+    monkeypatch.setattr(significance, "binom_pvalue", lambda k, n, p: stats.binomtest(k, n, p).pvalue)
+    monkeypatch.setattr(significance, "theil_sen", theil_sen)
+
+
+def test_the_verdict_is_the_one_scipy_stats_gives(good_log, demo_log, tmp_path, monkeypatch):
+    # a live demo, a simulated run, one with losses and a gamma flow, one whose delays fail KS
+    noisy = simulated_log(tmp_path / "noisy.mcap", {
+        **PAPER, "flows": [{"delay": "exp:rate=0.5,loss=0.1"}, {"delay": "gamma:shape=2,rate=1"}]}, 800, 9)
+    fast = simulated_log(tmp_path / "fast.mcap", {**PAPER, "flows": [{"delay": "exp:rate=0.8"}] * 2}, 600, 3)
+    lie = tmp_path / "relabelled-meta.mcap"
+    rewrite(fast, lie, lambda topic, rec: {**rec, "scenario": {**rec["scenario"], "flows": [
+        {"delay": "exp:rate=0.5"}] * 2}} if topic == TOPIC_META else rec)
+    logs = [demo_log[0], good_log, noisy, lie]
+    printed = [sdnloop("check", "--json", str(log)) for log in logs]
+    _scipy_stats_tests(monkeypatch)
+    for log, out in zip(logs, printed, strict=True):
+        assert out.returncode in (0, 1), out.stderr
+        expected = jsonable({**check_log(log).as_dict(), "log": str(log)})
+        assert json.loads(out.stdout) == json.loads(json.dumps(expected)), log
+    relabelled = {c["name"]: c for c in json.loads(printed[-1].stdout)["checks"]}
+    assert not relabelled["delays"]["ok"]  # the KS test did fail where it must
