@@ -18,6 +18,7 @@ import os
 import sys
 from typing import TYPE_CHECKING
 
+from sdnloop.collector import collector_paused
 from sdnloop.errors import InputError, LogError, SdnloopError
 
 if TYPE_CHECKING:  # sdnloop.result imports numpy, which must wait for one_blas_thread()
@@ -115,12 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     selected = next((a for a in argv if not a.startswith("-")), None)
     try:  # Ctrl-C while the command's modules are still loading is an interruption too, not a traceback
-        parser = build_parser(selected if selected in COMMANDS else None)
-        args = parser.parse_args(argv)
-        if not args.command:
-            parser.print_help()
-            return 2
-        run = _function(args._module, f"run_{args.command}")
+        with collector_paused():  # loading modules makes many objects and frees none
+            parser = build_parser(selected if selected in COMMANDS else None)
+            args = parser.parse_args(argv)
+            if not args.command:
+                parser.print_help()
+                return 2
+            run = _function(args._module, f"run_{args.command}")
     except KeyboardInterrupt:
         print(f"sdnloop {selected}: interrupted while starting" if selected else "sdnloop: interrupted",
               file=sys.stderr)

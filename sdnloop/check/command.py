@@ -10,6 +10,7 @@ from __future__ import annotations
 from sdnloop.check.cost import cost_line
 from sdnloop.check.run import check_log, load_keyring
 from sdnloop.check.verdict import table
+from sdnloop.collector import collector_paused
 from sdnloop.errors import LogError
 from sdnloop.result import Result, jsonable
 
@@ -32,6 +33,11 @@ def configure_check(parser) -> None:
 
 
 def run_check(args) -> Result:
+    with collector_paused():  # the log's records live until the verdict: nothing for it to collect
+        return _run_check(args)
+
+
+def _run_check(args) -> Result:
     from sdnloop.log.loops import loops_of_file
     from sdnloop.log.reader import read_run
 
@@ -51,8 +57,8 @@ def run_check(args) -> Result:
     # a log of several loops: each judged as the run log it is
     verdicts, parts = [], []
     for loop in loops:
-        v = check_log(read_run(args.log, allow_incomplete=args.recovered, loop=loop), keyring=keyring,
-                      max_software_late=args.max_software_late)
+        run = read_run(args.log, allow_incomplete=args.recovered, loop=loop)
+        v = check_log(run, keyring=keyring, max_software_late=args.max_software_late)
         verdicts.append({"loop": loop, **v.as_dict(), "log": str(args.log)})
         parts.append(f"loop {loop}:\n" + table(v.checks, v.ok) + "\n" + cost_line(v.cost))
     ok = all(v["ok"] for v in verdicts)

@@ -33,6 +33,7 @@ from sdnloop.check.stability import check_stability
 from sdnloop.check.timing import check_timing
 from sdnloop.check.verdict import Check
 from sdnloop.check.view import arrange
+from sdnloop.collector import collector_paused
 from sdnloop.errors import InputError
 from sdnloop.impairments import dependence_time
 from sdnloop.log.contract import event_detail
@@ -125,9 +126,10 @@ def check_log(log: Any, *, keyring: Any = None, max_software_late: float = 0.02)
         raise InputError(f"max_software_late: expected a fraction in [0, 1], got {max_software_late}")
     if isinstance(keyring, str | os.PathLike):  # a bad keyring fails before the log is read
         keyring = load_keyring(keyring)
-    run = log if isinstance(log, RunLog) else read_run(log)
-    authorship = check_authorship(run, keyring) if keyring is not None else None
-    checks, cost = judge_run(run, max_software_late)
+    with collector_paused():
+        run = log if isinstance(log, RunLog) else read_run(log)
+        authorship = check_authorship(run, keyring) if keyring is not None else None
+        checks, cost = judge_run(run, max_software_late)
     if authorship is not None:
         checks.insert(0, authorship)  # who wrote the log comes before what it says
     return Verdict(ok=all(c.ok for c in checks), checks=checks, cost=cost,
