@@ -7,6 +7,8 @@ verified.
 
 from __future__ import annotations
 
+import os
+
 from sdnloop.check.cost import cost_line
 from sdnloop.check.run import check_log, load_keyring
 from sdnloop.check.verdict import table
@@ -38,17 +40,19 @@ def run_check(args) -> Result:
 
 
 def _run_check(args) -> Result:
-    from sdnloop.log.loops import loops_of_file
+    from sdnloop.log.loops import loops_in
     from sdnloop.log.reader import read_run
+    from sdnloop.log.scan import scan_file
 
     if not 0 <= args.max_software_late <= 1:
         raise LogError(f"--max-software-late: expected a fraction in [0, 1], got {args.max_software_late}")
     keyring = load_keyring(args.keyring) if args.keyring is not None else None
-    loops = loops_of_file(args.log, strict=not args.recovered)
+    scan = scan_file(os.fspath(args.log), strict=not args.recovered)  # once, for every loop it holds
+    loops = loops_in(scan)
     if args.loop is not None:
         loops = [args.loop]
     if not loops:
-        run = read_run(args.log, allow_incomplete=args.recovered)
+        run = read_run(args.log, allow_incomplete=args.recovered, scan=scan)
         verdict = check_log(run, keyring=keyring, max_software_late=args.max_software_late)
         payload = {**verdict.as_dict(), "log": str(args.log)}
         text = table(verdict.checks, verdict.ok) + ("" if keyring is not None else f"; {NOT_VERIFIED}")
@@ -57,7 +61,7 @@ def _run_check(args) -> Result:
     # a log of several loops: each judged as the run log it is
     verdicts, parts = [], []
     for loop in loops:
-        run = read_run(args.log, allow_incomplete=args.recovered, loop=loop)
+        run = read_run(args.log, allow_incomplete=args.recovered, loop=loop, scan=scan)
         v = check_log(run, keyring=keyring, max_software_late=args.max_software_late)
         verdicts.append({"loop": loop, **v.as_dict(), "log": str(args.log)})
         parts.append(f"loop {loop}:\n" + table(v.checks, v.ok) + "\n" + cost_line(v.cost))

@@ -240,21 +240,25 @@ def _first_missing(sorted_unique: np.ndarray, limit: int) -> list[int]:
 
 
 def read_run(path: str | os.PathLike[str] | BinaryIO, *, allow_incomplete: bool = False,
-             require_meta: bool = True, loop: str | None = None) -> RunLog:
+             require_meta: bool = True, loop: str | None = None, scan: ScanResult | None = None) -> RunLog:
     """Read the run log at ``path``; :class:`LogError` (one line) if it is not a readable sdnloop log.
 
     ``path`` may also be a binary stream (a pipe works: the scan never seeks).
 
     ``allow_incomplete``: accept a file whose writer was killed (no footer) and read the completed
     chunks. ``require_meta``: insist on a ``/run/meta`` record. ``loop``: the loop to read of a log
-    of several (:mod:`sdnloop.log.loops`), which cannot be read without one.
+    of several (:mod:`sdnloop.log.loops`), which cannot be read without one. ``scan``: the file's
+    :func:`~sdnloop.log.scan.scan_file` (with ``strict=not allow_incomplete``) where the caller has
+    made it already, so that the file is scanned once.
     """
     if hasattr(path, "read"):
         name = str(getattr(path, "name", "<stream>"))
-        scan = scan_file(path, strict=not allow_incomplete)  # type: ignore[arg-type]
+        if scan is None:
+            scan = scan_file(path, strict=not allow_incomplete)  # type: ignore[arg-type]
     else:
         name = os.fspath(path)  # type: ignore[arg-type]
-        scan = scan_file(name, strict=not allow_incomplete)
+        if scan is None:
+            scan = scan_file(name, strict=not allow_incomplete)
     if scan.library is None or not scan.library.startswith(LIBRARY_PREFIX):
         writer = scan.library or "an unknown program"
         raise LogError(f"{name}: not an sdnloop run log (MCAP written by {writer!r})")
