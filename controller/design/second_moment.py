@@ -165,12 +165,16 @@ def second_moments(loop: AugmentedLoop, p: float, z0: np.ndarray, steps: int,
     """``Z_k = E[z_k z_k']`` for k = 0..steps, one at a time (the exact recursion above)."""
     if not 0.0 <= p <= 1.0:
         raise ValueError(f"p: expected a probability in [0, 1], got {p!r}")
-    Ma, M0 = loop.M_apply, loop.M_drop
     W = noise_matrix(loop, noise_std)
     Z = np.outer(z0, z0)
     yield Z
+    # both branches in one stacked product a step: each is the same product, the same numbers
+    M = np.stack([loop.M_apply, loop.M_drop])
+    MT = M.transpose(0, 2, 1)
+    weight = np.array([1.0 - p, p])[:, None, None]
     for _ in range(steps):
-        Z = (1.0 - p) * (Ma @ Z @ Ma.T) + p * (M0 @ Z @ M0.T) + W
+        S = weight * (M @ Z @ MT)
+        Z = S[0] + S[1] + W
         yield Z
 
 

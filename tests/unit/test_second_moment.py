@@ -113,3 +113,20 @@ def test_augmented_verdict_matches_the_predictor_operator_of_lemma1():
             assert (mine < 1) == (theirs < 1), (A, B, K, p, d, mine, theirs)
             agree += 1
     assert agree >= 50
+
+
+@pytest.mark.parametrize(("n", "q", "d"), [(1, 1, 1), (1, 1, 2), (2, 1, 3), (3, 2, 2), (4, 2, 5)])
+def test_the_recursion_is_the_two_products_of_its_formula_to_the_bit(n, q, d):
+    # Z' = (1 - p) M_a Z M_a' + p M_0 Z M_0' + W, written as it reads, on random loops
+    from controller.design.second_moment import noise_matrix, second_moments
+
+    rng = np.random.default_rng(n * 100 + q * 10 + d)
+    A, B, K = rng.normal(0, 0.6, (n, n)), rng.normal(0, 1, (n, q)), rng.normal(0, 0.3, (q, n))
+    loop = augmented_loop(A, B, K, 0.2, d)
+    z0 = loop.initial_state(rng.normal(0, 1, n))
+    p, noise = 0.137, 0.05
+    Ma, M0, W = loop.M_apply, loop.M_drop, noise_matrix(loop, noise)
+    Z = np.outer(z0, z0)
+    for got in itertools.islice(second_moments(loop, p, z0, 200, noise), 1, None):
+        Z = (1.0 - p) * (Ma @ Z @ Ma.T) + p * (M0 @ Z @ M0.T) + W
+        assert np.array_equal(got, Z)
