@@ -363,14 +363,13 @@ def _validate_all(name: str, topic: str, source: str, model: type[BaseModel], pa
 
 
 def _decode_all(name: str, topic: str, source: str, codec: RecordCodec, payloads: list[bytes]) -> list:
-    """Every CDR payload decoded, so validated, as a row (:meth:`RecordCodec.decode`)."""
-    decode = codec.decode
+    """Every CDR payload decoded, so validated, as a row (:meth:`RecordCodec.decode_all`)."""
     try:
-        return [decode(p) for p in payloads]
+        return codec.decode_all(payloads)
     except CdrError:
         for i, data in enumerate(payloads):
             try:
-                decode(data)
+                codec.decode(data)
             except CdrError as exc:
                 raise LogError(f"{name}: {topic} message {i} of source {source!r}: {exc}") from None
         raise

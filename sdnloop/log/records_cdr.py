@@ -181,6 +181,34 @@ class RecordCodec:
         self._check_bounds(row)
         return row
 
+    def decode_all(self, payloads: list[bytes]) -> list[dict[str, Any]]:
+        """The rows of ``payloads``, each as :meth:`decode` gives it: the layout decodes each, then each
+        check runs a field at a time over all of them (not a record at a time); CdrError, as
+        :meth:`decode` raises it for the first failing message, if any is not a record of this model."""
+        decode = self.layout.decode
+        try:
+            rows = [decode(p) for p in payloads]
+        except CdrError:  # one by one, so that the first failing message's first error is told
+            return [self.decode(p) for p in payloads]
+        ok = all(isfinite(r[name]) for name in self.floats for r in rows)
+        ok = ok and all(isfinite(x) for name in self.vectors for r in rows for x in r[name])
+        ok = ok and all(isfinite(r[name]) for name in self.null_floats for r in rows if r[name] == r[name])
+        if not ok:
+            return [self.decode(p) for p in payloads]  # names the first that fails
+        for name in self.null_floats:  # NaN: null
+            for r in rows:
+                if r[name] != r[name]:
+                    r[name] = None
+        for name in self.null_ints:
+            for r in rows:
+                if r[name] == 0:
+                    r[name] = None
+        for name, low, high in self.bounds:
+            present = [v for r in rows if (v := r[name]) is not None]
+            if present and not (low <= min(present) and max(present) <= high):
+                return [self.decode(p) for p in payloads]
+        return rows
+
     def _check_finite(self, values: dict[str, Any]) -> None:
         """Every float and vector entry that cannot be null is finite (NaN is null only)."""
         for name in self.floats:

@@ -153,3 +153,49 @@ def test_every_hot_model_has_its_layout_and_the_rare_ones_stay_json():
     event = c.RunEvent(seq=0, kind="started", t=0.0)
     assert record_bytes(event) == event.model_dump_json().encode()
     assert decode_record(c.TOPIC_EVENT, record_bytes(event)) == event
+
+
+def _one_by_one(codec, payloads):
+    """What decoding each message in turn gives: its rows, or the first failing message's error."""
+    try:
+        return [codec.decode(p) for p in payloads]
+    except CdrError as exc:
+        return ("error", str(exc))
+
+
+def _all_at_once(codec, payloads):
+    try:
+        return codec.decode_all(payloads)
+    except CdrError as exc:
+        return ("error", str(exc))
+
+
+@pytest.mark.parametrize("model", list(RECORDS), ids=lambda m: m.__name__)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_decoding_a_topic_at_once_is_decoding_each_record(model, data):
+    codec = codec_of(model)
+    rows = data.draw(st.lists(RECORDS[model], min_size=0, max_size=8))
+    payloads = [codec.encode(dict(r)) for r in rows]
+    assert _all_at_once(codec, payloads) == [codec.decode(p) for p in payloads]
+    if not payloads:
+        return
+    # one message spoilt (a byte changed, or cut, or one more): the same error as one by one
+    i = data.draw(st.integers(0, len(payloads) - 1))
+    at = data.draw(st.integers(0, len(payloads[i]) - 1))
+    byte = data.draw(st.integers(0, 255))
+    for spoilt in (payloads[i][:at] + bytes([byte]) + payloads[i][at + 1:], payloads[i][:at],
+                   payloads[i] + b"\x00"):
+        batch = [*payloads[:i], spoilt, *payloads[i + 1:]]
+        assert same(_all_at_once(codec, batch), _one_by_one(codec, batch))
+
+
+def test_decoding_at_once_names_what_one_by_one_names():
+    codec = codec_of(c.FlowShaped)
+    good = encode_fields("/flow/1/shaped", {"seq": 0, "k": 0, "flow": 1, "t_in": 0.0, "delay": 0.5,
+                                            "t_out": 0.5})
+    negative = good[:36] + struct.pack("<d", -1.0) + good[44:]  # a negative delay: the model's bound
+    infinite = good[:44] + struct.pack("<d", math.inf) + good[52:]  # t_out: finite or null
+    for batch in ([good, negative, good], [good, infinite, negative], [negative, good[:-1]]):
+        assert _one_by_one(codec, batch)[0] == "error"
+        assert _all_at_once(codec, batch) == _one_by_one(codec, batch)
