@@ -62,6 +62,8 @@ def test_binom_pvalue_refuses_what_binomtest_refuses():
             stats.binomtest(k, n, p)
 
 
+# two points whose x tie leave no slope: both warn (no slopes, a NaN interval) and agree on NaN
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize("alpha", [0.95, 0.99, 0.01])
 @pytest.mark.parametrize("n", [2, 3, 30, 101, 500])
 def test_theil_sen_is_scipys_theilslopes(alpha, n):
