@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import shutil
 import sys
 import tempfile
 import time
@@ -24,7 +25,8 @@ from importlib import resources
 from pathlib import Path
 
 from sdnloop.app.demo_report import CONFIDENCE, summarize_run, summary_text
-from sdnloop.app.launcher import Launcher
+from sdnloop.app.forkserver import ForkServer
+from sdnloop.app.launcher import SERVICE_PRELOAD, Launcher
 from sdnloop.errors import InputError, SdnloopError
 from sdnloop.live.live_flag import add_live_argument, check_live_flags, parse_endpoint, url_of
 from sdnloop.result import Result
@@ -122,7 +124,10 @@ def _run_demo(args: argparse.Namespace, scenario_path: Path, scenario_note: str)
     keys = Path(args.keys).resolve() if args.keys else None
     if keys is not None:
         load_keys(keys, None)  # a missing or broken key directory stops here, before anything starts
-    launcher = Launcher(common, extra, loop=sc.run.loop, m=sc.m, keys=keys)
+    # the services' warm parent, forked from this process, which has imported most of what they
+    # need, before it makes any thread or temporary folder (a fresh interpreter would import it all)
+    forks = ForkServer(SERVICE_PRELOAD, here=True)
+    launcher = Launcher(common, extra, loop=sc.run.loop, m=sc.m, keys=keys, forks=forks)
     interrupted = False
     try:
         launcher.start_all()
@@ -133,6 +138,7 @@ def _run_demo(args: argparse.Namespace, scenario_path: Path, scenario_note: str)
                                         + (sc.run.steps + sc.d + 2) * sc.h * sc.run.time_scale * 1.5)
     finally:
         launcher.shutdown()
+        forks.close(wait_s=5.0)  # the children have ended: so does their parent (its CPU is the demo's)
     failed = launcher.failed()
     if failed and not interrupted:
         names = ", ".join(f"{n} (exit {c})" for n, c in failed)
@@ -158,11 +164,16 @@ def _scenario_file(args: argparse.Namespace) -> Iterator[tuple[Path, str]]:
     if args.scenario:
         yield Path(args.scenario).resolve(), args.scenario
         return
-    with tempfile.TemporaryDirectory(prefix="sdnloop-demo-scenario-") as folder:
-        tmp = Path(folder) / DEFAULT_SCENARIO
+    # removed by hand, not by a TemporaryDirectory: the services' parent is forked from this process
+    # (ForkServer(here=True)), and a finalizer it inherited would run at each service's exit
+    folder = Path(tempfile.mkdtemp(prefix="sdnloop-demo-scenario-"))
+    try:
+        tmp = folder / DEFAULT_SCENARIO
         tmp.write_text(resources.files("sdnloop.app").joinpath(DEFAULT_SCENARIO).read_text(encoding="utf-8"),
                        encoding="utf-8")
         yield tmp, "the paper's example (built in)"
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _gain(sc, args: argparse.Namespace):

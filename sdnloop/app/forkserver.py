@@ -27,6 +27,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import ctypes
+import gc
 import io
 import json
 import os
@@ -221,12 +222,46 @@ class ForkServer:
     run on to their own end, as children of a ``subprocess.Popen`` caller would.
     """
 
-    def __init__(self, preload: Sequence[str] = PRELOAD, env: Mapping[str, str] | None = None) -> None:
+    def __init__(self, preload: Sequence[str] = PRELOAD, env: Mapping[str, str] | None = None, *,
+                 here: bool = False) -> None:
+        """``here``: fork the server from this process at once, once it has imported ``preload``,
+        rather than start a fresh interpreter that imports them again (a demo spares 0.8 CPU-s so,
+        more when it is itself a warm parent's child); only while this process runs one thread,
+        else (and by default) the fresh interpreter, on first use."""
         self._preload = tuple(preload)
         self._env = dict(os.environ if env is None else env)
         self._lock = threading.Lock()
         self._control: socket.socket | None = None
         self._server: subprocess.Popen | None = None  # reaped by subprocess once it has ended
+        self._forked: int | None = None  # a server forked from here: its pid, reaped by close()
+        if here and threading.active_count() == 1:
+            self._fork_here()
+
+    def _fork_here(self) -> None:
+        for name in self._preload:
+            __import__(name)
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        pid = os.fork()
+        if pid == 0:  # the server: as a fresh one would be, in its own session, stdin closed
+            code = 1
+            try:
+                mine.close()
+                os.setsid()
+                gc.enable()  # as in a fresh interpreter, whatever this process had paused
+                for sig in (signal.SIGTERM, signal.SIGHUP):
+                    signal.signal(sig, signal.SIG_DFL)
+                null = os.open(os.devnull, os.O_RDONLY)
+                os.dup2(null, 0)
+                os.close(null)
+                os.closerange(3, theirs.fileno())  # nothing of this process's but the streams
+                os.closerange(theirs.fileno() + 1, _fd_limit())
+                serve(theirs, ())
+                code = 0
+            finally:
+                os._exit(code)
+        theirs.close()
+        self._control, self._forked = mine, pid
+        atexit.register(self.close)
 
     def _started(self) -> socket.socket:
         if self._control is None:
@@ -286,6 +321,18 @@ class ForkServer:
             if self._server is not None and wait_s > 0:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     self._server.wait(timeout=wait_s)
+            if self._forked is not None:
+                end = time.monotonic() + wait_s
+                while True:
+                    try:
+                        pid, _ = os.waitpid(self._forked, os.WNOHANG)
+                    except ChildProcessError:
+                        pid = self._forked
+                    if pid or time.monotonic() >= end:
+                        break
+                    time.sleep(0.01)
+                if pid:
+                    self._forked = None
 
 
 class ForkedProcess:

@@ -61,8 +61,13 @@ def run_shared_demo(args: argparse.Namespace, path: Path) -> Result:
         raise InputError(f"--start-delay: expected seconds > 0, got {args.start_delay!r}")
     out = Path(args.out) if args.out else Path("logs") / f"shared-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
+    # every loop's services' warm parent, forked from here before any thread or temporary folder
+    env = dict(os.environ)
+    env.setdefault("RUST_LOG", "error")
+    forks = ForkServer(SERVICE_PRELOAD, env=env, here=True)
     with tempfile.TemporaryDirectory(prefix="sdnloop-shared-") as tmp:
-        logs, summaries, links_summary, interrupted = _run_loops(args, shared, path.resolve(), Path(tmp))
+        logs, summaries, links_summary, interrupted = _run_loops(args, shared, path.resolve(), Path(tmp),
+                                                                 forks)
         from sdnloop.log.loops import merge_loops
 
         merge_loops(logs, out)
@@ -70,8 +75,8 @@ def run_shared_demo(args: argparse.Namespace, path: Path) -> Result:
     return Result(payload=payload, text=shared_demo_text(payload), code=130 if interrupted else 0)
 
 
-def _run_loops(args: argparse.Namespace, shared: SharedScenario, path: Path,
-               tmp: Path) -> tuple[list[tuple[str, str | os.PathLike[str]]], dict[str, dict], dict, bool]:
+def _run_loops(args: argparse.Namespace, shared: SharedScenario, path: Path, tmp: Path, forks: ForkServer
+               ) -> tuple[list[tuple[str, str | os.PathLike[str]]], dict[str, dict], dict, bool]:
     """Start the links, then every loop's services with one t0; wait for the run; stop them all."""
     links_port = free_port()
     links_err = tmp / "links.err"
@@ -80,7 +85,6 @@ def _run_loops(args: argparse.Namespace, shared: SharedScenario, path: Path,
                                   "--seed", str(shared.seed), "--listen", f"tcp/127.0.0.1:{links_port}"],
                                  stdout=subprocess.PIPE, stderr=err, start_new_session=True)
     launchers: list[Launcher] = []
-    forks: ForkServer | None = None
     interrupted = [False]
     started_s: dict[str, float] = {}  # wall seconds each loop's services took to be ready
     logs: list[tuple[str, str | os.PathLike[str]]] = []
@@ -96,9 +100,6 @@ def _run_loops(args: argparse.Namespace, shared: SharedScenario, path: Path,
             raise SdnloopError(f"demo: the links service did not start: {last_line(links_err)}")
         # one warm parent for every loop's services, warm before t0 is fixed: each loop then costs
         # its forks and sessions, not an interpreter's imports
-        env = dict(os.environ)
-        env.setdefault("RUST_LOG", "error")
-        forks = ForkServer(SERVICE_PRELOAD, env=env)
         forks.spawn(["--version"], stdout=subprocess.DEVNULL).wait()
         t0 = time.time() + args.start_delay + START_PER_LOOP_S * shared.n_loops
         for sc in shared.scenarios:
@@ -144,8 +145,7 @@ def _run_loops(args: argparse.Namespace, shared: SharedScenario, path: Path,
         if watch is not None:
             watch.close()
         links_summary = _stop(links)
-        if forks is not None:
-            forks.close(wait_s=5.0)
+        forks.close(wait_s=5.0)
     for launcher in launchers:
         failed = launcher.failed()
         if failed and not interrupted[0]:

@@ -144,7 +144,10 @@ def wait_started(session: zenoh.Session, loop: str, proc: _Process, names: Itera
                  timeout_s: float) -> list[str]:
     """:func:`wait_ready` for the service ``proc`` runs, cut short if it exits first (its pidfd
     turns readable): the names not ready; ``proc.poll()`` then tells whether it died."""
-    pidfd = os.pidfd_open(proc.pid)
+    try:
+        pidfd = os.pidfd_open(proc.pid)
+    except ProcessLookupError:  # it has ended, and been reaped, already
+        return list(names)
     try:
         return wait_ready(session, loop, names, timeout_s, stop=pidfd)
     finally:
