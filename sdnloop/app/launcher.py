@@ -21,6 +21,7 @@ import signal
 import subprocess
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -101,20 +102,21 @@ class Launcher:
             raise SdnloopError(f"demo: {name} was not ready within {timeout_s:g} s "
                                f"(no ready token {', '.join(missing)})")
 
-    def wait_all(self, timeout_s: float) -> bool:
-        """Wait for every child to end by itself; True if Ctrl-C cut the run short."""
+    def wait_all(self, timeout_s: float, interrupted_by: Callable[[], bool] = lambda: False) -> bool:
+        """Wait for every child to end by itself; True if Ctrl-C cut the run short: one that comes
+        while it waits, or one the caller's own handler took before (``interrupted_by()``: the
+        signal may come between the caller's last look and this handler)."""
         interrupted = False
-        previous = signal.signal(signal.SIGINT, lambda *_: None)
         got_sigint = [False]
 
         def on_sigint(*_):
             got_sigint[0] = True
 
-        signal.signal(signal.SIGINT, on_sigint)
+        previous = signal.signal(signal.SIGINT, on_sigint)
         try:
             end = time.monotonic() + timeout_s
             while time.monotonic() < end:
-                if got_sigint[0] and not interrupted:
+                if (got_sigint[0] or interrupted_by()) and not interrupted:
                     interrupted = True
                     self.stop_loop_services()
                     end = time.monotonic() + 15.0

@@ -135,7 +135,8 @@ def _run_loops(args: argparse.Namespace, shared: SharedScenario, path: Path, tmp
         run_s = max((sc.run.steps + sc.d + 2) * sc.h for sc in shared.scenarios) * sc0.run.time_scale
         end = t0 + run_s * 1.5 + 30.0
         for launcher in launchers:
-            if got_sigint[0] or launcher.wait_all(timeout_s=max(1.0, end - time.time())):
+            if got_sigint[0] or launcher.wait_all(timeout_s=max(1.0, end - time.time()),
+                                                  interrupted_by=lambda: got_sigint[0]):
                 interrupted[0] = True  # Ctrl-C: every loop stops (shutdown), and the logs are kept
                 break
     finally:
