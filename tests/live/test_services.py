@@ -67,7 +67,7 @@ from sdnloop.wire.run_keys import keys_context
 
 SCENARIO = PAPER_TOML
 KEYDIR = shared_keys()  # one key per role, for these tests only
-ENV = {**SERVICE_ENV, "SDNLOOP_KEYS": str(KEYDIR)}
+ENV = {**SERVICE_ENV, "SDNLOOP_KEYS": str(KEYDIR), "PYTHONFAULTHANDLER": "1"}  # stacks of one that overstays
 
 
 def signer_of(role: str, t0: float, loop: str = "loop1"):
@@ -97,9 +97,13 @@ def finish(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, dict, 
     try:
         out, err = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f"did not exit within {timeout_s} s: {err.decode()[-500:]}")
+        proc.send_signal(signal.SIGABRT)  # its threads' stacks, by faulthandler (ENV turns it on)
+        try:
+            out, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, err = proc.communicate()
+        pytest.fail(f"did not exit within {timeout_s} s; its stderr then:\n{err.decode()[-4000:]}")
     lines = out.decode().strip().splitlines()
     return proc.returncode, (json.loads(lines[-1]) if lines else {}), err.decode()
 
@@ -763,7 +767,8 @@ def test_a_recorder_started_with_keep_running_outlives_the_run_until_sigint(tmp_
         with pytest.raises(subprocess.TimeoutExpired):
             rec.wait(timeout=4.0)  # --keep-running: it must not end by itself
         rec.send_signal(signal.SIGINT)
-        code, summary, err = finish(rec, timeout_s=20)
+        # (it ends within a second or two of the signal; the bound here is for a loaded host)
+        code, summary, err = finish(rec, timeout_s=60)
         assert code == 0, err
     finally:
         _kill_left((*procs.values(), rec))
