@@ -97,13 +97,19 @@ def finish(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[int, dict, 
     try:
         out, err = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
+        try:  # which signals it blocks, ignores, has pending (hex masks), and its state
+            status = [line for line in Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+                      if line.startswith(("State", "SigPnd", "ShdPnd", "SigBlk", "SigIgn", "SigCgt"))]
+        except OSError as exc:
+            status = [str(exc)]
         proc.send_signal(signal.SIGABRT)  # its threads' stacks, by faulthandler (ENV turns it on)
         try:
             out, err = proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
             out, err = proc.communicate()
-        pytest.fail(f"did not exit within {timeout_s} s; its stderr then:\n{err.decode()[-4000:]}")
+        pytest.fail(f"did not exit within {timeout_s} s ({'; '.join(status)}); its stderr then:\n"
+                    f"{err.decode()[-4000:]}")
     lines = out.decode().strip().splitlines()
     return proc.returncode, (json.loads(lines[-1]) if lines else {}), err.decode()
 
