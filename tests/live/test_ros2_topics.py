@@ -41,6 +41,17 @@ def router():
     proc.wait(timeout=30)
 
 
+def _topic_info(topic: str, router: int, run: threading.Thread):
+    """The rmw_zenoh client library's ``get_topic_info`` of ``topic``, asked until it answers, for as
+    long as the demo ``run`` runs (at most ten times)."""
+    for _ in range(10):
+        info = discovery.get_topic_info(topic, domain_id=0, router_ip="127.0.0.1", router_port=router,
+                                        verbose=True, timeout=2.0)
+        if info is not None or not run.is_alive():
+            return info
+    return None
+
+
 def test_ros2_tools_see_the_loop_and_every_message_is_its_record(router, tmp_path):
     sdk = ZenohSession.get_instance("127.0.0.1", router)  # the client's one session of this process
     sdk.register_message_type(TIME[1], TIME[0])  # the stamp's type, which its empty store lacks
@@ -68,17 +79,16 @@ def test_ros2_tools_see_the_loop_and_every_message_is_its_record(router, tmp_pat
     raw = sdk.session.declare_subscriber("0/**", on_sample)
     out = tmp_path / "run.mcap"
     result: dict = {}
-    args = ("--scenario", str(PAPER_TOML), "--steps", "300", "--time-scale", "0.01", "--seed", "3",
+    args = ("--scenario", str(PAPER_TOML), "--steps", "600", "--time-scale", "0.01", "--seed", "3",
             "--out", str(out), "--no-plot", "--ros2", f"tcp/127.0.0.1:{router}")
     run = threading.Thread(target=lambda: result.update(r=demo(*args)))
     run.start()
     try:
         for topic in ("/plant/state", "/actuator/apply"):
             assert first[topic].wait(60), f"no ROS 2 message on {topic} within 60 s"
-        # while the loop runs (3 s of periods), as `ros2 topic info -v` would ask
-        info = {t: discovery.get_topic_info(t, domain_id=0, router_ip="127.0.0.1", router_port=router,
-                                            verbose=True, timeout=2.0)
-                for t in ("/plant/state", "/actuator/apply")}
+        # while the loop runs (6 s of periods), as `ros2 topic info -v` would ask; asked again while
+        # it runs if a busy host let a query's 2 s go by unanswered
+        info = {t: _topic_info(t, router, run) for t in ("/plant/state", "/actuator/apply")}
     finally:
         run.join(120)
     r = result["r"]
@@ -105,5 +115,5 @@ def test_ros2_tools_see_the_loop_and_every_message_is_its_record(router, tmp_pat
         assert [a.sequence_id for a in sent] == list(range(1, len(mine) + 1)), topic
         assert sorted(a.timestamp_ns for a in sent) == [m["_time"] for m in mine], topic
         assert {len(a.gid) for a in sent} == {16}, topic
-    assert len(got["/actuator/apply"]) == 300 and json.loads(r.stdout)["log"] == str(out)
+    assert len(got["/actuator/apply"]) == 600 and json.loads(r.stdout)["log"] == str(out)
     assert Path(out).exists()
