@@ -227,7 +227,9 @@ class ForkServer:
         """``here``: fork the server from this process at once, once it has imported ``preload``,
         rather than start a fresh interpreter that imports them again (a demo spares 0.8 CPU-s so,
         more when it is itself a warm parent's child); only while this process runs one thread,
-        else (and by default) the fresh interpreter, on first use."""
+        else (and by default) the fresh interpreter, on first use. The children inherit this
+        process as it is: make the server before any object whose finalizer must not run in them
+        at their exit (a ``TemporaryDirectory``'s would remove the caller's folder)."""
         self._preload = tuple(preload)
         self._env = dict(os.environ if env is None else env)
         self._lock = threading.Lock()
