@@ -282,6 +282,19 @@ def start_service(name: str, scenario: Loop | str | os.PathLike[str] | None = No
     if name not in SERVICES:
         raise InputError(f"name: expected one of {', '.join(SERVICES)}, got {name!r}")
     work = Path(tempfile.mkdtemp(prefix=f"sdnloop-{name}-"))
+    try:
+        argv, loop, ready = _command(name, scenario, work, connect, listen, steps, keys, flags)
+    except BaseException:  # refused: nothing runs, so nothing keeps the folder
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return Service(name, argv, loop, ready, work)
+
+
+def _command(name: str, scenario: Loop | str | os.PathLike[str] | None, work: Path,
+             connect: str | Iterable[str], listen: str | Iterable[str], steps: int | None,
+             keys: str | os.PathLike[str] | None, flags: dict[str, Any]
+             ) -> tuple[list[str], str | None, list[str]]:
+    """The service's command line, the loop whose ready tokens it declares, and their names."""
     argv: list[str] = []
     loop: str | None = None
     ready: list[str] = []
@@ -314,4 +327,4 @@ def start_service(name: str, scenario: Loop | str | os.PathLike[str] | None = No
     argv += _flag("steps", steps) + _flag("keys", keys)
     for flag, value in flags.items():
         argv += _flag(flag, value)
-    return Service(name, argv, loop, ready, work)
+    return argv, loop, ready
